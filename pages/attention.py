@@ -1,0 +1,356 @@
+"""Attention (Grad-CAM): where Stage 1, Stage 2 and Standard BC look, measured against the
+scene's segmentation, with sanity checks and figure export."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import streamlit as st
+
+from tap_core import checkpoint
+from tap_core.analysis import attention, figures
+from tap_core.analysis.attention import AttentionConfig
+from tap_core.data.episode import Episode, list_episodes, read_episode
+from tap_core.errors import TapError
+from tap_core.workspace import workspace_dir
+
+COLUMNS = {"stage1": "Stage 1 (no text)", "stage2": "Stage 2 (instruction)",
+           "bc": "Standard BC (instruction)"}
+NONE = "(none)"
+TARGET_CHOICES = [*attention.TARGETS, *(f"dim:{k}" for k in range(7))]
+
+
+# ----------------------------------------------------------------------------- cached loads
+@st.cache_resource(show_spinner=False, max_entries=16)
+def load_policy(path: str, mtime: float):
+    """A checkpoint, loaded once per file version."""
+    return checkpoint.load(path)
+
+
+@st.cache_resource(show_spinner=False, max_entries=64)
+def load_episode(path: str, mtime: float) -> Episode:
+    """An episode (arrays memory-mapped), read once per file version."""
+    return read_episode(path)
+
+
+@st.cache_resource(show_spinner="Rendering the live scene...", max_entries=32)
+def live_episode(task: str, scenario: str, seed: int, steps: int, size: int) -> Episode:
+    """A short expert rollout in the live sim, as an episode (frames, seg, actions, states)."""
+    from tap_core.sim import make_env, make_expert
+
+    env = make_env(task, None if scenario == "standard" else scenario, seed=seed, image_size=size)
+    obs = env.reset()
+    expert = make_expert(env)
+    frames, segs, states, actions = [obs.rgb], [obs.seg], [obs.state], []
+    for _ in range(steps + 1):
+        action = np.asarray(expert.act(obs), dtype=np.float32)
+        obs, _info = env.step(action)
+        frames.append(obs.rgb)
+        segs.append(obs.seg)
+        states.append(obs.state)
+        actions.append(action)
+    return Episode(frames=np.stack(frames), actions=np.stack(actions), states=np.stack(states),
+                   seg=np.stack(segs), instruction=env.instruction, task=task, source="expert",
+                   meta={"scenario": scenario})
+
+
+@st.cache_data(show_spinner=False, max_entries=512)
+def compute_map(role: str, ckpt: str, mtime: float, source: tuple, frame: int,
+                instruction: str, cfg: tuple) -> np.ndarray:
+    """One raw map (H, W) of one checkpoint on one frame (cached per every input)."""
+    policy = load_policy(ckpt, mtime)
+    kind = attention.ROLES[role][2]
+    return attention.attend(policy, episode_of(source), [frame], instruction=instruction,
+                            kind=kind, config=AttentionConfig(*cfg))[0]
+
+
+def episode_of(source: tuple) -> Episode:
+    """The episode a source key names: ('episode', path, mtime) or ('live', task, ...)."""
+    if source[0] == "episode":
+        return load_episode(source[1], source[2])
+    return live_episode(*source[1:])
+
+
+@st.cache_data(show_spinner=False)
+def colour_bar(vmax: float, label: str) -> bytes:
+    """A small horizontal colour bar PNG for the overlays."""
+    from matplotlib.colorbar import ColorbarBase
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4.0, 0.45), layout="constrained")
+    ax = fig.subplots()
+    ColorbarBase(ax, cmap=figures.CMAP, norm=Normalize(0.0, vmax or 1.0), orientation="horizontal")
+    ax.set_xlabel(label, fontsize=7)
+    ax.tick_params(labelsize=6)
+    return figures.figure_bytes(fig, "png", dpi=110)
+
+
+def mtime(path) -> float:
+    return path.stat().st_mtime
+
+
+# ----------------------------------------------------------------------------- controls
+def pick_checkpoints(root) -> dict[str, attention.CheckpointEntry]:
+    """Checkpoint selectors, defaulting to the fixtures' stage1 / stage2 / bc checkpoints."""
+    found = attention.find_checkpoints(root)
+    if not found:
+        st.info("No checkpoints in the workspace yet. Train some with `tap train` / "
+                "`tap experiment`, or copy .safetensors + .json files into its `checkpoints/`.")
+        st.stop()
+    defaults = attention.default_checkpoints(root, found)
+    missing = [COLUMNS[r] for r in ("stage1", "stage2") if defaults[r] is None]
+    if missing:
+        st.info(f"No fixtures' {' / '.join(missing)} checkpoint found in `checkpoints/` "
+                "(a sidecar stage inverse_dynamics / behavior_cloning and 'stage1' / 'stage2' in "
+                "the name); pick any checkpoint of the workspace below.")
+    by_rel = {c.rel: c for c in found}
+    chosen = {}
+    for col, role in zip(st.columns(3), COLUMNS, strict=True):
+        options = ([NONE] if role == "bc" else []) + list(by_rel)
+        default = defaults[role].rel if defaults[role] else (NONE if role == "bc" else None)
+        index = options.index(default) if default in options else 0
+        rel = col.selectbox(COLUMNS[role], options, index=index, key=f"ckpt_{role}",
+                            format_func=lambda r: r if r == NONE else f"{r} [{by_rel[r].stage}]")
+        if rel != NONE:
+            chosen[role] = by_rel[rel]
+    return chosen
+
+
+def pick_source(root, size: int) -> tuple[tuple, Episode] | None:
+    """Episode + frame from the workspace, or a live sim scene (task, scenario, seed)."""
+    kind = st.radio("Frame from", ["Episode", "Live sim"], horizontal=True, key="source")
+    if kind == "Episode":
+        eps = list_episodes(root) if root.exists() else []
+        if not eps:
+            st.info("No episodes in the workspace (folders holding `episodes/`). Collect some "
+                    "with `tap collect`, or use the live sim.")
+            return None
+        path = st.selectbox("Episode", eps, key="episode",
+                            format_func=lambda p: str(p.relative_to(root)))
+        source = ("episode", str(path), mtime(path / "meta.json"))
+    else:
+        from tap_core.sim import SCENARIOS, TASKS
+
+        a, b, c, d = st.columns(4)
+        task = a.selectbox("Task", list(TASKS), key="live_task")
+        scenario = b.selectbox("Scenario", list(SCENARIOS), key="live_scenario")
+        seed = int(c.number_input("Seed", 0, 10_000, 0, key="live_seed"))
+        steps = int(d.number_input("Expert steps", 0, 40, 0, key="live_steps",
+                                   help="how many expert steps the scene has run"))
+        source = ("live", task, scenario, seed, steps, size)
+    return source, episode_of(source)
+
+
+def pick_method(layers: list[str]) -> AttentionConfig:
+    """Target, method, layer and SmoothGrad controls -> the attention config."""
+    a, b, c, d = st.columns(4)
+    target = a.selectbox("Target", TARGET_CHOICES, key="target",
+                         help="action_direction: the action along its own direction; dim:k: "
+                              "one signed action dimension (0-2 translation, 3-5 rotation, 6 grip)")
+    method = b.selectbox("Method", attention.METHODS, key="method",
+                         format_func=attention.METHOD_LABELS.get)
+    layer = c.selectbox("Layer of phi", layers, key="layer", index=layers.index("feature_layer"))
+    smooth = int(d.number_input("SmoothGrad samples", 0, 32, 0, key="smoothgrad",
+                                help="0: off; otherwise the map is averaged over noisy copies"))
+    return AttentionConfig(target=target, method=method, layer=layer, smoothgrad_samples=smooth)
+
+
+# ----------------------------------------------------------------------------- panels
+def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: AttentionConfig,
+               norm: str) -> dict[str, np.ndarray]:
+    """Frame | one overlay per checkpoint, a colour bar and this frame's region masses."""
+    maps: dict[str, np.ndarray] = {}
+    for role, entry in chosen.items():
+        try:
+            maps[role] = compute_map(role, str(entry.path), mtime(entry.path), source, frame,
+                                     text, tuple(vars(cfg).values()))
+        except TapError as err:
+            st.error(f"{COLUMNS[role]}: {err}")
+    image = np.asarray(ep.frames[frame])
+    cols = st.columns(1 + len(chosen))
+    cols[0].image(image, caption=f"frame {frame}", width="stretch")
+    scaled = dict(zip(maps, attention.normalise_maps(list(maps.values()), norm), strict=True))
+    for col, role in zip(cols[1:], chosen, strict=True):
+        if role in scaled:
+            col.image(figures.overlay(image, scaled[role]), width="stretch",
+                      caption=f"{COLUMNS[role]} · max {maps[role].max():.3g}")
+    if maps:
+        top = max(float(m.max()) for m in maps.values()) if norm == "shared" else 1.0
+        st.image(colour_bar(top, "Grad-CAM (raw, shared scale)" if norm == "shared"
+                            else "share of each map's max"))
+    if maps and ep.seg is not None:
+        seg = np.asarray(ep.seg[frame])
+        table = {COLUMNS[r]: _masses(m, seg) for r, m in maps.items()}
+        table["chance (pixel share)"] = attention.chance_levels(seg)
+        st.markdown("**Region masses of this frame** (share of positive attention)")
+        st.dataframe(pd.DataFrame(table).style.format("{:.3f}"), width="stretch")
+        peaks = {COLUMNS[r]: ", ".join(attention.CATEGORIES[i] for i in sorted(p))
+                 for r, m in maps.items() for p in attention.peak_categories(m, seg)}
+        st.caption("Peak on: " + "; ".join(f"{k}: {v}" for k, v in peaks.items()))
+    elif maps:
+        st.caption("This frame has no segmentation, so no region masses.")
+    return maps
+
+
+def _masses(cam: np.ndarray, seg: np.ndarray) -> dict[str, float]:
+    try:
+        return attention.region_mass(cam, seg)
+    except TapError:
+        return {c: float("nan") for c in attention.CATEGORIES}
+
+
+def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
+    """Region masses over many frames of many episodes with bootstrap 95% intervals."""
+    eps = [p for p in list_episodes(root) if load_episode(str(p), mtime(p / "meta.json")).seg
+           is not None] if root.exists() else []
+    if not eps:
+        st.info("No episodes with segmentation in the workspace to aggregate over.")
+        return
+    a, b = st.columns(2)
+    n_eps = int(a.number_input("Episodes", 1, len(eps), min(20, len(eps)), key="agg_episodes"))
+    stride = int(b.number_input("Every n-th frame", 1, 50, 1, key="agg_stride"))
+    if st.button("Compute aggregate", key="agg_run", icon=":material/calculate:"):
+        models = {COLUMNS[r]: load_policy(str(e.path), mtime(e.path)) for r, e in chosen.items()}
+        kinds = {COLUMNS[r]: attention.ROLES[r][2] for r in chosen}
+        records, segs = [], []
+        progress = st.progress(0.0, text="attributing...")
+        try:
+            for i, path in enumerate(eps[:n_eps]):
+                ep = load_episode(str(path), mtime(path / "meta.json"))
+                frames = range(0, ep.num_steps, stride)
+                rec, seg = attention.measure_episode(models, ep, path.name, frames=frames,
+                                                     config=cfg, kinds=kinds)
+                records += rec
+                segs.append(seg)
+                progress.progress((i + 1) / n_eps, text=f"{i + 1}/{n_eps} episodes")
+            st.session_state["agg_result"] = attention.summarize_masses(records, segs)
+        except TapError as err:
+            st.error(str(err))
+        progress.empty()
+    summary = st.session_state.get("agg_result")
+    if summary is not None and not summary.empty:
+        st.image(figures.figure_bytes(figures.region_mass_figure(summary), "png", dpi=150))
+        st.dataframe(summary.style.format({c: "{:.3f}" for c in
+                                           ("share", "lo", "hi", "chance", "peak_rate")}),
+                     hide_index=True, width="stretch")
+
+
+def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfig) -> None:
+    """Parameter randomisation and deletion curves for the current episode's frames."""
+    n = int(st.number_input("Frames (from the current one)", 1, 32, 4, key="sanity_frames"))
+    if not st.button("Run sanity checks", key="sanity_run", icon=":material/rule:"):
+        return
+    idx = list(range(frame, min(frame + n, ep.num_steps)))
+    obs, nxt = attention.frame_inputs(ep, idx)
+    curves = []
+    for role, entry in chosen.items():
+        policy = load_policy(str(entry.path), mtime(entry.path))
+        goal = ({"next_obs": nxt} if attention.ROLES[role][2] == "next_obs"
+                else {"instruction": text})
+        try:
+            st.markdown(f"**{COLUMNS[role]}**: rank correlation with the maps of re-initialised "
+                        "weights (near 0 means the maps depend on what was learned)")
+            st.dataframe(attention.parameter_randomisation(policy, obs, config=cfg, **goal),
+                         hide_index=True)
+            cams = attention.gradcam(policy, obs, config=cfg, **goal)
+            curve = attention.deletion_curve(policy, obs, cams, **goal)
+            curves.append(curve.set_index("fraction").add_prefix(f"{COLUMNS[role]}: "))
+        except TapError as err:
+            st.error(f"{COLUMNS[role]}: {err}")
+    if curves:
+        st.markdown("**Deletion curve**: action change when the top-k% attended pixels are "
+                    "blanked, against as many random pixels (faithful maps lie above random)")
+        st.line_chart(pd.concat(curves, axis=1))
+
+
+def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: AttentionConfig,
+                 norm: str) -> None:
+    """Publication grid (PNG 300 dpi / PDF / SVG), attention MP4 and Rerun .rrd downloads."""
+    frames = st.multiselect("Rows (frames of this episode)", list(range(ep.num_steps)),
+                            default=[frame], key="export_frames")
+    models = {COLUMNS[r]: load_policy(str(e.path), mtime(e.path)) for r, e in chosen.items()}
+    kinds = {COLUMNS[r]: attention.ROLES[r][2] for r in chosen}
+    name = source[1] if source[0] == "live" else str(source[1]).rsplit("/", 1)[-1]
+    a, b, c = st.columns(3)
+    if a.button("Export figure", key="export_figure", icon=":material/image:"):
+        try:
+            rows = figures.grid_rows(models, [(name, ep)], frames or [frame], config=cfg,
+                                     instruction=text, kinds=kinds)
+            fig = figures.attention_grid(rows, list(models), norm)
+            st.session_state["figure_files"] = {
+                fmt: figures.figure_bytes(fig, fmt) for fmt in figures.FORMATS}
+        except TapError as err:
+            st.error(str(err))
+    if b.button("Render MP4", key="export_video", icon=":material/movie:"):
+        try:
+            maps = figures.episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
+            st.session_state["video_bytes"] = figures.attention_video(
+                ep.frames, maps, fps=ep.control_hz, normalisation=norm)
+        except TapError as err:
+            st.error(str(err))
+    if c.button("Rerun recording", key="export_rrd", icon=":material/timeline:"):
+        try:
+            maps = figures.episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
+            st.session_state["rrd_bytes"] = figures.rerun_recording(ep, maps)
+        except TapError as err:
+            st.error(str(err))
+    files = st.session_state.get("figure_files")
+    if files:
+        st.image(files["png"], caption="attention grid (PNG, 300 dpi)")
+        for col, (fmt, data) in zip(st.columns(len(files)), files.items(), strict=True):
+            col.download_button(fmt.upper(), data, file_name=f"attention.{fmt}",
+                                mime=figures.FORMATS[fmt], key=f"dl_{fmt}", on_click="ignore")
+    if st.session_state.get("video_bytes"):
+        st.video(st.session_state["video_bytes"])
+        st.download_button("MP4", st.session_state["video_bytes"], file_name="attention.mp4",
+                           mime="video/mp4", key="dl_mp4", on_click="ignore")
+    if st.session_state.get("rrd_bytes"):
+        st.download_button("Rerun .rrd", st.session_state["rrd_bytes"],
+                           file_name="attention.rrd", mime="application/octet-stream",
+                           key="dl_rrd", on_click="ignore")
+        st.caption("Open with `rerun attention.rrd` (pip install rerun-sdk==0.41).")
+
+
+# ----------------------------------------------------------------------------- page
+@st.fragment
+def interactive(root, chosen) -> None:
+    """Everything a control changes: reruns alone, not the whole page."""
+    first = next(iter(chosen.values()))
+    policy = load_policy(str(first.path), mtime(first.path))
+    picked = pick_source(root, policy.cfg.image_size)
+    if picked is None:
+        return
+    source, ep = picked
+    if ep.num_steps < 1:
+        st.error("This episode has no step (a frame needs its next frame).")
+        return
+    frame = (st.slider("Frame", 0, ep.num_steps - 1, 0, key="frame") if ep.num_steps > 1 else 0)
+    text = st.text_input("Instruction (Stage 2 / BC)", ep.instruction,
+                         key=f"instr_{abs(hash(source[:-1] if source[0] == 'episode' else source))}",
+                         help="type another instruction to see how Stage 2 attention moves")
+    cfg = pick_method(attention.spatial_layers(policy))
+    norm = st.radio("Colour scale", attention.NORMALISATIONS, horizontal=True, key="norm",
+                    format_func={"per_map": "per map", "shared": "shared by the checkpoints"}.get)
+    show_frame(chosen, source, ep, frame, text, cfg, norm)
+    with st.expander("Aggregate over episodes (bootstrap 95% intervals)"):
+        aggregate_panel(root, chosen, cfg)
+    with st.expander("Sanity checks (Adebayo et al., 2018)"):
+        sanity_panel(chosen, ep, frame, text, cfg)
+    with st.expander("Export"):
+        export_panel(chosen, source, ep, frame, text, cfg, norm)
+
+
+st.title("Attention (Grad-CAM)")
+st.caption("Stage 1 (inverse dynamics, no text) vs Stage 2 (behaviour cloning with the "
+           "instruction): where does each look? The paper claims Stage 1 attends to the gripper "
+           "and manipulable objects and Stage 2 concentrates on the gripper.")
+workspace = workspace_dir()
+try:
+    picked_ckpts = pick_checkpoints(workspace)
+    if not picked_ckpts:
+        st.info("Pick at least one checkpoint.")
+        st.stop()
+    interactive(workspace, picked_ckpts)
+except TapError as error:
+    st.error(str(error))

@@ -1,0 +1,365 @@
+"""Failure labelling: sort failed rollouts into execution vs semantic failures (the paper's
+taxonomy), quickly, with several annotators, into the append-only label store."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import pandas as pd
+import streamlit as st
+
+from tap_core.analysis import agreement as ag
+from tap_core.analysis import labelling, labels_io
+from tap_core.analysis.failures import CHOICES, PAPER_SHARES, describe
+from tap_core.analysis.labels import LabelStore
+from tap_core.analysis.trace import load_trace
+from tap_core.errors import TapError
+from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
+
+st.title("Failure labelling")
+st.caption(
+    "Execution failure: right object and sub-task, failed contact. Semantic failure: smooth "
+    "execution toward the wrong goal. The paper finds about "
+    f"{PAPER_SHARES['execution']:.0%} / {PAPER_SHARES['semantic']:.0%}."
+)
+
+
+@st.cache_resource(show_spinner=False)
+def open_store(url: str) -> LabelStore:
+    """One store (engine) per URL for the whole app."""
+    return LabelStore(url)
+
+
+@st.cache_data(show_spinner=False, max_entries=256)
+def cached_frame(path: str, mtime: float, index: int):
+    """A decoded video frame (cached: the slider revisits frames)."""
+    return labelling.read_frame(Path(path), index)
+
+
+@st.cache_data(show_spinner=False, max_entries=64)
+def cached_count(path: str, mtime: float) -> int:
+    """Frame count of a video."""
+    return labelling.frame_count(Path(path))
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return buf.getvalue()
+
+
+@st.cache_data(show_spinner=False, max_entries=256)
+def cached_trace_png(path: str, mtime: float, frame: int) -> bytes:
+    """The trace plot with the frame marked, as PNG (re-drawn only when the frame changes)."""
+    return _png(labelling.trace_figure(load_trace(path), frame))
+
+
+@st.cache_data(show_spinner=False, max_entries=16)
+def cached_shares_png(share_table: pd.DataFrame) -> bytes:
+    """The execution/semantic share chart as PNG (re-drawn only when the shares change)."""
+    return _png(ag.shares_figure(share_table))
+
+
+def choose_store() -> LabelStore:
+    """The store from default_db_url(), or another .db file of the workspace."""
+    root = workspace_dir()
+    default = default_db_url(root)
+    others = [f"sqlite:///{p}" for p in sorted(root.rglob("*.db")) if f"sqlite:///{p}" != default]
+    url = st.sidebar.selectbox("Store", [default, *others]) if others else default
+    return open_store(url)
+
+
+def sidebar_filters(store: LabelStore) -> labelling.QueueFilter:
+    """Annotator name (kept in the session) and queue filters."""
+    # kept in the session, and in the URL so that a reload or a bookmark keeps it too
+    st.session_state.setdefault("annotator", st.query_params.get("annotator", ""))
+    name = st.sidebar.text_input("Annotator", key="annotator", placeholder="your name")
+    if name.strip():
+        st.query_params["annotator"] = name.strip()
+    eps = pd.DataFrame(store.episodes(failures_only=True))
+    pick = {}
+    for key in ("model", "task", "scenario"):
+        values = sorted(v for v in eps[key].unique() if v) if not eps.empty else []
+        pick[key] = st.sidebar.selectbox(
+            key.capitalize(), ["", *values], format_func=lambda v: v or "any"
+        )
+    status = st.sidebar.radio("Show", labelling.STATUSES, horizontal=True)
+    return labelling.QueueFilter(
+        annotator=st.session_state.annotator.strip(), status=status, **pick
+    )
+
+
+def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
+    """Save the selected choice and move on (button callback)."""
+    name = st.session_state.annotator.strip()
+    idx = st.session_state.get(f"choice:{ep_id}")
+    if not name or idx is None:
+        st.session_state.flash = ("warning", "Enter your name and pick a label first.")
+        return
+    choice = CHOICES[idx]
+    onset = (
+        st.session_state.get(f"frame:{ep_id}") if st.session_state.get(f"onset:{ep_id}") else None
+    )
+    role = "adjudicator" if st.session_state.get(f"adjudicate:{ep_id}") else "annotator"
+    try:
+        store.add_label(
+            ep_id,
+            name,
+            choice.category,
+            choice.subtype,
+            onset_frame=onset,
+            note=st.session_state.get(f"note:{ep_id}", ""),
+            confidence=st.session_state.get(f"conf:{ep_id}", 1.0),
+            role=role,
+        )
+    except TapError as err:
+        st.session_state.flash = ("error", str(err))
+        return
+    st.session_state.setdefault("saved", []).append((ep_id, name, role))
+    st.session_state.flash = ("success", f"Saved {choice.title[2:]} for episode {ep_id}.")
+    if next_id is not None:
+        st.session_state.current_id = next_id
+
+
+def undo_last(store: LabelStore) -> None:
+    """Revert the last save of this session (button callback)."""
+    saved = st.session_state.get("saved", [])
+    if not saved:
+        st.session_state.flash = ("warning", "Nothing saved in this session to undo.")
+        return
+    ep_id, name, role = saved.pop()
+    try:
+        now = store.undo(ep_id, name, role)
+    except TapError as err:
+        st.session_state.flash = ("error", str(err))
+        return
+    st.session_state.pop(f"choice:{ep_id}", None)
+    st.session_state.current_id = ep_id
+    shown = f"{now.category}/{now.subtype or ''}" if now else "no label"
+    st.session_state.flash = ("info", f"Undone: episode {ep_id} now has {shown} from {name}.")
+
+
+def show_media(store: LabelStore, ep: dict) -> int | None:
+    """Video, frame slider with the frame, and the trace plot; returns the selected frame."""
+    video = labelling.resolve_media(store, ep.get("video"))
+    trace_path = labelling.resolve_media(store, ep.get("trace"))
+    try:
+        trace = load_trace(trace_path) if trace_path else None
+    except TapError as err:  # a broken trace must not block labelling from the video
+        st.warning(f"Trace not shown: {err}")
+        trace, trace_path = None, None
+    if trace:
+        n = trace.num_steps + 1
+    else:
+        n = cached_count(str(video), video.stat().st_mtime) if video else 0
+    left, right = st.columns([2, 3])
+    frame = None
+    with left:
+        if video:
+            st.video(video.read_bytes(), format="video/mp4")
+        else:
+            st.info(f"No video file for this episode ({ep.get('video') or 'none stored'}).")
+        if n:
+            frame = st.slider("Frame (marks the failure onset)", 0, n - 1, key=f"frame:{ep['id']}")
+    with right:
+        if trace:
+            st.image(cached_trace_png(str(trace_path), trace_path.stat().st_mtime, frame or 0))
+        else:
+            st.info("No simulator trace for this episode (imported video).")
+        if video and frame is not None:
+            st.image(
+                cached_frame(str(video), video.stat().st_mtime, frame),
+                caption=f"frame {frame}",
+                width=240,
+            )
+    return frame
+
+
+def _pick(key: str, index: int) -> None:
+    st.session_state[key] = index
+
+
+def current_labels(current: list) -> None:
+    """The labels this episode already has (latest per annotator)."""
+    rows = [
+        {
+            "annotator": lab.annotator,
+            "role": lab.role,
+            "onset": lab.onset_frame,
+            "label": f"{lab.category}/{lab.subtype or ''}",
+            "note": lab.note,
+        }
+        for lab in current
+    ]
+    st.dataframe(pd.DataFrame(rows), hide_index=True)
+
+
+def choice_buttons(key: str) -> None:
+    """The taxonomy in its fixed order, one row per category; each button shows its number key
+    (the shortcut) beside the subtype."""
+    for category in ("execution", "semantic", "unclear"):
+        row = [(i, c) for i, c in enumerate(CHOICES) if c.category == category]
+        cols = st.columns([1, 2, 2, 2, 2, 2], vertical_alignment="center")
+        cols[0].markdown(f"**{category}**", help=describe(category))
+        for col, (i, choice) in zip(cols[1:], row, strict=False):
+            col.button(
+                choice.name,
+                key=f"btn:{i}",
+                help=choice.description,
+                shortcut=choice.key,
+                on_click=_pick,
+                args=(key, i),
+                width="stretch",
+                wrap=True,
+                type="primary" if st.session_state[key] == i else "secondary",
+            )
+
+
+def label_panel(store: LabelStore, ep: dict, next_id: int | None) -> None:
+    """Suggestion, current labels, taxonomy buttons, note, save-and-next and undo."""
+    ep_id, name = ep["id"], st.session_state.annotator.strip()
+    current = store.labels(ep_id)
+    sugg = ep.get("suggestion")
+    if sugg:
+        st.info(
+            f"Suggestion: **{sugg['category']} / {sugg.get('subtype') or '-'}**: "
+            f"{sugg.get('evidence', '')}"
+        )
+    if current:
+        current_labels(current)
+    key = f"choice:{ep_id}"
+    if key not in st.session_state:
+        st.session_state[key] = labelling.preselect(current, name, sugg)
+    st.caption("Keys: 1-9, 0 and U pick a label, S saves and moves on, Z undoes the last save.")
+    choice_buttons(key)
+    st.checkbox("Record the slider's frame as the onset", value=True, key=f"onset:{ep_id}")
+    st.text_input("Note", key=f"note:{ep_id}")
+    st.radio(
+        "Confidence",
+        [1.0, 0.5],
+        format_func=lambda v: "sure" if v == 1.0 else "unsure",
+        horizontal=True,
+        key=f"conf:{ep_id}",
+    )
+    st.checkbox("Adjudicate (this is the final label)", key=f"adjudicate:{ep_id}")
+    a, b = st.columns(2)
+    a.button(
+        "Save and next",
+        type="primary",
+        shortcut="S",
+        on_click=save_label,
+        args=(store, ep_id, next_id),
+        key="save",
+    )
+    b.button("Undo last save", shortcut="Z", on_click=undo_last, args=(store,), key="undo")
+
+
+def label_tab(store: LabelStore, flt: labelling.QueueFilter) -> None:
+    """The queue and the episode being labelled."""
+    queue = labelling.failure_queue(store, flt)
+    st.caption(f"{len(queue)} episodes in the queue")
+    if queue.empty:
+        st.info("No failure episode matches these filters.")
+        return
+    ids = queue.id.tolist()
+    cur = st.session_state.get("current_id")
+    if cur not in ids:
+        cur = next((i for i in ids if cur is not None and i > cur), ids[0])
+    pos = ids.index(cur)
+    titles = {e["id"]: labelling.episode_title(e) for e in queue.to_dict("records")}
+    cur = st.selectbox("Episode", ids, index=pos, format_func=titles.get)
+    st.session_state.current_id = cur
+    ep = store.episode(cur)
+    if ep.get("instruction"):
+        st.markdown(f"**Instruction:** {ep['instruction']}")
+    show_media(store, ep)
+    nxt = ids[pos + 1] if pos + 1 < len(ids) else None
+    label_panel(store, ep, nxt)
+
+
+def summary_tab(store: LabelStore) -> None:
+    """Shares beside the paper's, agreement, suggestion agreement, disagreements."""
+    table = ag.current_table(store)
+    if table.empty:
+        st.info("No labels yet: the summary appears after the first saved label.")
+        return
+    ref = ag.reference_labels(table)
+    share_table = ag.shares(ref)
+    st.image(cached_shares_png(share_table))
+    st.dataframe(share_table, hide_index=True)
+    inter, sugg = ag.agreement(table), ag.suggestion_agreement(store)
+    c1, c2, c3 = st.columns(3)
+    method = {"cohen": "Cohen's kappa", "fleiss": "Fleiss' kappa"}.get(inter.method or "", "kappa")
+    c1.metric(
+        f"Annotators ({method})",
+        "n/a" if inter.kappa is None else f"{inter.kappa:.2f}",
+        help=inter.reason or f"{inter.n_episodes} episodes",
+    )
+    c2.metric(
+        "Suggestion vs human (Cohen's kappa)",
+        "n/a" if sugg.kappa is None else f"{sugg.kappa:.2f}",
+        help=sugg.reason or f"{sugg.n_episodes} episodes",
+    )
+    dis = ag.disagreements(table)
+    c3.metric("Disagreements to adjudicate", len(dis))
+    if len(dis):
+        st.dataframe(dis, hide_index=True)
+
+
+def exchange_tab(store: LabelStore) -> None:
+    """Export, import of another annotator's file, and import of a folder of videos."""
+    a, b = st.columns(2)
+    a.download_button("Export CSV", labels_io.export_csv(store), "failure_labels.csv", "text/csv")
+    b.download_button(
+        "Export JSON", labels_io.export_json(store), "failure_labels.json", "application/json"
+    )
+    up = st.file_uploader("Import another annotator's export (CSV or JSON)", type=["csv", "json"])
+    if up is not None and st.button("Merge this file", key="merge"):
+        rep = labels_io.import_labels(
+            store, up.getvalue().decode("utf-8"), "csv" if up.name.endswith(".csv") else "json"
+        )
+        st.success(
+            f"Episodes: {rep.episodes_added} added, {rep.episodes_matched} matched. Labels: {rep.labels_added} added, {rep.labels_skipped} already present."
+        )
+    st.subheader("Import failure videos")
+    folder = st.text_input("Folder of MP4 files (inside the workspace)", key="video_folder")
+    meta = st.text_input("Metadata CSV (optional, column 'file')", key="video_meta")
+    if st.button("Import videos", key="import_videos") and folder:
+        root = workspace_dir()
+        rep = labels_io.import_videos(
+            store,
+            resolve_in_workspace(folder),
+            root / "imported_videos",
+            resolve_in_workspace(meta) if meta else None,
+            media_root=root,
+        )
+        text = f"{len(rep.imported)} videos imported."
+        if rep.skipped:
+            text += " Skipped:\n" + "\n".join(f"- `{n}`: {r}" for n, r in rep.skipped)
+        st.session_state.flash = ("warning" if rep.skipped else "success", text)
+        st.rerun()
+
+
+try:
+    store = choose_store()
+    flash = st.session_state.pop("flash", None)
+    if flash:
+        getattr(st, flash[0])(flash[1])
+    if not store.counts()["failures"]:
+        st.info(
+            "The store holds no failure episodes yet. Run `tap evaluate` to fill it from "
+            "rollouts, or import a folder of MP4 failure videos below."
+        )
+        exchange_tab(store)
+        st.stop()
+    flt = sidebar_filters(store)
+    tab_label, tab_summary, tab_io = st.tabs(["Label", "Summary", "Import / export"])
+    with tab_label:
+        label_tab(store, flt)
+    with tab_summary:
+        summary_tab(store)
+    with tab_io:
+        exchange_tab(store)
+except TapError as err:
+    st.error(str(err))

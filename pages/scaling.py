@@ -1,0 +1,117 @@
+"""Scaling analysis: the paper's Stage 1 x Stage 2 sweep beside the project's own sweep."""
+
+from functools import partial
+
+import pandas as pd
+import streamlit as st
+
+from tap_core.analysis import scaling
+from tap_core.errors import TapError
+from tap_core.workspace import FIXTURES, workspace_dir
+
+PAPER_DIR = FIXTURES / "paper"
+PAPER_SWEEP = PAPER_DIR / "tap_appendix_scaling_sweep.csv"
+PAPER_MAIN = PAPER_DIR / "tap_simpler_main_results.csv"
+
+
+@st.cache_data(show_spinner=False)
+def figure(df: pd.DataFrame, kind: str, metric: str, reference: float | None, fmt: str) -> bytes:
+    """One figure of one sweep as bytes (cached: the page reruns on every widget change)."""
+    if kind == "heatmap":
+        fig = scaling.heatmap_figure(df, metric)
+    else:
+        fig = scaling.convergence_figure(df, metric, reference=reference)
+    return scaling.figure_bytes(fig, fmt)
+
+
+def show_figure(key: str, df: pd.DataFrame, kind: str, metric: str, ref: float | None) -> None:
+    """The figure as an image plus PNG / PDF / SVG downloads (PDF and SVG made on click)."""
+    st.image(figure(df, kind, metric, ref, "png"))
+    buttons = st.columns(len(scaling.FORMATS))
+    for col, (fmt, mime) in zip(buttons, scaling.FORMATS.items(), strict=True):
+        col.download_button(
+            fmt.upper(),
+            data=partial(figure, df, kind, metric, ref, fmt),
+            file_name=f"{key}-{kind}-{metric}.{fmt}",
+            mime=mime,
+            key=f"{key}-{kind}-{fmt}",
+            on_click="ignore",
+            icon=":material/download:",
+        )
+
+
+def show_sweep(
+    key: str, title: str, df: pd.DataFrame, metric: str, paper_ref: float | None
+) -> None:
+    """One sweep's column: heatmap, convergence plot, intervals and the numbers in words."""
+    st.subheader(title)
+    if metric not in scaling.metric_columns(df):
+        st.info(f"This sweep has no column {metric!r}; pick one of its own columns.")
+        return
+    own = scaling.own_reference(df, metric)
+    reference, ref_label = paper_ref, "Standard BC (paper main table)"
+    if own is not None:
+        reference, ref_label = own[0], f"its Standard BC row at Stage 2 {own[1]:g}k"
+    show_figure(key, df, "heatmap", metric, None)
+    show_figure(key, df, "convergence", metric, paper_ref if own is None else None)
+    if scaling.has_intervals(df, metric):
+        with st.expander("Per-cell Wilson 95% intervals and trial counts"):
+            cols = [scaling.STAGE1, scaling.STAGE2, metric, f"{metric}_lo", f"{metric}_hi"]
+            cols += [c for c in scaling.TRIAL_COLUMNS if c in df.columns]
+            st.dataframe(df[cols], hide_index=True, width="stretch")
+    summary = scaling.summarize(df, scaling.ScalingConfig(metric=metric), reference=reference)
+    st.markdown("**What the sweep says, computed**")
+    st.markdown("\n".join(f"- {line}" for line in scaling.describe(summary, ref_label)))
+
+
+st.title("Scaling analysis")
+st.caption(
+    "Does the Stage 1 (inverse dynamics) budget set the ceiling that Stage 2 (behaviour "
+    "cloning) converges to? The paper's Stage 1 x Stage 2 sweep beside the project's own."
+)
+
+try:
+    paper = scaling.read_sweep(PAPER_SWEEP, name="paper appendix sweep")
+    paper_main = scaling.load_reference(PAPER_MAIN, "Standard BC")
+except TapError as err:
+    st.error(str(err))
+    st.stop()
+
+sweeps: list[tuple[str, str, pd.DataFrame, pd.Series | None]] = [
+    ("paper", "Paper (appendix sweep, SIMPLER WidowX)", paper, paper_main)
+]
+own_files = scaling.find_sweeps(workspace_dir())
+if not own_files:
+    st.info(
+        "No own sweep yet: nothing in the workspace's `sweeps/` folder. Run "
+        "`tap sweep --stage1-steps ... --stage2-steps ... --data-play DIR --data-expert DIR "
+        "--out sweeps/NAME --trials N` to make one."
+    )
+else:
+    chosen = st.selectbox("Own sweep", own_files, format_func=lambda p: p.name, key="own_sweep")
+    try:
+        sweeps.append(("own", f"Own sweep ({chosen.name})", scaling.read_sweep(chosen), None))
+    except TapError as err:
+        st.error(str(err))
+
+upload = st.file_uploader("Compare another sweep CSV (same columns)", type=["csv"])
+if upload is not None:
+    try:
+        df = scaling.read_sweep(upload.getvalue(), name=upload.name)
+        sweeps.append(("upload", f"Uploaded ({upload.name})", df, None))
+    except TapError as err:
+        st.error(str(err))
+
+options = list(dict.fromkeys(m for _, _, df, _ in sweeps for m in scaling.metric_columns(df)))
+metric = st.selectbox(
+    "Metric",
+    options,
+    index=options.index("avg_all"),
+    format_func=scaling.metric_label,
+    key="metric",
+)
+
+for column, (key, title, df, main_row) in zip(st.columns(len(sweeps)), sweeps, strict=True):
+    with column:
+        ref = float(main_row[metric]) if main_row is not None and metric in main_row else None
+        show_sweep(key, title, df, metric, ref)

@@ -1,0 +1,322 @@
+"""Attention figures for papers and for looking: the frame | Stage 1 | Stage 2 (| BC) grid as
+PNG (300 dpi), PDF or SVG, the region-mass chart, an attention-over-time MP4 (H.264) and a
+Rerun recording (.rrd) with frames, maps, actions and the EE pose on one timeline.
+
+The CLI: `tap figures attention --stage1 CKPT --stage2 CKPT [--bc CKPT] --episodes ... --out
+fig.pdf` (rows: the chosen frames of the given episodes)."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import re
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import imageio.v2 as imageio
+import matplotlib
+import numpy as np
+import pandas as pd
+import seaborn as sns
+from matplotlib.figure import Figure
+
+from tap_core.analysis import attention
+from tap_core.analysis.attention import AttentionConfig
+from tap_core.data.episode import Episode, list_episodes, read_episode
+from tap_core.errors import AnalysisError, DataError
+from tap_core.model import TapPolicy
+
+FORMATS = {"png": "image/png", "pdf": "application/pdf", "svg": "image/svg+xml"}
+DPI = 300
+CMAP = "jet"
+ACTION_NAMES = ("dx", "dy", "dz", "rx", "ry", "rz", "gripper")
+
+
+@dataclass
+class GridRow:
+    """One row of the attention grid: a frame and one raw map per compared model."""
+
+    label: str  # row title (episode and frame, or the domain)
+    frame: np.ndarray  # (H, W, 3) uint8
+    maps: list[np.ndarray]  # (H, W) raw maps, in the order of the grid's model columns
+
+
+# ----------------------------------------------------------------------------- images
+def colorize(cam: np.ndarray, cmap: str = CMAP) -> np.ndarray:
+    """A map already scaled to [0, 1] as an (H, W, 3) uint8 colour image."""
+    rgb = matplotlib.colormaps[cmap](np.clip(cam, 0.0, 1.0))[..., :3]
+    return (rgb * 255).astype(np.uint8)
+
+
+def overlay(frame: np.ndarray, cam: np.ndarray, alpha: float = 0.6, cmap: str = CMAP) -> np.ndarray:
+    """The frame blended with a [0, 1]-scaled map (uint8, frame-shaped); the blend weight grows
+    with the map, so unattended pixels keep the frame's own colours."""
+    if frame.shape[:2] != cam.shape:
+        raise AnalysisError(f"map {cam.shape} does not match frame {frame.shape[:2]}")
+    weight = alpha * np.sqrt(np.clip(cam, 0.0, 1.0))[..., None]
+    mixed = (1.0 - weight) * frame.astype(np.float32) + weight * colorize(cam, cmap)
+    return mixed.clip(0, 255).astype(np.uint8)
+
+
+# ----------------------------------------------------------------------------- grid
+def attention_grid(
+    rows: Sequence[GridRow], models: Sequence[str], normalisation: str = "shared",
+    alpha: float = 0.6, cmap: str = CMAP, cell_inches: float = 1.6,
+) -> Figure:
+    """Rows of (frame | one overlay per model) with a colour bar per row.
+
+    'shared' scales the maps of a row by one maximum (the colour bar shows raw values);
+    'per_map' scales each by its own (the bar then reads 0..1 of each map's maximum)."""
+    if not rows:
+        raise AnalysisError("the attention grid needs at least one row")
+    if any(len(r.maps) != len(models) for r in rows):
+        raise AnalysisError(f"each row needs one map per model column ({len(models)})")
+    n_cols = len(models) + 1
+    fig = Figure(figsize=(cell_inches * n_cols + 0.6, cell_inches * len(rows) + 0.3),
+                 layout="constrained")
+    axes = fig.subplots(len(rows), n_cols, squeeze=False)
+    for i, row in enumerate(rows):
+        scaled = attention.normalise_maps(row.maps, normalisation)
+        top = max(float(m.max()) for m in row.maps) if normalisation == "shared" else 1.0
+        axes[i, 0].imshow(row.frame)
+        axes[i, 0].set_ylabel(row.label, fontsize=7)
+        image = None
+        for j, cam in enumerate(scaled, start=1):
+            axes[i, j].imshow(row.frame)
+            image = axes[i, j].imshow(cam * top, cmap=cmap, alpha=alpha * np.sqrt(cam),
+                                      vmin=0.0, vmax=top if top > 0 else 1.0)
+        bar = fig.colorbar(image, ax=axes[i, :].tolist(), shrink=0.85, pad=0.01)
+        bar.ax.tick_params(labelsize=6)
+        bar.set_label("Grad-CAM (raw)" if normalisation == "shared" else "share of map max",
+                      fontsize=6)
+    for j, title in enumerate(["frame", *models]):
+        axes[0, j].set_title(title, fontsize=8)
+    for ax in axes.ravel():
+        ax.set_xticks([])
+        ax.set_yticks([])
+    return fig
+
+
+def figure_bytes(fig: Figure, fmt: str, dpi: int = DPI) -> bytes:
+    """The figure encoded as PNG (at `dpi`), PDF or SVG."""
+    if fmt not in FORMATS:
+        raise AnalysisError(f"unknown figure format {fmt!r}; allowed: {', '.join(FORMATS)}")
+    buf = io.BytesIO()
+    fig.savefig(buf, format=fmt, dpi=dpi, bbox_inches="tight")
+    return buf.getvalue()
+
+
+def region_mass_figure(summary: pd.DataFrame) -> Figure:
+    """Mean share per category and model with bootstrap 95% intervals; chance as black ticks."""
+    if summary.empty:
+        raise AnalysisError("no region masses to plot (no frame had a non-empty map)")
+    fig = Figure(figsize=(7.0, 3.0), layout="constrained")
+    ax = fig.subplots()
+    order = list(attention.CATEGORIES)
+    models = list(dict.fromkeys(summary["model"]))
+    sns.barplot(summary, x="category", y="share", hue="model", order=order, hue_order=models,
+                ax=ax, errorbar=None)
+    width = 0.8 / len(models)
+    for k, model in enumerate(models):
+        part = summary[summary["model"] == model].set_index("category").reindex(order)
+        xs = np.arange(len(order)) - 0.4 + width * (k + 0.5)
+        ax.errorbar(xs, part["share"], yerr=[part["share"] - part["lo"], part["hi"] - part["share"]],
+                    fmt="none", ecolor="0.2", capsize=2, lw=0.8)
+    chance = summary.drop_duplicates("category").set_index("category").reindex(order)["chance"]
+    ax.scatter(np.arange(len(order)), chance, marker="_", s=300, color="black", zorder=3,
+               label="chance (pixel share)")
+    ax.set_ylabel("share of attention")
+    ax.set_xlabel("")
+    ax.legend(fontsize=7)
+    return fig
+
+
+# ----------------------------------------------------------------------------- over time
+def episode_maps(
+    models: dict[str, TapPolicy], episode: Episode, *, instruction: str | None = None,
+    config: AttentionConfig | None = None, kinds: dict[str, str] | None = None,
+) -> dict[str, np.ndarray]:
+    """Maps (T, H, W) of every model on every frame that has a next frame."""
+    frames = range(episode.num_steps)
+    return {name: attention.attend(p, episode, frames, instruction=instruction,
+                                   kind=(kinds or {}).get(name), config=config)
+            for name, p in models.items()}
+
+
+def attention_video(
+    frames: np.ndarray, maps: dict[str, np.ndarray], fps: float = 5.0, scale: int = 2,
+    normalisation: str = "shared",
+) -> bytes:
+    """MP4 (H.264, yuv420p) of frame | overlay per model, side by side over time."""
+    if not maps:
+        raise AnalysisError("the video needs the maps of at least one model")
+    n = min(len(m) for m in maps.values())
+    if n == 0 or len(frames) < n:
+        raise AnalysisError(f"{len(frames)} frames for {n} maps")
+    names = list(maps)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "attention.mp4"
+        writer = imageio.get_writer(path, fps=fps, codec="libx264", pixelformat="yuv420p",
+                                    macro_block_size=16, ffmpeg_log_level="error")
+        stacks = [np.asarray(maps[k][:n]) for k in names]
+        if normalisation == "shared":  # one scale over every model and frame
+            stacks = attention.normalise_maps(stacks, "shared")
+        with writer:
+            for t in range(n):
+                cams = [s[t] for s in stacks]
+                if normalisation != "shared":
+                    cams = attention.normalise_maps(cams, normalisation)
+                tiles = [np.asarray(frames[t])] + [overlay(np.asarray(frames[t]), c) for c in cams]
+                strip = np.concatenate(tiles, axis=1).repeat(scale, 0).repeat(scale, 1)
+                writer.append_data(_pad16(strip))
+        return path.read_bytes()
+
+
+def _pad16(img: np.ndarray) -> np.ndarray:
+    h, w = img.shape[:2]
+    return np.pad(img, ((0, -h % 16), (0, -w % 16), (0, 0)))
+
+
+def rerun_recording(
+    episode: Episode, maps: dict[str, np.ndarray], application_id: str = "tap_attention",
+) -> bytes:
+    """A Rerun .rrd: frames, colourised maps, region masses, actions and the EE pose per step
+    on the `step` timeline (and `time` in seconds). Open with `rerun file.rrd`."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(application_id)
+    stream = rec.memory_recording()
+    frames = np.asarray(episode.frames)
+    scaled = dict(zip(maps, attention.normalise_maps(list(maps.values()), "shared"), strict=True))
+    seg = None if episode.seg is None else np.asarray(episode.seg)
+    for t in range(min(len(m) for m in maps.values())):
+        rec.set_time("step", sequence=t)
+        rec.set_time("time", duration=t / episode.control_hz)
+        rec.log("camera/frame", rr.Image(frames[t]))
+        for name, cam in scaled.items():
+            slug = _slug(name)
+            rec.log(f"attention/{slug}", rr.Image(overlay(frames[t], cam[t])))
+            if seg is not None:
+                masses = attention.region_masses(maps[name][t], seg[t])[0]
+                for cat, share in zip(attention.CATEGORIES, masses, strict=True):
+                    rec.log(f"region_mass/{slug}/{cat}", rr.Scalars([float(share)]))
+        for k, label in enumerate(ACTION_NAMES):
+            rec.log(f"action/{label}", rr.Scalars([float(episode.actions[t, k])]))
+        _log_ee(rec, episode.states[t])
+    rec.flush()
+    return stream.drain_as_bytes()
+
+
+def _slug(name: str) -> str:
+    """An entity-path part from a model name ('Stage 1' -> 'stage_1')."""
+    return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_") or "model"
+
+
+def _log_ee(rec, state: np.ndarray) -> None:
+    """EE pose from the state vector (ee_pos (3), ee axis-angle (3), ...)."""
+    import rerun as rr
+
+    if len(state) < 6:
+        return
+    pos, rotvec = np.asarray(state[:3], float), np.asarray(state[3:6], float)
+    angle = float(np.linalg.norm(rotvec))
+    axis = rotvec / angle if angle > 1e-9 else np.array([0.0, 0.0, 1.0])
+    rec.log("world/ee", rr.Transform3D(translation=pos,
+                                       rotation=rr.RotationAxisAngle(axis=axis, radians=angle)))
+    rec.log("world/ee_position", rr.Points3D([pos], radii=0.005))
+    for k, label in enumerate("xyz"):
+        rec.log(f"ee/{label}", rr.Scalars([float(pos[k])]))
+
+
+# ----------------------------------------------------------------------------- rows / CLI
+def grid_rows(
+    models: dict[str, TapPolicy], episodes: Sequence[tuple[str, Episode]],
+    frames: Sequence[int] | None = None, *, config: AttentionConfig | None = None,
+    instruction: str | None = None, kinds: dict[str, str] | None = None,
+) -> list[GridRow]:
+    """One grid row per (episode, frame); frames default to each episode's middle step."""
+    rows = []
+    for name, ep in episodes:
+        idx = list(frames) if frames else [ep.num_steps // 2]
+        per_model = [attention.attend(p, ep, idx, instruction=instruction,
+                                      kind=(kinds or {}).get(m), config=config)
+                     for m, p in models.items()]
+        for i, f in enumerate(idx):
+            rows.append(GridRow(f"{name} t={f}", np.asarray(ep.frames[f]),
+                                [maps[i] for maps in per_model]))
+    return rows
+
+
+def collect_episodes(paths: Sequence[str | Path]) -> list[tuple[str, Episode]]:
+    """Episodes from episode folders or dataset roots, named by their folder."""
+    found: list[Path] = []
+    for p in map(Path, paths):
+        found += [p] if (p / "meta.json").is_file() else list_episodes(p)
+    if not found:
+        raise DataError(f"no episodes found under {', '.join(map(str, paths))}")
+    return [(p.name, read_episode(p)) for p in found]
+
+
+def _cmd_attention(args: argparse.Namespace) -> int:
+    from tap_core import checkpoint
+
+    out = Path(args.out)
+    fmt = out.suffix.lstrip(".").lower()
+    if fmt not in FORMATS:
+        raise AnalysisError(f"--out {out}: unknown figure format {fmt!r}; allowed: "
+                            f"{', '.join(FORMATS)}")
+    models = {"Stage 1": checkpoint.load(args.stage1), "Stage 2": checkpoint.load(args.stage2)}
+    if args.bc:
+        models["Standard BC"] = checkpoint.load(args.bc)
+    config = AttentionConfig(target=args.target, method=args.method, layer=args.layer,
+                             smoothgrad_samples=args.smoothgrad)
+    episodes = collect_episodes(args.episodes)[: args.max_episodes]
+    rows = grid_rows(models, episodes, args.frames, config=config)
+    data = figure_bytes(attention_grid(rows, list(models), args.normalisation), fmt)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(data)
+    print(f"wrote {out} ({len(rows)} rows x {len(models) + 1} columns)")
+    if args.video or args.rrd:
+        name, ep = episodes[0]
+        maps = episode_maps(models, ep, config=config)
+        if args.video:
+            Path(args.video).write_bytes(attention_video(ep.frames, maps, fps=ep.control_hz))
+            print(f"wrote {args.video} (episode {name})")
+        if args.rrd:
+            Path(args.rrd).write_bytes(rerun_recording(ep, maps))
+            print(f"wrote {args.rrd} (episode {name}); open with `rerun {args.rrd}`")
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    """`tap figures attention ...`."""
+    p = sub.add_parser("figures", help="export publication figures")
+    kinds = p.add_subparsers(dest="figure", required=True)
+    a = kinds.add_parser("attention", help="frame | Stage 1 | Stage 2 (| BC) Grad-CAM grid")
+    a.add_argument("--stage1", required=True, help="Stage 1 (inverse dynamics) checkpoint")
+    a.add_argument("--stage2", required=True, help="Stage 2 (behaviour cloning) checkpoint")
+    a.add_argument("--bc", help="Standard BC checkpoint (optional third column)")
+    a.add_argument("--episodes", nargs="+", required=True,
+                   help="episode folders or dataset roots (rows)")
+    a.add_argument("--frames", nargs="*", type=int, default=[],
+                   help="frame indices per episode (default: the middle step)")
+    a.add_argument("--max-episodes", type=int, default=8, help="at most this many episodes")
+    a.add_argument("--target", default="action_direction",
+                   help=f"{', '.join(attention.TARGETS)} or dim:k")
+    a.add_argument("--method", default="gradcam", choices=attention.METHODS)
+    a.add_argument("--layer", default="feature_layer", help="spatial layer inside phi")
+    a.add_argument("--smoothgrad", type=int, default=0, help="SmoothGrad samples (0: off)")
+    a.add_argument("--normalisation", default="shared", choices=attention.NORMALISATIONS)
+    a.add_argument("--out", required=True, help="figure file: .png (300 dpi), .pdf or .svg")
+    a.add_argument("--video", help="also write an attention-over-time MP4 of the first episode")
+    a.add_argument("--rrd", help="also write a Rerun recording of the first episode")
+    a.set_defaults(func=_cmd_attention)
+
+
+__all__ = [
+    "FORMATS", "GridRow", "colorize", "overlay", "attention_grid", "figure_bytes",
+    "region_mass_figure", "episode_maps", "attention_video", "rerun_recording", "grid_rows",
+    "collect_episodes", "add_cli",
+]

@@ -1,0 +1,184 @@
+"""The per-step rollout trace saved beside each evaluation video: what the simulator knew
+(end-effector, gripper, object positions, finger contacts) so that failure suggestions and the
+labelling page's plots need no re-simulation. Stored as `<name>.npz` (arrays, loaded with
+allow_pickle=False) plus `<name>.json` (names, roles, task, instruction)."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tap_core.errors import DataError
+
+ROLES = ("target", "other", "distractor")
+TRACE_VERSION = 1
+
+
+@dataclass
+class Trace:
+    """One rollout: T actions, T+1 observations (index 0 is the state after reset)."""
+
+    t: np.ndarray  # (T+1,) seconds since reset
+    ee_pos: np.ndarray  # (T+1, 3) end-effector position, m
+    gripper_opening: np.ndarray  # (T+1,) finger gap, m
+    gripper_cmd: np.ndarray  # (T,) commanded gripper action (7th action component)
+    object_pos: dict[str, np.ndarray]  # name -> (T+1, 3) m
+    finger_contacts: dict[str, np.ndarray]  # name -> (T+1, 2) bool (left, right finger)
+    roles: dict[str, str]  # name -> target | other | distractor
+    task: str = ""
+    instruction: str = ""
+    meta: dict[str, Any] = field(default_factory=dict)  # free JSON-able extras
+
+    def __post_init__(self) -> None:
+        self.t = np.asarray(self.t, dtype=np.float64)
+        n = self.t.shape[0] if self.t.ndim == 1 else -1
+        if n < 1:
+            raise DataError(f"trace t must be a non-empty 1-D array, got shape {self.t.shape}")
+        self.ee_pos = _check(self.ee_pos, (n, 3), "ee_pos", np.float64)
+        self.gripper_opening = _check(self.gripper_opening, (n,), "gripper_opening", np.float64)
+        self.gripper_cmd = _check(self.gripper_cmd, (n - 1,), "gripper_cmd", np.float64)
+        self.object_pos = {
+            k: _check(v, (n, 3), f"object_pos[{k!r}]", np.float64)
+            for k, v in self.object_pos.items()
+        }
+        self.finger_contacts = {
+            k: _check(v, (n, 2), f"finger_contacts[{k!r}]", np.bool_)
+            for k, v in self.finger_contacts.items()
+        }
+        for name, role in self.roles.items():
+            if role not in ROLES:
+                raise DataError(f"role {role!r} of {name!r} is not one of {', '.join(ROLES)}")
+        missing = set(self.object_pos) - set(self.roles)
+        if missing:
+            raise DataError(f"objects without a role: {sorted(missing)}; give each a role")
+
+    @property
+    def num_steps(self) -> int:
+        """T, the number of actions."""
+        return int(self.t.shape[0] - 1)
+
+    def objects(self, role: str) -> list[str]:
+        """Names of the objects with the given role, in insertion order."""
+        return [name for name, r in self.roles.items() if r == role and name in self.object_pos]
+
+
+def _check(value: Any, shape: tuple[int, ...], name: str, dtype: type) -> np.ndarray:
+    arr = np.asarray(value, dtype=dtype)
+    if arr.shape != shape:
+        raise DataError(f"trace {name} has shape {arr.shape}, expected {shape}")
+    return arr
+
+
+def save_trace(trace: Trace, path: str | os.PathLike) -> Path:
+    """Write `path` (.npz) and its .json sidecar; returns the .npz path."""
+    path = Path(path).with_suffix(".npz")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    names = list(trace.object_pos)
+    arrays = {
+        "t": trace.t,
+        "ee_pos": trace.ee_pos,
+        "gripper_opening": trace.gripper_opening,
+        "gripper_cmd": trace.gripper_cmd,
+    }
+    for i, name in enumerate(names):
+        arrays[f"object_pos_{i}"] = trace.object_pos[name]
+    contact_names = list(trace.finger_contacts)
+    for i, name in enumerate(contact_names):
+        arrays[f"finger_contacts_{i}"] = trace.finger_contacts[name]
+    side = {
+        "version": TRACE_VERSION,
+        "objects": names,
+        "contact_objects": contact_names,
+        "roles": trace.roles,
+        "task": trace.task,
+        "instruction": trace.instruction,
+        "meta": trace.meta,
+    }
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+    path.with_suffix(".json").write_text(json.dumps(side, indent=1))
+    return path
+
+
+def load_trace(path: str | os.PathLike) -> Trace:
+    """Read a trace written by `save_trace` (never unpickles)."""
+    path = Path(path).with_suffix(".npz")
+    side_path = path.with_suffix(".json")
+    if not path.is_file() or not side_path.is_file():
+        raise DataError(f"trace {path} or its sidecar {side_path.name} is missing")
+    try:
+        side = json.loads(side_path.read_text())
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (ValueError, OSError) as err:
+        raise DataError(f"trace {path} is unreadable: {err}") from err
+    if side.get("version", 0) > TRACE_VERSION:
+        raise DataError(
+            f"trace {path} has version {side['version']}; this workbench reads up to "
+            f"{TRACE_VERSION}"
+        )
+    return Trace(
+        t=arrays["t"],
+        ee_pos=arrays["ee_pos"],
+        gripper_opening=arrays["gripper_opening"],
+        gripper_cmd=arrays["gripper_cmd"],
+        object_pos={n: arrays[f"object_pos_{i}"] for i, n in enumerate(side["objects"])},
+        finger_contacts={
+            n: arrays[f"finger_contacts_{i}"] for i, n in enumerate(side["contact_objects"])
+        },
+        roles=side["roles"],
+        task=side.get("task", ""),
+        instruction=side.get("instruction", ""),
+        meta=side.get("meta", {}),
+    )
+
+
+class TraceRecorder:
+    """Builds a Trace from the simulator's `StepInfo.diagnostics` along a rollout.
+
+    Call `start(diagnostics)` with the state after reset, then `step(action, diagnostics)` after
+    each `Env.step`, and `finish()` for the Trace."""
+
+    def __init__(self, task: str, instruction: str, control_hz: float) -> None:
+        self.task, self.instruction, self.dt = task, instruction, 1.0 / float(control_hz)
+        self._diags: list[dict[str, Any]] = []
+        self._cmds: list[float] = []
+
+    def start(self, diagnostics: dict[str, Any]) -> None:
+        """Record the state after reset (observation 0)."""
+        if self._diags:
+            raise DataError("TraceRecorder.start called twice; use a new recorder per episode")
+        self._diags.append(diagnostics)
+
+    def step(self, action: Any, diagnostics: dict[str, Any]) -> None:
+        """Record one action and the state it led to."""
+        if not self._diags:
+            raise DataError("TraceRecorder.step before start(); pass the state after reset first")
+        self._cmds.append(float(np.asarray(action, dtype=np.float64).reshape(-1)[-1]))
+        self._diags.append(diagnostics)
+
+    def finish(self, **meta: Any) -> Trace:
+        """The Trace of everything recorded so far."""
+        d = self._diags
+        if not d:
+            raise DataError("TraceRecorder.finish with nothing recorded")
+        names = list(d[0]["object_pos"])
+        contacts = list(d[0].get("finger_contacts", {}))
+        return Trace(
+            t=np.arange(len(d)) * self.dt,
+            ee_pos=[x["ee_pos"] for x in d],
+            gripper_opening=[x["gripper_opening"] for x in d],
+            gripper_cmd=self._cmds,
+            object_pos={n: [x["object_pos"][n] for x in d] for n in names},
+            finger_contacts={n: [list(x["finger_contacts"][n]) for x in d] for n in contacts},
+            roles=dict(d[0]["roles"]),
+            task=self.task,
+            instruction=self.instruction,
+            meta=meta,
+        )

@@ -1,0 +1,138 @@
+"""Checkpoints: safetensors weights + a JSON sidecar (config, stage, action
+normalisation statistics, vocabulary, data and training provenance).
+
+`save(policy, "runs/x/final")` writes `final.safetensors` and `final.json`;
+`load` accepts either file or the common stem. Never unpickles."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from tap_core.errors import CheckpointError
+from tap_core.model import TapConfig, TapPolicy, Vocabulary
+
+FORMAT = "tap-checkpoint"
+VERSION = 1
+PICKLE_SUFFIXES = (".pt", ".pth", ".ckpt", ".pkl", ".pickle", ".bin")
+
+
+def paths(path: str | os.PathLike) -> tuple[Path, Path]:
+    """(weights, sidecar) paths for a checkpoint given by either file or its stem."""
+    path = Path(path)
+    if path.suffix in (".safetensors", ".json"):
+        path = path.with_suffix("")
+    return path.with_name(path.name + ".safetensors"), path.with_name(path.name + ".json")
+
+
+def save(policy: TapPolicy, path: str | os.PathLike, provenance: dict | None = None) -> Path:
+    """Write the policy atomically (temporary files, then rename); returns the weights path."""
+    weights, sidecar = paths(path)
+    weights.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+    tmp_w = weights.with_name(f".{weights.name}.tmp")
+    tmp_j = sidecar.with_name(f".{sidecar.name}.tmp")
+    save_file(state, str(tmp_w))
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "stage": policy.stage,
+        "config": dataclasses.asdict(policy.cfg),
+        "vocab": policy.vocab.words,
+        "action_low": policy.action_low.tolist(),
+        "action_high": policy.action_high.tolist(),
+        "weights_sha256": _sha256(tmp_w),
+        "provenance": provenance or getattr(policy, "provenance", {}),
+    }
+    tmp_j.write_text(json.dumps(meta, indent=1))
+    os.replace(tmp_w, weights)
+    os.replace(tmp_j, sidecar)
+    return weights
+
+
+def read_sidecar(path: str | os.PathLike) -> dict[str, Any]:
+    """The checkpoint's JSON metadata, validated."""
+    weights, sidecar = paths(path)
+    given = Path(path)
+    if given.suffix in PICKLE_SUFFIXES or _looks_pickled(given):
+        raise CheckpointError(
+            f"{given} looks like a pickle / torch.save file; checkpoints load only through "
+            "safetensors (never unpickled). Re-save it with tap_core.checkpoint.save."
+        )
+    if not weights.is_file():
+        raise CheckpointError(f"no checkpoint at {weights} (expected a .safetensors file)")
+    if not sidecar.is_file():
+        raise CheckpointError(f"checkpoint {weights} has no JSON sidecar {sidecar.name}")
+    try:
+        meta = json.loads(sidecar.read_text())
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{sidecar} is not valid JSON (truncated?): {err}") from err
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{sidecar} is not a TAP checkpoint (format {meta.get('format')!r})")
+    if meta.get("version", 0) > VERSION:
+        raise CheckpointError(f"{sidecar} has format version {meta['version']}; this code "
+                              f"reads up to {VERSION}: upgrade tap-workbench")
+    return meta
+
+
+def load(path: str | os.PathLike, config: TapConfig | None = None,
+         map_location: str = "cpu") -> TapPolicy:
+    """Load a policy. With `config`, refuse a checkpoint whose config differs."""
+    meta = read_sidecar(path)
+    weights, _ = paths(path)
+    try:
+        cfg = TapConfig(**meta["config"])
+    except TypeError as err:
+        raise CheckpointError(f"{weights}: config in the sidecar is not a TapConfig: {err}") from err
+    if config is not None and config != cfg:
+        diff = {k: (v, getattr(config, k)) for k, v in dataclasses.asdict(cfg).items()
+                if getattr(config, k) != (tuple(v) if isinstance(v, list) else v)}
+        raise CheckpointError(f"{weights} was saved with another config; differing fields "
+                              f"(checkpoint, requested): {diff}")
+    if meta.get("weights_sha256") and meta["weights_sha256"] != _sha256(weights):
+        raise CheckpointError(f"{weights} does not match its sidecar's checksum: the file is "
+                              "truncated or was replaced")
+    try:
+        state = load_file(str(weights), device=map_location)
+    except (SafetensorError, OSError, ValueError) as err:
+        raise CheckpointError(f"{weights} is not a readable safetensors file: {err}") from err
+    policy = TapPolicy(cfg, Vocabulary(meta.get("vocab", [])[2:]))
+    expected = policy.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong = sorted(k for k in set(expected) & set(state) if expected[k].shape != state[k].shape)
+    if missing or unexpected or wrong:
+        raise CheckpointError(
+            f"{weights} does not fit its config: missing {missing[:5]}, unexpected "
+            f"{unexpected[:5]}, wrong shapes {wrong[:5]}"
+        )
+    policy.load_state_dict(state)
+    policy.stage = meta.get("stage", "untrained")
+    policy.provenance = meta.get("provenance", {})
+    return policy.eval()
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _looks_pickled(path: Path) -> bool:
+    if not path.is_file() or path.suffix == ".json":
+        return False
+    with open(path, "rb") as f:
+        head = f.read(2)
+    return head[:1] == b"\x80" or head == b"PK"  # pickle protocol 2+ / torch zip archive
+
+
+__all__ = ["save", "load", "read_sidecar", "paths"]

@@ -1,0 +1,401 @@
+"""`tap collect`: random play (Algorithm 1) and scripted-expert demonstrations on disk.
+
+Both collectors are resumable (episode names are a function of the seed and the
+episode index; episodes already on disk are skipped), run over worker processes
+(each makes its own environment) and show tqdm progress bars.
+
+- `tap collect play --hours H --out DIR --workers N [--seed S]`: random play, executed
+  and recorded at 25 Hz, stored at 5 Hz (source "play", no instruction). Play runs
+  in sessions of N = PlayConfig.reset_every episodes; each session starts with an
+  object reset (shuffle, add or remove) and its episodes follow one another
+  without a reset, as the paper's robot played between human resets.
+- `tap collect expert --task T --episodes N --out DIR [--scenario S] [--seed S]
+  [--noise X] [--source other_task]`: N successful scripted demonstrations. Failed
+  attempts are counted, listed in DIR/failed_attempts.json (so a rerun does not
+  retry them) and reported; `--keep-failed` stores them too. With
+  `--source other_task` the demos are saved without instruction (task-irrelevant
+  data for Stage 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import json
+import math
+import multiprocessing as mp
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from tap_core.data.episode import (
+    EPISODES_DIR,
+    Episode,
+    episode_exists,
+    read_meta,
+    write_episode,
+)
+from tap_core.errors import ConfigError, DataError
+
+FAILED_LEDGER = "failed_attempts.json"
+
+
+def derive_seed(*parts: int) -> int:
+    """A 31-bit seed from integers (stable across runs, processes and platforms)."""
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0] >> 1)
+
+
+# ---------------------------------------------------------------- worker pool
+def run_pool(
+    fn: Callable[..., Any],
+    jobs: Iterable[tuple],
+    workers: int,
+    total: int,
+    desc: str,
+    on_result: Callable[[Any], int] | None = None,
+) -> list[Any]:
+    """Run fn(*job, progress_queue) for each job over `workers` spawned processes.
+
+    Workers put 1 on the queue per finished unit (an episode); the bar advances by
+    those. With workers == 1 everything runs in this process (no spawn cost)."""
+    jobs = list(jobs)
+    results: list[Any] = []
+    with tqdm(total=total, desc=desc, unit="ep", dynamic_ncols=True) as bar:
+        if workers <= 1:
+            tick = _InlineQueue(bar)
+            for job in jobs:
+                results.append(fn(*job, tick))
+            return results
+        ctx = mp.get_context("spawn")
+        with ctx.Manager() as manager:
+            queue = manager.Queue()
+            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                pending = {pool.submit(fn, *job, queue) for job in jobs}
+                while pending:
+                    done, pending = cf.wait(pending, timeout=0.5)
+                    _drain(queue, bar)
+                    for fut in done:
+                        results.append(fut.result())
+                _drain(queue, bar)
+    return results
+
+
+class _InlineQueue:
+    """Stands in for the progress queue when running in this process."""
+
+    def __init__(self, bar: tqdm) -> None:
+        self.bar = bar
+
+    def put(self, n: int) -> None:
+        self.bar.update(n)
+
+
+def _drain(queue: Any, bar: tqdm) -> None:
+    while True:
+        try:
+            bar.update(queue.get_nowait())
+        except Exception:  # queue.Empty from the manager proxy
+            return
+
+
+# ---------------------------------------------------------------- play
+@dataclass
+class PlayJob:
+    """One play session: N episodes after one object reset, in one environment."""
+
+    session: int  # session index
+    task: str  # scene the session plays in
+    extra_objects: int  # distractor objects added by the reset
+    reset_kind: str  # shuffle | add | remove
+    first_episode: int  # global index of its first episode
+    num_episodes: int  # episodes in this session
+
+
+def play_episode_name(seed: int, index: int) -> str:
+    """Deterministic name of play episode `index` of a run seeded `seed`."""
+    return f"play-s{seed}-{index:06d}"
+
+
+def plan_play(hours: float, seed: int, cfg: Any, scenes: list[str]) -> list[PlayJob]:
+    """Sessions covering `hours` of robot time, with their scene and object reset."""
+    from tap_core.data.play import plan_object_resets
+
+    if not (math.isfinite(hours) and hours > 0):
+        raise ConfigError(f"--hours must be a positive number, got {hours}")
+    if not scenes:
+        raise ConfigError("no scene to play in: the sim registers no task with objects")
+    total = max(1, math.ceil(hours * 3600.0 / cfg.episode_seconds))
+    sessions = math.ceil(total / cfg.reset_every)
+    resets = plan_object_resets(sessions, np.random.default_rng(derive_seed(seed, 7)))
+    jobs = []
+    for s, (kind, extra) in enumerate(resets):
+        first = s * cfg.reset_every
+        jobs.append(PlayJob(s, scenes[s % len(scenes)], extra, kind, first,
+                            min(cfg.reset_every, total - first)))
+    return jobs
+
+
+def collect_play(
+    hours: float, out: Path, workers: int, seed: int = 0, cfg: Any = None
+) -> dict[str, Any]:
+    """Generate `hours` of random play under `out`; returns a summary (contact share, ...)."""
+    from tap_core.data import play
+
+    cfg = cfg or play.PlayConfig()
+    jobs = plan_play(hours, seed, cfg, play.play_scenes(cfg))
+    names = [play_episode_name(seed, j.first_episode + k) for j in jobs
+             for k in range(j.num_episodes)]
+    todo = [j for j in jobs if not all(
+        episode_exists(out, play_episode_name(seed, j.first_episode + k))
+        for k in range(j.num_episodes))]
+    skipped = len(names) - sum(j.num_episodes for j in todo)
+    t0 = time.perf_counter()
+    results = run_pool(play.run_session, [(j, cfg, seed, str(out)) for j in todo], workers,
+                       total=sum(j.num_episodes for j in todo), desc="play")
+    wall = time.perf_counter() - t0
+    stats = [ep for r in results for ep in r]
+    written = [s for s in stats if s["written"]]
+    summary = {
+        "episodes_total": len(names),
+        "episodes_written": len(written),
+        "episodes_skipped_existing": skipped + len(stats) - len(written),
+        "robot_seconds_simulated": sum(s["robot_seconds"] for s in stats),
+        "wall_seconds": wall,
+        "contact_share": _mean([s["contact_share"] for s in stats]),
+        "grasp_share": _mean([s["grasp_share"] for s in stats]),
+        "objects_moved_per_episode": _mean([s["objects_moved"] for s in stats]),
+    }
+    return summary
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else float("nan")
+
+
+def _cmd_play(args: argparse.Namespace) -> int:
+    from tap_core.data.play import PlayConfig
+
+    overrides = {"reset_every": args.reset_every} if args.reset_every else {}
+    cfg = PlayConfig(**overrides)
+    out = Path(args.out)
+    summary = collect_play(args.hours, out, args.workers, args.seed, cfg)
+    print(
+        f"play: {summary['episodes_written']} episodes written, "
+        f"{summary['episodes_skipped_existing']} already on disk, of {summary['episodes_total']}"
+        f" ({summary['robot_seconds_simulated'] / 3600:.3f} robot-hours simulated in "
+        f"{summary['wall_seconds']:.1f} s) under {out}"
+    )
+    if summary["robot_seconds_simulated"] > 0:
+        print(
+            f"play: contact in {100 * summary['contact_share']:.1f}% of 5 Hz steps "
+            f"(both fingers: {100 * summary['grasp_share']:.1f}%), "
+            f"{summary['objects_moved_per_episode']:.2f} objects moved per episode"
+        )
+    return 0
+
+
+# ---------------------------------------------------------------- expert
+def expert_episode_name(task: str, scenario: str, seed: int, index: int) -> str:
+    """Deterministic name of expert attempt `index`."""
+    return f"{task}-{scenario}-s{seed}-{index:05d}"
+
+
+_ENVS: dict[tuple[str, str, int], Any] = {}  # per process: one env per (task, scenario, variant)
+
+
+def _expert_env(task: str, scenario: str, index: int, ep_seed: int):
+    """The env for attempt `index`, reset to `ep_seed` (reused across attempts: no recompile)."""
+    from tap_core.sim import SCENARIOS, make_env, scenario_perturbation
+
+    variant = index % len(SCENARIOS[scenario])
+    key = (task, scenario, variant)
+    if key not in _ENVS:
+        _ENVS[key] = make_env(task, perturbation=scenario_perturbation(scenario, index),
+                              seed=ep_seed)
+    env = _ENVS[key]
+    return env, env.reset(seed=ep_seed)
+
+
+def run_expert_attempt(
+    task: str, scenario: str, seed: int, index: int, noise: float, source: str
+) -> tuple[int, Episode, bool, bool]:
+    """Roll out the scripted expert once; returns (index, episode, success, partial).
+
+    Attempt `index` runs variant index of the scenario (variants cycle) with seed
+    derive_seed(seed, index); it ends when the env is done or the script is finished."""
+    from tap_core.sim import make_expert
+
+    ep_seed = derive_seed(seed, index)
+    env, obs = _expert_env(task, scenario, index, ep_seed)
+    expert = make_expert(env, noise=noise, seed=ep_seed)
+    frames, segs, states, actions = [obs.rgb], [obs.seg], [obs.state], []
+    partial = success = False
+    while True:
+        action = np.asarray(expert.act(obs), dtype=np.float32)
+        obs, info = env.step(action)
+        actions.append(action)
+        frames.append(obs.rgb)
+        segs.append(obs.seg)
+        states.append(obs.state)
+        partial, success = partial or bool(info.partial), bool(info.success)
+        if info.done or getattr(expert, "finished", False):
+            break
+    episode = Episode(
+        frames=np.stack(frames), actions=np.stack(actions), states=np.stack(states),
+        seg=None if segs[0] is None else np.stack(segs),
+        instruction="" if source == "other_task" else env.instruction, task=task, source=source,
+        control_hz=float(env.cfg.control_hz), seed=ep_seed,
+        meta={"scenario": scenario, "success": success, "partial": partial, "noise": noise,
+              "attempt": index, "task_instruction": env.instruction},
+    )
+    return index, episode, success, partial
+
+
+def collect_expert(
+    task: str, episodes: int, out: Path, workers: int, scenario: str = "standard", seed: int = 0,
+    noise: float = 0.0, source: str = "expert", keep_failed: bool = False,
+    max_attempts: int | None = None,
+) -> dict[str, Any]:
+    """Store the first `episodes` successful expert attempts (by index) under `out`.
+
+    Attempt i always uses seed derive_seed(seed, i), so which attempts succeed,
+    and therefore the dataset, does not depend on the number of workers or on
+    interruptions. Failed attempts go to the ledger FAILED_LEDGER and are not retried."""
+    from tap_core.sim import SCENARIOS, TASKS
+
+    _check_expert_args(task, episodes, scenario, noise, source, TASKS, SCENARIOS)
+    out.mkdir(parents=True, exist_ok=True)
+    ledger_path, key = out / FAILED_LEDGER, _ledger_key(task, scenario, seed)
+    ledger = json.loads(ledger_path.read_text()) if ledger_path.is_file() else {}
+    max_attempts = max_attempts or 3 * episodes + 10
+    names = [expert_episode_name(task, scenario, seed, i) for i in range(max_attempts)]
+    have = [i for i, n in enumerate(names) if episode_exists(out, n)]
+    kept = sum(1 for i in have if keep_failed or _stored_success(out, names[i]))
+    done = set(have) | set(ledger.get(key, []))
+    todo = [i for i in range(max_attempts) if i not in done]
+    s = {"written": 0, "failed": 0, "attempted": 0, "existing": len(have),
+         "failed_earlier": len(done) - len(have), "target": episodes}
+    with tqdm(total=episodes, initial=min(kept, episodes), desc=f"expert {task}", unit="ep") as bar:
+        while kept < episodes and todo:
+            batch, todo = todo[: 2 * max(1, workers)], todo[2 * max(1, workers):]
+            jobs = [(task, scenario, seed, i, noise, source) for i in batch]
+            for index, episode, success, _ in sorted(_run_batch(jobs, workers), key=lambda r: r[0]):
+                if kept >= episodes:
+                    break  # later attempts of the batch are dropped, not recorded
+                s["attempted"] += 1
+                if not success:
+                    s["failed"] += 1
+                    ledger.setdefault(key, []).append(index)
+                if success or keep_failed:
+                    write_episode(out, episode, names[index])
+                    kept, s["written"] = kept + 1, s["written"] + 1
+                    bar.update(1)
+            ledger_path.write_text(json.dumps(ledger, indent=1))
+    s["kept"] = kept
+    return s
+
+
+def _stored_success(out: Path, name: str) -> bool:
+    return bool(read_meta(out / EPISODES_DIR / name).get("meta", {}).get("success", True))
+
+
+def _ledger_key(task: str, scenario: str, seed: int) -> str:
+    return f"{task}/{scenario}/s{seed}"
+
+
+_POOLS: dict[int, cf.ProcessPoolExecutor] = {}
+
+
+def _run_batch(jobs: list[tuple], workers: int) -> list[tuple]:
+    """Expert attempts of one batch, over a process pool kept for the whole collection."""
+    if workers <= 1:
+        return [run_expert_attempt(*job) for job in jobs]
+    if workers not in _POOLS:
+        _POOLS[workers] = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+    return list(_POOLS[workers].map(_expert_job, jobs))
+
+
+def _expert_job(job: tuple) -> tuple:
+    return run_expert_attempt(*job)
+
+
+def _shutdown_pools() -> None:
+    """Stop the worker pools and free this process's cached environments."""
+    for pool in _POOLS.values():
+        pool.shutdown()
+    _POOLS.clear()
+    for env in _ENVS.values():
+        env.close()
+    _ENVS.clear()
+
+
+def _check_expert_args(task, episodes, scenario, noise, source, tasks, scenarios) -> None:
+    if task not in tasks:
+        raise ConfigError(f"unknown task {task!r}; known tasks: {sorted(tasks)}")
+    if scenario not in scenarios:
+        raise ConfigError(f"unknown scenario {scenario!r}; known: {sorted(scenarios)}")
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {episodes}")
+    if not (math.isfinite(noise) and noise >= 0):
+        raise ConfigError(f"--noise must be a number >= 0, got {noise}")
+    if source not in ("expert", "other_task"):
+        raise ConfigError(f"--source must be expert or other_task, got {source!r}")
+
+
+def _cmd_expert(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    try:
+        s = collect_expert(args.task, args.episodes, out, args.workers, args.scenario, args.seed,
+                           args.noise, args.source, args.keep_failed, args.max_attempts)
+    finally:
+        _shutdown_pools()
+    print(
+        f"expert {args.task} ({args.scenario}): {s['written']} episodes written, "
+        f"{s['existing']} already on disk; {s['failed']} of {s['attempted']} attempts failed"
+        + (" (kept)" if args.keep_failed else " (not stored)")
+        + (f", {s['failed_earlier']} failed in earlier runs (skipped)" if s["failed_earlier"]
+           else "")
+        + f"; {s['kept']}/{s['target']} under {out}"
+    )
+    if s["kept"] < s["target"]:
+        raise DataError(
+            f"only {s['kept']} of {s['target']} successful episodes in {s['attempted'] + s['existing'] + s['failed_earlier']}"
+            f" attempts; raise --max-attempts or check the expert for task {args.task!r}"
+        )
+    return 0
+
+
+# ---------------------------------------------------------------- CLI
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    """Register `tap collect play` and `tap collect expert`."""
+    p = sub.add_parser("collect", help="generate random play or expert episodes")
+    kinds = p.add_subparsers(dest="kind", required=True)
+
+    pp = kinds.add_parser("play", help="random play (Algorithm 1), 25 Hz executed, 5 Hz stored")
+    pp.add_argument("--hours", type=float, required=True, help="robot-hours of play to generate")
+    pp.add_argument("--out", required=True, help="dataset root (episodes go to OUT/episodes)")
+    pp.add_argument("--workers", type=int, default=1, help="worker processes")
+    pp.add_argument("--seed", type=int, default=0, help="seed of the whole run")
+    pp.add_argument("--reset-every", type=int, default=0,
+                    help="episodes between object resets (default PlayConfig: 30 min)")
+    pp.set_defaults(func=_cmd_play)
+
+    pe = kinds.add_parser("expert", help="scripted-expert demonstrations of one task")
+    pe.add_argument("--task", required=True, help="task name (tap_core.sim.TASKS)")
+    pe.add_argument("--episodes", type=int, required=True, help="successful episodes wanted")
+    pe.add_argument("--out", required=True, help="dataset root (episodes go to OUT/episodes)")
+    pe.add_argument("--scenario", default="standard", help="perturbation preset (SCENARIOS)")
+    pe.add_argument("--seed", type=int, default=0, help="seed of the whole run")
+    pe.add_argument("--noise", type=float, default=0.0, help="human-like noise of the expert")
+    pe.add_argument("--source", default="expert", choices=["expert", "other_task"],
+                    help="other_task: task-irrelevant demos, stored without instruction")
+    pe.add_argument("--workers", type=int, default=1, help="worker processes")
+    pe.add_argument("--keep-failed", action="store_true", help="store failed attempts too")
+    pe.add_argument("--max-attempts", type=int, default=None,
+                    help="give up after this many attempts (default 3 N + 10)")
+    pe.set_defaults(func=_cmd_expert)

@@ -1,0 +1,56 @@
+"""What a workspace holds: checkpoints, episode datasets, results stores."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+
+from tap_core.data.episode import list_episodes, read_meta
+
+
+def checkpoints(root: Path) -> pd.DataFrame:
+    """One row per checkpoint (a `*.json` beside a `*.safetensors`) under root."""
+    rows = []
+    for weights in sorted(root.rglob("*.safetensors")):
+        meta_file = weights.with_suffix(".json")
+        meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
+        prov = meta.get("provenance", {})
+        rows.append(
+            {
+                "checkpoint": str(weights.relative_to(root)),
+                "stage": meta.get("stage", "?"),
+                "step": prov.get("step"),
+                "MB": round(weights.stat().st_size / 1e6, 2),
+            }
+        )
+    return pd.DataFrame(rows, columns=["checkpoint", "stage", "step", "MB"])
+
+
+def episodes(root: Path) -> pd.DataFrame:
+    """One row per episode dataset folder: counts by source and task."""
+    rows = []
+    for ep in list_episodes(root) if root.exists() else []:
+        meta = read_meta(ep)
+        rows.append(
+            {
+                "dataset": str(ep.parent.parent.relative_to(root)),
+                "source": meta.get("source"),
+                "task": meta.get("task") or "(none)",
+                "steps": meta.get("num_steps", 0),
+            }
+        )
+    df = pd.DataFrame(rows, columns=["dataset", "source", "task", "steps"])
+    if df.empty:
+        return df
+    return (
+        df.groupby(["dataset", "source", "task"])
+        .agg(episodes=("steps", "size"), steps=("steps", "sum"))
+        .reset_index()
+    )
+
+
+def results_stores(root: Path) -> list[Path]:
+    """SQLite results / label stores in the workspace."""
+    return sorted(root.rglob("*.db"))

@@ -1,0 +1,36 @@
+"""MuJoCo WidowX 250 tabletop: tasks, delta-EE controller, scripted experts, perturbations.
+
+Usage::
+
+    from tap_core.sim import make_env, make_expert
+    env = make_env("put_carrot_on_plate", "viewpoint", seed=3)
+    obs = env.reset()
+    expert = make_expert(env)
+    for _ in range(env.max_steps):
+        obs, info = env.step(expert.act(obs))
+"""
+
+from tap_core.sim.env import (
+    CATEGORIES,
+    STATE_DIM,
+    STATE_LAYOUT,
+    Env,
+    Observation,
+    StepInfo,
+    make_env,
+)
+from tap_core.sim.experts import Expert, make_expert
+from tap_core.sim.perturb import (
+    SCENARIOS,
+    Perturbation,
+    Scenario,
+    level_perturbation,
+    scenario_perturbation,
+)
+from tap_core.sim.tasks import TASKS, Task
+
+__all__ = [
+    "CATEGORIES", "STATE_DIM", "STATE_LAYOUT", "Env", "Observation", "StepInfo", "make_env",
+    "Expert", "make_expert", "SCENARIOS", "Perturbation", "Scenario", "level_perturbation",
+    "scenario_perturbation", "TASKS", "Task",
+]

@@ -1,0 +1,81 @@
+"""Measure the scripted experts' success: `python -m tap_core.sim.expert_eval --episodes 50`.
+
+Episode i of a task uses seed i (the standard scenario unless --scenario is given), the same
+seeds `tap collect expert` and the tests use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from tap_core.errors import ConfigError
+
+
+@dataclass
+class ExpertResult:
+    """Outcome of one task's expert over a set of seeded episodes."""
+
+    task: str
+    episodes: int
+    success: float  # share of episodes whose last step is a success ("entire")
+    partial: float  # share with a partial success at some step
+    mean_steps_to_success: float  # first step at which success held, over successes
+    seconds: float
+
+
+def evaluate_expert(task: str, episodes: int = 50, scenario: str | None = None,
+                    noise: float = 0.0, first_seed: int = 0) -> ExpertResult:
+    """Run the task's expert for `episodes` seeded episodes (rendering off for speed)."""
+    from tap_core.sim import make_env, make_expert
+
+    if episodes < 1:
+        raise ConfigError(f"episodes={episodes} must be >= 1")
+    t0 = time.perf_counter()
+    env = make_env(task, scenario, seed=first_seed, render_seg=False)
+    wins, partials, firsts = 0, 0, []
+    for i in range(episodes):
+        obs = env.reset(seed=first_seed + i)
+        expert = make_expert(env, noise=noise, seed=first_seed + i)
+        first = None
+        for _ in range(env.max_steps):
+            obs, info = env.step(expert.act(obs))
+            if info.success and first is None:
+                first = env.t
+            if not info.success:
+                first = None
+        wins += info.success
+        partials += info.partial
+        if info.success:
+            firsts.append(first)
+    env.close()
+    return ExpertResult(task, episodes, wins / episodes, partials / episodes,
+                        float(np.mean(firsts)) if firsts else float("nan"),
+                        time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry: print one line per task."""
+    from tap_core.sim import TASKS
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--tasks", nargs="*", default=sorted(TASKS))
+    p.add_argument("--scenario", default=None)
+    p.add_argument("--noise", type=float, default=0.0)
+    args = p.parse_args(argv)
+    print(f"{'task':26s} {'success':>8s} {'partial':>8s} {'steps':>6s} {'sec':>6s}")
+    for task in args.tasks:
+        r = evaluate_expert(task, args.episodes, args.scenario, args.noise)
+        print(f"{r.task:26s} {r.success:8.2f} {r.partial:8.2f} {r.mean_steps_to_success:6.1f} "
+              f"{r.seconds:6.1f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,335 @@
+"""Tasks in the dm_control style: layout sampling, partial / success rules, instructions.
+
+Each task owns a seeded `np.random.Generator`; `initialize_episode` re-samples the layout
+until no two objects overlap. The scene of every task holds its source object ("target"
+role), its destination and one or two objects of other tasks ("other" role), so that an
+instruction-conditioned policy can go for the wrong object.
+
+Success rules (REFERENCE.md):
+- pick-and-place tasks follow SIMPLER: partial = both fingers pressed on the source at some
+  step; success ("entire") = source on the destination now: horizontal offset within the
+  destination's half-extent + 3 mm, source above it with vertical gap <= 2 cm (6 cm for the
+  basket), touching the destination and nothing but it and the robot.
+- push tasks follow the paper's real-world protocol: 30 x 30 cm arena, pumpkin at its centre
+  +- 1 cm, success when more than 50% of the pumpkin's footprint has left the arena past the
+  named edge ("left" = +y, the robot's and the camera's left); partial = the robot touched the
+  pumpkin and it moved at least 3 cm.
+- lift_block: success when the block is grasped and at least 5 cm above its resting height.
+
+Max steps: SIMPLER's 60 / 60 / 60 / 120 for spoon, carrot, stack and eggplant; push 60
+(real-world task, about twice the expert's length); lift 40; carrot-in-basket 80.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import mujoco
+import numpy as np
+
+from tap_core.errors import SimError
+from tap_core.sim.objects import ALL_OBJECTS, TASK_OBJECTS
+
+if TYPE_CHECKING:
+    from tap_core.sim.env import Env
+
+TASKS: dict[str, type[Task]] = {}
+TABLE_REGION = (0.17, 0.42, -0.17, 0.17)  # x_lo, x_hi, y_lo, y_hi of free placement (m)
+LAYOUT_MARGIN = 0.012  # m kept between object footprints
+MAX_LAYOUT_TRIES = 2000
+
+
+def register(cls: type[Task]) -> type[Task]:
+    """Class decorator: add a task to TASKS under its `name`."""
+    TASKS[cls.name] = cls
+    return cls
+
+
+def sample_layout(rng: np.random.Generator, regions: dict[str, tuple[float, ...]],
+                  fixed: dict[str, tuple[float, float]] | None = None,
+                  valid=None) -> dict[str, tuple[float, float, float]]:
+    """Sample (x, y, yaw) per object inside its region until no footprints overlap.
+
+    `fixed` objects are obstacles already placed (x, y); `valid(layout)` may veto a layout."""
+    fixed = fixed or {}
+    for _ in range(MAX_LAYOUT_TRIES):
+        layout: dict[str, tuple[float, float, float]] = {}
+        ok = True
+        for name, (x0, x1, y0, y1) in regions.items():
+            x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
+            yaw = rng.uniform(-np.pi, np.pi)
+            r = ALL_OBJECTS[name].footprint
+            for other, (ox, oy, *_rest) in {**fixed, **layout}.items():
+                if np.hypot(x - ox, y - oy) < r + ALL_OBJECTS[other].footprint + LAYOUT_MARGIN:
+                    ok = False
+                    break
+            if not ok:
+                break
+            layout[name] = (x, y, yaw)
+        if ok and (valid is None or valid(layout)):
+            return layout
+    raise SimError(f"could not place {sorted(regions)} without overlap in {MAX_LAYOUT_TRIES} tries")
+
+
+class Task:
+    """Base task: roles, layout, progress tracking; subclasses set the class variables."""
+
+    name: ClassVar[str]
+    instructions: ClassVar[tuple[str, ...]]  # paper phrasing first, then paraphrases
+    max_steps: ClassVar[int]
+    source: ClassVar[str]  # the object the instruction says to manipulate
+    destination: ClassVar[str | None] = None
+    others: ClassVar[tuple[str, ...]] = ()  # objects of other tasks in the scene
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.partial = False
+        self.start_pos: dict[str, np.ndarray] = {}
+
+    def roles(self) -> dict[str, str]:
+        """Object name -> segmentation role ("target" for the source, "other" otherwise)."""
+        names = [self.source] + ([self.destination] if self.destination else []) + list(self.others)
+        return {n: ("target" if n == self.source else "other") for n in names}
+
+    def decorate(self, spec: mujoco.MjSpec) -> None:
+        """Add task-specific static scenery (e.g. arena tape) to the model spec."""
+
+    def regions(self) -> dict[str, tuple[float, float, float, float]]:
+        """Placement region per object."""
+        return dict.fromkeys(self.roles(), TABLE_REGION)
+
+    def valid_layout(self, layout: dict[str, tuple[float, float, float]]) -> bool:
+        """Extra layout constraint of the task."""
+        return True
+
+    def initialize_episode(self, env: Env) -> None:
+        """Place the task's objects at a fresh collision-free layout."""
+        layout = sample_layout(self.rng, self.regions(), valid=self.valid_layout)
+        for name, (x, y, yaw) in layout.items():
+            env.set_object_pose(name, (x, y, ALL_OBJECTS[name].rest_z + 0.001), yaw)
+
+    def reset_progress(self, env: Env) -> None:
+        """Forget the previous episode's progress (called after the layout settles)."""
+        self.partial = False
+        self.start_pos = {n: env.object_pos(n) for n in self.roles()}
+
+    def update_progress(self, env: Env) -> None:
+        """Accumulate per-step progress (partial success)."""
+        self.partial = self.partial or env.grasped(self.source)
+
+    def path_segments(self, env: Env) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Table-plane segments the expert sweeps (distractors are kept clear of them)."""
+        from tap_core.sim.env import HOME_EE_POS
+
+        src = env.object_pos(self.source)[:2]
+        segs = [(np.array(HOME_EE_POS[:2]), src)]
+        if self.destination:
+            segs.append((src, env.object_pos(self.destination)[:2]))
+        return segs
+
+    def success(self, env: Env) -> bool:
+        """Whether the task is accomplished in the current state."""
+        raise NotImplementedError
+
+    def diagnostics(self, env: Env) -> dict[str, Any]:
+        """Task-specific diagnostic values."""
+        moved = {n: float(np.linalg.norm(env.object_pos(n)[:2] - p[:2]))
+                 for n, p in self.start_pos.items()}
+        return {"grasped": env.grasped(self.source), "moved": moved}
+
+
+def on_target(env: Env, source: str, destination: str, z_gap: float) -> bool:
+    """SIMPLER's on-target rule for `source` resting on `destination` (module docstring)."""
+    hs, ht = TASK_OBJECTS[source].half_extents, TASK_OBJECTS[destination].half_extents
+    rot = env.object_mat(destination)
+    offset = rot.T @ (env.object_pos(source) - env.object_pos(destination))
+    if abs(offset[0]) > ht[0] + 0.003 or abs(offset[1]) > ht[1] + 0.003:
+        return False
+    gap = offset[2] - ht[2] - hs[2]
+    if offset[2] <= 0 or gap > z_gap:
+        return False
+    touching = env.contacts[source]
+    return destination in touching and touching <= {destination, "robot"}
+
+
+class PickPlaceTask(Task):
+    """Pick the source up and put it on / in the destination (SIMPLER rules)."""
+
+    z_gap: ClassVar[float] = 0.02
+
+    def success(self, env: Env) -> bool:
+        return on_target(env, self.source, self.destination, self.z_gap)
+
+
+@register
+class PutCarrotOnPlate(PickPlaceTask):
+    """SIMPLER and real-world task: the carrot onto the plate."""
+
+    name = "put_carrot_on_plate"
+    instructions = ("put the carrot on the plate", "place the carrot onto the plate",
+                    "move the carrot to the plate", "pick up the carrot and set it on the plate")
+    max_steps = 60
+    source, destination, others = "carrot", "plate", ("pumpkin", "spoon")
+
+
+@register
+class PutSpoonOnTowel(PickPlaceTask):
+    """SIMPLER task: the spoon onto the towel."""
+
+    name = "put_spoon_on_towel"
+    instructions = ("put the spoon on the towel", "place the spoon onto the towel",
+                    "move the spoon to the towel", "set the spoon down on the blue towel")
+    max_steps = 60
+    source, destination, others = "spoon", "towel", ("carrot", "green_block")
+
+
+@register
+class StackGreenOnYellow(PickPlaceTask):
+    """SIMPLER task: the green block onto the yellow block."""
+
+    name = "stack_green_on_yellow"
+    instructions = ("stack the green block on the yellow block",
+                    "put the green block on top of the yellow block",
+                    "place the green cube onto the yellow cube",
+                    "stack the green cube on the yellow one")
+    max_steps = 60
+    source, destination, others = "green_block", "yellow_block", ("spoon", "eggplant")
+
+
+@register
+class PutEggplantInBasket(PickPlaceTask):
+    """SIMPLER task: the eggplant into the yellow basket."""
+
+    name = "put_eggplant_in_basket"
+    instructions = ("put eggplant into yellow basket", "place the eggplant in the yellow basket",
+                    "drop the eggplant into the basket", "move the eggplant into the yellow bin")
+    max_steps = 120
+    z_gap = 0.06
+    source, destination, others = "eggplant", "basket", ("carrot", "pumpkin")
+
+
+@register
+class PutCarrotInBasket(PickPlaceTask):
+    """Task-irrelevant data: the carrot into the basket."""
+
+    name = "put_carrot_in_basket"
+    instructions = ("put the carrot in the basket", "place the carrot into the yellow basket",
+                    "drop the carrot into the basket")
+    max_steps = 80
+    z_gap = 0.06
+    source, destination, others = "carrot", "basket", ("eggplant", "green_block")
+
+
+@register
+class LiftBlock(Task):
+    """Task-irrelevant data: grasp the green block and lift it."""
+
+    name = "lift_block"
+    instructions = ("lift the green block", "pick up the green block",
+                    "raise the green cube off the table")
+    max_steps = 40
+    source, others = "green_block", ("yellow_block", "carrot")
+    lift_height = 0.05  # m above the resting height
+
+    def success(self, env: Env) -> bool:
+        z = env.object_pos(self.source)[2] - TASK_OBJECTS[self.source].rest_z
+        return env.grasped(self.source) and z >= self.lift_height
+
+
+def out_fraction(centre: float, radius: float, edge: float, direction: float) -> float:
+    """Share of a disc's area beyond a line: `direction` +1 means beyond = coordinate > edge."""
+    depth = np.clip(radius + direction * (centre - edge), 0.0, 2 * radius)  # height out
+    h = float(depth)
+    seg = radius**2 * np.arccos((radius - h) / radius) - (radius - h) * np.sqrt(2 * radius * h - h**2)
+    return float(seg / (np.pi * radius**2))
+
+
+class PushPumpkin(Task):
+    """Real-world task: push the pumpkin out of the 30 x 30 cm arena past one edge."""
+
+    direction: ClassVar[float] = 1.0  # +1 pushes towards +y (left), -1 towards -y (right)
+    max_steps = 60
+    source, others = "pumpkin", ("carrot", "green_block")
+    arena_centre = (0.30, 0.0)  # m
+    arena_half = 0.15  # m
+    band = 0.07  # m: other objects keep this far (in x, plus half a footprint) from the push line
+
+    def decorate(self, spec: mujoco.MjSpec) -> None:
+        cx, cy = self.arena_centre
+        h, w = self.arena_half, 0.004
+        strips = [((cx, cy + h), (h + w, w)), ((cx, cy - h), (h + w, w)),
+                  ((cx + h, cy), (w, h + w)), ((cx - h, cy), (w, h + w))]
+        for i, ((x, y), (sx, sy)) in enumerate(strips):
+            spec.worldbody.add_geom(name=f"tape/{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                                    size=[sx, sy, 0.0005], pos=[x, y, 0.0006],
+                                    rgba=[0.1, 0.1, 0.1, 1], contype=0, conaffinity=0)
+
+    def regions(self) -> dict[str, tuple[float, float, float, float]]:
+        cx, cy = self.arena_centre
+        h = self.arena_half - 0.01
+        out = {"pumpkin": (cx - 0.01, cx + 0.01, cy - 0.01, cy + 0.01)}
+        for name in self.others:
+            out[name] = (cx - h, cx + h, cy - h, cy + h)
+        return out
+
+    def valid_layout(self, layout: dict[str, tuple[float, float, float]]) -> bool:
+        px = layout["pumpkin"][0]
+        return all(abs(x - px) > self.band + ALL_OBJECTS[n].footprint * 0.5
+                   for n, (x, _y, _yaw) in layout.items() if n != "pumpkin")
+
+    def path_segments(self, env: Env) -> list[tuple[np.ndarray, np.ndarray]]:
+        p = env.object_pos("pumpkin")[:2]
+        goal = p + np.array([0.0, self.direction * (self.arena_half + 0.06)])
+        start = p - np.array([0.0, self.direction * 0.08])
+        from tap_core.sim.env import HOME_EE_POS
+
+        return [(start, goal), (np.array(HOME_EE_POS[:2]), start)]
+
+    @property
+    def edge(self) -> float:
+        """y of the arena edge the pumpkin must cross."""
+        return self.arena_centre[1] + self.direction * self.arena_half
+
+    def pumpkin_out_fraction(self, env: Env) -> float:
+        """Share of the pumpkin's footprint beyond the goal edge."""
+        y = env.object_pos("pumpkin")[1]
+        return out_fraction(y, TASK_OBJECTS["pumpkin"].half_extents[0], self.edge, self.direction)
+
+    def reset_progress(self, env: Env) -> None:
+        super().reset_progress(env)
+        self.touched = False
+
+    def update_progress(self, env: Env) -> None:
+        self.touched = self.touched or "pumpkin" in env.robot_touches
+        moved = np.linalg.norm(env.object_pos("pumpkin")[:2] - self.start_pos["pumpkin"][:2])
+        self.partial = self.partial or (self.touched and moved >= 0.03)
+
+    def success(self, env: Env) -> bool:
+        return self.pumpkin_out_fraction(env) > 0.5
+
+    def diagnostics(self, env: Env) -> dict[str, Any]:
+        out = super().diagnostics(env)
+        out["pumpkin_out_fraction"] = self.pumpkin_out_fraction(env)
+        out["pumpkin_touched"] = self.touched
+        return out
+
+
+@register
+class PushPumpkinLeft(PushPumpkin):
+    """Real-world task: push the pumpkin out of the arena to the left."""
+
+    name = "push_pumpkin_left"
+    instructions = ("push the pumpkin to the left", "slide the pumpkin to the left",
+                    "move the pumpkin leftwards out of the square",
+                    "nudge the pumpkin over to the left side")
+    direction = 1.0
+
+
+@register
+class PushPumpkinRight(PushPumpkin):
+    """Task-irrelevant data: push the pumpkin out of the arena to the right."""
+
+    name = "push_pumpkin_right"
+    instructions = ("push the pumpkin to the right", "slide the pumpkin to the right",
+                    "move the pumpkin rightwards out of the square")
+    direction = -1.0

@@ -1,0 +1,397 @@
+"""One trainer for both TAP stages and the Standard BC baseline.
+
+Stage 1 (`inverse_dynamics`): predict a_t from (o_t, o_{t+1}) on every episode.
+Stage 2 (`behavior_cloning` with `init_from` a Stage 1 checkpoint): predict a_t
+from (o_t, instruction). Standard BC: `behavior_cloning` without `init_from`.
+
+A training step is split into batch, forward + loss, and optimiser step. Batches
+are drawn from a generator seeded by (seed, step, rank), so a resumed run sees
+exactly the batches the uninterrupted run would have seen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from tap_core import checkpoint
+from tap_core.data.datasets import (
+    BehaviorCloningDataset,
+    InverseDynamicsDataset,
+    split_episodes,
+)
+from tap_core.errors import ConfigError, DataError
+from tap_core.model import TapConfig, TapPolicy, Vocabulary, action_bounds
+
+STAGES = ("inverse_dynamics", "behavior_cloning")
+
+
+@dataclass
+class TrainConfig:
+    """One training run (Stage 1, Stage 2 or Standard BC)."""
+
+    stage: str = "inverse_dynamics"  # inverse_dynamics (Stage 1) | behavior_cloning
+    data: list[str] = field(default_factory=list)  # dataset roots (folders holding episodes/)
+    out: str = "runs/train"  # output folder: checkpoints, metrics.jsonl, resume state
+    steps: int = 1000  # optimiser steps
+    batch_size: int = 64  # samples per step and process
+    lr: float = 1e-3  # peak learning rate (the paper's 5e-5 is for a pretrained 3B model)
+    weight_decay: float = 0.05  # AdamW weight decay
+    betas: tuple[float, float] = (0.9, 0.999)  # AdamW betas
+    warmup_ratio: float = 0.05  # linear warm-up share of the steps, then cosine decay
+    grad_clip: float = 1.0  # global grad-norm clip
+    bf16: bool = False  # bf16 autocast
+    seed: int = 0  # seeds model init, the validation split and every batch
+    eval_every: int = 250  # K: validation loss, checkpoint and metrics line every K steps
+    val_fraction: float = 0.1  # share of episodes held out for validation
+    val_samples: int = 256  # validation transitions evaluated each time (fixed set)
+    init_from: str | None = None  # checkpoint to start from (Stage 2 from Stage 1)
+    resume: bool = False  # continue from the latest checkpoint in `out`
+    freeze_encoder: bool = False  # Stage 1 option: keep phi fixed
+    augment: bool = False  # random shift + colour jitter on frames
+    model: dict = field(default_factory=dict)  # TapConfig overrides for a fresh model
+    control_hz: float = 5.0  # episodes must be at this control rate
+
+    def __post_init__(self) -> None:
+        if self.stage not in STAGES:
+            raise ConfigError(f"stage must be one of {STAGES}, got {self.stage!r}")
+        if not self.data:
+            raise ConfigError("data: give at least one dataset folder")
+        for name in ("steps", "batch_size", "eval_every", "val_samples"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ConfigError(f"lr must be a positive number, got {self.lr}")
+        if not 0 <= self.warmup_ratio < 1:
+            raise ConfigError(f"warmup_ratio must be in [0, 1), got {self.warmup_ratio}")
+        if not 0 <= self.val_fraction < 1:
+            raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.freeze_encoder and self.stage != "inverse_dynamics":
+            raise ConfigError("freeze_encoder is a Stage 1 (inverse_dynamics) option")
+        self.betas = tuple(self.betas)
+        self.data = [str(d) for d in self.data]
+
+
+# ----------------------------------------------------------------------------- data
+def build_datasets(cfg: TrainConfig, image_size: int):
+    """(train, val or None, full) datasets of the stage; full carries the skip report."""
+    kind = InverseDynamicsDataset if cfg.stage == "inverse_dynamics" else BehaviorCloningDataset
+    full = kind(cfg.data, image_size=image_size, control_hz=cfg.control_hz)
+    train_eps, val_eps = split_episodes(full.episodes, cfg.val_fraction, cfg.seed)
+    train = kind(cfg.data, image_size=image_size, control_hz=cfg.control_hz, episodes=train_eps)
+    val = kind(cfg.data, image_size=image_size, episodes=val_eps) if val_eps else None
+    return train, val, full
+
+
+def get_batch(ds, indices: np.ndarray, stage: str):
+    """Stack items into (obs, goal, actions); frames as float in [0, 1], (B, 3, H, W)."""
+    items = [ds[int(i)] for i in indices]
+    obs = torch.stack([it[0] for it in items]).permute(0, 3, 1, 2).float().div_(255.0)
+    actions = torch.stack([it[2] for it in items])
+    if stage == "inverse_dynamics":
+        goal = torch.stack([it[1] for it in items]).permute(0, 3, 1, 2).float().div_(255.0)
+    else:
+        goal = [it[1] for it in items]
+    return obs, goal, actions
+
+
+def augment(frames: torch.Tensor, generator: torch.Generator, pad: int = 4) -> torch.Tensor:
+    """Random shift (pad + crop) and brightness/contrast jitter, per sample."""
+    b, _, h, w = frames.shape
+    padded = torch.nn.functional.pad(frames, (pad,) * 4, mode="replicate")
+    dx = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
+    dy = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
+    out = torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b)])
+    brightness = 1 + 0.2 * (torch.rand(b, 1, 1, 1, generator=generator) - 0.5)
+    contrast = 1 + 0.2 * (torch.rand(b, 1, 1, 1, generator=generator) - 0.5)
+    mean = out.mean(dim=(1, 2, 3), keepdim=True)
+    return ((out - mean) * contrast + mean * brightness).clamp(0, 1)
+
+
+def batch_indices(seed: int, step: int, rank: int, n: int, size: int) -> np.ndarray:
+    return np.random.default_rng([seed, step, rank]).integers(0, n, size)
+
+
+# ----------------------------------------------------------------------------- model
+def build_policy(cfg: TrainConfig, train_ds) -> TapPolicy:
+    """A fresh policy (or one from init_from) with this stage's action statistics."""
+    torch.manual_seed(cfg.seed)
+    if cfg.init_from:
+        policy = checkpoint.load(cfg.init_from)
+        policy.train()
+    else:
+        policy = TapPolicy(TapConfig(**cfg.model))
+    if cfg.stage == "behavior_cloning":
+        words = policy.vocab.words[2:] + [
+            w for w in Vocabulary.build(train_ds.instructions(), 10**6).words[2:]
+            if w not in policy.vocab.index
+        ]
+        policy.set_vocabulary(Vocabulary(words))
+    low, high = action_bounds(torch.from_numpy(train_ds.actions()))
+    policy.action_low.copy_(low)
+    policy.action_high.copy_(high)
+    policy.stage = cfg.stage
+    if cfg.freeze_encoder:
+        policy.phi.requires_grad_(False)
+    return policy
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    """Linear warm-up over warmup_ratio of the steps, then cosine decay to 0."""
+    warm = max(1, int(cfg.warmup_ratio * cfg.steps))
+    if step < warm:
+        return cfg.lr * (step + 1) / warm
+    progress = (step - warm) / max(1, cfg.steps - warm)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def compute_loss(policy, obs, goal, actions, stage: str) -> torch.Tensor:
+    """MSE in normalised action space."""
+    base = getattr(policy, "module", policy)  # unwrap DDP
+    if stage == "inverse_dynamics":
+        pred = policy(obs, next_obs=goal)
+    else:
+        pred = policy(obs, instruction_ids=base.encode_instruction(goal))
+    return torch.nn.functional.mse_loss(pred, base.normalize(actions))
+
+
+# ----------------------------------------------------------------------------- state
+def _resume_paths(out: Path) -> tuple[Path, Path]:
+    return out / "resume.safetensors", out / "resume.json"
+
+
+def save_resume(out: Path, policy: TapPolicy, optimizer, step: int, losses: list[float]) -> None:
+    """Model + optimiser state at `step`, atomically (temporary files, then rename)."""
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+    opt_state = optimizer.state_dict()
+    for idx, state in opt_state["state"].items():
+        for key, value in state.items():
+            tensors[f"opt.{idx}.{key}"] = torch.as_tensor(value).detach().cpu().contiguous()
+    weights, meta = _resume_paths(out)
+    tmp_w, tmp_m = out / ".resume.safetensors.tmp", out / ".resume.json.tmp"
+    save_file(tensors, str(tmp_w))
+    tmp_m.write_text(json.dumps({
+        "step": step, "param_groups": opt_state["param_groups"], "recent_losses": losses,
+    }))
+    os.replace(tmp_w, weights)
+    os.replace(tmp_m, meta)
+
+
+def load_resume(out: Path, policy: TapPolicy, optimizer) -> int:
+    """Restore model and optimiser; returns the step to continue from."""
+    weights, meta_path = _resume_paths(out)
+    if not (weights.is_file() and meta_path.is_file()):
+        raise DataError(f"--resume: no resume state in {out} (expected {weights.name})")
+    tensors = load_file(str(weights))
+    meta = json.loads(meta_path.read_text())
+    policy.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    state: dict[int, dict] = {}
+    for key, value in tensors.items():
+        if key.startswith("opt."):
+            _, idx, name = key.split(".", 2)
+            state.setdefault(int(idx), {})[name] = value
+    optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    return int(meta["step"])
+
+
+# ----------------------------------------------------------------------------- loop
+@torch.no_grad()
+def validation_loss(policy, val_ds, cfg: TrainConfig) -> float | None:
+    if val_ds is None:
+        return None
+    policy.eval()
+    idx = np.random.default_rng([cfg.seed, 999]).permutation(len(val_ds))[: cfg.val_samples]
+    total = 0.0
+    for start in range(0, len(idx), cfg.batch_size):
+        chunk = idx[start : start + cfg.batch_size]
+        obs, goal, actions = get_batch(val_ds, chunk, cfg.stage)
+        total += compute_loss(policy, obs, goal, actions, cfg.stage).item() * len(chunk)
+    policy.train()
+    return total / len(idx)
+
+
+def run_training(cfg: TrainConfig, progress: bool = True) -> tuple[TapPolicy, Path]:
+    """Train; returns the (unwrapped) policy and the final checkpoint path."""
+    from accelerate import Accelerator
+
+    accel = Accelerator(cpu=not torch.cuda.is_available(),
+                        mixed_precision="bf16" if cfg.bf16 else "no")
+    out = Path(cfg.out)
+    t_start = time.time()
+    image_size = TapConfig(**cfg.model).image_size if not cfg.init_from else \
+        checkpoint.read_sidecar(cfg.init_from)["config"]["image_size"]
+    train_ds, val_ds, full = build_datasets(cfg, image_size)
+    if accel.is_main_process:
+        out.mkdir(parents=True, exist_ok=True)
+        print(f"[train] {cfg.stage}: {full.describe()}", flush=True)
+    policy = build_policy(cfg, train_ds)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas,
+                                  weight_decay=cfg.weight_decay)
+    start = load_resume(out, policy, optimizer) if cfg.resume else 0
+    model, optimizer = accel.prepare(policy, optimizer)
+    provenance = _provenance(cfg, full, train_ds, val_ds, accel.num_processes)
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=cfg.stage,
+               disable=not (progress and accel.is_main_process), dynamic_ncols=True)
+    window, t_window = [], time.perf_counter()
+    model.train()
+    for step in bar:
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(cfg, step)
+        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step * 7 + accel.process_index)
+        torch.manual_seed(cfg.seed * 1_000_003 + step)
+        idx = batch_indices(cfg.seed, step, accel.process_index, len(train_ds), cfg.batch_size)
+        obs, goal, actions = get_batch(train_ds, idx, cfg.stage)
+        if cfg.augment:
+            obs = augment(obs, gen)
+            if cfg.stage == "inverse_dynamics":
+                goal = augment(goal, gen)
+        with accel.autocast():
+            loss = compute_loss(model, obs, goal, actions, cfg.stage)
+        optimizer.zero_grad(set_to_none=True)
+        accel.backward(loss)
+        accel.clip_grad_norm_(params, cfg.grad_clip)
+        optimizer.step()
+        window.append(loss.item())
+        bar.set_postfix(loss=f"{window[-1]:.4f}")
+        done = step + 1
+        if done % cfg.eval_every == 0 or done == cfg.steps:
+            rate = len(window) * cfg.batch_size * accel.num_processes / (
+                time.perf_counter() - t_window)
+            _log_and_save(cfg, accel, policy, optimizer, done, window, rate, val_ds, provenance)
+            window, t_window = [], time.perf_counter()
+    provenance["wall_time_s"] = round(time.time() - t_start, 1)
+    final = out / "final"
+    if accel.is_main_process:
+        checkpoint.save(policy, final, {**provenance, "step": cfg.steps})
+    accel.wait_for_everyone()
+    return policy, checkpoint.paths(final)[0]
+
+
+def _log_and_save(cfg, accel, policy, optimizer, step, window, rate, val_ds, provenance):
+    val = validation_loss(policy, val_ds, cfg)
+    if not accel.is_main_process:
+        return
+    out = Path(cfg.out)
+    line = {"step": step, "loss": float(np.mean(window)), "val_loss": val,
+            "lr": lr_at(cfg, step - 1), "samples_per_s": round(rate, 1)}
+    with open(out / "metrics.jsonl", "a") as f:
+        f.write(json.dumps(line) + "\n")
+    checkpoint.save(policy, out / f"step-{step:08d}", {**provenance, "step": step})
+    save_resume(out, policy, optimizer, step, window)
+
+
+def _provenance(cfg, full, train_ds, val_ds, world_size: int) -> dict:
+    return {
+        "command": " ".join(["tap", *sys.argv[1:]]) if sys.argv else "",
+        "train_config": dataclasses.asdict(cfg),
+        "data": {
+            "roots": cfg.data,
+            "episodes": len(full.episodes),
+            "transitions": len(full),
+            "train_transitions": len(train_ds),
+            "val_transitions": len(val_ds) if val_ds else 0,
+            "skipped": dict(full.skipped.reasons),
+            "instructions": full.instructions(),
+        },
+        "world_size": world_size,
+        "torch": torch.__version__,
+    }
+
+
+def train(cfg: TrainConfig, progress: bool = True) -> Path:
+    """Train and return the final checkpoint path."""
+    return run_training(cfg, progress)[1]
+
+
+# ----------------------------------------------------------------------------- CLI
+def _cmd(args: argparse.Namespace) -> int:
+    model = json.loads(args.model_config) if args.model_config else {}
+    cfg = TrainConfig(
+        stage=args.stage, data=args.data, out=args.out, steps=args.steps,
+        batch_size=args.batch_size, lr=args.lr, seed=args.seed, eval_every=args.eval_every,
+        init_from=args.init_from, resume=args.resume, bf16=args.bf16,
+        freeze_encoder=args.freeze_encoder, augment=args.augment, model=model,
+        val_fraction=args.val_fraction,
+    )
+    path = train(cfg)
+    print(f"[train] final checkpoint: {path}")
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train Stage 1 (inverse_dynamics) or Stage 2 / BC")
+    p.add_argument("--stage", choices=STAGES, required=True)
+    p.add_argument("--data", nargs="+", required=True, help="dataset folders (holding episodes/)")
+    p.add_argument("--init-from", help="checkpoint to start from (Stage 2: the Stage 1 one)")
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-every", type=int, default=250, help="K: validate + checkpoint")
+    p.add_argument("--val-fraction", type=float, default=0.1)
+    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    p.add_argument("--freeze-encoder", action="store_true", help="Stage 1: keep phi fixed")
+    p.add_argument("--augment", action="store_true", help="random shift + colour jitter")
+    p.add_argument("--model-config", help='TapConfig overrides as JSON, e.g. \'{"d_model": 96}\'')
+    p.set_defaults(func=_cmd)
+
+
+# ----------------------------------------------------------------------------- bench
+def bench(args: argparse.Namespace) -> dict[str, float]:
+    """train.samples_per_s (Stage 1, default config, batch 64), FLOPs, peak fraction."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    torch.manual_seed(0)
+    policy = TapPolicy(TapConfig())
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=0.05)
+    b, size = 64, policy.cfg.image_size
+    obs, nxt, act = torch.rand(b, 3, size, size), torch.rand(b, 3, size, size), torch.rand(b, 7)
+
+    def step():
+        loss = torch.nn.functional.mse_loss(policy(obs, next_obs=nxt), act)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+
+    with FlopCounterMode(display=False) as counter:
+        loss = torch.nn.functional.mse_loss(policy(obs, next_obs=nxt), act)
+        loss.backward()
+    flops_per_sample = counter.get_total_flops() / b
+    for _ in range(3):
+        step()
+    n = 5 if args.quick else 20
+    t0 = time.perf_counter()
+    for _ in range(n):
+        step()
+    samples_per_s = n * b / (time.perf_counter() - t0)
+    a, c = torch.rand(1024, 1024), torch.rand(1024, 1024)
+    for _ in range(3):
+        a @ c
+    reps = 10 if args.quick else 30
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        a @ c
+    matmul_flops = reps * 2 * 1024**3 / (time.perf_counter() - t0)
+    return {
+        "train.samples_per_s": samples_per_s,
+        "train.flops_per_sample": flops_per_sample,
+        "train.achieved_gflops": flops_per_sample * samples_per_s / 1e9,
+        "train.matmul_gflops": matmul_flops / 1e9,
+        "train.peak_fraction": flops_per_sample * samples_per_s / matmul_flops,
+    }

@@ -1,0 +1,49 @@
+"""Shared fixtures: synthetic episodes where the action is a known function of the frames."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from tap_core.data.episode import Episode, write_episode  # noqa: E402
+
+SMALL_MODEL = {"image_size": 32, "encoder_channels": [16, 32], "feature_channels": 32,
+               "token_grid": 4, "d_model": 32, "n_layers": 1, "n_heads": 2, "head_hidden": 64}
+
+
+def square_episode(rng: np.random.Generator, steps: int = 20, size: int = 32, side: int = 6,
+                   instruction: str = "", source: str = "play", task: str = "") -> Episode:
+    """A white square that moves by (dx, dy) = a_t[:2] pixels; a_t[6] = its brightness step."""
+    pos = rng.uniform(side, size - 2 * side, 2)
+    frames, actions, states = [], [], []
+    for t in range(steps + 1):
+        img = np.zeros((size, size, 3), np.uint8)
+        x, y = np.round(pos).astype(int)
+        img[y : y + side, x : x + side] = 255
+        frames.append(img)
+        states.append(np.r_[pos, np.zeros(11)])
+        if t < steps:
+            d = rng.uniform(-2.0, 2.0, 2)
+            d = np.clip(pos + d, 1, size - side - 1) - pos
+            actions.append(np.r_[d, np.zeros(4), 0.0])
+            pos = pos + d
+    return Episode(frames=np.stack(frames), actions=np.array(actions, np.float32),
+                   states=np.array(states, np.float32), instruction=instruction, task=task,
+                   source=source, seed=int(rng.integers(1 << 30)))
+
+
+@pytest.fixture
+def square_data(tmp_path):
+    """A dataset root with 12 square episodes: 8 unlabeled play, 4 with an instruction."""
+    rng = np.random.default_rng(0)
+    root = tmp_path / "squares"
+    for i in range(8):
+        write_episode(root, square_episode(rng), name=f"play-{i:03d}")
+    for i in range(4):
+        ep = square_episode(rng, instruction="move the square", source="expert", task="square")
+        write_episode(root, ep, name=f"expert-{i:03d}")
+    return root

@@ -1,0 +1,88 @@
+import json
+
+import pytest
+import torch
+
+from tap_core import checkpoint
+from tap_core.errors import CheckpointError
+from tap_core.model import TapConfig, TapPolicy, Vocabulary
+
+
+@pytest.fixture
+def saved(tmp_path):
+    torch.manual_seed(1)
+    policy = TapPolicy(TapConfig())
+    policy.set_vocabulary(Vocabulary.build(["push the pumpkin to the left"], 128))
+    policy.action_low.copy_(torch.linspace(-0.05, -0.01, 7))
+    policy.action_high.copy_(torch.linspace(0.01, 0.05, 7))
+    policy.stage = "behavior_cloning"
+    path = checkpoint.save(policy, tmp_path / "ckpt", {"seed": 3})
+    return policy, path
+
+
+def test_round_trip_identical_predictions(saved):
+    policy, path = saved
+    loaded = checkpoint.load(path)
+    obs = torch.rand(2, 3, 128, 128)
+    text = ["push the pumpkin left", "unseen words here"]
+    with torch.no_grad():
+        assert torch.equal(policy.eval().predict(obs, instruction=text),
+                           loaded.predict(obs, instruction=text))
+        assert torch.equal(policy.predict(obs, next_obs=obs), loaded.predict(obs, next_obs=obs))
+    assert loaded.stage == "behavior_cloning"
+    assert loaded.vocab.words == policy.vocab.words
+    assert loaded.provenance == {"seed": 3}
+    assert checkpoint.load(path.with_suffix(".json")).stage == "behavior_cloning"
+
+
+def test_missing_path(tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        checkpoint.load(tmp_path / "nope.safetensors")
+
+
+def test_truncated_file(saved):
+    _, path = saved
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated"):
+        checkpoint.load(path)
+
+
+def test_truncated_without_checksum_still_clear(saved):
+    _, path = saved
+    meta_path = path.with_suffix(".json")
+    meta = json.loads(meta_path.read_text())
+    meta.pop("weights_sha256")
+    meta_path.write_text(json.dumps(meta))
+    path.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="not a readable safetensors"):
+        checkpoint.load(path)
+
+
+def test_pickle_refused(tmp_path):
+    bad = tmp_path / "model.pt"
+    torch.save({"x": torch.ones(1)}, bad)
+    with pytest.raises(CheckpointError, match="never unpickled"):
+        checkpoint.load(bad)
+    disguised = tmp_path / "model.safetensors"
+    disguised.write_bytes(bad.read_bytes())
+    with pytest.raises(CheckpointError, match="never unpickled"):
+        checkpoint.load(disguised)
+
+
+def test_other_config_refused(saved):
+    _, path = saved
+    with pytest.raises(CheckpointError, match="d_model"):
+        checkpoint.load(path, config=TapConfig(d_model=32, n_heads=4))
+
+
+def test_weights_of_another_config(saved, tmp_path):
+    _, path = saved
+    other = checkpoint.save(TapPolicy(TapConfig(d_model=32)), tmp_path / "other")
+    path.write_bytes(other.read_bytes())  # weights no longer fit the sidecar's config
+    meta_path = path.with_suffix(".json")
+    meta = json.loads(meta_path.read_text())
+    meta.pop("weights_sha256")
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="does not fit its config"):
+        checkpoint.load(path)

@@ -1,0 +1,81 @@
+import pytest
+import torch
+
+from tap_core.errors import ConfigError
+from tap_core.model import TapConfig, TapPolicy, Vocabulary, action_bounds
+
+
+@pytest.fixture
+def policy():
+    torch.manual_seed(0)
+    p = TapPolicy(TapConfig())
+    p.set_vocabulary(Vocabulary.build(["put the carrot on the plate"], 128))
+    return p
+
+
+def test_default_feature_grid_is_at_least_16(policy):
+    fmap = policy.phi.feature_map(torch.rand(2, 3, 128, 128))
+    assert fmap.shape[-2:] == (16, 16)
+    assert TapConfig().feature_grid == 16
+
+
+def test_shapes_both_stages(policy):
+    obs = torch.rand(3, 3, 128, 128)
+    assert policy.predict(obs, next_obs=torch.rand(3, 3, 128, 128)).shape == (3, 7)
+    assert policy.predict(obs, instruction=["put the carrot"] * 3).shape == (3, 7)
+
+
+def test_exactly_one_goal(policy):
+    obs = torch.rand(1, 3, 128, 128)
+    with pytest.raises(ValueError, match="exactly one"):
+        policy.predict(obs)
+    with pytest.raises(ValueError, match="exactly one"):
+        policy.predict(obs, next_obs=obs, instruction=["x"])
+    with pytest.raises(ValueError, match=r"\[B, 3, 128, 128\]"):
+        policy.predict(torch.rand(1, 3, 64, 64), instruction=["x"])
+
+
+def test_unknown_words_do_not_crash(policy):
+    ids = policy.encode_instruction(["grab the zucchini quickly"])
+    assert ids[0, 0] == 1 and (ids[0, :4] == 1).sum() == 3  # 'the' is known
+    assert policy.predict(torch.rand(1, 3, 128, 128), instruction=["zzz"]).shape == (1, 7)
+
+
+def test_gradients_reach_every_component(policy):
+    obs = torch.rand(2, 3, 128, 128)
+    loss = policy(obs, next_obs=torch.rand(2, 3, 128, 128)).pow(2).sum() + policy(
+        obs, instruction_ids=policy.encode_instruction(["put the carrot", "plate"])
+    ).pow(2).sum()
+    loss.backward()
+    for name in ("phi", "psi", "f_theta", "head"):
+        grads = [p.grad for p in getattr(policy, name).parameters() if p.grad is not None]
+        assert grads and any(g.abs().sum() > 0 for g in grads), name
+
+
+def test_phi_is_called_once_for_both_frames(policy):
+    calls = []
+    policy.phi.feature_layer.register_forward_hook(lambda m, i, o: calls.append(o.shape[0]))
+    policy.predict(torch.rand(4, 3, 128, 128), next_obs=torch.rand(4, 3, 128, 128))
+    assert calls == [8]
+
+
+def test_normalisation_round_trip(policy):
+    acts = torch.randn(500, 7) * torch.tensor([0.01, 0.02, 0.01, 0.1, 0.1, 0.1, 1.0])
+    low, high = action_bounds(acts)
+    policy.action_low.copy_(low)
+    policy.action_high.copy_(high)
+    inside = acts.clamp(low, high)
+    assert torch.allclose(policy.denormalize(policy.normalize(inside)), inside, atol=1e-5)
+    assert policy.normalize(acts).abs().max() <= 1.0
+
+
+@pytest.mark.parametrize("bad", [{"d_model": 30, "n_heads": 4}, {"image_size": 100},
+                                 {"dropout": 1.5}, {"vocab_size": 1}])
+def test_config_validation(bad):
+    with pytest.raises(ConfigError):
+        TapConfig(**bad)
+
+
+def test_vocabulary_too_large():
+    with pytest.raises(ConfigError, match="vocab_size"):
+        Vocabulary.build([f"w{i}" for i in range(200)], 128)

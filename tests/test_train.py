@@ -1,0 +1,165 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from tap_core import checkpoint
+from tap_core.cli import main
+from tap_core.data.datasets import InverseDynamicsDataset
+from tap_core.errors import ConfigError
+from tap_core.train import TrainConfig, get_batch, lr_at, run_training
+from tests.conftest import SMALL_MODEL
+
+
+def _cfg(data, out, **kw):
+    base = dict(stage="inverse_dynamics", data=[str(data)], out=str(out), steps=40,
+                batch_size=32, lr=3e-3, eval_every=20, model=SMALL_MODEL, seed=0)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _metrics(out):
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_stage1_learns_the_square_motion(square_data, tmp_path):
+    cfg = _cfg(square_data, tmp_path / "s1", steps=800, eval_every=200, lr=1e-3, val_samples=64)
+    policy, final = run_training(cfg, progress=False)
+    lines = _metrics(tmp_path / "s1")
+    assert [x["step"] for x in lines] == [200, 400, 600, 800]
+    first_loss = lines[0]["loss"]
+    assert lines[-1]["loss"] < first_loss / 10, lines
+    # predictions track the true action on held-in data
+    ds = InverseDynamicsDataset(square_data)
+    obs, nxt, act = get_batch(ds, np.arange(0, len(ds), 3), "inverse_dynamics")
+    pred = checkpoint.load(final).predict(obs, next_obs=nxt)
+    for d in (0, 1):
+        assert np.corrcoef(pred[:, d].detach(), act[:, d])[0, 1] > 0.8
+
+
+def test_stage2_from_stage1_and_bc(square_data, tmp_path):
+    s1 = run_training(_cfg(square_data, tmp_path / "s1", steps=20), progress=False)[1]
+    s2_policy, s2 = run_training(_cfg(square_data, tmp_path / "s2", stage="behavior_cloning",
+                                      init_from=str(s1), steps=20), progress=False)
+    meta = checkpoint.read_sidecar(s2)
+    assert meta["stage"] == "behavior_cloning"
+    assert "square" in meta["vocab"] and meta["provenance"]["train_config"]["init_from"] == str(s1)
+    assert meta["provenance"]["data"]["skipped"]
+    out = s2_policy.predict(torch.rand(2, 3, 32, 32), instruction=["move the square"] * 2)
+    assert out.shape == (2, 7)
+    bc = run_training(_cfg(square_data, tmp_path / "bc", stage="behavior_cloning", steps=20),
+                      progress=False)[1]
+    assert checkpoint.read_sidecar(bc)["provenance"]["train_config"]["init_from"] is None
+
+
+def test_resume_reproduces_uninterrupted_run(square_data, tmp_path):
+    full = _cfg(square_data, tmp_path / "full", steps=40, eval_every=20)
+    run_training(full, progress=False)
+    _interrupt_at(_cfg(square_data, tmp_path / "part", steps=40, eval_every=20), step=20)
+    resumed = _cfg(square_data, tmp_path / "part", steps=40, eval_every=20, resume=True)
+    run_training(resumed, progress=False)
+    a, b = _metrics(tmp_path / "full"), _metrics(tmp_path / "part")
+    assert [x["step"] for x in b] == [20, 40]
+    for x, y in zip(a, b):
+        assert x["loss"] == pytest.approx(y["loss"], rel=1e-5)
+        assert x["val_loss"] == pytest.approx(y["val_loss"], rel=1e-5)
+    wa = load_file(str(tmp_path / "full" / "final.safetensors"))
+    wb = load_file(str(tmp_path / "part" / "final.safetensors"))
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+
+
+def _interrupt_at(cfg, step):
+    """Run cfg but stop (as if killed) right after the checkpoint at `step`."""
+    import tap_core.train as train_mod
+
+    original = train_mod._log_and_save
+
+    class Stop(Exception):
+        pass
+
+    def save_then_stop(c, accel, policy, optimizer, done, *rest):
+        original(c, accel, policy, optimizer, done, *rest)
+        if done == step:
+            raise Stop
+
+    train_mod._log_and_save = save_then_stop
+    try:
+        with pytest.raises(Stop):
+            run_training(cfg, progress=False)
+    finally:
+        train_mod._log_and_save = original
+
+
+def test_lr_schedule():
+    cfg = TrainConfig(data=["x"], steps=100, lr=1.0, warmup_ratio=0.05)
+    assert lr_at(cfg, 0) == pytest.approx(0.2) and lr_at(cfg, 4) == pytest.approx(1.0)
+    assert lr_at(cfg, 99) < 0.01 and lr_at(cfg, 50) < lr_at(cfg, 10)
+
+
+@pytest.mark.parametrize("kw,match", [({"stage": "rl"}, "stage"), ({"steps": 0}, "steps"),
+                                      ({"lr": -1}, "lr"), ({"data": []}, "data"),
+                                      ({"freeze_encoder": True, "stage": "behavior_cloning"},
+                                       "Stage 1")])
+def test_train_config_validation(kw, match):
+    base = {"data": ["x"], **kw}
+    with pytest.raises(ConfigError, match=match):
+        TrainConfig(**base)
+
+
+def test_freeze_encoder_keeps_phi(square_data, tmp_path):
+    init = run_training(_cfg(square_data, tmp_path / "a", steps=2), progress=False)[1]
+    before = checkpoint.load(init).phi.state_dict()
+    policy, _ = run_training(_cfg(square_data, tmp_path / "b", steps=5, init_from=str(init),
+                                  freeze_encoder=True), progress=False)
+    assert all(torch.equal(v, policy.phi.state_dict()[k]) for k, v in before.items())
+
+
+def test_cli_train_and_errors(square_data, tmp_path, capsys):
+    out = tmp_path / "cli"
+    rc = main(["train", "--stage", "inverse_dynamics", "--data", str(square_data), "--steps",
+               "4", "--eval-every", "2", "--out", str(out), "--model-config",
+               json.dumps(SMALL_MODEL)])
+    assert rc == 0 and (out / "final.safetensors").is_file()
+    assert sorted(p.name for p in out.glob("step-*.safetensors")) == [
+        "step-00000002.safetensors", "step-00000004.safetensors"]
+    rc = main(["train", "--stage", "behavior_cloning", "--data", str(tmp_path / "none"),
+               "--steps", "4", "--out", str(tmp_path / "x")])
+    assert rc == 2 and "does not exist" in capsys.readouterr().err
+
+
+DIST_SCRIPT = """
+import sys, json
+from safetensors.torch import save_file
+from accelerate import PartialState
+from tap_core.train import TrainConfig, run_training
+cfg = TrainConfig(**json.loads(sys.argv[1]))
+policy, _ = run_training(cfg, progress=False)
+rank = PartialState().process_index
+save_file({k: v.contiguous() for k, v in policy.state_dict().items()}, f"{cfg.out}/rank{rank}.st")
+"""
+
+
+@pytest.mark.slow
+def test_two_process_training_ends_identical(square_data, tmp_path):
+    script = tmp_path / "dist.py"
+    script.write_text(DIST_SCRIPT)
+    cfg = dict(stage="inverse_dynamics", data=[str(square_data)], out=str(tmp_path / "d"),
+               steps=6, batch_size=8, eval_every=3, model=SMALL_MODEL)
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+         "--master_port", "29533", str(script), json.dumps(cfg)],
+        capture_output=True, text=True, timeout=240,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    w0 = load_file(str(tmp_path / "d" / "rank0.st"))
+    w1 = load_file(str(tmp_path / "d" / "rank1.st"))
+    assert all(torch.equal(w0[k], w1[k]) for k in w0)
+    meta = checkpoint.read_sidecar(tmp_path / "d" / "final.safetensors")
+    assert meta["provenance"]["world_size"] == 2
+    init = TrainConfig(**{**cfg, "out": str(tmp_path / "single")})
+    single, _ = run_training(init, progress=False)
+    assert not all(torch.equal(single.state_dict()[k], w0[k]) for k in w0)  # 2 ranks saw more data
