@@ -60,8 +60,9 @@ def compute_map(role: str, ckpt: str, mtime: float, source: tuple, frame: int,
     """One raw map (H, W) of one checkpoint on one frame (cached per every input)."""
     policy = load_policy(ckpt, mtime)
     kind = attention.ROLES[role][2]
-    return attention.attend(policy, episode_of(source), [frame], instruction=instruction,
-                            kind=kind, config=AttentionConfig(*cfg))[0]
+    with attention.torch_threads(1):
+        return attention.attend(policy, episode_of(source), [frame], instruction=instruction,
+                                kind=kind, config=AttentionConfig(*cfg))[0]
 
 
 def episode_of(source: tuple) -> Episode:
@@ -88,6 +89,17 @@ def colour_bar(vmax: float, label: str) -> bytes:
 
 def mtime(path) -> float:
     return path.stat().st_mtime
+
+
+def signature(chosen, cfg: AttentionConfig, *extra) -> str:
+    """What a stored result was computed from: shown again only while it still matches."""
+    return repr((sorted((r, e.rel, mtime(e.path)) for r, e in chosen.items()), vars(cfg), extra))
+
+
+def fresh(key: str, sig: str):
+    """The result stored under `key` if it was computed from the current settings."""
+    stored = st.session_state.get(key)
+    return stored[1] if stored and stored[0] == sig else None
 
 
 # ----------------------------------------------------------------------------- controls
@@ -224,15 +236,20 @@ def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
                 records += rec
                 segs.append(seg)
                 progress.progress((i + 1) / n_eps, text=f"{i + 1}/{n_eps} episodes")
-            st.session_state["agg_result"] = attention.summarize_masses(records, segs)
+            st.session_state["agg_result"] = (signature(chosen, cfg), (
+                attention.summarize_masses(records, segs), attention.pointing_summary(records)))
         except TapError as err:
             st.error(str(err))
         progress.empty()
-    summary = st.session_state.get("agg_result")
+    result = fresh("agg_result", signature(chosen, cfg))
+    summary, pointing = result if result is not None else (None, None)
     if summary is not None and not summary.empty:
         st.image(figures.figure_bytes(figures.region_mass_figure(summary), "png", dpi=150))
         st.dataframe(summary.style.format({c: "{:.3f}" for c in
                                            ("share", "lo", "hi", "chance", "peak_rate")}),
+                     hide_index=True, width="stretch")
+        st.markdown("**Pointing game** (is the map's peak on the gripper or the target?)")
+        st.dataframe(pointing.style.format({c: "{:.3f}" for c in ("rate", "lo", "hi")}),
                      hide_index=True, width="stretch")
 
 
@@ -272,41 +289,44 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
     models = {COLUMNS[r]: load_policy(str(e.path), mtime(e.path)) for r, e in chosen.items()}
     kinds = {COLUMNS[r]: attention.ROLES[r][2] for r in chosen}
     name = source[1] if source[0] == "live" else str(source[1]).rsplit("/", 1)[-1]
+    sig = signature(chosen, cfg, source, tuple(frames), text, norm)
     a, b, c = st.columns(3)
     if a.button("Export figure", key="export_figure", icon=":material/image:"):
         try:
             rows = figures.grid_rows(models, [(name, ep)], frames or [frame], config=cfg,
                                      instruction=text, kinds=kinds)
             fig = figures.attention_grid(rows, list(models), norm)
-            st.session_state["figure_files"] = {
-                fmt: figures.figure_bytes(fig, fmt) for fmt in figures.FORMATS}
+            st.session_state["figure_files"] = (sig, {
+                fmt: figures.figure_bytes(fig, fmt) for fmt in figures.FORMATS})
         except TapError as err:
             st.error(str(err))
     if b.button("Render MP4", key="export_video", icon=":material/movie:"):
         try:
             maps = figures.episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
-            st.session_state["video_bytes"] = figures.attention_video(
-                ep.frames, maps, fps=ep.control_hz, normalisation=norm)
+            st.session_state["video_bytes"] = (sig, figures.attention_video(
+                ep.frames, maps, fps=ep.control_hz, normalisation=norm))
         except TapError as err:
             st.error(str(err))
     if c.button("Rerun recording", key="export_rrd", icon=":material/timeline:"):
         try:
             maps = figures.episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
-            st.session_state["rrd_bytes"] = figures.rerun_recording(ep, maps)
+            st.session_state["rrd_bytes"] = (sig, figures.rerun_recording(ep, maps))
         except TapError as err:
             st.error(str(err))
-    files = st.session_state.get("figure_files")
+    files = fresh("figure_files", sig)
     if files:
         st.image(files["png"], caption="attention grid (PNG, 300 dpi)")
         for col, (fmt, data) in zip(st.columns(len(files)), files.items(), strict=True):
             col.download_button(fmt.upper(), data, file_name=f"attention.{fmt}",
                                 mime=figures.FORMATS[fmt], key=f"dl_{fmt}", on_click="ignore")
-    if st.session_state.get("video_bytes"):
-        st.video(st.session_state["video_bytes"])
-        st.download_button("MP4", st.session_state["video_bytes"], file_name="attention.mp4",
+    video = fresh("video_bytes", sig)
+    if video:
+        st.video(video)
+        st.download_button("MP4", video, file_name="attention.mp4",
                            mime="video/mp4", key="dl_mp4", on_click="ignore")
-    if st.session_state.get("rrd_bytes"):
-        st.download_button("Rerun .rrd", st.session_state["rrd_bytes"],
+    rrd = fresh("rrd_bytes", sig)
+    if rrd:
+        st.download_button("Rerun .rrd", rrd,
                            file_name="attention.rrd", mime="application/octet-stream",
                            key="dl_rrd", on_click="ignore")
         st.caption("Open with `rerun attention.rrd` (pip install rerun-sdk==0.41).")
@@ -331,6 +351,7 @@ def interactive(root, chosen) -> None:
                          help="type another instruction to see how Stage 2 attention moves")
     cfg = pick_method(attention.spatial_layers(policy))
     norm = st.radio("Colour scale", attention.NORMALISATIONS, horizontal=True, key="norm",
+                    index=attention.NORMALISATIONS.index("shared"),
                     format_func={"per_map": "per map", "shared": "shared by the checkpoints"}.get)
     show_frame(chosen, source, ep, frame, text, cfg, norm)
     with st.expander("Aggregate over episodes (bootstrap 95% intervals)"):

@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 
 BENCHES = [
+    "tap_core.sim.bench:bench",
     "tap_core.train:bench",
     "tap_core.analysis.attention:bench",
     "tap_core.data.play:bench",

@@ -12,6 +12,7 @@ from tap_core.errors import TapError
 # subcommand name -> module that defines it (imported lazily, in this order)
 COMMANDS = {
     "train": "tap_core.train",
+    "evaluate": "tap_core.analysis.evaluate",
     "bench": "tap_core.bench",
     "collect": "tap_core.data.collect",
     "figures": "tap_core.analysis.figures",

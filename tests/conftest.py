@@ -38,10 +38,10 @@ def square_episode(rng: np.random.Generator, steps: int = 20, size: int = 32, si
 
 @pytest.fixture
 def square_data(tmp_path):
-    """A dataset root with 12 square episodes: 8 unlabeled play, 4 with an instruction."""
+    """A dataset root with 34 square episodes: 30 unlabeled play, 4 with an instruction."""
     rng = np.random.default_rng(0)
     root = tmp_path / "squares"
-    for i in range(8):
+    for i in range(30):
         write_episode(root, square_episode(rng), name=f"play-{i:03d}")
     for i in range(4):
         ep = square_episode(rng, instruction="move the square", source="expert", task="square")

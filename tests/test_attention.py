@@ -321,6 +321,11 @@ def test_measure_and_summarize_over_episodes() -> None:
     share = table.set_index(["model", "category"])["share"]
     assert share["Stage 1", "gripper"] > 0.5 > share["Stage 1", "target"]
     assert share["Stage 2", "target"] > 0.5 > share["Stage 2", "gripper"]
+    pointing = attention.pointing_summary(records, n_boot=200).set_index(["model", "measure"])
+    rate = pointing["rate"]  # peaks may also land in the conv spill beside the region (table)
+    assert rate["Stage 1", "peak on gripper"] >= 0.5 and rate["Stage 1", "peak on target"] == 0
+    assert rate["Stage 2", "peak on target"] >= 0.5 and rate["Stage 2", "peak on gripper"] == 0
+    assert rate["Stage 1", "peak on gripper or target"] == rate["Stage 1", "peak on gripper"]
     no_seg = make_episode(2)
     no_seg.seg = None
     with pytest.raises(AnalysisError, match="no segmentation"):
@@ -389,3 +394,5 @@ def test_bench_reports_the_named_metrics() -> None:
         assert out[key] > 0
     assert out["attention.overhead_ratio"] == pytest.approx(
         out["attention.both_stages_ms_per_frame"] / (2 * out["attention.model_fwd_bwd_ms_per_frame"]))
+    if "attention.gradcam_lib_ms_per_frame" in out:  # pytorch-grad-cam installed (dev only)
+        assert out["attention.gradcam_lib_ms_per_frame"] > 0

@@ -77,6 +77,7 @@ def test_every_control_once(monkeypatch, tmp_path) -> None:
         lambda: at.selectbox(key="layer").set_value("feature_act"),
         lambda: at.number_input(key="smoothgrad").set_value(2),
         lambda: at.radio(key="norm").set_value("per_map"),
+        lambda: at.radio(key="norm").set_value("shared"),
     ]
     for step in steps:
         step()
@@ -88,7 +89,8 @@ def test_every_control_once(monkeypatch, tmp_path) -> None:
     at.button(key="agg_run").click()
     at.run()
     no_errors(at)
-    agg = at.dataframe[-1].value
+    agg = at.dataframe[-2].value
+    assert "rate" in at.dataframe[-1].value.columns  # the pointing game
     assert set(agg["category"]) >= {"gripper", "target"} and (agg["frames"] > 0).all()
     at.button(key="sanity_run").click()
     at.run()
@@ -98,14 +100,14 @@ def test_every_control_once(monkeypatch, tmp_path) -> None:
     at.button(key="export_figure").click()
     at.run()
     no_errors(at)
-    assert at.session_state["figure_files"]["pdf"].startswith(b"%PDF")
+    assert at.session_state["figure_files"][1]["pdf"].startswith(b"%PDF")
     at.button(key="export_video").click()
     at.run()
     at.button(key="export_rrd").click()
     at.run()
     no_errors(at)
-    assert at.session_state["video_bytes"][4:8] == b"ftyp"
-    assert at.session_state["rrd_bytes"].startswith(b"RRF2")
+    assert at.session_state["video_bytes"][1][4:8] == b"ftyp"
+    assert at.session_state["rrd_bytes"][1].startswith(b"RRF2")
 
 
 def test_live_sim_frame(monkeypatch, tmp_path) -> None:

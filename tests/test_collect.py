@@ -45,7 +45,7 @@ def test_collect_play_writes_5hz_episodes_and_resumes(tmp_path, capsys) -> None:
     assert 0.0 <= ep.meta["contact_share"] <= 1.0 and ep.meta["objects_moved"] >= 0
     assert ep.meta["play_config"]["v_size"] == cfg.v_size
     # the 5 Hz actions move the EE the way the recorded states say (open-loop deltas)
-    moved = ep.states[-1, :3] - ep.states[0, :3]
+    moved = ep.states[-1, :3] - ep.states[0, :3]  # closed loop on the commanded pose
     assert np.linalg.norm(ep.actions[:, :3].sum(0) - moved) < 0.03
     assert np.all(ep.actions[:, 6] >= 0) and np.all(ep.actions[:, 6] <= 1)
     mtime = (eps[0] / "meta.json").stat().st_mtime_ns
@@ -80,6 +80,11 @@ def test_collect_play_two_workers(tmp_path) -> None:
     metas = [read_meta(p) for p in list_episodes(tmp_path)]
     assert [m["meta"]["session"] for m in metas] == [0, 1]
     assert metas[0]["meta"]["scene"] != metas[1]["meta"]["scene"]
+    # the data do not depend on the number of workers
+    collect.collect_play(4 / 3600, tmp_path / "one", 1, seed=1, cfg=cfg)
+    for a, b in zip(list_episodes(tmp_path), list_episodes(tmp_path / "one"), strict=True):
+        assert a.name == b.name
+        assert np.array_equal(read_episode(a).frames, read_episode(b).frames)
 
 
 def test_collect_expert_keeps_successes_and_resumes(tmp_path, capsys) -> None:
@@ -118,3 +123,32 @@ def test_collect_expert_rejects_unknown_task(tmp_path, capsys) -> None:
             "--out", str(tmp_path)]
     assert main(argv) == 2
     assert "fold_laundry" in capsys.readouterr().err
+
+
+def test_collect_expert_counts_failures_and_does_not_retry_them(tmp_path, capsys) -> None:
+    out = tmp_path / "noisy"
+    argv = ["collect", "expert", "--task", "put_carrot_on_plate", "--episodes", "3",
+            "--out", str(out), "--noise", "3", "--max-attempts", "4"]
+    main(argv)  # heavy jitter: some attempts fail
+    first = capsys.readouterr()
+    ledger = json.loads((out / collect.FAILED_LEDGER).read_text())
+    failed = ledger["put_carrot_on_plate-standard-s0-n3"]
+    stored = list_episodes(out)
+    assert failed and len(failed) + len(stored) == 4
+    assert f"{len(failed)} of 4 attempts failed" in first.out
+    assert all(read_meta(p)["meta"]["success"] for p in stored)  # failures are not stored
+    assert all("-n3-" in p.name for p in stored)
+    if len(stored) < 3:
+        assert "only" in first.err  # short of the target: said, not hidden
+    main(argv)
+    again = capsys.readouterr().out
+    assert "0 of 0 attempts failed" in again and f"{len(failed)} failed in earlier runs" in again
+
+
+def test_play_refuses_to_mix_settings_in_one_folder(tmp_path) -> None:
+    cfg = play.PlayConfig(reset_every=1, episode_seconds=0.4)
+    collect.collect_play(0.4 / 3600, tmp_path, 1, cfg=cfg)
+    with pytest.raises(ConfigError, match="reset_every"):
+        collect.collect_play(0.4 / 3600, tmp_path, 1, cfg=play.PlayConfig(reset_every=2,
+                                                                          episode_seconds=0.4))
+    assert len(list_episodes(tmp_path)) == 1  # nothing stored is touched

@@ -51,10 +51,10 @@ def test_episode_validation(field, value, match):
 def test_dataset_counts_and_skip_report(square_data):
     id_ds = InverseDynamicsDataset(square_data)
     bc_ds = BehaviorCloningDataset(square_data)
-    assert len(id_ds) == 12 * 20 and id_ds.skipped.total == 0
+    assert len(id_ds) == 34 * 20 and id_ds.skipped.total == 0
     assert len(bc_ds) == 4 * 20
-    assert bc_ds.skipped.reasons == {"no instruction (task-agnostic data; used by Stage 1 only)": 8}
-    assert "skipped 8 episodes" in str(bc_ds.skipped)
+    assert bc_ds.skipped.reasons == {"no instruction (task-agnostic data; used by Stage 1 only)": 30}
+    assert "skipped 30 episodes" in str(bc_ds.skipped)
     o, n, a = id_ds[25]  # episode 1, step 5
     ep = read_episode(id_ds.episodes[1])
     assert np.array_equal(o.numpy(), ep.frames[5]) and np.array_equal(n.numpy(), ep.frames[6])

@@ -216,3 +216,73 @@ def test_object_resets_shuffle_add_remove_within_limits() -> None:
     assert min(extras) == 0 and max(extras) == 3
     for (_, before), (kind, after) in zip(plan, plan[1:], strict=False):
         assert after - before == {"shuffle": 0, "add": 1, "remove": -1}[kind]
+
+
+TOP_DOWN = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+
+
+def test_commanded_action_moves_the_commanded_pose_onto_the_target() -> None:
+    from scipy.spatial.transform import Rotation
+
+    cmd_pos, cmd_rot = np.array([0.22, 0.0, 0.15]), play.yaw_rotation(3.0, TOP_DOWN)
+    target = np.array([0.25, 0.01, 0.12, -3.0, 0.0])
+    a = play.commanded_action(target, cmd_pos, cmd_rot, TOP_DOWN)
+    assert a.shape == (7,) and a.dtype == np.float32
+    assert np.allclose(cmd_pos + a[:3], target[:3], atol=1e-6)
+    # world-frame rotation delta: R(a) @ commanded = top-down at the target yaw
+    reached = Rotation.from_rotvec(a[3:6]).as_matrix() @ cmd_rot
+    assert np.allclose(reached, play.yaw_rotation(-3.0, TOP_DOWN), atol=1e-5)
+    assert np.linalg.norm(a[3:6]) == pytest.approx(2 * np.pi - 6.0, abs=1e-5)  # short way
+    assert a[6] == 0.0
+
+
+def test_filter_reachable_keeps_reachable_poses() -> None:
+    lib = play.build_pose_library(CFG, rng())
+    kept = play.filter_reachable(lib, lambda p: p[0] < 0.3)
+    assert len(kept) > 0 and np.all(kept[:, 0] < 0.3)
+    assert len(kept) == int(np.sum(lib[:, 0] < 0.3))
+    with pytest.raises(ConfigError, match="reachable"):
+        play.filter_reachable(lib, lambda p: False)
+
+
+def test_contact_share_counts_5hz_steps_with_any_contact() -> None:
+    flags = np.zeros(23, bool)
+    flags[[1, 12, 13]] = True  # groups 0 and 2 of 4 whole groups; the tail is dropped
+    flags[21] = True
+    assert play.contact_share(flags, 5) == pytest.approx(2 / 4)
+    assert play.contact_flags({"finger_contacts": {"a": (False, False), "b": (False, True)}})
+    assert not play.contact_flags({"finger_contacts": {"a": (False, False)}})
+
+
+def test_objects_moved_uses_the_threshold() -> None:
+    start = {"carrot": np.zeros(3), "plate": np.zeros(3), "spoon": np.zeros(3)}
+    end = {"carrot": np.array([0.05, 0, 0]), "plate": np.array([0.01, 0, 0]),
+           "spoon": np.array([0, 0, 0.021])}
+    assert play.objects_moved(start, end, 0.02) == ["carrot", "spoon"]
+
+
+def test_play_episode_tracks_targets_in_the_sim() -> None:
+    pytest.importorskip("mujoco")
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from tap_core.sim import make_env
+
+    cfg = PlayConfig(teleop_poses=4000, episode_seconds=3.0)
+    env = make_env("put_carrot_on_plate", seed=0, control_hz=cfg.control_hz)
+    obs = env.reset()
+    pose = np.array([*env.controller.target_pos, env.ee_yaw(), cfg.gripper_open])
+    lib = play.filter_reachable(play.build_pose_library(cfg, rng()), play.ik_reachable(env))
+    assert len(lib) > 100
+    targets, _ = play.plan_targets(pose, cfg.steps_per_episode, lib, cfg, rng(1),
+                                   play.table_objects(env))
+    episode, last, stats = play.play_episode(env, obs, targets, cfg)
+    env.close()
+    assert episode.control_hz == 5.0 and episode.num_steps == 15
+    assert episode.frames.shape[0] == 16 and episode.seg.shape[0] == 16
+    assert np.array_equal(episode.frames[-1], last.rgb)
+    # the EE follows the plan (5 Hz state i is reached after 25 Hz target 5 i - 1)
+    err = np.linalg.norm(episode.states[1:, :3] - targets[4::5, :3], axis=1)
+    print("tracking error mean / max (m):", err.mean(), err.max())
+    assert err.mean() < 0.01 and err.max() < 0.03
+    assert stats["robot_seconds"] == pytest.approx(3.0)

@@ -274,7 +274,7 @@ def fake_evaluate(cells_success):
     """Test double for evaluate(): per checkpoint and task, `trials` episode rows whose first
     k are partial successes and first k // 2 entire successes, k from `cells_success`."""
 
-    def evaluate(checkpoints, tasks, scenarios, trials, workers, store_url=None):
+    def evaluate(checkpoints, tasks, scenarios, trials, workers, store_url=None, keep_videos=""):
         rows = []
         for ckpt in checkpoints:
             for task in tasks:
@@ -438,3 +438,51 @@ def test_sweep_refuses_unknown_tasks_and_scenarios_before_training(tmp_path):
     cfg = sweep.SweepConfig(stage1_steps=[1], stage2_steps=[1], scenario="moon", **base)
     with pytest.raises(ConfigError, match="unknown scenario 'moon'.*viewpoint"):
         sweep.check_protocol(cfg)
+
+
+@pytest.mark.slow
+def test_sweep_end_to_end_with_the_real_evaluator(tmp_path):
+    """Real trainer and real evaluation (one sim episode per cell): the grid's rows are the
+    store's episodes, one per cell, under the cell's model name."""
+    from tap_core.analysis.labels import LabelStore
+    from tap_core.data.episode import write_episode
+    from tests.conftest import SMALL_MODEL, square_episode
+
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        write_episode(tmp_path / "play", square_episode(rng, size=128, side=20), name=f"p{i}")
+        ep = square_episode(
+            rng, size=128, side=20, instruction="put the carrot on the plate", source="expert"
+        )
+        write_episode(tmp_path / "expert", ep, name=f"e{i}")
+    cfg = sweep.SweepConfig(
+        stage1_steps=[10],
+        stage2_steps=[10],
+        data_play=[tmp_path / "play"],
+        data_expert=[tmp_path / "expert"],
+        out=tmp_path / "run",
+        trials=1,
+        tasks=["put_carrot_on_plate"],
+        batch_size=8,
+        csv=tmp_path / "grid.csv",
+        train_options={"model": {**SMALL_MODEL, "image_size": 128}, "val_samples": 8},
+    )
+    table = sweep.run_sweep(cfg)
+    assert list(zip(table.stage1_steps_k, table.stage2_steps_k, strict=True)) == [
+        (0, 0.01),
+        (0.01, 0.01),
+    ]
+    store = LabelStore(f"sqlite:///{tmp_path / 'run' / 'results.db'}")
+    rows = store.results()
+    store.close()
+    assert sorted(rows["model"]) == [
+        "stage2-from-00000010-step-00000010",
+        "standard_bc-step-00000010",
+    ]
+    for _, row in rows.iterrows():
+        s1 = 0.01 if row["model"].startswith("stage2") else 0.0
+        cell = table[table.stage1_steps_k == s1].iloc[0]
+        assert cell["carrot_entire"] == 100 * bool(row["success"])
+        assert cell["carrot_partial"] == 100 * bool(row["partial"])
+    assert (table["episodes"] == 1).all()
+    assert len(scaling.read_sweep(cfg.csv)) == 2

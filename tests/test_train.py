@@ -27,10 +27,10 @@ def _metrics(out):
 
 
 def test_stage1_learns_the_square_motion(square_data, tmp_path):
-    cfg = _cfg(square_data, tmp_path / "s1", steps=800, eval_every=200, lr=1e-3, val_samples=64)
+    cfg = _cfg(square_data, tmp_path / "s1", steps=900, eval_every=300, lr=1e-3, val_samples=64)
     policy, final = run_training(cfg, progress=False)
     lines = _metrics(tmp_path / "s1")
-    assert [x["step"] for x in lines] == [200, 400, 600, 800]
+    assert [x["step"] for x in lines] == [300, 600, 900]
     first_loss = lines[0]["loss"]
     assert lines[-1]["loss"] < first_loss / 10, lines
     # predictions track the true action on held-in data
@@ -64,7 +64,7 @@ def test_resume_reproduces_uninterrupted_run(square_data, tmp_path):
     run_training(resumed, progress=False)
     a, b = _metrics(tmp_path / "full"), _metrics(tmp_path / "part")
     assert [x["step"] for x in b] == [20, 40]
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         assert x["loss"] == pytest.approx(y["loss"], rel=1e-5)
         assert x["val_loss"] == pytest.approx(y["val_loss"], rel=1e-5)
     wa = load_file(str(tmp_path / "full" / "final.safetensors"))

@@ -19,6 +19,7 @@ randomisation and a deletion curve against random pixels.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import time
 import warnings
@@ -503,6 +504,26 @@ def summarize_masses(
                                        "peak_rate", "frames"])
 
 
+def pointing_summary(
+    records: Sequence[FrameRecord], hits: Sequence[str] = POINTING_HITS, n_boot: int = 1000,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """Pointing game per model over many frames: share of peaks on each of `hits` and on any
+    of them, with bootstrap 95% intervals (episodes resampled)."""
+    ids = [CATEGORIES.index(h) for h in hits]
+    rows = []
+    for model in dict.fromkeys(r.model for r in records):
+        mine = [r for r in records if r.model == model]
+        values = np.array([[float(i in r.peak) for i in ids] + [float(bool(r.peak & set(ids)))]
+                           for r in mine])
+        mean, lo, hi = bootstrap_mean(values, np.array([r.episode for r in mine]), n_boot,
+                                      seed=seed)
+        for k, name in enumerate([*(f"peak on {h}" for h in hits), "peak on " + " or ".join(hits)]):
+            rows.append({"model": model, "measure": name, "rate": mean[k], "lo": lo[k],
+                         "hi": hi[k], "frames": len(mine)})
+    return pd.DataFrame(rows, columns=["model", "measure", "rate", "lo", "hi", "frames"])
+
+
 # ----------------------------------------------------------------------------- sanity checks
 CASCADE = ("head", "f_theta", "psi", "phi")  # randomised top (output) first
 
@@ -640,13 +661,32 @@ def default_checkpoints(root: Path, found: Sequence[CheckpointEntry] | None = No
     return out
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run a block with `n` intra-op threads, then restore the previous setting. One thread
+    suits single-frame attribution at 128x128 on a shared machine: little parallel work per
+    op, and an oversubscribed thread pool can be ten times slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(n)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 # ----------------------------------------------------------------------------- bench
-def _time_ms(fn, repeats: int) -> float:
-    fn()  # warm-up
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - t0) * 1e3 / repeats
+def _median_ms(fns: dict[str, object], rounds: int) -> dict[str, float]:
+    """Median wall time (ms) of each function, measured in interleaved rounds so that a
+    neighbour's load on a shared machine hits every candidate alike."""
+    for fn in fns.values():
+        fn()  # warm-up
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for key, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[key].append((time.perf_counter() - t0) * 1e3)
+    return {k: float(np.median(v)) for k, v in times.items()}
 
 
 def _forward_backward(policy: TapPolicy, obs, nxt, ids) -> None:
@@ -658,7 +698,7 @@ def bench(args: argparse.Namespace) -> dict[str, float]:
     """Grad-CAM cost per frame at the default config for both stages, against the model's own
     forward+backward on the same frames (overhead ratio), and pytorch-grad-cam if present."""
     quick = getattr(args, "quick", False)
-    repeats, batch = (3, 8) if quick else (10, 16)
+    rounds, batch = (3, 8) if quick else (15, 16)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         stage1, stage2 = TapPolicy(TapConfig()).eval(), TapPolicy(TapConfig()).eval()
@@ -666,28 +706,33 @@ def bench(args: argparse.Namespace) -> dict[str, float]:
         obs, nxt = torch.rand(batch, 3, size, size), torch.rand(batch, 3, size, size)
     text = ["put the carrot on the plate"] * batch
     ids = stage2.encode_instruction(text)
-    s1 = _time_ms(lambda: gradcam(stage1, obs, next_obs=nxt), repeats) / batch
-    s2 = _time_ms(lambda: gradcam(stage2, obs, instruction=text), repeats) / batch
-    fb1 = _time_ms(lambda: _forward_backward(stage1, obs, nxt, None), repeats) / batch
-    fb2 = _time_ms(lambda: _forward_backward(stage2, obs, None, ids), repeats) / batch
-    one = _time_ms(lambda: gradcam(stage2, obs[:1], instruction=text[:1]), repeats)
-    out = {
-        "attention.stage1_ms_per_frame": s1,
-        "attention.stage2_ms_per_frame": s2,
-        "attention.both_stages_ms_per_frame": s1 + s2,
-        "attention.model_fwd_bwd_ms_per_frame": (fb1 + fb2) / 2.0,
-        "attention.overhead_ratio": (s1 + s2) / (fb1 + fb2),
-        "attention.stage2_single_frame_ms": one,
+    fns = {
+        "s1": lambda: gradcam(stage1, obs, next_obs=nxt),
+        "s2": lambda: gradcam(stage2, obs, instruction=text),
+        "fb1": lambda: _forward_backward(stage1, obs, nxt, None),
+        "fb2": lambda: _forward_backward(stage2, obs, None, ids),
+        "one": lambda: gradcam(stage2, obs[:1], instruction=text[:1]),
     }
-    lib = _gradcam_lib_ms(stage2, obs, ids, repeats)
+    lib = _gradcam_lib(copy.deepcopy(stage2), ids)  # a copy: the library leaves hooks on it
     if lib is not None:
-        out["attention.gradcam_lib_ms_per_frame"] = lib / batch
+        fns["lib"] = lambda: lib(input_tensor=obs, targets=None)
+    ms = _median_ms(fns, rounds)
+    out = {
+        "attention.stage1_ms_per_frame": ms["s1"] / batch,
+        "attention.stage2_ms_per_frame": ms["s2"] / batch,
+        "attention.both_stages_ms_per_frame": (ms["s1"] + ms["s2"]) / batch,
+        "attention.model_fwd_bwd_ms_per_frame": (ms["fb1"] + ms["fb2"]) / 2.0 / batch,
+        "attention.overhead_ratio": (ms["s1"] + ms["s2"]) / (ms["fb1"] + ms["fb2"]),
+        "attention.stage2_single_frame_ms": ms["one"],
+    }
+    if lib is not None:
+        out["attention.gradcam_lib_ms_per_frame"] = ms["lib"] / batch
+        out["attention.stage2_vs_gradcam_lib"] = ms["s2"] / ms["lib"]
     return out
 
 
-def _gradcam_lib_ms(policy: TapPolicy, obs: torch.Tensor, ids: torch.Tensor,
-                    repeats: int) -> float | None:
-    """pytorch-grad-cam's GradCAM on the Stage 2 policy and the same frames (None if absent)."""
+def _gradcam_lib(policy: TapPolicy, ids: torch.Tensor):
+    """pytorch-grad-cam's GradCAM on the Stage 2 policy (same target and layer), or None."""
     cam_cls = _import_gradcam_lib()
     if cam_cls is None:
         return None
@@ -700,8 +745,7 @@ def _gradcam_lib_ms(policy: TapPolicy, obs: torch.Tensor, ids: torch.Tensor,
         def forward(self, x: torch.Tensor) -> torch.Tensor:
             return self.scalar(x, None, ids[: x.shape[0]])[:, None]  # (B, 1)
 
-    with cam_cls(model=Wrapped().eval(), target_layers=[policy.phi.feature_layer]) as cam:
-        return _time_ms(lambda: cam(input_tensor=obs, targets=None), repeats)
+    return cam_cls(model=Wrapped().eval(), target_layers=[policy.phi.feature_layer])
 
 
 def _import_gradcam_lib():
@@ -742,6 +786,7 @@ __all__ = [
     "gradcam", "attend", "normalise_maps", "spatial_layers", "resolve_layer", "goal_kind",
     "frame_inputs", "region_mass", "region_masses", "chance_levels", "pointing_game",
     "peak_categories", "bootstrap_mean", "FrameRecord", "measure_episode", "summarize_masses",
+    "pointing_summary",
     "randomised_copy", "parameter_randomisation", "deletion_curve", "ROLES", "CheckpointEntry",
-    "find_checkpoints", "default_checkpoints", "bench",
+    "find_checkpoints", "default_checkpoints", "torch_threads", "bench",
 ]

@@ -56,6 +56,7 @@ class SweepConfig:
     seed: int = 0  # training seed of every run
     batch_size: int = 64  # training batch size of every run
     csv: Path | None = None  # grid CSV; default <workspace>/sweeps/<out folder name>.csv
+    keep_videos: str = "none"  # evaluation videos: none | failures | all (many cells, many mp4)
     train_options: dict = field(default_factory=dict)  # other TrainConfig fields (lr, model, ...)
 
     def __post_init__(self) -> None:
@@ -73,6 +74,10 @@ class SweepConfig:
                 raise ConfigError(f"{name} must be >= 1, got {value}")
         if self.batch_size < 1:
             raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.keep_videos not in ("none", "failures", "all"):
+            raise ConfigError(
+                f"keep_videos must be none, failures or all, got {self.keep_videos!r}"
+            )
         if not self.tasks:
             raise ConfigError("tasks is empty; name at least one sim task")
         if not self.data_play and self.stage1_steps:
@@ -203,10 +208,18 @@ def _train(**kwargs) -> Path:
     return train(TrainConfig(**kwargs))
 
 
-def _evaluate(**kwargs) -> pd.DataFrame:
-    from tap_core.analysis.evaluate import evaluate
+def cell_model_name(ckpt: str) -> str:
+    """The results-store model name of a cell's checkpoint (`<run>-<checkpoint stem>`)."""
+    path = Path(ckpt)
+    return f"{path.parent.name}-{path.stem}"
 
-    return evaluate(**kwargs)
+
+def _evaluate(checkpoints: list[str], **kwargs) -> pd.DataFrame:
+    """tap_core.analysis.evaluate over every cell's checkpoint, one model name per cell."""
+    from tap_core.analysis.evaluate import EvalConfig, evaluate
+
+    models = {cell_model_name(c): c for c in checkpoints}
+    return evaluate(EvalConfig(models=models, **kwargs))
 
 
 def checkpoint_at(run: Path, step: int, final_step: int) -> Path:
@@ -285,6 +298,7 @@ def run_sweep(
         trials=cfg.trials,
         workers=cfg.workers,
         store_url=f"sqlite:///{(cfg.out / 'results.db').resolve()}",
+        keep_videos=cfg.keep_videos,
     )
     table = build_grid(episodes, cells, list(cfg.tasks))
     provenance = {
@@ -347,6 +361,7 @@ def _cmd(args: argparse.Namespace) -> int:
         seed=args.seed,
         batch_size=args.batch_size,
         csv=args.csv,
+        keep_videos=args.keep_videos,
         train_options=dict(args.set or []),
     )
     for path in (*cfg.data_play, *cfg.data_expert):
@@ -405,6 +420,12 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="grid CSV path (default <workspace>/sweeps/<OUT name>.csv, where the "
         "Scaling page finds it)",
+    )
+    p.add_argument(
+        "--keep-videos",
+        choices=("none", "failures", "all"),
+        default="none",
+        help="evaluation videos to keep (default none: a sweep evaluates many cells)",
     )
     p.add_argument(
         "--set",

@@ -148,15 +148,17 @@ def collect_play(
 
     cfg = cfg or play.PlayConfig()
     jobs = plan_play(hours, seed, cfg, play.play_scenes(cfg))
+    _check_play_manifest(out, cfg)
+    missing = {j.session: [k for k in range(j.num_episodes)
+                           if not episode_exists(out, play_episode_name(seed, j.first_episode + k))]
+               for j in jobs}
+    todo = [j for j in jobs if missing[j.session]]
     names = [play_episode_name(seed, j.first_episode + k) for j in jobs
              for k in range(j.num_episodes)]
-    todo = [j for j in jobs if not all(
-        episode_exists(out, play_episode_name(seed, j.first_episode + k))
-        for k in range(j.num_episodes))]
-    skipped = len(names) - sum(j.num_episodes for j in todo)
+    skipped = sum(j.num_episodes for j in jobs if not missing[j.session])
     t0 = time.perf_counter()
     results = run_pool(play.run_session, [(j, cfg, seed, str(out)) for j in todo], workers,
-                       total=sum(j.num_episodes for j in todo), desc="play")
+                       total=sum(len(m) for m in missing.values()), desc="play")
     wall = time.perf_counter() - t0
     stats = [ep for r in results for ep in r]
     written = [s for s in stats if s["written"]]
@@ -171,6 +173,30 @@ def collect_play(
         "objects_moved_per_episode": _mean([s["objects_moved"] for s in stats]),
     }
     return summary
+
+
+PLAY_MANIFEST = "play_config.json"
+
+
+def _check_play_manifest(out: Path, cfg: Any) -> None:
+    """Refuse to add play made with another PlayConfig to a folder (episode names would
+    mean different data); the first run writes the config it used."""
+    from dataclasses import asdict
+
+    current = json.loads(json.dumps(asdict(cfg)))
+    path = out / PLAY_MANIFEST
+    if path.is_file():
+        stored = json.loads(path.read_text())
+        diff = sorted(k for k in set(stored) | set(current) if stored.get(k) != current.get(k))
+        if diff:
+            raise ConfigError(
+                f"{out} holds play made with other settings ({', '.join(diff)}: "
+                f"{[stored.get(k) for k in diff]} there, {[current.get(k) for k in diff]} now);"
+                " use another --out or the same settings"
+            )
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(current, indent=1))
 
 
 def _mean(values: list[float]) -> float:
@@ -200,9 +226,11 @@ def _cmd_play(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------- expert
-def expert_episode_name(task: str, scenario: str, seed: int, index: int) -> str:
-    """Deterministic name of expert attempt `index`."""
-    return f"{task}-{scenario}-s{seed}-{index:05d}"
+def expert_episode_name(task: str, scenario: str, seed: int, index: int, noise: float = 0.0
+                        ) -> str:
+    """Deterministic name of expert attempt `index` (the noise scale is part of it)."""
+    tag = f"-n{noise:g}" if noise else ""
+    return f"{task}-{scenario}-s{seed}{tag}-{index:05d}"
 
 
 _ENVS: dict[tuple[str, str, int], Any] = {}  # per process: one env per (task, scenario, variant)
@@ -270,10 +298,11 @@ def collect_expert(
 
     _check_expert_args(task, episodes, scenario, noise, source, TASKS, SCENARIOS)
     out.mkdir(parents=True, exist_ok=True)
-    ledger_path, key = out / FAILED_LEDGER, _ledger_key(task, scenario, seed)
+    ledger_path = out / FAILED_LEDGER
+    key = expert_episode_name(task, scenario, seed, 0, noise).rsplit("-", 1)[0]
     ledger = json.loads(ledger_path.read_text()) if ledger_path.is_file() else {}
     max_attempts = max_attempts or 3 * episodes + 10
-    names = [expert_episode_name(task, scenario, seed, i) for i in range(max_attempts)]
+    names = [expert_episode_name(task, scenario, seed, i, noise) for i in range(max_attempts)]
     have = [i for i, n in enumerate(names) if episode_exists(out, n)]
     kept = sum(1 for i in have if keep_failed or _stored_success(out, names[i]))
     done = set(have) | set(ledger.get(key, []))
@@ -302,10 +331,6 @@ def collect_expert(
 
 def _stored_success(out: Path, name: str) -> bool:
     return bool(read_meta(out / EPISODES_DIR / name).get("meta", {}).get("success", True))
-
-
-def _ledger_key(task: str, scenario: str, seed: int) -> str:
-    return f"{task}/{scenario}/s{seed}"
 
 
 _POOLS: dict[int, cf.ProcessPoolExecutor] = {}

@@ -12,6 +12,11 @@ task in mind, the way the paper's robot played on its own for 30 hours:
 5. `contact_heuristic` (ContactHeuristic): a run of more than c_max waypoints
    above z_thresh is broken by pushing the next one down to the table, so play
    touches objects instead of waving in the air.
+   Our additions, documented as such (the paper's rule alone gave 1.4% of
+   5 Hz steps with finger contact in our sparse scenes; with them 33%, over 0.1 h):
+   `aim_at_objects` sends a share p_object of the pushed-down waypoints onto a
+   graspable object (`table_objects`), `insert_approach` comes down on it from
+   z_hover, and `assign_gripper` closes the gripper at low waypoints (p_close).
 6. `cosine_interpolate`: smooth paths between waypoints at 25 Hz.
 7. `add_boundary_aware_noise`: Gaussian noise of scale sigma, shrunk near the
    walls of B and clipped to B, so a noisy target never leaves B.
@@ -37,10 +42,10 @@ from tap_core.errors import ConfigError
 
 # The authors' real-robot workspace bounds B (m, robot base frame): xyz [0.10, -0.20, -0.01]
 # to [0.45, 0.25, 0.30]. The floor is raised to the sim controller's 0.008 m (finger pads
-# clear the table), so the controller never clips a play target and the open-loop deltas stay
-# exact.
+# clear the table), so the controller never clips a play target.
 B_LOW = (0.10, -0.20, 0.008)
 B_HIGH = (0.45, 0.25, 0.30)
+WAYPOINT_BATCH = 8  # waypoints sampled at a time while planning an episode
 
 
 @dataclass
@@ -76,7 +81,7 @@ class PlayConfig:
     gripper_open: float = 1.0  # gripper command that opens (env units)
     gripper_closed: float = 0.0  # gripper command that closes (env units: 1 open, 0 closed)
     moved_thresh: float = 0.02  # an object counts as moved past this displacement (m)
-    tasks: tuple[str, ...] = field(default_factory=tuple)  # scenes to play in ("" = all)
+    tasks: tuple[str, ...] = field(default_factory=tuple)  # scenes to play in (empty: all tasks)
 
     def __post_init__(self) -> None:
         lo, hi = np.asarray(self.bounds_low, float), np.asarray(self.bounds_high, float)
@@ -187,6 +192,42 @@ def build_pose_library(cfg: PlayConfig, rng: np.random.Generator) -> np.ndarray:
             f"safe-pose library has {len(library)} poses; increase teleop_poses or lower v_size"
         )
     return library
+
+
+def filter_reachable(
+    library: np.ndarray, reachable: Callable[[np.ndarray], bool]
+) -> np.ndarray:
+    """Keep the library poses the arm can actually take (`reachable(pose)` is True).
+
+    A logged teleoperation pose is one the robot reached; our simulated sweeps
+    are not bound by the arm's kinematics, so this filter stands in for that."""
+    keep = np.array([bool(reachable(p)) for p in library], dtype=bool)
+    if keep.sum() < 2:
+        raise ConfigError(f"only {int(keep.sum())} of {len(library)} library poses are reachable")
+    return library[keep]
+
+
+def yaw_rotation(yaw: float, top_down: np.ndarray) -> np.ndarray:
+    """Rotation matrix of the top-down gripper turned by `yaw` about the world z axis."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ top_down
+
+
+def ik_reachable(env, tol: float = 0.005) -> Callable[[np.ndarray], bool]:
+    """`reachable(pose)` for the env's arm: IK from the home pose lands within tol (m)."""
+    from tap_core.sim.env import TOP_DOWN
+
+    ctrl = env.controller
+
+    def reachable(pose: np.ndarray) -> bool:
+        rot = yaw_rotation(float(pose[3]), TOP_DOWN)
+        q = ctrl.solve_ik(env.home_q, np.asarray(pose[:3], dtype=np.float64), rot)
+        q = ctrl.solve_ik(q, np.asarray(pose[:3], dtype=np.float64), rot)
+        pos, r = ctrl.fk(q)
+        turn = np.clip((np.trace(r @ rot.T) - 1.0) / 2.0, -1.0, 1.0)
+        return float(np.linalg.norm(pos - pose[:3])) < tol and math.acos(turn) < 0.1
+
+    return reachable
 
 
 # ---------------------------------------------------------------- 4-5: waypoints
@@ -388,7 +429,7 @@ def plan_targets(
     parts, stats = [], {"waypoints": 0, "pushed_down": 0, "aimed_at_object": 0}
     total, current = 0, np.asarray(start, dtype=np.float64)
     while total < n_steps:
-        wps = sample_waypoints(library, 8, cfg.d_min, rng, start=current)
+        wps = sample_waypoints(library, WAYPOINT_BATCH, cfg.d_min, rng, start=current)
         wps, pushed = contact_heuristic(wps, cfg.z_thresh, cfg.c_max, cfg.z_contact)
         aimed = np.zeros(len(wps), dtype=bool)
         if objects is not None:
@@ -474,11 +515,11 @@ def _check_bounds_inside(cfg: PlayConfig, low: np.ndarray, high: np.ndarray) -> 
     if np.any(cfg.low < low - 1e-9) or np.any(cfg.high > high + 1e-9):
         raise ConfigError(
             f"play bounds B {cfg.bounds_low}..{cfg.bounds_high} reach outside the controller's "
-            f"workspace {tuple(low)}..{tuple(high)}: its clipping would break the open-loop deltas"
+            f"workspace {tuple(low)}..{tuple(high)}: the controller would clip play's targets"
         )
 
 
-def table_objects(env, max_width: float = 0.04) -> np.ndarray:
+def table_objects(env, max_width: float = 0.037) -> np.ndarray:
     """(x, y, yaw) of the objects a play operator would reach for, from the env's scene.
 
     Objects narrower than max_width (m) across fit between the open fingers; when
@@ -497,18 +538,24 @@ def table_objects(env, max_width: float = 0.04) -> np.ndarray:
     return rows_arr[np.array(narrow)] if any(narrow) else rows_arr
 
 
-def targets_to_actions(targets: np.ndarray, start: np.ndarray) -> np.ndarray:
-    """Open-loop 7-D delta-EE actions that move the commanded pose along `targets`.
+def commanded_action(
+    target: np.ndarray, cmd_pos: np.ndarray, cmd_rot: np.ndarray, top_down: np.ndarray
+) -> np.ndarray:
+    """The 7-D delta-EE action that moves the controller's commanded pose onto `target`.
 
-    The controller adds each delta to its commanded pose, so a_t = target_t -
-    target_{t-1} (from `start`, the commanded pose (x, y, z, yaw) before the first):
-    translation in metres, rotation an axis-angle about world z, gripper absolute."""
-    prev = np.vstack([np.asarray(start, dtype=np.float64)[None, :4], targets[:-1, :4]])
-    actions = np.zeros((len(targets), 7), dtype=np.float32)
-    actions[:, :3] = targets[:, :3] - prev[:, :3]
-    actions[:, 5] = wrap_angle(targets[:, 3] - prev[:, 3])
-    actions[:, 6] = targets[:, 4]
-    return actions
+    The controller adds each delta to its commanded pose (and re-anchors it when IK
+    cannot follow), so the delta is taken from the commanded pose, not from the
+    plan's previous target: play never drifts from its plan. Rotation: axis-angle
+    (world frame) from the commanded orientation to the top-down gripper at the
+    target yaw; gripper absolute."""
+    from scipy.spatial.transform import Rotation
+
+    action = np.empty(7, dtype=np.float32)
+    action[:3] = np.asarray(target[:3]) - np.asarray(cmd_pos)
+    want = yaw_rotation(float(target[3]), top_down)
+    action[3:6] = Rotation.from_matrix(want @ np.asarray(cmd_rot).T).as_rotvec()
+    action[6] = target[4]
+    return action
 
 
 def _stepper(env) -> Callable[[np.ndarray, bool], tuple]:
@@ -521,21 +568,23 @@ def _stepper(env) -> Callable[[np.ndarray, bool], tuple]:
     return lambda action, render: env.step(action)
 
 
-def play_episode(env, obs, targets: np.ndarray, start: np.ndarray, cfg: PlayConfig):
+def play_episode(env, obs, targets: np.ndarray, cfg: PlayConfig):
     """Execute one episode's 25 Hz targets in `env` from `obs`; record and downsample.
 
     Returns (Episode at 5 Hz, last observation, stats dict) where stats hold the
     contact share of 5 Hz steps, the grasp share and the objects moved."""
     from tap_core.data.episode import Episode
     from tap_core.data.resample import downsample
+    from tap_core.sim.env import TOP_DOWN
 
-    k, step = cfg.downsample_factor, _stepper(env)
-    actions = targets_to_actions(targets, start)
+    k, step, ctrl = cfg.downsample_factor, _stepper(env), env.controller
+    actions = np.zeros((len(targets), 7), dtype=np.float32)
     frames, segs, states = [obs.rgb], [obs.seg], [obs.state]
     touch, grasp = np.zeros(len(actions), bool), np.zeros(len(actions), bool)
     objects_start = {n: np.asarray(p).copy() for n, p in env.diagnostics()["object_pos"].items()}
-    for t, action in enumerate(actions):
-        obs, info = step(action, (t + 1) % k == 0)
+    for t, target in enumerate(targets):
+        actions[t] = commanded_action(target, ctrl.target_pos, ctrl.target_rot, TOP_DOWN)
+        obs, info = step(actions[t], (t + 1) % k == 0)
         frames.append(frames[-1] if obs.rgb is None else obs.rgb)  # unrendered: dropped below
         segs.append(segs[-1] if obs.rgb is None else obs.seg)
         states.append(obs.state)
@@ -543,8 +592,10 @@ def play_episode(env, obs, targets: np.ndarray, start: np.ndarray, cfg: PlayConf
         touch[t] = contact_flags(info.diagnostics)
         grasp[t] = any(left and right for left, right in fingers.values())
     moved = objects_moved(objects_start, info.diagnostics["object_pos"], cfg.moved_thresh)
+    end = info.diagnostics["object_pos"]
     stats = {"contact_share": contact_share(touch, k), "grasp_share": contact_share(grasp, k),
              "objects_moved": len(moved), "moved_objects": moved,
+             "object_pos_end": {n: np.round(np.asarray(p), 4).tolist() for n, p in end.items()},
              "robot_seconds": len(actions) / cfg.control_hz}
     episode = Episode(
         frames=np.stack(frames), actions=actions, states=np.stack(states),
@@ -567,11 +618,12 @@ def run_session(job, cfg: PlayConfig, seed: int, out: str, progress) -> list[dic
     missing = [k for k, n in enumerate(names) if not episode_exists(out, n)]
     if not missing:
         return []
-    library = build_pose_library(cfg, np.random.default_rng(derive_seed(seed, 0)))
     rng = np.random.default_rng(derive_seed(seed, 1, job.session))
     env = make_env(job.task, perturbation=Perturbation(distractor_count=job.extra_objects),
                    seed=derive_seed(seed, 2, job.session), control_hz=cfg.control_hz)
     _check_bounds_inside(cfg, env.controller.low, env.controller.high)
+    library = filter_reachable(
+        build_pose_library(cfg, np.random.default_rng(derive_seed(seed, 0))), ik_reachable(env))
     obs = env.reset()
     pose = np.array([*env.controller.target_pos, env.ee_yaw(), cfg.gripper_open])
     params = {k: v for k, v in asdict(cfg).items() if k != "tasks"}
@@ -579,7 +631,7 @@ def run_session(job, cfg: PlayConfig, seed: int, out: str, progress) -> list[dic
     for k in range(missing[-1] + 1):
         targets, plan_stats = plan_targets(pose, cfg.steps_per_episode, library, cfg, rng,
                                            table_objects(env))
-        episode, obs, stats = play_episode(env, obs, targets, pose[:4], cfg)
+        episode, obs, stats = play_episode(env, obs, targets, cfg)
         pose = targets[-1].copy()
         episode.seed = seed
         episode.meta.update(plan_stats, scene=job.task, session=job.session, index=k,

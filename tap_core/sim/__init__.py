@@ -10,6 +10,12 @@ Usage::
         obs, info = env.step(expert.act(obs))
 """
 
+import os
+
+# Software EGL (Mesa llvmpipe) rasterises a 128x128 frame fastest on the calling thread, and
+# parallel collection runs one process per core: default to one llvmpipe thread.
+os.environ.setdefault("LP_NUM_THREADS", "1")
+
 from tap_core.sim.env import (
     CATEGORIES,
     STATE_DIM,

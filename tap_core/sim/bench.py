@@ -7,6 +7,8 @@ sim.render_fps: observation frames (RGB + segmentation) per second.
 sim.transitions_bound_per_s: the rate those two allow together
 (1 / (substeps / physics rate + 1 / render rate)); the gap to transitions_per_s is the
 controller, IK, contacts and Python overhead.
+sim.transitions_per_cpu_s: transitions per second of this process's CPU time; on a machine
+shared with other jobs it estimates the rate the process would reach on a free core.
 """
 
 from __future__ import annotations
@@ -30,13 +32,14 @@ def bench(args: argparse.Namespace) -> dict[str, float]:
     expert = make_expert(env)
     for _ in range(5):  # warm-up (GL context, caches)
         obs, _info = env.step(expert.act(obs))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in range(n_steps):
         obs, info = env.step(expert.act(obs))
         if info.done:
             obs = env.reset(seed=i)
             expert = make_expert(env)
     transitions = n_steps / (time.perf_counter() - t0)
+    transitions_cpu = n_steps / (time.process_time() - c0)
 
     m, d = env.model, env.data
     n_phys = (20 if quick else 100) * env.n_substeps
@@ -53,6 +56,7 @@ def bench(args: argparse.Namespace) -> dict[str, float]:
     bound = 1.0 / (env.n_substeps / physics + 1.0 / render)
     return {
         "sim.transitions_per_s": transitions,
+        "sim.transitions_per_cpu_s": transitions_cpu,
         "sim.physics_steps_per_s": physics,
         "sim.render_fps": render,
         "sim.transitions_bound_per_s": bound,

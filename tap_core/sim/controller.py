@@ -3,7 +3,7 @@
 Action layout (7,): dx, dy, dz in metres (world frame); a 3-D axis-angle rotation delta in
 radians (world frame, applied to the commanded EE orientation); gripper command in [0, 1]
 (absolute, Bridge convention: 1 = fully open, 0 = closed; the finger servo target is
-linear in it, reaching the closed stop at about 0.3). Translations are clipped per axis
+linear in it, reaching the closed stop at about 0.25; lower commands squeeze harder). Translations are clipped per axis
 to `max_translation`, rotations to `max_rotation` (norm), the commanded position to the
 workspace bounds B, and IK solutions to the joint limits.
 """

@@ -240,7 +240,7 @@ class Env:
         k = len(self.obj_names)
         robot = (codes >= k) & (codes <= k + 2)
         hit = codes[robot[:, ::-1] & (codes < k)]
-        return {self.obj_names[i] for i in np.unique(hit)}
+        return {self.obj_names[i] for i in hit.tolist()}
 
     def _update_contacts(self) -> None:
         """Refresh `contacts` (what touches each object) and `finger_contacts` (SIMPLER's
@@ -251,7 +251,7 @@ class Env:
         left = dict.fromkeys(names, False)
         right = dict.fromkeys(names, False)
         codes = self._contact_codes()
-        for a, b in np.unique(codes, axis=0):
+        for a, b in set(map(tuple, codes.tolist())):
             if a < k and labels[b]:
                 contacts[names[a]].add(labels[b])
             if b < k and labels[a]:
@@ -298,6 +298,7 @@ class Env:
         d.ctrl[6:8] = FINGER_RANGE[1]
         mujoco.mj_forward(m, d)
         self.task.initialize_episode(self)
+        mujoco.mj_kinematics(m, d)  # distractor placement reads the new object poses
         self.perturbation.place_distractors(self, self.rng)
         mujoco.mj_forward(m, d)
         mujoco.mj_step(m, d, nstep=SETTLE_STEPS)

@@ -116,7 +116,12 @@ class PickPlaceExpert(Expert):
         z = d[2] + top + TASK_OBJECTS[self.source].half_extents[2] + 0.012
         return np.array([d[0], d[1], max(z, MIN_GRASP_Z)])
 
-    def _act(self) -> np.ndarray:  # noqa: C901 - one branch per phase reads best here
+    def _act(self) -> np.ndarray:
+        action = self._pick()
+        return action if action is not None else self._place()
+
+    def _pick(self) -> np.ndarray | None:
+        """Phases start .. lift (and hold, for lift-only tasks); None once carrying."""
         env, cfg = self.env, self.cfg
         if self.phase == "start":
             self.yaw = _closest_yaw(env.object_yaw(self.source), env.ee_yaw())
@@ -153,6 +158,11 @@ class PickPlaceExpert(Expert):
                 return self._move(env.ee_pos() + [0, 0, 0.02], OPEN)
             self.finished = True
             return self._move(lift, CLOSED)
+        return None
+
+    def _place(self) -> np.ndarray:
+        """Phases carry, lower, release, retreat."""
+        env, cfg = self.env, self.cfg
         if self.phase in ("carry", "lower") and not env.grasped(self.source):
             self._set("start")  # dropped on the way: pick it up again
             return self._move(env.ee_pos() + [0, 0, 0.02], OPEN)

@@ -36,7 +36,7 @@ BASE_DISTANCE = float(np.linalg.norm(_off))
 BASE_ELEVATION = float(np.degrees(np.arcsin(_off[2] / BASE_DISTANCE)))
 BASE_AZIMUTH = float(np.degrees(np.arctan2(_off[1], _off[0])))
 MIN_CAMERA_HEIGHT = 0.05  # m above the table top
-DISTRACTOR_REGION = (0.15, 0.44, -0.2, 0.2)
+DISTRACTOR_REGION = (0.14, 0.45, -0.21, 0.21)
 PATH_CLEARANCE = 0.045  # m between a distractor's footprint and the manipulation path
 MAX_DISTRACTORS = 5
 
@@ -195,13 +195,10 @@ class Perturbation:
         fixed = {n: tuple(env.object_pos(n)[:2]) for n, r in env.roles.items() if r != "distractor"}
         segments = env.task.path_segments(env)
 
-        def off_path(layout: dict) -> bool:
-            for name, (x, y, _yaw) in layout.items():
-                for a, b in segments:
-                    if _segment_distance(np.array([x, y]), a, b) < (
-                            ALL_OBJECTS[name].footprint + PATH_CLEARANCE):
-                        return False
-            return True
+        def off_path(name: str, x: float, y: float) -> bool:
+            clearance = ALL_OBJECTS[name].footprint + PATH_CLEARANCE
+            return all(_segment_distance(np.array([x, y]), a, b) >= clearance
+                       for a, b in segments)
 
         layout = sample_layout(rng, dict.fromkeys(names, DISTRACTOR_REGION), fixed, off_path)
         for name, (x, y, yaw) in layout.items():
@@ -271,8 +268,8 @@ VIEWPOINTS = (
 )
 SCENARIOS: dict[str, Scenario] = {
     "standard": Scenario("standard", (Perturbation(),), "the training scene"),
-    "initial_state": Scenario("initial_state", (Perturbation(home_offset=0.2),),
-                              "home pose offset by 0.2 rad in a random joint direction"),
+    "initial_state": Scenario("initial_state", (Perturbation(home_offset=0.3),),
+                              "home pose offset by 0.3 rad in a random joint direction"),
     "distractors": Scenario("distractors",
                             tuple(Perturbation(distractors=s) for s in DISTRACTOR_SETS),
                             "5 fixed combinations of 3-5 unseen objects, off the path"),
@@ -292,14 +289,17 @@ def scenario_perturbation(name: str, trial: int) -> Perturbation:
     return SCENARIOS[name].variant(trial)
 
 
+# Dimensions with difficulty levels; language has only a few paraphrases per task, so it is
+# chosen by index (Perturbation(instruction=i)) rather than by level.
 LEVEL_DIMENSIONS = ("camera", "initial_state", "distractors", "background", "lighting",
-                    "sensor_noise", "language")
+                    "sensor_noise")
 
 
 def level_perturbation(dimension: str, level: int, variant: int = 0) -> Perturbation:
     """LIBERO-plus-style difficulty level 1-5 of one perturbation dimension.
 
-    `variant` picks the direction (camera side, tablecloth, light colour) deterministically."""
+    `variant` picks the direction (camera side, tablecloth, light colour) deterministically.
+    Background levels walk through the tablecloths (sorted by name)."""
     if dimension not in LEVEL_DIMENSIONS:
         raise SimError(f"unknown dimension {dimension!r}; known: {LEVEL_DIMENSIONS}")
     if not isinstance(level, int | np.integer) or not 1 <= level <= 5:
@@ -320,9 +320,7 @@ def level_perturbation(dimension: str, level: int, variant: int = 0) -> Perturba
         colour = tuple(1.0 - (1.0 - tint) * k / 5)
         return Perturbation(light_intensity=1.0 - 0.13 * k, light_color=colour,
                             light_direction=(sign * 0.15 * k, 0.1 * k, -1.0))
-    if dimension == "sensor_noise":
-        return Perturbation(noise_std=4.0 * k, blur_sigma=0.4 * k)
-    return Perturbation(instruction=min(k, 3) if variant == 0 else 1 + (k % 3))
+    return Perturbation(noise_std=4.0 * k, blur_sigma=0.4 * k)  # sensor_noise
 
 
 def resolve_perturbation(p: Perturbation | Scenario | str | None, seed: int) -> Perturbation:

@@ -78,8 +78,14 @@ class FrameRenderer:
 
     def close(self) -> None:
         """Release the GL resources."""
-        if self._ctx is not None:
+        if getattr(self, "_ctx", None) is not None:
             self._gl.make_current()
             self._ctx.free()
             self._gl.free()
             self._ctx = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown may have freed GL already
+            pass

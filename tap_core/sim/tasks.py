@@ -48,27 +48,30 @@ def register(cls: type[Task]) -> type[Task]:
 def sample_layout(rng: np.random.Generator, regions: dict[str, tuple[float, ...]],
                   fixed: dict[str, tuple[float, float]] | None = None,
                   valid=None) -> dict[str, tuple[float, float, float]]:
-    """Sample (x, y, yaw) per object inside its region until no footprints overlap.
+    """Sample (x, y, yaw) per object inside its region so that no footprints overlap.
 
-    `fixed` objects are obstacles already placed (x, y); `valid(layout)` may veto a layout."""
+    Objects are placed one after another (each re-sampled until it fits); when one cannot
+    fit, the whole layout starts again. `fixed` objects are obstacles already placed (x, y);
+    `valid(name, x, y)` may veto a position."""
     fixed = fixed or {}
-    for _ in range(MAX_LAYOUT_TRIES):
+    for _ in range(MAX_LAYOUT_TRIES // 20):
         layout: dict[str, tuple[float, float, float]] = {}
-        ok = True
         for name, (x0, x1, y0, y1) in regions.items():
-            x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
-            yaw = rng.uniform(-np.pi, np.pi)
             r = ALL_OBJECTS[name].footprint
-            for other, (ox, oy, *_rest) in {**fixed, **layout}.items():
-                if np.hypot(x - ox, y - oy) < r + ALL_OBJECTS[other].footprint + LAYOUT_MARGIN:
-                    ok = False
+            for _ in range(50):
+                x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
+                yaw = rng.uniform(-np.pi, np.pi)
+                clear = all(
+                    np.hypot(x - ox, y - oy) >= r + ALL_OBJECTS[o].footprint + LAYOUT_MARGIN
+                    for o, (ox, oy, *_rest) in {**fixed, **layout}.items())
+                if clear and (valid is None or valid(name, x, y)):
+                    layout[name] = (x, y, yaw)
                     break
-            if not ok:
+            else:
                 break
-            layout[name] = (x, y, yaw)
-        if ok and (valid is None or valid(layout)):
+        if len(layout) == len(regions):
             return layout
-    raise SimError(f"could not place {sorted(regions)} without overlap in {MAX_LAYOUT_TRIES} tries")
+    raise SimError(f"could not place {sorted(regions)} without overlap")
 
 
 class Task:
@@ -98,13 +101,13 @@ class Task:
         """Placement region per object."""
         return dict.fromkeys(self.roles(), TABLE_REGION)
 
-    def valid_layout(self, layout: dict[str, tuple[float, float, float]]) -> bool:
-        """Extra layout constraint of the task."""
+    def valid_position(self, name: str, x: float, y: float) -> bool:
+        """Extra layout constraint of the task on one object's position."""
         return True
 
     def initialize_episode(self, env: Env) -> None:
         """Place the task's objects at a fresh collision-free layout."""
-        layout = sample_layout(self.rng, self.regions(), valid=self.valid_layout)
+        layout = sample_layout(self.rng, self.regions(), valid=self.valid_position)
         for name, (x, y, yaw) in layout.items():
             env.set_object_pose(name, (x, y, ALL_OBJECTS[name].rest_z + 0.001), yaw)
 
@@ -272,10 +275,10 @@ class PushPumpkin(Task):
             out[name] = (cx - h, cx + h, cy - h, cy + h)
         return out
 
-    def valid_layout(self, layout: dict[str, tuple[float, float, float]]) -> bool:
-        px = layout["pumpkin"][0]
-        return all(abs(x - px) > self.band + ALL_OBJECTS[n].footprint * 0.5
-                   for n, (x, _y, _yaw) in layout.items() if n != "pumpkin")
+    def valid_position(self, name: str, x: float, y: float) -> bool:
+        # the pumpkin is placed first, at the centre +- 1 cm: keep the others off its path
+        px = self.arena_centre[0]
+        return name == "pumpkin" or abs(x - px) > self.band + 0.01 + ALL_OBJECTS[name].footprint / 2
 
     def path_segments(self, env: Env) -> list[tuple[np.ndarray, np.ndarray]]:
         p = env.object_pos("pumpkin")[:2]

@@ -6,7 +6,7 @@
   <size memory="8M"/>
   <visual>
     <global offwidth="128" offheight="128"/>
-    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6" numquads="1"/>
+    <quality shadowsize="0" offsamples="0" numslices="8" numstacks="4" numquads="1"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0 0 0"/>
   </visual>
   <asset>

@@ -1,0 +1,32 @@
+"""Scripted experts finish every task on a few seeds, within the step limit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tap_core.errors import ConfigError
+from tap_core.sim import TASKS, make_env, make_expert
+from tap_core.sim.expert_eval import evaluate_expert
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_expert_succeeds_on_a_few_seeds(task: str) -> None:
+    result = evaluate_expert(task, episodes=2, first_seed=100)
+    assert result.success == 1.0 and result.partial == 1.0
+    assert result.mean_steps_to_success < 0.6 * TASKS[task].max_steps
+
+
+def test_expert_is_deterministic_and_noise_is_seeded() -> None:
+    env = make_env("put_carrot_on_plate", seed=0, image_size=32, render_seg=False)
+    runs = []
+    for noise, seed in ((0.0, 0), (0.0, 1), (0.5, 0), (0.5, 0), (0.5, 1)):
+        obs = env.reset(seed=3)
+        expert = make_expert(env, noise=noise, seed=seed)
+        runs.append(np.stack([expert.act(obs) for _ in range(1)] +
+                             [expert.act(env.step(np.zeros(7))[0]) for _ in range(3)]))
+    assert np.array_equal(runs[0], runs[1])  # no noise: the seed does not matter
+    assert np.array_equal(runs[2], runs[3]) and not np.array_equal(runs[2], runs[4])
+    assert not np.array_equal(runs[0], runs[2])
+    with pytest.raises(ConfigError, match="noise"):
+        make_expert(env, noise=-1.0)
