@@ -284,17 +284,22 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
 def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: AttentionConfig,
                  norm: str) -> None:
     """Publication grid (PNG 300 dpi / PDF / SVG), attention MP4 and Rerun .rrd downloads."""
-    frames = st.multiselect("Rows (frames of this episode)", list(range(ep.num_steps)),
+    frames = st.multiselect("Rows: frames of this episode", list(range(ep.num_steps)),
                             default=[frame], key="export_frames")
+    extra = extra_rows(source)
     models = {COLUMNS[r]: load_policy(str(e.path), mtime(e.path)) for r, e in chosen.items()}
     kinds = {COLUMNS[r]: attention.ROLES[r][2] for r in chosen}
-    name = source[1] if source[0] == "live" else str(source[1]).rsplit("/", 1)[-1]
-    sig = signature(chosen, cfg, source, tuple(frames), text, norm)
+    name = source[2] if source[0] == "live" else str(source[1]).rsplit("/", 1)[-1]
+    sig = signature(chosen, cfg, source, tuple(frames), tuple(extra), text, norm)
     a, b, c = st.columns(3)
     if a.button("Export figure", key="export_figure", icon=":material/image:"):
         try:
             rows = figures.grid_rows(models, [(name, ep)], frames or [frame], config=cfg,
                                      instruction=text, kinds=kinds)
+            for label, other in extra:  # other domains: the same frame index where it exists
+                rows += figures.grid_rows(models, [(label, episode_of(other))],
+                                          [min(frame, episode_of(other).num_steps - 1)],
+                                          config=cfg, instruction=text, kinds=kinds)
             fig = figures.attention_grid(rows, list(models), norm)
             st.session_state["figure_files"] = (sig, {
                 fmt: figures.figure_bytes(fig, fmt) for fmt in figures.FORMATS})
@@ -330,6 +335,23 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
                            file_name="attention.rrd", mime="application/octet-stream",
                            key="dl_rrd", on_click="ignore")
         st.caption("Open with `rerun attention.rrd` (pip install rerun-sdk==0.41).")
+
+
+def extra_rows(source: tuple) -> list[tuple[str, tuple]]:
+    """More grid rows from other domains: other scenarios of the live scene, or other
+    episodes of the workspace; (row label, source key) pairs."""
+    if source[0] == "live":
+        from tap_core.sim import SCENARIOS
+
+        others = [s for s in SCENARIOS if s != source[2]]
+        picked = st.multiselect("More rows: the same scene under other scenarios", others,
+                                key="export_scenarios")
+        return [(s, ("live", source[1], s, *source[3:])) for s in picked]
+    root = workspace_dir()
+    others = [p for p in list_episodes(root) if str(p) != source[1]]
+    picked = st.multiselect("More rows: other episodes (same frame index)", others,
+                            key="export_episodes", format_func=lambda p: str(p.relative_to(root)))
+    return [(p.name, ("episode", str(p), mtime(p / "meta.json"))) for p in picked]
 
 
 # ----------------------------------------------------------------------------- page

@@ -13,6 +13,7 @@ from tap_core.errors import TapError
 COMMANDS = {
     "train": "tap_core.train",
     "evaluate": "tap_core.analysis.evaluate",
+    "experiment": "tap_core.experiment",
     "bench": "tap_core.bench",
     "collect": "tap_core.data.collect",
     "figures": "tap_core.analysis.figures",

@@ -143,6 +143,9 @@ def build_policy(cfg: TrainConfig, train_ds) -> TapPolicy:
     policy.action_low.copy_(low)
     policy.action_high.copy_(high)
     policy.stage = cfg.stage
+    if cfg.stage == "inverse_dynamics":
+        policy.psi.requires_grad_(False)  # no instruction in Stage 1 (and DDP wants every
+        # trainable parameter to receive a gradient)
     if cfg.freeze_encoder:
         policy.phi.requires_grad_(False)
     return policy

@@ -9,6 +9,11 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import torch  # noqa: E402
+
+# one thread per test process: on 2 shared cores this is several times faster
+torch.set_num_threads(1)
+
 from tap_core.data.episode import Episode, write_episode  # noqa: E402
 
 SMALL_MODEL = {"image_size": 32, "encoder_channels": [16, 32], "feature_channels": 32,
@@ -16,7 +21,8 @@ SMALL_MODEL = {"image_size": 32, "encoder_channels": [16, 32], "feature_channels
 
 
 def square_episode(rng: np.random.Generator, steps: int = 20, size: int = 32, side: int = 6,
-                   instruction: str = "", source: str = "play", task: str = "") -> Episode:
+                   step_px: float = 4.0, instruction: str = "", source: str = "play",
+                   task: str = "") -> Episode:
     """A white square that moves by (dx, dy) = a_t[:2] pixels; a_t[6] = its brightness step."""
     pos = rng.uniform(side, size - 2 * side, 2)
     frames, actions, states = [], [], []
@@ -27,7 +33,7 @@ def square_episode(rng: np.random.Generator, steps: int = 20, size: int = 32, si
         frames.append(img)
         states.append(np.r_[pos, np.zeros(11)])
         if t < steps:
-            d = rng.uniform(-2.0, 2.0, 2)
+            d = rng.uniform(-step_px, step_px, 2)
             d = np.clip(pos + d, 1, size - side - 1) - pos
             actions.append(np.r_[d, np.zeros(4), 0.0])
             pos = pos + d

@@ -97,6 +97,8 @@ def test_every_control_once(monkeypatch, tmp_path) -> None:
     no_errors(at)
     assert any("randomised" in df.value.columns for df in at.dataframe)
     at.multiselect(key="export_frames").set_value([0, 2])
+    other = at.multiselect(key="export_episodes").options[0]
+    at.multiselect(key="export_episodes").set_value([other])
     at.button(key="export_figure").click()
     at.run()
     no_errors(at)
@@ -124,6 +126,11 @@ def test_live_sim_frame(monkeypatch, tmp_path) -> None:
     no_errors(at)
     assert at.text_input[0].value  # the live scene's own instruction
     assert len(at.get("image")) >= 4
+    at.multiselect(key="export_scenarios").set_value(["standard"])
+    at.button(key="export_figure").click()
+    at.run()
+    no_errors(at)
+    assert at.session_state["figure_files"][1]["svg"].count(b"<svg") == 1
 
 
 def test_bad_input_is_a_message_not_a_traceback(monkeypatch, tmp_path) -> None:

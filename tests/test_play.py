@@ -116,22 +116,25 @@ def test_contact_heuristic_bounds_runs_above_z_thresh(c_max: int) -> None:
     assert np.array_equal(out[:, [0, 1, 3]], wps[:, [0, 1, 3]])
 
 
-def test_aim_at_objects_moves_only_pushed_waypoints_inside_b() -> None:
-    wps = np.tile([0.3, 0.0, 0.015, 0.0], (50, 1))
-    pushed = np.zeros(50, bool)
-    pushed[::2] = True
+def test_aim_at_objects_moves_only_low_waypoints_inside_b() -> None:
+    wps = np.tile([0.3, 0.0, 0.05, 0.0], (50, 1))
+    low_mask = np.zeros(50, bool)
+    low_mask[::2] = True
     objects = np.array([[0.2, 0.1, 0.3], [0.44, 0.24, 3.0]])
-    out, aimed = play.aim_at_objects(wps, pushed, objects, 1.0, 0.02, CFG.low, CFG.high, rng())
-    assert np.array_equal(aimed, pushed)  # p_object = 1: every pushed-down waypoint
-    assert np.array_equal(out[~pushed], wps[~pushed])
-    dist = np.linalg.norm(out[pushed, None, :2] - objects[None, :, :2], axis=2)
+    out, aimed = play.aim_at_objects(wps, low_mask, objects, 1.0, 0.02, 0.01, CFG.low, CFG.high,
+                                     rng())
+    assert np.array_equal(aimed, low_mask)  # p_object = 1: every low waypoint
+    assert np.array_equal(out[~aimed], wps[~aimed])
+    assert np.all(out[aimed, 2] == 0.01)  # down to object level
+    dist = np.linalg.norm(out[aimed, None, :2] - objects[None, :, :2], axis=2)
     nearest = np.argmin(dist, axis=1)
     assert np.all(dist.min(axis=1) < 0.1)
     # fingers close across the object's long axis: yaw = object yaw modulo pi (+- noise)
-    yaw_err = play.wrap_angle(2 * (out[pushed, 3] - objects[nearest, 2])) / 2
+    yaw_err = play.wrap_angle(2 * (out[aimed, 3] - objects[nearest, 2])) / 2
     assert np.all(np.abs(yaw_err) < 0.7)
     assert np.all(out[:, :2] >= CFG.low[:2]) and np.all(out[:, :2] <= CFG.high[:2])
-    same, none = play.aim_at_objects(wps, pushed, objects, 0.0, 0.02, CFG.low, CFG.high, rng())
+    same, none = play.aim_at_objects(wps, low_mask, objects, 0.0, 0.02, 0.01, CFG.low, CFG.high,
+                                     rng())
     assert np.array_equal(same, wps) and not none.any()  # p_object = 0 is the paper's rule
 
 

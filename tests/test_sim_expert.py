@@ -30,3 +30,21 @@ def test_expert_is_deterministic_and_noise_is_seeded() -> None:
     assert not np.array_equal(runs[0], runs[2])
     with pytest.raises(ConfigError, match="noise"):
         make_expert(env, noise=-1.0)
+
+
+def test_expert_eval_cli_and_bench_entry_points(capsys) -> None:
+    import argparse
+
+    from tap_core.sim.bench import bench
+    from tap_core.sim.expert_eval import main
+
+    assert main(["--episodes", "1", "--tasks", "lift_block"]) == 0
+    line = [row for row in capsys.readouterr().out.splitlines() if row.startswith("lift_block")]
+    assert line and float(line[0].split()[1]) == 1.0
+    figures = bench(argparse.Namespace(quick=True))
+    assert set(figures) == {"sim.transitions_per_s", "sim.transitions_per_cpu_s",
+                            "sim.physics_steps_per_s", "sim.render_fps",
+                            "sim.transitions_bound_per_s"}
+    assert all(v > 0 for v in figures.values())
+    # the bound combines physics and rendering, so it exceeds neither alone
+    assert figures["sim.transitions_bound_per_s"] < figures["sim.render_fps"]

@@ -27,10 +27,10 @@ def _metrics(out):
 
 
 def test_stage1_learns_the_square_motion(square_data, tmp_path):
-    cfg = _cfg(square_data, tmp_path / "s1", steps=900, eval_every=300, lr=1e-3, val_samples=64)
+    cfg = _cfg(square_data, tmp_path / "s1", steps=800, eval_every=200, lr=2e-3, val_samples=64)
     policy, final = run_training(cfg, progress=False)
     lines = _metrics(tmp_path / "s1")
-    assert [x["step"] for x in lines] == [300, 600, 900]
+    assert [x["step"] for x in lines] == [200, 400, 600, 800]
     first_loss = lines[0]["loss"]
     assert lines[-1]["loss"] < first_loss / 10, lines
     # predictions track the true action on held-in data

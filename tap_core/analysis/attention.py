@@ -270,6 +270,8 @@ def _method(model, layer, obs, nxt, ids, cfg: AttentionConfig) -> torch.Tensor:
         cam = LayerAttribution.interpolate(cam, tuple(size), interpolate_mode="bilinear")
         if cfg.method == "gradcam":
             return cam[:, 0].clamp_min(0.0).detach().cpu()
+        # Guided backprop rectifies gradients at nn.ReLU modules only; TapPolicy uses GELU, so
+        # here it is the plain input gradient times the upsampled Grad-CAM map
         with warnings.catch_warnings():  # captum notes it hooks ReLUs / sets requires_grad
             warnings.simplefilter("ignore", UserWarning)
             guided = GuidedBackprop(model).attribute(obs, additional_forward_args=args)

@@ -43,6 +43,9 @@ from tap_core.data.episode import (
 from tap_core.errors import ConfigError, DataError
 
 FAILED_LEDGER = "failed_attempts.json"
+# steps recorded after the expert finishes, so that policies learn to stop once done
+# (SIMPLER judges success at the last step of a fixed-length episode)
+IDLE_TAIL_STEPS = 5
 
 
 def derive_seed(*parts: int) -> int:
@@ -263,6 +266,7 @@ def run_expert_attempt(
     expert = make_expert(env, noise=noise, seed=ep_seed)
     frames, segs, states, actions = [obs.rgb], [obs.seg], [obs.state], []
     partial = success = False
+    tail = IDLE_TAIL_STEPS  # after the script finishes, record it holding still
     while True:
         action = np.asarray(expert.act(obs), dtype=np.float32)
         obs, info = env.step(action)
@@ -271,7 +275,9 @@ def run_expert_attempt(
         segs.append(obs.seg)
         states.append(obs.state)
         partial, success = partial or bool(info.partial), bool(info.success)
-        if info.done or getattr(expert, "finished", False):
+        if getattr(expert, "finished", False):
+            tail -= 1
+        if info.done or tail < 0:
             break
     episode = Episode(
         frames=np.stack(frames), actions=np.stack(actions), states=np.stack(states),

@@ -7,20 +7,22 @@ task in mind, the way the paper's robot played on its own for 30 hours:
    sweeps over the workspace (stand-in for the authors' logged teleop poses).
 2. `filter_to_bounds`: keep the poses inside the safety bounds B.
 3. `voxel_downsample`: at most one pose per voxel of size v_size: the safe-pose
-   library (`build_pose_library` does 1-3).
+   library (`build_pose_library` does 1-3); `filter_reachable` then drops the
+   poses the arm cannot take (a logged teleop pose is always one the arm reached).
 4. `sample_waypoints` (SampleWaypoints): consecutive waypoints at least d_min apart.
 5. `contact_heuristic` (ContactHeuristic): a run of more than c_max waypoints
    above z_thresh is broken by pushing the next one down to the table, so play
    touches objects instead of waving in the air.
-   Our additions, documented as such (the paper's rule alone gave 1.4% of
-   5 Hz steps with finger contact in our sparse scenes; with them 33%, over 0.1 h):
-   `aim_at_objects` sends a share p_object of the pushed-down waypoints onto a
+   Our additions, documented as such (over 0.1 h of play in six scenes the
+   paper's rule alone gave finger contact in 2.4% of 5 Hz steps, with them 24%):
+   `aim_at_objects` sends a share p_object of the low waypoints onto a
    graspable object (`table_objects`), `insert_approach` comes down on it from
    z_hover, and `assign_gripper` closes the gripper at low waypoints (p_close).
 6. `cosine_interpolate`: smooth paths between waypoints at 25 Hz.
 7. `add_boundary_aware_noise`: Gaussian noise of scale sigma, shrunk near the
    walls of B and clipped to B, so a noisy target never leaves B.
-8. `play_episode`: execute and record at 25 Hz, downsample to 5 Hz.
+8. `play_episode`: execute and record at 25 Hz (`commanded_action`: each delta is
+   taken from the controller's commanded pose), downsample to 5 Hz.
 9. `plan_object_resets`: every N episodes (the paper's 30-minute human reset)
    the objects are shuffled, one is added, or one is removed.
 
@@ -75,7 +77,7 @@ class PlayConfig:
     max_yaw_speed: float = 1.0  # peak yaw speed (rad/s)
     dwell_steps: int = 20  # 25 Hz steps the pose is held while the gripper switches
     p_close: float = 0.8  # chance the gripper closes on arriving at a low waypoint
-    p_object: float = 0.8  # share of pushed-down waypoints aimed at an object (0 = paper)
+    p_object: float = 0.8  # share of low waypoints aimed at an object (0 = the paper's rule)
     object_jitter: float = 0.006  # std of the xy offset of an object-aimed waypoint (m)
     z_hover: float = 0.07  # aimed waypoints are approached from this height, straight down (m)
     gripper_open: float = 1.0  # gripper command that opens (env units)
@@ -285,35 +287,35 @@ def contact_heuristic(
 
 def aim_at_objects(
     waypoints: np.ndarray,
-    pushed: np.ndarray,
+    low_mask: np.ndarray,
     objects: np.ndarray,
     p_object: float,
     jitter: float,
+    z_contact: float,
     low: np.ndarray,
     high: np.ndarray,
     rng: np.random.Generator,
-    yaw_range: float = math.pi,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Move a share p_object of the pushed-down waypoints onto a random object.
+    """Move a share p_object of the low waypoints (`low_mask`) onto a random object.
 
     `objects` holds (x, y, yaw) per object on the table. An aimed waypoint goes to
-    the object's xy plus Gaussian jitter, with the gripper turned so its fingers
-    close across the object's long axis (yaw taken modulo pi, within yaw_range).
+    the object's xy plus Gaussian jitter at height z_contact, with the gripper
+    turned so its fingers close across the object's long axis (yaw modulo pi).
     Not in the paper (p_object=0 gives its rule): our sim has few, small objects,
-    and pushing down at random spots rarely touches them. xy stays inside B.
+    and going down at random spots rarely touches them. xy stays inside B.
     Returns the waypoints and the mask of the aimed ones."""
     out = np.array(waypoints, dtype=np.float64, copy=True)
     aimed = np.zeros(len(out), dtype=bool)
     objects = np.asarray(objects, dtype=np.float64).reshape(-1, 3)
     if len(objects) == 0 or p_object <= 0:
         return out, aimed
-    for i in np.flatnonzero(pushed):
+    for i in np.flatnonzero(low_mask):
         if rng.random() < p_object:
             aimed[i] = True
             x, y, yaw = objects[rng.integers(len(objects))]
             out[i, :2] = np.clip([x, y] + rng.normal(0.0, jitter, 2), low[:2], high[:2])
-            yaw = (yaw + rng.normal(0.0, 0.15) + math.pi / 2) % math.pi - math.pi / 2
-            out[i, 3] = float(np.clip(yaw, -yaw_range, yaw_range))
+            out[i, 2] = z_contact
+            out[i, 3] = (yaw + rng.normal(0.0, 0.15) + math.pi / 2) % math.pi - math.pi / 2
     return out, aimed
 
 
@@ -433,8 +435,9 @@ def plan_targets(
         wps, pushed = contact_heuristic(wps, cfg.z_thresh, cfg.c_max, cfg.z_contact)
         aimed = np.zeros(len(wps), dtype=bool)
         if objects is not None:
-            wps, aimed = aim_at_objects(wps, pushed, objects, cfg.p_object, cfg.object_jitter,
-                                        cfg.low, cfg.high, rng)
+            low_mask = pushed | (wps[:, 2] <= cfg.z_thresh)
+            wps, aimed = aim_at_objects(wps, low_mask, objects, cfg.p_object, cfg.object_jitter,
+                                        cfg.z_contact, cfg.low, cfg.high, rng)
         wps = assign_gripper(wps, cfg.z_thresh, cfg.p_close, cfg.gripper_open,
                              cfg.gripper_closed, rng)
         wps = insert_approach(wps, aimed, cfg.z_hover, cfg.gripper_open)

@@ -163,6 +163,12 @@ class PickPlaceTask(Task):
     def success(self, env: Env) -> bool:
         return on_target(env, self.source, self.destination, self.z_gap)
 
+    def diagnostics(self, env: Env) -> dict[str, Any]:
+        out = super().diagnostics(env)
+        gap = env.object_pos(self.source)[:2] - env.object_pos(self.destination)[:2]
+        out["source_to_destination"] = float(np.linalg.norm(gap))  # m, in the table plane
+        return out
+
 
 @register
 class PutCarrotOnPlate(PickPlaceTask):
