@@ -53,3 +53,14 @@ def square_data(tmp_path):
         ep = square_episode(rng, instruction="move the square", source="expert", task="square")
         write_episode(root, ep, name=f"expert-{i:03d}")
     return root
+
+
+@pytest.fixture(autouse=True)
+def _restore_main_module():
+    """AppTest leaves sys.modules['__main__'] pointing at the page it ran; put it back."""
+    import sys
+
+    original = sys.modules.get("__main__")
+    yield
+    if original is not None:
+        sys.modules["__main__"] = original

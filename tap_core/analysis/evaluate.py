@@ -12,11 +12,10 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from statsmodels.stats.proportion import proportion_confint
 from tqdm import tqdm
 
 from tap_core.errors import ConfigError, TapError
+from tap_core.parallel import process_pool
 
 EXPERT = "expert"  # the scripted expert, evaluated like a model (the ceiling)
 KEEP_VIDEOS = ("failures", "all", "none")
@@ -299,8 +299,7 @@ def _execute(jobs: list[Job], out_dir: str, cfg: EvalConfig,
         return
     # batches of jobs sharing a model and task keep each worker's caches warm
     batches = [jobs[i : i + 5] for i in range(0, len(jobs), 5)]
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker) as pool:
+    with process_pool(cfg.workers, initializer=_init_worker) as pool:
         futures = [pool.submit(_run_batch, b, out_dir, cfg.keep_videos) for b in batches]
         for future in as_completed(futures):
             if should_stop and should_stop():

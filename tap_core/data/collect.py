@@ -41,6 +41,7 @@ from tap_core.data.episode import (
     write_episode,
 )
 from tap_core.errors import ConfigError, DataError
+from tap_core.parallel import neutral_main, process_pool
 
 FAILED_LEDGER = "failed_attempts.json"
 # steps recorded after the expert finishes, so that policies learn to stop once done
@@ -75,9 +76,11 @@ def run_pool(
                 results.append(fn(*job, tick))
             return results
         ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager:
+        with neutral_main():
+            manager = ctx.Manager()
+        with manager:
             queue = manager.Queue()
-            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            with process_pool(workers) as pool:
                 pending = {pool.submit(fn, *job, queue) for job in jobs}
                 while pending:
                     done, pending = cf.wait(pending, timeout=0.5)
@@ -347,7 +350,11 @@ def _run_batch(jobs: list[tuple], workers: int) -> list[tuple]:
     if workers <= 1:
         return [run_expert_attempt(*job) for job in jobs]
     if workers not in _POOLS:
-        _POOLS[workers] = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+        with neutral_main():
+            pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+            for future in [pool.submit(int) for _ in range(workers)]:
+                future.result()  # start the workers while __main__ is neutral
+        _POOLS[workers] = pool
     return list(_POOLS[workers].map(_expert_job, jobs))
 
 

@@ -1,0 +1,46 @@
+"""Process pools that are safe to start from anywhere (CLI, tests, Streamlit pages).
+
+`spawn` children re-import the parent's `__main__`. Inside Streamlit (and after
+AppTest) `__main__` is a page script, which a child would then re-run. While the
+pool starts its workers, `__main__` is swapped for an empty module."""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import sys
+import types
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+
+
+@contextlib.contextmanager
+def neutral_main() -> Iterator[None]:
+    """Temporarily replace `__main__` by an empty module (children import nothing)."""
+    original = sys.modules.get("__main__")
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        if original is not None:
+            sys.modules["__main__"] = original
+
+
+@contextlib.contextmanager
+def process_pool(workers: int, initializer: Callable[[], None] | None = None
+                 ) -> Iterator[ProcessPoolExecutor]:
+    """A spawn-context ProcessPoolExecutor whose workers are all started up front."""
+    ctx = mp.get_context("spawn")
+    with neutral_main():
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=initializer)
+        # start every worker now, while __main__ is neutral
+        for future in [pool.submit(_noop) for _ in range(workers)]:
+            future.result()
+    try:
+        yield pool
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _noop() -> None:
+    return None
