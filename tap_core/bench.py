@@ -19,6 +19,8 @@ BENCHES = [
     "tap_core.train:bench",
     "tap_core.analysis.attention:bench",
     "tap_core.data.play:bench",
+    "tap_core.analysis.robustness:bench",
+    "tap_core.analysis.evaluate:bench",
 ]
 
 

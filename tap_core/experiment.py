@@ -49,12 +49,13 @@ class Scale:
     scenarios: tuple[str, ...] = PAPER_SCENARIOS  # the real-world protocol's scenarios
     expert_noise: float = 0.3  # teleoperator-like jitter of the expert demos
     eval_every: int = 1000  # checkpoint / validation interval
+    batch_size: int = 64  # training batch
 
 
 SCALES = {
     "smoke": Scale(play_hours=0.01, other_task_episodes=1, real_world_demos=3, simpler_demos=1,
                    stage1_steps=20, stage2_steps=20, real_world_trials=1, simpler_trials=1,
-                   scenarios=("standard", "viewpoint"), eval_every=10),
+                   scenarios=("standard", "viewpoint"), eval_every=10, batch_size=8),
     "default": Scale(play_hours=0.5, other_task_episodes=40, real_world_demos=150,
                      simpler_demos=60, stage1_steps=6000, stage2_steps=5000,
                      real_world_trials=20, simpler_trials=24),
@@ -117,7 +118,7 @@ def train_models(exp: Experiment) -> dict[str, str]:
     from tap_core.train import TrainConfig, train
 
     data, runs = exp.root / "data", exp.root / "runs"
-    common = dict(seed=exp.seed, eval_every=exp.s.eval_every, batch_size=64)
+    common = dict(seed=exp.seed, eval_every=exp.s.eval_every, batch_size=exp.s.batch_size)
     plans = {
         "stage1": TrainConfig(stage="inverse_dynamics", out=str(runs / "stage1"),
                               data=[str(data / "play"), str(data / "other_task")],

@@ -11,6 +11,7 @@ PAGES = [
     ("home.py", "Workspace", ":material/home:"),
     ("failures.py", "Failure labelling", ":material/label:"),
     ("attention.py", "Attention (Grad-CAM)", ":material/visibility:"),
+    ("perturbation.py", "Perturbation testing", ":material/tune:"),
     ("scaling.py", "Scaling analysis", ":material/grid_on:"),
 ]
 

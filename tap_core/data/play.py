@@ -33,7 +33,6 @@ a gripper command: (x, y, z, yaw, g).
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -561,16 +560,6 @@ def commanded_action(
     return action
 
 
-def _stepper(env) -> Callable[[np.ndarray, bool], tuple]:
-    """env.step, told to skip rendering where the env supports it (`step(a, render=False)`).
-
-    Only every downsample_factor-th 25 Hz frame survives downsampling, so the
-    frames between need not be rendered; the stored episode is the same either way."""
-    if "render" in inspect.signature(env.step).parameters:
-        return lambda action, render: env.step(action, render=render)
-    return lambda action, render: env.step(action)
-
-
 def play_episode(env, obs, targets: np.ndarray, cfg: PlayConfig):
     """Execute one episode's 25 Hz targets in `env` from `obs`; record and downsample.
 
@@ -580,14 +569,14 @@ def play_episode(env, obs, targets: np.ndarray, cfg: PlayConfig):
     from tap_core.data.resample import downsample
     from tap_core.sim.env import TOP_DOWN
 
-    k, step, ctrl = cfg.downsample_factor, _stepper(env), env.controller
+    k, ctrl = cfg.downsample_factor, env.controller
     actions = np.zeros((len(targets), 7), dtype=np.float32)
     frames, segs, states = [obs.rgb], [obs.seg], [obs.state]
     touch, grasp = np.zeros(len(actions), bool), np.zeros(len(actions), bool)
     objects_start = {n: np.asarray(p).copy() for n, p in env.diagnostics()["object_pos"].items()}
     for t, target in enumerate(targets):
         actions[t] = commanded_action(target, ctrl.target_pos, ctrl.target_rot, TOP_DOWN)
-        obs, info = step(actions[t], (t + 1) % k == 0)
+        obs, info = env.step(actions[t], render=(t + 1) % k == 0)
         frames.append(frames[-1] if obs.rgb is None else obs.rgb)  # unrendered: dropped below
         segs.append(segs[-1] if obs.rgb is None else obs.seg)
         states.append(obs.state)

@@ -66,7 +66,7 @@ class EnvConfig:
 class Observation:
     """What the policy sees: rgb (H, W, 3) uint8, seg (H, W) uint8 category ids, state (13,)."""
 
-    rgb: np.ndarray
+    rgb: np.ndarray | None  # None only after step(..., render=False)
     seg: np.ndarray | None
     state: np.ndarray
 
@@ -308,8 +308,11 @@ class Env:
         self.task.reset_progress(self)
         return self._observe()
 
-    def step(self, action: np.ndarray) -> tuple[Observation, StepInfo]:
-        """Apply one 7-D delta-EE action for one control period."""
+    def step(self, action: np.ndarray, render: bool = True) -> tuple[Observation, StepInfo]:
+        """Apply one 7-D delta-EE action for one control period.
+
+        With render=False the observation carries no rgb / seg (None): random play at
+        25 Hz keeps only every 5th frame, so the others need not be drawn."""
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (7,) or not np.all(np.isfinite(a)):
             raise SimError(f"action must be 7 finite numbers, got {np.asarray(action)!r}")
@@ -329,7 +332,7 @@ class Env:
         self._update_contacts()
         self.robot_touches |= {o for o, c in self.contacts.items() if "robot" in c}
         self.task.update_progress(self)
-        obs = self._observe()
+        obs = self._observe() if render else Observation(rgb=None, seg=None, state=self.state())
         info = StepInfo(partial=self.task.partial, success=self.task.success(self),
                         done=self.t >= self.max_steps, diagnostics=self.diagnostics())
         return obs, info

@@ -1,0 +1,358 @@
+"""Perturbation testing: move any perturbation by hand, watch two policies act from the same
+perturbed initial state, and turn a dimension into a robustness curve."""
+
+from __future__ import annotations
+
+import time
+from functools import partial
+
+import pandas as pd
+import streamlit as st
+
+from tap_core.analysis import attention, figures
+from tap_core.analysis import robustness as rb
+from tap_core.analysis.evaluate import PAPER_SCENARIOS, EvalConfig
+from tap_core.errors import TapError
+from tap_core.sim import SCENARIOS, TASKS, Perturbation
+from tap_core.sim.objects import DISTRACTOR_OBJECTS
+from tap_core.sim.perturb import TABLECLOTHS
+from tap_core.workspace import default_db_url, workspace_dir
+
+WOOD = "wood (training)"
+CUSTOM_TEXT = "custom text..."
+PREVIEW = 384
+# control key -> (label, min, max, step, Perturbation field)
+SLIDERS = {
+    "pt_camera_azimuth": ("Camera azimuth (deg)", -90.0, 90.0, 1.0, "camera_azimuth"),
+    "pt_camera_elevation": ("Camera elevation (deg)", -60.0, 45.0, 1.0, "camera_elevation"),
+    "pt_camera_distance": ("Camera distance (x)", 0.5, 3.0, 0.05, "camera_distance"),
+    "pt_camera_roll": ("Camera roll (deg)", -45.0, 45.0, 1.0, "camera_roll"),
+    "pt_home_offset": ("Initial-state offset (rad)", 0.0, 1.0, 0.05, "home_offset"),
+    "pt_light_intensity": ("Light intensity (x)", 0.0, 3.0, 0.05, "light_intensity"),
+    "pt_noise_std": ("Sensor noise std (0-255)", 0.0, 64.0, 1.0, "noise_std"),
+    "pt_blur_sigma": ("Blur sigma (px)", 0.0, 10.0, 0.1, "blur_sigma"),
+}
+LIGHT_AXES = ("x", "y", "z")
+
+
+@st.cache_resource(show_spinner="Compiling the scene...", max_entries=8)
+def live_scene(task: str, tablecloth: str | None, distractors: tuple[str, ...]) -> rb.LiveScene:
+    """One compiled env per (task, tablecloth, distractor set); the rest is applied in place."""
+    return rb.LiveScene(task, Perturbation(tablecloth=tablecloth, distractors=distractors), 0)
+
+
+# ----------------------------------------------------------------------------- controls
+def load_preset() -> None:
+    """Write the chosen preset variant's values into the controls (on_change callback)."""
+    name = st.session_state["pt_preset"]
+    variant = min(int(st.session_state.get("pt_variant", 0)), len(SCENARIOS[name]) - 1)
+    st.session_state["pt_variant"] = variant
+    set_controls(SCENARIOS[name].variant(variant))
+
+
+def set_controls(p: Perturbation) -> None:
+    """Session-state values of every control from a Perturbation."""
+    ss = st.session_state
+    for key, (*_, fld) in SLIDERS.items():
+        ss[key] = float(getattr(p, fld))
+    ss["pt_tablecloth"] = p.tablecloth or WOOD
+    ss["pt_distractors"] = list(p.distractors)
+    ss["pt_distractor_count"] = int(p.distractor_count)
+    for axis, v in zip(LIGHT_AXES, p.light_direction, strict=True):
+        ss[f"pt_light_{axis}"] = float(v)
+    ss["pt_light_color"] = "#{:02x}{:02x}{:02x}".format(*(round(255 * c) for c in p.light_color))
+    ss["pt_instruction"] = p.instruction if isinstance(p.instruction, int) else 0
+    ss["pt_instruction_text"] = p.instruction if isinstance(p.instruction, str) else ""
+
+
+def controls(task: str) -> Perturbation | None:
+    """Every perturbation dimension as a control; the Perturbation they describe (or None
+    after showing the error)."""
+    ss = st.session_state
+    if "pt_camera_azimuth" not in ss:
+        set_controls(Perturbation())
+    cam, scene, light = st.columns(3)
+    with cam:
+        st.markdown("**Camera**")
+        for key in list(SLIDERS)[:4]:
+            label, low, high, step, _ = SLIDERS[key]
+            st.slider(label, low, high, step=step, key=key)
+    with scene:
+        st.markdown("**Scene**")
+        st.selectbox("Background texture", [WOOD, *TABLECLOTHS], key="pt_tablecloth")
+        st.multiselect("Distractors (by name)", sorted(DISTRACTOR_OBJECTS), key="pt_distractors")
+        st.slider("... or this many, drawn per seed", 0, 5, key="pt_distractor_count")
+        label, low, high, step, _ = SLIDERS["pt_home_offset"]
+        st.slider(label, low, high, step=step, key="pt_home_offset")
+    with light:
+        st.markdown("**Lighting and sensor**")
+        for key in ("pt_light_intensity", "pt_noise_std", "pt_blur_sigma"):
+            label, low, high, step, _ = SLIDERS[key]
+            st.slider(label, low, high, step=step, key=key)
+        st.color_picker("Light colour", key="pt_light_color")
+        cols = st.columns(3)
+        for col, axis in zip(cols, LIGHT_AXES, strict=True):
+            col.number_input(f"light dir {axis}", -1.0, 1.0, step=0.1, key=f"pt_light_{axis}")
+    phrasings = TASKS[task].instructions
+    if ss.get("pt_instruction") not in (*range(len(phrasings)), CUSTOM_TEXT):
+        ss["pt_instruction"] = 0
+    choice = st.selectbox("Instruction", [*range(len(phrasings)), CUSTOM_TEXT],
+                          key="pt_instruction",
+                          format_func=lambda i: i if i == CUSTOM_TEXT else phrasings[i])
+    text = None
+    if choice == CUSTOM_TEXT:
+        text = st.text_input("Instruction text", key="pt_instruction_text").strip()
+    return build_perturbation(choice, text)
+
+
+def build_perturbation(choice, text: str | None) -> Perturbation | None:
+    """The Perturbation of the current control values; shows the error for bad ones."""
+    ss = st.session_state
+    try:
+        if choice == CUSTOM_TEXT and not text:
+            raise TapError("the custom instruction is empty: type the instruction text")
+        colour = ss["pt_light_color"].lstrip("#")
+        return Perturbation(
+            **{fld: float(ss[key]) for key, (*_, fld) in SLIDERS.items()},
+            tablecloth=None if ss["pt_tablecloth"] == WOOD else ss["pt_tablecloth"],
+            distractors=tuple(ss["pt_distractors"]),
+            distractor_count=int(ss["pt_distractor_count"]),
+            light_direction=tuple(float(ss[f"pt_light_{a}"]) for a in LIGHT_AXES),
+            light_color=tuple(int(colour[i:i + 2], 16) / 255 for i in (0, 2, 4)),
+            instruction=text if choice == CUSTOM_TEXT else int(choice),
+        )
+    except TapError as err:
+        st.error(str(err))
+        return None
+
+
+@st.fragment
+def scene_editor(task: str, seed: int) -> None:
+    """Controls and the camera view; a control change reruns only this fragment."""
+    pert = controls(task)
+    st.session_state["pt_perturbation"] = pert
+    if pert is None:
+        return
+    try:
+        t0 = time.perf_counter()
+        scene = live_scene(task, pert.tablecloth, pert.distractor_names(seed))
+        obs = scene.show(pert, seed)
+        preview = scene.preview(PREVIEW, PREVIEW)
+        ms = 1e3 * (time.perf_counter() - t0)
+    except TapError as err:
+        st.error(str(err))
+        st.session_state["pt_perturbation"] = None
+        return
+    info = scene.describe()
+    left, right = st.columns([1, 2])
+    left.image(obs.rgb, caption="policy input (128x128, with sensor noise)", width=256)
+    right.image(preview, caption=f"preview {PREVIEW}x{PREVIEW} (no sensor noise) · {ms:.0f} ms")
+    dist = ", ".join(info["objects"]["distractor"]) or "none"
+    left.caption(f"**Instruction:** {info['instruction']}  \n**Target:** "
+                 f"{', '.join(info['objects']['target'])} · **distractors:** {dist}  \n"
+                 f"**Table:** {info['tablecloth']} · **camera at** {info['camera_pos']} m")
+
+
+# ----------------------------------------------------------------------------- run
+def pick_policies(choices: dict[str, str], picks: list[str]) -> dict[str, str]:
+    """Two policy selectors -> {model name: checkpoint}."""
+    a, b = st.columns(2)
+    labels = list(choices)
+    first = a.selectbox("Policy A", labels, index=labels.index(picks[0]), key="pt_policy_a")
+    second = b.selectbox("Policy B", labels, index=labels.index(picks[1]), key="pt_policy_b")
+    names = rb.model_names([first, second])
+    return {names[0]: choices[first], names[1]: choices[second]}
+
+
+def run_panel(task: str, seed: int, models: dict[str, str]) -> None:
+    """Run both policies from the same perturbed initial state and show what they did."""
+    pert = st.session_state.get("pt_perturbation")
+    if st.button("Run", type="primary", icon=":material/play_arrow:", key="pt_run"):
+        if pert is None:
+            st.error("fix the perturbation above before running")
+        else:
+            try:
+                with st.spinner("Rolling out both policies..."):
+                    runs = rb.run_policies(task, seed, pert, models)
+                st.session_state["pt_runs"] = ((task, seed, pert, tuple(models.items())), runs)
+            except TapError as err:
+                st.error(str(err))
+    stored = st.session_state.get("pt_runs")
+    if not stored:
+        return
+    sig, runs = stored
+    if sig != (task, seed, pert, tuple(models.items())):
+        st.caption("These runs are from earlier settings; press Run to roll out the current ones.")
+    show_runs(runs)
+
+
+def show_runs(runs: list[rb.PolicyRun]) -> None:
+    """Videos and outcomes side by side, actions over time, Grad-CAM over time, downloads."""
+    for col, run in zip(st.columns(len(runs)), runs, strict=True):
+        ro = run.rollout
+        col.markdown(f"**{run.name}**")
+        if run.video.is_file():
+            col.video(run.video.read_bytes(), format="video/mp4")
+        col.markdown(f"partial: {'yes' if ro.partial else 'no'} · entire: "
+                     f"{'yes' if ro.success else 'no'} · {len(ro.actions)} steps")
+        if not ro.success:
+            sugg = run.row.get("suggestion") or {}
+            col.caption(f"Stored as episode #{run.episode_id}: in the failure-labelling queue "
+                        f"(suggested: {sugg.get('category', '?')} / {sugg.get('subtype', '?')}).")
+        else:
+            col.caption(f"Stored as episode #{run.episode_id}.")
+    st.markdown("**Actions over time**")
+    st.image(figures.figure_bytes(rb.actions_figure(runs), "png", dpi=110))
+    gradcam_panel(runs)
+    a, b = st.columns(2)
+    a.download_button("Side-by-side MP4", data=partial(_side_by_side_mp4, runs),
+                      file_name="perturbation-run.mp4", mime="video/mp4", on_click="ignore",
+                      icon=":material/download:", key="pt_dl_mp4")
+    b.download_button("Rerun recording (.rrd)", data=partial(rb.run_recording, runs),
+                      file_name="perturbation-run.rrd", mime="application/octet-stream",
+                      on_click="ignore", icon=":material/download:", key="pt_dl_rrd")
+    st.caption("Open the recording with `rerun perturbation-run.rrd`.")
+
+
+def _side_by_side_mp4(runs: list[rb.PolicyRun]) -> bytes:
+    return rb.mp4_bytes(rb.side_by_side([r.rollout.frames for r in runs]))
+
+
+def gradcam_panel(runs: list[rb.PolicyRun]) -> None:
+    """A frame slider over the rollout with each policy's Grad-CAM overlay (shared scale)."""
+    with_maps = [r for r in runs if r.maps is not None and len(r.maps)]
+    st.markdown("**Grad-CAM over time** (phi.feature_layer, target action_direction)")
+    if not with_maps:
+        st.caption("No Grad-CAM: the scripted expert has no policy network to attribute.")
+        return
+    n = max(len(r.maps) for r in with_maps)
+    frame = st.slider("Frame", 0, max(0, n - 1), 0, key="pt_cam_frame") if n > 1 else 0
+    scaled = attention.normalise_maps([r.maps for r in with_maps], "shared")
+    for col, run, maps in zip(st.columns(len(runs)), with_maps, scaled, strict=False):
+        t = min(frame, len(maps) - 1)
+        col.image(figures.overlay(run.rollout.frames[t], maps[t]), width=256,
+                  caption=f"{run.name} · t={t} · max {run.maps[t].max():.3g}")
+
+
+# ----------------------------------------------------------------------------- sweep
+def sweep_panel(task: str, choices: dict[str, str]) -> None:
+    """N trials per point for the chosen models: a grid over one dimension or the protocol."""
+    mode = st.radio("Sweep over", ["Grid over one dimension", "Five-scenario protocol"],
+                    horizontal=True, key="pt_sweep_mode")
+    a, b, c, d = st.columns([3, 3, 1, 1])
+    spec = a.text_input("Grid", "camera.azimuth=-30:30:10", key="pt_sweep_spec",
+                        disabled=mode != "Grid over one dimension",
+                        help="DIM=START:STOP:STEP or DIM=V1,V2; DIM: "
+                             + ", ".join(rb.sweep_dimensions()))
+    picked = [st.session_state.get("pt_policy_a"), st.session_state.get("pt_policy_b")]
+    defaults = list(dict.fromkeys(p for p in picked if p in choices)) or list(choices)[-1:]
+    labels = b.multiselect("Models", list(choices), default=defaults, key="pt_sweep_models")
+    trials = int(c.number_input("Trials/point", 1, 100, 4, key="pt_sweep_trials"))
+    workers = int(d.number_input("Workers", 1, 8, 2, key="pt_sweep_workers"))
+    try:
+        names = rb.model_names(labels)
+        cfg = sweep_config(mode, spec, task, {n: choices[lb] for n, lb in zip(names, labels,
+                                                                             strict=True)},
+                           trials, workers)
+    except TapError as err:
+        st.error(str(err))
+        return
+    task_ = st.session_state.get("pt_sweep")
+    running = task_ is not None and task_.running
+    go, stop = st.columns([1, 5])
+    if go.button("Run sweep", icon=":material/play_circle:", key="pt_sweep_run",
+                 disabled=running):
+        st.session_state["pt_sweep"] = rb.SweepTask(cfg).start()
+        running = True
+    if stop.button("Cancel", icon=":material/stop_circle:", key="pt_sweep_cancel",
+                   disabled=not running):
+        st.session_state["pt_sweep"].cancel()
+    st.fragment(run_every=1.0 if running else None)(sweep_progress)()
+    show_sweep_results(cfg, mode)
+
+
+def sweep_config(mode: str, spec: str, task: str, models: dict[str, str], trials: int,
+                 workers: int) -> EvalConfig:
+    """The evaluation config of the sweep the controls describe."""
+    if mode == "Grid over one dimension":
+        overrides = rb.parse_sweep(spec)
+        return EvalConfig(models=models, tasks=[task], scenarios=list(overrides),
+                          overrides=overrides, trials=trials, workers=workers,
+                          store_url=default_db_url())
+    return EvalConfig(models=models, tasks=[task], scenarios=list(PAPER_SCENARIOS),
+                      trials=trials, workers=workers, store_url=default_db_url())
+
+
+def sweep_progress() -> None:
+    """The running sweep's progress bar (polled each second); a full rerun when it ends."""
+    task_ = st.session_state.get("pt_sweep")
+    if task_ is None:
+        return
+    frac = task_.done / task_.total if task_.total else 1.0
+    if task_.running:
+        what = "cancelling after the trials in flight" if task_.cancelled else "running"
+        st.progress(frac, text=f"{task_.done}/{task_.total} trials · {what}")
+        st.session_state["pt_sweep_was_running"] = True
+        return
+    if task_.error:
+        st.error(task_.error)
+    else:
+        word = "cancelled" if task_.cancelled else "finished"
+        st.progress(frac, text=f"{task_.done}/{task_.total} trials · {word}"
+                    + (" (Run sweep resumes; finished trials are not run again)"
+                       if task_.cancelled else ""))
+    if st.session_state.pop("pt_sweep_was_running", False):
+        st.rerun(scope="app")
+
+
+def show_sweep_results(cfg: EvalConfig, mode: str) -> None:
+    """Stored rows of this sweep: robustness curve with Wilson bands, and the tables."""
+    try:
+        rows = rb.stored_rows(cfg)
+    except TapError as err:
+        st.error(str(err))
+        return
+    if not len(rows):
+        st.caption("No trials of this sweep are stored yet.")
+        return
+    st.caption(f"{len(rows)} of {len(cfg.models) * len(cfg.scenarios) * cfg.trials} trials "
+               "of this sweep are in the results store.")
+    if mode == "Grid over one dimension":
+        curve = rb.robustness_curve(rows)
+        if not curve.empty:
+            st.image(figures.figure_bytes(rb.curve_figure(curve), "png", dpi=130))
+            st.dataframe(curve.round(1), hide_index=True, width="stretch")
+    table = rb.scenario_table(rows)
+    st.markdown("**Success (entire) per scenario, % [Wilson 95%] (n)**")
+    st.dataframe(table, hide_index=True, width="stretch")
+    partial_rate = rows.groupby(["scenario", "model"], sort=False)["partial"].mean() * 100
+    with st.expander("Partial success (grasp) per scenario, %"):
+        st.dataframe(pd.DataFrame(partial_rate.round(1)).reset_index(), hide_index=True)
+
+
+# ----------------------------------------------------------------------------- page
+st.title("Perturbation testing")
+st.caption("Move any perturbation by hand, roll out two policies from the identical perturbed "
+           "initial state, and sweep a dimension into a robustness curve.")
+root = workspace_dir()
+top = st.columns([2, 1, 2, 1])
+task = top[0].selectbox("Task", list(TASKS), index=list(TASKS).index("put_carrot_on_plate")
+                        if "put_carrot_on_plate" in TASKS else 0, key="pt_task")
+seed = int(top[1].number_input("Seed", 0, 100_000, 1000, key="pt_seed"))
+preset = top[2].selectbox("Preset", list(SCENARIOS), key="pt_preset", on_change=load_preset,
+                          format_func=lambda n: f"{n}: {SCENARIOS[n].description}")
+st.session_state.setdefault("pt_variant", 0)
+top[3].number_input("Variant", 0, max(0, len(SCENARIOS[preset]) - 1), key="pt_variant",
+                    on_change=load_preset, disabled=len(SCENARIOS[preset]) == 1)
+
+scene_editor(task, seed)
+
+st.header("Run two policies")
+choices, picks, note = rb.policy_choices(root)
+if note:
+    st.info(note)
+models = pick_policies(choices, picks)
+run_panel(task, seed, models)
+
+st.header("Robustness sweep")
+sweep_panel(task, choices)

@@ -1,0 +1,117 @@
+"""The experiment end to end at smoke scale, and the evaluation protocol's tables."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tap_core import checkpoint
+from tap_core.analysis.evaluate import (
+    EXPERT,
+    EvalConfig,
+    parse_models,
+    plan_jobs,
+    real_world_table,
+    simpler_table,
+    wilson,
+)
+from tap_core.analysis.labels import LabelStore
+from tap_core.cli import main
+from tap_core.errors import ConfigError
+
+
+@pytest.mark.slow
+def test_smoke_experiment_end_to_end(tmp_path, capsys):
+    out = tmp_path / "exp"
+    assert main(["experiment", "--scale", "smoke", "--out", str(out), "--workers", "1",
+                 "--export-fixtures", str(tmp_path / "fx")]) == 0
+    report = json.loads((out / "experiment.json").read_text())
+    assert set(report["checkpoints"]) == {"stage1", "stage2", "bc"}
+    assert checkpoint.load(report["checkpoints"]["stage1"]).stage == "inverse_dynamics"
+    s2 = checkpoint.read_sidecar(report["checkpoints"]["stage2"])
+    bc = checkpoint.read_sidecar(report["checkpoints"]["bc"])
+    # Stage 2 starts from Stage 1; BC from scratch; identical data and steps
+    assert s2["provenance"]["train_config"]["init_from"].endswith("stage1/final.safetensors")
+    assert bc["provenance"]["train_config"]["init_from"] is None
+    assert s2["provenance"]["data"] == bc["provenance"]["data"]
+    assert s2["provenance"]["step"] == bc["provenance"]["step"]
+    df = LabelStore(f"sqlite:///{out / 'results.db'}").results()
+    models = set(df["model"])
+    assert models == {"tap_stage2", "standard_bc", EXPERT}
+    # every model met identical initial states
+    seeds = df.groupby("model").apply(lambda g: tuple(sorted(zip(g.task, g.scenario, g.seed))))
+    assert len(set(seeds)) == 1
+    assert df[df.model == EXPERT]["success"].all()  # the ceiling
+    printed = capsys.readouterr().out
+    assert "SIMPLER layout" in printed and "Real-world layout" in printed
+    assert (tmp_path / "fx" / "checkpoints" / "stage2.safetensors").is_file()
+    assert (tmp_path / "fx" / "results.db").is_file()
+
+
+def test_wilson_interval():
+    low, high = wilson(10, 20)
+    assert low == pytest.approx(29.9, abs=0.1) and high == pytest.approx(70.1, abs=0.1)
+    assert wilson(0, 20)[0] == 0.0 and wilson(20, 20)[1] == pytest.approx(100.0)
+
+
+def test_tables_in_the_paper_layouts():
+    rows = []
+    for model, rate in (("a", 0.5), ("b", 0.25)):
+        for task in ("put_spoon_on_towel", "put_carrot_on_plate", "stack_green_on_yellow",
+                     "put_eggplant_in_basket"):
+            for trial in range(4):
+                rows.append(dict(model=model, task=task, scenario="standard", trial=trial,
+                                 success=trial < 4 * rate, partial=True))
+        for scenario in ("standard", "viewpoint"):
+            for trial in range(4):
+                rows.append(dict(model=model, task="push_pumpkin_left", scenario=scenario,
+                                 trial=trial, success=trial < 4 * rate, partial=False))
+    df = pd.DataFrame(rows)
+    sim = simpler_table(df).set_index("model")
+    assert sim.loc["a", "carrot_entire"] == 50.0 and sim.loc["a", "carrot_partial"] == 100.0
+    assert sim.loc["b", "avg_entire"] == 25.0 and sim.loc["b", "avg_all"] == 62.5
+    real = real_world_table(df)
+    row = real[(real.task == "push_pumpkin_left") & (real.scenario == "viewpoint")
+               & (real.model == "a")].iloc[0]
+    assert row.rate == 50.0 and row.trials == 4 and row.ci_low < 50 < row.ci_high
+
+
+def test_identical_initial_states_across_models(tmp_path):
+    cfg = EvalConfig(models={"x": EXPERT, "y": EXPERT}, tasks=["push_pumpkin_left"],
+                     scenarios=["standard", "distractors"], trials=5)
+    jobs = plan_jobs(cfg)
+    by_model = {m: [(j.task, j.scenario, j.trial, j.seed, str(j.perturbation)) for j in jobs
+                    if j.model == m] for m in ("x", "y")}
+    assert by_model["x"] == by_model["y"] and len(by_model["x"]) == 10
+    assert len({j.uid for j in jobs}) == 10  # same checkpoint: same uid, evaluated once
+
+
+def test_bad_evaluation_requests(tmp_path):
+    with pytest.raises(ConfigError, match="unknown tasks"):
+        EvalConfig(models={"e": EXPERT}, tasks=["fly_away"])
+    with pytest.raises(ConfigError, match="unknown scenarios"):
+        EvalConfig(models={"e": EXPERT}, tasks=["push_pumpkin_left"], scenarios=["mars"])
+    with pytest.raises(ConfigError, match="no checkpoint"):
+        EvalConfig(models={"m": str(tmp_path / "missing.safetensors")},
+                   tasks=["push_pumpkin_left"])
+    with pytest.raises(ConfigError, match="two models"):
+        parse_models(["a/final.safetensors", "a/final.safetensors"])
+
+
+def test_evaluate_cli_stores_rows_and_resumes(tmp_path, capsys):
+    store = f"sqlite:///{tmp_path / 'r.db'}"
+    argv = ["evaluate", "--checkpoint", "expert", "--tasks", "push_pumpkin_left",
+            "--trials", "2", "--workers", "1", "--store", store, "--keep-videos", "all"]
+    assert main(argv) == 0
+    assert "Real-world layout" in capsys.readouterr().out
+    df = LabelStore(store).results()
+    assert len(df) == 2 and df["success"].all()
+    for _, row in df.iterrows():
+        assert (tmp_path / row["video"]).is_file() and (tmp_path / row["trace"]).is_file()
+        poses = row["extras.final_poses"]
+        trace = np.load(tmp_path / row["trace"])
+        assert trace is not None and "pumpkin" in poses
+    assert main(argv) == 0
+    assert "2 already in the store, 0 to run" in capsys.readouterr().out
+    assert len(LabelStore(store).results()) == 2
