@@ -14,6 +14,7 @@ COMMANDS = {
     "train": "tap_core.train",
     "evaluate": "tap_core.analysis.evaluate",
     "experiment": "tap_core.experiment",
+    "report": "tap_core.analysis.report",
     "bench": "tap_core.bench",
     "collect": "tap_core.data.collect",
     "figures": "tap_core.analysis.figures",

@@ -57,7 +57,7 @@ SCALES = {
                    stage1_steps=20, stage2_steps=20, real_world_trials=1, simpler_trials=1,
                    scenarios=("standard", "viewpoint"), eval_every=10, batch_size=8),
     "default": Scale(play_hours=0.5, other_task_episodes=40, real_world_demos=150,
-                     simpler_demos=60, stage1_steps=6000, stage2_steps=5000,
+                     simpler_demos=60, stage1_steps=4000, stage2_steps=3000,
                      real_world_trials=20, simpler_trials=24),
 }
 

@@ -163,3 +163,20 @@ def test_two_process_training_ends_identical(square_data, tmp_path):
     init = TrainConfig(**{**cfg, "out": str(tmp_path / "single")})
     single, _ = run_training(init, progress=False)
     assert not all(torch.equal(single.state_dict()[k], w0[k]) for k in w0)  # 2 ranks saw more data
+
+
+def test_augmentation_is_seeded_and_in_range():
+    from tap_core.train import augment
+
+    frames = torch.rand(4, 3, 32, 32)
+    a = augment(frames, torch.Generator().manual_seed(0))
+    b = augment(frames, torch.Generator().manual_seed(0))
+    c = augment(frames, torch.Generator().manual_seed(1))
+    assert a.shape == frames.shape and torch.equal(a, b) and not torch.equal(a, c)
+    assert a.min() >= 0 and a.max() <= 1 and not torch.equal(a, frames)
+
+
+def test_augmented_training_runs(square_data, tmp_path):
+    _, final = run_training(_cfg(square_data, tmp_path / "aug", steps=4, eval_every=2,
+                                 augment=True), progress=False)
+    assert checkpoint.read_sidecar(final)["provenance"]["train_config"]["augment"] is True

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tap_core.analysis.labels import SCHEMA_VERSION, LabelStore, now_iso
+from tap_core.analysis.labels import EPISODE_FIELDS, SCHEMA_VERSION, LabelStore, now_iso
 from tap_core.errors import LabelStoreError
 
 FORMAT = "tap-labels"
@@ -26,20 +26,7 @@ MATCH_FIELDS = ("source", "model", "checkpoint", "task", "scenario", "seed", "tr
 EPISODE_EXPORT = (
     "uid",
     "source",
-    "model",
-    "checkpoint",
-    "task",
-    "scenario",
-    "seed",
-    "trial",
-    "success",
-    "partial",
-    "steps",
-    "video",
-    "trace",
-    "instruction",
-    "suggestion",
-    "extras",
+    *(f for f in EPISODE_FIELDS if f not in ("uid", "source", "created_at")),
     "created_at",
 )
 LABEL_EXPORT = (

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import re
 import tempfile
 import threading
@@ -155,13 +156,17 @@ class Executor(Protocol):
 
 
 class LocalExecutor:
-    """Trials in local worker processes (`cfg.workers`): evaluate's own process pool."""
+    """Trials in local worker processes (`cfg.workers`): evaluate's own process pool (with one
+    worker, evaluate runs them in this thread)."""
 
     def evaluate(self, cfg: ev.EvalConfig, progress: bool = True,
                  on_progress: Callable[[int, int], None] | None = None,
                  should_stop: Callable[[], bool] | None = None) -> pd.DataFrame:
-        return ev.evaluate(cfg, progress=progress, on_progress=on_progress,
-                           should_stop=should_stop)
+        try:
+            return ev.evaluate(cfg, progress=progress, on_progress=on_progress,
+                               should_stop=should_stop)
+        finally:
+            release_gl()  # in-process trials leave a cached env's context current here
 
 
 def _ray_trial(job: ev.Job, out_dir: str, keep_videos: str) -> dict[str, Any]:
@@ -380,6 +385,19 @@ def structure_key(task: str, perturbation: Any, seed: int) -> tuple:
     return (task, perturbation.tablecloth, perturbation.distractor_names(int(seed)))
 
 
+def release_gl() -> None:
+    """Unbind this thread's EGL context: a cached scene is rendered from whichever thread runs
+    the next Streamlit rerun, and EGL refuses a context still current on another thread."""
+    if os.environ.get("MUJOCO_GL", "").lower() != "egl":
+        return
+    from mujoco import egl
+    from OpenGL import EGL
+
+    if egl.EGL_DISPLAY is not None:
+        EGL.eglMakeCurrent(egl.EGL_DISPLAY, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE,
+                           EGL.EGL_NO_CONTEXT)
+
+
 class LiveScene:
     """An env compiled once per `structure_key`; the other dimensions are re-applied in place.
 
@@ -415,12 +433,18 @@ class LiveScene:
             env.perturbation = perturbation
             env.instruction = perturbation.instruction_for(env.task)
             self.perturbation = perturbation
-            return env.reset(seed=int(seed))
+            try:
+                return env.reset(seed=int(seed))
+            finally:
+                release_gl()
 
     def preview(self, width: int = 384, height: int = 384) -> np.ndarray:
         """A larger render of the current scene (no sensor noise)."""
         with self._lock:
-            return self.env.render(width, height)
+            try:
+                return self.env.render(width, height)
+            finally:
+                release_gl()
 
     def describe(self) -> dict[str, Any]:
         """What the scene holds: instruction, objects by role, camera position."""
@@ -718,7 +742,7 @@ __all__ = [
     "SWEEP_DIMENSIONS", "sweep_dimensions", "perturbation_fields", "parse_sweep", "sweep_point",
     "Executor", "LocalExecutor", "RayExecutor", "run_sweep", "evaluate_with_ray", "stored_rows",
     "SweepTask", "robustness_curve", "curve_figure", "scenario_table", "structure_key",
-    "LiveScene", "PolicyRun", "run_uid", "record_rollout", "run_policies", "rollout_maps",
+    "release_gl", "LiveScene", "PolicyRun", "run_uid", "record_rollout", "run_policies", "rollout_maps",
     "side_by_side", "mp4_bytes", "run_recording", "actions_figure", "policy_choices", "model_names",
     "bench",
 ]

@@ -1,0 +1,72 @@
+"""The committed fixtures load with the current code and agree with themselves."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tap_core import checkpoint
+from tap_core.analysis.labels import LabelStore
+from tap_core.analysis.trace import load_trace
+from tap_core.data.episode import list_episodes, read_episode
+from tap_core.video import read_mp4
+
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+CKPTS = sorted((FIXTURES / "checkpoints").glob("*.safetensors"))
+pytestmark = pytest.mark.skipif(not CKPTS, reason="fixtures/checkpoints not produced yet")
+
+
+@pytest.mark.parametrize("path", CKPTS, ids=lambda p: p.stem)
+def test_every_fixture_checkpoint_loads_and_acts(path):
+    policy = checkpoint.load(path)
+    meta = checkpoint.read_sidecar(path)
+    assert meta["provenance"]["command"] and meta["provenance"]["data"]["episodes"] > 0
+    obs = torch.rand(1, 3, 128, 128)
+    with torch.no_grad():
+        if policy.stage == "inverse_dynamics":
+            action = policy.predict(obs, next_obs=obs)
+        else:
+            action = policy.predict(obs, instruction=["put the carrot on the plate"])
+    assert action.shape == (1, 7) and torch.isfinite(action).all()
+
+
+def test_stage2_starts_from_stage1_and_bc_from_scratch():
+    s2 = checkpoint.read_sidecar(FIXTURES / "checkpoints" / "stage2.safetensors")
+    bc = checkpoint.read_sidecar(FIXTURES / "checkpoints" / "bc.safetensors")
+    assert s2["provenance"]["train_config"]["init_from"]
+    assert bc["provenance"]["train_config"]["init_from"] is None
+    assert s2["provenance"]["data"]["transitions"] == bc["provenance"]["data"]["transitions"]
+    assert s2["provenance"]["step"] == bc["provenance"]["step"]
+
+
+def test_evaluation_rows_agree_with_their_videos_and_traces():
+    df = LabelStore(f"sqlite:///{FIXTURES / 'results.db'}").results()
+    assert {"tap_stage2", "standard_bc", "expert"} <= set(df["model"])
+    failures = df[~df["success"].astype(bool)]
+    assert len(failures) and failures["video"].notna().all()  # every failure has its video
+    for _, row in df.sample(min(len(df), 40), random_state=0).iterrows():
+        trace = load_trace(FIXTURES / row["trace"])
+        assert trace.num_steps == row["steps"]
+        final = {k: np.asarray(v) for k, v in row["extras.final_poses"].items()}
+        for name, pos in final.items():
+            assert np.allclose(trace.object_pos[name][-1], pos, atol=1e-3)
+        if isinstance(row["video"], str):
+            frames = read_mp4(FIXTURES / row["video"])
+            assert len(frames) == row["steps"] + 1
+
+
+def test_fixture_episodes_of_each_source():
+    eps = [read_episode(p) for p in list_episodes(FIXTURES / "episodes")]
+    assert {e.source for e in eps} == {"play", "other_task", "expert"}
+    for e in eps:
+        assert e.seg is not None and e.frames.shape[1:] == (128, 128, 3)
+        assert (e.source == "expert") == bool(e.instruction)
+
+
+def test_fixtures_stay_small():
+    total = sum(p.stat().st_size for p in FIXTURES.rglob("*") if p.is_file())
+    assert total < 40e6, f"fixtures/ is {total / 1e6:.1f} MB"
+    report = json.loads((FIXTURES / "experiment.json").read_text())
+    assert report["scale"] == "default" and report["timings_s"]["total"] > 0
