@@ -40,7 +40,7 @@ def test_smoke_experiment_end_to_end(tmp_path, capsys):
     models = set(df["model"])
     assert models == {"tap_stage2", "standard_bc", EXPERT}
     # every model met identical initial states
-    seeds = df.groupby("model").apply(lambda g: tuple(sorted(zip(g.task, g.scenario, g.seed))))
+    seeds = df.groupby("model").apply(lambda g: tuple(sorted(zip(g.task, g.scenario, g.seed, strict=True))))
     assert len(set(seeds)) == 1
     assert df[df.model == EXPERT]["success"].all()  # the ceiling
     printed = capsys.readouterr().out

@@ -52,8 +52,9 @@ def test_presets_fill_the_controls_and_bad_values_are_messages(monkeypatch, tmp_
     assert at.slider(key="pt_camera_distance").value == want.camera_distance
     assert "camera at" in at.caption[1].value
     at.selectbox(key="pt_preset").set_value("distractors").run()
-    shown = at.caption[1].value
-    assert all(name in shown for name in SCENARIOS["distractors"].variant(0).distractors)
+    shown, variant = at.caption[1].value, at.number_input(key="pt_variant").value
+    assert variant == 2  # the variant index carries over to the new preset
+    assert all(name in shown for name in SCENARIOS["distractors"].variant(2).distractors)
     # bad values: a message naming the problem, no traceback
     at.slider(key="pt_distractor_count").set_value(2).run()
     assert any("either by name or by distractor_count" in e for e in errors(at))
