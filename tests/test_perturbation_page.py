@@ -60,10 +60,8 @@ def test_presets_fill_the_controls_and_bad_values_are_messages(monkeypatch, tmp_
     assert any("either by name or by distractor_count" in e for e in errors(at))
     at.multiselect(key="pt_distractors").set_value([]).run()
     assert errors(at) == []
-    at.slider(key="pt_camera_elevation").set_value(-60.0).run()
+    at.slider(key="pt_camera_elevation").set_value(-60.0).run()  # reruns the fragment only
     assert any("inside or below the table" in e for e in errors(at))
-    at.button(key="pt_run").click().run()
-    assert any("fix the perturbation" in e for e in errors(at))
     at.slider(key="pt_camera_elevation").set_value(0.0).run()
     at.selectbox(key="pt_instruction").set_value("custom text...").run()
     assert any("custom instruction is empty" in e for e in errors(at))
@@ -71,6 +69,10 @@ def test_presets_fill_the_controls_and_bad_values_are_messages(monkeypatch, tmp_
     assert errors(at) == [] and "shove the pumpkin left" in at.caption[1].value
     at.text_input(key="pt_sweep_spec").set_value("camera.azimuth=0:10:0").run()
     assert any("step must not be 0" in e for e in errors(at))
+    at.slider(key="pt_camera_elevation").set_value(-60.0).run()
+    at.button(key="pt_run").click().run()
+    assert any("fix the perturbation" in e for e in errors(at))
+    assert "pt_runs" not in at.session_state
 
 
 def test_run_pairs_two_policies_and_stores_failures(monkeypatch, tmp_path) -> None:

@@ -151,6 +151,15 @@ def test_two_policies_start_from_the_same_state_and_are_stored(tmp_path) -> None
     assert len(fig.axes) == 8 and len(fig.axes[0].lines) == 2
 
 
+def test_checkpoint_of_another_image_size_is_refused(tmp_path) -> None:
+    policy = TapPolicy(TapConfig(**{**TINY, "image_size": 64}))
+    policy.stage = "behavior_cloning"
+    ckpt = checkpoint.save(policy, tmp_path / "small")
+    with pytest.raises(ConfigError, match="reads 64x64 frames"):
+        rb.run_policies(PUMPKIN, 0, Perturbation(), {"small": str(ckpt)},
+                        store_url=f"sqlite:///{tmp_path}/r.db")
+
+
 def test_policy_choices_fall_back_to_the_expert(tmp_path) -> None:
     choices, picks, note = rb.policy_choices(tmp_path)
     assert picks == ["scripted expert (reference)"] * 2 and "scripted expert" in note
@@ -198,6 +207,8 @@ def test_sweep_task_runs_in_the_background_and_cancels(tmp_path) -> None:
     assert task.done < 5
     resumed = rb.SweepTask(task.cfg).start()
     assert resumed.wait(60) and resumed.done == 5 and len(resumed.result) == 5
+    finished = rb.SweepTask(task.cfg).start()  # nothing left to run: shows 5/5 at once
+    assert finished.wait(30) and finished.done == finished.total == 5
 
 
 def test_curve_and_scenario_table_numbers() -> None:

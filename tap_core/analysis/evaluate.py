@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import os
+import threading
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import as_completed
@@ -178,39 +179,45 @@ def _init_worker() -> None:
 
 def run_job(job: Job, out_dir: str, keep_videos: str) -> dict[str, Any]:
     """Run one job in this process; returns the row for the results store."""
-    from tap_core.analysis.suggest import suggest
-    from tap_core.analysis.trace import save_trace
     from tap_core.sim import make_env
     from tap_core.sim.perturb import Perturbation
-    from tap_core.video import write_mp4
 
     if job.checkpoint not in _AGENTS:
         _AGENTS[job.checkpoint] = make_agent(job.checkpoint)
-    key = (job.task, repr(sorted(job.perturbation.items())))
+    # one env per thread: an EGL context is current in the thread that made it
+    key = (threading.get_ident(), job.task, repr(sorted(job.perturbation.items())))
     if key not in _ENVS:
         _ENVS[key] = make_env(job.task, Perturbation(**job.perturbation), seed=job.seed)
     t0 = time.perf_counter()
     result = rollout(_ENVS[key], _AGENTS[job.checkpoint], job.seed)
+    return record(job, result, out_dir, keep_videos,
+                  {"wall_s": round(time.perf_counter() - t0, 2)})
+
+
+def record(job: Job, result: Rollout, out_dir: str | Path, keep_videos: str = "failures",
+           extras: dict | None = None) -> dict[str, Any]:
+    """Save a rollout's trace (and video, per keep_videos) under out_dir; returns its
+    results-store row. Paths are relative to out_dir's parent (the store's folder)."""
+    from tap_core.analysis.suggest import suggest
+    from tap_core.analysis.trace import save_trace
+    from tap_core.video import write_mp4
+
+    out, root = Path(out_dir), Path(out_dir).parent
     stem = f"{job.model}/{job.task}/{job.scenario}/trial{job.trial:03d}-{job.uid[:8]}"
-    trace_path = save_trace(result.trace, Path(out_dir) / "traces" / f"{stem}.npz")
+    trace_path = save_trace(result.trace, out / "traces" / f"{stem}.npz")
     video = None
     if keep_videos == "all" or (keep_videos == "failures" and not result.success):
-        video = write_mp4(Path(out_dir) / "videos" / f"{stem}.mp4", result.frames)
-    suggestion = None if result.success else suggest(result.trace).to_dict()
-    root = Path(out_dir).parent
+        video = write_mp4(out / "videos" / f"{stem}.mp4", result.frames)
     return dict(
         uid=job.uid, model=job.model, checkpoint=job.checkpoint, task=job.task,
         scenario=job.scenario, seed=job.seed, trial=job.trial, success=result.success,
         partial=result.partial, steps=len(result.actions), instruction=result.trace.instruction,
         video=None if video is None else str(video.relative_to(root)),
-        trace=str(Path(trace_path).relative_to(root)), suggestion=suggestion,
-        extras={"final_poses": result.final_poses, "wall_s": round(time.perf_counter() - t0, 2),
-                "perturbation": job.perturbation},
+        trace=str(Path(trace_path).relative_to(root)),
+        suggestion=None if result.success else suggest(result.trace).to_dict(),
+        extras={"final_poses": result.final_poses, "perturbation": job.perturbation,
+                **(extras or {})},
     )
-
-
-def _run_batch(jobs: list[Job], out_dir: str, keep_videos: str) -> list[dict[str, Any]]:
-    return [run_job(j, out_dir, keep_videos) for j in jobs]
 
 
 # ----------------------------------------------------------------------------- planning
@@ -297,16 +304,16 @@ def _execute(jobs: list[Job], out_dir: str, cfg: EvalConfig,
                 return
             yield run_job(job, out_dir, cfg.keep_videos)
         return
-    # batches of jobs sharing a model and task keep each worker's caches warm
-    batches = [jobs[i : i + 5] for i in range(0, len(jobs), 5)]
+    # one job per task: workers keep their agents and envs cached across jobs anyway,
+    # and a cancel then stops within one episode
     with process_pool(cfg.workers, initializer=_init_worker) as pool:
-        futures = [pool.submit(_run_batch, b, out_dir, cfg.keep_videos) for b in batches]
+        futures = [pool.submit(run_job, j, out_dir, cfg.keep_videos) for j in jobs]
         for future in as_completed(futures):
             if should_stop and should_stop():
                 for f in futures:
                     f.cancel()
                 return
-            yield from future.result()
+            yield future.result()
 
 
 def _init_worker_threads_lightly() -> None:

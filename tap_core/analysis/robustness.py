@@ -62,12 +62,12 @@ def sweep_dimensions() -> list[str]:
 
 
 def perturbation_fields(p: Any) -> dict[str, Any]:
-    """The fields of a Perturbation that differ from the standard scene (JSON-able)."""
+    """The fields of a Perturbation that differ from the standard scene: `Perturbation(**f)`
+    rebuilds it, and the results store keeps them as JSON (tuples become lists)."""
     from tap_core.sim.perturb import Perturbation
 
     base = asdict(Perturbation())
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(p).items()
-            if v != base[k]}
+    return {k: v for k, v in asdict(p).items() if v != base[k]}
 
 
 def _numbers(dim: str, text: str) -> list[float]:
@@ -162,6 +162,7 @@ class LocalExecutor:
     def evaluate(self, cfg: ev.EvalConfig, progress: bool = True,
                  on_progress: Callable[[int, int], None] | None = None,
                  should_stop: Callable[[], bool] | None = None) -> pd.DataFrame:
+        """evaluate(cfg): the missing trials in `cfg.workers` processes."""
         try:
             return ev.evaluate(cfg, progress=progress, on_progress=on_progress,
                                should_stop=should_stop)
@@ -187,6 +188,7 @@ class RayExecutor:
     def evaluate(self, cfg: ev.EvalConfig, progress: bool = True,
                  on_progress: Callable[[int, int], None] | None = None,
                  should_stop: Callable[[], bool] | None = None) -> pd.DataFrame:
+        """The missing trials as Ray tasks; each row is stored as its task finishes."""
         try:
             import ray
         except ImportError:
@@ -263,7 +265,9 @@ class SweepTask:
     """A sweep running in a background thread: progress, cancel, result or error message.
 
     The thread only drives the executor (whose trials run in worker processes); the page
-    polls `done` / `total` and calls `cancel()`, which stops after the trials in flight."""
+    polls `done` / `total` and calls `cancel()`, which stops after the trials in flight (with
+    several local workers evaluate hands each one batches of 5 trials, so progress and
+    cancellation move in batches)."""
 
     def __init__(self, cfg: ev.EvalConfig, executor: Executor | None = None) -> None:
         self.cfg, self.executor = cfg, executor
@@ -275,6 +279,7 @@ class SweepTask:
         self._thread = threading.Thread(target=self._run, daemon=True, name="tap-sweep")
 
     def start(self) -> SweepTask:
+        """Start the background thread; returns self."""
         self._thread.start()
         return self
 
@@ -283,22 +288,27 @@ class SweepTask:
 
     def _run(self) -> None:
         try:
+            self.done = len(stored_rows(self.cfg))  # a resumed sweep starts where it stopped
             self.result = run_sweep(self.cfg, self.executor, progress=False,
                                     on_progress=self._progress, should_stop=self._stop.is_set)
+            self.done = len(self.result)
         except TapError as err:
             self.error = str(err)
         except Exception as err:  # a worker crash: report it, keep what was stored
             self.error = f"the sweep stopped: {type(err).__name__}: {err}"
 
     def cancel(self) -> None:
+        """Ask the sweep to stop once the trials in flight are stored."""
         self._stop.set()
 
     @property
     def cancelled(self) -> bool:
+        """Whether cancel() was called."""
         return self._stop.is_set()
 
     @property
     def running(self) -> bool:
+        """Whether the background thread is still working."""
         return self._thread.is_alive()
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -474,6 +484,7 @@ class PolicyRun:
 
 EXPERT_PATH = ev.EXPERT
 _AGENTS: dict[tuple[str, float], Any] = {}
+_RUN_LOCK = threading.Lock()
 
 
 def _agent(path: str) -> Any:
@@ -494,25 +505,8 @@ def run_uid(name: str, checkpoint: str, task: str, scenario: str, seed: int,
 
 
 def record_rollout(job: ev.Job, result: Any, out_dir: str | Path) -> dict[str, Any]:
-    """Trace + MP4 of a rollout under `out_dir` and its results-store row (evaluate's layout:
-    paths relative to out_dir's parent)."""
-    from tap_core.analysis.suggest import suggest
-    from tap_core.analysis.trace import save_trace
-    from tap_core.video import write_mp4
-
-    out, root = Path(out_dir), Path(out_dir).parent
-    stem = f"{job.model}/{job.task}/{job.scenario}/seed{job.seed}-{job.uid[:8]}"
-    trace = save_trace(result.trace, out / "traces" / f"{stem}.npz")
-    video = write_mp4(out / "videos" / f"{stem}.mp4", result.frames)
-    return dict(
-        uid=job.uid, model=job.model, checkpoint=job.checkpoint, task=job.task,
-        scenario=job.scenario, seed=job.seed, trial=job.trial, success=result.success,
-        partial=result.partial, steps=len(result.actions), instruction=result.trace.instruction,
-        video=str(video.relative_to(root)), trace=str(Path(trace).relative_to(root)),
-        suggestion=None if result.success else suggest(result.trace).to_dict(),
-        extras={"final_poses": result.final_poses, "perturbation": job.perturbation,
-                "interactive": True},
-    )
+    """Trace + MP4 of an interactive run and its results-store row (evaluate's layout)."""
+    return ev.record(job, result, out_dir, keep_videos="all", extras={"interactive": True})
 
 
 def run_policies(task: str, seed: int, perturbation: Any, models: dict[str, str], *,
@@ -532,23 +526,36 @@ def run_policies(task: str, seed: int, perturbation: Any, models: dict[str, str]
     fields_ = perturbation_fields(perturbation)
     env = make_env(task, perturbation, seed=int(seed))
     store = LabelStore(url)
+    with _RUN_LOCK:  # cached agents keep per-episode state (the instruction)
+        try:
+            runs = _run_each(env, store, models, task, int(seed), scenario, fields_, out,
+                             attention_maps)
+        finally:
+            store.close()
+            env.close()
+    return runs
+
+
+def _run_each(env, store, models: dict[str, str], task: str, seed: int, scenario: str,
+              fields_: dict, out: Path, attention_maps: bool) -> list[PolicyRun]:
+    """Each model's rollout from reset(seed), recorded and stored (see run_policies)."""
     runs = []
-    try:
-        for name, path in models.items():
-            agent = _agent(path)
-            result = ev.rollout(env, agent, int(seed))
-            uid = run_uid(name, path, task, scenario, int(seed), fields_)
-            job = ev.Job(name, path, task, scenario, 0, int(seed), fields_, uid)
-            row = record_rollout(job, result, out)
-            episode_id = store.episode_by_uid(uid) or store.add_episode(**row)
-            maps = None
-            if attention_maps and isinstance(agent, ev.PolicyAgent):
-                maps = rollout_maps(agent.policy, result.frames, env.instruction)
-            runs.append(PolicyRun(name, path, result, row, int(episode_id), env.instruction,
-                                  out.parent / row["video"], maps))
-    finally:
-        store.close()
-        env.close()
+    for name, path in models.items():
+        agent = _agent(path)
+        size = getattr(getattr(agent, "policy", None), "cfg", env.cfg).image_size
+        if size != env.cfg.image_size:
+            raise ConfigError(f"{name}: the checkpoint reads {size}x{size} frames but the sim "
+                              f"renders {env.cfg.image_size}x{env.cfg.image_size}")
+        result = ev.rollout(env, agent, seed)
+        uid = run_uid(name, path, task, scenario, seed, fields_)
+        job = ev.Job(name, path, task, scenario, 0, seed, fields_, uid)
+        row = record_rollout(job, result, out)
+        episode_id = store.episode_by_uid(uid) or store.add_episode(**row)
+        maps = None
+        if attention_maps and isinstance(agent, ev.PolicyAgent):
+            maps = rollout_maps(agent.policy, result.frames, env.instruction)
+        runs.append(PolicyRun(name, path, result, row, int(episode_id), env.instruction,
+                              out.parent / row["video"], maps))
     return runs
 
 
