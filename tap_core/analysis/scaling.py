@@ -349,10 +349,14 @@ def describe(summary: ScalingSummary, reference_label: str = "Standard BC") -> l
     g1, g2 = summary.stage1_gradient, summary.stage2_gradient
     if math.isnan(g1) or math.isnan(g2):
         verdict = "cannot compare the two axes (an axis has a single budget)"
+    elif max(abs(g1), abs(g2)) < 1e-9:
+        verdict = "neither budget changes it"
+    elif min(abs(g1), abs(g2)) < 1e-9:
+        verdict = f"only the Stage {1 if abs(g1) > abs(g2) else 2} budget changes it"
     elif abs(g1) > abs(g2):
-        verdict = f"the Stage 1 budget matters more ({abs(g1) / max(abs(g2), 1e-12):.1f}x)"
+        verdict = f"the Stage 1 budget matters more ({abs(g1) / abs(g2):.1f}x)"
     else:
-        verdict = f"the Stage 2 budget matters more ({abs(g2) / max(abs(g1), 1e-12):.1f}x)"
+        verdict = f"the Stage 2 budget matters more ({abs(g2) / abs(g1):.1f}x)"
     lines = [
         f"**Mean gradient** of {label}: {_fmt(g1)} pp per 1k Stage 1 steps, {_fmt(g2)} pp per "
         f"1k Stage 2 steps: {verdict}.",
