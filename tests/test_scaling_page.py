@@ -17,6 +17,9 @@ PAPER_SWEEP = ROOT / "fixtures" / "paper" / "tap_appendix_scaling_sweep.csv"
 
 
 def run_page(workspace: Path, monkeypatch) -> AppTest:
+    """The page on `workspace`, which starts empty (not seeded from fixtures/)."""
+    workspace.mkdir(parents=True, exist_ok=True)
+    (workspace / ".seeded").write_text("test workspace\n")
     monkeypatch.setenv("TAP_WORKSPACE", str(workspace))
     return AppTest.from_file(PAGE, default_timeout=90).run()
 

@@ -643,25 +643,14 @@ def policy_choices(root: Path) -> tuple[dict[str, str], list[str], str | None]:
     """Policies to run: {label: checkpoint path or "expert"}, the two default labels (the
     fixtures' TAP Stage 2 and Standard BC when present) and a note when a default is missing.
 
-    Behaviour-cloning checkpoints of the workspace come first, then the fixtures' own
-    `checkpoints/` (if the workspace was seeded before they existed), then the expert."""
+    Behaviour-cloning checkpoints of the workspace (seeded from fixtures/), then the expert."""
     from tap_core.analysis.attention import default_checkpoints, find_checkpoints
-    from tap_core.workspace import FIXTURES
 
     expert = "scripted expert (reference)"
-    choices: dict[str, str] = {}
-    defaults: dict[str, str] = {}
-    sources = [(Path(root), "")]
-    if (FIXTURES / "checkpoints").is_dir() and Path(root).resolve() != FIXTURES.resolve():
-        sources.append((FIXTURES, "fixtures/"))
-    for base, prefix in sources:
-        found = [c for c in find_checkpoints(base) if c.stage == "behavior_cloning"
-                 and (prefix == "" or c.rel.startswith("checkpoints"))]
-        for c in found:
-            choices.setdefault(prefix + c.rel, str(c.path))
-        for role, entry in default_checkpoints(base, found).items():
-            if role in ("stage2", "bc") and entry is not None:
-                defaults.setdefault(role, prefix + entry.rel)
+    found = [c for c in find_checkpoints(Path(root)) if c.stage == "behavior_cloning"]
+    choices: dict[str, str] = {c.rel: str(c.path) for c in found}
+    defaults = {role: entry.rel for role, entry in default_checkpoints(Path(root), found).items()
+                if role in ("stage2", "bc") and entry is not None}
     choices[expert] = EXPERT_PATH
     picks = [defaults.get("stage2"), defaults.get("bc")]
     spare = [c for c in choices if c not in picks and c != expert]
