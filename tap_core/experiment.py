@@ -215,7 +215,8 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
     con.close()
     shutil.rmtree(dest / "eval", ignore_errors=True)
     shutil.copytree(exp.root / "eval", dest / "eval")
-    shutil.rmtree(dest / "episodes", ignore_errors=True)
+    samples = dest / "datasets" / "samples"  # a dataset root: samples/episodes/<name>
+    shutil.rmtree(samples, ignore_errors=True)
     picked: dict[str, int] = {}
     for ep in list_episodes(exp.root / "data"):
         meta = read_meta(ep)
@@ -224,7 +225,7 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
             continue
         if picked.get(key, 0) < episodes_per_source:
             picked[key] = picked.get(key, 0) + 1
-            shutil.copytree(ep, dest / "episodes" / "episodes" / ep.name)
+            shutil.copytree(ep, samples / "episodes" / ep.name)
     shutil.copy2(exp.root / "experiment.json", dest / "experiment.json")
     print(f"[experiment] fixtures exported to {dest}: {sorted(picked)}")
 

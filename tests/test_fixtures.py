@@ -58,7 +58,7 @@ def test_evaluation_rows_agree_with_their_videos_and_traces():
 
 
 def test_fixture_episodes_of_each_source():
-    eps = [read_episode(p) for p in list_episodes(FIXTURES / "episodes")]
+    eps = [read_episode(p) for p in list_episodes(FIXTURES / "datasets" / "samples")]
     assert {e.source for e in eps} == {"play", "other_task", "expert"}
     for e in eps:
         assert e.seg is not None and e.frames.shape[1:] == (128, 128, 3)
