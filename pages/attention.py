@@ -10,7 +10,7 @@ import streamlit as st
 from tap_core import checkpoint
 from tap_core.analysis import attention, figures
 from tap_core.analysis.attention import AttentionConfig
-from tap_core.data.episode import Episode, list_episodes, read_episode
+from tap_core.data.episode import Episode, list_episodes, read_episode, read_meta
 from tap_core.errors import TapError
 from tap_core.workspace import workspace_dir
 
@@ -138,6 +138,8 @@ def pick_source(root, size: int) -> tuple[tuple, Episode] | None:
             st.info("No episodes in the workspace (folders holding `episodes/`). Collect some "
                     "with `tap collect`, or use the live sim.")
             return None
+        # instructed (expert) episodes first: all three columns can be computed on them
+        eps.sort(key=lambda p: not read_meta(p).get("instruction"))
         path = st.selectbox("Episode", eps, key="episode",
                             format_func=lambda p: str(p.relative_to(root)))
         source = ("episode", str(path), mtime(path / "meta.json"))
@@ -368,7 +370,9 @@ def interactive(root, chosen) -> None:
         st.error("This episode has no step (a frame needs its next frame).")
         return
     frame = (st.slider("Frame", 0, ep.num_steps - 1, 0, key="frame") if ep.num_steps > 1 else 0)
-    text = st.text_input("Instruction (Stage 2 / BC)", ep.instruction,
+    # task-agnostic episodes carry no instruction; offer the task's own phrasing
+    default_text = ep.instruction or ep.meta.get("task_instruction", "")
+    text = st.text_input("Instruction (Stage 2 / BC)", default_text,
                          key=f"instr_{abs(hash(source[:-1] if source[0] == 'episode' else source))}",
                          help="type another instruction to see how Stage 2 attention moves")
     cfg = pick_method(attention.spatial_layers(policy))
