@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import os
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -173,8 +172,7 @@ _ENVS: dict[tuple, Any] = {}
 def _init_worker() -> None:
     import torch
 
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # one process per core: no thread oversubscription
 
 
 def run_job(job: Job, out_dir: str, keep_videos: str) -> dict[str, Any]:
@@ -298,7 +296,6 @@ def _execute(jobs: list[Job], out_dir: str, cfg: EvalConfig,
              should_stop: Callable[[], bool] | None) -> Iterable[dict[str, Any]]:
     """Rows of finished jobs as they complete (in-process when workers == 1)."""
     if cfg.workers == 1 or len(jobs) <= 1:
-        _init_worker_threads_lightly()
         for job in jobs:
             if should_stop and should_stop():
                 return
@@ -314,10 +311,6 @@ def _execute(jobs: list[Job], out_dir: str, cfg: EvalConfig,
                     f.cancel()
                 return
             yield future.result()
-
-
-def _init_worker_threads_lightly() -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 # ----------------------------------------------------------------------------- tables
