@@ -2,28 +2,41 @@
 
 `spawn` children re-import the parent's `__main__`. Inside Streamlit (and after
 AppTest) `__main__` is a page script, which a child would then re-run. While the
-pool starts its workers, `__main__` is swapped for an empty module."""
+pool starts its workers, `__main__` is swapped for an empty module, and the
+workers are made single-threaded (one process per core: N processes with N BLAS /
+OpenMP threads each oversubscribe the cores and run several times slower)."""
 
 from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import os
 import sys
 import types
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
 
 @contextlib.contextmanager
 def neutral_main() -> Iterator[None]:
-    """Temporarily replace `__main__` by an empty module (children import nothing)."""
+    """While workers start: `__main__` is an empty module (children import nothing) and the
+    thread-count variables they inherit are 1."""
     original = sys.modules.get("__main__")
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
     sys.modules["__main__"] = types.ModuleType("__main__")
+    os.environ.update({k: "1" for k in THREAD_VARS})
     try:
         yield
     finally:
         if original is not None:
             sys.modules["__main__"] = original
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 @contextlib.contextmanager

@@ -597,6 +597,9 @@ def play_episode(env, obs, targets: np.ndarray, cfg: PlayConfig):
     return downsample(episode, factor=k), obs, stats
 
 
+_LIBRARIES: dict[tuple, np.ndarray] = {}  # per process: safe-pose library per (seed, config)
+
+
 def run_session(job, cfg: PlayConfig, seed: int, out: str, progress) -> list[dict]:
     """Play one session (N episodes after one object reset) and write its missing episodes.
 
@@ -614,8 +617,12 @@ def run_session(job, cfg: PlayConfig, seed: int, out: str, progress) -> list[dic
     env = make_env(job.task, perturbation=Perturbation(distractor_count=job.extra_objects),
                    seed=derive_seed(seed, 2, job.session), control_hz=cfg.control_hz)
     _check_bounds_inside(cfg, env.controller.low, env.controller.high)
-    library = filter_reachable(
-        build_pose_library(cfg, np.random.default_rng(derive_seed(seed, 0))), ik_reachable(env))
+    key = (seed, repr(cfg))  # the library depends on the config, seed and robot only
+    if key not in _LIBRARIES:
+        _LIBRARIES[key] = filter_reachable(
+            build_pose_library(cfg, np.random.default_rng(derive_seed(seed, 0))),
+            ik_reachable(env))
+    library = _LIBRARIES[key]
     obs = env.reset()
     pose = np.array([*env.controller.target_pos, env.ee_yaw(), cfg.gripper_open])
     params = {k: v for k, v in asdict(cfg).items() if k != "tasks"}
@@ -665,20 +672,19 @@ def bench(args) -> dict[str, float]:
 
     Workers are started and warmed up (sim imported, GL context made) before the clock
     starts, as their start-up is negligible over a real collection of hours."""
-    import concurrent.futures as cf
-    import multiprocessing as mp
     import tempfile
     import time
 
     from tap_core.data.collect import plan_play
+    from tap_core.parallel import process_pool
 
     workers = max(1, int(getattr(args, "workers", 1)))
-    per_session = 1 if getattr(args, "quick", False) else 3
+    per_session = 2 if getattr(args, "quick", False) else 6
     cfg = PlayConfig(reset_every=per_session)
     hours = 2 * workers * per_session * cfg.episode_seconds / 3600
     with tempfile.TemporaryDirectory() as out:
         jobs = plan_play(hours, 0, cfg, play_scenes(cfg))
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        with process_pool(workers) as pool:
             list(pool.map(_warm_worker, [1.0] * workers))
             t0 = time.perf_counter()
             futures = [pool.submit(run_session, j, cfg, 0, out, NullProgress()) for j in jobs]
