@@ -162,3 +162,18 @@ def test_without_fixture_checkpoints_the_page_says_so(monkeypatch, tmp_path) -> 
     no_errors(at)
     assert any("pick any checkpoint" in i.value for i in at.info)
     assert at.selectbox(key="ckpt_stage1").value == "runs/mine.safetensors"
+
+
+def test_page_on_the_committed_fixtures(monkeypatch, tmp_path) -> None:
+    """A workspace seeded from fixtures/: the experiment's checkpoints and sample episodes."""
+    fixtures = Path(__file__).resolve().parents[1] / "fixtures"
+    if not (fixtures / "checkpoints" / "stage2.safetensors").is_file():
+        pytest.skip("fixtures/checkpoints not produced yet")
+    at = run_page(monkeypatch, tmp_path / "ws")  # not seeded yet: seeded from fixtures/
+    assert not at.exception and not at.error, [e.value for e in at.error]
+    picked = [s.value for s in at.selectbox][:3]
+    assert [Path(str(p)).name.split(" ")[0] for p in picked] == [
+        "stage1.safetensors", "stage2.safetensors", "bc.safetensors"]
+    assert len(at.get("image")) >= 5  # frame, three overlays, colour bar
+    at.slider(key="frame").set_value(3).run()
+    assert not at.exception and not at.error
