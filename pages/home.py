@@ -31,7 +31,10 @@ with right:
 
 st.subheader("Results stores")
 stores = inventory.results_stores(root)
-if stores:
-    st.write("\n".join(f"- `{p.relative_to(root)}`" for p in stores))
-else:
+for store in stores:
+    summary = inventory.results_summary(store)
+    st.markdown(f"`{store.relative_to(root)}`: {int(summary['episodes'].sum())} episodes")
+    if not summary.empty:
+        st.dataframe(summary, hide_index=True, width="stretch")
+if not stores:
     st.info("No results yet. Evaluate a checkpoint with `tap evaluate`.")

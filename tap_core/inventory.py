@@ -54,3 +54,23 @@ def episodes(root: Path) -> pd.DataFrame:
 def results_stores(root: Path) -> list[Path]:
     """SQLite results / label stores in the workspace."""
     return sorted(root.rglob("*.db"))
+
+
+def results_summary(store: Path) -> pd.DataFrame:
+    """Episodes, success and partial rates (percent) per model and task of a results store."""
+    from tap_core.analysis.labels import LabelStore
+    from tap_core.errors import TapError
+
+    try:
+        store_ = LabelStore(f"sqlite:///{store}")
+        df = store_.results()
+        store_.close()
+    except TapError:
+        return pd.DataFrame(columns=["model", "task", "episodes", "success %", "partial %"])
+    if df.empty:
+        return pd.DataFrame(columns=["model", "task", "episodes", "success %", "partial %"])
+    df = df.assign(success=df["success"].astype(float), partial=df["partial"].astype(float))
+    out = df.groupby(["model", "task"]).agg(episodes=("uid", "size"), success=("success", "mean"),
+                                            partial=("partial", "mean")).reset_index()
+    return out.assign(success=(100 * out.success).round(1), partial=(100 * out.partial).round(1)
+                      ).rename(columns={"success": "success %", "partial": "partial %"})
