@@ -1,6 +1,7 @@
 """The real-browser test: the app started on a free port, headless Chromium (Debian package
 `chromium`) driven by Playwright, every page of workbench/app.py opened through the sidebar,
-no exception box on any, one screenshot per page in docs/screenshots/."""
+no exception box on any, one screenshot per page. Screenshots go to a temporary folder, or to
+docs/screenshots/ (the README's) with TAP_SCREENSHOTS=1, so a test run leaves the tree clean."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = Path("/usr/bin/chromium")
-SHOTS = REPO / "docs" / "screenshots"
+README_SHOTS = REPO / "docs" / "screenshots"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--disable-quic",
                  "--no-first-run"]
@@ -127,11 +128,12 @@ def screenshot(page, path: Path) -> None:
     page.set_viewport_size({"width": 1400, "height": 1000})
 
 
-def test_every_page_opens_without_an_exception(app_url) -> None:
+def test_every_page_opens_without_an_exception(app_url, tmp_path) -> None:
     from playwright.sync_api import sync_playwright
 
     pages = app_pages()
-    SHOTS.mkdir(parents=True, exist_ok=True)
+    shots = README_SHOTS if os.environ.get("TAP_SCREENSHOTS") == "1" else tmp_path
+    shots.mkdir(parents=True, exist_ok=True)
     failures = []
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
@@ -147,7 +149,7 @@ def test_every_page_opens_without_an_exception(app_url) -> None:
                 links.filter(has_text=title).first.click()
                 wait_idle(page)
                 page.wait_for_selector("[data-testid=stMain]", timeout=30_000)
-                shot = SHOTS / f"{Path(script).stem}.png"
+                shot = shots / f"{Path(script).stem}.png"
                 screenshot(page, shot)
                 boxes = page.locator("[data-testid=stException]")
                 if boxes.count():
