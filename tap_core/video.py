@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import imageio.v2 as imageio
@@ -27,6 +28,12 @@ def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float = 5.0) -> 
             writer.append_data(np.ascontiguousarray(frame.astype(np.uint8)))
     os.replace(tmp, path)
     return path
+
+
+def mp4_bytes(frames: np.ndarray, fps: float = 5.0) -> bytes:
+    """The H.264 MP4 of `frames` as bytes (for st.video and download buttons)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return write_mp4(Path(tmp) / "video.mp4", frames, fps=fps).read_bytes()
 
 
 def read_mp4(path: str | os.PathLike) -> np.ndarray:

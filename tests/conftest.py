@@ -55,12 +55,10 @@ def square_data(tmp_path):
     return root
 
 
-@pytest.fixture(autouse=True)
-def _restore_main_module():
-    """AppTest leaves sys.modules['__main__'] pointing at the page it ran; put it back."""
-    import sys
+def run_app(monkeypatch, page: str, workspace):
+    """Run a page with AppTest on `workspace` (headless MuJoCo)."""
+    from streamlit.testing.v1 import AppTest
 
-    original = sys.modules.get("__main__")
-    yield
-    if original is not None:
-        sys.modules["__main__"] = original
+    monkeypatch.setenv("TAP_WORKSPACE", str(workspace))
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
+    return AppTest.from_file(page, default_timeout=120).run()

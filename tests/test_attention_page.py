@@ -3,7 +3,6 @@ checkpoints, every control exercised once, bad input shown as a message, never a
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +14,7 @@ from test_attention import INSTRUCTION, SMALL, make_episode
 from tap_core import checkpoint
 from tap_core.data.episode import write_episode
 from tap_core.model import TapConfig, TapPolicy, Vocabulary
+from tests.conftest import run_app
 
 PAGE = str(Path(__file__).resolve().parents[1] / "pages" / "attention.py")
 ROLES = [("stage1", "inverse_dynamics"), ("stage2", "behavior_cloning"), ("bc", "behavior_cloning")]
@@ -36,11 +36,7 @@ def seed_workspace(root: Path, checkpoints: bool = True) -> Path:
 
 
 def run_page(monkeypatch, root: Path) -> AppTest:
-    monkeypatch.setenv("TAP_WORKSPACE", str(root))
-    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
-    at = AppTest.from_file(PAGE, default_timeout=120)
-    at.run()
-    return at
+    return run_app(monkeypatch, PAGE, root)
 
 
 def no_errors(at: AppTest) -> None:

@@ -3,7 +3,6 @@ Run stores two paired rollouts (failures reach the labelling queue), sweeps resu
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +11,7 @@ from test_robustness import tiny_checkpoint
 
 from tap_core.analysis.labels import LabelStore
 from tap_core.sim import SCENARIOS
+from tests.conftest import run_app
 
 PAGE = str(Path(__file__).resolve().parents[1] / "pages" / "perturbation.py")
 TASK = "push_pumpkin_left"
@@ -27,10 +27,7 @@ def workspace(root: Path, checkpoints: bool) -> Path:
 
 
 def run_page(monkeypatch, root: Path) -> AppTest:
-    monkeypatch.setenv("TAP_WORKSPACE", str(root))
-    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
-    at = AppTest.from_file(PAGE, default_timeout=120)
-    at.run()
+    at = run_app(monkeypatch, PAGE, root)
     at.selectbox(key="pt_task").set_value(TASK).run()
     return at
 

@@ -250,7 +250,7 @@ def test_scaling_config_validation():
 def test_wilson_matches_statsmodels():
     for k, n in [(0, 24), (5, 24), (24, 24), (7, 20)]:
         lo, hi = proportion_confint(k, n, alpha=0.05, method="wilson")
-        assert sweep.wilson_interval(k, n) == pytest.approx((100 * lo, 100 * hi))
+        assert sweep.wilson(k, n) == pytest.approx((100 * lo, 100 * hi))
 
 
 class FakeTrainer:

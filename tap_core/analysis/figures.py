@@ -10,12 +10,10 @@ from __future__ import annotations
 import argparse
 import io
 import re
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import imageio.v2 as imageio
 import matplotlib
 import numpy as np
 import pandas as pd
@@ -27,6 +25,7 @@ from tap_core.analysis.attention import AttentionConfig
 from tap_core.data.episode import Episode, list_episodes, read_episode
 from tap_core.errors import AnalysisError, DataError
 from tap_core.model import TapPolicy
+from tap_core.video import mp4_bytes
 
 FORMATS = {"png": "image/png", "pdf": "application/pdf", "svg": "image/svg+xml"}
 DPI = 300
@@ -156,22 +155,18 @@ def attention_video(
     if n == 0 or len(frames) < n:
         raise AnalysisError(f"{len(frames)} frames for {n} maps")
     names = list(maps)
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "attention.mp4"
-        writer = imageio.get_writer(path, fps=fps, codec="libx264", pixelformat="yuv420p",
-                                    macro_block_size=16, ffmpeg_log_level="error")
-        stacks = [np.asarray(maps[k][:n]) for k in names]
-        if normalisation == "shared":  # one scale over every model and frame
-            stacks = attention.normalise_maps(stacks, "shared")
-        with writer:
-            for t in range(n):
-                cams = [s[t] for s in stacks]
-                if normalisation != "shared":
-                    cams = attention.normalise_maps(cams, normalisation)
-                tiles = [np.asarray(frames[t])] + [overlay(np.asarray(frames[t]), c) for c in cams]
-                strip = np.concatenate(tiles, axis=1).repeat(scale, 0).repeat(scale, 1)
-                writer.append_data(_pad16(strip))
-        return path.read_bytes()
+    stacks = [np.asarray(maps[k][:n]) for k in names]
+    if normalisation == "shared":  # one scale over every model and frame
+        stacks = attention.normalise_maps(stacks, "shared")
+    strips = []
+    for t in range(n):
+        cams = [s[t] for s in stacks]
+        if normalisation != "shared":
+            cams = attention.normalise_maps(cams, normalisation)
+        tiles = [np.asarray(frames[t])] + [overlay(np.asarray(frames[t]), c) for c in cams]
+        strip = np.concatenate(tiles, axis=1).repeat(scale, 0).repeat(scale, 1)
+        strips.append(_pad16(strip))
+    return mp4_bytes(np.stack(strips), fps=fps)
 
 
 def _pad16(img: np.ndarray) -> np.ndarray:

@@ -337,9 +337,9 @@ def _copy_h264(src: Path, target: Path, info: dict[str, Any]) -> Path:
         return target
     import imageio.v3 as iio
 
-    frames = iio.imread(src)
-    iio.imwrite(target, frames, fps=float(info.get("fps") or 5), codec="libx264")
-    return target
+    from tap_core.video import write_mp4
+
+    return write_mp4(target, iio.imread(src), fps=float(info.get("fps") or 5))
 
 
 def _video_episode(

@@ -36,6 +36,7 @@ from matplotlib.figure import Figure
 
 from tap_core.analysis import evaluate as ev
 from tap_core.errors import ConfigError, TapError
+from tap_core.video import mp4_bytes
 
 # ----------------------------------------------------------------------------- sweep specs
 # dotted sweep name -> (Perturbation field, value type)
@@ -573,14 +574,6 @@ def side_by_side(frame_sets: Sequence[np.ndarray]) -> np.ndarray:
     n = max(len(f) for f in frame_sets)
     padded = [np.concatenate([f, np.repeat(f[-1:], n - len(f), 0)]) for f in frame_sets]
     return np.concatenate(padded, axis=2)
-
-
-def mp4_bytes(frames: np.ndarray, fps: float = 5.0) -> bytes:
-    """H.264 MP4 of frames, as bytes (for st.video and downloads)."""
-    from tap_core.video import write_mp4
-
-    with tempfile.TemporaryDirectory() as tmp:
-        return write_mp4(Path(tmp) / "run.mp4", frames, fps=fps).read_bytes()
 
 
 def run_recording(runs: Sequence[PolicyRun], control_hz: float = 5.0) -> bytes:

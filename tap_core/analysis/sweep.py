@@ -25,6 +25,7 @@ from pathlib import Path
 import pandas as pd
 
 from tap_core.analysis import scaling
+from tap_core.analysis.evaluate import wilson
 from tap_core.errors import AnalysisError, CheckpointError, ConfigError
 from tap_core.workspace import workspace_dir
 
@@ -37,7 +38,6 @@ SIMPLER_TASKS = {
 }
 # columns evaluate() must return, one row per episode
 EPISODE_COLUMNS = ("checkpoint", "task", "partial", "success")
-Z_95 = 1.959963984540054
 
 
 @dataclass
@@ -103,17 +103,6 @@ def task_prefix(task: str) -> str:
     return SIMPLER_TASKS.get(task, task)
 
 
-def wilson_interval(successes: float, n: int, z: float = Z_95) -> tuple[float, float]:
-    """Wilson score interval of a success rate, in percent (honest for 0 and n successes)."""
-    if n <= 0:
-        return float("nan"), float("nan")
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return 100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)
-
-
 # ---------------------------------------------------------------- the grid from episodes
 
 
@@ -142,8 +131,8 @@ def cell_row(stage1: int, stage2: int, episodes: pd.DataFrame, tasks: list[str])
         prefix = task_prefix(task)
         row[f"{prefix}_partial"], row[f"{prefix}_entire"] = 100 * p / n, 100 * e / n
         bounds[f"{prefix}_partial"], bounds[f"{prefix}_entire"] = (
-            wilson_interval(p, n),
-            wilson_interval(e, n),
+            wilson(p, n),
+            wilson(e, n),
         )
     n_all = sum(n for _, _, n in counts.values())
     p_all = sum(p for p, _, _ in counts.values())
@@ -151,9 +140,9 @@ def cell_row(stage1: int, stage2: int, episodes: pd.DataFrame, tasks: list[str])
     row["avg_partial"] = sum(100 * p / n for p, _, n in counts.values()) / len(counts)
     row["avg_entire"] = sum(100 * e / n for _, e, n in counts.values()) / len(counts)
     row["avg_all"] = (row["avg_partial"] + row["avg_entire"]) / 2
-    bounds["avg_partial"] = wilson_interval(p_all, n_all)
-    bounds["avg_entire"] = wilson_interval(e_all, n_all)
-    bounds["avg_all"] = wilson_interval((p_all + e_all) / 2, n_all)
+    bounds["avg_partial"] = wilson(p_all, n_all)
+    bounds["avg_entire"] = wilson(e_all, n_all)
+    bounds["avg_all"] = wilson((p_all + e_all) / 2, n_all)
     row["trials_per_task"] = min(n for _, _, n in counts.values())
     row["episodes"] = n_all
     for metric, (lo, hi) in bounds.items():
