@@ -29,6 +29,8 @@ from tap_core.analysis.evaluate import (
     simpler_table,
 )
 from tap_core.errors import ConfigError
+from tap_core.parallel import process_pool
+from tap_core.train import TrainConfig, train
 
 TARGET_TASKS = tuple(dict.fromkeys(REAL_WORLD_TASKS + SIMPLER_TASKS))
 OTHER_TASKS = ("push_pumpkin_right", "lift_block", "put_carrot_in_basket")
@@ -56,8 +58,8 @@ SCALES = {
     "smoke": Scale(play_hours=0.01, other_task_episodes=1, real_world_demos=3, simpler_demos=1,
                    stage1_steps=20, stage2_steps=20, real_world_trials=1, simpler_trials=1,
                    scenarios=("standard", "viewpoint"), eval_every=10, batch_size=8),
-    "default": Scale(play_hours=0.5, other_task_episodes=40, real_world_demos=150,
-                     simpler_demos=60, stage1_steps=4000, stage2_steps=3000,
+    "default": Scale(play_hours=0.5, other_task_episodes=40, real_world_demos=200,
+                     simpler_demos=60, stage1_steps=4000, stage2_steps=15000,
                      real_world_trials=20, simpler_trials=24),
 }
 
@@ -114,32 +116,46 @@ def collect_data(exp: Experiment) -> dict:
 
 
 def train_models(exp: Experiment) -> dict[str, str]:
-    """Stage 1 -> Stage 2, and Standard BC on identical Stage 2 data and steps."""
-    from tap_core.train import TrainConfig, train
+    """Stage 1 -> Stage 2, and Standard BC on identical Stage 2 data and steps.
 
+    Stage 2 and Standard BC do not depend on each other: with 2 or more workers they
+    train side by side in two single-threaded processes (on 2 cores about twice the
+    throughput of one after the other with 2 threads each)."""
     data, runs = exp.root / "data", exp.root / "runs"
     common = dict(seed=exp.seed, eval_every=exp.s.eval_every, batch_size=exp.s.batch_size)
-    plans = {
-        "stage1": TrainConfig(stage="inverse_dynamics", out=str(runs / "stage1"),
-                              data=[str(data / "play"), str(data / "other_task")],
-                              steps=exp.s.stage1_steps, **common),
-        "stage2": TrainConfig(stage="behavior_cloning", out=str(runs / "stage2"),
-                              data=[str(data / "expert")], steps=exp.s.stage2_steps,
-                              init_from=str(runs / "stage1" / "final.safetensors"), **common),
-        "bc": TrainConfig(stage="behavior_cloning", out=str(runs / "bc"),
-                          data=[str(data / "expert")], steps=exp.s.stage2_steps, **common),
-    }
-    paths = {}
-    for name, cfg in plans.items():
-        final = Path(cfg.out) / "final.safetensors"
-        if not final.is_file():
-            resume = (Path(cfg.out) / "resume.json").is_file()
-            cfg.resume = resume
-            t0 = time.time()
-            train(cfg)
-            exp.timings[f"train.{name}"] = round(time.time() - t0, 1)
-        paths[name] = str(final)
-    return paths
+    stage1 = TrainConfig(stage="inverse_dynamics", out=str(runs / "stage1"),
+                         data=[str(data / "play"), str(data / "other_task")],
+                         steps=exp.s.stage1_steps, **common)
+    stage2 = TrainConfig(stage="behavior_cloning", out=str(runs / "stage2"),
+                         data=[str(data / "expert")], steps=exp.s.stage2_steps,
+                         init_from=str(runs / "stage1" / "final.safetensors"), **common)
+    bc = TrainConfig(stage="behavior_cloning", out=str(runs / "bc"),
+                     data=[str(data / "expert")], steps=exp.s.stage2_steps, **common)
+    _train_all(exp, {"stage1": stage1}, workers=1)
+    _train_all(exp, {"stage2": stage2, "bc": bc}, workers=exp.workers)
+    return {name: str(Path(cfg.out) / "final.safetensors")
+            for name, cfg in (("stage1", stage1), ("stage2", stage2), ("bc", bc))}
+
+
+def _train_all(exp: Experiment, plans: dict[str, TrainConfig], workers: int) -> None:
+    """Train the plans whose final checkpoint is missing (resuming any interrupted one)."""
+    todo = {n: c for n, c in plans.items() if not (Path(c.out) / "final.safetensors").is_file()}
+    for cfg in todo.values():
+        cfg.resume = (Path(cfg.out) / "resume.json").is_file()
+    if workers < 2 or len(todo) < 2:
+        for name, cfg in todo.items():
+            exp.timings[f"train.{name}"] = _timed_train(cfg)
+        return
+    with process_pool(min(workers, len(todo))) as pool:
+        futures = {name: pool.submit(_timed_train, cfg) for name, cfg in todo.items()}
+        for name, future in futures.items():
+            exp.timings[f"train.{name}"] = future.result()
+
+
+def _timed_train(cfg: TrainConfig) -> float:
+    t0 = time.time()
+    train(cfg)
+    return round(time.time() - t0, 1)
 
 
 def evaluate_models(exp: Experiment, paths: dict[str, str]):

@@ -19,6 +19,9 @@ from tap_core.analysis.evaluate import (
 from tap_core.analysis.labels import LabelStore
 from tap_core.cli import main
 from tap_core.errors import ConfigError
+from tap_core.experiment import Experiment, _train_all
+from tap_core.train import TrainConfig
+from tests.conftest import SMALL_MODEL
 
 
 @pytest.mark.slow
@@ -115,3 +118,26 @@ def test_evaluate_cli_stores_rows_and_resumes(tmp_path, capsys):
     assert main(argv) == 0
     assert "2 already in the store, 0 to run" in capsys.readouterr().out
     assert len(LabelStore(store).results()) == 2
+
+
+@pytest.mark.slow
+def test_stage2_and_bc_train_side_by_side_as_they_would_one_after_the_other(square_data, tmp_path):
+    def plans(root):
+        common = dict(stage="behavior_cloning", data=[str(square_data)], steps=6, batch_size=4,
+                      eval_every=3, model=SMALL_MODEL)
+        return {"stage2": TrainConfig(out=str(root / "a"), seed=1, **common),
+                "bc": TrainConfig(out=str(root / "b"), seed=2, **common)}
+
+    side_by_side, in_turn = Experiment(out=str(tmp_path / "p")), Experiment(out=str(tmp_path / "s"))
+    _train_all(side_by_side, plans(tmp_path / "p"), workers=2)
+    _train_all(in_turn, plans(tmp_path / "s"), workers=1)
+    assert set(side_by_side.timings) == set(in_turn.timings) == {"train.stage2", "train.bc"}
+    for run in ("a", "b"):
+        got = checkpoint.load(tmp_path / "p" / run / "final.safetensors").state_dict()
+        want = checkpoint.load(tmp_path / "s" / run / "final.safetensors").state_dict()
+        for name, tensor in want.items():
+            np.testing.assert_allclose(got[name].numpy(), tensor.numpy(), atol=1e-6, err_msg=name)
+    # a finished plan is not trained again
+    again = Experiment(out=str(tmp_path / "p"))
+    _train_all(again, plans(tmp_path / "p"), workers=2)
+    assert again.timings == {}
