@@ -131,8 +131,10 @@ def _looks_pickled(path: Path) -> bool:
     if not path.is_file() or path.suffix == ".json":
         return False
     with open(path, "rb") as f:
-        head = f.read(2)
-    return head[:1] == b"\x80" or head == b"PK"  # pickle protocol 2+ / torch zip archive
+        head = f.read(9)
+    if head[8:9] == b"{":  # safetensors: a u64 header length, then the JSON header (whose
+        return False  # length's first byte may well be 0x80)
+    return head[:1] == b"\x80" or head[:2] == b"PK"  # pickle protocol 2+ / torch zip archive
 
 
 __all__ = ["save", "load", "read_sidecar", "paths"]

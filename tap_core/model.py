@@ -7,7 +7,10 @@ instruction into word tokens; f_theta (a small transformer) reads
 action head maps the readout to a 7-D delta-EE action.
 
 Stage 1 (inverse dynamics): goal = phi(o_{t+1}).   Stage 2 (behaviour
-cloning): goal = psi(instruction). f_theta and the head are shared.
+cloning): goal = psi(instruction), and psi also FiLM-modulates phi (a per-channel
+scale and shift of its feature maps, identity at initialisation and in Stage 1),
+so that "the carrot" and "the pumpkin" give different visual features. f_theta
+and the head are shared.
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ class TapConfig:
     vocab_size: int = 128  # max words in psi's vocabulary (incl. <pad>, <unk>)
     max_words: int = 16  # instructions are truncated / padded to this many words
     dropout: float = 0.0  # dropout in f_theta
+    film: bool = True  # Stage 2: psi also FiLM-modulates phi's features (RT-1 style), so that
+    # the instruction can pick which object the visual features follow
 
     def __post_init__(self) -> None:
         self.encoder_channels = tuple(int(c) for c in self.encoder_channels)
@@ -111,13 +116,18 @@ class VisionEncoder(nn.Module):
         self.register_buffer("grid_coords", _coord_channels(cfg.feature_grid).flatten(2)[0].T,
                              persistent=False)  # (h*w, 2)
 
-    def feature_map(self, images: torch.Tensor) -> torch.Tensor:
+    def feature_map(self, images: torch.Tensor, film: Film | None = None) -> torch.Tensor:
         coords = self.coords.expand(images.shape[0], -1, -1, -1)  # (B, 2, H, W)
         x = self.stem(torch.cat([images * 2.0 - 1.0, coords], dim=1))
-        return self.feature_act(self.feature_layer(x))  # (B, C, h, w)
+        if film is not None:
+            x = film.stem(x)
+        x = self.feature_layer(x)
+        if film is not None:
+            x = film.feature(x)
+        return self.feature_act(x)  # (B, C, h, w)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        fmap = self.feature_map(images)  # (B, C, h, w)
+    def forward(self, images: torch.Tensor, film: Film | None = None) -> torch.Tensor:
+        fmap = self.feature_map(images, film)  # (B, C, h, w)
         grid = self.pool(fmap).flatten(2).transpose(1, 2)  # (B, g*g, C)
         attn = torch.softmax(fmap.flatten(2) / self.temperature, dim=-1)  # (B, C, h*w)
         keypoints = (attn @ self.grid_coords).flatten(1)  # (B, 2C) expected (x, y) per channel
@@ -171,8 +181,27 @@ class Vocabulary:
         return len(self.words)
 
 
+@dataclass
+class Film:
+    """Per-sample, per-channel (1 + scale, shift) for phi's stem output and feature layer."""
+
+    params: torch.Tensor  # (B, 2 * (C_stem + C_feature))
+    stem_channels: int
+
+    def _apply(self, x: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
+        scale, shift = params.chunk(2, dim=1)  # (B, C) each
+        return x * (1.0 + scale[:, :, None, None]) + shift[:, :, None, None]
+
+    def stem(self, x: torch.Tensor) -> torch.Tensor:
+        return self._apply(x, self.params[:, : 2 * self.stem_channels])
+
+    def feature(self, x: torch.Tensor) -> torch.Tensor:
+        return self._apply(x, self.params[:, 2 * self.stem_channels:])
+
+
 class InstructionEncoder(nn.Module):
-    """psi: word ids (B, L) -> word tokens (B, L, D) and a padding mask (B, L)."""
+    """psi: word ids (B, L) -> word tokens (B, L, D), a padding mask (B, L) and, with
+    `cfg.film`, the FiLM parameters that condition phi (zero-initialised: identity)."""
 
     def __init__(self, cfg: TapConfig):
         super().__init__()
@@ -180,10 +209,21 @@ class InstructionEncoder(nn.Module):
         self.pos = nn.Parameter(torch.zeros(1, cfg.max_words, cfg.d_model))
         self.norm = nn.LayerNorm(cfg.d_model)
         nn.init.normal_(self.pos, std=0.02)
+        self.stem_channels = cfg.encoder_channels[-1]
+        self.film = None
+        if cfg.film:
+            self.film = nn.Linear(cfg.d_model, 2 * (self.stem_channels + cfg.feature_channels))
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
 
-    def forward(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, Film | None]:
         tokens = self.norm(self.embed(ids) + self.pos[:, : ids.shape[1]])  # (B, L, D)
-        return tokens, ids == 0
+        padding = ids == 0
+        if self.film is None:
+            return tokens, padding, None
+        keep = (~padding).unsqueeze(-1).to(tokens.dtype)  # (B, L, 1)
+        pooled = (tokens * keep).sum(1) / keep.sum(1).clamp_min(1.0)  # (B, D)
+        return tokens, padding, Film(self.film(pooled), self.stem_channels)
 
 
 # ----------------------------------------------------------------------------- f_theta
@@ -286,8 +326,8 @@ class TapPolicy(nn.Module):
             obs_tokens, goal_tokens = tokens.chunk(2, dim=0)  # (B, N, D) each
             readout = self.f_theta(obs_tokens, goal_tokens, "goal_frame")
         else:
-            word_tokens, padding = self.psi(instruction_ids)  # (B, L, D), (B, L)
-            readout = self.f_theta(self.phi(obs), word_tokens, "goal_instruction", padding)
+            word_tokens, padding, film = self.psi(instruction_ids)  # (B, L, D), (B, L)
+            readout = self.f_theta(self.phi(obs, film), word_tokens, "goal_instruction", padding)
         return self.head(readout)  # (B, 7)
 
     def predict(

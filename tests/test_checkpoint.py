@@ -86,3 +86,23 @@ def test_weights_of_another_config(saved, tmp_path):
     meta_path.write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="does not fit its config"):
         checkpoint.load(path)
+
+
+def test_a_safetensors_header_length_starting_with_0x80_is_not_taken_for_a_pickle(tmp_path):
+    import pickle
+    import struct
+
+    from safetensors.torch import save_file
+
+    from tap_core.checkpoint import _looks_pickled
+
+    path = tmp_path / "w.safetensors"
+    for pad in range(256):  # find a header whose length's low byte is 0x80 (pickle's PROTO)
+        save_file({"w": torch.zeros(2)}, str(path), metadata={"pad": "x" * pad})
+        if path.read_bytes()[0] == 0x80:
+            break
+    assert struct.unpack("<Q", path.read_bytes()[:8])[0] % 256 == 0x80
+    assert not _looks_pickled(path)
+    pickled = tmp_path / "p.safetensors"
+    pickled.write_bytes(pickle.dumps({"w": 1}, protocol=4))
+    assert _looks_pickled(pickled)

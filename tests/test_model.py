@@ -79,3 +79,37 @@ def test_config_validation(bad):
 def test_vocabulary_too_large():
     with pytest.raises(ConfigError, match="vocab_size"):
         Vocabulary.build([f"w{i}" for i in range(200)], 128)
+
+
+def test_film_is_the_identity_until_trained_and_then_depends_on_the_instruction(policy):
+    obs = torch.rand(1, 3, 128, 128).expand(2, -1, -1, -1)
+    ids = policy.encode_instruction(["put the carrot on the plate", "put the plate"])
+    _, _, film = policy.psi(ids)
+    with torch.no_grad():
+        plain = policy.phi.feature_map(obs)
+        assert torch.equal(policy.phi.feature_map(obs, film), plain)  # zero-initialised
+        torch.nn.init.normal_(policy.psi.film.weight, std=0.5)
+        _, _, film = policy.psi(ids)
+        conditioned = policy.phi.feature_map(obs, film)
+    assert not torch.allclose(conditioned[0], conditioned[1])  # one frame, two instructions
+    # Stage 1 (no instruction) never sees FiLM
+    nxt = torch.rand(2, 3, 128, 128)
+    before = policy(obs, next_obs=nxt)
+    torch.nn.init.normal_(policy.psi.film.bias, std=0.5)
+    assert torch.equal(policy(obs, next_obs=nxt), before)
+
+
+def test_the_film_gradient_reaches_psi_in_stage2_only(policy):
+    obs = torch.rand(2, 3, 128, 128)
+    policy(obs, next_obs=torch.rand(2, 3, 128, 128)).pow(2).sum().backward()
+    assert policy.psi.film.weight.grad is None
+    ids = policy.encode_instruction(["put the carrot", "plate"])
+    policy(obs, instruction_ids=ids).pow(2).sum().backward()
+    assert policy.psi.film.weight.grad.abs().sum() > 0
+
+
+def test_a_model_without_film():
+    p = TapPolicy(TapConfig(film=False))
+    assert p.psi.film is None
+    out = p(torch.rand(2, 3, 128, 128), instruction_ids=p.encode_instruction(["a", "b"]))
+    assert out.shape == (2, 7)
