@@ -87,8 +87,10 @@ def load(path: str | os.PathLike, config: TapConfig | None = None,
     """Load a policy. With `config`, refuse a checkpoint whose config differs."""
     meta = read_sidecar(path)
     weights, _ = paths(path)
+    config_fields = dict(meta["config"])
+    config_fields.setdefault("film", False)  # saved before FiLM existed: a model without it
     try:
-        cfg = TapConfig(**meta["config"])
+        cfg = TapConfig(**config_fields)
     except TypeError as err:
         raise CheckpointError(f"{weights}: config in the sidecar is not a TapConfig: {err}") from err
     if config is not None and config != cfg:

@@ -106,3 +106,17 @@ def test_a_safetensors_header_length_starting_with_0x80_is_not_taken_for_a_pickl
     pickled = tmp_path / "p.safetensors"
     pickled.write_bytes(pickle.dumps({"w": 1}, protocol=4))
     assert _looks_pickled(pickled)
+
+
+def test_a_checkpoint_saved_before_film_existed_loads_as_a_model_without_film(tmp_path):
+    old = TapPolicy(TapConfig(film=False))
+    path = checkpoint.save(old, tmp_path / "old")
+    sidecar = path.with_suffix(".json")
+    meta = json.loads(sidecar.read_text())
+    del meta["config"]["film"]  # what a sidecar written before FiLM holds
+    sidecar.write_text(json.dumps(meta))
+    loaded = checkpoint.load(path)
+    assert loaded.cfg.film is False and loaded.psi.film is None
+    obs = torch.rand(1, 3, 128, 128)
+    ids = loaded.encode_instruction(["put the carrot"])
+    assert torch.equal(loaded(obs, instruction_ids=ids), old.eval()(obs, instruction_ids=ids))
