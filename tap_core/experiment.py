@@ -3,7 +3,7 @@
 collect random play + other-task demos (task-agnostic, no instruction) ->
 collect expert demos of the target tasks -> Stage 1 (inverse dynamics) ->
 Stage 2 from it, and Standard BC from scratch on identical data and steps ->
-evaluate with the paper's protocol. Every phase is skipped when its output
+evaluate with the paper's protocol. Every phase skips the work whose output
 exists, so an interrupted experiment resumes. `--export-fixtures` copies what
 the workbench pages need into fixtures/.
 """
@@ -85,16 +85,6 @@ class Experiment:
     @property
     def root(self) -> Path:
         return Path(self.out)
-
-    def phase(self, name: str, done: bool, fn) -> None:
-        if done:
-            print(f"[experiment] {name}: already done, skipped")
-            return
-        print(f"[experiment] {name} ...", flush=True)
-        t0 = time.time()
-        fn()
-        self.timings[name] = round(time.time() - t0, 1)
-        print(f"[experiment] {name} done in {self.timings[name]:.0f} s", flush=True)
 
 
 # ----------------------------------------------------------------------------- phases
@@ -200,7 +190,7 @@ def run(exp: Experiment) -> dict:
 
 
 # ----------------------------------------------------------------------------- fixtures
-FIXTURE_CHECKPOINTS = {"stage1": "stage1", "stage2": "stage2", "bc": "bc"}
+FIXTURE_CHECKPOINTS = ("stage1", "stage2", "bc")  # runs/<name>/final -> checkpoints/<name>
 FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
                   "standard_bc": "checkpoints/bc.safetensors"}
 
@@ -214,15 +204,15 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
     from tap_core.data.episode import list_episodes, read_meta
 
     dest.mkdir(parents=True, exist_ok=True)
-    for run, name in FIXTURE_CHECKPOINTS.items():
-        weights, sidecar = checkpoint.paths(exp.root / "runs" / run / "final")
+    for name in FIXTURE_CHECKPOINTS:
+        weights, sidecar = checkpoint.paths(exp.root / "runs" / name / "final")
         (dest / "checkpoints").mkdir(exist_ok=True)
         shutil.copy2(weights, dest / "checkpoints" / f"{name}.safetensors")
         shutil.copy2(sidecar, dest / "checkpoints" / f"{name}.json")
     db = dest / "results.db"
     src = sqlite3.connect(exp.root / "results.db")
     db.unlink(missing_ok=True)
-    src.execute(f"VACUUM INTO '{db}'")
+    src.execute("VACUUM INTO ?", (str(db),))
     src.close()
     con = sqlite3.connect(db)
     for model, path in FIXTURE_MODELS.items():

@@ -61,14 +61,17 @@ def results_summary(store: Path) -> pd.DataFrame:
     from tap_core.analysis.labels import LabelStore
     from tap_core.errors import TapError
 
+    empty = pd.DataFrame(columns=["model", "task", "episodes", "success %", "partial %"])
     try:
         store_ = LabelStore(f"sqlite:///{store}")
-        df = store_.results()
-        store_.close()
+        try:
+            df = store_.results()
+        finally:
+            store_.close()
     except TapError:
-        return pd.DataFrame(columns=["model", "task", "episodes", "success %", "partial %"])
+        return empty
     if df.empty:
-        return pd.DataFrame(columns=["model", "task", "episodes", "success %", "partial %"])
+        return empty
     df = df.assign(success=df["success"].astype(float), partial=df["partial"].astype(float))
     out = df.groupby(["model", "task"]).agg(episodes=("uid", "size"), success=("success", "mean"),
                                             partial=("partial", "mean")).reset_index()

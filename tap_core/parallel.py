@@ -39,16 +39,23 @@ def neutral_main() -> Iterator[None]:
                 os.environ[key] = value
 
 
+def start_pool(workers: int, initializer: Callable[[], None] | None = None
+               ) -> ProcessPoolExecutor:
+    """A spawn-context ProcessPoolExecutor whose workers are all started now, while
+    `__main__` is neutral; the caller shuts it down."""
+    with neutral_main():
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                   initializer=initializer)
+        for future in [pool.submit(_noop) for _ in range(workers)]:
+            future.result()
+    return pool
+
+
 @contextlib.contextmanager
 def process_pool(workers: int, initializer: Callable[[], None] | None = None
                  ) -> Iterator[ProcessPoolExecutor]:
-    """A spawn-context ProcessPoolExecutor whose workers are all started up front."""
-    ctx = mp.get_context("spawn")
-    with neutral_main():
-        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=initializer)
-        # start every worker now, while __main__ is neutral
-        for future in [pool.submit(_noop) for _ in range(workers)]:
-            future.result()
+    """`start_pool` as a context manager: shut down (pending jobs cancelled) on exit."""
+    pool = start_pool(workers, initializer)
     try:
         yield pool
     finally:

@@ -1,7 +1,6 @@
 """The committed fixtures load with the current code and agree with themselves."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +11,8 @@ from tap_core.analysis.labels import LabelStore
 from tap_core.analysis.trace import load_trace
 from tap_core.data.episode import list_episodes, read_episode
 from tap_core.video import read_mp4
+from tap_core.workspace import FIXTURES
 
-FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 CKPTS = sorted((FIXTURES / "checkpoints").glob("*.safetensors"))
 pytestmark = pytest.mark.skipif(not CKPTS, reason="fixtures/checkpoints not produced yet")
 

@@ -235,6 +235,17 @@ def _fingerprint(path: str) -> str:
         return hashlib.sha256(f.read()).hexdigest()[:16]
 
 
+def content_uid(*parts) -> str:
+    """Results-store uid of a run: a hash of everything that determines its outcome."""
+    return hashlib.sha256("|".join(map(str, parts)).encode()).hexdigest()[:24]
+
+
+def model_name(path: str | Path) -> str:
+    """A checkpoint's default model name: its stem, or its folder's name for `final`."""
+    p = Path(path)
+    return p.parent.name if p.stem == "final" and p.parent.name else p.stem
+
+
 def plan_jobs(cfg: EvalConfig) -> list[Job]:
     """Every episode of the protocol, with a uid that names what it measures."""
     jobs = []
@@ -245,8 +256,8 @@ def plan_jobs(cfg: EvalConfig) -> list[Job]:
                 for trial in range(cfg.trials):
                     pert = asdict(perturbation_for(cfg, scenario, trial))
                     seed = cfg.seed + trial
-                    text = f"{prints[name]}|{task}|{scenario}|{trial}|{seed}|{sorted(pert.items())}"
-                    uid = hashlib.sha256(text.encode()).hexdigest()[:24]
+                    uid = content_uid(prints[name], task, scenario, trial, seed,
+                                      sorted(pert.items()))
                     jobs.append(Job(name, path, task, scenario, trial, seed, pert, uid))
     return jobs
 
@@ -398,9 +409,7 @@ def parse_models(specs: list[str]) -> dict[str, str]:
         elif "=" in spec:
             name, path = spec.split("=", 1)
         else:
-            p = Path(spec)
-            name = p.parent.name if p.stem == "final" else p.stem
-            path = spec
+            name, path = model_name(spec), spec
         if name in models:
             raise ConfigError(f"two models are named {name!r}; use NAME=PATH to tell them apart")
         models[name] = path if path == EXPERT else str(Path(path).with_suffix(".safetensors"))

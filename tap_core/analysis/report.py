@@ -26,20 +26,22 @@ def real_world_markdown(df: pd.DataFrame, paper_dir: Path) -> str:
     lines = ["| task | scenario | model | ours: success % [Wilson 95%] (n) | paper % |",
              "|---|---|---|---|---|"]
     for _, r in ours.sort_values(["task", "scenario", "model"]).iterrows():
-        ref = paper[(paper.task == PAPER_TASK_NAMES.get(r.task))
-                    & (paper.scenario == PAPER_SCENARIO_NAMES.get(r.scenario))]
-        col = MODEL_COLUMNS.get(r.model)
-        paper_value = f"{ref[col].iloc[0]:g}" if col and len(ref) else "-"
+        paper_value = _paper_value(paper, r.task, PAPER_SCENARIO_NAMES.get(r.scenario), r.model)
         lines.append(f"| {r.task} | {r.scenario} | {r.model} | {r.rate:.0f} "
                      f"[{r.ci_low:.0f}, {r.ci_high:.0f}] ({r.trials}) | {paper_value} |")
     lines += ["", "Averaged over the five scenarios (success %):", "",
               "| task | model | ours | paper |", "|---|---|---|---|"]
     for (task, model), g in ours.groupby(["task", "model"]):
-        ref = paper[(paper.task == PAPER_TASK_NAMES.get(task)) & (paper.scenario == "average")]
-        col = MODEL_COLUMNS.get(model)
-        paper_value = f"{ref[col].iloc[0]:g}" if col and len(ref) else "-"
+        paper_value = _paper_value(paper, task, "average", model)
         lines.append(f"| {task} | {model} | {g.rate.mean():.1f} | {paper_value} |")
     return "\n".join(lines)
+
+
+def _paper_value(paper: pd.DataFrame, task: str, scenario: str | None, model: str) -> str:
+    """The paper's success % for our task / model in its scenario row, or '-' if it has none."""
+    ref = paper[(paper.task == PAPER_TASK_NAMES.get(task)) & (paper.scenario == scenario)]
+    col = MODEL_COLUMNS.get(model)
+    return f"{ref[col].iloc[0]:g}" if col and len(ref) else "-"
 
 
 def simpler_markdown(df: pd.DataFrame, paper_dir: Path) -> str:

@@ -19,7 +19,6 @@
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import re
 import tempfile
@@ -500,9 +499,8 @@ def run_uid(name: str, checkpoint: str, task: str, scenario: str, seed: int,
             fields_: dict) -> str:
     """Results-store uid of an interactive run: same model, task, seed and perturbation ->
     same uid (runs are deterministic), so a repeated run is not stored twice."""
-    text = (f"{name}|{ev._fingerprint(checkpoint)}|{task}|{scenario}|{seed}|"
-            f"{sorted(fields_.items())}")
-    return hashlib.sha256(text.encode()).hexdigest()[:24]
+    return ev.content_uid(name, ev._fingerprint(checkpoint), task, scenario, seed,
+                          sorted(fields_.items()))
 
 
 def record_rollout(job: ev.Job, result: Any, out_dir: str | Path) -> dict[str, Any]:
@@ -667,8 +665,7 @@ def model_names(labels: Sequence[str]) -> list[str]:
         if label.startswith("scripted expert") or label == EXPERT_PATH:
             base = EXPERT_PATH
         else:
-            p = Path(label)
-            base = p.parent.name if p.stem == "final" and p.parent.name else p.stem
+            base = ev.model_name(label)
         name, k = base, 2
         while name in names:
             name, k = f"{base}-{k}", k + 1

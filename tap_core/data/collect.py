@@ -41,7 +41,7 @@ from tap_core.data.episode import (
     write_episode,
 )
 from tap_core.errors import ConfigError, DataError
-from tap_core.parallel import neutral_main, process_pool
+from tap_core.parallel import neutral_main, process_pool, start_pool
 
 FAILED_LEDGER = "failed_attempts.json"
 # steps recorded after the expert finishes, so that policies learn to stop once done
@@ -350,11 +350,7 @@ def _run_batch(jobs: list[tuple], workers: int) -> list[tuple]:
     if workers <= 1:
         return [run_expert_attempt(*job) for job in jobs]
     if workers not in _POOLS:
-        with neutral_main():
-            pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
-            for future in [pool.submit(int) for _ in range(workers)]:
-                future.result()  # start the workers while __main__ is neutral
-        _POOLS[workers] = pool
+        _POOLS[workers] = start_pool(workers)
     return list(_POOLS[workers].map(_expert_job, jobs))
 
 
