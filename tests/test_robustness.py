@@ -266,3 +266,42 @@ def test_ray_executor_matches_local(tmp_path) -> None:
     again = rb.evaluate_with_ray(cfg, "local", progress=False)  # resumes: nothing new
     ray.shutdown()
     assert list(again["id"].sort_values()) == list(rows["id"].sort_values())
+
+
+class _InProcessRay:
+    """Just the part of Ray's API that RayExecutor uses, running each task in this process."""
+
+    def __init__(self) -> None:
+        self.cancelled: list = []
+
+    def init(self, **_kwargs) -> None:
+        pass
+
+    def remote(self, num_cpus: float):
+        return lambda fn: type("Remote", (), {"remote": staticmethod(lambda *a: (fn, a))})
+
+    def wait(self, pending, num_returns: int, timeout: float):
+        return pending[:num_returns], pending[num_returns:]
+
+    def get(self, ref):
+        fn, args = ref
+        return fn(*args)
+
+    def cancel(self, ref) -> None:
+        self.cancelled.append(ref)
+
+
+def test_ray_executor_stores_resumes_and_cancels_through_evaluate(monkeypatch, tmp_path) -> None:
+    fake = _InProcessRay()
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    cfg = _sweep_cfg(tmp_path / "ray", trials=1)
+    (tmp_path / "ray").mkdir()
+    seen = []
+    first = rb.RayExecutor("local").evaluate(cfg, progress=False,
+                                             on_progress=lambda d, t: seen.append((d, t)),
+                                             should_stop=lambda: len(seen) >= 1)
+    assert len(first) == 1 and seen == [(1, 2)] and len(fake.cancelled) == 1
+    rows = rb.evaluate_with_ray(cfg, "local", progress=False)  # the missing trial only
+    assert len(rows) == 2 and rows["success"].all()  # the scripted expert
+    local = rb.run_sweep(_sweep_cfg(tmp_path), progress=False)
+    assert sorted(rows["uid"]) == sorted(local["uid"])  # identical trials, either executor

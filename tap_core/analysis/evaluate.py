@@ -265,17 +265,18 @@ def plan_jobs(cfg: EvalConfig) -> list[Job]:
 # ----------------------------------------------------------------------------- running
 def evaluate(cfg: EvalConfig, progress: bool = True,
              on_progress: Callable[[int, int], None] | None = None,
-             should_stop: Callable[[], bool] | None = None) -> pd.DataFrame:
+             should_stop: Callable[[], bool] | None = None,
+             execute: Callable[..., Iterable[dict[str, Any]]] | None = None) -> pd.DataFrame:
     """Run every episode not yet in the store; returns all rows of this protocol.
 
     `on_progress(done, total)` and `should_stop()` let a page show progress and
     cancel; finished episodes are stored as they complete, so a cancelled or
-    interrupted run resumes where it stopped."""
+    interrupted run resumes where it stopped. `execute(todo, out_dir, cfg, should_stop)`
+    runs the missing jobs and yields their rows (default: `cfg.workers` local processes)."""
     from tap_core.analysis.labels import LabelStore
-    from tap_core.workspace import default_db_url, workspace_dir
+    from tap_core.workspace import default_db_url
 
     store = LabelStore(cfg.store_url or default_db_url())
-    out_dir = cfg.video_dir or str(_store_folder(cfg.store_url) or workspace_dir() / "eval")
     jobs = plan_jobs(cfg)
     todo = [j for j in jobs if store.episode_by_uid(j.uid) is None]
     if progress:
@@ -284,17 +285,32 @@ def evaluate(cfg: EvalConfig, progress: bool = True,
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), disable=not progress,
                desc="evaluate", dynamic_ncols=True)
     done = len(jobs) - len(todo)
-    for row in _execute(todo, out_dir, cfg, should_stop):
+    for row in (execute or _execute)(todo, video_root(cfg), cfg, should_stop):
         store.add_episode(**row)
         done += 1
         bar.update()
         if on_progress:
             on_progress(done, len(jobs))
     bar.close()
-    uids = {j.uid for j in jobs}
+    try:
+        return rows_of(store, jobs)
+    finally:
+        store.close()
+
+
+def video_root(cfg: EvalConfig) -> str:
+    """Where the videos and traces of `cfg` go: its video_dir, else beside its store."""
+    from tap_core.workspace import workspace_dir
+
+    return cfg.video_dir or str(_store_folder(cfg.store_url) or workspace_dir() / "eval")
+
+
+def rows_of(store, jobs: Iterable[Job]) -> pd.DataFrame:
+    """The stored rows of these jobs."""
     results = store.results()
-    store.close()
-    return results[results["uid"].isin(uids)].reset_index(drop=True) if len(results) else results
+    if not len(results):
+        return results
+    return results[results["uid"].isin({j.uid for j in jobs})].reset_index(drop=True)
 
 
 def _store_folder(url: str | None) -> Path | None:

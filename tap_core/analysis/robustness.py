@@ -194,46 +194,22 @@ class RayExecutor:
         except ImportError:
             raise ConfigError("Ray is not installed: pip install 'tap-workbench[ray]' (or "
                               "drop --ray to use local processes)") from None
-        from tap_core.analysis.labels import LabelStore
-        from tap_core.workspace import default_db_url
 
         ray.init(address=self.address, ignore_reinit_error=True, log_to_driver=False)
-        store = LabelStore(cfg.store_url or default_db_url())
-        jobs, out_dir = ev.plan_jobs(cfg), _out_dir(cfg)
-        todo = [j for j in jobs if store.episode_by_uid(j.uid) is None]
         remote = ray.remote(num_cpus=self.num_cpus)(_ray_trial)
-        pending = [remote.remote(j, out_dir, cfg.keep_videos) for j in todo]
-        done = len(jobs) - len(todo)
-        if progress:
-            print(f"[ray] {len(jobs)} trials, {done} already stored, {len(todo)} submitted")
-        while pending:
-            if should_stop and should_stop():
-                for ref in pending:
-                    ray.cancel(ref)
-                break
-            ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
-            for ref in ready:
-                store.add_episode(**ray.get(ref))
-                done += 1
-                if on_progress:
-                    on_progress(done, len(jobs))
-        rows = _rows_of(store, jobs)
-        store.close()
-        return rows
 
+        def execute(todo, out_dir, cfg, should_stop):
+            pending = [remote.remote(j, out_dir, cfg.keep_videos) for j in todo]
+            while pending:
+                if should_stop and should_stop():
+                    for ref in pending:
+                        ray.cancel(ref)
+                    return
+                ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
+                yield from (ray.get(ref) for ref in ready)
 
-def _out_dir(cfg: ev.EvalConfig) -> str:
-    """Where evaluate() puts videos and traces for this config."""
-    from tap_core.workspace import workspace_dir
-
-    return cfg.video_dir or str(ev._store_folder(cfg.store_url) or workspace_dir() / "eval")
-
-
-def _rows_of(store, jobs: Sequence[ev.Job]) -> pd.DataFrame:
-    results = store.results()
-    if not len(results):
-        return results
-    return results[results["uid"].isin({j.uid for j in jobs})].reset_index(drop=True)
+        return ev.evaluate(cfg, progress=progress, on_progress=on_progress,
+                           should_stop=should_stop, execute=execute)
 
 
 def run_sweep(cfg: ev.EvalConfig, executor: Executor | None = None, progress: bool = True,
@@ -256,7 +232,7 @@ def stored_rows(cfg: ev.EvalConfig) -> pd.DataFrame:
 
     store = LabelStore(cfg.store_url or default_db_url())
     try:
-        return _rows_of(store, ev.plan_jobs(cfg))
+        return ev.rows_of(store, ev.plan_jobs(cfg))
     finally:
         store.close()
 
