@@ -315,7 +315,8 @@ def show_sweep_results(cfg: EvalConfig, mode: str) -> None:
     if not len(rows):
         st.caption("No trials of this sweep are stored yet.")
         return
-    st.caption(f"{len(rows)} of {len(cfg.models) * len(cfg.scenarios) * cfg.trials} trials "
+    total = len(cfg.models) * len(cfg.tasks) * len(cfg.scenarios) * cfg.trials
+    st.caption(f"{len(rows)} of {total} trials "
                "of this sweep are in the results store.")
     if mode == "Grid over one dimension":
         curve = rb.robustness_curve(rows)
