@@ -120,6 +120,14 @@ def augment(frames: torch.Tensor, generator: torch.Generator, pad: int = 4) -> t
     return ((out - mean) * contrast + mean * brightness).clamp(0, 1)
 
 
+def augment_batch(obs, goal, stage: str, generator: torch.Generator):
+    """Augment a batch's frames. Stage 1 gives both frames of a pair one shift and jitter:
+    independent shifts would fake motion that the inverse-dynamics target does not contain."""
+    if stage == "inverse_dynamics":
+        return augment(torch.cat([obs, goal], dim=1), generator).chunk(2, dim=1)
+    return augment(obs, generator), goal
+
+
 def batch_indices(seed: int, step: int, rank: int, n: int, size: int) -> np.ndarray:
     return np.random.default_rng([seed, step, rank]).integers(0, n, size)
 
@@ -258,9 +266,7 @@ def run_training(cfg: TrainConfig, progress: bool = True) -> tuple[TapPolicy, Pa
         idx = batch_indices(cfg.seed, step, accel.process_index, len(train_ds), cfg.batch_size)
         obs, goal, actions = get_batch(train_ds, idx, cfg.stage)
         if cfg.augment:
-            obs = augment(obs, gen)
-            if cfg.stage == "inverse_dynamics":
-                goal = augment(goal, gen)
+            obs, goal = augment_batch(obs, goal, cfg.stage, gen)
         with accel.autocast():
             loss = compute_loss(model, obs, goal, actions, cfg.stage)
         optimizer.zero_grad(set_to_none=True)

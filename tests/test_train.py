@@ -176,6 +176,18 @@ def test_augmentation_is_seeded_and_in_range():
     assert a.min() >= 0 and a.max() <= 1 and not torch.equal(a, frames)
 
 
+def test_stage1_pairs_share_one_augmentation():
+    from tap_core.train import augment_batch
+
+    frames = torch.rand(4, 3, 32, 32)
+    obs, goal = augment_batch(frames, frames.clone(), "inverse_dynamics",
+                              torch.Generator().manual_seed(0))
+    assert torch.equal(obs, goal) and not torch.equal(obs, frames)  # no fake motion
+    obs, words = augment_batch(frames, ["pick"] * 4, "behavior_cloning",
+                               torch.Generator().manual_seed(0))
+    assert obs.shape == frames.shape and words == ["pick"] * 4
+
+
 def test_augmented_training_runs(square_data, tmp_path):
     _, final = run_training(_cfg(square_data, tmp_path / "aug", steps=4, eval_every=2,
                                  augment=True), progress=False)
