@@ -110,6 +110,9 @@ def test_live_scene_matches_a_freshly_built_env() -> None:
     assert scene.preview(96, 80).shape == (80, 96, 3)
     with pytest.raises(SimError, match="tablecloth or distractors"):
         scene.show(Perturbation(tablecloth="red_checker"), seed)
+    with pytest.raises(SimError, match="tablecloth or distractors"):
+        scene.show(Perturbation(distractor_count=2), seed)
+    assert scene.perturbation == sequence[-1]  # a refused perturbation changes nothing
     cloth = Perturbation(tablecloth="blue_gingham")
     info = rb.LiveScene(PUMPKIN, cloth, seed, image_size=64).describe()
     assert info["tablecloth"] == "blue_gingham" and info["objects"]["target"] == ["pumpkin"]

@@ -396,31 +396,17 @@ class LiveScene:
         self.key = structure_key(task, perturbation, seed)
         base = Perturbation(tablecloth=perturbation.tablecloth, distractors=self.key[2])
         self.env = make_env(task, base, seed=int(seed), image_size=image_size)
-        m = self.env.model
-        self._base = {"cam_pos": m.cam_pos.copy(), "cam_quat": m.cam_quat.copy(),
-                      "light_diffuse": m.light_diffuse.copy(), "light_dir": m.light_dir.copy()}
-        self._head = (np.array(m.vis.headlight.diffuse), np.array(m.vis.headlight.ambient))
         self._lock = threading.Lock()
         self.perturbation = base
 
     def show(self, perturbation: Any, seed: int) -> Any:
-        """Apply `perturbation` and reset to `seed`; returns the Observation."""
-        from tap_core.errors import SimError
-
-        if structure_key(self.key[0], perturbation, seed) != self.key:
-            raise SimError("this perturbation changes the tablecloth or distractors: build a "
-                           "LiveScene for its structure_key")
+        """Apply `perturbation` and reset to `seed`; returns the Observation (a perturbation
+        of another `structure_key` is refused by `Env.set_perturbation`)."""
         with self._lock:
-            m, env = self.env.model, self.env
-            for name, value in self._base.items():
-                getattr(m, name)[:] = value
-            m.vis.headlight.diffuse[:], m.vis.headlight.ambient[:] = self._head
-            perturbation.apply_model(m)
-            env.perturbation = perturbation
-            env.instruction = perturbation.instruction_for(env.task)
+            self.env.set_perturbation(perturbation, seed)
             self.perturbation = perturbation
             try:
-                return env.reset(seed=int(seed))
+                return self.env.reset(seed=int(seed))
             finally:
                 release_gl()
 

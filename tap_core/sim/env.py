@@ -109,6 +109,12 @@ class Env:
         self.controller = DeltaEEController(self.model, cfg.controller)
         self._index_model()
         self.home_q = self._solve_home()
+        m = self.model  # the unperturbed camera and lights, for set_perturbation
+        self._base_view = {"cam_pos": m.cam_pos.copy(), "cam_quat": m.cam_quat.copy(),
+                           "light_diffuse": m.light_diffuse.copy(),
+                           "light_dir": m.light_dir.copy()}
+        self._base_headlight = (np.array(m.vis.headlight.diffuse),
+                                np.array(m.vis.headlight.ambient))
         perturbation.apply_model(self.model)
         self._renderer: FrameRenderer | None = None
         self._previews: dict[tuple[int, int], mujoco.Renderer] = {}
@@ -117,6 +123,26 @@ class Env:
         self.max_steps = task.max_steps
         self.contacts: dict[str, set[str]] = {}
         self.finger_contacts: dict[str, tuple[bool, bool]] = {}
+
+    def set_perturbation(self, perturbation: Perturbation, seed: int | None = None) -> None:
+        """Switch to another perturbation of the same compiled scene (camera, lighting,
+        initial state, image corruption, instruction): `reset(seed)` then gives what
+        `make_env(task, perturbation, seed).reset()` would. The tablecloth and the distractor
+        set (drawn with `seed`, default the env's) are compiled into the model, so a
+        perturbation that changes them is refused."""
+        distractors = tuple(n for n, r in self.roles.items() if r == "distractor")
+        seed = self.seed if seed is None else int(seed)
+        if (perturbation.tablecloth != self.perturbation.tablecloth
+                or tuple(perturbation.distractor_names(seed)) != distractors):
+            raise SimError("this perturbation changes the tablecloth or distractors, which are "
+                           "compiled into the model: build a new env with make_env")
+        m = self.model
+        for name, value in self._base_view.items():
+            getattr(m, name)[:] = value
+        m.vis.headlight.diffuse[:], m.vis.headlight.ambient[:] = self._base_headlight
+        perturbation.apply_model(m)
+        self.perturbation = perturbation
+        self.instruction = perturbation.instruction_for(self.task)
 
     # ----- model bookkeeping -------------------------------------------------------------
     def _index_model(self) -> None:
