@@ -52,6 +52,8 @@ class Scale:
     expert_noise: float = 0.3  # teleoperator-like jitter of the expert demos
     eval_every: int = 1000  # checkpoint / validation interval
     batch_size: int = 64  # training batch
+    augment: bool = True  # random shift + colour jitter on Stage 2 / BC frames (not Stage 1:
+    # shifting o_t and o_t+1 independently would fake motion for the inverse-dynamics target)
 
 
 SCALES = {
@@ -59,7 +61,7 @@ SCALES = {
                    stage1_steps=20, stage2_steps=20, real_world_trials=1, simpler_trials=1,
                    scenarios=("standard", "viewpoint"), eval_every=10, batch_size=8),
     "default": Scale(play_hours=0.5, other_task_episodes=40, real_world_demos=200,
-                     simpler_demos=60, stage1_steps=4000, stage2_steps=15000,
+                     simpler_demos=60, stage1_steps=4000, stage2_steps=20000,
                      real_world_trials=20, simpler_trials=24),
 }
 
@@ -116,11 +118,11 @@ def train_models(exp: Experiment) -> dict[str, str]:
     stage1 = TrainConfig(stage="inverse_dynamics", out=str(runs / "stage1"),
                          data=[str(data / "play"), str(data / "other_task")],
                          steps=exp.s.stage1_steps, **common)
+    policy = dict(data=[str(data / "expert")], steps=exp.s.stage2_steps, augment=exp.s.augment,
+                  **common)
     stage2 = TrainConfig(stage="behavior_cloning", out=str(runs / "stage2"),
-                         data=[str(data / "expert")], steps=exp.s.stage2_steps,
-                         init_from=str(runs / "stage1" / "final.safetensors"), **common)
-    bc = TrainConfig(stage="behavior_cloning", out=str(runs / "bc"),
-                     data=[str(data / "expert")], steps=exp.s.stage2_steps, **common)
+                         init_from=str(runs / "stage1" / "final.safetensors"), **policy)
+    bc = TrainConfig(stage="behavior_cloning", out=str(runs / "bc"), **policy)
     _train_all(exp, {"stage1": stage1}, workers=1)
     _train_all(exp, {"stage2": stage2, "bc": bc}, workers=exp.workers)
     return {name: str(Path(cfg.out) / "final.safetensors")
