@@ -52,8 +52,8 @@ class Scale:
     expert_noise: float = 0.3  # teleoperator-like jitter of the expert demos
     eval_every: int = 1000  # checkpoint / validation interval
     batch_size: int = 64  # training batch
-    augment: bool = True  # random shift + colour jitter on Stage 2 / BC frames (not Stage 1:
-    # shifting o_t and o_t+1 independently would fake motion for the inverse-dynamics target)
+    augment: bool = True  # random shift + colour jitter in all three stages (Stage 1 gives
+    # both frames of a pair the same one)
 
 
 SCALES = {
@@ -117,7 +117,7 @@ def train_models(exp: Experiment) -> dict[str, str]:
     common = dict(seed=exp.seed, eval_every=exp.s.eval_every, batch_size=exp.s.batch_size)
     stage1 = TrainConfig(stage="inverse_dynamics", out=str(runs / "stage1"),
                          data=[str(data / "play"), str(data / "other_task")],
-                         steps=exp.s.stage1_steps, **common)
+                         steps=exp.s.stage1_steps, augment=exp.s.augment, **common)
     policy = dict(data=[str(data / "expert")], steps=exp.s.stage2_steps, augment=exp.s.augment,
                   **common)
     stage2 = TrainConfig(stage="behavior_cloning", out=str(runs / "stage2"),

@@ -39,11 +39,8 @@ def test_smoke_experiment_end_to_end(tmp_path, capsys):
     assert bc["provenance"]["train_config"]["init_from"] is None
     assert s2["provenance"]["data"] == bc["provenance"]["data"]
     assert s2["provenance"]["step"] == bc["provenance"]["step"]
-    # augmentation in the policy stages only (Stage 1's pairs are left as they are)
     s1 = checkpoint.read_sidecar(report["checkpoints"]["stage1"])
-    augment = {name: meta["provenance"]["train_config"]["augment"]
-               for name, meta in (("stage1", s1), ("stage2", s2), ("bc", bc))}
-    assert augment == {"stage1": False, "stage2": True, "bc": True}
+    assert all(meta["provenance"]["train_config"]["augment"] for meta in (s1, s2, bc))
     df = LabelStore(f"sqlite:///{out / 'results.db'}").results()
     models = set(df["model"])
     assert models == {"tap_stage2", "standard_bc", EXPERT}
