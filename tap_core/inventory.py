@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -52,8 +53,22 @@ def episodes(root: Path) -> pd.DataFrame:
 
 
 def results_stores(root: Path) -> list[Path]:
-    """SQLite results / label stores in the workspace."""
-    return sorted(root.rglob("*.db"))
+    """SQLite results / label stores in the workspace: the `*.db` files holding the store's
+    `tap_meta` table. Other databases are left out, and none is written to (opening one as a
+    LabelStore would add the store's tables to it)."""
+    return sorted(p for p in root.rglob("*.db") if _is_tap_store(p))
+
+
+def _is_tap_store(path: Path) -> bool:
+    import sqlite3
+
+    try:
+        with contextlib.closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro",
+                                                uri=True)) as conn:
+            return conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' "
+                                "AND name = 'tap_meta'").fetchone() is not None
+    except sqlite3.DatabaseError:  # not a database, or unreadable
+        return False
 
 
 def results_summary(store: Path) -> pd.DataFrame:

@@ -23,3 +23,20 @@ def test_seeded_workspace_lists_checkpoints_episodes_and_results(monkeypatch, tm
     assert len(tables) == 3  # checkpoints, episodes, results summary
     assert {"stage1", "stage2", "bc"} <= {Path(c).stem for c in tables[0]["checkpoint"]}
     assert set(tables[2]["model"]) >= {"tap_stage2", "standard_bc", "expert"}
+
+
+def test_only_tap_stores_are_listed_and_other_databases_are_not_touched(tmp_path):
+    import sqlite3
+
+    from tap_core import inventory
+    from tap_core.analysis.labels import LabelStore
+
+    foreign = tmp_path / "notes.db"
+    with sqlite3.connect(foreign) as conn:
+        conn.execute("CREATE TABLE notes (x TEXT)")
+    (tmp_path / "broken.db").write_bytes(b"not a database")
+    LabelStore(f"sqlite:///{tmp_path / 'results.db'}").close()
+    before = foreign.read_bytes()
+    assert inventory.results_stores(tmp_path) == [tmp_path / "results.db"]
+    assert foreign.read_bytes() == before  # listing wrote nothing into the other database
+    assert inventory.results_summary(tmp_path / "results.db").empty
