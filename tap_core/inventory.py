@@ -62,11 +62,13 @@ def results_stores(root: Path) -> list[Path]:
 def _is_tap_store(path: Path) -> bool:
     import sqlite3
 
+    from tap_core.analysis.labels import meta_table
+
     try:
         with contextlib.closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro",
                                                 uri=True)) as conn:
-            return conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' "
-                                "AND name = 'tap_meta'").fetchone() is not None
+            return conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?",
+                                (meta_table.name,)).fetchone() is not None
     except sqlite3.DatabaseError:  # not a database, or unreadable
         return False
 

@@ -397,14 +397,17 @@ class LiveScene:
         base = Perturbation(tablecloth=perturbation.tablecloth, distractors=self.key[2])
         self.env = make_env(task, base, seed=int(seed), image_size=image_size)
         self._lock = threading.Lock()
-        self.perturbation = base
+
+    @property
+    def perturbation(self) -> Any:
+        """The perturbation the scene shows now."""
+        return self.env.perturbation
 
     def show(self, perturbation: Any, seed: int) -> Any:
         """Apply `perturbation` and reset to `seed`; returns the Observation (a perturbation
         of another `structure_key` is refused by `Env.set_perturbation`)."""
         with self._lock:
             self.env.set_perturbation(perturbation, seed)
-            self.perturbation = perturbation
             try:
                 return self.env.reset(seed=int(seed))
             finally:

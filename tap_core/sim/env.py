@@ -115,11 +115,10 @@ class Env:
                            "light_dir": m.light_dir.copy()}
         self._base_headlight = (np.array(m.vis.headlight.diffuse),
                                 np.array(m.vis.headlight.ambient))
-        perturbation.apply_model(self.model)
+        self.set_perturbation(perturbation)  # camera, lights and instruction
         self._renderer: FrameRenderer | None = None
         self._previews: dict[tuple[int, int], mujoco.Renderer] = {}
         self.t = 0
-        self.instruction = perturbation.instruction_for(task)
         self.max_steps = task.max_steps
         self.contacts: dict[str, set[str]] = {}
         self.finger_contacts: dict[str, tuple[bool, bool]] = {}
