@@ -25,6 +25,9 @@ app: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
+# ruff, the layer contract (lint-imports: a new import cycle or upward import fails), then
+# pytest; -rs prints every skipped test with its reason.
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/lint-imports
+	$(VENV)/bin/python -m pytest -q -rs

@@ -8,16 +8,47 @@ import pandas as pd
 import streamlit as st
 
 from tap_core import checkpoint
-from tap_core.analysis import attention, figures
-from tap_core.analysis.attention import AttentionConfig
+from tap_core.attention.figures import (
+    attention_grid,
+    attention_video,
+    episode_maps,
+    grid_rows,
+    region_mass_figure,
+    rerun_recording,
+)
+from tap_core.attention.gradcam import (
+    METHOD_LABELS,
+    METHODS,
+    NORMALISATIONS,
+    TARGETS,
+    AttentionConfig,
+    attend,
+    frame_inputs,
+    gradcam,
+    normalise_maps,
+    spatial_layers,
+)
+from tap_core.attention.regions import (
+    chance_levels,
+    measure_episode,
+    peak_categories,
+    pointing_summary,
+    region_mass,
+    summarize_masses,
+)
+from tap_core.attention.sanity import deletion_curve, parameter_randomisation
+from tap_core.checkpoint import ROLES, CheckpointEntry, default_checkpoints, find_checkpoints
 from tap_core.data.episode import Episode, list_episodes, read_episode, read_meta
 from tap_core.errors import TapError
+from tap_core.parallel import torch_threads
+from tap_core.plotting import CMAP, FORMATS, figure_bytes, overlay
+from tap_core.sim import CATEGORIES
 from tap_core.workspace import workspace_dir
 
 COLUMNS = {"stage1": "Stage 1 (no text)", "stage2": "Stage 2 (instruction)",
            "bc": "Standard BC (instruction)"}
 NONE = "(none)"
-TARGET_CHOICES = [*attention.TARGETS, *(f"dim:{k}" for k in range(7))]
+TARGET_CHOICES = [*TARGETS, *(f"dim:{k}" for k in range(7))]
 
 
 # ----------------------------------------------------------------------------- cached loads
@@ -59,9 +90,9 @@ def compute_map(role: str, ckpt: str, mtime: float, source: tuple, frame: int,
                 instruction: str, cfg: tuple) -> np.ndarray:
     """One raw map (H, W) of one checkpoint on one frame (cached per every input)."""
     policy = load_policy(ckpt, mtime)
-    kind = attention.ROLES[role][2]
-    with attention.torch_threads(1):
-        return attention.attend(policy, episode_of(source), [frame], instruction=instruction,
+    kind = ROLES[role].goal
+    with torch_threads(1):
+        return attend(policy, episode_of(source), [frame], instruction=instruction,
                                 kind=kind, config=AttentionConfig(*cfg))[0]
 
 
@@ -81,10 +112,10 @@ def colour_bar(vmax: float, label: str) -> bytes:
 
     fig = Figure(figsize=(4.0, 0.45), layout="constrained")
     ax = fig.subplots()
-    ColorbarBase(ax, cmap=figures.CMAP, norm=Normalize(0.0, vmax or 1.0), orientation="horizontal")
+    ColorbarBase(ax, cmap=CMAP, norm=Normalize(0.0, vmax or 1.0), orientation="horizontal")
     ax.set_xlabel(label, fontsize=7)
     ax.tick_params(labelsize=6)
-    return figures.figure_bytes(fig, "png", dpi=110)
+    return figure_bytes(fig, "png", dpi=110)
 
 
 def mtime(path) -> float:
@@ -103,14 +134,14 @@ def fresh(key: str, sig: str):
 
 
 # ----------------------------------------------------------------------------- controls
-def pick_checkpoints(root) -> dict[str, attention.CheckpointEntry]:
+def pick_checkpoints(root) -> dict[str, CheckpointEntry]:
     """Checkpoint selectors, defaulting to the fixtures' stage1 / stage2 / bc checkpoints."""
-    found = attention.find_checkpoints(root)
+    found = find_checkpoints(root)
     if not found:
         st.info("No checkpoints in the workspace yet. Train some with `tap train` / "
                 "`tap experiment`, or copy .safetensors + .json files into its `checkpoints/`.")
         st.stop()
-    defaults = attention.default_checkpoints(root, found)
+    defaults = default_checkpoints(root, found)
     missing = [COLUMNS[r] for r in ("stage1", "stage2") if defaults[r] is None]
     if missing:
         st.info(f"No fixtures' {' / '.join(missing)} checkpoint found in `checkpoints/` "
@@ -162,8 +193,8 @@ def pick_method(layers: list[str]) -> AttentionConfig:
     target = a.selectbox("Target", TARGET_CHOICES, key="target",
                          help="action_direction: the action along its own direction; dim:k: "
                               "one signed action dimension (0-2 translation, 3-5 rotation, 6 grip)")
-    method = b.selectbox("Method", attention.METHODS, key="method",
-                         format_func=attention.METHOD_LABELS.get)
+    method = b.selectbox("Method", METHODS, key="method",
+                         format_func=METHOD_LABELS.get)
     layer = c.selectbox("Layer of phi", layers, key="layer", index=layers.index("feature_layer"))
     smooth = int(d.number_input("SmoothGrad samples", 0, 32, 0, key="smoothgrad",
                                 help="0: off; otherwise the map is averaged over noisy copies"))
@@ -184,10 +215,10 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
     image = np.asarray(ep.frames[frame])
     cols = st.columns(1 + len(chosen))
     cols[0].image(image, caption=f"frame {frame}", width="stretch")
-    scaled = dict(zip(maps, attention.normalise_maps(list(maps.values()), norm), strict=True))
+    scaled = dict(zip(maps, normalise_maps(list(maps.values()), norm), strict=True))
     for col, role in zip(cols[1:], chosen, strict=True):
         if role in scaled:
-            col.image(figures.overlay(image, scaled[role]), width="stretch",
+            col.image(overlay(image, scaled[role]), width="stretch",
                       caption=f"{COLUMNS[role]} · max {maps[role].max():.3g}")
     if maps:
         top = max(float(m.max()) for m in maps.values()) if norm == "shared" else 1.0
@@ -196,11 +227,11 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
     if maps and ep.seg is not None:
         seg = np.asarray(ep.seg[frame])
         table = {COLUMNS[r]: _masses(m, seg) for r, m in maps.items()}
-        table["chance (pixel share)"] = attention.chance_levels(seg)
+        table["chance (pixel share)"] = chance_levels(seg)
         st.markdown("**Region masses of this frame** (share of positive attention)")
         st.dataframe(pd.DataFrame(table).style.format("{:.3f}"), width="stretch")
-        peaks = {COLUMNS[r]: ", ".join(attention.CATEGORIES[i] for i in sorted(p))
-                 for r, m in maps.items() for p in attention.peak_categories(m, seg)}
+        peaks = {COLUMNS[r]: ", ".join(CATEGORIES[i] for i in sorted(p))
+                 for r, m in maps.items() for p in peak_categories(m, seg)}
         st.caption("Peak on: " + "; ".join(f"{k}: {v}" for k, v in peaks.items()))
     elif maps:
         st.caption("This frame has no segmentation, so no region masses.")
@@ -209,9 +240,9 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
 
 def _masses(cam: np.ndarray, seg: np.ndarray) -> dict[str, float]:
     try:
-        return attention.region_mass(cam, seg)
+        return region_mass(cam, seg)
     except TapError:
-        return {c: float("nan") for c in attention.CATEGORIES}
+        return {c: float("nan") for c in CATEGORIES}
 
 
 def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
@@ -226,27 +257,27 @@ def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
     stride = int(b.number_input("Every n-th frame", 1, 50, 1, key="agg_stride"))
     if st.button("Compute aggregate", key="agg_run", icon=":material/calculate:"):
         models = {COLUMNS[r]: load_policy(str(e.path), mtime(e.path)) for r, e in chosen.items()}
-        kinds = {COLUMNS[r]: attention.ROLES[r][2] for r in chosen}
+        kinds = {COLUMNS[r]: ROLES[r].goal for r in chosen}
         records, segs = [], []
         progress = st.progress(0.0, text="attributing...")
         try:
             for i, path in enumerate(eps[:n_eps]):
                 ep = load_episode(str(path), mtime(path / "meta.json"))
                 frames = range(0, ep.num_steps, stride)
-                rec, seg = attention.measure_episode(models, ep, path.name, frames=frames,
+                rec, seg = measure_episode(models, ep, path.name, frames=frames,
                                                      config=cfg, kinds=kinds)
                 records += rec
                 segs.append(seg)
                 progress.progress((i + 1) / n_eps, text=f"{i + 1}/{n_eps} episodes")
             st.session_state["agg_result"] = (signature(chosen, cfg), (
-                attention.summarize_masses(records, segs), attention.pointing_summary(records)))
+                summarize_masses(records, segs), pointing_summary(records)))
         except TapError as err:
             st.error(str(err))
         progress.empty()
     result = fresh("agg_result", signature(chosen, cfg))
     summary, pointing = result if result is not None else (None, None)
     if summary is not None and not summary.empty:
-        st.image(figures.figure_bytes(figures.region_mass_figure(summary), "png", dpi=150))
+        st.image(figure_bytes(region_mass_figure(summary), "png", dpi=150))
         st.dataframe(summary.style.format({c: "{:.3f}" for c in
                                            ("share", "lo", "hi", "chance", "peak_rate")}),
                      hide_index=True, width="stretch")
@@ -261,19 +292,19 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
     if not st.button("Run sanity checks", key="sanity_run", icon=":material/rule:"):
         return
     idx = list(range(frame, min(frame + n, ep.num_steps)))
-    obs, nxt = attention.frame_inputs(ep, idx)
+    obs, nxt = frame_inputs(ep, idx)
     curves = []
     for role, entry in chosen.items():
         policy = load_policy(str(entry.path), mtime(entry.path))
-        goal = ({"next_obs": nxt} if attention.ROLES[role][2] == "next_obs"
+        goal = ({"next_obs": nxt} if ROLES[role].goal == "next_obs"
                 else {"instruction": text})
         try:
             st.markdown(f"**{COLUMNS[role]}**: rank correlation with the maps of re-initialised "
                         "weights (near 0 means the maps depend on what was learned)")
-            st.dataframe(attention.parameter_randomisation(policy, obs, config=cfg, **goal),
+            st.dataframe(parameter_randomisation(policy, obs, config=cfg, **goal),
                          hide_index=True)
-            cams = attention.gradcam(policy, obs, config=cfg, **goal)
-            curve = attention.deletion_curve(policy, obs, cams, **goal)
+            cams = gradcam(policy, obs, config=cfg, **goal)
+            curve = deletion_curve(policy, obs, cams, **goal)
             curves.append(curve.set_index("fraction").add_prefix(f"{COLUMNS[role]}: "))
         except TapError as err:
             st.error(f"{COLUMNS[role]}: {err}")
@@ -290,34 +321,34 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
                             default=[frame], key="export_frames")
     extra = extra_rows(source)
     models = {COLUMNS[r]: load_policy(str(e.path), mtime(e.path)) for r, e in chosen.items()}
-    kinds = {COLUMNS[r]: attention.ROLES[r][2] for r in chosen}
+    kinds = {COLUMNS[r]: ROLES[r].goal for r in chosen}
     name = source[2] if source[0] == "live" else str(source[1]).rsplit("/", 1)[-1]
     sig = signature(chosen, cfg, source, tuple(frames), tuple(extra), text, norm)
     a, b, c = st.columns(3)
     if a.button("Export figure", key="export_figure", icon=":material/image:"):
         try:
-            rows = figures.grid_rows(models, [(name, ep)], frames or [frame], config=cfg,
+            rows = grid_rows(models, [(name, ep)], frames or [frame], config=cfg,
                                      instruction=text, kinds=kinds)
             for label, other in extra:  # other domains: the same frame index where it exists
-                rows += figures.grid_rows(models, [(label, episode_of(other))],
+                rows += grid_rows(models, [(label, episode_of(other))],
                                           [min(frame, episode_of(other).num_steps - 1)],
                                           config=cfg, instruction=text, kinds=kinds)
-            fig = figures.attention_grid(rows, list(models), norm)
+            fig = attention_grid(rows, list(models), norm)
             st.session_state["figure_files"] = (sig, {
-                fmt: figures.figure_bytes(fig, fmt) for fmt in figures.FORMATS})
+                fmt: figure_bytes(fig, fmt) for fmt in FORMATS})
         except TapError as err:
             st.error(str(err))
     if b.button("Render MP4", key="export_video", icon=":material/movie:"):
         try:
-            maps = figures.episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
-            st.session_state["video_bytes"] = (sig, figures.attention_video(
+            maps = episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
+            st.session_state["video_bytes"] = (sig, attention_video(
                 ep.frames, maps, fps=ep.control_hz, normalisation=norm))
         except TapError as err:
             st.error(str(err))
     if c.button("Rerun recording", key="export_rrd", icon=":material/timeline:"):
         try:
-            maps = figures.episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
-            st.session_state["rrd_bytes"] = (sig, figures.rerun_recording(ep, maps))
+            maps = episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
+            st.session_state["rrd_bytes"] = (sig, rerun_recording(ep, maps))
         except TapError as err:
             st.error(str(err))
     files = fresh("figure_files", sig)
@@ -325,7 +356,7 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
         st.image(files["png"], caption="attention grid (PNG, 300 dpi)")
         for col, (fmt, data) in zip(st.columns(len(files)), files.items(), strict=True):
             col.download_button(fmt.upper(), data, file_name=f"attention.{fmt}",
-                                mime=figures.FORMATS[fmt], key=f"dl_{fmt}", on_click="ignore")
+                                mime=FORMATS[fmt], key=f"dl_{fmt}", on_click="ignore")
     video = fresh("video_bytes", sig)
     if video:
         st.video(video)
@@ -375,9 +406,9 @@ def interactive(root, chosen) -> None:
     text = st.text_input("Instruction (Stage 2 / BC)", default_text,
                          key=f"instr_{abs(hash(source[:-1] if source[0] == 'episode' else source))}",
                          help="type another instruction to see how Stage 2 attention moves")
-    cfg = pick_method(attention.spatial_layers(policy))
-    norm = st.radio("Colour scale", attention.NORMALISATIONS, horizontal=True, key="norm",
-                    index=attention.NORMALISATIONS.index("shared"),
+    cfg = pick_method(spatial_layers(policy))
+    norm = st.radio("Colour scale", NORMALISATIONS, horizontal=True, key="norm",
+                    index=NORMALISATIONS.index("shared"),
                     format_func={"per_map": "per map", "shared": "shared by the checkpoints"}.get)
     show_frame(chosen, source, ep, frame, text, cfg, norm)
     with st.expander("Aggregate over episodes (bootstrap 95% intervals)"):

@@ -9,12 +9,13 @@ from pathlib import Path
 import pandas as pd
 import streamlit as st
 
-from tap_core.analysis import agreement as ag
-from tap_core.analysis import labelling, labels_io
-from tap_core.analysis.failures import CHOICES, PAPER_SHARES, describe
-from tap_core.analysis.labels import LabelStore
-from tap_core.analysis.trace import load_trace
+from tap_core.data.trace import load_trace
 from tap_core.errors import TapError
+from tap_core.failures import agreement as ag
+from tap_core.failures import exchange as labels_io
+from tap_core.failures import queue as labelling
+from tap_core.store import LabelStore
+from tap_core.taxonomy import CHOICES, PAPER_SHARES, describe
 from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
 
 st.title("Failure labelling")

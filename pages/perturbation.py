@@ -9,13 +9,27 @@ from functools import partial
 import pandas as pd
 import streamlit as st
 
-from tap_core.analysis import attention, figures
-from tap_core.analysis import robustness as rb
-from tap_core.analysis.evaluate import PAPER_SCENARIOS, EvalConfig
+from tap_core.attention.gradcam import normalise_maps
 from tap_core.errors import TapError
+from tap_core.evaluation.grids import parse_sweep, sweep_dimensions
+from tap_core.evaluation.live import (
+    LiveScene,
+    PolicyRun,
+    actions_figure,
+    model_names,
+    policy_choices,
+    run_policies,
+    run_recording,
+    side_by_side,
+)
+from tap_core.evaluation.protocol import PAPER_SCENARIOS, EvalConfig
+from tap_core.evaluation.runner import SweepTask, stored_rows
+from tap_core.evaluation.tables import curve_figure, robustness_curve, scenario_table
+from tap_core.plotting import figure_bytes, overlay
 from tap_core.sim import SCENARIOS, TASKS, Perturbation
 from tap_core.sim.objects import DISTRACTOR_OBJECTS
 from tap_core.sim.perturb import TABLECLOTHS
+from tap_core.video import mp4_bytes
 from tap_core.workspace import default_db_url, workspace_dir
 
 WOOD = "wood (training)"
@@ -36,9 +50,9 @@ LIGHT_AXES = ("x", "y", "z")
 
 
 @st.cache_resource(show_spinner="Compiling the scene...", max_entries=8)
-def live_scene(task: str, tablecloth: str | None, distractors: tuple[str, ...]) -> rb.LiveScene:
+def live_scene(task: str, tablecloth: str | None, distractors: tuple[str, ...]) -> LiveScene:
     """One compiled env per (task, tablecloth, distractor set); the rest is applied in place."""
-    return rb.LiveScene(task, Perturbation(tablecloth=tablecloth, distractors=distractors), 0)
+    return LiveScene(task, Perturbation(tablecloth=tablecloth, distractors=distractors), 0)
 
 
 # ----------------------------------------------------------------------------- controls
@@ -160,7 +174,7 @@ def pick_policies(choices: dict[str, str], picks: list[str]) -> dict[str, str]:
     labels = list(choices)
     first = a.selectbox("Policy A", labels, index=labels.index(picks[0]), key="pt_policy_a")
     second = b.selectbox("Policy B", labels, index=labels.index(picks[1]), key="pt_policy_b")
-    names = rb.model_names([first, second])
+    names = model_names([first, second])
     return {names[0]: choices[first], names[1]: choices[second]}
 
 
@@ -173,7 +187,7 @@ def run_panel(task: str, seed: int, models: dict[str, str]) -> None:
         else:
             try:
                 with st.spinner("Rolling out both policies..."):
-                    runs = rb.run_policies(task, seed, pert, models)
+                    runs = run_policies(task, seed, pert, models)
                 st.session_state["pt_runs"] = ((task, seed, pert, tuple(models.items())), runs)
             except TapError as err:
                 st.error(str(err))
@@ -186,7 +200,7 @@ def run_panel(task: str, seed: int, models: dict[str, str]) -> None:
     show_runs(runs)
 
 
-def show_runs(runs: list[rb.PolicyRun]) -> None:
+def show_runs(runs: list[PolicyRun]) -> None:
     """Videos and outcomes side by side, actions over time, Grad-CAM over time, downloads."""
     for col, run in zip(st.columns(len(runs)), runs, strict=True):
         ro = run.rollout
@@ -202,23 +216,23 @@ def show_runs(runs: list[rb.PolicyRun]) -> None:
         else:
             col.caption(f"Stored as episode #{run.episode_id}.")
     st.markdown("**Actions over time**")
-    st.image(figures.figure_bytes(rb.actions_figure(runs), "png", dpi=110))
+    st.image(figure_bytes(actions_figure(runs), "png", dpi=110))
     gradcam_panel(runs)
     a, b = st.columns(2)
     a.download_button("Side-by-side MP4", data=partial(_side_by_side_mp4, runs),
                       file_name="perturbation-run.mp4", mime="video/mp4", on_click="ignore",
                       icon=":material/download:", key="pt_dl_mp4")
-    b.download_button("Rerun recording (.rrd)", data=partial(rb.run_recording, runs),
+    b.download_button("Rerun recording (.rrd)", data=partial(run_recording, runs),
                       file_name="perturbation-run.rrd", mime="application/octet-stream",
                       on_click="ignore", icon=":material/download:", key="pt_dl_rrd")
     st.caption("Open the recording with `rerun perturbation-run.rrd`.")
 
 
-def _side_by_side_mp4(runs: list[rb.PolicyRun]) -> bytes:
-    return rb.mp4_bytes(rb.side_by_side([r.rollout.frames for r in runs]))
+def _side_by_side_mp4(runs: list[PolicyRun]) -> bytes:
+    return mp4_bytes(side_by_side([r.rollout.frames for r in runs]))
 
 
-def gradcam_panel(runs: list[rb.PolicyRun]) -> None:
+def gradcam_panel(runs: list[PolicyRun]) -> None:
     """A frame slider over the rollout with each policy's Grad-CAM overlay (shared scale)."""
     with_maps = [r for r in runs if r.maps is not None and len(r.maps)]
     st.markdown("**Grad-CAM over time** (phi.feature_layer, target action_direction)")
@@ -227,10 +241,10 @@ def gradcam_panel(runs: list[rb.PolicyRun]) -> None:
         return
     n = max(len(r.maps) for r in with_maps)
     frame = st.slider("Frame", 0, max(0, n - 1), 0, key="pt_cam_frame") if n > 1 else 0
-    scaled = attention.normalise_maps([r.maps for r in with_maps], "shared")
+    scaled = normalise_maps([r.maps for r in with_maps], "shared")
     for col, run, maps in zip(st.columns(len(runs)), with_maps, scaled, strict=False):
         t = min(frame, len(maps) - 1)
-        col.image(figures.overlay(run.rollout.frames[t], maps[t]), width=256,
+        col.image(overlay(run.rollout.frames[t], maps[t]), width=256,
                   caption=f"{run.name} · t={t} · max {run.maps[t].max():.3g}")
 
 
@@ -243,14 +257,14 @@ def sweep_panel(task: str, choices: dict[str, str]) -> None:
     spec = a.text_input("Grid", "camera.azimuth=-30:30:10", key="pt_sweep_spec",
                         disabled=mode != "Grid over one dimension",
                         help="DIM=START:STOP:STEP or DIM=V1,V2; DIM: "
-                             + ", ".join(rb.sweep_dimensions()))
+                             + ", ".join(sweep_dimensions()))
     picked = [st.session_state.get("pt_policy_a"), st.session_state.get("pt_policy_b")]
     defaults = list(dict.fromkeys(p for p in picked if p in choices)) or list(choices)[-1:]
     labels = b.multiselect("Models", list(choices), default=defaults, key="pt_sweep_models")
     trials = int(c.number_input("Trials/point", 1, 100, 4, key="pt_sweep_trials"))
     workers = int(d.number_input("Workers", 1, 8, 2, key="pt_sweep_workers"))
     try:
-        names = rb.model_names(labels)
+        names = model_names(labels)
         cfg = sweep_config(mode, spec, task, {n: choices[lb] for n, lb in zip(names, labels,
                                                                              strict=True)},
                            trials, workers)
@@ -262,7 +276,7 @@ def sweep_panel(task: str, choices: dict[str, str]) -> None:
     go, stop = st.columns([1, 5])
     if go.button("Run sweep", icon=":material/play_circle:", key="pt_sweep_run",
                  disabled=running):
-        st.session_state["pt_sweep"] = rb.SweepTask(cfg).start()
+        st.session_state["pt_sweep"] = SweepTask(cfg).start()
         running = True
     if stop.button("Cancel", icon=":material/stop_circle:", key="pt_sweep_cancel",
                    disabled=not running):
@@ -275,7 +289,7 @@ def sweep_config(mode: str, spec: str, task: str, models: dict[str, str], trials
                  workers: int) -> EvalConfig:
     """The evaluation config of the sweep the controls describe."""
     if mode == "Grid over one dimension":
-        overrides = rb.parse_sweep(spec)
+        overrides = parse_sweep(spec)
         return EvalConfig(models=models, tasks=[task], scenarios=list(overrides),
                           overrides=overrides, trials=trials, workers=workers,
                           store_url=default_db_url())
@@ -308,7 +322,7 @@ def sweep_progress() -> None:
 def show_sweep_results(cfg: EvalConfig, mode: str) -> None:
     """Stored rows of this sweep: robustness curve with Wilson bands, and the tables."""
     try:
-        rows = rb.stored_rows(cfg)
+        rows = stored_rows(cfg)
     except TapError as err:
         st.error(str(err))
         return
@@ -319,11 +333,11 @@ def show_sweep_results(cfg: EvalConfig, mode: str) -> None:
     st.caption(f"{len(rows)} of {total} trials "
                "of this sweep are in the results store.")
     if mode == "Grid over one dimension":
-        curve = rb.robustness_curve(rows)
+        curve = robustness_curve(rows)
         if not curve.empty:
-            st.image(figures.figure_bytes(rb.curve_figure(curve), "png", dpi=130))
+            st.image(figure_bytes(curve_figure(curve), "png", dpi=130))
             st.dataframe(curve.round(1), hide_index=True, width="stretch")
-    table = rb.scenario_table(rows)
+    table = scenario_table(rows)
     st.markdown("**Success (entire) per scenario, % [Wilson 95%] (n)**")
     st.dataframe(table, hide_index=True, width="stretch")
     partial_rate = rows.groupby(["scenario", "model"], sort=False)["partial"].mean() * 100
@@ -349,7 +363,7 @@ top[3].number_input("Variant", 0, max(0, len(SCENARIOS[preset]) - 1), key="pt_va
 scene_editor(task, seed)
 
 st.header("Run two policies")
-choices, picks, note = rb.policy_choices(root)
+choices, picks, note = policy_choices(root)
 if note:
     st.info(note)
 models = pick_policies(choices, picks)

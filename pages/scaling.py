@@ -5,8 +5,24 @@ from functools import partial
 import pandas as pd
 import streamlit as st
 
-from tap_core.analysis import scaling
 from tap_core.errors import TapError
+from tap_core.plotting import FORMATS, figure_bytes
+from tap_core.scaling.figures import convergence_figure, heatmap_figure
+from tap_core.scaling.table import (
+    STAGE1,
+    STAGE2,
+    TRIAL_COLUMNS,
+    ScalingConfig,
+    describe,
+    find_sweeps,
+    has_intervals,
+    load_reference,
+    metric_columns,
+    metric_label,
+    own_reference,
+    read_sweep,
+    summarize,
+)
 from tap_core.workspace import FIXTURES, workspace_dir
 
 PAPER_DIR = FIXTURES / "paper"
@@ -18,17 +34,17 @@ PAPER_MAIN = PAPER_DIR / "tap_simpler_main_results.csv"
 def figure(df: pd.DataFrame, kind: str, metric: str, reference: float | None, fmt: str) -> bytes:
     """One figure of one sweep as bytes (cached: the page reruns on every widget change)."""
     if kind == "heatmap":
-        fig = scaling.heatmap_figure(df, metric)
+        fig = heatmap_figure(df, metric)
     else:
-        fig = scaling.convergence_figure(df, metric, reference=reference)
-    return scaling.figure_bytes(fig, fmt)
+        fig = convergence_figure(df, metric, reference=reference)
+    return figure_bytes(fig, fmt)
 
 
 def show_figure(key: str, df: pd.DataFrame, kind: str, metric: str, ref: float | None) -> None:
     """The figure as an image plus PNG / PDF / SVG downloads (PDF and SVG made on click)."""
     st.image(figure(df, kind, metric, ref, "png"))
-    buttons = st.columns(len(scaling.FORMATS))
-    for col, (fmt, mime) in zip(buttons, scaling.FORMATS.items(), strict=True):
+    buttons = st.columns(len(FORMATS))
+    for col, (fmt, mime) in zip(buttons, FORMATS.items(), strict=True):
         col.download_button(
             fmt.upper(),
             data=partial(figure, df, kind, metric, ref, fmt),
@@ -45,23 +61,23 @@ def show_sweep(
 ) -> None:
     """One sweep's column: heatmap, convergence plot, intervals and the numbers in words."""
     st.subheader(title)
-    if metric not in scaling.metric_columns(df):
+    if metric not in metric_columns(df):
         st.info(f"This sweep has no column {metric!r}; pick one of its own columns.")
         return
-    own = scaling.own_reference(df, metric)
+    own = own_reference(df, metric)
     reference, ref_label = paper_ref, "Standard BC (paper main table)"
     if own is not None:
         reference, ref_label = own[0], f"its Standard BC row at Stage 2 {own[1]:g}k"
     show_figure(key, df, "heatmap", metric, None)
     show_figure(key, df, "convergence", metric, paper_ref if own is None else None)
-    if scaling.has_intervals(df, metric):
+    if has_intervals(df, metric):
         with st.expander("Per-cell Wilson 95% intervals and trial counts"):
-            cols = [scaling.STAGE1, scaling.STAGE2, metric, f"{metric}_lo", f"{metric}_hi"]
-            cols += [c for c in scaling.TRIAL_COLUMNS if c in df.columns]
+            cols = [STAGE1, STAGE2, metric, f"{metric}_lo", f"{metric}_hi"]
+            cols += [c for c in TRIAL_COLUMNS if c in df.columns]
             st.dataframe(df[cols], hide_index=True, width="stretch")
-    summary = scaling.summarize(df, scaling.ScalingConfig(metric=metric), reference=reference)
+    summary = summarize(df, ScalingConfig(metric=metric), reference=reference)
     st.markdown("**What the sweep says, computed**")
-    st.markdown("\n".join(f"- {line}" for line in scaling.describe(summary, ref_label)))
+    st.markdown("\n".join(f"- {line}" for line in describe(summary, ref_label)))
 
 
 st.title("Scaling analysis")
@@ -71,8 +87,8 @@ st.caption(
 )
 
 try:
-    paper = scaling.read_sweep(PAPER_SWEEP, name="paper appendix sweep")
-    paper_main = scaling.load_reference(PAPER_MAIN, "Standard BC")
+    paper = read_sweep(PAPER_SWEEP, name="paper appendix sweep")
+    paper_main = load_reference(PAPER_MAIN, "Standard BC")
 except TapError as err:
     st.error(str(err))
     st.stop()
@@ -80,7 +96,7 @@ except TapError as err:
 sweeps: list[tuple[str, str, pd.DataFrame, pd.Series | None]] = [
     ("paper", "Paper (appendix sweep, SIMPLER WidowX)", paper, paper_main)
 ]
-own_files = scaling.find_sweeps(workspace_dir())
+own_files = find_sweeps(workspace_dir())
 if not own_files:
     st.info(
         "No own sweep yet: nothing in the workspace's `sweeps/` folder. Run "
@@ -90,24 +106,24 @@ if not own_files:
 else:
     chosen = st.selectbox("Own sweep", own_files, format_func=lambda p: p.name, key="own_sweep")
     try:
-        sweeps.append(("own", f"Own sweep ({chosen.name})", scaling.read_sweep(chosen), None))
+        sweeps.append(("own", f"Own sweep ({chosen.name})", read_sweep(chosen), None))
     except TapError as err:
         st.error(str(err))
 
 upload = st.file_uploader("Compare another sweep CSV (same columns)", type=["csv"])
 if upload is not None:
     try:
-        df = scaling.read_sweep(upload.getvalue(), name=upload.name)
+        df = read_sweep(upload.getvalue(), name=upload.name)
         sweeps.append(("upload", f"Uploaded ({upload.name})", df, None))
     except TapError as err:
         st.error(str(err))
 
-options = list(dict.fromkeys(m for _, _, df, _ in sweeps for m in scaling.metric_columns(df)))
+options = list(dict.fromkeys(m for _, _, df, _ in sweeps for m in metric_columns(df)))
 metric = st.selectbox(
     "Metric",
     options,
     index=options.index("avg_all"),
-    format_func=scaling.metric_label,
+    format_func=metric_label,
     key="metric",
 )
 

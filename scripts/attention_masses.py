@@ -7,7 +7,7 @@ first 6 with segmentation of each real-world task), as the README reports them:
 import sys
 
 from tap_core import checkpoint
-from tap_core.analysis import attention
+from tap_core.attention.regions import measure_episode, pointing_summary, summarize_masses
 from tap_core.data.episode import list_episodes, read_episode, read_meta
 
 TASKS = ("put_carrot_on_plate", "push_pumpkin_left")
@@ -25,12 +25,12 @@ def main(root: str) -> None:
             picked[meta["task"]].append(path)
     records, segs = [], []
     for path in (p for paths in picked.values() for p in paths):
-        found, seg = attention.measure_episode(models, read_episode(path), path.name)
+        found, seg = measure_episode(models, read_episode(path), path.name)
         records += found
         segs.append(seg)
     print(sum(len(s) for s in segs), "frames of", sum(map(len, picked.values())), "episodes")
-    print(attention.summarize_masses(records, segs).round(4).to_string())
-    print(attention.pointing_summary(records).round(4).to_string())
+    print(summarize_masses(records, segs).round(4).to_string())
+    print(pointing_summary(records).round(4).to_string())
 
 
 if __name__ == "__main__":

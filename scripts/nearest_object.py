@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tap_core.analysis.trace import load_trace
+from tap_core.data.trace import load_trace
 
 
 def main(folder: str, target: str = "carrot", skip: tuple[str, ...] = ("plate",)) -> None:

@@ -10,14 +10,16 @@ import dataclasses
 import hashlib
 import json
 import os
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from tap_core.errors import CheckpointError
-from tap_core.model import TapConfig, TapPolicy, Vocabulary
+from tap_core.model import Stage, TapConfig, TapPolicy, Vocabulary
 
 FORMAT = "tap-checkpoint"
 VERSION = 1
@@ -116,7 +118,11 @@ def load(path: str | os.PathLike, config: TapConfig | None = None,
             f"{unexpected[:5]}, wrong shapes {wrong[:5]}"
         )
     policy.load_state_dict(state)
-    policy.stage = meta.get("stage", "untrained")
+    try:
+        policy.stage = Stage(meta.get("stage", Stage.UNTRAINED))
+    except ValueError:
+        raise CheckpointError(f"{paths(path)[1]}: unknown stage {meta.get('stage')!r}; allowed: "
+                              f"{', '.join(s.value for s in Stage)}") from None
     policy.provenance = meta.get("provenance", {})
     return policy.eval()
 
@@ -140,3 +146,56 @@ def _looks_pickled(path: Path) -> bool:
 
 
 __all__ = ["save", "load", "read_sidecar", "paths"]
+
+
+# ----------------------------------------------------------------------------- workspace
+class Role(NamedTuple):
+    """One of the three checkpoints the pages compare."""
+
+    stage: Stage  # the sidecar's stage
+    word: str  # what the file name contains
+    goal: str  # what the policy reads beside o_t: "next_obs" or "instruction"
+
+
+ROLES = {
+    "stage1": Role(Stage.INVERSE_DYNAMICS, "stage1", "next_obs"),
+    "stage2": Role(Stage.BEHAVIOR_CLONING, "stage2", "instruction"),
+    "bc": Role(Stage.BEHAVIOR_CLONING, "bc", "instruction"),
+}
+
+
+@dataclass
+class CheckpointEntry:
+    """A checkpoint found in the workspace: its weights path, path relative to the root, stage."""
+
+    path: Path
+    rel: str
+    stage: str
+
+
+def find_checkpoints(root: Path) -> list[CheckpointEntry]:
+    """Every readable TAP checkpoint (safetensors + sidecar) under `root`, sorted by path."""
+    found = []
+    for weights in sorted(Path(root).rglob("*.safetensors")):
+        if weights.name.startswith("."):
+            continue
+        try:
+            stage = read_sidecar(weights).get("stage", "untrained")
+        except CheckpointError:
+            continue
+        found.append(CheckpointEntry(weights, str(weights.relative_to(root)), stage))
+    return found
+
+
+def default_checkpoints(root: Path, found: Sequence[CheckpointEntry] | None = None
+                        ) -> dict[str, CheckpointEntry | None]:
+    """The fixtures' Stage 1 / Stage 2 / BC checkpoints in the workspace's `checkpoints/` folder:
+    sidecar stage and a name containing 'stage1', 'stage2' or 'bc' ('final' preferred)."""
+    found = find_checkpoints(root) if found is None else found
+    out: dict[str, CheckpointEntry | None] = {}
+    for name, role in ROLES.items():
+        hits = [c for c in found if c.rel.startswith("checkpoints") and c.stage == role.stage
+                and role.word in c.rel.lower()]
+        hits.sort(key=lambda c: ("final" not in c.path.name, len(c.rel), c.rel))
+        out[name] = hits[0] if hits else None
+    return out

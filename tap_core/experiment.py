@@ -10,29 +10,29 @@ the workbench pages need into fixtures/.
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from tap_core.analysis.evaluate import (
+from tap_core.errors import ConfigError
+from tap_core.evaluation.protocol import (
     EXPERT,
     PAPER_SCENARIOS,
     REAL_WORLD_TASKS,
     SIMPLER_TASKS,
     EvalConfig,
-    evaluate,
-    format_tables,
-    real_world_table,
-    simpler_table,
 )
-from tap_core.errors import ConfigError
+from tap_core.evaluation.runner import evaluate
+from tap_core.evaluation.tables import format_tables, real_world_table, simpler_table
+from tap_core.model import Stage
 from tap_core.parallel import process_pool
 from tap_core.train import TrainConfig, train
 
 TARGET_TASKS = tuple(dict.fromkeys(REAL_WORLD_TASKS + SIMPLER_TASKS))
+
+
 OTHER_TASKS = ("push_pumpkin_right", "lift_block", "put_carrot_in_basket")
 
 
@@ -53,7 +53,6 @@ class Scale:
     eval_every: int = 1000  # checkpoint / validation interval
     batch_size: int = 64  # training batch
     augment: bool = True  # random shift + colour jitter in all three stages (Stage 1 gives
-    # both frames of a pair the same one)
 
 
 SCALES = {
@@ -115,14 +114,14 @@ def train_models(exp: Experiment) -> dict[str, str]:
     throughput of one after the other with 2 threads each)."""
     data, runs = exp.root / "data", exp.root / "runs"
     common = dict(seed=exp.seed, eval_every=exp.s.eval_every, batch_size=exp.s.batch_size)
-    stage1 = TrainConfig(stage="inverse_dynamics", out=str(runs / "stage1"),
+    stage1 = TrainConfig(stage=Stage.INVERSE_DYNAMICS, out=str(runs / "stage1"),
                          data=[str(data / "play"), str(data / "other_task")],
                          steps=exp.s.stage1_steps, augment=exp.s.augment, **common)
     policy = dict(data=[str(data / "expert")], steps=exp.s.stage2_steps, augment=exp.s.augment,
                   **common)
-    stage2 = TrainConfig(stage="behavior_cloning", out=str(runs / "stage2"),
+    stage2 = TrainConfig(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "stage2"),
                          init_from=str(runs / "stage1" / "final.safetensors"), **policy)
-    bc = TrainConfig(stage="behavior_cloning", out=str(runs / "bc"), **policy)
+    bc = TrainConfig(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "bc"), **policy)
     _train_all(exp, {"stage1": stage1}, workers=1)
     _train_all(exp, {"stage2": stage2, "bc": bc}, workers=exp.workers)
     return {name: str(Path(cfg.out) / "final.safetensors")
@@ -193,6 +192,8 @@ def run(exp: Experiment) -> dict:
 
 # ----------------------------------------------------------------------------- fixtures
 FIXTURE_CHECKPOINTS = ("stage1", "stage2", "bc")  # runs/<name>/final -> checkpoints/<name>
+
+
 FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
                   "standard_bc": "checkpoints/bc.safetensors"}
 
@@ -236,24 +237,3 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
             shutil.copytree(ep, samples / "episodes" / ep.name)
     shutil.copy2(exp.root / "experiment.json", dest / "experiment.json")
     print(f"[experiment] fixtures exported to {dest}: {sorted(picked)}")
-
-
-# ----------------------------------------------------------------------------- CLI
-def _cmd(args: argparse.Namespace) -> int:
-    exp = Experiment(scale=args.scale, out=args.out, workers=args.workers, seed=args.seed)
-    if not args.export_only:
-        run(exp)
-    if args.export_fixtures:
-        export_fixtures(exp, Path(args.export_fixtures))
-    return 0
-
-
-def add_cli(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("experiment", help="collect, train Stage 1 / Stage 2 / BC, evaluate")
-    p.add_argument("--scale", choices=sorted(SCALES), default="smoke")
-    p.add_argument("--out", default="runs/experiment", help="output folder (resumable)")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--export-fixtures", metavar="DIR", help="then copy the fixtures into DIR")
-    p.add_argument("--export-only", action="store_true", help="only export an existing run")
-    p.set_defaults(func=_cmd)

@@ -62,7 +62,7 @@ def results_stores(root: Path) -> list[Path]:
 def _is_tap_store(path: Path) -> bool:
     import sqlite3
 
-    from tap_core.analysis.labels import meta_table
+    from tap_core.store import meta_table
 
     try:
         with contextlib.closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro",
@@ -75,8 +75,8 @@ def _is_tap_store(path: Path) -> bool:
 
 def results_summary(store: Path) -> pd.DataFrame:
     """Episodes, success and partial rates (percent) per model and task of a results store."""
-    from tap_core.analysis.labels import LabelStore
     from tap_core.errors import TapError
+    from tap_core.store import LabelStore
 
     empty = pd.DataFrame(columns=["model", "task", "episodes", "success %", "partial %"])
     try:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from enum import Enum
 
 import torch
 from torch import nn
@@ -24,7 +25,22 @@ from torch import nn
 from tap_core.errors import ConfigError
 
 ACTION_DIM = 7
+ACTION_NAMES = ("dx", "dy", "dz", "rx", "ry", "rz", "gripper")  # a_t's dimensions, in order
 PAD, UNK = "<pad>", "<unk>"
+
+
+class Stage(str, Enum):
+    """What a policy was trained for: Stage 1 predicts a_t from (o_t, o_{t+1}), Stage 2 and
+    Standard BC predict a_t from (o_t, instruction)."""
+
+    UNTRAINED = "untrained"
+    INVERSE_DYNAMICS = "inverse_dynamics"  # Stage 1
+    BEHAVIOR_CLONING = "behavior_cloning"  # Stage 2 and Standard BC
+
+    def __str__(self) -> str:
+        return self.value
+
+
 SEGMENTS = ("observation", "goal_frame", "goal_instruction", "readout")
 
 
@@ -294,7 +310,7 @@ class TapPolicy(nn.Module):
         super().__init__()
         self.cfg = cfg or TapConfig()
         self.vocab = vocab or Vocabulary()
-        self.stage = "untrained"  # "inverse_dynamics" or "behavior_cloning" once trained
+        self.stage = Stage.UNTRAINED
         self.phi = VisionEncoder(self.cfg)
         self.psi = InstructionEncoder(self.cfg)
         self.f_theta = Backbone(self.cfg)

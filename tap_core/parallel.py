@@ -64,3 +64,18 @@ def process_pool(workers: int, initializer: Callable[[], None] | None = None
 
 def _noop() -> None:
     return None
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run a block with `n` intra-op threads, then restore the previous setting. One thread
+    suits single-frame attribution at 128x128 on a shared machine: little parallel work per
+    op, and an oversubscribed thread pool can be ten times slower."""
+    import torch  # heavy: only callers that attribute or train pay for it
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(n)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -11,7 +11,6 @@ exactly the batches the uninterrupted run would have seen.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -33,16 +32,16 @@ from tap_core.data.datasets import (
     split_episodes,
 )
 from tap_core.errors import ConfigError, DataError
-from tap_core.model import TapConfig, TapPolicy, Vocabulary, action_bounds
+from tap_core.model import Stage, TapConfig, TapPolicy, Vocabulary, action_bounds
 
-STAGES = ("inverse_dynamics", "behavior_cloning")
+STAGES = (Stage.INVERSE_DYNAMICS, Stage.BEHAVIOR_CLONING)  # what `tap train --stage` accepts
 
 
 @dataclass
 class TrainConfig:
     """One training run (Stage 1, Stage 2 or Standard BC)."""
 
-    stage: str = "inverse_dynamics"  # inverse_dynamics (Stage 1) | behavior_cloning
+    stage: Stage = Stage.INVERSE_DYNAMICS  # inverse_dynamics (Stage 1) | behavior_cloning
     data: list[str] = field(default_factory=list)  # dataset roots (folders holding episodes/)
     out: str = "runs/train"  # output folder: checkpoints, metrics.jsonl, resume state
     steps: int = 1000  # optimiser steps
@@ -65,8 +64,10 @@ class TrainConfig:
     control_hz: float = 5.0  # episodes must be at this control rate
 
     def __post_init__(self) -> None:
-        if self.stage not in STAGES:
-            raise ConfigError(f"stage must be one of {STAGES}, got {self.stage!r}")
+        if self.stage not in [s.value for s in STAGES]:
+            allowed = ", ".join(s.value for s in STAGES)
+            raise ConfigError(f"stage must be one of {allowed}, got {self.stage!r}")
+        self.stage = Stage(self.stage)
         if not self.data:
             raise ConfigError("data: give at least one dataset folder")
         for name in ("steps", "batch_size", "eval_every", "val_samples"):
@@ -78,7 +79,7 @@ class TrainConfig:
             raise ConfigError(f"warmup_ratio must be in [0, 1), got {self.warmup_ratio}")
         if not 0 <= self.val_fraction < 1:
             raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
-        if self.freeze_encoder and self.stage != "inverse_dynamics":
+        if self.freeze_encoder and self.stage != Stage.INVERSE_DYNAMICS:
             raise ConfigError("freeze_encoder is a Stage 1 (inverse_dynamics) option")
         self.betas = tuple(self.betas)
         self.data = [str(d) for d in self.data]
@@ -87,7 +88,7 @@ class TrainConfig:
 # ----------------------------------------------------------------------------- data
 def build_datasets(cfg: TrainConfig, image_size: int):
     """(train, val or None, full) datasets of the stage; full carries the skip report."""
-    kind = InverseDynamicsDataset if cfg.stage == "inverse_dynamics" else BehaviorCloningDataset
+    kind = InverseDynamicsDataset if cfg.stage == Stage.INVERSE_DYNAMICS else BehaviorCloningDataset
     full = kind(cfg.data, image_size=image_size, control_hz=cfg.control_hz)
     train_eps, val_eps = split_episodes(full.episodes, cfg.val_fraction, cfg.seed)
     train = kind(cfg.data, image_size=image_size, control_hz=cfg.control_hz, episodes=train_eps)
@@ -95,12 +96,12 @@ def build_datasets(cfg: TrainConfig, image_size: int):
     return train, val, full
 
 
-def get_batch(ds, indices: np.ndarray, stage: str):
+def get_batch(ds, indices: np.ndarray, stage: Stage):
     """Stack items into (obs, goal, actions); frames as float in [0, 1], (B, 3, H, W)."""
     items = [ds[int(i)] for i in indices]
     obs = torch.stack([it[0] for it in items]).permute(0, 3, 1, 2).float().div_(255.0)
     actions = torch.stack([it[2] for it in items])
-    if stage == "inverse_dynamics":
+    if stage == Stage.INVERSE_DYNAMICS:
         goal = torch.stack([it[1] for it in items]).permute(0, 3, 1, 2).float().div_(255.0)
     else:
         goal = [it[1] for it in items]
@@ -120,10 +121,10 @@ def augment(frames: torch.Tensor, generator: torch.Generator, pad: int = 4) -> t
     return ((out - mean) * contrast + mean * brightness).clamp(0, 1)
 
 
-def augment_batch(obs, goal, stage: str, generator: torch.Generator):
+def augment_batch(obs, goal, stage: Stage, generator: torch.Generator):
     """Augment a batch's frames. Stage 1 gives both frames of a pair one shift and jitter:
     independent shifts would fake motion that the inverse-dynamics target does not contain."""
-    if stage == "inverse_dynamics":
+    if stage == Stage.INVERSE_DYNAMICS:
         return augment(torch.cat([obs, goal], dim=1), generator).chunk(2, dim=1)
     return augment(obs, generator), goal
 
@@ -141,7 +142,7 @@ def build_policy(cfg: TrainConfig, train_ds) -> TapPolicy:
         policy.train()
     else:
         policy = TapPolicy(TapConfig(**cfg.model))
-    if cfg.stage == "behavior_cloning":
+    if cfg.stage == Stage.BEHAVIOR_CLONING:
         words = policy.vocab.words[2:] + [
             w for w in Vocabulary.build(train_ds.instructions(), 10**6).words[2:]
             if w not in policy.vocab.index
@@ -151,7 +152,7 @@ def build_policy(cfg: TrainConfig, train_ds) -> TapPolicy:
     policy.action_low.copy_(low)
     policy.action_high.copy_(high)
     policy.stage = cfg.stage
-    if cfg.stage == "inverse_dynamics":
+    if cfg.stage == Stage.INVERSE_DYNAMICS:
         policy.psi.requires_grad_(False)  # no instruction in Stage 1 (and DDP wants every
         # trainable parameter to receive a gradient)
     if cfg.freeze_encoder:
@@ -168,10 +169,10 @@ def lr_at(cfg: TrainConfig, step: int) -> float:
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
 
-def compute_loss(policy, obs, goal, actions, stage: str) -> torch.Tensor:
+def compute_loss(policy, obs, goal, actions, stage: Stage) -> torch.Tensor:
     """MSE in normalised action space."""
     base = getattr(policy, "module", policy)  # unwrap DDP
-    if stage == "inverse_dynamics":
+    if stage == Stage.INVERSE_DYNAMICS:
         pred = policy(obs, next_obs=goal)
     else:
         pred = policy(obs, instruction_ids=base.encode_instruction(goal))
@@ -323,84 +324,3 @@ def _provenance(cfg, full, train_ds, val_ds, world_size: int) -> dict:
 def train(cfg: TrainConfig, progress: bool = True) -> Path:
     """Train and return the final checkpoint path."""
     return run_training(cfg, progress)[1]
-
-
-# ----------------------------------------------------------------------------- CLI
-def _cmd(args: argparse.Namespace) -> int:
-    model = json.loads(args.model_config) if args.model_config else {}
-    cfg = TrainConfig(
-        stage=args.stage, data=args.data, out=args.out, steps=args.steps,
-        batch_size=args.batch_size, lr=args.lr, seed=args.seed, eval_every=args.eval_every,
-        init_from=args.init_from, resume=args.resume, bf16=args.bf16,
-        freeze_encoder=args.freeze_encoder, augment=args.augment, model=model,
-        val_fraction=args.val_fraction,
-    )
-    path = train(cfg)
-    print(f"[train] final checkpoint: {path}")
-    return 0
-
-
-def add_cli(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train Stage 1 (inverse_dynamics) or Stage 2 / BC")
-    p.add_argument("--stage", choices=STAGES, required=True)
-    p.add_argument("--data", nargs="+", required=True, help="dataset folders (holding episodes/)")
-    p.add_argument("--init-from", help="checkpoint to start from (Stage 2: the Stage 1 one)")
-    p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--eval-every", type=int, default=250, help="K: validate + checkpoint")
-    p.add_argument("--val-fraction", type=float, default=0.1)
-    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
-    p.add_argument("--bf16", action="store_true", help="bf16 autocast")
-    p.add_argument("--freeze-encoder", action="store_true", help="Stage 1: keep phi fixed")
-    p.add_argument("--augment", action="store_true", help="random shift + colour jitter")
-    p.add_argument("--model-config", help='TapConfig overrides as JSON, e.g. \'{"d_model": 96}\'')
-    p.set_defaults(func=_cmd)
-
-
-# ----------------------------------------------------------------------------- bench
-def bench(args: argparse.Namespace) -> dict[str, float]:
-    """train.samples_per_s (Stage 1, default config, batch 64), FLOPs, peak fraction."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    torch.manual_seed(0)
-    policy = TapPolicy(TapConfig())
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=0.05)
-    b, size = 64, policy.cfg.image_size
-    obs, nxt, act = torch.rand(b, 3, size, size), torch.rand(b, 3, size, size), torch.rand(b, 7)
-
-    def step():
-        loss = torch.nn.functional.mse_loss(policy(obs, next_obs=nxt), act)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-        opt.step()
-
-    with FlopCounterMode(display=False) as counter:
-        loss = torch.nn.functional.mse_loss(policy(obs, next_obs=nxt), act)
-        loss.backward()
-    flops_per_sample = counter.get_total_flops() / b
-    for _ in range(3):
-        step()
-    n = 5 if args.quick else 20
-    t0 = time.perf_counter()
-    for _ in range(n):
-        step()
-    samples_per_s = n * b / (time.perf_counter() - t0)
-    a, c = torch.rand(1024, 1024), torch.rand(1024, 1024)
-    for _ in range(3):
-        a @ c
-    reps = 10 if args.quick else 30
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        a @ c
-    matmul_flops = reps * 2 * 1024**3 / (time.perf_counter() - t0)
-    return {
-        "train.samples_per_s": samples_per_s,
-        "train.flops_per_sample": flops_per_sample,
-        "train.achieved_gflops": flops_per_sample * samples_per_s / 1e9,
-        "train.matmul_gflops": matmul_flops / 1e9,
-        "train.peak_fraction": flops_per_sample * samples_per_s / matmul_flops,
-    }

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tap_core.analysis.labels import LabelStore
-from tap_core.analysis.suggest import suggest
-from tap_core.analysis.trace import Trace, save_trace
+from tap_core.data.trace import Trace, save_trace
+from tap_core.failures.suggest import suggest
+from tap_core.store import LabelStore
 
 DT = 0.2  # 5 Hz
 HOME = np.array([0.30, 0.0, 0.20])

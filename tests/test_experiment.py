@@ -7,19 +7,12 @@ import pandas as pd
 import pytest
 
 from tap_core import checkpoint
-from tap_core.analysis.evaluate import (
-    EXPERT,
-    EvalConfig,
-    parse_models,
-    plan_jobs,
-    real_world_table,
-    simpler_table,
-    wilson,
-)
-from tap_core.analysis.labels import LabelStore
 from tap_core.cli import main
 from tap_core.errors import ConfigError
+from tap_core.evaluation.protocol import EXPERT, EvalConfig, parse_models, plan_jobs
+from tap_core.evaluation.tables import real_world_table, simpler_table, wilson
 from tap_core.experiment import Experiment, _train_all
+from tap_core.store import LabelStore
 from tap_core.train import TrainConfig
 from tests.conftest import SMALL_MODEL
 

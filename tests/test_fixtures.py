@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from tap_core import checkpoint
-from tap_core.analysis.labels import LabelStore
-from tap_core.analysis.trace import load_trace
 from tap_core.data.episode import list_episodes, read_episode
+from tap_core.data.trace import load_trace
+from tap_core.store import LabelStore
 from tap_core.video import read_mp4
 from tap_core.workspace import FIXTURES
 

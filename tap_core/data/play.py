@@ -45,7 +45,11 @@ from tap_core.errors import ConfigError
 # to [0.45, 0.25, 0.30]. The floor is raised to the sim controller's 0.008 m (finger pads
 # clear the table), so the controller never clips a play target.
 B_LOW = (0.10, -0.20, 0.008)
+
+
 B_HIGH = (0.45, 0.25, 0.30)
+
+
 WAYPOINT_BATCH = 8  # waypoints sampled at a time while planning an episode
 
 
@@ -664,35 +668,3 @@ def _warm_worker(seconds: float) -> int:
     make_env(sorted(play_scenes(PlayConfig()))[0], control_hz=25.0).close()
     time.sleep(seconds)
     return os.getpid()
-
-
-def bench(args) -> dict[str, float]:
-    """`play.robot_hours_per_hour`: robot-hours of 25 Hz play (recorded, downsampled and
-    written at 5 Hz) generated per wall-clock hour with args.workers worker processes.
-
-    Workers are started and warmed up (sim imported, GL context made) before the clock
-    starts, as their start-up is negligible over a real collection of hours."""
-    import tempfile
-    import time
-
-    from tap_core.data.collect import plan_play
-    from tap_core.parallel import process_pool
-
-    workers = max(1, int(getattr(args, "workers", 1)))
-    per_session = 2 if getattr(args, "quick", False) else 6
-    cfg = PlayConfig(reset_every=per_session)
-    hours = 2 * workers * per_session * cfg.episode_seconds / 3600
-    with tempfile.TemporaryDirectory() as out:
-        jobs = plan_play(hours, 0, cfg, play_scenes(cfg))
-        with process_pool(workers) as pool:
-            list(pool.map(_warm_worker, [1.0] * workers))
-            t0 = time.perf_counter()
-            futures = [pool.submit(run_session, j, cfg, 0, out, NullProgress()) for j in jobs]
-            stats = [ep for f in futures for ep in f.result()]
-            wall = time.perf_counter() - t0
-    robot = sum(s["robot_seconds"] for s in stats)
-    return {
-        "play.robot_hours_per_hour": robot / wall,
-        "play.workers": float(workers),
-        "play.contact_share": float(np.mean([s["contact_share"] for s in stats])),
-    }

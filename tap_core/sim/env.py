@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from importlib import resources
-from typing import Any
+from typing import Any, NamedTuple
 
 import mujoco
 import numpy as np
@@ -84,6 +84,17 @@ class StepInfo:
 def _load_spec() -> mujoco.MjSpec:
     path = resources.files("tap_core.sim") / "assets" / "scene.xml"
     return mujoco.MjSpec.from_file(str(path))
+
+
+class OwnerCodes(NamedTuple):
+    """Integer owner codes of a scene's geoms for vectorised contact scans: objects take
+    0..k-1 in `Env.obj_names` order, these follow them."""
+
+    robot: int
+    left_pad: int
+    right_pad: int
+    table: int
+    nothing: int
 
 
 class Env:
@@ -188,10 +199,12 @@ class Env:
         # left pad, right pad, table, nothing.
         self.obj_names = list(self.roles)
         k = len(self.obj_names)
-        special = {"robot": k, "left_pad": k + 1, "right_pad": k + 2, "table": k + 3, "": k + 4}
+        self.codes = c = OwnerCodes(*range(k, k + len(OwnerCodes._fields)))
+        special = {"robot": c.robot, "left_pad": c.left_pad, "right_pad": c.right_pad,
+                   "table": c.table, "": c.nothing}
         index = {n: i for i, n in enumerate(self.obj_names)}
-        self.geom_code = np.array([index.get(o, special.get(o, k + 4)) for o in self.geom_owner],
-                                  dtype=np.int64)
+        self.geom_code = np.array([index.get(o, special.get(o, c.nothing))
+                                   for o in self.geom_owner], dtype=np.int64)
         self.code_labels = [*self.obj_names, "robot", "robot", "robot", "table", ""]
         self.ee_site = m.site("ee").id
         self.left_body = m.body("left_finger_link").id
@@ -262,8 +275,8 @@ class Env:
     def _robot_touches(self) -> set[str]:
         """Objects the robot touches now (cheap: used between substep chunks)."""
         codes = self._contact_codes()
-        k = len(self.obj_names)
-        robot = (codes >= k) & (codes <= k + 2)
+        k, c = len(self.obj_names), self.codes
+        robot = (codes >= c.robot) & (codes <= c.right_pad)
         hit = codes[robot[:, ::-1] & (codes < k)]
         return {self.obj_names[i] for i in hit.tolist()}
 
@@ -271,7 +284,7 @@ class Env:
         """Refresh `contacts` (what touches each object) and `finger_contacts` (SIMPLER's
         grasp test: a pad touches the object with the normal within 60 deg of its closing
         direction)."""
-        names, labels, k = self.obj_names, self.code_labels, len(self.obj_names)
+        names, labels, k, c = self.obj_names, self.code_labels, len(self.obj_names), self.codes
         contacts: dict[str, set[str]] = {n: set() for n in names}
         left = dict.fromkeys(names, False)
         right = dict.fromkeys(names, False)
@@ -281,7 +294,7 @@ class Env:
                 contacts[names[a]].add(labels[b])
             if b < k and labels[a]:
                 contacts[names[b]].add(labels[a])
-        pad_rows = np.nonzero(((codes == k + 1) | (codes == k + 2)).any(1)
+        pad_rows = np.nonzero(((codes == c.left_pad) | (codes == c.right_pad)).any(1)
                               & (codes < k).any(1))[0]
         if len(pad_rows):
             ee_y = self.data.site_xmat[self.ee_site].reshape(3, 3)[:, 1]
@@ -291,9 +304,9 @@ class Env:
                 # the normal points from geom1 to geom2; make it point from the pad to the object
                 normal = frames[i, :3] * (1.0 if a >= k else -1.0)
                 obj, pad = (names[b], a) if a >= k else (names[a], b)
-                closing = -ee_y if pad == k + 1 else ee_y
+                closing = -ee_y if pad == c.left_pad else ee_y
                 if float(normal @ closing) >= 0.5:
-                    (left if pad == k + 1 else right)[obj] = True
+                    (left if pad == c.left_pad else right)[obj] = True
         self.contacts = contacts
         self.finger_contacts = {n: (left[n], right[n]) for n in names}
 

@@ -8,6 +8,8 @@ and multisampling are off (they dominate software-rendering cost).
 
 from __future__ import annotations
 
+import os
+
 import mujoco
 import numpy as np
 from mujoco import gl_context
@@ -89,3 +91,16 @@ class FrameRenderer:
             self.close()
         except Exception:  # noqa: BLE001 - interpreter shutdown may have freed GL already
             pass
+
+
+def release_gl() -> None:
+    """Unbind this thread's EGL context: a cached scene is rendered from whichever thread runs
+    the next Streamlit rerun, and EGL refuses a context still current on another thread."""
+    if os.environ.get("MUJOCO_GL", "").lower() != "egl":
+        return
+    from mujoco import egl
+    from OpenGL import EGL
+
+    if egl.EGL_DISPLAY is not None:
+        EGL.eglMakeCurrent(egl.EGL_DISPLAY, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE,
+                           EGL.EGL_NO_CONTEXT)

@@ -1,0 +1,219 @@
+"""Attention figures for papers and for looking: the frame | Stage 1 | Stage 2 (| BC) grid as
+PNG (300 dpi), PDF or SVG, the region-mass chart, an attention-over-time MP4 (H.264) and a
+Rerun recording (.rrd) with frames, maps, actions and the EE pose on one timeline."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import seaborn as sns
+from matplotlib.figure import Figure
+
+from tap_core.attention.gradcam import AttentionConfig, attend, normalise_maps
+from tap_core.attention.regions import region_masses
+from tap_core.data.episode import Episode, list_episodes, read_episode
+from tap_core.errors import AnalysisError, DataError
+from tap_core.model import ACTION_NAMES, TapPolicy
+from tap_core.plotting import CMAP, overlay
+from tap_core.sim import CATEGORIES
+from tap_core.video import mp4_bytes
+
+
+@dataclass
+class GridRow:
+    """One row of the attention grid: a frame and one raw map per compared model."""
+
+    label: str  # row title (episode and frame, or the domain)
+    frame: np.ndarray  # (H, W, 3) uint8
+    maps: list[np.ndarray]  # (H, W) raw maps, in the order of the grid's model columns
+
+
+# ----------------------------------------------------------------------------- grid
+def attention_grid(
+    rows: Sequence[GridRow], models: Sequence[str], normalisation: str = "shared",
+    alpha: float = 0.6, cmap: str = CMAP, cell_inches: float = 1.6,
+) -> Figure:
+    """Rows of (frame | one overlay per model) with a colour bar per row.
+
+    'shared' scales the maps of a row by one maximum (the colour bar shows raw values);
+    'per_map' scales each by its own (the bar then reads 0..1 of each map's maximum)."""
+    if not rows:
+        raise AnalysisError("the attention grid needs at least one row")
+    if any(len(r.maps) != len(models) for r in rows):
+        raise AnalysisError(f"each row needs one map per model column ({len(models)})")
+    n_cols = len(models) + 1
+    fig = Figure(figsize=(cell_inches * n_cols + 0.6, cell_inches * len(rows) + 0.3),
+                 layout="constrained")
+    axes = fig.subplots(len(rows), n_cols, squeeze=False)
+    for i, row in enumerate(rows):
+        scaled = normalise_maps(row.maps, normalisation)
+        top = max(float(m.max()) for m in row.maps) if normalisation == "shared" else 1.0
+        axes[i, 0].imshow(row.frame)
+        axes[i, 0].set_ylabel(row.label, fontsize=7)
+        image = None
+        for j, cam in enumerate(scaled, start=1):
+            axes[i, j].imshow(row.frame)
+            image = axes[i, j].imshow(cam * top, cmap=cmap, alpha=alpha * np.sqrt(cam),
+                                      vmin=0.0, vmax=top if top > 0 else 1.0)
+        bar = fig.colorbar(image, ax=axes[i, :].tolist(), shrink=0.85, pad=0.01)
+        bar.ax.tick_params(labelsize=6)
+        bar.set_label("Grad-CAM (raw)" if normalisation == "shared" else "share of map max",
+                      fontsize=6)
+    for j, title in enumerate(["frame", *models]):
+        axes[0, j].set_title(title, fontsize=8)
+    for ax in axes.ravel():
+        ax.set_xticks([])
+        ax.set_yticks([])
+    return fig
+
+
+def region_mass_figure(summary: pd.DataFrame) -> Figure:
+    """Mean share per category and model with bootstrap 95% intervals; chance as black ticks."""
+    if summary.empty:
+        raise AnalysisError("no region masses to plot (no frame had a non-empty map)")
+    fig = Figure(figsize=(7.0, 3.0), layout="constrained")
+    ax = fig.subplots()
+    order = list(CATEGORIES)
+    models = list(dict.fromkeys(summary["model"]))
+    sns.barplot(summary, x="category", y="share", hue="model", order=order, hue_order=models,
+                ax=ax, errorbar=None)
+    width = 0.8 / len(models)
+    for k, model in enumerate(models):
+        part = summary[summary["model"] == model].set_index("category").reindex(order)
+        xs = np.arange(len(order)) - 0.4 + width * (k + 0.5)
+        ax.errorbar(xs, part["share"], yerr=[part["share"] - part["lo"], part["hi"] - part["share"]],
+                    fmt="none", ecolor="0.2", capsize=2, lw=0.8)
+    chance = summary.drop_duplicates("category").set_index("category").reindex(order)["chance"]
+    ax.scatter(np.arange(len(order)), chance, marker="_", s=300, color="black", zorder=3,
+               label="chance (pixel share)")
+    ax.set_ylabel("share of attention")
+    ax.set_xlabel("")
+    ax.legend(fontsize=7)
+    return fig
+
+
+# ----------------------------------------------------------------------------- over time
+def episode_maps(
+    models: dict[str, TapPolicy], episode: Episode, *, instruction: str | None = None,
+    config: AttentionConfig | None = None, kinds: dict[str, str] | None = None,
+) -> dict[str, np.ndarray]:
+    """Maps (T, H, W) of every model on every frame that has a next frame."""
+    frames = range(episode.num_steps)
+    return {name: attend(p, episode, frames, instruction=instruction,
+                                   kind=(kinds or {}).get(name), config=config)
+            for name, p in models.items()}
+
+
+def attention_video(
+    frames: np.ndarray, maps: dict[str, np.ndarray], fps: float = 5.0, scale: int = 2,
+    normalisation: str = "shared",
+) -> bytes:
+    """MP4 (H.264, yuv420p) of frame | overlay per model, side by side over time."""
+    if not maps:
+        raise AnalysisError("the video needs the maps of at least one model")
+    n = min(len(m) for m in maps.values())
+    if n == 0 or len(frames) < n:
+        raise AnalysisError(f"{len(frames)} frames for {n} maps")
+    names = list(maps)
+    stacks = [np.asarray(maps[k][:n]) for k in names]
+    if normalisation == "shared":  # one scale over every model and frame
+        stacks = normalise_maps(stacks, "shared")
+    strips = []
+    for t in range(n):
+        cams = [s[t] for s in stacks]
+        if normalisation != "shared":
+            cams = normalise_maps(cams, normalisation)
+        tiles = [np.asarray(frames[t])] + [overlay(np.asarray(frames[t]), c) for c in cams]
+        strip = np.concatenate(tiles, axis=1).repeat(scale, 0).repeat(scale, 1)
+        strips.append(_pad16(strip))
+    return mp4_bytes(np.stack(strips), fps=fps)
+
+
+def _pad16(img: np.ndarray) -> np.ndarray:
+    h, w = img.shape[:2]
+    return np.pad(img, ((0, -h % 16), (0, -w % 16), (0, 0)))
+
+
+def rerun_recording(
+    episode: Episode, maps: dict[str, np.ndarray], application_id: str = "tap_attention",
+) -> bytes:
+    """A Rerun .rrd: frames, colourised maps, region masses, actions and the EE pose per step
+    on the `step` timeline (and `time` in seconds). Open with `rerun file.rrd`."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(application_id)
+    stream = rec.memory_recording()
+    frames = np.asarray(episode.frames)
+    scaled = dict(zip(maps, normalise_maps(list(maps.values()), "shared"), strict=True))
+    seg = None if episode.seg is None else np.asarray(episode.seg)
+    for t in range(min(len(m) for m in maps.values())):
+        rec.set_time("step", sequence=t)
+        rec.set_time("time", duration=t / episode.control_hz)
+        rec.log("camera/frame", rr.Image(frames[t]))
+        for name, cam in scaled.items():
+            slug = _slug(name)
+            rec.log(f"attention/{slug}", rr.Image(overlay(frames[t], cam[t])))
+            if seg is not None:
+                masses = region_masses(maps[name][t], seg[t])[0]
+                for cat, share in zip(CATEGORIES, masses, strict=True):
+                    rec.log(f"region_mass/{slug}/{cat}", rr.Scalars([float(share)]))
+        for k, label in enumerate(ACTION_NAMES):
+            rec.log(f"action/{label}", rr.Scalars([float(episode.actions[t, k])]))
+        _log_ee(rec, episode.states[t])
+    rec.flush()
+    return stream.drain_as_bytes()
+
+
+def _slug(name: str) -> str:
+    """An entity-path part from a model name ('Stage 1' -> 'stage_1')."""
+    return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_") or "model"
+
+
+def _log_ee(rec, state: np.ndarray) -> None:
+    """EE pose from the state vector (ee_pos (3), ee axis-angle (3), ...)."""
+    import rerun as rr
+
+    if len(state) < 6:
+        return
+    pos, rotvec = np.asarray(state[:3], float), np.asarray(state[3:6], float)
+    angle = float(np.linalg.norm(rotvec))
+    axis = rotvec / angle if angle > 1e-9 else np.array([0.0, 0.0, 1.0])
+    rec.log("world/ee", rr.Transform3D(translation=pos,
+                                       rotation=rr.RotationAxisAngle(axis=axis, radians=angle)))
+    rec.log("world/ee_position", rr.Points3D([pos], radii=0.005))
+    for k, label in enumerate("xyz"):
+        rec.log(f"ee/{label}", rr.Scalars([float(pos[k])]))
+
+
+# ----------------------------------------------------------------------------- rows / CLI
+def grid_rows(
+    models: dict[str, TapPolicy], episodes: Sequence[tuple[str, Episode]],
+    frames: Sequence[int] | None = None, *, config: AttentionConfig | None = None,
+    instruction: str | None = None, kinds: dict[str, str] | None = None,
+) -> list[GridRow]:
+    """One grid row per (episode, frame); frames default to each episode's middle step."""
+    rows = []
+    for name, ep in episodes:
+        idx = list(frames) if frames else [ep.num_steps // 2]
+        per_model = [attend(p, ep, idx, instruction=instruction,
+                                      kind=(kinds or {}).get(m), config=config)
+                     for m, p in models.items()]
+        for i, f in enumerate(idx):
+            rows.append(GridRow(f"{name} t={f}", np.asarray(ep.frames[f]),
+                                [maps[i] for maps in per_model]))
+    return rows
+
+
+def collect_episodes(paths: Sequence[str | Path]) -> list[tuple[str, Episode]]:
+    """Episodes from episode folders or dataset roots, named by their folder."""
+    found: list[Path] = []
+    for p in map(Path, paths):
+        found += [p] if (p / "meta.json").is_file() else list_episodes(p)
+    if not found:
+        raise DataError(f"no episodes found under {', '.join(map(str, paths))}")
+    return [(p.name, read_episode(p)) for p in found]

@@ -1,0 +1,136 @@
+"""`tap labels import|export|stats`: move failure labels and failure videos in and out of the
+label store, and print the execution vs semantic split with inter-annotator agreement."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from tap_core.errors import LabelStoreError
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    """Register `tap labels` and its three actions."""
+    parser = sub.add_parser("labels", help="import, export and summarise failure labels")
+    actions = parser.add_subparsers(dest="action", required=True)
+    store_help = "SQLAlchemy URL of the store (default: the workspace's results.db)"
+
+    imp = actions.add_parser("import", help="merge a label file (JSON/CSV) or a folder of MP4s")
+    imp.add_argument("path", type=Path, help="exported .json/.csv, or a folder of MP4 videos")
+    imp.add_argument("--metadata", type=Path, default=None, help="CSV with a 'file' column")
+    imp.add_argument("--store", default=None, help=store_help)
+    imp.set_defaults(func=run_import)
+
+    exp = actions.add_parser("export", help="write labels as JSON (lossless) or CSV")
+    exp.add_argument("--format", choices=("json", "csv"), default="json")
+    exp.add_argument("--out", type=Path, default=None, help="file to write (default: stdout)")
+    exp.add_argument("--store", default=None, help=store_help)
+    exp.set_defaults(func=run_export)
+
+    st = actions.add_parser("stats", help="counts, execution/semantic shares, agreement")
+    st.add_argument("--store", default=None, help=store_help)
+    st.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    st.set_defaults(func=run_stats)
+
+
+def _store(url: str | None):
+    from tap_core.store import LabelStore
+
+    return LabelStore(url)
+
+
+def run_import(args: argparse.Namespace) -> int:
+    """Merge a label file, or import a folder of failure videos."""
+    from tap_core.failures import exchange as labels_io
+    from tap_core.workspace import workspace_dir
+
+    store = _store(args.store)
+    if args.path.is_dir():
+        root = workspace_dir()
+        report = labels_io.import_videos(
+            store, args.path, root / "imported_videos", args.metadata, media_root=root
+        )
+        for name, ep_id in report.imported:
+            print(f"imported {name} -> episode {ep_id}")
+        for name, reason in report.skipped:
+            print(f"skipped {name}: {reason}")
+        print(f"{len(report.imported)} imported, {len(report.skipped)} skipped")
+        return 0
+    if not args.path.is_file():
+        raise LabelStoreError(f"{args.path} is neither a label file nor a folder of videos")
+    kind = "csv" if args.path.suffix.lower() == ".csv" else "json"
+    rep = labels_io.import_labels(store, args.path.read_text(), kind)
+    print(
+        f"episodes: {rep.episodes_added} added, {rep.episodes_matched} matched; "
+        f"labels: {rep.labels_added} added, {rep.labels_skipped} already present"
+    )
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """Write the store's labels as JSON or CSV."""
+    from tap_core.failures import exchange as labels_io
+
+    store = _store(args.store)
+    text = labels_io.export_json(store) if args.format == "json" else labels_io.export_csv(store)
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def stats(store) -> dict:
+    """Counts, shares per model and scenario, and agreement, as plain data."""
+    from tap_core.failures import agreement as ag
+
+    table = ag.current_table(store)
+    ref = ag.reference_labels(table)
+    inter = ag.agreement(table)
+    sugg = ag.suggestion_agreement(store)
+    return {
+        "counts": store.counts(),
+        "shares": ag.shares(ref).to_dict(orient="records"),
+        "overall": ag.shares(ref.assign(all="all"), by=("all",)).to_dict(orient="records"),
+        "agreement": {
+            "method": inter.method,
+            "kappa": inter.kappa,
+            "n": inter.n_episodes,
+            "annotators": inter.annotators,
+            "reason": inter.reason,
+        },
+        "suggestion_kappa": {"kappa": sugg.kappa, "n": sugg.n_episodes, "reason": sugg.reason},
+        "disagreements": int(len(ag.disagreements(table))),
+    }
+
+
+def run_stats(args: argparse.Namespace) -> int:
+    """Print counts, the execution/semantic split and agreement."""
+    result = stats(_store(args.store))
+    if args.json:
+        print(json.dumps(result, indent=1, default=str))
+        return 0
+    c = result["counts"]
+    print(
+        f"episodes {c['episodes']}  failures {c['failures']}  "
+        f"labelled {c['labelled_episodes']}  label rows {c['label_rows']}"
+    )
+    print("model / scenario: execution semantic unclear (execution share)")
+    for r in result["shares"] + result["overall"]:
+        group = " / ".join(str(r[k]) for k in ("model", "scenario") if k in r) or r.get("all")
+        share = r["execution_share"]
+        share_text = "-" if share != share else f"{share:.0%}"  # NaN when nothing decided
+        print(f"  {group}: {r['execution']} {r['semantic']} {r['unclear']} ({share_text})")
+    print("  paper: 25% execution, 75% semantic")
+    a = result["agreement"]
+    kappa = "n/a" if a["kappa"] is None else f"{a['kappa']:.3f}"
+    print(f"agreement ({a['method'] or '-'}, {a['n']} episodes): {kappa} {a['reason']}")
+    s = result["suggestion_kappa"]
+    kappa = "n/a" if s["kappa"] is None else f"{s['kappa']:.3f}"
+    print(f"suggestion vs human (Cohen, {s['n']} episodes): {kappa} {s['reason']}")
+    print(f"disagreements to adjudicate: {result['disagreements']}")
+    return 0

@@ -1,0 +1,139 @@
+"""The evaluation protocol: which (model, task, scenario, seed) trials an evaluation runs.
+
+Every model meets identical initial states: trial i of a (task, scenario) uses the same seed
+for every model, so rows of different models are paired.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from tap_core.errors import ConfigError
+
+EXPERT = "expert"  # the scripted expert, evaluated like a model (the ceiling)
+
+
+KEEP_VIDEOS = ("failures", "all", "none")
+
+
+SIMPLER_TASKS = ("put_spoon_on_towel", "put_carrot_on_plate", "stack_green_on_yellow",
+                 "put_eggplant_in_basket")
+
+
+REAL_WORLD_TASKS = ("put_carrot_on_plate", "push_pumpkin_left")
+
+
+PAPER_SCENARIOS = ("standard", "initial_state", "distractors", "background", "viewpoint")
+
+
+@dataclass
+class EvalConfig:
+    """One evaluation run."""
+
+    models: dict[str, str]  # model name -> checkpoint path, or "expert"
+    tasks: list[str]  # registered task names
+    scenarios: list[str] = field(default_factory=lambda: ["standard"])  # SCENARIOS names
+    trials: int = 20  # episodes per (model, task, scenario)
+    workers: int = 2  # worker processes
+    seed: int = 1000  # trial i uses seed + i, for every model
+    store_url: str | None = None  # results store (default: the workspace's SQLite file)
+    video_dir: str | None = None  # where videos and traces go (default: beside the store)
+    keep_videos: str = "failures"  # failures | all | none
+    overrides: dict[str, dict] = field(default_factory=dict)  # scenario -> Perturbation edits
+
+    def __post_init__(self) -> None:
+        from tap_core.sim import SCENARIOS, TASKS
+
+        if not self.models:
+            raise ConfigError("give at least one checkpoint (or 'expert') to evaluate")
+        unknown = [t for t in self.tasks if t not in TASKS]
+        if unknown or not self.tasks:
+            raise ConfigError(f"unknown tasks {unknown}; registered: {sorted(TASKS)}")
+        bad = [s for s in self.scenarios if s not in SCENARIOS and s not in self.overrides]
+        if bad or not self.scenarios:
+            raise ConfigError(f"unknown scenarios {bad}; known: {sorted(SCENARIOS)}")
+        if self.trials < 1 or self.workers < 1:
+            raise ConfigError(f"trials and workers must be >= 1, got {self.trials}, "
+                              f"{self.workers}")
+        if self.keep_videos not in KEEP_VIDEOS:
+            raise ConfigError(f"keep_videos must be one of {KEEP_VIDEOS}")
+        for name, path in self.models.items():
+            if path != EXPERT and not Path(path).with_suffix(".safetensors").is_file():
+                raise ConfigError(f"model {name!r}: no checkpoint at {path}")
+
+
+@dataclass
+class Job:
+    """One evaluation episode."""
+
+    model: str
+    checkpoint: str
+    task: str
+    scenario: str
+    trial: int
+    seed: int
+    perturbation: dict  # Perturbation fields (JSON-able), so a worker rebuilds it exactly
+    uid: str
+
+
+# ----------------------------------------------------------------------------- planning
+def perturbation_for(cfg: EvalConfig, scenario: str, trial: int):
+    from tap_core.sim import scenario_perturbation
+    from tap_core.sim.perturb import Perturbation
+
+    if scenario in cfg.overrides:
+        return Perturbation(**cfg.overrides[scenario])
+    return scenario_perturbation(scenario, trial)
+
+
+def _fingerprint(path: str) -> str:
+    if path == EXPERT:
+        return EXPERT
+    with open(Path(path).with_suffix(".safetensors"), "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()[:16]
+
+
+def content_uid(*parts) -> str:
+    """Results-store uid of a run: a hash of everything that determines its outcome."""
+    return hashlib.sha256("|".join(map(str, parts)).encode()).hexdigest()[:24]
+
+
+def model_name(path: str | Path) -> str:
+    """A checkpoint's default model name: its stem, or its folder's name for `final`."""
+    p = Path(path)
+    return p.parent.name if p.stem == "final" and p.parent.name else p.stem
+
+
+def plan_jobs(cfg: EvalConfig) -> list[Job]:
+    """Every episode of the protocol, with a uid that names what it measures."""
+    jobs = []
+    prints = {name: _fingerprint(path) for name, path in cfg.models.items()}
+    for name, path in cfg.models.items():
+        for task in cfg.tasks:
+            for scenario in cfg.scenarios:
+                for trial in range(cfg.trials):
+                    pert = asdict(perturbation_for(cfg, scenario, trial))
+                    seed = cfg.seed + trial
+                    uid = content_uid(prints[name], task, scenario, trial, seed,
+                                      sorted(pert.items()))
+                    jobs.append(Job(name, path, task, scenario, trial, seed, pert, uid))
+    return jobs
+
+
+# ----------------------------------------------------------------------------- CLI
+def parse_models(specs: list[str]) -> dict[str, str]:
+    """`NAME=PATH`, `PATH` (named after the checkpoint) or `expert`."""
+    models: dict[str, str] = {}
+    for spec in specs:
+        if spec == EXPERT:
+            name, path = EXPERT, EXPERT
+        elif "=" in spec:
+            name, path = spec.split("=", 1)
+        else:
+            name, path = model_name(spec), spec
+        if name in models:
+            raise ConfigError(f"two models are named {name!r}; use NAME=PATH to tell them apart")
+        models[name] = path if path == EXPERT else str(Path(path).with_suffix(".safetensors"))
+    return models

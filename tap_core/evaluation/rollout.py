@@ -1,0 +1,150 @@
+"""One trial: an agent acts in a seeded env; the result is stored as a row, a trace and a video."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tap_core.errors import ConfigError
+from tap_core.evaluation.protocol import EXPERT, Job
+from tap_core.model import Stage
+
+
+# ----------------------------------------------------------------------------- agents
+class PolicyAgent:
+    """A Stage 2 / BC checkpoint acting on (frame, instruction)."""
+
+    def __init__(self, path: str):
+        import torch
+
+        from tap_core import checkpoint
+
+        self.policy = checkpoint.load(path)
+        if self.policy.stage != Stage.BEHAVIOR_CLONING:
+            raise ConfigError(f"{path} is a {self.policy.stage} checkpoint; only Stage 2 / "
+                              "behaviour-cloning checkpoints act from an instruction")
+        self.torch = torch
+
+    def reset(self, env) -> None:
+        self.instruction = env.instruction
+
+    def act(self, obs) -> np.ndarray:
+        from tap_core.model import frames_to_tensor
+
+        with self.torch.no_grad():
+            action = self.policy.predict(frames_to_tensor(obs.rgb), instruction=[self.instruction])
+        return action[0].numpy().astype(np.float64)
+
+
+class ExpertAgent:
+    """The task's scripted expert (the ceiling)."""
+
+    def reset(self, env) -> None:
+        from tap_core.sim import make_expert
+
+        self.expert = make_expert(env)
+
+    def act(self, obs) -> np.ndarray:
+        return self.expert.act(obs)
+
+
+def make_agent(path: str):
+    return ExpertAgent() if path == EXPERT else PolicyAgent(path)
+
+
+@dataclass
+class Rollout:
+    """What one episode produced."""
+
+    frames: np.ndarray  # (T+1, H, W, 3) uint8
+    actions: np.ndarray  # (T, 7)
+    trace: Any  # tap_core.data.trace.Trace
+    success: bool
+    partial: bool
+    final_poses: dict[str, list[float]]
+
+
+def rollout(env, agent, seed: int, on_step: Callable[[int, int], None] | None = None) -> Rollout:
+    """Run one episode of `agent` in `env` from reset(seed) to the task's step limit."""
+    from tap_core.data.trace import TraceRecorder
+
+    obs = env.reset(seed=seed)
+    agent.reset(env)
+    recorder = TraceRecorder(env.task.name, env.instruction, env.cfg.control_hz)
+    recorder.start(env.diagnostics())
+    frames, actions, info = [obs.rgb], [], None
+    for t in range(env.max_steps):
+        action = agent.act(obs)
+        obs, info = env.step(action)
+        frames.append(obs.rgb)
+        actions.append(action)
+        recorder.step(action, info.diagnostics)
+        if on_step:
+            on_step(t + 1, env.max_steps)
+        if info.done:
+            break
+    poses = {k: np.round(v, 4).tolist() for k, v in info.diagnostics["object_pos"].items()}
+    return Rollout(np.stack(frames), np.array(actions), recorder.finish(seed=seed),
+                   bool(info.success), bool(info.partial), poses)
+
+
+# ----------------------------------------------------------------------------- workers
+_AGENTS: dict[str, Any] = {}
+
+
+_ENVS: dict[tuple, Any] = {}
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one process per core: no thread oversubscription
+
+
+def run_job(job: Job, out_dir: str, keep_videos: str) -> dict[str, Any]:
+    """Run one job in this process; returns the row for the results store."""
+    from tap_core.sim import make_env
+    from tap_core.sim.perturb import Perturbation
+
+    if job.checkpoint not in _AGENTS:
+        _AGENTS[job.checkpoint] = make_agent(job.checkpoint)
+    # one env per thread: an EGL context is current in the thread that made it
+    key = (threading.get_ident(), job.task, repr(sorted(job.perturbation.items())))
+    if key not in _ENVS:
+        _ENVS[key] = make_env(job.task, Perturbation(**job.perturbation), seed=job.seed)
+    t0 = time.perf_counter()
+    result = rollout(_ENVS[key], _AGENTS[job.checkpoint], job.seed)
+    return record(job, result, out_dir, keep_videos,
+                  {"wall_s": round(time.perf_counter() - t0, 2)})
+
+
+def record(job: Job, result: Rollout, out_dir: str | Path, keep_videos: str = "failures",
+           extras: dict | None = None) -> dict[str, Any]:
+    """Save a rollout's trace (and video, per keep_videos) under out_dir; returns its
+    results-store row. Paths are relative to out_dir's parent (the store's folder)."""
+    from tap_core.data.trace import save_trace
+    from tap_core.failures.suggest import suggest
+    from tap_core.video import write_mp4
+
+    out, root = Path(out_dir), Path(out_dir).parent
+    stem = f"{job.model}/{job.task}/{job.scenario}/trial{job.trial:03d}-{job.uid[:8]}"
+    trace_path = save_trace(result.trace, out / "traces" / f"{stem}.npz")
+    video = None
+    if keep_videos == "all" or (keep_videos == "failures" and not result.success):
+        video = write_mp4(out / "videos" / f"{stem}.mp4", result.frames)
+    return dict(
+        uid=job.uid, model=job.model, checkpoint=job.checkpoint, task=job.task,
+        scenario=job.scenario, seed=job.seed, trial=job.trial, success=result.success,
+        partial=result.partial, steps=len(result.actions), instruction=result.trace.instruction,
+        video=None if video is None else str(video.relative_to(root)),
+        trace=str(Path(trace_path).relative_to(root)),
+        suggestion=None if result.success else suggest(result.trace).to_dict(),
+        extras={"final_poses": result.final_poses, "perturbation": job.perturbation,
+                **(extras or {})},
+    )

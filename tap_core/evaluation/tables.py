@@ -1,0 +1,225 @@
+"""Success tables from stored rows: Wilson intervals, the paper's SIMPLER and real-world layouts,
+robustness curves, and the Markdown `tap report` prints beside the paper's numbers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+from statsmodels.stats.proportion import proportion_confint
+
+from tap_core.errors import ConfigError
+from tap_core.evaluation.grids import sweep_point
+from tap_core.evaluation.protocol import PAPER_SCENARIOS, REAL_WORLD_TASKS, SIMPLER_TASKS
+
+
+# ----------------------------------------------------------------------------- tables
+def wilson(successes: int, trials: int) -> tuple[float, float]:
+    """Wilson 95% interval of a success rate, in percent."""
+    if trials == 0:
+        return (float("nan"), float("nan"))
+    low, high = proportion_confint(successes, trials, alpha=0.05, method="wilson")
+    return 100 * low, 100 * high
+
+
+def rate_table(df: pd.DataFrame, by: list[str], column: str = "success") -> pd.DataFrame:
+    """Success rate (percent) with Wilson 95% interval and counts per group."""
+    rows = []
+    for key, group in df.groupby(by, sort=False):
+        k, n = int(group[column].sum()), len(group)
+        low, high = wilson(k, n)
+        rows.append({**dict(zip(by, key if isinstance(key, tuple) else (key,), strict=True)),
+                     "rate": 100 * k / n, "ci_low": low, "ci_high": high, "successes": k,
+                     "trials": n})
+    return pd.DataFrame(rows)
+
+
+def simpler_table(df: pd.DataFrame) -> pd.DataFrame:
+    """The paper's SIMPLER layout: per task Partial / Entire, then Avg-P, Avg-E, Avg-All."""
+    df = df[df["task"].isin(SIMPLER_TASKS) & (df["scenario"] == "standard")]
+    rows = []
+    for model, group in df.groupby("model", sort=False):
+        row: dict[str, Any] = {"model": model}
+        parts, entires = [], []
+        for task in SIMPLER_TASKS:
+            g = group[group["task"] == task]
+            if g.empty:
+                continue
+            short = _SHORT[task]
+            row[f"{short}_partial"] = 100 * g["partial"].mean()
+            row[f"{short}_entire"] = 100 * g["success"].mean()
+            parts.append(row[f"{short}_partial"])
+            entires.append(row[f"{short}_entire"])
+        if parts:
+            row["avg_partial"] = float(np.mean(parts))
+            row["avg_entire"] = float(np.mean(entires))
+            row["avg_all"] = float(np.mean(parts + entires))
+            row["trials_per_task"] = int(group.groupby("task").size().min())
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def real_world_table(df: pd.DataFrame) -> pd.DataFrame:
+    """The paper's real-world layout: success per task and scenario with Wilson intervals."""
+    df = df[df["task"].isin(REAL_WORLD_TASKS)]
+    return rate_table(df, ["task", "scenario", "model"])
+
+
+_SHORT = {"put_spoon_on_towel": "spoon", "put_carrot_on_plate": "carrot",
+          "stack_green_on_yellow": "blocks", "put_eggplant_in_basket": "eggplant"}
+
+
+def format_tables(df: pd.DataFrame) -> str:
+    """Both tables as text for the CLI."""
+    parts = []
+    sim = simpler_table(df)
+    if not sim.empty and "avg_all" in sim:
+        parts.append("SIMPLER layout (percent):\n" + sim.round(1).to_string(index=False))
+    real = real_world_table(df)
+    if not real.empty:
+        real = real.assign(interval=[f"[{lo:.0f}, {hi:.0f}]" for lo, hi in
+                                     zip(real.ci_low, real.ci_high, strict=True)])
+        parts.append("Real-world layout (success %, Wilson 95%):\n" + real[
+            ["task", "scenario", "model", "rate", "interval", "trials"]].round(1).to_string(
+            index=False))
+    other = rate_table(df, ["task", "scenario", "model"]) if not parts else None
+    if other is not None and not other.empty:
+        parts.append(other.round(1).to_string(index=False))
+    return "\n\n".join(parts)
+
+
+# ----------------------------------------------------------------------------- curves, tables
+def robustness_curve(df: pd.DataFrame, column: str = "success") -> pd.DataFrame:
+    """Success (percent) with Wilson 95% interval per (dimension, strength, task, model)."""
+    cols = ["dimension", "strength", "task", "model", "rate", "ci_low", "ci_high",
+            "successes", "trials"]
+    if df is None or not len(df):
+        return pd.DataFrame(columns=cols)
+    points = [sweep_point(s) for s in df["scenario"]]
+    keep = np.array([p is not None for p in points])
+    if not keep.any():
+        return pd.DataFrame(columns=cols)
+    part = df[keep].assign(dimension=[p[0] for p in points if p],
+                           strength=[p[1] for p in points if p])
+    table = rate_table(part, ["dimension", "strength", "task", "model"], column)
+    return table.sort_values(["dimension", "task", "model", "strength"]).reset_index(drop=True)[
+        cols]
+
+
+def curve_figure(curve: pd.DataFrame, title: str = "") -> Figure:
+    """One panel per (dimension, task): a line per model with its Wilson 95% band."""
+    import seaborn as sns
+
+    if curve.empty:
+        raise ConfigError("no sweep results to plot: run a grid sweep first")
+    panels = list(dict.fromkeys(zip(curve["dimension"], curve["task"], strict=True)))
+    models = list(dict.fromkeys(curve["model"]))
+    colours = dict(zip(models, sns.color_palette("colorblind", len(models)), strict=True))
+    fig = Figure(figsize=(4.2 * len(panels), 3.2), layout="constrained")
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    for ax, (dim, task) in zip(axes, panels, strict=True):
+        sub = curve[(curve["dimension"] == dim) & (curve["task"] == task)]
+        for model in models:
+            m = sub[sub["model"] == model].sort_values("strength")
+            if m.empty:
+                continue
+            n = int(m["trials"].min())
+            ax.plot(m["strength"], m["rate"], marker="o", color=colours[model],
+                    label=f"{model} (n={n}/point)")
+            ax.fill_between(m["strength"], m["ci_low"], m["ci_high"], color=colours[model],
+                            alpha=0.18, lw=0)
+        ax.set_xlabel(dim)
+        ax.set_ylabel("success (entire), %")
+        ax.set_ylim(-3, 103)
+        ax.set_title(task, fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def scenario_table(df: pd.DataFrame, column: str = "success") -> pd.DataFrame:
+    """The paper's real-world layout: rows (task, scenario) in protocol order plus an average
+    row per task, a column per model with 'rate [Wilson low, high] (n)'."""
+    if df is None or not len(df):
+        return pd.DataFrame()
+    table = rate_table(df, ["task", "scenario", "model"], column)
+    order = {s: i for i, s in enumerate(PAPER_SCENARIOS)}
+    table["cell"] = [f"{r:.0f} [{lo:.0f}, {hi:.0f}] (n={n})" for r, lo, hi, n in
+                     zip(table.rate, table.ci_low, table.ci_high, table.trials, strict=True)]
+    wide = table.pivot(index=["task", "scenario"], columns="model", values="cell")
+    means = table.groupby(["task", "model"])["rate"].mean().unstack("model")
+    rows = []
+    for task in dict.fromkeys(table["task"]):
+        part = wide.loc[task]
+        part = part.loc[sorted(part.index, key=lambda s: (order.get(s, len(order)), s))]
+        rows += [{"task": task, "scenario": s, **part.loc[s].to_dict()} for s in part.index]
+        rows.append({"task": task, "scenario": "average",
+                     **{m: f"{v:.0f}" for m, v in means.loc[task].items()}})
+    return pd.DataFrame(rows)
+
+
+PAPER_SCENARIO_NAMES = dict(zip(PAPER_SCENARIOS, (
+    "standard", "initial_state_perturbation", "visual_distractors", "background_texture_shift",
+    "viewpoint_variation"), strict=True))
+
+
+PAPER_TASK_NAMES = {"put_carrot_on_plate": "carrot_on_plate",
+                    "push_pumpkin_left": "push_pumpkin_left"}
+
+
+MODEL_COLUMNS = {"tap_stage2": "tap", "standard_bc": "from_scratch"}
+
+
+def real_world_markdown(df: pd.DataFrame, paper_dir: Path) -> str:
+    """Success per task and scenario: ours (with Wilson 95% and n) beside the paper's."""
+    paper = pd.read_csv(paper_dir / "tap_real_world_results.csv")
+    ours = real_world_table(df)
+    lines = ["| task | scenario | model | ours: success % [Wilson 95%] (n) | paper % |",
+             "|---|---|---|---|---|"]
+    for _, r in ours.sort_values(["task", "scenario", "model"]).iterrows():
+        paper_value = _paper_value(paper, r.task, PAPER_SCENARIO_NAMES.get(r.scenario), r.model)
+        lines.append(f"| {r.task} | {r.scenario} | {r.model} | {r.rate:.0f} "
+                     f"[{r.ci_low:.0f}, {r.ci_high:.0f}] ({r.trials}) | {paper_value} |")
+    lines += ["", "Averaged over the five scenarios (success %):", "",
+              "| task | model | ours | paper |", "|---|---|---|---|"]
+    for (task, model), g in ours.groupby(["task", "model"]):
+        paper_value = _paper_value(paper, task, "average", model)
+        lines.append(f"| {task} | {model} | {g.rate.mean():.1f} | {paper_value} |")
+    return "\n".join(lines)
+
+
+def _paper_value(paper: pd.DataFrame, task: str, scenario: str | None, model: str) -> str:
+    """The paper's success % for our task / model in its scenario row, or '-' if it has none."""
+    ref = paper[(paper.task == PAPER_TASK_NAMES.get(task)) & (paper.scenario == scenario)]
+    col = MODEL_COLUMNS.get(model)
+    return f"{ref[col].iloc[0]:g}" if col and len(ref) else "-"
+
+
+def simpler_markdown(df: pd.DataFrame, paper_dir: Path) -> str:
+    """The SIMPLER layout: ours (Partial / Entire per task, averages) and the paper's rows."""
+    ours = simpler_table(df)
+    paper = pd.read_csv(paper_dir / "tap_simpler_main_results.csv")
+    paper = paper[paper.model.isin(["Standard BC", "TAP-20k episodes"])]
+    cols = [c for c in paper.columns if c not in ("type", "model")]
+    rows = [("ours: " + r.model, [r.get(c, float("nan")) for c in cols])
+            for _, r in ours.iterrows()]
+    rows += [("paper: " + r.model, [r[c] for c in cols]) for _, r in paper.iterrows()]
+    lines = ["| model | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    lines += [f"| {name} | " + " | ".join(f"{v:.1f}" for v in values) + " |"
+              for name, values in rows]
+    n = int(ours["trials_per_task"].min()) if "trials_per_task" in ours else 0
+    return "\n".join(lines) + f"\n\nOurs: {n} trials per task (SIMPLER uses 24 layouts)."
+
+
+def failure_split(df: pd.DataFrame) -> str:
+    """Automatic suggestions over the failures, by model (the paper: ~25% execution)."""
+    fails = df[~df["success"].astype(bool) & (df["model"] != "expert")]
+    if fails.empty:
+        return "No failures."
+    table = pd.crosstab(fails["model"], fails["suggestion_category"].fillna("none"))
+    return table.to_string()

@@ -1,0 +1,157 @@
+"""The labelling page's logic, kept out of Streamlit: the queue of failure episodes with its
+filters, where an episode's video and trace live, single video frames, and the trace plot used
+to mark the onset of a failure."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import sqlalchemy as sa
+from matplotlib.figure import Figure
+
+from tap_core.data.trace import Trace
+from tap_core.errors import AnalysisError, DataError
+from tap_core.failures.agreement import current_table, disagreements
+from tap_core.store import Label, LabelStore
+from tap_core.taxonomy import CHOICES
+
+STATUSES = ("all", "unlabelled", "labelled", "disagree")
+
+
+@dataclass
+class QueueFilter:
+    """Which failure episodes the queue shows."""
+
+    model: str = ""  # "" = any
+    task: str = ""
+    scenario: str = ""
+    status: str = "all"  # all | unlabelled (by this annotator) | labelled | disagree
+    annotator: str = ""  # whose labels "unlabelled" refers to ("" = anyone's)
+
+    def __post_init__(self) -> None:
+        if self.status not in STATUSES:
+            raise AnalysisError(f"queue status {self.status!r} is not one of {', '.join(STATUSES)}")
+
+
+def failure_queue(store: LabelStore, flt: QueueFilter | None = None) -> pd.DataFrame:
+    """Failed (or outcome-unknown) episodes in id order, with how many annotators labelled each."""
+    flt = flt or QueueFilter()
+    eps = pd.DataFrame(store.episodes(failures_only=True))
+    cols = ["id", "model", "task", "scenario", "seed", "trial", "source", "video", "labels"]
+    if eps.empty:
+        return pd.DataFrame(columns=cols)
+    table = current_table(store)
+    ann = table[table.role == "annotator"]
+    eps["labels"] = eps.id.map(ann.groupby("episode_id").annotator.nunique()).fillna(0).astype(int)
+    for key in ("model", "task", "scenario"):
+        if getattr(flt, key):
+            eps = eps[eps[key] == getattr(flt, key)]
+    if flt.status == "unlabelled":
+        done = (
+            set(ann[ann.annotator == flt.annotator].episode_id)
+            if flt.annotator
+            else set(ann.episode_id)
+        )
+        eps = eps[~eps.id.isin(done)]
+    elif flt.status == "labelled":
+        eps = eps[eps.labels > 0]
+    elif flt.status == "disagree":
+        eps = eps[eps.id.isin(set(disagreements(table).episode_id))]
+    return eps[cols].reset_index(drop=True)
+
+
+def preselect(current: list[Label], annotator: str, suggestion: dict | None) -> int | None:
+    """Index into CHOICES to pre-select: the annotator's own current label, else the
+    automatic suggestion, else nothing."""
+    mine = [lab for lab in current if lab.annotator == annotator and lab.role == "annotator"]
+    if mine:
+        pair = (mine[-1].category, mine[-1].subtype)
+    elif suggestion:
+        pair = (suggestion.get("category"), suggestion.get("subtype"))
+    else:
+        return None
+    return next((i for i, c in enumerate(CHOICES) if (c.category, c.subtype) == pair), None)
+
+
+def media_roots(store: LabelStore) -> list[Path]:
+    """Folders relative media paths are resolved against: the database's folder, then the
+    workspace."""
+    from tap_core.workspace import workspace_dir
+
+    roots = []
+    url = sa.make_url(store.url)
+    if url.get_backend_name() == "sqlite" and url.database and url.database != ":memory:":
+        roots.append(Path(url.database).resolve().parent)
+    roots.append(workspace_dir())
+    return roots
+
+
+def resolve_media(store: LabelStore, rel: str | None) -> Path | None:
+    """The file a stored video/trace path points to, or None when it is missing."""
+    if not rel:
+        return None
+    path = Path(rel)
+    candidates = [path] if path.is_absolute() else [root / path for root in media_roots(store)]
+    return next((p for p in candidates if p.is_file()), None)
+
+
+def frame_count(video: Path) -> int:
+    """Number of frames of a video (decodes it once)."""
+    import imageio_ffmpeg
+
+    try:
+        return int(imageio_ffmpeg.count_frames_and_secs(str(video))[0])
+    except (OSError, RuntimeError) as err:
+        raise DataError(f"cannot read video {video.name}: {err}") from err
+
+
+def read_frame(video: Path, index: int) -> np.ndarray:
+    """Frame `index` of a video as (H, W, 3) uint8."""
+    import imageio.v3 as iio
+
+    try:
+        return np.asarray(iio.imread(video, index=int(index)))
+    except (OSError, RuntimeError, IndexError, StopIteration) as err:
+        raise DataError(f"cannot read frame {index} of {video.name}: {err}") from err
+
+
+def trace_figure(trace: Trace, frame: int | None = None) -> Figure:
+    """EE position, gripper opening/command and object heights over time, with the selected
+    frame as a vertical line (the onset being marked)."""
+    fig = Figure(figsize=(7.0, 4.2), layout="constrained")
+    ax_ee, ax_grip, ax_obj = fig.subplots(3, 1, sharex=True)
+    for i, axis in enumerate("xyz"):
+        ax_ee.plot(trace.t, trace.ee_pos[:, i], label=f"EE {axis}")
+    ax_ee.set_ylabel("EE (m)")
+    ax_grip.plot(trace.t, trace.gripper_opening * 100, label="opening (cm)")
+    ax_grip.step(trace.t[1:], trace.gripper_cmd, where="pre", label="command", alpha=0.7)
+    ax_grip.set_ylabel("gripper")
+    for name, pos in trace.object_pos.items():
+        dist = np.linalg.norm(trace.ee_pos - pos, axis=1) * 100
+        ax_obj.plot(trace.t, dist, label=f"{name} ({trace.roles[name]})")
+        grasp = trace.finger_contacts.get(name)
+        if grasp is not None and grasp.all(axis=1).any():
+            held = grasp.all(axis=1)
+            ax_obj.scatter(trace.t[held], dist[held], s=8, marker="s")
+    ax_obj.set_ylabel("EE-object (cm)")
+    ax_obj.set_xlabel("time (s)")
+    for ax in (ax_ee, ax_grip, ax_obj):
+        ax.legend(fontsize=6, loc="upper right", ncol=3)
+        ax.tick_params(labelsize=7)
+        if frame is not None and 0 <= frame < trace.t.shape[0]:
+            ax.axvline(trace.t[frame], color="red", lw=1)
+    return fig
+
+
+def episode_title(ep: dict[str, Any]) -> str:
+    """One line naming an episode in the queue."""
+    parts = [ep.get("model") or "?", ep.get("task") or "?", ep.get("scenario") or "-"]
+    if ep.get("seed") is not None:
+        parts.append(f"seed {ep['seed']}")
+    if ep.get("trial") is not None:
+        parts.append(f"trial {ep['trial']}")
+    return f"#{ep['id']} " + " / ".join(str(p) for p in parts)

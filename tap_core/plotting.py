@@ -1,0 +1,45 @@
+"""Plotting helpers shared by every figure: colour maps, overlays, and figure bytes for export."""
+
+from __future__ import annotations
+
+import io
+
+import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+
+from tap_core.errors import AnalysisError
+
+FORMATS = {"png": "image/png", "pdf": "application/pdf", "svg": "image/svg+xml"}
+
+
+DPI = 300
+
+
+CMAP = "jet"
+
+
+# ----------------------------------------------------------------------------- images
+def colorize(cam: np.ndarray, cmap: str = CMAP) -> np.ndarray:
+    """A map already scaled to [0, 1] as an (H, W, 3) uint8 colour image."""
+    rgb = matplotlib.colormaps[cmap](np.clip(cam, 0.0, 1.0))[..., :3]
+    return (rgb * 255).astype(np.uint8)
+
+
+def overlay(frame: np.ndarray, cam: np.ndarray, alpha: float = 0.6, cmap: str = CMAP) -> np.ndarray:
+    """The frame blended with a [0, 1]-scaled map (uint8, frame-shaped); the blend weight grows
+    with the map, so unattended pixels keep the frame's own colours."""
+    if frame.shape[:2] != cam.shape:
+        raise AnalysisError(f"map {cam.shape} does not match frame {frame.shape[:2]}")
+    weight = alpha * np.sqrt(np.clip(cam, 0.0, 1.0))[..., None]
+    mixed = (1.0 - weight) * frame.astype(np.float32) + weight * colorize(cam, cmap)
+    return mixed.clip(0, 255).astype(np.uint8)
+
+
+def figure_bytes(fig: Figure, fmt: str, dpi: int = DPI) -> bytes:
+    """The figure encoded as PNG (at `dpi`), PDF or SVG."""
+    if fmt not in FORMATS:
+        raise AnalysisError(f"unknown figure format {fmt!r}; allowed: {', '.join(FORMATS)}")
+    buf = io.BytesIO()
+    fig.savefig(buf, format=fmt, dpi=dpi, bbox_inches="tight")
+    return buf.getvalue()

@@ -1,0 +1,537 @@
+"""The results and label store: one row per evaluated (or imported) episode, and failure labels
+that are append-only (relabelling adds a row, undo adds an undo row, nothing is overwritten).
+
+SQLite by default (WAL journal, busy timeout, write transactions taken with BEGIN IMMEDIATE so
+concurrent writers queue instead of failing), PostgreSQL by URL. The schema version is recorded
+in the `meta` table; a database of a newer schema is refused."""
+
+from __future__ import annotations
+
+import json
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
+from typing import Any
+
+import pandas as pd
+import sqlalchemy as sa
+from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError, ProgrammingError
+
+from tap_core import taxonomy as failures
+from tap_core.errors import LabelStoreError
+
+SCHEMA_VERSION = 1
+SOURCES = ("sim", "import")
+ROLES = ("annotator", "adjudicator")
+RESERVED_NAMES = ("adjudicated", "suggestion")
+
+_md = sa.MetaData()
+meta_table = sa.Table(
+    "tap_meta",
+    _md,
+    sa.Column("key", sa.String(64), primary_key=True),
+    sa.Column("value", sa.Text, nullable=False),
+)
+episodes_table = sa.Table(
+    "episodes",
+    _md,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("uid", sa.String(36), nullable=False, unique=True),
+    sa.Column("source", sa.String(16), nullable=False),
+    sa.Column("model", sa.Text, nullable=False, server_default=""),
+    sa.Column("checkpoint", sa.Text, nullable=False, server_default=""),
+    sa.Column("task", sa.Text, nullable=False, server_default=""),
+    sa.Column("scenario", sa.Text, nullable=False, server_default=""),
+    sa.Column("seed", sa.Integer),
+    sa.Column("trial", sa.Integer),
+    sa.Column("success", sa.Boolean),
+    sa.Column("partial", sa.Boolean),
+    sa.Column("steps", sa.Integer),
+    sa.Column("video", sa.Text),
+    sa.Column("trace", sa.Text),
+    sa.Column("instruction", sa.Text, nullable=False, server_default=""),
+    sa.Column("suggestion", sa.Text),  # JSON {category, subtype, evidence, onset_frame}
+    sa.Column("extras", sa.Text, nullable=False, server_default="{}"),  # JSON
+    sa.Column("created_at", sa.String(32), nullable=False),
+)
+labels_table = sa.Table(
+    "labels",
+    _md,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("uid", sa.String(36), nullable=False, unique=True),
+    sa.Column("episode_id", sa.Integer, sa.ForeignKey("episodes.id"), nullable=False, index=True),
+    sa.Column("annotator", sa.String(64), nullable=False),
+    sa.Column("role", sa.String(16), nullable=False, server_default="annotator"),
+    sa.Column("kind", sa.String(8), nullable=False, server_default="label"),  # label | undo
+    sa.Column("category", sa.String(16)),
+    sa.Column("subtype", sa.String(32)),
+    sa.Column("onset_frame", sa.Integer),
+    sa.Column("confidence", sa.Float),
+    sa.Column("note", sa.Text, nullable=False, server_default=""),
+    sa.Column("created_at", sa.String(32), nullable=False),
+)
+
+EPISODE_FIELDS = (
+    "model",
+    "checkpoint",
+    "task",
+    "scenario",
+    "seed",
+    "trial",
+    "success",
+    "partial",
+    "steps",
+    "video",
+    "trace",
+    "instruction",
+    "suggestion",
+    "extras",
+    "source",
+    "uid",
+    "created_at",
+)
+
+
+@dataclass(frozen=True)
+class Label:
+    """One row of the label history (kind "label"), or an undo marker (kind "undo")."""
+
+    id: int
+    uid: str
+    episode_id: int
+    annotator: str
+    role: str
+    kind: str
+    category: str | None
+    subtype: str | None
+    onset_frame: int | None
+    confidence: float | None
+    note: str
+    created_at: str
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (for export and DataFrames)."""
+        return asdict(self)
+
+
+@dataclass
+class StoreConfig:
+    """How the store talks to its database."""
+
+    url: str  # SQLAlchemy URL; sqlite:///path or postgresql+psycopg://...
+    busy_timeout_s: float = 30.0  # SQLite: how long a writer waits for the lock
+    synchronous: str = "FULL"  # SQLite PRAGMA synchronous (FULL: a commit survives a crash)
+
+    def __post_init__(self) -> None:
+        if not self.url or "://" not in self.url:
+            raise LabelStoreError(f"store url {self.url!r} is not an SQLAlchemy URL")
+        if self.busy_timeout_s <= 0:
+            raise LabelStoreError(f"busy_timeout_s must be > 0, got {self.busy_timeout_s}")
+        if self.synchronous not in ("NORMAL", "FULL", "EXTRA"):
+            raise LabelStoreError(f"synchronous {self.synchronous!r} not in NORMAL, FULL, EXTRA")
+
+
+def now_iso() -> str:
+    """UTC timestamp with microseconds, sortable as text."""
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def _make_engine(cfg: StoreConfig) -> sa.Engine:
+    url = sa.make_url(cfg.url)
+    if url.get_backend_name() != "sqlite":
+        return sa.create_engine(url, pool_pre_ping=True)
+    if url.database and url.database != ":memory:":
+        from pathlib import Path
+
+        Path(url.database).parent.mkdir(parents=True, exist_ok=True)
+    engine = sa.create_engine(url, connect_args={"timeout": cfg.busy_timeout_s})
+
+    @sa.event.listens_for(engine, "connect")
+    def _on_connect(dbapi_conn: Any, _record: Any) -> None:
+        dbapi_conn.isolation_level = None  # let SQLAlchemy's BEGIN below take over
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute(f"PRAGMA busy_timeout={int(cfg.busy_timeout_s * 1000)}")
+        cur.execute(f"PRAGMA synchronous={cfg.synchronous}")
+        cur.execute("PRAGMA foreign_keys=ON")
+        cur.close()
+
+    @sa.event.listens_for(engine, "begin")
+    def _on_begin(conn: sa.Connection) -> None:
+        write = conn.get_execution_options().get("tap_write", False)
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if write else "BEGIN")
+
+    return engine
+
+
+class LabelStore:
+    """Episodes, evaluation results and failure labels in one SQL database."""
+
+    def __init__(self, url: str | None = None, config: StoreConfig | None = None) -> None:
+        if config is None:
+            if url is None:
+                from tap_core.workspace import default_db_url
+
+                url = default_db_url()
+            config = StoreConfig(url=url)
+        self.config = config
+        self.url = config.url
+        try:
+            self.engine = _make_engine(config)
+            self._init_schema()
+        except DatabaseError as err:  # not a database, unreachable server, bad credentials
+            msg = str(err.orig or err).splitlines()[0]
+            raise LabelStoreError(f"cannot open the label store {self._safe_url()}: {msg}") from err
+
+    def _safe_url(self) -> str:
+        return sa.make_url(self.url).render_as_string(hide_password=True)
+
+    @contextmanager
+    def _write(self) -> Iterator[sa.Connection]:
+        try:
+            with self.engine.connect() as conn:
+                conn = conn.execution_options(tap_write=True)
+                with conn.begin():
+                    yield conn
+        except OperationalError as err:  # locked past the busy timeout, disk full, server gone
+            msg = str(err.orig or err).splitlines()[0]
+            raise LabelStoreError(
+                f"the label store {self._safe_url()} refused the write ({msg}); nothing was "
+                "saved, try again"
+            ) from err
+
+    def _init_schema(self) -> None:
+        for attempt in range(3):
+            try:
+                with self._write() as conn:
+                    _md.create_all(conn, checkfirst=True)
+                    row = conn.execute(
+                        sa.select(meta_table.c.value).where(meta_table.c.key == "schema_version")
+                    ).first()
+                    if row is None:
+                        conn.execute(
+                            meta_table.insert().values(
+                                key="schema_version", value=str(SCHEMA_VERSION)
+                            )
+                        )
+                        version = SCHEMA_VERSION
+                    else:
+                        version = int(row[0])
+                break
+            except (IntegrityError, ProgrammingError):  # a concurrent opener created it first
+                if attempt == 2:
+                    raise
+        if version > SCHEMA_VERSION:
+            raise LabelStoreError(
+                f"the label store {self._safe_url()} has schema version {version}, newer than "
+                f"{SCHEMA_VERSION} which this workbench reads; upgrade tap-workbench to open it"
+            )
+
+    def schema_version(self) -> int:
+        """The schema version recorded in the database."""
+        with self.engine.connect() as conn:
+            return int(
+                conn.execute(
+                    sa.select(meta_table.c.value).where(meta_table.c.key == "schema_version")
+                ).scalar_one()
+            )
+
+    def close(self) -> None:
+        """Release the database connections."""
+        self.engine.dispose()
+
+    # ---- episodes -------------------------------------------------------------------------
+
+    def add_episode(self, **metadata: Any) -> int:
+        """Store one evaluated (source "sim") or imported (source "import") episode; returns
+        its id. Fields: see EPISODE_FIELDS; `suggestion` and `extras` are JSON-able dicts."""
+        row = _episode_row(metadata)
+        with self._write() as conn:
+            return int(conn.execute(episodes_table.insert().values(**row)).inserted_primary_key[0])
+
+    def episode(self, episode_id: int) -> dict[str, Any]:
+        """One episode as a dict (suggestion and extras decoded)."""
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                sa.select(episodes_table).where(episodes_table.c.id == int(episode_id))
+            ).first()
+        if row is None:
+            raise LabelStoreError(f"no episode with id {episode_id} in {self._safe_url()}")
+        return _decode_episode(row._asdict())
+
+    def episodes(self, failures_only: bool = False) -> list[dict[str, Any]]:
+        """All episodes in id order (only failed ones if failures_only)."""
+        query = sa.select(episodes_table).order_by(episodes_table.c.id)
+        if failures_only:
+            query = query.where(
+                sa.or_(episodes_table.c.success.is_(None), episodes_table.c.success == sa.false())
+            )
+        with self.engine.connect() as conn:
+            return [_decode_episode(r._asdict()) for r in conn.execute(query)]
+
+    def results(self) -> pd.DataFrame:
+        """Evaluation results: one row per episode, the suggestion's category and subtype as
+        columns and each extras key as an `extras.<key>` column."""
+        eps = self.episodes()
+        rows = []
+        for ep in eps:
+            row = {k: v for k, v in ep.items() if k not in ("suggestion", "extras")}
+            sugg = ep["suggestion"] or {}
+            row["suggestion_category"] = sugg.get("category")
+            row["suggestion_subtype"] = sugg.get("subtype")
+            row.update({f"extras.{k}": v for k, v in ep["extras"].items()})
+            rows.append(row)
+        return pd.DataFrame(rows, columns=None if rows else [c.name for c in episodes_table.c])
+
+    def episode_by_uid(self, uid: str) -> int | None:
+        """The id of the episode with this uid, if stored."""
+        with self.engine.connect() as conn:
+            return conn.execute(
+                sa.select(episodes_table.c.id).where(episodes_table.c.uid == uid)
+            ).scalar()
+
+    # ---- labels ---------------------------------------------------------------------------
+
+    def add_label(
+        self,
+        episode_id: int,
+        annotator: str,
+        category: str,
+        subtype: str | None = None,
+        onset_frame: int | None = None,
+        note: str = "",
+        confidence: float | None = None,
+        role: str = "annotator",
+        uid: str | None = None,
+        created_at: str | None = None,
+    ) -> int:
+        """Append a label (the annotator's current label becomes this one); returns its id."""
+        failures.validate(category, subtype)
+        annotator = _check_annotator(annotator)
+        if role not in ROLES:
+            raise LabelStoreError(f"role {role!r} is not one of {', '.join(ROLES)}")
+        if confidence is not None and not 0.0 <= float(confidence) <= 1.0:
+            raise LabelStoreError(f"confidence {confidence} must lie in [0, 1]")
+        if onset_frame is not None and int(onset_frame) < 0:
+            raise LabelStoreError(f"onset_frame {onset_frame} must be >= 0")
+        row = dict(
+            uid=uid or str(uuid.uuid4()),
+            episode_id=int(episode_id),
+            annotator=annotator,
+            role=role,
+            kind="label",
+            category=category,
+            subtype=subtype,
+            onset_frame=None if onset_frame is None else int(onset_frame),
+            confidence=None if confidence is None else float(confidence),
+            note=note or "",
+            created_at=created_at or now_iso(),
+        )
+        with self._write() as conn:
+            self._require_episode(conn, episode_id)
+            return int(conn.execute(labels_table.insert().values(**row)).inserted_primary_key[0])
+
+    def undo(self, episode_id: int, annotator: str, role: str = "annotator") -> Label | None:
+        """Revert the annotator's latest label on the episode to the one before it (appends an
+        undo row). Returns the label now current (None if none is left)."""
+        annotator = _check_annotator(annotator)
+        with self._write() as conn:
+            self._require_episode(conn, episode_id)
+            rows = self._history(conn, episode_id)
+            stack = _current_stack(rows, annotator, role)
+            if not stack:
+                raise LabelStoreError(
+                    f"nothing to undo: {annotator!r} has no label on episode {episode_id}"
+                )
+            conn.execute(
+                labels_table.insert().values(
+                    uid=str(uuid.uuid4()),
+                    episode_id=int(episode_id),
+                    annotator=annotator,
+                    role=role,
+                    kind="undo",
+                    note=f"undo of label {stack[-1].uid}",
+                    created_at=now_iso(),
+                )
+            )
+        return stack[-2] if len(stack) > 1 else None
+
+    def history(self, episode_id: int) -> list[Label]:
+        """Every label and undo ever saved on the episode, oldest first."""
+        with self.engine.connect() as conn:
+            return self._history(conn, episode_id)
+
+    def all_history(self) -> list[Label]:
+        """Every label and undo row in the store, oldest first."""
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                sa.select(labels_table).order_by(labels_table.c.created_at, labels_table.c.id)
+            )
+            return [Label(**r._asdict()) for r in rows]
+
+    def labels(self, episode_id: int | None = None) -> list[Label]:
+        """Current labels: for each episode, annotator and role, the latest label not undone."""
+        rows = self.history(episode_id) if episode_id is not None else self.all_history()
+        stacks: dict[tuple[int, str, str], list[Label]] = {}
+        for r in rows:  # replay: a label pushes, an undo pops
+            stack = stacks.setdefault((r.episode_id, r.annotator, r.role), [])
+            if r.kind == "label":
+                stack.append(r)
+            elif stack:
+                stack.pop()
+        return sorted((s[-1] for s in stacks.values() if s), key=lambda lab: lab.id)
+
+    def label_uids(self) -> set[str]:
+        """The uids of every stored label and undo row (to merge imports without duplicates)."""
+        with self.engine.connect() as conn:
+            return set(conn.execute(sa.select(labels_table.c.uid)).scalars())
+
+    def insert_history(self, episode_id: int, label: dict[str, Any]) -> bool:
+        """Insert a label or undo row exported from another store, keeping its uid and time;
+        False (and nothing written) when that uid is already stored."""
+        if label.get("kind", "label") == "label":
+            failures.validate(label["category"], label.get("subtype"))
+        row = {
+            k: label.get(k)
+            for k in (
+                "uid",
+                "annotator",
+                "role",
+                "kind",
+                "category",
+                "subtype",
+                "onset_frame",
+                "confidence",
+                "note",
+                "created_at",
+            )
+        }
+        row["note"] = row["note"] or ""
+        row["role"] = row["role"] or "annotator"
+        row["kind"] = row["kind"] or "label"
+        row["annotator"] = _check_annotator(row["annotator"])
+        with self._write() as conn:
+            exists = conn.execute(
+                sa.select(labels_table.c.id).where(labels_table.c.uid == row["uid"])
+            ).first()
+            if exists:
+                return False
+            self._require_episode(conn, episode_id)
+            conn.execute(labels_table.insert().values(episode_id=int(episode_id), **row))
+        return True
+
+    def counts(self) -> dict[str, int]:
+        """Number of episodes, failed episodes, label rows and labelled episodes."""
+        with self.engine.connect() as conn:
+            n_ep = conn.execute(sa.select(sa.func.count()).select_from(episodes_table)).scalar()
+            n_fail = conn.execute(
+                sa.select(sa.func.count())
+                .select_from(episodes_table)
+                .where(
+                    sa.or_(
+                        episodes_table.c.success.is_(None), episodes_table.c.success == sa.false()
+                    )
+                )
+            ).scalar()
+            n_lab = conn.execute(
+                sa.select(sa.func.count())
+                .select_from(labels_table)
+                .where(labels_table.c.kind == "label")
+            ).scalar()
+        labelled = len({lab.episode_id for lab in self.labels()})
+        return {
+            "episodes": int(n_ep),
+            "failures": int(n_fail),
+            "label_rows": int(n_lab),
+            "labelled_episodes": labelled,
+        }
+
+    def _history(self, conn: sa.Connection, episode_id: int) -> list[Label]:
+        rows = conn.execute(
+            sa.select(labels_table)
+            .where(labels_table.c.episode_id == int(episode_id))
+            .order_by(labels_table.c.created_at, labels_table.c.id)
+        )
+        return [Label(**r._asdict()) for r in rows]
+
+    def _require_episode(self, conn: sa.Connection, episode_id: int) -> None:
+        found = conn.execute(
+            sa.select(episodes_table.c.id).where(episodes_table.c.id == int(episode_id))
+        ).first()
+        if found is None:
+            raise LabelStoreError(f"no episode with id {episode_id} in {self._safe_url()}")
+
+
+def _current_stack(rows: list[Label], annotator: str, role: str) -> list[Label]:
+    """Replay one annotator's history: a label pushes, an undo pops."""
+    stack: list[Label] = []
+    for r in rows:
+        if r.annotator != annotator or r.role != role:
+            continue
+        if r.kind == "label":
+            stack.append(r)
+        elif stack:
+            stack.pop()
+    return stack
+
+
+def _check_annotator(name: str) -> str:
+    name = (name or "").strip()
+    if not name or len(name) > 64:
+        raise LabelStoreError(f"annotator name {name!r} must be 1 to 64 characters")
+    if name in RESERVED_NAMES:  # would collide with the CSV export's column groups
+        raise LabelStoreError(f"annotator name {name!r} is reserved; pick another name")
+    return name
+
+
+def _episode_row(metadata: dict[str, Any]) -> dict[str, Any]:
+    unknown = set(metadata) - set(EPISODE_FIELDS)
+    if unknown:
+        raise LabelStoreError(
+            f"unknown episode fields {sorted(unknown)}; allowed: {', '.join(EPISODE_FIELDS)}"
+        )
+    row = dict(metadata)
+    row.setdefault("source", "sim")
+    if row["source"] not in SOURCES:
+        raise LabelStoreError(f"source {row['source']!r} is not one of {', '.join(SOURCES)}")
+    for key in ("model", "checkpoint", "task", "scenario", "instruction"):
+        row[key] = "" if row.get(key) is None else str(row[key])
+    for key in ("seed", "trial", "steps"):
+        if row.get(key) is not None:
+            row[key] = int(row[key])
+    for key in ("success", "partial"):
+        if row.get(key) is not None:
+            row[key] = bool(row[key])
+    for key in ("video", "trace"):
+        if row.get(key) is not None:
+            row[key] = str(row[key])
+    try:
+        sugg = row.get("suggestion")
+        row["suggestion"] = None if sugg is None else json.dumps(_plain(sugg))
+        row["extras"] = json.dumps(_plain(row.get("extras") or {}))
+    except (TypeError, ValueError) as err:
+        raise LabelStoreError(f"suggestion/extras must be JSON-able: {err}") from err
+    row["uid"] = row.get("uid") or str(uuid.uuid4())
+    row["created_at"] = row.get("created_at") or now_iso()
+    return row
+
+
+def _plain(value: Any) -> Any:
+    """JSON-able copy of dicts/lists holding numpy scalars or arrays."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if hasattr(value, "to_dict"):
+        return _plain(value.to_dict())
+    return value
+
+
+def _decode_episode(row: dict[str, Any]) -> dict[str, Any]:
+    row["suggestion"] = json.loads(row["suggestion"]) if row.get("suggestion") else None
+    row["extras"] = json.loads(row["extras"]) if row.get("extras") else {}
+    return row

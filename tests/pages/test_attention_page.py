@@ -1,0 +1,175 @@
+"""The attention page under AppTest: defaults to the workspace's stage1 / stage2 / bc
+checkpoints, every control exercised once, bad input shown as a message, never a traceback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from streamlit.testing.v1 import AppTest
+
+from tap_core import checkpoint
+from tap_core.data.episode import write_episode
+from tap_core.model import TapConfig, TapPolicy, Vocabulary
+from tests.attention.test_gradcam import INSTRUCTION, SMALL, make_episode
+from tests.conftest import run_app
+
+PAGE = str(Path(__file__).resolve().parents[2] / "pages" / "attention.py")
+ROLES = [("stage1", "inverse_dynamics"), ("stage2", "behavior_cloning"), ("bc", "behavior_cloning")]
+
+
+def seed_workspace(root: Path, checkpoints: bool = True) -> Path:
+    """A workspace with small stage1 / stage2 / bc checkpoints and two segmented episodes."""
+    root.mkdir(parents=True, exist_ok=True)
+    (root / ".seeded").write_text("test workspace\n")
+    if checkpoints:
+        for i, (name, stage) in enumerate(ROLES):
+            torch.manual_seed(i)
+            policy = TapPolicy(SMALL, Vocabulary(Vocabulary.split(INSTRUCTION)))
+            policy.stage = stage
+            checkpoint.save(policy, root / "checkpoints" / f"{name}_final")
+    for seed in range(2):
+        write_episode(root / "datasets" / "expert", make_episode(4, seed=seed), f"ep{seed}")
+    return root
+
+
+def run_page(monkeypatch, root: Path) -> AppTest:
+    return run_app(monkeypatch, PAGE, root)
+
+
+def no_errors(at: AppTest) -> None:
+    assert not at.exception, [e.message for e in at.exception]
+    assert not at.error, [e.value for e in at.error]
+
+
+def test_page_defaults_to_the_fixture_checkpoints_and_shows_three_overlays(monkeypatch,
+                                                                           tmp_path) -> None:
+    at = run_page(monkeypatch, seed_workspace(tmp_path / "ws"))
+    no_errors(at)
+    assert at.selectbox(key="ckpt_stage1").value == "checkpoints/stage1_final.safetensors"
+    assert at.selectbox(key="ckpt_stage2").value == "checkpoints/stage2_final.safetensors"
+    assert at.selectbox(key="ckpt_bc").value == "checkpoints/bc_final.safetensors"
+    assert len(at.get("image")) >= 5  # frame, three overlays, colour bar
+    assert at.text_input[0].value == INSTRUCTION
+    masses = at.dataframe[0].value
+    assert list(masses.columns)[-1] == "chance (pixel share)"
+    np.testing.assert_allclose(masses.sum().to_numpy(), 1.0, atol=1e-6)
+
+
+def test_every_control_once(monkeypatch, tmp_path) -> None:
+    at = run_page(monkeypatch, seed_workspace(tmp_path / "ws"))
+    steps = [
+        lambda: at.selectbox(key="ckpt_bc").set_value("(none)"),
+        lambda: at.selectbox(key="ckpt_stage2").set_value("checkpoints/bc_final.safetensors"),
+        lambda: at.selectbox(key="ckpt_stage1").set_value("checkpoints/stage1_final.safetensors"),
+        lambda: at.selectbox(key="episode").set_value(at.selectbox(key="episode").options[1]),
+        lambda: at.slider(key="frame").set_value(3),
+        lambda: at.text_input[0].input("put the spoon on the towel"),
+        lambda: at.selectbox(key="target").set_value("dim:2"),
+        lambda: at.selectbox(key="method").set_value("integrated_gradients"),
+        lambda: at.selectbox(key="method").set_value("gradcam"),
+        lambda: at.selectbox(key="layer").set_value("feature_act"),
+        lambda: at.number_input(key="smoothgrad").set_value(2),
+        lambda: at.radio(key="norm").set_value("per_map"),
+        lambda: at.radio(key="norm").set_value("shared"),
+    ]
+    for step in steps:
+        step()
+        at.run()
+        no_errors(at)
+    for key in ("agg_episodes", "agg_stride", "sanity_frames"):
+        at.number_input(key=key).set_value(2)
+    at.run()
+    at.button(key="agg_run").click()
+    at.run()
+    no_errors(at)
+    agg = at.dataframe[-2].value
+    assert "rate" in at.dataframe[-1].value.columns  # the pointing game
+    assert set(agg["category"]) >= {"gripper", "target"} and (agg["frames"] > 0).all()
+    at.button(key="sanity_run").click()
+    at.run()
+    no_errors(at)
+    assert any("randomised" in df.value.columns for df in at.dataframe)
+    at.multiselect(key="export_frames").set_value([0, 2])
+    other = at.multiselect(key="export_episodes").options[0]
+    at.multiselect(key="export_episodes").set_value([other])
+    at.button(key="export_figure").click()
+    at.run()
+    no_errors(at)
+    assert at.session_state["figure_files"][1]["pdf"].startswith(b"%PDF")
+    at.button(key="export_video").click()
+    at.run()
+    at.button(key="export_rrd").click()
+    at.run()
+    no_errors(at)
+    assert at.session_state["video_bytes"][1][4:8] == b"ftyp"
+    assert at.session_state["rrd_bytes"][1].startswith(b"RRF2")
+
+
+def test_live_sim_frame(monkeypatch, tmp_path) -> None:
+    pytest.importorskip("mujoco")
+    at = run_page(monkeypatch, seed_workspace(tmp_path / "ws"))
+    at.radio(key="source").set_value("Live sim")
+    at.run()
+    no_errors(at)
+    at.selectbox(key="live_scenario").set_value("distractors")
+    at.number_input(key="live_seed").set_value(1)
+    at.number_input(key="live_steps").set_value(1)
+    at.selectbox(key="live_task").set_value(at.selectbox(key="live_task").options[1])
+    at.run()
+    no_errors(at)
+    assert at.text_input[0].value  # the live scene's own instruction
+    assert len(at.get("image")) >= 4
+    at.multiselect(key="export_scenarios").set_value(["standard"])
+    at.button(key="export_figure").click()
+    at.run()
+    no_errors(at)
+    assert at.session_state["figure_files"][1]["svg"].count(b"<svg") == 1
+
+
+def test_bad_input_is_a_message_not_a_traceback(monkeypatch, tmp_path) -> None:
+    root = seed_workspace(tmp_path / "ws")
+    other = TapPolicy(TapConfig(image_size=32, encoder_channels=(8, 8), feature_channels=8,
+                                token_grid=4, d_model=16, n_heads=2))
+    other.stage = "behavior_cloning"
+    checkpoint.save(other, root / "checkpoints" / "other_config")
+    at = run_page(monkeypatch, root)
+    at.selectbox(key="ckpt_stage2").set_value("checkpoints/other_config.safetensors")
+    at.run()
+    assert not at.exception
+    assert any("another config" in e.value for e in at.error)
+    at.selectbox(key="ckpt_stage2").set_value("checkpoints/stage2_final.safetensors")
+    at.text_input[0].input("   ")
+    at.run()
+    assert not at.exception
+    assert any("empty instruction" in e.value for e in at.error)
+
+
+def test_without_fixture_checkpoints_the_page_says_so(monkeypatch, tmp_path) -> None:
+    at = run_page(monkeypatch, seed_workspace(tmp_path / "ws", checkpoints=False))
+    no_errors(at)
+    assert any("No checkpoints" in i.value for i in at.info)
+    root = tmp_path / "ws"
+    torch.manual_seed(0)
+    checkpoint.save(TapPolicy(SMALL), root / "runs" / "mine")
+    at = run_page(monkeypatch, root)
+    no_errors(at)
+    assert any("pick any checkpoint" in i.value for i in at.info)
+    assert at.selectbox(key="ckpt_stage1").value == "runs/mine.safetensors"
+
+
+def test_page_on_the_committed_fixtures(monkeypatch, tmp_path) -> None:
+    """A workspace seeded from fixtures/: the experiment's checkpoints and sample episodes."""
+    fixtures = Path(__file__).resolve().parents[2] / "fixtures"
+    if not (fixtures / "checkpoints" / "stage2.safetensors").is_file():
+        pytest.skip("fixtures/checkpoints not produced yet")
+    at = run_page(monkeypatch, tmp_path / "ws")  # not seeded yet: seeded from fixtures/
+    assert not at.exception and not at.error, [e.value for e in at.error]
+    picked = [s.value for s in at.selectbox][:3]
+    assert [Path(str(p)).name.split(" ")[0] for p in picked] == [
+        "stage1.safetensors", "stage2.safetensors", "bc.safetensors"]
+    assert len(at.get("image")) >= 5  # frame, three overlays, colour bar
+    at.slider(key="frame").set_value(3).run()
+    assert not at.exception and not at.error

@@ -1,0 +1,161 @@
+"""The real-browser test: the app started on a free port, headless Chromium (Debian package
+`chromium`) driven by Playwright, every page of workbench/app.py opened through the sidebar,
+no exception box on any, one screenshot per page. Screenshots go to a temporary folder, or to
+docs/screenshots/ (the README's) with TAP_SCREENSHOTS=1, so a test run leaves the tree clean."""
+
+from __future__ import annotations
+
+import ast
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+CHROMIUM = Path("/usr/bin/chromium")
+README_SHOTS = REPO / "docs" / "screenshots"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--disable-quic",
+                 "--no-first-run"]
+
+pytestmark = pytest.mark.browser
+
+
+def app_pages() -> list[tuple[str, str, str]]:
+    """PAGES of workbench/app.py, read without running the script."""
+    tree = ast.parse((REPO / "workbench" / "app.py").read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", "") == "PAGES"
+                                                for t in node.targets):
+            return ast.literal_eval(node.value)
+    raise AssertionError("workbench/app.py has no PAGES list")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_healthy(url: str, proc: subprocess.Popen, timeout: float = 45.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"streamlit exited with {proc.returncode}")
+        try:
+            with urllib.request.urlopen(f"{url}/_stcore/health", timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.3)
+    raise AssertionError(f"streamlit did not answer at {url} within {timeout} s")
+
+
+def seeded_workspace(root: Path) -> Path:
+    """A temporary workspace seeded from fixtures/; small checkpoints and episodes are added
+    when the fixtures have none, so the attention page has something to show."""
+    os.environ["TAP_WORKSPACE"] = str(root)
+    try:
+        from tap_core.workspace import workspace_dir
+
+        workspace_dir()
+        if not list((root / "checkpoints").glob("*stage1*.safetensors")):
+            from tests.pages.test_attention_page import seed_workspace
+
+            seed_workspace(root)
+    finally:
+        del os.environ["TAP_WORKSPACE"]
+    return root
+
+
+@pytest.fixture(scope="module")
+def app_url(tmp_path_factory):
+    if not CHROMIUM.exists():
+        pytest.skip("headless Chromium missing: apt-get install chromium (Debian package)")
+    pytest.importorskip("playwright.sync_api", reason="pip install playwright (no browser "
+                        "download needed: the test uses /usr/bin/chromium)")
+    root = seeded_workspace(tmp_path_factory.mktemp("browser") / "ws")
+    port = free_port()
+    env = {**os.environ, "TAP_WORKSPACE": str(root), "MUJOCO_GL": "egl"}
+    cmd = [sys.executable, "-m", "streamlit", "run", str(REPO / "workbench" / "app.py"),
+           "--server.port", str(port), "--server.address", "127.0.0.1",
+           "--server.headless", "true", "--browser.gatherUsageStats", "false",
+           "--server.fileWatcherType", "none"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_healthy(url, proc)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def running(page) -> bool:
+    """True while Streamlit's status widget says a script run is in progress."""
+    return bool(page.evaluate(
+        "() => { const w = document.querySelector('[data-testid=stStatusWidget]');"
+        " return !!w && /stop|running/i.test(w.innerText); }"))
+
+
+def wait_idle(page, timeout_s: float = 45.0) -> None:
+    """Until the script run has finished: the status widget stays quiet for about a second."""
+    deadline, quiet = time.monotonic() + timeout_s, 0
+    while quiet < 4:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the page was still running after {timeout_s} s")
+        quiet = 0 if running(page) else quiet + 1
+        page.wait_for_timeout(250)
+
+
+def screenshot(page, path: Path) -> None:
+    """The whole page: Streamlit scrolls inside stMain, so grow the viewport to its height."""
+    height = page.evaluate(
+        "() => { const m = document.querySelector('[data-testid=stMain]');"
+        " return m ? m.scrollHeight : document.body.scrollHeight; }")
+    page.set_viewport_size({"width": 1400, "height": int(min(max(height, 1000), 8000))})
+    page.wait_for_timeout(300)
+    page.screenshot(path=str(path), full_page=True)
+    page.set_viewport_size({"width": 1400, "height": 1000})
+
+
+def test_every_page_opens_without_an_exception(app_url, tmp_path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    pages = app_pages()
+    shots = README_SHOTS if os.environ.get("TAP_SCREENSHOTS") == "1" else tmp_path
+    shots.mkdir(parents=True, exist_ok=True)
+    failures = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.goto(app_url)
+            page.wait_for_selector("[data-testid=stApp]", timeout=30_000)
+            page.wait_for_selector("[data-testid=stSidebarNavLink]", timeout=30_000)
+            wait_idle(page)
+            links = page.locator("[data-testid=stSidebarNavLink]")
+            assert links.count() == len(pages), f"{links.count()} sidebar links for {len(pages)}"
+            for script, title, _icon in pages:
+                links.filter(has_text=title).first.click()
+                wait_idle(page)
+                page.wait_for_selector("[data-testid=stMain]", timeout=30_000)
+                shot = shots / f"{Path(script).stem}.png"
+                screenshot(page, shot)
+                boxes = page.locator("[data-testid=stException]")
+                if boxes.count():
+                    failures.append(f"{script}: {boxes.first.inner_text()[:400]}")
+                assert shot.stat().st_size > 1000
+        finally:
+            browser.close()
+    assert not failures, "\n".join(failures)
+

@@ -1,0 +1,121 @@
+"""AppTest of pages/failures.py: empty store, then label, save-and-next and undo on a small
+synthetic store (few-frame H.264 videos + constructed traces)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from streamlit.testing.v1 import AppTest
+
+from tap_core.store import LabelStore
+from tests.failure_fixtures import build_store
+
+PAGE = str(Path(__file__).resolve().parents[2] / "pages" / "failures.py")
+
+
+@pytest.fixture
+def workspace(tmp_path, monkeypatch):
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    (ws / ".seeded").write_text("test\n")  # no fixtures copied in
+    monkeypatch.setenv("TAP_WORKSPACE", str(ws))
+    return ws
+
+
+def _button(at: AppTest, label: str):
+    return next(b for b in at.button if b.label == label)
+
+
+def test_empty_store_shows_info(workspace):
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    assert not at.exception and not at.error
+    assert any("no failure episodes yet" in i.value for i in at.info)
+    assert (workspace / "results.db").is_file()
+
+
+def test_label_save_next_and_undo(workspace):
+    build_store(workspace)
+    store = LabelStore(f"sqlite:///{workspace / 'results.db'}")
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    assert not at.exception and not at.error
+    assert "fingers closed on the pepper" in at.info[0].value  # episode 1's suggestion
+    # the suggestion is pre-selected (primary), other choices are not
+    assert _button(at, "wrong object").proto.type == "primary"
+    assert _button(at, "slip").proto.type == "secondary"
+    # the taxonomy in its fixed order, each with its number key as shortcut
+    keys = [(b.label, b.proto.shortcut.upper()) for b in at.button if b.proto.shortcut]
+    assert keys[:2] == [("slip", "1"), ("pre-grasp misalignment", "2")]
+    assert [k for _, k in keys] == [*"1234567890", "U", "S", "Z"]
+
+    at.sidebar.text_input[0].input("ann").run()
+    at.slider[0].set_value(7).run()
+    _button(at, "pre-grasp misalignment").click().run()
+    assert _button(at, "pre-grasp misalignment").proto.type == "primary"
+    at.text_input(key="note:1").input("missed by 1 cm").run()
+    _button(at, "Save and next").click().run()
+    assert not at.exception and not at.error
+    labels = store.labels(1)
+    assert [
+        (lab.annotator, lab.category, lab.subtype, lab.onset_frame, lab.note) for lab in labels
+    ] == [("ann", "execution", "pre_grasp_misalignment", 7, "missed by 1 cm")]
+    assert at.session_state.current_id == 2  # moved on to the next failure
+    assert any("Saved" in s.value for s in at.success)
+
+    _button(at, "Save and next").click().run()  # episode 2: its suggestion pre-selected
+    assert [lab.subtype for lab in store.labels(2)] == ["pre_grasp_misalignment"]
+    assert at.session_state.current_id == 3
+
+    _button(at, "Undo last save").click().run()
+    assert store.labels(2) == [] and len(store.history(2)) == 2  # label + undo row
+    assert at.session_state.current_id == 2
+    _button(at, "Undo last save").click().run()
+    assert store.labels(1) == [] and len(store.history(1)) == 2
+    _button(at, "Undo last save").click().run()
+    assert any("Nothing saved" in w.value for w in at.warning)
+    assert not at.exception
+
+
+def test_summary_with_two_annotators(workspace):
+    store = build_store(workspace)
+    for ep, (a, b) in enumerate([("wrong_object", "wrong_object"), ("freezing", "slip")], 1):
+        store.add_label(ep, "ann", "semantic" if a != "slip" else "execution", a)
+        store.add_label(ep, "bob", "semantic" if b != "slip" else "execution", b)
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    assert not at.exception and not at.error
+    metrics = {m.label: m.value for m in at.metric}
+    assert metrics["Disagreements to adjudicate"] == "1"
+    assert "Annotators (Cohen's kappa)" in metrics
+    assert len(at.get("download_button")) == 2
+
+
+def test_empty_store_imports_a_video_folder(workspace):
+    from tests.failure_fixtures import write_video
+
+    write_video(workspace / "robot" / "fail1.mp4")
+    (workspace / "robot" / "broken.mp4").write_bytes(b"not an mp4 at all")
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.text_input(key="video_folder").input("robot").run()
+    _button(at, "Import videos").click().run()
+    assert not at.exception and not at.error
+    assert any("1 videos imported" in w.value and "broken.mp4" in w.value for w in at.warning)
+    assert at.slider[0].max == 5  # the imported 6-frame video is in the queue
+    assert any("No simulator trace" in i.value for i in at.info)
+
+
+def test_merge_another_annotators_file(workspace, tmp_path):
+    from tap_core.failures import exchange as labels_io
+
+    store = build_store(workspace)
+    other = LabelStore(f"sqlite:///{tmp_path / 'bob.db'}")
+    labels_io.import_labels(other, labels_io.export_json(store))
+    other.add_label(1, "bob", "semantic", "wrong_object")
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.file_uploader[0].set_value(
+        ("bob.json", labels_io.export_json(other).encode(), "application/json")
+    ).run()
+    _button(at, "Merge this file").click().run()
+    assert any("Labels: 1 added" in s.value for s in at.success)
+    _button(at, "Merge this file").click().run()  # the same file again adds nothing
+    assert any("Labels: 0 added, 1 already present" in s.value for s in at.success)
+    assert [(lab.annotator, lab.subtype) for lab in store.labels(1)] == [("bob", "wrong_object")]

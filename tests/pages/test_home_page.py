@@ -1,0 +1,42 @@
+from pathlib import Path
+
+from tap_core.workspace import FIXTURES
+from tests.conftest import run_app
+
+PAGE = str(Path(__file__).resolve().parents[2] / "pages" / "home.py")
+
+
+def test_empty_workspace_says_what_to_do(monkeypatch, tmp_path):
+    (tmp_path / ".seeded").write_text("empty\n")
+    at = run_app(monkeypatch, PAGE, tmp_path)
+    assert not at.exception
+    infos = " ".join(i.value for i in at.info)
+    assert "tap train" in infos and "tap collect" in infos and "tap evaluate" in infos
+
+
+def test_seeded_workspace_lists_checkpoints_episodes_and_results(monkeypatch, tmp_path):
+    at = run_app(monkeypatch, PAGE, tmp_path / "ws")
+    assert not at.exception
+    if not (FIXTURES / "results.db").is_file():
+        return
+    tables = [d.value for d in at.dataframe]
+    assert len(tables) == 3  # checkpoints, episodes, results summary
+    assert {"stage1", "stage2", "bc"} <= {Path(c).stem for c in tables[0]["checkpoint"]}
+    assert set(tables[2]["model"]) >= {"tap_stage2", "standard_bc", "expert"}
+
+
+def test_only_tap_stores_are_listed_and_other_databases_are_not_touched(tmp_path):
+    import sqlite3
+
+    from tap_core import inventory
+    from tap_core.store import LabelStore
+
+    foreign = tmp_path / "notes.db"
+    with sqlite3.connect(foreign) as conn:
+        conn.execute("CREATE TABLE notes (x TEXT)")
+    (tmp_path / "broken.db").write_bytes(b"not a database")
+    LabelStore(f"sqlite:///{tmp_path / 'results.db'}").close()
+    before = foreign.read_bytes()
+    assert inventory.results_stores(tmp_path) == [tmp_path / "results.db"]
+    assert foreign.read_bytes() == before  # listing wrote nothing into the other database
+    assert inventory.results_summary(tmp_path / "results.db").empty

@@ -1,0 +1,115 @@
+"""The perturbation page under AppTest: presets fill the controls, bad values are messages,
+Run stores two paired rollouts (failures reach the labelling queue), sweeps resume."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from streamlit.testing.v1 import AppTest
+
+from tap_core.sim import SCENARIOS
+from tap_core.store import LabelStore
+from tests.conftest import run_app
+from tests.evaluation.test_robustness import tiny_checkpoint
+
+PAGE = str(Path(__file__).resolve().parents[2] / "pages" / "perturbation.py")
+TASK = "push_pumpkin_left"
+
+
+def workspace(root: Path, checkpoints: bool) -> Path:
+    root.mkdir(parents=True, exist_ok=True)
+    (root / ".seeded").write_text("test workspace\n")
+    if checkpoints:
+        tiny_checkpoint(root / "checkpoints" / "stage2", seed=1)
+        tiny_checkpoint(root / "checkpoints" / "bc", seed=2)
+    return root
+
+
+def run_page(monkeypatch, root: Path) -> AppTest:
+    at = run_app(monkeypatch, PAGE, root)
+    at.selectbox(key="pt_task").set_value(TASK).run()
+    return at
+
+
+def errors(at: AppTest) -> list[str]:
+    assert not at.exception, [e.message for e in at.exception]
+    return [e.value for e in at.error]
+
+
+def test_presets_fill_the_controls_and_bad_values_are_messages(monkeypatch, tmp_path) -> None:
+    at = run_page(monkeypatch, workspace(tmp_path / "ws", checkpoints=False))
+    assert errors(at) == []
+    assert any("falling back to the scripted expert" in i.value for i in at.info)
+    assert len(at.get("image")) == 2  # the 128x128 observation and the larger preview
+    at.selectbox(key="pt_preset").set_value("viewpoint").run()
+    at.number_input(key="pt_variant").set_value(2).run()
+    want = SCENARIOS["viewpoint"].variant(2)
+    assert at.slider(key="pt_camera_elevation").value == want.camera_elevation
+    assert at.slider(key="pt_camera_distance").value == want.camera_distance
+    assert "camera at" in at.caption[1].value
+    at.selectbox(key="pt_preset").set_value("distractors").run()
+    shown, variant = at.caption[1].value, at.number_input(key="pt_variant").value
+    assert variant == 2  # the variant index carries over to the new preset
+    assert all(name in shown for name in SCENARIOS["distractors"].variant(2).distractors)
+    # bad values: a message naming the problem, no traceback
+    at.slider(key="pt_distractor_count").set_value(2).run()
+    assert any("either by name or by distractor_count" in e for e in errors(at))
+    at.multiselect(key="pt_distractors").set_value([]).run()
+    assert errors(at) == []
+    at.slider(key="pt_camera_elevation").set_value(-60.0).run()  # reruns the fragment only
+    assert any("inside or below the table" in e for e in errors(at))
+    at.slider(key="pt_camera_elevation").set_value(0.0).run()
+    at.selectbox(key="pt_instruction").set_value("custom text...").run()
+    assert any("custom instruction is empty" in e for e in errors(at))
+    at.text_input(key="pt_instruction_text").input("shove the pumpkin left").run()
+    assert errors(at) == [] and "shove the pumpkin left" in at.caption[1].value
+    at.text_input(key="pt_sweep_spec").set_value("camera.azimuth=0:10:0").run()
+    assert any("step must not be 0" in e for e in errors(at))
+    at.slider(key="pt_camera_elevation").set_value(-60.0).run()
+    at.button(key="pt_run").click().run()
+    assert any("fix the perturbation" in e for e in errors(at))
+    assert "pt_runs" not in at.session_state
+
+
+def test_run_pairs_two_policies_and_stores_failures(monkeypatch, tmp_path) -> None:
+    root = workspace(tmp_path / "ws", checkpoints=True)
+    at = run_page(monkeypatch, root)
+    assert errors(at) == [] and not at.info
+    assert at.selectbox(key="pt_policy_a").value == "checkpoints/stage2.safetensors"
+    assert at.selectbox(key="pt_policy_b").value == "checkpoints/bc.safetensors"
+    at.slider(key="pt_camera_azimuth").set_value(10.0).run()
+    at.button(key="pt_run").click().run()
+    assert errors(at) == []
+    _, runs = at.session_state["pt_runs"]
+    assert [r.name for r in runs] == ["stage2", "bc"]
+    np.testing.assert_array_equal(runs[0].rollout.frames[0], runs[1].rollout.frames[0])
+    assert all(r.maps is not None for r in runs)
+    assert at.slider(key="pt_cam_frame").max == len(runs[0].rollout.actions) - 1
+    at.slider(key="pt_cam_frame").set_value(5).run()
+    assert errors(at) == []
+    store = LabelStore(f"sqlite:///{root / 'results.db'}")
+    failed = {e["model"] for e in store.episodes(failures_only=True)}
+    store.close()
+    assert failed == {r.name for r in runs if not r.rollout.success} and failed
+    assert any("failure-labelling queue" in c.value for c in at.caption)
+
+
+def test_sweep_runs_in_the_background_and_resumes(monkeypatch, tmp_path) -> None:
+    at = run_page(monkeypatch, workspace(tmp_path / "ws", checkpoints=False))
+    at.text_input(key="pt_sweep_spec").set_value("camera.azimuth=-10,10").run()
+    at.number_input(key="pt_sweep_trials").set_value(1).run()
+    at.number_input(key="pt_sweep_workers").set_value(1).run()
+    at.button(key="pt_sweep_run").click().run()
+    task = at.session_state["pt_sweep"]
+    assert task.wait(90) and task.error is None and task.done == task.total == 2
+    at.run()
+    assert errors(at) == []
+    assert any("2 of 2 trials" in c.value for c in at.caption)
+    table = at.dataframe[0].value
+    assert list(table["strength"]) == [-10.0, 10.0] and set(table["trials"]) == {1}
+    at.button(key="pt_sweep_run").click().run()  # resume: everything is stored already
+    again = at.session_state["pt_sweep"]
+    assert again.wait(30) and again.result is not None and len(again.result) == 2
+    at.radio(key="pt_sweep_mode").set_value("Five-scenario protocol").run()
+    assert errors(at) == [] and any("No trials of this sweep" in c.value for c in at.caption)

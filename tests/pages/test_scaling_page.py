@@ -1,0 +1,121 @@
+"""AppTest of pages/scaling.py: the paper's sweep, "no own sweep yet", an own sweep beside the
+paper's with its intervals, uploads good and bad, and the metric selector."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from streamlit.testing.v1 import AppTest
+
+from tap_core.scaling import budget_sweep as sweep
+
+ROOT = Path(__file__).resolve().parents[2]
+PAGE = str(ROOT / "pages" / "scaling.py")
+PAPER_SWEEP = ROOT / "fixtures" / "paper" / "tap_appendix_scaling_sweep.csv"
+
+
+def run_page(workspace: Path, monkeypatch) -> AppTest:
+    """The page on `workspace`, which starts empty (not seeded from fixtures/)."""
+    workspace.mkdir(parents=True, exist_ok=True)
+    (workspace / ".seeded").write_text("test workspace\n")
+    monkeypatch.setenv("TAP_WORKSPACE", str(workspace))
+    return AppTest.from_file(PAGE, default_timeout=90).run()
+
+
+def markdown(at: AppTest) -> str:
+    return "\n".join(m.value for m in at.markdown)
+
+
+def write_own_sweep(workspace: Path) -> Path:
+    """A small own sweep (Stage 1 0/1k x Stage 2 0.5k/1k, 10 trials of one task), written with
+    the same code `tap sweep` uses; the episode outcomes are made up for the test."""
+    rows, cells = [], {}
+    for s1 in (0, 1000):
+        for s2 in (500, 1000):
+            ckpt = f"/runs/{s1}/{s2}.safetensors"
+            cells[ckpt] = (s1, s2)
+            k = s1 // 250 + s2 // 500  # 1..6 partial successes of 10
+            rows += [
+                {
+                    "checkpoint": ckpt,
+                    "task": "put_carrot_on_plate",
+                    "partial": t < k,
+                    "success": t < k // 2,
+                }
+                for t in range(10)
+            ]
+    table = sweep.build_grid(pd.DataFrame(rows), cells, ["put_carrot_on_plate"])
+    return sweep.write_grid(table, workspace / "sweeps" / "own-small.csv", {"test": True})
+
+
+def test_paper_sweep_and_no_own_sweep(tmp_path, monkeypatch):
+    at = run_page(tmp_path / "ws", monkeypatch)
+    assert not at.exception and not at.error
+    assert any("No own sweep yet" in i.value for i in at.info)
+    assert at.selectbox(key="metric").value == "avg_all"
+    text = markdown(at)
+    assert "33.32% at Stage 1 100k, Stage 2 100k (of 90 cells)" in text
+    assert "Against Standard BC (paper main table)** (23.15%)" in text
+    assert len(at.image) == 2  # heatmap and convergence plot
+    labels = [b.proto.label for b in at.get("download_button")]
+    assert labels == ["PNG", "PDF", "SVG"] * 2
+
+
+def test_metric_selection(tmp_path, monkeypatch):
+    at = run_page(tmp_path / "ws", monkeypatch)
+    at.selectbox(key="metric").set_value("carrot_entire").run()
+    assert not at.exception and not at.error
+    assert "**Mean gradient** of Carrot Entire" in markdown(at)
+
+
+def test_own_sweep_shown_beside_the_paper(tmp_path, monkeypatch):
+    write_own_sweep(tmp_path / "ws")
+    at = run_page(tmp_path / "ws", monkeypatch)
+    assert not at.exception and not at.error
+    assert not any("No own sweep yet" in i.value for i in at.info)
+    titles = [s.value for s in at.subheader]
+    assert titles == ["Paper (appendix sweep, SIMPLER WidowX)", "Own sweep (own-small.csv)"]
+    assert len(at.image) == 4
+    intervals = at.dataframe[0].value
+    assert {"avg_all_lo", "avg_all_hi", "trials_per_task", "episodes"} <= set(intervals.columns)
+    assert "its Standard BC row at Stage 2 1k" in markdown(at)
+    # the paper's only metric columns the own sweep lacks say so instead of failing
+    at.selectbox(key="metric").set_value("spoon_partial").run()
+    assert not at.exception and not at.error
+    assert any("no column 'spoon_partial'" in i.value for i in at.info)
+
+
+def test_upload_of_a_good_sweep(tmp_path, monkeypatch):
+    at = run_page(tmp_path / "ws", monkeypatch)
+    shifted = pd.read_csv(PAPER_SWEEP)
+    shifted["avg_all"] = shifted["avg_all"] / 2
+    at.file_uploader[0].upload("half.csv", shifted.to_csv(index=False).encode(), "text/csv").run()
+    assert not at.exception and not at.error
+    assert [s.value for s in at.subheader][-1] == "Uploaded (half.csv)"
+    assert "16.66% at Stage 1 100k, Stage 2 100k" in markdown(at)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda df: df.drop(columns=["avg_entire"]), "column 'avg_entire' is missing"),
+        (
+            lambda df: df.astype(str).assign(
+                avg_all=lambda d: d.avg_all.where(d.index != 89, "n/a")
+            ),
+            "data row 90 (line 91), column 'avg_all' holds 'n/a'",
+        ),
+        (lambda df: pd.concat([df, df.iloc[[4]]]), "duplicate cell (stage1 20k, stage2 50k)"),
+    ],
+    ids=["missing-column", "non-numeric", "duplicate-cell"],
+)
+def test_bad_upload_shows_the_error(tmp_path, monkeypatch, change, message):
+    at = run_page(tmp_path / "ws", monkeypatch)
+    data = change(pd.read_csv(PAPER_SWEEP)).to_csv(index=False).encode()
+    at.file_uploader[0].upload("bad.csv", data, "text/csv").run()
+    assert not at.exception
+    errors = [e.value for e in at.error]
+    assert len(errors) == 1 and message in errors[0] and "bad.csv" in errors[0]
+    assert len(at.subheader) == 1  # the paper's panel is still there, nothing else

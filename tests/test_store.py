@@ -1,0 +1,422 @@
+"""LabelStore: append-only labels with history and undo, schema versions, concurrent writers,
+a writer killed mid-transaction, export/import round trips, agreement statistics; the store
+tests run against SQLite and against a real PostgreSQL server started by a fixture."""
+
+from __future__ import annotations
+
+import glob
+import json
+import multiprocessing as mp
+import os
+import shutil
+import signal
+import socket
+import sqlite3
+import subprocess
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+import sqlalchemy as sa
+
+from tap_core.errors import LabelStoreError
+from tap_core.failures import agreement as ag
+from tap_core.failures import exchange as labels_io
+from tap_core.store import SCHEMA_VERSION, LabelStore, labels_table, meta_table
+
+# ---- a PostgreSQL server for the session (Debian's postgresql package) --------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _pg_bin() -> Path | None:
+    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
+    return Path(found[-1]).parent if found else None
+
+
+@pytest.fixture(scope="session")
+def pg_server():
+    """Start a throwaway PostgreSQL server on a free local port; yields a URL maker."""
+    bindir = _pg_bin()
+    if bindir is None:
+        pytest.skip("PostgreSQL server binaries not found (apt-get install postgresql)")
+    try:
+        import psycopg  # noqa: F401
+    except ImportError:
+        pytest.skip("psycopg is not installed (pip install 'psycopg[binary]')")
+    # not under pytest's tmp folder: that is private to the test user (root) and the server
+    # runs as another user
+    base = Path(tempfile.mkdtemp(prefix="tap-pg-"))
+    data, port = base / "data", _free_port()
+    prefix: list[str] = []
+    if os.geteuid() == 0:  # the server refuses to run as root
+        if shutil.which("runuser") is None:
+            pytest.skip("running as root and runuser is missing to drop to the postgres user")
+        try:
+            import pwd
+
+            pw = pwd.getpwnam("postgres")
+        except KeyError:
+            pytest.skip("running as root and there is no 'postgres' user to run the server")
+        os.chown(base, pw.pw_uid, pw.pw_gid)
+        prefix = ["runuser", "-u", "postgres", "--"]
+    run = dict(capture_output=True, text=True, timeout=60)
+    init = subprocess.run(
+        [*prefix, str(bindir / "initdb"), "-D", str(data), "-A", "trust", "-U", "tap", "--no-sync"],
+        **run,
+    )
+    if init.returncode != 0:
+        pytest.skip(f"initdb failed: {init.stderr.strip()[:300]}")
+    opts = f"-p {port} -k {base} -c listen_addresses=127.0.0.1 -c fsync=off"
+    start = subprocess.run(
+        [
+            *prefix,
+            str(bindir / "pg_ctl"),
+            "-D",
+            str(data),
+            "-o",
+            opts,
+            "-l",
+            str(base / "log"),
+            "-w",
+            "start",
+        ],
+        **run,
+    )
+    if start.returncode != 0:
+        pytest.skip(f"PostgreSQL did not start: {start.stderr.strip()[:300]}")
+    admin = sa.create_engine(
+        f"postgresql+psycopg://tap@127.0.0.1:{port}/postgres", isolation_level="AUTOCOMMIT"
+    )
+
+    def make_url() -> str:
+        name = f"t_{uuid.uuid4().hex[:12]}"
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f"CREATE DATABASE {name}")
+        return f"postgresql+psycopg://tap@127.0.0.1:{port}/{name}"
+
+    yield make_url
+    admin.dispose()
+    subprocess.run(
+        [*prefix, str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"], **run
+    )
+    shutil.rmtree(base, ignore_errors=True)
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store_url(request, tmp_path):
+    """The same store tests on SQLite and on PostgreSQL."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'labels.db'}"
+    return request.getfixturevalue("pg_server")()
+
+
+def _episode(store: LabelStore, **kw) -> int:
+    fields = dict(
+        model="tap",
+        checkpoint="c",
+        task="carrot",
+        scenario="standard",
+        seed=0,
+        trial=0,
+        success=False,
+        partial=False,
+        steps=20,
+        video="v.mp4",
+    )
+    fields.update(kw)
+    return store.add_episode(**fields)
+
+
+# ---- store behaviour (SQLite and PostgreSQL) ----------------------------------------------
+
+
+def test_episode_fields_round_trip(store_url):
+    store = LabelStore(store_url)
+    sugg = {"category": "semantic", "subtype": "freezing", "evidence": "EE still"}
+    ep = store.add_episode(
+        model="tap",
+        checkpoint="ck/final",
+        task="carrot",
+        scenario="viewpoint",
+        seed=3,
+        trial=7,
+        success=False,
+        partial=True,
+        steps=60,
+        video="v/a.mp4",
+        trace="v/a.npz",
+        suggestion=sugg,
+        extras={"entire": 0.0},
+        source="sim",
+    )
+    got = store.episode(ep)
+    assert (got["model"], got["seed"], got["trial"], got["partial"], got["steps"]) == (
+        "tap",
+        3,
+        7,
+        True,
+        60,
+    )
+    assert got["suggestion"] == sugg and got["extras"] == {"entire": 0.0}
+    assert store.episodes(failures_only=True)[0]["id"] == ep
+    res = store.results()
+    assert res.loc[0, "suggestion_category"] == "semantic" and res.loc[0, "extras.entire"] == 0.0
+    with pytest.raises(LabelStoreError, match="unknown episode fields"):
+        store.add_episode(modle="tap")
+    with pytest.raises(LabelStoreError, match="source 'robot'"):
+        store.add_episode(source="robot")
+
+
+def test_relabel_keeps_history_and_undo_reverts(store_url):
+    store = LabelStore(store_url)
+    ep = _episode(store)
+    first = store.add_label(ep, "ann", "execution", "slip", onset_frame=4, note="n1")
+    store.add_label(ep, "ann", "semantic", "freezing")
+    store.add_label(ep, "bob", "semantic", "wrong_object")
+    current = {lab.annotator: (lab.category, lab.subtype) for lab in store.labels(ep)}
+    assert current == {"ann": ("semantic", "freezing"), "bob": ("semantic", "wrong_object")}
+    back = store.undo(ep, "ann")
+    assert back.id == first and back.onset_frame == 4 and back.note == "n1"
+    assert {lab.annotator: lab.subtype for lab in store.labels(ep)}["ann"] == "slip"
+    assert store.undo(ep, "ann") is None
+    assert [lab.annotator for lab in store.labels(ep)] == ["bob"]
+    with pytest.raises(LabelStoreError, match="nothing to undo"):
+        store.undo(ep, "ann")
+    kinds = [(h.annotator, h.kind, h.subtype) for h in store.history(ep)]
+    assert kinds == [
+        ("ann", "label", "slip"),
+        ("ann", "label", "freezing"),
+        ("bob", "label", "wrong_object"),
+        ("ann", "undo", None),
+        ("ann", "undo", None),
+    ]
+
+
+def test_bad_labels_are_refused_and_nothing_is_written(store_url):
+    store = LabelStore(store_url)
+    ep = _episode(store)
+    with pytest.raises(LabelStoreError, match="category 'wrong'"):
+        store.add_label(ep, "ann", "wrong")
+    with pytest.raises(LabelStoreError, match="not a execution subtype"):
+        store.add_label(ep, "ann", "execution", "freezing")
+    with pytest.raises(LabelStoreError, match="no episode with id 999"):
+        store.add_label(999, "ann", "semantic", "freezing")
+    with pytest.raises(LabelStoreError, match="annotator name"):
+        store.add_label(ep, "  ", "semantic")
+    with pytest.raises(LabelStoreError, match="'adjudicated' is reserved"):
+        store.add_label(ep, "adjudicated", "semantic")
+    assert store.history(ep) == []
+
+
+def test_newer_schema_is_refused(store_url):
+    store = LabelStore(store_url)
+    assert store.schema_version() == SCHEMA_VERSION
+    with store.engine.begin() as conn:
+        conn.execute(meta_table.update().values(value=str(SCHEMA_VERSION + 1)))
+    store.close()
+    with pytest.raises(LabelStoreError, match=f"schema version {SCHEMA_VERSION + 1}, newer"):
+        LabelStore(store_url)
+
+
+def _writer(url: str, ep: int, name: str, n: int) -> None:
+    store = LabelStore(url)
+    for i in range(n):
+        store.add_label(ep, name, "semantic" if i % 2 else "execution", note=str(i))
+    store.close()
+
+
+def test_four_concurrent_writers_lose_nothing(store_url):
+    store = LabelStore(store_url)
+    ep = _episode(store)
+    ctx = mp.get_context("fork")
+    procs = [ctx.Process(target=_writer, args=(store_url, ep, f"w{k}", 250)) for k in range(4)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+    assert [p.exitcode for p in procs] == [0, 0, 0, 0]
+    rows = store.history(ep)
+    assert len(rows) == 1000
+    for k in range(4):
+        assert sorted(int(r.note) for r in rows if r.annotator == f"w{k}") == list(range(250))
+    assert len({r.uid for r in rows}) == 1000
+
+
+def test_export_import_json_is_lossless(store_url, tmp_path):
+    src = LabelStore(store_url)
+    a, b = _episode(src, seed=1), _episode(src, seed=2, suggestion={"category": "semantic"})
+    src.add_label(a, "ann", "execution", "slip", onset_frame=3, note="x", confidence=0.5)
+    src.add_label(a, "ann", "semantic", "freezing")
+    src.undo(a, "ann")
+    src.add_label(b, "bob", "semantic", "wrong_object")
+    src.add_label(b, "judge", "semantic", "wrong_direction", role="adjudicator")
+    text = labels_io.export_json(src)
+    dst = LabelStore(f"sqlite:///{tmp_path / 'copy.db'}")
+    rep = labels_io.import_labels(dst, text)
+    assert (rep.episodes_added, rep.labels_added, rep.labels_skipped) == (2, 5, 0)
+
+    assert json.loads(labels_io.export_json(dst))["episodes"] == json.loads(text)["episodes"]
+    again = labels_io.import_labels(dst, text)  # merging twice adds nothing
+    assert (again.episodes_added, again.episodes_matched, again.labels_added) == (0, 2, 0)
+    assert len(dst.all_history()) == 5
+
+
+# ---- SQLite-specific durability ------------------------------------------------------------
+
+
+def test_a_file_that_is_not_a_database_is_refused(tmp_path):
+    (tmp_path / "notes.db").write_text("these are my notes, not a database" * 40)
+    with pytest.raises(LabelStoreError, match="cannot open the label store .*notes.db"):
+        LabelStore(f"sqlite:///{tmp_path / 'notes.db'}")
+    assert (tmp_path / "notes.db").read_text().startswith("these are my notes")
+
+
+def test_sqlite_uses_wal_and_busy_timeout(tmp_path):
+    store = LabelStore(f"sqlite:///{tmp_path / 'x.db'}")
+    with store.engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 30000
+
+
+def _killed_writer(url: str, ep: int, log: str) -> None:
+    store = LabelStore(url)
+    with open(log, "a") as fh:
+        for i in range(100):
+            uid = str(uuid.uuid4())
+            store.add_label(ep, "victim", "execution", "slip", note=str(i), uid=uid)
+            fh.write(uid + "\n")
+            fh.flush()
+        with store._write() as conn:  # an open transaction, killed before it commits
+            for _ in range(200):
+                conn.execute(
+                    labels_table.insert().values(
+                        uid=str(uuid.uuid4()),
+                        episode_id=ep,
+                        annotator="victim",
+                        role="annotator",
+                        kind="label",
+                        category="semantic",
+                        note="uncommitted",
+                        created_at="x",
+                    )
+                )
+            fh.write("IN-TRANSACTION\n")
+            fh.flush()
+            time.sleep(60)
+
+
+def test_sigkill_mid_transaction_keeps_committed_labels(tmp_path):
+    url = f"sqlite:///{tmp_path / 'kill.db'}"
+    store = LabelStore(url)
+    ep = _episode(store)
+    log = tmp_path / "committed.txt"
+    proc = mp.get_context("fork").Process(target=_killed_writer, args=(url, ep, str(log)))
+    proc.start()
+    deadline = time.time() + 60
+    while time.time() < deadline and "IN-TRANSACTION" not in (
+        log.read_text() if log.exists() else ""
+    ):
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.join(10)
+    assert proc.exitcode == -signal.SIGKILL
+    store.close()
+    con = sqlite3.connect(tmp_path / "kill.db")
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    con.close()
+    committed = [u for u in log.read_text().split() if u != "IN-TRANSACTION"]
+    assert len(committed) == 100
+    stored = LabelStore(url).label_uids()
+    assert set(committed) <= stored
+    assert len(stored) == 100  # the uncommitted transaction left nothing behind
+
+
+# ---- CSV merge and agreement ---------------------------------------------------------------
+
+
+def test_csv_export_merges_without_duplicates(tmp_path):
+    a = LabelStore(f"sqlite:///{tmp_path / 'a.db'}")
+    eps = [_episode(a, seed=i) for i in range(3)]
+    a.add_label(eps[0], "ann", "execution", "slip", onset_frame=2)
+    a.add_label(eps[1], "ann", "semantic", "freezing")
+    csv_text = labels_io.export_csv(a)
+    b = LabelStore(f"sqlite:///{tmp_path / 'b.db'}")
+    labels_io.import_labels(b, labels_io.export_json(a))  # same episodes (uids)
+    b.add_label(1, "bob", "semantic", "wrong_object")
+    rep = labels_io.import_labels(b, csv_text, "csv")
+    assert (rep.episodes_added, rep.episodes_matched, rep.labels_added) == (0, 3, 0)
+    rep = labels_io.import_labels(a, labels_io.export_csv(b), "csv")
+    assert (rep.labels_added, rep.labels_skipped) == (1, 2)
+    got = {(lab.episode_id, lab.annotator): lab.subtype for lab in a.labels()}
+    assert got == {(1, "ann"): "slip", (2, "ann"): "freezing", (1, "bob"): "wrong_object"}
+    header = csv_text.splitlines()[0].split(",")
+    assert "ann.category" in header and "adjudicated.category" in header
+
+
+def test_cohen_kappa_matches_hand_computation(tmp_path):
+    store = LabelStore(f"sqlite:///{tmp_path / 'k.db'}")
+    # ann vs bob on 4 episodes: agree on 3 -> p_o = 0.75; marginals ann (3 exe, 1 sem),
+    # bob (2 exe, 2 sem) -> p_e = 0.75*0.5 + 0.25*0.5 = 0.5; kappa = (0.75-0.5)/0.5 = 0.5
+    pairs = [
+        ("execution", "execution"),
+        ("execution", "execution"),
+        ("execution", "semantic"),
+        ("semantic", "semantic"),
+    ]
+    for i, (x, y) in enumerate(pairs):
+        ep = _episode(store, seed=i)
+        store.add_label(ep, "ann", x)
+        store.add_label(ep, "bob", y)
+    table = ag.current_table(store)
+    res = ag.agreement(table)
+    assert res.method == "cohen" and res.n_episodes == 4
+    assert res.kappa == pytest.approx(0.5)
+    dis = ag.disagreements(table, level="category")
+    assert dis.episode_id.tolist() == [3]
+    store.add_label(3, "judge", "semantic", role="adjudicator")
+    assert ag.disagreements(ag.current_table(store)).empty
+    ref = ag.reference_labels(ag.current_table(store))
+    assert ref.category.tolist() == ["execution", "execution", "semantic", "semantic"]
+    shares = ag.shares(ref, by=("model",))
+    assert shares.execution_share.tolist() == [0.5]
+
+
+def test_fleiss_kappa_for_three_annotators(tmp_path):
+    from statsmodels.stats.inter_rater import fleiss_kappa
+
+    store = LabelStore(f"sqlite:///{tmp_path / 'f.db'}")
+    votes = [
+        ("execution",) * 3,
+        ("semantic",) * 3,
+        ("execution", "execution", "semantic"),
+        ("semantic", "semantic", "unclear"),
+    ]
+    for i, row in enumerate(votes):
+        ep = _episode(store, seed=i)
+        for name, cat in zip(("a", "b", "c"), row, strict=True):
+            store.add_label(ep, name, cat)
+    res = ag.agreement(ag.current_table(store))
+    # counts per episode over (execution, semantic, unclear)
+    expected = fleiss_kappa([[3, 0, 0], [0, 3, 0], [2, 1, 0], [0, 2, 1]])
+    assert res.method == "fleiss" and res.kappa == pytest.approx(expected)
+    assert set(res.pairwise) == {"a vs b", "a vs c", "b vs c"}
+
+
+def test_suggestion_agreement(tmp_path):
+    store = LabelStore(f"sqlite:///{tmp_path / 's.db'}")
+    for i, (sugg, human) in enumerate(
+        [("semantic", "semantic"), ("execution", "execution"), ("semantic", "execution")]
+    ):
+        ep = _episode(store, seed=i, suggestion={"category": sugg, "subtype": None})
+        store.add_label(ep, "ann", human)
+    res = ag.suggestion_agreement(store)
+    assert res.n_episodes == 3
+    # p_o = 2/3; p_e = (2/3*1/3 + 1/3*2/3) = 4/9 -> kappa = (2/3-4/9)/(5/9) = 0.4
+    assert res.kappa == pytest.approx(0.4)
