@@ -39,6 +39,7 @@ from tap_core.attention.regions import (
 from tap_core.attention.sanity import deletion_curve, parameter_randomisation
 from tap_core.checkpoint import ROLES, CheckpointEntry, default_checkpoints, find_checkpoints
 from tap_core.data.episode import Episode, list_episodes, read_episode, read_meta
+from tap_core.data.record import record_episode
 from tap_core.errors import TapError
 from tap_core.parallel import torch_threads
 from tap_core.plotting import CMAP, FORMATS, figure_bytes, overlay
@@ -70,18 +71,8 @@ def live_episode(task: str, scenario: str, seed: int, steps: int, size: int) -> 
     from tap_core.sim import make_env, make_expert
 
     env = make_env(task, None if scenario == "standard" else scenario, seed=seed, image_size=size)
-    obs = env.reset()
-    expert = make_expert(env)
-    frames, segs, states, actions = [obs.rgb], [obs.seg], [obs.state], []
-    for _ in range(steps + 1):
-        action = np.asarray(expert.act(obs), dtype=np.float32)
-        obs, _info = env.step(action)
-        frames.append(obs.rgb)
-        segs.append(obs.seg)
-        states.append(obs.state)
-        actions.append(action)
-    return Episode(frames=np.stack(frames), actions=np.stack(actions), states=np.stack(states),
-                   seg=np.stack(segs), instruction=env.instruction, task=task, source="expert",
+    rec = record_episode(env, make_expert(env), env.reset(), steps=steps + 1, dtype=np.float32)
+    return Episode(**rec.arrays(), instruction=env.instruction, task=task, source="expert",
                    meta={"scenario": scenario})
 
 

@@ -23,6 +23,7 @@ import concurrent.futures as cf
 import json
 import math
 import multiprocessing as mp
+import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from tap_core.data import play
 from tap_core.data.episode import (
     EPISODES_DIR,
     Episode,
@@ -39,8 +41,12 @@ from tap_core.data.episode import (
     read_meta,
     write_episode,
 )
+from tap_core.data.play import plan_object_resets, play_episode_name
+from tap_core.data.record import record_episode
 from tap_core.errors import ConfigError
 from tap_core.parallel import neutral_main, process_pool, start_pool
+from tap_core.seeding import derive_seed
+from tap_core.sim import SCENARIOS, TASKS, make_env, make_expert, scenario_perturbation
 
 FAILED_LEDGER = "failed_attempts.json"
 
@@ -48,11 +54,6 @@ FAILED_LEDGER = "failed_attempts.json"
 # steps recorded after the expert finishes, so that policies learn to stop once done
 # (SIMPLER judges success at the last step of a fixed-length episode)
 IDLE_TAIL_STEPS = 5
-
-
-def derive_seed(*parts: int) -> int:
-    """A 31-bit seed from integers (stable across runs, processes and platforms)."""
-    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0] >> 1)
 
 
 # ---------------------------------------------------------------- worker pool
@@ -123,15 +124,8 @@ class PlayJob:
     num_episodes: int  # episodes in this session
 
 
-def play_episode_name(seed: int, index: int) -> str:
-    """Deterministic name of play episode `index` of a run seeded `seed`."""
-    return f"play-s{seed}-{index:06d}"
-
-
-def plan_play(hours: float, seed: int, cfg: Any, scenes: list[str]) -> list[PlayJob]:
+def plan_play(hours: float, seed: int, cfg: play.PlayConfig, scenes: list[str]) -> list[PlayJob]:
     """Sessions covering `hours` of robot time, with their scene and object reset."""
-    from tap_core.data.play import plan_object_resets
-
     if not (math.isfinite(hours) and hours > 0):
         raise ConfigError(f"--hours must be a positive number, got {hours}")
     if not scenes:
@@ -151,8 +145,6 @@ def collect_play(
     hours: float, out: Path, workers: int, seed: int = 0, cfg: Any = None
 ) -> dict[str, Any]:
     """Generate `hours` of random play under `out`; returns a summary (contact share, ...)."""
-    from tap_core.data import play
-
     cfg = cfg or play.PlayConfig()
     jobs = plan_play(hours, seed, cfg, play.play_scenes(cfg))
     _check_play_manifest(out, cfg)
@@ -223,8 +215,6 @@ _ENVS: dict[tuple[str, str, int], Any] = {}  # per process: one env per (task, s
 
 def _expert_env(task: str, scenario: str, index: int, ep_seed: int):
     """The env for attempt `index`, reset to `ep_seed` (reused across attempts: no recompile)."""
-    from tap_core.sim import SCENARIOS, make_env, scenario_perturbation
-
     variant = index % len(SCENARIOS[scenario])
     key = (task, scenario, variant)
     if key not in _ENVS:
@@ -241,29 +231,21 @@ def run_expert_attempt(
 
     Attempt `index` runs variant index of the scenario (variants cycle) with seed
     derive_seed(seed, index); it ends when the env is done or the script is finished."""
-    from tap_core.sim import make_expert
-
     ep_seed = derive_seed(seed, index)
     env, obs = _expert_env(task, scenario, index, ep_seed)
     expert = make_expert(env, noise=noise, seed=ep_seed)
-    frames, segs, states, actions = [obs.rgb], [obs.seg], [obs.state], []
-    partial = success = False
-    tail = IDLE_TAIL_STEPS  # after the script finishes, record it holding still
-    while True:
-        action = np.asarray(expert.act(obs), dtype=np.float32)
-        obs, info = env.step(action)
-        actions.append(action)
-        frames.append(obs.rgb)
-        segs.append(obs.seg)
-        states.append(obs.state)
-        partial, success = partial or bool(info.partial), bool(info.success)
+    seen = {"partial": False, "tail": IDLE_TAIL_STEPS}  # after the script: record it holding still
+
+    def step(_t: int, _action: np.ndarray, info) -> None:
+        seen["partial"] = seen["partial"] or bool(info.partial)
         if getattr(expert, "finished", False):
-            tail -= 1
-        if info.done or tail < 0:
-            break
+            seen["tail"] -= 1
+
+    rec = record_episode(env, expert, obs, steps=sys.maxsize, on_step=step, dtype=np.float32,
+                         until=lambda info: info.done or seen["tail"] < 0)
+    partial, success = seen["partial"], bool(rec.info.success)
     episode = Episode(
-        frames=np.stack(frames), actions=np.stack(actions), states=np.stack(states),
-        seg=None if segs[0] is None else np.stack(segs),
+        **rec.arrays(),
         instruction="" if source == "other_task" else env.instruction, task=task, source=source,
         control_hz=float(env.cfg.control_hz), seed=ep_seed,
         meta={"scenario": scenario, "success": success, "partial": partial, "noise": noise,
@@ -282,8 +264,6 @@ def collect_expert(
     Attempt i always uses seed derive_seed(seed, i), so which attempts succeed,
     and therefore the dataset, does not depend on the number of workers or on
     interruptions. Failed attempts go to the ledger FAILED_LEDGER and are not retried."""
-    from tap_core.sim import SCENARIOS, TASKS
-
     _check_expert_args(task, episodes, scenario, noise, source, TASKS, SCENARIOS)
     out.mkdir(parents=True, exist_ok=True)
     ledger_path = out / FAILED_LEDGER

@@ -39,7 +39,14 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from tap_core.data.episode import Episode, episode_exists, write_episode
+from tap_core.data.record import record_episode
+from tap_core.data.resample import downsample
 from tap_core.errors import ConfigError
+from tap_core.seeding import derive_seed
+from tap_core.sim import TASKS, Perturbation, make_env
+from tap_core.sim.objects import ALL_OBJECTS
+from tap_core.sim.robot import TOP_DOWN
 
 # The authors' real-robot workspace bounds B (m, robot base frame): xyz [0.10, -0.20, -0.01]
 # to [0.45, 0.25, 0.30]. The floor is raised to the sim controller's 0.008 m (finger pads
@@ -220,8 +227,6 @@ def yaw_rotation(yaw: float, top_down: np.ndarray) -> np.ndarray:
 
 def ik_reachable(env, tol: float = 0.005) -> Callable[[np.ndarray], bool]:
     """`reachable(pose)` for the env's arm: IK from the home pose lands within tol (m)."""
-    from tap_core.sim.env import TOP_DOWN
-
     ctrl = env.controller
 
     def reachable(pose: np.ndarray) -> bool:
@@ -508,8 +513,6 @@ def objects_moved(start: dict, end: dict, thresh: float) -> list[str]:
 
 def play_scenes(cfg: PlayConfig) -> list[str]:
     """Scenes play rotates over (one per session): cfg.tasks, or every registered task."""
-    from tap_core.sim import TASKS
-
     scenes = list(cfg.tasks) or sorted(TASKS)
     unknown = [s for s in scenes if s not in TASKS]
     if unknown:
@@ -531,8 +534,6 @@ def table_objects(env, max_width: float = 0.037) -> np.ndarray:
     Objects narrower than max_width (m) across fit between the open fingers; when
     none do, all objects count. Yaw is folded by each object's symmetry (pi for
     elongated objects, pi/2 for the others) so the nearer grasp direction is used."""
-    from tap_core.sim.objects import ALL_OBJECTS
-
     rows, narrow = [], []
     for name in env.diagnostics()["object_pos"]:
         spec = ALL_OBJECTS.get(name)
@@ -564,29 +565,42 @@ def commanded_action(
     return action
 
 
+class _TargetFollower:
+    """Plays 25 Hz pose targets: each action is the delta the controller needs to reach the
+    next target from the pose it commanded last."""
+
+    def __init__(self, env, targets: np.ndarray) -> None:
+        self.ctrl, self.targets, self.t = env.controller, targets, 0
+
+    def act(self, _obs) -> np.ndarray:
+        target, self.t = self.targets[self.t], self.t + 1
+        return commanded_action(target, self.ctrl.target_pos, self.ctrl.target_rot,
+                                TOP_DOWN).astype(np.float32)
+
+
+def play_episode_name(seed: int, index: int) -> str:
+    """Deterministic name of play episode `index` of a run seeded `seed`."""
+    return f"play-s{seed}-{index:06d}"
+
+
 def play_episode(env, obs, targets: np.ndarray, cfg: PlayConfig):
     """Execute one episode's 25 Hz targets in `env` from `obs`; record and downsample.
 
     Returns (Episode at 5 Hz, last observation, stats dict) where stats hold the
     contact share of 5 Hz steps, the grasp share and the objects moved."""
-    from tap_core.data.episode import Episode
-    from tap_core.data.resample import downsample
-    from tap_core.sim.env import TOP_DOWN
-
-    k, ctrl = cfg.downsample_factor, env.controller
-    actions = np.zeros((len(targets), 7), dtype=np.float32)
-    frames, segs, states = [obs.rgb], [obs.seg], [obs.state]
-    touch, grasp = np.zeros(len(actions), bool), np.zeros(len(actions), bool)
+    k = cfg.downsample_factor
+    touch, grasp = np.zeros(len(targets), bool), np.zeros(len(targets), bool)
     objects_start = {n: np.asarray(p).copy() for n, p in env.diagnostics()["object_pos"].items()}
-    for t, target in enumerate(targets):
-        actions[t] = commanded_action(target, ctrl.target_pos, ctrl.target_rot, TOP_DOWN)
-        obs, info = env.step(actions[t], render=(t + 1) % k == 0)
-        frames.append(frames[-1] if obs.rgb is None else obs.rgb)  # unrendered: dropped below
-        segs.append(segs[-1] if obs.rgb is None else obs.seg)
-        states.append(obs.state)
-        fingers = info.diagnostics["finger_contacts"]
-        touch[t] = contact_flags(info.diagnostics)
-        grasp[t] = any(left and right for left, right in fingers.values())
+
+    def step(t: int, _action: np.ndarray, info) -> None:
+        touch[t - 1] = contact_flags(info.diagnostics)
+        grasp[t - 1] = any(left and right for left, right in
+                           info.diagnostics["finger_contacts"].values())
+
+    # only every k-th 25 Hz step is kept after downsampling, so only those render
+    rec = record_episode(env, _TargetFollower(env, targets), obs, steps=len(targets),
+                         on_step=step, render=lambda t: t % k == 0)
+    obs, info, actions = rec.obs, rec.info, rec.arrays()["actions"]
     moved = objects_moved(objects_start, info.diagnostics["object_pos"], cfg.moved_thresh)
     end = info.diagnostics["object_pos"]
     stats = {"contact_share": contact_share(touch, k), "grasp_share": contact_share(grasp, k),
@@ -594,8 +608,7 @@ def play_episode(env, obs, targets: np.ndarray, cfg: PlayConfig):
              "object_pos_end": {n: np.round(np.asarray(p), 4).tolist() for n, p in end.items()},
              "robot_seconds": len(actions) / cfg.control_hz}
     episode = Episode(
-        frames=np.stack(frames), actions=actions, states=np.stack(states),
-        seg=None if segs[0] is None else np.stack(segs), instruction="", task="",
+        **rec.arrays(), instruction="", task="",
         source="play", control_hz=cfg.control_hz, meta=dict(stats),
     )
     return downsample(episode, factor=k), obs, stats
@@ -609,10 +622,6 @@ def run_session(job, cfg: PlayConfig, seed: int, out: str, progress) -> list[dic
 
     The session is replayed from its reset up to the last missing episode, so a
     resumed run writes exactly the episodes an uninterrupted one would have."""
-    from tap_core.data.collect import derive_seed, play_episode_name
-    from tap_core.data.episode import episode_exists, write_episode
-    from tap_core.sim import Perturbation, make_env
-
     names = [play_episode_name(seed, job.first_episode + k) for k in range(job.num_episodes)]
     missing = [k for k, n in enumerate(names) if not episode_exists(out, n)]
     if not missing:
@@ -662,8 +671,6 @@ def _warm_worker(seconds: float) -> int:
     each warm-up job lands on its own process."""
     import os
     import time
-
-    from tap_core.sim import make_env
 
     make_env(sorted(play_scenes(PlayConfig()))[0], control_hz=25.0).close()
     time.sleep(seconds)

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from tap_core.data.record import record_episode
 from tap_core.errors import ConfigError
 from tap_core.evaluation.protocol import EXPERT, Job
 from tap_core.model import Stage
@@ -78,19 +79,17 @@ def rollout(env, agent, seed: int, on_step: Callable[[int, int], None] | None = 
     agent.reset(env)
     recorder = TraceRecorder(env.task.name, env.instruction, env.cfg.control_hz)
     recorder.start(env.diagnostics())
-    frames, actions, info = [obs.rgb], [], None
-    for t in range(env.max_steps):
-        action = agent.act(obs)
-        obs, info = env.step(action)
-        frames.append(obs.rgb)
-        actions.append(action)
+
+    def step(t: int, action: np.ndarray, info) -> None:
         recorder.step(action, info.diagnostics)
         if on_step:
-            on_step(t + 1, env.max_steps)
-        if info.done:
-            break
+            on_step(t, env.max_steps)
+
+    rec = record_episode(env, agent, obs, steps=env.max_steps, until=lambda info: info.done,
+                         on_step=step)
+    info = rec.info
     poses = {k: np.round(v, 4).tolist() for k, v in info.diagnostics["object_pos"].items()}
-    return Rollout(np.stack(frames), np.array(actions), recorder.finish(seed=seed),
+    return Rollout(np.stack(rec.frames), np.array(rec.actions), recorder.finish(seed=seed),
                    bool(info.success), bool(info.partial), poses)
 
 

@@ -16,15 +16,7 @@ import os
 # parallel collection runs one process per core: default to one llvmpipe thread.
 os.environ.setdefault("LP_NUM_THREADS", "1")
 
-from tap_core.sim.env import (
-    CATEGORIES,
-    STATE_DIM,
-    STATE_LAYOUT,
-    Env,
-    Observation,
-    StepInfo,
-    make_env,
-)
+from tap_core.sim.env import CATEGORIES, Env, Observation, StepInfo, make_env
 from tap_core.sim.experts import Expert, make_expert
 from tap_core.sim.perturb import (
     SCENARIOS,
@@ -33,6 +25,7 @@ from tap_core.sim.perturb import (
     level_perturbation,
     scenario_perturbation,
 )
+from tap_core.sim.robot import STATE_DIM, STATE_LAYOUT
 from tap_core.sim.tasks import TASKS, Task
 
 __all__ = [

@@ -30,17 +30,12 @@ from tap_core.sim.controller import (
 )
 from tap_core.sim.perturb import Perturbation, Scenario, resolve_perturbation
 from tap_core.sim.render import FrameRenderer
+from tap_core.sim.robot import HOME_EE_POS, MENAGERIE_HOME, STATE_DIM, TOP_DOWN
 from tap_core.sim.tasks import TASKS, Task
 
 # Segmentation category ids (DESIGN.md): index = id.
 CATEGORIES = ("background", "table", "arm", "gripper", "target", "other", "distractor")
 CAT = {name: i for i, name in enumerate(CATEGORIES)}
-STATE_DIM = 13
-STATE_LAYOUT = (("ee_pos", 3), ("ee_axis_angle", 3), ("gripper_opening", 1), ("joints", 6))
-# Menagerie's home pose points the gripper forward; episodes start from this top-down pose.
-HOME_EE_POS = (0.22, 0.0, 0.15)
-MENAGERIE_HOME = (0.0, -0.96, 1.16, 0.0, -0.3, 0.0)
-TOP_DOWN = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # site x -> -z
 SETTLE_STEPS = 30
 CHUNKS = 5  # servo-target updates per control period (targets ramp over all but the last)
 _GRIPPER_BODIES = ("gripper_link", "left_finger_link", "right_finger_link")

@@ -16,8 +16,9 @@ import numpy as np
 
 from tap_core.errors import ConfigError
 from tap_core.sim.controller import mat_to_rotvec
-from tap_core.sim.env import TOP_DOWN, Env
+from tap_core.sim.env import Env
 from tap_core.sim.objects import TASK_OBJECTS
+from tap_core.sim.robot import TOP_DOWN
 from tap_core.sim.tasks import LiftBlock, PickPlaceTask, PushPumpkin
 
 OPEN, CLOSED = 1.0, 0.0

@@ -39,7 +39,8 @@ import numpy as np
 from gymnasium import spaces
 
 from tap_core.errors import ConfigError
-from tap_core.sim.env import CATEGORIES, STATE_DIM, Observation, make_env
+from tap_core.sim.env import CATEGORIES, Observation, make_env
+from tap_core.sim.robot import STATE_DIM
 from tap_core.sim.tasks import TASKS
 
 NAMESPACE = "tap_workbench"

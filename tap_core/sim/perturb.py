@@ -24,6 +24,8 @@ import mujoco
 import numpy as np
 
 from tap_core.errors import SimError
+from tap_core.sim.layout import sample_layout
+from tap_core.sim.objects import ALL_OBJECTS, DISTRACTOR_OBJECTS
 
 if TYPE_CHECKING:
     from tap_core.sim.env import Env
@@ -100,8 +102,6 @@ class Perturbation:
     instruction: int | str | None = None  # paraphrase index into task.instructions, or text
 
     def __post_init__(self) -> None:
-        from tap_core.sim.objects import DISTRACTOR_OBJECTS
-
         _finite("camera_azimuth", self.camera_azimuth, -90, 90)
         _finite("camera_elevation", self.camera_elevation, -60, 45)
         _finite("camera_distance", self.camera_distance, 0.5, 3.0)
@@ -141,8 +141,6 @@ class Perturbation:
     # ----- applied by Env ----------------------------------------------------------------
     def distractor_names(self, seed: int) -> tuple[str, ...]:
         """The distractor set: the named ones, or `distractor_count` drawn from the seed."""
-        from tap_core.sim.objects import DISTRACTOR_OBJECTS
-
         if self.distractors or not self.distractor_count:
             return self.distractors
         rng = np.random.default_rng([seed, 2])
@@ -186,9 +184,6 @@ class Perturbation:
 
     def place_distractors(self, env: Env, rng: np.random.Generator) -> None:
         """Place the env's distractors clear of task objects and the manipulation path."""
-        from tap_core.sim.objects import ALL_OBJECTS
-        from tap_core.sim.tasks import sample_layout
-
         names = [n for n, r in env.roles.items() if r == "distractor"]
         if not names:
             return

@@ -27,16 +27,14 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import mujoco
 import numpy as np
 
-from tap_core.errors import SimError
+from tap_core.sim.layout import TABLE_REGION, sample_layout
 from tap_core.sim.objects import ALL_OBJECTS, TASK_OBJECTS
+from tap_core.sim.robot import HOME_EE_POS
 
 if TYPE_CHECKING:
     from tap_core.sim.env import Env
 
 TASKS: dict[str, type[Task]] = {}
-TABLE_REGION = (0.17, 0.42, -0.17, 0.17)  # x_lo, x_hi, y_lo, y_hi of free placement (m)
-LAYOUT_MARGIN = 0.012  # m kept between object footprints
-MAX_LAYOUT_TRIES = 2000
 
 
 def register(cls: type[Task]) -> type[Task]:
@@ -44,34 +42,6 @@ def register(cls: type[Task]) -> type[Task]:
     TASKS[cls.name] = cls
     return cls
 
-
-def sample_layout(rng: np.random.Generator, regions: dict[str, tuple[float, ...]],
-                  fixed: dict[str, tuple[float, float]] | None = None,
-                  valid=None) -> dict[str, tuple[float, float, float]]:
-    """Sample (x, y, yaw) per object inside its region so that no footprints overlap.
-
-    Objects are placed one after another (each re-sampled until it fits); when one cannot
-    fit, the whole layout starts again. `fixed` objects are obstacles already placed (x, y);
-    `valid(name, x, y)` may veto a position."""
-    fixed = fixed or {}
-    for _ in range(MAX_LAYOUT_TRIES // 20):
-        layout: dict[str, tuple[float, float, float]] = {}
-        for name, (x0, x1, y0, y1) in regions.items():
-            r = ALL_OBJECTS[name].footprint
-            for _ in range(50):
-                x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
-                yaw = rng.uniform(-np.pi, np.pi)
-                clear = all(
-                    np.hypot(x - ox, y - oy) >= r + ALL_OBJECTS[o].footprint + LAYOUT_MARGIN
-                    for o, (ox, oy, *_rest) in {**fixed, **layout}.items())
-                if clear and (valid is None or valid(name, x, y)):
-                    layout[name] = (x, y, yaw)
-                    break
-            else:
-                break
-        if len(layout) == len(regions):
-            return layout
-    raise SimError(f"could not place {sorted(regions)} without overlap")
 
 
 class Task:
@@ -122,8 +92,6 @@ class Task:
 
     def path_segments(self, env: Env) -> list[tuple[np.ndarray, np.ndarray]]:
         """Table-plane segments the expert sweeps (distractors are kept clear of them)."""
-        from tap_core.sim.env import HOME_EE_POS
-
         src = env.object_pos(self.source)[:2]
         segs = [(np.array(HOME_EE_POS[:2]), src)]
         if self.destination:
@@ -290,8 +258,6 @@ class PushPumpkin(Task):
         p = env.object_pos("pumpkin")[:2]
         goal = p + np.array([0.0, self.direction * (self.arena_half + 0.06)])
         start = p - np.array([0.0, self.direction * 0.08])
-        from tap_core.sim.env import HOME_EE_POS
-
         return [(start, goal), (np.array(HOME_EE_POS[:2]), start)]
 
     @property
