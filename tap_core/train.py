@@ -19,6 +19,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -33,6 +34,7 @@ from tap_core.data.datasets import (
 )
 from tap_core.errors import ConfigError, DataError
 from tap_core.model import Stage, TapConfig, TapPolicy, Vocabulary, action_bounds
+from tap_core.seeding import rng, torch_step_seed
 
 STAGES = (Stage.INVERSE_DYNAMICS, Stage.BEHAVIOR_CLONING)  # what `tap train --stage` accepts
 
@@ -130,12 +132,16 @@ def augment_batch(obs, goal, stage: Stage, generator: torch.Generator):
 
 
 def batch_indices(seed: int, step: int, rank: int, n: int, size: int) -> np.ndarray:
-    return np.random.default_rng([seed, step, rank]).integers(0, n, size)
+    return rng(seed, step, rank).integers(0, n, size)
 
 
 # ----------------------------------------------------------------------------- model
 def build_policy(cfg: TrainConfig, train_ds) -> TapPolicy:
-    """A fresh policy (or one from init_from) with this stage's action statistics."""
+    """A fresh policy (or one from init_from) with this stage's action statistics.
+
+    Stage 2 keeps every Stage 1 weight but normalises actions with the bounds of its own
+    demos: the head predicts the task's actions in [-1, 1], and play's action range (wider,
+    and with a different gripper mix) would waste that range."""
     torch.manual_seed(cfg.seed)
     if cfg.init_from:
         policy = checkpoint.load(cfg.init_from)
@@ -224,7 +230,7 @@ def validation_loss(policy, val_ds, cfg: TrainConfig) -> float | None:
     if val_ds is None:
         return None
     policy.eval()
-    idx = np.random.default_rng([cfg.seed, 999]).permutation(len(val_ds))[: cfg.val_samples]
+    idx = rng(cfg.seed, 999).permutation(len(val_ds))[: cfg.val_samples]
     total = 0.0
     for start in range(0, len(idx), cfg.batch_size):
         chunk = idx[start : start + cfg.batch_size]
@@ -234,14 +240,29 @@ def validation_loss(policy, val_ds, cfg: TrainConfig) -> float | None:
     return total / len(idx)
 
 
-def run_training(cfg: TrainConfig, progress: bool = True) -> tuple[TapPolicy, Path]:
-    """Train; returns the (unwrapped) policy and the final checkpoint path."""
-    from accelerate import Accelerator
+@dataclass
+class Session:
+    """What one training run holds while it steps (see `setup`)."""
+
+    cfg: TrainConfig
+    accel: Any  # accelerate.Accelerator
+    policy: TapPolicy  # unwrapped: what checkpoints save
+    model: Any  # the policy as accel.prepare wrapped it (DDP across processes)
+    optimizer: torch.optim.Optimizer
+    params: list[torch.nn.Parameter]  # the trainable ones
+    train_ds: InverseDynamicsDataset | BehaviorCloningDataset
+    val_ds: InverseDynamicsDataset | BehaviorCloningDataset | None
+    provenance: dict
+    start: int  # first step to run (after a resume)
+
+
+def setup(cfg: TrainConfig) -> Session:
+    """Datasets, policy, optimiser and (with cfg.resume) the state of an interrupted run."""
+    from accelerate import Accelerator  # heavy: only training pays for it
 
     accel = Accelerator(cpu=not torch.cuda.is_available(),
                         mixed_precision="bf16" if cfg.bf16 else "no")
     out = Path(cfg.out)
-    t_start = time.time()
     image_size = TapConfig(**cfg.model).image_size if not cfg.init_from else \
         checkpoint.read_sidecar(cfg.init_from)["config"]["image_size"]
     train_ds, val_ds, full = build_datasets(cfg, image_size)
@@ -255,44 +276,63 @@ def run_training(cfg: TrainConfig, progress: bool = True) -> tuple[TapPolicy, Pa
     start = load_resume(out, policy, optimizer) if cfg.resume else 0
     model, optimizer = accel.prepare(policy, optimizer)
     provenance = _provenance(cfg, full, train_ds, val_ds, accel.num_processes)
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=cfg.stage,
+    return Session(cfg, accel, policy, model, optimizer, params, train_ds, val_ds, provenance,
+                   start)
+
+
+def train_step(s: Session, step: int) -> float:
+    """One optimiser step on step's batch (its indices, augmentation and dropout draws all
+    derive from (seed, step, rank)); returns the loss."""
+    cfg, accel = s.cfg, s.accel
+    for group in s.optimizer.param_groups:
+        group["lr"] = lr_at(cfg, step)
+    gen = torch.Generator().manual_seed(torch_step_seed(cfg.seed, step, accel.process_index))
+    torch.manual_seed(torch_step_seed(cfg.seed, step))
+    idx = batch_indices(cfg.seed, step, accel.process_index, len(s.train_ds), cfg.batch_size)
+    obs, goal, actions = get_batch(s.train_ds, idx, cfg.stage)
+    if cfg.augment:
+        obs, goal = augment_batch(obs, goal, cfg.stage, gen)
+    with accel.autocast():
+        loss = compute_loss(s.model, obs, goal, actions, cfg.stage)
+    s.optimizer.zero_grad(set_to_none=True)
+    accel.backward(loss)
+    accel.clip_grad_norm_(s.params, cfg.grad_clip)
+    s.optimizer.step()
+    return loss.item()
+
+
+def run_training(cfg: TrainConfig, progress: bool = True) -> tuple[TapPolicy, Path]:
+    """Train; returns the (unwrapped) policy and the final checkpoint path."""
+    t_start = time.time()
+    s = setup(cfg)
+    accel = s.accel
+    bar = tqdm(range(s.start, cfg.steps), initial=s.start, total=cfg.steps, desc=str(cfg.stage),
                disable=not (progress and accel.is_main_process), dynamic_ncols=True)
     window, t_window = [], time.perf_counter()
-    model.train()
+    s.model.train()
     for step in bar:
-        for group in optimizer.param_groups:
-            group["lr"] = lr_at(cfg, step)
-        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step * 7 + accel.process_index)
-        torch.manual_seed(cfg.seed * 1_000_003 + step)
-        idx = batch_indices(cfg.seed, step, accel.process_index, len(train_ds), cfg.batch_size)
-        obs, goal, actions = get_batch(train_ds, idx, cfg.stage)
-        if cfg.augment:
-            obs, goal = augment_batch(obs, goal, cfg.stage, gen)
-        with accel.autocast():
-            loss = compute_loss(model, obs, goal, actions, cfg.stage)
-        optimizer.zero_grad(set_to_none=True)
-        accel.backward(loss)
-        accel.clip_grad_norm_(params, cfg.grad_clip)
-        optimizer.step()
-        window.append(loss.item())
+        window.append(train_step(s, step))
         bar.set_postfix(loss=f"{window[-1]:.4f}")
         done = step + 1
         if done % cfg.eval_every == 0 or done == cfg.steps:
             rate = len(window) * cfg.batch_size * accel.num_processes / (
                 time.perf_counter() - t_window)
-            _log_and_save(cfg, accel, policy, optimizer, done, window, rate, val_ds, provenance)
+            _log_and_save(s, done, window, rate)
             window, t_window = [], time.perf_counter()
-    provenance["wall_time_s"] = round(time.time() - t_start, 1)
-    final = out / "final"
+    s.provenance["wall_time_s"] = round(time.time() - t_start, 1)
+    final = Path(cfg.out) / "final"
     if accel.is_main_process:
-        checkpoint.save(policy, final, {**provenance, "step": cfg.steps})
+        checkpoint.save(s.policy, final, {**s.provenance, "step": cfg.steps})
     accel.wait_for_everyone()
-    return policy, checkpoint.paths(final)[0]
+    return s.policy, checkpoint.paths(final)[0]
 
 
-def _log_and_save(cfg, accel, policy, optimizer, step, window, rate, val_ds, provenance):
-    val = validation_loss(policy, val_ds, cfg)
-    if not accel.is_main_process:
+def _log_and_save(s: Session, step: int, window: list[float], rate: float) -> None:
+    """Append a metrics line (train and validation loss, lr, samples/s); save a checkpoint
+    and the resume state."""
+    cfg, policy, provenance = s.cfg, s.policy, s.provenance
+    val = validation_loss(policy, s.val_ds, cfg)
+    if not s.accel.is_main_process:
         return
     out = Path(cfg.out)
     line = {"step": step, "loss": float(np.mean(window)), "val_loss": val,
@@ -300,7 +340,7 @@ def _log_and_save(cfg, accel, policy, optimizer, step, window, rate, val_ds, pro
     with open(out / "metrics.jsonl", "a") as f:
         f.write(json.dumps(line) + "\n")
     checkpoint.save(policy, out / f"step-{step:08d}", {**provenance, "step": step})
-    save_resume(out, policy, optimizer, step, window)
+    save_resume(out, policy, s.optimizer, step, window)
 
 
 def _provenance(cfg, full, train_ds, val_ds, world_size: int) -> dict:

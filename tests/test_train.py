@@ -81,8 +81,8 @@ def _interrupt_at(cfg, step):
     class Stop(Exception):
         pass
 
-    def save_then_stop(c, accel, policy, optimizer, done, *rest):
-        original(c, accel, policy, optimizer, done, *rest)
+    def save_then_stop(session, done, *rest):
+        original(session, done, *rest)
         if done == step:
             raise Stop
 

@@ -113,10 +113,14 @@ def run_job(job: Job, out_dir: str, keep_videos: str) -> dict[str, Any]:
 
     if job.checkpoint not in _AGENTS:
         _AGENTS[job.checkpoint] = make_agent(job.checkpoint)
-    # one env per thread: an EGL context is current in the thread that made it
-    key = (threading.get_ident(), job.task, repr(sorted(job.perturbation.items())))
+    # One env per thread (an EGL context is current in the thread that made it) and per
+    # compiled structure: a seeded distractor count draws its set from the trial's seed, so
+    # every model meets the identical scene whichever worker runs the trial.
+    pert = Perturbation(**job.perturbation)
+    key = (threading.get_ident(), job.task, repr(sorted(job.perturbation.items())),
+           pert.distractor_names(job.seed))
     if key not in _ENVS:
-        _ENVS[key] = make_env(job.task, Perturbation(**job.perturbation), seed=job.seed)
+        _ENVS[key] = make_env(job.task, pert, seed=job.seed)
     t0 = time.perf_counter()
     result = rollout(_ENVS[key], _AGENTS[job.checkpoint], job.seed)
     return record(job, result, out_dir, keep_videos,

@@ -1,0 +1,37 @@
+"""Stage 2 really starts from Stage 1's weights, and what it does with Stage 1's action bounds."""
+
+from __future__ import annotations
+
+import torch
+
+from tap_core import checkpoint
+from tap_core.model import action_bounds
+from tap_core.train import build_datasets, build_policy, run_training
+from tests.test_train import _cfg
+
+BOUNDS = ("action_low", "action_high")
+
+
+def test_stage2_starts_from_stage1_weights_and_takes_its_own_action_bounds(square_data, tmp_path):
+    s1_policy, s1 = run_training(_cfg(square_data, tmp_path / "s1", steps=20), progress=False)
+    cfg = _cfg(square_data, tmp_path / "s2", stage="behavior_cloning", init_from=str(s1))
+    train_ds, _, _ = build_datasets(cfg, s1_policy.cfg.image_size)
+    s2_policy = build_policy(cfg, train_ds)  # the policy the first Stage 2 step updates
+    stage1 = checkpoint.load(s1).state_dict()
+    stage2 = s2_policy.state_dict()
+    assert set(stage1) == set(stage2)
+    for name, tensor in stage1.items():
+        if name not in BOUNDS:
+            assert torch.equal(stage2[name], tensor), name
+    # the bounds normalise Stage 2's own targets: they come from the demos, not from play
+    low, high = action_bounds(torch.from_numpy(train_ds.actions()))
+    assert torch.equal(s2_policy.action_low, low) and torch.equal(s2_policy.action_high, high)
+
+
+def test_standard_bc_does_not_start_from_stage1(square_data, tmp_path):
+    _, s1 = run_training(_cfg(square_data, tmp_path / "s1", steps=20), progress=False)
+    cfg = _cfg(square_data, tmp_path / "bc", stage="behavior_cloning")
+    train_ds, _, _ = build_datasets(cfg, 32)
+    bc = build_policy(cfg, train_ds).state_dict()
+    stage1 = checkpoint.load(s1).state_dict()
+    assert any(not torch.equal(bc[k], v) for k, v in stage1.items() if k not in BOUNDS)
