@@ -14,33 +14,30 @@ import numpy as np
 from tap_core.data.record import record_episode
 from tap_core.errors import ConfigError
 from tap_core.evaluation.protocol import EXPERT, Job
-from tap_core.model import Stage
 
 
 # ----------------------------------------------------------------------------- agents
 class PolicyAgent:
-    """A Stage 2 / BC checkpoint acting on (frame, instruction)."""
+    """A policy acting on (frame, instruction): a Stage 2 / BC checkpoint path, or any
+    `KIND:PATH` policy spec (see tap_core.policies) that reads an instruction."""
 
     def __init__(self, path: str):
-        import torch
+        # the policies package costs ~2 s to import: only agents that act pay for it
+        from tap_core.policies import INSTRUCTION, NativePolicy, is_spec, load_policy
 
-        from tap_core import checkpoint
-
-        self.policy = checkpoint.load(path)
-        if self.policy.stage != Stage.BEHAVIOR_CLONING:
-            raise ConfigError(f"{path} is a {self.policy.stage} checkpoint; only Stage 2 / "
-                              "behaviour-cloning checkpoints act from an instruction")
-        self.torch = torch
+        self.policy = load_policy(path) if is_spec(path) else \
+            NativePolicy.from_checkpoint(path)
+        if not INSTRUCTION <= self.policy.conditioning:
+            raise ConfigError(f"{path} is a {'/'.join(sorted(self.policy.conditioning))} "
+                              "policy; only Stage 2 / behaviour-cloning checkpoints act from an "
+                              "instruction")
 
     def reset(self, env) -> None:
         self.instruction = env.instruction
 
     def act(self, obs) -> np.ndarray:
-        from tap_core.model import frames_to_tensor
-
-        with self.torch.no_grad():
-            action = self.policy.predict(frames_to_tensor(obs.rgb), instruction=[self.instruction])
-        return action[0].numpy().astype(np.float64)
+        action = self.policy.predict(obs.rgb[None], instruction=[self.instruction])
+        return np.asarray(action[0], dtype=np.float64)
 
 
 class ExpertAgent:

@@ -16,6 +16,7 @@ from tap_core.policies.base import (
     PolicyInputError,
     PolicySpec,
     discover,
+    is_spec,
     kinds,
     load_policy,
     parse_spec,
@@ -28,6 +29,6 @@ from tap_core.policies.user import CallablePolicy
 __all__ = [
     "Policy", "AttributionSpec", "AttributionUnavailable", "PolicyInputError", "PolicySpec",
     "GOALS", "NEXT_OBS", "INSTRUCTION", "EITHER", "KINDS", "ENTRY_POINT_GROUP", "register_kind",
-    "kinds", "parse_spec", "load_policy", "discover", "NativePolicy", "QwenFastPolicy",
+    "kinds", "is_spec", "parse_spec", "load_policy", "discover", "NativePolicy", "QwenFastPolicy",
     "CallablePolicy",
 ]

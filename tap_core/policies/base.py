@@ -221,6 +221,13 @@ def kinds() -> list[str]:
     return sorted(set(KINDS) | set(_entry_point_kinds()))
 
 
+def is_spec(text: str) -> bool:
+    """Whether `text` names a policy as `KIND:PATH` with a known kind (a bare checkpoint path
+    or "expert" is not a spec)."""
+    kind, sep, _ = str(text).partition(":")
+    return bool(sep) and kind.strip() in kinds()
+
+
 @dataclass(frozen=True)
 class PolicySpec:
     """A parsed `KIND:PATH[?k=v&...]`."""
@@ -349,6 +356,6 @@ def discover(root: str | Path) -> list[tuple[str, str]]:
 __all__ = [
     "Policy", "AttributionSpec", "AttributionUnavailable", "PolicyInputError", "PolicySpec",
     "GOALS", "NEXT_OBS", "INSTRUCTION", "EITHER", "KINDS", "ENTRY_POINT_GROUP", "register_kind",
-    "kinds", "parse_spec", "load_policy", "resolve_inside", "discover", "is_qwen_fast_folder",
+    "kinds", "is_spec", "parse_spec", "load_policy", "resolve_inside", "discover", "is_qwen_fast_folder",
     "as_uint8_frames", "check_goal", "as_instructions", "first_tensor",
 ]

@@ -1,0 +1,37 @@
+"""Evaluation runs any policy named by a `KIND:PATH` spec, not only native checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tap_core.errors import ConfigError
+from tap_core.evaluation.rollout import make_agent, rollout
+from tap_core.policies.tiny import write_tiny_qwen
+from tap_core.sim import make_env
+from tap_core.workspace import FIXTURES
+
+PUMPKIN = "push_pumpkin_left"
+
+
+def test_a_user_callable_acts_in_the_sim():
+    env = make_env(PUMPKIN, seed=3)
+    result = rollout(env, make_agent("callable:tests.evaluation.user_policy:load@0.01"), 3)
+    assert result.actions.shape == (env.max_steps, 7)
+    assert np.all(result.actions[:, 0] == np.float32(0.01))
+    assert result.trace.ee_pos[-1, 0] > result.trace.ee_pos[0, 0] + 0.05  # it moved along +x
+
+
+def test_the_tiny_qwen_fast_vla_acts_in_the_sim(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    folder = write_tiny_qwen(tmp_path / "tap-tiny")
+    env = make_env(PUMPKIN, seed=3)
+    result = rollout(env, make_agent(f"qwen_fast:{folder}"), 3)
+    assert result.actions.shape == (env.max_steps, 7)
+    assert np.isfinite(result.actions).all()
+    assert np.all((result.actions[:, 6] >= 0) & (result.actions[:, 6] <= 1))
+
+
+def test_a_stage1_policy_is_refused_with_what_is_allowed():
+    with pytest.raises(ConfigError, match="only Stage 2 / behaviour-cloning"):
+        make_agent(f"tap:{FIXTURES / 'checkpoints' / 'stage1.safetensors'}")
