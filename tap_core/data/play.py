@@ -13,8 +13,7 @@ task in mind, the way the paper's robot played on its own for 30 hours:
 5. `contact_heuristic` (ContactHeuristic): a run of more than c_max waypoints
    above z_thresh is broken by pushing the next one down to the table, so play
    touches objects instead of waving in the air.
-   Our additions, documented as such (over 0.1 h of play in six scenes the
-   paper's rule alone gave finger contact in 2.4% of 5 Hz steps, with them 24%):
+   Our additions, not in the paper (the README says what they change in contact):
    `aim_at_objects` sends a share p_object of the low waypoints onto a
    graspable object (`table_objects`), `insert_approach` comes down on it from
    z_hover, and `assign_gripper` closes the gripper at low waypoints (p_close).

@@ -8,7 +8,7 @@ A (B, C, h, w) and the gradient G of one scalar per frame; weights = G averaged 
 map = ReLU(sum_c weights_c A_c), bilinearly upsampled to the frame (align_corners False), then
 clamped at 0. Here A and G come from a forward hook and `torch.autograd.grad`, and go through
 the spec's `to_grid` first, so token layers (a ViT's patch tokens) work like conv maps. For
-the native TapPolicy this reproduces `tap_core.analysis.attention.gradcam` with its default
+the native TapPolicy this reproduces `tap_core.attention.gradcam.gradcam` with its default
 config (tested to allclose).
 
 The scalar (`target`) is computed from the spec's differentiable actions:

@@ -6,7 +6,7 @@
 
 Conditioning follows the checkpoint's stage: inverse_dynamics reads next_obs, behavior_cloning
 reads the instruction, an untrained policy either. Attribution hooks a spatial layer of phi
-(default `feature_layer`, the layer `tap_core.analysis.attention` uses); its forward is the
+(default `feature_layer`, the layer `tap_core.attention.gradcam` uses); its forward is the
 policy's own `forward` in normalised action space, exactly what that module's ActionScalar wraps.
 """
 
@@ -71,7 +71,7 @@ class NativePolicy:
     # ------------------------------------------------------------------ predict
     def _frames(self, frames, name: str, allow_float: bool) -> torch.Tensor:
         """uint8 (B, H, W, 3) -> float (B, 3, H, W); with allow_float, float tensors
-        (B, 3, H, W) in [0, 1] (what tap_core.analysis.attention takes) pass through."""
+        (B, 3, H, W) in [0, 1] (what tap_core.attention.gradcam takes) pass through."""
         if allow_float and isinstance(frames, torch.Tensor) and frames.is_floating_point():
             x = frames if frames.ndim == 4 else frames[None]
             size = self.input_size
