@@ -15,6 +15,9 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
+
+import tyro
 
 from tap_core.errors import ConfigError
 from tap_core.evaluation.protocol import (
@@ -69,11 +72,12 @@ SCALES = {
 class Experiment:
     """One experiment run into `out`."""
 
-    scale: str = "smoke"  # a SCALES name
+    scale: Literal[tuple(SCALES)] = "smoke"  # a SCALES name
     out: str = "runs/experiment"  # output folder
     workers: int = 2  # processes for collection and evaluation
     seed: int = 0  # seeds data, training and evaluation
-    timings: dict[str, float] = field(default_factory=dict)
+    timings: tyro.conf.Suppress[dict[str, float]] = field(default_factory=dict)
+    """seconds per phase, filled in by run()"""
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:

@@ -19,10 +19,11 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
+import tyro
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
@@ -38,12 +39,20 @@ from tap_core.seeding import rng, torch_step_seed
 
 STAGES = (Stage.INVERSE_DYNAMICS, Stage.BEHAVIOR_CLONING)  # what `tap train --stage` accepts
 
+# `--model-config '{"d_model": 96}'`: one JSON object on the command line
+_JSON_OBJECT = tyro.constructors.PrimitiveConstructorSpec(
+    nargs=1, metavar="JSON", instance_from_str=lambda args: json.loads(args[0]),
+    is_instance=lambda value: isinstance(value, dict),
+    str_from_instance=lambda value: [json.dumps(value)],
+)
+
 
 @dataclass
 class TrainConfig:
     """One training run (Stage 1, Stage 2 or Standard BC)."""
 
-    stage: Stage = Stage.INVERSE_DYNAMICS  # inverse_dynamics (Stage 1) | behavior_cloning
+    stage: Literal[Stage.INVERSE_DYNAMICS, Stage.BEHAVIOR_CLONING] = Stage.INVERSE_DYNAMICS
+    """inverse_dynamics (Stage 1) | behavior_cloning (Stage 2, Standard BC)"""
     data: list[str] = field(default_factory=list)  # dataset roots (folders holding episodes/)
     out: str = "runs/train"  # output folder: checkpoints, metrics.jsonl, resume state
     steps: int = 1000  # optimiser steps
@@ -62,7 +71,10 @@ class TrainConfig:
     resume: bool = False  # continue from the latest checkpoint in `out`
     freeze_encoder: bool = False  # Stage 1 option: keep phi fixed
     augment: bool = False  # random shift + colour jitter on frames
-    model: dict = field(default_factory=dict)  # TapConfig overrides for a fresh model
+    model: Annotated[dict, _JSON_OBJECT, tyro.conf.arg(name="model_config")] = field(
+        default_factory=dict
+    )
+    """TapConfig overrides for a fresh model, as JSON on the command line: '{"d_model": 96}'"""
     control_hz: float = 5.0  # episodes must be at this control rate
 
     def __post_init__(self) -> None:
@@ -89,12 +101,15 @@ class TrainConfig:
 
 # ----------------------------------------------------------------------------- data
 def build_datasets(cfg: TrainConfig, image_size: int):
-    """(train, val or None, full) datasets of the stage; full carries the skip report."""
+    """(train, val or None, full) datasets of the stage; full carries the skip report. All
+    three read the episodes at cfg.control_hz, so the validation loss measures the task the
+    policy trains on."""
     kind = InverseDynamicsDataset if cfg.stage == Stage.INVERSE_DYNAMICS else BehaviorCloningDataset
     full = kind(cfg.data, image_size=image_size, control_hz=cfg.control_hz)
     train_eps, val_eps = split_episodes(full.episodes, cfg.val_fraction, cfg.seed)
     train = kind(cfg.data, image_size=image_size, control_hz=cfg.control_hz, episodes=train_eps)
-    val = kind(cfg.data, image_size=image_size, episodes=val_eps) if val_eps else None
+    val = (kind(cfg.data, image_size=image_size, control_hz=cfg.control_hz, episodes=val_eps)
+           if val_eps else None)
     return train, val, full
 
 

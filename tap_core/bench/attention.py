@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import copy
 import time
 
@@ -11,6 +10,7 @@ import torch
 from torch import nn
 
 from tap_core.attention.gradcam import ActionScalar, gradcam
+from tap_core.bench import BenchOptions
 from tap_core.model import TapConfig, TapPolicy
 
 
@@ -34,10 +34,10 @@ def _forward_backward(policy: TapPolicy, obs, nxt, ids) -> None:
     ActionScalar(policy, "action_direction")(obs, nxt, ids).sum().backward()
 
 
-def bench(args: argparse.Namespace) -> dict[str, float]:
+def bench(args: BenchOptions) -> dict[str, float]:
     """Grad-CAM cost per frame at the default config for both stages, against the model's own
     forward+backward on the same frames (overhead ratio), and pytorch-grad-cam if present."""
-    quick = getattr(args, "quick", False)
+    quick = args.quick
     rounds, batch = (3, 8) if quick else (15, 16)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)

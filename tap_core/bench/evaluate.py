@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
+from tap_core.bench import BenchOptions
 from tap_core.errors import TapError
 from tap_core.evaluation.protocol import EXPERT, REAL_WORLD_TASKS, EvalConfig
 from tap_core.evaluation.runner import evaluate
@@ -13,7 +13,7 @@ from tap_core.model import Stage
 
 
 # ----------------------------------------------------------------------------- bench
-def bench(args: argparse.Namespace) -> dict[str, float]:
+def bench(args: BenchOptions) -> dict[str, float]:
     """eval.episodes_per_min with N workers (scripted expert on carrot + pumpkin) and the
     projected wall time of the real-world protocol (2 tasks x 5 scenarios x 20 x 2 models)."""
     import tempfile

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from tap_core.bench import BenchOptions
 from tap_core.data.play import (
     NullProgress,
     PlayConfig,
@@ -13,7 +14,7 @@ from tap_core.data.play import (
 )
 
 
-def bench(args) -> dict[str, float]:
+def bench(args: BenchOptions) -> dict[str, float]:
     """`play.robot_hours_per_hour`: robot-hours of 25 Hz play (recorded, downsampled and
     written at 5 Hz) generated per wall-clock hour with args.workers worker processes.
 
@@ -25,8 +26,8 @@ def bench(args) -> dict[str, float]:
     from tap_core.data.collect import plan_play
     from tap_core.parallel import process_pool
 
-    workers = max(1, int(getattr(args, "workers", 1)))
-    per_session = 2 if getattr(args, "quick", False) else 6
+    workers = max(1, int(args.workers))
+    per_session = 2 if args.quick else 6
     cfg = PlayConfig(reset_every=per_session)
     hours = 2 * workers * per_session * cfg.episode_seconds / 3600
     with tempfile.TemporaryDirectory() as out:

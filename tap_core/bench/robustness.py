@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 import time
 
 import numpy as np
 
+from tap_core.bench import BenchOptions
 from tap_core.bench.evaluate import _bench_checkpoint
 from tap_core.evaluation.grids import parse_sweep
 from tap_core.evaluation.live import PREVIEW_SEQUENCE, LiveScene
@@ -15,7 +15,7 @@ from tap_core.evaluation.protocol import EXPERT, EvalConfig
 from tap_core.evaluation.runner import run_sweep
 
 
-def bench(args: argparse.Namespace) -> dict[str, float]:
+def bench(args: BenchOptions) -> dict[str, float]:
     """perturb.preview_ms: apply a perturbation (camera / lighting / home / noise) to the live
     scene, reset and render the 128x128 observation and a 384x384 preview (target <= 50 ms);
     perturb.rebuild_ms: the same after a tablecloth change (recompile);

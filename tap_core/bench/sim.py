@@ -13,19 +13,20 @@ shared with other jobs it estimates the rate the process would reach on a free c
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
 import mujoco
 
+from tap_core.bench import BenchOptions
 
-def bench(args: argparse.Namespace) -> dict[str, float]:
+
+def bench(args: BenchOptions) -> dict[str, float]:
     """Measure the simulator's rates (shorter with --quick)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     from tap_core.sim import make_env, make_expert
 
-    quick = bool(getattr(args, "quick", False))
+    quick = bool(args.quick)
     n_steps = 150 if quick else 1000
     env = make_env("put_carrot_on_plate", seed=0)
     obs = env.reset()

@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 
+from tap_core.bench import BenchOptions
 from tap_core.model import TapConfig, TapPolicy
 
 
 # ----------------------------------------------------------------------------- bench
-def bench(args: argparse.Namespace) -> dict[str, float]:
+def bench(args: BenchOptions) -> dict[str, float]:
     """train.samples_per_s (Stage 1, default config, batch 64), FLOPs, peak fraction."""
     from torch.utils.flop_counter import FlopCounterMode
 

@@ -1,41 +1,51 @@
-"""The `tap` command. Each subcommand lives in its own module that exposes
-`add_cli(subparsers)`, which adds its parser and sets `func` to the handler."""
+"""The `tap` command. Each subcommand lives in its own module, imported only when named (so
+`tap --help` does not import torch), with an options dataclass parsed by tyro and a
+`run(argv, prog) -> int`."""
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import sys
 
 from tap_core.errors import TapError
 
-# subcommand name -> module that defines it (imported lazily, in this order)
+# subcommand name -> (module that defines it, one-line summary for `tap --help`)
 COMMANDS = {
-    "train": "tap_core.cli.train",
-    "evaluate": "tap_core.cli.evaluate",
-    "experiment": "tap_core.cli.experiment",
-    "report": "tap_core.cli.report",
-    "bench": "tap_core.cli.bench",
-    "collect": "tap_core.cli.collect",
-    "figures": "tap_core.cli.figures",
-    "labels": "tap_core.cli.labels",
-    "sweep": "tap_core.cli.sweep",
+    "train": ("tap_core.cli.train", "train Stage 1 (inverse_dynamics) or Stage 2 / BC"),
+    "evaluate": ("tap_core.cli.evaluate", "roll out checkpoints under scenarios; store results"),
+    "experiment": ("tap_core.cli.experiment", "collect, train Stage 1 / Stage 2 / BC, evaluate"),
+    "report": ("tap_core.cli.report", "our evaluation tables beside the paper's (Markdown)"),
+    "bench": ("tap_core.cli.bench", "measure speed figures and write JSON"),
+    "collect": ("tap_core.cli.collect", "generate random play or expert episodes"),
+    "figures": ("tap_core.cli.figures", "export publication figures"),
+    "labels": ("tap_core.cli.labels", "import, export and summarise failure labels"),
+    "sweep": ("tap_core.cli.sweep", "Stage 1 x Stage 2 budget sweep, evaluated per cell"),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tap", description="TAP Workbench command line")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for module in COMMANDS.values():
-        importlib.import_module(module).add_cli(sub)
-    return parser
+def usage() -> str:
+    """`tap --help`: the commands and what each does."""
+    width = max(map(len, COMMANDS))
+    lines = [f"  {name.ljust(width)}  {summary}" for name, (_, summary) in COMMANDS.items()]
+    return ("usage: tap {" + ",".join(COMMANDS) + "} ...\n\nTAP Workbench command line\n\n"
+            "commands:\n" + "\n".join(lines) + "\n\n`tap <command> --help` gives the details.")
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        result = args.func(args)
-    except TapError as err:
-        print(f"tap {args.command}: error: {err}", file=sys.stderr)
+    """Run `tap ARGV`; 0 on success, 2 on bad input (one `tap <cmd>: error: ...` line)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] in (["-h"], ["--help"]):
+        print(usage())
+        return 0
+    if not argv or argv[0] not in COMMANDS:
+        given = f"unknown command {argv[0]!r}" if argv else "give a command"
+        print(usage() + f"\ntap: error: {given}; choose from {', '.join(COMMANDS)}",
+              file=sys.stderr)
         return 2
-    return int(result or 0)
+    name = argv[0]
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+        return int(module.run(argv[1:], f"tap {name}") or 0)
+    except TapError as err:
+        print(f"tap {name}: error: {err}", file=sys.stderr)
+        return 2

@@ -1,18 +1,22 @@
 """`tap bench`: measure what the issues name, side by side in one run.
 
-Each entry of BENCHES is "module:function"; the function takes the parsed
-arguments and returns a dict of dotted metric names to numbers."""
+Each entry of BENCHES is "module:function"; the function takes a BenchOptions and returns a
+dict of dotted metric names to numbers."""
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 import platform
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
-import torch
+import tyro
+
+from tap_core.bench import BenchOptions
+from tap_core.cli._tyro import parse
 
 BENCHES = [
     "tap_core.bench.sim:bench",
@@ -21,49 +25,56 @@ BENCHES = [
     "tap_core.bench.play:bench",
     "tap_core.bench.robustness:bench",
     "tap_core.bench.evaluate:bench",
+    "tap_core.bench.lerobot:bench",
+    "tap_core.bench.adapters:bench",
 ]
 
 
-def run_benches(args: argparse.Namespace) -> dict[str, float]:
+@dataclass
+class BenchArgs:
+    """Measure speed figures and write JSON."""
+
+    options: tyro.conf.OmitArgPrefixes[BenchOptions]
+    json: Path | None = None  # write the metrics to this JSON file
+
+
+def selected(only: Sequence[str]) -> list[str]:
+    """The BENCHES entries that match one of `only` (all when empty)."""
+    return [e for e in BENCHES if not only or any(e.startswith(o) or o in e for o in only)]
+
+
+def run_benches(opts: BenchOptions) -> dict[str, float]:
+    """Run the selected benches in order; their metrics in one dict."""
     results: dict[str, float] = {}
-    for entry in BENCHES:
-        if args.only and not any(entry.startswith(o) or o in entry for o in args.only):
-            continue
+    for entry in selected(opts.only):
         module, func = entry.split(":")
         t0 = time.perf_counter()
         print(f"[bench] {entry} ...", flush=True)
-        results.update(getattr(importlib.import_module(module), func)(args))
+        results.update(getattr(importlib.import_module(module), func)(opts))
         print(f"[bench] {entry} done in {time.perf_counter() - t0:.1f} s", flush=True)
     return results
 
 
-def _cmd(args: argparse.Namespace) -> int:
+def _meta() -> dict:
+    import torch
+
+    return {"python": platform.python_version(), "torch": torch.__version__,
+            "threads": torch.get_num_threads(), "machine": platform.machine(),
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+
+
+def run(argv: Sequence[str], prog: str) -> int:
+    """Run the benches, print a table, write JSON if asked."""
+    import torch
+
+    args = parse(BenchArgs, argv, prog)
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    results = run_benches(args)
+    results = run_benches(args.options)
     width = max((len(k) for k in results), default=10)
     print(f"\n{'metric'.ljust(width)}  value")
     for key, value in results.items():
         print(f"{key.ljust(width)}  {value:.4g}")
     if args.json:
-        payload = {
-            **results,
-            "_meta": {
-                "python": platform.python_version(),
-                "torch": torch.__version__,
-                "threads": torch.get_num_threads(),
-                "machine": platform.machine(),
-                "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            },
-        }
-        Path(args.json).write_text(json.dumps(payload, indent=2))
+        args.json.write_text(json.dumps({**results, "_meta": _meta()}, indent=2))
         print(f"wrote {args.json}")
     return 0
-
-
-def add_cli(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="measure speed figures and write JSON")
-    p.add_argument("--json", help="write the metrics to this JSON file")
-    p.add_argument("--only", nargs="*", default=[], help="run only benches whose entry matches")
-    p.add_argument("--quick", action="store_true", help="shorter measurements (noisier)")
-    p.add_argument("--workers", type=int, default=2, help="worker processes where a bench uses them")
-    p.set_defaults(func=_cmd)

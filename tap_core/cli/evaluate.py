@@ -1,55 +1,44 @@
-"""`tap evaluate`: run the paper's protocol or a perturbation grid and print the tables."""
+"""`tap evaluate`: run the paper's protocol or a perturbation grid and print the tables.
+
+The options are EvalConfig's fields (tap_core/evaluation/protocol.py) plus --sweep and --ray."""
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
 
-from tap_core.evaluation.protocol import (
-    KEEP_VIDEOS,
-    PAPER_SCENARIOS,
-    REAL_WORLD_TASKS,
-    EvalConfig,
-    parse_models,
-)
-from tap_core.evaluation.runner import evaluate
-from tap_core.evaluation.tables import format_tables
+import tyro
+
+from tap_core.cli._tyro import parse
+from tap_core.evaluation.protocol import EvalConfig
 
 
-def _cmd(args: argparse.Namespace) -> int:
-    overrides = {}
-    scenarios = list(args.scenarios)
-    if args.sweep:
+@dataclass
+class EvaluateArgs:
+    """Roll out checkpoints under scenarios; store results."""
+
+    config: tyro.conf.OmitArgPrefixes[EvalConfig]
+    sweep: str | None = None  # grid over one dimension, e.g. camera.azimuth=-30:30:10
+    ray: str | None = None  # run trials as Ray tasks on the cluster at this ADDRESS
+
+    def eval_config(self) -> EvalConfig:
+        """The config to run: --sweep replaces the scenarios by the grid's points."""
+        cfg = dataclasses.replace(self.config, tasks=list(self.config.tasks))
+        if not self.sweep:
+            return cfg
         from tap_core.evaluation.grids import parse_sweep
 
-        overrides = parse_sweep(args.sweep)
-        scenarios = list(overrides)
-    cfg = EvalConfig(models=parse_models(args.checkpoint), tasks=args.tasks, scenarios=scenarios,
-                     trials=args.trials, workers=args.workers, seed=args.seed,
-                     store_url=args.store, video_dir=args.video_dir,
-                     keep_videos=args.keep_videos, overrides=overrides)
-    if args.ray:
-        from tap_core.evaluation.runner import evaluate_with_ray
+        overrides = parse_sweep(self.sweep)
+        return dataclasses.replace(cfg, scenarios=list(overrides), overrides=overrides)
 
-        df = evaluate_with_ray(cfg, args.ray)
-    else:
-        df = evaluate(cfg)
-    print(format_tables(df))
+
+def run(argv: Sequence[str], prog: str) -> int:
+    """Evaluate and print the tables."""
+    from tap_core.evaluation import runner, tables  # at call time: tests replace evaluate
+
+    args = parse(EvaluateArgs, argv, prog)
+    cfg = args.eval_config()
+    df = runner.evaluate_with_ray(cfg, args.ray) if args.ray else runner.evaluate(cfg)
+    print(tables.format_tables(df))
     return 0
-
-
-def add_cli(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("evaluate", help="roll out checkpoints under scenarios; store results")
-    p.add_argument("--checkpoint", nargs="+", required=True,
-                   help="checkpoints (NAME=PATH or PATH) and/or 'expert'")
-    p.add_argument("--tasks", nargs="+", default=list(REAL_WORLD_TASKS))
-    p.add_argument("--scenarios", nargs="+", default=["standard"],
-                   help=f"scenario presets, e.g. {' '.join(PAPER_SCENARIOS)}")
-    p.add_argument("--trials", type=int, default=20)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--seed", type=int, default=1000, help="trial i uses seed + i")
-    p.add_argument("--store", help="SQLAlchemy URL of the results store (default: workspace)")
-    p.add_argument("--video-dir", help="folder for videos and traces")
-    p.add_argument("--keep-videos", choices=KEEP_VIDEOS, default="failures")
-    p.add_argument("--sweep", help="grid over one dimension, e.g. camera.azimuth=-30:30:10")
-    p.add_argument("--ray", metavar="ADDRESS", help="run trials as Ray tasks on this cluster")
-    p.set_defaults(func=_cmd)

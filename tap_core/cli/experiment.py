@@ -1,29 +1,35 @@
-"""`tap experiment`: the whole experiment from nothing, and the fixtures."""
+"""`tap experiment`: the whole experiment from nothing, and the fixtures.
+
+The options are Experiment's fields (tap_core/experiment.py) plus the fixture export."""
 
 from __future__ import annotations
 
-import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
-from tap_core.experiment import SCALES, Experiment, export_fixtures, run
+import tyro
+
+from tap_core.cli._tyro import parse
+from tap_core.experiment import Experiment
 
 
-# ----------------------------------------------------------------------------- CLI
-def _cmd(args: argparse.Namespace) -> int:
-    exp = Experiment(scale=args.scale, out=args.out, workers=args.workers, seed=args.seed)
+@dataclass
+class ExperimentArgs:
+    """Collect, train Stage 1 / Stage 2 / BC, evaluate (resumable)."""
+
+    experiment: tyro.conf.OmitArgPrefixes[Experiment]
+    export_fixtures: Path | None = None  # then copy the fixtures into this folder
+    export_only: bool = False  # only export an existing run
+
+
+def run(argv: Sequence[str], prog: str) -> int:
+    """Run the experiment, then export its fixtures if asked."""
+    from tap_core import experiment  # at call time: tests replace run / export_fixtures
+
+    args = parse(ExperimentArgs, argv, prog)
     if not args.export_only:
-        run(exp)
+        experiment.run(args.experiment)
     if args.export_fixtures:
-        export_fixtures(exp, Path(args.export_fixtures))
+        experiment.export_fixtures(args.experiment, args.export_fixtures)
     return 0
-
-
-def add_cli(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("experiment", help="collect, train Stage 1 / Stage 2 / BC, evaluate")
-    p.add_argument("--scale", choices=sorted(SCALES), default="smoke")
-    p.add_argument("--out", default="runs/experiment", help="output folder (resumable)")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--export-fixtures", metavar="DIR", help="then copy the fixtures into DIR")
-    p.add_argument("--export-only", action="store_true", help="only export an existing run")
-    p.set_defaults(func=_cmd)

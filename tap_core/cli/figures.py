@@ -3,73 +3,73 @@
 
 from __future__ import annotations
 
-import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
-from tap_core.attention.figures import (
-    attention_grid,
-    attention_video,
-    collect_episodes,
-    episode_maps,
-    grid_rows,
-    rerun_recording,
-)
-from tap_core.attention.gradcam import METHODS, NORMALISATIONS, TARGETS, AttentionConfig
+from tap_core.attention.gradcam import METHODS, NORMALISATIONS, AttentionConfig
+from tap_core.cli._tyro import parse_subcommand
 from tap_core.errors import AnalysisError
-from tap_core.plotting import FORMATS, figure_bytes
 
 
-def _cmd_attention(args: argparse.Namespace) -> int:
-    from tap_core import checkpoint
+@dataclass
+class AttentionArgs:
+    """Frame | Stage 1 | Stage 2 (| BC) Grad-CAM grid."""
 
-    out = Path(args.out)
-    fmt = out.suffix.lstrip(".").lower()
-    if fmt not in FORMATS:
-        raise AnalysisError(f"--out {out}: unknown figure format {fmt!r}; allowed: "
-                            f"{', '.join(FORMATS)}")
-    models = {"Stage 1": checkpoint.load(args.stage1), "Stage 2": checkpoint.load(args.stage2)}
-    if args.bc:
-        models["Standard BC"] = checkpoint.load(args.bc)
-    config = AttentionConfig(target=args.target, method=args.method, layer=args.layer,
-                             smoothgrad_samples=args.smoothgrad)
-    episodes = collect_episodes(args.episodes)[: args.max_episodes]
-    rows = grid_rows(models, episodes, args.frames, config=config)
-    data = figure_bytes(attention_grid(rows, list(models), args.normalisation), fmt)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(data)
-    print(f"wrote {out} ({len(rows)} rows x {len(models) + 1} columns)")
-    if args.video or args.rrd:
-        name, ep = episodes[0]
-        maps = episode_maps(models, ep, config=config)
-        if args.video:
-            Path(args.video).write_bytes(attention_video(ep.frames, maps, fps=ep.control_hz))
-            print(f"wrote {args.video} (episode {name})")
-        if args.rrd:
-            Path(args.rrd).write_bytes(rerun_recording(ep, maps))
-            print(f"wrote {args.rrd} (episode {name}); open with `rerun {args.rrd}`")
-    return 0
+    stage1: str  # Stage 1 (inverse dynamics) checkpoint
+    stage2: str  # Stage 2 (behaviour cloning) checkpoint
+    episodes: list[str]  # episode folders or dataset roots (rows)
+    out: Path  # figure file: .png (300 dpi), .pdf or .svg
+    bc: str | None = None  # Standard BC checkpoint (optional third column)
+    frames: list[int] = field(default_factory=list)  # frames per episode (default: the middle)
+    max_episodes: int = 8  # at most this many episodes
+    target: str = AttentionConfig.target  # action_direction, ... (gradcam.TARGETS) or dim:k
+    method: Literal[METHODS] = AttentionConfig.method  # attribution method
+    layer: str = AttentionConfig.layer  # spatial layer inside phi
+    smoothgrad: int = AttentionConfig.smoothgrad_samples  # SmoothGrad samples (0: off)
+    normalisation: Literal[NORMALISATIONS] = "shared"  # colour scale shared by a row or per map
+    video: Path | None = None  # also write an attention-over-time MP4 of the first episode
+    rrd: Path | None = None  # also write a Rerun recording of the first episode
+
+    def config(self) -> AttentionConfig:
+        """How each map is computed."""
+        return AttentionConfig(target=self.target, method=self.method, layer=self.layer,
+                               smoothgrad_samples=self.smoothgrad)
+
+    def run(self) -> int:
+        """Write the grid figure (and the video / recording)."""
+        from tap_core import checkpoint, plotting
+        from tap_core.attention import figures as figs
+
+        fmt = self.out.suffix.lstrip(".").lower()
+        if fmt not in plotting.FORMATS:
+            raise AnalysisError(f"--out {self.out}: unknown figure format {fmt!r}; allowed: "
+                                f"{', '.join(plotting.FORMATS)}")
+        named = {"Stage 1": self.stage1, "Stage 2": self.stage2, "Standard BC": self.bc}
+        models = {name: checkpoint.load(path) for name, path in named.items() if path}
+        episodes = figs.collect_episodes(self.episodes)[: self.max_episodes]
+        rows = figs.grid_rows(models, episodes, self.frames, config=self.config())
+        grid = figs.attention_grid(rows, list(models), self.normalisation)
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.out.write_bytes(plotting.figure_bytes(grid, fmt))
+        print(f"wrote {self.out} ({len(rows)} rows x {len(models) + 1} columns)")
+        if self.video or self.rrd:
+            self._first_episode(models, *episodes[0])
+        return 0
+
+    def _first_episode(self, models: dict, name: str, ep) -> None:
+        from tap_core.attention import figures as figs
+
+        maps = figs.episode_maps(models, ep, config=self.config())
+        if self.video:
+            self.video.write_bytes(figs.attention_video(ep.frames, maps, fps=ep.control_hz))
+            print(f"wrote {self.video} (episode {name})")
+        if self.rrd:
+            self.rrd.write_bytes(figs.rerun_recording(ep, maps))
+            print(f"wrote {self.rrd} (episode {name}); open with `rerun {self.rrd}`")
 
 
-def add_cli(sub: argparse._SubParsersAction) -> None:
+def run(argv: Sequence[str], prog: str) -> int:
     """`tap figures attention ...`."""
-    p = sub.add_parser("figures", help="export publication figures")
-    kinds = p.add_subparsers(dest="figure", required=True)
-    a = kinds.add_parser("attention", help="frame | Stage 1 | Stage 2 (| BC) Grad-CAM grid")
-    a.add_argument("--stage1", required=True, help="Stage 1 (inverse dynamics) checkpoint")
-    a.add_argument("--stage2", required=True, help="Stage 2 (behaviour cloning) checkpoint")
-    a.add_argument("--bc", help="Standard BC checkpoint (optional third column)")
-    a.add_argument("--episodes", nargs="+", required=True,
-                   help="episode folders or dataset roots (rows)")
-    a.add_argument("--frames", nargs="*", type=int, default=[],
-                   help="frame indices per episode (default: the middle step)")
-    a.add_argument("--max-episodes", type=int, default=8, help="at most this many episodes")
-    a.add_argument("--target", default="action_direction",
-                   help=f"{', '.join(TARGETS)} or dim:k")
-    a.add_argument("--method", default="gradcam", choices=METHODS)
-    a.add_argument("--layer", default="feature_layer", help="spatial layer inside phi")
-    a.add_argument("--smoothgrad", type=int, default=0, help="SmoothGrad samples (0: off)")
-    a.add_argument("--normalisation", default="shared", choices=NORMALISATIONS)
-    a.add_argument("--out", required=True, help="figure file: .png (300 dpi), .pdf or .svg")
-    a.add_argument("--video", help="also write an attention-over-time MP4 of the first episode")
-    a.add_argument("--rrd", help="also write a Rerun recording of the first episode")
-    a.set_defaults(func=_cmd_attention)
+    return parse_subcommand({"attention": AttentionArgs}, argv, prog).run()

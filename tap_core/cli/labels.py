@@ -3,36 +3,60 @@ label store, and print the execution vs semantic split with inter-annotator agre
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Literal
 
+import tyro
+
+from tap_core.cli._tyro import parse_subcommand
 from tap_core.errors import LabelStoreError
 
+STORE_HELP = "SQLAlchemy URL of the store (default: the workspace's results.db)"
 
-def add_cli(sub: argparse._SubParsersAction) -> None:
-    """Register `tap labels` and its three actions."""
-    parser = sub.add_parser("labels", help="import, export and summarise failure labels")
-    actions = parser.add_subparsers(dest="action", required=True)
-    store_help = "SQLAlchemy URL of the store (default: the workspace's results.db)"
 
-    imp = actions.add_parser("import", help="merge a label file (JSON/CSV) or a folder of MP4s")
-    imp.add_argument("path", type=Path, help="exported .json/.csv, or a folder of MP4 videos")
-    imp.add_argument("--metadata", type=Path, default=None, help="CSV with a 'file' column")
-    imp.add_argument("--store", default=None, help=store_help)
-    imp.set_defaults(func=run_import)
+@dataclass
+class ImportArgs:
+    """Merge a label file (JSON/CSV) or a folder of MP4s."""
 
-    exp = actions.add_parser("export", help="write labels as JSON (lossless) or CSV")
-    exp.add_argument("--format", choices=("json", "csv"), default="json")
-    exp.add_argument("--out", type=Path, default=None, help="file to write (default: stdout)")
-    exp.add_argument("--store", default=None, help=store_help)
-    exp.set_defaults(func=run_export)
+    path: tyro.conf.Positional[Path]  # exported .json/.csv, or a folder of MP4 videos
+    metadata: Path | None = None  # CSV with a 'file' column
+    store: Annotated[str | None, tyro.conf.arg(help=STORE_HELP)] = None
 
-    st = actions.add_parser("stats", help="counts, execution/semantic shares, agreement")
-    st.add_argument("--store", default=None, help=store_help)
-    st.add_argument("--json", action="store_true", help="print JSON instead of tables")
-    st.set_defaults(func=run_stats)
+    def run(self) -> int:
+        return run_import(self)
+
+
+@dataclass
+class ExportArgs:
+    """Write labels as JSON (lossless) or CSV."""
+
+    format: Literal["json", "csv"] = "json"  # file format
+    out: Path | None = None  # file to write (default: stdout)
+    store: Annotated[str | None, tyro.conf.arg(help=STORE_HELP)] = None
+
+    def run(self) -> int:
+        return run_export(self)
+
+
+@dataclass
+class StatsArgs:
+    """Counts, execution/semantic shares, agreement."""
+
+    store: Annotated[str | None, tyro.conf.arg(help=STORE_HELP)] = None
+    json: bool = False  # print JSON instead of tables
+
+    def run(self) -> int:
+        return run_stats(self)
+
+
+def run(argv: Sequence[str], prog: str) -> int:
+    """`tap labels import|export|stats ...`."""
+    commands = {"import": ImportArgs, "export": ExportArgs, "stats": StatsArgs}
+    return parse_subcommand(commands, argv, prog).run()
 
 
 def _store(url: str | None):
@@ -41,7 +65,7 @@ def _store(url: str | None):
     return LabelStore(url)
 
 
-def run_import(args: argparse.Namespace) -> int:
+def run_import(args: ImportArgs) -> int:
     """Merge a label file, or import a folder of failure videos."""
     from tap_core.failures import exchange as labels_io
     from tap_core.workspace import workspace_dir
@@ -69,7 +93,7 @@ def run_import(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_export(args: argparse.Namespace) -> int:
+def run_export(args: ExportArgs) -> int:
     """Write the store's labels as JSON or CSV."""
     from tap_core.failures import exchange as labels_io
 
@@ -108,7 +132,7 @@ def stats(store) -> dict:
     }
 
 
-def run_stats(args: argparse.Namespace) -> int:
+def run_stats(args: StatsArgs) -> int:
     """Print counts, the execution/semantic split and agreement."""
     result = stats(_store(args.store))
     if args.json:

@@ -2,25 +2,39 @@
 
 from __future__ import annotations
 
-import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
-from tap_core.evaluation.tables import failure_split, real_world_markdown, simpler_markdown
-from tap_core.store import LabelStore
+from tap_core.cli._tyro import parse
+from tap_core.errors import ConfigError
 from tap_core.workspace import FIXTURES
 
 
-def _cmd(args: argparse.Namespace) -> int:
+@dataclass
+class ReportArgs:
+    """Our evaluation tables beside the paper's (Markdown)."""
+
+    store: str = f"sqlite:///{FIXTURES / 'results.db'}"  # SQLAlchemy URL of the results store
+    paper: Path = FIXTURES / "paper"  # folder of the paper CSVs
+    markdown: bool = False  # print tables.report_markdown(...) (one Markdown document) instead
+
+
+def run(argv: Sequence[str], prog: str) -> int:
+    """Print the report."""
+    from tap_core.evaluation import tables
+    from tap_core.store import LabelStore
+
+    args = parse(ReportArgs, argv, prog)
     df = LabelStore(args.store).results()
-    paper = Path(args.paper)
-    print("### Real-world protocol\n\n" + real_world_markdown(df, paper))
-    print("\n### SIMPLER layout\n\n" + simpler_markdown(df, paper))
-    print("\n### Automatic failure suggestions (counts)\n\n```\n" + failure_split(df) + "\n```")
+    if args.markdown:
+        if not hasattr(tables, "report_markdown"):
+            raise ConfigError("--markdown needs tap_core.evaluation.tables.report_markdown, "
+                              "which this version does not have yet; run without --markdown")
+        print(tables.report_markdown(df, args.paper))
+        return 0
+    print("### Real-world protocol\n\n" + tables.real_world_markdown(df, args.paper))
+    print("\n### SIMPLER layout\n\n" + tables.simpler_markdown(df, args.paper))
+    print("\n### Automatic failure suggestions (counts)\n\n```\n" + tables.failure_split(df)
+          + "\n```")
     return 0
-
-
-def add_cli(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("report", help="our evaluation tables beside the paper's (Markdown)")
-    p.add_argument("--store", default=f"sqlite:///{FIXTURES / 'results.db'}")
-    p.add_argument("--paper", default=str(FIXTURES / "paper"), help="folder of the paper CSVs")
-    p.set_defaults(func=_cmd)

@@ -7,8 +7,12 @@ for every model, so rows of different models are paired.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
 
 from tap_core.errors import ConfigError
 
@@ -16,6 +20,18 @@ EXPERT = "expert"  # the scripted expert, evaluated like a model (the ceiling)
 
 
 KEEP_VIDEOS = ("failures", "all", "none")
+
+
+def _models_from_cli(specs: list[str]) -> dict[str, str]:
+    return parse_models(specs)
+
+
+# `--checkpoint tap=PATH bc=PATH expert`: EvalConfig.models from the command line
+_CHECKPOINTS = tyro.constructors.PrimitiveConstructorSpec(
+    nargs="*", metavar="NAME=PATH|PATH|expert", instance_from_str=_models_from_cli,
+    is_instance=lambda value: isinstance(value, dict),
+    str_from_instance=lambda models: [f"{k}={v}" for k, v in models.items()],
+)
 
 
 SIMPLER_TASKS = ("put_spoon_on_towel", "put_carrot_on_plate", "stack_green_on_yellow",
@@ -32,16 +48,22 @@ PAPER_SCENARIOS = ("standard", "initial_state", "distractors", "background", "vi
 class EvalConfig:
     """One evaluation run."""
 
-    models: dict[str, str]  # model name -> checkpoint path, or "expert"
-    tasks: list[str]  # registered task names
-    scenarios: list[str] = field(default_factory=lambda: ["standard"])  # SCENARIOS names
+    models: Annotated[dict[str, str], _CHECKPOINTS, tyro.conf.arg(name="checkpoint")]
+    """model name -> checkpoint path, or "expert"; on the command line NAME=PATH, PATH (named
+    after the checkpoint) or expert"""
+    tasks: Annotated[Sequence[str], tyro.conf.arg(default=REAL_WORLD_TASKS)]
+    """registered task names (command line default: the real-world tasks)"""
+    scenarios: list[str] = field(default_factory=lambda: ["standard"])
+    """SCENARIOS names, e.g. standard initial_state distractors background viewpoint"""
     trials: int = 20  # episodes per (model, task, scenario)
     workers: int = 2  # worker processes
     seed: int = 1000  # trial i uses seed + i, for every model
-    store_url: str | None = None  # results store (default: the workspace's SQLite file)
+    store_url: Annotated[str | None, tyro.conf.arg(name="store")] = None
+    """results store, an SQLAlchemy URL (default: the workspace's SQLite file)"""
     video_dir: str | None = None  # where videos and traces go (default: beside the store)
-    keep_videos: str = "failures"  # failures | all | none
-    overrides: dict[str, dict] = field(default_factory=dict)  # scenario -> Perturbation edits
+    keep_videos: Literal[KEEP_VIDEOS] = "failures"  # failures | all | none
+    overrides: tyro.conf.Suppress[dict[str, dict]] = field(default_factory=dict)
+    """scenario -> Perturbation edits (`tap evaluate --sweep` fills it)"""
 
     def __post_init__(self) -> None:
         from tap_core.sim import SCENARIOS, TASKS

@@ -20,8 +20,10 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import pandas as pd
+import tyro
 
 from tap_core.errors import AnalysisError, CheckpointError, ConfigError
 from tap_core.evaluation.tables import wilson
@@ -67,8 +69,10 @@ class SweepConfig:
     seed: int = 0  # training seed of every run
     batch_size: int = 64  # training batch size of every run
     csv: Path | None = None  # grid CSV; default <workspace>/sweeps/<out folder name>.csv
-    keep_videos: str = "none"  # evaluation videos: none | failures | all (many cells, many mp4)
-    train_options: dict = field(default_factory=dict)  # other TrainConfig fields (lr, model, ...)
+    keep_videos: Literal["none", "failures", "all"] = "none"
+    """evaluation videos to keep: none | failures | all (a sweep evaluates many cells)"""
+    train_options: tyro.conf.Suppress[dict] = field(default_factory=dict)
+    """other TrainConfig fields (lr, model, ...); on the command line --set KEY=VALUE"""
 
     def __post_init__(self) -> None:
         for name in ("stage1_steps", "stage2_steps"):

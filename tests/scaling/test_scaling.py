@@ -3,7 +3,6 @@ and `tap sweep`'s grid building (with the trainer and evaluator replaced by test
 
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
 
@@ -389,16 +388,16 @@ def test_sweep_config_validation(tmp_path):
 
 
 def test_sweep_cli_parses_budgets(tmp_path):
-    parser = argparse.ArgumentParser()
-    sweep_cli.add_cli(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(
-        ["sweep", "--stage1-steps", "500", "1k", "--stage2-steps", "2k", "--data-play", "p",
+    def parse(argv):
+        return sweep_cli.parse(sweep_cli.SweepArgs, argv, "tap sweep", sweep_cli._step_counts())
+
+    args = parse(
+        ["--stage1-steps", "500", "1k", "--stage2-steps", "2k", "--data-play", "p",
          "--data-expert", "e", "--out", str(tmp_path), "--trials", "4"]
     )  # fmt: skip
-    assert args.stage1_steps == [500, 1000] and args.stage2_steps == [2000]
-    assert args.func is sweep_cli._cmd
+    assert args.config.stage1_steps == [500, 1000] and args.config.stage2_steps == [2000]
     with pytest.raises(SystemExit):
-        parser.parse_args(["sweep", "--stage1-steps", "x", "--stage2-steps", "1"])
+        parse(["--stage1-steps", "x", "--stage2-steps", "1"])
 
 
 def test_sweep_with_the_real_trainer(square_data, tmp_path):
@@ -441,7 +440,7 @@ def test_sweep_options_and_reserved_fields(tmp_path):
     assert sweep_cli.parse_option("lr=3e-4") == ("lr", 3e-4)
     assert sweep_cli.parse_option("augment=true") == ("augment", True)
     assert sweep_cli.parse_option("name=abc") == ("name", "abc")
-    with pytest.raises(argparse.ArgumentTypeError):
+    with pytest.raises(ConfigError, match="not KEY=VALUE"):
         sweep_cli.parse_option("novalue")
 
 

@@ -33,15 +33,14 @@ def test_expert_is_deterministic_and_noise_is_seeded() -> None:
 
 
 def test_expert_eval_cli_and_bench_entry_points(capsys) -> None:
-    import argparse
-
+    from tap_core.bench import BenchOptions
     from tap_core.bench.sim import bench
     from tap_core.cli.expert_eval import main
 
     assert main(["--episodes", "1", "--tasks", "lift_block"]) == 0
     line = [row for row in capsys.readouterr().out.splitlines() if row.startswith("lift_block")]
     assert line and float(line[0].split()[1]) == 1.0
-    figures = bench(argparse.Namespace(quick=True))
+    figures = bench(BenchOptions(quick=True))
     assert set(figures) == {"sim.transitions_per_s", "sim.transitions_per_cpu_s",
                             "sim.physics_steps_per_s", "sim.render_fps",
                             "sim.transitions_bound_per_s"}
