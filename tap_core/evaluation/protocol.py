@@ -7,6 +7,7 @@ for every model, so rows of different models are paired.
 from __future__ import annotations
 
 import hashlib
+import re
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -82,7 +83,9 @@ class EvalConfig:
         if self.keep_videos not in KEEP_VIDEOS:
             raise ConfigError(f"keep_videos must be one of {KEEP_VIDEOS}")
         for name, path in self.models.items():
-            if path != EXPERT and not Path(path).with_suffix(".safetensors").is_file():
+            if _is_spec(path):
+                _check_spec(name, path)
+            elif path != EXPERT and not Path(path).with_suffix(".safetensors").is_file():
                 raise ConfigError(f"model {name!r}: no checkpoint at {path}")
 
 
@@ -110,11 +113,44 @@ def perturbation_for(cfg: EvalConfig, scenario: str, trial: int):
     return scenario_perturbation(scenario, trial)
 
 
+def _is_spec(path: str) -> bool:
+    """`KIND:PATH` (a policy spec, see tap_core.policies) rather than a checkpoint path."""
+    return re.match(r"^[A-Za-z_][\w-]+:", str(path)) is not None  # not a drive letter
+
+
+def _check_spec(name: str, spec: str) -> None:
+    # the policies package costs ~2 s to import: only evaluations that name a spec pay for it
+    from tap_core.policies import kinds, parse_spec
+
+    parsed = parse_spec(spec)
+    if parsed.kind not in kinds():
+        raise ConfigError(f"model {name!r}: unknown policy kind {parsed.kind!r} in {spec!r}; "
+                          f"allowed: {', '.join(kinds())}")
+    if parsed.kind != "callable" and not _spec_files(parsed.kind, parsed.path):
+        raise ConfigError(f"model {name!r}: nothing at {parsed.path} ({spec!r})")
+
+
+def _spec_files(kind: str, path: str) -> list[Path]:
+    """The files a spec's outcome depends on (a native checkpoint, or a model folder)."""
+    p = Path(path).with_suffix(".safetensors") if kind == "tap" else Path(path)
+    if p.is_file():
+        return [p]
+    return sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else []
+
+
 def _fingerprint(path: str) -> str:
     if path == EXPERT:
         return EXPERT
-    with open(Path(path).with_suffix(".safetensors"), "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()[:16]
+    if not _is_spec(path):
+        with open(Path(path).with_suffix(".safetensors"), "rb") as f:
+            return hashlib.sha256(f.read()).hexdigest()[:16]
+    kind, _, rest = path.partition(":")
+    files = _spec_files(kind, rest.partition("?")[0])
+    if kind == "tap" and files:
+        return hashlib.sha256(files[0].read_bytes()).hexdigest()[:16]
+    # big model folders: names, sizes and times, not gigabytes of weights
+    stamp = [(str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files]
+    return hashlib.sha256(repr((path, stamp)).encode()).hexdigest()[:16]
 
 
 def content_uid(*parts) -> str:
@@ -146,16 +182,21 @@ def plan_jobs(cfg: EvalConfig) -> list[Job]:
 
 # ----------------------------------------------------------------------------- CLI
 def parse_models(specs: list[str]) -> dict[str, str]:
-    """`NAME=PATH`, `PATH` (named after the checkpoint) or `expert`."""
+    """`NAME=PATH`, `PATH` (named after the checkpoint), `expert`, or a policy spec
+    `[NAME=]KIND:PATH` (e.g. `vla=qwen_fast:/models/tap-3b`)."""
     models: dict[str, str] = {}
     for spec in specs:
+        named = re.match(r"^([\w.-]+)=(.+)$", spec)
         if spec == EXPERT:
             name, path = EXPERT, EXPERT
-        elif "=" in spec:
-            name, path = spec.split("=", 1)
+        elif named:
+            name, path = named.groups()
         else:
-            name, path = model_name(spec), spec
+            target = spec.partition(":")[2].partition("?")[0] if _is_spec(spec) else spec
+            target = target.partition("@")[0].rpartition(":")[2]  # callable: the factory
+            name, path = model_name(target.rstrip("/")), spec
         if name in models:
             raise ConfigError(f"two models are named {name!r}; use NAME=PATH to tell them apart")
-        models[name] = path if path == EXPERT else str(Path(path).with_suffix(".safetensors"))
+        keep = path == EXPERT or _is_spec(path)
+        models[name] = path if keep else str(Path(path).with_suffix(".safetensors"))
     return models

@@ -35,3 +35,30 @@ def test_the_tiny_qwen_fast_vla_acts_in_the_sim(tmp_path, monkeypatch):
 def test_a_stage1_policy_is_refused_with_what_is_allowed():
     with pytest.raises(ConfigError, match="only Stage 2 / behaviour-cloning"):
         make_agent(f"tap:{FIXTURES / 'checkpoints' / 'stage1.safetensors'}")
+
+
+def test_tap_evaluate_runs_a_vla_and_a_user_policy_end_to_end(tmp_path, monkeypatch, capsys):
+    from tap_core.cli import main
+    from tap_core.store import LabelStore
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    folder = write_tiny_qwen(tmp_path / "tap-tiny")
+    url = f"sqlite:///{tmp_path / 'results.db'}"
+    argv = ["evaluate", "--checkpoint", f"vla=qwen_fast:{folder}",
+            "callable:tests.evaluation.user_policy:load@0.01", "--tasks", PUMPKIN,
+            "--trials", "1", "--workers", "1", "--store", url, "--keep-videos", "none"]
+    assert main(argv) == 0, capsys.readouterr().err
+    rows = LabelStore(url).results()
+    assert sorted(rows.model) == ["load", "vla"]
+    assert set(rows.checkpoint) == {f"qwen_fast:{folder}",
+                                    "callable:tests.evaluation.user_policy:load@0.01"}
+
+
+def test_tap_evaluate_refuses_an_unknown_kind_and_a_missing_folder(tmp_path, capsys):
+    from tap_core.cli import main
+
+    assert main(["evaluate", "--checkpoint", "x=nope:/a", "--tasks", PUMPKIN]) == 2
+    assert "unknown policy kind 'nope'" in capsys.readouterr().err
+    assert main(["evaluate", "--checkpoint", f"qwen_fast:{tmp_path}/missing",
+                 "--tasks", PUMPKIN]) == 2
+    assert "nothing at" in capsys.readouterr().err
