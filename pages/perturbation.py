@@ -29,8 +29,10 @@ from tap_core.plotting import figure_bytes, overlay
 from tap_core.sim import SCENARIOS, TASKS, Perturbation
 from tap_core.sim.objects import DISTRACTOR_OBJECTS
 from tap_core.sim.perturb import TABLECLOTHS
+from tap_core.store import LabelStore
 from tap_core.video import mp4_bytes
 from tap_core.workspace import default_db_url, workspace_dir
+from workbench.replay_panel import recording_download, replay_controls, replay_media
 
 WOOD = "wood (training)"
 CUSTOM_TEXT = "custom text..."
@@ -201,31 +203,47 @@ def run_panel(task: str, seed: int, models: dict[str, str]) -> None:
 
 
 def show_runs(runs: list[PolicyRun]) -> None:
-    """Videos and outcomes side by side, actions over time, Grad-CAM over time, downloads."""
-    for col, run in zip(st.columns(len(runs)), runs, strict=True):
-        ro = run.rollout
-        col.markdown(f"**{run.name}**")
-        if run.video.is_file():
-            col.video(run.video.read_bytes(), format="video/mp4")
-        col.markdown(f"partial: {'yes' if ro.partial else 'no'} · entire: "
-                     f"{'yes' if ro.success else 'no'} · {len(ro.actions)} steps")
-        if not ro.success:
-            sugg = run.row.get("suggestion") or {}
-            col.caption(f"Stored as episode #{run.episode_id}: in the failure-labelling queue "
-                        f"(suggested: {sugg.get('category', '?')} / {sugg.get('subtype', '?')}).")
-        else:
-            col.caption(f"Stored as episode #{run.episode_id}.")
+    """Replays and outcomes side by side, actions over time, Grad-CAM over time, downloads."""
+    st.markdown("**Replays** (re-simulated from the stored runs, checked against their traces)")
+    size, overlays = replay_controls("pt_replay")
+    store = LabelStore(default_db_url())
+    try:
+        episodes = [store.episode(r.episode_id) for r in runs]
+        for col, run, episode in zip(st.columns(len(runs)), runs, episodes, strict=True):
+            with col:
+                st.markdown(f"**{run.name}**")
+                replay_media(store, episode, key=f"pt_replay_{run.episode_id}", size=size,
+                             overlays=overlays, onset_frame=None, stacked=True)
+            outcome(col, run)
+        recording_download(store, [(r.name, e) for r, e in zip(runs, episodes, strict=True)],
+                           key="pt_replay", size=size)
+    finally:
+        store.close()
     st.markdown("**Actions over time**")
     st.image(figure_bytes(actions_figure(runs), "png", dpi=110))
     gradcam_panel(runs)
     a, b = st.columns(2)
-    a.download_button("Side-by-side MP4", data=partial(_side_by_side_mp4, runs),
+    a.download_button("Side-by-side MP4 (128 px policy input)",
+                      data=partial(_side_by_side_mp4, runs),
                       file_name="perturbation-run.mp4", mime="video/mp4", on_click="ignore",
                       icon=":material/download:", key="pt_dl_mp4")
-    b.download_button("Rerun recording (.rrd)", data=partial(run_recording, runs),
+    b.download_button("Rerun recording with Grad-CAM (.rrd)", data=partial(run_recording, runs),
                       file_name="perturbation-run.rrd", mime="application/octet-stream",
                       on_click="ignore", icon=":material/download:", key="pt_dl_rrd")
-    st.caption("Open the recording with `rerun perturbation-run.rrd`.")
+    st.caption("Open a recording with `rerun perturbation-run.rrd`.")
+
+
+def outcome(col, run: PolicyRun) -> None:
+    """A run's outcome and where it is stored."""
+    ro = run.rollout
+    col.markdown(f"partial: {'yes' if ro.partial else 'no'} · entire: "
+                 f"{'yes' if ro.success else 'no'} · {len(ro.actions)} steps")
+    if not ro.success:
+        sugg = run.row.get("suggestion") or {}
+        col.caption(f"Stored as episode #{run.episode_id}: in the failure-labelling queue "
+                    f"(suggested: {sugg.get('category', '?')} / {sugg.get('subtype', '?')}).")
+    else:
+        col.caption(f"Stored as episode #{run.episode_id}.")
 
 
 def _side_by_side_mp4(runs: list[PolicyRun]) -> bytes:

@@ -12,8 +12,10 @@ import numpy as np
 from tap_core.errors import DataError
 
 
-def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float = 5.0) -> Path:
-    """Write uint8 frames (T, H, W, 3) as H.264 / yuv420p MP4, atomically."""
+def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float = 5.0,
+              preset: str = "medium") -> Path:
+    """Write uint8 frames (T, H, W, 3) as H.264 / yuv420p MP4, atomically. `preset` is x264's
+    speed / size trade-off (a replay rendered while a labeller waits takes "veryfast")."""
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
         raise DataError(f"video frames must be (T, H, W, 3), got {frames.shape}")
@@ -23,7 +25,8 @@ def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float = 5.0) -> 
     # even sides are required by yuv420p; macro_block_size=2 keeps the size otherwise
     h, w = frames.shape[1] - frames.shape[1] % 2, frames.shape[2] - frames.shape[2] % 2
     with imageio.get_writer(tmp, fps=fps, codec="libx264", pixelformat="yuv420p",
-                            macro_block_size=2, ffmpeg_log_level="error") as writer:
+                            macro_block_size=2, ffmpeg_log_level="error",
+                            output_params=["-preset", preset]) as writer:
         for frame in frames[:, :h, :w]:
             writer.append_data(np.ascontiguousarray(frame.astype(np.uint8)))
     os.replace(tmp, path)

@@ -27,6 +27,7 @@ BENCHES = [
     "tap_core.bench.evaluate:bench",
     "tap_core.bench.lerobot:bench",
     "tap_core.bench.adapters:bench",
+    "tap_core.bench.replay:bench",
 ]
 
 

@@ -16,7 +16,7 @@ import numpy as np
 from tap_core.errors import DataError
 
 ROLES = ("target", "other", "distractor")
-TRACE_VERSION = 1
+TRACE_VERSION = 2  # 2: the actions themselves (a replay drives them)
 
 
 @dataclass
@@ -33,6 +33,7 @@ class Trace:
     task: str = ""
     instruction: str = ""
     meta: dict[str, Any] = field(default_factory=dict)  # free JSON-able extras
+    actions: np.ndarray | None = None  # (T, 7) the actions the env got (None in version-1 traces)
 
     def __post_init__(self) -> None:
         self.t = np.asarray(self.t, dtype=np.float64)
@@ -42,6 +43,8 @@ class Trace:
         self.ee_pos = _check(self.ee_pos, (n, 3), "ee_pos", np.float64)
         self.gripper_opening = _check(self.gripper_opening, (n,), "gripper_opening", np.float64)
         self.gripper_cmd = _check(self.gripper_cmd, (n - 1,), "gripper_cmd", np.float64)
+        if self.actions is not None:
+            self.actions = _check(self.actions, (n - 1, 7), "actions", np.float64)
         self.object_pos = {
             k: _check(v, (n, 3), f"object_pos[{k!r}]", np.float64)
             for k, v in self.object_pos.items()
@@ -85,6 +88,8 @@ def save_trace(trace: Trace, path: str | os.PathLike) -> Path:
         "gripper_opening": trace.gripper_opening,
         "gripper_cmd": trace.gripper_cmd,
     }
+    if trace.actions is not None:
+        arrays["actions"] = trace.actions
     for i, name in enumerate(names):
         arrays[f"object_pos_{i}"] = trace.object_pos[name]
     contact_names = list(trace.finger_contacts)
@@ -136,6 +141,7 @@ def load_trace(path: str | os.PathLike) -> Trace:
         task=side.get("task", ""),
         instruction=side.get("instruction", ""),
         meta=side.get("meta", {}),
+        actions=arrays.get("actions"),
     )
 
 
@@ -148,7 +154,7 @@ class TraceRecorder:
     def __init__(self, task: str, instruction: str, control_hz: float) -> None:
         self.task, self.instruction, self.dt = task, instruction, 1.0 / float(control_hz)
         self._diags: list[dict[str, Any]] = []
-        self._cmds: list[float] = []
+        self._actions: list[np.ndarray] = []
 
     def start(self, diagnostics: dict[str, Any]) -> None:
         """Record the state after reset (observation 0)."""
@@ -160,7 +166,7 @@ class TraceRecorder:
         """Record one action and the state it led to."""
         if not self._diags:
             raise DataError("TraceRecorder.step before start(); pass the state after reset first")
-        self._cmds.append(float(np.asarray(action, dtype=np.float64).reshape(-1)[-1]))
+        self._actions.append(np.asarray(action, dtype=np.float64).reshape(7))
         self._diags.append(diagnostics)
 
     def finish(self, **meta: Any) -> Trace:
@@ -174,11 +180,12 @@ class TraceRecorder:
             t=np.arange(len(d)) * self.dt,
             ee_pos=[x["ee_pos"] for x in d],
             gripper_opening=[x["gripper_opening"] for x in d],
-            gripper_cmd=self._cmds,
+            gripper_cmd=[a[6] for a in self._actions],
             object_pos={n: [x["object_pos"][n] for x in d] for n in names},
             finger_contacts={n: [list(x["finger_contacts"][n]) for x in d] for n in contacts},
             roles=dict(d[0]["roles"]),
             task=self.task,
             instruction=self.instruction,
             meta=meta,
+            actions=np.array(self._actions).reshape(-1, 7),
         )

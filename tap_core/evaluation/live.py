@@ -198,7 +198,6 @@ def run_recording(runs: Sequence[PolicyRun], control_hz: float = 5.0) -> bytes:
     actions, EE and object positions per policy. Open with `rerun run.rrd`."""
     import rerun as rr
 
-    pass
     from tap_core.attention.figures import _slug
     from tap_core.attention.gradcam import normalise_maps
     from tap_core.model import ACTION_NAMES

@@ -14,6 +14,8 @@ import mujoco
 import numpy as np
 from mujoco import gl_context
 
+from tap_core.sim.views import View, view_of
+
 _OFF_FLAGS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
               mujoco.mjtRndFlag.mjRND_SKYBOX)
 _SEG_FLAGS = (mujoco.mjtRndFlag.mjRND_SEGMENT, mujoco.mjtRndFlag.mjRND_IDCOLOR)
@@ -44,11 +46,14 @@ class FrameRenderer:
         self._segid_lut: np.ndarray | None = None
         self._lut_ngeom = -1
 
-    def render(self, data: mujoco.MjData, geom_lut: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """RGB (H, W, 3) uint8 and, if enabled, per-pixel `geom_lut[geom id + 1]` values."""
+    def render(self, data: mujoco.MjData, geom_lut: np.ndarray,
+               camera: mujoco.MjvCamera | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """RGB (H, W, 3) uint8 and, if enabled, per-pixel `geom_lut[geom id + 1]` values.
+
+        `camera` (e.g. a free close-up camera) replaces the fixed camera for this frame."""
         self._gl.make_current()
         scn = self.scene
-        mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam,
+        mujoco.mjv_updateScene(self.model, data, self._opt, None, camera or self._cam,
                                mujoco.mjtCatBit.mjCAT_ALL, scn)
         mujoco.mjr_render(self._left, scn, self._ctx)
         if self.with_seg:
@@ -66,6 +71,10 @@ class FrameRenderer:
         ids = img[:, self.size:].astype(np.int32)
         segid = ids[..., 0] | (ids[..., 1] << 8) | (ids[..., 2] << 16)
         return rgb, lut[np.minimum(segid, len(lut) - 1)]
+
+    def view(self) -> View:
+        """The pinhole View of the last rendered frame (for projecting world points)."""
+        return view_of(self.scene, self.size)
 
     def _scene_lut(self, geom_lut: np.ndarray) -> np.ndarray:
         """Map from scene segment id (+1; 0 = background) to the value of its model geom."""

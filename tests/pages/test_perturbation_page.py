@@ -93,6 +93,13 @@ def test_run_pairs_two_policies_and_stores_failures(monkeypatch, tmp_path) -> No
     store.close()
     assert failed == {r.name for r in runs if not r.rollout.success} and failed
     assert any("failure-labelling queue" in c.value for c in at.caption)
+    # both runs are shown as replays at 384 px from both cameras, and the 3D .rrd is offered
+    assert not at.warning, [w.value for w in at.warning]
+    for run in runs:
+        shown = at.session_state[f"pt_replay_{run.episode_id}:shown"]
+        assert set(shown) == {"third_person", "closeup"}
+        assert all(Path(p).is_file() and "-384-" in Path(p).name for p in shown.values())
+    assert any("rerun replay-" in c.value for c in at.caption)
 
 
 def test_sweep_runs_in_the_background_and_resumes(monkeypatch, tmp_path) -> None:

@@ -1,0 +1,172 @@
+"""Replays of stored episodes: fixture episodes replay onto their traces, a changed checkpoint
+is refused by name, overlays are switchable, MP4s are cached, the .rrd holds both runs."""
+
+from __future__ import annotations
+
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tap_core import checkpoint
+from tap_core.data.trace import load_trace
+from tap_core.evaluation import replay as rp
+from tap_core.sim.overlays import Overlays
+from tap_core.store import LabelStore
+from tap_core.workspace import FIXTURES
+
+# fixture failures whose replay stays within 0.1 mm of the trace on this code and machine
+MATCHING = (67, 168, 229)  # tap_stage2 carrot/background, tap_stage2 pumpkin, standard_bc carrot
+DIVERGING = 5  # tap_stage2 carrot/standard: departs from its trace at step 36 (rounding chaos)
+SIZE = 192  # small enough to keep the tests quick; the page default (384) is checked in bench
+
+
+def make_workspace(root: Path, ids=(*MATCHING, DIVERGING)) -> tuple[Path, dict[int, dict]]:
+    """A workspace with the fixtures' store, checkpoints and the traces of `ids`."""
+    root.mkdir(parents=True)
+    (root / ".seeded").write_text("test\n")
+    shutil.copy2(FIXTURES / "results.db", root / "results.db")
+    shutil.copytree(FIXTURES / "checkpoints", root / "checkpoints")
+    store = LabelStore(f"sqlite:///{root / 'results.db'}")
+    eps = {i: store.episode(i) for i in ids}
+    store.close()
+    for ep in eps.values():
+        for suffix in (".npz", ".json"):
+            rel = Path(ep["trace"]).with_suffix(suffix)
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(FIXTURES / rel, root / rel)
+    return root, eps
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory):
+    return make_workspace(tmp_path_factory.mktemp("replay") / "ws")
+
+
+@pytest.fixture(scope="module")
+def replays(ws):
+    root, eps = ws
+    return {i: rp.replay_episode(eps[i], [root], SIZE) for i in MATCHING}
+
+
+def test_fixture_episodes_replay_onto_their_traces(ws, replays) -> None:
+    root, eps = ws
+    for i, replay in replays.items():
+        trace = load_trace(root / eps[i]["trace"])
+        assert replay.mode == "policy" and replay.max_deviation < rp.TOLERANCE_M
+        np.testing.assert_allclose(replay.ee_pos, trace.ee_pos, atol=rp.TOLERANCE_M)
+        target = trace.objects("target")[0]
+        np.testing.assert_allclose(replay.objects[target].pos[:, :2],
+                                   trace.object_pos[target][:, :2], atol=0.05)
+        assert set(replay.frames) == {rp.POLICY_CAMERA, rp.CLOSEUP}
+        for frames in replay.frames.values():
+            assert frames.shape == (trace.num_steps + 1, SIZE, SIZE, 3)
+        np.testing.assert_allclose(replay.actions[:, 6], trace.gripper_cmd, atol=1e-4)
+
+
+def test_a_diverging_replay_is_refused_with_the_step(ws) -> None:
+    root, eps = ws
+    with pytest.raises(rp.ReplayMismatch, match=r"at step \d+ .* mm from the stored trace"):
+        rp.replay_episode(eps[DIVERGING], [root], 128)
+
+
+def test_a_changed_checkpoint_raises_the_mismatch(tmp_path) -> None:
+    root, eps = make_workspace(tmp_path / "ws", ids=(67,))
+    path = root / eps[67]["checkpoint"]
+    policy = checkpoint.load(path)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    checkpoint.save(policy, path)
+    with pytest.raises(rp.ReplayMismatch, match="checkpoint or the physics changed"):
+        rp.replay_episode(eps[67], [root], 128)
+
+
+def test_what_cannot_be_replayed_says_why(ws, tmp_path) -> None:
+    root, eps = ws
+    imported = {**eps[67], "source": "import", "uid": "x"}
+    with pytest.raises(rp.NotReplayable, match="native resolution"):
+        rp.replay_episode(imported, [root])
+    with pytest.raises(rp.NotReplayable, match="checkpoint .* is missing"):
+        rp.replay_episode({**eps[67], "uid": "y"}, [tmp_path])
+    for bad in (100, 385, 1000, "big"):
+        with pytest.raises(rp.ReplayError, match=r"even number .*\[128, 768\]"):
+            rp.check_size(bad)
+
+
+def test_overlays_switch_on_and_off(replays) -> None:
+    replay = replays[67]
+    cam = rp.POLICY_CAMERA
+    plain = rp.compose(replay, cam)
+    np.testing.assert_array_equal(rp.compose(replay, cam, Overlays()), replay.frames[cam])
+    for name in ("arrow", "gripper", "outline", "onset"):
+        drawn = rp.compose(replay, cam, Overlays(**{name: True}), onset_frame=10)
+        assert (drawn != plain).any(axis=-1).sum() > 20, name  # each overlay draws something
+        np.testing.assert_array_equal(rp.compose(replay, cam, Overlays(), onset_frame=10),
+                                      plain)
+    onset = rp.compose(replay, cam, Overlays(onset=True), onset_frame=10)
+    assert (onset[10, 0, SIZE // 2] != plain[10, 0, SIZE // 2]).any()  # border from the onset
+    np.testing.assert_array_equal(onset[9, 0, SIZE // 2], plain[9, 0, SIZE // 2])  # not before
+
+
+def test_videos_are_cached_in_the_workspace(ws, replays, monkeypatch, tmp_path) -> None:
+    from tap_core.video import read_mp4
+
+    root, eps = ws
+    overlays = Overlays(arrow=True, gripper=True)
+    paths = rp.replay_videos(eps[67], [root], SIZE, overlays, cache_dir=tmp_path)
+    assert {p.name for p in paths.values()} == {
+        f"{eps[67]['uid']}-{c}-{SIZE}-arrow-gripper.mp4" for c in rp.CAMERAS}
+    frames = read_mp4(paths[rp.CLOSEUP])
+    assert frames.shape == (61, SIZE, SIZE, 3)
+    rp._RECENT.clear()
+    monkeypatch.setattr(rp, "simulate", lambda *a, **k: pytest.fail("simulated again"))
+    assert rp.replay_videos(eps[67], [root], SIZE, overlays, cache_dir=tmp_path) == paths
+
+
+def test_recording_holds_both_runs_on_one_timeline(replays, tmp_path) -> None:
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # rerun reports bad components as warnings
+        data = rp.recording_bytes([("TAP stage 2", replays[67]),
+                                   ("Standard BC", replays[229])])
+    path = tmp_path / "run.rrd"
+    path.write_bytes(data)
+    assert path.stat().st_size > 10_000
+    chunks = list(RrdReader(path).stream())
+    entities = {c.entity_path for c in chunks}
+    for slug in ("tap_stage_2", "standard_bc"):
+        assert {f"/world/{slug}/objects", f"/world/{slug}/ee_path", f"/world/{slug}/ee",
+                f"/world/{slug}/closeup/image", f"/world/{slug}/third_person/image"} <= entities
+    assert any("step" in c.timeline_names for c in chunks if "objects" in c.entity_path)
+
+
+def test_interactive_runs_replay_from_their_stored_actions(tmp_path) -> None:
+    from tap_core.evaluation.live import run_policies
+    from tap_core.sim import Perturbation
+
+    root = tmp_path / "ws"
+    root.mkdir()
+    (root / ".seeded").write_text("test\n")
+    shutil.copytree(FIXTURES / "checkpoints", root / "checkpoints")
+    url = f"sqlite:///{root / 'results.db'}"
+    models = {"stage2": str(root / "checkpoints" / "stage2.safetensors")}
+    runs = run_policies("push_pumpkin_left", 3, Perturbation(camera_azimuth=5.0), models,
+                        store_url=url, attention_maps=False)
+    store = LabelStore(url)
+    episode = store.episode(runs[0].episode_id)
+    store.close()
+    replay = rp.replay_episode(episode, [root], 128, segmentation=False)
+    assert replay.mode == "stored actions" and replay.max_deviation == 0.0
+    np.testing.assert_array_equal(replay.actions, runs[0].rollout.actions)
+    policy = checkpoint.load(models["stage2"])
+    with torch.no_grad():
+        next(iter(policy.parameters())).mul_(1.5)
+    checkpoint.save(policy, models["stage2"])
+    rp._RECENT.clear()
+    with pytest.raises(rp.ReplayMismatch, match="the checkpoint changed"):
+        rp.replay_episode(episode, [root], 128, segmentation=False)

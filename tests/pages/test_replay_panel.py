@@ -1,0 +1,54 @@
+"""The replay panel under AppTest: a fixture failure replays at 384 px from both cameras and
+is cached; toggles change the cached file; a refused replay falls back with a warning."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from tap_core.evaluation import replay as rp
+from tap_core.video import read_mp4
+from tap_core.workspace import FIXTURES
+from tests.evaluation.test_replay import DIVERGING, make_workspace
+
+PAGE = str(Path(__file__).resolve().parent / "replay_panel_page.py")
+
+
+def _run(monkeypatch, root: Path, episode_id: int, onset=None):
+    from streamlit.testing.v1 import AppTest
+
+    monkeypatch.setenv("TAP_WORKSPACE", str(root))
+    at = AppTest.from_file(PAGE, default_timeout=120)
+    at.session_state["episode_id"] = episode_id
+    at.session_state["onset"] = onset
+    return at.run()
+
+
+def test_panel_replays_at_384_from_both_cameras(monkeypatch, tmp_path) -> None:
+    root, eps = make_workspace(tmp_path / "ws", ids=(67,))
+    rp._RECENT.clear()
+    at = _run(monkeypatch, root, 67, onset=20)
+    assert not at.exception and not at.warning and not at.error
+    shown = at.session_state["rp:shown"]
+    assert set(shown) == {rp.POLICY_CAMERA, rp.CLOSEUP}
+    for path in shown.values():
+        assert Path(path).parent == root / "replays"
+        assert read_mp4(path).shape == (61, 384, 384, 3)
+    assert Path(shown[rp.CLOSEUP]).name.endswith("-384-arrow-gripper-onset20.mp4")
+    assert any("rerun replay-67.rrd" in c.value for c in at.caption)
+    at.toggle(key="rp:arrow").set_value(False).run()
+    assert Path(at.session_state["rp:shown"][rp.CLOSEUP]).name.endswith(
+        "-384-gripper-onset20.mp4")
+    at.select_slider(key="rp:size").set_value(256).run()
+    assert read_mp4(at.session_state["rp:shown"][rp.POLICY_CAMERA]).shape[1:3] == (256, 256)
+
+
+def test_panel_falls_back_to_the_stored_video(monkeypatch, tmp_path) -> None:
+    root, eps = make_workspace(tmp_path / "ws", ids=(DIVERGING,))
+    video = Path(eps[DIVERGING]["video"])
+    (root / video).parent.mkdir(parents=True, exist_ok=True)
+    (root / video).write_bytes((FIXTURES / video).read_bytes())
+    at = _run(monkeypatch, root, DIVERGING)
+    assert not at.exception and not at.error
+    assert any("replay refused" in w.value and "mm from the stored trace" in w.value
+               for w in at.warning)
+    assert at.session_state["rp:shown"] == {"stored": str(root / video)}

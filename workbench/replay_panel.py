@@ -1,0 +1,114 @@
+"""A reusable Streamlit panel that shows a stored episode as a replay: a size picker, the policy
+camera and the close-up side by side, overlay toggles, progress while rendering, the stored
+video (with a warning) when the replay refuses, and the 3D Rerun recording as a download.
+
+All logic lives in `tap_core.evaluation.replay`; this module only lays it out."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import streamlit as st
+
+from tap_core.errors import TapError
+from tap_core.evaluation.replay import (
+    CLOSEUP,
+    DEFAULT_SIZE,
+    POLICY_CAMERA,
+    NotReplayable,
+    ReplayError,
+    episode_roots,
+    recording_file,
+    replay_videos,
+)
+from tap_core.sim.overlays import Overlays
+
+SIZES = (256, 384, 512, 640, 768)
+CAMERA_TITLES = {POLICY_CAMERA: "policy camera", CLOSEUP: "close-up (gripper and target)"}
+TOGGLES = (("arrow", "commanded translation", True), ("gripper", "gripper command", True),
+           ("outline", "target outline", False), ("onset", "failure onset", True))
+
+
+def replay_controls(key: str) -> tuple[int, Overlays]:
+    """Size picker and overlay toggles; returns the size and the overlays chosen."""
+    cols = st.columns([2, 1, 1, 1, 1])
+    size = cols[0].select_slider("Replay size (px)", SIZES, value=DEFAULT_SIZE,
+                                 key=f"{key}:size")
+    on = {name: col.toggle(label, value=default, key=f"{key}:{name}")
+          for col, (name, label, default) in zip(cols[1:], TOGGLES, strict=True)}
+    return int(size), Overlays(**on)
+
+
+def replay_media(store: Any, episode: dict, *, key: str, size: int, overlays: Overlays,
+                 onset_frame: int | None, stacked: bool = False) -> bool:
+    """Both cameras' replay videos (rendered with a progress bar on first open, cached after);
+    the stored video when the episode cannot be replayed. Returns whether it replayed."""
+    bar = st.empty()
+
+    def progress(done: int, total: int) -> None:
+        bar.progress(done / max(1, total), text=f"Replaying step {done}/{total} at {size} px")
+
+    try:
+        paths = replay_videos(episode, episode_roots(store), size, overlays, onset_frame,
+                              progress=progress)
+    except NotReplayable as err:
+        bar.empty()
+        if episode.get("source") == "import":
+            st.info(f"{err}.")
+        else:
+            st.warning(f"No replay: {err}. Showing the stored 128 px video.")
+        return _stored_video(store, episode, key)
+    except ReplayError as err:
+        bar.empty()
+        st.warning(f"The replay refused: {err}. Showing the stored 128 px video instead.")
+        return _stored_video(store, episode, key)
+    except TapError as err:
+        bar.empty()
+        st.error(str(err))
+        return False
+    bar.empty()
+    st.session_state[f"{key}:shown"] = {cam: str(p) for cam, p in paths.items()}
+    places = [st.container() for _ in paths] if stacked else st.columns(len(paths))
+    for place, (cam, path) in zip(places, paths.items(), strict=True):
+        place.video(path.read_bytes(), format="video/mp4")
+        place.caption(f"{CAMERA_TITLES.get(cam, cam)} · {size}x{size}")
+    return True
+
+
+def _stored_video(store: Any, episode: dict, key: str) -> bool:
+    from tap_core.failures.queue import resolve_media
+
+    video = resolve_media(store, episode.get("video"))
+    st.session_state[f"{key}:shown"] = {"stored": str(video) if video else None}
+    if video is None:
+        st.info(f"No stored video for this episode ({episode.get('video') or 'none stored'}).")
+    else:
+        st.video(video.read_bytes(), format="video/mp4")
+    return False
+
+
+def recording_download(store: Any, named: Sequence[tuple[str, dict]], *, key: str,
+                       size: int) -> None:
+    """The 3D replay (.rrd) as a download, with the command that opens it."""
+    name = "replay-" + "-".join(str(ep.get("id", "x")) for _, ep in named) + ".rrd"
+    st.download_button("3D replay (.rrd)", data=partial(_recording, store, tuple(named), size),
+                       file_name=name, mime="application/octet-stream", on_click="ignore",
+                       icon=":material/view_in_ar:", key=f"{key}:rrd")
+    st.caption(f"Open it with `rerun {name}` (objects as boxes, the gripper path coloured by "
+               "open / closed, both cameras on one timeline).")
+
+
+def _recording(store: Any, named: tuple, size: int) -> bytes:
+    return Path(recording_file(list(named), episode_roots(store), size)).read_bytes()
+
+
+def replay_panel(store: Any, episode: dict, *, key: str, onset_frame: int | None) -> None:
+    """The replay of one stored episode with its controls and the .rrd download."""
+    size, overlays = replay_controls(key)
+    if replay_media(store, episode, key=key, size=size, overlays=overlays,
+                    onset_frame=onset_frame):
+        recording_download(store, [(episode.get("model") or "run", episode)], key=key,
+                           size=size)
