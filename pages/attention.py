@@ -17,16 +17,22 @@ from tap_core.attention.figures import (
     rerun_recording,
 )
 from tap_core.attention.gradcam import (
+    LAYER_DEFINITIONS,
     METHOD_LABELS,
     METHODS,
+    NORMALISATION_DEFINITIONS,
     NORMALISATIONS,
+    TARGET_DEFINITIONS,
     TARGETS,
     AttentionConfig,
     attend,
+    describe_attention,
     frame_inputs,
     gradcam,
     normalise_maps,
+    percentile_scale,
     spatial_layers,
+    target_dim,
 )
 from tap_core.attention.regions import (
     chance_levels,
@@ -85,6 +91,19 @@ def compute_map(role: str, ckpt: str, mtime: float, source: tuple, frame: int,
     with torch_threads(1):
         return attend(policy, episode_of(source), [frame], instruction=instruction,
                                 kind=kind, config=AttentionConfig(*cfg))[0]
+
+
+@st.cache_data(show_spinner="Scaling over the episode...", max_entries=64)
+def episode_scale(role: str, ckpt: str, mtime: float, source: tuple, instruction: str,
+                  cfg: tuple) -> float:
+    """The 99th percentile of one checkpoint's maps over every frame of the episode: the
+    'shared' colour scale of that model (cached per every input)."""
+    policy = load_policy(ckpt, mtime)
+    ep = episode_of(source)
+    with torch_threads(1):
+        maps = attend(policy, ep, range(ep.num_steps), instruction=instruction,
+                      kind=ROLES[role].goal, config=AttentionConfig(*cfg))
+    return percentile_scale(maps)
 
 
 def episode_of(source: tuple) -> Episode:
@@ -179,16 +198,21 @@ def pick_source(root, size: int) -> tuple[tuple, Episode] | None:
 
 
 def pick_method(layers: list[str]) -> AttentionConfig:
-    """Target, method, layer and SmoothGrad controls -> the attention config."""
+    """Target, method, layer and SmoothGrad controls -> the attention config; the defaults
+    (AttentionConfig's) are chosen on purpose and each control shows its definition."""
+    default = AttentionConfig()
     a, b, c, d = st.columns(4)
     target = a.selectbox("Target", TARGET_CHOICES, key="target",
-                         help="action_direction: the action along its own direction; dim:k: "
-                              "one signed action dimension (0-2 translation, 3-5 rotation, 6 grip)")
+                         index=TARGET_CHOICES.index(default.target),
+                         help="\n\n".join(f"**{k}**: {v}" for k, v in TARGET_DEFINITIONS.items()))
     method = b.selectbox("Method", METHODS, key="method",
                          format_func=METHOD_LABELS.get)
-    layer = c.selectbox("Layer of phi", layers, key="layer", index=layers.index("feature_layer"))
+    layer = c.selectbox("Layer of phi", layers, key="layer", index=layers.index(default.layer),
+                        help="\n\n".join(f"**{k}**: {v}" for k, v in LAYER_DEFINITIONS.items()))
     smooth = int(d.number_input("SmoothGrad samples", 0, 32, 0, key="smoothgrad",
                                 help="0: off; otherwise the map is averaged over noisy copies"))
+    st.caption(f"**Target** {target}: {TARGET_DEFINITIONS[target_dim(target)[0]]}. "
+               f"**Layer** {layer}: {LAYER_DEFINITIONS.get(layer.split('.')[0], '')}.")
     return AttentionConfig(target=target, method=method, layer=layer, smoothgrad_samples=smooth)
 
 
@@ -206,15 +230,17 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
     image = np.asarray(ep.frames[frame])
     cols = st.columns(1 + len(chosen))
     cols[0].image(image, caption=f"frame {frame}", width="stretch")
-    scaled = dict(zip(maps, normalise_maps(list(maps.values()), norm), strict=True))
+    scales = [episode_scale(r, str(chosen[r].path), mtime(chosen[r].path), source, text,
+                            tuple(vars(cfg).values())) for r in maps] if norm == "shared" else None
+    scaled = dict(zip(maps, normalise_maps(list(maps.values()), norm, scales), strict=True))
     for col, role in zip(cols[1:], chosen, strict=True):
         if role in scaled:
             col.image(overlay(image, scaled[role]), width="stretch",
                       caption=f"{COLUMNS[role]} · max {maps[role].max():.3g}")
     if maps:
-        top = max(float(m.max()) for m in maps.values()) if norm == "shared" else 1.0
-        st.image(colour_bar(top, "Grad-CAM (raw, shared scale)" if norm == "shared"
-                            else "share of each map's max"))
+        st.image(colour_bar(1.0, "share of the model's 99th percentile over the episode"
+                            if norm == "shared" else "share of each map's max"))
+        st.caption(describe_attention(cfg, norm))
     if maps and ep.seg is not None:
         seg = np.asarray(ep.seg[frame])
         table = {COLUMNS[r]: _masses(m, seg) for r, m in maps.items()}
@@ -324,7 +350,7 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
                 rows += grid_rows(models, [(label, episode_of(other))],
                                           [min(frame, episode_of(other).num_steps - 1)],
                                           config=cfg, instruction=text, kinds=kinds)
-            fig = attention_grid(rows, list(models), norm)
+            fig = attention_grid(rows, list(models), norm, config=cfg)
             st.session_state["figure_files"] = (sig, {
                 fmt: figure_bytes(fig, fmt) for fmt in FORMATS})
         except TapError as err:
@@ -399,8 +425,11 @@ def interactive(root, chosen) -> None:
                          help="type another instruction to see how Stage 2 attention moves")
     cfg = pick_method(spatial_layers(policy))
     norm = st.radio("Colour scale", NORMALISATIONS, horizontal=True, key="norm",
-                    index=NORMALISATIONS.index("shared"),
-                    format_func={"per_map": "per map", "shared": "shared by the checkpoints"}.get)
+                    index=NORMALISATIONS.index("per_map"),
+                    format_func={"per_map": "per map",
+                                 "shared": "per model, over the episode (p99)"}.get,
+                    help="\n\n".join(f"**{k}**: {v}"
+                                      for k, v in NORMALISATION_DEFINITIONS.items()))
     show_frame(chosen, source, ep, frame, text, cfg, norm)
     with st.expander("Aggregate over episodes (bootstrap 95% intervals)"):
         aggregate_panel(root, chosen, cfg)

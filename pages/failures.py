@@ -9,6 +9,7 @@ from pathlib import Path
 import pandas as pd
 import streamlit as st
 
+from tap_core import inventory
 from tap_core.data.trace import load_trace
 from tap_core.errors import TapError
 from tap_core.failures import agreement as ag
@@ -17,6 +18,7 @@ from tap_core.failures import queue as labelling
 from tap_core.store import LabelStore
 from tap_core.taxonomy import CHOICES, PAPER_SHARES, describe
 from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
+from workbench.replay_panel import replay_panel
 
 st.title("Failure labelling")
 st.caption(
@@ -63,10 +65,13 @@ def cached_shares_png(share_table: pd.DataFrame) -> bytes:
 
 
 def choose_store() -> LabelStore:
-    """The store from default_db_url(), or another .db file of the workspace."""
+    """The store from default_db_url(), or another results store of the workspace: only files
+    that already hold the store's tables (checked read-only), so that picking one never writes
+    the store's tables into a foreign database."""
     root = workspace_dir()
     default = default_db_url(root)
-    others = [f"sqlite:///{p}" for p in sorted(root.rglob("*.db")) if f"sqlite:///{p}" != default]
+    others = [f"sqlite:///{p}" for p in inventory.results_stores(root)
+              if f"sqlite:///{p}" != default]
     url = st.sidebar.selectbox("Store", [default, *others]) if others else default
     return open_store(url)
 
@@ -143,9 +148,13 @@ def undo_last(store: LabelStore) -> None:
 
 def show_media(store: LabelStore, ep: dict) -> int | None:
     """Video, frame slider with the frame, and the trace plot; returns the selected frame."""
-    video = labelling.resolve_media(store, ep.get("video"))
-    trace_path = labelling.resolve_media(store, ep.get("trace"))
     try:
+        video = labelling.resolve_media(store, ep.get("video"))
+    except TapError as err:  # a path leading outside the workspace: refused, not served
+        st.warning(f"Video not shown: {err}")
+        video = None
+    try:
+        trace_path = labelling.resolve_media(store, ep.get("trace"))
         trace = load_trace(trace_path) if trace_path else None
     except TapError as err:  # a broken trace must not block labelling from the video
         st.warning(f"Trace not shown: {err}")
@@ -154,13 +163,12 @@ def show_media(store: LabelStore, ep: dict) -> int | None:
         n = trace.num_steps + 1
     else:
         n = cached_count(str(video), video.stat().st_mtime) if video else 0
+    onset = next((lab.onset_frame for lab in reversed(store.labels(ep["id"]))
+                  if lab.onset_frame is not None), None)
+    replay_panel(store, ep, key=f"replay:{ep['id']}", onset_frame=onset)  # falls back to video
     left, right = st.columns([2, 3])
     frame = None
     with left:
-        if video:
-            st.video(video.read_bytes(), format="video/mp4")
-        else:
-            st.info(f"No video file for this episode ({ep.get('video') or 'none stored'}).")
         if n:
             frame = st.slider("Frame (marks the failure onset)", 0, n - 1, key=f"frame:{ep['id']}")
     with right:
@@ -317,17 +325,33 @@ def exchange_tab(store: LabelStore) -> None:
     )
     up = st.file_uploader("Import another annotator's export (CSV or JSON)", type=["csv", "json"])
     if up is not None and st.button("Merge this file", key="merge"):
-        rep = labels_io.import_labels(
-            store, up.getvalue().decode("utf-8"), "csv" if up.name.endswith(".csv") else "json"
-        )
-        st.success(
-            f"Episodes: {rep.episodes_added} added, {rep.episodes_matched} matched. Labels: {rep.labels_added} added, {rep.labels_skipped} already present."
-        )
+        merge_upload(store, up)
     st.subheader("Import failure videos")
     folder = st.text_input("Folder of MP4 files (inside the workspace)", key="video_folder")
     meta = st.text_input("Metadata CSV (optional, column 'file')", key="video_meta")
     if st.button("Import videos", key="import_videos") and folder:
-        root = workspace_dir()
+        import_video_folder(store, folder, meta)
+
+
+def merge_upload(store: LabelStore, up) -> None:
+    """Merge an uploaded label file in one transaction; a bad file merges nothing."""
+    try:
+        rep = labels_io.import_labels(store, up.getvalue(),
+                                      "csv" if up.name.lower().endswith(".csv") else "json",
+                                      name=up.name)
+    except TapError as err:
+        st.error(str(err))
+        return
+    st.success(
+        f"Episodes: {rep.episodes_added} added, {rep.episodes_matched} matched. "
+        f"Labels: {rep.labels_added} added, {rep.labels_skipped} already present."
+    )
+
+
+def import_video_folder(store: LabelStore, folder: str, meta: str) -> None:
+    """Import a workspace folder of videos (with an optional metadata CSV)."""
+    root = workspace_dir()
+    try:
         rep = labels_io.import_videos(
             store,
             resolve_in_workspace(folder),
@@ -335,11 +359,14 @@ def exchange_tab(store: LabelStore) -> None:
             resolve_in_workspace(meta) if meta else None,
             media_root=root,
         )
-        text = f"{len(rep.imported)} videos imported."
-        if rep.skipped:
-            text += " Skipped:\n" + "\n".join(f"- `{n}`: {r}" for n, r in rep.skipped)
-        st.session_state.flash = ("warning" if rep.skipped else "success", text)
-        st.rerun()
+    except TapError as err:
+        st.error(str(err))
+        return
+    text = f"{len(rep.imported)} videos imported."
+    if rep.skipped:
+        text += " Skipped:\n" + "\n".join(f"- `{n}`: {r}" for n, r in rep.skipped)
+    st.session_state.flash = ("warning" if rep.skipped else "success", text)
+    st.rerun()
 
 
 try:

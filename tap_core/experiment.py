@@ -202,10 +202,29 @@ FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
                   "standard_bc": "checkpoints/bc.safetensors"}
 
 
+def export_results(root: Path, dest: Path) -> None:
+    """The results store (checkpoint paths made relative to `dest`, journal mode DELETE so a
+    reader creates no -wal file) and its videos and traces, from a run folder into `dest`."""
+    import sqlite3
+
+    db = dest / "results.db"
+    src = sqlite3.connect(root / "results.db")
+    db.unlink(missing_ok=True)
+    src.execute("VACUUM INTO ?", (str(db),))
+    src.close()
+    con = sqlite3.connect(db)
+    for model, path in FIXTURE_MODELS.items():
+        con.execute("UPDATE episodes SET checkpoint = ? WHERE model = ?", (path, model))
+    con.commit()
+    con.execute("PRAGMA journal_mode=DELETE")
+    con.close()
+    shutil.rmtree(dest / "eval", ignore_errors=True)
+    shutil.copytree(root / "eval", dest / "eval")
+
+
 def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -> None:
     """Copy checkpoints, the results store with its videos and traces, a few episodes of
     each data source and the report into `dest` (what the pages show out of the box)."""
-    import sqlite3
 
     from tap_core import checkpoint
     from tap_core.data.episode import list_episodes, read_meta
@@ -216,18 +235,7 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
         (dest / "checkpoints").mkdir(exist_ok=True)
         shutil.copy2(weights, dest / "checkpoints" / f"{name}.safetensors")
         shutil.copy2(sidecar, dest / "checkpoints" / f"{name}.json")
-    db = dest / "results.db"
-    src = sqlite3.connect(exp.root / "results.db")
-    db.unlink(missing_ok=True)
-    src.execute("VACUUM INTO ?", (str(db),))
-    src.close()
-    con = sqlite3.connect(db)
-    for model, path in FIXTURE_MODELS.items():
-        con.execute("UPDATE episodes SET checkpoint = ? WHERE model = ?", (path, model))
-    con.commit()
-    con.close()
-    shutil.rmtree(dest / "eval", ignore_errors=True)
-    shutil.copytree(exp.root / "eval", dest / "eval")
+    export_results(exp.root, dest)
     samples = dest / "datasets" / "samples"  # a dataset root: samples/episodes/<name>
     shutil.rmtree(samples, ignore_errors=True)
     picked: dict[str, int] = {}

@@ -80,7 +80,7 @@ def results_summary(store: Path) -> pd.DataFrame:
 
     empty = pd.DataFrame(columns=["model", "task", "episodes", "success %", "partial %"])
     try:
-        store_ = LabelStore(f"sqlite:///{store}")
+        store_ = LabelStore(f"sqlite:///{store}", read_only=True)
         try:
             df = store_.results()
         finally:

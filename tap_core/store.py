@@ -3,16 +3,24 @@ that are append-only (relabelling adds a row, undo adds an undo row, nothing is 
 
 SQLite by default (WAL journal, busy timeout, write transactions taken with BEGIN IMMEDIATE so
 concurrent writers queue instead of failing), PostgreSQL by URL. The schema version is recorded
-in the `meta` table; a database of a newer schema is refused."""
+in the `meta` table; a database of a newer schema is refused.
+
+Readers open the store with `read_only=True` (SQLite `mode=ro`, or `immutable=1` for the
+committed fixtures, which are never written): the schema code does not run, no journal mode is
+changed and nothing is created beside the file. `transaction()` groups writes (a whole import)
+so that they all commit or none does."""
 
 from __future__ import annotations
 
 import json
+import sqlite3
+import threading
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
+from pathlib import Path
 from typing import Any
 
 import pandas as pd
@@ -138,14 +146,47 @@ def now_iso() -> str:
     return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
+def _sqlite_file(url: sa.URL) -> Path | None:
+    """The database file of an SQLite URL (None for in-memory databases)."""
+    if url.database and url.database != ":memory:" and not url.database.startswith("file:"):
+        return Path(url.database)
+    return None
+
+
+def _is_fixture(path: Path) -> bool:
+    """Whether `path` lies in the repository's committed fixtures/ folder (never written)."""
+    fixtures = (Path(__file__).resolve().parents[1] / "fixtures").resolve()
+    return fixtures in path.resolve().parents
+
+
+def _make_read_only_engine(cfg: StoreConfig) -> sa.Engine:
+    """An engine that cannot write: SQLite through a `mode=ro` URI (`immutable=1` in fixtures/),
+    PostgreSQL with read-only transactions."""
+    url = sa.make_url(cfg.url)
+    if url.get_backend_name() != "sqlite":
+        return sa.create_engine(url, pool_pre_ping=True, connect_args={
+            "options": "-c default_transaction_read_only=on"})
+    path = _sqlite_file(url)
+    if path is None or not path.is_file():
+        raise LabelStoreError(f"cannot open the label store {cfg.url} read-only: no such file")
+    flag = "immutable=1" if _is_fixture(path) else "mode=ro"
+    uri = f"{path.resolve().as_uri()}?{flag}"
+
+    def connect() -> sqlite3.Connection:
+        conn = sqlite3.connect(uri, uri=True, timeout=cfg.busy_timeout_s, check_same_thread=False)
+        conn.execute("PRAGMA query_only=ON")
+        return conn
+
+    return sa.create_engine("sqlite://", creator=connect)
+
+
 def _make_engine(cfg: StoreConfig) -> sa.Engine:
     url = sa.make_url(cfg.url)
     if url.get_backend_name() != "sqlite":
         return sa.create_engine(url, pool_pre_ping=True)
-    if url.database and url.database != ":memory:":
-        from pathlib import Path
-
-        Path(url.database).parent.mkdir(parents=True, exist_ok=True)
+    path = _sqlite_file(url)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
     engine = sa.create_engine(url, connect_args={"timeout": cfg.busy_timeout_s})
 
     @sa.event.listens_for(engine, "connect")
@@ -169,7 +210,9 @@ def _make_engine(cfg: StoreConfig) -> sa.Engine:
 class LabelStore:
     """Episodes, evaluation results and failure labels in one SQL database."""
 
-    def __init__(self, url: str | None = None, config: StoreConfig | None = None) -> None:
+    def __init__(
+        self, url: str | None = None, config: StoreConfig | None = None, *, read_only: bool = False
+    ) -> None:
         if config is None:
             if url is None:
                 from tap_core.workspace import default_db_url
@@ -178,18 +221,63 @@ class LabelStore:
             config = StoreConfig(url=url)
         self.config = config
         self.url = config.url
+        self.read_only = read_only or self._in_fixtures()
+        self._tx = threading.local()  # the connection of an open transaction(), per thread
         try:
-            self.engine = _make_engine(config)
-            self._init_schema()
+            if self.read_only:
+                self.engine = _make_read_only_engine(config)
+                self._check_schema()
+            else:
+                self.engine = _make_engine(config)
+                self._init_schema()
         except DatabaseError as err:  # not a database, unreachable server, bad credentials
             msg = str(err.orig or err).splitlines()[0]
             raise LabelStoreError(f"cannot open the label store {self._safe_url()}: {msg}") from err
+
+    def _in_fixtures(self) -> bool:
+        """A SQLite store inside the committed fixtures/ opens read-only whatever the caller
+        asked: writing would change the committed file (and its journal mode)."""
+        url = sa.make_url(self.url)
+        path = _sqlite_file(url) if url.get_backend_name() == "sqlite" else None
+        return path is not None and _is_fixture(path)
 
     def _safe_url(self) -> str:
         return sa.make_url(self.url).render_as_string(hide_password=True)
 
     @contextmanager
+    def transaction(self) -> Iterator[None]:
+        """Run the enclosed writes and reads in one transaction: all commit, or (on any
+        exception) none does. Nested calls join the outer transaction."""
+        if getattr(self._tx, "conn", None) is not None:
+            yield
+            return
+        with self._write() as conn:
+            self._tx.conn = conn
+            try:
+                yield
+            finally:
+                self._tx.conn = None
+
+    @contextmanager
+    def _read(self) -> Iterator[sa.Connection]:
+        """A connection for reading: the open transaction's, so that it sees its own writes."""
+        conn = getattr(self._tx, "conn", None)
+        if conn is not None:
+            yield conn
+            return
+        with self.engine.connect() as conn:
+            yield conn
+
+    @contextmanager
     def _write(self) -> Iterator[sa.Connection]:
+        if self.read_only:
+            raise LabelStoreError(
+                f"the label store {self._safe_url()} is opened read-only; nothing was saved"
+            )
+        conn = getattr(self._tx, "conn", None)
+        if conn is not None:  # inside transaction(): its commit or rollback decides
+            yield conn
+            return
         try:
             with self.engine.connect() as conn:
                 conn = conn.execution_options(tap_write=True)
@@ -201,6 +289,20 @@ class LabelStore:
                 f"the label store {self._safe_url()} refused the write ({msg}); nothing was "
                 "saved, try again"
             ) from err
+
+    def _check_schema(self) -> None:
+        """Read-only open: the file must hold the store's tables, of a schema we read."""
+        if not sa.inspect(self.engine).has_table(meta_table.name):
+            raise LabelStoreError(
+                f"{self._safe_url()} is not a TAP results store (it has no "
+                f"{meta_table.name!r} table)"
+            )
+        version = self.schema_version()
+        if version > SCHEMA_VERSION:
+            raise LabelStoreError(
+                f"the label store {self._safe_url()} has schema version {version}, newer than "
+                f"{SCHEMA_VERSION} which this workbench reads; upgrade tap-workbench to open it"
+            )
 
     def _init_schema(self) -> None:
         for attempt in range(3):
@@ -231,7 +333,7 @@ class LabelStore:
 
     def schema_version(self) -> int:
         """The schema version recorded in the database."""
-        with self.engine.connect() as conn:
+        with self._read() as conn:
             return int(
                 conn.execute(
                     sa.select(meta_table.c.value).where(meta_table.c.key == "schema_version")
@@ -253,7 +355,7 @@ class LabelStore:
 
     def episode(self, episode_id: int) -> dict[str, Any]:
         """One episode as a dict (suggestion and extras decoded)."""
-        with self.engine.connect() as conn:
+        with self._read() as conn:
             row = conn.execute(
                 sa.select(episodes_table).where(episodes_table.c.id == int(episode_id))
             ).first()
@@ -268,7 +370,7 @@ class LabelStore:
             query = query.where(
                 sa.or_(episodes_table.c.success.is_(None), episodes_table.c.success == sa.false())
             )
-        with self.engine.connect() as conn:
+        with self._read() as conn:
             return [_decode_episode(r._asdict()) for r in conn.execute(query)]
 
     def results(self) -> pd.DataFrame:
@@ -287,7 +389,7 @@ class LabelStore:
 
     def episode_by_uid(self, uid: str) -> int | None:
         """The id of the episode with this uid, if stored."""
-        with self.engine.connect() as conn:
+        with self._read() as conn:
             return conn.execute(
                 sa.select(episodes_table.c.id).where(episodes_table.c.uid == uid)
             ).scalar()
@@ -309,7 +411,7 @@ class LabelStore:
     ) -> int:
         """Append a label (the annotator's current label becomes this one); returns its id."""
         failures.validate(category, subtype)
-        annotator = _check_annotator(annotator)
+        annotator = check_annotator(annotator)
         if role not in ROLES:
             raise LabelStoreError(f"role {role!r} is not one of {', '.join(ROLES)}")
         if confidence is not None and not 0.0 <= float(confidence) <= 1.0:
@@ -336,7 +438,7 @@ class LabelStore:
     def undo(self, episode_id: int, annotator: str, role: str = "annotator") -> Label | None:
         """Revert the annotator's latest label on the episode to the one before it (appends an
         undo row). Returns the label now current (None if none is left)."""
-        annotator = _check_annotator(annotator)
+        annotator = check_annotator(annotator)
         with self._write() as conn:
             self._require_episode(conn, episode_id)
             rows = self._history(conn, episode_id)
@@ -360,12 +462,12 @@ class LabelStore:
 
     def history(self, episode_id: int) -> list[Label]:
         """Every label and undo ever saved on the episode, oldest first."""
-        with self.engine.connect() as conn:
+        with self._read() as conn:
             return self._history(conn, episode_id)
 
     def all_history(self) -> list[Label]:
         """Every label and undo row in the store, oldest first."""
-        with self.engine.connect() as conn:
+        with self._read() as conn:
             rows = conn.execute(
                 sa.select(labels_table).order_by(labels_table.c.created_at, labels_table.c.id)
             )
@@ -385,7 +487,7 @@ class LabelStore:
 
     def label_uids(self) -> set[str]:
         """The uids of every stored label and undo row (to merge imports without duplicates)."""
-        with self.engine.connect() as conn:
+        with self._read() as conn:
             return set(conn.execute(sa.select(labels_table.c.uid)).scalars())
 
     def insert_history(self, episode_id: int, label: dict[str, Any]) -> bool:
@@ -411,7 +513,7 @@ class LabelStore:
         row["note"] = row["note"] or ""
         row["role"] = row["role"] or "annotator"
         row["kind"] = row["kind"] or "label"
-        row["annotator"] = _check_annotator(row["annotator"])
+        row["annotator"] = check_annotator(row["annotator"])
         with self._write() as conn:
             exists = conn.execute(
                 sa.select(labels_table.c.id).where(labels_table.c.uid == row["uid"])
@@ -424,7 +526,7 @@ class LabelStore:
 
     def counts(self) -> dict[str, int]:
         """Number of episodes, failed episodes, label rows and labelled episodes."""
-        with self.engine.connect() as conn:
+        with self._read() as conn:
             n_ep = conn.execute(sa.select(sa.func.count()).select_from(episodes_table)).scalar()
             n_fail = conn.execute(
                 sa.select(sa.func.count())
@@ -477,7 +579,8 @@ def _current_stack(rows: list[Label], annotator: str, role: str) -> list[Label]:
     return stack
 
 
-def _check_annotator(name: str) -> str:
+def check_annotator(name: str) -> str:
+    """The trimmed annotator name; LabelStoreError when empty, too long or reserved."""
     name = (name or "").strip()
     if not name or len(name) > 64:
         raise LabelStoreError(f"annotator name {name!r} must be 1 to 64 characters")
@@ -535,3 +638,13 @@ def _decode_episode(row: dict[str, Any]) -> dict[str, Any]:
     row["suggestion"] = json.loads(row["suggestion"]) if row.get("suggestion") else None
     row["extras"] = json.loads(row["extras"]) if row.get("extras") else {}
     return row
+
+
+def read_results(url: str) -> pd.DataFrame:
+    """The evaluation results of a store, opened read-only (what `tap report` and the pages
+    that only read use): nothing is created or changed beside the database file."""
+    store = LabelStore(url, read_only=True)
+    try:
+        return store.results()
+    finally:
+        store.close()

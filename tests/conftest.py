@@ -55,6 +55,23 @@ def square_data(tmp_path):
     return root
 
 
+REQUIRE_ENV = "TAP_REQUIRE"  # e.g. "postgres,browser,ray" (set by .ci/run)
+
+
+def required(name: str) -> bool:
+    """Whether TAP_REQUIRE names `name`: then its tests must run, not skip."""
+    wanted = {w.strip().lower() for w in os.environ.get(REQUIRE_ENV, "").split(",")}
+    return name.lower() in wanted
+
+
+def require_or_skip(name: str, reason: str) -> None:
+    """Skip the test for `reason`, or fail it when TAP_REQUIRE names `name`: CI proves that
+    the PostgreSQL, browser and Ray tests ran instead of skipping quietly."""
+    if required(name):
+        pytest.fail(f"{REQUIRE_ENV} requires {name!r}, but: {reason}", pytrace=False)
+    pytest.skip(reason)
+
+
 def run_app(monkeypatch, page: str, workspace):
     """Run a page with AppTest on `workspace` (headless MuJoCo)."""
     from streamlit.testing.v1 import AppTest

@@ -9,7 +9,7 @@ import torch
 from tap_core import checkpoint
 from tap_core.data.episode import list_episodes, read_episode
 from tap_core.data.trace import load_trace
-from tap_core.store import LabelStore
+from tap_core.store import read_results
 from tap_core.video import read_mp4
 from tap_core.workspace import FIXTURES
 
@@ -41,7 +41,7 @@ def test_stage2_starts_from_stage1_and_bc_from_scratch():
 
 
 def test_evaluation_rows_agree_with_their_videos_and_traces():
-    df = LabelStore(f"sqlite:///{FIXTURES / 'results.db'}").results()
+    df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
     assert {"tap_stage2", "standard_bc", "expert"} <= set(df["model"])
     failures = df[~df["success"].astype(bool)]
     assert len(failures) and failures["video"].notna().all()  # every failure has its video

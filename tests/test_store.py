@@ -25,6 +25,7 @@ from tap_core.errors import LabelStoreError
 from tap_core.failures import agreement as ag
 from tap_core.failures import exchange as labels_io
 from tap_core.store import SCHEMA_VERSION, LabelStore, labels_table, meta_table
+from tests.conftest import require_or_skip
 
 # ---- a PostgreSQL server for the session (Debian's postgresql package) --------------------
 
@@ -45,11 +46,11 @@ def pg_server():
     """Start a throwaway PostgreSQL server on a free local port; yields a URL maker."""
     bindir = _pg_bin()
     if bindir is None:
-        pytest.skip("PostgreSQL server binaries not found (apt-get install postgresql)")
+        require_or_skip("postgres", "PostgreSQL server binaries not found (apt-get install postgresql)")
     try:
         import psycopg  # noqa: F401
     except ImportError:
-        pytest.skip("psycopg is not installed (pip install 'psycopg[binary]')")
+        require_or_skip("postgres", "psycopg is not installed (pip install 'psycopg[binary]')")
     # not under pytest's tmp folder: that is private to the test user (root) and the server
     # runs as another user
     base = Path(tempfile.mkdtemp(prefix="tap-pg-"))
@@ -57,13 +58,13 @@ def pg_server():
     prefix: list[str] = []
     if os.geteuid() == 0:  # the server refuses to run as root
         if shutil.which("runuser") is None:
-            pytest.skip("running as root and runuser is missing to drop to the postgres user")
+            require_or_skip("postgres", "running as root and runuser is missing to drop to the postgres user")
         try:
             import pwd
 
             pw = pwd.getpwnam("postgres")
         except KeyError:
-            pytest.skip("running as root and there is no 'postgres' user to run the server")
+            require_or_skip("postgres", "running as root and there is no 'postgres' user to run the server")
         os.chown(base, pw.pw_uid, pw.pw_gid)
         prefix = ["runuser", "-u", "postgres", "--"]
     run = dict(capture_output=True, text=True, timeout=60)
@@ -72,7 +73,7 @@ def pg_server():
         **run,
     )
     if init.returncode != 0:
-        pytest.skip(f"initdb failed: {init.stderr.strip()[:300]}")
+        require_or_skip("postgres", f"initdb failed: {init.stderr.strip()[:300]}")
     opts = f"-p {port} -k {base} -c listen_addresses=127.0.0.1 -c fsync=off"
     start = subprocess.run(
         [
@@ -90,7 +91,7 @@ def pg_server():
         **run,
     )
     if start.returncode != 0:
-        pytest.skip(f"PostgreSQL did not start: {start.stderr.strip()[:300]}")
+        require_or_skip("postgres", f"PostgreSQL did not start: {start.stderr.strip()[:300]}")
     admin = sa.create_engine(
         f"postgresql+psycopg://tap@127.0.0.1:{port}/postgres", isolation_level="AUTOCOMMIT"
     )

@@ -81,7 +81,11 @@ def replay_media(store: Any, episode: dict, *, key: str, size: int, overlays: Ov
 def _stored_video(store: Any, episode: dict, key: str) -> bool:
     from tap_core.failures.queue import resolve_media
 
-    video = resolve_media(store, episode.get("video"))
+    try:
+        video = resolve_media(store, episode.get("video"))
+    except TapError as err:  # a media path leading outside the workspace: refused
+        st.warning(f"Video not shown: {err}")
+        video = None
     st.session_state[f"{key}:shown"] = {"stored": str(video) if video else None}
     if video is None:
         st.info(f"No stored video for this episode ({episode.get('video') or 'none stored'}).")

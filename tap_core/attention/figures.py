@@ -5,6 +5,7 @@ Rerun recording (.rrd) with frames, maps, actions and the EE pose on one timelin
 from __future__ import annotations
 
 import re
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,7 +15,13 @@ import pandas as pd
 import seaborn as sns
 from matplotlib.figure import Figure
 
-from tap_core.attention.gradcam import AttentionConfig, attend, normalise_maps
+from tap_core.attention.gradcam import (
+    AttentionConfig,
+    attend,
+    describe_attention,
+    normalise_maps,
+    percentile_scale,
+)
 from tap_core.attention.regions import region_masses
 from tap_core.data.episode import Episode, list_episodes, read_episode
 from tap_core.errors import AnalysisError, DataError
@@ -35,41 +42,54 @@ class GridRow:
 
 # ----------------------------------------------------------------------------- grid
 def attention_grid(
-    rows: Sequence[GridRow], models: Sequence[str], normalisation: str = "shared",
+    rows: Sequence[GridRow], models: Sequence[str], normalisation: str = "per_map",
     alpha: float = 0.6, cmap: str = CMAP, cell_inches: float = 1.6,
+    config: AttentionConfig | None = None,
 ) -> Figure:
-    """Rows of (frame | one overlay per model) with a colour bar per row.
+    """Rows of (frame | one overlay per model) with a colour bar per row, and a caption that
+    records the method, layer, target and colour scale (`config`, default AttentionConfig()).
 
-    'shared' scales the maps of a row by one maximum (the colour bar shows raw values);
-    'per_map' scales each by its own (the bar then reads 0..1 of each map's maximum)."""
+    'per_map' scales each map by its own maximum; 'shared' scales each model's column by that
+    model's 99th percentile over the grid's frames (raw magnitudes of different models are
+    not in comparable units)."""
     if not rows:
         raise AnalysisError("the attention grid needs at least one row")
     if any(len(r.maps) != len(models) for r in rows):
         raise AnalysisError(f"each row needs one map per model column ({len(models)})")
+    scales = [percentile_scale([r.maps[j] for r in rows]) for j in range(len(models))]
     n_cols = len(models) + 1
-    fig = Figure(figsize=(cell_inches * n_cols + 0.6, cell_inches * len(rows) + 0.3),
+    fig = Figure(figsize=(cell_inches * n_cols + 0.6, cell_inches * len(rows) + 0.7),
                  layout="constrained")
     axes = fig.subplots(len(rows), n_cols, squeeze=False)
     for i, row in enumerate(rows):
-        scaled = normalise_maps(row.maps, normalisation)
-        top = max(float(m.max()) for m in row.maps) if normalisation == "shared" else 1.0
-        axes[i, 0].imshow(row.frame)
-        axes[i, 0].set_ylabel(row.label, fontsize=7)
-        image = None
-        for j, cam in enumerate(scaled, start=1):
-            axes[i, j].imshow(row.frame)
-            image = axes[i, j].imshow(cam * top, cmap=cmap, alpha=alpha * np.sqrt(cam),
-                                      vmin=0.0, vmax=top if top > 0 else 1.0)
-        bar = fig.colorbar(image, ax=axes[i, :].tolist(), shrink=0.85, pad=0.01)
-        bar.ax.tick_params(labelsize=6)
-        bar.set_label("Grad-CAM (raw)" if normalisation == "shared" else "share of map max",
-                      fontsize=6)
+        _grid_row(fig, axes[i], row, normalise_maps(row.maps, normalisation, scales), alpha,
+                  cmap, normalisation)
     for j, title in enumerate(["frame", *models]):
         axes[0, j].set_title(title, fontsize=8)
     for ax in axes.ravel():
         ax.set_xticks([])
         ax.set_yticks([])
+    caption = describe_attention(config or AttentionConfig(), normalisation)
+    fig.supxlabel(textwrap.fill(caption, width=int(28 * cell_inches * n_cols)), fontsize=5)
     return fig
+
+
+def _grid_row(fig: Figure, axes, row: GridRow, scaled: list[np.ndarray], alpha: float,
+              cmap: str, normalisation: str) -> None:
+    """One row: the frame, then each model's scaled map over it, and the row's colour bar."""
+    axes[0].imshow(row.frame)
+    axes[0].set_ylabel(row.label, fontsize=7)
+    image = None
+    for j, cam in enumerate(scaled, start=1):
+        axes[j].imshow(row.frame)
+        image = axes[j].imshow(cam, cmap=cmap, alpha=alpha * np.sqrt(cam), vmin=0.0, vmax=1.0)
+    bar = fig.colorbar(image, ax=axes.tolist(), shrink=0.85, pad=0.01)
+    bar.ax.tick_params(labelsize=6)
+    bar.set_label(SCALE_LABELS[normalisation], fontsize=6)
+
+
+SCALE_LABELS = {"per_map": "share of each map's max",
+                "shared": "share of the model's p99 over the frames"}
 
 
 def region_mass_figure(summary: pd.DataFrame) -> Figure:
@@ -111,9 +131,10 @@ def episode_maps(
 
 def attention_video(
     frames: np.ndarray, maps: dict[str, np.ndarray], fps: float = 5.0, scale: int = 2,
-    normalisation: str = "shared",
+    normalisation: str = "per_map",
 ) -> bytes:
-    """MP4 (H.264, yuv420p) of frame | overlay per model, side by side over time."""
+    """MP4 (H.264, yuv420p) of frame | overlay per model, side by side over time
+    (NORMALISATION_DEFINITIONS says what each colour scale means)."""
     if not maps:
         raise AnalysisError("the video needs the maps of at least one model")
     n = min(len(m) for m in maps.values())
@@ -121,7 +142,7 @@ def attention_video(
         raise AnalysisError(f"{len(frames)} frames for {n} maps")
     names = list(maps)
     stacks = [np.asarray(maps[k][:n]) for k in names]
-    if normalisation == "shared":  # one scale over every model and frame
+    if normalisation == "shared":  # each model by its own 99th percentile over the episode
         stacks = normalise_maps(stacks, "shared")
     strips = []
     for t in range(n):

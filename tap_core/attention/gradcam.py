@@ -14,6 +14,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -30,7 +31,42 @@ from tap_core.data.episode import Episode
 from tap_core.errors import AnalysisError
 from tap_core.model import ACTION_DIM, Stage, TapConfig, TapPolicy, frames_to_tensor
 
+if TYPE_CHECKING:  # annotations only
+    from tap_core.policies import Policy
+
 TARGETS = ("action_direction", "translation_norm", "gripper")  # plus "dim:k" / "-dim:k"
+
+
+# What each target explains, shown beside the control and printed on every exported figure.
+TARGET_DEFINITIONS = {
+    "translation_norm": "|a_xyz|: the size of the commanded EE translation (normalised "
+                        "action), so the map explains where the arm is sent, not the gripper",
+    "action_direction": "a . a/|a| over all 7 normalised dimensions; the gripper dimension "
+                        "dominates |a| (about 70% of |a|^2 on Stage 2 frames)",
+    "gripper": "a_6: the gripper command (1 open, 0 closed)",
+    "dim": "one signed action dimension: 0-2 translation, 3-5 rotation, 6 gripper",
+}
+
+
+# What each layer of phi is; the default is the one the instruction has already modulated.
+LAYER_DEFINITIONS = {
+    "feature_act": "phi's last spatial features after FiLM (the instruction's scale and "
+                   "shift in Stage 2 / BC) and GELU: what the policy reads",
+    "feature_layer": "phi's last conv, before FiLM and GELU (not yet instruction-modulated)",
+    "pool": "the pooled token grid (coarse)",
+    "stem": "an early conv block of phi (fine, low-level)",
+}
+
+
+# How the colour scale of the overlays is set.
+NORMALISATION_DEFINITIONS = {
+    "per_map": "each map scaled to its own maximum (as in the paper's figures): shows where "
+               "each model looks, not how strongly",
+    "shared": "each model scaled by its own 99th percentile over the episode's frames: a "
+              "model's frames compare with each other; raw magnitudes of different models "
+              "are not in comparable units, so no scale is shared across models",
+}
+SCALE_PERCENTILE = 99.0
 
 
 METHODS = ("gradcam", "guided_gradcam", "integrated_gradients", "occlusion")
@@ -61,9 +97,9 @@ _EPS = 1e-12
 class AttentionConfig:
     """How a map is computed (one config for every method)."""
 
-    target: str = "action_direction"  # scalar of the action to explain: see TARGETS, "dim:k"
+    target: str = "translation_norm"  # scalar to explain: TARGETS, "dim:k" (TARGET_DEFINITIONS)
     method: str = "gradcam"  # one of METHODS
-    layer: str = "feature_layer"  # module path inside policy.phi (see spatial_layers)
+    layer: str = "feature_act"  # module path inside policy.phi: post-FiLM GELU (LAYER_DEFINITIONS)
     action_space: str = "normalised"  # explain the normalised action or the env-unit action
     smoothgrad_samples: int = 0  # > 0: average the map over this many noisy copies of o_t
     smoothgrad_sigma: float = 0.1  # std of the SmoothGrad noise, in [0, 1] pixel units
@@ -202,7 +238,7 @@ def _goal_inputs(
 
 # ----------------------------------------------------------------------------- maps
 def gradcam(
-    policy: TapPolicy,
+    policy: TapPolicy | Policy,
     obs,
     *,
     next_obs=None,
@@ -212,10 +248,15 @@ def gradcam(
 ) -> np.ndarray:
     """Attention maps (B, H, W) float32: raw, non-negative, frame-shaped, not normalised.
 
-    Exactly one of `next_obs` (Stage 1) or `instruction` (Stage 2 / BC) is given. The method,
+    `policy` is a TapPolicy or any `tap_core.policies.Policy` (adapters get Grad-CAM at the
+    layer they name). Exactly one of `next_obs` (Stage 1) or `instruction` (Stage 2 / BC) is
+    given. The method,
     layer and SmoothGrad option come from `config` (default: Grad-CAM at phi.feature_layer);
     `target` overrides config.target when config is not given."""
     cfg = config or AttentionConfig(target=target)
+    policy = getattr(policy, "model", policy) if _is_native(policy) else policy
+    if not isinstance(policy, TapPolicy):
+        return _adapter_gradcam(policy, obs, next_obs, instruction, cfg)
     layer = resolve_layer(policy, cfg.layer)
     x = as_obs(obs, policy.cfg).to(policy.action_low.device)
     nxt, ids = _goal_inputs(policy, x, next_obs, instruction)
@@ -230,6 +271,34 @@ def gradcam(
     finally:
         policy.train(was_training)
     return np.concatenate(chunks).astype(np.float32)
+
+
+def _is_native(policy) -> bool:
+    from tap_core.policies import NativePolicy  # heavy package: only needed for adapters
+
+    return isinstance(policy, NativePolicy)
+
+
+def _adapter_gradcam(policy, obs, next_obs, instruction, cfg: AttentionConfig) -> np.ndarray:
+    """Grad-CAM through the Policy interface, at the layer the adapter names (a VLA's vision
+    tower, a user's own module): what any policy behind tap_core.policies gets."""
+    from tap_core.policies.attribution import gradcam as interface_gradcam
+
+    if cfg.method != "gradcam" or cfg.smoothgrad_samples:
+        raise AnalysisError(f"{cfg.method} (and SmoothGrad) need a native TAP policy; "
+                            f"{getattr(policy, 'name', 'this policy')} supports Grad-CAM")
+    texts = [instruction] * len(obs) if isinstance(instruction, str) else instruction
+    return interface_gradcam(policy, _uint8(obs), instruction=texts,
+                             next_obs=None if next_obs is None else _uint8(next_obs),
+                             target=cfg.target, action_space=cfg.action_space,
+                             batch_size=cfg.batch_size)
+
+
+def _uint8(frames) -> np.ndarray:
+    """Frames as uint8 (B, H, W, 3): adapters take what the camera gives."""
+    if isinstance(frames, torch.Tensor) and frames.is_floating_point():
+        frames = (frames.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1)
+    return np.asarray(frames, dtype=np.uint8)
 
 
 def _cut(t: torch.Tensor | None, sl: slice) -> torch.Tensor | None:
@@ -294,17 +363,41 @@ def _layer_gradcam(model, layer, obs: torch.Tensor, args) -> torch.Tensor:
     return cam
 
 
-def normalise_maps(maps: Sequence[np.ndarray], mode: str = "per_map") -> list[np.ndarray]:
-    """Display scaling to [0, 1]: each map by its own max, or all by one shared max.
+def percentile_scale(maps: np.ndarray | Sequence[np.ndarray]) -> float:
+    """The 99th percentile of every pixel of `maps` (one model's maps over an episode): the
+    value the 'shared' colour scale maps to 1."""
+    values = np.concatenate([np.asarray(m, np.float32).ravel() for m in maps]) if len(maps) else []
+    return float(np.percentile(values, SCALE_PERCENTILE)) if len(values) else 0.0
 
-    Per-map scaling hides magnitude differences between checkpoints; 'shared' keeps them."""
+
+def normalise_maps(maps: Sequence[np.ndarray], mode: str = "per_map",
+                   scales: Sequence[float] | None = None) -> list[np.ndarray]:
+    """Display scaling to [0, 1] (NORMALISATION_DEFINITIONS): 'per_map' divides each map by
+    its own max; 'shared' divides each by its model's scale (`scales`, one per map, from
+    `percentile_scale` over the episode; by default each array's own 99th percentile, so a
+    (T, H, W) stack of one model is scaled over its frames), clipped to 1."""
     if mode not in NORMALISATIONS:
         raise AnalysisError(f"normalisation {mode!r} is not one of {', '.join(NORMALISATIONS)}")
     maps = [np.asarray(m, dtype=np.float32) for m in maps]
     if mode == "shared":
-        top = max((float(m.max()) for m in maps if m.size), default=0.0)
-        return [m / top if top > 0 else np.zeros_like(m) for m in maps]
+        if scales is None:
+            scales = [percentile_scale([m]) for m in maps]
+        if len(scales) != len(maps):
+            raise AnalysisError(f"{len(scales)} scales for {len(maps)} maps")
+        return [np.clip(m / s, 0.0, 1.0) if s > 0 else np.zeros_like(m)
+                for m, s in zip(maps, scales, strict=True)]
     return [m / float(m.max()) if m.size and m.max() > 0 else np.zeros_like(m) for m in maps]
+
+
+def describe_attention(config: AttentionConfig, normalisation: str) -> str:
+    """One caption line: method, layer, target and colour scale, with their definitions (each
+    exported figure carries it so that a reader knows what the map explains)."""
+    kind = target_dim(config.target)[0]
+    layer = config.layer.removeprefix("phi.")
+    layer_text = LAYER_DEFINITIONS.get(layer.split(".")[0], "a spatial layer of phi")
+    return (f"{METHOD_LABELS[config.method]} at phi.{layer} ({layer_text}); target "
+            f"{config.target} ({TARGET_DEFINITIONS[kind]}); colour: "
+            f"{NORMALISATION_DEFINITIONS[normalisation]}")
 
 
 # ----------------------------------------------------------------------------- episodes

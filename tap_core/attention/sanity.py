@@ -36,6 +36,9 @@ def randomised_copy(policy: TapPolicy, parts: Sequence[str], seed: int = 0) -> T
                     continue
                 for param in m.parameters(recurse=False):  # bare parameters: pos, readout
                     nn.init.normal_(param, std=0.02)
+        if "phi" in parts:  # a softmax temperature must stay > 0: log-uniform in [1/2, 2]
+            with torch.no_grad():
+                twin.phi.temperature.uniform_(-np.log(2.0), np.log(2.0)).exp_()
     return twin.eval()
 
 

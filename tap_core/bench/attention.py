@@ -9,9 +9,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from tap_core.attention.gradcam import ActionScalar, gradcam
+from tap_core.attention.gradcam import ActionScalar, AttentionConfig, gradcam
 from tap_core.bench import BenchOptions
 from tap_core.model import TapConfig, TapPolicy
+
+# the layer and target pytorch-grad-cam hooks below, so both sides do the same work
+SAME_AS_LIB = AttentionConfig(layer="feature_layer", target="action_direction")
 
 
 # ----------------------------------------------------------------------------- bench
@@ -47,11 +50,11 @@ def bench(args: BenchOptions) -> dict[str, float]:
     text = ["put the carrot on the plate"] * batch
     ids = stage2.encode_instruction(text)
     fns = {
-        "s1": lambda: gradcam(stage1, obs, next_obs=nxt),
-        "s2": lambda: gradcam(stage2, obs, instruction=text),
+        "s1": lambda: gradcam(stage1, obs, next_obs=nxt, config=SAME_AS_LIB),
+        "s2": lambda: gradcam(stage2, obs, instruction=text, config=SAME_AS_LIB),
         "fb1": lambda: _forward_backward(stage1, obs, nxt, None),
         "fb2": lambda: _forward_backward(stage2, obs, None, ids),
-        "one": lambda: gradcam(stage2, obs[:1], instruction=text[:1]),
+        "one": lambda: gradcam(stage2, obs[:1], instruction=text[:1], config=SAME_AS_LIB),
     }
     lib = _gradcam_lib(copy.deepcopy(stage2), ids)  # a copy: the library leaves hooks on it
     if lib is not None:

@@ -28,7 +28,7 @@ class AttentionArgs:
     method: Literal[METHODS] = AttentionConfig.method  # attribution method
     layer: str = AttentionConfig.layer  # spatial layer inside phi
     smoothgrad: int = AttentionConfig.smoothgrad_samples  # SmoothGrad samples (0: off)
-    normalisation: Literal[NORMALISATIONS] = "shared"  # colour scale shared by a row or per map
+    normalisation: Literal[NORMALISATIONS] = "per_map"  # per map, or shared (each model by its own 99th percentile)
     video: Path | None = None  # also write an attention-over-time MP4 of the first episode
     rrd: Path | None = None  # also write a Rerun recording of the first episode
 
@@ -50,7 +50,7 @@ class AttentionArgs:
         models = {name: checkpoint.load(path) for name, path in named.items() if path}
         episodes = figs.collect_episodes(self.episodes)[: self.max_episodes]
         rows = figs.grid_rows(models, episodes, self.frames, config=self.config())
-        grid = figs.attention_grid(rows, list(models), self.normalisation)
+        grid = figs.attention_grid(rows, list(models), self.normalisation, config=self.config())
         self.out.parent.mkdir(parents=True, exist_ok=True)
         self.out.write_bytes(plotting.figure_bytes(grid, fmt))
         print(f"wrote {self.out} ({len(rows)} rows x {len(models) + 1} columns)")

@@ -85,7 +85,7 @@ def run_import(args: ImportArgs) -> int:
     if not args.path.is_file():
         raise LabelStoreError(f"{args.path} is neither a label file nor a folder of videos")
     kind = "csv" if args.path.suffix.lower() == ".csv" else "json"
-    rep = labels_io.import_labels(store, args.path.read_text(), kind)
+    rep = labels_io.import_labels(store, args.path.read_bytes(), kind, name=args.path.name)
     print(
         f"episodes: {rep.episodes_added} added, {rep.episodes_matched} matched; "
         f"labels: {rep.labels_added} added, {rep.labels_skipped} already present"

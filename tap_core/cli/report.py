@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tap_core.cli._tyro import parse
-from tap_core.errors import ConfigError
 from tap_core.workspace import FIXTURES
 
 
@@ -23,14 +22,11 @@ class ReportArgs:
 def run(argv: Sequence[str], prog: str) -> int:
     """Print the report."""
     from tap_core.evaluation import tables
-    from tap_core.store import LabelStore
+    from tap_core.store import read_results
 
     args = parse(ReportArgs, argv, prog)
-    df = LabelStore(args.store).results()
+    df = read_results(args.store)
     if args.markdown:
-        if not hasattr(tables, "report_markdown"):
-            raise ConfigError("--markdown needs tap_core.evaluation.tables.report_markdown, "
-                              "which this version does not have yet; run without --markdown")
         print(tables.report_markdown(df, args.paper))
         return 0
     print("### Real-world protocol\n\n" + tables.real_world_markdown(df, args.paper))

@@ -159,8 +159,9 @@ def _run_each(env, store, models: dict[str, str], task: str, seed: int, scenario
     runs = []
     for name, path in models.items():
         agent = _agent(path)
-        size = getattr(getattr(agent, "policy", None), "cfg", env.cfg).image_size
-        if size != env.cfg.image_size:
+        native = getattr(getattr(agent, "policy", None), "model", None)  # a NativePolicy's net
+        size = getattr(getattr(native, "cfg", None), "image_size", env.cfg.image_size)
+        if size != env.cfg.image_size:  # adapters resize frames themselves
             raise ConfigError(f"{name}: the checkpoint reads {size}x{size} frames but the sim "
                               f"renders {env.cfg.image_size}x{env.cfg.image_size}")
         result = rollout(env, agent, seed)

@@ -15,11 +15,22 @@ import io
 import json
 import shutil
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
 
+import sqlalchemy as sa
+
 from tap_core.errors import LabelStoreError
-from tap_core.store import EPISODE_FIELDS, SCHEMA_VERSION, LabelStore, now_iso
+from tap_core.store import (
+    EPISODE_FIELDS,
+    ROLES,
+    SCHEMA_VERSION,
+    SOURCES,
+    LabelStore,
+    check_annotator,
+    now_iso,
+)
+from tap_core.taxonomy import validate
 
 FORMAT = "tap-labels"
 MATCH_FIELDS = ("source", "model", "checkpoint", "task", "scenario", "seed", "trial", "video")
@@ -127,68 +138,273 @@ def export_csv(store: LabelStore) -> str:
     return buf.getvalue()
 
 
-def import_labels(store: LabelStore, text: str, kind: str | None = None) -> MergeReport:
-    """Merge an exported JSON or CSV document (`kind` "json"/"csv", guessed when None)."""
-    kind = kind or ("json" if text.lstrip().startswith("{") else "csv")
-    if kind == "json":
-        try:
-            doc = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise LabelStoreError(f"label file is not valid JSON: {err}") from err
-        if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-            raise LabelStoreError(f"JSON is not a {FORMAT!r} export (no format: {FORMAT!r} key)")
-        if int(doc.get("schema_version", 0)) > SCHEMA_VERSION:
-            raise LabelStoreError(
-                f"label file has schema version {doc['schema_version']}, newer than "
-                f"{SCHEMA_VERSION}; upgrade tap-workbench to import it"
-            )
-        records = doc.get("episodes", [])
-    elif kind == "csv":
-        records = _records_from_csv(text)
-    else:
-        raise LabelStoreError(f"label file kind {kind!r} is not json or csv")
+def import_labels(
+    store: LabelStore, text: str | bytes, kind: str | None = None, name: str = "label file"
+) -> MergeReport:
+    """Merge an exported JSON or CSV document (`kind` "json"/"csv", guessed when None) in one
+    transaction: the whole file is checked first, and a bad record anywhere merges nothing.
+    Errors name the file (`name`), the record and the field."""
+    records = parse_labels(text, kind, name)
     report = MergeReport()
-    for rec in records:
-        _merge_record(store, rec, report)
+    try:
+        with store.transaction():
+            for i, rec in enumerate(records):
+                try:
+                    _merge_record(store, rec, report)
+                except LabelStoreError as err:
+                    raise LabelStoreError(f"{name}, {_where(rec, i)}: {err}; nothing of "
+                                          f"{name} was merged") from err
+    except (sa.exc.SQLAlchemyError, ValueError, TypeError, OverflowError) as err:
+        raise LabelStoreError(f"{name}: the store refused the merge ({str(err).splitlines()[0]});"
+                              f" nothing of {name} was merged") from err
     return report
 
 
-def _records_from_csv(text: str) -> list[dict[str, Any]]:
-    reader = csv.DictReader(io.StringIO(text))
-    if not reader.fieldnames or "uid" not in reader.fieldnames:
-        raise LabelStoreError("CSV has no 'uid' column; is it a `tap labels export` CSV?")
-    records = []
-    for row in reader:
-        rec = {k: _cell(row.get(k)) for k in EPISODE_EXPORT if k not in ("suggestion", "extras")}
-        for k in ("seed", "trial", "steps"):
-            rec[k] = None if rec[k] is None else int(rec[k])
-        for k in ("success", "partial"):
-            rec[k] = None if rec[k] is None else rec[k] in ("True", "true", "1")
-        sugg = {f: _cell(row.get(f"suggestion.{f}")) for f in ("category", "subtype", "evidence")}
-        rec["suggestion"] = sugg if sugg["category"] else None
-        rec["extras"] = json.loads(row.get("extras") or "{}")
-        labels = []
-        prefixes = {c.rsplit(".", 1)[0] for c in row if c and c.endswith(".category")}
-        for p in sorted(prefixes - {"suggestion"}):
-            lab = {f: _cell(row.get(f"{p}.{f}")) for f in LABEL_FIELDS_CSV}
-            if not lab["category"]:
-                continue
-            is_adj = p == "adjudicated"
-            lab.update(
-                annotator=row.get("adjudicated.by") if is_adj else p,
-                role="adjudicator" if is_adj else "annotator",
-                kind="label",
-            )
-            lab["onset_frame"] = None if lab["onset_frame"] is None else int(lab["onset_frame"])
-            lab["confidence"] = None if lab["confidence"] is None else float(lab["confidence"])
-            labels.append(lab)
-        rec["history"] = labels
-        records.append(rec)
+def parse_labels(text: str | bytes, kind: str | None = None, name: str = "label file"
+                 ) -> list[dict[str, Any]]:
+    """The records of an exported JSON or CSV document, each checked field by field; raises
+    LabelStoreError naming the file, the record (row) and the field. Writes nothing."""
+    if isinstance(text, bytes):
+        try:
+            text = text.decode("utf-8-sig")
+        except UnicodeDecodeError as err:
+            raise LabelStoreError(f"{name} is not UTF-8 text (byte {err.start} is "
+                                  f"{text[err.start:err.start + 1]!r}); export it again as "
+                                  "UTF-8") from err
+    kind = kind or ("json" if text.lstrip().startswith("{") else "csv")
+    if kind == "json":
+        records = _records_from_json(text, name)
+    elif kind == "csv":
+        records = _records_from_csv(text, name)
+    else:
+        raise LabelStoreError(f"{name}: label file kind {kind!r} is not json or csv")
+    return [_checked_record(rec, f"{name}, {_where(rec, i)}") for i, rec in enumerate(records)]
+
+
+def _where(rec: Any, i: int) -> str:
+    """How an error names a record: its CSV row (header = row 1) or its JSON position."""
+    if isinstance(rec, dict) and "_row" in rec:
+        return f"row {rec['_row']}"
+    uid = rec.get("uid") if isinstance(rec, dict) else None
+    return f"episodes[{i}]" + (f" (uid {uid!r})" if isinstance(uid, str) else "")
+
+
+def _records_from_json(text: str, name: str) -> list[Any]:
+    try:
+        doc = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as err:
+        raise LabelStoreError(f"{name} is not valid JSON: {err}") from err
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise LabelStoreError(f"{name} is not a {FORMAT!r} export (no format: {FORMAT!r} key)")
+    version = doc.get("schema_version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise LabelStoreError(f"{name}, field 'schema_version': {version!r} is not a whole "
+                              f"number (this workbench writes {SCHEMA_VERSION})")
+    if version > SCHEMA_VERSION:
+        raise LabelStoreError(
+            f"{name} has schema version {version}, newer than {SCHEMA_VERSION}; upgrade "
+            "tap-workbench to import it"
+        )
+    records = doc.get("episodes", [])
+    if not isinstance(records, list):
+        raise LabelStoreError(f"{name}, field 'episodes': must be a list of episode objects, "
+                              f"got {type(records).__name__}")
     return records
+
+
+def _records_from_csv(text: str, name: str) -> list[dict[str, Any]]:
+    """The rows of an exported CSV; rows are numbered as a spreadsheet shows them (header 1)."""
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    try:
+        if not reader.fieldnames or "uid" not in reader.fieldnames:
+            raise LabelStoreError(f"{name}: CSV has no 'uid' column; is it a `tap labels export` "
+                                  "CSV?")
+        return [_csv_record(row, i, name) for i, row in enumerate(reader, start=2)]
+    except csv.Error as err:
+        raise LabelStoreError(f"{name}, line {reader.line_num}: not a readable CSV ({err})"
+                              ) from err
+
+
+def _csv_record(row: dict[str | None, Any], line: int, name: str) -> dict[str, Any]:
+    """One CSV row as an export record (cells still text; _checked_record converts them)."""
+    if None in row:
+        raise LabelStoreError(f"{name}, row {line}: more cells than the header has columns")
+    rec: dict[str, Any] = {k: _cell(row.get(k)) for k in EPISODE_EXPORT
+                           if k not in ("suggestion", "extras")}
+    rec["_row"] = line
+    sugg = {f: _cell(row.get(f"suggestion.{f}")) for f in ("category", "subtype", "evidence")}
+    rec["suggestion"] = sugg if sugg["category"] else None
+    try:
+        rec["extras"] = json.loads(row.get("extras") or "{}")
+    except (json.JSONDecodeError, RecursionError) as err:
+        raise LabelStoreError(f"{name}, row {line}, field 'extras': not JSON ({err}); expected "
+                              "an object such as {{}}") from err
+    labels = []
+    prefixes = {c.rsplit(".", 1)[0] for c in row if c and c.endswith(".category")}
+    for p in sorted(prefixes - {"suggestion"}):
+        lab = {f: _cell(row.get(f"{p}.{f}")) for f in LABEL_FIELDS_CSV}
+        if not lab["category"]:
+            continue
+        is_adj = p == "adjudicated"
+        lab.update(annotator=row.get("adjudicated.by") if is_adj else p,
+                   role="adjudicator" if is_adj else "annotator", kind="label",
+                   _prefix=p)
+        labels.append(lab)
+    rec["history"] = labels
+    return rec
 
 
 def _cell(value: str | None) -> str | None:
     return None if value is None or value == "" else value
+
+
+# ---- field checks: every value the store would refuse is refused here, by name ------------
+
+_MAX_INT = 2**63 - 1
+_TEXT_FIELDS = ("model", "checkpoint", "task", "scenario", "instruction")
+
+
+def _checked_record(rec: Any, where: str) -> dict[str, Any]:
+    """The record with typed, validated fields; LabelStoreError naming `where` and the field."""
+    if not isinstance(rec, dict):
+        raise LabelStoreError(f"{where}: an episode record must be an object, got "
+                              f"{type(rec).__name__}")
+    out: dict[str, Any] = {"uid": _text(rec.get("uid"), where, "uid", max_len=36)}
+    source = rec.get("source") or "sim"
+    if source not in SOURCES:
+        raise LabelStoreError(f"{where}, field 'source': {source!r} is not one of "
+                              f"{', '.join(SOURCES)}")
+    out["source"] = source
+    for key in _TEXT_FIELDS:
+        out[key] = _text(rec.get(key), where, key) or ""
+    for key in ("seed", "trial", "steps"):
+        out[key] = _whole(rec.get(key), where, key)
+    for key in ("success", "partial"):
+        out[key] = _flag(rec.get(key), where, key)
+    for key in ("video", "trace"):
+        out[key] = check_media_path(_text(rec.get(key), where, key), f"{where}, field {key!r}")
+    out["created_at"] = _text(rec.get("created_at"), where, "created_at", max_len=32)
+    for key in ("suggestion", "extras"):
+        value = rec.get(key)
+        if value is not None and not isinstance(value, dict):
+            raise LabelStoreError(f"{where}, field {key!r}: must be an object, got "
+                                  f"{type(value).__name__}")
+        out[key] = value if key == "suggestion" else (value or {})
+    out["history"] = _checked_history(rec, where)
+    return out
+
+
+def _checked_history(rec: dict[str, Any], where: str) -> list[dict[str, Any]]:
+    history = rec.get("history")
+    field_name = "history"
+    if history is None:  # a hand-written file without history: take the latest labels
+        latest = rec.get("labels") or {}
+        if not isinstance(latest, dict):
+            raise LabelStoreError(f"{where}, field 'labels': must be an object of annotator -> "
+                                  "label")
+        history = list(latest.values()) + ([rec["adjudicated"]] if rec.get("adjudicated") else [])
+        field_name = "labels"
+    if not isinstance(history, list):
+        raise LabelStoreError(f"{where}, field {field_name!r}: must be a list of labels")
+    return [_checked_label(lab, where, field_name, i) for i, lab in enumerate(history)]
+
+
+def _checked_label(lab: Any, where: str, field_name: str, i: int) -> dict[str, Any]:
+    if not isinstance(lab, dict):
+        raise LabelStoreError(f"{where}, field '{field_name}[{i}]': a label must be an object")
+    prefix = f"{lab['_prefix']}." if "_prefix" in lab else f"{field_name}[{i}]."
+
+    def at(f: str) -> str:  # the field's name as the file spells it
+        return prefix + f
+
+    out = {"uid": _text(lab.get("uid"), where, at("uid"), max_len=36),
+           "annotator": _text(lab.get("annotator"), where, at("annotator")),
+           "role": lab.get("role") or "annotator", "kind": lab.get("kind") or "label",
+           "category": _text(lab.get("category"), where, at("category")),
+           "subtype": _text(lab.get("subtype"), where, at("subtype")),
+           "onset_frame": _whole(lab.get("onset_frame"), where, at("onset_frame")),
+           "confidence": _number(lab.get("confidence"), where, at("confidence")),
+           "note": _text(lab.get("note"), where, at("note")) or "",
+           "created_at": _text(lab.get("created_at"), where, at("created_at"), max_len=32)}
+    try:
+        check_annotator(out["annotator"] or "")
+        if out["role"] not in ROLES:
+            raise LabelStoreError(f"role {out['role']!r} is not one of {', '.join(ROLES)}")
+        if out["kind"] not in ("label", "undo"):
+            raise LabelStoreError(f"kind {out['kind']!r} is not label or undo")
+        if out["kind"] == "label":
+            validate(out["category"], out["subtype"])
+    except LabelStoreError as err:
+        raise LabelStoreError(f"{where}, label {at('*')}: {err}") from err
+    if out["onset_frame"] is not None and out["onset_frame"] < 0:
+        raise LabelStoreError(f"{where}, field {at('onset_frame')!r}: must be >= 0")
+    if out["confidence"] is not None and not 0.0 <= out["confidence"] <= 1.0:
+        raise LabelStoreError(f"{where}, field {at('confidence')!r}: {out['confidence']} must "
+                              "lie in [0, 1]")
+    if out["uid"] and not out["created_at"]:
+        raise LabelStoreError(f"{where}, field {at('created_at')!r}: a label with a uid needs "
+                              "its time")
+    return out
+
+
+def _text(value: Any, where: str, key: str, max_len: int | None = None) -> str | None:
+    if value is None:
+        return None
+    if not isinstance(value, str):
+        raise LabelStoreError(f"{where}, field {key!r}: {value!r} is not text")
+    if "\x00" in value:
+        raise LabelStoreError(f"{where}, field {key!r}: contains a NUL character")
+    if max_len is not None and len(value) > max_len:
+        raise LabelStoreError(f"{where}, field {key!r}: longer than {max_len} characters")
+    return value
+
+
+def _whole(value: Any, where: str, key: str) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, str):
+        try:
+            value = int(value.strip())
+        except ValueError:
+            raise LabelStoreError(f"{where}, field {key!r}: {value!r} is not a whole number"
+                                  ) from None
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise LabelStoreError(f"{where}, field {key!r}: {value!r} is not a whole number")
+    if abs(value) > _MAX_INT:
+        raise LabelStoreError(f"{where}, field {key!r}: {value} is out of range (64-bit)")
+    return value
+
+
+def _number(value: Any, where: str, key: str) -> float | None:
+    if value is None:
+        return None
+    try:
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+            raise ValueError
+        number = float(value)
+    except (ValueError, OverflowError):
+        raise LabelStoreError(f"{where}, field {key!r}: {value!r} is not a number") from None
+    return number
+
+
+def _flag(value: Any, where: str, key: str) -> bool | None:
+    if value is None or isinstance(value, bool):
+        return value
+    if isinstance(value, str) and value.strip().lower() in ("true", "1", "false", "0"):
+        return value.strip().lower() in ("true", "1")
+    raise LabelStoreError(f"{where}, field {key!r}: {value!r} is not true/false")
+
+
+def check_media_path(path: str | None, where: str) -> str | None:
+    """A stored video / trace path must be relative and stay below its root: no absolute
+    path, no `..` (a label file must not make the page serve other local files)."""
+    if path is None:
+        return None
+    parts = PurePosixPath(path.replace("\\", "/")).parts
+    if PureWindowsPath(path).drive or path.startswith(("/", "\\")) or ".." in parts:
+        raise LabelStoreError(f"{where}: media path {path!r} must be relative to the workspace "
+                              "and must not contain '..'")
+    return path
 
 
 def _match_episode(store: LabelStore, rec: dict[str, Any]) -> int | None:
@@ -207,33 +423,20 @@ def _merge_record(store: LabelStore, rec: dict[str, Any], report: MergeReport) -
         report.episodes_added += 1
     else:
         report.episodes_matched += 1
-    history = rec.get("history")
-    if history is None:  # a hand-written file without history: take the latest labels
-        history = list(rec.get("labels", {}).values()) + [rec["adjudicated"]] * bool(
-            rec.get("adjudicated")
-        )
     current = {(lab.annotator, lab.role): lab for lab in store.labels(ep_id)}
-    for lab in history:
+    for lab in rec["history"]:
         if lab.get("uid"):
             added = store.insert_history(ep_id, lab)
         else:
-            same = current.get((lab["annotator"], lab.get("role", "annotator")))
+            same = current.get((lab["annotator"], lab["role"]))
             added = not (
                 same
                 and (same.category, same.subtype, same.onset_frame)
-                == (lab["category"], lab.get("subtype"), lab.get("onset_frame"))
+                == (lab["category"], lab["subtype"], lab["onset_frame"])
             )
             if added:
-                store.add_label(
-                    ep_id,
-                    lab["annotator"],
-                    lab["category"],
-                    lab.get("subtype"),
-                    lab.get("onset_frame"),
-                    lab.get("note") or "",
-                    lab.get("confidence"),
-                    lab.get("role", "annotator"),
-                )
+                store.add_label(ep_id, lab["annotator"], lab["category"], lab["subtype"],
+                                lab["onset_frame"], lab["note"], lab["confidence"], lab["role"])
         report.labels_added += int(added)
         report.labels_skipped += int(not added)
 
@@ -271,13 +474,34 @@ def probe_video(path: Path) -> tuple[dict[str, Any] | None, str]:
 
 
 def _read_metadata(csv_path: Path | None) -> dict[str, dict[str, str]]:
+    """Rows of the metadata CSV by their 'file' cell; LabelStoreError naming the file."""
     if csv_path is None:
         return {}
-    with open(csv_path, newline="") as fh:
-        reader = csv.DictReader(fh)
+    try:
+        text = Path(csv_path).read_bytes().decode("utf-8-sig")
+    except FileNotFoundError:
+        raise LabelStoreError(f"metadata CSV {csv_path} does not exist; give a CSV with a "
+                              "'file' column, or leave it empty") from None
+    except IsADirectoryError:
+        raise LabelStoreError(f"metadata CSV {csv_path} is a folder, not a CSV file") from None
+    except UnicodeDecodeError as err:
+        raise LabelStoreError(f"metadata CSV {csv_path} is not UTF-8 text (byte {err.start})"
+                              ) from err
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    try:
         if not reader.fieldnames or "file" not in reader.fieldnames:
             raise LabelStoreError(f"metadata CSV {csv_path.name} needs a 'file' column")
-        return {row["file"]: row for row in reader}
+        rows = {}
+        for i, row in enumerate(reader, start=2):
+            if None in row or not row.get("file"):
+                raise LabelStoreError(f"metadata CSV {csv_path.name}, row {i}: needs a 'file' "
+                                      "cell and no more cells than the header has columns")
+            _video_fields(row, f"metadata CSV {csv_path.name}, row {i}")
+            rows[row["file"]] = row
+        return rows
+    except csv.Error as err:
+        raise LabelStoreError(f"metadata CSV {csv_path.name}, line {reader.line_num}: not a "
+                              f"readable CSV ({err})") from err
 
 
 def import_videos(
@@ -297,8 +521,13 @@ def import_videos(
     meta_rows = _read_metadata(metadata_csv)
     report = VideoImportReport()
     files = sorted(p for p in folder.rglob("*") if p.is_file() and p != metadata_csv)
+    inside = folder.resolve()
     for path in files:
         rel = str(path.relative_to(folder))
+        if inside not in path.resolve().parents:  # a symlink to a file elsewhere
+            report.skipped.append((rel, f"resolves to {path.resolve()}, outside the imported "
+                                        f"folder {folder}; only files inside it are imported"))
+            continue
         info, reason = probe_video(path)
         if info is None:
             report.skipped.append((rel, reason))
@@ -342,6 +571,19 @@ def _copy_h264(src: Path, target: Path, info: dict[str, Any]) -> Path:
     return write_mp4(target, iio.imread(src), fps=float(info.get("fps") or 5))
 
 
+def _video_fields(row: dict[str, str], where: str) -> dict[str, Any]:
+    """seed, trial and success of a metadata row, typed; LabelStoreError naming the field."""
+    out: dict[str, Any] = {}
+    for key in ("seed", "trial"):
+        out[key] = _whole(_cell((row.get(key) or "").strip()), where, key)
+    success = (row.get("success") or "").strip().lower()
+    if success and success not in ("1", "true", "yes", "0", "false", "no"):
+        raise LabelStoreError(f"{where}, field 'success': {row['success']!r} is not one of "
+                              "true/false, yes/no, 1/0")
+    out["success"] = None if not success else success in ("1", "true", "yes")
+    return out
+
+
 def _video_episode(
     row: dict[str, str], info: dict[str, Any], target: Path, media_root: Path, uid: str, rel: str
 ) -> dict[str, Any]:
@@ -353,11 +595,11 @@ def _video_episode(
         size=list(info.get("size") or []),
         duration_s=info.get("duration"),
     )
-    success = row.get("success")
     try:
         video = str(target.resolve().relative_to(media_root.resolve()))
     except ValueError:
-        video = str(target.resolve())
+        raise LabelStoreError(f"video destination {target} lies outside the media root "
+                              f"{media_root}; copy imported videos into the workspace") from None
     return {
         "source": "import",
         "uid": uid,
@@ -365,9 +607,7 @@ def _video_episode(
         "model": row.get("model") or "",
         "task": row.get("task") or "",
         "scenario": row.get("scenario") or "",
-        "seed": int(row["seed"]) if row.get("seed") else None,
-        "trial": int(row["trial"]) if row.get("trial") else None,
-        "success": None if not success else success.strip().lower() in ("1", "true", "yes"),
+        **_video_fields(row, f"metadata for {rel}"),
         "instruction": row.get("instruction") or "",
         "extras": extras,
     }

@@ -91,12 +91,22 @@ def media_roots(store: LabelStore) -> list[Path]:
 
 
 def resolve_media(store: LabelStore, rel: str | None) -> Path | None:
-    """The file a stored video/trace path points to, or None when it is missing."""
+    """The file a stored video/trace path points to, or None when it is missing. A path that
+    resolves outside the media roots (absolute, `..`, or a symlink leading out) is refused
+    with DataError: the page would otherwise send any local file to the browser."""
     if not rel:
         return None
+    roots = [root.resolve() for root in media_roots(store)]
     path = Path(rel)
-    candidates = [path] if path.is_absolute() else [root / path for root in media_roots(store)]
-    return next((p for p in candidates if p.is_file()), None)
+    candidates = [path] if path.is_absolute() else [root / path for root in roots]
+    for candidate in candidates:
+        real = candidate.resolve()
+        if not any(real == root or root in real.parents for root in roots):
+            raise DataError(f"media path {rel!r} resolves to {real}, outside the workspace "
+                            f"({', '.join(map(str, roots))}); it is not shown")
+        if real.is_file():
+            return real
+    return None
 
 
 def frame_count(video: Path) -> int:

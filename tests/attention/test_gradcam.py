@@ -6,8 +6,6 @@ attention must fall there."""
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import pytest
 import torch
@@ -32,6 +30,7 @@ from tap_core.attention.regions import (
     summarize_masses,
 )
 from tap_core.attention.sanity import deletion_curve, parameter_randomisation, randomised_copy
+from tap_core.bench import BenchOptions
 from tap_core.bench.attention import bench
 from tap_core.checkpoint import default_checkpoints, find_checkpoints
 from tap_core.data.episode import Episode
@@ -169,7 +168,8 @@ def test_stage1_attributes_only_the_o_t_half_of_the_batched_encoder_call() -> No
     acts, grads = store["out"][:2], store["out"].grad[:2]  # the o_t half
     manual = (grads.mean(dim=(2, 3), keepdim=True) * acts).sum(1, keepdim=True).clamp_min(0)
     manual = nn.functional.interpolate(manual, size=(64, 64), mode="bilinear")[:, 0]
-    np.testing.assert_allclose(gradcam(policy, obs, next_obs=nxt),
+    cfg = AttentionConfig(target="action_direction", layer="feature_layer")  # the hooked ones
+    np.testing.assert_allclose(gradcam(policy, obs, next_obs=nxt, config=cfg),
                                manual.detach().numpy(), rtol=1e-4, atol=1e-7)
 
 
@@ -184,9 +184,13 @@ def test_maps_are_raw_so_a_larger_output_gives_a_larger_map() -> None:
     louder = gradcam(policy, obs, instruction=INSTRUCTION, config=cfg)
     np.testing.assert_allclose(louder, 10.0 * base, rtol=1e-4, atol=1e-9)
     per_map = normalise_maps([base[0], louder[0]], "per_map")
-    shared = normalise_maps([base[0], louder[0]], "shared")
     assert per_map[0].max() == pytest.approx(1.0) and per_map[1].max() == pytest.approx(1.0)
-    assert shared[1].max() == pytest.approx(1.0) and shared[0].max() == pytest.approx(0.1, rel=1e-3)
+    # 'shared' compares like with like: each model by its own 99th percentile, so a model
+    # whose raw maps are 10 times larger does not blank the other one
+    shared = normalise_maps([base, louder], "shared")
+    np.testing.assert_allclose(shared[0], shared[1], rtol=1e-4, atol=1e-6)
+    assert shared[0].max() == pytest.approx(1.0)
+    assert (shared[0] >= 1.0).mean() == pytest.approx(0.01, abs=0.01)  # the top 1% clip to 1
 
 
 def test_targets_differ_and_a_negated_dimension_flips_the_evidence() -> None:
@@ -408,7 +412,7 @@ def test_default_checkpoints_by_stage_and_name(tmp_path) -> None:
 
 
 def test_bench_reports_the_named_metrics() -> None:
-    out = bench(argparse.Namespace(quick=True))
+    out = bench(BenchOptions(quick=True))
     for key in ("attention.stage1_ms_per_frame", "attention.stage2_ms_per_frame",
                 "attention.model_fwd_bwd_ms_per_frame", "attention.overhead_ratio"):
         assert out[key] > 0

@@ -42,7 +42,10 @@ def test_collect_play_writes_5hz_episodes_and_resumes(tmp_path, capsys) -> None:
     assert ep.num_steps == cfg.steps_per_episode // 5 == 60
     assert ep.frames.shape == (61, 128, 128, 3) and ep.seg.shape == (61, 128, 128)
     assert ep.meta["source_control_hz"] == 25.0 and ep.meta["downsample_factor"] == 5
-    assert 0.0 <= ep.meta["contact_share"] <= 1.0 and ep.meta["objects_moved"] >= 0
+    assert 0.0 <= ep.meta["contact_share"] <= 1.0
+    # the count is the number of named objects that moved, each an object of the scene
+    assert ep.meta["objects_moved"] == len(ep.meta["moved_objects"])
+    assert set(ep.meta["moved_objects"]) <= set(ep.meta["object_pos_end"])
     assert ep.meta["play_config"]["v_size"] == cfg.v_size
     # the 5 Hz actions move the EE the way the recorded states say (open-loop deltas)
     moved = ep.states[-1, :3] - ep.states[0, :3]  # closed loop on the commanded pose
@@ -105,7 +108,10 @@ def test_collect_expert_keeps_successes_and_resumes(tmp_path, capsys) -> None:
     assert "0 episodes written, 2 already on disk" in capsys.readouterr().out
     assert len(list_episodes(out)) == 2
     ledger = json.loads((out / collect.FAILED_LEDGER).read_text())
-    assert isinstance(ledger, dict)
+    # seed 0: the first two attempts succeed, so no attempt is recorded as failed and the
+    # stored episodes are attempts 0 and 1
+    assert ledger == {}
+    assert sorted(int(p.name.rsplit("-", 1)[1]) for p in eps) == [0, 1]
 
 
 def test_collect_other_task_demos_have_no_instruction(tmp_path) -> None:

@@ -30,6 +30,7 @@ from tap_core.sim import CATEGORIES, Perturbation, make_env
 from tap_core.sim.perturb import BASE_AZIMUTH, BASE_DISTANCE, BASE_ELEVATION, CAMERA_LOOK_AT
 from tap_core.store import LabelStore
 from tap_core.video import mp4_bytes
+from tests.conftest import require_or_skip
 
 PUMPKIN = "push_pumpkin_left"  # the shortest task (40 steps)
 TINY = dict(image_size=128, encoder_channels=(8, 8), feature_channels=8, token_grid=4,
@@ -262,15 +263,21 @@ def test_cli_evaluate_sweep(tmp_path) -> None:
     assert "Traceback" not in bad.stderr
 
 
-@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed "
-                    "(optional extra [ray]); the Ray executor is untested here")
 def test_ray_executor_matches_local(tmp_path) -> None:
+    """A real local Ray cluster (2 CPUs, no dashboard) runs the trials the local executor
+    runs; TAP_REQUIRE=ray makes a missing Ray a failure instead of a skip."""
+    if importlib.util.find_spec("ray") is None:
+        require_or_skip("ray", "ray is not installed (optional extra [ray]); the Ray executor "
+                               "is untested here")
     import ray
 
     cfg = _sweep_cfg(tmp_path / "ray", trials=1)
     (tmp_path / "ray").mkdir()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        rows = evaluate_with_ray(cfg, "local", progress=False)
+        assert ray.is_initialized() and ray.cluster_resources()["CPU"] == 2
+        rows = evaluate_with_ray(cfg, "local", progress=False)  # joins the cluster above
+        again = evaluate_with_ray(cfg, "local", progress=False)  # resumes: nothing new
     finally:
         ray.shutdown()
     local = run_sweep(_sweep_cfg(tmp_path), progress=False)
@@ -278,8 +285,6 @@ def test_ray_executor_matches_local(tmp_path) -> None:
     assert len(rows) == 2
     pd.testing.assert_series_equal(rows.sort_values(key)["success"].reset_index(drop=True),
                                    local.sort_values(key)["success"].reset_index(drop=True))
-    again = evaluate_with_ray(cfg, "local", progress=False)  # resumes: nothing new
-    ray.shutdown()
     assert list(again["id"].sort_values()) == list(rows["id"].sort_values())
 
 

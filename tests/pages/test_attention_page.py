@@ -173,3 +173,19 @@ def test_page_on_the_committed_fixtures(monkeypatch, tmp_path) -> None:
     assert len(at.get("image")) >= 5  # frame, three overlays, colour bar
     at.slider(key="frame").set_value(3).run()
     assert not at.exception and not at.error
+
+
+def test_defaults_are_stated_and_the_shared_scale_is_per_model(monkeypatch, tmp_path) -> None:
+    """Per-map scaling, the translation target and the post-FiLM layer by default, each with
+    its definition on the page; the shared option says what its scale means."""
+    at = run_page(monkeypatch, seed_workspace(tmp_path / "ws"))
+    no_errors(at)
+    assert at.radio(key="norm").value == "per_map"
+    assert at.selectbox(key="target").value == "translation_norm"
+    assert at.selectbox(key="layer").value == "feature_act"
+    captions = " ".join(c.value for c in at.caption)
+    assert "translation_norm" in captions and "after FiLM" in captions
+    assert "own maximum" in captions
+    at.radio(key="norm").set_value("shared").run()
+    no_errors(at)
+    assert "99th percentile over the episode" in " ".join(c.value for c in at.caption)

@@ -6,6 +6,7 @@ docs/screenshots/ (the README's) with TAP_SCREENSHOTS=1, so a test run leaves th
 from __future__ import annotations
 
 import ast
+import importlib.util
 import os
 import socket
 import subprocess
@@ -15,6 +16,8 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+
+from tests.conftest import require_or_skip
 
 REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = Path("/usr/bin/chromium")
@@ -76,9 +79,11 @@ def seeded_workspace(root: Path) -> Path:
 @pytest.fixture(scope="module")
 def app_url(tmp_path_factory):
     if not CHROMIUM.exists():
-        pytest.skip("headless Chromium missing: apt-get install chromium (Debian package)")
-    pytest.importorskip("playwright.sync_api", reason="pip install playwright (no browser "
-                        "download needed: the test uses /usr/bin/chromium)")
+        require_or_skip("browser", "headless Chromium missing: apt-get install chromium "
+                                   "(Debian package)")
+    if importlib.util.find_spec("playwright") is None:
+        require_or_skip("browser", "pip install playwright (no browser download needed: the "
+                                   "test uses /usr/bin/chromium)")
     root = seeded_workspace(tmp_path_factory.mktemp("browser") / "ws")
     port = free_port()
     env = {**os.environ, "TAP_WORKSPACE": str(root), "MUJOCO_GL": "egl"}

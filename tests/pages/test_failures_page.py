@@ -119,3 +119,51 @@ def test_merge_another_annotators_file(workspace, tmp_path):
     _button(at, "Merge this file").click().run()  # the same file again adds nothing
     assert any("Labels: 0 added, 1 already present" in s.value for s in at.success)
     assert [(lab.annotator, lab.subtype) for lab in store.labels(1)] == [("bob", "wrong_object")]
+
+
+def test_store_picker_lists_only_results_stores_and_writes_no_other_db(workspace, tmp_path):
+    import hashlib
+    import sqlite3
+
+    build_store(workspace)
+    LabelStore(f"sqlite:///{workspace / 'runs' / 'other.db'}").close()
+    foreign = workspace / "notes.db"
+    con = sqlite3.connect(foreign)
+    con.execute("CREATE TABLE notes (x)")
+    con.close()
+    digest = hashlib.sha256(foreign.read_bytes()).hexdigest()
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    assert not at.exception and not at.error
+    options = at.sidebar.selectbox[0].options
+    assert any(o.endswith("runs/other.db") for o in options)
+    assert not any(o.endswith("notes.db") for o in options)
+    assert hashlib.sha256(foreign.read_bytes()).hexdigest() == digest
+
+
+@pytest.mark.parametrize(("name", "data", "message"), [
+    ("bad.csv", b"uid,seed\nx,seven\n", "bad.csv, row 2, field 'seed'"),
+    ("bad.json", b'{"format": "tap-labels", "episodes": [3]}', "bad.json, episodes[0]"),
+    ("latin.csv", "uid,note\nx,caf\u00e9\n".encode("latin-1"), "latin.csv is not UTF-8"),
+])
+def test_bad_upload_is_a_named_error_and_merges_nothing(workspace, name, data, message):
+    from tap_core.failures import exchange as labels_io
+
+    store = build_store(workspace)
+    before = labels_io.export_json(store).split('"episodes"')[1]
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.file_uploader[0].set_value((name, data, "text/plain")).run()
+    _button(at, "Merge this file").click().run()
+    assert not at.exception
+    assert any(message in e.value for e in at.error), [e.value for e in at.error]
+    assert labels_io.export_json(store).split('"episodes"')[1] == before
+
+
+def test_mistyped_metadata_path_is_a_named_error(workspace):
+    build_store(workspace)
+    (workspace / "robot").mkdir()
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.text_input(key="video_folder").input("robot").run()
+    at.text_input(key="video_meta").input("robot/meta.csv").run()
+    _button(at, "Import videos").click().run()
+    assert not at.exception
+    assert any("meta.csv does not exist" in e.value for e in at.error)
