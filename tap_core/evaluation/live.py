@@ -264,6 +264,7 @@ def policy_choices(root: Path) -> tuple[dict[str, str], list[str], str | None]:
     choices: dict[str, str] = {c.rel: str(c.path) for c in found}
     defaults = {role: entry.rel for role, entry in default_checkpoints(Path(root), found).items()
                 if role in ("stage2", "bc") and entry is not None}
+    choices.update(_vla_choices(Path(root)))
     choices[expert] = EXPERT_PATH
     picks = [defaults.get("stage2"), defaults.get("bc")]
     spare = [c for c in choices if c not in picks and c != expert]
@@ -277,6 +278,15 @@ def policy_choices(root: Path) -> tuple[dict[str, str], list[str], str | None]:
                    "falling back to the scripted expert") + " as the default.")
     picks = [p or (spare.pop(0) if spare else expert) for p in picks]
     return choices, picks, note
+
+
+def _vla_choices(root: Path) -> dict[str, str]:
+    """Qwen2.5-VL FAST folders in the workspace: {folder relative to root: absolute spec}."""
+    # the policies package costs ~2 s to import: only the page's first listing pays for it
+    from tap_core.policies import discover
+
+    return {rel: f"qwen_fast:{root / spec.partition(':')[2]}" for rel, spec in discover(root)
+            if spec.startswith("qwen_fast:")}
 
 
 def model_names(labels: Sequence[str]) -> list[str]:

@@ -62,3 +62,15 @@ def test_tap_evaluate_refuses_an_unknown_kind_and_a_missing_folder(tmp_path, cap
     assert main(["evaluate", "--checkpoint", f"qwen_fast:{tmp_path}/missing",
                  "--tasks", PUMPKIN]) == 2
     assert "nothing at" in capsys.readouterr().err
+
+
+def test_the_perturbation_page_lists_vla_folders_of_the_workspace(tmp_path, monkeypatch):
+    from tap_core.evaluation.live import model_names, policy_choices
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    write_tiny_qwen(tmp_path / "models" / "tap-tiny")
+    choices, _, _ = policy_choices(tmp_path)
+    assert choices["models/tap-tiny"] == f"qwen_fast:{tmp_path / 'models' / 'tap-tiny'}"
+    assert model_names(["models/tap-tiny"]) == ["tap-tiny"]
+    agent = make_agent(choices["models/tap-tiny"])  # what a side-by-side run acts with
+    assert agent.policy.conditioning >= {"instruction"}
