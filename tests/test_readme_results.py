@@ -27,7 +27,9 @@ def test_readme_block_equals_report_markdown_on_the_fixtures():
     block = text.split(REPORT_BEGIN, 1)[1].split(REPORT_END, 1)[0].strip()
     df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
     assert block == report_markdown(df, FIXTURES / "paper").strip()
-    assert "28% of the 303 decided policy failures" in block  # unclear left out of the shares
+    fails = df[~df["success"].astype(bool) & (df["model"] != "expert")]
+    decided = fails["suggestion_category"].isin(["execution", "semantic"]).sum()
+    assert f"of the {decided} decided policy failures" in block  # unclear left out of shares
     assert "In all, 32 MB" not in text and "25% of the 334" not in text
 
 

@@ -12,15 +12,16 @@ import pytest
 import torch
 
 from tap_core import checkpoint
-from tap_core.data.trace import load_trace
+from tap_core.data.trace import load_trace, save_trace
 from tap_core.evaluation import replay as rp
 from tap_core.sim.overlays import Overlays
 from tap_core.store import LabelStore
 from tap_core.workspace import FIXTURES
 
-# fixture failures whose replay stays within 0.1 mm of the trace on this code and machine
+# fixture failures: their traces carry the actions, so replays drive them and stay on the trace
 MATCHING = (67, 168, 229)  # tap_stage2 carrot/background, tap_stage2 pumpkin, standard_bc carrot
-DIVERGING = 5  # tap_stage2 carrot/standard: departs from its trace at step 36 (rounding chaos)
+DIVERGING = 6  # tap_stage2 carrot/standard, its trace moved 5 mm from step 20 on (see below)
+DIVERGE_AT, DIVERGE_M = 20, 0.005
 SIZE = 192  # small enough to keep the tests quick; the page default (384) is checked in bench
 
 
@@ -38,6 +39,10 @@ def make_workspace(root: Path, ids=(*MATCHING, DIVERGING)) -> tuple[Path, dict[i
             rel = Path(ep["trace"]).with_suffix(suffix)
             (root / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(FIXTURES / rel, root / rel)
+    if DIVERGING in eps:  # what a changed physics would give: the trace and the sim part ways
+        trace = load_trace(root / eps[DIVERGING]["trace"])
+        trace.ee_pos[DIVERGE_AT:] += DIVERGE_M
+        save_trace(trace, root / eps[DIVERGING]["trace"])
     return root, eps
 
 
@@ -56,7 +61,7 @@ def test_fixture_episodes_replay_onto_their_traces(ws, replays) -> None:
     root, eps = ws
     for i, replay in replays.items():
         trace = load_trace(root / eps[i]["trace"])
-        assert replay.mode == "policy" and replay.max_deviation < rp.TOLERANCE_M
+        assert replay.mode == "stored actions" and replay.max_deviation < rp.TOLERANCE_M
         np.testing.assert_allclose(replay.ee_pos, trace.ee_pos, atol=rp.TOLERANCE_M)
         target = trace.objects("target")[0]
         np.testing.assert_allclose(replay.objects[target].pos[:, :2],
@@ -69,7 +74,8 @@ def test_fixture_episodes_replay_onto_their_traces(ws, replays) -> None:
 
 def test_a_diverging_replay_is_refused_with_the_step(ws) -> None:
     root, eps = ws
-    with pytest.raises(rp.ReplayMismatch, match=r"at step \d+ .* mm from the stored trace"):
+    with pytest.raises(rp.ReplayMismatch,
+                       match=rf"at step {DIVERGE_AT} the end effector is 5 mm from the stored"):
         rp.replay_episode(eps[DIVERGING], [root], 128)
 
 
@@ -81,7 +87,7 @@ def test_a_changed_checkpoint_raises_the_mismatch(tmp_path) -> None:
         for p in policy.parameters():
             p.add_(0.05 * torch.randn_like(p))
     checkpoint.save(policy, path)
-    with pytest.raises(rp.ReplayMismatch, match="checkpoint or the physics changed"):
+    with pytest.raises(rp.ReplayMismatch, match="the checkpoint changed"):
         rp.replay_episode(eps[67], [root], 128)
 
 
