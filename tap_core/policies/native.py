@@ -6,7 +6,7 @@
 
 Conditioning follows the checkpoint's stage: inverse_dynamics reads next_obs, behavior_cloning
 reads the instruction, an untrained policy either. Attribution hooks a spatial layer of phi
-(default `feature_layer`, the layer `tap_core.attention.gradcam` uses); its forward is the
+(default `feature_act`, the layer `tap_core.attention.gradcam` defaults to); its forward is the
 policy's own `forward` in normalised action space, exactly what that module's ActionScalar wraps.
 """
 
@@ -31,6 +31,8 @@ from tap_core.policies.base import (
     register_kind,
 )
 
+# phi's features after the instruction's FiLM and the GELU: what the attention page defaults to
+DEFAULT_LAYER = "feature_act"
 STAGE_CONDITIONING = {Stage.INVERSE_DYNAMICS: NEXT_OBS, Stage.BEHAVIOR_CLONING: INSTRUCTION}
 
 
@@ -102,7 +104,7 @@ class NativePolicy:
 
     # ------------------------------------------------------------------ attribution
     def attribution(self, layer: str | None = None) -> AttributionSpec:
-        name = (layer or "feature_layer").removeprefix("phi.")
+        name = (layer or DEFAULT_LAYER).removeprefix("phi.")
         allowed = spatial_layers(self.model)
         if name not in allowed:
             raise AnalysisError(f"unknown layer {layer!r}; allowed spatial layers of phi: "

@@ -16,6 +16,7 @@ from tap_core.errors import AnalysisError
 from tap_core.model import frames_to_tensor
 from tap_core.policies import NativePolicy
 from tap_core.policies.attribution import action_scalar, gradcam, parse_target
+from tap_core.policies.native import DEFAULT_LAYER
 
 CKPT = Path(__file__).resolve().parents[2] / "fixtures" / "checkpoints"
 TARGETS = ["action_direction", "translation_norm", "gripper", "dim:0", "-dim:5"]
@@ -46,7 +47,7 @@ def captum_reference(policy: NativePolicy, rgb, target, **g) -> np.ndarray:
     obs = frames_to_tensor(rgb)
     nxt = frames_to_tensor(g["next_obs"]) if "next_obs" in g else None
     ids = model.encode_instruction(g["instruction"]) if "instruction" in g else None
-    cam = LayerGradCam(Scalar(), model.phi.feature_layer).attribute(
+    cam = LayerGradCam(Scalar(), getattr(model.phi, DEFAULT_LAYER)).attribute(
         obs, additional_forward_args=(nxt, ids), relu_attributions=True)[: obs.shape[0]]
     cam = LayerAttribution.interpolate(cam, (128, 128), interpolate_mode="bilinear")
     return cam[:, 0].clamp_min(0.0).detach().numpy()
