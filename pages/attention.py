@@ -3,11 +3,13 @@ scene's segmentation, with sanity checks and figure export."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import streamlit as st
 
-from tap_core import checkpoint
+from tap_core import checkpoint, policies
 from tap_core.attention.figures import (
     attention_grid,
     attention_video,
@@ -61,7 +63,9 @@ TARGET_CHOICES = [*TARGETS, *(f"dim:{k}" for k in range(7))]
 # ----------------------------------------------------------------------------- cached loads
 @st.cache_resource(show_spinner=False, max_entries=16)
 def load_policy(path: str, mtime: float):
-    """A checkpoint, loaded once per file version."""
+    """A checkpoint (or a Qwen2.5-VL FAST folder), loaded once per file version."""
+    if Path(path).is_dir():
+        return policies.load_policy(f"qwen_fast:{path}")
     return checkpoint.load(path)
 
 
@@ -152,6 +156,8 @@ def pick_checkpoints(root) -> dict[str, CheckpointEntry]:
                 "`tap experiment`, or copy .safetensors + .json files into its `checkpoints/`.")
         st.stop()
     defaults = default_checkpoints(root, found)
+    found += [CheckpointEntry(Path(root) / rel, rel, "qwen_fast VLA")
+              for rel, spec in policies.discover(root) if spec.startswith("qwen_fast:")]
     missing = [COLUMNS[r] for r in ("stage1", "stage2") if defaults[r] is None]
     if missing:
         st.info(f"No fixtures' {' / '.join(missing)} checkpoint found in `checkpoints/` "
@@ -312,6 +318,10 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
     obs, nxt = frame_inputs(ep, idx)
     curves = []
     for role, entry in chosen.items():
+        if entry.path.is_dir():
+            st.info(f"{COLUMNS[role]}: the sanity checks re-initialise a native policy's "
+                    "weights; a VLA folder is left out.")
+            continue
         policy = load_policy(str(entry.path), mtime(entry.path))
         goal = ({"next_obs": nxt} if ROLES[role].goal == "next_obs"
                 else {"instruction": text})
@@ -408,9 +418,9 @@ def extra_rows(source: tuple) -> list[tuple[str, tuple]]:
 @st.fragment
 def interactive(root, chosen) -> None:
     """Everything a control changes: reruns alone, not the whole page."""
-    first = next(iter(chosen.values()))
-    policy = load_policy(str(first.path), mtime(first.path))
-    picked = pick_source(root, policy.cfg.image_size)
+    natives = [e for e in chosen.values() if not e.path.is_dir()]  # VLA folders: their own layer
+    policy = load_policy(str(natives[0].path), mtime(natives[0].path)) if natives else None
+    picked = pick_source(root, policy.cfg.image_size if policy else 224)
     if picked is None:
         return
     source, ep = picked
@@ -423,7 +433,7 @@ def interactive(root, chosen) -> None:
     text = st.text_input("Instruction (Stage 2 / BC)", default_text,
                          key=f"instr_{abs(hash(source[:-1] if source[0] == 'episode' else source))}",
                          help="type another instruction to see how Stage 2 attention moves")
-    cfg = pick_method(spatial_layers(policy))
+    cfg = pick_method(spatial_layers(policy) if policy else [AttentionConfig.layer])
     norm = st.radio("Colour scale", NORMALISATIONS, horizontal=True, key="norm",
                     index=NORMALISATIONS.index("per_map"),
                     format_func={"per_map": "per map",

@@ -3,6 +3,8 @@
 import streamlit as st
 
 from tap_core import inventory
+from tap_core.data.lerobot import import_lerobot
+from tap_core.errors import TapError
 from tap_core.workspace import workspace_dir
 
 st.title("TAP Workbench")
@@ -28,6 +30,23 @@ with right:
         st.info("No episodes yet. Collect some with `tap collect`.")
     else:
         st.dataframe(eps, hide_index=True, width="stretch")
+
+lerobot = inventory.lerobot_datasets(root)
+if lerobot:
+    st.subheader("LeRobot datasets to import")
+    st.caption("LeRobot v3.0 folders found in the workspace. Importing one writes its episodes to "
+               "`datasets/<name>`, where training, the Attention page and the failure queue "
+               "read them (the task string becomes the instruction).")
+    for folder in lerobot:
+        rel = folder.relative_to(root)
+        if st.button(f"Import `{rel}`", key=f"import:{rel}"):
+            with st.spinner(f"Importing {rel} ..."):
+                try:
+                    written = import_lerobot(folder, root / "datasets" / folder.name)
+                except TapError as err:
+                    st.error(str(err))
+                else:
+                    st.success(f"Imported {len(written)} episodes into `datasets/{folder.name}`.")
 
 st.subheader("Results stores")
 stores = inventory.results_stores(root)

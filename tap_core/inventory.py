@@ -94,3 +94,20 @@ def results_summary(store: Path) -> pd.DataFrame:
                                             partial=("partial", "mean")).reset_index()
     return out.assign(success=(100 * out.success).round(1), partial=(100 * out.partial).round(1)
                       ).rename(columns={"success": "success %", "partial": "partial %"})
+
+
+def lerobot_datasets(root: Path) -> list[Path]:
+    """LeRobot v3.0 dataset folders under `root` (a `meta/info.json` that says v3.0), not yet
+    imported into `root/datasets/<name>`."""
+    import json
+
+    found = []
+    for info in sorted(Path(root).rglob("meta/info.json")):
+        try:
+            version = json.loads(info.read_text()).get("codebase_version")
+        except (OSError, ValueError, AttributeError):
+            continue
+        folder = info.parent.parent
+        if version == "v3.0" and not (Path(root) / "datasets" / folder.name).exists():
+            found.append(folder)
+    return found

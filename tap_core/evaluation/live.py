@@ -21,7 +21,14 @@ from matplotlib.figure import Figure
 
 from tap_core.errors import ConfigError
 from tap_core.evaluation.grids import perturbation_fields
-from tap_core.evaluation.protocol import EXPERT, Job, _fingerprint, content_uid, model_name
+from tap_core.evaluation.protocol import (
+    EXPERT,
+    Job,
+    _fingerprint,
+    checkpoint_stamp,
+    content_uid,
+    model_name,
+)
 from tap_core.evaluation.rollout import PolicyAgent, make_agent, record, rollout
 from tap_core.evaluation.runner import _store_folder, release_gl
 from tap_core.model import Stage
@@ -107,7 +114,7 @@ _RUN_LOCK = threading.Lock()
 
 def _agent(path: str) -> Any:
     """An agent per checkpoint file version (the expert is rebuilt per reset anyway)."""
-    stamp = 0.0 if path == EXPERT else Path(path).with_suffix(".safetensors").stat().st_mtime
+    stamp = checkpoint_stamp(path)
     if (path, stamp) not in _LIVE_AGENTS:
         _LIVE_AGENTS[(path, stamp)] = make_agent(path)
     return _LIVE_AGENTS[(path, stamp)]

@@ -138,6 +138,17 @@ def _spec_files(kind: str, path: str) -> list[Path]:
     return sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else []
 
 
+def checkpoint_stamp(path: str) -> float:
+    """When what `path` names last changed (0 for the expert): a cache key for loaded agents."""
+    if path == EXPERT:
+        return 0.0
+    if not _is_spec(path):
+        return Path(path).with_suffix(".safetensors").stat().st_mtime
+    kind, _, rest = path.partition(":")
+    files = _spec_files(kind, rest.partition("?")[0])
+    return max((f.stat().st_mtime for f in files), default=0.0)
+
+
 def _fingerprint(path: str) -> str:
     if path == EXPERT:
         return EXPERT

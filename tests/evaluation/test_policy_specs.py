@@ -74,3 +74,17 @@ def test_the_perturbation_page_lists_vla_folders_of_the_workspace(tmp_path, monk
     assert model_names(["models/tap-tiny"]) == ["tap-tiny"]
     agent = make_agent(choices["models/tap-tiny"])  # what a side-by-side run acts with
     assert agent.policy.conditioning >= {"instruction"}
+
+
+def test_a_side_by_side_run_of_the_vla_stores_it_with_grad_cam(tmp_path, monkeypatch):
+    from tap_core.evaluation.live import run_policies
+    from tap_core.sim import Perturbation
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    folder = write_tiny_qwen(tmp_path / "models" / "tap-tiny")
+    runs = run_policies(PUMPKIN, 3, Perturbation(), {"vla": f"qwen_fast:{folder}"},
+                        store_url=f"sqlite:///{tmp_path / 'results.db'}")
+    (run,) = runs
+    assert run.rollout.actions.shape[1] == 7 and run.episode_id >= 1
+    assert run.maps is not None and run.maps.shape[0] == len(run.rollout.actions)
+    assert (run.maps >= 0).all()

@@ -189,3 +189,16 @@ def test_defaults_are_stated_and_the_shared_scale_is_per_model(monkeypatch, tmp_
     at.radio(key="norm").set_value("shared").run()
     no_errors(at)
     assert "99th percentile over the episode" in " ".join(c.value for c in at.caption)
+
+
+def test_a_qwen_vla_folder_in_the_workspace_is_a_column_of_the_page(monkeypatch, tmp_path):
+    from tap_core.policies.tiny import write_tiny_qwen
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    root = seed_workspace(tmp_path / "ws")
+    write_tiny_qwen(root / "models" / "tap-tiny")
+    at = run_page(monkeypatch, root)
+    assert "models/tap-tiny [qwen_fast VLA]" in at.selectbox(key="ckpt_stage2").options
+    at.selectbox(key="ckpt_stage2").set_value("models/tap-tiny").run()
+    no_errors(at)
+    assert len(at.get("image")) >= 5  # frame, three overlays (one of them the VLA's), colour bar

@@ -40,3 +40,27 @@ def test_only_tap_stores_are_listed_and_other_databases_are_not_touched(tmp_path
     assert inventory.results_stores(tmp_path) == [tmp_path / "results.db"]
     assert foreign.read_bytes() == before  # listing wrote nothing into the other database
     assert inventory.results_summary(tmp_path / "results.db").empty
+
+
+def test_a_lerobot_dataset_in_the_workspace_imports_with_one_click(monkeypatch, tmp_path):
+    import numpy as np
+
+    from tap_core.data.episode import list_episodes, read_episode
+    from tap_core.data.lerobot import export_lerobot
+    from tests.conftest import square_episode
+
+    root = tmp_path / "ws"
+    (root).mkdir()
+    (root / ".seeded").write_text("test\n")
+    rng = np.random.default_rng(0)
+    eps = [square_episode(rng, instruction="move the square", source="expert", task="square")
+           for _ in range(3)]
+    export_lerobot(eps, root / "incoming" / "my_robot", codec="h264")
+    at = run_app(monkeypatch, PAGE, root)
+    assert not at.exception
+    at.button(key="import:incoming/my_robot").click().run()
+    assert not at.exception and not at.error
+    assert "Imported 3 episodes" in " ".join(s.value for s in at.success)
+    back = [read_episode(p) for p in list_episodes(root / "datasets" / "my_robot")]
+    assert [b.instruction for b in back] == ["move the square"] * 3
+    np.testing.assert_array_equal(back[0].actions, eps[0].actions)
