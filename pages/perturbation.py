@@ -9,7 +9,7 @@ from functools import partial
 import pandas as pd
 import streamlit as st
 
-from tap_core.attention.gradcam import normalise_maps
+from tap_core.attention.gradcam import AttentionConfig, normalise_maps
 from tap_core.errors import TapError
 from tap_core.evaluation.grids import parse_sweep, sweep_dimensions
 from tap_core.evaluation.live import (
@@ -253,7 +253,8 @@ def _side_by_side_mp4(runs: list[PolicyRun]) -> bytes:
 def gradcam_panel(runs: list[PolicyRun]) -> None:
     """A frame slider over the rollout with each policy's Grad-CAM overlay (shared scale)."""
     with_maps = [r for r in runs if r.maps is not None and len(r.maps)]
-    st.markdown("**Grad-CAM over time** (phi.feature_layer, target action_direction)")
+    cfg = AttentionConfig()  # what rollout_maps computes
+    st.markdown(f"**Grad-CAM over time** (phi.{cfg.layer}, target {cfg.target})")
     if not with_maps:
         st.caption("No Grad-CAM: the scripted expert has no policy network to attribute.")
         return

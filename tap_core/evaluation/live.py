@@ -185,12 +185,14 @@ def _run_each(env, store, models: dict[str, str], task: str, seed: int, scenario
 
 
 def rollout_maps(policy: Any, frames: np.ndarray, instruction: str) -> np.ndarray:
-    """Raw Grad-CAM maps (T, H, W) of a BC policy on the frames it acted on."""
-    from tap_core.attention.gradcam import gradcam
+    """Raw Grad-CAM maps (T, H, W) of a BC policy on the frames it acted on, with the attention
+    page's default target and layer (AttentionConfig())."""
+    from tap_core.attention.gradcam import AttentionConfig, gradcam
     from tap_core.parallel import torch_threads
 
     with torch_threads(1):
-        return gradcam(policy, np.asarray(frames[:-1]), instruction=instruction)
+        return gradcam(policy, np.asarray(frames[:-1]), instruction=instruction,
+                       config=AttentionConfig())
 
 
 def side_by_side(frame_sets: Sequence[np.ndarray]) -> np.ndarray:

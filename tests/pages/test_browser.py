@@ -105,6 +105,13 @@ def app_url(tmp_path_factory):
             proc.kill()
 
 
+# per page, an element that appears once its slowest part is drawn
+READY = {
+    "attention": "[data-testid=stMain] [data-testid=stImage] >> nth=3",  # frame + 3 overlays
+    "failures": "[data-testid=stMain] video",  # the replay (or the stored video)
+}
+
+
 def running(page) -> bool:
     """True while Streamlit's status widget says a script run is in progress."""
     return bool(page.evaluate(
@@ -152,15 +159,33 @@ def test_every_page_opens_without_an_exception(app_url, tmp_path) -> None:
             assert links.count() == len(pages), f"{links.count()} sidebar links for {len(pages)}"
             for script, title, _icon in pages:
                 links.filter(has_text=title).first.click()
-                wait_idle(page)
+                page.wait_for_timeout(1000)  # the run starts after the click is sent
+                wait_idle(page, timeout_s=90)
                 page.wait_for_selector("[data-testid=stMain]", timeout=30_000)
+                ready = READY.get(Path(script).stem)
+                if ready:  # what the page draws last: wait for it, then for the run to end
+                    page.locator(ready).first.wait_for(timeout=90_000)
+                    wait_idle(page, timeout_s=90)
                 shot = shots / f"{Path(script).stem}.png"
                 screenshot(page, shot)
                 boxes = page.locator("[data-testid=stException]")
                 if boxes.count():
                     failures.append(f"{script}: {boxes.first.inner_text()[:400]}")
                 assert shot.stat().st_size > 1000
+            run_two_policies(page, shots / "perturbation_run.png")
         finally:
             browser.close()
     assert not failures, "\n".join(failures)
 
+
+def run_two_policies(page, shot: Path) -> None:
+    """On the perturbation page, run the two default policies: both replays, from both cameras,
+    must show."""
+    page.locator("[data-testid=stSidebarNavLink]").filter(has_text="Perturbation").first.click()
+    page.wait_for_timeout(1000)
+    wait_idle(page, timeout_s=90)
+    page.get_by_role("button", name="Run", exact=True).click()
+    page.locator("[data-testid=stMain] video >> nth=3").wait_for(timeout=120_000)
+    wait_idle(page, timeout_s=120)
+    assert not page.locator("[data-testid=stException]").count()
+    screenshot(page, shot)
