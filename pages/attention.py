@@ -32,9 +32,9 @@ from tap_core.attention.gradcam import (
     frame_inputs,
     gradcam,
     normalise_maps,
+    parse_target,
     percentile_scale,
     spatial_layers,
-    target_dim,
 )
 from tap_core.attention.regions import (
     chance_levels,
@@ -217,7 +217,7 @@ def pick_method(layers: list[str]) -> AttentionConfig:
                         help="\n\n".join(f"**{k}**: {v}" for k, v in LAYER_DEFINITIONS.items()))
     smooth = int(d.number_input("SmoothGrad samples", 0, 32, 0, key="smoothgrad",
                                 help="0: off; otherwise the map is averaged over noisy copies"))
-    st.caption(f"**Target** {target}: {TARGET_DEFINITIONS[target_dim(target)[0]]}. "
+    st.caption(f"**Target** {target}: {TARGET_DEFINITIONS[parse_target(target)[0]]}. "
                f"**Layer** {layer}: {LAYER_DEFINITIONS.get(layer.split('.')[0], '')}.")
     return AttentionConfig(target=target, method=method, layer=layer, smoothgrad_samples=smooth)
 

@@ -81,6 +81,9 @@ labels_table = sa.Table(
     sa.Column("created_at", sa.String(32), nullable=False),
 )
 
+# a label row as stores exchange it (export, import, merge)
+LABEL_FIELDS = ("uid", "annotator", "role", "kind", "category", "subtype", "onset_frame",
+                "confidence", "note", "created_at")
 EPISODE_FIELDS = (
     "model",
     "checkpoint",
@@ -495,21 +498,7 @@ class LabelStore:
         False (and nothing written) when that uid is already stored."""
         if label.get("kind", "label") == "label":
             failures.validate(label["category"], label.get("subtype"))
-        row = {
-            k: label.get(k)
-            for k in (
-                "uid",
-                "annotator",
-                "role",
-                "kind",
-                "category",
-                "subtype",
-                "onset_frame",
-                "confidence",
-                "note",
-                "created_at",
-            )
-        }
+        row = {k: label.get(k) for k in LABEL_FIELDS}
         row["note"] = row["note"] or ""
         row["role"] = row["role"] or "annotator"
         row["kind"] = row["kind"] or "label"

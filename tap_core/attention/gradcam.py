@@ -14,7 +14,6 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -30,12 +29,10 @@ from torch import nn
 from tap_core.data.episode import Episode
 from tap_core.errors import AnalysisError
 from tap_core.model import ACTION_DIM, Stage, TapConfig, TapPolicy, frames_to_tensor
+from tap_core.policies import NativePolicy, Policy, attribution
+from tap_core.policies.attribution import parse_target
 
-if TYPE_CHECKING:  # annotations only
-    from tap_core.policies import Policy
-
-TARGETS = ("action_direction", "translation_norm", "gripper")  # plus "dim:k" / "-dim:k"
-
+TARGETS = attribution.TARGETS  # plus "dim:k" / "-dim:k" (parse_target)
 
 # What each target explains, shown beside the control and printed on every exported figure.
 TARGET_DEFINITIONS = {
@@ -110,7 +107,7 @@ class AttentionConfig:
     seed: int = 0  # seeds the SmoothGrad noise
 
     def __post_init__(self) -> None:
-        target_dim(self.target)  # validates
+        parse_target(self.target)  # validates
         if self.method not in METHODS:
             raise AnalysisError(f"unknown method {self.method!r}; allowed: {', '.join(METHODS)}")
         if self.action_space not in ACTION_SPACES:
@@ -126,24 +123,6 @@ class AttentionConfig:
             raise AnalysisError(f"smoothgrad_sigma must be in [0, 1], got {self.smoothgrad_sigma}")
 
 
-def target_dim(target: str) -> tuple[str, int | None, float]:
-    """Parse a target name into (kind, action dimension, sign); raise on anything else."""
-    if target in TARGETS:
-        return target, None, 1.0
-    sign, body = (-1.0, target[1:]) if target.startswith("-") else (1.0, target)
-    if body.startswith("dim:"):
-        try:
-            dim = int(body[4:])
-        except ValueError:
-            dim = -1
-        if 0 <= dim < ACTION_DIM:
-            return "dim", dim, sign
-    raise AnalysisError(
-        f"unknown target {target!r}; allowed: {', '.join(TARGETS)}, 'dim:k' or '-dim:k' with "
-        f"k in 0..{ACTION_DIM - 1} (a signed action dimension)"
-    )
-
-
 # ----------------------------------------------------------------------------- the scalar
 class ActionScalar(nn.Module):
     """The policy followed by one scalar per example: what the attribution explains."""
@@ -151,7 +130,7 @@ class ActionScalar(nn.Module):
     def __init__(self, policy: TapPolicy, target: str, action_space: str = "normalised"):
         super().__init__()
         self.policy = policy
-        self.kind, self.dim, self.sign = target_dim(target)
+        self.kind, self.dim, self.sign = parse_target(target)
         self.env_units = action_space == "env"
 
     def forward(
@@ -274,21 +253,17 @@ def gradcam(
 
 
 def _is_native(policy) -> bool:
-    from tap_core.policies import NativePolicy  # heavy package: only needed for adapters
-
     return isinstance(policy, NativePolicy)
 
 
 def _adapter_gradcam(policy, obs, next_obs, instruction, cfg: AttentionConfig) -> np.ndarray:
     """Grad-CAM through the Policy interface, at the layer the adapter names (a VLA's vision
     tower, a user's own module): what any policy behind tap_core.policies gets."""
-    from tap_core.policies.attribution import gradcam as interface_gradcam
-
     if cfg.method != "gradcam" or cfg.smoothgrad_samples:
         raise AnalysisError(f"{cfg.method} (and SmoothGrad) need a native TAP policy; "
                             f"{getattr(policy, 'name', 'this policy')} supports Grad-CAM")
     texts = [instruction] * len(obs) if isinstance(instruction, str) else instruction
-    return interface_gradcam(policy, _uint8(obs), instruction=texts,
+    return attribution.gradcam(policy, _uint8(obs), instruction=texts,
                              next_obs=None if next_obs is None else _uint8(next_obs),
                              target=cfg.target, action_space=cfg.action_space,
                              batch_size=cfg.batch_size)
@@ -392,7 +367,7 @@ def normalise_maps(maps: Sequence[np.ndarray], mode: str = "per_map",
 def describe_attention(config: AttentionConfig, normalisation: str) -> str:
     """One caption line: method, layer, target and colour scale, with their definitions (each
     exported figure carries it so that a reader knows what the map explains)."""
-    kind = target_dim(config.target)[0]
+    kind = parse_target(config.target)[0]
     layer = config.layer.removeprefix("phi.")
     layer_text = LAYER_DEFINITIONS.get(layer.split(".")[0], "a spatial layer of phi")
     return (f"{METHOD_LABELS[config.method]} at phi.{layer} ({layer_text}); target "

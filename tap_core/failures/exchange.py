@@ -23,6 +23,7 @@ import sqlalchemy as sa
 from tap_core.errors import LabelStoreError
 from tap_core.store import (
     EPISODE_FIELDS,
+    LABEL_FIELDS,
     ROLES,
     SCHEMA_VERSION,
     SOURCES,
@@ -40,18 +41,7 @@ EPISODE_EXPORT = (
     *(f for f in EPISODE_FIELDS if f not in ("uid", "source", "created_at")),
     "created_at",
 )
-LABEL_EXPORT = (
-    "uid",
-    "annotator",
-    "role",
-    "kind",
-    "category",
-    "subtype",
-    "onset_frame",
-    "confidence",
-    "note",
-    "created_at",
-)
+LABEL_EXPORT = LABEL_FIELDS
 LABEL_FIELDS_CSV = ("category", "subtype", "onset_frame", "confidence", "note", "created_at", "uid")
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov")
 

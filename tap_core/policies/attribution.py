@@ -28,9 +28,9 @@ import torch
 import torch.nn.functional as F
 
 from tap_core.errors import AnalysisError
+from tap_core.model import ACTION_DIM
 from tap_core.policies.base import ACTION_SPACES, AttributionSpec, Policy
 
-ACTION_DIM = 7
 TARGETS = ("action_direction", "translation_norm", "gripper")  # plus "dim:k" / "-dim:k"
 _EPS = 1e-12
 
