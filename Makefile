@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: app test install lint
+.PHONY: app test install lint lerobot-compat
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -26,8 +26,16 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 # ruff, the layer contract (lint-imports: a new import cycle or upward import fails), then
-# pytest; -rs prints every skipped test with its reason.
+# pytest; -rs prints every skipped test with its reason. The real-browser test runs in a
+# pytest process of its own: it drives a Streamlit server and Chromium for about a minute, and
+# after the rest of the suite in one process it stalled here.
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/lint-imports
-	$(VENV)/bin/python -m pytest -q -rs
+	$(VENV)/bin/python -m pytest -q -rs --ignore=tests/pages/test_browser.py
+	$(VENV)/bin/python -m pytest -q -rs --timeout=300 tests/pages/test_browser.py
+
+# A Python 3.12 venv with lerobot==0.6.1 outside the repository (LeRobot cannot share this
+# project's venv); with it, `make test` checks that LeRobot reads our exports and we read its.
+lerobot-compat:
+	bash scripts/lerobot_compat.sh --build-only

@@ -22,9 +22,18 @@ VENV = Path(os.environ.get("LEROBOT_VENV")
             or Path.home() / ".cache" / "tap-workbench" / "lerobot-venv")
 PYTHON = VENV / "bin" / "python"
 
+def _lerobot_ready() -> bool:
+    """A venv whose Python imports lerobot (a half-built one does not count)."""
+    if not PYTHON.is_file():
+        return False
+    probe = subprocess.run([str(PYTHON), "-c", "import lerobot.datasets.lerobot_dataset"],
+                           capture_output=True, timeout=120)
+    return probe.returncode == 0
+
+
 pytestmark = pytest.mark.skipif(
-    not PYTHON.is_file(),
-    reason=f"no LeRobot venv at {VENV}: build it with `bash scripts/lerobot_compat.sh` "
+    not _lerobot_ready(),
+    reason=f"no working LeRobot venv at {VENV}: build it with `make lerobot-compat` "
            "(or set LEROBOT_VENV)")
 
 READ_SCRIPT = textwrap.dedent("""
