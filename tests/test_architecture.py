@@ -85,3 +85,14 @@ def _defined(name: str) -> list[str]:
 def test_one_copy_of_the_shared_helpers():
     assert _defined("figure_bytes") == ["plotting.py"]
     assert _defined("record_episode") == ["data/record.py"]
+
+
+def test_benchmark_code_only_in_the_bench_package():
+    offenders = []
+    for path in PACKAGE.rglob("*.py"):
+        if path.parent.name == "bench":
+            continue
+        tree = ast.parse(path.read_text())
+        offenders += [f"{path.relative_to(PACKAGE)}:{n.name}" for n in tree.body
+                      if isinstance(n, ast.FunctionDef) and n.name.startswith("bench")]
+    assert offenders == []

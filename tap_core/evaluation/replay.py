@@ -569,54 +569,6 @@ def recording_file(named: Sequence[tuple[str, dict[str, Any]]], roots: Sequence[
 
 
 # ----------------------------------------------------------------------------- bench
-BENCH_EPISODE = 67  # a fixture failure (tap_stage2, carrot on plate, 60 steps) that replays
-
-
-def bench_replay(episode_id: int = BENCH_EPISODE) -> dict[str, float]:
-    """`replay.s_per_episode_384`: simulate plus render one 60-step fixture failure at 384 px
-    from both cameras, checked against its trace (the plain frames: no segmentation);
-    `replay.render_fps_384`: camera frames rendered per second. Also the parts: simulation,
-    rendering, H.264 encoding of both MP4s, and the episode with segmentation (what the
-    target-outline overlay needs)."""
-    import shutil
-    import tempfile
-
-    from tap_core.store import LabelStore
-    from tap_core.workspace import FIXTURES
-
-    with tempfile.TemporaryDirectory() as tmp:  # a copy: opening a store may write to it
-        shutil.copy2(FIXTURES / "results.db", Path(tmp) / "results.db")
-        store = LabelStore(f"sqlite:///{Path(tmp) / 'results.db'}")
-        try:
-            episode = store.episode(episode_id)
-        finally:
-            store.close()
-    src = replay_source(episode, [FIXTURES])
-    _agent(src.checkpoint)  # load the checkpoint outside the timing, as a page would
-    t0 = time.perf_counter()
-    replay = simulate(src, ReplayConfig(size=DEFAULT_SIZE, segmentation=False))
-    total = time.perf_counter() - t0
-    key = (str(episode["uid"]), DEFAULT_SIZE, False)
-    with _LOCK:
-        _RECENT[key] = replay
-    t1 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
-        replay_videos(episode, [FIXTURES], cache_dir=Path(tmp))
-    encode = time.perf_counter() - t1
-    with _LOCK:
-        _RECENT.pop(key, None)
-    t2 = time.perf_counter()
-    simulate(src, ReplayConfig(size=DEFAULT_SIZE, segmentation=True))
-    with_seg = time.perf_counter() - t2
-    frames = sum(len(f) for f in replay.frames.values())
-    return {
-        "replay.s_per_episode_384": round(total, 3),
-        "replay.render_fps_384": round(frames / replay.timings["render_s"], 1),
-        "replay.simulate_s_384": round(replay.timings["simulate_s"], 3),
-        "replay.render_s_384": round(replay.timings["render_s"], 3),
-        "replay.encode_s_384": round(encode, 3),
-        "replay.s_per_episode_384_seg": round(with_seg, 3),
-    }
 
 
 def episode_roots(store: Any) -> list[Path]:
@@ -629,7 +581,7 @@ def episode_roots(store: Any) -> list[Path]:
 __all__ = [
     "CAMERAS", "CLOSEUP", "DEFAULT_SIZE", "MAX_SIZE", "MIN_SIZE", "POLICY_CAMERA",
     "NotReplayable", "Overlays", "Replay", "ReplayConfig", "ReplayError", "ReplayMismatch",
-    "bench_replay", "check_size", "compose", "episode_roots", "recording_bytes",
+    "check_size", "compose", "episode_roots", "recording_bytes",
     "recording_file", "replay_episode", "replay_source", "replay_videos", "simulate",
     "video_paths",
 ]

@@ -13,7 +13,6 @@ import pytest
 from tap_core.data.episode import Episode, read_episode
 from tap_core.data.lerobot import (
     available_video_codecs,
-    bench_import,
     export_lerobot,
     import_lerobot,
     read_lerobot_info,
@@ -245,5 +244,7 @@ def test_export_refuses_bad_input(sim_episodes, tmp_path):
 
 
 def test_bench_import(tmp_path):
+    from tap_core.bench.lerobot import bench_import
+
     fps = bench_import(tmp_path, episodes=2, steps=10, size=64)
     assert fps > 0

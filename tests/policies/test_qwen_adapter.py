@@ -187,7 +187,7 @@ def test_attribution_and_loading_errors(policy, folder, tmp_path):
 
 
 def test_bench_helper(folder):
-    from tap_core.policies.bench import bench_qwen_tiny
+    from tap_core.bench.adapters import bench_qwen_tiny
 
     out = bench_qwen_tiny(rounds=1, folder=folder)
     for key in ("adapter.qwen_tiny_ms_per_action", "adapter.qwen_tiny_gradcam_ms",
