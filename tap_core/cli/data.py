@@ -6,13 +6,14 @@ training, the attention page and the failure queue read them."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
 import tyro
 
 from tap_core.cli._tyro import parse_subcommand
+from tap_core.errors import ConfigError
 
 
 @dataclass
@@ -39,20 +40,52 @@ class ImportLerobotArgs:
 
 @dataclass
 class ExportLerobotArgs:
-    """Write workbench episode folders as one LeRobot v3.0 dataset."""
+    """Write workbench episode folders, or a results store's evaluation rollouts (replayed, with
+    their failure labels as episode columns), as one LeRobot v3.0 dataset."""
 
-    episodes: list[Path]  # episode roots (folders holding episodes/)
     out: Path  # the dataset folder to create
+    episodes: list[Path] = field(default_factory=list)  # episode roots (folders with episodes/)
+    store: str | None = None  # or: export this results store's rollouts (SQLAlchemy URL)
+    failures_only: bool = False  # with --store: only the failed rollouts
     codec: Literal["auto", "libsvtav1", "h264"] = "auto"  # auto: AV1 when PyAV has it
     overwrite: bool = False  # replace an existing dataset at `out`
 
     def run(self) -> int:
+        if bool(self.episodes) == bool(self.store):
+            raise ConfigError("give either --episodes ROOT... or --store URL")
+        return self._rollouts() if self.store else self._episodes()
+
+    def _episodes(self) -> int:
         from tap_core.data.episode import list_episodes, read_episode
         from tap_core.data.lerobot import export_lerobot
 
         eps = [read_episode(p) for root in self.episodes for p in list_episodes(root)]
         export_lerobot(eps, self.out, codec=self.codec, overwrite=self.overwrite)
         print(f"wrote {len(eps)} episodes to {self.out}")
+        return 0
+
+    def _rollouts(self) -> int:
+        from tqdm import tqdm
+
+        from tap_core.evaluation.lerobot_export import export_rollouts
+        from tap_core.evaluation.replay import episode_roots
+        from tap_core.store import LabelStore
+
+        store = LabelStore(self.store, read_only=True)
+        try:
+            with tqdm(desc="replaying", unit="episode") as bar:
+                def progress(done: int, total: int) -> None:
+                    bar.total = total
+                    bar.update(done - bar.n)
+
+                _, skipped = export_rollouts(store, episode_roots(store), self.out,
+                                             failures_only=self.failures_only,
+                                             overwrite=self.overwrite, progress=progress)
+        finally:
+            store.close()
+        for ep_id, why in skipped[:5]:
+            print(f"left out episode {ep_id}: {why}")
+        print(f"wrote the rollouts to {self.out} ({len(skipped)} left out)")
         return 0
 
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from tap_core.errors import DataError
 
-SOURCES = ("play", "expert", "other_task")
+SOURCES = ("play", "expert", "other_task", "rollout")  # rollout: a policy's, replayed
 ARRAYS = ("frames", "actions", "states", "seg")
 EPISODES_DIR = "episodes"
 FORMAT_VERSION = 1

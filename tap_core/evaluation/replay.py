@@ -116,6 +116,8 @@ class Replay:
     mode: str  # "policy" (closed loop) or "stored actions" (checked against the policy)
     max_deviation: float  # largest EE / object deviation from the trace, m
     timings: dict[str, float] = field(default_factory=dict)  # seconds: simulate, render
+    observations: np.ndarray | None = None  # (T+1, H, W, 3) what the policy saw (128 px)
+    states: np.ndarray | None = None  # (T+1, S) proprio state
 
     @property
     def num_frames(self) -> int:
@@ -374,7 +376,8 @@ def _assemble(src: ReplaySource, cfg: ReplayConfig, env: Any, shots: _Shots, rec
     segs = {c: np.stack(v) if cfg.segmentation else None for c, v in shots.segs.items()}
     return Replay(src.uid, cfg.size, frames, segs, shots.views, np.array(rec.actions, float),
                   np.array(shots.ee), np.array(shots.opening), _tracks(env, shots),
-                  float(env.cfg.control_hz), mode, worst)
+                  float(env.cfg.control_hz), mode, worst,
+                  observations=np.stack(rec.frames), states=np.stack(rec.states))
 
 
 # ----------------------------------------------------------------------------- frames
