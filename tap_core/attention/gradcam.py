@@ -233,7 +233,7 @@ def gradcam(
     layer and SmoothGrad option come from `config` (default: Grad-CAM at phi.feature_layer);
     `target` overrides config.target when config is not given."""
     cfg = config or AttentionConfig(target=target)
-    policy = getattr(policy, "model", policy) if _is_native(policy) else policy
+    policy = policy.model if isinstance(policy, NativePolicy) else policy
     if not isinstance(policy, TapPolicy):
         return _adapter_gradcam(policy, obs, next_obs, instruction, cfg)
     layer = resolve_layer(policy, cfg.layer)
@@ -250,10 +250,6 @@ def gradcam(
     finally:
         policy.train(was_training)
     return np.concatenate(chunks).astype(np.float32)
-
-
-def _is_native(policy) -> bool:
-    return isinstance(policy, NativePolicy)
 
 
 def _adapter_gradcam(policy, obs, next_obs, instruction, cfg: AttentionConfig) -> np.ndarray:

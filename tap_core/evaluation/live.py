@@ -25,11 +25,10 @@ from tap_core.evaluation.protocol import (
     EXPERT,
     Job,
     _fingerprint,
-    checkpoint_stamp,
     content_uid,
     model_name,
 )
-from tap_core.evaluation.rollout import PolicyAgent, make_agent, record, rollout
+from tap_core.evaluation.rollout import PolicyAgent, cached_agent, record, rollout
 from tap_core.evaluation.runner import _store_folder, release_gl
 from tap_core.model import Stage
 
@@ -106,18 +105,11 @@ class PolicyRun:
 EXPERT_PATH = EXPERT
 
 
-_LIVE_AGENTS: dict[tuple[str, float], Any] = {}
 
 
 _RUN_LOCK = threading.Lock()
 
 
-def _agent(path: str) -> Any:
-    """An agent per checkpoint file version (the expert is rebuilt per reset anyway)."""
-    stamp = checkpoint_stamp(path)
-    if (path, stamp) not in _LIVE_AGENTS:
-        _LIVE_AGENTS[(path, stamp)] = make_agent(path)
-    return _LIVE_AGENTS[(path, stamp)]
 
 
 def run_uid(name: str, checkpoint: str, task: str, scenario: str, seed: int,
@@ -165,7 +157,7 @@ def _run_each(env, store, models: dict[str, str], task: str, seed: int, scenario
     """Each model's rollout from reset(seed), recorded and stored (see run_policies)."""
     runs = []
     for name, path in models.items():
-        agent = _agent(path)
+        agent = cached_agent(path)
         native = getattr(getattr(agent, "policy", None), "model", None)  # a NativePolicy's net
         size = getattr(getattr(native, "cfg", None), "image_size", env.cfg.image_size)
         if size != env.cfg.image_size:  # adapters resize frames themselves

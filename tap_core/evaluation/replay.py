@@ -33,6 +33,7 @@ import numpy as np
 from tap_core.data.record import record_episode
 from tap_core.errors import AnalysisError, TapError
 from tap_core.evaluation.protocol import EXPERT
+from tap_core.evaluation.rollout import cached_agent
 from tap_core.sim.overlays import FrameFacts, Overlays, draw
 from tap_core.sim.views import CAMERAS, CLOSEUP, POLICY_CAMERA, CloseupCamera, View
 
@@ -181,18 +182,8 @@ def replay_source(episode: dict[str, Any], roots: Sequence[Path]) -> ReplaySourc
 
 
 # ----------------------------------------------------------------------------- agents
-_AGENTS: dict[tuple[str, float], Any] = {}
 
 
-def _agent(path: str) -> Any:
-    """The acting agent of a checkpoint (cached per file version)."""
-    from tap_core.evaluation.rollout import make_agent
-
-    stamp = 0.0 if path == EXPERT else Path(path).stat().st_mtime
-    if (path, stamp) not in _AGENTS:
-        _AGENTS.clear()  # one at a time: a page replays one checkpoint after another
-        _AGENTS[(path, stamp)] = make_agent(path)
-    return _AGENTS[(path, stamp)]
 
 
 class CheckedActions:
@@ -321,7 +312,7 @@ def _tracks(env: Any, shots: _Shots) -> dict[str, ObjectTrack]:
 
 
 def _acting_agent(src: ReplaySource, cfg: ReplayConfig, name: str) -> tuple[Any, str]:
-    agent = _agent(src.checkpoint)
+    agent = cached_agent(src.checkpoint)
     if src.trace.actions is None:  # a version-1 trace: closed loop, checked step by step
         return agent, "policy"
     return CheckedActions(agent, src.trace.actions, cfg.action_tolerance, name), "stored actions"

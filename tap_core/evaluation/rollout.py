@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +14,7 @@ import numpy as np
 
 from tap_core.data.record import record_episode
 from tap_core.errors import ConfigError
-from tap_core.evaluation.protocol import EXPERT, Job
+from tap_core.evaluation.protocol import EXPERT, Job, checkpoint_stamp
 
 
 # ----------------------------------------------------------------------------- agents
@@ -50,6 +51,22 @@ class ExpertAgent:
 
     def act(self, obs) -> np.ndarray:
         return self.expert.act(obs)
+
+
+_CACHED: OrderedDict[tuple[str, float], Any] = OrderedDict()
+KEEP_AGENTS = 2  # a side-by-side run holds two; a 3B VLA is several GB each
+
+
+def cached_agent(path: str):
+    """`make_agent(path)`, kept per file version (`checkpoint_stamp`) for the pages' repeated
+    runs and replays; the least recently used beyond KEEP_AGENTS is dropped."""
+    key = (path, checkpoint_stamp(path))
+    if key not in _CACHED:
+        _CACHED[key] = make_agent(path)
+        while len(_CACHED) > KEEP_AGENTS:
+            _CACHED.popitem(last=False)
+    _CACHED.move_to_end(key)
+    return _CACHED[key]
 
 
 def make_agent(path: str):
