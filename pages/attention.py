@@ -49,8 +49,11 @@ from tap_core.checkpoint import ROLES, CheckpointEntry, default_checkpoints, fin
 from tap_core.data.episode import Episode, list_episodes, read_episode, read_meta
 from tap_core.data.record import record_episode
 from tap_core.errors import TapError
+from tap_core.evaluation.protocol import checkpoint_stamp
+from tap_core.model import TapPolicy
 from tap_core.parallel import torch_threads
 from tap_core.plotting import CMAP, FORMATS, figure_bytes, overlay
+from tap_core.policies.base import SPEC_HELP
 from tap_core.sim import CATEGORIES
 from tap_core.workspace import workspace_dir
 
@@ -61,12 +64,24 @@ TARGET_CHOICES = [*TARGETS, *(f"dim:{k}" for k in range(7))]
 
 
 # ----------------------------------------------------------------------------- cached loads
+SPEC_STAGE = "policy spec"  # a CheckpointEntry the user named by KIND:PATH (its rel)
+
+
 @st.cache_resource(show_spinner=False, max_entries=16)
 def load_policy(path: str, mtime: float):
-    """A checkpoint (or a Qwen2.5-VL FAST folder), loaded once per file version."""
+    """A checkpoint, a Qwen2.5-VL FAST folder or a policy spec, loaded once per version."""
+    if policies.is_spec(path):
+        return policies.load_policy(path)
     if Path(path).is_dir():
         return policies.load_policy(f"qwen_fast:{path}")
     return checkpoint.load(path)
+
+
+def ref(entry: CheckpointEntry) -> tuple[str, float]:
+    """(what load_policy takes, its version stamp) of a picked entry."""
+    if entry.stage == SPEC_STAGE:
+        return entry.rel, checkpoint_stamp(entry.rel)
+    return str(entry.path), mtime(entry.path)
 
 
 @st.cache_resource(show_spinner=False, max_entries=64)
@@ -138,7 +153,7 @@ def mtime(path) -> float:
 
 def signature(chosen, cfg: AttentionConfig, *extra) -> str:
     """What a stored result was computed from: shown again only while it still matches."""
-    return repr((sorted((r, e.rel, mtime(e.path)) for r, e in chosen.items()), vars(cfg), extra))
+    return repr((sorted((r, *ref(e)) for r, e in chosen.items()), vars(cfg), extra))
 
 
 def fresh(key: str, sig: str):
@@ -158,6 +173,17 @@ def pick_checkpoints(root) -> dict[str, CheckpointEntry]:
     defaults = default_checkpoints(root, found)
     found += [CheckpointEntry(Path(root) / rel, rel, "qwen_fast VLA")
               for rel, spec in policies.discover(root) if spec.startswith("qwen_fast:")]
+    own = st.text_input("Your own policy (optional)", key="own_policy_spec",
+                        placeholder="callable:my_pkg.policies:load@/path/to/weights",
+                        help=f"Add any policy to the pickers below: {SPEC_HELP}. A "
+                        "policy whose attribution() names a layer gets Grad-CAM, region masses "
+                        "and sanity checks like the native ones.").strip()
+    if own:
+        try:
+            policies.parse_spec(own)
+            found.append(CheckpointEntry(Path(own), own, SPEC_STAGE))
+        except TapError as err:
+            st.error(str(err))
     missing = [COLUMNS[r] for r in ("stage1", "stage2") if defaults[r] is None]
     if missing:
         st.info(f"No fixtures' {' / '.join(missing)} checkpoint found in `checkpoints/` "
@@ -229,15 +255,15 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
     maps: dict[str, np.ndarray] = {}
     for role, entry in chosen.items():
         try:
-            maps[role] = compute_map(role, str(entry.path), mtime(entry.path), source, frame,
-                                     text, tuple(vars(cfg).values()))
+            maps[role] = compute_map(role, *ref(entry), source, frame, text,
+                                     tuple(vars(cfg).values()))
         except TapError as err:
             st.error(f"{COLUMNS[role]}: {err}")
     image = np.asarray(ep.frames[frame])
     cols = st.columns(1 + len(chosen))
     cols[0].image(image, caption=f"frame {frame}", width="stretch")
-    scales = [episode_scale(r, str(chosen[r].path), mtime(chosen[r].path), source, text,
-                            tuple(vars(cfg).values())) for r in maps] if norm == "shared" else None
+    scales = [episode_scale(r, *ref(chosen[r]), source, text, tuple(vars(cfg).values()))
+              for r in maps] if norm == "shared" else None
     scaled = dict(zip(maps, normalise_maps(list(maps.values()), norm, scales), strict=True))
     for col, role in zip(cols[1:], chosen, strict=True):
         if role in scaled:
@@ -279,7 +305,7 @@ def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
     n_eps = int(a.number_input("Episodes", 1, len(eps), min(20, len(eps)), key="agg_episodes"))
     stride = int(b.number_input("Every n-th frame", 1, 50, 1, key="agg_stride"))
     if st.button("Compute aggregate", key="agg_run", icon=":material/calculate:"):
-        models = {COLUMNS[r]: load_policy(str(e.path), mtime(e.path)) for r, e in chosen.items()}
+        models = {COLUMNS[r]: load_policy(*ref(e)) for r, e in chosen.items()}
         kinds = {COLUMNS[r]: ROLES[r].goal for r in chosen}
         records, segs = [], []
         progress = st.progress(0.0, text="attributing...")
@@ -318,11 +344,7 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
     obs, nxt = frame_inputs(ep, idx)
     curves = []
     for role, entry in chosen.items():
-        if entry.path.is_dir():
-            st.info(f"{COLUMNS[role]}: the sanity checks re-initialise a native policy's "
-                    "weights; a VLA folder is left out.")
-            continue
-        policy = load_policy(str(entry.path), mtime(entry.path))
+        policy = load_policy(*ref(entry))
         goal = ({"next_obs": nxt} if ROLES[role].goal == "next_obs"
                 else {"instruction": text})
         try:
@@ -347,7 +369,7 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
     frames = st.multiselect("Rows: frames of this episode", list(range(ep.num_steps)),
                             default=[frame], key="export_frames")
     extra = extra_rows(source)
-    models = {COLUMNS[r]: load_policy(str(e.path), mtime(e.path)) for r, e in chosen.items()}
+    models = {COLUMNS[r]: load_policy(*ref(e)) for r, e in chosen.items()}
     kinds = {COLUMNS[r]: ROLES[r].goal for r in chosen}
     name = source[2] if source[0] == "live" else str(source[1]).rsplit("/", 1)[-1]
     sig = signature(chosen, cfg, source, tuple(frames), tuple(extra), text, norm)
@@ -418,8 +440,9 @@ def extra_rows(source: tuple) -> list[tuple[str, tuple]]:
 @st.fragment
 def interactive(root, chosen) -> None:
     """Everything a control changes: reruns alone, not the whole page."""
-    natives = [e for e in chosen.values() if not e.path.is_dir()]  # VLA folders: their own layer
-    policy = load_policy(str(natives[0].path), mtime(natives[0].path)) if natives else None
+    # the first native policy sets the frame size and the layer list (adapters name their own)
+    loaded = (load_policy(*ref(e)) for e in chosen.values())
+    policy = next((p for p in loaded if isinstance(p, TapPolicy)), None)
     picked = pick_source(root, policy.cfg.image_size if policy else 224)
     if picked is None:
         return

@@ -22,10 +22,11 @@ from tap_core.evaluation.live import (
     run_recording,
     side_by_side,
 )
-from tap_core.evaluation.protocol import PAPER_SCENARIOS, EvalConfig
+from tap_core.evaluation.protocol import PAPER_SCENARIOS, EvalConfig, parse_models
 from tap_core.evaluation.runner import SweepTask, stored_rows
 from tap_core.evaluation.tables import curve_figure, robustness_curve, scenario_table
 from tap_core.plotting import figure_bytes, overlay
+from tap_core.policies.base import SPEC_HELP
 from tap_core.sim import SCENARIOS, TASKS, Perturbation
 from tap_core.sim.objects import DISTRACTOR_OBJECTS
 from tap_core.sim.perturb import TABLECLOTHS
@@ -170,14 +171,32 @@ def scene_editor(task: str, seed: int) -> None:
 
 
 # ----------------------------------------------------------------------------- run
+OWN_POLICY = "your own policy (a KIND:PATH spec)..."
+
+
 def pick_policies(choices: dict[str, str], picks: list[str]) -> dict[str, str]:
-    """Two policy selectors -> {model name: checkpoint}."""
-    a, b = st.columns(2)
-    labels = list(choices)
-    first = a.selectbox("Policy A", labels, index=labels.index(picks[0]), key="pt_policy_a")
-    second = b.selectbox("Policy B", labels, index=labels.index(picks[1]), key="pt_policy_b")
-    names = model_names([first, second])
-    return {names[0]: choices[first], names[1]: choices[second]}
+    """Two policy selectors -> {model name: checkpoint or spec}. Besides the workspace's
+    checkpoints, each side can name any policy by spec: a user's module
+    (`callable:my_pkg.policies:load@/weights`), a Qwen2.5-VL folder, a native file."""
+    labels, paths = [*choices, OWN_POLICY], []
+    for col, side, pick in zip(st.columns(2), "AB", picks, strict=True):
+        label = col.selectbox(f"Policy {side}", labels, index=labels.index(pick),
+                              key=f"pt_policy_{side.lower()}")
+        if label != OWN_POLICY:
+            paths.append((label, choices[label]))
+            continue
+        spec = col.text_input(f"Policy {side} spec", key=f"pt_spec_{side.lower()}",
+                              placeholder="callable:my_pkg.policies:load@/path/to/weights",
+                              help=SPEC_HELP).strip()
+        try:
+            (name, path), = parse_models([spec]).items() if spec else ((None, None),)
+        except TapError as err:
+            col.error(str(err))
+            continue
+        if path is not None:
+            paths.append((name, path))
+    names = model_names([label for label, _ in paths])
+    return {n: path for n, (_, path) in zip(names, paths, strict=True)}
 
 
 def run_panel(task: str, seed: int, models: dict[str, str]) -> None:

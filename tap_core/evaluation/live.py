@@ -176,15 +176,20 @@ def _run_each(env, store, models: dict[str, str], task: str, seed: int, scenario
     return runs
 
 
-def rollout_maps(policy: Any, frames: np.ndarray, instruction: str) -> np.ndarray:
+def rollout_maps(policy: Any, frames: np.ndarray, instruction: str) -> np.ndarray | None:
     """Raw Grad-CAM maps (T, H, W) of a BC policy on the frames it acted on, with the attention
-    page's default target and layer (AttentionConfig())."""
+    page's default target and layer (AttentionConfig()); None for a policy that names no layer
+    (a plain user callable)."""
     from tap_core.attention.gradcam import AttentionConfig, gradcam
     from tap_core.parallel import torch_threads
+    from tap_core.policies import AttributionUnavailable
 
-    with torch_threads(1):
-        return gradcam(policy, np.asarray(frames[:-1]), instruction=instruction,
-                       config=AttentionConfig())
+    try:
+        with torch_threads(1):
+            return gradcam(policy, np.asarray(frames[:-1]), instruction=instruction,
+                           config=AttentionConfig())
+    except AttributionUnavailable:
+        return None
 
 
 def side_by_side(frame_sets: Sequence[np.ndarray]) -> np.ndarray:

@@ -32,7 +32,7 @@ import numpy as np
 
 from tap_core.data.record import record_episode
 from tap_core.errors import AnalysisError, TapError
-from tap_core.evaluation.protocol import EXPERT
+from tap_core.evaluation.protocol import EXPERT, _is_spec
 from tap_core.evaluation.rollout import cached_agent
 from tap_core.sim.overlays import FrameFacts, Overlays, draw
 from tap_core.sim.views import CAMERAS, CLOSEUP, POLICY_CAMERA, CloseupCamera, View
@@ -140,12 +140,36 @@ class ReplaySource:
     trace: Any  # tap_core.data.trace.Trace
 
 
-def _resolve(rel: str | None, roots: Sequence[Path]) -> Path | None:
+def _resolve(rel: str | None, roots: Sequence[Path], any_kind: bool = False) -> Path | None:
+    """The first of `roots` / rel that is a file (or, with any_kind, a folder too)."""
     if not rel:
         return None
     path = Path(rel)
     candidates = [path] if path.is_absolute() else [Path(r) / path for r in roots]
-    return next((p for p in candidates if p.is_file()), None)
+    return next((p for p in candidates if p.is_file() or (any_kind and p.is_dir())), None)
+
+
+def resolve_policy(ckpt: str, roots: Sequence[Path], name: str) -> str:
+    """The stored policy of an episode, with its path found under `roots`: a native
+    checkpoint, a `KIND:PATH` spec (its PATH resolved, options kept) or a `callable:` spec
+    (module names are imported, not resolved). Raises NotReplayable when it is missing."""
+    if ckpt == EXPERT:
+        return ckpt
+    if _is_spec(ckpt):
+        kind, _, rest = ckpt.partition(":")
+        if kind == "callable":
+            return ckpt
+        path, sep, query = rest.partition("?")
+        tries = [path] if kind != "tap" else [path, str(Path(path).with_suffix(".safetensors"))]
+        found = next((f for f in (_resolve(t, roots, any_kind=True) for t in tries) if f), None)
+        spec = f"{kind}:{found}{sep}{query}" if found else None
+    else:
+        found = _resolve(str(Path(ckpt).with_suffix(".safetensors")), roots) if ckpt else None
+        spec = str(found) if found else None
+    if spec is None:
+        raise NotReplayable(f"{name}: its checkpoint {ckpt or '(none)'} is missing from "
+                            f"{', '.join(map(str, roots))}")
+    return spec
 
 
 def replay_source(episode: dict[str, Any], roots: Sequence[Path]) -> ReplaySource:
@@ -162,13 +186,7 @@ def replay_source(episode: dict[str, Any], roots: Sequence[Path]) -> ReplaySourc
     if pert is None or episode.get("seed") is None or not episode.get("task"):
         raise NotReplayable(f"{name} stores no task / seed / perturbation (extras."
                             "perturbation); only evaluation episodes can be replayed")
-    ckpt = episode.get("checkpoint") or ""
-    if ckpt != EXPERT:
-        found = _resolve(str(Path(ckpt).with_suffix(".safetensors")), roots) if ckpt else None
-        if found is None:
-            raise NotReplayable(f"{name}: its checkpoint {ckpt or '(none)'} is missing from "
-                                f"{', '.join(map(str, roots))}")
-        ckpt = str(found)
+    ckpt = resolve_policy(episode.get("checkpoint") or "", roots, name)
     trace_path = _resolve(episode.get("trace"), roots)
     if trace_path is None:
         raise NotReplayable(f"{name}: its trace {episode.get('trace') or '(none)'} is missing, "

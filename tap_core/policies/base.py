@@ -82,6 +82,7 @@ class AttributionSpec:
       activation and to its gradient alike. A conv layer: identity (or the o_t half when o_t
       and o_{t+1} went through it as one batch); a token sequence: a reshape by its grid and
       token order.
+    - `cascade`: the model's parts, output side first, for the parameter-randomisation check.
     """
 
     module: nn.Module
@@ -92,6 +93,9 @@ class AttributionSpec:
     to_env: Callable[[torch.Tensor], torch.Tensor] = field(default=lambda a: a)
     action_space: str = "normalised"  # units of forward's actions: see ACTION_SPACES
     layer: str = ""  # a readable name of the hooked layer (figure captions, caches)
+    cascade: tuple[tuple[str, nn.Module], ...] = ()
+    """(name, module) parts, output side first, that the parameter-randomisation sanity check
+    re-initialises one after another (tap_core.attention.sanity); empty: no such check"""
 
     def __post_init__(self) -> None:
         if self.action_space not in ACTION_SPACES:

@@ -42,6 +42,9 @@ def spatial_layers(policy: TapPolicy) -> list[str]:
         "feature_layer", "feature_act", "pool"]
 
 
+CASCADE = ("head", "f_theta", "psi", "phi")  # TapPolicy's parts, output side first
+
+
 class NativePolicy:
     """A TapPolicy as a `Policy`."""
 
@@ -133,7 +136,8 @@ class NativePolicy:
 
         return AttributionSpec(module=model.phi.get_submodule(name), inputs=inputs,
                                forward=forward, to_grid=to_grid, to_env=to_env,
-                               action_space="normalised", layer=f"phi.{name}")
+                               action_space="normalised", layer=f"phi.{name}",
+                               cascade=tuple((p, getattr(model, p)) for p in CASCADE))
 
 
 @register_kind("tap")
@@ -142,4 +146,4 @@ def load_tap(path: str, name: str | None = None, device: str = "cpu") -> NativeP
     return NativePolicy.from_checkpoint(path, name=name, map_location=device)
 
 
-__all__ = ["NativePolicy", "load_tap", "spatial_layers", "STAGE_CONDITIONING"]
+__all__ = ["NativePolicy", "load_tap", "spatial_layers", "STAGE_CONDITIONING", "CASCADE"]

@@ -441,9 +441,14 @@ class QwenFastPolicy:
 
         q01 = torch.tensor(self.q01, dtype=torch.float32, device=self.device)
         q99 = torch.tensor(self.q99, dtype=torch.float32, device=self.device)
+        lm = self.model.model.language_model
+        cascade = (("lm_head", self.model.lm_head), ("language_model", lm),
+                   ("visual.merger", visual.merger), ("visual.blocks", visual.blocks),
+                   ("visual.patch_embed", visual.patch_embed))
         return AttributionSpec(module=visual, inputs=inputs, forward=forward, to_grid=to_grid,
                                select=select, to_env=lambda a: unnormalize(a, q01, q99),
-                               action_space="normalised", layer="model.visual")
+                               action_space="normalised", layer="model.visual",
+                               cascade=cascade)
 
 
 class _ChunkGrammar:

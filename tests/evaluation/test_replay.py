@@ -176,3 +176,34 @@ def test_interactive_runs_replay_from_their_stored_actions(tmp_path) -> None:
     rp._RECENT.clear()
     with pytest.raises(rp.ReplayMismatch, match="the checkpoint changed"):
         rp.replay_episode(episode, [root], 128, segmentation=False)
+
+
+def test_rollouts_of_spec_policies_replay_from_their_stored_actions(tmp_path, monkeypatch) -> None:
+    """A user's callable and a Qwen2.5-VL folder: `tap evaluate` stores their rollouts, and the
+    replay resolves the spec (a folder path inside the workspace, a module name as it is),
+    re-acts with the policy on every frame and stays on the trace."""
+    from tap_core.evaluation.protocol import EvalConfig
+    from tap_core.evaluation.runner import evaluate
+    from tap_core.policies.tiny import write_tiny_qwen
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    root = tmp_path / "ws"
+    folder = write_tiny_qwen(root / "models" / "tap-tiny")
+    url = f"sqlite:///{root / 'results.db'}"
+    user = "callable:tests.evaluation.user_policy:load@0.01"
+    evaluate(EvalConfig(models={"user": user, "vla": f"qwen_fast:{folder}"},
+                        tasks=["push_pumpkin_left"], trials=1, workers=1, store_url=url,
+                        keep_videos="none"))
+    store = LabelStore(url)
+    episodes = {r.model: store.episode(int(r.id)) for r in store.results().itertuples()}
+    store.close()
+    for model, ep in episodes.items():
+        replay = rp.replay_episode(ep, [root], 128)
+        assert replay.mode == "stored actions", model
+        assert replay.max_deviation < rp.TOLERANCE_M
+        assert replay.frames[rp.POLICY_CAMERA].shape[1:] == (128, 128, 3)
+    assert rp.resolve_policy(user, [root], "e") == user
+    assert (rp.resolve_policy("qwen_fast:models/tap-tiny?device=cpu", [tmp_path, root], "e")
+            == f"qwen_fast:{folder}?device=cpu")
+    with pytest.raises(rp.NotReplayable, match="qwen_fast:gone"):
+        rp.resolve_policy("qwen_fast:gone", [root], "e")

@@ -39,6 +39,11 @@ def run_page(monkeypatch, root: Path) -> AppTest:
     return run_app(monkeypatch, PAGE, root)
 
 
+def instruction_box(at: AppTest):
+    """The instruction input (its key depends on the frame's source)."""
+    return next(t for t in at.text_input if t.label.startswith("Instruction"))
+
+
 def no_errors(at: AppTest) -> None:
     assert not at.exception, [e.message for e in at.exception]
     assert not at.error, [e.value for e in at.error]
@@ -52,7 +57,7 @@ def test_page_defaults_to_the_fixture_checkpoints_and_shows_three_overlays(monke
     assert at.selectbox(key="ckpt_stage2").value == "checkpoints/stage2_final.safetensors"
     assert at.selectbox(key="ckpt_bc").value == "checkpoints/bc_final.safetensors"
     assert len(at.get("image")) >= 5  # frame, three overlays, colour bar
-    assert at.text_input[0].value == INSTRUCTION
+    assert instruction_box(at).value == INSTRUCTION
     masses = at.dataframe[0].value
     assert list(masses.columns)[-1] == "chance (pixel share)"
     np.testing.assert_allclose(masses.sum().to_numpy(), 1.0, atol=1e-6)
@@ -66,7 +71,7 @@ def test_every_control_once(monkeypatch, tmp_path) -> None:
         lambda: at.selectbox(key="ckpt_stage1").set_value("checkpoints/stage1_final.safetensors"),
         lambda: at.selectbox(key="episode").set_value(at.selectbox(key="episode").options[1]),
         lambda: at.slider(key="frame").set_value(3),
-        lambda: at.text_input[0].input("put the spoon on the towel"),
+        lambda: instruction_box(at).input("put the spoon on the towel"),
         lambda: at.selectbox(key="target").set_value("dim:2"),
         lambda: at.selectbox(key="method").set_value("integrated_gradients"),
         lambda: at.selectbox(key="method").set_value("gradcam"),
@@ -120,7 +125,7 @@ def test_live_sim_frame(monkeypatch, tmp_path) -> None:
     at.selectbox(key="live_task").set_value(at.selectbox(key="live_task").options[1])
     at.run()
     no_errors(at)
-    assert at.text_input[0].value  # the live scene's own instruction
+    assert instruction_box(at).value  # the live scene's own instruction
     assert len(at.get("image")) >= 4
     at.multiselect(key="export_scenarios").set_value(["standard"])
     at.button(key="export_figure").click()
@@ -141,7 +146,7 @@ def test_bad_input_is_a_message_not_a_traceback(monkeypatch, tmp_path) -> None:
     assert not at.exception
     assert any("another config" in e.value for e in at.error)
     at.selectbox(key="ckpt_stage2").set_value("checkpoints/stage2_final.safetensors")
-    at.text_input[0].input("   ")
+    instruction_box(at).input("   ")
     at.run()
     assert not at.exception
     assert any("empty instruction" in e.value for e in at.error)
@@ -202,3 +207,24 @@ def test_a_qwen_vla_folder_in_the_workspace_is_a_column_of_the_page(monkeypatch,
     at.selectbox(key="ckpt_stage2").set_value("models/tap-tiny").run()
     no_errors(at)
     assert len(at.get("image")) >= 5  # frame, three overlays (one of them the VLA's), colour bar
+
+
+def test_a_policy_named_by_spec_is_a_column_with_sanity_checks(monkeypatch, tmp_path):
+    from tap_core.policies.tiny import write_tiny_qwen
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    root = seed_workspace(tmp_path / "ws")
+    folder = write_tiny_qwen(tmp_path / "elsewhere" / "tap-tiny")  # outside the workspace
+    at = run_page(monkeypatch, root)
+    at.text_input(key="own_policy_spec").set_value("nospec").run()
+    assert any("bad policy spec" in e.value for e in at.error)
+    spec = f"qwen_fast:{folder}"
+    at.text_input(key="own_policy_spec").set_value(spec).run()
+    assert f"{spec} [policy spec]" in at.selectbox(key="ckpt_bc").options
+    at.selectbox(key="ckpt_bc").set_value(spec).run()
+    no_errors(at)
+    at.number_input(key="sanity_frames").set_value(1).run()
+    at.button(key="sanity_run").click().run()
+    no_errors(at)
+    tables = [df.value for df in at.dataframe]
+    assert any("randomised" in t.columns and "lm_head" in set(t["randomised"]) for t in tables)

@@ -120,3 +120,23 @@ def test_sweep_runs_in_the_background_and_resumes(monkeypatch, tmp_path) -> None
     assert again.wait(30) and again.result is not None and len(again.result) == 2
     at.radio(key="pt_sweep_mode").set_value("Five-scenario protocol").run()
     assert errors(at) == [] and any("No trials of this sweep" in c.value for c in at.caption)
+
+
+def test_a_users_own_policy_module_runs_beside_a_checkpoint(monkeypatch, tmp_path) -> None:
+    """Policy B named by spec (a module of the user's): it runs from the same initial state, has
+    no Grad-CAM (it names no layer), its failure is stored and replayed like any other."""
+    root = workspace(tmp_path / "ws", checkpoints=True)
+    at = run_page(monkeypatch, root)
+    at.selectbox(key="pt_policy_b").set_value("your own policy (a KIND:PATH spec)...").run()
+    at.text_input(key="pt_spec_b").set_value("callable:nope_pkg:load").run()
+    at.button(key="pt_run").click().run()
+    assert any("nope_pkg" in e for e in errors(at))
+    at.text_input(key="pt_spec_b").set_value(
+        "callable:tests.evaluation.user_policy:load@0.01").run()
+    at.button(key="pt_run").click().run()
+    assert errors(at) == []
+    _, runs = at.session_state["pt_runs"]
+    assert [r.name for r in runs] == ["stage2", "load"]
+    assert runs[1].maps is None and np.all(runs[1].rollout.actions[:, 0] == np.float32(0.01))
+    shown = at.session_state[f"pt_replay_{runs[1].episode_id}:shown"]
+    assert all(Path(p).is_file() and "-384-" in Path(p).name for p in shown.values())

@@ -195,3 +195,37 @@ def test_bench_helper(folder):
         assert out[key] > 0
     assert out["adapter.qwen_tiny_flops_per_action"] == pytest.approx(
         out["adapter.qwen_tiny_prefill_flops"] + out["adapter.qwen_tiny_decode_flops"])
+
+
+def test_sanity_checks_run_on_the_vla_and_put_every_weight_back(policy):
+    from tap_core.attention.sanity import deletion_curve, parameter_randomisation
+
+    rgb = frames(2, 128)
+    before = {k: v.clone() for k, v in policy.model.state_dict().items()}
+    actions = policy.predict(rgb, instruction=TEXT)
+    table = parameter_randomisation(policy, rgb, instruction=TEXT)
+    assert list(table["randomised"])[0] == "lm_head" and len(table) == 5
+    assert table["randomised"].iloc[-1].endswith("visual.patch_embed")
+    assert (table["frames"] == 2).all()
+    # a weight-independent map would keep a rank correlation of 1 under every randomisation
+    assert (table["rank_correlation"].dropna() < 0.99).all()
+    after = policy.model.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    np.testing.assert_array_equal(policy.predict(rgb, instruction=TEXT), actions)
+    cams = gradcam(policy, rgb, instruction=TEXT)  # (2, 128, 128): the camera frame's size
+    curve = deletion_curve(policy, rgb, cams, instruction=TEXT, fractions=(0.0, 0.2, 0.5),
+                           random_draws=2)
+    assert list(curve["fraction"]) == [0.0, 0.2, 0.5]
+    assert curve.loc[0, "attended"] == 0.0 and curve.loc[0, "random"] == 0.0
+    assert (curve[["attended", "random"]].iloc[1:] > 0).all().all()
+    with pytest.raises(AnalysisError, match="do not match"):
+        deletion_curve(policy, rgb, cams[:1], instruction=TEXT)
+
+
+def test_a_plain_callable_has_no_sanity_checks():
+    from tap_core.attention.sanity import parameter_randomisation
+    from tap_core.policies import AttributionUnavailable
+
+    user = load_policy("callable:tests.evaluation.user_policy:load@0.01")
+    with pytest.raises(AttributionUnavailable, match="names no layer"):
+        parameter_randomisation(user, frames(1, 128), instruction=TEXT[:1])
