@@ -408,4 +408,5 @@ models = pick_policies(choices, picks)
 run_panel(task, seed, models)
 
 st.header("Robustness sweep")
-sweep_panel(task, choices)
+own = {name: path for name, path in models.items() if path not in choices.values()}
+sweep_panel(task, {**choices, **own})  # policies named by spec above can be swept too
