@@ -30,7 +30,8 @@ from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError, Prog
 from tap_core import taxonomy as failures
 from tap_core.errors import LabelStoreError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: episodes.split (the evaluation's seed split; NULL = unsplit)
+SPLIT_NAMES = ("val", "test")  # tap_core.evaluation.protocol.SPLITS holds their seed ranges
 SOURCES = ("sim", "import")
 ROLES = ("annotator", "adjudicator")
 RESERVED_NAMES = ("adjudicated", "suggestion")
@@ -53,6 +54,7 @@ episodes_table = sa.Table(
     sa.Column("task", sa.Text, nullable=False, server_default=""),
     sa.Column("scenario", sa.Text, nullable=False, server_default=""),
     sa.Column("seed", sa.Integer),
+    sa.Column("split", sa.String(8)),  # "val" | "test" | NULL (unsplit: seeds outside both)
     sa.Column("trial", sa.Integer),
     sa.Column("success", sa.Boolean),
     sa.Column("partial", sa.Boolean),
@@ -90,6 +92,7 @@ EPISODE_FIELDS = (
     "task",
     "scenario",
     "seed",
+    "split",
     "trial",
     "success",
     "partial",
@@ -233,6 +236,7 @@ class LabelStore:
             else:
                 self.engine = _make_engine(config)
                 self._init_schema()
+            self._episode_cols = self._stored_episode_columns()
         except DatabaseError as err:  # not a database, unreachable server, bad credentials
             msg = str(err.orig or err).splitlines()[0]
             raise LabelStoreError(f"cannot open the label store {self._safe_url()}: {msg}") from err
@@ -324,6 +328,8 @@ class LabelStore:
                         version = SCHEMA_VERSION
                     else:
                         version = int(row[0])
+                    if version < SCHEMA_VERSION:
+                        version = _migrate(conn, version)
                 break
             except (IntegrityError, ProgrammingError):  # a concurrent opener created it first
                 if attempt == 2:
@@ -333,6 +339,13 @@ class LabelStore:
                 f"the label store {self._safe_url()} has schema version {version}, newer than "
                 f"{SCHEMA_VERSION} which this workbench reads; upgrade tap-workbench to open it"
             )
+
+    def _stored_episode_columns(self) -> list[sa.Column]:
+        """The episodes columns the database has: a read-only store of an older schema lacks
+        the newer ones (read as None, see _decode_episode)."""
+        with self._read() as conn:
+            have = {c["name"] for c in sa.inspect(conn).get_columns(episodes_table.name)}
+        return [c for c in episodes_table.c if c.name in have]
 
     def schema_version(self) -> int:
         """The schema version recorded in the database."""
@@ -360,7 +373,7 @@ class LabelStore:
         """One episode as a dict (suggestion and extras decoded)."""
         with self._read() as conn:
             row = conn.execute(
-                sa.select(episodes_table).where(episodes_table.c.id == int(episode_id))
+                sa.select(*self._episode_cols).where(episodes_table.c.id == int(episode_id))
             ).first()
         if row is None:
             raise LabelStoreError(f"no episode with id {episode_id} in {self._safe_url()}")
@@ -368,7 +381,7 @@ class LabelStore:
 
     def episodes(self, failures_only: bool = False) -> list[dict[str, Any]]:
         """All episodes in id order (only failed ones if failures_only)."""
-        query = sa.select(episodes_table).order_by(episodes_table.c.id)
+        query = sa.select(*self._episode_cols).order_by(episodes_table.c.id)
         if failures_only:
             query = query.where(
                 sa.or_(episodes_table.c.success.is_(None), episodes_table.c.success == sa.false())
@@ -555,6 +568,18 @@ class LabelStore:
             raise LabelStoreError(f"no episode with id {episode_id} in {self._safe_url()}")
 
 
+def _migrate(conn: sa.Connection, version: int) -> int:
+    """Bring a store of an older schema up to SCHEMA_VERSION in the open write transaction:
+    nothing stored is changed, new columns start as NULL. Returns the new version."""
+    if version < 2:  # 1 -> 2: episodes.split; rows stored before it read as unsplit
+        have = {c["name"] for c in sa.inspect(conn).get_columns(episodes_table.name)}
+        if "split" not in have:
+            conn.execute(sa.text("ALTER TABLE episodes ADD COLUMN split VARCHAR(8)"))
+    conn.execute(meta_table.update().where(meta_table.c.key == "schema_version")
+                 .values(value=str(SCHEMA_VERSION)))
+    return SCHEMA_VERSION
+
+
 def _current_stack(rows: list[Label], annotator: str, role: str) -> list[Label]:
     """Replay one annotator's history: a label pushes, an undo pops."""
     stack: list[Label] = []
@@ -593,6 +618,9 @@ def _episode_row(metadata: dict[str, Any]) -> dict[str, Any]:
     for key in ("seed", "trial", "steps"):
         if row.get(key) is not None:
             row[key] = int(row[key])
+    if row.get("split") is not None and row["split"] not in SPLIT_NAMES:
+        raise LabelStoreError(f"episode field 'split': {row['split']!r} is not one of "
+                              f"{', '.join(SPLIT_NAMES)} (or None for an unsplit evaluation)")
     for key in ("success", "partial"):
         if row.get(key) is not None:
             row[key] = bool(row[key])
@@ -624,6 +652,8 @@ def _plain(value: Any) -> Any:
 
 
 def _decode_episode(row: dict[str, Any]) -> dict[str, Any]:
+    for column in episodes_table.c:  # columns newer than a read-only store's schema
+        row.setdefault(column.name, None)
     row["suggestion"] = json.loads(row["suggestion"]) if row.get("suggestion") else None
     row["extras"] = json.loads(row["extras"]) if row.get("extras") else {}
     return row

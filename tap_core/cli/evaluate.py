@@ -1,6 +1,8 @@
 """`tap evaluate`: run the paper's protocol or a perturbation grid and print the tables.
 
-The options are EvalConfig's fields (tap_core/evaluation/protocol.py) plus --sweep and --ray."""
+The options are EvalConfig's fields (tap_core/evaluation/protocol.py) plus --sweep and --ray.
+`--split val|test` draws the seeds from that split's range (`--seed` is then an offset in it)
+and records the split with every stored row; a test run refuses a checkpoint selected on test."""
 
 from __future__ import annotations
 

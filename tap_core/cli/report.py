@@ -1,12 +1,17 @@
-"""`tap report`: our evaluation tables beside the paper's, as Markdown (for the README)."""
+"""`tap report`: our evaluation tables beside the paper's, as Markdown (for the README).
+
+The tables show one seed split (`--split`; default test when the store has test rows, else
+all) and the header says which, so a report never pools splits silently."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from tap_core.cli._tyro import parse
+from tap_core.errors import ConfigError
 from tap_core.workspace import FIXTURES
 
 
@@ -17,6 +22,9 @@ class ReportArgs:
     store: str = f"sqlite:///{FIXTURES / 'results.db'}"  # SQLAlchemy URL of the results store
     paper: Path = FIXTURES / "paper"  # folder of the paper CSVs
     markdown: bool = False  # print tables.report_markdown(...) (one Markdown document) instead
+    split: Literal["test", "val", "unsplit", "all"] | None = None
+    """seed split to show: test | val | unsplit (no split recorded) | all (pooled); default
+    test if the store has test rows, else all"""
 
 
 def run(argv: Sequence[str], prog: str) -> int:
@@ -26,11 +34,18 @@ def run(argv: Sequence[str], prog: str) -> int:
 
     args = parse(ReportArgs, argv, prog)
     df = read_results(args.store)
+    split = args.split or tables.default_split(df)
+    shown = tables.select_split(df, split)
+    if shown.empty:
+        held = sorted(set(tables.split_labels(df))) or ["none"]
+        raise ConfigError(f"the store {args.store} has no {split!r} rows (it holds: "
+                          f"{', '.join(held)}); pick --split from those")
     if args.markdown:
-        print(tables.report_markdown(df, args.paper))
+        print(tables.report_markdown(df, args.paper, split))
         return 0
-    print("### Real-world protocol\n\n" + tables.real_world_markdown(df, args.paper))
-    print("\n### SIMPLER layout\n\n" + tables.simpler_markdown(df, args.paper))
-    print("\n### Automatic failure suggestions (counts)\n\n```\n" + tables.failure_split(df)
+    print(tables.split_caption(df, split) + "\n")
+    print("### Real-world protocol\n\n" + tables.real_world_markdown(shown, args.paper))
+    print("\n### SIMPLER layout\n\n" + tables.simpler_markdown(shown, args.paper))
+    print("\n### Automatic failure suggestions (counts)\n\n```\n" + tables.failure_split(shown)
           + "\n```")
     return 0

@@ -2,6 +2,10 @@
 
 Every model meets identical initial states: trial i of a (task, scenario) uses the same seed
 for every model, so rows of different models are paired.
+
+Seeds come from named, disjoint splits (SPLITS): every choice (steps, checkpoint, augmentation)
+is made on `val`, reported numbers come from `test`. An evaluation without a split keeps the
+old seeds (1000 + i, which earlier choices were tuned on) and its rows are stored "unsplit".
 """
 
 from __future__ import annotations
@@ -45,6 +49,12 @@ REAL_WORLD_TASKS = ("put_carrot_on_plate", "push_pumpkin_left")
 PAPER_SCENARIOS = ("standard", "initial_state", "distractors", "background", "viewpoint")
 
 
+# Seed ranges of the splits, [start, stop): disjoint, and clear of 1000-1999 (the unsplit
+# default, on which the README's earlier choices were tuned).
+SPLITS: dict[str, range] = {"val": range(20000, 30000), "test": range(30000, 40000)}
+UNSPLIT_SEED = 1000  # first seed of an evaluation without a split
+
+
 @dataclass
 class EvalConfig:
     """One evaluation run."""
@@ -58,7 +68,13 @@ class EvalConfig:
     """SCENARIOS names, e.g. standard initial_state distractors background viewpoint"""
     trials: int = 20  # episodes per (model, task, scenario)
     workers: int = 2  # worker processes
-    seed: int = 1000  # trial i uses seed + i, for every model
+    split: Literal["val", "test"] | None = None
+    """seed split: val (20000-29999) for every choice, test (30000-39999) for reported numbers;
+    unset: seeds 1000 + i, stored as unsplit"""
+    seed: int | None = None
+    """first seed: with --split an offset inside the split's range (default 0, so trial i
+    uses split start + seed + i); without it the first seed itself (default 1000), which
+    may not fall in a split's range"""
     store_url: Annotated[str | None, tyro.conf.arg(name="store")] = None
     """results store, an SQLAlchemy URL (default: the workspace's SQLite file)"""
     video_dir: str | None = None  # where videos and traces go (default: beside the store)
@@ -82,11 +98,74 @@ class EvalConfig:
                               f"{self.workers}")
         if self.keep_videos not in KEEP_VIDEOS:
             raise ConfigError(f"keep_videos must be one of {KEEP_VIDEOS}")
+        self.seeds()  # the trials must fit inside the split's range
         for name, path in self.models.items():
             if _is_spec(path):
                 _check_spec(name, path)
             elif path != EXPERT and not Path(path).with_suffix(".safetensors").is_file():
                 raise ConfigError(f"model {name!r}: no checkpoint at {path}")
+
+    def seeds(self) -> range:
+        """The seeds of trials 0..trials-1 (the same for every model, task and scenario)."""
+        if self.split is None:
+            first = UNSPLIT_SEED if self.seed is None else self.seed
+            seeds = range(first, first + self.trials)
+            for name, r in SPLITS.items():
+                if seeds.start < r.stop and r.start < seeds.stop:
+                    raise ConfigError(f"seeds {seeds.start}-{seeds.stop - 1} overlap the "
+                                      f"{name!r} split ({_span(r)}): evaluate them with "
+                                      f"--split {name} (and --seed as an offset in it)")
+            return seeds
+        if self.split not in SPLITS:
+            raise ConfigError(f"split {self.split!r} is not one of {', '.join(SPLITS)}")
+        r, offset = SPLITS[self.split], 0 if self.seed is None else self.seed
+        if offset < 0 or offset + self.trials > len(r):
+            raise ConfigError(f"split {self.split!r} holds seeds {_span(r)}: --seed {offset} "
+                              f"(an offset in it) with {self.trials} trials needs offsets "
+                              f"{offset}-{offset + self.trials - 1}; allowed 0-{len(r) - 1}")
+        return range(r.start + offset, r.start + offset + self.trials)
+
+
+def _span(r: range) -> str:
+    return f"{r.start}-{r.stop - 1}"
+
+
+def split_of(seed: int) -> str | None:
+    """The split whose range holds `seed` (None: unsplit)."""
+    return next((name for name, r in SPLITS.items() if seed in r), None)
+
+
+def refuse_test_selected(cfg: EvalConfig) -> None:
+    """A `test` evaluation refuses any checkpoint whose sidecar says it was selected on test
+    (`"selected_on": "test"`): its test number would not be a held-out measurement."""
+    if cfg.split != "test":
+        return
+    # checkpoint imports torch: only test-split evaluations pay for it
+    from tap_core.checkpoint import read_sidecar
+
+    for name, path in cfg.models.items():
+        weights = _native_checkpoint(path)
+        if weights is None:
+            continue
+        selected = read_sidecar(weights).get("selected_on")
+        if selected not in (None, *SPLITS):
+            raise ConfigError(f"model {name!r}: the sidecar of {weights} has selected_on "
+                              f"{selected!r}; allowed: {', '.join(SPLITS)} (or no such key)")
+        if selected == "test":
+            raise ConfigError(f"model {name!r}: checkpoint {weights} was selected on the test "
+                              "split (its sidecar says selected_on: test), so its test number "
+                              "would not be held out; select it on --split val and evaluate "
+                              "that checkpoint on test")
+
+
+def _native_checkpoint(path: str) -> str | None:
+    """The safetensors file behind a native checkpoint or `tap:` spec (None otherwise)."""
+    if path == EXPERT:
+        return None
+    if not _is_spec(path):
+        return str(Path(path).with_suffix(".safetensors"))
+    kind, _, rest = path.partition(":")
+    return str(Path(rest.partition("?")[0]).with_suffix(".safetensors")) if kind == "tap" else None
 
 
 @dataclass
@@ -179,12 +258,12 @@ def plan_jobs(cfg: EvalConfig) -> list[Job]:
     """Every episode of the protocol, with a uid that names what it measures."""
     jobs = []
     prints = {name: _fingerprint(path) for name, path in cfg.models.items()}
+    seeds = cfg.seeds()  # a split's seeds lie outside unsplit ones: the uid tells them apart
     for name, path in cfg.models.items():
         for task in cfg.tasks:
             for scenario in cfg.scenarios:
-                for trial in range(cfg.trials):
+                for trial, seed in enumerate(seeds):
                     pert = asdict(perturbation_for(cfg, scenario, trial))
-                    seed = cfg.seed + trial
                     uid = content_uid(prints[name], task, scenario, trial, seed,
                                       sorted(pert.items()))
                     jobs.append(Job(name, path, task, scenario, trial, seed, pert, uid))

@@ -17,7 +17,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from tap_core.errors import ConfigError, TapError
-from tap_core.evaluation.protocol import EvalConfig, Job, plan_jobs
+from tap_core.evaluation.protocol import EvalConfig, Job, plan_jobs, refuse_test_selected
 from tap_core.evaluation.rollout import _init_worker, run_job
 from tap_core.parallel import process_pool
 from tap_core.sim.render import release_gl
@@ -33,10 +33,13 @@ def evaluate(cfg: EvalConfig, progress: bool = True,
     `on_progress(done, total)` and `should_stop()` let a page show progress and
     cancel; finished episodes are stored as they complete, so a cancelled or
     interrupted run resumes where it stopped. `execute(todo, out_dir, cfg, should_stop)`
-    runs the missing jobs and yields their rows (default: `cfg.workers` local processes)."""
+    runs the missing jobs and yields their rows (default: `cfg.workers` local processes).
+    Each row records `cfg.split` (None: unsplit); a `test` run refuses a checkpoint selected
+    on test (protocol.refuse_test_selected)."""
     from tap_core.store import LabelStore
     from tap_core.workspace import default_db_url
 
+    refuse_test_selected(cfg)
     store = LabelStore(cfg.store_url or default_db_url())
     jobs = plan_jobs(cfg)
     todo = [j for j in jobs if store.episode_by_uid(j.uid) is None]
@@ -47,7 +50,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True,
                desc="evaluate", dynamic_ncols=True)
     done = len(jobs) - len(todo)
     for row in (execute or _execute)(todo, video_root(cfg), cfg, should_stop):
-        store.add_episode(**row)
+        store.add_episode(**{**row, "split": cfg.split})
         done += 1
         bar.update()
         if on_progress:

@@ -1,5 +1,8 @@
 """Success tables from stored rows: Wilson intervals, the paper's SIMPLER and real-world layouts,
-robustness curves, and the Markdown `tap report` prints beside the paper's numbers."""
+robustness curves, and the Markdown `tap report` prints beside the paper's numbers.
+
+Tables never pool seed splits silently: each builder takes `split` ("test", "val", "unsplit"
+or "all", which pools them on purpose) and refuses rows of several splits without one."""
 
 from __future__ import annotations
 
@@ -14,7 +17,61 @@ from statsmodels.stats.proportion import proportion_confint
 
 from tap_core.errors import ConfigError
 from tap_core.evaluation.grids import sweep_point
-from tap_core.evaluation.protocol import PAPER_SCENARIOS, REAL_WORLD_TASKS, SIMPLER_TASKS
+from tap_core.evaluation.protocol import (
+    PAPER_SCENARIOS,
+    REAL_WORLD_TASKS,
+    SIMPLER_TASKS,
+    SPLITS,
+    UNSPLIT_SEED,
+)
+
+SPLIT_CHOICES = ("test", "val", "unsplit", "all")  # what a table may show
+
+
+# ----------------------------------------------------------------------------- splits
+def split_labels(df: pd.DataFrame) -> pd.Series:
+    """Each row's split, "unsplit" for rows without one (a store before schema 2 has none)."""
+    if "split" not in df:
+        return pd.Series("unsplit", index=df.index, dtype=object)
+    return df["split"].astype(object).where(df["split"].notna(), "unsplit")
+
+
+def select_split(df: pd.DataFrame, split: str | None) -> pd.DataFrame:
+    """The rows of `split`; "all" keeps every row and marks them pooled on purpose; None
+    leaves `df` as it is (the builders then refuse several splits)."""
+    if split is None:
+        return df
+    if split not in SPLIT_CHOICES:
+        raise ConfigError(f"split {split!r} is not one of {', '.join(SPLIT_CHOICES)}")
+    if split == "all":
+        return df.assign(split="all")
+    return df[(split_labels(df) == split).to_numpy()]
+
+
+def default_split(df: pd.DataFrame) -> str:
+    """What a report shows unless told: test if the rows hold any, else all."""
+    return "test" if (split_labels(df) == "test").any() else "all"
+
+
+def split_caption(df: pd.DataFrame, split: str) -> str:
+    """One line naming the split a report shows, its seeds and how many rows it holds."""
+    counts = split_labels(df).value_counts()
+    if split == "all" and len(counts) > 1:
+        parts = ", ".join(f"{name} {int(counts[name])}" for name in
+                          ("test", "val", "unsplit") if name in counts)
+        return f"Split shown: all, the splits pooled ({parts} rows)."
+    only = counts.index[0] if split == "all" and len(counts) else split
+    seeds = (f"seeds {SPLITS[only].start}-{SPLITS[only].stop - 1}" if only in SPLITS
+             else f"seeds from {UNSPLIT_SEED}, on which earlier choices were made")
+    named = f"all (every row {only})" if split == "all" else split
+    return f"Split shown: {named}: {seeds}; {int(counts.get(only, 0))} rows."
+
+
+def _one_split(df: pd.DataFrame) -> None:
+    names = sorted(set(split_labels(df)))
+    if len(names) > 1:
+        raise ConfigError(f"the rows hold several seed splits ({', '.join(names)}): pick one "
+                          f"with split= (one of {', '.join(SPLIT_CHOICES)}; 'all' pools them)")
 
 
 # ----------------------------------------------------------------------------- tables
@@ -26,8 +83,13 @@ def wilson(successes: int, trials: int) -> tuple[float, float]:
     return 100 * low, 100 * high
 
 
-def rate_table(df: pd.DataFrame, by: list[str], column: str = "success") -> pd.DataFrame:
-    """Success rate (percent) with Wilson 95% interval and counts per group."""
+def rate_table(df: pd.DataFrame, by: list[str], column: str = "success",
+               split: str | None = None) -> pd.DataFrame:
+    """Success rate (percent) with Wilson 95% interval and counts per group (of one split,
+    unless grouped by "split")."""
+    df = select_split(df, split)
+    if "split" not in by:
+        _one_split(df)
     rows = []
     for key, group in df.groupby(by, sort=False):
         k, n = int(group[column].sum()), len(group)
@@ -38,8 +100,10 @@ def rate_table(df: pd.DataFrame, by: list[str], column: str = "success") -> pd.D
     return pd.DataFrame(rows)
 
 
-def simpler_table(df: pd.DataFrame) -> pd.DataFrame:
+def simpler_table(df: pd.DataFrame, split: str | None = None) -> pd.DataFrame:
     """The paper's SIMPLER layout: per task Partial / Entire, then Avg-P, Avg-E, Avg-All."""
+    df = select_split(df, split)
+    _one_split(df)
     df = df[df["task"].isin(SIMPLER_TASKS) & (df["scenario"] == "standard")]
     rows = []
     for model, group in df.groupby("model", sort=False):
@@ -63,18 +127,19 @@ def simpler_table(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def real_world_table(df: pd.DataFrame) -> pd.DataFrame:
+def real_world_table(df: pd.DataFrame, split: str | None = None) -> pd.DataFrame:
     """The paper's real-world layout: success per task and scenario with Wilson intervals."""
-    df = df[df["task"].isin(REAL_WORLD_TASKS)]
-    return rate_table(df, ["task", "scenario", "model"])
+    df = select_split(df, split)
+    return rate_table(df[df["task"].isin(REAL_WORLD_TASKS)], ["task", "scenario", "model"])
 
 
 _SHORT = {"put_spoon_on_towel": "spoon", "put_carrot_on_plate": "carrot",
           "stack_green_on_yellow": "blocks", "put_eggplant_in_basket": "eggplant"}
 
 
-def format_tables(df: pd.DataFrame) -> str:
+def format_tables(df: pd.DataFrame, split: str | None = None) -> str:
     """Both tables as text for the CLI."""
+    df = select_split(df, split)
     parts = []
     sim = simpler_table(df)
     if not sim.empty and "avg_all" in sim:
@@ -93,12 +158,14 @@ def format_tables(df: pd.DataFrame) -> str:
 
 
 # ----------------------------------------------------------------------------- curves, tables
-def robustness_curve(df: pd.DataFrame, column: str = "success") -> pd.DataFrame:
+def robustness_curve(df: pd.DataFrame, column: str = "success",
+                     split: str | None = None) -> pd.DataFrame:
     """Success (percent) with Wilson 95% interval per (dimension, strength, task, model)."""
     cols = ["dimension", "strength", "task", "model", "rate", "ci_low", "ci_high",
             "successes", "trials"]
     if df is None or not len(df):
         return pd.DataFrame(columns=cols)
+    df = select_split(df, split)
     points = [sweep_point(s) for s in df["scenario"]]
     keep = np.array([p is not None for p in points])
     if not keep.any():
@@ -143,12 +210,15 @@ def curve_figure(curve: pd.DataFrame, title: str = "") -> Figure:
     return fig
 
 
-def scenario_table(df: pd.DataFrame, column: str = "success") -> pd.DataFrame:
+def scenario_table(df: pd.DataFrame, column: str = "success",
+                   split: str | None = None) -> pd.DataFrame:
     """The paper's real-world layout: rows (task, scenario) in protocol order plus an average
     row per task, a column per model with 'rate [Wilson low, high] (n)'."""
     if df is None or not len(df):
         return pd.DataFrame()
-    table = rate_table(df, ["task", "scenario", "model"], column)
+    table = rate_table(df, ["task", "scenario", "model"], column, split)
+    if table.empty:
+        return pd.DataFrame()
     order = {s: i for i, s in enumerate(PAPER_SCENARIOS)}
     table["cell"] = [f"{r:.0f} [{lo:.0f}, {hi:.0f}] (n={n})" for r, lo, hi, n in
                      zip(table.rate, table.ci_low, table.ci_high, table.trials, strict=True)]
@@ -231,16 +301,21 @@ REPORT_BEGIN = "<!-- tap report --markdown -->"
 REPORT_END = "<!-- /tap report -->"
 
 
-def report_markdown(df: pd.DataFrame, paper_dir: Path) -> str:
+def report_markdown(df: pd.DataFrame, paper_dir: Path, split: str | None = None) -> str:
     """The README's whole results block, from the stores: headline numbers, the real-world
     and SIMPLER tables beside the paper's, the execution / semantic split of the automatic
     suggestions, the demos trained on and the size of the fixtures (measured from disk;
     `paper_dir`'s parent is the fixtures folder). A test checks that the README's block
-    between REPORT_BEGIN and REPORT_END equals it, so the printed numbers cannot drift."""
+    between REPORT_BEGIN and REPORT_END equals it, so the printed numbers cannot drift.
+    With `split` the rows are those of that split and the block's header names it (split
+    None: rows of one split, as given, and no such line)."""
     fixtures = Path(paper_dir).parent
+    caption = [] if split is None else [split_caption(df, split)]
+    df = select_split(df, split)
+    _one_split(df)
     parts = [
         "_Generated by `tap report --markdown` from the results store, `fixtures/paper/` and "
-        "the checkpoints' sidecars; a test checks that this block matches them._",
+        "the checkpoints' sidecars; a test checks that this block matches them._", *caption,
         headline_markdown(df) + "\n" + demos_markdown(fixtures) + "\n" + size_markdown(fixtures),
         "#### Real-world protocol\n\n" + real_world_markdown(df, paper_dir),
         "#### SIMPLER layout\n\n" + simpler_markdown(df, paper_dir),

@@ -6,10 +6,16 @@ role), its destination and one or two objects of other tasks ("other" role), so 
 instruction-conditioned policy can go for the wrong object.
 
 Success rules (REFERENCE.md):
-- pick-and-place tasks follow SIMPLER: partial = both fingers pressed on the source at some
-  step; success ("entire") = source on the destination now: horizontal offset within the
-  destination's half-extent + 3 mm, source above it with vertical gap <= 2 cm (6 cm for the
-  basket), touching the destination and nothing but it and the robot.
+- pick-and-place tasks: partial = both fingers pressed on the source at some step (SIMPLER's
+  grasp test); success ("entire") = source on the destination now, by one of two rules
+  (`PickPlaceTask.success_rule`):
+  "simpler" (the default of SIMPLER's four tasks), SIMPLER's own: the xy offset norm of the
+  centres within the destination's half-diagonal (norm of its xy half-extents) + 3 mm; the
+  source above it with vertical gap <= 2 cm (6 cm for the basket); for carrot and stack only,
+  no contact with anything but the destination and the robot (spoon and eggplant skip it).
+  "strict" (the rule before, and of the other pick-and-place tasks): the offset, in the
+  destination's frame, within its half-extent + 3 mm on each axis, the same vertical gap, and
+  the source touching the destination and nothing but it and the robot.
 - push tasks follow the paper's real-world protocol: 30 x 30 cm arena, pumpkin at its centre
   +- 1 cm, success when more than 50% of the pumpkin's footprint has left the arena past the
   named edge ("left" = +y, the robot's and the camera's left); partial = the robot touched the
@@ -27,6 +33,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import mujoco
 import numpy as np
 
+from tap_core.errors import SimError
 from tap_core.sim.layout import TABLE_REGION, sample_layout
 from tap_core.sim.objects import ALL_OBJECTS, TASK_OBJECTS
 from tap_core.sim.robot import HOME_EE_POS
@@ -109,26 +116,79 @@ class Task:
         return {"grasped": env.grasped(self.source), "moved": moved}
 
 
+SUCCESS_RULES = ("simpler", "strict")
+
+
+def _vertical_ok(offset_z: float, hs_z: float, ht_z: float, z_gap: float) -> bool:
+    """Source centre above the destination's, bottom-to-top gap at most `z_gap` (both rules)."""
+    return offset_z > 0 and offset_z - ht_z - hs_z <= z_gap
+
+
 def on_target(env: Env, source: str, destination: str, z_gap: float) -> bool:
-    """SIMPLER's on-target rule for `source` resting on `destination` (module docstring)."""
+    """The strict on-target rule (module docstring): per-axis box in the destination's frame,
+    touching the destination and nothing but it and the robot."""
     hs, ht = TASK_OBJECTS[source].half_extents, TASK_OBJECTS[destination].half_extents
     rot = env.object_mat(destination)
     offset = rot.T @ (env.object_pos(source) - env.object_pos(destination))
     if abs(offset[0]) > ht[0] + 0.003 or abs(offset[1]) > ht[1] + 0.003:
         return False
-    gap = offset[2] - ht[2] - hs[2]
-    if offset[2] <= 0 or gap > z_gap:
+    if not _vertical_ok(offset[2], hs[2], ht[2], z_gap):
         return False
     touching = env.contacts[source]
     return destination in touching and touching <= {destination, "robot"}
 
 
+def simpler_on_target(env: Env, source: str, destination: str, z_gap: float,
+                      other_contacts_fail: bool) -> bool:
+    """SIMPLER's own on-target rule, as its WidowX bridge tasks evaluate it.
+
+    REFERENCE: simpler-env/ManiSkill2_real2sim, commit ef7a4d4fdf4b69f2c2154db5b15b9ac8dfe10682,
+    mani_skill2_real2sim/envs/custom_scenes/put_on_in_scene.py, PutOnInSceneEnv.evaluate():
+    xy_flag = norm(offset[:2]) <= norm(tgt_half_bbox[:2]) + 0.003 (world-frame offset of the
+    centres; the bbox is the target's extents rotated by its pose at timestep 0, whose xy norm
+    a yaw leaves unchanged); z_flag = offset[2] > 0 and offset[2] - tgt_half[2] - src_half[2]
+    <= z_flag_required_offset (0.02; PutEggplantInBasketScene passes 0.06); with
+    success_require_src_completely_on_target (True by default; False in
+    PutSpoonOnTableClothInScene and PutEggplantInBasketScene) any contact of the source with an
+    actor other than the target and the robot's links fails it. Touching the target is not
+    required. (SIMPLER also ignores contacts of impulse <= 1e-6; ours are geometric contacts.)
+    """
+    hs, ht = TASK_OBJECTS[source].half_extents, TASK_OBJECTS[destination].half_extents
+    offset = env.object_pos(source) - env.object_pos(destination)
+    if np.linalg.norm(offset[:2]) > np.linalg.norm(ht[:2]) + 0.003:
+        return False
+    if not _vertical_ok(offset[2], hs[2], ht[2], z_gap):
+        return False
+    return not other_contacts_fail or env.contacts[source] <= {destination, "robot"}
+
+
 class PickPlaceTask(Task):
-    """Pick the source up and put it on / in the destination (SIMPLER rules)."""
+    """Pick the source up and put it on / in the destination.
+
+    `success_rule` picks the on-target rule ("simpler" or "strict", module docstring): a class
+    default per task, overridable per instance (`PutCarrotOnPlate(rng, success_rule="strict")`,
+    or `env.task.success_rule = "strict"` on a built env)."""
 
     z_gap: ClassVar[float] = 0.02
+    success_rule: ClassVar[str] = "strict"
+    other_contacts_fail: ClassVar[bool] = True  # SIMPLER: success_require_src_completely_on_target
+
+    def __init__(self, rng: np.random.Generator, success_rule: str | None = None) -> None:
+        super().__init__(rng)
+        if success_rule is not None:
+            self.success_rule = success_rule
+        self._check_rule()
+
+    def _check_rule(self) -> None:
+        if self.success_rule not in SUCCESS_RULES:
+            raise SimError(f"task {self.name!r}: success_rule {self.success_rule!r} is not one "
+                           f"of {', '.join(SUCCESS_RULES)}")
 
     def success(self, env: Env) -> bool:
+        self._check_rule()  # an instance attribute may have been set after construction
+        if self.success_rule == "simpler":
+            return simpler_on_target(env, self.source, self.destination, self.z_gap,
+                                     self.other_contacts_fail)
         return on_target(env, self.source, self.destination, self.z_gap)
 
     def diagnostics(self, env: Env) -> dict[str, Any]:
@@ -146,6 +206,7 @@ class PutCarrotOnPlate(PickPlaceTask):
     instructions = ("put the carrot on the plate", "place the carrot onto the plate",
                     "move the carrot to the plate", "pick up the carrot and set it on the plate")
     max_steps = 60
+    success_rule = "simpler"
     source, destination, others = "carrot", "plate", ("pumpkin", "spoon")
 
 
@@ -157,6 +218,7 @@ class PutSpoonOnTowel(PickPlaceTask):
     instructions = ("put the spoon on the towel", "place the spoon onto the towel",
                     "move the spoon to the towel", "set the spoon down on the blue towel")
     max_steps = 60
+    success_rule, other_contacts_fail = "simpler", False  # SIMPLER: the spoon may touch the table
     source, destination, others = "spoon", "towel", ("carrot", "green_block")
 
 
@@ -170,6 +232,7 @@ class StackGreenOnYellow(PickPlaceTask):
                     "place the green cube onto the yellow cube",
                     "stack the green cube on the yellow one")
     max_steps = 60
+    success_rule = "simpler"
     source, destination, others = "green_block", "yellow_block", ("spoon", "eggplant")
 
 
@@ -182,6 +245,7 @@ class PutEggplantInBasket(PickPlaceTask):
                     "drop the eggplant into the basket", "move the eggplant into the yellow bin")
     max_steps = 120
     z_gap = 0.06
+    success_rule, other_contacts_fail = "simpler", False  # as SIMPLER's eggplant-in-basket
     source, destination, others = "eggplant", "basket", ("carrot", "pumpkin")
 
 

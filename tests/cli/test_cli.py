@@ -30,10 +30,10 @@ HELP = {
                  "--freeze-encoder", "--augment", "--model-config",
                  "inverse_dynamics", "behavior_cloning"],
     ("evaluate",): ["--checkpoint", "--tasks", "--scenarios", "--trials", "--workers", "--seed",
-                    "--store", "--video-dir", "--keep-videos", "--sweep", "--ray"],
+                    "--split", "--store", "--video-dir", "--keep-videos", "--sweep", "--ray"],
     ("experiment",): ["--scale", "--out", "--workers", "--seed", "--export-fixtures",
                       "--export-only", "smoke", "default"],
-    ("report",): ["--store", "--paper"],
+    ("report",): ["--store", "--paper", "--split"],
     ("bench",): ["--json", "--only", "--quick", "--workers"],
     ("collect",): ["play", "expert"],
     ("collect", "play"): ["--hours", "--out", "--workers", "--seed", "--reset-every"],
@@ -174,6 +174,31 @@ def test_evaluate_hands_over_eval_config(monkeypatch, capsys, tmp_path):
         store_url="sqlite:///x.db", video_dir="v", keep_videos="all")
     call(["evaluate", "--checkpoint", a], capsys)
     assert calls[1]["cfg"] == EvalConfig(models={"a": a}, tasks=list(REAL_WORLD_TASKS))
+
+
+def test_evaluate_split_and_seed_offset(monkeypatch, capsys, tmp_path):
+    calls = capture(monkeypatch, [("tap_core.evaluation.runner", "evaluate"),
+                                  ("tap_core.cli.evaluate", "evaluate")], result=pd.DataFrame)
+    _no_tables(monkeypatch)
+    code, _, _ = call(["evaluate", "--checkpoint", "expert", "--split", "val", "--seed", "7",
+                       "--trials", "4"], capsys)
+    assert code == 0
+    cfg = calls[0]["cfg"]
+    assert (cfg.split, cfg.seed) == ("val", 7) and list(cfg.seeds()) == [20007, 20008, 20009,
+                                                                         20010]
+    code, _, err = call(["evaluate", "--checkpoint", "expert", "--split", "test", "--seed",
+                         "9999", "--trials", "2"], capsys)
+    assert code == 2 and "split 'test' holds seeds 30000-39999" in err
+    code, _, err = call(["evaluate", "--checkpoint", "expert", "--split", "train"], capsys)
+    assert code == 2 and "train" in err
+
+
+def test_report_split_flag(capsys, tmp_path):
+    code, out, _ = call(["report", "--store", _fixture_store(tmp_path)], capsys)
+    assert code == 0 and out.startswith("Split shown: all (every row unsplit)")
+    code, _, err = call(["report", "--split", "test", "--store", _fixture_store(tmp_path)],
+                        capsys)
+    assert code == 2 and "has no 'test' rows (it holds: unsplit)" in err
 
 
 def test_evaluate_sweep_becomes_overrides(monkeypatch, capsys, tmp_path):

@@ -60,10 +60,14 @@ def test_carrot_resting_on_plate_succeeds_held_above_does_not() -> None:
     top = plate_z + TASK_OBJECTS["plate"].half_extents[2] + TASK_OBJECTS["carrot"].rest_z
     _place(env, {"plate": (0.32, 0.05, plate_z), "carrot": (0.33, 0.06, top + 0.001)})
     assert env.task.success(env)
-    # held 1.5 cm above the plate (inside SIMPLER's 2 cm gap, but touching nothing)
+    # held 1.5 cm above the plate, touching nothing: inside SIMPLER's 2 cm gap (its rule needs
+    # no contact with the plate), the strict rule wants the carrot on it
     env.set_object_pose("carrot", (0.33, 0.06, top + 0.015))
     env.forward()
+    assert env.task.success(env)
+    env.task.success_rule = "strict"
     assert not env.task.success(env)
+    env.task.success_rule = "simpler"
     # resting on the table beside the plate
     _place(env, {"plate": (0.32, 0.05, plate_z), "carrot": (0.32, -0.10, 0.014)})
     assert not env.task.success(env)

@@ -1,0 +1,63 @@
+"""Schema 2 of the results store: episodes.split, and the migration of a schema-1 store (the
+committed fixtures/results.db, copied: the fixtures are never opened for writing here)."""
+
+from __future__ import annotations
+
+import shutil
+import sqlite3
+
+import pytest
+
+from tap_core.errors import LabelStoreError
+from tap_core.store import SCHEMA_VERSION, LabelStore, read_results
+from tap_core.workspace import FIXTURES
+
+
+@pytest.fixture
+def old_store(tmp_path) -> str:
+    """A copy of the fixtures' store, of schema 1 (no split column)."""
+    db = tmp_path / "results.db"
+    shutil.copy(FIXTURES / "results.db", db)
+    with sqlite3.connect(db) as conn:
+        columns = {row[1] for row in conn.execute("PRAGMA table_info(episodes)")}
+        version = conn.execute("SELECT value FROM tap_meta WHERE key='schema_version'").fetchone()
+    assert "split" not in columns and version == ("1",)
+    return f"sqlite:///{db}"
+
+
+def test_old_store_reads_read_only_as_unsplit(old_store) -> None:
+    store = LabelStore(old_store, read_only=True)
+    assert store.schema_version() == 1
+    df = store.results()
+    assert len(df) == 828 and df["split"].isna().all() and df["seed"].between(1000, 1023).all()
+    assert store.episode(int(df["id"].iloc[0]))["split"] is None
+    store.close()
+
+
+def test_old_store_migrates_on_open_and_keeps_every_row(old_store) -> None:
+    reader = LabelStore(old_store, read_only=True)
+    before = reader.episodes()
+    reader.close()
+    store = LabelStore(old_store)
+    assert store.schema_version() == SCHEMA_VERSION == 2
+    new = store.add_episode(model="m", task="push_pumpkin_left", seed=30007, split="test",
+                            success=True)
+    after = {ep["id"]: ep for ep in store.episodes()}
+    store.close()
+    assert [after[ep["id"]] for ep in before] == before  # nothing stored was changed
+    assert all(ep["split"] is None for ep in before)
+    assert (after[new]["split"], after[new]["seed"]) == ("test", 30007)
+    store = LabelStore(old_store)  # opening again: already migrated, nothing to do
+    assert store.schema_version() == 2 and len(store.episodes()) == 829
+    store.close()
+    reread = read_results(old_store)
+    assert reread["split"].isna().sum() == 828 and (reread["split"] == "test").sum() == 1
+
+
+def test_split_values_are_checked(tmp_path) -> None:
+    store = LabelStore(f"sqlite:///{tmp_path}/r.db")
+    with pytest.raises(LabelStoreError, match=r"episode field 'split': 'train' is not one of "
+                                              r"val, test \(or None"):
+        store.add_episode(model="m", seed=1, split="train")
+    assert store.episode(store.add_episode(model="m", seed=1))["split"] is None
+    store.close()
