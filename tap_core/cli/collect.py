@@ -52,9 +52,9 @@ class ExpertArgs:
     seed: int = 0  # seed of the whole run
     noise: float = 0.0  # human-like noise of the expert
     source: Literal["expert", "other_task"] = "expert"
-    """other_task: task-irrelevant demos, stored without instruction"""
+    """other_task: task-irrelevant demos, stored without instruction, failed attempts kept"""
     workers: int = 1  # worker processes
-    keep_failed: bool = False  # store failed attempts too
+    keep_failed: bool = False  # store failed attempts too (always so for --source other_task)
     max_attempts: int | None = None  # give up after this many attempts (default 3 N + 10)
 
     def run(self) -> int:
@@ -64,22 +64,27 @@ class ExpertArgs:
         try:
             s = collect.collect_expert(self.task, self.episodes, self.out, self.workers,
                                        self.scenario, self.seed, self.noise, self.source,
-                                       self.keep_failed, self.max_attempts)
+                                       self.keeps_failed, self.max_attempts)
         finally:
             collect._shutdown_pools()
         print(self._summary(s))
-        if s["kept"] < s["target"]:
+        if s["kept"] < s["target"]:  # (with failures kept, only when max_attempts ran out)
             tried = s["attempted"] + s["existing"] + s["failed_earlier"]
             raise DataError(f"only {s['kept']} of {s['target']} successful episodes in {tried}"
                             f" attempts; raise --max-attempts or check the expert for task "
                             f"{self.task!r}")
         return 0
 
+    @property
+    def keeps_failed(self) -> bool:
+        """Failed attempts are stored when asked, and always for task-irrelevant demos."""
+        return self.keep_failed or self.source == "other_task"
+
     def _summary(self, s: dict) -> str:
         earlier = s["failed_earlier"]
         return (f"expert {self.task} ({self.scenario}): {s['written']} episodes written, "
                 f"{s['existing']} already on disk; {s['failed']} of {s['attempted']} attempts "
-                "failed" + (" (kept)" if self.keep_failed else " (not stored)")
+                "failed" + (" (kept)" if self.keeps_failed else " (not stored)")
                 + (f", {earlier} failed in earlier runs (skipped)" if earlier else "")
                 + f"; {s['kept']}/{s['target']} under {self.out}")
 

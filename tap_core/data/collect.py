@@ -13,8 +13,10 @@ episode index; episodes already on disk are skipped), run over worker processes
   [--noise X] [--source other_task]`: N successful scripted demonstrations. Failed
   attempts are counted, listed in DIR/failed_attempts.json (so a rerun does not
   retry them) and reported; `--keep-failed` stores them too. With
-  `--source other_task` the demos are saved without instruction (task-irrelevant
-  data for Stage 1).
+  `--source other_task` the demos are saved without instruction and failed attempts
+  are kept (task-irrelevant data for Stage 1: the paper repurposes discarded off-task
+  trajectories). Target-task demos stay in the standard scene; `collect_expert(...,
+  visuals="train")` renders each task-irrelevant attempt under a draw of the train pool.
 """
 
 from __future__ import annotations
@@ -46,7 +48,17 @@ from tap_core.data.record import record_episode
 from tap_core.errors import ConfigError
 from tap_core.parallel import neutral_main, process_pool, start_pool
 from tap_core.seeding import derive_seed
-from tap_core.sim import SCENARIOS, TASKS, make_env, make_expert, scenario_perturbation
+from tap_core.sim import (
+    SCENARIOS,
+    TASKS,
+    Perturbation,
+    make_env,
+    make_expert,
+    sample_visuals,
+    scenario_perturbation,
+)
+from tap_core.sim.visuals import POOLS as VISUAL_POOLS
+from tap_core.sim.visuals import Visuals
 
 FAILED_LEDGER = "failed_attempts.json"
 
@@ -203,36 +215,56 @@ def _mean(values: list[float]) -> float:
 
 
 # ---------------------------------------------------------------- expert
-def expert_episode_name(task: str, scenario: str, seed: int, index: int, noise: float = 0.0
-                        ) -> str:
-    """Deterministic name of expert attempt `index` (the noise scale is part of it)."""
+def expert_episode_name(task: str, scenario: str, seed: int, index: int, noise: float = 0.0,
+                        visuals: str = "standard") -> str:
+    """Deterministic name of expert attempt `index` (noise scale and visual pool are part
+    of it: "train" scenes are named `<task>-train-...`)."""
     tag = f"-n{noise:g}" if noise else ""
-    return f"{task}-{scenario}-s{seed}{tag}-{index:05d}"
+    where = scenario if visuals == "standard" else visuals
+    return f"{task}-{where}-s{seed}{tag}-{index:05d}"
 
 
-_ENVS: dict[tuple[str, str, int], Any] = {}  # per process: one env per (task, scenario, variant)
+_ENVS: dict[tuple, Any] = {}  # per process: envs by (task, scenario, variant, tablecloth)
+MAX_CACHED_ENVS = 8  # each holds a GL context: the least recently used one is closed
 
 
-def _expert_env(task: str, scenario: str, index: int, ep_seed: int):
-    """The env for attempt `index`, reset to `ep_seed` (reused across attempts: no recompile)."""
+def attempt_visuals(pool: str, seed: int, index: int) -> Visuals:
+    """The visuals of expert attempt `index`: a draw of `pool` (standard: none)."""
+    return sample_visuals(pool, np.random.default_rng(derive_seed(seed, index, 5)))
+
+
+def _expert_env(task: str, scenario: str, index: int, ep_seed: int, visuals: Visuals):
+    """The env for attempt `index`, reset to `ep_seed` (reused across attempts: no recompile;
+    attempts with other visuals but the same tablecloth switch camera and lights in place)."""
     variant = index % len(SCENARIOS[scenario])
-    key = (task, scenario, variant)
+    key = (task, scenario, variant, visuals.tablecloth)
+    if visuals.pool == "standard":
+        pert = scenario_perturbation(scenario, index)
+    else:
+        pert = Perturbation(**visuals.perturbation_kwargs())
     if key not in _ENVS:
-        _ENVS[key] = make_env(task, perturbation=scenario_perturbation(scenario, index),
-                              seed=ep_seed)
-    env = _ENVS[key]
+        if len(_ENVS) >= MAX_CACHED_ENVS:
+            _ENVS.pop(next(iter(_ENVS))).close()
+        _ENVS[key] = make_env(task, perturbation=pert, seed=ep_seed)
+    env = _ENVS.pop(key)
+    _ENVS[key] = env  # most recently used last
+    if visuals.pool != "standard":
+        env.set_perturbation(pert, seed=ep_seed)
     return env, env.reset(seed=ep_seed)
 
 
 def run_expert_attempt(
-    task: str, scenario: str, seed: int, index: int, noise: float, source: str
+    task: str, scenario: str, seed: int, index: int, noise: float, source: str,
+    visuals: str = "standard",
 ) -> tuple[int, Episode, bool, bool]:
     """Roll out the scripted expert once; returns (index, episode, success, partial).
 
     Attempt `index` runs variant index of the scenario (variants cycle) with seed
-    derive_seed(seed, index); it ends when the env is done or the script is finished."""
+    derive_seed(seed, index), under `attempt_visuals(visuals, seed, index)`; it ends when
+    the env is done or the script is finished."""
     ep_seed = derive_seed(seed, index)
-    env, obs = _expert_env(task, scenario, index, ep_seed)
+    drawn = attempt_visuals(visuals, seed, index)
+    env, obs = _expert_env(task, scenario, index, ep_seed, drawn)
     expert = make_expert(env, noise=noise, seed=ep_seed)
     seen = {"partial": False, "tail": IDLE_TAIL_STEPS}  # after the script: record it holding still
 
@@ -251,26 +283,39 @@ def run_expert_attempt(
         meta={"scenario": scenario, "success": success, "partial": partial, "noise": noise,
               "attempt": index, "task_instruction": env.instruction},
     )
+    if drawn.pool != "standard":
+        episode.meta["visuals"] = drawn.meta()
     return index, episode, success, partial
 
 
 def collect_expert(
     task: str, episodes: int, out: Path, workers: int, scenario: str = "standard", seed: int = 0,
-    noise: float = 0.0, source: str = "expert", keep_failed: bool = False,
-    max_attempts: int | None = None,
+    noise: float = 0.0, source: str = "expert", keep_failed: bool | None = None,
+    max_attempts: int | None = None, visuals: str = "standard",
 ) -> dict[str, Any]:
     """Store the first `episodes` successful expert attempts (by index) under `out`.
 
     Attempt i always uses seed derive_seed(seed, i), so which attempts succeed,
     and therefore the dataset, does not depend on the number of workers or on
-    interruptions. Failed attempts go to the ledger FAILED_LEDGER and are not retried."""
+    interruptions. Failed attempts go to the ledger FAILED_LEDGER and are not retried.
+    `keep_failed` (default: True for source other_task, False for expert) stores the
+    failed attempts too, so the first `episodes` attempts are kept whatever their outcome.
+    `visuals` is the pool each attempt's scene is drawn from (standard: the training scene)."""
     _check_expert_args(task, episodes, scenario, noise, source, TASKS, SCENARIOS)
+    if visuals not in VISUAL_POOLS:
+        raise ConfigError(f"visuals={visuals!r} must be one of {VISUAL_POOLS}")
+    if visuals != "standard" and scenario != "standard":
+        raise ConfigError(f"visuals={visuals!r} draws the scene itself: use scenario "
+                          f"'standard', not {scenario!r}")
+    if keep_failed is None:
+        keep_failed = source == "other_task"
     out.mkdir(parents=True, exist_ok=True)
     ledger_path = out / FAILED_LEDGER
-    key = expert_episode_name(task, scenario, seed, 0, noise).rsplit("-", 1)[0]
+    key = expert_episode_name(task, scenario, seed, 0, noise, visuals).rsplit("-", 1)[0]
     ledger = json.loads(ledger_path.read_text()) if ledger_path.is_file() else {}
     max_attempts = max_attempts or 3 * episodes + 10
-    names = [expert_episode_name(task, scenario, seed, i, noise) for i in range(max_attempts)]
+    names = [expert_episode_name(task, scenario, seed, i, noise, visuals)
+             for i in range(max_attempts)]
     have = [i for i, n in enumerate(names) if episode_exists(out, n)]
     kept = sum(1 for i in have if keep_failed or _stored_success(out, names[i]))
     done = set(have) | set(ledger.get(key, []))
@@ -280,7 +325,7 @@ def collect_expert(
     with tqdm(total=episodes, initial=min(kept, episodes), desc=f"expert {task}", unit="ep") as bar:
         while kept < episodes and todo:
             batch, todo = todo[: 2 * max(1, workers)], todo[2 * max(1, workers):]
-            jobs = [(task, scenario, seed, i, noise, source) for i in batch]
+            jobs = [(task, scenario, seed, i, noise, source, visuals) for i in batch]
             for index, episode, success, _ in sorted(_run_batch(jobs, workers), key=lambda r: r[0]):
                 if kept >= episodes:
                     break  # later attempts of the batch are dropped, not recorded

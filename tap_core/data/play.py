@@ -22,8 +22,11 @@ task in mind, the way the paper's robot played on its own for 30 hours:
    walls of B and clipped to B, so a noisy target never leaves B.
 8. `play_episode`: execute and record at 25 Hz (`commanded_action`: each delta is
    taken from the controller's commanded pose), downsample to 5 Hz.
-9. `plan_object_resets`: every N episodes (the paper's 30-minute human reset)
-   the objects are shuffled, one is added, or one is removed.
+9. `plan_object_resets`: every N episodes (a human reset; the paper's came every 30
+   minutes, ours every 5 robot-minutes so that short runs spread over scenes and workers)
+   the objects are shuffled, one distractor is added, or one is removed. Each session is
+   rendered under visuals drawn from the TRAIN pool (tablecloth, light, camera jitter:
+   `tap_core.sim.visuals`), recorded in every episode's meta.
 
 A pose here is (x, y, z, yaw) of the end effector in the robot base frame (m, rad):
 the gripper points down, as in the authors' WidowX teleoperation. A waypoint adds
@@ -46,6 +49,8 @@ from tap_core.seeding import derive_seed
 from tap_core.sim import TASKS, Perturbation, make_env
 from tap_core.sim.objects import ALL_OBJECTS
 from tap_core.sim.robot import TOP_DOWN
+from tap_core.sim.visuals import POOLS as VISUAL_POOLS
+from tap_core.sim.visuals import Visuals, sample_visuals
 
 # The authors' real-robot workspace bounds B (m, robot base frame): xyz [0.10, -0.20, -0.01]
 # to [0.45, 0.25, 0.30]. The floor is raised to the sim controller's 0.008 m (finger pads
@@ -72,7 +77,8 @@ class PlayConfig:
     c_max: int = 1  # most consecutive high waypoints before one is pushed down
     z_contact: float = 0.010  # height a pushed-down waypoint goes to (m, object level)
     sigma: float = 0.002  # std of the Gaussian noise on each 25 Hz target (m)
-    reset_every: int = 150  # N: episodes between object resets (150 x 12 s = 30 min)
+    reset_every: int = 25  # N: episodes between object resets (25 x 12 s = 5 robot-minutes)
+    visuals: str = "train"  # visual pool each session draws from (train | standard | held_out)
     # --- simulated teleoperation coverage (P_raw) ---
     teleop_poses: int = 20000  # number of raw poses in P_raw
     teleop_margin: float = 0.05  # how far sweeps overshoot B (m); filtered out in step 2
@@ -110,6 +116,8 @@ class PlayConfig:
         for name in ("c_max", "reset_every", "teleop_poses", "downsample_factor"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"PlayConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.visuals not in VISUAL_POOLS:
+            raise ConfigError(f"PlayConfig.visuals={self.visuals!r} must be one of {VISUAL_POOLS}")
         for name in ("p_close", "p_object"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"PlayConfig.{name} must lie in [0, 1], got {getattr(self, name)}")
@@ -613,6 +621,16 @@ def play_episode(env, obs, targets: np.ndarray, cfg: PlayConfig):
     return downsample(episode, factor=k), obs, stats
 
 
+def session_visuals(cfg: PlayConfig, seed: int, session: int) -> Visuals:
+    """The tablecloth, light and camera jitter of one session, drawn from cfg.visuals."""
+    return sample_visuals(cfg.visuals, np.random.default_rng(derive_seed(seed, 3, session)))
+
+
+def session_perturbation(job, visuals: Visuals) -> Perturbation:
+    """The scene of a session: its reset's distractor count under its visuals."""
+    return Perturbation(distractor_count=job.extra_objects, **visuals.perturbation_kwargs())
+
+
 _LIBRARIES: dict[tuple, np.ndarray] = {}  # per process: safe-pose library per (seed, config)
 
 
@@ -626,7 +644,8 @@ def run_session(job, cfg: PlayConfig, seed: int, out: str, progress) -> list[dic
     if not missing:
         return []
     rng = np.random.default_rng(derive_seed(seed, 1, job.session))
-    env = make_env(job.task, perturbation=Perturbation(distractor_count=job.extra_objects),
+    visuals = session_visuals(cfg, seed, job.session)
+    env = make_env(job.task, perturbation=session_perturbation(job, visuals),
                    seed=derive_seed(seed, 2, job.session), control_hz=cfg.control_hz)
     _check_bounds_inside(cfg, env.controller.low, env.controller.high)
     key = (seed, repr(cfg))  # the library depends on the config, seed and robot only
@@ -636,6 +655,7 @@ def run_session(job, cfg: PlayConfig, seed: int, out: str, progress) -> list[dic
             ik_reachable(env))
     library = _LIBRARIES[key]
     obs = env.reset()
+    distractors = [n for n, r in env.roles.items() if r == "distractor"]
     pose = np.array([*env.controller.target_pos, env.ee_yaw(), cfg.gripper_open])
     params = {k: v for k, v in asdict(cfg).items() if k != "tasks"}
     results = []
@@ -647,7 +667,7 @@ def run_session(job, cfg: PlayConfig, seed: int, out: str, progress) -> list[dic
         episode.seed = seed
         episode.meta.update(plan_stats, scene=job.task, session=job.session, index=k,
                             reset_kind=job.reset_kind, extra_objects=job.extra_objects,
-                            play_config=params)
+                            distractors=distractors, visuals=visuals.meta(), play_config=params)
         written = not episode_exists(out, names[k])
         if written:
             write_episode(out, episode, names[k])

@@ -18,6 +18,7 @@ os.environ.setdefault("LP_NUM_THREADS", "1")
 
 from tap_core.sim.env import CATEGORIES, Env, Observation, StepInfo, make_env
 from tap_core.sim.experts import Expert, make_expert
+from tap_core.sim.other_tasks import OTHER_TASKS  # registers the task-irrelevant tasks
 from tap_core.sim.perturb import (
     SCENARIOS,
     Perturbation,
@@ -27,9 +28,10 @@ from tap_core.sim.perturb import (
 )
 from tap_core.sim.robot import STATE_DIM, STATE_LAYOUT
 from tap_core.sim.tasks import TASKS, Task
+from tap_core.sim.visuals import Visuals, sample_visuals
 
 __all__ = [
     "CATEGORIES", "STATE_DIM", "STATE_LAYOUT", "Env", "Observation", "StepInfo", "make_env",
     "Expert", "make_expert", "SCENARIOS", "Perturbation", "Scenario", "level_perturbation",
-    "scenario_perturbation", "TASKS", "Task",
+    "scenario_perturbation", "TASKS", "Task", "OTHER_TASKS", "Visuals", "sample_visuals",
 ]

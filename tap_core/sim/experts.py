@@ -191,26 +191,31 @@ class PickPlaceExpert(Expert):
 
 
 class PushExpert(Expert):
-    """Close the gripper into a paddle, drop beside the pumpkin, push it past the edge."""
+    """Close the gripper into a paddle, drop beside the pumpkin, push it past the edge.
+
+    The push runs along the task's `axis` (1 = y for left / right, 0 = x for forward / back)."""
 
     push_z = 0.022  # m EE height while pushing (pad tips 1.2 cm above the table)
 
     def _act(self) -> np.ndarray:
         env, task = self.env, self.env.task
-        s = task.direction
+        s, axis = task.direction, getattr(task, "axis", 1)
+        u = np.zeros(3)
+        u[axis] = s  # unit vector of the push
         r = TASK_OBJECTS["pumpkin"].half_extents[0]
         p = env.object_pos("pumpkin")
         if self.phase == "start":
-            self.yaw = _closest_yaw(0.0, env.ee_yaw())
+            self.yaw = _closest_yaw(0.0 if axis == 1 else np.pi / 2, env.ee_yaw())
             self._set("approach")
+        behind = p - u * (r + 0.03)
         if self.phase == "approach":
-            goal = np.array([p[0], p[1] - s * (r + 0.03), 0.08])
+            goal = np.array([behind[0], behind[1], 0.08])
             if self._near(goal, 0.012):
                 self._set("descend")
             else:
                 return self._move(goal, CLOSED)
         if self.phase == "descend":
-            goal = np.array([p[0], p[1] - s * (r + 0.03), self.push_z])
+            goal = np.array([behind[0], behind[1], self.push_z])
             if self._near(goal, 0.008) or self.phase_steps > 6:
                 self._set("push")
             else:
@@ -218,10 +223,10 @@ class PushExpert(Expert):
         if self.phase == "push":
             if task.pumpkin_out_fraction(env) >= 0.95 or self.phase_steps > 25:
                 self._set("retreat")
-                self.retreat_goal = env.ee_pos() + [0, -s * 0.02, 0.07]
+                self.retreat_goal = env.ee_pos() - u * 0.02 + [0, 0, 0.07]
             else:
-                goal_y = task.edge + s * (r + 0.01)
-                goal = np.array([p[0], goal_y - s * (r + 0.008), self.push_z])
+                goal = np.array([p[0], p[1], self.push_z])
+                goal[axis] = task.edge + s * (r + 0.01) - s * (r + 0.008)
                 return self._move(goal, CLOSED)
         self.finished = self._near(self.retreat_goal, 0.015)
         return self._move(self.retreat_goal, CLOSED)

@@ -26,6 +26,7 @@ import numpy as np
 from tap_core.errors import SimError
 from tap_core.sim.layout import sample_layout
 from tap_core.sim.objects import ALL_OBJECTS, DISTRACTOR_OBJECTS
+from tap_core.sim.visuals import TABLECLOTHS, is_image, load_texture, texture_repeat
 
 if TYPE_CHECKING:
     from tap_core.sim.env import Env
@@ -41,21 +42,6 @@ MIN_CAMERA_HEIGHT = 0.05  # m above the table top
 DISTRACTOR_REGION = (0.14, 0.45, -0.21, 0.21)
 PATH_CLEARANCE = 0.045  # m between a distractor's footprint and the manipulation path
 MAX_DISTRACTORS = 5
-
-# name -> (builtin, rgb1, rgb2, mark, markrgb, random, texrepeat, floor rgb)
-TABLECLOTHS: dict[str, tuple] = {
-    "red_checker": ("checker", (0.8, 0.1, 0.1), (0.95, 0.95, 0.95), "none", (0, 0, 0), 0.0,
-                    6, (0.55, 0.55, 0.6)),
-    "blue_gingham": ("checker", (0.25, 0.35, 0.85), (0.85, 0.9, 1.0), "none", (0, 0, 0), 0.0,
-                     14, (0.2, 0.2, 0.25)),
-    "green_felt": ("flat", (0.1, 0.45, 0.2), (0.1, 0.45, 0.2), "random", (0.05, 0.3, 0.1), 0.2,
-                   4, (0.7, 0.65, 0.55)),
-    "black_marble": ("flat", (0.1, 0.1, 0.12), (0.1, 0.1, 0.12), "random", (0.7, 0.7, 0.7),
-                     0.06, 3, (0.8, 0.8, 0.8)),
-    "white_grid": ("flat", (0.95, 0.95, 0.95), (0.95, 0.95, 0.95), "edge", (0.3, 0.3, 0.35), 0.0,
-                   10, (0.35, 0.2, 0.15)),
-}
-
 
 def _finite(name: str, value: float, low: float, high: float) -> None:
     if not np.isfinite(value) or not (low <= value <= high):
@@ -90,7 +76,7 @@ class Perturbation:
     camera_elevation: float = 0.0  # deg added to the base elevation (about 38 deg)
     camera_distance: float = 1.0  # scale of the camera-to-look-at distance
     camera_roll: float = 0.0  # deg about the viewing axis
-    tablecloth: str | None = None  # a TABLECLOTHS name; None = the training wood table
+    tablecloth: str | None = None  # TABLECLOTHS name, packaged texture or PNG/JPG path; None: wood
     distractors: tuple[str, ...] = ()  # DISTRACTOR_OBJECTS names placed off the path
     distractor_count: int = 0  # or: this many drawn from the catalogue (per env seed)
     home_offset: float = 0.0  # rad, norm of a random joint offset of the home pose
@@ -111,8 +97,11 @@ class Perturbation:
         if pos[2] < MIN_CAMERA_HEIGHT:
             raise SimError(f"camera at height {pos[2]:.3f} m is inside or below the table "
                            f"(needs >= {MIN_CAMERA_HEIGHT} m): raise camera_elevation")
-        if self.tablecloth is not None and self.tablecloth not in TABLECLOTHS:
-            raise SimError(f"unknown tablecloth {self.tablecloth!r}; known: {sorted(TABLECLOTHS)}")
+        if self.tablecloth is not None:
+            if not isinstance(self.tablecloth, str):
+                raise SimError(f"tablecloth={self.tablecloth!r} must be a name or an image path")
+            if is_image(self.tablecloth):
+                load_texture(self.tablecloth)  # a missing or unreadable file fails here, by name
         object.__setattr__(self, "distractors", tuple(self.distractors))
         for name in self.distractors:
             if name not in DISTRACTOR_OBJECTS:
@@ -150,6 +139,9 @@ class Perturbation:
     def edit_spec(self, spec: mujoco.MjSpec) -> None:
         """Structural edits before compiling: the tablecloth texture and floor colour."""
         if self.tablecloth is None:
+            return
+        if is_image(self.tablecloth):
+            _image_cloth(spec, self.tablecloth)
             return
         builtin, rgb1, rgb2, mark, markrgb, rnd, rep, floor = TABLECLOTHS[self.tablecloth]
         tex = spec.add_texture(name="cloth", type=mujoco.mjtTexture.mjTEXTURE_2D,
@@ -222,6 +214,18 @@ class Perturbation:
             raise SimError(f"instruction index {self.instruction} out of range: task "
                            f"{task.name} has {len(task.instructions)} phrasings")
         return task.instructions[self.instruction]
+
+
+def _image_cloth(spec: mujoco.MjSpec, tablecloth: str) -> None:
+    """Cover the table with an image (packaged texture or a user's photo); floor unchanged."""
+    rgb = load_texture(tablecloth)
+    tex = spec.add_texture(name="cloth", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                           width=rgb.shape[1], height=rgb.shape[0], nchannel=3)
+    tex.data = np.ascontiguousarray(rgb).tobytes()  # row 0 on top, as MuJoCo reads a PNG
+    rep = texture_repeat(tablecloth)
+    mat = spec.add_material(name="cloth_mat", texrepeat=[rep, rep])
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
+    spec.geom("table").material = "cloth_mat"
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:

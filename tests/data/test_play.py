@@ -21,8 +21,10 @@ def test_config_defaults_follow_the_paper() -> None:
     assert cfg.v_size == pytest.approx(0.05)
     assert cfg.bounds_low == (0.10, -0.20, 0.008) and cfg.bounds_high == (0.45, 0.25, 0.30)
     assert cfg.control_hz == 25.0 and cfg.downsample_factor == 5
-    # N episodes of episode_seconds make the paper's 30-minute reset period
-    assert cfg.reset_every * cfg.episode_seconds == pytest.approx(30 * 60)
+    # N episodes of episode_seconds: a reset every 5 robot-minutes (the paper's came every 30),
+    # so half an hour of play is 6 sessions, spread over workers and scenes
+    assert cfg.reset_every * cfg.episode_seconds == pytest.approx(5 * 60)
+    assert cfg.visuals == "train"
     assert cfg.steps_per_episode % cfg.downsample_factor == 0
 
 
@@ -36,6 +38,7 @@ def test_config_defaults_follow_the_paper() -> None:
         {"bounds_low": (0.5, 0.0, 0.0), "bounds_high": (0.4, 0.1, 0.1)},
         {"z_contact": 0.1, "z_thresh": 0.05},
         {"d_min": 5.0},
+        {"visuals": "sunset"},
     ],
 )
 def test_config_rejects_bad_values(bad: dict) -> None:
