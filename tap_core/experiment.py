@@ -1,16 +1,27 @@
 """`tap experiment`: the TAP experiment end to end, from nothing.
 
-collect random play + other-task demos (task-agnostic, no instruction) ->
-collect expert demos of the target tasks -> Stage 1 (inverse dynamics) ->
-Stage 2 from it, and Standard BC from scratch on identical data and steps ->
-evaluate with the paper's protocol. Every phase skips the work whose output
-exists, so an interrupted experiment resumes. `--export-fixtures` copies what
-the workbench pages need into fixtures/.
+Phases (PHASES), each skipping the work whose output exists, so an interrupted experiment
+resumes where it stopped:
+
+    play         random play (Algorithm 1) across every scene, resets, train visual pool
+    other_tasks  task-irrelevant demos of OTHER_TASKS, failures kept, no instruction
+    demos        expert demos of the target tasks, standard scene
+    stage1       Stage 1 (inverse dynamics) on play + other-task demos
+    policies     Stage 2 from Stage 1, and Standard BC from scratch, identical data and steps
+    select       each policy's checkpoint chosen on `val` seeds (the same rule for both)
+    test         the real-world protocol and the SIMPLER four on `test` seeds, selected
+                 checkpoints only
+
+`tap experiment --plan` measures this machine's rates on a few steps of each kind of work
+and prints what every phase will cost (and what of it already exists) before anything runs.
+`phases.json` in the output folder keeps each phase's state and seconds across runs.
+`--export-fixtures` copies what the workbench pages need into fixtures/.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -31,12 +42,13 @@ from tap_core.evaluation.runner import evaluate
 from tap_core.evaluation.tables import format_tables, real_world_table, simpler_table
 from tap_core.model import Stage
 from tap_core.parallel import process_pool
+from tap_core.sim import OTHER_TASKS
 from tap_core.train import TrainConfig, train
 
 TARGET_TASKS = tuple(dict.fromkeys(REAL_WORLD_TASKS + SIMPLER_TASKS))
 
 
-OTHER_TASKS = ("push_pumpkin_right", "lift_block", "put_carrot_in_basket")
+PHASES = ("play", "other_tasks", "demos", "stage1", "policies", "select", "test")
 
 
 @dataclass
@@ -44,27 +56,31 @@ class Scale:
     """How much of everything one experiment uses."""
 
     play_hours: float  # robot-hours of random play (the paper: 30)
-    other_task_episodes: int  # demos per task-irrelevant task (stored without instruction)
+    other_task_episodes: int  # attempts per task-irrelevant task, failures kept, no instruction
     real_world_demos: int  # expert demos per real-world task (the paper: 200)
     simpler_demos: int  # expert demos per other SIMPLER task
     stage1_steps: int  # Stage 1 optimiser steps
     stage2_steps: int  # Stage 2 and Standard BC optimiser steps (identical)
-    real_world_trials: int  # trials per scenario per real-world task (the paper: 20)
-    simpler_trials: int  # trials per SIMPLER task (SIMPLER: 24 layouts)
+    real_world_trials: int  # test trials per scenario per real-world task (the paper: 20)
+    simpler_trials: int  # test trials per SIMPLER task (SIMPLER: 24 layouts)
+    val_trials: int  # val trials per target task and candidate checkpoint (standard scene)
     scenarios: tuple[str, ...] = PAPER_SCENARIOS  # the real-world protocol's scenarios
+    select_at: tuple[float, ...] = (0.25, 0.5, 1.0)  # candidate checkpoints, share of the steps
+    p_object: float = 0.8  # play's share of low waypoints aimed at objects (0: Algorithm 1)
     expert_noise: float = 0.3  # teleoperator-like jitter of the expert demos
     eval_every: int = 1000  # checkpoint / validation interval
     batch_size: int = 64  # training batch
-    augment: bool = True  # random shift + colour jitter in all three stages (Stage 1 gives
+    augment: bool = True  # random shift + colour jitter in all three stages
 
 
 SCALES = {
     "smoke": Scale(play_hours=0.01, other_task_episodes=1, real_world_demos=3, simpler_demos=1,
                    stage1_steps=20, stage2_steps=20, real_world_trials=1, simpler_trials=1,
-                   scenarios=("standard", "viewpoint"), eval_every=10, batch_size=8),
-    "default": Scale(play_hours=0.5, other_task_episodes=40, real_world_demos=200,
-                     simpler_demos=60, stage1_steps=4000, stage2_steps=20000,
-                     real_world_trials=20, simpler_trials=24),
+                   val_trials=1, scenarios=("standard", "viewpoint"), select_at=(0.5, 1.0),
+                   eval_every=10, batch_size=8),
+    "default": Scale(play_hours=5.0, other_task_episodes=20, real_world_demos=200,
+                     simpler_demos=60, stage1_steps=6000, stage2_steps=20000,
+                     real_world_trials=20, simpler_trials=24, val_trials=12),
 }
 
 
@@ -75,7 +91,7 @@ class Experiment:
     scale: Literal[tuple(SCALES)] = "smoke"  # a SCALES name
     out: str = "runs/experiment"  # output folder
     workers: int = 2  # processes for collection and evaluation
-    seed: int = 0  # seeds data, training and evaluation
+    seed: int = 0  # seeds data and training (evaluation seeds come from the val / test splits)
     timings: tyro.conf.Suppress[dict[str, float]] = field(default_factory=dict)
     """seconds per phase, filled in by run()"""
 
@@ -91,48 +107,66 @@ class Experiment:
     def root(self) -> Path:
         return Path(self.out)
 
-
-# ----------------------------------------------------------------------------- phases
-def collect_data(exp: Experiment) -> dict:
-    """Random play, other-task demos (no instruction) and target-task expert demos."""
-    from tap_core.data.collect import collect_expert, collect_play
-
-    data = exp.root / "data"
-    summary = {"play": collect_play(exp.s.play_hours, data / "play", exp.workers, seed=exp.seed)}
-    for task in OTHER_TASKS:
-        summary[f"other_task/{task}"] = collect_expert(
-            task, exp.s.other_task_episodes, data / "other_task", exp.workers, seed=exp.seed,
-            noise=exp.s.expert_noise, source="other_task")
-    for task in TARGET_TASKS:
-        n = exp.s.real_world_demos if task in REAL_WORLD_TASKS else exp.s.simpler_demos
-        summary[f"expert/{task}"] = collect_expert(
-            task, n, data / "expert", exp.workers, seed=exp.seed + 1, noise=exp.s.expert_noise)
-    return summary
+    def trains(self) -> dict[str, TrainConfig]:
+        """The three training runs: Stage 1, Stage 2 from it, Standard BC from scratch."""
+        data, runs = self.root / "data", self.root / "runs"
+        common = dict(seed=self.seed, eval_every=self.s.eval_every,
+                      batch_size=self.s.batch_size, augment=self.s.augment)
+        policy = dict(data=[str(data / "expert")], steps=self.s.stage2_steps, **common)
+        return {
+            "stage1": TrainConfig(stage=Stage.INVERSE_DYNAMICS, out=str(runs / "stage1"),
+                                  data=[str(data / "play"), str(data / "other_task")],
+                                  steps=self.s.stage1_steps, **common),
+            "stage2": TrainConfig(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "stage2"),
+                                  init_from=str(runs / "stage1" / "final.safetensors"), **policy),
+            "bc": TrainConfig(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "bc"), **policy),
+        }
 
 
-def train_models(exp: Experiment) -> dict[str, str]:
-    """Stage 1 -> Stage 2, and Standard BC on identical Stage 2 data and steps.
+# ----------------------------------------------------------------------------- data phases
+def collect_play_phase(exp: Experiment) -> dict:
+    """Random play across every scene, sessions spread over the workers."""
+    from tap_core.data.collect import collect_play
+    from tap_core.data.play import PlayConfig
 
-    Stage 2 and Standard BC do not depend on each other: with 2 or more workers they
-    train side by side in two single-threaded processes (on 2 cores about twice the
-    throughput of one after the other with 2 threads each)."""
-    data, runs = exp.root / "data", exp.root / "runs"
-    common = dict(seed=exp.seed, eval_every=exp.s.eval_every, batch_size=exp.s.batch_size)
-    stage1 = TrainConfig(stage=Stage.INVERSE_DYNAMICS, out=str(runs / "stage1"),
-                         data=[str(data / "play"), str(data / "other_task")],
-                         steps=exp.s.stage1_steps, augment=exp.s.augment, **common)
-    policy = dict(data=[str(data / "expert")], steps=exp.s.stage2_steps, augment=exp.s.augment,
-                  **common)
-    stage2 = TrainConfig(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "stage2"),
-                         init_from=str(runs / "stage1" / "final.safetensors"), **policy)
-    bc = TrainConfig(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "bc"), **policy)
-    _train_all(exp, {"stage1": stage1}, workers=1)
-    _train_all(exp, {"stage2": stage2, "bc": bc}, workers=exp.workers)
-    return {name: str(Path(cfg.out) / "final.safetensors")
-            for name, cfg in (("stage1", stage1), ("stage2", stage2), ("bc", bc))}
+    return collect_play(exp.s.play_hours, exp.root / "data" / "play", exp.workers,
+                        seed=exp.seed, cfg=PlayConfig(p_object=exp.s.p_object))
 
 
-def _train_all(exp: Experiment, plans: dict[str, TrainConfig], workers: int) -> None:
+def collect_other_tasks(exp: Experiment) -> dict:
+    """Task-irrelevant demos: every attempt kept (failed ones too), no instruction, each
+    attempt's scene drawn from the train visual pool."""
+    from tap_core.data.collect import collect_expert
+
+    return {task: collect_expert(task, exp.s.other_task_episodes, exp.root / "data" /
+                                 "other_task", exp.workers, seed=exp.seed,
+                                 noise=exp.s.expert_noise, source="other_task", visuals="train")
+            for task in OTHER_TASKS}
+
+
+def collect_demos(exp: Experiment) -> dict:
+    """Expert demos of the target tasks in the standard scene (Stage 2 / BC data)."""
+    from tap_core.data.collect import collect_expert
+
+    return {task: collect_expert(
+        task, exp.s.real_world_demos if task in REAL_WORLD_TASKS else exp.s.simpler_demos,
+        exp.root / "data" / "expert", exp.workers, seed=exp.seed + 1, noise=exp.s.expert_noise)
+        for task in TARGET_TASKS}
+
+
+# ----------------------------------------------------------------------------- training
+def train_stage1(exp: Experiment) -> dict[str, str]:
+    return _train_all(exp, {"stage1": exp.trains()["stage1"]}, workers=1)
+
+
+def train_policies(exp: Experiment) -> dict[str, str]:
+    """Stage 2 and Standard BC side by side: two single-threaded processes (on 2 cores about
+    twice the throughput of one after the other with 2 threads each)."""
+    plans = exp.trains()
+    return _train_all(exp, {n: plans[n] for n in ("stage2", "bc")}, workers=exp.workers)
+
+
+def _train_all(exp: Experiment, plans: dict[str, TrainConfig], workers: int) -> dict[str, str]:
     """Train the plans whose final checkpoint is missing (resuming any interrupted one)."""
     todo = {n: c for n, c in plans.items() if not (Path(c.out) / "final.safetensors").is_file()}
     for cfg in todo.values():
@@ -140,11 +174,12 @@ def _train_all(exp: Experiment, plans: dict[str, TrainConfig], workers: int) -> 
     if workers < 2 or len(todo) < 2:
         for name, cfg in todo.items():
             exp.timings[f"train.{name}"] = _timed_train(cfg)
-        return
-    with process_pool(min(workers, len(todo))) as pool:
-        futures = {name: pool.submit(_timed_train, cfg) for name, cfg in todo.items()}
-        for name, future in futures.items():
-            exp.timings[f"train.{name}"] = future.result()
+    else:
+        with process_pool(min(workers, len(todo))) as pool:
+            futures = {name: pool.submit(_timed_train, cfg) for name, cfg in todo.items()}
+            for name, future in futures.items():
+                exp.timings[f"train.{name}"] = future.result()
+    return {name: str(Path(cfg.out) / "final.safetensors") for name, cfg in plans.items()}
 
 
 def _timed_train(cfg: TrainConfig) -> float:
@@ -153,21 +188,195 @@ def _timed_train(cfg: TrainConfig) -> float:
     return round(time.time() - t0, 1)
 
 
-def evaluate_models(exp: Experiment, paths: dict[str, str]):
-    """The real-world protocol (2 tasks x scenarios x trials) and the SIMPLER four."""
-    store = f"sqlite:///{(exp.root / 'results.db').resolve()}"
-    models = {"tap_stage2": paths["stage2"], "standard_bc": paths["bc"], EXPERT: EXPERT}
-    real = EvalConfig(models=models, tasks=list(REAL_WORLD_TASKS),
-                      scenarios=list(exp.s.scenarios), trials=exp.s.real_world_trials,
-                      workers=exp.workers, seed=1000 + exp.seed, store_url=store)
-    simpler = EvalConfig(models=models, tasks=list(SIMPLER_TASKS), scenarios=["standard"],
-                         trials=exp.s.simpler_trials, workers=exp.workers,
-                         seed=1000 + exp.seed, store_url=store)
-    df_real = evaluate(real)
-    df_sim = evaluate(simpler)
+# ----------------------------------------------------------------------------- selection
+POLICY_MODELS = {"stage2": "tap_stage2", "bc": "standard_bc"}  # run -> results-store name
+
+
+def candidates(exp: Experiment, run: str) -> dict[int, Path]:
+    """step -> checkpoint of the candidates `select_at` names (the final one for the last;
+    each checkpoint once)."""
+    steps = exp.s.stage2_steps
+    out = Path(exp.trains()[run].out)
+    found: dict[int, Path] = {}
+    for frac in exp.s.select_at:
+        step = max(1, round(frac * steps))
+        path = out / ("final.safetensors" if step >= steps else f"step-{step:08d}.safetensors")
+        if not path.is_file():  # a step between checkpoints: the nearest saved one below it
+            saved = sorted(out.glob("step-*.safetensors"))
+            below = [q for q in saved if int(q.stem.split("-")[1]) <= step]
+            path = below[-1] if below else out / "final.safetensors"
+        if path not in found.values():
+            found[step] = path
+    return found
+
+
+def select_checkpoints(exp: Experiment) -> dict[str, str]:
+    """Each policy's checkpoint chosen on `val` (mean success over the target tasks, standard
+    scene; ties go to the later step), the same rule for Stage 2 and Standard BC. The chosen one
+    is copied to runs/<run>/selected.safetensors with `selected_on: val` and the evidence."""
     import pandas as pd
 
-    return pd.concat([df_real, df_sim]).drop_duplicates("uid").reset_index(drop=True)
+    from tap_core import checkpoint
+
+    models = {f"{run}@{step}": str(path) for run in POLICY_MODELS
+              for step, path in candidates(exp, run).items()}
+    df = evaluate(EvalConfig(models=models, tasks=list(TARGET_TASKS), scenarios=["standard"],
+                             trials=exp.s.val_trials, workers=exp.workers, split="val",
+                             store_url=_store(exp, "val")))
+    rates = df.groupby("model")["success"].mean()
+    chosen = {}
+    for run in POLICY_MODELS:
+        scores = {int(m.split("@")[1]): float(rates.get(m, float("nan"))) for m in models
+                  if m.startswith(f"{run}@")}
+        step = max(scores, key=lambda k: (scores[k], k))
+        dest = Path(exp.trains()[run].out) / "selected"
+        meta = checkpoint.read_sidecar(models[f"{run}@{step}"])
+        shutil.copy2(models[f"{run}@{step}"], dest.with_suffix(".safetensors"))
+        meta.update(selected_on="val", selection={
+            "split": "val", "step": step, "val_success_by_step": scores,
+            "trials_per_task": exp.s.val_trials, "tasks": list(TARGET_TASKS)})
+        dest.with_suffix(".json").write_text(json.dumps(meta, indent=1))
+        chosen[run] = str(dest.with_suffix(".safetensors"))
+    pd.DataFrame(rates).to_csv(exp.root / "selection.csv")
+    return chosen
+
+
+def _store(exp: Experiment, split: str) -> str:
+    """val rows in their own store, so the test store (what the pages show) holds test only."""
+    name = "results.db" if split == "test" else f"results-{split}.db"
+    return f"sqlite:///{(exp.root / name).resolve()}"
+
+
+# ----------------------------------------------------------------------------- test
+def evaluate_models(exp: Experiment, paths: dict[str, str]):
+    """The real-world protocol (2 tasks x scenarios x trials) and the SIMPLER four, on `test`
+    seeds, with the checkpoints `select` chose on `val`."""
+    import pandas as pd
+
+    models = {POLICY_MODELS[run]: paths[run] for run in POLICY_MODELS} | {EXPERT: EXPERT}
+    common = dict(models=models, workers=exp.workers, split="test", store_url=_store(exp, "test"))
+    real = EvalConfig(tasks=list(REAL_WORLD_TASKS), scenarios=list(exp.s.scenarios),
+                      trials=exp.s.real_world_trials, **common)
+    simpler = EvalConfig(tasks=list(SIMPLER_TASKS), scenarios=["standard"],
+                         trials=exp.s.simpler_trials, **common)
+    df = pd.concat([evaluate(real), evaluate(simpler)])
+    return df.drop_duplicates("uid").reset_index(drop=True)
+
+
+# ----------------------------------------------------------------------------- run
+def _journal(exp: Experiment) -> dict:
+    path = exp.root / "phases.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _phase(exp: Experiment, name: str, fn, *args):
+    """Run one phase, adding its seconds to phases.json (kept across interrupted runs)."""
+    journal = _journal(exp)
+    entry = journal.setdefault(name, {"seconds": 0.0, "done": False})
+    t = time.time()
+    result = fn(exp, *args)
+    entry["seconds"] = round(entry["seconds"] + time.time() - t, 1)
+    entry["done"] = True
+    exp.timings[name] = entry["seconds"]
+    (exp.root / "phases.json").write_text(json.dumps(journal, indent=1))
+    return result
+
+
+@dataclass
+class PhaseCost:
+    """What one phase does and what it will cost on this machine."""
+
+    phase: str
+    work: str
+    minutes: float  # estimate for the work still missing
+    state: str  # what of it exists already
+
+
+def measure_rates(exp: Experiment) -> dict[str, float]:
+    """This machine's rates, measured on a few steps of each kind of work in a scratch folder:
+    robot-seconds of play per wall-second, wall seconds per expert / evaluation episode and
+    per training step (one process; the phases use `workers` of them)."""
+    import tempfile
+
+    from tap_core.data.collect import collect_expert, collect_play
+    from tap_core.data.play import PlayConfig
+
+    with tempfile.TemporaryDirectory(prefix="tap-plan-") as tmp:
+        tmp = Path(tmp)
+        t = time.perf_counter()
+        play = collect_play(0.004, tmp / "play", 1, seed=exp.seed, cfg=PlayConfig(reset_every=1))
+        play_rate = play["robot_seconds_simulated"] / max(time.perf_counter() - t, 1e-9)
+        t = time.perf_counter()
+        collect_expert("put_carrot_on_plate", 1, tmp / "expert", 1, seed=exp.seed)
+        episode_s = time.perf_counter() - t
+        cfg = TrainConfig(stage=Stage.BEHAVIOR_CLONING, out=str(tmp / "bc"),
+                          data=[str(tmp / "expert")], steps=12, eval_every=6,
+                          batch_size=exp.s.batch_size, augment=exp.s.augment, seed=exp.seed)
+        train(cfg)
+        lines = (tmp / "bc" / "metrics.jsonl").read_text().splitlines()
+        # the second window: steady state, without setup and the first step's warm-up
+        step_s = cfg.batch_size / json.loads(lines[-1])["samples_per_s"]
+    return {"play_robot_s_per_s": play_rate, "episode_s": episode_s, "train_step_s": step_s}
+
+
+def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCost]:
+    """Every phase's work, its estimated minutes on this machine (from `measure_rates`) for
+    what is still missing, and what of it exists (so a resumed run shows what is left)."""
+    from tap_core.data.episode import list_episodes
+
+    r = rates or measure_rates(exp)
+    s, data, par = exp.s, exp.root / "data", max(1, min(exp.workers, 2))
+    play_eps = math.ceil(s.play_hours * 3600 / 12.0)
+    have = {k: len(list_episodes(data / k)) if (data / k).is_dir() else 0
+            for k in ("play", "other_task", "expert")}
+    other = s.other_task_episodes * len(OTHER_TASKS)
+    demos = sum(s.real_world_demos if t in REAL_WORLD_TASKS else s.simpler_demos
+                for t in TARGET_TASKS)
+    n_val = 2 * len(s.select_at) * len(TARGET_TASKS) * s.val_trials
+    n_test = 3 * (len(REAL_WORLD_TASKS) * len(s.scenarios) * s.real_world_trials
+                  + len(SIMPLER_TASKS) * s.simpler_trials)
+    runs = {n: (Path(c.out) / "final.safetensors").is_file() for n, c in exp.trains().items()}
+    journal = _journal(exp)
+
+    def cost(missing_units, per_unit_s, workers=par):
+        return max(0, missing_units) * per_unit_s / workers / 60.0
+
+    rows = [
+        PhaseCost("play", f"{s.play_hours:g} robot-h ({play_eps} episodes), p_object "
+                  f"{s.p_object:g}", cost((play_eps - have["play"]) * 12.0,
+                                         1 / r["play_robot_s_per_s"]),
+                  f"{have['play']}/{play_eps} episodes"),
+        PhaseCost("other_tasks", f"{len(OTHER_TASKS)} tasks x {s.other_task_episodes} attempts",
+                  cost(other - have["other_task"], r["episode_s"]),
+                  f"{have['other_task']}/{other} episodes"),
+        PhaseCost("demos", f"{len(TARGET_TASKS)} target tasks, {demos} demos",
+                  cost(demos - have["expert"], r["episode_s"]),
+                  f"{have['expert']}/{demos} episodes"),
+        PhaseCost("stage1", f"{s.stage1_steps} steps, batch {s.batch_size}",
+                  0.0 if runs["stage1"] else cost(s.stage1_steps, r["train_step_s"], 1),
+                  "done" if runs["stage1"] else "to train"),
+        PhaseCost("policies", f"Stage 2 + BC, {s.stage2_steps} steps each, side by side",
+                  0.0 if runs["stage2"] and runs["bc"] else
+                  cost(2 * s.stage2_steps, r["train_step_s"]),
+                  "done" if runs["stage2"] and runs["bc"] else "to train"),
+        PhaseCost("select", f"{n_val} val episodes ({len(s.select_at)} checkpoints per policy)",
+                  0.0 if journal.get("select", {}).get("done") else cost(n_val, r["episode_s"]),
+                  "done" if journal.get("select", {}).get("done") else "to run"),
+        PhaseCost("test", f"{n_test} test episodes (3 models)",
+                  0.0 if journal.get("test", {}).get("done") else cost(n_test, r["episode_s"]),
+                  "done" if journal.get("test", {}).get("done") else "to run"),
+    ]
+    return rows
+
+
+def format_plan(rows: list[PhaseCost], rates: dict[str, float] | None = None) -> str:
+    """The plan as a table, with the total."""
+    lines = [f"{'phase':<12} {'work':<58} {'est. min':>8}  state"]
+    lines += [f"{r.phase:<12} {r.work:<58} {r.minutes:>8.1f}  {r.state}" for r in rows]
+    lines.append(f"{'total':<12} {'':<58} {sum(r.minutes for r in rows):>8.1f}")
+    if rates:
+        lines.append("measured here: " + ", ".join(f"{k} {v:.3g}" for k, v in rates.items()))
+    return "\n".join(lines)
 
 
 def run(exp: Experiment) -> dict:
@@ -175,27 +384,30 @@ def run(exp: Experiment) -> dict:
     t0 = time.time()
     exp.root.mkdir(parents=True, exist_ok=True)
     report: dict = {"scale": exp.scale, "scale_config": asdict(exp.s), "seed": exp.seed,
-                    "workers": exp.workers}
-    t = time.time()
-    report["data"] = collect_data(exp)
-    exp.timings["collect"] = round(time.time() - t, 1)
-    report["checkpoints"] = train_models(exp)
-    t = time.time()
-    df = evaluate_models(exp, report["checkpoints"])
-    exp.timings["evaluate"] = round(time.time() - t, 1)
-    exp.timings["total"] = round(time.time() - t0, 1)
+                    "workers": exp.workers, "data": {}}
+    report["data"]["play"] = _phase(exp, "play", collect_play_phase)
+    report["data"]["other_task"] = _phase(exp, "other_tasks", collect_other_tasks)
+    report["data"]["expert"] = _phase(exp, "demos", collect_demos)
+    paths = _phase(exp, "stage1", train_stage1)
+    paths |= _phase(exp, "policies", train_policies)
+    report["checkpoints"] = paths
+    report["selected"] = _phase(exp, "select", select_checkpoints)
+    df = _phase(exp, "test", evaluate_models, report["selected"])
+    exp.timings["total_this_run"] = round(time.time() - t0, 1)
     report["timings_s"] = exp.timings
+    report["split"] = "test"
     report["simpler_table"] = simpler_table(df).round(2).to_dict(orient="records")
     report["real_world_table"] = real_world_table(df).round(2).to_dict(orient="records")
     (exp.root / "experiment.json").write_text(json.dumps(report, indent=1, default=str))
     print(format_tables(df))
-    print(f"[experiment] total {exp.timings['total'] / 60:.1f} min; report in "
+    print(f"[experiment] this run {exp.timings['total_this_run'] / 60:.1f} min; report in "
           f"{exp.root / 'experiment.json'}")
     return report
 
 
 # ----------------------------------------------------------------------------- fixtures
-FIXTURE_CHECKPOINTS = ("stage1", "stage2", "bc")  # runs/<name>/final -> checkpoints/<name>
+FIXTURE_CHECKPOINTS = {"stage1": "final", "stage2": "selected", "bc": "selected"}
+# runs/<name>/<which> -> checkpoints/<name>: the policies as `select` chose them on val
 
 
 FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
@@ -230,8 +442,8 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
     from tap_core.data.episode import list_episodes, read_meta
 
     dest.mkdir(parents=True, exist_ok=True)
-    for name in FIXTURE_CHECKPOINTS:
-        weights, sidecar = checkpoint.paths(exp.root / "runs" / name / "final")
+    for name, which in FIXTURE_CHECKPOINTS.items():
+        weights, sidecar = checkpoint.paths(exp.root / "runs" / name / which)
         (dest / "checkpoints").mkdir(exist_ok=True)
         shutil.copy2(weights, dest / "checkpoints" / f"{name}.safetensors")
         shutil.copy2(sidecar, dest / "checkpoints" / f"{name}.json")

@@ -45,6 +45,67 @@ def test_smoke_experiment_end_to_end(tmp_path, capsys):
     assert "SIMPLER layout" in printed and "Real-world layout" in printed
     assert (tmp_path / "fx" / "checkpoints" / "stage2.safetensors").is_file()
     assert (tmp_path / "fx" / "results.db").is_file()
+    # the policies were chosen on val, and the reported rows are test rows of those only
+    for run in ("stage2", "bc"):
+        meta = checkpoint.read_sidecar(report["selected"][run])
+        assert meta["selected_on"] == "val" and meta["selection"]["split"] == "val"
+        assert set(meta["selection"]["val_success_by_step"]) == {"10", "20"}
+    assert set(df["split"]) == {"test"} and df["seed"].between(30000, 39999).all()
+    assert set(df[df.model != EXPERT]["checkpoint"]) == set(report["selected"].values())
+    val = LabelStore(f"sqlite:///{out / 'results-val.db'}").results()
+    assert set(val["split"]) == {"val"} and val["seed"].between(20000, 29999).all()
+    assert set(val["model"]) == {"stage2@10", "stage2@20", "bc@10", "bc@20"}
+    phases = json.loads((out / "phases.json").read_text())
+    assert list(phases) == ["play", "other_tasks", "demos", "stage1", "policies", "select",
+                            "test"] and all(p["done"] for p in phases.values())
+
+
+@pytest.mark.slow
+def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatch):
+    """Killed during the policies phase, a second run keeps the data and Stage 1 (not rebuilt)
+    and continues; the phase seconds add up across both runs."""
+    from tap_core import experiment
+
+    out = tmp_path / "exp"
+    exp = Experiment(scale="smoke", out=str(out), workers=1)
+
+    def killed(_exp):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(experiment, "train_policies", killed)
+    with pytest.raises(KeyboardInterrupt):
+        experiment.run(exp)
+    stage1 = out / "runs" / "stage1" / "final.safetensors"
+    mtime, first = stage1.stat().st_mtime_ns, json.loads((out / "phases.json").read_text())
+    assert first["stage1"]["done"] and "policies" not in first
+    monkeypatch.undo()
+    plan = {r.phase: r for r in experiment.plan(exp, RATES)}
+    assert plan["stage1"].minutes == 0 and plan["stage1"].state == "done"
+    assert plan["policies"].minutes > 0 and plan["play"].state == "3/3 episodes"
+    experiment.run(Experiment(scale="smoke", out=str(out), workers=1))
+    assert stage1.stat().st_mtime_ns == mtime
+    again = json.loads((out / "phases.json").read_text())
+    assert again["play"]["seconds"] >= first["play"]["seconds"]
+    assert all(p["done"] for p in again.values())
+
+
+RATES = {"play_robot_s_per_s": 60.0, "episode_s": 0.5, "train_step_s": 0.2}
+
+
+def test_the_plan_prices_every_phase_before_anything_runs(tmp_path):
+    from tap_core.experiment import format_plan, plan
+
+    rows = plan(Experiment(scale="default", out=str(tmp_path / "none")), RATES)
+    assert [r.phase for r in rows] == ["play", "other_tasks", "demos", "stage1", "policies",
+                                       "select", "test"]
+    by = {r.phase: r for r in rows}
+    assert by["play"].minutes == pytest.approx(5 * 3600 / 60.0 / 2 / 60)  # 2 workers
+    assert by["stage1"].minutes == pytest.approx(6000 * 0.2 / 60)  # one process
+    assert by["policies"].minutes == pytest.approx(2 * 20000 * 0.2 / 2 / 60)
+    assert all(r.state.startswith("0/") or r.state.startswith("to ") for r in rows)
+    text = format_plan(rows, RATES)
+    assert "total" in text and "train_step_s 0.2" in text
+    assert not (tmp_path / "none").exists()  # planning writes nothing
 
 
 def test_wilson_interval():

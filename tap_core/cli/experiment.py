@@ -21,6 +21,7 @@ class ExperimentArgs:
     experiment: tyro.conf.OmitArgPrefixes[Experiment]
     export_fixtures: Path | None = None  # then copy the fixtures into this folder
     export_only: bool = False  # only export an existing run
+    plan: bool = False  # print each phase's work and estimated cost here, run nothing
 
 
 def run(argv: Sequence[str], prog: str) -> int:
@@ -28,6 +29,10 @@ def run(argv: Sequence[str], prog: str) -> int:
     from tap_core import experiment  # at call time: tests replace run / export_fixtures
 
     args = parse(ExperimentArgs, argv, prog)
+    if args.plan:
+        rates = experiment.measure_rates(args.experiment)
+        print(experiment.format_plan(experiment.plan(args.experiment, rates), rates))
+        return 0
     if not args.export_only:
         experiment.run(args.experiment)
     if args.export_fixtures:
