@@ -11,6 +11,7 @@ import pytest
 from tap_core.evaluation.tables import (
     REPORT_BEGIN,
     REPORT_END,
+    default_split,
     report_markdown,
     suggestion_shares_markdown,
 )
@@ -26,7 +27,7 @@ def test_readme_block_equals_report_markdown_on_the_fixtures():
     assert text.count(REPORT_BEGIN) == 1 and text.count(REPORT_END) == 1
     block = text.split(REPORT_BEGIN, 1)[1].split(REPORT_END, 1)[0].strip()
     df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
-    assert block == report_markdown(df, FIXTURES / "paper").strip()
+    assert block == report_markdown(df, FIXTURES / "paper", split=default_split(df)).strip()
     fails = df[~df["success"].astype(bool) & (df["model"] != "expert")]
     decided = fails["suggestion_category"].isin(["execution", "semantic"]).sum()
     assert f"of the {decided} decided policy failures" in block  # unclear left out of shares
