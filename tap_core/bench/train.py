@@ -47,10 +47,40 @@ def bench(args: BenchOptions) -> dict[str, float]:
     for _ in range(reps):
         a @ c
     matmul_flops = reps * 2 * 1024**3 / (time.perf_counter() - t0)
+    loop = _loop_samples_per_s(n)
     return {
         "train.samples_per_s": samples_per_s,
         "train.flops_per_sample": flops_per_sample,
         "train.achieved_gflops": flops_per_sample * samples_per_s / 1e9,
         "train.matmul_gflops": matmul_flops / 1e9,
         "train.peak_fraction": flops_per_sample * samples_per_s / matmul_flops,
+        "train.loop_samples_per_s": loop,
+        "train.loop_peak_fraction": flops_per_sample * loop / matmul_flops,
     }
+
+
+def _loop_samples_per_s(n: int) -> float:
+    """Samples/s of `tap_core.train.train_step` itself (batches read from compressed episodes
+    on disk, lr schedule, clipping, the trainer's optimiser) at the default config."""
+    import tempfile
+
+    import numpy as np
+
+    from tap_core.data.episode import Episode, write_episode
+    from tap_core.train import TrainConfig, setup, train_step
+
+    gen = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(4):
+            frames = gen.integers(0, 256, (61, 128, 128, 3), dtype=np.uint8)
+            write_episode(tmp, Episode(frames, gen.uniform(-1, 1, (60, 7)),
+                                       np.zeros((61, 8))), name=f"ep{i}")
+        cfg = TrainConfig(data=[tmp], out=f"{tmp}/run", steps=n + 3, eval_every=10**6,
+                          val_fraction=0.0)
+        session = setup(cfg)
+        for step in range(3):
+            train_step(session, step)
+        t0 = time.perf_counter()
+        for step in range(3, n + 3):
+            train_step(session, step)
+        return n * cfg.batch_size / (time.perf_counter() - t0)

@@ -23,11 +23,13 @@ BENCHES = [
     "tap_core.bench.train:bench",
     "tap_core.bench.attention:bench",
     "tap_core.bench.play:bench",
+    "tap_core.bench.data:bench",
     "tap_core.bench.robustness:bench",
     "tap_core.bench.evaluate:bench",
     "tap_core.bench.lerobot:bench",
     "tap_core.bench.adapters:bench",
     "tap_core.bench.replay:bench",
+    "tap_core.bench.experiment:bench",
 ]
 
 

@@ -1,4 +1,11 @@
-"""Torch datasets over episodes on disk (memory-mapped, so larger than memory is fine).
+"""Torch datasets over episodes on disk, streamed: larger than memory is fine.
+
+.npy episodes are memory-mapped; compressed (.zst) ones decode chunk by chunk into one
+LRU cache per dataset (`cache_mb`), so only recently used frames are held decoded. Sampling
+stays uniform over transitions (no episode-aware sampler is needed): a chunk of 8 frames
+decodes in ~0.3 ms, so with every access a cache miss a Stage 1 batch of 64 took 84 ms
+against 60 ms from .npy (`tap bench --only data`, loaded machine) beside a training step
+several times longer, and since the store is lossless results do not depend on it.
 
 `InverseDynamicsDataset` (Stage 1) yields (o_t, o_{t+1}, a_t) from every episode,
 labelled or not; `BehaviorCloningDataset` (Stage 2 and Standard BC) yields
@@ -16,7 +23,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from tap_core.data.episode import list_episodes, read_episode, read_meta
+from tap_core.data.episode import ChunkCache, list_episodes, read_episode, read_meta
 from tap_core.errors import DataError
 
 
@@ -51,7 +58,8 @@ class EpisodeDataset(Dataset):
     needs_instruction = False
 
     def __init__(self, roots: list[str | Path] | str | Path, image_size: int | None = None,
-                 control_hz: float | None = 5.0, episodes: list[Path] | None = None):
+                 control_hz: float | None = 5.0, episodes: list[Path] | None = None,
+                 cache_mb: float = 1024):
         roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
         self.skipped = SkipReport()
         self.episodes: list[Path] = []
@@ -70,7 +78,8 @@ class EpisodeDataset(Dataset):
             raise DataError(f"no usable episodes in {[str(r) for r in roots]}: {self.skipped}")
         lengths = np.array([m["num_steps"] for m in self.meta])
         self._starts = np.concatenate([[0], np.cumsum(lengths)])
-        self._cache: dict[int, object] = {}
+        self._cache: dict[int, object] = {}  # episode objects (cheap: arrays are lazy)
+        self.frame_cache = ChunkCache(int(cache_mb * 2**20))  # decoded .zst chunks
 
     def _reject(self, meta: dict, image_size: int | None, control_hz: float | None) -> str:
         if meta.get("num_steps", 0) < 1:
@@ -96,7 +105,7 @@ class EpisodeDataset(Dataset):
 
     def episode(self, i: int):
         if i not in self._cache:
-            self._cache[i] = read_episode(self.episodes[i])
+            self._cache[i] = read_episode(self.episodes[i], cache=self.frame_cache)
         return self._cache[i]
 
     def actions(self) -> np.ndarray:
