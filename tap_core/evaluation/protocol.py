@@ -100,7 +100,7 @@ class EvalConfig:
             raise ConfigError(f"keep_videos must be one of {KEEP_VIDEOS}")
         self.seeds()  # the trials must fit inside the split's range
         for name, path in self.models.items():
-            if _is_spec(path):
+            if is_policy_spec(path):
                 _check_spec(name, path)
             elif path != EXPERT and not Path(path).with_suffix(".safetensors").is_file():
                 raise ConfigError(f"model {name!r}: no checkpoint at {path}")
@@ -162,7 +162,7 @@ def _native_checkpoint(path: str) -> str | None:
     """The safetensors file behind a native checkpoint or `tap:` spec (None otherwise)."""
     if path == EXPERT:
         return None
-    if not _is_spec(path):
+    if not is_policy_spec(path):
         return str(Path(path).with_suffix(".safetensors"))
     kind, _, rest = path.partition(":")
     return str(Path(rest.partition("?")[0]).with_suffix(".safetensors")) if kind == "tap" else None
@@ -192,7 +192,7 @@ def perturbation_for(cfg: EvalConfig, scenario: str, trial: int):
     return scenario_perturbation(scenario, trial)
 
 
-def _is_spec(path: str) -> bool:
+def is_policy_spec(path: str) -> bool:
     """`KIND:PATH` (a policy spec, see tap_core.policies) rather than a checkpoint path."""
     return re.match(r"^[A-Za-z_][\w-]+:", str(path)) is not None  # not a drive letter
 
@@ -221,7 +221,7 @@ def checkpoint_stamp(path: str) -> float:
     """When what `path` names last changed (0 for the expert): a cache key for loaded agents."""
     if path == EXPERT:
         return 0.0
-    if not _is_spec(path):
+    if not is_policy_spec(path):
         return Path(path).with_suffix(".safetensors").stat().st_mtime
     kind, _, rest = path.partition(":")
     files = _spec_files(kind, rest.partition("?")[0])
@@ -231,7 +231,7 @@ def checkpoint_stamp(path: str) -> float:
 def _fingerprint(path: str) -> str:
     if path == EXPERT:
         return EXPERT
-    if not _is_spec(path):
+    if not is_policy_spec(path):
         with open(Path(path).with_suffix(".safetensors"), "rb") as f:
             return hashlib.sha256(f.read()).hexdigest()[:16]
     kind, _, rest = path.partition(":")
@@ -282,11 +282,11 @@ def parse_models(specs: list[str]) -> dict[str, str]:
         elif named:
             name, path = named.groups()
         else:
-            target = spec.partition(":")[2].partition("?")[0] if _is_spec(spec) else spec
+            target = spec.partition(":")[2].partition("?")[0] if is_policy_spec(spec) else spec
             target = target.partition("@")[0].rpartition(":")[2]  # callable: the factory
             name, path = model_name(target.rstrip("/")), spec
         if name in models:
             raise ConfigError(f"two models are named {name!r}; use NAME=PATH to tell them apart")
-        keep = path == EXPERT or _is_spec(path)
+        keep = path == EXPERT or is_policy_spec(path)
         models[name] = path if keep else str(Path(path).with_suffix(".safetensors"))
     return models

@@ -32,7 +32,7 @@ import numpy as np
 
 from tap_core.data.record import record_episode
 from tap_core.errors import AnalysisError, TapError
-from tap_core.evaluation.protocol import EXPERT, _is_spec
+from tap_core.evaluation.protocol import EXPERT, is_policy_spec
 from tap_core.evaluation.rollout import cached_agent
 from tap_core.sim.overlays import FrameFacts, Overlays, draw
 from tap_core.sim.views import CAMERAS, CLOSEUP, POLICY_CAMERA, CloseupCamera, View
@@ -155,7 +155,7 @@ def resolve_policy(ckpt: str, roots: Sequence[Path], name: str) -> str:
     (module names are imported, not resolved). Raises NotReplayable when it is missing."""
     if ckpt == EXPERT:
         return ckpt
-    if _is_spec(ckpt):
+    if is_policy_spec(ckpt):
         kind, _, rest = ckpt.partition(":")
         if kind == "callable":
             return ckpt
