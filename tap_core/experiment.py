@@ -24,7 +24,7 @@ import json
 import math
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -192,13 +192,11 @@ def _timed_train(cfg: TrainConfig) -> float:
 POLICY_MODELS = {"stage2": "tap_stage2", "bc": "standard_bc"}  # run -> results-store name
 
 
-def candidates(exp: Experiment, run: str) -> dict[int, Path]:
-    """step -> checkpoint of the candidates `select_at` names (the final one for the last;
-    each checkpoint once)."""
-    steps = exp.s.stage2_steps
-    out = Path(exp.trains()[run].out)
+def candidates(out: Path, steps: int, select_at: tuple[float, ...]) -> dict[int, Path]:
+    """step -> checkpoint of a training run in `out` at the `select_at` shares of its `steps`
+    (the final one for the last; each checkpoint once)."""
     found: dict[int, Path] = {}
-    for frac in exp.s.select_at:
+    for frac in select_at:
         step = max(1, round(frac * steps))
         path = out / ("final.safetensors" if step >= steps else f"step-{step:08d}.safetensors")
         if not path.is_file():  # a step between checkpoints: the nearest saved one below it
@@ -211,40 +209,46 @@ def candidates(exp: Experiment, run: str) -> dict[int, Path]:
 
 
 def select_checkpoints(exp: Experiment) -> dict[str, str]:
-    """Each policy's checkpoint chosen on `val` (mean success over the target tasks, standard
-    scene; ties go to the later step), the same rule for Stage 2 and Standard BC. The chosen one
-    is copied to runs/<run>/selected.safetensors with `selected_on: val` and the evidence."""
+    """Stage 2's and Standard BC's checkpoints, chosen on val by `select`."""
+    return select(exp, {run: Path(exp.trains()[run].out) for run in POLICY_MODELS},
+                  exp.s.stage2_steps)
+
+
+def select(exp: Experiment, outs: dict[str, Path], steps: int, tag: str = "") -> dict[str, str]:
+    """Each run's checkpoint chosen on `val` (mean success over the target tasks, standard
+    scene; ties go to the later step), the same rule for every run. The chosen one is copied to
+    <out>/selected.safetensors with `selected_on: val` and the evidence in its sidecar."""
     import pandas as pd
 
     from tap_core import checkpoint
 
-    models = {f"{run}@{step}": str(path) for run in POLICY_MODELS
-              for step, path in candidates(exp, run).items()}
+    models = {f"{run}@{step}": str(path) for run, out in outs.items()
+              for step, path in candidates(out, steps, exp.s.select_at).items()}
     df = evaluate(EvalConfig(models=models, tasks=list(TARGET_TASKS), scenarios=["standard"],
                              trials=exp.s.val_trials, workers=exp.workers, split="val",
-                             store_url=_store(exp, "val")))
+                             store_url=_store(exp, "-".join(filter(None, ("val", tag))))))
     rates = df.groupby("model")["success"].mean()
     chosen = {}
-    for run in POLICY_MODELS:
+    for run, out in outs.items():
         scores = {int(m.split("@")[1]): float(rates.get(m, float("nan"))) for m in models
-                  if m.startswith(f"{run}@")}
+                  if m.split("@")[0] == run}
         step = max(scores, key=lambda k: (scores[k], k))
-        dest = Path(exp.trains()[run].out) / "selected"
         meta = checkpoint.read_sidecar(models[f"{run}@{step}"])
-        shutil.copy2(models[f"{run}@{step}"], dest.with_suffix(".safetensors"))
+        shutil.copy2(models[f"{run}@{step}"], out / "selected.safetensors")
         meta.update(selected_on="val", selection={
             "split": "val", "step": step, "val_success_by_step": scores,
             "trials_per_task": exp.s.val_trials, "tasks": list(TARGET_TASKS)})
-        dest.with_suffix(".json").write_text(json.dumps(meta, indent=1))
-        chosen[run] = str(dest.with_suffix(".safetensors"))
-    pd.DataFrame(rates).to_csv(exp.root / "selection.csv")
+        (out / "selected.json").write_text(json.dumps(meta, indent=1))
+        chosen[run] = str(out / "selected.safetensors")
+    pd.DataFrame(rates).to_csv(exp.root / f"selection{'-' + tag if tag else ''}.csv")
     return chosen
 
 
-def _store(exp: Experiment, split: str) -> str:
-    """val rows in their own store, so the test store (what the pages show) holds test only."""
-    name = "results.db" if split == "test" else f"results-{split}.db"
-    return f"sqlite:///{(exp.root / name).resolve()}"
+def _store(exp: Experiment, name: str) -> str:
+    """results.db holds the default's test rows (what the pages show); val rows and the
+    comparisons' rows go to results-<name>.db beside it."""
+    file = "results.db" if name == "test" else f"results-{name}.db"
+    return f"sqlite:///{(exp.root / file).resolve()}"
 
 
 # ----------------------------------------------------------------------------- test
@@ -254,13 +258,71 @@ def evaluate_models(exp: Experiment, paths: dict[str, str]):
     import pandas as pd
 
     models = {POLICY_MODELS[run]: paths[run] for run in POLICY_MODELS} | {EXPERT: EXPERT}
-    common = dict(models=models, workers=exp.workers, split="test", store_url=_store(exp, "test"))
-    real = EvalConfig(tasks=list(REAL_WORLD_TASKS), scenarios=list(exp.s.scenarios),
-                      trials=exp.s.real_world_trials, **common)
-    simpler = EvalConfig(tasks=list(SIMPLER_TASKS), scenarios=["standard"],
-                         trials=exp.s.simpler_trials, **common)
-    df = pd.concat([evaluate(real), evaluate(simpler)])
+    simpler = EvalConfig(models=models, tasks=list(SIMPLER_TASKS), scenarios=["standard"],
+                         trials=exp.s.simpler_trials, workers=exp.workers, split="test",
+                         store_url=_store(exp, "test"))
+    df = pd.concat([_evaluate_real_world(exp, models, "test"), evaluate(simpler)])
     return df.drop_duplicates("uid").reset_index(drop=True)
+
+
+def _evaluate_real_world(exp: Experiment, models: dict[str, str], store: str):
+    """The real-world protocol on test seeds into results-<store>.db (results.db for test)."""
+    return evaluate(EvalConfig(models=models, tasks=list(REAL_WORLD_TASKS),
+                               scenarios=list(exp.s.scenarios), trials=exp.s.real_world_trials,
+                               workers=exp.workers, split="test", store_url=_store(exp, store)))
+
+
+# ----------------------------------------------------------------------------- comparisons
+def demo_subset(exp: Experiment, k: int) -> Path:
+    """A dataset root of the first `k` demos (by name) of each real-world task and every demo
+    of the other target tasks, as symlinks to the experiment's expert episodes."""
+    from tap_core.data.episode import list_episodes, read_meta
+
+    root = exp.root / "data" / f"expert_{k}" / "episodes"
+    root.mkdir(parents=True, exist_ok=True)
+    kept: dict[str, int] = {}
+    for ep in list_episodes(exp.root / "data" / "expert"):
+        task = read_meta(ep)["task"]
+        if task in REAL_WORLD_TASKS and kept.get(task, 0) >= k:
+            continue
+        kept[task] = kept.get(task, 0) + 1
+        if not (root / ep.name).exists():
+            (root / ep.name).symlink_to(ep.resolve(), target_is_directory=True)
+    return root.parent
+
+
+def data_efficiency(exp: Experiment, demos: tuple[int, ...] = (25, 50, 100)):
+    """TAP and Standard BC with `demos` per real-world task (the same step rule for both: steps
+    in proportion to the demos, the default's steps at its demo count), each selected on val as
+    the default is, then the real-world protocol on test. The default run is the last row (its
+    demo count). Results in results-demos.db and data_efficiency.csv."""
+    import pandas as pd
+
+    from tap_core.store import read_results
+
+    plans = exp.trains()
+    rows = []
+    for k in demos:
+        steps = max(exp.s.eval_every, round(exp.s.stage2_steps * k / exp.s.real_world_demos))
+        runs = {}
+        for run in POLICY_MODELS:
+            cfg = replace(plans[run], data=[str(demo_subset(exp, k))], steps=steps,
+                          out=str(exp.root / "runs" / f"{run}_demos{k}"))
+            runs[f"{run}_demos{k}"] = cfg
+        _train_all(exp, runs, workers=exp.workers)
+        chosen = select(exp, {run: Path(cfg.out) for run, cfg in runs.items()}, steps,
+                        f"demos{k}")
+        df = _evaluate_real_world(exp, {f"{POLICY_MODELS[r]}_demos{k}": chosen[f"{r}_demos{k}"]
+                                        for r in POLICY_MODELS}, "demos")
+        rows.append(df.assign(demos=k, model=df["model"].str.removesuffix(f"_demos{k}")))
+    default = read_results(_store(exp, "test"))
+    default = default[default["task"].isin(REAL_WORLD_TASKS)
+                      & default["model"].isin(POLICY_MODELS.values())]
+    rows.append(default.assign(demos=exp.s.real_world_demos))
+    table = pd.concat(rows).groupby(["demos", "model", "task", "scenario"], as_index=False)[
+        "success"].agg(["mean", "count"])
+    table.to_csv(exp.root / "data_efficiency.csv", index=False)
+    return table
 
 
 # ----------------------------------------------------------------------------- run

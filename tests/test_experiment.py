@@ -87,6 +87,16 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
     again = json.loads((out / "phases.json").read_text())
     assert again["play"]["seconds"] >= first["play"]["seconds"]
     assert all(p["done"] for p in again.values())
+    # the data-efficiency comparison: 2 of the 3 demos per real-world task, same rule for both
+    table = experiment.data_efficiency(exp, demos=(2,))
+    assert set(table["demos"]) == {2, 3} and set(table["model"]) == {"tap_stage2", "standard_bc"}
+    subset = experiment.demo_subset(exp, 2)
+    tasks = [p.name.split("-")[0] for p in (subset / "episodes").iterdir()]
+    assert tasks.count("put_carrot_on_plate") == tasks.count("push_pumpkin_left") == 2
+    for run in ("stage2_demos2", "bc_demos2"):
+        meta = checkpoint.read_sidecar(out / "runs" / run / "selected.safetensors")
+        assert meta["selected_on"] == "val" and meta["provenance"]["data"]["episodes"] < 8
+    assert (out / "data_efficiency.csv").is_file()
 
 
 RATES = {"play_robot_s_per_s": 60.0, "episode_s": 0.5, "train_step_s": 0.2}

@@ -5,8 +5,9 @@ The options are Experiment's fields (tap_core/experiment.py) plus the fixture ex
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -22,6 +23,10 @@ class ExperimentArgs:
     export_fixtures: Path | None = None  # then copy the fixtures into this folder
     export_only: bool = False  # only export an existing run
     plan: bool = False  # print each phase's work and estimated cost here, run nothing
+    compare: Literal["data_efficiency"] | None = None
+    """after the experiment (resumed if done): TAP and BC with fewer demos (--demos)"""
+    demos: list[int] = field(default_factory=lambda: [25, 50, 100])
+    """demos per real-world task for --compare data_efficiency"""
 
 
 def run(argv: Sequence[str], prog: str) -> int:
@@ -35,6 +40,9 @@ def run(argv: Sequence[str], prog: str) -> int:
         return 0
     if not args.export_only:
         experiment.run(args.experiment)
+    if args.compare == "data_efficiency":
+        table = experiment.data_efficiency(args.experiment, tuple(args.demos))
+        print(table.to_string(index=False))
     if args.export_fixtures:
         experiment.export_fixtures(args.experiment, args.export_fixtures)
     return 0
