@@ -357,7 +357,7 @@ class PhaseCost:
 def measure_rates(exp: Experiment) -> dict[str, float]:
     """This machine's rates, measured on a few steps of each kind of work in a scratch folder:
     robot-seconds of play per wall-second, wall seconds per expert / evaluation episode and
-    per training step (one process; the phases use `workers` of them)."""
+    per Stage 1 and Stage 2 training step (one process; the phases use `workers` of them)."""
     import tempfile
 
     from tap_core.data.collect import collect_expert, collect_play
@@ -371,14 +371,23 @@ def measure_rates(exp: Experiment) -> dict[str, float]:
         t = time.perf_counter()
         collect_expert("put_carrot_on_plate", 1, tmp / "expert", 1, seed=exp.seed)
         episode_s = time.perf_counter() - t
-        cfg = TrainConfig(stage=Stage.BEHAVIOR_CLONING, out=str(tmp / "bc"),
-                          data=[str(tmp / "expert")], steps=12, eval_every=6,
-                          batch_size=exp.s.batch_size, augment=exp.s.augment, seed=exp.seed)
-        train(cfg)
-        lines = (tmp / "bc" / "metrics.jsonl").read_text().splitlines()
-        # the second window: steady state, without setup and the first step's warm-up
-        step_s = cfg.batch_size / json.loads(lines[-1])["samples_per_s"]
-    return {"play_robot_s_per_s": play_rate, "episode_s": episode_s, "train_step_s": step_s}
+        step_s = {stage: _step_seconds(exp, stage, tmp / data, tmp / stage)
+                  for stage, data in ((Stage.INVERSE_DYNAMICS, "play"),
+                                      (Stage.BEHAVIOR_CLONING, "expert"))}
+    return {"play_robot_s_per_s": play_rate, "episode_s": episode_s,
+            "stage1_step_s": step_s[Stage.INVERSE_DYNAMICS],
+            "train_step_s": step_s[Stage.BEHAVIOR_CLONING]}
+
+
+def _step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> float:
+    """Seconds per training step in steady state (the second of two 6-step windows: without
+    setup and the first step's warm-up). Stage 1 runs phi on two frames per sample."""
+    cfg = TrainConfig(stage=stage, out=str(out), data=[str(data)], steps=12, eval_every=6,
+                      batch_size=exp.s.batch_size, augment=exp.s.augment, seed=exp.seed,
+                      val_fraction=0.0)
+    train(cfg, progress=False)
+    last = (out / "metrics.jsonl").read_text().splitlines()[-1]
+    return cfg.batch_size / json.loads(last)["samples_per_s"]
 
 
 def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCost]:
@@ -415,7 +424,7 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
                   cost(demos - have["expert"], r["episode_s"]),
                   f"{have['expert']}/{demos} episodes"),
         PhaseCost("stage1", f"{s.stage1_steps} steps, batch {s.batch_size}",
-                  0.0 if runs["stage1"] else cost(s.stage1_steps, r["train_step_s"], 1),
+                  0.0 if runs["stage1"] else cost(s.stage1_steps, r["stage1_step_s"], 1),
                   "done" if runs["stage1"] else "to train"),
         PhaseCost("policies", f"Stage 2 + BC, {s.stage2_steps} steps each, side by side",
                   0.0 if runs["stage2"] and runs["bc"] else

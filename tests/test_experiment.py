@@ -99,7 +99,8 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
     assert (out / "data_efficiency.csv").is_file()
 
 
-RATES = {"play_robot_s_per_s": 60.0, "episode_s": 0.5, "train_step_s": 0.2}
+RATES = {"play_robot_s_per_s": 60.0, "episode_s": 0.5, "stage1_step_s": 0.3,
+         "train_step_s": 0.2}
 
 
 def test_the_plan_prices_every_phase_before_anything_runs(tmp_path):
@@ -110,7 +111,7 @@ def test_the_plan_prices_every_phase_before_anything_runs(tmp_path):
                                        "select", "test"]
     by = {r.phase: r for r in rows}
     assert by["play"].minutes == pytest.approx(5 * 3600 / 60.0 / 2 / 60)  # 2 workers
-    assert by["stage1"].minutes == pytest.approx(5000 * 0.2 / 60)  # one process
+    assert by["stage1"].minutes == pytest.approx(5000 * 0.3 / 60)  # one process
     assert by["policies"].minutes == pytest.approx(2 * 16000 * 0.2 / 2 / 60)
     assert all(r.state.startswith("0/") or r.state.startswith("to ") for r in rows)
     text = format_plan(rows, RATES)

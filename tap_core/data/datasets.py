@@ -1,7 +1,8 @@
 """Torch datasets over episodes on disk, streamed: larger than memory is fine.
 
 .npy episodes are memory-mapped; compressed (.zst) ones decode chunk by chunk into one
-LRU cache per dataset (`cache_mb`), so only recently used frames are held decoded. Sampling
+LRU cache per dataset (`cache_mb`; by default as large as the decoded dataset, up to a quarter
+of this machine's memory), so only recently used frames are held decoded. Sampling
 stays uniform over transitions (no episode-aware sampler is needed): a chunk of 8 frames
 decodes in ~0.3 ms, so with every access a cache miss a Stage 1 batch of 64 took 84 ms
 against 60 ms from .npy (`tap bench --only data`, loaded machine) beside a training step
@@ -15,6 +16,7 @@ dropped silently: every skipped episode is counted with its reason in `skipped`.
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +54,16 @@ class SkipReport:
         return f"skipped {self.total} episodes: " + "; ".join(parts)
 
 
+def auto_cache_mb(metas: list[dict], share: float = 0.25) -> float:
+    """MB of decoded-frame cache that holds every frame of these episodes, at most `share` of
+    this machine's memory. Sampling is uniform over transitions, so a cache smaller than the
+    dataset misses on most reads: with 1 GB for 5 robot-hours of play (about 5 GB decoded),
+    Stage 1 ran at 213 samples/s against about 390 from memory."""
+    need = sum((m["num_steps"] + 1) * int(np.prod(m["image_shape"])) for m in metas) / 2**20
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**20
+    return min(need * 1.05 + 16.0, share * total)
+
+
 class EpisodeDataset(Dataset):
     """Shared indexing: one item per usable transition of the selected episodes."""
 
@@ -59,7 +71,7 @@ class EpisodeDataset(Dataset):
 
     def __init__(self, roots: list[str | Path] | str | Path, image_size: int | None = None,
                  control_hz: float | None = 5.0, episodes: list[Path] | None = None,
-                 cache_mb: float = 1024):
+                 cache_mb: float | None = None):
         roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
         self.skipped = SkipReport()
         self.episodes: list[Path] = []
@@ -79,6 +91,8 @@ class EpisodeDataset(Dataset):
         lengths = np.array([m["num_steps"] for m in self.meta])
         self._starts = np.concatenate([[0], np.cumsum(lengths)])
         self._cache: dict[int, object] = {}  # episode objects (cheap: arrays are lazy)
+        if cache_mb is None:
+            cache_mb = auto_cache_mb(self.meta)
         self.frame_cache = ChunkCache(int(cache_mb * 2**20))  # decoded .zst chunks
 
     def _reject(self, meta: dict, image_size: int | None, control_hz: float | None) -> str:

@@ -102,3 +102,15 @@ def test_downsample_episode():
     assert low.meta["dropped_tail_steps"] == 3
     with pytest.raises(DataError, match="shorter than one"):
         downsample(square_episode(np.random.default_rng(1), steps=3), 5)
+
+
+def test_the_default_cache_holds_the_decoded_dataset_up_to_a_quarter_of_memory():
+    import os
+
+    from tap_core.data.datasets import auto_cache_mb
+
+    meta = {"num_steps": 60, "image_shape": [128, 128, 3]}
+    one = 61 * 128 * 128 * 3 / 2**20
+    assert auto_cache_mb([meta] * 10) == pytest.approx(10 * one * 1.05 + 16)
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**20
+    assert auto_cache_mb([meta] * 10**6) == pytest.approx(total / 4)
