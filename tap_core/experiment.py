@@ -79,7 +79,7 @@ SCALES = {
                    val_trials=1, scenarios=("standard", "viewpoint"), select_at=(0.5, 1.0),
                    eval_every=10, batch_size=8),
     "default": Scale(play_hours=5.0, other_task_episodes=20, real_world_demos=200,
-                     simpler_demos=60, stage1_steps=5000, stage2_steps=16000,
+                     simpler_demos=60, stage1_steps=5000, stage2_steps=12000,
                      real_world_trials=20, simpler_trials=24, val_trials=12),
 }
 

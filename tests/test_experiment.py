@@ -112,7 +112,7 @@ def test_the_plan_prices_every_phase_before_anything_runs(tmp_path):
     by = {r.phase: r for r in rows}
     assert by["play"].minutes == pytest.approx(5 * 3600 / 60.0 / 2 / 60)  # 2 workers
     assert by["stage1"].minutes == pytest.approx(5000 * 0.3 / 60)  # one process
-    assert by["policies"].minutes == pytest.approx(2 * 16000 * 0.2 / 2 / 60)
+    assert by["policies"].minutes == pytest.approx(2 * 12000 * 0.2 / 2 / 60)
     assert all(r.state.startswith("0/") or r.state.startswith("to ") for r in rows)
     text = format_plan(rows, RATES)
     assert "total" in text and "train_step_s 0.2" in text
