@@ -57,8 +57,9 @@ class SkipReport:
 def auto_cache_mb(metas: list[dict], share: float = 0.25) -> float:
     """MB of decoded-frame cache that holds every frame of these episodes, at most `share` of
     this machine's memory. Sampling is uniform over transitions, so a cache smaller than the
-    dataset misses on most reads: with 1 GB for 5 robot-hours of play (about 5 GB decoded),
-    Stage 1 ran at 213 samples/s against about 390 from memory."""
+    dataset misses on most reads. For 5 robot-hours of play (about 5 GB decoded), Stage 1 ran at
+    213 samples/s with a 1 GB cache and 231 once every frame was cached: decoding is a small
+    share of a step."""
     need = sum((m["num_steps"] + 1) * int(np.prod(m["image_shape"])) for m in metas) / 2**20
     total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**20
     return min(need * 1.05 + 16.0, share * total)
