@@ -208,3 +208,17 @@ def test_stage2_and_bc_train_side_by_side_as_they_would_one_after_the_other(squa
     again = Experiment(out=str(tmp_path / "p"))
     _train_all(again, plans(tmp_path / "p"), workers=2)
     assert again.timings == {}
+
+
+def test_tap_experiment_plan_prints_the_phases_and_runs_nothing(tmp_path, monkeypatch, capsys):
+    from tap_core import experiment
+
+    monkeypatch.setattr(experiment, "measure_rates", lambda exp: RATES)
+    monkeypatch.setattr(experiment, "run", lambda exp: pytest.fail("--plan must not run"))
+    out = tmp_path / "exp"
+    assert main(["experiment", "--plan", "--scale", "default", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    for phase in experiment.PHASES:
+        assert phase in printed
+    assert "0/1500 episodes" in printed and "stage1_step_s 0.3" in printed
+    assert not out.exists()
