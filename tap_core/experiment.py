@@ -332,16 +332,19 @@ def _journal(exp: Experiment) -> dict:
 
 
 def _phase(exp: Experiment, name: str, fn, *args):
-    """Run one phase, adding its seconds to phases.json (kept across interrupted runs)."""
+    """Run one phase, adding its seconds to phases.json, also when it is interrupted (so the
+    seconds of every run add up; `done` only once it finished)."""
     journal = _journal(exp)
     entry = journal.setdefault(name, {"seconds": 0.0, "done": False})
     t = time.time()
-    result = fn(exp, *args)
-    entry["seconds"] = round(entry["seconds"] + time.time() - t, 1)
-    entry["done"] = True
-    exp.timings[name] = entry["seconds"]
-    (exp.root / "phases.json").write_text(json.dumps(journal, indent=1))
-    return result
+    try:
+        result = fn(exp, *args)
+        entry["done"] = True
+        return result
+    finally:
+        entry["seconds"] = round(entry["seconds"] + time.time() - t, 1)
+        exp.timings[name] = entry["seconds"]
+        (exp.root / "phases.json").write_text(json.dumps(journal, indent=1))
 
 
 @dataclass

@@ -77,7 +77,7 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
         experiment.run(exp)
     stage1 = out / "runs" / "stage1" / "final.safetensors"
     mtime, first = stage1.stat().st_mtime_ns, json.loads((out / "phases.json").read_text())
-    assert first["stage1"]["done"] and "policies" not in first
+    assert first["stage1"]["done"] and first["policies"]["done"] is False
     monkeypatch.undo()
     plan = {r.phase: r for r in experiment.plan(exp, RATES)}
     assert plan["stage1"].minutes == 0 and plan["stage1"].state == "done"
@@ -86,6 +86,7 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
     assert stage1.stat().st_mtime_ns == mtime
     again = json.loads((out / "phases.json").read_text())
     assert again["play"]["seconds"] >= first["play"]["seconds"]
+    assert again["policies"]["seconds"] >= first["policies"]["seconds"]
     assert all(p["done"] for p in again.values())
     # the data-efficiency comparison: 2 of the 3 demos per real-world task, same rule for both
     table = experiment.data_efficiency(exp, demos=(2,))
