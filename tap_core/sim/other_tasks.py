@@ -13,16 +13,20 @@ same > 50% footprint rule.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
 from tap_core.sim.objects import ALL_OBJECTS, TASK_OBJECTS
 from tap_core.sim.robot import HOME_EE_POS
-from tap_core.sim.tasks import LiftBlock, PickPlaceTask, PushPumpkin, out_fraction, register
-
-if TYPE_CHECKING:
-    from tap_core.sim.env import Env
+from tap_core.sim.tasks import (
+    LiftBlock,
+    PickPlaceTask,
+    PushPumpkin,
+    Scene,
+    out_fraction,
+    register,
+)
 
 
 @register
@@ -122,7 +126,7 @@ class PushPumpkinAlongX(PushPumpkin):
         py = self.arena_centre[1]
         return name == "pumpkin" or abs(y - py) > self.band + 0.01 + ALL_OBJECTS[name].footprint / 2
 
-    def path_segments(self, env: Env) -> list[tuple[np.ndarray, np.ndarray]]:
+    def path_segments(self, env: Scene) -> list[tuple[np.ndarray, np.ndarray]]:
         p = env.object_pos("pumpkin")[:2]
         goal = p + np.array([self.direction * (self.arena_half + 0.06), 0.0])
         start = p - np.array([self.direction * 0.08, 0.0])
@@ -133,7 +137,7 @@ class PushPumpkinAlongX(PushPumpkin):
         """x of the arena edge the pumpkin must cross."""
         return self.arena_centre[0] + self.direction * self.arena_half
 
-    def pumpkin_out_fraction(self, env: Env) -> float:
+    def pumpkin_out_fraction(self, env: Scene) -> float:
         """Share of the pumpkin's footprint beyond the goal edge."""
         x = env.object_pos("pumpkin")[0]
         return out_fraction(x, TASK_OBJECTS["pumpkin"].half_extents[0], self.edge, self.direction)

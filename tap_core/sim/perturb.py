@@ -18,7 +18,6 @@ gives LIBERO-plus-style difficulty levels 1-5 per dimension.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -26,11 +25,8 @@ import numpy as np
 from tap_core.errors import SimError
 from tap_core.sim.layout import sample_layout
 from tap_core.sim.objects import ALL_OBJECTS, DISTRACTOR_OBJECTS
+from tap_core.sim.tasks import Scene, Task
 from tap_core.sim.visuals import TABLECLOTHS, is_image, load_texture, texture_repeat
-
-if TYPE_CHECKING:
-    from tap_core.sim.env import Env
-    from tap_core.sim.tasks import Task
 
 CAMERA_LOOK_AT = np.array([0.29, 0.0, 0.03])  # m, table point the camera aims at
 CAMERA_BASE = np.array([-0.12, -0.26, 0.44])  # m, Bridge-like: behind the base, over its right shoulder
@@ -127,7 +123,7 @@ class Perturbation:
         if isinstance(self.instruction, int | np.integer) and self.instruction < 0:
             raise SimError(f"instruction index {self.instruction} must be >= 0")
 
-    # ----- applied by Env ----------------------------------------------------------------
+    # ----- applied by Env ------------------------------------------------------------------
     def distractor_names(self, seed: int) -> tuple[str, ...]:
         """The distractor set: the named ones, or `distractor_count` drawn from the seed."""
         if self.distractors or not self.distractor_count:
@@ -174,7 +170,7 @@ class Perturbation:
         v = rng.normal(size=6)
         return v / np.linalg.norm(v) * self.home_offset
 
-    def place_distractors(self, env: Env, rng: np.random.Generator) -> None:
+    def place_distractors(self, env: Scene, rng: np.random.Generator) -> None:
         """Place the env's distractors clear of task objects and the manipulation path."""
         names = [n for n, r in env.roles.items() if r == "distractor"]
         if not names:

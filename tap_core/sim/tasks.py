@@ -28,7 +28,7 @@ Max steps: SIMPLER's 60 / 60 / 60 / 120 for spoon, carrot, stack and eggplant; p
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import mujoco
 import numpy as np
@@ -38,8 +38,24 @@ from tap_core.sim.layout import TABLE_REGION, sample_layout
 from tap_core.sim.objects import ALL_OBJECTS, TASK_OBJECTS
 from tap_core.sim.robot import HOME_EE_POS
 
-if TYPE_CHECKING:
-    from tap_core.sim.env import Env
+
+class Scene(Protocol):
+    """What tasks and perturbations read of the environment (tap_core.sim.env.Env): the
+    annotation they use, so that they need not import the env that imports them."""
+
+    task: Task
+    roles: dict[str, str]
+    contacts: dict[str, set[str]]
+    robot_touches: set[str]
+
+    def object_pos(self, name: str) -> np.ndarray: ...
+
+    def object_mat(self, name: str) -> np.ndarray: ...
+
+    def set_object_pose(self, name: str, pos, yaw: float = 0.0, quat=None) -> None: ...
+
+    def grasped(self, name: str) -> bool: ...
+
 
 TASKS: dict[str, type[Task]] = {}
 
@@ -82,22 +98,22 @@ class Task:
         """Extra layout constraint of the task on one object's position."""
         return True
 
-    def initialize_episode(self, env: Env) -> None:
+    def initialize_episode(self, env: Scene) -> None:
         """Place the task's objects at a fresh collision-free layout."""
         layout = sample_layout(self.rng, self.regions(), valid=self.valid_position)
         for name, (x, y, yaw) in layout.items():
             env.set_object_pose(name, (x, y, ALL_OBJECTS[name].rest_z + 0.001), yaw)
 
-    def reset_progress(self, env: Env) -> None:
+    def reset_progress(self, env: Scene) -> None:
         """Forget the previous episode's progress (called after the layout settles)."""
         self.partial = False
         self.start_pos = {n: env.object_pos(n) for n in self.roles()}
 
-    def update_progress(self, env: Env) -> None:
+    def update_progress(self, env: Scene) -> None:
         """Accumulate per-step progress (partial success)."""
         self.partial = self.partial or env.grasped(self.source)
 
-    def path_segments(self, env: Env) -> list[tuple[np.ndarray, np.ndarray]]:
+    def path_segments(self, env: Scene) -> list[tuple[np.ndarray, np.ndarray]]:
         """Table-plane segments the expert sweeps (distractors are kept clear of them)."""
         src = env.object_pos(self.source)[:2]
         segs = [(np.array(HOME_EE_POS[:2]), src)]
@@ -105,11 +121,11 @@ class Task:
             segs.append((src, env.object_pos(self.destination)[:2]))
         return segs
 
-    def success(self, env: Env) -> bool:
+    def success(self, env: Scene) -> bool:
         """Whether the task is accomplished in the current state."""
         raise NotImplementedError
 
-    def diagnostics(self, env: Env) -> dict[str, Any]:
+    def diagnostics(self, env: Scene) -> dict[str, Any]:
         """Task-specific diagnostic values."""
         moved = {n: float(np.linalg.norm(env.object_pos(n)[:2] - p[:2]))
                  for n, p in self.start_pos.items()}
@@ -124,7 +140,7 @@ def _vertical_ok(offset_z: float, hs_z: float, ht_z: float, z_gap: float) -> boo
     return offset_z > 0 and offset_z - ht_z - hs_z <= z_gap
 
 
-def on_target(env: Env, source: str, destination: str, z_gap: float) -> bool:
+def on_target(env: Scene, source: str, destination: str, z_gap: float) -> bool:
     """The strict on-target rule (module docstring): per-axis box in the destination's frame,
     touching the destination and nothing but it and the robot."""
     hs, ht = TASK_OBJECTS[source].half_extents, TASK_OBJECTS[destination].half_extents
@@ -138,7 +154,7 @@ def on_target(env: Env, source: str, destination: str, z_gap: float) -> bool:
     return destination in touching and touching <= {destination, "robot"}
 
 
-def simpler_on_target(env: Env, source: str, destination: str, z_gap: float,
+def simpler_on_target(env: Scene, source: str, destination: str, z_gap: float,
                       other_contacts_fail: bool) -> bool:
     """SIMPLER's own on-target rule, as its WidowX bridge tasks evaluate it.
 
@@ -184,14 +200,14 @@ class PickPlaceTask(Task):
             raise SimError(f"task {self.name!r}: success_rule {self.success_rule!r} is not one "
                            f"of {', '.join(SUCCESS_RULES)}")
 
-    def success(self, env: Env) -> bool:
+    def success(self, env: Scene) -> bool:
         self._check_rule()  # an instance attribute may have been set after construction
         if self.success_rule == "simpler":
             return simpler_on_target(env, self.source, self.destination, self.z_gap,
                                      self.other_contacts_fail)
         return on_target(env, self.source, self.destination, self.z_gap)
 
-    def diagnostics(self, env: Env) -> dict[str, Any]:
+    def diagnostics(self, env: Scene) -> dict[str, Any]:
         out = super().diagnostics(env)
         gap = env.object_pos(self.source)[:2] - env.object_pos(self.destination)[:2]
         out["source_to_destination"] = float(np.linalg.norm(gap))  # m, in the table plane
@@ -272,7 +288,7 @@ class LiftBlock(Task):
     source, others = "green_block", ("yellow_block", "carrot")
     lift_height = 0.05  # m above the resting height
 
-    def success(self, env: Env) -> bool:
+    def success(self, env: Scene) -> bool:
         z = env.object_pos(self.source)[2] - TASK_OBJECTS[self.source].rest_z
         return env.grasped(self.source) and z >= self.lift_height
 
@@ -318,7 +334,7 @@ class PushPumpkin(Task):
         px = self.arena_centre[0]
         return name == "pumpkin" or abs(x - px) > self.band + 0.01 + ALL_OBJECTS[name].footprint / 2
 
-    def path_segments(self, env: Env) -> list[tuple[np.ndarray, np.ndarray]]:
+    def path_segments(self, env: Scene) -> list[tuple[np.ndarray, np.ndarray]]:
         p = env.object_pos("pumpkin")[:2]
         goal = p + np.array([0.0, self.direction * (self.arena_half + 0.06)])
         start = p - np.array([0.0, self.direction * 0.08])
@@ -329,24 +345,24 @@ class PushPumpkin(Task):
         """y of the arena edge the pumpkin must cross."""
         return self.arena_centre[1] + self.direction * self.arena_half
 
-    def pumpkin_out_fraction(self, env: Env) -> float:
+    def pumpkin_out_fraction(self, env: Scene) -> float:
         """Share of the pumpkin's footprint beyond the goal edge."""
         y = env.object_pos("pumpkin")[1]
         return out_fraction(y, TASK_OBJECTS["pumpkin"].half_extents[0], self.edge, self.direction)
 
-    def reset_progress(self, env: Env) -> None:
+    def reset_progress(self, env: Scene) -> None:
         super().reset_progress(env)
         self.touched = False
 
-    def update_progress(self, env: Env) -> None:
+    def update_progress(self, env: Scene) -> None:
         self.touched = self.touched or "pumpkin" in env.robot_touches
         moved = np.linalg.norm(env.object_pos("pumpkin")[:2] - self.start_pos["pumpkin"][:2])
         self.partial = self.partial or (self.touched and moved >= 0.03)
 
-    def success(self, env: Env) -> bool:
+    def success(self, env: Scene) -> bool:
         return self.pumpkin_out_fraction(env) > 0.5
 
-    def diagnostics(self, env: Env) -> dict[str, Any]:
+    def diagnostics(self, env: Scene) -> dict[str, Any]:
         out = super().diagnostics(env)
         out["pumpkin_out_fraction"] = self.pumpkin_out_fraction(env)
         out["pumpkin_touched"] = self.touched
