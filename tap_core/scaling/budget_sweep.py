@@ -65,6 +65,9 @@ class SweepConfig:
     trials: int = 24  # evaluation episodes per task per cell (the paper's SIMPLER: 24)
     tasks: list[str] = field(default_factory=lambda: list(SIMPLER_TASKS))  # sim tasks evaluated
     scenario: str = "standard"  # perturbation preset of the evaluation
+    split: Literal["val", "test"] | None = "test"
+    """evaluation seeds: test (reported numbers, the default), val (choices), unset: the old
+    unsplit seeds 1000 + i"""
     workers: int = 1  # evaluation processes
     seed: int = 0  # training seed of every run
     batch_size: int = 64  # training batch size of every run
@@ -295,6 +298,7 @@ def run_sweep(
         tasks=list(cfg.tasks),
         scenarios=[cfg.scenario],
         trials=cfg.trials,
+        split=cfg.split,
         workers=cfg.workers,
         store_url=f"sqlite:///{(cfg.out / 'results.db').resolve()}",
         keep_videos=cfg.keep_videos,
