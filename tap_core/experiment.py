@@ -468,6 +468,7 @@ def run(exp: Experiment) -> dict:
     report["selected"] = _phase(exp, "select", select_checkpoints)
     df = _phase(exp, "test", evaluate_models, report["selected"])
     exp.timings["total_this_run"] = round(time.time() - t0, 1)
+    exp.timings["total"] = round(sum(e["seconds"] for e in _journal(exp).values()), 1)  # all runs
     report["timings_s"] = exp.timings
     report["split"] = "test"
     report["simpler_table"] = simpler_table(df).round(2).to_dict(orient="records")
@@ -503,9 +504,13 @@ def export_results(root: Path, dest: Path) -> None:
         con.execute("UPDATE episodes SET checkpoint = ? WHERE model = ?", (path, model))
     con.commit()
     con.execute("PRAGMA journal_mode=DELETE")
+    files = [f for row in con.execute("SELECT video, trace FROM episodes") for f in row if f]
     con.close()
     shutil.rmtree(dest / "eval", ignore_errors=True)
-    shutil.copytree(root / "eval", dest / "eval")
+    for rel in files:  # only the stored rows' videos and traces (not val's or the sweeps')
+        for src_file in (root / rel).parent.glob(f"{Path(rel).stem}.*"):  # .npz with its .json
+            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src_file, (dest / rel).parent / src_file.name)
 
 
 def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -> None:

@@ -41,3 +41,22 @@ def test_suggestion_shares_leave_unclear_out():
     text = suggestion_shares_markdown(df)
     assert "| all | 1 | 3 | 1 | 25% | 75% |" in text  # 1 / (1 + 3), the expert left out
     assert "of the 4 decided policy failures" in text and "1 of 5 are unclear" in text
+
+
+def test_report_rewrites_only_the_block_of_a_readme(tmp_path):
+    from tap_core.cli import main
+    from tap_core.errors import ConfigError
+    from tap_core.evaluation.tables import replace_report_block
+
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# Title\n\n{REPORT_BEGIN}\nold numbers\n{REPORT_END}\n\nafter\n")
+    assert main(["report", "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
+    block = report_markdown(df, FIXTURES / "paper", split=default_split(df)).strip()
+    assert text == f"# Title\n\n{REPORT_BEGIN}\n{block}\n{REPORT_END}\n\nafter\n"
+    readme.write_text("no markers here")
+    with pytest.raises(ConfigError, match="must hold"):
+        replace_report_block("no markers here", "x")
+    assert main(["report", "--readme", str(readme)]) == 2
+    assert readme.read_text() == "no markers here"  # a refused write changes nothing

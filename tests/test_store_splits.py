@@ -1,5 +1,6 @@
-"""Schema 2 of the results store: episodes.split, and the migration of a schema-1 store (the
-committed fixtures/results.db, copied: the fixtures are never opened for writing here)."""
+"""Schema 2 of the results store: episodes.split, and the migration of a schema-1 store (a copy
+of the committed fixtures/results.db taken back to schema 1: the split column dropped; the
+fixtures are never opened for writing here)."""
 
 from __future__ import annotations
 
@@ -12,16 +13,19 @@ from tap_core.errors import LabelStoreError
 from tap_core.store import SCHEMA_VERSION, LabelStore, read_results
 from tap_core.workspace import FIXTURES
 
+FIXTURE_ROWS = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
+
 
 @pytest.fixture
 def old_store(tmp_path) -> str:
-    """A copy of the fixtures' store, of schema 1 (no split column)."""
+    """A copy of the fixtures' store as schema 1 wrote it (no split column)."""
     db = tmp_path / "results.db"
     shutil.copy(FIXTURES / "results.db", db)
     with sqlite3.connect(db) as conn:
+        conn.execute("ALTER TABLE episodes DROP COLUMN split")
+        conn.execute("UPDATE tap_meta SET value='1' WHERE key='schema_version'")
         columns = {row[1] for row in conn.execute("PRAGMA table_info(episodes)")}
-        version = conn.execute("SELECT value FROM tap_meta WHERE key='schema_version'").fetchone()
-    assert "split" not in columns and version == ("1",)
+    assert "split" not in columns
     return f"sqlite:///{db}"
 
 
@@ -29,7 +33,8 @@ def test_old_store_reads_read_only_as_unsplit(old_store) -> None:
     store = LabelStore(old_store, read_only=True)
     assert store.schema_version() == 1
     df = store.results()
-    assert len(df) == 828 and df["split"].isna().all() and df["seed"].between(1000, 1023).all()
+    assert len(df) == len(FIXTURE_ROWS) and df["split"].isna().all()
+    assert df["seed"].tolist() == FIXTURE_ROWS["seed"].tolist()
     assert store.episode(int(df["id"].iloc[0]))["split"] is None
     store.close()
 
@@ -48,10 +53,10 @@ def test_old_store_migrates_on_open_and_keeps_every_row(old_store) -> None:
     assert all(ep["split"] is None for ep in before)
     assert (after[new]["split"], after[new]["seed"]) == ("test", 30007)
     store = LabelStore(old_store)  # opening again: already migrated, nothing to do
-    assert store.schema_version() == 2 and len(store.episodes()) == 829
+    assert store.schema_version() == 2 and len(store.episodes()) == len(FIXTURE_ROWS) + 1
     store.close()
     reread = read_results(old_store)
-    assert reread["split"].isna().sum() == 828 and (reread["split"] == "test").sum() == 1
+    assert reread["split"].isna().sum() == len(FIXTURE_ROWS) and (reread["split"] == "test").sum() == 1
 
 
 def test_split_values_are_checked(tmp_path) -> None:

@@ -22,6 +22,8 @@ class ReportArgs:
     store: str = f"sqlite:///{FIXTURES / 'results.db'}"  # SQLAlchemy URL of the results store
     paper: Path = FIXTURES / "paper"  # folder of the paper CSVs
     markdown: bool = False  # print tables.report_markdown(...) (one Markdown document) instead
+    readme: Path | None = None
+    """write the Markdown report between the report markers of this file (e.g. README.md)"""
     split: Literal["test", "val", "unsplit", "all"] | None = None
     """seed split to show: test | val | unsplit (no split recorded) | all (pooled); default
     test if the store has test rows, else all"""
@@ -40,8 +42,15 @@ def run(argv: Sequence[str], prog: str) -> int:
         held = sorted(set(tables.split_labels(df))) or ["none"]
         raise ConfigError(f"the store {args.store} has no {split!r} rows (it holds: "
                           f"{', '.join(held)}); pick --split from those")
-    if args.markdown:
-        print(tables.report_markdown(df, args.paper, split))
+    if args.markdown or args.readme:
+        block = tables.report_markdown(df, args.paper, split)
+        if not args.readme:
+            print(block)
+            return 0
+        if not args.readme.is_file():
+            raise ConfigError(f"--readme {args.readme}: no such file")
+        args.readme.write_text(tables.replace_report_block(args.readme.read_text(), block))
+        print(f"[report] results block of {args.readme} rewritten")
         return 0
     print(tables.split_caption(df, split) + "\n")
     print("### Real-world protocol\n\n" + tables.real_world_markdown(shown, args.paper))

@@ -324,6 +324,15 @@ def report_markdown(df: pd.DataFrame, paper_dir: Path, split: str | None = None)
     return "\n\n".join(parts)
 
 
+def replace_report_block(text: str, block: str) -> str:
+    """`text` (a README) with what lies between REPORT_BEGIN and REPORT_END replaced by
+    `block`; refuses a text without exactly one pair of markers."""
+    if text.count(REPORT_BEGIN) != 1 or text.count(REPORT_END) != 1:
+        raise ConfigError(f"the file must hold {REPORT_BEGIN} and {REPORT_END} once each")
+    head, rest = text.split(REPORT_BEGIN, 1)
+    return f"{head}{REPORT_BEGIN}\n{block.strip()}\n{REPORT_END}{rest.split(REPORT_END, 1)[1]}"
+
+
 def headline_markdown(df: pd.DataFrame) -> str:
     """Bullets: standard-scenario success per real-world task, five-scenario averages and
     SIMPLER Avg-All per policy (the expert is the ceiling and left out)."""

@@ -195,10 +195,10 @@ def test_evaluate_split_and_seed_offset(monkeypatch, capsys, tmp_path):
 
 def test_report_split_flag(capsys, tmp_path):
     code, out, _ = call(["report", "--store", _fixture_store(tmp_path)], capsys)
-    assert code == 0 and out.startswith("Split shown: all (every row unsplit)")
-    code, _, err = call(["report", "--split", "test", "--store", _fixture_store(tmp_path)],
+    assert code == 0 and out.startswith("Split shown: test: seeds 30000-39999")
+    code, _, err = call(["report", "--split", "val", "--store", _fixture_store(tmp_path)],
                         capsys)
-    assert code == 2 and "has no 'test' rows (it holds: unsplit)" in err
+    assert code == 2 and "has no 'val' rows (it holds: test)" in err
 
 
 def test_evaluate_sweep_becomes_overrides(monkeypatch, capsys, tmp_path):

@@ -15,12 +15,25 @@ from tap_core import checkpoint
 from tap_core.data.trace import load_trace, save_trace
 from tap_core.evaluation import replay as rp
 from tap_core.sim.overlays import Overlays
-from tap_core.store import LabelStore
+from tap_core.store import LabelStore, read_results
 from tap_core.workspace import FIXTURES
 
+CARROT, PUMPKIN = "put_carrot_on_plate", "push_pumpkin_left"
+
+
+def first_failure(model: str, task: str, scenario: str | None = None) -> int:
+    """Id of the fixtures' first stored failure of `model` on `task` that kept its video."""
+    df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
+    rows = df[(df["model"] == model) & (df["task"] == task) & ~df["success"].astype(bool)
+              & df["video"].notna() & (df["scenario"] == scenario if scenario else True)]
+    return int(rows["id"].min())
+
+
 # fixture failures: their traces carry the actions, so replays drive them and stay on the trace
-MATCHING = (67, 168, 229)  # tap_stage2 carrot/background, tap_stage2 pumpkin, standard_bc carrot
-DIVERGING = 6  # tap_stage2 carrot/standard, its trace moved 5 mm from step 20 on (see below)
+MATCHING = (first_failure("tap_stage2", CARROT, "background"),
+            first_failure("tap_stage2", PUMPKIN), first_failure("standard_bc", CARROT))
+FIRST = MATCHING[0]
+DIVERGING = first_failure("tap_stage2", CARROT, "standard")  # its trace moved (see below)
 DIVERGE_AT, DIVERGE_M = 20, 0.005
 SIZE = 192  # small enough to keep the tests quick; the page default (384) is checked in bench
 
@@ -80,31 +93,31 @@ def test_a_diverging_replay_is_refused_with_the_step(ws) -> None:
 
 
 def test_a_changed_checkpoint_raises_the_mismatch(tmp_path) -> None:
-    root, eps = make_workspace(tmp_path / "ws", ids=(67,))
-    path = root / eps[67]["checkpoint"]
+    root, eps = make_workspace(tmp_path / "ws", ids=(FIRST,))
+    path = root / eps[FIRST]["checkpoint"]
     policy = checkpoint.load(path)
     with torch.no_grad():
         for p in policy.parameters():
             p.add_(0.05 * torch.randn_like(p))
     checkpoint.save(policy, path)
     with pytest.raises(rp.ReplayMismatch, match="the checkpoint changed"):
-        rp.replay_episode(eps[67], [root], 128)
+        rp.replay_episode(eps[FIRST], [root], 128)
 
 
 def test_what_cannot_be_replayed_says_why(ws, tmp_path) -> None:
     root, eps = ws
-    imported = {**eps[67], "source": "import", "uid": "x"}
+    imported = {**eps[FIRST], "source": "import", "uid": "x"}
     with pytest.raises(rp.NotReplayable, match="native resolution"):
         rp.replay_episode(imported, [root])
     with pytest.raises(rp.NotReplayable, match="checkpoint .* is missing"):
-        rp.replay_episode({**eps[67], "uid": "y"}, [tmp_path])
+        rp.replay_episode({**eps[FIRST], "uid": "y"}, [tmp_path])
     for bad in (100, 385, 1000, "big"):
         with pytest.raises(rp.ReplayError, match=r"even number .*\[128, 768\]"):
             rp.check_size(bad)
 
 
 def test_overlays_switch_on_and_off(replays) -> None:
-    replay = replays[67]
+    replay = replays[FIRST]
     cam = rp.POLICY_CAMERA
     plain = rp.compose(replay, cam)
     np.testing.assert_array_equal(rp.compose(replay, cam, Overlays()), replay.frames[cam])
@@ -123,14 +136,14 @@ def test_videos_are_cached_in_the_workspace(ws, replays, monkeypatch, tmp_path) 
 
     root, eps = ws
     overlays = Overlays(arrow=True, gripper=True)
-    paths = rp.replay_videos(eps[67], [root], SIZE, overlays, cache_dir=tmp_path)
+    paths = rp.replay_videos(eps[FIRST], [root], SIZE, overlays, cache_dir=tmp_path)
     assert {p.name for p in paths.values()} == {
-        f"{eps[67]['uid']}-{c}-{SIZE}-arrow-gripper.mp4" for c in rp.CAMERAS}
+        f"{eps[FIRST]['uid']}-{c}-{SIZE}-arrow-gripper.mp4" for c in rp.CAMERAS}
     frames = read_mp4(paths[rp.CLOSEUP])
     assert frames.shape == (61, SIZE, SIZE, 3)
     rp._RECENT.clear()
     monkeypatch.setattr(rp, "simulate", lambda *a, **k: pytest.fail("simulated again"))
-    assert rp.replay_videos(eps[67], [root], SIZE, overlays, cache_dir=tmp_path) == paths
+    assert rp.replay_videos(eps[FIRST], [root], SIZE, overlays, cache_dir=tmp_path) == paths
 
 
 def test_recording_holds_both_runs_on_one_timeline(replays, tmp_path) -> None:
@@ -138,8 +151,8 @@ def test_recording_holds_both_runs_on_one_timeline(replays, tmp_path) -> None:
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # rerun reports bad components as warnings
-        data = rp.recording_bytes([("TAP stage 2", replays[67]),
-                                   ("Standard BC", replays[229])])
+        data = rp.recording_bytes([("TAP stage 2", replays[FIRST]),
+                                   ("Standard BC", replays[MATCHING[2]])])
     path = tmp_path / "run.rrd"
     path.write_bytes(data)
     assert path.stat().st_size > 10_000

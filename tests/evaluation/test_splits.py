@@ -65,14 +65,18 @@ def test_trials_must_fit_in_the_split_and_unsplit_seeds_stay_out_of_it(tmp_path)
         _cfg(tmp_path, split="train")
 
 
-def test_unsplit_uids_are_those_the_fixtures_store() -> None:
-    # old stores resume: an unsplit plan names its trials as before the splits existed
-    stored = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
+def test_trial_uids_are_those_the_fixtures_store() -> None:
+    # stores resume: a plan names its trials as the stored rows were named
+    stored = set(read_results(f"sqlite:///{FIXTURES / 'results.db'}")["uid"])
     cfg = EvalConfig(models={"expert": "expert"}, tasks=[PUMPKIN], scenarios=["standard"],
-                     trials=20)
-    assert {j.uid for j in plan_jobs(cfg)} <= set(stored["uid"])
-    split_uids = {j.uid for j in plan_jobs(EvalConfig(**{**cfg.__dict__, "split": "val"}))}
-    assert not split_uids & set(stored["uid"])
+                     trials=20, split="test")
+    assert {j.uid for j in plan_jobs(cfg)} <= stored
+    unsplit = [j.uid for j in plan_jobs(EvalConfig(**{**cfg.__dict__, "split": None}))]
+    assert not set(unsplit) & stored
+    # an unsplit plan names its trials as before the splits existed (the uids a store of the
+    # earlier fixtures holds, seeds 1000 + i), so old stores resume too
+    assert unsplit[:3] == ["3a72b7f3a4bfda9b15989367", "bfb7e7565e4562edb7eb1398",
+                           "d5518ac5088c604c407688ac"]
 
 
 def test_every_stored_row_records_its_split_and_seed(tmp_path) -> None:

@@ -8,6 +8,6 @@ from tap_core.workspace import default_db_url
 from workbench.replay_panel import replay_panel
 
 store = LabelStore(default_db_url())
-episode = store.episode(int(st.session_state.get("episode_id", 67)))
+episode = store.episode(int(st.session_state["episode_id"]))
 replay_panel(store, episode, key="rp", onset_frame=st.session_state.get("onset"))
 store.close()

@@ -8,7 +8,7 @@ from pathlib import Path
 from tap_core.evaluation import replay as rp
 from tap_core.video import read_mp4
 from tap_core.workspace import FIXTURES
-from tests.evaluation.test_replay import DIVERGING, make_workspace
+from tests.evaluation.test_replay import DIVERGING, FIRST, make_workspace
 
 PAGE = str(Path(__file__).resolve().parent / "replay_panel_page.py")
 
@@ -24,17 +24,17 @@ def _run(monkeypatch, root: Path, episode_id: int, onset=None):
 
 
 def test_panel_replays_at_384_from_both_cameras(monkeypatch, tmp_path) -> None:
-    root, eps = make_workspace(tmp_path / "ws", ids=(67,))
+    root, eps = make_workspace(tmp_path / "ws", ids=(FIRST,))
     rp._RECENT.clear()
-    at = _run(monkeypatch, root, 67, onset=20)
+    at = _run(monkeypatch, root, FIRST, onset=20)
     assert not at.exception and not at.warning and not at.error
     shown = at.session_state["rp:shown"]
     assert set(shown) == {rp.POLICY_CAMERA, rp.CLOSEUP}
     for path in shown.values():
         assert Path(path).parent == root / "replays"
-        assert read_mp4(path).shape == (61, 384, 384, 3)
+        assert read_mp4(path).shape == (eps[FIRST]["steps"] + 1, 384, 384, 3)
     assert Path(shown[rp.CLOSEUP]).name.endswith("-384-arrow-gripper-onset20.mp4")
-    assert any("rerun replay-67.rrd" in c.value for c in at.caption)
+    assert any(f"rerun replay-{FIRST}.rrd" in c.value for c in at.caption)
     at.toggle(key="rp:arrow").set_value(False).run()
     assert Path(at.session_state["rp:shown"][rp.CLOSEUP]).name.endswith(
         "-384-gripper-onset20.mp4")

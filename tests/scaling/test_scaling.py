@@ -289,7 +289,9 @@ def fake_evaluate(cells_success):
     """Test double for evaluate(): per checkpoint and task, `trials` episode rows whose first
     k are partial successes and first k // 2 entire successes, k from `cells_success`."""
 
-    def evaluate(checkpoints, tasks, scenarios, trials, workers, store_url=None, keep_videos=""):
+    def evaluate(checkpoints, tasks, scenarios, trials, workers, split, store_url=None,
+                 keep_videos=""):
+        evaluate.splits.append(split)
         rows = []
         for ckpt in checkpoints:
             for task in tasks:
@@ -307,6 +309,7 @@ def fake_evaluate(cells_success):
                     )
         return pd.DataFrame(rows)
 
+    evaluate.splits = []
     return evaluate
 
 
@@ -328,7 +331,9 @@ def test_sweep_trains_one_stage1_run_and_evaluates_every_cell(tmp_path):
         s2 = int(Path(ckpt).stem.split("-")[-1]) if "step-" in ckpt else 300
         return min(10, s1 // 100 + s2 // 100 + (task == "push_pumpkin_left"))
 
-    table = sweep.run_sweep(cfg, train=trainer, evaluate=fake_evaluate(success))
+    evaluate = fake_evaluate(success)
+    table = sweep.run_sweep(cfg, train=trainer, evaluate=evaluate)
+    assert evaluate.splits == ["test"]  # a sweep reports on test seeds unless told otherwise
     stages = [(r["stage"], r["steps"], r["eval_every"], r.get("init_from")) for r in trainer.runs]
     assert stages[0] == ("inverse_dynamics", 400, 200, None)
     assert stages[1] == ("behavior_cloning", 300, 100, None)  # Standard BC from scratch
