@@ -1,4 +1,5 @@
-"""Scaling analysis: the paper's Stage 1 x Stage 2 sweep beside the project's own sweep."""
+"""Scaling analysis: the paper's Stage 1 x Stage 2 sweep beside the project's own sweep, and
+the experiment's data-efficiency comparison (TAP and BC by demos per task)."""
 
 from functools import partial
 
@@ -7,6 +8,7 @@ import streamlit as st
 
 from tap_core.errors import TapError
 from tap_core.plotting import FORMATS, figure_bytes
+from tap_core.scaling import data_efficiency as de
 from tap_core.scaling.figures import convergence_figure, heatmap_figure
 from tap_core.scaling.table import (
     STAGE1,
@@ -35,6 +37,8 @@ def figure(df: pd.DataFrame, kind: str, metric: str, reference: float | None, fm
     """One figure of one sweep as bytes (cached: the page reruns on every widget change)."""
     if kind == "heatmap":
         fig = heatmap_figure(df, metric)
+    elif kind == "data_efficiency":
+        fig = de.data_efficiency_figure(df)
     else:
         fig = convergence_figure(df, metric, reference=reference)
     return figure_bytes(fig, fmt)
@@ -131,3 +135,31 @@ for column, (key, title, df, main_row) in zip(st.columns(len(sweeps)), sweeps, s
     with column:
         ref = float(main_row[metric]) if main_row is not None and metric in main_row else None
         show_sweep(key, title, df, metric, ref)
+
+
+st.divider()
+st.header("Data efficiency: TAP and Standard BC by demos per task")
+efficiency_csv = workspace_dir() / de.COMPARISONS_DIR / de.FILE
+if not efficiency_csv.is_file():
+    st.info(
+        f"No data-efficiency comparison in the workspace (`{de.COMPARISONS_DIR}/{de.FILE}`). "
+        "Run `tap experiment --scale default --out runs/NAME --compare data_efficiency "
+        "--demos 25 50 100 --export-fixtures DIR`, or copy the run's "
+        f"`{de.FILE}` into the workspace's `{de.COMPARISONS_DIR}/` folder."
+    )
+else:
+    try:
+        efficiency = de.read_data_efficiency(efficiency_csv)
+    except TapError as err:
+        st.error(str(err))
+    else:
+        st.caption(
+            "Both policies trained on the first K demos of each real-world task with steps in "
+            "proportion, each checkpoint chosen on val seeds, then the real-world protocol on "
+            "test seeds. Bands: Wilson 95%."
+        )
+        show_figure("data-efficiency", efficiency, "data_efficiency", "success", None)
+        st.markdown("**What the comparison says, computed**")
+        st.markdown("\n".join(f"- {line}" for line in de.describe(efficiency)))
+        with st.expander("Success % per demos, model, task and scenario"):
+            st.dataframe(de.percent_table(efficiency), hide_index=True, width="stretch")

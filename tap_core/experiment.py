@@ -489,6 +489,12 @@ FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
                   "standard_bc": "checkpoints/bc.safetensors"}
 
 
+# run file -> fixtures file: the comparison tables the Scaling page reads
+EXPORTED_COMPARISONS = {"data_efficiency.csv": "comparisons/data_efficiency.csv",
+                        "sweep/sweep.csv": "sweeps/sim_sweep.csv",
+                        "sweep/sweep.json": "sweeps/sim_sweep.json"}
+
+
 def export_results(root: Path, dest: Path) -> None:
     """The results store (checkpoint paths made relative to `dest`, journal mode DELETE so a
     reader creates no -wal file) and its videos and traces, from a run folder into `dest`."""
@@ -539,4 +545,8 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
             picked[key] = picked.get(key, 0) + 1
             shutil.copytree(ep, samples / "episodes" / ep.name)
     shutil.copy2(exp.root / "experiment.json", dest / "experiment.json")
+    for src, rel in EXPORTED_COMPARISONS.items():  # the comparisons that were run
+        if (exp.root / src).is_file():
+            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(exp.root / src, dest / rel)
     print(f"[experiment] fixtures exported to {dest}: {sorted(picked)}")

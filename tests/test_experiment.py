@@ -12,6 +12,7 @@ from tap_core.errors import ConfigError
 from tap_core.evaluation.protocol import EXPERT, EvalConfig, parse_models, plan_jobs
 from tap_core.evaluation.tables import real_world_table, simpler_table, wilson
 from tap_core.experiment import Experiment, _train_all
+from tap_core.scaling.data_efficiency import read_data_efficiency
 from tap_core.store import LabelStore
 from tap_core.train import TrainConfig
 from tests.conftest import SMALL_MODEL
@@ -45,6 +46,14 @@ def test_smoke_experiment_end_to_end(tmp_path, capsys):
     assert "SIMPLER layout" in printed and "Real-world layout" in printed
     assert (tmp_path / "fx" / "checkpoints" / "stage2.safetensors").is_file()
     assert (tmp_path / "fx" / "results.db").is_file()
+    # the export holds the stored rows' videos and traces, not val's
+    fx = LabelStore(f"sqlite:///{tmp_path / 'fx' / 'results.db'}", read_only=True).results()
+    stored = {f for col in ("video", "trace") for f in fx[col].dropna()}
+    copied = {str(p.relative_to(tmp_path / "fx")) for p in (tmp_path / "fx" / "eval").rglob("*")
+              if p.suffix in (".mp4", ".npz")}
+    assert copied == stored and not any("@" in f for f in copied)
+    assert report["timings_s"]["total"] == pytest.approx(
+        sum(p["seconds"] for p in json.loads((out / "phases.json").read_text()).values()), abs=1)
     # the policies were chosen on val, and the reported rows are test rows of those only
     for run in ("stage2", "bc"):
         meta = checkpoint.read_sidecar(report["selected"][run])
@@ -97,7 +106,9 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
     for run in ("stage2_demos2", "bc_demos2"):
         meta = checkpoint.read_sidecar(out / "runs" / run / "selected.safetensors")
         assert meta["selected_on"] == "val" and meta["provenance"]["data"]["episodes"] < 8
-    assert (out / "data_efficiency.csv").is_file()
+    experiment.export_fixtures(exp, tmp_path / "fx")
+    exported = read_data_efficiency(tmp_path / "fx" / "comparisons" / "data_efficiency.csv")
+    assert set(exported["demos"]) == {2, 3} and (exported["count"] >= 1).all()
 
 
 RATES = {"play_robot_s_per_s": 60.0, "episode_s": 0.5, "stage1_step_s": 0.3,

@@ -119,3 +119,19 @@ def test_bad_upload_shows_the_error(tmp_path, monkeypatch, change, message):
     errors = [e.value for e in at.error]
     assert len(errors) == 1 and message in errors[0] and "bad.csv" in errors[0]
     assert len(at.subheader) == 1  # the paper's panel is still there, nothing else
+
+
+def test_data_efficiency_section(tmp_path, monkeypatch):
+    from tests.scaling.test_data_efficiency import comparison
+
+    at = run_page(tmp_path / "empty", monkeypatch)
+    assert any("No data-efficiency comparison" in i.value for i in at.info)
+    ws = tmp_path / "ws"
+    (ws / "comparisons").mkdir(parents=True)
+    comparison(ws / "comparisons")
+    at = run_page(ws, monkeypatch)
+    assert not at.exception and not at.error
+    assert "push_pumpkin_left, standard: TAP above BC at 1 of 2 demo counts" in markdown(at)
+    (ws / "comparisons" / "data_efficiency.csv").write_text("demos,model\n1,x\n")
+    at = run_page(ws, monkeypatch)
+    assert any("missing column(s)" in e.value for e in at.error)
