@@ -4,9 +4,7 @@ today's code reproduces outcome and length exactly and the final object poses to
 Not to the bit: the fixtures' pushes were simulated with the packages of their day, and a
 pushed pumpkin amplifies last-bit float differences to millimetres (code before and after the
 package layout change gives bit-identical poses to each other, with today's packages).
-
-The fixtures were judged with the strict on-target rule (SIMPLER's own rule became the default
-of SIMPLER's four tasks later), so pick-and-place trials are re-judged with it here."""
+The fixtures were judged with each task's default rule (SIMPLER's own for its four tasks)."""
 
 from __future__ import annotations
 
@@ -25,6 +23,7 @@ CASES = [  # (model, task, scenario): one stored trial each, short tasks and per
     ("tap_stage2", "push_pumpkin_left", "standard"),
     ("standard_bc", "push_pumpkin_left", "distractors"),
     ("tap_stage2", "put_carrot_on_plate", "viewpoint"),
+    ("standard_bc", "put_carrot_on_plate", "standard"),
     ("expert", "push_pumpkin_left", "initial_state"),
 ]
 
@@ -46,8 +45,6 @@ def test_stored_trial_reproduces(stored, model, task, scenario):
     row = rows.sort_values("seed").iloc[1]
     ckpt = row.checkpoint if row.checkpoint == "expert" else str(FIXTURES / row.checkpoint)
     env = make_env(task, Perturbation(**row["extras.perturbation"]), seed=int(row.seed))
-    if hasattr(env.task, "success_rule"):
-        env.task.success_rule = "strict"  # the rule the fixtures were made with
     with torch_threads(1):  # as evaluation workers run: one thread fixes the float sums' order
         result = rollout(env, make_agent(ckpt), int(row.seed))
     assert (result.success, result.partial, len(result.actions)) == (
