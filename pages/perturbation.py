@@ -24,7 +24,12 @@ from tap_core.evaluation.live import (
 )
 from tap_core.evaluation.protocol import PAPER_SCENARIOS, EvalConfig, parse_models
 from tap_core.evaluation.runner import SweepTask, stored_rows
-from tap_core.evaluation.tables import curve_figure, robustness_curve, scenario_table
+from tap_core.evaluation.tables import (
+    curve_figure,
+    read_curve,
+    robustness_curve,
+    scenario_table,
+)
 from tap_core.plotting import figure_bytes, overlay
 from tap_core.policies.base import SPEC_HELP
 from tap_core.sim import SCENARIOS, TASKS, Perturbation
@@ -383,6 +388,25 @@ def show_sweep_results(cfg: EvalConfig, mode: str) -> None:
         st.dataframe(pd.DataFrame(partial_rate.round(1)).reset_index(), hide_index=True)
 
 
+def stored_curve(root) -> None:
+    """The experiment's camera-azimuth curve of the bundled policies, when the workspace has it
+    (`tap experiment --compare azimuth` writes it; the fixtures carry one)."""
+    path = root / "comparisons" / "azimuth_curve.csv"
+    if not path.is_file():
+        return
+    with st.expander("The experiment's camera-azimuth curve (test seeds, selected checkpoints)"):
+        try:
+            curve = read_curve(path)
+        except TapError as err:
+            st.error(str(err))
+            return
+        st.caption(f"`{path.relative_to(root)}`: {int(curve['trials'].sum())} trials, "
+                   f"{int(curve['trials'].max())} per point; held-out poses beyond the train "
+                   "pool's ±2.5°. Bands: Wilson 95%.")
+        st.image(figure_bytes(curve_figure(curve), "png", dpi=130))
+        st.dataframe(curve.round(1), hide_index=True, width="stretch")
+
+
 # ----------------------------------------------------------------------------- page
 st.title("Perturbation testing")
 st.caption("Move any perturbation by hand, roll out two policies from the identical perturbed "
@@ -408,5 +432,6 @@ models = pick_policies(choices, picks)
 run_panel(task, seed, models)
 
 st.header("Robustness sweep")
+stored_curve(root)
 own = {name: path for name, path in models.items() if path not in choices.values()}
 sweep_panel(task, {**choices, **own})  # policies named by spec above can be swept too

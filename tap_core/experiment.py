@@ -31,6 +31,7 @@ from typing import Literal
 import tyro
 
 from tap_core.errors import ConfigError
+from tap_core.evaluation.grids import parse_sweep
 from tap_core.evaluation.protocol import (
     EXPERT,
     PAPER_SCENARIOS,
@@ -39,7 +40,12 @@ from tap_core.evaluation.protocol import (
     EvalConfig,
 )
 from tap_core.evaluation.runner import evaluate
-from tap_core.evaluation.tables import format_tables, real_world_table, simpler_table
+from tap_core.evaluation.tables import (
+    format_tables,
+    real_world_table,
+    robustness_curve,
+    simpler_table,
+)
 from tap_core.model import Stage
 from tap_core.parallel import process_pool
 from tap_core.sim import OTHER_TASKS
@@ -325,6 +331,25 @@ def data_efficiency(exp: Experiment, demos: tuple[int, ...] = (25, 50, 100)):
     return table
 
 
+AZIMUTH_SWEEP = "camera.azimuth=-30:30:5"  # held-out poses beyond the train pool's +-2.5 deg
+
+
+def azimuth_curve(exp: Experiment, sweep: str = AZIMUTH_SWEEP, trials: int = 4):
+    """The selected policies over a camera-azimuth grid on the real-world tasks, test seeds.
+    Rows in results-azimuth.db, the curve (success % with Wilson bounds per point) in
+    azimuth_curve.csv."""
+    overrides = parse_sweep(sweep)
+    models = {name: str(Path(exp.trains()[run].out) / "selected.safetensors")
+              for run, name in POLICY_MODELS.items()}
+    df = evaluate(EvalConfig(models=models, tasks=list(REAL_WORLD_TASKS),
+                             scenarios=list(overrides), overrides=overrides, trials=trials,
+                             workers=exp.workers, split="test",
+                             store_url=_store(exp, "azimuth")))
+    curve = robustness_curve(df)
+    curve.to_csv(exp.root / "azimuth_curve.csv", index=False)
+    return curve
+
+
 # ----------------------------------------------------------------------------- run
 def _journal(exp: Experiment) -> dict:
     path = exp.root / "phases.json"
@@ -491,6 +516,7 @@ FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
 
 # run file -> fixtures file: the comparison tables the Scaling page reads
 EXPORTED_COMPARISONS = {"data_efficiency.csv": "comparisons/data_efficiency.csv",
+                        "azimuth_curve.csv": "comparisons/azimuth_curve.csv",
                         "sweep/sweep.csv": "sweeps/sim_sweep.csv",
                         "sweep/sweep.json": "sweeps/sim_sweep.json"}
 

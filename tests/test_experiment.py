@@ -10,7 +10,7 @@ from tap_core import checkpoint
 from tap_core.cli import main
 from tap_core.errors import ConfigError
 from tap_core.evaluation.protocol import EXPERT, EvalConfig, parse_models, plan_jobs
-from tap_core.evaluation.tables import real_world_table, simpler_table, wilson
+from tap_core.evaluation.tables import read_curve, real_world_table, simpler_table, wilson
 from tap_core.experiment import Experiment, _train_all
 from tap_core.scaling.data_efficiency import read_data_efficiency
 from tap_core.store import LabelStore
@@ -106,9 +106,16 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
     for run in ("stage2_demos2", "bc_demos2"):
         meta = checkpoint.read_sidecar(out / "runs" / run / "selected.safetensors")
         assert meta["selected_on"] == "val" and meta["provenance"]["data"]["episodes"] < 8
+    # the azimuth curve of the selected policies, on test seeds
+    curve = experiment.azimuth_curve(exp, sweep="camera.azimuth=-10:10:20", trials=1)
+    assert len(curve) == 2 * 2 * 2 and set(curve["strength"]) == {-10.0, 10.0}
+    rows = LabelStore(f"sqlite:///{out / 'results-azimuth.db'}", read_only=True).results()
+    assert set(rows["split"]) == {"test"} and set(rows["model"]) == {"tap_stage2", "standard_bc"}
     experiment.export_fixtures(exp, tmp_path / "fx")
     exported = read_data_efficiency(tmp_path / "fx" / "comparisons" / "data_efficiency.csv")
     assert set(exported["demos"]) == {2, 3} and (exported["count"] >= 1).all()
+    assert read_curve(tmp_path / "fx" / "comparisons" / "azimuth_curve.csv").equals(
+        curve.reset_index(drop=True))
 
 
 RATES = {"play_robot_s_per_s": 60.0, "episode_s": 0.5, "stage1_step_s": 0.3,

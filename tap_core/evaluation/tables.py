@@ -161,8 +161,7 @@ def format_tables(df: pd.DataFrame, split: str | None = None) -> str:
 def robustness_curve(df: pd.DataFrame, column: str = "success",
                      split: str | None = None) -> pd.DataFrame:
     """Success (percent) with Wilson 95% interval per (dimension, strength, task, model)."""
-    cols = ["dimension", "strength", "task", "model", "rate", "ci_low", "ci_high",
-            "successes", "trials"]
+    cols = list(CURVE_COLUMNS)
     if df is None or not len(df):
         return pd.DataFrame(columns=cols)
     df = select_split(df, split)
@@ -175,6 +174,29 @@ def robustness_curve(df: pd.DataFrame, column: str = "success",
     table = rate_table(part, ["dimension", "strength", "task", "model"], column)
     return table.sort_values(["dimension", "task", "model", "strength"]).reset_index(drop=True)[
         cols]
+
+
+CURVE_COLUMNS = ("dimension", "strength", "task", "model", "rate", "ci_low", "ci_high",
+                 "successes", "trials")
+
+
+def read_curve(path: Path) -> pd.DataFrame:
+    """A robustness curve saved as CSV (robustness_curve's columns), checked: every column,
+    numbers where numbers belong, rates in percent."""
+    try:
+        curve = pd.read_csv(path)
+    except (OSError, ValueError, pd.errors.ParserError) as err:
+        raise ConfigError(f"{path}: cannot read the curve CSV ({err})") from err
+    missing = [c for c in CURVE_COLUMNS if c not in curve.columns]
+    if missing:
+        raise ConfigError(f"{path}: missing column(s) {missing}; it has {list(curve.columns)}")
+    numbers = ["strength", "rate", "ci_low", "ci_high", "successes", "trials"]
+    if any(not pd.api.types.is_numeric_dtype(curve[c]) for c in numbers) or curve[
+            numbers].isna().any().any():
+        raise ConfigError(f"{path}: {', '.join(numbers)} must be numbers, with none missing")
+    if not curve[["rate", "ci_low", "ci_high"]].stack().between(0, 100).all():
+        raise ConfigError(f"{path}: rate and its bounds are percentages in [0, 100]")
+    return curve[list(CURVE_COLUMNS)]
 
 
 def curve_figure(curve: pd.DataFrame, title: str = "") -> Figure:

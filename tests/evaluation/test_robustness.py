@@ -325,3 +325,22 @@ def test_ray_executor_stores_resumes_and_cancels_through_evaluate(monkeypatch, t
     assert len(rows) == 2 and rows["success"].all()  # the scripted expert
     local = run_sweep(_sweep_cfg(tmp_path), progress=False)
     assert sorted(rows["uid"]) == sorted(local["uid"])  # identical trials, either executor
+
+
+def test_a_saved_curve_reads_back_and_bad_ones_are_refused(tmp_path):
+    from tap_core.evaluation.tables import read_curve
+
+    rows = pd.DataFrame([{"scenario": f"camera.azimuth={a}", "task": "t", "model": "m",
+                          "success": i < 2, "split": "test"} for a in (-5, 5) for i in range(4)])
+    curve = robustness_curve(rows)
+    curve.to_csv(tmp_path / "c.csv", index=False)
+    back = read_curve(tmp_path / "c.csv")
+    assert back.equals(curve) and list(back["rate"]) == [50.0, 50.0]
+    curve.assign(rate=150.0).to_csv(tmp_path / "c.csv", index=False)
+    with pytest.raises(ConfigError, match=r"percentages in \[0, 100\]"):
+        read_curve(tmp_path / "c.csv")
+    curve.assign(trials="many").to_csv(tmp_path / "c.csv", index=False)
+    with pytest.raises(ConfigError, match="must be numbers"):
+        read_curve(tmp_path / "c.csv")
+    with pytest.raises(ConfigError, match="cannot read the curve CSV"):
+        read_curve(tmp_path / "none.csv")

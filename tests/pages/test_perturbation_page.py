@@ -140,3 +140,26 @@ def test_a_users_own_policy_module_runs_beside_a_checkpoint(monkeypatch, tmp_pat
     assert runs[1].maps is None and np.all(runs[1].rollout.actions[:, 0] == np.float32(0.01))
     shown = at.session_state[f"pt_replay_{runs[1].episode_id}:shown"]
     assert all(Path(p).is_file() and "-384-" in Path(p).name for p in shown.values())
+
+
+def test_the_experiments_stored_azimuth_curve_is_shown(monkeypatch, tmp_path) -> None:
+    import pandas as pd
+
+    from tap_core.evaluation.tables import robustness_curve
+
+    root = workspace(tmp_path / "ws", checkpoints=False)
+    at = run_page(monkeypatch, root)
+    assert not [e for e in at.expander if "camera-azimuth curve" in e.label]
+    rows = pd.DataFrame([{"scenario": f"camera.azimuth={a}", "task": TASK, "model": m,
+                          "success": t < k, "split": "test"}
+                         for a, k in ((-10, 1), (0, 4), (10, 2)) for m in ("a", "b")
+                         for t in range(4)])
+    (root / "comparisons").mkdir()
+    robustness_curve(rows).to_csv(root / "comparisons" / "azimuth_curve.csv", index=False)
+    at = run_page(monkeypatch, root)
+    assert errors(at) == []
+    (box,) = [e for e in at.expander if "camera-azimuth curve" in e.label]
+    assert "24 trials, 4 per point" in box.caption[0].value and len(box.get("image")) == 1
+    (root / "comparisons" / "azimuth_curve.csv").write_text("dimension,rate\nx,500\n")
+    at = run_page(monkeypatch, root)
+    assert any("missing column(s)" in e for e in errors(at))
