@@ -6,6 +6,7 @@ or "all", which pools them on purpose) and refuses rows of several splits withou
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 from statsmodels.stats.proportion import proportion_confint
 
-from tap_core.errors import ConfigError
+from tap_core.errors import AnalysisError, ConfigError
 from tap_core.evaluation.grids import sweep_point
 from tap_core.evaluation.protocol import (
     PAPER_SCENARIOS,
@@ -180,23 +181,31 @@ CURVE_COLUMNS = ("dimension", "strength", "task", "model", "rate", "ci_low", "ci
                  "successes", "trials")
 
 
-def read_curve(path: Path) -> pd.DataFrame:
-    """A robustness curve saved as CSV (robustness_curve's columns), checked: every column,
-    numbers where numbers belong, rates in percent."""
+def checked_csv(source: Path | str | bytes, columns: tuple[str, ...], numbers: tuple[str, ...],
+                name: str) -> pd.DataFrame:
+    """A CSV (a path or its bytes) with `columns` (in that order), refused by name when it
+    cannot be read, lacks a column, has no rows, or has a non-number or a gap in `numbers`."""
     try:
-        curve = pd.read_csv(path)
+        df = pd.read_csv(io.BytesIO(source) if isinstance(source, bytes) else source)
     except (OSError, ValueError, pd.errors.ParserError) as err:
-        raise ConfigError(f"{path}: cannot read the curve CSV ({err})") from err
-    missing = [c for c in CURVE_COLUMNS if c not in curve.columns]
+        raise AnalysisError(f"{name}: cannot read the CSV ({err})") from err
+    missing = [c for c in columns if c not in df.columns]
     if missing:
-        raise ConfigError(f"{path}: missing column(s) {missing}; it has {list(curve.columns)}")
-    numbers = ["strength", "rate", "ci_low", "ci_high", "successes", "trials"]
-    if any(not pd.api.types.is_numeric_dtype(curve[c]) for c in numbers) or curve[
-            numbers].isna().any().any():
-        raise ConfigError(f"{path}: {', '.join(numbers)} must be numbers, with none missing")
+        raise AnalysisError(f"{name}: missing column(s) {missing}; it has {list(df.columns)}")
+    if df.empty:
+        raise AnalysisError(f"{name}: no rows")
+    for col in numbers:
+        if not pd.api.types.is_numeric_dtype(df[col]) or df[col].isna().any():
+            raise AnalysisError(f"{name}: column {col!r} must be numbers, with none missing")
+    return df[list(columns)]
+
+
+def read_curve(path: Path) -> pd.DataFrame:
+    """A robustness curve saved as CSV (robustness_curve's columns), checked."""
+    curve = checked_csv(path, CURVE_COLUMNS, CURVE_COLUMNS[4:] + ("strength",), str(path))
     if not curve[["rate", "ci_low", "ci_high"]].stack().between(0, 100).all():
-        raise ConfigError(f"{path}: rate and its bounds are percentages in [0, 100]")
-    return curve[list(CURVE_COLUMNS)]
+        raise AnalysisError(f"{path}: rate and its bounds are percentages in [0, 100]")
+    return curve
 
 
 def curve_figure(curve: pd.DataFrame, title: str = "") -> Figure:

@@ -8,7 +8,6 @@ success against demos."""
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from tap_core.errors import AnalysisError
-from tap_core.evaluation.tables import wilson
+from tap_core.evaluation.tables import checked_csv, wilson
 
 COMPARISONS_DIR = "comparisons"  # workspace sub-folder of the experiment's comparison tables
 FILE = "data_efficiency.csv"
@@ -26,20 +25,9 @@ MODEL_LABELS = {"tap_stage2": "TAP (Stage 2)", "standard_bc": "Standard BC"}
 
 
 def read_data_efficiency(source: Path | str | bytes, name: str = "data efficiency") -> pd.DataFrame:
-    """The comparison's CSV (a path or its bytes), checked: its columns, demos > 0, rates in
-    [0, 1], counts >= 1, and the same scenarios for every (demos, model, task)."""
-    try:
-        df = pd.read_csv(io.BytesIO(source) if isinstance(source, bytes) else source)
-    except (OSError, ValueError, pd.errors.ParserError) as err:
-        raise AnalysisError(f"{name}: cannot read the CSV ({err})") from err
-    missing = [c for c in COLUMNS if c not in df.columns]
-    if missing:
-        raise AnalysisError(f"{name}: missing column(s) {missing}; it has {list(df.columns)}")
-    if df.empty:
-        raise AnalysisError(f"{name}: no rows")
-    for col in ("demos", "mean", "count"):
-        if not pd.api.types.is_numeric_dtype(df[col]) or df[col].isna().any():
-            raise AnalysisError(f"{name}: column {col!r} must be numbers, with none missing")
+    """The comparison's CSV (a path or its bytes), checked: its columns and numbers, demos > 0,
+    rates in [0, 1], counts >= 1, and the same scenarios for every (demos, model, task)."""
+    df = checked_csv(source, COLUMNS, ("demos", "mean", "count"), name)
     if (df["demos"] <= 0).any() or (df["count"] < 1).any():
         raise AnalysisError(f"{name}: demos must be > 0 and count >= 1 in every row")
     if not df["mean"].between(0, 1).all():
@@ -48,7 +36,7 @@ def read_data_efficiency(source: Path | str | bytes, name: str = "data efficienc
     if scenarios.nunique() > 1:
         raise AnalysisError(f"{name}: every (demos, model, task) needs the same scenarios; "
                             f"found {sorted(sorted(s) for s in set(scenarios))}")
-    return df[list(COLUMNS)].astype({"demos": int, "count": int})
+    return df.astype({"demos": int, "count": int})
 
 
 def percent_table(df: pd.DataFrame) -> pd.DataFrame:

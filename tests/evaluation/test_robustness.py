@@ -328,6 +328,7 @@ def test_ray_executor_stores_resumes_and_cancels_through_evaluate(monkeypatch, t
 
 
 def test_a_saved_curve_reads_back_and_bad_ones_are_refused(tmp_path):
+    from tap_core.errors import AnalysisError
     from tap_core.evaluation.tables import read_curve
 
     rows = pd.DataFrame([{"scenario": f"camera.azimuth={a}", "task": "t", "model": "m",
@@ -337,10 +338,10 @@ def test_a_saved_curve_reads_back_and_bad_ones_are_refused(tmp_path):
     back = read_curve(tmp_path / "c.csv")
     assert back.equals(curve) and list(back["rate"]) == [50.0, 50.0]
     curve.assign(rate=150.0).to_csv(tmp_path / "c.csv", index=False)
-    with pytest.raises(ConfigError, match=r"percentages in \[0, 100\]"):
+    with pytest.raises(AnalysisError, match=r"percentages in \[0, 100\]"):
         read_curve(tmp_path / "c.csv")
     curve.assign(trials="many").to_csv(tmp_path / "c.csv", index=False)
-    with pytest.raises(ConfigError, match="must be numbers"):
+    with pytest.raises(AnalysisError, match="must be numbers"):
         read_curve(tmp_path / "c.csv")
-    with pytest.raises(ConfigError, match="cannot read the curve CSV"):
+    with pytest.raises(AnalysisError, match="cannot read the CSV"):
         read_curve(tmp_path / "none.csv")
