@@ -38,6 +38,7 @@ from tap_core.evaluation.protocol import (
     REAL_WORLD_TASKS,
     SIMPLER_TASKS,
     EvalConfig,
+    plan_jobs,
 )
 from tap_core.evaluation.runner import evaluate
 from tap_core.evaluation.tables import (
@@ -199,19 +200,17 @@ POLICY_MODELS = {"stage2": "tap_stage2", "bc": "standard_bc"}  # run -> results-
 
 
 def candidates(out: Path, steps: int, select_at: tuple[float, ...]) -> dict[int, Path]:
-    """step -> checkpoint of a training run in `out` at the `select_at` shares of its `steps`
-    (the final one for the last; each checkpoint once)."""
+    """step -> checkpoint of a training run in `out` at the `select_at` shares of its `steps`:
+    the checkpoint saved at that step, else the nearest saved one below it, else the final one;
+    keyed by the step the checkpoint was saved at, each checkpoint once."""
+    saved = {int(q.stem.split("-")[1]): q for q in out.glob("step-*.safetensors")}
     found: dict[int, Path] = {}
     for frac in select_at:
         step = max(1, round(frac * steps))
-        path = out / ("final.safetensors" if step >= steps else f"step-{step:08d}.safetensors")
-        if not path.is_file():  # a step between checkpoints: the nearest saved one below it
-            saved = sorted(out.glob("step-*.safetensors"))
-            below = [q for q in saved if int(q.stem.split("-")[1]) <= step]
-            path = below[-1] if below else out / "final.safetensors"
-        if path not in found.values():
-            found[step] = path
-    return found
+        below = [s for s in saved if s <= step and s < steps]
+        at = steps if step >= steps or not below else max(below)
+        found[at] = out / "final.safetensors" if at == steps else saved[at]
+    return dict(sorted(found.items()))
 
 
 def select_checkpoints(exp: Experiment) -> dict[str, str]:
@@ -230,10 +229,13 @@ def select(exp: Experiment, outs: dict[str, Path], steps: int, tag: str = "") ->
 
     models = {f"{run}@{step}": str(path) for run, out in outs.items()
               for step, path in candidates(out, steps, exp.s.select_at).items()}
-    df = evaluate(EvalConfig(models=models, tasks=list(TARGET_TASKS), scenarios=["standard"],
-                             trials=exp.s.val_trials, workers=exp.workers, split="val",
-                             store_url=_store(exp, "-".join(filter(None, ("val", tag))))))
-    rates = df.groupby("model")["success"].mean()
+    cfg = EvalConfig(models=models, tasks=list(TARGET_TASKS), scenarios=["standard"],
+                     trials=exp.s.val_trials, workers=exp.workers, split="val",
+                     store_url=_store(exp, "-".join(filter(None, ("val", tag)))))
+    df = evaluate(cfg)
+    # rows stored earlier keep the name they were stored under; the uid names the weights
+    names = {job.uid: job.model for job in plan_jobs(cfg)}
+    rates = df.assign(model=df["uid"].map(names)).groupby("model")["success"].mean()
     chosen = {}
     for run, out in outs.items():
         scores = {int(m.split("@")[1]): float(rates.get(m, float("nan"))) for m in models

@@ -241,3 +241,41 @@ def test_tap_experiment_plan_prints_the_phases_and_runs_nothing(tmp_path, monkey
         assert phase in printed
     assert "0/1500 episodes" in printed and "stage1_step_s 0.3" in printed
     assert not out.exists()
+
+
+def test_candidates_are_keyed_by_the_step_their_checkpoint_was_saved_at(tmp_path):
+    from tap_core.experiment import candidates
+
+    for step in (1000, 2000):
+        (tmp_path / f"step-{step:08d}.safetensors").write_bytes(b"")
+    (tmp_path / "final.safetensors").write_bytes(b"")
+    final, at = tmp_path / "final.safetensors", tmp_path / "step-00001000.safetensors"
+    # 3000 steps at 25/50/100%: 750 has nothing saved below it, so it is the final one
+    assert candidates(tmp_path, 3000, (0.25, 0.5, 1.0)) == {1000: at, 3000: final}
+    assert candidates(tmp_path, 1500, (0.25, 0.5, 1.0)) == {1500: final}  # 375, 750: none
+    assert candidates(tmp_path, 2000, (0.5, 1.0)) == {1000: at, 2000: final}  # not step-2000
+
+
+def test_selection_reads_rows_stored_under_other_names(tmp_path, monkeypatch):
+    """Val rows of the same weights stored earlier under another name (the uid names the
+    weights) still count for the candidate they are now."""
+    from tap_core import experiment
+    from tap_core.evaluation import runner
+    from tests.evaluation.test_robustness import tiny_checkpoint
+    from tests.evaluation.test_splits import _fake_execute
+
+    run = tmp_path / "runs" / "bc"
+    tiny_checkpoint(run / "step-00000010", seed=1)
+    tiny_checkpoint(run / "final", seed=2)
+    monkeypatch.setattr(experiment, "evaluate",
+                        lambda cfg: runner.evaluate(cfg, progress=False, execute=_fake_execute))
+    exp = Experiment(scale="smoke", out=str(tmp_path), workers=1)
+    store = experiment._store(exp, "val")
+    runner.evaluate(EvalConfig(models={"old@5": str(run / "final.safetensors")},
+                               tasks=list(experiment.TARGET_TASKS), scenarios=["standard"],
+                               trials=exp.s.val_trials, split="val", store_url=store),
+                    progress=False, execute=_fake_execute)
+    chosen = experiment.select(exp, {"bc": run}, 20)
+    meta = checkpoint.read_sidecar(chosen["bc"])
+    assert meta["selection"]["val_success_by_step"] == {"10": 1.0, "20": 1.0}
+    assert meta["selection"]["step"] == 20  # the tie goes to the later step
