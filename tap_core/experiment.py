@@ -15,7 +15,10 @@ resumes where it stopped:
 `tap experiment --plan` measures this machine's rates on a few steps of each kind of work
 and prints what every phase will cost (and what of it already exists) before anything runs.
 `phases.json` in the output folder keeps each phase's state and seconds across runs.
-`--export-fixtures` copies what the workbench pages need into fixtures/.
+Comparisons after the phases (`--compare`): data_efficiency (TAP and BC with fewer demos per
+task, each selected on val, tested on test) and azimuth (the selected policies over a
+camera-azimuth grid on test seeds). `--export-fixtures` copies what the workbench pages need
+into fixtures/, the comparisons' tables included.
 """
 
 from __future__ import annotations
@@ -516,7 +519,8 @@ FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
                   "standard_bc": "checkpoints/bc.safetensors"}
 
 
-# run file -> fixtures file: the comparison tables the Scaling page reads
+# run file -> fixtures file: the comparison tables the Scaling and Perturbation pages read
+# (sweep/ is where the README's `tap sweep` command writes its grid)
 EXPORTED_COMPARISONS = {"data_efficiency.csv": "comparisons/data_efficiency.csv",
                         "azimuth_curve.csv": "comparisons/azimuth_curve.csv",
                         "sweep/sweep.csv": "sweeps/sim_sweep.csv",
