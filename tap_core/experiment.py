@@ -41,7 +41,6 @@ from tap_core.evaluation.protocol import (
     REAL_WORLD_TASKS,
     SIMPLER_TASKS,
     EvalConfig,
-    plan_jobs,
 )
 from tap_core.evaluation.runner import evaluate
 from tap_core.evaluation.tables import (
@@ -235,10 +234,7 @@ def select(exp: Experiment, outs: dict[str, Path], steps: int, tag: str = "") ->
     cfg = EvalConfig(models=models, tasks=list(TARGET_TASKS), scenarios=["standard"],
                      trials=exp.s.val_trials, workers=exp.workers, split="val",
                      store_url=_store(exp, "-".join(filter(None, ("val", tag)))))
-    df = evaluate(cfg)
-    # rows stored earlier keep the name they were stored under; the uid names the weights
-    names = {job.uid: job.model for job in plan_jobs(cfg)}
-    rates = df.assign(model=df["uid"].map(names)).groupby("model")["success"].mean()
+    rates = evaluate(cfg).groupby("model")["success"].mean()
     chosen = {}
     for run, out in outs.items():
         scores = {int(m.split("@")[1]): float(rates.get(m, float("nan"))) for m in models
@@ -273,7 +269,7 @@ def evaluate_models(exp: Experiment, paths: dict[str, str]):
                          trials=exp.s.simpler_trials, workers=exp.workers, split="test",
                          store_url=_store(exp, "test"))
     df = pd.concat([_evaluate_real_world(exp, models, "test"), evaluate(simpler)])
-    return df.drop_duplicates("uid").reset_index(drop=True)
+    return df.drop_duplicates(["uid", "model"]).reset_index(drop=True)
 
 
 def _evaluate_real_world(exp: Experiment, models: dict[str, str], store: str):

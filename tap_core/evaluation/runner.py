@@ -42,7 +42,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True,
     refuse_test_selected(cfg)
     store = LabelStore(cfg.store_url or default_db_url())
     jobs = plan_jobs(cfg)
-    todo = [j for j in jobs if store.episode_by_uid(j.uid) is None]
+    # models with byte-identical weights share a uid (it names what is measured): run it once
+    todo = list({j.uid: j for j in jobs if store.episode_by_uid(j.uid) is None}.values())
     if progress:
         print(f"[evaluate] {len(jobs)} episodes, {len(jobs) - len(todo)} already in the store, "
               f"{len(todo)} to run with {cfg.workers} workers")
@@ -70,11 +71,16 @@ def video_root(cfg: EvalConfig) -> str:
 
 
 def rows_of(store, jobs: Iterable[Job]) -> pd.DataFrame:
-    """The stored rows of these jobs."""
+    """The stored rows of these jobs, each under its job's model name (a row stored earlier
+    under another name, or shared by two models of identical weights, is each job's)."""
     results = store.results()
     if not len(results):
         return results
-    return results[results["uid"].isin({j.uid for j in jobs})].reset_index(drop=True)
+    names = {}
+    for job in jobs:
+        names.setdefault(job.uid, []).append(job.model)
+    mine = results[results["uid"].isin(names)]
+    return mine.assign(model=mine["uid"].map(names)).explode("model").reset_index(drop=True)
 
 
 def _store_folder(url: str | None) -> Path | None:

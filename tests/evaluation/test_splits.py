@@ -126,3 +126,19 @@ def test_rows_frame_has_split_column_even_when_empty(tmp_path) -> None:
     df = evaluate(_cfg(tmp_path, split="val", trials=1), progress=False,
                   execute=lambda *a: iter(()))
     assert isinstance(df, pd.DataFrame) and df.empty
+
+
+def test_two_names_for_identical_weights_share_one_run(tmp_path) -> None:
+    # "final" and "selected" are the same file when the final checkpoint was selected
+    path = tiny_checkpoint(tmp_path / "final")
+    shutil.copy(path, tmp_path / "selected.safetensors")
+    shutil.copy(path.with_suffix(".json"), tmp_path / "selected.json")
+    cfg = _cfg(tmp_path, models={"final": str(path), "selected": str(tmp_path / "selected.safetensors")},
+               split="val", trials=3)
+    df = evaluate(cfg, progress=False, execute=_fake_execute)
+    assert df.groupby("model").size().to_dict() == {"final": 3, "selected": 3}
+    assert (df[df.model == "final"]["uid"].tolist() == df[df.model == "selected"]["uid"].tolist())
+    assert len(read_results(cfg.store_url)) == 3  # one stored row per trial, not two
+    again = evaluate(cfg, progress=False, execute=_fake_execute)  # resumes: nothing to run
+    assert again.sort_values(["model", "trial"]).reset_index(drop=True)[["model", "uid"]].equals(
+        df.sort_values(["model", "trial"]).reset_index(drop=True)[["model", "uid"]])
