@@ -272,11 +272,15 @@ def evaluate_models(exp: Experiment, paths: dict[str, str]):
     return df.drop_duplicates(["uid", "model"]).reset_index(drop=True)
 
 
-def _evaluate_real_world(exp: Experiment, models: dict[str, str], store: str):
-    """The real-world protocol on test seeds into results-<store>.db (results.db for test)."""
+def _evaluate_real_world(exp: Experiment, models: dict[str, str], store: str,
+                         overrides: dict[str, dict] | None = None, trials: int | None = None):
+    """The real-world tasks on test seeds into results-<store>.db (results.db for test): the
+    protocol's scenarios, or the grid points of `overrides`."""
     return evaluate(EvalConfig(models=models, tasks=list(REAL_WORLD_TASKS),
-                               scenarios=list(exp.s.scenarios), trials=exp.s.real_world_trials,
-                               workers=exp.workers, split="test", store_url=_store(exp, store)))
+                               scenarios=list(overrides or exp.s.scenarios),
+                               overrides=overrides or {},
+                               trials=trials or exp.s.real_world_trials, workers=exp.workers,
+                               split="test", store_url=_store(exp, store)))
 
 
 # ----------------------------------------------------------------------------- comparisons
@@ -339,13 +343,9 @@ def azimuth_curve(exp: Experiment, sweep: str = AZIMUTH_SWEEP, trials: int = 4):
     """The selected policies over a camera-azimuth grid on the real-world tasks, test seeds.
     Rows in results-azimuth.db, the curve (success % with Wilson bounds per point) in
     azimuth_curve.csv."""
-    overrides = parse_sweep(sweep)
     models = {name: str(Path(exp.trains()[run].out) / "selected.safetensors")
               for run, name in POLICY_MODELS.items()}
-    df = evaluate(EvalConfig(models=models, tasks=list(REAL_WORLD_TASKS),
-                             scenarios=list(overrides), overrides=overrides, trials=trials,
-                             workers=exp.workers, split="test",
-                             store_url=_store(exp, "azimuth")))
+    df = _evaluate_real_world(exp, models, "azimuth", overrides=parse_sweep(sweep), trials=trials)
     curve = robustness_curve(df)
     curve.to_csv(exp.root / "azimuth_curve.csv", index=False)
     return curve

@@ -202,7 +202,8 @@ def checked_csv(source: Path | str | bytes, columns: tuple[str, ...], numbers: t
 
 def read_curve(path: Path) -> pd.DataFrame:
     """A robustness curve saved as CSV (robustness_curve's columns), checked."""
-    curve = checked_csv(path, CURVE_COLUMNS, CURVE_COLUMNS[4:] + ("strength",), str(path))
+    numbers = ("strength", "rate", "ci_low", "ci_high", "successes", "trials")
+    curve = checked_csv(path, CURVE_COLUMNS, numbers, str(path))
     if not curve[["rate", "ci_low", "ci_high"]].stack().between(0, 100).all():
         raise AnalysisError(f"{path}: rate and its bounds are percentages in [0, 100]")
     return curve

@@ -53,15 +53,14 @@ def percent_table(df: pd.DataFrame) -> pd.DataFrame:
     return rows.sort_values(["task", "scenario", "model", "demos"]).reset_index(drop=True)
 
 
-def data_efficiency_figure(df: pd.DataFrame, scenarios: tuple[str, ...] = ("standard",
-                                                                           ALL_SCENARIOS)) -> Figure:
+def data_efficiency_figure(df: pd.DataFrame) -> Figure:
     """Success % against demos per task (log x axis), one line per model and scenario view
     (standard solid, five-scenario mean dashed), Wilson 95% bands."""
     table = percent_table(df)
     tasks = sorted(table["task"].unique())
     fig = Figure(figsize=(4.2 * len(tasks), 3.6), layout="constrained")
     axes = fig.subplots(1, len(tasks), squeeze=False)[0]
-    styles = {sc: ls for sc, ls in zip(scenarios, ("-", "--", ":", "-."), strict=False)}
+    styles = {"standard": "-", ALL_SCENARIOS: "--"}
     colours = dict(zip(sorted(table["model"].unique()), ("C0", "C1", "C2", "C3", "C4"),
                        strict=False))
     for ax, task in zip(axes, tasks, strict=True):

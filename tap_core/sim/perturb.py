@@ -123,7 +123,7 @@ class Perturbation:
         if isinstance(self.instruction, int | np.integer) and self.instruction < 0:
             raise SimError(f"instruction index {self.instruction} must be >= 0")
 
-    # ----- applied by Env ------------------------------------------------------------------
+    # ----- applied by Env ----------------------------------------------------------------
     def distractor_names(self, seed: int) -> tuple[str, ...]:
         """The distractor set: the named ones, or `distractor_count` drawn from the seed."""
         if self.distractors or not self.distractor_count:
