@@ -101,16 +101,21 @@ class Experiment:
     out: str = "runs/experiment"  # output folder
     workers: int = 2  # processes for collection and evaluation
     seed: int = 0  # seeds data and training (evaluation seeds come from the val / test splits)
+    p_object: float | None = None
+    """play's share of object-aimed low waypoints, in place of the scale's (0: Algorithm 1)"""
     timings: tyro.conf.Suppress[dict[str, float]] = field(default_factory=dict)
     """seconds per phase, filled in by run()"""
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise ConfigError(f"scale must be one of {sorted(SCALES)}, got {self.scale!r}")
+        if self.p_object is not None and not 0.0 <= self.p_object <= 1.0:
+            raise ConfigError(f"p_object must be in [0, 1], got {self.p_object}")
 
     @property
     def s(self) -> Scale:
-        return SCALES[self.scale]
+        scale = SCALES[self.scale]
+        return scale if self.p_object is None else replace(scale, p_object=self.p_object)
 
     @property
     def root(self) -> Path:

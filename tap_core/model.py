@@ -117,7 +117,7 @@ class VisionEncoder(nn.Module):
         super().__init__()
         layers, c_in = [], 3 + 2
         for i, c_out in enumerate(cfg.encoder_channels):
-            conv = (nn.Conv2d(c_in, c_out, 4, stride=4) if i == 0
+            conv = (PatchEmbed(c_out, cfg.image_size) if i == 0
                     else nn.Conv2d(c_in, c_out, 3, stride=2, padding=1))
             layers += [conv, nn.GroupNorm(4, c_out), nn.GELU()]
             c_in = c_out
@@ -128,13 +128,11 @@ class VisionEncoder(nn.Module):
         self.proj = nn.Linear(cfg.feature_channels, cfg.d_model)
         self.keypoint_proj = nn.Linear(2 * cfg.feature_channels, cfg.d_model)
         self.temperature = nn.Parameter(torch.ones(1))
-        self.register_buffer("coords", _coord_channels(cfg.image_size), persistent=False)
         self.register_buffer("grid_coords", _coord_channels(cfg.feature_grid).flatten(2)[0].T,
                              persistent=False)  # (h*w, 2)
 
     def feature_map(self, images: torch.Tensor, film: Film | None = None) -> torch.Tensor:
-        coords = self.coords.expand(images.shape[0], -1, -1, -1)  # (B, 2, H, W)
-        x = self.stem(torch.cat([images * 2.0 - 1.0, coords], dim=1))
+        x = self.stem(images)
         if film is not None:
             x = film.stem(x)
         x = self.feature_layer(x)
@@ -149,6 +147,35 @@ class VisionEncoder(nn.Module):
         keypoints = (attn @ self.grid_coords).flatten(1)  # (B, 2C) expected (x, y) per channel
         tokens = [self.proj(grid), self.keypoint_proj(keypoints)[:, None]]
         return torch.cat(tokens, dim=1)  # (B, g*g + 1, D)
+
+
+class PatchEmbed(nn.Conv2d):
+    """phi's first layer: a 4x4 stride-4 convolution over [image * 2 - 1 ; x ; y], the image
+    scaled to [-1, 1] plus two coordinate channels, taking the (B, 3, H, W) image alone.
+
+    It has nn.Conv2d(5, C, 4, stride=4)'s parameters and initialisation, and computes the same
+    map (to float rounding) faster: the patches do not overlap, so the convolution is one
+    matmul over them, read from channels-last frames (what `frames_to_tensor` and the trainer
+    give) with 12-float runs instead of 4; the coordinate channels are constant, so their share
+    is a per-position bias, and the scaling to [-1, 1] folds into the weights. On two cores
+    the layer's forward + backward takes about half of the convolution's (`tap bench --only
+    train`)."""
+
+    def __init__(self, out_channels: int, image_size: int, patch: int = 4):
+        super().__init__(3 + 2, out_channels, patch, stride=patch)
+        self.register_buffer("coords", _coord_channels(image_size), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        b, _, h, w = images.shape
+        p, c = self.stride[0], self.out_channels
+        image_w = self.weight[:, :3]  # (C, 3, p, p); [:, 3:] weighs the coordinate channels
+        const = (nn.functional.conv2d(self.coords, self.weight[:, 3:], self.bias, stride=p)
+                 - image_w.sum(dim=(1, 2, 3))[None, :, None, None])  # (1, C, h/p, w/p)
+        patches = (images.permute(0, 2, 3, 1).reshape(b, h // p, p, w // p, p, 3)
+                   .permute(0, 1, 3, 2, 4, 5).reshape(b, (h // p) * (w // p), p * p * 3))
+        kernel = (2.0 * image_w).permute(0, 2, 3, 1).reshape(c, p * p * 3)  # (C, p*p*3)
+        out = torch.matmul(kernel, patches.transpose(1, 2))  # (B, C, h/p * w/p)
+        return out.view(b, c, h // p, w // p) + const
 
 
 def _coord_channels(size: int) -> torch.Tensor:
@@ -407,6 +434,6 @@ def build_vocabulary(instructions: list[str], cfg: TapConfig) -> Vocabulary:
 
 
 __all__ = [
-    "ACTION_DIM", "TapConfig", "TapPolicy", "Vocabulary", "VisionEncoder", "InstructionEncoder",
-    "Backbone", "ActionHead", "action_bounds", "frames_to_tensor", "build_vocabulary",
+    "ACTION_DIM", "TapConfig", "TapPolicy", "Vocabulary", "VisionEncoder", "PatchEmbed",
+    "InstructionEncoder", "Backbone", "ActionHead", "action_bounds", "frames_to_tensor", "build_vocabulary",
 ]

@@ -114,11 +114,9 @@ def build_datasets(cfg: TrainConfig, image_size: int):
 
 
 def get_batch(ds, indices: np.ndarray, stage: Stage):
-    """Stack items into (obs, goal, actions); frames as float in [0, 1], (B, 3, H, W).
-
-    Frames are stacked and laid out as contiguous (B, 3, H, W) while still uint8 (a quarter
-    of the bytes) and converted to float once; the strided float tensor that converting
-    first gives made the convolutions slower (measured in `tap bench --only train`)."""
+    """Stack items into (obs, goal, actions); frames as float in [0, 1], (B, 3, H, W) in
+    channels-last memory (the episodes' own (B, H, W, 3) layout: no transposed copy, and the
+    layout phi's patch embedding reads fastest)."""
     items = [ds[int(i)] for i in indices]
     obs = _to_float(np.stack([it[0].numpy() for it in items]))
     actions = torch.stack([it[2] for it in items])
@@ -130,22 +128,30 @@ def get_batch(ds, indices: np.ndarray, stage: Stage):
 
 
 def _to_float(frames: np.ndarray) -> torch.Tensor:
-    """uint8 (B, H, W, 3) -> contiguous float (B, 3, H, W) in [0, 1]."""
-    chw = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()  # (B, 3, H, W) uint8
-    return chw.float().div_(255.0)
+    """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1], channels-last strides."""
+    return torch.from_numpy(frames).float().div_(255.0).permute(0, 3, 1, 2)
 
 
 def augment(frames: torch.Tensor, generator: torch.Generator, pad: int = 4) -> torch.Tensor:
-    """Random shift (pad + crop) and brightness/contrast jitter, per sample."""
-    b, _, h, w = frames.shape
-    padded = torch.nn.functional.pad(frames, (pad,) * 4, mode="replicate")
+    """Random shift (replicate-pad by `pad`, then crop) and brightness/contrast jitter, per
+    sample; (B, C, H, W) in, channels-last (B, C, H, W) out.
+
+    The shift is one row gather: a replicate-padded crop at offset (dy, dx) reads pixel
+    (clamp(r + dy - pad), clamp(c + dx - pad)), so no padded copy and no per-sample loop."""
+    b, c, h, w = frames.shape
     dx = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
     dy = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
-    out = torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b)])
     brightness = 1 + 0.2 * (torch.rand(b, 1, 1, 1, generator=generator) - 0.5)
     contrast = 1 + 0.2 * (torch.rand(b, 1, 1, 1, generator=generator) - 0.5)
+    rows = (torch.arange(h) + dy[:, None] - pad).clamp_(0, h - 1)  # (B, H)
+    cols = (torch.arange(w) + dx[:, None] - pad).clamp_(0, w - 1)  # (B, W)
+    pixel = (torch.arange(b)[:, None, None] * (h * w) + rows[:, :, None] * w + cols[:, None, :])
+    hwc = frames.permute(0, 2, 3, 1).reshape(b * h * w, c)  # a view for channels-last frames
+    out = hwc.index_select(0, pixel.reshape(-1)).view(b, h, w, c)
     mean = out.mean(dim=(1, 2, 3), keepdim=True)
-    return ((out - mean) * contrast + mean * brightness).clamp(0, 1)
+    # (out - mean) * contrast + mean * brightness, in place
+    out = out.mul_(contrast).add_(mean * (brightness - contrast)).clamp_(0, 1)
+    return out.permute(0, 3, 1, 2)
 
 
 def augment_batch(obs, goal, stage: Stage, generator: torch.Generator):

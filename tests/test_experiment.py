@@ -138,6 +138,17 @@ def test_the_plan_prices_every_phase_before_anything_runs(tmp_path):
     assert not (tmp_path / "none").exists()  # planning writes nothing
 
 
+def test_p_object_overrides_the_scale_for_the_ablation(tmp_path):
+    from tap_core.experiment import plan
+
+    ablation = Experiment(scale="default", out=str(tmp_path / "p0"), p_object=0.0)
+    assert ablation.s.p_object == 0.0 and Experiment(scale="default").s.p_object == 0.8
+    assert ablation.s.stage2_steps == Experiment(scale="default").s.stage2_steps
+    assert plan(ablation, RATES)[0].work.endswith("p_object 0")
+    with pytest.raises(ConfigError, match="p_object must be in"):
+        Experiment(p_object=1.5)
+
+
 def test_wilson_interval():
     low, high = wilson(10, 20)
     assert low == pytest.approx(29.9, abs=0.1) and high == pytest.approx(70.1, abs=0.1)

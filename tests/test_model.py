@@ -113,3 +113,27 @@ def test_a_model_without_film():
     assert p.psi.film is None
     out = p(torch.rand(2, 3, 128, 128), instruction_ids=p.encode_instruction(["a", "b"]))
     assert out.shape == (2, 7)
+
+
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])
+def test_patch_embedding_is_the_convolution_over_image_and_coordinates(layout):
+    """PatchEmbed (one matmul over patches, coordinates as a bias) computes what a 4x4 stride-4
+    Conv2d over [image * 2 - 1 ; x ; y] with the same parameters does, in either layout, and
+    passes the same gradients to its weights."""
+    from tap_core.model import PatchEmbed, _coord_channels
+
+    torch.manual_seed(0)
+    embed = PatchEmbed(16, 32)
+    images = torch.rand(3, 3, 32, 32).contiguous(memory_format=layout)
+    coords = _coord_channels(32).expand(3, -1, -1, -1)
+    conv = torch.nn.Conv2d(5, 16, 4, stride=4)
+    conv.load_state_dict(embed.state_dict())
+    want = conv(torch.cat([images * 2 - 1, coords], dim=1))
+    got = embed(images)
+    assert got.shape == (3, 16, 8, 8)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    (got * want.detach()).sum().backward()
+    (want * want.detach()).sum().backward()
+    torch.testing.assert_close(embed.weight.grad, conv.weight.grad, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(embed.bias.grad, conv.bias.grad, rtol=1e-4, atol=1e-4)
+    assert set(embed.state_dict()) == {"weight", "bias"}  # checkpoints keep their keys

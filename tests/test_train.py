@@ -176,6 +176,25 @@ def test_augmentation_is_seeded_and_in_range():
     assert a.min() >= 0 and a.max() <= 1 and not torch.equal(a, frames)
 
 
+def test_augmentation_is_a_replicate_padded_crop_and_jitter():
+    """The gathered shift is the replicate-pad-then-crop it replaces, for both layouts."""
+    from tap_core.train import augment
+
+    frames = torch.rand(3, 3, 16, 20)
+    for layout in (torch.contiguous_format, torch.channels_last):
+        gen = torch.Generator().manual_seed(5)
+        got = augment(frames.contiguous(memory_format=layout), gen, pad=3)
+        gen = torch.Generator().manual_seed(5)
+        dx, dy = (torch.randint(0, 7, (3,), generator=gen) for _ in range(2))
+        brightness, contrast = (1 + 0.2 * (torch.rand(3, 1, 1, 1, generator=gen) - 0.5)
+                                for _ in range(2))
+        padded = torch.nn.functional.pad(frames, (3,) * 4, mode="replicate")
+        crop = torch.stack([padded[i, :, dy[i]:dy[i] + 16, dx[i]:dx[i] + 20] for i in range(3)])
+        mean = crop.mean(dim=(1, 2, 3), keepdim=True)
+        want = ((crop - mean) * contrast + mean * brightness).clamp(0, 1)
+        torch.testing.assert_close(got, want)
+
+
 def test_stage1_pairs_share_one_augmentation():
     from tap_core.train import augment_batch
 

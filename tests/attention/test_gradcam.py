@@ -61,12 +61,13 @@ class RegionMask(nn.Module):
 
 
 def region_policy(cells=TOP_RIGHT, seed: int = 0, stage: str = "untrained") -> TapPolicy:
-    """A small policy whose action depends on the pixels of `cells` only: phi's input (image
-    and coordinate channels) is masked to the region, and so are the stem's output features,
-    so that the Grad-CAM layer's activations vanish outside it too."""
+    """A small policy whose action depends on the pixels of `cells` only: the patch embedding's
+    output (image and coordinate channels, one cell per 4x4 patch) is masked to the region, and
+    so are the stem's output features, so that the Grad-CAM layer's activations vanish outside
+    it too."""
     torch.manual_seed(seed)
     policy = TapPolicy(SMALL, Vocabulary(Vocabulary.split(INSTRUCTION) + ["bowl", "spoon"]))
-    policy.phi.stem.insert(0, RegionMask(cells, SMALL.image_size))
+    policy.phi.stem.insert(1, RegionMask(cells, SMALL.image_size // 4))
     policy.phi.stem.append(RegionMask(cells, GRID))
     with torch.no_grad():
         policy.phi.feature_layer.bias.zero_()
