@@ -341,6 +341,73 @@ def data_efficiency(exp: Experiment, demos: tuple[int, ...] = (25, 50, 100)):
     return table
 
 
+STAGE1_SHARES = (0.4, 0.7)  # the paper's 8k and 14k of its 20k episodes; 1.0 is the default
+
+
+def stage1_subset(exp: Experiment, share: float) -> Path:
+    """A dataset root of `share` of the play and of the task-irrelevant episodes, as symlinks:
+    each kind in one seeded order, its first round(share * n) kept, so a smaller share's
+    episodes are all in every larger one."""
+    import numpy as np
+
+    from tap_core.data.episode import list_episodes
+
+    if not 0.0 < share <= 1.0:
+        raise ConfigError(f"a Stage 1 share must be in (0, 1], got {share}")
+    root = exp.root / "data" / f"stage1_{round(100 * share)}" / "episodes"
+    root.mkdir(parents=True, exist_ok=True)
+    for kind in ("play", "other_task"):
+        episodes = list_episodes(exp.root / "data" / kind)
+        order = np.random.default_rng(exp.seed).permutation(len(episodes))
+        for i in order[: round(share * len(episodes))]:
+            if not (root / episodes[i].name).exists():
+                (root / episodes[i].name).symlink_to(episodes[i].resolve(),
+                                                     target_is_directory=True)
+    return root.parent
+
+
+def stage1_scale(exp: Experiment, shares: tuple[float, ...] = STAGE1_SHARES):
+    """TAP with Stage 1 on `shares` of the task-agnostic episodes (the paper's 8k / 14k / 20k
+    analogue): for each, Stage 1 with the default's steps, Stage 2 from it with the default's
+    steps, the checkpoint chosen on val, then the SIMPLER four on test. The default run is the
+    share-1.0 row, and Standard BC's row shows where no Stage 1 lands. Rows in
+    results-stage1.db, the table (the paper's layout, a row per share) in stage1_scale.csv."""
+    import pandas as pd
+
+    from tap_core.data.episode import list_episodes
+    from tap_core.store import read_results
+
+    plans, runs = exp.trains(), exp.root / "runs"
+    tags = {share: f"s{round(100 * share)}" for share in shares}
+    stage1 = {f"stage1_{tag}": replace(plans["stage1"], data=[str(stage1_subset(exp, share))],
+                                       out=str(runs / f"stage1_{tag}"))
+              for share, tag in tags.items()}
+    _train_all(exp, stage1, workers=exp.workers)
+    stage2 = {f"stage2_{tag}": replace(plans["stage2"], out=str(runs / f"stage2_{tag}"),
+                                       init_from=str(runs / f"stage1_{tag}" / "final.safetensors"))
+              for tag in tags.values()}
+    _train_all(exp, stage2, workers=exp.workers)
+    chosen = select(exp, {run: Path(cfg.out) for run, cfg in stage2.items()},
+                    exp.s.stage2_steps, "stage1")
+    models = {f"tap_stage2_{tag}": chosen[f"stage2_{tag}"] for tag in tags.values()}
+    df = evaluate(EvalConfig(models=models, tasks=list(SIMPLER_TASKS), scenarios=["standard"],
+                             trials=exp.s.simpler_trials, workers=exp.workers, split="test",
+                             store_url=_store(exp, "stage1")))
+    counts = [len(list_episodes(exp.root / "data" / k)) for k in ("play", "other_task")]
+    default = read_results(_store(exp, "test"))
+    default = default[default["task"].isin(SIMPLER_TASKS)
+                      & default["model"].isin(POLICY_MODELS.values())]
+    table = simpler_table(pd.concat([df, default]))
+    share_of = {f"tap_stage2_{tag}": share for share, tag in tags.items()} | {
+        POLICY_MODELS["stage2"]: 1.0, POLICY_MODELS["bc"]: 0.0}
+    table.insert(1, "stage1_share", table["model"].map(share_of))
+    table.insert(2, "stage1_episodes", [sum(round(v * n) for n in counts)
+                                        for v in table["stage1_share"]])
+    table = table.sort_values("stage1_share").reset_index(drop=True)
+    table.to_csv(exp.root / "stage1_scale.csv", index=False)
+    return table
+
+
 AZIMUTH_SWEEP = "camera.azimuth=-30:30:5"  # held-out poses beyond the train pool's +-2.5 deg
 
 
@@ -390,8 +457,10 @@ class PhaseCost:
 
 def measure_rates(exp: Experiment) -> dict[str, float]:
     """This machine's rates, measured on a few steps of each kind of work in a scratch folder:
-    robot-seconds of play per wall-second, wall seconds per expert / evaluation episode and
-    per Stage 1 and Stage 2 training step (one process; the phases use `workers` of them)."""
+    robot-seconds of play per wall-second, wall seconds per expert / evaluation episode, per
+    Stage 1 step (one process, as its phase trains) and per Stage 2 / BC step as the policies
+    phase trains them: with 2 workers, two single-threaded processes side by side (a step of
+    one of them); with 1, one process after the other."""
     import tempfile
 
     from tap_core.data.collect import collect_expert, collect_play
@@ -405,12 +474,16 @@ def measure_rates(exp: Experiment) -> dict[str, float]:
         t = time.perf_counter()
         collect_expert("put_carrot_on_plate", 1, tmp / "expert", 1, seed=exp.seed)
         episode_s = time.perf_counter() - t
-        step_s = {stage: _step_seconds(exp, stage, tmp / data, tmp / stage)
-                  for stage, data in ((Stage.INVERSE_DYNAMICS, "play"),
-                                      (Stage.BEHAVIOR_CLONING, "expert"))}
+        stage1_s = _step_seconds(exp, Stage.INVERSE_DYNAMICS, tmp / "play", tmp / "stage1")
+        if min(exp.workers, 2) < 2:
+            train_s = _step_seconds(exp, Stage.BEHAVIOR_CLONING, tmp / "expert", tmp / "bc")
+        else:  # what the policies phase runs: two single-threaded trainings at once
+            with process_pool(2) as pool:
+                futures = [pool.submit(_step_seconds, exp, Stage.BEHAVIOR_CLONING,
+                                       tmp / "expert", tmp / f"bc{i}") for i in range(2)]
+                train_s = sum(f.result() for f in futures) / 2
     return {"play_robot_s_per_s": play_rate, "episode_s": episode_s,
-            "stage1_step_s": step_s[Stage.INVERSE_DYNAMICS],
-            "train_step_s": step_s[Stage.BEHAVIOR_CLONING]}
+            "stage1_step_s": stage1_s, "train_step_s": train_s}
 
 
 def _step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> float:
@@ -524,6 +597,7 @@ FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
 # (sweep/ is where the README's `tap sweep` command writes its grid)
 EXPORTED_COMPARISONS = {"data_efficiency.csv": "comparisons/data_efficiency.csv",
                         "azimuth_curve.csv": "comparisons/azimuth_curve.csv",
+                        "stage1_scale.csv": "comparisons/stage1_scale.csv",
                         "sweep/sweep.csv": "sweeps/sim_sweep.csv",
                         "sweep/sweep.json": "sweeps/sim_sweep.json"}
 

@@ -111,7 +111,24 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
     assert len(curve) == 2 * 2 * 2 and set(curve["strength"]) == {-10.0, 10.0}
     rows = LabelStore(f"sqlite:///{out / 'results-azimuth.db'}", read_only=True).results()
     assert set(rows["split"]) == {"test"} and set(rows["model"]) == {"tap_stage2", "standard_bc"}
+    # the Stage 1 scale comparison: nested shares of the task-agnostic episodes
+    small, large = (set(p.name for p in (experiment.stage1_subset(exp, share) / "episodes")
+                        .iterdir()) for share in (0.4, 0.7))
+    assert small < large and {name.startswith("play-") for name in small} == {True, False}
+    scale = experiment.stage1_scale(exp, shares=(0.4,))
+    assert list(scale["stage1_share"]) == [0.0, 0.4, 1.0]  # BC, the share, the default
+    assert list(scale["stage1_episodes"]) == [0, len(small), 3 + 13]  # 3 play, 13 other tasks
+    meta = checkpoint.read_sidecar(out / "runs" / "stage2_s40" / "selected.safetensors")
+    assert meta["selected_on"] == "val" and meta["provenance"]["train_config"][
+        "init_from"].endswith("stage1_s40/final.safetensors")
+    s1 = checkpoint.read_sidecar(out / "runs" / "stage1_s40" / "final.safetensors")
+    assert s1["provenance"]["data"]["episodes"] == len(small)
+    rows = LabelStore(f"sqlite:///{out / 'results-stage1.db'}", read_only=True).results()
+    assert set(rows["split"]) == {"test"} and set(rows["model"]) == {"tap_stage2_s40"}
+    with pytest.raises(ConfigError, match="share must be in"):
+        experiment.stage1_subset(exp, 0.0)
     experiment.export_fixtures(exp, tmp_path / "fx")
+    assert (tmp_path / "fx" / "comparisons" / "stage1_scale.csv").is_file()
     exported = read_data_efficiency(tmp_path / "fx" / "comparisons" / "data_efficiency.csv")
     assert set(exported["demos"]) == {2, 3} and (exported["count"] >= 1).all()
     assert read_curve(tmp_path / "fx" / "comparisons" / "azimuth_curve.csv").equals(

@@ -23,9 +23,10 @@ class ExperimentArgs:
     export_fixtures: Path | None = None  # then copy the fixtures into this folder
     export_only: bool = False  # only export an existing run
     plan: bool = False  # print each phase's work and estimated cost here, run nothing
-    compare: Literal["data_efficiency", "azimuth"] | None = None
+    compare: Literal["data_efficiency", "azimuth", "stage1_scale"] | None = None
     """after the experiment (resumed if done): data_efficiency (TAP and BC with fewer demos,
-    --demos) or azimuth (the selected policies over camera.azimuth=-30:30:5, 4 test trials)"""
+    --demos), azimuth (the selected policies over camera.azimuth=-30:30:5, 4 test trials) or
+    stage1_scale (TAP with Stage 1 on 40% and 70% of the task-agnostic episodes, SIMPLER four)"""
     demos: list[int] = field(default_factory=lambda: [25, 50, 100])
     """demos per real-world task for --compare data_efficiency"""
 
@@ -44,6 +45,8 @@ def run(argv: Sequence[str], prog: str) -> int:
     if args.compare == "data_efficiency":
         table = experiment.data_efficiency(args.experiment, tuple(args.demos))
         print(table.to_string(index=False))
+    if args.compare == "stage1_scale":
+        print(experiment.stage1_scale(args.experiment).round(1).to_string(index=False))
     if args.compare == "azimuth":
         print(experiment.azimuth_curve(args.experiment).round(1).to_string(index=False))
     if args.export_fixtures:
