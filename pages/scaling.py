@@ -1,5 +1,6 @@
 """Scaling analysis: the paper's Stage 1 x Stage 2 sweep beside the project's own sweep, and
-the experiment's data-efficiency comparison (TAP and BC by demos per task)."""
+the experiment's data-efficiency (TAP and BC by demos per task) and Stage 1 scale (TAP by
+task-agnostic episodes) comparisons."""
 
 from functools import partial
 
@@ -9,6 +10,7 @@ import streamlit as st
 from tap_core.errors import TapError
 from tap_core.plotting import FORMATS, figure_bytes
 from tap_core.scaling import data_efficiency as de
+from tap_core.scaling import stage1_scale as s1
 from tap_core.scaling.figures import convergence_figure, heatmap_figure
 from tap_core.scaling.table import (
     STAGE1,
@@ -39,6 +41,8 @@ def figure(df: pd.DataFrame, kind: str, metric: str, reference: float | None, fm
         fig = heatmap_figure(df, metric)
     elif kind == "data_efficiency":
         fig = de.data_efficiency_figure(df)
+    elif kind == "stage1_scale":
+        fig = s1.stage1_scale_figure(df, s1.paper_rows(pd.read_csv(PAPER_MAIN)))
     else:
         fig = convergence_figure(df, metric, reference=reference)
     return figure_bytes(fig, fmt)
@@ -163,3 +167,33 @@ else:
         st.markdown("\n".join(f"- {line}" for line in de.describe(efficiency)))
         with st.expander("Success % per demos, model, task and scenario"):
             st.dataframe(de.percent_table(efficiency), hide_index=True, width="stretch")
+
+
+st.divider()
+st.header("Stage 1 scale: TAP by task-agnostic episodes")
+scale_csv = workspace_dir() / de.COMPARISONS_DIR / s1.FILE
+if not scale_csv.is_file():
+    st.info(
+        f"No Stage 1 scale comparison in the workspace (`{de.COMPARISONS_DIR}/{s1.FILE}`). "
+        "Run `tap experiment --scale default --out runs/NAME --compare stage1_scale "
+        "--export-fixtures DIR`, or copy the run's "
+        f"`{s1.FILE}` into the workspace's `{de.COMPARISONS_DIR}/` folder."
+    )
+else:
+    try:
+        scale = s1.read_stage1_scale(scale_csv)
+    except TapError as err:
+        st.error(str(err))
+    else:
+        st.caption(
+            "Stage 1 on nested shares of the play and task-irrelevant episodes, Stage 2 from "
+            "each with the default's steps, checkpoints chosen on val seeds, the SIMPLER four "
+            "on test seeds; beside the paper's TAP-8k / 14k / 20k. Bands: Wilson 95%, the "
+            "four tasks' trials pooled."
+        )
+        show_figure("stage1-scale", scale, "stage1_scale", "avg_all", None)
+        st.markdown("**What the comparison says, computed**")
+        paper_rows = s1.paper_rows(pd.read_csv(PAPER_MAIN))
+        st.markdown("\n".join(f"- {line}" for line in s1.describe(scale, paper_rows)))
+        with st.expander("The table, the paper's SIMPLER layout"):
+            st.dataframe(scale, hide_index=True, width="stretch")

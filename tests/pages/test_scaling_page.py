@@ -135,3 +135,20 @@ def test_data_efficiency_section(tmp_path, monkeypatch):
     (ws / "comparisons" / "data_efficiency.csv").write_text("demos,model\n1,x\n")
     at = run_page(ws, monkeypatch)
     assert any("missing column(s)" in e.value for e in at.error)
+
+
+def test_stage1_scale_section(tmp_path, monkeypatch):
+    from tests.scaling.test_stage1_scale import comparison
+
+    at = run_page(tmp_path / "empty", monkeypatch)
+    assert any("No Stage 1 scale comparison" in i.value for i in at.info)
+    ws = tmp_path / "ws"
+    (ws / "comparisons").mkdir(parents=True)
+    comparison(ws / "comparisons")
+    at = run_page(ws, monkeypatch)
+    assert not at.exception and not at.error
+    assert "Avg-Entire: 700 episodes: 9.4, 1200 episodes: 15.6, 1760 episodes: 21.9; rises" in (
+        markdown(at))
+    (ws / "comparisons" / "stage1_scale.csv").write_text("model,stage1_share\nx,0.5\n")
+    at = run_page(ws, monkeypatch)
+    assert any("missing column(s)" in e.value for e in at.error)
