@@ -141,59 +141,47 @@ for column, (key, title, df, main_row) in zip(st.columns(len(sweeps)), sweeps, s
         show_sweep(key, title, df, metric, ref)
 
 
-st.divider()
-st.header("Data efficiency: TAP and Standard BC by demos per task")
-efficiency_csv = workspace_dir() / de.COMPARISONS_DIR / de.FILE
-if not efficiency_csv.is_file():
-    st.info(
-        f"No data-efficiency comparison in the workspace (`{de.COMPARISONS_DIR}/{de.FILE}`). "
-        "Run `tap experiment --scale default --out runs/NAME --compare data_efficiency "
-        "--demos 25 50 100 --export-fixtures DIR`, or copy the run's "
-        f"`{de.FILE}` into the workspace's `{de.COMPARISONS_DIR}/` folder."
-    )
-else:
+def comparison_section(title: str, file: str, what: str, command: str, read, caption: str,
+                       kind: str, sentences, table, table_label: str) -> None:
+    """One of the experiment's comparisons, read from the workspace's comparisons/ folder: its
+    figure, the computed sentences and the numbers, or how to make it when it is missing."""
+    st.divider()
+    st.header(title)
+    path = workspace_dir() / de.COMPARISONS_DIR / file
+    if not path.is_file():
+        st.info(f"No {what} in the workspace (`{de.COMPARISONS_DIR}/{file}`). Run `{command}`, "
+                f"or copy the run's `{file}` into the workspace's `{de.COMPARISONS_DIR}/` "
+                "folder.")
+        return
     try:
-        efficiency = de.read_data_efficiency(efficiency_csv)
+        df = read(path)
     except TapError as err:
         st.error(str(err))
-    else:
-        st.caption(
-            "Both policies trained on the first K demos of each real-world task with steps in "
-            "proportion, each checkpoint chosen on val seeds, then the real-world protocol on "
-            "test seeds. Bands: Wilson 95%."
-        )
-        show_figure("data-efficiency", efficiency, "data_efficiency", "success", None)
-        st.markdown("**What the comparison says, computed**")
-        st.markdown("\n".join(f"- {line}" for line in de.describe(efficiency)))
-        with st.expander("Success % per demos, model, task and scenario"):
-            st.dataframe(de.percent_table(efficiency), hide_index=True, width="stretch")
+        return
+    st.caption(caption)
+    show_figure(kind.replace("_", "-"), df, kind, "success", None)
+    st.markdown("**What the comparison says, computed**")
+    st.markdown("\n".join(f"- {line}" for line in sentences(df)))
+    with st.expander(table_label):
+        st.dataframe(table(df), hide_index=True, width="stretch")
 
 
-st.divider()
-st.header("Stage 1 scale: TAP by task-agnostic episodes")
-scale_csv = workspace_dir() / de.COMPARISONS_DIR / s1.FILE
-if not scale_csv.is_file():
-    st.info(
-        f"No Stage 1 scale comparison in the workspace (`{de.COMPARISONS_DIR}/{s1.FILE}`). "
-        "Run `tap experiment --scale default --out runs/NAME --compare stage1_scale "
-        "--export-fixtures DIR`, or copy the run's "
-        f"`{s1.FILE}` into the workspace's `{de.COMPARISONS_DIR}/` folder."
-    )
-else:
-    try:
-        scale = s1.read_stage1_scale(scale_csv)
-    except TapError as err:
-        st.error(str(err))
-    else:
-        st.caption(
-            "Stage 1 on nested shares of the play and task-irrelevant episodes, Stage 2 from "
-            "each with the default's steps, checkpoints chosen on val seeds, the SIMPLER four "
-            "on test seeds; beside the paper's TAP-8k / 14k / 20k. Bands: Wilson 95%, the "
-            "four tasks' trials pooled."
-        )
-        show_figure("stage1-scale", scale, "stage1_scale", "avg_all", None)
-        st.markdown("**What the comparison says, computed**")
-        paper_rows = s1.paper_rows(pd.read_csv(PAPER_MAIN))
-        st.markdown("\n".join(f"- {line}" for line in s1.describe(scale, paper_rows)))
-        with st.expander("The table, the paper's SIMPLER layout"):
-            st.dataframe(scale, hide_index=True, width="stretch")
+comparison_section(
+    "Data efficiency: TAP and Standard BC by demos per task", de.FILE,
+    "data-efficiency comparison",
+    "tap experiment --scale default --out runs/NAME --compare data_efficiency --demos 25 50 "
+    "100 --export-fixtures DIR", de.read_data_efficiency,
+    "Both policies trained on the first K demos of each real-world task with steps in "
+    "proportion, each checkpoint chosen on val seeds, then the real-world protocol on test "
+    "seeds. Bands: Wilson 95%.",
+    "data_efficiency", de.describe, de.percent_table,
+    "Success % per demos, model, task and scenario")
+comparison_section(
+    "Stage 1 scale: TAP by task-agnostic episodes", s1.FILE, "Stage 1 scale comparison",
+    "tap experiment --scale default --out runs/NAME --compare stage1_scale --export-fixtures "
+    "DIR", s1.read_stage1_scale,
+    "Stage 1 on nested shares of the play and task-irrelevant episodes, Stage 2 from each with "
+    "the default's steps, checkpoints chosen on val seeds, the SIMPLER four on test seeds; "
+    "beside the paper's TAP-8k / 14k / 20k. Bands: Wilson 95%, the four tasks' trials pooled.",
+    "stage1_scale", lambda df: s1.describe(df, s1.paper_rows(pd.read_csv(PAPER_MAIN))),
+    lambda df: df, "The table, the paper's SIMPLER layout")
