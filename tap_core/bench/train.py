@@ -19,7 +19,10 @@ def bench(args: BenchOptions) -> dict[str, float]:
     policy = TapPolicy(TapConfig())
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=0.05)
     b, size = 64, policy.cfg.image_size
-    obs, nxt, act = torch.rand(b, 3, size, size), torch.rand(b, 3, size, size), torch.rand(b, 7)
+    def frames():  # channels-last (B, 3, H, W), the layout the trainer's batches have
+        return torch.rand(b, size, size, 3).permute(0, 3, 1, 2)
+
+    obs, nxt, act = frames(), frames(), torch.rand(b, 7)
 
     def step():
         loss = torch.nn.functional.mse_loss(policy(obs, next_obs=nxt), act)
@@ -61,7 +64,8 @@ def bench(args: BenchOptions) -> dict[str, float]:
 
 def _loop_samples_per_s(n: int) -> float:
     """Samples/s of `tap_core.train.train_step` itself (batches read from compressed episodes
-    on disk, lr schedule, clipping, the trainer's optimiser) at the default config."""
+    on disk, the experiment's augmentation, lr schedule, clipping, the trainer's optimiser) at
+    the default config, Stage 1."""
     import tempfile
 
     import numpy as np
@@ -76,7 +80,7 @@ def _loop_samples_per_s(n: int) -> float:
             write_episode(tmp, Episode(frames, gen.uniform(-1, 1, (60, 7)),
                                        np.zeros((61, 8))), name=f"ep{i}")
         cfg = TrainConfig(data=[tmp], out=f"{tmp}/run", steps=n + 3, eval_every=10**6,
-                          val_fraction=0.0)
+                          val_fraction=0.0, augment=True)
         session = setup(cfg)
         for step in range(3):
             train_step(session, step)
