@@ -157,9 +157,9 @@ class PatchEmbed(nn.Conv2d):
     map (to float rounding) faster: the patches do not overlap, so the convolution is one
     matmul over them, read from channels-last frames (what `frames_to_tensor` and the trainer
     give) with 12-float runs instead of 4; the coordinate channels are constant, so their share
-    is a per-position bias, and the scaling to [-1, 1] folds into the weights. On two cores
-    the layer's forward + backward takes about half of the convolution's (`tap bench --only
-    train`)."""
+    is a per-position bias, and the scaling to [-1, 1] folds into the weights. On two cores,
+    with its GroupNorm, forward + backward of a Stage 1 batch took 51 ms against the
+    convolution's 88 (README, "Training speed")."""
 
     def __init__(self, out_channels: int, image_size: int, patch: int = 4):
         super().__init__(3 + 2, out_channels, patch, stride=patch)
@@ -435,5 +435,6 @@ def build_vocabulary(instructions: list[str], cfg: TapConfig) -> Vocabulary:
 
 __all__ = [
     "ACTION_DIM", "TapConfig", "TapPolicy", "Vocabulary", "VisionEncoder", "PatchEmbed",
-    "InstructionEncoder", "Backbone", "ActionHead", "action_bounds", "frames_to_tensor", "build_vocabulary",
+    "InstructionEncoder", "Backbone", "ActionHead", "action_bounds", "frames_to_tensor",
+    "build_vocabulary",
 ]
