@@ -12,7 +12,8 @@ from tap_core.model import TapConfig, TapPolicy
 
 # ----------------------------------------------------------------------------- bench
 def bench(args: BenchOptions) -> dict[str, float]:
-    """train.samples_per_s (Stage 1, default config, batch 64), FLOPs, peak fraction."""
+    """train.samples_per_s (Stage 1, default config, batch 64), FLOPs, peak fraction, the
+    trainer's own loop, and phi's first layer as a convolution against PatchEmbed."""
     from torch.utils.flop_counter import FlopCounterMode
 
     torch.manual_seed(0)
@@ -51,6 +52,7 @@ def bench(args: BenchOptions) -> dict[str, float]:
         a @ c
     matmul_flops = reps * 2 * 1024**3 / (time.perf_counter() - t0)
     loop = _loop_samples_per_s(n)
+    conv_ms, embed_ms = _patch_embed_ms(3 if args.quick else 10)
     return {
         "train.samples_per_s": samples_per_s,
         "train.flops_per_sample": flops_per_sample,
@@ -59,7 +61,35 @@ def bench(args: BenchOptions) -> dict[str, float]:
         "train.peak_fraction": flops_per_sample * samples_per_s / matmul_flops,
         "train.loop_samples_per_s": loop,
         "train.loop_peak_fraction": flops_per_sample * loop / matmul_flops,
+        "train.first_layer_conv_ms": conv_ms,
+        "train.first_layer_patch_embed_ms": embed_ms,
+        "train.first_layer_speedup": conv_ms / embed_ms,
     }
+
+
+def _patch_embed_ms(rounds: int) -> tuple[float, float]:
+    """Forward + backward ms of phi's first layer and its GroupNorm on a Stage 1 batch (128
+    channels-last frames): nn.Conv2d over [image * 2 - 1 ; x ; y] (the layer as it was) and
+    PatchEmbed with the same weights, interleaved round by round; medians."""
+    import statistics
+
+    from tap_core.model import PatchEmbed, _coord_channels
+
+    torch.manual_seed(0)
+    embed, conv = PatchEmbed(32, 128), torch.nn.Conv2d(5, 32, 4, stride=4)
+    conv.load_state_dict(embed.state_dict())
+    norm = torch.nn.GroupNorm(4, 32)
+    images = torch.rand(128, 128, 128, 3).permute(0, 3, 1, 2)
+    coords = _coord_channels(128).expand(128, -1, -1, -1)
+    layers = {"conv": lambda: conv(torch.cat([images * 2 - 1, coords], dim=1)),
+              "embed": lambda: embed(images)}
+    times: dict[str, list[float]] = {name: [] for name in layers}
+    for _ in range(rounds + 1):  # the first round warms up
+        for name, layer in layers.items():
+            t0 = time.perf_counter()
+            norm(layer()).sum().backward()
+            times[name].append(1000 * (time.perf_counter() - t0))
+    return statistics.median(times["conv"][1:]), statistics.median(times["embed"][1:])
 
 
 def _loop_samples_per_s(n: int) -> float:
