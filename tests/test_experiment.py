@@ -155,6 +155,17 @@ def test_the_plan_prices_every_phase_before_anything_runs(tmp_path):
     assert not (tmp_path / "none").exists()  # planning writes nothing
 
 
+def test_measured_rates_with_two_workers_time_the_policies_side_by_side(tmp_path):
+    """With 2 workers the Stage 2 / BC step is timed in two single-threaded processes at once
+    (as the policies phase trains); the rates are positive and nothing is written to `out`."""
+    from tap_core.experiment import measure_rates
+
+    exp = Experiment(scale="smoke", out=str(tmp_path / "none"), workers=2)
+    rates = measure_rates(exp)
+    assert set(rates) == set(RATES) and all(0 < v < float("inf") for v in rates.values())
+    assert not (tmp_path / "none").exists()
+
+
 def test_p_object_overrides_the_scale_for_the_ablation(tmp_path):
     from tap_core.experiment import plan
 
