@@ -109,7 +109,7 @@ def app_url(tmp_path_factory):
 READY = {
     "attention": "[data-testid=stMain] [data-testid=stImage] >> nth=3",  # frame + 3 overlays
     "failures": "[data-testid=stMain] video",  # the replay (or the stored video)
-    "scaling": "[data-testid=stMain] [data-testid=stImage] >> nth=4",  # 2 sweeps x 2 + demos
+    "scaling": "[data-testid=stMain] [data-testid=stImage] >> nth=5",  # 2 sweeps x 2 + 2 comparisons
 }
 
 
