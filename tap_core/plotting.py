@@ -36,6 +36,15 @@ def overlay(frame: np.ndarray, cam: np.ndarray, alpha: float = 0.6, cmap: str = 
     return mixed.clip(0, 255).astype(np.uint8)
 
 
+def percent_axes(ax, xlabel: str, ylabel: str, title: str, top: float = 102.0) -> None:
+    """Label a success-% axes the way the comparison figures do: y from -2 to `top`, a grid."""
+    ax.set_ylim(-2, top)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+
+
 def figure_bytes(fig: Figure, fmt: str, dpi: int = DPI) -> bytes:
     """The figure encoded as PNG (at `dpi`), PDF or SVG."""
     if fmt not in FORMATS:

@@ -16,6 +16,7 @@ from matplotlib.figure import Figure
 
 from tap_core.errors import AnalysisError
 from tap_core.evaluation.tables import checked_csv, wilson
+from tap_core.plotting import percent_axes
 
 COMPARISONS_DIR = "comparisons"  # workspace sub-folder of the experiment's comparison tables
 FILE = "data_efficiency.csv"
@@ -74,11 +75,7 @@ def data_efficiency_figure(df: pd.DataFrame) -> Figure:
         demos = np.sort(table["demos"].unique())
         ax.set_xscale("log", base=2)
         ax.set_xticks(demos, [str(d) for d in demos])
-        ax.set_ylim(-2, 102)
-        ax.set_xlabel("expert demos per real-world task")
-        ax.set_ylabel("success % (Wilson 95%)")
-        ax.set_title(task)
-        ax.grid(alpha=0.3)
+        percent_axes(ax, "expert demos per real-world task", "success % (Wilson 95%)", task)
     axes[0].legend(fontsize=7, loc="best")
     return fig
 

@@ -17,6 +17,7 @@ from matplotlib.figure import Figure
 
 from tap_core.errors import AnalysisError
 from tap_core.evaluation.tables import checked_csv, wilson
+from tap_core.plotting import percent_axes
 
 FILE = "stage1_scale.csv"
 TASKS = ("spoon", "carrot", "blocks", "eggplant")  # the paper's SIMPLER columns
@@ -80,11 +81,8 @@ def stage1_scale_figure(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> 
             if f"{col}_lo" in rows:
                 ax.fill_between(x, rows[f"{col}_lo"], rows[f"{col}_hi"], color=colour, alpha=0.12)
         ax.set_xticks(x, [f"{v:g}" for v in x])
-        ax.set_ylim(-2, max(60.0, float(np.nanmax(rows[list(AVERAGES)].to_numpy())) + 5))
-        ax.set_xlabel("Stage 1 episodes (0: Standard BC, no Stage 1)")
-        ax.set_ylabel("success %")
-        ax.set_title(title)
-        ax.grid(alpha=0.3)
+        percent_axes(ax, "Stage 1 episodes (0: Standard BC, no Stage 1)", "success %", title,
+                     top=max(60.0, float(np.nanmax(rows[list(AVERAGES)].to_numpy())) + 5))
     axes[0].legend(fontsize=7, loc="best")
     return fig
 
