@@ -53,7 +53,7 @@ from tap_core.evaluation.protocol import checkpoint_stamp
 from tap_core.model import TapPolicy
 from tap_core.parallel import torch_threads
 from tap_core.plotting import CMAP, FORMATS, figure_bytes, overlay
-from tap_core.policies.base import SPEC_HELP
+from tap_core.policies.spec import SPEC_HELP, PolicyRef
 from tap_core.sim import CATEGORIES
 from tap_core.workspace import workspace_dir
 
@@ -70,7 +70,7 @@ SPEC_STAGE = "policy spec"  # a CheckpointEntry the user named by KIND:PATH (its
 @st.cache_resource(show_spinner=False, max_entries=16)
 def load_policy(path: str, mtime: float):
     """A checkpoint, a Qwen2.5-VL FAST folder or a policy spec, loaded once per version."""
-    if policies.is_spec(path):
+    if PolicyRef.is_spec(path):
         return policies.load_policy(path)
     if Path(path).is_dir():
         return policies.load_policy(f"qwen_fast:{path}")
@@ -179,9 +179,9 @@ def pick_checkpoints(root) -> dict[str, CheckpointEntry]:
                         "policy whose attribution() names a layer gets Grad-CAM, region masses "
                         "and sanity checks like the native ones.").strip()
     if own:
-        try:
-            policies.parse_spec(own)
-            found.append(CheckpointEntry(Path(own), own, SPEC_STAGE))
+        try:  # typed here: no code without the opt-in, no path outside the workspace
+            typed = str(PolicyRef.untrusted(own, [root]))
+            found.append(CheckpointEntry(Path(own), typed, SPEC_STAGE))
         except TapError as err:
             st.error(str(err))
     missing = [COLUMNS[r] for r in ("stage1", "stage2") if defaults[r] is None]

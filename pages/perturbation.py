@@ -31,7 +31,7 @@ from tap_core.evaluation.tables import (
     scenario_table,
 )
 from tap_core.plotting import figure_bytes, overlay
-from tap_core.policies.base import SPEC_HELP
+from tap_core.policies.spec import SPEC_HELP, PolicyRef
 from tap_core.sim import SCENARIOS, TASKS, Perturbation
 from tap_core.sim.objects import DISTRACTOR_OBJECTS
 from tap_core.sim.perturb import TABLECLOTHS
@@ -195,6 +195,8 @@ def pick_policies(choices: dict[str, str], picks: list[str]) -> dict[str, str]:
                               help=SPEC_HELP).strip()
         try:
             (name, path), = parse_models([spec]).items() if spec else ((None, None),)
+            if path is not None:  # typed here: no code without the opt-in, no path outside
+                path = str(PolicyRef.untrusted(path, [workspace_dir()]))
         except TapError as err:
             col.error(str(err))
             continue

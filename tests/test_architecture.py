@@ -96,3 +96,19 @@ def test_benchmark_code_only_in_the_bench_package():
         offenders += [f"{path.relative_to(PACKAGE)}:{n.name}" for n in tree.body
                       if isinstance(n, ast.FunctionDef) and n.name.startswith("bench")]
     assert offenders == []
+
+
+def test_policy_references_are_parsed_only_by_policy_ref():
+    """`PolicyRef` (tap_core/policies/spec.py) is the one parser of `KIND:PATH[?k=v]`: no other
+    module splits a reference by hand or adds the checkpoint suffix itself."""
+    root = PACKAGE.parent
+    signs = ('partition(":")', 'partition("?")', 'with_suffix(".safetensors")', r'[\w-]+:"')
+    allowed = {PACKAGE / "policies" / "spec.py",
+               PACKAGE / "policies" / "user.py"}  # splits its own module:function target
+    found = []
+    for folder in (PACKAGE, root / "pages", root / "workbench"):
+        for path in folder.rglob("*.py"):
+            text = path.read_text()
+            found += [f"{path.relative_to(root)}: {sign}" for sign in signs
+                      if sign in text and path not in allowed]
+    assert found == []

@@ -4,6 +4,8 @@ from pathlib import Path
 
 import streamlit as st
 
+from tap_core.policies.spec import ALLOW_CODE_ENV, code_allowed
+
 PAGES_DIR = Path(__file__).resolve().parents[1] / "pages"
 
 # (script, title, icon); the first is the default page
@@ -16,6 +18,10 @@ PAGES = [
 ]
 
 st.set_page_config(page_title="TAP Workbench", layout="wide")
+if code_allowed():
+    st.warning(f"{ALLOW_CODE_ENV}=1: this server runs `callable:` policies typed into its pages "
+               "or named by stored episodes. Anyone who can reach it can run code as its user.",
+               icon=":material/warning:")
 navigation = st.navigation(
     [st.Page(PAGES_DIR / script, title=title, icon=icon) for script, title, icon in PAGES]
 )

@@ -22,6 +22,7 @@ from tap_core.evaluation.replay import (
     ReplayError,
     episode_roots,
     recording_file,
+    replay_notes,
     replay_videos,
 )
 from tap_core.sim.overlays import Overlays
@@ -75,6 +76,11 @@ def replay_media(store: Any, episode: dict, *, key: str, size: int, overlays: Ov
     for place, (cam, path) in zip(places, paths.items(), strict=True):
         place.video(path.read_bytes(), format="video/mp4")
         place.caption(f"{CAMERA_TITLES.get(cam, cam)} · {size}x{size}")
+    notes, warnings = replay_notes(episode, size)
+    for warning in warnings:
+        st.warning(warning)
+    if notes:
+        st.caption(" ".join(notes))
     return True
 
 

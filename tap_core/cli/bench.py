@@ -46,16 +46,23 @@ def selected(only: Sequence[str]) -> list[str]:
     return [e for e in BENCHES if not only or any(e.startswith(o) or o in e for o in only)]
 
 
-def run_benches(opts: BenchOptions) -> dict[str, float]:
-    """Run the selected benches in order; their metrics in one dict."""
+def run_benches(opts: BenchOptions) -> tuple[dict[str, float], dict[str, str]]:
+    """Run the selected benches in order: their metrics in one dict, and the benches that could
+    not be measured (entry -> why). One bench that fails never stops the others."""
     results: dict[str, float] = {}
+    missing: dict[str, str] = {}
     for entry in selected(opts.only):
         module, func = entry.split(":")
         t0 = time.perf_counter()
         print(f"[bench] {entry} ...", flush=True)
-        results.update(getattr(importlib.import_module(module), func)(opts))
+        try:
+            results.update(getattr(importlib.import_module(module), func)(opts))
+        except Exception as err:  # noqa: BLE001 - a bench's failure is reported, not raised
+            missing[entry] = f"{type(err).__name__}: {err}"
+            print(f"[bench] {entry} MISSING: {missing[entry]}", flush=True)
+            continue
         print(f"[bench] {entry} done in {time.perf_counter() - t0:.1f} s", flush=True)
-    return results
+    return results, missing
 
 
 def _meta() -> dict:
@@ -72,12 +79,15 @@ def run(argv: Sequence[str], prog: str) -> int:
 
     args = parse(BenchArgs, argv, prog)
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    results = run_benches(args.options)
-    width = max((len(k) for k in results), default=10)
+    results, missing = run_benches(args.options)
+    width = max((len(k) for k in [*results, *missing]), default=10)
     print(f"\n{'metric'.ljust(width)}  value")
     for key, value in results.items():
         print(f"{key.ljust(width)}  {value:.4g}")
+    for entry, why in missing.items():
+        print(f"{entry.ljust(width)}  missing: {why}")
     if args.json:
-        args.json.write_text(json.dumps({**results, "_meta": _meta()}, indent=2))
+        args.json.write_text(json.dumps({**results, "_missing": missing, "_meta": _meta()},
+                                        indent=2))
         print(f"wrote {args.json}")
-    return 0
+    return 1 if missing else 0

@@ -1,7 +1,9 @@
 """The per-step rollout trace saved beside each evaluation video: what the simulator knew
 (end-effector, gripper, object positions, finger contacts) so that failure suggestions and the
-labelling page's plots need no re-simulation. Stored as `<name>.npz` (arrays, loaded with
-allow_pickle=False) plus `<name>.json` (names, roles, task, instruction)."""
+labelling page's plots need no re-simulation, and the physics state of every step
+(`Env.physics_state`), so that a replay restores and renders them instead of simulating again.
+Stored as `<name>.npz` (arrays, loaded with allow_pickle=False) plus `<name>.json` (names,
+roles, task, instruction, the scene the states fit)."""
 
 from __future__ import annotations
 
@@ -16,7 +18,8 @@ import numpy as np
 from tap_core.errors import DataError
 
 ROLES = ("target", "other", "distractor")
-TRACE_VERSION = 2  # 2: the actions themselves (a replay drives them)
+TRACE_VERSION = 3  # 2: the actions themselves; 3: the physics state of every step
+STATE_DTYPE = np.float32  # physics states on disk: sub-micrometre, half the bytes of float64
 
 
 @dataclass
@@ -34,6 +37,8 @@ class Trace:
     instruction: str = ""
     meta: dict[str, Any] = field(default_factory=dict)  # free JSON-able extras
     actions: np.ndarray | None = None  # (T, 7) the actions the env got (None in version-1 traces)
+    states: np.ndarray | None = None  # (T+1, S) physics states (None before version 3)
+    scene: dict[str, Any] | None = None  # Env.scene_signature() the states fit
 
     def __post_init__(self) -> None:
         self.t = np.asarray(self.t, dtype=np.float64)
@@ -45,6 +50,15 @@ class Trace:
         self.gripper_cmd = _check(self.gripper_cmd, (n - 1,), "gripper_cmd", np.float64)
         if self.actions is not None:
             self.actions = _check(self.actions, (n - 1, 7), "actions", np.float64)
+        if self.states is not None:
+            self.states = np.asarray(self.states, dtype=STATE_DTYPE)
+            if self.states.ndim != 2 or self.states.shape[0] != n:
+                raise DataError(f"trace states have shape {self.states.shape}, expected "
+                                f"({n}, state size)")
+            if not isinstance(self.scene, dict) or self.scene.get("state_size") != \
+                    self.states.shape[1]:
+                raise DataError("trace states come without the scene signature they fit "
+                                "(scene.state_size must equal their width)")
         self.object_pos = {
             k: _check(v, (n, 3), f"object_pos[{k!r}]", np.float64)
             for k, v in self.object_pos.items()
@@ -90,6 +104,8 @@ def save_trace(trace: Trace, path: str | os.PathLike) -> Path:
     }
     if trace.actions is not None:
         arrays["actions"] = trace.actions
+    if trace.states is not None:
+        arrays["states"] = trace.states
     for i, name in enumerate(names):
         arrays[f"object_pos_{i}"] = trace.object_pos[name]
     contact_names = list(trace.finger_contacts)
@@ -103,6 +119,7 @@ def save_trace(trace: Trace, path: str | os.PathLike) -> Path:
         "task": trace.task,
         "instruction": trace.instruction,
         "meta": trace.meta,
+        "scene": trace.scene,
     }
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez_compressed(tmp, **arrays)
@@ -121,13 +138,22 @@ def load_trace(path: str | os.PathLike) -> Trace:
         side = json.loads(side_path.read_text())
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
-    except (ValueError, OSError) as err:
+    except (ValueError, OSError, RecursionError) as err:
         raise DataError(f"trace {path} is unreadable: {err}") from err
+    if not isinstance(side, dict) or not isinstance(side.get("version", 0), int):
+        raise DataError(f"trace sidecar {side_path} is not a trace's JSON object")
     if side.get("version", 0) > TRACE_VERSION:
         raise DataError(
             f"trace {path} has version {side['version']}; this workbench reads up to "
             f"{TRACE_VERSION}"
         )
+    try:
+        return _trace(side, arrays)
+    except (KeyError, TypeError, AttributeError) as err:
+        raise DataError(f"trace {path} lacks or mistypes a field: {err!r}") from err
+
+
+def _trace(side: dict[str, Any], arrays: dict[str, np.ndarray]) -> Trace:
     return Trace(
         t=arrays["t"],
         ee_pos=arrays["ee_pos"],
@@ -142,6 +168,8 @@ def load_trace(path: str | os.PathLike) -> Trace:
         instruction=side.get("instruction", ""),
         meta=side.get("meta", {}),
         actions=arrays.get("actions"),
+        states=arrays.get("states"),
+        scene=side.get("scene"),
     )
 
 
@@ -155,19 +183,31 @@ class TraceRecorder:
         self.task, self.instruction, self.dt = task, instruction, 1.0 / float(control_hz)
         self._diags: list[dict[str, Any]] = []
         self._actions: list[np.ndarray] = []
+        self._states: list[np.ndarray] = []
+        self._scene: dict[str, Any] | None = None
 
-    def start(self, diagnostics: dict[str, Any]) -> None:
-        """Record the state after reset (observation 0)."""
+    def start(self, diagnostics: dict[str, Any], state: np.ndarray | None = None,
+              scene: dict[str, Any] | None = None) -> None:
+        """Record the state after reset (observation 0), with its physics state and the
+        scene signature it fits (`Env.physics_state()`, `Env.scene_signature()`) if given."""
         if self._diags:
             raise DataError("TraceRecorder.start called twice; use a new recorder per episode")
         self._diags.append(diagnostics)
+        if state is not None:
+            self._states.append(np.asarray(state))
+            self._scene = scene
 
-    def step(self, action: Any, diagnostics: dict[str, Any]) -> None:
+    def step(self, action: Any, diagnostics: dict[str, Any],
+             state: np.ndarray | None = None) -> None:
         """Record one action and the state it led to."""
         if not self._diags:
             raise DataError("TraceRecorder.step before start(); pass the state after reset first")
+        if (state is None) != (not self._states):
+            raise DataError("give the physics state at every step or at none")
         self._actions.append(np.asarray(action, dtype=np.float64).reshape(7))
         self._diags.append(diagnostics)
+        if state is not None:
+            self._states.append(np.asarray(state))
 
     def finish(self, **meta: Any) -> Trace:
         """The Trace of everything recorded so far."""
@@ -188,4 +228,6 @@ class TraceRecorder:
             instruction=self.instruction,
             meta=meta,
             actions=np.array(self._actions).reshape(-1, 7),
+            states=np.stack(self._states) if self._states else None,
+            scene=self._scene,
         )

@@ -1,7 +1,7 @@
 """Evaluation rollouts as a LeRobot v3.0 dataset, with their failure labels and suggestion as
 episode-level columns (LeRobot has no failure-label schema): each stored sim episode is
-replayed (driving its stored actions, checked against its trace) for the frames the policy saw
-and its states, then written by `tap_core.data.lerobot.export_lerobot`."""
+replayed (its stored states restored; older traces drive their stored actions) for the frames
+the policy saw and its states, then written by `tap_core.data.lerobot.export_lerobot`."""
 
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ def export_rollouts(store: LabelStore, roots: Sequence[Path], out: Path, *,
     for i, ep in enumerate(rows):
         try:
             # the cameras of a replay are not exported: the smallest size is cheapest
-            replay = simulate(replay_source(ep, roots), ReplayConfig(size=MIN_SIZE))
+            replay = simulate(replay_source(ep, roots), ReplayConfig(size=MIN_SIZE, agreement=False))
         except TapError as err:
             skipped.append((int(ep["id"]), str(err)))
             continue

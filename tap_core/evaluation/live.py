@@ -24,8 +24,8 @@ from tap_core.evaluation.grids import perturbation_fields
 from tap_core.evaluation.protocol import (
     EXPERT,
     Job,
-    _fingerprint,
     content_uid,
+    fingerprint,
     model_name,
 )
 from tap_core.evaluation.rollout import PolicyAgent, cached_agent, record, rollout
@@ -116,7 +116,7 @@ def run_uid(name: str, checkpoint: str, task: str, scenario: str, seed: int,
             fields_: dict) -> str:
     """Results-store uid of an interactive run: same model, task, seed and perturbation ->
     same uid (runs are deterministic), so a repeated run is not stored twice."""
-    return content_uid(name, _fingerprint(checkpoint), task, scenario, seed,
+    return content_uid(name, fingerprint(checkpoint), task, scenario, seed,
                           sorted(fields_.items()))
 
 

@@ -20,8 +20,10 @@ from typing import Annotated, Literal
 import tyro
 
 from tap_core.errors import ConfigError
+from tap_core.policies import spec as _spec
+from tap_core.policies.spec import PolicyRef
 
-EXPERT = "expert"  # the scripted expert, evaluated like a model (the ceiling)
+EXPERT = _spec.EXPERT  # the scripted expert, evaluated like a model (the ceiling)
 
 
 KEEP_VIDEOS = ("failures", "all", "none")
@@ -100,10 +102,7 @@ class EvalConfig:
             raise ConfigError(f"keep_videos must be one of {KEEP_VIDEOS}")
         self.seeds()  # the trials must fit inside the split's range
         for name, path in self.models.items():
-            if is_policy_spec(path):
-                _check_spec(name, path)
-            elif path != EXPERT and not Path(path).with_suffix(".safetensors").is_file():
-                raise ConfigError(f"model {name!r}: no checkpoint at {path}")
+            _check_model(name, PolicyRef.parse(path))
 
     def seeds(self) -> range:
         """The seeds of trials 0..trials-1 (the same for every model, task and scenario)."""
@@ -160,12 +159,8 @@ def refuse_test_selected(cfg: EvalConfig) -> None:
 
 def _native_checkpoint(path: str) -> str | None:
     """The safetensors file behind a native checkpoint or `tap:` spec (None otherwise)."""
-    if path == EXPERT:
-        return None
-    if not is_policy_spec(path):
-        return str(Path(path).with_suffix(".safetensors"))
-    kind, _, rest = path.partition(":")
-    return str(Path(rest.partition("?")[0]).with_suffix(".safetensors")) if kind == "tap" else None
+    native = PolicyRef.parse(path).native_file
+    return None if native is None else str(native)
 
 
 @dataclass
@@ -192,55 +187,31 @@ def perturbation_for(cfg: EvalConfig, scenario: str, trial: int):
     return scenario_perturbation(scenario, trial)
 
 
-def is_policy_spec(path: str) -> bool:
-    """`KIND:PATH` (a policy spec, see tap_core.policies) rather than a checkpoint path."""
-    return re.match(r"^[A-Za-z_][\w-]+:", str(path)) is not None  # not a drive letter
-
-
-def _check_spec(name: str, spec: str) -> None:
+def _check_model(name: str, ref: PolicyRef) -> None:
+    if ref.is_expert:
+        return
+    if not ref.spec:
+        if not ref.native_file.is_file():
+            raise ConfigError(f"model {name!r}: no checkpoint at {ref.path}")
+        return
     # the policies package costs ~2 s to import: only evaluations that name a spec pay for it
-    from tap_core.policies import kinds, parse_spec
+    from tap_core.policies import kinds
 
-    parsed = parse_spec(spec)
-    if parsed.kind not in kinds():
-        raise ConfigError(f"model {name!r}: unknown policy kind {parsed.kind!r} in {spec!r}; "
+    if ref.kind not in kinds():
+        raise ConfigError(f"model {name!r}: unknown policy kind {ref.kind!r} in {str(ref)!r}; "
                           f"allowed: {', '.join(kinds())}")
-    if parsed.kind != "callable" and not _spec_files(parsed.kind, parsed.path):
-        raise ConfigError(f"model {name!r}: nothing at {parsed.path} ({spec!r})")
-
-
-def _spec_files(kind: str, path: str) -> list[Path]:
-    """The files a spec's outcome depends on (a native checkpoint, or a model folder)."""
-    p = Path(path).with_suffix(".safetensors") if kind == "tap" else Path(path)
-    if p.is_file():
-        return [p]
-    return sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else []
+    if not ref.is_code and not ref.files():
+        raise ConfigError(f"model {name!r}: nothing at {ref.path} ({str(ref)!r})")
 
 
 def checkpoint_stamp(path: str) -> float:
     """When what `path` names last changed (0 for the expert): a cache key for loaded agents."""
-    if path == EXPERT:
-        return 0.0
-    if not is_policy_spec(path):
-        return Path(path).with_suffix(".safetensors").stat().st_mtime
-    kind, _, rest = path.partition(":")
-    files = _spec_files(kind, rest.partition("?")[0])
-    return max((f.stat().st_mtime for f in files), default=0.0)
+    return PolicyRef.parse(path).stamp()
 
 
-def _fingerprint(path: str) -> str:
-    if path == EXPERT:
-        return EXPERT
-    if not is_policy_spec(path):
-        with open(Path(path).with_suffix(".safetensors"), "rb") as f:
-            return hashlib.sha256(f.read()).hexdigest()[:16]
-    kind, _, rest = path.partition(":")
-    files = _spec_files(kind, rest.partition("?")[0])
-    if kind == "tap" and files:
-        return hashlib.sha256(files[0].read_bytes()).hexdigest()[:16]
-    # big model folders: names, sizes and times, not gigabytes of weights
-    stamp = [(str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files]
-    return hashlib.sha256(repr((path, stamp)).encode()).hexdigest()[:16]
+def fingerprint(path: str) -> str:
+    """What determines a policy's outcome, hashed (PolicyRef.fingerprint)."""
+    return PolicyRef.parse(path).fingerprint()
 
 
 def content_uid(*parts) -> str:
@@ -257,7 +228,7 @@ def model_name(path: str | Path) -> str:
 def plan_jobs(cfg: EvalConfig) -> list[Job]:
     """Every episode of the protocol, with a uid that names what it measures."""
     jobs = []
-    prints = {name: _fingerprint(path) for name, path in cfg.models.items()}
+    prints = {name: fingerprint(path) for name, path in cfg.models.items()}
     seeds = cfg.seeds()  # a split's seeds lie outside unsplit ones: the uid tells them apart
     for name, path in cfg.models.items():
         for task in cfg.tasks:
@@ -282,11 +253,9 @@ def parse_models(specs: list[str]) -> dict[str, str]:
         elif named:
             name, path = named.groups()
         else:
-            target = spec.partition(":")[2].partition("?")[0] if is_policy_spec(spec) else spec
-            target = target.partition("@")[0].rpartition(":")[2]  # callable: the factory
-            name, path = model_name(target.rstrip("/")), spec
+            name, path = model_name(PolicyRef.parse(spec).target.rstrip("/")), spec
         if name in models:
             raise ConfigError(f"two models are named {name!r}; use NAME=PATH to tell them apart")
-        keep = path == EXPERT or is_policy_spec(path)
-        models[name] = path if keep else str(Path(path).with_suffix(".safetensors"))
+        ref = PolicyRef.parse(path)
+        models[name] = path if ref.spec or ref.is_expert else str(ref.native_file)
     return models

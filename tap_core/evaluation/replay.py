@@ -1,16 +1,17 @@
-"""Replays of stored evaluation episodes: simulated again, rendered on demand at a chosen size
-from the policy camera and a close-up camera, checked step by step against the stored trace.
+"""Replays of stored evaluation episodes, rendered on demand at a chosen size from the policy
+camera and a close-up camera.
 
-Evaluation is deterministic (checkpoint, task, perturbation and seed fix an episode), so a
-results-store row is enough to run it again; the stored 128 px video stays the fallback. A
-replay drives the same `record_episode` loop as the evaluation: the policy still acts on the
-env's own 128 px observation, and the extra cameras are rendered by a second renderer after
-each step, so they change neither what the policy sees nor the physics. Every step is compared
-with the trace (end-effector and object positions); a difference beyond the tolerance raises
-`ReplayMismatch` (a changed or different checkpoint, changed physics, another machine's
-floating-point rounding). Where the trace also holds the actions (`Trace.actions`, every trace
-since version 2), the stored actions drive the replay and the policy must reproduce each of
-them, which makes the replay immune to rounding differences of the network.
+A trace holds the physics state of every step (`Trace.states`, since version 3), so a replay
+restores each state and renders it: no physics step and no policy call decide what is shown, and
+the replay is the recorded episode on any machine and with any renderer (MuJoCo leaves a
+rollout's body positions at the last substep's start after mj_step, so its frames lag the
+stored state by one substep of motion, a few 1e-4 m; a restored frame shows the state itself).
+The policy's agreement
+with the stored actions is measured on the restored frames as information ("acts within 4e-4 of
+the stored actions"), never as a reason to refuse; a replay is refused only when the stored
+states do not fit the scene (other bodies, other sizes). Older traces fall back to driving their
+stored actions (version 2) or the policy (version 1) through the simulator, checked against the
+trace in millimetres: a warning from 1 mm, a refusal from 1 cm.
 
 MP4s are cached in `<workspace>/replays/<uid>-<camera>-<size>-<overlays>.mp4`, so a second
 open is instant. Imported real-robot videos (source "import") have no simulator and are never
@@ -19,6 +20,7 @@ replayed: they keep their native resolution.
 
 from __future__ import annotations
 
+import json
 import re
 import threading
 import time
@@ -30,17 +32,16 @@ from typing import Any
 
 import numpy as np
 
-from tap_core.data.record import record_episode
 from tap_core.errors import AnalysisError, TapError
-from tap_core.evaluation.protocol import EXPERT, is_policy_spec
+from tap_core.evaluation.protocol import EXPERT
 from tap_core.evaluation.rollout import cached_agent
+from tap_core.policies.spec import PolicyRef
 from tap_core.sim.overlays import FrameFacts, Overlays, draw
 from tap_core.sim.views import CAMERAS, CLOSEUP, POLICY_CAMERA, CloseupCamera, View
 
 DEFAULT_SIZE = 384
 MIN_SIZE, MAX_SIZE = 128, 768
-TOLERANCE_M = 1e-4  # trace check: end-effector and object positions, metres
-ACTION_TOLERANCE = 1e-4  # stored-action check: env units (m, rad, gripper)
+WARN_M, REFUSE_M = 1e-3, 1e-2  # replays without states: drift from the trace that warns / refuses
 Progress = Callable[[int, int], None]
 
 
@@ -77,8 +78,7 @@ class ReplayConfig:
     size: int = DEFAULT_SIZE  # square frames, pixels (even, 128-768)
     cameras: tuple[str, ...] = CAMERAS  # the policy camera and/or the close-up
     segmentation: bool = True  # also render segmentation (the target-outline overlay)
-    tolerance: float = TOLERANCE_M  # largest allowed EE / object deviation, metres
-    action_tolerance: float = ACTION_TOLERANCE  # largest policy-vs-stored action difference
+    agreement: bool = True  # also run the policy on the restored frames against the stored actions
 
     def __post_init__(self) -> None:
         self.size = check_size(self.size)
@@ -86,8 +86,6 @@ class ReplayConfig:
         bad = [c for c in self.cameras if c not in CAMERAS]
         if bad or not self.cameras:
             raise ReplayError(f"unknown cameras {bad}; choose from {', '.join(CAMERAS)}")
-        if not (self.tolerance > 0 and self.action_tolerance > 0):
-            raise ReplayError("replay tolerances must be positive")
 
 
 @dataclass
@@ -114,8 +112,11 @@ class Replay:
     gripper_opening: np.ndarray  # (T+1,) m
     objects: dict[str, ObjectTrack]
     control_hz: float
-    mode: str  # "policy" (closed loop) or "stored actions" (checked against the policy)
+    mode: str  # "restored states", or without states "stored actions" / "policy" (simulated)
     max_deviation: float  # largest EE / object deviation from the trace, m
+    agreement: float | None = None  # largest |policy today - stored action|, env units
+    notes: list[str] = field(default_factory=list)  # what a viewer should know (agreement)
+    warnings: list[str] = field(default_factory=list)  # drift from the trace of 1 mm or more
     timings: dict[str, float] = field(default_factory=dict)  # seconds: simulate, render
     observations: np.ndarray | None = None  # (T+1, H, W, 3) what the policy saw (128 px)
     states: np.ndarray | None = None  # (T+1, S) proprio state
@@ -136,40 +137,35 @@ class ReplaySource:
     task: str
     seed: int
     perturbation: Any  # tap_core.sim.Perturbation
-    checkpoint: str  # resolved path, or "expert"
+    checkpoint: str | None  # resolved path or spec, "expert", or None when it is missing
     trace: Any  # tap_core.data.trace.Trace
+    missing: str = ""  # why the checkpoint is None
+    trace_path: Path | None = None  # where the trace was read from
 
 
-def _resolve(rel: str | None, roots: Sequence[Path], any_kind: bool = False) -> Path | None:
-    """The first of `roots` / rel that is a file (or, with any_kind, a folder too)."""
+def _resolve(rel: str | None, roots: Sequence[Path]) -> Path | None:
+    """The first of `roots` / rel that is a file and lies inside that root once resolved: a
+    path from a store or a label file never leaves it."""
     if not rel:
         return None
     path = Path(rel)
-    candidates = [path] if path.is_absolute() else [Path(r) / path for r in roots]
-    return next((p for p in candidates if p.is_file() or (any_kind and p.is_dir())), None)
+    for root in roots:
+        top = Path(root).resolve()
+        found = (path if path.is_absolute() else top / path).resolve()
+        if found.is_relative_to(top) and found.is_file():
+            return found
+    return None
 
 
 def resolve_policy(ckpt: str, roots: Sequence[Path], name: str) -> str:
-    """The stored policy of an episode, with its path found under `roots`: a native
-    checkpoint, a `KIND:PATH` spec (its PATH resolved, options kept) or a `callable:` spec
-    (module names are imported, not resolved). Raises NotReplayable when it is missing."""
-    if ckpt == EXPERT:
-        return ckpt
-    if is_policy_spec(ckpt):
-        kind, _, rest = ckpt.partition(":")
-        if kind == "callable":
-            return ckpt
-        path, sep, query = rest.partition("?")
-        tries = [path] if kind != "tap" else [path, str(Path(path).with_suffix(".safetensors"))]
-        found = next((f for f in (_resolve(t, roots, any_kind=True) for t in tries) if f), None)
-        spec = f"{kind}:{found}{sep}{query}" if found else None
-    else:
-        found = _resolve(str(Path(ckpt).with_suffix(".safetensors")), roots) if ckpt else None
-        spec = str(found) if found else None
-    if spec is None:
+    """The stored policy of an episode with its path found inside one of `roots` (a native
+    checkpoint or a `KIND:PATH` spec; a `callable:` spec names a module, kept as it is).
+    Raises NotReplayable when it is missing or its path leaves the roots."""
+    try:
+        return str(PolicyRef.parse(ckpt).resolve(roots))
+    except TapError as err:
         raise NotReplayable(f"{name}: its checkpoint {ckpt or '(none)'} is missing from "
-                            f"{', '.join(map(str, roots))}")
-    return spec
+                            f"{', '.join(map(str, roots))}") from err
 
 
 def replay_source(episode: dict[str, Any], roots: Sequence[Path]) -> ReplaySource:
@@ -186,57 +182,91 @@ def replay_source(episode: dict[str, Any], roots: Sequence[Path]) -> ReplaySourc
     if pert is None or episode.get("seed") is None or not episode.get("task"):
         raise NotReplayable(f"{name} stores no task / seed / perturbation (extras."
                             "perturbation); only evaluation episodes can be replayed")
-    ckpt = resolve_policy(episode.get("checkpoint") or "", roots, name)
     trace_path = _resolve(episode.get("trace"), roots)
     if trace_path is None:
-        raise NotReplayable(f"{name}: its trace {episode.get('trace') or '(none)'} is missing, "
-                            "so a replay could not be checked")
+        raise NotReplayable(f"{name}: its trace {episode.get('trace') or '(none)'} is missing "
+                            f"from {', '.join(map(str, roots))}")
     try:
         trace, perturbation = load_trace(trace_path), Perturbation(**pert)
-    except (TapError, TypeError) as err:
+    except (TapError, TypeError, ValueError) as err:
         raise NotReplayable(f"{name}: {err}") from err
+    try:
+        ckpt, missing = resolve_policy(episode.get("checkpoint") or "", roots, name), ""
+    except NotReplayable as err:
+        if trace.states is None:  # without states only the policy or its actions can replay
+            raise
+        ckpt, missing = None, str(err)
     return ReplaySource(str(episode.get("uid") or ""), episode.get("id"), episode["task"],
-                        int(episode["seed"]), perturbation, ckpt, trace)
+                        int(episode["seed"]), perturbation, ckpt, trace, missing, trace_path)
 
 
 # ----------------------------------------------------------------------------- agents
+def _agent(src: ReplaySource) -> Any:
+    """The episode's policy as an agent; ReplayError says why there is none."""
+    if src.checkpoint is None:
+        raise NotReplayable(src.missing)
+    try:
+        PolicyRef.parse(src.checkpoint).check_trusted()
+        return cached_agent(src.checkpoint)
+    except TapError as err:
+        raise NotReplayable(f"its policy does not load: {err}") from err
 
 
+class StoredActions:
+    """Drives a trace's stored actions (a version-2 trace replayed without states)."""
 
-
-class CheckedActions:
-    """Drives the stored actions; the policy still acts on every frame and must agree with
-    each stored action (a changed checkpoint is caught at its first different action)."""
-
-    def __init__(self, inner: Any, actions: np.ndarray, tolerance: float, name: str) -> None:
-        self.inner, self.actions, self.tolerance, self.name = inner, actions, tolerance, name
-        self.t = 0
+    def __init__(self, actions: np.ndarray) -> None:
+        self.actions, self.t = actions, 0
 
     def reset(self, env: Any) -> None:
-        self.inner.reset(env)
         self.t = 0
 
     def act(self, obs: Any) -> np.ndarray:
         if self.t >= len(self.actions):
-            raise ReplayMismatch(f"{self.name}: the replay runs past the {len(self.actions)} "
-                                 "stored actions")
-        own, stored = np.asarray(self.inner.act(obs), float), self.actions[self.t]
-        gap = float(np.abs(own - stored).max())
-        if gap > self.tolerance:
-            raise ReplayMismatch(f"{self.name}: at step {self.t} the policy acts {own.round(4)}"
-                                 f" but the stored action is {stored.round(4)} (differs by "
-                                 f"{gap:.2g} > {self.tolerance:g}): the checkpoint changed")
+            raise ReplayMismatch(f"the replay runs past the {len(self.actions)} stored actions")
         self.t += 1
-        return stored.copy()
+        return self.actions[self.t - 1].copy()
+
+
+class _Agreement:
+    """The policy acting on each restored frame beside the stored action: the largest gap."""
+
+    def __init__(self, src: ReplaySource, env: Any) -> None:
+        self.actions, self.worst, self.seconds, self.agent = src.trace.actions, 0.0, 0.0, None
+        if src.checkpoint == EXPERT:
+            self.why = "a scripted expert acted: there is no policy to compare"
+        elif self.actions is None:
+            self.why = "the trace stores no actions"
+        else:
+            try:
+                self.agent, self.why = _agent(src), ""
+                self.agent.reset(env)
+            except ReplayError as err:
+                self.agent, self.why = None, str(err)
+
+    def act(self, t: int, obs: Any) -> None:
+        if self.agent is None or t >= len(self.actions):
+            return
+        t0 = time.perf_counter()
+        own = np.asarray(self.agent.act(obs), float)
+        self.worst = max(self.worst, float(np.abs(own - self.actions[t]).max()))
+        self.seconds += time.perf_counter() - t0
+
+    def note(self) -> tuple[float | None, str]:
+        if self.agent is None:
+            return None, f"agreement with the stored actions not measured: {self.why}"
+        return self.worst, (f"the policy today acts within {self.worst:.1g} of the stored "
+                            "actions on these frames")
 
 
 # ----------------------------------------------------------------------------- simulate
 class _Checker:
-    """Compares the env with the trace at each step; raises ReplayMismatch."""
+    """Compares the env with the trace at each step: the worst deviation, a refusal beyond
+    `refuse_m` (for restored states, a scene whose model changed under the trace)."""
 
-    def __init__(self, env: Any, trace: Any, tolerance: float, name: str) -> None:
-        self.env, self.trace, self.tolerance, self.name = env, trace, tolerance, name
-        self.worst = 0.0
+    def __init__(self, env: Any, trace: Any, name: str, refuse_m: float, why: str) -> None:
+        self.env, self.trace, self.name, self.refuse_m, self.why = env, trace, name, refuse_m, why
+        self.worst, self.worst_at = 0.0, (0, "end effector")
 
     def __call__(self, t: int) -> None:
         env, tr = self.env, self.trace
@@ -250,16 +280,40 @@ class _Checker:
                                      "replayed scene")
             gaps[obj] = np.abs(env.object_pos(obj) - pos[t]).max()
         what, gap = max(gaps.items(), key=lambda kv: kv[1])
-        self.worst = max(self.worst, float(gap))
-        if gap > self.tolerance:
+        if gap > self.worst:
+            self.worst, self.worst_at = float(gap), (t, what)
+        if gap >= self.refuse_m:
             raise ReplayMismatch(
-                f"{self.name}: at step {t} the {what} is {1e3 * gap:.3g} mm from the stored "
-                f"trace (tolerance {1e3 * self.tolerance:g} mm): the checkpoint or the physics "
-                "changed since it was recorded")
+                f"{self.name}: at step {t} the {what} is {_mm(gap)} from the stored trace "
+                f"(refused from {_mm(self.refuse_m)}): {self.why}")
+
+    def note(self) -> list[str]:
+        if self.worst < WARN_M:
+            return []
+        t, what = self.worst_at
+        return [f"this replay simulates the stored actions again and drifts from the recorded "
+                f"episode: the {what} is {_mm(self.worst)} off at step {t}"]
+
+
+def _mm(metres: float) -> str:
+    return f"{1e3 * metres:.2g} mm" if metres < 0.1 else f"{metres:.2f} m"
+
+
+def _check_fits(env: Any, trace: Any, name: str) -> None:
+    """Refuses stored states that do not fit this scene (other bodies or sizes)."""
+    have, want = env.scene_signature(), trace.scene or {}
+    diff = [k for k in ("nq", "nv", "na", "nbody", "state_size", "bodies")
+            if want.get(k) != have[k]]
+    if diff:
+        shown = ", ".join(f"{k} {want.get(k)!r} here {have[k]!r}" for k in diff if k != "bodies")
+        bodies = "bodies differ" if "bodies" in diff else ""
+        raise ReplayMismatch(f"{name}: its stored states do not fit the scene of "
+                             f"{trace.task or 'its task'} ({'; '.join(filter(None, [shown, bodies]))}):"
+                             " the trace was recorded with another model")
 
 
 class _Shots:
-    """Renders the replay cameras after each step and keeps the world state for 3D."""
+    """Renders the replay cameras at each step and keeps the world state for 3D."""
 
     def __init__(self, env: Any, cfg: ReplayConfig, target: str | None) -> None:
         from tap_core.sim.render import FrameRenderer
@@ -271,9 +325,10 @@ class _Shots:
         self.segs = {c: [] for c in cfg.cameras}
         self.views = {c: [] for c in cfg.cameras}
         self.ee, self.opening, self.obj_pos, self.obj_quat = [], [], [], []
+        self.observations, self.states = [], []
         self.render_s = 0.0
 
-    def take(self) -> None:
+    def take(self, obs: Any) -> None:
         env = self.env
         t0 = time.perf_counter()
         for cam in self.cfg.cameras:
@@ -286,6 +341,8 @@ class _Shots:
             self.segs[cam].append(seg)
             self.views[cam].append(self.renderer.view())
         self.render_s += time.perf_counter() - t0
+        self.observations.append(obs.rgb)
+        self.states.append(obs.state)
         self.ee.append(env.ee_pos())
         self.opening.append(env.gripper_opening())
         self.obj_pos.append([env.data.xpos[env.obj_body[n]].copy() for n in env.obj_names])
@@ -329,64 +386,136 @@ def _tracks(env: Any, shots: _Shots) -> dict[str, ObjectTrack]:
     return tracks
 
 
-def _acting_agent(src: ReplaySource, cfg: ReplayConfig, name: str) -> tuple[Any, str]:
-    agent = cached_agent(src.checkpoint)
-    if src.trace.actions is None:  # a version-1 trace: closed loop, checked step by step
-        return agent, "policy"
-    return CheckedActions(agent, src.trace.actions, cfg.action_tolerance, name), "stored actions"
+def _restore(env: Any, src: ReplaySource, cfg: ReplayConfig, obs: Any, shots: _Shots,
+             check: _Checker, progress: Progress | None) -> tuple[np.ndarray, list[str]]:
+    """Restore and render every stored state; the policy's agreement measured beside it."""
+    states, total = src.trace.states, src.trace.num_steps
+    agreement = _Agreement(src, env) if cfg.agreement else None
+    for t in range(total + 1):
+        if t:
+            obs = env.restore(states[t])
+        else:  # the reset's own frame keeps the sensor-noise draws in step; its state is stored
+            env.restore(states[0], render=False)
+        check(t)
+        shots.take(obs)
+        if agreement is not None:
+            agreement.act(t, obs)
+        if progress is not None and t:
+            progress(t, total)
+    notes = []
+    if agreement is not None:
+        value, note = agreement.note()
+        shots.agreement, shots.policy_s = value, agreement.seconds
+        notes.append(note)
+    return src.trace.actions, notes
+
+
+def _resimulate(env: Any, src: ReplaySource, obs: Any, shots: _Shots, check: _Checker,
+                progress: Progress | None) -> tuple[np.ndarray, list[str]]:
+    """A trace without states: drive its stored actions (or its policy) through the physics."""
+    tr = src.trace
+    agent = StoredActions(tr.actions) if tr.actions is not None else _agent(src)
+    agent.reset(env)
+    check(0)
+    shots.take(obs)
+    actions = []
+    for t in range(1, env.max_steps + 1):
+        actions.append(np.asarray(agent.act(obs), float))
+        obs, info = env.step(actions[-1])
+        check(t)
+        shots.take(obs)
+        if progress is not None:
+            progress(t, tr.num_steps)
+        if info.done:
+            break
+    return np.array(actions).reshape(-1, 7), []
 
 
 def simulate(src: ReplaySource, cfg: ReplayConfig | None = None,
              progress: Progress | None = None) -> Replay:
-    """Run the episode again, render its cameras and check it against the trace."""
+    """Show the episode again: restore and render its stored states, or, for a trace without
+    states, simulate its stored actions (or its policy) and check them against the trace."""
     from tap_core.sim import make_env
     from tap_core.sim.render import release_gl
 
     cfg = cfg or ReplayConfig()
     name = f"episode {src.episode_id if src.episode_id is not None else src.uid}"
+    restoring = src.trace.states is not None
     t0 = time.perf_counter()
     env = make_env(src.task, src.perturbation, seed=src.seed)
     target = next((n for n, r in env.roles.items() if r == "target"), None)
     shots = None
     try:
-        agent, mode = _acting_agent(src, cfg, name)
+        if restoring:
+            _check_fits(env, src.trace, name)
         obs = env.reset(seed=src.seed)
-        agent.reset(env)
-        check, shots = _Checker(env, src.trace, cfg.tolerance, name), _Shots(env, cfg, target)
-        check(0)
-        shots.take()
-        total = src.trace.num_steps
-
-        def on_step(t: int, action: np.ndarray, info: Any) -> None:
-            check(t)
-            shots.take()
-            if progress is not None:
-                progress(t, total)
-
-        rec = record_episode(env, agent, obs, steps=env.max_steps,
-                             until=lambda info: info.done, on_step=on_step)
-        if len(rec.actions) != total:
-            raise ReplayMismatch(f"{name}: the replay ran {len(rec.actions)} steps, the trace "
-                                 f"holds {total}")
-        replay = _assemble(src, cfg, env, shots, rec, mode, check.worst)
+        shots = _Shots(env, cfg, target)
+        shots.agreement, shots.policy_s = None, 0.0
+        if restoring:
+            check = _Checker(env, src.trace, name, REFUSE_M, "the stored states do not give the "
+                             "trace's positions: the scene's model changed")
+            actions, notes = _restore(env, src, cfg, obs, shots, check, progress)
+            mode = "restored states"
+        else:
+            check = _Checker(env, src.trace, name, REFUSE_M, "the physics or the policy changed "
+                             "since it was recorded, or this machine rounds differently")
+            actions, notes = _resimulate(env, src, obs, shots, check, progress)
+            mode = "stored actions" if src.trace.actions is not None else "policy"
+        if len(actions) != src.trace.num_steps:
+            raise ReplayMismatch(f"{name}: the replay ran {len(actions)} steps, the trace "
+                                 f"holds {src.trace.num_steps}")
+        replay = _assemble(src, cfg, env, shots, actions, mode, check.worst)
+        replay.agreement, replay.notes, replay.warnings = shots.agreement, notes, check.note()
     finally:
         if shots is not None:
             shots.close()
         env.close()
         release_gl()
-    replay.timings["simulate_s"] = time.perf_counter() - t0 - shots.render_s
     replay.timings["render_s"] = shots.render_s
+    replay.timings["policy_s"] = shots.policy_s
+    replay.timings["simulate_s"] = time.perf_counter() - t0 - shots.render_s - shots.policy_s
     return replay
 
 
-def _assemble(src: ReplaySource, cfg: ReplayConfig, env: Any, shots: _Shots, rec: Any,
-              mode: str, worst: float) -> Replay:
+def with_states(src: ReplaySource, closed_loop: bool = False) -> tuple[Any, float, bool, bool]:
+    """The episode recorded again with the physics state of every step, for a trace saved
+    before version 3: its stored actions (or, with `closed_loop`, its policy) driven through
+    the evaluation's own `rollout` from reset(seed). Returns (new trace, its largest deviation
+    from the old trace's positions in m, success, partial); the caller decides whether the
+    outcome is the stored one."""
+    from tap_core.evaluation.rollout import rollout
+    from tap_core.sim import make_env
+    from tap_core.sim.render import release_gl
+
+    tr, name = src.trace, f"episode {src.episode_id if src.episode_id is not None else src.uid}"
+    if tr.actions is None and not closed_loop:
+        raise NotReplayable(f"{name}: its trace (version 1) stores no actions to drive")
+    agent = _agent(src) if closed_loop else StoredActions(tr.actions)
+    env = make_env(src.task, src.perturbation, seed=src.seed)
+    try:
+        result = rollout(env, agent, src.seed)
+    finally:
+        env.close()
+        release_gl()
+    new = result.trace
+    if new.num_steps != tr.num_steps:
+        raise ReplayMismatch(f"{name}: driven again it ran {new.num_steps} steps, the trace "
+                             f"holds {tr.num_steps}")
+    gaps = [np.abs(new.ee_pos - tr.ee_pos).max()]
+    gaps += [np.abs(new.object_pos[k] - v).max() for k, v in tr.object_pos.items()
+             if k in new.object_pos]
+    new.meta = {**tr.meta, **new.meta}
+    return new, float(max(gaps)), result.success, result.partial
+
+
+def _assemble(src: ReplaySource, cfg: ReplayConfig, env: Any, shots: _Shots,
+              actions: np.ndarray, mode: str, worst: float) -> Replay:
     frames = {c: np.stack(v) for c, v in shots.frames.items()}
     segs = {c: np.stack(v) if cfg.segmentation else None for c, v in shots.segs.items()}
-    return Replay(src.uid, cfg.size, frames, segs, shots.views, np.array(rec.actions, float),
+    return Replay(src.uid, cfg.size, frames, segs, shots.views, np.asarray(actions, float),
                   np.array(shots.ee), np.array(shots.opening), _tracks(env, shots),
                   float(env.cfg.control_hz), mode, worst,
-                  observations=np.stack(rec.frames), states=np.stack(rec.states))
+                  observations=np.stack(shots.observations), states=np.stack(shots.states))
 
 
 # ----------------------------------------------------------------------------- frames
@@ -466,6 +595,26 @@ def _encode(path: Path, frames: np.ndarray, fps: float) -> Path:
     return write_mp4(path, frames, fps=fps, preset="veryfast")
 
 
+def _notes_path(episode: dict[str, Any], size: int, cache_dir: Path | None) -> Path:
+    folder = Path(cache_dir or replays_dir())
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder / f"{_stem(str(episode.get('uid') or ''))}-{check_size(size)}-notes.json"
+
+
+def replay_notes(episode: dict[str, Any], size: int = DEFAULT_SIZE,
+                 cache_dir: Path | None = None) -> tuple[list[str], list[str]]:
+    """What the last replay of the episode at `size` told, for the page to show beside the
+    videos: notes (how it was made, the policy's agreement with the stored actions) and
+    warnings (drift from the trace). Empty when it was not replayed here."""
+    path = _notes_path(episode, size, cache_dir)
+    try:
+        saved = json.loads(path.read_text())
+        return ([f"Replay from {saved['mode']}.", *map(str, saved["notes"])],
+                list(map(str, saved["warnings"])))
+    except (OSError, ValueError, KeyError, TypeError):
+        return [], []
+
+
 def replay_videos(episode: dict[str, Any], roots: Sequence[Path], size: int = DEFAULT_SIZE,
                   overlays: Overlays | None = None, onset_frame: int | None = None, *,
                   cameras: Sequence[str] = CAMERAS, cache_dir: Path | None = None,
@@ -480,6 +629,9 @@ def replay_videos(episode: dict[str, Any], roots: Sequence[Path], size: int = DE
         return paths
     replay = replay_episode(episode, roots, size, segmentation=overlays.outline,
                             progress=progress)
+    _notes_path(episode, size, cache_dir).write_text(json.dumps(
+        {"mode": replay.mode, "agreement": replay.agreement, "notes": replay.notes,
+         "warnings": replay.warnings}))
     todo = {cam: path for cam, path in paths.items() if not path.is_file()}
     with ThreadPoolExecutor(max_workers=2) as pool:
         jobs = [pool.submit(_encode, path, compose(replay, cam, overlays, onset_frame),
@@ -594,6 +746,7 @@ __all__ = [
     "CAMERAS", "CLOSEUP", "DEFAULT_SIZE", "MAX_SIZE", "MIN_SIZE", "POLICY_CAMERA",
     "NotReplayable", "Overlays", "Replay", "ReplayConfig", "ReplayError", "ReplayMismatch",
     "check_size", "compose", "episode_roots", "recording_bytes",
-    "recording_file", "replay_episode", "replay_source", "replay_videos", "simulate",
-    "video_paths",
+    "recording_file", "replay_episode", "replay_notes", "replay_source", "replay_videos",
+    "simulate",
+    "video_paths", "with_states",
 ]

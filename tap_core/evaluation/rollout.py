@@ -24,10 +24,10 @@ class PolicyAgent:
 
     def __init__(self, path: str):
         # the policies package costs ~2 s to import: only agents that act pay for it
-        from tap_core.policies import INSTRUCTION, NativePolicy, is_spec, load_policy
+        from tap_core.policies import INSTRUCTION, NativePolicy, PolicyRef
 
-        self.policy = load_policy(path) if is_spec(path) else \
-            NativePolicy.from_checkpoint(path)
+        ref = PolicyRef.parse(path)
+        self.policy = ref.load() if ref.spec else NativePolicy.from_checkpoint(path)
         if not INSTRUCTION <= self.policy.conditioning:
             raise ConfigError(f"{path} is a {'/'.join(sorted(self.policy.conditioning))} "
                               "policy; only Stage 2 / behaviour-cloning checkpoints act from an "
@@ -92,10 +92,10 @@ def rollout(env, agent, seed: int, on_step: Callable[[int, int], None] | None = 
     obs = env.reset(seed=seed)
     agent.reset(env)
     recorder = TraceRecorder(env.task.name, env.instruction, env.cfg.control_hz)
-    recorder.start(env.diagnostics())
+    recorder.start(env.diagnostics(), env.physics_state(), env.scene_signature())
 
     def step(t: int, action: np.ndarray, info) -> None:
-        recorder.step(action, info.diagnostics)
+        recorder.step(action, info.diagnostics, env.physics_state())
         if on_step:
             on_step(t, env.max_steps)
 

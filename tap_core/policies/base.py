@@ -38,13 +38,13 @@ from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
-from urllib.parse import parse_qsl
 
 import numpy as np
 import torch
 from torch import nn
 
 from tap_core.errors import ConfigError, TapError
+from tap_core.policies.spec import SPEC_HELP, PolicyRef
 
 GOALS = ("next_obs", "instruction")
 NEXT_OBS = frozenset({"next_obs"})
@@ -225,60 +225,15 @@ def kinds() -> list[str]:
     return sorted(set(KINDS) | set(_entry_point_kinds()))
 
 
-def is_spec(text: str) -> bool:
-    """Whether `text` names a policy as `KIND:PATH` with a known kind (a bare checkpoint path
-    or "expert" is not a spec)."""
-    kind, sep, _ = str(text).partition(":")
-    return bool(sep) and kind.strip() in kinds()
-
-
-@dataclass(frozen=True)
-class PolicySpec:
-    """A parsed `KIND:PATH[?k=v&...]`."""
-
-    kind: str
-    path: str
-    options: dict[str, str]
-
-    def __str__(self) -> str:
-        opts = "&".join(f"{k}={v}" for k, v in self.options.items())
-        return f"{self.kind}:{self.path}" + (f"?{opts}" if opts else "")
-
-
-SPEC_HELP = ("a policy spec is KIND:PATH[?key=value&...], e.g. tap:runs/stage2/final.safetensors, "
-             "qwen_fast:/models/tap-3b, callable:my_pkg.module:load@/path/to/weights")
-
-
-def parse_spec(spec: str) -> PolicySpec:
-    """Split a spec into kind, path and options; ConfigError with what is allowed otherwise."""
-    if not isinstance(spec, str) or ":" not in spec:
-        raise ConfigError(f"bad policy spec {spec!r}: {SPEC_HELP}; kinds: {', '.join(kinds())}")
-    kind, rest = spec.split(":", 1)
-    kind = kind.strip()
-    path, _, query = rest.partition("?")
-    path = path.strip()
-    if not kind or not path:
-        raise ConfigError(f"bad policy spec {spec!r}: {SPEC_HELP}; kinds: {', '.join(kinds())}")
-    try:
-        options = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
-    except ValueError as err:
-        raise ConfigError(f"bad options {query!r} in policy spec {spec!r}: write "
-                          f"?key=value&key=value; {SPEC_HELP}") from err
-    return PolicySpec(kind, path, options)
-
-
-def load_policy(spec: str, *, root: str | Path | None = None) -> Policy:
-    """Load a policy from its spec (see the module docstring).
-
-    With `root` (a workspace folder), a relative PATH is resolved inside it and a path that
-    leaves it is refused; `callable:` paths are module names, never resolved."""
-    parsed = parse_spec(spec)
+def load_ref(ref: PolicyRef) -> Policy:
+    """The Policy of a parsed reference, through its kind's loader (PolicyRef.load calls this;
+    the reference's trust and paths are PolicyRef's to check)."""
     _ensure_builtins()
-    loader = KINDS.get(parsed.kind)
+    loader = KINDS.get(ref.kind)
     if loader is None:
-        ep = _entry_point_kinds().get(parsed.kind)
+        ep = _entry_point_kinds().get(ref.kind)
         if ep is None:
-            raise ConfigError(f"unknown policy kind {parsed.kind!r} in {spec!r}; allowed: "
+            raise ConfigError(f"unknown policy kind {ref.kind!r} in {str(ref)!r}; allowed: "
                               f"{', '.join(kinds())} (or a package's {ENTRY_POINT_GROUP!r} "
                               "entry point)")
         try:
@@ -286,33 +241,29 @@ def load_policy(spec: str, *, root: str | Path | None = None) -> Policy:
         except Exception as err:
             raise ConfigError(f"entry point {ep.name!r} ({ep.value}) of group "
                               f"{ENTRY_POINT_GROUP!r} failed to import: {err}") from err
-    path = parsed.path
-    if root is not None and parsed.kind != "callable":
-        path = str(resolve_inside(root, path))
     try:
-        inspect.signature(loader).bind(path, **parsed.options)
+        inspect.signature(loader).bind(ref.path, **ref.options)
     except TypeError as err:
-        raise ConfigError(f"policy kind {parsed.kind!r} does not take these options "
-                          f"{sorted(parsed.options)}: {err}; see the kind's loader "
+        raise ConfigError(f"policy kind {ref.kind!r} does not take these options "
+                          f"{sorted(ref.options)}: {err}; see the kind's loader "
                           f"{getattr(loader, '__module__', '')}.{getattr(loader, '__name__', '')}"
                           ) from err
     except ValueError:  # no signature (a builtin): let the call itself decide
         pass
-    policy = loader(path, **parsed.options)
+    policy = loader(ref.path, **ref.options)
     if not isinstance(policy, Policy):
-        raise ConfigError(f"kind {parsed.kind!r} returned {type(policy).__name__}, which is "
+        raise ConfigError(f"kind {ref.kind!r} returned {type(policy).__name__}, which is "
                           "not a tap_core.policies.Policy")
     return policy
 
 
-def resolve_inside(root: str | Path, path: str) -> Path:
-    """`path` resolved against `root`; ConfigError if it points outside `root`."""
-    root = Path(root).resolve()
-    p = Path(path)
-    full = (p if p.is_absolute() else root / p).resolve()
-    if full != root and root not in full.parents:
-        raise ConfigError(f"policy path {path!r} lies outside the workspace {root}")
-    return full
+def load_policy(spec: str, *, root: str | Path | None = None) -> Policy:
+    """Load a policy from its reference (see tap_core.policies.spec). With `root` (a
+    workspace folder), its path must lie inside it; `callable:` paths are module names."""
+    ref = PolicyRef.parse(spec)
+    if not ref.spec:
+        raise ConfigError(f"bad policy spec {spec!r}: {SPEC_HELP}; kinds: {', '.join(kinds())}")
+    return ref.load(root=root)
 
 
 # ----------------------------------------------------------------------------- discover
@@ -358,8 +309,8 @@ def discover(root: str | Path) -> list[tuple[str, str]]:
 
 
 __all__ = [
-    "Policy", "AttributionSpec", "AttributionUnavailable", "PolicyInputError", "PolicySpec",
+    "Policy", "AttributionSpec", "AttributionUnavailable", "PolicyInputError",
     "GOALS", "NEXT_OBS", "INSTRUCTION", "EITHER", "KINDS", "ENTRY_POINT_GROUP", "register_kind",
-    "kinds", "is_spec", "parse_spec", "load_policy", "resolve_inside", "discover", "is_qwen_fast_folder",
+    "kinds", "load_policy", "load_ref", "discover", "is_qwen_fast_folder", "PolicyRef",
     "as_uint8_frames", "check_goal", "as_instructions", "first_tensor",
 ]

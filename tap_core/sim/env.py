@@ -39,6 +39,8 @@ CAT = {name: i for i, name in enumerate(CATEGORIES)}
 SETTLE_STEPS = 30
 CHUNKS = 5  # servo-target updates per control period (targets ramp over all but the last)
 _GRIPPER_BODIES = ("gripper_link", "left_finger_link", "right_finger_link")
+# What a trace stores each step: time, qpos, qvel, act, mocap, equality and user data.
+PHYSICS_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
 @dataclass
@@ -390,6 +392,33 @@ class Env:
         out[6] = self.gripper_opening()
         out[7:13] = self.joints()
         return out
+
+    # ----- physics state (traces and replays) ------------------------------------------------
+    def physics_state(self) -> np.ndarray:
+        """The full physics state now (`mj_getState` with mjSTATE_FULLPHYSICS), float64."""
+        out = np.empty(mujoco.mj_stateSize(self.model, PHYSICS_STATE))
+        mujoco.mj_getState(self.model, self.data, out, PHYSICS_STATE)
+        return out
+
+    def scene_signature(self) -> dict[str, Any]:
+        """What a stored physics state must fit: the model's sizes and its bodies' names."""
+        m = self.model
+        return {"nq": int(m.nq), "nv": int(m.nv), "na": int(m.na), "nbody": int(m.nbody),
+                "state_size": int(mujoco.mj_stateSize(m, PHYSICS_STATE)),
+                "bodies": [m.body(i).name for i in range(m.nbody)]}
+
+    def restore(self, state: np.ndarray, render: bool = True) -> Observation:
+        """Set a stored physics state (no physics step) and observe it as `step` would: the
+        sensor-noise draws continue the env's generator, so restoring states 1..T in order
+        after `reset(seed)` gives the observations of the recorded episode."""
+        state = np.asarray(state, dtype=np.float64)
+        size = mujoco.mj_stateSize(self.model, PHYSICS_STATE)
+        if state.shape != (size,):
+            raise SimError(f"a physics state of this scene has {size} numbers, got shape "
+                           f"{state.shape}")
+        mujoco.mj_setState(self.model, self.data, state, PHYSICS_STATE)
+        self.forward()
+        return self._observe() if render else Observation(rgb=None, seg=None, state=self.state())
 
     # ----- rendering ------------------------------------------------------------------------
     def _make_renderer(self, h: int, w: int) -> mujoco.Renderer:

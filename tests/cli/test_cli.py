@@ -35,6 +35,7 @@ HELP = {
                       "--export-only", "smoke", "default"],
     ("report",): ["--store", "--paper", "--split"],
     ("bench",): ["--json", "--only", "--quick", "--workers"],
+    ("traces",): ["--store", "--dry-run"],
     ("collect",): ["play", "expert"],
     ("collect", "play"): ["--hours", "--out", "--workers", "--seed", "--reset-every"],
     ("collect", "expert"): ["--task", "--episodes", "--out", "--scenario", "--seed", "--noise",
@@ -278,6 +279,18 @@ def test_bench_options_and_json(monkeypatch, capsys, tmp_path):
     assert (opts.quick, opts.workers, list(opts.only)) == (True, 3, ["fake"])
     payload = json.loads(out.read_text())
     assert payload["fake.metric"] == 1.5 and "torch" in payload["_meta"]
+
+
+def test_a_bench_that_fails_is_reported_missing_and_the_rest_still_run(monkeypatch, capsys,
+                                                                       tmp_path):
+    seen = _fake_bench(monkeypatch)
+    out = tmp_path / "b.json"
+    code, text, _ = call(["bench", "--quick", "--json", str(out)], capsys)
+    assert code == 1 and len(seen) == 1  # the fake ran although the other could not
+    assert "fake.metric" in text and "_tap_missing:bench  missing: ModuleNotFoundError" in text
+    payload = json.loads(out.read_text())
+    assert payload["fake.metric"] == 1.5
+    assert "ModuleNotFoundError" in payload["_missing"]["_tap_missing:bench"]
 
 
 def _play_summary() -> dict:

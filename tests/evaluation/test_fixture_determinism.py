@@ -1,10 +1,11 @@
-"""The bundled fixtures still give the evaluation rows they store: re-running stored trials with
-today's code reproduces outcome and length exactly and the final object poses to within 1 cm.
+"""The bundled fixtures still hold the episodes they store, on any machine: restoring a stored
+trial's physics states gives its stored end-effector and object positions, and driving its
+stored actions open loop through today's physics stays within the replay's millimetre
+tolerance and ends with the stored outcome.
 
-Not to the bit: the fixtures' pushes were simulated with the packages of their day, and a
-pushed pumpkin amplifies last-bit float differences to millimetres (code before and after the
-package layout change gives bit-identical poses to each other, with today's packages).
-The fixtures were judged with each task's default rule (SIMPLER's own for its four tasks)."""
+Closed-loop reproduction is not asserted: the policy sees rendered frames, and another CPU's
+software rasteriser renders them differently by a few 1e-4 of action, which contact turns into
+millimetres (the fixtures' traces were recorded with `tap traces`; docs/fixtures.md)."""
 
 from __future__ import annotations
 
@@ -13,12 +14,14 @@ import shutil
 import numpy as np
 import pytest
 
-from tap_core.evaluation.rollout import make_agent, rollout
-from tap_core.parallel import torch_threads
+from tap_core.evaluation import replay as rp
 from tap_core.sim import Perturbation, make_env
 from tap_core.store import LabelStore
 from tap_core.workspace import FIXTURES
 
+# A trace's positions are read after mj_step, which leaves them at the last substep's start;
+# a restored state's are its own: one substep of motion apart while the arm moves.
+LAG_M = rp.WARN_M
 CASES = [  # (model, task, scenario): one stored trial each, short tasks and perturbed ones
     ("tap_stage2", "push_pumpkin_left", "standard"),
     ("standard_bc", "push_pumpkin_left", "distractors"),
@@ -34,22 +37,40 @@ def stored(tmp_path_factory):
     shutil.copy(FIXTURES / "results.db", db)  # read a copy: the fixtures stay untouched
     store = LabelStore(f"sqlite:///{db}")
     try:
-        return store.results()
+        rows = store.results()
+        return {case: store.episode(int(_row(rows, *case).id)) for case in CASES}
     finally:
         store.close()
 
 
-@pytest.mark.parametrize("model,task,scenario", CASES)
-def test_stored_trial_reproduces(stored, model, task, scenario):
-    rows = stored[(stored.model == model) & (stored.task == task) & (stored.scenario == scenario)]
-    row = rows.sort_values("seed").iloc[1]
-    ckpt = row.checkpoint if row.checkpoint == "expert" else str(FIXTURES / row.checkpoint)
-    env = make_env(task, Perturbation(**row["extras.perturbation"]), seed=int(row.seed))
-    with torch_threads(1):  # as evaluation workers run: one thread fixes the float sums' order
-        result = rollout(env, make_agent(ckpt), int(row.seed))
-    assert (result.success, result.partial, len(result.actions)) == (
-        bool(row.success), bool(row.partial), int(row.steps))
-    stored_poses = row["extras.final_poses"]
-    assert result.final_poses.keys() == stored_poses.keys()
-    for name, pose in result.final_poses.items():
-        assert np.allclose(pose, stored_poses[name], atol=0.01), name
+def _row(rows, model, task, scenario):
+    picked = rows[(rows.model == model) & (rows.task == task) & (rows.scenario == scenario)]
+    return picked.sort_values("seed").iloc[1]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_restored_states_give_the_stored_positions(stored, case):
+    src = rp.replay_source(stored[case], [FIXTURES])
+    env = make_env(src.task, Perturbation(**stored[case]["extras"]["perturbation"]),
+                   seed=src.seed)
+    try:
+        env.reset(seed=src.seed)
+        for t in (0, src.trace.num_steps // 2, src.trace.num_steps):
+            env.restore(src.trace.states[t], render=False)
+            np.testing.assert_allclose(env.ee_pos(), src.trace.ee_pos[t], atol=LAG_M)
+            for name, pos in src.trace.object_pos.items():
+                np.testing.assert_allclose(env.object_pos(name), pos[t], atol=LAG_M)
+        # at the end the objects have (nearly) come to rest: the stored final poses to 10 µm
+        for name, pos in src.trace.object_pos.items():
+            np.testing.assert_allclose(env.object_pos(name), pos[-1], atol=1e-5)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_stored_actions_driven_open_loop_stay_on_the_trace(stored, case):
+    src = rp.replay_source(stored[case], [FIXTURES])
+    _, deviation, success, partial = rp.with_states(src)
+    assert deviation < rp.REFUSE_M, f"{1e3 * deviation:.3g} mm"
+    assert (success, partial) == (bool(stored[case]["success"]), bool(stored[case]["partial"]))
+    assert src.trace.num_steps == stored[case]["steps"]

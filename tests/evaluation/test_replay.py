@@ -1,8 +1,15 @@
-"""Replays of stored episodes: fixture episodes replay onto their traces, a changed checkpoint
-is refused by name, overlays are switchable, MP4s are cached, the .rrd holds both runs."""
+"""Replays of stored episodes: fixture episodes restore their stored states exactly, the
+policy's agreement with the stored actions is shown and never refuses, states that do not fit
+the scene are refused by name, traces without states fall back to driving their actions with a
+millimetre warning, overlays are switchable, MP4s are cached, the .rrd holds both runs.
+
+Nothing here depends on one machine's rendering or rounding: a restored state is the stored
+one, and the agreement is compared only with another measured on the same machine."""
 
 from __future__ import annotations
 
+import dataclasses
+import re
 import shutil
 import warnings
 from pathlib import Path
@@ -19,6 +26,9 @@ from tap_core.store import LabelStore, read_results
 from tap_core.workspace import FIXTURES
 
 CARROT, PUMPKIN = "put_carrot_on_plate", "push_pumpkin_left"
+# A trace's positions are read after mj_step, which leaves them at the last substep's start;
+# a restored state's are its own. They differ by one substep of motion (0.3 mm at most here).
+EXACT_M = rp.WARN_M
 
 
 def first_failure(model: str, task: str, scenario: str | None = None) -> int:
@@ -29,16 +39,19 @@ def first_failure(model: str, task: str, scenario: str | None = None) -> int:
     return int(rows["id"].min())
 
 
-# fixture failures: their traces carry the actions, so replays drive them and stay on the trace
 MATCHING = (first_failure("tap_stage2", CARROT, "background"),
             first_failure("tap_stage2", PUMPKIN), first_failure("standard_bc", CARROT))
 FIRST = MATCHING[0]
-DIVERGING = first_failure("tap_stage2", CARROT, "standard")  # its trace moved (see below)
-DIVERGE_AT, DIVERGE_M = 20, 0.005
+MISFIT = first_failure("tap_stage2", CARROT, "standard")  # its states claim another model
 SIZE = 192  # small enough to keep the tests quick; the page default (384) is checked in bench
 
 
-def make_workspace(root: Path, ids=(*MATCHING, DIVERGING)) -> tuple[Path, dict[int, dict]]:
+def edit_trace(path: Path, **changes) -> None:
+    """Rewrite a stored trace with some fields replaced."""
+    save_trace(dataclasses.replace(load_trace(path), **changes), path)
+
+
+def make_workspace(root: Path, ids=(*MATCHING, MISFIT)) -> tuple[Path, dict[int, dict]]:
     """A workspace with the fixtures' store, checkpoints and the traces of `ids`."""
     root.mkdir(parents=True)
     (root / ".seeded").write_text("test\n")
@@ -52,10 +65,11 @@ def make_workspace(root: Path, ids=(*MATCHING, DIVERGING)) -> tuple[Path, dict[i
             rel = Path(ep["trace"]).with_suffix(suffix)
             (root / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(FIXTURES / rel, root / rel)
-    if DIVERGING in eps:  # what a changed physics would give: the trace and the sim part ways
-        trace = load_trace(root / eps[DIVERGING]["trace"])
-        trace.ee_pos[DIVERGE_AT:] += DIVERGE_M
-        save_trace(trace, root / eps[DIVERGING]["trace"])
+    if MISFIT in eps:  # what a trace recorded with another robot model would hold
+        path = root / eps[MISFIT]["trace"]
+        scene = load_trace(path).scene
+        edit_trace(path, scene={**scene, "nbody": scene["nbody"] + 1,
+                                "bodies": [*scene["bodies"], "extra_link"]})
     return root, eps
 
 
@@ -70,38 +84,80 @@ def replays(ws):
     return {i: rp.replay_episode(eps[i], [root], SIZE) for i in MATCHING}
 
 
-def test_fixture_episodes_replay_onto_their_traces(ws, replays) -> None:
+def test_fixture_episodes_restore_their_stored_states_exactly(ws, replays) -> None:
     root, eps = ws
     for i, replay in replays.items():
         trace = load_trace(root / eps[i]["trace"])
-        assert replay.mode == "stored actions" and replay.max_deviation < rp.TOLERANCE_M
-        np.testing.assert_allclose(replay.ee_pos, trace.ee_pos, atol=rp.TOLERANCE_M)
-        target = trace.objects("target")[0]
-        np.testing.assert_allclose(replay.objects[target].pos[:, :2],
-                                   trace.object_pos[target][:, :2], atol=0.05)
+        assert replay.mode == "restored states" and replay.max_deviation < EXACT_M
+        np.testing.assert_allclose(replay.ee_pos, trace.ee_pos, atol=EXACT_M)
+        np.testing.assert_array_equal(replay.actions, trace.actions)
         assert set(replay.frames) == {rp.POLICY_CAMERA, rp.CLOSEUP}
         for frames in replay.frames.values():
             assert frames.shape == (trace.num_steps + 1, SIZE, SIZE, 3)
-        np.testing.assert_allclose(replay.actions[:, 6], trace.gripper_cmd, atol=1e-4)
+        assert replay.observations.shape == (trace.num_steps + 1, 128, 128, 3)
+        assert replay.timings["render_s"] > 0 and replay.warnings == []
 
 
-def test_a_diverging_replay_is_refused_with_the_step(ws) -> None:
+def test_the_policys_agreement_is_information_not_a_refusal(ws, replays, tmp_path) -> None:
     root, eps = ws
-    with pytest.raises(rp.ReplayMismatch,
-                       match=rf"at step {DIVERGE_AT} the end effector is 5 mm from the stored"):
-        rp.replay_episode(eps[DIVERGING], [root], 128)
-
-
-def test_a_changed_checkpoint_raises_the_mismatch(tmp_path) -> None:
-    root, eps = make_workspace(tmp_path / "ws", ids=(FIRST,))
-    path = root / eps[FIRST]["checkpoint"]
+    today = replays[FIRST].agreement
+    assert today is not None and np.isfinite(today)
+    assert any("the policy today acts within" in n for n in replays[FIRST].notes)
+    changed, _ = make_workspace(tmp_path / "ws", ids=(FIRST,))
+    path = changed / eps[FIRST]["checkpoint"]
     policy = checkpoint.load(path)
     with torch.no_grad():
         for p in policy.parameters():
-            p.add_(0.05 * torch.randn_like(p))
+            p.add_(0.05 * torch.randn_like(p, generator=torch.Generator().manual_seed(0)))
     checkpoint.save(policy, path)
-    with pytest.raises(rp.ReplayMismatch, match="the checkpoint changed"):
-        rp.replay_episode(eps[FIRST], [root], 128)
+    rp._RECENT.clear()
+    replay = rp.replay_episode(eps[FIRST], [changed], SIZE)  # replays all the same
+    assert replay.mode == "restored states" and replay.agreement > today
+    np.testing.assert_array_equal(replay.frames[rp.POLICY_CAMERA],
+                                  replays[FIRST].frames[rp.POLICY_CAMERA])
+
+
+def test_states_that_do_not_fit_the_scene_are_refused_by_name(ws) -> None:
+    root, eps = ws
+    with pytest.raises(rp.ReplayMismatch, match=r"do not fit the scene .*nbody .*bodies differ"):
+        rp.replay_episode(eps[MISFIT], [root], 128)
+
+
+def test_a_trace_without_states_drives_its_actions_and_warns_in_millimetres(tmp_path) -> None:
+    root, eps = make_workspace(tmp_path / "ws", ids=(FIRST,))
+    path = root / eps[FIRST]["trace"]
+    old = load_trace(path)
+    edit_trace(path, states=None, scene=None)
+    rp._RECENT.clear()
+    replay = rp.replay_episode(eps[FIRST], [root], 128, segmentation=False)
+    assert replay.mode == "stored actions" and replay.agreement is None
+    np.testing.assert_array_equal(replay.actions, old.actions)
+    assert replay.max_deviation < rp.REFUSE_M
+    shifted = old.ee_pos.copy()
+    shifted[20:] += 0.004  # 4 mm: shown, with a warning that says how far and where
+    edit_trace(path, states=None, scene=None, ee_pos=shifted)
+    rp._RECENT.clear()
+    replay = rp.replay_episode(eps[FIRST], [root], 128, segmentation=False)
+    assert any(re.search(r"drifts .* is \d(\.\d)? mm off at step \d+", w)
+               for w in replay.warnings), replay.warnings
+    shifted[20:] += 0.05  # 5 cm: refused, in millimetres, at the step it happens
+    edit_trace(path, states=None, scene=None, ee_pos=shifted)
+    rp._RECENT.clear()
+    with pytest.raises(rp.ReplayMismatch, match=r"at step 20 the end effector is \d+ mm from "
+                                                r"the stored trace \(refused from 10 mm\)"):
+        rp.replay_episode(eps[FIRST], [root], 128, segmentation=False)
+
+
+def test_older_traces_get_states_by_driving_their_actions_again(ws) -> None:
+    root, eps = ws
+    src = rp.replay_source(eps[FIRST], [root])
+    src = dataclasses.replace(src, trace=dataclasses.replace(src.trace, states=None, scene=None))
+    trace, deviation, success, partial = rp.with_states(src)
+    assert trace.states.shape[0] == trace.num_steps + 1 == src.trace.num_steps + 1
+    assert trace.scene["state_size"] == trace.states.shape[1]
+    assert deviation < rp.REFUSE_M
+    assert (success, partial) == (bool(eps[FIRST]["success"]), bool(eps[FIRST]["partial"]))
+    np.testing.assert_array_equal(trace.actions, src.trace.actions)
 
 
 def test_what_cannot_be_replayed_says_why(ws, tmp_path) -> None:
@@ -109,11 +165,39 @@ def test_what_cannot_be_replayed_says_why(ws, tmp_path) -> None:
     imported = {**eps[FIRST], "source": "import", "uid": "x"}
     with pytest.raises(rp.NotReplayable, match="native resolution"):
         rp.replay_episode(imported, [root])
-    with pytest.raises(rp.NotReplayable, match="checkpoint .* is missing"):
+    with pytest.raises(rp.NotReplayable, match="trace .* is missing"):
         rp.replay_episode({**eps[FIRST], "uid": "y"}, [tmp_path])
     for bad in (100, 385, 1000, "big"):
         with pytest.raises(rp.ReplayError, match=r"even number .*\[128, 768\]"):
             rp.check_size(bad)
+
+
+def test_a_missing_checkpoint_still_replays_without_the_agreement(ws) -> None:
+    root, eps = ws
+    episode = {**eps[FIRST], "uid": "gone", "checkpoint": "checkpoints/gone.safetensors"}
+    replay = rp.replay_episode(episode, [root], 128, segmentation=False)
+    assert replay.mode == "restored states" and replay.agreement is None
+    assert any("not measured" in n and "gone" in n for n in replay.notes)
+
+
+def test_a_stored_callable_never_runs_without_the_opt_in(ws, tmp_path, monkeypatch) -> None:
+    root, eps = ws
+    marker = tmp_path / "pwned"
+    monkeypatch.delenv("TAP_ALLOW_CODE", raising=False)
+    episode = {**eps[FIRST], "uid": "evil", "checkpoint": f"callable:os:system@touch {marker}"}
+    replay = rp.replay_episode(episode, [root], 128, segmentation=False)
+    assert not marker.exists() and replay.agreement is None
+    assert any("TAP_ALLOW_CODE=1" in n for n in replay.notes)
+
+
+def test_a_stored_path_outside_the_roots_is_not_followed(ws, tmp_path) -> None:
+    root, eps = ws
+    outside = tmp_path / "elsewhere"
+    shutil.copytree(root / "checkpoints", outside)
+    for ckpt in (str(outside / Path(eps[FIRST]["checkpoint"]).name),
+                 "../" * 12 + str(outside / Path(eps[FIRST]["checkpoint"]).name)):
+        with pytest.raises(rp.NotReplayable, match="missing"):
+            rp.resolve_policy(ckpt, [root], "e")
 
 
 def test_overlays_switch_on_and_off(replays) -> None:
@@ -164,7 +248,7 @@ def test_recording_holds_both_runs_on_one_timeline(replays, tmp_path) -> None:
     assert any("step" in c.timeline_names for c in chunks if "objects" in c.entity_path)
 
 
-def test_interactive_runs_replay_from_their_stored_actions(tmp_path) -> None:
+def test_interactive_runs_replay_from_their_stored_states(tmp_path) -> None:
     from tap_core.evaluation.live import run_policies
     from tap_core.sim import Perturbation
 
@@ -180,21 +264,16 @@ def test_interactive_runs_replay_from_their_stored_actions(tmp_path) -> None:
     episode = store.episode(runs[0].episode_id)
     store.close()
     replay = rp.replay_episode(episode, [root], 128, segmentation=False)
-    assert replay.mode == "stored actions" and replay.max_deviation == 0.0
+    assert replay.mode == "restored states" and replay.max_deviation < EXACT_M
     np.testing.assert_array_equal(replay.actions, runs[0].rollout.actions)
-    policy = checkpoint.load(models["stage2"])
-    with torch.no_grad():
-        next(iter(policy.parameters())).mul_(1.5)
-    checkpoint.save(policy, models["stage2"])
-    rp._RECENT.clear()
-    with pytest.raises(rp.ReplayMismatch, match="the checkpoint changed"):
-        rp.replay_episode(episode, [root], 128, segmentation=False)
+    # the restored frames show each state itself, not its last substep's start as the rollout
+    # did (see EXACT_M), so even here today's policy is a little off the stored actions
+    assert replay.agreement is not None and replay.agreement < 0.05
 
 
-def test_rollouts_of_spec_policies_replay_from_their_stored_actions(tmp_path, monkeypatch) -> None:
+def test_rollouts_of_spec_policies_replay_from_their_stored_states(tmp_path, monkeypatch) -> None:
     """A user's callable and a Qwen2.5-VL folder: `tap evaluate` stores their rollouts, and the
-    replay resolves the spec (a folder path inside the workspace, a module name as it is),
-    re-acts with the policy on every frame and stays on the trace."""
+    replay restores their states; the callable's agreement is measured only with the opt-in."""
     from tap_core.evaluation.protocol import EvalConfig
     from tap_core.evaluation.runner import evaluate
     from tap_core.policies.tiny import write_tiny_qwen
@@ -210,11 +289,16 @@ def test_rollouts_of_spec_policies_replay_from_their_stored_actions(tmp_path, mo
     store = LabelStore(url)
     episodes = {r.model: store.episode(int(r.id)) for r in store.results().itertuples()}
     store.close()
+    monkeypatch.delenv("TAP_ALLOW_CODE", raising=False)
     for model, ep in episodes.items():
         replay = rp.replay_episode(ep, [root], 128)
-        assert replay.mode == "stored actions", model
-        assert replay.max_deviation < rp.TOLERANCE_M
+        assert replay.mode == "restored states", model
+        assert replay.max_deviation < EXACT_M
         assert replay.frames[rp.POLICY_CAMERA].shape[1:] == (128, 128, 3)
+        assert (replay.agreement is None) == (model == "user"), model
+    rp._RECENT.clear()
+    monkeypatch.setenv("TAP_ALLOW_CODE", "1")
+    assert rp.replay_episode(episodes["user"], [root], 128).agreement is not None
     assert rp.resolve_policy(user, [root], "e") == user
     assert (rp.resolve_policy("qwen_fast:models/tap-tiny?device=cpu", [tmp_path, root], "e")
             == f"qwen_fast:{folder}?device=cpu")

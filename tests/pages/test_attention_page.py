@@ -213,13 +213,20 @@ def test_a_policy_named_by_spec_is_a_column_with_sanity_checks(monkeypatch, tmp_
     from tap_core.policies.tiny import write_tiny_qwen
 
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.delenv("TAP_ALLOW_CODE", raising=False)
     root = seed_workspace(tmp_path / "ws")
-    folder = write_tiny_qwen(tmp_path / "elsewhere" / "tap-tiny")  # outside the workspace
+    outside = write_tiny_qwen(tmp_path / "elsewhere" / "tap-tiny")
+    folder = write_tiny_qwen(root / "own" / "tap-tiny").resolve()
     at = run_page(monkeypatch, root)
-    at.text_input(key="own_policy_spec").set_value("nospec").run()
-    assert any("bad policy spec" in e.value for e in at.error)
+    for typed, why in (("nospec", "is missing from"), (f"qwen_fast:{outside}", "lies outside"),
+                       (f"callable:os:system@touch {tmp_path / 'pwned'}", "TAP_ALLOW_CODE=1"),
+                       ("qwen_fast:../elsewhere/tap-tiny", "lies outside")):
+        at.text_input(key="own_policy_spec").set_value(typed).run()
+        assert [e.value for e in at.error if why in e.value], (typed, at.error)
+        assert not at.exception
+    assert not (tmp_path / "pwned").exists()
+    at.text_input(key="own_policy_spec").set_value("qwen_fast:own/tap-tiny").run()
     spec = f"qwen_fast:{folder}"
-    at.text_input(key="own_policy_spec").set_value(spec).run()
     assert f"{spec} [policy spec]" in at.selectbox(key="ckpt_bc").options
     at.selectbox(key="ckpt_bc").set_value(spec).run()
     no_errors(at)

@@ -114,14 +114,18 @@ READY = {
 
 
 def running(page) -> bool:
-    """True while Streamlit's status widget says a script run is in progress."""
+    """True while a script run is visibly in progress: an element is still marked stale from
+    the previous run (Streamlit sets data-stale="true" until the rerun redraws it), a spinner
+    or skeleton shows, or the status widget says it is running."""
     return bool(page.evaluate(
-        "() => { const w = document.querySelector('[data-testid=stStatusWidget]');"
-        " return !!w && /stop|running/i.test(w.innerText); }"))
+        "() => !!document.querySelector('[data-stale=\"true\"]')"
+        " || !!document.querySelector('[data-testid=stSpinner], [data-testid=stSkeleton]')"
+        " || (() => { const w = document.querySelector('[data-testid=stStatusWidget]');"
+        " return !!w && /stop|running/i.test(w.innerText); })()"))
 
 
 def wait_idle(page, timeout_s: float = 45.0) -> None:
-    """Until the script run has finished: the status widget stays quiet for about a second."""
+    """Until the script run has finished: nothing stale, no spinner, for about a second."""
     deadline, quiet = time.monotonic() + timeout_s, 0
     while quiet < 4:
         if time.monotonic() > deadline:

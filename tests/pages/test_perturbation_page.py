@@ -126,8 +126,15 @@ def test_a_users_own_policy_module_runs_beside_a_checkpoint(monkeypatch, tmp_pat
     """Policy B named by spec (a module of the user's): it runs from the same initial state, has
     no Grad-CAM (it names no layer), its failure is stored and replayed like any other."""
     root = workspace(tmp_path / "ws", checkpoints=True)
+    monkeypatch.delenv("TAP_ALLOW_CODE", raising=False)
     at = run_page(monkeypatch, root)
     at.selectbox(key="pt_policy_b").set_value("your own policy (a KIND:PATH spec)...").run()
+    at.text_input(key="pt_spec_b").set_value(f"callable:os:system@touch {tmp_path / 'pwned'}")
+    at.run()
+    at.button(key="pt_run").click().run()
+    assert any("TAP_ALLOW_CODE=1" in e for e in errors(at)) and not at.exception
+    assert not (tmp_path / "pwned").exists()  # refused: a typed spec runs no code by default
+    monkeypatch.setenv("TAP_ALLOW_CODE", "1")  # the server's starter opts in
     at.text_input(key="pt_spec_b").set_value("callable:nope_pkg:load").run()
     at.button(key="pt_run").click().run()
     assert any("nope_pkg" in e for e in errors(at))

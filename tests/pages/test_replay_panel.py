@@ -8,7 +8,7 @@ from pathlib import Path
 from tap_core.evaluation import replay as rp
 from tap_core.video import read_mp4
 from tap_core.workspace import FIXTURES
-from tests.evaluation.test_replay import DIVERGING, FIRST, make_workspace
+from tests.evaluation.test_replay import FIRST, MISFIT, make_workspace
 
 PAGE = str(Path(__file__).resolve().parent / "replay_panel_page.py")
 
@@ -35,6 +35,8 @@ def test_panel_replays_at_384_from_both_cameras(monkeypatch, tmp_path) -> None:
         assert read_mp4(path).shape == (eps[FIRST]["steps"] + 1, 384, 384, 3)
     assert Path(shown[rp.CLOSEUP]).name.endswith("-384-arrow-gripper-onset20.mp4")
     assert any(f"rerun replay-{FIRST}.rrd" in c.value for c in at.caption)
+    assert any("Replay from restored states." in c.value and "acts within" in c.value
+               for c in at.caption)
     at.toggle(key="rp:arrow").set_value(False).run()
     assert Path(at.session_state["rp:shown"][rp.CLOSEUP]).name.endswith(
         "-384-gripper-onset20.mp4")
@@ -43,12 +45,12 @@ def test_panel_replays_at_384_from_both_cameras(monkeypatch, tmp_path) -> None:
 
 
 def test_panel_falls_back_to_the_stored_video(monkeypatch, tmp_path) -> None:
-    root, eps = make_workspace(tmp_path / "ws", ids=(DIVERGING,))
-    video = Path(eps[DIVERGING]["video"])
+    root, eps = make_workspace(tmp_path / "ws", ids=(MISFIT,))
+    video = Path(eps[MISFIT]["video"])
     (root / video).parent.mkdir(parents=True, exist_ok=True)
     (root / video).write_bytes((FIXTURES / video).read_bytes())
-    at = _run(monkeypatch, root, DIVERGING)
+    at = _run(monkeypatch, root, MISFIT)
     assert not at.exception and not at.error
-    assert any("replay refused" in w.value and "mm from the stored trace" in w.value
+    assert any("replay refused" in w.value and "do not fit the scene" in w.value
                for w in at.warning)
     assert at.session_state["rp:shown"] == {"stored": str(root / video)}

@@ -27,10 +27,10 @@ from tap_core.policies import (
     NativePolicy,
     Policy,
     PolicyInputError,
+    PolicyRef,
     discover,
     kinds,
     load_policy,
-    parse_spec,
     register_kind,
 )
 from tap_core.policies import base as policy_base
@@ -44,12 +44,12 @@ def frames(n: int = 2, size: int = 128, seed: int = 0) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- specs
-def test_parse_spec_kind_path_and_options():
-    spec = parse_spec("qwen_fast:/models/tap-3b?fast=/models/fast&unnorm_key=bridge_orig")
+def test_a_spec_parses_into_kind_path_and_options():
+    spec = PolicyRef.parse("qwen_fast:/models/tap-3b?fast=/models/fast&unnorm_key=bridge_orig")
     assert (spec.kind, spec.path) == ("qwen_fast", "/models/tap-3b")
     assert spec.options == {"fast": "/models/fast", "unnorm_key": "bridge_orig"}
-    assert parse_spec("callable:my_pkg.mod:load@/w").path == "my_pkg.mod:load@/w"
-    assert str(parse_spec("tap:a/b?name=x")) == "tap:a/b?name=x"
+    assert PolicyRef.parse("callable:my_pkg.mod:load@/w").path == "my_pkg.mod:load@/w"
+    assert str(PolicyRef.parse("tap:a/b?name=x")) == "tap:a/b?name=x"
 
 
 @pytest.mark.parametrize("bad", ["", "runs/stage2/final.safetensors", ":path", "tap:", "tap:?x=1",
@@ -78,7 +78,7 @@ def test_missing_checkpoint_is_a_checkpoint_error(tmp_path):
 def test_root_resolves_inside_and_refuses_outside():
     policy = load_policy("tap:checkpoints/stage2", root=FIXTURES)
     assert isinstance(policy, NativePolicy) and policy.conditioning == INSTRUCTION
-    with pytest.raises(ConfigError, match="outside the workspace"):
+    with pytest.raises(ConfigError, match="or lies outside it"):
         load_policy("tap:../README.md", root=FIXTURES)
 
 

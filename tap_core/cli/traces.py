@@ -1,0 +1,82 @@
+"""`tap traces`: give a store's traces the physics state of every step (trace version 3), so
+that their replays restore and render instead of simulating again. Each older trace's stored
+actions are driven again from its seed through the evaluation's rollout, which records the new
+trace (positions and states from one run, so they agree). Where today's physics then ends the
+episode otherwise than the store holds, its policy runs it again closed loop; if that ends
+otherwise too, the old trace stays and the episode is named. How far the new positions lie
+from the old ones is reported."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Annotated
+
+import numpy as np
+import tyro
+
+from tap_core.cli._tyro import parse
+from tap_core.errors import TapError
+
+
+@dataclass
+class TracesArgs:
+    """Add the physics state of every step to a store's older traces."""
+
+    store: Annotated[str | None, tyro.conf.arg(
+        help="SQLAlchemy URL of the store (default: the workspace's results.db)")] = None
+    dry_run: bool = False  # check every trace, write none
+
+
+def run(argv: Sequence[str], prog: str) -> int:
+    """Upgrade each trace without states; print what was kept and why."""
+    from tqdm import tqdm
+
+    from tap_core.data.trace import save_trace
+    from tap_core.evaluation.replay import episode_roots, replay_source, with_states
+    from tap_core.store import LabelStore
+    from tap_core.workspace import default_db_url
+
+    args = parse(TracesArgs, argv, prog)
+    store = LabelStore(args.store or default_db_url())
+    try:
+        rows = store.results()
+        rows = rows[rows["trace"].notna() & (rows["source"] == "sim")]
+        episodes = [store.episode(int(i)) for i in rows["id"]]
+        roots = episode_roots(store)
+    finally:
+        store.close()
+    done, kept, drift, closed = 0, [], [], []
+    for ep in tqdm(episodes, desc="traces", unit="episode"):
+        try:
+            src = replay_source(ep, roots)
+            if src.trace.states is not None:
+                continue
+            stored = (bool(ep["success"]), bool(ep["partial"]))
+            trace, deviation, *outcome = with_states(src)
+            if tuple(outcome) != stored:  # today's physics parts ways: the policy, run again
+                closed.append(int(ep["id"]))
+                trace, deviation, *outcome = with_states(src, closed_loop=True)
+            if tuple(outcome) != stored:
+                raise TapError(f"driven again, and run again closed loop, it ends "
+                               f"success={outcome[0]} partial={outcome[1]}; the store holds "
+                               f"success={stored[0]} partial={stored[1]}")
+        except TapError as err:
+            kept.append(f"episode {ep['id']}: {err}")
+            continue
+        drift.append(deviation)
+        if not args.dry_run:
+            save_trace(trace, src.trace_path)
+        done += 1
+    verb = "would add" if args.dry_run else "added"
+    print(f"{verb} states to {done} traces; {len(kept)} kept as they were")
+    if drift:
+        mm = 1e3 * np.array(drift)
+        print(f"new positions against the old: median {np.median(mm):.3g} mm, "
+              f"{(mm < 1).sum()} under 1 mm, {(mm >= 10).sum()} from 1 cm, max {mm.max():.3g} mm")
+    if closed:
+        print(f"{len(closed)} ended otherwise from their stored actions and were run again "
+              f"closed loop with their policy: episodes {', '.join(map(str, closed))}")
+    for line in kept:
+        print(f"  {line}")
+    return 0

@@ -1,0 +1,193 @@
+"""`PolicyRef`: the one parser of what names a policy, and the one place its trust rule lives.
+
+A reference is one of
+- `expert`: the task's scripted expert;
+- a bare native checkpoint path (`runs/stage2/final`, `.safetensors` optional): kind `tap`;
+- a spec `KIND:PATH[?key=value&...]`: `tap:`, `qwen_fast:` (a model folder), `callable:`
+  (`module:function@argument`, a module imported by name) or a kind an installed package
+  registers through the `tap_workbench.policies` entry-point group.
+
+Trust: the person who starts the server and the installed packages are trusted; a reference
+typed into a page or read from a store or a label file is data. `callable:` imports code named
+by a string, so it is refused there unless the server was started with TAP_ALLOW_CODE=1
+(`check_trusted`), and every path is confined to the roots it is resolved against (`resolve`).
+The CLI is the starter's own hand and keeps `callable:`.
+
+This module imports no torch; `load()` does, through the kind's loader.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import os
+import re
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+from urllib.parse import parse_qsl
+
+from tap_core.errors import ConfigError
+
+EXPERT = "expert"
+NATIVE = "tap"
+CODE_KINDS = frozenset({"callable"})  # kinds whose PATH names a module to import
+ALLOW_CODE_ENV = "TAP_ALLOW_CODE"
+SUFFIX = ".safetensors"
+MAX_LENGTH = 4096  # characters in a reference
+_KIND = re.compile(r"^([A-Za-z_][\w-]+):")  # two or more characters: not a drive letter
+SPEC_HELP = ("a policy spec is KIND:PATH[?key=value&...], e.g. tap:runs/stage2/final.safetensors, "
+             "qwen_fast:/models/tap-3b, callable:my_pkg.module:load@/path/to/weights")
+
+
+def code_allowed() -> bool:
+    """Whether the server's starter opted in to code named by a string (TAP_ALLOW_CODE=1)."""
+    return os.environ.get(ALLOW_CODE_ENV) == "1"
+
+
+@dataclass(frozen=True)
+class PolicyRef:
+    """A parsed policy reference (see the module docstring)."""
+
+    kind: str  # "expert", "tap", "qwen_fast", "callable" or a registered kind
+    path: str  # the checkpoint / folder path, or the callable's target ("" for the expert)
+    options: dict[str, str] = field(default_factory=dict)
+    spec: bool = True  # written as KIND:PATH (False: a bare checkpoint path or "expert")
+
+    # ------------------------------------------------------------------------- parse
+    @classmethod
+    def parse(cls, text: Any) -> PolicyRef:
+        """The reference `text` names; ConfigError with what is allowed otherwise."""
+        if not isinstance(text, str) or not text.strip() or len(text) > MAX_LENGTH:
+            raise ConfigError(f"bad policy reference {str(text)[:80]!r}: give a checkpoint "
+                              f"path, 'expert' or {SPEC_HELP}")
+        text = text.strip()
+        if text == EXPERT:
+            return cls(EXPERT, "", {}, spec=False)
+        match = _KIND.match(text)
+        if match is None:
+            return cls(NATIVE, text, {}, spec=False)
+        rest = text[match.end():]
+        path, _, query = rest.partition("?")
+        path = path.strip()
+        if not path:
+            raise ConfigError(f"bad policy spec {text!r}: {SPEC_HELP}")
+        try:
+            options = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
+        except ValueError as err:
+            raise ConfigError(f"bad options {query!r} in policy spec {text!r}: write "
+                              f"?key=value&key=value; {SPEC_HELP}") from err
+        return cls(match.group(1), path, options, spec=True)
+
+    @classmethod
+    def untrusted(cls, text: Any, roots: Any) -> PolicyRef:
+        """A reference typed into a page or read from a file: parsed, refused when it names
+        code without the opt-in, and its path confined to `roots` (ConfigError otherwise)."""
+        return cls.parse(text).check_trusted().resolve(roots)
+
+    @staticmethod
+    def is_spec(text: Any) -> bool:
+        """Whether `text` is written as `KIND:PATH` (any kind), not a bare path or the expert."""
+        return isinstance(text, str) and _KIND.match(text.strip()) is not None
+
+    def __str__(self) -> str:
+        if self.kind == EXPERT:
+            return EXPERT
+        if not self.spec:
+            return self.path
+        opts = "&".join(f"{k}={v}" for k, v in self.options.items())
+        return f"{self.kind}:{self.path}" + (f"?{opts}" if opts else "")
+
+    # ------------------------------------------------------------------------- what it is
+    @property
+    def is_expert(self) -> bool:
+        return self.kind == EXPERT
+
+    @property
+    def is_code(self) -> bool:
+        """Whether loading it imports a module named by the reference."""
+        return self.kind in CODE_KINDS
+
+    @property
+    def native_file(self) -> Path | None:
+        """The safetensors file of a native checkpoint (None for other kinds)."""
+        return Path(self.path).with_suffix(SUFFIX) if self.kind == NATIVE else None
+
+    @property
+    def target(self) -> str:
+        """The name a model is called by default: the file or folder, or the factory."""
+        if self.is_code:
+            return self.path.partition("@")[0].rpartition(":")[2]
+        return self.path
+
+    # ------------------------------------------------------------------------- trust
+    def check_trusted(self, allow_code: bool | None = None) -> PolicyRef:
+        """Itself, or ConfigError when it names code and code is not allowed (by default:
+        unless the server was started with TAP_ALLOW_CODE=1)."""
+        allowed = code_allowed() if allow_code is None else allow_code
+        if self.is_code and not allowed:
+            raise ConfigError(f"{self} names Python code to import ({self.kind}:); the workbench "
+                              f"runs such a policy only when its server was started with "
+                              f"{ALLOW_CODE_ENV}=1 (the command line takes it as it is)")
+        return self
+
+    def resolve(self, roots: Any) -> PolicyRef:
+        """The reference with its path found inside the first of `roots` that holds it, as an
+        absolute path; a path leaving its root (absolute elsewhere, `..`, a symlink out) is not
+        found there. Code and the expert have no path to resolve. ConfigError when missing."""
+        if self.is_expert or self.is_code:
+            return self
+        roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
+        tries = [self.path, str(Path(self.path).with_suffix(SUFFIX))] \
+            if self.kind == NATIVE else [self.path]
+        for root in roots:
+            top = Path(root).resolve()
+            for rel in tries:
+                rel_path = Path(rel)
+                found = (rel_path if rel_path.is_absolute() else top / rel_path).resolve()
+                if not found.is_relative_to(top):
+                    continue
+                if found.is_file() or (self.kind != NATIVE and found.is_dir()):
+                    return replace(self, path=str(found))
+        raise ConfigError(f"the policy {self} is missing from "
+                          f"{', '.join(map(str, roots)) or '(no folder)'}, or lies outside it")
+
+    # ------------------------------------------------------------------------- files
+    def files(self) -> list[Path]:
+        """The files its outcome depends on (a native checkpoint, or a model folder's files)."""
+        if self.is_expert or self.is_code:
+            return []
+        p = self.native_file or Path(self.path)
+        if p.is_file():
+            return [p]
+        return sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else []
+
+    def stamp(self) -> float:
+        """When what it names last changed (0 for the expert and code): a cache key."""
+        if not self.spec and self.kind == NATIVE:
+            return self.native_file.stat().st_mtime
+        return max((f.stat().st_mtime for f in self.files()), default=0.0)
+
+    def fingerprint(self) -> str:
+        """A hash of what determines its outcome: the weights of a native checkpoint; names,
+        sizes and times of a folder's files (not gigabytes of weights); the spec for code."""
+        if self.is_expert:
+            return EXPERT
+        if not self.spec:
+            with open(self.native_file, "rb") as f:
+                return hashlib.sha256(f.read()).hexdigest()[:16]
+        files = self.files()
+        if self.kind == NATIVE and files:
+            return hashlib.sha256(files[0].read_bytes()).hexdigest()[:16]
+        stamp = [(str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files]
+        return hashlib.sha256(repr((str(self), stamp)).encode()).hexdigest()[:16]
+
+    # ------------------------------------------------------------------------- load
+    def load(self, *, root: str | Path | None = None):
+        """The Policy it names (imports torch and the kind's loader). With `root`, its path
+        must lie inside that folder."""
+        if self.is_expert:
+            raise ConfigError("the scripted expert is not a Policy; evaluate it by name")
+        ref = self.resolve([root]) if root is not None else self
+        # the registry and the loaders import torch: resolved at call time, not on import
+        return importlib.import_module("tap_core.policies.base").load_ref(ref)

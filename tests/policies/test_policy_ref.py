@@ -1,0 +1,89 @@
+"""`PolicyRef`: every way a policy is named parses into one shape, prints back as written, and
+the trust rule holds: code only with the opt-in, paths only inside their roots."""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+
+import pytest
+
+from tap_core.errors import ConfigError
+from tap_core.policies.spec import ALLOW_CODE_ENV, EXPERT, PolicyRef
+
+
+@pytest.mark.parametrize("text,kind,path,options,spec", [
+    ("expert", "expert", "", {}, False),
+    ("runs/stage2/final", "tap", "runs/stage2/final", {}, False),
+    ("C:/runs/final.safetensors", "tap", "C:/runs/final.safetensors", {}, False),  # a drive
+    ("tap:a/b?name=x", "tap", "a/b", {"name": "x"}, True),
+    ("qwen_fast:/m/tap?fast=/m/f&device=cpu", "qwen_fast", "/m/tap",
+     {"fast": "/m/f", "device": "cpu"}, True),
+    ("callable:pkg.mod:load@/w", "callable", "pkg.mod:load@/w", {}, True),
+    ("my-kind:x", "my-kind", "x", {}, True),
+])
+def test_every_reference_parses_and_prints_back(text, kind, path, options, spec):
+    ref = PolicyRef.parse(text)
+    assert (ref.kind, ref.path, ref.options, ref.spec) == (kind, path, options, spec)
+    assert str(ref) == text and PolicyRef.parse(str(ref)) == ref
+    assert PolicyRef.is_spec(text) == spec
+
+
+@pytest.mark.parametrize("bad", ["", "   ", None, 3, "tap:", "tap:?x=1", "tap:a?novalue",
+                                 "x" * 5000])
+def test_a_bad_reference_is_a_named_error(bad):
+    with pytest.raises(ConfigError, match="policy"):
+        PolicyRef.parse(bad)
+
+
+def test_the_default_name_and_the_native_file():
+    assert PolicyRef.parse("callable:pkg.mod:load@/w").target == "load"
+    assert str(PolicyRef.parse("tap:runs/x").native_file) == "runs/x.safetensors"
+    assert PolicyRef.parse("qwen_fast:/m").native_file is None
+    assert PolicyRef.parse(EXPERT).is_expert and PolicyRef.parse(EXPERT).fingerprint() == EXPERT
+
+
+def test_code_needs_the_servers_opt_in(monkeypatch, tmp_path):
+    ref = PolicyRef.parse(f"callable:os:system@touch {tmp_path / 'pwned'}")
+    monkeypatch.delenv(ALLOW_CODE_ENV, raising=False)
+    with pytest.raises(ConfigError, match=f"{ALLOW_CODE_ENV}=1"):
+        ref.check_trusted()
+    with pytest.raises(ConfigError, match=f"{ALLOW_CODE_ENV}=1"):
+        PolicyRef.untrusted(str(ref), [tmp_path])
+    assert not (tmp_path / "pwned").exists() and "os" in sys.modules  # refused before import
+    assert ref.check_trusted(allow_code=True) is ref
+    monkeypatch.setenv(ALLOW_CODE_ENV, "1")
+    assert PolicyRef.untrusted(str(ref), [tmp_path]) == ref  # a module name is not resolved
+
+
+def test_paths_resolve_only_inside_their_roots(tmp_path):
+    root, outside = tmp_path / "ws", tmp_path / "elsewhere"
+    (root / "checkpoints").mkdir(parents=True)
+    outside.mkdir()
+    (root / "checkpoints" / "a.safetensors").write_bytes(b"weights")
+    (outside / "b.safetensors").write_bytes(b"secret")
+    (root / "checkpoints" / "link.safetensors").symlink_to(outside / "b.safetensors")
+    (root / "models" / "vla").mkdir(parents=True)
+    inside = PolicyRef.parse("checkpoints/a").resolve([root])
+    assert inside.path == str(root / "checkpoints" / "a.safetensors")
+    assert PolicyRef.parse("tap:checkpoints/a").resolve([root]).path == inside.path
+    assert PolicyRef.parse("qwen_fast:models/vla").resolve([root]).path == str(root / "models/vla")
+    for escape in (str(outside / "b.safetensors"), "../elsewhere/b", "checkpoints/link",
+                   "tap:../elsewhere/b.safetensors", "qwen_fast:..", "checkpoints/none"):
+        with pytest.raises(ConfigError, match="missing from .* or lies outside it"):
+            PolicyRef.parse(escape).resolve([root])
+
+
+def test_the_fingerprint_hashes_what_decides_the_outcome(tmp_path):
+    weights = tmp_path / "a.safetensors"
+    weights.write_bytes(b"weights")
+    digest = hashlib.sha256(b"weights").hexdigest()[:16]
+    assert PolicyRef.parse(str(tmp_path / "a")).fingerprint() == digest
+    assert PolicyRef.parse(f"tap:{tmp_path / 'a'}").fingerprint() == digest
+    folder = tmp_path / "vla"
+    folder.mkdir()
+    (folder / "config.json").write_text("{}")
+    ref = PolicyRef.parse(f"qwen_fast:{folder}")
+    before = ref.fingerprint()
+    (folder / "extra.bin").write_bytes(b"x")
+    assert ref.fingerprint() != before and ref.files()[-1].name == "extra.bin"
