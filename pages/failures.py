@@ -15,7 +15,7 @@ from tap_core.errors import TapError
 from tap_core.failures import agreement as ag
 from tap_core.failures import exchange as labels_io
 from tap_core.failures import queue as labelling
-from tap_core.store import LabelStore
+from tap_core.store import NOTE_MAX, LabelStore
 from tap_core.taxonomy import CHOICES, PAPER_SHARES, describe
 from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
 from workbench.replay_panel import replay_panel
@@ -96,6 +96,11 @@ def sidebar_filters(store: LabelStore) -> labelling.QueueFilter:
     )
 
 
+def mark_onset(ep_id: int) -> None:
+    """Moving the frame slider marks its frame as the onset (the box can be unticked)."""
+    st.session_state[f"onset:{ep_id}"] = True
+
+
 def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
     """Save the selected choice and move on (button callback)."""
     name = st.session_state.annotator.strip()
@@ -170,7 +175,8 @@ def show_media(store: LabelStore, ep: dict) -> int | None:
     frame = None
     with left:
         if n:
-            frame = st.slider("Frame (marks the failure onset)", 0, n - 1, key=f"frame:{ep['id']}")
+            frame = st.slider("Frame (marks the failure onset)", 0, n - 1, key=f"frame:{ep['id']}",
+                              on_change=mark_onset, args=(ep["id"],))
     with right:
         if trace:
             st.image(cached_trace_png(str(trace_path), trace_path.stat().st_mtime, frame or 0))
@@ -238,12 +244,14 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None) -> None:
     if current:
         current_labels(current)
     key = f"choice:{ep_id}"
-    if key not in st.session_state:
-        st.session_state[key] = labelling.preselect(current, name, sugg)
+    if key not in st.session_state:  # the person's own label only: never the suggestion
+        st.session_state[key] = labelling.preselect(current, name)
     st.caption("Keys: 1-9, 0 and U pick a label, S saves and moves on, Z undoes the last save.")
     choice_buttons(key)
-    st.checkbox("Record the slider's frame as the onset", value=True, key=f"onset:{ep_id}")
-    st.text_input("Note", key=f"note:{ep_id}")
+    st.session_state.setdefault(f"onset:{ep_id}", False)
+    st.checkbox("Record the slider's frame as the onset (ticked when you move the slider)",
+                key=f"onset:{ep_id}")
+    st.text_input("Note", key=f"note:{ep_id}", max_chars=NOTE_MAX)
     st.radio(
         "Confidence",
         [1.0, 0.5],

@@ -18,7 +18,7 @@ from typing import Any, NamedTuple
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from tap_core.errors import CheckpointError
+from tap_core.errors import CheckpointError, ConfigError
 from tap_core.model import Stage, TapConfig, TapPolicy, Vocabulary
 
 FORMAT = "tap-checkpoint"
@@ -89,11 +89,13 @@ def load(path: str | os.PathLike, config: TapConfig | None = None,
     """Load a policy. With `config`, refuse a checkpoint whose config differs."""
     meta = read_sidecar(path)
     weights, _ = paths(path)
+    if not isinstance(meta.get("config"), dict):
+        raise CheckpointError(f"{weights}: the sidecar's config must be an object")
     config_fields = dict(meta["config"])
     config_fields.setdefault("film", False)  # saved before FiLM existed: a model without it
     try:
         cfg = TapConfig(**config_fields)
-    except TypeError as err:
+    except (TypeError, ConfigError) as err:
         raise CheckpointError(f"{weights}: config in the sidecar is not a TapConfig: {err}") from err
     if config is not None and config != cfg:
         diff = {k: (v, getattr(config, k)) for k, v in dataclasses.asdict(cfg).items()

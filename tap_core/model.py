@@ -15,6 +15,7 @@ and the head are shared.
 
 from __future__ import annotations
 
+import numbers
 import re
 from dataclasses import dataclass
 from enum import Enum
@@ -44,6 +45,15 @@ class Stage(str, Enum):
 SEGMENTS = ("observation", "goal_frame", "goal_instruction", "readout")
 
 
+CONFIG_BOUNDS = {  # what a sidecar's architecture may ask for (each field, inclusive)
+    "image_size": (16, 1024), "encoder_channels": (1, 4096), "feature_channels": (1, 4096),
+    "token_grid": (1, 64), "d_model": (1, 4096), "n_layers": (1, 64), "n_heads": (1, 64),
+    "mlp_ratio": (1, 16), "head_hidden": (1, 16384), "vocab_size": (3, 1_000_000),
+    "max_words": (1, 512),
+}
+MAX_PARAMETERS = 500_000_000  # about 2 GB of float32 weights
+
+
 @dataclass
 class TapConfig:
     """Architecture of the compact TAP policy."""
@@ -65,12 +75,25 @@ class TapConfig:
     # the instruction can pick which object the visual features follow
 
     def __post_init__(self) -> None:
+        if not isinstance(self.encoder_channels, (list, tuple)) or not \
+                1 <= len(self.encoder_channels) <= 6:
+            raise ConfigError(f"TapConfig.encoder_channels must be 1 to 6 widths, got "
+                              f"{self.encoder_channels!r:.80}")
+        for name, (low, high) in CONFIG_BOUNDS.items():
+            values = self.encoder_channels if name == "encoder_channels" else [getattr(self, name)]
+            for v in values:
+                if isinstance(v, bool) or not isinstance(v, numbers.Integral) or \
+                        not low <= v <= high:
+                    raise ConfigError(f"TapConfig.{name} must be a whole number in [{low}, "
+                                      f"{high}], got {v!r:.40}")
         self.encoder_channels = tuple(int(c) for c in self.encoder_channels)
-        positive = ("image_size", "feature_channels", "token_grid", "d_model", "n_layers",
-                    "n_heads", "mlp_ratio", "head_hidden", "max_words")
-        for name in positive:
-            if int(getattr(self, name)) < 1:
-                raise ConfigError(f"TapConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if isinstance(self.dropout, bool) or not isinstance(self.dropout, numbers.Real):
+            raise ConfigError(f"TapConfig.dropout must be a number, got {self.dropout!r:.40}")
+        if not isinstance(self.film, bool):
+            raise ConfigError(f"TapConfig.film must be true or false, got {self.film!r:.40}")
+        for name in CONFIG_BOUNDS:
+            if name != "encoder_channels":
+                setattr(self, name, int(getattr(self, name)))
         if not self.encoder_channels or min(self.encoder_channels) < 1:
             raise ConfigError(f"TapConfig.encoder_channels must be positive, got "
                               f"{self.encoder_channels}")
@@ -92,6 +115,19 @@ class TapConfig:
                 f"2^{len(self.encoder_channels) + 1}) must be a multiple of token_grid "
                 f"{self.token_grid}"
             )
+        if self.approx_parameters() > MAX_PARAMETERS:
+            raise ConfigError(f"TapConfig implies about {self.approx_parameters():,} parameters; "
+                              f"the workbench builds at most {MAX_PARAMETERS:,}")
+
+    def approx_parameters(self) -> int:
+        """The parameter count this config implies, roughly (weights of the large layers),
+        computed before anything is allocated."""
+        chans = [3, *self.encoder_channels, self.feature_channels]
+        conv = sum(a * b * 9 for a, b in zip(chans, chans[1:], strict=False))
+        d = self.d_model
+        blocks = self.n_layers * (4 * d * d + 2 * self.mlp_ratio * d * d)
+        return int(conv + blocks + self.vocab_size * d + self.feature_channels * d * 4
+                   + d * self.head_hidden + self.head_hidden * 7)
 
     @property
     def feature_grid(self) -> int:

@@ -33,6 +33,7 @@ from tap_core.errors import LabelStoreError
 SCHEMA_VERSION = 2  # 2: episodes.split (the evaluation's seed split; NULL = unsplit)
 SPLIT_NAMES = ("val", "test")  # tap_core.evaluation.protocol.SPLITS holds their seed ranges
 SOURCES = ("sim", "import")
+NOTE_MAX = 10_000  # characters in a label's note (the CSV reader's limit covers it)
 ROLES = ("annotator", "adjudicator")
 RESERVED_NAMES = ("adjudicated", "suggestion")
 
@@ -434,6 +435,9 @@ class LabelStore:
             raise LabelStoreError(f"confidence {confidence} must lie in [0, 1]")
         if onset_frame is not None and int(onset_frame) < 0:
             raise LabelStoreError(f"onset_frame {onset_frame} must be >= 0")
+        if len(note or "") > NOTE_MAX:
+            raise LabelStoreError(f"the note has {len(note)} characters; a note holds at most "
+                                  f"{NOTE_MAX}")
         row = dict(
             uid=uid or str(uuid.uuid4()),
             episode_id=int(episode_id),

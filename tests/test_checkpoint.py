@@ -120,3 +120,18 @@ def test_a_checkpoint_saved_before_film_existed_loads_as_a_model_without_film(tm
     obs = torch.rand(1, 3, 128, 128)
     ids = loaded.encode_instruction(["put the carrot"])
     assert torch.equal(loaded(obs, instruction_ids=ids), old.eval()(obs, instruction_ids=ids))
+
+
+@pytest.mark.parametrize("change", [
+    {"image_size": 100_000}, {"d_model": 8192}, {"n_layers": "2"}, {"film": "yes"},
+    {"encoder_channels": [32] * 50}, {"dropout": True}, {"vocab_size": 10**9},
+    {"d_model": 4096, "n_heads": 64, "n_layers": 64},  # fits each bound, not the memory limit
+])
+def test_a_sidecar_asking_for_an_absurd_model_is_refused_before_allocating(saved, change):
+    _, path = saved
+    meta_path = path.with_suffix(".json")
+    meta = json.loads(meta_path.read_text())
+    meta["config"].update(change)
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="is not a TapConfig: TapConfig"):
+        checkpoint.load(path)

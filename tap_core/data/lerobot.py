@@ -38,7 +38,9 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
+import string
 import uuid
 from collections.abc import Iterable, Mapping
 from fractions import Fraction
@@ -47,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from tap_core.data.episode import SOURCES, Episode, write_episode
+from tap_core.data.episode import EPISODES_DIR, SOURCES, Episode, write_episode
 from tap_core.errors import ConfigError, DataError
 
 CODEBASE_VERSION = "v3.0"
@@ -58,6 +60,8 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 INFO_PATH = "meta/info.json"
+FPS_RANGE = (0.1, 1000.0)  # what an imported dataset's fps may be
+TEMPLATE_FIELDS = ("chunk_index", "file_index", "episode_index", "episode_chunk", "video_key")
 STATS_PATH = "meta/stats.json"
 TASKS_PATH = "meta/tasks.parquet"
 DEFAULT_CAMERA_KEY = "observation.images.image"
@@ -482,14 +486,18 @@ def _write_by_episode(pq, table, path: Path) -> None:
 # ----- reading ---------------------------------------------------------------------------------
 def _load_info(root: Path) -> dict[str, Any]:
     path = root / INFO_PATH
+    if path.is_symlink():
+        raise DataError(f"{path} is a symbolic link; a dataset's info.json must be its own")
     if not root.is_dir():
         raise DataError(f"LeRobot dataset folder {root} does not exist")
     if not path.is_file():
         raise DataError(f"{path} is missing: {root} is not a LeRobot dataset")
     try:
         info = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as err:
         raise DataError(f"{path} is not valid JSON: {err}") from err
+    if not isinstance(info, dict):
+        raise DataError(f"{path} must hold a JSON object")
     version = info.get("codebase_version")
     if version != CODEBASE_VERSION:
         raise DataError(f"{path}: codebase_version {version!r} is not supported; only "
@@ -500,9 +508,53 @@ def _load_info(root: Path) -> dict[str, Any]:
             raise DataError(f"{path} lacks {key!r}")
     if not isinstance(info["features"], dict):
         raise DataError(f"{path}: 'features' must be a mapping")
-    if not (isinstance(info["fps"], (int, float)) and info["fps"] > 0):
-        raise DataError(f"{path}: fps {info['fps']!r} must be a positive number")
+    fps = info["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or \
+            not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
+        raise DataError(f"{path}: fps {fps!r} must be a number in [{FPS_RANGE[0]:g}, "
+                        f"{FPS_RANGE[1]:g}]")
+    for key in ("data_path", "video_path"):
+        if key in info and info[key] is not None:
+            _check_template(info[key], key, path)
     return info
+
+
+def _check_template(template: Any, key: str, where: Path) -> None:
+    """A path template of info.json may name only the fields the v3.0 format defines, with an
+    integer format at most ({chunk_index:03d}); attribute or index access is refused."""
+    if not isinstance(template, str) or not template or len(template) > 512:
+        raise DataError(f"{where}: {key} must be a path template string, got {template!r:.80}")
+    try:
+        parts = list(string.Formatter().parse(template))
+    except ValueError as err:
+        raise DataError(f"{where}: {key} {template!r} is not a path template: {err}") from err
+    for _, field, spec, conversion in parts:
+        if field is None:
+            continue
+        if field not in TEMPLATE_FIELDS or conversion or not re.fullmatch(r"(0?\d{0,2}d)?",
+                                                                           spec or ""):
+            raise DataError(f"{where}: {key} {template!r} may only use "
+                            f"{', '.join('{' + f + '}' for f in TEMPLATE_FIELDS)} (with an "
+                            f"integer format such as :03d); {{{field}}} is not one of them")
+
+
+def _inside(root: Path, template: str, **fields: Any) -> Path:
+    """The dataset file a checked template names, confined to `root`: no absolute path, no
+    `..`, no symlink leading out. Which outside paths exist is never told."""
+    rel = Path(template.format(**{k: (v if k == "video_key" else int(v))
+                                  for k, v in fields.items()}))
+    if rel.is_absolute() or ".." in rel.parts:
+        raise DataError(f"{root / INFO_PATH}: a path template names {str(rel)[:120]!r}, which "
+                        "lies outside the dataset folder; refused")
+    return _confined(root, root / rel)
+
+
+def _confined(root: Path, path: Path) -> Path:
+    """`path` resolved, if it stays inside the dataset `root` (a symlink may not lead out)."""
+    full = path.resolve()
+    if not full.is_relative_to(root.resolve()):
+        raise DataError(f"{path} leads outside the dataset folder {root}; refused")
+    return full
 
 
 def _read_parquet(path: Path):
@@ -516,7 +568,8 @@ def _read_parquet(path: Path):
 
 
 def _episodes_table(root: Path):
-    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    files = [_confined(root, f)
+             for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))]
     if not files:
         raise DataError(f"{root / 'meta' / 'episodes'} holds no "
                         "chunk-XXX/file-XXX.parquet: the episode index is missing")
@@ -545,7 +598,7 @@ def read_lerobot_info(path: str | os.PathLike) -> dict[str, Any]:
     feats = info["features"]
     cameras = _camera_keys(feats)
     tasks: list[str] = []
-    tasks_path = root / TASKS_PATH
+    tasks_path = _confined(root, root / TASKS_PATH)
     if tasks_path.is_file():
         table = _read_parquet(tasks_path)
         col = "task" if "task" in table.column_names else (
@@ -737,7 +790,7 @@ def import_lerobot(
 
     # tasks
     task_of: dict[int, str] = {}
-    tasks_path = root / TASKS_PATH
+    tasks_path = _confined(root, root / TASKS_PATH)
     if int(info.get("total_tasks", 1)) > 0 or tasks_path.exists():
         t = _read_parquet(tasks_path)
         col = next((c for c in ("task", "__index_level_0__") if c in t.column_names), None)
@@ -762,20 +815,39 @@ def import_lerobot(
     extra_cols = [c for c in ep_cols if c not in standard and not c.startswith(("stats/", "videos/"))
                   and not c.startswith("tap.")]
 
+    indices = [int(r["episode_index"]) for r in rows]
+    dupes = sorted({i for i in indices if indices.count(i) > 1}) if len(set(indices)) < len(
+        indices) else []
+    if dupes:
+        raise DataError(f"{root / 'meta' / 'episodes'} lists episodes {dupes[:10]} more than "
+                        "once; nothing was imported")
+    names = [f"{name_prefix}-{i:06d}" for i in indices]
+    taken = [n for n in names if (Path(out_root) / EPISODES_DIR / n).exists()]
+    if taken:
+        raise DataError(f"episodes {taken[:5]} already exist under {Path(out_root) / EPISODES_DIR}"
+                        "; nothing was imported (remove them or use another name prefix)")
+    # One episode in memory at a time, written to a staging folder that is renamed into place
+    # only when every episode converted: a failed import leaves nothing behind.
+    staging = Path(out_root) / f".import-{uuid.uuid4().hex[:8]}"
     data_cache: dict[Path, Any] = {}
     reader = _VideoReader(size)
-    built: list[tuple[str, Episode]] = []
     try:
         for row in rows:
-            built.append(_import_episode(root, info, row, camera_key, cam, cam_hw, state_dim,
-                                         task_of, data_cache, reader, tol, size, source,
-                                         extra_cols, name_prefix, pa))
+            name, ep = _import_episode(root, info, row, camera_key, cam, cam_hw, state_dim,
+                                       task_of, data_cache, reader, tol, size, source,
+                                       extra_cols, name_prefix, pa)
+            write_episode(staging, ep, name=name)
+            del ep
+        final = Path(out_root) / EPISODES_DIR
+        final.mkdir(parents=True, exist_ok=True)
+        out = []
+        for name in names:
+            os.rename(staging / EPISODES_DIR / name, final / name)
+            out.append(final / name)
+        return out
     finally:
         reader.close()
-    out = []
-    for name, ep in built:
-        out.append(write_episode(out_root, ep, name=name))
-    return out
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def _import_episode(root, info, row, camera_key, cam, cam_hw, state_dim, task_of, data_cache,
@@ -785,8 +857,8 @@ def _import_episode(root, info, row, camera_key, cam, cam_hw, state_dim, task_of
     ei = int(row["episode_index"])
     chunk = int(row.get("data/chunk_index") or 0)
     file = int(row.get("data/file_index") or 0)
-    dpath = root / info["data_path"].format(chunk_index=chunk, file_index=file, episode_index=ei,
-                                            episode_chunk=chunk)
+    dpath = _inside(root, info["data_path"], chunk_index=chunk, file_index=file,
+                    episode_index=ei, episode_chunk=chunk)
     if dpath not in data_cache:
         data_cache.clear()  # one data file in memory at a time (episodes are sorted)
         data_cache[dpath] = _read_parquet(dpath)
@@ -830,8 +902,8 @@ def _import_episode(root, info, row, camera_key, cam, cam_hw, state_dim, task_of
         vtemplate = info.get("video_path")
         if not vtemplate:
             raise DataError(f"{root / INFO_PATH} has a video feature but no video_path")
-        vpath = root / vtemplate.format(video_key=camera_key, chunk_index=int(vchunk),
-                                        file_index=int(vfile), episode_index=ei)
+        vpath = _inside(root, vtemplate, video_key=camera_key, chunk_index=vchunk,
+                        file_index=vfile, episode_index=ei)
         to_ts = row.get(f"videos/{camera_key}/to_timestamp")
         if to_ts is not None and float(from_ts) + float(ts[-1]) > float(to_ts) + tol:
             raise DataError(f"{root / 'meta' / 'episodes'}: episode {ei}'s frames run to "

@@ -101,6 +101,25 @@ def export_json(store: LabelStore) -> str:
     return json.dumps(doc, indent=1)
 
 
+# Cells a spreadsheet would run as a formula (OWASP's CSV injection list) get a leading quote,
+# and so does a cell that starts with a quote, so reading them back is lossless.
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def neutralise(value: Any) -> Any:
+    """A text cell made safe for a spreadsheet (numbers are left as they are)."""
+    if isinstance(value, str) and value.startswith((*FORMULA_STARTS, "'")):
+        return "'" + value
+    return value
+
+
+def restore_cell(value: Any) -> Any:
+    """The text `neutralise` was given."""
+    if isinstance(value, str) and value[:1] == "'" and value[1:2] in (*FORMULA_STARTS, "'"):
+        return value[1:]
+    return value
+
+
 def export_csv(store: LabelStore) -> str:
     """One row per episode: its fields, `<annotator>.<field>` columns with each annotator's
     latest label, and `adjudicated.<field>` columns (plus adjudicated.by)."""
@@ -111,8 +130,8 @@ def export_csv(store: LabelStore) -> str:
     header += [f"{a}.{f}" for a in annotators for f in LABEL_FIELDS_CSV]
     header += [f"adjudicated.{f}" for f in LABEL_FIELDS_CSV] + ["adjudicated.by"]
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=header)
-    writer.writeheader()
+    writer = csv.writer(buf)
+    writer.writerow([neutralise(h) for h in header])
     for r in records:
         row = {k: r[k] for k in EPISODE_EXPORT if k not in ("suggestion", "extras")}
         sugg = r["suggestion"] or {}
@@ -124,7 +143,7 @@ def export_csv(store: LabelStore) -> str:
         if r["adjudicated"]:
             row.update({f"adjudicated.{f}": r["adjudicated"][f] for f in LABEL_FIELDS_CSV})
             row["adjudicated.by"] = r["adjudicated"]["annotator"]
-        writer.writerow(row)
+        writer.writerow([neutralise(row.get(h)) for h in header])
     return buf.getvalue()
 
 
@@ -209,7 +228,9 @@ def _records_from_csv(text: str, name: str) -> list[dict[str, Any]]:
         if not reader.fieldnames or "uid" not in reader.fieldnames:
             raise LabelStoreError(f"{name}: CSV has no 'uid' column; is it a `tap labels export` "
                                   "CSV?")
-        return [_csv_record(row, i, name) for i, row in enumerate(reader, start=2)]
+        reader.fieldnames = [restore_cell(f) for f in reader.fieldnames]
+        return [_csv_record({k: restore_cell(v) for k, v in row.items()}, i, name)
+                for i, row in enumerate(reader, start=2)]
     except csv.Error as err:
         raise LabelStoreError(f"{name}, line {reader.line_num}: not a readable CSV ({err})"
                               ) from err

@@ -64,16 +64,14 @@ def failure_queue(store: LabelStore, flt: QueueFilter | None = None) -> pd.DataF
     return eps[cols].reset_index(drop=True)
 
 
-def preselect(current: list[Label], annotator: str, suggestion: dict | None) -> int | None:
-    """Index into CHOICES to pre-select: the annotator's own current label, else the
-    automatic suggestion, else nothing."""
+def preselect(current: list[Label], annotator: str) -> int | None:
+    """Index into CHOICES to pre-select: the annotator's own current label, else nothing. A
+    machine's suggestion is shown beside the choices, never pre-selected: a label a person
+    saves is the person's."""
     mine = [lab for lab in current if lab.annotator == annotator and lab.role == "annotator"]
-    if mine:
-        pair = (mine[-1].category, mine[-1].subtype)
-    elif suggestion:
-        pair = (suggestion.get("category"), suggestion.get("subtype"))
-    else:
+    if not mine:
         return None
+    pair = (mine[-1].category, mine[-1].subtype)
     return next((i for i, c in enumerate(CHOICES) if (c.category, c.subtype) == pair), None)
 
 

@@ -117,7 +117,7 @@ def test_round_trip(exported, sim_episodes, tmp_path):
     assert "success" not in play.meta and play.source == "play" and play.instruction == ""
     small = import_lerobot(exported, tmp_path / "small", image_size=32, episodes=[2])
     assert read_episode(small[0]).frames.shape == (5, 32, 32, 3)
-    with pytest.raises(DataError, match="already exists"):
+    with pytest.raises(DataError, match="already exist"):
         import_lerobot(exported, tmp_path / "imported")
 
 
@@ -248,3 +248,66 @@ def test_bench_import(tmp_path):
 
     fps = bench_import(tmp_path, episodes=2, steps=10, size=64)
     assert fps > 0
+
+
+def test_info_json_cannot_reach_outside_the_dataset(exported, tmp_path):
+    """Absolute paths, `..`, symlinks leading out and format-string attribute access in the
+    path templates are refused by name, before any outside file is opened or its existence
+    told; fps must be a number in [0.1, 1000]."""
+    out = tmp_path / "out"
+    secret = tmp_path / "secret" / "file-000.parquet"
+    secret.parent.mkdir()
+    shutil.copy2(exported / "data/chunk-000/file-000.parquet", secret)
+    cases = {
+        "absolute": {"data_path": str(secret)},
+        "dotdot": {"data_path": "../secret/file-{file_index:03d}.parquet"},
+        "absvideo": {"video_path": "/etc/{chunk_index}"},
+    }
+    for name, change in cases.items():
+        root = _broken(exported, tmp_path, name)
+        _edit_info(root, **change)
+        with pytest.raises(DataError, match="outside the dataset folder"):
+            import_lerobot(root, out)
+    root = _broken(exported, tmp_path, "symlink")
+    data = root / "data/chunk-000/file-000.parquet"
+    data.unlink()
+    data.symlink_to(secret)
+    with pytest.raises(DataError, match="leads outside the dataset folder"):
+        import_lerobot(root, out)
+    for template in ("{episode_index.__class__.__mro__}", "{chunk_index[0]}", "{home}",
+                     "{chunk_index!r}", "{video_key:>999999}"):
+        root = _broken(exported, tmp_path, f"fmt{abs(hash(template))}")
+        _edit_info(root, video_path=template)
+        with pytest.raises(DataError, match="may only use"):
+            import_lerobot(root, out)
+    for fps in (1e-300, True, 1e6, "5", None):
+        root = _broken(exported, tmp_path, f"fps{fps}")
+        _edit_info(root, fps=fps if fps is not None else 0)
+        with pytest.raises(DataError, match=r"fps .* must be a number in \[0\.1, 1000\]"):
+            import_lerobot(root, out)
+    assert not (out / "episodes").exists() or not any((out / "episodes").iterdir())
+
+
+def test_an_import_is_all_or_nothing_and_can_be_retried(exported, tmp_path):
+    out = tmp_path / "out"
+    root = _broken(exported, tmp_path, "dupes")
+    epath = root / "meta/episodes/chunk-000/file-000.parquet"
+    table = pq.read_table(epath)
+    pq.write_table(pa.concat_tables([table, table.slice(0, 1)]), epath)
+    with pytest.raises(DataError, match=r"lists episodes \[0\] more than once; nothing"):
+        import_lerobot(root, out)
+    root = _broken(exported, tmp_path, "lastbad")  # the last episode fails after others built
+    table = pq.read_table(epath := root / "meta/episodes/chunk-000/file-000.parquet")
+    lengths = table.column("length").to_pylist()
+    lengths[-1] += 5
+    pq.write_table(table.set_column(table.column_names.index("length"), "length",
+                                    pa.array(lengths, type=table.schema.field("length").type)),
+                   epath)
+    with pytest.raises(DataError, match="frames, the episode index says"):
+        import_lerobot(root, out)
+    assert not (out / "episodes").exists() or not any((out / "episodes").iterdir())
+    assert [p.name for p in out.iterdir() if p.name.startswith(".import")] == []
+    written = import_lerobot(exported, out)  # the retry of a good dataset writes every episode
+    assert len(written) == len(pq.read_table(exported / "meta/episodes/chunk-000/file-000.parquet"))
+    with pytest.raises(DataError, match="already exist .* nothing was imported"):
+        import_lerobot(exported, out)

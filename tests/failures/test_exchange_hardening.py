@@ -174,3 +174,40 @@ def test_random_label_files_parse_or_raise_tap_error(store, text):
         labels_io.import_labels(store, text, name="random")
     except TapError:
         assert snapshot(store) == before  # a refused file changed nothing
+
+
+def test_csv_export_neutralises_formulas_and_reads_them_back(store, tmp_path):
+    """OWASP's CSV injection: a cell (or an annotator's name in a header) that starts with =, +,
+    -, @, tab or CR is written with a leading quote, and the import gives back the text."""
+    import csv
+    import io
+
+    evil = ["=cmd|' /C calc'!A0", '=HYPERLINK("http://x","y")', "+1", "-2", "@SUM(A1)",
+            "\tx", "'quoted", "plain"]
+    for i, note in enumerate(evil):
+        ep = store.add_episode(uid=f"x{i}", model=note, success=False)
+        store.add_label(ep, "=evil", "execution", note=note)
+    text = labels_io.export_csv(store)
+    rows = list(csv.reader(io.StringIO(text)))
+    cells = [c for row in rows for c in row]
+    assert not [c for c in cells if c.startswith(labels_io.FORMULA_STARTS)]
+    assert "'=evil.note" in rows[0]
+    fresh = LabelStore(f"sqlite:///{tmp_path / 'fresh.db'}")
+    labels_io.import_labels(fresh, text, "csv", "labels.csv")
+    back = {e["uid"]: e for e in fresh.episodes()}
+    for i, note in enumerate(evil):
+        (label,) = fresh.labels(back[f"x{i}"]["id"])
+        assert (label.note, label.annotator, back[f"x{i}"]["model"]) == (note, "=evil", note)
+
+
+def test_a_note_has_a_stated_maximum_that_the_csv_round_trip_covers(store, tmp_path):
+    from tap_core.store import NOTE_MAX
+
+    ep = store.add_episode(uid="long", success=False)
+    with pytest.raises(LabelStoreError, match=f"at most {NOTE_MAX}"):
+        store.add_label(ep, "ann", "semantic", note="x" * (NOTE_MAX + 1))
+    store.add_label(ep, "ann", "semantic", note="x" * NOTE_MAX)
+    fresh = LabelStore(f"sqlite:///{tmp_path / 'fresh.db'}")
+    labels_io.import_labels(fresh, labels_io.export_csv(store), "csv", "labels.csv")
+    (episode,) = [e for e in fresh.episodes() if e["uid"] == "long"]
+    assert fresh.labels(episode["id"])[0].note == "x" * NOTE_MAX

@@ -40,16 +40,20 @@ def test_label_save_next_and_undo(workspace):
     at = AppTest.from_file(PAGE, default_timeout=60).run()
     assert not at.exception and not at.error
     assert "fingers closed on the pepper" in at.info[0].value  # episode 1's suggestion
-    # the suggestion is pre-selected (primary), other choices are not
-    assert _button(at, "wrong object").proto.type == "primary"
-    assert _button(at, "slip").proto.type == "secondary"
+    # the suggestion is shown, never pre-selected: no choice is primary before a person picks
+    assert not [b.label for b in at.button if b.proto.shortcut and b.proto.type == "primary"
+                and b.label not in ("Save and next",)]
+    assert not at.checkbox(key="onset:1").value  # no onset until the slider moves
     # the taxonomy in its fixed order, each with its number key as shortcut
     keys = [(b.label, b.proto.shortcut.upper()) for b in at.button if b.proto.shortcut]
     assert keys[:2] == [("slip", "1"), ("pre-grasp misalignment", "2")]
     assert [k for _, k in keys] == [*"1234567890", "U", "S", "Z"]
 
     at.sidebar.text_input[0].input("ann").run()
+    _button(at, "Save and next").click().run()  # nothing picked: nothing saved, and it says so
+    assert store.labels(1) == [] and any("pick a label" in w.value for w in at.warning)
     at.slider[0].set_value(7).run()
+    assert at.checkbox(key="onset:1").value  # moving the slider marks the onset
     _button(at, "pre-grasp misalignment").click().run()
     assert _button(at, "pre-grasp misalignment").proto.type == "primary"
     at.text_input(key="note:1").input("missed by 1 cm").run()
@@ -62,8 +66,12 @@ def test_label_save_next_and_undo(workspace):
     assert at.session_state.current_id == 2  # moved on to the next failure
     assert any("Saved" in s.value for s in at.success)
 
-    _button(at, "Save and next").click().run()  # episode 2: its suggestion pre-selected
-    assert [lab.subtype for lab in store.labels(2)] == ["pre_grasp_misalignment"]
+    _button(at, "Save and next").click().run()  # episode 2: nothing pre-selected, not saved
+    assert store.labels(2) == [] and at.session_state.current_id == 2
+    _button(at, "pre-grasp misalignment").click().run()
+    _button(at, "Save and next").click().run()
+    labels = store.labels(2)
+    assert [(lab.subtype, lab.onset_frame) for lab in labels] == [("pre_grasp_misalignment", None)]
     assert at.session_state.current_id == 3
 
     _button(at, "Undo last save").click().run()
