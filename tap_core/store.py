@@ -33,6 +33,7 @@ from tap_core.errors import LabelStoreError
 SCHEMA_VERSION = 2  # 2: episodes.split (the evaluation's seed split; NULL = unsplit)
 SPLIT_NAMES = ("val", "test")  # tap_core.evaluation.protocol.SPLITS holds their seed ranges
 SOURCES = ("sim", "import")
+MERGE_LOCK = 0x7461705F6C61  # advisory-lock key of label merges (PostgreSQL)
 NOTE_MAX = 10_000  # characters in a label's note (the CSV reader's limit covers it)
 ROLES = ("annotator", "adjudicator")
 RESERVED_NAMES = ("adjudicated", "suggestion")
@@ -265,6 +266,16 @@ class LabelStore:
                 yield
             finally:
                 self._tx.conn = None
+
+    def serialize_merges(self) -> None:
+        """Inside transaction(): wait until no other merge into this store runs, so that N
+        concurrent merges store what N sequential ones do. PostgreSQL takes a transaction-level
+        advisory lock; SQLite's writers are serialized by the database lock already."""
+        conn = getattr(self._tx, "conn", None)
+        if conn is None:
+            raise LabelStoreError("serialize_merges() must run inside transaction()")
+        if conn.dialect.name == "postgresql":
+            conn.execute(sa.text("SELECT pg_advisory_xact_lock(:key)"), {"key": MERGE_LOCK})
 
     @contextmanager
     def _read(self) -> Iterator[sa.Connection]:

@@ -421,3 +421,71 @@ def test_suggestion_agreement(tmp_path):
     assert res.n_episodes == 3
     # p_o = 2/3; p_e = (2/3*1/3 + 1/3*2/3) = 4/9 -> kappa = (2/3-4/9)/(5/9) = 0.4
     assert res.kappa == pytest.approx(0.4)
+
+
+def _uidless_file(n: int) -> str:
+    """A label file of n episodes without uids, one label each."""
+    from tap_core.failures import exchange as labels_io
+
+    src = LabelStore("sqlite://")
+    for i in range(n):
+        _episode(src, seed=i, trial=i)
+        src.add_label(i + 1, "ann", "semantic", "wrong_object")
+    doc = json.loads(labels_io.export_json(src))
+    for rec in doc["episodes"]:
+        rec.pop("uid")
+        for lab in rec["history"]:
+            lab.pop("uid", None)
+    return json.dumps(doc)
+
+
+def _merger(url: str, text: str) -> None:
+    from tap_core.failures import exchange as labels_io
+
+    store = LabelStore(url)
+    labels_io.import_labels(store, text, "json", "labels.json")
+    store.close()
+
+
+def test_concurrent_merges_store_what_sequential_ones_do(store_url):
+    text = _uidless_file(30)
+    ctx = mp.get_context("fork")
+    procs = [ctx.Process(target=_merger, args=(store_url, text)) for _ in range(8)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+    assert [p.exitcode for p in procs] == [0] * 8
+    _merger(store_url, text)  # and once more, after them
+    store = LabelStore(store_url)
+    assert len(store.episodes()) == 30
+    assert sum(len(store.labels(e["id"])) for e in store.episodes()) == 30
+
+
+def test_distinct_uids_never_collapse_and_an_ambiguous_record_is_refused(store_url):
+    from tap_core.failures import exchange as labels_io
+
+    store = LabelStore(store_url)
+    doc = json.loads(_uidless_file(1))
+    rec = doc["episodes"][0]
+    doc["episodes"] = [{**rec, "uid": f"u{k}"} for k in range(3)]
+    labels_io.import_labels(store, json.dumps(doc), "json", "three.json")
+    assert sorted(e["uid"] for e in store.episodes()) == ["u0", "u1", "u2"]
+    assert all(len(store.labels(e["id"])) == 1 for e in store.episodes())
+    before = len(store.history(store.episodes()[0]["id"]))
+    doc["episodes"] = [rec]  # no uid, and three stored episodes have its fields
+    with pytest.raises(LabelStoreError, match=r"no uid and matches 3 stored episodes"):
+        labels_io.import_labels(store, json.dumps(doc), "json", "ambiguous.json")
+    assert len(store.history(store.episodes()[0]["id"])) == before
+
+
+def test_a_merge_reads_the_stored_episodes_once(store_url, monkeypatch):
+    from tap_core.failures import exchange as labels_io
+
+    store, text = LabelStore(store_url), _uidless_file(40)
+    calls = []
+    real = LabelStore.episodes
+    monkeypatch.setattr(LabelStore, "episodes",
+                        lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
+    labels_io.import_labels(store, text, "json", "labels.json")
+    assert len(calls) == 1  # an index, not a scan per record

@@ -157,9 +157,11 @@ def import_labels(
     report = MergeReport()
     try:
         with store.transaction():
+            store.serialize_merges()  # concurrent merges of one file: as if one after another
+            index = _EpisodeIndex(store)
             for i, rec in enumerate(records):
                 try:
-                    _merge_record(store, rec, report)
+                    _merge_record(store, rec, report, index)
                 except LabelStoreError as err:
                     raise LabelStoreError(f"{name}, {_where(rec, i)}: {err}; nothing of "
                                           f"{name} was merged") from err
@@ -418,19 +420,38 @@ def check_media_path(path: str | None, where: str) -> str | None:
     return path
 
 
-def _match_episode(store: LabelStore, rec: dict[str, Any]) -> int | None:
-    found = store.episode_by_uid(rec["uid"]) if rec.get("uid") else None
-    if found is not None:
-        return found
-    key = tuple(rec.get(k) for k in MATCH_FIELDS)
-    matches = [e["id"] for e in store.episodes() if tuple(e[k] for k in MATCH_FIELDS) == key]
-    return matches[0] if len(matches) == 1 else None
+class _EpisodeIndex:
+    """The store's episodes by identity (MATCH_FIELDS), built once per merge so that matching
+    a record is a dictionary lookup: an import is linear in its records."""
+
+    def __init__(self, store: LabelStore) -> None:
+        self.by_key: dict[tuple, list[int]] = {}
+        for e in store.episodes():
+            self.add(e, e["id"])
+
+    def add(self, fields: dict[str, Any], ep_id: int) -> None:
+        self.by_key.setdefault(tuple(fields.get(k) for k in MATCH_FIELDS), []).append(ep_id)
+
+    def match(self, store: LabelStore, rec: dict[str, Any]) -> int | None:
+        """By uid when the record has one (a uid not stored is a new episode, never matched
+        by its fields); without one, by identity, refusing a record that matches several."""
+        if rec.get("uid"):
+            return store.episode_by_uid(rec["uid"])
+        found = self.by_key.get(tuple(rec.get(k) for k in MATCH_FIELDS), [])
+        if len(found) > 1:
+            raise LabelStoreError(f"it has no uid and matches {len(found)} stored episodes "
+                                  f"(ids {', '.join(map(str, found[:5]))}) by "
+                                  f"{', '.join(MATCH_FIELDS)}; give it the uid of the one meant")
+        return found[0] if found else None
 
 
-def _merge_record(store: LabelStore, rec: dict[str, Any], report: MergeReport) -> None:
-    ep_id = _match_episode(store, rec)
+def _merge_record(store: LabelStore, rec: dict[str, Any], report: MergeReport,
+                  index: _EpisodeIndex) -> None:
+    ep_id = index.match(store, rec)
     if ep_id is None:
-        ep_id = store.add_episode(**{k: rec.get(k) for k in EPISODE_EXPORT})
+        fields = {k: rec.get(k) for k in EPISODE_EXPORT}
+        ep_id = store.add_episode(**fields)
+        index.add(fields, ep_id)
         report.episodes_added += 1
     else:
         report.episodes_matched += 1
