@@ -374,12 +374,25 @@ class LabelStore:
 
     # ---- episodes -------------------------------------------------------------------------
 
-    def add_episode(self, **metadata: Any) -> int:
+    def add_episode(self, *, if_new: bool = False, **metadata: Any) -> int:
         """Store one evaluated (source "sim") or imported (source "import") episode; returns
-        its id. Fields: see EPISODE_FIELDS; `suggestion` and `extras` are JSON-able dicts."""
+        its id. Fields: see EPISODE_FIELDS; `suggestion` and `extras` are JSON-able dicts.
+        A uid already stored (by another writer, say) is a LabelStoreError, or with `if_new`
+        the stored episode's id: two evaluations writing one store skip what the other stored."""
         row = _episode_row(metadata)
-        with self._write() as conn:
-            return int(conn.execute(episodes_table.insert().values(**row)).inserted_primary_key[0])
+        try:
+            with self._write() as conn:
+                return int(conn.execute(episodes_table.insert().values(**row))
+                           .inserted_primary_key[0])
+        except IntegrityError as err:
+            stored = self.episode_by_uid(row["uid"]) if row.get("uid") else None
+            if stored is None:
+                raise LabelStoreError(f"the store refused the episode: "
+                                      f"{str(err.orig or err).splitlines()[0]}") from err
+            if if_new:
+                return stored
+            raise LabelStoreError(f"an episode with uid {row['uid']!r} is already stored (id "
+                                  f"{stored}); nothing was added") from err
 
     def episode(self, episode_id: int) -> dict[str, Any]:
         """One episode as a dict (suggestion and extras decoded)."""

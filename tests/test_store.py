@@ -489,3 +489,12 @@ def test_a_merge_reads_the_stored_episodes_once(store_url, monkeypatch):
                         lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
     labels_io.import_labels(store, text, "json", "labels.json")
     assert len(calls) == 1  # an index, not a scan per record
+
+
+def test_a_stored_uid_is_a_named_error_or_with_if_new_the_stored_episode(store_url):
+    store = LabelStore(store_url)
+    first = _episode(store, uid="same")
+    with pytest.raises(LabelStoreError, match=r"uid 'same' is already stored \(id \d+\)"):
+        _episode(store, uid="same")
+    assert _episode(store, uid="same", if_new=True) == first
+    assert len(store.episodes()) == 1

@@ -114,10 +114,33 @@ _AGENTS: dict[str, Any] = {}
 _ENVS: dict[tuple, Any] = {}
 
 
-def _init_worker() -> None:
+def init_worker() -> None:
+    """Set up an evaluation worker process: one torch thread, and an exit when the parent goes."""
     import torch
 
     torch.set_num_threads(1)  # one process per core: no thread oversubscription
+    exit_with_parent()
+
+
+_WATCHING = False
+
+
+def exit_with_parent(poll_s: float = 1.0) -> None:
+    """Ends this worker process soon after its parent dies (a killed `tap evaluate` or app
+    leaves no orphans rolling out): a daemon thread watches the parent's pid."""
+    import os
+
+    global _WATCHING
+    if _WATCHING:
+        return
+    _WATCHING, parent = True, os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def run_job(job: Job, out_dir: str, keep_videos: str) -> dict[str, Any]:

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from tap_core.errors import ConfigError, TapError
 from tap_core.evaluation.protocol import EvalConfig, Job, plan_jobs, refuse_test_selected
-from tap_core.evaluation.rollout import _init_worker, run_job
+from tap_core.evaluation.rollout import init_worker, run_job
 from tap_core.parallel import process_pool
 from tap_core.sim.render import release_gl
 
@@ -51,7 +51,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True,
                desc="evaluate", dynamic_ncols=True)
     done = len(jobs) - len(todo)
     for row in (execute or _execute)(todo, video_root(cfg), cfg, should_stop):
-        store.add_episode(**{**row, "split": cfg.split})
+        store.add_episode(**{**row, "split": cfg.split}, if_new=True)  # another run's: kept
         done += 1
         bar.update()
         if on_progress:
@@ -100,7 +100,7 @@ def _execute(jobs: list[Job], out_dir: str, cfg: EvalConfig,
         return
     # one job per task: workers keep their agents and envs cached across jobs anyway,
     # and a cancel then stops within one episode
-    with process_pool(cfg.workers, initializer=_init_worker) as pool:
+    with process_pool(cfg.workers, initializer=init_worker) as pool:
         futures = [pool.submit(run_job, j, out_dir, cfg.keep_videos) for j in jobs]
         for future in as_completed(futures):
             if should_stop and should_stop():
@@ -136,7 +136,7 @@ class LocalExecutor:
 
 def _ray_trial(job: Job, out_dir: str, keep_videos: str) -> dict[str, Any]:
     """One trial inside a Ray worker (agents and envs stay cached per worker process)."""
-    _init_worker()
+    init_worker()
     return run_job(job, out_dir, keep_videos)
 
 

@@ -34,6 +34,7 @@ from tap_core.store import (
 from tap_core.taxonomy import validate
 
 FORMAT = "tap-labels"
+MAX_DEPTH = 16  # how deeply an imported record's suggestion or extras may nest
 MATCH_FIELDS = ("source", "model", "checkpoint", "task", "scenario", "seed", "trial", "video")
 EPISODE_EXPORT = (
     "uid",
@@ -302,9 +303,27 @@ def _checked_record(rec: Any, where: str) -> dict[str, Any]:
         if value is not None and not isinstance(value, dict):
             raise LabelStoreError(f"{where}, field {key!r}: must be an object, got "
                                   f"{type(value).__name__}")
+        if _depth(value) > MAX_DEPTH:
+            raise LabelStoreError(f"{where}, field {key!r}: nested deeper than {MAX_DEPTH} "
+                                  "levels")
         out[key] = value if key == "suggestion" else (value or {})
     out["history"] = _checked_history(rec, where)
     return out
+
+
+def _depth(value: Any, limit: int = 64) -> int:
+    """How deeply `value` nests (lists and objects), counted without recursion, up to
+    `limit` + 1."""
+    deepest, todo = 0, [(value, 1)]
+    while todo:
+        item, depth = todo.pop()
+        if not isinstance(item, (dict, list)):
+            continue
+        deepest = max(deepest, depth)
+        if deepest > limit:
+            break
+        todo.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict) else item))
+    return deepest
 
 
 def _checked_history(rec: dict[str, Any], where: str) -> list[dict[str, Any]]:

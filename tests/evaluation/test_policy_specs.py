@@ -88,3 +88,45 @@ def test_a_side_by_side_run_of_the_vla_stores_it_with_grad_cam(tmp_path, monkeyp
     assert run.rollout.actions.shape[1] == 7 and run.episode_id >= 1
     assert run.maps is not None and run.maps.shape[0] == len(run.rollout.actions)
     assert (run.maps >= 0).all()
+
+
+def _orphan(pid_file: str) -> None:
+    """Fork a worker that watches its parent, then die: the worker is orphaned."""
+    import os
+    import time
+
+    from tap_core.evaluation.rollout import exit_with_parent
+
+    child = os.fork()
+    if child == 0:
+        exit_with_parent(poll_s=0.05)
+        with open(pid_file, "w") as f:
+            f.write(str(os.getpid()))
+        time.sleep(60)
+        os._exit(0)
+    time.sleep(0.5)
+    os._exit(0)
+
+
+def test_an_evaluation_worker_exits_when_its_parent_dies(tmp_path):
+    import multiprocessing as mp
+    import time
+    from pathlib import Path
+
+    pid_file = tmp_path / "pid"
+    proc = mp.get_context("fork").Process(target=_orphan, args=(str(pid_file),))
+    proc.start()
+    proc.join(10)
+    pid = int(pid_file.read_text())
+
+    def alive() -> bool:
+        status = Path(f"/proc/{pid}/status")
+        try:
+            return "State:\tZ" not in status.read_text()
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 10
+    while alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not alive()

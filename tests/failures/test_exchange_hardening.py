@@ -53,6 +53,9 @@ BAD_FILES = [  # (file name, content, what the message must name)
     ("i.json", _doc({"uid": "e2", "history": [{"annotator": "bob", "category": "semantic",
                                                "confidence": 3}]}),
      ["i.json", "history[0].confidence", "[0, 1]"]),
+    ("j.json", _doc({"uid": "e2", "extras": json.loads('{"a":' * 500 + '1' + '}' * 500)}),
+     ["j.json", "'extras'", "nested deeper than 16"]),
+    ("k.json", '{"episodes": ' + "[" * 100_000 + "]" * 100_000 + "}", ["k.json"]),
 ]
 
 
