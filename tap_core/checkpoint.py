@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
@@ -74,14 +75,32 @@ def read_sidecar(path: str | os.PathLike) -> dict[str, Any]:
         raise CheckpointError(f"checkpoint {weights} has no JSON sidecar {sidecar.name}")
     try:
         meta = json.loads(sidecar.read_text())
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as err:
         raise CheckpointError(f"{sidecar} is not valid JSON (truncated?): {err}") from err
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{sidecar} is not a TAP checkpoint (format {meta.get('format')!r})")
-    if meta.get("version", 0) > VERSION:
+    except OSError as err:
+        raise CheckpointError(f"{sidecar} cannot be read: {err}") from err
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise CheckpointError(f"{sidecar} is not a TAP checkpoint (format {found!r:.40})")
+    version = meta.get("version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise CheckpointError(f"{sidecar}: version {version!r:.40} is not a whole number")
+    if version > VERSION:
         raise CheckpointError(f"{sidecar} has format version {meta['version']}; this code "
                               f"reads up to {VERSION}: upgrade tap-workbench")
+    _check_types(meta, sidecar)
     return meta
+
+
+def _check_types(meta: dict[str, Any], sidecar: Path) -> None:
+    """The sidecar fields `load` reads, with the types it needs (sizes: TapConfig's bounds)."""
+    vocab = meta.get("vocab", [])
+    if not isinstance(vocab, list) or not all(isinstance(w, str) for w in vocab) or \
+            len(vocab) > 1_000_000:
+        raise CheckpointError(f"{sidecar}: vocab must be a list of words")
+    for key, kind in (("config", dict), ("provenance", dict), ("stage", str)):
+        if key in meta and not isinstance(meta[key], kind):
+            raise CheckpointError(f"{sidecar}: {key} must be {'an object' if kind is dict else 'text'}")
 
 
 def load(path: str | os.PathLike, config: TapConfig | None = None,
@@ -120,6 +139,11 @@ def load(path: str | os.PathLike, config: TapConfig | None = None,
             f"{unexpected[:5]}, wrong shapes {wrong[:5]}"
         )
     policy.load_state_dict(state)
+    low, high = policy.action_low, policy.action_high
+    if not (bool(torch.isfinite(low).all()) and bool(torch.isfinite(high).all())
+            and bool((low <= high).all())):
+        raise CheckpointError(f"{weights}: its action range is not finite, or low > high; the "
+                              "policy's actions could not be de-normalised")
     try:
         policy.stage = Stage(meta.get("stage", Stage.UNTRAINED))
     except ValueError:

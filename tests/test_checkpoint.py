@@ -135,3 +135,11 @@ def test_a_sidecar_asking_for_an_absurd_model_is_refused_before_allocating(saved
     meta_path.write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="is not a TapConfig: TapConfig"):
         checkpoint.load(path)
+
+
+def test_an_action_range_that_is_not_finite_is_refused(saved, tmp_path):
+    policy, _ = saved
+    policy.action_high[0] = float("inf")
+    path = checkpoint.save(policy, tmp_path / "inf")
+    with pytest.raises(CheckpointError, match="action range is not finite"):
+        checkpoint.load(path)

@@ -513,10 +513,34 @@ def _load_info(root: Path) -> dict[str, Any]:
             not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
         raise DataError(f"{path}: fps {fps!r} must be a number in [{FPS_RANGE[0]:g}, "
                         f"{FPS_RANGE[1]:g}]")
-    for key in ("data_path", "video_path"):
-        if key in info and info[key] is not None:
-            _check_template(info[key], key, path)
+    _check_template(info["data_path"], "data_path", path)
+    if info.get("video_path") is not None:
+        _check_template(info["video_path"], "video_path", path)
+    for key in ("total_episodes", "total_frames", "total_tasks"):
+        value = info.get(key, 0)
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 2**40:
+            raise DataError(f"{path}: {key} {value!r:.40} must be a whole number >= 0")
+    if not isinstance(info.get("robot_type") or "", str):
+        raise DataError(f"{path}: robot_type must be text")
+    for name, feat in info["features"].items():
+        _check_feature(name, feat, path)
     return info
+
+
+def _check_feature(name: str, feat: Any, where: Path) -> None:
+    """A features entry: an object with a dtype name and a shape of whole numbers."""
+    if not isinstance(feat, dict) or not isinstance(feat.get("dtype"), str):
+        raise DataError(f"{where}: feature {name!r:.60} must be an object with a dtype name")
+    shape = feat.get("shape", [])
+    if not isinstance(shape, list) or len(shape) > 4 or any(
+            isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= 65536 for d in shape):
+        raise DataError(f"{where}: feature {name!r:.60} has shape {shape!r:.60}; give up to 4 "
+                        "whole numbers in [0, 65536]")
+    names = feat.get("names")
+    if names is not None and not isinstance(names, (list, dict)):
+        raise DataError(f"{where}: feature {name!r:.60} has names {names!r:.60}, not a list")
+    if not isinstance(feat.get("info") or {}, dict):
+        raise DataError(f"{where}: feature {name!r:.60} has an info that is not an object")
 
 
 def _check_template(template: Any, key: str, where: Path) -> None:

@@ -35,6 +35,7 @@ CODE_KINDS = frozenset({"callable"})  # kinds whose PATH names a module to impor
 ALLOW_CODE_ENV = "TAP_ALLOW_CODE"
 SUFFIX = ".safetensors"
 MAX_LENGTH = 4096  # characters in a reference
+MODEL_FILE_SUFFIXES = (".json", ".safetensors", ".jinja", ".txt", ".model")  # a model folder's
 _KIND = re.compile(r"^([A-Za-z_][\w-]+):")  # two or more characters: not a drive letter
 SPEC_HELP = ("a policy spec is KIND:PATH[?key=value&...], e.g. tap:runs/stage2/final.safetensors, "
              "qwen_fast:/models/tap-3b, callable:my_pkg.module:load@/path/to/weights")
@@ -154,13 +155,21 @@ class PolicyRef:
 
     # ------------------------------------------------------------------------- files
     def files(self) -> list[Path]:
-        """The files its outcome depends on (a native checkpoint, or a model folder's files)."""
+        """The files its outcome depends on: a native checkpoint, or the model files of a model
+        folder (config.json and the weights, tokenizer and processor files beside it, one
+        folder deep). A folder without config.json is not a model folder: ConfigError."""
         if self.is_expert or self.is_code:
             return []
         p = self.native_file or Path(self.path)
         if p.is_file():
             return [p]
-        return sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else []
+        if not p.is_dir():
+            return []
+        if not (p / "config.json").is_file():
+            raise ConfigError(f"{p} is not a model folder (it has no config.json)")
+        found = [f for f in [*p.glob("*"), *p.glob("*/*")]
+                 if f.suffix in MODEL_FILE_SUFFIXES and f.is_file() and not f.is_symlink()]
+        return sorted(found)
 
     def stamp(self) -> float:
         """When what it names last changed (0 for the expert and code): a cache key."""

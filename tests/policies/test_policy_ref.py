@@ -81,9 +81,17 @@ def test_the_fingerprint_hashes_what_decides_the_outcome(tmp_path):
     assert PolicyRef.parse(str(tmp_path / "a")).fingerprint() == digest
     assert PolicyRef.parse(f"tap:{tmp_path / 'a'}").fingerprint() == digest
     folder = tmp_path / "vla"
-    folder.mkdir()
+    (folder / "fast").mkdir(parents=True)
     (folder / "config.json").write_text("{}")
     ref = PolicyRef.parse(f"qwen_fast:{folder}")
     before = ref.fingerprint()
-    (folder / "extra.bin").write_bytes(b"x")
-    assert ref.fingerprint() != before and ref.files()[-1].name == "extra.bin"
+    (folder / "fast" / "tokenizer.json").write_text("{}")
+    assert ref.fingerprint() != before
+    before = ref.fingerprint()
+    (folder / "notes.bin").write_bytes(b"x")  # not a model file: the fingerprint ignores it
+    (folder / "deep" / "er").mkdir(parents=True)
+    (folder / "deep" / "er" / "w.safetensors").write_bytes(b"x")
+    assert ref.fingerprint() == before
+    assert [f.name for f in ref.files()] == ["config.json", "tokenizer.json"]
+    with pytest.raises(ConfigError, match="not a model folder"):
+        PolicyRef.parse(f"qwen_fast:{tmp_path / 'vla' / 'deep'}").fingerprint()

@@ -1,0 +1,113 @@
+"""Property tests of the imported files: a fuzzed LeRobot info.json or checkpoint sidecar either
+loads or raises the project's own TapError (never a foreign exception), and a dataset never
+reads a file outside its folder."""
+
+from __future__ import annotations
+
+import builtins
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tap_core import checkpoint
+from tap_core.data.lerobot import export_lerobot, import_lerobot, read_lerobot_info
+from tap_core.errors import TapError
+from tap_core.model import TapConfig, TapPolicy
+
+_json = st.recursive(
+    st.one_of(st.none(), st.booleans(), st.integers(-10**12, 10**12), st.floats(),
+              st.text(max_size=40)),
+    lambda inner: st.one_of(st.lists(inner, max_size=4),
+                            st.dictionaries(st.text(max_size=12), inner, max_size=4)),
+    max_leaves=20)
+_template = st.one_of(
+    st.text(max_size=40),
+    st.sampled_from(["/etc/{chunk_index}", "../../{file_index}", "{episode_index.__class__}",
+                     "{chunk_index[0]}", "{video_key!r}", "data/{chunk_index:03d}.parquet",
+                     "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+                     "{x}", "{", "}", "{chunk_index:>99999}"]))
+FIELDS = ("fps", "features", "data_path", "video_path", "codebase_version", "total_tasks")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    import numpy as np
+
+    from tap_core.data.episode import Episode
+
+    rng = np.random.default_rng(0)
+    eps = [Episode(frames=rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8),
+                   actions=rng.normal(size=(3, 7)).astype(np.float32),
+                   states=np.zeros((4, 13), np.float32), instruction="push", task="t",
+                   source="expert", control_hz=5.0) for _ in range(2)]
+    return export_lerobot(eps, tmp_path_factory.mktemp("lr") / "ds")
+
+
+class _Reads:
+    """Every file opened while active, to check none lies outside the dataset."""
+
+    def __init__(self, monkeypatch):
+        self.paths: list[Path] = []
+        real = builtins.open
+
+        def spy(file, *a, **k):
+            if isinstance(file, (str, Path)):
+                self.paths.append(Path(file).resolve())
+            return real(file, *a, **k)
+
+        monkeypatch.setattr(builtins, "open", spy)
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(changes=st.dictionaries(st.sampled_from(FIELDS), st.one_of(_json, _template),
+                               max_size=3))
+def test_a_fuzzed_info_json_imports_or_raises_tap_error(dataset, tmp_path_factory, changes):
+    root = tmp_path_factory.mktemp("fz") / "ds"
+    shutil.copytree(dataset, root)
+    info = json.loads((root / "meta/info.json").read_text())
+    info.update(changes)
+    (root / "meta/info.json").write_text(json.dumps(info))
+    out = root.parent / "out"
+    with pytest.MonkeyPatch.context() as mp:
+        reads = _Reads(mp)
+        for call in (lambda: read_lerobot_info(root), lambda: import_lerobot(root, out)):
+            try:
+                call()
+            except TapError:
+                pass
+    top = root.parent.resolve()
+    assert [p for p in reads.paths if not p.is_relative_to(top)
+            and "site-packages" not in p.parts and not str(p).startswith(("/proc", "/sys",
+                                                                         "/usr", "/dev"))] == []
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    return checkpoint.save(TapPolicy(TapConfig()), tmp_path_factory.mktemp("ck") / "c")
+
+
+@settings(max_examples=80, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(changes=st.dictionaries(st.sampled_from(["image_size", "encoder_channels", "d_model",
+                                                "n_layers", "n_heads", "film", "dropout",
+                                                "vocab_size", "token_grid", "extra"]),
+                               _json, max_size=3),
+       top=st.dictionaries(st.sampled_from(["config", "stage", "vocab", "version", "format"]),
+                           _json, max_size=2))
+def test_a_fuzzed_sidecar_loads_or_raises_tap_error(saved, tmp_path_factory, changes, top):
+    folder = tmp_path_factory.mktemp("sc")
+    path = folder / "c.safetensors"
+    shutil.copy2(saved, path)
+    meta = json.loads(saved.with_suffix(".json").read_text())
+    meta["config"].update(changes)
+    meta.update(top)
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    try:
+        checkpoint.load(path)
+    except TapError:
+        pass
