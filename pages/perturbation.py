@@ -34,7 +34,7 @@ from tap_core.plotting import figure_bytes, overlay
 from tap_core.policies.spec import SPEC_HELP, PolicyRef
 from tap_core.sim import SCENARIOS, TASKS, Perturbation
 from tap_core.sim.objects import DISTRACTOR_OBJECTS
-from tap_core.sim.perturb import TABLECLOTHS
+from tap_core.sim.perturb import DIMENSION, DIMENSIONS, TABLECLOTHS
 from tap_core.store import LabelStore
 from tap_core.video import mp4_bytes
 from tap_core.workspace import default_db_url, workspace_dir
@@ -43,17 +43,10 @@ from workbench.replay_panel import recording_download, replay_controls, replay_m
 WOOD = "wood (training)"
 CUSTOM_TEXT = "custom text..."
 PREVIEW = 384
-# control key -> (label, min, max, step, Perturbation field)
-SLIDERS = {
-    "pt_camera_azimuth": ("Camera azimuth (deg)", -90.0, 90.0, 1.0, "camera_azimuth"),
-    "pt_camera_elevation": ("Camera elevation (deg)", -60.0, 45.0, 1.0, "camera_elevation"),
-    "pt_camera_distance": ("Camera distance (x)", 0.5, 3.0, 0.05, "camera_distance"),
-    "pt_camera_roll": ("Camera roll (deg)", -45.0, 45.0, 1.0, "camera_roll"),
-    "pt_home_offset": ("Initial-state offset (rad)", 0.0, 1.0, 0.05, "home_offset"),
-    "pt_light_intensity": ("Light intensity (x)", 0.0, 3.0, 0.05, "light_intensity"),
-    "pt_noise_std": ("Sensor noise std (0-255)", 0.0, 64.0, 1.0, "noise_std"),
-    "pt_blur_sigma": ("Blur sigma (px)", 0.0, 10.0, 0.1, "blur_sigma"),
-}
+# control key -> (label, min, max, step, Perturbation field), from the one table of ranges
+SLIDERS = {f"pt_{d.field}": (f"{d.label} ({d.unit})", float(d.low), float(d.high),
+                             float(d.step), d.field) for d in DIMENSIONS if d.kind is float}
+COUNT = DIMENSION["distractor_count"]
 LIGHT_AXES = ("x", "y", "z")
 
 
@@ -103,7 +96,8 @@ def controls(task: str) -> Perturbation | None:
         st.markdown("**Scene**")
         st.selectbox("Background texture", [WOOD, *TABLECLOTHS], key="pt_tablecloth")
         st.multiselect("Distractors (by name)", sorted(DISTRACTOR_OBJECTS), key="pt_distractors")
-        st.slider("... or this many, drawn per seed", 0, 5, key="pt_distractor_count")
+        st.slider("... or this many, drawn per seed", int(COUNT.low), int(COUNT.high),
+                  key="pt_distractor_count")
         label, low, high, step, _ = SLIDERS["pt_home_offset"]
         st.slider(label, low, high, step=step, key="pt_home_offset")
     with light:

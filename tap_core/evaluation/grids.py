@@ -10,20 +10,11 @@ from typing import Any
 import numpy as np
 
 from tap_core.errors import ConfigError, TapError
+from tap_core.sim.perturb import DIMENSIONS
 
 # ----------------------------------------------------------------------------- sweep specs
-# dotted sweep name -> (Perturbation field, value type)
-SWEEP_DIMENSIONS: dict[str, tuple[str, type]] = {
-    "camera.azimuth": ("camera_azimuth", float),
-    "camera.elevation": ("camera_elevation", float),
-    "camera.distance": ("camera_distance", float),
-    "camera.roll": ("camera_roll", float),
-    "initial_state.offset": ("home_offset", float),
-    "distractors.count": ("distractor_count", int),
-    "lighting.intensity": ("light_intensity", float),
-    "sensor.noise": ("noise_std", float),
-    "sensor.blur": ("blur_sigma", float),
-}
+# dotted sweep name -> (Perturbation field, value type), from the one table of ranges
+SWEEP_DIMENSIONS: dict[str, tuple[str, type]] = {d.dotted: (d.field, d.kind) for d in DIMENSIONS}
 
 
 MAX_POINTS = 41

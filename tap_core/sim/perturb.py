@@ -39,6 +39,37 @@ DISTRACTOR_REGION = (0.14, 0.45, -0.21, 0.21)
 PATH_CLEARANCE = 0.045  # m between a distractor's footprint and the manipulation path
 MAX_DISTRACTORS = 5
 
+@dataclass(frozen=True)
+class Dimension:
+    """One numeric perturbation dimension: what validates it, sweeps it and shows it."""
+
+    field: str  # the Perturbation field
+    dotted: str  # its name in sweep specs (`camera.azimuth=-30:30:10`)
+    label: str  # the page's control label
+    low: float
+    high: float
+    step: float  # the page's slider step
+    unit: str
+    kind: type = float  # int for counts
+
+
+# The one table of numeric perturbation ranges: Perturbation's validation, the sweep grammar
+# (tap_core.evaluation.grids) and the Perturbation page's sliders all read it.
+DIMENSIONS: tuple[Dimension, ...] = (
+    Dimension("camera_azimuth", "camera.azimuth", "Camera azimuth", -90, 90, 1, "deg"),
+    Dimension("camera_elevation", "camera.elevation", "Camera elevation", -60, 45, 1, "deg"),
+    Dimension("camera_distance", "camera.distance", "Camera distance", 0.5, 3.0, 0.05, "x"),
+    Dimension("camera_roll", "camera.roll", "Camera roll", -45, 45, 1, "deg"),
+    Dimension("home_offset", "initial_state.offset", "Initial-state offset", 0, 1, 0.05, "rad"),
+    Dimension("distractor_count", "distractors.count", "Distractors, drawn per seed", 0, MAX_DISTRACTORS, 1,
+              "objects", int),
+    Dimension("light_intensity", "lighting.intensity", "Light intensity", 0, 3, 0.05, "x"),
+    Dimension("noise_std", "sensor.noise", "Sensor noise std", 0, 128, 1, "0-255"),
+    Dimension("blur_sigma", "sensor.blur", "Blur sigma", 0, 10, 0.1, "px"),
+)
+DIMENSION = {d.field: d for d in DIMENSIONS}
+
+
 def _finite(name: str, value: float, low: float, high: float) -> None:
     if not np.isfinite(value) or not (low <= value <= high):
         raise SimError(f"{name}={value!r} must be a finite number in [{low}, {high}]")
@@ -84,10 +115,9 @@ class Perturbation:
     instruction: int | str | None = None  # paraphrase index into task.instructions, or text
 
     def __post_init__(self) -> None:
-        _finite("camera_azimuth", self.camera_azimuth, -90, 90)
-        _finite("camera_elevation", self.camera_elevation, -60, 45)
-        _finite("camera_distance", self.camera_distance, 0.5, 3.0)
-        _finite("camera_roll", self.camera_roll, -45, 45)
+        for dim in DIMENSIONS:
+            if dim.kind is float:
+                _finite(dim.field, getattr(self, dim.field), dim.low, dim.high)
         pos, _ = camera_pose(self.camera_azimuth, self.camera_elevation, self.camera_distance,
                              self.camera_roll)
         if pos[2] < MIN_CAMERA_HEIGHT:
@@ -104,22 +134,19 @@ class Perturbation:
                 raise SimError(f"unknown distractor {name!r}; known: {sorted(DISTRACTOR_OBJECTS)}")
         if len(set(self.distractors)) != len(self.distractors):
             raise SimError(f"distractors {self.distractors} repeat a name")
+        count = DIMENSION["distractor_count"]
         if not isinstance(self.distractor_count, int | np.integer) or not (
-                0 <= self.distractor_count <= MAX_DISTRACTORS):
+                count.low <= self.distractor_count <= count.high):
             raise SimError(f"distractor_count={self.distractor_count!r} must be an integer in "
-                           f"[0, {MAX_DISTRACTORS}]")
+                           f"[{count.low}, {count.high}]")
         if len(self.distractors) > MAX_DISTRACTORS or (self.distractors and self.distractor_count):
             raise SimError("give at most 5 distractors, either by name or by distractor_count")
-        _finite("home_offset", self.home_offset, 0.0, 1.0)
-        _finite("light_intensity", self.light_intensity, 0.0, 3.0)
         for v in self.light_direction:
             _finite("light_direction entry", v, -1.0, 1.0)
         for v in self.light_color:
             _finite("light_color entry", v, 0.0, 1.0)
         if np.linalg.norm(self.light_direction) < 1e-6:
             raise SimError("light_direction must be a non-zero vector")
-        _finite("noise_std", self.noise_std, 0.0, 128.0)
-        _finite("blur_sigma", self.blur_sigma, 0.0, 10.0)
         if isinstance(self.instruction, int | np.integer) and self.instruction < 0:
             raise SimError(f"instruction index {self.instruction} must be >= 0")
 

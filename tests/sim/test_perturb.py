@@ -139,3 +139,32 @@ def test_unknown_scenario_and_tablecloth_count() -> None:
     with pytest.raises(SimError, match="trial"):
         SCENARIOS["viewpoint"].variant(-1)
     assert len(TABLECLOTHS) >= 4
+
+
+def test_one_table_of_ranges_drives_the_validator_the_sweeps_and_the_sliders():
+    """DIMENSIONS is the one table: each range's ends are accepted and just beyond is refused
+    by Perturbation, every dotted name sweeps, and the page's sliders span the same ranges."""
+    import ast
+    from pathlib import Path
+
+    from tap_core.errors import TapError
+    from tap_core.evaluation.grids import SWEEP_DIMENSIONS, parse_sweep
+    from tap_core.sim.perturb import DIMENSIONS
+
+    for d in DIMENSIONS:
+        for end in (d.low, d.high):
+            value = d.kind(end)
+            if d.field == "camera_elevation" and end == d.low:
+                continue  # the lowest elevations put the camera under the table (named apart)
+            Perturbation(**{d.field: value})
+        for beyond in (d.low - 1, d.high + 1):
+            with pytest.raises(TapError):
+                Perturbation(**{d.field: d.kind(beyond)})
+        assert SWEEP_DIMENSIONS[d.dotted] == (d.field, d.kind)
+        assert parse_sweep(f"{d.dotted}={d.kind(d.high)}")
+    page = Path(__file__).resolve().parents[2] / "pages" / "perturbation.py"
+    tree = ast.parse(page.read_text())
+    numbers = [n for n in ast.walk(tree) if isinstance(n, ast.Dict)
+               and any(isinstance(k, ast.Constant) and str(k.value).startswith("pt_camera")
+                       for k in n.keys)]
+    assert numbers == []  # no second table of slider ranges on the page
