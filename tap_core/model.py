@@ -23,6 +23,7 @@ from enum import Enum
 import torch
 from torch import nn
 
+from tap_core.constants import IMAGE_SIZE
 from tap_core.errors import ConfigError
 
 ACTION_DIM = 7
@@ -58,7 +59,7 @@ MAX_PARAMETERS = 500_000_000  # about 2 GB of float32 weights
 class TapConfig:
     """Architecture of the compact TAP policy."""
 
-    image_size: int = 128  # input frames are (3, image_size, image_size)
+    image_size: int = IMAGE_SIZE  # input frames are (3, image_size, image_size)
     encoder_channels: tuple[int, ...] = (32, 48)  # conv widths of phi: a 4x4 stride-4
     # patchify conv, then 3x3 stride-2 convs
     feature_channels: int = 48  # channels of phi's spatial feature map (the Grad-CAM layer)

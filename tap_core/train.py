@@ -28,6 +28,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from tap_core import checkpoint
+from tap_core.constants import CONTROL_HZ
 from tap_core.data.datasets import (
     BehaviorCloningDataset,
     InverseDynamicsDataset,
@@ -70,12 +71,12 @@ class TrainConfig:
     init_from: str | None = None  # checkpoint to start from (Stage 2 from Stage 1)
     resume: bool = False  # continue from the latest checkpoint in `out`
     freeze_encoder: bool = False  # Stage 1 option: keep phi fixed
-    augment: bool = False  # random shift + colour jitter on frames
+    augment: bool = True  # random shift + colour jitter on frames (as the experiment trains)
     model: Annotated[dict, _JSON_OBJECT, tyro.conf.arg(name="model_config")] = field(
         default_factory=dict
     )
     """TapConfig overrides for a fresh model, as JSON on the command line: '{"d_model": 96}'"""
-    control_hz: float = 5.0  # episodes must be at this control rate
+    control_hz: float = CONTROL_HZ  # episodes must be at this control rate
 
     def __post_init__(self) -> None:
         if self.stage not in [s.value for s in STAGES]:

@@ -17,7 +17,8 @@ from tests.conftest import SMALL_MODEL
 
 def _cfg(data, out, **kw):
     base = dict(stage="inverse_dynamics", data=[str(data)], out=str(out), steps=40,
-                batch_size=32, lr=3e-3, eval_every=20, model=SMALL_MODEL, seed=0)
+                batch_size=32, lr=3e-3, eval_every=20, model=SMALL_MODEL, seed=0,
+                augment=False)  # 32 px toy frames: a 4 px shift would hide the motion
     base.update(kw)
     return TrainConfig(**base)
 

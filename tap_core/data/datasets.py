@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from tap_core.constants import CONTROL_HZ
 from tap_core.data.episode import ChunkCache, list_episodes, read_episode, read_meta
 from tap_core.errors import DataError
 
@@ -71,7 +72,7 @@ class EpisodeDataset(Dataset):
     needs_instruction = False
 
     def __init__(self, roots: list[str | Path] | str | Path, image_size: int | None = None,
-                 control_hz: float | None = 5.0, episodes: list[Path] | None = None,
+                 control_hz: float | None = CONTROL_HZ, episodes: list[Path] | None = None,
                  cache_mb: float | None = None):
         roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
         self.skipped = SkipReport()

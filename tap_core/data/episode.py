@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from tap_core.constants import CONTROL_HZ
 from tap_core.errors import DataError
 
 SOURCES = ("play", "expert", "other_task", "rollout")  # rollout: a policy's, replayed
@@ -189,7 +190,7 @@ class Episode:
     instruction: str = ""  # empty for task-agnostic data
     task: str = ""  # task name, or "" for random play
     source: str = "play"  # one of SOURCES
-    control_hz: float = 5.0  # rate of the actions
+    control_hz: float = CONTROL_HZ  # rate of the actions
     seed: int = 0  # seed the episode was generated with
     meta: dict[str, Any] = field(default_factory=dict)  # anything else (JSON-serialisable)
 

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from tap_core.constants import CONTROL_HZ, IMAGE_SIZE
 from tap_core.errors import ConfigError
 from tap_core.evaluation.grids import perturbation_fields
 from tap_core.evaluation.protocol import (
@@ -45,7 +46,7 @@ class LiveScene:
     `show(p, seed)` gives the observation `make_env(task, p, seed).reset()` would give (the
     tests check this), at the cost of one reset and one render."""
 
-    def __init__(self, task: str, perturbation: Any, seed: int, image_size: int = 128) -> None:
+    def __init__(self, task: str, perturbation: Any, seed: int, image_size: int = IMAGE_SIZE) -> None:
         from tap_core.sim import Perturbation, make_env
 
         self.key = structure_key(task, perturbation, seed)
@@ -200,7 +201,7 @@ def side_by_side(frame_sets: Sequence[np.ndarray]) -> np.ndarray:
     return np.concatenate(padded, axis=2)
 
 
-def run_recording(runs: Sequence[PolicyRun], control_hz: float = 5.0) -> bytes:
+def run_recording(runs: Sequence[PolicyRun], control_hz: float = CONTROL_HZ) -> bytes:
     """A Rerun .rrd of the runs on one `step` timeline: camera frames, Grad-CAM overlays,
     actions, EE and object positions per policy. Open with `rerun run.rrd`."""
     import rerun as rr
@@ -235,7 +236,7 @@ def run_recording(runs: Sequence[PolicyRun], control_hz: float = 5.0) -> bytes:
     return stream.drain_as_bytes()
 
 
-def actions_figure(runs: Sequence[PolicyRun], control_hz: float = 5.0) -> Figure:
+def actions_figure(runs: Sequence[PolicyRun], control_hz: float = CONTROL_HZ) -> Figure:
     """The 7 action components over time (one line per policy) and the gripper opening."""
     from tap_core.model import ACTION_NAMES
 

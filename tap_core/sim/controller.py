@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from tap_core.constants import CONTROL_HZ
 from tap_core.errors import ConfigError
 
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
@@ -35,7 +36,7 @@ WORKSPACE_HIGH = (0.45, 0.25, 0.30)
 class ControllerConfig:
     """Settings of the delta-EE controller and its IK."""
 
-    control_hz: float = 5.0  # control rate; physics substeps = 1 / (control_hz * timestep)
+    control_hz: float = CONTROL_HZ  # control rate; physics substeps = 1 / (control_hz * timestep)
     max_translation: float = 0.05  # m per step, per axis
     max_rotation: float = 0.35  # rad per step (axis-angle norm)
     ik_damping: float = 1e-3  # DLS damping lambda^2

@@ -18,6 +18,7 @@ from typing import Any, NamedTuple
 import mujoco
 import numpy as np
 
+from tap_core.constants import CONTROL_HZ, IMAGE_SIZE
 from tap_core.errors import ConfigError, SimError
 from tap_core.sim import objects as objs
 from tap_core.sim.controller import (
@@ -47,8 +48,8 @@ PHYSICS_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 class EnvConfig:
     """Settings of one environment instance."""
 
-    image_size: int = 128  # square observation images, pixels
-    control_hz: float = 5.0  # 5 Hz for policies and experts, 25 Hz for random play
+    image_size: int = IMAGE_SIZE  # square observation images, pixels
+    control_hz: float = CONTROL_HZ  # 5 Hz for policies and experts, 25 Hz for random play
     render_seg: bool = True  # also render per-pixel category ids
     controller: ControllerConfig = field(default_factory=ControllerConfig)
 
@@ -456,7 +457,7 @@ class Env:
 
 
 def make_env(task: str, perturbation: Perturbation | Scenario | str | None = None, seed: int = 0,
-             *, image_size: int = 128, control_hz: float = 5.0, render_seg: bool = True) -> Env:
+             *, image_size: int = IMAGE_SIZE, control_hz: float = CONTROL_HZ, render_seg: bool = True) -> Env:
     """Build the environment of a registered task (see TASKS) under a perturbation.
 
     `perturbation` may be a Perturbation, a Scenario / scenario name (its variant is picked

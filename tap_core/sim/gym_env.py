@@ -38,6 +38,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from tap_core.constants import CONTROL_HZ, IMAGE_SIZE
 from tap_core.errors import ConfigError
 from tap_core.sim.env import CATEGORIES, Observation, make_env
 from tap_core.sim.robot import STATE_DIM
@@ -67,8 +68,8 @@ class TapGymEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
 
-    def __init__(self, task: str, perturbation=None, *, image_size: int = 128,
-                 control_hz: float = 5.0, include_seg: bool = False, reward: str = "success",
+    def __init__(self, task: str, perturbation=None, *, image_size: int = IMAGE_SIZE,
+                 control_hz: float = CONTROL_HZ, include_seg: bool = False, reward: str = "success",
                  terminate_on_success: bool = True, render_mode: str | None = None,
                  render_size: int | None = None, make_seed: int = 0) -> None:
         if task not in TASKS:
