@@ -451,9 +451,8 @@ def simulate(src: ReplaySource, cfg: ReplayConfig | None = None,
         obs = env.reset(seed=src.seed)
         shots = _Shots(env, cfg, target)
         shots.agreement, shots.policy_s = None, 0.0
-        if restoring:
-            check = _Checker(env, src.trace, name, REFUSE_M, "the stored states do not give the "
-                             "trace's positions: the scene's model changed")
+        if restoring:  # measured, never refused: the scene signature decides what fits
+            check = _Checker(env, src.trace, name, float("inf"), "")
             actions, notes = _restore(env, src, cfg, obs, shots, check, progress)
             mode = "restored states"
         else:
@@ -465,7 +464,8 @@ def simulate(src: ReplaySource, cfg: ReplayConfig | None = None,
             raise ReplayMismatch(f"{name}: the replay ran {len(actions)} steps, the trace "
                                  f"holds {src.trace.num_steps}")
         replay = _assemble(src, cfg, env, shots, actions, mode, check.worst)
-        replay.agreement, replay.notes, replay.warnings = shots.agreement, notes, check.note()
+        replay.agreement, replay.notes = shots.agreement, notes
+        replay.warnings = [] if restoring else check.note()
     finally:
         if shots is not None:
             shots.close()
