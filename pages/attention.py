@@ -24,6 +24,7 @@ from tap_core.attention.gradcam import (
     METHODS,
     NORMALISATION_DEFINITIONS,
     NORMALISATIONS,
+    PIXEL_METHODS,
     TARGET_DEFINITIONS,
     TARGETS,
     AttentionConfig,
@@ -65,6 +66,7 @@ TARGET_CHOICES = [*TARGETS, *(f"dim:{k}" for k in range(7))]
 
 # ----------------------------------------------------------------------------- cached loads
 SPEC_STAGE = "policy spec"  # a CheckpointEntry the user named by KIND:PATH (its rel)
+VLA_STAGE = "qwen_fast VLA"  # a Qwen2.5-VL FAST folder found in the workspace
 
 
 @st.cache_resource(show_spinner=False, max_entries=16)
@@ -75,6 +77,15 @@ def load_policy(path: str, mtime: float):
     if Path(path).is_dir():
         return policies.load_policy(f"qwen_fast:{path}")
     return checkpoint.load(path)
+
+
+def column_title(role: str, entry: CheckpointEntry) -> str:
+    """A column's title: the role of a native checkpoint, or the name of the user's policy (a
+    spec or a model folder takes no role's name)."""
+    if entry.stage in (SPEC_STAGE, VLA_STAGE):
+        goal = "instruction" if role != "stage1" else "next frame"
+        return f"{PolicyRef.parse(entry.rel).target.rstrip('/').rsplit('/', 1)[-1]} ({goal})"
+    return COLUMNS[role]
 
 
 def ref(entry: CheckpointEntry) -> tuple[str, float]:
@@ -171,7 +182,7 @@ def pick_checkpoints(root) -> dict[str, CheckpointEntry]:
                 "`tap experiment`, or copy .safetensors + .json files into its `checkpoints/`.")
         st.stop()
     defaults = default_checkpoints(root, found)
-    found += [CheckpointEntry(Path(root) / rel, rel, "qwen_fast VLA")
+    found += [CheckpointEntry(Path(root) / rel, rel, VLA_STAGE)
               for rel, spec in policies.discover(root) if spec.startswith("qwen_fast:")]
     own = st.text_input("Your own policy (optional)", key="own_policy_spec",
                         placeholder="callable:my_pkg.policies:load@/path/to/weights",
@@ -239,12 +250,19 @@ def pick_method(layers: list[str]) -> AttentionConfig:
                          help="\n\n".join(f"**{k}**: {v}" for k, v in TARGET_DEFINITIONS.items()))
     method = b.selectbox("Method", METHODS, key="method",
                          format_func=METHOD_LABELS.get)
-    layer = c.selectbox("Layer of phi", layers, key="layer", index=layers.index(default.layer),
-                        help="\n\n".join(f"**{k}**: {v}" for k, v in LAYER_DEFINITIONS.items()))
+    if method in PIXEL_METHODS:  # these attribute the input pixels: no layer to pick
+        layer = default.layer
+        c.caption("attributes the input pixels (no layer)")
+        where = "**Input pixels**: the attribution is computed for each pixel of the frame."
+    else:
+        layer = c.selectbox("Layer of phi", layers, key="layer",
+                            index=layers.index(default.layer) if default.layer in layers else 0,
+                            help="\n\n".join(f"**{k}**: {v}" for k, v in
+                                             LAYER_DEFINITIONS.items()))
+        where = f"**Layer** {layer}: {LAYER_DEFINITIONS.get(layer.split('.')[0], '')}."
     smooth = int(d.number_input("SmoothGrad samples", 0, 32, 0, key="smoothgrad",
                                 help="0: off; otherwise the map is averaged over noisy copies"))
-    st.caption(f"**Target** {target}: {TARGET_DEFINITIONS[parse_target(target)[0]]}. "
-               f"**Layer** {layer}: {LAYER_DEFINITIONS.get(layer.split('.')[0], '')}.")
+    st.caption(f"**Target** {target}: {TARGET_DEFINITIONS[parse_target(target)[0]]}. {where}")
     return AttentionConfig(target=target, method=method, layer=layer, smoothgrad_samples=smooth)
 
 
@@ -258,7 +276,7 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
             maps[role] = compute_map(role, *ref(entry), source, frame, text,
                                      tuple(vars(cfg).values()))
         except TapError as err:
-            st.error(f"{COLUMNS[role]}: {err}")
+            st.error(f"{column_title(role, chosen[role])}: {err}")
     image = np.asarray(ep.frames[frame])
     cols = st.columns(1 + len(chosen))
     cols[0].image(image, caption=f"frame {frame}", width="stretch")
@@ -268,18 +286,18 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
     for col, role in zip(cols[1:], chosen, strict=True):
         if role in scaled:
             col.image(overlay(image, scaled[role]), width="stretch",
-                      caption=f"{COLUMNS[role]} · max {maps[role].max():.3g}")
+                      caption=f"{column_title(role, chosen[role])} · max {maps[role].max():.3g}")
     if maps:
         st.image(colour_bar(1.0, "share of the model's 99th percentile over the episode"
                             if norm == "shared" else "share of each map's max"))
         st.caption(describe_attention(cfg, norm))
     if maps and ep.seg is not None:
         seg = np.asarray(ep.seg[frame])
-        table = {COLUMNS[r]: _masses(m, seg) for r, m in maps.items()}
+        table = {column_title(r, chosen[r]): _masses(m, seg) for r, m in maps.items()}
         table["chance (pixel share)"] = chance_levels(seg)
         st.markdown("**Region masses of this frame** (share of positive attention)")
         st.dataframe(pd.DataFrame(table).style.format("{:.3f}"), width="stretch")
-        peaks = {COLUMNS[r]: ", ".join(CATEGORIES[i] for i in sorted(p))
+        peaks = {column_title(r, chosen[r]): ", ".join(CATEGORIES[i] for i in sorted(p))
                  for r, m in maps.items() for p in peak_categories(m, seg)}
         st.caption("Peak on: " + "; ".join(f"{k}: {v}" for k, v in peaks.items()))
     elif maps:
@@ -305,8 +323,8 @@ def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
     n_eps = int(a.number_input("Episodes", 1, len(eps), min(20, len(eps)), key="agg_episodes"))
     stride = int(b.number_input("Every n-th frame", 1, 50, 1, key="agg_stride"))
     if st.button("Compute aggregate", key="agg_run", icon=":material/calculate:"):
-        models = {COLUMNS[r]: load_policy(*ref(e)) for r, e in chosen.items()}
-        kinds = {COLUMNS[r]: ROLES[r].goal for r in chosen}
+        models = {column_title(r, chosen[r]): load_policy(*ref(e)) for r, e in chosen.items()}
+        kinds = {column_title(r, chosen[r]): ROLES[r].goal for r in chosen}
         records, segs = [], []
         progress = st.progress(0.0, text="attributing...")
         try:
@@ -348,15 +366,17 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
         goal = ({"next_obs": nxt} if ROLES[role].goal == "next_obs"
                 else {"instruction": text})
         try:
-            st.markdown(f"**{COLUMNS[role]}**: rank correlation with the maps of re-initialised "
+            st.markdown(f"**{column_title(role, chosen[role])}**: rank correlation with the "
+                        "maps of re-initialised "
                         "weights (near 0 means the maps depend on what was learned)")
             st.dataframe(parameter_randomisation(policy, obs, config=cfg, **goal),
                          hide_index=True)
             cams = gradcam(policy, obs, config=cfg, **goal)
             curve = deletion_curve(policy, obs, cams, **goal)
-            curves.append(curve.set_index("fraction").add_prefix(f"{COLUMNS[role]}: "))
+            curves.append(curve.set_index("fraction")
+                          .add_prefix(f"{column_title(role, chosen[role])}: "))
         except TapError as err:
-            st.error(f"{COLUMNS[role]}: {err}")
+            st.error(f"{column_title(role, chosen[role])}: {err}")
     if curves:
         st.markdown("**Deletion curve**: action change when the top-k% attended pixels are "
                     "blanked, against as many random pixels (faithful maps lie above random)")
@@ -369,8 +389,8 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
     frames = st.multiselect("Rows: frames of this episode", list(range(ep.num_steps)),
                             default=[frame], key="export_frames")
     extra = extra_rows(source)
-    models = {COLUMNS[r]: load_policy(*ref(e)) for r, e in chosen.items()}
-    kinds = {COLUMNS[r]: ROLES[r].goal for r in chosen}
+    models = {column_title(r, chosen[r]): load_policy(*ref(e)) for r, e in chosen.items()}
+    kinds = {column_title(r, chosen[r]): ROLES[r].goal for r in chosen}
     name = source[2] if source[0] == "live" else str(source[1]).rsplit("/", 1)[-1]
     sig = signature(chosen, cfg, source, tuple(frames), tuple(extra), text, norm)
     a, b, c = st.columns(3)

@@ -67,6 +67,7 @@ SCALE_PERCENTILE = 99.0
 
 
 METHODS = ("gradcam", "guided_gradcam", "integrated_gradients", "occlusion")
+PIXEL_METHODS = ("integrated_gradients", "occlusion")  # attribute input pixels, not a layer
 
 
 METHOD_LABELS = {
@@ -364,11 +365,14 @@ def describe_attention(config: AttentionConfig, normalisation: str) -> str:
     """One caption line: method, layer, target and colour scale, with their definitions (each
     exported figure carries it so that a reader knows what the map explains)."""
     kind = parse_target(config.target)[0]
-    layer = config.layer.removeprefix("phi.")
-    layer_text = LAYER_DEFINITIONS.get(layer.split(".")[0], "a spatial layer of phi")
-    return (f"{METHOD_LABELS[config.method]} at phi.{layer} ({layer_text}); target "
-            f"{config.target} ({TARGET_DEFINITIONS[kind]}); colour: "
-            f"{NORMALISATION_DEFINITIONS[normalisation]}")
+    if config.method in PIXEL_METHODS:
+        where = "over the input pixels"
+    else:
+        layer = config.layer.removeprefix("phi.")
+        layer_text = LAYER_DEFINITIONS.get(layer.split(".")[0], "a spatial layer of phi")
+        where = f"at phi.{layer} ({layer_text})"
+    return (f"{METHOD_LABELS[config.method]} {where}; target {config.target} "
+            f"({TARGET_DEFINITIONS[kind]}); colour: {NORMALISATION_DEFINITIONS[normalisation]}")
 
 
 # ----------------------------------------------------------------------------- episodes

@@ -28,6 +28,9 @@ def test_defaults_explain_the_translation_at_the_instruction_modulated_layer():
         "translation_norm"]
     text = describe_attention(cfg, "per_map")
     assert "phi.feature_act" in text and "translation_norm" in text and "own maximum" in text
+    for method in ("integrated_gradients", "occlusion"):  # pixels: no layer is named
+        text = describe_attention(AttentionConfig(method=method), "per_map")
+        assert "over the input pixels" in text and "phi." not in text
 
 
 def test_shared_scale_is_each_models_99th_percentile():

@@ -230,6 +230,8 @@ def test_a_policy_named_by_spec_is_a_column_with_sanity_checks(monkeypatch, tmp_
     assert f"{spec} [policy spec]" in at.selectbox(key="ckpt_bc").options
     at.selectbox(key="ckpt_bc").set_value(spec).run()
     no_errors(at)
+    columns = [c for df in at.dataframe for c in df.value.columns]
+    assert "tap-tiny (instruction)" in columns and "Standard BC (instruction)" not in columns
     at.number_input(key="sanity_frames").set_value(1).run()
     at.button(key="sanity_run").click().run()
     no_errors(at)
