@@ -53,7 +53,7 @@ from tap_core.errors import TapError
 from tap_core.evaluation.protocol import checkpoint_stamp
 from tap_core.model import TapPolicy
 from tap_core.parallel import torch_threads
-from tap_core.plotting import CMAP, FORMATS, figure_bytes, overlay
+from tap_core.plotting import FORMATS, colour_bar, figure_bytes, overlay
 from tap_core.policies.spec import SPEC_HELP, PolicyRef
 from tap_core.sim import CATEGORIES
 from tap_core.workspace import workspace_dir
@@ -144,20 +144,6 @@ def episode_of(source: tuple) -> Episode:
 
 
 @st.cache_data(show_spinner=False)
-def colour_bar(vmax: float, label: str) -> bytes:
-    """A small horizontal colour bar PNG for the overlays."""
-    from matplotlib.colorbar import ColorbarBase
-    from matplotlib.colors import Normalize
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(4.0, 0.45), layout="constrained")
-    ax = fig.subplots()
-    ColorbarBase(ax, cmap=CMAP, norm=Normalize(0.0, vmax or 1.0), orientation="horizontal")
-    ax.set_xlabel(label, fontsize=7)
-    ax.tick_params(labelsize=6)
-    return figure_bytes(fig, "png", dpi=110)
-
-
 def mtime(path) -> float:
     return path.stat().st_mtime
 

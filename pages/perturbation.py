@@ -30,7 +30,7 @@ from tap_core.evaluation.tables import (
     robustness_curve,
     scenario_table,
 )
-from tap_core.plotting import figure_bytes, overlay
+from tap_core.plotting import colour_bar, figure_bytes, overlay
 from tap_core.policies.spec import SPEC_HELP, PolicyRef
 from tap_core.sim import SCENARIOS, TASKS, Perturbation
 from tap_core.sim.objects import DISTRACTOR_OBJECTS
@@ -280,11 +280,15 @@ def gradcam_panel(runs: list[PolicyRun]) -> None:
         return
     n = max(len(r.maps) for r in with_maps)
     frame = st.slider("Frame", 0, max(0, n - 1), 0, key="pt_cam_frame") if n > 1 else 0
-    scaled = normalise_maps([r.maps for r in with_maps], "shared")
+    scaled = normalise_maps([r.maps for r in with_maps], "shared")  # each policy its own scale
     for col, run, maps in zip(st.columns(len(runs)), with_maps, scaled, strict=False):
         t = min(frame, len(maps) - 1)
         col.image(overlay(run.rollout.frames[t], maps[t]), width=256,
                   caption=f"{run.name} · t={t} · max {run.maps[t].max():.3g}")
+    st.image(colour_bar(1.0, "share of each policy's 99th percentile over its rollout"))
+    st.caption("Each policy is scaled by its own 99th percentile over the rollout, so a policy "
+               "with smaller gradients is not blanked by the other; compare shapes, not "
+               "colours, across policies.")
 
 
 # ----------------------------------------------------------------------------- sweep

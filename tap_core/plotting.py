@@ -52,3 +52,16 @@ def figure_bytes(fig: Figure, fmt: str, dpi: int = DPI) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format=fmt, dpi=dpi, bbox_inches="tight")
     return buf.getvalue()
+
+
+def colour_bar(vmax: float, label: str) -> bytes:
+    """A small horizontal colour bar PNG for attention overlays (0 to vmax, labelled)."""
+    from matplotlib.colorbar import ColorbarBase
+    from matplotlib.colors import Normalize
+
+    fig = Figure(figsize=(4.0, 0.45), layout="constrained")
+    ax = fig.subplots()
+    ColorbarBase(ax, cmap=CMAP, norm=Normalize(0.0, vmax or 1.0), orientation="horizontal")
+    ax.set_xlabel(label, fontsize=7)
+    ax.tick_params(labelsize=6)
+    return figure_bytes(fig, "png", dpi=110)
