@@ -111,3 +111,36 @@ def test_a_fuzzed_sidecar_loads_or_raises_tap_error(saved, tmp_path_factory, cha
         checkpoint.load(path)
     except TapError:
         pass
+
+
+_column = st.one_of(
+    st.lists(st.one_of(st.none(), st.integers(-5, 10**6), st.floats(), st.text(max_size=5)),
+             min_size=1, max_size=6),
+    st.lists(st.lists(st.floats(), max_size=8), min_size=1, max_size=6))
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(which=st.sampled_from(["data", "episodes"]), data=st.data())
+def test_fuzzed_parquet_columns_import_or_raise_tap_error(dataset, tmp_path_factory, which,
+                                                          data):
+    """A column of the data file or of the episode index replaced by random values."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = tmp_path_factory.mktemp("pq") / "ds"
+    shutil.copytree(dataset, root)
+    path = next((root / ("data" if which == "data" else "meta/episodes")).rglob("*.parquet"))
+    table = pq.read_table(path)
+    name = data.draw(st.sampled_from(table.column_names))
+    values = data.draw(_column)
+    values = (values * table.num_rows)[:table.num_rows]
+    try:
+        column = pa.array(values)
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        return
+    pq.write_table(table.set_column(table.column_names.index(name), name, column), path)
+    try:
+        import_lerobot(root, root.parent / "out")
+    except TapError:
+        pass

@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from tap_core.data.episode import EPISODES_DIR, SOURCES, Episode, write_episode
-from tap_core.errors import ConfigError, DataError
+from tap_core.errors import ConfigError, DataError, TapError
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -484,6 +484,25 @@ def _write_by_episode(pq, table, path: Path) -> None:
 
 
 # ----- reading ---------------------------------------------------------------------------------
+def _named_errors(fn):
+    """A dataset is data: whatever a malformed one makes a library raise becomes a DataError
+    naming the dataset (the project's own errors pass through)."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapped(path, *args, **kwargs):
+        try:
+            return fn(path, *args, **kwargs)
+        except TapError:
+            raise
+        except (ValueError, TypeError, KeyError, IndexError, AttributeError, OverflowError,
+                RecursionError, OSError, UnicodeError) as err:
+            raise DataError(f"{path} is not a readable LeRobot v3.0 dataset: "
+                            f"{type(err).__name__}: {str(err)[:200]}") from err
+
+    return wrapped
+
+
 def _load_info(root: Path) -> dict[str, Any]:
     path = root / INFO_PATH
     if path.is_symlink():
@@ -614,6 +633,7 @@ def _camera_keys(features: dict[str, Any]) -> list[str]:
             if isinstance(f, dict) and f.get("dtype") in ("video", "image")]
 
 
+@_named_errors
 def read_lerobot_info(path: str | os.PathLike) -> dict[str, Any]:
     """A summary of a LeRobot v3.0 dataset for a page: episodes, frames, fps, cameras,
     features (name -> dtype and shape), tasks, robot type and video codecs."""
@@ -753,6 +773,7 @@ def _as_size(image_size) -> tuple[int, int] | None:
 
 
 # ----- import ------------------------------------------------------------------------------------
+@_named_errors
 def import_lerobot(
     path: str | os.PathLike,
     out_root: str | os.PathLike,
