@@ -435,6 +435,18 @@ class LabelStore:
                 sa.select(episodes_table.c.id).where(episodes_table.c.uid == uid)
             ).scalar()
 
+    def update_extras(self, episode_id: int, **fields: Any) -> None:
+        """Merge `fields` into an episode's extras (e.g. the final poses of a trace recorded
+        again by `tap traces`); the rest of the episode is unchanged."""
+        extras = {**self.episode(episode_id)["extras"], **fields}
+        try:
+            text = json.dumps(_plain(extras))
+        except (TypeError, ValueError) as err:
+            raise LabelStoreError(f"extras must be JSON-able: {err}") from err
+        with self._write() as conn:
+            conn.execute(episodes_table.update().where(episodes_table.c.id == int(episode_id))
+                         .values(extras=text))
+
     # ---- labels ---------------------------------------------------------------------------
 
     def add_label(

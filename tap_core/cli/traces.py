@@ -46,11 +46,12 @@ def run(argv: Sequence[str], prog: str) -> int:
         roots = episode_roots(store)
     finally:
         store.close()
-    done, kept, drift, closed = 0, [], [], []
+    done, kept, drift, closed, synced = 0, [], [], [], 0
     for ep in tqdm(episodes, desc="traces", unit="episode"):
         try:
             src = replay_source(ep, roots)
-            if src.trace.states is not None:
+            if src.trace.states is not None:  # the store's final poses follow its trace
+                synced += _sync_final_poses(args, ep, src.trace)
                 continue
             stored = (bool(ep["success"]), bool(ep["partial"]))
             trace, deviation, *outcome = with_states(src)
@@ -67,6 +68,7 @@ def run(argv: Sequence[str], prog: str) -> int:
         drift.append(deviation)
         if not args.dry_run:
             save_trace(trace, src.trace_path)
+            _sync_final_poses(args, ep, trace)
         done += 1
     verb = "would add" if args.dry_run else "added"
     print(f"{verb} states to {done} traces; {len(kept)} kept as they were")
@@ -74,9 +76,29 @@ def run(argv: Sequence[str], prog: str) -> int:
         mm = 1e3 * np.array(drift)
         print(f"new positions against the old: median {np.median(mm):.3g} mm, "
               f"{(mm < 1).sum()} under 1 mm, {(mm >= 10).sum()} from 1 cm, max {mm.max():.3g} mm")
+    if synced:
+        print(f"{synced} stored final poses set to their trace's")
     if closed:
         print(f"{len(closed)} ended otherwise from their stored actions and were run again "
               f"closed loop with their policy: episodes {', '.join(map(str, closed))}")
     for line in kept:
         print(f"  {line}")
     return 0
+
+
+def _sync_final_poses(args: TracesArgs, ep: dict, trace) -> int:
+    """Set the episode's stored final poses to its trace's last positions (as `rollout`
+    rounds them) where they differ; 1 if it changed."""
+    from tap_core.store import LabelStore
+    from tap_core.workspace import default_db_url
+
+    poses = {k: np.round(v[-1], 4).tolist() for k, v in trace.object_pos.items()}
+    if ep["extras"].get("final_poses") == poses:
+        return 0
+    if not args.dry_run:
+        store = LabelStore(args.store or default_db_url())
+        try:
+            store.update_extras(int(ep["id"]), final_poses=poses)
+        finally:
+            store.close()
+    return 1

@@ -261,8 +261,8 @@ class _Agreement:
 
 # ----------------------------------------------------------------------------- simulate
 class _Checker:
-    """Compares the env with the trace at each step: the worst deviation, a refusal beyond
-    `refuse_m` (for restored states, a scene whose model changed under the trace)."""
+    """Compares the env with the trace at each step: the worst deviation, and a refusal from
+    `refuse_m` on (infinite for restored states, which are measured, never refused)."""
 
     def __init__(self, env: Any, trace: Any, name: str, refuse_m: float, why: str) -> None:
         self.env, self.trace, self.name, self.refuse_m, self.why = env, trace, name, refuse_m, why
