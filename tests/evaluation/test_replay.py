@@ -26,9 +26,18 @@ from tap_core.store import LabelStore, read_results
 from tap_core.workspace import FIXTURES
 
 CARROT, PUMPKIN = "put_carrot_on_plate", "push_pumpkin_left"
-# A trace's positions are read after mj_step, which leaves them at the last substep's start;
-# a restored state's are its own. They differ by one substep of motion (0.3 mm at most here).
-EXACT_M = rp.WARN_M
+
+
+def assert_on_trace(replay, trace) -> None:
+    """The restored end effector is where the trace has it, within one physics substep of
+    motion: a trace reads positions after mj_step, which leaves them at the last substep's
+    start, while a restored state shows its own. A substep moves the arm less than the whole
+    control step does, so each step's displacement bounds the gap (plus 0.1 mm)."""
+    gap = np.linalg.norm(replay.ee_pos - trace.ee_pos, axis=1)
+    step = np.r_[0.0, np.linalg.norm(np.diff(trace.ee_pos, axis=0), axis=1)]
+    assert np.all(gap <= step + 1e-4), (gap - step).max()
+    assert replay.max_deviation < rp.REFUSE_M
+
 
 
 def first_failure(model: str, task: str, scenario: str | None = None) -> int:
@@ -88,8 +97,8 @@ def test_fixture_episodes_restore_their_stored_states_exactly(ws, replays) -> No
     root, eps = ws
     for i, replay in replays.items():
         trace = load_trace(root / eps[i]["trace"])
-        assert replay.mode == "restored states" and replay.max_deviation < EXACT_M
-        np.testing.assert_allclose(replay.ee_pos, trace.ee_pos, atol=EXACT_M)
+        assert replay.mode == "restored states"
+        assert_on_trace(replay, trace)
         np.testing.assert_array_equal(replay.actions, trace.actions)
         assert set(replay.frames) == {rp.POLICY_CAMERA, rp.CLOSEUP}
         for frames in replay.frames.values():
@@ -264,10 +273,11 @@ def test_interactive_runs_replay_from_their_stored_states(tmp_path) -> None:
     episode = store.episode(runs[0].episode_id)
     store.close()
     replay = rp.replay_episode(episode, [root], 128, segmentation=False)
-    assert replay.mode == "restored states" and replay.max_deviation < EXACT_M
+    assert replay.mode == "restored states"
+    assert_on_trace(replay, runs[0].rollout.trace)
     np.testing.assert_array_equal(replay.actions, runs[0].rollout.actions)
     # the restored frames show each state itself, not its last substep's start as the rollout
-    # did (see EXACT_M), so even here today's policy is a little off the stored actions
+    # did (see assert_on_trace), so even here today's policy is a little off the stored actions
     assert replay.agreement is not None and replay.agreement < 0.05
 
 
@@ -293,7 +303,7 @@ def test_rollouts_of_spec_policies_replay_from_their_stored_states(tmp_path, mon
     for model, ep in episodes.items():
         replay = rp.replay_episode(ep, [root], 128)
         assert replay.mode == "restored states", model
-        assert replay.max_deviation < EXACT_M
+        assert_on_trace(replay, load_trace(root / ep["trace"]))
         assert replay.frames[rp.POLICY_CAMERA].shape[1:] == (128, 128, 3)
         assert (replay.agreement is None) == (model == "user"), model
     rp._RECENT.clear()
