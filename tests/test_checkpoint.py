@@ -143,3 +143,13 @@ def test_an_action_range_that_is_not_finite_is_refused(saved, tmp_path):
     path = checkpoint.save(policy, tmp_path / "inf")
     with pytest.raises(CheckpointError, match="action range is not finite"):
         checkpoint.load(path)
+
+
+@pytest.mark.parametrize("text", ["[1, 2, 3]", '{"format": "tap-checkpoint", "version": null}',
+                                  "[" * 100_000 + "]" * 100_000, '{"format": "tap'])
+def test_a_malformed_sidecar_is_a_checkpoint_error_and_is_not_listed(saved, text):
+    _, path = saved
+    path.with_suffix(".json").write_text(text)
+    with pytest.raises(CheckpointError):
+        checkpoint.read_sidecar(path)
+    assert checkpoint.find_checkpoints(path.parent) == []

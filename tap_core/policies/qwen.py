@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -148,6 +149,20 @@ class QwenGoal:
 
 
 # ----------------------------------------------------------------------------- policy
+
+def _checked_device(device: str) -> str:
+    """`cpu`, or a CUDA device this machine has (ConfigError names the ones there are)."""
+    text = str(device)
+    if text == "cpu":
+        return text
+    m = re.fullmatch(r"cuda(?::(\d{1,2}))?", text)
+    count = torch.cuda.device_count()
+    if m is None or not count or int(m.group(1) or 0) >= count:
+        there = ["cpu", *(f"cuda:{i}" for i in range(count))]
+        raise ConfigError(f"device {text!r} is not one this machine has; choose from "
+                          f"{', '.join(there)}")
+    return text
+
 class QwenFastPolicy:
     """A Qwen2.5-VL FAST VLA (NORA / TAP) as a `Policy`."""
 
@@ -207,12 +222,18 @@ class QwenFastPolicy:
             dtype = "float32" if str(device).startswith("cpu") else "bfloat16"
         if dtype not in DTYPES:
             raise ConfigError(f"dtype {dtype!r} is not one of {', '.join(DTYPES)}")
+        device = _checked_device(device)
+        if not any(folder.glob("*.safetensors")):
+            raise CheckpointError(f"{folder} holds no *.safetensors weights; the workbench loads "
+                                  "weights only through safetensors (never a pickled .bin)")
         try:
             model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
-                folder, local_files_only=True, dtype=DTYPES[dtype]).to(device)
+                folder, local_files_only=True, dtype=DTYPES[dtype], use_safetensors=True
+            ).to(device)
             tokenizer = AutoTokenizer.from_pretrained(folder, local_files_only=True)
-        except (OSError, ValueError) as err:
-            raise CheckpointError(f"cannot load the Qwen2.5-VL model in {folder}: {err}") from err
+        except (OSError, ValueError, RuntimeError, KeyError, TypeError) as err:
+            raise CheckpointError(f"cannot load the Qwen2.5-VL model in {folder}: "
+                                  f"{str(err).splitlines()[0][:300]}") from err
         template = getattr(tokenizer, "chat_template", None) or _read_template(folder)
         if not template:
             raise CheckpointError(f"{folder} has no chat template (tokenizer_config.json, "

@@ -229,3 +229,22 @@ def test_a_plain_callable_has_no_sanity_checks():
     user = load_policy("callable:tests.evaluation.user_policy:load@0.01")
     with pytest.raises(AttributionUnavailable, match="names no layer"):
         parameter_randomisation(user, frames(1, 128), instruction=TEXT[:1])
+
+
+def test_a_device_this_machine_lacks_or_pickled_weights_are_named_errors(tmp_path, monkeypatch):
+    import shutil
+
+    from tap_core.errors import CheckpointError, ConfigError
+    from tap_core.policies import load_policy
+    from tap_core.policies.tiny import write_tiny_qwen
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    folder = write_tiny_qwen(tmp_path / "tiny")
+    with pytest.raises(ConfigError, match="device 'cuda:99' is not one this machine has"):
+        load_policy(f"qwen_fast:{folder}?device=cuda:99")
+    pickled = tmp_path / "pickled"
+    shutil.copytree(folder, pickled)
+    for weights in pickled.glob("*.safetensors"):
+        weights.rename(weights.with_name("pytorch_model.bin"))
+    with pytest.raises(CheckpointError, match="no \\*.safetensors weights"):
+        load_policy(f"qwen_fast:{pickled}")
