@@ -372,8 +372,12 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
 def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: AttentionConfig,
                  norm: str) -> None:
     """Publication grid (PNG 300 dpi / PDF / SVG), attention MP4 and Rerun .rrd downloads."""
+    ss = st.session_state  # the rows follow the frame on screen until the person picks others
+    if ss.get("export_frames") in (None, [ss.get("export_frames_at")]):
+        ss["export_frames"] = [frame]
+    ss["export_frames_at"] = frame
     frames = st.multiselect("Rows: frames of this episode", list(range(ep.num_steps)),
-                            default=[frame], key="export_frames")
+                            key="export_frames")
     extra = extra_rows(source)
     models = {column_title(r, chosen[r]): load_policy(*ref(e)) for r, e in chosen.items()}
     kinds = {column_title(r, chosen[r]): ROLES[r].goal for r in chosen}
@@ -388,7 +392,7 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
                 rows += grid_rows(models, [(label, episode_of(other))],
                                           [min(frame, episode_of(other).num_steps - 1)],
                                           config=cfg, instruction=text, kinds=kinds)
-            fig = attention_grid(rows, list(models), norm, config=cfg)
+            fig = attention_grid(rows, list(models), norm, config=cfg, instruction=text)
             st.session_state["figure_files"] = (sig, {
                 fmt: figure_bytes(fig, fmt) for fmt in FORMATS})
         except TapError as err:

@@ -44,10 +44,11 @@ class GridRow:
 def attention_grid(
     rows: Sequence[GridRow], models: Sequence[str], normalisation: str = "per_map",
     alpha: float = 0.6, cmap: str = CMAP, cell_inches: float = 1.6,
-    config: AttentionConfig | None = None,
+    config: AttentionConfig | None = None, instruction: str | None = None,
 ) -> Figure:
     """Rows of (frame | one overlay per model) with a colour bar per row, and a caption that
-    records the method, layer, target and colour scale (`config`, default AttentionConfig()).
+    records the method, layer, target and colour scale (`config`, default AttentionConfig())
+    and the instruction the models were given, if any.
 
     'per_map' scales each map by its own maximum; 'shared' scales each model's column by that
     model's 99th percentile over the grid's frames (raw magnitudes of different models are
@@ -70,6 +71,8 @@ def attention_grid(
         ax.set_xticks([])
         ax.set_yticks([])
     caption = describe_attention(config or AttentionConfig(), normalisation)
+    if instruction:
+        caption = f'Instruction: "{instruction}". {caption}'
     fig.supxlabel(textwrap.fill(caption, width=int(28 * cell_inches * n_cols)), fontsize=5)
     return fig
 

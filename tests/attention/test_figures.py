@@ -56,6 +56,9 @@ def test_grid_exports_png_at_300_dpi_pdf_and_svg(models) -> None:
         figure_bytes(fig, "jpg")
     with pytest.raises(AnalysisError, match="one map per model"):
         attention_grid(rows, ["only one"])
+    edited = attention_grid(rows, list(models), "shared", instruction="put the spoon down")
+    assert 'Instruction: "put the spoon down"' in edited._supxlabel.get_text()
+    assert "Instruction" not in fig._supxlabel.get_text()
 
 
 def test_overlay_keeps_unattended_pixels_and_checks_shape() -> None:

@@ -97,7 +97,11 @@ def test_every_control_once(monkeypatch, tmp_path) -> None:
     at.run()
     no_errors(at)
     assert any("randomised" in df.value.columns for df in at.dataframe)
-    at.multiselect(key="export_frames").set_value([0, 2])
+    at.slider(key="frame").set_value(3).run()  # the export's rows follow the frame on screen
+    assert at.multiselect(key="export_frames").value == [3]
+    at.multiselect(key="export_frames").set_value([0, 2]).run()
+    at.slider(key="frame").set_value(4).run()  # ... until the person picks rows themselves
+    assert at.multiselect(key="export_frames").value == [0, 2]
     other = at.multiselect(key="export_episodes").options[0]
     at.multiselect(key="export_episodes").set_value([other])
     at.button(key="export_figure").click()
