@@ -491,12 +491,14 @@ def _named_errors(fn):
 
     @functools.wraps(fn)
     def wrapped(path, *args, **kwargs):
+        pa, _ = _pa()
         try:
             return fn(path, *args, **kwargs)
         except TapError:
             raise
         except (ValueError, TypeError, KeyError, IndexError, AttributeError, OverflowError,
-                RecursionError, OSError, UnicodeError) as err:
+                RecursionError, OSError, UnicodeError, NotImplementedError,
+                pa.ArrowException) as err:
             raise DataError(f"{path} is not a readable LeRobot v3.0 dataset: "
                             f"{type(err).__name__}: {str(err)[:200]}") from err
 
