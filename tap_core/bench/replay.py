@@ -36,7 +36,8 @@ def _timed(src, cfg: ReplayConfig):
 def bench(opts: BenchOptions) -> dict[str, float]:
     """`replay.s_per_episode_384` (restore + render both cameras + the policy's agreement, no
     segmentation), the same without the policy, the episode simulated from its stored actions
-    instead, `replay.render_fps_384`, H.264 of both MP4s, and the episode with segmentation."""
+    instead, `replay.render_fps_384`, H.264 of both MP4s, and (not with --quick) the episode
+    with segmentation."""
     with tempfile.TemporaryDirectory() as tmp:  # a copy: the fixtures stay untouched
         shutil.copy2(FIXTURES / "results.db", Path(tmp) / "results.db")
         store = LabelStore(f"sqlite:///{Path(tmp) / 'results.db'}", read_only=True)
@@ -62,9 +63,8 @@ def bench(opts: BenchOptions) -> dict[str, float]:
             frames = compose(replay, camera, Overlays(arrow=True, gripper=True))
             write_mp4(Path(tmp) / f"{camera}.mp4", frames, preset="veryfast")
     encode = time.perf_counter() - t1
-    with_seg = _timed(src, ReplayConfig(size=DEFAULT_SIZE, segmentation=True))[1]
     frames = sum(len(f) for f in replay.frames.values())
-    return {
+    out = {
         "replay.s_per_episode_384": round(min(restore), 3),
         "replay.s_per_episode_384_no_policy": round(min(bare), 3),
         "replay.s_per_episode_384_resimulated": round(min(resim), 3),
@@ -73,5 +73,8 @@ def bench(opts: BenchOptions) -> dict[str, float]:
         "replay.policy_s_384": round(replay.timings["policy_s"], 3),
         "replay.render_s_384": round(replay.timings["render_s"], 3),
         "replay.encode_s_384": round(encode, 3),
-        "replay.s_per_episode_384_seg": round(with_seg, 3),
     }
+    if not opts.quick:  # the target outline needs segmentation: one more render per frame
+        out["replay.s_per_episode_384_seg"] = round(
+            _timed(src, ReplayConfig(size=DEFAULT_SIZE, segmentation=True))[1], 3)
+    return out

@@ -39,6 +39,10 @@ def run(argv: Sequence[str], prog: str) -> int:
 
     args = parse(TracesArgs, argv, prog)
     store = LabelStore(args.store or default_db_url())
+    if store.read_only and not args.dry_run:
+        store.close()
+        raise TapError(f"{args.store or default_db_url()} opens read-only (the committed "
+                       "fixtures do): run on a copy of its folder, then copy it back")
     try:
         rows = store.results()
         rows = rows[rows["trace"].notna() & (rows["source"] == "sim")]

@@ -13,6 +13,6 @@ def test_replay_bench_measures_restore_beside_resimulation():
     out = bench(BenchOptions(quick=True))
     for key in ("replay.s_per_episode_384", "replay.s_per_episode_384_no_policy",
                 "replay.s_per_episode_384_resimulated", "replay.restore_speedup",
-                "replay.render_fps_384", "replay.encode_s_384", "replay.s_per_episode_384_seg"):
+                "replay.render_fps_384", "replay.encode_s_384"):
         assert out[key] > 0, key
     assert out["replay.policy_s_384"] > 0  # the agreement was measured with the policy

@@ -314,3 +314,24 @@ def test_rollouts_of_spec_policies_replay_from_their_stored_states(tmp_path, mon
             == f"qwen_fast:{folder}?device=cpu")
     with pytest.raises(rp.NotReplayable, match="qwen_fast:gone"):
         rp.resolve_policy("qwen_fast:gone", [root], "e")
+
+
+def test_tap_traces_gives_an_older_trace_its_states(tmp_path, capsys) -> None:
+    from tap_core.cli import main
+
+    root, eps = make_workspace(tmp_path / "ws", ids=(FIRST,))
+    path = root / eps[FIRST]["trace"]
+    edit_trace(path, states=None, scene=None)
+    url = f"sqlite:///{root / 'results.db'}"
+    assert main(["traces", "--store", url, "--dry-run"]) == 0
+    assert "would add states to 1 traces" in capsys.readouterr().out
+    assert load_trace(path).states is None  # a dry run writes nothing
+    assert main(["traces", "--store", url]) == 0
+    assert "added states to 1 traces; 0 kept" in capsys.readouterr().out
+    trace = load_trace(path)
+    assert trace.states.shape[0] == trace.num_steps + 1 and trace.scene["nbody"] > 0
+    rp._RECENT.clear()
+    assert rp.replay_episode(eps[FIRST], [root], 128, segmentation=False).mode == \
+        "restored states"
+    assert main(["traces", "--store", f"sqlite:///{FIXTURES / 'results.db'}"]) == 2
+    assert "opens read-only" in capsys.readouterr().err

@@ -190,7 +190,9 @@ def run_two_policies(page, shot: Path) -> None:
     page.wait_for_timeout(1000)
     wait_idle(page, timeout_s=90)
     page.get_by_role("button", name="Run", exact=True).click()
-    page.locator("[data-testid=stMain] video >> nth=3").wait_for(timeout=120_000)
+    # two rollouts and their replays from both cameras: about 15 s here, several times that
+    # with Mesa's softpipe (CI's other-machine pass)
+    page.locator("[data-testid=stMain] video >> nth=3").wait_for(timeout=300_000)
     wait_idle(page, timeout_s=120)
     assert not page.locator("[data-testid=stException]").count()
     screenshot(page, shot)
