@@ -316,10 +316,11 @@ def test_rollouts_of_spec_policies_replay_from_their_stored_states(tmp_path, mon
         rp.resolve_policy("qwen_fast:gone", [root], "e")
 
 
-def test_tap_traces_gives_an_older_trace_its_states(tmp_path, capsys) -> None:
+def test_tap_traces_gives_an_older_trace_its_states(tmp_path, capsys, monkeypatch) -> None:
     from tap_core.cli import main
 
     root, eps = make_workspace(tmp_path / "ws", ids=(FIRST,))
+    monkeypatch.setenv("TAP_WORKSPACE", str(root))  # the other episodes' traces are not here
     path = root / eps[FIRST]["trace"]
     edit_trace(path, states=None, scene=None)
     url = f"sqlite:///{root / 'results.db'}"
@@ -327,7 +328,8 @@ def test_tap_traces_gives_an_older_trace_its_states(tmp_path, capsys) -> None:
     assert "would add states to 1 traces" in capsys.readouterr().out
     assert load_trace(path).states is None  # a dry run writes nothing
     assert main(["traces", "--store", url]) == 0
-    assert "added states to 1 traces; 0 kept" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "added states to 1 traces" in out and "its trace" in out  # the rest: named, kept
     trace = load_trace(path)
     assert trace.states.shape[0] == trace.num_steps + 1 and trace.scene["nbody"] > 0
     rp._RECENT.clear()
