@@ -30,10 +30,6 @@ class TracesArgs:
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Upgrade each trace without states; print what was kept and why."""
-    from tqdm import tqdm
-
-    from tap_core.data.trace import save_trace
-    from tap_core.evaluation.replay import episode_roots, replay_source, with_states
     from tap_core.store import LabelStore
     from tap_core.workspace import default_db_url
 
@@ -44,18 +40,28 @@ def run(argv: Sequence[str], prog: str) -> int:
         raise TapError(f"{args.store or default_db_url()} opens read-only (the committed "
                        "fixtures do): run on a copy of its folder, then copy it back")
     try:
-        rows = store.results()
-        rows = rows[rows["trace"].notna() & (rows["source"] == "sim")]
-        episodes = [store.episode(int(i)) for i in rows["id"]]
-        roots = episode_roots(store)
+        _upgrade(args, store)
     finally:
         store.close()
+    return 0
+
+
+def _upgrade(args: TracesArgs, store) -> None:
+    from tqdm import tqdm
+
+    from tap_core.data.trace import save_trace
+    from tap_core.evaluation.replay import episode_roots, replay_source, with_states
+
+    rows = store.results()
+    rows = rows[rows["trace"].notna() & (rows["source"] == "sim")]
+    episodes = [store.episode(int(i)) for i in rows["id"]]
+    roots = episode_roots(store)
     done, kept, drift, closed, synced = 0, [], [], [], 0
     for ep in tqdm(episodes, desc="traces", unit="episode"):
         try:
             src = replay_source(ep, roots)
             if src.trace.states is not None:  # the store's final poses follow its trace
-                synced += _sync_final_poses(args, ep, src.trace)
+                synced += _sync_final_poses(store, args.dry_run, ep, src.trace)
                 continue
             stored = (bool(ep["success"]), bool(ep["partial"]))
             trace, deviation, *outcome = with_states(src)
@@ -72,7 +78,7 @@ def run(argv: Sequence[str], prog: str) -> int:
         drift.append(deviation)
         if not args.dry_run:
             save_trace(trace, src.trace_path)
-            _sync_final_poses(args, ep, trace)
+            _sync_final_poses(store, args.dry_run, ep, trace)
         done += 1
     verb = "would add" if args.dry_run else "added"
     print(f"{verb} states to {done} traces; {len(kept)} kept as they were")
@@ -87,22 +93,14 @@ def run(argv: Sequence[str], prog: str) -> int:
               f"closed loop with their policy: episodes {', '.join(map(str, closed))}")
     for line in kept:
         print(f"  {line}")
-    return 0
 
 
-def _sync_final_poses(args: TracesArgs, ep: dict, trace) -> int:
+def _sync_final_poses(store, dry_run: bool, ep: dict, trace) -> int:
     """Set the episode's stored final poses to its trace's last positions (as `rollout`
     rounds them) where they differ; 1 if it changed."""
-    from tap_core.store import LabelStore
-    from tap_core.workspace import default_db_url
-
     poses = {k: np.round(v[-1], 4).tolist() for k, v in trace.object_pos.items()}
     if ep["extras"].get("final_poses") == poses:
         return 0
-    if not args.dry_run:
-        store = LabelStore(args.store or default_db_url())
-        try:
-            store.update_extras(int(ep["id"]), final_poses=poses)
-        finally:
-            store.close()
+    if not dry_run:
+        store.update_extras(int(ep["id"]), final_poses=poses)
     return 1

@@ -326,7 +326,8 @@ class _Shots:
         self.views = {c: [] for c in cfg.cameras}
         self.ee, self.opening, self.obj_pos, self.obj_quat = [], [], [], []
         self.observations, self.states = [], []
-        self.render_s = 0.0
+        self.render_s = self.policy_s = 0.0
+        self.agreement: float | None = None  # set by _restore when the policy was compared
 
     def take(self, obs: Any) -> None:
         env = self.env
@@ -450,7 +451,6 @@ def simulate(src: ReplaySource, cfg: ReplayConfig | None = None,
             _check_fits(env, src.trace, name)
         obs = env.reset(seed=src.seed)
         shots = _Shots(env, cfg, target)
-        shots.agreement, shots.policy_s = None, 0.0
         if restoring:  # measured, never refused: the scene signature decides what fits
             check = _Checker(env, src.trace, name, float("inf"), "")
             actions, notes = _restore(env, src, cfg, obs, shots, check, progress)
