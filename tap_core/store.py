@@ -447,6 +447,21 @@ class LabelStore:
             conn.execute(episodes_table.update().where(episodes_table.c.id == int(episode_id))
                          .values(extras=text))
 
+    def rerecord(self, episode_id: int, **row: Any) -> None:
+        """Replace an episode's recording (outcome, steps, video, trace, suggestion, extras)
+        with a new run of the same job; its id, uid, model, checkpoint, seed and split stay.
+        `tap traces --reevaluate` uses it for an episode today's physics ends otherwise.
+        Refused once the episode has a label (or had one): a person labelled what is stored."""
+        old = self.episode(episode_id)
+        if self.history(episode_id):
+            raise LabelStoreError(f"episode {episode_id} has labels: a person labelled its "
+                                  "stored recording, which is kept")
+        new = _episode_row({**{k: old[k] for k in _JOB_FIELDS}, **row})
+        changed = {k: v for k, v in new.items() if k not in (*_JOB_FIELDS, "id", "created_at")}
+        with self._write() as conn:
+            conn.execute(episodes_table.update().where(episodes_table.c.id == int(episode_id))
+                         .values(**changed))
+
     # ---- labels ---------------------------------------------------------------------------
 
     def add_label(
@@ -641,6 +656,11 @@ def check_annotator(name: str) -> str:
     if name in RESERVED_NAMES:  # would collide with the CSV export's column groups
         raise LabelStoreError(f"annotator name {name!r} is reserved; pick another name")
     return name
+
+
+# what names an episode's job: a new recording of it (LabelStore.rerecord) keeps these
+_JOB_FIELDS = ("uid", "source", "model", "checkpoint", "task", "scenario", "seed", "split",
+               "trial", "instruction")
 
 
 def _episode_row(metadata: dict[str, Any]) -> dict[str, Any]:

@@ -3,7 +3,9 @@ that their replays restore and render instead of simulating again. Each older tr
 actions are driven again from its seed through the evaluation's rollout, which records the new
 trace (positions and states from one run, so they agree). Where today's physics then ends the
 episode otherwise than the store holds, its policy runs it again closed loop; if that ends
-otherwise too, the old trace stays and the episode is named. How far the new positions lie
+otherwise too, the old trace stays and the episode is named; with --reevaluate such an episode
+is evaluated again instead (its job: the same seed, scene and checkpoint) and the store holds
+today's outcome, with the old one under extras `rerecorded`. How far the new positions lie
 from the old ones is reported."""
 
 from __future__ import annotations
@@ -26,6 +28,9 @@ class TracesArgs:
     store: Annotated[str | None, tyro.conf.arg(
         help="SQLAlchemy URL of the store (default: the workspace's results.db)")] = None
     dry_run: bool = False  # check every trace, write none
+    reevaluate: bool = False
+    """evaluate again (same job) an episode today's physics ends otherwise both ways, and store
+    today's outcome, trace and video; refused for a labelled episode"""
 
 
 def run(argv: Sequence[str], prog: str) -> int:
@@ -56,7 +61,7 @@ def _upgrade(args: TracesArgs, store) -> None:
     rows = rows[rows["trace"].notna() & (rows["source"] == "sim")]
     episodes = [store.episode(int(i)) for i in rows["id"]]
     roots = episode_roots(store)
-    done, kept, drift, closed, synced = 0, [], [], [], 0
+    done, kept, drift, closed, synced, rerun = 0, [], [], [], 0, []
     for ep in tqdm(episodes, desc="traces", unit="episode"):
         try:
             src = replay_source(ep, roots)
@@ -69,9 +74,14 @@ def _upgrade(args: TracesArgs, store) -> None:
                 closed.append(int(ep["id"]))
                 trace, deviation, *outcome = with_states(src, closed_loop=True)
             if tuple(outcome) != stored:
-                raise TapError(f"driven again, and run again closed loop, it ends "
-                               f"success={outcome[0]} partial={outcome[1]}; the store holds "
-                               f"success={stored[0]} partial={stored[1]}")
+                why = (f"driven again, and run again closed loop, it ends success={outcome[0]} "
+                       f"partial={outcome[1]}; the store holds success={stored[0]} "
+                       f"partial={stored[1]}")
+                if not args.reevaluate:
+                    raise TapError(why)
+                if not args.dry_run:
+                    rerun.append(_reevaluate(store, ep, src, why))
+                continue
         except TapError as err:
             kept.append(f"episode {ep['id']}: {err}")
             continue
@@ -93,6 +103,34 @@ def _upgrade(args: TracesArgs, store) -> None:
               f"closed loop with their policy: episodes {', '.join(map(str, closed))}")
     for line in kept:
         print(f"  {line}")
+    if rerun:
+        print(f"{len(rerun)} evaluated again, today's outcome stored:")
+        for line in rerun:
+            print(f"  {line}")
+
+
+def _reevaluate(store, ep: dict, src, why: str) -> str:
+    """Run the episode's job again (seed, scene, checkpoint) and store its new recording in
+    place of the old (LabelStore.rerecord), the old outcome under extras `rerecorded`."""
+    from tap_core.evaluation.protocol import Job
+    from tap_core.evaluation.rollout import run_job
+    from tap_core.evaluation.runner import eval_folder
+
+    if src.checkpoint is None:
+        raise TapError(f"its policy is missing ({src.missing})")
+    job = Job(model=ep["model"], checkpoint=src.checkpoint, task=ep["task"],
+              scenario=ep["scenario"], trial=int(ep["trial"]), seed=int(ep["seed"]),
+              perturbation=ep["extras"].get("perturbation", {}), uid=ep["uid"])
+    out = eval_folder(store.url)
+    row = run_job(job, str(out), "failures")
+    was = {"success": bool(ep["success"]), "partial": bool(ep["partial"])}
+    store.rerecord(int(ep["id"]), **{k: row[k] for k in ("success", "partial", "steps", "video",
+                                                           "trace", "suggestion")},
+                   extras={**row["extras"], "rerecorded": {"was": was, "why": why}})
+    if ep["video"] and ep["video"] != row["video"]:
+        (out.parent / ep["video"]).unlink(missing_ok=True)
+    return (f"episode {ep['id']}: was success={was['success']} partial={was['partial']}, "
+            f"now success={row['success']} partial={row['partial']}")
 
 
 def _sync_final_poses(store, dry_run: bool, ep: dict, trace) -> int:

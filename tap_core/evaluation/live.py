@@ -30,7 +30,7 @@ from tap_core.evaluation.protocol import (
     model_name,
 )
 from tap_core.evaluation.rollout import PolicyAgent, cached_agent, record, rollout
-from tap_core.evaluation.runner import _store_folder, release_gl
+from tap_core.evaluation.runner import eval_folder, release_gl
 from tap_core.model import Stage
 
 
@@ -134,12 +134,12 @@ def run_policies(task: str, seed: int, perturbation: Any, models: dict[str, str]
     `seed` before each run) and store every rollout in the results store."""
     from tap_core.sim import make_env
     from tap_core.store import LabelStore
-    from tap_core.workspace import default_db_url, workspace_dir
+    from tap_core.workspace import default_db_url
 
     if not models:
         raise ConfigError("choose at least one policy to run")
     url = store_url or default_db_url()
-    out = Path(out_dir or _store_folder(url) or workspace_dir() / "eval")
+    out = eval_folder(url, out_dir)
     fields_ = perturbation_fields(perturbation)
     env = make_env(task, perturbation, seed=int(seed))
     store = LabelStore(url)

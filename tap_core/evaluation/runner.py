@@ -64,10 +64,20 @@ def evaluate(cfg: EvalConfig, progress: bool = True,
 
 
 def video_root(cfg: EvalConfig) -> str:
-    """Where the videos and traces of `cfg` go: its video_dir, else beside its store."""
+    """Where the videos and traces of `cfg` go (eval_folder)."""
+    return str(eval_folder(cfg.store_url, cfg.video_dir))
+
+
+def eval_folder(store_url: str | None, video_dir: str | Path | None = None) -> Path:
+    """Where an evaluation's videos and traces go: `video_dir`, else the `eval` folder beside
+    a SQLite store, else the workspace's. A store's rows name them relative to its parent."""
     from tap_core.workspace import workspace_dir
 
-    return cfg.video_dir or str(_store_folder(cfg.store_url) or workspace_dir() / "eval")
+    if video_dir:
+        return Path(video_dir)
+    if store_url and store_url.startswith("sqlite:///"):
+        return Path(store_url[len("sqlite:///"):]).resolve().parent / "eval"
+    return workspace_dir() / "eval"
 
 
 def rows_of(store, jobs: Iterable[Job]) -> pd.DataFrame:
@@ -81,12 +91,6 @@ def rows_of(store, jobs: Iterable[Job]) -> pd.DataFrame:
         names.setdefault(job.uid, []).append(job.model)
     mine = results[results["uid"].isin(names)]
     return mine.assign(model=mine["uid"].map(names)).explode("model").reset_index(drop=True)
-
-
-def _store_folder(url: str | None) -> Path | None:
-    if url and url.startswith("sqlite:///"):
-        return Path(url[len("sqlite:///"):]).resolve().parent / "eval"
-    return None
 
 
 def _execute(jobs: list[Job], out_dir: str, cfg: EvalConfig,

@@ -35,7 +35,7 @@ HELP = {
                       "--export-only", "smoke", "default"],
     ("report",): ["--store", "--paper", "--split"],
     ("bench",): ["--json", "--only", "--quick", "--workers"],
-    ("traces",): ["--store", "--dry-run"],
+    ("traces",): ["--store", "--dry-run", "--reevaluate"],
     ("collect",): ["play", "expert"],
     ("collect", "play"): ["--hours", "--out", "--workers", "--seed", "--reset-every"],
     ("collect", "expert"): ["--task", "--episodes", "--out", "--scenario", "--seed", "--noise",

@@ -337,3 +337,43 @@ def test_tap_traces_gives_an_older_trace_its_states(tmp_path, capsys, monkeypatc
         "restored states"
     assert main(["traces", "--store", f"sqlite:///{FIXTURES / 'results.db'}"]) == 2
     assert "opens read-only" in capsys.readouterr().err
+
+
+def test_tap_traces_reevaluates_an_episode_todays_physics_ends_otherwise(
+        tmp_path, capsys, monkeypatch) -> None:
+    """An episode whose stored outcome neither its actions nor its policy give today is named
+    and kept; with --reevaluate its job runs again and the store holds the new recording, the
+    old outcome under extras `rerecorded`. A labelled episode keeps its recording."""
+    import sqlite3
+
+    from tap_core.cli import main
+    from tap_core.errors import LabelStoreError
+
+    root, eps = make_workspace(tmp_path / "ws", ids=(FIRST,))
+    monkeypatch.setenv("TAP_WORKSPACE", str(root))
+    edit_trace(root / eps[FIRST]["trace"], states=None, scene=None)
+    was = not eps[FIRST]["success"]  # a stored outcome today's physics cannot give
+    with sqlite3.connect(root / "results.db") as conn:
+        conn.execute("update episodes set success = ?, partial = ? where id = ?",
+                     (was, was, FIRST))
+    url = f"sqlite:///{root / 'results.db'}"
+    assert main(["traces", "--store", url]) == 0
+    out = capsys.readouterr().out
+    assert "added states to 0 traces" in out and f"episode {FIRST}: driven again" in out
+    assert main(["traces", "--store", url, "--reevaluate"]) == 0
+    assert "1 evaluated again" in capsys.readouterr().out
+    store = LabelStore(url)
+    ep = store.episode(FIRST)
+    assert ep["extras"]["rerecorded"]["was"] == {"success": was, "partial": was}
+    assert (ep["uid"], ep["seed"], ep["model"]) == (eps[FIRST]["uid"], eps[FIRST]["seed"],
+                                                    eps[FIRST]["model"])
+    assert (ep["video"] is None) == bool(ep["success"]) == (ep["suggestion"] is None)
+    store.add_label(FIRST, "ann", "execution", "slip")
+    with pytest.raises(LabelStoreError, match="a person labelled its stored recording"):
+        store.rerecord(FIRST, success=not ep["success"])
+    assert store.episode(FIRST)["success"] == ep["success"]
+    store.close()
+    rp._RECENT.clear()
+    replay = rp.replay_episode(ep, [root], 128, segmentation=False)
+    assert replay.mode == "restored states"
+    assert_on_trace(replay, load_trace(root / ep["trace"]))
