@@ -224,7 +224,7 @@ def run_panel(task: str, seed: int, models: dict[str, str]) -> None:
 
 def show_runs(runs: list[PolicyRun]) -> None:
     """Replays and outcomes side by side, actions over time, Grad-CAM over time, downloads."""
-    st.markdown("**Replays** (re-simulated from the stored runs, checked against their traces)")
+    st.markdown("**Replays** (restored from the stored physics states)")
     size, overlays = replay_controls("pt_replay")
     store = LabelStore(default_db_url())
     try:

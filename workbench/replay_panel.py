@@ -1,12 +1,14 @@
 """A reusable Streamlit panel that shows a stored episode as a replay: a size picker, the policy
-camera and the close-up side by side, overlay toggles, progress while rendering, the stored
-video (with a warning) when the replay refuses, and the 3D Rerun recording as a download.
+camera and the close-up side by side, overlay toggles, progress while it renders in the
+background, the stored video (with a warning) when the replay refuses, and the 3D Rerun
+recording as a download.
 
 All logic lives in `tap_core.evaluation.replay`; this module only lays it out."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures import TimeoutError as FutureTimeout
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -19,11 +21,12 @@ from tap_core.evaluation.replay import (
     DEFAULT_SIZE,
     POLICY_CAMERA,
     NotReplayable,
+    Render,
     ReplayError,
     episode_roots,
     recording_file,
+    render_in_background,
     replay_notes,
-    replay_videos,
 )
 from tap_core.sim.overlays import Overlays
 
@@ -43,34 +46,33 @@ def replay_controls(key: str) -> tuple[int, Overlays]:
     return int(size), Overlays(**on)
 
 
+WAIT_S = 1.0  # a render that finishes within this shows in the same script run
+
+
 def replay_media(store: Any, episode: dict, *, key: str, size: int, overlays: Overlays,
                  onset_frame: int | None, stacked: bool = False) -> bool:
-    """Both cameras' replay videos (rendered with a progress bar on first open, cached after);
-    the stored video when the episode cannot be replayed. Returns whether it replayed."""
-    bar = st.empty()
-
-    def progress(done: int, total: int) -> None:
-        bar.progress(done / max(1, total), text=f"Replaying step {done}/{total} at {size} px")
-
+    """Both cameras' replay videos (rendered in the background on first open, with progress,
+    cached after); the stored video when the episode cannot be replayed. Returns whether it
+    replayed. While it renders the script run ends, so the page's other controls (the
+    labelling keys) keep working."""
+    job = render_in_background(episode, episode_roots(store), size, overlays, onset_frame)
     try:
-        paths = replay_videos(episode, episode_roots(store), size, overlays, onset_frame,
-                              progress=progress)
+        paths = job.future.result(timeout=WAIT_S)
+    except FutureTimeout:
+        _rendering(job, size)
+        return False
     except NotReplayable as err:
-        bar.empty()
         if episode.get("source") == "import":
             st.info(f"{err}.")
         else:
             st.warning(f"No replay: {err}. Showing the stored 128 px video.")
         return _stored_video(store, episode, key)
     except ReplayError as err:
-        bar.empty()
         st.warning(f"The replay refused: {err}. Showing the stored 128 px video instead.")
         return _stored_video(store, episode, key)
     except TapError as err:
-        bar.empty()
         st.error(str(err))
         return False
-    bar.empty()
     st.session_state[f"{key}:shown"] = {cam: str(p) for cam, p in paths.items()}
     places = [st.container() for _ in paths] if stacked else st.columns(len(paths))
     for place, (cam, path) in zip(places, paths.items(), strict=True):
@@ -82,6 +84,16 @@ def replay_media(store: Any, episode: dict, *, key: str, size: int, overlays: Ov
     if notes:
         st.caption(" ".join(notes))
     return True
+
+
+@st.fragment(run_every=0.5)
+def _rendering(job: Render, size: int) -> None:
+    """Progress of a background render, polled; the page reruns once it is done."""
+    if job.future.done():
+        st.rerun(scope="app")
+    st.progress(job.done / max(1, job.total),
+                text=f"Replaying step {job.done}/{job.total or '?'} at {size} px (in the "
+                     "background: the page's keys and controls work meanwhile)")
 
 
 def _stored_video(store: Any, episode: dict, key: str) -> bool:

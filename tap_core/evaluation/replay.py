@@ -26,6 +26,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -621,8 +622,6 @@ def replay_videos(episode: dict[str, Any], roots: Sequence[Path], size: int = DE
                   progress: Progress | None = None) -> dict[str, Path]:
     """H.264 MP4s of the replay, one per camera, from the cache or rendered now (the cameras
     are encoded in parallel: each is an ffmpeg process)."""
-    from concurrent.futures import ThreadPoolExecutor
-
     overlays = overlays or Overlays()
     paths = video_paths(episode, size, overlays, onset_frame, cameras, cache_dir)
     if all(p.is_file() for p in paths.values()):
@@ -639,6 +638,54 @@ def replay_videos(episode: dict[str, Any], roots: Sequence[Path], size: int = DE
         for job in jobs:
             job.result()
     return paths
+
+
+# ----------------------------------------------------------------------------- background
+@dataclass
+class Render:
+    """One `replay_videos` call running in a background thread, so that a page's script runs
+    stay short while it renders (a key pressed meanwhile reaches its callback). `done` and
+    `total` follow the replay's steps; `future.result()` gives the video paths or raises."""
+
+    future: Future
+    done: int = 0
+    total: int = 0
+
+    def progress(self, done: int, total: int) -> None:
+        self.done, self.total = done, total
+
+
+_RENDERS: OrderedDict[tuple[str, ...], Render] = OrderedDict()
+_RENDERS_LOCK = threading.Lock()
+_RENDER_POOL: list[ThreadPoolExecutor] = []  # one thread, made on first use
+KEEP_RENDERS = 64  # finished renders remembered (their result or error is shown again)
+
+
+def render_in_background(episode: dict[str, Any], roots: Sequence[Path],
+                         size: int = DEFAULT_SIZE, overlays: Overlays | None = None,
+                         onset_frame: int | None = None, *,
+                         cache_dir: Path | None = None) -> Render:
+    """The background render of an episode's replay videos: the one already running or
+    finished for the same videos, else a new one (also when the cached files went away)."""
+    overlays = overlays or Overlays()
+    paths = video_paths(episode, size, overlays, onset_frame, cache_dir=cache_dir)
+    key = tuple(str(p) for p in paths.values())
+    with _RENDERS_LOCK:
+        job = _RENDERS.get(key)
+        stale = (job is not None and job.future.done() and job.future.exception() is None
+                 and not all(p.is_file() for p in paths.values()))
+        if job is None or stale:
+            if not _RENDER_POOL:
+                _RENDER_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="replay"))
+            job = Render(Future())
+            job.future = _RENDER_POOL[0].submit(
+                replay_videos, episode, list(roots), size, overlays, onset_frame,
+                cache_dir=cache_dir, progress=job.progress)
+            _RENDERS[key] = job
+        _RENDERS.move_to_end(key)
+        while len(_RENDERS) > KEEP_RENDERS and next(iter(_RENDERS.values())).future.done():
+            _RENDERS.popitem(last=False)
+    return job
 
 
 # ----------------------------------------------------------------------------- 3D replay

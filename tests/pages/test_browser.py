@@ -8,6 +8,7 @@ from __future__ import annotations
 import ast
 import importlib.util
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -77,7 +78,8 @@ def seeded_workspace(root: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def app_url(tmp_path_factory):
+def app(tmp_path_factory):
+    """The app on a free port over a seeded workspace: (url, workspace root)."""
     if not CHROMIUM.exists():
         require_or_skip("browser", "headless Chromium missing: apt-get install chromium "
                                    "(Debian package)")
@@ -96,13 +98,18 @@ def app_url(tmp_path_factory):
     url = f"http://127.0.0.1:{port}"
     try:
         wait_healthy(url, proc)
-        yield url
+        yield url, root
     finally:
         proc.terminate()
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+@pytest.fixture(scope="module")
+def app_url(app):
+    return app[0]
 
 
 # per page, an element that appears once its slowest part is drawn
@@ -196,3 +203,44 @@ def run_two_policies(page, shot: Path) -> None:
     wait_idle(page, timeout_s=120)
     assert not page.locator("[data-testid=stException]").count()
     screenshot(page, shot)
+
+
+def test_a_key_pressed_while_the_replay_renders_is_the_stored_label(app) -> None:
+    """Labelling in the browser: open an episode whose replay is not rendered yet, press 7 and
+    S while it renders; the store then holds exactly the 7 key's label from this annotator,
+    with no onset (none was set)."""
+    from playwright.sync_api import sync_playwright
+
+    from tap_core.store import LabelStore
+    from tap_core.taxonomy import CHOICES
+
+    url, root = app
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.goto(f"{url}/failures?annotator=keys")
+            # the first episode's replay (rendered by the test above, or now: minutes under
+            # softpipe on a busy machine)
+            page.locator("[data-testid=stMain] video").first.wait_for(timeout=300_000)
+            wait_idle(page, timeout_s=120)
+            page.get_by_label("Episode", exact=True).click()  # the next episode: not rendered
+            page.locator("[role=option]").nth(1).click()
+            page.get_by_text("Replaying step").first.wait_for(timeout=60_000)
+            page.locator("h1").first.click()  # focus off the selectbox: keys go to the page
+            page.keyboard.press("7")
+            page.wait_for_timeout(500)
+            page.keyboard.press("s")
+            saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+\.")).first
+            saved.wait_for(timeout=60_000)
+            episode = int(re.search(r"for episode (\d+)\.", saved.inner_text()).group(1))
+        finally:
+            browser.close()
+    store = LabelStore(f"sqlite:///{root / 'results.db'}")
+    try:
+        labels = [lab for lab in store.labels(episode) if lab.annotator == "keys"]
+    finally:
+        store.close()
+    choice = CHOICES[[c.key for c in CHOICES].index("7")]
+    assert [(lab.category, lab.subtype, lab.onset_frame) for lab in labels] == [
+        (choice.category, choice.subtype, None)]

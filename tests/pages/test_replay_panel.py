@@ -54,3 +54,25 @@ def test_panel_falls_back_to_the_stored_video(monkeypatch, tmp_path) -> None:
     assert any("replay refused" in w.value and "do not fit the scene" in w.value
                for w in at.warning)
     assert at.session_state["rp:shown"] == {"stored": str(root / video)}
+
+
+def test_a_render_runs_in_the_background_and_the_script_run_ends(monkeypatch, tmp_path) -> None:
+    """While the replay renders the script run ends with its progress shown (so the page's
+    keys keep working); once it is done the next run shows the videos."""
+    from workbench import replay_panel
+
+    root, eps = make_workspace(tmp_path / "ws", ids=(FIRST,))
+    rp._RECENT.clear()
+    monkeypatch.setattr(replay_panel, "WAIT_S", 0.0)
+    at = _run(monkeypatch, root, FIRST)
+    assert not at.exception and not at.error
+    assert "rp:shown" not in at.session_state
+    job = rp.render_in_background(eps[FIRST], [root, FIXTURES], rp.DEFAULT_SIZE,
+                                  rp.Overlays(arrow=True, gripper=True, onset=True))
+    assert set(map(str, job.future.result(timeout=300).values())) == {
+        str(p) for p in rp.video_paths(eps[FIRST], rp.DEFAULT_SIZE,
+                                       rp.Overlays(arrow=True, gripper=True,
+                                                   onset=True)).values()}
+    assert job.done == job.total == eps[FIRST]["steps"]
+    at.run()
+    assert set(at.session_state["rp:shown"]) == {rp.POLICY_CAMERA, rp.CLOSEUP}
