@@ -327,7 +327,9 @@ def summary_tab(store: LabelStore) -> None:
 def exchange_tab(store: LabelStore) -> None:
     """Export, import of another annotator's file, and import of a folder of videos."""
     a, b = st.columns(2)
-    a.download_button("Export CSV", labels_io.export_csv(store), "failure_labels.csv", "text/csv")
+    every = a.checkbox("CSV: every episode, not only the labelled ones", key="csv_all")
+    a.download_button("Export CSV", labels_io.export_csv(store, labelled_only=not every),
+                      "failure_labels.csv", "text/csv")
     b.download_button(
         "Export JSON", labels_io.export_json(store), "failure_labels.json", "application/json"
     )

@@ -351,14 +351,37 @@ def test_csv_export_merges_without_duplicates(tmp_path):
     b = LabelStore(f"sqlite:///{tmp_path / 'b.db'}")
     labels_io.import_labels(b, labels_io.export_json(a))  # same episodes (uids)
     b.add_label(1, "bob", "semantic", "wrong_object")
-    rep = labels_io.import_labels(b, csv_text, "csv")
-    assert (rep.episodes_added, rep.episodes_matched, rep.labels_added) == (0, 3, 0)
+    rep = labels_io.import_labels(b, csv_text, "csv")  # the labelled two only
+    assert (rep.episodes_added, rep.episodes_matched, rep.labels_added) == (0, 2, 0)
     rep = labels_io.import_labels(a, labels_io.export_csv(b), "csv")
     assert (rep.labels_added, rep.labels_skipped) == (1, 2)
     got = {(lab.episode_id, lab.annotator): lab.subtype for lab in a.labels()}
     assert got == {(1, "ann"): "slip", (2, "ann"): "freezing", (1, "bob"): "wrong_object"}
     header = csv_text.splitlines()[0].split(",")
     assert "ann.category" in header and "adjudicated.category" in header
+
+
+def test_csv_holds_the_labelled_episodes_with_the_pages_id_unless_all_are_asked(tmp_path):
+    import csv
+    import io
+
+    a = LabelStore(f"sqlite:///{tmp_path / 'a.db'}")
+    eps = [_episode(a, seed=i) for i in range(4)]
+    a.add_label(eps[1], "ann", "execution", "slip")
+    a.add_label(eps[3], "ann", "semantic", "freezing")
+    a.undo(eps[3], "ann")  # an undone label is still the episode's history: kept
+    rows = list(csv.DictReader(io.StringIO(labels_io.export_csv(a))))
+    assert [int(r["episode"]) for r in rows] == [eps[1], eps[3]]
+    assert [r["ann.category"] for r in rows] == ["execution", ""]
+    every = list(csv.DictReader(io.StringIO(labels_io.export_csv(a, labelled_only=False))))
+    assert [int(r["episode"]) for r in every] == eps
+    b = LabelStore(f"sqlite:///{tmp_path / 'b.db'}")
+    _episode(b, seed=98), _episode(b, seed=99)  # other ids: an import matches by uid
+    rep = labels_io.import_labels(b, labels_io.export_csv(a), "csv")
+    assert (rep.episodes_added, rep.labels_added) == (2, 1)
+    (ep,) = [e for e in b.episodes() if b.labels(e["id"])]
+    assert ep["uid"] == a.episode(eps[1])["uid"] and ep["id"] != eps[1]
+    assert [(lab.annotator, lab.subtype) for lab in b.labels(ep["id"])] == [("ann", "slip")]
 
 
 def test_cohen_kappa_matches_hand_computation(tmp_path):

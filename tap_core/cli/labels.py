@@ -32,10 +32,11 @@ class ImportArgs:
 
 @dataclass
 class ExportArgs:
-    """Write labels as JSON (lossless) or CSV."""
+    """Write labels as JSON (lossless, every episode) or CSV (the labelled episodes)."""
 
     format: Literal["json", "csv"] = "json"  # file format
     out: Path | None = None  # file to write (default: stdout)
+    all: bool = False  # CSV: every episode of the store, not only the labelled ones
     store: Annotated[str | None, tyro.conf.arg(help=STORE_HELP)] = None
 
     def run(self) -> int:
@@ -98,7 +99,8 @@ def run_export(args: ExportArgs) -> int:
     from tap_core.failures import exchange as labels_io
 
     store = _store(args.store)
-    text = labels_io.export_json(store) if args.format == "json" else labels_io.export_csv(store)
+    text = (labels_io.export_json(store) if args.format == "json"
+            else labels_io.export_csv(store, labelled_only=not args.all))
     if args.out is None:
         sys.stdout.write(text)
     else:

@@ -69,9 +69,10 @@ def _latest(labels: list[dict[str, Any]]) -> dict[str, Any]:
     return {"labels": by_annotator, "adjudicated": adjudicated}
 
 
-def export_records(store: LabelStore) -> list[dict[str, Any]]:
-    """Per episode: its fields, the latest label of each annotator, the adjudicated label and
-    the full history (labels and undos, oldest first)."""
+def export_records(store: LabelStore, labelled_only: bool = False) -> list[dict[str, Any]]:
+    """Per episode (only those with a label or an undo, with `labelled_only`): `episode` (this
+    store's id, shown on the pages as #N; an import ignores it), its fields, the latest label of each annotator, the adjudicated label and the full history (labels and
+    undos, oldest first)."""
     current: dict[int, list[dict[str, Any]]] = {}
     for lab in store.labels():
         current.setdefault(lab.episode_id, []).append(_label_dict(lab.to_dict()))
@@ -80,7 +81,9 @@ def export_records(store: LabelStore) -> list[dict[str, Any]]:
         history.setdefault(lab.episode_id, []).append(_label_dict(lab.to_dict()))
     records = []
     for ep in store.episodes():
-        rec = {k: ep[k] for k in EPISODE_EXPORT}
+        if labelled_only and ep["id"] not in history:
+            continue
+        rec = {"episode": ep["id"], **{k: ep[k] for k in EPISODE_EXPORT}}
         rec.update(_latest(current.get(ep["id"], [])))
         rec["history"] = history.get(ep["id"], [])
         records.append(rec)
@@ -121,12 +124,14 @@ def restore_cell(value: Any) -> Any:
     return value
 
 
-def export_csv(store: LabelStore) -> str:
-    """One row per episode: its fields, `<annotator>.<field>` columns with each annotator's
-    latest label, and `adjudicated.<field>` columns (plus adjudicated.by)."""
-    records = export_records(store)
+def export_csv(store: LabelStore, labelled_only: bool = True) -> str:
+    """One row per labelled episode (every episode with `labelled_only=False`): `episode`, the
+    store's id the pages show as #N (informational: an import matches episodes by uid and
+    fields), its fields, `<annotator>.<field>` columns with each annotator's latest label, and
+    `adjudicated.<field>` columns (plus adjudicated.by)."""
+    records = export_records(store, labelled_only)
     annotators = sorted({a for r in records for a in r["labels"]})
-    header = [k for k in EPISODE_EXPORT if k not in ("suggestion", "extras")]
+    header = ["episode", *(k for k in EPISODE_EXPORT if k not in ("suggestion", "extras"))]
     header += ["suggestion.category", "suggestion.subtype", "suggestion.evidence", "extras"]
     header += [f"{a}.{f}" for a in annotators for f in LABEL_FIELDS_CSV]
     header += [f"adjudicated.{f}" for f in LABEL_FIELDS_CSV] + ["adjudicated.by"]
@@ -135,6 +140,7 @@ def export_csv(store: LabelStore) -> str:
     writer.writerow([neutralise(h) for h in header])
     for r in records:
         row = {k: r[k] for k in EPISODE_EXPORT if k not in ("suggestion", "extras")}
+        row["episode"] = r["episode"]
         sugg = r["suggestion"] or {}
         for f in ("category", "subtype", "evidence"):
             row[f"suggestion.{f}"] = sugg.get(f)

@@ -47,7 +47,7 @@ HELP = {
                                "--smoothgrad", "--normalisation", "--out", "--video", "--rrd"],
     ("labels",): ["import", "export", "stats"],
     ("labels", "import"): ["--metadata", "--store"],
-    ("labels", "export"): ["--format", "--out", "--store"],
+    ("labels", "export"): ["--format", "--out", "--store", "--all"],
     ("labels", "stats"): ["--store", "--json"],
     ("sweep",): ["--stage1-steps", "--stage2-steps", "--data-play", "--data-expert", "--out",
                  "--trials", "--tasks", "--scenario", "--workers", "--seed", "--batch-size",
