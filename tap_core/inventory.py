@@ -12,21 +12,36 @@ from tap_core.data.episode import list_episodes, read_meta
 
 
 def checkpoints(root: Path) -> pd.DataFrame:
-    """One row per checkpoint (a `*.json` beside a `*.safetensors`) under root."""
-    rows = []
+    """One row per policy under root: a TAP checkpoint (a `*.safetensors` with its `*.json`
+    sidecar), or a VLA folder (`config.json` beside the weights, as a Qwen2.5-VL + FAST
+    folder has) listed once with the spec that loads it. Files are only read, as JSON."""
+    rows, folders = [], set()
     for weights in sorted(root.rglob("*.safetensors")):
-        meta_file = weights.with_suffix(".json")
-        meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
-        prov = meta.get("provenance", {})
-        rows.append(
-            {
-                "checkpoint": str(weights.relative_to(root)),
-                "stage": meta.get("stage", "?"),
-                "step": prov.get("step"),
-                "MB": round(weights.stat().st_size / 1e6, 2),
-            }
-        )
-    return pd.DataFrame(rows, columns=["checkpoint", "stage", "step", "MB"])
+        if (weights.parent / "config.json").is_file():
+            folders.add(weights.parent)
+            continue
+        meta = _json(weights.with_suffix(".json"))
+        rows.append({"checkpoint": str(weights.relative_to(root)), "kind": "TAP",
+                     "stage": str(meta.get("stage", "?")),
+                     "step": (meta.get("provenance") or {}).get("step"),
+                     "MB": round(weights.stat().st_size / 1e6, 2)})
+    for folder in sorted(folders):
+        model_type = _json(folder / "config.json").get("model_type", "?")
+        rows.append({"checkpoint": f"{folder.relative_to(root)}/", "kind": "VLA folder",
+                     "stage": f"{model_type}: load as qwen_fast:{folder.relative_to(root)}",
+                     "step": None,
+                     "MB": round(sum(w.stat().st_size for w in folder.glob("*.safetensors"))
+                                 / 1e6, 2)})
+    return pd.DataFrame(rows, columns=["checkpoint", "kind", "stage", "step", "MB"])
+
+
+def _json(path: Path) -> dict:
+    """A JSON object from a file, or {} when it is missing or not an object."""
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError):
+        return {}
+    return value if isinstance(value, dict) else {}
 
 
 def episodes(root: Path) -> pd.DataFrame:

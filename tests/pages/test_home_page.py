@@ -64,3 +64,24 @@ def test_a_lerobot_dataset_in_the_workspace_imports_with_one_click(monkeypatch, 
     back = [read_episode(p) for p in list_episodes(root / "datasets" / "my_robot")]
     assert [b.instruction for b in back] == ["move the square"] * 3
     np.testing.assert_array_equal(back[0].actions, eps[0].actions)
+
+
+def test_checkpoints_list_a_vla_folder_once_with_its_spec_and_survive_a_broken_sidecar(
+        tmp_path):
+    from tap_core import inventory
+
+    vla = tmp_path / "models" / "tap-tiny"
+    vla.mkdir(parents=True)
+    (vla / "config.json").write_text('{"model_type": "qwen2_5_vl"}')
+    for name in ("model-00001.safetensors", "model-00002.safetensors"):
+        (vla / name).write_bytes(b"x" * 1000)
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / "a.safetensors").write_bytes(b"x")
+    (tmp_path / "ckpt" / "a.json").write_text('{"stage": "inverse_dynamics", "provenance"')
+    table = inventory.checkpoints(tmp_path)
+    rows = {r.checkpoint: r for r in table.itertuples()}
+    assert set(rows) == {"models/tap-tiny/", "ckpt/a.safetensors"}
+    assert rows["models/tap-tiny/"].kind == "VLA folder"
+    assert "qwen_fast:models/tap-tiny" in rows["models/tap-tiny/"].stage
+    assert rows["models/tap-tiny/"].MB == 0.0  # 2 kB, rounded to 10 kB
+    assert (rows["ckpt/a.safetensors"].kind, rows["ckpt/a.safetensors"].stage) == ("TAP", "?")
