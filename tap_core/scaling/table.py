@@ -347,6 +347,11 @@ def _fmt(x: float, spec: str = ".3f") -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
 
 
+def _moves(gradient: float) -> str:
+    """The verb a gradient's sign gives (the sentences say which way, not only how much)."""
+    return "raise" if gradient > 1e-9 else "lower" if gradient < -1e-9 else "do not change"
+
+
 def describe(summary: ScalingSummary, reference_label: str = "Standard BC") -> list[str]:
     """The summary as sentences (markdown), in the order the paper makes its argument."""
     label = metric_label(summary.metric)
@@ -357,10 +362,18 @@ def describe(summary: ScalingSummary, reference_label: str = "Standard BC") -> l
         verdict = "neither budget changes it"
     elif min(abs(g1), abs(g2)) < 1e-9:
         verdict = f"only the Stage {1 if abs(g1) > abs(g2) else 2} budget changes it"
-    elif abs(g1) > abs(g2):
-        verdict = f"the Stage 1 budget matters more ({abs(g1) / abs(g2):.1f}x)"
     else:
-        verdict = f"the Stage 2 budget matters more ({abs(g2) / abs(g1):.1f}x)"
+        k, ratio = (1, abs(g1) / abs(g2)) if abs(g1) > abs(g2) else (2, abs(g2) / abs(g1))
+        verdict = f"the Stage {k} budget moves it more ({ratio:.1f}x)"
+    if not (math.isnan(g1) or math.isnan(g2)):
+        verdict += (f"; on average more Stage 1 steps {_moves(g1)} it and more Stage 2 steps "
+                    f"{_moves(g2)} it")
+    bc = summary.rows[summary.rows[STAGE1] == 0]
+    bc_sat = float(bc["saturation_stage2_k"].iloc[0]) if len(bc) else float("nan")
+    early = f"the early {summary.early_limit_k:g}k"
+    bc_text = ("" if math.isnan(bc_sat) else
+               f"; the Standard BC row (Stage 1 = 0) by Stage 2 {steps_label(bc_sat)}, "
+               f"{'within' if bc_sat <= summary.early_limit_k else 'past'} {early}")
     lines = [
         f"**Mean gradient** of {label}: {_fmt(g1)} pp per 1k Stage 1 steps, {_fmt(g2)} pp per "
         f"1k Stage 2 steps: {verdict}.",
@@ -373,8 +386,8 @@ def describe(summary: ScalingSummary, reference_label: str = "Standard BC") -> l
             if math.isnan(summary.median_saturation_k)
             else steps_label(summary.median_saturation_k)
         )
-        + ": "
-        + ("BC saturates early" if summary.saturates_early else "BC does not saturate early")
+        + (f", within {early}" if summary.saturates_early else f", past {early}")
+        + bc_text
         + f"; past Stage 2 {summary.early_limit_k:g}k the Stage 2 gradient is "
         f"{_fmt(summary.stage2_late_gradient)} pp per 1k steps.",
         f"**Ceiling vs Stage 1**: rank correlation of Stage 1 budget with each row's best "

@@ -219,7 +219,20 @@ def test_gradients_of_a_plane_are_its_slopes():
     assert (s.best_stage1_k, s.best_stage2_k) == (60, 40)
     assert s.best_value == pytest.approx(5 + 24 + 4)
     assert s.ceiling_spearman == pytest.approx(1.0)
-    assert "Stage 1 budget matters more (4.0x)" in describe(s)[0]
+    assert "the Stage 1 budget moves it more (4.0x)" in describe(s)[0]
+    assert "more Stage 1 steps raise it and more Stage 2 steps raise it" in describe(s)[0]
+
+
+def test_the_sentences_say_which_way_a_budget_moves_success():
+    """An effect that lowers success is said to lower it (not only to "matter more"), and the
+    Standard BC row's saturation is named as BC's, apart from the median row's."""
+    df = _grid_frame(lambda a, b: 50 - 0.5 * a + 0.2 * b, [0, 10, 30], [10, 20, 40])
+    text = describe(summarize(df))
+    assert "the Stage 1 budget moves it more (2.5x)" in text[0]
+    assert "more Stage 1 steps lower it and more Stage 2 steps raise it" in text[0]
+    assert "the Standard BC row (Stage 1 = 0) by Stage 2 " in text[2]
+    flat = describe(summarize(_grid_frame(lambda a, b: 7.0, [0, 10], [10, 20])))
+    assert "neither budget changes it; on average more Stage 1 steps do not change it" in flat[0]
 
 
 def test_early_saturation_is_detected():
@@ -229,7 +242,7 @@ def test_early_saturation_is_detected():
     assert list(s.rows["saturation_stage2_k"]) == [20, 20, 20]
     assert s.median_saturation_k == 20 and s.saturates_early
     assert s.stage2_late_gradient == pytest.approx(0.0)
-    assert "BC saturates early" in describe(s)[2]
+    assert "by Stage 2 20k, within the early" in describe(s)[2]
 
 
 def test_late_saturation_is_detected():
@@ -237,7 +250,7 @@ def test_late_saturation_is_detected():
     s = summarize(df)
     assert list(s.rows["saturation_stage2_k"]) == [90, 90, 90]  # 90% of the best at 90k
     assert not s.saturates_early
-    assert "does not saturate early" in describe(s)[2]
+    assert "by Stage 2 90k, past the early" in describe(s)[2]
 
 
 def test_missing_cells_are_skipped():
