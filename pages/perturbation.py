@@ -325,7 +325,7 @@ def sweep_panel(task: str, choices: dict[str, str]) -> None:
                    disabled=not running):
         st.session_state["pt_sweep"].cancel()
     st.fragment(run_every=1.0 if running else None)(sweep_progress)()
-    show_sweep_results(cfg, mode)
+    show_sweep_results(cfg, mode, running)
 
 
 def sweep_config(mode: str, spec: str, task: str, models: dict[str, str], trials: int,
@@ -362,8 +362,9 @@ def sweep_progress() -> None:
         st.rerun(scope="app")
 
 
-def show_sweep_results(cfg: EvalConfig, mode: str) -> None:
-    """Stored rows of this sweep: robustness curve with Wilson bands, and the tables."""
+def show_sweep_results(cfg: EvalConfig, mode: str, running: bool = False) -> None:
+    """Stored rows of this sweep: robustness curve with Wilson bands, and the tables. While the
+    sweep runs, its progress bar alone counts the trials (this part is redrawn when it ends)."""
     try:
         rows = stored_rows(cfg)
     except TapError as err:
@@ -372,9 +373,11 @@ def show_sweep_results(cfg: EvalConfig, mode: str) -> None:
     if not len(rows):
         st.caption("No trials of this sweep are stored yet.")
         return
-    total = len(cfg.models) * len(cfg.tasks) * len(cfg.scenarios) * cfg.trials
-    st.caption(f"{len(rows)} of {total} trials "
-               "of this sweep are in the results store.")
+    if running:
+        st.caption("The results so far; they are redrawn when the sweep ends.")
+    else:
+        total = len(cfg.models) * len(cfg.tasks) * len(cfg.scenarios) * cfg.trials
+        st.caption(f"{len(rows)} of {total} trials of this sweep are in the results store.")
     if mode == "Grid over one dimension":
         curve = robustness_curve(rows)
         if not curve.empty:

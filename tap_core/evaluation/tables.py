@@ -242,6 +242,15 @@ def curve_figure(curve: pd.DataFrame, title: str = "") -> Figure:
     return fig
 
 
+def _scenario_key(scenario: str, order: dict[str, int]) -> tuple:
+    """Protocol scenarios in protocol order, then sweep points by dimension and by their
+    strength as a number (-30 before -20), then any other name."""
+    point = sweep_point(scenario)
+    if scenario in order or point is None:
+        return (order.get(scenario, len(order) + 1), "", 0.0, scenario)
+    return (len(order), point[0], float(point[1]), scenario)
+
+
 def scenario_table(df: pd.DataFrame, column: str = "success",
                    split: str | None = None) -> pd.DataFrame:
     """The paper's real-world layout: rows (task, scenario) in protocol order plus an average
@@ -259,7 +268,7 @@ def scenario_table(df: pd.DataFrame, column: str = "success",
     rows = []
     for task in dict.fromkeys(table["task"]):
         part = wide.loc[task]
-        part = part.loc[sorted(part.index, key=lambda s: (order.get(s, len(order)), s))]
+        part = part.loc[sorted(part.index, key=lambda s: _scenario_key(s, order))]
         rows += [{"task": task, "scenario": s, **part.loc[s].to_dict()} for s in part.index]
         rows.append({"task": task, "scenario": "average",
                      **{m: f"{v:.0f}" for m, v in means.loc[task].items()}})

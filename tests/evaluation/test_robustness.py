@@ -345,3 +345,13 @@ def test_a_saved_curve_reads_back_and_bad_ones_are_refused(tmp_path):
         read_curve(tmp_path / "c.csv")
     with pytest.raises(AnalysisError, match="cannot read the CSV"):
         read_curve(tmp_path / "none.csv")
+
+
+def test_the_scenario_table_sorts_sweep_points_by_their_number():
+    points = [-10, -30, 20, -20, 0, 10, 30]
+    df = pd.DataFrame([{"task": "push_pumpkin_left", "scenario": f"camera.azimuth={p}",
+                        "model": m, "success": (p + i) % 2 == 0, "split": None}
+                       for p in points for m in ("a", "b") for i in range(3)])
+    df = pd.concat([df, df.iloc[:2].assign(scenario="standard")])
+    rows = scenario_table(df)["scenario"].tolist()
+    assert rows == ["standard", *(f"camera.azimuth={p}" for p in sorted(points)), "average"]
