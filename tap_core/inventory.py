@@ -8,19 +8,25 @@ from pathlib import Path
 
 import pandas as pd
 
+from tap_core import checkpoint
 from tap_core.data.episode import list_episodes, read_meta
+from tap_core.errors import CheckpointError
 
 
 def checkpoints(root: Path) -> pd.DataFrame:
     """One row per policy under root: a TAP checkpoint (a `*.safetensors` with its `*.json`
     sidecar), or a VLA folder (`config.json` beside the weights, as a Qwen2.5-VL + FAST
-    folder has) listed once with the spec that loads it. Files are only read, as JSON."""
+    folder has) listed once with the spec that loads it. Files are only read: sidecars through
+    `checkpoint.read_sidecar`, a folder's config.json as JSON."""
     rows, folders = [], set()
     for weights in sorted(root.rglob("*.safetensors")):
         if (weights.parent / "config.json").is_file():
             folders.add(weights.parent)
             continue
-        meta = _json(weights.with_suffix(".json"))
+        try:
+            meta = checkpoint.read_sidecar(weights)
+        except CheckpointError:
+            meta = {"stage": "? (no readable sidecar)"}
         rows.append({"checkpoint": str(weights.relative_to(root)), "kind": "TAP",
                      "stage": str(meta.get("stage", "?")),
                      "step": (meta.get("provenance") or {}).get("step"),

@@ -84,4 +84,5 @@ def test_checkpoints_list_a_vla_folder_once_with_its_spec_and_survive_a_broken_s
     assert rows["models/tap-tiny/"].kind == "VLA folder"
     assert "qwen_fast:models/tap-tiny" in rows["models/tap-tiny/"].stage
     assert rows["models/tap-tiny/"].MB == 0.0  # 2 kB, rounded to 10 kB
-    assert (rows["ckpt/a.safetensors"].kind, rows["ckpt/a.safetensors"].stage) == ("TAP", "?")
+    assert rows["ckpt/a.safetensors"].kind == "TAP"
+    assert rows["ckpt/a.safetensors"].stage == "? (no readable sidecar)"
