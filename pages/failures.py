@@ -91,6 +91,9 @@ def sidebar_filters(store: LabelStore) -> labelling.QueueFilter:
             key.capitalize(), ["", *values], format_func=lambda v: v or "any"
         )
     status = st.sidebar.radio("Show", labelling.STATUSES, horizontal=True)
+    st.sidebar.toggle("Blind: hide the automatic suggestion", key="blind",
+                      help="Each label records whether the suggestion was on screen; the "
+                           "suggestion's agreement with people is measured on blind labels.")
     return labelling.QueueFilter(
         annotator=st.session_state.annotator.strip(), status=status, **pick
     )
@@ -123,6 +126,7 @@ def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
             note=st.session_state.get(f"note:{ep_id}", ""),
             confidence=st.session_state.get(f"conf:{ep_id}", 1.0),
             role=role,
+            suggestion_shown=bool(st.session_state.get(f"sugg_shown:{ep_id}")),
         )
     except TapError as err:
         st.session_state.flash = ("error", str(err))
@@ -236,17 +240,26 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None) -> None:
     ep_id, name = ep["id"], st.session_state.annotator.strip()
     current = store.labels(ep_id)
     sugg = ep.get("suggestion")
-    if sugg:
+    key = f"choice:{ep_id}"
+    shown = bool(sugg) and not st.session_state.get("blind")
+    st.session_state[f"sugg_shown:{ep_id}"] = shown  # what the label will record
+    if shown:
         st.info(
             f"Suggestion: **{sugg['category']} / {sugg.get('subtype') or '-'}**: "
             f"{sugg.get('evidence', '')}"
         )
+        index = labelling.suggestion_choice(sugg)
+        if index is not None:
+            st.button("Apply the suggestion", key="apply_suggestion", shortcut="A",
+                      on_click=_pick, args=(key, index),
+                      help="picks the suggested label; it is saved only with S")
     if current:
         current_labels(current)
-    key = f"choice:{ep_id}"
     if key not in st.session_state:  # the person's own label only: never the suggestion
         st.session_state[key] = labelling.preselect(current, name)
-    st.caption("Keys: 1-9, 0 and U pick a label, S saves and moves on, Z undoes the last save.")
+    st.caption("Keys: 1-9, 0 and U pick a label, "
+               + ("A applies the suggestion, " if shown else "")
+               + "S saves and moves on, Z undoes the last save.")
     choice_buttons(key)
     st.session_state.setdefault(f"onset:{ep_id}", False)
     st.checkbox("Record the slider's frame as the onset (ticked when you move the slider)",

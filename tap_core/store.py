@@ -30,7 +30,8 @@ from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError, Prog
 from tap_core import taxonomy as failures
 from tap_core.errors import LabelStoreError
 
-SCHEMA_VERSION = 2  # 2: episodes.split (the evaluation's seed split; NULL = unsplit)
+SCHEMA_VERSION = 3  # 2: episodes.split (the evaluation's seed split; NULL = unsplit)
+# 3: labels.suggestion_shown (whether the annotator saw the automatic suggestion; NULL = unknown)
 SPLIT_NAMES = ("val", "test")  # tap_core.evaluation.protocol.SPLITS holds their seed ranges
 SOURCES = ("sim", "import")
 MERGE_LOCK = 0x7461705F6C61  # advisory-lock key of label merges (PostgreSQL)
@@ -83,11 +84,12 @@ labels_table = sa.Table(
     sa.Column("confidence", sa.Float),
     sa.Column("note", sa.Text, nullable=False, server_default=""),
     sa.Column("created_at", sa.String(32), nullable=False),
+    sa.Column("suggestion_shown", sa.Boolean),  # NULL: unknown (labels saved before schema 3)
 )
 
 # a label row as stores exchange it (export, import, merge)
 LABEL_FIELDS = ("uid", "annotator", "role", "kind", "category", "subtype", "onset_frame",
-                "confidence", "note", "created_at")
+                "confidence", "note", "created_at", "suggestion_shown")
 EPISODE_FIELDS = (
     "model",
     "checkpoint",
@@ -126,6 +128,7 @@ class Label:
     confidence: float | None
     note: str
     created_at: str
+    suggestion_shown: bool | None = None  # whether the suggestion was on screen (None: unknown)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (for export and DataFrames)."""
@@ -238,7 +241,8 @@ class LabelStore:
             else:
                 self.engine = _make_engine(config)
                 self._init_schema()
-            self._episode_cols = self._stored_episode_columns()
+            self._episode_cols = self._stored_columns(episodes_table)
+            self._label_cols = self._stored_columns(labels_table)
         except DatabaseError as err:  # not a database, unreachable server, bad credentials
             msg = str(err.orig or err).splitlines()[0]
             raise LabelStoreError(f"cannot open the label store {self._safe_url()}: {msg}") from err
@@ -352,12 +356,12 @@ class LabelStore:
                 f"{SCHEMA_VERSION} which this workbench reads; upgrade tap-workbench to open it"
             )
 
-    def _stored_episode_columns(self) -> list[sa.Column]:
-        """The episodes columns the database has: a read-only store of an older schema lacks
-        the newer ones (read as None, see _decode_episode)."""
+    def _stored_columns(self, table: sa.Table) -> list[sa.Column]:
+        """The table's columns the database has: a read-only store of an older schema lacks
+        the newer ones (read as None: _decode_episode, Label's defaults)."""
         with self._read() as conn:
-            have = {c["name"] for c in sa.inspect(conn).get_columns(episodes_table.name)}
-        return [c for c in episodes_table.c if c.name in have]
+            have = {c["name"] for c in sa.inspect(conn).get_columns(table.name)}
+        return [c for c in table.c if c.name in have]
 
     def schema_version(self) -> int:
         """The schema version recorded in the database."""
@@ -476,8 +480,11 @@ class LabelStore:
         role: str = "annotator",
         uid: str | None = None,
         created_at: str | None = None,
+        suggestion_shown: bool | None = None,
     ) -> int:
-        """Append a label (the annotator's current label becomes this one); returns its id."""
+        """Append a label (the annotator's current label becomes this one); returns its id.
+        `suggestion_shown` records whether the automatic suggestion was on screen (agreement
+        with the suggestion is measured on the labels made without it)."""
         failures.validate(category, subtype)
         annotator = check_annotator(annotator)
         if role not in ROLES:
@@ -501,6 +508,7 @@ class LabelStore:
             confidence=None if confidence is None else float(confidence),
             note=note or "",
             created_at=created_at or now_iso(),
+            suggestion_shown=None if suggestion_shown is None else bool(suggestion_shown),
         )
         with self._write() as conn:
             self._require_episode(conn, episode_id)
@@ -540,7 +548,8 @@ class LabelStore:
         """Every label and undo row in the store, oldest first."""
         with self._read() as conn:
             rows = conn.execute(
-                sa.select(labels_table).order_by(labels_table.c.created_at, labels_table.c.id)
+                sa.select(*self._label_cols)
+                .order_by(labels_table.c.created_at, labels_table.c.id)
             )
             return [Label(**r._asdict()) for r in rows]
 
@@ -609,7 +618,7 @@ class LabelStore:
 
     def _history(self, conn: sa.Connection, episode_id: int) -> list[Label]:
         rows = conn.execute(
-            sa.select(labels_table)
+            sa.select(*self._label_cols)
             .where(labels_table.c.episode_id == int(episode_id))
             .order_by(labels_table.c.created_at, labels_table.c.id)
         )
@@ -630,6 +639,10 @@ def _migrate(conn: sa.Connection, version: int) -> int:
         have = {c["name"] for c in sa.inspect(conn).get_columns(episodes_table.name)}
         if "split" not in have:
             conn.execute(sa.text("ALTER TABLE episodes ADD COLUMN split VARCHAR(8)"))
+    if version < 3:  # 2 -> 3: labels.suggestion_shown; labels saved before it read as unknown
+        have = {c["name"] for c in sa.inspect(conn).get_columns(labels_table.name)}
+        if "suggestion_shown" not in have:
+            conn.execute(sa.text("ALTER TABLE labels ADD COLUMN suggestion_shown BOOLEAN"))
     conn.execute(meta_table.update().where(meta_table.c.key == "schema_version")
                  .values(value=str(SCHEMA_VERSION)))
     return SCHEMA_VERSION

@@ -439,7 +439,10 @@ def test_suggestion_agreement(tmp_path):
         [("semantic", "semantic"), ("execution", "execution"), ("semantic", "execution")]
     ):
         ep = _episode(store, seed=i, suggestion={"category": sugg, "subtype": None})
-        store.add_label(ep, "ann", human)
+        store.add_label(ep, "ann", human, suggestion_shown=False)
+    for shown in (True, None):  # labelled beside the suggestion, or not known: left out
+        ep = _episode(store, seed=10 + int(bool(shown)), suggestion={"category": "semantic"})
+        store.add_label(ep, "ann", "execution", suggestion_shown=shown)
     res = ag.suggestion_agreement(store)
     assert res.n_episodes == 3
     # p_o = 2/3; p_e = (2/3*1/3 + 1/3*2/3) = 4/9 -> kappa = (2/3-4/9)/(5/9) = 0.4

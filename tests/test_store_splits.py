@@ -44,7 +44,7 @@ def test_old_store_migrates_on_open_and_keeps_every_row(old_store) -> None:
     before = reader.episodes()
     reader.close()
     store = LabelStore(old_store)
-    assert store.schema_version() == SCHEMA_VERSION == 2
+    assert store.schema_version() == SCHEMA_VERSION == 3
     new = store.add_episode(model="m", task="push_pumpkin_left", seed=30007, split="test",
                             success=True)
     after = {ep["id"]: ep for ep in store.episodes()}
@@ -53,7 +53,7 @@ def test_old_store_migrates_on_open_and_keeps_every_row(old_store) -> None:
     assert all(ep["split"] is None for ep in before)
     assert (after[new]["split"], after[new]["seed"]) == ("test", 30007)
     store = LabelStore(old_store)  # opening again: already migrated, nothing to do
-    assert store.schema_version() == 2 and len(store.episodes()) == len(FIXTURE_ROWS) + 1
+    assert store.schema_version() == 3 and len(store.episodes()) == len(FIXTURE_ROWS) + 1
     store.close()
     reread = read_results(old_store)
     assert reread["split"].isna().sum() == len(FIXTURE_ROWS) and (reread["split"] == "test").sum() == 1
@@ -66,3 +66,27 @@ def test_split_values_are_checked(tmp_path) -> None:
         store.add_episode(model="m", seed=1, split="train")
     assert store.episode(store.add_episode(model="m", seed=1))["split"] is None
     store.close()
+
+
+def test_a_schema_2_store_reads_its_labels_and_migrates_to_record_the_suggestion_shown(
+        tmp_path) -> None:
+    """Schema 3 adds labels.suggestion_shown: a label saved before it reads as unknown (None),
+    read-only or after the migration, and a new label records it."""
+    db = tmp_path / "results.db"
+    shutil.copy(FIXTURES / "results.db", db)
+    with sqlite3.connect(db) as conn:
+        assert conn.execute("SELECT value FROM tap_meta").fetchone()[0] == "2"
+        assert "suggestion_shown" not in {r[1] for r in conn.execute("PRAGMA table_info(labels)")}
+        conn.execute("INSERT INTO labels (uid, episode_id, annotator, role, kind, category, note,"
+                     " created_at) VALUES ('u1', 1, 'ann', 'annotator', 'label', 'semantic', '',"
+                     " '2026-01-01T00:00:00')")
+    url = f"sqlite:///{db}"
+    reader = LabelStore(url, read_only=True)
+    assert [(lab.uid, lab.suggestion_shown) for lab in reader.labels(1)] == [("u1", None)]
+    reader.close()
+    store = LabelStore(url)
+    assert store.schema_version() == 3
+    store.add_label(1, "bob", "execution", "slip", suggestion_shown=False)
+    got = {lab.annotator: lab.suggestion_shown for lab in store.labels(1)}
+    store.close()
+    assert got == {"ann": None, "bob": False}

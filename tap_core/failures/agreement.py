@@ -18,7 +18,8 @@ from tap_core.store import LabelStore
 from tap_core.taxonomy import PAPER_SHARES
 
 EPISODE_COLUMNS = ["episode_id", "model", "task", "scenario", "source", "success"]
-LABEL_COLUMNS = ["annotator", "role", "category", "subtype", "onset_frame", "note", "created_at"]
+LABEL_COLUMNS = ["annotator", "role", "category", "subtype", "onset_frame", "note", "created_at",
+                 "suggestion_shown"]
 
 
 def current_table(store: LabelStore) -> pd.DataFrame:
@@ -164,8 +165,11 @@ def _fleiss(full: pd.DataFrame) -> float | None:
 
 
 def suggestion_agreement(store: LabelStore, level: str = "category") -> Agreement:
-    """Cohen's kappa between the automatic suggestions and the reference human labels."""
-    ref = reference_labels(current_table(store)).set_index("episode_id")
+    """Cohen's kappa between the automatic suggestions and the reference human labels made
+    blind: only labels saved with the suggestion off screen (`suggestion_shown` False) count,
+    since a label made beside the suggestion is not independent of it."""
+    table = current_table(store)
+    ref = reference_labels(table[table["suggestion_shown"].eq(False)]).set_index("episode_id")
     sugg, human = [], []
     for ep in store.episodes():
         s = ep.get("suggestion")
@@ -182,7 +186,8 @@ def suggestion_agreement(store: LabelStore, level: str = "category") -> Agreemen
     reason = (
         ""
         if kappa is not None
-        else ("no labelled episode has a suggestion" if not sugg else "only one category used")
+        else ("no episode with a suggestion has a blind label (saved with the suggestion "
+              "hidden)" if not sugg else "only one category used")
     )
     return Agreement("cohen", kappa, len(sugg), ["suggestion", "human"], {}, reason)
 

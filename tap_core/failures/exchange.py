@@ -43,7 +43,8 @@ EPISODE_EXPORT = (
     "created_at",
 )
 LABEL_EXPORT = LABEL_FIELDS
-LABEL_FIELDS_CSV = ("category", "subtype", "onset_frame", "confidence", "note", "created_at", "uid")
+LABEL_FIELDS_CSV = ("category", "subtype", "onset_frame", "confidence", "note", "created_at", "uid",
+                    "suggestion_shown")
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov")
 
 
@@ -363,7 +364,9 @@ def _checked_label(lab: Any, where: str, field_name: str, i: int) -> dict[str, A
            "onset_frame": _whole(lab.get("onset_frame"), where, at("onset_frame")),
            "confidence": _number(lab.get("confidence"), where, at("confidence")),
            "note": _text(lab.get("note"), where, at("note")) or "",
-           "created_at": _text(lab.get("created_at"), where, at("created_at"), max_len=32)}
+           "created_at": _text(lab.get("created_at"), where, at("created_at"), max_len=32),
+           "suggestion_shown": _flag(lab.get("suggestion_shown"), where,
+                                     at("suggestion_shown"))}
     try:
         check_annotator(out["annotator"] or "")
         if out["role"] not in ROLES:
@@ -493,7 +496,8 @@ def _merge_record(store: LabelStore, rec: dict[str, Any], report: MergeReport,
             )
             if added:
                 store.add_label(ep_id, lab["annotator"], lab["category"], lab["subtype"],
-                                lab["onset_frame"], lab["note"], lab["confidence"], lab["role"])
+                                lab["onset_frame"], lab["note"], lab["confidence"], lab["role"],
+                                suggestion_shown=lab["suggestion_shown"])
         report.labels_added += int(added)
         report.labels_skipped += int(not added)
 

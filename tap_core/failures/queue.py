@@ -71,8 +71,18 @@ def preselect(current: list[Label], annotator: str) -> int | None:
     mine = [lab for lab in current if lab.annotator == annotator and lab.role == "annotator"]
     if not mine:
         return None
-    pair = (mine[-1].category, mine[-1].subtype)
-    return next((i for i, c in enumerate(CHOICES) if (c.category, c.subtype) == pair), None)
+    return _choice(mine[-1].category, mine[-1].subtype)
+
+
+def suggestion_choice(suggestion: dict[str, Any]) -> int | None:
+    """Index into CHOICES of an automatic suggestion (for its "apply" key), None when the
+    taxonomy has no such choice."""
+    return _choice(suggestion.get("category"), suggestion.get("subtype"))
+
+
+def _choice(category: str | None, subtype: str | None) -> int | None:
+    return next((i for i, c in enumerate(CHOICES) if (c.category, c.subtype) == (category,
+                                                                                  subtype)), None)
 
 
 def media_roots(store: LabelStore) -> list[Path]:

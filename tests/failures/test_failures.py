@@ -168,8 +168,8 @@ def test_cli_export_import_stats(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("TAP_WORKSPACE", str(tmp_path / "ws"))
     store = build_store(tmp_path)
     url = store.url
-    store.add_label(1, "ann", "semantic", "wrong_object", onset_frame=12)
-    store.add_label(2, "ann", "execution", "pre_grasp_misalignment")
+    store.add_label(1, "ann", "semantic", "wrong_object", onset_frame=12, suggestion_shown=False)
+    store.add_label(2, "ann", "execution", "pre_grasp_misalignment", suggestion_shown=False)
     out = tmp_path / "out.json"
     assert main(["labels", "export", "--store", url, "--out", str(out)]) == 0
     assert len(json.loads(out.read_text())["episodes"]) == 4
@@ -180,7 +180,7 @@ def test_cli_export_import_stats(tmp_path, capsys, monkeypatch):
     stats = json.loads(capsys.readouterr().out)
     assert stats["counts"]["labelled_episodes"] == 2
     assert stats["overall"][0]["execution_share"] == pytest.approx(0.5)
-    assert stats["suggestion_kappa"]["n"] == 2
+    assert stats["suggestion_kappa"]["n"] == 2  # blind labels, and they stayed blind on import
     assert main(["labels", "stats", "--store", other]) == 0
     assert "paper: 25% execution" in capsys.readouterr().out
     assert main(["labels", "import", str(tmp_path / "nope.json"), "--store", other]) == 2

@@ -46,8 +46,9 @@ def test_label_save_next_and_undo(workspace):
     assert not at.checkbox(key="onset:1").value  # no onset until the slider moves
     # the taxonomy in its fixed order, each with its number key as shortcut
     keys = [(b.label, b.proto.shortcut.upper()) for b in at.button if b.proto.shortcut]
-    assert keys[:2] == [("slip", "1"), ("pre-grasp misalignment", "2")]
-    assert [k for _, k in keys] == [*"1234567890", "U", "S", "Z"]
+    assert keys[:3] == [("Apply the suggestion", "A"), ("slip", "1"),
+                        ("pre-grasp misalignment", "2")]
+    assert [k for _, k in keys] == ["A", *"1234567890", "U", "S", "Z"]
 
     at.sidebar.text_input[0].input("ann").run()
     _button(at, "Save and next").click().run()  # nothing picked: nothing saved, and it says so
@@ -63,6 +64,7 @@ def test_label_save_next_and_undo(workspace):
     assert [
         (lab.annotator, lab.category, lab.subtype, lab.onset_frame, lab.note) for lab in labels
     ] == [("ann", "execution", "pre_grasp_misalignment", 7, "missed by 1 cm")]
+    assert labels[0].suggestion_shown  # saved with the suggestion on screen, and it says so
     assert at.session_state.current_id == 2  # moved on to the next failure
     assert any("Saved" in s.value for s in at.success)
 
@@ -82,6 +84,31 @@ def test_label_save_next_and_undo(workspace):
     _button(at, "Undo last save").click().run()
     assert any("Nothing saved" in w.value for w in at.warning)
     assert not at.exception
+
+
+def test_blind_labelling_hides_the_suggestion_and_records_it(workspace):
+    """With the blind toggle the suggestion and its key are gone and the label records that it
+    was not shown; without it, A picks the suggestion (saved only with S)."""
+    build_store(workspace)
+    store = LabelStore(f"sqlite:///{workspace / 'results.db'}")
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.sidebar.text_input[0].input("ann").run()
+    _button(at, "Apply the suggestion").click().run()
+    sugg = store.episode(1)["suggestion"]
+    picked = [b.label for b in at.button if b.proto.type == "primary" and b.proto.shortcut
+              and b.label != "Save and next"]
+    assert len(picked) == 1 and store.labels(1) == []  # picked, not saved
+    _button(at, "Save and next").click().run()
+    (label,) = store.labels(1)
+    assert (label.category, label.subtype, label.suggestion_shown) == (
+        sugg["category"], sugg.get("subtype"), True)
+    at.sidebar.toggle(key="blind").set_value(True).run()
+    assert not any("Suggestion" in i.value for i in at.info)
+    assert "Apply the suggestion" not in [b.label for b in at.button]
+    _button(at, "slip").click().run()
+    _button(at, "Save and next").click().run()
+    (label,) = store.labels(2)
+    assert (label.subtype, label.suggestion_shown) == ("slip", False)
 
 
 def test_summary_with_two_annotators(workspace):
