@@ -38,6 +38,7 @@ from tap_core.attention.gradcam import (
     spatial_layers,
 )
 from tap_core.attention.regions import (
+    approach_frame,
     chance_levels,
     measure_episode,
     peak_categories,
@@ -298,12 +299,64 @@ def _masses(cam: np.ndarray, seg: np.ndarray) -> dict[str, float]:
         return {c: float("nan") for c in CATEGORIES}
 
 
+def measurable_episodes(root, chosen) -> list[Path]:
+    """The workspace's episodes with segmentation that every chosen model can be attributed
+    on: with an instruction when a Stage 2 / BC column is chosen."""
+    texts = any(ROLES[r].goal != "next_obs" for r in chosen)
+    return [p for p in (list_episodes(root) if root.exists() else [])
+            if load_episode(str(p), mtime(p / "meta.json")).seg is not None
+            and (not texts or read_meta(p).get("instruction"))]
+
+
+@st.cache_data(show_spinner="Measuring where each model looks, over every frame of the "
+               "workspace's instructed demos (once per checkpoint version)...", max_entries=8)
+def story_masses(models: tuple, episodes: tuple) -> pd.DataFrame:
+    """Region masses with bootstrap 95% intervals of each (title, role, ckpt, mtime) model over
+    every frame of the episodes (path, mtime), with the default attention settings."""
+    policies_ = {title: load_policy(ckpt, stamp) for title, _, ckpt, stamp in models}
+    kinds = {title: ROLES[role].goal for title, role, _, _ in models}
+    records, segs = [], []
+    with torch_threads(1):
+        for path, stamp in episodes:
+            rec, seg = measure_episode(policies_, load_episode(path, stamp), Path(path).name,
+                                       config=AttentionConfig(), kinds=kinds)
+            records += rec
+            segs.append(seg)
+    return summarize_masses(records, segs)
+
+
+def story_panel(root, chosen) -> None:
+    """The paper's claim, measured first: where Stage 1, Stage 2 and BC put their attention
+    over all frames of the workspace's instructed demos, with intervals and chance."""
+    eps = measurable_episodes(root, chosen)[:8]
+    if not eps:
+        return
+    models = tuple((column_title(r, e), r, *ref(e)) for r, e in chosen.items())
+    try:
+        summary = story_masses(models, tuple((str(p), mtime(p / "meta.json")) for p in eps))
+    except TapError as err:
+        st.error(str(err))
+        return
+    if summary.empty:
+        return
+    st.markdown(f"**Where each model looks**, over every frame of {len(eps)} instructed demo"
+                f"{'s' if len(eps) > 1 else ''} of the workspace (default settings: "
+                f"{METHOD_LABELS[AttentionConfig().method]}, bootstrap 95% intervals; black "
+                "ticks: each region's share of the pixels, the chance level)")
+    st.image(figure_bytes(region_mass_figure(summary), "png", dpi=130))
+    share = summary.pivot(index="category", columns="model", values="share")
+    gripper = ", ".join(f"{m} {share.loc['gripper', m]:.3f}" for m in share.columns)
+    st.caption(f"Gripper share: {gripper} (chance "
+               f"{summary[summary.category == 'gripper'].chance.iloc[0]:.3f}). The view below "
+               "is one frame, with every setting open.")
+
+
 def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
     """Region masses over many frames of many episodes with bootstrap 95% intervals."""
-    eps = [p for p in list_episodes(root) if load_episode(str(p), mtime(p / "meta.json")).seg
-           is not None] if root.exists() else []
+    eps = measurable_episodes(root, chosen)
     if not eps:
-        st.info("No episodes with segmentation in the workspace to aggregate over.")
+        st.info("No episodes with segmentation (and an instruction, for Stage 2 / BC) in the "
+                "workspace to aggregate over.")
         return
     a, b = st.columns(2)
     n_eps = int(a.number_input("Episodes", 1, len(eps), min(20, len(eps)), key="agg_episodes"))
@@ -460,12 +513,27 @@ def interactive(root, chosen) -> None:
     if ep.num_steps < 1:
         st.error("This episode has no step (a frame needs its next frame).")
         return
-    frame = (st.slider("Frame", 0, ep.num_steps - 1, 0, key="frame") if ep.num_steps > 1 else 0)
+    place = abs(hash(source[:-1] if source[0] == "episode" else source))
+    # opens where the gripper approaches the target (frame 0 of a demo shows nothing yet)
+    start = approach_frame(ep.seg) if ep.seg is not None else None
+    if st.session_state.get("frame_of") != place:  # another episode: open on its approach
+        st.session_state["frame_of"] = place
+        st.session_state["frame"] = min(start or 0, max(0, ep.num_steps - 2))
+    frame = (st.slider("Frame", 0, ep.num_steps - 1, key="frame",
+                       help="opens on the frame where the gripper has closed half its distance "
+                            "to the target") if ep.num_steps > 1 else 0)
     # task-agnostic episodes carry no instruction; offer the task's own phrasing
     default_text = ep.instruction or ep.meta.get("task_instruction", "")
-    text = st.text_input("Instruction (Stage 2 / BC)", default_text,
-                         key=f"instr_{abs(hash(source[:-1] if source[0] == 'episode' else source))}",
+    text = st.text_input("Instruction (Stage 2 / BC)", default_text, key=f"instr_{place}",
+                         placeholder="type an instruction, e.g. put the carrot on the plate",
                          help="type another instruction to see how Stage 2 attention moves")
+    if not text.strip() and any(ROLES[r].goal != "next_obs" for r in chosen):
+        why = "" if ep.instruction else " (a task-agnostic play episode has none)"
+        st.info(f"No instruction{why}: type one above to see Stage 2 and BC. Stage 1 needs "
+                "none.")
+        chosen = {r: e for r, e in chosen.items() if ROLES[r].goal == "next_obs"}
+        if not chosen:
+            return
     cfg = pick_method(spatial_layers(policy) if policy else [AttentionConfig.layer])
     norm = st.radio("Colour scale", NORMALISATIONS, horizontal=True, key="norm",
                     index=NORMALISATIONS.index("per_map"),
@@ -492,6 +560,7 @@ try:
     if not picked_ckpts:
         st.info("Pick at least one checkpoint.")
         st.stop()
+    story_panel(workspace, picked_ckpts)
     interactive(workspace, picked_ckpts)
 except TapError as error:
     st.error(str(error))

@@ -23,6 +23,27 @@ from tap_core.sim import CATEGORIES
 POINTING_HITS = ("gripper", "target")
 
 
+# ----------------------------------------------------------------------------- frames
+def approach_frame(segs: np.ndarray) -> int | None:
+    """The frame where the gripper approaches the target, from the segmentation alone: the
+    first frame whose gripper-to-target distance (between their pixel centroids) has closed
+    half of the way from the first frame's to the episode's closest; None when the gripper
+    and the target are never both in view (a play episode has no target)."""
+    segs = np.asarray(segs)
+    gripper, target = CATEGORIES.index("gripper"), CATEGORIES.index("target")
+    dist = np.full(len(segs), np.nan)
+    for t, seg in enumerate(segs):
+        g, o = np.argwhere(seg == gripper), np.argwhere(seg == target)
+        if len(g) and len(o):
+            dist[t] = float(np.linalg.norm(g.mean(0) - o.mean(0)))
+    seen = np.flatnonzero(np.isfinite(dist))
+    if not len(seen):
+        return None
+    start, closest = dist[seen[0]], np.nanmin(dist)
+    halfway = seen[dist[seen] <= (start + closest) / 2]
+    return int(halfway[0])
+
+
 # ----------------------------------------------------------------------------- region mass
 def _check_seg(cams: np.ndarray, segs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     cams, segs = np.asarray(cams, dtype=np.float64), np.asarray(segs)

@@ -421,3 +421,17 @@ def test_bench_reports_the_named_metrics() -> None:
         out["attention.both_stages_ms_per_frame"] / (2 * out["attention.model_fwd_bwd_ms_per_frame"]))
     if "attention.gradcam_lib_ms_per_frame" in out:  # pytorch-grad-cam installed (dev only)
         assert out["attention.gradcam_lib_ms_per_frame"] > 0
+
+
+def test_approach_frame_is_halfway_from_the_start_to_the_closest_gripper_target_distance():
+    from tap_core.attention.regions import approach_frame
+    from tap_core.sim import CATEGORIES
+
+    g, o = CATEGORIES.index("gripper"), CATEGORIES.index("target")
+    segs = np.zeros((8, 40, 40), np.uint8)
+    segs[:, 20:22, 30:32] = o  # the target stays put
+    for t, col in enumerate((2, 6, 10, 14, 18, 22, 24, 24)):  # the gripper closes in, then stops
+        segs[t, 20:22, col:col + 2] = g
+    # distances 28, 24, 20, ... 8, 6, 6: halfway between 28 and 6 is 17 -> first at t=3 (16)
+    assert approach_frame(segs) == 3
+    assert approach_frame(np.where(segs == o, 0, segs)) is None  # no target in view: none

@@ -152,8 +152,8 @@ def test_bad_input_is_a_message_not_a_traceback(monkeypatch, tmp_path) -> None:
     at.selectbox(key="ckpt_stage2").set_value("checkpoints/stage2_final.safetensors")
     instruction_box(at).input("   ")
     at.run()
-    assert not at.exception
-    assert any("empty instruction" in e.value for e in at.error)
+    assert not at.exception and not at.error  # it asks for one: Stage 1 alone is shown
+    assert any("No instruction: type one above" in i.value for i in at.info)
 
 
 def test_without_fixture_checkpoints_the_page_says_so(monkeypatch, tmp_path) -> None:
@@ -179,7 +179,14 @@ def test_page_on_the_committed_fixtures(monkeypatch, tmp_path) -> None:
     picked = [s.value for s in at.selectbox][:3]
     assert [Path(str(p)).name.split(" ")[0] for p in picked] == [
         "stage1.safetensors", "stage2.safetensors", "bc.safetensors"]
-    assert len(at.get("image")) >= 5  # frame, three overlays, colour bar
+    assert len(at.get("image")) >= 6  # region masses, frame, three overlays, colour bar
+    assert any("Where each model looks" in m.value for m in at.markdown)
+    assert "Gripper share: Stage 1 (no text) " in " ".join(c.value for c in at.caption)
+    from tap_core.attention.regions import approach_frame
+    from tap_core.data.episode import read_episode
+
+    first = read_episode(Path(at.selectbox(key="episode").value))
+    assert at.slider(key="frame").value == approach_frame(first.seg) > 0  # not frame 0
     at.slider(key="frame").set_value(3).run()
     assert not at.exception and not at.error
 
