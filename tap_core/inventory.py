@@ -94,12 +94,21 @@ def _is_tap_store(path: Path) -> bool:
         return False
 
 
+SUMMARY_COLUMNS = ["run", "split", "model", "aliases", "task", "scenario", "episodes",
+                   "success %", "partial %"]
+
+
 def results_summary(store: Path) -> pd.DataFrame:
-    """Episodes, success and partial rates (percent) per model and task of a results store."""
+    """Episodes, success and partial rates (percent) of a results store per run kind, split,
+    model, task and scenario. `run` keeps what is measured apart: `protocol` (the evaluation's
+    scenarios), `sweep` (grid points) and `interactive` (the Perturbation page's runs). One
+    checkpoint stored under several model names (the pages' `stage2`, the experiment's
+    `tap_stage2`) is one model, shown under its most used name with the others in `aliases`."""
     from tap_core.errors import TapError
+    from tap_core.evaluation.grids import sweep_point
     from tap_core.store import LabelStore
 
-    empty = pd.DataFrame(columns=["model", "task", "episodes", "success %", "partial %"])
+    empty = pd.DataFrame(columns=SUMMARY_COLUMNS)
     try:
         store_ = LabelStore(f"sqlite:///{store}", read_only=True)
         try:
@@ -110,11 +119,52 @@ def results_summary(store: Path) -> pd.DataFrame:
         return empty
     if df.empty:
         return empty
-    df = df.assign(success=df["success"].astype(float), partial=df["partial"].astype(float))
-    out = df.groupby(["model", "task"]).agg(episodes=("uid", "size"), success=("success", "mean"),
-                                            partial=("partial", "mean")).reset_index()
-    return out.assign(success=(100 * out.success).round(1), partial=(100 * out.partial).round(1)
-                      ).rename(columns={"success": "success %", "partial": "partial %"})
+    interactive = (df["extras.interactive"].fillna(False).astype(bool)
+                   if "extras.interactive" in df else pd.Series(False, index=df.index))
+    run = ["interactive" if i else "sweep" if sweep_point(sc) else "protocol"
+           for i, sc in zip(interactive, df["scenario"], strict=True)]
+    names, aliases = model_aliases(df[["model", "checkpoint"]], [Path(store).parent])
+    df = df.assign(run=run, split=df["split"].fillna("unsplit"), model=df["model"].map(names),
+                   success=df["success"].astype(float), partial=df["partial"].astype(float))
+    out = (df.groupby(["run", "split", "model", "task", "scenario"])
+           .agg(episodes=("uid", "size"), success=("success", "mean"),
+                partial=("partial", "mean")).reset_index())
+    order = {"protocol": 0, "sweep": 1, "interactive": 2}
+    out = out.sort_values(["run", "split", "model", "task", "scenario"],
+                          key=lambda c: c.map(order) if c.name == "run" else c)
+    return out.assign(aliases=out["model"].map(lambda m: ", ".join(aliases.get(m, []))),
+                      success=(100 * out.success).round(1), partial=(100 * out.partial).round(1)
+                      ).rename(columns={"success": "success %", "partial": "partial %"}
+                               )[SUMMARY_COLUMNS].reset_index(drop=True)
+
+
+def model_aliases(rows: pd.DataFrame, roots: list[Path]) -> tuple[dict[str, str],
+                                                                  dict[str, list[str]]]:
+    """(model -> the name shown, shown name -> its other names) for (model, checkpoint) rows:
+    names whose checkpoints have the same fingerprint (the weights' hash) are one checkpoint,
+    shown under the name most rows use. A checkpoint that is not found here keeps its name."""
+    from tap_core.errors import TapError
+    from tap_core.policies.spec import PolicyRef
+
+    def key(ckpt: str) -> str:
+        try:
+            return PolicyRef.parse(ckpt).resolve(roots).fingerprint()
+        except (TapError, OSError):
+            return f"unresolved:{ckpt}"
+
+    prints = {c: key(c) for c in rows["checkpoint"].unique()}
+    counts = rows.assign(print=rows["checkpoint"].map(prints)).groupby(
+        ["print", "model"]).size().reset_index(name="n")
+    names, aliases = {}, {}
+    for _, group in counts.groupby("print"):
+        group = group.sort_values(["n", "model"], ascending=[False, True])
+        shown = group["model"].iloc[0]
+        for model in group["model"]:
+            names[model] = shown
+        others = [m for m in group["model"] if m != shown]
+        if others:
+            aliases[shown] = sorted(set(aliases.get(shown, [])) | set(others))
+    return names, aliases
 
 
 def lerobot_datasets(root: Path) -> list[Path]:

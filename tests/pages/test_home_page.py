@@ -86,3 +86,36 @@ def test_checkpoints_list_a_vla_folder_once_with_its_spec_and_survive_a_broken_s
     assert rows["models/tap-tiny/"].MB == 0.0  # 2 kB, rounded to 10 kB
     assert rows["ckpt/a.safetensors"].kind == "TAP"
     assert rows["ckpt/a.safetensors"].stage == "? (no readable sidecar)"
+
+
+def test_results_summary_keeps_runs_apart_and_names_one_checkpoint_once(tmp_path):
+    import shutil
+
+    from tap_core import inventory
+    from tap_core.store import LabelStore
+
+    (tmp_path / "checkpoints").mkdir()
+    for name in ("stage2", "copy_of_stage2", "bc"):  # the copy: the same weights, another path
+        for suffix in (".safetensors", ".json"):
+            src = FIXTURES / "checkpoints" / f"{'bc' if name == 'bc' else 'stage2'}{suffix}"
+            shutil.copy(src, tmp_path / "checkpoints" / f"{name}{suffix}")
+    store = LabelStore(f"sqlite:///{tmp_path / 'results.db'}")
+    rows = [("tap_stage2", "stage2", "standard", "test", {}, True),
+            ("tap_stage2", "stage2", "standard", "test", {}, False),
+            ("stage2", "copy_of_stage2", "standard", None, {"interactive": True}, True),
+            ("tap_stage2", "stage2", "camera.azimuth=-30", "test", {}, False),
+            ("standard_bc", "bc", "standard", "test", {}, True)]
+    for i, (model, ckpt, scenario, split, extras, ok) in enumerate(rows):
+        store.add_episode(model=model, checkpoint=f"checkpoints/{ckpt}.safetensors",
+                          task="push_pumpkin_left", scenario=scenario, split=split,
+                          seed=30000 + i if split else i, success=ok, partial=ok, extras=extras)
+    store.close()
+    table = inventory.results_summary(tmp_path / "results.db")
+    got = {(r.run, r.split, r.model, r.scenario): (r.episodes, r._8) for r in
+           table.itertuples()}
+    assert got == {("protocol", "test", "standard_bc", "standard"): (1, 100.0),
+                   ("protocol", "test", "tap_stage2", "standard"): (2, 50.0),
+                   ("sweep", "test", "tap_stage2", "camera.azimuth=-30"): (1, 0.0),
+                   ("interactive", "unsplit", "tap_stage2", "standard"): (1, 100.0)}
+    assert set(table[table.model == "tap_stage2"]["aliases"]) == {"stage2"}
+    assert list(table["run"]) == ["protocol", "protocol", "sweep", "interactive"]
