@@ -5,7 +5,9 @@ import streamlit as st
 from tap_core import inventory
 from tap_core.data.lerobot import import_lerobot
 from tap_core.errors import TapError
-from tap_core.workspace import workspace_dir
+from tap_core.failures.exchange import queue_episodes
+from tap_core.store import LabelStore
+from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
 
 st.title("TAP Workbench")
 st.caption(
@@ -31,22 +33,43 @@ with right:
     else:
         st.dataframe(eps, hide_index=True, width="stretch")
 
-lerobot = inventory.lerobot_datasets(root)
-if lerobot:
-    st.subheader("LeRobot datasets to import")
-    st.caption("LeRobot v3.0 folders found in the workspace. Importing one writes its episodes to "
-               "`datasets/<name>`, where training, the Attention page and the failure queue "
-               "read them (the task string becomes the instruction).")
-    for folder in lerobot:
-        rel = folder.relative_to(root)
-        if st.button(f"Import `{rel}`", key=f"import:{rel}"):
-            with st.spinner(f"Importing {rel} ..."):
+st.subheader("LeRobot datasets")
+st.caption("Importing a LeRobot v3.0 dataset writes its episodes to `datasets/<name>`, where "
+           "training and the Attention page read them (the task string becomes the "
+           "instruction). Queued for labelling, they also enter the Failure labelling page as "
+           "imported items, and `tap data export-rollouts` writes them back with their labels.")
+queue = st.checkbox("Queue the imported episodes for failure labelling", value=True,
+                    key="lerobot_queue")
+typed = st.text_input("A dataset folder inside the workspace", key="lerobot_path",
+                      placeholder="incoming/my_robot")
+folders = inventory.lerobot_datasets(root)
+if typed.strip():
+    try:
+        folders = [resolve_in_workspace(typed.strip()), *folders]
+    except TapError as err:
+        st.error(str(err))
+for folder in dict.fromkeys(folders):
+    rel = folder.relative_to(root)
+    if st.button(f"Import `{rel}`", key=f"import:{rel}"):
+        bar = st.progress(0.0, text=f"Importing {rel} ...")
+        try:
+            written = import_lerobot(folder, root / "datasets" / folder.name)
+            bar.progress(0.5, text=f"{len(written)} episodes read; queueing them ...")
+            queued = []
+            if queue:
+                store = LabelStore(default_db_url(root))
                 try:
-                    written = import_lerobot(folder, root / "datasets" / folder.name)
-                except TapError as err:
-                    st.error(str(err))
-                else:
-                    st.success(f"Imported {len(written)} episodes into `datasets/{folder.name}`.")
+                    queued = queue_episodes(store, written,
+                                            root / "imported_videos" / folder.name, root)
+                finally:
+                    store.close()
+        except TapError as err:
+            st.error(str(err))
+        else:
+            st.success(f"Imported {len(written)} episodes into `datasets/{folder.name}`"
+                       + (f"; {len(queued)} are in the failure queue." if queue else "."))
+        finally:
+            bar.empty()
 
 st.subheader("Results stores")
 stores = inventory.results_stores(root)

@@ -1,5 +1,7 @@
 from pathlib import Path
 
+import pytest
+
 from tap_core.workspace import FIXTURES
 from tests.conftest import run_app
 
@@ -64,6 +66,61 @@ def test_a_lerobot_dataset_in_the_workspace_imports_with_one_click(monkeypatch, 
     back = [read_episode(p) for p in list_episodes(root / "datasets" / "my_robot")]
     assert [b.instruction for b in back] == ["move the square"] * 3
     np.testing.assert_array_equal(back[0].actions, eps[0].actions)
+    # queued for labelling (the default): three imported items with videos, outcome unknown
+    assert "3 are in the failure queue" in " ".join(s.value for s in at.success)
+    from tap_core.failures.queue import failure_queue, resolve_media
+    from tap_core.store import LabelStore
+
+    store = LabelStore(f"sqlite:///{root / 'results.db'}")
+    queue = failure_queue(store)
+    assert list(queue["source"]) == ["import"] * 3
+    first = store.episode(int(queue["id"].iloc[0]))
+    assert first["success"] is None and resolve_media(store, first["video"]).is_file()
+    store.add_label(first["id"], "ann", "execution", "slip", onset_frame=2)
+    store.close()
+
+
+def test_a_labelled_imported_episode_exports_back_to_lerobot_with_its_label(tmp_path):
+    import numpy as np
+
+    from tap_core.data.lerobot import export_lerobot, import_lerobot, read_lerobot_info
+    from tap_core.evaluation.lerobot_export import export_rollouts
+    from tap_core.failures.exchange import queue_episodes
+    from tap_core.store import LabelStore
+    from tests.conftest import square_episode
+
+    rng = np.random.default_rng(1)
+    export_lerobot([square_episode(rng, instruction="move it", source="expert", task="sq")
+                    for _ in range(2)], tmp_path / "incoming" / "bot", codec="h264")
+    written = import_lerobot(tmp_path / "incoming" / "bot", tmp_path / "datasets" / "bot")
+    store = LabelStore(f"sqlite:///{tmp_path / 'results.db'}")
+    ids = [i for _, i in queue_episodes(store, written, tmp_path / "videos", tmp_path)]
+    assert [i for _, i in queue_episodes(store, written, tmp_path / "videos", tmp_path)] == ids
+    store.add_label(ids[1], "ann", "semantic", "wrong_object")
+    out, skipped = export_rollouts(store, [tmp_path], tmp_path / "labelled")
+    store.close()
+    assert skipped == [] and read_lerobot_info(out)["episodes"] == 2
+    back = import_lerobot(out, tmp_path / "again")
+    from tap_core.data.episode import read_episode
+
+    cols = [read_episode(p).meta["lerobot"]["columns"] for p in back]
+    assert [c.get("tap.failure_category") for c in cols] == ["", "semantic"]
+    assert [c.get("tap.failure_subtype") for c in cols] == ["", "wrong_object"]
+    outside = tmp_path.parent / "elsewhere"
+    with pytest.raises(Exception, match="outside"):
+        queue_episodes(LabelStore(f"sqlite:///{tmp_path / 'o.db'}"), [outside], tmp_path, tmp_path)
+
+
+def test_a_typed_dataset_path_outside_the_workspace_is_refused(monkeypatch, tmp_path):
+    (tmp_path / "ws").mkdir()
+    (tmp_path / "ws" / ".seeded").write_text("test\n")
+    from streamlit.testing.v1 import AppTest
+
+    monkeypatch.setenv("TAP_WORKSPACE", str(tmp_path / "ws"))
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.text_input(key="lerobot_path").input("../elsewhere").run()
+    assert not at.exception
+    assert any("outside the workspace" in e.value for e in at.error)
 
 
 def test_checkpoints_list_a_vla_folder_once_with_its_spec_and_survive_a_broken_sidecar(
