@@ -13,6 +13,7 @@ from tap_core import checkpoint, policies
 from tap_core.attention.figures import (
     attention_grid,
     attention_video,
+    deletion_figure,
     episode_maps,
     grid_rows,
     region_mass_figure,
@@ -399,7 +400,7 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
         return
     idx = list(range(frame, min(frame + n, ep.num_steps)))
     obs, nxt = frame_inputs(ep, idx)
-    curves = []
+    curves = {}
     for role, entry in chosen.items():
         policy = load_policy(*ref(entry))
         goal = ({"next_obs": nxt} if ROLES[role].goal == "next_obs"
@@ -411,15 +412,13 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
             st.dataframe(parameter_randomisation(policy, obs, config=cfg, **goal),
                          hide_index=True)
             cams = gradcam(policy, obs, config=cfg, **goal)
-            curve = deletion_curve(policy, obs, cams, **goal)
-            curves.append(curve.set_index("fraction")
-                          .add_prefix(f"{column_title(role, chosen[role])}: "))
+            curves[column_title(role, chosen[role])] = deletion_curve(policy, obs, cams, **goal)
         except TapError as err:
             st.error(f"{column_title(role, chosen[role])}: {err}")
     if curves:
         st.markdown("**Deletion curve**: action change when the top-k% attended pixels are "
                     "blanked, against as many random pixels (faithful maps lie above random)")
-        st.line_chart(pd.concat(curves, axis=1))
+        st.image(figure_bytes(deletion_figure(curves), "png", dpi=130))
 
 
 def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: AttentionConfig,

@@ -32,8 +32,11 @@ from tap_core.sim.overlays import Overlays
 
 SIZES = (256, 384, 512, 640, 768)
 CAMERA_TITLES = {POLICY_CAMERA: "policy camera", CLOSEUP: "close-up (gripper and target)"}
-TOGGLES = (("arrow", "commanded translation", True), ("gripper", "gripper command", True),
-           ("outline", "target outline", False), ("onset", "failure onset", True))
+# (overlay, short label that fits its column at 1400 px, what it draws, on by default)
+TOGGLES = (("arrow", "arrow", "the commanded translation, from the gripper", True),
+           ("gripper", "gripper", "the gripper command: open or close", True),
+           ("outline", "outline", "the target object's outline", False),
+           ("onset", "onset", "the labelled failure onset", True))
 
 
 def replay_controls(key: str) -> tuple[int, Overlays]:
@@ -41,8 +44,8 @@ def replay_controls(key: str) -> tuple[int, Overlays]:
     cols = st.columns([2, 1, 1, 1, 1])
     size = cols[0].select_slider("Replay size (px)", SIZES, value=DEFAULT_SIZE,
                                  key=f"{key}:size")
-    on = {name: col.toggle(label, value=default, key=f"{key}:{name}")
-          for col, (name, label, default) in zip(cols[1:], TOGGLES, strict=True)}
+    on = {name: col.toggle(label, value=default, key=f"{key}:{name}", help=what)
+          for col, (name, label, what, default) in zip(cols[1:], TOGGLES, strict=True)}
     return int(size), Overlays(**on)
 
 

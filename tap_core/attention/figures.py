@@ -241,3 +241,23 @@ def collect_episodes(paths: Sequence[str | Path]) -> list[tuple[str, Episode]]:
     if not found:
         raise DataError(f"no episodes found under {', '.join(map(str, paths))}")
     return [(p.name, read_episode(p)) for p in found]
+
+
+def deletion_figure(curves: dict[str, pd.DataFrame]) -> Figure:
+    """Deletion curves (sanity.deletion_curve) of several models: the action change when the
+    top-k% attended pixels are blanked (solid) against as many random pixels (dashed), one
+    colour per model, the legend under the axes so that long titles are not cut."""
+    if not curves:
+        raise AnalysisError("no deletion curve to plot")
+    fig = Figure(figsize=(6.4, 3.0 + 0.25 * len(curves)), layout="constrained")
+    ax = fig.subplots()
+    for k, (title, curve) in enumerate(curves.items()):
+        x = 100 * curve["fraction"].to_numpy()
+        ax.plot(x, curve["attended"], "-o", color=f"C{k}", ms=3, label=f"{title}: attended")
+        ax.plot(x, curve["random"], "--", color=f"C{k}", label=f"{title}: random")
+    ax.set_xlabel("pixels blanked (%)")
+    ax.set_ylabel("action change (normalised)")
+    ax.grid(alpha=0.3)
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncols=2,
+               fontsize=8, frameon=False)
+    return fig

@@ -31,8 +31,10 @@ def heatmap_figure(df: pd.DataFrame, metric: str = "avg_all", title: str = "") -
     Cells of a sweep with Wilson bounds show `value [lo, hi]`."""
     grid = pivot(df, metric)
     intervals = has_intervals(df, metric)
-    width = max(6.0, 1.6 + 0.75 * grid.shape[1])
-    fig = Figure(figsize=(width, max(4.0, 1.2 + 0.6 * grid.shape[0])), layout="constrained")
+    # few inches per cell: shown in a half-width column of a 1400 px window (about 600 px),
+    # the cell numbers stay legible (tests/scaling)
+    width = max(4.8, 1.8 + 0.5 * grid.shape[1])
+    fig = Figure(figsize=(width, max(3.6, 1.2 + 0.42 * grid.shape[0])), layout="constrained")
     ax = fig.add_subplot()
     sns.heatmap(
         grid,
@@ -41,7 +43,7 @@ def heatmap_figure(df: pd.DataFrame, metric: str = "avg_all", title: str = "") -
         fmt="",
         cmap="viridis",
         vmin=0.0,
-        annot_kws={"fontsize": 6 if intervals else 8},
+        annot_kws={"fontsize": 7 if intervals else 8},
         cbar_kws={"label": f"{metric_label(metric)} success (%)"},
         linewidths=0.5,
     )

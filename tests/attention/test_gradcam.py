@@ -390,6 +390,20 @@ def test_deletion_curve_beats_random_pixels_on_the_region_model() -> None:
     assert (curve["attended"][1:] > curve["random"][1:]).all()
     with pytest.raises(AnalysisError, match="do not match"):
         deletion_curve(policy, obs, cams[:1], instruction=INSTRUCTION)
+    from tap_core.attention.figures import deletion_figure
+
+    long = "Stage 2 (instruction), a long column title"
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = deletion_figure({long: curve, "BC": curve})
+    FigureCanvasAgg(fig).draw()  # the legend lies under the axes, inside the figure: uncut
+    renderer = fig.canvas.get_renderer()
+    legend, axes = fig.legends[0], fig.axes[0]
+    assert [t.get_text() for t in legend.get_texts()][:2] == [f"{long}: attended",
+                                                              f"{long}: random"]
+    box, frame = legend.get_window_extent(renderer), fig.bbox
+    assert box.x0 >= frame.x0 and box.x1 <= frame.x1
+    assert box.y0 >= frame.y0 and box.y1 <= axes.get_tightbbox(renderer).y0
 
 
 # ----------------------------------------------------------------------------- workspace / bench

@@ -82,6 +82,20 @@ def test_heatmap_cells_and_annotations_equal_the_csv(paper):
     assert [t.get_text() for t in ax.get_xticklabels()][-1] == "100k"
 
 
+def test_heatmap_numbers_are_legible_in_a_half_width_column(paper):
+    """The page shows each sweep's heatmap in a column about 600 px wide (a 1400 px window):
+    the paper's 10 x 9 cell numbers must then be at least 9 px tall, and so must an own
+    sweep's numbers with their intervals."""
+    own = paper[paper["stage1_steps_k"].isin([0, 50, 100])
+                & paper["stage2_steps_k"].isin([10, 50, 100])]
+    own = own.assign(avg_all_lo=own["avg_all"] - 5, avg_all_hi=own["avg_all"] + 5)
+    for df in (paper, own):
+        fig = heatmap_figure(df, "avg_all")
+        px_per_point = 600 / fig.get_figwidth() / 72
+        sizes = {t.get_fontsize() * px_per_point for t in fig.axes[0].texts}
+        assert sizes and min(sizes) >= 9, sizes
+
+
 def test_reference_is_read_from_the_main_table():
     row = load_reference(PAPER_MAIN, "Standard BC")
     assert row["avg_all"] == pytest.approx(23.15)
