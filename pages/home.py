@@ -1,9 +1,11 @@
 """Home: what the workspace holds."""
 
+from pathlib import Path
+
 import streamlit as st
 
 from tap_core import inventory
-from tap_core.data.lerobot import import_lerobot
+from tap_core.data.lerobot import import_lerobot, unpack_dataset_zip
 from tap_core.errors import TapError
 from tap_core.failures.exchange import queue_episodes
 from tap_core.store import LabelStore
@@ -40,6 +42,15 @@ queue = st.checkbox("Queue the imported episodes for failure labelling", value=T
                     key="lerobot_queue")
 typed = st.text_input("A dataset folder inside the workspace", key="lerobot_path",
                       placeholder="incoming/my_robot")
+upload = st.file_uploader("Or upload a zip of one dataset", type=["zip"], key="lerobot_zip")
+if upload is not None and st.button("Unpack the zip", key="lerobot_unpack"):
+    try:  # every member is checked first: nothing leaves workspace/incoming/<name>
+        with st.spinner(f"Unpacking {upload.name} ..."):
+            folder = unpack_dataset_zip(upload.getvalue(), root / "incoming",
+                                        Path(upload.name).stem)
+        st.success(f"Unpacked into `{folder.relative_to(root)}`: import it below.")
+    except TapError as err:
+        st.error(str(err))
 folders = inventory.lerobot_datasets(root)
 if typed.strip():
     try:
