@@ -178,6 +178,8 @@ def test_every_page_opens_without_an_exception(app_url, tmp_path) -> None:
                 if ready:  # what the page draws last: wait for it, then for the run to end
                     page.locator(ready).first.wait_for(timeout=90_000)
                     wait_idle(page, timeout_s=90)
+                if Path(script).stem == "attention":  # the first view: the region masses
+                    assert page.get_by_text("Where each model looks").count()
                 shot = shots / f"{Path(script).stem}.png"
                 screenshot(page, shot)
                 boxes = page.locator("[data-testid=stException]")
