@@ -22,6 +22,7 @@ COMMANDS = {
     "sweep": ("tap_core.cli.sweep", "Stage 1 x Stage 2 budget sweep, evaluated per cell"),
     "data": ("tap_core.cli.data", "LeRobot v3.0 datasets in and out"),
     "traces": ("tap_core.cli.traces", "add each step's physics state to older traces"),
+    "probe": ("tap_core.cli.probe", "representation probes, CKA and weight distances"),
 }
 
 

@@ -36,6 +36,7 @@ HELP = {
     ("report",): ["--store", "--paper", "--split"],
     ("bench",): ["--json", "--only", "--quick", "--workers"],
     ("traces",): ["--store", "--dry-run", "--reevaluate"],
+    ("probe",): ["--episodes", "--out", "--max-episodes", "--boot", "--reference"],
     ("collect",): ["play", "expert"],
     ("collect", "play"): ["--hours", "--out", "--workers", "--seed", "--reset-every"],
     ("collect", "expert"): ["--task", "--episodes", "--out", "--scenario", "--seed", "--noise",

@@ -1,0 +1,103 @@
+"""`tap probe`: representation probes of checkpoints on a workspace's episodes (ridge probes
+with episode-grouped cross-validation and bootstrap intervals, within-task linear CKA, and
+per-module weight distances), written as CSV and a figure."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tyro
+
+from tap_core.cli._tyro import parse
+from tap_core.errors import ConfigError
+
+
+@dataclass
+class ProbeArgs:
+    """Probe what checkpoints' features encode, on episodes with segmentation."""
+
+    checkpoints: tyro.conf.Positional[list[str]]
+    """NAME=PATH of native checkpoints (e.g. stage1=fixtures/checkpoints/stage1.safetensors);
+    NAME=random:PATH is PATH's architecture freshly initialised (seed 0), the floor"""
+    episodes: Path = Path("fixtures/datasets")  # folder holding episodes/
+    out: Path = Path("probes")  # folder for probes.csv, cka.csv, weights.csv, probes.png
+    max_episodes: int = 40  # instructed episodes with segmentation, in name order
+    boot: int = 1000  # bootstrap resamples of the held-out episodes
+    reference: list[str] = field(default_factory=list)
+    """NAME=PATH weights to measure each checkpoint's distance from (its init or parent)"""
+
+
+def _named(pairs: list[str], what: str) -> dict[str, str]:
+    out = {}
+    for pair in pairs:
+        name, sep, path = pair.partition("=")
+        if not sep or not name or not path:
+            raise ConfigError(f"{what} {pair!r}: expected NAME=PATH")
+        out[name] = path
+    return out
+
+
+def _load(path: str):
+    """A checkpoint, or with `random:` its architecture freshly initialised (seed 0)."""
+    import torch
+
+    from tap_core import checkpoint
+    from tap_core.model import TapPolicy
+
+    if not path.startswith("random:"):
+        return checkpoint.load(path)
+    trained = checkpoint.load(path[len("random:"):])
+    torch.manual_seed(0)
+    fresh = TapPolicy(trained.cfg, trained.vocab)
+    fresh.stage = trained.stage
+    fresh.load_state_dict({k: v for k, v in trained.state_dict().items()
+                           if k.startswith("action_")}, strict=False)
+    return fresh
+
+
+def run(argv: Sequence[str], prog: str) -> int:
+    """Load the checkpoints and episodes, probe, write the tables and the figure."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from tap_core.attention import probes
+    from tap_core.data.episode import list_episodes, read_episode, read_meta
+    from tap_core.plotting import figure_bytes
+
+    args = parse(ProbeArgs, argv, prog)
+    models = {n: _load(p) for n, p in _named(args.checkpoints, "checkpoint").items()}
+    paths = [p for p in list_episodes(args.episodes)
+             if read_meta(p).get("instruction") and read_meta(p).get("has_seg")]
+    if len(paths) < 2:
+        raise ConfigError(f"{args.episodes}: {len(paths)} instructed episodes with "
+                          "segmentation; a probe holds whole episodes out and needs 2 or more")
+    episodes = [(p.name, read_episode(p)) for p in paths[:args.max_episodes]]
+    for policy in models.values():
+        policy.eval()
+    bar = tqdm(total=len(models), desc="probes", unit="model")
+    table = probes.probe_table(models, episodes, n_boot=args.boot,
+                               progress=lambda *_: bar.update())
+    bar.close()
+    cka = probes.cka_table(models, episodes)
+    refs = {n: _load(p) for n, p in _named(args.reference, "reference").items()}
+    weights = [{"model": m, "reference": r, **probes.weight_distance(models[m], ref)}
+               for m in models for r, ref in refs.items() if r != m]
+    args.out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(args.out / "probes.csv", index=False)
+    cka.to_csv(args.out / "cka.csv", index=False)
+    if weights:
+        import pandas as pd
+
+        pd.DataFrame(weights).to_csv(args.out / "weights.csv", index=False)
+    (args.out / "probes.png").write_bytes(figure_bytes(probes.probe_figure(table), "png"))
+    frames = int(np.sum([ep.num_steps for _, ep in episodes]))
+    print(f"{len(models)} models, {len(episodes)} episodes, {frames} frames")
+    shown = table[table["features"] == "phi_pooled"].pivot(index="target", columns="model",
+                                                           values="r2")
+    print("held-out R² of phi's pooled map (episode-grouped):")
+    print(shown.round(3).to_string())
+    print(cka.round(3).to_string(index=False))
+    print(f"wrote {args.out}/probes.csv, cka.csv{', weights.csv' if weights else ''}, probes.png")
+    return 0
