@@ -20,18 +20,15 @@ root = workspace_dir()
 st.markdown(f"**Workspace:** `{root}` (set `TAP_WORKSPACE` to use another folder)")
 
 # one table per row, full width: side by side their last columns were clipped at 1400 px
-st.subheader("Checkpoints")
-ckpts = inventory.checkpoints(root)
-if ckpts.empty:
-    st.info("No checkpoints yet. Train one with `tap train` or `tap experiment`.")
-else:
-    st.dataframe(ckpts, hide_index=True, width="stretch")
-st.subheader("Episodes")
-eps = inventory.episodes(root)
-if eps.empty:
-    st.info("No episodes yet. Collect some with `tap collect`.")
-else:
-    st.dataframe(eps, hide_index=True, width="stretch")
+for title, table, empty in (
+        ("Checkpoints", inventory.checkpoints(root),
+         "No checkpoints yet. Train one with `tap train` or `tap experiment`."),
+        ("Episodes", inventory.episodes(root), "No episodes yet. Collect some with `tap collect`.")):
+    st.subheader(title)
+    if table.empty:
+        st.info(empty)
+    else:
+        st.dataframe(table, hide_index=True, width="stretch")
 
 st.subheader("LeRobot datasets")
 st.caption("Importing a LeRobot v3.0 dataset writes its episodes to `datasets/<name>`, where "
