@@ -114,6 +114,7 @@ def app_url(app):
 
 # per page, an element that appears once its slowest part is drawn
 READY = {
+    "home": "[data-testid=stMain] [data-testid=stDataFrame] >> nth=2",  # the three tables
     "attention": "[data-testid=stMain] [data-testid=stImage] >> nth=4",  # masses, frame, 3 maps
     "failures": "[data-testid=stMain] video",  # the replay (or the stored video)
     "scaling": "[data-testid=stMain] [data-testid=stImage] >> nth=5",  # 2 sweeps x 2 + 2 comparisons
