@@ -162,20 +162,30 @@ def _centroid(seg: np.ndarray, category: str) -> np.ndarray:
     return pixels.mean(0) if len(pixels) else np.full(2, np.nan)
 
 
-def probe_table(models: dict[str, TapPolicy], episodes: Sequence[tuple[str, Episode]], *,
-                n_boot: int = 1000, progress=None) -> pd.DataFrame:
-    """Ridge probes of every model's features (FEATURES) to every target (TARGETS) over the
-    episodes, episode-grouped; one row per (model, features, target) with the mean R² over
-    the target's dimensions and its bootstrap interval (the mean of the per-dimension
-    bounds), the per-dimension R² and the frame count."""
-    rows = []
-    tgt = [targets(ep) for _, ep in episodes]
+def model_features(models: dict[str, TapPolicy], episodes: Sequence[tuple[str, Episode]],
+                   progress=None) -> dict[str, list[dict[str, np.ndarray]]]:
+    """Each model's `features` on each episode, computed once for the probes and the CKA."""
+    out = {}
     for m, (name, policy) in enumerate(models.items()):
-        feats = [features(policy, ep) for _, ep in episodes]
-        groups = np.concatenate([[n] * len(t["action"]) for (n, _), t in
-                                 zip(episodes, tgt, strict=True)])
+        out[name] = [features(policy, ep) for _, ep in episodes]
+        if progress:
+            progress(m + 1, len(models))
+    return out
+
+
+def probe_table(feats: dict[str, list[dict[str, np.ndarray]]],
+                episodes: Sequence[tuple[str, Episode]], *, n_boot: int = 1000) -> pd.DataFrame:
+    """Ridge probes of every model's features (FEATURES; `model_features`) to every target
+    (TARGETS) over the episodes, episode-grouped; one row per (model, features, target) with
+    the mean R² over the target's dimensions and its bootstrap interval (the mean of the
+    per-dimension bounds), the per-dimension R² and the frame count."""
+    tgt = [targets(ep) for _, ep in episodes]
+    groups = np.concatenate([[n] * len(t["action"]) for (n, _), t in
+                             zip(episodes, tgt, strict=True)])
+    rows = []
+    for name, per_episode in feats.items():
         for kind in FEATURES:
-            x = np.concatenate([f[kind] for f in feats])
+            x = np.concatenate([f[kind] for f in per_episode])
             for target in TARGETS:
                 if not all(target in t for t in tgt):
                     continue
@@ -187,21 +197,19 @@ def probe_table(models: dict[str, TapPolicy], episodes: Sequence[tuple[str, Epis
                              "hi": float(r["hi"].mean()),
                              "r2_per_dim": " ".join(f"{v:.3f}" for v in r["r2"]),
                              "frames": int(keep.sum())})
-        if progress:
-            progress(m + 1, len(models))
     return pd.DataFrame(rows)
 
 
-def cka_table(models: dict[str, TapPolicy], episodes: Sequence[tuple[str, Episode]],
-              kind: str = "phi_pooled") -> pd.DataFrame:
-    """Within-task linear CKA of every pair of models' `kind` features on the same frames."""
-    feats = {n: np.concatenate([features(p, ep)[kind] for _, ep in episodes])
-             for n, p in models.items()}
+def cka_table(feats: dict[str, list[dict[str, np.ndarray]]],
+              episodes: Sequence[tuple[str, Episode]], kind: str = "phi_pooled") -> pd.DataFrame:
+    """Within-task (and global) linear CKA of every pair of models' `kind` features on the
+    same frames."""
+    x = {n: np.concatenate([f[kind] for f in per_episode]) for n, per_episode in feats.items()}
     tasks = np.concatenate([[ep.task or name] * ep.num_steps for name, ep in episodes])
-    names = list(feats)
+    names = list(x)
     return pd.DataFrame([{"a": a, "b": b, "features": kind,
-                          "within_task_cka": within_task_cka(feats[a], feats[b], tasks),
-                          "global_cka": linear_cka(feats[a], feats[b])}
+                          "within_task_cka": within_task_cka(x[a], x[b], tasks),
+                          "global_cka": linear_cka(x[a], x[b])}
                          for i, a in enumerate(names) for b in names[i + 1:]])
 
 

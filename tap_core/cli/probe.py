@@ -76,11 +76,11 @@ def run(argv: Sequence[str], prog: str) -> int:
     episodes = [(p.name, read_episode(p)) for p in paths[:args.max_episodes]]
     for policy in models.values():
         policy.eval()
-    bar = tqdm(total=len(models), desc="probes", unit="model")
-    table = probes.probe_table(models, episodes, n_boot=args.boot,
-                               progress=lambda *_: bar.update())
+    bar = tqdm(total=len(models), desc="features", unit="model")
+    feats = probes.model_features(models, episodes, progress=lambda *_: bar.update())
     bar.close()
-    cka = probes.cka_table(models, episodes)
+    table = probes.probe_table(feats, episodes, n_boot=args.boot)
+    cka = probes.cka_table(feats, episodes)
     refs = {n: _load(p) for n, p in _named(args.reference, "reference").items()}
     weights = [{"model": m, "reference": r, **probes.weight_distance(models[m], ref)}
                for m in models for r, ref in refs.items() if r != m]

@@ -83,7 +83,8 @@ def test_probe_and_cka_tables_run_on_policies_and_episodes():
     steps = eps[0][1].num_steps
     assert feats["phi_pooled"].shape == (steps, 8) and feats["keypoints"].shape == (steps, 16)
     assert feats["readout"].shape[0] == steps
-    table = probes.probe_table({"stage1": stage1, "bc": bc}, eps, n_boot=20)
+    feats = probes.model_features({"stage1": stage1, "bc": bc}, eps)
+    table = probes.probe_table(feats, eps, n_boot=20)
     assert set(table["model"]) == {"stage1", "bc"} and set(table["features"]) == set(
         probes.FEATURES)
     assert {"ee_pos", "gripper_opening", "action"} <= set(table["target"])
@@ -91,7 +92,7 @@ def test_probe_and_cka_tables_run_on_policies_and_episodes():
     constant = table["target"] == "gripper_opening"  # the square's gripper never moves: no R²
     assert table.loc[constant, "r2"].isna().all()
     assert (table.loc[~constant, "lo"] <= table.loc[~constant, "hi"]).all()
-    cka = probes.cka_table({"stage1": stage1, "bc": bc}, eps)
+    cka = probes.cka_table(feats, eps)
     assert len(cka) == 1 and -1e-9 <= cka["within_task_cka"].iloc[0] <= 1 + 1e-9
 
 
