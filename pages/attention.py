@@ -82,8 +82,16 @@ def load_policy(path: str, mtime: float):
 
 
 def column_title(role: str, entry: CheckpointEntry) -> str:
-    """A column's title: the role of a native checkpoint, or the name of the user's policy (a
-    spec or a model folder takes no role's name)."""
+    """A column's title: the one typed in its title box, else the role of a native checkpoint,
+    or the name of the user's policy (a spec or a model folder takes no role's name). Typed
+    text reaches figure titles, where `$` would start matplotlib's maths: it is escaped."""
+    typed = str(st.session_state.get(f"title_{role}") or "").strip()
+    if typed:
+        return typed.replace("$", r"\$")
+    return default_title(role, entry)
+
+
+def default_title(role: str, entry: CheckpointEntry) -> str:
     if entry.stage in (SPEC_STAGE, VLA_STAGE):
         goal = "instruction" if role != "stage1" else "next frame"
         return f"{PolicyRef.parse(entry.rel).target.rstrip('/').rsplit('/', 1)[-1]} ({goal})"
@@ -198,6 +206,9 @@ def pick_checkpoints(root) -> dict[str, CheckpointEntry]:
                             format_func=lambda r: r if r == NONE else f"{r} [{by_rel[r].stage}]")
         if rel != NONE:
             chosen[role] = by_rel[rel]
+            col.text_input("Column title", key=f"title_{role}", max_chars=60,
+                           placeholder=default_title(role, chosen[role]),
+                           help="what the maps, tables and exported figures call this column")
     return chosen
 
 

@@ -233,7 +233,8 @@ def show_runs(runs: list[PolicyRun]) -> None:
             with col:
                 st.markdown(f"**{run.name}**")
                 replay_media(store, episode, key=f"pt_replay_{run.episode_id}", size=size,
-                             overlays=overlays, onset_frame=None, stacked=True)
+                             overlays=overlays, onset_frame=None, stacked=True,
+                             background=False)
             outcome(col, run)
         recording_download(store, [(r.name, e) for r, e in zip(runs, episodes, strict=True)],
                            key="pt_replay", size=size)

@@ -27,6 +27,7 @@ from tap_core.evaluation.replay import (
     recording_file,
     render_in_background,
     replay_notes,
+    replay_videos,
 )
 from tap_core.sim.overlays import Overlays
 
@@ -53,14 +54,20 @@ WAIT_S = 1.0  # a render that finishes within this shows in the same script run
 
 
 def replay_media(store: Any, episode: dict, *, key: str, size: int, overlays: Overlays,
-                 onset_frame: int | None, stacked: bool = False) -> bool:
-    """Both cameras' replay videos (rendered in the background on first open, with progress,
-    cached after); the stored video when the episode cannot be replayed. Returns whether it
-    replayed. While it renders the script run ends, so the page's other controls (the
-    labelling keys) keep working."""
-    job = render_in_background(episode, episode_roots(store), size, overlays, onset_frame)
+                 onset_frame: int | None, stacked: bool = False,
+                 background: bool = True) -> bool:
+    """Both cameras' replay videos (rendered on first open, with progress, cached after); the
+    stored video when the episode cannot be replayed. Returns whether it replayed. With
+    `background` the render runs in a thread and this script run ends meanwhile, so the page's
+    other controls (the labelling keys) keep working; without it the run waits, rendering in
+    this thread (a page that also renders its live scene in this thread keeps EGL to one)."""
     try:
-        paths = job.future.result(timeout=WAIT_S)
+        if background:
+            job = render_in_background(episode, episode_roots(store), size, overlays,
+                                       onset_frame)
+            paths = job.future.result(timeout=WAIT_S)
+        else:
+            paths = _render_here(store, episode, size, overlays, onset_frame)
     except FutureTimeout:
         _rendering(job, size)
         return False
@@ -87,6 +94,20 @@ def replay_media(store: Any, episode: dict, *, key: str, size: int, overlays: Ov
     if notes:
         st.caption(" ".join(notes))
     return True
+
+
+def _render_here(store: Any, episode: dict, size: int, overlays: Overlays,
+                 onset_frame: int | None) -> dict:
+    bar = st.empty()
+
+    def progress(done: int, total: int) -> None:
+        bar.progress(done / max(1, total), text=f"Replaying step {done}/{total} at {size} px")
+
+    try:
+        return replay_videos(episode, episode_roots(store), size, overlays, onset_frame,
+                             progress=progress)
+    finally:
+        bar.empty()
 
 
 @st.fragment(run_every=0.5)

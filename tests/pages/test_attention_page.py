@@ -138,6 +138,18 @@ def test_live_sim_frame(monkeypatch, tmp_path) -> None:
     assert at.session_state["figure_files"][1]["svg"].count(b"<svg") == 1
 
 
+def test_a_typed_column_title_names_the_column_in_maps_tables_and_the_figure(
+        monkeypatch, tmp_path) -> None:
+    at = run_page(monkeypatch, seed_workspace(tmp_path / "ws"))
+    at.text_input(key="title_stage2").input("TAP ($5k steps)").run()
+    no_errors(at)
+    assert any(r"TAP (\$5k steps): " in c.value for c in at.caption)  # "Peak on: ..."
+    assert any(r"TAP (\$5k steps)" in df.value.columns for df in at.dataframe)
+    at.button(key="export_figure").click().run()  # a "$" in a title must not break the figure
+    no_errors(at)
+    assert at.session_state["figure_files"][1]["png"][1:4] == b"PNG"
+
+
 def test_bad_input_is_a_message_not_a_traceback(monkeypatch, tmp_path) -> None:
     root = seed_workspace(tmp_path / "ws")
     other = TapPolicy(TapConfig(image_size=32, encoder_channels=(8, 8), feature_channels=8,
