@@ -187,10 +187,24 @@ def test_every_page_opens_without_an_exception(app_url, tmp_path) -> None:
                 if boxes.count():
                     failures.append(f"{script}: {boxes.first.inner_text()[:400]}")
                 assert shot.stat().st_size > 1000
+                if Path(script).stem == "attention":
+                    export_what_is_on_screen(page)
             run_two_policies(page, shots / "perturbation_run.png")
         finally:
             browser.close()
     assert not failures, "\n".join(failures)
+
+
+def export_what_is_on_screen(page) -> None:
+    """The Attention page's export takes the frame on screen as its one row, and its figure
+    (the frame and the instruction in it: tests/pages/test_attention_page.py) is drawn."""
+    page.get_by_text("Export", exact=True).click()
+    rows = page.locator("[data-testid=stMultiSelect]").filter(has_text="Rows: frames")
+    rows.wait_for(timeout=60_000)  # one row: the frame on screen (AppTest checks which)
+    assert len(re.findall(r"\b\d+\b", rows.inner_text())) == 1, rows.inner_text()
+    page.get_by_role("button", name="Export figure").click()
+    page.get_by_text("attention grid (PNG, 300 dpi)").wait_for(timeout=180_000)
+    assert not page.locator("[data-testid=stException]").count()
 
 
 def run_two_policies(page, shot: Path) -> None:
