@@ -434,9 +434,12 @@ class TapPolicy(nn.Module):
         span = (self.action_high - self.action_low).clamp_min(1e-6)
         return (2.0 * (actions - self.action_low) / span - 1.0).clamp(-1.0, 1.0)
 
-    def denormalize(self, actions: torch.Tensor) -> torch.Tensor:
+    def denormalize(self, actions: torch.Tensor, clamp: bool = True) -> torch.Tensor:
+        """Normalised [-1, 1] actions in env units; clamp=False keeps gradients at the bounds
+        (what an attribution of env-unit actions needs)."""
         span = self.action_high - self.action_low
-        return (actions.clamp(-1.0, 1.0) + 1.0) / 2.0 * span + self.action_low
+        a = actions.clamp(-1.0, 1.0) if clamp else actions
+        return (a + 1.0) / 2.0 * span + self.action_low
 
 
 def _check_frames(x: torch.Tensor, cfg: TapConfig, name: str) -> None:

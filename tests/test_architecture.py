@@ -112,3 +112,36 @@ def test_policy_references_are_parsed_only_by_policy_ref():
             found += [f"{path.relative_to(root)}: {sign}" for sign in signs
                       if sign in text and path not in allowed]
     assert found == []
+
+
+def _sources(*folders: str):
+    root = PACKAGE.parent
+    for folder in folders:
+        for path in (root / folder).rglob("*.py"):
+            yield path.relative_to(root).as_posix(), path.read_text()
+
+
+def test_the_attribution_target_and_the_de_normalisation_are_written_once():
+    """`attribution.action_scalar` is the one scalar every map explains, and
+    `TapPolicy.denormalize` the one way back to env units: a second branch on a target name or
+    a second `(a + 1) / 2 * span` fails here."""
+    signs = {'== "translation_norm"': ["tap_core/policies/attribution.py"],
+             "/ 2.0 * span": ["tap_core/model.py"],
+             "action_high - ": ["tap_core/model.py"]}
+    for sign, allowed in signs.items():
+        found = sorted(p for p, text in _sources("tap_core", "pages", "workbench") if sign in text)
+        assert found == allowed, sign
+
+
+def test_perturbation_dimensions_are_named_only_in_their_table():
+    """Sliders, the sweep grammar and the validator read `sim.perturb.DIMENSIONS`: no other
+    module spells a dimension's sweep name or control label (so none restates its range)."""
+    from tap_core.sim.perturb import DIMENSIONS
+
+    names = {d.dotted for d in DIMENSIONS} | {d.label for d in DIMENSIONS}
+    found = [f"{path}:{node.lineno} {node.value!r}"
+             for path, text in _sources("tap_core", "pages", "workbench")
+             if path != "tap_core/sim/perturb.py"
+             for node in ast.walk(ast.parse(text))
+             if isinstance(node, ast.Constant) and node.value in names]
+    assert found == []

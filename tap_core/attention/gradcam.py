@@ -28,7 +28,7 @@ from torch import nn
 
 from tap_core.data.episode import Episode
 from tap_core.errors import AnalysisError
-from tap_core.model import ACTION_DIM, Stage, TapConfig, TapPolicy, frames_to_tensor
+from tap_core.model import Stage, TapConfig, TapPolicy, frames_to_tensor
 from tap_core.policies import NativePolicy, Policy, attribution
 from tap_core.policies.attribution import parse_target
 
@@ -87,8 +87,6 @@ ACTION_SPACES = ("normalised", "env")
 GOALS = ("next_obs", "instruction")
 
 
-_EPS = 1e-12
-
 
 # ----------------------------------------------------------------------------- config
 @dataclass
@@ -126,12 +124,14 @@ class AttentionConfig:
 
 # ----------------------------------------------------------------------------- the scalar
 class ActionScalar(nn.Module):
-    """The policy followed by one scalar per example: what the attribution explains."""
+    """The policy followed by one scalar per example (`attribution.action_scalar`): the
+    function of the input that captum attributes."""
 
     def __init__(self, policy: TapPolicy, target: str, action_space: str = "normalised"):
         super().__init__()
+        parse_target(target)  # validates
         self.policy = policy
-        self.kind, self.dim, self.sign = parse_target(target)
+        self.target = target
         self.env_units = action_space == "env"
 
     def forward(
@@ -141,17 +141,9 @@ class ActionScalar(nn.Module):
         instruction_ids: torch.Tensor | None = None,
     ) -> torch.Tensor:
         a = self.policy(obs, next_obs, instruction_ids)  # (B, 7) normalised
-        if self.env_units:  # the de-normalisation without its clamp, so gradients survive
-            span = self.policy.action_high - self.policy.action_low
-            a = (a + 1.0) / 2.0 * span + self.policy.action_low
-        if self.kind == "action_direction":
-            direction = a.detach() / a.detach().norm(dim=1, keepdim=True).clamp_min(_EPS)
-            return (a * direction).sum(dim=1)  # (B,)
-        if self.kind == "translation_norm":
-            return (a[:, :3].pow(2).sum(dim=1) + _EPS).sqrt()
-        if self.kind == "gripper":
-            return a[:, ACTION_DIM - 1]
-        return self.sign * a[:, self.dim]
+        if self.env_units:
+            a = self.policy.denormalize(a, clamp=False)
+        return attribution.action_scalar(a, self.target)  # (B,)
 
 
 # ----------------------------------------------------------------------------- inputs

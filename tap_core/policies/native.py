@@ -130,9 +130,8 @@ class NativePolicy:
                                     f"(B, C, h, w) map of {batch} frames")
             return t
 
-        def to_env(a: torch.Tensor) -> torch.Tensor:  # de-normalisation without its clamp
-            span = model.action_high - model.action_low
-            return (a + 1.0) / 2.0 * span + model.action_low
+        def to_env(a: torch.Tensor) -> torch.Tensor:
+            return model.denormalize(a, clamp=False)
 
         return AttributionSpec(module=model.phi.get_submodule(name), inputs=inputs,
                                forward=forward, to_grid=to_grid, to_env=to_env,
