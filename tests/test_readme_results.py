@@ -1,8 +1,10 @@
-"""The README's results block is what `tap report --markdown` gives on the fixtures, so the
-numbers it prints cannot drift from the stores."""
+"""The results block of the README and of docs/results.md is what `tap report --markdown` gives
+on the fixtures, so the numbers they print cannot drift from the stores; and the README's links
+into docs/ lead to files that exist."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pandas as pd
@@ -18,20 +20,51 @@ from tap_core.evaluation.tables import (
 from tap_core.store import read_results
 from tap_core.workspace import FIXTURES
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+REPO = Path(__file__).resolve().parents[1]
+README = REPO / "README.md"
+RESULTS_DOC = REPO / "docs" / "results.md"
+LINK = re.compile(r"\]\(([^)\s#]+)(?:#[^)]*)?\)")  # the target of a Markdown link, anchor dropped
+
+
+def fixture_block() -> str:
+    df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
+    return report_markdown(df, FIXTURES / "paper", split=default_split(df)).strip()
+
+
+def block_of(path: Path) -> str:
+    text = path.read_text()
+    assert text.count(REPORT_BEGIN) == 1 and text.count(REPORT_END) == 1, path
+    return text.split(REPORT_BEGIN, 1)[1].split(REPORT_END, 1)[0].strip()
 
 
 @pytest.mark.skipif(not (FIXTURES / "results.db").is_file(), reason="fixtures not produced yet")
-def test_readme_block_equals_report_markdown_on_the_fixtures():
-    text = README.read_text()
-    assert text.count(REPORT_BEGIN) == 1 and text.count(REPORT_END) == 1
-    block = text.split(REPORT_BEGIN, 1)[1].split(REPORT_END, 1)[0].strip()
+@pytest.mark.parametrize("path", [README, RESULTS_DOC], ids=["README.md", "docs/results.md"])
+def test_readme_block_equals_report_markdown_on_the_fixtures(path):
+    block = block_of(path)
+    assert block == fixture_block()
     df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
-    assert block == report_markdown(df, FIXTURES / "paper", split=default_split(df)).strip()
     fails = df[~df["success"].astype(bool) & (df["model"] != "expert")]
     decided = fails["suggestion_category"].isin(["execution", "semantic"]).sum()
     assert f"of the {decided} decided policy failures" in block  # unclear left out of shares
+    text = path.read_text()
     assert "In all, 32 MB" not in text and "25% of the 334" not in text
+
+
+def test_every_docs_link_of_the_readme_points_to_an_existing_file():
+    targets = LINK.findall(README.read_text())
+    docs = [t for t in targets if t.startswith("docs/") and t.endswith(".md")]
+    assert "docs/results.md" in docs and len(set(docs)) >= 5
+    missing = [t for t in targets if not re.match(r"[a-z]+:", t) and not (REPO / t).is_file()]
+    assert not missing, f"README.md links to files that do not exist: {missing}"
+
+
+def test_every_relative_link_of_the_docs_points_to_an_existing_file():
+    missing = []
+    for doc in sorted((REPO / "docs").glob("*.md")):
+        for target in LINK.findall(doc.read_text()):
+            if not re.match(r"[a-z]+:", target) and not (doc.parent / target).exists():
+                missing.append(f"{doc.name} -> {target}")
+    assert not missing, f"docs link to files that do not exist: {missing}"
 
 
 def test_suggestion_shares_leave_unclear_out():
@@ -60,3 +93,22 @@ def test_report_rewrites_only_the_block_of_a_readme(tmp_path):
         replace_report_block("no markers here", "x")
     assert main(["report", "--readme", str(readme)]) == 2
     assert readme.read_text() == "no markers here"  # a refused write changes nothing
+
+
+def test_report_rewrites_the_block_of_every_file_given_or_of_none(tmp_path):
+    from tap_core.cli import main
+
+    readme, results = tmp_path / "README.md", tmp_path / "results.md"
+    for path in (readme, results):
+        path.write_text(f"# {path.stem}\n\n{REPORT_BEGIN}\nold numbers\n{REPORT_END}\n")
+    assert main(["report", "--readme", str(readme), str(results)]) == 0
+    block = fixture_block()
+    for path in (readme, results):
+        assert path.read_text() == f"# {path.stem}\n\n{REPORT_BEGIN}\n{block}\n{REPORT_END}\n"
+    stale = f"# README\n\n{REPORT_BEGIN}\nold numbers\n{REPORT_END}\n"
+    readme.write_text(stale)
+    results.write_text("no markers here")
+    assert main(["report", "--readme", str(readme), str(results)]) == 2
+    assert readme.read_text() == stale  # the refused second file stopped the first's write too
+    assert main(["report", "--readme", str(readme), str(tmp_path / "none.md")]) == 2
+    assert readme.read_text() == stale

@@ -1,4 +1,5 @@
-"""`tap report`: our evaluation tables beside the paper's, as Markdown (for the README).
+"""`tap report`: our evaluation tables beside the paper's, as Markdown (for the README and
+docs/results.md: `tap report --readme README.md docs/results.md` rewrites the block of both).
 
 The tables show one seed split (`--split`; default test when the store has test rows, else
 all) and the header says which, so a report never pools splits silently."""
@@ -6,7 +7,7 @@ all) and the header says which, so a report never pools splits silently."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -22,8 +23,9 @@ class ReportArgs:
     store: str = f"sqlite:///{FIXTURES / 'results.db'}"  # SQLAlchemy URL of the results store
     paper: Path = FIXTURES / "paper"  # folder of the paper CSVs
     markdown: bool = False  # print tables.report_markdown(...) (one Markdown document) instead
-    readme: Path | None = None
-    """write the Markdown report between the report markers of this file (e.g. README.md)"""
+    readme: list[Path] = field(default_factory=list)
+    """write the Markdown report between the report markers of each of these files (e.g.
+    README.md docs/results.md); every file is checked before any is written"""
     split: Literal["test", "val", "unsplit", "all"] | None = None
     """seed split to show: test | val | unsplit (no split recorded) | all (pooled); default
     test if the store has test rows, else all"""
@@ -47,10 +49,17 @@ def run(argv: Sequence[str], prog: str) -> int:
         if not args.readme:
             print(block)
             return 0
-        if not args.readme.is_file():
-            raise ConfigError(f"--readme {args.readme}: no such file")
-        args.readme.write_text(tables.replace_report_block(args.readme.read_text(), block))
-        print(f"[report] results block of {args.readme} rewritten")
+        rewritten = {}
+        for path in args.readme:  # all checked first, so a refused file leaves every one as it was
+            if not path.is_file():
+                raise ConfigError(f"--readme {path}: no such file")
+            try:
+                rewritten[path] = tables.replace_report_block(path.read_text(), block)
+            except ConfigError as err:
+                raise ConfigError(f"--readme {path}: {err}") from err
+        for path, text in rewritten.items():
+            path.write_text(text)
+            print(f"[report] results block of {path} rewritten")
         return 0
     print(tables.split_caption(df, split) + "\n")
     print("### Real-world protocol\n\n" + tables.real_world_markdown(shown, args.paper))
