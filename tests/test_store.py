@@ -433,7 +433,8 @@ def test_fleiss_kappa_for_three_annotators(tmp_path):
     assert set(res.pairwise) == {"a vs b", "a vs c", "b vs c"}
 
 
-def test_suggestion_agreement(tmp_path):
+def test_suggestion_agreement_counts_only_the_labels_made_without_the_suggestion_on_screen(
+        tmp_path):
     store = LabelStore(f"sqlite:///{tmp_path / 's.db'}")
     for i, (sugg, human) in enumerate(
         [("semantic", "semantic"), ("execution", "execution"), ("semantic", "execution")]

@@ -1,0 +1,211 @@
+"""The failure labels, an append-only log: relabelling adds a row, undo adds an undo row,
+nothing is overwritten. The current label of an annotator is what replaying the log leaves."""
+
+from __future__ import annotations
+
+import uuid
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import sqlalchemy as sa
+
+from tap_core import taxonomy
+from tap_core.errors import LabelStoreError
+from tap_core.store.engine import Database
+from tap_core.store.schema import (
+    LABEL_FIELDS,
+    NOTE_MAX,
+    RESERVED_NAMES,
+    ROLES,
+    episodes_table,
+    labels_table,
+    now_iso,
+)
+
+
+@dataclass(frozen=True)
+class Label:
+    """One row of the label history (kind "label"), or an undo marker (kind "undo")."""
+
+    id: int
+    uid: str
+    episode_id: int
+    annotator: str
+    role: str
+    kind: str
+    category: str | None
+    subtype: str | None
+    onset_frame: int | None
+    confidence: float | None
+    note: str
+    created_at: str
+    suggestion_shown: bool | None = None  # whether the suggestion was on screen (None: unknown)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (for export and DataFrames)."""
+        return asdict(self)
+
+
+class LabelLog(Database):
+    """The label rows of a store: append a label or an undo, read the history and the labels
+    now current."""
+
+    def add_label(
+        self,
+        episode_id: int,
+        annotator: str,
+        category: str,
+        subtype: str | None = None,
+        onset_frame: int | None = None,
+        note: str = "",
+        confidence: float | None = None,
+        role: str = "annotator",
+        uid: str | None = None,
+        created_at: str | None = None,
+        suggestion_shown: bool | None = None,
+    ) -> int:
+        """Append a label (the annotator's current label becomes this one); returns its id.
+        `suggestion_shown` records whether the automatic suggestion was on screen (agreement
+        with the suggestion is measured on the labels made without it)."""
+        taxonomy.validate(category, subtype)
+        annotator = check_annotator(annotator)
+        if role not in ROLES:
+            raise LabelStoreError(f"role {role!r} is not one of {', '.join(ROLES)}")
+        if confidence is not None and not 0.0 <= float(confidence) <= 1.0:
+            raise LabelStoreError(f"confidence {confidence} must lie in [0, 1]")
+        if onset_frame is not None and int(onset_frame) < 0:
+            raise LabelStoreError(f"onset_frame {onset_frame} must be >= 0")
+        if len(note or "") > NOTE_MAX:
+            raise LabelStoreError(f"the note has {len(note)} characters; a note holds at most "
+                                  f"{NOTE_MAX}")
+        row = dict(
+            uid=uid or str(uuid.uuid4()),
+            episode_id=int(episode_id),
+            annotator=annotator,
+            role=role,
+            kind="label",
+            category=category,
+            subtype=subtype,
+            onset_frame=None if onset_frame is None else int(onset_frame),
+            confidence=None if confidence is None else float(confidence),
+            note=note or "",
+            created_at=created_at or now_iso(),
+            suggestion_shown=None if suggestion_shown is None else bool(suggestion_shown),
+        )
+        with self._write() as conn:
+            self._require_episode(conn, episode_id)
+            return int(conn.execute(labels_table.insert().values(**row)).inserted_primary_key[0])
+
+    def undo(self, episode_id: int, annotator: str, role: str = "annotator") -> Label | None:
+        """Revert the annotator's latest label on the episode to the one before it (appends an
+        undo row). Returns the label now current (None if none is left)."""
+        annotator = check_annotator(annotator)
+        with self._write() as conn:
+            self._require_episode(conn, episode_id)
+            rows = self._history(conn, episode_id)
+            stack = _current_stack(rows, annotator, role)
+            if not stack:
+                raise LabelStoreError(
+                    f"nothing to undo: {annotator!r} has no label on episode {episode_id}"
+                )
+            conn.execute(
+                labels_table.insert().values(
+                    uid=str(uuid.uuid4()),
+                    episode_id=int(episode_id),
+                    annotator=annotator,
+                    role=role,
+                    kind="undo",
+                    note=f"undo of label {stack[-1].uid}",
+                    created_at=now_iso(),
+                )
+            )
+        return stack[-2] if len(stack) > 1 else None
+
+    def history(self, episode_id: int) -> list[Label]:
+        """Every label and undo ever saved on the episode, oldest first."""
+        with self._read() as conn:
+            return self._history(conn, episode_id)
+
+    def all_history(self) -> list[Label]:
+        """Every label and undo row in the store, oldest first."""
+        with self._read() as conn:
+            rows = conn.execute(
+                sa.select(*self._label_cols)
+                .order_by(labels_table.c.created_at, labels_table.c.id)
+            )
+            return [Label(**r._asdict()) for r in rows]
+
+    def labels(self, episode_id: int | None = None) -> list[Label]:
+        """Current labels: for each episode, annotator and role, the latest label not undone."""
+        rows = self.history(episode_id) if episode_id is not None else self.all_history()
+        stacks: dict[tuple[int, str, str], list[Label]] = {}
+        for r in rows:  # replay: a label pushes, an undo pops
+            stack = stacks.setdefault((r.episode_id, r.annotator, r.role), [])
+            if r.kind == "label":
+                stack.append(r)
+            elif stack:
+                stack.pop()
+        return sorted((s[-1] for s in stacks.values() if s), key=lambda lab: lab.id)
+
+    def label_uids(self) -> set[str]:
+        """The uids of every stored label and undo row (to merge imports without duplicates)."""
+        with self._read() as conn:
+            return set(conn.execute(sa.select(labels_table.c.uid)).scalars())
+
+    def insert_history(self, episode_id: int, label: dict[str, Any]) -> bool:
+        """Insert a label or undo row exported from another store, keeping its uid and time;
+        False (and nothing written) when that uid is already stored."""
+        if label.get("kind", "label") == "label":
+            taxonomy.validate(label["category"], label.get("subtype"))
+        row = {k: label.get(k) for k in LABEL_FIELDS}
+        row["note"] = row["note"] or ""
+        row["role"] = row["role"] or "annotator"
+        row["kind"] = row["kind"] or "label"
+        row["annotator"] = check_annotator(row["annotator"])
+        with self._write() as conn:
+            exists = conn.execute(
+                sa.select(labels_table.c.id).where(labels_table.c.uid == row["uid"])
+            ).first()
+            if exists:
+                return False
+            self._require_episode(conn, episode_id)
+            conn.execute(labels_table.insert().values(episode_id=int(episode_id), **row))
+        return True
+
+    def _history(self, conn: sa.Connection, episode_id: int) -> list[Label]:
+        rows = conn.execute(
+            sa.select(*self._label_cols)
+            .where(labels_table.c.episode_id == int(episode_id))
+            .order_by(labels_table.c.created_at, labels_table.c.id)
+        )
+        return [Label(**r._asdict()) for r in rows]
+
+    def _require_episode(self, conn: sa.Connection, episode_id: int) -> None:
+        found = conn.execute(
+            sa.select(episodes_table.c.id).where(episodes_table.c.id == int(episode_id))
+        ).first()
+        if found is None:
+            raise LabelStoreError(f"no episode with id {episode_id} in {self._safe_url()}")
+
+
+def _current_stack(rows: list[Label], annotator: str, role: str) -> list[Label]:
+    """Replay one annotator's history: a label pushes, an undo pops."""
+    stack: list[Label] = []
+    for r in rows:
+        if r.annotator != annotator or r.role != role:
+            continue
+        if r.kind == "label":
+            stack.append(r)
+        elif stack:
+            stack.pop()
+    return stack
+
+
+def check_annotator(name: str) -> str:
+    """The trimmed annotator name; LabelStoreError when empty, too long or reserved."""
+    name = (name or "").strip()
+    if not name or len(name) > 64:
+        raise LabelStoreError(f"annotator name {name!r} must be 1 to 64 characters")
+    if name in RESERVED_NAMES:  # would collide with the CSV export's column groups
+        raise LabelStoreError(f"annotator name {name!r} is reserved; pick another name")
+    return name
