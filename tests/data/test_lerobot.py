@@ -98,7 +98,8 @@ def test_layout_matches_lerobot_v30(exported, sim_episodes):
     assert summary["tasks"] == [INSTR, ""]
 
 
-def test_round_trip(exported, sim_episodes, tmp_path):
+def test_export_then_import_gives_back_the_same_frames_and_actions(exported, sim_episodes,
+                                                                   tmp_path):
     paths = import_lerobot(exported, tmp_path / "imported")
     assert len(paths) == 3
     for path, ep in zip(paths, sim_episodes, strict=True):
@@ -122,7 +123,8 @@ def test_round_trip(exported, sim_episodes, tmp_path):
 
 
 @pytest.mark.parametrize("codec", ["libx264", "libsvtav1"])
-def test_codecs_drop_mode_and_determinism(sim_episodes, tmp_path, codec):
+def test_each_codec_exports_the_same_bytes_twice_and_drop_mode_keeps_t_frames(sim_episodes,
+                                                                              tmp_path, codec):
     if codec not in available_video_codecs():
         pytest.skip(f"{codec} not in this PyAV build")
     a = export_lerobot(sim_episodes[:2], tmp_path / "a", codec=codec, last_frame="drop")
@@ -142,7 +144,7 @@ def test_codecs_drop_mode_and_determinism(sim_episodes, tmp_path, codec):
         assert _mae(g.frames, ep.frames[:t]) < 4.0
 
 
-def test_foreign_dataset_success_from_next_success(exported, tmp_path):
+def test_a_foreign_dataset_takes_success_from_next_success_at_any_frame(exported, tmp_path):
     root = tmp_path / "foreign"
     shutil.copytree(exported, root)
     path = root / "data/chunk-000/file-000.parquet"
@@ -243,7 +245,7 @@ def test_export_refuses_bad_input(sim_episodes, tmp_path):
         export_lerobot(sim_episodes[2:], tmp_path / "one")
 
 
-def test_bench_import(tmp_path):
+def test_the_import_benchmark_reports_a_positive_frame_rate(tmp_path):
     from tap_core.bench.lerobot import bench_import
 
     fps = bench_import(tmp_path, episodes=2, steps=10, size=64)

@@ -56,9 +56,9 @@ def test_a_zip_that_would_leave_its_folder_writes_nothing(tmp_path, members, lin
 
 
 def test_a_zip_bomb_and_a_bad_name_are_refused(tmp_path, monkeypatch) -> None:
-    from tap_core.data import lerobot
+    from tap_core.data.lerobot import upload
 
-    monkeypatch.setattr(lerobot, "ZIP_MAX_BYTES", 10)
+    monkeypatch.setattr(upload, "ZIP_MAX_BYTES", 10)
     with pytest.raises(DataError, match="unpacks to more than"):
         unpack_dataset_zip(_zip({"d/meta/info.json": b"x" * 100}), tmp_path, "up")
     with pytest.raises(DataError, match="letters, digits"):
