@@ -153,6 +153,35 @@ def load(path: str | os.PathLike, config: TapConfig | None = None,
     return policy.eval()
 
 
+# what `save` writes and `load` reads: `update_sidecar` leaves these to `save`
+RESERVED = ("format", "version", "stage", "config", "vocab", "action_low", "action_high",
+            "weights_sha256", "provenance")
+
+
+def update_sidecar(path: str | os.PathLike, key: str, value: Any) -> Path:
+    """Store `value` (JSON-serialisable) under `key` in a checkpoint's sidecar, atomically
+    (a temporary file, then rename); the weights are not touched (policy fingerprints hash
+    the weights only, so they do not change). Refuses the keys `save` owns (RESERVED) and a
+    sidecar whose checksum no longer matches its weights. Returns the sidecar path."""
+    if key in RESERVED:
+        raise CheckpointError(f"sidecar key {key!r} is written by checkpoint.save; choose "
+                              f"another than {', '.join(RESERVED)}")
+    meta = read_sidecar(path)
+    weights, sidecar = paths(path)
+    if meta.get("weights_sha256") and meta["weights_sha256"] != _sha256(weights):
+        raise CheckpointError(f"{weights} does not match its sidecar's checksum; not "
+                              "annotating a sidecar of other weights")
+    meta[key] = value
+    tmp = sidecar.with_name(f".{sidecar.name}.tmp")
+    try:
+        tmp.write_text(json.dumps(meta, indent=1, allow_nan=False))
+    except (TypeError, ValueError) as err:
+        tmp.unlink(missing_ok=True)
+        raise CheckpointError(f"sidecar entry {key!r} is not JSON-serialisable: {err}") from err
+    os.replace(tmp, sidecar)
+    return sidecar
+
+
 def _sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as f:
@@ -171,7 +200,7 @@ def _looks_pickled(path: Path) -> bool:
     return head[:1] == b"\x80" or head[:2] == b"PK"  # pickle protocol 2+ / torch zip archive
 
 
-__all__ = ["save", "load", "read_sidecar", "paths"]
+__all__ = ["save", "load", "read_sidecar", "paths", "update_sidecar"]
 
 
 # ----------------------------------------------------------------------------- workspace

@@ -77,6 +77,10 @@ class TrainConfig:
     )
     """TapConfig overrides for a fresh model, as JSON on the command line: '{"d_model": 96}'"""
     control_hz: float = CONTROL_HZ  # episodes must be at this control rate
+    until_r2: float | None = None
+    """Stage 1: stop at the first evaluation (every eval_every steps) where the validation R² of
+    dx, dy and dz each reaches this (a dimension without variance is left out); `steps` stays
+    the bound. The sidecar's provenance says which one stopped the run and the R² reached"""
 
     def __post_init__(self) -> None:
         if self.stage not in [s.value for s in STAGES]:
@@ -96,6 +100,14 @@ class TrainConfig:
             raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.freeze_encoder and self.stage != Stage.INVERSE_DYNAMICS:
             raise ConfigError("freeze_encoder is a Stage 1 (inverse_dynamics) option")
+        if self.until_r2 is not None:
+            if self.stage != Stage.INVERSE_DYNAMICS:
+                raise ConfigError("until_r2 is a Stage 1 (inverse_dynamics) option")
+            if not (math.isfinite(self.until_r2) and 0 < self.until_r2 < 1):
+                raise ConfigError(f"until_r2 must be in (0, 1), got {self.until_r2}")
+            if self.val_fraction <= 0:
+                raise ConfigError("until_r2 is checked on the validation split: set "
+                                  "val_fraction > 0")
         self.betas = tuple(self.betas)
         self.data = [str(d) for d in self.data]
 
@@ -207,13 +219,18 @@ def lr_at(cfg: TrainConfig, step: int) -> float:
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
 
+def _forward(policy, obs, goal, stage: Stage) -> torch.Tensor:
+    """Normalised actions predicted for a batch."""
+    if stage == Stage.INVERSE_DYNAMICS:
+        return policy(obs, next_obs=goal)
+    base = getattr(policy, "module", policy)  # unwrap DDP
+    return policy(obs, instruction_ids=base.encode_instruction(goal))
+
+
 def compute_loss(policy, obs, goal, actions, stage: Stage) -> torch.Tensor:
     """MSE in normalised action space."""
     base = getattr(policy, "module", policy)  # unwrap DDP
-    if stage == Stage.INVERSE_DYNAMICS:
-        pred = policy(obs, next_obs=goal)
-    else:
-        pred = policy(obs, instruction_ids=base.encode_instruction(goal))
+    pred = _forward(policy, obs, goal, stage)
     return torch.nn.functional.mse_loss(pred, base.normalize(actions))
 
 
@@ -257,19 +274,58 @@ def load_resume(out: Path, policy: TapPolicy, optimizer) -> int:
 
 
 # ----------------------------------------------------------------------------- loop
+TRANSLATION = ("dx", "dy", "dz")  # the action dimensions until_r2 judges (a_t[:3])
+
+
 @torch.no_grad()
 def validation_loss(policy, val_ds, cfg: TrainConfig) -> float | None:
+    return validate(policy, val_ds, cfg)[0]
+
+
+@torch.no_grad()
+def validate(policy, val_ds, cfg: TrainConfig, r2: bool = False
+             ) -> tuple[float | None, dict[str, float] | None]:
+    """(validation loss, and with `r2` the R² of dx, dy, dz in env units: NaN for a dimension
+    without variance) on the fixed validation transitions, from one forward pass each."""
     if val_ds is None:
-        return None
+        return None, None
     policy.eval()
     idx = rng(cfg.seed, 999).permutation(len(val_ds))[: cfg.val_samples]
     total = 0.0
+    preds, targets = [], []
     for start in range(0, len(idx), cfg.batch_size):
         chunk = idx[start : start + cfg.batch_size]
         obs, goal, actions = get_batch(val_ds, chunk, cfg.stage)
-        total += compute_loss(policy, obs, goal, actions, cfg.stage).item() * len(chunk)
+        pred = _forward(policy, obs, goal, cfg.stage)
+        total += torch.nn.functional.mse_loss(pred, policy.normalize(actions)).item() * len(chunk)
+        if r2:
+            preds.append(policy.denormalize(pred)[:, :3].double().numpy())
+            targets.append(actions[:, :3].double().numpy())
     policy.train()
-    return total / len(idx)
+    if not r2:
+        return total / len(idx), None
+    scores = r2_scores(np.concatenate(targets), np.concatenate(preds))
+    return total / len(idx), dict(zip(TRANSLATION, map(float, scores), strict=True))
+
+
+NEGLIGIBLE_STD = 1e-4  # env units (0.1 mm, 0.006 deg): a target spread below this has no R²
+
+
+def r2_scores(y: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """R² of each column of y (N, K); NaN for a column whose spread is negligible (play never
+    tilts the gripper: its roll / pitch actions vary by 1e-8 rad, and an R² there would only
+    measure float noise)."""
+    y, pred = np.asarray(y, dtype=np.float64), np.asarray(pred, dtype=np.float64)
+    ss = ((y - y.mean(0)) ** 2).sum(0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r2 = 1 - ((y - pred) ** 2).sum(0) / ss
+    return np.where(y.std(0) > NEGLIGIBLE_STD, r2, np.nan)
+
+
+def r2_reached(scores: dict[str, float] | None, target: float) -> bool:
+    """Every dimension with an R² (not NaN) reaches `target`, and at least one has one."""
+    finite = [v for v in (scores or {}).values() if math.isfinite(v)]
+    return bool(finite) and min(finite) >= target
 
 
 @dataclass
@@ -312,8 +368,8 @@ def setup(cfg: TrainConfig) -> Session:
 
 
 def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> torch.optim.AdamW:
-    """AdamW, fused where this torch build supports it (one kernel for all parameters: on
-    CPU its step took 1.3 ms against 5.7 ms for the foreach one, same update rule)."""
+    """AdamW, fused where this torch build supports it (one kernel for all parameters: faster
+    than the foreach one, same update rule)."""
     kwargs = dict(lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
     try:
         return torch.optim.AdamW(params, fused=True, **kwargs)
@@ -351,6 +407,7 @@ def run_training(cfg: TrainConfig, progress: bool = True) -> tuple[TapPolicy, Pa
     bar = tqdm(range(s.start, cfg.steps), initial=s.start, total=cfg.steps, desc=str(cfg.stage),
                disable=not (progress and accel.is_main_process), dynamic_ncols=True)
     window, t_window = [], time.perf_counter()
+    done, scores, stopped_by = min(s.start, cfg.steps), None, "steps"
     s.model.train()
     for step in bar:
         window.append(train_step(s, step))
@@ -359,30 +416,49 @@ def run_training(cfg: TrainConfig, progress: bool = True) -> tuple[TapPolicy, Pa
         if done % cfg.eval_every == 0 or done == cfg.steps:
             rate = len(window) * cfg.batch_size * accel.num_processes / (
                 time.perf_counter() - t_window)
-            _log_and_save(s, done, window, rate)
+            scores = _log_and_save(s, done, window, rate)
             window, t_window = [], time.perf_counter()
+            if cfg.until_r2 is not None and r2_reached(scores, cfg.until_r2):
+                stopped_by = "until_r2"
+                break
+    bar.close()
     s.provenance["wall_time_s"] = round(time.time() - t_start, 1)
+    if cfg.until_r2 is not None:  # what ended the run, and the R² it reached
+        s.provenance["stopped_by"] = stopped_by
+        s.provenance["val_r2"] = _json_r2(scores)
     final = Path(cfg.out) / "final"
     if accel.is_main_process:
-        checkpoint.save(s.policy, final, {**s.provenance, "step": cfg.steps})
+        checkpoint.save(s.policy, final, {**s.provenance, "step": done})
     accel.wait_for_everyone()
     return s.policy, checkpoint.paths(final)[0]
 
 
-def _log_and_save(s: Session, step: int, window: list[float], rate: float) -> None:
-    """Append a metrics line (train and validation loss, lr, samples/s); save a checkpoint
-    and the resume state."""
+def _json_r2(scores: dict[str, float] | None) -> dict[str, float | None] | None:
+    """R² scores for JSON: rounded, NaN as null."""
+    if scores is None:
+        return None
+    return {k: round(v, 4) if math.isfinite(v) else None for k, v in scores.items()}
+
+
+def _log_and_save(s: Session, step: int, window: list[float], rate: float
+                  ) -> dict[str, float] | None:
+    """Append a metrics line (train and validation loss, lr, samples/s; with until_r2 the
+    validation R² of dx, dy, dz); save a checkpoint and the resume state. Returns that R²
+    (None without until_r2), on every process."""
     cfg, policy, provenance = s.cfg, s.policy, s.provenance
-    val = validation_loss(policy, s.val_ds, cfg)
+    val, scores = validate(policy, s.val_ds, cfg, r2=cfg.until_r2 is not None)
     if not s.accel.is_main_process:
-        return
+        return scores
     out = Path(cfg.out)
     line = {"step": step, "loss": float(np.mean(window)), "val_loss": val,
             "lr": lr_at(cfg, step - 1), "samples_per_s": round(rate, 1)}
+    if scores is not None:
+        line["val_r2"] = _json_r2(scores)
     with open(out / "metrics.jsonl", "a") as f:
         f.write(json.dumps(line) + "\n")
     checkpoint.save(policy, out / f"step-{step:08d}", {**provenance, "step": step})
     save_resume(out, policy, s.optimizer, step, window)
+    return scores
 
 
 def _provenance(cfg, full, train_ds, val_ds, world_size: int) -> dict:

@@ -13,6 +13,7 @@ from tap_core.errors import TapError
 COMMANDS = {
     "train": ("tap_core.cli.train", "train Stage 1 (inverse_dynamics) or Stage 2 / BC"),
     "evaluate": ("tap_core.cli.evaluate", "roll out checkpoints under scenarios; store results"),
+    "evaluate-stage1": ("tap_core.cli.evaluate_stage1", "Stage 1's held-out R² beside its oracle"),
     "experiment": ("tap_core.cli.experiment", "collect, train Stage 1 / Stage 2 / BC, evaluate"),
     "report": ("tap_core.cli.report", "our evaluation tables beside the paper's (Markdown)"),
     "bench": ("tap_core.cli.bench", "measure speed figures and write JSON"),
