@@ -78,15 +78,19 @@ class Scale:
     p_object: float = 0.8  # play's share of low waypoints aimed at objects (0: Algorithm 1)
     expert_noise: float = 0.3  # teleoperator-like jitter of the expert demos
     eval_every: int = 1000  # checkpoint / validation interval
-    batch_size: int = 64  # training batch
-    augment: bool = True  # random shift + colour jitter in all three stages
+    train: dict = field(default_factory=dict)
+    """TrainConfig fields every run of the scale sets (the rest are TrainConfig's defaults)"""
+
+    def recipe(self, **fields) -> TrainConfig:
+        """A TrainConfig of this scale's recipe, with `fields` (stage, data, out, steps...)."""
+        return TrainConfig(**{"eval_every": self.eval_every, **self.train, **fields})
 
 
 SCALES = {
     "smoke": Scale(play_hours=0.01, other_task_episodes=1, real_world_demos=3, simpler_demos=1,
                    stage1_steps=20, stage2_steps=20, real_world_trials=1, simpler_trials=1,
                    val_trials=1, scenarios=("standard", "viewpoint"), select_at=(0.5, 1.0),
-                   eval_every=10, batch_size=8),
+                   eval_every=10, train={"batch_size": 8}),
     "default": Scale(play_hours=5.0, other_task_episodes=20, real_world_demos=200,
                      simpler_demos=60, stage1_steps=5000, stage2_steps=12000,
                      real_world_trials=20, simpler_trials=24, val_trials=12),
@@ -124,16 +128,15 @@ class Experiment:
     def trains(self) -> dict[str, TrainConfig]:
         """The three training runs: Stage 1, Stage 2 from it, Standard BC from scratch."""
         data, runs = self.root / "data", self.root / "runs"
-        common = dict(seed=self.seed, eval_every=self.s.eval_every,
-                      batch_size=self.s.batch_size, augment=self.s.augment)
-        policy = dict(data=[str(data / "expert")], steps=self.s.stage2_steps, **common)
+        policy = dict(data=[str(data / "expert")], steps=self.s.stage2_steps, seed=self.seed)
         return {
-            "stage1": TrainConfig(stage=Stage.INVERSE_DYNAMICS, out=str(runs / "stage1"),
-                                  data=[str(data / "play"), str(data / "other_task")],
-                                  steps=self.s.stage1_steps, **common),
-            "stage2": TrainConfig(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "stage2"),
-                                  init_from=str(runs / "stage1" / "final.safetensors"), **policy),
-            "bc": TrainConfig(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "bc"), **policy),
+            "stage1": self.s.recipe(stage=Stage.INVERSE_DYNAMICS, out=str(runs / "stage1"),
+                                    data=[str(data / "play"), str(data / "other_task")],
+                                    steps=self.s.stage1_steps, seed=self.seed),
+            "stage2": self.s.recipe(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "stage2"),
+                                    init_from=str(runs / "stage1" / "final.safetensors"),
+                                    **policy),
+            "bc": self.s.recipe(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "bc"), **policy),
         }
 
 
@@ -489,9 +492,8 @@ def measure_rates(exp: Experiment) -> dict[str, float]:
 def _step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> float:
     """Seconds per training step in steady state (the second of two 6-step windows: without
     setup and the first step's warm-up). Stage 1 runs phi on two frames per sample."""
-    cfg = TrainConfig(stage=stage, out=str(out), data=[str(data)], steps=12, eval_every=6,
-                      batch_size=exp.s.batch_size, augment=exp.s.augment, seed=exp.seed,
-                      val_fraction=0.0)
+    cfg = exp.s.recipe(stage=stage, out=str(out), data=[str(data)], steps=12, eval_every=6,
+                       seed=exp.seed, val_fraction=0.0)
     train(cfg, progress=False)
     last = (out / "metrics.jsonl").read_text().splitlines()[-1]
     return cfg.batch_size / json.loads(last)["samples_per_s"]
@@ -530,7 +532,7 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
         PhaseCost("demos", f"{len(TARGET_TASKS)} target tasks, {demos} demos",
                   cost(demos - have["expert"], r["episode_s"]),
                   f"{have['expert']}/{demos} episodes"),
-        PhaseCost("stage1", f"{s.stage1_steps} steps, batch {s.batch_size}",
+        PhaseCost("stage1", f"{s.stage1_steps} steps, batch {exp.trains()['stage1'].batch_size}",
                   0.0 if runs["stage1"] else cost(s.stage1_steps, r["stage1_step_s"], 1),
                   "done" if runs["stage1"] else "to train"),
         PhaseCost("policies", f"Stage 2 + BC, {s.stage2_steps} steps each, side by side",

@@ -70,7 +70,6 @@ class SweepConfig:
     unsplit seeds 1000 + i"""
     workers: int = 1  # evaluation processes
     seed: int = 0  # training seed of every run
-    batch_size: int = 64  # training batch size of every run
     csv: Path | None = None  # grid CSV; default <workspace>/sweeps/<out folder name>.csv
     keep_videos: Literal["none", "failures", "all"] = "none"
     """evaluation videos to keep: none | failures | all (a sweep evaluates many cells)"""
@@ -90,8 +89,6 @@ class SweepConfig:
         for name, value in (("trials", self.trials), ("workers", self.workers)):
             if int(value) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {value}")
-        if self.batch_size < 1:
-            raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.keep_videos not in ("none", "failures", "all"):
             raise ConfigError(
                 f"keep_videos must be none, failures or all, got {self.keep_videos!r}"
@@ -246,7 +243,7 @@ def _run(
         pass
     every = math.gcd(*steps)  # the trainer checkpoints every `eval_every` steps
     print(f"[sweep] training {name}: {steps[-1]} steps, checkpoint every {every}", flush=True)
-    options = {"seed": cfg.seed, "batch_size": cfg.batch_size, **cfg.train_options}
+    options = {"seed": cfg.seed, **cfg.train_options}
     if (run / "resume.safetensors").is_file():
         options["resume"] = True  # an interrupted run continues where it stopped
     train(steps=steps[-1], out=str(run), eval_every=every, **options, **kw)

@@ -51,8 +51,8 @@ HELP = {
     ("labels", "export"): ["--format", "--out", "--store", "--all"],
     ("labels", "stats"): ["--store", "--json"],
     ("sweep",): ["--stage1-steps", "--stage2-steps", "--data-play", "--data-expert", "--out",
-                 "--trials", "--tasks", "--scenario", "--workers", "--seed", "--batch-size",
-                 "--csv", "--keep-videos", "--set"],
+                 "--trials", "--tasks", "--scenario", "--workers", "--seed", "--csv",
+                 "--keep-videos", "--set"],
 }
 
 
@@ -407,15 +407,15 @@ def test_sweep_hands_over_sweep_config(monkeypatch, capsys, tmp_path):
     argv = ["sweep", "--stage1-steps", "500", "1k", "--stage2-steps", "2k", "--data-play",
             str(play), "--data-expert", str(expert), "--out", str(tmp_path / "o"),
             "--trials", "2", "--tasks", "put_carrot_on_plate", "--scenario", "viewpoint",
-            "--workers", "3", "--seed", "1", "--batch-size", "8", "--csv", str(tmp_path / "g.csv"),
-            "--keep-videos", "failures", "--set", "lr=3e-4", "--set", "augment=true"]
+            "--workers", "3", "--seed", "1", "--csv", str(tmp_path / "g.csv"), "--keep-videos",
+            "failures", "--set", "lr=3e-4", "--set", "augment=true", "--set", "batch_size=8"]
     code, out, _ = call(argv, capsys)
     assert code == 0 and "ok" in out
     assert calls[0]["cfg"] == SweepConfig(
         stage1_steps=[500, 1000], stage2_steps=[2000], data_play=[play], data_expert=[expert],
         out=tmp_path / "o", trials=2, tasks=["put_carrot_on_plate"], scenario="viewpoint",
-        workers=3, seed=1, batch_size=8, csv=tmp_path / "g.csv", keep_videos="failures",
-        train_options={"lr": 3e-4, "augment": True})
+        workers=3, seed=1, csv=tmp_path / "g.csv", keep_videos="failures",
+        train_options={"lr": 3e-4, "augment": True, "batch_size": 8})
     code, _, err = call(["sweep", "--stage1-steps", "x", "--stage2-steps", "1", "--data-play",
                          "p", "--data-expert", "e", "--out", "o"], capsys)
     assert code == 2 and "x" in err

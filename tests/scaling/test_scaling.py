@@ -445,9 +445,8 @@ def test_sweep_with_the_real_trainer(square_data, tmp_path):
         out=tmp_path / "run",
         trials=4,
         tasks=["square"],
-        batch_size=16,
         csv=tmp_path / "grid.csv",
-        train_options={"model": SMALL_MODEL, "val_samples": 16},
+        train_options={"model": SMALL_MODEL, "val_samples": 16, "batch_size": 16},
     )
     table = sweep.run_sweep(cfg, evaluate=fake_evaluate(lambda ckpt, task: 2))
     assert list(zip(table.stage1_steps_k, table.stage2_steps_k, strict=True)) == [
@@ -510,9 +509,9 @@ def test_sweep_end_to_end_with_the_real_evaluator(tmp_path):
         out=tmp_path / "run",
         trials=1,
         tasks=["put_carrot_on_plate"],
-        batch_size=8,
         csv=tmp_path / "grid.csv",
-        train_options={"model": {**SMALL_MODEL, "image_size": 128}, "val_samples": 8},
+        train_options={"model": {**SMALL_MODEL, "image_size": 128}, "val_samples": 8,
+                       "batch_size": 8},
     )
     table = sweep.run_sweep(cfg)
     assert list(zip(table.stage1_steps_k, table.stage2_steps_k, strict=True)) == [
