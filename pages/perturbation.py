@@ -6,7 +6,6 @@ from __future__ import annotations
 import time
 from functools import partial
 
-import pandas as pd
 import streamlit as st
 
 from tap_core.attention.gradcam import AttentionConfig, normalise_maps
@@ -26,6 +25,7 @@ from tap_core.evaluation.protocol import PAPER_SCENARIOS, EvalConfig, parse_mode
 from tap_core.evaluation.runner import SweepTask, stored_rows
 from tap_core.evaluation.tables import (
     curve_figure,
+    partial_table,
     read_curve,
     robustness_curve,
     scenario_table,
@@ -377,8 +377,8 @@ def show_sweep_results(cfg: EvalConfig, mode: str, running: bool = False) -> Non
     if running:
         st.caption("The results so far; they are redrawn when the sweep ends.")
     else:
-        total = len(cfg.models) * len(cfg.tasks) * len(cfg.scenarios) * cfg.trials
-        st.caption(f"{len(rows)} of {total} trials of this sweep are in the results store.")
+        st.caption(f"{len(rows)} of {cfg.n_trials} trials of this sweep are in the results "
+                   "store.")
     if mode == "Grid over one dimension":
         curve = robustness_curve(rows)
         if not curve.empty:
@@ -387,9 +387,8 @@ def show_sweep_results(cfg: EvalConfig, mode: str, running: bool = False) -> Non
     table = scenario_table(rows)
     st.markdown("**Success (entire) per scenario, % [Wilson 95%] (n)**")
     st.dataframe(table, hide_index=True, width="stretch")
-    partial_rate = rows.groupby(["scenario", "model"], sort=False)["partial"].mean() * 100
     with st.expander("Partial success (grasp) per scenario, %"):
-        st.dataframe(pd.DataFrame(partial_rate.round(1)).reset_index(), hide_index=True)
+        st.dataframe(partial_table(rows), hide_index=True)
 
 
 def stored_curve(root) -> None:

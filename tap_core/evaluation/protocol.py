@@ -84,6 +84,11 @@ class EvalConfig:
     overrides: tyro.conf.Suppress[dict[str, dict]] = field(default_factory=dict)
     """scenario -> Perturbation edits (`tap evaluate --sweep` fills it)"""
 
+    @property
+    def n_trials(self) -> int:
+        """Episodes the config asks for: models x tasks x scenarios x trials."""
+        return len(self.models) * len(self.tasks) * len(self.scenarios) * self.trials
+
     def __post_init__(self) -> None:
         from tap_core.sim import SCENARIOS, TASKS
 

@@ -275,6 +275,14 @@ def scenario_table(df: pd.DataFrame, column: str = "success",
     return pd.DataFrame(rows)
 
 
+def partial_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Partial success (the grasp) per scenario and model, %: scenario, model, partial."""
+    if df is None or not len(df):
+        return pd.DataFrame(columns=["scenario", "model", "partial"])
+    rate = df.groupby(["scenario", "model"], sort=False)["partial"].mean() * 100
+    return rate.round(1).reset_index()
+
+
 PAPER_SCENARIO_NAMES = dict(zip(PAPER_SCENARIOS, (
     "standard", "initial_state_perturbation", "visual_distractors", "background_texture_shift",
     "viewpoint_variation"), strict=True))
