@@ -5,6 +5,7 @@ per action dimension, beside the linear oracle's ceiling (tap_core.evaluation.in
 from __future__ import annotations
 
 import json
+import shlex
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +32,8 @@ class EvaluateStage1Args:
     batch_size: int = 64  # transition pairs per forward pass
     boot: int = 200  # bootstrap resamples of the episodes for the 95% intervals
     seed: int = 0  # seed of the bootstrap
+    data_command: str | None = None
+    """how --data was made (e.g. the `tap collect play ...` line), recorded with the result"""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "boot"):
@@ -76,8 +79,9 @@ def run(argv: Sequence[str], prog: str) -> int:
                                           control_hz=idm.policy_control_hz(policy))
     table = idm.evaluate(policy, episodes, batch_size=args.batch_size, n_boot=args.boot,
                          seed=args.seed)
-    context = {"command": " ".join(["tap", "evaluate-stage1", *argv]),
+    context = {"command": shlex.join(["tap", "evaluate-stage1", *map(str, argv)]),
                **data_context(args.data, episodes), "boot": args.boot,
+               **({"data_command": args.data_command} if args.data_command else {}),
                "step": policy.provenance.get("step")}
     if skipped:
         context["skipped"] = dict(skipped)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shlex
 
 import numpy as np
 import pytest
@@ -171,14 +172,16 @@ def test_cli_on_tiny_episodes(tmp_path, capsys):
     weights = _stage1(tmp_path / "s1")
     csv, js = tmp_path / "t.csv", tmp_path / "t.json"
     argv = ["evaluate-stage1", str(weights), "--data", str(data), "--write-sidecar",
-            "--csv", str(csv), "--json", str(js), "--boot", "10", "--batch-size", "4"]
+            "--csv", str(csv), "--json", str(js), "--boot", "10", "--batch-size", "4",
+            "--data-command", "made by hand"]
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "3 episodes, 18 transitions" in out and "translation" in out and "oracle" in out
     entry = checkpoint.read_sidecar(weights)[idm.SIDECAR_KEY]
-    assert entry["command"] == "tap " + " ".join(argv)
+    assert shlex.split(entry["command"]) == ["tap", *argv]
     assert entry["episodes"] == 3 and entry["transitions"] == 18
     assert len(entry["data_seeds"]) == 3 and entry["sources"] == {"play": 3}
+    assert entry["data_command"] == "made by hand"
     assert entry["dims"]["dx"]["oracle_r2"] > 0.9  # the squares' states move by the action
     assert entry["dims"]["dz"]["r2"] is None  # a constant action has no R²
     assert json.loads(js.read_text()) == entry
