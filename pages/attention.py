@@ -41,17 +41,16 @@ from tap_core.attention.gradcam import (
 from tap_core.attention.regions import (
     approach_frame,
     chance_levels,
-    measure_episode,
+    frame_masses,
+    measure_episodes,
     peak_categories,
     pointing_summary,
-    region_mass,
     summarize_masses,
 )
 from tap_core.attention.sanity import deletion_curve, parameter_randomisation
 from tap_core.checkpoint import ROLES, CheckpointEntry, default_checkpoints, find_checkpoints
+from tap_core.data.collect import expert_episode
 from tap_core.data.episode import Episode, list_episodes, read_episode, read_meta
-from tap_core.data.record import record_episode
-from tap_core.errors import TapError
 from tap_core.evaluation.protocol import checkpoint_stamp
 from tap_core.model import TapPolicy
 from tap_core.parallel import torch_threads
@@ -59,6 +58,7 @@ from tap_core.plotting import FORMATS, colour_bar, figure_bytes, overlay
 from tap_core.policies.spec import SPEC_HELP, PolicyRef
 from tap_core.sim import CATEGORIES
 from tap_core.workspace import workspace_dir
+from workbench.ui import fresh, keep, shows_errors
 
 COLUMNS = {"stage1": "Stage 1 (no text)", "stage2": "Stage 2 (instruction)",
            "bc": "Standard BC (instruction)"}
@@ -114,12 +114,7 @@ def load_episode(path: str, mtime: float) -> Episode:
 @st.cache_resource(show_spinner="Rendering the live scene...", max_entries=32)
 def live_episode(task: str, scenario: str, seed: int, steps: int, size: int) -> Episode:
     """A short expert rollout in the live sim, as an episode (frames, seg, actions, states)."""
-    from tap_core.sim import make_env, make_expert
-
-    env = make_env(task, None if scenario == "standard" else scenario, seed=seed, image_size=size)
-    rec = record_episode(env, make_expert(env), env.reset(), steps=steps + 1, dtype=np.float32)
-    return Episode(**rec.arrays(), instruction=env.instruction, task=task, source="expert",
-                   meta={"scenario": scenario})
+    return expert_episode(task, scenario, seed=seed, steps=steps, image_size=size)
 
 
 @st.cache_data(show_spinner=False, max_entries=512)
@@ -163,12 +158,6 @@ def signature(chosen, cfg: AttentionConfig, *extra) -> str:
     return repr((sorted((r, *ref(e)) for r, e in chosen.items()), vars(cfg), extra))
 
 
-def fresh(key: str, sig: str):
-    """The result stored under `key` if it was computed from the current settings."""
-    stored = st.session_state.get(key)
-    return stored[1] if stored and stored[0] == sig else None
-
-
 # ----------------------------------------------------------------------------- controls
 def pick_checkpoints(root) -> dict[str, CheckpointEntry]:
     """Checkpoint selectors, defaulting to the fixtures' stage1 / stage2 / bc checkpoints."""
@@ -186,11 +175,9 @@ def pick_checkpoints(root) -> dict[str, CheckpointEntry]:
                         "policy whose attribution() names a layer gets Grad-CAM, region masses "
                         "and sanity checks like the native ones.").strip()
     if own:
-        try:  # typed here: no code without the opt-in, no path outside the workspace
+        with shows_errors():  # typed here: no code without the opt-in, no path outside
             typed = str(PolicyRef.untrusted(own, [root]))
             found.append(CheckpointEntry(Path(own), typed, SPEC_STAGE))
-        except TapError as err:
-            st.error(str(err))
     missing = [COLUMNS[r] for r in ("stage1", "stage2") if defaults[r] is None]
     if missing:
         st.info(f"No fixtures' {' / '.join(missing)} checkpoint found in `checkpoints/` "
@@ -271,11 +258,9 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
     """Frame | one overlay per checkpoint, a colour bar and this frame's region masses."""
     maps: dict[str, np.ndarray] = {}
     for role, entry in chosen.items():
-        try:
+        with shows_errors(f"{column_title(role, entry)}: "):
             maps[role] = compute_map(role, *ref(entry), source, frame, text,
                                      tuple(vars(cfg).values()))
-        except TapError as err:
-            st.error(f"{column_title(role, chosen[role])}: {err}")
     image = np.asarray(ep.frames[frame])
     cols = st.columns(1 + len(chosen))
     cols[0].image(image, caption=f"frame {frame}", width="stretch")
@@ -292,7 +277,7 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
         st.caption(describe_attention(cfg, norm))
     if maps and ep.seg is not None:
         seg = np.asarray(ep.seg[frame])
-        table = {column_title(r, chosen[r]): _masses(m, seg) for r, m in maps.items()}
+        table = {column_title(r, chosen[r]): frame_masses(m, seg) for r, m in maps.items()}
         table["chance (pixel share)"] = chance_levels(seg)
         st.markdown("**Region masses of this frame** (share of positive attention)")
         st.dataframe(pd.DataFrame(table).style.format("{:.3f}"), width="stretch")
@@ -302,13 +287,6 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
     elif maps:
         st.caption("This frame has no segmentation, so no region masses.")
     return maps
-
-
-def _masses(cam: np.ndarray, seg: np.ndarray) -> dict[str, float]:
-    try:
-        return region_mass(cam, seg)
-    except TapError:
-        return {c: float("nan") for c in CATEGORIES}
 
 
 def measurable_episodes(root, chosen) -> list[Path]:
@@ -327,13 +305,9 @@ def story_masses(models: tuple, episodes: tuple) -> pd.DataFrame:
     every frame of the episodes (path, mtime), with the default attention settings."""
     policies_ = {title: load_policy(ckpt, stamp) for title, _, ckpt, stamp in models}
     kinds = {title: ROLES[role].goal for title, role, _, _ in models}
-    records, segs = [], []
+    named = ((Path(path).name, load_episode(path, stamp)) for path, stamp in episodes)
     with torch_threads(1):
-        for path, stamp in episodes:
-            rec, seg = measure_episode(policies_, load_episode(path, stamp), Path(path).name,
-                                       config=AttentionConfig(), kinds=kinds)
-            records += rec
-            segs.append(seg)
+        records, segs = measure_episodes(policies_, named, config=AttentionConfig(), kinds=kinds)
     return summarize_masses(records, segs)
 
 
@@ -344,12 +318,9 @@ def story_panel(root, chosen) -> None:
     if not eps:
         return
     models = tuple((column_title(r, e), r, *ref(e)) for r, e in chosen.items())
-    try:
+    with shows_errors() as shown:
         summary = story_masses(models, tuple((str(p), mtime(p / "meta.json")) for p in eps))
-    except TapError as err:
-        st.error(str(err))
-        return
-    if summary.empty:
+    if shown.failed or summary.empty:
         return
     st.markdown(f"**Where each model looks**, over every frame of {len(eps)} instructed demo"
                 f"{'s' if len(eps) > 1 else ''} of the workspace (default settings: "
@@ -376,21 +347,14 @@ def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
     if st.button("Compute aggregate", key="agg_run", icon=":material/calculate:"):
         models = {column_title(r, chosen[r]): load_policy(*ref(e)) for r, e in chosen.items()}
         kinds = {column_title(r, chosen[r]): ROLES[r].goal for r in chosen}
-        records, segs = [], []
         progress = st.progress(0.0, text="attributing...")
-        try:
-            for i, path in enumerate(eps[:n_eps]):
-                ep = load_episode(str(path), mtime(path / "meta.json"))
-                frames = range(0, ep.num_steps, stride)
-                rec, seg = measure_episode(models, ep, path.name, frames=frames,
-                                                     config=cfg, kinds=kinds)
-                records += rec
-                segs.append(seg)
-                progress.progress((i + 1) / n_eps, text=f"{i + 1}/{n_eps} episodes")
-            st.session_state["agg_result"] = (signature(chosen, cfg), (
-                summarize_masses(records, segs), pointing_summary(records)))
-        except TapError as err:
-            st.error(str(err))
+        named = ((p.name, load_episode(str(p), mtime(p / "meta.json"))) for p in eps[:n_eps])
+        with shows_errors():
+            records, segs = measure_episodes(
+                models, named, stride=stride, config=cfg, kinds=kinds,
+                on_episode=lambda i: progress.progress(i / n_eps, text=f"{i}/{n_eps} episodes"))
+            keep("agg_result", signature(chosen, cfg),
+                 (summarize_masses(records, segs), pointing_summary(records)))
         progress.empty()
     result = fresh("agg_result", signature(chosen, cfg))
     summary, pointing = result if result is not None else (None, None)
@@ -416,7 +380,7 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
         policy = load_policy(*ref(entry))
         goal = ({"next_obs": nxt} if ROLES[role].goal == "next_obs"
                 else {"instruction": text})
-        try:
+        with shows_errors(f"{column_title(role, entry)}: "):
             st.markdown(f"**{column_title(role, chosen[role])}**: rank correlation with the "
                         "maps of re-initialised "
                         "weights (near 0 means the maps depend on what was learned)")
@@ -424,8 +388,6 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
                          hide_index=True)
             cams = gradcam(policy, obs, config=cfg, **goal)
             curves[column_title(role, chosen[role])] = deletion_curve(policy, obs, cams, **goal)
-        except TapError as err:
-            st.error(f"{column_title(role, chosen[role])}: {err}")
     if curves:
         st.markdown("**Deletion curve**: action change when the top-k% attended pixels are "
                     "blanked, against as many random pixels (faithful maps lie above random)")
@@ -448,7 +410,7 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
     sig = signature(chosen, cfg, source, tuple(frames), tuple(extra), text, norm)
     a, b, c = st.columns(3)
     if a.button("Export figure", key="export_figure", icon=":material/image:"):
-        try:
+        with shows_errors():
             rows = grid_rows(models, [(name, ep)], frames or [frame], config=cfg,
                                      instruction=text, kinds=kinds)
             for label, other in extra:  # other domains: the same frame index where it exists
@@ -456,23 +418,16 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
                                           [min(frame, episode_of(other).num_steps - 1)],
                                           config=cfg, instruction=text, kinds=kinds)
             fig = attention_grid(rows, list(models), norm, config=cfg, instruction=text)
-            st.session_state["figure_files"] = (sig, {
-                fmt: figure_bytes(fig, fmt) for fmt in FORMATS})
-        except TapError as err:
-            st.error(str(err))
+            keep("figure_files", sig, {fmt: figure_bytes(fig, fmt) for fmt in FORMATS})
     if b.button("Render MP4", key="export_video", icon=":material/movie:"):
-        try:
+        with shows_errors():
             maps = episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
-            st.session_state["video_bytes"] = (sig, attention_video(
-                ep.frames, maps, fps=ep.control_hz, normalisation=norm))
-        except TapError as err:
-            st.error(str(err))
+            keep("video_bytes", sig, attention_video(ep.frames, maps, fps=ep.control_hz,
+                                                     normalisation=norm))
     if c.button("Rerun recording", key="export_rrd", icon=":material/timeline:"):
-        try:
+        with shows_errors():
             maps = episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
-            st.session_state["rrd_bytes"] = (sig, rerun_recording(ep, maps))
-        except TapError as err:
-            st.error(str(err))
+            keep("rrd_bytes", sig, rerun_recording(ep, maps))
     files = fresh("figure_files", sig)
     if files:
         st.image(files["png"], caption="attention grid (PNG, 300 dpi)")
@@ -565,12 +520,10 @@ st.caption("Stage 1 (inverse dynamics, no text) vs Stage 2 (behaviour cloning wi
            "instruction): where does each look? The paper claims Stage 1 attends to the gripper "
            "and manipulable objects and Stage 2 concentrates on the gripper.")
 workspace = workspace_dir()
-try:
+with shows_errors():
     picked_ckpts = pick_checkpoints(workspace)
     if not picked_ckpts:
         st.info("Pick at least one checkpoint.")
         st.stop()
     story_panel(workspace, picked_ckpts)
     interactive(workspace, picked_ckpts)
-except TapError as error:
-    st.error(str(error))

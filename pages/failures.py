@@ -3,7 +3,6 @@ taxonomy), quickly, with several annotators, into the append-only label store.""
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import pandas as pd
@@ -11,14 +10,15 @@ import streamlit as st
 
 from tap_core import inventory
 from tap_core.data.trace import load_trace
-from tap_core.errors import TapError
 from tap_core.failures import agreement as ag
 from tap_core.failures import exchange as labels_io
 from tap_core.failures import queue as labelling
+from tap_core.plotting import figure_bytes
 from tap_core.store import NOTE_MAX, LabelStore
 from tap_core.taxonomy import CHOICES, PAPER_SHARES, describe
 from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
 from workbench.replay_panel import replay_panel
+from workbench.ui import shows_errors
 
 st.title("Failure labelling")
 st.caption(
@@ -34,6 +34,11 @@ def open_store(url: str) -> LabelStore:
     return LabelStore(url)
 
 
+def flash_error(text: str) -> None:
+    """An error a button callback raised, shown at the top of the next run."""
+    st.session_state.flash = ("error", text)
+
+
 @st.cache_data(show_spinner=False, max_entries=256)
 def cached_frame(path: str, mtime: float, index: int):
     """A decoded video frame (cached: the slider revisits frames)."""
@@ -46,22 +51,16 @@ def cached_count(path: str, mtime: float) -> int:
     return labelling.frame_count(Path(path))
 
 
-def _png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    return buf.getvalue()
-
-
 @st.cache_data(show_spinner=False, max_entries=256)
 def cached_trace_png(path: str, mtime: float, frame: int) -> bytes:
     """The trace plot with the frame marked, as PNG (re-drawn only when the frame changes)."""
-    return _png(labelling.trace_figure(load_trace(path), frame))
+    return figure_bytes(labelling.trace_figure(load_trace(path), frame), "png", dpi=110)
 
 
 @st.cache_data(show_spinner=False, max_entries=16)
 def cached_shares_png(share_table: pd.DataFrame) -> bytes:
     """The execution/semantic share chart as PNG (re-drawn only when the shares change)."""
-    return _png(ag.shares_figure(share_table))
+    return figure_bytes(ag.shares_figure(share_table), "png", dpi=110)
 
 
 def choose_store() -> LabelStore:
@@ -116,7 +115,7 @@ def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
         st.session_state.get(f"frame:{ep_id}") if st.session_state.get(f"onset:{ep_id}") else None
     )
     role = "adjudicator" if st.session_state.get(f"adjudicate:{ep_id}") else "annotator"
-    try:
+    with shows_errors(show=flash_error) as shown:
         store.add_label(
             ep_id,
             name,
@@ -128,8 +127,7 @@ def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
             role=role,
             suggestion_shown=bool(st.session_state.get(f"sugg_shown:{ep_id}")),
         )
-    except TapError as err:
-        st.session_state.flash = ("error", str(err))
+    if shown.failed:
         return
     st.session_state.setdefault("saved", []).append((ep_id, name, role))
     st.session_state.flash = ("success", f"Saved {choice.title[2:]} for episode {ep_id}.")
@@ -144,10 +142,9 @@ def undo_last(store: LabelStore) -> None:
         st.session_state.flash = ("warning", "Nothing saved in this session to undo.")
         return
     ep_id, name, role = saved.pop()
-    try:
+    with shows_errors(show=flash_error) as shown:
         now = store.undo(ep_id, name, role)
-    except TapError as err:
-        st.session_state.flash = ("error", str(err))
+    if shown.failed:
         return
     st.session_state.pop(f"choice:{ep_id}", None)
     st.session_state.current_id = ep_id
@@ -157,17 +154,14 @@ def undo_last(store: LabelStore) -> None:
 
 def show_media(store: LabelStore, ep: dict) -> int | None:
     """Video, frame slider with the frame, and the trace plot; returns the selected frame."""
-    try:
+    video = trace = trace_path = None
+    with shows_errors("Video not shown: ", st.warning):  # a path out of the workspace: refused
         video = labelling.resolve_media(store, ep.get("video"))
-    except TapError as err:  # a path leading outside the workspace: refused, not served
-        st.warning(f"Video not shown: {err}")
-        video = None
-    try:
+    with shows_errors("Trace not shown: ", st.warning) as shown:  # labelling goes on from video
         trace_path = labelling.resolve_media(store, ep.get("trace"))
         trace = load_trace(trace_path) if trace_path else None
-    except TapError as err:  # a broken trace must not block labelling from the video
-        st.warning(f"Trace not shown: {err}")
-        trace, trace_path = None, None
+    if shown.failed:
+        trace = trace_path = None
     if trace:
         n = trace.num_steps + 1
     else:
@@ -358,12 +352,11 @@ def exchange_tab(store: LabelStore) -> None:
 
 def merge_upload(store: LabelStore, up) -> None:
     """Merge an uploaded label file in one transaction; a bad file merges nothing."""
-    try:
+    with shows_errors() as shown:
         rep = labels_io.import_labels(store, up.getvalue(),
                                       "csv" if up.name.lower().endswith(".csv") else "json",
                                       name=up.name)
-    except TapError as err:
-        st.error(str(err))
+    if shown.failed:
         return
     st.success(
         f"Episodes: {rep.episodes_added} added, {rep.episodes_matched} matched. "
@@ -374,7 +367,7 @@ def merge_upload(store: LabelStore, up) -> None:
 def import_video_folder(store: LabelStore, folder: str, meta: str) -> None:
     """Import a workspace folder of videos (with an optional metadata CSV)."""
     root = workspace_dir()
-    try:
+    with shows_errors() as shown:
         rep = labels_io.import_videos(
             store,
             resolve_in_workspace(folder),
@@ -382,8 +375,7 @@ def import_video_folder(store: LabelStore, folder: str, meta: str) -> None:
             resolve_in_workspace(meta) if meta else None,
             media_root=root,
         )
-    except TapError as err:
-        st.error(str(err))
+    if shown.failed:
         return
     text = f"{len(rep.imported)} videos imported."
     if rep.skipped:
@@ -392,7 +384,7 @@ def import_video_folder(store: LabelStore, folder: str, meta: str) -> None:
     st.rerun()
 
 
-try:
+with shows_errors():
     store = choose_store()
     flash = st.session_state.pop("flash", None)
     if flash:
@@ -412,5 +404,3 @@ try:
         summary_tab(store)
     with tab_io:
         exchange_tab(store)
-except TapError as err:
-    st.error(str(err))

@@ -6,10 +6,10 @@ import streamlit as st
 
 from tap_core import inventory
 from tap_core.data.lerobot import import_lerobot, unpack_dataset_zip
-from tap_core.errors import TapError
 from tap_core.failures.exchange import queue_episodes
 from tap_core.store import LabelStore
 from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
+from workbench.ui import shows_errors
 
 st.title("TAP Workbench")
 st.caption(
@@ -41,24 +41,20 @@ typed = st.text_input("A dataset folder inside the workspace", key="lerobot_path
                       placeholder="incoming/my_robot")
 upload = st.file_uploader("Or upload a zip of one dataset", type=["zip"], key="lerobot_zip")
 if upload is not None and st.button("Unpack the zip", key="lerobot_unpack"):
-    try:  # every member is checked first: nothing leaves workspace/incoming/<name>
+    with shows_errors():  # every member is checked first: nothing leaves incoming/<name>
         with st.spinner(f"Unpacking {upload.name} ..."):
             folder = unpack_dataset_zip(upload.getvalue(), root / "incoming",
                                         Path(upload.name).stem)
         st.success(f"Unpacked into `{folder.relative_to(root)}`: import it below.")
-    except TapError as err:
-        st.error(str(err))
 folders = inventory.lerobot_datasets(root)
 if typed.strip():
-    try:
+    with shows_errors():
         folders = [resolve_in_workspace(typed.strip()), *folders]
-    except TapError as err:
-        st.error(str(err))
 for folder in dict.fromkeys(folders):
     rel = folder.relative_to(root)
     if st.button(f"Import `{rel}`", key=f"import:{rel}"):
         bar = st.progress(0.0, text=f"Importing {rel} ...")
-        try:
+        with shows_errors():
             written = import_lerobot(folder, root / "datasets" / folder.name)
             bar.progress(0.5, text=f"{len(written)} episodes read; queueing them ...")
             queued = []
@@ -69,13 +65,9 @@ for folder in dict.fromkeys(folders):
                                             root / "imported_videos" / folder.name, root)
                 finally:
                     store.close()
-        except TapError as err:
-            st.error(str(err))
-        else:
             st.success(f"Imported {len(written)} episodes into `datasets/{folder.name}`"
                        + (f"; {len(queued)} are in the failure queue." if queue else "."))
-        finally:
-            bar.empty()
+        bar.empty()
 
 st.subheader("Results stores")
 stores = inventory.results_stores(root)

@@ -39,6 +39,7 @@ from tap_core.store import LabelStore
 from tap_core.video import mp4_bytes
 from tap_core.workspace import default_db_url, workspace_dir
 from workbench.replay_panel import recording_download, replay_controls, replay_media
+from workbench.ui import shows_errors
 
 WOOD = "wood (training)"
 CUSTOM_TEXT = "custom text..."
@@ -124,7 +125,7 @@ def controls(task: str) -> Perturbation | None:
 def build_perturbation(choice, text: str | None) -> Perturbation | None:
     """The Perturbation of the current control values; shows the error for bad ones."""
     ss = st.session_state
-    try:
+    with shows_errors():
         if choice == CUSTOM_TEXT and not text:
             raise TapError("the custom instruction is empty: type the instruction text")
         colour = ss["pt_light_color"].lstrip("#")
@@ -137,9 +138,7 @@ def build_perturbation(choice, text: str | None) -> Perturbation | None:
             light_color=tuple(int(colour[i:i + 2], 16) / 255 for i in (0, 2, 4)),
             instruction=text if choice == CUSTOM_TEXT else int(choice),
         )
-    except TapError as err:
-        st.error(str(err))
-        return None
+    return None
 
 
 @st.fragment
@@ -149,14 +148,13 @@ def scene_editor(task: str, seed: int) -> None:
     st.session_state["pt_perturbation"] = pert
     if pert is None:
         return
-    try:
+    with shows_errors() as shown:
         t0 = time.perf_counter()
         scene = live_scene(task, pert.tablecloth, pert.distractor_names(seed))
         obs = scene.show(pert, seed)
         preview = scene.preview(PREVIEW, PREVIEW)
         ms = 1e3 * (time.perf_counter() - t0)
-    except TapError as err:
-        st.error(str(err))
+    if shown.failed:
         st.session_state["pt_perturbation"] = None
         return
     info = scene.describe()
@@ -187,12 +185,11 @@ def pick_policies(choices: dict[str, str], picks: list[str]) -> dict[str, str]:
         spec = col.text_input(f"Policy {side} spec", key=f"pt_spec_{side.lower()}",
                               placeholder="callable:my_pkg.policies:load@/path/to/weights",
                               help=SPEC_HELP).strip()
-        try:
+        with shows_errors(show=col.error) as shown:
             (name, path), = parse_models([spec]).items() if spec else ((None, None),)
             if path is not None:  # typed here: no code without the opt-in, no path outside
                 path = str(PolicyRef.untrusted(path, [workspace_dir()]))
-        except TapError as err:
-            col.error(str(err))
+        if shown.failed:
             continue
         if path is not None:
             paths.append((name, path))
@@ -207,12 +204,9 @@ def run_panel(task: str, seed: int, models: dict[str, str]) -> None:
         if pert is None:
             st.error("fix the perturbation above before running")
         else:
-            try:
-                with st.spinner("Rolling out both policies..."):
-                    runs = run_policies(task, seed, pert, models)
+            with shows_errors(), st.spinner("Rolling out both policies..."):
+                runs = run_policies(task, seed, pert, models)
                 st.session_state["pt_runs"] = ((task, seed, pert, tuple(models.items())), runs)
-            except TapError as err:
-                st.error(str(err))
     stored = st.session_state.get("pt_runs")
     if not stored:
         return
@@ -307,13 +301,12 @@ def sweep_panel(task: str, choices: dict[str, str]) -> None:
     labels = b.multiselect("Models", list(choices), default=defaults, key="pt_sweep_models")
     trials = int(c.number_input("Trials/point", 1, 100, 4, key="pt_sweep_trials"))
     workers = int(d.number_input("Workers", 1, 8, 2, key="pt_sweep_workers"))
-    try:
+    with shows_errors() as shown:
         names = model_names(labels)
         cfg = sweep_config(mode, spec, task, {n: choices[lb] for n, lb in zip(names, labels,
                                                                              strict=True)},
                            trials, workers)
-    except TapError as err:
-        st.error(str(err))
+    if shown.failed:
         return
     task_ = st.session_state.get("pt_sweep")
     running = task_ is not None and task_.running
@@ -366,10 +359,9 @@ def sweep_progress() -> None:
 def show_sweep_results(cfg: EvalConfig, mode: str, running: bool = False) -> None:
     """Stored rows of this sweep: robustness curve with Wilson bands, and the tables. While the
     sweep runs, its progress bar alone counts the trials (this part is redrawn when it ends)."""
-    try:
+    with shows_errors() as shown:
         rows = stored_rows(cfg)
-    except TapError as err:
-        st.error(str(err))
+    if shown.failed:
         return
     if not len(rows):
         st.caption("No trials of this sweep are stored yet.")
@@ -398,10 +390,9 @@ def stored_curve(root) -> None:
     if not path.is_file():
         return
     with st.expander("The experiment's camera-azimuth curve (test seeds, selected checkpoints)"):
-        try:
+        with shows_errors() as shown:
             curve = read_curve(path)
-        except TapError as err:
-            st.error(str(err))
+        if shown.failed:
             return
         st.caption(f"`{path.relative_to(root)}`: {int(curve['trials'].sum())} trials, "
                    f"{int(curve['trials'].max())} per point; held-out poses beyond the train "

@@ -7,7 +7,6 @@ from functools import partial
 import pandas as pd
 import streamlit as st
 
-from tap_core.errors import TapError
 from tap_core.plotting import FORMATS, figure_bytes
 from tap_core.scaling import data_efficiency as de
 from tap_core.scaling import stage1_scale as s1
@@ -28,6 +27,7 @@ from tap_core.scaling.table import (
     summarize,
 )
 from tap_core.workspace import FIXTURES, workspace_dir
+from workbench.ui import shows_errors
 
 PAPER_DIR = FIXTURES / "paper"
 PAPER_SWEEP = PAPER_DIR / "tap_appendix_scaling_sweep.csv"
@@ -94,11 +94,10 @@ st.caption(
     "cloning) converges to? The paper's Stage 1 x Stage 2 sweep beside the project's own."
 )
 
-try:
+with shows_errors() as shown:
     paper = read_sweep(PAPER_SWEEP, name="paper appendix sweep")
     paper_main = load_reference(PAPER_MAIN, "Standard BC")
-except TapError as err:
-    st.error(str(err))
+if shown.failed:
     st.stop()
 
 sweeps: list[tuple[str, str, pd.DataFrame, pd.Series | None]] = [
@@ -113,18 +112,14 @@ if not own_files:
     )
 else:
     chosen = st.selectbox("Own sweep", own_files, format_func=lambda p: p.name, key="own_sweep")
-    try:
+    with shows_errors():
         sweeps.append(("own", f"Own sweep ({chosen.name})", read_sweep(chosen), None))
-    except TapError as err:
-        st.error(str(err))
 
 upload = st.file_uploader("Compare another sweep CSV (same columns)", type=["csv"])
 if upload is not None:
-    try:
-        df = read_sweep(upload.getvalue(), name=upload.name)
-        sweeps.append(("upload", f"Uploaded ({upload.name})", df, None))
-    except TapError as err:
-        st.error(str(err))
+    with shows_errors():
+        sweeps.append(("upload", f"Uploaded ({upload.name})",
+                       read_sweep(upload.getvalue(), name=upload.name), None))
 
 options = list(dict.fromkeys(m for _, _, df, _ in sweeps for m in metric_columns(df)))
 metric = st.selectbox(
@@ -153,10 +148,9 @@ def comparison_section(title: str, file: str, what: str, command: str, read, cap
                 f"or copy the run's `{file}` into the workspace's `{de.COMPARISONS_DIR}/` "
                 "folder.")
         return
-    try:
+    with shows_errors() as shown:
         df = read(path)
-    except TapError as err:
-        st.error(str(err))
+    if shown.failed:
         return
     st.caption(caption)
     show_figure(kind.replace("_", "-"), df, kind, "success", None)

@@ -1,5 +1,5 @@
 """Grad-CAM region masses and the pointing game of an experiment's three checkpoints, as the
-README reports them:
+docs/results.md reports them:
 
     python scripts/attention_masses.py runs/exp7            # expert episodes on test seeds
     python scripts/attention_masses.py runs/exp4 --demos    # the first training demos instead
@@ -13,12 +13,10 @@ the experiment selected on val (runs/<run>/selected) when it has them, else fina
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from tap_core import checkpoint
-from tap_core.attention.regions import measure_episode, pointing_summary, summarize_masses
+from tap_core.attention.regions import measure_episodes, pointing_summary, summarize_masses
+from tap_core.data.collect import expert_episode
 from tap_core.data.episode import Episode, list_episodes, read_episode, read_meta
-from tap_core.data.record import record_episode
 from tap_core.evaluation.protocol import SPLITS
 
 TASKS = ("put_carrot_on_plate", "push_pumpkin_left")
@@ -32,18 +30,8 @@ def policy_path(root: Path, run: str) -> Path:
 
 def test_episodes() -> list[tuple[str, Episode]]:
     """Expert episodes with segmentation on the first PER_TASK test seeds of each task."""
-    from tap_core.sim import make_env, make_expert
-
-    out = []
-    for task in TASKS:
-        for seed in SPLITS["test"][:PER_TASK]:
-            env = make_env(task, None, seed=seed)
-            rec = record_episode(env, make_expert(env), env.reset(seed=seed),
-                                 steps=env.max_steps + 1, dtype=np.float32)
-            out.append((f"{task}-test-{seed}", Episode(
-                **rec.arrays(), instruction=env.instruction, task=task, source="expert")))
-            env.close()
-    return out
+    return [(f"{task}-test-{seed}", expert_episode(task, seed=seed))
+            for task in TASKS for seed in SPLITS["test"][:PER_TASK]]
 
 
 def demo_episodes(root: Path) -> list[tuple[str, Episode]]:
@@ -59,11 +47,7 @@ def main(root: Path, demos: bool) -> None:
     models = {name: checkpoint.load(policy_path(root, run)) for name, run in
               (("Stage 1", "stage1"), ("Stage 2", "stage2"), ("Standard BC", "bc"))}
     episodes = demo_episodes(root) if demos else test_episodes()
-    records, segs = [], []
-    for name, episode in episodes:
-        found, seg = measure_episode(models, episode, name)
-        records += found
-        segs.append(seg)
+    records, segs = measure_episodes(models, episodes)
     print(sum(len(s) for s in segs), "frames of", len(episodes),
           "training demos" if demos else "expert episodes on test seeds")
     print(summarize_masses(records, segs).round(4).to_string())

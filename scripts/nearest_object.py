@@ -1,5 +1,5 @@
 """Which object each rollout went for: the object nearest (in the table plane) to the gripper at
-its lowest point, counted over a folder of evaluation traces, as the README reports it:
+its lowest point, counted over a folder of evaluation traces, as docs/results.md reports it:
 
     python scripts/nearest_object.py fixtures/eval/traces/tap_stage2/put_carrot_on_plate/standard
 """

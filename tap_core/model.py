@@ -165,7 +165,7 @@ class VisionEncoder(nn.Module):
         self.proj = nn.Linear(cfg.feature_channels, cfg.d_model)
         self.keypoint_proj = nn.Linear(2 * cfg.feature_channels, cfg.d_model)
         self.temperature = nn.Parameter(torch.ones(1))
-        self.register_buffer("grid_coords", _coord_channels(cfg.feature_grid).flatten(2)[0].T,
+        self.register_buffer("grid_coords", coord_channels(cfg.feature_grid).flatten(2)[0].T,
                              persistent=False)  # (h*w, 2)
 
     def feature_map(self, images: torch.Tensor, film: Film | None = None) -> torch.Tensor:
@@ -194,13 +194,12 @@ class PatchEmbed(nn.Conv2d):
     map (to float rounding) faster: the patches do not overlap, so the convolution is one
     matmul over them, read from channels-last frames (what `frames_to_tensor` and the trainer
     give) with 12-float runs instead of 4; the coordinate channels are constant, so their share
-    is a per-position bias, and the scaling to [-1, 1] folds into the weights. On two cores,
-    with its GroupNorm, forward + backward of a Stage 1 batch took 51 ms against the
-    convolution's 88 (README, "Training speed")."""
+    is a per-position bias, and the scaling to [-1, 1] folds into the weights (its speed:
+    docs/benchmarks.md, "Training speed")."""
 
     def __init__(self, out_channels: int, image_size: int, patch: int = 4):
         super().__init__(3 + 2, out_channels, patch, stride=patch)
-        self.register_buffer("coords", _coord_channels(image_size), persistent=False)
+        self.register_buffer("coords", coord_channels(image_size), persistent=False)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         b, _, h, w = images.shape
@@ -215,7 +214,7 @@ class PatchEmbed(nn.Conv2d):
         return out.view(b, c, h // p, w // p) + const
 
 
-def _coord_channels(size: int) -> torch.Tensor:
+def coord_channels(size: int) -> torch.Tensor:
     ramp = torch.linspace(-1.0, 1.0, size)
     ys, xs = torch.meshgrid(ramp, ramp, indexing="ij")
     return torch.stack([xs, ys])[None]  # (1, 2, H, W)

@@ -145,3 +145,37 @@ def test_perturbation_dimensions_are_named_only_in_their_table():
              for node in ast.walk(ast.parse(text))
              if isinstance(node, ast.Constant) and node.value in names]
     assert found == []
+
+
+def test_pages_hold_widgets_and_calls_only():
+    """Pages and the workbench's panels call tap_core: they show a TapError through
+    `workbench.ui.shows_errors` (no `except TapError` of their own in pages/), and neither
+    tables (groupby), figures (savefig), rollouts (make_env, record_episode) nor a second
+    `figure_bytes` are written there."""
+    signs = ("except TapError", ".groupby(", ".savefig(", "make_env(", "record_episode(")
+    found = [f"{path}: {sign}" for path, text in _sources("pages", "workbench")
+             for sign in signs
+             if sign in text and not (path == "workbench/replay_panel.py"
+                                      and sign == "except TapError")]  # after ReplayError
+    assert found == []
+    assert _defined("figure_bytes") == ["plotting.py"]
+
+
+def test_tap_core_never_imports_the_pages_or_the_workbench():
+    offenders = [str(p.relative_to(PACKAGE)) for p in PACKAGE.rglob("*.py")
+                 if _imports(p) & {"pages", "workbench", "streamlit"}]
+    assert offenders == []
+
+
+def test_no_module_imports_a_private_name_of_another():
+    """A helper shared between modules is public where it is defined (`_name` stays inside)."""
+    root = PACKAGE.parent
+    found = []
+    for folder in ("tap_core", "pages", "workbench", "scripts"):
+        for path in (root / folder).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("tap_core"):
+                    found += [f"{path.relative_to(root)}: {node.module}.{a.name}"
+                              for a in node.names
+                              if a.name.startswith("_") and not a.name.startswith("__")]
+    assert found == []

@@ -35,12 +35,12 @@ def test_round_trip_identical_predictions(saved):
     assert checkpoint.load(path.with_suffix(".json")).stage == "behavior_cloning"
 
 
-def test_missing_path(tmp_path):
+def test_loading_a_missing_checkpoint_names_it(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint"):
         checkpoint.load(tmp_path / "nope.safetensors")
 
 
-def test_truncated_file(saved):
+def test_a_truncated_checkpoint_is_refused_as_truncated(saved):
     _, path = saved
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
@@ -59,7 +59,7 @@ def test_truncated_without_checksum_still_clear(saved):
         checkpoint.load(path)
 
 
-def test_pickle_refused(tmp_path):
+def test_a_pickled_checkpoint_is_never_unpickled_even_under_a_safetensors_name(tmp_path):
     bad = tmp_path / "model.pt"
     torch.save({"x": torch.ones(1)}, bad)
     with pytest.raises(CheckpointError, match="never unpickled"):

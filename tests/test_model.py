@@ -71,7 +71,7 @@ def test_normalisation_round_trip(policy):
 
 @pytest.mark.parametrize("bad", [{"d_model": 30, "n_heads": 4}, {"image_size": 100},
                                  {"dropout": 1.5}, {"vocab_size": 1}])
-def test_config_validation(bad):
+def test_tap_config_refuses_out_of_range_fields(bad):
     with pytest.raises(ConfigError):
         TapConfig(**bad)
 
@@ -120,12 +120,12 @@ def test_patch_embedding_is_the_convolution_over_image_and_coordinates(layout):
     """PatchEmbed (one matmul over patches, coordinates as a bias) computes what a 4x4 stride-4
     Conv2d over [image * 2 - 1 ; x ; y] with the same parameters does, in either layout, and
     passes the same gradients to its weights."""
-    from tap_core.model import PatchEmbed, _coord_channels
+    from tap_core.model import PatchEmbed, coord_channels
 
     torch.manual_seed(0)
     embed = PatchEmbed(16, 32)
     images = torch.rand(3, 3, 32, 32).contiguous(memory_format=layout)
-    coords = _coord_channels(32).expand(3, -1, -1, -1)
+    coords = coord_channels(32).expand(3, -1, -1, -1)
     conv = torch.nn.Conv2d(5, 16, 4, stride=4)
     conv.load_state_dict(embed.state_dict())
     want = conv(torch.cat([images * 2 - 1, coords], dim=1))

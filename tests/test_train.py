@@ -95,7 +95,7 @@ def _interrupt_at(cfg, step):
         train_mod._log_and_save = original
 
 
-def test_lr_schedule():
+def test_learning_rate_warms_up_linearly_then_decays_by_cosine():
     cfg = TrainConfig(data=["x"], steps=100, lr=1.0, warmup_ratio=0.05)
     assert lr_at(cfg, 0) == pytest.approx(0.2) and lr_at(cfg, 4) == pytest.approx(1.0)
     assert lr_at(cfg, 99) < 0.01 and lr_at(cfg, 50) < lr_at(cfg, 10)

@@ -30,6 +30,7 @@ from tap_core.evaluation.replay import (
     replay_videos,
 )
 from tap_core.sim.overlays import Overlays
+from workbench.ui import shows_errors
 
 SIZES = (256, 384, 512, 640, 768)
 CAMERA_TITLES = {POLICY_CAMERA: "policy camera", CLOSEUP: "close-up (gripper and target)"}
@@ -123,11 +124,9 @@ def _rendering(job: Render, size: int) -> None:
 def _stored_video(store: Any, episode: dict, key: str) -> bool:
     from tap_core.failures.queue import resolve_media
 
-    try:
+    video = None
+    with shows_errors("Video not shown: ", st.warning):  # a media path out of the workspace
         video = resolve_media(store, episode.get("video"))
-    except TapError as err:  # a media path leading outside the workspace: refused
-        st.warning(f"Video not shown: {err}")
-        video = None
     st.session_state[f"{key}:shown"] = {"stored": str(video) if video else None}
     if video is None:
         st.info(f"No stored video for this episode ({episode.get('video') or 'none stored'}).")

@@ -180,12 +180,12 @@ def rerun_recording(
         rec.set_time("time", duration=t / episode.control_hz)
         rec.log("camera/frame", rr.Image(frames[t]))
         for name, cam in scaled.items():
-            slug = _slug(name)
-            rec.log(f"attention/{slug}", rr.Image(overlay(frames[t], cam[t])))
+            key = slug(name)
+            rec.log(f"attention/{key}", rr.Image(overlay(frames[t], cam[t])))
             if seg is not None:
                 masses = region_masses(maps[name][t], seg[t])[0]
                 for cat, share in zip(CATEGORIES, masses, strict=True):
-                    rec.log(f"region_mass/{slug}/{cat}", rr.Scalars([float(share)]))
+                    rec.log(f"region_mass/{key}/{cat}", rr.Scalars([float(share)]))
         for k, label in enumerate(ACTION_NAMES):
             rec.log(f"action/{label}", rr.Scalars([float(episode.actions[t, k])]))
         _log_ee(rec, episode.states[t])
@@ -193,7 +193,7 @@ def rerun_recording(
     return stream.drain_as_bytes()
 
 
-def _slug(name: str) -> str:
+def slug(name: str) -> str:
     """An entity-path part from a model name ('Stage 1' -> 'stage_1')."""
     return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_") or "model"
 

@@ -8,7 +8,7 @@ pixel share).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -79,6 +79,12 @@ def region_mass(cam: np.ndarray, seg: np.ndarray) -> dict[str, float]:
     if not len(valid):
         raise AnalysisError("the attention map has no positive mass, so it has no region shares")
     return dict(zip(CATEGORIES, valid.mean(0).tolist(), strict=True))
+
+
+def frame_masses(cam: np.ndarray, seg: np.ndarray) -> dict[str, float]:
+    """One frame's region shares {name: share}; NaN everywhere when the map has no positive
+    mass (a table row that says so, where `region_mass` refuses)."""
+    return dict(zip(CATEGORIES, region_masses(cam[None], seg[None])[0].tolist(), strict=True))
 
 
 def chance_levels(segs: np.ndarray) -> dict[str, float]:
@@ -170,6 +176,29 @@ def measure_episode(
         peaks = peak_categories(cams, segs)
         records += [FrameRecord(model_name, name, f, m, p)
                     for f, m, p in zip(idx, masses, peaks, strict=True)]
+    return records, segs
+
+
+def measure_episodes(
+    models: dict[str, TapPolicy],
+    episodes: Iterable[tuple[str, Episode]],
+    *,
+    stride: int = 1,
+    config: AttentionConfig | None = None,
+    kinds: dict[str, str] | None = None,
+    on_episode: Callable[[int], None] | None = None,
+) -> tuple[list[FrameRecord], list[np.ndarray]]:
+    """`measure_episode` over (name, episode) pairs, every `stride`-th frame of each; calls
+    `on_episode(i)` after the i-th (1-based) episode, for a progress bar."""
+    records: list[FrameRecord] = []
+    segs: list[np.ndarray] = []
+    for i, (name, episode) in enumerate(episodes, 1):
+        rec, seg = measure_episode(models, episode, name, config=config, kinds=kinds,
+                                   frames=range(0, episode.num_steps, stride))
+        records += rec
+        segs.append(seg)
+        if on_episode is not None:
+            on_episode(i)
     return records, segs
 
 

@@ -20,7 +20,7 @@ def bench(args: BenchOptions) -> dict[str, float]:
 
     from tap_core.workspace import workspace_dir
 
-    ckpt = _bench_checkpoint(workspace_dir())
+    ckpt = bench_checkpoint(workspace_dir())
     trials = 2 if args.quick else 4
     with tempfile.TemporaryDirectory() as tmp:
         cfg = EvalConfig(models={"bench": ckpt or EXPERT}, tasks=list(REAL_WORLD_TASKS),
@@ -39,7 +39,7 @@ def bench(args: BenchOptions) -> dict[str, float]:
     }
 
 
-def _bench_checkpoint(root: Path) -> str | None:
+def bench_checkpoint(root: Path) -> str | None:
     for path in sorted(root.glob("checkpoints/*.safetensors")):
         try:
             from tap_core import checkpoint

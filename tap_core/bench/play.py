@@ -8,9 +8,9 @@ from tap_core.bench import BenchOptions
 from tap_core.data.play import (
     NullProgress,
     PlayConfig,
-    _warm_worker,
     play_scenes,
     run_session,
+    warm_worker,
 )
 
 
@@ -33,7 +33,7 @@ def bench(args: BenchOptions) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as out:
         jobs = plan_play(hours, 0, cfg, play_scenes(cfg))
         with process_pool(workers) as pool:
-            list(pool.map(_warm_worker, [1.0] * workers))
+            list(pool.map(warm_worker, [1.0] * workers))
             t0 = time.perf_counter()
             futures = [pool.submit(run_session, j, cfg, 0, out, NullProgress()) for j in jobs]
             stats = [ep for f in futures for ep in f.result()]

@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from tap_core.bench import BenchOptions
-from tap_core.bench.evaluate import _bench_checkpoint
+from tap_core.bench.evaluate import bench_checkpoint
 from tap_core.evaluation.grids import parse_sweep
 from tap_core.evaluation.live import PREVIEW_SEQUENCE, LiveScene
 from tap_core.evaluation.protocol import EXPERT, EvalConfig
@@ -39,7 +39,7 @@ def bench(args: BenchOptions) -> dict[str, float]:
     cloth = Perturbation(tablecloth="red_checker")
     LiveScene(task, cloth, 0).show(cloth, 0)
     rebuild = time.perf_counter() - t0
-    ckpt = _bench_checkpoint(workspace_dir())
+    ckpt = bench_checkpoint(workspace_dir())
     trials = args.workers * (1 if args.quick else 2)
     with tempfile.TemporaryDirectory() as tmp:
         cfg = EvalConfig(models={"bench": ckpt or EXPERT}, tasks=["push_pumpkin_left"],

@@ -73,14 +73,14 @@ def _patch_embed_ms(rounds: int) -> tuple[float, float]:
     PatchEmbed with the same weights, interleaved round by round; medians."""
     import statistics
 
-    from tap_core.model import PatchEmbed, _coord_channels
+    from tap_core.model import PatchEmbed, coord_channels
 
     torch.manual_seed(0)
     embed, conv = PatchEmbed(32, 128), torch.nn.Conv2d(5, 32, 4, stride=4)
     conv.load_state_dict(embed.state_dict())
     norm = torch.nn.GroupNorm(4, 32)
     images = torch.rand(128, 128, 128, 3).permute(0, 3, 1, 2)
-    coords = _coord_channels(128).expand(128, -1, -1, -1)
+    coords = coord_channels(128).expand(128, -1, -1, -1)
     layers = {"conv": lambda: conv(torch.cat([images * 2 - 1, coords], dim=1)),
               "embed": lambda: embed(images)}
     times: dict[str, list[float]] = {name: [] for name in layers}

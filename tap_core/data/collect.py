@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from tap_core.constants import IMAGE_SIZE
 from tap_core.data import play
 from tap_core.data.episode import (
     EPISODES_DIR,
@@ -226,6 +227,22 @@ def expert_episode_name(task: str, scenario: str, seed: int, index: int, noise: 
 
 _ENVS: dict[tuple, Any] = {}  # per process: envs by (task, scenario, variant, tablecloth)
 MAX_CACHED_ENVS = 8  # each holds a GL context: the least recently used one is closed
+
+
+def expert_episode(task: str, scenario: str | None = None, *, seed: int = 0,
+                   steps: int | None = None, image_size: int = IMAGE_SIZE) -> Episode:
+    """The scripted expert's rollout in the live sim, in memory: `steps` expert steps (default
+    the task's whole horizon) with frames, segmentation, actions and states."""
+    env = make_env(task, None if scenario in (None, "standard") else scenario, seed=seed,
+                   image_size=image_size)
+    try:
+        n = env.max_steps if steps is None else int(steps)
+        rec = record_episode(env, make_expert(env), env.reset(seed=seed), steps=n + 1,
+                             dtype=np.float32)
+        return Episode(**rec.arrays(), instruction=env.instruction, task=task, source="expert",
+                       meta={"scenario": scenario or "standard"})
+    finally:
+        env.close()
 
 
 def attempt_visuals(pool: str, seed: int, index: int) -> Visuals:

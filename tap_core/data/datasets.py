@@ -3,10 +3,8 @@
 .npy episodes are memory-mapped; compressed (.zst) ones decode chunk by chunk into one
 LRU cache per dataset (`cache_mb`; by default as large as the decoded dataset, up to a quarter
 of this machine's memory), so only recently used frames are held decoded. Sampling
-stays uniform over transitions (no episode-aware sampler is needed): a chunk of 8 frames
-decodes in ~0.3 ms, so with every access a cache miss a Stage 1 batch of 64 took 84 ms
-against 60 ms from .npy (`tap bench --only data`, loaded machine) beside a training step
-several times longer, and since the store is lossless results do not depend on it.
+stays uniform over transitions: a chunk decodes fast beside a training step (`tap bench
+--only data`; docs/benchmarks.md), and since the store is lossless results do not depend on it.
 
 `InverseDynamicsDataset` (Stage 1) yields (o_t, o_{t+1}, a_t) from every episode,
 labelled or not; `BehaviorCloningDataset` (Stage 2 and Standard BC) yields

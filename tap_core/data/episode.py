@@ -36,23 +36,16 @@ EPISODES_DIR = "episodes"
 FORMAT_VERSION = 2  # 1: every array .npy; 2: frames and seg as .zst
 
 # ----------------------------------------------------------------------------- frame store
-# Frames and segmentation dominate an episode (98% of its bytes) and are stored compressed;
-# actions and states stay .npy. Measured on real play frames (12 episodes of `tap collect
-# play`, 128x128; MB per robot-hour of frames, raw .npy = 899):
-#   np.savez_compressed 143 (lossless) | PNG per frame 197 (lossless) | JPEG q95 126 (42 dB)
-#   H.264 yuv420p crf 18: 11 (35 dB: chroma subsampling smears the small objects)
-#   H.264 yuv444p crf 18: 12 (44 dB) | libx264rgb lossless 45 | zstd-9, 8-frame chunks 56
-# zstd (via pyarrow, already a dependency) is chosen: it is lossless, so training on a
-# compressed episode is bit for bit training on the .npy one (no PSNR to argue about), and it
-# decodes ~10x faster than H.264 (~0.05 vs ~0.4 ms a frame), so decoding stays cheap beside a
-# training step. Chunks of 8 frames give random access to one frame for ~0.3 ms at 6% more
-# bytes than one chunk per episode (16x smaller than .npy); segmentation shrinks ~65x.
+# Frames and segmentation dominate an episode and are stored compressed with zstd (via
+# pyarrow): lossless, so training on a compressed episode is training on the .npy one, and it
+# decodes far faster than video; chunks of CHUNK_FRAMES give random access to one frame.
+# Actions and states stay .npy. The candidates' sizes: docs/benchmarks.md, "Episodes on disk".
 STORE_MAGIC = b"TAPZSTD1"  # first bytes of a .zst array file
 STORE_SUFFIX = ".zst"
 COMPRESSED = ("frames", "seg")  # the arrays `write_episode(storage="zstd")` compresses
 STORAGES = ("zstd", "npy")  # what write_episode accepts; zstd is the default
 CHUNK_FRAMES = 8  # frames per independently decodable zstd chunk
-ZSTD_LEVEL = 9  # zstd level: ~75 ms to encode an episode (play simulates one in ~1 s)
+ZSTD_LEVEL = 9  # zstd level: encoding stays cheap beside simulating the episode
 
 
 class ChunkCache:

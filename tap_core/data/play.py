@@ -13,7 +13,7 @@ task in mind, the way the paper's robot played on its own for 30 hours:
 5. `contact_heuristic` (ContactHeuristic): a run of more than c_max waypoints
    above z_thresh is broken by pushing the next one down to the table, so play
    touches objects instead of waving in the air.
-   Our additions, not in the paper (the README says what they change in contact):
+   Our additions, not in the paper (docs/results.md says what they change in contact):
    `aim_at_objects` sends a share p_object of the low waypoints onto a
    graspable object (`table_objects`), `insert_approach` comes down on it from
    z_hover, and `assign_gripper` closes the gripper at low waypoints (p_close).
@@ -685,7 +685,7 @@ class NullProgress:
         pass
 
 
-def _warm_worker(seconds: float) -> int:
+def warm_worker(seconds: float) -> int:
     """Import the sim and build one env in a fresh worker, then hold it briefly so that
     each warm-up job lands on its own process."""
     import os

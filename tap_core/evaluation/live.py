@@ -206,7 +206,7 @@ def run_recording(runs: Sequence[PolicyRun], control_hz: float = CONTROL_HZ) -> 
     actions, EE and object positions per policy. Open with `rerun run.rrd`."""
     import rerun as rr
 
-    from tap_core.attention.figures import _slug
+    from tap_core.attention.figures import slug
     from tap_core.attention.gradcam import normalise_maps
     from tap_core.model import ACTION_NAMES
     from tap_core.plotting import overlay
@@ -214,23 +214,23 @@ def run_recording(runs: Sequence[PolicyRun], control_hz: float = CONTROL_HZ) -> 
     rec = rr.RecordingStream("tap_perturbation")
     stream = rec.memory_recording()
     for run in runs:
-        slug, ro = _slug(run.name), run.rollout
+        key, ro = slug(run.name), run.rollout
         scaled = None if run.maps is None else normalise_maps([run.maps], "shared")[0]
-        rec.log(f"{slug}/outcome", rr.TextLog(f"{run.name}: partial={ro.partial} "
+        rec.log(f"{key}/outcome", rr.TextLog(f"{run.name}: partial={ro.partial} "
                                                f"entire={ro.success}"), static=True)
         for t in range(len(ro.frames)):
             rec.set_time("step", sequence=t)
             rec.set_time("time", duration=t / control_hz)
-            rec.log(f"{slug}/camera", rr.Image(ro.frames[t]))
+            rec.log(f"{key}/camera", rr.Image(ro.frames[t]))
             if scaled is not None and t < len(scaled):
-                rec.log(f"{slug}/gradcam", rr.Image(overlay(ro.frames[t], scaled[t])))
+                rec.log(f"{key}/gradcam", rr.Image(overlay(ro.frames[t], scaled[t])))
             if t < len(ro.actions):
                 for k, label in enumerate(ACTION_NAMES):
-                    rec.log(f"{slug}/action/{label}", rr.Scalars([float(ro.actions[t, k])]))
-            rec.log(f"{slug}/world/ee", rr.Points3D([ro.trace.ee_pos[t]], radii=0.006))
+                    rec.log(f"{key}/action/{label}", rr.Scalars([float(ro.actions[t, k])]))
+            rec.log(f"{key}/world/ee", rr.Points3D([ro.trace.ee_pos[t]], radii=0.006))
             pts = [ro.trace.object_pos[n][t] for n in ro.trace.object_pos]
             if pts:
-                rec.log(f"{slug}/world/objects", rr.Points3D(pts, radii=0.01,
+                rec.log(f"{key}/world/objects", rr.Points3D(pts, radii=0.01,
                                                              labels=list(ro.trace.object_pos)))
     rec.flush()
     return stream.drain_as_bytes()
@@ -289,7 +289,7 @@ def policy_choices(root: Path) -> tuple[dict[str, str], list[str], str | None]:
 
 def _vla_choices(root: Path) -> dict[str, str]:
     """Qwen2.5-VL FAST folders in the workspace: {folder relative to root: absolute spec}."""
-    # the policies package costs ~2 s to import: only the page's first listing pays for it
+    # the policies package is slow to import: only the page's first listing pays for it
     from tap_core.policies import discover
 
     return {rel: f"qwen_fast:{root / spec.partition(':')[2]}" for rel, spec in discover(root)

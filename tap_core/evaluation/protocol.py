@@ -52,7 +52,7 @@ PAPER_SCENARIOS = ("standard", "initial_state", "distractors", "background", "vi
 
 
 # Seed ranges of the splits, [start, stop): disjoint, and clear of 1000-1999 (the unsplit
-# default, on which the README's earlier choices were tuned).
+# default, on which the fixed choices of docs/results.md were made).
 SPLITS: dict[str, range] = {"val": range(20000, 30000), "test": range(30000, 40000)}
 UNSPLIT_SEED = 1000  # first seed of an evaluation without a split
 
@@ -199,7 +199,7 @@ def _check_model(name: str, ref: PolicyRef) -> None:
         if not ref.native_file.is_file():
             raise ConfigError(f"model {name!r}: no checkpoint at {ref.path}")
         return
-    # the policies package costs ~2 s to import: only evaluations that name a spec pay for it
+    # the policies package is slow to import: only evaluations that name a spec pay for it
     from tap_core.policies import kinds
 
     if ref.kind not in kinds():

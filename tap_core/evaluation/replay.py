@@ -779,9 +779,6 @@ def recording_file(named: Sequence[tuple[str, dict[str, Any]]], roots: Sequence[
     return path
 
 
-# ----------------------------------------------------------------------------- bench
-
-
 def episode_roots(store: Any) -> list[Path]:
     """Folders a store's relative media paths resolve against (its folder, the workspace)."""
     from tap_core.failures.queue import media_roots

@@ -23,7 +23,7 @@ class PolicyAgent:
     `KIND:PATH` policy spec (see tap_core.policies) that reads an instruction."""
 
     def __init__(self, path: str):
-        # the policies package costs ~2 s to import: only agents that act pay for it
+        # the policies package is slow to import: only agents that act pay for it
         from tap_core.policies import INSTRUCTION, NativePolicy, PolicyRef
 
         ref = PolicyRef.parse(path)

@@ -223,7 +223,7 @@ def test_smoothgrad_is_seeded() -> None:
     assert (a >= 0).all()
 
 
-def test_selectable_layer() -> None:
+def test_gradcam_runs_at_every_spatial_layer_it_lists() -> None:
     policy = region_policy()
     obs, _ = frames(1)
     assert "feature_layer" in spatial_layers(policy)
@@ -293,7 +293,7 @@ def test_region_mass_of_real_maps_and_bad_inputs() -> None:
         region_mass(cams[0], np.full((64, 64), 9, np.uint8))
 
 
-def test_pointing_game() -> None:
+def test_pointing_game_names_the_category_under_each_maps_peak() -> None:
     seg = block_seg(3)
     cams = np.zeros((3, 64, 64), np.float32)
     cams[0, 5, 50] = 1.0  # gripper
@@ -311,7 +311,7 @@ def test_pointing_game() -> None:
         pointing_game(cams, seg, hits=("plate",))
 
 
-def test_bootstrap_intervals() -> None:
+def test_bootstrap_interval_brackets_the_mean_with_the_normal_width_and_repeats_with_its_seed() -> None:
     rng = np.random.default_rng(0)
     values = rng.normal([0.2, 0.8], 0.05, size=(200, 2))
     mean, lo, hi = bootstrap_mean(values, seed=1)

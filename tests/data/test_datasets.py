@@ -40,7 +40,7 @@ def test_crash_mid_write_leaves_nothing_visible(tmp_path, monkeypatch):
     ("frames", np.zeros((5, 8, 8, 3), np.uint8), "T\\+1"),
     ("source", "teleop", "source"),
 ])
-def test_episode_validation(field, value, match):
+def test_an_episode_with_a_malformed_array_is_refused(field, value, match):
     ep = square_episode(np.random.default_rng(0), steps=5)
     kwargs = {k: getattr(ep, k) for k in ("frames", "actions", "states", "source")}
     kwargs[field] = value
@@ -92,7 +92,7 @@ def test_compose_actions_25_to_5_hz():
     assert np.allclose(compose_actions(same_axis)[3:6], [0, 0, 0.5], atol=1e-6)
 
 
-def test_downsample_episode():
+def test_downsampling_keeps_every_kth_frame_and_sums_the_translations():
     ep = square_episode(np.random.default_rng(0), steps=23)
     ep.control_hz = 25.0
     low = downsample(ep, 5)

@@ -147,7 +147,7 @@ def test_video_import_lists_bad_files_and_imports_the_rest(tmp_path):
     assert again.imported == [] and "already imported" in dict(again.skipped)["good.mp4"]
 
 
-def test_queue_filters(tmp_path):
+def test_the_failure_queue_filters_by_label_state_disagreement_model_and_annotator(tmp_path):
     store = build_store(tmp_path)
     queue = labelling.failure_queue(store)
     assert queue.id.tolist() == [1, 2, 3]  # the successful episode 4 is not a failure

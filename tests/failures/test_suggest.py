@@ -66,7 +66,7 @@ def test_to_dict_round_trips_fields():
     assert d["onset_frame"] == 6
 
 
-def test_config_validation():
+def test_suggest_config_refuses_out_of_range_thresholds():
     with pytest.raises(AnalysisError, match="near_m"):
         SuggestConfig(near_m=0)
     with pytest.raises(AnalysisError, match="freeze_frac"):

@@ -63,7 +63,7 @@ def test_paper_sweep_and_no_own_sweep(tmp_path, monkeypatch):
     assert labels == ["PNG", "PDF", "SVG"] * 2
 
 
-def test_metric_selection(tmp_path, monkeypatch):
+def test_picking_a_metric_redraws_the_page_on_that_metric(tmp_path, monkeypatch):
     at = run_page(tmp_path / "ws", monkeypatch)
     at.selectbox(key="metric").set_value("carrot_entire").run()
     assert not at.exception and not at.error

@@ -101,7 +101,7 @@ def test_chunks_float_input_and_env_units(policies):
     assert coarse.shape == (5, 64, 64)
 
 
-def test_bad_requests(policies):
+def test_gradcam_refuses_an_unknown_target_layer_or_action_space(policies):
     with pytest.raises(AnalysisError, match="unknown target"):
         gradcam(policies["stage1"], frames(1), next_obs=frames(1), target="speed")
     with pytest.raises(AnalysisError, match="unknown layer"):

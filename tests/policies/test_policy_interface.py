@@ -202,7 +202,7 @@ def test_callable_passes_policies_through(user_module):
     ("{mod}:make?conditioning=goal", "conditioning"),
     ("{mod}:make?size=big", "HxW"),
 ])
-def test_callable_errors(user_module, target, match):
+def test_a_callable_spec_that_cannot_be_loaded_is_refused_with_its_reason(user_module, target, match):
     with pytest.raises(ConfigError, match=match):
         load_policy("callable:" + target.format(mod=user_module))
 

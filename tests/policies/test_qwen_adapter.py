@@ -155,7 +155,7 @@ def test_blanking_one_block_changes_only_its_token(policy):
 
 
 @pytest.mark.parametrize("size, goal_kind", [(224, "next_obs"), (112, "instruction")])
-def test_gradcam_maps(policy, size, goal_kind):
+def test_qwen_gradcam_maps_are_frame_shaped_finite_and_non_negative(policy, size, goal_kind):
     rgb = frames(2, size)
     goal = {"next_obs": frames(2, size, seed=1)} if goal_kind == "next_obs" else \
         {"instruction": TEXT}
@@ -186,7 +186,7 @@ def test_attribution_and_loading_errors(policy, folder, tmp_path):
     assert cfg["model_type"] == "qwen2_5_vl"
 
 
-def test_bench_helper(folder):
+def test_the_qwen_bench_reports_positive_latency_gradcam_time_and_flops(folder):
     from tap_core.bench.adapters import bench_qwen_tiny
 
     out = bench_qwen_tiny(rounds=1, folder=folder)

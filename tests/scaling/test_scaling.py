@@ -118,7 +118,7 @@ def test_convergence_lines_and_dashed_reference(paper):
 @pytest.mark.parametrize(
     ("fmt", "magic"), [("png", b"\x89PNG"), ("pdf", b"%PDF"), ("svg", b"<svg")]
 )
-def test_figure_export(paper, fmt, magic):
+def test_the_heatmap_exports_in_each_format_with_its_magic_bytes(paper, fmt, magic):
     data = figure_bytes(heatmap_figure(paper), fmt)
     assert magic in data[:400]
 
@@ -128,7 +128,7 @@ def test_figure_export_unknown_format(paper):
         figure_bytes(heatmap_figure(paper), "jpg")
 
 
-def test_paper_summary(paper):
+def test_the_paper_sweep_summary_finds_its_best_cell_and_a_flattening_stage2_gain(paper):
     s = summarize(paper, reference=23.15)
     assert (s.best_stage1_k, s.best_stage2_k, s.best_value) == (100, 100, 33.32)
     assert s.cells == 90
