@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parents[2]
 HELP = {
     ("train",): ["--stage", "--data", "--init-from", "--steps", "--out", "--batch-size", "--lr",
                  "--seed", "--eval-every", "--val-fraction", "--resume", "--bf16",
-                 "--freeze-encoder", "--augment", "--model-config",
+                 "--freeze-encoder", "--augment", "--model-config", "--until-r2",
                  "inverse_dynamics", "behavior_cloning"],
     ("evaluate",): ["--checkpoint", "--tasks", "--scenarios", "--trials", "--workers", "--seed",
                     "--split", "--store", "--video-dir", "--keep-videos", "--sweep", "--ray"],
@@ -37,6 +37,8 @@ HELP = {
     ("bench",): ["--json", "--only", "--quick", "--workers"],
     ("traces",): ["--store", "--dry-run", "--reevaluate"],
     ("probe",): ["--episodes", "--out", "--max-episodes", "--boot", "--reference"],
+    ("evaluate-stage1",): ["--data", "--episodes", "--write-sidecar", "--csv", "--json",
+                           "--data-command"],
     ("collect",): ["play", "expert"],
     ("collect", "play"): ["--hours", "--out", "--workers", "--seed", "--reset-every"],
     ("collect", "expert"): ["--task", "--episodes", "--out", "--scenario", "--seed", "--noise",
