@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 from pathlib import Path
 
 import pandas as pd
@@ -30,15 +31,39 @@ def checkpoints(root: Path) -> pd.DataFrame:
         rows.append({"checkpoint": str(weights.relative_to(root)), "kind": "TAP",
                      "stage": str(meta.get("stage", "?")),
                      "step": (meta.get("provenance") or {}).get("step"),
-                     "MB": round(weights.stat().st_size / 1e6, 2)})
+                     "MB": round(weights.stat().st_size / 1e6, 2),
+                     ID_COLUMN: inverse_dynamics_text(meta)})
     for folder in sorted(folders):
         model_type = _json(folder / "config.json").get("model_type", "?")
         rows.append({"checkpoint": f"{folder.relative_to(root)}/", "kind": "VLA folder",
                      "stage": f"{model_type}: load as qwen_fast:{folder.relative_to(root)}",
                      "step": None,
                      "MB": round(sum(w.stat().st_size for w in folder.glob("*.safetensors"))
-                                 / 1e6, 2)})
-    return pd.DataFrame(rows, columns=["checkpoint", "kind", "stage", "step", "MB"])
+                                 / 1e6, 2),
+                     ID_COLUMN: ""})
+    return pd.DataFrame(rows, columns=["checkpoint", "kind", "stage", "step", "MB", ID_COLUMN])
+
+
+ID_COLUMN = "held-out inverse dynamics R² dx/dy/dz (oracle)"
+
+
+def inverse_dynamics_text(meta: dict) -> str:
+    """A Stage 1 sidecar's held-out R² of dx, dy, dz beside the linear oracle's
+    (`tap evaluate-stage1 --write-sidecar`), e.g. '0.25/0.53/0.64 (0.89/0.90/0.95)'; '' when
+    it has none. The sidecar is a file like any other: anything but a number reads '?'."""
+    found = meta.get("inverse_dynamics") if isinstance(meta, dict) else None
+    dims = found.get("dims") if isinstance(found, dict) else None
+    if not isinstance(dims, dict):
+        return ""
+
+    def number(dim: str, key: str) -> str:
+        value = (dims.get(dim) or {}).get(key) if isinstance(dims.get(dim), dict) else None
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        return f"{value:.2f}" if ok and math.isfinite(value) else "?"
+
+    axes = ("dx", "dy", "dz")
+    return (f"{'/'.join(number(d, 'r2') for d in axes)} "
+            f"({'/'.join(number(d, 'oracle_r2') for d in axes)})")
 
 
 def _json(path: Path) -> dict:
