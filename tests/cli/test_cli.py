@@ -495,3 +495,23 @@ def test_tap_help_is_fast():
                           cwd=REPO, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0
     assert " torch\n" not in done.stderr and "tap_core.train" not in done.stderr
+
+
+def test_the_documented_train_commands_train_the_default_experiments_recipe():
+    """docs/cli.md's three `tap train` lines give the TrainConfigs `tap experiment --scale
+    default` trains, but for where the data and runs are."""
+    import shlex
+
+    from tap_core.cli._tyro import parse
+
+    text = (REPO / "docs" / "cli.md").read_text().replace("\\\n", " ")
+    lines = [shlex.split(line)[2:] for line in text.splitlines() if line.startswith("tap train")]
+    documented = [parse(TrainConfig, argv, "tap train") for argv in lines]
+    trains = Experiment(scale="default").trains()
+    assert len(documented) == 3
+    for doc, run in zip(documented, (trains["stage1"], trains["stage2"], trains["bc"]),
+                        strict=True):
+        skip = {"data", "out", "init_from"}
+        assert {k: v for k, v in vars(doc).items() if k not in skip} == \
+               {k: v for k, v in vars(run).items() if k not in skip}
+        assert (doc.init_from is None) == (run.init_from is None)
