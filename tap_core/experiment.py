@@ -15,6 +15,11 @@ resumes where it stopped:
 `tap experiment --plan` measures this machine's rates on a few steps of each kind of work
 and prints what every phase will cost (and what of it already exists) before anything runs.
 `phases.json` in the output folder keeps each phase's state and seconds across runs.
+`--train-seeds 0 1 2` trains every arm (Stage 1, Stage 2 from that seed's Stage 1, Standard BC)
+once per training seed into runs/seed<N>/, selects each seed's checkpoints on val by the same
+rule and evaluates every seed's policies on the same test seeds, stored as <model>@seed<N>;
+the data phases are shared (their seed stays `--seed`). Without it, one training run with
+`--seed`, in runs/<name>/ (the layout of the fixtures).
 Comparisons after the phases (`--compare`): data_efficiency (TAP and BC with fewer demos per
 task, each selected on val, tested on test) and azimuth (the selected policies over a
 camera-azimuth grid on test seeds). `--export-fixtures` copies what the workbench pages need
@@ -45,8 +50,11 @@ from tap_core.evaluation.protocol import (
 from tap_core.evaluation.runner import evaluate
 from tap_core.evaluation.tables import (
     format_tables,
+    paired_table,
     real_world_table,
     robustness_curve,
+    seed_summary,
+    seeded_name,
     simpler_table,
 )
 from tap_core.model import Stage
@@ -107,6 +115,10 @@ class Experiment:
     seed: int = 0  # seeds data and training (evaluation seeds come from the val / test splits)
     p_object: float | None = None
     """play's share of object-aimed low waypoints, in place of the scale's (0: Algorithm 1)"""
+    train_seeds: tuple[int, ...] | None = None
+    """train every arm once per training seed (runs/seed<N>/, test rows as <model>@seed<N>),
+    each selected on val, all on the same test seeds; the data stays --seed's. Unset: one
+    training run with --seed (runs/<name>/)"""
     timings: tyro.conf.Suppress[dict[str, float]] = field(default_factory=dict)
     """seconds per phase, filled in by run()"""
 
@@ -115,6 +127,13 @@ class Experiment:
             raise ConfigError(f"scale must be one of {sorted(SCALES)}, got {self.scale!r}")
         if self.p_object is not None and not 0.0 <= self.p_object <= 1.0:
             raise ConfigError(f"p_object must be in [0, 1], got {self.p_object}")
+        if self.train_seeds is not None:
+            self.train_seeds = tuple(int(s) for s in self.train_seeds)
+            if not self.train_seeds or len(set(self.train_seeds)) < len(self.train_seeds):
+                raise ConfigError(f"train_seeds must name distinct seeds, got "
+                                  f"{list(self.train_seeds)}")
+            if min(self.train_seeds) < 0:
+                raise ConfigError(f"train_seeds must be >= 0, got {list(self.train_seeds)}")
 
     @property
     def s(self) -> Scale:
@@ -125,19 +144,41 @@ class Experiment:
     def root(self) -> Path:
         return Path(self.out)
 
-    def trains(self) -> dict[str, TrainConfig]:
-        """The three training runs: Stage 1, Stage 2 from it, Standard BC from scratch."""
+    @property
+    def seeded(self) -> bool:
+        """Whether the arms are trained once per training seed (--train-seeds)."""
+        return self.train_seeds is not None
+
+    def trains(self, train_seed: int | None = None) -> dict[str, TrainConfig]:
+        """The three training runs: Stage 1, Stage 2 from it, Standard BC from scratch; of
+        `train_seed` (in runs/seed<N>/, trained with that seed), or without one the single
+        run (in runs/, trained with `seed`)."""
         data, runs = self.root / "data", self.root / "runs"
-        policy = dict(data=[str(data / "expert")], steps=self.s.stage2_steps, seed=self.seed)
+        seed = self.seed if train_seed is None else int(train_seed)
+        if train_seed is not None:
+            runs = runs / f"seed{seed}"
+        policy = dict(data=[str(data / "expert")], steps=self.s.stage2_steps, seed=seed)
         return {
             "stage1": self.s.recipe(stage=Stage.INVERSE_DYNAMICS, out=str(runs / "stage1"),
                                     data=[str(data / "play"), str(data / "other_task")],
-                                    steps=self.s.stage1_steps, seed=self.seed),
+                                    steps=self.s.stage1_steps, seed=seed),
             "stage2": self.s.recipe(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "stage2"),
                                     init_from=str(runs / "stage1" / "final.safetensors"),
                                     **policy),
             "bc": self.s.recipe(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "bc"), **policy),
         }
+
+    def seeded_trains(self) -> dict[str, TrainConfig]:
+        """Every training run of --train-seeds, named <run>@seed<N> (stage1@seed0, ...)."""
+        return {seeded_name(run, s): cfg for s in self.train_seeds or ()
+                for run, cfg in self.trains(s).items()}
+
+    def single_seed(self, what: str) -> None:
+        """Refuse `what` for an experiment of several training seeds (it reads one run)."""
+        if self.seeded:
+            raise ConfigError(f"{what} reads the single training run; this experiment has "
+                              f"--train-seeds {' '.join(map(str, self.train_seeds))}: run it "
+                              "on an experiment without --train-seeds")
 
 
 # ----------------------------------------------------------------------------- data phases
@@ -173,14 +214,34 @@ def collect_demos(exp: Experiment) -> dict:
 
 # ----------------------------------------------------------------------------- training
 def train_stage1(exp: Experiment) -> dict[str, str]:
+    """Stage 1 in one process; with several training seeds, two seeds' side by side (as the
+    policies phase trains), a lone one in one process."""
+    if exp.seeded:
+        plans = exp.seeded_trains()
+        return _train_in_pairs(exp, {n: c for n, c in plans.items() if n.startswith("stage1@")})
     return _train_all(exp, {"stage1": exp.trains()["stage1"]}, workers=1)
 
 
 def train_policies(exp: Experiment) -> dict[str, str]:
     """Stage 2 and Standard BC side by side: two single-threaded processes (on 2 cores about
-    twice the throughput of one after the other with 2 threads each)."""
+    twice the throughput of one after the other with 2 threads each). With several training
+    seeds each seed's pair in turn, each Stage 2 from its own seed's Stage 1."""
+    if exp.seeded:
+        plans = exp.seeded_trains()
+        return _train_in_pairs(exp, {n: c for n, c in plans.items()
+                                     if not n.startswith("stage1@")})
     plans = exp.trains()
     return _train_all(exp, {n: plans[n] for n in ("stage2", "bc")}, workers=exp.workers)
+
+
+def _train_in_pairs(exp: Experiment, plans: dict[str, TrainConfig]) -> dict[str, str]:
+    """The missing plans two at a time side by side (with 2+ workers), in order; a last lone
+    one in this process. Finished plans are skipped, interrupted ones resumed (_train_all)."""
+    todo = [n for n, c in plans.items() if not (Path(c.out) / "final.safetensors").is_file()]
+    step = 2 if exp.workers >= 2 else 1
+    for i in range(0, len(todo), step):
+        _train_all(exp, {n: plans[n] for n in todo[i:i + step]}, workers=exp.workers)
+    return {name: str(Path(cfg.out) / "final.safetensors") for name, cfg in plans.items()}
 
 
 def _train_all(exp: Experiment, plans: dict[str, TrainConfig], workers: int) -> dict[str, str]:
@@ -224,9 +285,18 @@ def candidates(out: Path, steps: int, select_at: tuple[float, ...]) -> dict[int,
 
 
 def select_checkpoints(exp: Experiment) -> dict[str, str]:
-    """Stage 2's and Standard BC's checkpoints, chosen on val by `select`."""
-    return select(exp, {run: Path(exp.trains()[run].out) for run in POLICY_MODELS},
-                  exp.s.stage2_steps)
+    """Stage 2's and Standard BC's checkpoints, chosen on val by `select`; with several
+    training seeds each seed's by the same rule on the same val seeds (val rows in
+    results-val-seed<N>.db, selection-seed<N>.csv), keyed <run>@seed<N>."""
+    if not exp.seeded:
+        return select(exp, {run: Path(exp.trains()[run].out) for run in POLICY_MODELS},
+                      exp.s.stage2_steps)
+    chosen = {}
+    for seed in exp.train_seeds:
+        outs = {run: Path(exp.trains(seed)[run].out) for run in POLICY_MODELS}
+        picked = select(exp, outs, exp.s.stage2_steps, f"seed{seed}")
+        chosen |= {seeded_name(run, seed): path for run, path in picked.items()}
+    return chosen
 
 
 def select(exp: Experiment, outs: dict[str, Path], steps: int, tag: str = "") -> dict[str, str]:
@@ -267,12 +337,23 @@ def _store(exp: Experiment, name: str) -> str:
 
 
 # ----------------------------------------------------------------------------- test
+def tested_models(exp: Experiment, paths: dict[str, str]) -> dict[str, str]:
+    """Results-store name -> checkpoint of what the test phase evaluates: tap_stage2 and
+    standard_bc (with several training seeds tap_stage2@seed<N>, ... for each seed), and the
+    expert once."""
+    if not exp.seeded:
+        return {POLICY_MODELS[run]: paths[run] for run in POLICY_MODELS} | {EXPERT: EXPERT}
+    return {seeded_name(POLICY_MODELS[run], seed): paths[seeded_name(run, seed)]
+            for seed in exp.train_seeds for run in POLICY_MODELS} | {EXPERT: EXPERT}
+
+
 def evaluate_models(exp: Experiment, paths: dict[str, str]):
     """The real-world protocol (2 tasks x scenarios x trials) and the SIMPLER four, on `test`
-    seeds, with the checkpoints `select` chose on `val`."""
+    seeds, with the checkpoints `select` chose on `val` (every training seed's on the same
+    seeds)."""
     import pandas as pd
 
-    models = {POLICY_MODELS[run]: paths[run] for run in POLICY_MODELS} | {EXPERT: EXPERT}
+    models = tested_models(exp, paths)
     simpler = EvalConfig(models=models, tasks=list(SIMPLER_TASKS), scenarios=["standard"],
                          trials=exp.s.simpler_trials, workers=exp.workers, split="test",
                          store_url=_store(exp, "test"))
@@ -319,6 +400,7 @@ def data_efficiency(exp: Experiment, demos: tuple[int, ...] = (25, 50, 100)):
 
     from tap_core.store import read_results
 
+    exp.single_seed("--compare data_efficiency")
     plans = exp.trains()
     rows = []
     for k in demos:
@@ -380,6 +462,7 @@ def stage1_scale(exp: Experiment, shares: tuple[float, ...] = STAGE1_SHARES):
     from tap_core.data.episode import list_episodes
     from tap_core.store import read_results
 
+    exp.single_seed("--compare stage1_scale")
     plans, runs = exp.trains(), exp.root / "runs"
     tags = {share: f"s{round(100 * share)}" for share in shares}
     stage1 = {f"stage1_{tag}": replace(plans["stage1"], data=[str(stage1_subset(exp, share))],
@@ -418,6 +501,7 @@ def azimuth_curve(exp: Experiment, sweep: str = AZIMUTH_SWEEP, trials: int = 4):
     """The selected policies over a camera-azimuth grid on the real-world tasks, test seeds.
     Rows in results-azimuth.db, the curve (success % with Wilson bounds per point) in
     azimuth_curve.csv."""
+    exp.single_seed("--compare azimuth")
     models = {name: str(Path(exp.trains()[run].out) / "selected.safetensors")
               for run, name in POLICY_MODELS.items()}
     df = _evaluate_real_world(exp, models, "azimuth", overrides=parse_sweep(sweep), trials=trials)
@@ -432,15 +516,23 @@ def _journal(exp: Experiment) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
+SEEDED_PHASES = ("stage1", "policies", "select", "test")  # the phases of each training seed
+
+
 def _phase(exp: Experiment, name: str, fn, *args):
     """Run one phase, adding its seconds to phases.json, also when it is interrupted (so the
-    seconds of every run add up; `done` only once it finished)."""
+    seconds of every run add up; `done` only once it finished). With several training seeds
+    a finished seeded phase also records the seeds it has finished (`train_seeds`), so a run
+    with more seeds is priced and resumed for the new ones."""
     journal = _journal(exp)
     entry = journal.setdefault(name, {"seconds": 0.0, "done": False})
     t = time.time()
     try:
         result = fn(exp, *args)
         entry["done"] = True
+        if exp.seeded and name in SEEDED_PHASES:
+            entry["train_seeds"] = sorted(set(entry.get("train_seeds", []))
+                                          | set(exp.train_seeds))
         return result
     finally:
         entry["seconds"] = round(entry["seconds"] + time.time() - t, 1)
@@ -463,7 +555,9 @@ def measure_rates(exp: Experiment) -> dict[str, float]:
     robot-seconds of play per wall-second, wall seconds per expert / evaluation episode, per
     Stage 1 step (one process, as its phase trains) and per Stage 2 / BC step as the policies
     phase trains them: with 2 workers, two single-threaded processes side by side (a step of
-    one of them); with 1, one process after the other."""
+    one of them); with 1, one process after the other. With several training seeds and 2
+    workers also a Stage 1 step of two side by side (`stage1_pair_step_s`), as the stage1
+    phase then trains them."""
     import tempfile
 
     from tap_core.data.collect import collect_expert, collect_play
@@ -485,8 +579,14 @@ def measure_rates(exp: Experiment) -> dict[str, float]:
                 futures = [pool.submit(_step_seconds, exp, Stage.BEHAVIOR_CLONING,
                                        tmp / "expert", tmp / f"bc{i}") for i in range(2)]
                 train_s = sum(f.result() for f in futures) / 2
-    return {"play_robot_s_per_s": play_rate, "episode_s": episode_s,
-            "stage1_step_s": stage1_s, "train_step_s": train_s}
+        rates = {"play_robot_s_per_s": play_rate, "episode_s": episode_s,
+                 "stage1_step_s": stage1_s, "train_step_s": train_s}
+        if exp.seeded and len(exp.train_seeds) > 1 and exp.workers >= 2:
+            with process_pool(2) as pool:
+                futures = [pool.submit(_step_seconds, exp, Stage.INVERSE_DYNAMICS, tmp / "play",
+                                       tmp / f"stage1_{i}") for i in range(2)]
+                rates["stage1_pair_step_s"] = sum(f.result() for f in futures) / 2
+    return rates
 
 
 def _step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> float:
@@ -515,7 +615,6 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
     n_val = 2 * len(s.select_at) * len(TARGET_TASKS) * s.val_trials
     n_test = 3 * (len(REAL_WORLD_TASKS) * len(s.scenarios) * s.real_world_trials
                   + len(SIMPLER_TASKS) * s.simpler_trials)
-    runs = {n: (Path(c.out) / "final.safetensors").is_file() for n, c in exp.trains().items()}
     journal = _journal(exp)
 
     def cost(missing_units, per_unit_s, workers=par):
@@ -532,6 +631,11 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
         PhaseCost("demos", f"{len(TARGET_TASKS)} target tasks, {demos} demos",
                   cost(demos - have["expert"], r["episode_s"]),
                   f"{have['expert']}/{demos} episodes"),
+    ]
+    if exp.seeded:
+        return rows + _seeded_plan(exp, r, n_val, n_test // 3, journal)
+    runs = {n: (Path(c.out) / "final.safetensors").is_file() for n, c in exp.trains().items()}
+    rows += [
         PhaseCost("stage1", f"{s.stage1_steps} steps, batch {exp.trains()['stage1'].batch_size}",
                   0.0 if runs["stage1"] else cost(s.stage1_steps, r["stage1_step_s"], 1),
                   "done" if runs["stage1"] else "to train"),
@@ -549,6 +653,40 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
     return rows
 
 
+def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: int,
+                 journal: dict) -> list[PhaseCost]:
+    """The stage1 / policies / select / test rows of a plan of several training seeds: each
+    seed's missing runs, selections and test episodes (the expert's once)."""
+    s, par, seeds = exp.s, max(1, min(exp.workers, 2)), exp.train_seeds
+    n = len(seeds)
+    final = {name: (Path(c.out) / "final.safetensors").is_file()
+             for name, c in exp.seeded_trains().items()}
+    stage1_todo = sum(not final[seeded_name("stage1", t)] for t in seeds)
+    pairs = stage1_todo // 2 if par >= 2 else 0
+    stage1_min = (pairs * r.get("stage1_pair_step_s", r["stage1_step_s"])
+                  + (stage1_todo - 2 * pairs) * r["stage1_step_s"]) * s.stage1_steps / 60.0
+    runs_todo = sum(not final[seeded_name(run, t)] for t in seeds for run in POLICY_MODELS)
+    selected = [t for t in seeds if all((Path(exp.trains(t)[run].out) / "selected.json")
+                                        .is_file() for run in POLICY_MODELS)]
+    tested = set(journal.get("test", {}).get("train_seeds", []))
+    test_models = 2 * sum(t not in tested for t in seeds) + (0 if tested & set(seeds) else 1)
+    batch = exp.trains(seeds[0])["stage1"].batch_size
+    return [
+        PhaseCost("stage1", f"{n} seeds x {s.stage1_steps} steps, batch {batch}"
+                  + (", 2 side by side" if par >= 2 and n > 1 else ""), stage1_min,
+                  f"{n - stage1_todo}/{n} seeds done"),
+        PhaseCost("policies", f"{n} seeds x (Stage 2 + BC), {s.stage2_steps} steps each",
+                  runs_todo * s.stage2_steps * r["train_step_s"] / par / 60.0,
+                  f"{2 * n - runs_todo}/{2 * n} runs done"),
+        PhaseCost("select", f"{n} seeds x {n_val} val episodes",
+                  (n - len(selected)) * n_val * r["episode_s"] / par / 60.0,
+                  f"{len(selected)}/{n} seeds done"),
+        PhaseCost("test", f"{per_model * (2 * n + 1)} test episodes ({2 * n + 1} models)",
+                  test_models * per_model * r["episode_s"] / par / 60.0,
+                  f"{len(tested & set(seeds))}/{n} seeds done"),
+    ]
+
+
 def format_plan(rows: list[PhaseCost], rates: dict[str, float] | None = None) -> str:
     """The plan as a table, with the total."""
     lines = [f"{'phase':<12} {'work':<58} {'est. min':>8}  state"]
@@ -560,11 +698,16 @@ def format_plan(rows: list[PhaseCost], rates: dict[str, float] | None = None) ->
 
 
 def run(exp: Experiment) -> dict:
-    """All phases; writes experiment.json with timings, data sizes and the tables."""
+    """All phases; writes experiment.json with timings, data sizes and the tables. With
+    several training seeds it also holds `train_seeds`, checkpoints keyed <run>@seed<N>,
+    `seed_summary` (each arm's across-seed mean, hierarchical interval and per-seed values;
+    also in seeds.csv) and `paired` (McNemar of TAP vs BC per seed and pooled; paired.csv)."""
     t0 = time.time()
     exp.root.mkdir(parents=True, exist_ok=True)
     report: dict = {"scale": exp.scale, "scale_config": asdict(exp.s), "seed": exp.seed,
                     "workers": exp.workers, "data": {}}
+    if exp.seeded:
+        report["train_seeds"] = list(exp.train_seeds)
     report["data"]["play"] = _phase(exp, "play", collect_play_phase)
     report["data"]["other_task"] = _phase(exp, "other_tasks", collect_other_tasks)
     report["data"]["expert"] = _phase(exp, "demos", collect_demos)
@@ -579,6 +722,12 @@ def run(exp: Experiment) -> dict:
     report["split"] = "test"
     report["simpler_table"] = simpler_table(df).round(2).to_dict(orient="records")
     report["real_world_table"] = real_world_table(df).round(2).to_dict(orient="records")
+    if exp.seeded:
+        summary, paired = seed_summary(df), paired_table(df)
+        summary.to_csv(exp.root / "seeds.csv", index=False)
+        paired.to_csv(exp.root / "paired.csv", index=False)
+        report["seed_summary"] = summary.round(2).to_dict(orient="records")
+        report["paired"] = paired.to_dict(orient="records")
     (exp.root / "experiment.json").write_text(json.dumps(report, indent=1, default=str))
     print(format_tables(df))
     print(f"[experiment] this run {exp.timings['total_this_run'] / 60:.1f} min; report in "
@@ -630,11 +779,13 @@ def export_results(root: Path, dest: Path) -> None:
 
 def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -> None:
     """Copy checkpoints, the results store with its videos and traces, a few episodes of
-    each data source and the report into `dest` (what the pages show out of the box)."""
+    each data source and the report into `dest` (what the pages show out of the box). The
+    fixtures hold one training run: an experiment of several training seeds is refused."""
 
     from tap_core import checkpoint
     from tap_core.data.episode import list_episodes, read_meta
 
+    exp.single_seed("--export-fixtures")
     dest.mkdir(parents=True, exist_ok=True)
     for name, which in FIXTURE_CHECKPOINTS.items():
         weights, sidecar = checkpoint.paths(exp.root / "runs" / name / which)

@@ -318,3 +318,179 @@ def test_selection_reads_rows_stored_under_other_names(tmp_path, monkeypatch):
     meta = checkpoint.read_sidecar(chosen["bc"])
     assert meta["selection"]["val_success_by_step"] == {"10": 1.0, "20": 1.0}
     assert meta["selection"]["step"] == 20  # the tie goes to the later step
+
+
+# ----------------------------------------------------------------------------- training seeds
+def _fake_evaluation(monkeypatch):
+    """The experiment's evaluations store rows without simulating (the policies' outcomes
+    drawn from each episode's uid, the expert's all successes)."""
+    from tap_core import experiment
+    from tap_core.evaluation import runner
+
+    def execute(jobs, out_dir, cfg, should_stop):
+        for j in jobs:
+            yield dict(uid=j.uid, model=j.model, checkpoint=j.checkpoint, task=j.task,
+                       scenario=j.scenario, seed=j.seed, trial=j.trial,
+                       success=j.model == EXPERT or int(j.uid[:4], 16) % 3 == 0, partial=True,
+                       steps=3, instruction="i", extras={})
+
+    monkeypatch.setattr(experiment, "evaluate",
+                        lambda cfg: runner.evaluate(cfg, progress=False, execute=execute))
+
+
+@pytest.mark.slow
+def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, monkeypatch,
+                                                                     capsys):
+    """--train-seeds 0 1 at smoke scale (evaluation faked, 4 training steps): killed in the
+    policies phase after seed 0's runs, a second run keeps them and trains seed 1's; each
+    seed's runs in runs/seed<N>/, each Stage 2 from its own seed's Stage 1, every seed selected
+    on val and tested on the same test seeds, rows named <model>@seed<N>."""
+    from dataclasses import replace
+
+    from tap_core import experiment
+
+    monkeypatch.setitem(experiment.SCALES, "smoke", replace(
+        experiment.SCALES["smoke"], stage1_steps=4, stage2_steps=4, eval_every=2))
+    _fake_evaluation(monkeypatch)
+    out = tmp_path / "exp"
+    exp = Experiment(scale="smoke", out=str(out), workers=1, train_seeds=(0, 1))
+    train_all = experiment._train_all
+
+    def killed_at_seed1_policies(e, plans, workers):
+        if any(n.endswith("@seed1") and not n.startswith("stage1") for n in plans):
+            raise KeyboardInterrupt
+        return train_all(e, plans, workers)
+
+    monkeypatch.setattr(experiment, "_train_all", killed_at_seed1_policies)
+    with pytest.raises(KeyboardInterrupt):
+        experiment.run(exp)
+    runs = out / "runs"
+    seed0 = {run: (runs / "seed0" / run / "final.safetensors").stat().st_mtime_ns
+             for run in ("stage1", "stage2", "bc")}
+    assert not (runs / "seed1" / "stage2" / "final.safetensors").exists()
+    assert not (runs / "stage1").exists()  # the single-seed layout is not used
+    by = {r.phase: r for r in experiment.plan(exp, RATES)}
+    assert by["stage1"].minutes == 0 and by["stage1"].state == "2/2 seeds done"
+    assert by["policies"].state == "2/4 runs done"
+    assert by["policies"].minutes == pytest.approx(2 * 4 * 0.2 / 60)  # 2 runs, 1 worker
+    monkeypatch.setattr(experiment, "_train_all", train_all)
+    assert main(["experiment", "--scale", "smoke", "--out", str(out), "--workers", "1",
+                 "--train-seeds", "0", "1"]) == 0
+    assert {run: (runs / "seed0" / run / "final.safetensors").stat().st_mtime_ns
+            for run in seed0} == seed0  # seed 0's runs were not trained again
+    report = json.loads((out / "experiment.json").read_text())
+    assert report["train_seeds"] == [0, 1] and report["seed"] == 0
+    assert set(report["checkpoints"]) == {f"{r}@seed{s}" for r in ("stage1", "stage2", "bc")
+                                          for s in (0, 1)}
+    data = set()
+    for s in (0, 1):
+        s1 = checkpoint.read_sidecar(runs / f"seed{s}" / "stage1" / "final.safetensors")
+        s2 = checkpoint.read_sidecar(report["selected"][f"stage2@seed{s}"])
+        bc = checkpoint.read_sidecar(report["selected"][f"bc@seed{s}"])
+        assert s2["provenance"]["train_config"]["init_from"] == str(
+            runs / f"seed{s}" / "stage1" / "final.safetensors")
+        assert bc["provenance"]["train_config"]["init_from"] is None
+        assert {m["provenance"]["train_config"]["seed"] for m in (s1, s2, bc)} == {s}
+        assert s2["selected_on"] == bc["selected_on"] == "val"
+        assert set(s2["selection"]["val_success_by_step"]) == {"2", "4"}
+        # the same episodes (which of them are held out for validation is the seed's draw)
+        data.add(json.dumps([{k: m["provenance"]["data"][k] for k in
+                              ("roots", "episodes", "transitions")} for m in (s1, s2, bc)]))
+        val = LabelStore(f"sqlite:///{out / f'results-val-seed{s}.db'}").results()
+        assert set(val["model"]) == {"stage2@2", "stage2@4", "bc@2", "bc@4"}
+        assert set(val["split"]) == {"val"}
+    assert len(data) == 1  # the data phases are shared by the seeds
+    df = LabelStore(f"sqlite:///{out / 'results.db'}").results()
+    assert set(df["model"]) == {"tap_stage2@seed0", "standard_bc@seed0", "tap_stage2@seed1",
+                                "standard_bc@seed1", EXPERT}
+    episodes = df.groupby("model").apply(
+        lambda g: tuple(sorted(zip(g.task, g.scenario, g.seed, strict=True))))
+    assert len(set(episodes)) == 1 and set(df["split"]) == {"test"}  # the same test seeds
+    summary = pd.read_csv(out / "seeds.csv")
+    avg = summary[summary.metric == "simpler_avg_all"].set_index("model")
+    assert avg.loc["tap_stage2", "seeds"] == 2 and avg.loc[EXPERT, "seeds"] == 1
+    paired = pd.read_csv(out / "paired.csv")
+    assert set(paired["train_seed"].astype(str)) == {"0", "1", "pooled"}
+    pooled = paired[paired.train_seed.astype(str) == "pooled"]
+    assert (pooled["pairs"] == 2 * paired[paired.train_seed.astype(str) == "0"]["pairs"]
+            .to_numpy()).all()
+    assert "Across training seeds" in capsys.readouterr().out
+    phases = json.loads((out / "phases.json").read_text())
+    assert all(p["done"] for p in phases.values())
+    assert phases["test"]["train_seeds"] == [0, 1] and "train_seeds" not in phases["play"]
+    # a third seed is priced alone: its Stage 1, its two runs, its selection and test
+    more = {r.phase: r for r in experiment.plan(
+        replace(exp, train_seeds=(0, 1, 2)), RATES)}
+    assert more["stage1"].state == "2/3 seeds done"
+    assert more["stage1"].minutes == pytest.approx(4 * 0.3 / 60)
+    assert more["policies"].state == "4/6 runs done" and more["select"].state == "2/3 seeds done"
+    assert more["test"].state == "2/3 seeds done" and more["play"].minutes == 0
+    # the comparisons and the fixtures read one training run
+    assert main(["experiment", "--scale", "smoke", "--out", str(out), "--train-seeds", "0",
+                 "1", "--export-fixtures", str(tmp_path / "fx")]) == 2
+    assert "--export-fixtures reads the single training run" in capsys.readouterr().err
+    assert not (tmp_path / "fx").exists()
+    with pytest.raises(ConfigError, match="--compare azimuth"):
+        experiment.azimuth_curve(exp)
+
+
+def test_the_plan_of_several_training_seeds_prices_every_seed(tmp_path):
+    from tap_core.experiment import format_plan, plan
+
+    rates = RATES | {"stage1_pair_step_s": 0.4}
+    exp = Experiment(scale="default", out=str(tmp_path / "none"), train_seeds=(0, 1, 2))
+    by = {r.phase: r for r in plan(exp, rates)}
+    single = {r.phase: r for r in plan(Experiment(scale="default", out=str(tmp_path)), rates)}
+    for phase in ("play", "other_tasks", "demos"):  # shared by the seeds
+        assert by[phase].minutes == single[phase].minutes
+    # two Stage 1 side by side, the third alone in one process
+    assert by["stage1"].minutes == pytest.approx((0.4 + 0.3) * 5000 / 60)
+    assert by["policies"].minutes == pytest.approx(3 * single["policies"].minutes)
+    assert by["select"].minutes == pytest.approx(3 * single["select"].minutes)
+    assert by["test"].minutes == pytest.approx(7 / 3 * single["test"].minutes)  # one expert
+    assert by["test"].work.endswith("(7 models)") and by["stage1"].state == "0/3 seeds done"
+    # without a measured pair rate a pair is priced as one process
+    no_pair = {r.phase: r for r in plan(exp, RATES)}
+    assert no_pair["stage1"].minutes == pytest.approx(2 * 0.3 * 5000 / 60)
+    assert "stage1_pair_step_s 0.4" in format_plan(list(by.values()), rates)
+    assert not (tmp_path / "none").exists()
+
+
+def test_training_seeds_layout_and_names(tmp_path, monkeypatch):
+    """Each seed's runs in runs/seed<N>/, trained with that seed; missing runs trained two at
+    a time with 2 workers, finished ones skipped; bad seed lists refused."""
+    from tap_core import experiment
+
+    exp = Experiment(scale="smoke", out=str(tmp_path), train_seeds=(3, 5))
+    plans = exp.seeded_trains()
+    assert list(plans) == [f"{r}@seed{s}" for s in (3, 5) for r in ("stage1", "stage2", "bc")]
+    assert plans["stage2@seed5"].out == str(tmp_path / "runs" / "seed5" / "stage2")
+    assert plans["stage2@seed5"].init_from == str(
+        tmp_path / "runs" / "seed5" / "stage1" / "final.safetensors")
+    assert {plans[f"{r}@seed5"].seed for r in ("stage1", "stage2", "bc")} == {5}
+    assert Experiment(scale="smoke", out=str(tmp_path)).trains()["bc"].out == str(
+        tmp_path / "runs" / "bc")  # the single-seed layout is today's
+    assert experiment.tested_models(exp, {f"{r}@seed{s}": f"{r}{s}" for s in (3, 5)
+                                          for r in ("stage2", "bc")}) == {
+        "tap_stage2@seed3": "stage23", "standard_bc@seed3": "bc3", "tap_stage2@seed5": "stage25",
+        "standard_bc@seed5": "bc5", EXPERT: EXPERT}
+    chunks = []
+    monkeypatch.setattr(experiment, "_train_all",
+                        lambda e, p, workers: chunks.append((list(p), workers)))
+    done = tmp_path / "runs" / "seed3" / "stage2"
+    done.mkdir(parents=True)
+    (done / "final.safetensors").write_bytes(b"")
+    experiment.train_policies(exp)
+    assert chunks == [(["bc@seed3", "stage2@seed5"], 2), (["bc@seed5"], 2)]
+    chunks.clear()
+    experiment.train_stage1(replace_workers(exp, 1))
+    assert chunks == [(["stage1@seed3"], 1), (["stage1@seed5"], 1)]
+    for bad in ((), (1, 1), (-1,)):
+        with pytest.raises(ConfigError, match="train_seeds"):
+            Experiment(train_seeds=bad)
+
+
+def replace_workers(exp: Experiment, workers: int) -> Experiment:
+    from dataclasses import replace
+
+    return replace(exp, workers=workers)

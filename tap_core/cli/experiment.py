@@ -1,6 +1,9 @@
 """`tap experiment`: the whole experiment from nothing, and the fixtures.
 
-The options are Experiment's fields (tap_core/experiment.py) plus the fixture export."""
+The options are Experiment's fields (tap_core/experiment.py) plus the fixture export.
+`--train-seeds 0 1 2` trains and tests every arm once per training seed; `--plan` prices all
+of them. The comparisons and the fixture export read one training run, so they are refused
+with several training seeds before anything runs."""
 
 from __future__ import annotations
 
@@ -36,6 +39,10 @@ def run(argv: Sequence[str], prog: str) -> int:
     from tap_core import experiment  # at call time: tests replace run / export_fixtures
 
     args = parse(ExperimentArgs, argv, prog)
+    if args.compare:
+        args.experiment.single_seed(f"--compare {args.compare}")
+    if args.export_fixtures:
+        args.experiment.single_seed("--export-fixtures")
     if args.plan:
         rates = experiment.measure_rates(args.experiment)
         print(experiment.format_plan(experiment.plan(args.experiment, rates), rates))

@@ -43,13 +43,25 @@ class SeedInterval:
         return len(self.per_seed)
 
 
+def _order(key: Any) -> tuple:
+    """Seeds in order: numbers by value, then any other label (an untagged run) by name."""
+    return (0, key, "") if isinstance(key, (int, np.integer)) else (1, 0, str(key))
+
+
+def _by_seed(df: pd.DataFrame, seed: str | None) -> dict[Any, pd.DataFrame]:
+    """training seed -> its rows, seeds in `_order`; no `seed` column: one seed, None."""
+    if not seed or seed not in df:
+        return {None: df} if len(df) else {}
+    groups = dict(list(df.groupby(seed, sort=False)))
+    return {k: groups[k] for k in sorted(groups, key=_order)}
+
+
 def _cells(df: pd.DataFrame, value: str, seed: str | None,
            strata: Sequence[str]) -> dict[Any, list[np.ndarray]]:
     """training seed -> the values of each of its strata (one array per stratum present)."""
     df = df[df[value].notna()]
-    groups = df.groupby(seed, sort=True) if seed and seed in df else [(None, df)]
     out = {}
-    for key, part in groups:
+    for key, part in _by_seed(df, seed).items():
         if strata:
             out[key] = [g[value].to_numpy(float) for _, g in part.groupby(list(strata),
                                                                           sort=True)]
@@ -142,12 +154,7 @@ def mcnemar(a: pd.DataFrame, b: pd.DataFrame, value: str = "success",
     and pooled. A training seed is paired with the same seed of the other arm; frames without
     a `seed` column are one seed (keyed None). Episodes only one arm ran are left out. Pooled:
     the discordant counts of every seed summed, then one test."""
-    def by_seed(df):
-        if seed in df:
-            return {k: g for k, g in df.groupby(seed, sort=True)}
-        return {None: df}
-
-    sa, sb = by_seed(a), by_seed(b)
+    sa, sb = _by_seed(a, seed), _by_seed(b, seed)
     per_seed = {}
     for key in [k for k in sa if k in sb]:
         cols = [*keys, value]

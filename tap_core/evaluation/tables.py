@@ -2,12 +2,19 @@
 robustness curves, and the Markdown `tap report` prints beside the paper's numbers.
 
 Tables never pool seed splits silently: each builder takes `split` ("test", "val", "unsplit"
-or "all", which pools them on purpose) and refuses rows of several splits without one."""
+or "all", which pools them on purpose) and refuses rows of several splits without one.
+
+Training seeds: `tap experiment --train-seeds 0 1 2` stores each seed's policies as
+`<model>@seed<N>` (`seeded_name`). Where rows carry several training seeds the Markdown tables
+show each arm's across-seed mean with the hierarchical interval (seeds, then trials) and the
+per-seed values beside it, plus McNemar's paired test of TAP vs BC (`seed_summary`,
+`paired_table`); rows without a seed tag read as before."""
 
 from __future__ import annotations
 
 import io
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -19,12 +26,14 @@ from statsmodels.stats.proportion import proportion_confint
 from tap_core.errors import AnalysisError, ConfigError
 from tap_core.evaluation.grids import sweep_point
 from tap_core.evaluation.protocol import (
+    EXPERT,
     PAPER_SCENARIOS,
     REAL_WORLD_TASKS,
     SIMPLER_TASKS,
     SPLITS,
     UNSPLIT_SEED,
 )
+from tap_core.evaluation.stats import TRAIN_SEED, hierarchical_bootstrap, mcnemar
 
 SPLIT_CHOICES = ("test", "val", "unsplit", "all")  # what a table may show
 
@@ -155,7 +164,263 @@ def format_tables(df: pd.DataFrame, split: str | None = None) -> str:
     other = rate_table(df, ["task", "scenario", "model"]) if not parts else None
     if other is not None and not other.empty:
         parts.append(other.round(1).to_string(index=False))
+    if has_train_seeds(df):
+        summary = seed_summary(df)
+        if not summary.empty:
+            parts.append("Across training seeds (mean success %, 95% over seeds, then trials):\n"
+                         + summary.drop(columns="trials").round(1).to_string(index=False))
+        paired = paired_table(df)
+        if not paired.empty:
+            parts.append("TAP vs BC, McNemar on the same test episodes:\n"
+                         + paired.round(4).to_string(index=False))
     return "\n\n".join(parts)
+
+
+# ----------------------------------------------------------------------------- training seeds
+SEED_TAG = re.compile(r"^(?P<arm>.+)@seed(?P<seed>\d+)$")
+UNTAGGED = "-"  # the train_seed of a row whose model names no training seed (the expert, say)
+TAP, BC = "tap_stage2", "standard_bc"  # the arms McNemar compares
+N_BOOT = 2000  # bootstrap replicates of the tables' across-seed intervals (numpy seed 0)
+
+
+def seeded_name(model: str, train_seed: int) -> str:
+    """The results-store name of `model` trained with `train_seed`: tap_stage2@seed1."""
+    return f"{model}@seed{int(train_seed)}"
+
+
+def has_train_seeds(df: pd.DataFrame | None) -> bool:
+    """Whether any row's model names a training seed (`seeded_name`)."""
+    if df is None or not len(df) or "model" not in df:
+        return False
+    return bool(df["model"].astype(str).str.fullmatch(SEED_TAG.pattern).any())
+
+
+def with_train_seeds(df: pd.DataFrame) -> pd.DataFrame:
+    """`df` with `model` the arm (the name without its seed tag) and a `train_seed` column: the
+    tag's seed (an int), or UNTAGGED for a model without one."""
+    names = df["model"].astype(str)
+    found = names.str.extract(SEED_TAG.pattern)
+    seeds = [int(s) if isinstance(s, str) else UNTAGGED for s in found["seed"]]
+    return df.assign(model=found["arm"].where(found["arm"].notna(), names),
+                     **{TRAIN_SEED: pd.Series(seeds, index=df.index, dtype=object)})
+
+
+def _seed_interval(rows: pd.DataFrame, value: str = "success", strata: tuple[str, ...] = ()):
+    return hierarchical_bootstrap(rows, value=value, strata=strata, n_boot=N_BOOT, rng=0)
+
+
+def _seed_row(metric: str, task: str, scenario: str, model: str, rows: pd.DataFrame,
+              value: str = "success", strata: tuple[str, ...] = ()) -> dict[str, Any]:
+    iv = _seed_interval(rows, value, strata)
+    return {"metric": metric, "task": task, "scenario": scenario, "model": model,
+            "seeds": iv.n_seeds, "mean": 100 * iv.mean, "ci_low": 100 * iv.low,
+            "ci_high": 100 * iv.high,
+            "per_seed": json.dumps({str(k): round(100 * v, 2) for k, v in iv.per_seed.items()}),
+            "trials": iv.trials}
+
+
+SEED_COLUMNS = ("metric", "task", "scenario", "model", "seeds", "mean", "ci_low", "ci_high",
+                "per_seed", "trials")
+
+
+def seed_summary(df: pd.DataFrame, split: str | None = None,
+                 metrics: tuple[str, ...] = ("real_world", "real_world_average",
+                                             "simpler_entire", "simpler_avg_all")
+                 ) -> pd.DataFrame:
+    """Each arm's across-seed mean success (percent) with the hierarchical 95% interval
+    (training seeds, then trials within each seed; `stats.hierarchical_bootstrap`) and the
+    per-seed values (`per_seed`, JSON: seed -> percent). Metrics: real_world (per task and
+    scenario), real_world_average (the five-scenario average: each seed's mean over its
+    scenarios), simpler_entire (per SIMPLER task) and simpler_avg_all (SIMPLER Avg-All: each
+    seed's mean over the four tasks of (partial + entire) / 2, scenario "standard"). A row
+    of one seed has seeds == 1."""
+    df = select_split(df, split)
+    _one_split(df)
+    df = with_train_seeds(df)
+    rows = []
+    real = df[df["task"].isin(REAL_WORLD_TASKS)]
+    sim = df[df["task"].isin(SIMPLER_TASKS) & (df["scenario"] == "standard")]
+    if "real_world" in metrics:
+        for (task, scenario, model), g in real.groupby(["task", "scenario", "model"]):
+            rows.append(_seed_row("real_world", task, scenario, model, g))
+    if "real_world_average" in metrics:
+        for (task, model), g in real.groupby(["task", "model"]):
+            rows.append(_seed_row("real_world_average", task, "average", model, g,
+                                  strata=("scenario",)))
+    if "simpler_entire" in metrics:
+        for (task, model), g in sim.groupby(["task", "model"]):
+            rows.append(_seed_row("simpler_entire", task, "standard", model, g))
+    if "simpler_avg_all" in metrics:
+        both = sim.assign(avg_all=(sim["partial"].astype(float) + sim["success"].astype(float))
+                          / 2)
+        for model, g in both.groupby("model"):
+            rows.append(_seed_row("simpler_avg_all", "all", "standard", model, g, "avg_all",
+                                  strata=("task",)))
+    return pd.DataFrame(rows, columns=list(SEED_COLUMNS))
+
+
+PAIRED_COLUMNS = ("episodes", "train_seed", "a", "b", "pairs", "a_only", "b_only", "pvalue",
+                  "exact")
+
+
+def paired_table(df: pd.DataFrame, split: str | None = None, a: str = TAP,
+                 b: str = BC) -> pd.DataFrame:
+    """McNemar's test of arm `a` vs arm `b` on the same test episodes (success), per training
+    seed and pooled (the seeds' discordant pairs summed; `stats.mcnemar`): over each real-world
+    task's episodes (all its scenarios) and over the SIMPLER four (standard scenario)."""
+    df = select_split(df, split)
+    _one_split(df)
+    df = with_train_seeds(df)
+    scopes = {task: df[df["task"] == task] for task in REAL_WORLD_TASKS}
+    scopes["SIMPLER four"] = df[df["task"].isin(SIMPLER_TASKS) & (df["scenario"] == "standard")]
+    rows = []
+    for name, part in scopes.items():
+        left, right = part[part["model"] == a], part[part["model"] == b]
+        if left.empty or right.empty:
+            continue
+        test = mcnemar(left, right)
+        if not test.per_seed:
+            continue
+        for seed, t in [*test.per_seed.items(), ("pooled", test.pooled)]:
+            rows.append({"episodes": name, "train_seed": seed, "a": a, "b": b, "pairs": t.pairs,
+                         "a_only": t.a_only, "b_only": t.b_only, "pvalue": t.pvalue,
+                         "exact": t.exact})
+    return pd.DataFrame(rows, columns=list(PAIRED_COLUMNS))
+
+
+def _seed_label(seed: Any) -> str:
+    return f"s{seed}" if seed != UNTAGGED else "run"
+
+
+def _per_seed_cell(row: pd.Series) -> str:
+    values = json.loads(row["per_seed"])
+    each = row["trials"] / max(1, row["seeds"])
+    cells = ", ".join(f"{_seed_label(k if k == UNTAGGED else int(k))} {v:.0f}"
+                      for k, v in values.items())
+    return f"{cells} ({each:.0f} each)" if float(each).is_integer() else cells
+
+
+def _seeds_cell(n: int) -> str:
+    return "1 seed" if n == 1 else f"{n}"
+
+
+def _mean_cell(row: pd.Series, digits: int = 0) -> str:
+    return f"{row['mean']:.{digits}f} [{row['ci_low']:.{digits}f}, {row['ci_high']:.{digits}f}]"
+
+
+def paired_markdown(table: pd.DataFrame) -> str:
+    """The paired test as Markdown: a row per scope and training seed, then the pooled one."""
+    if table.empty:
+        return ""
+    a, b = table["a"].iloc[0], table["b"].iloc[0]
+    lines = [f"{a} vs {b}, paired on the same test episodes (McNemar; exact binomial on the "
+             "discordant pairs when they are few, pooled: the seeds' discordant pairs summed):",
+             "", f"| episodes | training seed | pairs | {a} only | {b} only | p |",
+             "|---|---|---|---|---|---|"]
+    for r in table.itertuples():
+        seed = "pooled" if r.train_seed == "pooled" else _seed_label(r.train_seed)
+        test = "exact" if r.exact else "chi-square"
+        lines.append(f"| {r.episodes} | {seed} | {r.pairs} | {r.a_only} | {r.b_only} | "
+                     f"{r.pvalue:.3g} ({test}) |")
+    return "\n".join(lines)
+
+
+SEED_INTERVAL = "95% over seeds, then trials"  # how the tables name the hierarchical interval
+
+
+def real_world_seeds_markdown(df: pd.DataFrame, paper_dir: Path) -> str:
+    """real_world_markdown for rows of several training seeds: each arm's across-seed mean with
+    the hierarchical interval and the per-seed values, the five-scenario averages likewise,
+    and TAP vs BC paired per task."""
+    paper = pd.read_csv(paper_dir / "tap_real_world_results.csv")
+    summary = seed_summary(df, metrics=("real_world", "real_world_average"))
+    ours = summary[summary["metric"] == "real_world"]
+    lines = [f"| task | scenario | model | seeds | ours: mean success % [{SEED_INTERVAL}] | "
+             "per seed % | paper % |", "|---|---|---|---|---|---|---|"]
+    for _, r in ours.sort_values(["task", "scenario", "model"]).iterrows():
+        paper_value = _paper_value(paper, r.task, PAPER_SCENARIO_NAMES.get(r.scenario), r.model)
+        lines.append(f"| {r.task} | {r.scenario} | {r.model} | {_seeds_cell(r.seeds)} | "
+                     f"{_mean_cell(r)} | {_per_seed_cell(r)} | {paper_value} |")
+    lines += ["", f"Averaged over the five scenarios (success %, each seed's mean over its "
+              f"scenarios; {SEED_INTERVAL}):", "",
+              "| task | model | seeds | ours | per seed | paper |", "|---|---|---|---|---|---|"]
+    averages = summary[summary["metric"] == "real_world_average"]
+    for _, r in averages.sort_values(["task", "model"]).iterrows():
+        values = ", ".join(f"{_seed_label(k if k == UNTAGGED else int(k))} {v:.1f}"
+                           for k, v in json.loads(r.per_seed).items())
+        lines.append(f"| {r.task} | {r.model} | {_seeds_cell(r.seeds)} | {_mean_cell(r, 1)} | "
+                     f"{values} | {_paper_value(paper, r.task, 'average', r.model)} |")
+    paired = paired_table(df)
+    paired = paired[paired["episodes"].isin(REAL_WORLD_TASKS)]
+    if not paired.empty:
+        lines += ["", paired_markdown(paired)]
+    return "\n".join(lines)
+
+
+def simpler_seeds_markdown(df: pd.DataFrame, paper_dir: Path) -> str:
+    """simpler_markdown for rows of several training seeds: the paper's columns as the mean
+    over each arm's seeds, Avg-All's hierarchical interval and per-seed values beside them,
+    the paper's rows, and TAP vs BC paired on the SIMPLER four."""
+    per_seed = simpler_table(df)  # a row per arm and training seed
+    paper = pd.read_csv(paper_dir / "tap_simpler_main_results.csv")
+    paper = paper[paper.model.isin(["Standard BC", "TAP-20k episodes"])]
+    cols = [c for c in paper.columns if c not in ("type", "model")]
+    if per_seed.empty:
+        return simpler_markdown(df.iloc[:0], paper_dir)
+    per_seed = with_train_seeds(per_seed)
+    avg = seed_summary(df, metrics=("simpler_avg_all",)).set_index("model")
+    lines = ["| model | seeds | " + " | ".join(cols) + f" | avg_all [{SEED_INTERVAL}] | "
+             "avg_all per seed |", "|---" * (len(cols) + 4) + "|"]
+    for model, g in per_seed.groupby("model", sort=False):
+        means = [float(g[c].mean()) if c in g else float("nan") for c in cols]
+        r = avg.loc[model]
+        values = ", ".join(f"{_seed_label(k if k == UNTAGGED else int(k))} {v:.1f}"
+                           for k, v in json.loads(r.per_seed).items())
+        lines.append(f"| ours: {model} | {_seeds_cell(int(r.seeds))} | "
+                     + " | ".join(f"{v:.1f}" for v in means)
+                     + f" | {_mean_cell(r, 1)} | {values} |")
+    lines += [f"| paper: {r.model} | - | " + " | ".join(f"{r[c]:.1f}" for c in cols) + " | - | - |"
+              for _, r in paper.iterrows()]
+    n = int(per_seed["trials_per_task"].min()) if "trials_per_task" in per_seed else 0
+    text = "\n".join(lines) + (f"\n\nOurs: {n} trials per task and training seed (SIMPLER uses "
+                               "24 layouts); a column is the mean over the arm's seeds.")
+    paired = paired_table(df)
+    paired = paired[paired["episodes"] == "SIMPLER four"]
+    if not paired.empty:
+        text += "\n\n" + paired_markdown(paired)
+    return text
+
+
+def headline_seeds_markdown(df: pd.DataFrame) -> str:
+    """headline_markdown for rows of several training seeds: across-seed means with the
+    hierarchical interval, the seeds, and the pooled McNemar p of TAP vs BC."""
+    summary = seed_summary(df)
+    summary = summary[summary["model"] != EXPERT]
+
+    def cell(r, digits=0):
+        seeds = "1 seed" if r["seeds"] == 1 else f"{r['seeds']} seeds"
+        return f"{r['model']} {_mean_cell(r, digits).replace(' [', '% [', 1)} ({seeds})"
+
+    lines = []
+    for metric, label in (("real_world", "standard scenario"),
+                          ("real_world_average", "averaged over the five scenarios")):
+        part = summary[(summary["metric"] == metric)
+                       & summary["scenario"].isin(["standard", "average"])]
+        for task, g in part.groupby("task"):
+            digits = 1 if metric == "real_world_average" else 0
+            lines.append(f"- {task}, {label}: " + ", ".join(cell(r, digits) for _, r in
+                                                            g.iterrows()) + ".")
+    sim = summary[summary["metric"] == "simpler_avg_all"]
+    if not sim.empty:
+        lines.append("- SIMPLER Avg-All: " + ", ".join(cell(r, 1) for _, r in sim.iterrows())
+                     + ".")
+    pooled = paired_table(df)
+    pooled = pooled[pooled["train_seed"] == "pooled"]
+    if not pooled.empty:
+        lines.append(f"- {TAP} vs {BC}, McNemar pooled over the seeds: " + ", ".join(
+            f"{r.episodes} p = {r.pvalue:.3g} ({r.a_only} vs {r.b_only} discordant)"
+            for r in pooled.itertuples()) + f". Intervals: {SEED_INTERVAL}.")
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- curves, tables
@@ -296,7 +561,10 @@ MODEL_COLUMNS = {"tap_stage2": "tap", "standard_bc": "from_scratch"}
 
 
 def real_world_markdown(df: pd.DataFrame, paper_dir: Path) -> str:
-    """Success per task and scenario: ours (with Wilson 95% and n) beside the paper's."""
+    """Success per task and scenario: ours (with Wilson 95% and n) beside the paper's; rows of
+    several training seeds: real_world_seeds_markdown."""
+    if has_train_seeds(df):
+        return real_world_seeds_markdown(df, paper_dir)
     paper = pd.read_csv(paper_dir / "tap_real_world_results.csv")
     ours = real_world_table(df)
     lines = ["| task | scenario | model | ours: success % [Wilson 95%] (n) | paper % |",
@@ -321,7 +589,10 @@ def _paper_value(paper: pd.DataFrame, task: str, scenario: str | None, model: st
 
 
 def simpler_markdown(df: pd.DataFrame, paper_dir: Path) -> str:
-    """The SIMPLER layout: ours (Partial / Entire per task, averages) and the paper's rows."""
+    """The SIMPLER layout: ours (Partial / Entire per task, averages) and the paper's rows;
+    rows of several training seeds: simpler_seeds_markdown."""
+    if has_train_seeds(df):
+        return simpler_seeds_markdown(df, paper_dir)
     ours = simpler_table(df)
     paper = pd.read_csv(paper_dir / "tap_simpler_main_results.csv")
     paper = paper[paper.model.isin(["Standard BC", "TAP-20k episodes"])]
@@ -384,7 +655,10 @@ def replace_report_block(text: str, block: str) -> str:
 
 def headline_markdown(df: pd.DataFrame) -> str:
     """Bullets: standard-scenario success per real-world task, five-scenario averages and
-    SIMPLER Avg-All per policy (the expert is the ceiling and left out)."""
+    SIMPLER Avg-All per policy (the expert is the ceiling and left out); rows of several
+    training seeds: headline_seeds_markdown."""
+    if has_train_seeds(df):
+        return headline_seeds_markdown(df)
     real = real_world_table(df)
     real = real[real["model"] != "expert"]
     lines = []
@@ -437,9 +711,12 @@ def size_markdown(fixtures: Path) -> str:
 def suggestion_shares_markdown(df: pd.DataFrame) -> str:
     """Counts per model and the execution / semantic shares of the automatic suggestions over
     the policies' failures, with `shares()` of the Failure labelling page (unclear is counted
-    but left out of the shares, as the paper's split is over execution + semantic)."""
+    but left out of the shares, as the paper's split is over execution + semantic). Rows of
+    several training seeds count by arm, over all its seeds."""
     from tap_core.failures.agreement import shares
 
+    if has_train_seeds(df):
+        df = with_train_seeds(df)
     fails = df[~df["success"].astype(bool) & (df["model"] != "expert")]
     ref = fails.assign(category=fails["suggestion_category"].fillna("unclear"), all="all")
     table = pd.concat([shares(ref, by=("model",)),
