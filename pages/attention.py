@@ -42,6 +42,7 @@ from tap_core.attention.regions import (
     approach_frame,
     chance_levels,
     frame_masses,
+    map_shift,
     measure_episodes,
     peak_categories,
     pointing_summary,
@@ -63,6 +64,7 @@ from workbench.ui import fresh, keep, shows_errors
 COLUMNS = {"stage1": "Stage 1 (no text)", "stage2": "Stage 2 (instruction)",
            "bc": "Standard BC (instruction)"}
 NONE = "(none)"
+CUSTOM = "(type one)"
 TARGET_CHOICES = [*TARGETS, *(f"dim:{k}" for k in range(7))]
 
 
@@ -368,6 +370,51 @@ def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
                      hide_index=True, width="stretch")
 
 
+def swap_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: AttentionConfig,
+               norm: str) -> None:
+    """Instruction swap: this frame under another task's instruction, map beside map, for the
+    models that read one. A model whose map and action do not move ignores the instruction."""
+    instructed = {r: e for r, e in chosen.items() if ROLES[r].goal != "next_obs"}
+    if not instructed:
+        st.caption("None of the chosen models reads an instruction (Stage 1 reads o_t+1).")
+        return
+    if not st.toggle("Compare with another instruction", key="swap_on",
+                     help="computes each instructed model's map again under the other text"):
+        return
+    from tap_core.sim import TASKS
+
+    others = [t for t in dict.fromkeys(c.instructions[0] for c in TASKS.values()) if t != text]
+    other = st.selectbox("The other instruction", [*others, CUSTOM], key="swap_text",
+                         help="another task's instruction on the same frame")
+    if other == CUSTOM:
+        other = st.text_input("Other instruction text", key="swap_custom").strip()
+    if not other:
+        return
+    image = np.asarray(ep.frames[frame])
+    seg = None if ep.seg is None else np.asarray(ep.seg[frame])
+    head = st.columns([2, 3, 3])
+    head[1].markdown(f"**{text}**")
+    head[2].markdown(f"**{other}**")
+    for role, entry in instructed.items():
+        title = column_title(role, entry)
+        with shows_errors(f"{title}: "):
+            pair = [compute_map(role, *ref(entry), source, frame, t, tuple(vars(cfg).values()))
+                    for t in (text, other)]
+            scaled = normalise_maps(pair, norm) if norm == "per_map" else normalise_maps(
+                pair, "shared", [percentile_scale(pair)] * 2)
+            row = st.columns([2, 3, 3])
+            shift = map_shift(*pair)
+            row[0].markdown(f"**{title}**  \nattention moved: {shift:.2f} (total variation; "
+                            "0 same place, 1 disjoint)")
+            for col, t, m in zip(row[1:], (text, other), scaled, strict=True):
+                masses = frame_masses(m, seg) if seg is not None else {}
+                where = (f" · target {masses['target']:.2f} · gripper {masses['gripper']:.2f}"
+                         if masses else "")
+                col.image(overlay(image, m), width="stretch", caption=f"{t}{where}")
+    st.caption("Both maps of a model share one colour scale here (its 99th percentile over "
+               "the pair) when the colour scale is per model; per map otherwise.")
+
+
 def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfig) -> None:
     """Parameter randomisation and deletion curves for the current episode's frames."""
     n = int(st.number_input("Frames (from the current one)", 1, 32, 4, key="sanity_frames"))
@@ -509,6 +556,8 @@ def interactive(root, chosen) -> None:
     show_frame(chosen, source, ep, frame, text, cfg, norm)
     with st.expander("Aggregate over episodes (bootstrap 95% intervals)"):
         aggregate_panel(root, chosen, cfg)
+    with st.expander("Instruction swap: the same frame under another instruction"):
+        swap_panel(chosen, source, ep, frame, text, cfg, norm)
     with st.expander("Sanity checks (Adebayo et al., 2018)"):
         sanity_panel(chosen, ep, frame, text, cfg)
     with st.expander("Export"):

@@ -87,6 +87,18 @@ def frame_masses(cam: np.ndarray, seg: np.ndarray) -> dict[str, float]:
     return dict(zip(CATEGORIES, region_masses(cam[None], seg[None])[0].tolist(), strict=True))
 
 
+def map_shift(a: np.ndarray, b: np.ndarray) -> float:
+    """How far attention moved between two maps of one frame: the total-variation distance of
+    their positive parts, each scaled to sum 1 (0: the same place, 1: disjoint places). NaN
+    when either map has no positive mass."""
+    p, q = (np.clip(np.asarray(m, np.float64), 0.0, None).ravel() for m in (a, b))
+    if p.shape != q.shape:
+        raise AnalysisError(f"maps of shapes {np.shape(a)} and {np.shape(b)} do not compare")
+    if p.sum() <= 0 or q.sum() <= 0:
+        return float("nan")
+    return float(0.5 * np.abs(p / p.sum() - q / q.sum()).sum())
+
+
 def chance_levels(segs: np.ndarray) -> dict[str, float]:
     """Each category's mean share of pixels: the region mass of a uniform map."""
     segs = np.asarray(segs)

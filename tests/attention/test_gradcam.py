@@ -449,3 +449,17 @@ def test_approach_frame_is_halfway_from_the_start_to_the_closest_gripper_target_
     # distances 28, 24, 20, ... 8, 6, 6: halfway between 28 and 6 is 17 -> first at t=3 (16)
     assert approach_frame(segs) == 3
     assert approach_frame(np.where(segs == o, 0, segs)) is None  # no target in view: none
+
+
+def test_map_shift_is_zero_for_the_same_place_one_for_disjoint_places_and_scale_free() -> None:
+    from tap_core.attention.regions import map_shift
+
+    a = np.zeros((8, 8), np.float32)
+    a[1, 1] = 1.0
+    b = np.zeros((8, 8), np.float32)
+    b[6, 6] = 3.0
+    assert map_shift(a, 5 * a) == 0.0 and map_shift(a, b) == 1.0
+    assert map_shift(a, a + b / 3) == pytest.approx(0.5)
+    assert np.isnan(map_shift(a, np.zeros_like(a)))
+    with pytest.raises(AnalysisError, match="do not compare"):
+        map_shift(a, np.zeros((4, 4)))

@@ -260,3 +260,22 @@ def test_a_policy_named_by_spec_is_a_column_with_sanity_checks(monkeypatch, tmp_
     no_errors(at)
     tables = [df.value for df in at.dataframe]
     assert any("randomised" in t.columns and "lm_head" in set(t["randomised"]) for t in tables)
+
+
+def test_the_instruction_swap_shows_each_instructed_model_under_both_texts(monkeypatch,
+                                                                          tmp_path) -> None:
+    """Stage 2 and BC get two maps of one frame, under the episode's instruction and another;
+    Stage 1, which reads no instruction, gets none; how far attention moved is a number."""
+    at = run_page(monkeypatch, seed_workspace(tmp_path / "ws"))
+    no_errors(at)
+    images = len(at.get("image"))
+    at.toggle(key="swap_on").set_value(True).run()
+    no_errors(at)
+    moved = [m.value for m in at.markdown if "attention moved" in m.value]
+    assert len(moved) == 2  # stage2 and bc, not stage1
+    assert all(0.0 <= float(m.split("attention moved: ")[1].split(" ")[0]) <= 1.0 for m in moved)
+    assert len(at.get("image")) == images + 4  # two maps each of Stage 2 and BC
+    at.selectbox(key="swap_text").set_value("(type one)").run()
+    at.text_input(key="swap_custom").input("lift the green block").run()
+    no_errors(at)
+    assert any(m.value == "**lift the green block**" for m in at.markdown)
