@@ -30,11 +30,14 @@ lint: $(STAMP)
 # pytest process of its own: it drives a Streamlit server and Chromium for about a minute, and
 # after the rest of the suite in one process it stalled here.
 # BROWSER_ENV sets variables for the browser test alone (CI runs it as another machine would).
+# TEST_WORKERS pytest-xdist processes share the rest (whole files each: module fixtures once).
 BROWSER_ENV ?=
+TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/lint-imports
-	$(VENV)/bin/python -m pytest -q -rs --durations=10 --ignore=tests/pages/test_browser.py
+	$(VENV)/bin/python -m pytest -q -rs --durations=10 -n $(TEST_WORKERS) --dist loadfile \
+		--ignore=tests/pages/test_browser.py
 	$(BROWSER_ENV) $(VENV)/bin/python -m pytest -q -rs --timeout=600 tests/pages/test_browser.py
 
 # A Python 3.12 venv with lerobot==0.6.1 outside the repository (LeRobot cannot share this
