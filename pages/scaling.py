@@ -9,6 +9,7 @@ import streamlit as st
 
 from tap_core.plotting import FORMATS, figure_bytes
 from tap_core.scaling import data_efficiency as de
+from tap_core.scaling import seeds as sd
 from tap_core.scaling import stage1_scale as s1
 from tap_core.scaling.figures import convergence_figure, heatmap_figure
 from tap_core.scaling.table import (
@@ -43,6 +44,8 @@ def figure(df: pd.DataFrame, kind: str, metric: str, reference: float | None, fm
         fig = de.data_efficiency_figure(df)
     elif kind == "stage1_scale":
         fig = s1.stage1_scale_figure(df, s1.paper_rows(pd.read_csv(PAPER_MAIN)))
+    elif kind == "seeds":
+        fig = sd.seeds_figure(df)
     else:
         fig = convergence_figure(df, metric, reference=reference)
     return figure_bytes(fig, fmt)
@@ -167,7 +170,7 @@ comparison_section(
     "100 --export-fixtures DIR", de.read_data_efficiency,
     "Both policies trained on the first K demos of each real-world task with steps in "
     "proportion, each checkpoint chosen on val seeds, then the real-world protocol on test "
-    "seeds. Bands: Wilson 95%.",
+    "seeds. Bands: Wilson 95%, over trials of one training run per point (1 seed).",
     "data_efficiency", de.describe, de.percent_table,
     "Success % per demos, model, task and scenario")
 comparison_section(
@@ -176,6 +179,16 @@ comparison_section(
     "DIR", s1.read_stage1_scale,
     "Stage 1 on nested shares of the play and task-irrelevant episodes, Stage 2 from each with "
     "the default's steps, checkpoints chosen on val seeds, the SIMPLER four on test seeds; "
-    "beside the paper's TAP-8k / 14k / 20k. Bands: Wilson 95%, the four tasks' trials pooled.",
+    "beside the paper's TAP-8k / 14k / 20k. Bands: Wilson 95%, the four tasks' trials pooled, "
+    "one training run per point (1 seed).",
     "stage1_scale", lambda df: s1.describe(df, s1.paper_rows(pd.read_csv(PAPER_MAIN))),
     lambda df: df, "The table, the paper's SIMPLER layout")
+comparison_section(
+    "Training seeds: TAP and Standard BC, each trained several times", sd.FILE,
+    "comparison over training seeds",
+    "tap experiment --scale default --out runs/NAME --train-seeds 0 1 2, then copy "
+    "runs/NAME/seeds.csv", sd.read_seeds,
+    "Each arm trained once per training seed, each seed's checkpoint chosen on val seeds, all "
+    "tested on the same test seeds. Dots: one per seed; bars: the across-seed mean with a 95% "
+    "interval that resamples seeds, then trials within each seed.",
+    "seeds", sd.describe, sd.percent_table, "Every metric, arm and seed")

@@ -152,3 +152,22 @@ def test_stage1_scale_section(tmp_path, monkeypatch):
     (ws / "comparisons" / "stage1_scale.csv").write_text("model,stage1_share\nx,0.5\n")
     at = run_page(ws, monkeypatch)
     assert any("missing column(s)" in e.value for e in at.error)
+
+
+def test_training_seed_section(tmp_path, monkeypatch):
+    from tests.scaling.test_data_efficiency import comparison as data_efficiency
+    from tests.scaling.test_seeds import comparison
+
+    at = run_page(tmp_path / "empty", monkeypatch)
+    assert any("No comparison over training seeds" in i.value for i in at.info)
+    ws = tmp_path / "ws"
+    (ws / "comparisons").mkdir(parents=True)
+    comparison(ws / "comparisons")
+    data_efficiency(ws / "comparisons")
+    at = run_page(ws, monkeypatch)
+    assert not at.exception and not at.error
+    assert "do not overlap: Standard BC is ahead across seeds and trials" in markdown(at)
+    assert "1 seed" in " ".join(c.value for c in at.caption)  # the single-run sections say so
+    (ws / "comparisons" / "seeds.csv").write_text("metric,task\nx,y\n")
+    at = run_page(ws, monkeypatch)
+    assert any("missing column(s)" in e.value for e in at.error)

@@ -1,0 +1,124 @@
+"""The training-seed comparison: each arm of `tap experiment --train-seeds ...` trained once per
+seed, with the across-seed mean, its hierarchical 95% interval (seeds, then trials within each
+seed) and every seed's own value (`tables.seed_summary`, written as seeds.csv).
+
+This module reads that CSV, checks it (it is a file like any other: numbers must be numbers,
+`per_seed` a JSON object of seed -> percent), draws one dot per seed beside each arm's mean
+and interval, and says in words what holds across the seeds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+from matplotlib.figure import Figure
+
+from tap_core.errors import AnalysisError
+from tap_core.evaluation.tables import SEED_COLUMNS, checked_csv
+from tap_core.plotting import percent_axes
+
+FILE = "seeds.csv"
+SHOWN = {"simpler_avg_all": "SIMPLER Avg-All", "real_world_average": "five-scenario average"}
+ARMS = {"tap_stage2": "TAP (Stage 2)", "standard_bc": "Standard BC"}
+
+
+def read_seeds(source: Path | str | bytes, name: str = "training seeds") -> pd.DataFrame:
+    """seeds.csv (a path or its bytes), checked: its columns, numbers, seeds >= 1, percentages
+    in [0, 100] with ci_low <= mean <= ci_high, and per_seed a JSON object of numbers."""
+    df = checked_csv(source, SEED_COLUMNS, ("seeds", "mean", "ci_low", "ci_high", "trials"), name)
+    if (df["seeds"] < 1).any() or (df["trials"] < 1).any():
+        raise AnalysisError(f"{name}: seeds and trials must be >= 1 in every row")
+    pct = df[["mean", "ci_low", "ci_high"]]
+    if not (pct.ge(0) & pct.le(100)).all().all() or (df["ci_low"] > df["mean"] + 1e-9).any() \
+            or (df["mean"] > df["ci_high"] + 1e-9).any():
+        raise AnalysisError(f"{name}: mean, ci_low and ci_high are percentages with "
+                            "ci_low <= mean <= ci_high")
+    return df.assign(per_seed=[json.dumps(per_seed(v, name)) for v in df["per_seed"]])
+
+
+def per_seed(text, name: str = "training seeds") -> dict[str, float]:
+    """A row's per_seed JSON as {seed: percent}; AnalysisError unless it is one."""
+    try:
+        values = json.loads(str(text))
+    except ValueError as err:
+        raise AnalysisError(f"{name}: per_seed {str(text)[:40]!r} is not JSON") from err
+    if not isinstance(values, dict) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v <= 100
+            for v in values.values()):
+        raise AnalysisError(f"{name}: per_seed must map each seed to a percentage")
+    return {str(k): float(v) for k, v in values.items()}
+
+
+def _shown(df: pd.DataFrame) -> pd.DataFrame:
+    """The rows the figure and the sentences use: each arm's headline metrics."""
+    return df[df["metric"].isin(list(SHOWN)) & df["model"].isin(list(ARMS))]
+
+
+def seeds_figure(df: pd.DataFrame) -> Figure:
+    """One panel per headline metric (and real-world task): each arm's seeds as dots, its
+    across-seed mean as a bar with the hierarchical 95% interval."""
+    rows = _shown(df)
+    if rows.empty:
+        raise AnalysisError("the seed table has no SIMPLER Avg-All or five-scenario average row "
+                            "of TAP (tap_stage2) or Standard BC (standard_bc)")
+    panels = list(dict.fromkeys(zip(rows["metric"], rows["task"], strict=True)))
+    fig = Figure(figsize=(3.2 * len(panels), 3.4), layout="constrained")
+    for ax, (metric, task) in zip(fig.subplots(1, len(panels), squeeze=False)[0], panels,
+                                  strict=True):
+        part = rows[(rows["metric"] == metric) & (rows["task"] == task)]
+        for x, arm in enumerate(ARMS):
+            row = part[part["model"] == arm]
+            if row.empty:
+                continue
+            r = row.iloc[0]
+            ax.bar(x, r["mean"], width=0.55, alpha=0.35, color=f"C{x}")
+            ax.errorbar(x, r["mean"], yerr=[[r["mean"] - r["ci_low"]], [r["ci_high"] - r["mean"]]],
+                        color="black", capsize=4, lw=1)
+            values = list(per_seed(r["per_seed"]).values())
+            offsets = [0.12 * (i - (len(values) - 1) / 2) for i in range(len(values))]
+            ax.scatter([x + o for o in offsets], values, color=f"C{x}", zorder=3, s=18)
+        ax.set_xticks(range(len(ARMS)), list(ARMS.values()), fontsize=8)
+        title = SHOWN[metric] + ("" if task == "all" else f"\n{task}")
+        percent_axes(ax, "", "success %", title)
+    return fig
+
+
+def describe(df: pd.DataFrame) -> list[str]:
+    """Sentences: per headline metric, each arm's mean [interval] over its seeds with the seeds'
+    range, whether the two intervals overlap, and which rows rest on one training run."""
+    rows = _shown(df)
+    lines = []
+    for (metric, task), part in rows.groupby(["metric", "task"], sort=False):
+        arms = {r["model"]: r for _, r in part.iterrows()}
+        cells = []
+        for arm, label in ARMS.items():
+            if arm in arms:
+                r = arms[arm]
+                seeds = list(per_seed(r["per_seed"]).values())
+                spread = (f", seeds {min(seeds):.0f}–{max(seeds):.0f}" if len(seeds) > 1
+                          else ", **1 seed**")
+                cells.append(f"{label} {r['mean']:.1f}% [{r['ci_low']:.1f}, {r['ci_high']:.1f}]"
+                             f" over {int(r['seeds'])} seed{'s' if r['seeds'] > 1 else ''}"
+                             f"{spread}")
+        where = SHOWN[metric] + ("" if task == "all" else f" ({task})")
+        text = f"{where}: " + "; ".join(cells)
+        if len(arms) == len(ARMS):
+            a, b = (arms[k] for k in ARMS)
+            overlap = a["ci_low"] <= b["ci_high"] and b["ci_low"] <= a["ci_high"]
+            text += (". The intervals overlap: across seeds and trials the two arms are not "
+                     "told apart." if overlap else
+                     f". The intervals do not overlap: {ARMS[max(arms, key=lambda k: arms[k]['mean'])]}"
+                     " is ahead across seeds and trials.")
+        lines.append(text)
+    return lines or ["The seed table has no headline rows of TAP or Standard BC."]
+
+
+def percent_table(df: pd.DataFrame) -> pd.DataFrame:
+    """The table as shown: metric, task, scenario, arm, seeds, mean [interval], per seed."""
+    return df.assign(
+        interval=[f"[{lo:.1f}, {hi:.1f}]" for lo, hi in zip(df["ci_low"], df["ci_high"],
+                                                           strict=True)],
+        per_seed=[", ".join(f"{'s' + k if k.isdigit() else 'one run'} {v:.0f}"
+                            for k, v in per_seed(t).items()) for t in df["per_seed"]],
+    )[["metric", "task", "scenario", "model", "seeds", "mean", "interval", "per_seed", "trials"]]
