@@ -17,6 +17,7 @@ from tap_core.evaluation.live import (
     actions_figure,
     model_names,
     policy_choices,
+    run_instruction_swap,
     run_policies,
     run_recording,
     side_by_side,
@@ -39,7 +40,7 @@ from tap_core.store import LabelStore
 from tap_core.video import mp4_bytes
 from tap_core.workspace import default_db_url, workspace_dir
 from workbench.replay_panel import recording_download, replay_controls, replay_media
-from workbench.ui import shows_errors
+from workbench.ui import fresh, keep, shows_errors
 
 WOOD = "wood (training)"
 CUSTOM_TEXT = "custom text..."
@@ -198,22 +199,42 @@ def pick_policies(choices: dict[str, str], picks: list[str]) -> dict[str, str]:
 
 
 def run_panel(task: str, seed: int, models: dict[str, str]) -> None:
-    """Run both policies from the same perturbed initial state and show what they did."""
+    """Run both policies from the same perturbed initial state and show what they did; or,
+    with the instruction swap, Policy A twice: under the scene's instruction and another."""
     pert = st.session_state.get("pt_perturbation")
+    other = swap_control(task, models)
+    sig = (task, seed, pert, tuple(models.items()), other)
     if st.button("Run", type="primary", icon=":material/play_arrow:", key="pt_run"):
         if pert is None:
             st.error("fix the perturbation above before running")
         else:
-            with shows_errors(), st.spinner("Rolling out both policies..."):
-                runs = run_policies(task, seed, pert, models)
-                st.session_state["pt_runs"] = ((task, seed, pert, tuple(models.items())), runs)
+            with shows_errors(), st.spinner("Rolling out..."):
+                if other is None:
+                    runs = run_policies(task, seed, pert, models)
+                else:
+                    (name, path), *_ = models.items()
+                    runs = run_instruction_swap(task, seed, pert, name, path, other)
+                keep("pt_runs", sig, runs)
     stored = st.session_state.get("pt_runs")
     if not stored:
         return
-    sig, runs = stored
-    if sig != (task, seed, pert, tuple(models.items())):
+    if fresh("pt_runs", sig) is None:
         st.caption("These runs are from earlier settings; press Run to roll out the current ones.")
-    show_runs(runs)
+    show_runs(stored[1])
+
+
+def swap_control(task: str, models: dict[str, str]) -> str | None:
+    """The instruction swap's second instruction while it is on; None: the two policies."""
+    if not st.toggle("Instruction swap: Policy A under a second instruction, in place of "
+                     "Policy B", key="pt_swap", disabled=not models):
+        return None
+    others = [t for t in dict.fromkeys(c.instructions[0] for c in TASKS.values())
+              if t != TASKS[task].instructions[0]]
+    other = st.selectbox("Second instruction", [*others, CUSTOM_TEXT], key="pt_swap_text",
+                         help="another task's instruction, on the same scene and state")
+    if other == CUSTOM_TEXT:
+        other = st.text_input("Second instruction text", key="pt_swap_custom").strip()
+    return other  # "" is refused by the run, with its reason
 
 
 def show_runs(runs: list[PolicyRun]) -> None:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -150,6 +150,20 @@ def run_policies(task: str, seed: int, perturbation: Any, models: dict[str, str]
         finally:
             store.close()
             env.close()
+    return runs
+
+
+def run_instruction_swap(task: str, seed: int, perturbation: Any, name: str, path: str,
+                         other: str, **kw) -> list[PolicyRun]:
+    """One policy from the identical perturbed initial state twice: under the scene's
+    instruction and under `other` (the instruction swap: does it go where the text says?).
+    Both runs are stored like `run_policies`' and named "<name> · <instruction>"."""
+    if not str(other).strip():
+        raise ConfigError("the instruction swap needs the other instruction's text")
+    runs = []
+    for pert in (perturbation, replace(perturbation, instruction=str(other).strip())):
+        (run,) = run_policies(task, seed, pert, {name: path}, **kw)
+        runs.append(replace(run, name=f"{name} · {run.instruction}"))
     return runs
 
 
