@@ -177,7 +177,7 @@ def test_p_object_overrides_the_scale_for_the_ablation(tmp_path):
         Experiment(p_object=1.5)
 
 
-def test_wilson_interval():
+def test_wilson_interval_matches_the_textbook_values_and_stays_in_0_100():
     low, high = wilson(10, 20)
     assert low == pytest.approx(29.9, abs=0.1) and high == pytest.approx(70.1, abs=0.1)
     assert wilson(0, 20)[0] == 0.0 and wilson(20, 20)[1] == pytest.approx(100.0)
