@@ -122,18 +122,19 @@ def init_worker() -> None:
     exit_with_parent()
 
 
-_WATCHING = False
+_WATCHING_PID: int | None = None  # the process whose watcher runs (a fork has none of it)
 
 
 def exit_with_parent(poll_s: float = 1.0) -> None:
     """Ends this worker process soon after its parent dies (a killed `tap evaluate` or app
-    leaves no orphans rolling out): a daemon thread watches the parent's pid."""
+    leaves no orphans rolling out): a daemon thread watches the parent's pid. A forked child
+    inherits the flag but not the thread, so the flag names the process it was set in."""
     import os
 
-    global _WATCHING
-    if _WATCHING:
+    global _WATCHING_PID
+    if _WATCHING_PID == os.getpid():
         return
-    _WATCHING, parent = True, os.getppid()
+    _WATCHING_PID, parent = os.getpid(), os.getppid()
 
     def watch() -> None:
         while os.getppid() == parent:

@@ -130,3 +130,29 @@ def test_an_evaluation_worker_exits_when_its_parent_dies(tmp_path):
     while alive() and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not alive()
+
+
+def test_a_worker_forked_from_a_watching_process_watches_its_own_parent(tmp_path):
+    """A process that already watches its parent forks a worker: the worker inherits the
+    module's flag but not the thread, and must still exit when its own parent dies."""
+    import multiprocessing as mp
+    import time
+    from pathlib import Path
+
+    def watching_then_orphan(pid_file: str) -> None:
+        from tap_core.evaluation.rollout import exit_with_parent
+
+        exit_with_parent(poll_s=0.05)  # this process watches its parent (pytest) ...
+        _orphan(pid_file)  # ... and forks a worker, then dies
+
+    pid_file = tmp_path / "pid"
+    proc = mp.get_context("fork").Process(target=watching_then_orphan, args=(str(pid_file),))
+    proc.start()
+    proc.join(10)
+    pid = int(pid_file.read_text())
+    deadline = time.monotonic() + 10
+    status = Path(f"/proc/{pid}/status")
+    while status.exists() and "State:\tZ" not in status.read_text() \
+            and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not status.exists() or "State:\tZ" in status.read_text()
