@@ -31,7 +31,7 @@ HELP = {
                  "inverse_dynamics", "behavior_cloning"],
     ("evaluate",): ["--checkpoint", "--tasks", "--scenarios", "--trials", "--workers", "--seed",
                     "--split", "--store", "--video-dir", "--keep-videos", "--sweep", "--ray"],
-    ("experiment",): ["--scale", "--out", "--workers", "--seed", "--export-fixtures",
+    ("experiment",): ["--scale", "--out", "--workers", "--seed", "--export-fixtures", "--train-seeds",
                       "--export-only", "smoke", "default"],
     ("report",): ["--store", "--paper", "--split"],
     ("bench",): ["--json", "--only", "--quick", "--workers"],
