@@ -10,6 +10,7 @@ import pandas as pd
 import streamlit as st
 
 from tap_core import checkpoint, policies
+from tap_core.attention import probes
 from tap_core.attention.figures import (
     attention_grid,
     attention_video,
@@ -415,6 +416,47 @@ def swap_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
                "the pair) when the colour scale is per model; per map otherwise.")
 
 
+def probes_panel(root, chosen) -> None:
+    """Representation probes (`tap probe`): what each native checkpoint's features encode, by
+    ridge probes with whole episodes held out, and how alike two models' features are."""
+    natives = {column_title(r, e): load_policy(*ref(e)) for r, e in chosen.items()}
+    natives = {n: p for n, p in natives.items() if isinstance(p, TapPolicy)}
+    paths = [p for p in (list_episodes(root) if root.exists() else [])
+             if read_meta(p).get("instruction") and read_meta(p).get("has_seg")]
+    if not natives or len(paths) < 2:
+        st.caption("Probes need a native TAP checkpoint and 2 or more instructed episodes with "
+                   "segmentation in the workspace (a probe holds whole episodes out).")
+        return
+    n = int(st.number_input("Episodes", 2, len(paths), min(20, len(paths)),
+                            key="probe_episodes"))
+    sig = signature(chosen, AttentionConfig(), "probes", n)
+    if st.button("Compute probes", key="probe_run", icon=":material/query_stats:"):
+        bar = st.progress(0.0, text="features ...")
+        with shows_errors(), torch_threads(1):
+            named = [(p.name, load_episode(str(p), mtime(p / "meta.json"))) for p in paths[:n]]
+            feats = probes.model_features(
+                natives, named, progress=lambda i, k: bar.progress(
+                    0.5 * i / k, text=f"features: {i}/{k} models"))
+            bar.progress(0.5, text="ridge probes (episode-grouped) ...")
+            keep("probe_result", sig, (probes.probe_table(feats, named, n_boot=200),
+                                       probes.cka_table(feats, named)))
+        bar.empty()
+    result = fresh("probe_result", sig)
+    if result is None:
+        return
+    table, cka = result
+    st.image(figure_bytes(probes.probe_figure(table), "png", dpi=130))
+    st.markdown("**Held-out R² of phi's pooled map** (mean over each target's dimensions; "
+                "1 is a perfect linear read-out, 0 the mean)")
+    st.dataframe(table[table["features"] == "phi_pooled"].pivot(
+        index="target", columns="model", values="r2").style.format("{:.3f}"), width="stretch")
+    st.markdown("**Linear CKA of phi's pooled map** (within task: each task's mean removed)")
+    st.dataframe(cka.style.format({"within_task_cka": "{:.3f}", "global_cka": "{:.3f}"}),
+                 hide_index=True, width="stretch")
+    st.download_button("probes.csv", table.to_csv(index=False), file_name="probes.csv",
+                       mime="text/csv", key="dl_probes", on_click="ignore")
+
+
 def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfig) -> None:
     """Parameter randomisation and deletion curves for the current episode's frames."""
     n = int(st.number_input("Frames (from the current one)", 1, 32, 4, key="sanity_frames"))
@@ -558,6 +600,8 @@ def interactive(root, chosen) -> None:
         aggregate_panel(root, chosen, cfg)
     with st.expander("Instruction swap: the same frame under another instruction"):
         swap_panel(chosen, source, ep, frame, text, cfg, norm)
+    with st.expander("Representation probes: what each model's features encode"):
+        probes_panel(root, chosen)
     with st.expander("Sanity checks (Adebayo et al., 2018)"):
         sanity_panel(chosen, ep, frame, text, cfg)
     with st.expander("Export"):

@@ -279,3 +279,18 @@ def test_the_instruction_swap_shows_each_instructed_model_under_both_texts(monke
     at.text_input(key="swap_custom").input("lift the green block").run()
     no_errors(at)
     assert any(m.value == "**lift the green block**" for m in at.markdown)
+
+
+def test_representation_probes_run_on_the_workspaces_episodes_and_offer_the_csv(
+        monkeypatch, tmp_path) -> None:
+    at = run_page(monkeypatch, seed_workspace(tmp_path / "ws"))
+    at.button(key="probe_run").click().run()
+    no_errors(at)
+    table = next(df.value for df in at.dataframe if "ee_pos" in df.value.index)
+    assert set(table.columns) == {"Standard BC (instruction)", "Stage 1 (no text)",
+                                  "Stage 2 (instruction)"}
+    read = table.loc[["action", "ee_pos", "gripper_opening"]]  # the tiny scenes show no target
+    assert read.notna().all().all() and (read <= 1).all().all()
+    cka = next(df.value for df in at.dataframe if "within_task_cka" in df.value.columns)
+    assert len(cka) == 3  # every pair of the three models
+    assert any(b.label == "probes.csv" for b in at.get("download_button"))
