@@ -746,6 +746,7 @@ FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
 
 # run file -> fixtures file: the comparison tables the Scaling and Perturbation pages read
 # (sweep/ is where the README's `tap sweep` command writes its grid)
+SEED_TABLES = ("seeds.csv", "paired.csv")  # what an experiment of several training seeds exports
 EXPORTED_COMPARISONS = {"data_efficiency.csv": "comparisons/data_efficiency.csv",
                         "azimuth_curve.csv": "comparisons/azimuth_curve.csv",
                         "stage1_scale.csv": "comparisons/stage1_scale.csv",
@@ -780,12 +781,22 @@ def export_results(root: Path, dest: Path) -> None:
 def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -> None:
     """Copy checkpoints, the results store with its videos and traces, a few episodes of
     each data source and the report into `dest` (what the pages show out of the box). The
-    fixtures hold one training run: an experiment of several training seeds is refused."""
+    fixtures hold one training run: an experiment of several training seeds exports its seed
+    tables (seeds.csv, paired.csv) into `dest`/comparisons/ and nothing else."""
 
     from tap_core import checkpoint
     from tap_core.data.episode import list_episodes, read_meta
 
-    exp.single_seed("--export-fixtures")
+    if exp.seeded:
+        missing = [f for f in SEED_TABLES if not (exp.root / f).is_file()]
+        if missing:
+            raise ConfigError(f"{exp.root} has no {', '.join(missing)} yet: run its test phase")
+        (dest / "comparisons").mkdir(parents=True, exist_ok=True)
+        for name in SEED_TABLES:
+            shutil.copy2(exp.root / name, dest / "comparisons" / name)
+        print(f"[experiment] {' and '.join(SEED_TABLES)} of {len(exp.train_seeds)} training "
+              f"seeds exported to {dest / 'comparisons'} (the Scaling page reads seeds.csv)")
+        return
     dest.mkdir(parents=True, exist_ok=True)
     for name, which in FIXTURE_CHECKPOINTS.items():
         weights, sidecar = checkpoint.paths(exp.root / "runs" / name / which)

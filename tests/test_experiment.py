@@ -425,11 +425,14 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     assert more["stage1"].minutes == pytest.approx(4 * 0.3 / 60)
     assert more["policies"].state == "4/6 runs done" and more["select"].state == "2/3 seeds done"
     assert more["test"].state == "2/3 seeds done" and more["play"].minutes == 0
-    # the comparisons and the fixtures read one training run
+    # the fixtures hold one training run: a seeded run exports its seed tables alone
     assert main(["experiment", "--scale", "smoke", "--out", str(out), "--train-seeds", "0",
-                 "1", "--export-fixtures", str(tmp_path / "fx")]) == 2
-    assert "--export-fixtures reads the single training run" in capsys.readouterr().err
-    assert not (tmp_path / "fx").exists()
+                 "1", "--export-fixtures", str(tmp_path / "fx"), "--export-only"]) == 0
+    assert sorted(p.relative_to(tmp_path / "fx").as_posix()
+                  for p in (tmp_path / "fx").rglob("*") if p.is_file()) == [
+        "comparisons/paired.csv", "comparisons/seeds.csv"]
+    assert (tmp_path / "fx" / "comparisons" / "seeds.csv").read_bytes() == (
+        out / "seeds.csv").read_bytes()
     with pytest.raises(ConfigError, match="--compare azimuth"):
         experiment.azimuth_curve(exp)
 

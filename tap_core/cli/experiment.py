@@ -41,8 +41,6 @@ def run(argv: Sequence[str], prog: str) -> int:
     args = parse(ExperimentArgs, argv, prog)
     if args.compare:
         args.experiment.single_seed(f"--compare {args.compare}")
-    if args.export_fixtures:
-        args.experiment.single_seed("--export-fixtures")
     if args.plan:
         rates = experiment.measure_rates(args.experiment)
         print(experiment.format_plan(experiment.plan(args.experiment, rates), rates))
