@@ -186,8 +186,8 @@ comparison_section(
 comparison_section(
     "Training seeds: TAP and Standard BC, each trained several times", sd.FILE,
     "comparison over training seeds",
-    "tap experiment --scale default --out runs/NAME --train-seeds 0 1 2, then copy "
-    "runs/NAME/seeds.csv", sd.read_seeds,
+    "tap experiment --scale default --out runs/NAME --train-seeds 0 1 2 --export-fixtures "
+    "DIR", sd.read_seeds,
     "Each arm trained once per training seed, each seed's checkpoint chosen on val seeds, all "
     "tested on the same test seeds. Dots: one per seed; bars: the across-seed mean with a 95% "
     "interval that resamples seeds, then trials within each seed.",
