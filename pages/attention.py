@@ -382,10 +382,10 @@ def swap_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
     if not st.toggle("Compare with another instruction", key="swap_on",
                      help="computes each instructed model's map again under the other text"):
         return
-    from tap_core.sim import TASKS
+    from tap_core.sim import other_instructions
 
-    others = [t for t in dict.fromkeys(c.instructions[0] for c in TASKS.values()) if t != text]
-    other = st.selectbox("The other instruction", [*others, CUSTOM], key="swap_text",
+    other = st.selectbox("The other instruction", [*other_instructions(text), CUSTOM],
+                         key="swap_text",
                          help="another task's instruction on the same frame")
     if other == CUSTOM:
         other = st.text_input("Other instruction text", key="swap_custom").strip()

@@ -33,7 +33,7 @@ from tap_core.evaluation.tables import (
 )
 from tap_core.plotting import colour_bar, figure_bytes, overlay
 from tap_core.policies.spec import SPEC_HELP, PolicyRef
-from tap_core.sim import SCENARIOS, TASKS, Perturbation
+from tap_core.sim import SCENARIOS, TASKS, Perturbation, other_instructions
 from tap_core.sim.objects import DISTRACTOR_OBJECTS
 from tap_core.sim.perturb import DIMENSION, DIMENSIONS, TABLECLOTHS
 from tap_core.store import LabelStore
@@ -228,8 +228,7 @@ def swap_control(task: str, models: dict[str, str]) -> str | None:
     if not st.toggle("Instruction swap: Policy A under a second instruction, in place of "
                      "Policy B", key="pt_swap", disabled=not models):
         return None
-    others = [t for t in dict.fromkeys(c.instructions[0] for c in TASKS.values())
-              if t != TASKS[task].instructions[0]]
+    others = other_instructions(TASKS[task].instructions[0])
     other = st.selectbox("Second instruction", [*others, CUSTOM_TEXT], key="pt_swap_text",
                          help="another task's instruction, on the same scene and state")
     if other == CUSTOM_TEXT:

@@ -66,6 +66,13 @@ def register(cls: type[Task]) -> type[Task]:
     return cls
 
 
+def other_instructions(instruction: str) -> list[str]:
+    """Every registered task's paper phrasing but `instruction`: what an instruction swap
+    offers in its place."""
+    return [t for t in dict.fromkeys(c.instructions[0] for c in TASKS.values())
+            if t != instruction]
+
+
 
 class Task:
     """Base task: roles, layout, progress tracking; subclasses set the class variables."""

@@ -121,53 +121,51 @@ def test_bad_upload_shows_the_error(tmp_path, monkeypatch, change, message):
     assert len(at.subheader) == 1  # the paper's panel is still there, nothing else
 
 
+def check_comparison_section(tmp_path, monkeypatch, writers, absent: str, said: str,
+                             file: str, bad: str) -> AppTest:
+    """One comparison section: the note on an empty workspace; with `writers` run into
+    comparisons/, no error and `said` in the sentences; with `file` overwritten by `bad`, the
+    named error. Returns the page as it was with the good files."""
+    at = run_page(tmp_path / "empty", monkeypatch)
+    assert any(absent in i.value for i in at.info)
+    ws = tmp_path / "ws"
+    (ws / "comparisons").mkdir(parents=True)
+    for write in writers:
+        write(ws / "comparisons")
+    good = run_page(ws, monkeypatch)
+    assert not good.exception and not good.error
+    assert said in markdown(good)
+    (ws / "comparisons" / file).write_text(bad)
+    at = run_page(ws, monkeypatch)
+    assert any("missing column(s)" in e.value for e in at.error)
+    return good
+
+
 def test_data_efficiency_section(tmp_path, monkeypatch):
     from tests.scaling.test_data_efficiency import comparison
 
-    at = run_page(tmp_path / "empty", monkeypatch)
-    assert any("No data-efficiency comparison" in i.value for i in at.info)
-    ws = tmp_path / "ws"
-    (ws / "comparisons").mkdir(parents=True)
-    comparison(ws / "comparisons")
-    at = run_page(ws, monkeypatch)
-    assert not at.exception and not at.error
-    assert "push_pumpkin_left, standard: TAP above BC at 1 of 2 demo counts" in markdown(at)
-    (ws / "comparisons" / "data_efficiency.csv").write_text("demos,model\n1,x\n")
-    at = run_page(ws, monkeypatch)
-    assert any("missing column(s)" in e.value for e in at.error)
+    check_comparison_section(
+        tmp_path, monkeypatch, [comparison], "No data-efficiency comparison",
+        "push_pumpkin_left, standard: TAP above BC at 1 of 2 demo counts",
+        "data_efficiency.csv", "demos,model\n1,x\n")
 
 
 def test_stage1_scale_section(tmp_path, monkeypatch):
     from tests.scaling.test_stage1_scale import comparison
 
-    at = run_page(tmp_path / "empty", monkeypatch)
-    assert any("No Stage 1 scale comparison" in i.value for i in at.info)
-    ws = tmp_path / "ws"
-    (ws / "comparisons").mkdir(parents=True)
-    comparison(ws / "comparisons")
-    at = run_page(ws, monkeypatch)
-    assert not at.exception and not at.error
-    assert "Avg-Entire: 700 episodes: 9.4, 1200 episodes: 15.6, 1760 episodes: 21.9; rises" in (
-        markdown(at))
-    (ws / "comparisons" / "stage1_scale.csv").write_text("model,stage1_share\nx,0.5\n")
-    at = run_page(ws, monkeypatch)
-    assert any("missing column(s)" in e.value for e in at.error)
+    check_comparison_section(
+        tmp_path, monkeypatch, [comparison], "No Stage 1 scale comparison",
+        "Avg-Entire: 700 episodes: 9.4, 1200 episodes: 15.6, 1760 episodes: 21.9; rises",
+        "stage1_scale.csv", "model,stage1_share\nx,0.5\n")
 
 
 def test_training_seed_section(tmp_path, monkeypatch):
     from tests.scaling.test_data_efficiency import comparison as data_efficiency
     from tests.scaling.test_seeds import comparison
 
-    at = run_page(tmp_path / "empty", monkeypatch)
-    assert any("No comparison over training seeds" in i.value for i in at.info)
-    ws = tmp_path / "ws"
-    (ws / "comparisons").mkdir(parents=True)
-    comparison(ws / "comparisons")
-    data_efficiency(ws / "comparisons")
-    at = run_page(ws, monkeypatch)
-    assert not at.exception and not at.error
-    assert "do not overlap: Standard BC is ahead across seeds and trials" in markdown(at)
-    assert "1 seed" in " ".join(c.value for c in at.caption)  # the single-run sections say so
-    (ws / "comparisons" / "seeds.csv").write_text("metric,task\nx,y\n")
-    at = run_page(ws, monkeypatch)
-    assert any("missing column(s)" in e.value for e in at.error)
+    good = check_comparison_section(
+        tmp_path, monkeypatch, [comparison, data_efficiency],
+        "No comparison over training seeds",
+        "do not overlap: Standard BC is ahead across seeds and trials",
+        "seeds.csv", "metric,task\nx,y\n")
+    assert "1 seed" in " ".join(c.value for c in good.caption)  # single-run sections say so
