@@ -102,6 +102,12 @@ SCALES = {
     "default": Scale(play_hours=5.0, other_task_episodes=20, real_world_demos=200,
                      simpler_demos=60, stage1_steps=5000, stage2_steps=12000,
                      real_world_trials=20, simpler_trials=24, val_trials=12),
+    # the scarce-demo regime the paper's claim is about: 25 demos per real-world task and the
+    # data-efficiency comparison's step rule (the default's steps x 25 / 200); everything else
+    # the default's, so its play and other-task data are the default's (same seed)
+    "scarce": Scale(play_hours=5.0, other_task_episodes=20, real_world_demos=25,
+                    simpler_demos=60, stage1_steps=5000, stage2_steps=1500,
+                    real_world_trials=20, simpler_trials=24, val_trials=12, eval_every=250),
 }
 
 
@@ -119,6 +125,13 @@ class Experiment:
     """train every arm once per training seed (runs/seed<N>/, test rows as <model>@seed<N>),
     each selected on val, all on the same test seeds; the data stays --seed's. Unset: one
     training run with --seed (runs/<name>/)"""
+    phi_only: bool = False
+    """also train TAP from Stage 1's phi only (f_theta and head re-initialised), tested as
+    tap_phi_only: the ablation of what of Stage 1 carries over"""
+    shared_stage1: bool = False
+    """with --train-seeds: one Stage 1 (of --seed, in runs/stage1) that every seed's Stage 2
+    starts from, so the seeds vary Stage 2 and BC only (the seed spread then leaves out Stage
+    1's)"""
     timings: tyro.conf.Suppress[dict[str, float]] = field(default_factory=dict)
     """seconds per phase, filled in by run()"""
 
@@ -127,6 +140,9 @@ class Experiment:
             raise ConfigError(f"scale must be one of {sorted(SCALES)}, got {self.scale!r}")
         if self.p_object is not None and not 0.0 <= self.p_object <= 1.0:
             raise ConfigError(f"p_object must be in [0, 1], got {self.p_object}")
+        if self.shared_stage1 and self.train_seeds is None:
+            raise ConfigError("shared_stage1 shares one Stage 1 among --train-seeds: give "
+                              "--train-seeds")
         if self.train_seeds is not None:
             self.train_seeds = tuple(int(s) for s in self.train_seeds)
             if not self.train_seeds or len(set(self.train_seeds)) < len(self.train_seeds):
@@ -149,29 +165,46 @@ class Experiment:
         """Whether the arms are trained once per training seed (--train-seeds)."""
         return self.train_seeds is not None
 
+    @property
+    def policies(self) -> dict[str, str]:
+        """The trained policies' runs -> results-store names: POLICY_MODELS, and with
+        --phi-only the Stage-1-phi-only arm."""
+        return POLICY_MODELS | (PHI_ONLY if self.phi_only else {})
+
     def trains(self, train_seed: int | None = None) -> dict[str, TrainConfig]:
-        """The three training runs: Stage 1, Stage 2 from it, Standard BC from scratch; of
+        """The training runs: Stage 1, Stage 2 from it, Standard BC from scratch (with
+        --phi-only also Stage 2 from Stage 1's phi alone); of
         `train_seed` (in runs/seed<N>/, trained with that seed), or without one the single
         run (in runs/, trained with `seed`)."""
         data, runs = self.root / "data", self.root / "runs"
         seed = self.seed if train_seed is None else int(train_seed)
+        stage1_runs, stage1_seed = (runs, self.seed) if self.shared_stage1 else (None, seed)
         if train_seed is not None:
             runs = runs / f"seed{seed}"
+        stage1_runs = stage1_runs or runs
         policy = dict(data=[str(data / "expert")], steps=self.s.stage2_steps, seed=seed)
-        return {
-            "stage1": self.s.recipe(stage=Stage.INVERSE_DYNAMICS, out=str(runs / "stage1"),
+        stage1 = str(stage1_runs / "stage1" / "final.safetensors")
+        plans = {
+            "stage1": self.s.recipe(stage=Stage.INVERSE_DYNAMICS, out=str(stage1_runs / "stage1"),
                                     data=[str(data / "play"), str(data / "other_task")],
-                                    steps=self.s.stage1_steps, seed=seed),
+                                    steps=self.s.stage1_steps, seed=stage1_seed),
             "stage2": self.s.recipe(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "stage2"),
-                                    init_from=str(runs / "stage1" / "final.safetensors"),
-                                    **policy),
+                                    init_from=stage1, **policy),
             "bc": self.s.recipe(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "bc"), **policy),
         }
+        if self.phi_only:
+            plans["stage2_phi"] = self.s.recipe(
+                stage=Stage.BEHAVIOR_CLONING, out=str(runs / "stage2_phi"), init_from=stage1,
+                reinit=("f_theta", "head"), **policy)
+        return plans
 
     def seeded_trains(self) -> dict[str, TrainConfig]:
-        """Every training run of --train-seeds, named <run>@seed<N> (stage1@seed0, ...)."""
-        return {seeded_name(run, s): cfg for s in self.train_seeds or ()
-                for run, cfg in self.trains(s).items()}
+        """Every training run of --train-seeds, named <run>@seed<N> (stage1@seed0, ...); with
+        --shared-stage1 the one Stage 1 as stage1."""
+        plans = {seeded_name(run, s): cfg for s in self.train_seeds or ()
+                 for run, cfg in self.trains(s).items()
+                 if not (self.shared_stage1 and run == "stage1")}
+        return ({"stage1": self.trains()["stage1"]} if self.shared_stage1 else {}) | plans
 
     def single_seed(self, what: str) -> None:
         """Refuse `what` for an experiment of several training seeds (it reads one run)."""
@@ -218,7 +251,7 @@ def train_stage1(exp: Experiment) -> dict[str, str]:
     policies phase trains), a lone one in one process."""
     if exp.seeded:
         plans = exp.seeded_trains()
-        return _train_in_pairs(exp, {n: c for n, c in plans.items() if n.startswith("stage1@")})
+        return _train_in_pairs(exp, {n: c for n, c in plans.items() if _run(n) == "stage1"})
     return _train_all(exp, {"stage1": exp.trains()["stage1"]}, workers=1)
 
 
@@ -229,9 +262,14 @@ def train_policies(exp: Experiment) -> dict[str, str]:
     if exp.seeded:
         plans = exp.seeded_trains()
         return _train_in_pairs(exp, {n: c for n, c in plans.items()
-                                     if not n.startswith("stage1@")})
+                                     if _run(n) != "stage1"})
     plans = exp.trains()
-    return _train_all(exp, {n: plans[n] for n in ("stage2", "bc")}, workers=exp.workers)
+    return _train_in_pairs(exp, {n: plans[n] for n in exp.policies})
+
+
+def _run(name: str) -> str:
+    """The run of a seeded plan's name: stage2@seed1 -> stage2."""
+    return name.split("@")[0]
 
 
 def _train_in_pairs(exp: Experiment, plans: dict[str, TrainConfig]) -> dict[str, str]:
@@ -268,6 +306,7 @@ def _timed_train(cfg: TrainConfig) -> float:
 
 # ----------------------------------------------------------------------------- selection
 POLICY_MODELS = {"stage2": "tap_stage2", "bc": "standard_bc"}  # run -> results-store name
+PHI_ONLY = {"stage2_phi": "tap_phi_only"}  # --phi-only's arm
 
 
 def candidates(out: Path, steps: int, select_at: tuple[float, ...]) -> dict[int, Path]:
@@ -289,11 +328,11 @@ def select_checkpoints(exp: Experiment) -> dict[str, str]:
     training seeds each seed's by the same rule on the same val seeds (val rows in
     results-val-seed<N>.db, selection-seed<N>.csv), keyed <run>@seed<N>."""
     if not exp.seeded:
-        return select(exp, {run: Path(exp.trains()[run].out) for run in POLICY_MODELS},
+        return select(exp, {run: Path(exp.trains()[run].out) for run in exp.policies},
                       exp.s.stage2_steps)
     chosen = {}
     for seed in exp.train_seeds:
-        outs = {run: Path(exp.trains(seed)[run].out) for run in POLICY_MODELS}
+        outs = {run: Path(exp.trains(seed)[run].out) for run in exp.policies}
         picked = select(exp, outs, exp.s.stage2_steps, f"seed{seed}")
         chosen |= {seeded_name(run, seed): path for run, path in picked.items()}
     return chosen
@@ -342,9 +381,9 @@ def tested_models(exp: Experiment, paths: dict[str, str]) -> dict[str, str]:
     standard_bc (with several training seeds tap_stage2@seed<N>, ... for each seed), and the
     expert once."""
     if not exp.seeded:
-        return {POLICY_MODELS[run]: paths[run] for run in POLICY_MODELS} | {EXPERT: EXPERT}
-    return {seeded_name(POLICY_MODELS[run], seed): paths[seeded_name(run, seed)]
-            for seed in exp.train_seeds for run in POLICY_MODELS} | {EXPERT: EXPERT}
+        return {name: paths[run] for run, name in exp.policies.items()} | {EXPERT: EXPERT}
+    return {seeded_name(name, seed): paths[seeded_name(run, seed)]
+            for seed in exp.train_seeds for run, name in exp.policies.items()} | {EXPERT: EXPERT}
 
 
 def evaluate_models(exp: Experiment, paths: dict[str, str]):
@@ -612,8 +651,9 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
     other = s.other_task_episodes * len(OTHER_TASKS)
     demos = sum(s.real_world_demos if t in REAL_WORLD_TASKS else s.simpler_demos
                 for t in TARGET_TASKS)
-    n_val = 2 * len(s.select_at) * len(TARGET_TASKS) * s.val_trials
-    n_test = 3 * (len(REAL_WORLD_TASKS) * len(s.scenarios) * s.real_world_trials
+    arms = len(exp.policies)
+    n_val = arms * len(s.select_at) * len(TARGET_TASKS) * s.val_trials
+    per_model = (len(REAL_WORLD_TASKS) * len(s.scenarios) * s.real_world_trials
                   + len(SIMPLER_TASKS) * s.simpler_trials)
     journal = _journal(exp)
 
@@ -633,21 +673,23 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
                   f"{have['expert']}/{demos} episodes"),
     ]
     if exp.seeded:
-        return rows + _seeded_plan(exp, r, n_val, n_test // 3, journal)
+        return rows + _seeded_plan(exp, r, n_val, per_model, journal)
     runs = {n: (Path(c.out) / "final.safetensors").is_file() for n, c in exp.trains().items()}
+    trained = all(runs[run] for run in exp.policies)
     rows += [
         PhaseCost("stage1", f"{s.stage1_steps} steps, batch {exp.trains()['stage1'].batch_size}",
                   0.0 if runs["stage1"] else cost(s.stage1_steps, r["stage1_step_s"], 1),
                   "done" if runs["stage1"] else "to train"),
-        PhaseCost("policies", f"Stage 2 + BC, {s.stage2_steps} steps each, side by side",
-                  0.0 if runs["stage2"] and runs["bc"] else
-                  cost(2 * s.stage2_steps, r["train_step_s"]),
-                  "done" if runs["stage2"] and runs["bc"] else "to train"),
+        PhaseCost("policies", f"{' + '.join(exp.policies.values())}, {s.stage2_steps} steps "
+                  "each, side by side", 0.0 if trained else
+                  cost(arms * s.stage2_steps, r["train_step_s"]),
+                  "done" if trained else "to train"),
         PhaseCost("select", f"{n_val} val episodes ({len(s.select_at)} checkpoints per policy)",
                   0.0 if journal.get("select", {}).get("done") else cost(n_val, r["episode_s"]),
                   "done" if journal.get("select", {}).get("done") else "to run"),
-        PhaseCost("test", f"{n_test} test episodes (3 models)",
-                  0.0 if journal.get("test", {}).get("done") else cost(n_test, r["episode_s"]),
+        PhaseCost("test", f"{(arms + 1) * per_model} test episodes ({arms + 1} models)",
+                  0.0 if journal.get("test", {}).get("done") else
+                  cost((arms + 1) * per_model, r["episode_s"]),
                   "done" if journal.get("test", {}).get("done") else "to run"),
     ]
     return rows
@@ -661,27 +703,30 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
     n = len(seeds)
     final = {name: (Path(c.out) / "final.safetensors").is_file()
              for name, c in exp.seeded_trains().items()}
-    stage1_todo = sum(not final[seeded_name("stage1", t)] for t in seeds)
+    stage1_todo = sum(not done for name, done in final.items() if _run(name) == "stage1")
+    n_stage1 = sum(_run(name) == "stage1" for name in final)
     pairs = stage1_todo // 2 if par >= 2 else 0
     stage1_min = (pairs * r.get("stage1_pair_step_s", r["stage1_step_s"])
                   + (stage1_todo - 2 * pairs) * r["stage1_step_s"]) * s.stage1_steps / 60.0
-    runs_todo = sum(not final[seeded_name(run, t)] for t in seeds for run in POLICY_MODELS)
+    arms = len(exp.policies)
+    runs_todo = sum(not final[seeded_name(run, t)] for t in seeds for run in exp.policies)
     selected = [t for t in seeds if all((Path(exp.trains(t)[run].out) / "selected.json")
-                                        .is_file() for run in POLICY_MODELS)]
+                                        .is_file() for run in exp.policies)]
     tested = set(journal.get("test", {}).get("train_seeds", []))
-    test_models = 2 * sum(t not in tested for t in seeds) + (0 if tested & set(seeds) else 1)
+    test_models = arms * sum(t not in tested for t in seeds) + (0 if tested & set(seeds) else 1)
     batch = exp.trains(seeds[0])["stage1"].batch_size
     return [
-        PhaseCost("stage1", f"{n} seeds x {s.stage1_steps} steps, batch {batch}"
-                  + (", 2 side by side" if par >= 2 and n > 1 else ""), stage1_min,
-                  f"{n - stage1_todo}/{n} seeds done"),
-        PhaseCost("policies", f"{n} seeds x (Stage 2 + BC), {s.stage2_steps} steps each",
+        PhaseCost("stage1", (f"one Stage 1 for all {n} seeds" if exp.shared_stage1 else
+                             f"{n} seeds") + f" x {s.stage1_steps} steps, batch {batch}"
+                  + (", 2 side by side" if par >= 2 and n_stage1 > 1 else ""), stage1_min,
+                  f"{n_stage1 - stage1_todo}/{n_stage1} runs done"),
+        PhaseCost("policies", f"{n} seeds x {arms} policies, {s.stage2_steps} steps each",
                   runs_todo * s.stage2_steps * r["train_step_s"] / par / 60.0,
-                  f"{2 * n - runs_todo}/{2 * n} runs done"),
+                  f"{arms * n - runs_todo}/{arms * n} runs done"),
         PhaseCost("select", f"{n} seeds x {n_val} val episodes",
                   (n - len(selected)) * n_val * r["episode_s"] / par / 60.0,
                   f"{len(selected)}/{n} seeds done"),
-        PhaseCost("test", f"{per_model * (2 * n + 1)} test episodes ({2 * n + 1} models)",
+        PhaseCost("test", f"{per_model * (arms * n + 1)} test episodes ({arms * n + 1} models)",
                   test_models * per_model * r["episode_s"] / par / 60.0,
                   f"{len(tested & set(seeds))}/{n} seeds done"),
     ]
@@ -708,6 +753,8 @@ def run(exp: Experiment) -> dict:
                     "workers": exp.workers, "data": {}}
     if exp.seeded:
         report["train_seeds"] = list(exp.train_seeds)
+        report["shared_stage1"] = exp.shared_stage1
+    report["policies"] = exp.policies
     report["data"]["play"] = _phase(exp, "play", collect_play_phase)
     report["data"]["other_task"] = _phase(exp, "other_tasks", collect_other_tasks)
     report["data"]["expert"] = _phase(exp, "demos", collect_demos)

@@ -48,6 +48,9 @@ _JSON_OBJECT = tyro.constructors.PrimitiveConstructorSpec(
 )
 
 
+REINIT_MODULES = ("phi", "psi", "f_theta", "head")  # TapPolicy's modules, as `reinit` names them
+
+
 @dataclass
 class TrainConfig:
     """One training run (Stage 1, Stage 2 or Standard BC)."""
@@ -69,6 +72,9 @@ class TrainConfig:
     val_fraction: float = 0.1  # share of episodes held out for validation
     val_samples: int = 256  # validation transitions evaluated each time (fixed set)
     init_from: str | None = None  # checkpoint to start from (Stage 2 from Stage 1)
+    reinit: tuple[str, ...] = ()
+    """modules of init_from to start afresh, as a new model of this seed would (f_theta head:
+    Stage 1's phi only)"""
     resume: bool = False  # continue from the latest checkpoint in `out`
     freeze_encoder: bool = False  # Stage 1 option: keep phi fixed
     augment: bool = True  # random shift + colour jitter on frames (as the experiment trains)
@@ -100,6 +106,13 @@ class TrainConfig:
             raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.freeze_encoder and self.stage != Stage.INVERSE_DYNAMICS:
             raise ConfigError("freeze_encoder is a Stage 1 (inverse_dynamics) option")
+        self.reinit = tuple(self.reinit)
+        if self.reinit and not self.init_from:
+            raise ConfigError("reinit re-initialises modules of init_from: give init_from")
+        unknown = sorted(set(self.reinit) - set(REINIT_MODULES))
+        if unknown:
+            raise ConfigError(f"reinit: unknown module(s) {unknown}; the modules are "
+                              f"{', '.join(REINIT_MODULES)}")
         if self.until_r2 is not None:
             if self.stage != Stage.INVERSE_DYNAMICS:
                 raise ConfigError("until_r2 is a Stage 1 (inverse_dynamics) option")
@@ -190,6 +203,10 @@ def build_policy(cfg: TrainConfig, train_ds) -> TapPolicy:
     if cfg.init_from:
         policy = checkpoint.load(cfg.init_from)
         policy.train()
+        if cfg.reinit:
+            fresh = TapPolicy(policy.cfg)
+            for name in cfg.reinit:
+                getattr(policy, name).load_state_dict(getattr(fresh, name).state_dict())
     else:
         policy = TapPolicy(TapConfig(**cfg.model))
     if cfg.stage == Stage.BEHAVIOR_CLONING:
