@@ -33,7 +33,15 @@ from tap_core.evaluation.tables import (
 )
 from tap_core.plotting import colour_bar, figure_bytes, overlay
 from tap_core.policies.spec import SPEC_HELP, PolicyRef
-from tap_core.sim import SCENARIOS, TASKS, Perturbation, other_instructions
+from tap_core.sim import (
+    SCENARIOS,
+    SHARED_SCENE,
+    SHARED_SCENE_TASKS,
+    TASKS,
+    Perturbation,
+    other_instructions,
+    task_class,
+)
 from tap_core.sim.objects import DISTRACTOR_OBJECTS
 from tap_core.sim.perturb import DIMENSION, DIMENSIONS, TABLECLOTHS
 from tap_core.store import LabelStore
@@ -111,7 +119,7 @@ def controls(task: str) -> Perturbation | None:
         cols = st.columns(3)
         for col, axis in zip(cols, LIGHT_AXES, strict=True):
             col.number_input(f"light dir {axis}", -1.0, 1.0, step=0.1, key=f"pt_light_{axis}")
-    phrasings = TASKS[task].instructions
+    phrasings = task_class(task).instructions
     if ss.get("pt_instruction") not in (*range(len(phrasings)), CUSTOM_TEXT):
         ss["pt_instruction"] = 0
     choice = st.selectbox("Instruction", [*range(len(phrasings)), CUSTOM_TEXT],
@@ -228,7 +236,7 @@ def swap_control(task: str, models: dict[str, str]) -> str | None:
     if not st.toggle("Instruction swap: Policy A under a second instruction, in place of "
                      "Policy B", key="pt_swap", disabled=not models):
         return None
-    others = other_instructions(TASKS[task].instructions[0])
+    others = other_instructions(task_class(task).instructions[0])
     other = st.selectbox("Second instruction", [*others, CUSTOM_TEXT], key="pt_swap_text",
                          help="another task's instruction, on the same scene and state")
     if other == CUSTOM_TEXT:
@@ -427,8 +435,11 @@ st.caption("Move any perturbation by hand, roll out two policies from the identi
            "initial state, and sweep a dimension into a robustness curve.")
 root = workspace_dir()
 top = st.columns([2, 1, 2, 1])
-task = top[0].selectbox("Task", list(TASKS), index=list(TASKS).index("put_carrot_on_plate")
-                        if "put_carrot_on_plate" in TASKS else 0, key="pt_task")
+TASK_NAMES = [*TASKS, *SHARED_SCENE]  # the shared-table tasks: the grounding scenario
+task = top[0].selectbox("Task", TASK_NAMES, index=TASK_NAMES.index("put_carrot_on_plate"),
+                        key="pt_task", help="shared_<task>: every object of "
+                        f"{' and '.join(SHARED_SCENE_TASKS)} on one table, so only the "
+                        "instruction names the target (the grounding scenario)")
 seed = int(top[1].number_input("Seed", 0, 100_000, 1000, key="pt_seed"))
 preset = top[2].selectbox("Preset", list(SCENARIOS), key="pt_preset", on_change=load_preset,
                           format_func=lambda n: f"{n}: {SCENARIOS[n].description}")

@@ -59,7 +59,7 @@ from tap_core.evaluation.tables import (
 )
 from tap_core.model import Stage
 from tap_core.parallel import process_pool
-from tap_core.sim import OTHER_TASKS
+from tap_core.sim import OTHER_TASKS, SHARED_SCENE
 from tap_core.train import TrainConfig, train
 
 TARGET_TASKS = tuple(dict.fromkeys(REAL_WORLD_TASKS + SIMPLER_TASKS))
@@ -132,6 +132,10 @@ class Experiment:
     """with --train-seeds: one Stage 1 (of --seed, in runs/stage1) that every seed's Stage 2
     starts from, so the seeds vary Stage 2 and BC only (the seed spread then leaves out Stage
     1's)"""
+    grounding: bool = False
+    """also collect demos on the shared table (every object of SHARED_SCENE_TASKS on one
+    table, so only the instruction tells the task; the SIMPLER demo count each) and test every
+    policy there too: the report's grounding table"""
     timings: tyro.conf.Suppress[dict[str, float]] = field(default_factory=dict)
     """seconds per phase, filled in by run()"""
 
@@ -164,6 +168,11 @@ class Experiment:
     def seeded(self) -> bool:
         """Whether the arms are trained once per training seed (--train-seeds)."""
         return self.train_seeds is not None
+
+    @property
+    def demo_tasks(self) -> tuple[str, ...]:
+        """The tasks of the expert demos: TARGET_TASKS, and with --grounding SHARED_SCENE's."""
+        return TARGET_TASKS + (tuple(SHARED_SCENE) if self.grounding else ())
 
     @property
     def policies(self) -> dict[str, str]:
@@ -236,13 +245,14 @@ def collect_other_tasks(exp: Experiment) -> dict:
 
 
 def collect_demos(exp: Experiment) -> dict:
-    """Expert demos of the target tasks in the standard scene (Stage 2 / BC data)."""
+    """Expert demos of the target tasks in the standard scene (Stage 2 / BC data), and with
+    --grounding of the shared table's tasks."""
     from tap_core.data.collect import collect_expert
 
     return {task: collect_expert(
         task, exp.s.real_world_demos if task in REAL_WORLD_TASKS else exp.s.simpler_demos,
         exp.root / "data" / "expert", exp.workers, seed=exp.seed + 1, noise=exp.s.expert_noise)
-        for task in TARGET_TASKS}
+        for task in exp.demo_tasks}
 
 
 # ----------------------------------------------------------------------------- training
@@ -396,7 +406,10 @@ def evaluate_models(exp: Experiment, paths: dict[str, str]):
     simpler = EvalConfig(models=models, tasks=list(SIMPLER_TASKS), scenarios=["standard"],
                          trials=exp.s.simpler_trials, workers=exp.workers, split="test",
                          store_url=_store(exp, "test"))
-    df = pd.concat([_evaluate_real_world(exp, models, "test"), evaluate(simpler)])
+    parts = [_evaluate_real_world(exp, models, "test"), evaluate(simpler)]
+    if exp.grounding:
+        parts.append(evaluate(replace(simpler, tasks=list(SHARED_SCENE))))
+    df = pd.concat(parts)
     return df.drop_duplicates(["uid", "model"]).reset_index(drop=True)
 
 
@@ -650,11 +663,11 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
             for k in ("play", "other_task", "expert")}
     other = s.other_task_episodes * len(OTHER_TASKS)
     demos = sum(s.real_world_demos if t in REAL_WORLD_TASKS else s.simpler_demos
-                for t in TARGET_TASKS)
+                for t in exp.demo_tasks)
     arms = len(exp.policies)
     n_val = arms * len(s.select_at) * len(TARGET_TASKS) * s.val_trials
     per_model = (len(REAL_WORLD_TASKS) * len(s.scenarios) * s.real_world_trials
-                  + len(SIMPLER_TASKS) * s.simpler_trials)
+                  + (len(SIMPLER_TASKS) + len(SHARED_SCENE) * exp.grounding) * s.simpler_trials)
     journal = _journal(exp)
 
     def cost(missing_units, per_unit_s, workers=par):
@@ -668,7 +681,7 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
         PhaseCost("other_tasks", f"{len(OTHER_TASKS)} tasks x {s.other_task_episodes} attempts",
                   cost(other - have["other_task"], r["episode_s"]),
                   f"{have['other_task']}/{other} episodes"),
-        PhaseCost("demos", f"{len(TARGET_TASKS)} target tasks, {demos} demos",
+        PhaseCost("demos", f"{len(exp.demo_tasks)} tasks, {demos} demos",
                   cost(demos - have["expert"], r["episode_s"]),
                   f"{have['expert']}/{demos} episodes"),
     ]
@@ -719,7 +732,8 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
         PhaseCost("stage1", (f"one Stage 1 for all {n} seeds" if exp.shared_stage1 else
                              f"{n} seeds") + f" x {s.stage1_steps} steps, batch {batch}"
                   + (", 2 side by side" if par >= 2 and n_stage1 > 1 else ""), stage1_min,
-                  f"{n_stage1 - stage1_todo}/{n_stage1} runs done"),
+                  ("to train" if stage1_todo else "done") if exp.shared_stage1 else
+                  f"{n - stage1_todo}/{n} seeds done"),
         PhaseCost("policies", f"{n} seeds x {arms} policies, {s.stage2_steps} steps each",
                   runs_todo * s.stage2_steps * r["train_step_s"] / par / 60.0,
                   f"{arms * n - runs_todo}/{arms * n} runs done"),

@@ -204,6 +204,7 @@ def build_policy(cfg: TrainConfig, train_ds) -> TapPolicy:
         policy = checkpoint.load(cfg.init_from)
         policy.train()
         if cfg.reinit:
+            torch.manual_seed(cfg.seed)  # as a fresh model of this seed (BC's) starts
             fresh = TapPolicy(policy.cfg)
             for name in cfg.reinit:
                 getattr(policy, name).load_state_dict(getattr(fresh, name).state_dict())

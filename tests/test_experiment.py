@@ -497,3 +497,57 @@ def replace_workers(exp: Experiment, workers: int) -> Experiment:
     from dataclasses import replace
 
     return replace(exp, workers=workers)
+
+
+def test_the_phi_only_arm_and_a_shared_stage1_change_only_what_they_name(tmp_path, monkeypatch):
+    """--phi-only adds TAP from Stage 1's phi alone (tested as tap_phi_only); --shared-stage1
+    trains one Stage 1 (of --seed) that every seed's Stage 2 starts from."""
+    from tap_core import experiment
+
+    exp = Experiment(scale="smoke", out=str(tmp_path), train_seeds=(1, 2), phi_only=True,
+                     shared_stage1=True, seed=7)
+    plans = exp.seeded_trains()
+    assert list(plans) == ["stage1"] + [f"{r}@seed{s}" for s in (1, 2)
+                                        for r in ("stage2", "bc", "stage2_phi")]
+    stage1 = str(tmp_path / "runs" / "stage1" / "final.safetensors")
+    assert plans["stage1"].seed == 7 and plans["stage1"].out == str(tmp_path / "runs" / "stage1")
+    for s in (1, 2):
+        phi = plans[f"stage2_phi@seed{s}"]
+        assert phi.init_from == plans[f"stage2@seed{s}"].init_from == stage1
+        assert phi.reinit == ("f_theta", "head") and phi.seed == s
+        assert plans[f"stage2@seed{s}"].reinit == () and plans[f"bc@seed{s}"].init_from is None
+    assert set(experiment.tested_models(exp, {n: n for n in plans})) == {
+        f"{m}@seed{s}" for s in (1, 2) for m in ("tap_stage2", "standard_bc", "tap_phi_only")
+    } | {EXPERT}
+    chunks = []
+    monkeypatch.setattr(experiment, "_train_all",
+                        lambda e, p, workers: chunks.append(list(p)))
+    experiment.train_stage1(exp)
+    assert chunks == [["stage1"]]
+    by = {r.phase: r for r in experiment.plan(exp, RATES)}
+    assert by["stage1"].state == "to train" and by["policies"].state == "0/6 runs done"
+    assert by["test"].work.endswith("(7 models)")
+    single = Experiment(scale="smoke", out=str(tmp_path / "one"))
+    assert "stage2_phi" not in single.trains() and single.trains()["stage1"].seed == 0
+    with pytest.raises(ConfigError, match="shared_stage1"):
+        Experiment(shared_stage1=True)
+
+
+def test_grounding_collects_shared_table_demos_and_tests_there_too(tmp_path, monkeypatch):
+    from tap_core import experiment
+    from tap_core.sim import SHARED_SCENE
+
+    exp = Experiment(scale="smoke", out=str(tmp_path), grounding=True)
+    assert exp.demo_tasks == experiment.TARGET_TASKS + tuple(SHARED_SCENE)
+    collected = []
+    monkeypatch.setattr("tap_core.data.collect.collect_expert",
+                        lambda task, n, *a, **k: collected.append((task, n)) or {})
+    experiment.collect_demos(exp)
+    assert [t for t, _ in collected] == list(exp.demo_tasks)
+    assert dict(collected)["shared_put_spoon_on_towel"] == exp.s.simpler_demos
+    plain = {r.phase: r for r in experiment.plan(Experiment(scale="smoke", out=str(tmp_path)),
+                                                 RATES)}
+    both = {r.phase: r for r in experiment.plan(exp, RATES)}
+    extra = len(SHARED_SCENE) * exp.s.simpler_trials * 3  # 3 models
+    assert both["test"].work == f"{int(plain['test'].work.split()[0]) + extra} test episodes " \
+                                "(3 models)"

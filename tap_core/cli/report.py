@@ -34,6 +34,8 @@ class ReportArgs:
 def run(argv: Sequence[str], prog: str) -> int:
     """Print the report."""
     from tap_core.evaluation import tables
+    from tap_core.evaluation.protocol import REAL_WORLD_TASKS, SIMPLER_TASKS
+    from tap_core.evaluation.grounding import grounding_markdown, store_grounding
     from tap_core.store import read_results
 
     args = parse(ReportArgs, argv, prog)
@@ -62,8 +64,14 @@ def run(argv: Sequence[str], prog: str) -> int:
             print(f"[report] results block of {path} rewritten")
         return 0
     print(tables.split_caption(df, split) + "\n")
-    print("### Real-world protocol\n\n" + tables.real_world_markdown(shown, args.paper))
-    print("\n### SIMPLER layout\n\n" + tables.simpler_markdown(shown, args.paper))
+    if shown["task"].isin(REAL_WORLD_TASKS).any():
+        print("### Real-world protocol\n\n" + tables.real_world_markdown(shown, args.paper))
+    if shown["task"].isin(SIMPLER_TASKS).any():
+        print("\n### SIMPLER layout\n\n" + tables.simpler_markdown(shown, args.paper))
+    grounding = store_grounding(args.store, shown)
+    if not grounding.empty:
+        print("\n### Grounding: the shared table, where only the instruction names the target"
+              "\n\n" + grounding_markdown(grounding))
     print("\n### Automatic failure suggestions (counts)\n\n```\n" + tables.failure_split(shown)
           + "\n```")
     return 0

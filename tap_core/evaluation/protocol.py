@@ -90,13 +90,14 @@ class EvalConfig:
         return len(self.models) * len(self.tasks) * len(self.scenarios) * self.trials
 
     def __post_init__(self) -> None:
-        from tap_core.sim import SCENARIOS, TASKS
+        from tap_core.sim import SCENARIOS, SHARED_SCENE, TASKS
 
         if not self.models:
             raise ConfigError("give at least one checkpoint (or 'expert') to evaluate")
-        unknown = [t for t in self.tasks if t not in TASKS]
+        unknown = [t for t in self.tasks if t not in TASKS and t not in SHARED_SCENE]
         if unknown or not self.tasks:
-            raise ConfigError(f"unknown tasks {unknown}; registered: {sorted(TASKS)}")
+            raise ConfigError(f"unknown tasks {unknown}; registered: {sorted(TASKS)}, on the "
+                              f"shared table (grounding): {sorted(SHARED_SCENE)}")
         bad = [s for s in self.scenarios if s not in SCENARIOS and s not in self.overrides]
         if bad or not self.scenarios:
             raise ConfigError(f"unknown scenarios {bad}; known: {sorted(SCENARIOS)}")

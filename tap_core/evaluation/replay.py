@@ -144,7 +144,7 @@ class ReplaySource:
     trace_path: Path | None = None  # where the trace was read from
 
 
-def _resolve(rel: str | None, roots: Sequence[Path]) -> Path | None:
+def stored_file(rel: str | None, roots: Sequence[Path]) -> Path | None:
     """The first of `roots` / rel that is a file and lies inside that root once resolved: a
     path from a store or a label file never leaves it."""
     if not rel:
@@ -183,7 +183,7 @@ def replay_source(episode: dict[str, Any], roots: Sequence[Path]) -> ReplaySourc
     if pert is None or episode.get("seed") is None or not episode.get("task"):
         raise NotReplayable(f"{name} stores no task / seed / perturbation (extras."
                             "perturbation); only evaluation episodes can be replayed")
-    trace_path = _resolve(episode.get("trace"), roots)
+    trace_path = stored_file(episode.get("trace"), roots)
     if trace_path is None:
         raise NotReplayable(f"{name}: its trace {episode.get('trace') or '(none)'} is missing "
                             f"from {', '.join(map(str, roots))}")

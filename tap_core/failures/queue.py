@@ -88,10 +88,15 @@ def _choice(category: str | None, subtype: str | None) -> int | None:
 def media_roots(store: LabelStore) -> list[Path]:
     """Folders relative media paths are resolved against: the database's folder, then the
     workspace."""
+    return url_roots(store.url)
+
+
+def url_roots(store_url: str) -> list[Path]:
+    """media_roots of the store at `store_url`."""
     from tap_core.workspace import workspace_dir
 
     roots = []
-    url = sa.make_url(store.url)
+    url = sa.make_url(store_url)
     if url.get_backend_name() == "sqlite" and url.database and url.database != ":memory:":
         roots.append(Path(url.database).resolve().parent)
     roots.append(workspace_dir())

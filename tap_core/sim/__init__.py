@@ -27,12 +27,20 @@ from tap_core.sim.perturb import (
     scenario_perturbation,
 )
 from tap_core.sim.robot import STATE_DIM, STATE_LAYOUT
-from tap_core.sim.tasks import TASKS, Task, other_instructions
+from tap_core.sim.tasks import (
+    SHARED_SCENE,
+    SHARED_SCENE_TASKS,
+    TASKS,
+    Task,
+    other_instructions,
+    task_class,
+)
 from tap_core.sim.visuals import Visuals, sample_visuals
 
 __all__ = [
     "other_instructions",
     "CATEGORIES", "STATE_DIM", "STATE_LAYOUT", "Env", "Observation", "StepInfo", "make_env",
     "Expert", "make_expert", "SCENARIOS", "Perturbation", "Scenario", "level_perturbation",
-    "scenario_perturbation", "TASKS", "Task", "OTHER_TASKS", "Visuals", "sample_visuals",
+    "scenario_perturbation", "TASKS", "SHARED_SCENE", "SHARED_SCENE_TASKS", "task_class", "Task",
+    "OTHER_TASKS", "Visuals", "sample_visuals",
 ]

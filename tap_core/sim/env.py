@@ -32,7 +32,7 @@ from tap_core.sim.controller import (
 from tap_core.sim.perturb import Perturbation, Scenario, resolve_perturbation
 from tap_core.sim.render import FrameRenderer
 from tap_core.sim.robot import HOME_EE_POS, MENAGERIE_HOME, STATE_DIM, TOP_DOWN
-from tap_core.sim.tasks import TASKS, Task
+from tap_core.sim.tasks import Task, task_class
 
 # Segmentation category ids (DESIGN.md): index = id.
 CATEGORIES = ("background", "table", "arm", "gripper", "target", "other", "distractor")
@@ -458,12 +458,12 @@ class Env:
 
 def make_env(task: str, perturbation: Perturbation | Scenario | str | None = None, seed: int = 0,
              *, image_size: int = IMAGE_SIZE, control_hz: float = CONTROL_HZ, render_seg: bool = True) -> Env:
-    """Build the environment of a registered task (see TASKS) under a perturbation.
+    """Build the environment of a registered task (TASKS, or SHARED_SCENE's shared-table
+    tasks) under a perturbation.
 
     `perturbation` may be a Perturbation, a Scenario / scenario name (its variant is picked
     from `seed`: variant(seed)), or None for the standard scenario."""
-    if task not in TASKS:
-        raise SimError(f"unknown task {task!r}; registered tasks: {sorted(TASKS)}")
+    cls = task_class(task)
     pert = resolve_perturbation(perturbation, seed)
     cfg = EnvConfig(image_size=image_size, control_hz=control_hz, render_seg=render_seg)
-    return Env(TASKS[task](np.random.default_rng([seed, 0])), pert, seed, cfg)
+    return Env(cls(np.random.default_rng([seed, 0])), pert, seed, cfg)

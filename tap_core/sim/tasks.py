@@ -395,3 +395,37 @@ class PushPumpkinRight(PushPumpkin):
     instructions = ("push the pumpkin to the right", "slide the pumpkin to the right",
                     "move the pumpkin rightwards out of the square")
     direction = -1.0
+
+
+# ----------------------------------------------------------------------------- shared scene
+SHARED_SCENE_TASKS = ("put_carrot_on_plate", "put_spoon_on_towel")
+"""Tasks that share one table in the grounding scenario: every object of each is on it, so the
+scene no longer tells which task is asked and only the instruction names the target. (A third
+pick-and-place pair makes six objects, which the table's free region fits for 3 layouts in 50.)"""
+
+SHARED_SCENE: dict[str, type[Task]] = {}
+"""shared_<task> -> the task on the shared table. Kept out of TASKS: play, the other-task data
+and the per-task checks draw from TASKS, and these tasks add no new skill."""
+
+
+def _on_shared_table(cls: type[Task]) -> type[Task]:
+    objects = dict.fromkeys(o for t in SHARED_SCENE_TASKS
+                            for o in (TASKS[t].source, TASKS[t].destination))
+    others = tuple(o for o in objects if o not in (cls.source, cls.destination))
+    return type(f"{cls.__name__}OnSharedTable", (cls,), {
+        "name": f"shared_{cls.name}", "others": others, "__module__": __name__,
+        "__doc__": f"{cls.name} on the shared table ({', '.join(objects)}): the grounding "
+                   "scenario."})
+
+
+SHARED_SCENE.update({c.name: c for c in map(_on_shared_table,
+                                            (TASKS[t] for t in SHARED_SCENE_TASKS))})
+
+
+def task_class(name: str) -> type[Task]:
+    """The Task class of a registered name (TASKS) or a shared-table one (SHARED_SCENE)."""
+    cls = TASKS.get(name) or SHARED_SCENE.get(name)
+    if cls is None:
+        raise SimError(f"unknown task {name!r}; registered tasks: {sorted(TASKS)}, and on "
+                       f"the shared table {sorted(SHARED_SCENE)}")
+    return cls

@@ -1,0 +1,97 @@
+"""The grounding score: where a trace's first move and lowest point went, on known paths."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tap_core.data.trace import Trace
+from tap_core.evaluation.grounding import (
+    FIRST_MOVE_M,
+    grounding_markdown,
+    grounding_of,
+    grounding_table,
+)
+from tap_core.sim import SHARED_SCENE, SHARED_SCENE_TASKS, TASKS, make_env
+
+OBJECTS = {"carrot": (0.30, 0.10), "spoon": (0.30, -0.10), "plate": (0.40, 0.0)}
+
+
+def _trace(path, roles=None) -> Trace:
+    """A trace whose end-effector follows `path` (T+1, 3) over still objects."""
+    path = np.asarray(path, dtype=np.float64)
+    n = len(path)
+    objects = {k: np.tile([x, y, 0.02], (n, 1)) for k, (x, y) in OBJECTS.items()}
+    roles = roles or {"carrot": "target", "spoon": "other", "plate": "other"}
+    return Trace(t=np.arange(n) * 0.2, ee_pos=path, gripper_opening=np.zeros(n),
+                 gripper_cmd=np.zeros(n - 1), object_pos=objects,
+                 finger_contacts={k: np.zeros((n, 2), bool) for k in objects}, roles=roles)
+
+
+def _towards(goal, start=(0.2, 0.0, 0.2), steps=10, low=0.03):
+    """From `start` straight over `goal`, descending to `low` at the end."""
+    s, g = np.asarray(start), np.array([*goal, low])
+    return [s + (g - s) * k / steps for k in range(steps + 1)]
+
+
+def test_a_path_to_the_named_object_scores_it_and_a_path_to_another_names_that_one():
+    to_carrot = grounding_of(_trace(_towards(OBJECTS["carrot"])))
+    assert to_carrot == {"named": "carrot", "first_move": "carrot", "lowest": "carrot"}
+    to_spoon = grounding_of(_trace(_towards(OBJECTS["spoon"])))
+    assert to_spoon == {"named": "carrot", "first_move": "spoon", "lowest": "spoon"}
+
+
+def test_first_move_and_lowest_point_are_read_separately():
+    """Heads for the spoon, then goes down at the carrot: the first move is the spoon's."""
+    path = _towards(OBJECTS["spoon"], steps=5, low=0.15)[:4] + _towards(
+        OBJECTS["carrot"], start=(0.26, -0.06, 0.16), steps=5)
+    g = grounding_of(_trace(path))
+    assert g["first_move"] == "spoon" and g["lowest"] == "carrot"
+
+
+def test_an_arm_that_never_moves_far_enough_has_no_first_move_and_distractors_are_no_candidates():
+    still = [(0.2, 0.0, 0.2), (0.2 + FIRST_MOVE_M / 2, 0.0, 0.19)]
+    assert grounding_of(_trace(still))["first_move"] is None
+    roles = {"carrot": "target", "spoon": "distractor", "plate": "other"}
+    g = grounding_of(_trace(_towards(OBJECTS["spoon"]), roles))
+    assert "spoon" not in (g["first_move"], g["lowest"])
+
+
+def test_the_table_counts_each_model_and_task_and_both_together():
+    rows = pd.DataFrame({
+        "model": ["a"] * 4, "task": ["t1", "t1", "t2", "t2"], "success": [1, 0, 0, 0],
+        "first_move_named": [True, True, False, True], "lowest_named": [True, False, False, False]})
+    table = grounding_table(rows).set_index("task")
+    assert table.loc["t1", "first_move_pct"] == 100.0 and table.loc["t1", "lowest_pct"] == 50.0
+    assert table.loc["all", "episodes"] == 4 and table.loc["all", "first_move_pct"] == 75.0
+    assert table.loc["all", "first_move_low"] < 75.0 < table.loc["all", "first_move_high"]
+    assert "| a | all | 4 | 75% [" in grounding_markdown(grounding_table(rows))
+
+
+@pytest.mark.parametrize("task", sorted(SHARED_SCENE))
+def test_the_shared_table_holds_every_objects_of_its_tasks_and_the_instruction_names_the_target(
+        task):
+    env = make_env(task, None, 30000, image_size=64, render_seg=False)
+    env.reset(seed=30000)
+    wanted = {o for t in SHARED_SCENE_TASKS for o in (TASKS[t].source, TASKS[t].destination)}
+    assert set(env.roles) == wanted
+    base = TASKS[task.removeprefix("shared_")]
+    assert env.roles[base.source] == "target" and env.instruction in base.instructions
+    assert task not in TASKS  # play and the other-task data never draw it
+
+
+def test_tap_report_shows_the_grounding_table_of_a_store_of_shared_table_episodes(tmp_path,
+                                                                                   capsys):
+    """A store of only shared-table episodes: no real-world or SIMPLER section, the grounding
+    table read from the stored traces (the expert goes down at what it is told)."""
+    from tap_core.cli import main
+
+    url = f"sqlite:///{tmp_path / 'results.db'}"
+    assert main(["evaluate", "--checkpoint", "expert", "--tasks", *sorted(SHARED_SCENE),
+                 "--trials", "1", "--split", "test", "--store", url, "--workers", "1"]) == 0
+    capsys.readouterr()
+    assert main(["report", "--store", url]) == 0
+    out = capsys.readouterr().out
+    assert "### Grounding" in out and "### Real-world protocol" not in out
+    assert "| expert | all | 2 | " in out and "| 100% [" in out
