@@ -176,19 +176,20 @@ def test_the_instruction_swap_runs_policy_a_from_one_state_under_two_instruction
         monkeypatch, tmp_path) -> None:
     root = workspace(tmp_path / "ws", checkpoints=True)
     at = run_page(monkeypatch, root)
-    at.selectbox(key="pt_task").set_value("put_carrot_on_plate").run()
+    # the grounding scenario's table: both objects are there, only the instruction differs
+    at.selectbox(key="pt_task").set_value("shared_put_carrot_on_plate").run()
     at.toggle(key="pt_swap").set_value(True).run()
     at.selectbox(key="pt_swap_text").set_value("custom text...").run()
     at.button(key="pt_run").click().run()
     assert any("needs the other instruction" in e for e in errors(at))  # nothing typed yet
-    at.text_input(key="pt_swap_custom").input("push the pumpkin to the left").run()
+    at.text_input(key="pt_swap_custom").input("put the spoon on the towel").run()
     at.button(key="pt_run").click().run()
     assert errors(at) == []
     _, runs = at.session_state["pt_runs"]
     assert [r.name for r in runs] == ["stage2 · put the carrot on the plate",
-                                      "stage2 · push the pumpkin to the left"]
+                                      "stage2 · put the spoon on the towel"]
     assert [r.instruction for r in runs] == ["put the carrot on the plate",
-                                             "push the pumpkin to the left"]
+                                             "put the spoon on the towel"]
     np.testing.assert_array_equal(runs[0].rollout.frames[0], runs[1].rollout.frames[0])
     store = LabelStore(f"sqlite:///{root / 'results.db'}")
     stored = {store.episode(r.episode_id)["model"] for r in runs}
