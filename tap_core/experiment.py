@@ -49,14 +49,17 @@ from tap_core.evaluation.protocol import (
 )
 from tap_core.evaluation.runner import evaluate
 from tap_core.evaluation.tables import (
+    BC,
+    TAP,
     format_tables,
-    paired_table,
+    paired_tables,
     real_world_table,
     robustness_curve,
     seed_summary,
     seeded_name,
     simpler_table,
 )
+from tap_core.evaluation.tables import PHI_ONLY as PHI_ONLY_MODEL
 from tap_core.model import Stage
 from tap_core.parallel import process_pool
 from tap_core.sim import OTHER_TASKS, SHARED_SCENE
@@ -317,8 +320,8 @@ def _timed_train(cfg: TrainConfig) -> float:
 
 
 # ----------------------------------------------------------------------------- selection
-POLICY_MODELS = {"stage2": "tap_stage2", "bc": "standard_bc"}  # run -> results-store name
-PHI_ONLY = {"stage2_phi": "tap_phi_only"}  # --phi-only's arm
+POLICY_MODELS = {"stage2": TAP, "bc": BC}  # run -> results-store name
+PHI_ONLY = {"stage2_phi": PHI_ONLY_MODEL}  # --phi-only's arm
 
 
 def candidates(out: Path, steps: int, select_at: tuple[float, ...]) -> dict[int, Path]:
@@ -786,7 +789,7 @@ def run(exp: Experiment) -> dict:
     report["simpler_table"] = simpler_table(df).round(2).to_dict(orient="records")
     report["real_world_table"] = real_world_table(df).round(2).to_dict(orient="records")
     if exp.seeded:
-        summary, paired = seed_summary(df), paired_table(df)
+        summary, paired = seed_summary(df), paired_tables(df)
         summary.to_csv(exp.root / "seeds.csv", index=False)
         paired.to_csv(exp.root / "paired.csv", index=False)
         report["seed_summary"] = summary.round(2).to_dict(orient="records")

@@ -34,8 +34,8 @@ class ReportArgs:
 def run(argv: Sequence[str], prog: str) -> int:
     """Print the report."""
     from tap_core.evaluation import tables
-    from tap_core.evaluation.protocol import REAL_WORLD_TASKS, SIMPLER_TASKS
     from tap_core.evaluation.grounding import grounding_markdown, store_grounding
+    from tap_core.evaluation.protocol import REAL_WORLD_TASKS, SIMPLER_TASKS
     from tap_core.store import read_results
 
     args = parse(ReportArgs, argv, prog)

@@ -169,9 +169,9 @@ def format_tables(df: pd.DataFrame, split: str | None = None) -> str:
         if not summary.empty:
             parts.append("Across training seeds (mean success %, 95% over seeds, then trials):\n"
                          + summary.drop(columns="trials").round(1).to_string(index=False))
-        paired = paired_table(df)
+        paired = paired_tables(df)
         if not paired.empty:
-            parts.append("TAP vs BC, McNemar on the same test episodes:\n"
+            parts.append("Arms paired, McNemar on the same test episodes:\n"
                          + paired.round(4).to_string(index=False))
     return "\n\n".join(parts)
 
@@ -179,7 +179,8 @@ def format_tables(df: pd.DataFrame, split: str | None = None) -> str:
 # ----------------------------------------------------------------------------- training seeds
 SEED_TAG = re.compile(r"^(?P<arm>.+)@seed(?P<seed>\d+)$")
 UNTAGGED = "-"  # the train_seed of a row whose model names no training seed (the expert, say)
-TAP, BC = "tap_stage2", "standard_bc"  # the arms McNemar compares
+TAP, BC, PHI_ONLY = "tap_stage2", "standard_bc", "tap_phi_only"  # the experiment's arms
+ARM_PAIRS = ((TAP, BC), (PHI_ONLY, BC), (PHI_ONLY, TAP))  # what McNemar compares, where present
 N_BOOT = 2000  # bootstrap replicates of the tables' across-seed intervals (numpy seed 0)
 
 
@@ -288,6 +289,14 @@ def paired_table(df: pd.DataFrame, split: str | None = None, a: str = TAP,
     return pd.DataFrame(rows, columns=list(PAIRED_COLUMNS))
 
 
+def paired_tables(df: pd.DataFrame, split: str | None = None) -> pd.DataFrame:
+    """paired_table of every pair of ARM_PAIRS whose arms are both in `df`, one after the
+    other."""
+    parts = [paired_table(df, split, a, b) for a, b in ARM_PAIRS]
+    parts = [p for p in parts if not p.empty]
+    return pd.concat(parts, ignore_index=True) if parts else paired_table(df.iloc[:0], split)
+
+
 def _seed_label(seed: Any) -> str:
     return f"s{seed}" if seed != UNTAGGED else "run"
 
@@ -309,9 +318,12 @@ def _mean_cell(row: pd.Series, digits: int = 0) -> str:
 
 
 def paired_markdown(table: pd.DataFrame) -> str:
-    """The paired test as Markdown: a row per scope and training seed, then the pooled one."""
-    if table.empty:
-        return ""
+    """The paired tests as Markdown: per pair of arms, a row per scope and training seed, then
+    the pooled one."""
+    return "\n\n".join(_pair_markdown(g) for _, g in table.groupby(["a", "b"], sort=False))
+
+
+def _pair_markdown(table: pd.DataFrame) -> str:
     a, b = table["a"].iloc[0], table["b"].iloc[0]
     lines = [f"{a} vs {b}, paired on the same test episodes (McNemar; exact binomial on the "
              "discordant pairs when they are few, pooled: the seeds' discordant pairs summed):",
@@ -350,7 +362,7 @@ def real_world_seeds_markdown(df: pd.DataFrame, paper_dir: Path) -> str:
                            for k, v in json.loads(r.per_seed).items())
         lines.append(f"| {r.task} | {r.model} | {_seeds_cell(r.seeds)} | {_mean_cell(r, 1)} | "
                      f"{values} | {_paper_value(paper, r.task, 'average', r.model)} |")
-    paired = paired_table(df)
+    paired = paired_tables(df)
     paired = paired[paired["episodes"].isin(REAL_WORLD_TASKS)]
     if not paired.empty:
         lines += ["", paired_markdown(paired)]
@@ -384,7 +396,7 @@ def simpler_seeds_markdown(df: pd.DataFrame, paper_dir: Path) -> str:
     n = int(per_seed["trials_per_task"].min()) if "trials_per_task" in per_seed else 0
     text = "\n".join(lines) + (f"\n\nOurs: {n} trials per task and training seed (SIMPLER uses "
                                "24 layouts); a column is the mean over the arm's seeds.")
-    paired = paired_table(df)
+    paired = paired_tables(df)
     paired = paired[paired["episodes"] == "SIMPLER four"]
     if not paired.empty:
         text += "\n\n" + paired_markdown(paired)
@@ -414,12 +426,14 @@ def headline_seeds_markdown(df: pd.DataFrame) -> str:
     if not sim.empty:
         lines.append("- SIMPLER Avg-All: " + ", ".join(cell(r, 1) for _, r in sim.iterrows())
                      + ".")
-    pooled = paired_table(df)
+    pooled = paired_tables(df)
     pooled = pooled[pooled["train_seed"] == "pooled"]
-    if not pooled.empty:
-        lines.append(f"- {TAP} vs {BC}, McNemar pooled over the seeds: " + ", ".join(
+    for (a, b), g in pooled.groupby(["a", "b"], sort=False):
+        lines.append(f"- {a} vs {b}, McNemar pooled over the seeds: " + ", ".join(
             f"{r.episodes} p = {r.pvalue:.3g} ({r.a_only} vs {r.b_only} discordant)"
-            for r in pooled.itertuples()) + f". Intervals: {SEED_INTERVAL}.")
+            for r in g.itertuples()) + ".")
+    if not pooled.empty:
+        lines.append(f"- Intervals: {SEED_INTERVAL}.")
     return "\n".join(lines)
 
 

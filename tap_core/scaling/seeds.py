@@ -15,12 +15,12 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from tap_core.errors import AnalysisError
-from tap_core.evaluation.tables import SEED_COLUMNS, checked_csv
+from tap_core.evaluation.tables import ARM_PAIRS, BC, PHI_ONLY, SEED_COLUMNS, TAP, checked_csv
 from tap_core.plotting import percent_axes
 
 FILE = "seeds.csv"
 SHOWN = {"simpler_avg_all": "SIMPLER Avg-All", "real_world_average": "five-scenario average"}
-ARMS = {"tap_stage2": "TAP (Stage 2)", "standard_bc": "Standard BC"}
+ARMS = {TAP: "TAP (Stage 2)", BC: "Standard BC", PHI_ONLY: "TAP, Stage 1's φ only"}
 
 
 def read_seeds(source: Path | str | bytes, name: str = "training seeds") -> pd.DataFrame:
@@ -63,11 +63,12 @@ def seeds_figure(df: pd.DataFrame) -> Figure:
         raise AnalysisError("the seed table has no SIMPLER Avg-All or five-scenario average row "
                             "of TAP (tap_stage2) or Standard BC (standard_bc)")
     panels = list(dict.fromkeys(zip(rows["metric"], rows["task"], strict=True)))
+    arms = [a for a in ARMS if a in set(rows["model"])]
     fig = Figure(figsize=(3.2 * len(panels), 3.4), layout="constrained")
     for ax, (metric, task) in zip(fig.subplots(1, len(panels), squeeze=False)[0], panels,
                                   strict=True):
         part = rows[(rows["metric"] == metric) & (rows["task"] == task)]
-        for x, arm in enumerate(ARMS):
+        for x, arm in enumerate(arms):
             row = part[part["model"] == arm]
             if row.empty:
                 continue
@@ -78,7 +79,8 @@ def seeds_figure(df: pd.DataFrame) -> Figure:
             values = list(per_seed(r["per_seed"]).values())
             offsets = [0.12 * (i - (len(values) - 1) / 2) for i in range(len(values))]
             ax.scatter([x + o for o in offsets], values, color=f"C{x}", zorder=3, s=18)
-        ax.set_xticks(range(len(ARMS)), list(ARMS.values()), fontsize=8)
+        ax.set_xticks(range(len(arms)), [ARMS[a].replace(", ", ",\n") for a in arms],
+                      fontsize=8)
         title = SHOWN[metric] + ("" if task == "all" else f"\n{task}")
         percent_axes(ax, "", "success %", title)
     return fig
@@ -86,7 +88,8 @@ def seeds_figure(df: pd.DataFrame) -> Figure:
 
 def describe(df: pd.DataFrame) -> list[str]:
     """Sentences: per headline metric, each arm's mean [interval] over its seeds with the seeds'
-    range, whether the two intervals overlap, and which rows rest on one training run."""
+    range, whether each pair's intervals (ARM_PAIRS) overlap, and which rows rest on one
+    training run."""
     rows = _shown(df)
     lines = []
     for (metric, task), part in rows.groupby(["metric", "task"], sort=False):
@@ -103,14 +106,17 @@ def describe(df: pd.DataFrame) -> list[str]:
                              f"{spread}")
         where = SHOWN[metric] + ("" if task == "all" else f" ({task})")
         text = f"{where}: " + "; ".join(cells)
-        if len(arms) == len(ARMS):
-            a, b = (arms[k] for k in ARMS)
-            overlap = a["ci_low"] <= b["ci_high"] and b["ci_low"] <= a["ci_high"]
-            text += (". The intervals overlap: across seeds and trials the two arms are not "
-                     "told apart." if overlap else
-                     f". The intervals do not overlap: {ARMS[max(arms, key=lambda k: arms[k]['mean'])]}"
-                     " is ahead across seeds and trials.")
-        lines.append(text)
+        pairs = [(a, b) for a, b in ARM_PAIRS if a in arms and b in arms]
+        for a, b in pairs:
+            named = "" if len(pairs) == 1 else f" of {ARMS[a]} and {ARMS[b]}"
+            ra, rb = arms[a], arms[b]
+            ahead = ARMS[a if ra["mean"] > rb["mean"] else b]
+            text += (f". The intervals{named} overlap: across seeds and trials the two arms "
+                     "are not told apart" if ra["ci_low"] <= rb["ci_high"] and
+                     rb["ci_low"] <= ra["ci_high"] else
+                     f". The intervals{named} do not overlap: {ahead} is ahead across seeds "
+                     "and trials")
+        lines.append(text + ("." if pairs else ""))
     return lines or ["The seed table has no headline rows of TAP or Standard BC."]
 
 

@@ -55,3 +55,32 @@ def test_a_malformed_seed_table_is_refused_with_its_reason(tmp_path, change, mes
     path.write_text(change(path.read_text()))
     with pytest.raises(AnalysisError, match=message):
         sd.read_seeds(path)
+
+
+def test_a_third_arm_is_paired_with_both_others_and_shown_beside_them(tmp_path):
+    """--phi-only's arm: McNemar against BC and against TAP, its own dots and sentences."""
+    import pandas as pd
+
+    from tap_core.evaluation import tables
+    from tests.evaluation.test_stats import seeded_store_rows
+
+    rows = seeded_store_rows()
+    tap = rows[rows.model.str.startswith("tap_stage2@")]
+    phi = tap.assign(model=tap.model.str.replace("tap_stage2", "tap_phi_only"),
+                     success=True)  # solves every episode: ahead of both
+    df = pd.concat([rows, phi], ignore_index=True)
+    paired = tables.paired_tables(df)
+    assert list(dict.fromkeys(zip(paired.a, paired.b, strict=True))) == list(tables.ARM_PAIRS)
+    pooled = paired[(paired.a == "tap_phi_only") & (paired.b == "tap_stage2")
+                    & (paired.train_seed == "pooled") & (paired.episodes == "SIMPLER four")]
+    # 4 tasks x 10 trials x 2 seeds, of which TAP solves 2 and 4 of 10 per task
+    assert pooled.a_only.item() == 80 - 4 * (2 + 4) and pooled.b_only.item() == 0
+    assert tables.paired_markdown(paired).count("paired on the same test episodes") == 3
+    path = tmp_path / sd.FILE
+    tables.seed_summary(df).to_csv(path, index=False)
+    seeds = sd.read_seeds(path)
+    line = next(x for x in sd.describe(seeds) if x.startswith("SIMPLER Avg-All"))
+    assert "TAP, Stage 1's φ only 100.0%" in line
+    assert "The intervals of TAP, Stage 1's φ only and TAP (Stage 2) do not overlap: " \
+           "TAP, Stage 1's φ only is ahead" in line
+    assert len(sd.seeds_figure(seeds).axes[0].get_xticks()) == 3
