@@ -455,6 +455,11 @@ def probes_panel(root, chosen) -> None:
                  hide_index=True, width="stretch")
     st.download_button("probes.csv", table.to_csv(index=False), file_name="probes.csv",
                        mime="text/csv", key="dl_probes", on_click="ignore")
+    st.markdown("**Weight distance** ‖w − w_ref‖ / ‖w_ref‖ per module (0: unchanged), from "
+                "each model's initialisation (re-drawn from the seed its sidecar names) and "
+                "from every other model shown")
+    st.dataframe(probes.weight_table(natives).style.format(
+        {m: "{:.3f}" for m in probes.MODULES}), hide_index=True, width="stretch")
 
 
 def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfig) -> None:

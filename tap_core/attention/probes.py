@@ -113,6 +113,42 @@ def weight_distance(model: torch.nn.Module, reference: torch.nn.Module,
     return out
 
 
+def training_seed(policy: TapPolicy) -> int | None:
+    """The seed a checkpoint's sidecar says it was trained with (an untrusted file: None
+    unless it is a non-negative integer)."""
+    cfg = (getattr(policy, "provenance", None) or {}).get("train_config")
+    seed = cfg.get("seed") if isinstance(cfg, dict) else None
+    return seed if isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0 else None
+
+
+def initialisation(policy: TapPolicy, seed: int) -> TapPolicy:
+    """A fresh model of `policy`'s architecture drawn as training draws it with `seed`: the
+    weights Stage 1 and BC of that seed started from."""
+    torch.manual_seed(seed)
+    return TapPolicy(policy.cfg)
+
+
+def weight_table(models: dict[str, TapPolicy]) -> pd.DataFrame:
+    """Per-module weight distance (weight_distance) of each model from its initialisation
+    (when its sidecar gives the training seed) and from each other model: model, reference,
+    one column per module; a module whose structure differs is NaN."""
+    rows = []
+    for name, model in models.items():
+        refs = {other: m for other, m in models.items() if other != name}
+        seed = training_seed(model)
+        if seed is not None:
+            refs = {f"initialisation (seed {seed})": initialisation(model, seed)} | refs
+        for ref_name, ref in refs.items():
+            row = {"model": name, "reference": ref_name}
+            for module in MODULES:
+                try:
+                    row |= weight_distance(model, ref, (module,))
+                except AnalysisError:
+                    row[module] = float("nan")
+            rows.append(row)
+    return pd.DataFrame(rows, columns=["model", "reference", *MODULES])
+
+
 # ----------------------------------------------------------------------------- episodes
 @torch.no_grad()
 def features(policy: TapPolicy, episode: Episode) -> dict[str, np.ndarray]:

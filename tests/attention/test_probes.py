@@ -130,3 +130,23 @@ def test_tap_probe_writes_its_tables_and_figure(tmp_path, capsys):
     assert list(weights["model"]) == ["bc"]  # a model is not measured against itself
     assert (weights[list(probes.MODULES)] > 0).all(axis=None)
     assert main(["probe", "bc"]) == 2  # not NAME=PATH: one named error
+
+
+def test_the_weight_table_measures_from_the_redrawn_initialisation_and_between_models():
+    from tap_core.model import TapConfig, TapPolicy
+    from tests.conftest import SMALL_MODEL
+
+    torch.manual_seed(3)
+    fresh = TapPolicy(TapConfig(**SMALL_MODEL))  # as training of seed 3 starts
+    fresh.provenance = {"train_config": {"seed": 3}}
+    moved = TapPolicy(TapConfig(**SMALL_MODEL))
+    moved.load_state_dict(fresh.state_dict())
+    with torch.no_grad():
+        moved.head.net[0].weight.add_(1.0)  # only the head changes
+    moved.provenance = {"train_config": {"seed": "3"}}  # not an integer: no initialisation row
+    table = probes.weight_table({"fresh": fresh, "moved": moved}).set_index(["model", "reference"])
+    assert list(table.index) == [("fresh", "initialisation (seed 3)"), ("fresh", "moved"),
+                                 ("moved", "fresh")]
+    assert (table.loc[("fresh", "initialisation (seed 3)")] == 0).all()
+    between = table.loc[("moved", "fresh")]
+    assert between["head"] > 0 and (between[["phi", "psi", "f_theta"]] == 0).all()

@@ -294,3 +294,9 @@ def test_representation_probes_run_on_the_workspaces_episodes_and_offer_the_csv(
     cka = next(df.value for df in at.dataframe if "within_task_cka" in df.value.columns)
     assert len(cka) == 3  # every pair of the three models
     assert any(b.label == "probes.csv" for b in at.get("download_button"))
+    weights = next(df.value for df in at.dataframe if "reference" in df.value.columns)
+    pairs = weights.set_index(["model", "reference"])
+    assert len(pairs.xs("Stage 2 (instruction)", level="model")) >= 2  # the other two models
+    # Stage 2 starts from Stage 1: its phi moved from Stage 1's less than from BC's
+    s2 = pairs.loc["Stage 2 (instruction)"]
+    assert s2.loc["Stage 1 (no text)", "phi"] < s2.loc["Standard BC (instruction)", "phi"]
