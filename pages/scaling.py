@@ -140,7 +140,7 @@ for column, (key, title, df, main_row) in zip(st.columns(len(sweeps)), sweeps, s
 
 
 def comparison_section(title: str, file: str, what: str, command: str, read, caption: str,
-                       kind: str, sentences, table, table_label: str) -> None:
+                       kind: str, sentences, table, table_label: str, run_note=None) -> None:
     """One of the experiment's comparisons, read from the workspace's comparisons/ folder: its
     figure, the computed sentences and the numbers, or how to make it when it is missing."""
     st.divider()
@@ -156,6 +156,10 @@ def comparison_section(title: str, file: str, what: str, command: str, read, cap
     if shown.failed:
         return
     st.caption(caption)
+    note = path.with_name(sd.RUN_FILE) if run_note else None
+    if note is not None and note.is_file():
+        with shows_errors(show=st.warning):
+            st.caption(run_note(note))
     show_figure(kind.replace("_", "-"), df, kind, "success", None)
     st.markdown("**What the comparison says, computed**")
     st.markdown("\n".join(f"- {line}" for line in sentences(df)))
@@ -184,11 +188,11 @@ comparison_section(
     "stage1_scale", lambda df: s1.describe(df, s1.paper_rows(pd.read_csv(PAPER_MAIN))),
     lambda df: df, "The table, the paper's SIMPLER layout")
 comparison_section(
-    "Training seeds: TAP and Standard BC, each trained several times", sd.FILE,
+    "Training seeds: each arm trained several times", sd.FILE,
     "comparison over training seeds",
     "tap experiment --scale default --out runs/NAME --train-seeds 0 1 2 --export-fixtures "
     "DIR", sd.read_seeds,
     "Each arm trained once per training seed, each seed's checkpoint chosen on val seeds, all "
     "tested on the same test seeds. Dots: one per seed; bars: the across-seed mean with a 95% "
     "interval that resamples seeds, then trials within each seed.",
-    "seeds", sd.describe, sd.percent_table, "Every metric, arm and seed")
+    "seeds", sd.describe, sd.percent_table, "Every metric, arm and seed", sd.describe_run)

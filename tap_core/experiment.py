@@ -813,6 +813,16 @@ FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
 # run file -> fixtures file: the comparison tables the Scaling and Perturbation pages read
 # (sweep/ is where the README's `tap sweep` command writes its grid)
 SEED_TABLES = ("seeds.csv", "paired.csv")  # what an experiment of several training seeds exports
+SEED_RUN = "seeds.json"  # beside them: what run they come from (seed_run)
+
+
+def seed_run(exp: Experiment) -> dict:
+    """What the exported seed tables were measured on: the scale's demos and steps, the
+    training seeds, the arms and whether one Stage 1 was shared."""
+    return {"scale": exp.scale, "real_world_demos": exp.s.real_world_demos,
+            "simpler_demos": exp.s.simpler_demos, "stage1_steps": exp.s.stage1_steps,
+            "stage2_steps": exp.s.stage2_steps, "train_seeds": list(exp.train_seeds),
+            "shared_stage1": exp.shared_stage1, "arms": list(exp.policies.values())}
 EXPORTED_COMPARISONS = {"data_efficiency.csv": "comparisons/data_efficiency.csv",
                         "azimuth_curve.csv": "comparisons/azimuth_curve.csv",
                         "stage1_scale.csv": "comparisons/stage1_scale.csv",
@@ -860,6 +870,7 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
         (dest / "comparisons").mkdir(parents=True, exist_ok=True)
         for name in SEED_TABLES:
             shutil.copy2(exp.root / name, dest / "comparisons" / name)
+        (dest / "comparisons" / SEED_RUN).write_text(json.dumps(seed_run(exp), indent=1))
         print(f"[experiment] {' and '.join(SEED_TABLES)} of {len(exp.train_seeds)} training "
               f"seeds exported to {dest / 'comparisons'} (the Scaling page reads seeds.csv)")
         return

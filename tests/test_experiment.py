@@ -430,9 +430,12 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
                  "1", "--export-fixtures", str(tmp_path / "fx"), "--export-only"]) == 0
     assert sorted(p.relative_to(tmp_path / "fx").as_posix()
                   for p in (tmp_path / "fx").rglob("*") if p.is_file()) == [
-        "comparisons/paired.csv", "comparisons/seeds.csv"]
+        "comparisons/paired.csv", "comparisons/seeds.csv", "comparisons/seeds.json"]
     assert (tmp_path / "fx" / "comparisons" / "seeds.csv").read_bytes() == (
         out / "seeds.csv").read_bytes()
+    run = json.loads((tmp_path / "fx" / "comparisons" / "seeds.json").read_text())
+    assert run["train_seeds"] == [0, 1] and run["real_world_demos"] == exp.s.real_world_demos
+    assert run["arms"] == ["tap_stage2", "standard_bc"] and run["shared_stage1"] is False
     with pytest.raises(ConfigError, match="--compare azimuth"):
         experiment.azimuth_curve(exp)
 

@@ -50,6 +50,36 @@ def per_seed(text, name: str = "training seeds") -> dict[str, float]:
     return {str(k): float(v) for k, v in values.items()}
 
 
+RUN_FILE = "seeds.json"  # beside seeds.csv: the run it was measured on (experiment.seed_run)
+RUN_INTS = ("real_world_demos", "simpler_demos", "stage1_steps", "stage2_steps")
+
+
+def describe_run(path: Path, name: str = "seeds.json") -> str:
+    """One sentence on the run seeds.csv comes from, from its seeds.json (an untrusted file:
+    every field is checked, and only numbers, booleans and known names are repeated)."""
+    try:
+        run = json.loads(Path(path).read_text()[:10_000])
+    except (OSError, ValueError) as err:
+        raise AnalysisError(f"{name}: not readable as JSON ({err})") from err
+    ok = isinstance(run, dict) and all(
+        isinstance(run.get(k), int) and not isinstance(run.get(k), bool) and run[k] >= 0
+        for k in RUN_INTS) and isinstance(run.get("shared_stage1"), bool) and isinstance(
+        run.get("train_seeds"), list) and all(
+        isinstance(t, int) and not isinstance(t, bool) for t in run["train_seeds"])
+    if not ok:
+        raise AnalysisError(f"{name}: needs {', '.join(RUN_INTS)} (integers), train_seeds "
+                            "(a list of integers) and shared_stage1 (true / false)")
+    arms = [ARMS[a] for a in run.get("arms", []) if a in ARMS] if isinstance(
+        run.get("arms"), list) else []
+    stage1 = ("one Stage 1 shared by every seed" if run["shared_stage1"] else
+              "a Stage 1 per seed")
+    return (f"Measured on {run['real_world_demos']} demos per real-world task "
+            f"({run['simpler_demos']} per other SIMPLER task), {run['stage2_steps']:,} Stage 2 "
+            f"/ BC steps and {run['stage1_steps']:,} Stage 1 steps ({stage1}); training seeds "
+            f"{', '.join(map(str, run['train_seeds']))}"
+            + (f"; arms: {', '.join(arms)}" if arms else "") + ".")
+
+
 def _shown(df: pd.DataFrame) -> pd.DataFrame:
     """The rows the figure and the sentences use: each arm's headline metrics."""
     return df[df["metric"].isin(list(SHOWN)) & df["model"].isin(list(ARMS))]

@@ -169,3 +169,25 @@ def test_training_seed_section(tmp_path, monkeypatch):
         "do not overlap: Standard BC is ahead across seeds and trials",
         "seeds.csv", "metric,task\nx,y\n")
     assert "1 seed" in " ".join(c.value for c in good.caption)  # single-run sections say so
+
+
+def test_the_training_seed_section_says_what_run_its_table_comes_from(tmp_path, monkeypatch):
+    import json
+
+    from tests.scaling.test_seeds import comparison
+
+    ws = tmp_path / "ws"
+    (ws / "comparisons").mkdir(parents=True)
+    comparison(ws / "comparisons")
+    run = {"scale": "scarce", "real_world_demos": 25, "simpler_demos": 60, "stage1_steps": 5000,
+           "stage2_steps": 1500, "train_seeds": [0, 1, 2], "shared_stage1": True,
+           "arms": ["tap_stage2", "standard_bc", "tap_phi_only", "<b>x</b>"]}
+    (ws / "comparisons" / "seeds.json").write_text(json.dumps(run))
+    at = run_page(ws, monkeypatch)
+    captions = " ".join(c.value for c in at.caption)
+    assert "Measured on 25 demos per real-world task" in captions
+    assert "1,500 Stage 2 / BC steps" in captions and "one Stage 1 shared" in captions
+    assert "TAP, Stage 1's φ only" in captions and "<b>" not in captions  # unknown arm dropped
+    (ws / "comparisons" / "seeds.json").write_text(json.dumps(run | {"stage2_steps": "many"}))
+    at = run_page(ws, monkeypatch)
+    assert not at.exception and any("seeds.json: needs" in w.value for w in at.warning)
