@@ -2,8 +2,8 @@
 
 The options are Experiment's fields (tap_core/experiment.py) plus the fixture export.
 `--train-seeds 0 1 2` trains and tests every arm once per training seed; `--plan` prices all
-of them. The comparisons and the fixture export read one training run, so they are refused
-with several training seeds before anything runs."""
+of them. The comparisons read one training run, so they are refused with several training
+seeds before anything runs; the fixture export of such a run copies its seed tables alone."""
 
 from __future__ import annotations
 
