@@ -107,11 +107,12 @@ SCALES = {
                      real_world_trials=20, simpler_trials=24, val_trials=12),
     # the scarce-demo regime the paper's claim is about: 25 demos per real-world task and the
     # data-efficiency comparison's step rule (the default's steps x 25 / 200) and, as there,
-    # the final checkpoint (at 1,500 steps the comparison's candidates all fall on it); the
-    # rest is the default's, so its play and other-task data are the default's (same seed)
+    # the final checkpoint (at 1,500 steps the comparison's candidates all fall on it), and 12
+    # test trials per cell and training seed (36 per arm over 3 seeds); the rest is the
+    # default's, so its play and other-task data are the default's (same seed)
     "scarce": Scale(play_hours=5.0, other_task_episodes=20, real_world_demos=25,
                     simpler_demos=60, stage1_steps=5000, stage2_steps=1500,
-                    real_world_trials=20, simpler_trials=24, val_trials=12, eval_every=250,
+                    real_world_trials=12, simpler_trials=12, val_trials=12, eval_every=250,
                     select_at=(1.0,)),
 }
 
