@@ -193,10 +193,10 @@ class Experiment:
         run (in runs/, trained with `seed`)."""
         data, runs = self.root / "data", self.root / "runs"
         seed = self.seed if train_seed is None else int(train_seed)
-        stage1_runs, stage1_seed = (runs, self.seed) if self.shared_stage1 else (None, seed)
+        shared = runs  # where --shared-stage1's one Stage 1 lives
         if train_seed is not None:
             runs = runs / f"seed{seed}"
-        stage1_runs = stage1_runs or runs
+        stage1_runs, stage1_seed = (shared, self.seed) if self.shared_stage1 else (runs, seed)
         policy = dict(data=[str(data / "expert")], steps=self.s.stage2_steps, seed=seed)
         stage1 = str(stage1_runs / "stage1" / "final.safetensors")
         plans = {
