@@ -50,6 +50,9 @@ from tap_core.evaluation.protocol import (
 from tap_core.evaluation.runner import evaluate
 from tap_core.evaluation.tables import (
     BC,
+    PHI_ONLY,
+    SEED_RUN,
+    SEED_TABLES,
     TAP,
     format_tables,
     paired_tables,
@@ -59,7 +62,6 @@ from tap_core.evaluation.tables import (
     seeded_name,
     simpler_table,
 )
-from tap_core.evaluation.tables import PHI_ONLY as PHI_ONLY_MODEL
 from tap_core.model import Stage
 from tap_core.parallel import process_pool
 from tap_core.sim import OTHER_TASKS, SHARED_SCENE
@@ -184,7 +186,7 @@ class Experiment:
     def policies(self) -> dict[str, str]:
         """The trained policies' runs -> results-store names: POLICY_MODELS, and with
         --phi-only the Stage-1-phi-only arm."""
-        return POLICY_MODELS | (PHI_ONLY if self.phi_only else {})
+        return POLICY_MODELS | (PHI_ONLY_RUN if self.phi_only else {})
 
     def trains(self, train_seed: int | None = None) -> dict[str, TrainConfig]:
         """The training runs: Stage 1, Stage 2 from it, Standard BC from scratch (with
@@ -322,7 +324,7 @@ def _timed_train(cfg: TrainConfig) -> float:
 
 # ----------------------------------------------------------------------------- selection
 POLICY_MODELS = {"stage2": TAP, "bc": BC}  # run -> results-store name
-PHI_ONLY = {"stage2_phi": PHI_ONLY_MODEL}  # --phi-only's arm
+PHI_ONLY_RUN = {"stage2_phi": PHI_ONLY}  # --phi-only's arm
 
 
 def candidates(out: Path, steps: int, select_at: tuple[float, ...]) -> dict[int, Path]:
@@ -813,10 +815,6 @@ FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
 
 # run file -> fixtures file: the comparison tables the Scaling and Perturbation pages read
 # (sweep/ is where the README's `tap sweep` command writes its grid)
-SEED_TABLES = ("seeds.csv", "paired.csv")  # what an experiment of several training seeds exports
-SEED_RUN = "seeds.json"  # beside them: what run they come from (seed_run)
-
-
 def seed_run(exp: Experiment) -> dict:
     """What the exported seed tables were measured on: the scale's demos and steps, the
     training seeds, the arms and whether one Stage 1 was shared."""

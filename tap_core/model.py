@@ -363,6 +363,16 @@ class ActionHead(nn.Module):
 
 
 # ----------------------------------------------------------------------------- policy
+POLICY_MODULES = ("phi", "psi", "f_theta", "head")  # TapPolicy's modules, in build order
+
+
+def initial_policy(cfg: TapConfig, seed: int) -> TapPolicy:
+    """A fresh TapPolicy drawn as training with `seed` draws it (the weights Stage 1 and BC of
+    that seed start from)."""
+    torch.manual_seed(seed)
+    return TapPolicy(cfg)
+
+
 class TapPolicy(nn.Module):
     """The TAP policy: phi, psi, f_theta and the action head, plus action statistics.
 

@@ -35,7 +35,15 @@ from tap_core.data.datasets import (
     split_episodes,
 )
 from tap_core.errors import ConfigError, DataError
-from tap_core.model import Stage, TapConfig, TapPolicy, Vocabulary, action_bounds
+from tap_core.model import (
+    POLICY_MODULES,
+    Stage,
+    TapConfig,
+    TapPolicy,
+    Vocabulary,
+    action_bounds,
+    initial_policy,
+)
 from tap_core.seeding import rng, torch_step_seed
 
 STAGES = (Stage.INVERSE_DYNAMICS, Stage.BEHAVIOR_CLONING)  # what `tap train --stage` accepts
@@ -46,9 +54,6 @@ _JSON_OBJECT = tyro.constructors.PrimitiveConstructorSpec(
     is_instance=lambda value: isinstance(value, dict),
     str_from_instance=lambda value: [json.dumps(value)],
 )
-
-
-REINIT_MODULES = ("phi", "psi", "f_theta", "head")  # TapPolicy's modules, as `reinit` names them
 
 
 @dataclass
@@ -109,10 +114,10 @@ class TrainConfig:
         self.reinit = tuple(self.reinit)
         if self.reinit and not self.init_from:
             raise ConfigError("reinit re-initialises modules of init_from: give init_from")
-        unknown = sorted(set(self.reinit) - set(REINIT_MODULES))
+        unknown = sorted(set(self.reinit) - set(POLICY_MODULES))
         if unknown:
             raise ConfigError(f"reinit: unknown module(s) {unknown}; the modules are "
-                              f"{', '.join(REINIT_MODULES)}")
+                              f"{', '.join(POLICY_MODULES)}")
         if self.until_r2 is not None:
             if self.stage != Stage.INVERSE_DYNAMICS:
                 raise ConfigError("until_r2 is a Stage 1 (inverse_dynamics) option")
@@ -204,12 +209,11 @@ def build_policy(cfg: TrainConfig, train_ds) -> TapPolicy:
         policy = checkpoint.load(cfg.init_from)
         policy.train()
         if cfg.reinit:
-            torch.manual_seed(cfg.seed)  # as a fresh model of this seed (BC's) starts
-            fresh = TapPolicy(policy.cfg)
+            fresh = initial_policy(policy.cfg, cfg.seed)  # as this seed's BC starts
             for name in cfg.reinit:
                 getattr(policy, name).load_state_dict(getattr(fresh, name).state_dict())
     else:
-        policy = TapPolicy(TapConfig(**cfg.model))
+        policy = initial_policy(TapConfig(**cfg.model), cfg.seed)
     if cfg.stage == Stage.BEHAVIOR_CLONING:
         words = policy.vocab.words[2:] + [
             w for w in Vocabulary.build(train_ds.instructions(), 10**6).words[2:]

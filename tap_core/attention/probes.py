@@ -24,13 +24,13 @@ import torch
 
 from tap_core.data.episode import Episode
 from tap_core.errors import AnalysisError
-from tap_core.model import Stage, TapPolicy, frames_to_tensor
+from tap_core.model import POLICY_MODULES, Stage, TapPolicy, frames_to_tensor, initial_policy
 from tap_core.sim import CATEGORIES
 
 FEATURES = ("phi_pooled", "keypoints", "readout")
 TARGETS = ("ee_pos", "gripper_opening", "target_px", "gripper_to_target_px", "action")
 ALPHAS = (0.1, 1.0, 10.0, 100.0, 1000.0)  # ridge strengths, chosen inside each training fold
-MODULES = ("phi", "psi", "f_theta", "head")
+MODULES = POLICY_MODULES  # what the weight distances are per
 
 
 # ----------------------------------------------------------------------------- probes
@@ -121,13 +121,6 @@ def training_seed(policy: TapPolicy) -> int | None:
     return seed if isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0 else None
 
 
-def initialisation(policy: TapPolicy, seed: int) -> TapPolicy:
-    """A fresh model of `policy`'s architecture drawn as training draws it with `seed`: the
-    weights Stage 1 and BC of that seed started from."""
-    torch.manual_seed(seed)
-    return TapPolicy(policy.cfg)
-
-
 def weight_table(models: dict[str, TapPolicy]) -> pd.DataFrame:
     """Per-module weight distance (weight_distance) of each model from its initialisation
     (when its sidecar gives the training seed) and from each other model: model, reference,
@@ -137,7 +130,7 @@ def weight_table(models: dict[str, TapPolicy]) -> pd.DataFrame:
         refs = {other: m for other, m in models.items() if other != name}
         seed = training_seed(model)
         if seed is not None:
-            refs = {f"initialisation (seed {seed})": initialisation(model, seed)} | refs
+            refs = {f"initialisation (seed {seed})": initial_policy(model.cfg, seed)} | refs
         for ref_name, ref in refs.items():
             row = {"model": name, "reference": ref_name}
             for module in MODULES:

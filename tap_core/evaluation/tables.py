@@ -107,7 +107,7 @@ def rate_table(df: pd.DataFrame, by: list[str], column: str = "success",
         rows.append({**dict(zip(by, key if isinstance(key, tuple) else (key,), strict=True)),
                      "rate": 100 * k / n, "ci_low": low, "ci_high": high, "successes": k,
                      "trials": n})
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=[*by, "rate", "ci_low", "ci_high", "successes", "trials"])
 
 
 def simpler_table(df: pd.DataFrame, split: str | None = None) -> pd.DataFrame:
@@ -134,7 +134,7 @@ def simpler_table(df: pd.DataFrame, split: str | None = None) -> pd.DataFrame:
             row["avg_all"] = float(np.mean(parts + entires))
             row["trials_per_task"] = int(group.groupby("task").size().min())
         rows.append(row)
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows) if rows else pd.DataFrame(columns=["model"])
 
 
 def real_world_table(df: pd.DataFrame, split: str | None = None) -> pd.DataFrame:
@@ -181,6 +181,8 @@ SEED_TAG = re.compile(r"^(?P<arm>.+)@seed(?P<seed>\d+)$")
 UNTAGGED = "-"  # the train_seed of a row whose model names no training seed (the expert, say)
 TAP, BC, PHI_ONLY = "tap_stage2", "standard_bc", "tap_phi_only"  # the experiment's arms
 ARM_PAIRS = ((TAP, BC), (PHI_ONLY, BC), (PHI_ONLY, TAP))  # what McNemar compares, where present
+SEED_TABLES = ("seeds.csv", "paired.csv")  # seed_summary's and paired_tables' files
+SEED_RUN = "seeds.json"  # beside them when exported: the run they come from
 N_BOOT = 2000  # bootstrap replicates of the tables' across-seed intervals (numpy seed 0)
 
 
@@ -732,6 +734,8 @@ def suggestion_shares_markdown(df: pd.DataFrame) -> str:
     if has_train_seeds(df):
         df = with_train_seeds(df)
     fails = df[~df["success"].astype(bool) & (df["model"] != "expert")]
+    if fails.empty:
+        return "No policy failures: nothing for the suggestions to split."
     ref = fails.assign(category=fails["suggestion_category"].fillna("unclear"), all="all")
     table = pd.concat([shares(ref, by=("model",)),
                        shares(ref, by=("all",)).rename(columns={"all": "model"})])

@@ -15,10 +15,19 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from tap_core.errors import AnalysisError
-from tap_core.evaluation.tables import ARM_PAIRS, BC, PHI_ONLY, SEED_COLUMNS, TAP, checked_csv
+from tap_core.evaluation.tables import (
+    ARM_PAIRS,
+    BC,
+    PHI_ONLY,
+    SEED_COLUMNS,
+    SEED_RUN,
+    SEED_TABLES,
+    TAP,
+    checked_csv,
+)
 from tap_core.plotting import percent_axes
 
-FILE = "seeds.csv"
+FILE = SEED_TABLES[0]
 SHOWN = {"simpler_avg_all": "SIMPLER Avg-All", "real_world_average": "five-scenario average"}
 ARMS = {TAP: "TAP (Stage 2)", BC: "Standard BC", PHI_ONLY: "TAP, Stage 1's φ only"}
 
@@ -50,7 +59,7 @@ def per_seed(text, name: str = "training seeds") -> dict[str, float]:
     return {str(k): float(v) for k, v in values.items()}
 
 
-RUN_FILE = "seeds.json"  # beside seeds.csv: the run it was measured on (experiment.seed_run)
+RUN_FILE = SEED_RUN  # beside seeds.csv: the run it was measured on (experiment.seed_run)
 RUN_INTS = ("real_world_demos", "simpler_demos", "stage1_steps", "stage2_steps")
 
 

@@ -95,3 +95,4 @@ def test_tap_report_shows_the_grounding_table_of_a_store_of_shared_table_episode
     out = capsys.readouterr().out
     assert "### Grounding" in out and "### Real-world protocol" not in out
     assert "| expert | all | 2 | " in out and "| 100% [" in out
+    assert main(["report", "--store", url, "--markdown"]) == 0  # empty tables, no crash
