@@ -46,6 +46,8 @@ def figure(df: pd.DataFrame, kind: str, metric: str, reference: float | None, fm
         fig = s1.stage1_scale_figure(df, s1.paper_rows(pd.read_csv(PAPER_MAIN)))
     elif kind == "seeds":
         fig = sd.seeds_figure(df)
+    elif kind == "seed_curve":
+        fig = sd.demo_curve_figure(df)
     else:
         fig = convergence_figure(df, metric, reference=reference)
     return figure_bytes(fig, fmt)
@@ -140,12 +142,15 @@ for column, (key, title, df, main_row) in zip(st.columns(len(sweeps)), sweeps, s
 
 
 def comparison_section(title: str, file: str, what: str, command: str, read, caption: str,
-                       kind: str, sentences, table, table_label: str, run_note=None) -> None:
-    """One of the experiment's comparisons, read from the workspace's comparisons/ folder: its
-    figure, the computed sentences and the numbers, or how to make it when it is missing."""
-    st.divider()
-    st.header(title)
-    path = workspace_dir() / de.COMPARISONS_DIR / file
+                       kind: str, sentences, table, table_label: str, run_note=None,
+                       folder=None, header: bool = True) -> None:
+    """One of the experiment's comparisons, read from `folder` (default: the workspace's
+    comparisons/ folder): its figure, the computed sentences and the numbers, or how to make
+    it when it is missing."""
+    if header:
+        st.divider()
+        st.header(title)
+    path = (folder or workspace_dir() / de.COMPARISONS_DIR) / file
     if not path.is_file():
         st.info(f"No {what} in the workspace (`{de.COMPARISONS_DIR}/{file}`). Run `{command}`, "
                 f"or copy the run's `{file}` into the workspace's `{de.COMPARISONS_DIR}/` "
@@ -160,11 +165,44 @@ def comparison_section(title: str, file: str, what: str, command: str, read, cap
     if note is not None and note.is_file():
         with shows_errors(show=st.warning):
             st.caption(run_note(note))
-    show_figure(kind.replace("_", "-"), df, kind, "success", None)
+    show_figure(kind.replace("_", "-") + (f"-{path.parent.name}" if folder else ""), df, kind,
+                "success", None)
     st.markdown("**What the comparison says, computed**")
     st.markdown("\n".join(f"- {line}" for line in sentences(df)))
     with st.expander(table_label):
         st.dataframe(table(df), hide_index=True, width="stretch")
+
+
+def seed_section() -> None:
+    """The training-seed comparisons (`sd.find_runs`): with two runs or more, each arm's
+    across-seed five-scenario average against demos per task; then one run, picked, in full."""
+    st.divider()
+    st.header("Training seeds: each arm trained several times")
+    command = ("tap experiment --scale scarce --out runs/NAME --train-seeds 0 1 2 --phi-only "
+               "--export-fixtures DIR")
+    runs = sd.find_runs(workspace_dir() / de.COMPARISONS_DIR)
+    if not runs:
+        st.info(f"No comparison over training seeds in the workspace "
+                f"(`{de.COMPARISONS_DIR}/{sd.RUNS_DIR}/<run>/{sd.FILE}`). Run `{command}`.")
+        return
+    if len(runs) > 1:
+        st.subheader("Across demo counts")
+        with shows_errors(show=st.warning) as shown:
+            curve = sd.demo_curve(runs)
+        if not shown.failed:
+            st.caption("Each run's five-scenario average per real-world task, by its demos per "
+                       "task (steps in proportion, as in the data-efficiency comparison). Error "
+                       "bars: the across-seed mean's hierarchical 95% interval; dots: seeds.")
+            show_figure("seed-curve", curve, "seed_curve", "success", None)
+            st.markdown("\n".join(f"- {line}" for line in sd.describe_curve(curve)))
+    chosen = st.selectbox("Seed run", runs, format_func=sd.run_label, key="seed_run")
+    comparison_section(
+        "", sd.FILE, "comparison over training seeds", command, sd.read_seeds,
+        "Each arm trained once per training seed, each seed's checkpoint chosen on val seeds, "
+        "all tested on the same test seeds. Dots: one per seed; bars: the across-seed mean "
+        "with a 95% interval that resamples seeds, then trials within each seed.",
+        "seeds", sd.describe, sd.percent_table, "Every metric, arm and seed", sd.describe_run,
+        folder=chosen, header=False)
 
 
 comparison_section(
@@ -187,12 +225,4 @@ comparison_section(
     "one training run per point (1 seed).",
     "stage1_scale", lambda df: s1.describe(df, s1.paper_rows(pd.read_csv(PAPER_MAIN))),
     lambda df: df, "The table, the paper's SIMPLER layout")
-comparison_section(
-    "Training seeds: each arm trained several times", sd.FILE,
-    "comparison over training seeds",
-    "tap experiment --scale default --out runs/NAME --train-seeds 0 1 2 --export-fixtures "
-    "DIR", sd.read_seeds,
-    "Each arm trained once per training seed, each seed's checkpoint chosen on val seeds, all "
-    "tested on the same test seeds. Dots: one per seed; bars: the across-seed mean with a 95% "
-    "interval that resamples seeds, then trials within each seed.",
-    "seeds", sd.describe, sd.percent_table, "Every metric, arm and seed", sd.describe_run)
+seed_section()

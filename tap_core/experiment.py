@@ -52,6 +52,7 @@ from tap_core.evaluation.tables import (
     BC,
     PHI_ONLY,
     SEED_RUN,
+    SEED_RUNS_DIR,
     SEED_TABLES,
     TAP,
     format_tables,
@@ -116,6 +117,12 @@ SCALES = {
                     simpler_demos=60, stage1_steps=5000, stage2_steps=1500,
                     real_world_trials=12, simpler_trials=12, val_trials=12, eval_every=250,
                     select_at=(1.0,)),
+    # the same regime at 50 demos per real-world task: the data-efficiency comparison's steps
+    # (12,000 x 50 / 200) and its candidates (the default's select_at and eval_every: steps
+    # 1,000 and 3,000)
+    "scarce50": Scale(play_hours=5.0, other_task_episodes=20, real_world_demos=50,
+                      simpler_demos=60, stage1_steps=5000, stage2_steps=3000,
+                      real_world_trials=12, simpler_trials=12, val_trials=12),
 }
 
 
@@ -857,7 +864,8 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
     """Copy checkpoints, the results store with its videos and traces, a few episodes of
     each data source and the report into `dest` (what the pages show out of the box). The
     fixtures hold one training run: an experiment of several training seeds exports its seed
-    tables (seeds.csv, paired.csv) into `dest`/comparisons/ and nothing else."""
+    tables (seeds.csv, paired.csv, with seeds.json: the run) into
+    `dest`/comparisons/seeds/<run folder's name>/ and nothing else."""
 
     from tap_core import checkpoint
     from tap_core.data.episode import list_episodes, read_meta
@@ -866,12 +874,13 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
         missing = [f for f in SEED_TABLES if not (exp.root / f).is_file()]
         if missing:
             raise ConfigError(f"{exp.root} has no {', '.join(missing)} yet: run its test phase")
-        (dest / "comparisons").mkdir(parents=True, exist_ok=True)
+        folder = dest / "comparisons" / SEED_RUNS_DIR / exp.root.name
+        folder.mkdir(parents=True, exist_ok=True)
         for name in SEED_TABLES:
-            shutil.copy2(exp.root / name, dest / "comparisons" / name)
-        (dest / "comparisons" / SEED_RUN).write_text(json.dumps(seed_run(exp), indent=1))
+            shutil.copy2(exp.root / name, folder / name)
+        (folder / SEED_RUN).write_text(json.dumps(seed_run(exp), indent=1))
         print(f"[experiment] {' and '.join(SEED_TABLES)} of {len(exp.train_seeds)} training "
-              f"seeds exported to {dest / 'comparisons'} (the Scaling page reads seeds.csv)")
+              f"seeds exported to {folder} (the Scaling page lists every run there)")
         return
     dest.mkdir(parents=True, exist_ok=True)
     for name, which in FIXTURE_CHECKPOINTS.items():

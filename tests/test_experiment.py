@@ -361,12 +361,12 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     # the fixtures hold one training run: a seeded run exports its seed tables alone
     assert main(["experiment", "--scale", "smoke", "--out", str(out), "--train-seeds", "0",
                  "1", "--export-fixtures", str(tmp_path / "fx"), "--export-only"]) == 0
+    exported = tmp_path / "fx" / "comparisons" / "seeds" / out.name  # one folder per run
     assert sorted(p.relative_to(tmp_path / "fx").as_posix()
                   for p in (tmp_path / "fx").rglob("*") if p.is_file()) == [
-        "comparisons/paired.csv", "comparisons/seeds.csv", "comparisons/seeds.json"]
-    assert (tmp_path / "fx" / "comparisons" / "seeds.csv").read_bytes() == (
-        out / "seeds.csv").read_bytes()
-    run = json.loads((tmp_path / "fx" / "comparisons" / "seeds.json").read_text())
+        f"comparisons/seeds/{out.name}/{f}" for f in ("paired.csv", "seeds.csv", "seeds.json")]
+    assert (exported / "seeds.csv").read_bytes() == (out / "seeds.csv").read_bytes()
+    run = json.loads((exported / "seeds.json").read_text())
     assert run["train_seeds"] == [0, 1] and run["real_world_demos"] == exp.s.real_world_demos
     assert run["arms"] == ["tap_stage2", "standard_bc"] and run["shared_stage1"] is False
     with pytest.raises(ConfigError, match="--compare azimuth"):

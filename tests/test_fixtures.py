@@ -71,23 +71,25 @@ def test_fixtures_stay_small():
     assert report["scale"] == "default" and report["timings_s"]["total"] > 0
 
 
-def test_the_fixtures_carry_a_comparison_over_three_training_seeds_per_arm():
-    """comparisons/seeds.csv and paired.csv of a --train-seeds run, with the run it came from:
-    every trained arm over 3 or more seeds, each seed's value beside the mean, and every pair
-    of arms paired per seed and pooled."""
+def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
+    """comparisons/seeds/<run>/ of each --train-seeds run (seeds.csv, paired.csv, with the run
+    in seeds.json): every trained arm over 3 or more seeds, each seed's value beside the mean,
+    every pair of arms paired per seed and pooled; the run at 25 demos per task."""
     import pandas as pd
 
     from tap_core.evaluation.tables import ARM_PAIRS, EXPERT
     from tap_core.scaling import seeds as sd
 
-    folder = FIXTURES / "comparisons"
-    table = sd.read_seeds(folder / sd.FILE)
-    arms = table[table["model"] != EXPERT]
-    assert set(arms["model"]) == {a for pair in ARM_PAIRS for a in pair}
-    assert (arms["seeds"] >= 3).all()
-    assert all(len(sd.per_seed(v)) == s for v, s in zip(arms["per_seed"], arms["seeds"],
-                                                          strict=True))
-    paired = pd.read_csv(folder / "paired.csv", dtype={"train_seed": str})
-    assert set(zip(paired["a"], paired["b"], strict=True)) == set(ARM_PAIRS)
-    assert {"0", "1", "2", "pooled"} <= set(paired["train_seed"])
-    assert "training seeds 0, 1, 2" in sd.describe_run(folder / sd.RUN_FILE)
+    runs = sd.find_runs(FIXTURES / "comparisons")
+    assert [sd.read_run(r / sd.RUN_FILE)["real_world_demos"] for r in runs] == [25]
+    for folder in runs:
+        table = sd.read_seeds(folder / sd.FILE)
+        arms = table[table["model"] != EXPERT]
+        assert set(arms["model"]) == {a for pair in ARM_PAIRS for a in pair}
+        assert (arms["seeds"] >= 3).all()
+        assert all(len(sd.per_seed(v)) == s for v, s in zip(arms["per_seed"], arms["seeds"],
+                                                              strict=True))
+        paired = pd.read_csv(folder / "paired.csv", dtype={"train_seed": str})
+        assert set(zip(paired["a"], paired["b"], strict=True)) == set(ARM_PAIRS)
+        assert {"0", "1", "2", "pooled"} <= set(paired["train_seed"])
+        assert "training seeds 0, 1, 2" in sd.describe_run(folder / sd.RUN_FILE)

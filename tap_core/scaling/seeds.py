@@ -21,6 +21,7 @@ from tap_core.evaluation.tables import (
     PHI_ONLY,
     SEED_COLUMNS,
     SEED_RUN,
+    SEED_RUNS_DIR,
     SEED_TABLES,
     TAP,
     checked_csv,
@@ -61,11 +62,23 @@ def per_seed(text, name: str = "training seeds") -> dict[str, float]:
 
 RUN_FILE = SEED_RUN  # beside seeds.csv: the run it was measured on (experiment.seed_run)
 RUN_INTS = ("real_world_demos", "simpler_demos", "stage1_steps", "stage2_steps")
+RUNS_DIR = SEED_RUNS_DIR  # comparisons/seeds/<run>/: one folder per exported run
 
 
-def describe_run(path: Path, name: str = "seeds.json") -> str:
-    """One sentence on the run seeds.csv comes from, from its seeds.json (an untrusted file:
-    every field is checked, and only numbers, booleans and known names are repeated)."""
+def find_runs(comparisons: Path) -> list[Path]:
+    """The folders of a workspace's comparisons/ that hold a seeds.csv: comparisons/seeds/<run>/
+    of each exported run (by name; a folder that resolves outside comparisons/ is skipped), then
+    comparisons/ itself where an older export put seeds.csv there."""
+    base = Path(comparisons)
+    top = base.resolve()
+    runs = sorted(p for p in (base / RUNS_DIR).glob("*") if p.is_dir()
+                  and p.resolve().is_relative_to(top) and (p / FILE).is_file())
+    return runs + ([base] if (base / FILE).is_file() else [])
+
+
+def read_run(path: Path, name: str = RUN_FILE) -> dict:
+    """A seeds.json (an untrusted file), checked: RUN_INTS as non-negative integers,
+    train_seeds a list of integers, shared_stage1 a boolean; arms kept only where known."""
     try:
         run = json.loads(Path(path).read_text()[:10_000])
     except (OSError, ValueError) as err:
@@ -78,15 +91,110 @@ def describe_run(path: Path, name: str = "seeds.json") -> str:
     if not ok:
         raise AnalysisError(f"{name}: needs {', '.join(RUN_INTS)} (integers), train_seeds "
                             "(a list of integers) and shared_stage1 (true / false)")
-    arms = [ARMS[a] for a in run.get("arms", []) if a in ARMS] if isinstance(
+    arms = [a for a in run.get("arms", []) if a in ARMS] if isinstance(
         run.get("arms"), list) else []
+    return {**{k: run[k] for k in RUN_INTS}, "train_seeds": run["train_seeds"],
+            "shared_stage1": run["shared_stage1"], "arms": arms}
+
+
+def describe_run(path: Path, name: str = RUN_FILE) -> str:
+    """One sentence on the run seeds.csv comes from, from its seeds.json (`read_run`: only
+    numbers, booleans and known names are repeated)."""
+    run = read_run(path, name)
     stage1 = ("one Stage 1 shared by every seed" if run["shared_stage1"] else
               "a Stage 1 per seed")
     return (f"Measured on {run['real_world_demos']} demos per real-world task "
             f"({run['simpler_demos']} per other SIMPLER task), {run['stage2_steps']:,} Stage 2 "
             f"/ BC steps and {run['stage1_steps']:,} Stage 1 steps ({stage1}); training seeds "
             f"{', '.join(map(str, run['train_seeds']))}"
-            + (f"; arms: {', '.join(arms)}" if arms else "") + ".")
+            + (f"; arms: {', '.join(ARMS[a] for a in run['arms'])}" if run["arms"] else "")
+            + ".")
+
+
+def run_label(folder: Path) -> str:
+    """How a run folder is named on the page: its seeds.json's demo count, else its name."""
+    try:
+        return f"{read_run(folder / RUN_FILE)['real_world_demos']} demos ({folder.name})"
+    except AnalysisError:
+        return folder.name
+
+
+# ----------------------------------------------------------------------------- across runs
+CURVE_COLUMNS = ("demos", "stage2_steps", "task", "model", "seeds", "mean", "ci_low", "ci_high",
+                 "per_seed", "trials")
+
+
+def demo_curve(runs: list[Path]) -> pd.DataFrame:
+    """Every arm's five-scenario average per real-world task across seed runs that differ in
+    demos per task (each run's seeds.csv with its seeds.json's demos and steps; CURVE_COLUMNS,
+    sorted by task, model, demos). AnalysisError unless at least two runs with a valid
+    seeds.json remain, each at its own demo count."""
+    parts, seen = [], {}
+    for folder in runs:
+        run = read_run(folder / RUN_FILE, f"{folder.name}/{RUN_FILE}")
+        demos = run["real_world_demos"]
+        if demos in seen:
+            raise AnalysisError(f"two seed runs at {demos} demos ({seen[demos]}, "
+                                f"{folder.name}): keep one")
+        seen[demos] = folder.name
+        df = read_seeds(folder / FILE, f"{folder.name}/{FILE}")
+        df = df[(df["metric"] == "real_world_average") & df["model"].isin(list(ARMS))]
+        parts.append(df.assign(demos=demos, stage2_steps=run["stage2_steps"]))
+    if len(parts) < 2:
+        raise AnalysisError("a curve over demos needs at least two seed runs, each with its "
+                            "seeds.json")
+    return (pd.concat(parts)[list(CURVE_COLUMNS)]
+            .sort_values(["task", "model", "demos"]).reset_index(drop=True))
+
+
+def demo_curve_figure(curve: pd.DataFrame) -> Figure:
+    """One panel per real-world task: each arm's across-seed five-scenario average against
+    demos per task (log x axis, ticks at the runs' counts) with its hierarchical 95% interval
+    as error bars and every seed's value as a dot."""
+    tasks = list(dict.fromkeys(curve["task"]))
+    demos = sorted(set(curve["demos"]))
+    fig = Figure(figsize=(4.2 * len(tasks), 3.4), layout="constrained")
+    for ax, task in zip(fig.subplots(1, len(tasks), squeeze=False)[0], tasks, strict=True):
+        part = curve[curve["task"] == task]
+        for i, (arm, label) in enumerate(ARMS.items()):
+            rows = part[part["model"] == arm]
+            if rows.empty:
+                continue
+            shift = 1 + 0.04 * (i - 1)  # arms side by side on the log axis
+            x = rows["demos"].to_numpy() * shift
+            ax.errorbar(x, rows["mean"], yerr=[rows["mean"] - rows["ci_low"],
+                                               rows["ci_high"] - rows["mean"]],
+                        color=f"C{i}", marker="o", capsize=3, lw=1.2, label=label)
+            for xi, text in zip(x, rows["per_seed"], strict=True):
+                values = list(per_seed(text).values())
+                ax.scatter([xi] * len(values), values, color=f"C{i}", s=10, alpha=0.5,
+                           zorder=3)
+        ax.set_xscale("log")
+        ax.set_xticks(demos, [str(d) for d in demos])
+        ax.minorticks_off()
+        percent_axes(ax, "demos per real-world task", "success %",
+                     f"five-scenario average\n{task}")
+    fig.axes[0].legend(fontsize=7, loc="upper left")
+    return fig
+
+
+def describe_curve(curve: pd.DataFrame) -> list[str]:
+    """Sentences: per task and demo count, each arm's mean [interval] over its seeds, and
+    whether TAP's and BC's intervals part."""
+    lines = []
+    for (task, demos), part in curve.groupby(["task", "demos"], sort=False):
+        arms = {r["model"]: r for _, r in part.iterrows()}
+        cells = [f"{ARMS[a]} {arms[a]['mean']:.1f}% [{arms[a]['ci_low']:.1f}, "
+                 f"{arms[a]['ci_high']:.1f}]" for a in ARMS if a in arms]
+        text = f"{task}, {demos} demos ({int(part['seeds'].min())}+ seeds): " + "; ".join(cells)
+        if TAP in arms and BC in arms:
+            tap, bc = arms[TAP], arms[BC]
+            apart = tap["ci_low"] > bc["ci_high"] or bc["ci_low"] > tap["ci_high"]
+            ahead = ARMS[TAP if tap["mean"] > bc["mean"] else BC]
+            text += (f"; TAP's and BC's intervals do not overlap: {ahead} is ahead" if apart
+                     else "; TAP's and BC's intervals overlap")
+        lines.append(text + ".")
+    return lines
 
 
 def _shown(df: pd.DataFrame) -> pd.DataFrame:

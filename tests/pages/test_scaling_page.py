@@ -191,3 +191,24 @@ def test_the_training_seed_section_says_what_run_its_table_comes_from(tmp_path, 
     (ws / "comparisons" / "seeds.json").write_text(json.dumps(run | {"stage2_steps": "many"}))
     at = run_page(ws, monkeypatch)
     assert not at.exception and any("seeds.json: needs" in w.value for w in at.warning)
+
+
+def test_two_seed_runs_draw_the_curve_over_demos_and_either_run_can_be_picked(tmp_path,
+                                                                            monkeypatch):
+    from tests.scaling.test_seeds import seed_run_folder
+
+    ws = tmp_path / "ws"
+    seed_run_folder(ws / "comparisons", "scarce", 25)
+    seed_run_folder(ws / "comparisons", "scarce50", 50, 1.0)
+    at = run_page(ws, monkeypatch)
+    assert not at.exception and not at.error
+    text = markdown(at)
+    assert "push_pumpkin_left, 50 demos (2+ seeds)" in text and "TAP (Stage 2) is ahead" in text
+    picker = at.selectbox(key="seed_run")
+    assert [str(o) for o in picker.options] == ["25 demos (scarce)", "50 demos (scarce50)"]
+    assert "Measured on 25 demos" in " ".join(c.value for c in at.caption)
+    at = picker.select_index(1).run()
+    assert not at.exception and "Measured on 50 demos" in " ".join(c.value for c in at.caption)
+    (ws / "comparisons" / "seeds" / "scarce50" / "seeds.json").write_text('{"x": 1}')
+    at = run_page(ws, monkeypatch)
+    assert not at.exception and any("scarce50/seeds.json: needs" in w.value for w in at.warning)

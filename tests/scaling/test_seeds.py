@@ -84,3 +84,73 @@ def test_a_third_arm_is_paired_with_both_others_and_shown_beside_them(tmp_path):
     assert "The intervals of TAP, Stage 1's φ only and TAP (Stage 2) do not overlap: " \
            "TAP, Stage 1's φ only is ahead" in line
     assert len(sd.seeds_figure(seeds).axes[0].get_xticks()) == 3
+
+
+def seed_run_folder(comparisons: Path, name: str, demos: int, tap_gain: float = 0.0) -> Path:
+    """comparisons/seeds/<name>/ as `--export-fixtures` writes it: seeds.csv (TAP's rates
+    raised by `tap_gain`), paired.csv and seeds.json at `demos` per real-world task."""
+    import json
+
+    from tap_core.evaluation.tables import paired_tables, seed_summary
+    from tests.evaluation.test_stats import seeded_store_rows
+
+    folder = comparisons / sd.RUNS_DIR / name
+    folder.mkdir(parents=True)
+    rows = seeded_store_rows()
+    tap = rows.model.str.startswith("tap_stage2@")
+    gained = rows.loc[tap, "trial"] < 10 * tap_gain
+    rows.loc[tap, "success"] = rows.loc[tap, "success"] | gained
+    seed_summary(rows).to_csv(folder / sd.FILE, index=False)
+    paired_tables(rows).to_csv(folder / "paired.csv", index=False)
+    (folder / sd.RUN_FILE).write_text(json.dumps({
+        "scale": name, "real_world_demos": demos, "simpler_demos": 60, "stage1_steps": 5000,
+        "stage2_steps": 60 * demos, "train_seeds": [0, 1], "shared_stage1": True,
+        "arms": ["tap_stage2", "standard_bc"]}))
+    return folder
+
+
+def test_seed_runs_are_found_by_folder_and_an_older_export_beside_them(tmp_path):
+    comparisons = tmp_path / "comparisons"
+    a = seed_run_folder(comparisons, "b_run", 50)
+    b = seed_run_folder(comparisons, "a_run", 25)
+    (comparisons / sd.RUNS_DIR / "empty").mkdir()  # no seeds.csv: not a run
+    outside = seed_run_folder(tmp_path / "elsewhere", "x", 100)
+    (comparisons / sd.RUNS_DIR / "link").symlink_to(outside, target_is_directory=True)
+    assert sd.find_runs(comparisons) == [b, a]  # by name; the link out of comparisons/ skipped
+    comparison(comparisons)
+    assert sd.find_runs(comparisons) == [b, a, comparisons]
+    assert sd.run_label(b) == "25 demos (a_run)" and sd.run_label(comparisons) == "comparisons"
+
+
+def test_the_curve_over_demos_holds_every_arm_at_every_run_and_says_where_tap_is_ahead(tmp_path):
+    runs = [seed_run_folder(tmp_path, "few", 25), seed_run_folder(tmp_path, "more", 50, 1.0)]
+    curve = sd.demo_curve(runs)
+    assert list(curve.columns) == list(sd.CURVE_COLUMNS)
+    assert set(curve.demos) == {25, 50} and set(curve.model) == {"tap_stage2", "standard_bc"}
+    assert (curve.groupby(["task", "model"]).size() == 2).all()
+    assert set(curve.stage2_steps) == {1500, 3000}
+    tap = curve[(curve.model == "tap_stage2") & (curve.task == "push_pumpkin_left")]
+    # TAP's seeds 20 / 40 % at 25 demos (BC's 60 / 80 %); at 50 every trial succeeds
+    assert tap["mean"].tolist() == pytest.approx([30.0, 100.0])
+    lines = sd.describe_curve(curve)
+    assert len(lines) == 4  # two tasks x two demo counts
+    assert any(line.startswith("push_pumpkin_left, 25 demos") and "TAP (Stage 2) 30.0% [12.5, "
+               "50.0]; Standard BC 70.0% [50.0, 87.5]" in line and "intervals overlap" in line
+               for line in lines)  # the bounds touch: not told apart
+    assert any(line.startswith("push_pumpkin_left, 50 demos") and "do not overlap: TAP "
+               "(Stage 2) is ahead" in line for line in lines)
+    fig = sd.demo_curve_figure(curve)
+    assert len(fig.axes) == 2 and [t.get_text() for t in fig.axes[0].get_xticklabels()] == [
+        "25", "50"]
+
+
+def test_the_curve_needs_two_runs_with_their_run_files_at_distinct_demo_counts(tmp_path):
+    one = seed_run_folder(tmp_path, "one", 25)
+    with pytest.raises(AnalysisError, match="at least two seed runs"):
+        sd.demo_curve([one])
+    with pytest.raises(AnalysisError, match="two seed runs at 25 demos"):
+        sd.demo_curve([one, seed_run_folder(tmp_path, "two", 25)])
+    three = seed_run_folder(tmp_path, "three", 50)
+    (three / sd.RUN_FILE).write_text('{"real_world_demos": "50"}')
+    with pytest.raises(AnalysisError, match="three/seeds.json: needs"):
+        sd.demo_curve([one, three])
