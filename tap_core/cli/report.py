@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Literal
 
 from tap_core.cli._tyro import parse
-from tap_core.errors import ConfigError
+from tap_core.errors import AnalysisError, ConfigError
 from tap_core.workspace import FIXTURES
 
 
@@ -26,6 +26,9 @@ class ReportArgs:
     readme: list[Path] = field(default_factory=list)
     """write the Markdown report between the report markers of each of these files (e.g.
     README.md docs/results.md); every file is checked before any is written"""
+    seed_runs: Path | None = None
+    """print, instead, the curve over demos of the training-seed runs in this comparisons/
+    folder (e.g. fixtures/comparisons): each arm's across-seed five-scenario average"""
     split: Literal["test", "val", "unsplit", "all"] | None = None
     """seed split to show: test | val | unsplit (no split recorded) | all (pooled); default
     test if the store has test rows, else all"""
@@ -39,6 +42,8 @@ def run(argv: Sequence[str], prog: str) -> int:
     from tap_core.store import read_results
 
     args = parse(ReportArgs, argv, prog)
+    if args.seed_runs is not None:
+        return _seed_runs(args.seed_runs)
     df = read_results(args.store)
     split = args.split or tables.default_split(df)
     shown = tables.select_split(df, split)
@@ -74,4 +79,23 @@ def run(argv: Sequence[str], prog: str) -> int:
               "\n\n" + grounding_markdown(grounding))
     print("\n### Automatic failure suggestions (counts)\n\n```\n" + tables.failure_split(shown)
           + "\n```")
+    return 0
+
+
+def _seed_runs(folder: Path) -> int:
+    """The runs `seeds.find_runs` finds in `folder`, then their curve over demos."""
+    from tap_core.scaling import seeds as sd
+
+    runs = sd.find_runs(folder)
+    if not runs:
+        raise ConfigError(f"--seed-runs {folder}: no {sd.RUNS_DIR}/<run>/{sd.FILE} there")
+    for run in runs:
+        try:
+            print(f"- {sd.run_label(run)}: {sd.describe_run(run / sd.RUN_FILE)}")
+        except AnalysisError as err:
+            print(f"- {run.name}: {err}")
+    curve = sd.demo_curve(runs)
+    print("\nFive-scenario average, success % over training seeds (95% over seeds, then "
+          "trials; each seed's value in brackets):\n\n" + sd.curve_markdown(curve) + "\n")
+    print("\n".join(f"- {line}" for line in sd.describe_curve(curve)))
     return 0

@@ -178,6 +178,22 @@ def demo_curve_figure(curve: pd.DataFrame) -> Figure:
     return fig
 
 
+def curve_markdown(curve: pd.DataFrame) -> str:
+    """The curve as a Markdown table: a row per real-world task and arm, a column per demo
+    count, each cell the across-seed mean [95% interval] with every seed's value."""
+    demos = sorted(set(curve["demos"]))
+    steps = dict(zip(curve["demos"], curve["stage2_steps"], strict=True))
+    lines = ["| task | arm | " + " | ".join(f"{d} demos ({steps[d]:,} steps)" for d in demos)
+             + " |", "|---|---|" + "---|" * len(demos)]
+    for (task, model), part in curve.groupby(["task", "model"], sort=False):
+        cells = {r["demos"]: f"{r['mean']:.1f} [{r['ci_low']:.1f}, {r['ci_high']:.1f}] ("
+                 + ", ".join(f"{v:.0f}" for v in per_seed(r["per_seed"]).values()) + ")"
+                 for _, r in part.iterrows()}
+        lines.append(f"| {task} | {ARMS[model]} | "
+                     + " | ".join(cells.get(d, "–") for d in demos) + " |")
+    return "\n".join(lines)
+
+
 def describe_curve(curve: pd.DataFrame) -> list[str]:
     """Sentences: per task and demo count, each arm's mean [interval] over its seeds, and
     whether TAP's and BC's intervals part."""

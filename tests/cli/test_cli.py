@@ -205,6 +205,24 @@ def test_report_split_flag(capsys, tmp_path):
     assert code == 2 and "has no 'val' rows (it holds: test)" in err
 
 
+def test_report_seed_runs_prints_each_run_and_the_curve_over_demos(capsys, tmp_path):
+    from tests.scaling.test_seeds import seed_run_folder
+
+    comparisons = tmp_path / "comparisons"
+    code, _, err = call(["report", "--seed-runs", str(comparisons)], capsys)
+    assert code == 2 and "no seeds/<run>/seeds.csv there" in err
+    seed_run_folder(comparisons, "few", 25)
+    code, _, err = call(["report", "--seed-runs", str(comparisons)], capsys)
+    assert code == 2 and "needs at least two seed runs" in err
+    seed_run_folder(comparisons, "more", 50, 1.0)
+    code, out, _ = call(["report", "--seed-runs", str(comparisons)], capsys)
+    assert code == 0 and "- 25 demos (few): Measured on 25 demos" in out
+    assert "| task | arm | 25 demos (1,500 steps) | 50 demos (3,000 steps) |" in out
+    assert "| push_pumpkin_left | TAP (Stage 2) | 30.0 [12.5, 50.0] (20, 40) | 100.0 [100.0, " \
+        "100.0] (100, 100) |" in out
+    assert "push_pumpkin_left, 50 demos (2+ seeds)" in out and "TAP (Stage 2) is ahead" in out
+
+
 def test_evaluate_sweep_becomes_overrides(monkeypatch, capsys, tmp_path):
     from tap_core.evaluation.grids import parse_sweep
 
