@@ -28,7 +28,7 @@ LINK = re.compile(r"\]\(([^)\s#]+)(?:#[^)]*)?\)")  # the target of a Markdown li
 
 def fixture_block() -> str:
     df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
-    return report_markdown(df, FIXTURES / "paper", split=default_split(df)).strip()
+    return report_markdown(df, FIXTURES / "paper", split=default_split(df), fixtures=FIXTURES).strip()
 
 
 def block_of(path: Path) -> str:
@@ -86,7 +86,7 @@ def test_report_rewrites_only_the_block_of_a_readme(tmp_path):
     assert main(["report", "--readme", str(readme)]) == 0
     text = readme.read_text()
     df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
-    block = report_markdown(df, FIXTURES / "paper", split=default_split(df)).strip()
+    block = report_markdown(df, FIXTURES / "paper", split=default_split(df), fixtures=FIXTURES).strip()
     assert text == f"# Title\n\n{REPORT_BEGIN}\n{block}\n{REPORT_END}\n\nafter\n"
     readme.write_text("no markers here")
     with pytest.raises(ConfigError, match="must hold"):

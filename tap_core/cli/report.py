@@ -52,7 +52,8 @@ def run(argv: Sequence[str], prog: str) -> int:
         raise ConfigError(f"the store {args.store} has no {split!r} rows (it holds: "
                           f"{', '.join(held)}); pick --split from those")
     if args.markdown or args.readme:
-        block = tables.report_markdown(df, args.paper, split)
+        block = tables.report_markdown(df, args.paper, split,
+                                       FIXTURES if _is_fixture_store(args.store) else None)
         if not args.readme:
             print(block)
             return 0
@@ -99,3 +100,13 @@ def _seed_runs(folder: Path) -> int:
           "trials; each seed's value in brackets):\n\n" + sd.curve_markdown(curve) + "\n")
     print("\n".join(f"- {line}" for line in sd.describe_curve(curve)))
     return 0
+
+
+def _is_fixture_store(url: str) -> bool:
+    """Whether `url` is the fixtures' results store, whose checkpoints and size the report's
+    headline describes (another store's run has checkpoints of its own)."""
+    import sqlalchemy as sa
+
+    parsed = sa.make_url(url)
+    return parsed.get_backend_name() == "sqlite" and bool(parsed.database) and Path(
+        parsed.database).resolve() == (FIXTURES / "results.db").resolve()

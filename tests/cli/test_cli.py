@@ -497,14 +497,13 @@ def test_bench_functions_take_bench_options():
         assert [p.annotation for p in hints.values()] in (["BenchOptions"], [BenchOptions])
 
 
-def test_report_markdown_flag(capsys, tmp_path):
-    from tap_core.evaluation import tables
-
-    code, out, err = call(["report", "--markdown", "--store", _fixture_store(tmp_path)], capsys)
-    if hasattr(tables, "report_markdown"):
-        assert code == 0 and out.strip()
-    else:
-        assert code == 2 and "report_markdown" in err
+def test_report_markdown_adds_the_fixtures_checkpoints_and_size_only_for_their_store(
+        capsys, tmp_path):
+    code, out, _ = call(["report", "--markdown"], capsys)  # the default store: the fixtures'
+    assert code == 0 and "- `stage2` trained on" in out and "- `fixtures/` holds" in out
+    code, other, _ = call(["report", "--markdown", "--store", _fixture_store(tmp_path)], capsys)
+    assert code == 0 and "SIMPLER Avg-All: tap_stage2" in other  # another run's store
+    assert "`stage2` trained on" not in other and "`fixtures/` holds" not in other
 
 
 def test_tap_help_is_fast():

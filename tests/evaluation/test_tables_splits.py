@@ -61,7 +61,7 @@ def test_default_split_and_caption() -> None:
 
 def test_report_markdown_names_its_split_and_is_unchanged_without_one() -> None:
     df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
-    plain = tables.report_markdown(df, FIXTURES / "paper")
-    shown = tables.report_markdown(df, FIXTURES / "paper", split="all")
+    plain = tables.report_markdown(df, FIXTURES / "paper", fixtures=FIXTURES)
+    shown = tables.report_markdown(df, FIXTURES / "paper", split="all", fixtures=FIXTURES)
     caption = tables.split_caption(df, "all")
     assert caption not in plain and shown == plain.replace("._\n\n", f"._\n\n{caption}\n\n", 1)
