@@ -204,11 +204,9 @@ def describe_curve(curve: pd.DataFrame) -> list[str]:
                  f"{arms[a]['ci_high']:.1f}]" for a in ARMS if a in arms]
         text = f"{task}, {demos} demos ({int(part['seeds'].min())}+ seeds): " + "; ".join(cells)
         if TAP in arms and BC in arms:
-            tap, bc = arms[TAP], arms[BC]
-            apart = tap["ci_low"] > bc["ci_high"] or bc["ci_low"] > tap["ci_high"]
-            ahead = ARMS[TAP if tap["mean"] > bc["mean"] else BC]
-            text += (f"; TAP's and BC's intervals do not overlap: {ahead} is ahead" if apart
-                     else "; TAP's and BC's intervals overlap")
+            ahead = _ahead(arms, TAP, BC)
+            text += ("; TAP's and BC's intervals overlap" if ahead is None else
+                     f"; TAP's and BC's intervals do not overlap: {ahead} is ahead")
         lines.append(text + ".")
     return lines
 
@@ -249,6 +247,15 @@ def seeds_figure(df: pd.DataFrame) -> Figure:
     return fig
 
 
+def _ahead(rows: dict, a: str, b: str) -> str | None:
+    """The label of whichever of arms `a` and `b` is ahead where their intervals (rows by
+    arm) do not overlap; None where they do (bounds that touch overlap)."""
+    ra, rb = rows[a], rows[b]
+    if ra["ci_low"] <= rb["ci_high"] and rb["ci_low"] <= ra["ci_high"]:
+        return None
+    return ARMS[a if ra["mean"] > rb["mean"] else b]
+
+
 def describe(df: pd.DataFrame) -> list[str]:
     """Sentences: per headline metric, each arm's mean [interval] over its seeds with the seeds'
     range, whether each pair's intervals (ARM_PAIRS) overlap, and which rows rest on one
@@ -272,11 +279,9 @@ def describe(df: pd.DataFrame) -> list[str]:
         pairs = [(a, b) for a, b in ARM_PAIRS if a in arms and b in arms]
         for a, b in pairs:
             named = "" if len(pairs) == 1 else f" of {ARMS[a]} and {ARMS[b]}"
-            ra, rb = arms[a], arms[b]
-            ahead = ARMS[a if ra["mean"] > rb["mean"] else b]
+            ahead = _ahead(arms, a, b)
             text += (f". The intervals{named} overlap: across seeds and trials the two arms "
-                     "are not told apart" if ra["ci_low"] <= rb["ci_high"] and
-                     rb["ci_low"] <= ra["ci_high"] else
+                     "are not told apart" if ahead is None else
                      f". The intervals{named} do not overlap: {ahead} is ahead across seeds "
                      "and trials")
         lines.append(text + ("." if pairs else ""))
