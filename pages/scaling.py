@@ -141,13 +141,13 @@ for column, (key, title, df, main_row) in zip(st.columns(len(sweeps)), sweeps, s
         show_sweep(key, title, df, metric, ref)
 
 
-def comparison_section(title: str, file: str, what: str, command: str, read, caption: str,
-                       kind: str, sentences, table, table_label: str, run_note=None,
-                       folder=None, header: bool = True) -> None:
+def comparison_section(title: str | None, file: str, what: str, command: str, read,
+                       caption: str, kind: str, sentences, table, table_label: str,
+                       run_note=None, folder=None) -> None:
     """One of the experiment's comparisons, read from `folder` (default: the workspace's
     comparisons/ folder): its figure, the computed sentences and the numbers, or how to make
-    it when it is missing."""
-    if header:
+    it when it is missing; under a header of its own unless `title` is None."""
+    if title is not None:
         st.divider()
         st.header(title)
     path = (folder or workspace_dir() / de.COMPARISONS_DIR) / file
@@ -197,12 +197,12 @@ def seed_section() -> None:
             st.markdown("\n".join(f"- {line}" for line in sd.describe_curve(curve)))
     chosen = st.selectbox("Seed run", runs, format_func=sd.run_label, key="seed_run")
     comparison_section(
-        "", sd.FILE, "comparison over training seeds", command, sd.read_seeds,
+        None, sd.FILE, "comparison over training seeds", command, sd.read_seeds,
         "Each arm trained once per training seed, each seed's checkpoint chosen on val seeds, "
         "all tested on the same test seeds. Dots: one per seed; bars: the across-seed mean "
         "with a 95% interval that resamples seeds, then trials within each seed.",
         "seeds", sd.describe, sd.percent_table, "Every metric, arm and seed", sd.describe_run,
-        folder=chosen, header=False)
+        folder=chosen)
 
 
 comparison_section(
