@@ -74,14 +74,14 @@ def test_fixtures_stay_small():
 def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
     """comparisons/seeds/<run>/ of each --train-seeds run (seeds.csv, paired.csv, with the run
     in seeds.json): every trained arm over 3 or more seeds, each seed's value beside the mean,
-    every pair of arms paired per seed and pooled; the run at 25 demos per task."""
+    every pair of arms paired per seed and pooled; the runs at 25 and 50 demos per task."""
     import pandas as pd
 
     from tap_core.evaluation.tables import ARM_PAIRS, EXPERT
     from tap_core.scaling import seeds as sd
 
     runs = sd.find_runs(FIXTURES / "comparisons")
-    assert [sd.read_run(r / sd.RUN_FILE)["real_world_demos"] for r in runs] == [25]
+    assert [sd.read_run(r / sd.RUN_FILE)["real_world_demos"] for r in runs] == [25, 50]
     for folder in runs:
         table = sd.read_seeds(folder / sd.FILE)
         arms = table[table["model"] != EXPERT]
@@ -93,3 +93,5 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
         assert set(zip(paired["a"], paired["b"], strict=True)) == set(ARM_PAIRS)
         assert {"0", "1", "2", "pooled"} <= set(paired["train_seed"])
         assert "training seeds 0, 1, 2" in sd.describe_run(folder / sd.RUN_FILE)
+    curve = sd.demo_curve(runs)
+    assert (curve.groupby(["task", "model"]).size() == 2).all()
