@@ -822,6 +822,13 @@ FIXTURE_MODELS = {"tap_stage2": "checkpoints/stage2.safetensors",
 
 # run file -> fixtures file: the comparison tables the Scaling and Perturbation pages read
 # (sweep/ is where the README's `tap sweep` command writes its grid)
+EXPORTED_COMPARISONS = {"data_efficiency.csv": "comparisons/data_efficiency.csv",
+                        "azimuth_curve.csv": "comparisons/azimuth_curve.csv",
+                        "stage1_scale.csv": "comparisons/stage1_scale.csv",
+                        "sweep/sweep.csv": "sweeps/sim_sweep.csv",
+                        "sweep/sweep.json": "sweeps/sim_sweep.json"}
+
+
 def seed_run(exp: Experiment) -> dict:
     """What the exported seed tables were measured on: the scale's demos and steps, the
     training seeds, the arms and whether one Stage 1 was shared."""
@@ -829,11 +836,6 @@ def seed_run(exp: Experiment) -> dict:
             "simpler_demos": exp.s.simpler_demos, "stage1_steps": exp.s.stage1_steps,
             "stage2_steps": exp.s.stage2_steps, "train_seeds": list(exp.train_seeds),
             "shared_stage1": exp.shared_stage1, "arms": list(exp.policies.values())}
-EXPORTED_COMPARISONS = {"data_efficiency.csv": "comparisons/data_efficiency.csv",
-                        "azimuth_curve.csv": "comparisons/azimuth_curve.csv",
-                        "stage1_scale.csv": "comparisons/stage1_scale.csv",
-                        "sweep/sweep.csv": "sweeps/sim_sweep.csv",
-                        "sweep/sweep.json": "sweeps/sim_sweep.json"}
 
 
 def export_results(root: Path, dest: Path) -> None:
