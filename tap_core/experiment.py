@@ -94,10 +94,20 @@ class Scale:
     eval_every: int = 1000  # checkpoint / validation interval
     train: dict = field(default_factory=dict)
     """TrainConfig fields every run of the scale sets (the rest are TrainConfig's defaults)"""
+    stage1: dict = field(default_factory=dict)
+    """TrainConfig fields of Stage 1 alone, over `train` (until_r2: stage1_steps is then the
+    bound)"""
 
     def recipe(self, **fields) -> TrainConfig:
         """A TrainConfig of this scale's recipe, with `fields` (stage, data, out, steps...)."""
         return TrainConfig(**{"eval_every": self.eval_every, **self.train, **fields})
+
+    @property
+    def stage1_budget(self) -> str:
+        """Stage 1's steps as a plan states them: the count, or with until_r2 the bound."""
+        r2 = self.stage1.get("until_r2")
+        return (f"{self.stage1_steps} steps" if r2 is None else
+                f"until dx, dy, dz R² >= {r2:g}, at most {self.stage1_steps} steps")
 
 
 SCALES = {
@@ -124,6 +134,11 @@ SCALES = {
                       simpler_demos=60, stage1_steps=5000, stage2_steps=3000,
                       real_world_trials=12, simpler_trials=12, val_trials=12),
 }
+# the scarce regime with a Stage 1 that solves its objective first: trained until its
+# held-out-play R² of dx, dy and dz each reaches 0.8 (checked every 1,000 steps), at most
+# 40,000 steps; the rest (data, Stage 2 / BC recipe, trials) is the scarce scale's
+SCALES["scarce_r2"] = replace(SCALES["scarce"], stage1_steps=40000,
+                              stage1={"until_r2": 0.8, "eval_every": 1000})
 
 
 @dataclass
@@ -211,7 +226,8 @@ class Experiment:
         plans = {
             "stage1": self.s.recipe(stage=Stage.INVERSE_DYNAMICS, out=str(stage1_runs / "stage1"),
                                     data=[str(data / "play"), str(data / "other_task")],
-                                    steps=self.s.stage1_steps, seed=stage1_seed),
+                                    steps=self.s.stage1_steps, seed=stage1_seed,
+                                    **self.s.stage1),
             "stage2": self.s.recipe(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "stage2"),
                                     init_from=stage1, **policy),
             "bc": self.s.recipe(stage=Stage.BEHAVIOR_CLONING, out=str(runs / "bc"), **policy),
@@ -705,7 +721,7 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
     runs = {n: (Path(c.out) / "final.safetensors").is_file() for n, c in exp.trains().items()}
     trained = all(runs[run] for run in exp.policies)
     rows += [
-        PhaseCost("stage1", f"{s.stage1_steps} steps, batch {exp.trains()['stage1'].batch_size}",
+        PhaseCost("stage1", f"{s.stage1_budget}, batch {exp.trains()['stage1'].batch_size}",
                   0.0 if runs["stage1"] else cost(s.stage1_steps, r["stage1_step_s"], 1),
                   "done" if runs["stage1"] else "to train"),
         PhaseCost("policies", f"{' + '.join(exp.policies.values())}, {s.stage2_steps} steps "
@@ -745,7 +761,7 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
     batch = exp.trains(seeds[0])["stage1"].batch_size
     return [
         PhaseCost("stage1", (f"one Stage 1 for all {n} seeds" if exp.shared_stage1 else
-                             f"{n} seeds") + f" x {s.stage1_steps} steps, batch {batch}"
+                             f"{n} seeds") + f" x {s.stage1_budget}, batch {batch}"
                   + (", 2 side by side" if par >= 2 and n_stage1 > 1 else ""), stage1_min,
                   ("to train" if stage1_todo else "done") if exp.shared_stage1 else
                   f"{n - stage1_todo}/{n} seeds done"),
@@ -831,11 +847,19 @@ EXPORTED_COMPARISONS = {"data_efficiency.csv": "comparisons/data_efficiency.csv"
 
 def seed_run(exp: Experiment) -> dict:
     """What the exported seed tables were measured on: the scale's demos and steps, the
-    training seeds, the arms and whether one Stage 1 was shared."""
+    training seeds, the arms, whether one Stage 1 was shared, its until_r2 rule (None: a fixed
+    step count) and the steps each Stage 1 trained (its final checkpoint's)."""
+    from tap_core import checkpoint
+
+    stage1 = [Path(c.out) / "final.safetensors" for n, c in exp.seeded_trains().items()
+              if _run(n) == "stage1"]
     return {"scale": exp.scale, "real_world_demos": exp.s.real_world_demos,
             "simpler_demos": exp.s.simpler_demos, "stage1_steps": exp.s.stage1_steps,
             "stage2_steps": exp.s.stage2_steps, "train_seeds": list(exp.train_seeds),
-            "shared_stage1": exp.shared_stage1, "arms": list(exp.policies.values())}
+            "shared_stage1": exp.shared_stage1, "arms": list(exp.policies.values()),
+            "stage1_until_r2": exp.s.stage1.get("until_r2"),
+            "stage1_trained_steps": [int(checkpoint.read_sidecar(p)["provenance"]["step"])
+                                     for p in stage1]}
 
 
 def export_results(root: Path, dest: Path) -> None:

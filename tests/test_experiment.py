@@ -369,8 +369,29 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     run = json.loads((exported / "seeds.json").read_text())
     assert run["train_seeds"] == [0, 1] and run["real_world_demos"] == exp.s.real_world_demos
     assert run["arms"] == ["tap_stage2", "standard_bc"] and run["shared_stage1"] is False
+    # each seed's Stage 1, trained to the scale's steps (no R² rule)
+    assert run["stage1_until_r2"] is None and run["stage1_trained_steps"] == [4, 4]
     with pytest.raises(ConfigError, match="--compare azimuth"):
         experiment.azimuth_curve(exp)
+
+
+def test_the_r2_scale_trains_stage1_until_its_rule_with_the_steps_as_the_bound(tmp_path):
+    from tap_core.experiment import SCALES, plan
+
+    exp = Experiment(scale="scarce_r2", out=str(tmp_path / "none"), train_seeds=(0, 1, 2),
+                     shared_stage1=True, phi_only=True)
+    stage1 = exp.seeded_trains()["stage1"]
+    assert (stage1.until_r2, stage1.steps, stage1.eval_every) == (0.8, 40000, 1000)
+    scarce = Experiment(scale="scarce", out=str(tmp_path / "none"), train_seeds=(0, 1, 2),
+                        shared_stage1=True, phi_only=True)
+    for name, cfg in exp.seeded_trains().items():  # the rest is the scarce scale's recipe
+        if name != "stage1":
+            assert cfg == scarce.seeded_trains()[name]
+    assert scarce.seeded_trains()["stage1"].until_r2 is None
+    by = {r.phase: r for r in plan(exp, RATES)}
+    assert "until dx, dy, dz R² >= 0.8, at most 40000 steps" in by["stage1"].work
+    assert by["stage1"].minutes == pytest.approx(40000 * 0.3 / 60)  # priced at the bound
+    assert SCALES["scarce"].stage1 == {}  # the scarce scale itself is unchanged
 
 
 def test_the_plan_of_several_training_seeds_prices_every_seed(tmp_path):

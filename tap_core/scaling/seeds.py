@@ -78,14 +78,14 @@ def find_runs(comparisons: Path) -> list[Path]:
 
 def read_run(path: Path, name: str = RUN_FILE) -> dict:
     """A seeds.json (an untrusted file), checked: RUN_INTS as non-negative integers,
-    train_seeds a list of integers, shared_stage1 a boolean; arms kept only where known."""
+    train_seeds a list of integers, shared_stage1 a boolean, stage1_until_r2 null or in (0, 1)
+    and stage1_trained_steps step counts (both absent from older exports); arms kept only where
+    known."""
     try:
         run = json.loads(Path(path).read_text()[:10_000])
     except (OSError, ValueError) as err:
         raise AnalysisError(f"{name}: not readable as JSON ({err})") from err
-    ok = isinstance(run, dict) and all(
-        isinstance(run.get(k), int) and not isinstance(run.get(k), bool) and run[k] >= 0
-        for k in RUN_INTS) and isinstance(run.get("shared_stage1"), bool) and isinstance(
+    ok = isinstance(run, dict) and all(_count(run.get(k)) for k in RUN_INTS) and isinstance(run.get("shared_stage1"), bool) and isinstance(
         run.get("train_seeds"), list) and all(
         isinstance(t, int) and not isinstance(t, bool) for t in run["train_seeds"])
     if not ok:
@@ -93,8 +93,30 @@ def read_run(path: Path, name: str = RUN_FILE) -> dict:
                             "(a list of integers) and shared_stage1 (true / false)")
     arms = [a for a in run.get("arms", []) if a in ARMS] if isinstance(
         run.get("arms"), list) else []
+    r2, trained = run.get("stage1_until_r2"), run.get("stage1_trained_steps", [])
+    if not (r2 is None or isinstance(r2, float) and 0 < r2 < 1) or not (
+            isinstance(trained, list) and all(_count(t) for t in trained)):
+        raise AnalysisError(f"{name}: stage1_until_r2 must be null or a number in (0, 1) and "
+                            "stage1_trained_steps a list of step counts")
     return {**{k: run[k] for k in RUN_INTS}, "train_seeds": run["train_seeds"],
-            "shared_stage1": run["shared_stage1"], "arms": arms}
+            "shared_stage1": run["shared_stage1"], "arms": arms, "stage1_until_r2": r2,
+            "stage1_trained_steps": trained}
+
+
+def _count(value) -> bool:
+    """Whether a JSON value is a non-negative integer (not a boolean)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def stage1_recipe(run: dict) -> str:
+    """A run's Stage 1 in words (a `read_run` dict): its step count, or the R² rule with its
+    bound and where each Stage 1 stopped."""
+    if run["stage1_until_r2"] is None:
+        return f"{run['stage1_steps']:,} Stage 1 steps"
+    stopped = ", ".join(f"{t:,}" for t in run["stage1_trained_steps"])
+    return (f"Stage 1 until its held-out dx, dy, dz R² reached {run['stage1_until_r2']:g} "
+            f"(at most {run['stage1_steps']:,} steps" + (f"; stopped at {stopped}" if stopped
+                                                         else "") + ")")
 
 
 def describe_run(path: Path, name: str = RUN_FILE) -> str:
@@ -105,7 +127,7 @@ def describe_run(path: Path, name: str = RUN_FILE) -> str:
               "a Stage 1 per seed")
     return (f"Measured on {run['real_world_demos']} demos per real-world task "
             f"({run['simpler_demos']} per other SIMPLER task), {run['stage2_steps']:,} Stage 2 "
-            f"/ BC steps and {run['stage1_steps']:,} Stage 1 steps ({stage1}); training seeds "
+            f"/ BC steps and {stage1_recipe(run)} ({stage1}); training seeds "
             f"{', '.join(map(str, run['train_seeds']))}"
             + (f"; arms: {', '.join(ARMS[a] for a in run['arms'])}" if run["arms"] else "")
             + ".")
@@ -120,55 +142,76 @@ def run_label(folder: Path) -> str:
 
 
 # ----------------------------------------------------------------------------- across runs
-CURVE_COLUMNS = ("demos", "stage2_steps", "task", "model", "seeds", "mean", "ci_low", "ci_high",
-                 "per_seed", "trials")
+CURVE_COLUMNS = ("demos", "stage2_steps", "stage1", "task", "model", "seeds", "mean", "ci_low",
+                 "ci_high", "per_seed", "trials")
+
+
+def stage1_series(run: dict) -> str:
+    """The Stage 1 recipe a run's points share on the curve (a `read_run` dict): its step
+    count, or its R² rule."""
+    r2 = run["stage1_until_r2"]
+    return (f"Stage 1 {run['stage1_steps']:,} steps" if r2 is None else
+            f"Stage 1 to R² {r2:g}")
 
 
 def demo_curve(runs: list[Path]) -> pd.DataFrame:
     """Every arm's five-scenario average per real-world task across seed runs that differ in
-    demos per task (each run's seeds.csv with its seeds.json's demos and steps; CURVE_COLUMNS,
-    sorted by task, model, demos). AnalysisError unless at least two runs with a valid
-    seeds.json remain, each at its own demo count."""
+    demos per task or in their Stage 1 (`stage1_series`): each run's seeds.csv with its
+    seeds.json's demos, steps and Stage 1 (CURVE_COLUMNS, sorted by task, model, Stage 1,
+    demos). AnalysisError unless at least two runs with a valid seeds.json remain, no two at
+    one demo count with one Stage 1."""
     parts, seen = [], {}
     for folder in runs:
         run = read_run(folder / RUN_FILE, f"{folder.name}/{RUN_FILE}")
-        demos = run["real_world_demos"]
-        if demos in seen:
-            raise AnalysisError(f"two seed runs at {demos} demos ({seen[demos]}, "
+        key = (run["real_world_demos"], stage1_series(run))
+        if key in seen:
+            raise AnalysisError(f"two seed runs at {key[0]} demos with {key[1]} ({seen[key]}, "
                                 f"{folder.name}): keep one")
-        seen[demos] = folder.name
+        seen[key] = folder.name
         df = read_seeds(folder / FILE, f"{folder.name}/{FILE}")
         df = df[(df["metric"] == "real_world_average") & df["model"].isin(list(ARMS))]
-        parts.append(df.assign(demos=demos, stage2_steps=run["stage2_steps"]))
+        parts.append(df.assign(demos=key[0], stage2_steps=run["stage2_steps"], stage1=key[1]))
     if len(parts) < 2:
         raise AnalysisError("a curve over demos needs at least two seed runs, each with its "
                             "seeds.json")
     return (pd.concat(parts)[list(CURVE_COLUMNS)]
-            .sort_values(["task", "model", "demos"]).reset_index(drop=True))
+            .sort_values(["task", "model", "stage1", "demos"]).reset_index(drop=True))
+
+
+def _series(curve: pd.DataFrame) -> list[str]:
+    """The curve's Stage 1 series, the one of most points first (then by name)."""
+    counts = curve.groupby("stage1")["demos"].nunique()
+    return sorted(counts.index, key=lambda name: (-counts[name], name))
 
 
 def demo_curve_figure(curve: pd.DataFrame) -> Figure:
     """One panel per real-world task: each arm's across-seed five-scenario average against
     demos per task (log x axis, ticks at the runs' counts) with its hierarchical 95% interval
-    as error bars and every seed's value as a dot."""
+    as error bars and every seed's value as a dot; a second Stage 1 recipe's points are hollow
+    and dashed."""
     tasks = list(dict.fromkeys(curve["task"]))
     demos = sorted(set(curve["demos"]))
+    series = _series(curve)
     fig = Figure(figsize=(4.2 * len(tasks), 3.4), layout="constrained")
     for ax, task in zip(fig.subplots(1, len(tasks), squeeze=False)[0], tasks, strict=True):
         part = curve[curve["task"] == task]
-        for i, (arm, label) in enumerate(ARMS.items()):
-            rows = part[part["model"] == arm]
-            if rows.empty:
-                continue
-            shift = 1 + 0.04 * (i - 1)  # arms side by side on the log axis
-            x = rows["demos"].to_numpy() * shift
-            ax.errorbar(x, rows["mean"], yerr=[rows["mean"] - rows["ci_low"],
-                                               rows["ci_high"] - rows["mean"]],
-                        color=f"C{i}", marker="o", capsize=3, lw=1.2, label=label)
-            for xi, text in zip(x, rows["per_seed"], strict=True):
-                values = list(per_seed(text).values())
-                ax.scatter([xi] * len(values), values, color=f"C{i}", s=10, alpha=0.5,
-                           zorder=3)
+        for j, name in enumerate(series):
+            for i, (arm, label) in enumerate(ARMS.items()):
+                rows = part[(part["model"] == arm) & (part["stage1"] == name)]
+                if rows.empty:
+                    continue
+                # arms (and Stage 1 recipes) side by side on the log axis
+                shift = 1 + 0.04 * (i - 1) + 0.13 * j
+                x = rows["demos"].to_numpy() * shift
+                ax.errorbar(x, rows["mean"], yerr=[rows["mean"] - rows["ci_low"],
+                                                   rows["ci_high"] - rows["mean"]],
+                            color=f"C{i}", marker="o", capsize=3, lw=1.2,
+                            ls="-" if j == 0 else "--", mfc=None if j == 0 else "none",
+                            label=label if len(series) == 1 else f"{label}, {name}")
+                for xi, text in zip(x, rows["per_seed"], strict=True):
+                    values = list(per_seed(text).values())
+                    ax.scatter([xi] * len(values), values, color=f"C{i}", s=10, alpha=0.5,
+                               zorder=3)
         ax.set_xscale("log")
         ax.set_xticks(demos, [str(d) for d in demos])
         ax.minorticks_off()
@@ -180,29 +223,35 @@ def demo_curve_figure(curve: pd.DataFrame) -> Figure:
 
 def curve_markdown(curve: pd.DataFrame) -> str:
     """The curve as a Markdown table: a row per real-world task and arm, a column per demo
-    count, each cell the across-seed mean [95% interval] with every seed's value."""
-    demos = sorted(set(curve["demos"]))
+    count (and Stage 1 recipe, where the runs have several), each cell the across-seed mean
+    [95% interval] with every seed's value."""
+    series = _series(curve)
+    columns = sorted(set(zip(curve["demos"], curve["stage1"], strict=True)),
+                     key=lambda c: (c[0], series.index(c[1])))
     steps = dict(zip(curve["demos"], curve["stage2_steps"], strict=True))
-    lines = ["| task | arm | " + " | ".join(f"{d} demos ({steps[d]:,} steps)" for d in demos)
-             + " |", "|---|---|" + "---|" * len(demos)]
+    head = [f"{d} demos ({steps[d]:,} steps" + (f", {s}" if len(series) > 1 else "") + ")"
+            for d, s in columns]
+    lines = ["| task | arm | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(columns)]
     for (task, model), part in curve.groupby(["task", "model"], sort=False):
-        cells = {r["demos"]: f"{r['mean']:.1f} [{r['ci_low']:.1f}, {r['ci_high']:.1f}] ("
+        cells = {(r["demos"], r["stage1"]): f"{r['mean']:.1f} [{r['ci_low']:.1f}, "
+                 f"{r['ci_high']:.1f}] ("
                  + ", ".join(f"{v:.0f}" for v in per_seed(r["per_seed"]).values()) + ")"
                  for _, r in part.iterrows()}
         lines.append(f"| {task} | {ARMS[model]} | "
-                     + " | ".join(cells.get(d, "–") for d in demos) + " |")
+                     + " | ".join(cells.get(c, "–") for c in columns) + " |")
     return "\n".join(lines)
 
 
 def describe_curve(curve: pd.DataFrame) -> list[str]:
-    """Sentences: per task and demo count, each arm's mean [interval] over its seeds, and
-    whether TAP's and BC's intervals part."""
-    lines = []
-    for (task, demos), part in curve.groupby(["task", "demos"], sort=False):
+    """Sentences: per task and demo count (and Stage 1 recipe, where the runs have several),
+    each arm's mean [interval] over its seeds, and whether TAP's and BC's intervals part."""
+    lines, several = [], curve["stage1"].nunique() > 1
+    for (task, demos, stage1), part in curve.groupby(["task", "demos", "stage1"], sort=False):
         arms = {r["model"]: r for _, r in part.iterrows()}
         cells = [f"{ARMS[a]} {arms[a]['mean']:.1f}% [{arms[a]['ci_low']:.1f}, "
                  f"{arms[a]['ci_high']:.1f}]" for a in ARMS if a in arms]
-        text = f"{task}, {demos} demos ({int(part['seeds'].min())}+ seeds): " + "; ".join(cells)
+        text = (f"{task}, {demos} demos" + (f", {stage1}" if several else "")
+                + f" ({int(part['seeds'].min())}+ seeds): " + "; ".join(cells))
         if TAP in arms and BC in arms:
             ahead = _ahead(arms, TAP, BC)
             text += ("; TAP's and BC's intervals overlap" if ahead is None else

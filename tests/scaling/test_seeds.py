@@ -86,9 +86,11 @@ def test_a_third_arm_is_paired_with_both_others_and_shown_beside_them(tmp_path):
     assert len(sd.seeds_figure(seeds).axes[0].get_xticks()) == 3
 
 
-def seed_run_folder(comparisons: Path, name: str, demos: int, tap_gain: float = 0.0) -> Path:
+def seed_run_folder(comparisons: Path, name: str, demos: int, tap_gain: float = 0.0,
+                    until_r2: float | None = None) -> Path:
     """comparisons/seeds/<name>/ as `--export-fixtures` writes it: seeds.csv (TAP's rates
-    raised by `tap_gain`), paired.csv and seeds.json at `demos` per real-world task."""
+    raised by `tap_gain`), paired.csv and seeds.json at `demos` per real-world task (with
+    `until_r2` a Stage 1 trained until that R², bound 40,000 steps, stopped at 12,000)."""
     import json
 
     from tap_core.evaluation.tables import paired_tables, seed_summary
@@ -105,7 +107,9 @@ def seed_run_folder(comparisons: Path, name: str, demos: int, tap_gain: float = 
     (folder / sd.RUN_FILE).write_text(json.dumps({
         "scale": name, "real_world_demos": demos, "simpler_demos": 60, "stage1_steps": 5000,
         "stage2_steps": 60 * demos, "train_seeds": [0, 1], "shared_stage1": True,
-        "arms": ["tap_stage2", "standard_bc"]}))
+        "arms": ["tap_stage2", "standard_bc"]} | ({} if until_r2 is None else {
+            "stage1_steps": 40000, "stage1_until_r2": until_r2,
+            "stage1_trained_steps": [12000]})))
     return folder
 
 
@@ -154,3 +158,38 @@ def test_the_curve_needs_two_runs_with_their_run_files_at_distinct_demo_counts(t
     (three / sd.RUN_FILE).write_text('{"real_world_demos": "50"}')
     with pytest.raises(AnalysisError, match="three/seeds.json: needs"):
         sd.demo_curve([one, three])
+
+
+def test_a_run_with_another_stage1_recipe_is_its_own_series_on_the_curve(tmp_path):
+    runs = [seed_run_folder(tmp_path, "few", 25), seed_run_folder(tmp_path, "more", 50, 1.0),
+            seed_run_folder(tmp_path, "r2", 25, 0.5, until_r2=0.8)]
+    assert "Stage 1 until its held-out dx, dy, dz R² reached 0.8 (at most 40,000 steps; " \
+        "stopped at 12,000)" in sd.describe_run(runs[2] / sd.RUN_FILE)
+    assert "5,000 Stage 1 steps" in sd.describe_run(runs[0] / sd.RUN_FILE)
+    curve = sd.demo_curve(runs)
+    assert set(zip(curve.demos, curve.stage1, strict=True)) == {
+        (25, "Stage 1 5,000 steps"), (50, "Stage 1 5,000 steps"), (25, "Stage 1 to R² 0.8")}
+    head = sd.curve_markdown(curve).splitlines()[0]
+    assert head == ("| task | arm | 25 demos (1,500 steps, Stage 1 5,000 steps) | 25 demos "
+                    "(1,500 steps, Stage 1 to R² 0.8) | 50 demos (3,000 steps, Stage 1 5,000 "
+                    "steps) |")
+    lines = sd.describe_curve(curve)
+    assert len(lines) == 6  # two tasks x three (demos, Stage 1) points
+    assert any(line.startswith("push_pumpkin_left, 25 demos, Stage 1 to R² 0.8") for line in lines)
+    labels = sd.demo_curve_figure(curve).axes[0].get_legend_handles_labels()[1]
+    assert "TAP (Stage 2), Stage 1 to R² 0.8" in labels and len(labels) == 4
+    with pytest.raises(AnalysisError, match="two seed runs at 25 demos with Stage 1 to R² 0.8"):
+        sd.demo_curve(runs + [seed_run_folder(tmp_path, "r2_again", 25, until_r2=0.8)])
+
+
+@pytest.mark.parametrize("field, value", [("stage1_until_r2", "0.8"), ("stage1_until_r2", 1.5),
+                                          ("stage1_trained_steps", [1.5]),
+                                          ("stage1_trained_steps", 12000)])
+def test_a_malformed_stage1_rule_in_a_run_file_is_refused(tmp_path, field, value):
+    import json
+
+    folder = seed_run_folder(tmp_path, "bad", 25, until_r2=0.8)
+    run = json.loads((folder / sd.RUN_FILE).read_text()) | {field: value}
+    (folder / sd.RUN_FILE).write_text(json.dumps(run))
+    with pytest.raises(AnalysisError, match="bad.json: stage1_until_r2 must be null"):
+        sd.read_run(folder / sd.RUN_FILE, "bad.json")
