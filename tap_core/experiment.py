@@ -682,6 +682,19 @@ def _step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> float
     return cfg.batch_size / json.loads(last)["samples_per_s"]
 
 
+def steps_left(cfg: TrainConfig) -> int:
+    """The optimiser steps a training run still needs: none once its final checkpoint exists,
+    else its steps less those its resume state holds."""
+    out = Path(cfg.out)
+    if (out / "final.safetensors").is_file():
+        return 0
+    try:
+        done = int(json.loads((out / "resume.json").read_text())["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        done = 0
+    return max(0, cfg.steps - done)
+
+
 def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCost]:
     """Every phase's work, its estimated minutes on this machine (from `measure_rates`) for
     what is still missing, and what of it exists (so a resumed run shows what is left)."""
@@ -718,15 +731,17 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
     ]
     if exp.seeded:
         return rows + _seeded_plan(exp, r, n_val, per_model, journal)
-    runs = {n: (Path(c.out) / "final.safetensors").is_file() for n, c in exp.trains().items()}
+    plans = exp.trains()
+    left = {n: steps_left(c) for n, c in plans.items()}
+    runs = {n: (Path(c.out) / "final.safetensors").is_file() for n, c in plans.items()}
     trained = all(runs[run] for run in exp.policies)
     rows += [
-        PhaseCost("stage1", f"{s.stage1_budget}, batch {exp.trains()['stage1'].batch_size}",
-                  0.0 if runs["stage1"] else cost(s.stage1_steps, r["stage1_step_s"], 1),
-                  "done" if runs["stage1"] else "to train"),
+        PhaseCost("stage1", f"{s.stage1_budget}, batch {plans['stage1'].batch_size}",
+                  cost(left["stage1"], r["stage1_step_s"], 1),
+                  "done" if runs["stage1"] else _to_train(plans["stage1"], left["stage1"])),
         PhaseCost("policies", f"{' + '.join(exp.policies.values())}, {s.stage2_steps} steps "
-                  "each, side by side", 0.0 if trained else
-                  cost(arms * s.stage2_steps, r["train_step_s"]),
+                  "each, side by side", cost(sum(left[run] for run in exp.policies),
+                                             r["train_step_s"]),
                   "done" if trained else "to train"),
         PhaseCost("select", f"{n_val} val episodes ({len(s.select_at)} checkpoints per policy)",
                   0.0 if journal.get("select", {}).get("done") else cost(n_val, r["episode_s"]),
@@ -739,6 +754,12 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
     return rows
 
 
+def _to_train(cfg: TrainConfig, left: int) -> str:
+    """A run's plan state: to train, with the steps a resume state already holds."""
+    return "to train" + (f" ({cfg.steps - left}/{cfg.steps} steps done)" if left < cfg.steps
+                         else "")
+
+
 def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: int,
                  journal: dict) -> list[PhaseCost]:
     """The stage1 / policies / select / test rows of a plan of several training seeds: each
@@ -747,13 +768,19 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
     n = len(seeds)
     final = {name: (Path(c.out) / "final.safetensors").is_file()
              for name, c in exp.seeded_trains().items()}
-    stage1_todo = sum(not done for name, done in final.items() if _run(name) == "stage1")
+    plans = exp.seeded_trains()
+    left = {name: steps_left(c) for name, c in plans.items()}
+    stage1_left = [left[name] for name, done in final.items()
+                   if _run(name) == "stage1" and not done]
+    stage1_todo = len(stage1_left)
     n_stage1 = sum(_run(name) == "stage1" for name in final)
     pairs = stage1_todo // 2 if par >= 2 else 0
-    stage1_min = (pairs * r.get("stage1_pair_step_s", r["stage1_step_s"])
-                  + (stage1_todo - 2 * pairs) * r["stage1_step_s"]) * s.stage1_steps / 60.0
+    paired, lone = stage1_left[:2 * pairs], stage1_left[2 * pairs:]
+    stage1_min = (r.get("stage1_pair_step_s", r["stage1_step_s"]) * sum(paired) / 2
+                  + r["stage1_step_s"] * sum(lone)) / 60.0
     arms = len(exp.policies)
     runs_todo = sum(not final[seeded_name(run, t)] for t in seeds for run in exp.policies)
+    policy_left = sum(left[seeded_name(run, t)] for t in seeds for run in exp.policies)
     selected = [t for t in seeds if all((Path(exp.trains(t)[run].out) / "selected.json")
                                         .is_file() for run in exp.policies)]
     tested = set(journal.get("test", {}).get("train_seeds", []))
@@ -763,10 +790,10 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
         PhaseCost("stage1", (f"one Stage 1 for all {n} seeds" if exp.shared_stage1 else
                              f"{n} seeds") + f" x {s.stage1_budget}, batch {batch}"
                   + (", 2 side by side" if par >= 2 and n_stage1 > 1 else ""), stage1_min,
-                  ("to train" if stage1_todo else "done") if exp.shared_stage1 else
-                  f"{n - stage1_todo}/{n} seeds done"),
+                  (_to_train(plans["stage1"], left["stage1"]) if stage1_todo else "done")
+                  if exp.shared_stage1 else f"{n - stage1_todo}/{n} seeds done"),
         PhaseCost("policies", f"{n} seeds x {arms} policies, {s.stage2_steps} steps each",
-                  runs_todo * s.stage2_steps * r["train_step_s"] / par / 60.0,
+                  policy_left * r["train_step_s"] / par / 60.0,
                   f"{arms * n - runs_todo}/{arms * n} runs done"),
         PhaseCost("select", f"{n} seeds x {n_val} val episodes",
                   (n - len(selected)) * n_val * r["episode_s"] / par / 60.0,

@@ -1,6 +1,7 @@
 """The experiment end to end at smoke scale, and the evaluation protocol's tables."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -86,6 +87,23 @@ def test_the_plan_prices_every_phase_before_anything_runs(tmp_path):
     text = format_plan(rows, RATES)
     assert "total" in text and "train_step_s 0.2" in text
     assert not (tmp_path / "none").exists()  # planning writes nothing
+
+
+def test_the_plan_prices_only_the_steps_an_interrupted_run_still_needs(tmp_path):
+    from tap_core.experiment import plan
+
+    for exp in (Experiment(scale="default", out=str(tmp_path)),
+                Experiment(scale="default", out=str(tmp_path), train_seeds=(0, 1),
+                           shared_stage1=True)):
+        stage1 = Path(exp.trains()["stage1"].out)
+        stage1.mkdir(parents=True, exist_ok=True)
+        (stage1 / "resume.json").write_text(json.dumps({"step": 2000}))
+        by = {r.phase: r for r in plan(exp, RATES)}
+        assert by["stage1"].minutes == pytest.approx(3000 * 0.3 / 60)
+        assert by["stage1"].state == "to train (2000/5000 steps done)"
+        (stage1 / "resume.json").write_text("{not json")  # unreadable: priced in full
+        assert plan(exp, RATES)[3].minutes == pytest.approx(5000 * 0.3 / 60)
+        (stage1 / "resume.json").unlink()
 
 
 def test_measured_rates_with_two_workers_time_the_policies_side_by_side(tmp_path):
