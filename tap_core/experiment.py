@@ -135,8 +135,8 @@ SCALES = {
                       real_world_trials=12, simpler_trials=12, val_trials=12),
 }
 # the scarce regime with a Stage 1 that solves its objective first: trained until its
-# held-out-play R² of dx, dy and dz each reaches 0.8 (checked every 1,000 steps), at most
-# 40,000 steps; the rest (data, Stage 2 / BC recipe, trials) is the scarce scale's
+# validation R² (held-out play episodes) of dx, dy and dz each reaches 0.8, checked every 1,000
+# steps, at most 40,000 steps; the rest (data, Stage 2 / BC recipe, trials) is the scarce scale's
 SCALES["scarce_r2"] = replace(SCALES["scarce"], stage1_steps=40000,
                               stage1={"until_r2": 0.8, "eval_every": 1000})
 
@@ -766,9 +766,8 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
     seed's missing runs, selections and test episodes (the expert's once)."""
     s, par, seeds = exp.s, max(1, min(exp.workers, 2)), exp.train_seeds
     n = len(seeds)
-    final = {name: (Path(c.out) / "final.safetensors").is_file()
-             for name, c in exp.seeded_trains().items()}
     plans = exp.seeded_trains()
+    final = {name: (Path(c.out) / "final.safetensors").is_file() for name, c in plans.items()}
     left = {name: steps_left(c) for name, c in plans.items()}
     stage1_left = [left[name] for name, done in final.items()
                    if _run(name) == "stage1" and not done]

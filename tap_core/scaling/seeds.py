@@ -85,9 +85,10 @@ def read_run(path: Path, name: str = RUN_FILE) -> dict:
         run = json.loads(Path(path).read_text()[:10_000])
     except (OSError, ValueError) as err:
         raise AnalysisError(f"{name}: not readable as JSON ({err})") from err
-    ok = isinstance(run, dict) and all(_count(run.get(k)) for k in RUN_INTS) and isinstance(run.get("shared_stage1"), bool) and isinstance(
-        run.get("train_seeds"), list) and all(
-        isinstance(t, int) and not isinstance(t, bool) for t in run["train_seeds"])
+    ok = (isinstance(run, dict) and all(_count(run.get(k)) for k in RUN_INTS)
+          and isinstance(run.get("shared_stage1"), bool)
+          and isinstance(run.get("train_seeds"), list)
+          and all(isinstance(t, int) and not isinstance(t, bool) for t in run["train_seeds"]))
     if not ok:
         raise AnalysisError(f"{name}: needs {', '.join(RUN_INTS)} (integers), train_seeds "
                             "(a list of integers) and shared_stage1 (true / false)")
@@ -114,7 +115,7 @@ def stage1_recipe(run: dict) -> str:
     if run["stage1_until_r2"] is None:
         return f"{run['stage1_steps']:,} Stage 1 steps"
     stopped = ", ".join(f"{t:,}" for t in run["stage1_trained_steps"])
-    return (f"Stage 1 until its held-out dx, dy, dz R² reached {run['stage1_until_r2']:g} "
+    return (f"Stage 1 until its validation dx, dy, dz R² reached {run['stage1_until_r2']:g} "
             f"(at most {run['stage1_steps']:,} steps" + (f"; stopped at {stopped}" if stopped
                                                          else "") + ")")
 

@@ -163,7 +163,7 @@ def test_the_curve_needs_two_runs_with_their_run_files_at_distinct_demo_counts(t
 def test_a_run_with_another_stage1_recipe_is_its_own_series_on_the_curve(tmp_path):
     runs = [seed_run_folder(tmp_path, "few", 25), seed_run_folder(tmp_path, "more", 50, 1.0),
             seed_run_folder(tmp_path, "r2", 25, 0.5, until_r2=0.8)]
-    assert "Stage 1 until its held-out dx, dy, dz R² reached 0.8 (at most 40,000 steps; " \
+    assert "Stage 1 until its validation dx, dy, dz R² reached 0.8 (at most 40,000 steps; " \
         "stopped at 12,000)" in sd.describe_run(runs[2] / sd.RUN_FILE)
     assert "5,000 Stage 1 steps" in sd.describe_run(runs[0] / sd.RUN_FILE)
     curve = sd.demo_curve(runs)
