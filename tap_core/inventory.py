@@ -32,7 +32,8 @@ def checkpoints(root: Path) -> pd.DataFrame:
                      "stage": str(meta.get("stage", "?")),
                      "step": (meta.get("provenance") or {}).get("step"),
                      "MB": round(weights.stat().st_size / 1e6, 2),
-                     ID_COLUMN: inverse_dynamics_text(meta)})
+                     ID_COLUMN: inverse_dynamics_text(meta),
+                     RULE_COLUMN: stopping_rule_text(meta)})
     for folder in sorted(folders):
         model_type = _json(folder / "config.json").get("model_type", "?")
         rows.append({"checkpoint": f"{folder.relative_to(root)}/", "kind": "VLA folder",
@@ -40,11 +41,38 @@ def checkpoints(root: Path) -> pd.DataFrame:
                      "step": None,
                      "MB": round(sum(w.stat().st_size for w in folder.glob("*.safetensors"))
                                  / 1e6, 2),
-                     ID_COLUMN: ""})
-    return pd.DataFrame(rows, columns=["checkpoint", "kind", "stage", "step", "MB", ID_COLUMN])
+                     ID_COLUMN: "", RULE_COLUMN: ""})
+    return pd.DataFrame(rows, columns=["checkpoint", "kind", "stage", "step", "MB", ID_COLUMN,
+                                       RULE_COLUMN])
 
 
 ID_COLUMN = "held-out inverse dynamics R² dx/dy/dz (oracle)"
+RULE_COLUMN = "trained until (validation R² dx/dy/dz)"
+
+
+def _number(value, digits: int = 2) -> str:
+    """A JSON number as text, '?' for anything else (a sidecar is a file like any other)."""
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    return f"{value:.{digits}f}" if ok and math.isfinite(value) else "?"
+
+
+def stopping_rule_text(meta: dict) -> str:
+    """A Stage 1 sidecar's stopping rule and where it stopped (`tap train --until-r2`), e.g.
+    'R² 0.8: the rule, at step 16,000 (0.81/0.84/0.80)' or 'R² 0.8: not met by the 40,000-step
+    bound (...)'; '' for a run without the rule."""
+    prov = meta.get("provenance") if isinstance(meta, dict) else None
+    cfg = prov.get("train_config") if isinstance(prov, dict) else None
+    rule = cfg.get("until_r2") if isinstance(cfg, dict) else None
+    if rule is None:
+        return ""
+    r2 = prov.get("val_r2") if isinstance(prov.get("val_r2"), dict) else {}
+    step = prov.get("step")
+    at = f"{step:,}" if isinstance(step, int) and not isinstance(step, bool) else "?"
+    how = {"until_r2": f"the rule, at step {at}",
+           "steps": f"not met by the {at}-step bound"}.get(prov.get("stopped_by"), "?")
+    rule = f"{rule:g}" if _number(rule) != "?" else "?"
+    return (f"R² {rule}: {how} "
+            f"({'/'.join(_number(r2.get(d)) for d in ('dx', 'dy', 'dz'))})")
 
 
 def inverse_dynamics_text(meta: dict) -> str:
@@ -57,9 +85,8 @@ def inverse_dynamics_text(meta: dict) -> str:
         return ""
 
     def number(dim: str, key: str) -> str:
-        value = (dims.get(dim) or {}).get(key) if isinstance(dims.get(dim), dict) else None
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        return f"{value:.2f}" if ok and math.isfinite(value) else "?"
+        return _number((dims.get(dim) or {}).get(key) if isinstance(dims.get(dim), dict)
+                       else None)
 
     axes = ("dx", "dy", "dz")
     return (f"{'/'.join(number(d, 'r2') for d in axes)} "

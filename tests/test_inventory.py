@@ -31,3 +31,21 @@ def test_the_stage1_fixture_lists_its_held_out_inverse_dynamics_beside_the_oracl
 ])
 def test_a_sidecars_inverse_dynamics_reads_as_numbers_or_question_marks(meta, text):
     assert inventory.inverse_dynamics_text(meta) == text
+
+
+@pytest.mark.parametrize("prov,text", [
+    ({"train_config": {"until_r2": 0.8}, "step": 16000, "stopped_by": "until_r2",
+      "val_r2": {"dx": 0.81, "dy": 0.84, "dz": 0.8}},
+     "R² 0.8: the rule, at step 16,000 (0.81/0.84/0.80)"),
+    ({"train_config": {"until_r2": 0.8}, "step": 40000, "stopped_by": "steps",
+      "val_r2": {"dx": 0.79, "dy": None, "dz": "__import__('os')"}},
+     "R² 0.8: not met by the 40,000-step bound (0.79/?/?)"),
+    ({"train_config": {"until_r2": "0.8"}, "step": True, "stopped_by": "x", "val_r2": []},
+     "R² ?: ? (?/?/?)"),
+    ({"train_config": {"until_r2": None}, "step": 5000}, ""),  # no rule: a fixed step count
+    ({"train_config": "x"}, ""),
+])
+def test_a_stage1s_stopping_rule_reads_from_its_sidecar_as_numbers_or_question_marks(prov, text):
+    assert inventory.stopping_rule_text({"provenance": prov}) == text
+    assert inventory.stopping_rule_text({"provenance": "x"}) == ""
+

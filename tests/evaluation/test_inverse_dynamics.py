@@ -12,7 +12,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from tap_core import checkpoint
+from tap_core import checkpoint, inventory
 from tap_core.cli import main
 from tap_core.data.episode import Episode, write_episode
 from tap_core.errors import CheckpointError, ConfigError
@@ -241,6 +241,8 @@ def test_until_r2_stops_training_once_reached(square_data, tmp_path, monkeypatch
     assert prov["stopped_by"] == "until_r2" and prov["step"] == 20
     assert prov["val_r2"] == {"dx": 0.4, "dy": 0.5, "dz": None}
     assert lines[-1]["val_r2"] == prov["val_r2"] and prov["train_config"]["until_r2"] == 0.35
+    assert inventory.stopping_rule_text(checkpoint.read_sidecar(final)) == (
+        "R² 0.35: the rule, at step 20 (0.40/0.50/?)")  # as the Home page lists it
     assert set(seen[0]) == {"dx", "dy", "dz"}  # the real R² was computed too
     step20 = checkpoint.load(tmp_path / "r2" / "step-00000020.safetensors").state_dict()
     assert all(torch.equal(v, step20[k]) for k, v in checkpoint.load(final).state_dict().items())
@@ -272,8 +274,11 @@ def test_steps_bound_a_run_that_does_not_reach_until_r2(square_data, tmp_path):
     final = _train(square_data, tmp_path / "b", steps=20, eval_every=10, until_r2=0.99)
     prov = checkpoint.read_sidecar(final)["provenance"]
     assert prov["stopped_by"] == "steps" and prov["step"] == 20
+    assert inventory.stopping_rule_text(checkpoint.read_sidecar(final)).startswith(
+        "R² 0.99: not met by the 20-step bound (")
     assert [x["step"] for x in _lines(tmp_path / "b")] == [10, 20]
     # without until_r2 nothing changes: no R² in the metrics, no stop record
     plain = _train(square_data, tmp_path / "p", steps=10, eval_every=10)
     assert "stopped_by" not in checkpoint.read_sidecar(plain)["provenance"]
+    assert inventory.stopping_rule_text(checkpoint.read_sidecar(plain)) == ""
     assert "val_r2" not in _lines(tmp_path / "p")[0]
