@@ -66,7 +66,7 @@ from tap_core.evaluation.tables import (
 from tap_core.model import Stage
 from tap_core.parallel import process_pool
 from tap_core.sim import OTHER_TASKS, SHARED_SCENE
-from tap_core.train import TrainConfig, train
+from tap_core.train import TrainConfig, resumed_step, train
 
 TARGET_TASKS = tuple(dict.fromkeys(REAL_WORLD_TASKS + SIMPLER_TASKS))
 
@@ -685,14 +685,9 @@ def _step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> float
 def steps_left(cfg: TrainConfig) -> int:
     """The optimiser steps a training run still needs: none once its final checkpoint exists,
     else its steps less those its resume state holds."""
-    out = Path(cfg.out)
-    if (out / "final.safetensors").is_file():
+    if (Path(cfg.out) / "final.safetensors").is_file():
         return 0
-    try:
-        done = int(json.loads((out / "resume.json").read_text())["step"])
-    except (OSError, ValueError, KeyError, TypeError):
-        done = 0
-    return max(0, cfg.steps - done)
+    return max(0, cfg.steps - resumed_step(Path(cfg.out)))
 
 
 def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCost]:

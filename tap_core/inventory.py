@@ -50,10 +50,13 @@ ID_COLUMN = "held-out inverse dynamics R² dx/dy/dz (oracle)"
 RULE_COLUMN = "trained until (validation R² dx/dy/dz)"
 
 
-def _number(value, digits: int = 2) -> str:
+AXES = ("dx", "dy", "dz")  # the translation dimensions both columns show
+
+
+def _number(value, spec: str = ".2f") -> str:
     """A JSON number as text, '?' for anything else (a sidecar is a file like any other)."""
     ok = isinstance(value, int | float) and not isinstance(value, bool)
-    return f"{value:.{digits}f}" if ok and math.isfinite(value) else "?"
+    return format(value, spec) if ok and math.isfinite(value) else "?"
 
 
 def stopping_rule_text(meta: dict) -> str:
@@ -70,9 +73,7 @@ def stopping_rule_text(meta: dict) -> str:
     at = f"{step:,}" if isinstance(step, int) and not isinstance(step, bool) else "?"
     how = {"until_r2": f"the rule, at step {at}",
            "steps": f"not met by the {at}-step bound"}.get(prov.get("stopped_by"), "?")
-    rule = f"{rule:g}" if _number(rule) != "?" else "?"
-    return (f"R² {rule}: {how} "
-            f"({'/'.join(_number(r2.get(d)) for d in ('dx', 'dy', 'dz'))})")
+    return f"R² {_number(rule, 'g')}: {how} ({'/'.join(_number(r2.get(d)) for d in AXES)})"
 
 
 def inverse_dynamics_text(meta: dict) -> str:
@@ -88,9 +89,8 @@ def inverse_dynamics_text(meta: dict) -> str:
         return _number((dims.get(dim) or {}).get(key) if isinstance(dims.get(dim), dict)
                        else None)
 
-    axes = ("dx", "dy", "dz")
-    return (f"{'/'.join(number(d, 'r2') for d in axes)} "
-            f"({'/'.join(number(d, 'oracle_r2') for d in axes)})")
+    return (f"{'/'.join(number(d, 'r2') for d in AXES)} "
+            f"({'/'.join(number(d, 'oracle_r2') for d in AXES)})")
 
 
 def _json(path: Path) -> dict:

@@ -278,6 +278,14 @@ def save_resume(out: Path, policy: TapPolicy, optimizer, step: int, losses: list
     os.replace(tmp_m, meta)
 
 
+def resumed_step(out: Path) -> int:
+    """The step the resume state in `out` holds; 0 without a readable one."""
+    try:
+        return int(json.loads(_resume_paths(Path(out))[1].read_text())["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
 def load_resume(out: Path, policy: TapPolicy, optimizer) -> int:
     """Restore model and optimiser; returns the step to continue from."""
     weights, meta_path = _resume_paths(out)

@@ -88,7 +88,7 @@ def read_run(path: Path, name: str = RUN_FILE) -> dict:
     ok = (isinstance(run, dict) and all(_count(run.get(k)) for k in RUN_INTS)
           and isinstance(run.get("shared_stage1"), bool)
           and isinstance(run.get("train_seeds"), list)
-          and all(isinstance(t, int) and not isinstance(t, bool) for t in run["train_seeds"]))
+          and all(_integer(t) for t in run["train_seeds"]))
     if not ok:
         raise AnalysisError(f"{name}: needs {', '.join(RUN_INTS)} (integers), train_seeds "
                             "(a list of integers) and shared_stage1 (true / false)")
@@ -104,9 +104,14 @@ def read_run(path: Path, name: str = RUN_FILE) -> dict:
             "stage1_trained_steps": trained}
 
 
+def _integer(value) -> bool:
+    """Whether a JSON value is an integer (not a boolean)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def _count(value) -> bool:
-    """Whether a JSON value is a non-negative integer (not a boolean)."""
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+    """Whether a JSON value is a non-negative integer."""
+    return _integer(value) and value >= 0
 
 
 def stage1_recipe(run: dict) -> str:
