@@ -197,14 +197,31 @@ def test_every_page_opens_without_an_exception(app_url, tmp_path) -> None:
 
 def export_what_is_on_screen(page) -> None:
     """The Attention page's export takes the frame on screen as its one row, and its figure
-    (the frame and the instruction in it: tests/pages/test_attention_page.py) is drawn."""
+    (the frame and the instruction in it: tests/pages/test_attention_page.py) is drawn.
+
+    The button is pressed once the page is idle. A press that starts no run at all (the page
+    never turns stale; Streamlit drops a press now and then, streamlit/streamlit#156) is
+    pressed once more, as a person would; a run that ends without the figure, or an error
+    box, fails with what the Export section shows."""
     page.get_by_text("Export", exact=True).click()
     rows = page.locator("[data-testid=stMultiSelect]").filter(has_text="Rows: frames")
     rows.wait_for(timeout=60_000)  # one row: the frame on screen (AppTest checks which)
     assert len(re.findall(r"\b\d+\b", rows.inner_text())) == 1, rows.inner_text()
-    page.get_by_role("button", name="Export figure").click()
-    page.get_by_text("attention grid (PNG, 300 dpi)").wait_for(timeout=180_000)
-    assert not page.locator("[data-testid=stException]").count()
+    done = page.get_by_text("attention grid (PNG, 300 dpi)")
+    errors = page.locator("[data-testid=stException], [data-testid=stAlertContentError]")
+    for _press in range(2):
+        wait_idle(page, timeout_s=90)
+        page.get_by_role("button", name="Export figure").click()
+        started = False
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and not (done.count() or errors.count()):
+            started = started or running(page)
+            page.wait_for_timeout(250)
+        if done.count() or errors.count() or started:
+            break
+    section = page.locator("[data-testid=stExpander]").filter(has_text="Export figure")
+    assert not errors.count(), errors.first.inner_text()[:400]
+    assert done.count(), f"no figure after Export figure: {section.first.inner_text()[:400]}"
 
 
 def run_two_policies(page, shot: Path) -> None:
