@@ -54,6 +54,7 @@ from tap_core.checkpoint import ROLES, CheckpointEntry, default_checkpoints, fin
 from tap_core.data.collect import expert_episode
 from tap_core.data.episode import Episode, list_episodes, read_episode, read_meta
 from tap_core.evaluation.protocol import checkpoint_stamp
+from tap_core.inventory import ID_COLUMN, stage1_quality
 from tap_core.model import TapPolicy
 from tap_core.parallel import torch_threads
 from tap_core.plotting import FORMATS, colour_bar, figure_bytes, overlay
@@ -416,11 +417,34 @@ def swap_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
                "the pair) when the colour scale is per model; per map otherwise.")
 
 
+def stage1_panel(chosen) -> None:
+    """Each native Stage 1's own objective: its held-out inverse dynamics beside the linear
+    oracle's, and its stopping rule, as its sidecar states them."""
+    rows = []
+    for role, entry in chosen.items():
+        if entry.stage in (SPEC_STAGE, VLA_STAGE):
+            continue
+        with shows_errors(f"{column_title(role, entry)}: "):
+            meta = checkpoint.read_sidecar(entry.path)
+            if meta.get("stage") == "inverse_dynamics":
+                rows.append({"model": column_title(role, entry), **stage1_quality(meta)})
+    if not rows:
+        return
+    st.markdown("**Inverse dynamics on held-out play** (Stage 1's own objective: R² of the "
+                "translation, the linear oracle's ceiling in brackets)")
+    st.dataframe(pd.DataFrame(rows).replace({ID_COLUMN: {"": "not measured"}}),
+                 hide_index=True, width="stretch")
+    if any(row[ID_COLUMN] == "" for row in rows):
+        st.caption("Measure it with `tap evaluate-stage1 CHECKPOINT --data HELD_OUT_PLAY "
+                   "--write-sidecar` (held-out play: `tap collect play --seed 777 ...`).")
+
+
 def probes_panel(root, chosen) -> None:
     """Representation probes (`tap probe`): what each native checkpoint's features encode, by
     ridge probes with whole episodes held out, and how alike two models' features are."""
     natives = {column_title(r, e): load_policy(*ref(e)) for r, e in chosen.items()}
     natives = {n: p for n, p in natives.items() if isinstance(p, TapPolicy)}
+    stage1_panel(chosen)
     paths = [p for p in (list_episodes(root) if root.exists() else [])
              if read_meta(p).get("instruction") and read_meta(p).get("has_seg")]
     if not natives or len(paths) < 2:

@@ -31,9 +31,7 @@ def checkpoints(root: Path) -> pd.DataFrame:
         rows.append({"checkpoint": str(weights.relative_to(root)), "kind": "TAP",
                      "stage": str(meta.get("stage", "?")),
                      "step": (meta.get("provenance") or {}).get("step"),
-                     "MB": round(weights.stat().st_size / 1e6, 2),
-                     ID_COLUMN: inverse_dynamics_text(meta),
-                     RULE_COLUMN: stopping_rule_text(meta)})
+                     "MB": round(weights.stat().st_size / 1e6, 2), **stage1_quality(meta)})
     for folder in sorted(folders):
         model_type = _json(folder / "config.json").get("model_type", "?")
         rows.append({"checkpoint": f"{folder.relative_to(root)}/", "kind": "VLA folder",
@@ -51,6 +49,12 @@ RULE_COLUMN = "trained until (validation R² dx/dy/dz)"
 
 
 AXES = ("dx", "dy", "dz")  # the translation dimensions both columns show
+
+
+def stage1_quality(meta: dict) -> dict[str, str]:
+    """A sidecar's two Stage 1 columns: its held-out inverse dynamics and its stopping rule
+    ('' each where it has none)."""
+    return {ID_COLUMN: inverse_dynamics_text(meta), RULE_COLUMN: stopping_rule_text(meta)}
 
 
 def _number(value, spec: str = ".2f") -> str:

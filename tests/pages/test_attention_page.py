@@ -283,7 +283,28 @@ def test_the_instruction_swap_shows_each_instructed_model_under_both_texts(monke
 
 def test_representation_probes_run_on_the_workspaces_episodes_and_offer_the_csv(
         monkeypatch, tmp_path) -> None:
-    at = run_page(monkeypatch, seed_workspace(tmp_path / "ws"))
+    """Also: the section opens on each Stage 1's own objective, as its sidecar states it
+    (measured here by `tap evaluate-stage1`'s functions on the workspace's episodes)."""
+    from tap_core.evaluation import inverse_dynamics as idm
+    from tap_core.inventory import ID_COLUMN, inverse_dynamics_text
+
+    root = seed_workspace(tmp_path / "ws")
+    stage1 = root / "checkpoints" / "stage1_final.safetensors"
+    at = run_page(monkeypatch, root)
+    quality = next(df.value for df in at.dataframe if ID_COLUMN in df.value.columns)
+    assert list(quality["model"]) == ["Stage 1 (no text)"]  # Stage 2 and BC have no such
+    assert list(quality[ID_COLUMN]) == ["not measured"]
+    assert any("tap evaluate-stage1" in c.value for c in at.caption)
+    policy = checkpoint.load(stage1)
+    episodes, _ = idm.load_episodes(root / "datasets" / "expert", None,
+                                    image_size=policy.cfg.image_size,
+                                    control_hz=idm.policy_control_hz(policy))
+    checkpoint.update_sidecar(stage1, idm.SIDECAR_KEY, idm.sidecar_summary(
+        idm.evaluate(policy, episodes, n_boot=10, progress=False)))
+    at.run()
+    quality = next(df.value for df in at.dataframe if ID_COLUMN in df.value.columns)
+    assert list(quality[ID_COLUMN]) == [inverse_dynamics_text(checkpoint.read_sidecar(stage1))]
+    assert quality[ID_COLUMN].iloc[0].count("/") == 4  # dx/dy/dz (oracle's dx/dy/dz)
     at.button(key="probe_run").click().run()
     no_errors(at)
     table = next(df.value for df in at.dataframe if "ee_pos" in df.value.index)
