@@ -62,8 +62,10 @@ def run(argv: Sequence[str], prog: str) -> int:
     import numpy as np
     from tqdm import tqdm
 
+    from tap_core import checkpoint
     from tap_core.attention import probes
     from tap_core.data.episode import list_episodes, read_episode, read_meta
+    from tap_core.inventory import ID_COLUMN, RULE_COLUMN, stage1_quality
     from tap_core.plotting import figure_bytes
 
     args = parse(ProbeArgs, argv, prog)
@@ -99,5 +101,12 @@ def run(argv: Sequence[str], prog: str) -> int:
     print("held-out R² of phi's pooled map (episode-grouped):")
     print(shown.round(3).to_string())
     print(cka.round(3).to_string(index=False))
+    for name, path in _named(args.checkpoints, "checkpoint").items():
+        meta = {} if path.startswith("random:") else checkpoint.read_sidecar(path)
+        if meta.get("stage") == "inverse_dynamics":  # Stage 1's own objective, as measured
+            quality = stage1_quality(meta)
+            print(f"{name}: held-out inverse dynamics R² dx/dy/dz (oracle): "
+                  + (quality[ID_COLUMN] or "not measured (tap evaluate-stage1 --write-sidecar)")
+                  + (f"; trained until {quality[RULE_COLUMN]}" if quality[RULE_COLUMN] else ""))
     print(f"wrote {args.out}/probes.csv, cka.csv{', weights.csv' if weights else ''}, probes.png")
     return 0

@@ -116,18 +116,22 @@ def test_tap_probe_writes_its_tables_and_figure(tmp_path, capsys):
                                  token_grid=4, d_model=16, n_heads=2))
     policy.stage = Stage.BEHAVIOR_CLONING
     path = checkpoint.save(policy, tmp_path / "bc")
+    policy.stage = Stage.INVERSE_DYNAMICS  # a Stage 1 whose own objective is not measured
+    stage1 = checkpoint.save(policy, tmp_path / "s1")
     out = tmp_path / "out"
-    assert main(["probe", f"bc={path}", f"floor=random:{path}", "--episodes",
+    assert main(["probe", f"bc={path}", f"floor=random:{path}", f"s1={stage1}", "--episodes",
                  str(tmp_path / "data"), "--out", str(out), "--boot", "20",
                  "--reference", f"floor=random:{path}"]) == 0
     printed = capsys.readouterr().out
     assert "4 episodes, 80 frames" in printed and "target_px" in printed
+    assert ("s1: held-out inverse dynamics R² dx/dy/dz (oracle): not measured" in printed
+            and "bc: held-out" not in printed and "floor: held-out" not in printed)
     for name in ("probes.csv", "cka.csv", "weights.csv", "probes.png"):
         assert (out / name).stat().st_size > 0
     import pandas as pd
 
     weights = pd.read_csv(out / "weights.csv")
-    assert list(weights["model"]) == ["bc"]  # a model is not measured against itself
+    assert list(weights["model"]) == ["bc", "s1"]  # a model is not measured against itself
     assert (weights[list(probes.MODULES)] > 0).all(axis=None)
     assert main(["probe", "bc"]) == 2  # not NAME=PATH: one named error
 
