@@ -66,15 +66,16 @@ def _number(value, spec: str = ".2f") -> str:
 def stopping_rule_text(meta: dict) -> str:
     """A Stage 1 sidecar's stopping rule and where it stopped (`tap train --until-r2`), e.g.
     'R² 0.8: the rule, at step 16,000 (0.81/0.84/0.80)' or 'R² 0.8: not met by the 40,000-step
-    bound (...)'; '' for a run without the rule."""
+    bound (...)'; for a Stage 1 without the rule its fixed step count ('no R² rule: 5,000
+    steps'); '' for any other checkpoint."""
     prov = meta.get("provenance") if isinstance(meta, dict) else None
     cfg = prov.get("train_config") if isinstance(prov, dict) else None
     rule = cfg.get("until_r2") if isinstance(cfg, dict) else None
-    if rule is None:
-        return ""
-    r2 = prov.get("val_r2") if isinstance(prov.get("val_r2"), dict) else {}
-    step = prov.get("step")
+    step = prov.get("step") if isinstance(prov, dict) else None
     at = f"{step:,}" if isinstance(step, int) and not isinstance(step, bool) else "?"
+    if rule is None:
+        return f"no R² rule: {at} steps" if meta.get("stage") == "inverse_dynamics" else ""
+    r2 = prov.get("val_r2") if isinstance(prov.get("val_r2"), dict) else {}
     how = {"until_r2": f"the rule, at step {at}",
            "steps": f"not met by the {at}-step bound"}.get(prov.get("stopped_by"), "?")
     return f"R² {_number(rule, 'g')}: {how} ({'/'.join(_number(r2.get(d)) for d in AXES)})"

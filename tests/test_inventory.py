@@ -49,3 +49,10 @@ def test_a_stage1s_stopping_rule_reads_from_its_sidecar_as_numbers_or_question_m
     assert inventory.stopping_rule_text({"provenance": prov}) == text
     assert inventory.stopping_rule_text({"provenance": "x"}) == ""
 
+
+def test_a_stage1_without_the_rule_lists_its_fixed_step_count():
+    stage1 = {"stage": "inverse_dynamics", "provenance": {"train_config": {}, "step": 5000}}
+    assert inventory.stopping_rule_text(stage1) == "no R² rule: 5,000 steps"
+    assert inventory.stopping_rule_text({**stage1, "provenance": "x"}) == "no R² rule: ? steps"
+    assert inventory.stopping_rule_text({**stage1, "stage": "behavior_cloning"}) == ""
+

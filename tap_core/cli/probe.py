@@ -107,6 +107,6 @@ def run(argv: Sequence[str], prog: str) -> int:
             quality = stage1_quality(meta)
             print(f"{name}: held-out inverse dynamics R² dx/dy/dz (oracle): "
                   + (quality[ID_COLUMN] or "not measured (tap evaluate-stage1 --write-sidecar)")
-                  + (f"; trained until {quality[RULE_COLUMN]}" if quality[RULE_COLUMN] else ""))
+                  + f"; {quality[RULE_COLUMN]}")
     print(f"wrote {args.out}/probes.csv, cka.csv{', weights.csv' if weights else ''}, probes.png")
     return 0

@@ -124,7 +124,8 @@ def test_tap_probe_writes_its_tables_and_figure(tmp_path, capsys):
                  "--reference", f"floor=random:{path}"]) == 0
     printed = capsys.readouterr().out
     assert "4 episodes, 80 frames" in printed and "target_px" in printed
-    assert ("s1: held-out inverse dynamics R² dx/dy/dz (oracle): not measured" in printed
+    assert ("s1: held-out inverse dynamics R² dx/dy/dz (oracle): not measured (tap "
+            "evaluate-stage1 --write-sidecar); no R² rule: ? steps" in printed
             and "bc: held-out" not in printed and "floor: held-out" not in printed)
     for name in ("probes.csv", "cka.csv", "weights.csv", "probes.png"):
         assert (out / name).stat().st_size > 0

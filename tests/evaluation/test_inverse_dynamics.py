@@ -280,5 +280,5 @@ def test_steps_bound_a_run_that_does_not_reach_until_r2(square_data, tmp_path):
     # without until_r2 nothing changes: no R² in the metrics, no stop record
     plain = _train(square_data, tmp_path / "p", steps=10, eval_every=10)
     assert "stopped_by" not in checkpoint.read_sidecar(plain)["provenance"]
-    assert inventory.stopping_rule_text(checkpoint.read_sidecar(plain)) == ""
+    assert inventory.stopping_rule_text(checkpoint.read_sidecar(plain)) == "no R² rule: 10 steps"
     assert "val_r2" not in _lines(tmp_path / "p")[0]
