@@ -90,8 +90,9 @@ def test_every_control_once(monkeypatch, tmp_path) -> None:
     at.button(key="agg_run").click()
     at.run()
     no_errors(at)
-    agg = at.dataframe[-2].value
-    assert "rate" in at.dataframe[-1].value.columns  # the pointing game
+    tables = [df.value for df in at.dataframe]
+    pointing = next(i for i, t in enumerate(tables) if "rate" in t.columns)  # the pointing game
+    agg = tables[pointing - 1]  # the aggregate's region masses, drawn just before it
     assert set(agg["category"]) >= {"gripper", "target"} and (agg["frames"] > 0).all()
     at.button(key="sanity_run").click()
     at.run()
