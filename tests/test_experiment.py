@@ -18,11 +18,10 @@ from tap_core.train import TrainConfig
 from tests.conftest import SMALL_MODEL
 
 
-@pytest.mark.slow
-def test_smoke_experiment_end_to_end(tmp_path, capsys):
-    out = tmp_path / "exp"
-    assert main(["experiment", "--scale", "smoke", "--out", str(out), "--workers", "1",
-                 "--export-fixtures", str(tmp_path / "fx")]) == 0
+def check_smoke_run(out: Path, fx: Path, printed: str) -> None:
+    """What `tap experiment --scale smoke --out OUT --export-fixtures FX` leaves, once all its
+    phases are done (tests/test_experiment_resume.py runs it, resumed after a kill, so that
+    the suite runs the smoke experiment once)."""
     report = json.loads((out / "experiment.json").read_text())
     assert set(report["checkpoints"]) == {"stage1", "stage2", "bc"}
     assert checkpoint.load(report["checkpoints"]["stage1"]).stage == "inverse_dynamics"
@@ -42,14 +41,13 @@ def test_smoke_experiment_end_to_end(tmp_path, capsys):
     seeds = df.groupby("model").apply(lambda g: tuple(sorted(zip(g.task, g.scenario, g.seed, strict=True))))
     assert len(set(seeds)) == 1
     assert df[df.model == EXPERT]["success"].all()  # the ceiling
-    printed = capsys.readouterr().out
     assert "SIMPLER layout" in printed and "Real-world layout" in printed
-    assert (tmp_path / "fx" / "checkpoints" / "stage2.safetensors").is_file()
-    assert (tmp_path / "fx" / "results.db").is_file()
+    assert (fx / "checkpoints" / "stage2.safetensors").is_file()
+    assert (fx / "results.db").is_file()
     # the export holds the stored rows' videos and traces, not val's
-    fx = LabelStore(f"sqlite:///{tmp_path / 'fx' / 'results.db'}", read_only=True).results()
-    stored = {f for col in ("video", "trace") for f in fx[col].dropna()}
-    copied = {str(p.relative_to(tmp_path / "fx")) for p in (tmp_path / "fx" / "eval").rglob("*")
+    exported = LabelStore(f"sqlite:///{fx / 'results.db'}", read_only=True).results()
+    stored = {f for col in ("video", "trace") for f in exported[col].dropna()}
+    copied = {str(p.relative_to(fx)) for p in (fx / "eval").rglob("*")
               if p.suffix in (".mp4", ".npz")}
     assert copied == stored and not any("@" in f for f in copied)
     assert report["timings_s"]["total"] == pytest.approx(

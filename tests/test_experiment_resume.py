@@ -1,24 +1,25 @@
 """An interrupted experiment resumes, then its comparisons and the fixture export, at smoke
-scale (a file of its own: the longest test, so that pytest-xdist runs it beside
-tests/test_experiment.py's smoke run)."""
+scale (a file of its own: the longest test, the suite's one smoke experiment)."""
 
 import json
 
 import pytest
 
 from tap_core import checkpoint
+from tap_core.cli import main
 from tap_core.errors import ConfigError
 from tap_core.evaluation.tables import read_curve
 from tap_core.experiment import Experiment
 from tap_core.scaling.data_efficiency import read_data_efficiency
 from tap_core.store import LabelStore
-from tests.test_experiment import RATES
+from tests.test_experiment import RATES, check_smoke_run
 
 
 @pytest.mark.slow
-def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatch):
-    """Killed during the policies phase, a second run keeps the data and Stage 1 (not rebuilt)
-    and continues; the phase seconds add up across both runs."""
+def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatch, capsys):
+    """Killed during the policies phase, a second run (`tap experiment`, exporting fixtures)
+    keeps the data and Stage 1 (not rebuilt) and continues to what an uninterrupted run leaves
+    (check_smoke_run); the phase seconds add up across both runs."""
     from tap_core import experiment
 
     out = tmp_path / "exp"
@@ -37,7 +38,10 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
     plan = {r.phase: r for r in experiment.plan(exp, RATES)}
     assert plan["stage1"].minutes == 0 and plan["stage1"].state == "done"
     assert plan["policies"].minutes > 0 and plan["play"].state == "3/3 episodes"
-    experiment.run(Experiment(scale="smoke", out=str(out), workers=1))
+    capsys.readouterr()
+    assert main(["experiment", "--scale", "smoke", "--out", str(out), "--workers", "1",
+                 "--export-fixtures", str(tmp_path / "fx_run")]) == 0
+    check_smoke_run(out, tmp_path / "fx_run", capsys.readouterr().out)
     assert stage1.stat().st_mtime_ns == mtime
     again = json.loads((out / "phases.json").read_text())
     assert again["play"]["seconds"] >= first["play"]["seconds"]
