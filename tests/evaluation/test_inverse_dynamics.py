@@ -282,3 +282,28 @@ def test_steps_bound_a_run_that_does_not_reach_until_r2(square_data, tmp_path):
     assert "stopped_by" not in checkpoint.read_sidecar(plain)["provenance"]
     assert inventory.stopping_rule_text(checkpoint.read_sidecar(plain)) == "no R² rule: 10 steps"
     assert "val_r2" not in _lines(tmp_path / "p")[0]
+
+
+def test_the_check_noise_script_reproduces_the_runs_own_check(square_data, tmp_path, capsys):
+    """scripts/until_r2_check_noise.py rebuilds the run's validation split from the sidecar:
+    on the check's fixed transitions it reads what the run's last check logged, and a random
+    subset of the whole split scatters around the whole split's R²."""
+    import importlib.util
+    from pathlib import Path
+
+    final = _train(square_data, tmp_path / "r", steps=10, eval_every=10, until_r2=0.99)
+    spec = importlib.util.spec_from_file_location(
+        "until_r2_check_noise", Path(__file__).parents[2] / "scripts" / "until_r2_check_noise.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    capsys.readouterr()
+    script.main(str(final), draws=20)
+    printed = capsys.readouterr().out
+    report = json.loads(printed[printed.index("{"):].replace("NaN", "null"))
+    logged = _lines(tmp_path / "r")[-1]["val_r2"]
+    assert report["the_check"]["dx"] == pytest.approx(logged["dx"], abs=1e-4)
+    assert report["the_check"]["dy"] == pytest.approx(logged["dy"], abs=1e-4)
+    assert report["the_check"]["dz"] is None and logged["dz"] is None  # no spread: no R²
+    assert report["check_transitions"] == min(64, report["val_transitions"])
+    assert report["whole_split"]["dx"] != report["the_check"]["dx"] or (
+        report["check_transitions"] == report["val_transitions"])
