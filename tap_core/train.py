@@ -91,7 +91,8 @@ class TrainConfig:
     until_r2: float | None = None
     """Stage 1: stop at the first evaluation (every eval_every steps) where the validation R² of
     dx, dy and dz each reaches this (a dimension without variance is left out); `steps` stays
-    the bound. The sidecar's provenance says which one stopped the run and the R² reached"""
+    the bound. The sidecar's provenance says which one stopped the run and the R² reached. The
+    R² is judged on val_samples fixed transitions: raise it for a steadier rule (docs/experiment.md)"""
 
     def __post_init__(self) -> None:
         if self.stage not in [s.value for s in STAGES]:
