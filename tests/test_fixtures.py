@@ -74,14 +74,18 @@ def test_fixtures_stay_small():
 def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
     """comparisons/seeds/<run>/ of each --train-seeds run (seeds.csv, paired.csv, with the run
     in seeds.json): every trained arm over 3 or more seeds, each seed's value beside the mean,
-    every pair of arms paired per seed and pooled; the runs at 25 and 50 demos per task."""
+    every pair of arms paired per seed and pooled; the runs at 25 and 50 demos per task with the
+    5,000-step Stage 1, and at 25 with the Stage 1 trained until validation R² 0.8."""
     import pandas as pd
 
     from tap_core.evaluation.tables import ARM_PAIRS, EXPERT
     from tap_core.scaling import seeds as sd
 
     runs = sd.find_runs(FIXTURES / "comparisons")
-    assert [sd.read_run(r / sd.RUN_FILE)["real_world_demos"] for r in runs] == [25, 50]
+    found = [sd.read_run(r / sd.RUN_FILE) for r in runs]
+    assert [(r["real_world_demos"], r["stage1_until_r2"]) for r in found] == [
+        (25, None), (50, None), (25, 0.8)]
+    assert found[2]["stage1_trained_steps"] == [27000]  # where the rule fired, shared by seeds
     for folder in runs:
         table = sd.read_seeds(folder / sd.FILE)
         arms = table[table["model"] != EXPERT]
@@ -94,4 +98,5 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
         assert {"0", "1", "2", "pooled"} <= set(paired["train_seed"])
         assert "training seeds 0, 1, 2" in sd.describe_run(folder / sd.RUN_FILE)
     curve = sd.demo_curve(runs)
-    assert (curve.groupby(["task", "model"]).size() == 2).all()
+    assert (curve.groupby(["task", "model"]).size() == 3).all()
+    assert set(curve["stage1"]) == {"Stage 1 5,000 steps", "Stage 1 to R² 0.8"}
