@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 from tap_core.errors import TapError
@@ -22,15 +23,33 @@ def workspace_dir() -> Path:
         root.mkdir(parents=True, exist_ok=True)
         if FIXTURES.is_dir():
             for item in FIXTURES.iterdir():
-                target = root / item.name
-                if target.exists():
-                    continue
-                if item.is_dir():
-                    shutil.copytree(item, target)
-                else:
-                    shutil.copy2(item, target)
+                _seed(item, root / item.name)
         marker.write_text("seeded from fixtures/\n")
     return root
+
+
+def _seed(item: Path, target: Path) -> None:
+    """Copy one fixture to `target` unless it is there, safe against a second seeder
+    (another process, or a thread on another workspace call) at the same moment: the copy
+    is staged beside it and moved into place in one step that refuses an existing target."""
+    if target.exists():
+        return
+    staging = Path(tempfile.mkdtemp(prefix=f".seeding-{item.name}-", dir=target.parent))
+    try:
+        copy = staging / item.name
+        if item.is_dir():
+            shutil.copytree(item, copy)
+            move = os.rename  # refuses a non-empty target directory
+        else:
+            shutil.copy2(item, copy)
+            move = os.link  # refuses any existing target
+        try:
+            move(copy, target)
+        except OSError:
+            if not target.exists():
+                raise
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def resolve_in_workspace(user_path: str | os.PathLike, root: Path | None = None) -> Path:

@@ -668,6 +668,7 @@ def render_in_background(episode: dict[str, Any], roots: Sequence[Path],
     """The background render of an episode's replay videos: the one already running or
     finished for the same videos, else a new one (also when the cached files went away)."""
     overlays = overlays or Overlays()
+    cache_dir = Path(cache_dir or replays_dir())  # the caller's workspace, not the worker's
     paths = video_paths(episode, size, overlays, onset_frame, cache_dir=cache_dir)
     key = tuple(str(p) for p in paths.values())
     with _RENDERS_LOCK:
