@@ -45,7 +45,7 @@ class PlayArgs:
 class ExpertArgs:
     """Scripted-expert demonstrations of one task."""
 
-    task: str  # task name (tap_core.sim.TASKS)
+    task: str  # task name (tap_core.sim.TASKS, or SHARED_SCENE: the shared table)
     episodes: int  # successful episodes wanted
     out: Path  # dataset root (episodes go to OUT/episodes)
     scenario: str = "standard"  # perturbation preset (SCENARIOS)

@@ -51,6 +51,7 @@ from tap_core.parallel import neutral_main, process_pool, start_pool
 from tap_core.seeding import derive_seed
 from tap_core.sim import (
     SCENARIOS,
+    SHARED_SCENE,
     TASKS,
     Perturbation,
     make_env,
@@ -318,7 +319,8 @@ def collect_expert(
     `keep_failed` (default: True for source other_task, False for expert) stores the
     failed attempts too, so the first `episodes` attempts are kept whatever their outcome.
     `visuals` is the pool each attempt's scene is drawn from (standard: the training scene)."""
-    _check_expert_args(task, episodes, scenario, noise, source, TASKS, SCENARIOS)
+    _check_expert_args(task, episodes, scenario, noise, source, [*TASKS, *SHARED_SCENE],
+                       SCENARIOS)
     if visuals not in VISUAL_POOLS:
         raise ConfigError(f"visuals={visuals!r} must be one of {VISUAL_POOLS}")
     if visuals != "standard" and scenario != "standard":

@@ -124,6 +124,20 @@ def test_collect_other_task_demos_have_no_instruction(tmp_path) -> None:
     assert ep.meta["task_instruction"]  # kept in meta, not where the loader reads it
 
 
+def test_collect_expert_records_demos_on_the_shared_table(tmp_path) -> None:
+    """tap experiment --grounding's demos: a shared-table task is collected like any other,
+    with every object of the shared table in its scene."""
+    from tap_core.sim import SHARED_SCENE
+
+    argv = ["collect", "expert", "--task", "shared_put_spoon_on_towel", "--episodes", "1",
+            "--out", str(tmp_path)]
+    assert main(argv) == 0
+    ep = read_episode(list_episodes(tmp_path)[0])
+    assert ep.task == "shared_put_spoon_on_towel" and ep.meta["success"] is True
+    assert "spoon" in ep.instruction and "towel" in ep.instruction
+    assert set(SHARED_SCENE["shared_put_spoon_on_towel"].others) == {"carrot", "plate"}
+
+
 def test_collect_expert_rejects_unknown_task(tmp_path, capsys) -> None:
     argv = ["collect", "expert", "--task", "fold_laundry", "--episodes", "1",
             "--out", str(tmp_path)]
