@@ -20,6 +20,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from tap_core.errors import CheckpointError, ConfigError
+from tap_core.jsontypes import is_int
 from tap_core.model import Stage, TapConfig, TapPolicy, Vocabulary
 
 FORMAT = "tap-checkpoint"
@@ -83,7 +84,7 @@ def read_sidecar(path: str | os.PathLike) -> dict[str, Any]:
         found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
         raise CheckpointError(f"{sidecar} is not a TAP checkpoint (format {found!r:.40})")
     version = meta.get("version", 0)
-    if isinstance(version, bool) or not isinstance(version, int):
+    if not is_int(version):
         raise CheckpointError(f"{sidecar}: version {version!r:.40} is not a whole number")
     if version > VERSION:
         raise CheckpointError(f"{sidecar} has format version {meta['version']}; this code "

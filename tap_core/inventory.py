@@ -12,6 +12,7 @@ import pandas as pd
 from tap_core import checkpoint
 from tap_core.data.episode import list_episodes, read_meta
 from tap_core.errors import CheckpointError
+from tap_core.jsontypes import is_int, is_number
 
 
 def checkpoints(root: Path) -> pd.DataFrame:
@@ -59,8 +60,7 @@ def stage1_quality(meta: dict) -> dict[str, str]:
 
 def _number(value, spec: str = ".2f") -> str:
     """A JSON number as text, '?' for anything else (a sidecar is a file like any other)."""
-    ok = isinstance(value, int | float) and not isinstance(value, bool)
-    return format(value, spec) if ok and math.isfinite(value) else "?"
+    return format(value, spec) if is_number(value) and math.isfinite(value) else "?"
 
 
 def stopping_rule_text(meta: dict) -> str:
@@ -72,7 +72,7 @@ def stopping_rule_text(meta: dict) -> str:
     cfg = prov.get("train_config") if isinstance(prov, dict) else None
     rule = cfg.get("until_r2") if isinstance(cfg, dict) else None
     step = prov.get("step") if isinstance(prov, dict) else None
-    at = f"{step:,}" if isinstance(step, int) and not isinstance(step, bool) else "?"
+    at = f"{step:,}" if is_int(step) else "?"
     if rule is None:
         return f"no R² rule: {at} steps" if meta.get("stage") == "inverse_dynamics" else ""
     r2 = prov.get("val_r2") if isinstance(prov.get("val_r2"), dict) else {}

@@ -15,7 +15,6 @@ and the head are shared.
 
 from __future__ import annotations
 
-import numbers
 import re
 from dataclasses import dataclass
 from enum import Enum
@@ -25,6 +24,7 @@ from torch import nn
 
 from tap_core.constants import IMAGE_SIZE
 from tap_core.errors import ConfigError
+from tap_core.jsontypes import is_int, is_number
 
 ACTION_DIM = 7
 ACTION_NAMES = ("dx", "dy", "dz", "rx", "ry", "rz", "gripper")  # a_t's dimensions, in order
@@ -83,12 +83,11 @@ class TapConfig:
         for name, (low, high) in CONFIG_BOUNDS.items():
             values = self.encoder_channels if name == "encoder_channels" else [getattr(self, name)]
             for v in values:
-                if isinstance(v, bool) or not isinstance(v, numbers.Integral) or \
-                        not low <= v <= high:
+                if not is_int(v) or not low <= v <= high:
                     raise ConfigError(f"TapConfig.{name} must be a whole number in [{low}, "
                                       f"{high}], got {v!r:.40}")
         self.encoder_channels = tuple(int(c) for c in self.encoder_channels)
-        if isinstance(self.dropout, bool) or not isinstance(self.dropout, numbers.Real):
+        if not is_number(self.dropout):
             raise ConfigError(f"TapConfig.dropout must be a number, got {self.dropout!r:.40}")
         if not isinstance(self.film, bool):
             raise ConfigError(f"TapConfig.film must be true or false, got {self.film!r:.40}")

@@ -24,6 +24,7 @@ import torch
 
 from tap_core.data.episode import Episode
 from tap_core.errors import AnalysisError
+from tap_core.jsontypes import is_int
 from tap_core.model import POLICY_MODULES, Stage, TapPolicy, frames_to_tensor, initial_policy
 from tap_core.sim import CATEGORIES
 
@@ -118,7 +119,7 @@ def training_seed(policy: TapPolicy) -> int | None:
     unless it is a non-negative integer)."""
     cfg = (getattr(policy, "provenance", None) or {}).get("train_config")
     seed = cfg.get("seed") if isinstance(cfg, dict) else None
-    return seed if isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0 else None
+    return seed if is_int(seed) and seed >= 0 else None
 
 
 def weight_table(models: dict[str, TapPolicy]) -> pd.DataFrame:

@@ -22,6 +22,7 @@ import numpy as np
 import sqlalchemy as sa
 
 from tap_core.errors import LabelStoreError
+from tap_core.jsontypes import is_int
 from tap_core.store import (
     EPISODE_FIELDS,
     LABEL_FIELDS,
@@ -217,7 +218,7 @@ def _records_from_json(text: str, name: str) -> list[Any]:
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise LabelStoreError(f"{name} is not a {FORMAT!r} export (no format: {FORMAT!r} key)")
     version = doc.get("schema_version", 0)
-    if isinstance(version, bool) or not isinstance(version, int):
+    if not is_int(version):
         raise LabelStoreError(f"{name}, field 'schema_version': {version!r} is not a whole "
                               f"number (this workbench writes {SCHEMA_VERSION})")
     if version > SCHEMA_VERSION:
@@ -410,7 +411,7 @@ def _whole(value: Any, where: str, key: str) -> int | None:
         except ValueError:
             raise LabelStoreError(f"{where}, field {key!r}: {value!r} is not a whole number"
                                   ) from None
-    if isinstance(value, bool) or not isinstance(value, int):
+    if not is_int(value):
         raise LabelStoreError(f"{where}, field {key!r}: {value!r} is not a whole number")
     if abs(value) > _MAX_INT:
         raise LabelStoreError(f"{where}, field {key!r}: {value} is out of range (64-bit)")

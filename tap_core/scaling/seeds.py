@@ -26,6 +26,7 @@ from tap_core.evaluation.tables import (
     TAP,
     checked_csv,
 )
+from tap_core.jsontypes import is_int, is_number
 from tap_core.plotting import percent_axes
 
 FILE = SEED_TABLES[0]
@@ -54,7 +55,7 @@ def per_seed(text, name: str = "training seeds") -> dict[str, float]:
     except ValueError as err:
         raise AnalysisError(f"{name}: per_seed {str(text)[:40]!r} is not JSON") from err
     if not isinstance(values, dict) or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v <= 100
+            is_number(v) and 0 <= v <= 100
             for v in values.values()):
         raise AnalysisError(f"{name}: per_seed must map each seed to a percentage")
     return {str(k): float(v) for k, v in values.items()}
@@ -88,7 +89,7 @@ def read_run(path: Path, name: str = RUN_FILE) -> dict:
     ok = (isinstance(run, dict) and all(_count(run.get(k)) for k in RUN_INTS)
           and isinstance(run.get("shared_stage1"), bool)
           and isinstance(run.get("train_seeds"), list)
-          and all(_integer(t) for t in run["train_seeds"]))
+          and all(is_int(t) for t in run["train_seeds"]))
     if not ok:
         raise AnalysisError(f"{name}: needs {', '.join(RUN_INTS)} (integers), train_seeds "
                             "(a list of integers) and shared_stage1 (true / false)")
@@ -104,14 +105,9 @@ def read_run(path: Path, name: str = RUN_FILE) -> dict:
             "stage1_trained_steps": trained}
 
 
-def _integer(value) -> bool:
-    """Whether a JSON value is an integer (not a boolean)."""
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
 def _count(value) -> bool:
     """Whether a JSON value is a non-negative integer."""
-    return _integer(value) and value >= 0
+    return is_int(value) and value >= 0
 
 
 def stage1_recipe(run: dict) -> str:

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from tap_core.errors import DataError
+from tap_core.jsontypes import is_int, is_number
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -118,8 +119,7 @@ def _check_fields(info: dict[str, Any], path: Path) -> None:
     if not isinstance(info["features"], dict):
         raise DataError(f"{path}: 'features' must be a mapping")
     fps = info["fps"]
-    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or \
-            not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
+    if not is_number(fps) or not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
         raise DataError(f"{path}: fps {fps!r} must be a number in [{FPS_RANGE[0]:g}, "
                         f"{FPS_RANGE[1]:g}]")
     _check_template(info["data_path"], "data_path", path)
@@ -127,7 +127,7 @@ def _check_fields(info: dict[str, Any], path: Path) -> None:
         _check_template(info["video_path"], "video_path", path)
     for key in ("total_episodes", "total_frames", "total_tasks"):
         value = info.get(key, 0)
-        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 2**40:
+        if not is_int(value) or not 0 <= value < 2**40:
             raise DataError(f"{path}: {key} {value!r:.40} must be a whole number >= 0")
     if not isinstance(info.get("robot_type") or "", str):
         raise DataError(f"{path}: robot_type must be text")
@@ -141,7 +141,7 @@ def _check_feature(name: str, feat: Any, where: Path) -> None:
         raise DataError(f"{where}: feature {name!r:.60} must be an object with a dtype name")
     shape = feat.get("shape", [])
     if not isinstance(shape, list) or len(shape) > 4 or any(
-            isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= 65536 for d in shape):
+            not is_int(d) or not 0 <= d <= 65536 for d in shape):
         raise DataError(f"{where}: feature {name!r:.60} has shape {shape!r:.60}; give up to 4 "
                         "whole numbers in [0, 65536]")
     names = feat.get("names")
