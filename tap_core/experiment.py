@@ -40,6 +40,13 @@ import tyro
 
 from tap_core.errors import ConfigError
 from tap_core.evaluation.grids import parse_sweep
+from tap_core.evaluation.grounding import TABLE_FILE as GROUNDING_FILE
+from tap_core.evaluation.grounding import (
+    grounding_markdown,
+    grounding_paired,
+    grounding_table,
+    store_rows,
+)
 from tap_core.evaluation.protocol import (
     EXPERT,
     PAPER_SCENARIOS,
@@ -812,7 +819,11 @@ def run(exp: Experiment) -> dict:
     """All phases; writes experiment.json with timings, data sizes and the tables. With
     several training seeds it also holds `train_seeds`, checkpoints keyed <run>@seed<N>,
     `seed_summary` (each arm's across-seed mean, hierarchical interval and per-seed values;
-    also in seeds.csv) and `paired` (McNemar of TAP vs BC per seed and pooled; paired.csv)."""
+    also in seeds.csv) and `paired` (McNemar of TAP vs BC per seed and pooled; paired.csv).
+    With --grounding it writes the grounding table of the shared-table test episodes
+    (grounding.csv) and, with several seeds, adds their paired tests to paired.csv."""
+    import pandas as pd
+
     t0 = time.time()
     exp.root.mkdir(parents=True, exist_ok=True)
     report: dict = {"scale": exp.scale, "scale_config": asdict(exp.s), "seed": exp.seed,
@@ -835,14 +846,22 @@ def run(exp: Experiment) -> dict:
     report["split"] = "test"
     report["simpler_table"] = simpler_table(df).round(2).to_dict(orient="records")
     report["real_world_table"] = real_world_table(df).round(2).to_dict(orient="records")
+    shared = store_rows(_store(exp, "test"), df) if exp.grounding else pd.DataFrame()
+    if len(shared):  # the shared-table test episodes whose traces are stored
+        grounding_table(shared).to_csv(exp.root / GROUNDING_FILE, index=False)
     if exp.seeded:
         summary, paired = seed_summary(df), paired_tables(df)
+        if len(shared):
+            paired = pd.concat([paired, grounding_paired(shared)], ignore_index=True)
         summary.to_csv(exp.root / "seeds.csv", index=False)
         paired.to_csv(exp.root / "paired.csv", index=False)
         report["seed_summary"] = summary.round(2).to_dict(orient="records")
         report["paired"] = paired.to_dict(orient="records")
     (exp.root / "experiment.json").write_text(json.dumps(report, indent=1, default=str))
     print(format_tables(df))
+    if len(shared):
+        print("\nGrounding: the shared table, where only the instruction names the target\n\n"
+              + grounding_markdown(grounding_table(shared)))
     print(f"[experiment] this run {exp.timings['total_this_run'] / 60:.1f} min; report in "
           f"{exp.root / 'experiment.json'}")
     return report
@@ -868,7 +887,8 @@ EXPORTED_COMPARISONS = {"data_efficiency.csv": "comparisons/data_efficiency.csv"
 
 def seed_run(exp: Experiment) -> dict:
     """What the exported seed tables were measured on: the scale's demos and steps, the
-    training seeds, the arms, whether one Stage 1 was shared, its until_r2 rule (None: a fixed
+    training seeds, the arms, whether one Stage 1 was shared, whether the demos held the
+    shared table's (--grounding), its until_r2 rule (None: a fixed
     step count) and the steps each Stage 1 trained (its final checkpoint's)."""
     from tap_core import checkpoint
 
@@ -878,6 +898,7 @@ def seed_run(exp: Experiment) -> dict:
             "simpler_demos": exp.s.simpler_demos, "stage1_steps": exp.s.stage1_steps,
             "stage2_steps": exp.s.stage2_steps, "train_seeds": list(exp.train_seeds),
             "shared_stage1": exp.shared_stage1, "arms": list(exp.policies.values()),
+            "grounding": exp.grounding,
             "stage1_until_r2": exp.s.stage1.get("until_r2"),
             "stage1_trained_steps": [int(checkpoint.read_sidecar(p)["provenance"]["step"])
                                      for p in stage1]}
@@ -911,7 +932,8 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
     """Copy checkpoints, the results store with its videos and traces, a few episodes of
     each data source and the report into `dest` (what the pages show out of the box). The
     fixtures hold one training run: an experiment of several training seeds exports its seed
-    tables (seeds.csv, paired.csv, with seeds.json: the run) into
+    tables (seeds.csv, paired.csv, grounding.csv where --grounding made one, with seeds.json:
+    the run) into
     `dest`/comparisons/seeds/<run folder's name>/ and nothing else."""
 
     from tap_core import checkpoint
@@ -923,8 +945,9 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
             raise ConfigError(f"{exp.root} has no {', '.join(missing)} yet: run its test phase")
         folder = dest / "comparisons" / SEED_RUNS_DIR / exp.root.name
         folder.mkdir(parents=True, exist_ok=True)
-        for name in SEED_TABLES:
-            shutil.copy2(exp.root / name, folder / name)
+        for name in (*SEED_TABLES, GROUNDING_FILE):
+            if (exp.root / name).is_file():
+                shutil.copy2(exp.root / name, folder / name)
         (folder / SEED_RUN).write_text(json.dumps(seed_run(exp), indent=1))
         print(f"[experiment] {' and '.join(SEED_TABLES)} of {len(exp.train_seeds)} training "
               f"seeds exported to {folder} (the Scaling page lists every run there)")

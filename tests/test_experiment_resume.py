@@ -3,11 +3,13 @@ scale (a file of its own: the longest test, the suite's one smoke experiment).""
 
 import json
 
+import pandas as pd
 import pytest
 
 from tap_core import checkpoint
 from tap_core.cli import main
 from tap_core.errors import ConfigError
+from tap_core.evaluation.protocol import EXPERT
 from tap_core.evaluation.tables import read_curve
 from tap_core.experiment import Experiment
 from tap_core.scaling.data_efficiency import read_data_efficiency
@@ -17,13 +19,13 @@ from tests.test_experiment import RATES, check_smoke_run
 
 @pytest.mark.slow
 def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatch, capsys):
-    """Killed during the policies phase, a second run (`tap experiment`, exporting fixtures)
-    keeps the data and Stage 1 (not rebuilt) and continues to what an uninterrupted run leaves
+    """Killed during the policies phase, a second run (`tap experiment --grounding`, exporting
+    fixtures) keeps the data and Stage 1 (not rebuilt) and continues to what an uninterrupted run leaves
     (check_smoke_run); the phase seconds add up across both runs."""
     from tap_core import experiment
 
     out = tmp_path / "exp"
-    exp = Experiment(scale="smoke", out=str(out), workers=1)
+    exp = Experiment(scale="smoke", out=str(out), workers=1, grounding=True)
 
     def killed(_exp):
         raise KeyboardInterrupt
@@ -40,8 +42,18 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
     assert plan["policies"].minutes > 0 and plan["play"].state == "3/3 episodes"
     capsys.readouterr()
     assert main(["experiment", "--scale", "smoke", "--out", str(out), "--workers", "1",
-                 "--export-fixtures", str(tmp_path / "fx_run")]) == 0
-    check_smoke_run(out, tmp_path / "fx_run", capsys.readouterr().out)
+                 "--grounding", "--export-fixtures", str(tmp_path / "fx_run")]) == 0
+    printed = capsys.readouterr().out
+    check_smoke_run(out, tmp_path / "fx_run", printed)
+    # --grounding: the shared table's demos collected, every policy tested
+    # there and scored from its traces (the expert goes down at the object it is told)
+    demos = [p.name for p in (out / "data" / "expert" / "episodes").iterdir()]
+    assert {d.split("-")[0] for d in demos} >= set(experiment.SHARED_SCENE)
+    grounding = pd.read_csv(out / "grounding.csv").set_index(["model", "task"])
+    assert set(grounding.index.get_level_values("model")) == {"tap_stage2", "standard_bc",
+                                                              EXPERT}
+    assert grounding.loc[(EXPERT, "all"), "lowest_pct"] == 100.0
+    assert "Grounding: the shared table" in printed
     assert stage1.stat().st_mtime_ns == mtime
     again = json.loads((out / "phases.json").read_text())
     assert again["play"]["seconds"] >= first["play"]["seconds"]
@@ -53,9 +65,11 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
     subset = experiment.demo_subset(exp, 2)
     tasks = [p.name.split("-")[0] for p in (subset / "episodes").iterdir()]
     assert tasks.count("put_carrot_on_plate") == tasks.count("push_pumpkin_left") == 2
+    full = checkpoint.read_sidecar(out / "runs" / "stage2" / "selected.safetensors")
     for run in ("stage2_demos2", "bc_demos2"):
         meta = checkpoint.read_sidecar(out / "runs" / run / "selected.safetensors")
-        assert meta["selected_on"] == "val" and meta["provenance"]["data"]["episodes"] < 8
+        assert meta["selected_on"] == "val"
+        assert meta["provenance"]["data"]["episodes"] < full["provenance"]["data"]["episodes"]
     # the azimuth curve of the selected policies, on test seeds
     curve = experiment.azimuth_curve(exp, sweep="camera.azimuth=-10:10:20", trials=1)
     assert len(curve) == 2 * 2 * 2 and set(curve["strength"]) == {-10.0, 10.0}

@@ -51,8 +51,8 @@ def grounding_of(trace) -> dict:
 
 def grounding_rows(df: pd.DataFrame, roots: Sequence[Path]) -> pd.DataFrame:
     """One row per stored episode of `df` (read_results rows) whose trace is found inside
-    `roots`: model, task, scenario, seed, success, the named object, where the first move and
-    the lowest point went, and whether each is the named one."""
+    `roots`: model, task, scenario, seed, trial, success, the named object, where the first
+    move and the lowest point went, and whether each is the named one."""
     from tap_core.data.trace import load_trace
     from tap_core.evaluation.replay import stored_file
 
@@ -62,57 +62,111 @@ def grounding_rows(df: pd.DataFrame, roots: Sequence[Path]) -> pd.DataFrame:
         if path is None:
             continue
         g = grounding_of(load_trace(path))
-        rows.append({k: ep.get(k) for k in ("model", "task", "scenario", "seed", "success")}
+        rows.append({k: ep.get(k) for k in EPISODE_COLUMNS}
                     | g | {"first_move_named": g["first_move"] == g["named"],
                            "lowest_named": g["lowest"] == g["named"]})
-    return pd.DataFrame(rows, columns=["model", "task", "scenario", "seed", "success", "named",
-                                       "first_move", "lowest", "first_move_named",
-                                       "lowest_named"])
+    return pd.DataFrame(rows, columns=[*EPISODE_COLUMNS, "named", "first_move", "lowest",
+                                       "first_move_named", "lowest_named"])
+
+
+EPISODE_COLUMNS = ("model", "task", "scenario", "seed", "trial", "success")
+SHARES = (("first_move_named", "first_move"), ("lowest_named", "lowest"),
+          ("success", "success"))  # column of grounding_rows -> its name in the table
+TABLE_FILE = "grounding.csv"  # a run's grounding table (`tap experiment --grounding`)
 
 
 def grounding_table(rows: pd.DataFrame) -> pd.DataFrame:
     """Per model and task (and both tasks together, task "all"): episodes, and the percentage
-    of first moves, of lowest points and of successes on the named object, each with its
-    Wilson 95% interval."""
-    from tap_core.evaluation.tables import wilson
+    of first moves, of lowest points and of successes on the named object, each with its 95%
+    interval. Models named with a training seed (`tables.seeded_name`) are pooled into their
+    arm: its across-seed mean with the hierarchical interval (seeds, then episodes) and each
+    seed's value (`<share>_per_seed`, JSON); any other model is one run, with a Wilson
+    interval."""
+    import json
 
+    from tap_core.evaluation.stats import TRAIN_SEED
+    from tap_core.evaluation.tables import UNTAGGED, seed_interval, wilson, with_train_seeds
+
+    rows = with_train_seeds(rows)
     out = []
     for (model, task), g in pd.concat([rows, rows.assign(task="all")]).groupby(
             ["model", "task"], sort=True):
-        row = {"model": model, "task": task, "episodes": len(g)}
-        for col, name in (("first_move_named", "first_move"), ("lowest_named", "lowest"),
-                          ("success", "success")):
-            k = int(g[col].astype(bool).sum())
-            low, high = wilson(k, len(g))
-            row |= {f"{name}_pct": round(100 * k / len(g), 1), f"{name}_low": round(low, 1),
-                    f"{name}_high": round(high, 1)}
+        seeded = UNTAGGED not in set(g[TRAIN_SEED])
+        row = {"model": model, "task": task, "episodes": len(g),
+               "seeds": g[TRAIN_SEED].nunique() if seeded else 1}
+        for col, name in SHARES:
+            hits = g[col].astype(bool)
+            if seeded:
+                iv = seed_interval(g.assign(**{col: hits}), col)
+                pct, low, high = 100 * iv.mean, 100 * iv.low, 100 * iv.high
+                per_seed = json.dumps({str(k): round(100 * v, 1) for k, v in iv.per_seed.items()})
+            else:
+                pct, (low, high), per_seed = 100 * hits.mean(), wilson(int(hits.sum()), len(g)), ""
+            row |= {f"{name}_pct": round(pct, 1), f"{name}_low": round(low, 1),
+                    f"{name}_high": round(high, 1), f"{name}_per_seed": per_seed}
         out.append(row)
     return pd.DataFrame(out)
 
 
 def grounding_markdown(table: pd.DataFrame) -> str:
-    """The grounding table as Markdown: per model and task, each share with its interval."""
+    """The grounding table as Markdown: per model and task, each share with its interval, and
+    for an arm over training seeds each seed's value."""
     if table.empty:
         return ""
+    import json
 
     def cell(r, name):
-        return (f"{getattr(r, name + '_pct'):.0f}% [{getattr(r, name + '_low'):.0f}, "
+        text = (f"{getattr(r, name + '_pct'):.0f}% [{getattr(r, name + '_low'):.0f}, "
                 f"{getattr(r, name + '_high'):.0f}]")
+        per_seed = getattr(r, name + "_per_seed", "")
+        if isinstance(per_seed, str) and per_seed:
+            text += " (" + ", ".join(f"s{k} {v:.0f}" for k, v in json.loads(per_seed).items()
+                                     ) + ")"
+        return text
 
-    lines = ["| model | task | episodes | first move on the named object | lowest point on it "
-             "| success |", "|---|---|---|---|---|---|"]
-    lines += [f"| {r.model} | {r.task} | {r.episodes} | {cell(r, 'first_move')} | "
-              f"{cell(r, 'lowest')} | {cell(r, 'success')} |" for r in table.itertuples()]
+    lines = ["| model | task | seeds | episodes | first move on the named object | lowest "
+             "point on it | success |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r.model} | {r.task} | {getattr(r, 'seeds', 1)} | {r.episodes} | "
+              f"{cell(r, 'first_move')} | {cell(r, 'lowest')} | {cell(r, 'success')} |"
+              for r in table.itertuples()]
     return "\n".join(lines)
 
 
-def store_grounding(store_url: str, df: pd.DataFrame) -> pd.DataFrame:
-    """grounding_table of `df`'s shared-table episodes (the grounding scenario), their traces
-    read inside the store's media roots; empty when it holds none."""
+def grounding_paired(rows: pd.DataFrame) -> pd.DataFrame:
+    """McNemar of each pair of arms (`tables.ARM_PAIRS`, where both are in `rows`) on the same
+    shared-table episodes, per training seed and pooled: whether the first move, and whether
+    the lowest point, is on the named object (`tables.PAIRED_COLUMNS`; episodes "shared table,
+    first move" / "shared table, lowest point")."""
+    from tap_core.evaluation.stats import mcnemar
+    from tap_core.evaluation.tables import ARM_PAIRS, PAIRED_COLUMNS, with_train_seeds
+
+    rows = with_train_seeds(rows)
+    out = []
+    for a, b in ARM_PAIRS:
+        left, right = rows[rows["model"] == a], rows[rows["model"] == b]
+        if left.empty or right.empty:
+            continue
+        for col, name in (("first_move_named", "first move"), ("lowest_named", "lowest point")):
+            test = mcnemar(left, right, value=col)
+            for seed, t in [*test.per_seed.items(), ("pooled", test.pooled)]:
+                out.append({"episodes": f"shared table, {name}", "train_seed": seed, "a": a,
+                            "b": b, "pairs": t.pairs, "a_only": t.a_only, "b_only": t.b_only,
+                            "pvalue": t.pvalue, "exact": t.exact})
+    return pd.DataFrame(out, columns=list(PAIRED_COLUMNS))
+
+
+def store_rows(store_url: str, df: pd.DataFrame) -> pd.DataFrame:
+    """grounding_rows of `df`'s shared-table episodes (the grounding scenario), their traces
+    read inside the store's media roots (empty when it holds none)."""
     from tap_core.failures.queue import url_roots
     from tap_core.sim import SHARED_SCENE
 
     shared = df[df["task"].isin(SHARED_SCENE)]
-    if shared.empty:
-        return pd.DataFrame()
-    return grounding_table(grounding_rows(shared, url_roots(store_url)))
+    return grounding_rows(shared, url_roots(store_url))
+
+
+def store_grounding(store_url: str, df: pd.DataFrame) -> pd.DataFrame:
+    """grounding_table of `df`'s shared-table episodes (`store_rows`); empty when it holds
+    none."""
+    rows = store_rows(store_url, df)
+    return grounding_table(rows) if len(rows) else pd.DataFrame()

@@ -209,13 +209,14 @@ def with_train_seeds(df: pd.DataFrame) -> pd.DataFrame:
                      **{TRAIN_SEED: pd.Series(seeds, index=df.index, dtype=object)})
 
 
-def _seed_interval(rows: pd.DataFrame, value: str = "success", strata: tuple[str, ...] = ()):
+def seed_interval(rows: pd.DataFrame, value: str = "success", strata: tuple[str, ...] = ()):
+    """The tables' across-seed interval of `value` (N_BOOT replicates, numpy seed 0)."""
     return hierarchical_bootstrap(rows, value=value, strata=strata, n_boot=N_BOOT, rng=0)
 
 
 def _seed_row(metric: str, task: str, scenario: str, model: str, rows: pd.DataFrame,
               value: str = "success", strata: tuple[str, ...] = ()) -> dict[str, Any]:
-    iv = _seed_interval(rows, value, strata)
+    iv = seed_interval(rows, value, strata)
     return {"metric": metric, "task": task, "scenario": scenario, "model": model,
             "seeds": iv.n_seeds, "mean": 100 * iv.mean, "ci_low": 100 * iv.low,
             "ci_high": 100 * iv.high,

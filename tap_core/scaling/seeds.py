@@ -80,8 +80,8 @@ def find_runs(comparisons: Path) -> list[Path]:
 def read_run(path: Path, name: str = RUN_FILE) -> dict:
     """A seeds.json (an untrusted file), checked: RUN_INTS as non-negative integers,
     train_seeds a list of integers, shared_stage1 a boolean, stage1_until_r2 null or in (0, 1)
-    and stage1_trained_steps step counts (both absent from older exports); arms kept only where
-    known."""
+    and stage1_trained_steps step counts, grounding a boolean (these three absent from older
+    exports); arms kept only where known."""
     try:
         run = json.loads(Path(path).read_text()[:10_000])
     except (OSError, ValueError) as err:
@@ -100,9 +100,12 @@ def read_run(path: Path, name: str = RUN_FILE) -> dict:
             isinstance(trained, list) and all(_count(t) for t in trained)):
         raise AnalysisError(f"{name}: stage1_until_r2 must be null or a number in (0, 1) and "
                             "stage1_trained_steps a list of step counts")
+    grounding = run.get("grounding", False)
+    if not isinstance(grounding, bool):
+        raise AnalysisError(f"{name}: grounding must be true or false")
     return {**{k: run[k] for k in RUN_INTS}, "train_seeds": run["train_seeds"],
             "shared_stage1": run["shared_stage1"], "arms": arms, "stage1_until_r2": r2,
-            "stage1_trained_steps": trained}
+            "stage1_trained_steps": trained, "grounding": grounding}
 
 
 def _count(value) -> bool:
@@ -128,7 +131,9 @@ def describe_run(path: Path, name: str = RUN_FILE) -> str:
     stage1 = ("one Stage 1 shared by every seed" if run["shared_stage1"] else
               "a Stage 1 per seed")
     return (f"Measured on {run['real_world_demos']} demos per real-world task "
-            f"({run['simpler_demos']} per other SIMPLER task), {run['stage2_steps']:,} Stage 2 "
+            f"({run['simpler_demos']} per other SIMPLER task"
+            + (" and per shared-table task" if run["grounding"] else "")
+            + f"), {run['stage2_steps']:,} Stage 2 "
             f"/ BC steps and {stage1_recipe(run)} ({stage1}); training seeds "
             f"{', '.join(map(str, run['train_seeds']))}"
             + (f"; arms: {', '.join(ARMS[a] for a in run['arms'])}" if run["arms"] else "")
@@ -149,11 +154,11 @@ CURVE_COLUMNS = ("demos", "stage2_steps", "stage1", "task", "model", "seeds", "m
 
 
 def stage1_series(run: dict) -> str:
-    """The Stage 1 recipe a run's points share on the curve (a `read_run` dict): its step
-    count, or its R² rule."""
+    """The recipe a run's points share on the curve (a `read_run` dict): its Stage 1's step
+    count or R² rule, and whether the demos held the shared table's (--grounding)."""
     r2 = run["stage1_until_r2"]
-    return (f"Stage 1 {run['stage1_steps']:,} steps" if r2 is None else
-            f"Stage 1 to R² {r2:g}")
+    return ((f"Stage 1 {run['stage1_steps']:,} steps" if r2 is None else
+             f"Stage 1 to R² {r2:g}") + (", shared-table demos" if run["grounding"] else ""))
 
 
 def demo_curve(runs: list[Path]) -> pd.DataFrame:

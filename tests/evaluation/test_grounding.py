@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -11,6 +13,7 @@ from tap_core.evaluation.grounding import (
     FIRST_MOVE_M,
     grounding_markdown,
     grounding_of,
+    grounding_paired,
     grounding_table,
 )
 from tap_core.sim import SHARED_SCENE, SHARED_SCENE_TASKS, TASKS, make_env
@@ -66,7 +69,41 @@ def test_the_table_counts_each_model_and_task_and_both_together():
     assert table.loc["t1", "first_move_pct"] == 100.0 and table.loc["t1", "lowest_pct"] == 50.0
     assert table.loc["all", "episodes"] == 4 and table.loc["all", "first_move_pct"] == 75.0
     assert table.loc["all", "first_move_low"] < 75.0 < table.loc["all", "first_move_high"]
-    assert "| a | all | 4 | 75% [" in grounding_markdown(grounding_table(rows))
+    assert "| a | all | 1 | 4 | 75% [" in grounding_markdown(grounding_table(rows))
+
+
+def _seeded_rows(hits: dict[str, list[bool]]) -> pd.DataFrame:
+    """Shared-table rows of models named `<arm>@seed<N>`, episode i the same for every model."""
+    return pd.DataFrame([
+        {"model": model, "task": "shared_put_spoon_on_towel", "scenario": "standard",
+         "seed": 30000 + i, "trial": i, "success": False, "first_move_named": hit,
+         "lowest_named": hit} for model, column in hits.items() for i, hit in enumerate(column)])
+
+
+def test_an_arm_over_training_seeds_is_one_row_with_each_seeds_share():
+    rows = _seeded_rows({"tap_stage2@seed0": [True] * 8 + [False] * 2,
+                         "tap_stage2@seed1": [True] * 4 + [False] * 6})
+    row = grounding_table(rows).set_index("task").loc["all"]
+    assert row["model"] == "tap_stage2" and row["seeds"] == 2 and row["episodes"] == 20
+    assert row["lowest_pct"] == 60.0  # the mean of the seeds' 80 and 40
+    assert json.loads(row["lowest_per_seed"]) == {"0": 80.0, "1": 40.0}
+    assert row["lowest_low"] < 60.0 < row["lowest_high"]
+    text = grounding_markdown(grounding_table(rows))
+    assert "| tap_stage2 | all | 2 | 20 | 60% [" in text and "(s0 80, s1 40)" in text
+
+
+def test_arms_are_paired_on_the_same_shared_table_episodes_per_seed_and_pooled():
+    rows = _seeded_rows({"tap_stage2@seed0": [True] * 6 + [False] * 4,
+                         "standard_bc@seed0": [True] * 2 + [False] * 8,
+                         "tap_stage2@seed1": [False] * 10,
+                         "standard_bc@seed1": [True] + [False] * 9})
+    paired = grounding_paired(rows)
+    assert set(paired["episodes"]) == {"shared table, first move", "shared table, lowest point"}
+    low = paired[paired["episodes"] == "shared table, lowest point"].set_index("train_seed")
+    assert (low.loc[0, "a_only"], low.loc[0, "b_only"], low.loc[0, "pairs"]) == (4, 0, 10)
+    assert (low.loc[1, "a_only"], low.loc[1, "b_only"]) == (0, 1)
+    assert (low.loc["pooled", "a_only"], low.loc["pooled", "b_only"]) == (4, 1)
+    assert set(low["a"]) == {"tap_stage2"} and set(low["b"]) == {"standard_bc"}
 
 
 @pytest.mark.parametrize("task", sorted(SHARED_SCENE))
@@ -94,5 +131,5 @@ def test_tap_report_shows_the_grounding_table_of_a_store_of_shared_table_episode
     assert main(["report", "--store", url]) == 0
     out = capsys.readouterr().out
     assert "### Grounding" in out and "### Real-world protocol" not in out
-    assert "| expert | all | 2 | " in out and "| 100% [" in out
+    assert "| expert | all | 1 | 2 | " in out and "| 100% [" in out
     assert main(["report", "--store", url, "--markdown"]) == 0  # empty tables, no crash

@@ -87,10 +87,11 @@ def test_a_third_arm_is_paired_with_both_others_and_shown_beside_them(tmp_path):
 
 
 def seed_run_folder(comparisons: Path, name: str, demos: int, tap_gain: float = 0.0,
-                    until_r2: float | None = None) -> Path:
+                    until_r2: float | None = None, grounding: bool | None = None) -> Path:
     """comparisons/seeds/<name>/ as `--export-fixtures` writes it: seeds.csv (TAP's rates
     raised by `tap_gain`), paired.csv and seeds.json at `demos` per real-world task (with
-    `until_r2` a Stage 1 trained until that R², bound 40,000 steps, stopped at 12,000)."""
+    `until_r2` a Stage 1 trained until that R², bound 40,000 steps, stopped at 12,000; with
+    `grounding` its field, absent when None as in older exports)."""
     import json
 
     from tap_core.evaluation.tables import paired_tables, seed_summary
@@ -109,7 +110,8 @@ def seed_run_folder(comparisons: Path, name: str, demos: int, tap_gain: float = 
         "stage2_steps": 60 * demos, "train_seeds": [0, 1], "shared_stage1": True,
         "arms": ["tap_stage2", "standard_bc"]} | ({} if until_r2 is None else {
             "stage1_steps": 40000, "stage1_until_r2": until_r2,
-            "stage1_trained_steps": [12000]})))
+            "stage1_trained_steps": [12000]}) | ({} if grounding is None else {
+            "grounding": grounding})))
     return folder
 
 
@@ -180,6 +182,19 @@ def test_a_run_with_another_stage1_recipe_is_its_own_series_on_the_curve(tmp_pat
     assert "TAP (Stage 2), Stage 1 to R² 0.8" in labels and len(labels) == 4
     with pytest.raises(AnalysisError, match="two seed runs at 25 demos with Stage 1 to R² 0.8"):
         sd.demo_curve(runs + [seed_run_folder(tmp_path, "r2_again", 25, until_r2=0.8)])
+
+
+def test_a_run_trained_with_shared_table_demos_is_its_own_series(tmp_path):
+    runs = [seed_run_folder(tmp_path, "r2", 25, until_r2=0.8, grounding=False),
+            seed_run_folder(tmp_path, "shared", 25, until_r2=0.8, grounding=True)]
+    assert "per other SIMPLER task and per shared-table task)" in sd.describe_run(
+        runs[1] / sd.RUN_FILE)
+    assert "shared-table" not in sd.describe_run(runs[0] / sd.RUN_FILE)
+    assert set(sd.demo_curve(runs).stage1) == {"Stage 1 to R² 0.8",
+                                               "Stage 1 to R² 0.8, shared-table demos"}
+    bad = seed_run_folder(tmp_path, "bad", 50, grounding="yes")
+    with pytest.raises(AnalysisError, match="grounding must be true or false"):
+        sd.read_run(bad / sd.RUN_FILE)
 
 
 @pytest.mark.parametrize("field, value", [("stage1_until_r2", "0.8"), ("stage1_until_r2", 1.5),
