@@ -48,6 +48,8 @@ def figure(df: pd.DataFrame, kind: str, metric: str, reference: float | None, fm
         fig = sd.seeds_figure(df)
     elif kind == "seed_curve":
         fig = sd.demo_curve_figure(df)
+    elif kind == "grounding":
+        fig = sd.grounding_figure(df)
     else:
         fig = convergence_figure(df, metric, reference=reference)
     return figure_bytes(fig, fmt)
@@ -203,6 +205,18 @@ def seed_section() -> None:
         "with a 95% interval that resamples seeds, then trials within each seed.",
         "seeds", sd.describe, sd.percent_table, "Every metric, arm and seed", sd.describe_run,
         folder=chosen)
+    if (chosen / sd.GROUNDING_FILE).is_file():  # a run with --grounding
+        st.subheader("Grounding: the shared table, where only the instruction names the target")
+        comparison_section(
+            None, sd.GROUNDING_FILE, "grounding table", command + " --grounding",
+            sd.read_grounding,
+            "Trained with demos on the shared table too (every object of both tasks on one "
+            "table), tested there on test seeds: the share of episodes whose first move and "
+            "whose lowest point are nearest the object the instruction names. Bars: the "
+            "across-seed share with its 95% interval (seeds, then episodes); dots: seeds; "
+            "grey: the scripted expert, which checks the measure.",
+            "grounding", sd.describe_grounding, sd.grounding_percent_table,
+            "Every arm and task", folder=chosen)
 
 
 comparison_section(

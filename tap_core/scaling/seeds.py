@@ -15,6 +15,8 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from tap_core.errors import AnalysisError
+from tap_core.evaluation.grounding import TABLE_FILE as GROUNDING_TABLE
+from tap_core.evaluation.protocol import EXPERT
 from tap_core.evaluation.tables import (
     ARM_PAIRS,
     BC,
@@ -352,3 +354,106 @@ def percent_table(df: pd.DataFrame) -> pd.DataFrame:
         per_seed=[", ".join(f"{'s' + k if k.isdigit() else 'one run'} {v:.0f}"
                             for k, v in per_seed(t).items()) for t in df["per_seed"]],
     )[["metric", "task", "scenario", "model", "seeds", "mean", "interval", "per_seed", "trials"]]
+
+
+# ----------------------------------------------------------------------------- grounding
+GROUNDING_FILE = GROUNDING_TABLE  # beside seeds.csv where the run had --grounding
+GROUNDING_SHARES = {"first_move": "first move on the named object",
+                    "lowest": "lowest point on the named object"}
+_GROUNDING_COLUMNS = ("model", "task", "seeds", "episodes", *(
+    f"{s}_{p}" for s in (*GROUNDING_SHARES, "success") for p in ("pct", "low", "high",
+                                                                   "per_seed")))
+
+
+def read_grounding(source: Path | str | bytes, name: str = GROUNDING_FILE) -> pd.DataFrame:
+    """A run's grounding.csv (`grounding.grounding_table`; an untrusted file), checked: its
+    columns, seeds and episodes >= 1, each share a percentage with low <= pct <= high, and
+    its per_seed empty (one run) or a JSON object of percentages."""
+    shares = [*GROUNDING_SHARES, "success"]
+    numeric = ("seeds", "episodes", *(f"{s}_{p}" for s in shares for p in ("pct", "low",
+                                                                            "high")))
+    df = checked_csv(source, _GROUNDING_COLUMNS, numeric, name)
+    if (df["seeds"] < 1).any() or (df["episodes"] < 1).any():
+        raise AnalysisError(f"{name}: seeds and episodes must be >= 1 in every row")
+    for s in shares:
+        low, pct, high = df[f"{s}_low"], df[f"{s}_pct"], df[f"{s}_high"]
+        if not (low.ge(0) & high.le(100) & low.le(pct + 1e-9) & pct.le(high + 1e-9)).all():
+            raise AnalysisError(f"{name}: {s}_low <= {s}_pct <= {s}_high must be percentages")
+        df[f"{s}_per_seed"] = [json.dumps(per_seed(v, name)) if isinstance(v, str) and v.strip()
+                               else "" for v in df[f"{s}_per_seed"]]
+    return df
+
+
+def _grounding_rows(df: pd.DataFrame) -> pd.DataFrame:
+    """Both shared-table tasks together, the arms (then the expert, the measure's check)."""
+    order = [*ARMS, EXPERT]
+    rows = df[(df["task"] == "all") & df["model"].isin(order)]
+    return rows.assign(_o=rows["model"].map(order.index)).sort_values("_o").drop(columns="_o")
+
+
+def _arm_label(model: str) -> str:
+    return ARMS.get(model, "expert" if model == EXPERT else model)
+
+
+def grounding_figure(df: pd.DataFrame) -> Figure:
+    """One panel per grounding share: each arm's across-seed share as a bar with its 95%
+    interval and its seeds as dots, and the expert's beside them."""
+    rows = _grounding_rows(df)
+    if rows.empty:
+        raise AnalysisError(f"the grounding table has no 'all' row of {', '.join(ARMS)} or the "
+                            "expert")
+    fig = Figure(figsize=(3.4 * len(GROUNDING_SHARES), 3.4), layout="constrained")
+    for ax, (share, title) in zip(fig.subplots(1, len(GROUNDING_SHARES), squeeze=False)[0],
+                                  GROUNDING_SHARES.items(), strict=True):
+        for x, r in enumerate(rows.to_dict(orient="records")):
+            colour = "0.6" if r["model"] == EXPERT else f"C{x}"
+            pct = r[f"{share}_pct"]
+            ax.bar(x, pct, width=0.55, alpha=0.35, color=colour)
+            ax.errorbar(x, pct, yerr=[[pct - r[f"{share}_low"]], [r[f"{share}_high"] - pct]],
+                        color="black", capsize=4, lw=1)
+            values = list(per_seed(r[f"{share}_per_seed"]).values()) if r[
+                f"{share}_per_seed"] else []
+            offsets = [0.12 * (i - (len(values) - 1) / 2) for i in range(len(values))]
+            ax.scatter([x + o for o in offsets], values, color=colour, zorder=3, s=18)
+        ax.set_xticks(range(len(rows)), [_arm_label(m).replace(", ", ",\n")
+                                         for m in rows["model"]], fontsize=8)
+        percent_axes(ax, "", "% of shared-table episodes", title.replace(" on the", "\non the"))
+    return fig
+
+
+def describe_grounding(df: pd.DataFrame) -> list[str]:
+    """Sentences: per grounding share, each arm's share [interval] with its seeds' range and
+    whether each pair of arms (ARM_PAIRS) is told apart; then the expert's, which checks the
+    measure."""
+    rows = {r["model"]: r for r in _grounding_rows(df).to_dict(orient="records")}
+    if not rows:
+        return ["The grounding table has no row of both shared-table tasks."]
+    lines = []
+    for share, title in GROUNDING_SHARES.items():
+        shown = {m: {"mean": r[f"{share}_pct"], "ci_low": r[f"{share}_low"],
+                     "ci_high": r[f"{share}_high"]} for m, r in rows.items()}
+        cells = []
+        for model, r in rows.items():
+            seeds = list(per_seed(r[f"{share}_per_seed"]).values()) if r[
+                f"{share}_per_seed"] else []
+            spread = f", seeds {min(seeds):.0f}–{max(seeds):.0f}" if len(seeds) > 1 else ""
+            cells.append(f"{_arm_label(model)} {r[f'{share}_pct']:.0f}% [{r[f'{share}_low']:.0f}, "
+                         f"{r[f'{share}_high']:.0f}]{spread}")
+        text = f"{title[0].upper()}{title[1:]}: " + "; ".join(cells)
+        for a, b in ARM_PAIRS:
+            if a in shown and b in shown:
+                ahead = _ahead(shown, a, b)
+                text += (f". {ARMS[a]} and {ARMS[b]}: intervals overlap" if ahead is None else
+                         f". {ARMS[a]} and {ARMS[b]}: {ahead} is ahead")
+        lines.append(text + ".")
+    return lines
+
+
+def grounding_percent_table(df: pd.DataFrame) -> pd.DataFrame:
+    """The grounding table as shown: model, task, seeds, episodes, each share with its
+    interval."""
+    out = df[["model", "task", "seeds", "episodes"]].copy()
+    for share in (*GROUNDING_SHARES, "success"):
+        out[share.replace("_", " ")] = [f"{p:.0f}% [{lo:.0f}, {hi:.0f}]" for p, lo, hi in zip(
+            df[f"{share}_pct"], df[f"{share}_low"], df[f"{share}_high"], strict=True)]
+    return out

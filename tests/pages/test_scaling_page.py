@@ -212,3 +212,23 @@ def test_two_seed_runs_draw_the_curve_over_demos_and_either_run_can_be_picked(tm
     (ws / "comparisons" / "seeds" / "scarce50" / "seeds.json").write_text('{"x": 1}')
     at = run_page(ws, monkeypatch)
     assert not at.exception and any("scarce50/seeds.json: needs" in w.value for w in at.warning)
+
+
+def test_a_seed_run_with_a_grounding_table_shows_it_and_a_bad_one_is_one_named_error(
+        tmp_path, monkeypatch):
+    from tests.scaling.test_seeds import grounding_csv, seed_run_folder
+
+    ws = tmp_path / "ws"
+    folder = seed_run_folder(ws / "comparisons", "shared", 25, grounding=True)
+    at = run_page(ws, monkeypatch)
+    assert not at.exception
+    assert "Grounding" not in " ".join(h.value for h in at.subheader)  # none in this run
+    path = grounding_csv(folder)
+    at = run_page(ws, monkeypatch)
+    assert not at.exception and not at.error
+    assert any(h.value.startswith("Grounding: the shared table") for h in at.subheader)
+    assert "Lowest point on the named object: TAP (Stage 2)" in markdown(at)
+    assert "and per shared-table task" in " ".join(c.value for c in at.caption)
+    path.write_text("model,task\nx,y\n")
+    at = run_page(ws, monkeypatch)
+    assert not at.exception and len(at.error) == 1 and "grounding.csv" in at.error[0].value

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from tap_core.errors import AnalysisError
@@ -208,3 +210,50 @@ def test_a_malformed_stage1_rule_in_a_run_file_is_refused(tmp_path, field, value
     (folder / sd.RUN_FILE).write_text(json.dumps(run))
     with pytest.raises(AnalysisError, match="bad.json: stage1_until_r2 must be null"):
         sd.read_run(folder / sd.RUN_FILE, "bad.json")
+
+
+def grounding_csv(folder: Path, tap: int = 10, bc: int = 3) -> Path:
+    """folder/grounding.csv as `tap experiment --grounding` writes it: 12 shared-table episodes
+    per seed (3 seeds), TAP's first move and lowest point on the named object in `tap` of
+    them, BC's in `bc`, the expert's in all."""
+    from tap_core.evaluation.grounding import grounding_table
+    from tests.evaluation.test_grounding import _seeded_rows
+
+    hits = {f"{arm}@seed{s}": [True] * (k + s % 2) + [False] * (12 - k - s % 2)
+            for arm, k in (("tap_stage2", tap), ("standard_bc", bc)) for s in range(3)}
+    folder.mkdir(parents=True, exist_ok=True)
+    grounding_table(_seeded_rows(hits | {"expert": [True] * 12})).to_csv(
+        folder / sd.GROUNDING_FILE, index=False)
+    return folder / sd.GROUNDING_FILE
+
+
+def test_a_runs_grounding_table_reads_back_and_says_which_arm_goes_for_the_named_object(
+        tmp_path):
+    df = sd.read_grounding(grounding_csv(tmp_path))
+    assert set(df["model"]) == {"tap_stage2", "standard_bc", "expert"}
+    tap = df[(df.model == "tap_stage2") & (df.task == "all")].iloc[0]
+    assert tap["seeds"] == 3 and len(json.loads(tap["lowest_per_seed"])) == 3
+    lines = sd.describe_grounding(df)
+    assert len(lines) == 2 and lines[1].startswith("Lowest point on the named object: TAP")
+    assert "TAP (Stage 2) and Standard BC: TAP (Stage 2) is ahead" in lines[1]
+    assert "expert 100% [" in lines[0]
+    fig = sd.grounding_figure(df)
+    assert len(fig.axes) == 2 and [t.get_text() for t in fig.axes[0].get_xticklabels()] == [
+        "TAP (Stage 2)", "Standard BC", "expert"]
+    level = sd.describe_grounding(sd.read_grounding(grounding_csv(tmp_path / "b", 6, 6)))
+    assert "TAP (Stage 2) and Standard BC: intervals overlap" in level[0]
+
+
+@pytest.mark.parametrize("column, value, message", [
+    ("lowest_pct", 120.0, "lowest_low <= lowest_pct <= lowest_high"),
+    ("first_move_per_seed", "{\"0\": \"most\"}", "per_seed must map"),
+    ("seeds", 0, "seeds and episodes must be >= 1"),
+])
+def test_a_malformed_grounding_table_is_refused(tmp_path, column, value, message):
+    path = grounding_csv(tmp_path)
+    df = pd.read_csv(path)
+    df[column] = df[column].astype(object)
+    df.loc[0, column] = value
+    df.to_csv(path, index=False)
+    with pytest.raises(AnalysisError, match=message):
+        sd.read_grounding(path)
