@@ -138,7 +138,7 @@ def grounding_paired(rows: pd.DataFrame) -> pd.DataFrame:
     the lowest point, is on the named object (`tables.PAIRED_COLUMNS`; episodes "shared table,
     first move" / "shared table, lowest point")."""
     from tap_core.evaluation.stats import mcnemar
-    from tap_core.evaluation.tables import ARM_PAIRS, PAIRED_COLUMNS, with_train_seeds
+    from tap_core.evaluation.tables import ARM_PAIRS, PAIRED_COLUMNS, paired_rows, with_train_seeds
 
     rows = with_train_seeds(rows)
     out = []
@@ -147,11 +147,7 @@ def grounding_paired(rows: pd.DataFrame) -> pd.DataFrame:
         if left.empty or right.empty:
             continue
         for col, name in (("first_move_named", "first move"), ("lowest_named", "lowest point")):
-            test = mcnemar(left, right, value=col)
-            for seed, t in [*test.per_seed.items(), ("pooled", test.pooled)]:
-                out.append({"episodes": f"shared table, {name}", "train_seed": seed, "a": a,
-                            "b": b, "pairs": t.pairs, "a_only": t.a_only, "b_only": t.b_only,
-                            "pvalue": t.pvalue, "exact": t.exact})
+            out += paired_rows(mcnemar(left, right, value=col), f"shared table, {name}", a, b)
     return pd.DataFrame(out, columns=list(PAIRED_COLUMNS))
 
 

@@ -283,14 +283,18 @@ def paired_table(df: pd.DataFrame, split: str | None = None, a: str = TAP,
         left, right = part[part["model"] == a], part[part["model"] == b]
         if left.empty or right.empty:
             continue
-        test = mcnemar(left, right)
-        if not test.per_seed:
-            continue
-        for seed, t in [*test.per_seed.items(), ("pooled", test.pooled)]:
-            rows.append({"episodes": name, "train_seed": seed, "a": a, "b": b, "pairs": t.pairs,
-                         "a_only": t.a_only, "b_only": t.b_only, "pvalue": t.pvalue,
-                         "exact": t.exact})
+        rows += paired_rows(mcnemar(left, right), name, a, b)
     return pd.DataFrame(rows, columns=list(PAIRED_COLUMNS))
+
+
+def paired_rows(test, episodes: str, a: str, b: str) -> list[dict[str, Any]]:
+    """A `stats.PairedTest` of arms a and b over `episodes` as PAIRED_COLUMNS rows: one per
+    training seed, then the pooled one (none where no seed of both arms is paired)."""
+    if not test.per_seed:
+        return []
+    return [{"episodes": episodes, "train_seed": seed, "a": a, "b": b, "pairs": t.pairs,
+             "a_only": t.a_only, "b_only": t.b_only, "pvalue": t.pvalue, "exact": t.exact}
+            for seed, t in [*test.per_seed.items(), ("pooled", test.pooled)]]
 
 
 def paired_tables(df: pd.DataFrame, split: str | None = None) -> pd.DataFrame:
