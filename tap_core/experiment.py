@@ -945,11 +945,11 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
             raise ConfigError(f"{exp.root} has no {', '.join(missing)} yet: run its test phase")
         folder = dest / "comparisons" / SEED_RUNS_DIR / exp.root.name
         folder.mkdir(parents=True, exist_ok=True)
-        for name in (*SEED_TABLES, GROUNDING_FILE):
-            if (exp.root / name).is_file():
-                shutil.copy2(exp.root / name, folder / name)
+        copied = [name for name in (*SEED_TABLES, GROUNDING_FILE) if (exp.root / name).is_file()]
+        for name in copied:
+            shutil.copy2(exp.root / name, folder / name)
         (folder / SEED_RUN).write_text(json.dumps(seed_run(exp), indent=1))
-        print(f"[experiment] {' and '.join(SEED_TABLES)} of {len(exp.train_seeds)} training "
+        print(f"[experiment] {', '.join(copied)} of {len(exp.train_seeds)} training "
               f"seeds exported to {folder} (the Scaling page lists every run there)")
         return
     dest.mkdir(parents=True, exist_ok=True)

@@ -75,7 +75,8 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
     """comparisons/seeds/<run>/ of each --train-seeds run (seeds.csv, paired.csv, with the run
     in seeds.json): every trained arm over 3 or more seeds, each seed's value beside the mean,
     every pair of arms paired per seed and pooled; the runs at 25 and 50 demos per task with the
-    5,000-step Stage 1, and at 25 with the Stage 1 trained until validation R² 0.8."""
+    5,000-step Stage 1, and at 25 with the Stage 1 trained until validation R² 0.8, without and
+    with the shared table's demos (--grounding, its grounding.csv beside)."""
     import pandas as pd
 
     from tap_core.evaluation.tables import ARM_PAIRS, EXPERT
@@ -83,9 +84,9 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
 
     runs = sd.find_runs(FIXTURES / "comparisons")
     found = [sd.read_run(r / sd.RUN_FILE) for r in runs]
-    assert [(r["real_world_demos"], r["stage1_until_r2"]) for r in found] == [
-        (25, None), (50, None), (25, 0.8)]
-    assert found[2]["stage1_trained_steps"] == [27000]  # where the rule fired, shared by seeds
+    assert [(r["real_world_demos"], r["stage1_until_r2"], r["grounding"]) for r in found] == [
+        (25, 0.8, True), (25, None, False), (50, None, False), (25, 0.8, False)]
+    assert found[0]["stage1_trained_steps"] == found[3]["stage1_trained_steps"] == [27000]
     for folder in runs:
         table = sd.read_seeds(folder / sd.FILE)
         arms = table[table["model"] != EXPERT]
@@ -98,5 +99,13 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
         assert {"0", "1", "2", "pooled"} <= set(paired["train_seed"])
         assert "training seeds 0, 1, 2" in sd.describe_run(folder / sd.RUN_FILE)
     curve = sd.demo_curve(runs)
-    assert (curve.groupby(["task", "model"]).size() == 3).all()
-    assert set(curve["stage1"]) == {"Stage 1 5,000 steps", "Stage 1 to R² 0.8"}
+    assert (curve.groupby(["task", "model"]).size() == 4).all()
+    assert set(curve["stage1"]) == {"Stage 1 5,000 steps", "Stage 1 to R² 0.8",
+                                    "Stage 1 to R² 0.8, shared-table demos"}
+    # the --grounding run's shared-table scores: every arm over its seeds, the expert's check
+    grounding = sd.read_grounding(runs[0] / sd.GROUNDING_FILE)
+    both = grounding[grounding["task"] == "all"].set_index("model")
+    assert set(both.index) == {a for pair in ARM_PAIRS for a in pair} | {EXPERT}
+    assert (both.drop(EXPERT)["seeds"] == 3).all() and both.loc[EXPERT, "lowest_pct"] == 100
+    paired = pd.read_csv(runs[0] / "paired.csv", dtype={"train_seed": str})
+    assert {"shared table, first move", "shared table, lowest point"} <= set(paired["episodes"])

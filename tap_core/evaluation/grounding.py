@@ -8,11 +8,14 @@ Read from a rollout's trace, so every stored evaluation episode can be scored ag
 - **lowest point**: the object nearest (in the table plane) the end-effector where it was
   lowest, which for a pick is where it grasped or tried to.
 
-The named object is the trace's `target` role (the task's source). The grounding scenario
+The named object is the trace's `target` role (the task's source); the named pair is it and
+the task's destination, which the instruction names too. The grounding scenario
 puts every object of `SHARED_SCENE_TASKS` on one table (the `shared_<task>` tasks), so that
 the scene no longer tells the task and only the instruction can: the score there is the share
-of episodes whose first move and lowest point are nearest the named object. Distractors are
-left out of the candidates; they are never named.
+of episodes whose first move and lowest point are nearest the named object, and whose lowest
+point is nearest either object of the named pair (a policy that reads the instruction but goes
+down at the destination without the source scores there). Distractors are left out of the
+candidates; they are never named.
 """
 
 from __future__ import annotations
@@ -51,10 +54,13 @@ def grounding_of(trace) -> dict:
 
 def grounding_rows(df: pd.DataFrame, roots: Sequence[Path]) -> pd.DataFrame:
     """One row per stored episode of `df` (read_results rows) whose trace is found inside
-    `roots`: model, task, scenario, seed, trial, success, the named object, where the first
-    move and the lowest point went, and whether each is the named one."""
+    `roots`: model, task, scenario, seed, trial, success, the named object and the task's
+    destination (None for a task this code does not know), where the first move and the lowest
+    point went, whether each is the named object, and whether the lowest point is either object
+    of the named pair."""
     from tap_core.data.trace import load_trace
     from tap_core.evaluation.replay import stored_file
+    from tap_core.sim import SHARED_SCENE, TASKS
 
     rows = []
     for ep in df.to_dict(orient="records"):
@@ -62,23 +68,29 @@ def grounding_rows(df: pd.DataFrame, roots: Sequence[Path]) -> pd.DataFrame:
         if path is None:
             continue
         g = grounding_of(load_trace(path))
-        rows.append({k: ep.get(k) for k in EPISODE_COLUMNS}
-                    | g | {"first_move_named": g["first_move"] == g["named"],
-                           "lowest_named": g["lowest"] == g["named"]})
-    return pd.DataFrame(rows, columns=[*EPISODE_COLUMNS, "named", "first_move", "lowest",
-                                       "first_move_named", "lowest_named"])
+        task = TASKS.get(ep.get("task")) or SHARED_SCENE.get(ep.get("task"))
+        destination = task.destination if task else None
+        rows.append({k: ep.get(k) for k in EPISODE_COLUMNS} | g | {
+            "destination": destination, "first_move_named": g["first_move"] == g["named"],
+            "lowest_named": g["lowest"] == g["named"],
+            "lowest_on_pair": g["lowest"] is not None and g["lowest"] in (g["named"],
+                                                                          destination)})
+    return pd.DataFrame(rows, columns=[*EPISODE_COLUMNS, "named", "destination", "first_move",
+                                       "lowest", "first_move_named", "lowest_named",
+                                       "lowest_on_pair"])
 
 
 EPISODE_COLUMNS = ("model", "task", "scenario", "seed", "trial", "success")
 SHARES = (("first_move_named", "first_move"), ("lowest_named", "lowest"),
+          ("lowest_on_pair", "lowest_pair"),
           ("success", "success"))  # column of grounding_rows -> its name in the table
 TABLE_FILE = "grounding.csv"  # a run's grounding table (`tap experiment --grounding`)
 
 
 def grounding_table(rows: pd.DataFrame) -> pd.DataFrame:
     """Per model and task (and both tasks together, task "all"): episodes, and the percentage
-    of first moves, of lowest points and of successes on the named object, each with its 95%
-    interval. Models named with a training seed (`tables.seeded_name`) are pooled into their
+    of first moves and of lowest points on the named object, of lowest points on the named pair
+    and of successes, each with its 95% interval. Models named with a training seed (`tables.seeded_name`) are pooled into their
     arm: its across-seed mean with the hierarchical interval (seeds, then episodes) and each
     seed's value (`<share>_per_seed`, JSON); any other model is one run, with a Wilson
     interval."""
@@ -125,10 +137,11 @@ def grounding_markdown(table: pd.DataFrame) -> str:
         return text
 
     lines = ["| model | task | seeds | episodes | first move on the named object | lowest "
-             "point on it | success |", "|---|---|---|---|---|---|---|"]
+             "point on it | lowest point on the named pair | success |",
+             "|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r.model} | {r.task} | {getattr(r, 'seeds', 1)} | {r.episodes} | "
-              f"{cell(r, 'first_move')} | {cell(r, 'lowest')} | {cell(r, 'success')} |"
-              for r in table.itertuples()]
+              f"{cell(r, 'first_move')} | {cell(r, 'lowest')} | {cell(r, 'lowest_pair')} | "
+              f"{cell(r, 'success')} |" for r in table.itertuples()]
     return "\n".join(lines)
 
 

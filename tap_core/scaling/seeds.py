@@ -359,7 +359,8 @@ def percent_table(df: pd.DataFrame) -> pd.DataFrame:
 # ----------------------------------------------------------------------------- grounding
 GROUNDING_FILE = GROUNDING_TABLE  # beside seeds.csv where the run had --grounding
 GROUNDING_SHARES = {"first_move": "first move on the named object",
-                    "lowest": "lowest point on the named object"}
+                    "lowest": "lowest point on the named object",
+                    "lowest_pair": "lowest point on the named pair"}
 _GROUNDING_COLUMNS = ("model", "task", "seeds", "episodes", *(
     f"{s}_{p}" for s in (*GROUNDING_SHARES, "success") for p in ("pct", "low", "high",
                                                                    "per_seed")))

@@ -64,12 +64,43 @@ def test_an_arm_that_never_moves_far_enough_has_no_first_move_and_distractors_ar
 def test_the_table_counts_each_model_and_task_and_both_together():
     rows = pd.DataFrame({
         "model": ["a"] * 4, "task": ["t1", "t1", "t2", "t2"], "success": [1, 0, 0, 0],
-        "first_move_named": [True, True, False, True], "lowest_named": [True, False, False, False]})
+        "first_move_named": [True, True, False, True], "lowest_named": [True, False, False, False],
+        "lowest_on_pair": [True, True, False, True]})
     table = grounding_table(rows).set_index("task")
     assert table.loc["t1", "first_move_pct"] == 100.0 and table.loc["t1", "lowest_pct"] == 50.0
     assert table.loc["all", "episodes"] == 4 and table.loc["all", "first_move_pct"] == 75.0
     assert table.loc["all", "first_move_low"] < 75.0 < table.loc["all", "first_move_high"]
+    assert table.loc["all", "lowest_pair_pct"] == 75.0
     assert "| a | all | 1 | 4 | 75% [" in grounding_markdown(grounding_table(rows))
+
+
+def test_a_lowest_point_at_the_named_destination_is_on_the_named_pair_not_the_named_object(
+        tmp_path):
+    """Told to put the spoon on the towel, a policy that goes down at the towel read the
+    instruction's pair but not its object; one that goes down at the carrot read neither."""
+    from tap_core.data.trace import save_trace
+    from tap_core.evaluation.grounding import grounding_rows
+
+    objects = {"spoon": (0.30, -0.10), "towel": (0.40, -0.12), "carrot": (0.30, 0.10)}
+    roles = {"spoon": "target", "towel": "other", "carrot": "other"}
+    episodes = []
+    for i, goal in enumerate(("towel", "carrot", "spoon")):
+        path = np.asarray(_towards(objects[goal]))
+        n = len(path)
+        save_trace(Trace(t=np.arange(n) * 0.2, ee_pos=path, gripper_opening=np.zeros(n),
+                         gripper_cmd=np.zeros(n - 1),
+                         object_pos={k: np.tile([x, y, 0.02], (n, 1))
+                                     for k, (x, y) in objects.items()},
+                         finger_contacts={k: np.zeros((n, 2), bool) for k in objects},
+                         roles=roles), tmp_path / f"t{i}.npz")
+        episodes.append({"model": "m", "task": "shared_put_spoon_on_towel",
+                         "scenario": "standard", "seed": i, "trial": i, "success": False,
+                         "trace": f"t{i}.npz"})
+    rows = grounding_rows(pd.DataFrame(episodes), [tmp_path])
+    assert rows["lowest"].tolist() == ["towel", "carrot", "spoon"]
+    assert rows["destination"].tolist() == ["towel"] * 3
+    assert rows["lowest_named"].tolist() == [False, False, True]
+    assert rows["lowest_on_pair"].tolist() == [True, False, True]
 
 
 def _seeded_rows(hits: dict[str, list[bool]]) -> pd.DataFrame:
@@ -77,7 +108,8 @@ def _seeded_rows(hits: dict[str, list[bool]]) -> pd.DataFrame:
     return pd.DataFrame([
         {"model": model, "task": "shared_put_spoon_on_towel", "scenario": "standard",
          "seed": 30000 + i, "trial": i, "success": False, "first_move_named": hit,
-         "lowest_named": hit} for model, column in hits.items() for i, hit in enumerate(column)])
+         "lowest_named": hit, "lowest_on_pair": hit} for model, column in hits.items()
+        for i, hit in enumerate(column)])
 
 
 def test_an_arm_over_training_seeds_is_one_row_with_each_seeds_share():

@@ -148,7 +148,7 @@ def test_the_curve_over_demos_holds_every_arm_at_every_run_and_says_where_tap_is
     assert any(line.startswith("push_pumpkin_left, 50 demos") and "do not overlap: TAP "
                "(Stage 2) is ahead" in line for line in lines)
     fig = sd.demo_curve_figure(curve)
-    assert len(fig.axes) == 2 and [t.get_text() for t in fig.axes[0].get_xticklabels()] == [
+    assert len(fig.axes) == 3 and [t.get_text() for t in fig.axes[0].get_xticklabels()] == [
         "25", "50"]
 
 
@@ -234,11 +234,11 @@ def test_a_runs_grounding_table_reads_back_and_says_which_arm_goes_for_the_named
     tap = df[(df.model == "tap_stage2") & (df.task == "all")].iloc[0]
     assert tap["seeds"] == 3 and len(json.loads(tap["lowest_per_seed"])) == 3
     lines = sd.describe_grounding(df)
-    assert len(lines) == 2 and lines[1].startswith("Lowest point on the named object: TAP")
+    assert len(lines) == 3 and lines[1].startswith("Lowest point on the named object: TAP")
     assert "TAP (Stage 2) and Standard BC: TAP (Stage 2) is ahead" in lines[1]
     assert "expert 100% [" in lines[0]
     fig = sd.grounding_figure(df)
-    assert len(fig.axes) == 2 and [t.get_text() for t in fig.axes[0].get_xticklabels()] == [
+    assert len(fig.axes) == 3 and [t.get_text() for t in fig.axes[0].get_xticklabels()] == [
         "TAP (Stage 2)", "Standard BC", "expert"]
     level = sd.describe_grounding(sd.read_grounding(grounding_csv(tmp_path / "b", 6, 6)))
     assert "TAP (Stage 2) and Standard BC: intervals overlap" in level[0]
