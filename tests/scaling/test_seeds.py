@@ -148,7 +148,7 @@ def test_the_curve_over_demos_holds_every_arm_at_every_run_and_says_where_tap_is
     assert any(line.startswith("push_pumpkin_left, 50 demos") and "do not overlap: TAP "
                "(Stage 2) is ahead" in line for line in lines)
     fig = sd.demo_curve_figure(curve)
-    assert len(fig.axes) == 3 and [t.get_text() for t in fig.axes[0].get_xticklabels()] == [
+    assert len(fig.axes) == 2 and [t.get_text() for t in fig.axes[0].get_xticklabels()] == [
         "25", "50"]
 
 
