@@ -847,11 +847,12 @@ def run(exp: Experiment) -> dict:
     report["simpler_table"] = simpler_table(df).round(2).to_dict(orient="records")
     report["real_world_table"] = real_world_table(df).round(2).to_dict(orient="records")
     shared = store_rows(_store(exp, "test"), df) if exp.grounding else pd.DataFrame()
-    if len(shared):  # the shared-table test episodes whose traces are stored
-        grounding_table(shared).to_csv(exp.root / GROUNDING_FILE, index=False)
+    grounding = grounding_table(shared) if len(shared) else None  # traces of shared-table tests
+    if grounding is not None:
+        grounding.to_csv(exp.root / GROUNDING_FILE, index=False)
     if exp.seeded:
         summary, paired = seed_summary(df), paired_tables(df)
-        if len(shared):
+        if grounding is not None:
             paired = pd.concat([paired, grounding_paired(shared)], ignore_index=True)
         summary.to_csv(exp.root / "seeds.csv", index=False)
         paired.to_csv(exp.root / "paired.csv", index=False)
@@ -859,9 +860,9 @@ def run(exp: Experiment) -> dict:
         report["paired"] = paired.to_dict(orient="records")
     (exp.root / "experiment.json").write_text(json.dumps(report, indent=1, default=str))
     print(format_tables(df))
-    if len(shared):
+    if grounding is not None:
         print("\nGrounding: the shared table, where only the instruction names the target\n\n"
-              + grounding_markdown(grounding_table(shared)))
+              + grounding_markdown(grounding))
     print(f"[experiment] this run {exp.timings['total_this_run'] / 60:.1f} min; report in "
           f"{exp.root / 'experiment.json'}")
     return report
