@@ -946,7 +946,9 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
             raise ConfigError(f"{exp.root} has no {', '.join(missing)} yet: run its test phase")
         folder = dest / "comparisons" / SEED_RUNS_DIR / exp.root.name
         folder.mkdir(parents=True, exist_ok=True)
-        copied = [name for name in (*SEED_TABLES, GROUNDING_FILE) if (exp.root / name).is_file()]
+        copied = list(SEED_TABLES)
+        if exp.grounding and (exp.root / GROUNDING_FILE).is_file():  # not an earlier run's
+            copied.append(GROUNDING_FILE)
         for name in copied:
             shutil.copy2(exp.root / name, folder / name)
         (folder / SEED_RUN).write_text(json.dumps(seed_run(exp), indent=1))

@@ -374,7 +374,9 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     assert more["stage1"].minutes == pytest.approx(4 * 0.3 / 60)
     assert more["policies"].state == "4/6 runs done" and more["select"].state == "2/3 seeds done"
     assert more["test"].state == "2/3 seeds done" and more["play"].minutes == 0
-    # the fixtures hold one training run: a seeded run exports its seed tables alone
+    # the fixtures hold one training run: a seeded run exports its seed tables alone (not a
+    # grounding table the folder holds from an earlier --grounding run)
+    (out / "grounding.csv").write_text("stale\n")
     assert main(["experiment", "--scale", "smoke", "--out", str(out), "--train-seeds", "0",
                  "1", "--export-fixtures", str(tmp_path / "fx"), "--export-only"]) == 0
     exported = tmp_path / "fx" / "comparisons" / "seeds" / out.name  # one folder per run
