@@ -15,6 +15,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from tap_core.errors import AnalysisError
+from tap_core.evaluation.grounding import SHARES as GROUNDING_TABLE_SHARES
 from tap_core.evaluation.grounding import TABLE_FILE as GROUNDING_TABLE
 from tap_core.evaluation.protocol import EXPERT
 from tap_core.evaluation.tables import (
@@ -292,17 +293,22 @@ def seeds_figure(df: pd.DataFrame) -> Figure:
             if row.empty:
                 continue
             r = row.iloc[0]
-            ax.bar(x, r["mean"], width=0.55, alpha=0.35, color=f"C{x}")
-            ax.errorbar(x, r["mean"], yerr=[[r["mean"] - r["ci_low"]], [r["ci_high"] - r["mean"]]],
-                        color="black", capsize=4, lw=1)
-            values = list(per_seed(r["per_seed"]).values())
-            offsets = [0.12 * (i - (len(values) - 1) / 2) for i in range(len(values))]
-            ax.scatter([x + o for o in offsets], values, color=f"C{x}", zorder=3, s=18)
+            _bar_with_seeds(ax, x, r["mean"], r["ci_low"], r["ci_high"],
+                            list(per_seed(r["per_seed"]).values()), f"C{x}")
         ax.set_xticks(range(len(arms)), [ARMS[a].replace(", ", ",\n") for a in arms],
                       fontsize=8)
         title = SHOWN[metric] + ("" if task == "all" else f"\n{task}")
         percent_axes(ax, "", "success %", title)
     return fig
+
+
+def _bar_with_seeds(ax, x: float, mean: float, low: float, high: float, seeds: list[float],
+                    colour: str) -> None:
+    """An arm's across-seed mean as a bar with its interval, and its seeds as dots beside."""
+    ax.bar(x, mean, width=0.55, alpha=0.35, color=colour)
+    ax.errorbar(x, mean, yerr=[[mean - low], [high - mean]], color="black", capsize=4, lw=1)
+    offsets = [0.12 * (i - (len(seeds) - 1) / 2) for i in range(len(seeds))]
+    ax.scatter([x + o for o in offsets], seeds, color=colour, zorder=3, s=18)
 
 
 def _ahead(rows: dict, a: str, b: str) -> str | None:
@@ -361,22 +367,21 @@ GROUNDING_FILE = GROUNDING_TABLE  # beside seeds.csv where the run had --groundi
 GROUNDING_SHARES = {"first_move": "first move on the named object",
                     "lowest": "lowest point on the named object",
                     "lowest_pair": "lowest point on the named pair"}
+_SHARE_NAMES = [name for _, name in GROUNDING_TABLE_SHARES]  # GROUNDING_SHARES and success
 _GROUNDING_COLUMNS = ("model", "task", "seeds", "episodes", *(
-    f"{s}_{p}" for s in (*GROUNDING_SHARES, "success") for p in ("pct", "low", "high",
-                                                                   "per_seed")))
+    f"{s}_{p}" for s in _SHARE_NAMES for p in ("pct", "low", "high", "per_seed")))
 
 
 def read_grounding(source: Path | str | bytes, name: str = GROUNDING_FILE) -> pd.DataFrame:
     """A run's grounding.csv (`grounding.grounding_table`; an untrusted file), checked: its
     columns, seeds and episodes >= 1, each share a percentage with low <= pct <= high, and
     its per_seed empty (one run) or a JSON object of percentages."""
-    shares = [*GROUNDING_SHARES, "success"]
-    numeric = ("seeds", "episodes", *(f"{s}_{p}" for s in shares for p in ("pct", "low",
-                                                                            "high")))
+    numeric = ("seeds", "episodes", *(f"{s}_{p}" for s in _SHARE_NAMES for p in ("pct", "low",
+                                                                                  "high")))
     df = checked_csv(source, _GROUNDING_COLUMNS, numeric, name)
     if (df["seeds"] < 1).any() or (df["episodes"] < 1).any():
         raise AnalysisError(f"{name}: seeds and episodes must be >= 1 in every row")
-    for s in shares:
+    for s in _SHARE_NAMES:
         low, pct, high = df[f"{s}_low"], df[f"{s}_pct"], df[f"{s}_high"]
         if not (low.ge(0) & high.le(100) & low.le(pct + 1e-9) & pct.le(high + 1e-9)).all():
             raise AnalysisError(f"{name}: {s}_low <= {s}_pct <= {s}_high must be percentages")
@@ -390,6 +395,11 @@ def _grounding_rows(df: pd.DataFrame) -> pd.DataFrame:
     order = [*ARMS, EXPERT]
     rows = df[(df["task"] == "all") & df["model"].isin(order)]
     return rows.assign(_o=rows["model"].map(order.index)).sort_values("_o").drop(columns="_o")
+
+
+def _seed_values(text: str) -> list[float]:
+    """A grounding share's per-seed values ([] for a model of one run, whose cell is empty)."""
+    return list(per_seed(text).values()) if text else []
 
 
 def _arm_label(model: str) -> str:
@@ -407,15 +417,9 @@ def grounding_figure(df: pd.DataFrame) -> Figure:
     for ax, (share, title) in zip(fig.subplots(1, len(GROUNDING_SHARES), squeeze=False)[0],
                                   GROUNDING_SHARES.items(), strict=True):
         for x, r in enumerate(rows.to_dict(orient="records")):
-            colour = "0.6" if r["model"] == EXPERT else f"C{x}"
-            pct = r[f"{share}_pct"]
-            ax.bar(x, pct, width=0.55, alpha=0.35, color=colour)
-            ax.errorbar(x, pct, yerr=[[pct - r[f"{share}_low"]], [r[f"{share}_high"] - pct]],
-                        color="black", capsize=4, lw=1)
-            values = list(per_seed(r[f"{share}_per_seed"]).values()) if r[
-                f"{share}_per_seed"] else []
-            offsets = [0.12 * (i - (len(values) - 1) / 2) for i in range(len(values))]
-            ax.scatter([x + o for o in offsets], values, color=colour, zorder=3, s=18)
+            _bar_with_seeds(ax, x, r[f"{share}_pct"], r[f"{share}_low"], r[f"{share}_high"],
+                            _seed_values(r[f"{share}_per_seed"]),
+                            "0.6" if r["model"] == EXPERT else f"C{x}")
         ax.set_xticks(range(len(rows)), [_arm_label(m).replace(", ", ",\n")
                                          for m in rows["model"]], fontsize=8)
         percent_axes(ax, "", "% of shared-table episodes", title.replace(" on the", "\non the"))
@@ -435,8 +439,7 @@ def describe_grounding(df: pd.DataFrame) -> list[str]:
                      "ci_high": r[f"{share}_high"]} for m, r in rows.items()}
         cells = []
         for model, r in rows.items():
-            seeds = list(per_seed(r[f"{share}_per_seed"]).values()) if r[
-                f"{share}_per_seed"] else []
+            seeds = _seed_values(r[f"{share}_per_seed"])
             spread = f", seeds {min(seeds):.0f}–{max(seeds):.0f}" if len(seeds) > 1 else ""
             cells.append(f"{_arm_label(model)} {r[f'{share}_pct']:.0f}% [{r[f'{share}_low']:.0f}, "
                          f"{r[f'{share}_high']:.0f}]{spread}")
@@ -454,7 +457,7 @@ def grounding_percent_table(df: pd.DataFrame) -> pd.DataFrame:
     """The grounding table as shown: model, task, seeds, episodes, each share with its
     interval."""
     out = df[["model", "task", "seeds", "episodes"]].copy()
-    for share in (*GROUNDING_SHARES, "success"):
+    for share in _SHARE_NAMES:
         out[share.replace("_", " ")] = [f"{p:.0f}% [{lo:.0f}, {hi:.0f}]" for p, lo, hi in zip(
             df[f"{share}_pct"], df[f"{share}_low"], df[f"{share}_high"], strict=True)]
     return out
