@@ -59,8 +59,9 @@ def grounding_rows(df: pd.DataFrame, roots: Sequence[Path]) -> pd.DataFrame:
     point went, whether each is the named object, and whether the lowest point is either object
     of the named pair."""
     from tap_core.data.trace import load_trace
+    from tap_core.errors import SimError
     from tap_core.evaluation.replay import stored_file
-    from tap_core.sim import SHARED_SCENE, TASKS
+    from tap_core.sim import task_class
 
     rows = []
     for ep in df.to_dict(orient="records"):
@@ -68,8 +69,10 @@ def grounding_rows(df: pd.DataFrame, roots: Sequence[Path]) -> pd.DataFrame:
         if path is None:
             continue
         g = grounding_of(load_trace(path))
-        task = TASKS.get(ep.get("task")) or SHARED_SCENE.get(ep.get("task"))
-        destination = task.destination if task else None
+        try:
+            destination = task_class(str(ep.get("task"))).destination
+        except SimError:  # a store is a file like any other
+            destination = None
         rows.append({k: ep.get(k) for k in EPISODE_COLUMNS} | g | {
             "destination": destination, "first_move_named": g["first_move"] == g["named"],
             "lowest_named": g["lowest"] == g["named"],
@@ -90,10 +93,10 @@ TABLE_FILE = "grounding.csv"  # a run's grounding table (`tap experiment --groun
 def grounding_table(rows: pd.DataFrame) -> pd.DataFrame:
     """Per model and task (and both tasks together, task "all"): episodes, and the percentage
     of first moves and of lowest points on the named object, of lowest points on the named pair
-    and of successes, each with its 95% interval. Models named with a training seed (`tables.seeded_name`) are pooled into their
-    arm: its across-seed mean with the hierarchical interval (seeds, then episodes) and each
-    seed's value (`<share>_per_seed`, JSON); any other model is one run, with a Wilson
-    interval."""
+    and of successes, each with its 95% interval. Models named with a training seed
+    (`tables.seeded_name`) are pooled into their arm: its across-seed mean with the
+    hierarchical interval (seeds, then episodes) and each seed's value (`<share>_per_seed`,
+    JSON); any other model is one run, with a Wilson interval."""
     import json
 
     from tap_core.evaluation.stats import TRAIN_SEED
