@@ -38,7 +38,7 @@ from typing import Literal
 
 import tyro
 
-from tap_core.errors import ConfigError
+from tap_core.errors import AnalysisError, ConfigError
 from tap_core.evaluation.grids import parse_sweep
 from tap_core.evaluation.grounding import TABLE_FILE as GROUNDING_FILE
 from tap_core.evaluation.grounding import (
@@ -890,7 +890,8 @@ def seed_run(exp: Experiment) -> dict:
     """What the exported seed tables were measured on: the scale's demos and steps, the
     training seeds, the arms, whether one Stage 1 was shared, whether the demos held the
     shared table's (--grounding), its until_r2 rule (None: a fixed
-    step count) and the steps each Stage 1 trained (its final checkpoint's)."""
+    step count), the steps each Stage 1 trained (its final checkpoint's) and the Stage 1
+    weights' digests (one with --shared-stage1: what `seeds.pool_runs` checks)."""
     from tap_core import checkpoint
 
     stage1 = [Path(c.out) / "final.safetensors" for n, c in exp.seeded_trains().items()
@@ -902,7 +903,9 @@ def seed_run(exp: Experiment) -> dict:
             "grounding": exp.grounding,
             "stage1_until_r2": exp.s.stage1.get("until_r2"),
             "stage1_trained_steps": [int(checkpoint.read_sidecar(p)["provenance"]["step"])
-                                     for p in stage1]}
+                                     for p in stage1],
+            "stage1_sha256": sorted({checkpoint.read_sidecar(p)["weights_sha256"]
+                                     for p in stage1})}
 
 
 def export_results(root: Path, dest: Path) -> None:
@@ -929,13 +932,15 @@ def export_results(root: Path, dest: Path) -> None:
             shutil.copy2(src_file, (dest / rel).parent / src_file.name)
 
 
-def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -> None:
+def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1,
+                    pool_with: str | None = None) -> None:
     """Copy checkpoints, the results store with its videos and traces, a few episodes of
     each data source and the report into `dest` (what the pages show out of the box). The
     fixtures hold one training run: an experiment of several training seeds exports its seed
     tables (seeds.csv, paired.csv, grounding.csv where --grounding made one, with seeds.json:
-    the run) into
-    `dest`/comparisons/seeds/<run folder's name>/ and nothing else."""
+    the run) into `dest`/comparisons/seeds/<run folder's name>/ and nothing else; with
+    `pool_with` (the name of a run exported there before, of the same recipe with other
+    training seeds) they are pooled into that run's folder instead (`seeds.add_part`)."""
 
     from tap_core import checkpoint
     from tap_core.data.episode import list_episodes, read_meta
@@ -944,7 +949,10 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
         missing = [f for f in SEED_TABLES if not (exp.root / f).is_file()]
         if missing:
             raise ConfigError(f"{exp.root} has no {', '.join(missing)} yet: run its test phase")
-        folder = dest / "comparisons" / SEED_RUNS_DIR / exp.root.name
+        runs = dest / "comparisons" / SEED_RUNS_DIR
+        if pool_with is not None:
+            return _export_pooled(exp, runs, pool_with)
+        folder = runs / exp.root.name
         folder.mkdir(parents=True, exist_ok=True)
         copied = list(SEED_TABLES)
         if exp.grounding and (exp.root / GROUNDING_FILE).is_file():  # not an earlier run's
@@ -979,3 +987,27 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1) -
             (dest / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(exp.root / src, dest / rel)
     print(f"[experiment] fixtures exported to {dest}: {sorted(picked)}")
+
+
+def _export_pooled(exp: Experiment, runs: Path, pool_with: str) -> None:
+    """The seed tables of `exp` pooled into the exported run runs/`pool_with`."""
+    import tempfile
+
+    from tap_core.scaling import seeds
+
+    if not seeds.PART_NAME.fullmatch(pool_with) or not (runs / pool_with / SEED_RUN).is_file():
+        raise ConfigError(f"--pool-with {pool_with!r}: no exported seed run of that name in "
+                          f"{runs}")
+    with tempfile.TemporaryDirectory() as tmp:
+        part = Path(tmp) / exp.root.name
+        part.mkdir()
+        for name in SEED_TABLES:
+            shutil.copy2(exp.root / name, part / name)
+        (part / SEED_RUN).write_text(json.dumps(seed_run(exp), indent=1))
+        try:
+            pooled = seeds.add_part(runs / pool_with, part)
+        except AnalysisError as err:
+            raise ConfigError(f"--pool-with {pool_with}: {err}") from err
+    print(f"[experiment] the seed tables of {exp.root.name} pooled into {runs / pool_with}: "
+          f"training seeds {', '.join(map(str, pooled['train_seeds']))} "
+          f"({seeds.POOL_NOTE})")

@@ -1,6 +1,7 @@
 """The experiment end to end at smoke scale, and the evaluation protocol's tables."""
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -387,8 +388,37 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     run = json.loads((exported / "seeds.json").read_text())
     assert run["train_seeds"] == [0, 1] and run["real_world_demos"] == exp.s.real_world_demos
     assert run["arms"] == ["tap_stage2", "standard_bc"] and run["shared_stage1"] is False
-    # each seed's Stage 1, trained to the scale's steps (no R² rule)
+    # each seed's Stage 1, trained to the scale's steps (no R² rule), with its weights' digest
     assert run["stage1_until_r2"] is None and run["stage1_trained_steps"] == [4, 4]
+    assert len(run["stage1_sha256"]) == 2
+    # pooled into a run of the same recipe exported before with seeds 5 and 6 (here: this
+    # run's tables with its seeds renamed), not a folder of its own
+    earlier = exported.with_name("earlier")
+    earlier.mkdir()
+    (earlier / "seeds.csv").write_text((exported / "seeds.csv").read_text().replace(
+        '""0"":', '""5"":').replace('""1"":', '""6"":'))
+    renamed = pd.read_csv(exported / "paired.csv").replace({"train_seed": {"0": "5", "1": "6"}})
+    renamed.to_csv(earlier / "paired.csv", index=False)
+    (earlier / "seeds.json").write_text(json.dumps(run | {"train_seeds": [5, 6]}))
+    shutil.rmtree(exported)
+    capsys.readouterr()
+    assert main(["experiment", "--scale", "smoke", "--out", str(out), "--train-seeds", "0", "1",
+                 "--export-fixtures", str(tmp_path / "fx"), "--export-only", "--pool-with",
+                 "../nowhere"]) == 2
+    assert "--pool-with '../nowhere': no exported seed run" in capsys.readouterr().err
+    assert main(["experiment", "--scale", "smoke", "--out", str(out), "--train-seeds", "0",
+                 "1", "--export-fixtures", str(tmp_path / "fx"), "--export-only",
+                 "--pool-with", "earlier"]) == 0
+    assert sorted(p.name for p in exported.parent.iterdir()) == ["earlier"]
+    assert sorted(p.name for p in (earlier / "parts").iterdir()) == ["earlier", out.name]
+    pooled = json.loads((earlier / "seeds.json").read_text())
+    assert pooled["train_seeds"] == [0, 1, 5, 6]
+    assert pooled["pooled_from"] == {"earlier": [5, 6], out.name: [0, 1]}
+    seeds = pd.read_csv(earlier / "seeds.csv")
+    assert set(seeds[seeds.model == "tap_stage2"]["seeds"]) == {4}
+    assert main(["experiment", "--scale", "smoke", "--out", str(out), "--pool-with",
+                 "earlier"]) == 2
+    assert "--pool-with pools the seed tables of an export" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="--compare azimuth"):
         experiment.azimuth_curve(exp)
 

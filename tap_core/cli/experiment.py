@@ -15,6 +15,7 @@ from typing import Literal
 import tyro
 
 from tap_core.cli._tyro import parse
+from tap_core.errors import ConfigError
 from tap_core.experiment import Experiment
 
 
@@ -25,6 +26,10 @@ class ExperimentArgs:
     experiment: tyro.conf.OmitArgPrefixes[Experiment]
     export_fixtures: Path | None = None  # then copy the fixtures into this folder
     export_only: bool = False  # only export an existing run
+    pool_with: str | None = None
+    """with --export-fixtures and --train-seeds: pool this run's seed tables into the run of
+    this name exported there before (same recipe, other training seeds), not a folder of its
+    own"""
     plan: bool = False  # print each phase's work and estimated cost here, run nothing
     compare: Literal["data_efficiency", "azimuth", "stage1_scale"] | None = None
     """after the experiment (resumed if done): data_efficiency (TAP and BC with fewer demos,
@@ -41,6 +46,9 @@ def run(argv: Sequence[str], prog: str) -> int:
     args = parse(ExperimentArgs, argv, prog)
     if args.compare:
         args.experiment.single_seed(f"--compare {args.compare}")
+    if args.pool_with is not None and not (args.export_fixtures and args.experiment.seeded):
+        raise ConfigError("--pool-with pools the seed tables of an export: give "
+                          "--export-fixtures and --train-seeds")
     if args.plan:
         rates = experiment.measure_rates(args.experiment)
         print(experiment.format_plan(experiment.plan(args.experiment, rates), rates))
@@ -55,5 +63,6 @@ def run(argv: Sequence[str], prog: str) -> int:
     if args.compare == "azimuth":
         print(experiment.azimuth_curve(args.experiment).round(1).to_string(index=False))
     if args.export_fixtures:
-        experiment.export_fixtures(args.experiment, args.export_fixtures)
+        experiment.export_fixtures(args.experiment, args.export_fixtures,
+                                   pool_with=args.pool_with)
     return 0

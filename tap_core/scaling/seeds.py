@@ -9,6 +9,8 @@ and interval, and says in words what holds across the seeds."""
 from __future__ import annotations
 
 import json
+import re
+import shutil
 from pathlib import Path
 
 import pandas as pd
@@ -18,21 +20,27 @@ from tap_core.errors import AnalysisError
 from tap_core.evaluation.grounding import SHARES as GROUNDING_TABLE_SHARES
 from tap_core.evaluation.grounding import TABLE_FILE as GROUNDING_TABLE
 from tap_core.evaluation.protocol import EXPERT
+from tap_core.evaluation.stats import McNemar, PairedTest, mcnemar_counts
 from tap_core.evaluation.tables import (
     ARM_PAIRS,
     BC,
+    PAIRED_COLUMNS,
     PHI_ONLY,
     SEED_COLUMNS,
     SEED_RUN,
     SEED_RUNS_DIR,
     SEED_TABLES,
     TAP,
+    UNTAGGED,
     checked_csv,
+    paired_rows,
+    seed_summary,
+    seeded_name,
 )
 from tap_core.jsontypes import is_int, is_number
 from tap_core.plotting import percent_axes
 
-FILE = SEED_TABLES[0]
+FILE, PAIRED_FILE = SEED_TABLES
 SHOWN = {"simpler_avg_all": "SIMPLER Avg-All", "real_world_average": "five-scenario average"}
 ARMS = {TAP: "TAP (Stage 2)", BC: "Standard BC", PHI_ONLY: "TAP, Stage 1's φ only"}
 
@@ -83,8 +91,9 @@ def find_runs(comparisons: Path) -> list[Path]:
 def read_run(path: Path, name: str = RUN_FILE) -> dict:
     """A seeds.json (an untrusted file), checked: RUN_INTS as non-negative integers,
     train_seeds a list of integers, shared_stage1 a boolean, stage1_until_r2 null or in (0, 1)
-    and stage1_trained_steps step counts, grounding a boolean (these three absent from older
-    exports); arms kept only where known."""
+    and stage1_trained_steps step counts, grounding a boolean, stage1_sha256 a list of the
+    Stage 1 weights' digests and pooled_from (a pooled run's parts: folder name -> training
+    seeds; these five absent from older exports); arms kept only where known."""
     try:
         run = json.loads(Path(path).read_text()[:10_000])
     except (OSError, ValueError) as err:
@@ -106,9 +115,24 @@ def read_run(path: Path, name: str = RUN_FILE) -> dict:
     grounding = run.get("grounding", False)
     if not isinstance(grounding, bool):
         raise AnalysisError(f"{name}: grounding must be true or false")
+    sha = run.get("stage1_sha256", [])
+    if not (isinstance(sha, list) and all(isinstance(h, str) and SHA256.fullmatch(h)
+                                          for h in sha)):
+        raise AnalysisError(f"{name}: stage1_sha256 must be a list of SHA-256 hex digests")
+    pooled = run.get("pooled_from", {})
+    if not (isinstance(pooled, dict) and all(
+            isinstance(k, str) and PART_NAME.fullmatch(k) and isinstance(v, list)
+            and all(is_int(t) for t in v) for k, v in pooled.items())):
+        raise AnalysisError(f"{name}: pooled_from must map each part's folder name to its "
+                            "training seeds")
     return {**{k: run[k] for k in RUN_INTS}, "train_seeds": run["train_seeds"],
             "shared_stage1": run["shared_stage1"], "arms": arms, "stage1_until_r2": r2,
-            "stage1_trained_steps": trained, "grounding": grounding}
+            "stage1_trained_steps": trained, "grounding": grounding, "stage1_sha256": sha,
+            "pooled_from": pooled}
+
+
+SHA256 = re.compile(r"[0-9a-f]{64}")
+PART_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")  # a run folder's name
 
 
 def _count(value) -> bool:
@@ -140,7 +164,13 @@ def describe_run(path: Path, name: str = RUN_FILE) -> str:
             f"/ BC steps and {stage1_recipe(run)} ({stage1}); training seeds "
             f"{', '.join(map(str, run['train_seeds']))}"
             + (f"; arms: {', '.join(ARMS[a] for a in run['arms'])}" if run["arms"] else "")
-            + ".")
+            + (f"; pooled from the exported runs {_parts_text(run['pooled_from'])} ("
+               f"{POOL_NOTE})" if run["pooled_from"] else "") + ".")
+
+
+def _parts_text(pooled: dict[str, list[int]]) -> str:
+    return ", ".join(f"{name} (seeds {', '.join(map(str, seeds))})"
+                     for name, seeds in pooled.items())
 
 
 def run_label(folder: Path) -> str:
@@ -360,6 +390,147 @@ def percent_table(df: pd.DataFrame) -> pd.DataFrame:
         per_seed=[", ".join(f"{'s' + k if k.isdigit() else 'one run'} {v:.0f}"
                             for k, v in per_seed(t).items()) for t in df["per_seed"]],
     )[["metric", "task", "scenario", "model", "seeds", "mean", "interval", "per_seed", "trials"]]
+
+
+# ----------------------------------------------------------------------------- pooling
+PARTS_DIR = "parts"  # a pooled run's folder keeps each exported part in parts/<name>/
+RECIPE = (*RUN_INTS, "shared_stage1", "stage1_until_r2", "arms")  # what pooled runs share
+POOLED_METRICS = ("real_world", "real_world_average", "simpler_entire")
+POOL_NOTE = ("SIMPLER Avg-All is not pooled: it needs each episode's partial success, which "
+             "the tables do not hold")
+
+
+def read_paired(source: Path | str | bytes, name: str = "paired.csv") -> pd.DataFrame:
+    """paired.csv (`tables.paired_tables`; an untrusted file), checked: its columns, counts
+    that are whole numbers >= 0 with a_only + b_only <= pairs, p-values in [0, 1]."""
+    df = checked_csv(source, PAIRED_COLUMNS, ("pairs", "a_only", "b_only", "pvalue"), name)
+    counts = df[["pairs", "a_only", "b_only"]]
+    if not ((counts >= 0) & (counts % 1 == 0)).all().all() or (
+            df["a_only"] + df["b_only"] > df["pairs"]).any() or not df["pvalue"].between(
+            0, 1).all():
+        raise AnalysisError(f"{name}: pairs, a_only and b_only must be counts with a_only + "
+                            "b_only <= pairs, and pvalue in [0, 1]")
+    return df.assign(train_seed=df["train_seed"].astype(str))
+
+
+def _episodes(df: pd.DataFrame, name: str) -> pd.DataFrame:
+    """The test outcomes a seeds.csv's per-cell rows (real_world, simpler_entire) stand for:
+    per cell and training seed, as many successes as its percentage of its trials (every seed
+    ran the same trials; a SIMPLER task's standard scene that is a real-world task's cell too
+    counted once). AnalysisError where a percentage is not a count of those trials."""
+    out, cells = [], set()
+    for r in df[df["metric"].isin(["real_world", "simpler_entire"])].to_dict(orient="records"):
+        cell = (r["task"], r["scenario"], r["model"])
+        if cell in cells:
+            continue
+        cells.add(cell)
+        n = r["trials"] / r["seeds"]
+        if not float(n).is_integer():
+            raise AnalysisError(f"{name}: {r['model']} on {r['task']} / {r['scenario']} has "
+                                f"{r['trials']} trials over {r['seeds']} seeds, not as many "
+                                "per seed")
+        for seed, pct in per_seed(r["per_seed"], name).items():
+            k = pct * n / 100
+            if abs(k - round(k)) > 0.01:
+                raise AnalysisError(f"{name}: {pct}% of {int(n)} trials ({r['model']}, seed "
+                                    f"{seed}) is not a count of successes")
+            model = r["model"] if seed == UNTAGGED else seeded_name(r["model"], int(seed))
+            out += [{"task": r["task"], "scenario": r["scenario"], "model": model, "trial": i,
+                     "success": i < round(k), "split": "test"} for i in range(int(n))]
+    return pd.DataFrame(out)
+
+
+def _pooled_paired(tables: list[pd.DataFrame]) -> pd.DataFrame:
+    """Every part's per-seed McNemar rows, then per scope and pair of arms the pooled test of
+    all of them (their discordant counts summed)."""
+    rows = pd.concat(tables, ignore_index=True)
+    rows = rows[rows["train_seed"] != "pooled"]
+    out = []
+    for (episodes, a, b), g in rows.groupby(["episodes", "a", "b"], sort=False):
+        per_seed = {int(t.train_seed): McNemar(int(t.pairs), int(t.a_only), int(t.b_only),
+                                               float(t.pvalue), bool(t.exact))
+                    for t in g.sort_values("train_seed", key=lambda s: s.astype(int))
+                    .itertuples()}
+        pooled = mcnemar_counts(sum(t.a_only for t in per_seed.values()),
+                                sum(t.b_only for t in per_seed.values()),
+                                sum(t.pairs for t in per_seed.values()))
+        out += paired_rows(PairedTest(per_seed, pooled), episodes, a, b)
+    return pd.DataFrame(out, columns=list(PAIRED_COLUMNS))
+
+
+def pool_runs(folders: list[Path]) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
+    """(seeds.json, seeds.csv, paired.csv) of exported seed runs of one recipe (RECIPE) with
+    disjoint training seeds, as one run: the across-seed rows of POOLED_METRICS recomputed
+    (`tables.seed_summary`) from the test outcomes each part's per-cell rows stand for, every
+    part's per-seed McNemar with the pooled test over all of them. AnalysisError, before
+    anything is written, where the runs differ in their recipe, share a training seed, were
+    trained from different Stage 1 weights (both digests recorded) or hold a grounding
+    table."""
+    if len(folders) < 2:
+        raise AnalysisError("pooling needs at least two exported seed runs")
+    runs = {f.name: read_run(f / RUN_FILE, f"{f.name}/{RUN_FILE}") for f in folders}
+    if len(runs) < len(folders):
+        raise AnalysisError("two of the runs to pool have one folder name")
+    first_name, first = next(iter(runs.items()))
+    seen: dict[int, str] = {}
+    for folder, (name, run) in zip(folders, runs.items(), strict=True):
+        differ = [k for k in RECIPE if run[k] != first[k]]
+        if differ:
+            raise AnalysisError(f"{name} and {first_name} differ in {', '.join(differ)}: only "
+                                "runs of one recipe pool")
+        if run["grounding"] or (folder / GROUNDING_FILE).is_file():
+            raise AnalysisError(f"{name}: a run with --grounding does not pool (its grounding "
+                                "table is not pooled)")
+        for seed in run["train_seeds"]:
+            if seed in seen:
+                raise AnalysisError(f"{name} and {seen[seed]} both hold training seed {seed}")
+            seen[seed] = name
+    digests = {h for run in runs.values() for h in run["stage1_sha256"]}
+    if first["shared_stage1"] and len(digests) > 1:
+        raise AnalysisError("the runs were trained from different Stage 1 weights "
+                            f"({', '.join(sorted(d[:12] for d in digests))}): their seeds do "
+                            "not pool as one shared Stage 1")
+    tables = [read_seeds(f / FILE, f"{f.name}/{FILE}") for f in folders]
+    episodes = []
+    for i, (folder, df) in enumerate(zip(folders, tables, strict=True)):
+        rows = _episodes(df, f"{folder.name}/{FILE}")
+        # the expert ran the same test episodes in every part: counted once
+        episodes.append(rows if i == 0 else rows[rows["model"].str.contains("@seed")])
+    summary = seed_summary(pd.concat(episodes, ignore_index=True), metrics=POOLED_METRICS)
+    paired = _pooled_paired([read_paired(f / PAIRED_FILE, f"{f.name}/{PAIRED_FILE}")
+                             for f in folders])
+    pooled_from = {}
+    for name, run in runs.items():  # a part that was itself pooled lists its own parts
+        pooled_from |= run["pooled_from"] or {name: run["train_seeds"]}
+    run = {"scale": first_name, **{k: first[k] for k in RECIPE}, "grounding": False,
+           "train_seeds": sorted(seen),
+           "stage1_trained_steps": [t for r in runs.values() for t in r["stage1_trained_steps"]],
+           "stage1_sha256": sorted(digests), "pooled_from": pooled_from}
+    return run, summary, paired
+
+
+def add_part(target: Path, part: Path) -> dict:
+    """Pool the exported seed run in `part` into the exported run `target` (a run folder of
+    comparisons/seeds/): `target` then holds the pooled seeds.csv, paired.csv and seeds.json,
+    and keeps each part's own tables in target/parts/<name>/ (`target`'s first tables as
+    parts/<target's name>/; a part of `part`'s name is replaced). Returns the pooled run."""
+    parts_dir = target / PARTS_DIR
+    if not (target / RUN_FILE).is_file():
+        raise AnalysisError(f"no exported seed run in {target} (its {RUN_FILE})")
+    existing = sorted(p for p in parts_dir.iterdir() if p.is_dir()) if parts_dir.is_dir() \
+        else [target]
+    run, summary, paired = pool_runs([p for p in existing if p.name != part.name] + [part])
+    if not parts_dir.is_dir():  # the first pooling: target's own tables become a part
+        first = parts_dir / target.name
+        first.mkdir(parents=True)
+        for name in (*SEED_TABLES, RUN_FILE):
+            shutil.move(target / name, first / name)
+    shutil.rmtree(parts_dir / part.name, ignore_errors=True)
+    shutil.copytree(part, parts_dir / part.name)
+    summary.to_csv(target / FILE, index=False)
+    paired.to_csv(target / PAIRED_FILE, index=False)
+    (target / RUN_FILE).write_text(json.dumps(run, indent=1))
+    return run
 
 
 # ----------------------------------------------------------------------------- grounding

@@ -257,3 +257,124 @@ def test_a_malformed_grounding_table_is_refused(tmp_path, column, value, message
     df.to_csv(path, index=False)
     with pytest.raises(AnalysisError, match=message):
         sd.read_grounding(path)
+
+
+# ----------------------------------------------------------------------------- pooling
+def _reseeded(rows: pd.DataFrame, offset: int, tap_gain: float = 0.0) -> pd.DataFrame:
+    """seeded_store_rows with training seeds 0, 1 renamed offset, offset + 1 (and TAP solving
+    the first 10 * tap_gain trials of each cell too)."""
+    rows = rows.copy()
+    for s in (1, 0):
+        rows["model"] = rows["model"].str.replace(f"@seed{s}", f"@seed{s + offset}")
+    tap = rows.model.str.startswith("tap_stage2@")
+    rows.loc[tap, "success"] = rows.loc[tap, "success"] | (rows.loc[tap, "trial"] < 10 * tap_gain)
+    return rows
+
+
+def exported_run(comparisons: Path, name: str, rows: pd.DataFrame, **fields) -> Path:
+    """comparisons/seeds/<name>/ as `--export-fixtures` writes it, from test rows."""
+    from tap_core.evaluation.tables import paired_tables, seed_summary, with_train_seeds
+
+    folder = comparisons / sd.RUNS_DIR / name
+    folder.mkdir(parents=True)
+    seed_summary(rows).to_csv(folder / sd.FILE, index=False)
+    paired_tables(rows).to_csv(folder / sd.PAIRED_FILE, index=False)
+    seeds = sorted({s for s in with_train_seeds(rows)["train_seed"] if s != "-"})
+    (folder / sd.RUN_FILE).write_text(json.dumps({
+        "scale": "scarce", "real_world_demos": 25, "simpler_demos": 60, "stage1_steps": 5000,
+        "stage2_steps": 1500, "train_seeds": seeds, "shared_stage1": True,
+        "arms": ["tap_stage2", "standard_bc"], "stage1_trained_steps": [5000]} | fields))
+    return folder
+
+
+def test_pooled_runs_give_the_tables_of_all_their_episodes_together(tmp_path):
+    """Pooled from their tables alone, two runs with seeds 0, 1 and 2, 3 read as the tables of
+    all four seeds' episodes: the same means, intervals, per-seed values and paired tests."""
+    from tap_core.evaluation.tables import paired_tables, seed_summary
+    from tests.evaluation.test_stats import seeded_store_rows
+
+    first = seeded_store_rows()
+    second = _reseeded(first, 2, tap_gain=0.5)
+    a = exported_run(tmp_path, "a", first)
+    b = exported_run(tmp_path, "b", second)
+    run, summary, paired = sd.pool_runs([a, b])
+    both = pd.concat([first, second[second.model != "expert"]], ignore_index=True)
+    expected = seed_summary(both, metrics=sd.POOLED_METRICS)
+    pd.testing.assert_frame_equal(summary, expected)
+    assert set(summary.metric) == set(sd.POOLED_METRICS)  # Avg-All needs partial successes
+    row = summary.set_index(["metric", "task", "scenario", "model"]).loc[
+        ("real_world", "push_pumpkin_left", "standard", "tap_stage2")]
+    assert row.seeds == 4 and json.loads(row.per_seed) == {"0": 20.0, "1": 40.0, "2": 50.0,
+                                                           "3": 50.0}
+    pd.testing.assert_frame_equal(paired, paired_tables(both))
+    assert run["train_seeds"] == [0, 1, 2, 3] and run["pooled_from"] == {"a": [0, 1],
+                                                                         "b": [2, 3]}
+    assert run["stage1_trained_steps"] == [5000, 5000]
+
+
+def test_adding_a_part_pools_it_into_the_exported_run_and_keeps_each_part(tmp_path):
+    from tests.evaluation.test_stats import seeded_store_rows
+
+    rows = seeded_store_rows()
+    target = exported_run(tmp_path, "scarce", rows)
+    before = {f: (target / f).read_bytes() for f in (sd.FILE, sd.PAIRED_FILE, sd.RUN_FILE)}
+    part = exported_run(tmp_path / "new", "rep", _reseeded(rows, 3))
+    run = sd.add_part(target, part)
+    assert run["train_seeds"] == [0, 1, 3, 4]
+    parts = target / sd.PARTS_DIR
+    assert sorted(p.name for p in parts.iterdir()) == ["rep", "scarce"]
+    assert {f: (parts / "scarce" / f).read_bytes() for f in before} == before
+    assert sd.find_runs(tmp_path) == [target]  # the parts are not runs of their own
+    text = sd.describe_run(target / sd.RUN_FILE)
+    assert "training seeds 0, 1, 3, 4" in text
+    assert "pooled from the exported runs scarce (seeds 0, 1), rep (seeds 3, 4)" in text
+    assert "SIMPLER Avg-All is not pooled" in text
+    assert len(sd.seeds_figure(sd.read_seeds(target / sd.FILE)).axes) == 2  # the two tasks'
+    pooled = (target / sd.FILE).read_bytes()
+    assert sd.add_part(target, part)["train_seeds"] == [0, 1, 3, 4]  # again: replaced
+    assert (target / sd.FILE).read_bytes() == pooled
+    third = exported_run(tmp_path / "more", "third", _reseeded(rows, 7))
+    assert sd.add_part(target, third)["pooled_from"] == {"rep": [3, 4], "scarce": [0, 1],
+                                                         "third": [7, 8]}
+    curve = sd.demo_curve([target, seed_run_folder(tmp_path / "other", "fifty", 50)])
+    assert set(curve[curve.demos == 25]["seeds"]) == {6}  # every arm's six seeds
+
+
+@pytest.mark.parametrize("part_fields, rename, message", [
+    ({"stage2_steps": 3000}, 3, "differ in stage2_steps"),
+    ({}, 1, "both hold training seed 1"),
+    ({"grounding": True}, 3, "does not pool"),
+    ({"stage1_sha256": ["b" * 64]}, 3, "different Stage 1 weights"),
+])
+def test_runs_that_do_not_pool_are_refused_and_nothing_moves(tmp_path, part_fields, rename,
+                                                             message):
+    from tests.evaluation.test_stats import seeded_store_rows
+
+    rows = seeded_store_rows()
+    target = exported_run(tmp_path, "scarce", rows, stage1_sha256=["a" * 64])
+    part = exported_run(tmp_path / "new", "rep", _reseeded(rows, rename), **part_fields)
+    with pytest.raises(AnalysisError, match=message):
+        sd.add_part(target, part)
+    assert sorted(p.name for p in target.iterdir()) == sorted([sd.FILE, sd.PAIRED_FILE,
+                                                               sd.RUN_FILE])
+
+
+def test_a_percentage_that_is_no_count_of_its_trials_is_refused_when_pooling(tmp_path):
+    from tests.evaluation.test_stats import seeded_store_rows
+
+    rows = seeded_store_rows()
+    a = exported_run(tmp_path, "a", rows)
+    b = exported_run(tmp_path, "b", _reseeded(rows, 2))
+    table = b / sd.FILE
+    table.write_text(table.read_text().replace('""2"": 20.0', '""2"": 25.0', 1))
+    with pytest.raises(AnalysisError, match="25.0% of 10 trials .* is not a count"):
+        sd.pool_runs([a, b])
+    paired = a / sd.PAIRED_FILE
+    paired.write_text(paired.read_text().replace(",20,0,8,", ",20,0,-8,", 1))
+    with pytest.raises(AnalysisError, match="must be counts"):
+        sd.read_paired(paired)
+    run = json.loads((a / sd.RUN_FILE).read_text())
+    for bad in ({"pooled_from": {"../x": [0]}}, {"stage1_sha256": ["not hex"]}):
+        (a / sd.RUN_FILE).write_text(json.dumps(run | bad))
+        with pytest.raises(AnalysisError, match="pooled_from|stage1_sha256"):
+            sd.read_run(a / sd.RUN_FILE)
