@@ -155,8 +155,9 @@ def describe_run(path: Path, name: str = RUN_FILE) -> str:
     """One sentence on the run seeds.csv comes from, from its seeds.json (`read_run`: only
     numbers, booleans and known names are repeated)."""
     run = read_run(path, name)
-    stage1 = ("one Stage 1 shared by every seed" if run["shared_stage1"] else
-              "a Stage 1 per seed")
+    stage1 = ("a Stage 1 per seed" if not run["shared_stage1"] else
+              "one Stage 1 per pooled part, shared by its seeds: one recipe on one data seed"
+              if run["pooled_from"] else "one Stage 1 shared by every seed")
     return (f"Measured on {run['real_world_demos']} demos per real-world task "
             f"({run['simpler_demos']} per other SIMPLER task"
             + (" and per shared-table task" if run["grounding"] else "")

@@ -328,7 +328,7 @@ def test_adding_a_part_pools_it_into_the_exported_run_and_keeps_each_part(tmp_pa
     text = sd.describe_run(target / sd.RUN_FILE)
     assert "training seeds 0, 1, 3, 4" in text
     assert "pooled from the exported runs scarce (seeds 0, 1), rep (seeds 3, 4)" in text
-    assert "SIMPLER Avg-All is not pooled" in text
+    assert "SIMPLER Avg-All is not pooled" in text and "one Stage 1 per pooled part" in text
     assert len(sd.seeds_figure(sd.read_seeds(target / sd.FILE)).axes) == 2  # the two tasks'
     pooled = (target / sd.FILE).read_bytes()
     assert sd.add_part(target, part)["train_seeds"] == [0, 1, 3, 4]  # again: replaced
