@@ -189,10 +189,12 @@ CURVE_COLUMNS = ("demos", "stage2_steps", "stage1", "task", "model", "seeds", "m
 
 def stage1_series(run: dict) -> str:
     """The recipe a run's points share on the curve (a `read_run` dict): its Stage 1's step
-    count or R² rule, and whether the demos held the shared table's (--grounding)."""
+    count or R² rule, whether each seed trained its own, and whether the demos held the shared
+    table's (--grounding)."""
     r2 = run["stage1_until_r2"]
     return ((f"Stage 1 {run['stage1_steps']:,} steps" if r2 is None else
-             f"Stage 1 to R² {r2:g}") + (", shared-table demos" if run["grounding"] else ""))
+             f"Stage 1 to R² {r2:g}") + ("" if run["shared_stage1"] else " per seed")
+            + (", shared-table demos" if run["grounding"] else ""))
 
 
 def demo_curve(runs: list[Path]) -> pd.DataFrame:

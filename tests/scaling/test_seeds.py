@@ -186,6 +186,18 @@ def test_a_run_with_another_stage1_recipe_is_its_own_series_on_the_curve(tmp_pat
         sd.demo_curve(runs + [seed_run_folder(tmp_path, "r2_again", 25, until_r2=0.8)])
 
 
+def test_a_run_with_a_stage1_per_seed_is_its_own_series(tmp_path):
+    from tests.evaluation.test_stats import seeded_store_rows
+
+    shared = exported_run(tmp_path, "shared", seeded_store_rows())
+    own = exported_run(tmp_path, "own", seeded_store_rows(), shared_stage1=False)
+    assert "a Stage 1 per seed" in sd.describe_run(own / sd.RUN_FILE)
+    assert set(sd.demo_curve([shared, own]).stage1) == {"Stage 1 5,000 steps",
+                                                         "Stage 1 5,000 steps per seed"}
+    with pytest.raises(AnalysisError, match="differ in shared_stage1"):
+        sd.pool_runs([shared, own])
+
+
 def test_a_run_trained_with_shared_table_demos_is_its_own_series(tmp_path):
     runs = [seed_run_folder(tmp_path, "r2", 25, until_r2=0.8, grounding=False),
             seed_run_folder(tmp_path, "shared", 25, until_r2=0.8, grounding=True)]
