@@ -87,6 +87,12 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
     assert [(r["real_world_demos"], r["stage1_until_r2"], r["grounding"]) for r in found] == [
         (25, 0.8, True), (25, None, False), (50, None, False), (25, 0.8, False)]
     assert found[0]["stage1_trained_steps"] == found[3]["stage1_trained_steps"] == [27000]
+    # the 25-demo run over six seeds: two exported runs pooled, each part's tables kept
+    assert found[1]["train_seeds"] == [0, 1, 2, 3, 4, 5]
+    assert found[1]["pooled_from"] == {"scarce": [0, 1, 2], "scarce_rep": [3, 4, 5]}
+    parts = runs[1] / sd.PARTS_DIR
+    pooled = sd.pool_runs(sorted(p for p in parts.iterdir() if p.is_dir()))
+    assert pooled[1].round(6).equals(sd.read_seeds(runs[1] / sd.FILE).round(6))
     for folder in runs:
         table = sd.read_seeds(folder / sd.FILE)
         arms = table[table["model"] != EXPERT]
