@@ -505,7 +505,7 @@ def pool_runs(folders: list[Path]) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
     pooled_from = {}
     for name, run in runs.items():  # a part that was itself pooled lists its own parts
         pooled_from |= run["pooled_from"] or {name: run["train_seeds"]}
-    run = {"scale": first_name, **{k: first[k] for k in RECIPE}, "grounding": False,
+    run = {**{k: first[k] for k in RECIPE}, "grounding": False,
            "train_seeds": sorted(seen),
            "stage1_trained_steps": [t for r in runs.values() for t in r["stage1_trained_steps"]],
            "stage1_sha256": sorted(digests), "pooled_from": pooled_from}
