@@ -890,13 +890,15 @@ def seed_run(exp: Experiment) -> dict:
     """What the exported seed tables were measured on: the scale's demos and steps, the
     training seeds, the arms, whether one Stage 1 was shared, whether the demos held the
     shared table's (--grounding), its until_r2 rule (None: a fixed
-    step count), the steps each Stage 1 trained (its final checkpoint's) and the Stage 1
-    weights' digests (one with --shared-stage1: what `seeds.pool_runs` checks)."""
+    step count), the steps each Stage 1 trained (its final checkpoint's), the Stage 1
+    weights' digests (one with --shared-stage1) and the data's seed and p_object (what
+    `seeds.pool_runs` checks beside the recipe)."""
     from tap_core import checkpoint
 
     stage1 = [Path(c.out) / "final.safetensors" for n, c in exp.seeded_trains().items()
               if _run(n) == "stage1"]
-    return {"scale": exp.scale, "real_world_demos": exp.s.real_world_demos,
+    return {"scale": exp.scale, "data_seed": exp.seed, "p_object": exp.s.p_object,
+            "real_world_demos": exp.s.real_world_demos,
             "simpler_demos": exp.s.simpler_demos, "stage1_steps": exp.s.stage1_steps,
             "stage2_steps": exp.s.stage2_steps, "train_seeds": list(exp.train_seeds),
             "shared_stage1": exp.shared_stage1, "arms": list(exp.policies.values()),

@@ -391,6 +391,7 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     # each seed's Stage 1, trained to the scale's steps (no R² rule), with its weights' digest
     assert run["stage1_until_r2"] is None and run["stage1_trained_steps"] == [4, 4]
     assert len(run["stage1_sha256"]) == 2
+    assert (run["data_seed"], run["p_object"]) == (0, exp.s.p_object)
     # pooled into a run of the same recipe exported before with seeds 5 and 6 (here: this
     # run's tables with its seeds renamed), not a folder of its own
     earlier = exported.with_name("earlier")

@@ -92,8 +92,8 @@ def read_run(path: Path, name: str = RUN_FILE) -> dict:
     """A seeds.json (an untrusted file), checked: RUN_INTS as non-negative integers,
     train_seeds a list of integers, shared_stage1 a boolean, stage1_until_r2 null or in (0, 1)
     and stage1_trained_steps step counts, grounding a boolean, stage1_sha256 a list of the
-    Stage 1 weights' digests and pooled_from (a pooled run's parts: folder name -> training
-    seeds; these five absent from older exports); arms kept only where known."""
+    Stage 1 weights' digests, pooled_from (a pooled run's parts: folder name -> training
+    seeds) and DATA (these absent from older exports); arms kept only where known."""
     try:
         run = json.loads(Path(path).read_text()[:10_000])
     except (OSError, ValueError) as err:
@@ -119,6 +119,14 @@ def read_run(path: Path, name: str = RUN_FILE) -> dict:
     if not (isinstance(sha, list) and all(isinstance(h, str) and SHA256.fullmatch(h)
                                           for h in sha)):
         raise AnalysisError(f"{name}: stage1_sha256 must be a list of SHA-256 hex digests")
+    data = {k: run.get(k) for k in DATA}
+    if not ((data["scale"] is None or isinstance(data["scale"], str)
+             and PART_NAME.fullmatch(data["scale"]))
+            and (data["data_seed"] is None or is_int(data["data_seed"]))
+            and (data["p_object"] is None or is_number(data["p_object"])
+                 and 0 <= data["p_object"] <= 1)):
+        raise AnalysisError(f"{name}: scale must be a name, data_seed an integer and p_object "
+                            "a number in [0, 1]")
     pooled = run.get("pooled_from", {})
     if not (isinstance(pooled, dict) and all(
             isinstance(k, str) and PART_NAME.fullmatch(k) and isinstance(v, list)
@@ -128,9 +136,10 @@ def read_run(path: Path, name: str = RUN_FILE) -> dict:
     return {**{k: run[k] for k in RUN_INTS}, "train_seeds": run["train_seeds"],
             "shared_stage1": run["shared_stage1"], "arms": arms, "stage1_until_r2": r2,
             "stage1_trained_steps": trained, "grounding": grounding, "stage1_sha256": sha,
-            "pooled_from": pooled}
+            "pooled_from": pooled, **data}
 
 
+DATA = ("scale", "data_seed", "p_object")  # the run's data, where recorded (null: older export)
 SHA256 = re.compile(r"[0-9a-f]{64}")
 PART_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")  # a run folder's name
 
@@ -466,9 +475,9 @@ def pool_runs(folders: list[Path]) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
     disjoint training seeds, as one run: the across-seed rows of POOLED_METRICS recomputed
     (`tables.seed_summary`) from the test outcomes each part's per-cell rows stand for, every
     part's per-seed McNemar with the pooled test over all of them. AnalysisError, before
-    anything is written, where the runs differ in their recipe, share a training seed, were
-    trained from different Stage 1 weights (both digests recorded) or hold a grounding
-    table."""
+    anything is written, where the runs differ in their recipe or in their data (DATA, where
+    recorded), share a training seed, or hold a grounding table. With --shared-stage1 each
+    part's seeds share that part's Stage 1 (its digests are kept in stage1_sha256)."""
     if len(folders) < 2:
         raise AnalysisError("pooling needs at least two exported seed runs")
     runs = {f.name: read_run(f / RUN_FILE, f"{f.name}/{RUN_FILE}") for f in folders}
@@ -488,11 +497,13 @@ def pool_runs(folders: list[Path]) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
             if seed in seen:
                 raise AnalysisError(f"{name} and {seen[seed]} both hold training seed {seed}")
             seen[seed] = name
-    digests = {h for run in runs.values() for h in run["stage1_sha256"]}
-    if first["shared_stage1"] and len(digests) > 1:
-        raise AnalysisError("the runs were trained from different Stage 1 weights "
-                            f"({', '.join(sorted(d[:12] for d in digests))}): their seeds do "
-                            "not pool as one shared Stage 1")
+    data = {}
+    for key in DATA:  # where the parts record it, one value
+        values = {run[key] for run in runs.values() if run[key] is not None}
+        if len(values) > 1:
+            raise AnalysisError(f"the runs differ in {key} ({', '.join(map(str, values))}): "
+                                "only runs of one recipe on one data pool")
+        data[key] = next(iter(values), None)
     tables = [read_seeds(f / FILE, f"{f.name}/{FILE}") for f in folders]
     episodes = []
     for i, (folder, df) in enumerate(zip(folders, tables, strict=True)):
@@ -505,10 +516,11 @@ def pool_runs(folders: list[Path]) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
     pooled_from = {}
     for name, run in runs.items():  # a part that was itself pooled lists its own parts
         pooled_from |= run["pooled_from"] or {name: run["train_seeds"]}
-    run = {**{k: first[k] for k in RECIPE}, "grounding": False,
+    run = {**{k: first[k] for k in RECIPE}, **data, "grounding": False,
            "train_seeds": sorted(seen),
            "stage1_trained_steps": [t for r in runs.values() for t in r["stage1_trained_steps"]],
-           "stage1_sha256": sorted(digests), "pooled_from": pooled_from}
+           "stage1_sha256": sorted({h for r in runs.values() for h in r["stage1_sha256"]}),
+           "pooled_from": pooled_from}
     return run, summary, paired
 
 

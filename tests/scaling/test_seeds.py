@@ -322,6 +322,15 @@ def test_pooled_runs_give_the_tables_of_all_their_episodes_together(tmp_path):
     assert run["train_seeds"] == [0, 1, 2, 3] and run["pooled_from"] == {"a": [0, 1],
                                                                          "b": [2, 3]}
     assert run["stage1_trained_steps"] == [5000, 5000]
+    # the data where recorded; each part's Stage 1 digest kept
+    for name, sha in (("a", "a" * 64), ("b", "b" * 64)):
+        path = tmp_path / sd.RUNS_DIR / name / sd.RUN_FILE
+        path.write_text(json.dumps(json.loads(path.read_text()) | {"stage1_sha256": [sha]}))
+    b_run = json.loads((b / sd.RUN_FILE).read_text())
+    (b / sd.RUN_FILE).write_text(json.dumps(b_run | {"data_seed": 0, "p_object": 0.8}))
+    run = sd.pool_runs([a, b])[0]
+    assert (run["data_seed"], run["p_object"], run["scale"]) == (0, 0.8, "scarce")
+    assert run["stage1_sha256"] == ["a" * 64, "b" * 64]
 
 
 def test_adding_a_part_pools_it_into_the_exported_run_and_keeps_each_part(tmp_path):
@@ -356,14 +365,14 @@ def test_adding_a_part_pools_it_into_the_exported_run_and_keeps_each_part(tmp_pa
     ({"stage2_steps": 3000}, 3, "differ in stage2_steps"),
     ({}, 1, "both hold training seed 1"),
     ({"grounding": True}, 3, "does not pool"),
-    ({"stage1_sha256": ["b" * 64]}, 3, "different Stage 1 weights"),
+    ({"data_seed": 1}, 3, "differ in data_seed"),
 ])
 def test_runs_that_do_not_pool_are_refused_and_nothing_moves(tmp_path, part_fields, rename,
                                                              message):
     from tests.evaluation.test_stats import seeded_store_rows
 
     rows = seeded_store_rows()
-    target = exported_run(tmp_path, "scarce", rows, stage1_sha256=["a" * 64])
+    target = exported_run(tmp_path, "scarce", rows, data_seed=0)
     part = exported_run(tmp_path / "new", "rep", _reseeded(rows, rename), **part_fields)
     with pytest.raises(AnalysisError, match=message):
         sd.add_part(target, part)
@@ -386,7 +395,8 @@ def test_a_percentage_that_is_no_count_of_its_trials_is_refused_when_pooling(tmp
     with pytest.raises(AnalysisError, match="must be counts"):
         sd.read_paired(paired)
     run = json.loads((a / sd.RUN_FILE).read_text())
-    for bad in ({"pooled_from": {"../x": [0]}}, {"stage1_sha256": ["not hex"]}):
+    for bad in ({"pooled_from": {"../x": [0]}}, {"stage1_sha256": ["not hex"]},
+                {"data_seed": "0"}, {"p_object": 2}):
         (a / sd.RUN_FILE).write_text(json.dumps(run | bad))
-        with pytest.raises(AnalysisError, match="pooled_from|stage1_sha256"):
+        with pytest.raises(AnalysisError, match="pooled_from|stage1_sha256|data_seed"):
             sd.read_run(a / sd.RUN_FILE)
