@@ -205,6 +205,12 @@ def seed_section() -> None:
         "with a 95% interval that resamples seeds, then trials within each seed.",
         "seeds", sd.describe, sd.percent_table, "Every metric, arm and seed", sd.describe_run,
         folder=chosen)
+    parts = sorted(p for p in (chosen / sd.PARTS_DIR).glob("*") if p.is_dir())
+    for part in parts:  # a pooled run (--pool-with): each exported part's own table
+        with st.expander(f"Pooled part {part.name}: its own table"), shows_errors():
+            st.caption(sd.describe_run(part / sd.RUN_FILE, f"{part.name}/{sd.RUN_FILE}"))
+            st.dataframe(sd.percent_table(sd.read_seeds(part / sd.FILE, part.name)),
+                         hide_index=True, width="stretch")
     if (chosen / sd.GROUNDING_FILE).is_file():  # a run with --grounding
         st.subheader("Grounding: the shared table, where only the instruction names the target")
         comparison_section(
