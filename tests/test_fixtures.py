@@ -75,8 +75,9 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
     """comparisons/seeds/<run>/ of each --train-seeds run (seeds.csv, paired.csv, with the run
     in seeds.json): every trained arm over 3 or more seeds, each seed's value beside the mean,
     every pair of arms paired per seed and pooled; the runs at 25 and 50 demos per task with the
-    5,000-step Stage 1, and at 25 with the Stage 1 trained until validation R² 0.8, without and
-    with the shared table's demos (--grounding, its grounding.csv beside)."""
+    5,000-step Stage 1 (at 25 over six seeds, two exports pooled; and with a Stage 1 per seed),
+    and at 25 with the Stage 1 trained until validation R² 0.8, without and with the shared
+    table's demos (--grounding, its grounding.csv beside)."""
     import pandas as pd
 
     from tap_core.evaluation.tables import ARM_PAIRS, EXPERT
@@ -84,8 +85,11 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
 
     runs = sd.find_runs(FIXTURES / "comparisons")
     found = [sd.read_run(r / sd.RUN_FILE) for r in runs]
-    assert [(r["real_world_demos"], r["stage1_until_r2"], r["grounding"]) for r in found] == [
-        (25, 0.8, True), (25, None, False), (50, None, False), (25, 0.8, False)]
+    assert [(r["real_world_demos"], r["stage1_until_r2"], r["grounding"], r["shared_stage1"])
+            for r in found] == [(25, 0.8, True, True), (25, None, False, True),
+                                (50, None, False, True), (25, 0.8, False, True),
+                                (25, None, False, False)]
+    assert found[4]["train_seeds"] == [3, 4, 5] and len(found[4]["stage1_sha256"]) == 3
     assert found[0]["stage1_trained_steps"] == found[3]["stage1_trained_steps"] == [27000]
     # the 25-demo run over six seeds: two exported runs pooled, each part's tables kept
     assert found[1]["train_seeds"] == [0, 1, 2, 3, 4, 5]
@@ -102,12 +106,15 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
                                                               strict=True))
         paired = pd.read_csv(folder / "paired.csv", dtype={"train_seed": str})
         assert set(zip(paired["a"], paired["b"], strict=True)) == set(ARM_PAIRS)
-        assert {"0", "1", "2", "pooled"} <= set(paired["train_seed"])
-        assert "training seeds 0, 1, 2" in sd.describe_run(folder / sd.RUN_FILE)
+        seeds = {str(t) for t in sd.read_run(folder / sd.RUN_FILE)["train_seeds"]}
+        assert seeds | {"pooled"} == set(paired["train_seed"])
+        assert f"training seeds {', '.join(sorted(seeds))}" in sd.describe_run(
+            folder / sd.RUN_FILE)
     curve = sd.demo_curve(runs)
-    assert (curve.groupby(["task", "model"]).size() == 4).all()
+    assert (curve.groupby(["task", "model"]).size() == 5).all()
     assert set(curve["stage1"]) == {"Stage 1 5,000 steps", "Stage 1 to R² 0.8",
-                                    "Stage 1 to R² 0.8, shared-table demos"}
+                                    "Stage 1 to R² 0.8, shared-table demos",
+                                    "Stage 1 5,000 steps per seed"}
     # the --grounding run's shared-table scores: every arm over its seeds, the expert's check
     grounding = sd.read_grounding(runs[0] / sd.GROUNDING_FILE)
     both = grounding[grounding["task"] == "all"].set_index("model")
