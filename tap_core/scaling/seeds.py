@@ -408,6 +408,7 @@ def percent_table(df: pd.DataFrame) -> pd.DataFrame:
 PARTS_DIR = "parts"  # a pooled run's folder keeps each exported part in parts/<name>/
 RECIPE = (*RUN_INTS, "shared_stage1", "stage1_until_r2", "arms")  # what pooled runs share
 POOLED_METRICS = ("real_world", "real_world_average", "simpler_entire")
+MAX_TRIALS = 100_000  # per cell and seed: what a table to pool may claim
 POOL_NOTE = ("SIMPLER Avg-All is not pooled: it needs each episode's partial success, which "
              "the tables do not hold")
 
@@ -417,12 +418,14 @@ def read_paired(source: Path | str | bytes, name: str = "paired.csv") -> pd.Data
     that are whole numbers >= 0 with a_only + b_only <= pairs, p-values in [0, 1]."""
     df = checked_csv(source, PAIRED_COLUMNS, ("pairs", "a_only", "b_only", "pvalue"), name)
     counts = df[["pairs", "a_only", "b_only"]]
+    seeds = df["train_seed"].astype(str)
     if not ((counts >= 0) & (counts % 1 == 0)).all().all() or (
             df["a_only"] + df["b_only"] > df["pairs"]).any() or not df["pvalue"].between(
-            0, 1).all():
+            0, 1).all() or not (seeds.str.fullmatch(r"\d{1,9}") | (seeds == "pooled")).all():
         raise AnalysisError(f"{name}: pairs, a_only and b_only must be counts with a_only + "
-                            "b_only <= pairs, and pvalue in [0, 1]")
-    return df.assign(train_seed=df["train_seed"].astype(str))
+                            "b_only <= pairs, pvalue in [0, 1] and train_seed a seed or "
+                            "'pooled'")
+    return df.assign(train_seed=seeds)
 
 
 def _episodes(df: pd.DataFrame, name: str) -> pd.DataFrame:
@@ -437,11 +440,13 @@ def _episodes(df: pd.DataFrame, name: str) -> pd.DataFrame:
             continue
         cells.add(cell)
         n = r["trials"] / r["seeds"]
-        if not float(n).is_integer():
+        if not float(n).is_integer() or n > MAX_TRIALS:
             raise AnalysisError(f"{name}: {r['model']} on {r['task']} / {r['scenario']} has "
                                 f"{r['trials']} trials over {r['seeds']} seeds, not as many "
-                                "per seed")
+                                f"per seed (at most {MAX_TRIALS:,})")
         for seed, pct in per_seed(r["per_seed"], name).items():
+            if seed != UNTAGGED and not re.fullmatch(r"\d{1,9}", seed):
+                raise AnalysisError(f"{name}: per_seed names seed {seed[:20]!r}, not a number")
             k = pct * n / 100
             if abs(k - round(k)) > 0.01:
                 raise AnalysisError(f"{name}: {pct}% of {int(n)} trials ({r['model']}, seed "

@@ -390,10 +390,21 @@ def test_a_percentage_that_is_no_count_of_its_trials_is_refused_when_pooling(tmp
     table.write_text(table.read_text().replace('""2"": 20.0', '""2"": 25.0', 1))
     with pytest.raises(AnalysisError, match="25.0% of 10 trials .* is not a count"):
         sd.pool_runs([a, b])
+    rows_text = table.read_text()
+    table.write_text(rows_text.replace('""2"": 25.0', '""2"": 20.0', 1).replace(
+        "}\",20\n", "}\",2000000\n", 1))
+    with pytest.raises(AnalysisError, match="not as many per seed"):
+        sd.pool_runs([a, b])
+    table.write_text(rows_text.replace('""2"": 25.0', '""x"": 20.0', 1))
+    with pytest.raises(AnalysisError, match="names seed 'x', not a number"):
+        sd.pool_runs([a, b])
     paired = a / sd.PAIRED_FILE
-    paired.write_text(paired.read_text().replace(",20,0,8,", ",20,0,-8,", 1))
-    with pytest.raises(AnalysisError, match="must be counts"):
-        sd.read_paired(paired)
+    text = paired.read_text()
+    for bad in (",20,0,-8,", ",20,0,8,"):
+        paired.write_text(text.replace(",20,0,8,", bad, 1).replace(
+            "put_carrot_on_plate,0,", "put_carrot_on_plate,zero,", bad == ",20,0,8,"))
+        with pytest.raises(AnalysisError, match="must be counts"):
+            sd.read_paired(paired)
     run = json.loads((a / sd.RUN_FILE).read_text())
     for bad in ({"pooled_from": {"../x": [0]}}, {"stage1_sha256": ["not hex"]},
                 {"data_seed": "0"}, {"p_object": 2}):
