@@ -954,16 +954,10 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1,
         runs = dest / "comparisons" / SEED_RUNS_DIR
         if pool_with is not None:
             return _export_pooled(exp, runs, pool_with)
-        folder = runs / exp.root.name
-        folder.mkdir(parents=True, exist_ok=True)
-        copied = list(SEED_TABLES)
-        if exp.grounding and (exp.root / GROUNDING_FILE).is_file():  # not an earlier run's
-            copied.append(GROUNDING_FILE)
-        for name in copied:
-            shutil.copy2(exp.root / name, folder / name)
-        (folder / SEED_RUN).write_text(json.dumps(seed_run(exp), indent=1))
+        copied = _write_seed_tables(exp, runs / exp.root.name)
         print(f"[experiment] {', '.join(copied)} of {len(exp.train_seeds)} training "
-              f"seeds exported to {folder} (the Scaling page lists every run there)")
+              f"seeds exported to {runs / exp.root.name} (the Scaling page lists every run "
+              "there)")
         return
     dest.mkdir(parents=True, exist_ok=True)
     for name, which in FIXTURE_CHECKPOINTS.items():
@@ -991,21 +985,32 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1,
     print(f"[experiment] fixtures exported to {dest}: {sorted(picked)}")
 
 
+def _write_seed_tables(exp: Experiment, folder: Path) -> list[str]:
+    """What a seeded export holds, written into `folder`: the seed tables, grounding.csv where
+    this run made one with --grounding (not a table an earlier run left), and seeds.json.
+    Returns the tables' names."""
+    folder.mkdir(parents=True, exist_ok=True)
+    copied = list(SEED_TABLES)
+    if exp.grounding and (exp.root / GROUNDING_FILE).is_file():
+        copied.append(GROUNDING_FILE)
+    for name in copied:
+        shutil.copy2(exp.root / name, folder / name)
+    (folder / SEED_RUN).write_text(json.dumps(seed_run(exp), indent=1))
+    return copied
+
+
 def _export_pooled(exp: Experiment, runs: Path, pool_with: str) -> None:
     """The seed tables of `exp` pooled into the exported run runs/`pool_with`."""
     import tempfile
 
     from tap_core.scaling import seeds
 
-    if not seeds.PART_NAME.fullmatch(pool_with) or not (runs / pool_with / SEED_RUN).is_file():
+    if not seeds.PART_NAME.fullmatch(pool_with):  # a folder of `runs`, never a path out of it
         raise ConfigError(f"--pool-with {pool_with!r}: no exported seed run of that name in "
                           f"{runs}")
     with tempfile.TemporaryDirectory() as tmp:
         part = Path(tmp) / exp.root.name
-        part.mkdir()
-        for name in SEED_TABLES:
-            shutil.copy2(exp.root / name, part / name)
-        (part / SEED_RUN).write_text(json.dumps(seed_run(exp), indent=1))
+        _write_seed_tables(exp, part)
         try:
             pooled = seeds.add_part(runs / pool_with, part)
         except AnalysisError as err:

@@ -94,27 +94,17 @@ def seed_run_folder(comparisons: Path, name: str, demos: int, tap_gain: float = 
     raised by `tap_gain`), paired.csv and seeds.json at `demos` per real-world task (with
     `until_r2` a Stage 1 trained until that R², bound 40,000 steps, stopped at 12,000; with
     `grounding` its field, absent when None as in older exports)."""
-    import json
-
-    from tap_core.evaluation.tables import paired_tables, seed_summary
     from tests.evaluation.test_stats import seeded_store_rows
 
-    folder = comparisons / sd.RUNS_DIR / name
-    folder.mkdir(parents=True)
     rows = seeded_store_rows()
     tap = rows.model.str.startswith("tap_stage2@")
     gained = rows.loc[tap, "trial"] < 10 * tap_gain
     rows.loc[tap, "success"] = rows.loc[tap, "success"] | gained
-    seed_summary(rows).to_csv(folder / sd.FILE, index=False)
-    paired_tables(rows).to_csv(folder / "paired.csv", index=False)
-    (folder / sd.RUN_FILE).write_text(json.dumps({
-        "scale": name, "real_world_demos": demos, "simpler_demos": 60, "stage1_steps": 5000,
-        "stage2_steps": 60 * demos, "train_seeds": [0, 1], "shared_stage1": True,
-        "arms": ["tap_stage2", "standard_bc"]} | ({} if until_r2 is None else {
-            "stage1_steps": 40000, "stage1_until_r2": until_r2,
-            "stage1_trained_steps": [12000]}) | ({} if grounding is None else {
-            "grounding": grounding})))
-    return folder
+    rule = {"stage1_trained_steps": []} if until_r2 is None else {
+        "stage1_steps": 40000, "stage1_until_r2": until_r2, "stage1_trained_steps": [12000]}
+    return exported_run(comparisons, name, rows, scale=name, real_world_demos=demos,
+                        stage2_steps=60 * demos, **rule,
+                        **({} if grounding is None else {"grounding": grounding}))
 
 
 def test_seed_runs_are_found_by_folder_and_an_older_export_beside_them(tmp_path):
