@@ -1,7 +1,9 @@
 """The experiment end to end at smoke scale, and the evaluation protocol's tables."""
 
 import json
+import re
 import shutil
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +27,7 @@ def check_smoke_run(out: Path, fx: Path, printed: str) -> None:
     the suite runs the smoke experiment once)."""
     report = json.loads((out / "experiment.json").read_text())
     assert set(report["checkpoints"]) == {"stage1", "stage2", "bc"}
+    assert json.loads((out / "recipe.json").read_text())["scale_config"] == report["scale_config"]
     assert checkpoint.load(report["checkpoints"]["stage1"]).stage == "inverse_dynamics"
     s2 = checkpoint.read_sidecar(report["checkpoints"]["stage2"])
     bc = checkpoint.read_sidecar(report["checkpoints"]["bc"])
@@ -230,6 +233,54 @@ def test_tap_experiment_plan_prints_the_phases_and_runs_nothing(tmp_path, monkey
         assert phase in printed
     assert "0/1500 episodes" in printed and "stage1_step_s 0.3" in printed
     assert not out.exists()
+
+
+def test_a_run_folder_refuses_another_recipe_before_anything_runs(tmp_path, monkeypatch,
+                                                                  capsys):
+    """A run folder records its recipe (scale settings, data seed, shared Stage 1) on its
+    first run; resuming, pricing or exporting it with another is refused, by name, before
+    anything is measured or written. Options that only add work pass, and a folder made
+    before recipe.json is checked against its experiment.json."""
+    from tap_core import experiment
+
+    out = tmp_path / "exp"
+    made = Experiment(scale="scarce", out=str(out), train_seeds=(0, 1), shared_stage1=True)
+    experiment.check_recipe(made, record=True)
+    recorded = json.loads((out / experiment.RECIPE_FILE).read_text())
+    assert recorded["scale"] == "scarce" and recorded["scale_config"]["real_world_demos"] == 25
+    experiment.check_recipe(Experiment(scale="scarce", out=str(out), train_seeds=(0, 1, 2),
+                                       shared_stage1=True, phi_only=True, grounding=True))
+    for changed, named in (({"scale": "default"}, "real_world_demos 25 (asked: 200)"),
+                           ({"seed": 1}, "seed 0 (asked: 1)"),
+                           ({"p_object": 0.0}, "p_object 0.8 (asked: 0.0)"),
+                           ({"shared_stage1": False}, "shared_stage1 True (asked: False)")):
+        other = Experiment(**{"scale": "scarce", "out": str(out), "train_seeds": (0, 1),
+                              "shared_stage1": True} | changed)
+        with pytest.raises(ConfigError, match=re.escape(named)):
+            experiment.check_recipe(other)
+    monkeypatch.setattr(experiment, "measure_rates", lambda e: pytest.fail("measured"))
+    capsys.readouterr()
+    assert main(["experiment", "--plan", "--scale", "default", "--out", str(out),
+                 "--train-seeds", "0", "1", "--shared-stage1"]) == 2
+    assert "was made with another recipe: scale 'scarce'" in capsys.readouterr().err
+    assert main(["experiment", "--export-only", "--export-fixtures", str(tmp_path / "fx"),
+                 "--scale", "scarce", "--out", str(out), "--train-seeds", "0", "1"]) == 2
+    assert "shared_stage1 True (asked: False)" in capsys.readouterr().err
+    assert not (tmp_path / "fx").exists()
+    # a folder made before recipe.json: its experiment.json's fields
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "experiment.json").write_text(json.dumps({
+        "scale": "smoke", "seed": 0, "scale_config": asdict(experiment.SCALES["smoke"])}))
+    experiment.check_recipe(Experiment(scale="smoke", out=str(old)))
+    with pytest.raises(ConfigError, match="stage1_steps 20"):
+        experiment.check_recipe(Experiment(scale="default", out=str(old)))
+    (old / experiment.RECIPE_FILE).write_text("{not json")
+    with pytest.raises(ConfigError, match="not readable JSON"):
+        experiment.check_recipe(Experiment(scale="smoke", out=str(old)))
+    (old / experiment.RECIPE_FILE).write_text("[]")
+    with pytest.raises(ConfigError, match="records no experiment recipe"):
+        experiment.check_recipe(Experiment(scale="smoke", out=str(old)))
 
 
 def test_candidates_are_keyed_by_the_step_their_checkpoint_was_saved_at(tmp_path):

@@ -44,6 +44,7 @@ def run(argv: Sequence[str], prog: str) -> int:
     from tap_core import experiment  # at call time: tests replace run / export_fixtures
 
     args = parse(ExperimentArgs, argv, prog)
+    experiment.check_recipe(args.experiment)  # before a plan, a resume or an export
     if args.compare:
         args.experiment.single_seed(f"--compare {args.compare}")
     if args.pool_with is not None and not (args.export_fixtures and args.experiment.seeded):
