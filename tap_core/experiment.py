@@ -57,7 +57,9 @@ from tap_core.evaluation.protocol import (
 from tap_core.evaluation.runner import evaluate
 from tap_core.evaluation.tables import (
     BC,
+    EPISODE_COLUMNS,
     PHI_ONLY,
+    SEED_EPISODES,
     SEED_RUN,
     SEED_RUNS_DIR,
     SEED_TABLES,
@@ -1039,16 +1041,31 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1,
 
 def _write_seed_tables(exp: Experiment, folder: Path) -> list[str]:
     """What a seeded export holds, written into `folder`: the seed tables, grounding.csv where
-    this run made one with --grounding (not a table an earlier run left), and seeds.json.
-    Returns the tables' names."""
+    this run made one with --grounding (not a table an earlier run left), every test
+    episode's outcome (`seed_episodes`: what pooling reads) and seeds.json. Returns the
+    tables' names."""
     folder.mkdir(parents=True, exist_ok=True)
     copied = list(SEED_TABLES)
     if exp.grounding and (exp.root / GROUNDING_FILE).is_file():
         copied.append(GROUNDING_FILE)
     for name in copied:
         shutil.copy2(exp.root / name, folder / name)
+    seed_episodes(exp).to_csv(folder / SEED_EPISODES, index=False)
     (folder / SEED_RUN).write_text(json.dumps(seed_run(exp), indent=1))
-    return copied
+    return [*copied, SEED_EPISODES]
+
+
+def seed_episodes(exp: Experiment):
+    """The outcome of every test episode the seed tables count (EPISODE_COLUMNS): each
+    training seed's arms and the expert, on the real-world tasks and the SIMPLER four."""
+    from tap_core.store import read_results
+
+    names = {seeded_name(arm, seed) for seed in exp.train_seeds
+             for arm in exp.policies.values()} | {EXPERT}
+    df = read_results(_store(exp, "test"))
+    df = df[(df["split"] == "test") & df["model"].isin(names)
+            & df["task"].isin(TARGET_TASKS)]
+    return df[list(EPISODE_COLUMNS)].sort_values(["model", "task", "scenario", "seed"])
 
 
 def _export_pooled(exp: Experiment, runs: Path, pool_with: str) -> None:

@@ -14,7 +14,7 @@ from tap_core import checkpoint
 from tap_core.cli import main
 from tap_core.errors import ConfigError
 from tap_core.evaluation.protocol import EXPERT, EvalConfig, parse_models, plan_jobs
-from tap_core.evaluation.tables import real_world_table, simpler_table, wilson
+from tap_core.evaluation.tables import real_world_table, seed_summary, simpler_table, wilson
 from tap_core.experiment import Experiment, _train_all
 from tap_core.store import LabelStore
 from tap_core.train import TrainConfig
@@ -434,8 +434,14 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     exported = tmp_path / "fx" / "comparisons" / "seeds" / out.name  # one folder per run
     assert sorted(p.relative_to(tmp_path / "fx").as_posix()
                   for p in (tmp_path / "fx").rglob("*") if p.is_file()) == [
-        f"comparisons/seeds/{out.name}/{f}" for f in ("paired.csv", "seeds.csv", "seeds.json")]
+        f"comparisons/seeds/{out.name}/{f}" for f in ("episodes.csv", "paired.csv",
+                                                       "seeds.csv", "seeds.json")]
     assert (exported / "seeds.csv").read_bytes() == (out / "seeds.csv").read_bytes()
+    # every test episode the tables count, which give those tables again
+    episodes = pd.read_csv(exported / "episodes.csv")
+    assert len(episodes) == len(LabelStore(f"sqlite:///{out / 'results.db'}").results())
+    pd.testing.assert_frame_equal(seed_summary(episodes.assign(split="test")).round(6),
+                                  pd.read_csv(out / "seeds.csv").round(6))
     run = json.loads((exported / "seeds.json").read_text())
     assert run["train_seeds"] == [0, 1] and run["real_world_demos"] == exp.s.real_world_demos
     assert run["arms"] == ["tap_stage2", "standard_bc"] and run["shared_stage1"] is False
@@ -452,6 +458,8 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     renamed = pd.read_csv(exported / "paired.csv").replace({"train_seed": {"0": "5", "1": "6"}})
     renamed.to_csv(earlier / "paired.csv", index=False)
     (earlier / "seeds.json").write_text(json.dumps(run | {"train_seeds": [5, 6]}))
+    episodes.assign(model=episodes.model.str.replace("@seed0", "@seed5").str.replace(
+        "@seed1", "@seed6")).to_csv(earlier / "episodes.csv", index=False)
     shutil.rmtree(exported)
     capsys.readouterr()
     assert main(["experiment", "--scale", "smoke", "--out", str(out), "--train-seeds", "0", "1",
@@ -468,6 +476,9 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     assert pooled["pooled_from"] == {"earlier": [5, 6], out.name: [0, 1]}
     seeds = pd.read_csv(earlier / "seeds.csv")
     assert set(seeds[seeds.model == "tap_stage2"]["seeds"]) == {4}
+    assert "simpler_avg_all" in set(seeds.metric)  # pooled from both parts' episodes
+    assert len(pd.read_csv(earlier / "episodes.csv")) == 2 * len(episodes) - (
+        episodes.model == "expert").sum()
     assert main(["experiment", "--scale", "smoke", "--out", str(out), "--pool-with",
                  "earlier"]) == 2
     assert "--pool-with pools the seed tables of an export" in capsys.readouterr().err

@@ -90,6 +90,9 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
                                 (50, None, False, True), (25, 0.8, False, True),
                                 (25, None, False, False)]
     assert found[4]["train_seeds"] == [3, 4, 5] and len(found[4]["stage1_sha256"]) == 3
+    # its every test episode, agreeing with its tables: 10 models x 156 (3 seeds x 3 arms)
+    episodes = sd.read_episodes(runs[4] / sd.EPISODES_FILE, sd.read_seeds(runs[4] / sd.FILE))
+    assert len(episodes) == 1560 and episodes.groupby("model").size().eq(156).all()
     assert found[0]["stage1_trained_steps"] == found[3]["stage1_trained_steps"] == [27000]
     # the 25-demo run over six seeds: two exported runs pooled, each part's tables kept
     assert found[1]["train_seeds"] == [0, 1, 2, 3, 4, 5]

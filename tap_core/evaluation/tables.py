@@ -183,6 +183,8 @@ TAP, BC, PHI_ONLY = "tap_stage2", "standard_bc", "tap_phi_only"  # the experimen
 ARM_PAIRS = ((TAP, BC), (PHI_ONLY, BC), (PHI_ONLY, TAP))  # what McNemar compares, where present
 SEED_TABLES = ("seeds.csv", "paired.csv")  # seed_summary's and paired_tables' files
 SEED_RUN = "seeds.json"  # beside them when exported: the run they come from
+SEED_EPISODES = "episodes.csv"  # beside them when exported: every test episode's outcome
+EPISODE_COLUMNS = ("model", "task", "scenario", "seed", "success", "partial")
 SEED_RUNS_DIR = "seeds"  # comparisons/seeds/<run>/: where a run's seed tables are exported
 N_BOOT = 2000  # bootstrap replicates of the tables' across-seed intervals (numpy seed 0)
 

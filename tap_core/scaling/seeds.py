@@ -24,12 +24,15 @@ from tap_core.evaluation.stats import McNemar, PairedTest, mcnemar_counts
 from tap_core.evaluation.tables import (
     ARM_PAIRS,
     BC,
+    EPISODE_COLUMNS,
     PAIRED_COLUMNS,
     PHI_ONLY,
     SEED_COLUMNS,
+    SEED_EPISODES,
     SEED_RUN,
     SEED_RUNS_DIR,
     SEED_TABLES,
+    SEED_TAG,
     TAP,
     UNTAGGED,
     checked_csv,
@@ -174,8 +177,9 @@ def describe_run(path: Path, name: str = RUN_FILE) -> str:
             f"/ BC steps and {stage1_recipe(run)} ({stage1}); training seeds "
             f"{', '.join(map(str, run['train_seeds']))}"
             + (f"; arms: {', '.join(ARMS[a] for a in run['arms'])}" if run["arms"] else "")
-            + (f"; pooled from the exported runs {_parts_text(run['pooled_from'])} ("
-               f"{POOL_NOTE})" if run["pooled_from"] else "") + ".")
+            + (f"; pooled from the exported runs {_parts_text(run['pooled_from'])}"
+               + ("" if (Path(path).parent / EPISODES_FILE).is_file() else f" ({POOL_NOTE})")
+               if run["pooled_from"] else "") + ".")
 
 
 def _parts_text(pooled: dict[str, list[int]]) -> str:
@@ -408,9 +412,11 @@ def percent_table(df: pd.DataFrame) -> pd.DataFrame:
 PARTS_DIR = "parts"  # a pooled run's folder keeps each exported part in parts/<name>/
 RECIPE = (*RUN_INTS, "shared_stage1", "stage1_until_r2", "arms")  # what pooled runs share
 POOLED_METRICS = ("real_world", "real_world_average", "simpler_entire")
+EPISODES_FILE = SEED_EPISODES  # every test episode's outcome, where the export holds it
 MAX_TRIALS = 100_000  # per cell and seed: what a table to pool may claim
+MAX_EPISODES_BYTES = 50_000_000  # what an episodes.csv to pool may weigh
 POOL_NOTE = ("SIMPLER Avg-All is not pooled: it needs each episode's partial success, which "
-             "the tables do not hold")
+             "a part exported before episodes.csv does not hold")
 
 
 def read_paired(source: Path | str | bytes, name: str = "paired.csv") -> pd.DataFrame:
@@ -457,6 +463,48 @@ def _episodes(df: pd.DataFrame, name: str) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
+def read_episodes(path: Path, table: pd.DataFrame, name: str = EPISODES_FILE) -> pd.DataFrame:
+    """An exported run's episodes.csv (an untrusted file), checked: EPISODE_COLUMNS, at most
+    MAX_EPISODES_BYTES, seeds that are numbers, success and partial true / false, each model a
+    training seed's arm or the expert, and the same count of trials and of successes in every
+    cell as `table` (the run's seeds.csv) holds. Returns its rows as test rows."""
+    if Path(path).stat().st_size > MAX_EPISODES_BYTES:
+        raise AnalysisError(f"{name}: larger than {MAX_EPISODES_BYTES:,} bytes")
+    df = checked_csv(path, EPISODE_COLUMNS, ("seed",), name)
+    models = df["model"].astype(str)
+    if not (df["success"].dtype == bool and df["partial"].dtype == bool):
+        raise AnalysisError(f"{name}: success and partial must be True or False in every row")
+    if not (models.str.fullmatch(SEED_TAG.pattern) | (models == EXPERT)).all():
+        raise AnalysisError(f"{name}: every model must be <arm>@seed<N> or {EXPERT}")
+    cell = ["task", "scenario", "model"]
+    counts = _episodes(table, name).groupby(cell)["success"].agg(["size", "sum"])
+    held = df.groupby(cell)["success"].agg(["size", "sum"])
+    if not held.index.isin(counts.index).all() or not held.reindex(counts.index).fillna(
+            -1).astype(int).equals(counts.astype(int)):
+        raise AnalysisError(f"{name}: its cells, trials or successes differ from the run's "
+                            f"{FILE}")
+    df = df.assign(split="test")
+    avg = table[table["metric"] == "simpler_avg_all"]
+    if len(avg):  # the partial successes, against the run's own Avg-All per seed
+        mine = seed_summary(df, metrics=("simpler_avg_all",)).set_index("model")["per_seed"]
+        for model, text in zip(avg["model"], avg["per_seed"], strict=True):
+            theirs, got = per_seed(text, name), per_seed(mine.get(model, "{}"), name)
+            if theirs.keys() != got.keys() or any(abs(theirs[k] - got[k]) > 0.01
+                                                  for k in theirs):
+                raise AnalysisError(f"{name}: its partial successes differ from the run's "
+                                    f"SIMPLER Avg-All of {model}")
+    return df
+
+
+def _part_episodes(folder: Path, table: pd.DataFrame, exported: bool) -> pd.DataFrame:
+    """The test outcomes of one part: its episodes.csv where `exported` (every part holds
+    one), else what its seeds.csv's cells stand for."""
+    name = f"{folder.name}/{FILE}"
+    if exported:
+        return read_episodes(folder / EPISODES_FILE, table, f"{folder.name}/{EPISODES_FILE}")
+    return _episodes(table, name)
+
+
 def _pooled_paired(tables: list[pd.DataFrame]) -> pd.DataFrame:
     """Every part's per-seed McNemar rows, then per scope and pair of arms the pooled test of
     all of them (their discordant counts summed)."""
@@ -475,11 +523,15 @@ def _pooled_paired(tables: list[pd.DataFrame]) -> pd.DataFrame:
     return pd.DataFrame(out, columns=list(PAIRED_COLUMNS))
 
 
-def pool_runs(folders: list[Path]) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
-    """(seeds.json, seeds.csv, paired.csv) of exported seed runs of one recipe (RECIPE) with
-    disjoint training seeds, as one run: the across-seed rows of POOLED_METRICS recomputed
-    (`tables.seed_summary`) from the test outcomes each part's per-cell rows stand for, every
-    part's per-seed McNemar with the pooled test over all of them. AnalysisError, before
+def pool_runs(folders: list[Path]) -> tuple[dict, pd.DataFrame, pd.DataFrame,
+                                           pd.DataFrame | None]:
+    """(seeds.json, seeds.csv, paired.csv, episodes.csv) of exported seed runs of one recipe
+    (RECIPE) with disjoint training seeds, as one run: the across-seed rows recomputed
+    (`tables.seed_summary`) from every part's test episodes, every part's per-seed McNemar with
+    the pooled test over all of them. Where every part holds its episodes.csv, all the seed
+    table's metrics are pooled from those, and their union is the pooled episodes.csv;
+    otherwise POOLED_METRICS from the outcomes each part's per-cell rows stand for (SIMPLER
+    Avg-All needs the partial successes: POOL_NOTE) and no episodes.csv. AnalysisError, before
     anything is written, where the runs differ in their recipe or in their data (DATA, where
     recorded), share a training seed, or hold a grounding table. With --shared-stage1 each
     part's seeds share that part's Stage 1 (its digests are kept in stage1_sha256)."""
@@ -510,12 +562,15 @@ def pool_runs(folders: list[Path]) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
                                 "only runs of one recipe on one data pool")
         data[key] = next(iter(values), None)
     tables = [read_seeds(f / FILE, f"{f.name}/{FILE}") for f in folders]
+    exported = all((f / EPISODES_FILE).is_file() for f in folders)
     episodes = []
     for i, (folder, df) in enumerate(zip(folders, tables, strict=True)):
-        rows = _episodes(df, f"{folder.name}/{FILE}")
+        rows = _part_episodes(folder, df, exported)
         # the expert ran the same test episodes in every part: counted once
         episodes.append(rows if i == 0 else rows[rows["model"].str.contains("@seed")])
-    summary = seed_summary(pd.concat(episodes, ignore_index=True), metrics=POOLED_METRICS)
+    union = pd.concat(episodes, ignore_index=True)
+    metrics = (*POOLED_METRICS, "simpler_avg_all") if exported else POOLED_METRICS
+    summary = seed_summary(union, metrics=metrics)
     paired = _pooled_paired([read_paired(f / PAIRED_FILE, f"{f.name}/{PAIRED_FILE}")
                              for f in folders])
     pooled_from = {}
@@ -526,7 +581,7 @@ def pool_runs(folders: list[Path]) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
            "stage1_trained_steps": [t for r in runs.values() for t in r["stage1_trained_steps"]],
            "stage1_sha256": sorted({h for r in runs.values() for h in r["stage1_sha256"]}),
            "pooled_from": pooled_from}
-    return run, summary, paired
+    return run, summary, paired, union[list(EPISODE_COLUMNS)] if exported else None
 
 
 def add_part(target: Path, part: Path) -> dict:
@@ -539,16 +594,21 @@ def add_part(target: Path, part: Path) -> dict:
         raise AnalysisError(f"no exported seed run in {target} (its {RUN_FILE})")
     existing = sorted(p for p in parts_dir.iterdir() if p.is_dir()) if parts_dir.is_dir() \
         else [target]
-    run, summary, paired = pool_runs([p for p in existing if p.name != part.name] + [part])
+    run, summary, paired, episodes = pool_runs([p for p in existing if p.name != part.name]
+                                               + [part])
     if not parts_dir.is_dir():  # the first pooling: target's own tables become a part
         first = parts_dir / target.name
         first.mkdir(parents=True)
-        for name in (*SEED_TABLES, RUN_FILE):
-            shutil.move(target / name, first / name)
+        for name in (*SEED_TABLES, EPISODES_FILE, RUN_FILE):
+            if (target / name).is_file():
+                shutil.move(target / name, first / name)
     shutil.rmtree(parts_dir / part.name, ignore_errors=True)
     shutil.copytree(part, parts_dir / part.name)
     summary.to_csv(target / FILE, index=False)
     paired.to_csv(target / PAIRED_FILE, index=False)
+    (target / EPISODES_FILE).unlink(missing_ok=True)
+    if episodes is not None:
+        episodes.to_csv(target / EPISODES_FILE, index=False)
     (target / RUN_FILE).write_text(json.dumps(run, indent=1))
     return run
 

@@ -273,14 +273,23 @@ def _reseeded(rows: pd.DataFrame, offset: int, tap_gain: float = 0.0) -> pd.Data
     return rows
 
 
-def exported_run(comparisons: Path, name: str, rows: pd.DataFrame, **fields) -> Path:
-    """comparisons/seeds/<name>/ as `--export-fixtures` writes it, from test rows."""
-    from tap_core.evaluation.tables import paired_tables, seed_summary, with_train_seeds
+def exported_run(comparisons: Path, name: str, rows: pd.DataFrame, episodes: bool = True,
+                 **fields) -> Path:
+    """comparisons/seeds/<name>/ as `--export-fixtures` writes it, from test rows (without
+    `episodes`, as an export made before episodes.csv)."""
+    from tap_core.evaluation.tables import (
+        EPISODE_COLUMNS,
+        paired_tables,
+        seed_summary,
+        with_train_seeds,
+    )
 
     folder = comparisons / sd.RUNS_DIR / name
     folder.mkdir(parents=True)
     seed_summary(rows).to_csv(folder / sd.FILE, index=False)
     paired_tables(rows).to_csv(folder / sd.PAIRED_FILE, index=False)
+    if episodes:
+        rows[list(EPISODE_COLUMNS)].to_csv(folder / sd.EPISODES_FILE, index=False)
     seeds = sorted({s for s in with_train_seeds(rows)["train_seed"] if s != "-"})
     (folder / sd.RUN_FILE).write_text(json.dumps({
         "scale": "scarce", "real_world_demos": 25, "simpler_demos": 60, "stage1_steps": 5000,
@@ -290,20 +299,29 @@ def exported_run(comparisons: Path, name: str, rows: pd.DataFrame, **fields) -> 
 
 
 def test_pooled_runs_give_the_tables_of_all_their_episodes_together(tmp_path):
-    """Pooled from their tables alone, two runs with seeds 0, 1 and 2, 3 read as the tables of
-    all four seeds' episodes: the same means, intervals, per-seed values and paired tests."""
-    from tap_core.evaluation.tables import paired_tables, seed_summary
+    """Two runs with seeds 0, 1 and 2, 3 pool to the tables of all four seeds' episodes: the
+    same means, intervals, per-seed values and paired tests. From their episodes.csv every
+    metric, SIMPLER Avg-All too; where a part was exported before episodes.csv, from its
+    tables alone, every metric but Avg-All."""
+    from tap_core.evaluation.tables import EPISODE_COLUMNS, paired_tables, seed_summary
     from tests.evaluation.test_stats import seeded_store_rows
 
     first = seeded_store_rows()
+    first.loc[first.task.eq("put_spoon_on_towel") & ~first.success, "partial"] = False
     second = _reseeded(first, 2, tap_gain=0.5)
     a = exported_run(tmp_path, "a", first)
     b = exported_run(tmp_path, "b", second)
-    run, summary, paired = sd.pool_runs([a, b])
     both = pd.concat([first, second[second.model != "expert"]], ignore_index=True)
+    run, summary, paired, episodes = sd.pool_runs([a, b])
+    pd.testing.assert_frame_equal(summary, seed_summary(both))
+    assert "simpler_avg_all" in set(summary.metric)
+    pd.testing.assert_frame_equal(episodes.reset_index(drop=True),
+                                  both[list(EPISODE_COLUMNS)])
+    (b / sd.EPISODES_FILE).unlink()  # an older export
+    run, summary, paired, episodes = sd.pool_runs([a, b])
     expected = seed_summary(both, metrics=sd.POOLED_METRICS)
     pd.testing.assert_frame_equal(summary, expected)
-    assert set(summary.metric) == set(sd.POOLED_METRICS)  # Avg-All needs partial successes
+    assert set(summary.metric) == set(sd.POOLED_METRICS) and episodes is None
     row = summary.set_index(["metric", "task", "scenario", "model"]).loc[
         ("real_world", "push_pumpkin_left", "standard", "tap_stage2")]
     assert row.seeds == 4 and json.loads(row.per_seed) == {"0": 20.0, "1": 40.0, "2": 50.0,
@@ -339,8 +357,11 @@ def test_adding_a_part_pools_it_into_the_exported_run_and_keeps_each_part(tmp_pa
     text = sd.describe_run(target / sd.RUN_FILE)
     assert "training seeds 0, 1, 3, 4" in text
     assert "pooled from the exported runs scarce (seeds 0, 1), rep (seeds 3, 4)" in text
-    assert "SIMPLER Avg-All is not pooled" in text and "one Stage 1 per pooled part" in text
-    assert len(sd.seeds_figure(sd.read_seeds(target / sd.FILE)).axes) == 2  # the two tasks'
+    assert "SIMPLER Avg-All is not pooled" not in text and "one Stage 1 per pooled part" in text
+    assert sorted(p.name for p in (parts / "rep").iterdir()) == sorted(
+        [sd.FILE, sd.PAIRED_FILE, sd.EPISODES_FILE, sd.RUN_FILE])
+    assert len(pd.read_csv(target / sd.EPISODES_FILE)) == len(rows) + (rows.model != "expert").sum()
+    assert len(sd.seeds_figure(sd.read_seeds(target / sd.FILE)).axes) == 3  # tasks, Avg-All
     pooled = (target / sd.FILE).read_bytes()
     assert sd.add_part(target, part)["train_seeds"] == [0, 1, 3, 4]  # again: replaced
     assert (target / sd.FILE).read_bytes() == pooled
@@ -349,6 +370,11 @@ def test_adding_a_part_pools_it_into_the_exported_run_and_keeps_each_part(tmp_pa
                                                          "third": [7, 8]}
     curve = sd.demo_curve([target, seed_run_folder(tmp_path / "other", "fifty", 50)])
     assert set(curve[curve.demos == 25]["seeds"]) == {6}  # every arm's six seeds
+    older = exported_run(tmp_path / "old", "older", _reseeded(rows, 11), episodes=False)
+    sd.add_part(target, older)  # a part exported before episodes.csv: no Avg-All, no file
+    assert not (target / sd.EPISODES_FILE).exists()
+    assert "SIMPLER Avg-All is not pooled" in sd.describe_run(target / sd.RUN_FILE)
+    assert "simpler_avg_all" not in set(sd.read_seeds(target / sd.FILE).metric)
 
 
 @pytest.mark.parametrize("part_fields, rename, message", [
@@ -367,15 +393,37 @@ def test_runs_that_do_not_pool_are_refused_and_nothing_moves(tmp_path, part_fiel
     with pytest.raises(AnalysisError, match=message):
         sd.add_part(target, part)
     assert sorted(p.name for p in target.iterdir()) == sorted([sd.FILE, sd.PAIRED_FILE,
-                                                               sd.RUN_FILE])
+                                                               sd.EPISODES_FILE, sd.RUN_FILE])
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda e: e.assign(success=e.success.where(e.index != 3, ~e.success)), "successes differ"),
+    (lambda e: pd.concat([e, e.iloc[[0]].assign(scenario="lighting_x")]), "cells, trials"),
+    (lambda e: e.iloc[1:], "cells, trials"),
+    (lambda e: e.assign(model=e.model.where(e.index != 0, "other@seed")), "must be <arm>"),
+    (lambda e: e.assign(partial=e.partial.astype(int).astype(str).where(e.index != 0, "yes")),
+     "True or False"),
+    (lambda e: e.assign(partial=e.partial & ~(e.task.eq("put_spoon_on_towel") & e.model.str.startswith(
+        "tap_stage2@") & ~e.success)), "partial successes differ"),
+])
+def test_an_episodes_file_that_is_not_the_runs_own_is_refused(tmp_path, change, message):
+    from tests.evaluation.test_stats import seeded_store_rows
+
+    rows = seeded_store_rows()
+    a = exported_run(tmp_path, "a", rows)
+    b = exported_run(tmp_path, "b", _reseeded(rows, 2))
+    episodes = pd.read_csv(b / sd.EPISODES_FILE)
+    change(episodes).to_csv(b / sd.EPISODES_FILE, index=False)
+    with pytest.raises(AnalysisError, match=message):
+        sd.pool_runs([a, b])
 
 
 def test_a_percentage_that_is_no_count_of_its_trials_is_refused_when_pooling(tmp_path):
     from tests.evaluation.test_stats import seeded_store_rows
 
     rows = seeded_store_rows()
-    a = exported_run(tmp_path, "a", rows)
-    b = exported_run(tmp_path, "b", _reseeded(rows, 2))
+    a = exported_run(tmp_path, "a", rows, episodes=False)
+    b = exported_run(tmp_path, "b", _reseeded(rows, 2), episodes=False)
     table = b / sd.FILE
     table.write_text(table.read_text().replace('""2"": 20.0', '""2"": 25.0', 1))
     with pytest.raises(AnalysisError, match="25.0% of 10 trials .* is not a count"):
