@@ -499,10 +499,9 @@ def read_episodes(path: Path, table: pd.DataFrame, name: str = EPISODES_FILE) ->
 def _part_episodes(folder: Path, table: pd.DataFrame, exported: bool) -> pd.DataFrame:
     """The test outcomes of one part: its episodes.csv where `exported` (every part holds
     one), else what its seeds.csv's cells stand for."""
-    name = f"{folder.name}/{FILE}"
     if exported:
         return read_episodes(folder / EPISODES_FILE, table, f"{folder.name}/{EPISODES_FILE}")
-    return _episodes(table, name)
+    return _episodes(table, f"{folder.name}/{FILE}")
 
 
 def _pooled_paired(tables: list[pd.DataFrame]) -> pd.DataFrame:
