@@ -77,51 +77,66 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
     every pair of arms paired per seed and pooled; the runs at 25 and 50 demos per task with the
     5,000-step Stage 1 (at 25 over six seeds, two exports pooled; and with a Stage 1 per seed),
     and at 25 with the Stage 1 trained until validation R² 0.8, without and with the shared
-    table's demos (--grounding, its grounding.csv beside)."""
+    table.s demos (--grounding, its grounding.csv beside); and at 200 demos, TAP and BC."""
     import pandas as pd
 
-    from tap_core.evaluation.tables import ARM_PAIRS, EXPERT
+    from tap_core.evaluation.tables import ARM_PAIRS, BC, EXPERT, PHI_ONLY, TAP
     from tap_core.scaling import seeds as sd
 
-    runs = sd.find_runs(FIXTURES / "comparisons")
-    found = [sd.read_run(r / sd.RUN_FILE) for r in runs]
-    assert [(r["real_world_demos"], r["stage1_until_r2"], r["grounding"], r["shared_stage1"])
-            for r in found] == [(25, 0.8, True, True), (25, None, False, True),
-                                (50, None, False, True), (25, 0.8, False, True),
-                                (25, None, False, False)]
-    assert found[4]["train_seeds"] == [3, 4, 5] and len(found[4]["stage1_sha256"]) == 3
-    # its every test episode, agreeing with its tables: 10 models x 156 (3 seeds x 3 arms)
-    episodes = sd.read_episodes(runs[4] / sd.EPISODES_FILE, sd.read_seeds(runs[4] / sd.FILE))
-    assert len(episodes) == 1560 and episodes.groupby("model").size().eq(156).all()
-    assert found[0]["stage1_trained_steps"] == found[3]["stage1_trained_steps"] == [27000]
+    folders = sd.find_runs(FIXTURES / "comparisons")
+    runs = {f.name: f for f in folders}
+    found = {name: sd.read_run(f / sd.RUN_FILE) for name, f in runs.items()}
+    assert {name: (r["real_world_demos"], r["stage1_until_r2"], r["grounding"],
+                   r["shared_stage1"]) for name, r in found.items()} == {
+        "default_seeds": (200, None, False, True), "grounding_r2": (25, 0.8, True, True),
+        "scarce": (25, None, False, True), "scarce50": (50, None, False, True),
+        "scarce_r2": (25, 0.8, False, True), "scarce_s1": (25, None, False, False)}
+    assert found["scarce_s1"]["train_seeds"] == [3, 4, 5]
+    assert len(found["scarce_s1"]["stage1_sha256"]) == 3
+    assert found["grounding_r2"]["stage1_trained_steps"] == [27000]
+    assert found["scarce_r2"]["stage1_trained_steps"] == [27000]
+    # the 200-demo point: TAP and BC over seeds 0-2, one 5,000-step Stage 1
+    assert found["default_seeds"]["train_seeds"] == [0, 1, 2]
+    assert found["default_seeds"]["arms"] == [TAP, BC]
+    assert found["default_seeds"]["stage1_trained_steps"] == [5000]
+    # every test episode, agreeing with the tables: each model on the same episodes
+    for name, models in (("scarce_s1", 10), ("default_seeds", 7)):
+        episodes = sd.read_episodes(runs[name] / sd.EPISODES_FILE,
+                                    sd.read_seeds(runs[name] / sd.FILE))
+        sizes = episodes.groupby("model").size()
+        assert len(sizes) == models and sizes.nunique() == 1
     # the 25-demo run over six seeds: two exported runs pooled, each part's tables kept
-    assert found[1]["train_seeds"] == [0, 1, 2, 3, 4, 5]
-    assert found[1]["pooled_from"] == {"scarce": [0, 1, 2], "scarce_rep": [3, 4, 5]}
-    parts = runs[1] / sd.PARTS_DIR
+    assert found["scarce"]["train_seeds"] == [0, 1, 2, 3, 4, 5]
+    assert found["scarce"]["pooled_from"] == {"scarce": [0, 1, 2], "scarce_rep": [3, 4, 5]}
+    parts = runs["scarce"] / sd.PARTS_DIR
     pooled = sd.pool_runs(sorted(p for p in parts.iterdir() if p.is_dir()))
-    assert pooled[1].round(6).equals(sd.read_seeds(runs[1] / sd.FILE).round(6))
-    for folder in runs:
+    assert pooled[1].round(6).equals(sd.read_seeds(runs["scarce"] / sd.FILE).round(6))
+    for name, folder in runs.items():
         table = sd.read_seeds(folder / sd.FILE)
         arms = table[table["model"] != EXPERT]
-        assert set(arms["model"]) == {a for pair in ARM_PAIRS for a in pair}
+        assert set(arms["model"]) == set(found[name]["arms"]) >= {TAP, BC}
         assert (arms["seeds"] >= 3).all()
         assert all(len(sd.per_seed(v)) == s for v, s in zip(arms["per_seed"], arms["seeds"],
                                                               strict=True))
         paired = pd.read_csv(folder / "paired.csv", dtype={"train_seed": str})
-        assert set(zip(paired["a"], paired["b"], strict=True)) == set(ARM_PAIRS)
-        seeds = {str(t) for t in sd.read_run(folder / sd.RUN_FILE)["train_seeds"]}
+        assert set(zip(paired["a"], paired["b"], strict=True)) == {
+            (a, b) for a, b in ARM_PAIRS if {a, b} <= set(found[name]["arms"])}
+        seeds = {str(t) for t in found[name]["train_seeds"]}
         assert seeds | {"pooled"} == set(paired["train_seed"])
         assert f"training seeds {', '.join(sorted(seeds))}" in sd.describe_run(
             folder / sd.RUN_FILE)
-    curve = sd.demo_curve(runs)
-    assert (curve.groupby(["task", "model"]).size() == 5).all()
+    curve = sd.demo_curve(folders)
+    points = curve.groupby(["task", "model"]).size()
+    assert (points.xs(PHI_ONLY, level="model") == 5).all()  # not trained at 200 demos
+    assert (points.drop(PHI_ONLY, level="model") == 6).all()
     assert set(curve["stage1"]) == {"Stage 1 5,000 steps", "Stage 1 to R² 0.8",
                                     "Stage 1 to R² 0.8, shared-table demos",
                                     "Stage 1 5,000 steps per seed"}
+    assert set(curve[curve["stage1"] == "Stage 1 5,000 steps"]["demos"]) == {25, 50, 200}
     # the --grounding run's shared-table scores: every arm over its seeds, the expert's check
-    grounding = sd.read_grounding(runs[0] / sd.GROUNDING_FILE)
+    grounding = sd.read_grounding(runs["grounding_r2"] / sd.GROUNDING_FILE)
     both = grounding[grounding["task"] == "all"].set_index("model")
     assert set(both.index) == {a for pair in ARM_PAIRS for a in pair} | {EXPERT}
     assert (both.drop(EXPERT)["seeds"] == 3).all() and both.loc[EXPERT, "lowest_pct"] == 100
-    paired = pd.read_csv(runs[0] / "paired.csv", dtype={"train_seed": str})
+    paired = pd.read_csv(runs["grounding_r2"] / "paired.csv", dtype={"train_seed": str})
     assert {"shared table, first move", "shared table, lowest point"} <= set(paired["episodes"])
