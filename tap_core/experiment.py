@@ -677,6 +677,8 @@ def _phase(exp: Experiment, name: str, fn, *args):
         if exp.seeded and name in SEEDED_PHASES:
             entry["train_seeds"] = sorted(set(entry.get("train_seeds", []))
                                           | set(exp.train_seeds))
+        if exp.seeded and name == "test":  # what was tested, so an arm added later is priced
+            entry["models"] = sorted(set(entry.get("models", [])) | set(_seeded_arms(exp)))
         return result
     finally:
         entry["seconds"] = round(entry["seconds"] + time.time() - t, 1)
@@ -816,6 +818,11 @@ def _to_train(cfg: TrainConfig, left: int) -> str:
                          else "")
 
 
+def _seeded_arms(exp: Experiment) -> list[str]:
+    """Every training seed's arms as the results store names them (tap_stage2@seed0, ...)."""
+    return [seeded_name(arm, t) for t in exp.train_seeds for arm in exp.policies.values()]
+
+
 def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: int,
                  journal: dict) -> list[PhaseCost]:
     """The stage1 / policies / select / test rows of a plan of several training seeds: each
@@ -836,10 +843,18 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
     arms = len(exp.policies)
     runs_todo = sum(not final[seeded_name(run, t)] for t in seeds for run in exp.policies)
     policy_left = sum(left[seeded_name(run, t)] for t in seeds for run in exp.policies)
-    selected = [t for t in seeds if all((Path(exp.trains(t)[run].out) / "selected.json")
-                                        .is_file() for run in exp.policies)]
-    tested = set(journal.get("test", {}).get("train_seeds", []))
-    test_models = arms * sum(t not in tested for t in seeds) + (0 if tested & set(seeds) else 1)
+    unselected = {(t, run) for t in seeds for run in exp.policies
+                  if not (Path(exp.trains(t)[run].out) / "selected.json").is_file()}
+    selected = [t for t in seeds if not any(u == t for u, _ in unselected)]
+    entry = journal.get("test", {})
+    tested = set(entry.get("train_seeds", []))
+    # a journal from before "models": its seeds' base arms (an added arm is then priced)
+    done = set(entry.get("models", {seeded_name(arm, t) for t in tested
+                                    for arm in POLICY_MODELS.values()}))
+    test_models = (sum(m not in done for m in _seeded_arms(exp))
+                   + (0 if tested & set(seeds) else 1))
+    tested_seeds = [t for t in seeds if {seeded_name(arm, t) for arm in exp.policies.values()}
+                    <= done]
     batch = exp.trains(seeds[0])["stage1"].batch_size
     return [
         PhaseCost("stage1", (f"one Stage 1 for all {n} seeds" if exp.shared_stage1 else
@@ -851,11 +866,11 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
                   policy_left * r["train_step_s"] / par / 60.0,
                   f"{arms * n - runs_todo}/{arms * n} runs done"),
         PhaseCost("select", f"{n} seeds x {n_val} val episodes",
-                  (n - len(selected)) * n_val * r["episode_s"] / par / 60.0,
+                  len(unselected) * n_val / arms * r["episode_s"] / par / 60.0,
                   f"{len(selected)}/{n} seeds done"),
         PhaseCost("test", f"{per_model * (arms * n + 1)} test episodes ({arms * n + 1} models)",
                   test_models * per_model * r["episode_s"] / par / 60.0,
-                  f"{len(tested & set(seeds))}/{n} seeds done"),
+                  f"{len(tested_seeds)}/{n} seeds done"),
     ]
 
 
@@ -1060,8 +1075,7 @@ def seed_episodes(exp: Experiment):
     training seed's arms and the expert, on the real-world tasks and the SIMPLER four."""
     from tap_core.store import read_results
 
-    names = {seeded_name(arm, seed) for seed in exp.train_seeds
-             for arm in exp.policies.values()} | {EXPERT}
+    names = set(_seeded_arms(exp)) | {EXPERT}
     df = read_results(_store(exp, "test"))
     df = df[(df["split"] == "test") & df["model"].isin(names)
             & df["task"].isin(TARGET_TASKS)]

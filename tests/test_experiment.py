@@ -525,6 +525,27 @@ def test_the_plan_of_several_training_seeds_prices_every_seed(tmp_path):
     assert no_pair["stage1"].minutes == pytest.approx(2 * 0.3 * 5000 / 60)
     assert "stage1_pair_step_s 0.4" in format_plan(list(by.values()), rates)
     assert not (tmp_path / "none").exists()
+    # an arm added to a finished run: only its val and test episodes are priced
+    done = Experiment(scale="default", out=str(tmp_path / "done"), train_seeds=(0, 1, 2))
+    for t in done.train_seeds:
+        for run in done.policies:
+            out = Path(done.trains(t)[run].out)
+            out.mkdir(parents=True)
+            (out / "selected.json").write_text("{}")
+    journal = {"test": {"seconds": 1.0, "done": True, "train_seeds": [0, 1, 2]}}
+    (tmp_path / "done" / "phases.json").write_text(json.dumps(journal))  # before "models"
+    assert {r.phase: r.minutes for r in plan(done, rates)}["test"] == 0
+    added = Experiment(scale="default", out=str(tmp_path / "done"), train_seeds=(0, 1, 2),
+                       phi_only=True)
+    more = {r.phase: r for r in plan(added, rates)}
+    assert more["test"].minutes == pytest.approx(single["test"].minutes)  # 3 of 3 models
+    assert more["select"].minutes == pytest.approx(1.5 * single["select"].minutes)
+    assert more["select"].state == more["test"].state == "0/3 seeds done"
+    journal["test"]["models"] = [f"{arm}@seed{t}" for t in (0, 1, 2)
+                                 for arm in added.policies.values()]
+    (tmp_path / "done" / "phases.json").write_text(json.dumps(journal))
+    tested = {r.phase: r for r in plan(added, rates)}["test"]
+    assert tested.minutes == 0 and tested.state == "3/3 seeds done"
 
 
 def test_training_seeds_layout_and_names(tmp_path, monkeypatch):
