@@ -568,8 +568,8 @@ def pool_runs(folders: list[Path]) -> tuple[dict, pd.DataFrame, pd.DataFrame,
         # the expert ran the same test episodes in every part: counted once
         episodes.append(rows if i == 0 else rows[rows["model"].str.contains("@seed")])
     union = pd.concat(episodes, ignore_index=True)
-    metrics = (*POOLED_METRICS, "simpler_avg_all") if exported else POOLED_METRICS
-    summary = seed_summary(union, metrics=metrics)
+    # with every episode, seeds.csv's own metrics; from the tables, those they can rebuild
+    summary = seed_summary(union) if exported else seed_summary(union, metrics=POOLED_METRICS)
     paired = _pooled_paired([read_paired(f / PAIRED_FILE, f"{f.name}/{PAIRED_FILE}")
                              for f in folders])
     pooled_from = {}
