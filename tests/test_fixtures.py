@@ -77,7 +77,7 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
     every pair of arms paired per seed and pooled; the runs at 25 and 50 demos per task with the
     5,000-step Stage 1 (at 25 over six seeds, two exports pooled; and with a Stage 1 per seed),
     and at 25 with the Stage 1 trained until validation R² 0.8, without and with the shared
-    table.s demos (--grounding, its grounding.csv beside); and at 200 demos, TAP and BC."""
+    table.s demos (--grounding, its grounding.csv beside); and at 200 demos, every arm."""
     import pandas as pd
 
     from tap_core.evaluation.tables import ARM_PAIRS, BC, EXPERT, PHI_ONLY, TAP
@@ -95,12 +95,12 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
     assert len(found["scarce_s1"]["stage1_sha256"]) == 3
     assert found["grounding_r2"]["stage1_trained_steps"] == [27000]
     assert found["scarce_r2"]["stage1_trained_steps"] == [27000]
-    # the 200-demo point: TAP and BC over seeds 0-2, one 5,000-step Stage 1
+    # the 200-demo point: every arm over seeds 0-2, one 5,000-step Stage 1
     assert found["default_seeds"]["train_seeds"] == [0, 1, 2]
-    assert found["default_seeds"]["arms"] == [TAP, BC]
+    assert found["default_seeds"]["arms"] == [TAP, BC, PHI_ONLY]
     assert found["default_seeds"]["stage1_trained_steps"] == [5000]
     # every test episode, agreeing with the tables: each model on the same episodes
-    for name, models in (("scarce_s1", 10), ("default_seeds", 7)):
+    for name, models in (("scarce_s1", 10), ("default_seeds", 10)):
         episodes = sd.read_episodes(runs[name] / sd.EPISODES_FILE,
                                     sd.read_seeds(runs[name] / sd.FILE))
         sizes = episodes.groupby("model").size()
@@ -127,8 +127,8 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
             folder / sd.RUN_FILE)
     curve = sd.demo_curve(folders)
     points = curve.groupby(["task", "model"]).size()
-    assert (points.xs(PHI_ONLY, level="model") == 5).all()  # not trained at 200 demos
-    assert (points.drop(PHI_ONLY, level="model") == 6).all()
+    assert (points == 6).all() and set(points.index.get_level_values("model")) == {
+        TAP, BC, PHI_ONLY}
     assert set(curve["stage1"]) == {"Stage 1 5,000 steps", "Stage 1 to R² 0.8",
                                     "Stage 1 to R² 0.8, shared-table demos",
                                     "Stage 1 5,000 steps per seed"}
