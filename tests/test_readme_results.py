@@ -76,6 +76,21 @@ def test_suggestion_shares_leave_unclear_out():
     assert "of the 4 decided policy failures" in text and "1 of 5 are unclear" in text
 
 
+def test_failure_subtypes_count_each_arm_over_its_seeds_and_leave_the_expert_out():
+    from tap_core.evaluation.tables import failure_subtypes
+
+    df = pd.DataFrame({
+        "model": ["a@seed0", "a@seed1", "a@seed1", "b@seed0", "a@seed0", "expert"],
+        "success": [False, False, False, False, True, False],
+        "suggestion_category": ["semantic", "semantic", None, "execution", "semantic",
+                                "semantic"],
+        "suggestion_subtype": ["freezing", "freezing", None, "slip", "freezing", "freezing"]})
+    rows = {tuple(line.split()) for line in failure_subtypes(df).splitlines()}
+    assert ("semantic", "freezing", "2", "0") in rows  # a's two seeds; the success and expert out
+    assert ("execution", "slip", "0", "1") in rows and ("unclear", "-", "1", "0") in rows
+    assert failure_subtypes(df[df["success"]]) == "No failures."
+
+
 def test_report_rewrites_only_the_block_of_a_readme(tmp_path):
     from tap_core.cli import main
     from tap_core.errors import ConfigError

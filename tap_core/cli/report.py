@@ -79,7 +79,8 @@ def run(argv: Sequence[str], prog: str) -> int:
         print("\n### Grounding: the shared table, where only the instruction names the target"
               "\n\n" + grounding_markdown(grounding))
     print("\n### Automatic failure suggestions (counts)\n\n```\n" + tables.failure_split(shown)
-          + "\n```")
+          + "\n```\n\nBy subtype, each arm's training seeds together:\n\n```\n"
+          + tables.failure_subtypes(shown) + "\n```")
     return 0
 
 

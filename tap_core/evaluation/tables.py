@@ -640,6 +640,19 @@ def failure_split(df: pd.DataFrame) -> str:
     return table.to_string()
 
 
+def failure_subtypes(df: pd.DataFrame) -> str:
+    """The automatic suggestions' subtypes over the policies' failures, one column per arm
+    (its training seeds together), rows by category then subtype."""
+    if has_train_seeds(df):
+        df = with_train_seeds(df)
+    fails = df[~df["success"].astype(bool) & (df["model"] != "expert")]
+    if fails.empty:
+        return "No failures."
+    category = fails["suggestion_category"].fillna("unclear").rename("category")
+    subtype = fails["suggestion_subtype"].fillna("-").rename("subtype")
+    return pd.crosstab([category, subtype], fails["model"]).to_string()
+
+
 # ----------------------------------------------------------------------------- README block
 REPORT_BEGIN = "<!-- tap report --markdown -->"
 REPORT_END = "<!-- /tap report -->"

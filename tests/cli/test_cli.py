@@ -272,6 +272,7 @@ def test_report_prints_the_three_tables(capsys, tmp_path):
     assert code == 0
     assert "### Real-world protocol" in out and "### SIMPLER layout" in out
     assert "### Automatic failure suggestions (counts)" in out
+    assert "By subtype" in out and "repetitive_looping" in out
 
 
 def _fake_bench(monkeypatch) -> list:
