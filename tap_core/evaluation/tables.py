@@ -631,9 +631,14 @@ def simpler_markdown(df: pd.DataFrame, paper_dir: Path) -> str:
     return "\n".join(lines) + f"\n\nOurs: {n} trials per task (SIMPLER uses 24 layouts)."
 
 
+def policy_failures(df: pd.DataFrame) -> pd.DataFrame:
+    """The failed episodes of the policies (the scripted expert's left out)."""
+    return df[~df["success"].astype(bool) & (df["model"] != EXPERT)]
+
+
 def failure_split(df: pd.DataFrame) -> str:
     """Automatic suggestions over the failures, by model (the paper: ~25% execution)."""
-    fails = df[~df["success"].astype(bool) & (df["model"] != "expert")]
+    fails = policy_failures(df)
     if fails.empty:
         return "No failures."
     table = pd.crosstab(fails["model"], fails["suggestion_category"].fillna("none"))
@@ -645,7 +650,7 @@ def failure_subtypes(df: pd.DataFrame) -> str:
     (its training seeds together), rows by category then subtype."""
     if has_train_seeds(df):
         df = with_train_seeds(df)
-    fails = df[~df["success"].astype(bool) & (df["model"] != "expert")]
+    fails = policy_failures(df)
     if fails.empty:
         return "No failures."
     category = fails["suggestion_category"].fillna("unclear").rename("category")
@@ -757,7 +762,7 @@ def suggestion_shares_markdown(df: pd.DataFrame) -> str:
 
     if has_train_seeds(df):
         df = with_train_seeds(df)
-    fails = df[~df["success"].astype(bool) & (df["model"] != "expert")]
+    fails = policy_failures(df)
     if fails.empty:
         return "No policy failures: nothing for the suggestions to split."
     ref = fails.assign(category=fails["suggestion_category"].fillna("unclear"), all="all")
