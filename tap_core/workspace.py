@@ -1,12 +1,16 @@
 """The workspace: a folder the app and CLI write into (default ./workspace,
-`TAP_WORKSPACE` selects another), seeded from fixtures/ on first use so that
-nothing written lands in fixtures/."""
+`TAP_WORKSPACE` selects another), seeded from fixtures/ so that nothing written lands in
+fixtures/, and kept up to date with fixtures/ where the user has not changed a copy."""
 
 from __future__ import annotations
 
+import fcntl
+import filecmp
+import json
 import os
 import shutil
 import tempfile
+import threading
 from pathlib import Path
 
 from tap_core.errors import TapError
@@ -15,41 +19,125 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = REPO_ROOT / "fixtures"
 
 
+MARKER = ".seeded"  # the manifest of what was copied from fixtures/ (JSON)
+_LOCK_FILE = ".seeding.lock"
+_SYNCED: set[tuple[Path, Path]] = set()  # (workspace, fixtures) brought up to date this process
+_THREAD_LOCK = threading.Lock()
+
+
 def workspace_dir() -> Path:
-    """The workspace folder, created and seeded from fixtures/ on first use."""
+    """The workspace folder, created on first use and seeded from fixtures/ once per process
+    (`seed_workspace`)."""
     root = Path(os.environ.get("TAP_WORKSPACE", REPO_ROOT / "workspace")).resolve()
-    marker = root / ".seeded"
-    if not marker.exists():
-        root.mkdir(parents=True, exist_ok=True)
-        if FIXTURES.is_dir():
-            for item in FIXTURES.iterdir():
-                _seed(item, root / item.name)
-        marker.write_text("seeded from fixtures/\n")
+    key = (root, FIXTURES)
+    if key not in _SYNCED:
+        seed_workspace(root)
+        _SYNCED.add(key)
     return root
 
 
-def _seed(item: Path, target: Path) -> None:
-    """Copy one fixture to `target` unless it is there, safe against a second seeder
-    (another process, or a thread on another workspace call) at the same moment: the copy
-    is staged beside it and moved into place in one step that refuses an existing target."""
-    if target.exists():
-        return
-    staging = Path(tempfile.mkdtemp(prefix=f".seeding-{item.name}-", dir=target.parent))
+def seed_workspace(root: Path) -> None:
+    """Bring the workspace's copies of fixtures/ up to date without touching the user's work.
+    The manifest (MARKER) records, per fixture file, its (size, mtime) and its copy's when
+    copied. A fixture file the manifest lacks is copied if the workspace has no file there; a
+    file already there is recorded only if it equals the fixture. A recorded copy is replaced
+    by a newer fixture only while it is untouched (its size and mtime as copied), and never if
+    it is a store (*.db, whose write-ahead log may hold labels); a recorded copy the user
+    deleted stays deleted. Each file lands in one step, and seeders are serialised by a lock
+    file, so another process never sees half a file. A seeded workspace that cannot be
+    written (a read-only mount) is used as it is."""
+    root.mkdir(parents=True, exist_ok=True)
     try:
-        copy = staging / item.name
-        if item.is_dir():
-            shutil.copytree(item, copy)
-            move = os.rename  # refuses a non-empty target directory
+        lock_file = (root / _LOCK_FILE).open("a")
+    except OSError:
+        if (root / MARKER).is_file():
+            return
+        raise
+    with _THREAD_LOCK, lock_file as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        before = _read_manifest(root / MARKER)
+        after = {}
+        for src in sorted(FIXTURES.rglob("*")) if FIXTURES.is_dir() else ():
+            if src.is_file() and not src.is_symlink():
+                rel = src.relative_to(FIXTURES).as_posix()
+                entry = _seed_file(src, root / rel, before.get(rel))
+                if entry is not None:
+                    after[rel] = entry
+        if after != before or not (root / MARKER).is_file():
+            _write_atomic(root / MARKER, json.dumps({"format": 2, "files": after}).encode())
+
+
+def mark_seeded(root: Path) -> None:
+    """Record every fixture file as seeded and since deleted, so `seed_workspace` copies none
+    of them into `root` (a workspace built by hand, as the tests build theirs)."""
+    root.mkdir(parents=True, exist_ok=True)
+    files = {src.relative_to(FIXTURES).as_posix(): [*_stat(src), None, None]
+             for src in sorted(FIXTURES.rglob("*")) if src.is_file()}
+    _write_atomic(root / MARKER, json.dumps({"format": 2, "files": files}).encode())
+
+
+def _seed_file(src: Path, dst: Path, entry: list | None) -> list | None:
+    """One fixture file's step of `seed_workspace`: its manifest entry afterwards (None:
+    not recorded)."""
+    fixture = _stat(src)
+    if entry is None:
+        if not os.path.lexists(dst):
+            _copy_atomic(src, dst, replace=False)
+        elif not (dst.is_file() and filecmp.cmp(src, dst, shallow=False)):
+            return None  # the user's own file under a fixture's name: never touched
+        return [*fixture, *_stat(dst)]
+    if not os.path.lexists(dst) or list(_stat(dst)) != entry[2:]:
+        return entry  # deleted or changed by the user: left as it is
+    if list(fixture) != entry[:2] and dst.suffix != ".db":
+        _copy_atomic(src, dst, replace=True)
+        return [*fixture, *_stat(dst)]
+    return entry
+
+
+def _stat(path: Path) -> tuple[int, int]:
+    st = path.stat()
+    return st.st_size, st.st_mtime_ns
+
+
+def _read_manifest(path: Path) -> dict[str, list]:
+    """The manifest's files; {} for none, for the one-line marker of older versions, or for a
+    malformed one (then every file is judged afresh, which only ever adds or records)."""
+    try:
+        data = json.loads(path.read_text())
+        files = data["files"]
+    except (OSError, ValueError, TypeError, KeyError):
+        return {}
+    if not isinstance(files, dict):
+        return {}
+    return {k: v for k, v in files.items() if isinstance(k, str) and isinstance(v, list)
+            and len(v) == 4 and all(x is None or type(x) is int for x in v)}
+
+
+def _copy_atomic(src: Path, dst: Path, *, replace: bool) -> None:
+    """Copy `src` to `dst` through a temporary file beside it, moved into place in one step
+    (replace=False refuses an existing `dst`)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".seeding-{dst.name}-", dir=dst.parent)
+    os.close(fd)
+    try:
+        shutil.copy2(src, tmp)
+        if replace:
+            os.replace(tmp, dst)
         else:
-            shutil.copy2(item, copy)
-            move = os.link  # refuses any existing target
-        try:
-            move(copy, target)
-        except OSError:
-            if not target.exists():
-                raise
+            try:
+                os.link(tmp, dst)
+            except FileExistsError:
+                pass
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".seeding-{path.name}-", dir=path.parent)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
 
 
 def resolve_in_workspace(user_path: str | os.PathLike, root: Path | None = None) -> Path:

@@ -13,6 +13,8 @@ from pathlib import Path
 import psutil
 import tomllib
 
+from tap_core import workspace
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -40,7 +42,7 @@ def test_streamlit_run_listens_on_loopback_only(tmp_path):
     port = _free_port()
     env = {**os.environ, "TAP_WORKSPACE": str(tmp_path / "ws"), "MUJOCO_GL": "egl"}
     (tmp_path / "ws").mkdir()
-    (tmp_path / "ws" / ".seeded").write_text("test\n")
+    workspace.mark_seeded(tmp_path / "ws")
     # only the port is given: the address must come from .streamlit/config.toml
     proc = subprocess.Popen([sys.executable, "-m", "streamlit", "run", "workbench/app.py",
                              "--server.port", str(port)], cwd=REPO, env=env,

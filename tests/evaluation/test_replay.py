@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from tap_core import checkpoint
+from tap_core import checkpoint, workspace
 from tap_core.data.trace import load_trace, save_trace
 from tap_core.evaluation import replay as rp
 from tap_core.sim.overlays import Overlays
@@ -63,7 +63,7 @@ def edit_trace(path: Path, **changes) -> None:
 def make_workspace(root: Path, ids=(*MATCHING, MISFIT)) -> tuple[Path, dict[int, dict]]:
     """A workspace with the fixtures' store, checkpoints and the traces of `ids`."""
     root.mkdir(parents=True)
-    (root / ".seeded").write_text("test\n")
+    workspace.mark_seeded(root)
     shutil.copy2(FIXTURES / "results.db", root / "results.db")
     shutil.copytree(FIXTURES / "checkpoints", root / "checkpoints")
     store = LabelStore(f"sqlite:///{root / 'results.db'}")
@@ -263,7 +263,7 @@ def test_interactive_runs_replay_from_their_stored_states(tmp_path) -> None:
 
     root = tmp_path / "ws"
     root.mkdir()
-    (root / ".seeded").write_text("test\n")
+    workspace.mark_seeded(root)
     shutil.copytree(FIXTURES / "checkpoints", root / "checkpoints")
     url = f"sqlite:///{root / 'results.db'}"
     models = {"stage2": str(root / "checkpoints" / "stage2.safetensors")}

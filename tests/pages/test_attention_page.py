@@ -13,6 +13,7 @@ from streamlit.testing.v1 import AppTest
 from tap_core import checkpoint
 from tap_core.data.episode import write_episode
 from tap_core.model import TapConfig, TapPolicy, Vocabulary
+from tap_core.workspace import mark_seeded
 from tests.attention.test_gradcam import INSTRUCTION, SMALL, make_episode
 from tests.conftest import run_app
 
@@ -23,7 +24,7 @@ ROLES = [("stage1", "inverse_dynamics"), ("stage2", "behavior_cloning"), ("bc", 
 def seed_workspace(root: Path, checkpoints: bool = True) -> Path:
     """A workspace with small stage1 / stage2 / bc checkpoints and two segmented episodes."""
     root.mkdir(parents=True, exist_ok=True)
-    (root / ".seeded").write_text("test workspace\n")
+    mark_seeded(root)
     if checkpoints:
         for i, (name, stage) in enumerate(ROLES):
             torch.manual_seed(i)

@@ -9,6 +9,7 @@ import pytest
 from streamlit.testing.v1 import AppTest
 
 from tap_core.store import LabelStore
+from tap_core.workspace import mark_seeded
 from tests.failure_fixtures import build_store
 
 PAGE = str(Path(__file__).resolve().parents[2] / "pages" / "failures.py")
@@ -18,7 +19,7 @@ PAGE = str(Path(__file__).resolve().parents[2] / "pages" / "failures.py")
 def workspace(tmp_path, monkeypatch):
     ws = tmp_path / "ws"
     ws.mkdir()
-    (ws / ".seeded").write_text("test\n")  # no fixtures copied in
+    mark_seeded(ws)  # no fixtures copied in
     monkeypatch.setenv("TAP_WORKSPACE", str(ws))
     return ws
 

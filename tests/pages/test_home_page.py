@@ -2,14 +2,14 @@ from pathlib import Path
 
 import pytest
 
-from tap_core.workspace import FIXTURES
+from tap_core.workspace import FIXTURES, mark_seeded
 from tests.conftest import run_app
 
 PAGE = str(Path(__file__).resolve().parents[2] / "pages" / "home.py")
 
 
 def test_empty_workspace_says_what_to_do(monkeypatch, tmp_path):
-    (tmp_path / ".seeded").write_text("empty\n")
+    mark_seeded(tmp_path)
     at = run_app(monkeypatch, PAGE, tmp_path)
     assert not at.exception
     infos = " ".join(i.value for i in at.info)
@@ -53,7 +53,7 @@ def test_a_lerobot_dataset_in_the_workspace_imports_with_one_click(monkeypatch, 
 
     root = tmp_path / "ws"
     (root).mkdir()
-    (root / ".seeded").write_text("test\n")
+    mark_seeded(root)
     rng = np.random.default_rng(0)
     eps = [square_episode(rng, instruction="move the square", source="expert", task="square")
            for _ in range(3)]
@@ -113,7 +113,7 @@ def test_a_labelled_imported_episode_exports_back_to_lerobot_with_its_label(tmp_
 
 def test_a_typed_dataset_path_outside_the_workspace_is_refused(monkeypatch, tmp_path):
     (tmp_path / "ws").mkdir()
-    (tmp_path / "ws" / ".seeded").write_text("test\n")
+    mark_seeded(tmp_path / "ws")
     from streamlit.testing.v1 import AppTest
 
     monkeypatch.setenv("TAP_WORKSPACE", str(tmp_path / "ws"))

@@ -10,6 +10,7 @@ from streamlit.testing.v1 import AppTest
 
 from tap_core.sim import SCENARIOS
 from tap_core.store import LabelStore
+from tap_core.workspace import mark_seeded
 from tests.conftest import run_app
 from tests.evaluation.test_robustness import tiny_checkpoint
 
@@ -19,7 +20,7 @@ TASK = "push_pumpkin_left"
 
 def workspace(root: Path, checkpoints: bool) -> Path:
     root.mkdir(parents=True, exist_ok=True)
-    (root / ".seeded").write_text("test workspace\n")
+    mark_seeded(root)
     if checkpoints:
         tiny_checkpoint(root / "checkpoints" / "stage2", seed=1)
         tiny_checkpoint(root / "checkpoints" / "bc", seed=2)

@@ -10,6 +10,7 @@ import pytest
 from streamlit.testing.v1 import AppTest
 
 from tap_core.scaling import budget_sweep as sweep
+from tap_core.workspace import mark_seeded
 
 ROOT = Path(__file__).resolve().parents[2]
 PAGE = str(ROOT / "pages" / "scaling.py")
@@ -19,7 +20,7 @@ PAPER_SWEEP = ROOT / "fixtures" / "paper" / "tap_appendix_scaling_sweep.csv"
 def run_page(workspace: Path, monkeypatch) -> AppTest:
     """The page on `workspace`, which starts empty (not seeded from fixtures/)."""
     workspace.mkdir(parents=True, exist_ok=True)
-    (workspace / ".seeded").write_text("test workspace\n")
+    mark_seeded(workspace)
     monkeypatch.setenv("TAP_WORKSPACE", str(workspace))
     return AppTest.from_file(PAGE, default_timeout=90).run()
 
