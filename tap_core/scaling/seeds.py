@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pandas as pd
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
 from tap_core.errors import AnalysisError
 from tap_core.evaluation.grounding import SHARES as GROUNDING_TABLE_SHARES
@@ -240,15 +241,26 @@ def _series(curve: pd.DataFrame) -> list[str]:
     return sorted(counts.index, key=lambda name: (-counts[name], name))
 
 
+SERIES_MARKERS = "osD^v"  # one marker per Stage 1 recipe on the curve
+
+
+def _series_style(j: int) -> dict:
+    """The line style of the curve's j-th Stage 1 series: the first solid and filled, the
+    others dashed and hollow, each with its own marker."""
+    return {"marker": SERIES_MARKERS[j % len(SERIES_MARKERS)], "ls": "-" if j == 0 else "--",
+            "mfc": None if j == 0 else "none"}
+
+
 def demo_curve_figure(curve: pd.DataFrame) -> Figure:
     """One panel per real-world task: each arm's across-seed five-scenario average against
     demos per task (log x axis, ticks at the runs' counts) with its hierarchical 95% interval
-    as error bars and every seed's value as a dot; a second Stage 1 recipe's points are hollow
-    and dashed."""
+    as error bars and every seed's value as a dot. Colour is the arm; each further Stage 1
+    recipe is dashed and hollow with a marker of its own. One legend below the panels names
+    the arms and the recipes, so none covers the data."""
     tasks = list(dict.fromkeys(curve["task"]))
     demos = sorted(set(curve["demos"]))
     series = _series(curve)
-    fig = Figure(figsize=(4.2 * len(tasks), 3.4), layout="constrained")
+    fig = Figure(figsize=(4.2 * len(tasks), 3.4 + 0.2 * len(series)), layout="constrained")
     for ax, task in zip(fig.subplots(1, len(tasks), squeeze=False)[0], tasks, strict=True):
         part = curve[curve["task"] == task]
         for j, name in enumerate(series):
@@ -261,8 +273,7 @@ def demo_curve_figure(curve: pd.DataFrame) -> Figure:
                 x = rows["demos"].to_numpy() * shift
                 ax.errorbar(x, rows["mean"], yerr=[rows["mean"] - rows["ci_low"],
                                                    rows["ci_high"] - rows["mean"]],
-                            color=f"C{i}", marker="o", capsize=3, lw=1.2,
-                            ls="-" if j == 0 else "--", mfc=None if j == 0 else "none",
+                            color=f"C{i}", capsize=3, lw=1.2, **_series_style(j),
                             label=label if len(series) == 1 else f"{label}, {name}")
                 for xi, text in zip(x, rows["per_seed"], strict=True):
                     values = list(per_seed(text).values())
@@ -273,7 +284,16 @@ def demo_curve_figure(curve: pd.DataFrame) -> Figure:
         ax.minorticks_off()
         percent_axes(ax, "demos per real-world task", "success %",
                      f"five-scenario average\n{task}")
-    fig.axes[0].legend(fontsize=7, loc="upper left")
+    present = set(curve["model"])
+    handles = [Line2D([], [], color=f"C{i}", marker="o", lw=1.2, label=label)
+               for i, (arm, label) in enumerate(ARMS.items()) if arm in present]
+    ncol = len(handles)  # one row of arms; with several recipes, the arms' column first
+    if len(series) > 1:
+        handles += [Line2D([], [], color="0.35", lw=1.2, label=name, **_series_style(j))
+                    for j, name in enumerate(series)]
+        ncol = -(-len(handles) // ncol)
+    fig.legend(handles=handles, loc="outside lower center", fontsize=7, ncol=ncol,
+               frameon=False)
     return fig
 
 

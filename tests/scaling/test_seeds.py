@@ -170,8 +170,13 @@ def test_a_run_with_another_stage1_recipe_is_its_own_series_on_the_curve(tmp_pat
     lines = sd.describe_curve(curve)
     assert len(lines) == 6  # two tasks x three (demos, Stage 1) points
     assert any(line.startswith("push_pumpkin_left, 25 demos, Stage 1 to R² 0.8") for line in lines)
-    labels = sd.demo_curve_figure(curve).axes[0].get_legend_handles_labels()[1]
+    fig = sd.demo_curve_figure(curve)
+    labels = fig.axes[0].get_legend_handles_labels()[1]
     assert "TAP (Stage 2), Stage 1 to R² 0.8" in labels and len(labels) == 4
+    # one legend below the panels, arms then recipes, none over the data
+    assert all(ax.get_legend() is None for ax in fig.axes) and len(fig.legends) == 1
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == [
+        "TAP (Stage 2)", "Standard BC", "Stage 1 5,000 steps", "Stage 1 to R² 0.8"]
     with pytest.raises(AnalysisError, match="two seed runs at 25 demos with Stage 1 to R² 0.8"):
         sd.demo_curve(runs + [seed_run_folder(tmp_path, "r2_again", 25, until_r2=0.8)])
 
