@@ -845,7 +845,7 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
     policy_left = sum(left[seeded_name(run, t)] for t in seeds for run in exp.policies)
     unselected = {(t, run) for t in seeds for run in exp.policies
                   if not (Path(exp.trains(t)[run].out) / "selected.json").is_file()}
-    selected = [t for t in seeds if t not in {u for u, _ in unselected}]
+    selected = sorted(set(seeds) - {t for t, _ in unselected})
     entry = journal.get("test", {})
     tested = set(entry.get("train_seeds", []))
     # a journal from before "models": its seeds' base arms (an added arm is then priced)

@@ -4,6 +4,7 @@ fixtures/, and kept up to date with fixtures/ where the user has not changed a c
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import filecmp
 import json
@@ -57,23 +58,31 @@ def seed_workspace(root: Path) -> None:
         fcntl.flock(lock, fcntl.LOCK_EX)
         before = _read_manifest(root / MARKER)
         after = {}
-        for src in sorted(FIXTURES.rglob("*")) if FIXTURES.is_dir() else ():
-            if src.is_file() and not src.is_symlink():
-                rel = src.relative_to(FIXTURES).as_posix()
-                entry = _seed_file(src, root / rel, before.get(rel))
-                if entry is not None:
-                    after[rel] = entry
+        for rel, src in _fixture_files():
+            entry = _seed_file(src, root / rel, before.get(rel))
+            if entry is not None:
+                after[rel] = entry
         if after != before or not (root / MARKER).is_file():
-            _write_atomic(root / MARKER, json.dumps({"format": 2, "files": after}).encode())
+            _write_manifest(root, after)
 
 
 def mark_seeded(root: Path) -> None:
     """Record every fixture file as seeded and since deleted, so `seed_workspace` copies none
     of them into `root` (a workspace built by hand, as the tests build theirs)."""
     root.mkdir(parents=True, exist_ok=True)
-    files = {src.relative_to(FIXTURES).as_posix(): [*_stat(src), None, None]
-             for src in sorted(FIXTURES.rglob("*")) if src.is_file()}
-    _write_atomic(root / MARKER, json.dumps({"format": 2, "files": files}).encode())
+    _write_manifest(root, {rel: [*_stat(src), None, None] for rel, src in _fixture_files()})
+
+
+def _fixture_files() -> list[tuple[str, Path]]:
+    """Every file of fixtures/ (links left out) as (path relative to it, path)."""
+    files = sorted(FIXTURES.rglob("*")) if FIXTURES.is_dir() else []
+    return [(p.relative_to(FIXTURES).as_posix(), p) for p in files
+            if p.is_file() and not p.is_symlink()]
+
+
+def _write_manifest(root: Path, files: dict[str, list]) -> None:
+    data = json.dumps({"format": 2, "files": files})
+    _land(root / MARKER, lambda tmp: Path(tmp).write_text(data))
 
 
 def _seed_file(src: Path, dst: Path, entry: list | None) -> list | None:
@@ -82,14 +91,14 @@ def _seed_file(src: Path, dst: Path, entry: list | None) -> list | None:
     fixture = _stat(src)
     if entry is None:
         if not os.path.lexists(dst):
-            _copy_atomic(src, dst, replace=False)
+            _land(dst, lambda tmp: shutil.copy2(src, tmp), replace=False)
         elif not (dst.is_file() and filecmp.cmp(src, dst, shallow=False)):
             return None  # the user's own file under a fixture's name: never touched
         return [*fixture, *_stat(dst)]
     if not os.path.lexists(dst) or list(_stat(dst)) != entry[2:]:
         return entry  # deleted or changed by the user: left as it is
     if list(fixture) != entry[:2] and dst.suffix != ".db":
-        _copy_atomic(src, dst, replace=True)
+        _land(dst, lambda tmp: shutil.copy2(src, tmp))
         return [*fixture, *_stat(dst)]
     return entry
 
@@ -113,31 +122,22 @@ def _read_manifest(path: Path) -> dict[str, list]:
             and len(v) == 4 and all(x is None or type(x) is int for x in v)}
 
 
-def _copy_atomic(src: Path, dst: Path, *, replace: bool) -> None:
-    """Copy `src` to `dst` through a temporary file beside it, moved into place in one step
-    (replace=False refuses an existing `dst`)."""
+def _land(dst: Path, fill, *, replace: bool = True) -> None:
+    """Write `dst` through a temporary file beside it (`fill(tmp)` writes that), moved into
+    place in one step; replace=False keeps an existing `dst`."""
     dst.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".seeding-{dst.name}-", dir=dst.parent)
     os.close(fd)
     try:
-        shutil.copy2(src, tmp)
+        fill(tmp)
         if replace:
             os.replace(tmp, dst)
         else:
-            try:
+            with contextlib.suppress(FileExistsError):
                 os.link(tmp, dst)
-            except FileExistsError:
-                pass
     finally:
         if os.path.lexists(tmp):
             os.unlink(tmp)
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".seeding-{path.name}-", dir=path.parent)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
 
 
 def resolve_in_workspace(user_path: str | os.PathLike, root: Path | None = None) -> Path:
