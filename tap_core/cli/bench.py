@@ -30,6 +30,7 @@ BENCHES = [
     "tap_core.bench.adapters:bench",
     "tap_core.bench.replay:bench",
     "tap_core.bench.experiment:bench",
+    "tap_core.bench.workspace:bench",
 ]
 
 

@@ -484,6 +484,17 @@ def test_bench_lerobot_and_adapter_quick(capsys, tmp_path):
     assert "tap_core.bench.sim" not in text  # --only selected just the two
 
 
+def test_bench_workspace_times_seeding_beside_a_plain_copy(capsys, tmp_path):
+    out = tmp_path / "w.json"
+    code, _, err = call(["bench", "--only", "workspace", "--quick", "--json", str(out)], capsys)
+    assert code == 0, err
+    payload = json.loads(out.read_text())
+    assert payload["workspace.seed_s"] > 0 and payload["workspace.copytree_s"] > 0
+    assert payload["workspace.seed_ratio"] == pytest.approx(
+        payload["workspace.seed_s"] / payload["workspace.copytree_s"])
+    assert 0 < payload["workspace.resync_s"]
+
+
 def test_bench_functions_take_bench_options():
     from tap_core.bench import BenchOptions
     from tap_core.cli.bench import BENCHES, selected
