@@ -25,20 +25,16 @@ app: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
-# ruff, the layer contract (lint-imports: a new import cycle or upward import fails), then
-# pytest; -rs prints every skipped test with its reason. The real-browser test runs in a
-# pytest process of its own: it drives a Streamlit server and Chromium for about a minute, and
-# after the rest of the suite in one process it stalled here.
+# ruff, the layer contract (lint-imports: a new import cycle or upward import fails), the
+# suite, then the real-browser test in a pytest process of its own (it drives a Streamlit server
+# and Chromium for about a minute; after the rest of the suite in one process it stalled). Every
+# part runs even when one before it fails, and scripts/test_parts.sh prints one line per part.
 # BROWSER_ENV sets variables for the browser test alone (CI runs it as another machine would).
-# TEST_WORKERS pytest-xdist processes share the rest (whole files each: module fixtures once).
+# TEST_WORKERS pytest-xdist processes share the suite (whole files each: module fixtures once).
 BROWSER_ENV ?=
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(VENV)/bin/ruff check .
-	$(VENV)/bin/lint-imports
-	$(VENV)/bin/python -m pytest -q -rs --durations=10 -n $(TEST_WORKERS) --dist loadfile \
-		--ignore=tests/pages/test_browser.py
-	$(BROWSER_ENV) $(VENV)/bin/python -m pytest -q -rs --timeout=600 tests/pages/test_browser.py
+	bash scripts/test_parts.sh $(VENV) $(TEST_WORKERS) "$(BROWSER_ENV)"
 
 # A Python 3.12 venv with lerobot==0.6.1 outside the repository (LeRobot cannot share this
 # project's venv); with it, `make test` checks that LeRobot reads our exports and we read its.

@@ -29,6 +29,7 @@ from tap_core.sim.controller import (
     DeltaEEController,
     mat_to_rotvec,
 )
+from tap_core.sim.jitter import PhysicsStepper, jitter_scale
 from tap_core.sim.perturb import Perturbation, Scenario, resolve_perturbation
 from tap_core.sim.render import FrameRenderer
 from tap_core.sim.robot import HOME_EE_POS, MENAGERIE_HOME, STATE_DIM, TOP_DOWN
@@ -111,6 +112,7 @@ class Env:
         perturbation.edit_spec(spec)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
+        self.physics = PhysicsStepper(self.model, jitter_scale(), seed)
         self.n_substeps = max(1, round(1.0 / (cfg.control_hz * self.model.opt.timestep)))
         n_chunks = min(CHUNKS, self.n_substeps)
         self._chunks = [len(c) for c in np.array_split(np.arange(self.n_substeps), n_chunks)]
@@ -324,6 +326,7 @@ class Env:
             self.seed = int(seed)
             self.task.rng = np.random.default_rng([self.seed, 0])
             self.rng = np.random.default_rng([self.seed, 1])
+            self.physics.reseed(self.seed)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         q = self.home_q + self.perturbation.home_offset_sample(self.rng)
@@ -337,7 +340,7 @@ class Env:
         mujoco.mj_kinematics(m, d)  # distractor placement reads the new object poses
         self.perturbation.place_distractors(self, self.rng)
         mujoco.mj_forward(m, d)
-        mujoco.mj_step(m, d, nstep=SETTLE_STEPS)
+        self.physics.step(d, SETTLE_STEPS)
         self.controller.reset(self.joints())
         self.t = 0
         self._update_contacts()
@@ -361,7 +364,7 @@ class Env:
         self.robot_touches = set()
         for k, n in enumerate(self._chunks, start=1):
             d.ctrl[:6] = q_prev + (q_arm - q_prev) * min(1.0, k / max(1, len(self._chunks) - 1))
-            mujoco.mj_step(self.model, d, nstep=n)
+            self.physics.step(d, n)
             if k < len(self._chunks):
                 self.robot_touches |= self._robot_touches()
         self.t += 1

@@ -133,28 +133,45 @@ def test_states_that_do_not_fit_the_scene_are_refused_by_name(ws) -> None:
 
 
 def test_a_trace_without_states_drives_its_actions_and_warns_in_millimetres(tmp_path) -> None:
+    """The margins come from this machine's own drift: driving the stored actions here lands
+    `drift` from the stored trace (a few mm on another CPU, or under TAP_PHYSICS_JITTER), and
+    the replay warns or refuses exactly as that drift says. Errors of known size are then added
+    to what this machine itself simulates: 4 mm warns at the step it starts, 5 cm refuses."""
     root, eps = make_workspace(tmp_path / "ws", ids=(FIRST,))
     path = root / eps[FIRST]["trace"]
     old = load_trace(path)
     edit_trace(path, states=None, scene=None)
-    rp._RECENT.clear()
-    replay = rp.replay_episode(eps[FIRST], [root], 128, segmentation=False)
-    assert replay.mode == "stored actions" and replay.agreement is None
-    np.testing.assert_array_equal(replay.actions, old.actions)
-    assert replay.max_deviation < rp.REFUSE_M
-    shifted = old.ee_pos.copy()
+    driven, drift, _, _ = rp.with_states(rp.replay_source(eps[FIRST], [root]))
+
+    def replay():
+        rp._RECENT.clear()
+        return rp.replay_episode(eps[FIRST], [root], 128, segmentation=False)
+
+    if drift >= rp.REFUSE_M:
+        with pytest.raises(rp.ReplayMismatch, match=r"refused from 10 mm"):
+            replay()
+    else:
+        shown = replay()
+        assert shown.mode == "stored actions" and shown.agreement is None
+        np.testing.assert_array_equal(shown.actions, old.actions)
+        assert shown.max_deviation == pytest.approx(drift, abs=1e-9)
+        assert bool(shown.warnings) == (drift >= rp.WARN_M), shown.warnings
+    # the trace as this machine simulates it: no drift, then errors of known size
+    edit_trace(path, states=None, scene=None, ee_pos=driven.ee_pos,
+               object_pos=driven.object_pos)
+    shown = replay()
+    assert shown.max_deviation < 1e-9 and shown.warnings == []
+    shifted = driven.ee_pos.copy()
     shifted[20:] += 0.004  # 4 mm: shown, with a warning that says how far and where
     edit_trace(path, states=None, scene=None, ee_pos=shifted)
-    rp._RECENT.clear()
-    replay = rp.replay_episode(eps[FIRST], [root], 128, segmentation=False)
-    assert any(re.search(r"drifts .* is \d(\.\d)? mm off at step \d+", w)
-               for w in replay.warnings), replay.warnings
-    shifted[20:] += 0.05  # 5 cm: refused, in millimetres, at the step it happens
+    assert replay().warnings == ["this replay simulates the stored actions again and drifts "
+                                 "from the recorded episode: the end effector is 4 mm off at "
+                                 "step 20"]
+    shifted[20:] += 0.05  # 5 cm more: refused, in millimetres, at the step it happens
     edit_trace(path, states=None, scene=None, ee_pos=shifted)
-    rp._RECENT.clear()
-    with pytest.raises(rp.ReplayMismatch, match=r"at step 20 the end effector is \d+ mm from "
+    with pytest.raises(rp.ReplayMismatch, match=r"at step 20 the end effector is 54 mm from "
                                                 r"the stored trace \(refused from 10 mm\)"):
-        rp.replay_episode(eps[FIRST], [root], 128, segmentation=False)
+        replay()
 
 
 def test_older_traces_get_states_by_driving_their_actions_again(ws) -> None:

@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# `make test`: ruff, the layer contract, the suite and the browser test each run, even when one
+# before it fails; one line per part at the end, and the exit status fails if any part did.
+# Usage: scripts/test_parts.sh VENV WORKERS "BROWSER_ENV"
+set -uo pipefail
+venv=${1:-.venv} workers=${2:-2} browser_env=${3:-}
+logs=$(mktemp -d)
+names=() codes=()
+
+part() {  # part NAME COMMAND...: run it, keep its output's last summary line and status
+    local name=$1; shift
+    echo "[test] $name: $*"
+    "$@" 2>&1 | tee "$logs/$name.log"
+    codes+=("${PIPESTATUS[0]}"); names+=("$name")
+}
+
+part ruff "$venv/bin/ruff" check .
+part imports "$venv/bin/lint-imports"
+# -rs prints every skipped test with its reason; whole files per worker (module fixtures once)
+part suite "$venv/bin/python" -m pytest -q -rs --durations=10 -n "$workers" --dist loadfile \
+    --ignore=tests/pages/test_browser.py
+# the real-browser test in a process of its own (after the suite in one process it stalled)
+# shellcheck disable=SC2086
+part browser env $browser_env "$venv/bin/python" -m pytest -q -rs --timeout=600 \
+    tests/pages/test_browser.py
+
+summary() {  # the part's own count line: pytest's totals, ruff's and lint-imports' verdicts
+    grep -E "(passed|failed|error|skipped|no tests ran)( |,|$).* in [0-9.]+s|All checks passed|Found [0-9]+ error|Contracts: " \
+        "$logs/$1.log" | tail -n 1 | sed -E 's/=+//g; s/^ +| +$//g'
+}
+echo
+echo "[test] summary"
+status=0
+for i in "${!names[@]}"; do
+    verdict=passed
+    [ "${codes[$i]}" = 0 ] || { verdict="FAILED (exit ${codes[$i]})"; status=1; }
+    printf '[test] %-8s %-18s %s\n' "${names[$i]}" "$verdict" "$(summary "${names[$i]}")"
+done
+rm -rf "$logs"
+exit "$status"
