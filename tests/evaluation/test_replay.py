@@ -9,7 +9,6 @@ one, and the agreement is compared only with another measured on the same machin
 from __future__ import annotations
 
 import dataclasses
-import re
 import shutil
 import warnings
 from pathlib import Path
