@@ -86,9 +86,10 @@ def drift(jitter: float, every: int) -> None:
         errors = [o for o in out if isinstance(o, str)]
         end, worst = (1e3 * np.array([o[i] for o in out if not isinstance(o, str)])
                       for i in (0, 1))
-        print(f"jitter {scale:g}: at the last step median {np.median(end):.2f} mm, max "
-              f"{end.max():.1f} mm; worst step median {np.median(worst):.2f} mm, max "
-              f"{worst.max():.1f} mm; over 10 mm (refused) {int((worst >= 10).sum())} of "
+        print(f"jitter {scale:g}: at the last step median {np.median(end):.2f} mm, 90th "
+              f"percentile {np.percentile(end, 90):.1f} mm, max {end.max():.0f} mm; worst step "
+              f"median {np.median(worst):.2f} mm, max {worst.max():.0f} mm; over 1 mm (warned) "
+              f"{int((worst >= 1).sum())}, over 10 mm (refused) {int((worst >= 10).sum())} of "
               f"{len(worst)}; errors {len(errors)}")
         for line in errors:
             print(f"  {line}")

@@ -25,7 +25,7 @@ part browser env $browser_env "$venv/bin/python" -m pytest -q -rs --timeout=600 
     tests/pages/test_browser.py
 
 summary() {  # the part's own count line: pytest's totals, ruff's and lint-imports' verdicts
-    grep -E "(passed|failed|error|skipped|no tests ran)( |,|$).* in [0-9.]+s|All checks passed|Found [0-9]+ error|Contracts: " \
+    grep -E "(passed|failed|errors?|skipped|no tests ran)\b.* in [0-9.]+s|All checks passed|Found [0-9]+ error|Contracts: " \
         "$logs/$1.log" | tail -n 1 | sed -E 's/=+//g; s/^ +| +$//g'
 }
 echo

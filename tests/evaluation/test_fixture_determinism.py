@@ -1,7 +1,9 @@
 """The bundled fixtures still hold the episodes they store, on any machine: restoring a stored
 trial's physics states gives its stored end-effector and object positions, and driving its
-stored actions open loop through today's physics stays within the replay's millimetre
-tolerance and ends with the stored outcome.
+stored actions open loop through today's physics ends with the stored outcome, within the
+centimetre that contact grows another CPU's rounding into (TAP_PHYSICS_JITTER shows it here:
+over 20 jitter sizes these five episodes drifted up to 11 mm and always kept their outcome,
+docs/development.md), and within a tenth of a millimetre over the free motion before contact.
 
 Closed-loop reproduction is not asserted: the policy sees rendered frames, and another CPU's
 software rasteriser renders them differently by a few 1e-4 of action, which contact turns into
@@ -22,6 +24,8 @@ from tap_core.workspace import FIXTURES
 # A trace's positions are read after mj_step, which leaves them at the last substep's start;
 # a restored state's are its own: one substep of motion apart while the arm moves.
 LAG_M = rp.WARN_M
+CHAOS_M = 0.03  # open loop: what another CPU's rounding grows into, with room (see above)
+FREE_STEPS = 5  # steps of free motion before the first contact in every case below
 CASES = [  # (model, task, scenario): one stored trial each, short tasks and perturbed ones
     ("tap_stage2", "push_pumpkin_left", "standard"),
     ("standard_bc", "push_pumpkin_left", "distractors"),
@@ -70,7 +74,9 @@ def test_restored_states_give_the_stored_positions(stored, case):
 @pytest.mark.parametrize("case", CASES)
 def test_stored_actions_driven_open_loop_stay_on_the_trace(stored, case):
     src = rp.replay_source(stored[case], [FIXTURES])
-    _, deviation, success, partial = rp.with_states(src)
-    assert deviation < rp.REFUSE_M, f"{1e3 * deviation:.3g} mm"
+    driven, deviation, success, partial = rp.with_states(src)
+    assert deviation < CHAOS_M, f"{1e3 * deviation:.3g} mm"
+    free = slice(0, FREE_STEPS + 1)
+    np.testing.assert_allclose(driven.ee_pos[free], src.trace.ee_pos[free], atol=1e-4)
     assert (success, partial) == (bool(stored[case]["success"]), bool(stored[case]["partial"]))
     assert src.trace.num_steps == stored[case]["steps"]
