@@ -23,6 +23,18 @@ def test_config_toml_keeps_the_app_local_and_quiet():
     assert cfg["server"]["address"] == "localhost"
     assert cfg["browser"]["gatherUsageStats"] is False
     assert cfg["client"]["toolbarMode"] == "minimal"
+    assert cfg["client"]["showErrorDetails"] == "none"
+
+
+def test_an_uncaught_error_shows_no_traceback_or_path_in_the_browser(monkeypatch):
+    """With the repository's config (AppTest reads it from the working directory), a page's
+    uncaught error reaches the browser redacted: no traceback, no path."""
+    from streamlit.testing.v1 import AppTest
+
+    monkeypatch.chdir(REPO)
+    at = AppTest.from_string('raise ValueError("/srv/secret/path")').run()
+    (shown,) = at.exception
+    assert shown.stack_trace == [] and "/srv/secret" not in shown.message
 
 
 def _free_port() -> int:

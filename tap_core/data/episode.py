@@ -327,6 +327,7 @@ def list_episodes(root: str | os.PathLike) -> list[Path]:
         raise DataError(f"dataset folder {root} does not exist")
     bases = [root / EPISODES_DIR] if (root / EPISODES_DIR).is_dir() else sorted(
         p for p in root.rglob(EPISODES_DIR) if p.is_dir()
+        and not any(part.startswith(".") for part in p.relative_to(root).parts)
     )
     found = [
         ep for base in bases for ep in sorted(base.iterdir())

@@ -129,11 +129,16 @@ def save_trace(trace: Trace, path: str | os.PathLike) -> Path:
 
 
 def load_trace(path: str | os.PathLike) -> Trace:
-    """Read a trace written by `save_trace` (never unpickles)."""
+    """Read a trace written by `save_trace` (never unpickles). Its .npz and .json lie in the
+    folder of the path named: a neighbour that is a link elsewhere is refused, so a path that
+    was confined to a workspace reads only from it."""
+    folder = Path(path).resolve().parent
     path = Path(path).with_suffix(".npz")
     side_path = path.with_suffix(".json")
     if not path.is_file() or not side_path.is_file():
         raise DataError(f"trace {path} or its sidecar {side_path.name} is missing")
+    if any(p.resolve().parent != folder for p in (path, side_path)):
+        raise DataError(f"trace {path.name}: its .npz or .json links outside its folder")
     try:
         side = json.loads(side_path.read_text())
         with np.load(path, allow_pickle=False) as data:

@@ -22,7 +22,7 @@ from tap_core.store import LabelStore
 def _label_columns(store: LabelStore, ep: dict[str, Any]) -> dict[str, Any]:
     """The episode's current label (adjudicated first, else the latest) and suggestion."""
     labels = sorted(store.labels(ep["id"]), key=lambda lab: (lab.role == "adjudicator",
-                                                             lab.created_at))
+                                                             lab.id))
     last = labels[-1] if labels else None
     return {
         "tap.model": str(ep.get("model") or ""),

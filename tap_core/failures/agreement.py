@@ -48,7 +48,7 @@ def reference_labels(table: pd.DataFrame) -> pd.DataFrame:
         adj = group[group.role == "adjudicator"]
         first = group.iloc[0]
         if len(adj):
-            row = adj.sort_values("created_at").iloc[-1]
+            row = adj.iloc[-1]  # rows come in the store's order: the last is current
             cat, sub, how = row.category, row.subtype, "adjudicated"
         else:
             ann = group[group.role == "annotator"]
@@ -213,15 +213,20 @@ def shares(reference: pd.DataFrame, by: tuple[str, ...] = ("model", "scenario"))
 
 def shares_figure(share_table: pd.DataFrame, by: tuple[str, ...] = ("model", "scenario")) -> Figure:
     """Seaborn bar chart of execution vs semantic shares per group, the paper's 25/75 first;
-    each bar is annotated with its count."""
+    each bar is annotated with its count. A group labelled only "unclear" has no share: it is
+    named below the axis instead of drawn."""
     import seaborn as sns
 
     rows = [
         {"group": "paper (TAP)", "category": c, "share": s, "n": None}
         for c, s in PAPER_SHARES.items()
     ]
+    undecided = []
     for _, r in share_table.iterrows():
         group = " / ".join(str(r[k]) or "-" for k in by)
+        if pd.isna(r["execution_share"]):
+            undecided.append(group)
+            continue
         for c in ("execution", "semantic"):
             rows.append({"group": group, "category": c, "share": r[f"{c}_share"], "n": r[c]})
     df = pd.DataFrame(rows)
@@ -243,6 +248,7 @@ def shares_figure(share_table: pd.DataFrame, by: tuple[str, ...] = ("model", "sc
     sns.move_legend(ax, "upper left", bbox_to_anchor=(1.0, 1.0), title=None, frameon=False)
     ax.set_ylim(0, 1.1)
     ax.set_ylabel("share of failures")
-    ax.set_xlabel("")
+    ax.set_xlabel(f"not shown, only unclear labels: {', '.join(undecided)}" if undecided else "",
+                  fontsize=7)
     ax.tick_params(axis="x", labelrotation=20, labelsize=8)
     return fig

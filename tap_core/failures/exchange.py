@@ -26,11 +26,15 @@ from tap_core.jsontypes import is_int
 from tap_core.store import (
     EPISODE_FIELDS,
     LABEL_FIELDS,
+    NOTE_MAX,
     ROLES,
     SCHEMA_VERSION,
     SOURCES,
+    TEXT_MAX,
     LabelStore,
     check_annotator,
+    check_note,
+    check_time,
     now_iso,
 )
 from tap_core.taxonomy import validate
@@ -65,8 +69,7 @@ def _latest(labels: list[dict[str, Any]]) -> dict[str, Any]:
     adjudicated = None
     for lab in labels:
         if lab["role"] == "adjudicator":
-            if adjudicated is None or lab["created_at"] >= adjudicated["created_at"]:
-                adjudicated = lab
+            adjudicated = lab  # the store's order: the last is current
         else:
             by_annotator[lab["annotator"]] = lab
     return {"labels": by_annotator, "adjudicated": adjudicated}
@@ -235,7 +238,7 @@ def _records_from_json(text: str, name: str) -> list[Any]:
 
 def _records_from_csv(text: str, name: str) -> list[dict[str, Any]]:
     """The rows of an exported CSV; rows are numbered as a spreadsheet shows them (header 1)."""
-    reader = csv.DictReader(io.StringIO(text, newline=""))
+    reader = csv.DictReader(io.StringIO(text, newline=""), strict=True)  # an unclosed quote too
     try:
         if not reader.fieldnames or "uid" not in reader.fieldnames:
             raise LabelStoreError(f"{name}: CSV has no 'uid' column; is it a `tap labels export` "
@@ -299,14 +302,14 @@ def _checked_record(rec: Any, where: str) -> dict[str, Any]:
                               f"{', '.join(SOURCES)}")
     out["source"] = source
     for key in _TEXT_FIELDS:
-        out[key] = _text(rec.get(key), where, key) or ""
+        out[key] = _text(rec.get(key), where, key, max_len=TEXT_MAX) or ""
     for key in ("seed", "trial", "steps"):
         out[key] = _whole(rec.get(key), where, key)
     for key in ("success", "partial"):
         out[key] = _flag(rec.get(key), where, key)
     for key in ("video", "trace"):
         out[key] = check_media_path(_text(rec.get(key), where, key), f"{where}, field {key!r}")
-    out["created_at"] = _text(rec.get("created_at"), where, "created_at", max_len=32)
+    out["created_at"] = _time(rec.get("created_at"), where, "created_at")
     for key in ("suggestion", "extras"):
         value = rec.get(key)
         if value is not None and not isinstance(value, dict):
@@ -365,12 +368,13 @@ def _checked_label(lab: Any, where: str, field_name: str, i: int) -> dict[str, A
            "subtype": _text(lab.get("subtype"), where, at("subtype")),
            "onset_frame": _whole(lab.get("onset_frame"), where, at("onset_frame")),
            "confidence": _number(lab.get("confidence"), where, at("confidence")),
-           "note": _text(lab.get("note"), where, at("note")) or "",
-           "created_at": _text(lab.get("created_at"), where, at("created_at"), max_len=32),
+           "note": _text(lab.get("note"), where, at("note"), max_len=NOTE_MAX) or "",
+           "created_at": _time(lab.get("created_at"), where, at("created_at")),
            "suggestion_shown": _flag(lab.get("suggestion_shown"), where,
                                      at("suggestion_shown"))}
     try:
-        check_annotator(out["annotator"] or "")
+        out["annotator"] = check_annotator(out["annotator"] or "")
+        check_note(out["note"])
         if out["role"] not in ROLES:
             raise LabelStoreError(f"role {out['role']!r} is not one of {', '.join(ROLES)}")
         if out["kind"] not in ("label", "undo"):
@@ -400,6 +404,16 @@ def _text(value: Any, where: str, key: str, max_len: int | None = None) -> str |
     if max_len is not None and len(value) > max_len:
         raise LabelStoreError(f"{where}, field {key!r}: longer than {max_len} characters")
     return value
+
+
+def _time(value: Any, where: str, key: str) -> str | None:
+    text = _text(value, where, key, max_len=64)
+    if text is None:
+        return None
+    try:
+        return check_time(text)
+    except LabelStoreError as err:
+        raise LabelStoreError(f"{where}, field {key!r}: {err}") from None
 
 
 def _whole(value: Any, where: str, key: str) -> int | None:
@@ -550,7 +564,7 @@ def _read_metadata(csv_path: Path | None) -> dict[str, dict[str, str]]:
     except UnicodeDecodeError as err:
         raise LabelStoreError(f"metadata CSV {csv_path} is not UTF-8 text (byte {err.start})"
                               ) from err
-    reader = csv.DictReader(io.StringIO(text, newline=""))
+    reader = csv.DictReader(io.StringIO(text, newline=""), strict=True)  # an unclosed quote too
     try:
         if not reader.fieldnames or "file" not in reader.fieldnames:
             raise LabelStoreError(f"metadata CSV {csv_path.name} needs a 'file' column")

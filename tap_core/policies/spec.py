@@ -35,6 +35,8 @@ CODE_KINDS = frozenset({"callable"})  # kinds whose PATH names a module to impor
 ALLOW_CODE_ENV = "TAP_ALLOW_CODE"
 SUFFIX = ".safetensors"
 MAX_LENGTH = 4096  # characters in a reference
+MAX_COMPONENT = 255  # characters in one component of a path (the file systems' limit)
+PATH_OPTIONS = frozenset({"fast"})  # options that name a file or folder: confined like the path
 MODEL_FILE_SUFFIXES = (".json", ".safetensors", ".jinja", ".txt", ".model")  # a model folder's
 _KIND = re.compile(r"^([A-Za-z_][\w-]+):")  # two or more characters: not a drive letter
 SPEC_HELP = ("a policy spec is KIND:PATH[?key=value&...], e.g. tap:runs/stage2/final.safetensors, "
@@ -67,7 +69,7 @@ class PolicyRef:
             return cls(EXPERT, "", {}, spec=False)
         match = _KIND.match(text)
         if match is None:
-            return cls(NATIVE, text, {}, spec=False)
+            return cls(NATIVE, _check_path_text(text, "path", text), {}, spec=False)
         rest = text[match.end():]
         path, _, query = rest.partition("?")
         path = path.strip()
@@ -78,6 +80,8 @@ class PolicyRef:
         except ValueError as err:
             raise ConfigError(f"bad options {query!r} in policy spec {text!r}: write "
                               f"?key=value&key=value; {SPEC_HELP}") from err
+        for key, value in [("path", path), *((k, options[k]) for k in PATH_OPTIONS & set(options))]:
+            _check_path_text(value, key, text)
         return cls(match.group(1), path, options, spec=True)
 
     @classmethod
@@ -135,7 +139,8 @@ class PolicyRef:
     def resolve(self, roots: Any) -> PolicyRef:
         """The reference with its path found inside the first of `roots` that holds it, as an
         absolute path; a path leaving its root (absolute elsewhere, `..`, a symlink out) is not
-        found there. Code and the expert have no path to resolve. ConfigError when missing."""
+        found there. Every option that names a file (PATH_OPTIONS) is found by the same rule in
+        that root. Code and the expert have no path to resolve. ConfigError when missing."""
         if self.is_expert or self.is_code:
             return self
         roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
@@ -143,13 +148,18 @@ class PolicyRef:
             if self.kind == NATIVE else [self.path]
         for root in roots:
             top = Path(root).resolve()
-            for rel in tries:
-                rel_path = Path(rel)
-                found = (rel_path if rel_path.is_absolute() else top / rel_path).resolve()
-                if not found.is_relative_to(top):
-                    continue
-                if found.is_file() or (self.kind != NATIVE and found.is_dir()):
-                    return replace(self, path=str(found))
+            found = next((p for p in (_inside(top, rel) for rel in tries) if p is not None
+                          and (p.is_file() or (self.kind != NATIVE and p.is_dir()))), None)
+            if found is None:
+                continue
+            options = dict(self.options)
+            for key in PATH_OPTIONS & set(options):
+                where = _inside(top, options[key])
+                if where is None or not where.exists():
+                    raise ConfigError(f"the policy {self}: its option {key}={options[key]} is "
+                                      f"missing from {top}, or lies outside it")
+                options[key] = str(where)
+            return replace(self, path=str(found), options=options)
         raise ConfigError(f"the policy {self} is missing from "
                           f"{', '.join(map(str, roots)) or '(no folder)'}, or lies outside it")
 
@@ -200,3 +210,20 @@ class PolicyRef:
         ref = self.resolve([root]) if root is not None else self
         # the registry and the loaders import torch: resolved at call time, not on import
         return importlib.import_module("tap_core.policies.base").load_ref(ref)
+
+
+def _inside(top: Path, rel: str) -> Path | None:
+    """`rel` (relative to `top`, or absolute) resolved, when it lies inside `top`."""
+    rel_path = Path(rel)
+    found = (rel_path if rel_path.is_absolute() else top / rel_path).resolve()
+    return found if found.is_relative_to(top) else None
+
+
+def _check_path_text(value: str, key: str, text: str) -> str:
+    """A path as typed: no NUL and no component longer than a file system allows."""
+    if "\x00" in value:
+        raise ConfigError(f"bad policy reference {text[:80]!r}: its {key} holds a NUL character")
+    if any(len(part) > MAX_COMPONENT for part in re.split(r"[\\/]", value)):
+        raise ConfigError(f"bad policy reference {text[:80]!r}: a folder or file name in its "
+                          f"{key} is longer than {MAX_COMPONENT} characters")
+    return value

@@ -20,7 +20,7 @@ from tap_core.store.engine import (
     make_read_only_engine,
 )
 from tap_core.store.label_store import LabelStore
-from tap_core.store.labels import Label, LabelLog, check_annotator
+from tap_core.store.labels import Label, LabelLog, check_annotator, check_note
 from tap_core.store.results import (
     JOB_FIELDS,
     ResultsStore,
@@ -37,6 +37,8 @@ from tap_core.store.schema import (
     SCHEMA_VERSION,
     SOURCES,
     SPLIT_NAMES,
+    TEXT_MAX,
+    check_time,
     episodes_table,
     labels_table,
     meta_table,
@@ -56,6 +58,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "SOURCES",
     "SPLIT_NAMES",
+    "TEXT_MAX",
     "Database",
     "Label",
     "LabelLog",
@@ -63,6 +66,8 @@ __all__ = [
     "ResultsStore",
     "StoreConfig",
     "check_annotator",
+    "check_note",
+    "check_time",
     "decode_episode",
     "episode_row",
     "episodes_table",

@@ -1,8 +1,12 @@
 """The failure labels, an append-only log: relabelling adds a row, undo adds an undo row,
-nothing is overwritten. The current label of an annotator is what replaying the log leaves."""
+nothing is overwritten. The current label of an annotator is what replaying the log leaves, in
+the store's own order (row ids): a label's `created_at` is shown, never used to order, so an
+imported time cannot make a label current for good."""
 
 from __future__ import annotations
 
+import re
+import unicodedata
 import uuid
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -13,14 +17,19 @@ from tap_core import taxonomy
 from tap_core.errors import LabelStoreError
 from tap_core.store.engine import Database
 from tap_core.store.schema import (
+    ANNOTATOR_MAX,
     LABEL_FIELDS,
     NOTE_MAX,
     RESERVED_NAMES,
     ROLES,
+    check_time,
     episodes_table,
     labels_table,
     now_iso,
 )
+
+UNDO_NOTE = "undo of label {uid}"  # an undo row names the label it reverts
+_UNDONE = re.compile(r"undo of label (\S+)$")
 
 
 @dataclass(frozen=True)
@@ -75,9 +84,7 @@ class LabelLog(Database):
             raise LabelStoreError(f"confidence {confidence} must lie in [0, 1]")
         if onset_frame is not None and int(onset_frame) < 0:
             raise LabelStoreError(f"onset_frame {onset_frame} must be >= 0")
-        if len(note or "") > NOTE_MAX:
-            raise LabelStoreError(f"the note has {len(note)} characters; a note holds at most "
-                                  f"{NOTE_MAX}")
+        note = check_note(note)
         row = dict(
             uid=uid or str(uuid.uuid4()),
             episode_id=int(episode_id),
@@ -89,7 +96,7 @@ class LabelLog(Database):
             onset_frame=None if onset_frame is None else int(onset_frame),
             confidence=None if confidence is None else float(confidence),
             note=note or "",
-            created_at=created_at or now_iso(),
+            created_at=check_time(created_at) if created_at else now_iso(),
             suggestion_shown=None if suggestion_shown is None else bool(suggestion_shown),
         )
         with self._write() as conn:
@@ -115,7 +122,7 @@ class LabelLog(Database):
                     annotator=annotator,
                     role=role,
                     kind="undo",
-                    note=f"undo of label {stack[-1].uid}",
+                    note=UNDO_NOTE.format(uid=stack[-1].uid),
                     created_at=now_iso(),
                 )
             )
@@ -130,8 +137,7 @@ class LabelLog(Database):
         """Every label and undo row in the store, oldest first."""
         with self._read() as conn:
             rows = conn.execute(
-                sa.select(*self._label_cols)
-                .order_by(labels_table.c.created_at, labels_table.c.id)
+                sa.select(*self._label_cols).order_by(labels_table.c.id)
             )
             return [Label(**r._asdict()) for r in rows]
 
@@ -139,12 +145,8 @@ class LabelLog(Database):
         """Current labels: for each episode, annotator and role, the latest label not undone."""
         rows = self.history(episode_id) if episode_id is not None else self.all_history()
         stacks: dict[tuple[int, str, str], list[Label]] = {}
-        for r in rows:  # replay: a label pushes, an undo pops
-            stack = stacks.setdefault((r.episode_id, r.annotator, r.role), [])
-            if r.kind == "label":
-                stack.append(r)
-            elif stack:
-                stack.pop()
+        for r in rows:
+            _replay(stacks.setdefault((r.episode_id, r.annotator, r.role), []), r)
         return sorted((s[-1] for s in stacks.values() if s), key=lambda lab: lab.id)
 
     def label_uids(self) -> set[str]:
@@ -162,6 +164,10 @@ class LabelLog(Database):
         row["role"] = row["role"] or "annotator"
         row["kind"] = row["kind"] or "label"
         row["annotator"] = check_annotator(row["annotator"])
+        row["note"] = check_note(row["note"])
+        row["created_at"] = check_time(row["created_at"]) if row["created_at"] else now_iso()
+        if row["kind"] not in ("label", "undo"):
+            raise LabelStoreError(f"kind {row['kind']!r} is not label or undo")
         with self._write() as conn:
             exists = conn.execute(
                 sa.select(labels_table.c.id).where(labels_table.c.uid == row["uid"])
@@ -176,7 +182,7 @@ class LabelLog(Database):
         rows = conn.execute(
             sa.select(*self._label_cols)
             .where(labels_table.c.episode_id == int(episode_id))
-            .order_by(labels_table.c.created_at, labels_table.c.id)
+            .order_by(labels_table.c.id)
         )
         return [Label(**r._asdict()) for r in rows]
 
@@ -188,24 +194,72 @@ class LabelLog(Database):
             raise LabelStoreError(f"no episode with id {episode_id} in {self._safe_url()}")
 
 
+def _replay(stack: list[Label], row: Label) -> None:
+    """One row of an annotator's history: a label pushes; an undo removes the label it names
+    (a row the store wrote names the top), or pops when it names none."""
+    if row.kind == "label":
+        stack.append(row)
+        return
+    named = _UNDONE.match(row.note or "")
+    if named is None:
+        if stack:
+            stack.pop()
+        return
+    for i in range(len(stack) - 1, -1, -1):
+        if stack[i].uid == named.group(1):
+            del stack[i]
+            return
+
+
 def _current_stack(rows: list[Label], annotator: str, role: str) -> list[Label]:
-    """Replay one annotator's history: a label pushes, an undo pops."""
+    """Replay one annotator's history (see _replay)."""
     stack: list[Label] = []
     for r in rows:
-        if r.annotator != annotator or r.role != role:
-            continue
-        if r.kind == "label":
-            stack.append(r)
-        elif stack:
-            stack.pop()
+        if r.annotator == annotator and r.role == role:
+            _replay(stack, r)
     return stack
 
 
 def check_annotator(name: str) -> str:
-    """The trimmed annotator name; LabelStoreError when empty, too long or reserved."""
-    name = (name or "").strip()
-    if not name or len(name) > 64:
-        raise LabelStoreError(f"annotator name {name!r} must be 1 to 64 characters")
+    """The annotator name as stored: NFKC-normalized and trimmed. LabelStoreError when it is
+    empty, too long or reserved, holds a control, format or bidi character, or mixes scripts
+    (a Cyrillic а in a Latin name), so that one name cannot pass for another."""
+    if not isinstance(name, str):
+        raise LabelStoreError(f"annotator name {name!r} is not text")
+    name = unicodedata.normalize("NFKC", name).strip()
+    if not name or len(name) > ANNOTATOR_MAX:
+        raise LabelStoreError(f"annotator name {name!r} must be 1 to {ANNOTATOR_MAX} characters")
+    odd = [c for c in name if unicodedata.category(c)[0] in "CZ" and c != " "]
+    if odd:
+        raise LabelStoreError(f"annotator name {name!r} holds a control, format or bidi "
+                              f"character (U+{ord(odd[0]):04X}); use letters, digits and "
+                              "punctuation")
+    scripts = sorted({_script(c) for c in name if c.isalpha()})
+    if len(scripts) > 1:
+        raise LabelStoreError(f"annotator name {name!r} mixes scripts ({', '.join(scripts)}); "
+                              "a name is written in one script")
     if name in RESERVED_NAMES:  # would collide with the CSV export's column groups
         raise LabelStoreError(f"annotator name {name!r} is reserved; pick another name")
     return name
+
+
+def _script(letter: str) -> str:
+    """The script of a letter, from its Unicode name (LATIN, CYRILLIC, GREEK, CJK, ...)."""
+    script = unicodedata.name(letter, "UNKNOWN").split(" ")[0]
+    return "CJK" if script in ("HIRAGANA", "KATAKANA") else script  # Japanese mixes these
+
+
+def check_note(note: str | None) -> str:
+    """A label's note: at most NOTE_MAX characters, no NUL or other control character but
+    newlines and tabs."""
+    note = note or ""
+    if not isinstance(note, str):
+        raise LabelStoreError(f"the note {note!r} is not text")
+    if len(note) > NOTE_MAX:
+        raise LabelStoreError(f"the note has {len(note)} characters; a note holds at most "
+                              f"{NOTE_MAX}")
+    bad = next((c for c in note if unicodedata.category(c) == "Cc" and c not in "\n\t\r"),
+               None)
+    if bad is not None:
+        raise LabelStoreError(f"the note holds the control character U+{ord(bad):04X}")
+    return note

@@ -7,12 +7,17 @@ from datetime import datetime, timezone
 
 import sqlalchemy as sa
 
+from tap_core.errors import LabelStoreError
+
 # what each version added (migrate() brings an older store up to it):
 # 2: episodes.split (the evaluation's seed split; NULL = unsplit)
 # 3: labels.suggestion_shown (whether the annotator saw the automatic suggestion; NULL = unknown)
 SCHEMA_VERSION = 3
 SPLIT_NAMES = ("val", "test")  # tap_core.evaluation.protocol.SPLITS holds their seed ranges
 SOURCES = ("sim", "import")
+ANNOTATOR_MAX = 64  # characters in an annotator's name
+TEXT_MAX = 1_000  # characters in an episode's model, checkpoint, task, scenario or instruction
+FUTURE_SKEW_S = 300  # a stored time may lie this far ahead of the clock (another host's skew)
 NOTE_MAX = 10_000  # characters in a label's note (the CSV reader's limit covers it)
 ROLES = ("annotator", "adjudicator")
 RESERVED_NAMES = ("adjudicated", "suggestion")
@@ -93,6 +98,21 @@ EPISODE_FIELDS = (
 def now_iso() -> str:
     """UTC timestamp with microseconds, sortable as text."""
     return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def check_time(text: str) -> str:
+    """An imported time as the store writes it (UTC, microseconds, Z). LabelStoreError when
+    it is not an ISO 8601 time or lies in the future: it is shown, never used for order."""
+    try:
+        when = datetime.fromisoformat(str(text).strip().replace("Z", "+00:00"))
+    except ValueError:
+        raise LabelStoreError(f"{text!r} is not an ISO 8601 time such as "
+                              f"{now_iso()!r}") from None
+    when = when if when.tzinfo else when.replace(tzinfo=timezone.utc)
+    when = when.astimezone(timezone.utc)
+    if (when - datetime.now(timezone.utc)).total_seconds() > FUTURE_SKEW_S:
+        raise LabelStoreError(f"the time {text!r} lies in the future")
+    return when.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 def migrate(conn: sa.Connection, version: int) -> int:

@@ -19,6 +19,7 @@ import torch
 
 from tap_core import checkpoint, workspace
 from tap_core.data.trace import load_trace, save_trace
+from tap_core.errors import DataError
 from tap_core.evaluation import replay as rp
 from tap_core.sim.overlays import Overlays
 from tap_core.store import LabelStore, read_results
@@ -223,6 +224,25 @@ def test_a_stored_path_outside_the_roots_is_not_followed(ws, tmp_path) -> None:
                  "../" * 12 + str(outside / Path(eps[FIRST]["checkpoint"]).name)):
         with pytest.raises(rp.NotReplayable, match="missing"):
             rp.resolve_policy(ckpt, [root], "e")
+
+
+def test_a_trace_whose_neighbours_link_out_is_not_read(tmp_path) -> None:
+    """`videos/ep.mp4` lies in the workspace, but its .npz and .json are links elsewhere: the
+    trace is refused, not plotted from outside."""
+    root, eps = make_workspace(tmp_path / "ws", ids=(FIRST,))
+    stored = root / eps[FIRST]["trace"]
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (root / "videos").mkdir(exist_ok=True)
+    (root / "videos" / "ep.mp4").write_bytes(b"not a video")
+    for suffix in (".npz", ".json"):
+        shutil.move(stored.with_suffix(suffix), outside / f"ep{suffix}")
+        (root / "videos" / f"ep{suffix}").symlink_to(outside / f"ep{suffix}")
+    with pytest.raises(rp.NotReplayable, match="links outside its folder"):
+        rp.replay_source({**eps[FIRST], "trace": "videos/ep.mp4"}, [root])
+    with pytest.raises(DataError, match="links outside its folder"):
+        load_trace(root / "videos" / "ep.mp4")
+    assert load_trace(outside / "ep.npz").num_steps == eps[FIRST]["steps"]  # the file is fine
 
 
 def test_overlays_switch_on_and_off(replays) -> None:

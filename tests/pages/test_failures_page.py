@@ -125,6 +125,17 @@ def test_summary_with_two_annotators(workspace):
     assert len(at.get("download_button")) == 2
 
 
+def test_a_group_labelled_only_unclear_draws_the_page_and_its_tabs(workspace):
+    """One "unclear" label (one click by any annotator) used to break the page for everyone:
+    its group has no execution / semantic share. The figure names it instead of drawing it."""
+    store = build_store(workspace)
+    store.add_label(1, "ann", "unclear")
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    assert not at.exception and not at.error
+    assert len(at.get("download_button")) == 2  # the Import/export tab is drawn
+    assert len(at.file_uploader) >= 1
+
+
 def test_empty_store_imports_a_video_folder(workspace):
     from tests.failure_fixtures import write_video
 

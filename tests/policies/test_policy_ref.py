@@ -74,6 +74,28 @@ def test_paths_resolve_only_inside_their_roots(tmp_path):
             PolicyRef.parse(escape).resolve([root])
 
 
+def test_an_option_that_names_a_file_is_confined_like_the_path(tmp_path):
+    root, outside = tmp_path / "ws", tmp_path / "elsewhere"
+    (root / "models" / "vla").mkdir(parents=True)
+    (root / "models" / "fast").mkdir()
+    (outside / "fast").mkdir(parents=True)
+    (root / "models" / "out").symlink_to(outside / "fast")
+    ref = PolicyRef.parse("qwen_fast:models/vla?fast=models/fast&device=cpu").resolve([root])
+    assert ref.options == {"fast": str(root / "models" / "fast"), "device": "cpu"}
+    for escape in (str(outside / "fast"), "../elsewhere/fast", "../../..", "models/out",
+                   "models/none"):
+        with pytest.raises(ConfigError, match=r"option fast=.* missing from .* lies outside it"):
+            PolicyRef.untrusted(f"qwen_fast:models/vla?fast={escape}", [root])
+
+
+@pytest.mark.parametrize("bad", ["tap:a\x00b", "a/\x00", "qwen_fast:m?fast=f\x00",
+                                 "tap:" + "x" * 300, "x" * 300 + "/final",
+                                 "qwen_fast:m?fast=" + "y" * 300])
+def test_a_path_no_file_system_holds_is_a_named_error(bad, tmp_path):
+    with pytest.raises(ConfigError, match="NUL|longer than 255"):
+        PolicyRef.untrusted(bad, [tmp_path])
+
+
 def test_the_fingerprint_hashes_what_decides_the_outcome(tmp_path):
     weights = tmp_path / "a.safetensors"
     weights.write_bytes(b"weights")

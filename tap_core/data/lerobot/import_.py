@@ -40,6 +40,8 @@ from tap_core.errors import ConfigError, DataError, TapError
 if TYPE_CHECKING:
     from tap_core.data.lerobot.tables import DataFiles
 
+STAGING = ".import-"  # + pid-random: the staging folder of an import under way
+MAX_FRAME_SIDE = 4096  # pixels: a camera frame larger than this is refused before decoding
 # episode-index columns of the format itself; the others travel into meta["lerobot"]["columns"]
 STANDARD_EPISODE_COLUMNS = {
     "episode_index", "tasks", "length", "dataset_from_index", "dataset_to_index",
@@ -202,14 +204,18 @@ def _state_dim(root: Path, feats: dict[str, Any]) -> int | None:
 
 
 def _camera_hw(root: Path, camera_key: str, cam: dict[str, Any]) -> tuple[int, int]:
-    """(height, width) of a camera feature, in (H, W, C) or (C, H, W) layout."""
+    """(height, width) of a camera feature, in (H, W, C) or (C, H, W) layout, each side at
+    most MAX_FRAME_SIDE pixels (frames are checked against it before they are decoded)."""
     cam_shape = list(cam.get("shape") or [])
     if len(cam_shape) != 3:
         raise DataError(f"{root / INFO_PATH}: camera {camera_key!r} shape {cam_shape} is not 3-D")
     names = cam.get("names") or ["height", "width", "channels"]
-    if list(names)[:1] == ["channels"]:  # (C, H, W) layout
-        return int(cam_shape[1]), int(cam_shape[2])
-    return int(cam_shape[0]), int(cam_shape[1])
+    hw = (int(cam_shape[1]), int(cam_shape[2])) if list(names)[:1] == ["channels"] \
+        else (int(cam_shape[0]), int(cam_shape[1]))
+    if not all(0 < side <= MAX_FRAME_SIDE for side in hw):
+        raise DataError(f"{root / INFO_PATH}: camera {camera_key!r} is {hw[1]}x{hw[0]}; the "
+                        f"workbench reads frames of 1 to {MAX_FRAME_SIDE} pixels a side")
+    return hw
 
 
 def _selected_rows(root: Path, rows: list[dict[str, Any]],
@@ -245,7 +251,8 @@ def _write_all(plan: ImportPlan, rows: list[dict[str, Any]], names: list[str], o
                data_files: DataFiles) -> list[Path]:
     """Every episode converted into a staging folder (one in memory at a time), then renamed
     into place: a failed import leaves nothing behind."""
-    staging = out_root / f".import-{uuid.uuid4().hex[:8]}"
+    _remove_abandoned_staging(out_root)
+    staging = out_root / f"{STAGING}{os.getpid()}-{uuid.uuid4().hex[:8]}"
     reader = VideoReader(plan.size)
     try:
         for row, name in zip(rows, names, strict=True):
@@ -262,6 +269,25 @@ def _write_all(plan: ImportPlan, rows: list[dict[str, Any]], names: list[str], o
     finally:
         reader.close()
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def _remove_abandoned_staging(out_root: Path) -> None:
+    """Staging folders of imports whose process is gone (killed mid-import): never listed as
+    episodes (list_episodes skips hidden folders), and removed here."""
+    for old in out_root.glob(f"{STAGING}*") if out_root.is_dir() else []:
+        pid = old.name[len(STAGING):].partition("-")[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
 
 
 # ----- one episode -------------------------------------------------------------------------------
@@ -328,7 +354,8 @@ def _frames(plan: ImportPlan, row: dict[str, Any], sub, ts: np.ndarray, dpath: P
     else:
         if camera_key not in sub.column_names:
             raise DataError(f"{dpath} lacks the image column {camera_key!r}")
-        frames = _decode_images(sub.column(camera_key).to_pylist(), camera_key, dpath, plan.size)
+        frames = _decode_images(sub.column(camera_key).to_pylist(), camera_key, dpath, plan.size,
+                                plan.camera_hw)
     want_hw = plan.size or plan.camera_hw
     if frames.shape[1:3] != tuple(want_hw):
         cam_hw = plan.camera_hw
@@ -401,17 +428,29 @@ def _meta(plan: ImportPlan, row: dict[str, Any], success: bool | None) -> dict[s
 
 
 # ----- column decoding ---------------------------------------------------------------------------
-def _decode_images(values: list, key: str, path: Path, size) -> np.ndarray:
+def _decode_images(values: list, key: str, path: Path, size, camera_hw: tuple[int, int]
+                   ) -> np.ndarray:
+    """Embedded PNG / JPEG frames; each one's size (read from its header) must be info.json's
+    before its pixels are decoded."""
     import io
 
     from PIL import Image
 
     out = []
-    for v in values:
+    for i, v in enumerate(values):
         data = v.get("bytes") if isinstance(v, dict) else v
         if data is None:
             raise DataError(f"{path}: image feature {key!r} holds no embedded bytes")
-        img = Image.open(io.BytesIO(data)).convert("RGB")
+        try:
+            img = Image.open(io.BytesIO(data))
+            if img.size != (camera_hw[1], camera_hw[0]):
+                raise DataError(f"{path}: frame {i} of {key!r} is {img.size[0]}x{img.size[1]}, "
+                                f"info.json says {camera_hw[1]}x{camera_hw[0]}; nothing was "
+                                "decoded")
+            img = img.convert("RGB")
+        except (OSError, Image.DecompressionBombError, SyntaxError) as err:
+            raise DataError(f"{path}: frame {i} of {key!r} is not a readable image: "
+                            f"{type(err).__name__}: {str(err)[:120]}") from err
         if size is not None:
             img = img.resize((size[1], size[0]), Image.BILINEAR)
         out.append(np.asarray(img, dtype=np.uint8))
