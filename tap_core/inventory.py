@@ -229,11 +229,17 @@ def lerobot_datasets(root: Path) -> list[Path]:
     imported into `root/datasets/<name>`."""
     import json
 
+    from tap_core.data.lerobot.format import INFO_MAX_BYTES
+
     found = []
     for info in sorted(Path(root).rglob("meta/info.json")):
+        if any(p.startswith(".") for p in info.relative_to(root).parts):
+            continue  # a staging folder of an unpack or import under way
         try:
+            if info.stat().st_size > INFO_MAX_BYTES:
+                continue
             version = json.loads(info.read_text()).get("codebase_version")
-        except (OSError, ValueError, AttributeError):
+        except (OSError, ValueError, AttributeError, RecursionError):
             continue
         folder = info.parent.parent
         if version == "v3.0" and not (Path(root) / "datasets" / folder.name).exists():

@@ -313,3 +313,53 @@ def test_an_import_is_all_or_nothing_and_can_be_retried(exported, tmp_path):
     assert len(written) == len(pq.read_table(exported / "meta/episodes/chunk-000/file-000.parquet"))
     with pytest.raises(DataError, match="already exist .* nothing was imported"):
         import_lerobot(exported, out)
+
+
+def test_a_killed_imports_staging_is_never_listed_and_is_removed_next_time(exported, tmp_path):
+    """A SIGKILL mid-import leaves `.import-<pid>-*/episodes/...` behind: those episodes are not
+    real ones, and the next import clears the staging of a process that is gone."""
+    import subprocess
+
+    from tap_core.data.episode import list_episodes
+    from tap_core.data.lerobot import import_ as imp
+
+    out = tmp_path / "datasets" / "bot"
+    pid = subprocess.Popen(["true"])  # a process that has exited: its pid is gone
+    pid.wait()
+    staged = out / f"{imp.STAGING}{pid.pid}-deadbeef" / "episodes" / "lerobot-000000"
+    staged.mkdir(parents=True)
+    (staged / "meta.json").write_text("{}")
+    assert list_episodes(out) == [] and list_episodes(tmp_path / "datasets") == []
+    written = import_lerobot(exported, out)
+    assert list_episodes(out) == written
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG whose header declares width x height (its pixels are never there)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(
+            ">I", zlib.crc32(kind + body))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"")) \
+        + chunk(b"IEND", b"")
+
+
+@pytest.mark.parametrize("side", [12_000, 15_000])
+def test_a_frame_larger_than_info_json_says_is_refused_before_decoding(tmp_path, side):
+    """476 KB of such PNGs asked for 7 GB per episode; the header is read, the pixels never."""
+    from tap_core.data.lerobot import import_ as imp
+
+    with pytest.raises(DataError, match=rf"frame 0 of 'cam' (is {side}x{side}, info.json says "
+                                        r"128x128; nothing was decoded|is not a readable image: "
+                                        r"DecompressionBombError)"):
+        imp._decode_images([{"bytes": _png_header(side, side)}], "cam", tmp_path, None,
+                           (128, 128))
+    with pytest.raises(DataError, match=r"workbench reads frames of 1 to 4096 pixels a side"):
+        imp._camera_hw(tmp_path, "cam", {"shape": [side, side, 3]})
+    with pytest.raises(DataError, match="frame 0 of 'cam' is not a readable image"):
+        imp._decode_images([{"bytes": b"\x89PNG not really"}], "cam", tmp_path, None, (8, 8))

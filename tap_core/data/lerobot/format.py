@@ -88,6 +88,9 @@ def write_json(path: Path, obj: Any) -> None:
 
 
 # ----- reading an untrusted info.json ------------------------------------------------------------
+INFO_MAX_BYTES = 2**20  # a real info.json is a few kB
+
+
 def load_info(root: Path) -> dict[str, Any]:
     """meta/info.json of the dataset at `root`, checked field by field (DataError naming it)."""
     path = root / INFO_PATH
@@ -97,6 +100,9 @@ def load_info(root: Path) -> dict[str, Any]:
         raise DataError(f"LeRobot dataset folder {root} does not exist")
     if not path.is_file():
         raise DataError(f"{path} is missing: {root} is not a LeRobot dataset")
+    if path.stat().st_size > INFO_MAX_BYTES:
+        raise DataError(f"{path} is larger than {INFO_MAX_BYTES // 2**20} MiB: not a dataset's "
+                        "info.json")
     try:
         info = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as err:
