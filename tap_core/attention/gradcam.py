@@ -29,7 +29,7 @@ from torch import nn
 from tap_core.data.episode import Episode
 from tap_core.errors import AnalysisError
 from tap_core.model import Stage, TapConfig, TapPolicy, frames_to_tensor
-from tap_core.policies import NativePolicy, Policy, attribution
+from tap_core.policies import NativePolicy, Policy, attribution, exclusive
 from tap_core.policies.attribution import parse_target
 
 TARGETS = attribution.TARGETS  # plus "dim:k" / "-dim:k" (parse_target)
@@ -233,15 +233,17 @@ def gradcam(
     x = as_obs(obs, policy.cfg).to(policy.action_low.device)
     nxt, ids = _goal_inputs(policy, x, next_obs, instruction)
     model = ActionScalar(policy, cfg.target, cfg.action_space)
-    was_training = policy.training
-    policy.eval()
-    try:
-        chunks = []
-        for s in range(0, x.shape[0], cfg.batch_size):
-            sl = slice(s, s + cfg.batch_size)
-            chunks.append(_attribute(model, layer, x[sl], _cut(nxt, sl), _cut(ids, sl), cfg))
-    finally:
-        policy.train(was_training)
+    with exclusive(policy):  # captum hooks the shared layer and the mode is the model's
+        was_training = policy.training
+        policy.eval()
+        try:
+            chunks = []
+            for s in range(0, x.shape[0], cfg.batch_size):
+                sl = slice(s, s + cfg.batch_size)
+                chunks.append(_attribute(model, layer, x[sl], _cut(nxt, sl), _cut(ids, sl),
+                                         cfg))
+        finally:
+            policy.train(was_training)
     return np.concatenate(chunks).astype(np.float32)
 
 

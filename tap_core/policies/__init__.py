@@ -14,7 +14,7 @@ from typing import Any
 _WHERE = {
     **dict.fromkeys(("EITHER", "ENTRY_POINT_GROUP", "GOALS", "INSTRUCTION", "KINDS", "NEXT_OBS",
                      "AttributionSpec", "AttributionUnavailable", "Policy", "PolicyInputError",
-                     "discover", "kinds", "load_policy", "register_kind"),
+                     "discover", "exclusive", "kinds", "load_policy", "register_kind"),
                     "tap_core.policies.base"),
     "PolicyRef": "tap_core.policies.spec", "code_allowed": "tap_core.policies.spec",
     "NativePolicy": "tap_core.policies.native", "QwenFastPolicy": "tap_core.policies.qwen",

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 
 from tap_core.errors import AnalysisError
 from tap_core.model import ACTION_DIM
-from tap_core.policies.base import ACTION_SPACES, AttributionSpec, Policy
+from tap_core.policies.base import ACTION_SPACES, AttributionSpec, Policy, exclusive
 
 TARGETS = ("action_direction", "translation_norm", "gripper")  # plus "dim:k" / "-dim:k"
 _EPS = 1e-12
@@ -142,12 +142,13 @@ def gradcam(
     x, goal = spec.inputs(rgb, instruction=instruction, next_obs=next_obs)
     out_size = tuple(size) if size is not None else _frame_size(rgb)
     chunks = []
-    for s in range(0, x.shape[0], batch_size):
-        sl = slice(s, s + batch_size)
-        cam = gradcam_grid(spec, x[sl], _slice_goal(goal, sl, x.shape[0]), target=target,
-                           action_space=action_space)
-        cam = F.interpolate(cam, out_size, mode="bilinear")
-        chunks.append(cam[:, 0].clamp_min(0.0).detach().cpu().numpy())
+    with exclusive(policy):  # the layer's hook must see this thread's forwards only
+        for s in range(0, x.shape[0], batch_size):
+            sl = slice(s, s + batch_size)
+            cam = gradcam_grid(spec, x[sl], _slice_goal(goal, sl, x.shape[0]), target=target,
+                               action_space=action_space)
+            cam = F.interpolate(cam, out_size, mode="bilinear")
+            chunks.append(cam[:, 0].clamp_min(0.0).detach().cpu().numpy())
     return np.concatenate(chunks).astype(np.float32)
 
 

@@ -33,6 +33,8 @@ from __future__ import annotations
 import importlib
 import inspect
 import json
+import threading
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
@@ -314,3 +316,19 @@ __all__ = [
     "kinds", "load_policy", "load_ref", "discover", "is_qwen_fast_folder", "PolicyRef",
     "as_uint8_frames", "check_goal", "as_instructions", "first_tensor",
 ]
+
+
+_LOCKS: weakref.WeakKeyDictionary[Any, threading.RLock] = weakref.WeakKeyDictionary()
+_LOCKS_GUARD = threading.Lock()
+
+
+def exclusive(policy: Any) -> threading.RLock:
+    """The lock of one shared model (a policy's `.model`, else the object itself). Attribution
+    hooks the model's layers, and a hook fires on every thread's forward, so the sessions of a
+    server that share one cached model run its forwards and attributions one at a time."""
+    model = getattr(policy, "model", policy)
+    with _LOCKS_GUARD:
+        lock = _LOCKS.get(model)
+        if lock is None:
+            lock = _LOCKS[model] = threading.RLock()
+        return lock

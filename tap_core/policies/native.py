@@ -28,6 +28,7 @@ from tap_core.policies.base import (
     as_instructions,
     as_uint8_frames,
     check_goal,
+    exclusive,
     register_kind,
 )
 
@@ -101,7 +102,7 @@ class NativePolicy:
 
     def predict(self, rgb, *, instruction=None, next_obs=None) -> np.ndarray:
         x, (nxt, ids) = self._inputs(rgb, instruction, next_obs)
-        with torch.inference_mode():
+        with exclusive(self), torch.inference_mode():
             actions = self.model.denormalize(self.model(x, nxt, ids))
         return actions.float().cpu().numpy()
 

@@ -64,6 +64,7 @@ from tap_core.policies.base import (
     as_instructions,
     as_uint8_frames,
     check_goal,
+    exclusive,
     is_qwen_fast_folder,
     register_kind,
 )
@@ -367,7 +368,8 @@ class QwenFastPolicy:
     def predict_chunk(self, rgb, *, instruction=None, next_obs=None) -> np.ndarray:
         """Actions (B, time_horizon, action_dim) in env units."""
         x, _, next_x, prompts = self._goal_parts(rgb, instruction, next_obs)
-        chunks = self.decode_tokens(self.generate_tokens(x, next_x, prompts))
+        with exclusive(self):
+            chunks = self.decode_tokens(self.generate_tokens(x, next_x, prompts))
         return self.unnormalize(chunks).astype(np.float32)
 
     def predict(self, rgb, *, instruction=None, next_obs=None) -> np.ndarray:

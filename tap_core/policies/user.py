@@ -32,6 +32,7 @@ from tap_core.policies.base import (
     PolicyInputError,
     as_uint8_frames,
     check_goal,
+    exclusive,
     register_kind,
 )
 
@@ -66,7 +67,8 @@ class CallablePolicy:
         else:
             kwargs["instruction"] = ([instruction] * frames.shape[0]
                                      if isinstance(instruction, str) else list(instruction))
-        out = self.fn(frames, **kwargs)
+        with exclusive(self):
+            out = self.fn(frames, **kwargs)
         if hasattr(out, "detach"):
             out = out.detach().cpu().numpy()
         out = np.asarray(out, dtype=np.float32)
