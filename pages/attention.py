@@ -586,6 +586,11 @@ def extra_rows(source: tuple) -> list[tuple[str, tuple]]:
 @st.fragment
 def interactive(root, chosen) -> None:
     """Everything a control changes: reruns alone, not the whole page."""
+    with shows_errors():  # a fragment's own: its errors do not reach the page's block
+        _interactive(root, chosen)
+
+
+def _interactive(root, chosen) -> None:
     # the first native policy sets the frame size and the layer list (adapters name their own)
     loaded = (load_policy(*ref(e)) for e in chosen.values())
     policy = next((p for p in loaded if isinstance(p, TapPolicy)), None)

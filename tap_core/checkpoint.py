@@ -145,6 +145,11 @@ def load(path: str | os.PathLike, config: TapConfig | None = None,
             and bool((low <= high).all())):
         raise CheckpointError(f"{weights}: its action range is not finite, or low > high; the "
                               "policy's actions could not be de-normalised")
+    not_finite = sorted(k for k, v in state.items() if v.is_floating_point()
+                        and not bool(torch.isfinite(v).all()))
+    if not_finite:
+        raise CheckpointError(f"{weights}: weights {not_finite[:3]} hold NaN or infinity; the "
+                              "run that saved it diverged")
     try:
         policy.stage = Stage(meta.get("stage", Stage.UNTRAINED))
     except ValueError:

@@ -26,10 +26,18 @@ _SYNCED: set[tuple[Path, Path]] = set()  # (workspace, fixtures) brought up to d
 _THREAD_LOCK = threading.Lock()
 
 
+MAX_NAME = 255  # characters in one folder or file name (the file systems' limit)
+
+
+def workspace_path() -> Path:
+    """Where the workspace folder is (`TAP_WORKSPACE`, default `workspace/`), touching nothing."""
+    return Path(os.environ.get("TAP_WORKSPACE", REPO_ROOT / "workspace")).resolve()
+
+
 def workspace_dir() -> Path:
     """The workspace folder, created on first use and seeded from fixtures/ once per process
     (`seed_workspace`)."""
-    root = Path(os.environ.get("TAP_WORKSPACE", REPO_ROOT / "workspace")).resolve()
+    root = workspace_path()
     key = (root, FIXTURES)
     if key not in _SYNCED:
         seed_workspace(root)
@@ -141,12 +149,19 @@ def _land(dst: Path, fill, *, replace: bool = True) -> None:
 
 
 def resolve_in_workspace(user_path: str | os.PathLike, root: Path | None = None) -> Path:
-    """Resolve a path typed by a user inside the workspace; refuse anything outside it."""
+    """Resolve a path typed by a user inside the workspace; refuse anything outside it, and a
+    path no file system holds (a NUL, a name longer than 255 characters), by name."""
     root = (root or workspace_dir()).resolve()
-    path = Path(user_path)
+    text = os.fspath(user_path)
+    if "\x00" in text:
+        raise TapError(f"path {text[:80]!r} holds a NUL character")
+    if any(len(part) > MAX_NAME for part in Path(text).parts):
+        raise TapError(f"path {text[:80]!r}...: a folder or file name in it is longer than "
+                       f"{MAX_NAME} characters")
+    path = Path(text)
     path = (path if path.is_absolute() else root / path).resolve()
     if path != root and root not in path.parents:
-        raise TapError(f"path {str(user_path)!r} lies outside the workspace {root}")
+        raise TapError(f"path {text[:200]!r} lies outside the workspace")
     return path
 
 

@@ -153,3 +153,14 @@ def test_a_malformed_sidecar_is_a_checkpoint_error_and_is_not_listed(saved, text
     with pytest.raises(CheckpointError):
         checkpoint.read_sidecar(path)
     assert checkpoint.find_checkpoints(path.parent) == []
+
+
+def test_weights_that_hold_nan_are_refused_by_name(saved, tmp_path):
+    """`tap probe x=<such a checkpoint>` ended in scikit-learn's ValueError; it is refused at
+    load, naming the weights."""
+    policy, _ = saved
+    with torch.no_grad():
+        next(iter(policy.parameters())).view(-1)[0] = float("nan")
+    path = checkpoint.save(policy, tmp_path / "nan")
+    with pytest.raises(CheckpointError, match=r"weights \[.*\] hold NaN or infinity"):
+        checkpoint.load(path)

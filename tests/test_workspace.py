@@ -115,3 +115,6 @@ def test_paths_outside_the_workspace_are_refused(fixtures, tmp_path, monkeypatch
     for bad in ("../x", "/etc/passwd", "eval/../../x"):
         with pytest.raises(TapError, match="outside the workspace"):
             workspace.resolve_in_workspace(bad)
+    for bad, why in (("eval/a\x00b", "holds a NUL"), ("eval/" + "x" * 300, "longer than 255")):
+        with pytest.raises(TapError, match=why):
+            workspace.resolve_in_workspace(bad)

@@ -1,20 +1,27 @@
-"""What every page shares: a TapError shown as one named error, never a traceback, and results
-kept for the inputs that made them."""
+"""What every page shares: any failure shown as one named error, never a traceback, with paths
+named relative to the workspace, and results kept for the inputs that made them."""
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from typing import Any
 
 import streamlit as st
+from streamlit.errors import FragmentHandledException
 
 from tap_core.errors import TapError
+from tap_core.workspace import workspace_path
+
+LOG = logging.getLogger("tap_workbench.pages")
 
 
 class shows_errors:  # noqa: N801 (used as `with shows_errors():`, like contextlib's)
-    """`with shows_errors() as shown:` a TapError raised inside is shown by `show` (st.error by
+    """`with shows_errors() as shown:` an error raised inside is shown by `show` (st.error by
     default; a column's `col.error`, or `st.warning`) with `prefix`, and ends the block;
-    afterwards `shown.failed` says whether it did. Any other exception propagates."""
+    afterwards `shown.failed` says whether it did. A TapError is shown as it is; any other
+    exception (a library's, on input no check foresaw) by its type and message, its traceback
+    going to the server's log only. Streamlit's st.stop / st.rerun pass (BaseException)."""
 
     def __init__(self, prefix: str = "", show: Callable[[str], Any] | None = None):
         self.prefix, self.show, self.failed = prefix, show, False
@@ -22,12 +29,26 @@ class shows_errors:  # noqa: N801 (used as `with shows_errors():`, like contextl
     def __enter__(self) -> shows_errors:
         return self
 
-    def __exit__(self, kind, err, _tb) -> bool:
-        if kind is None or not issubclass(kind, TapError):
+    def __exit__(self, kind, err, tb) -> bool:
+        if kind is None or not issubclass(kind, Exception) or issubclass(
+                kind, FragmentHandledException):  # a fragment's error, shown already
             return False
         self.failed = True
-        (self.show or st.error)(f"{self.prefix}{err}")
+        if isinstance(err, TapError):
+            text = str(err)
+        else:
+            LOG.error("a page failed", exc_info=(kind, err, tb))
+            text = (f"{kind.__name__}: {str(err)[:300] or 'no message'} (an unexpected error; "
+                    "the server's log holds its traceback)")
+        (self.show or st.error)(self.prefix + workspace_relative(text))
         return True
+
+
+def workspace_relative(text: str) -> str:
+    """`text` with the workspace's absolute path left out: what a page shows names files as
+    the user sees them in the workspace."""
+    root = str(workspace_path())
+    return text.replace(root + "/", "").replace(root, ".")
 
 
 def keep(key: str, signature: Any, value: Any) -> Any:

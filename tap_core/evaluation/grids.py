@@ -59,7 +59,11 @@ def _grid_values(dim: str, text: str, kind: type) -> list[float]:
         start, stop, step = numbers[0], numbers[1], numbers[2] if len(numbers) == 3 else 1.0
         if step == 0:
             raise ConfigError(f"sweep {dim}={text}: the step must not be 0")
-        count = int(np.floor((stop - start) / step + 1e-9)) + 1
+        span = (stop - start) / step
+        if not np.isfinite(span) or span > MAX_POINTS:
+            raise ConfigError(f"sweep {dim}={text} has more than {MAX_POINTS} points; use a "
+                              "larger step")
+        count = int(np.floor(span + 1e-9)) + 1
         if count < 1:
             raise ConfigError(f"sweep {dim}={text}: a step of {step:g} never goes from "
                               f"{start:g} to {stop:g}")

@@ -495,6 +495,15 @@ def read_curve(path: Path) -> pd.DataFrame:
     curve = checked_csv(path, CURVE_COLUMNS, numbers, str(path))
     if not curve[["rate", "ci_low", "ci_high"]].stack().between(0, 100).all():
         raise AnalysisError(f"{path}: rate and its bounds are percentages in [0, 100]")
+    inverted = curve[(curve["ci_low"] > curve["rate"]) | (curve["rate"] > curve["ci_high"])]
+    if len(inverted):
+        row = inverted.index[0] + 2  # as a spreadsheet numbers it (header 1)
+        raise AnalysisError(f"{path}, row {row}: ci_low <= rate <= ci_high does not hold")
+    bad = curve[(curve["trials"] < 1) | (curve["successes"] < 0)
+                | (curve["successes"] > curve["trials"])]
+    if len(bad):
+        raise AnalysisError(f"{path}, row {bad.index[0] + 2}: successes must lie in "
+                            "[0, trials] and trials be at least 1")
     return curve
 
 

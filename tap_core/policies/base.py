@@ -252,7 +252,16 @@ def load_ref(ref: PolicyRef) -> Policy:
                           ) from err
     except ValueError:  # no signature (a builtin): let the call itself decide
         pass
-    policy = loader(ref.path, **ref.options)
+    try:
+        policy = loader(ref.path, **ref.options)
+    except TapError:
+        raise
+    except (RuntimeError, ValueError, TypeError, OSError, KeyError, IndexError, AttributeError,
+            ImportError, NotImplementedError, OverflowError, AssertionError) as err:
+        # a spec is data: what a loader's library raises on options it refuses is named here
+        raise ConfigError(f"the policy {ref} could not be loaded: {type(err).__name__}: "
+                          f"{str(err).splitlines()[0][:200] if str(err) else 'no message'}"
+                          ) from err
     if not isinstance(policy, Policy):
         raise ConfigError(f"kind {ref.kind!r} returned {type(policy).__name__}, which is "
                           "not a tap_core.policies.Policy")

@@ -25,7 +25,7 @@ import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
-from urllib.parse import parse_qsl
+from urllib.parse import parse_qsl, urlencode
 
 from tap_core.errors import ConfigError
 
@@ -76,10 +76,15 @@ class PolicyRef:
         if not path:
             raise ConfigError(f"bad policy spec {text!r}: {SPEC_HELP}")
         try:
-            options = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
+            pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
         except ValueError as err:
             raise ConfigError(f"bad options {query!r} in policy spec {text!r}: write "
                               f"?key=value&key=value; {SPEC_HELP}") from err
+        options = dict(pairs)
+        if len(options) != len(pairs):
+            twice = sorted({k for k, _ in pairs if [p[0] for p in pairs].count(k) > 1})
+            raise ConfigError(f"bad options in policy spec {text!r}: {', '.join(twice)} "
+                              "given more than once")
         for key, value in [("path", path), *((k, options[k]) for k in PATH_OPTIONS & set(options))]:
             _check_path_text(value, key, text)
         return cls(match.group(1), path, options, spec=True)
@@ -100,7 +105,7 @@ class PolicyRef:
             return EXPERT
         if not self.spec:
             return self.path
-        opts = "&".join(f"{k}={v}" for k, v in self.options.items())
+        opts = urlencode(self.options, safe="/:.-_~")  # a value's own '&' or '=' stays its own
         return f"{self.kind}:{self.path}" + (f"?{opts}" if opts else "")
 
     # ------------------------------------------------------------------------- what it is

@@ -345,6 +345,21 @@ def test_a_saved_curve_reads_back_and_bad_ones_are_refused(tmp_path):
         read_curve(tmp_path / "c.csv")
     with pytest.raises(AnalysisError, match="cannot read the CSV"):
         read_curve(tmp_path / "none.csv")
+    curve.assign(ci_low=90.0, ci_high=10.0).to_csv(tmp_path / "c.csv", index=False)
+    with pytest.raises(AnalysisError, match=r"row 2: ci_low <= rate <= ci_high"):
+        read_curve(tmp_path / "c.csv")
+    curve.assign(successes=9).to_csv(tmp_path / "c.csv", index=False)
+    with pytest.raises(AnalysisError, match=r"row 2: successes must lie in \[0, trials\]"):
+        read_curve(tmp_path / "c.csv")
+
+
+@pytest.mark.parametrize("spec", ["camera.azimuth=-1e308:1e308:1e-308",
+                                  "camera.azimuth=0:1e308:1", "camera.azimuth=0:10:1e-300"])
+def test_a_grid_of_astronomical_size_is_refused_by_name(spec):
+    from tap_core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="more than .* points"):
+        parse_sweep(spec)
 
 
 def test_the_scenario_table_sorts_sweep_points_by_their_number():

@@ -13,6 +13,7 @@ from streamlit.testing.v1 import AppTest
 from tap_core import checkpoint
 from tap_core.data.episode import write_episode
 from tap_core.model import TapConfig, TapPolicy, Vocabulary
+from tap_core.policies.spec import PolicyRef
 from tap_core.workspace import mark_seeded
 from tests.attention.test_gradcam import INSTRUCTION, SMALL, make_episode
 from tests.conftest import run_app
@@ -323,3 +324,36 @@ def test_representation_probes_run_on_the_workspaces_episodes_and_offer_the_csv(
     # Stage 2 starts from Stage 1: its phi moved from Stage 1's less than from BC's
     s2 = pairs.loc["Stage 2 (instruction)"]
     assert s2.loc["Stage 1 (no text)", "phi"] < s2.loc["Standard BC (instruction)", "phi"]
+
+
+def test_specs_that_pass_the_typing_check_and_fail_to_load_are_named_errors(monkeypatch,
+                                                                            tmp_path):
+    """Security pass 2, rows 10-11: each typed spec below parses, then fails when the page
+    loads it (a device that is not there, a repeated or smuggled option, options the kind
+    refuses, a path no file system holds). Each is one named error, no traceback, no path
+    outside the workspace, and the page goes on drawing the other columns."""
+    from tap_core.policies.tiny import write_tiny_qwen
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    root = seed_workspace(tmp_path / "ws")
+    write_tiny_qwen(root / "models" / "tap-tiny")
+    at = run_page(monkeypatch, root)
+    native = "tap:checkpoints/stage2_final.safetensors"
+    # a smuggled option stays the value it was typed in: a policy named "a&device=meta"
+    smuggled = PolicyRef.untrusted(f"{native}?name=a%26device%3Dmeta", [root])
+    assert smuggled.options == {"name": "a&device=meta"} and PolicyRef.parse(str(smuggled)) \
+        == smuggled
+    for typed in (f"{native}?device=cuda:99", f"{native}?x=1&x=2",
+                  "qwen_fast:models/tap-tiny?dtype=float64",
+                  "qwen_fast:models/tap-tiny?unnorm_key=nope", "qwen_fast:models/tap-tiny?size=0",
+                  "qwen_fast:models/tap-tiny?size=-28", "expert", "tap:a\x00b", "tap:" + "x" * 300):
+        at.text_input(key="own_policy_spec").set_value(typed).run()
+        assert not at.exception, (typed, [e.message for e in at.exception])
+        options = [o for o in at.selectbox(key="ckpt_stage2").options if "[policy spec]" in o]
+        if options:  # typed in: pick it, and the load fails by name
+            at.selectbox(key="ckpt_stage2").set_value(options[0].rsplit(" [", 1)[0]).run()
+            assert not at.exception, (typed, [e.message for e in at.exception])
+        assert len(at.error) >= 1, typed
+        shown = " ".join(e.value for e in at.error)
+        assert "Traceback" not in shown and str(tmp_path) not in shown, (typed, shown)
+        at.selectbox(key="ckpt_stage2").set_value("checkpoints/stage2_final.safetensors").run()

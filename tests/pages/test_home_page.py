@@ -121,6 +121,11 @@ def test_a_typed_dataset_path_outside_the_workspace_is_refused(monkeypatch, tmp_
     at.text_input(key="lerobot_path").input("../elsewhere").run()
     assert not at.exception
     assert any("outside the workspace" in e.value for e in at.error)
+    for typed, why in (("incoming/a\x00b", "holds a NUL"), ("x" * 300, "longer than 255")):
+        at.text_input(key="lerobot_path").input(typed).run()
+        assert not at.exception
+        assert [e.value for e in at.error if why in e.value]
+    assert not any(str(tmp_path) in e.value for e in at.error)  # named inside the workspace
 
 
 def test_checkpoints_list_a_vla_folder_once_with_its_spec_and_survive_a_broken_sidecar(
