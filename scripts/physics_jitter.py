@@ -113,7 +113,7 @@ def closed_loop(jitter: float, every: int) -> None:
         lo, hi = wilson(stored, n)
         rate = 100 * again / n
         print(f"| {model} | {task} | {n} | {100 * stored / n:.0f} [{lo:.0f}, {hi:.0f}] | "
-              f"{rate:.0f} | {'yes' if lo <= rate <= hi else 'no'} | "
+              f"{rate:.0f} | {'yes' if lo - 1e-6 <= rate <= hi + 1e-6 else 'no'} | "
               f"{sum(a == b for a, b in pairs)} of {n} |")
 
 

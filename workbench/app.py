@@ -5,6 +5,7 @@ from pathlib import Path
 import streamlit as st
 
 from tap_core.policies.spec import ALLOW_CODE_ENV, code_allowed
+from workbench.ui import shows_errors
 
 PAGES_DIR = Path(__file__).resolve().parents[1] / "pages"
 
@@ -25,4 +26,5 @@ if code_allowed():
 navigation = st.navigation(
     [st.Page(PAGES_DIR / script, title=title, icon=icon) for script, title, icon in PAGES]
 )
-navigation.run()
+with shows_errors():  # whatever a page leaves uncaught (a forged widget value) is one named error
+    navigation.run()
