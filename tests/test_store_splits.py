@@ -44,7 +44,7 @@ def test_old_store_migrates_on_open_and_keeps_every_row(old_store) -> None:
     before = reader.episodes()
     reader.close()
     store = LabelStore(old_store)
-    assert store.schema_version() == SCHEMA_VERSION == 3
+    assert store.schema_version() == SCHEMA_VERSION == 4
     new = store.add_episode(model="m", task="push_pumpkin_left", seed=30007, split="test",
                             success=True)
     after = {ep["id"]: ep for ep in store.episodes()}
@@ -53,7 +53,7 @@ def test_old_store_migrates_on_open_and_keeps_every_row(old_store) -> None:
     assert all(ep["split"] is None for ep in before)
     assert (after[new]["split"], after[new]["seed"]) == ("test", 30007)
     store = LabelStore(old_store)  # opening again: already migrated, nothing to do
-    assert store.schema_version() == 3 and len(store.episodes()) == len(FIXTURE_ROWS) + 1
+    assert store.schema_version() == 4 and len(store.episodes()) == len(FIXTURE_ROWS) + 1
     store.close()
     reread = read_results(old_store)
     assert reread["split"].isna().sum() == len(FIXTURE_ROWS) and (reread["split"] == "test").sum() == 1
@@ -85,7 +85,7 @@ def test_a_schema_2_store_reads_its_labels_and_migrates_to_record_the_suggestion
     assert [(lab.uid, lab.suggestion_shown) for lab in reader.labels(1)] == [("u1", None)]
     reader.close()
     store = LabelStore(url)
-    assert store.schema_version() == 3
+    assert store.schema_version() == 4
     store.add_label(1, "bob", "execution", "slip", suggestion_shown=False)
     got = {lab.annotator: lab.suggestion_shown for lab in store.labels(1)}
     store.close()

@@ -1,5 +1,7 @@
-"""`tap labels import|export|stats`: move failure labels and failure videos in and out of the
-label store, and print the execution vs semantic split with inter-annotator agreement."""
+"""`tap labels import|export|stats|verify`: move failure labels and failure videos in and out of
+the label store, print the execution vs semantic split with inter-annotator agreement, and check
+the label log's hash chain. Import and export act as `TAP_USER` (default the login name) in the
+role the workspace's roles.json gives it (tap_core.identity)."""
 
 from __future__ import annotations
 
@@ -54,9 +56,22 @@ class StatsArgs:
         return run_stats(self)
 
 
+@dataclass
+class VerifyArgs:
+    """Check the label log's hash chain: edited, deleted or reordered records are named."""
+
+    store: Annotated[str | None, tyro.conf.arg(help=STORE_HELP)] = None
+
+    def run(self) -> int:
+        verdict = _store(self.store).verify()
+        print(verdict)
+        return 0 if verdict.holds else 1
+
+
 def run(argv: Sequence[str], prog: str) -> int:
-    """`tap labels import|export|stats ...`."""
-    commands = {"import": ImportArgs, "export": ExportArgs, "stats": StatsArgs}
+    """`tap labels import|export|stats|verify ...`."""
+    commands = {"import": ImportArgs, "export": ExportArgs, "stats": StatsArgs,
+                "verify": VerifyArgs}
     return parse_subcommand(commands, argv, prog).run()
 
 
@@ -69,8 +84,11 @@ def _store(url: str | None):
 def run_import(args: ImportArgs) -> int:
     """Merge a label file, or import a folder of failure videos."""
     from tap_core.failures import exchange as labels_io
+    from tap_core.identity import cli_actor, require
     from tap_core.workspace import workspace_dir
 
+    actor = cli_actor(workspace_dir())
+    require(actor, "import")
     store = _store(args.store)
     if args.path.is_dir():
         root = workspace_dir()
@@ -86,7 +104,8 @@ def run_import(args: ImportArgs) -> int:
     if not args.path.is_file():
         raise LabelStoreError(f"{args.path} is neither a label file nor a folder of videos")
     kind = "csv" if args.path.suffix.lower() == ".csv" else "json"
-    rep = labels_io.import_labels(store, args.path.read_bytes(), kind, name=args.path.name)
+    rep = labels_io.import_labels(store, args.path.read_bytes(), kind, name=args.path.name,
+                                  imported_by=actor.name)
     print(
         f"episodes: {rep.episodes_added} added, {rep.episodes_matched} matched; "
         f"labels: {rep.labels_added} added, {rep.labels_skipped} already present"
@@ -97,7 +116,10 @@ def run_import(args: ImportArgs) -> int:
 def run_export(args: ExportArgs) -> int:
     """Write the store's labels as JSON or CSV."""
     from tap_core.failures import exchange as labels_io
+    from tap_core.identity import cli_actor, require
+    from tap_core.workspace import workspace_dir
 
+    require(cli_actor(workspace_dir()), "export")
     store = _store(args.store)
     text = (labels_io.export_json(store) if args.format == "json"
             else labels_io.export_csv(store, labelled_only=not args.all))

@@ -14,6 +14,7 @@ import hashlib
 import io
 import json
 import shutil
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
@@ -161,11 +162,13 @@ def export_csv(store: LabelStore, labelled_only: bool = True) -> str:
 
 
 def import_labels(
-    store: LabelStore, text: str | bytes, kind: str | None = None, name: str = "label file"
+    store: LabelStore, text: str | bytes, kind: str | None = None, name: str = "label file",
+    imported_by: str | None = None,
 ) -> MergeReport:
     """Merge an exported JSON or CSV document (`kind` "json"/"csv", guessed when None) in one
     transaction: the whole file is checked first, and a bad record anywhere merges nothing.
-    Errors name the file (`name`), the record and the field."""
+    Its labels keep the file's annotators and are marked as imported by `imported_by`. Errors
+    name the file (`name`), the record and the field."""
     records = parse_labels(text, kind, name)
     report = MergeReport()
     try:
@@ -174,7 +177,7 @@ def import_labels(
             index = _EpisodeIndex(store)
             for i, rec in enumerate(records):
                 try:
-                    _merge_record(store, rec, report, index)
+                    _merge_record(store, rec, report, index, imported_by)
                 except LabelStoreError as err:
                     raise LabelStoreError(f"{name}, {_where(rec, i)}: {err}; nothing of "
                                           f"{name} was merged") from err
@@ -490,7 +493,7 @@ class _EpisodeIndex:
 
 
 def _merge_record(store: LabelStore, rec: dict[str, Any], report: MergeReport,
-                  index: _EpisodeIndex) -> None:
+                  index: _EpisodeIndex, imported_by: str | None = None) -> None:
     ep_id = index.match(store, rec)
     if ep_id is None:
         fields = {k: rec.get(k) for k in EPISODE_EXPORT}
@@ -502,7 +505,7 @@ def _merge_record(store: LabelStore, rec: dict[str, Any], report: MergeReport,
     current = {(lab.annotator, lab.role): lab for lab in store.labels(ep_id)}
     for lab in rec["history"]:
         if lab.get("uid"):
-            added = store.insert_history(ep_id, lab)
+            added = store.insert_history(ep_id, lab, imported_by=imported_by)
         else:
             same = current.get((lab["annotator"], lab["role"]))
             added = not (
@@ -511,9 +514,8 @@ def _merge_record(store: LabelStore, rec: dict[str, Any], report: MergeReport,
                 == (lab["category"], lab["subtype"], lab["onset_frame"])
             )
             if added:
-                store.add_label(ep_id, lab["annotator"], lab["category"], lab["subtype"],
-                                lab["onset_frame"], lab["note"], lab["confidence"], lab["role"],
-                                suggestion_shown=lab["suggestion_shown"])
+                store.insert_history(ep_id, {**lab, "uid": str(uuid.uuid4()),
+                                             "created_at": None}, imported_by=imported_by)
         report.labels_added += int(added)
         report.labels_skipped += int(not added)
 

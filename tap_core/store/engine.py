@@ -22,6 +22,7 @@ from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError, Prog
 
 from tap_core import workspace
 from tap_core.errors import LabelStoreError
+from tap_core.store.chain import start as start_chain
 from tap_core.store.schema import (
     SCHEMA_VERSION,
     episodes_table,
@@ -233,7 +234,9 @@ class Database:
                     else:
                         version = int(row[0])
                     if version < SCHEMA_VERSION:
-                        version = migrate(conn, version)
+                        old, version = version, migrate(conn, version)
+                        if old < 4:
+                            start_chain(conn)
                 break
             except (IntegrityError, ProgrammingError):  # a concurrent opener created it first
                 if attempt == 2:

@@ -15,11 +15,13 @@ import sqlalchemy as sa
 
 from tap_core import taxonomy
 from tap_core.errors import LabelStoreError
+from tap_core.store import chain
 from tap_core.store.engine import Database
 from tap_core.store.schema import (
     ANNOTATOR_MAX,
     LABEL_FIELDS,
     NOTE_MAX,
+    PERSON_ROLES,
     RESERVED_NAMES,
     ROLES,
     check_time,
@@ -49,6 +51,10 @@ class Label:
     note: str
     created_at: str
     suggestion_shown: bool | None = None  # whether the suggestion was on screen (None: unknown)
+    person_role: str | None = None  # the labeller's role (annotator / reviewer / admin)
+    imported_by: str | None = None  # who imported it from another store (None: saved here)
+    prev_hash: str | None = None  # the chain (tap_core.store.chain)
+    row_hash: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (for export and DataFrames)."""
@@ -72,6 +78,7 @@ class LabelLog(Database):
         uid: str | None = None,
         created_at: str | None = None,
         suggestion_shown: bool | None = None,
+        person_role: str | None = None,
     ) -> int:
         """Append a label (the annotator's current label becomes this one); returns its id.
         `suggestion_shown` records whether the automatic suggestion was on screen (agreement
@@ -98,12 +105,14 @@ class LabelLog(Database):
             note=note or "",
             created_at=check_time(created_at) if created_at else now_iso(),
             suggestion_shown=None if suggestion_shown is None else bool(suggestion_shown),
+            person_role=check_person_role(person_role),
         )
         with self._write() as conn:
             self._require_episode(conn, episode_id)
-            return int(conn.execute(labels_table.insert().values(**row)).inserted_primary_key[0])
+            return chain.append(conn, row)
 
-    def undo(self, episode_id: int, annotator: str, role: str = "annotator") -> Label | None:
+    def undo(self, episode_id: int, annotator: str, role: str = "annotator",
+             person_role: str | None = None) -> Label | None:
         """Revert the annotator's latest label on the episode to the one before it (appends an
         undo row). Returns the label now current (None if none is left)."""
         annotator = check_annotator(annotator)
@@ -115,17 +124,16 @@ class LabelLog(Database):
                 raise LabelStoreError(
                     f"nothing to undo: {annotator!r} has no label on episode {episode_id}"
                 )
-            conn.execute(
-                labels_table.insert().values(
-                    uid=str(uuid.uuid4()),
-                    episode_id=int(episode_id),
-                    annotator=annotator,
-                    role=role,
-                    kind="undo",
-                    note=UNDO_NOTE.format(uid=stack[-1].uid),
-                    created_at=now_iso(),
-                )
-            )
+            chain.append(conn, dict(
+                uid=str(uuid.uuid4()),
+                episode_id=int(episode_id),
+                annotator=annotator,
+                role=role,
+                kind="undo",
+                note=UNDO_NOTE.format(uid=stack[-1].uid),
+                created_at=now_iso(),
+                person_role=check_person_role(person_role),
+            ))
         return stack[-2] if len(stack) > 1 else None
 
     def history(self, episode_id: int) -> list[Label]:
@@ -154,9 +162,11 @@ class LabelLog(Database):
         with self._read() as conn:
             return set(conn.execute(sa.select(labels_table.c.uid)).scalars())
 
-    def insert_history(self, episode_id: int, label: dict[str, Any]) -> bool:
-        """Insert a label or undo row exported from another store, keeping its uid and time;
-        False (and nothing written) when that uid is already stored."""
+    def insert_history(self, episode_id: int, label: dict[str, Any],
+                       imported_by: str | None = None) -> bool:
+        """Insert a label or undo row exported from another store, keeping its uid, time and
+        annotator (the file's identity), marked as imported by `imported_by`; False (and
+        nothing written) when that uid is already stored."""
         if label.get("kind", "label") == "label":
             taxonomy.validate(label["category"], label.get("subtype"))
         row = {k: label.get(k) for k in LABEL_FIELDS}
@@ -175,8 +185,14 @@ class LabelLog(Database):
             if exists:
                 return False
             self._require_episode(conn, episode_id)
-            conn.execute(labels_table.insert().values(episode_id=int(episode_id), **row))
+            chain.append(conn, {**row, "episode_id": int(episode_id), "imported_by":
+                                check_annotator(imported_by) if imported_by else None})
         return True
+
+    def verify(self) -> chain.Verdict:
+        """Check the label log's hash chain (`tap labels verify`)."""
+        with self._read() as conn:
+            return chain.verify(conn)
 
     def _history(self, conn: sa.Connection, episode_id: int) -> list[Label]:
         rows = conn.execute(
@@ -247,6 +263,13 @@ def _script(letter: str) -> str:
     """The script of a letter, from its Unicode name (LATIN, CYRILLIC, GREEK, CJK, ...)."""
     script = unicodedata.name(letter, "UNKNOWN").split(" ")[0]
     return "CJK" if script in ("HIRAGANA", "KATAKANA") else script  # Japanese mixes these
+
+
+def check_person_role(role: str | None) -> str | None:
+    """A labeller's role as stored (None: unknown)."""
+    if role is not None and role not in PERSON_ROLES:
+        raise LabelStoreError(f"person role {role!r} is not one of {', '.join(PERSON_ROLES)}")
+    return role
 
 
 def check_note(note: str | None) -> str:

@@ -12,14 +12,18 @@ from tap_core.errors import LabelStoreError
 # what each version added (migrate() brings an older store up to it):
 # 2: episodes.split (the evaluation's seed split; NULL = unsplit)
 # 3: labels.suggestion_shown (whether the annotator saw the automatic suggestion; NULL = unknown)
-SCHEMA_VERSION = 3
+# 4: labels.person_role (the labeller's role: annotator, reviewer, admin; NULL = unknown),
+#    labels.imported_by (who imported the row; NULL = saved here), labels.prev_hash and
+#    labels.row_hash (the tamper-evident chain, tap_core.store.chain) and tap_meta's chain head
+SCHEMA_VERSION = 4
 SPLIT_NAMES = ("val", "test")  # tap_core.evaluation.protocol.SPLITS holds their seed ranges
 SOURCES = ("sim", "import")
 ANNOTATOR_MAX = 64  # characters in an annotator's name
 TEXT_MAX = 1_000  # characters in an episode's model, checkpoint, task, scenario or instruction
 FUTURE_SKEW_S = 300  # a stored time may lie this far ahead of the clock (another host's skew)
 NOTE_MAX = 10_000  # characters in a label's note (the CSV reader's limit covers it)
-ROLES = ("annotator", "adjudicator")
+ROLES = ("annotator", "adjudicator")  # what a label is: an annotator's, or the adjudicated one
+PERSON_ROLES = ("annotator", "reviewer", "admin")  # who labelled (tap_core.identity)
 RESERVED_NAMES = ("adjudicated", "suggestion")
 
 metadata = sa.MetaData()
@@ -68,6 +72,10 @@ labels_table = sa.Table(
     sa.Column("note", sa.Text, nullable=False, server_default=""),
     sa.Column("created_at", sa.String(32), nullable=False),
     sa.Column("suggestion_shown", sa.Boolean),  # NULL: unknown (labels saved before schema 3)
+    sa.Column("person_role", sa.String(16)),  # NULL: unknown (labels saved before schema 4)
+    sa.Column("imported_by", sa.String(64)),  # NULL: saved in this store
+    sa.Column("prev_hash", sa.String(64)),
+    sa.Column("row_hash", sa.String(64)),
 )
 
 # a label row as stores exchange it (export, import, merge)
@@ -117,7 +125,8 @@ def check_time(text: str) -> str:
 
 def migrate(conn: sa.Connection, version: int) -> int:
     """Bring a store of an older schema up to SCHEMA_VERSION in the open write transaction:
-    nothing stored is changed, new columns start as NULL. Returns the new version."""
+    nothing stored is changed, new columns start as NULL (the caller then chains the labels a
+    store of schema < 4 held, `chain.start`). Returns the new version."""
     if version < 2:  # 1 -> 2: episodes.split; rows stored before it read as unsplit
         have = {c["name"] for c in sa.inspect(conn).get_columns(episodes_table.name)}
         if "split" not in have:
@@ -126,6 +135,12 @@ def migrate(conn: sa.Connection, version: int) -> int:
         have = {c["name"] for c in sa.inspect(conn).get_columns(labels_table.name)}
         if "suggestion_shown" not in have:
             conn.execute(sa.text("ALTER TABLE labels ADD COLUMN suggestion_shown BOOLEAN"))
+    if version < 4:  # 3 -> 4: who labelled in which role, imports, the chain (chained by caller)
+        have = {c["name"] for c in sa.inspect(conn).get_columns(labels_table.name)}
+        for name, kind in (("person_role", "VARCHAR(16)"), ("imported_by", "VARCHAR(64)"),
+                           ("prev_hash", "VARCHAR(64)"), ("row_hash", "VARCHAR(64)")):
+            if name not in have:
+                conn.execute(sa.text(f"ALTER TABLE labels ADD COLUMN {name} {kind}"))
     conn.execute(meta_table.update().where(meta_table.c.key == "schema_version")
                  .values(value=str(SCHEMA_VERSION)))
     return SCHEMA_VERSION

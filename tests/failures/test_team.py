@@ -1,0 +1,175 @@
+"""Labelling as a team: who labelled comes from the deployment (tap_core.identity), each role may
+do what it may, and the label log is a hash chain in which an edited, deleted, reordered or
+truncated record is found and named (`tap labels verify`)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sqlite3
+
+import pytest
+
+from tap_core.cli import main
+from tap_core.errors import ConfigError
+from tap_core.failures import exchange
+from tap_core.identity import (
+    AuthError,
+    PermissionRefused,
+    cli_actor,
+    page_actor,
+    require,
+)
+from tap_core.store import LabelStore
+from tap_core.workspace import FIXTURES, mark_seeded
+
+SECRET = "s3cret-of-the-proxy"
+
+
+@pytest.fixture
+def ws(tmp_path, monkeypatch):
+    root = tmp_path / "ws"
+    root.mkdir()
+    mark_seeded(root)
+    monkeypatch.setenv("TAP_WORKSPACE", str(root))
+    for var in ("TAP_AUTH", "TAP_AUTH_SECRET", "TAP_USER", "TAP_AUTH_USER_HEADER"):
+        monkeypatch.delenv(var, raising=False)
+    return root
+
+
+def labelled_store(root) -> tuple[LabelStore, str]:
+    url = f"sqlite:///{root / 'results.db'}"
+    store = LabelStore(url)
+    for uid in ("e1", "e2"):
+        store.add_episode(uid=uid, model="tap", success=False, video=f"videos/{uid}.mp4")
+    store.add_label(1, "alice", "semantic", "wrong_object", person_role="annotator")
+    store.add_label(1, "bob", "execution", "slip", note="first", person_role="annotator")
+    store.add_label(2, "alice", "execution", "slip", person_role="annotator")
+    store.undo(2, "alice", person_role="annotator")
+    store.add_label(1, "carol", "semantic", "wrong_object", role="adjudicator",
+                    person_role="reviewer")
+    return store, url
+
+
+def tamper(root, sql: str) -> None:
+    with sqlite3.connect(root / "results.db") as conn:
+        conn.execute(sql)
+
+
+def test_an_untouched_log_holds_and_every_tampering_is_named(ws) -> None:
+    store, _ = labelled_store(ws)
+    verdict = store.verify()
+    assert verdict.holds and verdict.records == 5 and "holds: 5 records" in str(verdict)
+    store.close()
+    cases = [
+        ("UPDATE labels SET note = 'second' WHERE id = 2", 2, "edited"),
+        ("UPDATE labels SET annotator = 'mallory' WHERE id = 3", 3, "edited"),
+        ("DELETE FROM labels WHERE id = 2", 3, "deleted, inserted or moved"),
+        ("UPDATE labels SET id = 99 WHERE id = 1", 2, "deleted, inserted or moved"),
+        ("DELETE FROM labels WHERE id = 5", None, "deleted from the end"),
+    ]
+    for i, (sql, where, why) in enumerate(cases):
+        copy = ws / f"copy{i}"
+        copy.mkdir()
+        shutil.copy(ws / "results.db", copy / "results.db")
+        tamper(copy, sql)
+        reader = LabelStore(f"sqlite:///{copy / 'results.db'}", read_only=True)
+        verdict = reader.verify()
+        reader.close()
+        assert not verdict.holds and verdict.broken_id == where and why in verdict.why, sql
+
+
+def test_tap_labels_verify_on_the_fixture_store_and_on_a_tampered_copy(ws, capsys) -> None:
+    """The fixture store (schema 2) is chained when a copy is first opened for writing; the
+    command exits 0 when the chain holds and 1, naming the record, when it does not."""
+    shutil.copy(FIXTURES / "results.db", ws / "results.db")
+    url = f"sqlite:///{ws / 'results.db'}"
+    store = LabelStore(url)
+    n = len(store.all_history())
+    store.add_label(1, "alice", "semantic", "wrong_object")
+    store.close()
+    assert main(["labels", "verify", "--store", url]) == 0
+    assert f"the label chain holds: {n + 1} records" in capsys.readouterr().out
+    tamper(ws, "UPDATE labels SET category = 'execution', subtype = 'slip' "
+               "WHERE id = (SELECT max(id) FROM labels)")
+    assert main(["labels", "verify", "--store", url]) == 1
+    out = capsys.readouterr().out
+    assert "the label chain is broken at record" in out and "edited" in out
+
+
+def test_imports_keep_the_files_identity_and_name_the_importer(ws, tmp_path) -> None:
+    store, _ = labelled_store(ws)
+    other = LabelStore(f"sqlite:///{tmp_path / 'other.db'}")
+    exchange.import_labels(other, exchange.export_json(store), imported_by="dana")
+    rows = other.all_history()
+    assert {r.annotator for r in rows} == {"alice", "bob", "carol"}
+    assert {r.imported_by for r in rows} == {"dana"}
+    assert other.verify().holds and [lab.uid for lab in other.labels()] == \
+        [lab.uid for lab in store.labels()]
+
+
+def test_the_header_mode_refuses_a_request_without_the_proxys_secret(ws, monkeypatch) -> None:
+    monkeypatch.setenv("TAP_AUTH", "header")
+    with pytest.raises(AuthError, match="TAP_AUTH_SECRET"):
+        page_actor({"X-Forwarded-User": "alice"}, "localhost", ws)
+    monkeypatch.setenv("TAP_AUTH_SECRET", SECRET)
+    for headers in ({"X-Forwarded-User": "alice"},
+                    {"X-Forwarded-User": "alice", "X-Tap-Proxy-Secret": "guess"}):
+        with pytest.raises(AuthError, match="through its authenticating proxy only"):
+            page_actor(headers, "localhost", ws)
+    with pytest.raises(AuthError, match="named no user"):
+        page_actor({"X-Tap-Proxy-Secret": SECRET}, "localhost", ws)
+    actor = page_actor({"x-forwarded-user": "alice", "x-tap-proxy-secret": SECRET}, "0.0.0.0", ws,
+                       typed="mallory")
+    assert (actor.name, actor.role, actor.verified) == ("alice", "annotator", True)
+    groups = {"X-Forwarded-User": "bob", "X-Tap-Proxy-Secret": SECRET,
+              "X-Forwarded-Groups": "staff, tap-reviewer"}
+    assert page_actor(groups, "localhost", ws).role == "reviewer"
+    monkeypatch.setenv("TAP_AUTH_USER_HEADER", "X-Auth-Request-User")
+    assert page_actor({"X-Auth-Request-User": "eve", "X-Tap-Proxy-Secret": SECRET}, "::1",
+                      ws).name == "eve"
+
+
+def test_local_mode_serves_loopback_only_and_says_names_are_unverified(ws) -> None:
+    actor = page_actor({}, "localhost", ws, typed=" alice ")
+    assert (actor.name, actor.role, actor.verified) == ("alice", "admin", False)
+    assert page_actor({}, "127.0.0.1", ws).name is None
+    with pytest.raises(AuthError, match="loopback only"):
+        page_actor({}, "0.0.0.0", ws, typed="alice")
+
+
+def test_roles_come_from_roles_json_and_each_refusal_is_named(ws, monkeypatch) -> None:
+    (ws / "roles.json").write_text(json.dumps({"admin": ["root"], "reviewer": ["rita"]}))
+    ann = page_actor({}, "localhost", ws, typed="alice")
+    rev = page_actor({}, "localhost", ws, typed="rita")
+    adm = page_actor({}, "localhost", ws, typed="root")
+    assert (ann.role, rev.role, adm.role) == ("annotator", "reviewer", "admin")
+    require(ann, "label", annotator="alice")
+    with pytest.raises(PermissionRefused, match="may not label as 'bob'"):
+        require(ann, "label", annotator="bob")
+    with pytest.raises(PermissionRefused, match=r"alice \(annotator\) may not adjudicate"):
+        require(ann, "adjudicate")
+    require(rev, "adjudicate")
+    with pytest.raises(PermissionRefused, match=r"rita \(reviewer\) may not import"):
+        require(rev, "import")
+    require(adm, "import")
+    (ws / "roles.json").write_text('{"admin": "root"}')
+    with pytest.raises(ConfigError, match="roles.json must be"):
+        page_actor({}, "localhost", ws, typed="alice")
+
+
+def test_the_cli_acts_as_the_environments_user_in_its_role(ws, monkeypatch, tmp_path, capsys):
+    store, url = labelled_store(ws)
+    doc = tmp_path / "labels.json"
+    doc.write_text(exchange.export_json(store))
+    (ws / "roles.json").write_text(json.dumps({"admin": ["root"]}))
+    fresh = f"sqlite:///{tmp_path / 'fresh.db'}"
+    LabelStore(fresh).close()
+    monkeypatch.setenv("TAP_USER", "alice")
+    assert cli_actor(ws).role == "annotator"
+    assert main(["labels", "import", str(doc), "--store", fresh]) != 0
+    assert "alice (annotator) may not import" in capsys.readouterr().err
+    assert LabelStore(fresh).all_history() == []
+    monkeypatch.setenv("TAP_USER", "root")
+    assert main(["labels", "import", str(doc), "--store", fresh]) == 0
+    assert {r.imported_by for r in LabelStore(fresh).all_history()} == {"root"}
