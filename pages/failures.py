@@ -8,8 +8,9 @@ from pathlib import Path
 import pandas as pd
 import streamlit as st
 
-from tap_core import inventory
+from tap_core import identity, inventory
 from tap_core.data.trace import load_trace
+from tap_core.errors import LabelStoreError
 from tap_core.failures import agreement as ag
 from tap_core.failures import exchange as labels_io
 from tap_core.failures import queue as labelling
@@ -18,7 +19,7 @@ from tap_core.store import NOTE_MAX, LabelStore
 from tap_core.taxonomy import CHOICES, PAPER_SHARES, describe
 from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
 from workbench.replay_panel import replay_panel
-from workbench.ui import shows_errors
+from workbench.ui import gate, request_actor, shows_errors
 
 st.title("Failure labelling")
 st.caption(
@@ -75,13 +76,31 @@ def choose_store() -> LabelStore:
     return open_store(url)
 
 
-def sidebar_filters(store: LabelStore) -> labelling.QueueFilter:
-    """Annotator name (kept in the session) and queue filters."""
-    # kept in the session, and in the URL so that a reload or a bookmark keeps it too
-    st.session_state.setdefault("annotator", st.query_params.get("annotator", ""))
-    name = st.sidebar.text_input("Annotator", key="annotator", placeholder="your name")
-    if name.strip():
-        st.query_params["annotator"] = name.strip()
+def who_labels() -> identity.Actor:
+    """The annotator: the deployment's identity, shown and not editable, or (local mode) a
+    typed name, kept in the session and the URL so that a reload or a bookmark keeps it."""
+    actor = gate()
+    if actor.verified:
+        st.session_state["annotator"] = actor.name
+        st.sidebar.text_input("Annotator", value=actor.name, disabled=True, key="annotator_shown",
+                              help=f"from the {actor.mode} login, not typed")
+    else:
+        st.session_state.setdefault("annotator", st.query_params.get("annotator", ""))
+        name = st.sidebar.text_input("Annotator", key="annotator", placeholder="your name")
+        if name.strip():
+            st.query_params["annotator"] = name.strip()
+        st.sidebar.caption("Local mode: names are typed here and not verified; serve a team "
+                           "through a proxy (docs/security.md).")
+        try:
+            actor = request_actor(name)
+        except LabelStoreError as err:
+            st.sidebar.error(str(err))
+    st.sidebar.caption(f"Role: **{actor.role}**")
+    return actor
+
+
+def sidebar_filters(store: LabelStore, actor: identity.Actor) -> labelling.QueueFilter:
+    """Queue filters."""
     eps = pd.DataFrame(store.episodes(failures_only=True))
     pick = {}
     for key in ("model", "task", "scenario"):
@@ -94,7 +113,7 @@ def sidebar_filters(store: LabelStore) -> labelling.QueueFilter:
                       help="Each label records whether the suggestion was on screen; the "
                            "suggestion's agreement with people is measured on blind labels.")
     return labelling.QueueFilter(
-        annotator=st.session_state.annotator.strip(), status=status, **pick
+        annotator=actor.name or "", status=status, **pick
     )
 
 
@@ -104,9 +123,14 @@ def mark_onset(ep_id: int) -> None:
 
 
 def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
-    """Save the selected choice and move on (button callback)."""
-    name = st.session_state.annotator.strip()
+    """Save the selected choice and move on (button callback), under the request's own
+    identity and in its role."""
     idx = st.session_state.get(f"choice:{ep_id}")
+    with shows_errors(show=flash_error) as shown:
+        actor = request_actor(st.session_state.get("annotator", ""))
+    if shown.failed:
+        return
+    name = actor.name
     if not name or idx is None:
         st.session_state.flash = ("warning", "Enter your name and pick a label first.")
         return
@@ -116,6 +140,8 @@ def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
     )
     role = "adjudicator" if st.session_state.get(f"adjudicate:{ep_id}") else "annotator"
     with shows_errors(show=flash_error) as shown:
+        identity.require(actor, "adjudicate" if role == "adjudicator" else "label",
+                         annotator=name)
         store.add_label(
             ep_id,
             name,
@@ -126,6 +152,7 @@ def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
             confidence=st.session_state.get(f"conf:{ep_id}", 1.0),
             role=role,
             suggestion_shown=bool(st.session_state.get(f"sugg_shown:{ep_id}")),
+            person_role=actor.role,
         )
     if shown.failed:
         return
@@ -143,7 +170,9 @@ def undo_last(store: LabelStore) -> None:
         return
     ep_id, name, role = saved.pop()
     with shows_errors(show=flash_error) as shown:
-        now = store.undo(ep_id, name, role)
+        actor = request_actor(st.session_state.get("annotator", ""))
+        identity.require(actor, "label", annotator=name)
+        now = store.undo(ep_id, name, role, person_role=actor.role)
     if shown.failed:
         return
     st.session_state.pop(f"choice:{ep_id}", None)
@@ -229,9 +258,10 @@ def choice_buttons(key: str) -> None:
             )
 
 
-def label_panel(store: LabelStore, ep: dict, next_id: int | None) -> None:
+def label_panel(store: LabelStore, ep: dict, next_id: int | None,
+                actor: identity.Actor) -> None:
     """Suggestion, current labels, taxonomy buttons, note, save-and-next and undo."""
-    ep_id, name = ep["id"], st.session_state.annotator.strip()
+    ep_id, name = ep["id"], actor.name or ""
     current = store.labels(ep_id)
     sugg = ep.get("suggestion")
     key = f"choice:{ep_id}"
@@ -266,7 +296,8 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None) -> None:
         horizontal=True,
         key=f"conf:{ep_id}",
     )
-    st.checkbox("Adjudicate (this is the final label)", key=f"adjudicate:{ep_id}")
+    if identity.RANK[actor.role] >= identity.RANK[identity.NEEDS["adjudicate"]]:
+        st.checkbox("Adjudicate (this is the final label)", key=f"adjudicate:{ep_id}")
     a, b = st.columns(2)
     a.button(
         "Save and next",
@@ -279,7 +310,7 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None) -> None:
     b.button("Undo last save", shortcut="Z", on_click=undo_last, args=(store,), key="undo")
 
 
-def label_tab(store: LabelStore, flt: labelling.QueueFilter) -> None:
+def label_tab(store: LabelStore, flt: labelling.QueueFilter, actor: identity.Actor) -> None:
     """The queue and the episode being labelled."""
     queue = labelling.failure_queue(store, flt)
     st.caption(f"{len(queue)} episodes in the queue")
@@ -299,7 +330,7 @@ def label_tab(store: LabelStore, flt: labelling.QueueFilter) -> None:
         st.markdown(f"**Instruction:** {ep['instruction']}")
     show_media(store, ep)
     nxt = ids[pos + 1] if pos + 1 < len(ids) else None
-    label_panel(store, ep, nxt)
+    label_panel(store, ep, nxt, actor)
 
 
 def summary_tab(store: LabelStore) -> None:
@@ -331,18 +362,23 @@ def summary_tab(store: LabelStore) -> None:
         st.dataframe(dis, hide_index=True)
 
 
-def exchange_tab(store: LabelStore) -> None:
-    """Export, import of another annotator's file, and import of a folder of videos."""
+def exchange_tab(store: LabelStore, actor: identity.Actor) -> None:
+    """Export, import of another annotator's file, and import of a folder of videos (the
+    admin role's); an export is built when it is clicked, so it holds what other tabs saved."""
+    try:
+        identity.require(actor, "import")
+    except identity.PermissionRefused as err:
+        st.info(f"{err}.", icon=":material/lock:")
+        return
     a, b = st.columns(2)
     every = a.checkbox("CSV: every episode, not only the labelled ones", key="csv_all")
-    a.download_button("Export CSV", labels_io.export_csv(store, labelled_only=not every),
+    a.download_button("Export CSV", lambda: labels_io.export_csv(store, labelled_only=not every),
                       "failure_labels.csv", "text/csv")
-    b.download_button(
-        "Export JSON", labels_io.export_json(store), "failure_labels.json", "application/json"
-    )
+    b.download_button("Export JSON", lambda: labels_io.export_json(store),
+                      "failure_labels.json", "application/json")
     up = st.file_uploader("Import another annotator's export (CSV or JSON)", type=["csv", "json"])
     if up is not None and st.button("Merge this file", key="merge"):
-        merge_upload(store, up)
+        merge_upload(store, up, actor)
     st.subheader("Import failure videos")
     folder = st.text_input("Folder of MP4 files (inside the workspace)", key="video_folder")
     meta = st.text_input("Metadata CSV (optional, column 'file')", key="video_meta")
@@ -350,12 +386,13 @@ def exchange_tab(store: LabelStore) -> None:
         import_video_folder(store, folder, meta)
 
 
-def merge_upload(store: LabelStore, up) -> None:
-    """Merge an uploaded label file in one transaction; a bad file merges nothing."""
+def merge_upload(store: LabelStore, up, actor: identity.Actor) -> None:
+    """Merge an uploaded label file in one transaction; a bad file merges nothing. Its labels
+    keep the file's annotators, marked as imported by this admin."""
     with shows_errors() as shown:
         rep = labels_io.import_labels(store, up.getvalue(),
                                       "csv" if up.name.lower().endswith(".csv") else "json",
-                                      name=up.name)
+                                      name=up.name, imported_by=actor.name)
     if shown.failed:
         return
     st.success(
@@ -386,6 +423,7 @@ def import_video_folder(store: LabelStore, folder: str, meta: str) -> None:
 
 with shows_errors():
     store = choose_store()
+    actor = who_labels()
     flash = st.session_state.pop("flash", None)
     if flash:
         getattr(st, flash[0])(flash[1])
@@ -394,13 +432,13 @@ with shows_errors():
             "The store holds no failure episodes yet. Run `tap evaluate` to fill it from "
             "rollouts, or import a folder of MP4 failure videos below."
         )
-        exchange_tab(store)
+        exchange_tab(store, actor)
         st.stop()
-    flt = sidebar_filters(store)
+    flt = sidebar_filters(store, actor)
     tab_label, tab_summary, tab_io = st.tabs(["Label", "Summary", "Import / export"])
     with tab_label:
-        label_tab(store, flt)
+        label_tab(store, flt, actor)
     with tab_summary:
         summary_tab(store)
     with tab_io:
-        exchange_tab(store)
+        exchange_tab(store, actor)

@@ -10,6 +10,7 @@ from typing import Any
 import streamlit as st
 from streamlit.errors import FragmentHandledException
 
+from tap_core import identity
 from tap_core.errors import TapError
 from tap_core.workspace import workspace_path
 
@@ -61,3 +62,23 @@ def fresh(key: str, signature: Any) -> Any:
     """What `keep` stored under `key`, while it was computed from `signature`; else None."""
     stored = st.session_state.get(key)
     return stored[1] if stored and stored[0] == signature else None
+
+
+def request_actor(typed: str | None = None) -> identity.Actor:
+    """Who this request is (tap_core.identity): from the proxy's headers, the OIDC login or,
+    locally, the typed name. Raises AuthError when the deployment does not vouch for it."""
+    mode = identity.auth_mode()
+    user = st.user.to_dict() if mode == "oidc" else None
+    return identity.page_actor(st.context.headers, st.get_option("server.address") or "",
+                               workspace_path(), typed=typed, oidc_user=user)
+
+
+def gate() -> identity.Actor:
+    """The request's actor; a refused request gets one named error and no page (st.stop)."""
+    try:
+        return request_actor()
+    except identity.AuthError as err:
+        st.error(str(err), icon=":material/lock:")
+        if identity.auth_mode() == "oidc":
+            st.button("Log in", on_click=st.login)
+        st.stop()

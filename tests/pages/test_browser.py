@@ -278,3 +278,158 @@ def test_a_key_pressed_while_the_replay_renders_is_the_stored_label(app) -> None
     choice = CHOICES[[c.key for c in CHOICES].index("7")]
     assert [(lab.category, lab.subtype, lab.onset_frame) for lab in labels] == [
         (choice.category, choice.subtype, None)]
+
+
+# ----------------------------------------------------------------------------- a team's proxy
+NGINX = Path("/usr/sbin/nginx")
+PROXY_SECRET = "proxy-secret-for-the-test"
+USERS = {"alice": "alice-pw", "bob": "bob-pw", "rita": "rita-pw"}
+NGINX_CONF = """
+user root;
+worker_processes 1;
+daemon off;
+pid {tmp}/nginx.pid;
+error_log {tmp}/error.log;
+events {{ worker_connections 64; }}
+http {{
+  access_log off;
+  client_body_temp_path {tmp}/body;
+  proxy_temp_path {tmp}/proxy;
+  fastcgi_temp_path {tmp}/fastcgi;
+  uwsgi_temp_path {tmp}/uwsgi;
+  scgi_temp_path {tmp}/scgi;
+  map $http_upgrade $connection_upgrade {{ default upgrade; '' close; }}
+  map $remote_user $tap_groups {{ rita "tap-reviewer"; default ""; }}
+  server {{
+    listen 127.0.0.1:{port};
+    auth_basic "TAP Workbench";
+    auth_basic_user_file {tmp}/htpasswd;
+    location / {{
+      proxy_pass http://127.0.0.1:{app_port};
+      proxy_http_version 1.1;
+      proxy_set_header Upgrade $http_upgrade;
+      proxy_set_header Connection $connection_upgrade;
+      proxy_set_header Host $host;
+      proxy_set_header X-Forwarded-User $remote_user;
+      proxy_set_header X-Forwarded-Groups $tap_groups;
+      proxy_set_header X-Tap-Proxy-Secret "{secret}";
+      proxy_read_timeout 86400;
+    }}
+  }}
+}}
+"""
+
+
+@pytest.fixture(scope="module")
+def team(tmp_path_factory):
+    """The app in header mode behind nginx with basic auth (docs/security.md's configuration):
+    (proxy url, direct url, workspace root)."""
+    if not NGINX.exists():
+        require_or_skip("proxy", "nginx missing: apt-get install nginx-light (Debian package)")
+    if not CHROMIUM.exists() or importlib.util.find_spec("playwright") is None:
+        require_or_skip("browser", "headless Chromium or playwright missing")
+    tmp = tmp_path_factory.mktemp("team")
+    root = seeded_workspace(tmp / "ws")
+    app_port, port = free_port(), free_port()
+    (tmp / "htpasswd").write_text("".join(f"{u}:{{PLAIN}}{p}\n" for u, p in USERS.items()))
+    (tmp / "nginx.conf").write_text(NGINX_CONF.format(tmp=tmp, port=port, app_port=app_port,
+                                                      secret=PROXY_SECRET))
+    env = {**os.environ, "TAP_WORKSPACE": str(root), "MUJOCO_GL": "egl", "TAP_AUTH": "header",
+           "TAP_AUTH_SECRET": PROXY_SECRET}
+    cmd = [sys.executable, "-m", "streamlit", "run", str(REPO / "workbench" / "app.py"),
+           "--server.port", str(app_port), "--server.address", "127.0.0.1",
+           "--server.headless", "true", "--browser.gatherUsageStats", "false",
+           "--server.fileWatcherType", "none"]
+    app = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True)
+    proxy = subprocess.Popen([str(NGINX), "-p", str(tmp), "-c", str(tmp / "nginx.conf"),
+                              "-e", str(tmp / "error.log")], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        wait_healthy(f"http://127.0.0.1:{app_port}", app)
+        yield f"http://127.0.0.1:{port}", f"http://127.0.0.1:{app_port}", root
+    finally:
+        for proc in (proxy, app):
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def _label_as(browser, url: str, user: str, key: str) -> dict:
+    """Sign in through the proxy as `user`, press `key` and S on the first failure; what the
+    page showed."""
+    context = browser.new_context(viewport={"width": 1400, "height": 1000},
+                                  http_credentials={"username": user, "password": USERS[user]})
+    try:
+        page = context.new_page()
+        page.goto(f"{url}/failures")
+        page.get_by_text("Role:").first.wait_for(timeout=120_000)
+        wait_idle(page, timeout_s=120)
+        box = page.get_by_role("textbox", name="Annotator")
+        shown = {"name": box.input_value(), "editable": box.is_editable(),
+                 "adjudicate": page.get_by_text("Adjudicate (this is the final label)").count(),
+                 "role": page.get_by_text(re.compile(r"Role: \w+")).first.inner_text()}
+        page.locator("h1").first.click()  # focus on the page: keys go to its shortcuts
+        page.keyboard.press(key)
+        page.wait_for_timeout(500)
+        page.keyboard.press("s")
+        saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+\.")).first
+        saved.wait_for(timeout=120_000)
+        shown["episode"] = int(re.search(r"for episode (\d+)\.", saved.inner_text()).group(1))
+        return shown
+    finally:
+        context.close()
+
+
+def test_a_team_labels_through_the_proxy_under_the_names_it_vouches_for(team, capsys) -> None:
+    """Two annotators and a reviewer sign in through nginx: each label is stored under the
+    proxy's name and role, nobody can type another name, only the reviewer may adjudicate, a
+    forged header straight to Streamlit gets no page, and a tampered log is caught."""
+    import sqlite3
+
+    from playwright.sync_api import sync_playwright
+
+    from tap_core.cli import main
+    from tap_core.store import LabelStore
+    from tap_core.taxonomy import CHOICES
+
+    proxy_url, direct_url, root = team
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            seen = {user: _label_as(browser, proxy_url, user, key)
+                    for user, key in (("alice", "1"), ("bob", "7"), ("rita", "1"))}
+            forged = browser.new_context(extra_http_headers={"X-Forwarded-User": "alice",
+                                                             "X-Tap-Proxy-Secret": "a guess"})
+            page = forged.new_page()
+            page.goto(f"{direct_url}/failures")
+            page.get_by_text("through its authenticating proxy only").wait_for(timeout=60_000)
+            refused = {"nav": page.locator("[data-testid=stSidebarNavLink]").count(),
+                       "label": page.get_by_text("Save and next").count()}
+            forged.close()
+        finally:
+            browser.close()
+    for user in ("alice", "bob", "rita"):
+        assert seen[user]["name"] == user and not seen[user]["editable"], seen[user]
+    assert "annotator" in seen["alice"]["role"] and "reviewer" in seen["rita"]["role"]
+    assert (seen["alice"]["adjudicate"], seen["bob"]["adjudicate"], seen["rita"]["adjudicate"]) \
+        == (0, 0, 1)
+    assert refused == {"nav": 0, "label": 0}
+    url = f"sqlite:///{root / 'results.db'}"
+    store = LabelStore(url)
+    try:
+        for user, key in (("alice", "1"), ("bob", "7"), ("rita", "1")):
+            choice = CHOICES[[c.key for c in CHOICES].index(key)]
+            mine = [lab for lab in store.labels(seen[user]["episode"]) if lab.annotator == user]
+            assert [(lab.category, lab.subtype, lab.person_role) for lab in mine] == [
+                (choice.category, choice.subtype, "reviewer" if user == "rita" else "annotator")]
+        assert store.verify().holds
+    finally:
+        store.close()
+    assert main(["labels", "verify", "--store", url]) == 0
+    with sqlite3.connect(root / "results.db") as conn:
+        conn.execute("UPDATE labels SET annotator = 'bob' WHERE annotator = 'alice'")
+    assert main(["labels", "verify", "--store", url]) == 1
+    assert "edited" in capsys.readouterr().out

@@ -214,3 +214,45 @@ def test_mistyped_metadata_path_is_a_named_error(workspace):
     _button(at, "Import videos").click().run()
     assert not at.exception
     assert any("meta.csv does not exist" in e.value for e in at.error)
+
+
+def test_roles_decide_who_adjudicates_and_who_imports(workspace, monkeypatch):
+    """roles.json: alice is an annotator, rita a reviewer, root an admin. An annotator sees no
+    Adjudicate box, and a forged one is refused by name; a reviewer's adjudication is stored
+    with her role; imports and exports are the admin's."""
+    import json
+
+    monkeypatch.delenv("TAP_AUTH", raising=False)
+    store = build_store(workspace)
+    (workspace / "roles.json").write_text(json.dumps({"admin": ["root"], "reviewer": ["rita"]}))
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.sidebar.text_input[0].input("alice").run()
+    assert not at.exception and not at.error
+    assert "adjudicate:1" not in [c.key for c in at.checkbox]
+    assert any("Role: **annotator**" in c.value for c in at.sidebar.caption)
+    assert any("may not import" in i.value for i in at.info)
+    assert len(at.get("download_button")) == 0
+    _button(at, "slip").click().run()
+    at.session_state["adjudicate:1"] = True  # what a crafted request could send
+    _button(at, "Save and next").click().run()
+    assert any("alice (annotator) may not adjudicate" in e.value for e in at.error)
+    assert store.labels(1) == []
+    at.session_state["adjudicate:1"] = False
+    _button(at, "slip").click().run()
+    _button(at, "Save and next").click().run()
+    (lab,) = store.labels(1)
+    assert (lab.annotator, lab.role, lab.person_role) == ("alice", "annotator", "annotator")
+
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.sidebar.text_input[0].input("rita").run()
+    assert "adjudicate:1" in [c.key for c in at.checkbox]
+    at.checkbox(key="adjudicate:1").check().run()
+    _button(at, "slip").click().run()
+    _button(at, "Save and next").click().run()
+    got = {(lab.annotator, lab.role, lab.person_role) for lab in store.labels(1)}
+    assert ("rita", "adjudicator", "reviewer") in got
+    assert store.verify().holds
+
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.sidebar.text_input[0].input("root").run()
+    assert len(at.get("download_button")) == 2 and not at.exception
