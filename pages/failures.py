@@ -108,13 +108,23 @@ def sidebar_filters(store: LabelStore, actor: identity.Actor) -> labelling.Queue
         pick[key] = st.sidebar.selectbox(
             key.capitalize(), ["", *values], format_func=lambda v: v or "any"
         )
-    status = st.sidebar.radio("Show", labelling.STATUSES, horizontal=True)
-    st.sidebar.toggle("Blind: hide the automatic suggestion", key="blind",
-                      help="Each label records whether the suggestion was on screen; the "
-                           "suggestion's agreement with people is measured on blind labels.")
-    return labelling.QueueFilter(
-        annotator=actor.name or "", status=status, **pick
-    )
+    reviews = identity.may(actor, "review") and not identity.may(actor, "gold")
+    status = st.sidebar.radio("Show", labelling.STATUSES, horizontal=True,
+                              index=labelling.STATUSES.index("disagree" if reviews else "all"),
+                              help="a reviewer's queue opens on the disagreements")
+    # kept in the URL too, so that a reload stays blind
+    st.session_state.setdefault("blind", st.query_params.get("blind") == "1")
+    blind = st.sidebar.toggle("Blind: hide the suggestion and the other annotators' labels",
+                              key="blind",
+                              help="Each label records whether the suggestion was on screen; "
+                                   "agreement is measured between labels that did not see "
+                                   "each other, and the suggestion's on blind labels.")
+    if blind:
+        st.query_params["blind"] = "1"
+    else:
+        st.query_params.pop("blind", None)
+    return labelling.QueueFilter(annotator=actor.name or "", status=status,
+                                 mix_gold=not identity.may(actor, "gold"), **pick)
 
 
 def mark_onset(ep_id: int) -> None:
@@ -138,9 +148,10 @@ def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
     onset = (
         st.session_state.get(f"frame:{ep_id}") if st.session_state.get(f"onset:{ep_id}") else None
     )
-    role = "adjudicator" if st.session_state.get(f"adjudicate:{ep_id}") else "annotator"
+    role = ("gold" if st.session_state.get(f"gold:{ep_id}") else "adjudicator"
+            if st.session_state.get(f"adjudicate:{ep_id}") else "annotator")
     with shows_errors(show=flash_error) as shown:
-        identity.require(actor, "adjudicate" if role == "adjudicator" else "label",
+        identity.require(actor, {"gold": "gold", "adjudicator": "adjudicate"}.get(role, "label"),
                          annotator=name)
         store.add_label(
             ep_id,
@@ -181,8 +192,9 @@ def undo_last(store: LabelStore) -> None:
     st.session_state.flash = ("info", f"Undone: episode {ep_id} now has {shown} from {name}.")
 
 
-def show_media(store: LabelStore, ep: dict) -> int | None:
-    """Video, frame slider with the frame, and the trace plot; returns the selected frame."""
+def show_media(store: LabelStore, ep: dict, visible: list) -> int | None:
+    """Video, frame slider with the frame, and the trace plot (the onset overlay from the
+    labels this viewer may see); returns the selected frame."""
     video = trace = trace_path = None
     with shows_errors("Video not shown: ", st.warning):  # a path out of the workspace: refused
         video = labelling.resolve_media(store, ep.get("video"))
@@ -195,8 +207,8 @@ def show_media(store: LabelStore, ep: dict) -> int | None:
         n = trace.num_steps + 1
     else:
         n = cached_count(str(video), video.stat().st_mtime) if video else 0
-    onset = next((lab.onset_frame for lab in reversed(store.labels(ep["id"]))
-                  if lab.onset_frame is not None), None)
+    onset = next((lab.onset_frame for lab in reversed(visible) if lab.onset_frame is not None),
+                 None)
     replay_panel(store, ep, key=f"replay:{ep['id']}", onset_frame=onset)  # falls back to video
     left, right = st.columns([2, 3])
     frame = None
@@ -216,6 +228,10 @@ def show_media(store: LabelStore, ep: dict) -> int | None:
                 width=240,
             )
     return frame
+
+
+def flt_blind() -> bool:
+    return bool(st.session_state.get("blind"))
 
 
 def _pick(key: str, index: int) -> None:
@@ -259,8 +275,9 @@ def choice_buttons(key: str) -> None:
 
 
 def label_panel(store: LabelStore, ep: dict, next_id: int | None,
-                actor: identity.Actor) -> None:
-    """Suggestion, current labels, taxonomy buttons, note, save-and-next and undo."""
+                actor: identity.Actor, visible: list) -> None:
+    """Suggestion, the labels this viewer may see, taxonomy buttons, note, save-and-next and
+    undo."""
     ep_id, name = ep["id"], actor.name or ""
     current = store.labels(ep_id)
     sugg = ep.get("suggestion")
@@ -277,8 +294,8 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None,
             st.button("Apply the suggestion", key="apply_suggestion", shortcut="A",
                       on_click=_pick, args=(key, index),
                       help="picks the suggested label; it is saved only with S")
-    if current:
-        current_labels(current)
+    if visible:
+        current_labels(visible)
     if key not in st.session_state:  # the person's own label only: never the suggestion
         st.session_state[key] = labelling.preselect(current, name)
     st.caption("Keys: 1-9, 0 and U pick a label, "
@@ -296,8 +313,11 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None,
         horizontal=True,
         key=f"conf:{ep_id}",
     )
-    if identity.RANK[actor.role] >= identity.RANK[identity.NEEDS["adjudicate"]]:
+    if identity.may(actor, "adjudicate"):
         st.checkbox("Adjudicate (this is the final label)", key=f"adjudicate:{ep_id}")
+    if identity.may(actor, "gold"):
+        st.checkbox("Gold (the fixed answer annotators are checked against, unmarked in their "
+                    "queues)", key=f"gold:{ep_id}")
     a, b = st.columns(2)
     a.button(
         "Save and next",
@@ -328,13 +348,17 @@ def label_tab(store: LabelStore, flt: labelling.QueueFilter, actor: identity.Act
     ep = store.episode(cur)
     if ep.get("instruction"):
         st.markdown(f"**Instruction:** {ep['instruction']}")
-    show_media(store, ep)
+    visible = labelling.visible_labels(store.labels(cur), actor.name, bool(flt_blind()),
+                                       identity.may(actor, "gold"))
+    show_media(store, ep, visible)
     nxt = ids[pos + 1] if pos + 1 < len(ids) else None
-    label_panel(store, ep, nxt, actor)
+    label_panel(store, ep, nxt, actor, visible)
 
 
-def summary_tab(store: LabelStore) -> None:
-    """Shares beside the paper's, agreement, suggestion agreement, disagreements."""
+def summary_tab(store: LabelStore, actor: identity.Actor) -> None:
+    """Shares beside the paper's, agreement, suggestion agreement, each annotator's accuracy on
+    gold and kappa against the others (a reviewer sees everyone's, an annotator their own), and
+    the disagreements (a reviewer's)."""
     table = ag.current_table(store)
     if table.empty:
         st.info("No labels yet: the summary appears after the first saved label.")
@@ -358,7 +382,14 @@ def summary_tab(store: LabelStore) -> None:
     )
     dis = ag.disagreements(table)
     c3.metric("Disagreements to adjudicate", len(dis))
-    if len(dis):
+    quality = ag.annotator_quality(table)
+    if not identity.may(actor, "review"):
+        quality = quality[quality.annotator == actor.name]
+    if len(quality):
+        st.markdown("**Annotators: accuracy on gold episodes and kappa against the others** "
+                    "(95% intervals: Wilson, and resampled episodes)")
+        st.dataframe(quality, hide_index=True)
+    if len(dis) and identity.may(actor, "review") and not flt_blind():  # labels: not while blind
         st.dataframe(dis, hide_index=True)
 
 
@@ -439,6 +470,6 @@ with shows_errors():
     with tab_label:
         label_tab(store, flt, actor)
     with tab_summary:
-        summary_tab(store)
+        summary_tab(store, actor)
     with tab_io:
         exchange_tab(store, actor)

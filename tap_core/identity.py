@@ -11,8 +11,8 @@ Set when the server starts (docs/security.md, "Serving to a team"):
 - `TAP_AUTH=local` (the default): the typed name of today, allowed only while the server
   listens on loopback; the page says that names are not verified.
 
-Roles (PERSON_ROLES): annotator (labels as themself), reviewer (also adjudicates), admin (also
-imports, merges and exports). From the groups header (`tap-admin`, `tap-reviewer`), else from
+Roles (PERSON_ROLES): annotator (labels as themself), reviewer (also adjudicates and sees
+everyone's quality), admin (also fixes gold labels, imports, merges and exports). From the groups header (`tap-admin`, `tap-reviewer`), else from
 `<workspace>/roles.json` ({"admin": [names], "reviewer": [names]}; anyone else is an
 annotator). Without either, the one local user is an admin, and a proxied user an annotator.
 The CLI is the starter's own hand: it acts as `TAP_USER` (default the login name), in the role
@@ -42,8 +42,8 @@ ROLES_FILE = "roles.json"
 GROUP_ROLES = {"tap-admin": "admin", "tap-reviewer": "reviewer"}
 LOOPBACK = ("localhost", "127.0.0.1", "::1")
 # what each action needs, lowest role first
-NEEDS = {"label": "annotator", "adjudicate": "reviewer", "import": "admin", "merge": "admin",
-         "export": "admin"}
+NEEDS = {"label": "annotator", "adjudicate": "reviewer", "review": "reviewer", "gold": "admin",
+         "import": "admin", "merge": "admin", "export": "admin"}
 RANK = {role: i for i, role in enumerate(PERSON_ROLES)}
 
 
@@ -150,7 +150,7 @@ def require(actor: Actor, action: str, annotator: str | None = None) -> None:
     """PermissionRefused unless the actor's role allows `action` (NEEDS), and, for a label,
     unless it is written under the actor's own name."""
     need = NEEDS[action]
-    if RANK[actor.role] < RANK[need]:
+    if not may(actor, action):
         raise PermissionRefused(f"{actor.name or 'you'} ({actor.role}) may not {action}: that "
                                 f"takes the {need} role (roles.json or the proxy's groups)")
     if annotator is not None and actor.name is not None and check_annotator(annotator) \
@@ -161,3 +161,8 @@ def require(actor: Actor, action: str, annotator: str | None = None) -> None:
 
 def _header(var: str, default: str) -> str:
     return (os.environ.get(var) or default).strip().lower()
+
+
+def may(actor: Actor, action: str) -> bool:
+    """Whether the actor's role allows `action` (no name check)."""
+    return RANK[actor.role] >= RANK[NEEDS[action]]

@@ -252,3 +252,48 @@ def shares_figure(share_table: pd.DataFrame, by: tuple[str, ...] = ("model", "sc
                   fontsize=7)
     ax.tick_params(axis="x", labelrotation=20, labelsize=8)
     return fig
+
+
+QUALITY_COLUMNS = ["annotator", "gold_n", "gold_correct", "gold_accuracy", "gold_lo", "gold_hi",
+                   "kappa_n", "kappa", "kappa_lo", "kappa_hi"]
+
+
+def annotator_quality(table: pd.DataFrame, level: str = "category", resamples: int = 1000,
+                      seed: int = 0) -> pd.DataFrame:
+    """Per annotator: accuracy on the gold episodes (their label against the gold one an admin
+    fixed; Wilson 95% interval), and Cohen's kappa against the other annotators (every pair of
+    their label and another's on one episode; a 95% interval from resampling episodes)."""
+    from statsmodels.stats.proportion import proportion_confint
+
+    ann = table[table.role == "annotator"].assign(key=lambda t: _key(t, level))
+    gold = table[table.role == "gold"].assign(key=lambda t: _key(t, level))
+    gold_key = gold.groupby("episode_id").key.last()
+    rng = np.random.default_rng(seed)
+    rows = []
+    for name, mine in ann.groupby("annotator", sort=True):
+        on_gold = mine[mine.episode_id.isin(gold_key.index)]
+        correct = int((on_gold.key.to_numpy() == gold_key[on_gold.episode_id].to_numpy()).sum())
+        n = len(on_gold)
+        lo, hi = (proportion_confint(correct, n, method="wilson") if n else (np.nan, np.nan))
+        pairs = mine[["episode_id", "key"]].merge(
+            ann[ann.annotator != name][["episode_id", "key"]], on="episode_id",
+            suffixes=("_me", "_other"))
+        kappa = _cohen(list(pairs.key_me), list(pairs.key_other)) if len(pairs) else None
+        k_lo = k_hi = np.nan
+        episodes = pairs.episode_id.unique()
+        if kappa is not None and len(episodes) > 1:
+            by_ep = {e: g for e, g in pairs.groupby("episode_id")}
+            draws = []
+            for _ in range(resamples):
+                sample = pd.concat([by_ep[e] for e in rng.choice(episodes, len(episodes))])
+                value = _cohen(list(sample.key_me), list(sample.key_other))
+                if value is not None:
+                    draws.append(value)
+            if draws:
+                k_lo, k_hi = np.percentile(draws, [2.5, 97.5])
+        rows.append({"annotator": name, "gold_n": n, "gold_correct": correct,
+                     "gold_accuracy": correct / n if n else np.nan, "gold_lo": lo,
+                     "gold_hi": hi, "kappa_n": int(len(episodes)),
+                     "kappa": np.nan if kappa is None else kappa, "kappa_lo": k_lo,
+                     "kappa_hi": k_hi})
+    return pd.DataFrame(rows, columns=QUALITY_COLUMNS)

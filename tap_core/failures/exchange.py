@@ -65,15 +65,20 @@ class MergeReport:
     labels_skipped: int = 0  # already present (same uid or same current label)
 
 
+SPECIAL = {"adjudicator": "adjudicated", "gold": "gold"}  # role -> its CSV column group
+
+
 def _latest(labels: list[dict[str, Any]]) -> dict[str, Any]:
+    """Each annotator's current label, and the adjudicated and gold ones (the store's order:
+    the last is current)."""
     by_annotator: dict[str, dict[str, Any]] = {}
-    adjudicated = None
+    special: dict[str, dict[str, Any] | None] = dict.fromkeys(SPECIAL.values())
     for lab in labels:
-        if lab["role"] == "adjudicator":
-            adjudicated = lab  # the store's order: the last is current
+        if lab["role"] in SPECIAL:
+            special[SPECIAL[lab["role"]]] = lab
         else:
             by_annotator[lab["annotator"]] = lab
-    return {"labels": by_annotator, "adjudicated": adjudicated}
+    return {"labels": by_annotator, **special}
 
 
 def export_records(store: LabelStore, labelled_only: bool = False) -> list[dict[str, Any]]:
@@ -141,7 +146,8 @@ def export_csv(store: LabelStore, labelled_only: bool = True) -> str:
     header = ["episode", *(k for k in EPISODE_EXPORT if k not in ("suggestion", "extras"))]
     header += ["suggestion.category", "suggestion.subtype", "suggestion.evidence", "extras"]
     header += [f"{a}.{f}" for a in annotators for f in LABEL_FIELDS_CSV]
-    header += [f"adjudicated.{f}" for f in LABEL_FIELDS_CSV] + ["adjudicated.by"]
+    for group in SPECIAL.values():
+        header += [f"{group}.{f}" for f in LABEL_FIELDS_CSV] + [f"{group}.by"]
     buf = io.StringIO()
     writer = csv.writer(buf)
     writer.writerow([neutralise(h) for h in header])
@@ -154,9 +160,10 @@ def export_csv(store: LabelStore, labelled_only: bool = True) -> str:
         row["extras"] = json.dumps(r["extras"])
         for a, lab in r["labels"].items():
             row.update({f"{a}.{f}": lab[f] for f in LABEL_FIELDS_CSV})
-        if r["adjudicated"]:
-            row.update({f"adjudicated.{f}": r["adjudicated"][f] for f in LABEL_FIELDS_CSV})
-            row["adjudicated.by"] = r["adjudicated"]["annotator"]
+        for group in SPECIAL.values():
+            if r[group]:
+                row.update({f"{group}.{f}": r[group][f] for f in LABEL_FIELDS_CSV})
+                row[f"{group}.by"] = r[group]["annotator"]
         writer.writerow([neutralise(row.get(h)) for h in header])
     return buf.getvalue()
 
@@ -274,10 +281,9 @@ def _csv_record(row: dict[str | None, Any], line: int, name: str) -> dict[str, A
         lab = {f: _cell(row.get(f"{p}.{f}")) for f in LABEL_FIELDS_CSV}
         if not lab["category"]:
             continue
-        is_adj = p == "adjudicated"
-        lab.update(annotator=row.get("adjudicated.by") if is_adj else p,
-                   role="adjudicator" if is_adj else "annotator", kind="label",
-                   _prefix=p)
+        role = next((r for r, g in SPECIAL.items() if g == p), "annotator")
+        lab.update(annotator=row.get(f"{p}.by") if role != "annotator" else p, role=role,
+                   kind="label", _prefix=p)
         labels.append(lab)
     rec["history"] = labels
     return rec
@@ -349,7 +355,7 @@ def _checked_history(rec: dict[str, Any], where: str) -> list[dict[str, Any]]:
         if not isinstance(latest, dict):
             raise LabelStoreError(f"{where}, field 'labels': must be an object of annotator -> "
                                   "label")
-        history = list(latest.values()) + ([rec["adjudicated"]] if rec.get("adjudicated") else [])
+        history = list(latest.values()) + [rec[g] for g in SPECIAL.values() if rec.get(g)]
         field_name = "labels"
     if not isinstance(history, list):
         raise LabelStoreError(f"{where}, field {field_name!r}: must be a list of labels")

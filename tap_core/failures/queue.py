@@ -20,6 +20,7 @@ from tap_core.store import Label, LabelStore
 from tap_core.taxonomy import CHOICES
 
 STATUSES = ("all", "unlabelled", "labelled", "disagree")
+GOLD_EVERY = 5  # one gold episode in each five of an annotator's queue, while gold ones last
 
 
 @dataclass
@@ -31,6 +32,7 @@ class QueueFilter:
     scenario: str = ""
     status: str = "all"  # all | unlabelled (by this annotator) | labelled | disagree
     annotator: str = ""  # whose labels "unlabelled" refers to ("" = anyone's)
+    mix_gold: bool = False  # gold episodes every GOLD_EVERY-th, unmarked (an annotator's queue)
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -61,7 +63,30 @@ def failure_queue(store: LabelStore, flt: QueueFilter | None = None) -> pd.DataF
         eps = eps[eps.labels > 0]
     elif flt.status == "disagree":
         eps = eps[eps.id.isin(set(disagreements(table).episode_id))]
+    if flt.mix_gold:
+        eps = mix_gold(eps, set(table[table.role == "gold"].episode_id))
     return eps[cols].reset_index(drop=True)
+
+
+def mix_gold(eps: pd.DataFrame, gold_ids: set[int], every: int = GOLD_EVERY) -> pd.DataFrame:
+    """The queue with its gold episodes at every `every`-th place (each order kept), so that
+    an annotator meets them at a set rate; nothing marks them."""
+    gold = [i for i, e in zip(eps.index, eps.id, strict=True) if e in gold_ids]
+    rest = [i for i in eps.index if i not in set(gold)]
+    order: list[int] = []
+    while gold or rest:
+        take_gold = gold and (not rest or (len(order) + 1) % every == 0)
+        order.append(gold.pop(0) if take_gold else rest.pop(0))
+    return eps.loc[order]
+
+
+def visible_labels(current: list[Label], viewer: str | None, blind: bool,
+                   sees_gold: bool) -> list[Label]:
+    """The current labels one viewer may see (the table and the onset overlay): a gold answer
+    only to whoever may fix gold; while blind, only the viewer's own, so that agreement is
+    measured between labels that did not see each other."""
+    shown = [lab for lab in current if sees_gold or lab.role != "gold"]
+    return [lab for lab in shown if lab.annotator == viewer] if blind else shown
 
 
 def preselect(current: list[Label], annotator: str) -> int | None:

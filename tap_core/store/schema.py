@@ -22,9 +22,11 @@ ANNOTATOR_MAX = 64  # characters in an annotator's name
 TEXT_MAX = 1_000  # characters in an episode's model, checkpoint, task, scenario or instruction
 FUTURE_SKEW_S = 300  # a stored time may lie this far ahead of the clock (another host's skew)
 NOTE_MAX = 10_000  # characters in a label's note (the CSV reader's limit covers it)
-ROLES = ("annotator", "adjudicator")  # what a label is: an annotator's, or the adjudicated one
+# what a label is: an annotator's, the adjudicated one, or a gold answer an admin fixed (checks
+# annotators: tap_core.failures.agreement.gold_accuracy)
+ROLES = ("annotator", "adjudicator", "gold")
 PERSON_ROLES = ("annotator", "reviewer", "admin")  # who labelled (tap_core.identity)
-RESERVED_NAMES = ("adjudicated", "suggestion")
+RESERVED_NAMES = ("adjudicated", "gold", "suggestion")
 
 metadata = sa.MetaData()
 meta_table = sa.Table(

@@ -85,10 +85,10 @@ def test_merge_is_one_transaction(store, monkeypatch):
                {"uid": "e8", "model": "bc", "seed": 8, "history": [label("l2")]})
     real = store.insert_history
 
-    def refuse_second(ep_id, lab):
+    def refuse_second(ep_id, lab, imported_by=None):
         if lab["uid"] == "l2":
             raise LabelStoreError("refused for the test")
-        return real(ep_id, lab)
+        return real(ep_id, lab, imported_by=imported_by)
 
     monkeypatch.setattr(store, "insert_history", refuse_second)
     before = snapshot(store)

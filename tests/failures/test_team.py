@@ -173,3 +173,62 @@ def test_the_cli_acts_as_the_environments_user_in_its_role(ws, monkeypatch, tmp_
     monkeypatch.setenv("TAP_USER", "root")
     assert main(["labels", "import", str(doc), "--store", fresh]) == 0
     assert {r.imported_by for r in LabelStore(fresh).all_history()} == {"root"}
+
+
+def test_gold_episodes_come_every_fifth_in_an_annotators_queue_unmarked() -> None:
+    import pandas as pd
+
+    from tap_core.failures.queue import mix_gold
+
+    eps = pd.DataFrame({"id": range(1, 13), "model": "tap"})
+    mixed = mix_gold(eps, {2, 9, 11})
+    assert list(mixed.id) == [1, 3, 4, 5, 2, 6, 7, 8, 10, 9, 12, 11]
+    assert set(mixed.columns) == set(eps.columns)  # nothing marks them
+    assert list(mix_gold(eps, set()).id) == list(range(1, 13))
+
+
+def test_a_viewer_sees_no_gold_answer_and_while_blind_only_their_own_label(ws) -> None:
+    from tap_core.failures.queue import visible_labels
+
+    store, _ = labelled_store(ws)
+    store.add_label(1, "dana", "execution", "slip", role="gold", person_role="admin")
+    current = store.labels(1)
+    names = lambda labs: sorted((lab.annotator, lab.role) for lab in labs)  # noqa: E731
+    assert names(visible_labels(current, "alice", False, False)) == [
+        ("alice", "annotator"), ("bob", "annotator"), ("carol", "adjudicator")]
+    assert names(visible_labels(current, "alice", True, False)) == [("alice", "annotator")]
+    assert ("dana", "gold") in names(visible_labels(current, "dana", False, True))
+
+
+def test_accuracy_on_gold_and_kappa_against_the_others_per_annotator(ws) -> None:
+    """Four gold episodes: alice matches 3, bob 1; alice and bob agree on 2 of 4."""
+    from tap_core.failures import agreement as ag
+
+    store = LabelStore(f"sqlite:///{ws / 'results.db'}")
+    for i in range(4):
+        store.add_episode(uid=f"g{i}", model="tap", success=False)
+    gold = ["execution", "semantic", "execution", "semantic"]
+    alice = ["execution", "semantic", "execution", "execution"]
+    bob = ["semantic", "semantic", "semantic", "execution"]
+    for ep, (g, a, b) in enumerate(zip(gold, alice, bob, strict=True), start=1):
+        sub = {"execution": "slip", "semantic": "wrong_object"}
+        store.add_label(ep, "dana", g, sub[g], role="gold")
+        store.add_label(ep, "alice", a, sub[a])
+        store.add_label(ep, "bob", b, sub[b])
+    q = ag.annotator_quality(ag.current_table(store), resamples=200).set_index("annotator")
+    assert list(q.index) == ["alice", "bob"]
+    assert (q.loc["alice", "gold_correct"], q.loc["bob", "gold_correct"]) == (3, 1)
+    assert q.loc["alice", "gold_accuracy"] == 0.75 and q.loc["alice", "gold_n"] == 4
+    assert 0.0 < q.loc["alice", "gold_lo"] < 0.75 < q.loc["alice", "gold_hi"] <= 1.0
+    # alice vs bob agree on episodes 2 and 4: p_o = 0.5, p_e = 3/4 * 1/4 + 1/4 * 3/4 = 0.375,
+    # kappa = (0.5 - 0.375) / (1 - 0.375) = 0.2
+    assert q.loc["alice", "kappa"] == pytest.approx(0.2) == q.loc["bob", "kappa"]
+    assert q.loc["alice", "kappa_lo"] <= 0.2 <= q.loc["alice", "kappa_hi"]
+    assert q.loc["alice", "kappa_n"] == 4
+    # exports carry gold apart from the annotators, and import again as gold
+    for kind, text in (("json", exchange.export_json(store)), ("csv", exchange.export_csv(store))):
+        other = LabelStore(f"sqlite:///{ws / f'{kind}.db'}")
+        exchange.import_labels(other, text, kind, name=f"x.{kind}")
+        assert sorted((lab.annotator, lab.role) for lab in other.labels(1)) == [
+            ("alice", "annotator"), ("bob", "annotator"), ("dana", "gold")]
+        other.close()

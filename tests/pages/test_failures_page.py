@@ -245,6 +245,8 @@ def test_roles_decide_who_adjudicates_and_who_imports(workspace, monkeypatch):
 
     at = AppTest.from_file(PAGE, default_timeout=60).run()
     at.sidebar.text_input[0].input("rita").run()
+    assert at.sidebar.radio[0].value == "disagree"  # a reviewer's queue: the disagreements
+    at.sidebar.radio[0].set_value("all").run()
     assert "adjudicate:1" in [c.key for c in at.checkbox]
     at.checkbox(key="adjudicate:1").check().run()
     _button(at, "slip").click().run()
@@ -256,3 +258,56 @@ def test_roles_decide_who_adjudicates_and_who_imports(workspace, monkeypatch):
     at = AppTest.from_file(PAGE, default_timeout=60).run()
     at.sidebar.text_input[0].input("root").run()
     assert len(at.get("download_button")) == 2 and not at.exception
+
+
+def test_blind_hides_the_other_annotators_labels_and_survives_a_reload(workspace, monkeypatch):
+    """bob labelled episode 1 with an onset. alice, blind, sees neither his label nor his onset
+    (the table and the replay's overlay), and a reload with ?blind=1 stays blind; without blind
+    his label shows."""
+    monkeypatch.delenv("TAP_AUTH", raising=False)
+    store = build_store(workspace)
+    store.add_label(1, "bob", "semantic", "wrong_object", onset_frame=3, note="bob's note")
+    seen_onsets = []
+    import workbench.replay_panel as rp_panel
+
+    real = rp_panel.replay_panel
+
+    def spy(store_, ep, key, onset_frame=None):
+        seen_onsets.append(onset_frame)
+        return real(store_, ep, key=key, onset_frame=onset_frame)
+
+    monkeypatch.setattr(rp_panel, "replay_panel", spy)
+    at = AppTest.from_file(PAGE, default_timeout=60)
+    at.query_params["blind"] = "1"
+    at.query_params["annotator"] = "alice"
+    at.run()
+    assert not at.exception and at.sidebar.toggle(key="blind").value
+    shown = " ".join(df.value.to_string() for df in at.dataframe)
+    assert "bob's note" not in shown and "wrong_object" not in shown
+    assert seen_onsets and seen_onsets[-1] is None
+    at.sidebar.toggle(key="blind").set_value(False).run()
+    assert any("bob's note" in df.value.to_string() for df in at.dataframe)
+    assert seen_onsets[-1] == 3
+
+
+def test_an_admin_fixes_gold_and_an_annotator_sees_only_their_own_accuracy(workspace,
+                                                                         monkeypatch):
+    import json
+
+    monkeypatch.delenv("TAP_AUTH", raising=False)
+    store = build_store(workspace)
+    (workspace / "roles.json").write_text(json.dumps({"admin": ["root"]}))
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.sidebar.text_input[0].input("root").run()
+    at.checkbox(key="gold:1").check().run()
+    _button(at, "slip").click().run()
+    _button(at, "Save and next").click().run()
+    assert [(lab.annotator, lab.role) for lab in store.labels(1)] == [("root", "gold")]
+    for name in ("alice", "bob"):
+        store.add_label(1, name, "execution", "slip")
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.sidebar.text_input[0].input("alice").run()
+    assert "gold:1" not in [c.key for c in at.checkbox]
+    assert not any("root" in df.value.to_string() for df in at.dataframe)  # no gold answer
+    quality = next(df.value for df in at.dataframe if "gold_accuracy" in df.value.columns)
+    assert list(quality.annotator) == ["alice"] and quality.gold_accuracy.iloc[0] == 1.0
