@@ -153,6 +153,7 @@ def stats(store) -> dict:
         },
         "suggestion_kappa": {"kappa": sugg.kappa, "n": sugg.n_episodes, "reason": sugg.reason},
         "disagreements": int(len(ag.disagreements(table))),
+        "annotators": ag.annotator_quality(table).to_dict(orient="records"),
     }
 
 
@@ -181,4 +182,11 @@ def run_stats(args: StatsArgs) -> int:
     kappa = "n/a" if s["kappa"] is None else f"{s['kappa']:.3f}"
     print(f"suggestion vs human (Cohen, {s['n']} episodes): {kappa} {s['reason']}")
     print(f"disagreements to adjudicate: {result['disagreements']}")
+    for q in result["annotators"]:
+        gold = ("no gold episode labelled" if not q["gold_n"] else
+                f"gold {q['gold_correct']}/{q['gold_n']} [{q['gold_lo']:.0%}, {q['gold_hi']:.0%}]")
+        kappa = ("kappa n/a" if q["kappa"] != q["kappa"] else
+                 f"kappa vs the others {q['kappa']:.2f} [{q['kappa_lo']:.2f}, {q['kappa_hi']:.2f}]"
+                 f" over {q['kappa_n']} episodes")
+        print(f"  {q['annotator']}: {gold}; {kappa}")
     return 0

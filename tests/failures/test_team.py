@@ -200,7 +200,7 @@ def test_a_viewer_sees_no_gold_answer_and_while_blind_only_their_own_label(ws) -
     assert ("dana", "gold") in names(visible_labels(current, "dana", False, True))
 
 
-def test_accuracy_on_gold_and_kappa_against_the_others_per_annotator(ws) -> None:
+def test_accuracy_on_gold_and_kappa_against_the_others_per_annotator(ws, capsys) -> None:
     """Four gold episodes: alice matches 3, bob 1; alice and bob agree on 2 of 4."""
     from tap_core.failures import agreement as ag
 
@@ -225,6 +225,8 @@ def test_accuracy_on_gold_and_kappa_against_the_others_per_annotator(ws) -> None
     assert q.loc["alice", "kappa"] == pytest.approx(0.2) == q.loc["bob", "kappa"]
     assert q.loc["alice", "kappa_lo"] <= 0.2 <= q.loc["alice", "kappa_hi"]
     assert q.loc["alice", "kappa_n"] == 4
+    assert main(["labels", "stats", "--store", f"sqlite:///{ws / 'results.db'}"]) == 0
+    assert "alice: gold 3/4 [" in capsys.readouterr().out
     # exports carry gold apart from the annotators, and import again as gold
     for kind, text in (("json", exchange.export_json(store)), ("csv", exchange.export_csv(store))):
         other = LabelStore(f"sqlite:///{ws / f'{kind}.db'}")
