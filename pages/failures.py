@@ -130,6 +130,23 @@ def sidebar_filters(store: LabelStore, actor: identity.Actor) -> labelling.Queue
 def mark_onset(ep_id: int) -> None:
     """Moving the frame slider marks its frame as the onset (the box can be unticked)."""
     st.session_state[f"onset:{ep_id}"] = True
+    st.session_state[f"onset_declined:{ep_id}"] = False
+
+
+def onset_toggled(ep_id: int) -> None:
+    """Unticking the box by hand declines the onset, even once the slider has moved."""
+    st.session_state[f"onset_declined:{ep_id}"] = not st.session_state.get(f"onset:{ep_id}")
+
+
+def onset_of(ep_id: int) -> int | None:
+    """The onset a save stores: the slider's frame when its box is ticked, or when the slider
+    stands off its first frame and the box was not unticked by hand. A slider moved and S
+    pressed at once reach the server in one rerun, where the button's callback may run before
+    the slider's: the frame itself then says it moved."""
+    ss = st.session_state
+    frame = ss.get(f"frame:{ep_id}")
+    moved = frame not in (None, 0) and not ss.get(f"onset_declined:{ep_id}")
+    return frame if ss.get(f"onset:{ep_id}") or moved else None
 
 
 def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
@@ -145,9 +162,7 @@ def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
         st.session_state.flash = ("warning", "Enter your name and pick a label first.")
         return
     choice = CHOICES[idx]
-    onset = (
-        st.session_state.get(f"frame:{ep_id}") if st.session_state.get(f"onset:{ep_id}") else None
-    )
+    onset = onset_of(ep_id)
     role = ("gold" if st.session_state.get(f"gold:{ep_id}") else "adjudicator"
             if st.session_state.get(f"adjudicate:{ep_id}") else "annotator")
     with shows_errors(show=flash_error) as shown:
@@ -168,7 +183,9 @@ def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
     if shown.failed:
         return
     st.session_state.setdefault("saved", []).append((ep_id, name, role))
-    st.session_state.flash = ("success", f"Saved {choice.title[2:]} for episode {ep_id}.")
+    said = "no onset" if onset is None else f"onset at frame {onset}"
+    st.session_state.flash = ("success", f"Saved {choice.title[2:]} for episode {ep_id} "
+                                         f"({said}).")
     if next_id is not None:
         st.session_state.current_id = next_id
 
@@ -304,7 +321,7 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None,
     choice_buttons(key)
     st.session_state.setdefault(f"onset:{ep_id}", False)
     st.checkbox("Record the slider's frame as the onset (ticked when you move the slider)",
-                key=f"onset:{ep_id}")
+                key=f"onset:{ep_id}", on_change=onset_toggled, args=(ep_id,))
     st.text_input("Note", key=f"note:{ep_id}", max_chars=NOTE_MAX)
     st.radio(
         "Confidence",

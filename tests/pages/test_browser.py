@@ -265,9 +265,9 @@ def test_a_key_pressed_while_the_replay_renders_is_the_stored_label(app) -> None
             page.keyboard.press("7")
             page.wait_for_timeout(500)
             page.keyboard.press("s")
-            saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+\.")).first
+            saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+ \(")).first
             saved.wait_for(timeout=60_000)
-            episode = int(re.search(r"for episode (\d+)\.", saved.inner_text()).group(1))
+            episode = int(re.search(r"for episode (\d+) \(", saved.inner_text()).group(1))
         finally:
             browser.close()
     store = LabelStore(f"sqlite:///{root / 'results.db'}")
@@ -375,9 +375,9 @@ def _label_as(browser, url: str, user: str, key: str) -> dict:
         page.keyboard.press(key)
         page.wait_for_timeout(500)
         page.keyboard.press("s")
-        saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+\.")).first
+        saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+ \(")).first
         saved.wait_for(timeout=120_000)
-        shown["episode"] = int(re.search(r"for episode (\d+)\.", saved.inner_text()).group(1))
+        shown["episode"] = int(re.search(r"for episode (\d+) \(", saved.inner_text()).group(1))
         return shown
     finally:
         context.close()

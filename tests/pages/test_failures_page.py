@@ -311,3 +311,25 @@ def test_an_admin_fixes_gold_and_an_annotator_sees_only_their_own_accuracy(works
     assert not any("root" in df.value.to_string() for df in at.dataframe)  # no gold answer
     quality = next(df.value for df in at.dataframe if "gold_accuracy" in df.value.columns)
     assert list(quality.annotator) == ["alice"] and quality.gold_accuracy.iloc[0] == 1.0
+
+
+def test_an_onset_moved_and_saved_in_one_go_is_stored_and_said(workspace):
+    """The slider moved for the first time and S pressed at once (both reach the server in
+    one rerun): the label holds the slider's frame as its onset, and the message says so."""
+    build_store(workspace)
+    store = LabelStore(f"sqlite:///{workspace / 'results.db'}")
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.sidebar.text_input[0].input("ann").run()
+    _button(at, "slip").click().run()
+    at.slider[0].set_value(4)
+    _button(at, "Save and next").click()
+    at.run()
+    (lab,) = store.labels(1)
+    assert lab.onset_frame == 4
+    assert any("onset at frame 4" in s.value for s in at.success)
+    _button(at, "slip").click().run()  # episode 2: the box unticked by hand, no onset
+    at.slider[0].set_value(3).run()
+    at.checkbox(key="onset:2").uncheck().run()
+    _button(at, "Save and next").click().run()
+    assert store.labels(2)[0].onset_frame is None
+    assert any("no onset" in s.value for s in at.success)
