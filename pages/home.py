@@ -6,10 +6,10 @@ import streamlit as st
 
 from tap_core import inventory
 from tap_core.data.lerobot import import_lerobot, unpack_dataset_zip
-from tap_core.failures.exchange import queue_episodes
+from tap_core.failures.exchange import queue_episodes, queue_summary
 from tap_core.store import LabelStore
 from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
-from workbench.ui import shows_errors
+from workbench.ui import plural, shows_errors
 
 st.title("TAP Workbench")
 st.caption(
@@ -57,16 +57,16 @@ for folder in dict.fromkeys(folders):
         with shows_errors():
             written = import_lerobot(folder, root / "datasets" / folder.name)
             bar.progress(0.5, text=f"{len(written)} episodes read; queueing them ...")
-            queued = []
+            queued = ""
             if queue:
                 store = LabelStore(default_db_url(root))
                 try:
-                    queued = queue_episodes(store, written,
-                                            root / "imported_videos" / folder.name, root)
+                    queued = queue_summary(store, queue_episodes(
+                        store, written, root / "imported_videos" / folder.name, root))
                 finally:
                     store.close()
-            st.success(f"Imported {len(written)} episodes into `datasets/{folder.name}`"
-                       + (f"; {len(queued)} are in the failure queue." if queue else "."))
+            st.success(f"Imported {plural(len(written), 'episode')} into "
+                       f"`datasets/{folder.name}`" + (f"; {queued}." if queue else "."))
         bar.empty()
 
 st.subheader("Results stores")

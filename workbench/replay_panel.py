@@ -121,7 +121,8 @@ def _rendering(job: Render, size: int) -> None:
                      "background: the page's keys and controls work meanwhile)")
 
 
-def _stored_video(store: Any, episode: dict, key: str) -> bool:
+def _stored_video(store: Any, episode: dict, key: str, native: bool = False) -> bool:
+    from tap_core.failures.exchange import probe_video
     from tap_core.failures.queue import resolve_media
 
     video = None
@@ -130,6 +131,13 @@ def _stored_video(store: Any, episode: dict, key: str) -> bool:
     st.session_state[f"{key}:shown"] = {"stored": str(video) if video else None}
     if video is None:
         st.info(f"No stored video for this episode ({episode.get('video') or 'none stored'}).")
+    elif native:  # a real robot's video: its own pixels, not stretched to the column
+        meta, _ = probe_video(video)
+        width, height = (meta or {}).get("size") or (None, None)
+        st.video(video.read_bytes(), format="video/mp4", width=int(width) if width else
+                 "stretch")
+        st.caption(f"imported video, no simulator behind it: shown at its native resolution"
+                   + (f" ({width}x{height})" if width else ""))
     else:
         st.video(video.read_bytes(), format="video/mp4")
     return False
@@ -151,8 +159,13 @@ def _recording(store: Any, named: tuple, size: int) -> bytes:
 
 
 def replay_panel(store: Any, episode: dict, *, key: str, onset_frame: int | None) -> None:
-    """The replay of one stored episode with its controls and the .rrd download."""
-    size, overlays = replay_controls(key)
+    """The replay of one stored episode with its controls and the .rrd download. The size and
+    overlays are one choice for every episode of the page (keyed by `key` before its ':'). An
+    imported video has no simulator behind it: it is shown at its native size, without them."""
+    if episode.get("source") == "import":
+        _stored_video(store, episode, key, native=True)
+        return
+    size, overlays = replay_controls(key.split(":")[0])
     if replay_media(store, episode, key=key, size=size, overlays=overlays,
                     onset_frame=onset_frame):
         recording_download(store, [(episode.get("model") or "run", episode)], key=key,

@@ -45,6 +45,11 @@ class shows_errors:  # noqa: N801 (used as `with shows_errors():`, like contextl
         return True
 
 
+def plural(n: int, noun: str) -> str:
+    """'1 episode', '3 episodes'."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def workspace_relative(text: str) -> str:
     """`text` with the workspace's absolute path left out: what a page shows names files as
     the user sees them in the workspace."""

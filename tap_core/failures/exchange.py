@@ -701,6 +701,19 @@ def _video_episode(
 # ---- workbench episodes (a LeRobot import: real-robot data) into the failure queue ---------
 
 
+def queue_summary(store: LabelStore, queued: list[tuple[str, int]]) -> str:
+    """What queueing did, in words: how many entered the failure queue (failures and episodes
+    of unknown outcome) and how many successes were stored but kept out of it."""
+    outcomes = [store.episode(ep_id).get("success") for _, ep_id in queued]
+    failures = sum(1 for o in outcomes if o is not True)
+    successes = len(outcomes) - failures
+    text = f"{failures} {'is' if failures == 1 else 'are'} in the failure queue"
+    if successes:
+        text += (f" ({successes} successful {'episode is' if successes == 1 else 'episodes are'}"
+                 " stored but not queued for failure labelling)")
+    return text
+
+
 def queue_episodes(store: LabelStore, episode_dirs: list[Path], dest: Path,
                    media_root: Path) -> list[tuple[str, int]]:
     """Put workbench episodes (e.g. a LeRobot dataset's, once imported) into the failure queue

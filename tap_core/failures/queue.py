@@ -196,10 +196,15 @@ def trace_figure(trace: Trace, frame: int | None = None) -> Figure:
 
 
 def episode_title(ep: dict[str, Any]) -> str:
-    """One line naming an episode in the queue."""
-    parts = [ep.get("model") or "?", ep.get("task") or "?", ep.get("scenario") or "-"]
-    if ep.get("seed") is not None:
-        parts.append(f"seed {ep['seed']}")
-    if ep.get("trial") is not None:
-        parts.append(f"trial {ep['trial']}")
+    """One line naming an episode in the queue; what an episode does not know (an imported
+    one's seed, trial or scenario) is left out, not shown as '?' or 'nan'."""
+    def known(key: str) -> bool:
+        value = ep.get(key)
+        return value is not None and value == value and value != ""  # NaN != NaN
+
+    if ep.get("source") == "import":
+        parts = ["imported", *(str(ep[k]) for k in ("model", "task") if known(k))]
+    else:
+        parts = [ep.get("model") or "?", ep.get("task") or "?", ep.get("scenario") or "-"]
+    parts += [f"{k} {int(ep[k])}" for k in ("seed", "trial") if known(k)]
     return f"#{ep['id']} " + " / ".join(str(p) for p in parts)

@@ -234,3 +234,22 @@ def test_accuracy_on_gold_and_kappa_against_the_others_per_annotator(ws, capsys)
         assert sorted((lab.annotator, lab.role) for lab in other.labels(1)) == [
             ("alice", "annotator"), ("bob", "annotator"), ("dana", "gold")]
         other.close()
+
+
+def test_what_queueing_says_counts_the_failure_queue_and_titles_say_what_is_known(ws) -> None:
+    from tap_core.failures.exchange import queue_summary
+    from tap_core.failures.queue import episode_title
+
+    store = LabelStore(f"sqlite:///{ws / 'results.db'}")
+    ids = [store.add_episode(uid=f"i{k}", source="import", model="widowx_250", success=ok)
+           for k, ok in enumerate((True, None, True, False))]
+    queued = [(f"ep{k}", i) for k, i in enumerate(ids)]
+    assert queue_summary(store, queued) == ("2 are in the failure queue (2 successful episodes "
+                                            "are stored but not queued for failure labelling)")
+    assert queue_summary(store, queued[1:2]) == "1 is in the failure queue"
+    nan = float("nan")
+    assert episode_title({"id": 838, "source": "import", "model": "widowx_250", "task": "",
+                          "scenario": "", "seed": nan, "trial": nan}) == "#838 imported / widowx_250"
+    assert episode_title({"id": 5, "source": "sim", "model": "tap", "task": "t",
+                          "scenario": "standard", "seed": 30001.0, "trial": 2}) == \
+        "#5 tap / t / standard / seed 30001 / trial 2"
