@@ -136,7 +136,7 @@ def _stored_video(store: Any, episode: dict, key: str, native: bool = False) -> 
         width, height = (meta or {}).get("size") or (None, None)
         st.video(video.read_bytes(), format="video/mp4", width=int(width) if width else
                  "stretch")
-        st.caption(f"imported video, no simulator behind it: shown at its native resolution"
+        st.caption("imported video, no simulator behind it: shown at its native resolution"
                    + (f" ({width}x{height})" if width else ""))
     else:
         st.video(video.read_bytes(), format="video/mp4")
