@@ -512,15 +512,29 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
         st.image(figure_bytes(deletion_figure(curves), "png", dpi=130))
 
 
+def export_rows(ep: Episode, frame: int) -> list[int]:
+    """The frames the export draws: the frame on screen, followed while "Follow the frame" is
+    on (the rows are then shown, not edited: no widget state of an earlier frame can stand for
+    this one); off, the rows the person picks, starting from the frame on screen."""
+    options = list(range(ep.num_steps))
+    follow = st.toggle("Rows follow the frame on screen", value=True, key="export_follow",
+                       on_change=_start_picking, args=(frame,))
+    if follow:
+        st.multiselect("Rows: frames of this episode", options, default=[frame], disabled=True,
+                       key=f"export_frames_at:{frame}")
+        return [frame]
+    return st.multiselect("Rows: frames of this episode", options, key="export_frames")
+
+
+def _start_picking(frame: int) -> None:
+    if not st.session_state.get("export_follow"):
+        st.session_state["export_frames"] = [frame]
+
+
 def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: AttentionConfig,
                  norm: str) -> None:
     """Publication grid (PNG 300 dpi / PDF / SVG), attention MP4 and Rerun .rrd downloads."""
-    ss = st.session_state  # the rows follow the frame on screen until the person picks others
-    if ss.get("export_frames") in (None, [ss.get("export_frames_at")]):
-        ss["export_frames"] = [frame]
-    ss["export_frames_at"] = frame
-    frames = st.multiselect("Rows: frames of this episode", list(range(ep.num_steps)),
-                            key="export_frames")
+    frames = export_rows(ep, frame)
     extra = extra_rows(source)
     models = {column_title(r, chosen[r]): load_policy(*ref(e)) for r, e in chosen.items()}
     kinds = {column_title(r, chosen[r]): ROLES[r].goal for r in chosen}
@@ -536,7 +550,10 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
                                           [min(frame, episode_of(other).num_steps - 1)],
                                           config=cfg, instruction=text, kinds=kinds)
             fig = attention_grid(rows, list(models), norm, config=cfg, instruction=text)
-            keep("figure_files", sig, {fmt: figure_bytes(fig, fmt) for fmt in FORMATS})
+            said = (f"TAP Workbench attention grid: episode {name}, frames "
+                    f"{','.join(map(str, frames or [frame]))}, instruction {text!r}")
+            keep("figure_files", sig, {fmt: figure_bytes(fig, fmt, description=said)
+                                       for fmt in FORMATS})
     if b.button("Render MP4", key="export_video", icon=":material/movie:"):
         with shows_errors():
             maps = episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)

@@ -45,12 +45,15 @@ def percent_axes(ax, xlabel: str, ylabel: str, title: str, top: float = 102.0) -
     ax.grid(alpha=0.3)
 
 
-def figure_bytes(fig: Figure, fmt: str, dpi: int = DPI) -> bytes:
-    """The figure encoded as PNG (at `dpi`), PDF or SVG."""
+def figure_bytes(fig: Figure, fmt: str, dpi: int = DPI, description: str | None = None) -> bytes:
+    """The figure encoded as PNG (at `dpi`), PDF or SVG; `description` (what it shows) goes
+    into the file's own metadata (PNG and SVG Description, PDF Subject)."""
     if fmt not in FORMATS:
         raise AnalysisError(f"unknown figure format {fmt!r}; allowed: {', '.join(FORMATS)}")
     buf = io.BytesIO()
-    fig.savefig(buf, format=fmt, dpi=dpi, bbox_inches="tight")
+    metadata = None if description is None else {"pdf": {"Subject": description}}.get(
+        fmt, {"Description": description})
+    fig.savefig(buf, format=fmt, dpi=dpi, bbox_inches="tight", metadata=metadata)
     return buf.getvalue()
 
 

@@ -100,17 +100,29 @@ def test_every_control_once(monkeypatch, tmp_path) -> None:
     at.run()
     no_errors(at)
     assert any("randomised" in df.value.columns for df in at.dataframe)
+    rows = lambda: next(m for m in at.multiselect  # noqa: E731
+                        if m.label == "Rows: frames of this episode")
     at.slider(key="frame").set_value(3).run()  # the export's rows follow the frame on screen
-    assert at.multiselect(key="export_frames").value == [3]
-    at.multiselect(key="export_frames").set_value([0, 2]).run()
-    at.slider(key="frame").set_value(4).run()  # ... until the person picks rows themselves
-    assert at.multiselect(key="export_frames").value == [0, 2]
+    assert rows().value == [3]
+    at.slider(key="frame").set_value(1).run()
+    assert rows().value == [1]
+    at.toggle(key="export_follow").set_value(False).run()  # ... until the person picks rows
+    assert rows().value == [1]
+    rows().set_value([0, 2]).run()
+    at.slider(key="frame").set_value(3).run()
+    assert rows().value == [0, 2]
     other = at.multiselect(key="export_episodes").options[0]
     at.multiselect(key="export_episodes").set_value([other])
     at.button(key="export_figure").click()
     at.run()
     no_errors(at)
     assert at.session_state["figure_files"][1]["pdf"].startswith(b"%PDF")
+    import io
+
+    from PIL import Image
+
+    said = Image.open(io.BytesIO(at.session_state["figure_files"][1]["png"])).text
+    assert "frames 0,2," in said["Description"]  # the rows, read back from the file itself
     at.button(key="export_video").click()
     at.run()
     at.button(key="export_rrd").click()

@@ -205,8 +205,15 @@ def export_what_is_on_screen(page) -> None:
     box, fails with what the Export section shows."""
     page.get_by_text("Export", exact=True).click()
     rows = page.locator("[data-testid=stMultiSelect]").filter(has_text="Rows: frames")
-    rows.wait_for(timeout=60_000)  # one row: the frame on screen (AppTest checks which)
-    assert len(re.findall(r"\b\d+\b", rows.inner_text())) == 1, rows.inner_text()
+    rows.wait_for(timeout=60_000)
+    frame = page.locator("[data-testid=stSlider]").filter(has_text="Frame").first
+    frame.locator("input").first.focus()  # the Frame slider: moved with the arrow keys
+    for _ in range(3):
+        page.keyboard.press("ArrowRight")
+        page.wait_for_timeout(150)  # faster than a run: the runs in between are cut short
+    wait_idle(page, timeout_s=90)
+    on_screen = int(frame.locator("[data-testid=stSliderThumbValue]").inner_text())
+    assert re.findall(r"\b\d+\b", rows.inner_text()) == [str(on_screen)], rows.inner_text()
     done = page.get_by_text("attention grid (PNG, 300 dpi)")
     errors = page.locator("[data-testid=stException], [data-testid=stAlertContentError]")
     for _press in range(2):
@@ -222,6 +229,14 @@ def export_what_is_on_screen(page) -> None:
     section = page.locator("[data-testid=stExpander]").filter(has_text="Export figure")
     assert not errors.count(), errors.first.inner_text()[:400]
     assert done.count(), f"no figure after Export figure: {section.first.inner_text()[:400]}"
+    import io
+
+    from PIL import Image
+
+    with page.expect_download() as got:
+        page.get_by_role("button", name="PNG", exact=True).click()
+    said = Image.open(io.BytesIO(Path(got.value.path()).read_bytes())).text["Description"]
+    assert f"frames {on_screen}," in said, (on_screen, said)  # the frame on screen, exported
 
 
 def run_two_policies(page, shot: Path) -> None:
