@@ -447,11 +447,14 @@ def probes_panel(root, chosen) -> None:
     stage1_panel(chosen)
     paths = [p for p in (list_episodes(root) if root.exists() else [])
              if read_meta(p).get("instruction") and read_meta(p).get("has_seg")]
-    if not natives or len(paths) < 2:
-        st.caption("Probes need a native TAP checkpoint and 2 or more instructed episodes with "
-                   "segmentation in the workspace (a probe holds whole episodes out).")
+    need = probes.MIN_EPISODES
+    if not natives or len(paths) < need:
+        st.info(f"Probes need a native TAP checkpoint and {need} or more instructed episodes "
+                f"with segmentation in the workspace; it has {len(paths)} (a probe holds whole "
+                "episodes out, and with fewer its R² measures the episodes, not the features). "
+                "Collect some with `tap collect`.")
         return
-    n = int(st.number_input("Episodes", 2, len(paths), min(20, len(paths)),
+    n = int(st.number_input("Episodes", need, len(paths), min(20, len(paths)),
                             key="probe_episodes"))
     sig = signature(chosen, AttentionConfig(), "probes", n)
     if st.button("Compute probes", key="probe_run", icon=":material/query_stats:"):

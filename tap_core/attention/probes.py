@@ -35,6 +35,9 @@ MODULES = POLICY_MODULES  # what the weight distances are per
 
 
 # ----------------------------------------------------------------------------- probes
+MIN_EPISODES = 5  # episodes a probe holds out one fold at a time (2 gave an R² of -74,375)
+
+
 def ridge_probe(x: np.ndarray, y: np.ndarray, groups: Sequence, *, n_splits: int = 5,
                 n_boot: int = 1000, seed: int = 0) -> pd.DataFrame:
     """Held-out R² of a ridge probe from x (N, F) to each column of y (N, K): features
@@ -52,8 +55,10 @@ def ridge_probe(x: np.ndarray, y: np.ndarray, groups: Sequence, *, n_splits: int
         raise AnalysisError(f"probe: {len(x)} feature rows, {len(y)} targets, {len(groups)} "
                             "groups; one each per frame")
     names = np.unique(groups)
-    if len(names) < 2:
-        raise AnalysisError("probe: episode-grouped cross-validation needs 2 or more episodes")
+    if len(names) < MIN_EPISODES:
+        raise AnalysisError(f"probe: episode-grouped cross-validation needs {MIN_EPISODES} or "
+                            f"more episodes, got {len(names)}: with fewer, a held-out R² "
+                            "measures the episodes, not the features")
     pred = np.zeros_like(y)
     for train, test in GroupKFold(min(n_splits, len(names))).split(x, y, groups):
         model = make_pipeline(StandardScaler(), RidgeCV(alphas=ALPHAS))

@@ -29,8 +29,10 @@ def test_grouping_keeps_an_episode_out_of_its_own_training_fold():
     x = codes[groups] + 0.01 * rng.normal(size=(240, 6))
     y = rng.normal(size=12)[groups]
     assert probes.ridge_probe(x, y, groups, n_boot=50).loc[0, "r2"] < 0.3
-    with pytest.raises(AnalysisError, match="2 or more episodes"):
+    with pytest.raises(AnalysisError, match="5 or more episodes, got 1"):
         probes.ridge_probe(x, y, np.zeros(240), n_boot=10)
+    with pytest.raises(AnalysisError, match="5 or more episodes, got 4"):
+        probes.ridge_probe(x, y, np.repeat(np.arange(4), 60), n_boot=10)
 
 
 def test_cka_is_one_under_rotation_and_within_task_cka_ignores_task_means():
@@ -74,7 +76,7 @@ def test_probe_and_cka_tables_run_on_policies_and_episodes():
                     d_model=16, n_heads=2)
     rng = np.random.default_rng(0)
     eps = [(f"e{i}", square_episode(rng, instruction="move the square", source="expert",
-                                    task="square")) for i in range(3)]
+                                    task="square")) for i in range(5)]
     stage1, bc = TapPolicy(cfg), TapPolicy(cfg)
     stage1.stage, bc.stage = Stage.INVERSE_DYNAMICS, Stage.BEHAVIOR_CLONING
     for policy in (stage1, bc):
@@ -105,7 +107,7 @@ def test_tap_probe_writes_its_tables_and_figure(tmp_path, capsys):
     from tests.conftest import square_episode
 
     rng = np.random.default_rng(3)
-    for i in range(4):
+    for i in range(5):
         ep = square_episode(rng, instruction="move the square", source="expert", task="square")
         seg = np.where(ep.frames[..., 0] > 0, CATEGORIES.index("target"), 0).astype(np.uint8)
         seg[:, :3, :3] = CATEGORIES.index("gripper")
@@ -123,7 +125,7 @@ def test_tap_probe_writes_its_tables_and_figure(tmp_path, capsys):
                  str(tmp_path / "data"), "--out", str(out), "--boot", "20",
                  "--reference", f"floor=random:{path}"]) == 0
     printed = capsys.readouterr().out
-    assert "4 episodes, 80 frames" in printed and "target_px" in printed
+    assert "5 episodes, 100 frames" in printed and "target_px" in printed
     assert ("s1: held-out inverse dynamics R² dx/dy/dz (oracle): not measured (tap "
             "evaluate-stage1 --write-sidecar); no R² rule: ? steps" in printed
             and "bc: held-out" not in printed and "floor: held-out" not in printed)

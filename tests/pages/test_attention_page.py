@@ -306,6 +306,11 @@ def test_representation_probes_run_on_the_workspaces_episodes_and_offer_the_csv(
     root = seed_workspace(tmp_path / "ws")
     stage1 = root / "checkpoints" / "stage1_final.safetensors"
     at = run_page(monkeypatch, root)
+    assert any("5 or more instructed episodes" in i.value and "it has 2" in i.value
+               for i in at.info)  # two demos: what probes need, not numbers
+    for seed in range(2, 5):
+        write_episode(root / "datasets" / "expert", make_episode(4, seed=seed), f"ep{seed}")
+    at = run_page(monkeypatch, root)
     quality = next(df.value for df in at.dataframe if ID_COLUMN in df.value.columns)
     assert list(quality["model"]) == ["Stage 1 (no text)"]  # Stage 2 and BC have no such
     assert list(quality[ID_COLUMN]) == ["not measured"]
