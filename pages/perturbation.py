@@ -10,7 +10,7 @@ import streamlit as st
 
 from tap_core.attention.gradcam import AttentionConfig, normalise_maps
 from tap_core.errors import TapError
-from tap_core.evaluation.grids import parse_sweep, sweep_dimensions
+from tap_core.evaluation.grids import on_scene, parse_sweep, perturbation_fields, sweep_dimensions
 from tap_core.evaluation.live import (
     LiveScene,
     PolicyRun,
@@ -43,7 +43,7 @@ from tap_core.sim import (
     task_class,
 )
 from tap_core.sim.objects import DISTRACTOR_OBJECTS
-from tap_core.sim.perturb import DIMENSION, DIMENSIONS, TABLECLOTHS
+from tap_core.sim.perturb import DIMENSION, DIMENSIONS, MAX_DISTRACTORS, TABLECLOTHS
 from tap_core.store import LabelStore
 from tap_core.video import mp4_bytes
 from tap_core.workspace import default_db_url, workspace_dir
@@ -75,19 +75,36 @@ def load_preset() -> None:
     set_controls(SCENARIOS[name].variant(variant))
 
 
+def control_values(p: Perturbation) -> dict:
+    """The value of every control that shows a Perturbation."""
+    values = {key: float(getattr(p, fld)) for key, (*_, fld) in SLIDERS.items()}
+    values.update(pt_tablecloth=p.tablecloth or WOOD, pt_distractors=list(p.distractors),
+                  pt_distractor_count=int(p.distractor_count))
+    values.update({f"pt_light_{axis}": float(v)
+                   for axis, v in zip(LIGHT_AXES, p.light_direction, strict=True)})
+    values["pt_light_color"] = "#{:02x}{:02x}{:02x}".format(
+        *(round(255 * c) for c in p.light_color))
+    values["pt_instruction"] = p.instruction if isinstance(p.instruction, int) else 0
+    values["pt_instruction_text"] = p.instruction if isinstance(p.instruction, str) else ""
+    return values
+
+
 def set_controls(p: Perturbation) -> None:
     """Session-state values of every control from a Perturbation."""
+    st.session_state.update(control_values(p))
+
+
+def edited_from_preset() -> str | None:
+    """The preset (and variant) the controls were loaded from, when they no longer show it."""
     ss = st.session_state
-    for key, (*_, fld) in SLIDERS.items():
-        ss[key] = float(getattr(p, fld))
-    ss["pt_tablecloth"] = p.tablecloth or WOOD
-    ss["pt_distractors"] = list(p.distractors)
-    ss["pt_distractor_count"] = int(p.distractor_count)
-    for axis, v in zip(LIGHT_AXES, p.light_direction, strict=True):
-        ss[f"pt_light_{axis}"] = float(v)
-    ss["pt_light_color"] = "#{:02x}{:02x}{:02x}".format(*(round(255 * c) for c in p.light_color))
-    ss["pt_instruction"] = p.instruction if isinstance(p.instruction, int) else 0
-    ss["pt_instruction_text"] = p.instruction if isinstance(p.instruction, str) else ""
+    name = ss.get("pt_preset")
+    if name not in SCENARIOS:
+        return None
+    variant = min(int(ss.get("pt_variant", 0)), len(SCENARIOS[name]) - 1)
+    shown = control_values(SCENARIOS[name].variant(variant))
+    if all(ss.get(k) == v for k, v in shown.items()):
+        return None
+    return name if len(SCENARIOS[name]) == 1 else f"{name} (variant {variant})"
 
 
 def controls(task: str) -> Perturbation | None:
@@ -105,9 +122,11 @@ def controls(task: str) -> Perturbation | None:
     with scene:
         st.markdown("**Scene**")
         st.selectbox("Background texture", [WOOD, *TABLECLOTHS], key="pt_tablecloth")
-        st.multiselect("Distractors (by name)", sorted(DISTRACTOR_OBJECTS), key="pt_distractors")
+        st.multiselect("Distractors (by name)", sorted(DISTRACTOR_OBJECTS), key="pt_distractors",
+                       max_selections=MAX_DISTRACTORS,
+                       help=f"at most {MAX_DISTRACTORS}; by name or by count, not both")
         st.slider("... or this many, drawn per seed", int(COUNT.low), int(COUNT.high),
-                  key="pt_distractor_count")
+                  key="pt_distractor_count", disabled=bool(ss["pt_distractors"]))
         label, low, high, step, _ = SLIDERS["pt_home_offset"]
         st.slider(label, low, high, step=step, key="pt_home_offset")
     with light:
@@ -142,7 +161,7 @@ def build_perturbation(choice, text: str | None) -> Perturbation | None:
             **{fld: float(ss[key]) for key, (*_, fld) in SLIDERS.items()},
             tablecloth=None if ss["pt_tablecloth"] == WOOD else ss["pt_tablecloth"],
             distractors=tuple(ss["pt_distractors"]),
-            distractor_count=int(ss["pt_distractor_count"]),
+            distractor_count=0 if ss["pt_distractors"] else int(ss["pt_distractor_count"]),
             light_direction=tuple(float(ss[f"pt_light_{a}"]) for a in LIGHT_AXES),
             light_color=tuple(int(colour[i:i + 2], 16) / 255 for i in (0, 2, 4)),
             instruction=text if choice == CUSTOM_TEXT else int(choice),
@@ -174,6 +193,10 @@ def scene_editor(task: str, seed: int) -> None:
     left.caption(f"**Instruction:** {info['instruction']}  \n**Target:** "
                  f"{', '.join(info['objects']['target'])} · **distractors:** {dist}  \n"
                  f"**Table:** {info['tablecloth']} · **camera at** {info['camera_pos']} m")
+    edited = edited_from_preset()
+    if edited:
+        st.caption(f"Edited: the controls no longer show the preset {edited}; what is shown "
+                   "is what runs.")
 
 
 # ----------------------------------------------------------------------------- run
@@ -329,6 +352,11 @@ def sweep_panel(task: str, choices: dict[str, str]) -> None:
     labels = b.multiselect("Models", list(choices), default=defaults, key="pt_sweep_models")
     trials = int(c.number_input("Trials/point", 1, 100, 4, key="pt_sweep_trials"))
     workers = int(d.number_input("Workers", 1, 8, 2, key="pt_sweep_workers"))
+    st.caption("The grid runs on the scene shown above: the dimension it sweeps is the grid's, "
+               "every other control's as shown (its episodes store that scene)."
+               if mode == "Grid over one dimension" else
+               "The five-scenario protocol runs the paper's scenarios: the scene controls above "
+               "do not apply to it.")
     with shows_errors() as shown:
         names = model_names(labels)
         cfg = sweep_config(mode, spec, task, {n: choices[lb] for n, lb in zip(names, labels,
@@ -352,9 +380,14 @@ def sweep_panel(task: str, choices: dict[str, str]) -> None:
 
 def sweep_config(mode: str, spec: str, task: str, models: dict[str, str], trials: int,
                  workers: int) -> EvalConfig:
-    """The evaluation config of the sweep the controls describe."""
+    """The evaluation config of the sweep the controls describe: a grid runs on the scene shown
+    above (the swept dimension the grid's, every other control's as shown); the protocol runs
+    the paper's five scenarios."""
     if mode == "Grid over one dimension":
+        scene = st.session_state.get("pt_perturbation")
         overrides = parse_sweep(spec)
+        if scene is not None:
+            overrides = on_scene(overrides, perturbation_fields(scene))
         return EvalConfig(models=models, tasks=[task], scenarios=list(overrides),
                           overrides=overrides, trials=trials, workers=workers,
                           store_url=default_db_url())

@@ -117,3 +117,21 @@ def sweep_point(scenario: str) -> tuple[str, float] | None:
         return dim, float(value)
     except ValueError:
         return None
+
+
+def on_scene(overrides: dict[str, dict[str, Any]], base: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """A grid's points on another scene than the training one (`base`, Perturbation fields):
+    each field the grid varies is the point's, every other the scene's. ConfigError when a
+    point does not make a scene (distractors by name and by count, say)."""
+    from tap_core.sim.perturb import Perturbation
+
+    default = asdict(Perturbation())
+    swept = {k for p in overrides.values() for k in p}  # a point lists what differs from default
+    out = {}
+    for name, point in overrides.items():
+        fields = {**base, **{k: point.get(k, default[k]) for k in swept}}
+        try:
+            out[name] = perturbation_fields(Perturbation(**fields))
+        except TapError as err:
+            raise ConfigError(f"sweep point {name} on the scene shown: {err}") from None
+    return out

@@ -370,3 +370,20 @@ def test_the_scenario_table_sorts_sweep_points_by_their_number():
     df = pd.concat([df, df.iloc[:2].assign(scenario="standard")])
     rows = scenario_table(df)["scenario"].tolist()
     assert rows == ["standard", *(f"camera.azimuth={p}" for p in sorted(points)), "average"]
+
+
+def test_a_grid_on_the_scene_shown_keeps_the_scene_and_sweeps_its_dimension():
+    """The Perturbation page's grid runs on the scene it shows: the swept field is the
+    point's (0 included), every other field the scene's."""
+    from tap_core.errors import ConfigError
+    from tap_core.evaluation.grids import on_scene
+    from tap_core.sim.perturb import Perturbation
+
+    scene = perturbation_fields(Perturbation(distractors=("red_cube", "black_mug"),
+                                             light_intensity=0.6, camera_azimuth=15.0))
+    grid = on_scene(parse_sweep("camera.azimuth=-10:10:10"), scene)
+    assert [g.get("camera_azimuth", 0.0) for g in grid.values()] == [-10.0, 0.0, 10.0]  # 0 too
+    assert all(list(g["distractors"]) == ["red_cube", "black_mug"] for g in grid.values())
+    assert all(g["light_intensity"] == 0.6 for g in grid.values())
+    with pytest.raises(ConfigError, match="on the scene shown"):
+        on_scene(parse_sweep("distractors.count=1,2"), scene)  # by name and by count

@@ -53,11 +53,16 @@ def test_presets_fill_the_controls_and_bad_values_are_messages(monkeypatch, tmp_
     shown, variant = at.caption[1].value, at.number_input(key="pt_variant").value
     assert variant == 2  # the variant index carries over to the new preset
     assert all(name in shown for name in SCENARIOS["distractors"].variant(2).distractors)
-    # bad values: a message naming the problem, no traceback
-    at.slider(key="pt_distractor_count").set_value(2).run()
-    assert any("either by name or by distractor_count" in e for e in errors(at))
+    assert not any(c.value.startswith("Edited") for c in at.caption)  # the preset as loaded
+    # distractors by name or by count: the count is off while names are picked, and at most
+    # five names are offered
+    assert at.slider(key="pt_distractor_count").proto.disabled
+    assert at.multiselect(key="pt_distractors").proto.max_selections == 5
     at.multiselect(key="pt_distractors").set_value([]).run()
-    assert errors(at) == []
+    assert errors(at) == [] and not at.slider(key="pt_distractor_count").proto.disabled
+    assert any("Edited: the controls no longer show the preset distractors (variant 2)"
+               in c.value for c in at.caption)
+    # bad values: a message naming the problem, no traceback
     at.slider(key="pt_camera_elevation").set_value(-60.0).run()  # reruns the fragment only
     assert any("inside or below the table" in e for e in errors(at))
     at.slider(key="pt_camera_elevation").set_value(0.0).run()
