@@ -19,7 +19,7 @@ from tap_core.store import NOTE_MAX, LabelStore
 from tap_core.taxonomy import CHOICES, PAPER_SHARES, describe
 from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
 from workbench.replay_panel import replay_panel
-from workbench.ui import gate, request_actor, shows_errors
+from workbench.ui import gate, plural, request_actor, shows_errors
 
 st.title("Failure labelling")
 st.caption(
@@ -129,6 +129,7 @@ def sidebar_filters(store: LabelStore, actor: identity.Actor) -> labelling.Queue
 
 def mark_onset(ep_id: int) -> None:
     """Moving the frame slider marks its frame as the onset (the box can be unticked)."""
+    st.session_state.pop("flash", None)
     st.session_state[f"onset:{ep_id}"] = True
     st.session_state[f"onset_declined:{ep_id}"] = False
 
@@ -152,6 +153,7 @@ def onset_of(ep_id: int) -> int | None:
 def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
     """Save the selected choice and move on (button callback), under the request's own
     identity and in its role."""
+    st.session_state.pop("flash", None)
     idx = st.session_state.get(f"choice:{ep_id}")
     with shows_errors(show=flash_error) as shown:
         actor = request_actor(st.session_state.get("annotator", ""))
@@ -252,6 +254,7 @@ def flt_blind() -> bool:
 
 
 def _pick(key: str, index: int) -> None:
+    st.session_state.pop("flash", None)
     st.session_state[key] = index
 
 
@@ -350,7 +353,7 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None,
 def label_tab(store: LabelStore, flt: labelling.QueueFilter, actor: identity.Actor) -> None:
     """The queue and the episode being labelled."""
     queue = labelling.failure_queue(store, flt)
-    st.caption(f"{len(queue)} episodes in the queue")
+    st.caption(f"{plural(len(queue), 'episode')} in the queue")
     if queue.empty:
         st.info("No failure episode matches these filters.")
         return
@@ -383,7 +386,12 @@ def summary_tab(store: LabelStore, actor: identity.Actor) -> None:
     ref = ag.reference_labels(table)
     share_table = ag.shares(ref)
     st.image(cached_shares_png(share_table))
-    st.dataframe(share_table, hide_index=True)
+    st.dataframe(share_table, hide_index=True, column_config={
+        "execution_share": st.column_config.NumberColumn("execution share", format="percent"),
+        "semantic_share": st.column_config.NumberColumn("semantic share", format="percent"),
+        "execution": st.column_config.NumberColumn("execution (n)"),
+        "semantic": st.column_config.NumberColumn("semantic (n)"),
+        "unclear": st.column_config.NumberColumn("unclear (n)")})
     inter, sugg = ag.agreement(table), ag.suggestion_agreement(store)
     c1, c2, c3 = st.columns(3)
     method = {"cohen": "Cohen's kappa", "fleiss": "Fleiss' kappa"}.get(inter.method or "", "kappa")
@@ -472,8 +480,8 @@ def import_video_folder(store: LabelStore, folder: str, meta: str) -> None:
 with shows_errors():
     store = choose_store()
     actor = who_labels()
-    flash = st.session_state.pop("flash", None)
-    if flash:
+    flash = st.session_state.get("flash")  # kept until the person acts (a finished render's
+    if flash:                                # rerun does not take it away)
         getattr(st, flash[0])(flash[1])
     if not store.counts()["failures"]:
         st.info(

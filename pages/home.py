@@ -56,7 +56,7 @@ for folder in dict.fromkeys(folders):
         bar = st.progress(0.0, text=f"Importing {rel} ...")
         with shows_errors():
             written = import_lerobot(folder, root / "datasets" / folder.name)
-            bar.progress(0.5, text=f"{len(written)} episodes read; queueing them ...")
+            bar.progress(0.5, text=f"{plural(len(written), 'episode')} read; queueing them ...")
             queued = ""
             if queue:
                 store = LabelStore(default_db_url(root))
@@ -73,7 +73,7 @@ st.subheader("Results stores")
 stores = inventory.results_stores(root)
 for store in stores:
     summary = inventory.results_summary(store)
-    st.markdown(f"`{store.relative_to(root)}`: {int(summary['episodes'].sum())} episodes")
+    st.markdown(f"`{store.relative_to(root)}`: {plural(int(summary['episodes'].sum()), 'episode')}")
     if not summary.empty:
         st.dataframe(summary, hide_index=True, width="stretch")
 if not stores:

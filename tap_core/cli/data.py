@@ -40,8 +40,10 @@ class ImportLerobotArgs:
 
 @dataclass
 class ExportLerobotArgs:
-    """Write workbench episode folders, or a results store's evaluation rollouts (replayed, with
-    their failure labels as episode columns), as one LeRobot v3.0 dataset."""
+    """Write episode folders, or a store's rollouts with their labels, as a LeRobot v3.0 dataset.
+
+    A store's evaluation rollouts are replayed, and their failure labels become episode
+    columns."""
 
     out: Path  # the dataset folder to create
     episodes: list[Path] = field(default_factory=list)  # episode roots (folders with episodes/)

@@ -311,7 +311,8 @@ def test_an_import_is_all_or_nothing_and_can_be_retried(exported, tmp_path):
     assert [p.name for p in out.iterdir() if p.name.startswith(".import")] == []
     written = import_lerobot(exported, out)  # the retry of a good dataset writes every episode
     assert len(written) == len(pq.read_table(exported / "meta/episodes/chunk-000/file-000.parquet"))
-    with pytest.raises(DataError, match="already exist .* nothing was imported"):
+    with pytest.raises(DataError, match=r"\d+ of its episodes \(lerobot-000000, .*\) were "
+                                        r"imported into out/episodes already; nothing"):
         import_lerobot(exported, out)
 
 

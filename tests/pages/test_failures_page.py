@@ -333,3 +333,17 @@ def test_an_onset_moved_and_saved_in_one_go_is_stored_and_said(workspace):
     _button(at, "Save and next").click().run()
     assert store.labels(2)[0].onset_frame is None
     assert any("no onset" in s.value for s in at.success)
+
+
+def test_a_refusal_stays_until_the_person_acts(workspace):
+    """S with nothing picked says why; a rerun nobody asked for (a background render that
+    finished) keeps the message, the next pick clears it."""
+    build_store(workspace)
+    at = AppTest.from_file(PAGE, default_timeout=60).run()
+    at.sidebar.text_input[0].input("ann").run()
+    _button(at, "Save and next").click().run()
+    assert any("pick a label" in w.value for w in at.warning)
+    at.run()  # what a finished render's rerun does
+    assert any("pick a label" in w.value for w in at.warning)
+    _button(at, "slip").click().run()
+    assert not any("pick a label" in w.value for w in at.warning)

@@ -242,8 +242,10 @@ def _free_names(rows: list[dict[str, Any]], episodes_dir: Path, prefix: str) -> 
     names = [f"{prefix}-{int(r['episode_index']):06d}" for r in rows]
     taken = [n for n in names if (episodes_dir / n).exists()]
     if taken:
-        raise DataError(f"episodes {taken[:5]} already exist under {episodes_dir}"
-                        "; nothing was imported (remove them or use another name prefix)")
+        more = f" and {len(taken) - 3} more" if len(taken) > 3 else ""
+        raise DataError(f"{len(taken)} of its episodes ({', '.join(taken[:3])}{more}) were "
+                        f"imported into {episodes_dir.parent.name}/{episodes_dir.name} already; "
+                        "nothing was imported (remove them or use another name prefix)")
     return names
 
 
