@@ -46,15 +46,43 @@ def _cycles(graph: grimp.ImportGraph) -> list[list[str]]:
     return found
 
 
+def _string_imports(path: Path) -> set[str]:
+    """The tap_core modules a file imports by name: `importlib.import_module("tap_core...")`,
+    which grimp does not see."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", ""))
+                == "import_module" and node.args and isinstance(node.args[0], ast.Constant)
+                and str(node.args[0].value).startswith("tap_core")):
+            found.add(node.args[0].value)
+    return found
+
+
 def test_no_import_cycles_in_tap_core():
+    """0 cycles, counting the imports by string too (the lazy names of a package's __init__,
+    PEP 562, are its re-exports: not a cycle of their own)."""
     graph = grimp.build_graph("tap_core", include_external_packages=False,
                               exclude_type_checking_imports=True)  # annotations only
+    for path in PACKAGE.rglob("*.py"):
+        if path.name == "__init__.py":
+            continue
+        module = ".".join(("tap_core", *path.relative_to(PACKAGE).with_suffix("").parts))
+        for target in _string_imports(path):
+            graph.add_import(importer=module, imported=target)
     # a package's __init__ re-exporting its modules is not a cycle of its own
     for module in list(graph.modules):
         for child in graph.find_children(module):
             if graph.direct_import_exists(importer=module, imported=child):
                 graph.remove_import(importer=module, imported=child)
     assert _cycles(graph) == []
+
+
+def test_the_string_import_scan_sees_a_hidden_circle(tmp_path):
+    """The scan the cycle test adds: a by-name import of a tap_core module is an edge."""
+    src = tmp_path / "m.py"
+    src.write_text('import importlib\nimportlib.import_module("tap_core.policies.base")\n'
+                   'importlib.import_module("json")\n')
+    assert _string_imports(src) == {"tap_core.policies.base"}
 
 
 def _imports(path: Path) -> set[str]:

@@ -24,10 +24,10 @@ class PolicyAgent:
 
     def __init__(self, path: str):
         # the policies package is slow to import: only agents that act pay for it
-        from tap_core.policies import INSTRUCTION, NativePolicy, PolicyRef
+        from tap_core.policies import INSTRUCTION, NativePolicy, PolicyRef, load_policy
 
-        ref = PolicyRef.parse(path)
-        self.policy = ref.load() if ref.spec else NativePolicy.from_checkpoint(path)
+        spec = PolicyRef.parse(path).spec
+        self.policy = load_policy(path) if spec else NativePolicy.from_checkpoint(path)
         if not INSTRUCTION <= self.policy.conditioning:
             raise ConfigError(f"{path} is a {'/'.join(sorted(self.policy.conditioning))} "
                               "policy; only Stage 2 / behaviour-cloning checkpoints act from an "

@@ -274,7 +274,7 @@ def load_policy(spec: str, *, root: str | Path | None = None) -> Policy:
     ref = PolicyRef.parse(spec)
     if not ref.spec:
         raise ConfigError(f"bad policy spec {spec!r}: {SPEC_HELP}; kinds: {', '.join(kinds())}")
-    return ref.load(root=root)
+    return load_ref(ref.resolve([root]) if root is not None else ref)
 
 
 # ----------------------------------------------------------------------------- discover

@@ -13,13 +13,13 @@ by a string, so it is refused there unless the server was started with TAP_ALLOW
 (`check_trusted`), and every path is confined to the roots it is resolved against (`resolve`).
 The CLI is the starter's own hand and keeps `callable:`.
 
-This module imports no torch; `load()` does, through the kind's loader.
+This module imports no torch and nothing else of the package; `tap_core.policies.load_policy`
+loads what a reference names.
 """
 
 from __future__ import annotations
 
 import hashlib
-import importlib
 import os
 import re
 from dataclasses import dataclass, field, replace
@@ -205,16 +205,6 @@ class PolicyRef:
             return hashlib.sha256(files[0].read_bytes()).hexdigest()[:16]
         stamp = [(str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files]
         return hashlib.sha256(repr((str(self), stamp)).encode()).hexdigest()[:16]
-
-    # ------------------------------------------------------------------------- load
-    def load(self, *, root: str | Path | None = None):
-        """The Policy it names (imports torch and the kind's loader). With `root`, its path
-        must lie inside that folder."""
-        if self.is_expert:
-            raise ConfigError("the scripted expert is not a Policy; evaluate it by name")
-        ref = self.resolve([root]) if root is not None else self
-        # the registry and the loaders import torch: resolved at call time, not on import
-        return importlib.import_module("tap_core.policies.base").load_ref(ref)
 
 
 def _inside(top: Path, rel: str) -> Path | None:
