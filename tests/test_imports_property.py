@@ -9,11 +9,14 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tap_core import checkpoint
+from tap_core.data.episode import read_episode
 from tap_core.data.lerobot import export_lerobot, import_lerobot, read_lerobot_info
 from tap_core.errors import TapError
 from tap_core.model import TapConfig, TapPolicy
@@ -35,8 +38,6 @@ FIELDS = ("fps", "features", "data_path", "video_path", "codebase_version", "tot
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    import numpy as np
-
     from tap_core.data.episode import Episode
 
     rng = np.random.default_rng(0)
@@ -62,6 +63,17 @@ class _Reads:
         monkeypatch.setattr(builtins, "open", spy)
 
 
+_REFERENCE: dict[Path, list] = {}
+
+
+def reference(dataset: Path) -> list:
+    """The dataset's episodes as an untouched info.json imports them (once)."""
+    if dataset not in _REFERENCE:
+        out = dataset.parent / "reference"
+        _REFERENCE[dataset] = [read_episode(p) for p in import_lerobot(dataset, out)]
+    return _REFERENCE[dataset]
+
+
 @settings(max_examples=60, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(changes=st.dictionaries(st.sampled_from(FIELDS), st.one_of(_json, _template),
@@ -73,13 +85,20 @@ def test_a_fuzzed_info_json_imports_or_raises_tap_error(dataset, tmp_path_factor
     info.update(changes)
     (root / "meta/info.json").write_text(json.dumps(info))
     out = root.parent / "out"
+    imported = None
     with pytest.MonkeyPatch.context() as mp:
         reads = _Reads(mp)
         for call in (lambda: read_lerobot_info(root), lambda: import_lerobot(root, out)):
             try:
-                call()
+                imported = call()
             except TapError:
-                pass
+                imported = None
+    if imported is not None:  # a valid info.json: the episodes are the dataset's own
+        got = [read_episode(p) for p in imported]
+        want = reference(dataset)
+        assert [g.num_steps for g in got] == [w.num_steps for w in want]
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g.actions, w.actions)
     top = root.parent.resolve()
     assert [p for p in reads.paths if not p.is_relative_to(top)
             and "site-packages" not in p.parts and not str(p).startswith(("/proc", "/sys",
@@ -108,9 +127,16 @@ def test_a_fuzzed_sidecar_loads_or_raises_tap_error(saved, tmp_path_factory, cha
     meta.update(top)
     path.with_suffix(".json").write_text(json.dumps(meta))
     try:
-        checkpoint.load(path)
+        loaded = checkpoint.load(path)
     except TapError:
-        pass
+        return
+    # accepted: the config the sidecar says, and the saved weights unchanged
+    for key, value in meta["config"].items():
+        have = getattr(loaded.cfg, key)
+        assert (tuple(have) if isinstance(have, (list, tuple)) else have) == (
+            tuple(value) if isinstance(value, list) else value), key
+    original = checkpoint.load(saved).state_dict()
+    assert all(torch.equal(v, original[k]) for k, v in loaded.state_dict().items())
 
 
 _column = st.one_of(

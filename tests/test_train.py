@@ -208,7 +208,14 @@ def test_stage1_pairs_share_one_augmentation():
     assert obs.shape == frames.shape and words == ["pick"] * 4
 
 
-def test_augmented_training_runs(square_data, tmp_path):
-    _, final = run_training(_cfg(square_data, tmp_path / "aug", steps=4, eval_every=2,
-                                 augment=True), progress=False)
-    assert checkpoint.read_sidecar(final)["provenance"]["train_config"]["augment"] is True
+def test_augmented_training_sees_other_inputs_than_plain_training(square_data, tmp_path):
+    """The same seed and steps with and without augmentation: the sidecar says which, and the
+    weights differ, since augmentation changed what the steps saw (an `augment` flag that did
+    nothing would leave them equal)."""
+    weights = {}
+    for augment in (True, False):
+        _, final = run_training(_cfg(square_data, tmp_path / f"aug{augment}", steps=4,
+                                     eval_every=2, augment=augment), progress=False)
+        assert checkpoint.read_sidecar(final)["provenance"]["train_config"]["augment"] is augment
+        weights[augment] = checkpoint.load(final).state_dict()
+    assert any(not torch.equal(weights[True][k], weights[False][k]) for k in weights[True])

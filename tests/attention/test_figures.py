@@ -75,8 +75,12 @@ def test_overlay_keeps_unattended_pixels_and_checks_shape() -> None:
 def test_region_mass_chart(models) -> None:
     records, segs = measure_episode(models, make_episode(3), "ep")
     summary = summarize_masses(records, [segs], n_boot=100)
-    png = figure_bytes(region_mass_figure(summary), "png", dpi=80)
-    assert png.startswith(b"\x89PNG")
+    fig = region_mass_figure(summary)
+    assert figure_bytes(fig, "png", dpi=80).startswith(b"\x89PNG")
+    # each bar is its model's mean share of that category, in the categories' order
+    ax = fig.axes[0]
+    drawn = sorted(round(p.get_height(), 6) for p in ax.patches if p.get_height() > 0)
+    assert drawn == sorted(round(v, 6) for v in summary["share"] if v > 0)
     with pytest.raises(AnalysisError, match="no region masses"):
         region_mass_figure(summary.iloc[0:0])
 

@@ -245,11 +245,15 @@ def test_export_refuses_bad_input(sim_episodes, tmp_path):
         export_lerobot(sim_episodes[2:], tmp_path / "one")
 
 
-def test_the_import_benchmark_reports_a_positive_frame_rate(tmp_path):
-    from tap_core.bench.lerobot import bench_import
+def test_the_import_benchmark_counts_every_imported_frame_over_the_import_time(tmp_path,
+                                                                              monkeypatch):
+    """2 episodes of 10 steps are 22 frames; with the import timed at exactly 2 s (a clock
+    that ticks 2 s per reading) the rate is 11 frames/s, not merely positive."""
+    from tap_core.bench import lerobot as bench_lerobot
 
-    fps = bench_import(tmp_path, episodes=2, steps=10, size=64)
-    assert fps > 0
+    ticks = iter(range(0, 1000, 2))
+    monkeypatch.setattr(bench_lerobot.time, "perf_counter", lambda: float(next(ticks)))
+    assert bench_lerobot.bench_import(tmp_path, episodes=2, steps=10, size=64) == 11.0
 
 
 def test_info_json_cannot_reach_outside_the_dataset(exported, tmp_path):
