@@ -74,9 +74,13 @@ def test_a_schema_2_store_reads_its_labels_and_migrates_to_record_the_suggestion
     read-only or after the migration, and a new label records it."""
     db = tmp_path / "results.db"
     shutil.copy(FIXTURES / "results.db", db)
-    with sqlite3.connect(db) as conn:
-        assert conn.execute("SELECT value FROM tap_meta").fetchone()[0] == "2"
-        assert "suggestion_shown" not in {r[1] for r in conn.execute("PRAGMA table_info(labels)")}
+    with sqlite3.connect(db) as conn:  # the fixtures' store as schema 2 wrote it
+        for column in ("suggestion_shown", "person_role", "imported_by", "prev_hash",
+                       "row_hash"):
+            if column in {r[1] for r in conn.execute("PRAGMA table_info(labels)")}:
+                conn.execute(f"ALTER TABLE labels DROP COLUMN {column}")
+        conn.execute("DELETE FROM tap_meta WHERE key = 'label_chain_head'")
+        conn.execute("UPDATE tap_meta SET value = '2' WHERE key = 'schema_version'")
         conn.execute("INSERT INTO labels (uid, episode_id, annotator, role, kind, category, note,"
                      " created_at) VALUES ('u1', 1, 'ann', 'annotator', 'label', 'semantic', '',"
                      " '2026-01-01T00:00:00')")
@@ -88,5 +92,6 @@ def test_a_schema_2_store_reads_its_labels_and_migrates_to_record_the_suggestion
     assert store.schema_version() == 4
     store.add_label(1, "bob", "execution", "slip", suggestion_shown=False)
     got = {lab.annotator: lab.suggestion_shown for lab in store.labels(1)}
+    assert store.verify().holds  # the label it held is chained by the migration
     store.close()
     assert got == {"ann": None, "bob": False}

@@ -35,15 +35,16 @@ MODULES = POLICY_MODULES  # what the weight distances are per
 
 
 # ----------------------------------------------------------------------------- probes
-MIN_EPISODES = 5  # episodes a probe holds out one fold at a time (2 gave an R² of -74,375)
+MIN_EPISODES = 5  # episodes a representation probe holds out (2 gave an R² of -74,375)
 
 
 def ridge_probe(x: np.ndarray, y: np.ndarray, groups: Sequence, *, n_splits: int = 5,
-                n_boot: int = 1000, seed: int = 0) -> pd.DataFrame:
+                n_boot: int = 1000, seed: int = 0, min_episodes: int = 2) -> pd.DataFrame:
     """Held-out R² of a ridge probe from x (N, F) to each column of y (N, K): features
     standardised and alpha chosen on the training folds only, every episode (`groups`) held
     out once. Per column: r2 over all held-out predictions, and lo / hi, the 2.5 / 97.5
-    percentiles of r2 over bootstrap resamples of the held-out episodes."""
+    percentiles of r2 over bootstrap resamples of the held-out episodes. Fewer than
+    `min_episodes` episodes are refused (the representation probes ask for MIN_EPISODES)."""
     from sklearn.linear_model import RidgeCV
     from sklearn.model_selection import GroupKFold
     from sklearn.pipeline import make_pipeline
@@ -55,10 +56,10 @@ def ridge_probe(x: np.ndarray, y: np.ndarray, groups: Sequence, *, n_splits: int
         raise AnalysisError(f"probe: {len(x)} feature rows, {len(y)} targets, {len(groups)} "
                             "groups; one each per frame")
     names = np.unique(groups)
-    if len(names) < MIN_EPISODES:
-        raise AnalysisError(f"probe: episode-grouped cross-validation needs {MIN_EPISODES} or "
-                            f"more episodes, got {len(names)}: with fewer, a held-out R² "
-                            "measures the episodes, not the features")
+    if len(names) < max(2, min_episodes):
+        raise AnalysisError(f"probe: episode-grouped cross-validation needs "
+                            f"{max(2, min_episodes)} or more episodes, got {len(names)}: with "
+                            "fewer, a held-out R² measures the episodes, not the features")
     pred = np.zeros_like(y)
     for train, test in GroupKFold(min(n_splits, len(names))).split(x, y, groups):
         model = make_pipeline(StandardScaler(), RidgeCV(alphas=ALPHAS))
@@ -213,7 +214,12 @@ def probe_table(feats: dict[str, list[dict[str, np.ndarray]]],
     """Ridge probes of every model's features (FEATURES; `model_features`) to every target
     (TARGETS) over the episodes, episode-grouped; one row per (model, features, target) with
     the mean R² over the target's dimensions and its bootstrap interval (the mean of the
-    per-dimension bounds), the per-dimension R² and the frame count."""
+    per-dimension bounds), the per-dimension R² and the frame count. Fewer than MIN_EPISODES
+    episodes are refused; a target fewer of them show gets no row."""
+    if len(episodes) < MIN_EPISODES:
+        raise AnalysisError(f"probes need {MIN_EPISODES} or more episodes, got "
+                            f"{len(episodes)}: with fewer, a held-out R² measures the "
+                            "episodes, not the features")
     tgt = [targets(ep) for _, ep in episodes]
     groups = np.concatenate([[n] * len(t["action"]) for (n, _), t in
                              zip(episodes, tgt, strict=True)])
@@ -226,7 +232,10 @@ def probe_table(feats: dict[str, list[dict[str, np.ndarray]]],
                     continue
                 y = np.concatenate([t[target] for t in tgt])
                 keep = np.isfinite(y).all(1)
-                r = ridge_probe(x[keep], y[keep], groups[keep], n_boot=n_boot)
+                if len(np.unique(groups[keep])) < MIN_EPISODES:
+                    continue  # too few episodes show this target: no row, rather than noise
+                r = ridge_probe(x[keep], y[keep], groups[keep], n_boot=n_boot,
+                                min_episodes=MIN_EPISODES)
                 rows.append({"model": name, "features": kind, "target": target,
                              "r2": float(r["r2"].mean()), "lo": float(r["lo"].mean()),
                              "hi": float(r["hi"].mean()),

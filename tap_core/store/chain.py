@@ -66,12 +66,15 @@ class Verdict:
     broken_id: int | None = None
     broken_uid: str | None = None
     why: str = ""
+    chained: bool = True  # False: a store of an older schema, with no chain to check
 
     @property
     def holds(self) -> bool:
-        return self.broken_id is None and not self.why
+        return self.chained and self.broken_id is None and not self.why
 
     def __str__(self) -> str:
+        if not self.chained:
+            return f"no label chain to check: {self.why}"
         if self.holds:
             return f"the label chain holds: {self.records} records"
         where = f"record {self.broken_id} (uid {self.broken_uid})" if self.broken_id else "its end"
@@ -80,6 +83,11 @@ class Verdict:
 
 def verify(conn: sa.Connection) -> Verdict:
     """Walk the chain from the first row; the first row whose hash or link does not hold."""
+    have = {c["name"] for c in sa.inspect(conn).get_columns(labels_table.name)}
+    if "row_hash" not in have:
+        return Verdict(0, None, None, "this store predates the chain (schema 3 or older): "
+                       "open it once for writing (any tap labels command) to chain its "
+                       "records", chained=False)
     prev, n = "", 0
     rows = conn.execute(sa.select(labels_table).order_by(labels_table.c.id)).mappings()
     for row in rows:

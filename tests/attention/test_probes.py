@@ -29,10 +29,11 @@ def test_grouping_keeps_an_episode_out_of_its_own_training_fold():
     x = codes[groups] + 0.01 * rng.normal(size=(240, 6))
     y = rng.normal(size=12)[groups]
     assert probes.ridge_probe(x, y, groups, n_boot=50).loc[0, "r2"] < 0.3
-    with pytest.raises(AnalysisError, match="5 or more episodes, got 1"):
+    with pytest.raises(AnalysisError, match="2 or more episodes, got 1"):
         probes.ridge_probe(x, y, np.zeros(240), n_boot=10)
     with pytest.raises(AnalysisError, match="5 or more episodes, got 4"):
-        probes.ridge_probe(x, y, np.repeat(np.arange(4), 60), n_boot=10)
+        probes.ridge_probe(x, y, np.repeat(np.arange(4), 60), n_boot=10,
+                           min_episodes=probes.MIN_EPISODES)
 
 
 def test_cka_is_one_under_rotation_and_within_task_cka_ignores_task_means():

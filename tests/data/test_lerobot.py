@@ -118,7 +118,7 @@ def test_export_then_import_gives_back_the_same_frames_and_actions(exported, sim
     assert "success" not in play.meta and play.source == "play" and play.instruction == ""
     small = import_lerobot(exported, tmp_path / "small", image_size=32, episodes=[2])
     assert read_episode(small[0]).frames.shape == (5, 32, 32, 3)
-    with pytest.raises(DataError, match="already exist"):
+    with pytest.raises(DataError, match="were imported into .* already"):
         import_lerobot(exported, tmp_path / "imported")
 
 

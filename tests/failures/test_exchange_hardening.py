@@ -14,20 +14,8 @@ from tap_core.errors import DataError, LabelStoreError, TapError
 from tap_core.failures import exchange as labels_io
 from tap_core.failures import queue as labelling
 from tap_core.store import LabelStore
-from tap_core.workspace import mark_seeded
 
 HEADER = "uid,source,model,seed,extras,ann.category,ann.subtype\n"
-
-
-@pytest.fixture
-def store(tmp_path, monkeypatch):
-    ws = tmp_path / "ws"
-    ws.mkdir()
-    mark_seeded(ws)
-    monkeypatch.setenv("TAP_WORKSPACE", str(ws))
-    s = LabelStore(f"sqlite:///{ws / 'results.db'}")
-    s.add_episode(uid="e1", model="tap", success=False, video="videos/e1.mp4")
-    return s
 
 
 def snapshot(store: LabelStore) -> str:

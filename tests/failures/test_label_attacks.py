@@ -11,19 +11,6 @@ import pytest
 from tap_core.errors import LabelStoreError
 from tap_core.failures import exchange
 from tap_core.store import NOTE_MAX, LabelStore, check_annotator
-from tap_core.workspace import mark_seeded
-
-
-@pytest.fixture
-def store(tmp_path, monkeypatch):
-    ws = tmp_path / "ws"
-    ws.mkdir()
-    mark_seeded(ws)
-    monkeypatch.setenv("TAP_WORKSPACE", str(ws))
-    s = LabelStore(f"sqlite:///{ws / 'results.db'}")
-    s.add_episode(uid="e1", model="tap", success=False, video="videos/e1.mp4")
-    yield s
-    s.close()
 
 
 def doc(*history, **episode) -> str:

@@ -77,6 +77,17 @@ def seeded_workspace(root: Path) -> Path:
     return root
 
 
+def start_app(root: Path, port: int, **env: str) -> subprocess.Popen:
+    """`streamlit run workbench/app.py` on loopback `port` over the workspace `root`."""
+    cmd = [sys.executable, "-m", "streamlit", "run", str(REPO / "workbench" / "app.py"),
+           "--server.port", str(port), "--server.address", "127.0.0.1",
+           "--server.headless", "true", "--browser.gatherUsageStats", "false",
+           "--server.fileWatcherType", "none"]
+    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "TAP_WORKSPACE": str(root),
+                                            "MUJOCO_GL": "egl", **env})
+
+
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     """The app on a free port over a seeded workspace: (url, workspace root)."""
@@ -88,13 +99,7 @@ def app(tmp_path_factory):
                                    "test uses /usr/bin/chromium)")
     root = seeded_workspace(tmp_path_factory.mktemp("browser") / "ws")
     port = free_port()
-    env = {**os.environ, "TAP_WORKSPACE": str(root), "MUJOCO_GL": "egl"}
-    cmd = [sys.executable, "-m", "streamlit", "run", str(REPO / "workbench" / "app.py"),
-           "--server.port", str(port), "--server.address", "127.0.0.1",
-           "--server.headless", "true", "--browser.gatherUsageStats", "false",
-           "--server.fileWatcherType", "none"]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    proc = start_app(root, port)
     url = f"http://127.0.0.1:{port}"
     try:
         wait_healthy(url, proc)
@@ -349,14 +354,7 @@ def team(tmp_path_factory):
     (tmp / "htpasswd").write_text("".join(f"{u}:{{PLAIN}}{p}\n" for u, p in USERS.items()))
     (tmp / "nginx.conf").write_text(NGINX_CONF.format(tmp=tmp, port=port, app_port=app_port,
                                                       secret=PROXY_SECRET))
-    env = {**os.environ, "TAP_WORKSPACE": str(root), "MUJOCO_GL": "egl", "TAP_AUTH": "header",
-           "TAP_AUTH_SECRET": PROXY_SECRET}
-    cmd = [sys.executable, "-m", "streamlit", "run", str(REPO / "workbench" / "app.py"),
-           "--server.port", str(app_port), "--server.address", "127.0.0.1",
-           "--server.headless", "true", "--browser.gatherUsageStats", "false",
-           "--server.fileWatcherType", "none"]
-    app = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.PIPE, text=True)
+    app = start_app(root, app_port, TAP_AUTH="header", TAP_AUTH_SECRET=PROXY_SECRET)
     proxy = subprocess.Popen([str(NGINX), "-p", str(tmp), "-c", str(tmp / "nginx.conf"),
                               "-e", str(tmp / "error.log")], stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True)
