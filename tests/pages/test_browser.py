@@ -304,6 +304,7 @@ def test_a_key_pressed_while_the_replay_renders_is_the_stored_label(app) -> None
 NGINX = Path("/usr/sbin/nginx")
 PROXY_SECRET = "proxy-secret-for-the-test"
 USERS = {"alice": "alice-pw", "bob": "bob-pw", "rita": "rita-pw"}
+REVIEWERS = ("rita",)  # by the proxy's groups map below
 NGINX_CONF = """
 user root;
 worker_processes 1;
@@ -380,6 +381,12 @@ def _label_as(browser, url: str, user: str, key: str) -> dict:
         page.goto(f"{url}/failures")
         page.get_by_text("Role:").first.wait_for(timeout=120_000)
         wait_idle(page, timeout_s=120)
+        if user in REVIEWERS:  # a reviewer's queue opens on the disagreements: show them all
+            page.locator("[data-testid=stSidebar] label").filter(has_text="all").first.click()
+            page.wait_for_timeout(1000)
+            wait_idle(page, timeout_s=120)
+        page.get_by_role("button", name="Save and next").wait_for(timeout=300_000)
+        wait_idle(page, timeout_s=120)
         box = page.get_by_role("textbox", name="Annotator")
         shown = {"name": box.input_value(), "editable": box.is_editable(),
                  "adjudicate": page.get_by_text("Adjudicate (this is the final label)").count(),
@@ -389,7 +396,12 @@ def _label_as(browser, url: str, user: str, key: str) -> dict:
         page.wait_for_timeout(500)
         page.keyboard.press("s")
         saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+ \(")).first
-        saved.wait_for(timeout=120_000)
+        try:
+            saved.wait_for(timeout=180_000)
+        except Exception as err:  # noqa: BLE001 - say what the page showed instead
+            raise AssertionError(f"{user}: no 'Saved' after {key} and S; the page showed: "
+                                 f"{page.locator('[data-testid=stMain]').inner_text()[:1500]}"
+                                 ) from err
         shown["episode"] = int(re.search(r"for episode (\d+) \(", saved.inner_text()).group(1))
         return shown
     finally:
