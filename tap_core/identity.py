@@ -12,7 +12,8 @@ Set when the server starts (docs/security.md, "Serving to a team"):
   listens on loopback; the page says that names are not verified.
 
 Roles (PERSON_ROLES): annotator (labels as themself), reviewer (also adjudicates and sees
-everyone's quality), admin (also fixes gold labels, imports, merges and exports). From the groups header (`tap-admin`, `tap-reviewer`), else from
+everyone's quality), admin (also fixes gold labels, imports, merges and exports). From the
+groups header (`tap-admin`, `tap-reviewer`), else from
 `<workspace>/roles.json` ({"admin": [names], "reviewer": [names]}; anyone else is an
 annotator). Without either, the one local user is an admin, and a proxied user an annotator.
 The CLI is the starter's own hand: it acts as `TAP_USER` (default the login name), in the role
@@ -146,13 +147,18 @@ def read_roles(root: Path) -> dict[str, list[str]] | None:
     return {k: [check_annotator(n) for n in v] for k, v in data.items()}
 
 
+def may(actor: Actor, action: str) -> bool:
+    """Whether the actor's role allows `action` (no name check)."""
+    return RANK[actor.role] >= RANK[NEEDS[action]]
+
+
 def require(actor: Actor, action: str, annotator: str | None = None) -> None:
     """PermissionRefused unless the actor's role allows `action` (NEEDS), and, for a label,
     unless it is written under the actor's own name."""
-    need = NEEDS[action]
     if not may(actor, action):
         raise PermissionRefused(f"{actor.name or 'you'} ({actor.role}) may not {action}: that "
-                                f"takes the {need} role (roles.json or the proxy's groups)")
+                                f"takes the {NEEDS[action]} role (roles.json or the proxy's "
+                                "groups)")
     if annotator is not None and actor.name is not None and check_annotator(annotator) \
             != actor.name:
         raise PermissionRefused(f"{actor.name} may not label as {annotator!r}: a label is "
@@ -162,7 +168,3 @@ def require(actor: Actor, action: str, annotator: str | None = None) -> None:
 def _header(var: str, default: str) -> str:
     return (os.environ.get(var) or default).strip().lower()
 
-
-def may(actor: Actor, action: str) -> bool:
-    """Whether the actor's role allows `action` (no name check)."""
-    return RANK[actor.role] >= RANK[NEEDS[action]]

@@ -9,6 +9,9 @@ sim.transitions_bound_per_s: the rate those two allow together
 controller, IK, contacts and Python overhead.
 sim.transitions_per_cpu_s: transitions per second of this process's CPU time; on a machine
 shared with other jobs it estimates the rate the process would reach on a free core.
+sim.jitter_physics_ratio: physics substeps per second with TAP_PHYSICS_JITTER at 1e-9 over
+those with it off, the two timed in turn on one scene (best of three each): what running the
+tests as another machine costs the physics.
 """
 
 from __future__ import annotations
@@ -48,6 +51,8 @@ def bench(args: BenchOptions) -> dict[str, float]:
     mujoco.mj_step(m, d, nstep=n_phys)
     physics = n_phys / (time.perf_counter() - t0)
 
+    jitter = _jitter_ratio(m, d, n_phys)
+
     n_frames = 100 if quick else 500
     t0 = time.perf_counter()
     for _ in range(n_frames):
@@ -61,4 +66,18 @@ def bench(args: BenchOptions) -> dict[str, float]:
         "sim.physics_steps_per_s": physics,
         "sim.render_fps": render,
         "sim.transitions_bound_per_s": bound,
+        "sim.jitter_physics_ratio": jitter,
     }
+
+
+def _jitter_ratio(m: mujoco.MjModel, d: mujoco.MjData, n: int) -> float:
+    from tap_core.sim.jitter import PhysicsStepper
+
+    steppers = {scale: PhysicsStepper(m, scale, 0) for scale in (0.0, 1e-9)}
+    best = dict.fromkeys(steppers, float("inf"))
+    for _ in range(3):
+        for scale, stepper in steppers.items():
+            t0 = time.perf_counter()
+            stepper.step(d, n)
+            best[scale] = min(best[scale], time.perf_counter() - t0)
+    return best[0.0] / best[1e-9]

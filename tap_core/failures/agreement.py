@@ -254,6 +254,26 @@ def shares_figure(share_table: pd.DataFrame, by: tuple[str, ...] = ("model", "sc
     return fig
 
 
+def _resampled_kappas(pairs: pd.DataFrame, episodes: np.ndarray, resamples: int,
+                      rng: np.random.Generator) -> list[float]:
+    """Cohen's kappa of (key_me, key_other) pairs over `resamples` resamples of whole episodes,
+    from a confusion matrix per draw (the page draws this on every run: no DataFrame per draw)."""
+    codes, uniques = pd.factorize(pd.concat([pairs.key_me, pairs.key_other], ignore_index=True))
+    me, other, k = codes[:len(pairs)], codes[len(pairs):], len(uniques)
+    rows = [np.flatnonzero(pairs.episode_id.to_numpy() == e) for e in episodes]
+    draws = []
+    for _ in range(resamples):
+        idx = np.concatenate([rows[i] for i in rng.choice(len(episodes), len(episodes))])
+        confusion = np.zeros((k, k))
+        np.add.at(confusion, (me[idx], other[idx]), 1)
+        n = confusion.sum()
+        agree = np.trace(confusion) / n
+        chance = float(confusion.sum(1) @ confusion.sum(0)) / n**2
+        if chance < 1:  # undefined when both use one and the same category
+            draws.append((agree - chance) / (1 - chance))
+    return draws
+
+
 QUALITY_COLUMNS = ["annotator", "gold_n", "gold_correct", "gold_accuracy", "gold_lo", "gold_hi",
                    "kappa_n", "kappa", "kappa_lo", "kappa_hi"]
 
@@ -282,13 +302,7 @@ def annotator_quality(table: pd.DataFrame, level: str = "category", resamples: i
         k_lo = k_hi = np.nan
         episodes = pairs.episode_id.unique()
         if kappa is not None and len(episodes) > 1:
-            by_ep = {e: g for e, g in pairs.groupby("episode_id")}
-            draws = []
-            for _ in range(resamples):
-                sample = pd.concat([by_ep[e] for e in rng.choice(episodes, len(episodes))])
-                value = _cohen(list(sample.key_me), list(sample.key_other))
-                if value is not None:
-                    draws.append(value)
+            draws = _resampled_kappas(pairs, episodes, resamples, rng)
             if draws:
                 k_lo, k_hi = np.percentile(draws, [2.5, 97.5])
         rows.append({"annotator": name, "gold_n": n, "gold_correct": correct,

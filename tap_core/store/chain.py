@@ -26,9 +26,8 @@ CHAIN_LOCK = 0x7461705F6368  # advisory-lock key of appends (PostgreSQL)
 
 def record_hash(prev: str, row: dict[str, Any]) -> str:
     """sha256 of the previous hash and the row's CHAIN_FIELDS, as canonical JSON."""
-    values = [row.get(k) for k in CHAIN_FIELDS]
-    values = [bool(v) if k == "suggestion_shown" and v is not None else v
-              for k, v in zip(CHAIN_FIELDS, values, strict=True)]
+    values = [bool(row[k]) if k == "suggestion_shown" and row.get(k) is not None
+              else row.get(k) for k in CHAIN_FIELDS]
     body = json.dumps([prev, *values], ensure_ascii=False, separators=(",", ":"))
     return hashlib.sha256(body.encode()).hexdigest()
 
