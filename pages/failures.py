@@ -168,8 +168,7 @@ def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
     role = ("gold" if st.session_state.get(f"gold:{ep_id}") else "adjudicator"
             if st.session_state.get(f"adjudicate:{ep_id}") else "annotator")
     with shows_errors(show=flash_error) as shown:
-        identity.require(actor, {"gold": "gold", "adjudicator": "adjudicate"}.get(role, "label"),
-                         annotator=name)
+        identity.require(actor, identity.LABEL_ACTIONS[role], annotator=name)
         store.add_label(
             ep_id,
             name,

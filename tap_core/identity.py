@@ -46,6 +46,7 @@ LOOPBACK = ("localhost", "127.0.0.1", "::1")
 NEEDS = {"label": "annotator", "adjudicate": "reviewer", "review": "reviewer", "gold": "admin",
          "import": "admin", "merge": "admin", "export": "admin"}
 RANK = {role: i for i, role in enumerate(PERSON_ROLES)}
+LABEL_ACTIONS = {"annotator": "label", "adjudicator": "adjudicate", "gold": "gold"}  # by ROLES
 
 
 class AuthError(TapError):

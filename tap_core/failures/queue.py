@@ -71,8 +71,8 @@ def failure_queue(store: LabelStore, flt: QueueFilter | None = None) -> pd.DataF
 def mix_gold(eps: pd.DataFrame, gold_ids: set[int], every: int = GOLD_EVERY) -> pd.DataFrame:
     """The queue with its gold episodes at every `every`-th place (each order kept), so that
     an annotator meets them at a set rate; nothing marks them."""
-    gold = [i for i, e in zip(eps.index, eps.id, strict=True) if e in gold_ids]
-    rest = [i for i in eps.index if i not in set(gold)]
+    is_gold = eps.id.isin(gold_ids)
+    gold, rest = list(eps.index[is_gold]), list(eps.index[~is_gold])
     order: list[int] = []
     while gold or rest:
         take_gold = gold and (not rest or (len(order) + 1) % every == 0)
