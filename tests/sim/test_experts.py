@@ -43,7 +43,9 @@ def test_expert_eval_cli_and_bench_entry_points(capsys) -> None:
     figures = bench(BenchOptions(quick=True))
     assert set(figures) == {"sim.transitions_per_s", "sim.transitions_per_cpu_s",
                             "sim.physics_steps_per_s", "sim.render_fps",
-                            "sim.transitions_bound_per_s"}
+                            "sim.transitions_bound_per_s", "sim.jitter_physics_ratio"}
     assert all(v > 0 for v in figures.values())
     # the bound combines physics and rendering, so it exceeds neither alone
     assert figures["sim.transitions_bound_per_s"] < figures["sim.render_fps"]
+    # the jitter steps one substep at a time and draws noise: slower than the physics alone
+    assert figures["sim.jitter_physics_ratio"] < 1
