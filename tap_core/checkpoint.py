@@ -7,7 +7,6 @@ normalisation statistics, vocabulary, data and training provenance).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 from collections.abc import Sequence
@@ -22,6 +21,7 @@ from safetensors.torch import load_file, save_file
 from tap_core.errors import CheckpointError, ConfigError
 from tap_core.jsontypes import is_int
 from tap_core.model import Stage, TapConfig, TapPolicy, Vocabulary
+from tap_core.workspace import file_sha256
 
 FORMAT = "tap-checkpoint"
 VERSION = 1
@@ -52,7 +52,7 @@ def save(policy: TapPolicy, path: str | os.PathLike, provenance: dict | None = N
         "vocab": policy.vocab.words,
         "action_low": policy.action_low.tolist(),
         "action_high": policy.action_high.tolist(),
-        "weights_sha256": _sha256(tmp_w),
+        "weights_sha256": file_sha256(tmp_w),
         "provenance": provenance or getattr(policy, "provenance", {}),
     }
     tmp_j.write_text(json.dumps(meta, indent=1))
@@ -122,7 +122,7 @@ def load(path: str | os.PathLike, config: TapConfig | None = None,
                 if getattr(config, k) != (tuple(v) if isinstance(v, list) else v)}
         raise CheckpointError(f"{weights} was saved with another config; differing fields "
                               f"(checkpoint, requested): {diff}")
-    if meta.get("weights_sha256") and meta["weights_sha256"] != _sha256(weights):
+    if meta.get("weights_sha256") and meta["weights_sha256"] != file_sha256(weights):
         raise CheckpointError(f"{weights} does not match its sidecar's checksum: the file is "
                               "truncated or was replaced")
     try:
@@ -174,7 +174,7 @@ def update_sidecar(path: str | os.PathLike, key: str, value: Any) -> Path:
                               f"another than {', '.join(RESERVED)}")
     meta = read_sidecar(path)
     weights, sidecar = paths(path)
-    if meta.get("weights_sha256") and meta["weights_sha256"] != _sha256(weights):
+    if meta.get("weights_sha256") and meta["weights_sha256"] != file_sha256(weights):
         raise CheckpointError(f"{weights} does not match its sidecar's checksum; not "
                               "annotating a sidecar of other weights")
     meta[key] = value
@@ -186,14 +186,6 @@ def update_sidecar(path: str | os.PathLike, key: str, value: Any) -> Path:
         raise CheckpointError(f"sidecar entry {key!r} is not JSON-serialisable: {err}") from err
     os.replace(tmp, sidecar)
     return sidecar
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def _looks_pickled(path: Path) -> bool:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import filecmp
+import hashlib
 import json
 import os
 import shutil
@@ -168,3 +169,13 @@ def resolve_in_workspace(user_path: str | os.PathLike, root: Path | None = None)
 def default_db_url(root: Path | None = None) -> str:
     """SQLAlchemy URL of the workspace's results / label store."""
     return f"sqlite:///{(root or workspace_dir()) / 'results.db'}"
+
+
+def file_sha256(path: Path) -> str:
+    """The SHA-256 hex digest of a file's bytes, read a megabyte at a time (a checkpoint's
+    weights, an imported video)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()

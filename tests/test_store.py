@@ -23,7 +23,8 @@ import sqlalchemy as sa
 
 from tap_core.errors import LabelStoreError
 from tap_core.failures import agreement as ag
-from tap_core.failures import exchange as labels_io
+from tap_core.failures.label_export import export_csv, export_json
+from tap_core.failures.label_import import import_labels
 from tap_core.store import SCHEMA_VERSION, LabelStore, labels_table, meta_table
 from tests.conftest import require_or_skip
 
@@ -258,13 +259,13 @@ def test_export_import_json_is_lossless(store_url, tmp_path):
     src.undo(a, "ann")
     src.add_label(b, "bob", "semantic", "wrong_object")
     src.add_label(b, "judge", "semantic", "wrong_direction", role="adjudicator")
-    text = labels_io.export_json(src)
+    text = export_json(src)
     dst = LabelStore(f"sqlite:///{tmp_path / 'copy.db'}")
-    rep = labels_io.import_labels(dst, text)
+    rep = import_labels(dst, text)
     assert (rep.episodes_added, rep.labels_added, rep.labels_skipped) == (2, 5, 0)
 
-    assert json.loads(labels_io.export_json(dst))["episodes"] == json.loads(text)["episodes"]
-    again = labels_io.import_labels(dst, text)  # merging twice adds nothing
+    assert json.loads(export_json(dst))["episodes"] == json.loads(text)["episodes"]
+    again = import_labels(dst, text)  # merging twice adds nothing
     assert (again.episodes_added, again.episodes_matched, again.labels_added) == (0, 2, 0)
     assert len(dst.all_history()) == 5
 
@@ -347,13 +348,13 @@ def test_csv_export_merges_without_duplicates(tmp_path):
     eps = [_episode(a, seed=i) for i in range(3)]
     a.add_label(eps[0], "ann", "execution", "slip", onset_frame=2)
     a.add_label(eps[1], "ann", "semantic", "freezing")
-    csv_text = labels_io.export_csv(a)
+    csv_text = export_csv(a)
     b = LabelStore(f"sqlite:///{tmp_path / 'b.db'}")
-    labels_io.import_labels(b, labels_io.export_json(a))  # same episodes (uids)
+    import_labels(b, export_json(a))  # same episodes (uids)
     b.add_label(1, "bob", "semantic", "wrong_object")
-    rep = labels_io.import_labels(b, csv_text, "csv")  # the labelled two only
+    rep = import_labels(b, csv_text, "csv")  # the labelled two only
     assert (rep.episodes_added, rep.episodes_matched, rep.labels_added) == (0, 2, 0)
-    rep = labels_io.import_labels(a, labels_io.export_csv(b), "csv")
+    rep = import_labels(a, export_csv(b), "csv")
     assert (rep.labels_added, rep.labels_skipped) == (1, 2)
     got = {(lab.episode_id, lab.annotator): lab.subtype for lab in a.labels()}
     assert got == {(1, "ann"): "slip", (2, "ann"): "freezing", (1, "bob"): "wrong_object"}
@@ -370,14 +371,14 @@ def test_csv_holds_the_labelled_episodes_with_the_pages_id_unless_all_are_asked(
     a.add_label(eps[1], "ann", "execution", "slip")
     a.add_label(eps[3], "ann", "semantic", "freezing")
     a.undo(eps[3], "ann")  # an undone label is still the episode's history: kept
-    rows = list(csv.DictReader(io.StringIO(labels_io.export_csv(a))))
+    rows = list(csv.DictReader(io.StringIO(export_csv(a))))
     assert [int(r["episode"]) for r in rows] == [eps[1], eps[3]]
     assert [r["ann.category"] for r in rows] == ["execution", ""]
-    every = list(csv.DictReader(io.StringIO(labels_io.export_csv(a, labelled_only=False))))
+    every = list(csv.DictReader(io.StringIO(export_csv(a, labelled_only=False))))
     assert [int(r["episode"]) for r in every] == eps
     b = LabelStore(f"sqlite:///{tmp_path / 'b.db'}")
     _episode(b, seed=98), _episode(b, seed=99)  # other ids: an import matches by uid
-    rep = labels_io.import_labels(b, labels_io.export_csv(a), "csv")
+    rep = import_labels(b, export_csv(a), "csv")
     assert (rep.episodes_added, rep.labels_added) == (2, 1)
     (ep,) = [e for e in b.episodes() if b.labels(e["id"])]
     assert ep["uid"] == a.episode(eps[1])["uid"] and ep["id"] != eps[1]
@@ -452,13 +453,12 @@ def test_suggestion_agreement_counts_only_the_labels_made_without_the_suggestion
 
 def _uidless_file(n: int) -> str:
     """A label file of n episodes without uids, one label each."""
-    from tap_core.failures import exchange as labels_io
 
     src = LabelStore("sqlite://")
     for i in range(n):
         _episode(src, seed=i, trial=i)
         src.add_label(i + 1, "ann", "semantic", "wrong_object")
-    doc = json.loads(labels_io.export_json(src))
+    doc = json.loads(export_json(src))
     for rec in doc["episodes"]:
         rec.pop("uid")
         for lab in rec["history"]:
@@ -467,10 +467,9 @@ def _uidless_file(n: int) -> str:
 
 
 def _merger(url: str, text: str) -> None:
-    from tap_core.failures import exchange as labels_io
 
     store = LabelStore(url)
-    labels_io.import_labels(store, text, "json", "labels.json")
+    import_labels(store, text, "json", "labels.json")
     store.close()
 
 
@@ -490,31 +489,29 @@ def test_concurrent_merges_store_what_sequential_ones_do(store_url):
 
 
 def test_distinct_uids_never_collapse_and_an_ambiguous_record_is_refused(store_url):
-    from tap_core.failures import exchange as labels_io
 
     store = LabelStore(store_url)
     doc = json.loads(_uidless_file(1))
     rec = doc["episodes"][0]
     doc["episodes"] = [{**rec, "uid": f"u{k}"} for k in range(3)]
-    labels_io.import_labels(store, json.dumps(doc), "json", "three.json")
+    import_labels(store, json.dumps(doc), "json", "three.json")
     assert sorted(e["uid"] for e in store.episodes()) == ["u0", "u1", "u2"]
     assert all(len(store.labels(e["id"])) == 1 for e in store.episodes())
     before = len(store.history(store.episodes()[0]["id"]))
     doc["episodes"] = [rec]  # no uid, and three stored episodes have its fields
     with pytest.raises(LabelStoreError, match=r"no uid and matches 3 stored episodes"):
-        labels_io.import_labels(store, json.dumps(doc), "json", "ambiguous.json")
+        import_labels(store, json.dumps(doc), "json", "ambiguous.json")
     assert len(store.history(store.episodes()[0]["id"])) == before
 
 
 def test_a_merge_reads_the_stored_episodes_once(store_url, monkeypatch):
-    from tap_core.failures import exchange as labels_io
 
     store, text = LabelStore(store_url), _uidless_file(40)
     calls = []
     real = LabelStore.episodes
     monkeypatch.setattr(LabelStore, "episodes",
                         lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
-    labels_io.import_labels(store, text, "json", "labels.json")
+    import_labels(store, text, "json", "labels.json")
     assert len(calls) == 1  # an index, not a scan per record
 
 

@@ -11,8 +11,16 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tap_core.errors import DataError, LabelStoreError, TapError
-from tap_core.failures import exchange as labels_io
 from tap_core.failures import queue as labelling
+from tap_core.failures.label_export import (
+    EPISODE_EXPORT,
+    FORMULA_STARTS,
+    LABEL_EXPORT,
+    export_csv,
+    export_json,
+)
+from tap_core.failures.label_import import import_labels, parse_labels
+from tap_core.failures.video_import import import_videos
 from tap_core.store import LabelStore
 
 HEADER = "uid,source,model,seed,extras,ann.category,ann.subtype\n"
@@ -20,7 +28,7 @@ HEADER = "uid,source,model,seed,extras,ann.category,ann.subtype\n"
 
 def snapshot(store: LabelStore) -> str:
     """Everything stored, as text: equal snapshots mean nothing was written."""
-    return labels_io.export_json(store).split('"episodes"', 1)[1]
+    return export_json(store).split('"episodes"', 1)[1]
 
 
 def _doc(*episodes, **top) -> str:
@@ -52,7 +60,7 @@ BAD_FILES = [  # (file name, content, what the message must name)
 def test_bad_file_gets_a_named_error_and_changes_nothing(store, name, text, named):
     before = snapshot(store)
     with pytest.raises(LabelStoreError) as err:
-        labels_io.import_labels(store, text, name=name)
+        import_labels(store, text, name=name)
     for part in named:
         assert part in str(err.value), (part, str(err.value))
     assert snapshot(store) == before
@@ -60,7 +68,7 @@ def test_bad_file_gets_a_named_error_and_changes_nothing(store, name, text, name
 
 def test_upload_that_is_not_utf8_is_named(store):
     with pytest.raises(LabelStoreError, match=r"bob\.csv is not UTF-8 text \(byte 4"):
-        labels_io.import_labels(store, b"uid,\xff\xfe", "csv", name="bob.csv")
+        import_labels(store, b"uid,\xff\xfe", "csv", name="bob.csv")
 
 
 def test_merge_is_one_transaction(store, monkeypatch):
@@ -81,10 +89,10 @@ def test_merge_is_one_transaction(store, monkeypatch):
     monkeypatch.setattr(store, "insert_history", refuse_second)
     before = snapshot(store)
     with pytest.raises(LabelStoreError, match=r"x.json, episodes\[1\].*nothing of x.json was"):
-        labels_io.import_labels(store, doc, name="x.json")
+        import_labels(store, doc, name="x.json")
     assert snapshot(store) == before and store.episode_by_uid("e9") is None
     monkeypatch.setattr(store, "insert_history", real)
-    rep = labels_io.import_labels(store, doc, name="x.json")
+    rep = import_labels(store, doc, name="x.json")
     assert (rep.episodes_added, rep.labels_added) == (2, 2)
 
 
@@ -92,11 +100,11 @@ def test_metadata_csv_errors_are_named(store, tmp_path):
     folder = tmp_path / "ws" / "robot"
     folder.mkdir()
     with pytest.raises(LabelStoreError, match="metadata CSV .*nope.csv does not exist"):
-        labels_io.import_videos(store, folder, tmp_path / "ws" / "out", folder / "nope.csv")
+        import_videos(store, folder, tmp_path / "ws" / "out", folder / "nope.csv")
     bad = folder / "meta.csv"
     bad.write_text("file,seed\nfail1.mp4,abc\n")
     with pytest.raises(LabelStoreError, match=r"meta.csv, row 2, field 'seed'"):
-        labels_io.import_videos(store, folder, tmp_path / "ws" / "out", bad)
+        import_videos(store, folder, tmp_path / "ws" / "out", bad)
 
 
 # ---- media paths -------------------------------------------------------------------------
@@ -121,7 +129,7 @@ def test_video_import_skips_symlinks_leading_out_of_the_folder(store, tmp_path):
     outside = tmp_path / "elsewhere.mp4"
     outside.write_bytes(b"x")
     os.symlink(outside, folder / "link.mp4")
-    rep = labels_io.import_videos(store, folder, tmp_path / "ws" / "out")
+    rep = import_videos(store, folder, tmp_path / "ws" / "out")
     assert rep.imported == [] and "outside the imported folder" in rep.skipped[0][1]
 
 
@@ -133,8 +141,8 @@ _value = st.recursive(
                                                                 max_size=3),
     max_leaves=8,
 )
-_field = st.sampled_from([*labels_io.EPISODE_EXPORT, "history", "labels", "adjudicated"])
-_label = st.dictionaries(st.sampled_from([*labels_io.LABEL_EXPORT, "x"]), _value, max_size=6)
+_field = st.sampled_from([*EPISODE_EXPORT, "history", "labels", "adjudicated"])
+_label = st.dictionaries(st.sampled_from([*LABEL_EXPORT, "x"]), _value, max_size=6)
 _episode = st.dictionaries(_field, _value | st.lists(_label, max_size=2), max_size=8)
 _json_doc = st.builds(
     lambda eps, version: json.dumps({"format": "tap-labels", "schema_version": version,
@@ -158,12 +166,12 @@ PROPERTY = settings(max_examples=60, deadline=None,
 def test_random_label_files_parse_or_raise_tap_error(store, text):
     before = snapshot(store)
     try:
-        labels_io.parse_labels(text)
+        parse_labels(text)
     except TapError:
         pass
     assert snapshot(store) == before  # parsing never writes
     try:
-        labels_io.import_labels(store, text, name="random")
+        import_labels(store, text, name="random")
     except TapError:
         assert snapshot(store) == before  # a refused file changed nothing
 
@@ -179,13 +187,13 @@ def test_csv_export_neutralises_formulas_and_reads_them_back(store, tmp_path):
     for i, note in enumerate(evil):
         ep = store.add_episode(uid=f"x{i}", model=note, success=False)
         store.add_label(ep, "=evil", "execution", note=note)
-    text = labels_io.export_csv(store)
+    text = export_csv(store)
     rows = list(csv.reader(io.StringIO(text)))
     cells = [c for row in rows for c in row]
-    assert not [c for c in cells if c.startswith(labels_io.FORMULA_STARTS)]
+    assert not [c for c in cells if c.startswith(FORMULA_STARTS)]
     assert "'=evil.note" in rows[0]
     fresh = LabelStore(f"sqlite:///{tmp_path / 'fresh.db'}")
-    labels_io.import_labels(fresh, text, "csv", "labels.csv")
+    import_labels(fresh, text, "csv", "labels.csv")
     back = {e["uid"]: e for e in fresh.episodes()}
     for i, note in enumerate(evil):
         (label,) = fresh.labels(back[f"x{i}"]["id"])
@@ -200,6 +208,6 @@ def test_a_note_has_a_stated_maximum_that_the_csv_round_trip_covers(store, tmp_p
         store.add_label(ep, "ann", "semantic", note="x" * (NOTE_MAX + 1))
     store.add_label(ep, "ann", "semantic", note="x" * NOTE_MAX)
     fresh = LabelStore(f"sqlite:///{tmp_path / 'fresh.db'}")
-    labels_io.import_labels(fresh, labels_io.export_csv(store), "csv", "labels.csv")
+    import_labels(fresh, export_csv(store), "csv", "labels.csv")
     (episode,) = [e for e in fresh.episodes() if e["uid"] == "long"]
     assert fresh.labels(episode["id"])[0].note == "x" * NOTE_MAX

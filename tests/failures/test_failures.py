@@ -11,8 +11,8 @@ from tap_core import taxonomy as failures
 from tap_core.cli import main
 from tap_core.data.trace import Trace, TraceRecorder, load_trace, save_trace
 from tap_core.errors import DataError, LabelStoreError
-from tap_core.failures import exchange as labels_io
 from tap_core.failures import queue as labelling
+from tap_core.failures.video_import import import_videos, probe_video
 from tap_core.store import LabelStore
 from tests.failure_fixtures import build_store, make_trace, write_video
 
@@ -113,7 +113,7 @@ def test_video_import_lists_bad_files_and_imports_the_rest(tmp_path):
         "missing.mp4,real-tap,pumpkin_left,0,bob\n"
     )
     store = LabelStore(f"sqlite:///{tmp_path / 'ws' / 'results.db'}")
-    rep = labels_io.import_videos(store, src, tmp_path / "ws" / "imported_videos", meta)
+    rep = import_videos(store, src, tmp_path / "ws" / "imported_videos", meta)
     assert sorted(name for name, _ in rep.imported) == ["good.mp4", "sub/second.mp4"]
     reasons = dict(rep.skipped)
     assert reasons["empty.mp4"] == "empty file (0 bytes)"
@@ -137,13 +137,13 @@ def test_video_import_lists_bad_files_and_imports_the_rest(tmp_path):
     iio.imwrite(tmp_path / "mpeg4.mp4", iio.imread(src / "good.mp4"), fps=5, codec="mpeg4")
     (src / "other").mkdir()
     (tmp_path / "mpeg4.mp4").rename(src / "other" / "old_codec.mp4")
-    assert labels_io.probe_video(src / "other" / "old_codec.mp4")[0]["codec"].startswith("mpeg4")
-    rep2 = labels_io.import_videos(store, src, tmp_path / "ws" / "imported_videos")
+    assert probe_video(src / "other" / "old_codec.mp4")[0]["codec"].startswith("mpeg4")
+    rep2 = import_videos(store, src, tmp_path / "ws" / "imported_videos")
     assert [name for name, _ in rep2.imported] == ["other/old_codec.mp4"]
     ep = store.episode(rep2.imported[0][1])
-    info, _ = labels_io.probe_video(labelling.resolve_media(store, ep["video"]))
+    info, _ = probe_video(labelling.resolve_media(store, ep["video"]))
     assert info["codec"].startswith("h264")
-    again = labels_io.import_videos(store, src, tmp_path / "ws" / "imported_videos")
+    again = import_videos(store, src, tmp_path / "ws" / "imported_videos")
     assert again.imported == [] and "already imported" in dict(again.skipped)["good.mp4"]
 
 

@@ -17,7 +17,8 @@ from hypothesis import strategies as st
 
 from tap_core.data.lerobot import unpack_dataset_zip
 from tap_core.errors import ConfigError, DataError, LabelStoreError
-from tap_core.failures import exchange
+from tap_core.failures.label_export import export_csv, export_json
+from tap_core.failures.label_import import import_labels
 from tap_core.policies.spec import PolicyRef
 from tap_core.store import LabelStore
 from tap_core.taxonomy import SUBTYPES
@@ -66,13 +67,13 @@ def test_valid_label_records_import_as_the_files_last_label_per_annotator(tmp_pa
     """Whatever the times say, each annotator's current label is her last one in the file;
     both exports import again to the same current labels."""
     store = _fresh(tmp_path_factory)
-    exchange.import_labels(store, _doc(history), name="f.json")
+    import_labels(store, _doc(history), name="f.json")
     want = {lab["annotator"]: (lab["category"], lab["subtype"], lab["onset_frame"], lab["note"])
             for lab in history}
     assert _current(store) == want
-    for kind, text in (("json", exchange.export_json(store)), ("csv", exchange.export_csv(store))):
+    for kind, text in (("json", export_json(store)), ("csv", export_csv(store))):
         again = _fresh(tmp_path_factory)
-        exchange.import_labels(again, text, kind, name=f"export.{kind}")
+        import_labels(again, text, kind, name=f"export.{kind}")
         assert _current(again) == want
         again.close()
     store.close()
@@ -92,7 +93,7 @@ def test_one_bad_field_anywhere_merges_nothing(tmp_path_factory, history, where,
     field, value = bad
     history[where % len(history)][field] = value
     with pytest.raises(LabelStoreError, match=field if field != "category" else "category"):
-        exchange.import_labels(store, _doc(history), name="f.json")
+        import_labels(store, _doc(history), name="f.json")
     assert store.all_history() == [] and store.episodes() == []
     store.close()
 

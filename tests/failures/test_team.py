@@ -12,7 +12,8 @@ import pytest
 
 from tap_core.cli import main
 from tap_core.errors import ConfigError
-from tap_core.failures import exchange
+from tap_core.failures.label_export import export_csv, export_json
+from tap_core.failures.label_import import import_labels
 from tap_core.identity import (
     AuthError,
     PermissionRefused,
@@ -100,7 +101,7 @@ def test_tap_labels_verify_on_the_fixture_store_and_on_a_tampered_copy(ws, capsy
 def test_imports_keep_the_files_identity_and_name_the_importer(ws, tmp_path) -> None:
     store, _ = labelled_store(ws)
     other = LabelStore(f"sqlite:///{tmp_path / 'other.db'}")
-    exchange.import_labels(other, exchange.export_json(store), imported_by="dana")
+    import_labels(other, export_json(store), imported_by="dana")
     rows = other.all_history()
     assert {r.annotator for r in rows} == {"alice", "bob", "carol"}
     assert {r.imported_by for r in rows} == {"dana"}
@@ -161,7 +162,7 @@ def test_roles_come_from_roles_json_and_each_refusal_is_named(ws, monkeypatch) -
 def test_the_cli_acts_as_the_environments_user_in_its_role(ws, monkeypatch, tmp_path, capsys):
     store, url = labelled_store(ws)
     doc = tmp_path / "labels.json"
-    doc.write_text(exchange.export_json(store))
+    doc.write_text(export_json(store))
     (ws / "roles.json").write_text(json.dumps({"admin": ["root"]}))
     fresh = f"sqlite:///{tmp_path / 'fresh.db'}"
     LabelStore(fresh).close()
@@ -228,16 +229,16 @@ def test_accuracy_on_gold_and_kappa_against_the_others_per_annotator(ws, capsys)
     assert main(["labels", "stats", "--store", f"sqlite:///{ws / 'results.db'}"]) == 0
     assert "alice: gold 3/4 [" in capsys.readouterr().out
     # exports carry gold apart from the annotators, and import again as gold
-    for kind, text in (("json", exchange.export_json(store)), ("csv", exchange.export_csv(store))):
+    for kind, text in (("json", export_json(store)), ("csv", export_csv(store))):
         other = LabelStore(f"sqlite:///{ws / f'{kind}.db'}")
-        exchange.import_labels(other, text, kind, name=f"x.{kind}")
+        import_labels(other, text, kind, name=f"x.{kind}")
         assert sorted((lab.annotator, lab.role) for lab in other.labels(1)) == [
             ("alice", "annotator"), ("bob", "annotator"), ("dana", "gold")]
         other.close()
 
 
 def test_what_queueing_says_counts_the_failure_queue_and_titles_say_what_is_known(ws) -> None:
-    from tap_core.failures.exchange import queue_summary
+    from tap_core.failures.lerobot_queue import queue_summary
     from tap_core.failures.queue import episode_title
 
     store = LabelStore(f"sqlite:///{ws / 'results.db'}")
