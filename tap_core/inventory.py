@@ -5,14 +5,18 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import sqlite3
 from pathlib import Path
 
 import pandas as pd
 
 from tap_core import checkpoint
 from tap_core.data.episode import list_episodes, read_meta
-from tap_core.errors import CheckpointError
+from tap_core.data.lerobot.format import INFO_MAX_BYTES
+from tap_core.errors import CheckpointError, TapError
 from tap_core.jsontypes import is_int, is_number
+from tap_core.policies.spec import PolicyRef
+from tap_core.store import LabelStore, meta_table
 
 
 def checkpoints(root: Path) -> pd.DataFrame:
@@ -138,10 +142,6 @@ def results_stores(root: Path) -> list[Path]:
 
 
 def _is_tap_store(path: Path) -> bool:
-    import sqlite3
-
-    from tap_core.store import meta_table
-
     try:
         with contextlib.closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro",
                                                 uri=True)) as conn:
@@ -161,9 +161,7 @@ def results_summary(store: Path) -> pd.DataFrame:
     scenarios), `sweep` (grid points) and `interactive` (the Perturbation page's runs). One
     checkpoint stored under several model names (the pages' `stage2`, the experiment's
     `tap_stage2`) is one model, shown under its most used name with the others in `aliases`."""
-    from tap_core.errors import TapError
-    from tap_core.evaluation.grids import sweep_point
-    from tap_core.store import LabelStore
+    from tap_core.evaluation.grids import sweep_point  # heavy: mujoco (tap_core.sim)
 
     empty = pd.DataFrame(columns=SUMMARY_COLUMNS)
     try:
@@ -200,9 +198,6 @@ def model_aliases(rows: pd.DataFrame, roots: list[Path]) -> tuple[dict[str, str]
     """(model -> the name shown, shown name -> its other names) for (model, checkpoint) rows:
     names whose checkpoints have the same fingerprint (the weights' hash) are one checkpoint,
     shown under the name most rows use. A checkpoint that is not found here keeps its name."""
-    from tap_core.errors import TapError
-    from tap_core.policies.spec import PolicyRef
-
     def key(ckpt: str) -> str:
         try:
             return PolicyRef.parse(ckpt).resolve(roots).fingerprint()
@@ -227,10 +222,6 @@ def model_aliases(rows: pd.DataFrame, roots: list[Path]) -> tuple[dict[str, str]
 def lerobot_datasets(root: Path) -> list[Path]:
     """LeRobot v3.0 dataset folders under `root` (a `meta/info.json` that says v3.0), not yet
     imported into `root/datasets/<name>`."""
-    import json
-
-    from tap_core.data.lerobot.format import INFO_MAX_BYTES
-
     found = []
     for info in sorted(Path(root).rglob("meta/info.json")):
         if any(p.startswith(".") for p in info.relative_to(root).parts):

@@ -1,24 +1,38 @@
 """The experiment end to end at smoke scale, and the evaluation protocol's tables."""
 
 import json
+import os
 import re
 import shutil
-from dataclasses import asdict
+import time
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from tap_core import checkpoint
+from tap_core import checkpoint, experiment
 from tap_core.cli import main
 from tap_core.errors import ConfigError
+from tap_core.evaluation import runner
 from tap_core.evaluation.protocol import EXPERT, EvalConfig, parse_models, plan_jobs
 from tap_core.evaluation.tables import real_world_table, seed_summary, simpler_table, wilson
-from tap_core.experiment import Experiment, _train_all
+from tap_core.experiment import (
+    SCALES,
+    Experiment,
+    format_plan,
+    measure_rates,
+    phases,
+    plan,
+    planning,
+)
+from tap_core.sim import SHARED_SCENE
 from tap_core.store import LabelStore
 from tap_core.train import TrainConfig
 from tests.conftest import SMALL_MODEL
+from tests.evaluation.test_robustness import tiny_checkpoint
+from tests.evaluation.test_splits import _fake_execute
 
 
 def check_smoke_run(out: Path, fx: Path, printed: str) -> None:
@@ -66,9 +80,9 @@ def check_smoke_run(out: Path, fx: Path, printed: str) -> None:
     val = LabelStore(f"sqlite:///{out / 'results-val.db'}").results()
     assert set(val["split"]) == {"val"} and val["seed"].between(20000, 29999).all()
     assert set(val["model"]) == {"stage2@10", "stage2@20", "bc@10", "bc@20"}
-    phases = json.loads((out / "phases.json").read_text())
-    assert list(phases) == ["play", "other_tasks", "demos", "stage1", "policies", "select",
-                            "test"] and all(p["done"] for p in phases.values())
+    journal = json.loads((out / "phases.json").read_text())
+    assert list(journal) == ["play", "other_tasks", "demos", "stage1", "policies", "select",
+                             "test"] and all(p["done"] for p in journal.values())
 
 
 RATES = {"play_robot_s_per_s": 60.0, "episode_s": 0.5, "stage1_step_s": 0.3,
@@ -76,8 +90,6 @@ RATES = {"play_robot_s_per_s": 60.0, "episode_s": 0.5, "stage1_step_s": 0.3,
 
 
 def test_the_plan_prices_every_phase_before_anything_runs(tmp_path):
-    from tap_core.experiment import format_plan, plan
-
     rows = plan(Experiment(scale="default", out=str(tmp_path / "none")), RATES)
     assert [r.phase for r in rows] == ["play", "other_tasks", "demos", "stage1", "policies",
                                        "select", "test"]
@@ -92,8 +104,6 @@ def test_the_plan_prices_every_phase_before_anything_runs(tmp_path):
 
 
 def test_the_plan_prices_only_the_steps_an_interrupted_run_still_needs(tmp_path):
-    from tap_core.experiment import plan
-
     for exp in (Experiment(scale="default", out=str(tmp_path)),
                 Experiment(scale="default", out=str(tmp_path), train_seeds=(0, 1),
                            shared_stage1=True)):
@@ -108,23 +118,44 @@ def test_the_plan_prices_only_the_steps_an_interrupted_run_still_needs(tmp_path)
         (stage1 / "resume.json").unlink()
 
 
-def test_measured_rates_with_two_workers_time_the_policies_side_by_side(tmp_path):
-    """With 2 workers the Stage 2 / BC step is timed in two single-threaded processes at once
-    (as the policies phase trains); the rates are positive and nothing is written to `out`."""
-    from tap_core.experiment import measure_rates
+STEP_SECONDS = planning._step_seconds  # the real one, also in a spawned worker
+STEP_LOG = "TAP_TEST_STEP_LOG"  # folder each timed run writes its process and interval into
 
+
+def logged_step_seconds(exp, stage, data, out):
+    """planning._step_seconds, writing which process ran it and when into $TAP_TEST_STEP_LOG
+    (a spawned worker imports this module and inherits the variable)."""
+    start = time.time()
+    seconds = STEP_SECONDS(exp, stage, data, out)
+    record = {"pid": os.getpid(), "start": start, "end": time.time()}
+    (Path(os.environ[STEP_LOG]) / f"{out.name}.json").write_text(json.dumps(record))
+    return seconds
+
+
+def test_measured_rates_with_two_workers_time_the_policies_side_by_side(tmp_path, monkeypatch):
+    """With 2 workers the Stage 2 / BC step is timed in two single-threaded processes at once
+    (as the policies phase trains): two other processes, their runs overlapping in time; the
+    rates are positive and nothing is written to `out`."""
+    log = tmp_path / "log"
+    log.mkdir()
+    monkeypatch.setenv(STEP_LOG, str(log))
+    monkeypatch.setattr(planning, "_step_seconds", logged_step_seconds)
     exp = Experiment(scale="smoke", out=str(tmp_path / "none"), workers=2)
     rates = measure_rates(exp)
     assert set(rates) == set(RATES) and all(0 < v < float("inf") for v in rates.values())
     assert not (tmp_path / "none").exists()
+    runs = {p.stem: json.loads(p.read_text()) for p in log.iterdir()}
+    assert sorted(runs) == ["bc0", "bc1", "stage1"]  # Stage 1 in this process, BC in two
+    assert runs["stage1"]["pid"] == os.getpid()
+    pair = [runs["bc0"], runs["bc1"]]
+    assert len({r["pid"] for r in pair} | {os.getpid()}) == 3
+    assert max(r["start"] for r in pair) < min(r["end"] for r in pair)  # side by side
 
 
 def test_p_object_overrides_the_scale_for_the_ablation(tmp_path):
-    from tap_core.experiment import plan
-
     ablation = Experiment(scale="default", out=str(tmp_path / "p0"), p_object=0.0)
-    assert ablation.s.p_object == 0.0 and Experiment(scale="default").s.p_object == 0.8
-    assert ablation.s.stage2_steps == Experiment(scale="default").s.stage2_steps
+    assert ablation.scale_config.p_object == 0.0 and Experiment(scale="default").scale_config.p_object == 0.8
+    assert ablation.scale_config.stage2_steps == Experiment(scale="default").scale_config.stage2_steps
     assert plan(ablation, RATES)[0].work.endswith("p_object 0")
     with pytest.raises(ConfigError, match="p_object must be in"):
         Experiment(p_object=1.5)
@@ -207,8 +238,8 @@ def test_stage2_and_bc_train_side_by_side_as_they_would_one_after_the_other(squa
                 "bc": TrainConfig(out=str(root / "b"), seed=2, **common)}
 
     side_by_side, in_turn = Experiment(out=str(tmp_path / "p")), Experiment(out=str(tmp_path / "s"))
-    _train_all(side_by_side, plans(tmp_path / "p"), workers=2)
-    _train_all(in_turn, plans(tmp_path / "s"), workers=1)
+    phases.train_all(side_by_side, plans(tmp_path / "p"), workers=2)
+    phases.train_all(in_turn, plans(tmp_path / "s"), workers=1)
     assert set(side_by_side.timings) == set(in_turn.timings) == {"train.stage2", "train.bc"}
     for run in ("a", "b"):
         got = checkpoint.load(tmp_path / "p" / run / "final.safetensors").state_dict()
@@ -217,13 +248,11 @@ def test_stage2_and_bc_train_side_by_side_as_they_would_one_after_the_other(squa
             np.testing.assert_allclose(got[name].numpy(), tensor.numpy(), atol=1e-6, err_msg=name)
     # a finished plan is not trained again
     again = Experiment(out=str(tmp_path / "p"))
-    _train_all(again, plans(tmp_path / "p"), workers=2)
+    phases.train_all(again, plans(tmp_path / "p"), workers=2)
     assert again.timings == {}
 
 
 def test_tap_experiment_plan_prints_the_phases_and_runs_nothing(tmp_path, monkeypatch, capsys):
-    from tap_core import experiment
-
     monkeypatch.setattr(experiment, "measure_rates", lambda exp: RATES)
     monkeypatch.setattr(experiment, "run", lambda exp: pytest.fail("--plan must not run"))
     out = tmp_path / "exp"
@@ -241,7 +270,6 @@ def test_a_run_folder_refuses_another_recipe_before_anything_runs(tmp_path, monk
     first run; resuming, pricing or exporting it with another is refused, by name, before
     anything is measured or written. Options that only add work pass, and a folder made
     before recipe.json is checked against its experiment.json."""
-    from tap_core import experiment
 
     out = tmp_path / "exp"
     made = Experiment(scale="scarce", out=str(out), train_seeds=(0, 1), shared_stage1=True)
@@ -284,38 +312,32 @@ def test_a_run_folder_refuses_another_recipe_before_anything_runs(tmp_path, monk
 
 
 def test_candidates_are_keyed_by_the_step_their_checkpoint_was_saved_at(tmp_path):
-    from tap_core.experiment import candidates
-
     for step in (1000, 2000):
         (tmp_path / f"step-{step:08d}.safetensors").write_bytes(b"")
     (tmp_path / "final.safetensors").write_bytes(b"")
     final, at = tmp_path / "final.safetensors", tmp_path / "step-00001000.safetensors"
     # 3000 steps at 25/50/100%: 750 has nothing saved below it, so it is the final one
-    assert candidates(tmp_path, 3000, (0.25, 0.5, 1.0)) == {1000: at, 3000: final}
-    assert candidates(tmp_path, 1500, (0.25, 0.5, 1.0)) == {1500: final}  # 375, 750: none
-    assert candidates(tmp_path, 2000, (0.5, 1.0)) == {1000: at, 2000: final}  # not step-2000
+    assert phases.candidates(tmp_path, 3000, (0.25, 0.5, 1.0)) == {1000: at, 3000: final}
+    assert phases.candidates(tmp_path, 1500, (0.25, 0.5, 1.0)) == {1500: final}  # 375, 750: none
+    assert phases.candidates(tmp_path, 2000, (0.5, 1.0)) == {1000: at, 2000: final}  # not step-2000
 
 
 def test_selection_reads_rows_stored_under_other_names(tmp_path, monkeypatch):
     """Val rows of the same weights stored earlier under another name (the uid names the
     weights) still count for the candidate they are now."""
-    from tap_core import experiment
-    from tap_core.evaluation import runner
-    from tests.evaluation.test_robustness import tiny_checkpoint
-    from tests.evaluation.test_splits import _fake_execute
 
     run = tmp_path / "runs" / "bc"
     tiny_checkpoint(run / "step-00000010", seed=1)
     tiny_checkpoint(run / "final", seed=2)
-    monkeypatch.setattr(experiment, "evaluate",
+    monkeypatch.setattr(phases, "evaluate",
                         lambda cfg: runner.evaluate(cfg, progress=False, execute=_fake_execute))
     exp = Experiment(scale="smoke", out=str(tmp_path), workers=1)
-    store = experiment._store(exp, "val")
+    store = exp.store_url("val")
     runner.evaluate(EvalConfig(models={"old@5": str(run / "final.safetensors")},
                                tasks=list(experiment.TARGET_TASKS), scenarios=["standard"],
-                               trials=exp.s.val_trials, split="val", store_url=store),
+                               trials=exp.scale_config.val_trials, split="val", store_url=store),
                     progress=False, execute=_fake_execute)
-    chosen = experiment.select(exp, {"bc": run}, 20)
+    chosen = phases.select(exp, {"bc": run}, 20)
     meta = checkpoint.read_sidecar(chosen["bc"])
     assert meta["selection"]["val_success_by_step"] == {"10": 1.0, "20": 1.0}
     assert meta["selection"]["step"] == 20  # the tie goes to the later step
@@ -325,8 +347,6 @@ def test_selection_reads_rows_stored_under_other_names(tmp_path, monkeypatch):
 def _fake_evaluation(monkeypatch):
     """The experiment's evaluations store rows without simulating (the policies' outcomes
     drawn from each episode's uid, the expert's all successes)."""
-    from tap_core import experiment
-    from tap_core.evaluation import runner
 
     def execute(jobs, out_dir, cfg, should_stop):
         for j in jobs:
@@ -335,7 +355,7 @@ def _fake_evaluation(monkeypatch):
                        success=j.model == EXPERT or int(j.uid[:4], 16) % 3 == 0, partial=True,
                        steps=3, instruction="i", extras={})
 
-    monkeypatch.setattr(experiment, "evaluate",
+    monkeypatch.setattr(phases, "evaluate",
                         lambda cfg: runner.evaluate(cfg, progress=False, execute=execute))
 
 
@@ -346,25 +366,22 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     policies phase after seed 0's runs, a second run keeps them and trains seed 1's; each
     seed's runs in runs/seed<N>/, each Stage 2 from its own seed's Stage 1, every seed selected
     on val and tested on the same test seeds, rows named <model>@seed<N>."""
-    from dataclasses import replace
-
-    from tap_core import experiment
 
     monkeypatch.setitem(experiment.SCALES, "smoke", replace(
         experiment.SCALES["smoke"], stage1_steps=4, stage2_steps=4, eval_every=2))
     _fake_evaluation(monkeypatch)
     out = tmp_path / "exp"
     exp = Experiment(scale="smoke", out=str(out), workers=1, train_seeds=(0, 1))
-    train_all = experiment._train_all
+    train_all = phases.train_all
 
     def killed_at_seed1_policies(e, plans, workers):
         if any(n.endswith("@seed1") and not n.startswith("stage1") for n in plans):
             raise KeyboardInterrupt
         return train_all(e, plans, workers)
 
-    monkeypatch.setattr(experiment, "_train_all", killed_at_seed1_policies)
+    monkeypatch.setattr(phases, "train_all", killed_at_seed1_policies)
     with pytest.raises(KeyboardInterrupt):
-        experiment.run(exp)
+        experiment.run_experiment(exp)
     runs = out / "runs"
     seed0 = {run: (runs / "seed0" / run / "final.safetensors").stat().st_mtime_ns
              for run in ("stage1", "stage2", "bc")}
@@ -374,7 +391,7 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     assert by["stage1"].minutes == 0 and by["stage1"].state == "2/2 seeds done"
     assert by["policies"].state == "2/4 runs done"
     assert by["policies"].minutes == pytest.approx(2 * 4 * 0.2 / 60)  # 2 runs, 1 worker
-    monkeypatch.setattr(experiment, "_train_all", train_all)
+    monkeypatch.setattr(phases, "train_all", train_all)
     assert main(["experiment", "--scale", "smoke", "--out", str(out), "--workers", "1",
                  "--train-seeds", "0", "1"]) == 0
     assert {run: (runs / "seed0" / run / "final.safetensors").stat().st_mtime_ns
@@ -416,9 +433,9 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     assert (pooled["pairs"] == 2 * paired[paired.train_seed.astype(str) == "0"]["pairs"]
             .to_numpy()).all()
     assert "Across training seeds" in capsys.readouterr().out
-    phases = json.loads((out / "phases.json").read_text())
-    assert all(p["done"] for p in phases.values())
-    assert phases["test"]["train_seeds"] == [0, 1] and "train_seeds" not in phases["play"]
+    journal = json.loads((out / "phases.json").read_text())
+    assert all(p["done"] for p in journal.values())
+    assert journal["test"]["train_seeds"] == [0, 1] and "train_seeds" not in journal["play"]
     # a third seed is priced alone: its Stage 1, its two runs, its selection and test
     more = {r.phase: r for r in experiment.plan(
         replace(exp, train_seeds=(0, 1, 2)), RATES)}
@@ -443,12 +460,12 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
     pd.testing.assert_frame_equal(seed_summary(episodes.assign(split="test")).round(6),
                                   pd.read_csv(out / "seeds.csv").round(6))
     run = json.loads((exported / "seeds.json").read_text())
-    assert run["train_seeds"] == [0, 1] and run["real_world_demos"] == exp.s.real_world_demos
+    assert run["train_seeds"] == [0, 1] and run["real_world_demos"] == exp.scale_config.real_world_demos
     assert run["arms"] == ["tap_stage2", "standard_bc"] and run["shared_stage1"] is False
     # each seed's Stage 1, trained to the scale's steps (no R² rule), with its weights' digest
     assert run["stage1_until_r2"] is None and run["stage1_trained_steps"] == [4, 4]
     assert len(run["stage1_sha256"]) == 2
-    assert (run["data_seed"], run["p_object"]) == (0, exp.s.p_object)
+    assert (run["data_seed"], run["p_object"]) == (0, exp.scale_config.p_object)
     # pooled into a run of the same recipe exported before with seeds 5 and 6 (here: this
     # run's tables with its seeds renamed), not a folder of its own
     earlier = exported.with_name("earlier")
@@ -487,8 +504,6 @@ def test_two_training_seeds_train_select_and_test_each_arm_per_seed(tmp_path, mo
 
 
 def test_the_r2_scale_trains_stage1_until_its_rule_with_the_steps_as_the_bound(tmp_path):
-    from tap_core.experiment import SCALES, plan
-
     exp = Experiment(scale="scarce_r2", out=str(tmp_path / "none"), train_seeds=(0, 1, 2),
                      shared_stage1=True, phi_only=True)
     stage1 = exp.seeded_trains()["stage1"]
@@ -506,8 +521,6 @@ def test_the_r2_scale_trains_stage1_until_its_rule_with_the_steps_as_the_bound(t
 
 
 def test_the_plan_of_several_training_seeds_prices_every_seed(tmp_path):
-    from tap_core.experiment import format_plan, plan
-
     rates = RATES | {"stage1_pair_step_s": 0.4}
     exp = Experiment(scale="default", out=str(tmp_path / "none"), train_seeds=(0, 1, 2))
     by = {r.phase: r for r in plan(exp, rates)}
@@ -551,7 +564,6 @@ def test_the_plan_of_several_training_seeds_prices_every_seed(tmp_path):
 def test_training_seeds_layout_and_names(tmp_path, monkeypatch):
     """Each seed's runs in runs/seed<N>/, trained with that seed; missing runs trained two at
     a time with 2 workers, finished ones skipped; bad seed lists refused."""
-    from tap_core import experiment
 
     exp = Experiment(scale="smoke", out=str(tmp_path), train_seeds=(3, 5))
     plans = exp.seeded_trains()
@@ -562,36 +574,29 @@ def test_training_seeds_layout_and_names(tmp_path, monkeypatch):
     assert {plans[f"{r}@seed5"].seed for r in ("stage1", "stage2", "bc")} == {5}
     assert Experiment(scale="smoke", out=str(tmp_path)).trains()["bc"].out == str(
         tmp_path / "runs" / "bc")  # the single-seed layout is today's
-    assert experiment.tested_models(exp, {f"{r}@seed{s}": f"{r}{s}" for s in (3, 5)
+    assert phases.tested_models(exp, {f"{r}@seed{s}": f"{r}{s}" for s in (3, 5)
                                           for r in ("stage2", "bc")}) == {
         "tap_stage2@seed3": "stage23", "standard_bc@seed3": "bc3", "tap_stage2@seed5": "stage25",
         "standard_bc@seed5": "bc5", EXPERT: EXPERT}
     chunks = []
-    monkeypatch.setattr(experiment, "_train_all",
+    monkeypatch.setattr(phases, "train_all",
                         lambda e, p, workers: chunks.append((list(p), workers)))
     done = tmp_path / "runs" / "seed3" / "stage2"
     done.mkdir(parents=True)
     (done / "final.safetensors").write_bytes(b"")
-    experiment.train_policies(exp)
+    phases.train_policies(exp)
     assert chunks == [(["bc@seed3", "stage2@seed5"], 2), (["bc@seed5"], 2)]
     chunks.clear()
-    experiment.train_stage1(replace_workers(exp, 1))
+    phases.train_stage1(replace(exp, workers=1))
     assert chunks == [(["stage1@seed3"], 1), (["stage1@seed5"], 1)]
     for bad in ((), (1, 1), (-1,)):
         with pytest.raises(ConfigError, match="train_seeds"):
             Experiment(train_seeds=bad)
 
 
-def replace_workers(exp: Experiment, workers: int) -> Experiment:
-    from dataclasses import replace
-
-    return replace(exp, workers=workers)
-
-
 def test_the_phi_only_arm_and_a_shared_stage1_change_only_what_they_name(tmp_path, monkeypatch):
     """--phi-only adds TAP from Stage 1's phi alone (tested as tap_phi_only); --shared-stage1
     trains one Stage 1 (of --seed) that every seed's Stage 2 starts from."""
-    from tap_core import experiment
 
     exp = Experiment(scale="smoke", out=str(tmp_path), train_seeds=(1, 2), phi_only=True,
                      shared_stage1=True, seed=7)
@@ -605,13 +610,13 @@ def test_the_phi_only_arm_and_a_shared_stage1_change_only_what_they_name(tmp_pat
         assert phi.init_from == plans[f"stage2@seed{s}"].init_from == stage1
         assert phi.reinit == ("f_theta", "head") and phi.seed == s
         assert plans[f"stage2@seed{s}"].reinit == () and plans[f"bc@seed{s}"].init_from is None
-    assert set(experiment.tested_models(exp, {n: n for n in plans})) == {
+    assert set(phases.tested_models(exp, {n: n for n in plans})) == {
         f"{m}@seed{s}" for s in (1, 2) for m in ("tap_stage2", "standard_bc", "tap_phi_only")
     } | {EXPERT}
     chunks = []
-    monkeypatch.setattr(experiment, "_train_all",
+    monkeypatch.setattr(phases, "train_all",
                         lambda e, p, workers: chunks.append(list(p)))
-    experiment.train_stage1(exp)
+    phases.train_stage1(exp)
     assert chunks == [["stage1"]]
     by = {r.phase: r for r in experiment.plan(exp, RATES)}
     assert by["stage1"].state == "to train" and by["policies"].state == "0/6 runs done"
@@ -623,20 +628,17 @@ def test_the_phi_only_arm_and_a_shared_stage1_change_only_what_they_name(tmp_pat
 
 
 def test_grounding_collects_shared_table_demos_and_tests_there_too(tmp_path, monkeypatch):
-    from tap_core import experiment
-    from tap_core.sim import SHARED_SCENE
-
     exp = Experiment(scale="smoke", out=str(tmp_path), grounding=True)
     assert exp.demo_tasks == experiment.TARGET_TASKS + tuple(SHARED_SCENE)
     collected = []
-    monkeypatch.setattr("tap_core.data.collect.collect_expert",
+    monkeypatch.setattr(phases, "collect_expert",
                         lambda task, n, *a, **k: collected.append((task, n)) or {})
-    experiment.collect_demos(exp)
+    phases.collect_demos(exp)
     assert [t for t, _ in collected] == list(exp.demo_tasks)
-    assert dict(collected)["shared_put_spoon_on_towel"] == exp.s.simpler_demos
+    assert dict(collected)["shared_put_spoon_on_towel"] == exp.scale_config.simpler_demos
     plain = {r.phase: r for r in experiment.plan(Experiment(scale="smoke", out=str(tmp_path)),
                                                  RATES)}
     both = {r.phase: r for r in experiment.plan(exp, RATES)}
-    extra = len(SHARED_SCENE) * exp.s.simpler_trials * 3  # 3 models
+    extra = len(SHARED_SCENE) * exp.scale_config.simpler_trials * 3  # 3 models
     assert both["test"].work == f"{int(plain['test'].work.split()[0]) + extra} test episodes " \
                                 "(3 models)"

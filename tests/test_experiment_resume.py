@@ -6,13 +6,14 @@ import json
 import pandas as pd
 import pytest
 
-from tap_core import checkpoint
+from tap_core import checkpoint, experiment
 from tap_core.cli import main
 from tap_core.errors import ConfigError
 from tap_core.evaluation.protocol import EXPERT
 from tap_core.evaluation.tables import read_curve
-from tap_core.experiment import Experiment
+from tap_core.experiment import Experiment, pipeline
 from tap_core.scaling.data_efficiency import read_data_efficiency
+from tap_core.sim import SHARED_SCENE
 from tap_core.store import LabelStore
 from tests.test_experiment import RATES, check_smoke_run
 
@@ -22,17 +23,15 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
     """Killed during the policies phase, a second run (`tap experiment --grounding`, exporting
     fixtures) keeps the data and Stage 1 (not rebuilt) and continues to what an uninterrupted run leaves
     (check_smoke_run); the phase seconds add up across both runs."""
-    from tap_core import experiment
-
     out = tmp_path / "exp"
     exp = Experiment(scale="smoke", out=str(out), workers=1, grounding=True)
 
     def killed(_exp):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(experiment, "train_policies", killed)
+    monkeypatch.setattr(pipeline, "train_policies", killed)
     with pytest.raises(KeyboardInterrupt):
-        experiment.run(exp)
+        experiment.run_experiment(exp)
     stage1 = out / "runs" / "stage1" / "final.safetensors"
     mtime, first = stage1.stat().st_mtime_ns, json.loads((out / "phases.json").read_text())
     assert first["stage1"]["done"] and first["policies"]["done"] is False
@@ -48,7 +47,7 @@ def test_an_interrupted_experiment_resumes_where_it_stopped(tmp_path, monkeypatc
     # --grounding: the shared table's demos collected, every policy tested
     # there and scored from its traces (the expert goes down at the object it is told)
     demos = [p.name for p in (out / "data" / "expert" / "episodes").iterdir()]
-    assert {d.split("-")[0] for d in demos} >= set(experiment.SHARED_SCENE)
+    assert {d.split("-")[0] for d in demos} >= set(SHARED_SCENE)
     grounding = pd.read_csv(out / "grounding.csv").set_index(["model", "task"])
     assert set(grounding.index.get_level_values("model")) == {"tap_stage2", "standard_bc",
                                                               EXPERT}

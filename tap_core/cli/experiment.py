@@ -1,6 +1,6 @@
 """`tap experiment`: the whole experiment from nothing, and the fixtures.
 
-The options are Experiment's fields (tap_core/experiment.py) plus the fixture export.
+The options are Experiment's fields (tap_core/experiment/config.py) plus the fixture export.
 `--train-seeds 0 1 2` trains and tests every arm once per training seed; `--plan` prices all
 of them. The comparisons read one training run, so they are refused with several training
 seeds before anything runs; the fixture export of such a run copies its seed tables alone."""
@@ -14,6 +14,7 @@ from typing import Literal
 
 import tyro
 
+from tap_core import experiment  # each step looked up when called: tests replace them
 from tap_core.cli._tyro import parse
 from tap_core.errors import ConfigError
 from tap_core.experiment import Experiment
@@ -41,8 +42,6 @@ class ExperimentArgs:
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Run the experiment, then export its fixtures if asked."""
-    from tap_core import experiment  # at call time: tests replace run / export_fixtures
-
     args = parse(ExperimentArgs, argv, prog)
     experiment.check_recipe(args.experiment)  # before a plan, a resume or an export
     if args.compare:
@@ -55,7 +54,7 @@ def run(argv: Sequence[str], prog: str) -> int:
         print(experiment.format_plan(experiment.plan(args.experiment, rates), rates))
         return 0
     if not args.export_only:
-        experiment.run(args.experiment)
+        experiment.run(args.experiment)  # run_experiment, by the name tests/cli replaces
     if args.compare == "data_efficiency":
         table = experiment.data_efficiency(args.experiment, tuple(args.demos))
         print(table.to_string(index=False))

@@ -1,0 +1,221 @@
+"""`tap experiment --plan`: this machine's rates, measured on a few steps of each kind of
+work, and what every phase will cost from them (and what of it already exists) before
+anything runs."""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from tap_core.data.collect import collect_expert, collect_play
+from tap_core.data.episode import list_episodes
+from tap_core.data.play import PlayConfig
+from tap_core.evaluation.protocol import REAL_WORLD_TASKS, SIMPLER_TASKS
+from tap_core.evaluation.tables import seeded_name
+from tap_core.experiment.config import (
+    POLICY_MODELS,
+    TARGET_TASKS,
+    Experiment,
+    unseeded_name,
+)
+from tap_core.experiment.phases import read_journal
+from tap_core.model import Stage
+from tap_core.parallel import process_pool
+from tap_core.sim import OTHER_TASKS, SHARED_SCENE
+from tap_core.train import TrainConfig, resumed_step, train
+
+
+@dataclass
+class PhaseCost:
+    """What one phase does and what it will cost on this machine."""
+
+    phase: str
+    work: str
+    minutes: float  # estimate for the work still missing
+    state: str  # what of it exists already
+
+
+def _step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> float:
+    """Seconds per training step in steady state (the second of two 6-step windows: without
+    setup and the first step's warm-up). Stage 1 runs phi on two frames per sample."""
+    cfg = exp.scale_config.train_config(stage=stage, out=str(out), data=[str(data)], steps=12,
+                                        eval_every=6, seed=exp.seed, val_fraction=0.0)
+    train(cfg, progress=False)
+    last = (out / "metrics.jsonl").read_text().splitlines()[-1]
+    return cfg.batch_size / json.loads(last)["samples_per_s"]
+
+
+def _pair_step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> float:
+    """Seconds per training step of one of two single-threaded trainings run side by side."""
+    with process_pool(2) as pool:
+        futures = [pool.submit(_step_seconds, exp, stage, data, out.with_name(f"{out.name}{i}"))
+                   for i in range(2)]
+        return sum(f.result() for f in futures) / 2
+
+
+def measure_rates(exp: Experiment) -> dict[str, float]:
+    """This machine's rates, measured on a few steps of each kind of work in a scratch folder:
+    robot-seconds of play per wall-second, wall seconds per expert / evaluation episode, per
+    Stage 1 step (one process, as its phase trains) and per Stage 2 / BC step as the policies
+    phase trains them: with 2 workers, two single-threaded processes side by side (a step of
+    one of them); with 1, one process after the other. With several training seeds and 2
+    workers also a Stage 1 step of two side by side (`stage1_pair_step_s`), as the stage1
+    phase then trains them."""
+    with tempfile.TemporaryDirectory(prefix="tap-plan-") as tmp:
+        tmp = Path(tmp)
+        t = time.perf_counter()
+        play = collect_play(0.004, tmp / "play", 1, seed=exp.seed, cfg=PlayConfig(reset_every=1))
+        play_rate = play["robot_seconds_simulated"] / max(time.perf_counter() - t, 1e-9)
+        t = time.perf_counter()
+        collect_expert("put_carrot_on_plate", 1, tmp / "expert", 1, seed=exp.seed)
+        episode_s = time.perf_counter() - t
+        stage1_s = _step_seconds(exp, Stage.INVERSE_DYNAMICS, tmp / "play", tmp / "stage1")
+        if min(exp.workers, 2) < 2:
+            train_s = _step_seconds(exp, Stage.BEHAVIOR_CLONING, tmp / "expert", tmp / "bc")
+        else:  # what the policies phase runs: two single-threaded trainings at once
+            train_s = _pair_step_seconds(exp, Stage.BEHAVIOR_CLONING, tmp / "expert",
+                                         tmp / "bc")
+        rates = {"play_robot_s_per_s": play_rate, "episode_s": episode_s,
+                 "stage1_step_s": stage1_s, "train_step_s": train_s}
+        if exp.seeded and len(exp.train_seeds) > 1 and exp.workers >= 2:
+            rates["stage1_pair_step_s"] = _pair_step_seconds(
+                exp, Stage.INVERSE_DYNAMICS, tmp / "play", tmp / "stage1_")
+    return rates
+
+
+def steps_left(cfg: TrainConfig) -> int:
+    """The optimiser steps a training run still needs: none once its final checkpoint exists,
+    else its steps less those its resume state holds."""
+    if (Path(cfg.out) / "final.safetensors").is_file():
+        return 0
+    return max(0, cfg.steps - resumed_step(Path(cfg.out)))
+
+
+def _to_train(cfg: TrainConfig, left: int) -> str:
+    """A run's plan state: to train, with the steps a resume state already holds."""
+    return "to train" + (f" ({cfg.steps - left}/{cfg.steps} steps done)" if left < cfg.steps
+                         else "")
+
+
+def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: int,
+                 journal: dict) -> list[PhaseCost]:
+    """The stage1 / policies / select / test rows of a plan of several training seeds: each
+    seed's missing runs, selections and test episodes (the expert's once)."""
+    scale, par, seeds = exp.scale_config, max(1, min(exp.workers, 2)), exp.train_seeds
+    n = len(seeds)
+    plans = exp.seeded_trains()
+    final = {name: (Path(c.out) / "final.safetensors").is_file() for name, c in plans.items()}
+    left = {name: steps_left(c) for name, c in plans.items()}
+    stage1_left = [left[name] for name, done in final.items()
+                   if unseeded_name(name) == "stage1" and not done]
+    stage1_todo = len(stage1_left)
+    n_stage1 = sum(unseeded_name(name) == "stage1" for name in final)
+    pairs = stage1_todo // 2 if par >= 2 else 0
+    paired, lone = stage1_left[:2 * pairs], stage1_left[2 * pairs:]
+    stage1_min = (r.get("stage1_pair_step_s", r["stage1_step_s"]) * sum(paired) / 2
+                  + r["stage1_step_s"] * sum(lone)) / 60.0
+    arms = len(exp.policies)
+    runs_todo = sum(not final[seeded_name(run, t)] for t in seeds for run in exp.policies)
+    policy_left = sum(left[seeded_name(run, t)] for t in seeds for run in exp.policies)
+    unselected = {(t, run) for t in seeds for run in exp.policies
+                  if not (Path(exp.trains(t)[run].out) / "selected.json").is_file()}
+    selected = sorted(set(seeds) - {t for t, _ in unselected})
+    entry = journal.get("test", {})
+    tested = set(entry.get("train_seeds", []))
+    # a journal from before "models": its seeds' base arms (an added arm is then priced)
+    done = set(entry.get("models", {seeded_name(arm, t) for t in tested
+                                    for arm in POLICY_MODELS.values()}))
+    test_models = (sum(m not in done for m in exp.seeded_arms())
+                   + (0 if tested & set(seeds) else 1))
+    tested_seeds = [t for t in seeds if {seeded_name(arm, t) for arm in exp.policies.values()}
+                    <= done]
+    batch = exp.trains(seeds[0])["stage1"].batch_size
+    return [
+        PhaseCost("stage1", (f"one Stage 1 for all {n} seeds" if exp.shared_stage1 else
+                             f"{n} seeds") + f" x {scale.stage1_budget}, batch {batch}"
+                  + (", 2 side by side" if par >= 2 and n_stage1 > 1 else ""), stage1_min,
+                  (_to_train(plans["stage1"], left["stage1"]) if stage1_todo else "done")
+                  if exp.shared_stage1 else f"{n - stage1_todo}/{n} seeds done"),
+        PhaseCost("policies", f"{n} seeds x {arms} policies, {scale.stage2_steps} steps each",
+                  policy_left * r["train_step_s"] / par / 60.0,
+                  f"{arms * n - runs_todo}/{arms * n} runs done"),
+        PhaseCost("select", f"{n} seeds x {n_val} val episodes",
+                  len(unselected) * n_val / arms * r["episode_s"] / par / 60.0,
+                  f"{len(selected)}/{n} seeds done"),
+        PhaseCost("test", f"{per_model * (arms * n + 1)} test episodes ({arms * n + 1} models)",
+                  test_models * per_model * r["episode_s"] / par / 60.0,
+                  f"{len(tested_seeds)}/{n} seeds done"),
+    ]
+
+
+def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCost]:
+    """Every phase's work, its estimated minutes on this machine (from `measure_rates`) for
+    what is still missing, and what of it exists (so a resumed run shows what is left)."""
+    r = rates or measure_rates(exp)
+    scale, data, par = exp.scale_config, exp.root / "data", max(1, min(exp.workers, 2))
+    play_eps = math.ceil(scale.play_hours * 3600 / 12.0)
+    have = {k: len(list_episodes(data / k)) if (data / k).is_dir() else 0
+            for k in ("play", "other_task", "expert")}
+    other = scale.other_task_episodes * len(OTHER_TASKS)
+    demos = sum(scale.real_world_demos if t in REAL_WORLD_TASKS else scale.simpler_demos
+                for t in exp.demo_tasks)
+    arms = len(exp.policies)
+    n_val = arms * len(scale.select_at) * len(TARGET_TASKS) * scale.val_trials
+    per_model = (len(REAL_WORLD_TASKS) * len(scale.scenarios) * scale.real_world_trials
+                 + (len(SIMPLER_TASKS) + len(SHARED_SCENE) * exp.grounding)
+                 * scale.simpler_trials)
+    journal = read_journal(exp)
+
+    def cost(missing_units, per_unit_s, workers=par):
+        return max(0, missing_units) * per_unit_s / workers / 60.0
+
+    rows = [
+        PhaseCost("play", f"{scale.play_hours:g} robot-h ({play_eps} episodes), p_object "
+                  f"{scale.p_object:g}", cost((play_eps - have["play"]) * 12.0,
+                                             1 / r["play_robot_s_per_s"]),
+                  f"{have['play']}/{play_eps} episodes"),
+        PhaseCost("other_tasks", f"{len(OTHER_TASKS)} tasks x {scale.other_task_episodes} "
+                  "attempts", cost(other - have["other_task"], r["episode_s"]),
+                  f"{have['other_task']}/{other} episodes"),
+        PhaseCost("demos", f"{len(exp.demo_tasks)} tasks, {demos} demos",
+                  cost(demos - have["expert"], r["episode_s"]),
+                  f"{have['expert']}/{demos} episodes"),
+    ]
+    if exp.seeded:
+        return rows + _seeded_plan(exp, r, n_val, per_model, journal)
+    plans = exp.trains()
+    left = {n: steps_left(c) for n, c in plans.items()}
+    runs = {n: (Path(c.out) / "final.safetensors").is_file() for n, c in plans.items()}
+    trained = all(runs[run] for run in exp.policies)
+    selected = journal.get("select", {}).get("done")
+    tested = journal.get("test", {}).get("done")
+    rows += [
+        PhaseCost("stage1", f"{scale.stage1_budget}, batch {plans['stage1'].batch_size}",
+                  cost(left["stage1"], r["stage1_step_s"], 1),
+                  "done" if runs["stage1"] else _to_train(plans["stage1"], left["stage1"])),
+        PhaseCost("policies", f"{' + '.join(exp.policies.values())}, {scale.stage2_steps} "
+                  "steps each, side by side", cost(sum(left[run] for run in exp.policies),
+                                                   r["train_step_s"]),
+                  "done" if trained else "to train"),
+        PhaseCost("select", f"{n_val} val episodes ({len(scale.select_at)} checkpoints per "
+                  "policy)", 0.0 if selected else cost(n_val, r["episode_s"]),
+                  "done" if selected else "to run"),
+        PhaseCost("test", f"{(arms + 1) * per_model} test episodes ({arms + 1} models)",
+                  0.0 if tested else cost((arms + 1) * per_model, r["episode_s"]),
+                  "done" if tested else "to run"),
+    ]
+    return rows
+
+
+def format_plan(rows: list[PhaseCost], rates: dict[str, float] | None = None) -> str:
+    """The plan as a table, with the total."""
+    lines = [f"{'phase':<12} {'work':<58} {'est. min':>8}  state"]
+    lines += [f"{r.phase:<12} {r.work:<58} {r.minutes:>8.1f}  {r.state}" for r in rows]
+    lines.append(f"{'total':<12} {'':<58} {sum(r.minutes for r in rows):>8.1f}")
+    if rates:
+        lines.append("measured here: " + ", ".join(f"{k} {v:.3g}" for k, v in rates.items()))
+    return "\n".join(lines)
