@@ -7,11 +7,14 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+import tap_core.train as train_mod
 from tap_core import checkpoint
 from tap_core.cli import main
+from tap_core.data.batches import augment, augment_batch, batch_indices, get_batch
 from tap_core.data.datasets import InverseDynamicsDataset
 from tap_core.errors import ConfigError
-from tap_core.train import TrainConfig, get_batch, lr_at, run_training
+from tap_core.seeding import torch_step_seed
+from tap_core.train import TrainConfig, lr_at, run_training
 from tests.conftest import SMALL_MODEL
 
 
@@ -75,8 +78,6 @@ def test_resume_reproduces_uninterrupted_run(square_data, tmp_path):
 
 def _interrupt_at(cfg, step):
     """Run cfg but stop (as if killed) right after the checkpoint at `step`."""
-    import tap_core.train as train_mod
-
     original = train_mod._log_and_save
 
     class Stop(Exception):
@@ -167,8 +168,6 @@ def test_two_process_training_ends_identical(square_data, tmp_path):
 
 
 def test_augmentation_is_seeded_and_in_range():
-    from tap_core.train import augment
-
     frames = torch.rand(4, 3, 32, 32)
     a = augment(frames, torch.Generator().manual_seed(0))
     b = augment(frames, torch.Generator().manual_seed(0))
@@ -179,8 +178,6 @@ def test_augmentation_is_seeded_and_in_range():
 
 def test_augmentation_is_a_replicate_padded_crop_and_jitter():
     """The gathered shift is the replicate-pad-then-crop it replaces, for both layouts."""
-    from tap_core.train import augment
-
     frames = torch.rand(3, 3, 16, 20)
     for layout in (torch.contiguous_format, torch.channels_last):
         gen = torch.Generator().manual_seed(5)
@@ -197,8 +194,6 @@ def test_augmentation_is_a_replicate_padded_crop_and_jitter():
 
 
 def test_stage1_pairs_share_one_augmentation():
-    from tap_core.train import augment_batch
-
     frames = torch.rand(4, 3, 32, 32)
     obs, goal = augment_batch(frames, frames.clone(), "inverse_dynamics",
                               torch.Generator().manual_seed(0))
@@ -213,9 +208,44 @@ def test_augmented_training_sees_other_inputs_than_plain_training(square_data, t
     weights differ, since augmentation changed what the steps saw (an `augment` flag that did
     nothing would leave them equal)."""
     weights = {}
-    for augment in (True, False):
-        _, final = run_training(_cfg(square_data, tmp_path / f"aug{augment}", steps=4,
-                                     eval_every=2, augment=augment), progress=False)
-        assert checkpoint.read_sidecar(final)["provenance"]["train_config"]["augment"] is augment
-        weights[augment] = checkpoint.load(final).state_dict()
+    for augmented in (True, False):
+        _, final = run_training(_cfg(square_data, tmp_path / f"aug{augmented}", steps=4,
+                                     eval_every=2, augment=augmented), progress=False)
+        conf = checkpoint.read_sidecar(final)["provenance"]["train_config"]
+        assert conf["augment"] is augmented
+        weights[augmented] = checkpoint.load(final).state_dict()
     assert any(not torch.equal(weights[True][k], weights[False][k]) for k in weights[True])
+
+
+def test_a_training_step_feeds_the_loss_the_augmented_batch(square_data, tmp_path, monkeypatch):
+    """What train_step hands the loss: with augment, the step's frames shifted and jittered by
+    the step's own generator (both frames of a pair alike); without it, the frames as stored.
+    And an augmented run still learns: its loss falls."""
+    seen = []
+    real = train_mod.compute_loss
+
+    def spy(model, obs, goal, actions, stage):
+        seen.append((obs.clone(), goal.clone()))
+        return real(model, obs, goal, actions, stage)
+
+    monkeypatch.setattr(train_mod, "compute_loss", spy)
+    for augmented in (False, True):
+        cfg = _cfg(square_data, tmp_path / f"s{augmented}", augment=augmented)
+        s = train_mod.setup(cfg)
+        seen.clear()
+        train_mod.train_step(s, 3)
+        idx = batch_indices(cfg.seed, 3, 0, len(s.train_ds), cfg.batch_size)
+        obs, goal, _ = get_batch(s.train_ds, idx, cfg.stage)
+        got_obs, got_goal = seen[0]
+        if not augmented:
+            assert torch.equal(got_obs, obs) and torch.equal(got_goal, goal)
+            continue
+        gen = torch.Generator().manual_seed(torch_step_seed(cfg.seed, 3, 0))
+        want_obs, want_goal = augment_batch(obs, goal, cfg.stage, gen)
+        assert torch.equal(got_obs, want_obs) and torch.equal(got_goal, want_goal)
+        assert not torch.equal(got_obs, obs) and got_obs.min() >= 0 and got_obs.max() <= 1
+    monkeypatch.setattr(train_mod, "compute_loss", real)
+    out = tmp_path / "learns"
+    run_training(_cfg(square_data, out, steps=60, augment=True), progress=False)
+    lines = _metrics(out)
+    assert lines[-1]["loss"] < lines[0]["loss"], lines

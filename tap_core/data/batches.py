@@ -1,0 +1,65 @@
+"""A training batch: items of a dataset stacked as float frames in [0, 1] (channels-last
+(B, 3, H, W)), the batch's indices drawn from (seed, step, rank), and the augmentation of its
+frames (random shift and brightness / contrast jitter, one draw per sample)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from tap_core.model import Stage
+from tap_core.seeding import rng
+
+
+def get_batch(ds, indices: np.ndarray, stage: Stage):
+    """Stack items into (obs, goal, actions); frames as float in [0, 1], (B, 3, H, W) in
+    channels-last memory (the episodes' own (B, H, W, 3) layout: no transposed copy, and the
+    layout phi's patch embedding reads fastest)."""
+    items = [ds[int(i)] for i in indices]
+    obs = _to_float(np.stack([it[0].numpy() for it in items]))
+    actions = torch.stack([it[2] for it in items])
+    if stage == Stage.INVERSE_DYNAMICS:
+        goal = _to_float(np.stack([it[1].numpy() for it in items]))
+    else:
+        goal = [it[1] for it in items]
+    return obs, goal, actions
+
+
+def _to_float(frames: np.ndarray) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1], channels-last strides."""
+    return torch.from_numpy(frames).float().div_(255.0).permute(0, 3, 1, 2)
+
+
+def augment(frames: torch.Tensor, generator: torch.Generator, pad: int = 4) -> torch.Tensor:
+    """Random shift (replicate-pad by `pad`, then crop) and brightness/contrast jitter, per
+    sample; (B, C, H, W) in, channels-last (B, C, H, W) out.
+
+    The shift is one row gather: a replicate-padded crop at offset (dy, dx) reads pixel
+    (clamp(r + dy - pad), clamp(c + dx - pad)), so no padded copy and no per-sample loop."""
+    b, c, h, w = frames.shape
+    dx = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
+    dy = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
+    brightness = 1 + 0.2 * (torch.rand(b, 1, 1, 1, generator=generator) - 0.5)
+    contrast = 1 + 0.2 * (torch.rand(b, 1, 1, 1, generator=generator) - 0.5)
+    rows = (torch.arange(h) + dy[:, None] - pad).clamp_(0, h - 1)  # (B, H)
+    cols = (torch.arange(w) + dx[:, None] - pad).clamp_(0, w - 1)  # (B, W)
+    pixel = (torch.arange(b)[:, None, None] * (h * w) + rows[:, :, None] * w + cols[:, None, :])
+    hwc = frames.permute(0, 2, 3, 1).reshape(b * h * w, c)  # a view for channels-last frames
+    out = hwc.index_select(0, pixel.reshape(-1)).view(b, h, w, c)
+    mean = out.mean(dim=(1, 2, 3), keepdim=True)
+    # (out - mean) * contrast + mean * brightness, in place
+    out = out.mul_(contrast).add_(mean * (brightness - contrast)).clamp_(0, 1)
+    return out.permute(0, 3, 1, 2)
+
+
+def augment_batch(obs, goal, stage: Stage, generator: torch.Generator):
+    """Augment a batch's frames. Stage 1 gives both frames of a pair one shift and jitter:
+    independent shifts would fake motion that the inverse-dynamics target does not contain."""
+    if stage == Stage.INVERSE_DYNAMICS:
+        return augment(torch.cat([obs, goal], dim=1), generator).chunk(2, dim=1)
+    return augment(obs, generator), goal
+
+
+def batch_indices(seed: int, step: int, rank: int, n: int, size: int) -> np.ndarray:
+    """The `size` dataset indices of a step's batch on one process: the same on a resume."""
+    return rng(seed, step, rank).integers(0, n, size)
