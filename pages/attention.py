@@ -6,17 +6,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import streamlit as st
 
-from tap_core import checkpoint, policies
 from tap_core.attention import probes
 from tap_core.attention.figures import (
-    attention_grid,
     attention_video,
     deletion_figure,
     episode_maps,
-    grid_rows,
     region_mass_figure,
     rerun_recording,
 )
@@ -28,91 +24,55 @@ from tap_core.attention.gradcam import (
     NORMALISATIONS,
     PIXEL_METHODS,
     TARGET_DEFINITIONS,
-    TARGETS,
     AttentionConfig,
-    attend,
     describe_attention,
-    frame_inputs,
-    gradcam,
     normalise_maps,
     parse_target,
-    percentile_scale,
     spatial_layers,
 )
-from tap_core.attention.regions import (
-    approach_frame,
-    chance_levels,
-    frame_masses,
-    map_shift,
-    measure_episodes,
-    peak_categories,
-    pointing_summary,
-    summarize_masses,
-)
-from tap_core.attention.sanity import deletion_curve, parameter_randomisation
-from tap_core.checkpoint import ROLES, CheckpointEntry, default_checkpoints, find_checkpoints
+from tap_core.attention.regions import measure_episodes, pointing_summary, summarize_masses
+from tap_core.checkpoint import ROLES, CheckpointEntry
 from tap_core.data.collect import expert_episode
-from tap_core.data.episode import Episode, list_episodes, read_episode, read_meta
-from tap_core.evaluation.protocol import checkpoint_stamp
-from tap_core.inventory import ID_COLUMN, stage1_quality
+from tap_core.data.episode import Episode, list_episodes, read_episode
 from tap_core.model import TapPolicy
-from tap_core.parallel import torch_threads
 from tap_core.plotting import FORMATS, colour_bar, figure_bytes, overlay
-from tap_core.policies.spec import SPEC_HELP, PolicyRef
-from tap_core.sim import CATEGORIES
+from tap_core.policies.spec import SPEC_HELP
+from tap_core.sim import SCENARIOS, TASKS, other_instructions
+from tap_core.views import attention as views
+from tap_core.views.attention import COLUMNS, TARGET_CHOICES, reads_instruction, signature
 from tap_core.workspace import workspace_dir
 from workbench.ui import fresh, keep, shows_errors
 
-COLUMNS = {"stage1": "Stage 1 (no text)", "stage2": "Stage 2 (instruction)",
-           "bc": "Standard BC (instruction)"}
 NONE = "(none)"
 CUSTOM = "(type one)"
-TARGET_CHOICES = [*TARGETS, *(f"dim:{k}" for k in range(7))]
 
 
 # ----------------------------------------------------------------------------- cached loads
-SPEC_STAGE = "policy spec"  # a CheckpointEntry the user named by KIND:PATH (its rel)
-VLA_STAGE = "qwen_fast VLA"  # a Qwen2.5-VL FAST folder found in the workspace
-
-
 @st.cache_resource(show_spinner=False, max_entries=16)
 def load_policy(path: str, mtime: float):
     """A checkpoint, a Qwen2.5-VL FAST folder or a policy spec, loaded once per version."""
-    if PolicyRef.is_spec(path):
-        return policies.load_policy(path)
-    if Path(path).is_dir():
-        return policies.load_policy(f"qwen_fast:{path}")
-    return checkpoint.load(path)
+    return views.load_any_policy(path)
 
 
-def column_title(role: str, entry: CheckpointEntry) -> str:
-    """A column's title: the one typed in its title box, else the role of a native checkpoint,
-    or the name of the user's policy (a spec or a model folder takes no role's name). Typed
-    text reaches figure titles, where `$` would start matplotlib's maths: it is escaped."""
-    typed = str(st.session_state.get(f"title_{role}") or "").strip()
-    if typed:
-        return typed.replace("$", r"\$")
-    return default_title(role, entry)
+def title(role: str, entry: CheckpointEntry) -> str:
+    """A column's title: the one typed in its title box, else its default."""
+    return views.typed_title(str(st.session_state.get(f"title_{role}") or ""), role, entry)
 
 
-def default_title(role: str, entry: CheckpointEntry) -> str:
-    if entry.stage in (SPEC_STAGE, VLA_STAGE):
-        goal = "instruction" if role != "stage1" else "next frame"
-        return f"{PolicyRef.parse(entry.rel).target.rstrip('/').rsplit('/', 1)[-1]} ({goal})"
-    return COLUMNS[role]
-
-
-def ref(entry: CheckpointEntry) -> tuple[str, float]:
-    """(what load_policy takes, its version stamp) of a picked entry."""
-    if entry.stage == SPEC_STAGE:
-        return entry.rel, checkpoint_stamp(entry.rel)
-    return str(entry.path), mtime(entry.path)
+def loaded(chosen) -> tuple[dict, dict]:
+    """({title: policy}, {title: goal kind}) of the chosen columns."""
+    return ({title(r, e): load_policy(*views.entry_ref(e)) for r, e in chosen.items()},
+            {title(r, e): ROLES[r].goal for r, e in chosen.items()})
 
 
 @st.cache_resource(show_spinner=False, max_entries=64)
 def load_episode(path: str, mtime: float) -> Episode:
     """An episode (arrays memory-mapped), read once per file version."""
     return read_episode(path)
+
+
+def episode_at(path: Path) -> Episode:
+    return load_episode(str(path), mtime(path / "meta.json"))
 
 
 @st.cache_resource(show_spinner="Rendering the live scene...", max_entries=32)
@@ -122,27 +82,19 @@ def live_episode(task: str, scenario: str, seed: int, steps: int, size: int) -> 
 
 
 @st.cache_data(show_spinner=False, max_entries=512)
-def compute_map(role: str, ckpt: str, mtime: float, source: tuple, frame: int,
+def compute_map(role: str, ckpt: str, stamp: float, source: tuple, frame: int,
                 instruction: str, cfg: tuple) -> np.ndarray:
     """One raw map (H, W) of one checkpoint on one frame (cached per every input)."""
-    policy = load_policy(ckpt, mtime)
-    kind = ROLES[role].goal
-    with torch_threads(1):
-        return attend(policy, episode_of(source), [frame], instruction=instruction,
-                                kind=kind, config=AttentionConfig(*cfg))[0]
+    return views.frame_map(load_policy(ckpt, stamp), episode_of(source), frame, instruction,
+                           role, AttentionConfig(*cfg))
 
 
 @st.cache_data(show_spinner="Scaling over the episode...", max_entries=64)
-def episode_scale(role: str, ckpt: str, mtime: float, source: tuple, instruction: str,
+def episode_scale(role: str, ckpt: str, stamp: float, source: tuple, instruction: str,
                   cfg: tuple) -> float:
-    """The 99th percentile of one checkpoint's maps over every frame of the episode: the
-    'shared' colour scale of that model (cached per every input)."""
-    policy = load_policy(ckpt, mtime)
-    ep = episode_of(source)
-    with torch_threads(1):
-        maps = attend(policy, ep, range(ep.num_steps), instruction=instruction,
-                      kind=ROLES[role].goal, config=AttentionConfig(*cfg))
-    return percentile_scale(maps)
+    """A model's 'shared' colour scale over the episode (cached per every input)."""
+    return views.episode_scale(load_policy(ckpt, stamp), episode_of(source), instruction, role,
+                               AttentionConfig(*cfg))
 
 
 def episode_of(source: tuple) -> Episode:
@@ -157,32 +109,23 @@ def mtime(path) -> float:
     return path.stat().st_mtime
 
 
-def signature(chosen, cfg: AttentionConfig, *extra) -> str:
-    """What a stored result was computed from: shown again only while it still matches."""
-    return repr((sorted((r, *ref(e)) for r, e in chosen.items()), vars(cfg), extra))
-
-
 # ----------------------------------------------------------------------------- controls
 def pick_checkpoints(root) -> dict[str, CheckpointEntry]:
     """Checkpoint selectors, defaulting to the fixtures' stage1 / stage2 / bc checkpoints."""
-    found = find_checkpoints(root)
+    found, defaults = views.checkpoint_entries(root)
     if not found:
         st.info("No checkpoints in the workspace yet. Train some with `tap train` / "
                 "`tap experiment`, or copy .safetensors + .json files into its `checkpoints/`.")
         st.stop()
-    defaults = default_checkpoints(root, found)
-    found += [CheckpointEntry(Path(root) / rel, rel, VLA_STAGE)
-              for rel, spec in policies.discover(root) if spec.startswith("qwen_fast:")]
     own = st.text_input("Your own policy (optional)", key="own_policy_spec",
                         placeholder="callable:my_pkg.policies:load@/path/to/weights",
                         help=f"Add any policy to the pickers below: {SPEC_HELP}. A "
                         "policy whose attribution() names a layer gets Grad-CAM, region masses "
                         "and sanity checks like the native ones.").strip()
     if own:
-        with shows_errors():  # typed here: no code without the opt-in, no path outside
-            typed = str(PolicyRef.untrusted(own, [root]))
-            found.append(CheckpointEntry(Path(own), typed, SPEC_STAGE))
-    missing = [COLUMNS[r] for r in ("stage1", "stage2") if defaults[r] is None]
+        with shows_errors():
+            found.append(views.own_entry(own, root))
+    missing = views.missing_defaults(defaults)
     if missing:
         st.info(f"No fixtures' {' / '.join(missing)} checkpoint found in `checkpoints/` "
                 "(a sidecar stage inverse_dynamics / behavior_cloning and 'stage1' / 'stage2' in "
@@ -192,34 +135,29 @@ def pick_checkpoints(root) -> dict[str, CheckpointEntry]:
     for col, role in zip(st.columns(3), COLUMNS, strict=True):
         options = ([NONE] if role == "bc" else []) + list(by_rel)
         default = defaults[role].rel if defaults[role] else (NONE if role == "bc" else None)
-        index = options.index(default) if default in options else 0
-        rel = col.selectbox(COLUMNS[role], options, index=index, key=f"ckpt_{role}",
+        rel = col.selectbox(COLUMNS[role], options, key=f"ckpt_{role}",
+                            index=options.index(default) if default in options else 0,
                             format_func=lambda r: r if r == NONE else f"{r} [{by_rel[r].stage}]")
         if rel != NONE:
             chosen[role] = by_rel[rel]
             col.text_input("Column title", key=f"title_{role}", max_chars=60,
-                           placeholder=default_title(role, chosen[role]),
+                           placeholder=views.default_title(role, chosen[role]),
                            help="what the maps, tables and exported figures call this column")
     return chosen
 
 
 def pick_source(root, size: int) -> tuple[tuple, Episode] | None:
     """Episode + frame from the workspace, or a live sim scene (task, scenario, seed)."""
-    kind = st.radio("Frame from", ["Episode", "Live sim"], horizontal=True, key="source")
-    if kind == "Episode":
-        eps = list_episodes(root) if root.exists() else []
+    if st.radio("Frame from", ["Episode", "Live sim"], horizontal=True, key="source") == "Episode":
+        eps = views.source_episodes(root)
         if not eps:
             st.info("No episodes in the workspace (folders holding `episodes/`). Collect some "
                     "with `tap collect`, or use the live sim.")
             return None
-        # instructed (expert) episodes first: all three columns can be computed on them
-        eps.sort(key=lambda p: not read_meta(p).get("instruction"))
         path = st.selectbox("Episode", eps, key="episode",
                             format_func=lambda p: str(p.relative_to(root)))
         source = ("episode", str(path), mtime(path / "meta.json"))
     else:
-        from tap_core.sim import SCENARIOS, TASKS
-
         a, b, c, d = st.columns(4)
         task = a.selectbox("Task", list(TASKS), key="live_task")
         scenario = b.selectbox("Scenario", list(SCENARIOS), key="live_scenario")
@@ -230,25 +168,25 @@ def pick_source(root, size: int) -> tuple[tuple, Episode] | None:
     return source, episode_of(source)
 
 
+def definitions(table: dict[str, str]) -> str:
+    return "\n\n".join(f"**{k}**: {v}" for k, v in table.items())
+
+
 def pick_method(layers: list[str]) -> AttentionConfig:
     """Target, method, layer and SmoothGrad controls -> the attention config; the defaults
     (AttentionConfig's) are chosen on purpose and each control shows its definition."""
     default = AttentionConfig()
     a, b, c, d = st.columns(4)
-    target = a.selectbox("Target", TARGET_CHOICES, key="target",
-                         index=TARGET_CHOICES.index(default.target),
-                         help="\n\n".join(f"**{k}**: {v}" for k, v in TARGET_DEFINITIONS.items()))
-    method = b.selectbox("Method", METHODS, key="method",
-                         format_func=METHOD_LABELS.get)
+    target = a.selectbox("Target", TARGET_CHOICES, key="target", help=definitions(
+        TARGET_DEFINITIONS), index=TARGET_CHOICES.index(default.target))
+    method = b.selectbox("Method", METHODS, key="method", format_func=METHOD_LABELS.get)
     if method in PIXEL_METHODS:  # these attribute the input pixels: no layer to pick
         layer = default.layer
         c.caption("attributes the input pixels (no layer)")
         where = "**Input pixels**: the attribution is computed for each pixel of the frame."
     else:
-        layer = c.selectbox("Layer of phi", layers, key="layer",
-                            index=layers.index(default.layer) if default.layer in layers else 0,
-                            help="\n\n".join(f"**{k}**: {v}" for k, v in
-                                             LAYER_DEFINITIONS.items()))
+        layer = c.selectbox("Layer of phi", layers, key="layer", help=definitions(
+            LAYER_DEFINITIONS), index=layers.index(default.layer) if default.layer in layers else 0)
         where = f"**Layer** {layer}: {LAYER_DEFINITIONS.get(layer.split('.')[0], '')}."
     smooth = int(d.number_input("SmoothGrad samples", 0, 32, 0, key="smoothgrad",
                                 help="0: off; otherwise the map is averaged over noisy copies"))
@@ -258,70 +196,54 @@ def pick_method(layers: list[str]) -> AttentionConfig:
 
 # ----------------------------------------------------------------------------- panels
 def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: AttentionConfig,
-               norm: str) -> dict[str, np.ndarray]:
+               norm: str) -> None:
     """Frame | one overlay per checkpoint, a colour bar and this frame's region masses."""
-    maps: dict[str, np.ndarray] = {}
+    maps, key = {}, tuple(vars(cfg).values())
     for role, entry in chosen.items():
-        with shows_errors(f"{column_title(role, entry)}: "):
-            maps[role] = compute_map(role, *ref(entry), source, frame, text,
-                                     tuple(vars(cfg).values()))
+        with shows_errors(f"{title(role, entry)}: "):
+            maps[role] = compute_map(role, *views.entry_ref(entry), source, frame, text, key)
     image = np.asarray(ep.frames[frame])
     cols = st.columns(1 + len(chosen))
     cols[0].image(image, caption=f"frame {frame}", width="stretch")
-    scales = [episode_scale(r, *ref(chosen[r]), source, text, tuple(vars(cfg).values()))
+    scales = [episode_scale(r, *views.entry_ref(chosen[r]), source, text, key)
               for r in maps] if norm == "shared" else None
     scaled = dict(zip(maps, normalise_maps(list(maps.values()), norm, scales), strict=True))
     for col, role in zip(cols[1:], chosen, strict=True):
         if role in scaled:
             col.image(overlay(image, scaled[role]), width="stretch",
-                      caption=f"{column_title(role, chosen[role])} · max {maps[role].max():.3g}")
-    if maps:
-        st.image(colour_bar(1.0, "share of the model's 99th percentile over the episode"
-                            if norm == "shared" else "share of each map's max"))
-        st.caption(describe_attention(cfg, norm))
-    if maps and ep.seg is not None:
-        seg = np.asarray(ep.seg[frame])
-        table = {column_title(r, chosen[r]): frame_masses(m, seg) for r, m in maps.items()}
-        table["chance (pixel share)"] = chance_levels(seg)
-        st.markdown("**Region masses of this frame** (share of positive attention)")
-        st.dataframe(pd.DataFrame(table).style.format("{:.3f}"), width="stretch")
-        peaks = {column_title(r, chosen[r]): ", ".join(CATEGORIES[i] for i in sorted(p))
-                 for r, m in maps.items() for p in peak_categories(m, seg)}
-        st.caption("Peak on: " + "; ".join(f"{k}: {v}" for k, v in peaks.items()))
-    elif maps:
+                      caption=f"{title(role, chosen[role])} · max {maps[role].max():.3g}")
+    if not maps:
+        return
+    st.image(colour_bar(1.0, "share of the model's 99th percentile over the episode"
+                        if norm == "shared" else "share of each map's max"))
+    st.caption(describe_attention(cfg, norm))
+    if ep.seg is None:
         st.caption("This frame has no segmentation, so no region masses.")
-    return maps
-
-
-def measurable_episodes(root, chosen) -> list[Path]:
-    """The workspace's episodes with segmentation that every chosen model can be attributed
-    on: with an instruction when a Stage 2 / BC column is chosen."""
-    texts = any(ROLES[r].goal != "next_obs" for r in chosen)
-    return [p for p in (list_episodes(root) if root.exists() else [])
-            if load_episode(str(p), mtime(p / "meta.json")).seg is not None
-            and (not texts or read_meta(p).get("instruction"))]
+        return
+    titled = {title(r, chosen[r]): m for r, m in maps.items()}
+    st.markdown("**Region masses of this frame** (share of positive attention)")
+    st.dataframe(views.mass_table(titled, np.asarray(ep.seg[frame])).style.format("{:.3f}"),
+                 width="stretch")
+    st.caption(views.peaks_text(titled, np.asarray(ep.seg[frame])))
 
 
 @st.cache_data(show_spinner="Measuring where each model looks, over every frame of the "
                "workspace's instructed demos (once per checkpoint version)...", max_entries=8)
-def story_masses(models: tuple, episodes: tuple) -> pd.DataFrame:
+def story_masses(models: tuple, episodes: tuple):
     """Region masses with bootstrap 95% intervals of each (title, role, ckpt, mtime) model over
     every frame of the episodes (path, mtime), with the default attention settings."""
-    policies_ = {title: load_policy(ckpt, stamp) for title, _, ckpt, stamp in models}
-    kinds = {title: ROLES[role].goal for title, role, _, _ in models}
-    named = ((Path(path).name, load_episode(path, stamp)) for path, stamp in episodes)
-    with torch_threads(1):
-        records, segs = measure_episodes(policies_, named, config=AttentionConfig(), kinds=kinds)
-    return summarize_masses(records, segs)
+    return views.story_masses({t: load_policy(c, s) for t, _, c, s in models},
+                              {t: ROLES[r].goal for t, r, _, _ in models},
+                              ((Path(p).name, load_episode(p, s)) for p, s in episodes))
 
 
 def story_panel(root, chosen) -> None:
     """The paper's claim, measured first: where Stage 1, Stage 2 and BC put their attention
     over all frames of the workspace's instructed demos, with intervals and chance."""
-    eps = measurable_episodes(root, chosen)[:8]
+    eps = views.measurable_episodes(root, chosen, episode_at)[:8]
     if not eps:
         return
-    models = tuple((column_title(r, e), r, *ref(e)) for r, e in chosen.items())
+    models = tuple((title(r, e), r, *views.entry_ref(e)) for r, e in chosen.items())
     with shows_errors() as shown:
         summary = story_masses(models, tuple((str(p), mtime(p / "meta.json")) for p in eps))
     if shown.failed or summary.empty:
@@ -331,16 +253,13 @@ def story_panel(root, chosen) -> None:
                 f"{METHOD_LABELS[AttentionConfig().method]}, bootstrap 95% intervals; black "
                 "ticks: each region's share of the pixels, the chance level)")
     st.image(figure_bytes(region_mass_figure(summary), "png", dpi=130))
-    share = summary.pivot(index="category", columns="model", values="share")
-    gripper = ", ".join(f"{m} {share.loc['gripper', m]:.3f}" for m in share.columns)
-    st.caption(f"Gripper share: {gripper} (chance "
-               f"{summary[summary.category == 'gripper'].chance.iloc[0]:.3f}). The view below "
-               "is one frame, with every setting open.")
+    st.caption(f"{views.gripper_text(summary)}. The view below is one frame, with every "
+               "setting open.")
 
 
 def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
     """Region masses over many frames of many episodes with bootstrap 95% intervals."""
-    eps = measurable_episodes(root, chosen)
+    eps = views.measurable_episodes(root, chosen, episode_at)
     if not eps:
         st.info("No episodes with segmentation (and an instruction, for Stage 2 / BC) in the "
                 "workspace to aggregate over.")
@@ -349,19 +268,17 @@ def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
     n_eps = int(a.number_input("Episodes", 1, len(eps), min(20, len(eps)), key="agg_episodes"))
     stride = int(b.number_input("Every n-th frame", 1, 50, 1, key="agg_stride"))
     if st.button("Compute aggregate", key="agg_run", icon=":material/calculate:"):
-        models = {column_title(r, chosen[r]): load_policy(*ref(e)) for r, e in chosen.items()}
-        kinds = {column_title(r, chosen[r]): ROLES[r].goal for r in chosen}
+        models, kinds = loaded(chosen)
         progress = st.progress(0.0, text="attributing...")
-        named = ((p.name, load_episode(str(p), mtime(p / "meta.json"))) for p in eps[:n_eps])
         with shows_errors():
             records, segs = measure_episodes(
-                models, named, stride=stride, config=cfg, kinds=kinds,
+                models, ((p.name, episode_at(p)) for p in eps[:n_eps]), stride=stride,
+                config=cfg, kinds=kinds,
                 on_episode=lambda i: progress.progress(i / n_eps, text=f"{i}/{n_eps} episodes"))
             keep("agg_result", signature(chosen, cfg),
                  (summarize_masses(records, segs), pointing_summary(records)))
         progress.empty()
-    result = fresh("agg_result", signature(chosen, cfg))
-    summary, pointing = result if result is not None else (None, None)
+    summary, pointing = fresh("agg_result", signature(chosen, cfg)) or (None, None)
     if summary is not None and not summary.empty:
         st.image(figure_bytes(region_mass_figure(summary), "png", dpi=150))
         st.dataframe(summary.style.format({c: "{:.3f}" for c in
@@ -376,18 +293,15 @@ def swap_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
                norm: str) -> None:
     """Instruction swap: this frame under another task's instruction, map beside map, for the
     models that read one. A model whose map and action do not move ignores the instruction."""
-    instructed = {r: e for r, e in chosen.items() if ROLES[r].goal != "next_obs"}
+    instructed = {r: e for r, e in chosen.items() if reads_instruction(r)}
     if not instructed:
         st.caption("None of the chosen models reads an instruction (Stage 1 reads o_t+1).")
         return
     if not st.toggle("Compare with another instruction", key="swap_on",
                      help="computes each instructed model's map again under the other text"):
         return
-    from tap_core.sim import other_instructions
-
     other = st.selectbox("The other instruction", [*other_instructions(text), CUSTOM],
-                         key="swap_text",
-                         help="another task's instruction on the same frame")
+                         key="swap_text", help="another task's instruction on the same frame")
     if other == CUSTOM:
         other = st.text_input("Other instruction text", key="swap_custom").strip()
     if not other:
@@ -398,21 +312,17 @@ def swap_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
     head[1].markdown(f"**{text}**")
     head[2].markdown(f"**{other}**")
     for role, entry in instructed.items():
-        title = column_title(role, entry)
-        with shows_errors(f"{title}: "):
-            pair = [compute_map(role, *ref(entry), source, frame, t, tuple(vars(cfg).values()))
-                    for t in (text, other)]
-            scaled = normalise_maps(pair, norm) if norm == "per_map" else normalise_maps(
-                pair, "shared", [percentile_scale(pair)] * 2)
+        with shows_errors(f"{title(role, entry)}: "):
+            pair = [compute_map(role, *views.entry_ref(entry), source, frame, t,
+                                tuple(vars(cfg).values())) for t in (text, other)]
             row = st.columns([2, 3, 3])
-            shift = map_shift(*pair)
-            row[0].markdown(f"**{title}**  \nattention moved: {shift:.2f} (total variation; "
-                            "0 same place, 1 disjoint)")
-            for col, t, m in zip(row[1:], (text, other), scaled, strict=True):
-                masses = frame_masses(m, seg) if seg is not None else {}
-                where = (f" · target {masses['target']:.2f} · gripper {masses['gripper']:.2f}"
-                         if masses else "")
-                col.image(overlay(image, m), width="stretch", caption=f"{t}{where}")
+            row[0].markdown(f"**{title(role, entry)}**  \nattention moved: "
+                            f"{views.swap_shift(pair):.2f} (total variation; 0 same place, 1 "
+                            "disjoint)")
+            for col, t, m in zip(row[1:], (text, other), views.swap_maps(pair, norm),
+                                 strict=True):
+                col.image(overlay(image, m), width="stretch",
+                          caption=f"{t}{views.masses_text(m, seg)}")
     st.caption("Both maps of a model share one colour scale here (its 99th percentile over "
                "the pair) when the colour scale is per model; per map otherwise.")
 
@@ -422,19 +332,16 @@ def stage1_panel(chosen) -> None:
     oracle's, and its stopping rule, as its sidecar states them."""
     rows = []
     for role, entry in chosen.items():
-        if entry.stage in (SPEC_STAGE, VLA_STAGE):
-            continue
-        with shows_errors(f"{column_title(role, entry)}: "):
-            meta = checkpoint.read_sidecar(entry.path)
-            if meta.get("stage") == "inverse_dynamics":
-                rows.append({"model": column_title(role, entry), **stage1_quality(meta)})
+        with shows_errors(f"{title(role, entry)}: "):
+            row = views.stage1_row(title(role, entry), entry)
+            rows += [row] if row else []
     if not rows:
         return
     st.markdown("**Inverse dynamics on held-out play** (Stage 1's own objective: R² of the "
                 "translation, the linear oracle's ceiling in brackets)")
-    st.dataframe(pd.DataFrame(rows).replace({ID_COLUMN: {"": "not measured"}}),
-                 hide_index=True, width="stretch")
-    if any(row[ID_COLUMN] == "" for row in rows):
+    table, unmeasured = views.stage1_table(rows)
+    st.dataframe(table, hide_index=True, width="stretch")
+    if unmeasured:
         st.caption("Measure it with `tap evaluate-stage1 CHECKPOINT --data HELD_OUT_PLAY "
                    "--write-sidecar` (held-out play: `tap collect play --seed 777 ...`).")
 
@@ -442,11 +349,9 @@ def stage1_panel(chosen) -> None:
 def probes_panel(root, chosen) -> None:
     """Representation probes (`tap probe`): what each native checkpoint's features encode, by
     ridge probes with whole episodes held out, and how alike two models' features are."""
-    natives = {column_title(r, e): load_policy(*ref(e)) for r, e in chosen.items()}
-    natives = {n: p for n, p in natives.items() if isinstance(p, TapPolicy)}
+    natives = {n: p for n, p in loaded(chosen)[0].items() if isinstance(p, TapPolicy)}
     stage1_panel(chosen)
-    paths = [p for p in (list_episodes(root) if root.exists() else [])
-             if read_meta(p).get("instruction") and read_meta(p).get("has_seg")]
+    paths = probes.probe_episodes(root) if root.exists() else []
     need = probes.MIN_EPISODES
     if not natives or len(paths) < need:
         st.info(f"Probes need a native TAP checkpoint and {need} or more instructed episodes "
@@ -459,24 +364,18 @@ def probes_panel(root, chosen) -> None:
     sig = signature(chosen, AttentionConfig(), "probes", n)
     if st.button("Compute probes", key="probe_run", icon=":material/query_stats:"):
         bar = st.progress(0.0, text="features ...")
-        with shows_errors(), torch_threads(1):
-            named = [(p.name, load_episode(str(p), mtime(p / "meta.json"))) for p in paths[:n]]
-            feats = probes.model_features(
-                natives, named, progress=lambda i, k: bar.progress(
-                    0.5 * i / k, text=f"features: {i}/{k} models"))
-            bar.progress(0.5, text="ridge probes (episode-grouped) ...")
-            keep("probe_result", sig, (probes.probe_table(feats, named, n_boot=200),
-                                       probes.cka_table(feats, named)))
+        with shows_errors():
+            keep("probe_result", sig, views.probe_results(
+                natives, [(p.name, episode_at(p)) for p in paths[:n]],
+                lambda done, text: bar.progress(done, text=text)))
         bar.empty()
-    result = fresh("probe_result", sig)
-    if result is None:
+    if (result := fresh("probe_result", sig)) is None:
         return
     table, cka = result
     st.image(figure_bytes(probes.probe_figure(table), "png", dpi=130))
     st.markdown("**Held-out R² of phi's pooled map** (mean over each target's dimensions; "
                 "1 is a perfect linear read-out, 0 the mean)")
-    st.dataframe(table[table["features"] == "phi_pooled"].pivot(
-        index="target", columns="model", values="r2").style.format("{:.3f}"), width="stretch")
+    st.dataframe(probes.phi_r2_table(table).style.format("{:.3f}"), width="stretch")
     st.markdown("**Linear CKA of phi's pooled map** (within task: each task's mean removed)")
     st.dataframe(cka.style.format({"within_task_cka": "{:.3f}", "global_cka": "{:.3f}"}),
                  hide_index=True, width="stretch")
@@ -494,21 +393,15 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
     n = int(st.number_input("Frames (from the current one)", 1, 32, 4, key="sanity_frames"))
     if not st.button("Run sanity checks", key="sanity_run", icon=":material/rule:"):
         return
-    idx = list(range(frame, min(frame + n, ep.num_steps)))
-    obs, nxt = frame_inputs(ep, idx)
-    curves = {}
+    frames, curves = range(frame, min(frame + n, ep.num_steps)), {}
     for role, entry in chosen.items():
-        policy = load_policy(*ref(entry))
-        goal = ({"next_obs": nxt} if ROLES[role].goal == "next_obs"
-                else {"instruction": text})
-        with shows_errors(f"{column_title(role, entry)}: "):
-            st.markdown(f"**{column_title(role, chosen[role])}**: rank correlation with the "
-                        "maps of re-initialised "
-                        "weights (near 0 means the maps depend on what was learned)")
-            st.dataframe(parameter_randomisation(policy, obs, config=cfg, **goal),
-                         hide_index=True)
-            cams = gradcam(policy, obs, config=cfg, **goal)
-            curves[column_title(role, chosen[role])] = deletion_curve(policy, obs, cams, **goal)
+        with shows_errors(f"{title(role, entry)}: "):
+            st.markdown(f"**{title(role, entry)}**: rank correlation with the maps of "
+                        "re-initialised weights (near 0 means the maps depend on what was "
+                        "learned)")
+            table, curves[title(role, entry)] = views.sanity_checks(
+                load_policy(*views.entry_ref(entry)), role, ep, frames, text, cfg)
+            st.dataframe(table, hide_index=True)
     if curves:
         st.markdown("**Deletion curve**: action change when the top-k% attended pixels are "
                     "blanked, against as many random pixels (faithful maps lie above random)")
@@ -520,9 +413,8 @@ def export_rows(ep: Episode, frame: int) -> list[int]:
     on (the rows are then shown, not edited: no widget state of an earlier frame can stand for
     this one); off, the rows the person picks, starting from the frame on screen."""
     options = list(range(ep.num_steps))
-    follow = st.toggle("Rows follow the frame on screen", value=True, key="export_follow",
-                       on_change=_start_picking, args=(frame,))
-    if follow:
+    if st.toggle("Rows follow the frame on screen", value=True, key="export_follow",
+                 on_change=_start_picking, args=(frame,)):
         st.multiselect("Rows: frames of this episode", options, default=[frame], disabled=True,
                        key=f"export_frames_at:{frame}")
         return [frame]
@@ -539,24 +431,15 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
     """Publication grid (PNG 300 dpi / PDF / SVG), attention MP4 and Rerun .rrd downloads."""
     frames = export_rows(ep, frame)
     extra = extra_rows(source)
-    models = {column_title(r, chosen[r]): load_policy(*ref(e)) for r, e in chosen.items()}
-    kinds = {column_title(r, chosen[r]): ROLES[r].goal for r in chosen}
-    name = source[2] if source[0] == "live" else str(source[1]).rsplit("/", 1)[-1]
+    models, kinds = loaded(chosen)
     sig = signature(chosen, cfg, source, tuple(frames), tuple(extra), text, norm)
     a, b, c = st.columns(3)
     if a.button("Export figure", key="export_figure", icon=":material/image:"):
         with shows_errors():
-            rows = grid_rows(models, [(name, ep)], frames or [frame], config=cfg,
-                                     instruction=text, kinds=kinds)
-            for label, other in extra:  # other domains: the same frame index where it exists
-                rows += grid_rows(models, [(label, episode_of(other))],
-                                          [min(frame, episode_of(other).num_steps - 1)],
-                                          config=cfg, instruction=text, kinds=kinds)
-            fig = attention_grid(rows, list(models), norm, config=cfg, instruction=text)
-            said = (f"TAP Workbench attention grid: episode {name}, frames "
-                    f"{','.join(map(str, frames or [frame]))}, instruction {text!r}")
-            keep("figure_files", sig, {fmt: figure_bytes(fig, fmt, description=said)
-                                       for fmt in FORMATS})
+            keep("figure_files", sig, views.grid_files(
+                models, kinds, views.episode_name(source), ep, frames or [frame],
+                [(label, episode_of(other)) for label, other in extra], frame, config=cfg,
+                instruction=text, normalisation=norm))
     if b.button("Render MP4", key="export_video", icon=":material/movie:"):
         with shows_errors():
             maps = episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
@@ -566,22 +449,18 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
         with shows_errors():
             maps = episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
             keep("rrd_bytes", sig, rerun_recording(ep, maps))
-    files = fresh("figure_files", sig)
-    if files:
+    if files := fresh("figure_files", sig):
         st.image(files["png"], caption="attention grid (PNG, 300 dpi)")
         for col, (fmt, data) in zip(st.columns(len(files)), files.items(), strict=True):
             col.download_button(fmt.upper(), data, file_name=f"attention.{fmt}",
                                 mime=FORMATS[fmt], key=f"dl_{fmt}", on_click="ignore")
-    video = fresh("video_bytes", sig)
-    if video:
+    if video := fresh("video_bytes", sig):
         st.video(video)
         st.download_button("MP4", video, file_name="attention.mp4",
                            mime="video/mp4", key="dl_mp4", on_click="ignore")
-    rrd = fresh("rrd_bytes", sig)
-    if rrd:
-        st.download_button("Rerun .rrd", rrd,
-                           file_name="attention.rrd", mime="application/octet-stream",
-                           key="dl_rrd", on_click="ignore")
+    if rrd := fresh("rrd_bytes", sig):
+        st.download_button("Rerun .rrd", rrd, file_name="attention.rrd",
+                           mime="application/octet-stream", key="dl_rrd", on_click="ignore")
         st.caption("Open with `rerun attention.rrd` (pip install rerun-sdk==0.41).")
 
 
@@ -589,11 +468,8 @@ def extra_rows(source: tuple) -> list[tuple[str, tuple]]:
     """More grid rows from other domains: other scenarios of the live scene, or other
     episodes of the workspace; (row label, source key) pairs."""
     if source[0] == "live":
-        from tap_core.sim import SCENARIOS
-
-        others = [s for s in SCENARIOS if s != source[2]]
-        picked = st.multiselect("More rows: the same scene under other scenarios", others,
-                                key="export_scenarios")
+        picked = st.multiselect("More rows: the same scene under other scenarios",
+                                [s for s in SCENARIOS if s != source[2]], key="export_scenarios")
         return [(s, ("live", source[1], s, *source[3:])) for s in picked]
     root = workspace_dir()
     others = [p for p in list_episodes(root) if str(p) != source[1]]
@@ -612,8 +488,7 @@ def interactive(root, chosen) -> None:
 
 def _interactive(root, chosen) -> None:
     # the first native policy sets the frame size and the layer list (adapters name their own)
-    loaded = (load_policy(*ref(e)) for e in chosen.values())
-    policy = next((p for p in loaded if isinstance(p, TapPolicy)), None)
+    policy = next((p for p in loaded(chosen)[0].values() if isinstance(p, TapPolicy)), None)
     picked = pick_source(root, policy.cfg.image_size if policy else 224)
     if picked is None:
         return
@@ -622,24 +497,22 @@ def _interactive(root, chosen) -> None:
         st.error("This episode has no step (a frame needs its next frame).")
         return
     place = abs(hash(source[:-1] if source[0] == "episode" else source))
-    # opens where the gripper approaches the target (frame 0 of a demo shows nothing yet)
-    start = approach_frame(ep.seg) if ep.seg is not None else None
     if st.session_state.get("frame_of") != place:  # another episode: open on its approach
         st.session_state["frame_of"] = place
-        st.session_state["frame"] = min(start or 0, max(0, ep.num_steps - 2))
+        st.session_state["frame"] = views.opening_frame(ep)
     frame = (st.slider("Frame", 0, ep.num_steps - 1, key="frame",
                        help="opens on the frame where the gripper has closed half its distance "
                             "to the target") if ep.num_steps > 1 else 0)
     # task-agnostic episodes carry no instruction; offer the task's own phrasing
-    default_text = ep.instruction or ep.meta.get("task_instruction", "")
-    text = st.text_input("Instruction (Stage 2 / BC)", default_text, key=f"instr_{place}",
-                         placeholder="type an instruction, e.g. put the carrot on the plate",
-                         help="type another instruction to see how Stage 2 attention moves")
-    if not text.strip() and any(ROLES[r].goal != "next_obs" for r in chosen):
+    text = st.text_input("Instruction (Stage 2 / BC)", ep.instruction or ep.meta.get(
+        "task_instruction", ""), key=f"instr_{place}",
+        placeholder="type an instruction, e.g. put the carrot on the plate",
+        help="type another instruction to see how Stage 2 attention moves")
+    if not text.strip() and any(reads_instruction(r) for r in chosen):
         why = "" if ep.instruction else " (a task-agnostic play episode has none)"
         st.info(f"No instruction{why}: type one above to see Stage 2 and BC. Stage 1 needs "
                 "none.")
-        chosen = {r: e for r, e in chosen.items() if ROLES[r].goal == "next_obs"}
+        chosen = {r: e for r, e in chosen.items() if not reads_instruction(r)}
         if not chosen:
             return
     cfg = pick_method(spatial_layers(policy) if policy else [AttentionConfig.layer])
@@ -647,19 +520,19 @@ def _interactive(root, chosen) -> None:
                     index=NORMALISATIONS.index("per_map"),
                     format_func={"per_map": "per map",
                                  "shared": "per model, over the episode (p99)"}.get,
-                    help="\n\n".join(f"**{k}**: {v}"
-                                      for k, v in NORMALISATION_DEFINITIONS.items()))
+                    help=definitions(NORMALISATION_DEFINITIONS))
     show_frame(chosen, source, ep, frame, text, cfg, norm)
-    with st.expander("Aggregate over episodes (bootstrap 95% intervals)"):
-        aggregate_panel(root, chosen, cfg)
-    with st.expander("Instruction swap: the same frame under another instruction"):
-        swap_panel(chosen, source, ep, frame, text, cfg, norm)
-    with st.expander("Representation probes: what each model's features encode"):
-        probes_panel(root, chosen)
-    with st.expander("Sanity checks (Adebayo et al., 2018)"):
-        sanity_panel(chosen, ep, frame, text, cfg)
-    with st.expander("Export"):
-        export_panel(chosen, source, ep, frame, text, cfg, norm)
+    for label, panel, args in (
+            ("Aggregate over episodes (bootstrap 95% intervals)", aggregate_panel,
+             (root, chosen, cfg)),
+            ("Instruction swap: the same frame under another instruction", swap_panel,
+             (chosen, source, ep, frame, text, cfg, norm)),
+            ("Representation probes: what each model's features encode", probes_panel,
+             (root, chosen)),
+            ("Sanity checks (Adebayo et al., 2018)", sanity_panel, (chosen, ep, frame, text, cfg)),
+            ("Export", export_panel, (chosen, source, ep, frame, text, cfg, norm))):
+        with st.expander(label):
+            panel(*args)
 
 
 st.title("Attention (Grad-CAM)")

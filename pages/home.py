@@ -4,11 +4,9 @@ from pathlib import Path
 
 import streamlit as st
 
-from tap_core import inventory
-from tap_core.data.lerobot import import_lerobot, unpack_dataset_zip
-from tap_core.failures.exchange import queue_episodes, queue_summary
-from tap_core.store import LabelStore
-from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
+from tap_core import intake, inventory
+from tap_core.data.lerobot import unpack_dataset_zip
+from tap_core.workspace import resolve_in_workspace, workspace_dir
 from workbench.ui import plural, shows_errors
 
 st.title("TAP Workbench")
@@ -55,16 +53,9 @@ for folder in dict.fromkeys(folders):
     if st.button(f"Import `{rel}`", key=f"import:{rel}"):
         bar = st.progress(0.0, text=f"Importing {rel} ...")
         with shows_errors():
-            written = import_lerobot(folder, root / "datasets" / folder.name)
+            written = intake.import_dataset(folder, root)
             bar.progress(0.5, text=f"{plural(len(written), 'episode')} read; queueing them ...")
-            queued = ""
-            if queue:
-                store = LabelStore(default_db_url(root))
-                try:
-                    queued = queue_summary(store, queue_episodes(
-                        store, written, root / "imported_videos" / folder.name, root))
-                finally:
-                    store.close()
+            queued = intake.queue_dataset(written, folder.name, root).summary if queue else ""
             st.success(f"Imported {plural(len(written), 'episode')} into "
                        f"`datasets/{folder.name}`" + (f"; {queued}." if queue else "."))
         bar.empty()

@@ -9,8 +9,7 @@ from functools import partial
 import streamlit as st
 
 from tap_core.attention.gradcam import AttentionConfig, normalise_maps
-from tap_core.errors import TapError
-from tap_core.evaluation.grids import on_scene, parse_sweep, perturbation_fields, sweep_dimensions
+from tap_core.evaluation.grids import sweep_dimensions
 from tap_core.evaluation.live import (
     LiveScene,
     PolicyRun,
@@ -22,7 +21,7 @@ from tap_core.evaluation.live import (
     run_recording,
     side_by_side,
 )
-from tap_core.evaluation.protocol import PAPER_SCENARIOS, EvalConfig, parse_models
+from tap_core.evaluation.protocol import EvalConfig
 from tap_core.evaluation.runner import SweepTask, stored_rows
 from tap_core.evaluation.tables import (
     curve_figure,
@@ -32,7 +31,7 @@ from tap_core.evaluation.tables import (
     scenario_table,
 )
 from tap_core.plotting import colour_bar, figure_bytes, overlay
-from tap_core.policies.spec import SPEC_HELP, PolicyRef
+from tap_core.policies.spec import SPEC_HELP
 from tap_core.sim import (
     SCENARIOS,
     SHARED_SCENE,
@@ -43,21 +42,16 @@ from tap_core.sim import (
     task_class,
 )
 from tap_core.sim.objects import DISTRACTOR_OBJECTS
-from tap_core.sim.perturb import DIMENSION, DIMENSIONS, MAX_DISTRACTORS, TABLECLOTHS
+from tap_core.sim.perturb import MAX_DISTRACTORS, TABLECLOTHS
 from tap_core.store import LabelStore
 from tap_core.video import mp4_bytes
+from tap_core.views import perturbation as views
+from tap_core.views.perturbation import COUNT, CUSTOM_TEXT, GRID, LIGHT_AXES, SLIDERS, WOOD
 from tap_core.workspace import default_db_url, workspace_dir
 from workbench.replay_panel import recording_download, replay_controls, replay_media
 from workbench.ui import fresh, keep, shows_errors
 
-WOOD = "wood (training)"
-CUSTOM_TEXT = "custom text..."
 PREVIEW = 384
-# control key -> (label, min, max, step, Perturbation field), from the one table of ranges
-SLIDERS = {f"pt_{d.field}": (f"{d.label} ({d.unit})", float(d.low), float(d.high),
-                             float(d.step), d.field) for d in DIMENSIONS if d.kind is float}
-COUNT = DIMENSION["distractor_count"]
-LIGHT_AXES = ("x", "y", "z")
 
 
 @st.cache_resource(show_spinner="Compiling the scene...", max_entries=8)
@@ -69,42 +63,14 @@ def live_scene(task: str, tablecloth: str | None, distractors: tuple[str, ...]) 
 # ----------------------------------------------------------------------------- controls
 def load_preset() -> None:
     """Write the chosen preset variant's values into the controls (on_change callback)."""
-    name = st.session_state["pt_preset"]
-    variant = min(int(st.session_state.get("pt_variant", 0)), len(SCENARIOS[name]) - 1)
+    name, variant = views.preset_variant(st.session_state)
     st.session_state["pt_variant"] = variant
     set_controls(SCENARIOS[name].variant(variant))
 
 
-def control_values(p: Perturbation) -> dict:
-    """The value of every control that shows a Perturbation."""
-    values = {key: float(getattr(p, fld)) for key, (*_, fld) in SLIDERS.items()}
-    values.update(pt_tablecloth=p.tablecloth or WOOD, pt_distractors=list(p.distractors),
-                  pt_distractor_count=int(p.distractor_count))
-    values.update({f"pt_light_{axis}": float(v)
-                   for axis, v in zip(LIGHT_AXES, p.light_direction, strict=True)})
-    values["pt_light_color"] = "#{:02x}{:02x}{:02x}".format(
-        *(round(255 * c) for c in p.light_color))
-    values["pt_instruction"] = p.instruction if isinstance(p.instruction, int) else 0
-    values["pt_instruction_text"] = p.instruction if isinstance(p.instruction, str) else ""
-    return values
-
-
 def set_controls(p: Perturbation) -> None:
     """Session-state values of every control from a Perturbation."""
-    st.session_state.update(control_values(p))
-
-
-def edited_from_preset() -> str | None:
-    """The preset (and variant) the controls were loaded from, when they no longer show it."""
-    ss = st.session_state
-    name = ss.get("pt_preset")
-    if name not in SCENARIOS:
-        return None
-    variant = min(int(ss.get("pt_variant", 0)), len(SCENARIOS[name]) - 1)
-    shown = control_values(SCENARIOS[name].variant(variant))
-    if all(ss.get(k) == v for k, v in shown.items()):
-        return None
-    return name if len(SCENARIOS[name]) == 1 else f"{name} (variant {variant})"
+    st.session_state.update(views.control_values(p))
 
 
 def controls(task: str) -> Perturbation | None:
@@ -152,20 +118,8 @@ def controls(task: str) -> Perturbation | None:
 
 def build_perturbation(choice, text: str | None) -> Perturbation | None:
     """The Perturbation of the current control values; shows the error for bad ones."""
-    ss = st.session_state
     with shows_errors():
-        if choice == CUSTOM_TEXT and not text:
-            raise TapError("the custom instruction is empty: type the instruction text")
-        colour = ss["pt_light_color"].lstrip("#")
-        return Perturbation(
-            **{fld: float(ss[key]) for key, (*_, fld) in SLIDERS.items()},
-            tablecloth=None if ss["pt_tablecloth"] == WOOD else ss["pt_tablecloth"],
-            distractors=tuple(ss["pt_distractors"]),
-            distractor_count=0 if ss["pt_distractors"] else int(ss["pt_distractor_count"]),
-            light_direction=tuple(float(ss[f"pt_light_{a}"]) for a in LIGHT_AXES),
-            light_color=tuple(int(colour[i:i + 2], 16) / 255 for i in (0, 2, 4)),
-            instruction=text if choice == CUSTOM_TEXT else int(choice),
-        )
+        return views.perturbation_of(st.session_state, choice, text)
     return None
 
 
@@ -193,7 +147,7 @@ def scene_editor(task: str, seed: int) -> None:
     left.caption(f"**Instruction:** {info['instruction']}  \n**Target:** "
                  f"{', '.join(info['objects']['target'])} · **distractors:** {dist}  \n"
                  f"**Table:** {info['tablecloth']} · **camera at** {info['camera_pos']} m")
-    edited = edited_from_preset()
+    edited = views.edited_from_preset(st.session_state)
     if edited:
         st.caption(f"Edited: the controls no longer show the preset {edited}; what is shown "
                    "is what runs.")
@@ -217,14 +171,10 @@ def pick_policies(choices: dict[str, str], picks: list[str]) -> dict[str, str]:
         spec = col.text_input(f"Policy {side} spec", key=f"pt_spec_{side.lower()}",
                               placeholder="callable:my_pkg.policies:load@/path/to/weights",
                               help=SPEC_HELP).strip()
-        with shows_errors(show=col.error) as shown:
-            (name, path), = parse_models([spec]).items() if spec else ((None, None),)
-            if path is not None:  # typed here: no code without the opt-in, no path outside
-                path = str(PolicyRef.untrusted(path, [workspace_dir()]))
-        if shown.failed:
-            continue
-        if path is not None:
-            paths.append((name, path))
+        with shows_errors(show=col.error):
+            named = views.own_policy(spec, workspace_dir())
+            if named is not None:
+                paths.append(named)
     names = model_names([label for label, _ in paths])
     return {n: path for n, (_, path) in zip(names, paths, strict=True)}
 
@@ -301,15 +251,9 @@ def show_runs(runs: list[PolicyRun]) -> None:
 
 def outcome(col, run: PolicyRun) -> None:
     """A run's outcome and where it is stored."""
-    ro = run.rollout
-    col.markdown(f"partial: {'yes' if ro.partial else 'no'} · entire: "
-                 f"{'yes' if ro.success else 'no'} · {len(ro.actions)} steps")
-    if not ro.success:
-        sugg = run.row.get("suggestion") or {}
-        col.caption(f"Stored as episode #{run.episode_id}: in the failure-labelling queue "
-                    f"(suggested: {sugg.get('category', '?')} / {sugg.get('subtype', '?')}).")
-    else:
-        col.caption(f"Stored as episode #{run.episode_id}.")
+    line, stored = views.outcome_text(run)
+    col.markdown(line)
+    col.caption(stored)
 
 
 def _side_by_side_mp4(runs: list[PolicyRun]) -> bytes:
@@ -340,11 +284,11 @@ def gradcam_panel(runs: list[PolicyRun]) -> None:
 # ----------------------------------------------------------------------------- sweep
 def sweep_panel(task: str, choices: dict[str, str]) -> None:
     """N trials per point for the chosen models: a grid over one dimension or the protocol."""
-    mode = st.radio("Sweep over", ["Grid over one dimension", "Five-scenario protocol"],
+    mode = st.radio("Sweep over", [GRID, "Five-scenario protocol"],
                     horizontal=True, key="pt_sweep_mode")
     a, b, c, d = st.columns([3, 3, 1, 1])
     spec = a.text_input("Grid", "camera.azimuth=-30:30:10", key="pt_sweep_spec",
-                        disabled=mode != "Grid over one dimension",
+                        disabled=mode != GRID,
                         help="DIM=START:STOP:STEP or DIM=V1,V2; DIM: "
                              + ", ".join(sweep_dimensions()))
     picked = [st.session_state.get("pt_policy_a"), st.session_state.get("pt_policy_b")]
@@ -353,15 +297,14 @@ def sweep_panel(task: str, choices: dict[str, str]) -> None:
     trials = int(c.number_input("Trials/point", 1, 100, 4, key="pt_sweep_trials"))
     workers = int(d.number_input("Workers", 1, 8, 2, key="pt_sweep_workers"))
     st.caption("The grid runs on the scene shown above: the dimension it sweeps is the grid's, "
-               "every other control's as shown (its episodes store that scene)."
-               if mode == "Grid over one dimension" else
+               "every other control's as shown (its episodes store that scene)." if mode == GRID else
                "The five-scenario protocol runs the paper's scenarios: the scene controls above "
                "do not apply to it.")
     with shows_errors() as shown:
         names = model_names(labels)
-        cfg = sweep_config(mode, spec, task, {n: choices[lb] for n, lb in zip(names, labels,
-                                                                             strict=True)},
-                           trials, workers)
+        cfg = views.sweep_config(mode, spec, task, {n: choices[lb] for n, lb in zip(
+            names, labels, strict=True)}, trials, workers,
+            st.session_state.get("pt_perturbation"), default_db_url())
     if shown.failed:
         return
     task_ = st.session_state.get("pt_sweep")
@@ -378,41 +321,20 @@ def sweep_panel(task: str, choices: dict[str, str]) -> None:
     show_sweep_results(cfg, mode, running)
 
 
-def sweep_config(mode: str, spec: str, task: str, models: dict[str, str], trials: int,
-                 workers: int) -> EvalConfig:
-    """The evaluation config of the sweep the controls describe: a grid runs on the scene shown
-    above (the swept dimension the grid's, every other control's as shown); the protocol runs
-    the paper's five scenarios."""
-    if mode == "Grid over one dimension":
-        scene = st.session_state.get("pt_perturbation")
-        overrides = parse_sweep(spec)
-        if scene is not None:
-            overrides = on_scene(overrides, perturbation_fields(scene))
-        return EvalConfig(models=models, tasks=[task], scenarios=list(overrides),
-                          overrides=overrides, trials=trials, workers=workers,
-                          store_url=default_db_url())
-    return EvalConfig(models=models, tasks=[task], scenarios=list(PAPER_SCENARIOS),
-                      trials=trials, workers=workers, store_url=default_db_url())
-
-
 def sweep_progress() -> None:
     """The running sweep's progress bar (polled each second); a full rerun when it ends."""
     task_ = st.session_state.get("pt_sweep")
     if task_ is None:
         return
-    frac = task_.done / task_.total if task_.total else 1.0
+    frac, text = views.sweep_progress(task_)
     if task_.running:
-        what = "cancelling after the trials in flight" if task_.cancelled else "running"
-        st.progress(frac, text=f"{task_.done}/{task_.total} trials · {what}")
+        st.progress(frac, text=text)
         st.session_state["pt_sweep_was_running"] = True
         return
     if task_.error:
         st.error(task_.error)
     else:
-        word = "cancelled" if task_.cancelled else "finished"
-        st.progress(frac, text=f"{task_.done}/{task_.total} trials · {word}"
-                    + (" (Run sweep resumes; finished trials are not run again)"
-                       if task_.cancelled else ""))
+        st.progress(frac, text=text)
     if st.session_state.pop("pt_sweep_was_running", False):
         st.rerun(scope="app")
 
@@ -432,7 +354,7 @@ def show_sweep_results(cfg: EvalConfig, mode: str, running: bool = False) -> Non
     else:
         st.caption(f"{len(rows)} of {cfg.n_trials} trials of this sweep are in the results "
                    "store.")
-    if mode == "Grid over one dimension":
+    if mode == GRID:
         curve = robustness_curve(rows)
         if not curve.empty:
             st.image(figure_bytes(curve_figure(curve), "png", dpi=130))
@@ -445,19 +367,17 @@ def show_sweep_results(cfg: EvalConfig, mode: str, running: bool = False) -> Non
 
 
 def stored_curve(root) -> None:
-    """The experiment's camera-azimuth curve of the bundled policies, when the workspace has it
-    (`tap experiment --compare azimuth` writes it; the fixtures carry one)."""
-    path = root / "comparisons" / "azimuth_curve.csv"
-    if not path.is_file():
+    """The experiment's camera-azimuth curve of the bundled policies, when the workspace has
+    it."""
+    path = views.azimuth_curve(root)
+    if path is None:
         return
     with st.expander("The experiment's camera-azimuth curve (test seeds, selected checkpoints)"):
         with shows_errors() as shown:
             curve = read_curve(path)
         if shown.failed:
             return
-        st.caption(f"`{path.relative_to(root)}`: {int(curve['trials'].sum())} trials, "
-                   f"{int(curve['trials'].max())} per point; held-out poses beyond the train "
-                   "pool's ±2.5°. Bands: Wilson 95%.")
+        st.caption(views.curve_text(curve))
         st.image(figure_bytes(curve_figure(curve), "png", dpi=130))
         st.dataframe(curve.round(1), hide_index=True, width="stretch")
 

@@ -21,8 +21,9 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 import torch
+from matplotlib.figure import Figure
 
-from tap_core.data.episode import Episode
+from tap_core.data.episode import Episode, list_episodes, read_meta
 from tap_core.errors import AnalysisError
 from tap_core.jsontypes import is_int
 from tap_core.model import POLICY_MODULES, Stage, TapPolicy, frames_to_tensor, initial_policy
@@ -45,10 +46,10 @@ def ridge_probe(x: np.ndarray, y: np.ndarray, groups: Sequence, *, n_splits: int
     out once. Per column: r2 over all held-out predictions, and lo / hi, the 2.5 / 97.5
     percentiles of r2 over bootstrap resamples of the held-out episodes. Fewer than
     `min_episodes` episodes are refused (the representation probes ask for MIN_EPISODES)."""
-    from sklearn.linear_model import RidgeCV
-    from sklearn.model_selection import GroupKFold
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
+    from sklearn.linear_model import RidgeCV  # heavy: sklearn
+    from sklearn.model_selection import GroupKFold  # heavy: sklearn
+    from sklearn.pipeline import make_pipeline  # heavy: sklearn
+    from sklearn.preprocessing import StandardScaler  # heavy: sklearn
 
     x, y, groups = np.asarray(x, float), np.asarray(y, float), np.asarray(groups)
     y = y[:, None] if y.ndim == 1 else y
@@ -198,6 +199,18 @@ def _centroid(seg: np.ndarray, category: str) -> np.ndarray:
     return pixels.mean(0) if len(pixels) else np.full(2, np.nan)
 
 
+def probe_episodes(root) -> list:
+    """The episodes under `root` a probe can use: instructed, with segmentation (name order)."""
+    return [p for p in list_episodes(root)
+            if read_meta(p).get("instruction") and read_meta(p).get("has_seg")]
+
+
+def phi_r2_table(table: pd.DataFrame) -> pd.DataFrame:
+    """The held-out R² of phi's pooled map, one row per target and a column per model."""
+    return table[table["features"] == "phi_pooled"].pivot(index="target", columns="model",
+                                                          values="r2")
+
+
 def model_features(models: dict[str, TapPolicy], episodes: Sequence[tuple[str, Episode]],
                    progress=None) -> dict[str, list[dict[str, np.ndarray]]]:
     """Each model's `features` on each episode, computed once for the probes and the CKA."""
@@ -260,8 +273,6 @@ def cka_table(feats: dict[str, list[dict[str, np.ndarray]]],
 def probe_figure(table: pd.DataFrame):
     """Held-out R² per target, one panel per feature set, a bar per model with its bootstrap
     95% interval."""
-    from matplotlib.figure import Figure
-
     kinds = [k for k in FEATURES if k in set(table["features"])]
     fig = Figure(figsize=(4.2 * len(kinds), 3.4), layout="constrained")
     axes = fig.subplots(1, len(kinds), squeeze=False)[0]
