@@ -40,8 +40,9 @@ def _latest(labels: list[dict[str, Any]]) -> dict[str, Any]:
 
 def export_records(store: LabelStore, labelled_only: bool = False) -> list[dict[str, Any]]:
     """Per episode (only those with a label or an undo, with `labelled_only`): `episode` (this
-    store's id, shown on the pages as #N; an import ignores it), its fields, the latest label of each annotator, the adjudicated label and the full history (labels and
-    undos, oldest first)."""
+    store's id, shown on the pages as #N; an import ignores it), its fields, the latest label
+    of each annotator, the adjudicated label and the full history (labels and undos, oldest
+    first)."""
     current: dict[int, list[dict[str, Any]]] = {}
     for lab in store.labels():
         current.setdefault(lab.episode_id, []).append(_label_dict(lab.to_dict()))

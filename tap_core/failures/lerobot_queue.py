@@ -30,8 +30,8 @@ def queue_summary(store: LabelStore, queued: list[tuple[str, int]]) -> str:
 def queue_episodes(store: LabelStore, episode_dirs: list[Path], dest: Path,
                    media_root: Path) -> list[tuple[str, int]]:
     """Put workbench episodes (e.g. a LeRobot dataset's, once imported) into the failure queue
-    as source "import" items (outcome unknown unless the dataset records it), each with an H.264 video of its frames in
-    `dest`. The episode folder (relative to `media_root`) is kept in extras `episode_dir`, so
+    as source "import" items (outcome unknown unless the dataset records it), each with an
+    H.264 video of its frames in `dest`. The episode folder (relative to `media_root`) is kept in extras `episode_dir`, so
     the label export can write the episode back with its labels. The uid comes from the
     folder's name and metadata, so queueing an episode twice adds it once. Returns (episode
     folder name, store id) of each."""
