@@ -10,13 +10,14 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from tap_core.evaluation.tables import (
+from tap_core.evaluation.tables.report import (
     REPORT_BEGIN,
     REPORT_END,
-    default_split,
+    replace_report_block,
     report_markdown,
-    suggestion_shares_markdown,
 )
+from tap_core.evaluation.tables.splits import default_split
+from tap_core.evaluation.tables.suggestions import failure_subtypes, suggestion_shares_markdown
 from tap_core.store import read_results
 from tap_core.workspace import FIXTURES
 
@@ -77,8 +78,6 @@ def test_suggestion_shares_leave_unclear_out():
 
 
 def test_failure_subtypes_count_each_arm_over_its_seeds_and_leave_the_expert_out():
-    from tap_core.evaluation.tables import failure_subtypes
-
     df = pd.DataFrame({
         "model": ["a@seed0", "a@seed1", "a@seed1", "b@seed0", "a@seed0", "expert"],
         "success": [False, False, False, False, True, False],
@@ -94,7 +93,6 @@ def test_failure_subtypes_count_each_arm_over_its_seeds_and_leave_the_expert_out
 def test_report_rewrites_only_the_block_of_a_readme(tmp_path):
     from tap_core.cli import main
     from tap_core.errors import ConfigError
-    from tap_core.evaluation.tables import replace_report_block
 
     readme = tmp_path / "README.md"
     readme.write_text(f"# Title\n\n{REPORT_BEGIN}\nold numbers\n{REPORT_END}\n\nafter\n")

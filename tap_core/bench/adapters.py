@@ -20,8 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from tap_core.bench import BenchOptions
+from tap_core.policies.attribution import gradcam
+from tap_core.policies.base import load_policy
+from tap_core.policies.tiny import write_tiny_qwen
 
 
 def _median_ms(fn, rounds: int) -> float:
@@ -35,8 +39,6 @@ def _median_ms(fn, rounds: int) -> float:
 
 
 def count_flops(fn) -> int:
-    from torch.utils.flop_counter import FlopCounterMode
-
     with FlopCounterMode(display=False) as counter:
         fn()
     return int(counter.get_total_flops())
@@ -45,10 +47,6 @@ def count_flops(fn) -> int:
 def bench_qwen_tiny(rounds: int = 5, folder: str | Path | None = None, seed: int = 0
                     ) -> dict[str, float]:
     """See the module docstring. `folder`: an existing tiny folder (else one is built)."""
-    from tap_core.policies.attribution import gradcam
-    from tap_core.policies.base import load_policy
-    from tap_core.policies.tiny import write_tiny_qwen
-
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(folder) if folder else write_tiny_qwen(Path(tmp) / "tiny-qwen", seed=seed)
         policy = load_policy(f"qwen_fast:{path}")

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import copy
+import importlib
+import sys
 import time
+import types
 
 import numpy as np
 import torch
@@ -95,13 +98,9 @@ def _import_gradcam_lib():
     """pytorch_grad_cam.GradCAM. Its package imports torchvision at module level for helpers
     GradCAM does not use; without torchvision (it breaks beside the CPU torch wheel) those
     names are stubbed for the import only."""
-    import importlib
-    import sys
-    import types
-
     try:
         importlib.import_module("torchvision")
-        from pytorch_grad_cam import GradCAM
+        from pytorch_grad_cam import GradCAM  # optional: imported beside torchvision or its stubs
         return GradCAM
     except ImportError:
         pass
@@ -115,7 +114,7 @@ def _import_gradcam_lib():
     stubs["torchvision.transforms"].functional = stubs["torchvision.transforms.functional"]
     sys.modules.update(stubs)
     try:
-        from pytorch_grad_cam import GradCAM
+        from pytorch_grad_cam import GradCAM  # optional: imported beside torchvision or its stubs
         return GradCAM
     except ImportError:
         return None

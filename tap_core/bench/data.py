@@ -9,18 +9,18 @@ from pathlib import Path
 import numpy as np
 
 from tap_core.bench import BenchOptions
+from tap_core.data.collect import plan_play
 from tap_core.data.datasets import InverseDynamicsDataset
 from tap_core.data.episode import list_episodes, read_episode, write_episode
 from tap_core.data.play import NullProgress, PlayConfig, play_scenes, run_session
 from tap_core.model import Stage
+from tap_core.train import get_batch
 
 
 def bench(args: BenchOptions) -> dict[str, float]:
     """`data.mb_per_robot_hour` of freshly played episodes as written by default (zstd), beside
     the same episodes as version 1 .npy (`data.mb_per_robot_hour_npy`), and the time to
     assemble a Stage 1 batch of 64 from each with nothing decoded yet (`data.batch_ms_*`)."""
-    from tap_core.data.collect import plan_play  # collection's planner (imports the sim)
-
     cfg = PlayConfig(reset_every=2 if args.quick else 6)
     with tempfile.TemporaryDirectory() as tmp:
         zstd, npy = Path(tmp) / "zstd", Path(tmp) / "npy"
@@ -45,8 +45,6 @@ def _megabytes(root: Path) -> float:
 def _batch_ms(zstd: Path, npy: Path, reps: int) -> dict[str, float]:
     """ms per Stage 1 batch of 64 (frames as uint8), the two storages interleaved; the zstd
     dataset gets no cache, so every chunk decodes (the worst case of a dataset >> memory)."""
-    from tap_core.train import get_batch  # the training loop's own batching
-
     sets = {"zstd": InverseDynamicsDataset(zstd, cache_mb=0),
             "npy": InverseDynamicsDataset(npy)}
     total = dict.fromkeys(sets, 0.0)

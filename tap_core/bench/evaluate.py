@@ -2,24 +2,23 @@
 
 from __future__ import annotations
 
+import tempfile
 import time
 from pathlib import Path
 
+from tap_core import checkpoint
 from tap_core.bench import BenchOptions
 from tap_core.errors import TapError
 from tap_core.evaluation.protocol import EXPERT, REAL_WORLD_TASKS, EvalConfig
 from tap_core.evaluation.runner import evaluate
 from tap_core.model import Stage
+from tap_core.workspace import workspace_dir
 
 
 # ----------------------------------------------------------------------------- bench
 def bench(args: BenchOptions) -> dict[str, float]:
     """eval.episodes_per_min with N workers (scripted expert on carrot + pumpkin) and the
     projected wall time of the real-world protocol (2 tasks x 5 scenarios x 20 x 2 models)."""
-    import tempfile
-
-    from tap_core.workspace import workspace_dir
-
     ckpt = bench_checkpoint(workspace_dir())
     trials = 2 if args.quick else 4
     with tempfile.TemporaryDirectory() as tmp:
@@ -42,8 +41,6 @@ def bench(args: BenchOptions) -> dict[str, float]:
 def bench_checkpoint(root: Path) -> str | None:
     for path in sorted(root.glob("checkpoints/*.safetensors")):
         try:
-            from tap_core import checkpoint
-
             if checkpoint.read_sidecar(path)["stage"] == Stage.BEHAVIOR_CLONING:
                 return str(path)
         except TapError:

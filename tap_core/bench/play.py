@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import tempfile
+import time
+
 import numpy as np
 
 from tap_core.bench import BenchOptions
+from tap_core.data.collect import plan_play
 from tap_core.data.play import (
     NullProgress,
     PlayConfig,
@@ -12,6 +16,7 @@ from tap_core.data.play import (
     run_session,
     warm_worker,
 )
+from tap_core.parallel import process_pool
 
 
 def bench(args: BenchOptions) -> dict[str, float]:
@@ -20,12 +25,6 @@ def bench(args: BenchOptions) -> dict[str, float]:
 
     Workers are started and warmed up (sim imported, GL context made) before the clock
     starts, as their start-up is negligible over a real collection of hours."""
-    import tempfile
-    import time
-
-    from tap_core.data.collect import plan_play
-    from tap_core.parallel import process_pool
-
     workers = max(1, int(args.workers))
     per_session = 2 if args.quick else 6
     cfg = PlayConfig(reset_every=per_session)

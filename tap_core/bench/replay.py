@@ -12,13 +12,9 @@ import time
 from pathlib import Path
 
 from tap_core.bench import BenchOptions
-from tap_core.evaluation.replay import (
-    DEFAULT_SIZE,
-    ReplayConfig,
-    compose,
-    replay_source,
-    simulate,
-)
+from tap_core.evaluation.replay.config import DEFAULT_SIZE, ReplayConfig
+from tap_core.evaluation.replay.simulation import compose, simulate
+from tap_core.evaluation.replay.source import replay_source
 from tap_core.sim.overlays import Overlays
 from tap_core.store import LabelStore
 from tap_core.video import write_mp4

@@ -13,6 +13,8 @@ from tap_core.evaluation.grids import parse_sweep
 from tap_core.evaluation.live import PREVIEW_SEQUENCE, LiveScene
 from tap_core.evaluation.protocol import EXPERT, EvalConfig
 from tap_core.evaluation.runner import run_sweep
+from tap_core.sim import Perturbation
+from tap_core.workspace import workspace_dir
 
 
 def bench(args: BenchOptions) -> dict[str, float]:
@@ -20,9 +22,6 @@ def bench(args: BenchOptions) -> dict[str, float]:
     scene, reset and render the 128x128 observation and a 384x384 preview (target <= 50 ms);
     perturb.rebuild_ms: the same after a tablecloth change (recompile);
     perturb.sweep_episodes_per_min: a 3-point camera.azimuth sweep with `--workers`."""
-    from tap_core.sim import Perturbation
-    from tap_core.workspace import workspace_dir
-
     task = "put_carrot_on_plate"
     scene = LiveScene(task, Perturbation(), 0)
     scene.show(Perturbation(), 0)

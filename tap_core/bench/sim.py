@@ -22,13 +22,13 @@ import time
 import mujoco
 
 from tap_core.bench import BenchOptions
+from tap_core.sim import make_env, make_expert
+from tap_core.sim.jitter import PhysicsStepper
 
 
 def bench(args: BenchOptions) -> dict[str, float]:
     """Measure the simulator's rates (shorter with --quick)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from tap_core.sim import make_env, make_expert
-
     quick = bool(args.quick)
     n_steps = 150 if quick else 1000
     env = make_env("put_carrot_on_plate", seed=0)
@@ -71,8 +71,6 @@ def bench(args: BenchOptions) -> dict[str, float]:
 
 
 def _jitter_ratio(m: mujoco.MjModel, d: mujoco.MjData, n: int) -> float:
-    from tap_core.sim.jitter import PhysicsStepper
-
     steppers = {scale: PhysicsStepper(m, scale, 0) for scale in (0.0, 1e-9)}
     best = dict.fromkeys(steppers, float("inf"))
     for _ in range(3):

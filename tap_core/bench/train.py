@@ -2,20 +2,24 @@
 
 from __future__ import annotations
 
+import statistics
+import tempfile
 import time
 
+import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from tap_core.bench import BenchOptions
-from tap_core.model import TapConfig, TapPolicy
+from tap_core.data.episode import Episode, write_episode
+from tap_core.model import PatchEmbed, TapConfig, TapPolicy, coord_channels
+from tap_core.train import TrainConfig, setup, train_step
 
 
 # ----------------------------------------------------------------------------- bench
 def bench(args: BenchOptions) -> dict[str, float]:
     """train.samples_per_s (Stage 1, default config, batch 64), FLOPs, peak fraction, the
     trainer's own loop, and phi's first layer as a convolution against PatchEmbed."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     torch.manual_seed(0)
     policy = TapPolicy(TapConfig())
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=0.05)
@@ -71,10 +75,6 @@ def _patch_embed_ms(rounds: int) -> tuple[float, float]:
     """Forward + backward ms of phi's first layer and its GroupNorm on a Stage 1 batch (128
     channels-last frames): nn.Conv2d over [image * 2 - 1 ; x ; y] (the layer as it was) and
     PatchEmbed with the same weights, interleaved round by round; medians."""
-    import statistics
-
-    from tap_core.model import PatchEmbed, coord_channels
-
     torch.manual_seed(0)
     embed, conv = PatchEmbed(32, 128), torch.nn.Conv2d(5, 32, 4, stride=4)
     conv.load_state_dict(embed.state_dict())
@@ -96,13 +96,6 @@ def _loop_samples_per_s(n: int) -> float:
     """Samples/s of `tap_core.train.train_step` itself (batches read from compressed episodes
     on disk, the experiment's augmentation, lr schedule, clipping, the trainer's optimiser) at
     the default config, Stage 1."""
-    import tempfile
-
-    import numpy as np
-
-    from tap_core.data.episode import Episode, write_episode
-    from tap_core.train import TrainConfig, setup, train_step
-
     gen = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(4):

@@ -67,7 +67,7 @@ def run_benches(opts: BenchOptions) -> tuple[dict[str, float], dict[str, str]]:
 
 
 def _meta() -> dict:
-    import torch
+    import torch  # heavy: torch
 
     return {"python": platform.python_version(), "torch": torch.__version__,
             "threads": torch.get_num_threads(), "machine": platform.machine(),
@@ -76,7 +76,7 @@ def _meta() -> dict:
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Run the benches, print a table, write JSON if asked."""
-    import torch
+    import torch  # heavy: torch
 
     args = parse(BenchArgs, argv, prog)
     torch.set_num_threads(max(1, torch.get_num_threads()))

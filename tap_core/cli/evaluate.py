@@ -13,7 +13,10 @@ from dataclasses import dataclass
 import tyro
 
 from tap_core.cli._tyro import parse
+from tap_core.evaluation import runner
+from tap_core.evaluation.grids import parse_sweep
 from tap_core.evaluation.protocol import EvalConfig
+from tap_core.evaluation.tables.success import format_tables
 
 
 @dataclass
@@ -29,18 +32,14 @@ class EvaluateArgs:
         cfg = dataclasses.replace(self.config, tasks=list(self.config.tasks))
         if not self.sweep:
             return cfg
-        from tap_core.evaluation.grids import parse_sweep
-
         overrides = parse_sweep(self.sweep)
         return dataclasses.replace(cfg, scenarios=list(overrides), overrides=overrides)
 
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Evaluate and print the tables."""
-    from tap_core.evaluation import runner, tables  # at call time: tests replace evaluate
-
     args = parse(EvaluateArgs, argv, prog)
     cfg = args.eval_config()
     df = runner.evaluate_with_ray(cfg, args.ray) if args.ray else runner.evaluate(cfg)
-    print(tables.format_tables(df))
+    print(format_tables(df))
     return 0

@@ -6,14 +6,16 @@ from __future__ import annotations
 
 import json
 import shlex
+from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated
 
 import tyro
 
 from tap_core.cli._tyro import parse
+from tap_core.data.play import PlayConfig
 from tap_core.errors import ConfigError
 
 
@@ -49,17 +51,11 @@ def data_context(root: Path, episodes) -> dict:
     """What the sidecar records about the held-out data: its folder, the seeds its episodes
     were generated with, their sources, and the play settings that differ from PlayConfig's
     defaults (from the play_config.json `tap collect play` writes)."""
-    from collections import Counter
-
     out = {"data": str(root), "episodes": len(episodes),
            "data_seeds": sorted({int(ep.seed) for _, ep in episodes}),
            "sources": dict(Counter(ep.source for _, ep in episodes))}
     manifest = root / "play_config.json"
     if manifest.is_file():
-        from dataclasses import asdict
-
-        from tap_core.data.play import PlayConfig
-
         defaults = json.loads(json.dumps(asdict(PlayConfig())))
         stored = json.loads(manifest.read_text())
         out["play_config_changes"] = {k: v for k, v in stored.items() if defaults.get(k) != v}
@@ -68,8 +64,8 @@ def data_context(root: Path, episodes) -> dict:
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Evaluate, print the table, write what was asked for."""
-    from tap_core import checkpoint
-    from tap_core.evaluation import inverse_dynamics as idm
+    from tap_core import checkpoint  # heavy: torch
+    from tap_core.evaluation import inverse_dynamics as idm  # heavy: torch
 
     args = parse(EvaluateStage1Args, argv, prog)
     policy = checkpoint.load(args.checkpoint)

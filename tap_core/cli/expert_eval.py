@@ -9,13 +9,12 @@ from __future__ import annotations
 import argparse
 import os
 
+from tap_core.sim import TASKS
 from tap_core.sim.expert_eval import evaluate_expert
 
 
 def main(argv: list[str] | None = None) -> int:
     """CLI entry: print one line per task."""
-    from tap_core.sim import TASKS
-
     os.environ.setdefault("MUJOCO_GL", "egl")
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--episodes", type=int, default=50)

@@ -11,8 +11,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import sqlalchemy as sa
+
 from tap_core.cli._tyro import parse
 from tap_core.errors import AnalysisError, ConfigError
+from tap_core.evaluation.grounding import grounding_markdown, store_grounding
+from tap_core.evaluation.protocol import REAL_WORLD_TASKS, SIMPLER_TASKS
+from tap_core.evaluation.tables.paper import real_world_markdown, simpler_markdown
+from tap_core.evaluation.tables.report import replace_report_block, report_markdown
+from tap_core.evaluation.tables.splits import (
+    default_split,
+    select_split,
+    split_caption,
+    split_labels,
+)
+from tap_core.evaluation.tables.suggestions import failure_split, failure_subtypes
+from tap_core.scaling import seeds as sd
+from tap_core.store import read_results
 from tap_core.workspace import FIXTURES
 
 
@@ -36,24 +51,19 @@ class ReportArgs:
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Print the report."""
-    from tap_core.evaluation import tables
-    from tap_core.evaluation.grounding import grounding_markdown, store_grounding
-    from tap_core.evaluation.protocol import REAL_WORLD_TASKS, SIMPLER_TASKS
-    from tap_core.store import read_results
-
     args = parse(ReportArgs, argv, prog)
     if args.seed_runs is not None:
         return _seed_runs(args.seed_runs)
     df = read_results(args.store)
-    split = args.split or tables.default_split(df)
-    shown = tables.select_split(df, split)
+    split = args.split or default_split(df)
+    shown = select_split(df, split)
     if shown.empty:
-        held = sorted(set(tables.split_labels(df))) or ["none"]
+        held = sorted(set(split_labels(df))) or ["none"]
         raise ConfigError(f"the store {args.store} has no {split!r} rows (it holds: "
                           f"{', '.join(held)}); pick --split from those")
     if args.markdown or args.readme:
-        block = tables.report_markdown(df, args.paper, split,
-                                       FIXTURES if _is_fixture_store(args.store) else None)
+        block = report_markdown(df, args.paper, split,
+                                FIXTURES if _is_fixture_store(args.store) else None)
         if not args.readme:
             print(block)
             return 0
@@ -62,32 +72,30 @@ def run(argv: Sequence[str], prog: str) -> int:
             if not path.is_file():
                 raise ConfigError(f"--readme {path}: no such file")
             try:
-                rewritten[path] = tables.replace_report_block(path.read_text(), block)
+                rewritten[path] = replace_report_block(path.read_text(), block)
             except ConfigError as err:
                 raise ConfigError(f"--readme {path}: {err}") from err
         for path, text in rewritten.items():
             path.write_text(text)
             print(f"[report] results block of {path} rewritten")
         return 0
-    print(tables.split_caption(df, split) + "\n")
+    print(split_caption(df, split) + "\n")
     if shown["task"].isin(REAL_WORLD_TASKS).any():
-        print("### Real-world protocol\n\n" + tables.real_world_markdown(shown, args.paper))
+        print("### Real-world protocol\n\n" + real_world_markdown(shown, args.paper))
     if shown["task"].isin(SIMPLER_TASKS).any():
-        print("\n### SIMPLER layout\n\n" + tables.simpler_markdown(shown, args.paper))
+        print("\n### SIMPLER layout\n\n" + simpler_markdown(shown, args.paper))
     grounding = store_grounding(args.store, shown)
     if not grounding.empty:
         print("\n### Grounding: the shared table, where only the instruction names the target"
               "\n\n" + grounding_markdown(grounding))
-    print("\n### Automatic failure suggestions (counts)\n\n```\n" + tables.failure_split(shown)
+    print("\n### Automatic failure suggestions (counts)\n\n```\n" + failure_split(shown)
           + "\n```\n\nBy subtype, each arm's training seeds together:\n\n```\n"
-          + tables.failure_subtypes(shown) + "\n```")
+          + failure_subtypes(shown) + "\n```")
     return 0
 
 
 def _seed_runs(folder: Path) -> int:
     """The runs `seeds.find_runs` finds in `folder`, then their curve over demos."""
-    from tap_core.scaling import seeds as sd
-
     runs = sd.find_runs(folder)
     if not runs:
         raise ConfigError(f"--seed-runs {folder}: no {sd.RUNS_DIR}/<run>/{sd.FILE} there")
@@ -106,8 +114,6 @@ def _seed_runs(folder: Path) -> int:
 def _is_fixture_store(url: str) -> bool:
     """Whether `url` is the fixtures' results store, whose checkpoints and size the report's
     headline describes (another store's run has checkpoints of its own)."""
-    import sqlalchemy as sa
-
     parsed = sa.make_url(url)
     return parsed.get_backend_name() == "sqlite" and bool(parsed.database) and Path(
         parsed.database).resolve() == (FIXTURES / "results.db").resolve()

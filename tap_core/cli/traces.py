@@ -16,9 +16,18 @@ from typing import Annotated
 
 import numpy as np
 import tyro
+from tqdm import tqdm
 
 from tap_core.cli._tyro import parse
+from tap_core.data.trace import save_trace
 from tap_core.errors import TapError
+from tap_core.evaluation.protocol import Job
+from tap_core.evaluation.replay.simulation import with_states
+from tap_core.evaluation.replay.source import episode_roots, replay_source
+from tap_core.evaluation.rollout import run_job
+from tap_core.evaluation.runner import eval_folder
+from tap_core.store import LabelStore
+from tap_core.workspace import default_db_url
 
 
 @dataclass
@@ -35,9 +44,6 @@ class TracesArgs:
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Upgrade each trace without states; print what was kept and why."""
-    from tap_core.store import LabelStore
-    from tap_core.workspace import default_db_url
-
     args = parse(TracesArgs, argv, prog)
     store = LabelStore(args.store or default_db_url())
     if store.read_only and not args.dry_run:
@@ -52,11 +58,6 @@ def run(argv: Sequence[str], prog: str) -> int:
 
 
 def _upgrade(args: TracesArgs, store) -> None:
-    from tqdm import tqdm
-
-    from tap_core.data.trace import save_trace
-    from tap_core.evaluation.replay import episode_roots, replay_source, with_states
-
     rows = store.results()
     rows = rows[rows["trace"].notna() & (rows["source"] == "sim")]
     episodes = [store.episode(int(i)) for i in rows["id"]]
@@ -112,10 +113,6 @@ def _upgrade(args: TracesArgs, store) -> None:
 def _reevaluate(store, ep: dict, src, why: str) -> str:
     """Run the episode's job again (seed, scene, checkpoint) and store its new recording in
     place of the old (LabelStore.rerecord), the old outcome under extras `rerecorded`."""
-    from tap_core.evaluation.protocol import Job
-    from tap_core.evaluation.rollout import run_job
-    from tap_core.evaluation.runner import eval_folder
-
     if src.checkpoint is None:
         raise TapError(f"its policy is missing ({src.missing})")
     job = Job(model=ep["model"], checkpoint=src.checkpoint, task=ep["task"],

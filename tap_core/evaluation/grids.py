@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from tap_core.errors import ConfigError, TapError
-from tap_core.sim.perturb import DIMENSIONS
+from tap_core.sim.perturb import DIMENSIONS, LEVEL_DIMENSIONS, Perturbation, level_perturbation
 
 # ----------------------------------------------------------------------------- sweep specs
 # dotted sweep name -> (Perturbation field, value type), from the one table of ranges
@@ -25,16 +25,12 @@ _LEVEL_SUFFIX = ".level"
 
 def sweep_dimensions() -> list[str]:
     """Every name `parse_sweep` accepts: the dotted fields and `<dimension>.level` (1-5)."""
-    from tap_core.sim.perturb import LEVEL_DIMENSIONS
-
     return [*SWEEP_DIMENSIONS, *(f"{d}{_LEVEL_SUFFIX}" for d in LEVEL_DIMENSIONS)]
 
 
 def perturbation_fields(p: Any) -> dict[str, Any]:
     """The fields of a Perturbation that differ from the standard scene: `Perturbation(**f)`
     rebuilds it, and the results store keeps them as JSON (tuples become lists)."""
-    from tap_core.sim.perturb import Perturbation
-
     base = asdict(Perturbation())
     return {k: v for k, v in asdict(p).items() if v != base[k]}
 
@@ -82,8 +78,6 @@ def parse_sweep(spec: str) -> dict[str, dict[str, Any]]:
     Scenario names are `DIM=value` (e.g. `camera.azimuth=-30`), so results stored under them
     read back as points of the curve (`sweep_point`). Every point is validated by building
     its Perturbation; a bad spec raises ConfigError naming the value and what is allowed."""
-    from tap_core.sim.perturb import Perturbation, level_perturbation
-
     if not isinstance(spec, str) or "=" not in spec:
         raise ConfigError(f"sweep {spec!r}: write DIM=START:STOP:STEP, e.g. "
                           f"camera.azimuth=-30:30:10; DIM is one of {', '.join(sweep_dimensions())}")
@@ -123,8 +117,6 @@ def on_scene(overrides: dict[str, dict[str, Any]], base: dict[str, Any]) -> dict
     """A grid's points on another scene than the training one (`base`, Perturbation fields):
     each field the grid varies is the point's, every other the scene's. ConfigError when a
     point does not make a scene (distractors by name and by count, say)."""
-    from tap_core.sim.perturb import Perturbation
-
     default = asdict(Perturbation())
     swept = {k for p in overrides.values() for k in p}  # a point lists what differs from default
     out = {}

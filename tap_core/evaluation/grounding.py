@@ -20,11 +20,28 @@ candidates; they are never named.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from tap_core.data.trace import load_trace
+from tap_core.errors import SimError
+from tap_core.evaluation.replay.source import stored_file
+from tap_core.evaluation.stats import TRAIN_SEED, mcnemar
+from tap_core.evaluation.tables.success import wilson
+from tap_core.evaluation.tables.train_seeds import (
+    ARM_PAIRS,
+    PAIRED_COLUMNS,
+    UNTAGGED,
+    paired_rows,
+    seed_interval,
+    with_train_seeds,
+)
+from tap_core.failures.queue import url_roots
+from tap_core.sim import SHARED_SCENE, task_class
 
 FIRST_MOVE_M = 0.02  # how far (m, table plane) the end-effector goes before its move counts
 
@@ -58,11 +75,6 @@ def grounding_rows(df: pd.DataFrame, roots: Sequence[Path]) -> pd.DataFrame:
     destination (None for a task this code does not know), where the first move and the lowest
     point went, whether each is the named object, and whether the lowest point is either object
     of the named pair."""
-    from tap_core.data.trace import load_trace
-    from tap_core.errors import SimError
-    from tap_core.evaluation.replay import stored_file
-    from tap_core.sim import task_class
-
     rows = []
     for ep in df.to_dict(orient="records"):
         path = stored_file(ep.get("trace"), roots)
@@ -97,11 +109,6 @@ def grounding_table(rows: pd.DataFrame) -> pd.DataFrame:
     (`tables.seeded_name`) are pooled into their arm: its across-seed mean with the
     hierarchical interval (seeds, then episodes) and each seed's value (`<share>_per_seed`,
     JSON); any other model is one run, with a Wilson interval."""
-    import json
-
-    from tap_core.evaluation.stats import TRAIN_SEED
-    from tap_core.evaluation.tables import UNTAGGED, seed_interval, wilson, with_train_seeds
-
     rows = with_train_seeds(rows)
     out = []
     for (model, task), g in pd.concat([rows, rows.assign(task="all")]).groupby(
@@ -128,8 +135,6 @@ def grounding_markdown(table: pd.DataFrame) -> str:
     for an arm over training seeds each seed's value."""
     if table.empty:
         return ""
-    import json
-
     def cell(r, name):
         text = (f"{getattr(r, name + '_pct'):.0f}% [{getattr(r, name + '_low'):.0f}, "
                 f"{getattr(r, name + '_high'):.0f}]")
@@ -153,9 +158,6 @@ def grounding_paired(rows: pd.DataFrame) -> pd.DataFrame:
     shared-table episodes, per training seed and pooled: whether the first move, and whether
     the lowest point, is on the named object (`tables.PAIRED_COLUMNS`; episodes "shared table,
     first move" / "shared table, lowest point")."""
-    from tap_core.evaluation.stats import mcnemar
-    from tap_core.evaluation.tables import ARM_PAIRS, PAIRED_COLUMNS, paired_rows, with_train_seeds
-
     rows = with_train_seeds(rows)
     out = []
     for a, b in ARM_PAIRS:
@@ -170,9 +172,6 @@ def grounding_paired(rows: pd.DataFrame) -> pd.DataFrame:
 def store_rows(store_url: str, df: pd.DataFrame) -> pd.DataFrame:
     """grounding_rows of `df`'s shared-table episodes (the grounding scenario), their traces
     read inside the store's media roots (empty when it holds none)."""
-    from tap_core.failures.queue import url_roots
-    from tap_core.sim import SHARED_SCENE
-
     shared = df[df["task"].isin(SHARED_SCENE)]
     return grounding_rows(shared, url_roots(store_url))
 

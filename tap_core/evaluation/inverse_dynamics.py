@@ -22,6 +22,7 @@ stores under `inverse_dynamics` in the checkpoint's sidecar.
 from __future__ import annotations
 
 import math
+import warnings
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -29,11 +30,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
+from tap_core.attention.probes import ridge_probe
 from tap_core.constants import CONTROL_HZ
 from tap_core.data.episode import Episode, list_episodes, read_episode, read_meta
 from tap_core.errors import CheckpointError, DataError
 from tap_core.model import ACTION_NAMES, Stage, frames_to_tensor
+from tap_core.train import r2_scores
 
 SIDECAR_KEY = "inverse_dynamics"  # where --write-sidecar stores the summary
 TRANSLATION = "translation"  # the pooled dx, dy, dz row
@@ -123,8 +128,6 @@ def _pair_batches(episodes: Sequence[tuple[str, Episode]], batch_size: int
 def predict_actions(policy, episodes: Sequence[tuple[str, Episode]], *, batch_size: int = 64,
                     progress: bool = True) -> np.ndarray:
     """The policy's a_t (N, 7), env units, for every transition of the episodes in order."""
-    from tqdm import tqdm
-
     if batch_size < 1:
         raise DataError(f"batch_size must be >= 1, got {batch_size}")
     total = sum(ep.num_steps for _, ep in episodes)
@@ -144,8 +147,6 @@ def oracle_features(episode: Episode) -> np.ndarray:
     """(T, 8) `ORACLE_FEATURES` from the proprioceptive state (tap_core.sim.env layout): the
     end effector's displacement from o_t to o_{t+1} (m), its rotation between them as a
     world-frame axis-angle (rad, the action's convention) and the gripper opening at both."""
-    from scipy.spatial.transform import Rotation
-
     states = np.asarray(episode.states, dtype=np.float64)
     rot = Rotation.from_rotvec(states[:, 3:6])
     turn = (rot[1:] * rot[:-1].inv()).as_rotvec()
@@ -157,8 +158,6 @@ def oracle_features(episode: Episode) -> np.ndarray:
 def r2_per_dim(y: np.ndarray, pred: np.ndarray) -> np.ndarray:
     """R² of each column; NaN for a column of negligible spread (`train.r2_scores`, the one
     rule `until_r2` judges by too)."""
-    from tap_core.train import r2_scores
-
     return r2_scores(y, pred)
 
 
@@ -187,8 +186,6 @@ def _boot_r2(y: np.ndarray, pred: np.ndarray, groups: np.ndarray, n_boot: int, s
     if not boot:
         nan = np.full(y.shape[1] + 1, np.nan)
         return nan, nan
-    import warnings
-
     with warnings.catch_warnings():  # a constant target has no R²: its bounds stay NaN
         warnings.simplefilter("ignore", RuntimeWarning)
         lo, hi = np.nanpercentile(np.array(boot), [2.5, 97.5], axis=0)
@@ -199,8 +196,6 @@ def oracle_r2(episodes: Sequence[tuple[str, Episode]], actions: np.ndarray, *,
               n_boot: int = 200, seed: int = 0) -> pd.DataFrame:
     """The linear ceiling: `ridge_probe` from `oracle_features` to a_t, every episode held out
     once; its dim, r2, lo, hi per action dimension (NaN where the action is constant)."""
-    from tap_core.attention.probes import ridge_probe
-
     x = np.concatenate([oracle_features(ep) for _, ep in episodes])
     groups = np.concatenate([[name] * ep.num_steps for name, ep in episodes])
     return ridge_probe(x, actions, groups, n_boot=n_boot, seed=seed)

@@ -15,7 +15,9 @@ from typing import Any
 from tap_core.data.episode import Episode, read_episode
 from tap_core.data.lerobot import export_lerobot
 from tap_core.errors import DataError, TapError
-from tap_core.evaluation.replay import MIN_SIZE, ReplayConfig, replay_source, simulate
+from tap_core.evaluation.replay.config import MIN_SIZE, ReplayConfig
+from tap_core.evaluation.replay.simulation import simulate
+from tap_core.evaluation.replay.source import replay_source
 from tap_core.store import LabelStore
 
 

@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from tap_core.attention.gradcam import AttentionConfig, gradcam, normalise_maps
+from tap_core.checkpoint import default_checkpoints, find_checkpoints
 from tap_core.constants import CONTROL_HZ, IMAGE_SIZE
 from tap_core.errors import ConfigError
 from tap_core.evaluation.grids import perturbation_fields
@@ -31,7 +33,13 @@ from tap_core.evaluation.protocol import (
 )
 from tap_core.evaluation.rollout import PolicyAgent, cached_agent, record, rollout
 from tap_core.evaluation.runner import eval_folder, release_gl
-from tap_core.model import Stage
+from tap_core.model import ACTION_NAMES, Stage
+from tap_core.parallel import torch_threads
+from tap_core.plotting import overlay
+from tap_core.policies import AttributionUnavailable, discover
+from tap_core.sim import Perturbation, make_env
+from tap_core.store import LabelStore
+from tap_core.workspace import default_db_url
 
 
 # ----------------------------------------------------------------------------- live scenes
@@ -47,8 +55,6 @@ class LiveScene:
     tests check this), at the cost of one reset and one render."""
 
     def __init__(self, task: str, perturbation: Any, seed: int, image_size: int = IMAGE_SIZE) -> None:
-        from tap_core.sim import Perturbation, make_env
-
         self.key = structure_key(task, perturbation, seed)
         base = Perturbation(tablecloth=perturbation.tablecloth, distractors=self.key[2])
         self.env = make_env(task, base, seed=int(seed), image_size=image_size)
@@ -132,10 +138,6 @@ def run_policies(task: str, seed: int, perturbation: Any, models: dict[str, str]
                  ) -> list[PolicyRun]:
     """Roll out each model from the identical perturbed initial state (one env, reset to
     `seed` before each run) and store every rollout in the results store."""
-    from tap_core.sim import make_env
-    from tap_core.store import LabelStore
-    from tap_core.workspace import default_db_url
-
     if not models:
         raise ConfigError("choose at least one policy to run")
     url = store_url or default_db_url()
@@ -195,10 +197,6 @@ def rollout_maps(policy: Any, frames: np.ndarray, instruction: str) -> np.ndarra
     """Raw Grad-CAM maps (T, H, W) of a BC policy on the frames it acted on, with the attention
     page's default target and layer (AttentionConfig()); None for a policy that names no layer
     (a plain user callable)."""
-    from tap_core.attention.gradcam import AttentionConfig, gradcam
-    from tap_core.parallel import torch_threads
-    from tap_core.policies import AttributionUnavailable
-
     try:
         with torch_threads(1):
             return gradcam(policy, np.asarray(frames[:-1]), instruction=instruction,
@@ -218,12 +216,9 @@ def side_by_side(frame_sets: Sequence[np.ndarray]) -> np.ndarray:
 def run_recording(runs: Sequence[PolicyRun], control_hz: float = CONTROL_HZ) -> bytes:
     """A Rerun .rrd of the runs on one `step` timeline: camera frames, Grad-CAM overlays,
     actions, EE and object positions per policy. Open with `rerun run.rrd`."""
-    import rerun as rr
+    import rerun as rr  # heavy: rerun
 
-    from tap_core.attention.figures import slug
-    from tap_core.attention.gradcam import normalise_maps
-    from tap_core.model import ACTION_NAMES
-    from tap_core.plotting import overlay
+    from tap_core.attention.figures import slug  # heavy: seaborn
 
     rec = rr.RecordingStream("tap_perturbation")
     stream = rec.memory_recording()
@@ -252,8 +247,6 @@ def run_recording(runs: Sequence[PolicyRun], control_hz: float = CONTROL_HZ) -> 
 
 def actions_figure(runs: Sequence[PolicyRun], control_hz: float = CONTROL_HZ) -> Figure:
     """The 7 action components over time (one line per policy) and the gripper opening."""
-    from tap_core.model import ACTION_NAMES
-
     fig = Figure(figsize=(10.0, 3.6), layout="constrained")
     axes = fig.subplots(2, 4, sharex=True).ravel()
     for run in runs:
@@ -278,8 +271,6 @@ def policy_choices(root: Path) -> tuple[dict[str, str], list[str], str | None]:
     fixtures' TAP Stage 2 and Standard BC when present) and a note when a default is missing.
 
     Behaviour-cloning checkpoints of the workspace (seeded from fixtures/), then the expert."""
-    from tap_core.checkpoint import default_checkpoints, find_checkpoints
-
     expert = "scripted expert (reference)"
     found = [c for c in find_checkpoints(Path(root)) if c.stage == Stage.BEHAVIOR_CLONING]
     choices: dict[str, str] = {c.rel: str(c.path) for c in found}
@@ -303,9 +294,6 @@ def policy_choices(root: Path) -> tuple[dict[str, str], list[str], str | None]:
 
 def _vla_choices(root: Path) -> dict[str, str]:
     """Qwen2.5-VL FAST folders in the workspace: {folder relative to root: absolute spec}."""
-    # the policies package is slow to import: only the page's first listing pays for it
-    from tap_core.policies import discover
-
     return {rel: f"qwen_fast:{root / spec.partition(':')[2]}" for rel, spec in discover(root)
             if spec.startswith("qwen_fast:")}
 

@@ -90,7 +90,7 @@ class EvalConfig:
         return len(self.models) * len(self.tasks) * len(self.scenarios) * self.trials
 
     def __post_init__(self) -> None:
-        from tap_core.sim import SCENARIOS, SHARED_SCENE, TASKS
+        from tap_core.sim import SCENARIOS, SHARED_SCENE, TASKS  # heavy: mujoco
 
         if not self.models:
             raise ConfigError("give at least one checkpoint (or 'expert') to evaluate")
@@ -146,7 +146,7 @@ def refuse_test_selected(cfg: EvalConfig) -> None:
     if cfg.split != "test":
         return
     # checkpoint imports torch: only test-split evaluations pay for it
-    from tap_core.checkpoint import read_sidecar
+    from tap_core.checkpoint import read_sidecar  # heavy: torch
 
     for name, path in cfg.models.items():
         weights = _native_checkpoint(path)
@@ -185,8 +185,7 @@ class Job:
 
 # ----------------------------------------------------------------------------- planning
 def perturbation_for(cfg: EvalConfig, scenario: str, trial: int):
-    from tap_core.sim import scenario_perturbation
-    from tap_core.sim.perturb import Perturbation
+    from tap_core.sim import Perturbation, scenario_perturbation  # heavy: mujoco
 
     if scenario in cfg.overrides:
         return Perturbation(**cfg.overrides[scenario])
@@ -201,7 +200,7 @@ def _check_model(name: str, ref: PolicyRef) -> None:
             raise ConfigError(f"model {name!r}: no checkpoint at {ref.path}")
         return
     # the policies package is slow to import: only evaluations that name a spec pay for it
-    from tap_core.policies import kinds
+    from tap_core.policies import kinds  # heavy: torch
 
     if ref.kind not in kinds():
         raise ConfigError(f"model {name!r}: unknown policy kind {ref.kind!r} in {str(ref)!r}; "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -13,8 +14,13 @@ from typing import Any
 import numpy as np
 
 from tap_core.data.record import record_episode
+from tap_core.data.trace import TraceRecorder, save_trace
 from tap_core.errors import ConfigError
 from tap_core.evaluation.protocol import EXPERT, Job, checkpoint_stamp
+from tap_core.failures.suggest import suggest
+from tap_core.sim import make_env, make_expert
+from tap_core.sim.perturb import Perturbation
+from tap_core.video import write_mp4
 
 
 # ----------------------------------------------------------------------------- agents
@@ -24,7 +30,12 @@ class PolicyAgent:
 
     def __init__(self, path: str):
         # the policies package is slow to import: only agents that act pay for it
-        from tap_core.policies import INSTRUCTION, NativePolicy, PolicyRef, load_policy
+        from tap_core.policies import (  # heavy: torch
+            INSTRUCTION,
+            NativePolicy,
+            PolicyRef,
+            load_policy,
+        )
 
         spec = PolicyRef.parse(path).spec
         self.policy = load_policy(path) if spec else NativePolicy.from_checkpoint(path)
@@ -45,8 +56,6 @@ class ExpertAgent:
     """The task's scripted expert (the ceiling)."""
 
     def reset(self, env) -> None:
-        from tap_core.sim import make_expert
-
         self.expert = make_expert(env)
 
     def act(self, obs) -> np.ndarray:
@@ -87,8 +96,6 @@ class Rollout:
 
 def rollout(env, agent, seed: int, on_step: Callable[[int, int], None] | None = None) -> Rollout:
     """Run one episode of `agent` in `env` from reset(seed) to the task's step limit."""
-    from tap_core.data.trace import TraceRecorder
-
     obs = env.reset(seed=seed)
     agent.reset(env)
     recorder = TraceRecorder(env.task.name, env.instruction, env.cfg.control_hz)
@@ -116,7 +123,7 @@ _ENVS: dict[tuple, Any] = {}
 
 def init_worker() -> None:
     """Set up an evaluation worker process: one torch thread, and an exit when the parent goes."""
-    import torch
+    import torch  # heavy: torch
 
     torch.set_num_threads(1)  # one process per core: no thread oversubscription
     exit_with_parent()
@@ -129,8 +136,6 @@ def exit_with_parent(poll_s: float = 1.0) -> None:
     """Ends this worker process soon after its parent dies (a killed `tap evaluate` or app
     leaves no orphans rolling out): a daemon thread watches the parent's pid. A forked child
     inherits the flag but not the thread, so the flag names the process it was set in."""
-    import os
-
     global _WATCHING_PID
     if _WATCHING_PID == os.getpid():
         return
@@ -146,9 +151,6 @@ def exit_with_parent(poll_s: float = 1.0) -> None:
 
 def run_job(job: Job, out_dir: str, keep_videos: str) -> dict[str, Any]:
     """Run one job in this process; returns the row for the results store."""
-    from tap_core.sim import make_env
-    from tap_core.sim.perturb import Perturbation
-
     if job.checkpoint not in _AGENTS:
         _AGENTS[job.checkpoint] = make_agent(job.checkpoint)
     # One env per thread (an EGL context is current in the thread that made it) and per
@@ -169,10 +171,6 @@ def record(job: Job, result: Rollout, out_dir: str | Path, keep_videos: str = "f
            extras: dict | None = None) -> dict[str, Any]:
     """Save a rollout's trace (and video, per keep_videos) under out_dir; returns its
     results-store row. Paths are relative to out_dir's parent (the store's folder)."""
-    from tap_core.data.trace import save_trace
-    from tap_core.failures.suggest import suggest
-    from tap_core.video import write_mp4
-
     out, root = Path(out_dir), Path(out_dir).parent
     stem = f"{job.model}/{job.task}/{job.scenario}/trial{job.trial:03d}-{job.uid[:8]}"
     trace_path = save_trace(result.trace, out / "traces" / f"{stem}.npz")

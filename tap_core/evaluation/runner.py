@@ -21,6 +21,8 @@ from tap_core.evaluation.protocol import EvalConfig, Job, plan_jobs, refuse_test
 from tap_core.evaluation.rollout import init_worker, run_job
 from tap_core.parallel import process_pool
 from tap_core.sim.render import release_gl
+from tap_core.store import LabelStore
+from tap_core.workspace import default_db_url, workspace_dir
 
 
 # ----------------------------------------------------------------------------- running
@@ -36,9 +38,6 @@ def evaluate(cfg: EvalConfig, progress: bool = True,
     runs the missing jobs and yields their rows (default: `cfg.workers` local processes).
     Each row records `cfg.split` (None: unsplit); a `test` run refuses a checkpoint selected
     on test (protocol.refuse_test_selected)."""
-    from tap_core.store import LabelStore
-    from tap_core.workspace import default_db_url
-
     refuse_test_selected(cfg)
     store = LabelStore(cfg.store_url or default_db_url())
     jobs = plan_jobs(cfg)
@@ -71,8 +70,6 @@ def video_root(cfg: EvalConfig) -> str:
 def eval_folder(store_url: str | None, video_dir: str | Path | None = None) -> Path:
     """Where an evaluation's videos and traces go: `video_dir`, else the `eval` folder beside
     a SQLite store, else the workspace's. A store's rows name them relative to its parent."""
-    from tap_core.workspace import workspace_dir
-
     if video_dir:
         return Path(video_dir)
     if store_url and store_url.startswith("sqlite:///"):
@@ -158,7 +155,7 @@ class RayExecutor:
                  should_stop: Callable[[], bool] | None = None) -> pd.DataFrame:
         """The missing trials as Ray tasks; each row is stored as its task finishes."""
         try:
-            import ray
+            import ray  # heavy: ray
         except ImportError:
             raise ConfigError("Ray is not installed: pip install 'tap-workbench[ray]' (or "
                               "drop --ray to use local processes)") from None
@@ -195,9 +192,6 @@ def evaluate_with_ray(cfg: EvalConfig, address: str, progress: bool = True) -> p
 
 def stored_rows(cfg: EvalConfig) -> pd.DataFrame:
     """The rows of `cfg` already in its results store (nothing is run)."""
-    from tap_core.store import LabelStore
-    from tap_core.workspace import default_db_url
-
     store = LabelStore(cfg.store_url or default_db_url())
     try:
         return rows_of(store, plan_jobs(cfg))

@@ -125,7 +125,7 @@ def mcnemar_counts(a_only: int, b_only: int, pairs: int) -> McNemar:
     """The test from the discordant counts: exact below EXACT_BELOW discordant pairs (what
     `statsmodels.stats.contingency_tables.mcnemar` computes; the concordant cells do not
     enter the statistic)."""
-    from statsmodels.stats.contingency_tables import mcnemar as sm_mcnemar
+    from statsmodels.stats.contingency_tables import mcnemar as sm_mcnemar  # heavy: statsmodels
 
     exact = a_only + b_only < EXACT_BELOW
     result = sm_mcnemar([[0, a_only], [b_only, 0]], exact=exact, correction=True)

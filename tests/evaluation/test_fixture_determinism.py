@@ -16,14 +16,16 @@ import shutil
 import numpy as np
 import pytest
 
-from tap_core.evaluation import replay as rp
+from tap_core.evaluation.replay.checks import WARN_M
+from tap_core.evaluation.replay.simulation import with_states
+from tap_core.evaluation.replay.source import replay_source
 from tap_core.sim import Perturbation, make_env
 from tap_core.store import LabelStore
 from tap_core.workspace import FIXTURES
 
 # A trace's positions are read after mj_step, which leaves them at the last substep's start;
 # a restored state's are its own: one substep of motion apart while the arm moves.
-LAG_M = rp.WARN_M
+LAG_M = WARN_M
 CHAOS_M = 0.03  # open loop: what another CPU's rounding grows into, with room (see above)
 FREE_STEPS = 5  # steps of free motion before the first contact in every case below
 CASES = [  # (model, task, scenario): one stored trial each, short tasks and perturbed ones
@@ -54,7 +56,7 @@ def _row(rows, model, task, scenario):
 
 @pytest.mark.parametrize("case", CASES)
 def test_restored_states_give_the_stored_positions(stored, case):
-    src = rp.replay_source(stored[case], [FIXTURES])
+    src = replay_source(stored[case], [FIXTURES])
     env = make_env(src.task, Perturbation(**stored[case]["extras"]["perturbation"]),
                    seed=src.seed)
     try:
@@ -73,8 +75,8 @@ def test_restored_states_give_the_stored_positions(stored, case):
 
 @pytest.mark.parametrize("case", CASES)
 def test_stored_actions_driven_open_loop_stay_on_the_trace(stored, case):
-    src = rp.replay_source(stored[case], [FIXTURES])
-    driven, deviation, success, partial = rp.with_states(src)
+    src = replay_source(stored[case], [FIXTURES])
+    driven, deviation, success, partial = with_states(src)
     assert deviation < CHAOS_M, f"{1e3 * deviation:.3g} mm"
     free = slice(0, FREE_STEPS + 1)
     np.testing.assert_allclose(driven.ee_pos[free], src.trace.ee_pos[free], atol=1e-4)

@@ -20,8 +20,20 @@ import torch
 from tap_core import checkpoint, workspace
 from tap_core.data.trace import load_trace, save_trace
 from tap_core.errors import DataError
-from tap_core.evaluation import replay as rp
+from tap_core.evaluation.replay import cache
+from tap_core.evaluation.replay.cache import replay_episode, replay_videos
+from tap_core.evaluation.replay.checks import REFUSE_M, WARN_M
+from tap_core.evaluation.replay.config import (
+    NotReplayable,
+    ReplayError,
+    ReplayMismatch,
+    check_size,
+)
+from tap_core.evaluation.replay.recording import recording_bytes
+from tap_core.evaluation.replay.simulation import compose, with_states
+from tap_core.evaluation.replay.source import replay_source, resolve_policy
 from tap_core.sim.overlays import Overlays
+from tap_core.sim.views import CAMERAS, CLOSEUP, POLICY_CAMERA
 from tap_core.store import LabelStore, read_results
 from tap_core.workspace import FIXTURES
 
@@ -36,7 +48,7 @@ def assert_on_trace(replay, trace) -> None:
     gap = np.linalg.norm(replay.ee_pos - trace.ee_pos, axis=1)
     step = np.r_[0.0, np.linalg.norm(np.diff(trace.ee_pos, axis=0), axis=1)]
     assert np.all(gap <= step + 1e-4), (gap - step).max()
-    assert replay.max_deviation < rp.REFUSE_M
+    assert replay.max_deviation < REFUSE_M
 
 
 
@@ -90,7 +102,7 @@ def ws(tmp_path_factory):
 @pytest.fixture(scope="module")
 def replays(ws):
     root, eps = ws
-    return {i: rp.replay_episode(eps[i], [root], SIZE) for i in MATCHING}
+    return {i: replay_episode(eps[i], [root], SIZE) for i in MATCHING}
 
 
 def test_fixture_episodes_restore_their_stored_states_exactly(ws, replays) -> None:
@@ -100,7 +112,7 @@ def test_fixture_episodes_restore_their_stored_states_exactly(ws, replays) -> No
         assert replay.mode == "restored states"
         assert_on_trace(replay, trace)
         np.testing.assert_array_equal(replay.actions, trace.actions)
-        assert set(replay.frames) == {rp.POLICY_CAMERA, rp.CLOSEUP}
+        assert set(replay.frames) == {POLICY_CAMERA, CLOSEUP}
         for frames in replay.frames.values():
             assert frames.shape == (trace.num_steps + 1, SIZE, SIZE, 3)
         assert replay.observations.shape == (trace.num_steps + 1, 128, 128, 3)
@@ -119,17 +131,17 @@ def test_the_policys_agreement_is_information_not_a_refusal(ws, replays, tmp_pat
         for p in policy.parameters():
             p.add_(0.05 * torch.randn_like(p, generator=torch.Generator().manual_seed(0)))
     checkpoint.save(policy, path)
-    rp._RECENT.clear()
-    replay = rp.replay_episode(eps[FIRST], [changed], SIZE)  # replays all the same
+    cache.RECENT.clear()
+    replay = replay_episode(eps[FIRST], [changed], SIZE)  # replays all the same
     assert replay.mode == "restored states" and replay.agreement > today
-    np.testing.assert_array_equal(replay.frames[rp.POLICY_CAMERA],
-                                  replays[FIRST].frames[rp.POLICY_CAMERA])
+    np.testing.assert_array_equal(replay.frames[POLICY_CAMERA],
+                                  replays[FIRST].frames[POLICY_CAMERA])
 
 
 def test_states_that_do_not_fit_the_scene_are_refused_by_name(ws) -> None:
     root, eps = ws
-    with pytest.raises(rp.ReplayMismatch, match=r"do not fit the scene .*nbody .*bodies differ"):
-        rp.replay_episode(eps[MISFIT], [root], 128)
+    with pytest.raises(ReplayMismatch, match=r"do not fit the scene .*nbody .*bodies differ"):
+        replay_episode(eps[MISFIT], [root], 128)
 
 
 def test_a_trace_without_states_drives_its_actions_and_warns_in_millimetres(tmp_path) -> None:
@@ -141,21 +153,21 @@ def test_a_trace_without_states_drives_its_actions_and_warns_in_millimetres(tmp_
     path = root / eps[FIRST]["trace"]
     old = load_trace(path)
     edit_trace(path, states=None, scene=None)
-    driven, drift, _, _ = rp.with_states(rp.replay_source(eps[FIRST], [root]))
+    driven, drift, _, _ = with_states(replay_source(eps[FIRST], [root]))
 
     def replay():
-        rp._RECENT.clear()
-        return rp.replay_episode(eps[FIRST], [root], 128, segmentation=False)
+        cache.RECENT.clear()
+        return replay_episode(eps[FIRST], [root], 128, segmentation=False)
 
-    if drift >= rp.REFUSE_M:
-        with pytest.raises(rp.ReplayMismatch, match=r"refused from 10 mm"):
+    if drift >= REFUSE_M:
+        with pytest.raises(ReplayMismatch, match=r"refused from 10 mm"):
             replay()
     else:
         shown = replay()
         assert shown.mode == "stored actions" and shown.agreement is None
         np.testing.assert_array_equal(shown.actions, old.actions)
         assert shown.max_deviation == pytest.approx(drift, abs=1e-9)
-        assert bool(shown.warnings) == (drift >= rp.WARN_M), shown.warnings
+        assert bool(shown.warnings) == (drift >= WARN_M), shown.warnings
     # the trace as this machine simulates it: no drift, then errors of known size
     edit_trace(path, states=None, scene=None, ee_pos=driven.ee_pos,
                object_pos=driven.object_pos)
@@ -169,19 +181,19 @@ def test_a_trace_without_states_drives_its_actions_and_warns_in_millimetres(tmp_
                                  "step 20"]
     shifted[20:] += 0.05  # 5 cm more: refused, in millimetres, at the step it happens
     edit_trace(path, states=None, scene=None, ee_pos=shifted)
-    with pytest.raises(rp.ReplayMismatch, match=r"at step 20 the end effector is 54 mm from "
+    with pytest.raises(ReplayMismatch, match=r"at step 20 the end effector is 54 mm from "
                                                 r"the stored trace \(refused from 10 mm\)"):
         replay()
 
 
 def test_older_traces_get_states_by_driving_their_actions_again(ws) -> None:
     root, eps = ws
-    src = rp.replay_source(eps[FIRST], [root])
+    src = replay_source(eps[FIRST], [root])
     src = dataclasses.replace(src, trace=dataclasses.replace(src.trace, states=None, scene=None))
-    trace, deviation, success, partial = rp.with_states(src)
+    trace, deviation, success, partial = with_states(src)
     assert trace.states.shape[0] == trace.num_steps + 1 == src.trace.num_steps + 1
     assert trace.scene["state_size"] == trace.states.shape[1]
-    assert deviation < rp.REFUSE_M
+    assert deviation < REFUSE_M
     assert (success, partial) == (bool(eps[FIRST]["success"]), bool(eps[FIRST]["partial"]))
     np.testing.assert_array_equal(trace.actions, src.trace.actions)
 
@@ -189,19 +201,19 @@ def test_older_traces_get_states_by_driving_their_actions_again(ws) -> None:
 def test_what_cannot_be_replayed_says_why(ws, tmp_path) -> None:
     root, eps = ws
     imported = {**eps[FIRST], "source": "import", "uid": "x"}
-    with pytest.raises(rp.NotReplayable, match="native resolution"):
-        rp.replay_episode(imported, [root])
-    with pytest.raises(rp.NotReplayable, match="trace .* is missing"):
-        rp.replay_episode({**eps[FIRST], "uid": "y"}, [tmp_path])
+    with pytest.raises(NotReplayable, match="native resolution"):
+        replay_episode(imported, [root])
+    with pytest.raises(NotReplayable, match="trace .* is missing"):
+        replay_episode({**eps[FIRST], "uid": "y"}, [tmp_path])
     for bad in (100, 385, 1000, "big"):
-        with pytest.raises(rp.ReplayError, match=r"even number .*\[128, 768\]"):
-            rp.check_size(bad)
+        with pytest.raises(ReplayError, match=r"even number .*\[128, 768\]"):
+            check_size(bad)
 
 
 def test_a_missing_checkpoint_still_replays_without_the_agreement(ws) -> None:
     root, eps = ws
     episode = {**eps[FIRST], "uid": "gone", "checkpoint": "checkpoints/gone.safetensors"}
-    replay = rp.replay_episode(episode, [root], 128, segmentation=False)
+    replay = replay_episode(episode, [root], 128, segmentation=False)
     assert replay.mode == "restored states" and replay.agreement is None
     assert any("not measured" in n and "gone" in n for n in replay.notes)
 
@@ -211,7 +223,7 @@ def test_a_stored_callable_never_runs_without_the_opt_in(ws, tmp_path, monkeypat
     marker = tmp_path / "pwned"
     monkeypatch.delenv("TAP_ALLOW_CODE", raising=False)
     episode = {**eps[FIRST], "uid": "evil", "checkpoint": f"callable:os:system@touch {marker}"}
-    replay = rp.replay_episode(episode, [root], 128, segmentation=False)
+    replay = replay_episode(episode, [root], 128, segmentation=False)
     assert not marker.exists() and replay.agreement is None
     assert any("TAP_ALLOW_CODE=1" in n for n in replay.notes)
 
@@ -222,8 +234,8 @@ def test_a_stored_path_outside_the_roots_is_not_followed(ws, tmp_path) -> None:
     shutil.copytree(root / "checkpoints", outside)
     for ckpt in (str(outside / Path(eps[FIRST]["checkpoint"]).name),
                  "../" * 12 + str(outside / Path(eps[FIRST]["checkpoint"]).name)):
-        with pytest.raises(rp.NotReplayable, match="missing"):
-            rp.resolve_policy(ckpt, [root], "e")
+        with pytest.raises(NotReplayable, match="missing"):
+            resolve_policy(ckpt, [root], "e")
 
 
 def test_a_trace_whose_neighbours_link_out_is_not_read(tmp_path) -> None:
@@ -238,8 +250,8 @@ def test_a_trace_whose_neighbours_link_out_is_not_read(tmp_path) -> None:
     for suffix in (".npz", ".json"):
         shutil.move(stored.with_suffix(suffix), outside / f"ep{suffix}")
         (root / "videos" / f"ep{suffix}").symlink_to(outside / f"ep{suffix}")
-    with pytest.raises(rp.NotReplayable, match="links outside its folder"):
-        rp.replay_source({**eps[FIRST], "trace": "videos/ep.mp4"}, [root])
+    with pytest.raises(NotReplayable, match="links outside its folder"):
+        replay_source({**eps[FIRST], "trace": "videos/ep.mp4"}, [root])
     with pytest.raises(DataError, match="links outside its folder"):
         load_trace(root / "videos" / "ep.mp4")
     assert load_trace(outside / "ep.npz").num_steps == eps[FIRST]["steps"]  # the file is fine
@@ -247,15 +259,15 @@ def test_a_trace_whose_neighbours_link_out_is_not_read(tmp_path) -> None:
 
 def test_overlays_switch_on_and_off(replays) -> None:
     replay = replays[FIRST]
-    cam = rp.POLICY_CAMERA
-    plain = rp.compose(replay, cam)
-    np.testing.assert_array_equal(rp.compose(replay, cam, Overlays()), replay.frames[cam])
+    cam = POLICY_CAMERA
+    plain = compose(replay, cam)
+    np.testing.assert_array_equal(compose(replay, cam, Overlays()), replay.frames[cam])
     for name in ("arrow", "gripper", "outline", "onset"):
-        drawn = rp.compose(replay, cam, Overlays(**{name: True}), onset_frame=10)
+        drawn = compose(replay, cam, Overlays(**{name: True}), onset_frame=10)
         assert (drawn != plain).any(axis=-1).sum() > 20, name  # each overlay draws something
-        np.testing.assert_array_equal(rp.compose(replay, cam, Overlays(), onset_frame=10),
+        np.testing.assert_array_equal(compose(replay, cam, Overlays(), onset_frame=10),
                                       plain)
-    onset = rp.compose(replay, cam, Overlays(onset=True), onset_frame=10)
+    onset = compose(replay, cam, Overlays(onset=True), onset_frame=10)
     assert (onset[10, 0, SIZE // 2] != plain[10, 0, SIZE // 2]).any()  # border from the onset
     np.testing.assert_array_equal(onset[9, 0, SIZE // 2], plain[9, 0, SIZE // 2])  # not before
 
@@ -265,14 +277,14 @@ def test_videos_are_cached_in_the_workspace(ws, replays, monkeypatch, tmp_path) 
 
     root, eps = ws
     overlays = Overlays(arrow=True, gripper=True)
-    paths = rp.replay_videos(eps[FIRST], [root], SIZE, overlays, cache_dir=tmp_path)
+    paths = replay_videos(eps[FIRST], [root], SIZE, overlays, cache_dir=tmp_path)
     assert {p.name for p in paths.values()} == {
-        f"{eps[FIRST]['uid']}-{c}-{SIZE}-arrow-gripper.mp4" for c in rp.CAMERAS}
-    frames = read_mp4(paths[rp.CLOSEUP])
+        f"{eps[FIRST]['uid']}-{c}-{SIZE}-arrow-gripper.mp4" for c in CAMERAS}
+    frames = read_mp4(paths[CLOSEUP])
     assert frames.shape == (61, SIZE, SIZE, 3)
-    rp._RECENT.clear()
-    monkeypatch.setattr(rp, "simulate", lambda *a, **k: pytest.fail("simulated again"))
-    assert rp.replay_videos(eps[FIRST], [root], SIZE, overlays, cache_dir=tmp_path) == paths
+    cache.RECENT.clear()
+    monkeypatch.setattr(cache, "simulate", lambda *a, **k: pytest.fail("simulated again"))
+    assert replay_videos(eps[FIRST], [root], SIZE, overlays, cache_dir=tmp_path) == paths
 
 
 def test_recording_holds_both_runs_on_one_timeline(replays, tmp_path) -> None:
@@ -280,7 +292,7 @@ def test_recording_holds_both_runs_on_one_timeline(replays, tmp_path) -> None:
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # rerun reports bad components as warnings
-        data = rp.recording_bytes([("TAP stage 2", replays[FIRST]),
+        data = recording_bytes([("TAP stage 2", replays[FIRST]),
                                    ("Standard BC", replays[MATCHING[2]])])
     path = tmp_path / "run.rrd"
     path.write_bytes(data)
@@ -308,7 +320,7 @@ def test_interactive_runs_replay_from_their_stored_states(tmp_path) -> None:
     store = LabelStore(url)
     episode = store.episode(runs[0].episode_id)
     store.close()
-    replay = rp.replay_episode(episode, [root], 128, segmentation=False)
+    replay = replay_episode(episode, [root], 128, segmentation=False)
     assert replay.mode == "restored states"
     assert_on_trace(replay, runs[0].rollout.trace)
     np.testing.assert_array_equal(replay.actions, runs[0].rollout.actions)
@@ -337,19 +349,19 @@ def test_rollouts_of_spec_policies_replay_from_their_stored_states(tmp_path, mon
     store.close()
     monkeypatch.delenv("TAP_ALLOW_CODE", raising=False)
     for model, ep in episodes.items():
-        replay = rp.replay_episode(ep, [root], 128)
+        replay = replay_episode(ep, [root], 128)
         assert replay.mode == "restored states", model
         assert_on_trace(replay, load_trace(root / ep["trace"]))
-        assert replay.frames[rp.POLICY_CAMERA].shape[1:] == (128, 128, 3)
+        assert replay.frames[POLICY_CAMERA].shape[1:] == (128, 128, 3)
         assert (replay.agreement is None) == (model == "user"), model
-    rp._RECENT.clear()
+    cache.RECENT.clear()
     monkeypatch.setenv("TAP_ALLOW_CODE", "1")
-    assert rp.replay_episode(episodes["user"], [root], 128).agreement is not None
-    assert rp.resolve_policy(user, [root], "e") == user
-    assert (rp.resolve_policy("qwen_fast:models/tap-tiny?device=cpu", [tmp_path, root], "e")
+    assert replay_episode(episodes["user"], [root], 128).agreement is not None
+    assert resolve_policy(user, [root], "e") == user
+    assert (resolve_policy("qwen_fast:models/tap-tiny?device=cpu", [tmp_path, root], "e")
             == f"qwen_fast:{folder}?device=cpu")
-    with pytest.raises(rp.NotReplayable, match="qwen_fast:gone"):
-        rp.resolve_policy("qwen_fast:gone", [root], "e")
+    with pytest.raises(NotReplayable, match="qwen_fast:gone"):
+        resolve_policy("qwen_fast:gone", [root], "e")
 
 
 def test_tap_traces_gives_an_older_trace_its_states(tmp_path, capsys, monkeypatch) -> None:
@@ -368,8 +380,8 @@ def test_tap_traces_gives_an_older_trace_its_states(tmp_path, capsys, monkeypatc
     assert "added states to 1 traces" in out and "its trace" in out  # the rest: named, kept
     trace = load_trace(path)
     assert trace.states.shape[0] == trace.num_steps + 1 and trace.scene["nbody"] > 0
-    rp._RECENT.clear()
-    assert rp.replay_episode(eps[FIRST], [root], 128, segmentation=False).mode == \
+    cache.RECENT.clear()
+    assert replay_episode(eps[FIRST], [root], 128, segmentation=False).mode == \
         "restored states"
     assert main(["traces", "--store", f"sqlite:///{FIXTURES / 'results.db'}"]) == 2
     assert "opens read-only" in capsys.readouterr().err
@@ -409,7 +421,7 @@ def test_tap_traces_reevaluates_an_episode_todays_physics_ends_otherwise(
         store.rerecord(FIRST, success=not ep["success"])
     assert store.episode(FIRST)["success"] == ep["success"]
     store.close()
-    rp._RECENT.clear()
-    replay = rp.replay_episode(ep, [root], 128, segmentation=False)
+    cache.RECENT.clear()
+    replay = replay_episode(ep, [root], 128, segmentation=False)
     assert replay.mode == "restored states"
     assert_on_trace(replay, load_trace(root / ep["trace"]))

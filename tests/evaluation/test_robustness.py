@@ -24,7 +24,8 @@ from tap_core.evaluation.live import (
 )
 from tap_core.evaluation.protocol import EXPERT, EvalConfig
 from tap_core.evaluation.runner import RayExecutor, SweepTask, evaluate_with_ray, run_sweep
-from tap_core.evaluation.tables import curve_figure, robustness_curve, scenario_table, wilson
+from tap_core.evaluation.tables.curves import curve_figure, read_curve, robustness_curve
+from tap_core.evaluation.tables.success import scenario_table, wilson
 from tap_core.model import TapConfig, TapPolicy
 from tap_core.sim import CATEGORIES, Perturbation, make_env
 from tap_core.sim.perturb import BASE_AZIMUTH, BASE_DISTANCE, BASE_ELEVATION, CAMERA_LOOK_AT
@@ -329,7 +330,6 @@ def test_ray_executor_stores_resumes_and_cancels_through_evaluate(monkeypatch, t
 
 def test_a_saved_curve_reads_back_and_bad_ones_are_refused(tmp_path):
     from tap_core.errors import AnalysisError
-    from tap_core.evaluation.tables import read_curve
 
     rows = pd.DataFrame([{"scenario": f"camera.azimuth={a}", "task": "t", "model": "m",
                           "success": i < 2, "split": "test"} for a in (-5, 5) for i in range(4)])

@@ -13,6 +13,16 @@ from tap_core.evaluation.stats import (
     mcnemar_counts,
     mcnemar_pairs,
 )
+from tap_core.evaluation.tables.paper import real_world_markdown, simpler_markdown
+from tap_core.evaluation.tables.report import headline_markdown
+from tap_core.evaluation.tables.success import format_tables
+from tap_core.evaluation.tables.train_seeds import (
+    UNTAGGED,
+    has_train_seeds,
+    paired_table,
+    seed_summary,
+    with_train_seeds,
+)
 
 
 def rows(rates: dict[int, float], n: int = 40, task: str = "t", scenario: str = "standard"):
@@ -144,17 +154,16 @@ def seeded_store_rows() -> pd.DataFrame:
 
 
 def test_tables_of_several_training_seeds_show_the_mean_interval_and_each_seed(tmp_path):
-    from tap_core.evaluation import tables
     from tap_core.workspace import FIXTURES
 
     df = seeded_store_rows()
-    assert tables.has_train_seeds(df) and not tables.has_train_seeds(
+    assert has_train_seeds(df) and not has_train_seeds(
         df[df.model == "expert"])
-    arms = tables.with_train_seeds(df)
+    arms = with_train_seeds(df)
     assert set(zip(arms.model, arms.train_seed, strict=True)) == {
         ("tap_stage2", 0), ("tap_stage2", 1), ("standard_bc", 0), ("standard_bc", 1),
-        ("expert", tables.UNTAGGED)}
-    summary = tables.seed_summary(df)
+        ("expert", UNTAGGED)}
+    summary = seed_summary(df)
     row = summary[(summary.metric == "real_world") & (summary.model == "tap_stage2")
                   & (summary.task == "push_pumpkin_left")
                   & (summary.scenario == "standard")].iloc[0]
@@ -162,34 +171,33 @@ def test_tables_of_several_training_seeds_show_the_mean_interval_and_each_seed(t
     assert row.ci_low < 30 < row.ci_high and row.per_seed == '{"0": 20.0, "1": 40.0}'
     avg = summary[summary.metric == "simpler_avg_all"].set_index("model")
     assert avg.loc["standard_bc", "mean"] == pytest.approx((80 + 90) / 2)  # (partial + entire)/2
-    paired = tables.paired_table(df)
+    paired = paired_table(df)
     pooled = paired[paired.train_seed == "pooled"].set_index("episodes")
     # BC succeeds on every trial TAP does and on 4 more per cell
     assert pooled.loc["SIMPLER four", "a_only"] == 0
     assert pooled.loc["SIMPLER four", "b_only"] == 2 * 4 * 4
     assert pooled.loc["SIMPLER four", "pvalue"] < 1e-6
-    text = tables.real_world_markdown(df, FIXTURES / "paper")
+    text = real_world_markdown(df, FIXTURES / "paper")
     assert "| push_pumpkin_left | standard | tap_stage2 | 2 | 30 [" in text
     assert "s0 20, s1 40 (10 each)" in text and "| expert | 1 seed |" in text
     assert "| put_carrot_on_plate | pooled | 40 | 0 | 16 |" in text
-    sim = tables.simpler_markdown(df, FIXTURES / "paper")
+    sim = simpler_markdown(df, FIXTURES / "paper")
     assert "| ours: standard_bc | 2 |" in sim and "paper: Standard BC | - |" in sim
     assert "| SIMPLER four | s1 | 40 | 0 | 16 |" in sim
-    assert "(2 seeds)" in tables.headline_markdown(df)
-    assert "Across training seeds" in tables.format_tables(df)
+    assert "(2 seeds)" in headline_markdown(df)
+    assert "Across training seeds" in format_tables(df)
 
 
 def test_rows_of_one_training_run_keep_the_single_seed_tables():
-    from tap_core.evaluation import tables
     from tap_core.store import read_results
     from tap_core.workspace import FIXTURES
 
     df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
-    assert not tables.has_train_seeds(df)
-    text = tables.real_world_markdown(df, FIXTURES / "paper")
+    assert not has_train_seeds(df)
+    text = real_world_markdown(df, FIXTURES / "paper")
     assert text.startswith("| task | scenario | model | ours: success % [Wilson 95%] (n) |")
-    assert "McNemar" not in text and "Across training seeds" not in tables.format_tables(df)
+    assert "McNemar" not in text and "Across training seeds" not in format_tables(df)
     # one seed tagged: the seed tables, marked
     one = df.assign(model=[m if m == "expert" else f"{m}@seed4" for m in df.model])
-    marked = tables.real_world_markdown(one, FIXTURES / "paper")
+    marked = real_world_markdown(one, FIXTURES / "paper")
     assert "| tap_stage2 | 1 seed |" in marked and "s4 " in marked

@@ -7,7 +7,15 @@ import pandas as pd
 import pytest
 
 from tap_core.errors import ConfigError
-from tap_core.evaluation import tables
+from tap_core.evaluation.tables.report import report_markdown
+from tap_core.evaluation.tables.splits import default_split, split_caption
+from tap_core.evaluation.tables.success import (
+    format_tables,
+    rate_table,
+    real_world_table,
+    scenario_table,
+    simpler_table,
+)
 from tap_core.store import read_results
 from tap_core.workspace import FIXTURES
 
@@ -27,41 +35,41 @@ def _rows() -> pd.DataFrame:
 
 def test_mixed_rows_are_refused_without_a_split() -> None:
     df = _rows()
-    for build in (tables.real_world_table, tables.simpler_table, tables.scenario_table,
-                  tables.format_tables):
+    for build in (real_world_table, simpler_table, scenario_table,
+                  format_tables):
         with pytest.raises(ConfigError, match=r"several seed splits \(test, unsplit, val\)"):
             build(df)
 
 
 def test_split_filter_picks_its_rows() -> None:
     df = _rows()
-    rates = {split: tables.real_world_table(df, split=split)["rate"].tolist()
+    rates = {split: real_world_table(df, split=split)["rate"].tolist()
              for split in ("test", "val", "unsplit", "all")}
     assert rates == {"test": [100.0], "val": [0.0], "unsplit": [50.0], "all": [50.0]}
-    assert tables.real_world_table(df, split="all")["trials"].tolist() == [12]
+    assert real_world_table(df, split="all")["trials"].tolist() == [12]
     with pytest.raises(ConfigError, match="split 'train' is not one of test, val, unsplit, all"):
-        tables.real_world_table(df, split="train")
+        real_world_table(df, split="train")
     # grouping by split is not silent pooling
-    by = tables.rate_table(df.fillna({"split": "unsplit"}), ["split", "model"])
+    by = rate_table(df.fillna({"split": "unsplit"}), ["split", "model"])
     assert dict(zip(by["split"], by["rate"], strict=True)) == {"test": 100.0, "val": 0.0,
                                                                 "unsplit": 50.0}
 
 
 def test_default_split_and_caption() -> None:
     df = _rows()
-    assert tables.default_split(df) == "test"
-    assert tables.default_split(df[df["split"] != "test"]) == "all"
-    assert tables.split_caption(df, "test") == "Split shown: test: seeds 30000-39999; 4 rows."
-    assert tables.split_caption(df, "all") == (
+    assert default_split(df) == "test"
+    assert default_split(df[df["split"] != "test"]) == "all"
+    assert split_caption(df, "test") == "Split shown: test: seeds 30000-39999; 4 rows."
+    assert split_caption(df, "all") == (
         "Split shown: all, the splits pooled (test 4, val 4, unsplit 4 rows).")
     old = df[df["split"].isna()].drop(columns="split")  # rows of a store before splits
-    assert tables.split_caption(old, "all").startswith("Split shown: all (every row unsplit): "
+    assert split_caption(old, "all").startswith("Split shown: all (every row unsplit): "
                                                        "seeds from 1000")
 
 
 def test_report_markdown_names_its_split_and_is_unchanged_without_one() -> None:
     df = read_results(f"sqlite:///{FIXTURES / 'results.db'}")
-    plain = tables.report_markdown(df, FIXTURES / "paper", fixtures=FIXTURES)
-    shown = tables.report_markdown(df, FIXTURES / "paper", split="all", fixtures=FIXTURES)
-    caption = tables.split_caption(df, "all")
+    plain = report_markdown(df, FIXTURES / "paper", fixtures=FIXTURES)
+    shown = report_markdown(df, FIXTURES / "paper", split="all", fixtures=FIXTURES)
+    caption = split_caption(df, "all")
     assert caption not in plain and shown == plain.replace("._\n\n", f"._\n\n{caption}\n\n", 1)
