@@ -24,6 +24,7 @@ COMMANDS = {
     "data": ("tap_core.cli.data", "LeRobot v3.0 datasets in and out"),
     "traces": ("tap_core.cli.traces", "add each step's physics state to older traces"),
     "probe": ("tap_core.cli.probe", "representation probes, CKA and weight distances"),
+    "serve": ("tap_core.cli.serve", "serve a policy over the openpi websocket protocol"),
 }
 
 

@@ -19,6 +19,8 @@ _WHERE = {
     "PolicyRef": "tap_core.policies.spec", "code_allowed": "tap_core.policies.spec",
     "NativePolicy": "tap_core.policies.native", "QwenFastPolicy": "tap_core.policies.qwen",
     "CallablePolicy": "tap_core.policies.user",
+    "RemotePolicy": "tap_core.policies.remote", "RemoteError": "tap_core.policies.remote",
+    "PolicyServer": "tap_core.policies.serve",
 }
 __all__ = sorted(_WHERE)
 

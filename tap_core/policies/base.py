@@ -18,6 +18,7 @@ Specs name a policy as text, `KIND:PATH[?key=value&key=value]`:
     callable:my_pkg.policies:load            a Python factory, called with no argument
     callable:my_pkg.policies:load@/weights   ... called with "/weights" as its one argument
     callable:my_pkg.policies:load@/w?size=224x224&conditioning=instruction
+    remote:ws://127.0.0.1:8000?execute=4     a policy server (openpi protocol; tap serve)
 
 Options after `?` are passed to the kind's loader as strings (each loader documents its own).
 Kinds are registered with `@register_kind("name")`; a package can add one through the
@@ -131,7 +132,11 @@ class Policy(Protocol):
     `input_size` is the (H, W) the policy works at: the native policy refuses other sizes, an
     adapter that resizes (Qwen2.5-VL) accepts any and says what it resizes to; None means the
     policy does not say. `attribution(layer=None)` returns an AttributionSpec for the default
-    (or the named) layer, or raises AttributionUnavailable."""
+    (or the named) layer, or raises AttributionUnavailable.
+
+    A policy that acts in chunks or reads the robot state (a served one) may also offer
+    `episode(instruction)`: an actor whose `act(obs)` takes each step's `Observation` (rgb and
+    state) and returns its action; rollouts use it where it is offered."""
 
     name: str
     conditioning: frozenset[str]
@@ -194,7 +199,7 @@ def as_instructions(instruction, batch: int) -> list[str]:
 Loader = Callable[..., Policy]  # loader(path: str, **options: str) -> Policy
 KINDS: dict[str, Loader] = {}
 _BUILTIN_MODULES = ("tap_core.policies.native", "tap_core.policies.user",
-                    "tap_core.policies.qwen")
+                    "tap_core.policies.qwen", "tap_core.policies.remote")
 
 
 def register_kind(name: str) -> Callable[[Loader], Loader]:

@@ -4,14 +4,17 @@ A reference is one of
 - `expert`: the task's scripted expert;
 - a bare native checkpoint path (`runs/stage2/final`, `.safetensors` optional): kind `tap`;
 - a spec `KIND:PATH[?key=value&...]`: `tap:`, `qwen_fast:` (a model folder), `callable:`
-  (`module:function@argument`, a module imported by name) or a kind an installed package
-  registers through the `tap_workbench.policies` entry-point group.
+  (`module:function@argument`, a module imported by name), `remote:` (a `ws://` URL of a policy
+  server speaking the openpi protocol) or a kind an installed package registers through the
+  `tap_workbench.policies` entry-point group.
 
 Trust: the person who starts the server and the installed packages are trusted; a reference
 typed into a page or read from a store or a label file is data. `callable:` imports code named
 by a string, so it is refused there unless the server was started with TAP_ALLOW_CODE=1
 (`check_trusted`), and every path is confined to the roots it is resolved against (`resolve`).
-The CLI is the starter's own hand and keeps `callable:`.
+The CLI is the starter's own hand and keeps `callable:`. A `remote:` server is reached from a page
+only when it is on this machine (loopback) or its host is on the list the starter gave in
+TAP_REMOTE_ALLOW (`host` or `host:port`, comma-separated): a page never opens another URL.
 
 This module imports no torch and nothing else of the package; `tap_core.policies.load_policy`
 loads what a reference names.
@@ -25,7 +28,7 @@ import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
-from urllib.parse import parse_qsl, urlencode
+from urllib.parse import parse_qsl, urlencode, urlsplit
 
 from tap_core.errors import ConfigError
 
@@ -33,6 +36,10 @@ EXPERT = "expert"
 NATIVE = "tap"
 CODE_KINDS = frozenset({"callable"})  # kinds whose PATH names a module to import
 ALLOW_CODE_ENV = "TAP_ALLOW_CODE"
+NETWORK_KINDS = frozenset({"remote"})  # kinds whose PATH is a URL: no file, an allowlist
+REMOTE_ALLOW_ENV = "TAP_REMOTE_ALLOW"
+REMOTE_SCHEMES = ("ws", "wss")
+LOOPBACK = ("localhost", "127.0.0.1", "::1")  # and all of 127.0.0.0/8
 SUFFIX = ".safetensors"
 MAX_LENGTH = 4096  # characters in a reference
 MAX_COMPONENT = 255  # characters in one component of a path (the file systems' limit)
@@ -46,6 +53,30 @@ SPEC_HELP = ("a policy spec is KIND:PATH[?key=value&...], e.g. tap:runs/stage2/f
 def code_allowed() -> bool:
     """Whether the server's starter opted in to code named by a string (TAP_ALLOW_CODE=1)."""
     return os.environ.get(ALLOW_CODE_ENV) == "1"
+
+
+def remote_address(url: str) -> tuple[str, int | None]:
+    """(host, port) of a policy server's `ws://` / `wss://` URL; ConfigError otherwise."""
+    try:
+        parts = urlsplit(url)
+        port = parts.port
+    except ValueError as err:
+        raise ConfigError(f"bad policy server URL {url[:80]!r}: {err}") from err
+    if parts.scheme not in REMOTE_SCHEMES or not parts.hostname:
+        raise ConfigError(f"bad policy server URL {url[:80]!r}: write ws://HOST:PORT (or wss://)")
+    if parts.username or parts.password:
+        raise ConfigError(f"bad policy server URL {url[:80]!r}: no user or password in it")
+    return parts.hostname.lower(), port
+
+
+def remote_allowed(url: str) -> bool:
+    """Whether a page may connect to the policy server at `url`: a loopback host, or a `host` /
+    `host:port` on the starter's TAP_REMOTE_ALLOW list. No name is looked up."""
+    host, port = remote_address(url)
+    if host in LOOPBACK or host.startswith("127."):
+        return True
+    allowed = {a.strip().lower() for a in os.environ.get(REMOTE_ALLOW_ENV, "").split(",")}
+    return host in allowed or f"{host}:{port}" in allowed
 
 
 @dataclass(frozen=True)
@@ -119,15 +150,25 @@ class PolicyRef:
         return self.kind in CODE_KINDS
 
     @property
+    def is_remote(self) -> bool:
+        """Whether it names a policy server (a URL), not a file."""
+        return self.kind in NETWORK_KINDS
+
+    @property
     def native_file(self) -> Path | None:
         """The safetensors file of a native checkpoint (None for other kinds)."""
         return Path(self.path).with_suffix(SUFFIX) if self.kind == NATIVE else None
 
     @property
     def target(self) -> str:
-        """The name a model is called by default: the file or folder, or the factory."""
+        """The name a model is called by default: the file or folder, the factory, or a
+        server's `name` option (else remote_HOST_PORT)."""
         if self.is_code:
             return self.path.partition("@")[0].rpartition(":")[2]
+        if self.is_remote:
+            host, port = remote_address(self.path)
+            default = re.sub(r"\W", "_", f"remote_{host}_{port or ''}").rstrip("_")
+            return self.options.get("name") or default
         return self.path
 
     # ------------------------------------------------------------------------- trust
@@ -135,6 +176,11 @@ class PolicyRef:
         """Itself, or ConfigError when it names code and code is not allowed (by default:
         unless the server was started with TAP_ALLOW_CODE=1)."""
         allowed = code_allowed() if allow_code is None else allow_code
+        if self.is_remote and not remote_allowed(self.path):
+            raise ConfigError(f"{self.path} is not a policy server this workbench may reach: a "
+                              f"page connects only to this machine (loopback) and to the hosts "
+                              f"its starter listed in {REMOTE_ALLOW_ENV} (now "
+                              f"{os.environ.get(REMOTE_ALLOW_ENV) or 'empty'})")
         if self.is_code and not allowed:
             raise ConfigError(f"{self} names Python code to import ({self.kind}:); the workbench "
                               f"runs such a policy only when its server was started with "
@@ -146,7 +192,7 @@ class PolicyRef:
         absolute path; a path leaving its root (absolute elsewhere, `..`, a symlink out) is not
         found there. Every option that names a file (PATH_OPTIONS) is found by the same rule in
         that root. Code and the expert have no path to resolve. ConfigError when missing."""
-        if self.is_expert or self.is_code:
+        if self.is_expert or self.is_code or self.is_remote:
             return self
         roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
         tries = [self.path, str(Path(self.path).with_suffix(SUFFIX))] \
@@ -173,7 +219,7 @@ class PolicyRef:
         """The files its outcome depends on: a native checkpoint, or the model files of a model
         folder (config.json and the weights, tokenizer and processor files beside it, one
         folder deep). A folder without config.json is not a model folder: ConfigError."""
-        if self.is_expert or self.is_code:
+        if self.is_expert or self.is_code or self.is_remote:
             return []
         p = self.native_file or Path(self.path)
         if p.is_file():
@@ -194,7 +240,8 @@ class PolicyRef:
 
     def fingerprint(self) -> str:
         """A hash of what determines its outcome: the weights of a native checkpoint; names,
-        sizes and times of a folder's files (not gigabytes of weights); the spec for code."""
+        sizes and times of a folder's files (not gigabytes of weights); the spec for code and
+        for a server."""
         if self.is_expert:
             return EXPERT
         if not self.spec:
