@@ -72,7 +72,7 @@ def load_episode(path: str, mtime: float) -> Episode:
 
 
 def episode_at(path: Path) -> Episode:
-    return load_episode(str(path), mtime(path / "meta.json"))
+    return load_episode(str(path), stamp(path))
 
 
 @st.cache_resource(show_spinner="Rendering the live scene...", max_entries=32)
@@ -105,8 +105,8 @@ def episode_of(source: tuple) -> Episode:
 
 
 @st.cache_data(show_spinner=False)
-def mtime(path) -> float:
-    return path.stat().st_mtime
+def stamp(path) -> float:
+    return views.episode_stamp(path)
 
 
 # ----------------------------------------------------------------------------- controls
@@ -156,7 +156,7 @@ def pick_source(root, size: int) -> tuple[tuple, Episode] | None:
             return None
         path = st.selectbox("Episode", eps, key="episode",
                             format_func=lambda p: str(p.relative_to(root)))
-        source = ("episode", str(path), mtime(path / "meta.json"))
+        source = ("episode", str(path), stamp(path))
     else:
         a, b, c, d = st.columns(4)
         task = a.selectbox("Task", list(TASKS), key="live_task")
@@ -245,7 +245,7 @@ def story_panel(root, chosen) -> None:
         return
     models = tuple((title(r, e), r, *views.entry_ref(e)) for r, e in chosen.items())
     with shows_errors() as shown:
-        summary = story_masses(models, tuple((str(p), mtime(p / "meta.json")) for p in eps))
+        summary = story_masses(models, tuple((str(p), stamp(p)) for p in eps))
     if shown.failed or summary.empty:
         return
     st.markdown(f"**Where each model looks**, over every frame of {len(eps)} instructed demo"
@@ -475,7 +475,7 @@ def extra_rows(source: tuple) -> list[tuple[str, tuple]]:
     others = [p for p in list_episodes(root) if str(p) != source[1]]
     picked = st.multiselect("More rows: other episodes (same frame index)", others,
                             key="export_episodes", format_func=lambda p: str(p.relative_to(root)))
-    return [(p.name, ("episode", str(p), mtime(p / "meta.json"))) for p in picked]
+    return [(p.name, ("episode", str(p), stamp(p))) for p in picked]
 
 
 # ----------------------------------------------------------------------------- page

@@ -8,16 +8,15 @@ from pathlib import Path
 import pandas as pd
 import streamlit as st
 
-from tap_core import identity, inventory
+from tap_core import identity
 from tap_core.data.trace import load_trace
 from tap_core.errors import LabelStoreError
-from tap_core.failures import agreement as ag
-from tap_core.failures import exchange as labels_io
-from tap_core.failures import queue as labelling
+from tap_core.failures import agreement, exchange, queue
 from tap_core.plotting import figure_bytes
 from tap_core.store import NOTE_MAX, LabelStore
-from tap_core.taxonomy import CHOICES, PAPER_SHARES, describe
-from tap_core.workspace import default_db_url, resolve_in_workspace, workspace_dir
+from tap_core.taxonomy import PAPER_SHARES, describe
+from tap_core.views import labelling as views
+from tap_core.workspace import workspace_dir
 from workbench.replay_panel import replay_panel
 from workbench.ui import gate, plural, request_actor, shows_errors
 
@@ -43,37 +42,33 @@ def flash_error(text: str) -> None:
 @st.cache_data(show_spinner=False, max_entries=256)
 def cached_frame(path: str, mtime: float, index: int):
     """A decoded video frame (cached: the slider revisits frames)."""
-    return labelling.read_frame(Path(path), index)
+    return queue.read_frame(Path(path), index)
 
 
 @st.cache_data(show_spinner=False, max_entries=64)
 def cached_count(path: str, mtime: float) -> int:
     """Frame count of a video."""
-    return labelling.frame_count(Path(path))
+    return queue.frame_count(Path(path))
 
 
 @st.cache_data(show_spinner=False, max_entries=256)
 def cached_trace_png(path: str, mtime: float, frame: int) -> bytes:
     """The trace plot with the frame marked, as PNG (re-drawn only when the frame changes)."""
-    return figure_bytes(labelling.trace_figure(load_trace(path), frame), "png", dpi=110)
+    return figure_bytes(queue.trace_figure(load_trace(path), frame), "png", dpi=110)
 
 
 @st.cache_data(show_spinner=False, max_entries=16)
 def cached_shares_png(share_table: pd.DataFrame) -> bytes:
     """The execution/semantic share chart as PNG (re-drawn only when the shares change)."""
-    return figure_bytes(ag.shares_figure(share_table), "png", dpi=110)
+    return figure_bytes(agreement.shares_figure(share_table), "png", dpi=110)
 
 
 def choose_store() -> LabelStore:
     """The store from default_db_url(), or another results store of the workspace: only files
     that already hold the store's tables (checked read-only), so that picking one never writes
     the store's tables into a foreign database."""
-    root = workspace_dir()
-    default = default_db_url(root)
-    others = [f"sqlite:///{p}" for p in inventory.results_stores(root)
-              if f"sqlite:///{p}" != default]
-    url = st.sidebar.selectbox("Store", [default, *others]) if others else default
-    return open_store(url)
+    urls = views.store_urls(workspace_dir())
+    return open_store(st.sidebar.selectbox("Store", urls) if len(urls) > 1 else urls[0])
 
 
 def who_labels() -> identity.Actor:
@@ -99,18 +94,13 @@ def who_labels() -> identity.Actor:
     return actor
 
 
-def sidebar_filters(store: LabelStore, actor: identity.Actor) -> labelling.QueueFilter:
+def sidebar_filters(store: LabelStore, actor: identity.Actor) -> queue.QueueFilter:
     """Queue filters."""
-    eps = pd.DataFrame(store.episodes(failures_only=True))
-    pick = {}
-    for key in ("model", "task", "scenario"):
-        values = sorted(v for v in eps[key].unique() if v) if not eps.empty else []
-        pick[key] = st.sidebar.selectbox(
-            key.capitalize(), ["", *values], format_func=lambda v: v or "any"
-        )
-    reviews = identity.may(actor, "review") and not identity.may(actor, "gold")
-    status = st.sidebar.radio("Show", labelling.STATUSES, horizontal=True,
-                              index=labelling.STATUSES.index("disagree" if reviews else "all"),
+    pick = {key: st.sidebar.selectbox(key.capitalize(), ["", *values],
+                                      format_func=lambda v: v or "any")
+            for key, values in views.filter_options(store).items()}
+    status = st.sidebar.radio("Show", queue.STATUSES, horizontal=True,
+                              index=queue.STATUSES.index(views.opening_status(actor)),
                               help="a reviewer's queue opens on the disagreements")
     # kept in the URL too, so that a reload stays blind
     st.session_state.setdefault("blind", st.query_params.get("blind") == "1")
@@ -123,8 +113,8 @@ def sidebar_filters(store: LabelStore, actor: identity.Actor) -> labelling.Queue
         st.query_params["blind"] = "1"
     else:
         st.query_params.pop("blind", None)
-    return labelling.QueueFilter(annotator=actor.name or "", status=status,
-                                 mix_gold=not identity.may(actor, "gold"), **pick)
+    return queue.QueueFilter(annotator=actor.name or "", status=status,
+                             mix_gold=not identity.may(actor, "gold"), **pick)
 
 
 def mark_onset(ep_id: int) -> None:
@@ -139,54 +129,23 @@ def onset_toggled(ep_id: int) -> None:
     st.session_state[f"onset_declined:{ep_id}"] = not st.session_state.get(f"onset:{ep_id}")
 
 
-def onset_of(ep_id: int) -> int | None:
-    """The onset a save stores: the slider's frame when its box is ticked, or when the slider
-    stands off its first frame and the box was not unticked by hand. A slider moved and S
-    pressed at once reach the server in one rerun, where the button's callback may run before
-    the slider's: the frame itself then says it moved."""
-    ss = st.session_state
-    frame = ss.get(f"frame:{ep_id}")
-    moved = frame not in (None, 0) and not ss.get(f"onset_declined:{ep_id}")
-    return frame if ss.get(f"onset:{ep_id}") or moved else None
-
-
 def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
     """Save the selected choice and move on (button callback), under the request's own
     identity and in its role."""
     st.session_state.pop("flash", None)
-    idx = st.session_state.get(f"choice:{ep_id}")
     with shows_errors(show=flash_error) as shown:
         actor = request_actor(st.session_state.get("annotator", ""))
     if shown.failed:
         return
-    name = actor.name
-    if not name or idx is None:
+    if not actor.name or st.session_state.get(f"choice:{ep_id}") is None:
         st.session_state.flash = ("warning", "Enter your name and pick a label first.")
         return
-    choice = CHOICES[idx]
-    onset = onset_of(ep_id)
-    role = ("gold" if st.session_state.get(f"gold:{ep_id}") else "adjudicator"
-            if st.session_state.get(f"adjudicate:{ep_id}") else "annotator")
     with shows_errors(show=flash_error) as shown:
-        identity.require(actor, identity.LABEL_ACTIONS[role], annotator=name)
-        store.add_label(
-            ep_id,
-            name,
-            choice.category,
-            choice.subtype,
-            onset_frame=onset,
-            note=st.session_state.get(f"note:{ep_id}", ""),
-            confidence=st.session_state.get(f"conf:{ep_id}", 1.0),
-            role=role,
-            suggestion_shown=bool(st.session_state.get(f"sugg_shown:{ep_id}")),
-            person_role=actor.role,
-        )
+        saved = views.save_label(store, actor, ep_id, st.session_state)
     if shown.failed:
         return
-    st.session_state.setdefault("saved", []).append((ep_id, name, role))
-    said = "no onset" if onset is None else f"onset at frame {onset}"
-    st.session_state.flash = ("success", f"Saved {choice.title[2:]} for episode {ep_id} "
-                                         f"({said}).")
+    st.session_state.setdefault("saved", []).append((ep_id, actor.name, saved.role))
+    st.session_state.flash = ("success", saved.message(ep_id))
     if next_id is not None:
         st.session_state.current_id = next_id
 
@@ -200,14 +159,12 @@ def undo_last(store: LabelStore) -> None:
     ep_id, name, role = saved.pop()
     with shows_errors(show=flash_error) as shown:
         actor = request_actor(st.session_state.get("annotator", ""))
-        identity.require(actor, "label", annotator=name)
-        now = store.undo(ep_id, name, role, person_role=actor.role)
+        text = views.undo_last(store, actor, ep_id, name, role)
     if shown.failed:
         return
     st.session_state.pop(f"choice:{ep_id}", None)
     st.session_state.current_id = ep_id
-    shown = f"{now.category}/{now.subtype or ''}" if now else "no label"
-    st.session_state.flash = ("info", f"Undone: episode {ep_id} now has {shown} from {name}.")
+    st.session_state.flash = ("info", text)
 
 
 def show_media(store: LabelStore, ep: dict, visible: list) -> int | None:
@@ -215,19 +172,16 @@ def show_media(store: LabelStore, ep: dict, visible: list) -> int | None:
     labels this viewer may see); returns the selected frame."""
     video = trace = trace_path = None
     with shows_errors("Video not shown: ", st.warning):  # a path out of the workspace: refused
-        video = labelling.resolve_media(store, ep.get("video"))
+        video = queue.resolve_media(store, ep.get("video"))
     with shows_errors("Trace not shown: ", st.warning) as shown:  # labelling goes on from video
-        trace_path = labelling.resolve_media(store, ep.get("trace"))
+        trace_path = queue.resolve_media(store, ep.get("trace"))
         trace = load_trace(trace_path) if trace_path else None
     if shown.failed:
         trace = trace_path = None
-    if trace:
-        n = trace.num_steps + 1
-    else:
-        n = cached_count(str(video), video.stat().st_mtime) if video else 0
-    onset = next((lab.onset_frame for lab in reversed(visible) if lab.onset_frame is not None),
-                 None)
-    replay_panel(store, ep, key=f"replay:{ep['id']}", onset_frame=onset)  # falls back to video
+    n = views.frame_total(trace, cached_count(str(video), video.stat().st_mtime)
+                          if video and not trace else 0)
+    replay_panel(store, ep, key=f"replay:{ep['id']}",  # falls back to the video
+                 onset_frame=views.shown_onset(visible))
     left, right = st.columns([2, 3])
     frame = None
     with left:
@@ -257,26 +211,10 @@ def _pick(key: str, index: int) -> None:
     st.session_state[key] = index
 
 
-def current_labels(current: list) -> None:
-    """The labels this episode already has (latest per annotator)."""
-    rows = [
-        {
-            "annotator": lab.annotator,
-            "role": lab.role,
-            "onset": lab.onset_frame,
-            "label": f"{lab.category}/{lab.subtype or ''}",
-            "note": lab.note,
-        }
-        for lab in current
-    ]
-    st.dataframe(pd.DataFrame(rows), hide_index=True)
-
-
 def choice_buttons(key: str) -> None:
     """The taxonomy in its fixed order, one row per category; each button shows its number key
     (the shortcut) beside the subtype."""
-    for category in ("execution", "semantic", "unclear"):
-        row = [(i, c) for i, c in enumerate(CHOICES) if c.category == category]
+    for category, row in views.choice_rows():
         cols = st.columns([1, 2, 2, 2, 2, 2], vertical_alignment="center")
         cols[0].markdown(f"**{category}**", help=describe(category))
         for col, (i, choice) in zip(cols[1:], row, strict=False):
@@ -308,15 +246,15 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None,
             f"Suggestion: **{sugg['category']} / {sugg.get('subtype') or '-'}**: "
             f"{sugg.get('evidence', '')}"
         )
-        index = labelling.suggestion_choice(sugg)
+        index = queue.suggestion_choice(sugg)
         if index is not None:
             st.button("Apply the suggestion", key="apply_suggestion", shortcut="A",
                       on_click=_pick, args=(key, index),
                       help="picks the suggested label; it is saved only with S")
-    if visible:
-        current_labels(visible)
+    if visible:  # the labels this episode already has (latest per annotator)
+        st.dataframe(views.labels_table(visible), hide_index=True)
     if key not in st.session_state:  # the person's own label only: never the suggestion
-        st.session_state[key] = labelling.preselect(current, name)
+        st.session_state[key] = queue.preselect(current, name)
     st.caption("Keys: 1-9, 0 and U pick a label, "
                + ("A applies the suggestion, " if shown else "")
                + "S saves and moves on, Z undoes the last save.")
@@ -349,28 +287,24 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None,
     b.button("Undo last save", shortcut="Z", on_click=undo_last, args=(store,), key="undo")
 
 
-def label_tab(store: LabelStore, flt: labelling.QueueFilter, actor: identity.Actor) -> None:
+def label_tab(store: LabelStore, flt: queue.QueueFilter, actor: identity.Actor) -> None:
     """The queue and the episode being labelled."""
-    queue = labelling.failure_queue(store, flt)
-    st.caption(f"{plural(len(queue), 'episode')} in the queue")
-    if queue.empty:
+    listed = queue.failure_queue(store, flt)
+    st.caption(f"{plural(len(listed), 'episode')} in the queue")
+    if listed.empty:
         st.info("No failure episode matches these filters.")
         return
-    ids = queue.id.tolist()
-    cur = st.session_state.get("current_id")
-    if cur not in ids:
-        cur = next((i for i in ids if cur is not None and i > cur), ids[0])
-    pos = ids.index(cur)
-    titles = {e["id"]: labelling.episode_title(e) for e in queue.to_dict("records")}
+    ids = listed.id.tolist()
+    cur, pos, nxt = views.queue_place(ids, st.session_state.get("current_id"))
+    titles = {e["id"]: queue.episode_title(e) for e in listed.to_dict("records")}
     cur = st.selectbox("Episode", ids, index=pos, format_func=titles.get)
     st.session_state.current_id = cur
     ep = store.episode(cur)
     if ep.get("instruction"):
         st.markdown(f"**Instruction:** {ep['instruction']}")
-    visible = labelling.visible_labels(store.labels(cur), actor.name, bool(flt_blind()),
-                                       identity.may(actor, "gold"))
+    visible = queue.visible_labels(store.labels(cur), actor.name, bool(flt_blind()),
+                                   identity.may(actor, "gold"))
     show_media(store, ep, visible)
-    nxt = ids[pos + 1] if pos + 1 < len(ids) else None
     label_panel(store, ep, nxt, actor, visible)
 
 
@@ -378,41 +312,30 @@ def summary_tab(store: LabelStore, actor: identity.Actor) -> None:
     """Shares beside the paper's, agreement, suggestion agreement, each annotator's accuracy on
     gold and kappa against the others (a reviewer sees everyone's, an annotator their own), and
     the disagreements (a reviewer's)."""
-    table = ag.current_table(store)
-    if table.empty:
+    numbers = views.summary(store, actor)
+    if numbers is None:
         st.info("No labels yet: the summary appears after the first saved label.")
         return
-    ref = ag.reference_labels(table)
-    share_table = ag.shares(ref)
-    st.image(cached_shares_png(share_table))
-    st.dataframe(share_table, hide_index=True, column_config={
+    st.image(cached_shares_png(numbers.shares))
+    st.dataframe(numbers.shares, hide_index=True, column_config={
         "execution_share": st.column_config.NumberColumn("execution share", format="percent"),
         "semantic_share": st.column_config.NumberColumn("semantic share", format="percent"),
         "execution": st.column_config.NumberColumn("execution (n)"),
         "semantic": st.column_config.NumberColumn("semantic (n)"),
         "unclear": st.column_config.NumberColumn("unclear (n)")})
-    inter, sugg = ag.agreement(table), ag.suggestion_agreement(store)
+    inter, sugg, dis = numbers.annotators, numbers.suggestion, numbers.disagreements
     c1, c2, c3 = st.columns(3)
-    method = {"cohen": "Cohen's kappa", "fleiss": "Fleiss' kappa"}.get(inter.method or "", "kappa")
-    c1.metric(
-        f"Annotators ({method})",
-        "n/a" if inter.kappa is None else f"{inter.kappa:.2f}",
-        help=inter.reason or f"{inter.n_episodes} episodes",
-    )
-    c2.metric(
-        "Suggestion vs human (Cohen's kappa)",
-        "n/a" if sugg.kappa is None else f"{sugg.kappa:.2f}",
-        help=sugg.reason or f"{sugg.n_episodes} episodes",
-    )
-    dis = ag.disagreements(table)
+    c1.metric(f"Annotators ({numbers.kappa_name})",
+              "n/a" if inter.kappa is None else f"{inter.kappa:.2f}",
+              help=inter.reason or f"{inter.n_episodes} episodes")
+    c2.metric("Suggestion vs human (Cohen's kappa)",
+              "n/a" if sugg.kappa is None else f"{sugg.kappa:.2f}",
+              help=sugg.reason or f"{sugg.n_episodes} episodes")
     c3.metric("Disagreements to adjudicate", len(dis))
-    quality = ag.annotator_quality(table)
-    if not identity.may(actor, "review"):
-        quality = quality[quality.annotator == actor.name]
-    if len(quality):
+    if len(numbers.quality):
         st.markdown("**Annotators: accuracy on gold episodes and kappa against the others** "
                     "(95% intervals: Wilson, and resampled episodes)")
-        st.dataframe(quality, hide_index=True)
+        st.dataframe(numbers.quality, hide_index=True)
     if len(dis) and identity.may(actor, "review") and not flt_blind():  # labels: not while blind
         st.dataframe(dis, hide_index=True)
 
@@ -427,9 +350,9 @@ def exchange_tab(store: LabelStore, actor: identity.Actor) -> None:
         return
     a, b = st.columns(2)
     every = a.checkbox("CSV: every episode, not only the labelled ones", key="csv_all")
-    a.download_button("Export CSV", lambda: labels_io.export_csv(store, labelled_only=not every),
+    a.download_button("Export CSV", lambda: exchange.export_csv(store, labelled_only=not every),
                       "failure_labels.csv", "text/csv")
-    b.download_button("Export JSON", lambda: labels_io.export_json(store),
+    b.download_button("Export JSON", lambda: exchange.export_json(store),
                       "failure_labels.json", "application/json")
     up = st.file_uploader("Import another annotator's export (CSV or JSON)", type=["csv", "json"])
     if up is not None and st.button("Merge this file", key="merge"):
@@ -445,34 +368,20 @@ def merge_upload(store: LabelStore, up, actor: identity.Actor) -> None:
     """Merge an uploaded label file in one transaction; a bad file merges nothing. Its labels
     keep the file's annotators, marked as imported by this admin."""
     with shows_errors() as shown:
-        rep = labels_io.import_labels(store, up.getvalue(),
-                                      "csv" if up.name.lower().endswith(".csv") else "json",
-                                      name=up.name, imported_by=actor.name)
+        rep = exchange.import_labels(store, up.getvalue(), views.upload_format(up.name),
+                                     name=up.name, imported_by=actor.name)
     if shown.failed:
         return
-    st.success(
-        f"Episodes: {rep.episodes_added} added, {rep.episodes_matched} matched. "
-        f"Labels: {rep.labels_added} added, {rep.labels_skipped} already present."
-    )
+    st.success(views.merge_text(rep))
 
 
 def import_video_folder(store: LabelStore, folder: str, meta: str) -> None:
     """Import a workspace folder of videos (with an optional metadata CSV)."""
-    root = workspace_dir()
     with shows_errors() as shown:
-        rep = labels_io.import_videos(
-            store,
-            resolve_in_workspace(folder),
-            root / "imported_videos",
-            resolve_in_workspace(meta) if meta else None,
-            media_root=root,
-        )
+        rep = views.import_video_folder(store, folder, meta, workspace_dir())
     if shown.failed:
         return
-    text = f"{len(rep.imported)} videos imported."
-    if rep.skipped:
-        text += " Skipped:\n" + "\n".join(f"- `{n}`: {r}" for n, r in rep.skipped)
-    st.session_state.flash = ("warning" if rep.skipped else "success", text)
+    st.session_state.flash = views.import_text(rep)
     st.rerun()
 
 

@@ -8,51 +8,26 @@ import pandas as pd
 import streamlit as st
 
 from tap_core.plotting import FORMATS, figure_bytes
-from tap_core.scaling import data_efficiency as de
-from tap_core.scaling import seeds as sd
-from tap_core.scaling import stage1_scale as s1
-from tap_core.scaling.figures import convergence_figure, heatmap_figure
+from tap_core.scaling import data_efficiency, seeds, stage1_scale
 from tap_core.scaling.table import (
-    STAGE1,
-    STAGE2,
-    TRIAL_COLUMNS,
     ScalingConfig,
     describe,
     find_sweeps,
     has_intervals,
-    load_reference,
     metric_columns,
     metric_label,
-    own_reference,
     read_sweep,
     summarize,
 )
-from tap_core.workspace import FIXTURES, workspace_dir
+from tap_core.views import scaling as views
+from tap_core.workspace import workspace_dir
 from workbench.ui import shows_errors
-
-PAPER_DIR = FIXTURES / "paper"
-PAPER_SWEEP = PAPER_DIR / "tap_appendix_scaling_sweep.csv"
-PAPER_MAIN = PAPER_DIR / "tap_simpler_main_results.csv"
 
 
 @st.cache_data(show_spinner=False)
 def figure(df: pd.DataFrame, kind: str, metric: str, reference: float | None, fmt: str) -> bytes:
     """One figure of one sweep as bytes (cached: the page reruns on every widget change)."""
-    if kind == "heatmap":
-        fig = heatmap_figure(df, metric)
-    elif kind == "data_efficiency":
-        fig = de.data_efficiency_figure(df)
-    elif kind == "stage1_scale":
-        fig = s1.stage1_scale_figure(df, s1.paper_rows(pd.read_csv(PAPER_MAIN)))
-    elif kind == "seeds":
-        fig = sd.seeds_figure(df)
-    elif kind == "seed_curve":
-        fig = sd.demo_curve_figure(df)
-    elif kind == "grounding":
-        fig = sd.grounding_figure(df)
-    else:
-        fig = convergence_figure(df, metric, reference=reference)
-    return figure_bytes(fig, fmt)
+    return figure_bytes(views.figure(df, kind, metric, reference), fmt)
 
 
 def show_figure(key: str, df: pd.DataFrame, kind: str, metric: str, ref: float | None) -> None:
@@ -79,17 +54,13 @@ def show_sweep(
     if metric not in metric_columns(df):
         st.info(f"This sweep has no column {metric!r}; pick one of its own columns.")
         return
-    own = own_reference(df, metric)
-    reference, ref_label = paper_ref, "Standard BC (paper main table)"
-    if own is not None:
-        reference, ref_label = own[0], f"its Standard BC row at Stage 2 {own[1]:g}k"
+    reference, ref_label, line = views.sweep_reference(df, metric, paper_ref)
     show_figure(key, df, "heatmap", metric, None)
-    show_figure(key, df, "convergence", metric, paper_ref if own is None else None)
+    show_figure(key, df, "convergence", metric, line)
     if has_intervals(df, metric):
         with st.expander("Per-cell Wilson 95% intervals and trial counts"):
-            cols = [STAGE1, STAGE2, metric, f"{metric}_lo", f"{metric}_hi"]
-            cols += [c for c in TRIAL_COLUMNS if c in df.columns]
-            st.dataframe(df[cols], hide_index=True, width="stretch")
+            st.dataframe(df[views.interval_columns(df, metric)], hide_index=True,
+                         width="stretch")
     summary = summarize(df, ScalingConfig(metric=metric), reference=reference)
     st.markdown("**What the sweep says, computed**")
     st.markdown("\n".join(f"- {line}" for line in describe(summary, ref_label)))
@@ -102,8 +73,7 @@ st.caption(
 )
 
 with shows_errors() as shown:
-    paper = read_sweep(PAPER_SWEEP, name="paper appendix sweep")
-    paper_main = load_reference(PAPER_MAIN, "Standard BC")
+    paper, paper_main = views.paper_sweep()
 if shown.failed:
     st.stop()
 
@@ -128,7 +98,7 @@ if upload is not None:
         sweeps.append(("upload", f"Uploaded ({upload.name})",
                        read_sweep(upload.getvalue(), name=upload.name), None))
 
-options = list(dict.fromkeys(m for _, _, df, _ in sweeps for m in metric_columns(df)))
+options = views.metric_options(df for _, _, df, _ in sweeps)
 metric = st.selectbox(
     "Metric",
     options,
@@ -139,8 +109,7 @@ metric = st.selectbox(
 
 for column, (key, title, df, main_row) in zip(st.columns(len(sweeps)), sweeps, strict=True):
     with column:
-        ref = float(main_row[metric]) if main_row is not None and metric in main_row else None
-        show_sweep(key, title, df, metric, ref)
+        show_sweep(key, title, df, metric, views.main_reference(main_row, metric))
 
 
 def comparison_section(title: str | None, file: str, what: str, command: str, read,
@@ -152,10 +121,10 @@ def comparison_section(title: str | None, file: str, what: str, command: str, re
     if title is not None:
         st.divider()
         st.header(title)
-    path = (folder or workspace_dir() / de.COMPARISONS_DIR) / file
+    path = views.comparison_file(workspace_dir(), file, folder)
     if not path.is_file():
-        st.info(f"No {what} in the workspace (`{de.COMPARISONS_DIR}/{file}`). Run `{command}`, "
-                f"or copy the run's `{file}` into the workspace's `{de.COMPARISONS_DIR}/` "
+        st.info(f"No {what} in the workspace (`{data_efficiency.COMPARISONS_DIR}/{file}`). Run `{command}`, "
+                f"or copy the run's `{file}` into the workspace's `{data_efficiency.COMPARISONS_DIR}/` "
                 "folder.")
         return
     with shows_errors() as shown:
@@ -163,8 +132,8 @@ def comparison_section(title: str | None, file: str, what: str, command: str, re
     if shown.failed:
         return
     st.caption(caption)
-    note = path.with_name(sd.RUN_FILE) if run_note else None
-    if note is not None and note.is_file():
+    note = views.run_note(path) if run_note else None
+    if note is not None:
         with shows_errors(show=st.warning):
             st.caption(run_note(note))
     show_figure(kind.replace("_", "-") + (f"-{path.parent.name}" if folder else ""), df, kind,
@@ -176,73 +145,72 @@ def comparison_section(title: str | None, file: str, what: str, command: str, re
 
 
 def seed_section() -> None:
-    """The training-seed comparisons (`sd.find_runs`): with two runs or more, each arm's
+    """The training-seed comparisons (`seeds.find_runs`): with two runs or more, each arm's
     across-seed five-scenario average against demos per task; then one run, picked, in full."""
     st.divider()
     st.header("Training seeds: each arm trained several times")
     command = ("tap experiment --scale scarce --out runs/NAME --train-seeds 0 1 2 --phi-only "
                "--export-fixtures DIR")
-    runs = sd.find_runs(workspace_dir() / de.COMPARISONS_DIR)
+    runs = views.seed_runs(workspace_dir())
     if not runs:
         st.info(f"No comparison over training seeds in the workspace "
-                f"(`{de.COMPARISONS_DIR}/{sd.RUNS_DIR}/<run>/{sd.FILE}`). Run `{command}`.")
+                f"(`{data_efficiency.COMPARISONS_DIR}/{seeds.RUNS_DIR}/<run>/{seeds.FILE}`). Run `{command}`.")
         return
     if len(runs) > 1:
         st.subheader("Across demo counts")
         with shows_errors(show=st.warning) as shown:
-            curve = sd.demo_curve(runs)
+            curve = seeds.demo_curve(runs)
         if not shown.failed:
             st.caption("Each run's five-scenario average per real-world task, by its demos per "
                        "task (steps in proportion, as in the data-efficiency comparison). Error "
                        "bars: the across-seed mean's hierarchical 95% interval; dots: seeds.")
             show_figure("seed-curve", curve, "seed_curve", "success", None)
-            st.markdown("\n".join(f"- {line}" for line in sd.describe_curve(curve)))
-    chosen = st.selectbox("Seed run", runs, format_func=sd.run_label, key="seed_run")
+            st.markdown("\n".join(f"- {line}" for line in seeds.describe_curve(curve)))
+    chosen = st.selectbox("Seed run", runs, format_func=seeds.run_label, key="seed_run")
     comparison_section(
-        None, sd.FILE, "comparison over training seeds", command, sd.read_seeds,
+        None, seeds.FILE, "comparison over training seeds", command, seeds.read_seeds,
         "Each arm trained once per training seed, each seed's checkpoint chosen on val seeds, "
         "all tested on the same test seeds. Dots: one per seed; bars: the across-seed mean "
         "with a 95% interval that resamples seeds, then trials within each seed.",
-        "seeds", sd.describe, sd.percent_table, "Every metric, arm and seed", sd.describe_run,
+        "seeds", seeds.describe, seeds.percent_table, "Every metric, arm and seed", seeds.describe_run,
         folder=chosen)
-    parts = sorted(p for p in (chosen / sd.PARTS_DIR).glob("*") if p.is_dir())
-    for part in parts:  # a pooled run (--pool-with): each exported part's own table
+    for part in views.pooled_part_names(chosen):  # a pooled run (--pool-with): its parts
         with st.expander(f"Pooled part {part.name}: its own table"), shows_errors():
-            st.caption(sd.describe_run(part / sd.RUN_FILE, f"{part.name}/{sd.RUN_FILE}"))
-            st.dataframe(sd.percent_table(sd.read_seeds(part / sd.FILE, part.name)),
-                         hide_index=True, width="stretch")
-    if (chosen / sd.GROUNDING_FILE).is_file():  # a run with --grounding
+            said, table = views.pooled_part(part)
+            st.caption(said)
+            st.dataframe(table, hide_index=True, width="stretch")
+    if views.has_grounding(chosen):  # a run with --grounding
         st.subheader("Grounding: the shared table, where only the instruction names the target")
         comparison_section(
-            None, sd.GROUNDING_FILE, "grounding table", command + " --grounding",
-            sd.read_grounding,
+            None, seeds.GROUNDING_FILE, "grounding table", command + " --grounding",
+            seeds.read_grounding,
             "Trained with demos on the shared table too (every object of both tasks on one "
             "table), tested there on test seeds: the share of episodes whose first move and "
             "whose lowest point are nearest the object the instruction names. Bars: the "
             "across-seed share with its 95% interval (seeds, then episodes); dots: seeds; "
             "grey: the scripted expert, which checks the measure.",
-            "grounding", sd.describe_grounding, sd.grounding_percent_table,
+            "grounding", seeds.describe_grounding, seeds.grounding_percent_table,
             "Every arm and task", folder=chosen)
 
 
 comparison_section(
-    "Data efficiency: TAP and Standard BC by demos per task", de.FILE,
+    "Data efficiency: TAP and Standard BC by demos per task", data_efficiency.FILE,
     "data-efficiency comparison",
     "tap experiment --scale default --out runs/NAME --compare data_efficiency --demos 25 50 "
-    "100 --export-fixtures DIR", de.read_data_efficiency,
+    "100 --export-fixtures DIR", data_efficiency.read_data_efficiency,
     "Both policies trained on the first K demos of each real-world task with steps in "
     "proportion, each checkpoint chosen on val seeds, then the real-world protocol on test "
     "seeds. Bands: Wilson 95%, over trials of one training run per point (1 seed).",
-    "data_efficiency", de.describe, de.percent_table,
+    "data_efficiency", data_efficiency.describe, data_efficiency.percent_table,
     "Success % per demos, model, task and scenario")
 comparison_section(
-    "Stage 1 scale: TAP by task-agnostic episodes", s1.FILE, "Stage 1 scale comparison",
+    "Stage 1 scale: TAP by task-agnostic episodes", stage1_scale.FILE, "Stage 1 scale comparison",
     "tap experiment --scale default --out runs/NAME --compare stage1_scale --export-fixtures "
-    "DIR", s1.read_stage1_scale,
+    "DIR", stage1_scale.read_stage1_scale,
     "Stage 1 on nested shares of the play and task-irrelevant episodes, Stage 2 from each with "
     "the default's steps, checkpoints chosen on val seeds, the SIMPLER four on test seeds; "
     "beside the paper's TAP-8k / 14k / 20k. Bands: Wilson 95%, the four tasks' trials pooled, "
     "one training run per point (1 seed).",
-    "stage1_scale", lambda df: s1.describe(df, s1.paper_rows(pd.read_csv(PAPER_MAIN))),
+    "stage1_scale", lambda df: stage1_scale.describe(df, views.paper_stage1_rows()),
     lambda df: df, "The table, the paper's SIMPLER layout")
 seed_section()

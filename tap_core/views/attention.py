@@ -124,6 +124,11 @@ def source_episodes(root: Path) -> list[Path]:
     return sorted(eps, key=lambda p: not read_meta(p).get("instruction"))
 
 
+def episode_stamp(path: Path) -> float:
+    """When an episode folder was last written (its meta.json's time): a cache key."""
+    return (Path(path) / "meta.json").stat().st_mtime
+
+
 def measurable_episodes(root: Path, roles: Iterable[str], load: Load = read_episode
                         ) -> list[Path]:
     """The workspace's episodes with segmentation that every model of `roles` can be
