@@ -18,6 +18,10 @@ from tap_core.jsontypes import is_int, is_number
 from tap_core.policies.spec import PolicyRef
 from tap_core.store import LabelStore, meta_table
 
+ID_COLUMN = "held-out inverse dynamics R² dx/dy/dz (oracle)"
+RULE_COLUMN = "trained until (validation R² dx/dy/dz)"
+AXES = ("dx", "dy", "dz")  # the translation dimensions both columns show
+
 
 def checkpoints(root: Path) -> pd.DataFrame:
     """One row per policy under root: a TAP checkpoint (a `*.safetensors` with its `*.json`
@@ -47,13 +51,6 @@ def checkpoints(root: Path) -> pd.DataFrame:
                      ID_COLUMN: "", RULE_COLUMN: ""})
     return pd.DataFrame(rows, columns=["checkpoint", "kind", "stage", "step", "MB", ID_COLUMN,
                                        RULE_COLUMN])
-
-
-ID_COLUMN = "held-out inverse dynamics R² dx/dy/dz (oracle)"
-RULE_COLUMN = "trained until (validation R² dx/dy/dz)"
-
-
-AXES = ("dx", "dy", "dz")  # the translation dimensions both columns show
 
 
 def stage1_quality(meta: dict) -> dict[str, str]:

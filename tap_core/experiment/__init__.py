@@ -57,7 +57,7 @@ from tap_core.experiment.export import (
     seed_run,
 )
 from tap_core.experiment.pipeline import run_experiment
-from tap_core.experiment.pipeline import run_experiment as run  # the name callers outside use
+from tap_core.experiment.pipeline import run_experiment as run  # its name in bench, tests/cli
 from tap_core.experiment.planning import PhaseCost, format_plan, measure_rates, plan
 from tap_core.experiment.recipe import RECIPE_FILE, check_recipe
 
