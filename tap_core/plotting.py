@@ -6,6 +6,8 @@ import io
 
 import matplotlib
 import numpy as np
+from matplotlib.colorbar import ColorbarBase
+from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
 from tap_core.errors import AnalysisError
@@ -59,9 +61,6 @@ def figure_bytes(fig: Figure, fmt: str, dpi: int = DPI, description: str | None 
 
 def colour_bar(vmax: float, label: str) -> bytes:
     """A small horizontal colour bar PNG for attention overlays (0 to vmax, labelled)."""
-    from matplotlib.colorbar import ColorbarBase
-    from matplotlib.colors import Normalize
-
     fig = Figure(figsize=(4.0, 0.45), layout="constrained")
     ax = fig.subplots()
     ColorbarBase(ax, cmap=CMAP, norm=Normalize(0.0, vmax or 1.0), orientation="horizontal")

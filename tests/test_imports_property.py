@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from tap_core import checkpoint
-from tap_core.data.episode import read_episode
+from tap_core.data.episode import Episode, read_episode
 from tap_core.data.lerobot import export_lerobot, import_lerobot, read_lerobot_info
 from tap_core.errors import TapError
 from tap_core.model import TapConfig, TapPolicy
@@ -36,16 +36,17 @@ _template = st.one_of(
 FIELDS = ("fps", "features", "data_path", "video_path", "codebase_version", "total_tasks")
 
 
+def _episodes() -> list[Episode]:
+    rng = np.random.default_rng(0)
+    return [Episode(frames=rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8),
+                    actions=rng.normal(size=(3, 7)).astype(np.float32),
+                    states=np.zeros((4, 13), np.float32), instruction="push", task="t",
+                    source="expert", control_hz=5.0) for _ in range(2)]
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from tap_core.data.episode import Episode
-
-    rng = np.random.default_rng(0)
-    eps = [Episode(frames=rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8),
-                   actions=rng.normal(size=(3, 7)).astype(np.float32),
-                   states=np.zeros((4, 13), np.float32), instruction="push", task="t",
-                   source="expert", control_hz=5.0) for _ in range(2)]
-    return export_lerobot(eps, tmp_path_factory.mktemp("lr") / "ds")
+    return export_lerobot(_episodes(), tmp_path_factory.mktemp("lr") / "ds")
 
 
 class _Reads:
@@ -67,10 +68,19 @@ _REFERENCE: dict[Path, list] = {}
 
 
 def reference(dataset: Path) -> list:
-    """The dataset's episodes as an untouched info.json imports them (once)."""
+    """The dataset's episodes as an untouched info.json imports them (once): the exported
+    episodes themselves, step for step (a round trip)."""
     if dataset not in _REFERENCE:
         out = dataset.parent / "reference"
-        _REFERENCE[dataset] = [read_episode(p) for p in import_lerobot(dataset, out)]
+        got = [read_episode(p) for p in import_lerobot(dataset, out)]
+        want = _episodes()
+        assert len(got) == len(want) == 2
+        for g, w in zip(got, want, strict=True):
+            assert (g.num_steps, g.instruction, g.control_hz) == (w.num_steps, w.instruction,
+                                                                  w.control_hz)
+            assert np.asarray(g.frames).shape == w.frames.shape
+            np.testing.assert_array_equal(g.actions, w.actions)
+        _REFERENCE[dataset] = got
     return _REFERENCE[dataset]
 
 
@@ -78,6 +88,8 @@ def reference(dataset: Path) -> list:
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(changes=st.dictionaries(st.sampled_from(FIELDS), st.one_of(_json, _template),
                                max_size=3))
+@example(changes={})  # the untouched info.json: it must import, as the exported episodes
+@example(changes={"codebase_version": "v3.0"})
 def test_a_fuzzed_info_json_imports_or_raises_tap_error(dataset, tmp_path_factory, changes):
     root = tmp_path_factory.mktemp("fz") / "ds"
     shutil.copytree(dataset, root)
@@ -93,6 +105,8 @@ def test_a_fuzzed_info_json_imports_or_raises_tap_error(dataset, tmp_path_factor
                 imported = call()
             except TapError:
                 imported = None
+    if json.dumps(changes) in ("{}", '{"codebase_version": "v3.0"}'):  # valid: it imports
+        assert imported is not None
     if imported is not None:  # a valid info.json: the episodes are the dataset's own
         got = [read_episode(p) for p in imported]
         want = reference(dataset)
@@ -118,6 +132,8 @@ def saved(tmp_path_factory):
                                _json, max_size=3),
        top=st.dictionaries(st.sampled_from(["config", "stage", "vocab", "version", "format"]),
                            _json, max_size=2))
+@example(changes={}, top={})  # the sidecar as saved: it must load, with the saved weights
+@example(changes={"dropout": 0.0}, top={})
 def test_a_fuzzed_sidecar_loads_or_raises_tap_error(saved, tmp_path_factory, changes, top):
     folder = tmp_path_factory.mktemp("sc")
     path = folder / "c.safetensors"
@@ -129,6 +145,8 @@ def test_a_fuzzed_sidecar_loads_or_raises_tap_error(saved, tmp_path_factory, cha
     try:
         loaded = checkpoint.load(path)
     except TapError:
+        assert json.dumps([changes, top]) not in ('[{}, {}]', '[{"dropout": 0.0}, {}]'), (
+            "a valid sidecar was refused")
         return
     # accepted: the config the sidecar says, and the saved weights unchanged
     for key, value in meta["config"].items():

@@ -10,6 +10,7 @@ from typing import Literal
 import tyro
 
 from tap_core.cli._tyro import parse_subcommand
+from tap_core.data import collect
 from tap_core.data.play import PlayConfig
 from tap_core.errors import DataError
 
@@ -27,8 +28,6 @@ class PlayArgs:
 
     def run(self) -> int:
         """Generate the play and print its summary."""
-        from tap_core.data import collect
-
         s = collect.collect_play(self.hours, self.out, self.workers, self.seed, self.play)
         print(f"play: {s['episodes_written']} episodes written, "
               f"{s['episodes_skipped_existing']} already on disk, of {s['episodes_total']}"
@@ -59,8 +58,6 @@ class ExpertArgs:
 
     def run(self) -> int:
         """Collect the demos, print what happened; DataError when too few succeeded."""
-        from tap_core.data import collect
-
         try:
             s = collect.collect_expert(self.task, self.episodes, self.out, self.workers,
                                        self.scenario, self.seed, self.noise, self.source,

@@ -16,6 +16,12 @@ import tyro
 
 from tap_core.cli._tyro import parse_subcommand
 from tap_core.errors import LabelStoreError
+from tap_core.failures.label_export import export_csv, export_json
+from tap_core.failures.label_import import import_labels
+from tap_core.failures.video_import import import_videos
+from tap_core.identity import cli_actor, require
+from tap_core.store import LabelStore
+from tap_core.workspace import workspace_dir
 
 STORE_HELP = "SQLAlchemy URL of the store (default: the workspace's results.db)"
 
@@ -75,24 +81,18 @@ def run(argv: Sequence[str], prog: str) -> int:
     return parse_subcommand(commands, argv, prog).run()
 
 
-def _store(url: str | None):
-    from tap_core.store import LabelStore
-
+def _store(url: str | None) -> LabelStore:
     return LabelStore(url)
 
 
 def run_import(args: ImportArgs) -> int:
     """Merge a label file, or import a folder of failure videos."""
-    from tap_core.failures import exchange as labels_io
-    from tap_core.identity import cli_actor, require
-    from tap_core.workspace import workspace_dir
-
     actor = cli_actor(workspace_dir())
     require(actor, "import")
     store = _store(args.store)
     if args.path.is_dir():
         root = workspace_dir()
-        report = labels_io.import_videos(
+        report = import_videos(
             store, args.path, root / "imported_videos", args.metadata, media_root=root
         )
         for name, ep_id in report.imported:
@@ -104,7 +104,7 @@ def run_import(args: ImportArgs) -> int:
     if not args.path.is_file():
         raise LabelStoreError(f"{args.path} is neither a label file nor a folder of videos")
     kind = "csv" if args.path.suffix.lower() == ".csv" else "json"
-    rep = labels_io.import_labels(store, args.path.read_bytes(), kind, name=args.path.name,
+    rep = import_labels(store, args.path.read_bytes(), kind, name=args.path.name,
                                   imported_by=actor.name)
     print(
         f"episodes: {rep.episodes_added} added, {rep.episodes_matched} matched; "
@@ -115,14 +115,10 @@ def run_import(args: ImportArgs) -> int:
 
 def run_export(args: ExportArgs) -> int:
     """Write the store's labels as JSON or CSV."""
-    from tap_core.failures import exchange as labels_io
-    from tap_core.identity import cli_actor, require
-    from tap_core.workspace import workspace_dir
-
     require(cli_actor(workspace_dir()), "export")
     store = _store(args.store)
-    text = (labels_io.export_json(store) if args.format == "json"
-            else labels_io.export_csv(store, labelled_only=not args.all))
+    text = (export_json(store) if args.format == "json"
+            else export_csv(store, labelled_only=not args.all))
     if args.out is None:
         sys.stdout.write(text)
     else:
@@ -134,7 +130,7 @@ def run_export(args: ExportArgs) -> int:
 
 def stats(store) -> dict:
     """Counts, shares per model and scenario, and agreement, as plain data."""
-    from tap_core.failures import agreement as ag
+    from tap_core.failures import agreement as ag  # heavy: matplotlib, pandas (stats only)
 
     table = ag.current_table(store)
     ref = ag.reference_labels(table)

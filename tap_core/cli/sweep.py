@@ -15,6 +15,7 @@ from tyro.constructors import ConstructorRegistry, PrimitiveConstructorSpec, Pri
 
 from tap_core.cli._tyro import parse, registry
 from tap_core.errors import ConfigError
+from tap_core.scaling import budget_sweep, table
 from tap_core.scaling.budget_sweep import SweepConfig
 
 
@@ -76,8 +77,6 @@ class SweepArgs:
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Run the sweep and print its summary."""
-    from tap_core.scaling import budget_sweep, table  # at call time: tests replace run_sweep
-
     cfg = parse(SweepArgs, argv, prog, _step_counts()).sweep_config()
     budget_sweep.check_protocol(cfg)  # before hours of training, not after
     grid = budget_sweep.run_sweep(cfg)

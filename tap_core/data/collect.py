@@ -28,7 +28,7 @@ import multiprocessing as mp
 import sys
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -194,8 +194,6 @@ PLAY_MANIFEST = "play_config.json"
 def _check_play_manifest(out: Path, cfg: Any) -> None:
     """Refuse to add play made with another PlayConfig to a folder (episode names would
     mean different data); the first run writes the config it used."""
-    from dataclasses import asdict
-
     current = json.loads(json.dumps(asdict(cfg)))
     path = out / PLAY_MANIFEST
     if path.is_file():

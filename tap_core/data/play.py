@@ -36,6 +36,8 @@ a gripper command: (x, y, z, yaw, g).
 from __future__ import annotations
 
 import math
+import os
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
@@ -562,7 +564,7 @@ def commanded_action(
     plan's previous target: play never drifts from its plan. Rotation: axis-angle
     (world frame) from the commanded orientation to the top-down gripper at the
     target yaw; gripper absolute."""
-    from scipy.spatial.transform import Rotation
+    from scipy.spatial.transform import Rotation  # heavy: scipy
 
     action = np.empty(7, dtype=np.float32)
     action[:3] = np.asarray(target[:3]) - np.asarray(cmd_pos)
@@ -688,9 +690,6 @@ class NullProgress:
 def warm_worker(seconds: float) -> int:
     """Import the sim and build one env in a fresh worker, then hold it briefly so that
     each warm-up job lands on its own process."""
-    import os
-    import time
-
     make_env(sorted(play_scenes(PlayConfig()))[0], control_hz=25.0).close()
     time.sleep(seconds)
     return os.getpid()

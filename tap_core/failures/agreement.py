@@ -109,7 +109,7 @@ class Agreement:
 
 
 def _cohen(a: list[str], b: list[str]) -> float | None:
-    from sklearn.metrics import cohen_kappa_score
+    from sklearn.metrics import cohen_kappa_score  # heavy: sklearn
 
     if not a or (len(set(a)) == 1 and set(a) == set(b)):
         return None  # undefined: chance agreement is 1
@@ -151,7 +151,7 @@ def agreement(table: pd.DataFrame, level: str = "category") -> Agreement:
 
 
 def _fleiss(full: pd.DataFrame) -> float | None:
-    from statsmodels.stats.inter_rater import aggregate_raters, fleiss_kappa
+    from statsmodels.stats.inter_rater import aggregate_raters, fleiss_kappa  # heavy: statsmodels
 
     if full.empty:
         return None
@@ -215,7 +215,7 @@ def shares_figure(share_table: pd.DataFrame, by: tuple[str, ...] = ("model", "sc
     """Seaborn bar chart of execution vs semantic shares per group, the paper's 25/75 first;
     each bar is annotated with its count. A group labelled only "unclear" has no share: it is
     named below the axis instead of drawn."""
-    import seaborn as sns
+    import seaborn as sns  # heavy: seaborn
 
     rows = [
         {"group": "paper (TAP)", "category": c, "share": s, "n": None}
@@ -283,7 +283,7 @@ def annotator_quality(table: pd.DataFrame, level: str = "category", resamples: i
     """Per annotator: accuracy on the gold episodes (their label against the gold one an admin
     fixed; Wilson 95% interval), and Cohen's kappa against the other annotators (every pair of
     their label and another's on one episode; a 95% interval from resampling episodes)."""
-    from statsmodels.stats.proportion import proportion_confint
+    from statsmodels.stats.proportion import proportion_confint  # heavy: statsmodels
 
     ann = table[table.role == "annotator"].assign(key=lambda t: _key(t, level))
     gold = table[table.role == "gold"].assign(key=lambda t: _key(t, level))

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import imageio.v3 as iio
+import imageio_ffmpeg
 import numpy as np
 import pandas as pd
 import sqlalchemy as sa
@@ -18,6 +20,7 @@ from tap_core.errors import AnalysisError, DataError
 from tap_core.failures.agreement import current_table, disagreements
 from tap_core.store import Label, LabelStore
 from tap_core.taxonomy import CHOICES
+from tap_core.workspace import workspace_dir
 
 STATUSES = ("all", "unlabelled", "labelled", "disagree")
 GOLD_EVERY = 5  # one gold episode in each five of an annotator's queue, while gold ones last
@@ -118,8 +121,6 @@ def media_roots(store: LabelStore) -> list[Path]:
 
 def url_roots(store_url: str) -> list[Path]:
     """media_roots of the store at `store_url`."""
-    from tap_core.workspace import workspace_dir
-
     roots = []
     url = sa.make_url(store_url)
     if url.get_backend_name() == "sqlite" and url.database and url.database != ":memory:":
@@ -149,8 +150,6 @@ def resolve_media(store: LabelStore, rel: str | None) -> Path | None:
 
 def frame_count(video: Path) -> int:
     """Number of frames of a video (decodes it once)."""
-    import imageio_ffmpeg
-
     try:
         return int(imageio_ffmpeg.count_frames_and_secs(str(video))[0])
     except (OSError, RuntimeError) as err:
@@ -159,8 +158,6 @@ def frame_count(video: Path) -> int:
 
 def read_frame(video: Path, index: int) -> np.ndarray:
     """Frame `index` of a video as (H, W, 3) uint8."""
-    import imageio.v3 as iio
-
     try:
         return np.asarray(iio.imread(video, index=int(index)))
     except (OSError, RuntimeError, IndexError, StopIteration) as err:

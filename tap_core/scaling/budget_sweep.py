@@ -25,7 +25,10 @@ from typing import Literal
 import pandas as pd
 import tyro
 
+from tap_core import train as training
 from tap_core.errors import AnalysisError, CheckpointError, ConfigError
+from tap_core.evaluation.protocol import EvalConfig
+from tap_core.evaluation.runner import evaluate
 from tap_core.evaluation.tables import wilson
 from tap_core.model import Stage
 from tap_core.scaling.table import (
@@ -38,6 +41,7 @@ from tap_core.scaling.table import (
     metric_columns,
     validate_sweep,
 )
+from tap_core.sim import SCENARIOS, TASKS
 from tap_core.workspace import workspace_dir
 
 # SIMPLER's four WidowX tasks and the column prefix the paper's tables give each
@@ -201,9 +205,7 @@ def write_grid(table: pd.DataFrame, path: Path, provenance: dict) -> Path:
 
 
 def _train(**kwargs) -> Path:
-    from tap_core.train import TrainConfig, train
-
-    return train(TrainConfig(**kwargs))
+    return training.train(training.TrainConfig(**kwargs))
 
 
 def cell_model_name(ckpt: str) -> str:
@@ -214,9 +216,6 @@ def cell_model_name(ckpt: str) -> str:
 
 def _evaluate(checkpoints: list[str], **kwargs) -> pd.DataFrame:
     """tap_core.analysis.evaluate over every cell's checkpoint, one model name per cell."""
-    from tap_core.evaluation.protocol import EvalConfig
-    from tap_core.evaluation.runner import evaluate
-
     models = {cell_model_name(c): c for c in checkpoints}
     return evaluate(EvalConfig(models=models, **kwargs))
 
@@ -313,8 +312,6 @@ def run_sweep(
 
 def check_protocol(cfg: SweepConfig) -> None:
     """Refuse tasks and a scenario the simulator does not know (names what it has)."""
-    from tap_core.sim import SCENARIOS, TASKS
-
     unknown = [t for t in cfg.tasks if t not in TASKS]
     if unknown:
         raise ConfigError(f"unknown task(s) {unknown}; the sim has {sorted(TASKS)}")

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from tap_core.errors import ConfigError
+from tap_core.sim.env import make_env
+from tap_core.sim.experts import make_expert
 
 
 @dataclass
@@ -29,8 +31,6 @@ class ExpertResult:
 def evaluate_expert(task: str, episodes: int = 50, scenario: str | None = None,
                     noise: float = 0.0, first_seed: int = 0) -> ExpertResult:
     """Run the task's expert for `episodes` seeded episodes (rendering off for speed)."""
-    from tap_core.sim import make_env, make_expert
-
     if episodes < 1:
         raise ConfigError(f"episodes={episodes} must be >= 1")
     t0 = time.perf_counter()

@@ -220,7 +220,7 @@ class Perturbation:
             return rgb
         img = rgb.astype(np.float32)
         if self.blur_sigma > 0:
-            from scipy.ndimage import gaussian_filter
+            from scipy.ndimage import gaussian_filter  # heavy: scipy
 
             img = gaussian_filter(img, sigma=(self.blur_sigma, self.blur_sigma, 0))
         if self.noise_std > 0:

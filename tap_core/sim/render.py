@@ -107,8 +107,8 @@ def release_gl() -> None:
     the next Streamlit rerun, and EGL refuses a context still current on another thread."""
     if os.environ.get("MUJOCO_GL", "").lower() != "egl":
         return
-    from mujoco import egl
-    from OpenGL import EGL
+    from mujoco import egl  # EGL only: fails to import without libEGL
+    from OpenGL import EGL  # EGL only
 
     if egl.EGL_DISPLAY is not None:
         EGL.eglMakeCurrent(egl.EGL_DISPLAY, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE,

@@ -27,6 +27,7 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from tap_core.errors import SimError
 
@@ -104,8 +105,6 @@ def load_texture(tablecloth: str) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _read_image(path: str, _mtime: int, _size: int) -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError  # PIL is only needed for image tablecloths
-
     try:
         with Image.open(path) as im:
             im = im.convert("RGB")

@@ -221,7 +221,7 @@ class _Dataset:
 
     def write(self) -> None:
         """The data, episode index, tasks, info.json and stats.json of the added episodes."""
-        from tap_core.data.lerobot import tables  # pyarrow at call time
+        from tap_core.data.lerobot import tables  # heavy: pyarrow
 
         root, camera_key = self.root, self.plan.camera_key
         tables.write_data(self.frame_columns, root / DATA_PATH.format(chunk_index=0, file_index=0))

@@ -48,7 +48,7 @@ SUCCESS_COLUMNS = ("tap.success", "success", "is_success", "episode_success")
 
 # ----- what an export writes ---------------------------------------------------------------------
 def state_names(dim: int) -> list[str]:
-    from tap_core.sim import STATE_DIM
+    from tap_core.sim import STATE_DIM  # heavy: mujoco (tap_core.sim)
 
     if dim != STATE_DIM:
         return [f"state_{i}" for i in range(dim)]

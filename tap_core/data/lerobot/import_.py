@@ -12,6 +12,7 @@ video feature (see `video`) or from an `image` feature (PNG/JPEG bytes in the da
 from __future__ import annotations
 
 import functools
+import io
 import json
 import os
 import shutil
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
+from PIL import Image
 
 from tap_core.data.episode import EPISODES_DIR, SOURCES, Episode, write_episode
 from tap_core.data.lerobot.format import (
@@ -55,7 +57,7 @@ def _named_errors(fn):
 
     @functools.wraps(fn)
     def wrapped(path, *args, **kwargs):
-        from tap_core.data.lerobot.tables import ArrowException  # pyarrow at call time
+        from tap_core.data.lerobot.tables import ArrowException  # heavy: pyarrow
 
         try:
             return fn(path, *args, **kwargs)
@@ -75,7 +77,7 @@ def _named_errors(fn):
 def read_lerobot_info(path: str | os.PathLike) -> dict[str, Any]:
     """A summary of a LeRobot v3.0 dataset for a page: episodes, frames, fps, cameras,
     features (name -> dtype and shape), tasks, robot type and video codecs."""
-    from tap_core.data.lerobot import tables  # pyarrow at call time
+    from tap_core.data.lerobot import tables  # heavy: pyarrow
 
     root = Path(path)
     info = load_info(root)
@@ -146,7 +148,7 @@ def import_lerobot(
     the requested timestamp (default 0.4 / fps). Episodes are written as
     `<name_prefix>-<episode_index:06d>`; existing names are refused (DataError), and every
     episode is validated before the first one is written. Returns the episode folders."""
-    from tap_core.data.lerobot import tables  # pyarrow at call time
+    from tap_core.data.lerobot import tables  # heavy: pyarrow
 
     root = Path(path)
     info = load_info(root)
@@ -434,10 +436,6 @@ def _decode_images(values: list, key: str, path: Path, size, camera_hw: tuple[in
                    ) -> np.ndarray:
     """Embedded PNG / JPEG frames; each one's size (read from its header) must be info.json's
     before its pixels are decoded."""
-    import io
-
-    from PIL import Image
-
     out = []
     for i, v in enumerate(values):
         data = v.get("bytes") if isinstance(v, dict) else v

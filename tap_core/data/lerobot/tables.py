@@ -62,7 +62,7 @@ def write_episodes(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
 
 def write_tasks(tasks: Mapping[str, int], path: Path) -> None:
     """meta/tasks.parquet: task_index by the task string, the pandas index LeRobot reads back."""
-    import pandas as pd  # slow to import, and only this file needs it
+    import pandas as pd  # heavy: pandas (this one function needs it)
 
     df = pd.DataFrame({"task_index": list(tasks.values())},
                       index=pd.Index(list(tasks), name="task"))

@@ -8,15 +8,12 @@ import re
 import shutil
 import stat
 import tempfile
+import zipfile
 import zlib
 from pathlib import Path, PurePosixPath
-from typing import TYPE_CHECKING
 
 from tap_core.data.lerobot.format import load_info
 from tap_core.errors import DataError
-
-if TYPE_CHECKING:
-    import zipfile
 
 ZIP_MAX_BYTES = 4 * 2**30  # what an uploaded dataset zip may unpack to
 ZIP_MAX_MEMBERS = 100_000
@@ -33,8 +30,6 @@ def unpack_dataset_zip(data: bytes, dest: str | os.PathLike, name: str) -> Path:
     (macOS's __MACOSX/ is left out). The unpack is one transaction: members go to a hidden
     staging folder, info.json must read as a LeRobot v3.0 one, and only then is the folder
     renamed into place; a corrupt member (CRC, lying size) leaves nothing behind."""
-    import zipfile
-
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", name):
         raise DataError(f"dataset name {name!r}: letters, digits, '_', '-' and '.' only")
     target = Path(dest) / name
@@ -76,8 +71,6 @@ def unpack_dataset_zip(data: bytes, dest: str | os.PathLike, name: str) -> Path:
 def _the_info_json(members: list[zipfile.ZipInfo], name: str) -> PurePosixPath:
     """The one meta/info.json among `members`, once every member is checked; members outside
     its dataset folder but macOS's __MACOSX/ are refused, and __MACOSX/ is dropped."""
-    import zipfile
-
     if len(members) > ZIP_MAX_MEMBERS:
         raise DataError(f"{name}: {len(members)} members, more than {ZIP_MAX_MEMBERS}")
     if sum(m.file_size for m in members) > ZIP_MAX_BYTES:
