@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: app test install lint lerobot-compat
+.PHONY: app test install lint lerobot-compat openpi-compat
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -40,3 +40,8 @@ test: $(STAMP)
 # project's venv); with it, `make test` checks that LeRobot reads our exports and we read its.
 lerobot-compat:
 	bash scripts/lerobot_compat.sh --build-only
+
+# A venv with the real openpi-client and openpi-server (they pin numpy < 2) outside the
+# repository; with it, `make test` checks `tap serve` and `remote:` against them.
+openpi-compat:
+	bash scripts/openpi_compat.sh --build-only
