@@ -3,6 +3,7 @@ date with fixtures/ where the user changed nothing; user paths confined to it.""
 
 from __future__ import annotations
 
+import hashlib
 import threading
 
 import pytest
@@ -118,3 +119,14 @@ def test_paths_outside_the_workspace_are_refused(fixtures, tmp_path, monkeypatch
     for bad, why in (("eval/a\x00b", "holds a NUL"), ("eval/" + "x" * 300, "longer than 255")):
         with pytest.raises(TapError, match=why):
             workspace.resolve_in_workspace(bad)
+
+
+def test_a_files_digest_is_the_sha256_of_all_its_bytes(tmp_path):
+    """Across the 1 MiB reads, and for an empty file: checkpoints and imported videos are
+    named by this digest."""
+    big = tmp_path / "big.bin"
+    data = bytes(range(256)) * (5 * 4096 + 3)  # 5 MiB and a little: several reads
+    big.write_bytes(data)
+    assert workspace.file_sha256(big) == hashlib.sha256(data).hexdigest()
+    (tmp_path / "empty").write_bytes(b"")
+    assert workspace.file_sha256(tmp_path / "empty") == hashlib.sha256(b"").hexdigest()
