@@ -29,6 +29,8 @@ from tap_core.evaluation.replay import (
     replay_notes,
     replay_videos,
 )
+from tap_core.failures.exchange import probe_video
+from tap_core.failures.queue import resolve_media
 from tap_core.sim.overlays import Overlays
 from workbench.ui import shows_errors
 
@@ -122,9 +124,6 @@ def _rendering(job: Render, size: int) -> None:
 
 
 def _stored_video(store: Any, episode: dict, key: str, native: bool = False) -> bool:
-    from tap_core.failures.exchange import probe_video
-    from tap_core.failures.queue import resolve_media
-
     video = None
     with shows_errors("Video not shown: ", st.warning):  # a media path out of the workspace
         video = resolve_media(store, episode.get("video"))

@@ -168,7 +168,7 @@ def rerun_recording(
 ) -> bytes:
     """A Rerun .rrd: frames, colourised maps, region masses, actions and the EE pose per step
     on the `step` timeline (and `time` in seconds). Open with `rerun file.rrd`."""
-    import rerun as rr
+    import rerun as rr  # heavy: rerun
 
     rec = rr.RecordingStream(application_id)
     stream = rec.memory_recording()
@@ -200,7 +200,7 @@ def slug(name: str) -> str:
 
 def _log_ee(rec, state: np.ndarray) -> None:
     """EE pose from the state vector (ee_pos (3), ee axis-angle (3), ...)."""
-    import rerun as rr
+    import rerun as rr  # heavy: rerun
 
     if len(state) < 6:
         return

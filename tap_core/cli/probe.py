@@ -8,10 +8,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import tyro
+from tqdm import tqdm
 
 from tap_core.cli._tyro import parse
+from tap_core.data.episode import read_episode
 from tap_core.errors import ConfigError
+from tap_core.plotting import figure_bytes
 
 
 @dataclass
@@ -41,10 +46,10 @@ def _named(pairs: list[str], what: str) -> dict[str, str]:
 
 def _load(path: str):
     """A checkpoint, or with `random:` its architecture freshly initialised (seed 0)."""
-    import torch
+    import torch  # heavy: torch
 
-    from tap_core import checkpoint
-    from tap_core.model import TapPolicy
+    from tap_core import checkpoint  # heavy: torch
+    from tap_core.model import TapPolicy  # heavy: torch
 
     if not path.startswith("random:"):
         return checkpoint.load(path)
@@ -59,19 +64,13 @@ def _load(path: str):
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Load the checkpoints and episodes, probe, write the tables and the figure."""
-    import numpy as np
-    from tqdm import tqdm
-
-    from tap_core import checkpoint
-    from tap_core.attention import probes
-    from tap_core.data.episode import list_episodes, read_episode, read_meta
-    from tap_core.inventory import ID_COLUMN, RULE_COLUMN, stage1_quality
-    from tap_core.plotting import figure_bytes
+    from tap_core import checkpoint  # heavy: torch
+    from tap_core.attention import probes  # heavy: torch
+    from tap_core.inventory import ID_COLUMN, RULE_COLUMN, stage1_quality  # heavy: torch
 
     args = parse(ProbeArgs, argv, prog)
     models = {n: _load(p) for n, p in _named(args.checkpoints, "checkpoint").items()}
-    paths = [p for p in list_episodes(args.episodes)
-             if read_meta(p).get("instruction") and read_meta(p).get("has_seg")]
+    paths = probes.probe_episodes(args.episodes)
     if len(paths) < 2:
         raise ConfigError(f"{args.episodes}: {len(paths)} instructed episodes with "
                           "segmentation; a probe holds whole episodes out and needs 2 or more")
@@ -90,14 +89,11 @@ def run(argv: Sequence[str], prog: str) -> int:
     table.to_csv(args.out / "probes.csv", index=False)
     cka.to_csv(args.out / "cka.csv", index=False)
     if weights:
-        import pandas as pd
-
         pd.DataFrame(weights).to_csv(args.out / "weights.csv", index=False)
     (args.out / "probes.png").write_bytes(figure_bytes(probes.probe_figure(table), "png"))
     frames = int(np.sum([ep.num_steps for _, ep in episodes]))
     print(f"{len(models)} models, {len(episodes)} episodes, {frames} frames")
-    shown = table[table["features"] == "phi_pooled"].pivot(index="target", columns="model",
-                                                           values="r2")
+    shown = probes.phi_r2_table(table)
     print("held-out R² of phi's pooled map (episode-grouped):")
     print(shown.round(3).to_string())
     print(cka.round(3).to_string(index=False))
