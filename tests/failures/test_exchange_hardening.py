@@ -3,6 +3,8 @@ transaction; random input either parses or raises TapError; media paths stay in 
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
 
@@ -21,7 +23,7 @@ from tap_core.failures.label_export import (
 )
 from tap_core.failures.label_import import import_labels, parse_labels
 from tap_core.failures.video_import import import_videos
-from tap_core.store import LabelStore
+from tap_core.store import NOTE_MAX, LabelStore
 
 HEADER = "uid,source,model,seed,extras,ann.category,ann.subtype\n"
 
@@ -179,9 +181,6 @@ def test_random_label_files_parse_or_raise_tap_error(store, text):
 def test_csv_export_neutralises_formulas_and_reads_them_back(store, tmp_path):
     """OWASP's CSV injection: a cell (or an annotator's name in a header) that starts with =, +,
     -, @, tab or CR is written with a leading quote, and the import gives back the text."""
-    import csv
-    import io
-
     evil = ["=cmd|' /C calc'!A0", '=HYPERLINK("http://x","y")', "+1", "-2", "@SUM(A1)",
             "\tx", "'quoted", "plain"]
     for i, note in enumerate(evil):
@@ -201,8 +200,6 @@ def test_csv_export_neutralises_formulas_and_reads_them_back(store, tmp_path):
 
 
 def test_a_note_has_a_stated_maximum_that_the_csv_round_trip_covers(store, tmp_path):
-    from tap_core.store import NOTE_MAX
-
     ep = store.add_episode(uid="long", success=False)
     with pytest.raises(LabelStoreError, match=f"at most {NOTE_MAX}"):
         store.add_label(ep, "ann", "semantic", note="x" * (NOTE_MAX + 1))

@@ -8,12 +8,16 @@ import json
 import shutil
 import sqlite3
 
+import pandas as pd
 import pytest
 
 from tap_core.cli import main
 from tap_core.errors import ConfigError
+from tap_core.failures import agreement as ag
 from tap_core.failures.label_export import export_csv, export_json
 from tap_core.failures.label_import import import_labels
+from tap_core.failures.lerobot_queue import queue_summary
+from tap_core.failures.queue import episode_title, mix_gold, visible_labels
 from tap_core.identity import (
     AuthError,
     PermissionRefused,
@@ -177,10 +181,6 @@ def test_the_cli_acts_as_the_environments_user_in_its_role(ws, monkeypatch, tmp_
 
 
 def test_gold_episodes_come_every_fifth_in_an_annotators_queue_unmarked() -> None:
-    import pandas as pd
-
-    from tap_core.failures.queue import mix_gold
-
     eps = pd.DataFrame({"id": range(1, 13), "model": "tap"})
     mixed = mix_gold(eps, {2, 9, 11})
     assert list(mixed.id) == [1, 3, 4, 5, 2, 6, 7, 8, 10, 9, 12, 11]
@@ -189,8 +189,6 @@ def test_gold_episodes_come_every_fifth_in_an_annotators_queue_unmarked() -> Non
 
 
 def test_a_viewer_sees_no_gold_answer_and_while_blind_only_their_own_label(ws) -> None:
-    from tap_core.failures.queue import visible_labels
-
     store, _ = labelled_store(ws)
     store.add_label(1, "dana", "execution", "slip", role="gold", person_role="admin")
     current = store.labels(1)
@@ -203,8 +201,6 @@ def test_a_viewer_sees_no_gold_answer_and_while_blind_only_their_own_label(ws) -
 
 def test_accuracy_on_gold_and_kappa_against_the_others_per_annotator(ws, capsys) -> None:
     """Four gold episodes: alice matches 3, bob 1; alice and bob agree on 2 of 4."""
-    from tap_core.failures import agreement as ag
-
     store = LabelStore(f"sqlite:///{ws / 'results.db'}")
     for i in range(4):
         store.add_episode(uid=f"g{i}", model="tap", success=False)
@@ -238,9 +234,6 @@ def test_accuracy_on_gold_and_kappa_against_the_others_per_annotator(ws, capsys)
 
 
 def test_what_queueing_says_counts_the_failure_queue_and_titles_say_what_is_known(ws) -> None:
-    from tap_core.failures.lerobot_queue import queue_summary
-    from tap_core.failures.queue import episode_title
-
     store = LabelStore(f"sqlite:///{ws / 'results.db'}")
     ids = [store.add_episode(uid=f"i{k}", source="import", model="widowx_250", success=ok)
            for k, ok in enumerate((True, None, True, False))]

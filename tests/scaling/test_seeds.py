@@ -9,6 +9,14 @@ import pandas as pd
 import pytest
 
 from tap_core.errors import AnalysisError
+from tap_core.evaluation import tables
+from tap_core.evaluation.grounding import grounding_table
+from tap_core.evaluation.tables import (
+    EPISODE_COLUMNS,
+    paired_tables,
+    seed_summary,
+    with_train_seeds,
+)
 from tap_core.scaling.demo_curve import (
     CURVE_COLUMNS,
     curve_markdown,
@@ -32,14 +40,13 @@ from tap_core.scaling.seed_files import (
     run_label,
 )
 from tap_core.scaling.seeds import describe, percent_table, seeds_figure
+from tests.evaluation.test_grounding import _seeded_rows
+from tests.evaluation.test_stats import seeded_store_rows
 
 
 def comparison(folder: Path) -> Path:
     """seeds.csv as `tap experiment --train-seeds 0 1` writes it, from store rows of two seeds
     per arm (TAP 20 / 40 %, BC 60 / 80 % entire; every trial a partial success)."""
-    from tap_core.evaluation.tables import seed_summary
-    from tests.evaluation.test_stats import seeded_store_rows
-
     path = folder / FILE
     seed_summary(seeded_store_rows()).to_csv(path, index=False)
     return path
@@ -83,11 +90,6 @@ def test_a_malformed_seed_table_is_refused_with_its_reason(tmp_path, change, mes
 
 def test_a_third_arm_is_paired_with_both_others_and_shown_beside_them(tmp_path):
     """--phi-only's arm: McNemar against BC and against TAP, its own dots and sentences."""
-    import pandas as pd
-
-    from tap_core.evaluation import tables
-    from tests.evaluation.test_stats import seeded_store_rows
-
     rows = seeded_store_rows()
     tap = rows[rows.model.str.startswith("tap_stage2@")]
     phi = tap.assign(model=tap.model.str.replace("tap_stage2", "tap_phi_only"),
@@ -116,8 +118,6 @@ def seed_run_folder(comparisons: Path, name: str, demos: int, tap_gain: float = 
     raised by `tap_gain`), paired.csv and seeds.json at `demos` per real-world task (with
     `until_r2` a Stage 1 trained until that R², bound 40,000 steps, stopped at 12,000; with
     `grounding` its field, absent when None as in older exports)."""
-    from tests.evaluation.test_stats import seeded_store_rows
-
     rows = seeded_store_rows()
     tap = rows.model.str.startswith("tap_stage2@")
     gained = rows.loc[tap, "trial"] < 10 * tap_gain
@@ -204,8 +204,6 @@ def test_a_run_with_another_stage1_recipe_is_its_own_series_on_the_curve(tmp_pat
 
 
 def test_a_run_with_a_stage1_per_seed_is_its_own_series(tmp_path):
-    from tests.evaluation.test_stats import seeded_store_rows
-
     shared = exported_run(tmp_path, "shared", seeded_store_rows())
     own = exported_run(tmp_path, "own", seeded_store_rows(), shared_stage1=False)
     assert "a Stage 1 per seed" in describe_run(own / RUN_FILE)
@@ -232,8 +230,6 @@ def test_a_run_trained_with_shared_table_demos_is_its_own_series(tmp_path):
                                           ("stage1_trained_steps", [1.5]),
                                           ("stage1_trained_steps", 12000)])
 def test_a_malformed_stage1_rule_in_a_run_file_is_refused(tmp_path, field, value):
-    import json
-
     folder = seed_run_folder(tmp_path, "bad", 25, until_r2=0.8)
     run = json.loads((folder / RUN_FILE).read_text()) | {field: value}
     (folder / RUN_FILE).write_text(json.dumps(run))
@@ -245,9 +241,6 @@ def grounding_csv(folder: Path, tap: int = 10, bc: int = 3) -> Path:
     """folder/grounding.csv as `tap experiment --grounding` writes it: 12 shared-table episodes
     per seed (3 seeds), TAP's first move and lowest point on the named object in `tap` of
     them, BC's in `bc`, the expert's in all."""
-    from tap_core.evaluation.grounding import grounding_table
-    from tests.evaluation.test_grounding import _seeded_rows
-
     hits = {f"{arm}@seed{s}": [True] * (k + s % 2) + [False] * (12 - k - s % 2)
             for arm, k in (("tap_stage2", tap), ("standard_bc", bc)) for s in range(3)}
     folder.mkdir(parents=True, exist_ok=True)
@@ -304,13 +297,6 @@ def exported_run(comparisons: Path, name: str, rows: pd.DataFrame, episodes: boo
                  **fields) -> Path:
     """comparisons/seeds/<name>/ as `--export-fixtures` writes it, from test rows (without
     `episodes`, as an export made before episodes.csv)."""
-    from tap_core.evaluation.tables import (
-        EPISODE_COLUMNS,
-        paired_tables,
-        seed_summary,
-        with_train_seeds,
-    )
-
     folder = comparisons / RUNS_DIR / name
     folder.mkdir(parents=True)
     seed_summary(rows).to_csv(folder / FILE, index=False)
@@ -330,9 +316,6 @@ def test_pooled_runs_give_the_tables_of_all_their_episodes_together(tmp_path):
     same means, intervals, per-seed values and paired tests. From their episodes.csv every
     metric, SIMPLER Avg-All too; where a part was exported before episodes.csv, from its
     tables alone, every metric but Avg-All."""
-    from tap_core.evaluation.tables import EPISODE_COLUMNS, paired_tables, seed_summary
-    from tests.evaluation.test_stats import seeded_store_rows
-
     first = seeded_store_rows()
     first.loc[first.task.eq("put_spoon_on_towel") & ~first.success, "partial"] = False
     second = _reseeded(first, 2, tap_gain=0.5)
@@ -369,8 +352,6 @@ def test_pooled_runs_give_the_tables_of_all_their_episodes_together(tmp_path):
 
 
 def test_adding_a_part_pools_it_into_the_exported_run_and_keeps_each_part(tmp_path):
-    from tests.evaluation.test_stats import seeded_store_rows
-
     rows = seeded_store_rows()
     target = exported_run(tmp_path, "scarce", rows)
     before = {f: (target / f).read_bytes() for f in (FILE, PAIRED_FILE, RUN_FILE)}
@@ -412,8 +393,6 @@ def test_adding_a_part_pools_it_into_the_exported_run_and_keeps_each_part(tmp_pa
 ])
 def test_runs_that_do_not_pool_are_refused_and_nothing_moves(tmp_path, part_fields, rename,
                                                              message):
-    from tests.evaluation.test_stats import seeded_store_rows
-
     rows = seeded_store_rows()
     target = exported_run(tmp_path, "scarce", rows, data_seed=0)
     part = exported_run(tmp_path / "new", "rep", _reseeded(rows, rename), **part_fields)
@@ -434,8 +413,6 @@ def test_runs_that_do_not_pool_are_refused_and_nothing_moves(tmp_path, part_fiel
         "tap_stage2@") & ~e.success)), "partial successes differ"),
 ])
 def test_an_episodes_file_that_is_not_the_runs_own_is_refused(tmp_path, change, message):
-    from tests.evaluation.test_stats import seeded_store_rows
-
     rows = seeded_store_rows()
     a = exported_run(tmp_path, "a", rows)
     b = exported_run(tmp_path, "b", _reseeded(rows, 2))
@@ -446,8 +423,6 @@ def test_an_episodes_file_that_is_not_the_runs_own_is_refused(tmp_path, change, 
 
 
 def test_a_percentage_that_is_no_count_of_its_trials_is_refused_when_pooling(tmp_path):
-    from tests.evaluation.test_stats import seeded_store_rows
-
     rows = seeded_store_rows()
     a = exported_run(tmp_path, "a", rows, episodes=False)
     b = exported_run(tmp_path, "b", _reseeded(rows, 2), episodes=False)
