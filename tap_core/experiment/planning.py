@@ -50,7 +50,8 @@ def _step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> float
 
 
 def _pair_step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> float:
-    """Seconds per training step of one of two single-threaded trainings run side by side."""
+    """Seconds per training step of one of two single-threaded trainings run side by side
+    (in <out>0 and <out>1)."""
     with process_pool(2) as pool:
         futures = [pool.submit(_step_seconds, exp, stage, data, out.with_name(f"{out.name}{i}"))
                    for i in range(2)]
