@@ -1,11 +1,7 @@
-"""Moving labels and videos in and out of a LabelStore.
-
-Export: JSON (every episode with each annotator's latest label, the adjudicated label and the
-full label history, so an import is lossless) and CSV (one row per episode with the latest
-label of each annotator and the adjudicated label). Import: either file from another annotator,
-merged without duplicates (episodes matched by uid, else by their identifying fields; labels by
-uid). Video import: a folder of MP4s (a real robot's, say) with an optional metadata CSV; files
-that are corrupt, empty or not video are listed with the reason and skipped."""
+"""Moving labels and videos in and out of a LabelStore: the old home of label_export (JSON and
+CSV, lossless), label_import (merged without duplicates), label_checks (the one validator of
+imported records), video_import (a folder of MP4s) and lerobot_queue (workbench episodes into
+the failure queue). Their names stay importable from here until callers move."""
 
 from __future__ import annotations
 
