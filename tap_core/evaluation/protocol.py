@@ -205,7 +205,7 @@ def _check_model(name: str, ref: PolicyRef) -> None:
     if ref.kind not in kinds():
         raise ConfigError(f"model {name!r}: unknown policy kind {ref.kind!r} in {str(ref)!r}; "
                           f"allowed: {', '.join(kinds())}")
-    if not ref.is_code and not ref.files():
+    if not ref.is_code and not ref.is_remote and not ref.files():
         raise ConfigError(f"model {name!r}: nothing at {ref.path} ({str(ref)!r})")
 
 

@@ -46,8 +46,13 @@ class PolicyAgent:
 
     def reset(self, env) -> None:
         self.instruction = env.instruction
+        # a policy that acts in chunks or reads the state offers an actor per episode
+        start = getattr(self.policy, "episode", None)
+        self.actor = start(env.instruction) if start is not None else None
 
     def act(self, obs) -> np.ndarray:
+        if self.actor is not None:
+            return np.asarray(self.actor.act(obs), dtype=np.float64)
         action = self.policy.predict(obs.rgb[None], instruction=[self.instruction])
         return np.asarray(action[0], dtype=np.float64)
 

@@ -284,3 +284,28 @@ def test_a_chunked_actor_needs_an_instruction_policy(served):
     remote = RemotePolicy(served)
     assert isinstance(remote.episode(TEXT), ChunkedActor)
     assert PolicyServer(remote).metadata["extensions"] == []  # a served remote has no layers
+
+
+# ----------------------------------------------------------------------------- rollouts
+def test_a_served_policy_rolls_out_the_episode_it_rolls_out_in_process(served):
+    from tap_core.evaluation.rollout import PolicyAgent, rollout
+    from tap_core.sim import make_env
+
+    env = make_env("put_carrot_on_plate", seed=0)
+    env.max_steps = 12
+    here = rollout(env, PolicyAgent(str(CKPT / "stage2.safetensors")), seed=3)
+    there = rollout(env, PolicyAgent(f"remote:{served}?execute=1"), seed=3)
+    assert np.array_equal(there.actions, here.actions) and there.success == here.success
+
+
+def test_tap_evaluate_stores_a_served_policys_trials(served, tmp_path):
+    from tap_core.cli import main
+    from tap_core.store import ResultsStore
+
+    store = f"sqlite:///{tmp_path / 'results.db'}"
+    code = main(["evaluate", "--checkpoint", f"served=remote:{served}?execute=2",
+                 "--tasks", "push_pumpkin_left", "--trials", "2", "--workers", "1",
+                 "--store", store, "--keep-videos", "none"])
+    assert code == 0
+    rows = ResultsStore(store).results()
+    assert len(rows) == 2 and set(rows["model"]) == {"served"}
