@@ -256,9 +256,11 @@ class RemotePolicy:
             f"{GRADCAM_EXTENSION} (`tap serve` does)")
 
     def served_gradcam(self, rgb, *, instruction=None, next_obs=None, state=None,
-                       target: str = "action_direction") -> np.ndarray:
+                       target: str = "action_direction", layer: str | None = None,
+                       action_space: str = "normalised", size=None) -> np.ndarray:
         """Grad-CAM maps (B, H, W) computed where the weights are (the server's
-        `tap/gradcam` extension); AttributionUnavailable when the server has none."""
+        `tap/gradcam` extension), at the frames' size or `size`; AttributionUnavailable when
+        the server has none."""
         if GRADCAM_EXTENSION not in self.extensions:
             self.attribution()
         frames = as_uint8_frames(rgb)
@@ -267,16 +269,19 @@ class RemotePolicy:
         texts = as_instructions(instruction, b) if goal == "instruction" else [None] * b
         nexts = as_uint8_frames(next_obs, "next_obs") if goal == "next_obs" else [None] * b
         states = [None] * b if state is None else np.asarray(state, dtype=np.float32).reshape(b, -1)
+        out_h, out_w = tuple(size) if size is not None else frames.shape[1:3]
+        ask = {"target": target, "action_space": action_space,
+               **({"layer": layer} if layer is not None else {})}
         maps = []
         for i in range(b):
             obs = self.observation(frames[i], instruction=texts[i], next_frame=nexts[i],
                                    state=states[i])
-            obs[GRADCAM_EXTENSION] = {"target": target}
+            obs[GRADCAM_EXTENSION] = ask
             cam = self.infer(obs).get("cam")
             if not isinstance(cam, np.ndarray) or cam.ndim != 2 or cam.dtype.kind != "f":
                 raise RemoteError(f"the policy server at {self.url} sent no Grad-CAM map")
             maps.append(np.asarray(Image.fromarray(cam.astype(np.float32)).resize(
-                frames.shape[2:0:-1], Image.BILINEAR)))
+                (out_w, out_h), Image.BILINEAR)))
         return np.stack(maps).astype(np.float32)
 
 

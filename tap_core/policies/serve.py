@@ -3,8 +3,9 @@
 The server sends its metadata on connecting (`metadata`), then answers each observation map with
 `{"actions": (1, 7) float32, "server_timing": {...}}`, as openpi's `WebsocketPolicyServer` does,
 so that `openpi_client.WebsocketClientPolicy` and `remote:` specs both talk to it. A request
-that holds the key `tap/gradcam` (a map with its `target`) gets `{"cam": (H, W) float32}`
-instead: Grad-CAM computed where the weights are. A request the server refuses gets one line of
+that holds the key `tap/gradcam` (a map of `target`, and optionally `layer` and `action_space`,
+as `tap_core.policies.attribution.gradcam` takes them) gets `{"cam": (H, W) float32}` instead:
+Grad-CAM computed where the weights are. A request the server refuses gets one line of
 text naming why (openpi's way of sending an error) and the connection stays open.
 
 With TAP_SERVE_KEY set, a client must send `Authorization: Api-Key <key>` (openpi-client's
@@ -81,6 +82,15 @@ class PolicyServer:
                                    f"{MAX_PROMPT} characters")
         return {"instruction": [prompt]}
 
+    @staticmethod
+    def _gradcam_options(message: dict) -> dict[str, str]:
+        ask = message[GRADCAM_EXTENSION]
+        if not isinstance(ask, dict) or not set(ask) <= {"target", "layer", "action_space"} \
+                or not all(isinstance(v, str) and len(v) <= 200 for v in ask.values()):
+            raise PolicyInputError(f"`{GRADCAM_EXTENSION}` must map target, layer and "
+                                   "action_space to names")
+        return {str(k): v for k, v in ask.items()}
+
     def reply(self, message: Any) -> dict[str, Any]:
         """The reply to one unpacked request (PolicyInputError / TapError when refused)."""
         if not isinstance(message, dict):
@@ -88,11 +98,8 @@ class PolicyServer:
         frame, goal = self._frame(message, DEFAULT_KEYS["camera"]), self._goal(message)
         start = time.perf_counter()
         if GRADCAM_EXTENSION in message:
-            ask = message[GRADCAM_EXTENSION]
-            target = ask.get("target", "action_direction") if isinstance(ask, dict) else ""
-            if not isinstance(target, str):
-                raise PolicyInputError("the Grad-CAM target must be a name")
-            out = {"cam": gradcam(self.policy, frame, target=target, **goal)[0]}
+            out = {"cam": gradcam(self.policy, frame, **self._gradcam_options(message),
+                                  **goal)[0]}
         else:
             out = {"actions": np.asarray(self.policy.predict(frame, **goal), dtype=np.float32)}
         out["server_timing"] = {"infer_ms": 1000 * (time.perf_counter() - start)}

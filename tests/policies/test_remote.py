@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 from websockets.sync.server import serve
 
+from tap_core.attention.gradcam import AttentionConfig
+from tap_core.attention.gradcam import gradcam as attention_gradcam
 from tap_core.checkpoint import load
 from tap_core.errors import ConfigError
 from tap_core.policies import NativePolicy, PolicyRef, load_policy
@@ -141,9 +143,17 @@ def test_grad_cam_comes_from_where_the_weights_are(stage2, served):
     remote = load_policy(f"remote:{served}")
     rgb = frames(2)
     here = gradcam(stage2, rgb, instruction=[TEXT] * 2, target="gripper")
-    there = remote.served_gradcam(rgb, instruction=[TEXT] * 2, target="gripper")
+    there = gradcam(remote, rgb, instruction=[TEXT] * 2, target="gripper")  # on the server
     assert there.shape == here.shape
     np.testing.assert_allclose(there, here, rtol=1e-4, atol=1e-6 * here.max())
+    # the attention pages' Grad-CAM (its defaults) reaches the server the same way
+    cfg = AttentionConfig()
+    np.testing.assert_allclose(attention_gradcam(remote, rgb, instruction=TEXT, config=cfg),
+                               attention_gradcam(stage2, rgb, instruction=TEXT, config=cfg),
+                               rtol=1e-3, atol=1e-5)
+    with pytest.raises(RemoteError, match="must map target"):
+        remote.infer({**remote.observation(rgb[0], instruction=TEXT),
+                      "tap/gradcam": {"target": 3}})
 
 
 def test_the_server_refuses_a_bad_request_by_name_and_keeps_serving(served):
