@@ -8,28 +8,8 @@ from pathlib import Path
 import numpy as np
 import streamlit as st
 
-from tap_core.attention import probes
-from tap_core.attention.figures import (
-    attention_video,
-    deletion_figure,
-    episode_maps,
-    region_mass_figure,
-    rerun_recording,
-)
-from tap_core.attention.gradcam import (
-    LAYER_DEFINITIONS,
-    METHOD_LABELS,
-    METHODS,
-    NORMALISATION_DEFINITIONS,
-    NORMALISATIONS,
-    PIXEL_METHODS,
-    TARGET_DEFINITIONS,
-    AttentionConfig,
-    describe_attention,
-    normalise_maps,
-    parse_target,
-    spatial_layers,
-)
+from tap_core.attention import figures, gradcam, probes
+from tap_core.attention.gradcam import AttentionConfig
 from tap_core.attention.regions import measure_episodes, pointing_summary, summarize_masses
 from tap_core.checkpoint import ROLES, CheckpointEntry
 from tap_core.data.collect import expert_episode
@@ -178,19 +158,22 @@ def pick_method(layers: list[str]) -> AttentionConfig:
     default = AttentionConfig()
     a, b, c, d = st.columns(4)
     target = a.selectbox("Target", TARGET_CHOICES, key="target", help=definitions(
-        TARGET_DEFINITIONS), index=TARGET_CHOICES.index(default.target))
-    method = b.selectbox("Method", METHODS, key="method", format_func=METHOD_LABELS.get)
-    if method in PIXEL_METHODS:  # these attribute the input pixels: no layer to pick
+        gradcam.TARGET_DEFINITIONS), index=TARGET_CHOICES.index(default.target))
+    method = b.selectbox("Method", gradcam.METHODS, key="method",
+                         format_func=gradcam.METHOD_LABELS.get)
+    if method in gradcam.PIXEL_METHODS:  # these attribute the input pixels: no layer to pick
         layer = default.layer
         c.caption("attributes the input pixels (no layer)")
         where = "**Input pixels**: the attribution is computed for each pixel of the frame."
     else:
-        layer = c.selectbox("Layer of phi", layers, key="layer", help=definitions(
-            LAYER_DEFINITIONS), index=layers.index(default.layer) if default.layer in layers else 0)
-        where = f"**Layer** {layer}: {LAYER_DEFINITIONS.get(layer.split('.')[0], '')}."
+        layer = c.selectbox("Layer of phi", layers, key="layer",
+                            help=definitions(gradcam.LAYER_DEFINITIONS),
+                            index=layers.index(default.layer) if default.layer in layers else 0)
+        where = f"**Layer** {layer}: {gradcam.LAYER_DEFINITIONS.get(layer.split('.')[0], '')}."
     smooth = int(d.number_input("SmoothGrad samples", 0, 32, 0, key="smoothgrad",
                                 help="0: off; otherwise the map is averaged over noisy copies"))
-    st.caption(f"**Target** {target}: {TARGET_DEFINITIONS[parse_target(target)[0]]}. {where}")
+    st.caption(f"**Target** {target}: "
+               f"{gradcam.TARGET_DEFINITIONS[gradcam.parse_target(target)[0]]}. {where}")
     return AttentionConfig(target=target, method=method, layer=layer, smoothgrad_samples=smooth)
 
 
@@ -207,7 +190,7 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
     cols[0].image(image, caption=f"frame {frame}", width="stretch")
     scales = [episode_scale(r, *views.entry_ref(chosen[r]), source, text, key)
               for r in maps] if norm == "shared" else None
-    scaled = dict(zip(maps, normalise_maps(list(maps.values()), norm, scales), strict=True))
+    scaled = dict(zip(maps, gradcam.normalise_maps(list(maps.values()), norm, scales), strict=True))
     for col, role in zip(cols[1:], chosen, strict=True):
         if role in scaled:
             col.image(overlay(image, scaled[role]), width="stretch",
@@ -216,7 +199,7 @@ def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
         return
     st.image(colour_bar(1.0, "share of the model's 99th percentile over the episode"
                         if norm == "shared" else "share of each map's max"))
-    st.caption(describe_attention(cfg, norm))
+    st.caption(gradcam.describe_attention(cfg, norm))
     if ep.seg is None:
         st.caption("This frame has no segmentation, so no region masses.")
         return
@@ -250,9 +233,9 @@ def story_panel(root, chosen) -> None:
         return
     st.markdown(f"**Where each model looks**, over every frame of {len(eps)} instructed demo"
                 f"{'s' if len(eps) > 1 else ''} of the workspace (default settings: "
-                f"{METHOD_LABELS[AttentionConfig().method]}, bootstrap 95% intervals; black "
-                "ticks: each region's share of the pixels, the chance level)")
-    st.image(figure_bytes(region_mass_figure(summary), "png", dpi=130))
+                f"{gradcam.METHOD_LABELS[AttentionConfig().method]}, bootstrap 95% intervals; "
+                "black ticks: each region's share of the pixels, the chance level)")
+    st.image(figure_bytes(figures.region_mass_figure(summary), "png", dpi=130))
     st.caption(f"{views.gripper_text(summary)}. The view below is one frame, with every "
                "setting open.")
 
@@ -280,7 +263,7 @@ def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
         progress.empty()
     summary, pointing = fresh("agg_result", signature(chosen, cfg)) or (None, None)
     if summary is not None and not summary.empty:
-        st.image(figure_bytes(region_mass_figure(summary), "png", dpi=150))
+        st.image(figure_bytes(figures.region_mass_figure(summary), "png", dpi=150))
         st.dataframe(summary.style.format({c: "{:.3f}" for c in
                                            ("share", "lo", "hi", "chance", "peak_rate")}),
                      hide_index=True, width="stretch")
@@ -405,7 +388,7 @@ def sanity_panel(chosen, ep: Episode, frame: int, text: str, cfg: AttentionConfi
     if curves:
         st.markdown("**Deletion curve**: action change when the top-k% attended pixels are "
                     "blanked, against as many random pixels (faithful maps lie above random)")
-        st.image(figure_bytes(deletion_figure(curves), "png", dpi=130))
+        st.image(figure_bytes(figures.deletion_figure(curves), "png", dpi=130))
 
 
 def export_rows(ep: Episode, frame: int) -> list[int]:
@@ -442,13 +425,13 @@ def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attent
                 instruction=text, normalisation=norm))
     if b.button("Render MP4", key="export_video", icon=":material/movie:"):
         with shows_errors():
-            maps = episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
-            keep("video_bytes", sig, attention_video(ep.frames, maps, fps=ep.control_hz,
+            maps = figures.episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
+            keep("video_bytes", sig, figures.attention_video(ep.frames, maps, fps=ep.control_hz,
                                                      normalisation=norm))
     if c.button("Rerun recording", key="export_rrd", icon=":material/timeline:"):
         with shows_errors():
-            maps = episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
-            keep("rrd_bytes", sig, rerun_recording(ep, maps))
+            maps = figures.episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)
+            keep("rrd_bytes", sig, figures.rerun_recording(ep, maps))
     if files := fresh("figure_files", sig):
         st.image(files["png"], caption="attention grid (PNG, 300 dpi)")
         for col, (fmt, data) in zip(st.columns(len(files)), files.items(), strict=True):
@@ -515,12 +498,12 @@ def _interactive(root, chosen) -> None:
         chosen = {r: e for r, e in chosen.items() if not reads_instruction(r)}
         if not chosen:
             return
-    cfg = pick_method(spatial_layers(policy) if policy else [AttentionConfig.layer])
-    norm = st.radio("Colour scale", NORMALISATIONS, horizontal=True, key="norm",
-                    index=NORMALISATIONS.index("per_map"),
+    cfg = pick_method(gradcam.spatial_layers(policy) if policy else [AttentionConfig.layer])
+    norm = st.radio("Colour scale", gradcam.NORMALISATIONS, horizontal=True, key="norm",
+                    index=gradcam.NORMALISATIONS.index("per_map"),
                     format_func={"per_map": "per map",
                                  "shared": "per model, over the episode (p99)"}.get,
-                    help=definitions(NORMALISATION_DEFINITIONS))
+                    help=definitions(gradcam.NORMALISATION_DEFINITIONS))
     show_frame(chosen, source, ep, frame, text, cfg, norm)
     for label, panel, args in (
             ("Aggregate over episodes (bootstrap 95% intervals)", aggregate_panel,

@@ -18,14 +18,12 @@ from tap_core.taxonomy import PAPER_SHARES, describe
 from tap_core.views import labelling as views
 from tap_core.workspace import workspace_dir
 from workbench.replay_panel import replay_panel
-from workbench.ui import gate, plural, request_actor, shows_errors
+from workbench.ui import gate, keys_to_the_page, plural, request_actor, shows_errors
 
 st.title("Failure labelling")
-st.caption(
-    "Execution failure: right object and sub-task, failed contact. Semantic failure: smooth "
-    "execution toward the wrong goal. The paper finds about "
-    f"{PAPER_SHARES['execution']:.0%} / {PAPER_SHARES['semantic']:.0%}."
-)
+st.caption("Execution failure: right object and sub-task, failed contact. Semantic failure: "
+           "smooth execution toward the wrong goal. The paper finds about "
+           f"{PAPER_SHARES['execution']:.0%} / {PAPER_SHARES['semantic']:.0%}.")
 
 
 @st.cache_resource(show_spinner=False)
@@ -117,18 +115,6 @@ def sidebar_filters(store: LabelStore, actor: identity.Actor) -> queue.QueueFilt
                              mix_gold=not identity.may(actor, "gold"), **pick)
 
 
-def mark_onset(ep_id: int) -> None:
-    """Moving the frame slider marks its frame as the onset (the box can be unticked)."""
-    st.session_state.pop("flash", None)
-    st.session_state[f"onset:{ep_id}"] = True
-    st.session_state[f"onset_declined:{ep_id}"] = False
-
-
-def onset_toggled(ep_id: int) -> None:
-    """Unticking the box by hand declines the onset, even once the slider has moved."""
-    st.session_state[f"onset_declined:{ep_id}"] = not st.session_state.get(f"onset:{ep_id}")
-
-
 def save_label(store: LabelStore, ep_id: int, next_id: int | None) -> None:
     """Save the selected choice and move on (button callback), under the request's own
     identity and in its role."""
@@ -187,18 +173,16 @@ def show_media(store: LabelStore, ep: dict, visible: list) -> int | None:
     with left:
         if n:
             frame = st.slider("Frame (marks the failure onset)", 0, n - 1, key=f"frame:{ep['id']}",
-                              on_change=mark_onset, args=(ep["id"],))
+                              on_change=views.mark_onset,
+                              args=(st.session_state, ep["id"]))
     with right:
         if trace:
             st.image(cached_trace_png(str(trace_path), trace_path.stat().st_mtime, frame or 0))
         else:
             st.info("No simulator trace for this episode (imported video).")
         if video and frame is not None:
-            st.image(
-                cached_frame(str(video), video.stat().st_mtime, frame),
-                caption=f"frame {frame}",
-                width=240,
-            )
+            st.image(cached_frame(str(video), video.stat().st_mtime, frame),
+                     caption=f"frame {frame}", width=240)
     return frame
 
 
@@ -218,17 +202,9 @@ def choice_buttons(key: str) -> None:
         cols = st.columns([1, 2, 2, 2, 2, 2], vertical_alignment="center")
         cols[0].markdown(f"**{category}**", help=describe(category))
         for col, (i, choice) in zip(cols[1:], row, strict=False):
-            col.button(
-                choice.name,
-                key=f"btn:{i}",
-                help=choice.description,
-                shortcut=choice.key,
-                on_click=_pick,
-                args=(key, i),
-                width="stretch",
-                wrap=True,
-                type="primary" if st.session_state[key] == i else "secondary",
-            )
+            col.button(choice.name, key=f"btn:{i}", help=choice.description,
+                       shortcut=choice.key, on_click=_pick, args=(key, i), width="stretch",
+                       wrap=True, type="primary" if st.session_state[key] == i else "secondary")
 
 
 def label_panel(store: LabelStore, ep: dict, next_id: int | None,
@@ -242,10 +218,8 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None,
     shown = bool(sugg) and not st.session_state.get("blind")
     st.session_state[f"sugg_shown:{ep_id}"] = shown  # what the label will record
     if shown:
-        st.info(
-            f"Suggestion: **{sugg['category']} / {sugg.get('subtype') or '-'}**: "
-            f"{sugg.get('evidence', '')}"
-        )
+        st.info(f"Suggestion: **{sugg['category']} / {sugg.get('subtype') or '-'}**: "
+                f"{sugg.get('evidence', '')}")
         index = queue.suggestion_choice(sugg)
         if index is not None:
             st.button("Apply the suggestion", key="apply_suggestion", shortcut="A",
@@ -261,29 +235,19 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None,
     choice_buttons(key)
     st.session_state.setdefault(f"onset:{ep_id}", False)
     st.checkbox("Record the slider's frame as the onset (ticked when you move the slider)",
-                key=f"onset:{ep_id}", on_change=onset_toggled, args=(ep_id,))
+                key=f"onset:{ep_id}", on_change=views.onset_toggled,
+                args=(st.session_state, ep_id))
     st.text_input("Note", key=f"note:{ep_id}", max_chars=NOTE_MAX)
-    st.radio(
-        "Confidence",
-        [1.0, 0.5],
-        format_func=lambda v: "sure" if v == 1.0 else "unsure",
-        horizontal=True,
-        key=f"conf:{ep_id}",
-    )
+    st.radio("Confidence", [1.0, 0.5], format_func=lambda v: "sure" if v == 1.0 else "unsure",
+             horizontal=True, key=f"conf:{ep_id}")
     if identity.may(actor, "adjudicate"):
         st.checkbox("Adjudicate (this is the final label)", key=f"adjudicate:{ep_id}")
     if identity.may(actor, "gold"):
         st.checkbox("Gold (the fixed answer annotators are checked against, unmarked in their "
                     "queues)", key=f"gold:{ep_id}")
     a, b = st.columns(2)
-    a.button(
-        "Save and next",
-        type="primary",
-        shortcut="S",
-        on_click=save_label,
-        args=(store, ep_id, next_id),
-        key="save",
-    )
+    a.button("Save and next", type="primary", shortcut="S", on_click=save_label,
+             args=(store, ep_id, next_id), key="save")
     b.button("Undo last save", shortcut="Z", on_click=undo_last, args=(store,), key="undo")
 
 
@@ -318,20 +282,11 @@ def summary_tab(store: LabelStore, actor: identity.Actor) -> None:
         return
     st.image(cached_shares_png(numbers.shares))
     st.dataframe(numbers.shares, hide_index=True, column_config={
-        "execution_share": st.column_config.NumberColumn("execution share", format="percent"),
-        "semantic_share": st.column_config.NumberColumn("semantic share", format="percent"),
-        "execution": st.column_config.NumberColumn("execution (n)"),
-        "semantic": st.column_config.NumberColumn("semantic (n)"),
-        "unclear": st.column_config.NumberColumn("unclear (n)")})
-    inter, sugg, dis = numbers.annotators, numbers.suggestion, numbers.disagreements
-    c1, c2, c3 = st.columns(3)
-    c1.metric(f"Annotators ({numbers.kappa_name})",
-              "n/a" if inter.kappa is None else f"{inter.kappa:.2f}",
-              help=inter.reason or f"{inter.n_episodes} episodes")
-    c2.metric("Suggestion vs human (Cohen's kappa)",
-              "n/a" if sugg.kappa is None else f"{sugg.kappa:.2f}",
-              help=sugg.reason or f"{sugg.n_episodes} episodes")
-    c3.metric("Disagreements to adjudicate", len(dis))
+        col: st.column_config.NumberColumn(label, format=fmt)
+        for col, (label, fmt) in views.SHARE_COLUMNS.items()})
+    for col, (label, value, why) in zip(st.columns(3), numbers.metrics(), strict=True):
+        col.metric(label, value, help=why)
+    dis = numbers.disagreements
     if len(numbers.quality):
         st.markdown("**Annotators: accuracy on gold episodes and kappa against the others** "
                     "(95% intervals: Wilson, and resampled episodes)")
@@ -385,6 +340,7 @@ def import_video_folder(store: LabelStore, folder: str, meta: str) -> None:
     st.rerun()
 
 
+keys_to_the_page()
 with shows_errors():
     store = choose_store()
     actor = who_labels()
@@ -392,10 +348,8 @@ with shows_errors():
     if flash:                                # rerun does not take it away)
         getattr(st, flash[0])(flash[1])
     if not store.counts()["failures"]:
-        st.info(
-            "The store holds no failure episodes yet. Run `tap evaluate` to fill it from "
-            "rollouts, or import a folder of MP4 failure videos below."
-        )
+        st.info("The store holds no failure episodes yet. Run `tap evaluate` to fill it from "
+                "rollouts, or import a folder of MP4 failure videos below.")
         exchange_tab(store, actor)
         st.stop()
     flt = sidebar_filters(store, actor)

@@ -8,39 +8,14 @@ from functools import partial
 
 import streamlit as st
 
-from tap_core.attention.gradcam import AttentionConfig, normalise_maps
+from tap_core import sim
+from tap_core.attention.gradcam import AttentionConfig
+from tap_core.evaluation import live, tables
 from tap_core.evaluation.grids import sweep_dimensions
-from tap_core.evaluation.live import (
-    LiveScene,
-    PolicyRun,
-    actions_figure,
-    model_names,
-    policy_choices,
-    run_instruction_swap,
-    run_policies,
-    run_recording,
-    side_by_side,
-)
 from tap_core.evaluation.protocol import EvalConfig
 from tap_core.evaluation.runner import SweepTask, stored_rows
-from tap_core.evaluation.tables import (
-    curve_figure,
-    partial_table,
-    read_curve,
-    robustness_curve,
-    scenario_table,
-)
-from tap_core.plotting import colour_bar, figure_bytes, overlay
+from tap_core.plotting import colour_bar, figure_bytes
 from tap_core.policies.spec import SPEC_HELP
-from tap_core.sim import (
-    SCENARIOS,
-    SHARED_SCENE,
-    SHARED_SCENE_TASKS,
-    TASKS,
-    Perturbation,
-    other_instructions,
-    task_class,
-)
 from tap_core.sim.objects import DISTRACTOR_OBJECTS
 from tap_core.sim.perturb import MAX_DISTRACTORS, TABLECLOTHS
 from tap_core.store import LabelStore
@@ -55,9 +30,9 @@ PREVIEW = 384
 
 
 @st.cache_resource(show_spinner="Compiling the scene...", max_entries=8)
-def live_scene(task: str, tablecloth: str | None, distractors: tuple[str, ...]) -> LiveScene:
+def live_scene(task: str, tablecloth: str | None, distractors: tuple[str, ...]) -> live.LiveScene:
     """One compiled env per (task, tablecloth, distractor set); the rest is applied in place."""
-    return LiveScene(task, Perturbation(tablecloth=tablecloth, distractors=distractors), 0)
+    return live.LiveScene(task, sim.Perturbation(tablecloth=tablecloth, distractors=distractors), 0)
 
 
 # ----------------------------------------------------------------------------- controls
@@ -65,20 +40,20 @@ def load_preset() -> None:
     """Write the chosen preset variant's values into the controls (on_change callback)."""
     name, variant = views.preset_variant(st.session_state)
     st.session_state["pt_variant"] = variant
-    set_controls(SCENARIOS[name].variant(variant))
+    set_controls(sim.SCENARIOS[name].variant(variant))
 
 
-def set_controls(p: Perturbation) -> None:
+def set_controls(p: sim.Perturbation) -> None:
     """Session-state values of every control from a Perturbation."""
     st.session_state.update(views.control_values(p))
 
 
-def controls(task: str) -> Perturbation | None:
+def controls(task: str) -> sim.Perturbation | None:
     """Every perturbation dimension as a control; the Perturbation they describe (or None
     after showing the error)."""
     ss = st.session_state
     if "pt_camera_azimuth" not in ss:
-        set_controls(Perturbation())
+        set_controls(sim.Perturbation())
     cam, scene, light = st.columns(3)
     with cam:
         st.markdown("**Camera**")
@@ -104,7 +79,7 @@ def controls(task: str) -> Perturbation | None:
         cols = st.columns(3)
         for col, axis in zip(cols, LIGHT_AXES, strict=True):
             col.number_input(f"light dir {axis}", -1.0, 1.0, step=0.1, key=f"pt_light_{axis}")
-    phrasings = task_class(task).instructions
+    phrasings = sim.task_class(task).instructions
     if ss.get("pt_instruction") not in (*range(len(phrasings)), CUSTOM_TEXT):
         ss["pt_instruction"] = 0
     choice = st.selectbox("Instruction", [*range(len(phrasings)), CUSTOM_TEXT],
@@ -116,7 +91,7 @@ def controls(task: str) -> Perturbation | None:
     return build_perturbation(choice, text)
 
 
-def build_perturbation(choice, text: str | None) -> Perturbation | None:
+def build_perturbation(choice, text: str | None) -> sim.Perturbation | None:
     """The Perturbation of the current control values; shows the error for bad ones."""
     with shows_errors():
         return views.perturbation_of(st.session_state, choice, text)
@@ -143,10 +118,7 @@ def scene_editor(task: str, seed: int) -> None:
     left, right = st.columns([1, 2])
     left.image(obs.rgb, caption="policy input (128x128, with sensor noise)", width=256)
     right.image(preview, caption=f"preview {PREVIEW}x{PREVIEW} (no sensor noise) · {ms:.0f} ms")
-    dist = ", ".join(info["objects"]["distractor"]) or "none"
-    left.caption(f"**Instruction:** {info['instruction']}  \n**Target:** "
-                 f"{', '.join(info['objects']['target'])} · **distractors:** {dist}  \n"
-                 f"**Table:** {info['tablecloth']} · **camera at** {info['camera_pos']} m")
+    left.caption(views.scene_text(info))
     edited = views.edited_from_preset(st.session_state)
     if edited:
         st.caption(f"Edited: the controls no longer show the preset {edited}; what is shown "
@@ -175,7 +147,7 @@ def pick_policies(choices: dict[str, str], picks: list[str]) -> dict[str, str]:
             named = views.own_policy(spec, workspace_dir())
             if named is not None:
                 paths.append(named)
-    names = model_names([label for label, _ in paths])
+    names = live.model_names([label for label, _ in paths])
     return {n: path for n, (_, path) in zip(names, paths, strict=True)}
 
 
@@ -191,10 +163,10 @@ def run_panel(task: str, seed: int, models: dict[str, str]) -> None:
         else:
             with shows_errors(), st.spinner("Rolling out..."):
                 if other is None:
-                    runs = run_policies(task, seed, pert, models)
+                    runs = live.run_policies(task, seed, pert, models)
                 else:
                     (name, path), *_ = models.items()
-                    runs = run_instruction_swap(task, seed, pert, name, path, other)
+                    runs = live.run_instruction_swap(task, seed, pert, name, path, other)
                 keep("pt_runs", sig, runs)
     stored = st.session_state.get("pt_runs")
     if not stored:
@@ -209,7 +181,7 @@ def swap_control(task: str, models: dict[str, str]) -> str | None:
     if not st.toggle("Instruction swap: Policy A under a second instruction, in place of "
                      "Policy B", key="pt_swap", disabled=not models):
         return None
-    others = other_instructions(task_class(task).instructions[0])
+    others = sim.other_instructions(sim.task_class(task).instructions[0])
     other = st.selectbox("Second instruction", [*others, CUSTOM_TEXT], key="pt_swap_text",
                          help="another task's instruction, on the same scene and state")
     if other == CUSTOM_TEXT:
@@ -217,7 +189,7 @@ def swap_control(task: str, models: dict[str, str]) -> str | None:
     return other  # "" is refused by the run, with its reason
 
 
-def show_runs(runs: list[PolicyRun]) -> None:
+def show_runs(runs: list[live.PolicyRun]) -> None:
     """Replays and outcomes side by side, actions over time, Grad-CAM over time, downloads."""
     st.markdown("**Replays** (restored from the stored physics states)")
     size, overlays = replay_controls("pt_replay")
@@ -236,31 +208,32 @@ def show_runs(runs: list[PolicyRun]) -> None:
     finally:
         store.close()
     st.markdown("**Actions over time**")
-    st.image(figure_bytes(actions_figure(runs), "png", dpi=110))
+    st.image(figure_bytes(live.actions_figure(runs), "png", dpi=110))
     gradcam_panel(runs)
     a, b = st.columns(2)
     a.download_button("Side-by-side MP4 (128 px policy input)",
                       data=partial(_side_by_side_mp4, runs),
                       file_name="perturbation-run.mp4", mime="video/mp4", on_click="ignore",
                       icon=":material/download:", key="pt_dl_mp4")
-    b.download_button("Rerun recording with Grad-CAM (.rrd)", data=partial(run_recording, runs),
+    b.download_button("Rerun recording with Grad-CAM (.rrd)",
+                      data=partial(live.run_recording, runs),
                       file_name="perturbation-run.rrd", mime="application/octet-stream",
                       on_click="ignore", icon=":material/download:", key="pt_dl_rrd")
     st.caption("Open a recording with `rerun perturbation-run.rrd`.")
 
 
-def outcome(col, run: PolicyRun) -> None:
+def outcome(col, run: live.PolicyRun) -> None:
     """A run's outcome and where it is stored."""
     line, stored = views.outcome_text(run)
     col.markdown(line)
     col.caption(stored)
 
 
-def _side_by_side_mp4(runs: list[PolicyRun]) -> bytes:
-    return mp4_bytes(side_by_side([r.rollout.frames for r in runs]))
+def _side_by_side_mp4(runs: list[live.PolicyRun]) -> bytes:
+    return mp4_bytes(live.side_by_side([r.rollout.frames for r in runs]))
 
 
-def gradcam_panel(runs: list[PolicyRun]) -> None:
+def gradcam_panel(runs: list[live.PolicyRun]) -> None:
     """A frame slider over the rollout with each policy's Grad-CAM overlay (shared scale)."""
     with_maps = [r for r in runs if r.maps is not None and len(r.maps)]
     cfg = AttentionConfig()  # what rollout_maps computes
@@ -270,11 +243,9 @@ def gradcam_panel(runs: list[PolicyRun]) -> None:
         return
     n = max(len(r.maps) for r in with_maps)
     frame = st.slider("Frame", 0, max(0, n - 1), 0, key="pt_cam_frame") if n > 1 else 0
-    scaled = normalise_maps([r.maps for r in with_maps], "shared")  # each policy its own scale
-    for col, run, maps in zip(st.columns(len(runs)), with_maps, scaled, strict=False):
-        t = min(frame, len(maps) - 1)
-        col.image(overlay(run.rollout.frames[t], maps[t]), width=256,
-                  caption=f"{run.name} · t={t} · max {run.maps[t].max():.3g}")
+    for col, (image, caption) in zip(st.columns(len(runs)), views.gradcam_frames(
+            with_maps, frame), strict=False):
+        col.image(image, width=256, caption=caption)
     st.image(colour_bar(1.0, "share of each policy's 99th percentile over its rollout"))
     st.caption("Each policy is scaled by its own 99th percentile over the rollout, so a policy "
                "with smaller gradients is not blanked by the other; compare shapes, not "
@@ -292,16 +263,17 @@ def sweep_panel(task: str, choices: dict[str, str]) -> None:
                         help="DIM=START:STOP:STEP or DIM=V1,V2; DIM: "
                              + ", ".join(sweep_dimensions()))
     picked = [st.session_state.get("pt_policy_a"), st.session_state.get("pt_policy_b")]
-    defaults = list(dict.fromkeys(p for p in picked if p in choices)) or list(choices)[-1:]
-    labels = b.multiselect("Models", list(choices), default=defaults, key="pt_sweep_models")
+    labels = b.multiselect("Models", list(choices), key="pt_sweep_models",
+                           default=views.sweep_models(picked, choices))
     trials = int(c.number_input("Trials/point", 1, 100, 4, key="pt_sweep_trials"))
     workers = int(d.number_input("Workers", 1, 8, 2, key="pt_sweep_workers"))
     st.caption("The grid runs on the scene shown above: the dimension it sweeps is the grid's, "
-               "every other control's as shown (its episodes store that scene)." if mode == GRID else
+               "every other control's as shown (its episodes store that scene)."
+               if mode == GRID else
                "The five-scenario protocol runs the paper's scenarios: the scene controls above "
                "do not apply to it.")
     with shows_errors() as shown:
-        names = model_names(labels)
+        names = live.model_names(labels)
         cfg = views.sweep_config(mode, spec, task, {n: choices[lb] for n, lb in zip(
             names, labels, strict=True)}, trials, workers,
             st.session_state.get("pt_perturbation"), default_db_url())
@@ -355,15 +327,15 @@ def show_sweep_results(cfg: EvalConfig, mode: str, running: bool = False) -> Non
         st.caption(f"{len(rows)} of {cfg.n_trials} trials of this sweep are in the results "
                    "store.")
     if mode == GRID:
-        curve = robustness_curve(rows)
+        curve = tables.robustness_curve(rows)
         if not curve.empty:
-            st.image(figure_bytes(curve_figure(curve), "png", dpi=130))
+            st.image(figure_bytes(tables.curve_figure(curve), "png", dpi=130))
             st.dataframe(curve.round(1), hide_index=True, width="stretch")
-    table = scenario_table(rows)
+    table = tables.scenario_table(rows)
     st.markdown("**Success (entire) per scenario, % [Wilson 95%] (n)**")
     st.dataframe(table, hide_index=True, width="stretch")
     with st.expander("Partial success (grasp) per scenario, %"):
-        st.dataframe(partial_table(rows), hide_index=True)
+        st.dataframe(tables.partial_table(rows), hide_index=True)
 
 
 def stored_curve(root) -> None:
@@ -374,11 +346,11 @@ def stored_curve(root) -> None:
         return
     with st.expander("The experiment's camera-azimuth curve (test seeds, selected checkpoints)"):
         with shows_errors() as shown:
-            curve = read_curve(path)
+            curve = tables.read_curve(path)
         if shown.failed:
             return
         st.caption(views.curve_text(curve))
-        st.image(figure_bytes(curve_figure(curve), "png", dpi=130))
+        st.image(figure_bytes(tables.curve_figure(curve), "png", dpi=130))
         st.dataframe(curve.round(1), hide_index=True, width="stretch")
 
 
@@ -388,22 +360,22 @@ st.caption("Move any perturbation by hand, roll out two policies from the identi
            "initial state, and sweep a dimension into a robustness curve.")
 root = workspace_dir()
 top = st.columns([2, 1, 2, 1])
-TASK_NAMES = [*TASKS, *SHARED_SCENE]  # the shared-table tasks: the grounding scenario
+TASK_NAMES = [*sim.TASKS, *sim.SHARED_SCENE]  # the shared-table tasks: the grounding scenario
 task = top[0].selectbox("Task", TASK_NAMES, index=TASK_NAMES.index("put_carrot_on_plate"),
                         key="pt_task", help="shared_<task>: every object of "
-                        f"{' and '.join(SHARED_SCENE_TASKS)} on one table, so only the "
+                        f"{' and '.join(sim.SHARED_SCENE_TASKS)} on one table, so only the "
                         "instruction names the target (the grounding scenario)")
 seed = int(top[1].number_input("Seed", 0, 100_000, 1000, key="pt_seed"))
-preset = top[2].selectbox("Preset", list(SCENARIOS), key="pt_preset", on_change=load_preset,
-                          format_func=lambda n: f"{n}: {SCENARIOS[n].description}")
+preset = top[2].selectbox("Preset", list(sim.SCENARIOS), key="pt_preset", on_change=load_preset,
+                          format_func=lambda n: f"{n}: {sim.SCENARIOS[n].description}")
 st.session_state.setdefault("pt_variant", 0)
-top[3].number_input("Variant", 0, max(0, len(SCENARIOS[preset]) - 1), key="pt_variant",
-                    on_change=load_preset, disabled=len(SCENARIOS[preset]) == 1)
+top[3].number_input("Variant", 0, max(0, len(sim.SCENARIOS[preset]) - 1), key="pt_variant",
+                    on_change=load_preset, disabled=len(sim.SCENARIOS[preset]) == 1)
 
 scene_editor(task, seed)
 
 st.header("Run two policies")
-choices, picks, note = policy_choices(root)
+choices, picks, note = live.policy_choices(root)
 if note:
     st.info(note)
 models = pick_policies(choices, picks)

@@ -23,6 +23,8 @@ from tap_core.views import scaling as views
 from tap_core.workspace import workspace_dir
 from workbench.ui import shows_errors
 
+COMPARISONS = data_efficiency.COMPARISONS_DIR  # where the experiment's comparisons are
+
 
 @st.cache_data(show_spinner=False)
 def figure(df: pd.DataFrame, kind: str, metric: str, reference: float | None, fmt: str) -> bytes:
@@ -123,9 +125,8 @@ def comparison_section(title: str | None, file: str, what: str, command: str, re
         st.header(title)
     path = views.comparison_file(workspace_dir(), file, folder)
     if not path.is_file():
-        st.info(f"No {what} in the workspace (`{data_efficiency.COMPARISONS_DIR}/{file}`). Run `{command}`, "
-                f"or copy the run's `{file}` into the workspace's `{data_efficiency.COMPARISONS_DIR}/` "
-                "folder.")
+        st.info(f"No {what} in the workspace (`{COMPARISONS}/{file}`). Run `{command}`, or copy "
+                f"the run's `{file}` into the workspace's `{COMPARISONS}/` folder.")
         return
     with shows_errors() as shown:
         df = read(path)
@@ -154,7 +155,7 @@ def seed_section() -> None:
     runs = views.seed_runs(workspace_dir())
     if not runs:
         st.info(f"No comparison over training seeds in the workspace "
-                f"(`{data_efficiency.COMPARISONS_DIR}/{seeds.RUNS_DIR}/<run>/{seeds.FILE}`). Run `{command}`.")
+                f"(`{COMPARISONS}/{seeds.RUNS_DIR}/<run>/{seeds.FILE}`). Run `{command}`.")
         return
     if len(runs) > 1:
         st.subheader("Across demo counts")
@@ -172,8 +173,8 @@ def seed_section() -> None:
         "Each arm trained once per training seed, each seed's checkpoint chosen on val seeds, "
         "all tested on the same test seeds. Dots: one per seed; bars: the across-seed mean "
         "with a 95% interval that resamples seeds, then trials within each seed.",
-        "seeds", seeds.describe, seeds.percent_table, "Every metric, arm and seed", seeds.describe_run,
-        folder=chosen)
+        "seeds", seeds.describe, seeds.percent_table, "Every metric, arm and seed",
+        seeds.describe_run, folder=chosen)
     for part in views.pooled_part_names(chosen):  # a pooled run (--pool-with): its parts
         with st.expander(f"Pooled part {part.name}: its own table"), shows_errors():
             said, table = views.pooled_part(part)

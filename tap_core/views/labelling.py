@@ -5,7 +5,7 @@ page keeps the widgets' values in its session state; these read them from a mapp
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, MutableMapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +22,11 @@ from tap_core.workspace import default_db_url, resolve_in_workspace
 FILTERS = ("model", "task", "scenario")  # the queue's sidebar filters, by episode column
 CATEGORIES = ("execution", "semantic", "unclear")  # the button rows, in the taxonomy's order
 KAPPA_NAMES = {"cohen": "Cohen's kappa", "fleiss": "Fleiss' kappa"}
+# the shares table's columns: (heading, number format or None)
+SHARE_COLUMNS = {"execution_share": ("execution share", "percent"),
+                 "semantic_share": ("semantic share", "percent"),
+                 "execution": ("execution (n)", None), "semantic": ("semantic (n)", None),
+                 "unclear": ("unclear (n)", None)}
 
 
 def store_urls(root: Path) -> list[str]:
@@ -43,6 +48,18 @@ def opening_status(actor: identity.Actor) -> str:
     """The queue a person opens on: a reviewer's on the disagreements, anyone else's on all."""
     reviews = identity.may(actor, "review") and not identity.may(actor, "gold")
     return "disagree" if reviews else "all"
+
+
+def mark_onset(state: MutableMapping, ep_id: int) -> None:
+    """Moving the frame slider marks its frame as the onset (the box can be unticked)."""
+    state.pop("flash", None)
+    state[f"onset:{ep_id}"] = True
+    state[f"onset_declined:{ep_id}"] = False
+
+
+def onset_toggled(state: MutableMapping, ep_id: int) -> None:
+    """Unticking the box by hand declines the onset, even once the slider has moved."""
+    state[f"onset_declined:{ep_id}"] = not state.get(f"onset:{ep_id}")
 
 
 def onset_of(state: Mapping, ep_id: int) -> int | None:
@@ -142,9 +159,20 @@ class Summary:
     disagreements: pd.DataFrame
     quality: pd.DataFrame  # accuracy on gold and kappa against the others, per annotator
 
-    @property
-    def kappa_name(self) -> str:
-        return KAPPA_NAMES.get(self.annotators.method or "", "kappa")
+    def metrics(self) -> list[tuple[str, str | int, str | None]]:
+        """(label, value, what it was measured on) of the tab's three numbers: the annotators'
+        kappa, the suggestion's against the humans, the disagreements to adjudicate."""
+        inter, sugg = self.annotators, self.suggestion
+        method = KAPPA_NAMES.get(inter.method or "", "kappa")
+        return [(f"Annotators ({method})", _kappa(inter.kappa),
+                 inter.reason or f"{inter.n_episodes} episodes"),
+                ("Suggestion vs human (Cohen's kappa)", _kappa(sugg.kappa),
+                 sugg.reason or f"{sugg.n_episodes} episodes"),
+                ("Disagreements to adjudicate", len(self.disagreements), None)]
+
+
+def _kappa(kappa: float | None) -> str:
+    return "n/a" if kappa is None else f"{kappa:.2f}"
 
 
 def summary(store: LabelStore, actor: identity.Actor) -> Summary | None:

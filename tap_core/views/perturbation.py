@@ -5,17 +5,20 @@ in words, and the experiment's stored camera-azimuth curve."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
+from tap_core.attention.gradcam import normalise_maps
 from tap_core.errors import TapError
 from tap_core.evaluation.grids import on_scene, parse_sweep, perturbation_fields
 from tap_core.evaluation.live import PolicyRun
 from tap_core.evaluation.protocol import PAPER_SCENARIOS, EvalConfig, parse_models
 from tap_core.evaluation.runner import SweepTask
 from tap_core.experiment import EXPORTED_COMPARISONS
+from tap_core.plotting import overlay
 from tap_core.policies.spec import PolicyRef
 from tap_core.sim import SCENARIOS, Perturbation
 from tap_core.sim.perturb import DIMENSION, DIMENSIONS
@@ -95,6 +98,31 @@ def own_policy(spec: str, root: Path) -> tuple[str, str] | None:
         return None
     (name, path), = parse_models([spec]).items()
     return name, str(PolicyRef.untrusted(path, [root]))
+
+
+def scene_text(info: Mapping) -> str:
+    """What the scene shown holds (LiveScene.describe), as the caption under its view."""
+    dist = ", ".join(info["objects"]["distractor"]) or "none"
+    return (f"**Instruction:** {info['instruction']}  \n**Target:** "
+            f"{', '.join(info['objects']['target'])} · **distractors:** {dist}  \n"
+            f"**Table:** {info['tablecloth']} · **camera at** {info['camera_pos']} m")
+
+
+def gradcam_frames(runs: Sequence[PolicyRun], frame: int) -> list[tuple[np.ndarray, str]]:
+    """(overlay, caption) of each run's Grad-CAM at `frame` (its last where it is shorter),
+    each policy scaled by its own 99th percentile over its rollout."""
+    out = []
+    for run, maps in zip(runs, normalise_maps([r.maps for r in runs], "shared"), strict=True):
+        t = min(frame, len(maps) - 1)
+        out.append((overlay(run.rollout.frames[t], maps[t]),
+                    f"{run.name} · t={t} · max {run.maps[t].max():.3g}"))
+    return out
+
+
+def sweep_models(picked: Sequence[str | None], choices: Mapping[str, str]) -> list[str]:
+    """The models a sweep offers first: the two policies picked above (each once), else the
+    last of the choices."""
+    return list(dict.fromkeys(p for p in picked if p in choices)) or list(choices)[-1:]
 
 
 def sweep_config(mode: str, spec: str, task: str, models: dict[str, str], trials: int,

@@ -82,12 +82,13 @@ text = open("notes.txt").read()
 data = path.read_bytes()
 words = path.read_text()
 frame = pd.read_csv(MAIN)
-curve = root / "comparisons" / "azimuth_curve.csv"
+def curve_of(root):
+    return root / "comparisons" / "azimuth_curve.csv"
 '''
     assert violations(bad) == [
-        "<page>:4 path constant", "<page>:5 path constant", "<page>:6 path constant",
-        "<page>:7 .pivot(", "<page>:8 open(", "<page>:9 .read_bytes(", "<page>:10 .read_text(",
-        "<page>:11 .read_csv(", "<page>:12 file path"]
+        "<page>:4 file path", "<page>:4 path constant", "<page>:5 path constant",
+        "<page>:6 path constant", "<page>:7 .pivot(", "<page>:8 open(", "<page>:9 .read_bytes(",
+        "<page>:10 .read_text(", "<page>:11 .read_csv(", "<page>:13 file path"]
     good = '''
 import streamlit as st
 PREVIEW = 384

@@ -134,3 +134,26 @@ def test_import_and_merge_reports_read_as_the_page_says_them():
 
 def test_the_workspace_store_comes_first_in_the_store_list(tmp_path):
     assert views.store_urls(tmp_path) == [f"sqlite:///{tmp_path / 'results.db'}"]
+
+
+def test_moving_the_slider_ticks_the_onset_and_unticking_declines_it():
+    state = {"flash": ("success", "Saved ..."), "frame:2": 6}
+    views.mark_onset(state, 2)
+    assert state == {"frame:2": 6, "onset:2": True, "onset_declined:2": False}
+    assert views.onset_of(state, 2) == 6
+    state["onset:2"] = False  # the box unticked by hand
+    views.onset_toggled(state, 2)
+    assert state["onset_declined:2"] is True and views.onset_of(state, 2) is None
+
+
+def test_the_summarys_three_numbers_read_as_the_tab_shows_them(store):
+    store.add_label(1, "ann", "execution", "slip")
+    store.add_label(1, "bob", "semantic", "wrong_object")
+    store.add_label(2, "ann", "execution", "slip")
+    store.add_label(2, "bob", "execution", "slip")
+    (annotators, kappa, why), suggestion, disagreements = views.summary(
+        store, Actor("rev", "reviewer", False, "local")).metrics()
+    assert annotators == "Annotators (Cohen's kappa)" and why == "2 episodes"
+    assert kappa == "0.00"  # one agreement in two, and chance agreement one in two
+    assert suggestion[0] == "Suggestion vs human (Cohen's kappa)" and suggestion[1] == "n/a"
+    assert disagreements == ("Disagreements to adjudicate", 1, None)
