@@ -46,7 +46,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from tap_core.errors import ConfigError, TapError
+from tap_core.checkpoint import read_sidecar
+from tap_core.errors import CheckpointError, ConfigError, TapError
 from tap_core.policies.spec import SPEC_HELP, PolicyRef
 
 GOALS = ("next_obs", "instruction")
@@ -299,8 +300,6 @@ def discover(root: str | Path) -> list[tuple[str, str]]:
 
     Native checkpoints: *.safetensors with a valid TAP sidecar. Qwen2.5-VL FAST checkpoints:
     folders that `is_qwen_fast_folder` accepts (their shards are not listed again)."""
-    from tap_core.checkpoint import read_sidecar
-    from tap_core.errors import CheckpointError
 
     root = Path(root)
     if not root.is_dir():

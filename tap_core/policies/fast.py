@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 from scipy.fft import dct, idct
+from tokenizers import ByteLevelBPETokenizer, Tokenizer
+from tokenizers.trainers import BpeTrainer
 
 from tap_core.errors import ConfigError, TapError
 
@@ -79,7 +81,6 @@ class FastTokenizer:
     def load(cls, folder: str | os.PathLike, *, time_horizon: int | None = None,
              action_dim: int | None = None) -> FastTokenizer:
         """Read a FAST folder; `time_horizon` / `action_dim` override the folder's values."""
-        from tokenizers import Tokenizer
 
         folder = Path(folder)
         cfg_path, tok_path = folder / PROCESSOR_CONFIG, folder / TOKENIZER_FILE
@@ -124,8 +125,6 @@ class FastTokenizer:
             time_horizon: int | None = None, action_dim: int | None = None,
             min_frequency: int = 2) -> FastTokenizer:
         """Train the BPE over rounded DCT coefficients of normalised chunks (T, D), like FAST."""
-        from tokenizers import ByteLevelBPETokenizer
-        from tokenizers.trainers import BpeTrainer
 
         chunks = [np.asarray(c, dtype=np.float64) for c in chunks]
         if not chunks or any(c.ndim != 2 for c in chunks):

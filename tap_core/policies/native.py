@@ -17,6 +17,7 @@ import os
 import numpy as np
 import torch
 
+from tap_core.checkpoint import load, paths
 from tap_core.errors import AnalysisError, ConfigError
 from tap_core.model import Stage, TapPolicy, frames_to_tensor
 from tap_core.policies.base import (
@@ -61,8 +62,6 @@ class NativePolicy:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, name: str | None = None,
                         map_location: str = "cpu") -> NativePolicy:
-        from tap_core.checkpoint import load, paths
-
         policy = load(path, map_location=map_location)
         return cls(policy, name or paths(path)[0].stem)
 

@@ -55,6 +55,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from PIL import Image
+from scipy.fft import idct
 
 from tap_core.errors import AnalysisError, CheckpointError, ConfigError
 from tap_core.policies.base import (
@@ -123,8 +125,6 @@ def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """uint8 (B, H, W, 3) -> (B, size[0], size[1], 3) with PIL bicubic (qwen_vl_utils' resize)."""
     if tuple(frames.shape[1:3]) == tuple(size):
         return frames
-    from PIL import Image
-
     return np.stack([np.asarray(Image.fromarray(f).resize((size[1], size[0]), Image.BICUBIC))
                      for f in frames])
 
@@ -205,7 +205,7 @@ class QwenFastPolicy:
                         dtype: str | None = None, size: int = 224, time_horizon: int = 1,
                         action_dim: int = 7, constrained: bool = True,
                         name: str | None = None) -> QwenFastPolicy:
-        from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration
+        from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration  # heavy
 
         folder = Path(folder)
         if not is_qwen_fast_folder(folder):
@@ -326,7 +326,7 @@ class QwenFastPolicy:
     def generate_tokens(self, x: torch.Tensor, next_x: torch.Tensor | None,
                         prompts: list[list[int]]) -> list[list[int]]:
         """Greedy FAST ids (0-based) per sample."""
-        from transformers import LogitsProcessorList, StoppingCriteriaList
+        from transformers import LogitsProcessorList, StoppingCriteriaList  # heavy
 
         inputs = self.model_inputs(x, next_x, prompts)
         n_coef = self.fast.time_horizon * self.fast.action_dim
@@ -406,7 +406,6 @@ class QwenFastPolicy:
         return a0, delta, valid
 
     def _coeff_to_action(self, coeff: np.ndarray) -> np.ndarray:
-        from scipy.fft import idct
 
         c = coeff.reshape(self.fast.time_horizon, self.fast.action_dim) / self.fast.scale
         return idct(c, axis=0, norm="ortho")[0]

@@ -17,6 +17,11 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
+from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers
+from tokenizers.pre_tokenizers import ByteLevel
+
+from tap_core.policies.fast import FastTokenizer
 
 ACTION_TOKEN_MIN, N_ACTION_TOKENS = 151665, 2048
 VOCAB_SIZE = ACTION_TOKEN_MIN + N_ACTION_TOKENS  # 153713
@@ -47,9 +52,6 @@ TINY_VISION = dict(depth=2, hidden_size=32, intermediate_size=64, num_heads=2,
 
 def qwen_tokenizer():
     """The tiny folder's text tokenizer (a `tokenizers.Tokenizer`, Qwen's ids for specials)."""
-    from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers
-    from tokenizers.pre_tokenizers import ByteLevel
-
     vocab = {c: i for i, c in enumerate(sorted(ByteLevel.alphabet()))}
     for i in range(len(vocab), min(QWEN_SPECIALS)):
         vocab[f"<|unused_{i}|>"] = i
@@ -86,15 +88,12 @@ def tiny_norm_stats() -> dict:
 
 def write_tiny_qwen(folder: str | Path, *, seed: int = 0, fast_vocab: int = 400) -> Path:
     """Write the tiny Qwen2.5-VL FAST folder (about 45 MB, mostly the embedding); returns it."""
-    import torch
-    from transformers import (
+    from transformers import (  # heavy: transformers
         PreTrainedTokenizerFast,
         Qwen2_5_VLConfig,
         Qwen2_5_VLForConditionalGeneration,
         Qwen2VLImageProcessorPil,
     )
-
-    from tap_core.policies.fast import FastTokenizer
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
