@@ -1,9 +1,13 @@
 import json
+import pickle
+import struct
 
 import pytest
 import torch
+from safetensors.torch import save_file
 
 from tap_core import checkpoint
+from tap_core.checkpoint import _looks_pickled
 from tap_core.errors import CheckpointError
 from tap_core.model import TapConfig, TapPolicy, Vocabulary
 
@@ -89,13 +93,6 @@ def test_weights_of_another_config(saved, tmp_path):
 
 
 def test_a_safetensors_header_length_starting_with_0x80_is_not_taken_for_a_pickle(tmp_path):
-    import pickle
-    import struct
-
-    from safetensors.torch import save_file
-
-    from tap_core.checkpoint import _looks_pickled
-
     path = tmp_path / "w.safetensors"
     for pad in range(256):  # find a header whose length's low byte is 0x80 (pickle's PROTO)
         save_file({"w": torch.zeros(2)}, str(path), metadata={"pad": "x" * pad})

@@ -10,6 +10,8 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 import torch
 from hypothesis import HealthCheck, example, given, settings
@@ -169,9 +171,6 @@ _column = st.one_of(
 def test_fuzzed_parquet_columns_import_or_raise_tap_error(dataset, tmp_path_factory, which,
                                                           data):
     """A column of the data file or of the episode index replaced by random values."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     root = tmp_path_factory.mktemp("pq") / "ds"
     shutil.copytree(dataset, root)
     path = next((root / ("data" if which == "data" else "meta/episodes")).rglob("*.parquet"))

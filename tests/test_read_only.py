@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from tap_core.cli import main
 from tap_core.errors import LabelStoreError
 from tap_core.store import LabelStore, read_results
 from tap_core.workspace import FIXTURES
@@ -35,8 +36,6 @@ def test_committed_store_is_in_rollback_journal_mode():
 
 @needs_fixtures
 def test_tap_report_and_every_page_leave_fixtures_byte_identical(monkeypatch, tmp_path, capsys):
-    from tap_core.cli import main
-
     before = tree_hash(FIXTURES)
     assert main(["report"]) == 0
     assert "Real-world protocol" in capsys.readouterr().out

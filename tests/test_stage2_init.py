@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from tap_core import checkpoint
-from tap_core.model import action_bounds
+from tap_core.errors import ConfigError
+from tap_core.model import TapPolicy, action_bounds
 from tap_core.train import build_datasets, build_policy, run_training
 from tests.test_train import _cfg
 
@@ -41,8 +43,6 @@ def test_reinit_keeps_stage1s_phi_and_starts_f_theta_and_the_head_as_a_fresh_mod
         square_data, tmp_path):
     """The phi-only ablation: phi (and psi) from Stage 1, f_theta and the head exactly a new
     model's of the same seed."""
-    from tap_core.model import TapPolicy
-
     _, s1 = run_training(_cfg(square_data, tmp_path / "s1", steps=20), progress=False)
     cfg = _cfg(square_data, tmp_path / "phi", stage="behavior_cloning", init_from=str(s1),
                reinit=("f_theta", "head"))
@@ -61,10 +61,6 @@ def test_reinit_keeps_stage1s_phi_and_starts_f_theta_and_the_head_as_a_fresh_mod
 
 
 def test_reinit_is_refused_without_init_from_or_for_an_unknown_module(square_data, tmp_path):
-    import pytest
-
-    from tap_core.errors import ConfigError
-
     with pytest.raises(ConfigError, match="give init_from"):
         _cfg(square_data, tmp_path, stage="behavior_cloning", reinit=("head",))
     with pytest.raises(ConfigError, match="unknown module"):

@@ -4,6 +4,7 @@ date with fixtures/ where the user changed nothing; user paths confined to it.""
 from __future__ import annotations
 
 import hashlib
+import os
 import threading
 
 import pytest
@@ -42,8 +43,6 @@ def test_seeding_copies_fixtures_once_and_keeps_what_the_user_wrote(fixtures, tm
 
 
 def test_a_seeded_workspace_follows_fixtures_where_the_user_changed_nothing(fixtures, tmp_path):
-    import os
-
     root = tmp_path / "ws"
     workspace.seed_workspace(root)
     deep = "checkpoints/deep"

@@ -12,6 +12,7 @@ from tap_core.cli import main
 from tap_core.data import collect, play
 from tap_core.data.episode import list_episodes, read_episode, read_meta
 from tap_core.errors import ConfigError
+from tap_core.sim import SHARED_SCENE
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -127,8 +128,6 @@ def test_collect_other_task_demos_have_no_instruction(tmp_path) -> None:
 def test_collect_expert_records_demos_on_the_shared_table(tmp_path) -> None:
     """tap experiment --grounding's demos: a shared-table task is collected like any other,
     with every object of the shared table in its scene."""
-    from tap_core.sim import SHARED_SCENE
-
     argv = ["collect", "expert", "--task", "shared_put_spoon_on_towel", "--episodes", "1",
             "--out", str(tmp_path)]
     assert main(argv) == 0

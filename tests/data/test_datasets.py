@@ -1,8 +1,10 @@
+import os
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tap_core.data.datasets import BehaviorCloningDataset, InverseDynamicsDataset
+from tap_core.data.datasets import BehaviorCloningDataset, InverseDynamicsDataset, auto_cache_mb
 from tap_core.data.episode import Episode, list_episodes, read_episode, write_episode
 from tap_core.data.resample import compose_actions, downsample
 from tap_core.errors import DataError
@@ -105,10 +107,6 @@ def test_downsampling_keeps_every_kth_frame_and_sums_the_translations():
 
 
 def test_the_default_cache_holds_the_decoded_dataset_up_to_a_quarter_of_memory():
-    import os
-
-    from tap_core.data.datasets import auto_cache_mb
-
     meta = {"num_steps": 60, "image_shape": [128, 128, 3]}
     one = 61 * 128 * 128 * 3 / 2**20
     assert auto_cache_mb([meta] * 10) == pytest.approx(10 * one * 1.05 + 16)

@@ -4,19 +4,24 @@ from __future__ import annotations
 
 import json
 import shutil
+import struct
+import subprocess
+import zlib
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tap_core.data.episode import Episode, read_episode
+from tap_core.bench import lerobot as bench_lerobot
+from tap_core.data.episode import Episode, list_episodes, read_episode
 from tap_core.data.lerobot import (
     available_video_codecs,
     export_lerobot,
     import_lerobot,
     read_lerobot_info,
 )
+from tap_core.data.lerobot import import_ as imp
 from tap_core.errors import DataError
 from tap_core.sim import make_env, make_expert
 
@@ -249,8 +254,6 @@ def test_the_import_benchmark_counts_every_imported_frame_over_the_import_time(t
                                                                               monkeypatch):
     """2 episodes of 10 steps are 22 frames; with the import timed at exactly 2 s (a clock
     that ticks 2 s per reading) the rate is 11 frames/s, not merely positive."""
-    from tap_core.bench import lerobot as bench_lerobot
-
     ticks = iter(range(0, 1000, 2))
     monkeypatch.setattr(bench_lerobot.time, "perf_counter", lambda: float(next(ticks)))
     assert bench_lerobot.bench_import(tmp_path, episodes=2, steps=10, size=64) == 11.0
@@ -323,11 +326,6 @@ def test_an_import_is_all_or_nothing_and_can_be_retried(exported, tmp_path):
 def test_a_killed_imports_staging_is_never_listed_and_is_removed_next_time(exported, tmp_path):
     """A SIGKILL mid-import leaves `.import-<pid>-*/episodes/...` behind: those episodes are not
     real ones, and the next import clears the staging of a process that is gone."""
-    import subprocess
-
-    from tap_core.data.episode import list_episodes
-    from tap_core.data.lerobot import import_ as imp
-
     out = tmp_path / "datasets" / "bot"
     pid = subprocess.Popen(["true"])  # a process that has exited: its pid is gone
     pid.wait()
@@ -342,9 +340,6 @@ def test_a_killed_imports_staging_is_never_listed_and_is_removed_next_time(expor
 
 def _png_header(width: int, height: int) -> bytes:
     """A PNG whose header declares width x height (its pixels are never there)."""
-    import struct
-    import zlib
-
     def chunk(kind: bytes, body: bytes) -> bytes:
         return struct.pack(">I", len(body)) + kind + body + struct.pack(
             ">I", zlib.crc32(kind + body))
@@ -357,8 +352,6 @@ def _png_header(width: int, height: int) -> bytes:
 @pytest.mark.parametrize("side", [12_000, 15_000])
 def test_a_frame_larger_than_info_json_says_is_refused_before_decoding(tmp_path, side):
     """476 KB of such PNGs asked for 7 GB per episode; the header is read, the pixels never."""
-    from tap_core.data.lerobot import import_ as imp
-
     with pytest.raises(DataError, match=rf"frame 0 of 'cam' (is {side}x{side}, info.json says "
                                         r"128x128; nothing was decoded|is not a readable image: "
                                         r"DecompressionBombError)"):

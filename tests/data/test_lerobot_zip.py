@@ -10,7 +10,8 @@ import zipfile
 import numpy as np
 import pytest
 
-from tap_core.data.lerobot import export_lerobot, import_lerobot, unpack_dataset_zip
+from tap_core import inventory
+from tap_core.data.lerobot import export_lerobot, import_lerobot, unpack_dataset_zip, upload
 from tap_core.errors import DataError
 from tests.conftest import square_episode
 
@@ -59,8 +60,6 @@ def test_a_zip_that_would_leave_its_folder_writes_nothing(tmp_path, members, lin
 
 
 def test_a_zip_bomb_and_a_bad_name_are_refused(tmp_path, monkeypatch) -> None:
-    from tap_core.data.lerobot import upload
-
     monkeypatch.setattr(upload, "ZIP_MAX_BYTES", 10)
     with pytest.raises(DataError, match="unpacks to more than"):
         unpack_dataset_zip(_zip({"d/meta/info.json": b"x" * 100}), tmp_path, "up")
@@ -125,8 +124,6 @@ def test_a_corrupt_zip_is_a_named_error_and_leaves_nothing(tmp_path, how, match)
 def test_a_deeply_nested_info_json_is_refused_and_breaks_no_listing(tmp_path) -> None:
     """`[` x 100,000 passes every member check; it must not unpack, and one left in the
     workspace by hand must not break the Workspace page's listing of datasets."""
-    from tap_core import inventory
-
     deep = b"[" * 100_000
     with pytest.raises(DataError, match="not valid JSON.*; nothing was unpacked"):
         unpack_dataset_zip(_zip({"d/meta/info.json": deep}), tmp_path / "incoming", "up")

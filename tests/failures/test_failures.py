@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 
@@ -132,8 +133,6 @@ def test_video_import_lists_bad_files_and_imports_the_rest(tmp_path):
     assert video is not None and labelling.frame_count(video) == 6
     assert labelling.read_frame(video, 2).shape == (64, 64, 3)
     # a non-H.264 video is re-encoded to H.264 so that browsers play it
-    import imageio.v3 as iio
-
     iio.imwrite(tmp_path / "mpeg4.mp4", iio.imread(src / "good.mp4"), fps=5, codec="mpeg4")
     (src / "other").mkdir()
     (tmp_path / "mpeg4.mp4").rename(src / "other" / "old_codec.mp4")

@@ -5,6 +5,7 @@ import pytest
 
 from tap_core.errors import AnalysisError
 from tap_core.failures.suggest import SuggestConfig, suggest
+from tap_core.store import LabelStore
 from tap_core.taxonomy import validate
 from tests.failure_fixtures import make_trace
 
@@ -85,8 +86,6 @@ def test_no_rule_is_unclear():
 
 
 def test_store_accepts_a_suggestion_object(tmp_path):
-    from tap_core.store import LabelStore
-
     store = LabelStore(f"sqlite:///{tmp_path / 'r.db'}")
     s = suggest(make_trace("dropped"))
     ep = store.add_episode(task="carrot", success=False, suggestion=s)

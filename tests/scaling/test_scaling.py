@@ -13,6 +13,7 @@ from statsmodels.stats.proportion import proportion_confint
 
 from tap_core import checkpoint
 from tap_core.cli import sweep as sweep_cli
+from tap_core.data.episode import write_episode
 from tap_core.errors import AnalysisError, ConfigError
 from tap_core.plotting import figure_bytes
 from tap_core.scaling import budget_sweep as sweep
@@ -30,6 +31,8 @@ from tap_core.scaling.table import (
     summarize,
     validate_sweep,
 )
+from tap_core.store import LabelStore
+from tests.conftest import SMALL_MODEL, square_episode
 
 PAPER = Path(__file__).resolve().parents[2] / "fixtures" / "paper"
 PAPER_SWEEP = PAPER / "tap_appendix_scaling_sweep.csv"
@@ -435,8 +438,6 @@ def test_sweep_cli_parses_budgets(tmp_path):
 def test_sweep_with_the_real_trainer(square_data, tmp_path):
     """The sweep's TrainConfig arguments and checkpoint names against tap_core.train itself
     (evaluation is still the test double: every checkpoint gets the same made-up outcomes)."""
-    from tests.conftest import SMALL_MODEL
-
     cfg = sweep.SweepConfig(
         stage1_steps=[10, 20],
         stage2_steps=[10],
@@ -490,10 +491,6 @@ def test_sweep_refuses_unknown_tasks_and_scenarios_before_training(tmp_path):
 def test_sweep_end_to_end_with_the_real_evaluator(tmp_path):
     """Real trainer and real evaluation (one sim episode per cell): the grid's rows are the
     store's episodes, one per cell, under the cell's model name."""
-    from tap_core.data.episode import write_episode
-    from tap_core.store import LabelStore
-    from tests.conftest import SMALL_MODEL, square_episode
-
     rng = np.random.default_rng(0)
     for i in range(4):
         write_episode(tmp_path / "play", square_episode(rng, size=128, side=20), name=f"p{i}")

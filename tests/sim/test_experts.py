@@ -5,6 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tap_core.bench import BenchOptions
+from tap_core.bench.sim import bench
+from tap_core.cli.expert_eval import main
 from tap_core.errors import ConfigError
 from tap_core.sim import TASKS, make_env, make_expert
 from tap_core.sim.expert_eval import evaluate_expert
@@ -33,10 +36,6 @@ def test_expert_is_deterministic_and_noise_is_seeded() -> None:
 
 
 def test_expert_eval_cli_and_bench_entry_points(capsys) -> None:
-    from tap_core.bench import BenchOptions
-    from tap_core.bench.sim import bench
-    from tap_core.cli.expert_eval import main
-
     assert main(["--episodes", "1", "--tasks", "lift_block"]) == 0
     line = [row for row in capsys.readouterr().out.splitlines() if row.startswith("lift_block")]
     assert line and float(line[0].split()[1]) == 1.0

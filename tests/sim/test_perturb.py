@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import ast
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from tap_core.errors import SimError
+from tap_core.errors import SimError, TapError
+from tap_core.evaluation.grids import SWEEP_DIMENSIONS, parse_sweep
 from tap_core.sim import (
     CATEGORIES,
     SCENARIOS,
@@ -14,7 +18,7 @@ from tap_core.sim import (
     make_env,
     scenario_perturbation,
 )
-from tap_core.sim.perturb import LEVEL_DIMENSIONS, TABLECLOTHS
+from tap_core.sim.perturb import DIMENSIONS, LEVEL_DIMENSIONS, TABLECLOTHS
 
 TASK, SEED = "put_carrot_on_plate", 4
 DISTRACTOR = CATEGORIES.index("distractor")
@@ -144,13 +148,6 @@ def test_unknown_scenario_and_tablecloth_count() -> None:
 def test_one_table_of_ranges_drives_the_validator_the_sweeps_and_the_sliders():
     """DIMENSIONS is the one table: each range's ends are accepted and just beyond is refused
     by Perturbation, every dotted name sweeps, and the page's sliders span the same ranges."""
-    import ast
-    from pathlib import Path
-
-    from tap_core.errors import TapError
-    from tap_core.evaluation.grids import SWEEP_DIMENSIONS, parse_sweep
-    from tap_core.sim.perturb import DIMENSIONS
-
     for d in DIMENSIONS:
         for end in (d.low, d.high):
             value = d.kind(end)
