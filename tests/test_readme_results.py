@@ -1,6 +1,7 @@
-"""The results block of the README and of docs/results.md is what `tap report --markdown` gives
-on the fixtures, so the numbers they print cannot drift from the stores; and the README's links
-into docs/ lead to files that exist."""
+"""The generated blocks of the README and of docs/results.md are what `tap report` gives on the
+fixtures (the table over training seeds from fixtures/comparisons in both, the one-run report
+in docs/results.md), so the numbers they print cannot drift from the stores; and the README's
+links into docs/ lead to files that exist."""
 
 from __future__ import annotations
 
@@ -10,9 +11,12 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from tap_core.cli.report import seeds_block
 from tap_core.evaluation.tables.report import (
     REPORT_BEGIN,
     REPORT_END,
+    SEEDS_BEGIN,
+    SEEDS_END,
     replace_report_block,
     report_markdown,
 )
@@ -32,14 +36,26 @@ def fixture_block() -> str:
     return report_markdown(df, FIXTURES / "paper", split=default_split(df), fixtures=FIXTURES).strip()
 
 
-def block_of(path: Path) -> str:
+def block_of(path: Path, begin: str = REPORT_BEGIN, end: str = REPORT_END) -> str:
     text = path.read_text()
-    assert text.count(REPORT_BEGIN) == 1 and text.count(REPORT_END) == 1, path
-    return text.split(REPORT_BEGIN, 1)[1].split(REPORT_END, 1)[0].strip()
+    assert text.count(begin) == 1 and text.count(end) == 1, path
+    return text.split(begin, 1)[1].split(end, 1)[0].strip()
+
+
+@pytest.mark.parametrize("path", [README, RESULTS_DOC], ids=["README.md", "docs/results.md"])
+def test_the_seeds_table_equals_the_fixtures_seed_runs(path):
+    block = block_of(path, SEEDS_BEGIN, SEEDS_END)
+    assert block == seeds_block(FIXTURES / "comparisons").strip()
+    assert "| push_pumpkin_left | TAP (Stage 2) |" in block and "6 seeds" in block
+
+
+def test_the_readme_holds_the_seeds_table_and_leaves_the_one_run_report_to_the_docs():
+    assert REPORT_BEGIN not in README.read_text()
+    assert len(README.read_text().splitlines()) <= 150
 
 
 @pytest.mark.skipif(not (FIXTURES / "results.db").is_file(), reason="fixtures not produced yet")
-@pytest.mark.parametrize("path", [README, RESULTS_DOC], ids=["README.md", "docs/results.md"])
+@pytest.mark.parametrize("path", [RESULTS_DOC], ids=["docs/results.md"])
 def test_readme_block_equals_report_markdown_on_the_fixtures(path):
     block = block_of(path)
     assert block == fixture_block()
@@ -125,3 +141,22 @@ def test_report_rewrites_the_block_of_every_file_given_or_of_none(tmp_path):
     assert readme.read_text() == stale  # the refused second file stopped the first's write too
     assert main(["report", "--readme", str(readme), str(tmp_path / "none.md")]) == 2
     assert readme.read_text() == stale
+
+
+def test_report_rewrites_the_seeds_table_where_a_file_holds_it(tmp_path):
+    from tap_core.cli import main
+
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# R\n\n{SEEDS_BEGIN}\nold\n{SEEDS_END}\n")
+    assert main(["report", "--readme", str(readme)]) == 0
+    table = seeds_block(FIXTURES / "comparisons").strip()
+    assert readme.read_text() == f"# R\n\n{SEEDS_BEGIN}\n{table}\n{SEEDS_END}\n"
+    # a file with both blocks gets both; one with neither is refused and nothing is written
+    both = tmp_path / "results.md"
+    both.write_text(f"{SEEDS_BEGIN}\n{SEEDS_END}\n{REPORT_BEGIN}\n{REPORT_END}\n")
+    assert main(["report", "--readme", str(both)]) == 0
+    assert block_of(both, SEEDS_BEGIN, SEEDS_END) == table
+    assert block_of(both) == fixture_block()
+    readme.write_text("old")
+    assert main(["report", "--readme", str(both), str(readme)]) == 2
+    assert readme.read_text() == "old"

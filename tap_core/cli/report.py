@@ -1,5 +1,7 @@
 """`tap report`: our evaluation tables beside the paper's, as Markdown (for the README and
-docs/results.md: `tap report --readme README.md docs/results.md` rewrites the block of both).
+docs/results.md: `tap report --readme README.md docs/results.md` rewrites the generated blocks
+each holds: the one-run report, and the table over training seeds from `--seed-runs`, by
+default fixtures/comparisons).
 
 The tables show one seed split (`--split`; default test when the store has test rows, else
 all) and the header says which, so a report never pools splits silently."""
@@ -18,7 +20,14 @@ from tap_core.errors import AnalysisError, ConfigError
 from tap_core.evaluation.grounding import grounding_markdown, store_grounding
 from tap_core.evaluation.protocol import REAL_WORLD_TASKS, SIMPLER_TASKS
 from tap_core.evaluation.tables.paper import real_world_markdown, simpler_markdown
-from tap_core.evaluation.tables.report import replace_report_block, report_markdown
+from tap_core.evaluation.tables.report import (
+    REPORT_BEGIN,
+    REPORT_END,
+    SEEDS_BEGIN,
+    SEEDS_END,
+    replace_report_block,
+    report_markdown,
+)
 from tap_core.evaluation.tables.splits import (
     default_split,
     select_split,
@@ -26,7 +35,8 @@ from tap_core.evaluation.tables.splits import (
     split_labels,
 )
 from tap_core.evaluation.tables.suggestions import failure_split, failure_subtypes
-from tap_core.scaling import seeds as sd
+from tap_core.scaling import seed_files
+from tap_core.scaling.demo_curve import curve_markdown, demo_curve, describe_curve, regime_markdown
 from tap_core.store import read_results
 from tap_core.workspace import FIXTURES
 
@@ -39,11 +49,13 @@ class ReportArgs:
     paper: Path = FIXTURES / "paper"  # folder of the paper CSVs
     markdown: bool = False  # print tables.report_markdown(...) (one Markdown document) instead
     readme: list[Path] = field(default_factory=list)
-    """write the Markdown report between the report markers of each of these files (e.g.
-    README.md docs/results.md); every file is checked before any is written"""
+    """rewrite the generated blocks each of these files holds (e.g. README.md
+    docs/results.md): the report, and the table over training seeds; every file is checked
+    before any is written"""
     seed_runs: Path | None = None
     """print, instead, the curve over demos of the training-seed runs in this comparisons/
-    folder (e.g. fixtures/comparisons): each arm's across-seed five-scenario average"""
+    folder (e.g. fixtures/comparisons): each arm's across-seed five-scenario average; with
+    --readme, where the seeds table comes from (default fixtures/comparisons)"""
     split: Literal["test", "val", "unsplit", "all"] | None = None
     """seed split to show: test | val | unsplit (no split recorded) | all (pooled); default
     test if the store has test rows, else all"""
@@ -52,7 +64,7 @@ class ReportArgs:
 def run(argv: Sequence[str], prog: str) -> int:
     """Print the report."""
     args = parse(ReportArgs, argv, prog)
-    if args.seed_runs is not None:
+    if args.seed_runs is not None and not args.readme:
         return _seed_runs(args.seed_runs)
     df = read_results(args.store)
     split = args.split or default_split(df)
@@ -61,23 +73,11 @@ def run(argv: Sequence[str], prog: str) -> int:
         held = sorted(set(split_labels(df))) or ["none"]
         raise ConfigError(f"the store {args.store} has no {split!r} rows (it holds: "
                           f"{', '.join(held)}); pick --split from those")
-    if args.markdown or args.readme:
-        block = report_markdown(df, args.paper, split,
-                                FIXTURES if _is_fixture_store(args.store) else None)
-        if not args.readme:
-            print(block)
-            return 0
-        rewritten = {}
-        for path in args.readme:  # all checked first, so a refused file leaves every one as it was
-            if not path.is_file():
-                raise ConfigError(f"--readme {path}: no such file")
-            try:
-                rewritten[path] = replace_report_block(path.read_text(), block)
-            except ConfigError as err:
-                raise ConfigError(f"--readme {path}: {err}") from err
-        for path, text in rewritten.items():
-            path.write_text(text)
-            print(f"[report] results block of {path} rewritten")
+    if args.readme:
+        return _rewrite(args, df, split)
+    if args.markdown:
+        print(report_markdown(df, args.paper, split,
+                              FIXTURES if _is_fixture_store(args.store) else None))
         return 0
     print(split_caption(df, split) + "\n")
     if shown["task"].isin(REAL_WORLD_TASKS).any():
@@ -94,20 +94,59 @@ def run(argv: Sequence[str], prog: str) -> int:
     return 0
 
 
+def seeds_block(folder: Path) -> str:
+    """The README's table over training seeds: `demo_curve.regime_markdown` of the runs in
+    `folder` (a comparisons/ folder)."""
+    runs = seed_files.find_runs(folder)
+    if not runs:
+        raise ConfigError(f"{folder}: no {seed_files.RUNS_DIR}/<run>/{seed_files.FILE} there")
+    return regime_markdown(demo_curve(runs))
+
+
+def _rewrite(args: ReportArgs, df, split: str) -> int:
+    """Each --readme file with the blocks it holds rewritten; all checked before any write."""
+    makers = {(REPORT_BEGIN, REPORT_END): lambda: report_markdown(
+                  df, args.paper, split, FIXTURES if _is_fixture_store(args.store) else None),
+              (SEEDS_BEGIN, SEEDS_END): lambda: seeds_block(
+                  args.seed_runs or FIXTURES / "comparisons")}
+    blocks: dict[tuple[str, str], str] = {}
+    rewritten = {}
+    for path in args.readme:
+        if not path.is_file():
+            raise ConfigError(f"--readme {path}: no such file")
+        text = path.read_text()
+        held = [markers for markers in makers if markers[0] in text]
+        if not held:
+            raise ConfigError(f"--readme {path}: it holds neither {REPORT_BEGIN} nor "
+                              f"{SEEDS_BEGIN}")
+        for markers in held:
+            if markers not in blocks:
+                blocks[markers] = makers[markers]()
+            try:
+                text = replace_report_block(text, blocks[markers], *markers)
+            except ConfigError as err:
+                raise ConfigError(f"--readme {path}: {err}") from err
+        rewritten[path] = text
+    for path, text in rewritten.items():
+        path.write_text(text)
+        print(f"[report] generated blocks of {path} rewritten")
+    return 0
+
+
 def _seed_runs(folder: Path) -> int:
     """The runs `seeds.find_runs` finds in `folder`, then their curve over demos."""
-    runs = sd.find_runs(folder)
+    runs = seed_files.find_runs(folder)
     if not runs:
-        raise ConfigError(f"--seed-runs {folder}: no {sd.RUNS_DIR}/<run>/{sd.FILE} there")
+        raise ConfigError(f"--seed-runs {folder}: no {seed_files.RUNS_DIR}/<run>/{seed_files.FILE} there")
     for run in runs:
         try:
-            print(f"- {sd.run_label(run)}: {sd.describe_run(run / sd.RUN_FILE)}")
+            print(f"- {seed_files.run_label(run)}: {seed_files.describe_run(run / seed_files.RUN_FILE)}")
         except AnalysisError as err:
             print(f"- {run.name}: {err}")
-    curve = sd.demo_curve(runs)
+    curve = demo_curve(runs)
     print("\nFive-scenario average, success % over training seeds (95% over seeds, then "
-          "trials; each seed's value in brackets):\n\n" + sd.curve_markdown(curve) + "\n")
-    print("\n".join(f"- {line}" for line in sd.describe_curve(curve)))
+          "trials; each seed's value in brackets):\n\n" + curve_markdown(curve) + "\n")
+    print("\n".join(f"- {line}" for line in describe_curve(curve)))
     return 0
 
 

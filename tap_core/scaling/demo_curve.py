@@ -153,3 +153,23 @@ def describe_curve(curve: pd.DataFrame) -> list[str]:
                      f"; TAP's and BC's intervals do not overlap: {ahead} is ahead")
         lines.append(text + ".")
     return lines
+
+
+def regime_markdown(curve: pd.DataFrame) -> str:
+    """The README's results table: a row per real-world task and arm, a column per demo count,
+    each cell the across-seed mean [95% interval] and the number of training seeds, for the
+    curve's main Stage 1 recipe (its series of most points; `curve_markdown` has them all)."""
+    main = _series(curve)[0]
+    part = curve[curve["stage1"] == main]
+    demos = sorted(set(part["demos"]))
+    steps = dict(zip(part["demos"], part["stage2_steps"], strict=True))
+    lines = ["| task | arm | " + " | ".join(f"{d} demos" for d in demos) + " |",
+             "|---|---|" + "---|" * len(demos)]
+    for (task, model), rows in part.groupby(["task", "model"], sort=False):
+        cells = {r["demos"]: f"{r['mean']:.1f} [{r['ci_low']:.1f}, {r['ci_high']:.1f}], "
+                 f"{int(r['seeds'])} seeds" for _, r in rows.iterrows()}
+        lines.append(f"| {task} | {ARMS[model]} | "
+                     + " | ".join(cells.get(d, "–") for d in demos) + " |")
+    lines.append("\n" + main + "; Stage 2 / BC steps " + " / ".join(
+        f"{steps[d]:,}" for d in demos) + ".")
+    return "\n".join(lines)

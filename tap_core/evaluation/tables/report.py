@@ -25,6 +25,8 @@ from tap_core.evaluation.tables.train_seeds import (
 
 REPORT_BEGIN = "<!-- tap report --markdown -->"
 REPORT_END = "<!-- /tap report -->"
+SEEDS_BEGIN = "<!-- tap report --seed-runs -->"  # the README's table over training seeds
+SEEDS_END = "<!-- /tap report --seed-runs -->"
 
 
 def report_markdown(df: pd.DataFrame, paper_dir: Path, split: str | None = None,
@@ -53,13 +55,14 @@ def report_markdown(df: pd.DataFrame, paper_dir: Path, split: str | None = None,
     return "\n\n".join(parts)
 
 
-def replace_report_block(text: str, block: str) -> str:
-    """`text` (a README) with what lies between REPORT_BEGIN and REPORT_END replaced by
-    `block`; refuses a text without exactly one pair of markers."""
-    if text.count(REPORT_BEGIN) != 1 or text.count(REPORT_END) != 1:
-        raise ConfigError(f"the file must hold {REPORT_BEGIN} and {REPORT_END} once each")
-    head, rest = text.split(REPORT_BEGIN, 1)
-    return f"{head}{REPORT_BEGIN}\n{block.strip()}\n{REPORT_END}{rest.split(REPORT_END, 1)[1]}"
+def replace_report_block(text: str, block: str, begin: str = REPORT_BEGIN,
+                         end: str = REPORT_END) -> str:
+    """`text` (a README) with what lies between `begin` and `end` (the report's markers by
+    default) replaced by `block`; refuses a text without exactly one pair of markers."""
+    if text.count(begin) != 1 or text.count(end) != 1:
+        raise ConfigError(f"the file must hold {begin} and {end} once each")
+    head, rest = text.split(begin, 1)
+    return f"{head}{begin}\n{block.strip()}\n{end}{rest.split(end, 1)[1]}"
 
 
 def headline_markdown(df: pd.DataFrame) -> str:
