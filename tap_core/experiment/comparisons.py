@@ -62,14 +62,24 @@ def data_efficiency(exp: Experiment, demos: tuple[int, ...] = (25, 50, 100)) -> 
         df = evaluate_real_world(exp, {f"{POLICY_MODELS[r]}_demos{k}": chosen[f"{r}_demos{k}"]
                                        for r in POLICY_MODELS}, "demos")
         rows.append(df.assign(demos=k, model=df["model"].str.removesuffix(f"_demos{k}")))
-    default = read_results(exp.store_url("test"))
-    default = default[default["task"].isin(REAL_WORLD_TASKS)
-                      & default["model"].isin(POLICY_MODELS.values())]
-    rows.append(default.assign(demos=scale.real_world_demos))
-    table = pd.concat(rows).groupby(["demos", "model", "task", "scenario"], as_index=False)[
-        "success"].agg(["mean", "count"])
+    rows.append(default_point(read_results(exp.store_url("test")), scale.real_world_demos))
+    table = efficiency_table(pd.concat(rows))
     table.to_csv(exp.root / "data_efficiency.csv", index=False)
     return table
+
+
+def default_point(results: pd.DataFrame, demos: int) -> pd.DataFrame:
+    """The default run's real-world test rows of TAP and BC, as the curve's point at its own
+    demo count (`results`: its test store, e.g. the fixtures' results.db)."""
+    rows = results[results["task"].isin(REAL_WORLD_TASKS)
+                   & results["model"].isin(POLICY_MODELS.values())]
+    return rows.assign(demos=demos)
+
+
+def efficiency_table(rows: pd.DataFrame) -> pd.DataFrame:
+    """data_efficiency.csv: success mean and count per demos, model, task and scenario."""
+    return rows.groupby(["demos", "model", "task", "scenario"], as_index=False)[
+        "success"].agg(["mean", "count"])
 
 
 def stage1_subset(exp: Experiment, share: float) -> Path:

@@ -8,7 +8,12 @@ import pytest
 
 from tap_core.errors import AnalysisError
 from tap_core.evaluation.tables import wilson
+from tap_core.evaluation.tables.splits import select_split
+from tap_core.experiment import SCALES
+from tap_core.experiment.comparisons import default_point, efficiency_table
 from tap_core.scaling import data_efficiency as de
+from tap_core.store import read_results
+from tap_core.workspace import FIXTURES
 
 
 def comparison(tmp_path, rows=None):
@@ -68,3 +73,16 @@ def test_bad_comparison_files_are_refused_by_name(tmp_path):
         de.read_data_efficiency(",".join(de.COLUMNS).encode() + b"\n")
     with pytest.raises(AnalysisError, match="cannot read the CSV"):
         de.read_data_efficiency(tmp_path / "missing.csv")
+
+
+def test_the_default_point_is_the_fixture_stores_own_test_rows():
+    """The curve's 200-demo point is the default run itself: the store the README reads."""
+    demos = SCALES["default"].real_world_demos
+    csv = de.read_data_efficiency(FIXTURES / "comparisons" / de.FILE)
+    store = select_split(read_results(f"sqlite:///{FIXTURES / 'results.db'}"), "test")
+    point = efficiency_table(default_point(store, demos))
+    got = csv[csv["demos"] == demos].sort_values(["model", "task", "scenario"])
+    want = point.sort_values(["model", "task", "scenario"])
+    assert len(got) == 20
+    assert got["count"].tolist() == want["count"].tolist()
+    assert got["mean"].to_numpy() == pytest.approx(want["mean"].to_numpy(), abs=1e-12)
