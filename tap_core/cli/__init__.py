@@ -25,6 +25,7 @@ COMMANDS = {
     "traces": ("tap_core.cli.traces", "add each step's physics state to older traces"),
     "probe": ("tap_core.cli.probe", "representation probes, CKA and weight distances"),
     "serve": ("tap_core.cli.serve", "serve a policy over the openpi websocket protocol"),
+    "forecast": ("tap_core.cli.forecast", "failure forecasts: train, evaluate, report detectors"),
 }
 
 

@@ -1,0 +1,234 @@
+"""Failure detectors over per-step features, one interface: `fit(train_episodes)` and
+`score(episode) -> (T,)` step scores, higher meaning "failing". Each saves to and loads from
+plain arrays (`state()`, `from_state`), never a pickle.
+
+- `MLPProbe`: SAFE's learned probe, a 2-layer MLP on each step's features trained with the
+  episode's outcome as every step's label (class-balanced), its score the running mean of the
+  step probabilities so far (our choice of accumulation: one odd frame does not alarm).
+- `LSTMProbe`: SAFE's sequence probe, an LSTM over the steps so far.
+- `Mahalanobis` and `KNN`: success-only out-of-distribution scores in feature space (the
+  FAIL-Detect family): distance from the training successes' steps.
+- `ElapsedTime`: the step's time alone, the floor any detector must beat.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+from tap_core.constants import CONTROL_HZ
+from tap_core.errors import AnalysisError
+
+if TYPE_CHECKING:
+    from tap_core.forecast.features import EpisodeFeatures
+
+
+class Detector(Protocol):
+    """What every detector offers."""
+
+    name: str
+
+    def fit(self, train: Sequence[EpisodeFeatures]) -> Detector: ...
+
+    def score(self, episode: EpisodeFeatures) -> np.ndarray: ...
+
+    def state(self) -> dict[str, np.ndarray]: ...
+
+
+def _split(train: Sequence[EpisodeFeatures]) -> tuple[list, list]:
+    ok = [e for e in train if e.success]
+    bad = [e for e in train if not e.success]
+    return ok, bad
+
+
+class _Standardise:
+    """Feature mean and spread of the training steps."""
+
+    def __init__(self, x: np.ndarray | None = None, mean=None, std=None) -> None:
+        if x is not None:
+            mean, std = x.mean(0), x.std(0)
+        self.mean = np.asarray(mean, np.float32)
+        self.std = np.maximum(np.asarray(std, np.float32), 1e-6)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return (np.asarray(x, np.float32) - self.mean) / self.std
+
+
+# ----------------------------------------------------------------------------- the floor
+class ElapsedTime:
+    """Seconds since the start: every episode's score rises alike."""
+
+    name = "elapsed_time"
+
+    def fit(self, train: Sequence[EpisodeFeatures]) -> ElapsedTime:
+        return self
+
+    def score(self, episode: EpisodeFeatures) -> np.ndarray:
+        return (np.arange(episode.num_steps) + 1) / CONTROL_HZ
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {}
+
+
+# ----------------------------------------------------------------------------- success-only
+class Mahalanobis:
+    """Mahalanobis distance of a step from the training successes' steps (a shrunk
+    covariance: more feature dimensions than a few successes pin down)."""
+
+    name = "mahalanobis"
+
+    def __init__(self, shrinkage: float = 0.1) -> None:
+        self.shrinkage = shrinkage
+
+    def fit(self, train: Sequence[EpisodeFeatures]) -> Mahalanobis:
+        ok, _ = _split(train)
+        if not ok:
+            raise AnalysisError("Mahalanobis needs successful training rollouts")
+        x = np.concatenate([e.x for e in ok])
+        self.norm = _Standardise(x)
+        z = self.norm(x)
+        self.centre = z.mean(0)
+        cov = np.cov(z, rowvar=False)
+        d = cov.shape[0]
+        cov = (1 - self.shrinkage) * cov + self.shrinkage * np.trace(cov) / d * np.eye(d)
+        self.precision = np.linalg.inv(cov).astype(np.float32)
+        return self
+
+    def score(self, episode: EpisodeFeatures) -> np.ndarray:
+        z = self.norm(episode.x) - self.centre
+        return np.sqrt(np.maximum(np.einsum("ti,ij,tj->t", z, self.precision, z), 0.0))
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {"mean": self.norm.mean, "std": self.norm.std, "centre": self.centre,
+                "precision": self.precision}
+
+    @classmethod
+    def from_state(cls, s: dict[str, np.ndarray]) -> Mahalanobis:
+        det = cls()
+        det.norm, det.centre, det.precision = _Standardise(None, s["mean"], s["std"]), \
+            s["centre"], s["precision"]
+        return det
+
+
+class KNN:
+    """Distance to the k-th nearest training-success step (standardised features; at most
+    `bank` steps kept, drawn with `seed`)."""
+
+    name = "knn"
+
+    def __init__(self, k: int = 5, bank: int = 4000, seed: int = 0) -> None:
+        self.k, self.bank, self.seed = k, bank, seed
+
+    def fit(self, train: Sequence[EpisodeFeatures]) -> KNN:
+        ok, _ = _split(train)
+        if not ok:
+            raise AnalysisError("kNN needs successful training rollouts")
+        x = np.concatenate([e.x for e in ok])
+        self.norm = _Standardise(x)
+        z = self.norm(x)
+        if len(z) > self.bank:
+            z = z[np.random.default_rng(self.seed).choice(len(z), self.bank, replace=False)]
+        self.points = z
+        return self
+
+    def score(self, episode: EpisodeFeatures) -> np.ndarray:
+        z = self.norm(episode.x)
+        d2 = ((z * z).sum(1)[:, None] - 2 * z @ self.points.T
+              + (self.points * self.points).sum(1)[None])  # (T, N)
+        k = min(self.k, self.points.shape[0]) - 1
+        return np.sqrt(np.maximum(np.partition(d2, k, axis=1)[:, k], 0.0))
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {"mean": self.norm.mean, "std": self.norm.std, "points": self.points,
+                "k": np.array(self.k)}
+
+    @classmethod
+    def from_state(cls, s: dict[str, np.ndarray]) -> KNN:
+        det = cls(int(s["k"]))
+        det.norm, det.points = _Standardise(None, s["mean"], s["std"]), s["points"]
+        return det
+
+
+# ----------------------------------------------------------------------------- learned
+class MLPProbe:
+    """SAFE's MLP: p_t = sigmoid(MLP(x_t)), trained on success and failure rollouts with the
+    outcome as each step's label (each class weighted to half the loss); the step score is
+    the running mean of p over the steps so far. Trained with torch, scored in numpy."""
+
+    name = "mlp"
+
+    def __init__(self, hidden: int = 64, epochs: int = 200, lr: float = 1e-3,
+                 weight_decay: float = 1e-2, seed: int = 0) -> None:
+        self.hidden, self.epochs, self.lr = hidden, epochs, lr
+        self.weight_decay, self.seed = weight_decay, seed
+
+    def fit(self, train: Sequence[EpisodeFeatures]) -> MLPProbe:
+        import torch  # heavy: torch
+
+        ok, bad = _split(train)
+        if not ok or not bad:
+            raise AnalysisError(f"the MLP probe needs successes and failures to train on, got "
+                                f"{len(ok)} and {len(bad)}")
+        x = np.concatenate([e.x for e in train])
+        y = np.concatenate([np.full(e.num_steps, 0.0 if e.success else 1.0) for e in train])
+        self.norm = _Standardise(x)
+        torch.manual_seed(self.seed)
+        net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], self.hidden), torch.nn.ReLU(),
+                                  torch.nn.Linear(self.hidden, 1))
+        xt, yt = torch.from_numpy(self.norm(x)), torch.from_numpy(y.astype(np.float32))
+        pos = float(yt.mean())
+        weight = torch.where(yt > 0, 0.5 / pos, 0.5 / (1 - pos))
+        opt = torch.optim.AdamW(net.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+        for _ in range(self.epochs):  # full batch: a few thousand steps
+            opt.zero_grad()
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(
+                net(xt)[:, 0], yt, weight=weight)
+            loss.backward()
+            opt.step()
+        self.w1, self.b1 = (net[0].weight.detach().numpy().T.copy(),
+                            net[0].bias.detach().numpy().copy())
+        self.w2, self.b2 = (net[2].weight.detach().numpy().T.copy(),
+                            net[2].bias.detach().numpy().copy())
+        return self
+
+    def step_probability(self, x: np.ndarray) -> np.ndarray:
+        """p_t of each step alone (T,)."""
+        h = np.maximum(self.norm(x) @ self.w1 + self.b1, 0.0)  # (T, H)
+        return 1.0 / (1.0 + np.exp(-(h @ self.w2 + self.b2)[:, 0]))
+
+    def score(self, episode: EpisodeFeatures) -> np.ndarray:
+        p = self.step_probability(episode.x)
+        return np.cumsum(p) / np.arange(1, len(p) + 1)
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {"mean": self.norm.mean, "std": self.norm.std, "w1": self.w1, "b1": self.b1,
+                "w2": self.w2, "b2": self.b2}
+
+    @classmethod
+    def from_state(cls, s: dict[str, np.ndarray]) -> MLPProbe:
+        det = cls(hidden=int(s["w1"].shape[1]))
+        det.norm = _Standardise(None, s["mean"], s["std"])
+        det.w1, det.b1, det.w2, det.b2 = s["w1"], s["b1"], s["w2"], s["b2"]
+        return det
+
+
+DETECTORS: dict[str, Any] = {d.name: d for d in (MLPProbe, Mahalanobis, KNN, ElapsedTime)}
+
+
+def make_detector(name: str, seed: int = 0) -> Detector:
+    """A fresh detector by name (DETECTORS), seeded where it draws."""
+    if name not in DETECTORS:
+        raise AnalysisError(f"unknown detector {name!r}; choose from {', '.join(DETECTORS)}")
+    cls = DETECTORS[name]
+    return cls(seed=seed) if name in ("mlp", "lstm", "knn") else cls()
+
+
+def load_detector(name: str, state: dict[str, np.ndarray]) -> Detector:
+    """A detector from its saved arrays."""
+    if name == ElapsedTime.name:
+        return ElapsedTime()
+    if name not in DETECTORS:
+        raise AnalysisError(f"unknown detector {name!r}; choose from {', '.join(DETECTORS)}")
+    return DETECTORS[name].from_state(state)

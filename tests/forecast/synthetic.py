@@ -1,0 +1,36 @@
+"""Synthetic per-step feature sequences: successes stay near the origin, failures drift away
+in a few dimensions from a step on (their onset)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tap_core.forecast.features import EpisodeFeatures
+
+WIDTHS = {"phi_pooled": 6, "keypoints": 4, "readout": 3, "action": 7}
+
+
+def sequence(rng: np.random.Generator, success: bool, *, task: str = "a", steps: int = 40,
+             onset: int = 15, drift: float = 2.5, uid: str = "", episode_id: int = 0,
+             model: str = "arm") -> EpisodeFeatures:
+    x = rng.normal(0, 1, (steps, sum(WIDTHS.values())))
+    if not success:
+        ramp = np.clip((np.arange(steps) - onset) / 5, 0, 1)[:, None]
+        x[:, :3] += drift * ramp
+    parts, start = {}, 0
+    for name, width in WIDTHS.items():
+        parts[name] = x[:, start : start + width].astype(np.float32)
+        start += width
+    return EpisodeFeatures(uid or f"u{episode_id}", episode_id, model, task, "standard",
+                           success, parts)
+
+
+def dataset(seed: int = 0, per_class: int = 30, tasks: tuple[str, ...] = ("a",),
+            model: str = "arm") -> list[EpisodeFeatures]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for task in tasks:
+        for k in range(2 * per_class):
+            out.append(sequence(rng, k % 2 == 0, task=task, episode_id=len(out) + seed * 10_000,
+                                model=model))
+    return out
