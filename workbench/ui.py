@@ -45,9 +45,8 @@ class shows_errors:  # noqa: N801 (used as `with shows_errors():`, like contextl
         return True
 
 
-# After Enter in a text box the focus stays in it, so the next key types there ("alice7"); after
-# a drag of a slider the focus stays on its thumb, and the page's key shortcuts miss the next
-# key. Both give the focus back to the page; a slider reached with Tab keeps it (its arrows).
+# After Enter in a text box the focus stays in it, so the next key types there ("alice7"):
+# Enter gives the focus back to the page, where the keys are the page's shortcuts.
 KEYS_TO_THE_PAGE = """<script>
 (() => {
   if (window.tapKeysToThePage) return;
@@ -58,22 +57,13 @@ KEYS_TO_THE_PAGE = """<script>
       setTimeout(() => box.blur(), 0);
     }
   }, true);
-  let dragging = false;
-  document.addEventListener("pointerdown", (e) => {
-    dragging = e.target instanceof Element && !!e.target.closest("[data-testid=stSlider]");
-  }, true);
-  document.addEventListener("pointerup", () => {
-    if (!dragging) return;
-    dragging = false;
-    setTimeout(() => document.activeElement && document.activeElement.blur(), 0);
-  }, true);
 })();
 </script>"""
 
 
 def keys_to_the_page() -> None:
-    """Key shortcuts that work right after typing a text box's Enter or dragging a slider
-    (KEYS_TO_THE_PAGE): once per page run, drawing nothing."""
+    """Key shortcuts that work right after a text box's Enter (KEYS_TO_THE_PAGE): once per
+    page run, drawing nothing."""
     st.html(KEYS_TO_THE_PAGE, unsafe_allow_javascript=True)
 
 

@@ -300,6 +300,48 @@ def test_a_key_pressed_while_the_replay_renders_is_the_stored_label(app) -> None
         (choice.category, choice.subtype, None)]
 
 
+def test_keys_work_right_after_typing_a_name_and_pressing_enter(app) -> None:
+    """A focus trap (issue 40, item 3): type the annotator's name and press Enter, then 7 and
+    S: the name stays as typed, and the 7 key's label is stored under it."""
+    from playwright.sync_api import sync_playwright
+
+    from tap_core.store import LabelStore
+    from tap_core.taxonomy import CHOICES
+
+    url, root = app
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.goto(f"{url}/failures")
+            page.locator("[data-testid=stMain] video").first.wait_for(timeout=300_000)
+            wait_idle(page, timeout_s=120)
+            name = page.locator("[data-testid=stSidebar] input[type=text]").first
+            name.click()
+            name.fill("focus")
+            name.press("Enter")
+            wait_idle(page, timeout_s=60)
+            page.keyboard.press("7")
+            page.wait_for_timeout(500)
+            page.keyboard.press("s")
+            saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+ \(")).first
+            saved.wait_for(timeout=60_000)
+            assert name.input_value() == "focus"  # the 7 went to the page, not the box
+            said = saved.inner_text()
+        finally:
+            browser.close()
+    episode = int(re.search(r"for episode (\d+) \(", said).group(1))
+    store = LabelStore(f"sqlite:///{root / 'results.db'}")
+    try:
+        mine = [(lab.category, lab.subtype, lab.onset_frame) for lab in store.labels(episode)
+                if lab.annotator == "focus"]
+    finally:
+        store.close()
+    choice = CHOICES[[c.key for c in CHOICES].index("7")]
+    assert said == f"Saved {choice.title[2:]} for episode {episode} (no onset)."
+    assert mine == [(choice.category, choice.subtype, None)]
+
+
 # ----------------------------------------------------------------------------- a team's proxy
 NGINX = Path("/usr/sbin/nginx")
 PROXY_SECRET = "proxy-secret-for-the-test"
