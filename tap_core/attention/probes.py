@@ -22,6 +22,10 @@ import numpy as np
 import pandas as pd
 import torch
 from matplotlib.figure import Figure
+from sklearn.linear_model import RidgeCV
+from sklearn.model_selection import GroupKFold
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
 
 from tap_core.data.episode import Episode, list_episodes, read_meta
 from tap_core.errors import AnalysisError
@@ -46,10 +50,6 @@ def ridge_probe(x: np.ndarray, y: np.ndarray, groups: Sequence, *, n_splits: int
     out once. Per column: r2 over all held-out predictions, and lo / hi, the 2.5 / 97.5
     percentiles of r2 over bootstrap resamples of the held-out episodes. Fewer than
     `min_episodes` episodes are refused (the representation probes ask for MIN_EPISODES)."""
-    from sklearn.linear_model import RidgeCV  # heavy: sklearn
-    from sklearn.model_selection import GroupKFold  # heavy: sklearn
-    from sklearn.pipeline import make_pipeline  # heavy: sklearn
-    from sklearn.preprocessing import StandardScaler  # heavy: sklearn
 
     x, y, groups = np.asarray(x, float), np.asarray(y, float), np.asarray(groups)
     y = y[:, None] if y.ndim == 1 else y

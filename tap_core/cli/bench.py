@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
 import tyro
 
 from tap_core.bench import BenchOptions
@@ -68,7 +69,6 @@ def run_benches(opts: BenchOptions) -> tuple[dict[str, float], dict[str, str]]:
 
 
 def _meta() -> dict:
-    import torch  # heavy: torch
 
     return {"python": platform.python_version(), "torch": torch.__version__,
             "threads": torch.get_num_threads(), "machine": platform.machine(),
@@ -77,7 +77,6 @@ def _meta() -> dict:
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Run the benches, print a table, write JSON if asked."""
-    import torch  # heavy: torch
 
     args = parse(BenchArgs, argv, prog)
     torch.set_num_threads(max(1, torch.get_num_threads()))

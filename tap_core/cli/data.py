@@ -20,6 +20,8 @@ from tap_core.cli._tyro import parse_subcommand
 from tap_core.data.episode import list_episodes, read_episode
 from tap_core.data.lerobot import export_lerobot, import_lerobot, read_lerobot_info
 from tap_core.errors import ConfigError
+from tap_core.evaluation.lerobot_export import export_rollouts
+from tap_core.evaluation.replay import episode_roots
 from tap_core.store import LabelStore
 from tap_core.workspace import workspace_dir
 
@@ -87,8 +89,6 @@ class ExportLerobotArgs:
         return 0
 
     def _rollouts(self) -> int:
-        from tap_core.evaluation.lerobot_export import export_rollouts  # heavy: mujoco
-        from tap_core.evaluation.replay import episode_roots  # heavy: mujoco
 
         store = LabelStore(self.store, read_only=True)
         try:

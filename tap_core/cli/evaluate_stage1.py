@@ -14,9 +14,11 @@ from typing import Annotated
 
 import tyro
 
+from tap_core import checkpoint
 from tap_core.cli._tyro import parse
 from tap_core.data.play import PlayConfig
 from tap_core.errors import ConfigError
+from tap_core.evaluation import inverse_dynamics as idm
 
 
 @dataclass
@@ -64,8 +66,6 @@ def data_context(root: Path, episodes) -> dict:
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Evaluate, print the table, write what was asked for."""
-    from tap_core import checkpoint  # heavy: torch
-    from tap_core.evaluation import inverse_dynamics as idm  # heavy: torch
 
     args = parse(EvaluateStage1Args, argv, prog)
     policy = checkpoint.load(args.checkpoint)

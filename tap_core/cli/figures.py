@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Literal
 
 from tap_core import checkpoint, plotting
+from tap_core.attention import figures as figs
 from tap_core.attention.gradcam import METHODS, NORMALISATIONS, AttentionConfig
 from tap_core.cli._tyro import parse_subcommand
 from tap_core.errors import AnalysisError
@@ -40,7 +41,6 @@ class AttentionArgs:
 
     def run(self) -> int:
         """Write the grid figure (and the video / recording)."""
-        from tap_core.attention import figures as figs  # heavy: mujoco
 
         fmt = self.out.suffix.lstrip(".").lower()
         if fmt not in plotting.FORMATS:
@@ -59,7 +59,6 @@ class AttentionArgs:
         return 0
 
     def _first_episode(self, models: dict, name: str, ep) -> None:
-        from tap_core.attention import figures as figs  # heavy: mujoco
 
         maps = figs.episode_maps(models, ep, config=self.config())
         if self.video:

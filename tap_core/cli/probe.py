@@ -10,12 +10,17 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 import tyro
 from tqdm import tqdm
 
+from tap_core import checkpoint
+from tap_core.attention import probes
 from tap_core.cli._tyro import parse
 from tap_core.data.episode import read_episode
 from tap_core.errors import ConfigError
+from tap_core.inventory import ID_COLUMN, RULE_COLUMN, stage1_quality
+from tap_core.model import TapPolicy
 from tap_core.plotting import figure_bytes
 
 
@@ -46,10 +51,7 @@ def _named(pairs: list[str], what: str) -> dict[str, str]:
 
 def _load(path: str):
     """A checkpoint, or with `random:` its architecture freshly initialised (seed 0)."""
-    import torch  # heavy: torch
 
-    from tap_core import checkpoint  # heavy: torch
-    from tap_core.model import TapPolicy  # heavy: torch
 
     if not path.startswith("random:"):
         return checkpoint.load(path)
@@ -64,9 +66,6 @@ def _load(path: str):
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Load the checkpoints and episodes, probe, write the tables and the figure."""
-    from tap_core import checkpoint  # heavy: torch
-    from tap_core.attention import probes  # heavy: torch
-    from tap_core.inventory import ID_COLUMN, RULE_COLUMN, stage1_quality  # heavy: torch
 
     args = parse(ProbeArgs, argv, prog)
     models = {n: _load(p) for n, p in _named(args.checkpoints, "checkpoint").items()}

@@ -13,6 +13,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from tap_core.data.episode import Episode
+from tap_core.data.lerobot import tables
 from tap_core.data.lerobot.format import (
     DATA_PATH,
     DEFAULT_CAMERA_KEY,
@@ -221,7 +222,6 @@ class _Dataset:
 
     def write(self) -> None:
         """The data, episode index, tasks, info.json and stats.json of the added episodes."""
-        from tap_core.data.lerobot import tables  # heavy: pyarrow
 
         root, camera_key = self.root, self.plan.camera_key
         tables.write_data(self.frame_columns, root / DATA_PATH.format(chunk_index=0, file_index=0))

@@ -25,6 +25,7 @@ import numpy as np
 from PIL import Image
 
 from tap_core.data.episode import EPISODES_DIR, SOURCES, Episode, write_episode
+from tap_core.data.lerobot import tables
 from tap_core.data.lerobot.format import (
     DEFAULT_CAMERA_KEY,
     EPISODES_META_DIR,
@@ -36,6 +37,7 @@ from tap_core.data.lerobot.format import (
     inside,
     load_info,
 )
+from tap_core.data.lerobot.tables import ArrowException
 from tap_core.data.lerobot.video import VideoReader
 from tap_core.errors import ConfigError, DataError, TapError
 
@@ -57,7 +59,6 @@ def _named_errors(fn):
 
     @functools.wraps(fn)
     def wrapped(path, *args, **kwargs):
-        from tap_core.data.lerobot.tables import ArrowException  # heavy: pyarrow
 
         try:
             return fn(path, *args, **kwargs)
@@ -77,7 +78,6 @@ def _named_errors(fn):
 def read_lerobot_info(path: str | os.PathLike) -> dict[str, Any]:
     """A summary of a LeRobot v3.0 dataset for a page: episodes, frames, fps, cameras,
     features (name -> dtype and shape), tasks, robot type and video codecs."""
-    from tap_core.data.lerobot import tables  # heavy: pyarrow
 
     root = Path(path)
     info = load_info(root)
@@ -148,7 +148,6 @@ def import_lerobot(
     the requested timestamp (default 0.4 / fps). Episodes are written as
     `<name_prefix>-<episode_index:06d>`; existing names are refused (DataError), and every
     episode is validated before the first one is written. Returns the episode folders."""
-    from tap_core.data.lerobot import tables  # heavy: pyarrow
 
     root = Path(path)
     info = load_info(root)

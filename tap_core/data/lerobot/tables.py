@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -62,7 +63,6 @@ def write_episodes(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
 
 def write_tasks(tasks: Mapping[str, int], path: Path) -> None:
     """meta/tasks.parquet: task_index by the task string, the pandas index LeRobot reads back."""
-    import pandas as pd  # heavy: pandas (this one function needs it)
 
     df = pd.DataFrame({"task_index": list(tasks.values())},
                       index=pd.Index(list(tasks), name="task"))

@@ -14,6 +14,7 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
+import av
 import numpy as np
 
 from tap_core.data.lerobot.format import VIDEO_PATH
@@ -30,7 +31,6 @@ CODEC_ALIASES = {"h264": "libx264", "av1": "libsvtav1", "svtav1": "libsvtav1", "
 
 def available_video_codecs() -> list[str]:
     """The export encoders PyAV offers here, in order of preference (AV1 first)."""
-    import av  # heavy: av
 
     have = set(av.codecs_available)
     return [c for c in ("libsvtav1", "libaom-av1", "libx264") if c in have]
@@ -71,7 +71,6 @@ class VideoWriter:
         self.path: Path | None = None
 
     def _open(self) -> None:
-        import av  # heavy: av
 
         self.path = self.root / VIDEO_PATH.format(video_key=self.key, chunk_index=0,
                                                   file_index=self.file_index)
@@ -93,7 +92,6 @@ class VideoWriter:
 
     def add_episode(self, frames: np.ndarray) -> dict[str, Any]:
         """Append an episode; returns its chunk/file index and from/to timestamps."""
-        import av  # heavy: av
 
         if self.container is not None and self.bytes_in_file >= self.limit_bytes:
             self._close()
@@ -121,7 +119,6 @@ class VideoWriter:
 
 def video_info(path: Path, codec: str, gop: int) -> dict[str, Any]:
     """The `info` of a video feature in info.json, read from the written file."""
-    import av  # heavy: av
 
     with av.open(str(path)) as c:
         s = c.streams.video[0]
@@ -167,7 +164,6 @@ class VideoReader:
         return np.stack(out)
 
     def _open(self, path: Path):
-        import av  # heavy: av
 
         if not path.is_file():
             raise DataError(f"video file {path} is missing")
@@ -186,7 +182,6 @@ class VideoReader:
                 tolerance: float) -> tuple[list[float], list[np.ndarray]]:
         """The decoded frames from `first` to `last` seconds (within `tolerance`), with their
         timestamps."""
-        import av  # heavy: av
 
         c = self._container
         got_ts: list[float] = []
