@@ -32,10 +32,10 @@ from tap_core.constants import CONTROL_HZ
 
 # the batch path moved to data.batches; imported here for callers (get_batch, augment)
 from tap_core.data.batches import (
+    Prefetcher,
     augment,  # noqa: F401
-    augment_batch,
-    batch_indices,
     get_batch,
+    train_batch,
 )
 from tap_core.data.datasets import (
     BehaviorCloningDataset,
@@ -91,6 +91,10 @@ class TrainConfig:
     resume: bool = False  # continue from the latest checkpoint in `out`
     freeze_encoder: bool = False  # Stage 1 option: keep phi fixed
     augment: bool = True  # random shift + colour jitter on frames (as the experiment trains)
+    prefetch: bool = True
+    """prepare the next batches (decoding, sampling, augmentation) on a background thread while
+    the current step runs; the batches and the losses are the same either way (off: each batch
+    is prepared in turn, on the training thread)"""
     model: Annotated[dict, _JSON_OBJECT, tyro.conf.arg(name="model_config")] = field(
         default_factory=dict
     )
@@ -365,18 +369,32 @@ def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> torch.
         return torch.optim.AdamW(params, **kwargs)
 
 
-def train_step(s: Session, step: int) -> float:
-    """One optimiser step on step's batch (its indices, augmentation and dropout draws all
-    derive from (seed, step, rank)); returns the loss."""
+PREFETCH_DEPTH = 2  # batches prepared ahead with cfg.prefetch (a Stage 1 batch of 64: 25 MB)
+
+
+def step_batch(s: Session, step: int):
+    """(obs, goal, actions) of `step` on this process (indices, frames, augmentation)."""
+    cfg = s.cfg
+    return train_batch(s.train_ds, cfg.stage, cfg.seed, step, s.accel.process_index,
+                       cfg.batch_size, cfg.augment)
+
+
+def step_batches(s: Session, steps: range, prefetch: bool | None = None) -> Prefetcher:
+    """The batches of `steps` in order; prepared ahead on a background thread with `prefetch`
+    (cfg.prefetch when None). Use it as a context manager (it joins the thread)."""
+    ahead = s.cfg.prefetch if prefetch is None else prefetch
+    return Prefetcher(lambda step: step_batch(s, step), steps, PREFETCH_DEPTH if ahead else 0)
+
+
+def train_step(s: Session, step: int, batch=None) -> float:
+    """One optimiser step on step's batch (`batch`, from `step_batches`, or prepared now: its
+    indices, augmentation and dropout draws all derive from (seed, step, rank)); returns the
+    loss."""
     cfg, accel = s.cfg, s.accel
     for group in s.optimizer.param_groups:
         group["lr"] = lr_at(cfg, step)
-    gen = torch.Generator().manual_seed(torch_step_seed(cfg.seed, step, accel.process_index))
-    torch.manual_seed(torch_step_seed(cfg.seed, step))
-    idx = batch_indices(cfg.seed, step, accel.process_index, len(s.train_ds), cfg.batch_size)
-    obs, goal, actions = get_batch(s.train_ds, idx, cfg.stage)
-    if cfg.augment:
-        obs, goal = augment_batch(obs, goal, cfg.stage, gen)
+    obs, goal, actions = step_batch(s, step) if batch is None else batch
+    torch.manual_seed(torch_step_seed(cfg.seed, step))  # dropout
     with accel.autocast():
         loss = compute_loss(s.model, obs, goal, actions, cfg.stage)
     s.optimizer.zero_grad(set_to_none=True)
@@ -396,18 +414,19 @@ def run_training(cfg: TrainConfig, progress: bool = True) -> tuple[TapPolicy, Pa
     window, t_window = [], time.perf_counter()
     done, scores, stopped_by = min(s.start, cfg.steps), None, "steps"
     s.model.train()
-    for step in bar:
-        window.append(train_step(s, step))
-        bar.set_postfix(loss=f"{window[-1]:.4f}")
-        done = step + 1
-        if done % cfg.eval_every == 0 or done == cfg.steps:
-            rate = len(window) * cfg.batch_size * accel.num_processes / (
-                time.perf_counter() - t_window)
-            scores = _log_and_save(s, done, window, rate)
-            window, t_window = [], time.perf_counter()
-            if cfg.until_r2 is not None and r2_reached(scores, cfg.until_r2):
-                stopped_by = "until_r2"
-                break
+    with step_batches(s, range(s.start, cfg.steps)) as batches:
+        for step, batch in zip(bar, batches, strict=True):
+            window.append(train_step(s, step, batch))
+            bar.set_postfix(loss=f"{window[-1]:.4f}")
+            done = step + 1
+            if done % cfg.eval_every == 0 or done == cfg.steps:
+                rate = len(window) * cfg.batch_size * accel.num_processes / (
+                    time.perf_counter() - t_window)
+                scores = _log_and_save(s, done, window, rate)
+                window, t_window = [], time.perf_counter()
+                if cfg.until_r2 is not None and r2_reached(scores, cfg.until_r2):
+                    stopped_by = "until_r2"
+                    break
     bar.close()
     s.provenance["wall_time_s"] = round(time.time() - t_start, 1)
     if cfg.until_r2 is not None:  # what ended the run, and the R² it reached

@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -10,9 +11,15 @@ from safetensors.torch import load_file
 import tap_core.train as train_mod
 from tap_core import checkpoint
 from tap_core.cli import main
-from tap_core.data.batches import augment, augment_batch, batch_indices, get_batch
+from tap_core.data.batches import (
+    Prefetcher,
+    augment,
+    augment_batch,
+    batch_indices,
+    get_batch,
+)
 from tap_core.data.datasets import InverseDynamicsDataset
-from tap_core.errors import ConfigError
+from tap_core.errors import ConfigError, DataError
 from tap_core.seeding import torch_step_seed
 from tap_core.train import TrainConfig, lr_at, run_training
 from tests.conftest import SMALL_MODEL
@@ -249,3 +256,81 @@ def test_a_training_step_feeds_the_loss_the_augmented_batch(square_data, tmp_pat
     run_training(_cfg(square_data, out, steps=60, augment=True), progress=False)
     lines = _metrics(out)
     assert lines[-1]["loss"] < lines[0]["loss"], lines
+
+
+def _prefetch_threads():
+    return [t for t in threading.enumerate() if t.name == "tap-prefetch"]
+
+
+def _recorded_run(cfg, monkeypatch):
+    """(the loss of every step, the final weights) of a run of cfg."""
+    losses, real = [], train_mod.train_step
+
+    def record(*args):
+        losses.append(real(*args))
+        return losses[-1]
+
+    monkeypatch.setattr(train_mod, "train_step", record)
+    policy, _ = run_training(cfg, progress=False)
+    monkeypatch.setattr(train_mod, "train_step", real)
+    return losses, policy.state_dict()
+
+
+@pytest.mark.parametrize("stage", ["inverse_dynamics", "behavior_cloning"])
+def test_prefetching_trains_bit_for_bit_as_preparing_each_batch_in_turn(
+        square_data, tmp_path, monkeypatch, stage):
+    """30 augmented steps with dropout (the global torch RNG, reseeded each step) with batches
+    prepared ahead on the background thread and without: the same loss at every step and the
+    same final weights, exactly. A producer that drew from a generator the step also draws
+    from, or prepared another step's batch, would change both."""
+    runs = {}
+    for prefetch in (False, True):
+        cfg = _cfg(square_data, tmp_path / f"p{prefetch}", stage=stage, steps=30, eval_every=10,
+                   augment=True, prefetch=prefetch, model={**SMALL_MODEL, "dropout": 0.1})
+        runs[prefetch] = _recorded_run(cfg, monkeypatch)
+    (loss_off, w_off), (loss_on, w_on) = runs[False], runs[True]
+    assert len(loss_on) == 30 and loss_on == loss_off
+    assert all(torch.equal(w_off[k], w_on[k]) for k in w_off)
+    assert not _prefetch_threads()
+
+
+def test_a_batch_error_reaches_the_trainer_as_itself(square_data, tmp_path, monkeypatch):
+    """An exception while preparing a batch on the background thread is raised by
+    run_training (the same object, after the steps before it ran), and no thread is left."""
+    err, real, prepared = DataError("chunk 3 does not decode"), train_mod.step_batch, []
+
+    def failing(s, step):
+        if step == 7:
+            raise err
+        prepared.append(step)
+        return real(s, step)
+
+    monkeypatch.setattr(train_mod, "step_batch", failing)
+    with pytest.raises(DataError) as raised:
+        run_training(_cfg(square_data, tmp_path / "err", steps=20, prefetch=True),
+                     progress=False)
+    assert raised.value is err and prepared == list(range(7))
+    assert not _prefetch_threads()
+
+
+def test_prefetcher_yields_in_order_and_stops_its_thread():
+    with Prefetcher(lambda i: i * i, range(10), depth=2) as squares:
+        assert list(squares) == [i * i for i in range(10)]
+    assert list(Prefetcher(lambda i: i + 1, range(3), depth=0)) == [1, 2, 3]
+    with Prefetcher(lambda i: i, range(10**6), depth=2) as items:  # left early
+        assert next(items) == 0 and next(items) == 1
+    assert not _prefetch_threads()
+
+    class Boom(Exception):
+        pass
+
+    def produce(i):
+        if i == 2:
+            raise Boom(i)
+        return i
+
+    with Prefetcher(produce, range(5), depth=1) as items:
+        assert [next(items), next(items)] == [0, 1]
+        with pytest.raises(Boom):
+            next(items)
+    assert not _prefetch_threads()

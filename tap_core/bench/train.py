@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import itertools
+import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -13,13 +18,15 @@ from torch.utils.flop_counter import FlopCounterMode
 from tap_core.bench import BenchOptions
 from tap_core.data.episode import Episode, write_episode
 from tap_core.model import PatchEmbed, TapConfig, TapPolicy, coord_channels
-from tap_core.train import TrainConfig, setup, train_step
+from tap_core.parallel import THREAD_VARS, torch_threads
+from tap_core.train import TrainConfig, setup, step_batch, step_batches, train_step
 
 
 # ----------------------------------------------------------------------------- bench
 def bench(args: BenchOptions) -> dict[str, float]:
     """train.samples_per_s (Stage 1, default config, batch 64), FLOPs, peak fraction, the
-    trainer's own loop, and phi's first layer as a convolution against PatchEmbed."""
+    trainer's own loop with and without prefetching (alone, and beside a second training
+    process), and phi's first layer as a convolution against PatchEmbed."""
     torch.manual_seed(0)
     policy = TapPolicy(TapConfig())
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=0.05)
@@ -55,7 +62,8 @@ def bench(args: BenchOptions) -> dict[str, float]:
     for _ in range(reps):
         a @ c
     matmul_flops = reps * 2 * 1024**3 / (time.perf_counter() - t0)
-    loop = _loop_samples_per_s(n)
+    loops = _loop_figures(*((3, 3) if args.quick else (5, 6)))
+    loop = loops["train.loop_samples_per_s"]
     conv_ms, embed_ms = _patch_embed_ms(3 if args.quick else 10)
     return {
         "train.samples_per_s": samples_per_s,
@@ -63,7 +71,7 @@ def bench(args: BenchOptions) -> dict[str, float]:
         "train.achieved_gflops": flops_per_sample * samples_per_s / 1e9,
         "train.matmul_gflops": matmul_flops / 1e9,
         "train.peak_fraction": flops_per_sample * samples_per_s / matmul_flops,
-        "train.loop_samples_per_s": loop,
+        **loops,
         "train.loop_peak_fraction": flops_per_sample * loop / matmul_flops,
         "train.first_layer_conv_ms": conv_ms,
         "train.first_layer_patch_embed_ms": embed_ms,
@@ -92,22 +100,90 @@ def _patch_embed_ms(rounds: int) -> tuple[float, float]:
     return statistics.median(times["conv"][1:]), statistics.median(times["embed"][1:])
 
 
-def _loop_samples_per_s(n: int) -> float:
-    """Samples/s of `tap_core.train.train_step` itself (batches read from compressed episodes
-    on disk, the experiment's augmentation, lr schedule, clipping, the trainer's optimiser) at
-    the default config, Stage 1."""
+LOOP_MODES = ("step_alone", "loop", "loop_prefetch")  # what _loop_rates times, in turn
+
+
+def _write_episodes(root: str) -> None:
+    """4 compressed episodes of 61 random 128 px frames (noise: zstd's slowest case)."""
     gen = np.random.default_rng(0)
-    with tempfile.TemporaryDirectory() as tmp:
-        for i in range(4):
-            frames = gen.integers(0, 256, (61, 128, 128, 3), dtype=np.uint8)
-            write_episode(tmp, Episode(frames, gen.uniform(-1, 1, (60, 7)),
-                                       np.zeros((61, 8))), name=f"ep{i}")
-        cfg = TrainConfig(data=[tmp], out=f"{tmp}/run", steps=n + 3, eval_every=10**6,
-                          val_fraction=0.0, augment=True)
-        session = setup(cfg)
-        for step in range(3):
-            train_step(session, step)
-        t0 = time.perf_counter()
-        for step in range(3, n + 3):
-            train_step(session, step)
-        return n * cfg.batch_size / (time.perf_counter() - t0)
+    for i in range(4):
+        frames = gen.integers(0, 256, (61, 128, 128, 3), dtype=np.uint8)
+        write_episode(root, Episode(frames, gen.uniform(-1, 1, (60, 7)), np.zeros((61, 8))),
+                      name=f"ep{i}")
+
+
+def _loop_rates(root: str, rounds: int, n: int) -> dict[str, float]:
+    """Median samples/s of `tap_core.train.train_step` at the default config, Stage 1,
+    augmented, over `rounds` interleaved rounds of n timed steps (after one untimed) of each
+    of LOOP_MODES: step_alone (one batch prepared beforehand: the step without its data
+    path), loop (each batch read from the compressed episodes and augmented in turn) and
+    loop_prefetch (the same batches prepared ahead on the trainer's background thread)."""
+    cfg = TrainConfig(data=[root], out=f"{root}/run", steps=10**6, eval_every=10**6,
+                      val_fraction=0.0, augment=True)
+    session = setup(cfg)
+    fixed = step_batch(session, 0)
+    for step in range(3):
+        train_step(session, step)
+    rates: dict[str, list[float]] = {mode: [] for mode in LOOP_MODES}
+    first = 3
+    for _ in range(rounds):
+        for mode in LOOP_MODES:
+            steps = range(first, first + n + 1)
+            first = steps.stop
+            with step_batches(session, steps, prefetch=mode == "loop_prefetch") as batches:
+                source = (itertools.repeat(fixed, len(steps)) if mode == "step_alone"
+                          else batches)
+                for step, batch in zip(steps, source, strict=True):
+                    if step == steps.start + 1:
+                        t0 = time.perf_counter()
+                    train_step(session, step, batch)
+            rates[mode].append(n * cfg.batch_size / (time.perf_counter() - t0))
+    return {mode: statistics.median(values) for mode, values in rates.items()}
+
+
+BUSY_TRAINER = """import sys
+from tap_core.train import TrainConfig, run_training
+run_training(TrainConfig(data=[sys.argv[1]], out=sys.argv[1] + "/busy", steps=10**6,
+                         eval_every=10**6, val_fraction=0.0), progress=False)
+"""
+
+
+def _loop_figures(rounds: int, n: int) -> dict[str, float]:
+    """The trainer's loop with and without prefetching beside its step alone (`_loop_rates`):
+    as `tap bench` runs (its threads), and as the experiment trains its policies, two
+    single-threaded training processes side by side (`loaded`: the second one is a real
+    `run_training` at the default config, started first and killed after)."""
+    with tempfile.TemporaryDirectory() as root:
+        _write_episodes(root)
+        quiet = _loop_rates(root, rounds, n)
+        env = {**os.environ, **{k: "1" for k in THREAD_VARS}}
+        busy = subprocess.Popen([sys.executable, "-c", BUSY_TRAINER, root], env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                                cwd=Path(__file__).resolve().parents[2])
+        try:
+            busy.stdout.readline()  # "[train] ...": set up, stepping from here on
+            time.sleep(2.0)
+            if busy.poll() is not None:
+                raise RuntimeError(f"the busy training process exited ({busy.returncode})")
+            with torch_threads(1):
+                loaded = _loop_rates(root, rounds, n)
+        finally:
+            busy.kill()
+            busy.wait()
+    return loop_figures(quiet, loaded)
+
+
+def loop_figures(quiet: dict[str, float], loaded: dict[str, float]) -> dict[str, float]:
+    """Bench figures from `_loop_rates` alone and loaded; each ratio is of figures named."""
+    return {
+        "train.step_alone_samples_per_s": quiet["step_alone"],
+        "train.loop_samples_per_s": quiet["loop"],
+        "train.loop_prefetch_samples_per_s": quiet["loop_prefetch"],
+        "train.prefetch_speedup": quiet["loop_prefetch"] / quiet["loop"],
+        "train.loop_prefetch_ratio": quiet["loop_prefetch"] / quiet["step_alone"],
+        "train.loaded_step_alone_samples_per_s": loaded["step_alone"],
+        "train.loaded_loop_samples_per_s": loaded["loop"],
+        "train.loaded_loop_prefetch_samples_per_s": loaded["loop_prefetch"],
+        "train.loaded_prefetch_speedup": loaded["loop_prefetch"] / loaded["loop"],
+        "train.loop_prefetch_loaded_ratio": loaded["loop_prefetch"] / loaded["step_alone"],
+    }

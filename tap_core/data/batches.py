@@ -1,14 +1,25 @@
 """A training batch: items of a dataset stacked as float frames in [0, 1] (channels-last
 (B, 3, H, W)), the batch's indices drawn from (seed, step, rank), and the augmentation of its
-frames (random shift and brightness / contrast jitter, one draw per sample)."""
+frames (random shift and brightness / contrast jitter, one draw per sample).
+
+`Prefetcher` prepares the next batches on one background thread while the current step
+runs: zstd, numpy and torch release the GIL, so the two overlap on two cores. A batch's
+randomness comes only from its own (seed, step, rank) generators, so a batch prepared ahead
+is bit for bit the batch prepared in turn.
+"""
 
 from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from typing import Generic, TypeVar
 
 import numpy as np
 import torch
 
 from tap_core.model import Stage
-from tap_core.seeding import rng
+from tap_core.seeding import rng, torch_step_seed
 
 
 def get_batch(ds, indices: np.ndarray, stage: Stage):
@@ -63,3 +74,89 @@ def augment_batch(obs, goal, stage: Stage, generator: torch.Generator):
 def batch_indices(seed: int, step: int, rank: int, n: int, size: int) -> np.ndarray:
     """The `size` dataset indices of a step's batch on one process: the same on a resume."""
     return rng(seed, step, rank).integers(0, n, size)
+
+
+def train_batch(ds, stage: Stage, seed: int, step: int, rank: int, size: int,
+                augmented: bool):
+    """(obs, goal, actions) of a training step on one process: its indices, frames and (with
+    `augmented`) their augmentation. Every draw comes from generators of (seed, step, rank),
+    none from torch's global one (the step's dropout), so it may be prepared on another
+    thread, ahead of the step, and still be this step's batch bit for bit."""
+    idx = batch_indices(seed, step, rank, len(ds), size)
+    obs, goal, actions = get_batch(ds, idx, stage)
+    if augmented:
+        gen = torch.Generator().manual_seed(torch_step_seed(seed, step, rank))
+        obs, goal = augment_batch(obs, goal, stage, gen)
+    return obs, goal, actions
+
+
+# ----------------------------------------------------------------------------- prefetch
+Item = TypeVar("Item")
+Value = TypeVar("Value")
+
+_VALUE, _ERROR, _DONE = "value", "error", "done"  # what the producer queues
+
+
+class Prefetcher(Generic[Item, Value]):
+    """`produce(item)` for each item in order, up to `depth` results ahead on one background
+    thread; `depth=0` produces each when asked, on the caller's thread.
+
+    Use it as a context manager: leaving the block (at the end, on `break` or on an exception)
+    stops and joins the thread. An exception raised by `produce` is raised by the `next` call
+    that would have returned its result, as itself."""
+
+    def __init__(self, produce: Callable[[Item], Value], items: Iterable[Item], depth: int = 2):
+        if depth < 0:
+            raise ValueError(f"depth must be >= 0, got {depth}")
+        self._produce, self._items = produce, iter(items)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._queue: queue.Queue = queue.Queue(maxsize=max(1, depth))
+        if depth:
+            self._thread = threading.Thread(target=self._run, name="tap-prefetch", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            for item in self._items:
+                if self._stop.is_set():
+                    return
+                self._queue.put((_VALUE, self._produce(item)))
+        except BaseException as err:  # handed to the consumer, raised there
+            self._queue.put((_ERROR, err))
+            return
+        self._queue.put((_DONE, None))
+
+    def __iter__(self) -> Iterator[Value]:
+        return self
+
+    def __next__(self) -> Value:
+        if self._thread is None:
+            return self._produce(next(self._items))
+        if self._stop.is_set():
+            raise StopIteration
+        kind, value = self._queue.get()
+        if kind == _VALUE:
+            return value
+        self.close()
+        if kind == _ERROR:
+            raise value
+        raise StopIteration
+
+    def close(self) -> None:
+        """Stop the producer and wait for it (it finishes the item it is on, at most)."""
+        self._stop.set()
+        if self._thread is None:
+            return
+        while self._thread.is_alive():
+            try:  # make room: a producer blocked on a full queue then sees the stop
+                self._queue.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        self._thread.join()
+
+    def __enter__(self) -> Prefetcher[Item, Value]:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
