@@ -15,6 +15,7 @@ import os
 import queue
 import shutil
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -232,3 +233,18 @@ def test_tap_evaluate_runs_the_served_act(served, tmp_path, capsys):
     rows = LabelStore(url).results()
     assert len(rows) == 2 and set(rows.model) == {"act"}
 
+
+
+@pytest.mark.xfail(strict=False, reason="a process holding an open RemotePolicy does not exit "
+                   "while its server lives (`tap evaluate` with a remote: spec prints its "
+                   "tables, then hangs; websockets' close() from RemotePolicy.__del__ fails at "
+                   "interpreter exit): to fix in tap_core/policies/remote.py")
+def test_a_process_that_holds_a_remote_policy_exits(served):
+    code = (f"from tap_core.policies import load_policy; "
+            f"policy = load_policy('remote:{served}'); print(policy.name)")
+    try:
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              timeout=45)
+    except subprocess.TimeoutExpired:
+        pytest.fail("a process holding a RemotePolicy hangs at exit")
+    assert proc.returncode == 0 and "lerobot_act" in proc.stdout, proc.stderr[-2000:]
