@@ -36,8 +36,9 @@ TEST_WORKERS ?= 2
 test: $(STAMP)
 	bash scripts/test_parts.sh $(VENV) $(TEST_WORKERS) "$(BROWSER_ENV)"
 
-# A Python 3.12 venv with lerobot==0.6.1 outside the repository (LeRobot cannot share this
-# project's venv); with it, `make test` checks that LeRobot reads our exports and we read its.
+# A Python 3.12 venv with lerobot[dataset,training]==0.6.1 outside the repository (LeRobot cannot share this
+# project's venv); with it, `make test` checks that LeRobot reads our exports and we read its,
+# and trains, serves and evaluates a small ACT (tests/policies/test_lerobot_policy.py).
 lerobot-compat:
 	bash scripts/lerobot_compat.sh --build-only
 

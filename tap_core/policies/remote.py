@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import os
 import threading
+import weakref
 from collections import deque
 from typing import Any
 
@@ -142,6 +143,9 @@ class RemotePolicy:
                                max_size=MAX_MESSAGE, compression=None,
                                additional_headers={"Authorization": f"Api-Key {key}"}
                                if key else None).__enter__()  # held open; close() ends it
+            # closed when the policy goes or at exit, while the connection's thread still runs
+            # (a close during the interpreter's teardown would wait on a frozen thread)
+            self._closer = weakref.finalize(self, self._ws.close)
             meta = unpackb(self._ws.recv(timeout=self.timeout))
         except (OSError, TimeoutError, InvalidHandshake, InvalidURI, ConnectionClosed,
                 WireError) as err:
@@ -156,14 +160,9 @@ class RemotePolicy:
     def close(self) -> None:
         """Close the connection (a later query opens a new one)."""
         if self._ws is not None:
+            self._closer.detach()
             self._ws.close()
             self._ws = None
-
-    def __del__(self) -> None:
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 - nothing to report to at interpreter exit
-            pass
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         """One request and its reply, as openpi's `infer`; RemoteError on anything else."""

@@ -235,10 +235,6 @@ def test_tap_evaluate_runs_the_served_act(served, tmp_path, capsys):
 
 
 
-@pytest.mark.xfail(strict=False, reason="a process holding an open RemotePolicy does not exit "
-                   "while its server lives (`tap evaluate` with a remote: spec prints its "
-                   "tables, then hangs; websockets' close() from RemotePolicy.__del__ fails at "
-                   "interpreter exit): to fix in tap_core/policies/remote.py")
 def test_a_process_that_holds_a_remote_policy_exits(served):
     code = (f"from tap_core.policies import load_policy; "
             f"policy = load_policy('remote:{served}'); print(policy.name)")
