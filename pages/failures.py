@@ -11,7 +11,7 @@ import streamlit as st
 from tap_core import identity
 from tap_core.data.trace import load_trace
 from tap_core.errors import LabelStoreError
-from tap_core.failures import agreement, exchange, queue
+from tap_core.failures import agreement, label_export, label_import, queue
 from tap_core.plotting import figure_bytes
 from tap_core.store import NOTE_MAX, LabelStore
 from tap_core.taxonomy import PAPER_SHARES, describe
@@ -305,9 +305,9 @@ def exchange_tab(store: LabelStore, actor: identity.Actor) -> None:
         return
     a, b = st.columns(2)
     every = a.checkbox("CSV: every episode, not only the labelled ones", key="csv_all")
-    a.download_button("Export CSV", lambda: exchange.export_csv(store, labelled_only=not every),
+    a.download_button("Export CSV", lambda: label_export.export_csv(store, labelled_only=not every),
                       "failure_labels.csv", "text/csv")
-    b.download_button("Export JSON", lambda: exchange.export_json(store),
+    b.download_button("Export JSON", lambda: label_export.export_json(store),
                       "failure_labels.json", "application/json")
     up = st.file_uploader("Import another annotator's export (CSV or JSON)", type=["csv", "json"])
     if up is not None and st.button("Merge this file", key="merge"):
@@ -323,7 +323,7 @@ def merge_upload(store: LabelStore, up, actor: identity.Actor) -> None:
     """Merge an uploaded label file in one transaction; a bad file merges nothing. Its labels
     keep the file's annotators, marked as imported by this admin."""
     with shows_errors() as shown:
-        rep = exchange.import_labels(store, up.getvalue(), views.upload_format(up.name),
+        rep = label_import.import_labels(store, up.getvalue(), views.upload_format(up.name),
                                      name=up.name, imported_by=actor.name)
     if shown.failed:
         return

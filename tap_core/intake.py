@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tap_core.data.lerobot import import_lerobot
-from tap_core.failures.exchange import queue_episodes, queue_summary
+from tap_core.failures.lerobot_queue import queue_episodes, queue_summary
 from tap_core.store import LabelStore
 from tap_core.workspace import default_db_url
 

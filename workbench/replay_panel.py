@@ -29,8 +29,8 @@ from tap_core.evaluation.replay import (
     replay_notes,
     replay_videos,
 )
-from tap_core.failures.exchange import probe_video
 from tap_core.failures.queue import resolve_media
+from tap_core.failures.video_import import probe_video
 from tap_core.sim.overlays import Overlays
 from workbench.ui import shows_errors
 

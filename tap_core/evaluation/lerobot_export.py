@@ -68,7 +68,7 @@ def export_rollouts(store: LabelStore, roots: Sequence[Path], out: Path, *,
                     progress: Callable[[int, int], None] | None = None
                     ) -> tuple[Path, list[tuple[int, str]]]:
     """Write the store's replayable sim episodes, and its queued workbench episodes (a
-    LeRobot import's, see exchange.queue_episodes), to `out` with their labels; returns the
+    LeRobot import's, see lerobot_queue.queue_episodes), to `out` with their labels; returns the
     dataset folder and the (episode id, reason) of every episode left out."""
     rows = [e for e in store.episodes(failures_only=failures_only)
             if e.get("source") == "sim" or (e.get("extras") or {}).get("episode_dir")]

@@ -13,7 +13,7 @@ import pandas as pd
 
 from tap_core import identity, inventory
 from tap_core.data.trace import Trace
-from tap_core.failures import agreement, exchange
+from tap_core.failures import agreement, video_import
 from tap_core.intake import VIDEOS_DIR
 from tap_core.store import Label, LabelStore
 from tap_core.taxonomy import CHOICES, Choice
@@ -211,5 +211,5 @@ def import_text(rep) -> tuple[str, str]:
 def import_video_folder(store: LabelStore, folder: str, meta: str, root: Path):
     """Import a workspace folder of MP4 failure videos (with an optional metadata CSV, column
     'file'), their copies under `imported_videos/`; refused for a path outside the workspace."""
-    return exchange.import_videos(store, resolve_in_workspace(folder), Path(root) / VIDEOS_DIR,
+    return video_import.import_videos(store, resolve_in_workspace(folder), Path(root) / VIDEOS_DIR,
                                   resolve_in_workspace(meta) if meta else None, media_root=root)

@@ -8,6 +8,8 @@ from pathlib import Path
 import pytest
 from streamlit.testing.v1 import AppTest
 
+from tap_core.failures.label_export import export_json
+from tap_core.failures.label_import import import_labels
 from tap_core.store import LabelStore
 from tap_core.workspace import mark_seeded
 from tests.failure_fixtures import build_store
@@ -151,15 +153,13 @@ def test_empty_store_imports_a_video_folder(workspace):
 
 
 def test_merge_another_annotators_file(workspace, tmp_path):
-    from tap_core.failures import exchange as labels_io
-
     store = build_store(workspace)
     other = LabelStore(f"sqlite:///{tmp_path / 'bob.db'}")
-    labels_io.import_labels(other, labels_io.export_json(store))
+    import_labels(other, export_json(store))
     other.add_label(1, "bob", "semantic", "wrong_object")
     at = AppTest.from_file(PAGE, default_timeout=60).run()
     at.file_uploader[0].set_value(
-        ("bob.json", labels_io.export_json(other).encode(), "application/json")
+        ("bob.json", export_json(other).encode(), "application/json")
     ).run()
     _button(at, "Merge this file").click().run()
     assert any("Labels: 1 added" in s.value for s in at.success)
@@ -193,16 +193,14 @@ def test_store_picker_lists_only_results_stores_and_writes_no_other_db(workspace
     ("latin.csv", "uid,note\nx,caf\u00e9\n".encode("latin-1"), "latin.csv is not UTF-8"),
 ])
 def test_bad_upload_is_a_named_error_and_merges_nothing(workspace, name, data, message):
-    from tap_core.failures import exchange as labels_io
-
     store = build_store(workspace)
-    before = labels_io.export_json(store).split('"episodes"')[1]
+    before = export_json(store).split('"episodes"')[1]
     at = AppTest.from_file(PAGE, default_timeout=60).run()
     at.file_uploader[0].set_value((name, data, "text/plain")).run()
     _button(at, "Merge this file").click().run()
     assert not at.exception
     assert any(message in e.value for e in at.error), [e.value for e in at.error]
-    assert labels_io.export_json(store).split('"episodes"')[1] == before
+    assert export_json(store).split('"episodes"')[1] == before
 
 
 def test_mistyped_metadata_path_is_a_named_error(workspace):

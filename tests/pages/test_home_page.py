@@ -85,7 +85,7 @@ def test_a_labelled_imported_episode_exports_back_to_lerobot_with_its_label(tmp_
 
     from tap_core.data.lerobot import export_lerobot, import_lerobot, read_lerobot_info
     from tap_core.evaluation.lerobot_export import export_rollouts
-    from tap_core.failures.exchange import queue_episodes
+    from tap_core.failures.lerobot_queue import queue_episodes
     from tap_core.store import LabelStore
     from tests.conftest import square_episode
 
