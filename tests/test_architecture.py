@@ -4,6 +4,7 @@ the shared helpers. The layer contract itself is checked by `lint-imports` in `m
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import grimp
@@ -207,3 +208,78 @@ def test_no_module_imports_a_private_name_of_another():
                               for a in node.names
                               if a.name.startswith("_") and not a.name.startswith("__")]
     assert found == []
+
+
+# ----------------------------------------------------------------------------- the rooms' sizes
+ROOT = PACKAGE.parent
+LONG_ALLOWED = {"model.py", "policies/qwen.py", "data/play.py"}  # the paper's order, one idea
+MAX_MODULE_LINES, MAX_LOCAL_IMPORTS = 500, 60
+# pages: issue 39 asks for 300 a page and 1,250 in all; these ceilings hold what is reached so
+# far (widgets, help and messages are what is left in them), so no page grows back
+MAX_PAGE_LINES, MAX_PAGES_LINES = 540, 1570
+
+
+def _lines(path: Path) -> int:
+    return len(path.read_text().splitlines())
+
+
+def test_no_module_of_tap_core_holds_more_than_one_room():
+    """One idea per file: no module above 500 lines but the network, the Qwen adapter and
+    Algorithm 1."""
+    long = {p.relative_to(PACKAGE).as_posix(): _lines(p) for p in PACKAGE.rglob("*.py")
+            if _lines(p) > MAX_MODULE_LINES}
+    assert set(long) <= LONG_ALLOWED, long
+
+
+def test_pages_do_not_grow_back():
+    sizes = {p.name: _lines(p) for p in (ROOT / "pages").glob("*.py")}
+    assert max(sizes.values()) <= MAX_PAGE_LINES, sizes
+    assert sum(sizes.values()) <= MAX_PAGES_LINES, sizes
+
+
+def local_imports(path: Path) -> list[str]:
+    """The imports inside a function body of `path`, as `file:line module`."""
+    found, name = [], path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+    for fn in ast.walk(ast.parse(path.read_text())):
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            found += [f"{name}:{n.lineno} "
+                      f"{getattr(n, 'module', None) or n.names[0].name}"
+                      for n in ast.walk(fn) if isinstance(n, (ast.Import, ast.ImportFrom))]
+    return found
+
+
+def test_imports_are_at_the_top_but_the_heavy_ones():
+    """At most 60 function-local imports in tap_core, pages and workbench, each deferred for a
+    reason its line names (`# heavy: torch`, ...)."""
+    found = [hit for folder in ("tap_core", "pages", "workbench")
+             for p in sorted((ROOT / folder).rglob("*.py")) for hit in local_imports(p)]
+    assert len(found) <= MAX_LOCAL_IMPORTS, found
+
+
+def test_the_local_import_count_sees_an_import_in_a_function(tmp_path):
+    src = tmp_path / "m.py"
+    src.write_text("import os\n\ndef f():\n    import json\n    from a.b import c\n")
+    assert [hit.split(" ", 1)[1] for hit in local_imports(src)] == ["json", "a.b"]
+
+
+ARCHITECTURE = ROOT / "docs" / "architecture.md"
+
+
+def test_the_architecture_doc_names_what_exists_and_every_module():
+    """docs/architecture.md matches the code: every `tap_core/...` path it names exists, and
+    every package and module of tap_core is in it (cli and bench: one module per command)."""
+    text = ARCHITECTURE.read_text()
+    named = set(re.findall(r"`(tap_core/[\w/.]+)`", text))
+    assert named and [n for n in named if not (ROOT / n.rstrip("/")).exists()] == []
+    missing = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE)
+        if path.name in ("__init__.py", "__main__.py") or rel.parts[0] in ("cli", "bench"):
+            continue
+        if f"`{path.stem}`" not in text and f"{path.stem}.py" not in text:
+            missing.append(rel.as_posix())
+    packages = {p.parent.relative_to(PACKAGE).parts[0] for p in PACKAGE.rglob("__init__.py")
+                if p.parent != PACKAGE}
+    missing += [f"{pkg}/" for pkg in sorted(packages)
+                if f"tap_core/{pkg}/" not in text and f"tap_core.{pkg}" not in text]
+    assert missing == []

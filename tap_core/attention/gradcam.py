@@ -26,6 +26,7 @@ from captum.attr import (
 )
 from torch import nn
 
+from tap_core.attention.occlusion import occlusion
 from tap_core.data.episode import Episode
 from tap_core.errors import AnalysisError
 from tap_core.model import Stage, TapConfig, TapPolicy, frames_to_tensor
@@ -249,11 +250,17 @@ def gradcam(
 
 def _adapter_gradcam(policy, obs, next_obs, instruction, cfg: AttentionConfig) -> np.ndarray:
     """Grad-CAM through the Policy interface, at the layer the adapter names (a VLA's vision
-    tower, a user's own module): what any policy behind tap_core.policies gets."""
+    tower, a user's own module): what any policy behind tap_core.policies gets; or occlusion
+    through `predict` alone (a served policy, a callable without layers)."""
+    texts = [instruction] * len(obs) if isinstance(instruction, str) else instruction
+    if cfg.method == "occlusion" and not cfg.smoothgrad_samples:
+        return occlusion(policy, _uint8(obs), instruction=texts,
+                         next_obs=None if next_obs is None else _uint8(next_obs),
+                         window=cfg.occlusion_window, stride=cfg.occlusion_stride).maps
     if cfg.method != "gradcam" or cfg.smoothgrad_samples:
         raise AnalysisError(f"{cfg.method} (and SmoothGrad) need a native TAP policy; "
-                            f"{getattr(policy, 'name', 'this policy')} supports Grad-CAM")
-    texts = [instruction] * len(obs) if isinstance(instruction, str) else instruction
+                            f"{getattr(policy, 'name', 'this policy')} supports Grad-CAM "
+                            "(where it names a layer) and occlusion")
     return attribution.gradcam(policy, _uint8(obs), instruction=texts,
                              next_obs=None if next_obs is None else _uint8(next_obs),
                              target=cfg.target, action_space=cfg.action_space,

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tap_core.attention.gradcam import AttentionConfig
+from tap_core.attention.gradcam import gradcam as attention_gradcam
 from tap_core.attention.occlusion import deletion_curve, occlusion, windows
 from tap_core.checkpoint import load
 from tap_core.errors import AnalysisError
@@ -64,3 +66,17 @@ def test_a_window_that_does_not_fit_is_refused():
     policy = CallablePolicy(corner_policy, name="corner")
     with pytest.raises(AnalysisError, match="does not fit"):
         occlusion(policy, frames(1), instruction=TEXT, window=200)
+
+
+def test_the_attention_pages_occlusion_reaches_a_policy_without_layers():
+    """Occlusion on the Attention page (AttentionConfig method "occlusion") goes through
+    `predict` for a policy that names no layer: a callable, a served policy."""
+    policy = CallablePolicy(corner_policy, name="corner")
+    rgb = frames(1)
+    rgb[:, :32, :32, 0] = 250
+    maps = attention_gradcam(policy, rgb, instruction=TEXT,
+                             config=AttentionConfig(method="occlusion"))
+    assert maps.shape == (1, 128, 128) and maps[:, 64:, 64:].max() == 0 and maps.max() > 0
+    with pytest.raises(AnalysisError, match="supports Grad-CAM .* and occlusion"):
+        attention_gradcam(policy, rgb, instruction=TEXT,
+                          config=AttentionConfig(method="integrated_gradients"))
