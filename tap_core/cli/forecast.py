@@ -26,7 +26,7 @@ from tap_core.forecast.tables import markdown, metric_table
 from tap_core.workspace import FIXTURES, workspace_path
 
 FIXTURE_STORE = f"sqlite:///{FIXTURES / 'results.db'}"
-FIXTURE_TABLE = FIXTURES / "forecast" / "episodes.csv"
+FIXTURE_TABLE = FIXTURES / "forecast" / "episodes.csv.gz"
 
 
 @dataclass
@@ -84,8 +84,12 @@ class EvaluateArgs(_Data):
     splits: list[Literal["unseen_task", "within_task"]] = field(
         default_factory=lambda: list(SPLITS))
     detectors: list[str] = field(default_factory=lambda: list(DEFAULT_DETECTORS))
-    out: Path = Path("workspace/forecast")  # episodes.csv, curves.npz, metrics*.csv, run.json
+    out: Path = Path("workspace/forecast")  # episodes.csv.gz, curves.npz, metrics*.csv, run.json
     boot: int = 1000  # bootstrap resamples for the ROC-AUC intervals
+    curve_splits: list[str] = field(default_factory=lambda: list(SPLITS))
+    """splits whose per-step score curves and thresholds go into curves.npz (float16)"""
+    curve_detectors: list[str] = field(default_factory=lambda: list(DEFAULT_DETECTORS))
+    """detectors whose curves go into curves.npz"""
 
     def run(self) -> int:
         rows, labels, _, feats, skipped = self.load()
@@ -96,8 +100,11 @@ class EvaluateArgs(_Data):
             curves |= c
         table = with_labels(pd.concat(tables, ignore_index=True), labels)
         self.out.mkdir(parents=True, exist_ok=True)
-        table.to_csv(self.out / "episodes.csv", index=False)
-        np.savez_compressed(self.out / "curves.npz", **curves)
+        table.to_csv(self.out / "episodes.csv.gz", index=False)
+        kept = {k: v.astype(np.float16) for k, v in curves.items()
+                if k.split("/")[0] in self.curve_splits
+                and k.split("/")[1] in self.curve_detectors}
+        np.savez_compressed(self.out / "curves.npz", **kept)
         metrics = metric_table(table, "category", self.boot, self.seed)
         metrics.to_csv(self.out / "metrics.csv", index=False)
         metric_table(table, "scenario", self.boot, self.seed).to_csv(
@@ -115,7 +122,7 @@ class EvaluateArgs(_Data):
             print(f"## {split}\n")
             print(markdown(metrics[(metrics.split == split) & (metrics.category == "all")]))
             print()
-        print(f"wrote {self.out}/episodes.csv, curves.npz, metrics.csv, metrics_scenario.csv, "
+        print(f"wrote {self.out}/episodes.csv.gz, curves.npz, metrics.csv, metrics_scenario.csv, "
               f"run.json ({len(feats)} episodes, {len(skipped)} skipped)")
         return 0
 
@@ -124,7 +131,7 @@ class EvaluateArgs(_Data):
 class ReportArgs:
     """Print the metric table per detector, arm and failure category (or scenario)."""
 
-    table: Path = FIXTURE_TABLE  # episodes.csv written by `tap forecast evaluate`
+    table: Path = FIXTURE_TABLE  # episodes.csv.gz written by `tap forecast evaluate`
     split: Literal["unseen_task", "within_task"] = "unseen_task"
     by: Literal["category", "scenario"] = "category"
     boot: int = 1000  # bootstrap resamples for the ROC-AUC intervals

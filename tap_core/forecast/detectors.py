@@ -5,7 +5,7 @@ plain arrays (`state()`, `from_state`), never a pickle.
 - `MLPProbe`: SAFE's learned probe, a 2-layer MLP on each step's features trained with the
   episode's outcome as every step's label (class-balanced), its score the running mean of the
   step probabilities so far (our choice of accumulation: one odd frame does not alarm).
-- `LSTMProbe`: SAFE's sequence probe, an LSTM over the steps so far.
+- `LSTMProbe`: SAFE's sequence probe, an LSTM over the steps so far (scored in numpy).
 - `Mahalanobis` and `KNN`: success-only out-of-distribution scores in feature space (the
   FAIL-Detect family): distance from the training successes' steps.
 - `ElapsedTime`: the step's time alone, the floor any detector must beat.
@@ -214,7 +214,104 @@ class MLPProbe:
         return det
 
 
-DETECTORS: dict[str, Any] = {d.name: d for d in (MLPProbe, Mahalanobis, KNN, ElapsedTime)}
+class LSTMProbe:
+    """SAFE's sequence probe: an LSTM over the steps so far, p_t = sigmoid(w . h_t + b),
+    trained like the MLP (every step labelled with the outcome, classes weighted to half the
+    loss each), stopped early on a fifth of each class held out (a recurrent net memorises a
+    few hundred sequences fast). Trained with torch, scored in numpy (one recurrence per
+    step)."""
+
+    name = "lstm"
+
+    def __init__(self, hidden: int = 32, epochs: int = 200, lr: float = 3e-3,
+                 weight_decay: float = 1e-2, seed: int = 0) -> None:
+        self.hidden, self.epochs, self.lr = hidden, epochs, lr
+        self.weight_decay, self.seed = weight_decay, seed
+
+    def fit(self, train: Sequence[EpisodeFeatures]) -> LSTMProbe:
+        import torch  # heavy: torch
+
+        ok, bad = _split(train)
+        if not ok or not bad:
+            raise AnalysisError(f"the LSTM probe needs successes and failures to train on, got "
+                                f"{len(ok)} and {len(bad)}")
+        self.norm = _Standardise(np.concatenate([e.x for e in train]))
+        rng = np.random.default_rng(self.seed)
+        val = {i for group in (ok, bad) for i in
+               rng.permutation([train.index(e) for e in group])[: max(1, len(group) // 5)]}
+        fit = self._batch([e for i, e in enumerate(train) if i not in val])
+        held = self._batch([e for i, e in enumerate(train) if i in val])
+        torch.manual_seed(self.seed)
+        lstm = torch.nn.LSTM(fit[0].shape[2], self.hidden, batch_first=True)
+        head = torch.nn.Linear(self.hidden, 1)
+        params = [*lstm.parameters(), *head.parameters()]
+        opt = torch.optim.AdamW(params, lr=self.lr, weight_decay=self.weight_decay)
+
+        def loss(x, y, w):
+            logits = head(lstm(x)[0])[..., 0]  # (N, T)
+            return (torch.nn.functional.binary_cross_entropy_with_logits(
+                logits, y, reduction="none") * w).sum() / w.sum()
+
+        best = (float("inf"), None)
+        for epoch in range(self.epochs):  # full batch: a few hundred episodes
+            opt.zero_grad()
+            loss(*fit).backward()
+            opt.step()
+            if epoch % 5 == 4:  # early stopping on the held-out fifth of each class
+                with torch.no_grad():
+                    value = float(loss(*held))
+                if value < best[0]:
+                    best = (value, {k: v.detach().numpy().copy()
+                                    for k, v in [*lstm.state_dict().items(),
+                                                 ("head_w", head.weight[0]),
+                                                 ("head_b", head.bias)]})
+        self.weights = best[1]
+        return self
+
+    def _batch(self, episodes: Sequence[EpisodeFeatures]):
+        """Padded features (N, T, F), labels (N, T) and class-balanced step weights (N, T)."""
+        import torch  # heavy: torch
+
+        longest = max(e.num_steps for e in episodes)
+        x = np.zeros((len(episodes), longest, self.norm.mean.shape[0]), np.float32)
+        mask = np.zeros((len(episodes), longest), np.float32)
+        for i, e in enumerate(episodes):
+            x[i, : e.num_steps], mask[i, : e.num_steps] = self.norm(e.x), 1.0
+        y = np.array([0.0 if e.success else 1.0 for e in episodes], np.float32)
+        share = float((mask * y[:, None]).sum() / mask.sum())
+        weight = mask * np.where(y > 0, 0.5 / share, 0.5 / (1 - share))[:, None]
+        return (torch.from_numpy(x), torch.from_numpy(np.repeat(y[:, None], longest, 1)),
+                torch.from_numpy(weight.astype(np.float32)))
+
+    def score(self, episode: EpisodeFeatures) -> np.ndarray:
+        w = self.weights
+        x = self.norm(episode.x) @ w["weight_ih_l0"].T + w["bias_ih_l0"] + w["bias_hh_l0"]
+        h = c = np.zeros(self.weights["weight_hh_l0"].shape[1], np.float32)
+        out = np.empty(len(x))
+        for t in range(len(x)):  # torch's gate order: input, forget, cell, output
+            i, f, g, o = np.split(x[t] + w["weight_hh_l0"] @ h, 4)
+            c = _sigmoid(f) * c + _sigmoid(i) * np.tanh(g)
+            h = _sigmoid(o) * np.tanh(c)
+            out[t] = _sigmoid(h @ w["head_w"] + w["head_b"][0])
+        return out
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {"mean": self.norm.mean, "std": self.norm.std, **self.weights}
+
+    @classmethod
+    def from_state(cls, s: dict[str, np.ndarray]) -> LSTMProbe:
+        det = cls(hidden=int(s["weight_hh_l0"].shape[1]))
+        det.norm = _Standardise(None, s["mean"], s["std"])
+        det.weights = {k: v for k, v in s.items() if k not in ("mean", "std")}
+        return det
+
+
+def _sigmoid(z):
+    return 1.0 / (1.0 + np.exp(-z))
+
+
+DETECTORS: dict[str, Any] = {d.name: d for d in (MLPProbe, LSTMProbe, Mahalanobis, KNN,
+                                                  ElapsedTime)}
 
 
 def make_detector(name: str, seed: int = 0) -> Detector:

@@ -23,7 +23,7 @@ from tap_core.forecast.splits import Fold, make_folds
 if TYPE_CHECKING:
     from tap_core.forecast.features import EpisodeFeatures
 
-DEFAULT_DETECTORS = ("mlp", "mahalanobis", "knn", "elapsed_time")
+DEFAULT_DETECTORS = ("mlp", "lstm", "mahalanobis", "knn", "elapsed_time")
 
 
 def alarm_column(alpha: float) -> str:

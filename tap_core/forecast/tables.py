@@ -54,13 +54,25 @@ def _at_alpha(fail: pd.DataFrame, ok: pd.DataFrame, alpha: float) -> dict[str, f
     return out
 
 
+def _per_task_auc(fail: pd.DataFrame, ok: pd.DataFrame) -> float:
+    """The mean over tasks of the ROC-AUC within each task (tasks with both outcomes): how
+    well a detector ranks inside a task, whatever its scale does between tasks."""
+    values = []
+    for task in sorted(set(fail["task"]) & set(ok["task"])):
+        f, o = fail[fail["task"] == task], ok[ok["task"] == task]
+        values.append(roc_auc(np.r_[np.ones(len(f)), np.zeros(len(o))],
+                              np.r_[f["score"].to_numpy(float), o["score"].to_numpy(float)]))
+    return float(np.mean(values)) if values else float("nan")
+
+
 def _row(fail: pd.DataFrame, ok: pd.DataFrame, n_boot: int, seed: int,
          alphas: Sequence[float]) -> dict[str, float]:
     y = np.r_[np.ones(len(fail), bool), np.zeros(len(ok), bool)]
     s = np.r_[fail["score"].to_numpy(float), ok["score"].to_numpy(float)]
     lo, hi = bootstrap_auc(y, s, n_boot, seed)
     out = {"n_failure": len(fail), "n_success": len(ok), "roc_auc": roc_auc(y, s),
-           "roc_lo": lo, "roc_hi": hi, "pr_auc": pr_auc(y, s)}
+           "roc_lo": lo, "roc_hi": hi, "task_roc_auc": _per_task_auc(fail, ok),
+           "pr_auc": pr_auc(y, s)}
     for a in alphas:
         out |= _at_alpha(fail, ok, a)
     return out
@@ -96,7 +108,8 @@ def _fmt(v: float, digits: int = 2) -> str:
 def markdown(metrics: pd.DataFrame, by: str = "category",
              alphas: Sequence[float] = ALPHAS) -> str:
     """The metric table as Markdown: one line per (detector, arm, `by`)."""
-    head = ["detector", "arm", by, "failures / successes", "ROC-AUC [95% CI]", "PR-AUC"]
+    head = ["detector", "arm", by, "failures / successes", "ROC-AUC [95% CI]",
+            "per-task ROC-AUC", "PR-AUC"]
     for a in alphas:
         head += [f"α={a:g}: TPR / TNR / bal. acc.", f"α={a:g}: det. time",
                  f"α={a:g}: FAR [95% CI]", f"α={a:g}: median lead s (n, before onset)"]
@@ -104,7 +117,7 @@ def markdown(metrics: pd.DataFrame, by: str = "category",
     for _, r in metrics.iterrows():
         cells = [r["detector"], r["model"], str(r[by]), f"{r['n_failure']} / {r['n_success']}",
                  f"{_fmt(r['roc_auc'])} [{_fmt(r['roc_lo'])}, {_fmt(r['roc_hi'])}]",
-                 _fmt(r["pr_auc"])]
+                 _fmt(r["task_roc_auc"]), _fmt(r["pr_auc"])]
         for a in alphas:
             t = f"{a:g}"
             cells += [f"{_fmt(r[f'tpr@{t}'])} / {_fmt(r[f'tnr@{t}'])} / "

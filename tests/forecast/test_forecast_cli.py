@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pandas as pd
 from conftest import STORE, SUBSET
 
@@ -18,17 +19,20 @@ def test_forecast_cli_on_a_tiny_subset(feature_cache, tmp_path, capsys):
     common = ["--store", STORE, "--cache", str(cache.root), "--episodes", *ids]
     out = tmp_path / "forecast"
     assert main(["forecast", "evaluate", *common, "--out", str(out), "--boot", "20",
-                 "--detectors", "mlp", "mahalanobis", "elapsed_time"]) == 0
-    table = pd.read_csv(out / "episodes.csv")
+                 "--detectors", "mlp", "mahalanobis", "elapsed_time",
+                 "--curve-splits", "within_task", "--curve-detectors", "mahalanobis"]) == 0
+    table = pd.read_csv(out / "episodes.csv.gz")
     assert set(table.split) == {"unseen_task", "within_task"}
     assert set(table.episode_id) <= set(SUBSET) and table.seed.eq(0).all()
+    with np.load(out / "curves.npz") as curves:
+        assert curves.files and all(k.startswith("within_task/mahalanobis/") for k in curves.files)
     run = json.loads((out / "run.json").read_text())
     assert run["episodes"] == len(SUBSET) and run["seed"] == 0
     # pumpkin held out leaves carrot's successes and failures; carrot held out leaves
     # pumpkin's successes alone, so the probe cannot train there and says so
     assert any("mlp" in n and "put_carrot_on_plate" in n for n in run["folds_left_out"])
     capsys.readouterr()
-    assert main(["forecast", "report", "--table", str(out / "episodes.csv"), "--boot", "20",
+    assert main(["forecast", "report", "--table", str(out / "episodes.csv.gz"), "--boot", "20",
                  "--split", "within_task"]) == 0
     printed = capsys.readouterr().out
     assert "| mahalanobis | tap_stage2 | all |" in printed and "ROC-AUC" in printed
