@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import shlex
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +14,7 @@ from typing import Literal
 
 import numpy as np
 import pandas as pd
+import tyro
 
 from tap_core.cli._tyro import parse_subcommand
 from tap_core.errors import ConfigError
@@ -32,6 +32,7 @@ FIXTURE_TABLE = FIXTURES / "forecast" / "episodes.csv.gz"
 @dataclass
 class _Data:
     store: str = FIXTURE_STORE  # SQLAlchemy URL of the results store (opened read-only)
+    command_line: tyro.conf.Suppress[str] = ""  # what was run, for the files written
     cache: Path | None = None  # feature cache (default: <workspace>/forecast/features)
     episodes: list[int] = field(default_factory=list)  # only these episode ids (default all)
     seed: int = 0  # seeds the splits, the calibration draw and the detectors
@@ -68,7 +69,7 @@ class TrainArgs(_Data):
             mine = [e for e in feats if e.model == arm]
             for name in self.detectors:
                 trained = train_detector(mine, name, self.seed, fingerprint=prints.get(arm, ""))
-                trained.meta["command"] = "tap forecast " + shlex.join(sys.argv[2:])
+                trained.meta["command"] = self.command_line
                 path = save_detector(trained, self.out)
                 h = ", ".join(f"h@{a:g}={b.h:.2f} (n_cal {b.n_cal})"
                               for a, b in trained.bands.items())
@@ -109,7 +110,7 @@ class EvaluateArgs(_Data):
         metrics.to_csv(self.out / "metrics.csv", index=False)
         metric_table(table, "scenario", self.boot, self.seed).to_csv(
             self.out / "metrics_scenario.csv", index=False)
-        run = {"command": "tap forecast " + shlex.join(sys.argv[2:]), "seed": self.seed,
+        run = {"command": self.command_line, "seed": self.seed,
                "store": self.store, "splits": list(self.splits), "alphas": list(ALPHAS),
                "detectors": list(self.detectors), "episodes": len(feats),
                "skipped": len(skipped), "folds_left_out": notes,
@@ -156,4 +157,6 @@ COMMANDS = {"train": TrainArgs, "evaluate": EvaluateArgs, "report": ReportArgs}
 
 def run(argv: Sequence[str], prog: str) -> int:
     """Parse the subcommand and run it."""
-    return parse_subcommand(COMMANDS, argv, prog).run()
+    args = parse_subcommand(COMMANDS, argv, prog)
+    args.command_line = f"{prog} {shlex.join(argv)}"
+    return args.run()

@@ -28,6 +28,7 @@ def test_forecast_cli_on_a_tiny_subset(feature_cache, tmp_path, capsys):
         assert curves.files and all(k.startswith("within_task/mahalanobis/") for k in curves.files)
     run = json.loads((out / "run.json").read_text())
     assert run["episodes"] == len(SUBSET) and run["seed"] == 0
+    assert run["command"].startswith("tap forecast evaluate --store ")
     # pumpkin held out leaves carrot's successes and failures; carrot held out leaves
     # pumpkin's successes alone, so the probe cannot train there and says so
     assert any("mlp" in n and "put_carrot_on_plate" in n for n in run["folds_left_out"])
