@@ -84,7 +84,9 @@ class EvaluateArgs(_Data):
 
     splits: list[Literal["unseen_task", "within_task"]] = field(
         default_factory=lambda: list(SPLITS))
+    """unseen_task: leave one task out; within_task: 5 folds stratified by task and outcome"""
     detectors: list[str] = field(default_factory=lambda: list(DEFAULT_DETECTORS))
+    """mlp, lstm (probes), mahalanobis, knn (success-only), elapsed_time (the floor)"""
     out: Path = Path("workspace/forecast")  # episodes.csv.gz, curves.npz, metrics*.csv, run.json
     boot: int = 1000  # bootstrap resamples for the ROC-AUC intervals
     curve_splits: list[str] = field(default_factory=lambda: list(SPLITS))
