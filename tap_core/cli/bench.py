@@ -33,6 +33,7 @@ BENCHES = [
     "tap_core.bench.experiment:bench",
     "tap_core.bench.workspace:bench",
     "tap_core.bench.remote:bench",
+    "tap_core.bench.forecast:bench",
 ]
 
 
