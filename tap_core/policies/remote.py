@@ -228,17 +228,21 @@ class RemotePolicy:
             obs[self.state_key] = np.asarray(state, dtype=np.float32)
         return obs
 
-    def predict(self, rgb, *, instruction=None, next_obs=None, state=None) -> np.ndarray:
-        """Each frame's first action (B, 7), one query per frame."""
+    def observations(self, rgb, *, instruction=None, next_obs=None, state=None) -> list[dict]:
+        """The server's observation map of each frame (B, H, W, 3), with its goal and state."""
         frames = as_uint8_frames(rgb)
-        goal = check_goal(self, frames.shape[0], instruction, next_obs)
         b = frames.shape[0]
+        goal = check_goal(self, b, instruction, next_obs)
         texts = as_instructions(instruction, b) if goal == "instruction" else [None] * b
         nexts = as_uint8_frames(next_obs, "next_obs") if goal == "next_obs" else [None] * b
         states = [None] * b if state is None else np.asarray(state, dtype=np.float32).reshape(b, -1)
-        return np.stack([self.chunk(self.observation(frames[i], instruction=texts[i],
-                                                     next_frame=nexts[i], state=states[i]))[0]
-                         for i in range(b)])
+        return [self.observation(frames[i], instruction=texts[i], next_frame=nexts[i],
+                                 state=states[i]) for i in range(b)]
+
+    def predict(self, rgb, *, instruction=None, next_obs=None, state=None) -> np.ndarray:
+        """Each frame's first action (B, 7), one query per frame."""
+        return np.stack([self.chunk(obs)[0] for obs in self.observations(
+            rgb, instruction=instruction, next_obs=next_obs, state=state)])
 
     def episode(self, instruction: str) -> ChunkedActor:
         """An actor for one rollout: `act(obs)` follows the chunk rule."""
@@ -262,21 +266,13 @@ class RemotePolicy:
         the server has none."""
         if GRADCAM_EXTENSION not in self.extensions:
             self.attribution()
-        frames = as_uint8_frames(rgb)
-        goal = check_goal(self, frames.shape[0], instruction, next_obs)
-        b = frames.shape[0]
-        texts = as_instructions(instruction, b) if goal == "instruction" else [None] * b
-        nexts = as_uint8_frames(next_obs, "next_obs") if goal == "next_obs" else [None] * b
-        states = [None] * b if state is None else np.asarray(state, dtype=np.float32).reshape(b, -1)
-        out_h, out_w = tuple(size) if size is not None else frames.shape[1:3]
+        out_h, out_w = tuple(size) if size is not None else as_uint8_frames(rgb).shape[1:3]
         ask = {"target": target, "action_space": action_space,
                **({"layer": layer} if layer is not None else {})}
         maps = []
-        for i in range(b):
-            obs = self.observation(frames[i], instruction=texts[i], next_frame=nexts[i],
-                                   state=states[i])
-            obs[GRADCAM_EXTENSION] = ask
-            cam = self.infer(obs).get("cam")
+        for obs in self.observations(rgb, instruction=instruction, next_obs=next_obs,
+                                     state=state):
+            cam = self.infer({**obs, GRADCAM_EXTENSION: ask}).get("cam")
             if not isinstance(cam, np.ndarray) or cam.ndim != 2 or cam.dtype.kind != "f":
                 raise RemoteError(f"the policy server at {self.url} sent no Grad-CAM map")
             maps.append(np.asarray(Image.fromarray(cam.astype(np.float32)).resize(
