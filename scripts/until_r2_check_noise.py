@@ -13,8 +13,9 @@ import numpy as np
 import torch
 
 from tap_core import checkpoint
+from tap_core.data.batches import get_batch
 from tap_core.seeding import rng
-from tap_core.train import TRANSLATION, TrainConfig, build_datasets, get_batch, r2_scores
+from tap_core.train import TRANSLATION, TrainConfig, build_datasets, r2_scores
 
 
 def main(path: str, draws: int = 500, threshold: float = 0.8) -> None:

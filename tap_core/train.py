@@ -29,14 +29,7 @@ from tqdm import tqdm
 
 from tap_core import checkpoint
 from tap_core.constants import CONTROL_HZ
-
-# the batch path moved to data.batches; imported here for callers (get_batch, augment)
-from tap_core.data.batches import (
-    Prefetcher,
-    augment,  # noqa: F401
-    get_batch,
-    train_batch,
-)
+from tap_core.data.batches import Prefetcher, get_batch, train_batch
 from tap_core.data.datasets import (
     BehaviorCloningDataset,
     InverseDynamicsDataset,

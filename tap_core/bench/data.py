@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 
 from tap_core.bench import BenchOptions
+from tap_core.data.batches import get_batch
 from tap_core.data.collect import plan_play
 from tap_core.data.datasets import InverseDynamicsDataset
 from tap_core.data.episode import list_episodes, read_episode, write_episode
 from tap_core.data.play import NullProgress, PlayConfig, play_scenes, run_session
 from tap_core.model import Stage
-from tap_core.train import get_batch
 
 
 def bench(args: BenchOptions) -> dict[str, float]:

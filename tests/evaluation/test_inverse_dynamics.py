@@ -249,9 +249,10 @@ def test_until_r2_stops_training_once_reached(square_data, tmp_path, monkeypatch
 
 
 def test_validation_r2_is_the_evaluations_r2(square_data):
+    from tap_core.data.batches import get_batch
     from tap_core.data.datasets import InverseDynamicsDataset
     from tap_core.seeding import rng
-    from tap_core.train import get_batch, validate
+    from tap_core.train import validate
 
     cfg = TrainConfig(data=[str(square_data)], val_samples=50, batch_size=16, until_r2=0.5)
     ds = InverseDynamicsDataset(square_data, image_size=32)
