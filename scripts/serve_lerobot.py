@@ -28,13 +28,10 @@ With TAP_SERVE_KEY set, a client must send `Authorization: Api-Key <key>` (as `t
 from __future__ import annotations
 
 import argparse
-import hmac
 import logging
-import os
 import sys
 import threading
 import time
-from http import HTTPStatus
 from pathlib import Path
 from typing import Any
 
@@ -46,15 +43,13 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.processor import NormalizerProcessorStep, UnnormalizerProcessorStep
 from lerobot.utils.constants import OBS_STATE
-from websockets.exceptions import ConnectionClosed
-from websockets.sync.server import ServerConnection, serve
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the wire format: msgpack + numpy
-from tap_core.policies.wire import MAX_MESSAGE, WireError, packb, unpackb  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the protocol: light modules
+from tap_core.errors import TapError  # noqa: E402
+from tap_core.policies.wire_server import WireServer  # noqa: E402
 
 PROMPT = "task"  # LeRobot's key of the instruction
 MAX_PROMPT = 2000  # characters of an instruction
-KEY_ENV = "TAP_SERVE_KEY"
 STATS_NEEDED = {
     NormalizationMode.MEAN_STD: ("mean", "std"),
     NormalizationMode.MIN_MAX: ("min", "max"),
@@ -68,7 +63,7 @@ class Refused(Exception):
     """A checkpoint this server will not serve; the message names why."""
 
 
-class BadRequest(ValueError):
+class BadRequest(TapError, ValueError):
     """A request out of the observation format the metadata announces."""
 
 
@@ -129,7 +124,7 @@ def _features(features: dict[str, PolicyFeature]) -> dict[str, dict[str, Any]]:
 
 
 # ----------------------------------------------------------------------------- the server
-class LeRobotServer:
+class LeRobotServer(WireServer):
     """One LeRobot policy behind the openpi protocol; `reply` is the whole request rule."""
 
     def __init__(self, checkpoint: str, device: str | None = None, name: str | None = None,
@@ -158,7 +153,7 @@ class LeRobotServer:
             raise Refused(f"{checkpoint}: a {cfg.type} policy without an image feature; the "
                           "workbench sends frames")
         self.device = torch.device(device)
-        self.api_key = api_key if api_key is not None else os.environ.get(KEY_ENV) or None
+        super().__init__(api_key)
         self.lock = threading.Lock()
         camera = next(iter(cfg.image_features))
         state = cfg.robot_state_feature
@@ -174,7 +169,6 @@ class LeRobotServer:
         }
         warm = self.reply(self.blank_request())  # runs the whole path once before serving
         self.metadata["action_horizon"] = int(warm["actions"].shape[0])
-        self.requests = 0
 
     def blank_request(self) -> dict[str, Any]:
         """A request of the right keys and shapes (black frames, zero state)."""
@@ -238,39 +232,9 @@ class LeRobotServer:
         return {"actions": actions, "server_timing": {
             "infer_ms": 1000 * (time.perf_counter() - start)}}
 
-    # ------------------------------------------------------------------------- the socket
-    def check_key(self, connection: ServerConnection, request) -> Any:
-        if request.path == "/healthz":
-            return connection.respond(HTTPStatus.OK, "OK\n")
-        if self.api_key is None:
-            return None
-        given = request.headers.get("Authorization", "")
-        if not hmac.compare_digest(given.encode(), f"Api-Key {self.api_key}".encode()):
-            return connection.respond(HTTPStatus.UNAUTHORIZED, "an API key is needed\n")
-        return None
-
-    def handle(self, ws: ServerConnection) -> None:
-        """One client: the metadata, then a reply to each request until it closes."""
+    def on_connect(self) -> None:
         with self.lock:
             self.policy.reset()  # a new client starts a new episode
-        ws.send(packb(self.metadata))
-        while True:
-            try:
-                message = ws.recv()
-            except ConnectionClosed:
-                return
-            try:
-                answer: bytes | str = packb(self.reply(unpackb(message)))
-                self.requests += 1
-            except (BadRequest, WireError) as err:
-                answer = f"{type(err).__name__}: {err}"
-            except Exception as err:  # noqa: BLE001 - the client gets a line, the log the rest
-                log.exception("request failed")
-                answer = f"internal error: {type(err).__name__}: {str(err)[:200]}"
-            try:
-                ws.send(" ".join(answer.split()) if isinstance(answer, str) else answer)
-            except ConnectionClosed:
-                return
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -288,8 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     except Refused as err:
         print(f"refused: {err}", file=sys.stderr, flush=True)
         return 2
-    ws = serve(server.handle, args.host, args.port, max_size=MAX_MESSAGE, compression=None,
-               process_request=server.check_key)
+    ws = server.server(args.host, args.port)
     port = ws.socket.getsockname()[1]
     meta = server.metadata
     print(f"serving {meta['policy']} ({meta['type']}, chunks of {meta['action_horizon']}) "

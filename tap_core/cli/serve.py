@@ -13,8 +13,9 @@ import tyro
 from tap_core.cli._tyro import parse
 from tap_core.errors import ConfigError
 from tap_core.policies.base import load_policy
-from tap_core.policies.serve import KEY_ENV, PolicyServer
+from tap_core.policies.serve import PolicyServer
 from tap_core.policies.spec import PolicyRef
+from tap_core.policies.wire_server import KEY_ENV
 
 
 @dataclass

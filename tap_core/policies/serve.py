@@ -15,37 +15,28 @@ With TAP_SERVE_KEY set, a client must send `Authorization: Api-Key <key>` (openp
 from __future__ import annotations
 
 import contextlib
-import hmac
-import logging
-import os
 import threading
 import time
 from collections.abc import Iterator
-from http import HTTPStatus
 from typing import Any
 
 import numpy as np
 from PIL import Image
-from websockets.exceptions import ConnectionClosed
-from websockets.sync.server import Server, ServerConnection, serve
 
-from tap_core.errors import TapError
 from tap_core.policies.attribution import gradcam
 from tap_core.policies.base import AttributionUnavailable, Policy, PolicyInputError
 from tap_core.policies.remote import DEFAULT_KEYS, GRADCAM_EXTENSION
-from tap_core.policies.wire import MAX_MESSAGE, packb, unpackb
+from tap_core.policies.wire_server import WireServer
 
-KEY_ENV = "TAP_SERVE_KEY"
 MAX_PROMPT = 2000  # characters of an instruction
-log = logging.getLogger(__name__)
 
 
-class PolicyServer:
+class PolicyServer(WireServer):
     """One policy behind the openpi protocol; `reply` is the whole request → reply rule."""
 
     def __init__(self, policy: Policy, api_key: str | None = None):
+        super().__init__(api_key)
         self.policy = policy
-        self.api_key = api_key if api_key is not None else os.environ.get(KEY_ENV) or None
         try:
             policy.attribution()
             extensions = [GRADCAM_EXTENSION]
@@ -60,7 +51,6 @@ class PolicyServer:
             "next": DEFAULT_KEYS["next"], "action_dim": 7, "action_horizon": 1,
             "extensions": extensions,
         }
-        self.requests = 0
 
     # ------------------------------------------------------------------------- one request
     def _frame(self, message: dict, key: str) -> np.ndarray:
@@ -103,44 +93,7 @@ class PolicyServer:
         else:
             out = {"actions": np.asarray(self.policy.predict(frame, **goal), dtype=np.float32)}
         out["server_timing"] = {"infer_ms": 1000 * (time.perf_counter() - start)}
-        self.requests += 1
         return out
-
-    # ------------------------------------------------------------------------- the socket
-    def _check_key(self, connection: ServerConnection, request) -> Any:
-        if request.path == "/healthz":
-            return connection.respond(HTTPStatus.OK, "OK\n")
-        if self.api_key is None:
-            return None
-        given = request.headers.get("Authorization", "")
-        if not hmac.compare_digest(given.encode(), f"Api-Key {self.api_key}".encode()):
-            return connection.respond(HTTPStatus.UNAUTHORIZED, "an API key is needed\n")
-        return None
-
-    def handle(self, ws: ServerConnection) -> None:
-        """One client: the metadata, then a reply to each request until it closes."""
-        ws.send(packb(self.metadata))
-        while True:
-            try:
-                message = ws.recv()
-            except ConnectionClosed:
-                return
-            try:
-                answer: bytes | str = packb(self.reply(unpackb(message)))
-            except TapError as err:
-                answer = f"{type(err).__name__}: {err}"
-            except Exception as err:  # noqa: BLE001 - the client gets a line, the log the rest
-                log.exception("request failed")
-                answer = f"internal error: {type(err).__name__}: {str(err)[:200]}"
-            try:
-                ws.send(answer)
-            except ConnectionClosed:
-                return
-
-    def server(self, host: str = "127.0.0.1", port: int = 8000) -> Server:
-        """The listening websocket server (not yet serving: call `serve_forever`)."""
-        return serve(self.handle, host, port, max_size=MAX_MESSAGE, compression=None,
-                     process_request=self._check_key)
 
 
 @contextlib.contextmanager
