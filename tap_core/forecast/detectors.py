@@ -43,6 +43,15 @@ def _split(train: Sequence[EpisodeFeatures]) -> tuple[list, list]:
     return ok, bad
 
 
+def _both_outcomes(train: Sequence[EpisodeFeatures], probe: str) -> tuple[list, list]:
+    """(successes, failures); AnalysisError unless there are both to learn from."""
+    ok, bad = _split(train)
+    if not ok or not bad:
+        raise AnalysisError(f"the {probe} probe needs successes and failures to train on, got "
+                            f"{len(ok)} and {len(bad)}")
+    return ok, bad
+
+
 class _Standardise:
     """Feature mean and spread of the training steps."""
 
@@ -167,10 +176,7 @@ class MLPProbe:
     def fit(self, train: Sequence[EpisodeFeatures]) -> MLPProbe:
         import torch  # heavy: torch
 
-        ok, bad = _split(train)
-        if not ok or not bad:
-            raise AnalysisError(f"the MLP probe needs successes and failures to train on, got "
-                                f"{len(ok)} and {len(bad)}")
+        _both_outcomes(train, "MLP")
         x = np.concatenate([e.x for e in train])
         y = np.concatenate([np.full(e.num_steps, 0.0 if e.success else 1.0) for e in train])
         self.norm = _Standardise(x)
@@ -196,7 +202,7 @@ class MLPProbe:
     def step_probability(self, x: np.ndarray) -> np.ndarray:
         """p_t of each step alone (T,)."""
         h = np.maximum(self.norm(x) @ self.w1 + self.b1, 0.0)  # (T, H)
-        return 1.0 / (1.0 + np.exp(-(h @ self.w2 + self.b2)[:, 0]))
+        return _sigmoid((h @ self.w2 + self.b2)[:, 0])
 
     def score(self, episode: EpisodeFeatures) -> np.ndarray:
         p = self.step_probability(episode.x)
@@ -231,10 +237,7 @@ class LSTMProbe:
     def fit(self, train: Sequence[EpisodeFeatures]) -> LSTMProbe:
         import torch  # heavy: torch
 
-        ok, bad = _split(train)
-        if not ok or not bad:
-            raise AnalysisError(f"the LSTM probe needs successes and failures to train on, got "
-                                f"{len(ok)} and {len(bad)}")
+        ok, bad = _both_outcomes(train, "LSTM")
         self.norm = _Standardise(np.concatenate([e.x for e in train]))
         rng = np.random.default_rng(self.seed)
         val = {i for group in (ok, bad) for i in
