@@ -259,13 +259,35 @@ def run_two_policies(page, shot: Path) -> None:
     screenshot(page, shot)
 
 
+def press_7_then_s(page) -> tuple[int, str]:
+    """Press the 7 key's choice and S; (episode id, the "Saved ..." message) once it shows."""
+    page.keyboard.press("7")
+    page.wait_for_timeout(500)
+    page.keyboard.press("s")
+    saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+ \(")).first
+    saved.wait_for(timeout=60_000)
+    said = saved.inner_text()
+    return int(re.search(r"for episode (\d+) \(", said).group(1)), said
+
+
+def stored_labels(root, episode: int, annotator: str) -> list[tuple]:
+    """(category, subtype, onset) of each label `annotator` stored for `episode`."""
+    from tap_core.store import LabelStore
+
+    store = LabelStore(f"sqlite:///{root / 'results.db'}")
+    try:
+        return [(lab.category, lab.subtype, lab.onset_frame) for lab in store.labels(episode)
+                if lab.annotator == annotator]
+    finally:
+        store.close()
+
+
 def test_a_key_pressed_while_the_replay_renders_is_the_stored_label(app) -> None:
     """Labelling in the browser: open an episode whose replay is not rendered yet, press 7 and
     S while it renders; the store then holds exactly the 7 key's label from this annotator,
     with no onset (none was set)."""
     from playwright.sync_api import sync_playwright
 
-    from tap_core.store import LabelStore
     from tap_core.taxonomy import CHOICES
 
     url, root = app
@@ -282,22 +304,11 @@ def test_a_key_pressed_while_the_replay_renders_is_the_stored_label(app) -> None
             page.locator("[role=option]").nth(1).click()
             page.get_by_text("Replaying step").first.wait_for(timeout=60_000)
             page.locator("h1").first.click()  # focus off the selectbox: keys go to the page
-            page.keyboard.press("7")
-            page.wait_for_timeout(500)
-            page.keyboard.press("s")
-            saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+ \(")).first
-            saved.wait_for(timeout=60_000)
-            episode = int(re.search(r"for episode (\d+) \(", saved.inner_text()).group(1))
+            episode, _ = press_7_then_s(page)
         finally:
             browser.close()
-    store = LabelStore(f"sqlite:///{root / 'results.db'}")
-    try:
-        labels = [lab for lab in store.labels(episode) if lab.annotator == "keys"]
-    finally:
-        store.close()
     choice = CHOICES[[c.key for c in CHOICES].index("7")]
-    assert [(lab.category, lab.subtype, lab.onset_frame) for lab in labels] == [
-        (choice.category, choice.subtype, None)]
+    assert stored_labels(root, episode, "keys") == [(choice.category, choice.subtype, None)]
 
 
 def test_keys_work_right_after_typing_a_name_and_pressing_enter(app) -> None:
@@ -305,7 +316,6 @@ def test_keys_work_right_after_typing_a_name_and_pressing_enter(app) -> None:
     S: the name stays as typed, and the 7 key's label is stored under it."""
     from playwright.sync_api import sync_playwright
 
-    from tap_core.store import LabelStore
     from tap_core.taxonomy import CHOICES
 
     url, root = app
@@ -321,25 +331,13 @@ def test_keys_work_right_after_typing_a_name_and_pressing_enter(app) -> None:
             name.fill("focus")
             name.press("Enter")
             wait_idle(page, timeout_s=60)
-            page.keyboard.press("7")
-            page.wait_for_timeout(500)
-            page.keyboard.press("s")
-            saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+ \(")).first
-            saved.wait_for(timeout=60_000)
+            episode, said = press_7_then_s(page)
             assert name.input_value() == "focus"  # the 7 went to the page, not the box
-            said = saved.inner_text()
         finally:
             browser.close()
-    episode = int(re.search(r"for episode (\d+) \(", said).group(1))
-    store = LabelStore(f"sqlite:///{root / 'results.db'}")
-    try:
-        mine = [(lab.category, lab.subtype, lab.onset_frame) for lab in store.labels(episode)
-                if lab.annotator == "focus"]
-    finally:
-        store.close()
     choice = CHOICES[[c.key for c in CHOICES].index("7")]
     assert said == f"Saved {choice.title[2:]} for episode {episode} (no onset)."
-    assert mine == [(choice.category, choice.subtype, None)]
+    assert stored_labels(root, episode, "focus") == [(choice.category, choice.subtype, None)]
 
 
 # ----------------------------------------------------------------------------- a team's proxy
