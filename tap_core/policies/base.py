@@ -56,6 +56,7 @@ INSTRUCTION = frozenset({"instruction"})
 EITHER = frozenset(GOALS)
 ACTION_SPACES = ("normalised", "env")
 ENTRY_POINT_GROUP = "tap_workbench.policies"
+MAX_FRAME_SIDE = 4096  # pixels: what a size= option may ask for
 
 
 class PolicyInputError(TapError, ValueError):
@@ -172,6 +173,20 @@ def as_uint8_frames(frames, name: str = "rgb", size: tuple[int, int] | None = No
         raise PolicyInputError(f"{name} frames are {arr.shape[1]}x{arr.shape[2]} but this policy "
                                f"takes {size[0]}x{size[1]}")
     return np.ascontiguousarray(arr)
+
+
+def parse_size(text: str | None) -> tuple[int, int] | None:
+    """A `size=` option, `HxW` or `N`, as (H, W); None when not given."""
+    if text is None or text == "":
+        return None
+    h, _, w = str(text).lower().partition("x")
+    try:
+        size = (int(h), int(w or h))
+    except ValueError:
+        size = (0, 0)
+    if not all(1 <= n <= MAX_FRAME_SIDE for n in size):
+        raise ConfigError(f"size={text!r}: write HxW (or N), each between 1 and {MAX_FRAME_SIDE}")
+    return size
 
 
 def check_goal(policy: Policy, batch: int, instruction, next_obs) -> str:
@@ -327,7 +342,7 @@ __all__ = [
     "Policy", "AttributionSpec", "AttributionUnavailable", "PolicyInputError",
     "GOALS", "NEXT_OBS", "INSTRUCTION", "EITHER", "KINDS", "ENTRY_POINT_GROUP", "register_kind",
     "kinds", "load_policy", "load_ref", "discover", "is_qwen_fast_folder", "PolicyRef",
-    "as_uint8_frames", "check_goal", "as_instructions", "first_tensor",
+    "as_uint8_frames", "parse_size", "check_goal", "as_instructions", "first_tensor",
 ]
 
 

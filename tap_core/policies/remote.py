@@ -52,6 +52,7 @@ from tap_core.policies.base import (
     as_instructions,
     as_uint8_frames,
     check_goal,
+    parse_size,
     register_kind,
 )
 from tap_core.policies.spec import remote_address
@@ -67,20 +68,6 @@ KEY_ENV = "TAP_REMOTE_KEY"  # sent as `Authorization: Api-Key <key>` (openpi-cli
 
 class RemoteError(TapError, RuntimeError):
     """A policy server that cannot be reached, hangs, fails or answers out of protocol."""
-
-
-def parse_size(text: str | None) -> tuple[int, int] | None:
-    """`HxW` or `N` as (H, W); None for None."""
-    if text is None:
-        return None
-    h, _, w = str(text).lower().partition("x")
-    try:
-        size = (int(h), int(w or h))
-    except ValueError:
-        size = (0, 0)
-    if not all(1 <= n <= 4096 for n in size):
-        raise ConfigError(f"size={text!r}: write HxW (or N), each between 1 and 4096")
-    return size
 
 
 def _number(name: str, text: str | None, default: float, low: float, high: float) -> float:

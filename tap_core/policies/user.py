@@ -33,6 +33,7 @@ from tap_core.policies.base import (
     as_uint8_frames,
     check_goal,
     exclusive,
+    parse_size,
     register_kind,
 )
 
@@ -103,18 +104,6 @@ def resolve_object(target: str):
     return obj
 
 
-def parse_size(size: str | None) -> tuple[int, int] | None:
-    if size is None or size == "":
-        return None
-    try:
-        h, w = (int(v) for v in size.lower().split("x"))
-    except ValueError as err:
-        raise ConfigError(f"size {size!r} must be HxW, e.g. 224x224") from err
-    if h < 1 or w < 1:
-        raise ConfigError(f"size {size!r} must be positive")
-    return h, w
-
-
 def parse_conditioning(text: str | None) -> frozenset[str] | None:
     if text is None or text == "":
         return None
@@ -153,5 +142,5 @@ def load_callable(path: str, name: str | None = None, size: str | None = None,
                           input_size=parse_size(size))
 
 
-__all__ = ["CallablePolicy", "load_callable", "resolve_object", "parse_size",
+__all__ = ["CallablePolicy", "load_callable", "resolve_object",
            "parse_conditioning"]
