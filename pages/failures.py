@@ -17,8 +17,9 @@ from tap_core.store import NOTE_MAX, LabelStore
 from tap_core.taxonomy import PAPER_SHARES, describe
 from tap_core.views import labelling as views
 from tap_core.workspace import workspace_dir
+from workbench.keys import keys_to_the_page
 from workbench.replay_panel import replay_panel
-from workbench.ui import gate, keys_to_the_page, plural, request_actor, shows_errors
+from workbench.ui import gate, plural, request_actor, shows_errors
 
 st.title("Failure labelling")
 st.caption("Execution failure: right object and sub-task, failed contact. Semantic failure: "
