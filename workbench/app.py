@@ -5,6 +5,7 @@ from pathlib import Path
 import streamlit as st
 
 from tap_core.policies.spec import ALLOW_CODE_ENV, code_allowed
+from workbench import widget_guard
 from workbench.ui import gate, shows_errors
 
 PAGES_DIR = Path(__file__).resolve().parents[1] / "pages"
@@ -18,8 +19,10 @@ PAGES = [
     ("scaling.py", "Scaling analysis", ":material/grid_on:"),
 ]
 
+widget_guard.install()  # a browser value its widget cannot read is refused, not raised
 st.set_page_config(page_title="TAP Workbench", layout="wide")
 gate()  # a request the deployment does not vouch for gets no page
+widget_guard.show_refusals()
 if code_allowed():
     st.warning(f"{ALLOW_CODE_ENV}=1: this server runs `callable:` policies typed into its pages "
                "or named by stored episodes. Anyone who can reach it can run code as its user.",
