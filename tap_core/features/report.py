@@ -1,0 +1,110 @@
+"""What `tap features report` prints and `steer --auto` picks, read from a dictionary folder
+written by `tap features train`: the reconstruction table, each model's top features with
+their correlations and generality, the generality summary per model and layer, and the
+features whose steering a correlation predicts the effect of."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from tap_core.errors import ConfigError
+from tap_core.features.describe import summary
+from tap_core.features.pipeline import FEATURES, RECON
+from tap_core.features.sae import load_sae
+from tap_core.features.steer import MEASURES
+
+STEERABLE = ("ee_vx", "ee_vy", "ee_vz", "gripper", "gripper_v", "ee_z", "a_dx", "a_dy", "a_dz",
+             "a_gripper")  # quantities a closed-loop run measures directly
+
+
+def tables(folder: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The reconstruction table and the feature table of a dictionary folder."""
+    folder = Path(folder)
+    try:
+        return pd.read_csv(folder / RECON), pd.read_csv(folder / FEATURES)
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"{folder}: no dictionaries here ({err}); run `tap features train`"
+                          ) from err
+
+
+def _md(df: pd.DataFrame) -> str:
+    cells = df.astype(object).where(df.notna(), "")
+    head = "| " + " | ".join(map(str, df.columns)) + " |\n|" + "---|" * len(df.columns)
+    body = ["| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in row) + " |"
+            for row in cells.itertuples(index=False)]
+    return "\n".join([head, *body])
+
+
+def reconstruction_markdown(recon: pd.DataFrame) -> str:
+    cols = ["model", "layer", "n_features", "k", "fve", "l0", "dead", "action_err",
+            "mean_ablation_err", "recovered", "kept"]
+    return _md(recon[cols])
+
+
+def top_features(feats: pd.DataFrame, model: str, n: int = 5) -> pd.DataFrame:
+    """A model's n live features per layer most correlated with a state quantity."""
+    mine = feats[(feats.model == model) & (feats.fires > 0)].copy()
+    mine["abs_r"] = mine["r_state"].abs()
+    top = mine.sort_values("abs_r", ascending=False).groupby("layer", sort=False).head(n)
+    return top[["layer", "feature", "fires", "best_state", "r_state", "best_action", "r_action",
+                "top_episodes", "top_tasks", "top_scenarios", "effective_episodes"]]
+
+
+def generality_table(feats: pd.DataFrame) -> pd.DataFrame:
+    """Per model and layer, the generality summary of its live features."""
+    rows = [{"model": m, "layer": layer, **summary(g)}
+            for (m, layer), g in feats.groupby(["model", "layer"], sort=False)]
+    return pd.DataFrame(rows)
+
+
+def report_markdown(folder: str | Path, n: int = 5) -> str:
+    recon, feats = tables(folder)
+    parts = ["## Reconstruction (held-out episodes)\n", reconstruction_markdown(recon),
+             "\n## Generality of the live features\n", _md(generality_table(feats))]
+    for model in feats.model.unique():
+        parts += [f"\n## {model}: top features by correlation with the state\n",
+                  _md(top_features(feats, model, n))]
+    return "\n".join(parts)
+
+
+def candidates(feats: pd.DataFrame, model: str, n: int, layers=None,
+               min_effective: float = 5.0) -> pd.DataFrame:
+    """The n general features of a model (effective episodes >= min_effective) with the
+    strongest correlation to a closed-loop measure in STEERABLE, one per (layer, quantity):
+    each with the quantity and the sign steering up should move it."""
+    r_cols = [c for c in feats.columns if c.startswith("r:")]
+    mine = feats[(feats.model == model) & (feats.fires > 0)
+                 & (feats.effective_episodes >= min_effective)]
+    if layers:
+        mine = mine[mine.layer.isin(list(layers))]
+    rows = []
+    for q in STEERABLE:
+        col = f"r:{q}"
+        if col not in r_cols or q not in MEASURES:
+            continue
+        for _, row in mine.iterrows():
+            rows.append({"layer": row.layer, "feature": int(row.feature), "quantity": q,
+                         "r": float(row[col]), "typical": float(row.typical),
+                         "effective_episodes": float(row.effective_episodes)})
+    if not rows:
+        raise ConfigError(f"no general feature of {model} to steer")
+    table = pd.DataFrame(rows)
+    table["abs_r"] = table.r.abs()
+    table = table.sort_values("abs_r", ascending=False)
+    table = table.drop_duplicates(["layer", "feature"]).drop_duplicates(["quantity"])
+    return table.head(n).drop(columns="abs_r").reset_index(drop=True)
+
+
+def dictionary(folder: str | Path, model: str, layer: str):
+    """A kept dictionary and its meta."""
+    path = Path(folder) / model / f"{layer}.safetensors"
+    if not path.is_file():
+        raise ConfigError(f"{path}: no dictionary for {model} / {layer}")
+    return load_sae(path)
+
+
+def expected_sign(r: float, alpha: float) -> int:
+    return int(np.sign(r) * np.sign(alpha))
