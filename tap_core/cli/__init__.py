@@ -26,6 +26,7 @@ COMMANDS = {
     "probe": ("tap_core.cli.probe", "representation probes, CKA and weight distances"),
     "serve": ("tap_core.cli.serve", "serve a policy over the openpi websocket protocol"),
     "forecast": ("tap_core.cli.forecast", "failure forecasts: train, evaluate, report detectors"),
+    "features": ("tap_core.cli.features", "sparse dictionaries of a policy's layers; steering"),
 }
 
 
