@@ -236,8 +236,8 @@ def story_panel(root, chosen) -> None:
                 f"{gradcam.METHOD_LABELS[AttentionConfig().method]}, bootstrap 95% intervals; "
                 "black ticks: each region's share of the pixels, the chance level)")
     st.image(figure_bytes(figures.region_mass_figure(summary), "png", dpi=130))
-    st.caption(f"{views.gripper_text(summary)}. The view below is one frame, with every "
-               "setting open.")
+    st.caption(f"{views.claim_text(summary)}.{views.few_episodes_note(len(eps))} The view "
+               "below is one frame, with every setting open.")
 
 
 def aggregate_panel(root, chosen, cfg: AttentionConfig) -> None:
@@ -305,7 +305,7 @@ def swap_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: Attentio
             for col, t, m in zip(row[1:], (text, other), views.swap_maps(pair, norm),
                                  strict=True):
                 col.image(overlay(image, m), width="stretch",
-                          caption=f"{t}{views.masses_text(m, seg)}")
+                          caption=f"{t}{views.masses_text(m, seg, t, ep.task)}")
     st.caption("Both maps of a model share one colour scale here (its 99th percentile over "
                "the pair) when the colour scale is per model; per map otherwise.")
 

@@ -95,29 +95,70 @@ SCALE_LABELS = {"per_map": "share of each map's max",
                 "shared": "share of the model's p99 over the frames"}
 
 
+CLAIM_REGIONS = ("gripper", "target")  # where the paper says Stage 1 and Stage 2 look
+
+
 def region_mass_figure(summary: pd.DataFrame) -> Figure:
-    """Mean share per category and model with bootstrap 95% intervals; chance as black ticks."""
+    """Left, the claim's regions as lift over chance (share / pixel share, log axis, 1 =
+    chance), where a region of a few percent of the pixels is as legible as the table; right,
+    the mean share of every category. Bootstrap 95% intervals; chance as black ticks."""
     if summary.empty:
         raise AnalysisError("no region masses to plot (no frame had a non-empty map)")
-    fig = Figure(figsize=(7.0, 3.0), layout="constrained")
-    ax = fig.subplots()
-    order = list(CATEGORIES)
+    fig = Figure(figsize=(10.0, 3.2), layout="constrained")
+    lift_ax, share_ax = fig.subplots(1, 2, gridspec_kw={"width_ratios": [2, 5]})
     models = list(dict.fromkeys(summary["model"]))
-    sns.barplot(summary, x="category", y="share", hue="model", order=order, hue_order=models,
-                ax=ax, errorbar=None)
+    _lift_panel(lift_ax, summary, models)
+    _share_panel(share_ax, summary, models)
+    return fig
+
+
+def _bars_with_intervals(ax, table: pd.DataFrame, order: Sequence[str], models: list[str],
+                         y: str, lo: str, hi: str) -> None:
+    sns.barplot(table, x="category", y=y, hue="model", order=order, hue_order=models, ax=ax,
+                errorbar=None)
     width = 0.8 / len(models)
     for k, model in enumerate(models):
-        part = summary[summary["model"] == model].set_index("category").reindex(order)
+        part = table[table["model"] == model].set_index("category").reindex(order)
         xs = np.arange(len(order)) - 0.4 + width * (k + 0.5)
-        ax.errorbar(xs, part["share"], yerr=[part["share"] - part["lo"], part["hi"] - part["share"]],
-                    fmt="none", ecolor="0.2", capsize=2, lw=0.8)
+        ax.errorbar(xs, part[y], yerr=[part[y] - part[lo], part[hi] - part[y]], fmt="none",
+                    ecolor="0.2", capsize=2, lw=0.8)
+    ax.set_xlabel("")
+
+
+def _lift_panel(ax, summary: pd.DataFrame, models: list[str]) -> None:
+    """Dots and intervals of share / chance per model over CLAIM_REGIONS, on a log axis."""
+    part = summary[summary["category"].isin(CLAIM_REGIONS) & (summary["chance"] > 0)]
+    colours = sns.color_palette(n_colors=len(models))
+    width = 0.8 / len(models)
+    for k, model in enumerate(models):
+        rows = part[part["model"] == model].set_index("category").reindex(CLAIM_REGIONS)
+        lift, lo, hi = (rows[c] / rows["chance"] for c in ("share", "lo", "hi"))
+        xs = np.arange(len(CLAIM_REGIONS)) - 0.4 + width * (k + 0.5)
+        ax.errorbar(xs, lift, yerr=[lift - lo, hi - lift], fmt="o", color=colours[k],
+                    capsize=3, label=model)
+        for x, v in zip(xs, lift, strict=True):
+            if np.isfinite(v):
+                ax.annotate(f"×{v:.1f}", (x, v), xytext=(4, 0), textcoords="offset points",
+                            va="center", fontsize=8)
+    ax.set_yscale("log", base=2)
+    ax.yaxis.set_major_formatter(lambda v, _: f"×{v:g}")
+    ax.axhline(1.0, color="black", lw=1.0, ls="--")
+    ax.set_xticks(range(len(CLAIM_REGIONS)), CLAIM_REGIONS)
+    ax.set_xlim(-0.6, len(CLAIM_REGIONS) - 0.4)
+    ax.set_ylabel("share ÷ chance (1 = chance)")
+    ax.set_title("the claim's regions", fontsize=10)
+    ax.legend(fontsize=8)
+
+
+def _share_panel(ax, summary: pd.DataFrame, models: list[str]) -> None:
+    order = list(CATEGORIES)
+    _bars_with_intervals(ax, summary, order, models, "share", "lo", "hi")
     chance = summary.drop_duplicates("category").set_index("category").reindex(order)["chance"]
     ax.scatter(np.arange(len(order)), chance, marker="_", s=300, color="black", zorder=3,
                label="chance (pixel share)")
     ax.set_ylabel("share of attention")
-    ax.set_xlabel("")
-    ax.legend(fontsize=7)
-    return fig
+    ax.set_title("every region", fontsize=10)
+    ax.legend(fontsize=8)
 
 
 # ----------------------------------------------------------------------------- over time

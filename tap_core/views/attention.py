@@ -12,7 +12,7 @@ import pandas as pd
 
 from tap_core import checkpoint, policies
 from tap_core.attention import probes
-from tap_core.attention.figures import attention_grid, grid_rows
+from tap_core.attention.figures import CLAIM_REGIONS, attention_grid, grid_rows
 from tap_core.attention.gradcam import (
     TARGETS,
     AttentionConfig,
@@ -39,6 +39,7 @@ from tap_core.parallel import torch_threads
 from tap_core.plotting import FORMATS, figure_bytes
 from tap_core.policies.spec import PolicyRef
 from tap_core.sim import CATEGORIES
+from tap_core.sim.tasks import SHARED_SCENE, TASKS, task_class
 
 COLUMNS = {"stage1": "Stage 1 (no text)", "stage2": "Stage 2 (instruction)",
            "bc": "Standard BC (instruction)"}
@@ -197,12 +198,36 @@ def swap_shift(pair: Sequence[np.ndarray]) -> float:
     return map_shift(*pair)
 
 
-def masses_text(scaled: np.ndarray, seg: np.ndarray | None) -> str:
-    """' · target 0.41 · gripper 0.12' of a map, '' without segmentation."""
+def instructed_object(instruction: str) -> str | None:
+    """The object an instruction names (the source of the task it phrases), None for a text no
+    task has."""
+    text = instruction.strip().lower()
+    return next((cls.source for cls in (*TASKS.values(), *SHARED_SCENE.values())
+                 if text in (t.lower() for t in cls.instructions)), None)
+
+
+def masses_text(scaled: np.ndarray, seg: np.ndarray | None, instruction: str = "",
+                task: str = "") -> str:
+    """' · pumpkin (the target) 0.41 · gripper 0.12' of a map under `instruction` on an episode
+    of `task`: the mass on the object the instruction names. The segmentation tells apart only
+    the episode's own target, so another task's object is named with the region it is in;
+    '' without segmentation."""
     if seg is None:
         return ""
     masses = frame_masses(scaled, seg)
-    return f" · target {masses['target']:.2f} · gripper {masses['gripper']:.2f}"
+    gripper = f" · gripper {masses['gripper']:.2f}"
+    known = task in TASKS or task in SHARED_SCENE
+    roles = task_class(task)(np.random.default_rng(0)).roles() if known else {}
+    named = instructed_object(instruction)
+    if named is None or not roles:
+        return f" · target {masses['target']:.2f}{gripper}"
+    if roles.get(named) == "target":
+        return f" · {named} (the target) {masses['target']:.2f}{gripper}"
+    if named in roles:
+        with_it = ", ".join(o for o, r in roles.items() if r == "other" and o != named)
+        return (f" · {named}: in 'other' with {with_it}, {masses['other']:.2f} together (this "
+                f"episode's segmentation tells apart only its target){gripper}")
+    return f" · {named}: not in this scene{gripper}"
 
 
 # ----------------------------------------------------------------------------- over episodes
@@ -216,12 +241,27 @@ def story_masses(models: Models, kinds: Mapping[str, str],
     return summarize_masses(records, segs)
 
 
-def gripper_text(summary: pd.DataFrame) -> str:
-    """'Gripper share: Stage 1 0.312, Stage 2 0.280 (chance 0.041)' of a mass summary."""
-    share = summary.pivot(index="category", columns="model", values="share")
-    gripper = ", ".join(f"{m} {share.loc['gripper', m]:.3f}" for m in share.columns)
-    chance = summary[summary.category == "gripper"].chance.iloc[0]
-    return f"Gripper share: {gripper} (chance {chance:.3f})"
+def claim_text(summary: pd.DataFrame) -> str:
+    """'Share ÷ chance: gripper Stage 1 ×1.0 [0.9, 1.1], Stage 2 ×2.0 [1.5, 2.5]; target ...'
+    of a mass summary, with each interval divided by the same chance."""
+    parts = []
+    for region in CLAIM_REGIONS:
+        rows = summary[(summary.category == region) & (summary.chance > 0)]
+        parts.append(f"{region} " + ", ".join(
+            f"{r.model} ×{r.share / r.chance:.1f} [{r.lo / r.chance:.1f}, {r.hi / r.chance:.1f}]"
+            for r in rows.itertuples()))
+    return "Share ÷ chance: " + "; ".join(parts)
+
+
+FIRM_EPISODES = 5  # below it, the claim's intervals resample too few episodes to lean on
+
+
+def few_episodes_note(n: int) -> str:
+    """What the claim's caption says when its intervals rest on fewer than FIRM_EPISODES."""
+    if n >= FIRM_EPISODES:
+        return ""
+    return (f" Over {n} episode{'' if n == 1 else 's'} the intervals resample only those: add "
+            "instructed demos with segmentation to the workspace for a firmer measure.")
 
 
 def probe_results(natives: Models, named: Sequence[tuple[str, Episode]],

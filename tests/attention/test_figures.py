@@ -77,10 +77,16 @@ def test_region_mass_chart(models) -> None:
     summary = summarize_masses(records, [segs], n_boot=100)
     fig = region_mass_figure(summary)
     assert figure_bytes(fig, "png", dpi=80).startswith(b"\x89PNG")
-    # each bar is its model's mean share of that category, in the categories' order
-    ax = fig.axes[0]
-    drawn = sorted(round(p.get_height(), 6) for p in ax.patches if p.get_height() > 0)
+    # right: each bar is its model's mean share of that category
+    lift_ax, share_ax = fig.axes
+    drawn = sorted(round(p.get_height(), 6) for p in share_ax.patches if p.get_height() > 0)
     assert drawn == sorted(round(v, 6) for v in summary["share"] if v > 0)
+    # left: each model's dots are its gripper and target shares over their chance
+    claim = summary[summary.category.isin(["gripper", "target"])]
+    dots = sorted(round(float(y), 6) for line in lift_ax.lines
+                  for y in line.get_ydata() if line.get_marker() == "o")
+    assert dots == sorted(round(r.share / r.chance, 6) for r in claim.itertuples())
+    assert lift_ax.get_yscale() == "log"
     with pytest.raises(AnalysisError, match="no region masses"):
         region_mass_figure(summary.iloc[0:0])
 

@@ -208,7 +208,9 @@ def test_page_on_the_committed_fixtures(monkeypatch, tmp_path) -> None:
         "stage1.safetensors", "stage2.safetensors", "bc.safetensors"]
     assert len(at.get("image")) >= 6  # region masses, frame, three overlays, colour bar
     assert any("Where each model looks" in m.value for m in at.markdown)
-    assert "Gripper share: Stage 1 (no text) " in " ".join(c.value for c in at.caption)
+    claim = " ".join(c.value for c in at.caption)
+    assert "Share ÷ chance: gripper Stage 1 (no text) ×" in claim
+    assert "Over 2 episodes the intervals resample only those" in claim
     from tap_core.attention.regions import approach_frame
     from tap_core.data.episode import read_episode
 

@@ -13,7 +13,8 @@ from tap_core.attention import probes
 from tap_core.attention.gradcam import AttentionConfig
 from tap_core.checkpoint import CheckpointEntry
 from tap_core.data.episode import Episode, write_episode
-from tap_core.sim import CATEGORIES
+from tap_core.sim import CATEGORIES, TASKS
+from tap_core.sim.env import CAT
 from tap_core.views import attention as views
 
 GRIPPER, TARGET, TABLE = (CATEGORIES.index(c) for c in ("gripper", "target", "table"))
@@ -70,6 +71,30 @@ def test_the_frame_table_and_the_peaks_follow_the_maps():
     assert views.masses_text(on_target, None) == ""
 
 
+def test_the_swaps_target_is_the_object_its_instruction_names():
+    """On a push-the-pumpkin frame the pumpkin is the segmented target; under the carrot's
+    instruction the carrot is named (in 'other', with the green block), and an object the
+    scene lacks is said to be missing: the pumpkin's mass is never called the carrot's."""
+    seg = np.full((4, 4), TABLE, np.uint8)
+    seg[0, 0], seg[3, 3], seg[1, 1] = GRIPPER, TARGET, CAT["other"]
+    m = np.zeros((4, 4), np.float32)
+    m[3, 3], m[1, 1], m[0, 0] = 2.0, 1.0, 1.0
+    task = "push_pumpkin_left"
+    own = TASKS[task].instructions[0]
+    assert views.masses_text(m, seg, own, task) == " · pumpkin (the target) 0.50 · gripper 0.25"
+    assert views.masses_text(m, seg, own.upper() + " ", task).startswith(" · pumpkin (the target)")
+    carrot = views.masses_text(m, seg, "put the carrot on the plate", task)
+    assert carrot.startswith(" · carrot: in 'other' with green_block, 0.25 together")
+    assert "0.50" not in carrot
+    assert views.masses_text(m, seg, "put the spoon on the towel", task) == \
+        " · spoon: not in this scene · gripper 0.25"
+    # a text no task has, or an episode of no known task: the segmented target, so named
+    assert views.masses_text(m, seg, "wave hello", task) == " · target 0.50 · gripper 0.25"
+    assert views.masses_text(m, seg, own, "") == " · target 0.50 · gripper 0.25"
+    assert views.instructed_object("put the carrot on the plate") == "carrot"
+    assert views.instructed_object("wave hello") is None
+
+
 def test_a_swaps_two_maps_share_one_scale_per_model_and_their_own_per_map():
     a = np.ones((4, 4), np.float32)
     b = 4 * np.ones((4, 4), np.float32)
@@ -84,13 +109,16 @@ def test_a_swaps_two_maps_share_one_scale_per_model_and_their_own_per_map():
     assert views.swap_shift([a, moved]) == pytest.approx(15 / 16)
 
 
-def test_the_gripper_caption_reads_each_models_share_and_the_chance():
+def test_the_claim_caption_reads_each_models_lift_over_chance_with_its_interval():
     summary = pd.DataFrame([
-        {"model": m, "category": c, "share": s, "chance": ch}
+        {"model": m, "category": c, "share": s, "lo": s / 2, "hi": s * 2, "chance": ch}
         for m, shares in (("Stage 1", (0.3, 0.5)), ("Stage 2", (0.6, 0.1)))
         for c, s, ch in zip(("gripper", "target"), shares, (0.04, 0.02), strict=True)])
-    assert views.gripper_text(summary) == (
-        "Gripper share: Stage 1 0.300, Stage 2 0.600 (chance 0.040)")
+    assert views.claim_text(summary) == (
+        "Share ÷ chance: gripper Stage 1 ×7.5 [3.8, 15.0], Stage 2 ×15.0 [7.5, 30.0]; "
+        "target Stage 1 ×25.0 [12.5, 50.0], Stage 2 ×5.0 [2.5, 10.0]")
+    assert views.few_episodes_note(2).startswith(" Over 2 episodes the intervals")
+    assert views.few_episodes_note(views.FIRM_EPISODES) == ""
 
 
 def test_the_probe_table_shows_phis_pooled_map_per_target_and_model():
