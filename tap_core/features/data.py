@@ -139,3 +139,21 @@ def load_frames(store: str, cache: str | Path, per_source: int = 40, seed: int =
     if not out:
         raise AnalysisError(f"{store}: no replayable episode ({len(skipped)} skipped)")
     return out, skipped
+
+
+def cached_episode(uid: str, store: str, cache: str | Path) -> EpisodeFrames:
+    """One stored episode by uid, from the cache or rendered (and cached)."""
+    path = Path(cache) / f"{_safe(uid)}.npz"
+    ep = _load(path) if path.is_file() else None
+    if ep is not None:
+        return ep
+    rows, _, roots = store_episodes(store)
+    row = next((r for r in rows if str(r.get("uid")) == uid), None)
+    if row is None:
+        raise AnalysisError(f"episode {uid} is not in {store}")
+    try:
+        ep = render(row, roots)
+    except (NotReplayable, ReplayError) as err:
+        raise AnalysisError(f"episode {uid}: {err}") from err
+    _save(path, ep)
+    return ep

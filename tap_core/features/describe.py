@@ -61,6 +61,20 @@ def generality(z: np.ndarray, frames: pd.DataFrame, top: int = TOP) -> pd.DataFr
     return pd.DataFrame(rows)
 
 
+def top_frames(z: np.ndarray, frames: pd.DataFrame, n: int = 6) -> pd.DataFrame:
+    """Per live feature, its n most active frames: feature, rank, activation and the frame's
+    episode uid, results-store id and step."""
+    rows = []
+    for f in np.flatnonzero(z.max(0) > 0):
+        idx = np.argsort(-z[:, f])[:n]
+        idx = idx[z[idx, f] > 0]
+        for rank, i in enumerate(idx):
+            rows.append({"feature": int(f), "rank": rank, "activation": float(z[i, f]),
+                         "uid": frames.at[i, "uid"], "episode_id": int(frames.at[i, "episode_id"]),
+                         "t": int(frames.at[i, "t"])})
+    return pd.DataFrame(rows, columns=["feature", "rank", "activation", "uid", "episode_id", "t"])
+
+
 def describe(z: np.ndarray, frames: pd.DataFrame) -> pd.DataFrame:
     """One row per feature: generality, its best-correlated state quantity and action
     dimension (name and r), and its r with every quantity (columns `r:<quantity>`)."""

@@ -17,7 +17,7 @@ import torch
 
 from tap_core.features.collect import Activations, collect, encode_frames, held_out
 from tap_core.features.data import EpisodeFrames
-from tap_core.features.describe import describe
+from tap_core.features.describe import describe, top_frames
 from tap_core.features.layers import LAYERS, check_layer
 from tap_core.features.metrics import COLUMNS, layer_row
 from tap_core.features.sae import SaeConfig, TopKSAE, save_sae, train_sae
@@ -25,6 +25,7 @@ from tap_core.features.sae import SaeConfig, TopKSAE, save_sae, train_sae
 GOAL_FVE, GOAL_L0, GOAL_DEAD = 0.9, 32, 0.05  # issue 44's goal for a dictionary
 RECON = "reconstruction.csv"  # every (model, layer, k) trained
 FEATURES = "features.csv.gz"  # one row per feature of each kept dictionary
+TOP_FRAMES = "top_frames.csv.gz"  # each live feature's most active frames
 RUN = "run.json"
 
 
@@ -93,7 +94,7 @@ def train_models(models: dict[str, str], episodes: Sequence[EpisodeFrames], out:
     for layer in recipe.layers:
         check_layer(layer)
     out.mkdir(parents=True, exist_ok=True)
-    recon, described = [], []
+    recon, described, tops = [], [], []
     for name, path in models.items():
         policy = checkpoint.load(path).eval()
         acts = collect(policy, name, episodes, progress)
@@ -106,14 +107,18 @@ def train_models(models: dict[str, str], episodes: Sequence[EpisodeFrames], out:
             recon += rows
             save_sae(saes[best], out / name / layer,
                      {"model": name, "checkpoint": str(path), "layer": layer, **rows[best]})
-            table = describe(encode_frames(saes[best], acts.layers[layer]), acts.frames)
-            table.insert(0, "layer", layer)
-            table.insert(0, "model", name)
-            described.append(table)
+            z = encode_frames(saes[best], acts.layers[layer])
+            for table, into in ((describe(z, acts.frames), described),
+                                (top_frames(z, acts.frames), tops)):
+                table.insert(0, "layer", layer)
+                table.insert(0, "model", name)
+                into.append(table)
     recon_df = pd.DataFrame(recon)[[*COLUMNS, "loss_first", "loss_last", "kept"]]
     feats = pd.concat(described, ignore_index=True)
     recon_df.to_csv(out / RECON, index=False, float_format="%.4g")
-    feats.to_csv(out / FEATURES, index=False, float_format="%.4g")
+    feats.to_csv(out / FEATURES, index=False, float_format="%.3g")
+    pd.concat(tops, ignore_index=True).to_csv(out / TOP_FRAMES, index=False,
+                                              float_format="%.3g")
     run = {"models": models, "episodes": len(episodes), "frames": int(sum(e.num_steps for e in
                                                                          episodes)),
            "sources": sorted({e.source for e in episodes}), "torch": torch.__version__,

@@ -104,7 +104,8 @@ def _normalise_decoder(sae: TopKSAE) -> None:
 
 def train_sae(x: np.ndarray, cfg: SaeConfig, progress: bool = True, desc: str = "sae"
               ) -> tuple[TopKSAE, list[float]]:
-    """Fit an SAE on rows x (N, d_in) with Adam; returns it and the loss per 100 steps."""
+    """Fit an SAE on rows x (N, d_in) with Adam; returns it and the mean loss of each tenth of
+    the steps (of each 100 past 1,000 steps)."""
     data = torch.as_tensor(np.asarray(x, np.float32))
     if data.ndim != 2 or data.shape[1] != cfg.d_in or len(data) < 2:
         raise ConfigError(f"an SAE of width {cfg.d_in} needs rows (N >= 2, {cfg.d_in}), got "
@@ -116,6 +117,7 @@ def train_sae(x: np.ndarray, cfg: SaeConfig, progress: bool = True, desc: str = 
     gen = torch.Generator().manual_seed(cfg.seed)
     since = torch.zeros(cfg.n_features)  # rows since each feature last fired
     losses, run, cuts = [], 0.0, []
+    every = max(1, min(100, cfg.steps // 10))  # steps per logged loss
     for step in tqdm(range(cfg.steps), desc=desc, disable=not progress):
         xb = data[torch.randint(len(data), (cfg.batch_size,), generator=gen)] / sae.scale
         acts = sae.pre(xb)
@@ -143,8 +145,8 @@ def train_sae(x: np.ndarray, cfg: SaeConfig, progress: bool = True, desc: str = 
         opt.step()
         _normalise_decoder(sae)
         run += float(loss.detach())
-        if (step + 1) % 100 == 0:
-            losses.append(run / 100)
+        if (step + 1) % every == 0:
+            losses.append(run / every)
             run = 0.0
     if cuts:
         sae.threshold.fill_(float(np.mean(cuts[len(cuts) // 2:])))

@@ -22,7 +22,7 @@ def planted(n: int = 4000, d: int = 16, m: int = 32, seed: int = 0) -> np.ndarra
 @pytest.mark.parametrize("batch_topk", [False, True])
 def test_a_dictionary_learns_planted_sparse_rows(batch_topk):
     x = planted()
-    sae, losses = train_sae(x, SaeConfig(16, 64, 6, batch_topk, steps=600, batch_size=256),
+    sae, losses = train_sae(x, SaeConfig(16, 64, 6, batch_topk, steps=300, batch_size=256),
                             progress=False)
     assert losses[-1] < 0.5 * losses[0]
     rec = reconstruction(sae, planted(seed=1))  # fresh rows of the same directions
