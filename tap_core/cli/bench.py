@@ -31,6 +31,7 @@ BENCHES = [
     "tap_core.bench.adapters:bench",
     "tap_core.bench.replay:bench",
     "tap_core.bench.experiment:bench",
+    "tap_core.bench.cluster:bench",
     "tap_core.bench.workspace:bench",
     "tap_core.bench.remote:bench",
     "tap_core.bench.forecast:bench",

@@ -3,7 +3,9 @@
 The options are Experiment's fields (tap_core/experiment/config.py) plus the fixture export.
 `--train-seeds 0 1 2` trains and tests every arm once per training seed; `--plan` prices all
 of them. The comparisons read one training run, so they are refused with several training
-seeds before anything runs; the fixture export of such a run copies its seed tables alone."""
+seeds before anything runs; the fixture export of such a run copies its seed tables alone.
+`--ray ADDRESS --shared-dir PATH --store postgresql+psycopg://...` runs every phase as Ray
+tasks on that cluster (tap_core/experiment/cluster.py); `--plan` then prices it there too."""
 
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ import tyro
 from tap_core import experiment  # each step looked up when called: tests replace them
 from tap_core.cli._tyro import parse
 from tap_core.errors import ConfigError
-from tap_core.experiment import Experiment
+from tap_core.experiment import Experiment, cluster, planning
 
 
 @dataclass
@@ -49,9 +51,18 @@ def run(argv: Sequence[str], prog: str) -> int:
     if args.pool_with is not None and not (args.export_fixtures and args.experiment.seeded):
         raise ConfigError("--pool-with pools the seed tables of an export: give "
                           "--export-fixtures and --train-seeds")
+    if args.export_fixtures and args.experiment.store is not None:
+        raise ConfigError("--export-fixtures copies the SQLite results.db of --out: export a "
+                          "run made without --store")
     if args.plan:
         rates = experiment.measure_rates(args.experiment)
-        print(experiment.format_plan(experiment.plan(args.experiment, rates), rates))
+        rows = experiment.plan(args.experiment, rates)
+        if args.experiment.ray is None:
+            print(experiment.format_plan(rows, rates))
+            return 0
+        res = cluster.resources(args.experiment.ray)
+        print(experiment.format_plan(planning.on_cluster(args.experiment, rows, res), rates,
+                                     cluster.describe(res)))
         return 0
     if not args.export_only:
         experiment.run(args.experiment)  # run_experiment, by the name tests/cli replaces

@@ -15,10 +15,9 @@ from tap_core.data.episode import list_episodes, read_meta
 from tap_core.errors import ConfigError
 from tap_core.evaluation.grids import parse_sweep
 from tap_core.evaluation.protocol import REAL_WORLD_TASKS, SIMPLER_TASKS, EvalConfig
-from tap_core.evaluation.runner import evaluate
 from tap_core.evaluation.tables import robustness_curve, simpler_table
 from tap_core.experiment.config import POLICY_MODELS, Experiment
-from tap_core.experiment.phases import evaluate_real_world, select, train_all
+from tap_core.experiment.phases import evaluate_for, evaluate_real_world, select, train_all
 from tap_core.store import read_results
 
 STAGE1_SHARES = (0.4, 0.7)  # the paper's 8k and 14k of its 20k episodes; 1.0 is the default
@@ -120,9 +119,10 @@ def stage1_scale(exp: Experiment, shares: tuple[float, ...] = STAGE1_SHARES) -> 
     chosen = select(exp, {run: Path(cfg.out) for run, cfg in stage2.items()},
                     scale.stage2_steps, "stage1")
     models = {f"tap_stage2_{tag}": chosen[f"stage2_{tag}"] for tag in tags.values()}
-    df = evaluate(EvalConfig(models=models, tasks=list(SIMPLER_TASKS), scenarios=["standard"],
-                             trials=scale.simpler_trials, workers=exp.workers, split="test",
-                             store_url=exp.store_url("stage1")))
+    df = evaluate_for(exp, EvalConfig(models=models, tasks=list(SIMPLER_TASKS),
+                                      scenarios=["standard"], trials=scale.simpler_trials,
+                                      workers=exp.workers, split="test",
+                                      store_url=exp.store_url("stage1")))
     counts = [len(list_episodes(exp.root / "data" / k)) for k in ("play", "other_task")]
     default = read_results(exp.store_url("test"))
     default = default[default["task"].isin(SIMPLER_TASKS)

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
+import sqlalchemy as sa
 import tyro
 
 from tap_core.errors import ConfigError
@@ -88,11 +89,24 @@ SCALES = {
                       simpler_demos=60, stage1_steps=5000, stage2_steps=3000,
                       real_world_trials=12, simpler_trials=12, val_trials=12),
 }
+# the cluster tests' scale: smoke with one real-world scenario and one candidate checkpoint (the
+# final one), so a run on a 2-CPU cluster takes about half of smoke's episodes
+SCALES["cluster_smoke"] = replace(SCALES["smoke"], scenarios=("standard",), select_at=(1.0,))
 # the scarce regime with a Stage 1 that solves its objective first: trained until its
 # validation R² (held-out play episodes) of dx, dy and dz each reaches 0.8, checked every 1,000
 # steps, at most 40,000 steps; the rest (data, Stage 2 / BC recipe, trials) is the scarce scale's
 SCALES["scarce_r2"] = replace(SCALES["scarce"], stage1_steps=40000,
                               stage1={"until_r2": 0.8, "eval_every": 1000})
+
+
+def database_url(base: str, name: str) -> str:
+    """The PostgreSQL database of results store `name` (the SQLite run's results-<name>.db):
+    "test" is `base` itself, others are <database>_<name> on the same server."""
+    if name == "test":
+        return base
+    url = sa.make_url(base)
+    suffix = "".join(c if c.isalnum() else "_" for c in name.lower())
+    return url.set(database=f"{url.database}_{suffix}").render_as_string(hide_password=False)
 
 
 def unseeded_name(name: str) -> str:
@@ -125,6 +139,17 @@ class Experiment:
     """also collect demos on the shared table (every object of SHARED_SCENE_TASKS on one
     table, so only the instruction tells the task; the SIMPLER demo count each) and test every
     policy there too: the report's grounding table"""
+    ray: str | None = None
+    """run every phase as Ray tasks on the cluster at this address (`auto`: the one `ray start`
+    made here; `local`: start one on this machine); needs --store (PostgreSQL) and, unless
+    `local`, --shared-dir"""
+    shared_dir: str | None = None
+    """with --ray: a folder every node mounts at this path; the experiment's folder (--out) is
+    inside it (a relative --out is taken there)"""
+    store: str | None = None
+    """results store URL (PostgreSQL: postgresql+psycopg://user@host/db; the val and comparison
+    rows go to databases <db>_<name> on that server); unset: the SQLite files in --out"""
+    train_cpus: float = 1.0  # with --ray: CPUs each training run's task reserves
     timings: tyro.conf.Suppress[dict[str, float]] = field(default_factory=dict)
     """seconds per phase, filled in by run_experiment()"""
 
@@ -143,6 +168,38 @@ class Experiment:
                                   f"{list(self.train_seeds)}")
             if min(self.train_seeds) < 0:
                 raise ConfigError(f"train_seeds must be >= 0, got {list(self.train_seeds)}")
+        self._check_cluster()
+
+    def _check_cluster(self) -> None:
+        """Refuse a store or a folder the cluster's nodes cannot share; with --ray, --out
+        becomes an absolute path inside --shared-dir."""
+        if self.store is not None and not self.store.startswith("postgresql"):
+            raise ConfigError(f"--store {self.store.split('://')[0]}://...: --store takes a "
+                              "PostgreSQL URL (postgresql+psycopg://user@host/db); for SQLite "
+                              "leave it out (the results-*.db files in --out)")
+        if self.ray is None:
+            if self.shared_dir is not None:
+                raise ConfigError("--shared-dir is the cluster's shared folder: give --ray too")
+            return
+        if self.store is None:
+            raise ConfigError("--ray: a SQLite results store cannot take the rows of a "
+                              "cluster (one file on one node): give --store "
+                              "postgresql+psycopg://user@host/db")
+        if self.train_cpus <= 0:
+            raise ConfigError(f"--train-cpus must be > 0, got {self.train_cpus}")
+        if self.shared_dir is None:
+            if self.ray != "local":
+                raise ConfigError("--ray: give --shared-dir, a folder every node mounts "
+                                  "(checkpoints, data and videos go there; shipping them "
+                                  "through Ray's object store is not built)")
+            self.out = str(Path(self.out).resolve())
+            return
+        shared = Path(self.shared_dir).resolve()
+        out = Path(self.out) if Path(self.out).is_absolute() else shared / self.out
+        if shared != out.resolve() and shared not in out.resolve().parents:
+            raise ConfigError(f"--out {self.out} is not inside --shared-dir {shared}: the "
+                              "nodes would not see its files")
+        self.out = str(out.resolve())
 
     @property
     def scale_config(self) -> Scale:
@@ -223,5 +280,7 @@ class Experiment:
     def store_url(self, name: str) -> str:
         """results.db holds the default's test rows (what the pages show); val rows and the
         comparisons' rows go to results-<name>.db beside it."""
+        if self.store is not None:  # each SQLite file's rows in a database of that server
+            return database_url(self.store, name)
         file = "results.db" if name == "test" else f"results-{name}.db"
         return f"sqlite:///{(self.root / file).resolve()}"

@@ -22,8 +22,9 @@ from tap_core.evaluation.protocol import (
     SIMPLER_TASKS,
     EvalConfig,
 )
-from tap_core.evaluation.runner import evaluate
+from tap_core.evaluation.runner import RayExecutor, evaluate
 from tap_core.evaluation.tables import seeded_name
+from tap_core.experiment import cluster
 from tap_core.experiment.config import SEEDED_PHASES, TARGET_TASKS, Experiment, unseeded_name
 from tap_core.parallel import process_pool
 from tap_core.sim import OTHER_TASKS, SHARED_SCENE
@@ -72,7 +73,10 @@ def train_all(exp: Experiment, plans: dict[str, TrainConfig], workers: int) -> d
     todo = {n: c for n, c in plans.items() if not (Path(c.out) / "final.safetensors").is_file()}
     for cfg in todo.values():
         cfg.resume = (Path(cfg.out) / "resume.json").is_file()
-    if workers < 2 or len(todo) < 2:
+    if exp.ray and todo:  # each run one task, all at once; each resumes where it stopped
+        exp.timings |= {f"train.{n}": s for n, s in
+                        cluster.train_on_cluster(todo, exp.train_cpus).items()}
+    elif workers < 2 or len(todo) < 2:
         for name, cfg in todo.items():
             exp.timings[f"train.{name}"] = _timed_train(cfg)
     else:
@@ -86,6 +90,8 @@ def train_all(exp: Experiment, plans: dict[str, TrainConfig], workers: int) -> d
 def _train_in_pairs(exp: Experiment, plans: dict[str, TrainConfig]) -> dict[str, str]:
     """The missing plans two at a time side by side (with 2+ workers), in order; a last lone
     one in this process. Finished plans are skipped, interrupted ones resumed (train_all)."""
+    if exp.ray:  # the cluster takes them all at once
+        return train_all(exp, plans, workers=exp.workers)
     todo = [n for n, c in plans.items() if not (Path(c.out) / "final.safetensors").is_file()]
     step = 2 if exp.workers >= 2 else 1
     for i in range(0, len(todo), step):
@@ -115,6 +121,17 @@ def train_policies(exp: Experiment) -> dict[str, str]:
     return _train_in_pairs(exp, {n: plans[n] for n in exp.policies})
 
 
+# ----------------------------------------------------------------------------- evaluation
+def evaluate_for(exp: Experiment, cfg: EvalConfig) -> pd.DataFrame:
+    """`evaluate(cfg)` where the experiment runs: local worker processes, or with --ray one Ray
+    task per trial. With a PostgreSQL --store its database is created on first use, and the
+    videos and traces still go to the experiment's folder (eval/, as beside results.db)."""
+    if exp.store is not None:
+        cfg = replace(cfg, video_dir=str(exp.root / "eval"))
+        cluster.ensure_database(cfg.store_url)
+    return RayExecutor(exp.ray).evaluate(cfg) if exp.ray else evaluate(cfg)
+
+
 # ----------------------------------------------------------------------------- selection
 def candidates(out: Path, steps: int, select_at: tuple[float, ...]) -> dict[int, Path]:
     """step -> checkpoint of a training run in `out` at the `select_at` shares of its `steps`:
@@ -140,7 +157,7 @@ def select(exp: Experiment, outs: dict[str, Path], steps: int, tag: str = "") ->
     cfg = EvalConfig(models=models, tasks=list(TARGET_TASKS), scenarios=["standard"],
                      trials=scale.val_trials, workers=exp.workers, split="val",
                      store_url=exp.store_url("-".join(filter(None, ("val", tag)))))
-    rates = evaluate(cfg).groupby("model")["success"].mean()
+    rates = evaluate_for(exp, cfg).groupby("model")["success"].mean()
     chosen = {}
     for run, out in outs.items():
         scores = {int(m.split("@")[1]): float(rates.get(m, float("nan"))) for m in models
@@ -189,7 +206,7 @@ def evaluate_real_world(exp: Experiment, models: dict[str, str], store: str,
     """The real-world tasks on test seeds into results-<store>.db (results.db for test): the
     protocol's scenarios, or the grid points of `overrides`."""
     scale = exp.scale_config
-    return evaluate(EvalConfig(models=models, tasks=list(REAL_WORLD_TASKS),
+    return evaluate_for(exp, EvalConfig(models=models, tasks=list(REAL_WORLD_TASKS),
                                scenarios=list(overrides or scale.scenarios),
                                overrides=overrides or {},
                                trials=trials or scale.real_world_trials, workers=exp.workers,
@@ -204,9 +221,9 @@ def evaluate_models(exp: Experiment, paths: dict[str, str]) -> pd.DataFrame:
     simpler = EvalConfig(models=models, tasks=list(SIMPLER_TASKS), scenarios=["standard"],
                          trials=exp.scale_config.simpler_trials, workers=exp.workers,
                          split="test", store_url=exp.store_url("test"))
-    parts = [evaluate_real_world(exp, models, "test"), evaluate(simpler)]
+    parts = [evaluate_real_world(exp, models, "test"), evaluate_for(exp, simpler)]
     if exp.grounding:
-        parts.append(evaluate(replace(simpler, tasks=list(SHARED_SCENE))))
+        parts.append(evaluate_for(exp, replace(simpler, tasks=list(SHARED_SCENE))))
     df = pd.concat(parts)
     return df.drop_duplicates(["uid", "model"]).reset_index(drop=True)
 

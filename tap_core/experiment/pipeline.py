@@ -23,6 +23,7 @@ from tap_core.evaluation.tables import (
     seed_summary,
     simpler_table,
 )
+from tap_core.experiment import cluster
 from tap_core.experiment.config import Experiment
 from tap_core.experiment.phases import (
     collect_demos,
@@ -44,11 +45,20 @@ def run_experiment(exp: Experiment) -> dict:
     `seed_summary` (each arm's across-seed mean, hierarchical interval and per-seed values;
     also in seeds.csv) and `paired` (McNemar of TAP vs BC per seed and pooled; paired.csv).
     With --grounding it writes the grounding table of the shared-table test episodes
-    (grounding.csv) and, with several seeds, adds their paired tests to paired.csv."""
+    (grounding.csv) and, with several seeds, adds their paired tests to paired.csv. With
+    --ray every phase runs as Ray tasks on that cluster (cluster.session)."""
+    with cluster.session(exp.ray):
+        return _run(exp)
+
+
+def _run(exp: Experiment) -> dict:
+    """run_experiment's phases and report, wherever their tasks run."""
     t0 = time.time()
     check_recipe(exp, record=True)
     report: dict = {"scale": exp.scale, "scale_config": asdict(exp.scale_config),
                     "seed": exp.seed, "workers": exp.workers, "data": {}}
+    if exp.ray:
+        report["cluster"] = {"address": exp.ray, **cluster.resources(exp.ray)}
     if exp.seeded:
         report["train_seeds"] = list(exp.train_seeds)
         report["shared_stage1"] = exp.shared_stage1

@@ -8,7 +8,7 @@ import json
 import math
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from tap_core.data.collect import collect_expert, collect_play
@@ -37,6 +37,7 @@ class PhaseCost:
     work: str
     minutes: float  # estimate for the work still missing
     state: str  # what of it exists already
+    cluster_minutes: float | None = None  # the same on the cluster (--plan --ray)
 
 
 def _step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> float:
@@ -153,6 +154,16 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
     ]
 
 
+def episode_counts(exp: Experiment) -> tuple[int, int]:
+    """The val episodes of one training seed's selection, and the test episodes per model."""
+    scale = exp.scale_config
+    n_val = len(exp.policies) * len(scale.select_at) * len(TARGET_TASKS) * scale.val_trials
+    per_model = (len(REAL_WORLD_TASKS) * len(scale.scenarios) * scale.real_world_trials
+                 + (len(SIMPLER_TASKS) + len(SHARED_SCENE) * exp.grounding)
+                 * scale.simpler_trials)
+    return n_val, per_model
+
+
 def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCost]:
     """Every phase's work, its estimated minutes on this machine (from `measure_rates`) for
     what is still missing, and what of it exists (so a resumed run shows what is left)."""
@@ -165,10 +176,7 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
     demos = sum(scale.real_world_demos if t in REAL_WORLD_TASKS else scale.simpler_demos
                 for t in exp.demo_tasks)
     arms = len(exp.policies)
-    n_val = arms * len(scale.select_at) * len(TARGET_TASKS) * scale.val_trials
-    per_model = (len(REAL_WORLD_TASKS) * len(scale.scenarios) * scale.real_world_trials
-                 + (len(SIMPLER_TASKS) + len(SHARED_SCENE) * exp.grounding)
-                 * scale.simpler_trials)
+    n_val, per_model = episode_counts(exp)
     journal = read_journal(exp)
 
     def cost(missing_units, per_unit_s, workers=par):
@@ -212,11 +220,57 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
     return rows
 
 
-def format_plan(rows: list[PhaseCost], rates: dict[str, float] | None = None) -> str:
-    """The plan as a table, with the total."""
-    lines = [f"{'phase':<12} {'work':<58} {'est. min':>8}  state"]
-    lines += [f"{r.phase:<12} {r.work:<58} {r.minutes:>8.1f}  {r.state}" for r in rows]
-    lines.append(f"{'total':<12} {'':<58} {sum(r.minutes for r in rows):>8.1f}")
+def train_slots(exp: Experiment, res: dict[str, float]) -> int:
+    """How many training runs a cluster of `res` (cluster.resources) runs at once: one per GPU
+    when it has GPUs, else one per --train-cpus CPUs."""
+    if res.get("GPU", 0) >= 1:
+        return int(res["GPU"])
+    return max(1, int(res.get("CPU", 0) // exp.train_cpus))
+
+
+def on_cluster(exp: Experiment, rows: list[PhaseCost], res: dict[str, float]
+               ) -> list[PhaseCost]:
+    """The plan's rows with their minutes on a cluster of `res` too, from this machine's rates:
+    each phase's minutes here times its parallelism here, over its parallelism there (one
+    task per CPU for sessions, attempts and trials; `train_slots` training runs at once; a
+    phase never spreads wider than its tasks). GPU training is priced at the CPU rate."""
+    scale, par, cpus = exp.scale_config, max(1, min(exp.workers, 2)), max(1, int(res["CPU"]))
+    n_seeds = len(exp.train_seeds) if exp.seeded else 1
+    stage1_runs = 1 if (exp.shared_stage1 or not exp.seeded) else n_seeds
+    sessions = math.ceil(scale.play_hours * 3600 / 12.0 / PlayConfig().reset_every)
+    n_val, per_model = episode_counts(exp)
+    n_test = per_model * (len(exp.policies) * n_seeds + 1)
+    here_there = {
+        "play": (par, min(cpus, sessions)),
+        "other_tasks": (par, min(cpus, 2 * max(1, exp.workers))),
+        "demos": (par, min(cpus, 2 * max(1, exp.workers))),
+        "stage1": (2 if exp.seeded and stage1_runs > 1 and par >= 2 else 1,
+                   min(stage1_runs, train_slots(exp, res))),
+        "policies": (par, min(n_seeds * len(exp.policies), train_slots(exp, res))),
+        "select": (par, min(cpus, n_val)),
+        "test": (par, min(cpus, n_test)),
+    }
+    return [replace(r, cluster_minutes=r.minutes * here_there[r.phase][0]
+                    / max(1, here_there[r.phase][1])) for r in rows]
+
+
+def format_plan(rows: list[PhaseCost], rates: dict[str, float] | None = None,
+                cluster: str | None = None) -> str:
+    """The plan as a table, with the total (and a column for the cluster `cluster` names,
+    where the rows price it)."""
+    there = [r.cluster_minutes for r in rows]
+    if None in there:
+        lines = [f"{'phase':<12} {'work':<58} {'est. min':>8}  state"]
+        lines += [f"{r.phase:<12} {r.work:<58} {r.minutes:>8.1f}  {r.state}" for r in rows]
+        lines.append(f"{'total':<12} {'':<58} {sum(r.minutes for r in rows):>8.1f}")
+    else:
+        lines = [f"{'phase':<12} {'work':<58} {'min here':>8} {'cluster':>8}  state"]
+        lines += [f"{r.phase:<12} {r.work:<58} {r.minutes:>8.1f} {r.cluster_minutes:>8.1f}  "
+                  f"{r.state}" for r in rows]
+        lines.append(f"{'total':<12} {'':<58} {sum(r.minutes for r in rows):>8.1f} "
+                     f"{sum(there):>8.1f}")
+        lines.append(f"cluster: {cluster or 'as Ray sees it'} (minutes from the rates "
+                     "measured here)")
     if rates:
         lines.append("measured here: " + ", ".join(f"{k} {v:.3g}" for k, v in rates.items()))
     return "\n".join(lines)
