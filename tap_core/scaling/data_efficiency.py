@@ -76,7 +76,7 @@ def data_efficiency_figure(df: pd.DataFrame) -> Figure:
         ax.set_xscale("log", base=2)
         ax.set_xticks(demos, [str(d) for d in demos])
         percent_axes(ax, "expert demos per real-world task", "success % (Wilson 95%)", task)
-    axes[0].legend(fontsize=7, loc="best")
+    axes[0].legend(fontsize=9, loc="best")
     return fig
 
 

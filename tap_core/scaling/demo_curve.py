@@ -111,7 +111,7 @@ def demo_curve_figure(curve: pd.DataFrame) -> Figure:
         handles += [Line2D([], [], color="0.35", lw=1.2, label=name, **_series_style(j))
                     for j, name in enumerate(series)]
         ncol = -(-len(handles) // ncol)
-    fig.legend(handles=handles, loc="outside lower center", fontsize=7, ncol=ncol,
+    fig.legend(handles=handles, loc="outside lower center", fontsize=9, ncol=ncol,
                frameon=False)
     return fig
 

@@ -9,6 +9,8 @@ from matplotlib.figure import Figure
 
 from tap_core.scaling.table import has_intervals, metric_label, pivot, steps_label
 
+MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "h")  # one per Stage 1 budget line
+
 
 def _annotations(df: pd.DataFrame, grid: pd.DataFrame, metric: str, intervals: bool) -> np.ndarray:
     text = np.full(grid.shape, "", dtype=object)
@@ -31,9 +33,9 @@ def heatmap_figure(df: pd.DataFrame, metric: str = "avg_all", title: str = "") -
     Cells of a sweep with Wilson bounds show `value [lo, hi]`."""
     grid = pivot(df, metric)
     intervals = has_intervals(df, metric)
-    # few inches per cell: shown in a half-width column of a 1400 px window (about 600 px),
-    # the cell numbers stay legible (tests/scaling)
-    width = max(4.8, 1.8 + 0.5 * grid.shape[1])
+    # few inches per cell: shown in a half-width column of a 1400 px window (about 450 px),
+    # the cell numbers stay at least 11 px tall (tests/scaling)
+    width = max(4.6, 1.6 + 0.36 * grid.shape[1])
     fig = Figure(figsize=(width, max(3.6, 1.2 + 0.42 * grid.shape[0])), layout="constrained")
     ax = fig.add_subplot()
     sns.heatmap(
@@ -43,7 +45,7 @@ def heatmap_figure(df: pd.DataFrame, metric: str = "avg_all", title: str = "") -
         fmt="",
         cmap="viridis",
         vmin=0.0,
-        annot_kws={"fontsize": 7 if intervals else 8},
+        annot_kws={"fontsize": 8.5 if intervals else 10},
         cbar_kws={"label": f"{metric_label(metric)} success (%)"},
         linewidths=0.5,
     )
@@ -69,19 +71,23 @@ def convergence_figure(
     `reference` (the paper's main-table number). Wilson bounds, when present, are shaded."""
     grid = pivot(df, metric)
     intervals = has_intervals(df, metric)
-    fig = Figure(figsize=(8.0, 4.2), layout="constrained")
+    # sized like the heatmap: shown in a half-width column (about 450 px), its legend stays
+    # at least 11 px tall (tests/scaling)
+    fig = Figure(figsize=(5.0, 4.6), layout="constrained")
     ax = fig.add_subplot()
     pretrained = [s for s in grid.index if s > 0]
-    colors = sns.color_palette("viridis", n_colors=max(len(pretrained), 1))
-    for stage1, color in zip(pretrained, colors, strict=False):
+    # ordered budgets, light to dark, each with its own marker so neighbours tell apart
+    colors = sns.color_palette("plasma_r", n_colors=max(len(pretrained), 1) + 1)[1:]
+    for stage1, color, marker in zip(pretrained, colors, MARKERS * 3, strict=False):
         row = grid.loc[stage1].dropna()
         ax.plot(
             row.index,
             row.values,
-            marker="o",
-            ms=3,
+            marker=marker,
+            ms=5,
+            lw=1.6,
             color=color,
-            label=f"Stage 1 {steps_label(stage1)}",
+            label=steps_label(stage1),
         )
         if intervals:
             lo = pivot(df, metric, f"{metric}_lo").loc[stage1, row.index]
@@ -110,5 +116,8 @@ def convergence_figure(
     ax.set_xticks(grid.columns.to_numpy(dtype=float))
     ax.set_xticklabels([steps_label(v) for v in grid.columns])
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    # below the axes, where a narrow column does not cut it off
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", fontsize=10,
+               ncols=min(4, len(ax.get_lines())), frameon=False, title="Stage 1 steps",
+               title_fontsize=10)
     return fig

@@ -94,7 +94,8 @@ def describe_grounding(df: pd.DataFrame) -> list[str]:
         cells = []
         for model, r in rows.items():
             seeds = _seed_values(r[f"{share}_per_seed"])
-            spread = f", seeds {min(seeds):.0f}–{max(seeds):.0f}" if len(seeds) > 1 else ""
+            spread = (f", per seed {min(seeds):.0f}–{max(seeds):.0f}%" if len(seeds) > 1
+                      else "")
             cells.append(f"{_arm_label(model)} {r[f'{share}_pct']:.0f}% [{r[f'{share}_low']:.0f}, "
                          f"{r[f'{share}_high']:.0f}]{spread}")
         text = f"{title[0].upper()}{title[1:]}: " + "; ".join(cells)

@@ -112,7 +112,7 @@ def describe(df: pd.DataFrame) -> list[str]:
             if arm in arms:
                 r = arms[arm]
                 seeds = list(per_seed(r["per_seed"]).values())
-                spread = (f", seeds {min(seeds):.0f}–{max(seeds):.0f}" if len(seeds) > 1
+                spread = (f", per seed {min(seeds):.0f}–{max(seeds):.0f}%" if len(seeds) > 1
                           else ", **1 seed**")
                 cells.append(f"{label} {r['mean']:.1f}% [{r['ci_low']:.1f}, {r['ci_high']:.1f}]"
                              f" over {int(r['seeds'])} seed{'s' if r['seeds'] > 1 else ''}"

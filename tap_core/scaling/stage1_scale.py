@@ -83,7 +83,7 @@ def stage1_scale_figure(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> 
         ax.set_xticks(x, [f"{v:g}" for v in x])
         percent_axes(ax, "Stage 1 episodes (0: Standard BC, no Stage 1)", "success %", title,
                      top=max(60.0, float(np.nanmax(rows[list(AVERAGES)].to_numpy())) + 5))
-    axes[0].legend(fontsize=7, loc="best")
+    axes[0].legend(fontsize=9, loc="best")
     return fig
 
 

@@ -85,18 +85,42 @@ def test_heatmap_cells_and_annotations_equal_the_csv(paper):
     assert [t.get_text() for t in ax.get_xticklabels()][-1] == "100k"
 
 
+HALF_COLUMN_PX = 450  # the page's half-width column in a 1400 px window (measured in Chromium)
+
+
+def _px(fig, points: float) -> float:
+    """How tall `points` of text are once the figure is shown HALF_COLUMN_PX wide."""
+    return points * HALF_COLUMN_PX / fig.get_figwidth() / 72
+
+
 def test_heatmap_numbers_are_legible_in_a_half_width_column(paper):
-    """The page shows each sweep's heatmap in a column about 600 px wide (a 1400 px window):
-    the paper's 10 x 9 cell numbers must then be at least 9 px tall, and so must an own
-    sweep's numbers with their intervals."""
+    """The page shows each sweep's heatmap in a column about 450 px wide: the paper's 10 x 9
+    cell numbers must then be at least 11 px tall, and so must an own sweep's numbers with
+    their intervals."""
     own = paper[paper["stage1_steps_k"].isin([0, 50, 100])
                 & paper["stage2_steps_k"].isin([10, 50, 100])]
     own = own.assign(avg_all_lo=own["avg_all"] - 5, avg_all_hi=own["avg_all"] + 5)
     for df in (paper, own):
         fig = heatmap_figure(df, "avg_all")
-        px_per_point = 600 / fig.get_figwidth() / 72
-        sizes = {t.get_fontsize() * px_per_point for t in fig.axes[0].texts}
-        assert sizes and min(sizes) >= 9, sizes
+        sizes = {_px(fig, t.get_fontsize()) for t in fig.axes[0].texts}
+        assert sizes and min(sizes) >= 11, sizes
+
+
+def test_the_convergence_lines_tell_apart_and_their_legend_is_legible_and_whole(paper):
+    """Nine Stage 1 budgets: each line its own colour and marker; the legend's text at least
+    11 px tall in a half-width column, and inside the figure (a narrow column cuts nothing)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = convergence_figure(paper, "avg_all", reference=23.15)
+    solid = [ln for ln in fig.axes[0].get_lines() if ln.get_linestyle() == "-"]
+    assert len({ln.get_marker() for ln in solid}) == len(solid) == 9
+    assert len({tuple(ln.get_color()) for ln in solid}) == 9
+    (legend,) = fig.legends
+    assert min(_px(fig, t.get_fontsize()) for t in legend.get_texts()) >= 11
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    fig.draw(renderer)
+    box, whole = legend.get_window_extent(renderer), fig.bbox
+    assert whole.x0 <= box.x0 and box.x1 <= whole.x1 and whole.y0 <= box.y0 and box.y1 <= whole.y1
 
 
 def test_reference_is_read_from_the_main_table():

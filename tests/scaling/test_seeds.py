@@ -58,7 +58,7 @@ def test_the_seed_table_reads_back_and_says_bc_is_ahead_where_the_intervals_part
     avg_all = next(line for line in lines if line.startswith("SIMPLER Avg-All"))
     # TAP (30 + 100) / 2 = 65, BC (70 + 100) / 2 = 85 per seed pair's mean
     assert "TAP (Stage 2) 65.0%" in avg_all and "Standard BC 85.0%" in avg_all
-    assert "over 2 seeds, seeds 60–70" in avg_all
+    assert "over 2 seeds, per seed 60–70%" in avg_all
     assert "do not overlap: Standard BC is ahead" in avg_all
     assert any("five-scenario average (push_pumpkin_left)" in line for line in lines)
     fig = seeds_figure(df)
