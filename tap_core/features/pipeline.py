@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from tap_core.errors import ConfigError
 from tap_core.features.collect import Activations, collect, encode_frames, held_out
 from tap_core.features.data import EpisodeFrames
 from tap_core.features.describe import describe, top_frames
@@ -93,6 +94,8 @@ def train_models(models: dict[str, str], episodes: Sequence[EpisodeFrames], out:
 
     for layer in recipe.layers:
         check_layer(layer)
+    if not models:
+        raise ConfigError("name at least one model to learn dictionaries of")
     out.mkdir(parents=True, exist_ok=True)
     recon, described, tops = [], [], []
     for name, path in models.items():
@@ -113,16 +116,23 @@ def train_models(models: dict[str, str], episodes: Sequence[EpisodeFrames], out:
                 table.insert(0, "layer", layer)
                 table.insert(0, "model", name)
                 into.append(table)
-    recon_df = pd.DataFrame(recon)[[*COLUMNS, "loss_first", "loss_last", "kept"]]
-    feats = pd.concat(described, ignore_index=True)
-    recon_df.to_csv(out / RECON, index=False, float_format="%.4g")
-    feats.to_csv(out / FEATURES, index=False, float_format="%.3g")
-    pd.concat(tops, ignore_index=True).to_csv(out / TOP_FRAMES, index=False,
-                                              float_format="%.3g")
+        recon_df, feats = write_tables(out, recon, described, tops)  # after each model
     run = {"models": models, "episodes": len(episodes), "frames": int(sum(e.num_steps for e in
                                                                          episodes)),
            "sources": sorted({e.source for e in episodes}), "torch": torch.__version__,
            "recipe": {k: (list(v) if isinstance(v, tuple) else v)
                       for k, v in recipe.__dict__.items()}}
     (out / RUN).write_text(json.dumps(run, indent=1, default=str))
+    return recon_df, feats
+
+
+def write_tables(out: Path, recon: list[dict], described: list[pd.DataFrame],
+                 tops: list[pd.DataFrame]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """RECON, FEATURES and TOP_FRAMES of what is trained so far."""
+    recon_df = pd.DataFrame(recon)[[*COLUMNS, "loss_first", "loss_last", "kept"]]
+    feats = pd.concat(described, ignore_index=True)
+    recon_df.to_csv(out / RECON, index=False, float_format="%.4g")
+    feats.to_csv(out / FEATURES, index=False, float_format="%.3g")
+    pd.concat(tops, ignore_index=True).to_csv(out / TOP_FRAMES, index=False,
+                                              float_format="%.3g")
     return recon_df, feats

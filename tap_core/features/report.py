@@ -1,7 +1,13 @@
 """What `tap features report` prints and `steer --auto` picks, read from a dictionary folder
 written by `tap features train`: the reconstruction table, each model's top features with
-their correlations and generality, the generality summary per model and layer, and the
-features whose steering a correlation predicts the effect of."""
+their correlations and generality, the generality summary per model and layer, the matching
+of features across models, and the features whose steering a correlation predicts the effect
+of.
+
+Matching: for each live feature of model A, the largest |cosine| between its decoder direction
+and any live feature's of B on the same layer (the layers share their units: Stage 2 starts
+from Stage 1's weights, BC from scratch); matched at cosine >= MATCHED, beside what random
+directions of the layer's width give (`chance`)."""
 
 from __future__ import annotations
 
@@ -9,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 
 from tap_core.errors import ConfigError
 from tap_core.features.describe import summary
@@ -64,7 +71,12 @@ def report_markdown(folder: str | Path, n: int = 5) -> str:
     recon, feats = tables(folder)
     parts = ["## Reconstruction (held-out episodes)\n", reconstruction_markdown(recon),
              "\n## Generality of the live features\n", _md(generality_table(feats))]
-    for model in feats.model.unique():
+    models = list(feats.model.unique())
+    pairs = [(a, b) for i, a in enumerate(models) for b in models[i + 1:]]
+    if pairs:
+        parts += ["\n## Features matched across models (decoder cosine)\n",
+                  _md(matching_table(folder, pairs))]
+    for model in models:
         parts += [f"\n## {model}: top features by correlation with the state\n",
                   _md(top_features(feats, model, n))]
     return "\n".join(parts)
@@ -108,3 +120,50 @@ def dictionary(folder: str | Path, model: str, layer: str):
 
 def expected_sign(r: float, alpha: float) -> int:
     return int(np.sign(r) * np.sign(alpha))
+
+
+# ----------------------------------------------------------------------------- matching
+MATCHED = 0.7
+
+
+def _directions(folder: str | Path, model: str, layer: str, live: set[int]) -> np.ndarray:
+    sae, _ = dictionary(folder, model, layer)
+    w = sae.w_dec.detach()
+    w = w / w.norm(dim=1, keepdim=True).clamp_min(1e-8)
+    return w[sorted(live)].numpy()
+
+
+def best_cosines(folder: str | Path, a: str, b: str, layer: str) -> np.ndarray:
+    """Per live feature of `a`, its largest |cosine| with a live feature of `b`."""
+    _, feats = tables(folder)
+    live = {m: set(feats[(feats.model == m) & (feats.layer == layer) & (feats.fires > 0)]
+                   .feature.astype(int)) for m in (a, b)}
+    da, db = (_directions(folder, m, layer, live[m]) for m in (a, b))
+    return np.abs(da @ db.T).max(1) if len(da) and len(db) else np.array([])
+
+
+def chance(width: int, n_b: int, n_a: int = 200, seed: int = 0) -> float:
+    """The median best |cosine| of n_a random unit directions against n_b others."""
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.randn(n_a + n_b, width, generator=gen)
+    x = x / x.norm(dim=1, keepdim=True)
+    return float((x[:n_a] @ x[n_a:].T).abs().max(1).values.median())
+
+
+def matching_table(folder: str | Path, pairs: list[tuple[str, str]]) -> pd.DataFrame:
+    """Per (A, B, layer): A's live features, the share matched in B, the median best cosine
+    and what random directions give."""
+    _, feats = tables(folder)
+    rows = []
+    for a, b in pairs:
+        for layer in feats[feats.model == a].layer.unique():
+            if not ((feats.model == b) & (feats.layer == layer)).any():
+                continue
+            cos = best_cosines(folder, a, b, layer)
+            sae, _ = dictionary(folder, b, layer)
+            n_b = int(((feats.model == b) & (feats.layer == layer) & (feats.fires > 0)).sum())
+            rows.append({"from": a, "to": b, "layer": layer, "live": len(cos),
+                         "matched": float((cos >= MATCHED).mean()) if len(cos) else np.nan,
+                         "median_cosine": float(np.median(cos)) if len(cos) else np.nan,
+                         "chance": chance(sae.cfg.d_in, max(n_b, 1))})
+    return pd.DataFrame(rows)

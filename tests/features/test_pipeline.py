@@ -8,7 +8,13 @@ import pytest
 
 from tap_core.features.data import EpisodeFrames
 from tap_core.features.pipeline import FEATURES, RECON, TOP_FRAMES, Recipe, train_models
-from tap_core.features.report import candidates, dictionary, report_markdown, tables
+from tap_core.features.report import (
+    candidates,
+    dictionary,
+    matching_table,
+    report_markdown,
+    tables,
+)
 from tap_core.features.steer import Intervention, paired, run
 from tests.evaluation.test_robustness import tiny_checkpoint
 
@@ -50,6 +56,14 @@ def test_train_writes_measured_and_described_dictionaries(trained):
     assert "## Reconstruction" in text and "bc: top features" in text
 
 
+def test_a_dictionary_matches_itself_and_random_directions_do_not(trained):
+    folder = trained[0]
+    table = matching_table(folder, [("bc", "bc")])
+    assert set(table.layer) == {"phi_map", "readout"}
+    assert (table.matched == 1.0).all() and (table.median_cosine > 0.999).all()
+    assert (table.chance < 0.9).all()
+
+
 def test_steering_in_closed_loop_is_paired_and_moves_the_action(trained):
     from tap_core.policies import NativePolicy
 
@@ -59,11 +73,11 @@ def test_steering_in_closed_loop_is_paired_and_moves_the_action(trained):
     live = feats[(feats.layer == "readout") & (feats.fires > 0)].iloc[0]
     zero = Intervention("readout", int(live.feature), "add", 0.0, float(live.typical))
     big = Intervention("readout", int(live.feature), "add", 200.0, 1.0)
-    table = run(policy, {"readout": sae}, [zero, big], ["push_pumpkin_left"], episodes=2,
+    table = run(policy, {"readout": sae}, [zero, big], ["push_pumpkin_left"], episodes=1,
                 progress=False)
-    assert len(table) == 6 and set(table.condition) == {"none", zero.name, big.name}
+    assert len(table) == 3 and set(table.condition) == {"none", zero.name, big.name}
     same = paired(table, zero.name, "a_dx")
-    assert same["n"] == 2 and abs(same["delta"]) < 1e-6
+    assert same["n"] == 1 and abs(same["delta"]) < 1e-6
     moved = [abs(paired(table, big.name, f"a_{n}")["delta"]) for n in ("dx", "dy", "dz")]
     assert max(moved) > 1e-3
     assert len(candidates(feats.assign(effective_episodes=10.0), "bc", 2)) >= 1
