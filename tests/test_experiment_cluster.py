@@ -1,8 +1,11 @@
 """`tap experiment --ray`: the experiment on a real multi-node Ray cluster
 (ray.cluster_utils.Cluster: a head without CPUs and two worker nodes of one CPU each, their
 raylets on this machine, sharing its filesystem as the --shared-dir) with its rows in
-PostgreSQL; it leaves what a local run leaves, and survives a worker node killed mid-run.
-Both run the cluster_smoke scale (smoke with one scenario and one candidate checkpoint)."""
+PostgreSQL. One run of the cluster_smoke scale (smoke with one scenario, one candidate
+checkpoint and a Stage 1 long enough to be killed in) serves both cluster tests, to stay inside
+the suite's time: during it the node training Stage 1 is killed after its first checkpoint, and
+a node running val trials is killed during the selection (each replaced by a fresh node). One
+test checks it leaves what the local pipeline leaves, the other what the faults left."""
 
 from __future__ import annotations
 
@@ -65,13 +68,66 @@ def ray_cluster():
 
 @pytest.fixture(scope="module")
 def cluster_run(ray_cluster, pg_server, tmp_path_factory):
-    """The cluster_smoke experiment from nothing on the 3-node cluster: every phase as Ray
-    tasks, rows in PostgreSQL, files in the shared folder (a tmp folder: one machine's nodes
-    share its filesystem). Returns the experiment and its report."""
+    """The cluster_smoke experiment from nothing on the 3-node cluster (every phase as Ray
+    tasks, rows in PostgreSQL, files in a tmp folder: one machine's nodes share its
+    filesystem), driven from a thread while this one kills a worker node twice: the one
+    training Stage 1 once its first checkpoint is saved, and one running val trials once two
+    val rows are stored. Returns the experiment, its report and the killed nodes."""
     shared = tmp_path_factory.mktemp("shared")
     exp = Experiment(scale=SCALE, out="exp", ray=ray_cluster.address, shared_dir=str(shared),
-                     store=pg_server(), workers=2)
-    return exp, run_experiment(exp)
+                     store=pg_server(), workers=1)  # expert attempts in batches of 2
+    done: dict = {}
+
+    def drive():
+        try:
+            done["report"] = run_experiment(exp)
+        except BaseException as err:  # noqa: BLE001 (raised below, in the test's thread)
+            done["error"] = err
+
+    driver = threading.Thread(target=drive, name="experiment-driver", daemon=True)
+    driver.start()
+    stage1 = exp.root / "runs" / "stage1"
+
+    def first_checkpoint():
+        """Stage 1's first checkpoint"""
+        return list(stage1.glob("step-*.safetensors")) and cluster.read_attempts(stage1)
+
+    killed = [_kill_node(ray_cluster, _wait_for(first_checkpoint, driver)[0]["node"])]
+    val: list[LabelStore] = []
+
+    def val_rows():
+        """two val rows stored"""
+        try:
+            val[:] = val or [LabelStore(exp.store_url("val"))]
+            return len(val[0].episodes()) >= 2
+        except Exception:  # noqa: BLE001 (its database is not there yet)
+            return False
+
+    _wait_for(val_rows, driver, poll=0.2)
+    killed.append(_kill_node(ray_cluster, ray_cluster.worker_nodes[0].node_id))
+    driver.join()
+    if "error" in done:
+        raise done["error"]
+    return exp, done["report"], killed
+
+
+def _wait_for(what, driver: threading.Thread, poll: float = 0.05):
+    """Poll `what()` until it is truthy and return it (fails once the driver has ended)."""
+    while driver.is_alive():
+        found = what()
+        if found:
+            return found
+        time.sleep(poll)
+    pytest.fail(f"the experiment ended before {what.__doc__}")
+
+
+def _kill_node(nodes, node_id: str) -> str:
+    """Kill the worker node `node_id` at once (its raylet and workers) and add a fresh one of
+    one CPU, so the cluster keeps its size; returns the killed node's id."""
+    node = next(n for n in nodes.worker_nodes if n.node_id == node_id)
+    nodes.remove_node(node, allow_graceful=False)
+    nodes.add_node(num_cpus=1, object_store_memory=200 * 1024 ** 2)
+    return node_id
 
 
 @pytest.fixture(scope="module")
@@ -144,13 +200,13 @@ def test_the_plan_prices_the_cluster_beside_this_machine(tmp_path):
     assert "min here" in text and "4 nodes, 8 CPUs, 0 GPUs" in text
 
 
-def test_the_experiment_on_a_cluster_leaves_what_a_local_run_leaves(ray_cluster, cluster_run,
-                                                                   local_run):
-    """Every phase as Ray tasks on the 3-node cluster: the same tables (columns, rows per
-    model/task/scenario/split), data, training steps, selection and journal as the local
-    pipeline's; the policies were chosen on val, each training run was one task, the rows name
-    videos and traces that exist in the shared folder; the same command again runs nothing."""
-    exp, report = cluster_run
+def test_the_experiment_on_a_cluster_leaves_what_a_local_run_leaves(cluster_run, local_run):
+    """Every phase as Ray tasks on the 3-node cluster, two of its nodes killed on the way: the
+    same tables (columns, rows per model/task/scenario/split), data, training steps, selection
+    and journal as the local pipeline's; the policies were chosen on val, Stage 2 and BC were
+    one task each, the rows name videos and traces that exist in the shared folder; the same
+    command again runs nothing."""
+    exp, report, _ = cluster_run
     assert report["cluster"]["nodes"] == 3 and report["cluster"]["CPU"] == 2
     assert tables(exp) == tables(local_run)
     scale = SCALES[SCALE]
@@ -165,91 +221,32 @@ def test_the_experiment_on_a_cluster_leaves_what_a_local_run_leaves(ray_cluster,
     assert set(df[df.model != EXPERT]["checkpoint"]) == set(report["selected"].values())
     files = [f for col in ("video", "trace") for f in df[col].dropna()]
     assert files and all((exp.root / f).is_file() for f in files)
-    for run in RUNS:
+    for run in ("stage2", "bc"):  # one task each (no node of theirs was killed)
         attempts = cluster.read_attempts(exp.root / "runs" / run)
-        assert len(attempts) == 1 and attempts[0]["resumed_from"] == 0  # one task, no resume
-    for run in ("stage2", "bc"):
+        assert len(attempts) == 1 and attempts[0]["resumed_from"] == 0
         assert checkpoint.read_sidecar(report["selected"][run])["selected_on"] == "val"
     rows = {name: len(LabelStore(exp.store_url(name)).results()) for name in STORES}
+    tries = {run: len(cluster.read_attempts(exp.root / "runs" / run)) for run in RUNS}
     run_experiment(replace(exp, timings={}))  # resumed: every phase finds its work done
     assert {name: len(LabelStore(exp.store_url(name)).results()) for name in STORES} == rows
-    assert len(cluster.read_attempts(exp.root / "runs" / "stage1")) == 1
+    assert {run: len(cluster.read_attempts(exp.root / "runs" / run)) for run in RUNS} == tries
 
 
-def _wait_for(what, timeout: float, poll: float = 0.05):
-    """Poll `what()` until it is truthy; returns it (fails the test after `timeout`)."""
-    end = time.time() + timeout
-    while time.time() < end:
-        found = what()
-        if found:
-            return found
-        time.sleep(poll)
-    pytest.fail(f"waited {timeout:.0f} s for {what.__doc__}")
-
-
-def _kill_node_of(nodes, node_id: str) -> None:
-    """Kill the worker node `node_id` at once (its raylet and workers), then add a fresh one
-    of one CPU, so the cluster keeps its size."""
-    node = next(n for n in nodes.worker_nodes if n.node_id == node_id)
-    nodes.remove_node(node, allow_graceful=False)
-    nodes.add_node(num_cpus=1, object_store_memory=200 * 1024 ** 2)
-
-
-def test_a_worker_node_killed_mid_run_loses_nothing_that_finished(
-        ray_cluster, pg_server, cluster_run, local_run, tmp_path, monkeypatch):
-    """The node training Stage 1 is killed once its first checkpoint is saved, and a node
-    running val trials is killed during the selection: the lost tasks run again elsewhere,
-    Stage 1 resumes from its last saved checkpoint on another node, every training run
-    completes and every result row is stored exactly once (the local run's counts)."""
-    monkeypatch.setitem(SCALES, SCALE, replace(SCALES[SCALE], stage1_steps=80))  # time to kill
-    root = tmp_path / "exp"
-    shutil.copytree(cluster_run[0].root / "data", root / "data")  # the data phases: done
-    exp = Experiment(scale=SCALE, out="exp", ray=ray_cluster.address, shared_dir=str(tmp_path),
-                     store=pg_server(), workers=2)
-    errors: list[BaseException] = []
-
-    def drive():
-        try:
-            run_experiment(exp)
-        except BaseException as err:  # noqa: BLE001 (reported by the test)
-            errors.append(err)
-
-    driver = threading.Thread(target=drive, name="experiment-driver")
-    driver.start()
-    stage1 = root / "runs" / "stage1"
-
-    def first_checkpoint():
-        """Stage 1's first checkpoint"""
-        return list(stage1.glob("step-*.safetensors")) and cluster.read_attempts(stage1)
-
-    attempts = _wait_for(first_checkpoint, timeout=240)
-    _kill_node_of(ray_cluster, attempts[0]["node"])
-    val = None
-
-    def val_rows():
-        """some val rows stored"""
-        nonlocal val
-        try:
-            val = val or LabelStore(exp.store_url("val"))
-            return len(val.episodes()) >= 2
-        except Exception:  # noqa: BLE001 (not created yet)
-            return False
-
-    _wait_for(val_rows, timeout=240, poll=0.2)
-    busy = [n for n in ray_cluster.worker_nodes]  # both run val trials now
-    _kill_node_of(ray_cluster, busy[0].node_id)
-    driver.join(timeout=300)
-    assert not driver.is_alive() and not errors, errors
-    found = tables(exp)
-    expected = tables(local_run)
-    assert found["phases"] == expected["phases"] and all(found["phases"].values())
-    assert found["test"] == expected["test"] and found["val"] == expected["val"]
-    assert found["steps"] == {"stage1": 80, "stage2": 20, "bc": 20}
+def test_a_worker_node_killed_mid_run_loses_nothing_that_finished(cluster_run, local_run):
+    """After the two kills: every training run complete, Stage 1 resumed on another node from
+    its last saved checkpoint (not from scratch), every planned val and test trial stored
+    exactly once in PostgreSQL (the local pipeline's counts), every phase done."""
+    exp, _, killed = cluster_run
+    found, expected = tables(exp), tables(local_run)
+    assert all(found["phases"].values()) and found["phases"] == expected["phases"]
+    assert found["steps"] == {"stage1": SCALES[SCALE].stage1_steps, "stage2": 20, "bc": 20}
+    stage1 = exp.root / "runs" / "stage1"
     tries = cluster.read_attempts(stage1)
-    assert len(tries) >= 2 and tries[1]["node"] != tries[0]["node"]
-    assert tries[-1]["resumed_from"] == tries[-1]["last_saved"] > 0  # from its last checkpoint
-    metrics = [json.loads(s)["step"] for s in (stage1 / "metrics.jsonl").read_text().splitlines()]
-    assert metrics[-1] == 80 and tries[-1]["resumed_from"] in metrics
-    for name in STORES:  # PostgreSQL holds each planned trial once
+    assert len(tries) >= 2 and tries[0]["node"] == killed[0] != tries[1]["node"]
+    assert tries[0]["resumed_from"] == 0
+    assert tries[1]["resumed_from"] == tries[1]["last_saved"] > 0  # its last checkpoint
+    steps = [json.loads(s)["step"] for s in (stage1 / "metrics.jsonl").read_text().splitlines()]
+    assert steps[-1] == SCALES[SCALE].stage1_steps and tries[1]["resumed_from"] in steps
+    for name in STORES:  # each planned trial once: the killed node's were run again
         df = LabelStore(exp.store_url(name)).results()
-        assert len(df) == sum(expected[name][1].values()) and df["uid"].is_unique
+        assert df["uid"].is_unique and len(df) == sum(expected[name][1].values())

@@ -90,8 +90,10 @@ SCALES = {
                       real_world_trials=12, simpler_trials=12, val_trials=12),
 }
 # the cluster tests' scale: smoke with one real-world scenario and one candidate checkpoint (the
-# final one), so a run on a 2-CPU cluster takes about half of smoke's episodes
-SCALES["cluster_smoke"] = replace(SCALES["smoke"], scenarios=("standard",), select_at=(1.0,))
+# final one), so a run on a 2-CPU cluster takes about half of smoke's episodes, and a Stage 1
+# of 60 steps (checkpoints every 10), long enough to kill its node after the first one
+SCALES["cluster_smoke"] = replace(SCALES["smoke"], scenarios=("standard",), select_at=(1.0,),
+                                  stage1_steps=60)
 # the scarce regime with a Stage 1 that solves its objective first: trained until its
 # validation R² (held-out play episodes) of dx, dy and dz each reaches 0.8, checked every 1,000
 # steps, at most 40,000 steps; the rest (data, Stage 2 / BC recipe, trials) is the scarce scale's
