@@ -35,6 +35,7 @@ BENCHES = [
     "tap_core.bench.workspace:bench",
     "tap_core.bench.remote:bench",
     "tap_core.bench.forecast:bench",
+    "tap_core.bench.features:bench",
 ]
 
 

@@ -23,8 +23,8 @@ from tap_core.workspace import FIXTURES, workspace_path
 FIXTURE_STORE = f"sqlite:///{FIXTURES / 'results.db'}"
 FIXTURE_DIR = FIXTURES / "features"
 FIXTURE_MODELS = [f"{n}=fixtures/checkpoints/{f}" for n, f in (
-    ("tap_stage1", "stage1.safetensors"), ("tap_stage2", "stage2.safetensors"),
-    ("standard_bc", "bc.safetensors"))]
+    ("tap_stage2", "stage2.safetensors"), ("standard_bc", "bc.safetensors"),
+    ("tap_stage1", "stage1.safetensors"))]  # the two that act first: steering needs them
 
 
 def _named(pairs: Sequence[str]) -> dict[str, str]:
@@ -42,7 +42,7 @@ class TrainArgs:
     """Learn and measure a TopK dictionary per model and layer on stored episodes' frames."""
 
     models: list[str] = field(default_factory=lambda: list(FIXTURE_MODELS))
-    """NAME=PATH of native checkpoints (default: the fixture Stage 1, Stage 2 and BC)"""
+    """NAME=PATH of native checkpoints (default: the fixture Stage 2, BC and Stage 1)"""
     store: str = FIXTURE_STORE  # results store whose episodes give the frames (read-only)
     per_source: int = 50  # episodes drawn per arm that acted (expert, TAP, BC)
     layers: list[Literal["phi_map", "phi_pooled", "keypoints", "readout"]] = field(

@@ -55,15 +55,16 @@ def action_error(policy: TapPolicy, layer: str, edit: Callable[[torch.Tensor], t
 
 
 def layer_row(policy: TapPolicy, acts: Activations, layer: str, sae: TopKSAE,
-              test: np.ndarray, episodes: Sequence[EpisodeFrames]) -> dict:
-    """One row of the reconstruction table: held-out FVE, L0, dead (over all frames) and the
-    spliced action error on the held-out episodes."""
+              test: np.ndarray, episodes: Sequence[EpisodeFrames], codes: np.ndarray) -> dict:
+    """One row of the reconstruction table: held-out FVE, L0, dead (never active on any
+    frame: `codes` are the per-frame codes of every frame, `encode_frames`) and the spliced
+    action error on the held-out episodes."""
     x = acts.layers[layer]
     held = x[test]
     rec = reconstruction(sae, held.reshape(-1, held.shape[-1]).astype(np.float32))
-    rec["dead"] = reconstruction(sae, acts.rows(layer))["dead"]
-    mean = torch.as_tensor(acts.rows(layer)[~np.repeat(test, x.shape[1] if x.ndim == 3 else 1)]
-                           .mean(0))
+    rec["dead"] = float((codes.max(0) <= 0).mean())
+    train = x[~test]
+    mean = torch.as_tensor(train.reshape(-1, train.shape[-1]).astype(np.float32).mean(0))
     keep = set(acts.frames.loc[test, "episode"])
     chosen = [e for i, e in enumerate(episodes) if i in keep]
     spliced = action_error(policy, layer, lambda r: sae(r).to(r.dtype), chosen)

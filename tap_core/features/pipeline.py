@@ -71,19 +71,21 @@ def keep(rows: list[dict]) -> int:
 
 def fit_layer(policy, acts: Activations, layer: str, episodes: Sequence[EpisodeFrames],
               recipe: Recipe, test: np.ndarray, progress: bool
-              ) -> tuple[list[dict], list[TopKSAE]]:
-    """One dictionary per k of the recipe on one layer, each measured."""
+              ) -> tuple[list[dict], list[TopKSAE], list[np.ndarray]]:
+    """One dictionary per k of the recipe on one layer, each measured, with its per-frame
+    codes of every frame."""
     x = training_rows(acts, layer, ~test, recipe.max_rows, recipe.seed)
-    rows, saes = [], []
+    rows, saes, codes = [], [], []
     for k in recipe.ks:
         cfg = SaeConfig(x.shape[1], recipe.expansion * x.shape[1], k, recipe.batch_topk,
                         steps=recipe.steps, seed=recipe.seed)
         sae, losses = train_sae(x, cfg, progress, f"{acts.model} {layer} k={k}")
-        row = layer_row(policy, acts, layer, sae, test, episodes)
+        codes.append(encode_frames(sae, acts.layers[layer]))
+        row = layer_row(policy, acts, layer, sae, test, episodes, codes[-1])
         row["loss_first"], row["loss_last"] = losses[0], losses[-1]
         rows.append(row)
         saes.append(sae)
-    return rows, saes
+    return rows, saes, codes
 
 
 def train_models(models: dict[str, str], episodes: Sequence[EpisodeFrames], out: Path,
@@ -103,14 +105,14 @@ def train_models(models: dict[str, str], episodes: Sequence[EpisodeFrames], out:
         acts = collect(policy, name, episodes, progress)
         test = held_out(acts.frames, recipe.held_out, recipe.seed)
         for layer in recipe.layers:
-            rows, saes = fit_layer(policy, acts, layer, episodes, recipe, test, progress)
+            rows, saes, codes = fit_layer(policy, acts, layer, episodes, recipe, test, progress)
             best = keep(rows)
             for i, row in enumerate(rows):
                 row["kept"] = i == best
             recon += rows
             save_sae(saes[best], out / name / layer,
                      {"model": name, "checkpoint": str(path), "layer": layer, **rows[best]})
-            z = encode_frames(saes[best], acts.layers[layer])
+            z = codes[best]
             for table, into in ((describe(z, acts.frames), described),
                                 (top_frames(z, acts.frames), tops)):
                 table.insert(0, "layer", layer)

@@ -67,10 +67,34 @@ def generality_table(feats: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+GROUPS = {"ee position": ("ee_x", "ee_y", "ee_z"), "ee velocity": ("ee_vx", "ee_vy", "ee_vz",
+                                                                   "ee_speed"),
+          "gripper": ("gripper", "gripper_v"), "target distance": ("target_dist",),
+          "phase": ("phase",)}  # the state quantities, grouped for `holdings`
+STRONG = 0.5  # |r| at which a feature is said to hold a quantity
+
+
+def holdings(feats: pd.DataFrame, strong: float = STRONG) -> pd.DataFrame:
+    """Per model and layer, how many live features hold each group of state quantities, the
+    task's identity and an action dimension (|r| >= strong with one of them)."""
+    rows = []
+    for (m, layer), g in feats[feats.fires > 0].groupby(["model", "layer"], sort=False):
+        row = {"model": m, "layer": layer, "live": len(g)}
+        for name, cols in GROUPS.items():
+            row[name] = int((g[[f"r:{c}" for c in cols]].abs().max(1) >= strong).sum())
+        task_cols = [c for c in g.columns if c.startswith("r:task_")]
+        row["task"] = int((g[task_cols].abs().max(1) >= strong).sum()) if task_cols else 0
+        row["action"] = int((g["r_action"].abs() >= strong).sum())
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def report_markdown(folder: str | Path, n: int = 5) -> str:
     recon, feats = tables(folder)
     parts = ["## Reconstruction (held-out episodes)\n", reconstruction_markdown(recon),
-             "\n## Generality of the live features\n", _md(generality_table(feats))]
+             "\n## Generality of the live features\n", _md(generality_table(feats)),
+             f"\n## Live features holding a quantity (|r| >= {STRONG})\n",
+             _md(holdings(feats))]
     models = list(feats.model.unique())
     pairs = [(a, b) for i, a in enumerate(models) for b in models[i + 1:]]
     if pairs:

@@ -81,3 +81,16 @@ def test_steering_in_closed_loop_is_paired_and_moves_the_action(trained):
     moved = [abs(paired(table, big.name, f"a_{n}")["delta"]) for n in ("dx", "dy", "dz")]
     assert max(moved) > 1e-3
     assert len(candidates(feats.assign(effective_episodes=10.0), "bc", 2)) >= 1
+
+
+def test_the_cli_reports_and_refuses_a_bad_feature_spec(trained, capsys):
+    from tap_core.cli import main
+
+    folder = str(trained[0])
+    assert main(["features", "report", "--dir", folder, "--top", "2"]) == 0
+    assert "## Reconstruction (held-out episodes)" in capsys.readouterr().out
+    for spec in ("readout:x:1", "nolayer:1:1", "readout:1:big"):
+        assert main(["features", "steer", "--dir", folder, "--model", "bc",
+                     "--feature", spec]) == 2
+        assert "tap features: error:" in capsys.readouterr().err
+    assert main(["features", "report", "--dir", folder + "/missing"]) == 2
