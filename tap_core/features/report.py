@@ -81,9 +81,9 @@ def holdings(feats: pd.DataFrame, strong: float = STRONG) -> pd.DataFrame:
     for (m, layer), g in feats[feats.fires > 0].groupby(["model", "layer"], sort=False):
         row = {"model": m, "layer": layer, "live": len(g)}
         for name, cols in GROUPS.items():
-            row[name] = int((g[[f"r:{c}" for c in cols]].abs().max(1) >= strong).sum())
+            row[name] = int((g[[f"r:{c}" for c in cols]].abs().max(axis=1) >= strong).sum())
         task_cols = [c for c in g.columns if c.startswith("r:task_")]
-        row["task"] = int((g[task_cols].abs().max(1) >= strong).sum()) if task_cols else 0
+        row["task"] = int((g[task_cols].abs().max(axis=1) >= strong).sum()) if task_cols else 0
         row["action"] = int((g["r_action"].abs() >= strong).sum())
         rows.append(row)
     return pd.DataFrame(rows)
@@ -171,7 +171,7 @@ def chance(width: int, n_b: int, n_a: int = 200, seed: int = 0) -> float:
     gen = torch.Generator().manual_seed(seed)
     x = torch.randn(n_a + n_b, width, generator=gen)
     x = x / x.norm(dim=1, keepdim=True)
-    return float((x[:n_a] @ x[n_a:].T).abs().max(1).values.median())
+    return float((x[:n_a] @ x[n_a:].T).abs().max(dim=1).values.median())
 
 
 def matching_table(folder: str | Path, pairs: list[tuple[str, str]]) -> pd.DataFrame:
