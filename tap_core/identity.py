@@ -8,6 +8,9 @@ Set when the server starts (docs/security.md, "Serving to a team"):
   request without the secret gets no page: a header that names a user is forged by anyone who
   reaches the app past the proxy.
 - `TAP_AUTH=oidc`: Streamlit's own `st.login` / `st.user` (an [auth] section in secrets.toml).
+  One claim of the provider's ID token names the person (`TAP_AUTH_NAME_CLAIM`, default
+  `email`, refused while `email_verified` is false; `preferred_username` for Keycloak); a login
+  without it gets no page. Groups come from the `groups` claim (`TAP_AUTH_GROUPS_CLAIM`).
 - `TAP_AUTH=local` (the default): the typed name of today, allowed only while the server
   listens on loopback; the page says that names are not verified.
 
@@ -29,7 +32,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from tap_core.errors import ConfigError, TapError
+from tap_core.errors import ConfigError, LabelStoreError, TapError
 from tap_core.store import PERSON_ROLES, check_annotator
 
 AUTH_VAR = "TAP_AUTH"
@@ -38,6 +41,8 @@ USER_HEADER_VAR, DEFAULT_USER_HEADER = "TAP_AUTH_USER_HEADER", "X-Forwarded-User
 GROUPS_HEADER_VAR, DEFAULT_GROUPS_HEADER = "TAP_AUTH_GROUPS_HEADER", "X-Forwarded-Groups"
 SECRET_HEADER_VAR, DEFAULT_SECRET_HEADER = "TAP_AUTH_SECRET_HEADER", "X-Tap-Proxy-Secret"
 SECRET_VAR = "TAP_AUTH_SECRET"
+NAME_CLAIM_VAR, DEFAULT_NAME_CLAIM = "TAP_AUTH_NAME_CLAIM", "email"
+GROUPS_CLAIM_VAR, DEFAULT_GROUPS_CLAIM = "TAP_AUTH_GROUPS_CLAIM", "groups"
 CLI_USER_VAR = "TAP_USER"
 ROLES_FILE = "roles.json"
 GROUP_ROLES = {"tap-admin": "admin", "tap-reviewer": "reviewer"}
@@ -92,22 +97,54 @@ def page_actor(headers: Mapping[str, str], server_address: str, root: Path,
         name = lower.get(_header(USER_HEADER_VAR, DEFAULT_USER_HEADER), "").strip()
         if not name:
             raise AuthError("the proxy named no user: sign in through it")
-        name = check_annotator(name)
+        name = vouched_name(name, "the proxy's user header")
         groups = [g.strip() for g in
                   lower.get(_header(GROUPS_HEADER_VAR, DEFAULT_GROUPS_HEADER), "").split(",")]
         return Actor(name, role_of(name, root, groups, default="annotator"), True, mode)
     if mode == "oidc":
-        user = dict(oidc_user or {})
-        if not user.get("is_logged_in"):
-            raise AuthError("sign in to label: this workbench takes who you are from its login")
-        name = check_annotator(str(user.get("email") or user.get("name") or ""))
-        return Actor(name, role_of(name, root, [], default="annotator"), True, mode)
+        return oidc_actor(oidc_user or {}, root)
     if server_address not in LOOPBACK:
         raise AuthError(f"{AUTH_VAR}=local takes typed, unverified names, so it serves on "
                         f"loopback only, not on {server_address!r}: serve through a proxy with "
                         f"{AUTH_VAR}=header (docs/security.md)")
     name = check_annotator(typed) if typed and typed.strip() else None
     return Actor(name, role_of(name, root, [], default="admin"), False, mode)
+
+
+def oidc_actor(user: Mapping[str, object], root: Path) -> Actor:
+    """The actor of an OIDC login (`st.user`: the ID token's claims): named by the
+    TAP_AUTH_NAME_CLAIM claim, in the role its groups claim or roles.json gives (an annotator
+    without either). AuthError while nobody is logged in or the claim names nobody."""
+    if "is_logged_in" not in user:  # what st.user holds without an [auth] section
+        raise AuthError(f"{AUTH_VAR}=oidc needs an [auth] section in Streamlit's secrets.toml "
+                        "(docs/security.md, \"Serving to a team\")")
+    if user.get("is_logged_in") is not True:
+        raise AuthError("log in to use this workbench: it takes who you are from its login")
+    claim = os.environ.get(NAME_CLAIM_VAR, "").strip() or DEFAULT_NAME_CLAIM
+    value = user.get(claim)
+    if not isinstance(value, str) or not value.strip():
+        raise AuthError(f"the login named no user: the provider's token has no {claim!r} claim, "
+                        f"which names the annotator here ({NAME_CLAIM_VAR}); have the provider "
+                        f"release it, or set {NAME_CLAIM_VAR} to a claim it does release")
+    if claim == "email" and str(user.get("email_verified", "")).lower() == "false":
+        raise AuthError(f"the provider has not verified the email {value!r} that would name you "
+                        "here: verify it with the provider, then log in again")
+    name = vouched_name(value, f"the login's {claim!r} claim")
+    groups = user.get(os.environ.get(GROUPS_CLAIM_VAR, "").strip() or DEFAULT_GROUPS_CLAIM)
+    if isinstance(groups, str):
+        groups = groups.split(",")
+    groups = [g.strip() for g in groups if isinstance(g, str)] if isinstance(groups, list) \
+        else []
+    return Actor(name, role_of(name, root, groups, default="annotator"), True, "oidc")
+
+
+def vouched_name(name: str, source: str) -> str:
+    """The deployment's name for the user, checked like a typed one (check_annotator: NFKC,
+    no control, format or bidi character, one script); AuthError naming `source` if not."""
+    try:
+        return check_annotator(name)
+    except LabelStoreError as err:
+        raise AuthError(f"{source} names nobody this workbench can label as: {err}") from err
 
 
 def cli_actor(root: Path) -> Actor:

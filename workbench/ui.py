@@ -8,7 +8,7 @@ from collections.abc import Callable
 from typing import Any
 
 import streamlit as st
-from streamlit.errors import FragmentHandledException
+from streamlit.errors import FragmentHandledException, StreamlitDuplicateElementKey
 
 from tap_core import identity
 from tap_core.errors import TapError
@@ -79,11 +79,28 @@ def request_actor(typed: str | None = None) -> identity.Actor:
 
 
 def gate() -> identity.Actor:
-    """The request's actor; a refused request gets one named error and no page (st.stop)."""
+    """The request's actor; a refused request gets one named error and no page (st.stop): in
+    OIDC mode with a "Log in" button, or "Log out" when the login itself was refused. A
+    logged-in OIDC user gets a "Log out" in the sidebar."""
     try:
-        return request_actor()
+        actor = request_actor()
     except identity.AuthError as err:
         st.error(str(err), icon=":material/lock:")
-        if identity.auth_mode() == "oidc":
-            st.button("Log in", on_click=st.login)
+        if identity.auth_mode() == "oidc" and "is_logged_in" in st.user:
+            if st.user.is_logged_in:  # a login the workbench refused: let them change it
+                st.button("Log out", on_click=st.logout)
+            else:
+                st.button("Log in", on_click=st.login, type="primary")
         st.stop()
+    if actor.mode == "oidc":
+        logout_button(actor)
+    return actor
+
+
+def logout_button(actor: identity.Actor) -> None:
+    """The sidebar's "Log out" (st.logout), once a run however often the page gates."""
+    try:
+        st.sidebar.button("Log out", key="tap_logout", on_click=st.logout,
+                          icon=":material/logout:", help=f"logged in as {actor.name}")
+    except StreamlitDuplicateElementKey:  # drawn by an earlier gate() of this run
+        pass

@@ -19,6 +19,7 @@ from tap_core.failures.label_import import import_labels
 from tap_core.failures.lerobot_queue import queue_summary
 from tap_core.failures.queue import episode_title, mix_gold, visible_labels
 from tap_core.identity import (
+    Actor,
     AuthError,
     PermissionRefused,
     cli_actor,
@@ -37,7 +38,8 @@ def ws(tmp_path, monkeypatch):
     root.mkdir()
     mark_seeded(root)
     monkeypatch.setenv("TAP_WORKSPACE", str(root))
-    for var in ("TAP_AUTH", "TAP_AUTH_SECRET", "TAP_USER", "TAP_AUTH_USER_HEADER"):
+    for var in ("TAP_AUTH", "TAP_AUTH_SECRET", "TAP_USER", "TAP_AUTH_USER_HEADER",
+                "TAP_AUTH_NAME_CLAIM", "TAP_AUTH_GROUPS_CLAIM"):
         monkeypatch.delenv(var, raising=False)
     return root
 
@@ -133,6 +135,71 @@ def test_the_header_mode_refuses_a_request_without_the_proxys_secret(ws, monkeyp
     monkeypatch.setenv("TAP_AUTH_USER_HEADER", "X-Auth-Request-User")
     assert page_actor({"X-Auth-Request-User": "eve", "X-Tap-Proxy-Secret": SECRET}, "::1",
                       ws).name == "eve"
+
+
+def logged_in(**claims) -> dict:
+    """What st.user holds for a login whose ID token carries `claims`."""
+    return {"is_logged_in": True, "sub": "0f3a", "provider": "default", **claims}
+
+
+def test_the_oidc_mode_names_the_person_by_one_claim_and_refuses_a_login_without_it(
+        ws, monkeypatch) -> None:
+    """The email claim names the person (or TAP_AUTH_NAME_CLAIM's); a token without it, an
+    unverified email, a logged-out user and a server without an [auth] section get no page."""
+    monkeypatch.setenv("TAP_AUTH", "oidc")
+    with pytest.raises(AuthError, match=r"needs an \[auth\] section"):
+        page_actor({}, "localhost", ws, oidc_user={})
+    with pytest.raises(AuthError, match="log in to use this workbench"):
+        page_actor({}, "localhost", ws, oidc_user={"is_logged_in": False})
+    actor = page_actor({"X-Forwarded-User": "mallory"}, "0.0.0.0", ws, typed="mallory",
+                       oidc_user=logged_in(email="alice@lab.example", email_verified=True,
+                                           name="Alice", preferred_username="al"))
+    assert actor == Actor("alice@lab.example", "annotator", True, "oidc")
+    for claims in ({"name": "Carol"}, {"email": ""}, {"email": ["carol@lab.example"]}):
+        with pytest.raises(AuthError, match="has no 'email' claim.*TAP_AUTH_NAME_CLAIM"):
+            page_actor({}, "localhost", ws, oidc_user=logged_in(**claims))
+    for verified in (False, "false"):
+        with pytest.raises(AuthError, match="not verified the email 'eve@lab.example'"):
+            page_actor({}, "localhost", ws,
+                       oidc_user=logged_in(email="eve@lab.example", email_verified=verified))
+    monkeypatch.setenv("TAP_AUTH_NAME_CLAIM", "preferred_username")
+    keycloak = logged_in(email="alice@lab.example", email_verified=False,
+                         preferred_username="alice")
+    assert page_actor({}, "localhost", ws, oidc_user=keycloak).name == "alice"
+    with pytest.raises(AuthError, match="has no 'preferred_username' claim"):
+        page_actor({}, "localhost", ws, oidc_user=logged_in(email="alice@lab.example"))
+
+
+def test_an_oidc_login_takes_its_role_from_its_groups_or_roles_json(ws, monkeypatch) -> None:
+    monkeypatch.setenv("TAP_AUTH", "oidc")
+    role = lambda **claims: page_actor({}, "localhost", ws,  # noqa: E731
+                                       oidc_user=logged_in(**claims)).role
+    assert role(email="bob@lab.example", groups=["staff", "tap-reviewer"]) == "reviewer"
+    assert role(email="bob@lab.example", groups="staff,tap-admin") == "admin"
+    assert role(email="bob@lab.example", groups=[7, None]) == "annotator"
+    monkeypatch.setenv("TAP_AUTH_GROUPS_CLAIM", "roles")
+    assert role(email="bob@lab.example", groups=["tap-admin"]) == "annotator"
+    assert role(email="bob@lab.example", roles=["tap-admin"]) == "admin"
+    (ws / "roles.json").write_text(json.dumps({"reviewer": ["rita@lab.example"]}))
+    assert (role(email="rita@lab.example"), role(email="bob@lab.example")) == \
+        ("reviewer", "annotator")
+
+
+def test_a_name_from_the_login_or_the_proxy_is_checked_like_a_typed_one(ws, monkeypatch) -> None:
+    """NFKC-normalized and trimmed; a control, format or bidi character or a mix of scripts is
+    refused, by the claim or header it came from (no page: AuthError)."""
+    monkeypatch.setenv("TAP_AUTH", "oidc")
+    name = lambda value: page_actor({}, "localhost", ws,  # noqa: E731
+                                    oidc_user=logged_in(email=value)).name
+    assert name(" ａｌｉｃｅ@lab.example ") == "alice@lab.example"
+    for forged, why in (("alice\u202e@lab.example", "bidi"), ("al\u200bice@lab.example", "bidi"),
+                        ("\u0430lice@lab.example", "mixes scripts"), ("x" * 300, "characters")):
+        with pytest.raises(AuthError, match=f"the login's 'email' claim names nobody.*{why}"):
+            name(forged)
+    monkeypatch.setenv("TAP_AUTH", "header")
+    monkeypatch.setenv("TAP_AUTH_SECRET", SECRET)
+    with pytest.raises(AuthError, match="the proxy's user header names nobody.*mixes scripts"):
+        page_actor({"X-Forwarded-User": "\u0430lice", "X-Tap-Proxy-Secret": SECRET}, "::1", ws)
 
 
 def test_local_mode_serves_loopback_only_and_says_names_are_unverified(ws) -> None:
