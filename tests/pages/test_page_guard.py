@@ -10,7 +10,11 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-PAGES = Path(__file__).resolve().parents[2] / "pages"
+REPO = Path(__file__).resolve().parents[2]
+PAGES = REPO / "pages"
+# a page's panels and what they share, moved out of the page: held to the same rule
+PANELS = [*sorted((REPO / "workbench").glob("*_panels.py")),
+          *sorted((REPO / "workbench").glob("*_state.py"))]
 
 RESHAPES = {"pivot", "pivot_table"}
 READS = {"read_text", "read_bytes", "read_csv", "read_parquet", "read_json", "read_excel",
@@ -63,9 +67,9 @@ def violations(source: str, name: str = "<page>") -> list[str]:
 
 
 def test_pages_neither_reshape_nor_read_files_nor_name_paths():
-    found = [v for page in sorted(PAGES.glob("*.py"))
+    found = [v for page in [*sorted(PAGES.glob("*.py")), *PANELS]
              for v in violations(page.read_text(), page.name)]
-    assert found == []
+    assert PANELS and found == []
 
 
 def test_the_guard_refuses_each_rule_and_lets_widgets_and_calls_pass():
