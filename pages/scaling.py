@@ -8,7 +8,7 @@ import pandas as pd
 import streamlit as st
 
 from tap_core.plotting import FORMATS, figure_bytes
-from tap_core.scaling import data_efficiency, seeds, stage1_scale
+from tap_core.scaling import data_efficiency, demo_curve, grounding, seed_files, seeds, stage1_scale
 from tap_core.scaling.table import (
     ScalingConfig,
     describe,
@@ -146,7 +146,7 @@ def comparison_section(title: str | None, file: str, what: str, command: str, re
 
 
 def seed_section() -> None:
-    """The training-seed comparisons (`seeds.find_runs`): with two runs or more, each arm's
+    """The training-seed comparisons (`seed_files.find_runs`): with two runs or more, each arm's
     across-seed five-scenario average against demos per task; then one run, picked, in full."""
     st.divider()
     st.header("Training seeds: each arm trained several times")
@@ -155,26 +155,26 @@ def seed_section() -> None:
     runs = views.seed_runs(workspace_dir())
     if not runs:
         st.info(f"No comparison over training seeds in the workspace "
-                f"(`{COMPARISONS}/{seeds.RUNS_DIR}/<run>/{seeds.FILE}`). Run `{command}`.")
+                f"(`{COMPARISONS}/{seed_files.RUNS_DIR}/<run>/{seed_files.FILE}`). Run `{command}`.")
         return
     if len(runs) > 1:
         st.subheader("Across demo counts")
         with shows_errors(show=st.warning) as shown:
-            curve = seeds.demo_curve(runs)
+            curve = demo_curve.demo_curve(runs)
         if not shown.failed:
             st.caption("Each run's five-scenario average per real-world task, by its demos per "
                        "task (steps in proportion, as in the data-efficiency comparison). Error "
                        "bars: the across-seed mean's hierarchical 95% interval; dots: seeds.")
             show_figure("seed-curve", curve, "seed_curve", "success", None)
-            st.markdown("\n".join(f"- {line}" for line in seeds.describe_curve(curve)))
-    chosen = st.selectbox("Seed run", runs, format_func=seeds.run_label, key="seed_run")
+            st.markdown("\n".join(f"- {line}" for line in demo_curve.describe_curve(curve)))
+    chosen = st.selectbox("Seed run", runs, format_func=seed_files.run_label, key="seed_run")
     comparison_section(
-        None, seeds.FILE, "comparison over training seeds", command, seeds.read_seeds,
+        None, seed_files.FILE, "comparison over training seeds", command, seed_files.read_seeds,
         "Each arm trained once per training seed, each seed's checkpoint chosen on val seeds, "
         "all tested on the same test seeds. Dots: one per seed; bars: the across-seed mean "
         "with a 95% interval that resamples seeds, then trials within each seed.",
         "seeds", seeds.describe, seeds.percent_table, "Every metric, arm and seed",
-        seeds.describe_run, folder=chosen)
+        seed_files.describe_run, folder=chosen)
     for part in views.pooled_part_names(chosen):  # a pooled run (--pool-with): its parts
         with st.expander(f"Pooled part {part.name}: its own table"), shows_errors():
             said, table = views.pooled_part(part)
@@ -183,14 +183,14 @@ def seed_section() -> None:
     if views.has_grounding(chosen):  # a run with --grounding
         st.subheader("Grounding: the shared table, where only the instruction names the target")
         comparison_section(
-            None, seeds.GROUNDING_FILE, "grounding table", command + " --grounding",
-            seeds.read_grounding,
+            None, seed_files.GROUNDING_FILE, "grounding table", command + " --grounding",
+            grounding.read_grounding,
             "Trained with demos on the shared table too (every object of both tasks on one "
             "table), tested there on test seeds: the share of episodes whose first move and "
             "whose lowest point are nearest the object the instruction names. Bars: the "
             "across-seed share with its 95% interval (seeds, then episodes); dots: seeds; "
             "grey: the scripted expert, which checks the measure.",
-            "grounding", seeds.describe_grounding, seeds.grounding_percent_table,
+            "grounding", grounding.describe_grounding, grounding.grounding_percent_table,
             "Every arm and task", folder=chosen)
 
 

@@ -81,11 +81,11 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
     import pandas as pd
 
     from tap_core.evaluation.tables import ARM_PAIRS, BC, EXPERT, PHI_ONLY, TAP
-    from tap_core.scaling import seeds as sd
+    from tap_core.scaling import demo_curve, grounding, pooling, seed_files
 
-    folders = sd.find_runs(FIXTURES / "comparisons")
+    folders = seed_files.find_runs(FIXTURES / "comparisons")
     runs = {f.name: f for f in folders}
-    found = {name: sd.read_run(f / sd.RUN_FILE) for name, f in runs.items()}
+    found = {name: seed_files.read_run(f / seed_files.RUN_FILE) for name, f in runs.items()}
     assert {name: (r["real_world_demos"], r["stage1_until_r2"], r["grounding"],
                    r["shared_stage1"]) for name, r in found.items()} == {
         "default_seeds": (200, None, False, True), "grounding_r2": (25, 0.8, True, True),
@@ -101,31 +101,31 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
     assert found["default_seeds"]["stage1_trained_steps"] == [5000]
     # every test episode, agreeing with the tables: each model on the same episodes
     for name, models in (("scarce_s1", 10), ("default_seeds", 10)):
-        episodes = sd.read_episodes(runs[name] / sd.EPISODES_FILE,
-                                    sd.read_seeds(runs[name] / sd.FILE))
+        episodes = pooling.read_episodes(runs[name] / seed_files.EPISODES_FILE,
+                                    seed_files.read_seeds(runs[name] / seed_files.FILE))
         sizes = episodes.groupby("model").size()
         assert len(sizes) == models and sizes.nunique() == 1
     # the 25-demo run over six seeds: two exported runs pooled, each part's tables kept
     assert found["scarce"]["train_seeds"] == [0, 1, 2, 3, 4, 5]
     assert found["scarce"]["pooled_from"] == {"scarce": [0, 1, 2], "scarce_rep": [3, 4, 5]}
-    parts = runs["scarce"] / sd.PARTS_DIR
-    pooled = sd.pool_runs(sorted(p for p in parts.iterdir() if p.is_dir()))
-    assert pooled[1].round(6).equals(sd.read_seeds(runs["scarce"] / sd.FILE).round(6))
+    parts = runs["scarce"] / pooling.PARTS_DIR
+    pooled = pooling.pool_runs(sorted(p for p in parts.iterdir() if p.is_dir()))
+    assert pooled[1].round(6).equals(seed_files.read_seeds(runs["scarce"] / seed_files.FILE).round(6))
     for name, folder in runs.items():
-        table = sd.read_seeds(folder / sd.FILE)
+        table = seed_files.read_seeds(folder / seed_files.FILE)
         arms = table[table["model"] != EXPERT]
         assert set(arms["model"]) == set(found[name]["arms"]) >= {TAP, BC}
         assert (arms["seeds"] >= 3).all()
-        assert all(len(sd.per_seed(v)) == s for v, s in zip(arms["per_seed"], arms["seeds"],
+        assert all(len(seed_files.per_seed(v)) == s for v, s in zip(arms["per_seed"], arms["seeds"],
                                                               strict=True))
         paired = pd.read_csv(folder / "paired.csv", dtype={"train_seed": str})
         assert set(zip(paired["a"], paired["b"], strict=True)) == {
             (a, b) for a, b in ARM_PAIRS if {a, b} <= set(found[name]["arms"])}
         seeds = {str(t) for t in found[name]["train_seeds"]}
         assert seeds | {"pooled"} == set(paired["train_seed"])
-        assert f"training seeds {', '.join(sorted(seeds))}" in sd.describe_run(
-            folder / sd.RUN_FILE)
-    curve = sd.demo_curve(folders)
+        assert f"training seeds {', '.join(sorted(seeds))}" in seed_files.describe_run(
+            folder / seed_files.RUN_FILE)
+    curve = demo_curve.demo_curve(folders)
     points = curve.groupby(["task", "model"]).size()
     assert (points == 6).all() and set(points.index.get_level_values("model")) == {
         TAP, BC, PHI_ONLY}
@@ -134,7 +134,7 @@ def test_the_fixtures_carry_comparisons_over_three_training_seeds_per_arm():
                                     "Stage 1 5,000 steps per seed"}
     assert set(curve[curve["stage1"] == "Stage 1 5,000 steps"]["demos"]) == {25, 50, 200}
     # the --grounding run's shared-table scores: every arm over its seeds, the expert's check
-    grounding = sd.read_grounding(runs["grounding_r2"] / sd.GROUNDING_FILE)
+    grounding = grounding.read_grounding(runs["grounding_r2"] / seed_files.GROUNDING_FILE)
     both = grounding[grounding["task"] == "all"].set_index("model")
     assert set(both.index) == {a for pair in ARM_PAIRS for a in pair} | {EXPERT}
     assert (both.drop(EXPERT)["seeds"] == 3).all() and both.loc[EXPERT, "lowest_pct"] == 100

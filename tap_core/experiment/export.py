@@ -26,7 +26,7 @@ from tap_core.evaluation.tables import (
     SEED_TABLES,
 )
 from tap_core.experiment.config import TARGET_TASKS, Experiment, unseeded_name
-from tap_core.scaling import seeds
+from tap_core.scaling import pooling, seed_files
 from tap_core.store import read_results
 
 FIXTURE_CHECKPOINTS = {"stage1": "final", "stage2": "selected", "bc": "selected"}
@@ -52,7 +52,7 @@ def seed_run(exp: Experiment) -> dict:
     shared table's (--grounding), its until_r2 rule (None: a fixed
     step count), the steps each Stage 1 trained (its final checkpoint's), the Stage 1
     weights' digests (one with --shared-stage1) and the data's seed and p_object (what
-    `seeds.pool_runs` checks beside the recipe)."""
+    `pooling.pool_runs` checks beside the recipe)."""
     scale = exp.scale_config
     stage1 = [Path(c.out) / "final.safetensors" for n, c in exp.seeded_trains().items()
               if unseeded_name(n) == "stage1"]
@@ -97,19 +97,19 @@ def _write_seed_tables(exp: Experiment, folder: Path) -> list[str]:
 
 def _export_pooled(exp: Experiment, runs: Path, pool_with: str) -> None:
     """The seed tables of `exp` pooled into the exported run runs/`pool_with`."""
-    if not seeds.PART_NAME.fullmatch(pool_with):  # a folder of `runs`, never a path out of it
+    if not seed_files.PART_NAME.fullmatch(pool_with):  # a folder of `runs`, never a path out of it
         raise ConfigError(f"--pool-with {pool_with!r}: no exported seed run of that name in "
                           f"{runs}")
     with tempfile.TemporaryDirectory() as tmp:
         part = Path(tmp) / exp.root.name
         _write_seed_tables(exp, part)
         try:
-            pooled = seeds.add_part(runs / pool_with, part)
+            pooled = pooling.add_part(runs / pool_with, part)
         except AnalysisError as err:
             raise ConfigError(f"--pool-with {pool_with}: {err}") from err
     print(f"[experiment] the seed tables of {exp.root.name} pooled into {runs / pool_with}: "
           f"training seeds {', '.join(map(str, pooled['train_seeds']))} "
-          f"({seeds.POOL_NOTE})")
+          f"({seed_files.POOL_NOTE})")
 
 
 def export_results(root: Path, dest: Path) -> None:
@@ -158,7 +158,7 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1,
     tables (seeds.csv, paired.csv, grounding.csv where --grounding made one, with seeds.json:
     the run) into `dest`/comparisons/seeds/<run folder's name>/ and nothing else; with
     `pool_with` (the name of a run exported there before, of the same recipe with other
-    training seeds) they are pooled into that run's folder instead (`seeds.add_part`)."""
+    training seeds) they are pooled into that run's folder instead (`pooling.add_part`)."""
     if exp.seeded:
         missing = [f for f in SEED_TABLES if not (exp.root / f).is_file()]
         if missing:

@@ -14,55 +14,8 @@ from matplotlib.figure import Figure
 from tap_core.errors import AnalysisError
 from tap_core.evaluation.tables import ARM_PAIRS
 from tap_core.plotting import percent_axes
-
-# moved to arms, seed_files, demo_curve, pooling and grounding; imported here for callers
-from tap_core.scaling.arms import ARMS, bar_with_seeds, leader  # noqa: F401
-from tap_core.scaling.demo_curve import (  # noqa: F401
-    CURVE_COLUMNS,
-    curve_markdown,
-    demo_curve,
-    demo_curve_figure,
-    describe_curve,
-    stage1_series,
-)
-from tap_core.scaling.grounding import (  # noqa: F401
-    GROUNDING_SHARES,
-    describe_grounding,
-    grounding_figure,
-    grounding_percent_table,
-    read_grounding,
-)
-from tap_core.scaling.pooling import (  # noqa: F401
-    MAX_EPISODES_BYTES,
-    MAX_TRIALS,
-    PARTS_DIR,
-    POOLED_METRICS,
-    RECIPE,
-    add_part,
-    pool_runs,
-    read_episodes,
-    read_paired,
-)
-from tap_core.scaling.seed_files import (  # noqa: F401
-    DATA,
-    EPISODES_FILE,
-    FILE,
-    GROUNDING_FILE,
-    PAIRED_FILE,
-    PART_NAME,
-    POOL_NOTE,
-    RUN_FILE,
-    RUN_INTS,
-    RUNS_DIR,
-    SHA256,
-    describe_run,
-    find_runs,
-    per_seed,
-    read_run,
-    read_seeds,
-    run_label,
-    stage1_recipe,
-)
+from tap_core.scaling.arms import ARMS, bar_with_seeds, leader
+from tap_core.scaling.seed_files import per_seed
 
 SHOWN = {"simpler_avg_all": "SIMPLER Avg-All", "real_world_average": "five-scenario average"}
 

@@ -10,7 +10,15 @@ from pathlib import Path
 import pandas as pd
 from matplotlib.figure import Figure
 
-from tap_core.scaling import data_efficiency, seeds, stage1_scale
+from tap_core.scaling import (
+    data_efficiency,
+    demo_curve,
+    grounding,
+    pooling,
+    seed_files,
+    seeds,
+    stage1_scale,
+)
 from tap_core.scaling.figures import convergence_figure, heatmap_figure
 from tap_core.scaling.table import (
     STAGE1,
@@ -47,8 +55,8 @@ def figure(df: pd.DataFrame, kind: str, metric: str, reference: float | None) ->
         return heatmap_figure(df, metric)
     drawn = {"data_efficiency": data_efficiency.data_efficiency_figure,
              "stage1_scale": lambda d: stage1_scale.stage1_scale_figure(d, paper_stage1_rows()),
-             "seeds": seeds.seeds_figure, "seed_curve": seeds.demo_curve_figure,
-             "grounding": seeds.grounding_figure}
+             "seeds": seeds.seeds_figure, "seed_curve": demo_curve.demo_curve_figure,
+             "grounding": grounding.grounding_figure}
     if kind in drawn:
         return drawn[kind](df)
     return convergence_figure(df, metric, reference=reference)
@@ -87,26 +95,26 @@ def comparison_file(root: Path, file: str, folder: Path | None = None) -> Path:
 
 def run_note(path: Path) -> Path | None:
     """The run file beside a comparison's file, when there is one."""
-    note = path.with_name(seeds.RUN_FILE)
+    note = path.with_name(seed_files.RUN_FILE)
     return note if note.is_file() else None
 
 
 def seed_runs(root: Path) -> list[Path]:
     """The workspace's exported runs over training seeds."""
-    return seeds.find_runs(Path(root) / data_efficiency.COMPARISONS_DIR)
+    return seed_files.find_runs(Path(root) / data_efficiency.COMPARISONS_DIR)
 
 
 def pooled_part_names(run: Path) -> list[Path]:
     """The part folders of a pooled run, in name order (none for a run that pooled none)."""
-    return sorted(p for p in (run / seeds.PARTS_DIR).glob("*") if p.is_dir())
+    return sorted(p for p in (run / pooling.PARTS_DIR).glob("*") if p.is_dir())
 
 
 def pooled_part(part: Path) -> tuple[str, pd.DataFrame]:
     """(what a pooled run's part was run on, its own table in percent)."""
-    return (seeds.describe_run(part / seeds.RUN_FILE, f"{part.name}/{seeds.RUN_FILE}"),
-            seeds.percent_table(seeds.read_seeds(part / seeds.FILE, part.name)))
+    return (seed_files.describe_run(part / seed_files.RUN_FILE, f"{part.name}/{seed_files.RUN_FILE}"),
+            seeds.percent_table(seed_files.read_seeds(part / seed_files.FILE, part.name)))
 
 
 def has_grounding(run: Path) -> bool:
     """Whether a seed run was made with --grounding (its grounding table is beside it)."""
-    return (run / seeds.GROUNDING_FILE).is_file()
+    return (run / seed_files.GROUNDING_FILE).is_file()

@@ -237,19 +237,19 @@ def test_a_seed_run_with_a_grounding_table_shows_it_and_a_bad_one_is_one_named_e
 
 def test_a_pooled_seed_run_shows_its_seeds_together_and_each_parts_own_table(tmp_path,
                                                                              monkeypatch):
-    from tap_core.scaling import seeds as sd
+    from tap_core.scaling import pooling, seed_files
     from tests.evaluation.test_stats import seeded_store_rows
     from tests.scaling.test_seeds import _reseeded, exported_run
 
     ws = tmp_path / "ws"
     target = exported_run(ws / "comparisons", "scarce", seeded_store_rows())
-    sd.add_part(target, exported_run(tmp_path / "new", "rep", _reseeded(seeded_store_rows(), 3)))
+    pooling.add_part(target, exported_run(tmp_path / "new", "rep", _reseeded(seeded_store_rows(), 3)))
     at = run_page(ws, monkeypatch)
     assert not at.exception and not at.error
     captions = " ".join(c.value for c in at.caption)
     assert "training seeds 0, 1, 3, 4" in captions and "pooled from the exported runs" in captions
     assert [e.label for e in at.expander if e.label.startswith("Pooled part")] == [
         "Pooled part rep: its own table", "Pooled part scarce: its own table"]
-    (target / sd.PARTS_DIR / "rep" / sd.FILE).write_text("metric\nx\n")
+    (target / pooling.PARTS_DIR / "rep" / seed_files.FILE).write_text("metric\nx\n")
     at = run_page(ws, monkeypatch)
     assert not at.exception and len(at.error) == 1 and "rep" in at.error[0].value

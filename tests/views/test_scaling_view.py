@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 from matplotlib.figure import Figure
 
-from tap_core.scaling import seeds
+from tap_core.scaling import pooling, seed_files
 from tap_core.views import scaling as views
 
 
@@ -58,15 +58,15 @@ def test_the_comparison_files_are_found_where_the_experiment_exports_them(tmp_pa
     assert views.comparison_file(tmp_path, "data_efficiency.csv") == (
         tmp_path / "comparisons" / "data_efficiency.csv")
     run = tmp_path / "comparisons" / "seeds" / "run1"
-    assert views.comparison_file(tmp_path, seeds.FILE, run) == run / seeds.FILE
+    assert views.comparison_file(tmp_path, seed_files.FILE, run) == run / seed_files.FILE
     run.mkdir(parents=True)
-    assert views.run_note(run / seeds.FILE) is None and not views.has_grounding(run)
-    (run / seeds.RUN_FILE).write_text("{}")
-    (run / seeds.GROUNDING_FILE).write_text("")
-    assert views.run_note(run / seeds.FILE) == run / seeds.RUN_FILE
+    assert views.run_note(run / seed_files.FILE) is None and not views.has_grounding(run)
+    (run / seed_files.RUN_FILE).write_text("{}")
+    (run / seed_files.GROUNDING_FILE).write_text("")
+    assert views.run_note(run / seed_files.FILE) == run / seed_files.RUN_FILE
     assert views.has_grounding(run)
     assert views.pooled_part_names(run) == []
     for name in ("b", "a"):
-        (run / seeds.PARTS_DIR / name).mkdir(parents=True)
-    (run / seeds.PARTS_DIR / "not_a_part.txt").write_text("")
+        (run / pooling.PARTS_DIR / name).mkdir(parents=True)
+    (run / pooling.PARTS_DIR / "not_a_part.txt").write_text("")
     assert [p.name for p in views.pooled_part_names(run)] == ["a", "b"]
