@@ -238,6 +238,7 @@ def label_panel(store: LabelStore, ep: dict, next_id: int | None,
     st.checkbox("Record the slider's frame as the onset (ticked when you move the slider)",
                 key=f"onset:{ep_id}", on_change=views.onset_toggled,
                 args=(st.session_state, ep_id))
+    views.onset_drawn(st.session_state, ep_id)
     st.text_input("Note", key=f"note:{ep_id}", max_chars=NOTE_MAX)
     st.radio("Confidence", [1.0, 0.5], format_func=lambda v: "sure" if v == 1.0 else "unsure",
              horizontal=True, key=f"conf:{ep_id}")

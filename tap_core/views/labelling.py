@@ -58,8 +58,19 @@ def mark_onset(state: MutableMapping, ep_id: int) -> None:
 
 
 def onset_toggled(state: MutableMapping, ep_id: int) -> None:
-    """Unticking the box by hand declines the onset, even once the slider has moved."""
+    """Unticking the box by hand declines the onset, even once the slider has moved. An
+    unticked box from a browser that was never shown it ticked is no untick: the slider's
+    rerun ticked it here while the next key's rerun was on its way with the old value (a
+    drag and S at once); the tick stays."""
+    if not state.get(f"onset:{ep_id}") and not state.get(f"onset_drawn:{ep_id}"):
+        state[f"onset:{ep_id}"] = True
+        return
     state[f"onset_declined:{ep_id}"] = not state.get(f"onset:{ep_id}")
+
+
+def onset_drawn(state: MutableMapping, ep_id: int) -> None:
+    """Note what the onset box was drawn as: what the browser was last shown."""
+    state[f"onset_drawn:{ep_id}"] = bool(state.get(f"onset:{ep_id}"))
 
 
 def onset_of(state: Mapping, ep_id: int) -> int | None:

@@ -498,3 +498,61 @@ def test_a_team_labels_through_the_proxy_under_the_names_it_vouches_for(team, ca
         conn.execute("UPDATE labels SET annotator = 'bob' WHERE annotator = 'alice'")
     assert main(["labels", "verify", "--store", url]) == 1
     assert "edited" in capsys.readouterr().out
+
+
+# ------------------------------------------------- keys right after a drag (issue 40, item 3)
+def drag_slider(page, label: str, fraction: float) -> int:
+    """Drag the slider `label` with the mouse from its thumb to `fraction` of its track and
+    let go; the frame its thumb then shows."""
+    slider = page.locator("[data-testid=stSlider]").filter(has_text=label).first
+    thumb = slider.locator("input[type=range]").first.locator("xpath=../..")  # react-aria's
+    thumb.scroll_into_view_if_needed()
+    t, box = thumb.bounding_box(), slider.locator("[role=group] > div").first.bounding_box()
+    page.mouse.move(t["x"] + t["width"] / 2, t["y"] + t["height"] / 2)
+    page.mouse.down()
+    x = box["x"] + box["width"] * fraction
+    for step in range(1, 6):  # a drag, not a click: the thumb follows the pointer
+        page.mouse.move(t["x"] + (x - t["x"]) * step / 5, t["y"] + t["height"] / 2)
+    page.mouse.up()
+    return int(slider.locator("[data-testid=stSliderThumbValue]").inner_text())
+
+
+def open_labelling(page, url: str, query: str) -> None:
+    """The Failure labelling page with `query`, its first episode's replay drawn and idle."""
+    page.goto(f"{url}/failures?{query}")
+    page.locator("[data-testid=stMain] video").first.wait_for(timeout=300_000)
+    wait_idle(page, timeout_s=120)
+
+
+def saved_episode(page) -> int:
+    """The episode id of the "Saved ..." message, once it shows."""
+    saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+ \(")).first
+    saved.wait_for(timeout=60_000)
+    return int(re.search(r"for episode (\d+) \(", saved.inner_text()).group(1))
+
+
+def test_s_pressed_right_after_dragging_the_slider_saves_its_onset(app) -> None:
+    """A focus trap (issue 40, item 3): after a mouse drag the slider's own input holds the
+    focus, where Streamlit's shortcuts ignore every key. Pick 7, drag the frame slider and
+    press S at once: the 7 key's label is stored with the dragged frame as its onset."""
+    from playwright.sync_api import sync_playwright
+
+    from tap_core.taxonomy import CHOICES
+
+    url, root = app
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            open_labelling(page, url, "annotator=drag")
+            page.locator("h1").first.click()
+            page.keyboard.press("7")
+            wait_idle(page, timeout_s=60)
+            frame = drag_slider(page, "Frame (marks the failure onset)", 0.4)
+            page.keyboard.press("s")
+            episode = saved_episode(page)
+        finally:
+            browser.close()
+    choice = CHOICES[[c.key for c in CHOICES].index("7")]
+    assert frame > 0
+    assert stored_labels(root, episode, "drag") == [(choice.category, choice.subtype, frame)]

@@ -11,6 +11,7 @@ from streamlit.testing.v1 import AppTest
 from tap_core.failures.label_export import export_json
 from tap_core.failures.label_import import import_labels
 from tap_core.store import LabelStore
+from tap_core.views import labelling as views
 from tap_core.workspace import mark_seeded
 from tests.failure_fixtures import build_store
 
@@ -345,3 +346,19 @@ def test_a_refusal_stays_until_the_person_acts(workspace):
     assert any("pick a label" in w.value for w in at.warning)
     _button(at, "slip").click().run()
     assert not any("pick a label" in w.value for w in at.warning)
+
+
+def test_a_stale_unticked_onset_box_is_no_untick():
+    """Drag and S at once: the slider's rerun ticks the onset box here, and the key's rerun
+    arrives with the box as the browser last showed it, unticked. That is not the person
+    unticking it: the onset stays. An untick of a box the browser showed ticked declines."""
+    state = {"frame:1": 24, "onset:1": False}
+    views.onset_drawn(state, 1)
+    views.mark_onset(state, 1)  # the slider's callback
+    state["onset:1"] = False  # the key's rerun: the box's old value, seen as a change
+    views.onset_toggled(state, 1)
+    assert state["onset:1"] and views.onset_of(state, 1) == 24
+    views.onset_drawn(state, 1)  # drawn ticked; now the person unticks it
+    state["onset:1"] = False
+    views.onset_toggled(state, 1)
+    assert views.onset_of(state, 1) is None
