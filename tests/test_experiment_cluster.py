@@ -33,6 +33,7 @@ from tap_core.experiment import (
     run_experiment,
 )
 from tap_core.store import LabelStore
+from tap_core.train import resumed_step
 from tests.conftest import require_or_skip
 from tests.test_experiment import RATES
 from tests.test_store import pg_server as pg_server  # noqa: F401 (registers the fixture)
@@ -71,7 +72,7 @@ def cluster_run(ray_cluster, pg_server, tmp_path_factory):
     """The cluster_smoke experiment from nothing on the 3-node cluster (every phase as Ray
     tasks, rows in PostgreSQL, files in a tmp folder: one machine's nodes share its
     filesystem), driven from a thread while this one kills a worker node twice: the one
-    training Stage 1 once its first checkpoint is saved, and one running val trials once two
+    training Stage 1 once its first resume state is saved, and one running val trials once two
     val rows are stored. Returns the experiment, its report and the killed nodes."""
     shared = tmp_path_factory.mktemp("shared")
     exp = Experiment(scale=SCALE, out="exp", ray=ray_cluster.address, shared_dir=str(shared),
@@ -89,8 +90,8 @@ def cluster_run(ray_cluster, pg_server, tmp_path_factory):
     stage1 = exp.root / "runs" / "stage1"
 
     def first_checkpoint():
-        """Stage 1's first checkpoint"""
-        return list(stage1.glob("step-*.safetensors")) and cluster.read_attempts(stage1)
+        """Stage 1's first checkpoint and resume state"""
+        return resumed_step(stage1) > 0 and cluster.read_attempts(stage1)
 
     killed = [_kill_node(ray_cluster, _wait_for(first_checkpoint, driver)[0]["node"])]
     val: list[LabelStore] = []
@@ -104,7 +105,7 @@ def cluster_run(ray_cluster, pg_server, tmp_path_factory):
             return False
 
     _wait_for(val_rows, driver, poll=0.2)
-    killed.append(_kill_node(ray_cluster, ray_cluster.worker_nodes[0].node_id))
+    killed.append(_kill_node(ray_cluster, next(iter(ray_cluster.worker_nodes)).node_id))
     driver.join()
     if "error" in done:
         raise done["error"]
@@ -200,6 +201,8 @@ def test_the_plan_prices_the_cluster_beside_this_machine(tmp_path):
     assert "min here" in text and "4 nodes, 8 CPUs, 0 GPUs" in text
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1200)  # the cluster run is this test's setup: several minutes when loaded
 def test_the_experiment_on_a_cluster_leaves_what_a_local_run_leaves(cluster_run, local_run):
     """Every phase as Ray tasks on the 3-node cluster, two of its nodes killed on the way: the
     same tables (columns, rows per model/task/scenario/split), data, training steps, selection
@@ -232,6 +235,8 @@ def test_the_experiment_on_a_cluster_leaves_what_a_local_run_leaves(cluster_run,
     assert {run: len(cluster.read_attempts(exp.root / "runs" / run)) for run in RUNS} == tries
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
 def test_a_worker_node_killed_mid_run_loses_nothing_that_finished(cluster_run, local_run):
     """After the two kills: every training run complete, Stage 1 resumed on another node from
     its last saved checkpoint (not from scratch), every planned val and test trial stored
