@@ -123,7 +123,7 @@ def test_the_policys_agreement_is_information_not_a_refusal(ws, replays, tmp_pat
     root, eps = ws
     today = replays[FIRST].agreement
     assert today is not None and np.isfinite(today)
-    assert any("the policy today acts within" in n for n in replays[FIRST].notes)
+    assert any("The policy today acts within" in n for n in replays[FIRST].notes)
     changed, _ = make_workspace(tmp_path / "ws", ids=(FIRST,))
     path = changed / eps[FIRST]["checkpoint"]
     policy = checkpoint.load(path)

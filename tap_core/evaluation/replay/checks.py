@@ -94,6 +94,6 @@ class Agreement:
 
     def note(self) -> tuple[float | None, str]:
         if self.agent is None:
-            return None, f"agreement with the stored actions not measured: {self.why}"
-        return self.worst, (f"the policy today acts within {self.worst:.1g} of the stored "
-                            "actions on these frames")
+            return None, f"Agreement with the stored actions not measured: {self.why.rstrip('.')}."
+        return self.worst, (f"The policy today acts within {self.worst:.1g} of the stored "
+                            "actions on these frames.")
