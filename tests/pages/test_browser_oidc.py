@@ -29,7 +29,8 @@ pytestmark = pytest.mark.browser
 # the provider's users: subject -> ID token claims (beyond `sub`)
 CLAIMS = {
     "a11ce": {"email": "alice@lab.example", "email_verified": True, "name": "Alice"},
-    "b0b": {"email": "bob@lab.example", "email_verified": True, "groups": ["tap-reviewer"]},
+    "b0b": {"email": "bob@lab.example", "email_verified": True,
+            "groups": ["staff", "tap-admin"]},
     "carol": {"name": "Carol"},  # no email: the claim that names an annotator is missing
 }
 SECRETS_TOML = """[auth]
@@ -99,8 +100,7 @@ def label_as(browser, url: str, sub: str, key: str, then=None) -> tuple[dict, di
         gate = log_in(page, url, sub)
         page.locator("[data-testid=stSidebarNavLink]").filter(
             has_text="Failure labelling").first.click()
-        shown = label_first_failure(page, key, reviewer="tap-reviewer" in CLAIMS[sub].get(
-            "groups", []))
+        shown = label_first_failure(page, key)
         if then is not None:
             then(page)
         return gate, shown
@@ -109,7 +109,7 @@ def label_as(browser, url: str, sub: str, key: str, then=None) -> tuple[dict, di
 
 
 def test_two_people_log_in_through_oidc_and_label_under_their_tokens_names(oidc_app) -> None:
-    """alice (no group: an annotator) and bob (tap-reviewer) log in through the provider in
+    """alice (no group: an annotator) and bob (tap-admin) log in through the provider in
     two browser contexts: each sees their email in the disabled annotator box and their label
     is stored under it, in their role; bob logs out, back to the gate, and in again as carol,
     whose token has no email: she gets no page but a named refusal."""
@@ -126,9 +126,10 @@ def test_two_people_log_in_through_oidc_and_label_under_their_tokens_names(oidc_
         page.get_by_role("button", name="End session").click()  # the provider's form
         after["gate"] = log_in(page, url, "carol")
         page.get_by_text("has no 'email' claim").wait_for(timeout=60_000)
+        page.get_by_role("button", name="Log out").wait_for(timeout=60_000)  # drawn last
         after["refused"] = {"nav": page.locator("[data-testid=stSidebarNavLink]").count(),
                             "label": page.get_by_text("Save and next").count(),
-                            "log out": page.get_by_role("button", name="Log out").count()}
+                            "said": page.locator("[data-testid=stAlert]").inner_text()}
 
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
@@ -142,11 +143,12 @@ def test_two_people_log_in_through_oidc_and_label_under_their_tokens_names(oidc_
     for gate in (*gates.values(), after["gate"]):
         assert "log in to use this workbench" in gate["said"]
         assert (gate["nav"], gate["label"]) == (0, 0), gate
-    assert after["refused"] == {"nav": 0, "label": 0, "log out": 1}
+    assert (after["refused"]["nav"], after["refused"]["label"]) == (0, 0)
+    assert "the provider's token has no 'email' claim" in after["refused"]["said"]
     assert (seen["a11ce"]["adjudicate"], seen["b0b"]["adjudicate"]) == (0, 1)
     store = LabelStore(f"sqlite:///{root / 'results.db'}")
     try:
-        for sub, key, role in (("a11ce", "1", "annotator"), ("b0b", "7", "reviewer")):
+        for sub, key, role in (("a11ce", "1", "annotator"), ("b0b", "7", "admin")):
             name = CLAIMS[sub]["email"]
             assert seen[sub]["name"] == name and not seen[sub]["editable"], seen[sub]
             assert role in seen[sub]["role"]
