@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from tap_core import checkpoint, policies
-from tap_core.attention import probes
+from tap_core.attention import occlusion, probes
 from tap_core.attention.figures import CLAIM_REGIONS, attention_grid, grid_rows
 from tap_core.attention.gradcam import (
     TARGETS,
@@ -31,12 +31,13 @@ from tap_core.attention.regions import (
     peak_categories,
     summarize_masses,
 )
-from tap_core.attention.sanity import deletion_curve, parameter_randomisation
+from tap_core.attention.sanity import cascade, deletion_curve, parameter_randomisation
 from tap_core.checkpoint import ROLES, CheckpointEntry, default_checkpoints, find_checkpoints
 from tap_core.data.episode import Episode, list_episodes, read_episode, read_meta
 from tap_core.inventory import ID_COLUMN, stage1_quality
 from tap_core.parallel import torch_threads
 from tap_core.plotting import FORMATS, figure_bytes
+from tap_core.policies.base import AttributionUnavailable
 from tap_core.policies.spec import PolicyRef
 from tap_core.sim import CATEGORIES
 from tap_core.sim.tasks import SHARED_SCENE, TASKS, task_class
@@ -295,12 +296,22 @@ def stage1_table(rows: Sequence[dict]) -> tuple[pd.DataFrame, bool]:
 
 def sanity_checks(policy, role: str, ep: Episode, frames: Sequence[int], instruction: str,
                   cfg: AttentionConfig) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(parameter randomisation table, deletion curve) of one model on the frames."""
+    """(parameter randomisation table, deletion curve) of one model on the frames. A policy
+    whose weights are elsewhere (served, a plain callable) gets the deletion curve through
+    `predict` alone, and a table that says why its weights cannot be randomised here."""
     obs, nxt = frame_inputs(ep, list(frames))
     goal = {"next_obs": nxt} if ROLES[role].goal == "next_obs" else {"instruction": instruction}
-    table = parameter_randomisation(policy, obs, config=cfg, **goal)
     cams = gradcam(policy, obs, config=cfg, **goal)
-    return table, deletion_curve(policy, obs, cams, **goal)
+    try:
+        cascade(policy)
+    except AttributionUnavailable as err:
+        frames_rgb = np.stack([np.asarray(ep.frames[f]) for f in frames])
+        black_goal = {"instruction": [instruction] * len(frames_rgb)} if "instruction" in goal \
+            else {"next_obs": np.stack([np.asarray(ep.frames[f + 1]) for f in frames])}
+        return (pd.DataFrame([{"randomised": "not measurable", "why": str(err)}]),
+                occlusion.deletion_curve(policy, frames_rgb, cams, **black_goal))
+    return (parameter_randomisation(policy, obs, config=cfg, **goal),
+            deletion_curve(policy, obs, cams, **goal))
 
 
 # ----------------------------------------------------------------------------- export

@@ -80,3 +80,24 @@ def test_the_attention_pages_occlusion_reaches_a_policy_without_layers():
     with pytest.raises(AnalysisError, match="supports Grad-CAM .* and occlusion"):
         attention_gradcam(policy, rgb, instruction=TEXT,
                           config=AttentionConfig(method="integrated_gradients"))
+
+
+def test_a_black_box_gets_the_deletion_curve_and_is_told_why_its_weights_stay_as_they_are():
+    """The Attention page's sanity checks on a policy without layers: the randomisation says
+    it cannot be done here (the weights are elsewhere), the deletion curve runs on `predict`
+    and finds the corner the policy reads."""
+    from tap_core.data.episode import Episode
+    from tap_core.views.attention import sanity_checks
+
+    rgb = frames(3)
+    rgb[:, :32, :32, 0] = 250
+    ep = Episode(frames=rgb, actions=np.zeros((2, 7), np.float32),
+                 states=np.zeros((3, 8), np.float32), instruction=TEXT)
+    cfg = AttentionConfig(method="occlusion", occlusion_window=16, occlusion_stride=8)
+    table, curve = sanity_checks(CallablePolicy(corner_policy, name="corner"), "stage2", ep,
+                                 [0, 1], TEXT, cfg)
+    assert list(table["randomised"]) == ["not measurable"]
+    assert "plain callable" in table["why"].iloc[0]
+    at = curve.set_index("fraction")
+    assert at.loc[0.0, "attended"] == 0
+    assert at.loc[0.05, "attended"] > 3 * at.loc[0.05, "random"]
