@@ -22,8 +22,8 @@ def label_first_failure(page, key: str, reviewer: bool = False) -> dict:
     from tests.pages.test_browser import wait_idle
 
     page.get_by_text("Role:").first.wait_for(timeout=120_000)
-    wait_idle(page, timeout_s=120)
     if reviewer:  # a reviewer's queue opens on the disagreements: show them all
+        wait_idle(page, timeout_s=120)
         page.locator("[data-testid=stSidebar] label").filter(has_text="all").first.click()
         page.wait_for_timeout(1000)
         wait_idle(page, timeout_s=120)
