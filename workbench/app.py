@@ -17,6 +17,7 @@ PAGES = [
     ("attention.py", "Attention (Grad-CAM)", ":material/visibility:"),
     ("perturbation.py", "Perturbation testing", ":material/tune:"),
     ("scaling.py", "Scaling analysis", ":material/grid_on:"),
+    ("features.py", "Features (dictionaries)", ":material/category:"),
 ]
 
 widget_guard.install()  # a browser value its widget cannot read is refused, not raised
