@@ -32,6 +32,7 @@ from tap_core.errors import AnalysisError
 from tap_core.model import Stage, TapConfig, TapPolicy, frames_to_tensor
 from tap_core.policies import NativePolicy, Policy, attribution, exclusive
 from tap_core.policies.attribution import parse_target
+from tap_core.policies.base import state_if_read
 
 TARGETS = attribution.TARGETS  # plus "dim:k" / "-dim:k" (parse_target)
 
@@ -218,6 +219,7 @@ def gradcam(
     instruction: str | Sequence[str] | None = None,
     target: str = "action_direction",
     config: AttentionConfig | None = None,
+    state=None,
 ) -> np.ndarray:
     """Attention maps (B, H, W) float32: raw, non-negative, frame-shaped, not normalised.
 
@@ -225,11 +227,12 @@ def gradcam(
     layer they name). Exactly one of `next_obs` (Stage 1) or `instruction` (Stage 2 / BC) is
     given. The method,
     layer and SmoothGrad option come from `config` (default: Grad-CAM at phi.feature_layer);
-    `target` overrides config.target when config is not given."""
+    `target` overrides config.target when config is not given. `state` (B, S): the robot
+    state, for a policy without layers that reads it (a served LeRobot ACT)."""
     cfg = config or AttentionConfig(target=target)
     policy = policy.model if isinstance(policy, NativePolicy) else policy
     if not isinstance(policy, TapPolicy):
-        return _adapter_gradcam(policy, obs, next_obs, instruction, cfg)
+        return _adapter_gradcam(policy, obs, next_obs, instruction, cfg, state)
     layer = resolve_layer(policy, cfg.layer)
     x = as_obs(obs, policy.cfg).to(policy.action_low.device)
     nxt, ids = _goal_inputs(policy, x, next_obs, instruction)
@@ -248,14 +251,16 @@ def gradcam(
     return np.concatenate(chunks).astype(np.float32)
 
 
-def _adapter_gradcam(policy, obs, next_obs, instruction, cfg: AttentionConfig) -> np.ndarray:
+def _adapter_gradcam(policy, obs, next_obs, instruction, cfg: AttentionConfig, state=None
+                     ) -> np.ndarray:
     """Grad-CAM through the Policy interface, at the layer the adapter names (a VLA's vision
     tower, a user's own module): what any policy behind tap_core.policies gets; or occlusion
     through `predict` alone (a served policy, a callable without layers)."""
     texts = [instruction] * len(obs) if isinstance(instruction, str) else instruction
+    state = state_if_read(policy, state)
     if cfg.method == "occlusion" and not cfg.smoothgrad_samples:
         return occlusion(policy, _uint8(obs), instruction=texts,
-                         next_obs=None if next_obs is None else _uint8(next_obs),
+                         next_obs=None if next_obs is None else _uint8(next_obs), state=state,
                          window=cfg.occlusion_window, stride=cfg.occlusion_stride).maps
     if cfg.method != "gradcam" or cfg.smoothgrad_samples:
         raise AnalysisError(f"{cfg.method} (and SmoothGrad) need a native TAP policy; "
@@ -264,7 +269,7 @@ def _adapter_gradcam(policy, obs, next_obs, instruction, cfg: AttentionConfig) -
     return attribution.gradcam(policy, _uint8(obs), instruction=texts,
                              next_obs=None if next_obs is None else _uint8(next_obs),
                              target=cfg.target, action_space=cfg.action_space,
-                             batch_size=cfg.batch_size)
+                             batch_size=cfg.batch_size, state=state)
 
 
 def _uint8(frames) -> np.ndarray:
@@ -406,7 +411,8 @@ def attend(
     if kind not in GOALS:
         raise AnalysisError(f"kind {kind!r} is not one of {', '.join(GOALS)}")
     obs, nxt = frame_inputs(episode, frames)
+    state = np.asarray(episode.states)[list(frames)]  # for a policy that reads it
     if kind == "next_obs":
-        return gradcam(policy, obs, next_obs=nxt, config=config)
+        return gradcam(policy, obs, next_obs=nxt, config=config, state=state)
     text = episode.instruction if instruction is None else instruction
-    return gradcam(policy, obs, instruction=text, config=config)
+    return gradcam(policy, obs, instruction=text, config=config, state=state)

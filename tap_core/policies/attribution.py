@@ -130,19 +130,21 @@ def gradcam(
     action_space: str = "normalised",
     batch_size: int = 64,
     size: tuple[int, int] | None = None,
+    state=None,
 ) -> np.ndarray:
     """Grad-CAM maps (B, H, W) float32: raw, non-negative, not normalised per map.
 
     `rgb` (B, H, W, 3) uint8 (the native policy also takes float (B, 3, H, W) in [0, 1]);
     exactly one goal. Maps are upsampled to `size`, by default the frames' own (H, W). A
-    policy with `served_gradcam` (a served one) computes them on its server."""
+    policy with `served_gradcam` (a served one) computes them on its server, with `state`
+    (B, S) where it reads the robot state."""
     parse_target(target)
     if batch_size < 1:
         raise AnalysisError(f"batch_size must be >= 1, got {batch_size}")
     served = getattr(policy, "served_gradcam", None)
     if served is not None:  # a served policy: computed where its weights are
-        return served(rgb, instruction=instruction, next_obs=next_obs, target=target,
-                      layer=layer, action_space=action_space, size=size)
+        return served(rgb, instruction=instruction, next_obs=next_obs, state=state,
+                      target=target, layer=layer, action_space=action_space, size=size)
     spec = policy.attribution(layer)
     x, goal = spec.inputs(rgb, instruction=instruction, next_obs=next_obs)
     out_size = tuple(size) if size is not None else _frame_size(rgb)

@@ -138,7 +138,8 @@ class Policy(Protocol):
 
     A policy that acts in chunks or reads the robot state (a served one) may also offer
     `episode(instruction)`: an actor whose `act(obs)` takes each step's `Observation` (rgb and
-    state) and returns its action; rollouts use it where it is offered."""
+    state) and returns its action; rollouts use it where it is offered. One that reads the
+    state sets `reads_state = True`, and its `predict` then takes `state=` (B, S) too."""
 
     name: str
     conditioning: frozenset[str]
@@ -148,6 +149,11 @@ class Policy(Protocol):
                 next_obs=None) -> np.ndarray: ...
 
     def attribution(self, layer: str | None = None) -> AttributionSpec: ...
+
+
+def state_if_read(policy, state):
+    """`state` for a policy that reads the robot state (`reads_state`), else None."""
+    return state if getattr(policy, "reads_state", False) else None
 
 
 class AttributionUnavailable(TapError, NotImplementedError):

@@ -110,6 +110,7 @@ class RemotePolicy:
                          ("prompt", prompt, DEFAULT_KEYS["prompt"]),
                          ("next", next, DEFAULT_KEYS["next"]))}
         self.state_key = state if state is not None else meta.get("state")
+        self.reads_state = bool(self.state_key)  # predict then takes state= (base.state_if_read)
         self.size = parse_size(size if size is not None else _size_text(meta.get("image_size")))
         self.name = name or str(meta.get("policy") or "remote")
         goals = meta.get("conditioning") or sorted(INSTRUCTION)

@@ -37,7 +37,7 @@ from tap_core.data.episode import Episode, list_episodes, read_episode, read_met
 from tap_core.inventory import ID_COLUMN, stage1_quality
 from tap_core.parallel import torch_threads
 from tap_core.plotting import FORMATS, figure_bytes
-from tap_core.policies.base import AttributionUnavailable
+from tap_core.policies.base import AttributionUnavailable, state_if_read
 from tap_core.policies.spec import PolicyRef
 from tap_core.sim import CATEGORIES
 from tap_core.sim.tasks import SHARED_SCENE, TASKS, task_class
@@ -301,7 +301,8 @@ def sanity_checks(policy, role: str, ep: Episode, frames: Sequence[int], instruc
     `predict` alone, and a table that says why its weights cannot be randomised here."""
     obs, nxt = frame_inputs(ep, list(frames))
     goal = {"next_obs": nxt} if ROLES[role].goal == "next_obs" else {"instruction": instruction}
-    cams = gradcam(policy, obs, config=cfg, **goal)
+    state = state_if_read(policy, np.asarray(ep.states)[list(frames)])
+    cams = gradcam(policy, obs, config=cfg, state=state, **goal)
     try:
         cascade(policy)
     except AttributionUnavailable as err:
@@ -309,7 +310,7 @@ def sanity_checks(policy, role: str, ep: Episode, frames: Sequence[int], instruc
         black_goal = {"instruction": [instruction] * len(frames_rgb)} if "instruction" in goal \
             else {"next_obs": np.stack([np.asarray(ep.frames[f + 1]) for f in frames])}
         return (pd.DataFrame([{"randomised": "not measurable", "why": str(err)}]),
-                occlusion.deletion_curve(policy, frames_rgb, cams, **black_goal))
+                occlusion.deletion_curve(policy, frames_rgb, cams, state=state, **black_goal))
     return (parameter_randomisation(policy, obs, config=cfg, **goal),
             deletion_curve(policy, obs, cams, **goal))
 

@@ -101,3 +101,45 @@ def test_a_black_box_gets_the_deletion_curve_and_is_told_why_its_weights_stay_as
     at = curve.set_index("fraction")
     assert at.loc[0.0, "attended"] == 0
     assert at.loc[0.05, "attended"] > 3 * at.loc[0.05, "random"]
+
+
+class StateReader:
+    """A black box that, like a served LeRobot ACT, refuses to act without the robot state;
+    its action moves with the state and the corner's red."""
+
+    name = "state_reader"
+    reads_state = True
+
+    def predict(self, rgb, instruction=None, next_obs=None, state=None):
+        from tap_core.policies.base import PolicyInputError
+
+        if state is None:
+            raise PolicyInputError("state_reader reads the robot state; give state=")
+        out = corner_policy(rgb)
+        out[:, 1] = np.asarray(state)[:, 0]
+        return out
+
+    def attribution(self, layer=None):
+        from tap_core.policies.base import AttributionUnavailable
+
+        raise AttributionUnavailable("state_reader's layers are elsewhere")
+
+
+def test_a_black_box_that_reads_the_state_gets_the_episodes_states_on_every_view():
+    """The Attention page's maps, region masses and sanity checks pass each frame's stored
+    robot state to a policy that reads it."""
+    from tap_core.attention.gradcam import attend
+    from tap_core.data.episode import Episode
+    from tap_core.views.attention import sanity_checks
+
+    rgb = frames(3)
+    rgb[:, :32, :32, 0] = 250
+    states = np.arange(24, dtype=np.float32).reshape(3, 8)
+    ep = Episode(frames=rgb, actions=np.zeros((2, 7), np.float32), states=states,
+                 instruction=TEXT)
+    cfg = AttentionConfig(method="occlusion", occlusion_window=16, occlusion_stride=8)
+    maps = attend(StateReader(), ep, [0, 1], kind="instruction", config=cfg)
+    assert maps.shape == (2, 128, 128) and (maps[:, :32, :32] > 0).all()
+    table, curve = sanity_checks(StateReader(), "stage2", ep, [0, 1], TEXT, cfg)
+    assert list(table["randomised"]) == ["not measurable"]
+    assert curve.set_index("fraction").loc[0.05, "attended"] > 0
