@@ -18,11 +18,11 @@ part ruff "$venv/bin/ruff" check .
 part imports "$venv/bin/lint-imports"
 # -rs prints every skipped test with its reason; whole files per worker (module fixtures once)
 part suite "$venv/bin/python" -m pytest -q -rs --durations=10 -n "$workers" --dist loadfile \
-    --ignore=tests/pages/test_browser.py
-# the real-browser test in a process of its own (after the suite in one process it stalled)
+    --ignore=tests/pages/test_browser.py --ignore=tests/pages/test_browser_oidc.py
+# the real-browser tests in a process of their own (after the suite in one process it stalled)
 # shellcheck disable=SC2086
 part browser env $browser_env "$venv/bin/python" -m pytest -q -rs --timeout=600 \
-    tests/pages/test_browser.py
+    tests/pages/test_browser.py tests/pages/test_browser_oidc.py
 
 summary() {  # the part's own count line: pytest's totals, ruff's and lint-imports' verdicts
     grep -E "(passed|failed|errors?|skipped|no tests ran)\b.* in [0-9.]+s|All checks passed|Found [0-9]+ error|Contracts: " \
