@@ -556,3 +556,84 @@ def test_s_pressed_right_after_dragging_the_slider_saves_its_onset(app) -> None:
     choice = CHOICES[[c.key for c in CHOICES].index("7")]
     assert frame > 0
     assert stored_labels(root, episode, "drag") == [(choice.category, choice.subtype, frame)]
+
+
+def episode_uid(root, episode: int) -> str:
+    """The stored episode's uid (its replay files are named by it)."""
+    from tap_core.store import LabelStore
+
+    store = LabelStore(f"sqlite:///{root / 'results.db'}")
+    try:
+        return store.episode(episode)["uid"]
+    finally:
+        store.close()
+
+
+def what_the_page_shows(page) -> str:
+    """The text of the Label tab's visible labels table, suggestion and message lines."""
+    tables = page.locator("[data-testid=stMain] [data-testid=stDataFrame]:visible table")
+    notes = page.locator("[data-testid=stMain] [data-testid=stAlert]:visible")
+    return " | ".join([*tables.all_inner_texts(), *notes.all_inner_texts()])
+
+
+def name_then_keys(page, name: str, key: str, fraction: float) -> tuple[int, int]:
+    """Type the annotator's name and Enter, press `key` at once, drag the frame slider to
+    `fraction` and press S at once: (episode saved, the frame dragged to)."""
+    box = page.locator("[data-testid=stSidebar] input[type=text]").first
+    box.click()
+    box.fill(name)
+    box.press("Enter")
+    page.keyboard.press(key)
+    wait_idle(page, timeout_s=60)
+    frame = drag_slider(page, "Frame (marks the failure onset)", fraction)
+    page.keyboard.press("s")
+    return saved_episode(page), frame
+
+
+def test_two_blind_annotators_in_two_tabs_never_see_each_other(app) -> None:
+    """Blind labelling (issue 40, item 1), in two browsers with Blind on: neither page shows
+    the other's label, onset (the replay's overlay) or the suggestion, before and after a
+    reload; the keys pressed right after typing the name and right after dragging the slider
+    store exactly the label and onset each annotator gave."""
+    from playwright.sync_api import sync_playwright
+
+    from tap_core.taxonomy import CHOICES
+
+    url, root = app
+    people = {"blind_a": ("1", 0.3), "blind_b": ("7", 0.6)}
+    saved, shown, pages = {}, {}, {}
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            for name, (key, fraction) in people.items():  # a, then b on the episode a did
+                context = browser.new_context(viewport={"width": 1400, "height": 1000})
+                pages[name] = page = context.new_page()
+                open_labelling(page, url, "blind=1")
+                shown[name, "before"] = what_the_page_shows(page)
+                saved[name] = name_then_keys(page, name, key, fraction)
+            uid = episode_uid(root, saved["blind_a"][0])
+            for name in ("blind_b", "blind_a"):  # b first: a's own view then draws a's onset
+                page = pages[name]
+                page.reload()  # keeps ?annotator= and ?blind=1: opens the first episode again
+                page.locator("[data-testid=stMain] video").first.wait_for(timeout=300_000)
+                wait_idle(page, timeout_s=120)
+                shown[name, "after"] = what_the_page_shows(page)
+                blind = page.locator("[data-testid=stSidebar] [data-testid=stCheckbox]").filter(
+                    has_text="Blind").first
+                assert blind.get_attribute("data-selected") == "true", page.url
+                if name == "blind_b":  # b's replays of the episode never drew a's onset
+                    drawn = sorted((root / "replays").glob(f"{uid}-*-onset*.mp4"))
+        finally:
+            browser.close()
+    (ep_a, frame_a), (ep_b, frame_b) = saved["blind_a"], saved["blind_b"]
+    assert ep_a == ep_b and frame_a != frame_b  # both labelled the same failure
+    for (name, when), text in shown.items():
+        other = "blind_b" if name == "blind_a" else "blind_a"
+        assert other not in text and "Suggestion:" not in text, (name, when, text)
+    assert "blind_a" in shown["blind_a", "after"] and "blind_b" in shown["blind_b", "after"]
+    assert [p.name for p in drawn if p.name.endswith(f"-onset{frame_a}.mp4")] == []
+    assert any(p.name.endswith(f"-onset{frame_b}.mp4") for p in drawn)  # b's own: drawn
+    for name, (key, _) in people.items():
+        choice = CHOICES[[c.key for c in CHOICES].index(key)]
+        assert stored_labels(root, saved[name][0], name) == [
+            (choice.category, choice.subtype, saved[name][1])]
