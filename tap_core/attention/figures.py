@@ -146,8 +146,7 @@ def _lift_panel(ax, summary: pd.DataFrame, models: list[str]) -> None:
     ax.set_xticks(range(len(CLAIM_REGIONS)), CLAIM_REGIONS)
     ax.set_xlim(-0.6, len(CLAIM_REGIONS) - 0.4)
     ax.set_ylabel("share ÷ chance (1 = chance)")
-    ax.set_title("the claim's regions", fontsize=10)
-    ax.legend(fontsize=8)
+    ax.set_title("the claim's regions", fontsize=10)  # the colours: the right panel's legend
 
 
 def _share_panel(ax, summary: pd.DataFrame, models: list[str]) -> None:
