@@ -25,10 +25,13 @@ task, each selected on val, tested on test) and azimuth (the selected policies o
 camera-azimuth grid on test seeds). `--export-fixtures` copies what the workbench pages need
 into fixtures/, the comparisons' tables included.
 
+`--ray ADDRESS --shared-dir PATH --store postgresql+psycopg://...` runs every phase as Ray
+tasks on that cluster (docs/experiment.md, "On a cluster").
+
 The modules, in the order they build on each other: config (scales, the Experiment, its
-training runs), phases (each phase, the phase journal), recipe (recipe.json), planning
-(`--plan`), comparisons (`--compare`), pipeline (the run end to end), export
-(`--export-fixtures`).
+training runs), cluster (`--ray`: the Ray tasks, the PostgreSQL databases), phases (each
+phase, the phase journal), recipe (recipe.json), planning (`--plan`), comparisons
+(`--compare`), pipeline (the run end to end), export (`--export-fixtures`).
 """
 
 from tap_core.experiment.comparisons import (
