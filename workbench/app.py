@@ -17,6 +17,7 @@ PAGES = [
     ("attention.py", "Attention (Grad-CAM)", ":material/visibility:"),
     ("perturbation.py", "Perturbation testing", ":material/tune:"),
     ("scaling.py", "Scaling analysis", ":material/grid_on:"),
+    ("forecast.py", "Failure forecast", ":material/crisis_alert:"),
     ("features.py", "Features (dictionaries)", ":material/category:"),
 ]
 

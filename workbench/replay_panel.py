@@ -31,7 +31,9 @@ from tap_core.evaluation.replay import (
 )
 from tap_core.failures.queue import resolve_media
 from tap_core.failures.video_import import probe_video
+from tap_core.plotting import figure_bytes
 from tap_core.sim.overlays import Overlays
+from tap_core.views.forecast import episode_forecast, forecast_caption, forecast_figure
 from workbench.ui import shows_errors
 
 SIZES = (256, 384, 512, 640, 768)
@@ -169,3 +171,24 @@ def replay_panel(store: Any, episode: dict, *, key: str, onset_frame: int | None
                     onset_frame=onset_frame):
         recording_download(store, [(episode.get("model") or "run", episode)], key=key,
                            size=size)
+
+
+@st.cache_data(show_spinner=False, max_entries=64)
+def _forecast_png(uid: str, model: str, onset: int | None, onset_label: str) -> bytes:
+    fc = episode_forecast({"uid": uid, "model": model})
+    return figure_bytes(forecast_figure(fc, onset, onset_label), "png", dpi=110)
+
+
+def forecast_panel(episode: dict, onset: int | None, onset_label: str = "") -> None:
+    """The episode's failure forecast under its replay (the fixture detector's score over
+    time, its conformal thresholds, the alarms and the onset), or in one line why none."""
+    with shows_errors("Forecast not shown: ", st.caption) as shown:
+        fc = episode_forecast(episode)
+    if shown.failed:
+        return
+    if isinstance(fc, str):
+        st.caption(fc)
+        return
+    st.image(_forecast_png(str(episode.get("uid")), str(episode.get("model")), onset,
+                           onset_label))
+    st.caption(forecast_caption(fc, onset, onset_label))

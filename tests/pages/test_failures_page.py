@@ -3,11 +3,13 @@ synthetic store (few-frame H.264 videos + constructed traces)."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
 from streamlit.testing.v1 import AppTest
 
+from tap_core.failures import queue
 from tap_core.failures.label_export import export_json
 from tap_core.failures.label_import import import_labels
 from tap_core.store import LabelStore
@@ -44,6 +46,8 @@ def test_label_save_next_and_undo(workspace):
     at = AppTest.from_file(PAGE, default_timeout=60).run()
     assert not at.exception and not at.error
     assert "fingers closed on the pepper" in at.info[0].value  # episode 1's suggestion
+    # a policy the fixture detector cannot read: no forecast, and why, in one line
+    assert any(c.value.startswith("No forecast: the fixture detector") for c in at.caption)
     # the suggestion is shown, never pre-selected: no choice is primary before a person picks
     assert not [b.label for b in at.button if b.proto.shortcut and b.proto.type == "primary"
                 and b.label not in ("Save and next",)]
@@ -362,3 +366,23 @@ def test_a_stale_unticked_onset_box_is_no_untick():
     state["onset:1"] = False
     views.onset_toggled(state, 1)
     assert views.onset_of(state, 1) is None
+
+
+def test_the_replay_shows_the_forecast_and_the_queue_orders_by_it(workspace):
+    """On the fixtures' store, a failure the fixture detector scored shows its forecast curve
+    under the replay; ordered by forecast, the queue lists the highest scores first."""
+    from tap_core.views import forecast
+    from tap_core.workspace import FIXTURES
+
+    shutil.copy2(FIXTURES / "results.db", workspace / "results.db")
+    at = AppTest.from_file(PAGE, default_timeout=120).run()
+    assert not at.exception and not at.error
+    assert any(c.value.startswith("Forecast of the mlp detector") for c in at.caption)
+    images = len(at.image)
+    at.sidebar.radio(key="order").set_value("forecast").run()
+    store = LabelStore(f"sqlite:///{workspace / 'results.db'}")
+    listed = forecast.order_by_forecast(queue.failure_queue(store), store)
+    episodes = next(s for s in at.selectbox if s.label == "Episode")
+    assert listed.id.iloc[0] != queue.failure_queue(store).id[0]
+    assert episodes.options == [queue.episode_title(e) for e in listed.to_dict("records")]
+    assert len(at.image) == images and not at.exception
