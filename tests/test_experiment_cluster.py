@@ -99,7 +99,7 @@ def cluster_run(ray_cluster, pg_server, tmp_path_factory):
     def val_rows():
         """two val rows stored"""
         try:
-            val[:] = val or [LabelStore(exp.store_url("val"))]
+            val[:] = val or [LabelStore(exp.store_url("val"), read_only=True)]  # creates none
             return len(val[0].episodes()) >= 2
         except Exception:  # noqa: BLE001 (its database is not there yet)
             return False
