@@ -22,12 +22,13 @@ episode index; episodes already on disk are skipped), run over worker processes
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import json
 import math
 import multiprocessing as mp
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -71,6 +72,22 @@ IDLE_TAIL_STEPS = 5
 
 
 # ---------------------------------------------------------------- worker pool
+_SPREAD: tuple[Callable, Callable] | None = None  # set by spread_over: (sessions, attempts)
+
+
+@contextlib.contextmanager
+def spread_over(sessions: Callable, attempts: Callable) -> Iterator[None]:
+    """Within the block, collection hands its play sessions to `sessions` (run_pool's
+    signature) and its expert attempts to `attempts` (run_attempts'): a cluster's tasks in
+    place of this machine's processes (tap_core.experiment.cluster)."""
+    global _SPREAD
+    saved, _SPREAD = _SPREAD, (sessions, attempts)
+    try:
+        yield
+    finally:
+        _SPREAD = saved
+
+
 def run_pool(
     fn: Callable[..., Any],
     jobs: Iterable[tuple],
@@ -170,7 +187,8 @@ def collect_play(
              for k in range(j.num_episodes)]
     skipped = sum(j.num_episodes for j in jobs if not missing[j.session])
     t0 = time.perf_counter()
-    results = run_pool(play.run_session, [(j, cfg, seed, str(out)) for j in todo], workers,
+    sessions = _SPREAD[0] if _SPREAD else run_pool
+    results = sessions(play.run_session, [(j, cfg, seed, str(out)) for j in todo], workers,
                        total=sum(len(m) for m in missing.values()), desc="play")
     wall = time.perf_counter() - t0
     stats = [ep for r in results for ep in r]
@@ -343,7 +361,8 @@ def collect_expert(
         while kept < episodes and todo:
             batch, todo = todo[: 2 * max(1, workers)], todo[2 * max(1, workers):]
             jobs = [(task, scenario, seed, i, noise, source, visuals) for i in batch]
-            for index, episode, success, _ in sorted(_run_batch(jobs, workers), key=lambda r: r[0]):
+            attempts = _SPREAD[1] if _SPREAD else run_attempts
+            for index, episode, success, _ in sorted(attempts(jobs, workers), key=lambda r: r[0]):
                 if kept >= episodes:
                     break  # later attempts of the batch are dropped, not recorded
                 s["attempted"] += 1
@@ -366,7 +385,7 @@ def _stored_success(out: Path, name: str) -> bool:
 _POOLS: dict[int, cf.ProcessPoolExecutor] = {}
 
 
-def _run_batch(jobs: list[tuple], workers: int) -> list[tuple]:
+def run_attempts(jobs: list[tuple], workers: int) -> list[tuple]:
     """Expert attempts of one batch, over a process pool kept for the whole collection."""
     if workers <= 1:
         return [run_expert_attempt(*job) for job in jobs]

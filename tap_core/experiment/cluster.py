@@ -118,23 +118,17 @@ def _ray_pool(fn, jobs, workers: int, total: int, desc: str, on_result=None) -> 
 
 
 def _ray_batch(jobs: list[tuple], workers: int) -> list[tuple]:
-    """collect._run_batch over Ray: one task per expert attempt; the driver writes the kept
+    """collect.run_attempts over Ray: one task per expert attempt; the driver writes the kept
     episodes and the failure ledger, as it does locally."""
     ray = ray_module()
     remote = ray.remote(num_cpus=1, max_retries=RETRIES)(collect.run_expert_attempt)
     return ray.get([remote.remote(*job) for job in jobs])
 
 
-@contextlib.contextmanager
-def collection_on_ray() -> Iterator[None]:
+def collection_on_ray() -> contextlib.AbstractContextManager[None]:
     """While the data phases run: collect_play's sessions and collect_expert's attempts are
-    Ray tasks (collect spreads them through run_pool and _run_batch, swapped here)."""
-    saved = collect.run_pool, collect._run_batch
-    collect.run_pool, collect._run_batch = _ray_pool, _ray_batch
-    try:
-        yield
-    finally:
-        collect.run_pool, collect._run_batch = saved
+    Ray tasks (collect.spread_over)."""
+    return collect.spread_over(_ray_pool, _ray_batch)
 
 
 # ----------------------------------------------------------------------------- training

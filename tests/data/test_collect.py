@@ -171,3 +171,31 @@ def test_play_refuses_to_mix_settings_in_one_folder(tmp_path) -> None:
         collect.collect_play(0.4 / 3600, tmp_path, 1, cfg=play.PlayConfig(reset_every=2,
                                                                           episode_seconds=0.4))
     assert len(list_episodes(tmp_path)) == 1  # nothing stored is touched
+
+
+def test_spread_over_hands_the_sessions_and_the_attempts_to_what_it_names(tmp_path) -> None:
+    """A cluster's seam: within spread_over, play sessions and expert attempts go to the given
+    callables (here, recorders around the local ones), and the episodes come out the same."""
+    seen = {"sessions": 0, "attempts": 0}
+
+    def sessions(fn, jobs, *args, **kwargs):
+        jobs = list(jobs)
+        seen["sessions"] += len(jobs)
+        return collect.run_pool(fn, jobs, *args, **kwargs)
+
+    def attempts(jobs, workers):
+        seen["attempts"] += len(jobs)
+        return collect.run_attempts(jobs, workers)
+
+    cfg = play.PlayConfig(reset_every=2, episode_seconds=2.0)
+    with collect.spread_over(sessions, attempts):
+        collect.collect_play(4 / 3600, tmp_path / "play", 1, seed=3, cfg=cfg)
+        assert main(["collect", "expert", "--task", "put_carrot_on_plate", "--episodes", "1",
+                     "--out", str(tmp_path / "expert"), "--seed", "0"]) == 0
+    assert seen["sessions"] == 1 and seen["attempts"] >= 1
+    assert len(list_episodes(tmp_path / "play")) == 2
+    assert len(list_episodes(tmp_path / "expert")) == 1
+    # outside the block, collection is this machine's again
+    before = dict(seen)
+    collect.collect_play(4 / 3600, tmp_path / "play2", 1, seed=3, cfg=cfg)
+    assert seen == before
