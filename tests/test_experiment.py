@@ -254,7 +254,7 @@ def test_stage2_and_bc_train_side_by_side_as_they_would_one_after_the_other(squa
 
 def test_tap_experiment_plan_prints_the_phases_and_runs_nothing(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(experiment, "measure_rates", lambda exp: RATES)
-    monkeypatch.setattr(experiment, "run", lambda exp: pytest.fail("--plan must not run"))
+    monkeypatch.setattr(experiment, "run_experiment", lambda exp: pytest.fail("--plan must not run"))
     out = tmp_path / "exp"
     assert main(["experiment", "--plan", "--scale", "default", "--out", str(out)]) == 0
     printed = capsys.readouterr().out

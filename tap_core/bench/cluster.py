@@ -13,7 +13,7 @@ from pathlib import Path
 import sqlalchemy as sa
 
 from tap_core.bench import BenchOptions
-from tap_core.experiment import Experiment, cluster, run
+from tap_core.experiment import Experiment, cluster, run_experiment
 
 POSTGRES_ENV = "TAP_BENCH_POSTGRES"  # a server URL: the smoke runs' rows go to fresh databases
 OBJECT_STORE = 200 * 1024 ** 2  # bytes of object store per node
@@ -78,14 +78,14 @@ def smoke_seconds(tmp: Path, base: str, scale: str = "smoke") -> dict[str, float
     1, 2 and 3 worker nodes of one CPU each."""
     out = {}
     t = time.perf_counter()
-    run(Experiment(scale=scale, out=str(tmp / "local"), workers=2))
+    run_experiment(Experiment(scale=scale, out=str(tmp / "local"), workers=2))
     out["cluster.smoke_s.local"] = round(time.perf_counter() - t, 1)
     for workers in (1, 2, 3):
         nodes = start_cluster(workers)
         try:
             store = fresh_database(base, f"tap_bench_{workers}")
             t = time.perf_counter()
-            run(Experiment(scale=scale, out=f"n{workers}", ray=nodes.address,
+            run_experiment(Experiment(scale=scale, out=f"n{workers}", ray=nodes.address,
                            shared_dir=str(tmp), store=store, workers=2))
             out[f"cluster.smoke_s.nodes{workers}"] = round(time.perf_counter() - t, 1)
         finally:

@@ -8,7 +8,7 @@ import tempfile
 from pathlib import Path
 
 from tap_core.bench import BenchOptions
-from tap_core.experiment import Experiment, measure_rates, plan, run
+from tap_core.experiment import Experiment, measure_rates, plan, run_experiment
 
 
 def bench(args: BenchOptions) -> dict[str, float]:
@@ -26,7 +26,7 @@ def bench(args: BenchOptions) -> dict[str, float]:
         out["experiment.default_min.total"] = round(sum(r.minutes for r in rows), 1)
         if not args.quick:
             smoke = Experiment(scale="smoke", out=str(Path(tmp) / "smoke"), workers=args.workers)
-            run(smoke)
+            run_experiment(smoke)
             phases = json.loads((smoke.root / "phases.json").read_text())
             out |= {f"experiment.smoke_s.{k}": v["seconds"] for k, v in phases.items()}
     return out

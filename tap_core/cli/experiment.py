@@ -65,7 +65,7 @@ def run(argv: Sequence[str], prog: str) -> int:
                                      cluster.describe(res)))
         return 0
     if not args.export_only:
-        experiment.run(args.experiment)  # run_experiment, by the name tests/cli replaces
+        experiment.run_experiment(args.experiment)
     if args.compare == "data_efficiency":
         table = experiment.data_efficiency(args.experiment, tuple(args.demos))
         print(table.to_string(index=False))

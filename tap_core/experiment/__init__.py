@@ -60,7 +60,6 @@ from tap_core.experiment.export import (
     seed_run,
 )
 from tap_core.experiment.pipeline import run_experiment
-from tap_core.experiment.pipeline import run_experiment as run  # its name in bench, tests/cli
 from tap_core.experiment.planning import PhaseCost, format_plan, measure_rates, plan
 from tap_core.experiment.recipe import RECIPE_FILE, check_recipe
 
@@ -87,7 +86,6 @@ __all__ = [
     "format_plan",
     "measure_rates",
     "plan",
-    "run",
     "run_experiment",
     "seed_run",
     "stage1_scale",

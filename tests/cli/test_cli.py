@@ -244,7 +244,7 @@ def test_evaluate_missing_checkpoint_exit_2(capsys, tmp_path):
 
 
 def test_experiment_hands_over_experiment(monkeypatch, capsys, tmp_path):
-    runs = capture(monkeypatch, [("tap_core.experiment", "run")], result={})
+    runs = capture(monkeypatch, [("tap_core.experiment", "run_experiment")], result={})
     exports = capture(monkeypatch, [("tap_core.experiment", "export_fixtures"),
                                     ("tap_core.cli.experiment", "export_fixtures")])
     argv = ["experiment", "--scale", "default", "--out", "o", "--workers", "1", "--seed", "2",
