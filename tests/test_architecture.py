@@ -214,9 +214,8 @@ def test_no_module_imports_a_private_name_of_another():
 ROOT = PACKAGE.parent
 LONG_ALLOWED = {"model.py", "policies/qwen.py", "data/play.py"}  # the paper's order, one idea
 MAX_MODULE_LINES, MAX_LOCAL_IMPORTS = 500, 60
-# pages: issue 39 asks for 300 a page and 1,250 in all; these ceilings hold what is reached so
-# far (widgets, help and messages are what is left in them), so no page grows back
-MAX_PAGE_LINES, MAX_PAGES_LINES = 540, 1570
+# pages: at most 300 lines a page and 1,250 in all (a page's panels live in workbench/)
+MAX_PAGE_LINES, MAX_PAGES_LINES = 300, 1250
 
 
 def _lines(path: Path) -> int:
