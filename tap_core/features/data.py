@@ -19,7 +19,8 @@ from tqdm import tqdm
 from tap_core.errors import AnalysisError
 from tap_core.evaluation.replay import ReplayConfig, replay_source, simulate
 from tap_core.evaluation.replay.config import NotReplayable, ReplayError
-from tap_core.forecast.labels import store_episodes
+from tap_core.failures.queue import url_roots
+from tap_core.store import LabelStore
 
 REPLAY = ReplayConfig(size=128, cameras=("third_person",), segmentation=False, agreement=False)
 CACHE_VERSION = 1
@@ -84,6 +85,15 @@ def _save(path: Path, ep: EpisodeFrames) -> None:
     os.replace(tmp, path)
 
 
+def store_episodes(url: str) -> tuple[list[dict[str, Any]], list[Path]]:
+    """A results store's episodes and the folders its media paths resolve in, read-only."""
+    store = LabelStore(url, read_only=True)
+    try:
+        return store.episodes(), url_roots(url)
+    finally:
+        store.close()
+
+
 def render(row: dict[str, Any], roots: Sequence[Path]) -> EpisodeFrames:
     """One stored episode restored and rendered (raises NotReplayable / ReplayError)."""
     src = replay_source(row, roots)
@@ -122,7 +132,7 @@ def load_frames(store: str, cache: str | Path, per_source: int = 40, seed: int =
                 ) -> tuple[list[EpisodeFrames], list[str]]:
     """The chosen episodes of a results store, from the cache or rendered (and cached); with
     one line per episode that could not be replayed."""
-    rows, _, roots = store_episodes(store)
+    rows, roots = store_episodes(store)
     out, skipped = [], []
     for row in tqdm(choose(rows, per_source, seed, sources), desc="feature frames",
                     unit="episode", disable=not progress):
@@ -147,7 +157,7 @@ def cached_episode(uid: str, store: str, cache: str | Path) -> EpisodeFrames:
     ep = _load(path) if path.is_file() else None
     if ep is not None:
         return ep
-    rows, _, roots = store_episodes(store)
+    rows, roots = store_episodes(store)
     row = next((r for r in rows if str(r.get("uid")) == uid), None)
     if row is None:
         raise AnalysisError(f"episode {uid} is not in {store}")

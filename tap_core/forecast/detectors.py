@@ -8,6 +8,9 @@ plain arrays (`state()`, `from_state`), never a pickle.
 - `LSTMProbe`: SAFE's sequence probe, an LSTM over the steps so far (scored in numpy).
 - `Mahalanobis` and `KNN`: success-only out-of-distribution scores in feature space (the
   FAIL-Detect family): distance from the training successes' steps.
+- `SAEReconstruction`: success-only too: a step's reconstruction error under a TopK sparse
+  dictionary of the training successes' steps (tap_core.features.sae; the
+  physical-AI-interpretability score, issue 44).
 - `ElapsedTime`: the step's time alone, the floor any detector must beat.
 """
 
@@ -118,6 +121,58 @@ class Mahalanobis:
         det = cls()
         det.norm, det.centre, det.precision = _Standardise(None, s["mean"], s["std"]), \
             s["centre"], s["precision"]
+        return det
+
+
+class SAEReconstruction:
+    """Mean squared reconstruction error of a step's standardised features under a TopK
+    dictionary learned on the training successes' steps: what the successes' features cannot
+    rebuild is unlike them."""
+
+    name = "sae"
+
+    def __init__(self, expansion: int = 2, k: int = 16, steps: int = 800, seed: int = 0) -> None:
+        self.expansion, self.k, self.steps, self.seed = expansion, k, steps, seed
+
+    def fit(self, train: Sequence[EpisodeFeatures]) -> SAEReconstruction:
+        from tap_core.features.sae import SaeConfig, train_sae  # heavy: torch
+
+        ok, _ = _split(train)
+        if not ok:
+            raise AnalysisError("the SAE score needs successful training rollouts")
+        x = np.concatenate([e.x for e in ok])
+        self.norm = _Standardise(x)
+        d = x.shape[1]
+        k = min(self.k, max(1, d // 8))  # sparse against the width: a k near it rebuilds all
+        cfg = SaeConfig(d, self.expansion * d, k, steps=self.steps, seed=self.seed)
+        self.sae, _ = train_sae(self.norm(x), cfg, progress=False)
+        return self
+
+    def score(self, episode: EpisodeFeatures) -> np.ndarray:
+        import torch  # heavy
+
+        z = torch.as_tensor(self.norm(episode.x))
+        with torch.no_grad():
+            return (z - self.sae(z)).pow(2).mean(1).numpy().astype(np.float64)
+
+    def state(self) -> dict[str, np.ndarray]:
+        cfg = self.sae.cfg
+        return {"mean": self.norm.mean, "std": self.norm.std,
+                "shape": np.array([cfg.d_in, cfg.n_features, cfg.k]),
+                **{f"sae.{k}": v.numpy() for k, v in self.sae.state_dict().items()}}
+
+    @classmethod
+    def from_state(cls, s: dict[str, np.ndarray]) -> SAEReconstruction:
+        import torch  # heavy
+
+        from tap_core.features.sae import SaeConfig, TopKSAE  # heavy: torch
+
+        d_in, n, k = (int(v) for v in s["shape"])
+        det = cls(k=k)
+        det.norm = _Standardise(None, s["mean"], s["std"])
+        det.sae = TopKSAE(SaeConfig(d_in, n, k)).eval()
+        det.sae.load_state_dict({key[4:]: torch.as_tensor(v) for key, v in s.items()
+                                 if key.startswith("sae.")})
         return det
 
 
@@ -314,7 +369,7 @@ def _sigmoid(z):
 
 
 DETECTORS: dict[str, Any] = {d.name: d for d in (MLPProbe, LSTMProbe, Mahalanobis, KNN,
-                                                  ElapsedTime)}
+                                                  SAEReconstruction, ElapsedTime)}
 
 
 def make_detector(name: str, seed: int = 0) -> Detector:
@@ -322,7 +377,7 @@ def make_detector(name: str, seed: int = 0) -> Detector:
     if name not in DETECTORS:
         raise AnalysisError(f"unknown detector {name!r}; choose from {', '.join(DETECTORS)}")
     cls = DETECTORS[name]
-    return cls(seed=seed) if name in ("mlp", "lstm", "knn") else cls()
+    return cls(seed=seed) if name in ("mlp", "lstm", "knn", "sae") else cls()
 
 
 def load_detector(name: str, state: dict[str, np.ndarray]) -> Detector:

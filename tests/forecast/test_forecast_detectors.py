@@ -93,4 +93,4 @@ def test_protocol_scores_every_held_out_episode():
 
 
 def test_detectors_are_named_once():
-    assert set(DETECTORS) == {"mlp", "lstm", "mahalanobis", "knn", "elapsed_time"}
+    assert set(DETECTORS) == {"mlp", "lstm", "mahalanobis", "knn", "sae", "elapsed_time"}
