@@ -94,3 +94,16 @@ def test_the_cli_reports_and_refuses_a_bad_feature_spec(trained, capsys):
                      "--feature", spec]) == 2
         assert "tap features: error:" in capsys.readouterr().err
     assert main(["features", "report", "--dir", folder + "/missing"]) == 2
+
+
+def test_a_spatial_features_map_covers_the_frame_and_others_have_none(trained):
+    from tap_core import checkpoint
+    from tap_core.views.features import feature_map
+
+    folder, ckpt, _, feats = trained
+    policy = checkpoint.load(ckpt).eval()
+    sae, _ = dictionary(folder, "bc", "phi_map")
+    live = int(feats[(feats.layer == "phi_map") & (feats.fires > 0)].feature.iloc[0])
+    cam = feature_map(policy, sae, episode(0), 0, "phi_map", live)
+    assert cam.shape == (128, 128) and 0.0 <= cam.min() and cam.max() <= 1.0
+    assert feature_map(policy, sae, episode(0), 0, "readout", live) is None
