@@ -27,13 +27,23 @@ KEYS_TO_THE_PAGE = """<script>
     const poll = () => (sent > since || performance.now() - start > 1000) ? done() : setTimeout(poll, 10);
     poll();
   });
+  let entered = null;  // the text box Enter was pressed in, until it has lost the focus
   const toPage = (e) => {
     const box = e.target;
     if (e.type === "keydown" && e.key === "Enter" && box instanceof HTMLInputElement
-        && box.type !== "checkbox") {
-      setTimeout(() => box.blur(), 0);
+        && box.type !== "checkbox" && box.type !== "range") {
+      entered = box;
+      setTimeout(() => { box.blur(); entered = null; }, 0);
+      return;
     }
-    if (onRange(e) && /^[a-z0-9]$/i.test(e.key) && !e.ctrlKey && !e.metaKey && !e.altKey) {
+    const key = e.isTrusted && /^[a-z0-9]$/i.test(e.key) && !e.ctrlKey && !e.metaKey
+      && !e.altKey;
+    const early = key && e.type === "keydown" && box === entered;
+    if (early) {  // a key before the blur's turn came (the browser runs input first)
+      box.blur();
+      entered = null;
+    }
+    if (key && (onRange(e) || early)) {
       e.stopImmediatePropagation();
       e.preventDefault();
       const again = new KeyboardEvent(e.type, {key: e.key, code: e.code, keyCode: e.keyCode,

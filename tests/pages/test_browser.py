@@ -527,7 +527,13 @@ def open_labelling(page, url: str, query: str) -> None:
 def saved_episode(page) -> int:
     """The episode id of the "Saved ..." message, once it shows."""
     saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+ \(")).first
-    saved.wait_for(timeout=60_000)
+    try:
+        saved.wait_for(timeout=60_000)
+    except Exception as err:  # noqa: BLE001 - say what the page showed instead
+        shown = page.locator("[data-testid=stAlert], [data-testid=stSidebar] input").all()
+        raise AssertionError("no 'Saved': " + " | ".join(
+            e.input_value() if e.evaluate("e => e.tagName") == "INPUT" else e.inner_text()
+            for e in shown)) from err
     return int(re.search(r"for episode (\d+) \(", saved.inner_text()).group(1))
 
 
@@ -545,6 +551,11 @@ def test_s_pressed_right_after_dragging_the_slider_saves_its_onset(app) -> None:
         try:
             page = browser.new_page(viewport={"width": 1400, "height": 1000})
             open_labelling(page, url, "annotator=drag")
+            forecast = page.get_by_text("Forecast of the mlp detector").first  # issue 43
+            forecast.wait_for(timeout=60_000)
+            chart = forecast.locator("xpath=ancestor::div[@data-testid='stElementContainer'][1]"
+                                     "/preceding-sibling::div[1]//img").evaluate(
+                "(img) => [img.naturalWidth, img.naturalHeight]")
             page.locator("h1").first.click()
             page.keyboard.press("7")
             wait_idle(page, timeout_s=60)
@@ -554,7 +565,7 @@ def test_s_pressed_right_after_dragging_the_slider_saves_its_onset(app) -> None:
         finally:
             browser.close()
     choice = CHOICES[[c.key for c in CHOICES].index("7")]
-    assert frame > 0
+    assert frame > 0 and chart[0] > 2 * chart[1] > 300  # the forecast chart, wide, above it
     assert stored_labels(root, episode, "drag") == [(choice.category, choice.subtype, frame)]
 
 
