@@ -141,7 +141,11 @@ def test_moving_the_slider_ticks_the_onset_and_unticking_declines_it():
     views.mark_onset(state, 2)
     assert state == {"frame:2": 6, "onset:2": True, "onset_declined:2": False}
     assert views.onset_of(state, 2) == 6
-    state["onset:2"] = False  # the box unticked by hand
+    stale = {**state, "onset:2": False}  # an untick from a browser never shown the tick
+    views.onset_toggled(stale, 2)
+    assert stale["onset:2"] is True and views.onset_of(stale, 2) == 6
+    views.onset_drawn(state, 2)  # the page draws the box ticked
+    state["onset:2"] = False  # and the person unticks it
     views.onset_toggled(state, 2)
     assert state["onset_declined:2"] is True and views.onset_of(state, 2) is None
 
