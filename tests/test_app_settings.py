@@ -14,6 +14,7 @@ import psutil
 import tomllib
 
 from tap_core import workspace
+from tests.pages.test_browser import stop_app
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -68,8 +69,4 @@ def test_streamlit_run_listens_on_loopback_only(tmp_path):
         assert addresses, "streamlit did not start listening within 60 s"
         assert all(a in ("127.0.0.1", "::1") for a in addresses), addresses
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_app(proc, timeout=20)

@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import require_or_skip
+from tests.pages.conftest import label_first_failure
 
 REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = Path("/usr/bin/chromium")
@@ -88,6 +89,15 @@ def start_app(root: Path, port: int, **env: str) -> subprocess.Popen:
                                             "MUJOCO_GL": "egl", **env})
 
 
+def stop_app(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """Stop a server `start_app` (or any test) started: terminate, then kill if it lingers."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     """The app on a free port over a seeded workspace: (url, workspace root)."""
@@ -105,11 +115,7 @@ def app(tmp_path_factory):
         wait_healthy(url, proc)
         yield url, root
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_app(proc)
 
 
 @pytest.fixture(scope="module")
@@ -404,11 +410,7 @@ def team(tmp_path_factory):
         yield f"http://127.0.0.1:{port}", f"http://127.0.0.1:{app_port}", root
     finally:
         for proc in (proxy, app):
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_app(proc)
 
 
 def _label_as(browser, url: str, user: str, key: str) -> dict:
@@ -419,31 +421,7 @@ def _label_as(browser, url: str, user: str, key: str) -> dict:
     try:
         page = context.new_page()
         page.goto(f"{url}/failures")
-        page.get_by_text("Role:").first.wait_for(timeout=120_000)
-        wait_idle(page, timeout_s=120)
-        if user in REVIEWERS:  # a reviewer's queue opens on the disagreements: show them all
-            page.locator("[data-testid=stSidebar] label").filter(has_text="all").first.click()
-            page.wait_for_timeout(1000)
-            wait_idle(page, timeout_s=120)
-        page.get_by_role("button", name="Save and next").wait_for(timeout=300_000)
-        wait_idle(page, timeout_s=120)
-        box = page.get_by_role("textbox", name="Annotator")
-        shown = {"name": box.input_value(), "editable": box.is_editable(),
-                 "adjudicate": page.get_by_text("Adjudicate (this is the final label)").count(),
-                 "role": page.get_by_text(re.compile(r"Role: \w+")).first.inner_text()}
-        page.locator("h1").first.click()  # focus on the page: keys go to its shortcuts
-        page.keyboard.press(key)
-        page.wait_for_timeout(500)
-        page.keyboard.press("s")
-        saved = page.get_by_text(re.compile(r"Saved .+ for episode \d+ \(")).first
-        try:
-            saved.wait_for(timeout=180_000)
-        except Exception as err:  # noqa: BLE001 - say what the page showed instead
-            raise AssertionError(f"{user}: no 'Saved' after {key} and S; the page showed: "
-                                 f"{page.locator('[data-testid=stMain]').inner_text()[:1500]}"
-                                 ) from err
-        shown["episode"] = int(re.search(r"for episode (\d+) \(", saved.inner_text()).group(1))
-        return shown
+        return label_first_failure(page, key, reviewer=user in REVIEWERS)
     finally:
         context.close()
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import importlib.util
 import re
 import secrets
-import subprocess
 
 import pytest
 
@@ -21,6 +20,7 @@ from tests.pages.test_browser import (
     free_port,
     seeded_workspace,
     start_app,
+    stop_app,
     wait_healthy,
 )
 
@@ -68,11 +68,7 @@ def oidc_app(tmp_path_factory):
             # the redirect_uri's host: the login's cookies are set for it
             yield f"http://localhost:{port}", root
         finally:
-            app.terminate()
-            try:
-                app.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                app.kill()
+            stop_app(app)
 
 
 def log_in(page, url: str, sub: str) -> dict:

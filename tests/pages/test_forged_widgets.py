@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import subprocess
 
 import pytest
 import websockets
@@ -13,7 +12,13 @@ from streamlit.proto.BackMsg_pb2 import BackMsg
 from streamlit.proto.ForwardMsg_pb2 import ForwardMsg
 from streamlit.proto.WidgetStates_pb2 import WidgetState
 
-from tests.pages.test_browser import free_port, seeded_workspace, start_app, wait_healthy
+from tests.pages.test_browser import (
+    free_port,
+    seeded_workspace,
+    start_app,
+    stop_app,
+    wait_healthy,
+)
 from workbench.widget_guard import widget_name
 
 
@@ -26,11 +31,7 @@ def server(tmp_path_factory):
         wait_healthy(f"http://127.0.0.1:{port}", proc)
         yield f"ws://127.0.0.1:{port}/_stcore/stream"
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_app(proc)
 
 
 async def _rerun(ws, states: list[WidgetState] = ()) -> list:
