@@ -134,6 +134,12 @@ def candidates(feats: pd.DataFrame, model: str, n: int, layers=None,
     return table.head(n).drop(columns="abs_r").reset_index(drop=True)
 
 
+def bundled(folder: str | Path, model: str, layer: str) -> bool:
+    """Whether the folder holds the dictionary itself, not only its rows in the tables (the
+    fixtures leave the keypoints' out: docs/fixtures.md)."""
+    return (Path(folder) / model / f"{layer}.safetensors").is_file()
+
+
 def dictionary(folder: str | Path, model: str, layer: str):
     """A kept dictionary and its meta."""
     path = Path(folder) / model / f"{layer}.safetensors"
@@ -181,7 +187,8 @@ def matching_table(folder: str | Path, pairs: list[tuple[str, str]]) -> pd.DataF
     rows = []
     for a, b in pairs:
         for layer in feats[feats.model == a].layer.unique():
-            if not ((feats.model == b) & (feats.layer == layer)).any():
+            if not ((feats.model == b) & (feats.layer == layer)).any() or not (
+                    bundled(folder, a, layer) and bundled(folder, b, layer)):
                 continue
             cos = best_cosines(folder, a, b, layer)
             sae, _ = dictionary(folder, b, layer)

@@ -20,7 +20,7 @@ from tap_core.features.collect import goals
 from tap_core.features.data import EpisodeFrames, cached_episode
 from tap_core.features.layers import SPATIAL, capture
 from tap_core.features.pipeline import TOP_FRAMES
-from tap_core.features.report import dictionary, tables
+from tap_core.features.report import bundled, dictionary, tables
 from tap_core.features.steer import Intervention, SteeredAgent, measures
 from tap_core.features.steering_plan import checkpoint_path
 from tap_core.model import frames_to_tensor
@@ -38,10 +38,11 @@ def default_folder() -> Path:
 
 
 def choices(folder: str | Path) -> dict[str, list[str]]:
-    """Model -> the layers with a kept dictionary."""
+    """Model -> the layers with a kept dictionary the folder holds."""
     recon, _ = tables(folder)
     kept = recon[recon["kept"].astype(bool)]
-    return {m: list(g["layer"]) for m, g in kept.groupby("model", sort=False)}
+    return {m: [layer for layer in g["layer"] if bundled(folder, m, layer)]
+            for m, g in kept.groupby("model", sort=False)}
 
 
 def reconstruction(folder: str | Path, model: str, layer: str) -> dict:
