@@ -249,7 +249,10 @@ def test_a_worker_node_killed_mid_run_loses_nothing_that_finished(cluster_run, l
     tries = cluster.read_attempts(stage1)
     assert len(tries) >= 2 and tries[0]["node"] == killed[0] != tries[1]["node"]
     assert tries[0]["resumed_from"] == 0
-    assert tries[1]["resumed_from"] == tries[1]["last_saved"] > 0  # its last checkpoint
+    # resumed from its last resume state, not from scratch: that is its last checkpoint unless
+    # the kill fell between a checkpoint and its resume state (train.py writes the checkpoint
+    # first), when it is the one before
+    assert 0 < tries[1]["resumed_from"] <= tries[1]["last_saved"]
     steps = [json.loads(s)["step"] for s in (stage1 / "metrics.jsonl").read_text().splitlines()]
     assert steps[-1] == SCALES[SCALE].stage1_steps and tries[1]["resumed_from"] in steps
     for name in STORES:  # each planned trial once: the killed node's were run again
