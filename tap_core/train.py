@@ -347,8 +347,13 @@ def setup(cfg: TrainConfig) -> Session:
     start = load_resume(out, policy, optimizer) if cfg.resume else 0
     model, optimizer = accel.prepare(policy, optimizer)
     provenance = _provenance(cfg, full, train_ds, val_ds, accel.num_processes)
-    return Session(cfg, accel, policy, model, optimizer, params, train_ds, val_ds, provenance,
-                   start)
+    session = Session(cfg, accel, policy, model, optimizer, params, train_ds, val_ds,
+                      provenance, start)
+    if start and accel.is_main_process:
+        _metrics_until(out, start)
+        if not all(f.is_file() for f in checkpoint.paths(out / f"step-{start:08d}")):
+            save_step_checkpoint(session, start)
+    return session
 
 
 def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> torch.optim.AdamW:
@@ -442,9 +447,9 @@ def _json_r2(scores: dict[str, float] | None) -> dict[str, float | None] | None:
 def _log_and_save(s: Session, step: int, window: list[float], rate: float
                   ) -> dict[str, float] | None:
     """Append a metrics line (train and validation loss, lr, samples/s; with until_r2 the
-    validation R² of dx, dy, dz); save a checkpoint and the resume state. Returns that R²
+    validation R² of dx, dy, dz); save the resume state and a checkpoint. Returns that R²
     (None without until_r2), on every process."""
-    cfg, policy, provenance = s.cfg, s.policy, s.provenance
+    cfg, policy = s.cfg, s.policy
     val, scores = validate(policy, s.val_ds, cfg, r2=cfg.until_r2 is not None)
     if not s.accel.is_main_process:
         return scores
@@ -455,9 +460,29 @@ def _log_and_save(s: Session, step: int, window: list[float], rate: float
         line["val_r2"] = _json_r2(scores)
     with open(out / "metrics.jsonl", "a") as f:
         f.write(json.dumps(line) + "\n")
-    checkpoint.save(policy, out / f"step-{step:08d}", {**provenance, "step": step})
     save_resume(out, policy, s.optimizer, step, window)
+    save_step_checkpoint(s, step)
     return scores
+
+
+def save_step_checkpoint(s: Session, step: int) -> None:
+    """The checkpoint of `step`. Written after the resume state of `step`, and again by a
+    resume that finds it missing (a run stopped between the two): so the latest step
+    checkpoint is always the step a resume continues from."""
+    checkpoint.save(s.policy, Path(s.cfg.out) / f"step-{step:08d}",
+                    {**s.provenance, "step": step})
+
+
+def _metrics_until(out: Path, step: int) -> None:
+    """Drop metrics lines after `step` (written by a run stopped before its resume state of
+    that step): the resumed run writes them again, once."""
+    path = out / "metrics.jsonl"
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines()
+    kept = [line for line in lines if json.loads(line).get("step", 0) <= step]
+    if len(kept) != len(lines):
+        path.write_text("".join(line + "\n" for line in kept))
 
 
 def _provenance(cfg, full, train_ds, val_ds, world_size: int) -> dict:

@@ -83,6 +83,46 @@ def test_resume_reproduces_uninterrupted_run(square_data, tmp_path):
     assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
 
 
+def test_a_run_stopped_between_resume_state_and_checkpoint_resumes_from_its_last_checkpoint(
+        square_data, tmp_path, monkeypatch):
+    """Killed after step 20's metrics line and resume state, before its checkpoint: the resume
+    continues from 20, writes the missing checkpoint of 20 and one metrics line per step."""
+    cfg = _cfg(square_data, tmp_path / "part", steps=40, eval_every=20)
+    original = train_mod.save_step_checkpoint
+
+    class Killed(Exception):
+        pass
+
+    def killed_at_20(session, step):
+        if step == 20:
+            raise Killed
+        original(session, step)
+
+    monkeypatch.setattr(train_mod, "save_step_checkpoint", killed_at_20)
+    with pytest.raises(Killed):
+        run_training(cfg, progress=False)
+    out = tmp_path / "part"
+    assert train_mod.resumed_step(out) == 20 and not list(out.glob("step-*"))
+    monkeypatch.setattr(train_mod, "save_step_checkpoint", original)
+    session = train_mod.setup(_cfg(square_data, out, steps=40, eval_every=20, resume=True))
+    assert session.start == 20
+    assert checkpoint.read_sidecar(out / "step-00000020")["provenance"]["step"] == 20
+    saved = load_file(str(out / "step-00000020.safetensors"))
+    assert all(torch.equal(v, session.policy.state_dict()[k]) for k, v in saved.items())
+
+
+def test_a_resume_drops_metrics_lines_its_state_does_not_hold(square_data, tmp_path):
+    """A metrics line written after the last resume state (the run died before saving it) is
+    dropped on resume, so the resumed run's lines are each step's once."""
+    out = tmp_path / "part"
+    _interrupt_at(_cfg(square_data, out, steps=40, eval_every=20), step=20)
+    with open(out / "metrics.jsonl", "a") as f:  # a line of step 40 whose state never landed
+        f.write(json.dumps({"step": 40, "loss": 9.9}) + "\n")
+    run_training(_cfg(square_data, out, steps=40, eval_every=20, resume=True), progress=False)
+    lines = _metrics(out)
+    assert [x["step"] for x in lines] == [20, 40] and lines[-1]["loss"] != 9.9
+
+
 def _interrupt_at(cfg, step):
     """Run cfg but stop (as if killed) right after the checkpoint at `step`."""
     original = train_mod._log_and_save
