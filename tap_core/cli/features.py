@@ -2,7 +2,8 @@
 (tap_core.features). `train` learns a TopK dictionary per model and layer on stored episodes'
 frames and measures it; `report` prints the reconstruction table and each model's top features
 with their correlations and generality; `steer` runs the policy in closed loop with a feature
-added or ablated, beside unsteered runs from the same seeds, and tests the paired differences."""
+added or ablated, beside unsteered runs from the same seeds, and tests the paired differences;
+`compare` sets arms of several training seeds against each other (general against memorised)."""
 
 from __future__ import annotations
 
@@ -136,7 +137,55 @@ class SteerArgs:
         return 0
 
 
-COMMANDS = {"train": TrainArgs, "report": ReportArgs, "steer": SteerArgs}
+@dataclass
+class CompareArgs:
+    """General against memorised over training seeds: each arm's dictionaries, one model per
+    seed, against a baseline arm's, paired seed by seed, with bootstrap intervals."""
+
+    arm: list[str]
+    """ARM=MODEL[,MODEL...]: an arm's models, one per training seed, in seed order (seed i
+    of each arm is paired with seed i of the baseline)"""
+    dir: list[Path] = field(default_factory=lambda: [FIXTURE_DIR])
+    """folders written by `tap features train` holding the models named (each model once)"""
+    baseline: str = ""  # the arm the others are compared against (default: the last named)
+    boot: int = 2000  # bootstrap resamples
+    seed: int = 0
+    out: Path | None = None  # also write seeds.csv, per_seed.csv and over_seeds.csv here
+
+    def run(self) -> int:
+        from tap_core.features.report import _md
+        from tap_core.features.seeds import (
+            comparison,
+            parse_arm,
+            read_folders,
+            recon_table,
+            seed_table,
+        )
+
+        arms = dict(parse_arm(a) for a in self.arm)
+        if len(arms) != len(self.arm):
+            raise ConfigError("each arm once")
+        recon, feats = read_folders(self.dir)
+        baseline = self.baseline or list(arms)[-1]
+        per_arm = seed_table(feats, arms)
+        per_seed, over = comparison(feats, arms, baseline, boot=self.boot, seed=self.seed)
+        print("## Kept dictionaries\n\n" + _md(recon_table(recon, arms)))
+        print("\n## Generality per arm and seed\n\n" + _md(per_arm))
+        print(f"\n## Against {baseline}, per seed (95% interval over the features)\n\n"
+              + _md(per_seed[["arm", "layer", "stat", "seed", "model", "baseline", "value",
+                              "baseline_value", "diff", "lo", "hi"]]))
+        print(f"\n## Against {baseline}, over seeds (mean difference; hierarchical and "
+              "seed-only 95% bootstrap intervals)\n\n" + _md(over))
+        if self.out:
+            self.out.mkdir(parents=True, exist_ok=True)
+            per_arm.to_csv(self.out / "seeds.csv", index=False, float_format="%.4g")
+            per_seed.to_csv(self.out / "per_seed.csv", index=False, float_format="%.4g")
+            over.to_csv(self.out / "over_seeds.csv", index=False, float_format="%.4g")
+        return 0
+
+
+COMMANDS = {"train": TrainArgs, "report": ReportArgs, "steer": SteerArgs,
+            "compare": CompareArgs}
 
 
 def run(argv: Sequence[str], prog: str) -> int:
