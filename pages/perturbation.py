@@ -1,5 +1,6 @@
 """Perturbation testing: move any perturbation by hand, watch two policies act from the same
-perturbed initial state, and turn a dimension into a robustness curve."""
+perturbed initial state, steer a policy's dictionary feature beside its unsteered run, and turn
+a dimension into a robustness curve."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from tap_core.sim.perturb import MAX_DISTRACTORS, TABLECLOTHS
 from tap_core.views import perturbation as views
 from tap_core.views.perturbation import COUNT, CUSTOM_TEXT, LIGHT_AXES, SLIDERS, WOOD
 from tap_core.workspace import workspace_dir
-from workbench.perturbation_panels import show_runs, stored_curve, sweep_panel
+from workbench.perturbation_panels import show_runs, steer_panel, stored_curve, sweep_panel
 from workbench.ui import fresh, keep, shows_errors
 
 PREVIEW = 384
@@ -207,6 +208,9 @@ if note:
     st.info(note)
 models = pick_policies(choices, picks)
 run_panel(task, seed, models)
+
+st.header("Steer a feature: steered beside unsteered, from this state")
+steer_panel(task, seed, models)  # a dictionary feature of Policy A or B (docs/features.md)
 
 st.header("Robustness sweep")
 stored_curve(root)

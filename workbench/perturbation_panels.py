@@ -1,6 +1,7 @@
 """The Perturbation page's panels: what two runs did (replays, outcomes, actions, Grad-CAM over
-time, downloads) and the robustness sweep (background runs, progress, Wilson intervals, the
-stored azimuth curve); widgets and calls."""
+time, downloads), a dictionary feature steered beside the unsteered run from the scene shown,
+and the robustness sweep (background runs, progress, Wilson intervals, the stored azimuth
+curve); widgets and calls."""
 
 from __future__ import annotations
 
@@ -16,11 +17,12 @@ from tap_core.evaluation.runner import SweepTask, stored_rows
 from tap_core.plotting import colour_bar, figure_bytes
 from tap_core.store import LabelStore
 from tap_core.video import mp4_bytes
+from tap_core.views import features as fviews
 from tap_core.views import perturbation as views
 from tap_core.views.perturbation import GRID
 from tap_core.workspace import default_db_url
 from workbench.replay_panel import recording_download, replay_controls, replay_media
-from workbench.ui import shows_errors
+from workbench.ui import fresh, keep, shows_errors
 
 
 def show_runs(runs: list[live.PolicyRun]) -> None:
@@ -84,6 +86,71 @@ def gradcam_panel(runs: list[live.PolicyRun]) -> None:
     st.caption("Each policy is scaled by its own 99th percentile over the rollout, so a policy "
                "with smaller gradients is not blanked by the other; compare shapes, not "
                "colours, across policies.")
+
+
+def steer_panel(task: str, seed: int, models: dict[str, str]) -> None:
+    """One of the page's policies with a dictionary feature steered (alpha x its typical
+    activation) or ablated, beside the same policy unsteered, both from the perturbed scene and
+    seed shown above; what the steering changed, measured."""
+    if not models:
+        return
+    folder = str(fviews.default_folder())
+    name = st.selectbox("Policy to steer", list(models), key="pt_steer_policy",
+                        help="one of the two policies picked above")
+    with shows_errors() as shown:
+        model, why = fviews.steering_target(models[name], folder)
+        options = fviews.choices(folder).get(model, []) if model else []
+    if shown.failed:
+        return
+    if model is None or not options:
+        st.info(f"No steering for {name}: {why}.")
+        return
+    st.caption(f"{name}: {why} · `{folder}`")
+    a, b, c, d = st.columns([2, 4, 1, 2])
+    layer = a.selectbox("Layer", options, key=f"pt_steer_layer:{model}")
+    with shows_errors() as shown:
+        table = fviews.feature_table(folder, model, layer)
+    if shown.failed:
+        return
+    feature = b.selectbox("Feature (the most state-correlated first)", list(table.feature),
+                          key=f"pt_steer_feature:{model}:{layer}",
+                          format_func=lambda f: fviews.feature_label(table, f))
+    ablate = c.toggle("Ablate", key="pt_steer_ablate", help="zero the feature instead of "
+                      "adding its direction (the dictionary's error is kept)")
+    alpha = float(d.number_input("alpha (x its typical activation)", -20.0, 20.0, 1.0, 0.5,
+                                 key="pt_steer_alpha", disabled=ablate))
+    pert = st.session_state.get("pt_perturbation")
+    sig = (task, seed, pert, model, layer, int(feature), ablate, alpha)
+    if st.button("Run unsteered and steered", icon=":material/tune:", key="pt_steer_run"):
+        if pert is None:
+            st.error("fix the perturbation above before running")
+        else:
+            bar = st.progress(0.0, text="unsteered: starting")
+            with shows_errors():
+                keep("pt_steered", sig, fviews.steered_side_by_side(
+                    folder, model, layer, int(feature), task, seed, alpha, ablate, pert,
+                    on_step=lambda done, text: bar.progress(min(done, 1.0), text=text)))
+            bar.empty()
+    stored = st.session_state.get("pt_steered")
+    if stored:
+        if fresh("pt_steered", sig) is None:
+            st.caption("This run is from earlier settings; press Run to steer the current ones.")
+        show_steered(stored[1])
+
+
+def show_steered(run: fviews.SideBySide) -> None:
+    """The two runs' replays side by side, their outcomes and what the steering changed."""
+    st.video(mp4_bytes(run.frames))
+    cols = st.columns(2)
+    for col, row in zip(cols, run.measures.itertuples(), strict=True):
+        col.markdown(f"**{row.run}** · entire: {'yes' if row.success else 'no'} · "
+                     f"{row.steps} steps")
+    st.caption(f"Left: unsteered · right: {run.intervention}; both from seed {run.seed}'s "
+               "initial state of the scene above (128 px policy input).")
+    st.markdown("**What the steering changed** (episode means; Δ = steered − unsteered)")
+    st.dataframe(run.delta, hide_index=True, width="stretch")
+    with st.expander("Every measure of both runs"):
+        st.dataframe(run.measures, hide_index=True, width="stretch")
 
 
 def sweep_panel(task: str, choices: dict[str, str]) -> None:

@@ -1,12 +1,15 @@
 """What the Features page shows, computed: the dictionaries of a folder (`tap features train`),
 per feature its reconstruction row, correlations and generality, its top-activating frames
 (rendered again from the stored episodes, with the feature's map over the frame for a spatial
-layer), and a steered run beside the unsteered one from one state (`steered_side_by_side`,
-which the Perturbation page may call too)."""
+layer), a steered run beside the unsteered one from one state (`steered_side_by_side`, which
+the Perturbation page calls on its perturbed scene) with what the steering changed (`deltas`),
+and one feature on any frame (`feature_on_frame`, what the Attention page draws beside
+Grad-CAM)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
@@ -23,10 +26,11 @@ from tap_core.features.pipeline import TOP_FRAMES
 from tap_core.features.report import bundled, dictionary, tables
 from tap_core.features.steer import Intervention, SteeredAgent, measures
 from tap_core.features.steering_plan import checkpoint_path
-from tap_core.model import frames_to_tensor
+from tap_core.model import Stage, frames_to_tensor
 from tap_core.plotting import overlay
-from tap_core.sim import make_env
-from tap_core.workspace import default_db_url, workspace_dir
+from tap_core.policies.spec import EXPERT, NATIVE, PolicyRef
+from tap_core.sim import Perturbation, make_env
+from tap_core.workspace import default_db_url, file_sha256, workspace_dir
 
 SHOWN = ["feature", "fires", "best_state", "r_state", "best_action", "r_action", "top_episodes",
          "top_tasks", "top_scenarios", "effective_episodes"]
@@ -79,19 +83,40 @@ def _model(folder: str, model: str, layer: str):
     return checkpoint.load(checkpoint_path(meta.get("checkpoint"))).eval(), sae
 
 
+def _upsample(grid: np.ndarray, height: int, width: int) -> np.ndarray:
+    """A (h, w) grid over the frame's (height, width), each pixel its cell's value."""
+    rows = np.arange(height) * grid.shape[0] // height
+    cols = np.arange(width) * grid.shape[1] // width
+    return grid[rows][:, cols]
+
+
+def raw_feature_map(policy, sae, ep, t: int, layer: str, feature: int
+                    ) -> tuple[np.ndarray | None, float]:
+    """(the feature's activation over the frame's positions, upsampled to the frame (None for
+    a layer that is not spatial), its activation on the frame: the largest over positions for
+    a spatial layer). `ep` holds `frames` (T+1, H, W, 3) and the `instruction`."""
+    if not 0 <= feature < sae.cfg.n_features:
+        raise ConfigError(f"feature {feature} is not one of the dictionary's "
+                          f"{sae.cfg.n_features}")
+    if not 0 <= t < len(ep.frames) - (policy.stage == Stage.INVERSE_DYNAMICS):
+        raise ConfigError(f"frame {t} is not a frame of this episode (with its next one)")
+    rows, _ = capture(policy, frames_to_tensor(ep.frames[t: t + 1]), goals(policy, ep, t, t + 1))
+    with torch.no_grad():
+        z = sae.encode(rows[layer][0].float().reshape(-1, sae.cfg.d_in))[:, feature].numpy()
+    if layer not in SPATIAL:
+        return None, float(z[0])
+    side = int(round(np.sqrt(len(z))))
+    grid = z.reshape(side, side)
+    return _upsample(grid, *ep.frames.shape[1:3]).astype(np.float32), float(z.max())
+
+
 def feature_map(policy, sae, ep: EpisodeFrames, t: int, layer: str, feature: int
                 ) -> np.ndarray | None:
     """The feature's activation over the frame's positions, upsampled to the frame and scaled
-    to [0, 1] (None for a layer that is not spatial)."""
-    if layer not in SPATIAL:
+    to [0, 1] by its max (None for a layer that is not spatial)."""
+    up, _ = raw_feature_map(policy, sae, ep, t, layer, feature)
+    if up is None:
         return None
-    rows, _ = capture(policy, frames_to_tensor(ep.frames[t: t + 1]), goals(policy, ep, t, t + 1))
-    with torch.no_grad():
-        z = sae.encode(rows[layer][0].float())[:, feature].numpy()
-    side = int(round(np.sqrt(len(z))))
-    grid = z.reshape(side, side)
-    size = ep.frames.shape[1]
-    up = np.kron(grid, np.ones((size // side, size // side)))
     return up / up.max() if up.max() > 0 else up
 
 
@@ -126,13 +151,46 @@ class SideBySide:
     frames: np.ndarray  # (T, H, 2W, 3): unsteered left, steered right
     measures: pd.DataFrame  # one row per run: success and the steering measures
     intervention: str
+    delta: pd.DataFrame = field(default_factory=pd.DataFrame)  # `deltas(measures)`
+    seed: int = 0
+    first_frames: tuple[np.ndarray, ...] = ()  # each run's first policy input
+
+
+DELTAS = {"success": "success (1 yes, 0 no)", "ee_vx": "ee velocity x (m/s)",
+          "ee_vy": "ee velocity y (m/s)", "ee_vz": "ee velocity z (m/s)",
+          "ee_speed": "ee speed (m/s)", "direction": "ee direction: angle between the runs' "
+          "mean velocities (deg)", "gripper": "gripper opening (m)",
+          "gripper_v": "gripper velocity (m/s)", "first_close": "first gripper close (step)"}
+
+
+def deltas(table: pd.DataFrame) -> pd.DataFrame:
+    """What steering changed, from the measures of the unsteered run (row 0) and the steered
+    one (row 1): per quantity of DELTAS their episode means and Δ = steered - unsteered; the
+    direction's Δ is the angle between the two runs' mean end-effector velocities."""
+    if len(table) != 2:
+        raise ConfigError(f"a side by side has two runs, got {len(table)}")
+    base, steered = (table.iloc[i] for i in (0, 1))
+    rows = []
+    for key, what in DELTAS.items():
+        if key == "direction":
+            v = [np.array([r.ee_vx, r.ee_vy, r.ee_vz], float) for r in (base, steered)]
+            norms = np.linalg.norm(v[0]) * np.linalg.norm(v[1])
+            cos = float(v[0] @ v[1] / norms) if norms > 0 else np.nan
+            rows.append({"quantity": what, "unsteered": np.nan, "steered": np.nan,
+                         "delta": float(np.degrees(np.arccos(np.clip(cos, -1, 1))))})
+            continue
+        a, b = float(base[key]), float(steered[key])
+        rows.append({"quantity": what, "unsteered": a, "steered": b, "delta": b - a})
+    return pd.DataFrame(rows)
 
 
 def steered_side_by_side(folder: str | Path, model: str, layer: str, feature: int, task: str,
                          seed: int, alpha: float = 4.0, ablate: bool = False,
-                         scenario: str = "standard") -> SideBySide:
-    """The model from `seed`'s initial state, unsteered and with the feature steered (alpha x
-    its typical activation) or ablated."""
+                         scenario: str | Perturbation = "standard",
+                         on_step: Callable[[float, str], None] | None = None) -> SideBySide:
+    """The model from `seed`'s initial state under `scenario` (a preset's name or the
+    Perturbation a page shows), unsteered and with the feature steered (alpha x its typical
+    activation) or ablated; `on_step(fraction, text)` as the two runs go."""
     from tap_core.evaluation.live import side_by_side  # heavy: rerun, gradcam
     from tap_core.policies import NativePolicy  # heavy: torch
 
@@ -140,22 +198,138 @@ def steered_side_by_side(folder: str | Path, model: str, layer: str, feature: in
     row = feats[(feats.model == model) & (feats.layer == layer) & (feats.feature == feature)]
     if row.empty:
         raise ConfigError(f"{model} / {layer} has no feature {feature}")
+    if not np.isfinite(alpha):
+        raise ConfigError(f"alpha {alpha!r} is not a number")
     model_, sae = _model(str(folder), model, layer)
+    if model_.stage == Stage.INVERSE_DYNAMICS:
+        raise ConfigError(f"{model} is a Stage 1 policy: it acts towards a goal frame o_t+1, "
+                          "which a closed-loop run has none of; steer a Stage 2 or BC policy")
     policy = NativePolicy(model_, model)
     what = Intervention(layer, feature, "ablate" if ablate else "add", alpha,
                         float(row.iloc[0].typical))
     runs, rows = [], []
-    for name, w in (("unsteered", None), (what.name, what)):
-        env = make_env(task, scenario, seed=seed)
-        try:
+    env = make_env(task, scenario, seed=seed)  # one scene; each run resets it to seed's state
+    try:
+        for i, (name, w) in enumerate((("unsteered", None), (what.name, what))):
+            tick = None if on_step is None else (
+                lambda t, n, i=i, name=name: on_step((i + (t + 1) / n) / 2,
+                                                     f"{name}: step {t + 1} of at most {n}"))
             agent = SteeredAgent(policy, {layer: sae}, w)
-            result = rollout(env, agent, seed)
-        finally:
-            env.close()
-        runs.append(result.frames)
-        rows.append({"run": name, "success": bool(result.success),
-                     **measures(np.array(agent.log), result.actions)})
-    return SideBySide(side_by_side(runs), pd.DataFrame(rows), what.name)
+            result = rollout(env, agent, seed, on_step=tick)
+            runs.append(result.frames)
+            rows.append({"run": name, "success": bool(result.success),
+                         "steps": len(result.actions),
+                         **measures(np.array(agent.log), result.actions)})
+    finally:
+        env.close()
+    table = pd.DataFrame(rows)
+    return SideBySide(side_by_side(runs), table, what.name, deltas(table), seed,
+                      tuple(r[0] for r in runs))
+
+
+def steering_target(ref: str, folder: str | Path) -> tuple[str | None, str]:
+    """(the model whose dictionaries the folder holds for the policy `ref` names, else None;
+    why, in one line). A dictionary belongs to one checkpoint: matched by the weights' bytes,
+    so the workspace's copy of a fixture checkpoint finds the fixture's dictionaries."""
+    try:
+        parsed = PolicyRef.parse(ref)
+    except ConfigError as err:
+        return None, str(err)
+    if parsed.kind == EXPERT:
+        return None, ("the scripted expert has no network to steer: only native TAP policies "
+                      "(Stage 2, BC) have the hooks steering needs")
+    if parsed.kind != NATIVE:
+        return None, (f"a {parsed.kind} policy is not a native TAP policy: only Stage 1, Stage "
+                      "2 and BC checkpoints have the hooks steering needs")
+    path = Path(parsed.path)
+    path = path if path.suffix == ".safetensors" else path.with_name(path.name + ".safetensors")
+    if not path.is_file():
+        return None, f"{path}: no checkpoint here"
+    mine = _digest(str(path), path.stat().st_mtime)
+    try:
+        learned = _checkpoints(str(folder))
+    except ConfigError:
+        return None, (f"{folder} holds no dictionaries: learn them with `tap features train "
+                      f"--out {folder}`")
+    for m, meta in learned.items():
+        if _digest(meta, Path(meta).stat().st_mtime) == mine:
+            return m, f"the dictionaries of {m} (learned on {meta})"
+    return None, (f"no dictionary in {folder} was learned on {path.name}: learn one with "
+                  "`tap features train --models NAME=PATH`")
+
+
+def _checkpoints(folder: str) -> dict[str, str]:
+    """Model -> the checkpoint its kept dictionaries were learned on (the first bundled one)."""
+    out = {}
+    for m, layers in choices(folder).items():
+        for layer in layers:
+            try:
+                out[m] = str(checkpoint_path(dictionary(folder, m, layer)[1].get("checkpoint")))
+            except ConfigError:
+                continue
+            break
+    return out
+
+
+@lru_cache(maxsize=64)
+def _digest(path: str, mtime: float) -> str:
+    return file_sha256(Path(path))
+
+
+@dataclass
+class FeatureOnFrame:
+    """One feature on one frame: its map (raw activations over the frame; None for a layer that
+    is not spatial), its activation (the largest over positions for a spatial layer), its
+    typical activation when active, and its label."""
+
+    map: np.ndarray | None
+    activation: float
+    typical: float
+    label: str
+
+
+@dataclass
+class Frames:
+    """The frames a feature is read on ((T+1, H, W, 3) uint8) and the instruction they go
+    with (Stage 2 / BC); what `raw_feature_map` reads of an episode."""
+
+    frames: np.ndarray
+    instruction: str
+
+
+def feature_on_frame(folder: str | Path, model: str, layer: str, feature: int,
+                     frames: np.ndarray, t: int, instruction: str) -> FeatureOnFrame:
+    """The feature of the kept dictionary (model, layer) on frame t of `frames`."""
+    table = feature_table(folder, model, layer)
+    if not (table.feature == feature).any():
+        raise ConfigError(f"{model} / {layer} has no live feature {feature}")
+    policy, sae = _model(str(folder), model, layer)
+    if policy.stage != Stage.INVERSE_DYNAMICS and not instruction.strip():
+        raise ConfigError(f"{model} reads an instruction: type one to read its features")
+    up, z = raw_feature_map(policy, sae, Frames(np.asarray(frames), instruction), t, layer,
+                            feature)
+    _, feats = tables(folder)
+    typical = feats[(feats.model == model) & (feats.layer == layer)
+                    & (feats.feature == feature)].iloc[0].typical
+    return FeatureOnFrame(up, z, float(typical), feature_label(table, feature))
+
+
+def feature_scale(folder: str | Path, model: str, layer: str, feature: int,
+                  frames: np.ndarray, instruction: str) -> float:
+    """The 99th percentile of the feature's map over every frame of an episode (each with its
+    next frame): its 'shared' colour scale, the convention of the Grad-CAM maps beside it."""
+    from tap_core.attention.gradcam import percentile_scale  # heavy: captum
+
+    if layer not in SPATIAL:
+        raise ConfigError(f"{layer} is not spatial: it has no map to scale")
+    policy, sae = _model(str(folder), model, layer)
+    ep, n = Frames(np.asarray(frames), instruction), len(frames) - 1
+    rows, _ = capture(policy, frames_to_tensor(ep.frames[:n]), goals(policy, ep, 0, n))
+    with torch.no_grad():
+        z = sae.encode(rows[layer].reshape(-1, sae.cfg.d_in).float())[:, feature].numpy()
+    side = int(round(np.sqrt(z.size // n)))
+    grids = z.reshape(n, side, side)
+    return percentile_scale([_upsample(g, *ep.frames.shape[1:3]) for g in grids])
 
 
 def feature_label(table: pd.DataFrame, feature: int) -> str:

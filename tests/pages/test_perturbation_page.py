@@ -1,16 +1,20 @@
 """The perturbation page under AppTest: presets fill the controls, bad values are messages,
-Run stores two paired rollouts (failures reach the labelling queue), sweeps resume."""
+Run stores two paired rollouts (failures reach the labelling queue), a dictionary feature is
+steered beside the unsteered run from the scene shown, sweeps resume."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 from streamlit.testing.v1 import AppTest
 
 from tap_core.sim import SCENARIOS
 from tap_core.store import LabelStore
-from tap_core.workspace import mark_seeded
+from tap_core.views import features as fviews
+from tap_core.workspace import FIXTURES, mark_seeded
 from tests.conftest import run_app
 from tests.evaluation.test_robustness import tiny_checkpoint
 
@@ -81,7 +85,7 @@ def test_presets_fill_the_controls_and_bad_values_are_messages(monkeypatch, tmp_
 def test_run_pairs_two_policies_and_stores_failures(monkeypatch, tmp_path) -> None:
     root = workspace(tmp_path / "ws", checkpoints=True)
     at = run_page(monkeypatch, root)
-    assert errors(at) == [] and not at.info
+    assert errors(at) == [] and not any("No fixtures'" in i.value for i in at.info)
     assert at.selectbox(key="pt_policy_a").value == "checkpoints/stage2.safetensors"
     assert at.selectbox(key="pt_policy_b").value == "checkpoints/bc.safetensors"
     at.slider(key="pt_camera_azimuth").set_value(10.0).run()
@@ -201,3 +205,90 @@ def test_the_instruction_swap_runs_policy_a_from_one_state_under_two_instruction
     stored = {store.episode(r.episode_id)["model"] for r in runs}
     store.close()
     assert stored == {"stage2"} and runs[0].episode_id != runs[1].episode_id
+
+
+# ----------------------------------------------------------------------------- steering
+STEER_TASK = "lift_block"  # 40 steps: the shortest episodes
+
+
+def with_dictionaries(root: Path) -> Path:
+    """A workspace holding the fixtures' Stage 2, BC and Stage 1 checkpoints and their
+    dictionaries (fixtures/features), nothing else."""
+    workspace(root, checkpoints=False)
+    (root / "checkpoints").mkdir()
+    for name in ("stage2", "bc", "stage1"):
+        for ext in (".safetensors", ".json"):
+            shutil.copy(FIXTURES / "checkpoints" / f"{name}{ext}", root / "checkpoints")
+    shutil.copytree(FIXTURES / "features", root / "features",
+                    ignore=shutil.ignore_patterns("top_frames*"))
+    return root
+
+
+def test_a_feature_steered_beside_unsteered_from_the_scene_shown(monkeypatch, tmp_path) -> None:
+    root = with_dictionaries(tmp_path / "ws")
+    at = run_app(monkeypatch, PAGE, root)
+    at.selectbox(key="pt_task").set_value(STEER_TASK).run()
+    at.slider(key="pt_camera_azimuth").set_value(10.0).run()
+    assert errors(at) == []
+    assert at.selectbox(key="pt_steer_policy").value == "stage2"  # Policy A
+    assert any("the dictionaries of tap_stage2" in c.value for c in at.caption)
+    assert at.selectbox(key="pt_steer_layer:tap_stage2").options == [
+        "phi_map", "phi_pooled", "readout"]  # the kept dictionaries the folder holds
+    at.selectbox(key="pt_steer_layer:tap_stage2").set_value("readout").run()
+    at.selectbox(key="pt_steer_feature:tap_stage2:readout").set_value(200).run()
+    at.number_input(key="pt_steer_alpha").set_value(4.0).run()
+    at.button(key="pt_steer_run").click().run()
+    assert errors(at) == []
+    _, run = at.session_state["pt_steered"]
+    pert = at.session_state["pt_perturbation"]
+    assert pert.camera_azimuth == 10.0 and run.seed == at.number_input(key="pt_seed").value
+    assert run.intervention == "readout#200 +4"
+    np.testing.assert_array_equal(run.first_frames[0], run.first_frames[1])  # one state
+    width = run.frames.shape[2] // 2
+    assert not np.array_equal(run.frames[:, :, :width], run.frames[:, :, width:])  # it steered
+    shown = next(d.value for d in at.dataframe if "delta" in d.value.columns)
+    want = fviews.steered_side_by_side(root / "features", "tap_stage2", "readout", 200,
+                                       STEER_TASK, run.seed, 4.0, False, pert)
+    np.testing.assert_array_equal(want.first_frames[0], run.first_frames[0])
+    pd.testing.assert_frame_equal(shown.reset_index(drop=True), want.delta)
+    assert len(at.get("video")) == 1 and any(
+        "both from seed" in c.value for c in at.caption)
+    # another setting: the run shown says it is from earlier settings
+    at.toggle(key="pt_steer_ablate").set_value(True).run()
+    assert any("from earlier settings" in c.value for c in at.caption)
+
+
+def test_steering_names_why_a_policy_cannot_be_steered(monkeypatch, tmp_path) -> None:
+    root = with_dictionaries(tmp_path / "ws")
+    tiny_checkpoint(root / "checkpoints" / "tiny", seed=3)
+    monkeypatch.setenv("TAP_ALLOW_CODE", "1")
+    at = run_page(monkeypatch, root)
+
+    def steer_b() -> list[str]:
+        at.selectbox(key="pt_steer_policy").set_value(
+            at.selectbox(key="pt_steer_policy").options[1]).run()
+        assert errors(at) == []
+        return [i.value for i in at.info if i.value.startswith("No steering")]
+
+    at.selectbox(key="pt_policy_b").set_value("scripted expert (reference)").run()
+    (note,) = steer_b()
+    assert "scripted expert has no network" in note and "\n" not in note
+    at.selectbox(key="pt_policy_b").set_value("your own policy (a KIND:PATH spec)...").run()
+    at.text_input(key="pt_spec_b").set_value("callable:tests.evaluation.user_policy:load@0.01")
+    at.run()
+    (note,) = steer_b()
+    assert "a callable policy is not a native TAP policy" in note and "\n" not in note
+    at.selectbox(key="pt_policy_b").set_value("checkpoints/tiny.safetensors").run()
+    (note,) = steer_b()
+    assert "no dictionary" in note and "tiny.safetensors" in note
+    # Stage 1 has dictionaries, but acts towards a goal frame: a named error, no traceback
+    at.selectbox(key="pt_policy_b").set_value("your own policy (a KIND:PATH spec)...").run()
+    at.text_input(key="pt_spec_b").set_value("tap:checkpoints/stage1.safetensors").run()
+    assert steer_b() == [] and any("the dictionaries of tap_stage1" in c.value
+                                   for c in at.caption)
+    at.button(key="pt_steer_run").click().run()
+    assert any("is a Stage 1 policy" in e for e in errors(at))
+    assert "pt_steered" not in at.session_state
+    at.slider(key="pt_camera_elevation").set_value(-60.0).run()
+    at.button(key="pt_steer_run").click().run()
+    assert any("fix the perturbation above" in e for e in errors(at))
