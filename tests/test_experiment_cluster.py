@@ -15,6 +15,7 @@ import shutil
 import threading
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -22,18 +23,24 @@ import pytest
 from tap_core import checkpoint
 from tap_core.cli import main
 from tap_core.errors import ConfigError
-from tap_core.evaluation.protocol import EXPERT, REAL_WORLD_TASKS
+from tap_core.evaluation.protocol import EXPERT, REAL_WORLD_TASKS, EvalConfig
 from tap_core.experiment import (
     SCALES,
     Experiment,
     cluster,
+    export,
     format_plan,
+    phases,
+    pipeline,
     plan,
     planning,
     run_experiment,
+    shipping,
 )
+from tap_core.sim import SHARED_SCENE
 from tap_core.store import LabelStore
 from tap_core.train import resumed_step
+from tap_core.workspace import file_sha256
 from tests.conftest import require_or_skip
 from tests.test_experiment import RATES
 from tests.test_store import pg_server as pg_server  # noqa: F401 (registers the fixture)
@@ -90,8 +97,8 @@ def cluster_run(ray_cluster, pg_server, tmp_path_factory):
     stage1 = exp.root / "runs" / "stage1"
 
     def first_checkpoint():
-        """Stage 1's first checkpoint and resume state"""
-        return resumed_step(stage1) > 0 and cluster.read_attempts(stage1)
+        """Stage 1's first resume state and the step checkpoint of its step"""
+        return saved_step(stage1) > 0 and cluster.read_attempts(stage1)
 
     killed = [_kill_node(ray_cluster, _wait_for(first_checkpoint, driver)[0]["node"])]
     val: list[LabelStore] = []
@@ -110,6 +117,14 @@ def cluster_run(ray_cluster, pg_server, tmp_path_factory):
     if "error" in done:
         raise done["error"]
     return exp, done["report"], killed
+
+
+def saved_step(run) -> int:
+    """The step of a training run's resume state when the step checkpoint of that step is
+    complete too (train.py saves the resume state first), else 0."""
+    step = resumed_step(run)
+    return step if step and all(f.is_file() for f in
+                                checkpoint.paths(run / f"step-{step:08d}")) else 0
 
 
 def _wait_for(what, driver: threading.Thread, poll: float = 0.05):
@@ -169,8 +184,10 @@ def test_a_cluster_run_is_refused_without_a_store_or_folder_its_nodes_share(tmp_
         Experiment(out=str(tmp_path), ray="auto", shared_dir=str(tmp_path))
     with pytest.raises(ConfigError, match="--store takes a PostgreSQL URL"):
         Experiment(out=str(tmp_path), ray="auto", store=f"sqlite:///{tmp_path}/r.db")
-    with pytest.raises(ConfigError, match="give --shared-dir"):
-        Experiment(out=str(tmp_path), ray="auto", store="postgresql+psycopg://u@h/tap")
+    shipped = Experiment(out="runs/y", ray="auto", store="postgresql+psycopg://u@h/tap")
+    assert Path(shipped.out).is_absolute()  # no shared folder: the files go through Ray
+    assert cluster.ships(shipped.ray, shipped.shared_dir)
+    assert not cluster.ships("local", None) and not cluster.ships("auto", str(tmp_path))
     with pytest.raises(ConfigError, match="not inside --shared-dir"):
         Experiment(out=str(tmp_path / "a"), ray="auto", store="postgresql+psycopg://u@h/tap",
                    shared_dir=str(tmp_path / "b"))
@@ -249,12 +266,115 @@ def test_a_worker_node_killed_mid_run_loses_nothing_that_finished(cluster_run, l
     tries = cluster.read_attempts(stage1)
     assert len(tries) >= 2 and tries[0]["node"] == killed[0] != tries[1]["node"]
     assert tries[0]["resumed_from"] == 0
-    # resumed from its last resume state, not from scratch: that is its last checkpoint unless
-    # the kill fell between a checkpoint and its resume state (train.py writes the checkpoint
-    # first), when it is the one before
-    assert 0 < tries[1]["resumed_from"] <= tries[1]["last_saved"]
+    # what the killed node left, as the retry found it before writing anything: the step of
+    # its resume state and its latest step checkpoint, one step (train.py saves the resume
+    # state, then that step's checkpoint, and the node was killed once both were saved)
+    last_saved = tries[1]["last_saved"]
+    assert last_saved > 0 and tries[1]["resumed_from"] == last_saved
+    sidecar = checkpoint.read_sidecar(stage1 / f"step-{last_saved:08d}")
+    assert sidecar["provenance"]["step"] == last_saved
     steps = [json.loads(s)["step"] for s in (stage1 / "metrics.jsonl").read_text().splitlines()]
-    assert steps[-1] == SCALES[SCALE].stage1_steps and tries[1]["resumed_from"] in steps
+    every = SCALES[SCALE].eval_every  # each step's line once: the resumed run went on from it
+    assert steps == list(range(every, SCALES[SCALE].stage1_steps + 1, every))
     for name in STORES:  # each planned trial once: the killed node's were run again
         df = LabelStore(exp.store_url(name)).results()
         assert df["uid"].is_unique and len(df) == sum(expected[name][1].values())
+
+
+def test_shipped_files_stay_inside_their_folder_and_under_the_limit(tmp_path, monkeypatch):
+    """What a cluster without a shared folder ships: a folder's files as tar bytes (the JSON
+    files naming the receiver's paths), unpacked only inside their destination; a tar with a
+    member outside it, or a shipment over TAP_SHIP_LIMIT_MB, refused by name."""
+    import io
+    import tarfile
+
+    run = tmp_path / "node" / "run"
+    (run / "sub").mkdir(parents=True)
+    (run / "sub" / "w.bin").write_bytes(b"\0" * 1000)
+    (run / "meta.json").write_text(json.dumps({"data": str(tmp_path / "node" / "data")}))
+    data = shipping.pack(run, "the run", rewrite={str(tmp_path / "node"): "/driver/exp"})
+    got = shipping.unpack(data, tmp_path / "home")
+    assert sorted(got) == ["meta.json", "sub/w.bin"]
+    assert json.loads((tmp_path / "home" / "meta.json").read_text()) == {
+        "data": "/driver/exp/data"}
+    assert (tmp_path / "home" / "sub" / "w.bin").read_bytes() == b"\0" * 1000
+    assert shipping.pack(run, "the run", ["sub/w.bin", "none"]) != data
+    evil = io.BytesIO()
+    with tarfile.open(fileobj=evil, mode="w") as tar:
+        info = tarfile.TarInfo("../outside.txt")
+        info.size = 1
+        tar.addfile(info, io.BytesIO(b"x"))
+    with pytest.raises(ConfigError, match="not a plain file inside"):
+        shipping.unpack(evil.getvalue(), tmp_path / "home")
+    assert not (tmp_path / "outside.txt").exists()
+    with pytest.raises(ConfigError, match="not inside"):
+        shipping.write_files({"../x.npz": b"x"}, tmp_path / "home")
+    monkeypatch.setenv(shipping.LIMIT_ENV, "0.0005")  # 524 bytes
+    with pytest.raises(shipping.ShipLimitError, match="give --shared-dir"):
+        shipping.pack(run, "the run")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
+def test_without_a_shared_folder_the_files_travel_through_ray(cluster_run, ray_cluster,
+                                                              pg_server, tmp_path):
+    """On the cluster run's cluster, a node with one (declared) GPU added, an experiment of
+    no --shared-dir: its Stage 2 training task (its expert data and Stage 1 checkpoint shipped
+    in from the driver's folder only) runs on the GPU node, records the device it chose there,
+    and its run's folder comes back: the same weights as the shared-folder run's Stage 2, its
+    JSON naming the driver's paths. Its trials' traces come back beside their rows, the rows
+    those of the shared-folder run; the grounding table reads them from a PostgreSQL run's
+    folder; the shared-folder run's fixtures export from its PostgreSQL store."""
+    import torch
+
+    shared_exp = cluster_run[0]
+    gpu = ray_cluster.add_node(num_cpus=1, num_gpus=1, object_store_memory=200 * 1024 ** 2)
+    ray_cluster.wait_for_nodes()
+    exp = Experiment(scale=SCALE, out=str(tmp_path / "exp"), ray=ray_cluster.address,
+                     store=pg_server(), workers=1, grounding=True)
+    assert cluster.ships(exp.ray, exp.shared_dir)
+    shutil.copytree(shared_exp.root / "data" / "expert", exp.root / "data" / "expert")
+    for f in checkpoint.paths(shared_exp.root / "runs" / "stage1" / "final"):
+        (exp.root / "runs" / "stage1").mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, exp.root / "runs" / "stage1" / f.name)
+    phases.train_all(exp, {"stage2": exp.trains()["stage2"]}, workers=1)
+    run = exp.root / "runs" / "stage2"
+    (line,) = cluster.read_attempts(run)
+    assert line["shipped"] and line["node"] == gpu.node_id and line["ray_gpus"] == ["0"]
+    assert line["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert str(exp.root) not in line["scratch"]  # it trained in a folder of its node
+    final, theirs = (checkpoint.read_sidecar(r / "final.safetensors")["provenance"]
+                     for r in (run, shared_exp.root / "runs" / "stage2"))
+    assert final["step"] == 20 and "tap-ray" not in json.dumps(final)  # the driver's paths
+    assert final["data"]["roots"] == [str(exp.root / "data" / "expert")]
+    assert final["train_config"]["init_from"] == str(exp.root / "runs" / "stage1" /
+                                                     "final.safetensors")
+    drop = {"roots"}  # the same episodes arrived as the shared-folder run read
+    assert ({k: v for k, v in final["data"].items() if k not in drop}
+            == {k: v for k, v in theirs["data"].items() if k not in drop})
+    assert (checkpoint.read_sidecar(run / "final.safetensors")["weights_sha256"]
+            == file_sha256(run / "final.safetensors"))  # arrived whole
+    assert [p.name for p in sorted(run.glob("step-*.safetensors"))] == [
+        p.name for p in sorted((shared_exp.root / "runs" / "stage2").glob("step-*.safetensors"))]
+    bc = LabelStore(shared_exp.store_url("test")).results()
+    task, shared = REAL_WORLD_TASKS[0], next(iter(SHARED_SCENE))
+    cfg = EvalConfig(models={"standard_bc": str(shared_exp.root / "runs" / "bc" /
+                                                "selected.safetensors")},
+                     tasks=[task, shared], scenarios=["standard"], trials=1,
+                     workers=1, split="test", store_url=exp.store_url("test"),
+                     keep_videos="all")
+    df = phases.evaluate_for(exp, cfg)
+    assert len(df) == 2 and df["uid"].is_unique
+    for rel in (f for col in ("video", "trace") for f in df[col]):
+        assert (exp.root / rel).is_file()  # shipped home beside the store's eval folder
+    cols = ["uid", "success", "partial", "steps", "instruction"]
+    mine = df[df.task == task][cols].reset_index(drop=True)
+    there = bc[bc.uid.isin(mine.uid)][cols].reset_index(drop=True)
+    pd.testing.assert_frame_equal(mine, there, check_dtype=False)
+    grounding = pipeline.grounding_episodes(exp, df)
+    assert list(grounding["task"]) == [shared] and grounding["named"].notna().all()
+    dest = tmp_path / "fixtures"
+    export.export_fixtures(shared_exp, dest)
+    exported = LabelStore(f"sqlite:///{dest / 'results.db'}").results()
+    assert sorted(exported["uid"]) == sorted(bc["uid"])
+    assert all((dest / f).is_file() for f in exported["trace"].dropna())

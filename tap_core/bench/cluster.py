@@ -1,11 +1,13 @@
 """Benchmarks of `tap experiment --ray`: what Ray adds per task on a local multi-node cluster
 (ray.cluster_utils.Cluster, every raylet on this machine), and with TAP_BENCH_POSTGRES (a
 PostgreSQL URL whose user may create databases) the smoke experiment's wall time on 1, 2 and
-3 worker nodes of one CPU each beside the local-process run."""
+3 worker nodes of one CPU each beside the local-process run, and on 2 nodes with its files
+shipped through the object store (no --shared-dir); and how fast a folder ships."""
 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -13,7 +15,7 @@ from pathlib import Path
 import sqlalchemy as sa
 
 from tap_core.bench import BenchOptions
-from tap_core.experiment import Experiment, cluster, run_experiment
+from tap_core.experiment import Experiment, cluster, run_experiment, shipping
 
 POSTGRES_ENV = "TAP_BENCH_POSTGRES"  # a server URL: the smoke runs' rows go to fresh databases
 OBJECT_STORE = 200 * 1024 ** 2  # bytes of object store per node
@@ -60,6 +62,34 @@ def task_overhead(n: int) -> dict[str, float]:
             "cluster.task_ms.round_trip": round(serial * 1000, 2)}
 
 
+def _unpacked_files(data: bytes) -> int:
+    """Unpack shipped bytes on a worker node (its scratch folder); returns the files."""
+    node = shipping.node_dir(cluster.ray_module().get_runtime_context().get_node_id())
+    dest = node / "bench" / str(time.time_ns())
+    try:
+        return len(shipping.unpack(data, dest))
+    finally:
+        shutil.rmtree(dest, ignore_errors=True)
+
+
+def shipping_rate(tmp: Path, mb: int) -> dict[str, float]:
+    """MB/s of shipping a folder of `mb` MB (16 files of random bytes) to a worker node: pack
+    here, put in the object store, unpacked there (one task), end to end."""
+    ray = cluster.ray_module()
+    folder = tmp / "ship"
+    folder.mkdir(parents=True, exist_ok=True)
+    for i in range(16):
+        (folder / f"f{i:02d}.bin").write_bytes(os.urandom(mb * 1024 ** 2 // 16))
+    remote = ray.remote(num_cpus=1)(_unpacked_files)
+    ray.get(remote.remote(shipping.pack(folder, "warm-up", ["f00.bin"])))
+    t = time.perf_counter()
+    ref = ray.put(shipping.pack(folder, "the bench folder"))
+    files = ray.get(remote.remote(ref))
+    seconds = time.perf_counter() - t
+    assert files == 16
+    return {"cluster.ship_mb_s": round(mb / seconds, 1)}
+
+
 def fresh_database(base: str, name: str) -> str:
     """A new, empty database `name` on the server of `base` (dropped first if it exists)."""
     url = sa.make_url(base)
@@ -80,14 +110,15 @@ def smoke_seconds(tmp: Path, base: str, scale: str = "smoke") -> dict[str, float
     t = time.perf_counter()
     run_experiment(Experiment(scale=scale, out=str(tmp / "local"), workers=2))
     out["cluster.smoke_s.local"] = round(time.perf_counter() - t, 1)
-    for workers in (1, 2, 3):
+    for workers, shipped in ((1, False), (2, False), (3, False), (2, True)):
         nodes = start_cluster(workers)
+        name = f"nodes{workers}" + ("_shipped" if shipped else "")
         try:
-            store = fresh_database(base, f"tap_bench_{workers}")
+            store = fresh_database(base, f"tap_bench_{name}")
             t = time.perf_counter()
-            run_experiment(Experiment(scale=scale, out=f"n{workers}", ray=nodes.address,
-                           shared_dir=str(tmp), store=store, workers=2))
-            out[f"cluster.smoke_s.nodes{workers}"] = round(time.perf_counter() - t, 1)
+            run_experiment(Experiment(scale=scale, out=str(tmp / name), ray=nodes.address,
+                           shared_dir=None if shipped else str(tmp), store=store, workers=2))
+            out[f"cluster.smoke_s.{name}"] = round(time.perf_counter() - t, 1)
         finally:
             stop_cluster(nodes)
     return out
@@ -95,11 +126,15 @@ def smoke_seconds(tmp: Path, base: str, scale: str = "smoke") -> dict[str, float
 
 def bench(args: BenchOptions) -> dict[str, float]:
     """cluster.task_ms.*: milliseconds Ray adds per task on a 2-node local cluster (batch:
-    many at once; round_trip: one at a time); with TAP_BENCH_POSTGRES and without --quick,
-    cluster.smoke_s.*: the smoke experiment's wall seconds locally and on 1-3 nodes."""
+    many at once; round_trip: one at a time); cluster.ship_mb_s: MB/s a folder ships to a
+    node through the object store; with TAP_BENCH_POSTGRES and without --quick,
+    cluster.smoke_s.*: the smoke experiment's wall seconds locally, on 1-3 nodes and on 2
+    nodes with its files shipped (nodes2_shipped)."""
     nodes = start_cluster(2)
     try:
         out = task_overhead(40 if args.quick else 200)
+        with tempfile.TemporaryDirectory(prefix="tap-bench-ship-") as tmp:
+            out |= shipping_rate(Path(tmp), 16 if args.quick else 64)
     finally:
         stop_cluster(nodes)
     base = os.environ.get(POSTGRES_ENV)

@@ -4,8 +4,10 @@ The options are Experiment's fields (tap_core/experiment/config.py) plus the fix
 `--train-seeds 0 1 2` trains and tests every arm once per training seed; `--plan` prices all
 of them. The comparisons read one training run, so they are refused with several training
 seeds before anything runs; the fixture export of such a run copies its seed tables alone.
-`--ray ADDRESS --shared-dir PATH --store postgresql+psycopg://...` runs every phase as Ray
-tasks on that cluster (tap_core/experiment/cluster.py); `--plan` then prices it there too."""
+`--ray ADDRESS --store postgresql+psycopg://...` runs every phase as Ray tasks on that cluster
+(tap_core/experiment/cluster.py), its files in `--shared-dir PATH` or, without one, shipped
+through Ray's object store; `--plan` then prices it there too. `--export-fixtures` of a run
+with a PostgreSQL --store writes that server's test rows into the fixtures' results.db."""
 
 from __future__ import annotations
 
@@ -51,9 +53,6 @@ def run(argv: Sequence[str], prog: str) -> int:
     if args.pool_with is not None and not (args.export_fixtures and args.experiment.seeded):
         raise ConfigError("--pool-with pools the seed tables of an export: give "
                           "--export-fixtures and --train-seeds")
-    if args.export_fixtures and args.experiment.store is not None:
-        raise ConfigError("--export-fixtures copies the SQLite results.db of --out: export a "
-                          "run made without --store")
     if args.plan:
         rates = experiment.measure_rates(args.experiment)
         rows = experiment.plan(args.experiment, rates)

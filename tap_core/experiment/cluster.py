@@ -5,27 +5,39 @@ Collection sessions and expert attempts, every training run (one task reserving
 Ray tasks; the driver keeps the phases' order (Stage 2 after its Stage 1, test after val) and
 is the only writer of the results store (PostgreSQL: every node's rows in one server; each
 row once, by its uid). Files go to the experiment folder inside `--shared-dir`, a folder
-every node mounts (shipping them through Ray's object store instead is not built). A task
-lost with its node runs again on another (`RETRIES`): a training run resumes from its
-last resume state in the shared folder, a trial's row is stored once whichever attempt
-finishes it."""
+every node mounts; without one they travel through Ray's object store (shipping.py): each
+task's inputs put there by the driver, its outputs returned to it, a training run's resume
+state sent home as it is saved (FileSink). A task lost with its node runs again on another
+(`RETRIES`): a training run resumes from its last resume state in the experiment folder, a
+trial's row is stored once whichever attempt finishes it. A training task records the
+device it chose on its node (attempts.jsonl)."""
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
+import shutil
+import threading
 import time
+import uuid
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
 import sqlalchemy as sa
 from tqdm import tqdm
 
+from tap_core import checkpoint
 from tap_core.data import collect, play
 from tap_core.errors import ConfigError
+from tap_core.evaluation.protocol import EXPERT, EvalConfig, Job
+from tap_core.evaluation.rollout import init_worker, run_job
+from tap_core.evaluation.runner import evaluate
+from tap_core.experiment import shipping
 from tap_core.train import TrainConfig, resumed_step, train
 
 RETRIES = 3  # Ray's max_retries: a task lost with its node (or worker) runs again elsewhere
@@ -101,20 +113,46 @@ def _session(fn, *job) -> Any:
     return fn(*job, play.NullProgress())
 
 
-def _ray_pool(fn, jobs, workers: int, total: int, desc: str, on_result=None) -> list[Any]:
+def _shipped_session(fn, *job) -> tuple[Any, bytes]:
+    """One collection session on a node that does not share the driver's folder: the
+    episodes written into a folder of this node (the job's last argument is where they go)
+    and returned as tar bytes beside the session's result."""
+    node = shipping.node_dir(ray_module().get_runtime_context().get_node_id())
+    work = node / "collect" / uuid.uuid4().hex[:12]
+    try:
+        result = fn(*job[:-1], str(work), play.NullProgress())
+        return result, shipping.pack(work, f"the episodes of play session {getattr(job[0], 'session', '?')}")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _ray_pool(fn, jobs, workers: int, total: int, desc: str, on_result=None,
+              ship: bool = False) -> list[Any]:
     """collect.run_pool over Ray: one task per session; the bar counts finished sessions'
-    episodes."""
+    episodes. With `ship` each session's episodes come back as bytes and are unpacked into
+    the folder it was given (its last argument), the episodes already there kept."""
     ray = ray_module()
-    remote = ray.remote(num_cpus=1, max_retries=RETRIES)(_session)
-    pending = [remote.remote(fn, *job) for job in jobs]
+    remote = ray.remote(num_cpus=1, max_retries=RETRIES)(_shipped_session if ship else _session)
+    pending = {remote.remote(fn, *job): job for job in jobs}
     results: list[Any] = []
     with tqdm(total=total, desc=desc, unit="ep", dynamic_ncols=True) as bar:
         while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            job = pending.pop(ready[0])
             result = ray.get(ready[0])
+            if ship:
+                result, episodes = result
+                shipping.unpack(episodes, job[-1],
+                                keep=lambda name, out=job[-1]: not _episode_there(out, name))
             results.append(result)
             bar.update(len(result) if isinstance(result, list) else 1)
     return results
+
+
+def _episode_there(out: str, member: str) -> bool:
+    """Whether the episode a shipped file belongs to is complete in `out` already."""
+    parts = Path(member).parts
+    return len(parts) > 2 and (Path(out) / parts[0] / parts[1] / "meta.json").is_file()
 
 
 def _ray_batch(jobs: list[tuple], workers: int) -> list[tuple]:
@@ -125,29 +163,148 @@ def _ray_batch(jobs: list[tuple], workers: int) -> list[tuple]:
     return ray.get([remote.remote(*job) for job in jobs])
 
 
-def collection_on_ray() -> contextlib.AbstractContextManager[None]:
+def collection_on_ray(ship: bool = False) -> contextlib.AbstractContextManager[None]:
     """While the data phases run: collect_play's sessions and collect_expert's attempts are
-    Ray tasks (collect.spread_over)."""
-    return collect.spread_over(_ray_pool, _ray_batch)
+    Ray tasks (collect.spread_over); with `ship` the sessions' episodes come back as bytes
+    (the expert attempts return theirs anyway)."""
+    return collect.spread_over(functools.partial(_ray_pool, ship=ship), _ray_batch)
 
 
 # ----------------------------------------------------------------------------- training
-def train_task(cfg: TrainConfig) -> dict[str, Any]:
-    """One training run inside a Ray worker: resumed from the resume state in its folder when
-    an earlier attempt (a lost node's, a killed driver's) left one. Each attempt appends its
-    node, the step it resumed from and the last checkpoint step it found to attempts.jsonl."""
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    start = resumed_step(out)
-    saved = [int(p.stem.split("-")[1]) for p in out.glob("step-*.safetensors")]
-    node = ray_module().get_runtime_context().get_node_id()
-    line = {"node": node, "pid": os.getpid(), "started": time.time(), "resumed_from": start,
-            "last_saved": max(saved, default=0)}
+def device_choice() -> dict[str, Any]:
+    """The device this node trains on (train.py's rule: CUDA when torch sees a device, else
+    the CPU) and the GPUs Ray gave the task (ray.get_gpu_ids(): a node declared with GPUs that
+    has no CUDA device trains on its CPU, and says so)."""
+    import torch  # heavy: torch
+
+    gpus = [str(g) for g in ray_module().get_gpu_ids()]
+    cuda = torch.cuda.is_available()
+    return {"device": "cuda" if cuda else "cpu", "ray_gpus": gpus,
+            "cuda_device": torch.cuda.get_device_name(0) if cuda else None}
+
+
+def _attempt(out: Path, **extra) -> dict[str, Any]:
+    """Append this attempt's line to attempts.jsonl: its node, the step of the resume state it
+    found, the latest step checkpoint it found, its device; returns it."""
+    saved = [int(p.stem.split("-")[1]) for p in out.glob("step-*.safetensors")
+             if p.with_suffix(".json").is_file()]
+    line = {"node": ray_module().get_runtime_context().get_node_id(), "pid": os.getpid(),
+            "started": time.time(), "resumed_from": resumed_step(out),
+            "last_saved": max(saved, default=0), **device_choice(), **extra}
     with open(out / ATTEMPTS_FILE, "a") as f:
         f.write(json.dumps(line) + "\n")
+    return line
+
+
+def train_task(cfg: TrainConfig, shipped: dict | None = None) -> dict[str, Any]:
+    """One training run inside a Ray worker: resumed from the resume state in its folder when
+    an earlier attempt (a lost node's, a killed driver's) left one. Each attempt appends its
+    node, the step it resumed from, the last checkpoint step it found and its device to
+    attempts.jsonl. With `shipped` (no shared folder) the run's inputs come through the
+    object store and its folder lives on this node (`_train_shipped`)."""
+    if shipped is not None:
+        return _train_shipped(cfg, shipped)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    line = _attempt(out)
     t0 = time.time()
     train(replace(cfg, resume=(out / "resume.json").is_file()), progress=False)
-    return {"seconds": round(time.time() - t0, 1), "resumed_from": start}
+    return {"seconds": round(time.time() - t0, 1), "resumed_from": line["resumed_from"],
+            "device": line["device"], "node": line["node"]}
+
+
+RUN_STATE = ("resume.json", "resume.safetensors", "metrics.jsonl", ATTEMPTS_FILE)
+PUSH_EVERY_S = 1.0  # how often a shipped training task sends its new resume state home
+
+
+class FileSink:
+    """A Ray actor on the driver's node (no CPU): the experiment folder's door for tasks on
+    nodes that do not share it. `fetch` packs a training run's folder (what a retried task
+    resumes from), `put` unpacks a task's files into one (its resume state as it is saved,
+    its checkpoints at the end), both inside the experiment folder."""
+
+    def __init__(self, root: str) -> None:
+        self.root = Path(root).resolve()
+
+    def _folder(self, rel: str) -> Path:
+        folder = (self.root / rel).resolve()
+        if self.root not in folder.parents:
+            raise ConfigError(f"{rel!r} is not a folder inside {self.root}")
+        return folder
+
+    def fetch(self, rel: str) -> bytes:
+        return shipping.pack(self._folder(rel), f"the training run {rel}")
+
+    def put(self, rel: str, data: bytes) -> list[str]:
+        return shipping.unpack(data, self._folder(rel))
+
+
+def _state_snapshot(out: Path, rewrite: dict[str, str]) -> tuple[int, bytes] | None:
+    """The resume state of `out` with its metrics, attempts and the step checkpoints before
+    it, packed whole: None while train.py is between the two renames of a save (or saved
+    again while packing). The checkpoint of the state's own step is left out: it may be
+    half written, and a resume that finds it missing writes it."""
+    if (out / ".resume.json.tmp").exists() or not (out / "resume.json").is_file():
+        return None
+    step, inode = resumed_step(out), (out / "resume.safetensors").stat().st_ino
+    steps = [int(p.stem.split("-")[1]) for p in out.glob("step-*.safetensors")]
+    names = [*RUN_STATE, *(f"step-{s:08d}{x}" for s in steps if s < step
+                           for x in (".safetensors", ".json"))]
+    data = shipping.pack(out, f"the resume state of {out.name}", names, rewrite)
+    unchanged = (not (out / ".resume.json.tmp").exists() and resumed_step(out) == step
+                 and (out / "resume.safetensors").stat().st_ino == inode)
+    return (step, data) if unchanged else None
+
+
+def _train_shipped(cfg: TrainConfig, shipped: dict) -> dict[str, Any]:
+    """A training run on a node that does not share the driver's folder: its datasets and
+    init_from checkpoint unpacked from the object store into this node's cache, its folder
+    (with the resume state an earlier attempt sent home) fetched from the driver's FileSink
+    into a folder of its own; while it trains a thread sends each new resume state home, so
+    a retry on another node resumes from it; at the end its whole folder goes back (the JSON
+    files naming the driver's paths, not this node's)."""
+    ray = ray_module()
+    node = shipping.node_dir(ray.get_runtime_context().get_node_id())
+    work = node / "train" / uuid.uuid4().hex[:12]
+    out = work / Path(cfg.out).name
+    data = [str(shipping.cached(node, key, lambda r=ref: ray.get(r)))
+            for key, ref in shipped["data"]]
+    init = None
+    if shipped.get("init") is not None:
+        key, ref = shipped["init"]
+        init = str(shipping.cached(node, key, lambda: ray.get(ref))
+                   / Path(cfg.init_from).name)
+    sink, rel = shipped["sink"], shipped["rel"]
+    shipping.unpack(ray.get(sink.fetch.remote(rel)), out)
+    rewrite = {str(out): cfg.out, **dict(zip(data, cfg.data, strict=True))}
+    if init is not None:
+        rewrite[str(Path(init).parent)] = str(Path(cfg.init_from).parent)
+    line = _attempt(out, shipped=True, scratch=str(work))
+    ray.get(sink.put.remote(rel, shipping.pack(out, "attempts", [ATTEMPTS_FILE], rewrite)))
+    stop = threading.Event()
+
+    def push() -> None:
+        sent = line["resumed_from"]
+        while not stop.wait(PUSH_EVERY_S):
+            snap = _state_snapshot(out, rewrite)
+            if snap is not None and snap[0] > sent:
+                ray.get(sink.put.remote(rel, snap[1]))
+                sent = snap[0]
+
+    pusher = threading.Thread(target=push, name="tap-resume-push", daemon=True)
+    pusher.start()
+    t0 = time.time()
+    try:
+        local = replace(cfg, data=data, out=str(out), resume=(out / "resume.json").is_file(),
+                        **({"init_from": init} if init is not None else {}))
+        train(local, progress=False)
+    finally:
+        stop.set()
+        pusher.join()
+    folder = shipping.pack(out, f"the training run {rel}", rewrite=rewrite)
+    shutil.rmtree(work, ignore_errors=True)
+    return {"seconds": round(time.time() - t0, 1), "resumed_from": line["resumed_from"],
+            "device": line["device"], "node": line["node"], "folder": folder}
 
 
 def read_attempts(out: str | Path) -> list[dict[str, Any]]:
@@ -156,33 +313,140 @@ def read_attempts(out: str | Path) -> list[dict[str, Any]]:
     return [json.loads(s) for s in path.read_text().splitlines() if s] if path.is_file() else []
 
 
-def train_on_cluster(plans: dict[str, TrainConfig], cpus: float) -> dict[str, float]:
+def _driver_sink(root: Path) -> Any:
+    """A FileSink actor for `root`, pinned to this driver's node."""
+    ray = ray_module()
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    here = ray.get_runtime_context().get_node_id()
+    return ray.remote(num_cpus=0)(FileSink).options(
+        scheduling_strategy=NodeAffinitySchedulingStrategy(here, soft=False)).remote(str(root))
+
+
+class Shipper:
+    """The driver's side of shipping: each folder (a dataset, a checkpoint's pair of files)
+    put in the object store once, as (content key, ObjectRef)."""
+
+    def __init__(self) -> None:
+        self.refs: dict[tuple[str, str], tuple[str, Any]] = {}
+
+    def folder(self, path: str | Path, names: list[str] | None = None) -> tuple[str, Any]:
+        key = shipping.content_key(path, names)
+        if (str(path), key) not in self.refs:
+            data = shipping.pack(path, f"{path}", names)
+            self.refs[(str(path), key)] = (key, ray_module().put(data))
+        return self.refs[(str(path), key)]
+
+    def checkpoint(self, path: str) -> tuple[str, Any]:
+        """A checkpoint's weights and sidecar, as a folder of those two files."""
+        weights, sidecar = checkpoint.paths(path)
+        return self.folder(weights.parent, [weights.name, sidecar.name])
+
+
+def _shipped_inputs(cfg: TrainConfig, ship: Shipper, sink: Any, root: Path) -> dict:
+    """What `_train_shipped` needs of `cfg`: its datasets' and init_from's refs, the sink."""
+    rel = Path(cfg.out).resolve().relative_to(root.resolve()).as_posix()
+    return {"data": [ship.folder(d) for d in cfg.data], "sink": sink, "rel": rel,
+            "init": ship.checkpoint(cfg.init_from) if cfg.init_from else None}
+
+
+def train_on_cluster(plans: dict[str, TrainConfig], cpus: float,
+                     ship_root: Path | None = None) -> dict[str, float]:
     """Every plan as one Ray task at once (each `cpus` CPUs, and one GPU when the cluster has
-    any: the node's device is then CUDA); returns each run's seconds as its task finishes."""
+    any: the task then runs on a node with one and trains on its CUDA device where torch
+    sees one); returns each run's seconds as its task finishes. With `ship_root` (the
+    experiment folder, on no shared folder) the tasks' files travel through the object store
+    and each run's folder is unpacked into its place there as its task finishes."""
     ray = ray_module()
     gpus = 1 if ray.cluster_resources().get("GPU", 0) >= 1 else 0
     remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=RETRIES)(train_task)
-    refs = {remote.remote(cfg): name for name, cfg in plans.items()}
+    ship, sink = (Shipper(), _driver_sink(ship_root)) if ship_root is not None else (None, None)
+    refs = {remote.remote(cfg, None if ship is None else
+                          _shipped_inputs(cfg, ship, sink, ship_root)): name
+            for name, cfg in plans.items()}
     seconds: dict[str, float] = {}
     pending = list(refs)
     with tqdm(total=len(refs), desc="train (ray)", unit="run", dynamic_ncols=True) as bar:
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
-            seconds[refs[ready[0]]] = ray.get(ready[0])["seconds"]
+            name = refs[ready[0]]
+            result = ray.get(ready[0])
+            if "folder" in result:
+                shipping.unpack(result["folder"], plans[name].out)
+            seconds[name] = result["seconds"]
             bar.update()
     return seconds
 
 
+# ----------------------------------------------------------------------------- evaluation
+def _shipped_trial(job: Job, ckpt: tuple[str, Any] | None, folder: str,
+                   keep_videos: str) -> tuple[dict[str, Any], dict[str, bytes]]:
+    """One trial on a node that does not share the driver's folder: the checkpoint from this
+    node's cache (unpacked from the object store the first time), the trace and video written
+    in a folder of its own and returned as bytes beside the row (paths relative to the
+    store's folder, as on the driver), the row naming the driver's checkpoint path."""
+    ray = ray_module()
+    init_worker()
+    node = shipping.node_dir(ray.get_runtime_context().get_node_id())
+    local = job
+    if ckpt is not None:
+        key, ref = ckpt
+        path = shipping.cached(node, key, lambda: ray.get(ref)) / Path(job.checkpoint).name
+        local = replace(job, checkpoint=str(path))
+    work = node / "eval" / uuid.uuid4().hex[:12]
+    try:
+        row = run_job(local, str(work / folder), keep_videos)
+        files = shipping.read_files(work / folder, f"the trial {job.uid}")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return {**row, "checkpoint": job.checkpoint}, files
+
+
+def evaluate_shipped(cfg: EvalConfig) -> pd.DataFrame:
+    """`evaluate(cfg)` with one Ray task per trial on a cluster without a shared folder:
+    each checkpoint put in the object store once, each trial's trace and video written on the
+    driver (beside its store's eval folder) as its row is stored."""
+    ray = ray_module()
+    remote = ray.remote(num_cpus=1, max_retries=RETRIES)(_shipped_trial)
+    ship = Shipper()
+
+    def execute(todo, out_dir, cfg, should_stop):
+        root = Path(out_dir).parent
+        refs = {j.checkpoint: ship.checkpoint(j.checkpoint) for j in todo
+                if j.checkpoint != EXPERT}
+        pending = [remote.remote(j, refs.get(j.checkpoint), Path(out_dir).name,
+                                 cfg.keep_videos) for j in todo]
+        while pending:
+            if should_stop and should_stop():
+                for ref in pending:
+                    ray.cancel(ref)
+                return
+            ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
+            for ref in ready:
+                row, files = ray.get(ref)
+                shipping.write_files(files, root)
+                yield row
+
+    return evaluate(cfg, execute=execute)
+
+
 # ----------------------------------------------------------------------------- the run
+def ships(ray: str | None, shared_dir: str | None) -> bool:
+    """Whether an experiment's files travel through the object store: on a cluster (not
+    `--ray local`, this machine alone) given no --shared-dir."""
+    return ray is not None and ray != "local" and shared_dir is None
+
+
 @contextlib.contextmanager
-def session(address: str | None) -> Iterator[None]:
+def session(address: str | None, ship: bool = False) -> Iterator[None]:
     """While an experiment runs: with an address, joined to that cluster and its collection
-    as Ray tasks (the training and evaluation phases ask for their tasks themselves); without
-    one, nothing changes."""
+    as Ray tasks (the training and evaluation phases ask for their tasks themselves; `ship`:
+    its files through the object store); without one, nothing changes."""
     if address is None:
         yield
         return
-    print(f"[experiment] on the Ray cluster at {address}: {describe(resources(address))}",
-          flush=True)
-    with collection_on_ray():
+    where = "files through the object store" if ship else "files in the shared folder"
+    print(f"[experiment] on the Ray cluster at {address}: {describe(resources(address))}; "
+          f"{where}", flush=True)
+    with collection_on_ray(ship):
         yield

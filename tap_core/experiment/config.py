@@ -143,11 +143,12 @@ class Experiment:
     policy there too: the report's grounding table"""
     ray: str | None = None
     """run every phase as Ray tasks on the cluster at this address (`auto`: the one `ray start`
-    made here; `local`: start one on this machine); needs --store (PostgreSQL) and, unless
-    `local`, --shared-dir"""
+    made here; `local`: start one on this machine); needs --store (PostgreSQL); without
+    --shared-dir the files travel through Ray's object store"""
     shared_dir: str | None = None
     """with --ray: a folder every node mounts at this path; the experiment's folder (--out) is
-    inside it (a relative --out is taken there)"""
+    inside it (a relative --out is taken there). Unset: the driver's --out holds the files,
+    shipped to and from the tasks through Ray's object store"""
     store: str | None = None
     """results store URL (PostgreSQL: postgresql+psycopg://user@host/db; the val and comparison
     rows go to databases <db>_<name> on that server); unset: the SQLite files in --out"""
@@ -189,11 +190,7 @@ class Experiment:
                               "postgresql+psycopg://user@host/db")
         if self.train_cpus <= 0:
             raise ConfigError(f"--train-cpus must be > 0, got {self.train_cpus}")
-        if self.shared_dir is None:
-            if self.ray != "local":
-                raise ConfigError("--ray: give --shared-dir, a folder every node mounts "
-                                  "(checkpoints, data and videos go there; shipping them "
-                                  "through Ray's object store is not built)")
+        if self.shared_dir is None:  # the files travel through Ray's object store
             self.out = str(Path(self.out).resolve())
             return
         shared = Path(self.shared_dir).resolve()

@@ -12,6 +12,7 @@ import tempfile
 from pathlib import Path
 
 import pandas as pd
+import sqlalchemy as sa
 
 from tap_core import checkpoint
 from tap_core.data.episode import list_episodes, read_meta
@@ -27,7 +28,8 @@ from tap_core.evaluation.tables import (
 )
 from tap_core.experiment.config import TARGET_TASKS, Experiment, unseeded_name
 from tap_core.scaling import pooling, seed_files
-from tap_core.store import read_results
+from tap_core.store import LabelStore, read_results
+from tap_core.store.schema import episodes_table, labels_table, meta_table
 
 FIXTURE_CHECKPOINTS = {"stage1": "final", "stage2": "selected", "bc": "selected"}
 # runs/<name>/<which> -> checkpoints/<name>: the policies as `select` chose them on val
@@ -112,14 +114,37 @@ def _export_pooled(exp: Experiment, runs: Path, pool_with: str) -> None:
           f"({seed_files.POOL_NOTE})")
 
 
-def export_results(root: Path, dest: Path) -> None:
-    """The results store (checkpoint paths made relative to `dest`, journal mode DELETE so a
-    reader creates no -wal file) and its videos and traces, from a run folder into `dest`."""
-    db = dest / "results.db"
-    src = sqlite3.connect(root / "results.db")
+def copy_store(url: str, db: Path) -> None:
+    """A SQLite file `db` holding every row of the results store at `url` (a PostgreSQL
+    --store): the store's schema, then its meta, episode and label rows as they are."""
     db.unlink(missing_ok=True)
-    src.execute("VACUUM INTO ?", (str(db),))
-    src.close()
+    LabelStore(f"sqlite:///{db}").close()  # the schema, at this code's version
+    src, dst = sa.create_engine(url), sa.create_engine(f"sqlite:///{db}")
+    try:
+        with src.connect() as conn, dst.begin() as out:
+            out.execute(meta_table.delete())
+            for table in (meta_table, episodes_table, labels_table):
+                rows = [dict(r._mapping) for r in conn.execute(sa.select(table))]
+                if rows:
+                    out.execute(table.insert(), rows)
+    finally:
+        src.dispose()
+        dst.dispose()
+
+
+def export_results(root: Path, dest: Path, store_url: str | None = None) -> None:
+    """The results store (checkpoint paths made relative to `dest`, journal mode DELETE so a
+    reader creates no -wal file) and its videos and traces, from a run folder into `dest`:
+    the run's results.db, or with `store_url` (a PostgreSQL --store) that server's rows
+    copied into a results.db (`copy_store`), the media from the run folder as before."""
+    db = dest / "results.db"
+    if store_url is not None:
+        copy_store(store_url, db)
+    else:
+        src = sqlite3.connect(root / "results.db")
+        db.unlink(missing_ok=True)
+        src.execute("VACUUM INTO ?", (str(db),))
+        src.close()
     con = sqlite3.connect(db)
     for model, path in FIXTURE_MODELS.items():
         con.execute("UPDATE episodes SET checkpoint = ? WHERE model = ?", (path, model))
@@ -177,7 +202,7 @@ def export_fixtures(exp: Experiment, dest: Path, episodes_per_source: int = 1,
         (dest / "checkpoints").mkdir(exist_ok=True)
         shutil.copy2(weights, dest / "checkpoints" / f"{name}.safetensors")
         shutil.copy2(sidecar, dest / "checkpoints" / f"{name}.json")
-    export_results(exp.root, dest)
+    export_results(exp.root, dest, exp.store_url("test") if exp.store is not None else None)
     sources = _export_samples(exp, dest / "datasets" / "samples", episodes_per_source)
     shutil.copy2(exp.root / "experiment.json", dest / "experiment.json")
     for src, rel in EXPORTED_COMPARISONS.items():  # the comparisons that were run

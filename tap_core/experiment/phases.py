@@ -74,8 +74,9 @@ def train_all(exp: Experiment, plans: dict[str, TrainConfig], workers: int) -> d
     for cfg in todo.values():
         cfg.resume = (Path(cfg.out) / "resume.json").is_file()
     if exp.ray and todo:  # each run one task, all at once; each resumes where it stopped
+        ship = exp.root if cluster.ships(exp.ray, exp.shared_dir) else None
         exp.timings |= {f"train.{n}": s for n, s in
-                        cluster.train_on_cluster(todo, exp.train_cpus).items()}
+                        cluster.train_on_cluster(todo, exp.train_cpus, ship).items()}
     elif workers < 2 or len(todo) < 2:
         for name, cfg in todo.items():
             exp.timings[f"train.{name}"] = _timed_train(cfg)
@@ -125,10 +126,14 @@ def train_policies(exp: Experiment) -> dict[str, str]:
 def evaluate_for(exp: Experiment, cfg: EvalConfig) -> pd.DataFrame:
     """`evaluate(cfg)` where the experiment runs: local worker processes, or with --ray one Ray
     task per trial. With a PostgreSQL --store its database is created on first use, and the
-    videos and traces still go to the experiment's folder (eval/, as beside results.db)."""
+    videos and traces still go to the experiment's folder (eval/, as beside results.db). On
+    a cluster without --shared-dir the checkpoints go to the trials and their traces and
+    videos come back through the object store (cluster.evaluate_shipped)."""
     if exp.store is not None:
         cfg = replace(cfg, video_dir=str(exp.root / "eval"))
         cluster.ensure_database(cfg.store_url)
+    if cluster.ships(exp.ray, exp.shared_dir):
+        return cluster.evaluate_shipped(cfg)
     return RayExecutor(exp.ray).evaluate(cfg) if exp.ray else evaluate(cfg)
 
 

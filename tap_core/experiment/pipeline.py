@@ -13,6 +13,7 @@ from tap_core.evaluation.grounding import TABLE_FILE as GROUNDING_FILE
 from tap_core.evaluation.grounding import (
     grounding_markdown,
     grounding_paired,
+    grounding_rows,
     grounding_table,
     store_rows,
 )
@@ -37,6 +38,7 @@ from tap_core.experiment.phases import (
     train_stage1,
 )
 from tap_core.experiment.recipe import check_recipe
+from tap_core.sim import SHARED_SCENE
 
 
 def run_experiment(exp: Experiment) -> dict:
@@ -47,8 +49,17 @@ def run_experiment(exp: Experiment) -> dict:
     With --grounding it writes the grounding table of the shared-table test episodes
     (grounding.csv) and, with several seeds, adds their paired tests to paired.csv. With
     --ray every phase runs as Ray tasks on that cluster (cluster.session)."""
-    with cluster.session(exp.ray):
+    with cluster.session(exp.ray, cluster.ships(exp.ray, exp.shared_dir)):
         return _run(exp)
+
+
+def grounding_episodes(exp: Experiment, df: pd.DataFrame) -> pd.DataFrame:
+    """grounding_rows of the test's shared-table episodes, their traces read where the run
+    keeps them: beside a SQLite results.db, and with a PostgreSQL --store in the experiment's
+    folder (its eval/, where evaluate_for puts them), which no server URL names."""
+    if exp.store is None:
+        return store_rows(exp.store_url("test"), df)
+    return grounding_rows(df[df["task"].isin(SHARED_SCENE)], [exp.root])
 
 
 def _run(exp: Experiment) -> dict:
@@ -78,7 +89,7 @@ def _run(exp: Experiment) -> dict:
     report["split"] = "test"
     report["simpler_table"] = simpler_table(df).round(2).to_dict(orient="records")
     report["real_world_table"] = real_world_table(df).round(2).to_dict(orient="records")
-    shared = store_rows(exp.store_url("test"), df) if exp.grounding else pd.DataFrame()
+    shared = grounding_episodes(exp, df) if exp.grounding else pd.DataFrame()
     grounding = grounding_table(shared) if len(shared) else None  # traces of shared-table tests
     if grounding is not None:
         grounding.to_csv(exp.root / GROUNDING_FILE, index=False)
