@@ -20,7 +20,12 @@ from tap_core.cli._tyro import parse_subcommand
 from tap_core.errors import ConfigError
 from tap_core.forecast import labels as forecast_labels
 from tap_core.forecast.conformal import ALPHAS
-from tap_core.forecast.protocol import DEFAULT_DETECTORS, evaluate, with_labels
+from tap_core.forecast.protocol import (
+    DEFAULT_DETECTORS,
+    NEEDS_SPREAD,
+    evaluate,
+    with_labels,
+)
 from tap_core.forecast.splits import SPLITS
 from tap_core.forecast.tables import markdown, metric_table
 from tap_core.workspace import FIXTURES, workspace_path
@@ -36,20 +41,86 @@ class _Data:
     cache: Path | None = None  # feature cache (default: <workspace>/forecast/features)
     episodes: list[int] = field(default_factory=list)  # only these episode ids (default all)
     seed: int = 0  # seeds the splits, the calibration draw and the detectors
+    stac_copies: int = 4  # stac: noisy copies of each frame
+    stac_pixel_sigma: float = 4.0  # stac: Gaussian pixel noise, in uint8 levels
+    stac_shift: int = 2  # stac: random shift of each copy, up to this many pixels each way
+    plan: bool = False  # say what the run would compute (cache misses, forwards) and stop
 
-    def load(self):
-        from tap_core.forecast.features import FeatureCache, store_features  # heavy: torch
+    def consistency(self, detectors: Sequence[str]):
+        """The noise of the action-consistency detector, when one of `detectors` reads it."""
+        from tap_core.forecast.features import ConsistencyConfig  # heavy: torch
 
+        if not NEEDS_SPREAD & set(detectors):
+            return None
+        if self.stac_copies < 2 or self.stac_pixel_sigma < 0 or self.stac_shift < 0:
+            raise ConfigError("stac needs --stac-copies >= 2 and a noise >= 0")
+        return ConsistencyConfig(self.stac_copies, self.stac_pixel_sigma, self.stac_shift,
+                                 self.seed)
+
+    def rows(self):
         rows, labels, roots = forecast_labels.store_episodes(self.store)
         if self.episodes:
             keep = set(self.episodes)
             rows = [r for r in rows if int(r["id"]) in keep]
-        cache = FeatureCache(self.cache or workspace_path() / "forecast" / "features")
-        feats, skipped = store_features(rows, roots, cache)
+        return rows, labels, roots
+
+    def feature_cache(self):
+        from tap_core.forecast.features import FeatureCache  # heavy: torch
+
+        return FeatureCache(self.cache or workspace_path() / "forecast" / "features")
+
+    def load(self, detectors: Sequence[str] = ()):
+        from tap_core.forecast.features import store_features  # heavy: torch
+
+        rows, labels, roots = self.rows()
+        notes: list[str] = []
+        feats, skipped = store_features(rows, roots, self.feature_cache(), notes=notes,
+                                        consistency=self.consistency(detectors))
+        for note in notes:
+            print(note)
         if not feats:
-            raise ConfigError(f"{self.store}: no episode of a native policy with an outcome "
+            raise ConfigError(f"{self.store}: no episode of a policy with an outcome "
                               f"({len(skipped)} skipped)")
         return rows, labels, roots, feats, skipped
+
+    def print_plan(self, detectors: Sequence[str], folds: str = "") -> int:
+        """What a run would compute: per feature source, the episodes and steps whose features
+        or action spread are not cached yet (each such episode is restored and rendered once;
+        features cost one forward per step, the spread `stac_copies`)."""
+        from tap_core.forecast.features import (  # heavy: torch
+            CONSISTENCY,
+            KIND_PARTS,
+            feature_source,
+        )
+
+        rows, _, roots = self.rows()
+        cache, spread = self.feature_cache(), self.consistency(detectors)
+        counts: dict[str, list[int]] = {}
+        for row in rows:
+            src = feature_source(row, roots)
+            if src is None or row.get("success") is None:
+                continue
+            c = counts.setdefault(f"{row.get('model')} ({src.kind})", [0] * 6)
+            steps = int(row.get("steps") or 0)
+            uid = str(row["uid"])
+            c[0], c[1] = c[0] + 1, c[1] + steps
+            if cache.load(src.fingerprint, uid, row.get("steps"), KIND_PARTS[src.kind]) is None:
+                c[2], c[3] = c[2] + 1, c[3] + steps
+            if spread is not None and src.kind != "actions" and cache.load(
+                    src.fingerprint, uid, row.get("steps"), (CONSISTENCY,), spread.tag) is None:
+                c[4], c[5] = c[4] + 1, c[5] + steps
+        print(f"plan for {self.store} (cache {cache.root}); detectors {', '.join(detectors)}"
+              + (f"; {folds}" if folds else ""))
+        for arm, (n, steps, fe, fs, se, ss) in sorted(counts.items()):
+            line = f"- {arm}: {n} episodes, {steps} steps; features to compute: {fe} episodes"
+            line += f" ({fs} forwards)"
+            if spread is not None:
+                line += (f"; action spread to compute: {se} episodes ({ss} steps x "
+                         f"{spread.k} copies = {ss * spread.k} forwards)")
+            print(line)
+        renders = sum(max(c[2], c[4]) for c in counts.values())
+        print(f"{renders} episodes to restore and render; nothing was computed (--plan)")
+        return 0
 
 
 @dataclass
@@ -63,7 +134,9 @@ class TrainArgs(_Data):
         from tap_core.forecast.features import fingerprint_of  # heavy: torch
         from tap_core.forecast.trained import save_detector, train_detector  # heavy: torch
 
-        rows, _, roots, feats, skipped = self.load()
+        if self.plan:
+            return self.print_plan(self.detectors)
+        rows, _, roots, feats, skipped = self.load(self.detectors)
         prints = fingerprint_of(rows, roots)
         for arm in sorted({e.model for e in feats}):
             mine = [e for e in feats if e.model == arm]
@@ -74,7 +147,7 @@ class TrainArgs(_Data):
                 h = ", ".join(f"h@{a:g}={b.h:.2f} (n_cal {b.n_cal})"
                               for a, b in trained.bands.items())
                 print(f"{arm} {name}: {len(mine)} episodes; {h}; wrote {path}")
-        print(f"{len(skipped)} episodes skipped (no native policy or outcome)")
+        print(f"{len(skipped)} episodes skipped (no policy here or no outcome)")
         return 0
 
 
@@ -86,35 +159,72 @@ class EvaluateArgs(_Data):
         default_factory=lambda: list(SPLITS))
     """unseen_task: leave one task out; within_task: 5 folds stratified by task and outcome"""
     detectors: list[str] = field(default_factory=lambda: list(DEFAULT_DETECTORS))
-    """mlp, lstm (probes), mahalanobis, knn (success-only), elapsed_time (the floor)"""
+    """mlp, lstm (probes), mahalanobis, knn, sae (success-only), stac (action consistency
+    under observation noise), elapsed_time (the floor)"""
     out: Path = Path("workspace/forecast")  # episodes.csv.gz, curves.npz, metrics*.csv, run.json
     boot: int = 1000  # bootstrap resamples for the ROC-AUC intervals
     curve_splits: list[str] = field(default_factory=lambda: list(SPLITS))
     """splits whose per-step score curves and thresholds go into curves.npz (float16)"""
     curve_detectors: list[str] = field(default_factory=lambda: list(DEFAULT_DETECTORS))
     """detectors whose curves go into curves.npz"""
+    merge_with: Path | None = None
+    """an earlier episodes.csv.gz (same store and seed): its rows of other detectors are kept
+    beside this run's, and its curves.npz's curves of them too (adding one detector to a
+    table without running the others again)"""
+
+    def _earlier(self) -> pd.DataFrame | None:
+        """The table to merge with, checked before anything is computed."""
+        if self.merge_with is None:
+            return None
+        if not self.merge_with.is_file():
+            raise ConfigError(f"{self.merge_with}: no episode table to merge with")
+        old = pd.read_csv(self.merge_with)
+        if not old.empty and int(old["seed"].iloc[0]) != self.seed:
+            raise ConfigError(f"{self.merge_with} was run with seed {int(old['seed'].iloc[0])},"
+                              f" this run with {self.seed}: their folds differ")
+        return old
+
+    def _merged(self, old: pd.DataFrame | None, table: pd.DataFrame, curves: dict
+                ) -> tuple[pd.DataFrame, dict, list]:
+        """The table and curves with the earlier run's rows of the detectors not run now."""
+        if old is None:
+            return table, curves, []
+        old = old[old["split"].isin(self.splits) & ~old["detector"].isin(self.detectors)]
+        kept_curves = {}
+        old_curves = self.merge_with.parent / "curves.npz"
+        if old_curves.is_file():
+            with np.load(old_curves, allow_pickle=False) as data:
+                kept_curves = {k: data[k] for k in data.files
+                               if k.split("/")[1] not in self.detectors}
+        merged = pd.concat([old, table], ignore_index=True)
+        return merged, {**kept_curves, **curves}, sorted(set(old["detector"]))
 
     def run(self) -> int:
-        rows, labels, _, feats, skipped = self.load()
+        if self.plan:
+            return self.print_plan(self.detectors, f"splits {', '.join(self.splits)}")
+        earlier = self._earlier()
+        rows, labels, _, feats, skipped = self.load(self.detectors)
         tables, curves, notes = [], {}, []
         for split in self.splits:
             table, c = evaluate(feats, split, self.detectors, self.seed, notes=notes)
             tables.append(table)
             curves |= c
         table = with_labels(pd.concat(tables, ignore_index=True), labels)
+        curves = {k: v.astype(np.float16) for k, v in curves.items()
+                  if k.split("/")[0] in self.curve_splits
+                  and k.split("/")[1] in self.curve_detectors}
+        table, curves, merged = self._merged(earlier, table, curves)
         self.out.mkdir(parents=True, exist_ok=True)
         table.to_csv(self.out / "episodes.csv.gz", index=False)
-        kept = {k: v.astype(np.float16) for k, v in curves.items()
-                if k.split("/")[0] in self.curve_splits
-                and k.split("/")[1] in self.curve_detectors}
-        np.savez_compressed(self.out / "curves.npz", **kept)
+        np.savez_compressed(self.out / "curves.npz", **curves)
         metrics = metric_table(table, "category", self.boot, self.seed)
         metrics.to_csv(self.out / "metrics.csv", index=False)
         metric_table(table, "scenario", self.boot, self.seed).to_csv(
             self.out / "metrics_scenario.csv", index=False)
         run = {"command": self.command_line, "seed": self.seed,
                "store": self.store, "splits": list(self.splits), "alphas": list(ALPHAS),
-               "detectors": list(self.detectors), "episodes": len(feats),
+               "detectors": [*merged, *self.detectors], "episodes": len(feats),
+               "merged_from": str(self.merge_with or ""), "merged_detectors": merged,
                "skipped": len(skipped), "folds_left_out": notes,
                "arms": {a: int(sum(e.model == a for e in feats)) for a in
                         sorted({e.model for e in feats})}}

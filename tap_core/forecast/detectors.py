@@ -11,6 +11,10 @@ plain arrays (`state()`, `from_state`), never a pickle.
 - `SAEReconstruction`: success-only too: a step's reconstruction error under a TopK sparse
   dictionary of the training successes' steps (tap_core.features.sae; the
   physical-AI-interpretability score, issue 44).
+- `ActionConsistency` (`stac`): STAC-like, the spread of the policy's actions under small
+  observation noise (features.action_spread, K noisy copies of each frame; a chunked policy's
+  whole chunk), each dimension in units of the training episodes' action spread; needs no
+  outcome label, only the features' CONSISTENCY part.
 - `ElapsedTime`: the step's time alone, the floor any detector must beat.
 """
 
@@ -82,6 +86,56 @@ class ElapsedTime:
 
     def state(self) -> dict[str, np.ndarray]:
         return {}
+
+
+# ----------------------------------------------------------------------------- label-free
+def _spread(episode: EpisodeFeatures) -> np.ndarray:
+    from tap_core.forecast.features import CONSISTENCY
+
+    if CONSISTENCY not in episode.parts:
+        raise AnalysisError(f"episode {episode.episode_id} has no action spread under noise "
+                            "(the stac detector needs features computed with a "
+                            "ConsistencyConfig; a black box's are not)")
+    return np.asarray(episode.parts[CONSISTENCY], np.float64)
+
+
+class ActionConsistency:
+    """STAC-like statistical action consistency: at step t, the spread of the policy's
+    actions over K noisy copies of frame t (per dimension, features.action_spread), each
+    dimension divided by the standard deviation of the training episodes' own actions in it
+    (so a translation and the gripper count alike; no outcome label is read, so it learns
+    from successes and failures alike, or from none: scale 1), averaged over the dimensions;
+    the step score is the running mean over the steps so far (as the MLP probe's: one
+    unstable frame, a grasp decision, does not alarm alone)."""
+
+    name = "stac"
+
+    def __init__(self, scale: np.ndarray | None = None) -> None:
+        self.scale = None if scale is None else np.asarray(scale, np.float64)
+
+    def fit(self, train: Sequence[EpisodeFeatures]) -> ActionConsistency:
+        if train:
+            a = np.concatenate([e.parts["action"] for e in train]).astype(np.float64)
+            std = a.std(0)
+            self.scale = np.maximum(std, max(float(np.median(std)), 1e-9) * 1e-3)
+        return self
+
+    def step_spread(self, episode: EpisodeFeatures) -> np.ndarray:
+        """The scaled spread of each step alone (T,)."""
+        s = _spread(episode)
+        scale = np.ones(s.shape[1]) if self.scale is None else self.scale
+        return (s / scale).mean(1)
+
+    def score(self, episode: EpisodeFeatures) -> np.ndarray:
+        p = self.step_spread(episode)
+        return np.cumsum(p) / np.arange(1, len(p) + 1)
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {} if self.scale is None else {"scale": self.scale}
+
+    @classmethod
+    def from_state(cls, s: dict[str, np.ndarray]) -> ActionConsistency:
+        return cls(s.get("scale"))
 
 
 # ----------------------------------------------------------------------------- success-only
@@ -369,7 +423,8 @@ def _sigmoid(z):
 
 
 DETECTORS: dict[str, Any] = {d.name: d for d in (MLPProbe, LSTMProbe, Mahalanobis, KNN,
-                                                  SAEReconstruction, ElapsedTime)}
+                                                  SAEReconstruction, ActionConsistency,
+                                                  ElapsedTime)}
 
 
 def make_detector(name: str, seed: int = 0) -> Detector:

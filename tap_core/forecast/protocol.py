@@ -23,7 +23,8 @@ from tap_core.forecast.splits import Fold, make_folds
 if TYPE_CHECKING:
     from tap_core.forecast.features import EpisodeFeatures
 
-DEFAULT_DETECTORS = ("mlp", "lstm", "mahalanobis", "knn", "elapsed_time")
+DEFAULT_DETECTORS = ("mlp", "lstm", "mahalanobis", "knn", "stac", "elapsed_time")
+NEEDS_SPREAD = frozenset({"stac"})  # detectors that read the action spread under noise
 
 
 def alarm_column(alpha: float) -> str:

@@ -17,7 +17,7 @@ import numpy as np
 from tap_core.errors import AnalysisError
 from tap_core.forecast.conformal import ALPHAS, Band, fit_band
 from tap_core.forecast.detectors import Detector, load_detector, make_detector
-from tap_core.forecast.features import PARTS, EpisodeFeatures
+from tap_core.forecast.features import EpisodeFeatures
 from tap_core.forecast.metrics import first_alarm
 from tap_core.forecast.protocol import cutoffs
 from tap_core.forecast.splits import split_calibration
@@ -58,7 +58,7 @@ def train_detector(episodes: Sequence[EpisodeFeatures], name: str, seed: int = 0
     cal_curves = [det.score(episodes[i])[: horizon.get(episodes[i].task)] for i in cal]
     bands = {a: fit_band(train_ok, cal_curves, a) for a in alphas}
     meta = {"detector": name, "arm": arms.pop(), "seed": seed, "cal_frac": cal_frac,
-            "fingerprint": fingerprint, "features": list(PARTS),
+            "fingerprint": fingerprint, "features": episodes[0].part_names,
             "n_train": len(train), "n_train_failures": sum(not episodes[i].success for i in train),
             "n_cal": len(cal), "tasks": sorted({e.task for e in episodes})}
     return TrainedDetector(det, meta["arm"], bands, meta)

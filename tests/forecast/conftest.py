@@ -1,10 +1,11 @@
-"""A few fixture episodes' features, computed once per session into a temporary cache."""
+"""A few fixture episodes' features, and their action spread under 2 noisy copies (the stac
+detector's), computed once per session into a temporary cache."""
 
 from __future__ import annotations
 
 import pytest
 
-from tap_core.forecast.features import FeatureCache, store_features
+from tap_core.forecast.features import ConsistencyConfig, FeatureCache, store_features
 from tap_core.forecast.labels import store_episodes
 from tap_core.workspace import FIXTURES
 
@@ -12,6 +13,7 @@ STORE = f"sqlite:///{FIXTURES / 'results.db'}"
 # tap_stage2: carrot on plate (1, 3, 5 succeed; 2, 4, 8 fail), pumpkin left (101-103 succeed);
 # 601: the expert, which has no features to read
 SUBSET = (1, 2, 3, 4, 5, 8, 101, 102, 103)
+SPREAD = ConsistencyConfig(k=2)  # what `tap forecast ... --stac-copies 2` reads
 
 
 @pytest.fixture(scope="session")
@@ -24,6 +26,6 @@ def fixture_rows():
 def feature_cache(tmp_path_factory, fixture_rows):
     rows, _, roots = fixture_rows
     cache = FeatureCache(tmp_path_factory.mktemp("forecast-features"))
-    feats, skipped = store_features(rows, roots, cache, progress=False)
+    feats, skipped = store_features(rows, roots, cache, progress=False, consistency=SPREAD)
     assert len(feats) == len(SUBSET) and skipped == []
     return cache, feats

@@ -1,11 +1,12 @@
 """Synthetic per-step feature sequences: successes stay near the origin, failures drift away
-in a few dimensions from a step on (their onset)."""
+in a few dimensions from a step on (their onset), and their action spread under noise (the
+stac detector's part, outside the vector) grows from the onset too."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from tap_core.forecast.features import EpisodeFeatures
+from tap_core.forecast.features import CONSISTENCY, EpisodeFeatures
 
 WIDTHS = {"phi_pooled": 6, "keypoints": 4, "readout": 3, "action": 7}
 
@@ -21,6 +22,10 @@ def sequence(rng: np.random.Generator, success: bool, *, task: str = "a", steps:
     for name, width in WIDTHS.items():
         parts[name] = x[:, start : start + width].astype(np.float32)
         start += width
+    spread = np.abs(rng.normal(0, 0.01, (steps, 7)))
+    if not success:
+        spread += 0.03 * ramp
+    parts[CONSISTENCY] = spread.astype(np.float32)
     return EpisodeFeatures(uid or f"u{episode_id}", episode_id, model, task, "standard",
                            success, parts)
 

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pandas as pd
-from conftest import STORE, SUBSET
+from conftest import SPREAD, STORE, SUBSET
 
 from tap_core.cli import main
 from tap_core.forecast.trained import load_detector_file
@@ -45,3 +45,40 @@ def test_forecast_cli_on_a_tiny_subset(feature_cache, tmp_path, capsys):
 def test_report_without_a_table_is_an_error(tmp_path, capsys):
     assert main(["forecast", "report", "--table", str(tmp_path / "none.csv")]) == 2
     assert "tap forecast evaluate" in capsys.readouterr().err
+
+
+def test_plan_counts_what_is_missing_and_stac_merges_into_a_table(feature_cache, tmp_path,
+                                                                   capsys):
+    cache, _ = feature_cache
+    ids = [str(i) for i in SUBSET]
+    common = ["--store", STORE, "--cache", str(cache.root), "--episodes", *ids]
+    assert main(["forecast", "evaluate", *common, "--plan", "--detectors", "stac",
+                 "--stac-copies", "3"]) == 0
+    printed = capsys.readouterr().out
+    # the features are cached; a spread of 3 copies is not (the session's has 2)
+    assert "- tap_stage2 (native): 9 episodes, 540 steps; features to compute: 0 episodes" \
+        in printed
+    assert "action spread to compute: 9 episodes (540 steps x 3 copies = 1620 forwards)" \
+        in printed and "9 episodes to restore and render" in printed
+    assert not (tmp_path / "forecast").exists()
+    out = tmp_path / "forecast"
+    assert main(["forecast", "evaluate", *common, "--out", str(out), "--boot", "20",
+                 "--detectors", "mlp", "elapsed_time", "--splits", "within_task"]) == 0
+    first = pd.read_csv(out / "episodes.csv.gz")
+    merged = tmp_path / "merged"
+    assert main(["forecast", "evaluate", *common, "--out", str(merged), "--boot", "20",
+                 "--detectors", "stac", "--splits", "within_task", "--stac-copies",
+                 str(SPREAD.k), "--merge-with", str(out / "episodes.csv.gz")]) == 0
+    table = pd.read_csv(merged / "episodes.csv.gz")
+    assert set(table.detector) == {"mlp", "elapsed_time", "stac"}
+    assert len(table[table.detector == "stac"]) == len(SUBSET)
+    kept = table[table.detector == "mlp"].reset_index(drop=True)
+    pd.testing.assert_frame_equal(kept, first[first.detector == "mlp"].reset_index(drop=True),
+                                  check_dtype=False)
+    metrics = pd.read_csv(merged / "metrics.csv")
+    assert {"stac", "mlp"} <= set(metrics.detector)
+    run = json.loads((merged / "run.json").read_text())
+    assert run["detectors"] == ["elapsed_time", "mlp", "stac"]
+    assert main(["forecast", "evaluate", *common, "--out", str(tmp_path / "x"), "--detectors",
+                 "stac", "--seed", "1", "--merge-with", str(out / "episodes.csv.gz")]) == 2
+    assert "seed" in capsys.readouterr().err

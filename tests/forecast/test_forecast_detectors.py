@@ -19,7 +19,7 @@ def _auc(det, episodes) -> float:
                                                        for e in episodes])
 
 
-@pytest.mark.parametrize("name", ["mlp", "lstm", "mahalanobis", "knn"])
+@pytest.mark.parametrize("name", ["mlp", "lstm", "mahalanobis", "knn", "stac"])
 def test_detector_separates_synthetic_failures(name):
     train, test = dataset(seed=0), dataset(seed=1)
     det = make_detector(name, seed=0).fit(train)
@@ -42,7 +42,7 @@ def test_elapsed_time_is_the_floor():
     assert ElapsedTime().score(test[0])[4] == 1.0  # step 4 ends at 1 s (5 Hz)
 
 
-@pytest.mark.parametrize("name", ["mlp", "lstm", "mahalanobis", "knn", "elapsed_time"])
+@pytest.mark.parametrize("name", ["mlp", "lstm", "mahalanobis", "knn", "stac", "elapsed_time"])
 def test_trained_detector_round_trip(name, tmp_path):
     episodes = dataset(seed=0)
     trained = train_detector(episodes, name, seed=3, fingerprint="abc")
@@ -93,4 +93,5 @@ def test_protocol_scores_every_held_out_episode():
 
 
 def test_detectors_are_named_once():
-    assert set(DETECTORS) == {"mlp", "lstm", "mahalanobis", "knn", "sae", "elapsed_time"}
+    assert set(DETECTORS) == {"mlp", "lstm", "mahalanobis", "knn", "sae", "stac",
+                              "elapsed_time"}

@@ -5,6 +5,7 @@ failure's category and onset come from a person's label before the suggestion.""
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -13,7 +14,14 @@ import torch
 from tap_core import checkpoint
 from tap_core.evaluation.replay import replay_source
 from tap_core.forecast import features as forecast_features
-from tap_core.forecast.features import PARTS, fingerprint_of, native_checkpoint, store_features
+from tap_core.forecast.features import (
+    CONSISTENCY,
+    PARTS,
+    feature_source,
+    fingerprint_of,
+    native_checkpoint,
+    store_features,
+)
 from tap_core.forecast.labels import SUCCESS, episode_labels, store_episodes
 from tap_core.model import frames_to_tensor
 from tap_core.sim import make_env
@@ -76,7 +84,7 @@ def test_episodes_without_a_native_policy_are_reported(fixture_rows, tmp_path):
     expert = [r for r in rows if r["model"] == "expert"][:2]
     feats, skipped = store_features(expert, roots, forecast_features.FeatureCache(tmp_path),
                                     progress=False)
-    assert feats == [] and len(skipped) == 2 and "native" in skipped[0]
+    assert feats == [] and len(skipped) == 2 and "expert" in skipped[0]
 
 
 def test_a_persons_label_comes_before_the_suggestion(tmp_path):
@@ -101,3 +109,78 @@ def test_a_persons_label_comes_before_the_suggestion(tmp_path):
 @pytest.mark.parametrize("ckpt", ["expert", "", "qwen_fast:some/folder", "missing.safetensors"])
 def test_only_native_checkpoints_are_white_box(ckpt):
     assert native_checkpoint({"checkpoint": ckpt}, [FIXTURES]) is None
+    assert feature_source({"checkpoint": ckpt}, [FIXTURES]) is None  # expert, none or missing
+
+
+def _as_policy(row: dict, checkpoint: str) -> dict:
+    """A fixture episode as if another policy had run it (its trace, states and outcome)."""
+    return {**row, "checkpoint": checkpoint, "model": "other", "uid": f"{row['uid']}-other"}
+
+
+def test_a_qwen_fast_episode_gets_its_last_hidden_state(fixture_rows, tmp_path):
+    from tap_core.policies.base import load_policy
+    from tap_core.policies.qwen import resize_frames
+    from tap_core.policies.tiny import write_tiny_qwen
+
+    rows, _, roots = fixture_rows
+    folder = write_tiny_qwen(tmp_path / "models" / "tap-tiny")
+    row = _as_policy(next(r for r in rows if r["id"] == 2), f"qwen_fast:{folder}")
+    source = feature_source(row, [*roots, tmp_path])
+    assert source.kind == "hidden" and not source.note
+    notes: list[str] = []
+    cache = forecast_features.FeatureCache(tmp_path / "cache")
+    (feats,), skipped = store_features([row], [*roots, tmp_path], cache, progress=False,
+                                       notes=notes)
+    assert skipped == [] and notes == []
+    assert feats.part_names == ["hidden", "action"]
+    hidden = feats.parts["hidden"]
+    assert hidden.shape == (row["steps"], 64) and np.isfinite(hidden).all()
+    assert np.abs(hidden[0] - hidden[-1]).max() > 1e-4  # the frames differ, so do the states
+    src = replay_source(row, roots)
+    np.testing.assert_allclose(feats.parts["action"], src.trace.actions, atol=1e-6)
+    assert feats.x.shape == (row["steps"], 64 + 7)
+    # a direct forward on the reset frame, pooled over the prompt, gives the first step's
+    policy = load_policy(f"qwen_fast:{folder}")
+    env = make_env(src.task, src.perturbation, seed=src.seed)
+    try:
+        frame = env.reset(seed=src.seed).rgb
+    finally:
+        env.close()
+    x = torch.from_numpy(resize_frames(frame[None], policy.input_size))
+    x = x.permute(0, 3, 1, 2).float() / 255
+    inputs = policy.model_inputs(x, None, [policy.prompt_ids("instruction", src.trace.instruction)])
+    with torch.no_grad():
+        last = policy.model(**inputs, output_hidden_states=True).hidden_states[-1][0]
+    np.testing.assert_allclose(hidden[0], last.mean(0).numpy(), atol=1e-4)
+    # the spread under noise works through its chunk (predict_chunk), a few steps here
+    ep = forecast_features.render(row, [*roots, tmp_path])
+    short = replace(ep, frames=ep.frames[:3], actions=ep.actions[:2], states=ep.states[:3])
+    spread = forecast_features.action_spread(policy, short,
+                                             forecast_features.ConsistencyConfig(k=2), "u")
+    assert spread.shape == (2, 7) and np.isfinite(spread).all()
+
+
+def test_a_black_box_gets_the_action_only_features(fixture_rows, tmp_path, monkeypatch):
+    rows, _, roots = fixture_rows
+    row = _as_policy(next(r for r in rows if r["id"] == 4), "remote:ws://127.0.0.1:9?execute=4")
+    source = feature_source(row, roots)
+    assert source.kind == "actions" and "black box" in source.note
+
+    def no_render(*args, **kwargs):
+        raise AssertionError("a black box's episode was rendered")
+
+    monkeypatch.setattr(forecast_features, "compute", no_render)
+    notes: list[str] = []
+    cache = forecast_features.FeatureCache(tmp_path)
+    both, skipped = store_features([row, row], roots, cache, progress=False, notes=notes,
+                                   consistency=forecast_features.ConsistencyConfig())
+    feats = both[0]
+    assert skipped == [] and len(both) == 2 and len(notes) == 1 and "action-only" in notes[0]  # said once
+    assert feats.part_names == ["action", "action_stats"] and CONSISTENCY not in feats.parts
+    actions = replay_source(row, roots).trace.actions
+    np.testing.assert_allclose(feats.parts["action"], actions, atol=1e-6)
+    stats = feats.parts["action_stats"]
+    assert stats.shape == (row["steps"], 14)
+    np.testing.assert_allclose(stats[3, :7], actions[3] - actions[2], atol=1e-6)
+    np.testing.assert_allclose(stats[10, 7:], actions[6:11].std(0), atol=1e-6)
+    assert (stats[0] == 0).all()  # one action: no change, no spread
