@@ -20,6 +20,8 @@ from tap_core.workspace import workspace_dir
 from workbench.attention_panels import (
     aggregate_panel,
     export_panel,
+    feature_column,
+    feature_picker,
     probes_panel,
     sanity_panel,
     story_panel,
@@ -121,19 +123,22 @@ def pick_method(layers: list[str]) -> AttentionConfig:
 
 # ----------------------------------------------------------------------------- the frame
 def show_frame(chosen, source, ep: Episode, frame: int, text: str, cfg: AttentionConfig,
-               norm: str) -> None:
-    """Frame | one overlay per checkpoint, a colour bar and this frame's region masses."""
+               norm: str, pick=None) -> None:
+    """Frame | one overlay per checkpoint (| the picked dictionary feature), a colour bar and
+    this frame's region masses."""
     maps, key = {}, tuple(vars(cfg).values())
     for role, entry in chosen.items():
         with shows_errors(f"{title(role, entry)}: "):
             maps[role] = compute_map(role, *views.entry_ref(entry), source, frame, text, key)
     image = np.asarray(ep.frames[frame])
-    cols = st.columns(1 + len(chosen))
+    cols = st.columns(1 + len(chosen) + (pick is not None))
+    if pick is not None:
+        feature_column(cols[-1], pick, source, ep, frame, text, norm)
     cols[0].image(image, caption=f"frame {frame}", width="stretch")
     scales = [episode_scale(r, *views.entry_ref(chosen[r]), source, text, key)
               for r in maps] if norm == "shared" else None
     scaled = dict(zip(maps, gradcam.normalise_maps(list(maps.values()), norm, scales), strict=True))
-    for col, role in zip(cols[1:], chosen, strict=True):
+    for col, role in zip(cols[1:1 + len(chosen)], chosen, strict=True):
         if role in scaled:
             col.image(overlay(image, scaled[role]), width="stretch",
                       caption=f"{title(role, chosen[role])} · max {maps[role].max():.3g}")
@@ -195,7 +200,8 @@ def _interactive(root, chosen) -> None:
                     format_func={"per_map": "per map",
                                  "shared": "per model, over the episode (p99)"}.get,
                     help=definitions(gradcam.NORMALISATION_DEFINITIONS))
-    show_frame(chosen, source, ep, frame, text, cfg, norm)
+    pick = feature_picker()
+    show_frame(chosen, source, ep, frame, text, cfg, norm, pick)
     for label, panel, args in (
             ("Aggregate over episodes (bootstrap 95% intervals)", aggregate_panel,
              (root, chosen, cfg)),
@@ -204,7 +210,7 @@ def _interactive(root, chosen) -> None:
             ("Representation probes: what each model's features encode", probes_panel,
              (root, chosen)),
             ("Sanity checks (Adebayo et al., 2018)", sanity_panel, (chosen, ep, frame, text, cfg)),
-            ("Export", export_panel, (chosen, source, ep, frame, text, cfg, norm))):
+            ("Export", export_panel, (chosen, source, ep, frame, text, cfg, norm, pick))):
         with st.expander(label):
             panel(*args)
 

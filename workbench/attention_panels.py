@@ -1,5 +1,6 @@
-"""The Attention page's panels below the frame: the claim over episodes, aggregates, the
-instruction swap, representation probes, sanity checks and the export; widgets and calls."""
+"""The Attention page's panels: a dictionary feature's map beside the frame's Grad-CAM, and
+below the frame the claim over episodes, aggregates, the instruction swap, representation
+probes, sanity checks and the export; widgets and calls."""
 
 from __future__ import annotations
 
@@ -9,14 +10,16 @@ import numpy as np
 import streamlit as st
 
 from tap_core.attention import figures, gradcam, probes
-from tap_core.attention.gradcam import AttentionConfig
+from tap_core.attention.gradcam import AttentionConfig, normalise_maps
 from tap_core.attention.regions import measure_episodes, pointing_summary, summarize_masses
 from tap_core.checkpoint import ROLES
 from tap_core.data.episode import Episode, list_episodes
+from tap_core.features.layers import SPATIAL
 from tap_core.model import TapPolicy
 from tap_core.plotting import FORMATS, figure_bytes, overlay
 from tap_core.sim import SCENARIOS, other_instructions
 from tap_core.views import attention as views
+from tap_core.views import features as fviews
 from tap_core.views.attention import reads_instruction, signature
 from tap_core.workspace import workspace_dir
 from workbench.attention_state import (
@@ -42,6 +45,77 @@ def story_masses(models: tuple, episodes: tuple):
     return views.story_masses({t: load_policy(c, s) for t, _, c, s in models},
                               {t: ROLES[r].goal for t, r, _, _ in models},
                               ((Path(p).name, load_episode(p, s)) for p, s in episodes))
+
+
+# ----------------------------------------------------------------------------- a feature
+Pick = tuple[str, str, str, int]  # (dictionary folder, model, layer, feature)
+
+
+def feature_picker() -> Pick | None:
+    """A dictionary feature (`tap features train`'s, in the workspace's folder) to draw beside
+    the frame's Grad-CAM, or None while the toggle is off."""
+    if not st.toggle("A dictionary feature beside Grad-CAM", key="feat_on",
+                     help="a sparse dictionary's feature on this frame: its map over the frame "
+                          "for phi's spatial map, its activation for the other layers"):
+        return None
+    folder = str(fviews.default_folder())
+    with shows_errors() as shown:
+        options = fviews.choices(folder)
+    if shown.failed:
+        return None
+    a, b, c = st.columns([1, 1, 3])
+    model = a.selectbox("Dictionary of", list(options), key="feat_model")
+    layer = b.selectbox("Layer", options[model], key=f"feat_layer:{model}",
+                        help="phi_map is spatial: its features have a map over the frame")
+    with shows_errors() as shown:
+        table = fviews.feature_table(folder, model, layer)
+    if shown.failed:
+        return None
+    feature = c.selectbox("Feature (the most state-correlated first)", list(table.feature),
+                          key=f"feat_feature:{model}:{layer}",
+                          format_func=lambda f: fviews.feature_label(table, f))
+    return folder, model, layer, int(feature)
+
+
+@st.cache_data(show_spinner="Reading the feature...", max_entries=256)
+def feature_frame(pick: Pick, source: tuple, frame: int, text: str) -> fviews.FeatureOnFrame:
+    """One feature on one frame of the episode a source key names (cached per input)."""
+    return fviews.feature_on_frame(*pick, np.asarray(episode_of(source).frames), frame, text)
+
+
+@st.cache_data(show_spinner="Scaling the feature over the episode...", max_entries=64)
+def feature_scale(pick: Pick, source: tuple, text: str) -> float:
+    """The feature's 'shared' colour scale: its map's 99th percentile over the episode."""
+    return gradcam.percentile_scale(fviews.feature_maps(*pick, np.asarray(
+        episode_of(source).frames), text))
+
+
+def feature_column(col, pick: Pick, source: tuple, ep: Episode, frame: int, text: str,
+                   norm: str) -> None:
+    """The feature beside the Grad-CAM maps: its map over the frame, scaled like them (per map
+    or by its 99th percentile over the episode), or its activation for a layer not spatial."""
+    _, model, layer, feature = pick
+    with shows_errors(f"{model} / {layer} #{feature}: ", show=col.error):
+        got = feature_frame(pick, source, frame, text)
+        if got.map is None:
+            col.metric(f"{model} · {layer} #{feature}", f"{got.activation:.3g}",
+                       help="the feature's activation on this frame")
+            col.caption(f"{got.label}. {layer} is not spatial: no map, its activation on this "
+                        f"frame instead (typical when active: {got.typical:.3g}).")
+            return
+        scales = [feature_scale(pick, source, text)] if norm == "shared" else None
+        shown = normalise_maps([got.map], norm, scales)[0]
+        st.session_state["feature_shown"] = (pick, source, frame, shown)
+        col.image(overlay(np.asarray(ep.frames[frame]), shown), width="stretch",
+                  caption=f"{model} · {layer} {got.label} · max {got.activation:.3g}")
+
+
+def feature_export(pick: Pick | None, text: str) -> views.FeatureMaps | None:
+    """The export grid's feature column (a spatial feature's raw map of each row's frame)."""
+    if pick is None or pick[2] not in SPATIAL:
+        return None
+    return (f"{pick[1]} · {pick[2]} #{pick[3]}",
+            lambda ep, t: fviews.feature_on_frame(*pick, np.asarray(ep.frames), t, text).map)
 
 
 def story_panel(root, chosen) -> None:
@@ -234,19 +308,20 @@ def _start_picking(frame: int) -> None:
 
 
 def export_panel(chosen, source, ep: Episode, frame: int, text: str, cfg: AttentionConfig,
-                 norm: str) -> None:
-    """Publication grid (PNG 300 dpi / PDF / SVG), attention MP4 and Rerun .rrd downloads."""
+                 norm: str, pick: Pick | None = None) -> None:
+    """Publication grid (PNG 300 dpi / PDF / SVG; with the picked spatial feature's map as its
+    last column), attention MP4 and Rerun .rrd downloads."""
     frames = export_rows(ep, frame)
     extra = extra_rows(source)
     models, kinds = loaded(chosen)
-    sig = signature(chosen, cfg, source, tuple(frames), tuple(extra), text, norm)
+    sig = signature(chosen, cfg, source, tuple(frames), tuple(extra), text, norm, pick)
     a, b, c = st.columns(3)
     if a.button("Export figure", key="export_figure", icon=":material/image:"):
         with shows_errors():
             keep("figure_files", sig, views.grid_files(
                 models, kinds, views.episode_name(source), ep, frames or [frame],
                 [(label, episode_of(other)) for label, other in extra], frame, config=cfg,
-                instruction=text, normalisation=norm))
+                instruction=text, normalisation=norm, feature=feature_export(pick, text)))
     if b.button("Render MP4", key="export_video", icon=":material/movie:"):
         with shows_errors():
             maps = figures.episode_maps(models, ep, instruction=text, config=cfg, kinds=kinds)

@@ -50,6 +50,7 @@ TARGET_CHOICES = [*TARGETS, *(f"dim:{k}" for k in range(7))]
 
 Models = Mapping[str, object]  # column title -> loaded policy
 Load = Callable[[Path], Episode]  # how the page reads an episode (its cached reader)
+FeatureMaps = tuple[str, Callable[[Episode, int], np.ndarray]]  # (title, a frame's raw map)
 
 
 # ----------------------------------------------------------------------------- columns
@@ -318,18 +319,30 @@ def sanity_checks(policy, role: str, ep: Episode, frames: Sequence[int], instruc
 # ----------------------------------------------------------------------------- export
 def grid_files(models: Models, kinds: Mapping[str, str], name: str, ep: Episode,
                frames: Sequence[int], others: Sequence[tuple[str, Episode]], frame: int, *,
-               config: AttentionConfig, instruction: str, normalisation: str
-               ) -> dict[str, bytes]:
+               config: AttentionConfig, instruction: str, normalisation: str,
+               feature: FeatureMaps | None = None) -> dict[str, bytes]:
     """The publication grid in every format (PNG 300 dpi, PDF, SVG): rows for `frames` of the
     episode, then one per other (label, episode), at `frame` where it has one (its last
-    otherwise); each file's metadata names the episode, the frames and the instruction."""
+    otherwise); with `feature`, a last column of a dictionary feature's map on each row's frame,
+    scaled like the Grad-CAM columns; each file's metadata names the episode, the frames and
+    the instruction."""
     rows = grid_rows(dict(models), [(name, ep)], list(frames), config=config,
                      instruction=instruction, kinds=dict(kinds))
+    where = [(ep, f) for f in frames]
     for label, other in others:
-        rows += grid_rows(dict(models), [(label, other)], [min(frame, other.num_steps - 1)],
-                          config=config, instruction=instruction, kinds=dict(kinds))
-    fig = attention_grid(rows, list(models), normalisation, config=config,
+        at = min(frame, other.num_steps - 1)
+        rows += grid_rows(dict(models), [(label, other)], [at], config=config,
+                          instruction=instruction, kinds=dict(kinds))
+        where.append((other, at))
+    columns = list(models)
+    if feature is not None:
+        title, raw = feature
+        for row, (episode, t) in zip(rows, where, strict=True):
+            row.maps.append(np.asarray(raw(episode, t), dtype=np.float32))
+        columns.append(title)
+    fig = attention_grid(rows, columns, normalisation, config=config,
                          instruction=instruction)
     said = (f"TAP Workbench attention grid: episode {name}, frames "
-            f"{','.join(map(str, frames))}, instruction {instruction!r}")
+            f"{','.join(map(str, frames))}, instruction {instruction!r}"
+            + (f", feature {feature[0]}" if feature is not None else ""))
     return {fmt: figure_bytes(fig, fmt, description=said) for fmt in FORMATS}

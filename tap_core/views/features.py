@@ -174,10 +174,10 @@ def deltas(table: pd.DataFrame) -> pd.DataFrame:
     for key, what in DELTAS.items():
         if key == "direction":
             v = [np.array([r.ee_vx, r.ee_vy, r.ee_vz], float) for r in (base, steered)]
-            norms = np.linalg.norm(v[0]) * np.linalg.norm(v[1])
-            cos = float(v[0] @ v[1] / norms) if norms > 0 else np.nan
+            moved = np.linalg.norm(v[0]) * np.linalg.norm(v[1]) > 0
+            angle = np.degrees(np.arctan2(np.linalg.norm(np.cross(*v)), v[0] @ v[1]))
             rows.append({"quantity": what, "unsteered": np.nan, "steered": np.nan,
-                         "delta": float(np.degrees(np.arccos(np.clip(cos, -1, 1))))})
+                         "delta": float(angle) if moved else np.nan})
             continue
         a, b = float(base[key]), float(steered[key])
         rows.append({"quantity": what, "unsteered": a, "steered": b, "delta": b - a})
@@ -314,22 +314,26 @@ def feature_on_frame(folder: str | Path, model: str, layer: str, feature: int,
     return FeatureOnFrame(up, z, float(typical), feature_label(table, feature))
 
 
-def feature_scale(folder: str | Path, model: str, layer: str, feature: int,
-                  frames: np.ndarray, instruction: str) -> float:
-    """The 99th percentile of the feature's map over every frame of an episode (each with its
-    next frame): its 'shared' colour scale, the convention of the Grad-CAM maps beside it."""
-    from tap_core.attention.gradcam import percentile_scale  # heavy: captum
-
+def feature_maps(folder: str | Path, model: str, layer: str, feature: int,
+                 frames: np.ndarray, instruction: str) -> np.ndarray:
+    """The feature's raw map (T, H, W) on every frame of an episode that has a next frame: what
+    its 'shared' colour scale (the 99th percentile over the episode, as the Grad-CAM maps
+    beside it) is taken of."""
     if layer not in SPATIAL:
-        raise ConfigError(f"{layer} is not spatial: it has no map to scale")
+        raise ConfigError(f"{layer} is not spatial: its features have no map")
     policy, sae = _model(str(folder), model, layer)
+    if not 0 <= feature < sae.cfg.n_features:
+        raise ConfigError(f"feature {feature} is not one of the dictionary's "
+                          f"{sae.cfg.n_features}")
     ep, n = Frames(np.asarray(frames), instruction), len(frames) - 1
+    if n < 1:
+        raise ConfigError("an episode of one frame has no frame with a next one")
     rows, _ = capture(policy, frames_to_tensor(ep.frames[:n]), goals(policy, ep, 0, n))
     with torch.no_grad():
         z = sae.encode(rows[layer].reshape(-1, sae.cfg.d_in).float())[:, feature].numpy()
     side = int(round(np.sqrt(z.size // n)))
-    grids = z.reshape(n, side, side)
-    return percentile_scale([_upsample(g, *ep.frames.shape[1:3]) for g in grids])
+    return np.stack([_upsample(g, *ep.frames.shape[1:3])
+                     for g in z.reshape(n, side, side)]).astype(np.float32)
 
 
 def feature_label(table: pd.DataFrame, feature: int) -> str:

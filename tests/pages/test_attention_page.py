@@ -1,5 +1,6 @@
 """The attention page under AppTest: defaults to the workspace's stage1 / stage2 / bc
-checkpoints, every control exercised once, bad input shown as a message, never a traceback."""
+checkpoints, every control exercised once, a dictionary feature's map beside Grad-CAM, bad
+input shown as a message, never a traceback."""
 
 from __future__ import annotations
 
@@ -376,3 +377,75 @@ def test_specs_that_pass_the_typing_check_and_fail_to_load_are_named_errors(monk
         shown = " ".join(e.value for e in at.error)
         assert "Traceback" not in shown and str(tmp_path) not in shown, (typed, shown)
         at.selectbox(key="ckpt_stage2").set_value("checkpoints/stage2_final.safetensors").run()
+
+
+def test_a_dictionary_features_map_beside_gradcam(monkeypatch, tmp_path) -> None:
+    """On a workspace seeded from fixtures/ (checkpoints, episodes, fixtures/features): the
+    picked spatial feature's map is views.features.feature_map of the frame shown, drawn at the
+    frame's size beside the three Grad-CAM maps; a layer that is not spatial shows the
+    feature's activation; the exported grid gets the feature's column."""
+    import io
+
+    from PIL import Image
+
+    from tap_core.data.episode import read_episode
+    from tap_core.features.report import dictionary
+    from tap_core.views import features as fviews
+
+    fixtures = Path(__file__).resolve().parents[2] / "fixtures"
+    if not (fixtures / "features" / "reconstruction.csv").is_file():
+        pytest.skip("fixtures/features not produced yet")
+    at = run_page(monkeypatch, tmp_path / "ws")  # seeded from fixtures/
+    no_errors(at)
+    images = len(at.get("image"))
+    at.toggle(key="feat_on").set_value(True).run()
+    no_errors(at)
+    assert at.selectbox(key="feat_model").value == "tap_stage2"
+    assert at.selectbox(key="feat_layer:tap_stage2").value == "phi_map"
+    at.slider(key="frame").set_value(3).run()
+    no_errors(at)
+    pick, source, frame, shown = at.session_state["feature_shown"]
+    folder, model, layer, feature = pick
+    assert (model, layer, frame) == ("tap_stage2", "phi_map", 3)
+    assert len(at.get("image")) == images + 1  # one more map in the frame's row
+    ep = read_episode(Path(source[1]))
+    text = instruction_box(at).value
+    policy = checkpoint.load(fixtures / "checkpoints" / "stage2.safetensors").eval()
+    sae, _ = dictionary(folder, model, layer)
+    want = fviews.feature_map(policy, sae, fviews.Frames(np.asarray(ep.frames), text), frame,
+                              layer, feature)
+    assert shown.shape == ep.frames.shape[1:3]  # the frame's size, as the Grad-CAM maps
+    np.testing.assert_allclose(shown, want, rtol=1e-5, atol=1e-6)
+    label = fviews.feature_label(fviews.feature_table(folder, model, layer), feature)
+    captions = [i.caption for e in at.get("image") for i in e.proto.imgs]
+    assert any(label in c for c in captions)
+    at.radio(key="norm").set_value("shared").run()  # its p99 over the episode, as Grad-CAM's
+    no_errors(at)
+    shared = at.session_state["feature_shown"][3]
+    assert shared.max() <= 1.0 and not np.allclose(shared, want)
+    at.button(key="export_figure").click().run()
+    no_errors(at)
+    said = Image.open(io.BytesIO(at.session_state["figure_files"][1]["png"])).text
+    assert f"feature tap_stage2 · phi_map #{feature}" in " ".join(said.values())
+    at.selectbox(key="feat_layer:tap_stage2").set_value("readout").run()
+    no_errors(at)
+    readout = int(at.selectbox(key="feat_feature:tap_stage2:readout").value)
+    got = fviews.feature_on_frame(folder, model, "readout", readout, np.asarray(ep.frames),
+                                  frame, text)
+    (metric,) = [m for m in at.metric if m.label == f"tap_stage2 · readout #{readout}"]
+    assert got.map is None and metric.value == f"{got.activation:.3g}"
+    assert any("not spatial" in c.value for c in at.caption)
+    # a Stage 2 dictionary without an instruction: a named error beside the Stage 1 map
+    instruction_box(at).set_value("").run()
+    assert not at.exception
+    assert [e.value for e in at.error] == [
+        f"tap_stage2 / readout #{readout}: tap_stage2 reads an instruction: type one to read "
+        "its features"]
+
+
+def test_the_feature_picker_without_dictionaries_is_a_named_error(monkeypatch, tmp_path):
+    at = run_page(monkeypatch, seed_workspace(tmp_path / "ws"))
+    at.toggle(key="feat_on").set_value(True).run()
+    assert not at.exception
+    assert any("no dictionaries here" in e.value and "tap features train" in e.value
+               for e in at.error)
