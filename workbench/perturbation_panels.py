@@ -22,7 +22,7 @@ from tap_core.views import perturbation as views
 from tap_core.views.perturbation import GRID
 from tap_core.workspace import default_db_url
 from workbench.replay_panel import recording_download, replay_controls, replay_media
-from workbench.ui import fresh, keep, shows_errors
+from workbench.ui import fresh, keep, shows_errors, workspace_relative
 
 
 def show_runs(runs: list[live.PolicyRun]) -> None:
@@ -105,8 +105,8 @@ def steer_panel(task: str, seed: int, models: dict[str, str]) -> None:
     if model is None or not options:
         st.info(f"No steering for {name}: {why}.")
         return
-    st.caption(f"{name}: {why} · `{folder}`")
-    a, b, c, d = st.columns([2, 4, 1, 2])
+    st.caption(f"{name}: {why} · `{workspace_relative(folder)}`")
+    a, b, c, d = st.columns([2, 4, 1.5, 2])
     layer = a.selectbox("Layer", options, key=f"pt_steer_layer:{model}")
     with shows_errors() as shown:
         table = fviews.feature_table(folder, model, layer)

@@ -158,9 +158,9 @@ class SideBySide:
 
 DELTAS = {"success": "success (1 yes, 0 no)", "ee_vx": "ee velocity x (m/s)",
           "ee_vy": "ee velocity y (m/s)", "ee_vz": "ee velocity z (m/s)",
-          "ee_speed": "ee speed (m/s)", "direction": "ee direction: angle between the runs' "
-          "mean velocities (deg)", "gripper": "gripper opening (m)",
-          "gripper_v": "gripper velocity (m/s)", "first_close": "first gripper close (step)"}
+          "ee_speed": "ee speed (m/s)", "direction": "ee direction (deg between mean velocities)",
+          "gripper": "gripper opening (m)", "gripper_v": "gripper velocity (m/s)",
+          "first_close": "first gripper close (step)"}
 
 
 def deltas(table: pd.DataFrame) -> pd.DataFrame:
