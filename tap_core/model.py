@@ -166,6 +166,10 @@ class VisionEncoder(nn.Module):
         self.temperature = nn.Parameter(torch.ones(1))
         self.register_buffer("grid_coords", coord_channels(cfg.feature_grid).flatten(2)[0].T,
                              persistent=False)  # (h*w, 2)
+        # channels-last convolution weights: with PatchEmbed's channels-last output, every map
+        # of phi stays (B, h, w, C) in memory, so oneDNN reorders none of them (the measured
+        # step: docs/benchmarks.md, "Training speed"); checkpoints save weights contiguous
+        self.to(memory_format=torch.channels_last)
 
     def feature_map(self, images: torch.Tensor, film: Film | None = None) -> torch.Tensor:
         x = self.stem(images)
@@ -194,7 +198,8 @@ class PatchEmbed(nn.Conv2d):
     matmul over them, read from channels-last frames (what `frames_to_tensor` and the trainer
     give) with 12-float runs instead of 4; the coordinate channels are constant, so their share
     is a per-position bias, and the scaling to [-1, 1] folds into the weights (its speed:
-    docs/benchmarks.md, "Training speed")."""
+    docs/benchmarks.md, "Training speed"). Its output is channels-last: the matmul gives each
+    position's C channels in a row."""
 
     def __init__(self, out_channels: int, image_size: int, patch: int = 4):
         super().__init__(3 + 2, out_channels, patch, stride=patch)
@@ -209,8 +214,8 @@ class PatchEmbed(nn.Conv2d):
         patches = (images.permute(0, 2, 3, 1).reshape(b, h // p, p, w // p, p, 3)
                    .permute(0, 1, 3, 2, 4, 5).reshape(b, (h // p) * (w // p), p * p * 3))
         kernel = (2.0 * image_w).permute(0, 2, 3, 1).reshape(c, p * p * 3)  # (C, p*p*3)
-        out = torch.matmul(kernel, patches.transpose(1, 2))  # (B, C, h/p * w/p)
-        return out.view(b, c, h // p, w // p) + const
+        out = torch.matmul(patches, kernel.T)  # (B, h/p * w/p, C)
+        return out.view(b, h // p, w // p, c).permute(0, 3, 1, 2) + const
 
 
 def coord_channels(size: int) -> torch.Tensor:

@@ -254,16 +254,17 @@ def load_resume(out: Path, policy: TapPolicy, optimizer) -> int:
             _, idx, name = key.split(".", 2)
             state.setdefault(int(idx), {})[name] = value
     optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    for group in optimizer.param_groups:  # moments in their parameter's memory layout (saved
+        for param in group["params"]:  # contiguous; phi's weights are channels-last)
+            moments = optimizer.state[param]
+            for name, value in moments.items():
+                if value.shape == param.shape and value.stride() != param.stride():
+                    moments[name] = torch.empty_like(param).copy_(value)
     return int(meta["step"])
 
 
 # ----------------------------------------------------------------------------- loop
 TRANSLATION = ("dx", "dy", "dz")  # the action dimensions until_r2 judges (a_t[:3])
-
-
-@torch.no_grad()
-def validation_loss(policy, val_ds, cfg: TrainConfig) -> float | None:
-    return validate(policy, val_ds, cfg)[0]
 
 
 @torch.no_grad()

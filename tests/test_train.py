@@ -20,6 +20,7 @@ from tap_core.data.batches import (
 )
 from tap_core.data.datasets import InverseDynamicsDataset
 from tap_core.errors import ConfigError, DataError
+from tap_core.model import PatchEmbed
 from tap_core.seeding import torch_step_seed
 from tap_core.train import TrainConfig, lr_at, run_training
 from tests.conftest import SMALL_MODEL
@@ -374,3 +375,27 @@ def test_prefetcher_yields_in_order_and_stops_its_thread():
         with pytest.raises(Boom):
             next(items)
     assert not _prefetch_threads()
+
+
+def test_channels_last_phi_trains_as_the_contiguous_layout_did_within_seed_noise(
+        square_data, tmp_path, monkeypatch):
+    """phi's maps are channels-last (its weights and PatchEmbed's output): the same math as the
+    contiguous layout it replaced, rounded differently. Over 500 Stage 1 steps its losses stay
+    closer to the contiguous run's of the same seed than another seed's run is."""
+    def losses(name, seed):
+        run_training(_cfg(square_data, tmp_path / name, steps=500, eval_every=100,
+                          batch_size=16, seed=seed), progress=False)
+        return np.array([line["loss"] for line in _metrics(tmp_path / name)])
+
+    channels_last, other_seed = losses("cl", 0), losses("cl-seed1", 1)
+    fresh, embed = train_mod.initial_policy, PatchEmbed.forward  # the layout before
+    monkeypatch.setattr(train_mod, "initial_policy", lambda cfg, seed: fresh(cfg, seed).to(
+        memory_format=torch.contiguous_format))
+    monkeypatch.setattr(PatchEmbed, "forward",
+                        lambda self, images: embed(self, images).contiguous())
+    contiguous = losses("contiguous", 0)
+    policy = checkpoint.load(tmp_path / "cl" / "final")
+    assert policy.phi.feature_layer.weight.is_contiguous(memory_format=torch.channels_last)
+    print(channels_last, contiguous, other_seed)
+    assert np.abs(channels_last - contiguous).max() < 0.5 * np.abs(channels_last - other_seed).max()
+    assert not np.array_equal(channels_last, contiguous)  # the layouts did differ

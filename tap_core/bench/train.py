@@ -13,13 +13,21 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from tap_core.bench import BenchOptions
 from tap_core.data.episode import Episode, write_episode
 from tap_core.model import PatchEmbed, TapConfig, TapPolicy, coord_channels
 from tap_core.parallel import THREAD_VARS, torch_threads
-from tap_core.train import TrainConfig, setup, step_batch, step_batches, train_step
+from tap_core.train import (
+    TrainConfig,
+    make_optimizer,
+    setup,
+    step_batch,
+    step_batches,
+    train_step,
+)
 
 
 # ----------------------------------------------------------------------------- bench
@@ -65,6 +73,8 @@ def bench(args: BenchOptions) -> dict[str, float]:
     loops = _loop_figures(*((3, 3) if args.quick else (5, 6)))
     loop = loops["train.loop_samples_per_s"]
     conv_ms, embed_ms = _patch_embed_ms(3 if args.quick else 10)
+    layouts = _layout_figures(3 if args.quick else 8)
+    bound = _step_bound(matmul_flops, 2 if args.quick else 5)
     return {
         "train.samples_per_s": samples_per_s,
         "train.flops_per_sample": flops_per_sample,
@@ -76,6 +86,110 @@ def bench(args: BenchOptions) -> dict[str, float]:
         "train.first_layer_conv_ms": conv_ms,
         "train.first_layer_patch_embed_ms": embed_ms,
         "train.first_layer_speedup": conv_ms / embed_ms,
+        **layouts,
+        **bound,
+    }
+
+
+def _stage_step(policy: TapPolicy, stage: str, b: int = 64):
+    """One optimiser step of `policy` on a fixed random batch of `stage`, with the trainer's
+    optimiser and clipping."""
+    opt = make_optimizer(list(policy.parameters()), TrainConfig(data=["-"]))
+    size = policy.cfg.image_size
+    obs = torch.rand(b, size, size, 3).permute(0, 3, 1, 2)  # channels-last, as batches are
+    goal = ({"next_obs": torch.rand(b, size, size, 3).permute(0, 3, 1, 2)} if stage == "stage1"
+            else {"instruction_ids": policy.vocab.encode(["put the carrot"] * b, 16)})
+    target = torch.rand(b, 7)
+
+    def step():
+        loss = torch.nn.functional.mse_loss(policy(obs, **goal), target)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+    return step
+
+
+def contiguous_phi(policy: TapPolicy) -> TapPolicy:
+    """`policy` with phi in the layout before channels-last (contiguous weights, PatchEmbed's
+    output made contiguous): the same math, for timing the two side by side."""
+    policy.phi.to(memory_format=torch.contiguous_format)
+    embed = policy.phi.stem[0]
+    embed.forward = lambda images: PatchEmbed.forward(embed, images).contiguous()
+    return policy
+
+
+def _layout_figures(rounds: int) -> dict[str, float]:
+    """ms per optimiser step (batch 64, default config) with phi channels-last (as built)
+    and contiguous (`contiguous_phi`), Stage 1 and Stage 2, interleaved round by round after
+    one untimed round; medians, and the speedup of channels-last."""
+    out: dict[str, float] = {}
+    for stage in ("stage1", "stage2"):
+        torch.manual_seed(0)
+        steps = {"channels_last": _stage_step(TapPolicy(TapConfig()), stage),
+                 "contiguous": _stage_step(contiguous_phi(TapPolicy(TapConfig())), stage)}
+        times: dict[str, list[float]] = {name: [] for name in steps}
+        for _ in range(rounds + 1):
+            for name, step in steps.items():
+                t0 = time.perf_counter()
+                step()
+                times[name].append(1000 * (time.perf_counter() - t0))
+        last, cont = (statistics.median(times[n][1:]) for n in ("channels_last", "contiguous"))
+        out |= {f"train.{stage}_channels_last_ms": last, f"train.{stage}_contiguous_ms": cont,
+                f"train.{stage}_channels_last_speedup": cont / last}
+    return out
+
+
+OP_CLASSES = {  # torch.profiler op names -> the class the step's bound is reckoned by
+    "conv": ("aten::mkldnn_convolution", "aten::convolution_backward"),
+    "matmul": ("aten::mm", "aten::addmm", "aten::bmm",
+               "aten::_scaled_dot_product_flash_attention_for_cpu",
+               "aten::_scaled_dot_product_flash_attention_for_cpu_backward"),
+}
+OPTIMIZER_OPS = ("aten::_fused_adamw", "aten::_foreach_")  # prefixes of the optimiser's ops
+
+
+def _step_bound(matmul_flops: float, n: int) -> dict[str, float]:
+    """What bounds a Stage 1 step's peak fraction, from torch.profiler over n steps (after
+    two untimed) and FLOPs by op: each class's share of the step's time, the convolutions'
+    and matmuls' own GFLOP/s as a fraction of the matmul peak measured in this run, and the
+    peak fraction the step would reach if everything but the convolutions took no time and
+    the matmuls ran at the peak (`peak_fraction_bound_convs`: the bound oneDNN's
+    convolutions set) or if only the memory-bound rest took its measured time and the rest
+    ran at the peak (`peak_fraction_bound_memory`)."""
+    torch.manual_seed(0)
+    policy = TapPolicy(TapConfig())
+    step = _stage_step(policy, "stage1")
+    for _ in range(2):
+        step()
+    with FlopCounterMode(display=False) as counter:
+        step()
+    flops = counter.get_flop_counts()["Global"]
+    conv_flops = sum(v for k, v in flops.items() if "convolution" in str(k))
+    total_flops = sum(flops.values())
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            step()
+        wall = (time.perf_counter() - t0) / n
+    self_s = {e.key: e.self_cpu_time_total / 1e6 / n for e in prof.key_averages()}
+    total_s = sum(self_s.values())
+    spent = {name: sum(self_s.get(op, 0.0) for op in ops) for name, ops in OP_CLASSES.items()}
+    spent["optimizer"] = sum(t for op, t in self_s.items() if op.startswith(OPTIMIZER_OPS))
+    spent["other"] = total_s - sum(spent.values())
+    conv_rate = conv_flops / spent["conv"]
+    mm_rate = (total_flops - conv_flops) / spent["matmul"]
+    ideal = total_flops / matmul_flops  # s per step at the peak
+    return {
+        "train.profiled_step_ms": 1000 * wall,
+        **{f"train.{name}_share": t / total_s for name, t in spent.items()},
+        "train.conv_flop_share": conv_flops / total_flops,
+        "train.conv_peak_fraction": conv_rate / matmul_flops,
+        "train.matmul_peak_fraction": mm_rate / matmul_flops,
+        "train.peak_fraction_bound_convs": ideal / (
+            conv_flops / conv_rate + (total_flops - conv_flops) / matmul_flops),
+        "train.peak_fraction_bound_memory": ideal / (ideal + spent["other"]
+                                                     + spent["optimizer"]),
     }
 
 

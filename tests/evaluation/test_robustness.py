@@ -274,7 +274,8 @@ def test_ray_executor_matches_local(tmp_path) -> None:
 
     cfg = _sweep_cfg(tmp_path / "ray", trials=1)
     (tmp_path / "ray").mkdir()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2,  # a new instance, never a running cluster
+             include_dashboard=False, log_to_driver=False)
     try:
         assert ray.is_initialized() and ray.cluster_resources()["CPU"] == 2
         rows = evaluate_with_ray(cfg, "local", progress=False)  # joins the cluster above
