@@ -320,9 +320,10 @@ def test_without_a_shared_folder_the_files_travel_through_ray(cluster_run, ray_c
                                                               pg_server, tmp_path):
     """On the cluster run's cluster, a node with one (declared) GPU added, an experiment of
     no --shared-dir: its Stage 2 training task (its expert data and Stage 1 checkpoint shipped
-    in from the driver's folder only) runs on the GPU node, records the device it chose there,
-    and its run's folder comes back: the same weights as the shared-folder run's Stage 2, its
-    JSON naming the driver's paths. Its trials' traces come back beside their rows, the rows
+    in from the driver's folder only) runs on the GPU node and records the device it chose
+    there; its node is killed once a resume state came home, and the retry (on a new GPU node)
+    resumes from that state; its run's folder comes back whole, from the same episodes as the
+    shared-folder run's Stage 2, its JSON naming the driver's paths. Its trials' traces come back beside their rows, the rows
     those of the shared-folder run; the grounding table reads them from a PostgreSQL run's
     folder; the shared-folder run's fixtures export from its PostgreSQL store."""
     import torch
@@ -337,15 +338,42 @@ def test_without_a_shared_folder_the_files_travel_through_ray(cluster_run, ray_c
     for f in checkpoint.paths(shared_exp.root / "runs" / "stage1" / "final"):
         (exp.root / "runs" / "stage1").mkdir(parents=True, exist_ok=True)
         shutil.copy2(f, exp.root / "runs" / "stage1" / f.name)
-    phases.train_all(exp, {"stage2": exp.trains()["stage2"]}, workers=1)
+    steps = 40  # twice the scale's: time to kill its node once a resume state came home
+    plans = {"stage2": replace(exp.trains()["stage2"], steps=steps)}
+    done: dict = {}
+
+    def drive():
+        try:
+            phases.train_all(exp, plans, workers=1)
+        except BaseException as err:  # noqa: BLE001 (raised below, in the test's thread)
+            done["error"] = err
+
+    driver = threading.Thread(target=drive, name="shipped-training", daemon=True)
+    driver.start()
     run = exp.root / "runs" / "stage2"
-    (line,) = cluster.read_attempts(run)
-    assert line["shipped"] and line["node"] == gpu.node_id and line["ray_gpus"] == ["0"]
+
+    def sent_home():
+        """a resume state sent home to the driver's folder while the task trains"""
+        return resumed_step(run) > 0 and saved_step(run) == resumed_step(run)
+
+    _wait_for(sent_home, driver, poll=0.1)
+    ray_cluster.remove_node(gpu, allow_graceful=False)  # the retry needs a GPU node: a new one
+    gpu2 = ray_cluster.add_node(num_cpus=1, num_gpus=1, object_store_memory=200 * 1024 ** 2)
+    driver.join()
+    if "error" in done:
+        raise done["error"]
+    first, line = cluster.read_attempts(run)
+    assert (first["node"], line["node"]) == (gpu.node_id, gpu2.node_id)  # each on a GPU node
+    assert first["resumed_from"] == 0 and line["shipped"] and line["ray_gpus"] == ["0"]
     assert line["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
     assert str(exp.root) not in line["scratch"]  # it trained in a folder of its node
+    # resumed on the new node from the state the lost one sent home: its last checkpoint
+    assert 0 < line["resumed_from"] == line["last_saved"] < steps
+    metrics = [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert metrics == [10, 20, 30, 40]  # each step's line once
     final, theirs = (checkpoint.read_sidecar(r / "final.safetensors")["provenance"]
                      for r in (run, shared_exp.root / "runs" / "stage2"))
-    assert final["step"] == 20 and "tap-ray" not in json.dumps(final)  # the driver's paths
+    assert final["step"] == steps and "tap-ray" not in json.dumps(final)  # the driver's paths
     assert final["data"]["roots"] == [str(exp.root / "data" / "expert")]
     assert final["train_config"]["init_from"] == str(exp.root / "runs" / "stage1" /
                                                      "final.safetensors")
@@ -354,8 +382,8 @@ def test_without_a_shared_folder_the_files_travel_through_ray(cluster_run, ray_c
             == {k: v for k, v in theirs["data"].items() if k not in drop})
     assert (checkpoint.read_sidecar(run / "final.safetensors")["weights_sha256"]
             == file_sha256(run / "final.safetensors"))  # arrived whole
-    assert [p.name for p in sorted(run.glob("step-*.safetensors"))] == [
-        p.name for p in sorted((shared_exp.root / "runs" / "stage2").glob("step-*.safetensors"))]
+    assert sorted(p.name for p in run.glob("step-*.safetensors")) == [
+        f"step-{k:08d}.safetensors" for k in (10, 20, 30, 40)]
     bc = LabelStore(shared_exp.store_url("test")).results()
     task, shared = REAL_WORLD_TASKS[0], next(iter(SHARED_SCENE))
     cfg = EvalConfig(models={"standard_bc": str(shared_exp.root / "runs" / "bc" /

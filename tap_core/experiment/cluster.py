@@ -240,15 +240,18 @@ class FileSink:
 
 
 def _state_snapshot(out: Path, rewrite: dict[str, str]) -> tuple[int, bytes] | None:
-    """The resume state of `out` with its metrics, attempts and the step checkpoints before
-    it, packed whole: None while train.py is between the two renames of a save (or saved
-    again while packing). The checkpoint of the state's own step is left out: it may be
-    half written, and a resume that finds it missing writes it."""
+    """The resume state of `out` with its metrics, attempts and the step checkpoints up to
+    its step, packed whole: None while train.py is between the two renames of a save, before
+    the checkpoint of the state's step is complete (its sidecar is there: checkpoint.save
+    renames the weights first), or when it saved again while packing. So the home copy's
+    latest step checkpoint is always its resume state's step, as train.py keeps it."""
     if (out / ".resume.json.tmp").exists() or not (out / "resume.json").is_file():
         return None
     step, inode = resumed_step(out), (out / "resume.safetensors").stat().st_ino
-    steps = [int(p.stem.split("-")[1]) for p in out.glob("step-*.safetensors")]
-    names = [*RUN_STATE, *(f"step-{s:08d}{x}" for s in steps if s < step
+    if not (out / f"step-{step:08d}.json").is_file():
+        return None
+    steps = [int(p.stem.split("-")[1]) for p in out.glob("step-*.json")]
+    names = [*RUN_STATE, *(f"step-{s:08d}{x}" for s in steps if s <= step
                            for x in (".safetensors", ".json"))]
     data = shipping.pack(out, f"the resume state of {out.name}", names, rewrite)
     unchanged = (not (out / ".resume.json.tmp").exists() and resumed_step(out) == step
