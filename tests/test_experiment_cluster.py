@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import shutil
 import threading
 import time
@@ -51,14 +52,18 @@ RUNS = ("stage1", "stage2", "bc")
 
 
 @pytest.fixture(scope="module")
-def ray_cluster():
+def ray_cluster(tmp_path_factory):
     """A head (no CPUs: tasks run on the workers) and two worker nodes of one CPU each; this
-    process is the driver. Shut down after the module."""
+    process is the driver. Shut down after the module. The nodes keep shipped files in a tmp
+    folder (TAP_RAY_SCRATCH, inherited by every node started here)."""
     if importlib.util.find_spec("ray") is None:
         require_or_skip("ray", "ray is not installed (optional extra [ray]); the cluster "
                                "experiment is untested here")
     import ray
     from ray.cluster_utils import Cluster
+
+    mp = pytest.MonkeyPatch()
+    mp.setenv(shipping.SCRATCH_ENV, str(tmp_path_factory.mktemp("nodes")))
 
     memory = 200 * 1024 ** 2
     nodes = Cluster(initialize_head=True, head_node_args={
@@ -72,6 +77,7 @@ def ray_cluster():
     finally:
         ray.shutdown()
         nodes.shutdown()
+        mp.undo()
 
 
 @pytest.fixture(scope="module")
@@ -299,6 +305,15 @@ def test_shipped_files_stay_inside_their_folder_and_under_the_limit(tmp_path, mo
         "data": "/driver/exp/data"}
     assert (tmp_path / "home" / "sub" / "w.bin").read_bytes() == b"\0" * 1000
     assert shipping.pack(run, "the run", ["sub/w.bin", "none"]) != data
+    episode = tmp_path / "data" / "episodes" / "e1"  # kept whole: meta.json marks it done
+    episode.mkdir(parents=True)
+    for name in ("actions.npy", "meta.json", "states.npy"):
+        (episode / name).write_text(name)
+    into = tmp_path / "driver"
+    assert sorted(shipping.unpack(
+        shipping.pack(tmp_path / "data", "episodes"), into,
+        keep=lambda name: not (into / "episodes" / "e1" / "meta.json").is_file())) == [
+        "episodes/e1/actions.npy", "episodes/e1/meta.json", "episodes/e1/states.npy"]
     evil = io.BytesIO()
     with tarfile.open(fileobj=evil, mode="w") as tar:
         info = tarfile.TarInfo("../outside.txt")
@@ -319,7 +334,8 @@ def test_shipped_files_stay_inside_their_folder_and_under_the_limit(tmp_path, mo
 def test_without_a_shared_folder_the_files_travel_through_ray(cluster_run, ray_cluster,
                                                               pg_server, tmp_path):
     """On the cluster run's cluster, a node with one (declared) GPU added, an experiment of
-    no --shared-dir: its Stage 2 training task (its expert data and Stage 1 checkpoint shipped
+    no --shared-dir: its play sessions' episodes come home whole, the shared run's; its Stage 2
+    training task (its expert data and Stage 1 checkpoint shipped
     in from the driver's folder only) runs on the GPU node and records the device it chose
     there; its node is killed once a resume state came home, and the retry (on a new GPU node)
     resumes from that state; its run's folder comes back whole, from the same episodes as the
@@ -334,6 +350,14 @@ def test_without_a_shared_folder_the_files_travel_through_ray(cluster_run, ray_c
     exp = Experiment(scale=SCALE, out=str(tmp_path / "exp"), ray=ray_cluster.address,
                      store=pg_server(), workers=1, grounding=True)
     assert cluster.ships(exp.ray, exp.shared_dir)
+    with cluster.collection_on_ray(ship=True):  # play sessions' episodes shipped home
+        phases.collect_play_phase(exp)
+    played, there = (sorted(p.relative_to(r) for p in r.rglob("*") if p.is_file())
+                     for r in (exp.root / "data" / "play", shared_exp.root / "data" / "play"))
+    assert played == there and len(played) > 3  # every episode whole, as the shared run's
+    for rel in (p for p in played if p.name == "states.npy"):
+        assert ((exp.root / "data" / "play" / rel).read_bytes()
+                == (shared_exp.root / "data" / "play" / rel).read_bytes())
     shutil.copytree(shared_exp.root / "data" / "expert", exp.root / "data" / "expert")
     for f in checkpoint.paths(shared_exp.root / "runs" / "stage1" / "final"):
         (exp.root / "runs" / "stage1").mkdir(parents=True, exist_ok=True)
@@ -366,7 +390,7 @@ def test_without_a_shared_folder_the_files_travel_through_ray(cluster_run, ray_c
     assert (first["node"], line["node"]) == (gpu.node_id, gpu2.node_id)  # each on a GPU node
     assert first["resumed_from"] == 0 and line["shipped"] and line["ray_gpus"] == ["0"]
     assert line["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
-    assert str(exp.root) not in line["scratch"]  # it trained in a folder of its node
+    assert line["scratch"].startswith(os.environ[shipping.SCRATCH_ENV])  # its node's folder
     # resumed on the new node from the state the lost one sent home: its last checkpoint
     assert 0 < line["resumed_from"] == line["last_saved"] < steps
     metrics = [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()]

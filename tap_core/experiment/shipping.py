@@ -88,9 +88,10 @@ def pack(folder: str | Path, what: str, names: Iterable[str] | None = None,
 
 
 def unpack(data: bytes, dest: str | Path, keep: Callable[[str], bool] | None = None) -> list[str]:
-    """Unpack tar bytes into `dest` (the members `keep` accepts); returns their names. A link,
-    device, absolute path or `..` member is refused (ConfigError): the bytes came from
-    another machine."""
+    """Unpack tar bytes into `dest` (the members `keep` accepts, judged before any is
+    written); returns their names. Each folder's meta.json is written after its other files
+    (an episode counts as complete once its meta.json is there). A link, device, absolute
+    path or `..` member is refused (ConfigError): the bytes came from another machine."""
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
     root = dest.resolve()
@@ -102,15 +103,17 @@ def unpack(data: bytes, dest: str | Path, keep: Callable[[str], bool] | None = N
             if not (m.isfile() or m.isdir()) or (target != root and root not in target.parents):
                 raise ConfigError(f"a shipped file {m.name!r} is not a plain file inside "
                                   f"{dest}: nothing of it was unpacked")
-        for m in members:
-            if m.isfile() and (keep is None or keep(m.name)):
-                target = root / m.name
-                target.parent.mkdir(parents=True, exist_ok=True)
-                tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex[:8]}.part")
-                with tar.extractfile(m) as src, open(tmp, "wb") as out:
-                    shutil.copyfileobj(src, out)
-                os.replace(tmp, target)  # a reader never sees half a file
-                names.append(m.name)
+        kept = [m for m in members if m.isfile() and (keep is None or keep(m.name))]
+        kept.sort(key=lambda m: (Path(m.name).parent.as_posix(), m.name.endswith("meta.json"),
+                                 m.name))
+        for m in kept:
+            target = root / m.name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex[:8]}.part")
+            with tar.extractfile(m) as src, open(tmp, "wb") as out:
+                shutil.copyfileobj(src, out)
+            os.replace(tmp, target)  # a reader never sees half a file
+            names.append(m.name)
     return names
 
 
