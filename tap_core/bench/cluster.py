@@ -110,6 +110,7 @@ def smoke_seconds(tmp: Path, base: str, scale: str = "smoke") -> dict[str, float
     t = time.perf_counter()
     run_experiment(Experiment(scale=scale, out=str(tmp / "local"), workers=2))
     out["cluster.smoke_s.local"] = round(time.perf_counter() - t, 1)
+    os.environ.setdefault(shipping.SCRATCH_ENV, str(tmp / "nodes"))  # the nodes' caches: tmp
     for workers, shipped in ((1, False), (2, False), (3, False), (2, True)):
         nodes = start_cluster(workers)
         name = f"nodes{workers}" + ("_shipped" if shipped else "")
