@@ -143,6 +143,8 @@ class TrainArgs(_Data):
             for name in self.detectors:
                 trained = train_detector(mine, name, self.seed, fingerprint=prints.get(arm, ""))
                 trained.meta["command"] = self.command_line
+                if name in NEEDS_SPREAD:  # the noise its spread was computed under
+                    trained.meta["consistency"] = self.consistency([name]).tag
                 path = save_detector(trained, self.out)
                 h = ", ".join(f"h@{a:g}={b.h:.2f} (n_cal {b.n_cal})"
                               for a, b in trained.bands.items())

@@ -4,16 +4,10 @@ detector's), computed once per session into a temporary cache."""
 from __future__ import annotations
 
 import pytest
+from synthetic import SPREAD, STORE, SUBSET
 
-from tap_core.forecast.features import ConsistencyConfig, FeatureCache, store_features
+from tap_core.forecast.features import FeatureCache, store_features
 from tap_core.forecast.labels import store_episodes
-from tap_core.workspace import FIXTURES
-
-STORE = f"sqlite:///{FIXTURES / 'results.db'}"
-# tap_stage2: carrot on plate (1, 3, 5 succeed; 2, 4, 8 fail), pumpkin left (101-103 succeed);
-# 601: the expert, which has no features to read
-SUBSET = (1, 2, 3, 4, 5, 8, 101, 102, 103)
-SPREAD = ConsistencyConfig(k=2)  # what `tap forecast ... --stac-copies 2` reads
 
 
 @pytest.fixture(scope="session")

@@ -6,8 +6,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from tap_core.forecast.features import CONSISTENCY, EpisodeFeatures
+from tap_core.forecast.features import CONSISTENCY, ConsistencyConfig, EpisodeFeatures
+from tap_core.workspace import FIXTURES
 
+STORE = f"sqlite:///{FIXTURES / 'results.db'}"
+# tap_stage2: carrot on plate (1, 3, 5 succeed; 2, 4, 8 fail), pumpkin left (101-103 succeed);
+# 601: the expert, which has no features to read
+SUBSET = (1, 2, 3, 4, 5, 8, 101, 102, 103)
+SPREAD = ConsistencyConfig(k=2)  # the fixture subset's noise (conftest; `--stac-copies 2`)
 WIDTHS = {"phi_pooled": 6, "keypoints": 4, "readout": 3, "action": 7}
 
 

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pandas as pd
-from conftest import SPREAD, STORE, SUBSET
+from synthetic import SPREAD, STORE, SUBSET
 
 from tap_core.cli import main
 from tap_core.forecast.trained import load_detector_file
