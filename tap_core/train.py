@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -24,7 +23,6 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import torch
 import tyro
-from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from tap_core import checkpoint
@@ -35,7 +33,7 @@ from tap_core.data.datasets import (
     InverseDynamicsDataset,
     split_episodes,
 )
-from tap_core.errors import ConfigError, DataError
+from tap_core.errors import ConfigError
 from tap_core.model import (
     POLICY_MODULES,
     Stage,
@@ -45,6 +43,7 @@ from tap_core.model import (
     action_bounds,
     initial_policy,
 )
+from tap_core.resume import load_resume, metrics_until, save_resume
 from tap_core.seeding import rng, torch_step_seed
 
 STAGES = (Stage.INVERSE_DYNAMICS, Stage.BEHAVIOR_CLONING)  # what `tap train --stage` accepts
@@ -210,59 +209,6 @@ def compute_loss(policy, obs, goal, actions, stage: Stage) -> torch.Tensor:
     return torch.nn.functional.mse_loss(pred, base.normalize(actions))
 
 
-# ----------------------------------------------------------------------------- state
-def _resume_paths(out: Path) -> tuple[Path, Path]:
-    return out / "resume.safetensors", out / "resume.json"
-
-
-def save_resume(out: Path, policy: TapPolicy, optimizer, step: int, losses: list[float]) -> None:
-    """Model + optimiser state at `step`, atomically (temporary files, then rename)."""
-    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
-    opt_state = optimizer.state_dict()
-    for idx, state in opt_state["state"].items():
-        for key, value in state.items():
-            tensors[f"opt.{idx}.{key}"] = torch.as_tensor(value).detach().cpu().contiguous()
-    weights, meta = _resume_paths(out)
-    tmp_w, tmp_m = out / ".resume.safetensors.tmp", out / ".resume.json.tmp"
-    save_file(tensors, str(tmp_w))
-    tmp_m.write_text(json.dumps({
-        "step": step, "param_groups": opt_state["param_groups"], "recent_losses": losses,
-    }))
-    os.replace(tmp_w, weights)
-    os.replace(tmp_m, meta)
-
-
-def resumed_step(out: Path) -> int:
-    """The step the resume state in `out` holds; 0 without a readable one."""
-    try:
-        return int(json.loads(_resume_paths(Path(out))[1].read_text())["step"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return 0
-
-
-def load_resume(out: Path, policy: TapPolicy, optimizer) -> int:
-    """Restore model and optimiser; returns the step to continue from."""
-    weights, meta_path = _resume_paths(out)
-    if not (weights.is_file() and meta_path.is_file()):
-        raise DataError(f"--resume: no resume state in {out} (expected {weights.name})")
-    tensors = load_file(str(weights))
-    meta = json.loads(meta_path.read_text())
-    policy.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-    state: dict[int, dict] = {}
-    for key, value in tensors.items():
-        if key.startswith("opt."):
-            _, idx, name = key.split(".", 2)
-            state.setdefault(int(idx), {})[name] = value
-    optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
-    for group in optimizer.param_groups:  # moments in their parameter's memory layout (saved
-        for param in group["params"]:  # contiguous; phi's weights are channels-last)
-            moments = optimizer.state[param]
-            for name, value in moments.items():
-                if value.shape == param.shape and value.stride() != param.stride():
-                    moments[name] = torch.empty_like(param).copy_(value)
-    return int(meta["step"])
-
-
 # ----------------------------------------------------------------------------- loop
 TRANSLATION = ("dx", "dy", "dz")  # the action dimensions until_r2 judges (a_t[:3])
 
@@ -347,11 +293,11 @@ def setup(cfg: TrainConfig) -> Session:
     optimizer = make_optimizer(params, cfg)
     start = load_resume(out, policy, optimizer) if cfg.resume else 0
     model, optimizer = accel.prepare(policy, optimizer)
-    provenance = _provenance(cfg, full, train_ds, val_ds, accel.num_processes)
+    provenance = _provenance(cfg, full, train_ds, val_ds, accel.num_processes, accel.device.type)
     session = Session(cfg, accel, policy, model, optimizer, params, train_ds, val_ds,
                       provenance, start)
     if start and accel.is_main_process:
-        _metrics_until(out, start)
+        metrics_until(out, start)
         if not all(f.is_file() for f in checkpoint.paths(out / f"step-{start:08d}")):
             save_step_checkpoint(session, start)
     return session
@@ -474,19 +420,7 @@ def save_step_checkpoint(s: Session, step: int) -> None:
                     {**s.provenance, "step": step})
 
 
-def _metrics_until(out: Path, step: int) -> None:
-    """Drop metrics lines after `step` (written by a run stopped before its resume state of
-    that step): the resumed run writes them again, once."""
-    path = out / "metrics.jsonl"
-    if not path.is_file():
-        return
-    lines = path.read_text().splitlines()
-    kept = [line for line in lines if json.loads(line).get("step", 0) <= step]
-    if len(kept) != len(lines):
-        path.write_text("".join(line + "\n" for line in kept))
-
-
-def _provenance(cfg, full, train_ds, val_ds, world_size: int) -> dict:
+def _provenance(cfg, full, train_ds, val_ds, world_size: int, device: str) -> dict:
     return {
         "command": " ".join(["tap", *sys.argv[1:]]) if sys.argv else "",
         "train_config": dataclasses.asdict(cfg),
@@ -500,6 +434,7 @@ def _provenance(cfg, full, train_ds, val_ds, world_size: int) -> dict:
             "instructions": full.instructions(),
         },
         "world_size": world_size,
+        "device": device,
         "torch": torch.__version__,
     }
 

@@ -38,9 +38,9 @@ from tap_core.experiment import (
     run_experiment,
     shipping,
 )
+from tap_core.resume import resumed_step
 from tap_core.sim import SHARED_SCENE
 from tap_core.store import LabelStore
-from tap_core.train import resumed_step
 from tap_core.workspace import file_sha256
 from tests.conftest import require_or_skip
 from tests.test_experiment import RATES

@@ -21,6 +21,7 @@ from tap_core.data.batches import (
 from tap_core.data.datasets import InverseDynamicsDataset
 from tap_core.errors import ConfigError, DataError
 from tap_core.model import PatchEmbed
+from tap_core.resume import resumed_step
 from tap_core.seeding import torch_step_seed
 from tap_core.train import TrainConfig, lr_at, run_training
 from tests.conftest import SMALL_MODEL
@@ -103,7 +104,7 @@ def test_a_run_stopped_between_resume_state_and_checkpoint_resumes_from_its_last
     with pytest.raises(Killed):
         run_training(cfg, progress=False)
     out = tmp_path / "part"
-    assert train_mod.resumed_step(out) == 20 and not list(out.glob("step-*"))
+    assert resumed_step(out) == 20 and not list(out.glob("step-*"))
     monkeypatch.setattr(train_mod, "save_step_checkpoint", original)
     session = train_mod.setup(_cfg(square_data, out, steps=40, eval_every=20, resume=True))
     assert session.start == 20

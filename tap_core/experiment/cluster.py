@@ -38,7 +38,8 @@ from tap_core.evaluation.protocol import EXPERT, EvalConfig, Job
 from tap_core.evaluation.rollout import init_worker, run_job
 from tap_core.evaluation.runner import evaluate
 from tap_core.experiment import shipping
-from tap_core.train import TrainConfig, resumed_step, train
+from tap_core.resume import resumed_step
+from tap_core.train import TrainConfig, train
 
 RETRIES = 3  # Ray's max_retries: a task lost with its node (or worker) runs again elsewhere
 ATTEMPTS_FILE = "attempts.jsonl"  # in a training run's folder: one line per task attempt

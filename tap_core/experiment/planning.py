@@ -25,8 +25,9 @@ from tap_core.experiment.config import (
 from tap_core.experiment.phases import read_journal
 from tap_core.model import Stage
 from tap_core.parallel import process_pool
+from tap_core.resume import resumed_step
 from tap_core.sim import OTHER_TASKS, SHARED_SCENE
-from tap_core.train import TrainConfig, resumed_step, train
+from tap_core.train import TrainConfig, train
 
 
 @dataclass
