@@ -61,20 +61,18 @@ class TrainArgs:
     def run(self) -> int:
         import torch  # heavy
 
-        from tap_core.features.data import load_frames  # heavy: mujoco, torch
-        from tap_core.features.pipeline import Recipe, train_models
-        from tap_core.features.report import reconstruction_markdown
+        from tap_core.features import data, pipeline, report  # heavy: mujoco, torch
 
         torch.set_num_threads(self.threads)
-        episodes, skipped = load_frames(self.store, self.cache or workspace_path() / "features"
-                                        / "frames", self.per_source, self.seed)
-        recipe = Recipe(tuple(self.layers), tuple(self.k), self.expansion, self.steps,
-                        self.batch_topk, seed=self.seed)
-        recon, _ = train_models(_named(self.models), episodes, self.out, recipe)
+        frames = self.cache or workspace_path() / "features" / "frames"
+        episodes, skipped = data.load_frames(self.store, frames, self.per_source, self.seed)
+        recipe = pipeline.Recipe(tuple(self.layers), tuple(self.k), self.expansion, self.steps,
+                                 self.batch_topk, seed=self.seed)
+        recon, _ = pipeline.train_models(_named(self.models), episodes, self.out, recipe)
         run = json.loads((self.out / "run.json").read_text())
         run |= {"command": self.command_line, "store": self.store, "skipped": skipped}
         (self.out / "run.json").write_text(json.dumps(run, indent=1))
-        print(reconstruction_markdown(recon))
+        print(report.reconstruction_markdown(recon))
         print(f"\nwrote {self.out} ({len(episodes)} episodes, {len(skipped)} skipped)")
         return 0
 
@@ -153,29 +151,24 @@ class CompareArgs:
     out: Path | None = None  # also write seeds.csv, per_seed.csv and over_seeds.csv here
 
     def run(self) -> int:
-        from tap_core.features.report import _md
-        from tap_core.features.seeds import (
-            comparison,
-            parse_arm,
-            read_folders,
-            recon_table,
-            seed_table,
-        )
+        from tap_core.features import report, seeds  # heavy: mujoco, torch
 
-        arms = dict(parse_arm(a) for a in self.arm)
+        table = report.markdown_table
+
+        arms = dict(seeds.parse_arm(a) for a in self.arm)
         if len(arms) != len(self.arm):
             raise ConfigError("each arm once")
-        recon, feats = read_folders(self.dir)
+        recon, feats = seeds.read_folders(self.dir)
         baseline = self.baseline or list(arms)[-1]
-        per_arm = seed_table(feats, arms)
-        per_seed, over = comparison(feats, arms, baseline, boot=self.boot, seed=self.seed)
-        print("## Kept dictionaries\n\n" + _md(recon_table(recon, arms)))
-        print("\n## Generality per arm and seed\n\n" + _md(per_arm))
+        per_arm = seeds.seed_table(feats, arms)
+        per_seed, over = seeds.comparison(feats, arms, baseline, boot=self.boot, seed=self.seed)
+        print("## Kept dictionaries\n\n" + table(seeds.recon_table(recon, arms)))
+        print("\n## Generality per arm and seed\n\n" + table(per_arm))
         print(f"\n## Against {baseline}, per seed (95% interval over the features)\n\n"
-              + _md(per_seed[["arm", "layer", "stat", "seed", "model", "baseline", "value",
+              + table(per_seed[["arm", "layer", "stat", "seed", "model", "baseline", "value",
                               "baseline_value", "diff", "lo", "hi"]]))
         print(f"\n## Against {baseline}, over seeds (mean difference; hierarchical and "
-              "seed-only 95% bootstrap intervals)\n\n" + _md(over))
+              "seed-only 95% bootstrap intervals)\n\n" + table(over))
         if self.out:
             self.out.mkdir(parents=True, exist_ok=True)
             per_arm.to_csv(self.out / "seeds.csv", index=False, float_format="%.4g")

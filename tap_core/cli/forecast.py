@@ -34,6 +34,13 @@ FIXTURE_STORE = f"sqlite:///{FIXTURES / 'results.db'}"
 FIXTURE_TABLE = FIXTURES / "forecast" / "episodes.csv.gz"
 
 
+def _features():
+    """tap_core.forecast.features, imported when a command needs it (heavy: torch)."""
+    from tap_core.forecast import features  # heavy: torch
+
+    return features
+
+
 @dataclass
 class _Data:
     store: str = FIXTURE_STORE  # SQLAlchemy URL of the results store (opened read-only)
@@ -48,13 +55,11 @@ class _Data:
 
     def consistency(self, detectors: Sequence[str]):
         """The noise of the action-consistency detector, when one of `detectors` reads it."""
-        from tap_core.forecast.features import ConsistencyConfig  # heavy: torch
-
         if not NEEDS_SPREAD & set(detectors):
             return None
         if self.stac_copies < 2 or self.stac_pixel_sigma < 0 or self.stac_shift < 0:
             raise ConfigError("stac needs --stac-copies >= 2 and a noise >= 0")
-        return ConsistencyConfig(self.stac_copies, self.stac_pixel_sigma, self.stac_shift,
+        return _features().ConsistencyConfig(self.stac_copies, self.stac_pixel_sigma, self.stac_shift,
                                  self.seed)
 
     def rows(self):
@@ -65,16 +70,12 @@ class _Data:
         return rows, labels, roots
 
     def feature_cache(self):
-        from tap_core.forecast.features import FeatureCache  # heavy: torch
-
-        return FeatureCache(self.cache or workspace_path() / "forecast" / "features")
+        return _features().FeatureCache(self.cache or workspace_path() / "forecast" / "features")
 
     def load(self, detectors: Sequence[str] = ()):
-        from tap_core.forecast.features import store_features  # heavy: torch
-
         rows, labels, roots = self.rows()
         notes: list[str] = []
-        feats, skipped = store_features(rows, roots, self.feature_cache(), notes=notes,
+        feats, skipped = _features().store_features(rows, roots, self.feature_cache(), notes=notes,
                                         consistency=self.consistency(detectors))
         for note in notes:
             print(note)
@@ -87,27 +88,24 @@ class _Data:
         """What a run would compute: per feature source, the episodes and steps whose features
         or action spread are not cached yet (each such episode is restored and rendered once;
         features cost one forward per step, the spread `stac_copies`)."""
-        from tap_core.forecast.features import (  # heavy: torch
-            CONSISTENCY,
-            KIND_PARTS,
-            feature_source,
-        )
-
+        features = _features()
         rows, _, roots = self.rows()
         cache, spread = self.feature_cache(), self.consistency(detectors)
         counts: dict[str, list[int]] = {}
         for row in rows:
-            src = feature_source(row, roots)
+            src = features.feature_source(row, roots)
             if src is None or row.get("success") is None:
                 continue
             c = counts.setdefault(f"{row.get('model')} ({src.kind})", [0] * 6)
             steps = int(row.get("steps") or 0)
             uid = str(row["uid"])
             c[0], c[1] = c[0] + 1, c[1] + steps
-            if cache.load(src.fingerprint, uid, row.get("steps"), KIND_PARTS[src.kind]) is None:
+            parts = features.KIND_PARTS[src.kind]
+            if cache.load(src.fingerprint, uid, row.get("steps"), parts) is None:
                 c[2], c[3] = c[2] + 1, c[3] + steps
             if spread is not None and src.kind != "actions" and cache.load(
-                    src.fingerprint, uid, row.get("steps"), (CONSISTENCY,), spread.tag) is None:
+                    src.fingerprint, uid, row.get("steps"), (features.CONSISTENCY,),
+                    spread.tag) is None:
                 c[4], c[5] = c[4] + 1, c[5] + steps
         print(f"plan for {self.store} (cache {cache.root}); detectors {', '.join(detectors)}"
               + (f"; {folds}" if folds else ""))
@@ -131,13 +129,12 @@ class TrainArgs(_Data):
     out: Path = Path("workspace/forecast/detectors")  # folder for <arm>-<detector>.npz/.json
 
     def run(self) -> int:
-        from tap_core.forecast.features import fingerprint_of  # heavy: torch
         from tap_core.forecast.trained import save_detector, train_detector  # heavy: torch
 
         if self.plan:
             return self.print_plan(self.detectors)
         rows, _, roots, feats, skipped = self.load(self.detectors)
-        prints = fingerprint_of(rows, roots)
+        prints = _features().fingerprint_of(rows, roots)
         for arm in sorted({e.model for e in feats}):
             mine = [e for e in feats if e.model == arm]
             for name in self.detectors:

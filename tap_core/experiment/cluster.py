@@ -29,6 +29,7 @@ from typing import Any
 
 import pandas as pd
 import sqlalchemy as sa
+import torch
 from tqdm import tqdm
 
 from tap_core import checkpoint
@@ -176,8 +177,6 @@ def device_choice() -> dict[str, Any]:
     """The device this node trains on (train.py's rule: CUDA when torch sees a device, else
     the CPU) and the GPUs Ray gave the task (ray.get_gpu_ids(): a node declared with GPUs that
     has no CUDA device trains on its CPU, and says so)."""
-    import torch  # heavy: torch
-
     gpus = [str(g) for g in ray_module().get_gpu_ids()]
     cuda = torch.cuda.is_available()
     return {"device": "cuda" if cuda else "cpu", "ray_gpus": gpus,
@@ -319,12 +318,10 @@ def read_attempts(out: str | Path) -> list[dict[str, Any]]:
 
 def _driver_sink(root: Path) -> Any:
     """A FileSink actor for `root`, pinned to this driver's node."""
-    ray = ray_module()
-    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
-
+    ray = ray_module()  # its import brings ray.util.scheduling_strategies
     here = ray.get_runtime_context().get_node_id()
-    return ray.remote(num_cpus=0)(FileSink).options(
-        scheduling_strategy=NodeAffinitySchedulingStrategy(here, soft=False)).remote(str(root))
+    pinned = ray.util.scheduling_strategies.NodeAffinitySchedulingStrategy(here, soft=False)
+    return ray.remote(num_cpus=0)(FileSink).options(scheduling_strategy=pinned).remote(str(root))
 
 
 class Shipper:

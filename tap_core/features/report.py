@@ -37,7 +37,8 @@ def tables(folder: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
                           ) from err
 
 
-def _md(df: pd.DataFrame) -> str:
+def markdown_table(df: pd.DataFrame) -> str:
+    """A DataFrame as a Markdown table, floats to 3 significant digits."""
     cells = df.astype(object).where(df.notna(), "")
     head = "| " + " | ".join(map(str, df.columns)) + " |\n|" + "---|" * len(df.columns)
     body = ["| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in row) + " |"
@@ -48,7 +49,7 @@ def _md(df: pd.DataFrame) -> str:
 def reconstruction_markdown(recon: pd.DataFrame) -> str:
     cols = ["model", "layer", "n_features", "k", "fve", "l0", "dead", "action_err",
             "mean_ablation_err", "recovered", "kept"]
-    return _md(recon[cols])
+    return markdown_table(recon[cols])
 
 
 def top_features(feats: pd.DataFrame, model: str, n: int = 5) -> pd.DataFrame:
@@ -92,17 +93,17 @@ def holdings(feats: pd.DataFrame, strong: float = STRONG) -> pd.DataFrame:
 def report_markdown(folder: str | Path, n: int = 5) -> str:
     recon, feats = tables(folder)
     parts = ["## Reconstruction (held-out episodes)\n", reconstruction_markdown(recon),
-             "\n## Generality of the live features\n", _md(generality_table(feats)),
+             "\n## Generality of the live features\n", markdown_table(generality_table(feats)),
              f"\n## Live features holding a quantity (|r| >= {STRONG})\n",
-             _md(holdings(feats))]
+             markdown_table(holdings(feats))]
     models = list(feats.model.unique())
     pairs = [(a, b) for i, a in enumerate(models) for b in models[i + 1:]]
     if pairs:
         parts += ["\n## Features matched across models (decoder cosine)\n",
-                  _md(matching_table(folder, pairs))]
+                  markdown_table(matching_table(folder, pairs))]
     for model in models:
         parts += [f"\n## {model}: top features by correlation with the state\n",
-                  _md(top_features(feats, model, n))]
+                  markdown_table(top_features(feats, model, n))]
     return "\n".join(parts)
 
 

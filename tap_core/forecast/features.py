@@ -30,14 +30,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
+from tap_core import checkpoint
 from tap_core.attention.probes import FEATURES
 from tap_core.attention.probes import features as policy_features
 from tap_core.data.episode import Episode
 from tap_core.errors import AnalysisError, TapError
 from tap_core.evaluation.protocol import EXPERT, fingerprint
 from tap_core.evaluation.replay import POLICY_CAMERA, ReplayConfig, replay_source, simulate
+from tap_core.policies.base import load_ref
+from tap_core.policies.native import NativePolicy
 from tap_core.policies.spec import NATIVE, PolicyRef
 
 PARTS = (*FEATURES, "action")  # a native policy's step vector, in order
@@ -189,8 +193,6 @@ def compute(policy: Any, episode: dict[str, Any], roots: Sequence[Path], *,
     if consistency is not None:
         agent = policy
         if kind == "native":
-            from tap_core.policies.native import NativePolicy  # heavy: torch
-
             agent = NativePolicy(policy)
         out[CONSISTENCY] = action_spread(agent, ep, consistency, str(episode.get("uid") or ""))
     return out
@@ -200,8 +202,6 @@ def hidden_features(policy: Any, episode: Episode, batch: int = 8) -> np.ndarray
     """A qwen_fast policy's last hidden state on frames 0 .. T-1 with the episode's
     instruction (the next frame for a policy that reads one), mean-pooled over the prompt's
     tokens (T, hidden): one forward per frame, no generation."""
-    import torch  # heavy
-
     from tap_core.policies.qwen import resize_frames  # heavy: PIL, transformers
 
     frames = np.asarray(episode.frames)
@@ -329,11 +329,7 @@ def _safe(name: str) -> str:
 
 def _load_policy(source: FeatureSource):
     if source.kind == "native":
-        from tap_core import checkpoint  # heavy: torch
-
         return checkpoint.load(Path(source.policy)).eval()
-    from tap_core.policies.base import load_ref  # heavy: torch
-
     ref = PolicyRef.parse(source.policy)
     ref.check_trusted()
     return load_ref(ref)
