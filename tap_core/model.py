@@ -181,10 +181,12 @@ class VisionEncoder(nn.Module):
         return self.feature_act(x)  # (B, C, h, w)
 
     def forward(self, images: torch.Tensor, film: Film | None = None) -> torch.Tensor:
-        fmap = self.feature_map(images, film)  # (B, C, h, w)
+        fmap = self.feature_map(images, film)  # (B, C, h, w), channels-last
         grid = self.pool(fmap).flatten(2).transpose(1, 2)  # (B, g*g, C)
-        attn = torch.softmax(fmap.flatten(2) / self.temperature, dim=-1)  # (B, C, h*w)
-        keypoints = (attn @ self.grid_coords).flatten(1)  # (B, 2C) expected (x, y) per channel
+        positions = fmap.permute(0, 2, 3, 1).flatten(1, 2)  # (B, h*w, C): a view, no copy
+        attn = torch.softmax(positions / self.temperature, dim=1)  # over positions, per channel
+        keypoints = (attn.transpose(1, 2) @ self.grid_coords).flatten(1)  # (B, 2C) expected
+        # (x, y) per channel; its gradient reaches fmap channels-last, as the pool's does
         tokens = [self.proj(grid), self.keypoint_proj(keypoints)[:, None]]
         return torch.cat(tokens, dim=1)  # (B, g*g + 1, D)
 
@@ -214,8 +216,8 @@ class PatchEmbed(nn.Conv2d):
         patches = (images.permute(0, 2, 3, 1).reshape(b, h // p, p, w // p, p, 3)
                    .permute(0, 1, 3, 2, 4, 5).reshape(b, (h // p) * (w // p), p * p * 3))
         kernel = (2.0 * image_w).permute(0, 2, 3, 1).reshape(c, p * p * 3)  # (C, p*p*3)
-        out = torch.matmul(patches, kernel.T)  # (B, h/p * w/p, C)
-        return out.view(b, h // p, w // p, c).permute(0, 3, 1, 2) + const
+        out = torch.matmul(patches, kernel.T) + const.flatten(2).transpose(1, 2)  # (B, N, C)
+        return out.view(b, h // p, w // p, c).permute(0, 3, 1, 2)
 
 
 def coord_channels(size: int) -> torch.Tensor:
