@@ -397,6 +397,5 @@ def test_channels_last_phi_trains_as_the_contiguous_layout_did_within_seed_noise
     contiguous = losses("contiguous", 0)
     policy = checkpoint.load(tmp_path / "cl" / "final")
     assert policy.phi.feature_layer.weight.is_contiguous(memory_format=torch.channels_last)
-    print(channels_last, contiguous, other_seed)
     assert np.abs(channels_last - contiguous).max() < 0.5 * np.abs(channels_last - other_seed).max()
     assert not np.array_equal(channels_last, contiguous)  # the layouts did differ
