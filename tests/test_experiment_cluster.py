@@ -362,7 +362,8 @@ def test_without_a_shared_folder_the_files_travel_through_ray(cluster_run, ray_c
     for f in checkpoint.paths(shared_exp.root / "runs" / "stage1" / "final"):
         (exp.root / "runs" / "stage1").mkdir(parents=True, exist_ok=True)
         shutil.copy2(f, exp.root / "runs" / "stage1" / f.name)
-    steps = 40  # twice the scale's: time to kill its node once a resume state came home
+    steps = 200  # ten times the scale's: several resume states come home (one a second, the
+    # pusher's pace) before it ends, even on a quiet machine where 40 steps took 2 s
     plans = {"stage2": replace(exp.trains()["stage2"], steps=steps)}
     done: dict = {}
 
@@ -394,7 +395,7 @@ def test_without_a_shared_folder_the_files_travel_through_ray(cluster_run, ray_c
     # resumed on the new node from the state the lost one sent home: its last checkpoint
     assert 0 < line["resumed_from"] == line["last_saved"] < steps
     metrics = [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()]
-    assert metrics == [10, 20, 30, 40]  # each step's line once
+    assert metrics == list(range(10, steps + 1, 10))  # each step's line once
     final, theirs = (checkpoint.read_sidecar(r / "final.safetensors")["provenance"]
                      for r in (run, shared_exp.root / "runs" / "stage2"))
     assert final["step"] == steps and "tap-ray" not in json.dumps(final)  # the driver's paths
@@ -407,7 +408,7 @@ def test_without_a_shared_folder_the_files_travel_through_ray(cluster_run, ray_c
     assert (checkpoint.read_sidecar(run / "final.safetensors")["weights_sha256"]
             == file_sha256(run / "final.safetensors"))  # arrived whole
     assert sorted(p.name for p in run.glob("step-*.safetensors")) == [
-        f"step-{k:08d}.safetensors" for k in (10, 20, 30, 40)]
+        f"step-{k:08d}.safetensors" for k in range(10, steps + 1, 10)]
     bc = LabelStore(shared_exp.store_url("test")).results()
     task, shared = REAL_WORLD_TASKS[0], next(iter(SHARED_SCENE))
     cfg = EvalConfig(models={"standard_bc": str(shared_exp.root / "runs" / "bc" /
