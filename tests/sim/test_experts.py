@@ -46,6 +46,5 @@ def test_expert_eval_cli_and_bench_entry_points(capsys) -> None:
     assert all(v > 0 for v in figures.values())
     # the bound combines physics and rendering, so it exceeds neither alone
     assert figures["sim.transitions_bound_per_s"] < figures["sim.render_fps"]
-    # a ratio of two rates of the same scene (its speed is a figure for the bench, not a test:
-    # on two shared cores the order of two timings flips)
-    assert 0.2 < figures["sim.jitter_physics_ratio"] < 2
+    # sim.jitter_physics_ratio is a ratio of two timings: a figure for the bench, not a test (a
+    # CI run beside the cluster tests measured 0.11), so it is only checked to be positive above
