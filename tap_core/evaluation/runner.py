@@ -165,16 +165,22 @@ class RayExecutor:
 
         def execute(todo, out_dir, cfg, should_stop):
             pending = [remote.remote(j, out_dir, cfg.keep_videos) for j in todo]
-            while pending:
-                if should_stop and should_stop():
-                    for ref in pending:
-                        ray.cancel(ref)
-                    return
-                ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
-                yield from (ray.get(ref) for ref in ready)
+            yield from ray_results(ray, pending, should_stop)
 
         return evaluate(cfg, progress=progress, on_progress=on_progress,
                            should_stop=should_stop, execute=execute)
+
+
+def ray_results(ray, pending: list, should_stop: Callable[[], bool] | None):
+    """Each Ray task's result as it finishes; every task still pending is cancelled once
+    `should_stop()` says so."""
+    while pending:
+        if should_stop and should_stop():
+            for ref in pending:
+                ray.cancel(ref)
+            return
+        ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
+        yield from (ray.get(ref) for ref in ready)
 
 
 def run_sweep(cfg: EvalConfig, executor: Executor | None = None, progress: bool = True,

@@ -37,7 +37,7 @@ from tap_core.data import collect, play
 from tap_core.errors import ConfigError
 from tap_core.evaluation.protocol import EXPERT, EvalConfig, Job
 from tap_core.evaluation.rollout import init_worker, run_job
-from tap_core.evaluation.runner import evaluate
+from tap_core.evaluation.runner import evaluate, ray_results
 from tap_core.experiment import shipping
 from tap_core.resume import resumed_step
 from tap_core.train import TrainConfig, train
@@ -417,16 +417,9 @@ def evaluate_shipped(cfg: EvalConfig) -> pd.DataFrame:
                 if j.checkpoint != EXPERT}
         pending = [remote.remote(j, refs.get(j.checkpoint), Path(out_dir).name,
                                  cfg.keep_videos) for j in todo]
-        while pending:
-            if should_stop and should_stop():
-                for ref in pending:
-                    ray.cancel(ref)
-                return
-            ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
-            for ref in ready:
-                row, files = ray.get(ref)
-                shipping.write_files(files, root)
-                yield row
+        for row, files in ray_results(ray, pending, should_stop):
+            shipping.write_files(files, root)
+            yield row
 
     return evaluate(cfg, execute=execute)
 
