@@ -43,11 +43,14 @@ class TrainArgs:
     """Learn and measure a TopK dictionary per model and layer on stored episodes' frames."""
 
     models: list[str] = field(default_factory=lambda: list(FIXTURE_MODELS))
-    """NAME=PATH of native checkpoints (default: the fixture Stage 2, BC and Stage 1)"""
+    """NAME=PATH of native checkpoints, or NAME=SPEC of a qwen_fast: policy or a remote: server
+    whose replies carry `features` (default: the fixture Stage 2, BC and Stage 1)"""
     store: str = FIXTURE_STORE  # results store whose episodes give the frames (read-only)
     per_source: int = 50  # episodes drawn per arm that acted (expert, TAP, BC)
-    layers: list[Literal["phi_map", "phi_pooled", "keypoints", "readout"]] = field(
-        default_factory=lambda: ["phi_map", "phi_pooled", "keypoints", "readout"])
+    layers: list[Literal["phi_map", "phi_pooled", "keypoints", "readout", "hidden", "served"]
+                 ] = field(default_factory=list)
+    """layers to learn (default: every layer each model has: a native checkpoint's phi_map,
+    phi_pooled, keypoints, readout; a qwen_fast policy's hidden; a server's served)"""
     k: list[int] = field(default_factory=lambda: [8, 16, 32])  # the L0s swept
     expansion: int = 4  # features per input dimension
     steps: int = 2000  # Adam steps per dictionary
@@ -95,7 +98,8 @@ class ReportArgs:
 class SteerArgs:
     """Steer or ablate features in closed loop; paired against unsteered runs."""
 
-    model: str = "tap_stage2"  # a model of the dictionary folder (Stage 2 / BC: they act)
+    model: str = "tap_stage2"  # a model of the dictionary folder (one that acts: Stage 2,
+    # BC, a qwen_fast policy; a served one is refused: its weights are in another process)
     dir: Path = FIXTURE_DIR  # a folder written by `tap features train`
     feature: list[str] = field(default_factory=list)
     """LAYER:FEATURE:ALPHA (alpha x its typical activation added) or LAYER:FEATURE:ablate"""
@@ -107,6 +111,7 @@ class SteerArgs:
     episodes: int = 20  # seeds per task (paired: each condition meets the same)
     split: Literal["val", "test"] = "test"
     scenario: str = "standard"
+    max_steps: int | None = None  # cut each episode at this many steps (default: the task's)
     out: Path = Path("workspace/features/steering")  # episodes.csv, effects.csv, run.json
     boot: int = 2000
     seed: int = 0
@@ -121,14 +126,15 @@ class SteerArgs:
         conditions, predicted = plan(self.dir, self.model, self.feature, self.auto, self.alpha,
                                      self.ablate)
         table, effects = run_plan(self.dir, self.model, conditions, predicted, self.tasks,
-                                  self.episodes, self.split, self.scenario, self.boot, self.seed)
+                                  self.episodes, self.split, self.scenario, self.boot, self.seed,
+                                  self.max_steps)
         self.out.mkdir(parents=True, exist_ok=True)
         table.to_csv(self.out / "episodes.csv", index=False)
         effects.to_csv(self.out / "effects.csv", index=False, float_format="%.4g")
         (self.out / "run.json").write_text(json.dumps(
             {"command": self.command_line, "model": self.model, "tasks": self.tasks,
              "episodes": self.episodes, "split": self.split, "scenario": self.scenario,
-             "predicted": predicted}, indent=1))
+             "max_steps": self.max_steps, "predicted": predicted}, indent=1))
         with pd.option_context("display.width", 200, "display.max_columns", 20):
             print(effects.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
         print(f"\nwrote {self.out}/episodes.csv, effects.csv, run.json")

@@ -14,10 +14,11 @@ from tqdm import tqdm
 
 from tap_core.constants import CONTROL_HZ
 from tap_core.features.data import EpisodeFrames
-from tap_core.features.layers import LAYERS, capture
-from tap_core.model import ACTION_NAMES, Stage, TapPolicy, frames_to_tensor
+from tap_core.features.layers import goals as goals  # the native goal, where it was
+from tap_core.features.readers import reader_of
+from tap_core.model import ACTION_NAMES, TapPolicy
 
-BATCH = 128  # frames per forward pass
+BATCH = 128  # frames per forward pass (a reader may ask for fewer)
 STATE = ("ee_x", "ee_y", "ee_z", "ee_vx", "ee_vy", "ee_vz", "ee_speed", "gripper",
          "gripper_v", "target_dist", "phase")  # per-frame simulator quantities
 ACTIONS = tuple(f"a_{n}" for n in ACTION_NAMES)  # the env's action per frame
@@ -26,7 +27,8 @@ ACTIONS = tuple(f"a_{n}" for n in ACTION_NAMES)  # the env's action per frame
 @dataclass
 class Activations:
     """Rows per layer (phi_map: (N, h*w, C) float16; others (N, d) float32) for N frames,
-    the model's normalised action per frame (N, 7) and the frame table (N rows)."""
+    the model's action per frame (N, 7; normalised, a served policy's in env units) and the
+    frame table (N rows)."""
 
     model: str
     layers: dict[str, np.ndarray]
@@ -62,13 +64,6 @@ def frame_table(episodes: Sequence[EpisodeFrames], control_hz: float = CONTROL_H
     return pd.concat(parts, ignore_index=True)
 
 
-def goals(policy: TapPolicy, ep: EpisodeFrames, lo: int, hi: int):
-    """The goal of frames lo .. hi-1: the next frames (Stage 1) or the instruction."""
-    if policy.stage == Stage.INVERSE_DYNAMICS:
-        return frames_to_tensor(ep.frames[lo + 1: hi + 1])
-    return [ep.instruction] * (hi - lo)
-
-
 def batches(episodes: Sequence[EpisodeFrames], size: int = BATCH):
     """(episode, lo, hi) spans of at most `size` frames, in frame-table order."""
     for ep in episodes:
@@ -76,18 +71,21 @@ def batches(episodes: Sequence[EpisodeFrames], size: int = BATCH):
             yield ep, lo, min(lo + size, ep.num_steps)
 
 
-def collect(policy: TapPolicy, model: str, episodes: Sequence[EpisodeFrames],
+def collect(reader, model: str, episodes: Sequence[EpisodeFrames],
             progress: bool = True) -> Activations:
-    """Every layer's rows and the model's action on the episodes' frames."""
-    out: dict[str, list[np.ndarray]] = {k: [] for k in LAYERS}
+    """Every layer's rows and the model's action on the episodes' frames; `reader` is a
+    reader of tap_core.features.readers (or a TapPolicy, read natively)."""
+    if isinstance(reader, TapPolicy):
+        reader = reader_of(reader)
+    out: dict[str, list[np.ndarray]] = {k: [] for k in reader.layers}
     acts = []
-    policy.eval()
-    for ep, lo, hi in tqdm(list(batches(episodes)), desc=f"{model} activations",
+    for ep, lo, hi in tqdm(list(batches(episodes, reader.batch)), desc=f"{model} activations",
                            disable=not progress):
-        rows, a = capture(policy, frames_to_tensor(ep.frames[lo:hi]), goals(policy, ep, lo, hi))
-        for k in LAYERS:
-            out[k].append(rows[k].numpy().astype(np.float16 if k == "phi_map" else np.float32))
-        acts.append(a.numpy())
+        rows, a = reader.capture(ep, lo, hi)
+        for k in reader.layers:
+            out[k].append(rows[k].cpu().numpy().astype(np.float16 if k == "phi_map"
+                                                       else np.float32))
+        acts.append(a.cpu().numpy())
     return Activations(model, {k: np.concatenate(v) for k, v in out.items()},
                        np.concatenate(acts), frame_table(episodes))
 

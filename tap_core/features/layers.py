@@ -19,7 +19,8 @@ from contextlib import contextmanager
 import torch
 
 from tap_core.errors import ConfigError
-from tap_core.model import Stage, TapPolicy
+from tap_core.features.data import EpisodeFrames
+from tap_core.model import Stage, TapPolicy, frames_to_tensor
 
 LAYERS = ("phi_map", "phi_pooled", "keypoints", "readout")
 SPATIAL = ("phi_map",)  # layers with one row per position of the frame
@@ -65,6 +66,13 @@ def edited(policy: TapPolicy, layer: str, fn: Edit) -> Iterator[None]:
         yield
     finally:
         handle.remove()
+
+
+def goals(policy: TapPolicy, ep: EpisodeFrames, lo: int, hi: int):
+    """The goal of frames lo .. hi-1: the next frames (Stage 1) or the instruction."""
+    if policy.stage == Stage.INVERSE_DYNAMICS:
+        return frames_to_tensor(ep.frames[lo + 1: hi + 1])
+    return [ep.instruction] * (hi - lo)
 
 
 @torch.no_grad()

@@ -2,7 +2,10 @@
 held-out episodes' frames, its L0 (active features per row), its dead features (never active
 on any frame), and the policy's action with the reconstruction spliced in against the
 unspliced action, beside the same with the layer's mean spliced in (what no information
-costs), so `recovered` = 1 - spliced / mean-ablated is the share of the action kept."""
+costs), so `recovered` = 1 - spliced / mean-ablated is the share of the action kept. Where
+the action cannot be had again from an edited layer (a served policy) the action columns are
+empty and `action_from` says why; otherwise it names how the action was regenerated (the
+native forward, a qwen_fast policy's FAST generation)."""
 
 from __future__ import annotations
 
@@ -11,14 +14,14 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 
-from tap_core.features.collect import Activations, batches, goals
+from tap_core.features.collect import Activations, batches
 from tap_core.features.data import EpisodeFrames
-from tap_core.features.layers import edited, forward
+from tap_core.features.readers import reader_of
 from tap_core.features.sae import TopKSAE
-from tap_core.model import TapPolicy, frames_to_tensor
+from tap_core.model import TapPolicy
 
 COLUMNS = ["model", "layer", "d_in", "n_features", "k", "fve", "l0", "dead", "action_err",
-           "mean_ablation_err", "recovered"]
+           "mean_ablation_err", "recovered", "action_from"]
 
 
 @torch.no_grad()
@@ -39,37 +42,43 @@ def reconstruction(sae: TopKSAE, x: np.ndarray, batch: int = 8192) -> dict[str, 
 
 
 @torch.no_grad()
-def action_error(policy: TapPolicy, layer: str, edit: Callable[[torch.Tensor], torch.Tensor],
+def action_error(reader, layer: str, edit: Callable[[torch.Tensor], torch.Tensor],
                  episodes: Sequence[EpisodeFrames]) -> float:
     """Mean L2 distance, in normalised action units, of the action with `edit` applied to
-    the layer from the action without it, over the episodes' frames."""
+    the layer from the action without it, over the episodes' frames (`reader`: a reader of
+    tap_core.features.readers, or a TapPolicy)."""
+    if isinstance(reader, TapPolicy):
+        reader = reader_of(reader)
     total, n = 0.0, 0
-    for ep, lo, hi in batches(episodes):
-        obs, goal = frames_to_tensor(ep.frames[lo:hi]), goals(policy, ep, lo, hi)
-        base = forward(policy, obs, goal)
-        with edited(policy, layer, edit):
-            out = forward(policy, obs, goal)
+    for ep, lo, hi in batches(episodes, reader.batch):
+        base = reader.act(ep, lo, hi)
+        out = reader.act(ep, lo, hi, layer, edit)
         total += float((out - base).norm(dim=1).sum())
         n += len(base)
     return total / max(n, 1)
 
 
-def layer_row(policy: TapPolicy, acts: Activations, layer: str, sae: TopKSAE,
+def layer_row(reader, acts: Activations, layer: str, sae: TopKSAE,
               test: np.ndarray, episodes: Sequence[EpisodeFrames], codes: np.ndarray) -> dict:
     """One row of the reconstruction table: held-out FVE, L0, dead (never active on any
     frame: `codes` are the per-frame codes of every frame, `encode_frames`) and the spliced
-    action error on the held-out episodes."""
+    action error on the held-out episodes (NaN where the reader cannot splice)."""
+    if isinstance(reader, TapPolicy):
+        reader = reader_of(reader)
     x = acts.layers[layer]
     held = x[test]
     rec = reconstruction(sae, held.reshape(-1, held.shape[-1]).astype(np.float32))
     rec["dead"] = float((codes.max(0) <= 0).mean())
-    train = x[~test]
-    mean = torch.as_tensor(train.reshape(-1, train.shape[-1]).astype(np.float32).mean(0))
-    keep = set(acts.frames.loc[test, "episode"])
-    chosen = [e for i, e in enumerate(episodes) if i in keep]
-    spliced = action_error(policy, layer, lambda r: sae(r).to(r.dtype), chosen)
-    ablated = action_error(policy, layer, lambda r: mean.to(r.dtype).expand_as(r), chosen)
+    spliced = ablated = float("nan")
+    if reader.splices:
+        train = x[~test]
+        mean = torch.as_tensor(train.reshape(-1, train.shape[-1]).astype(np.float32).mean(0))
+        keep = set(acts.frames.loc[test, "episode"])
+        chosen = [e for i, e in enumerate(episodes) if i in keep]
+        spliced = action_error(reader, layer, lambda r: sae(r.float()).to(r.dtype), chosen)
+        ablated = action_error(reader, layer, lambda r: mean.to(r).expand_as(r), chosen)
     return {"model": acts.model, "layer": layer, "d_in": sae.cfg.d_in,
             "n_features": sae.cfg.n_features, "k": sae.cfg.k, **rec, "action_err": spliced,
             "mean_ablation_err": ablated,
-            "recovered": 1.0 - spliced / ablated if ablated > 0 else float("nan")}
+            "recovered": 1.0 - spliced / ablated if ablated > 0 else float("nan"),
+            "action_from": reader.action_from}

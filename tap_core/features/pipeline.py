@@ -19,8 +19,8 @@ from tap_core.errors import ConfigError
 from tap_core.features.collect import Activations, collect, encode_frames, held_out
 from tap_core.features.data import EpisodeFrames
 from tap_core.features.describe import describe, top_frames
-from tap_core.features.layers import LAYERS, check_layer
 from tap_core.features.metrics import COLUMNS, layer_row
+from tap_core.features.readers import check_known, load_reader
 from tap_core.features.sae import SaeConfig, TopKSAE, save_sae, train_sae
 
 GOAL_FVE, GOAL_L0, GOAL_DEAD = 0.9, 32, 0.05  # issue 44's goal for a dictionary
@@ -34,7 +34,7 @@ RUN = "run.json"
 class Recipe:
     """What `train` fits: layers, the k swept, dictionary width and training."""
 
-    layers: Sequence[str] = LAYERS
+    layers: Sequence[str] = ()  # empty: every layer each model has
     ks: Sequence[int] = (8, 16, 32)
     expansion: int = 4  # features per input dimension
     steps: int = 2000
@@ -69,7 +69,18 @@ def keep(rows: list[dict]) -> int:
     return max(within, key=lambda i: rows[i]["fve"])
 
 
-def fit_layer(policy, acts: Activations, layer: str, episodes: Sequence[EpisodeFrames],
+def model_layers(reader, recipe: Recipe, name: str) -> list[str]:
+    """The recipe's layers that a model has (all of its own when the recipe names none)."""
+    if not recipe.layers:
+        return list(reader.layers)
+    mine = [layer for layer in recipe.layers if layer in reader.layers]
+    if not mine:
+        raise ConfigError(f"{name} has none of the layers {', '.join(recipe.layers)}; its "
+                          f"layers: {', '.join(reader.layers)}")
+    return mine
+
+
+def fit_layer(reader, acts: Activations, layer: str, episodes: Sequence[EpisodeFrames],
               recipe: Recipe, test: np.ndarray, progress: bool
               ) -> tuple[list[dict], list[TopKSAE], list[np.ndarray]]:
     """One dictionary per k of the recipe on one layer, each measured, with its per-frame
@@ -81,7 +92,7 @@ def fit_layer(policy, acts: Activations, layer: str, episodes: Sequence[EpisodeF
                         steps=recipe.steps, seed=recipe.seed)
         sae, losses = train_sae(x, cfg, progress, f"{acts.model} {layer} k={k}")
         codes.append(encode_frames(sae, acts.layers[layer]))
-        row = layer_row(policy, acts, layer, sae, test, episodes, codes[-1])
+        row = layer_row(reader, acts, layer, sae, test, episodes, codes[-1])
         row["loss_first"], row["loss_last"] = losses[0], losses[-1]
         rows.append(row)
         saes.append(sae)
@@ -90,22 +101,22 @@ def fit_layer(policy, acts: Activations, layer: str, episodes: Sequence[EpisodeF
 
 def train_models(models: dict[str, str], episodes: Sequence[EpisodeFrames], out: Path,
                  recipe: Recipe, progress: bool = True) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Train, measure and keep the dictionaries of each model (name -> checkpoint path);
-    writes `<out>/<model>/<layer>.safetensors|json`, RECON, FEATURES and RUN."""
-    from tap_core import checkpoint  # heavy: torch
-
+    """Train, measure and keep the dictionaries of each model (name -> a native checkpoint
+    path or a policy spec: `qwen_fast:`, `remote:`, tap_core.features.readers); writes
+    `<out>/<model>/<layer>.safetensors|json`, RECON, FEATURES and RUN."""
     for layer in recipe.layers:
-        check_layer(layer)
+        check_known(layer)
     if not models:
         raise ConfigError("name at least one model to learn dictionaries of")
     out.mkdir(parents=True, exist_ok=True)
     recon, described, tops = [], [], []
     for name, path in models.items():
-        policy = checkpoint.load(path).eval()
-        acts = collect(policy, name, episodes, progress)
+        reader = load_reader(path)
+        layers = model_layers(reader, recipe, name)
+        acts = collect(reader, name, episodes, progress)
         test = held_out(acts.frames, recipe.held_out, recipe.seed)
-        for layer in recipe.layers:
-            rows, saes, codes = fit_layer(policy, acts, layer, episodes, recipe, test, progress)
+        for layer in layers:
+            rows, saes, codes = fit_layer(reader, acts, layer, episodes, recipe, test, progress)
             best = keep(rows)
             for i, row in enumerate(rows):
                 row["kept"] = i == best

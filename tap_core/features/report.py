@@ -47,9 +47,11 @@ def markdown_table(df: pd.DataFrame) -> str:
 
 
 def reconstruction_markdown(recon: pd.DataFrame) -> str:
+    """The reconstruction table; `action_from` (how the spliced action was had, or why it was
+    not) where the folder records it."""
     cols = ["model", "layer", "n_features", "k", "fve", "l0", "dead", "action_err",
             "mean_ablation_err", "recovered", "kept"]
-    return markdown_table(recon[cols])
+    return markdown_table(recon[cols + [c for c in ("action_from",) if c in recon]])
 
 
 def top_features(feats: pd.DataFrame, model: str, n: int = 5) -> pd.DataFrame:

@@ -2,7 +2,9 @@
 direction to its layer (alpha in units of the feature's typical activation, its 95th
 percentile when active), or removes the feature's share of the layer (`ablate`: the layer
 minus z_f times its direction, the dictionary's error kept), while the policy acts in the
-MuJoCo scene. Each steered episode starts from the same seed, and so the same initial state,
+MuJoCo scene. The policy is any whose layers a reader of tap_core.features.readers edits
+(a native checkpoint's four layers, a qwen_fast policy's `hidden`); a served one is refused
+by name before any episode runs. Each steered episode starts from the same seed, and so the same initial state,
 as an unsteered one, so every measure is compared in pairs: Wilcoxon's signed-rank test and a
 paired bootstrap interval of the mean difference; success by the exact McNemar test."""
 
@@ -21,7 +23,7 @@ from tap_core.constants import CONTROL_HZ
 from tap_core.errors import ConfigError
 from tap_core.evaluation.protocol import SPLITS
 from tap_core.evaluation.rollout import rollout
-from tap_core.features.layers import edited
+from tap_core.features.readers import reader_of
 from tap_core.features.sae import TopKSAE
 from tap_core.model import ACTION_NAMES
 from tap_core.sim import make_env
@@ -68,12 +70,16 @@ class Intervention:
 
 
 class SteeredAgent:
-    """A native policy acting with an intervention (or none), recording the state it meets."""
+    """A policy (a NativePolicy, a qwen_fast policy) acting with an intervention (or none),
+    recording the state it meets."""
 
     def __init__(self, policy, saes: dict[str, TopKSAE] | None = None,
                  what: Intervention | None = None):
         self.policy, self.what = policy, what
+        self.reader = reader_of(policy)
         self.edit = what.edit((saes or {})[what.layer]) if what is not None else None
+        if what is not None:
+            self.reader.steering(what.layer, self.edit)  # refused here, before an episode
 
     def reset(self, env) -> None:
         self.env, self.instruction = env, env.instruction
@@ -87,7 +93,7 @@ class SteeredAgent:
         if self.what is None:
             action = self.policy.predict(obs.rgb[None], instruction=[self.instruction])
         else:
-            with edited(self.policy.model, self.what.layer, self.edit):
+            with self.reader.steering(self.what.layer, self.edit):
                 action = self.policy.predict(obs.rgb[None], instruction=[self.instruction])
         return np.asarray(action[0], dtype=np.float64)
 
@@ -110,9 +116,10 @@ def measures(log: np.ndarray, actions: np.ndarray, control_hz: float = CONTROL_H
 
 def run(policy, saes: dict[str, TopKSAE], interventions: Sequence[Intervention],
         tasks: Sequence[str], episodes: int, split: str = "test", scenario: str = "standard",
-        progress: bool = True) -> pd.DataFrame:
+        progress: bool = True, max_steps: int | None = None) -> pd.DataFrame:
     """One row per (condition, task, seed): the unsteered run ("none") and each intervention
-    from the same `episodes` seeds of `split` per task, with success and MEASURES."""
+    from the same `episodes` seeds of `split` per task, with success and MEASURES (at most
+    `max_steps` steps an episode, when given, else the task's limit)."""
     seeds = SPLITS[split][:episodes]
     conditions = [None, *interventions]
     rows = []
@@ -121,6 +128,8 @@ def run(policy, saes: dict[str, TopKSAE], interventions: Sequence[Intervention],
     for task in tasks:
         for seed in seeds:
             env = make_env(task, scenario, seed=seed)
+            if max_steps is not None:
+                env.max_steps = min(env.max_steps, int(max_steps))
             for what in conditions:
                 agent = SteeredAgent(policy, saes, what)
                 result = rollout(env, agent, seed)

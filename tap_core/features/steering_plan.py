@@ -11,9 +11,12 @@ from pathlib import Path
 import pandas as pd
 
 from tap_core.errors import ConfigError
-from tap_core.features.layers import check_layer
+from tap_core.features.readers import check_known
 from tap_core.features.report import candidates, dictionary, expected_sign, tables
 from tap_core.features.steer import MEASURES, Intervention, paired, run
+from tap_core.policies.base import load_policy
+from tap_core.policies.native import NativePolicy
+from tap_core.policies.spec import NATIVE, PolicyRef
 from tap_core.workspace import REPO_ROOT
 
 ALWAYS = ("success", "ee_speed", "first_close")  # measures every condition is tested on
@@ -32,7 +35,7 @@ def parse_feature(spec: str) -> tuple[str, int, str, float]:
     if len(parts) != 3 or not parts[1].isdigit():
         raise ConfigError(f"feature {spec!r}: expected LAYER:FEATURE:ALPHA or "
                           "LAYER:FEATURE:ablate")
-    layer, feature = check_layer(parts[0]), int(parts[1])
+    layer, feature = check_known(parts[0]), int(parts[1])
     if parts[2] == "ablate":
         return layer, feature, "ablate", 0.0
     try:
@@ -74,20 +77,27 @@ def checkpoint_path(checkpoint: str | None) -> Path:
     raise ConfigError(f"the dictionary's checkpoint {checkpoint!r} is not here")
 
 
+def policy_of(checkpoint: str | None):
+    """The policy a dictionary was learned on: its native checkpoint (`checkpoint_path`) or
+    its policy spec (`qwen_fast:`, `remote:`), loaded."""
+    if PolicyRef.is_spec(checkpoint) and PolicyRef.parse(checkpoint).kind != NATIVE:
+        return load_policy(str(checkpoint))
+    return NativePolicy.from_checkpoint(checkpoint_path(checkpoint))
+
+
 def run_plan(folder: str | Path, model: str, conditions: Sequence[Intervention],
              predicted: dict[str, list], tasks: Sequence[str], episodes: int, split: str,
-             scenario: str, boot: int, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
+             scenario: str, boot: int, seed: int, max_steps: int | None = None
+             ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Run every condition beside the unsteered one; the episode table and the effects (one
     row per condition and measure, the predicted one flagged with its sign)."""
-    from tap_core.policies import NativePolicy  # heavy: torch
-
     saes, checkpoint = {}, None
     for layer in {c.layer for c in conditions}:
         saes[layer], meta = dictionary(folder, model, layer)
         checkpoint = meta.get("checkpoint")
-    path = checkpoint_path(checkpoint)
-    policy = NativePolicy.from_checkpoint(path)
-    table = run(policy, saes, conditions, tasks, episodes, split, scenario)
+    policy = policy_of(checkpoint)
+    table = run(policy, saes, conditions, tasks, episodes, split, scenario,
+                max_steps=max_steps)
     rows = []
     for what in conditions:
         quantity, sign = predicted.get(what.name, [None, 0])

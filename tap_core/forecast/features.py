@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from tap_core import checkpoint
@@ -40,6 +39,7 @@ from tap_core.data.episode import Episode
 from tap_core.errors import AnalysisError, TapError
 from tap_core.evaluation.protocol import EXPERT, fingerprint
 from tap_core.evaluation.replay import POLICY_CAMERA, ReplayConfig, replay_source, simulate
+from tap_core.features.hidden import frames_hidden
 from tap_core.policies.base import load_ref
 from tap_core.policies.native import NativePolicy
 from tap_core.policies.spec import NATIVE, PolicyRef
@@ -201,33 +201,9 @@ def compute(policy: Any, episode: dict[str, Any], roots: Sequence[Path], *,
 def hidden_features(policy: Any, episode: Episode, batch: int = 8) -> np.ndarray:
     """A qwen_fast policy's last hidden state on frames 0 .. T-1 with the episode's
     instruction (the next frame for a policy that reads one), mean-pooled over the prompt's
-    tokens (T, hidden): one forward per frame, no generation."""
-    from tap_core.policies.qwen import resize_frames  # heavy: PIL, transformers
-
-    frames = np.asarray(episode.frames)
-    instruction = episode.instruction or ""
-    by_text = "instruction" in policy.conditioning and instruction.strip()
-    if not by_text and "next_obs" not in policy.conditioning:
-        raise AnalysisError(f"{policy.name}: its features need the episode's instruction; "
-                            "this episode has none")
-
-    def tensor(f: np.ndarray):
-        x = torch.from_numpy(resize_frames(np.ascontiguousarray(f), policy.input_size))
-        return x.permute(0, 3, 1, 2).float().div_(255.0).to(policy.device)
-
-    out = []
-    with torch.inference_mode():
-        for s in range(0, len(frames) - 1, batch):
-            now = frames[s : min(s + batch, len(frames) - 1)]
-            prompt = (policy.prompt_ids("instruction", instruction) if by_text
-                      else policy.prompt_ids("next_obs"))
-            nxt = None if by_text else tensor(frames[s + 1 : s + 1 + len(now)])
-            inputs = policy.model_inputs(tensor(now), nxt, [prompt] * len(now))
-            res = policy.model(**inputs, output_hidden_states=True, logits_to_keep=1)
-            h = res.hidden_states[-1].float()  # (B, L, D)
-            m = inputs["attention_mask"].unsqueeze(-1).float()
-            out.append(((h * m).sum(1) / m.sum(1)).cpu().numpy())
-    return np.concatenate(out).astype(np.float32)
+    tokens (T, hidden): one forward per frame, no generation. The dictionaries' `hidden`
+    layer (tap_core.features.hidden, its owner) reads the same rows."""
+    return frames_hidden(policy, episode.frames, episode.instruction, batch)
 
 
 def action_features(actions: np.ndarray, window: int = ACTION_WINDOW) -> dict[str, np.ndarray]:
