@@ -26,6 +26,12 @@ names):
 With TAP_REMOTE_KEY set, the client sends `Authorization: Api-Key <key>` (as openpi-client does).
 
 The first 7 numbers of an action are ours (delta EE xyz, axis-angle, gripper 1 = open).
+
+A reply may also carry `features`: one float vector (F,) (or (1, F)) per request, what the
+server reads inside its policy for that step (`tap serve` of a native checkpoint sends f_theta's
+readout; its metadata's `features` names the layer and width). `predict_features` returns the
+actions with those vectors, and FeaturesUnavailable when a reply has none: that is how `tap
+features train` learns a dictionary of a served policy (tap_core.features.readers).
 A server that sends no reply in time, closes, reports an error (openpi sends it as text) or
 sends anything but that is a RemoteError naming the server, never a stuck page.
 """
@@ -62,12 +68,18 @@ ACTION_DIM = 7
 DEFAULT_KEYS = {"camera": "observation/image", "prompt": "prompt",
                 "next": "observation/next_image"}
 GRADCAM_EXTENSION = "tap/gradcam"  # a request holding this key asks for a Grad-CAM map
+FEATURES_KEY = "features"  # a reply's optional per-step feature vector (F,)
+MAX_FEATURES = 1 << 16  # numbers in one reply's feature vector
 MAX_EXECUTE = 100
 KEY_ENV = "TAP_REMOTE_KEY"  # sent as `Authorization: Api-Key <key>` (openpi-client's api_key)
 
 
 class RemoteError(TapError, RuntimeError):
     """A policy server that cannot be reached, hangs, fails or answers out of protocol."""
+
+
+class FeaturesUnavailable(RemoteError):
+    """A policy server whose replies carry no `features` vector."""
 
 
 def _number(name: str, text: str | None, default: float, low: float, high: float) -> float:
@@ -183,7 +195,10 @@ class RemotePolicy:
 
     def chunk(self, obs: dict[str, Any]) -> np.ndarray:
         """The server's action chunk for one observation map: (H, 7) float32, finite."""
-        actions = self.infer(obs).get("actions")
+        return self._actions(self.infer(obs))
+
+    def _actions(self, reply: dict[str, Any]) -> np.ndarray:
+        actions = reply.get("actions")
         arr = actions if isinstance(actions, np.ndarray) else None
         if arr is None or arr.dtype.kind not in "iuf" or arr.ndim not in (1, 2) \
                 or arr.shape[-1] < ACTION_DIM or arr.size == 0:
@@ -194,6 +209,40 @@ class RemotePolicy:
         if not np.isfinite(arr).all():
             raise RemoteError(f"the policy server at {self.url} sent actions that are not finite")
         return arr
+
+    def _features(self, reply: dict[str, Any]) -> np.ndarray:
+        feats = reply.get(FEATURES_KEY)
+        if feats is None:
+            raise FeaturesUnavailable(
+                f"the policy server at {self.url} offers no features: its replies carry no "
+                f"`{FEATURES_KEY}` vector (docs/bring-your-own.md; `tap serve` of a native "
+                "checkpoint sends f_theta's readout)")
+        if not isinstance(feats, np.ndarray) or feats.dtype.kind not in "iuf" \
+                or feats.ndim not in (1, 2) or (feats.ndim == 2 and feats.shape[0] != 1) \
+                or not 0 < feats.size <= MAX_FEATURES:
+            shown = list(feats.shape) if isinstance(feats, np.ndarray) else type(feats).__name__
+            raise RemoteError(f"the policy server at {self.url} sent `{FEATURES_KEY}` {shown}; "
+                              f"expected one vector (F,) of 1 to {MAX_FEATURES} numbers")
+        out = np.asarray(feats, dtype=np.float32).reshape(-1)
+        if not np.isfinite(out).all():
+            raise RemoteError(f"the policy server at {self.url} sent features that are not "
+                              "finite")
+        return out
+
+    def predict_features(self, rgb, *, instruction=None, next_obs=None, state=None
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Each frame's first action (B, 7) and the feature vector its reply carries (B, F);
+        FeaturesUnavailable when the server sends none."""
+        actions, feats = [], []
+        for obs in self.observations(rgb, instruction=instruction, next_obs=next_obs,
+                                     state=state):
+            reply = self.infer(obs)
+            actions.append(self._actions(reply)[0])
+            feats.append(self._features(reply))
+        if len({len(f) for f in feats}) > 1:
+            raise RemoteError(f"the policy server at {self.url} sent feature vectors of "
+                              f"{sorted({len(f) for f in feats})} numbers: one width, please")
+        return np.stack(actions), np.stack(feats)
 
     # ------------------------------------------------------------------------- observations
     def _frame(self, frame: np.ndarray) -> np.ndarray:

@@ -5,7 +5,11 @@ The server sends its metadata on connecting (`metadata`), then answers each obse
 so that `openpi_client.WebsocketClientPolicy` and `remote:` specs both talk to it. A request
 that holds the key `tap/gradcam` (a map of `target`, and optionally `layer` and `action_space`,
 as `tap_core.policies.attribution.gradcam` takes them) gets `{"cam": (H, W) float32}` instead:
-Grad-CAM computed where the weights are. A request the server refuses gets one line of
+Grad-CAM computed where the weights are. A native checkpoint's replies also carry
+`features`: f_theta's readout for that step (d_model float32), and its metadata names it
+(`features`: {"layer": "f_theta.readout", "width": d_model}), so a dictionary of a served
+policy can be learned from the client's side (`tap features train`, layer `served`). Other
+policies send no features. A request the server refuses gets one line of
 text naming why (openpi's way of sending an error) and the connection stays open.
 
 With TAP_SERVE_KEY set, a client must send `Authorization: Api-Key <key>` (openpi-client's
@@ -24,11 +28,13 @@ import numpy as np
 from PIL import Image
 
 from tap_core.policies.attribution import gradcam
-from tap_core.policies.base import AttributionUnavailable, Policy, PolicyInputError
-from tap_core.policies.remote import DEFAULT_KEYS, GRADCAM_EXTENSION
+from tap_core.policies.base import AttributionUnavailable, Policy, PolicyInputError, exclusive
+from tap_core.policies.native import NativePolicy
+from tap_core.policies.remote import DEFAULT_KEYS, FEATURES_KEY, GRADCAM_EXTENSION
 from tap_core.policies.wire_server import WireServer
 
 MAX_PROMPT = 2000  # characters of an instruction
+READOUT = "f_theta.readout"  # what a native checkpoint's replies carry as `features`
 
 
 class PolicyServer(WireServer):
@@ -51,6 +57,9 @@ class PolicyServer(WireServer):
             "next": DEFAULT_KEYS["next"], "action_dim": 7, "action_horizon": 1,
             "extensions": extensions,
         }
+        if isinstance(policy, NativePolicy):
+            self.metadata[FEATURES_KEY] = {"layer": READOUT,
+                                           "width": int(policy.model.cfg.d_model)}
 
     # ------------------------------------------------------------------------- one request
     def _frame(self, message: dict, key: str) -> np.ndarray:
@@ -90,10 +99,26 @@ class PolicyServer(WireServer):
         if GRADCAM_EXTENSION in message:
             out = {"cam": gradcam(self.policy, frame, **self._gradcam_options(message),
                                   **goal)[0]}
+        elif isinstance(self.policy, NativePolicy):
+            out = self._with_readout(frame, goal)
         else:
             out = {"actions": np.asarray(self.policy.predict(frame, **goal), dtype=np.float32)}
         out["server_timing"] = {"infer_ms": 1000 * (time.perf_counter() - start)}
         return out
+
+
+    def _with_readout(self, frame: np.ndarray, goal: dict[str, Any]) -> dict[str, Any]:
+        """A native policy's actions and f_theta's readout on the frame (FEATURES_KEY)."""
+        seen: list = []
+        with exclusive(self.policy):  # one request's hook at a time
+            handle = self.policy.model.f_theta.register_forward_hook(
+                lambda _m, _i, out: seen.append(out.detach()))
+            try:
+                actions = self.policy.predict(frame, **goal)
+            finally:
+                handle.remove()
+        return {"actions": np.asarray(actions, dtype=np.float32),
+                FEATURES_KEY: seen[0][0].float().cpu().numpy().astype(np.float32)}
 
 
 @contextlib.contextmanager
