@@ -145,10 +145,14 @@ class ServedReader:
         raise self.refusal()
 
     def refusal(self) -> NotSteerable:
-        return NotSteerable(f"{self.policy.name!r} is served at {self.policy.url}: its weights are "
-                           "in another process, so its features cannot be spliced or steered "
-                           "here; serve it and steer it where it runs")
+        return served_refusal(self.policy.name, self.policy.url)
 
+
+def served_refusal(name: str, url: str) -> NotSteerable:
+    """Why a served policy is not steered here."""
+    return NotSteerable(f"{name!r} is served at {url}: its weights are in another process, so "
+                        "its features cannot be spliced or steered here; steer it where it "
+                        "runs (a native checkpoint or a qwen_fast: policy, loaded here)")
 
 def reader_of(policy: Any, spec: str = ""):
     """The reader of a loaded policy (a TapPolicy or a Policy); ConfigError for one whose

@@ -152,7 +152,8 @@ def dictionary(folder: str | Path, model: str, layer: str):
 
 
 def expected_sign(r: float, alpha: float) -> int:
-    return int(np.sign(r) * np.sign(alpha))
+    """The sign steering should move a quantity by (0 where r is NaN: a dead feature)."""
+    return int(np.nan_to_num(np.sign(r) * np.sign(alpha)))
 
 
 # ----------------------------------------------------------------------------- matching

@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 
 from tap_core.errors import ConfigError
-from tap_core.features.readers import check_known
+from tap_core.features.readers import check_known, served_refusal
 from tap_core.features.report import candidates, dictionary, expected_sign, tables
 from tap_core.features.steer import MEASURES, Intervention, paired, run
 from tap_core.policies.base import load_policy
@@ -79,8 +79,12 @@ def checkpoint_path(checkpoint: str | None) -> Path:
 
 def policy_of(checkpoint: str | None):
     """The policy a dictionary was learned on: its native checkpoint (`checkpoint_path`) or
-    its policy spec (`qwen_fast:`, `remote:`), loaded."""
+    its policy spec (`qwen_fast:`), loaded; a served one (`remote:`) is refused by name
+    before it is reached (NotSteerable)."""
     if PolicyRef.is_spec(checkpoint) and PolicyRef.parse(checkpoint).kind != NATIVE:
+        ref = PolicyRef.parse(checkpoint)
+        if ref.is_remote:
+            raise served_refusal(ref.target, ref.path)
         return load_policy(str(checkpoint))
     return NativePolicy.from_checkpoint(checkpoint_path(checkpoint))
 

@@ -50,7 +50,9 @@ class Plain:
 
 
 def test_a_served_native_policys_readout_arrives_and_trains_a_dictionary(native, url,
-                                                                         tmp_path):
+                                                                         tmp_path, capsys):
+    from tap_core.cli import main
+
     remote = RemotePolicy(url)
     assert remote.metadata[FEATURES_KEY] == {"layer": READOUT, "width": 32}
     ep = EPISODES[0]
@@ -71,6 +73,9 @@ def test_a_served_native_policys_readout_arrives_and_trains_a_dictionary(native,
     with pytest.raises(NotSteerable, match="weights are in another process"):
         SteeredAgent(remote, {SERVED: sae}, Intervention(SERVED, 0, "add", 1.0))
     remote.close()
+    assert main(["features", "steer", "--dir", str(tmp_path), "--model", "srv",
+                 "--feature", "served:0:1"]) == 2  # refused before the server is reached
+    assert "weights are in another process" in capsys.readouterr().err
 
 
 def test_a_server_without_features_is_named(tmp_path):
