@@ -155,11 +155,11 @@ class VisionEncoder(nn.Module):
         for i, c_out in enumerate(cfg.encoder_channels):
             conv = (PatchEmbed(c_out, cfg.image_size) if i == 0
                     else nn.Conv2d(c_in, c_out, 3, stride=2, padding=1))
-            layers += [conv, nn.GroupNorm(4, c_out), nn.GELU()]
+            layers += [conv, nn.GroupNorm(4, c_out), MapGELU()]
             c_in = c_out
         self.stem = nn.Sequential(*layers)
         self.feature_layer = nn.Conv2d(c_in, cfg.feature_channels, 3, padding=1)
-        self.feature_act = nn.GELU()
+        self.feature_act = MapGELU()
         self.pool = nn.AdaptiveAvgPool2d(cfg.token_grid)
         self.proj = nn.Linear(cfg.feature_channels, cfg.d_model)
         self.keypoint_proj = nn.Linear(2 * cfg.feature_channels, cfg.d_model)
@@ -189,6 +189,18 @@ class VisionEncoder(nn.Module):
         # (x, y) per channel; its gradient reaches fmap channels-last, as the pool's does
         tokens = [self.proj(grid), self.keypoint_proj(keypoints)[:, None]]
         return torch.cat(tokens, dim=1)  # (B, g*g + 1, D)
+
+
+class MapGELU(nn.GELU):
+    """nn.GELU on a channels-last map, computed on its (B, h, w, C) view: that view is a
+    contiguous tensor, which PyTorch hands to oneDNN's vectorised GELU (forward and backward);
+    the channels-last layout itself takes ATen's slower generic kernel (measured:
+    docs/benchmarks.md, "Channels-last phi"). The same function, the same layout out."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last):
+            return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        return super().forward(x)
 
 
 class PatchEmbed(nn.Conv2d):

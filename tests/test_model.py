@@ -137,3 +137,21 @@ def test_patch_embedding_is_the_convolution_over_image_and_coordinates(layout):
     torch.testing.assert_close(embed.weight.grad, conv.weight.grad, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(embed.bias.grad, conv.bias.grad, rtol=1e-4, atol=1e-4)
     assert set(embed.state_dict()) == {"weight", "bias"}  # checkpoints keep their keys
+
+
+@pytest.mark.parametrize("layout", [torch.channels_last, torch.contiguous_format])
+def test_map_gelu_is_gelu_in_value_gradient_and_layout(layout):
+    from tap_core.model import MapGELU
+
+    torch.manual_seed(0)
+    x = (3 * torch.randn(4, 32, 8, 8)).to(memory_format=layout).requires_grad_()
+    ref = x.detach().clone().requires_grad_()
+    y, want = MapGELU()(x), torch.nn.GELU()(ref)
+    assert y.is_contiguous(memory_format=layout)
+    torch.testing.assert_close(y, want, rtol=1e-5, atol=1e-6)
+    g = torch.randn_like(want)
+    y.backward(g)
+    want.backward(g)
+    torch.testing.assert_close(x.grad, ref.grad, rtol=1e-5, atol=1e-6)
+    assert x.grad.is_contiguous(memory_format=layout)
+    assert isinstance(TapPolicy(TapConfig()).phi.feature_act, MapGELU)
