@@ -85,8 +85,8 @@ def check_smoke_run(out: Path, fx: Path, printed: str) -> None:
                              "test"] and all(p["done"] for p in journal.values())
 
 
-RATES = {"play_robot_s_per_s": 60.0, "episode_s": 0.5, "stage1_step_s": 0.3,
-         "train_step_s": 0.2}
+RATES = {"play_robot_s_per_s": 60.0, "play_session_s": 3.0, "episode_s": 0.5,
+         "eval_episode_s": 1.5, "stage1_step_s": 0.3, "train_step_s": 0.2}
 
 
 def test_the_plan_prices_every_phase_before_anything_runs(tmp_path):
@@ -94,7 +94,13 @@ def test_the_plan_prices_every_phase_before_anything_runs(tmp_path):
     assert [r.phase for r in rows] == ["play", "other_tasks", "demos", "stage1", "policies",
                                        "select", "test"]
     by = {r.phase: r for r in rows}
-    assert by["play"].minutes == pytest.approx(5 * 3600 / 60.0 / 2 / 60)  # 2 workers
+    # 1,500 episodes in 60 sessions of 25, each session set up once; 2 workers
+    assert by["play"].minutes == pytest.approx((5 * 3600 / 60.0 + 60 * 3.0) / 2 / 60)
+    assert by["demos"].minutes == pytest.approx(580 * 0.5 / 2 / 60)  # expert attempts
+    n_val = 2 * 3 * 5 * 12  # 2 policies x 3 checkpoints x 5 target tasks x 12 val trials
+    assert by["select"].minutes == pytest.approx(n_val * 1.5 / 2 / 60)  # evaluation trials
+    per_model = 2 * 5 * 20 + 4 * 24  # the real-world protocol and the SIMPLER four
+    assert by["test"].minutes == pytest.approx((2 * 1.5 + 0.5) * per_model / 2 / 60)  # + expert
     assert by["stage1"].minutes == pytest.approx(5000 * 0.3 / 60)  # one process
     assert by["policies"].minutes == pytest.approx(2 * 12000 * 0.2 / 2 / 60)
     assert all(r.state.startswith("0/") or r.state.startswith("to ") for r in rows)
@@ -531,7 +537,8 @@ def test_the_plan_of_several_training_seeds_prices_every_seed(tmp_path):
     assert by["stage1"].minutes == pytest.approx((0.4 + 0.3) * 5000 / 60)
     assert by["policies"].minutes == pytest.approx(3 * single["policies"].minutes)
     assert by["select"].minutes == pytest.approx(3 * single["select"].minutes)
-    assert by["test"].minutes == pytest.approx(7 / 3 * single["test"].minutes)  # one expert
+    per_model = 2 * 5 * 20 + 4 * 24  # 6 policies and one expert, the expert at its own rate
+    assert by["test"].minutes == pytest.approx((6 * 1.5 + 0.5) * per_model / 2 / 60)
     assert by["test"].work.endswith("(7 models)") and by["stage1"].state == "0/3 seeds done"
     # without a measured pair rate a pair is priced as one process
     no_pair = {r.phase: r for r in plan(exp, RATES)}
@@ -551,7 +558,8 @@ def test_the_plan_of_several_training_seeds_prices_every_seed(tmp_path):
     added = Experiment(scale="default", out=str(tmp_path / "done"), train_seeds=(0, 1, 2),
                        phi_only=True)
     more = {r.phase: r for r in plan(added, rates)}
-    assert more["test"].minutes == pytest.approx(single["test"].minutes)  # 3 of 3 models
+    # the phi-only arm's 3 models, no expert
+    assert more["test"].minutes == pytest.approx(3 * 1.5 * per_model / 2 / 60)
     assert more["select"].minutes == pytest.approx(1.5 * single["select"].minutes)
     assert more["select"].state == more["test"].state == "0/3 seeds done"
     journal["test"]["models"] = [f"{arm}@seed{t}" for t in (0, 1, 2)

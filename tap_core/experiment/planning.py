@@ -14,7 +14,8 @@ from pathlib import Path
 from tap_core.data.collect import collect_expert, collect_play
 from tap_core.data.episode import list_episodes
 from tap_core.data.play import PlayConfig
-from tap_core.evaluation.protocol import REAL_WORLD_TASKS, SIMPLER_TASKS
+from tap_core.evaluation.protocol import REAL_WORLD_TASKS, SIMPLER_TASKS, Job
+from tap_core.evaluation.rollout import run_job
 from tap_core.evaluation.tables import seeded_name
 from tap_core.experiment.config import (
     POLICY_MODELS,
@@ -60,9 +61,49 @@ def _pair_step_seconds(exp: Experiment, stage: Stage, data: Path, out: Path) -> 
         return sum(f.result() for f in futures) / 2
 
 
+def _play_rates(exp: Experiment, out: Path) -> tuple[float, float]:
+    """Robot-seconds of play per wall-second within a session, and the seconds of a session's
+    setup (its scene, renderer and object reset), as the play phase runs them: a 1-episode and
+    a 3-episode session timed after a first 1-episode session has paid the process's one-time
+    costs (imports, the pose library). The 3-episode session is left in `out`."""
+    cfg = PlayConfig(p_object=exp.scale_config.p_object)
+    walls = []
+    for folder, n in ((out.with_name("play_warm"), 1), (out.with_name("play_one"), 1), (out, 3)):
+        t = time.perf_counter()
+        collect_play((n - 0.5) * cfg.episode_seconds / 3600, folder, 1, seed=exp.seed, cfg=cfg)
+        walls.append(time.perf_counter() - t)
+    per_episode = max((walls[2] - walls[1]) / 2, 1e-9)
+    return cfg.episode_seconds / per_episode, max(0.0, walls[1] - per_episode)
+
+
+def _expert_episode_s(exp: Experiment, out: Path) -> float:
+    """Seconds per expert attempt in a worker whose scene is built (the data phases' workers
+    keep theirs): two attempts timed after a first one."""
+    collect_expert("put_carrot_on_plate", 1, out, 1, seed=exp.seed)
+    t = time.perf_counter()
+    done = collect_expert("put_carrot_on_plate", 3, out, 1, seed=exp.seed)
+    return (time.perf_counter() - t) / max(1, done["attempted"])
+
+
+def _eval_episode_s(checkpoint: Path, out: Path) -> float:
+    """Seconds per evaluation trial of `checkpoint` (a Stage 2 / BC policy) as the select and
+    test phases run one: the task's whole horizon, the trace, and the video of a failure; two
+    trials timed after a first one has loaded the policy and built the scene."""
+    walls = []
+    for trial in range(3):
+        job = Job(model="plan", checkpoint=str(checkpoint), task=TARGET_TASKS[0],
+                  scenario="standard", trial=trial, seed=trial, perturbation={},
+                  uid=f"plan{trial}")
+        t = time.perf_counter()
+        run_job(job, str(out), "failures")
+        walls.append(time.perf_counter() - t)
+    return sum(walls[1:]) / 2
+
+
 def measure_rates(exp: Experiment) -> dict[str, float]:
-    """This machine's rates, measured on a few steps of each kind of work in a scratch folder:
-    robot-seconds of play per wall-second, wall seconds per expert / evaluation episode, per
+    """This machine's rates, measured on a few units of each kind of work in a scratch folder,
+    each as its phase runs it: robot-seconds of play per wall-second within a session and
+    seconds per session's setup; wall seconds per expert attempt and per evaluation trial; per
     Stage 1 step (one process, as its phase trains) and per Stage 2 / BC step as the policies
     phase trains them: with 2 workers, two single-threaded processes side by side (a step of
     one of them); with 1, one process after the other. With several training seeds and 2
@@ -70,19 +111,18 @@ def measure_rates(exp: Experiment) -> dict[str, float]:
     phase then trains them."""
     with tempfile.TemporaryDirectory(prefix="tap-plan-") as tmp:
         tmp = Path(tmp)
-        t = time.perf_counter()
-        play = collect_play(0.004, tmp / "play", 1, seed=exp.seed, cfg=PlayConfig(reset_every=1))
-        play_rate = play["robot_seconds_simulated"] / max(time.perf_counter() - t, 1e-9)
-        t = time.perf_counter()
-        collect_expert("put_carrot_on_plate", 1, tmp / "expert", 1, seed=exp.seed)
-        episode_s = time.perf_counter() - t
+        play_rate, session_s = _play_rates(exp, tmp / "play")
+        episode_s = _expert_episode_s(exp, tmp / "expert")
         stage1_s = _step_seconds(exp, Stage.INVERSE_DYNAMICS, tmp / "play", tmp / "stage1")
         if min(exp.workers, 2) < 2:
             train_s = _step_seconds(exp, Stage.BEHAVIOR_CLONING, tmp / "expert", tmp / "bc")
+            policy = tmp / "bc" / "final.safetensors"
         else:  # what the policies phase runs: two single-threaded trainings at once
             train_s = _pair_step_seconds(exp, Stage.BEHAVIOR_CLONING, tmp / "expert",
                                          tmp / "bc")
-        rates = {"play_robot_s_per_s": play_rate, "episode_s": episode_s,
+            policy = tmp / "bc0" / "final.safetensors"
+        rates = {"play_robot_s_per_s": play_rate, "play_session_s": session_s,
+                 "episode_s": episode_s, "eval_episode_s": _eval_episode_s(policy, tmp / "eval"),
                  "stage1_step_s": stage1_s, "train_step_s": train_s}
         if exp.seeded and len(exp.train_seeds) > 1 and exp.workers >= 2:
             rates["stage1_pair_step_s"] = _pair_step_seconds(
@@ -132,8 +172,8 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
     # a journal from before "models": its seeds' base arms (an added arm is then priced)
     done = set(entry.get("models", {seeded_name(arm, t) for t in tested
                                     for arm in POLICY_MODELS.values()}))
-    test_models = (sum(m not in done for m in exp.seeded_arms())
-                   + (0 if tested & set(seeds) else 1))
+    test_policies = sum(m not in done for m in exp.seeded_arms())
+    test_expert = 0 if tested & set(seeds) else 1
     tested_seeds = [t for t in seeds if {seeded_name(arm, t) for arm in exp.policies.values()}
                     <= done]
     batch = exp.trains(seeds[0])["stage1"].batch_size
@@ -147,10 +187,11 @@ def _seeded_plan(exp: Experiment, r: dict[str, float], n_val: int, per_model: in
                   policy_left * r["train_step_s"] / par / 60.0,
                   f"{arms * n - runs_todo}/{arms * n} runs done"),
         PhaseCost("select", f"{n} seeds x {n_val} val episodes",
-                  len(unselected) * n_val / arms * r["episode_s"] / par / 60.0,
+                  len(unselected) * n_val / arms * r["eval_episode_s"] / par / 60.0,
                   f"{len(selected)}/{n} seeds done"),
         PhaseCost("test", f"{per_model * (arms * n + 1)} test episodes ({arms * n + 1} models)",
-                  test_models * per_model * r["episode_s"] / par / 60.0,
+                  (test_policies * r["eval_episode_s"] + test_expert * r["episode_s"])
+                  * per_model / par / 60.0,
                   f"{len(tested_seeds)}/{n} seeds done"),
     ]
 
@@ -180,13 +221,16 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
     n_val, per_model = episode_counts(exp)
     journal = read_journal(exp)
 
+    missing_play = max(0, play_eps - have["play"])
+
     def cost(missing_units, per_unit_s, workers=par):
         return max(0, missing_units) * per_unit_s / workers / 60.0
 
     rows = [
         PhaseCost("play", f"{scale.play_hours:g} robot-h ({play_eps} episodes), p_object "
-                  f"{scale.p_object:g}", cost((play_eps - have["play"]) * 12.0,
-                                             1 / r["play_robot_s_per_s"]),
+                  f"{scale.p_object:g}",
+                  cost(missing_play * 12.0, 1 / r["play_robot_s_per_s"])
+                  + cost(math.ceil(missing_play / PlayConfig().reset_every), r["play_session_s"]),
                   f"{have['play']}/{play_eps} episodes"),
         PhaseCost("other_tasks", f"{len(OTHER_TASKS)} tasks x {scale.other_task_episodes} "
                   "attempts", cost(other - have["other_task"], r["episode_s"]),
@@ -212,10 +256,11 @@ def plan(exp: Experiment, rates: dict[str, float] | None = None) -> list[PhaseCo
                                                    r["train_step_s"]),
                   "done" if trained else "to train"),
         PhaseCost("select", f"{n_val} val episodes ({len(scale.select_at)} checkpoints per "
-                  "policy)", 0.0 if selected else cost(n_val, r["episode_s"]),
+                  "policy)", 0.0 if selected else cost(n_val, r["eval_episode_s"]),
                   "done" if selected else "to run"),
         PhaseCost("test", f"{(arms + 1) * per_model} test episodes ({arms + 1} models)",
-                  0.0 if tested else cost((arms + 1) * per_model, r["episode_s"]),
+                  0.0 if tested else cost(arms * per_model, r["eval_episode_s"])
+                  + cost(per_model, r["episode_s"]),
                   "done" if tested else "to run"),
     ]
     return rows
