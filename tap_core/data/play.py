@@ -49,6 +49,7 @@ from tap_core.data.resample import downsample
 from tap_core.errors import ConfigError
 from tap_core.seeding import derive_seed
 from tap_core.sim import TASKS, Perturbation, make_env
+from tap_core.sim.controller import mat_to_rotvec
 from tap_core.sim.objects import ALL_OBJECTS
 from tap_core.sim.robot import TOP_DOWN
 from tap_core.sim.visuals import POOLS as VISUAL_POOLS
@@ -564,12 +565,10 @@ def commanded_action(
     plan's previous target: play never drifts from its plan. Rotation: axis-angle
     (world frame) from the commanded orientation to the top-down gripper at the
     target yaw; gripper absolute."""
-    from scipy.spatial.transform import Rotation  # heavy: scipy
-
     action = np.empty(7, dtype=np.float32)
     action[:3] = np.asarray(target[:3]) - np.asarray(cmd_pos)
     want = yaw_rotation(float(target[3]), top_down)
-    action[3:6] = Rotation.from_matrix(want @ np.asarray(cmd_rot).T).as_rotvec()
+    action[3:6] = mat_to_rotvec(want @ np.asarray(cmd_rot).T)
     action[6] = target[4]
     return action
 
