@@ -18,7 +18,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from tap_core.bench import BenchOptions
 from tap_core.data.episode import Episode, write_episode
-from tap_core.model import PatchEmbed, TapConfig, TapPolicy, coord_channels
+from tap_core.model import MapGELU, PatchEmbed, TapConfig, TapPolicy, coord_channels
 from tap_core.parallel import THREAD_VARS, torch_threads
 from tap_core.train import (
     TrainConfig,
@@ -119,24 +119,41 @@ def contiguous_phi(policy: TapPolicy) -> TapPolicy:
     return policy
 
 
+def aten_gelu_phi(policy: TapPolicy) -> TapPolicy:
+    """`policy` with phi's GELUs as plain nn.GELU on the channels-last maps (ATen's kernel for
+    that layout, as phi ran before MapGELU): the same math, for timing side by side."""
+    for module in policy.phi.modules():
+        for name, child in module.named_children():
+            if isinstance(child, MapGELU):
+                setattr(module, name, torch.nn.GELU())
+    return policy
+
+
+LAYOUTS = {"channels_last": lambda p: p, "contiguous": contiguous_phi,
+           "aten_gelu": aten_gelu_phi}
+
+
 def _layout_figures(rounds: int) -> dict[str, float]:
-    """ms per optimiser step (batch 64, default config) with phi channels-last (as built)
-    and contiguous (`contiguous_phi`), Stage 1 and Stage 2, interleaved round by round after
-    one untimed round; medians, and the speedup of channels-last."""
+    """ms per optimiser step (batch 64, default config) of phi as built (channels-last, its
+    GELUs on the (B, h, w, C) view), contiguous (`contiguous_phi`: the layout before
+    channels-last) and channels-last with ATen's GELU (`aten_gelu_phi`), Stage 1 and Stage 2,
+    interleaved round by round after one untimed round; medians, and the speedup of phi as
+    built over each."""
     out: dict[str, float] = {}
     for stage in ("stage1", "stage2"):
         torch.manual_seed(0)
-        steps = {"channels_last": _stage_step(TapPolicy(TapConfig()), stage),
-                 "contiguous": _stage_step(contiguous_phi(TapPolicy(TapConfig())), stage)}
+        steps = {name: _stage_step(make(TapPolicy(TapConfig())), stage)
+                 for name, make in LAYOUTS.items()}
         times: dict[str, list[float]] = {name: [] for name in steps}
         for _ in range(rounds + 1):
             for name, step in steps.items():
                 t0 = time.perf_counter()
                 step()
                 times[name].append(1000 * (time.perf_counter() - t0))
-        last, cont = (statistics.median(times[n][1:]) for n in ("channels_last", "contiguous"))
-        out |= {f"train.{stage}_channels_last_ms": last, f"train.{stage}_contiguous_ms": cont,
-                f"train.{stage}_channels_last_speedup": cont / last}
+        ms = {name: statistics.median(t[1:]) for name, t in times.items()}
+        out |= {f"train.{stage}_{name}_ms": v for name, v in ms.items()}
+        out[f"train.{stage}_channels_last_speedup"] = ms["contiguous"] / ms["channels_last"]
+        out[f"train.{stage}_map_gelu_speedup"] = ms["aten_gelu"] / ms["channels_last"]
     return out
 
 

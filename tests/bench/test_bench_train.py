@@ -11,7 +11,7 @@ import torch
 from tap_core.bench import train as bench_train
 from tap_core.bench.train import contiguous_phi
 from tap_core.cli.bench import selected
-from tap_core.model import TapConfig, TapPolicy
+from tap_core.model import MapGELU, TapConfig, TapPolicy
 
 
 def test_train_bench_times_the_loop_with_and_without_prefetch(monkeypatch):
@@ -37,19 +37,24 @@ def test_train_bench_times_the_loop_with_and_without_prefetch(monkeypatch):
         / out["train.loaded_step_alone_samples_per_s"])
 
 
-def test_the_contiguous_layout_it_times_against_is_the_same_policy_in_the_old_layout():
-    """`contiguous_phi` (the base the channels-last speedup is measured against) computes the
-    channels-last policy's actions, with contiguous maps; the built policy's maps are
-    channels-last."""
+def test_the_layouts_it_times_against_are_the_same_policy_in_the_old_layouts():
+    """`contiguous_phi` and `aten_gelu_phi` (the bases the channels-last and MapGELU speedups
+    are measured against) compute the built policy's actions: the first with contiguous maps,
+    the second channels-last with plain nn.GELU in phi."""
     torch.manual_seed(0)
     built = TapPolicy(TapConfig())
     old = contiguous_phi(copy.deepcopy(built))
+    aten = bench_train.aten_gelu_phi(copy.deepcopy(built))
+    assert not any(isinstance(m, MapGELU) for m in aten.modules())
+    assert isinstance(built.phi.feature_act, MapGELU)
     frames = torch.rand(2, 128, 128, 3).permute(0, 3, 1, 2)
-    for policy, layout in ((built, torch.channels_last), (old, torch.contiguous_format)):
+    for policy, layout in ((built, torch.channels_last), (old, torch.contiguous_format),
+                           (aten, torch.channels_last)):
         assert policy.phi.feature_map(frames).is_contiguous(memory_format=layout)
     with torch.no_grad():
-        assert torch.allclose(built(frames, next_obs=frames), old(frames, next_obs=frames),
-                              atol=1e-5)
+        for other in (old, aten):
+            assert torch.allclose(built(frames, next_obs=frames), other(frames, next_obs=frames),
+                                  atol=1e-5)
 
 
 def test_the_step_bound_shares_add_up_and_bound_what_the_convolutions_allow():
