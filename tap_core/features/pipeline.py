@@ -109,10 +109,10 @@ def train_models(models: dict[str, str], episodes: Sequence[EpisodeFrames], out:
     if not models:
         raise ConfigError("name at least one model to learn dictionaries of")
     out.mkdir(parents=True, exist_ok=True)
-    recon, described, tops = [], [], []
+    recon, described, tops, learned = [], [], [], {}
     for name, path in models.items():
         reader = load_reader(path)
-        layers = model_layers(reader, recipe, name)
+        layers = learned[name] = model_layers(reader, recipe, name)
         acts = collect(reader, name, episodes, progress)
         test = held_out(acts.frames, recipe.held_out, recipe.seed)
         for layer in layers:
@@ -130,8 +130,8 @@ def train_models(models: dict[str, str], episodes: Sequence[EpisodeFrames], out:
                 table.insert(0, "model", name)
                 into.append(table)
         recon_df, feats = write_tables(out, recon, described, tops)  # after each model
-    run = {"models": models, "episodes": len(episodes), "frames": int(sum(e.num_steps for e in
-                                                                         episodes)),
+    run = {"models": models, "layers": learned, "episodes": len(episodes),
+           "frames": int(sum(e.num_steps for e in episodes)),
            "sources": sorted({e.source for e in episodes}), "torch": torch.__version__,
            "recipe": {k: (list(v) if isinstance(v, tuple) else v)
                       for k, v in recipe.__dict__.items()}}

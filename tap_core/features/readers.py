@@ -53,7 +53,6 @@ class NativeReader:
     """A native TapPolicy's four layers."""
 
     layers = native.LAYERS
-    spatial = native.SPATIAL
     action_from = "forward"  # the spliced action: the model's own forward, the layer hooked
 
     def __init__(self, model: TapPolicy, spec: str = ""):
@@ -87,7 +86,6 @@ class QwenReader:
     """A qwen_fast policy's pooled last hidden state."""
 
     layers = (hidden.HIDDEN,)
-    spatial = ()
     action_from = "FAST generation"  # regenerated, greedy, from the edited hidden state
     splices = True
     batch = 8  # frames per generation (each a prompt of image tokens)
@@ -122,7 +120,6 @@ class ServedReader:
     """A served policy's per-step feature vector (the reply's `features`)."""
 
     layers = (SERVED,)
-    spatial = ()
     action_from = "none: served (the weights are in another process)"
     splices = False
     batch = 16  # frames per round of queries (one query per frame)

@@ -6,6 +6,8 @@ against unsteered runs from the same seeds."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -52,6 +54,7 @@ def test_a_tiny_qwen_dictionary_round_trips_with_a_measured_fve(trained, policy,
     assert np.isfinite(row["action_err"]) and row["mean_ablation_err"] > 0  # regenerated
     sae, meta = dictionary(out, "tiny", hidden.HIDDEN)
     assert meta["checkpoint"] == spec and sae.cfg.k == 8
+    assert json.loads((out / "run.json").read_text())["layers"] == {"tiny": [hidden.HIDDEN]}
     # the held-out episodes' rows read again through the forecast's reader (the layer's one
     # owner): the saved dictionary's FVE on them is the table's, and beats the mean alone
     test = held_out(frame_table(EPISODES), 0.2, 0)
