@@ -13,6 +13,7 @@ import tyro
 from tap_core.cli._tyro import parse
 from tap_core.errors import ConfigError
 from tap_core.policies.base import load_policy
+from tap_core.policies.remote import FEATURES_KEY
 from tap_core.policies.serve import PolicyServer
 from tap_core.policies.spec import PolicyRef
 from tap_core.policies.wire_server import KEY_ENV
@@ -42,10 +43,11 @@ def run(argv: Sequence[str], prog: str) -> int:
     handler = PolicyServer(policy)
     server = handler.server(args.host, args.port)
     host, port = server.socket.getsockname()[:2]
-    meta = handler.metadata
+    meta, feats = handler.metadata, handler.metadata.get(FEATURES_KEY)
+    sent = f"{feats['layer']} ({feats['width']} floats a step)" if feats else "none"
     print(f"serving {policy.name} ({', '.join(meta['conditioning'])}; frames "
           f"{'x'.join(map(str, meta['image_size'] or ['any']))}; extensions "
-          f"{', '.join(meta['extensions']) or 'none'}) at ws://{host}:{port}"
+          f"{', '.join(meta['extensions']) or 'none'}; features {sent}) at ws://{host}:{port}"
           + (f", API key from {KEY_ENV}" if handler.api_key else ""), flush=True)
     print(f"use it as   remote:ws://{'127.0.0.1' if host == '0.0.0.0' else host}:{port}",
           flush=True)
