@@ -89,9 +89,10 @@ def gradcam_panel(runs: list[live.PolicyRun]) -> None:
 
 
 def steer_panel(task: str, seed: int, models: dict[str, str]) -> None:
-    """One of the page's policies with a dictionary feature steered (alpha x its typical
-    activation) or ablated, beside the same policy unsteered, both from the perturbed scene and
-    seed shown above; what the steering changed, measured."""
+    """One of the page's policies (a native checkpoint or a qwen_fast: folder) with a dictionary
+    feature steered (alpha x its typical activation) or ablated, beside the same policy
+    unsteered, both from the perturbed scene and seed shown above; what the steering changed,
+    measured. A served policy's dictionaries are named, with why they are not steered here."""
     if not models:
         return
     folder = str(fviews.default_folder())
@@ -100,12 +101,16 @@ def steer_panel(task: str, seed: int, models: dict[str, str]) -> None:
     with shows_errors() as shown:
         model, why = fviews.steering_target(models[name], folder)
         options = fviews.choices(folder).get(model, []) if model else []
+        refused = fviews.steering_refusal(models[name]) if model else None
     if shown.failed:
         return
     if model is None or not options:
         st.info(f"No steering for {name}: {why}.")
         return
     st.caption(f"{name}: {why} · `{workspace_relative(folder)}`")
+    if refused is not None:
+        st.info(f"No steering for {name}: {refused}.")
+        return
     a, b, c, d = st.columns([2, 4, 1.5, 2])
     layer = a.selectbox("Layer", options, key=f"pt_steer_layer:{model}")
     with shows_errors() as shown:
@@ -129,7 +134,8 @@ def steer_panel(task: str, seed: int, models: dict[str, str]) -> None:
             with shows_errors():
                 keep("pt_steered", sig, fviews.steered_side_by_side(
                     folder, model, layer, int(feature), task, seed, alpha, ablate, pert,
-                    on_step=lambda done, text: bar.progress(min(done, 1.0), text=text)))
+                    on_step=lambda done, text: bar.progress(min(done, 1.0), text=text),
+                    policy=models[name]))
             bar.empty()
     stored = st.session_state.get("pt_steered")
     if stored:

@@ -9,7 +9,7 @@ Grad-CAM)."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -18,20 +18,28 @@ import pandas as pd
 import torch
 
 from tap_core.errors import ConfigError
-from tap_core.evaluation.rollout import rollout
+from tap_core.evaluation.rollout import cached_agent, rollout
+from tap_core.features import hidden
 from tap_core.features.collect import goals
 from tap_core.features.data import EpisodeFrames, cached_episode
 from tap_core.features.layers import SPATIAL, capture
 from tap_core.features.pipeline import TOP_FRAMES
+from tap_core.features.readers import NotSteerable, served_refusal
 from tap_core.features.report import bundled, dictionary, tables
 from tap_core.features.steer import Intervention, SteeredAgent, measures
-from tap_core.features.steering_plan import checkpoint_path
-from tap_core.model import Stage, frames_to_tensor
+from tap_core.features.steering_plan import checkpoint_path, policy_of
+from tap_core.model import Stage, TapPolicy, frames_to_tensor
 from tap_core.plotting import overlay
+from tap_core.policies.base import INSTRUCTION, NEXT_OBS, exclusive
+from tap_core.policies.native import NativePolicy
+from tap_core.policies.qwen import QwenFastPolicy
 from tap_core.policies.spec import EXPERT, NATIVE, PolicyRef
 from tap_core.sim import Perturbation, make_env
-from tap_core.workspace import default_db_url, file_sha256, workspace_dir
+from tap_core.workspace import REPO_ROOT, default_db_url, file_sha256, workspace_dir
 
+QWEN = "qwen_fast"
+MATCHED_BY_SPEC = (QWEN, "remote")  # kinds matched to their dictionaries by the spec's identity
+NOT_IDENTITY = frozenset({"name", "device"})  # spec options that do not change what is computed
 SHOWN = ["feature", "fires", "best_state", "r_state", "best_action", "r_action", "top_episodes",
          "top_tasks", "top_scenarios", "effective_episodes"]
 
@@ -77,10 +85,43 @@ def correlations(folder: str | Path, model: str, layer: str, feature: int) -> pd
 
 @lru_cache(maxsize=4)
 def _model(folder: str, model: str, layer: str):
-    from tap_core import checkpoint  # heavy: torch
-
+    """(the policy a dictionary was learned on, loaded: a NativePolicy or a qwen_fast policy,
+    the dictionary). The folder is data: a spec it records is checked as a page's input (no
+    code without the opt-in), and a served one is refused by name before it is reached."""
     sae, meta = dictionary(folder, model, layer)
-    return checkpoint.load(checkpoint_path(meta.get("checkpoint"))).eval(), sae
+    learned_on = meta.get("checkpoint")
+    if PolicyRef.is_spec(learned_on) and not PolicyRef.parse(learned_on).is_remote:
+        PolicyRef.parse(learned_on).check_trusted()
+    return policy_of(learned_on), sae
+
+
+def _policy(policy) -> NativePolicy | QwenFastPolicy:
+    """A loaded policy; a bare TapPolicy wrapped as a NativePolicy."""
+    return NativePolicy(policy) if isinstance(policy, TapPolicy) else policy
+
+
+def _reads_next(policy, instruction: str, name: str | None = None) -> bool:
+    """Whether the policy's goal on a frame is the next frame (Stage 1, or a policy that reads
+    both and no instruction is given); ConfigError when it needs an instruction and has none."""
+    if INSTRUCTION <= policy.conditioning and instruction.strip():
+        return False
+    if not NEXT_OBS <= policy.conditioning:
+        raise ConfigError(f"{name or policy.name} reads an instruction: type one to read its "
+                          "features")
+    return True
+
+
+def layer_rows(policy, ep, lo: int, hi: int) -> dict[str, torch.Tensor]:
+    """Every layer's rows on frames lo .. hi-1 of `ep` (`frames`, `instruction`): a native
+    model's four (tap_core.features.layers), a qwen_fast policy's pooled hidden state (one
+    forward per frame, no generation: tap_core.features.hidden)."""
+    policy = _policy(policy)
+    if isinstance(policy, QwenFastPolicy):
+        x, nxt, prompts = hidden.inputs(policy, ep.frames[lo:hi], ep.instruction,
+                                        ep.frames[lo + 1: hi + 1])
+        return {hidden.HIDDEN: hidden.pooled(policy, x, nxt, prompts)}
+    model = policy.model
+    return capture(model, frames_to_tensor(ep.frames[lo:hi]), goals(model, ep, lo, hi))[0]
 
 
 def _upsample(grid: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -94,13 +135,15 @@ def raw_feature_map(policy, sae, ep, t: int, layer: str, feature: int
                     ) -> tuple[np.ndarray | None, float]:
     """(the feature's activation over the frame's positions, upsampled to the frame (None for
     a layer that is not spatial), its activation on the frame: the largest over positions for
-    a spatial layer). `ep` holds `frames` (T+1, H, W, 3) and the `instruction`."""
+    a spatial layer). `policy`: a TapPolicy or a loaded policy (native, qwen_fast); `ep` holds
+    `frames` (T+1, H, W, 3) and the `instruction`."""
+    policy = _policy(policy)
     if not 0 <= feature < sae.cfg.n_features:
         raise ConfigError(f"feature {feature} is not one of the dictionary's "
                           f"{sae.cfg.n_features}")
-    if not 0 <= t < len(ep.frames) - (policy.stage == Stage.INVERSE_DYNAMICS):
+    if not 0 <= t < len(ep.frames) - _reads_next(policy, ep.instruction or ""):
         raise ConfigError(f"frame {t} is not a frame of this episode (with its next one)")
-    rows, _ = capture(policy, frames_to_tensor(ep.frames[t: t + 1]), goals(policy, ep, t, t + 1))
+    rows = layer_rows(policy, ep, t, t + 1)
     with torch.no_grad():
         z = sae.encode(rows[layer][0].float().reshape(-1, sae.cfg.d_in))[:, feature].numpy()
     if layer not in SPATIAL:
@@ -187,12 +230,16 @@ def deltas(table: pd.DataFrame) -> pd.DataFrame:
 def steered_side_by_side(folder: str | Path, model: str, layer: str, feature: int, task: str,
                          seed: int, alpha: float = 4.0, ablate: bool = False,
                          scenario: str | Perturbation = "standard",
-                         on_step: Callable[[float, str], None] | None = None) -> SideBySide:
+                         on_step: Callable[[float, str], None] | None = None,
+                         policy: str | None = None, max_steps: int | None = None
+                         ) -> SideBySide:
     """The model from `seed`'s initial state under `scenario` (a preset's name or the
     Perturbation a page shows), unsteered and with the feature steered (alpha x its typical
-    activation) or ablated; `on_step(fraction, text)` as the two runs go."""
+    activation) or ablated; `on_step(fraction, text)` as the two runs go. `policy`: the
+    reference a page runs (a spec `steering_target` matched to `model`), loaded through the
+    pages' agent cache so a large VLA is not loaded twice; by default the dictionary's own.
+    `max_steps`: at most that many steps a run (default the task's limit)."""
     from tap_core.evaluation.live import side_by_side  # heavy: rerun, gradcam
-    from tap_core.policies import NativePolicy  # heavy: torch
 
     _, feats = tables(folder)
     row = feats[(feats.model == model) & (feats.layer == layer) & (feats.feature == feature)]
@@ -200,26 +247,25 @@ def steered_side_by_side(folder: str | Path, model: str, layer: str, feature: in
         raise ConfigError(f"{model} / {layer} has no feature {feature}")
     if not np.isfinite(alpha):
         raise ConfigError(f"alpha {alpha!r} is not a number")
-    model_, sae = _model(str(folder), model, layer)
-    if model_.stage == Stage.INVERSE_DYNAMICS:
-        raise ConfigError(f"{model} is a Stage 1 policy: it acts towards a goal frame o_t+1, "
-                          "which a closed-loop run has none of; steer a Stage 2 or BC policy")
-    policy = NativePolicy(model_, model)
+    acting, sae = _steered_policy(folder, model, layer, policy)
     what = Intervention(layer, feature, "ablate" if ablate else "add", alpha,
                         float(row.iloc[0].typical))
     runs, rows = [], []
     env = make_env(task, scenario, seed=seed)  # one scene; each run resets it to seed's state
+    if max_steps is not None:
+        env.max_steps = min(env.max_steps, int(max_steps))
     try:
-        for i, (name, w) in enumerate((("unsteered", None), (what.name, what))):
-            tick = None if on_step is None else (
-                lambda t, n, i=i, name=name: on_step((i + (t + 1) / n) / 2,
-                                                     f"{name}: step {t + 1} of at most {n}"))
-            agent = SteeredAgent(policy, {layer: sae}, w)
-            result = rollout(env, agent, seed, on_step=tick)
-            runs.append(result.frames)
-            rows.append({"run": name, "success": bool(result.success),
-                         "steps": len(result.actions),
-                         **measures(np.array(agent.log), result.actions)})
+        with exclusive(acting):  # a cached policy's hooks see this run's forwards only
+            for i, (name, w) in enumerate((("unsteered", None), (what.name, what))):
+                tick = None if on_step is None else (
+                    lambda t, n, i=i, name=name: on_step((i + (t + 1) / n) / 2,
+                                                         f"{name}: step {t + 1} of at most {n}"))
+                agent = SteeredAgent(acting, {layer: sae}, w)
+                result = rollout(env, agent, seed, on_step=tick)
+                runs.append(result.frames)
+                rows.append({"run": name, "success": bool(result.success),
+                             "steps": len(result.actions),
+                             **measures(np.array(agent.log), result.actions)})
     finally:
         env.close()
     table = pd.DataFrame(rows)
@@ -227,10 +273,40 @@ def steered_side_by_side(folder: str | Path, model: str, layer: str, feature: in
                       tuple(r[0] for r in runs))
 
 
+def _steered_policy(folder: str | Path, model: str, layer: str, ref: str | None):
+    """(the policy a side by side steers, the dictionary); a served dictionary refused by
+    name (NotSteerable), a policy that acts towards a goal frame refused by name."""
+    if ref is not None and steering_target(ref, folder)[0] != model:
+        raise ConfigError(f"{ref} is not the policy the dictionaries of {model} were learned on")
+    refused = steering_refusal(ref) if ref is not None else None
+    if refused is not None:
+        raise refused
+    learned, sae = _model(str(folder), model, layer)
+    acting = learned
+    if ref is not None and PolicyRef.parse(ref).kind == QWEN:
+        acting = cached_agent(ref).policy  # the page's own loaded copy
+    if isinstance(acting, NativePolicy) and acting.model.stage == Stage.INVERSE_DYNAMICS:
+        raise ConfigError(f"{model} is a Stage 1 policy: it acts towards a goal frame o_t+1, "
+                          "which a closed-loop run has none of; steer a Stage 2 or BC policy")
+    if not INSTRUCTION <= acting.conditioning:
+        raise ConfigError(f"{model} acts towards a goal frame o_t+1 (it reads no instruction), "
+                          "which a closed-loop run has none of")
+    return acting, sae
+
+
+def steering_refusal(ref: str) -> NotSteerable | None:
+    """Why a policy whose dictionaries are matched is still not steered here: a served one's
+    weights are in another process (`served_refusal`); None for any other."""
+    parsed = PolicyRef.parse(ref)
+    return served_refusal(parsed.target, parsed.path) if parsed.is_remote else None
+
+
 def steering_target(ref: str, folder: str | Path) -> tuple[str | None, str]:
     """(the model whose dictionaries the folder holds for the policy `ref` names, else None;
-    why, in one line). A dictionary belongs to one checkpoint: matched by the weights' bytes,
-    so the workspace's copy of a fixture checkpoint finds the fixture's dictionaries."""
+    why, in one line). A dictionary belongs to one policy: a native checkpoint is matched by
+    its weights' bytes (the workspace's copy of a fixture checkpoint finds the fixture's
+    dictionaries), a `qwen_fast:` folder or a served policy by its spec's identity (`identity`),
+    never by a name typed."""
     try:
         parsed = PolicyRef.parse(ref)
     except ConfigError as err:
@@ -238,36 +314,76 @@ def steering_target(ref: str, folder: str | Path) -> tuple[str | None, str]:
     if parsed.kind == EXPERT:
         return None, ("the scripted expert has no network to steer: only native TAP policies "
                       "(Stage 2, BC) have the hooks steering needs")
-    if parsed.kind != NATIVE:
+    if parsed.kind not in (NATIVE, *MATCHED_BY_SPEC):
         return None, (f"a {parsed.kind} policy is not a native TAP policy: only Stage 1, Stage "
-                      "2 and BC checkpoints have the hooks steering needs")
-    path = Path(parsed.path)
-    path = path if path.suffix == ".safetensors" else path.with_name(path.name + ".safetensors")
-    if not path.is_file():
-        return None, f"{path}: no checkpoint here"
-    mine = _digest(str(path), path.stat().st_mtime)
+                      "2 and BC checkpoints and qwen_fast: folders have the hooks steering "
+                      "needs")
+    if parsed.kind == NATIVE:
+        path = Path(parsed.path)
+        path = path if path.suffix == ".safetensors" else path.with_name(path.name + ".safetensors")
+        if not path.is_file():
+            return None, f"{path}: no checkpoint here"
+        mine, named = _digest(str(path), path.stat().st_mtime), path.name
+    else:
+        mine, named = identity(parsed), str(parsed)
+        if mine is None:
+            return None, f"{parsed.path}: no model folder here"
     try:
-        learned = _checkpoints(str(folder))
+        learned = _learned_on(str(folder))
     except ConfigError:
         return None, (f"{folder} holds no dictionaries: learn them with `tap features train "
                       f"--out {folder}`")
-    for m, meta in learned.items():
-        if _digest(meta, Path(meta).stat().st_mtime) == mine:
-            return m, f"the dictionaries of {m} (learned on {meta})"
-    return None, (f"no dictionary in {folder} was learned on {path.name}: learn one with "
+    for m, on in learned.items():
+        if _identity_of(on) == mine:
+            return m, f"the dictionaries of {m} (learned on {on})"
+    return None, (f"no dictionary in {folder} was learned on {named}: learn one with "
                   "`tap features train --models NAME=PATH`")
 
 
-def _checkpoints(folder: str) -> dict[str, str]:
-    """Model -> the checkpoint its kept dictionaries were learned on (the first bundled one)."""
+def identity(ref: PolicyRef) -> str | None:
+    """What identifies a `qwen_fast:` or served policy for its dictionaries: the fingerprint
+    (PolicyRef.fingerprint, the forecast's cache key) of its spec with the folder's path made
+    absolute (as written, else under the repository) and the options that change nothing it
+    computes (NOT_IDENTITY: its name, its device) left out; None when the folder is missing."""
+    path = ref.path
+    if ref.kind == QWEN:
+        found = [p for p in (Path(path), REPO_ROOT / path) if p.is_dir()]
+        if not found:
+            return None
+        path = str(found[0].resolve())
+    options = {k: v for k, v in ref.options.items() if k not in NOT_IDENTITY}
+    try:
+        return replace(ref, path=path, options=options).fingerprint()
+    except (ConfigError, OSError):
+        return None
+
+
+def _identity_of(learned_on: str) -> str | None:
+    """The identity of what a dictionary records it was learned on (a native checkpoint's
+    bytes, else its spec's `identity`)."""
+    try:
+        ref = PolicyRef.parse(learned_on)
+        if ref.kind != NATIVE:
+            return identity(ref)
+        path = checkpoint_path(ref.path)
+    except ConfigError:
+        return None
+    return _digest(str(path), path.stat().st_mtime)
+
+
+def _learned_on(folder: str) -> dict[str, str]:
+    """Model -> what its kept dictionaries were learned on, as recorded (the first bundled
+    one's checkpoint or policy spec)."""
     out = {}
     for m, layers in choices(folder).items():
         for layer in layers:
             try:
-                out[m] = str(checkpoint_path(dictionary(folder, m, layer)[1].get("checkpoint")))
+                on = dictionary(folder, m, layer)[1].get("checkpoint")
             except ConfigError:
                 continue
-            break
+            if on:
+                out[m] = str(on)
+                break
     return out
 
 
@@ -304,8 +420,7 @@ def feature_on_frame(folder: str | Path, model: str, layer: str, feature: int,
     if not (table.feature == feature).any():
         raise ConfigError(f"{model} / {layer} has no live feature {feature}")
     policy, sae = _model(str(folder), model, layer)
-    if policy.stage != Stage.INVERSE_DYNAMICS and not instruction.strip():
-        raise ConfigError(f"{model} reads an instruction: type one to read its features")
+    _reads_next(policy, instruction, model)  # named when it needs an instruction and has none
     up, z = raw_feature_map(policy, sae, Frames(np.asarray(frames), instruction), t, layer,
                             feature)
     _, feats = tables(folder)
@@ -328,7 +443,7 @@ def feature_maps(folder: str | Path, model: str, layer: str, feature: int,
     ep, n = Frames(np.asarray(frames), instruction), len(frames) - 1
     if n < 1:
         raise ConfigError("an episode of one frame has no frame with a next one")
-    rows, _ = capture(policy, frames_to_tensor(ep.frames[:n]), goals(policy, ep, 0, n))
+    rows = layer_rows(policy, ep, 0, n)
     with torch.no_grad():
         z = sae.encode(rows[layer].reshape(-1, sae.cfg.d_in).float())[:, feature].numpy()
     side = int(round(np.sqrt(z.size // n)))

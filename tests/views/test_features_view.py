@@ -58,7 +58,8 @@ def test_steering_target_matches_a_copy_by_its_bytes_and_names_why_not(tmp_path)
     model, why = fviews.steering_target(str(other), FOLDER)
     assert model is None and "no dictionary" in why and "other.safetensors" in why
     for ref, said in (("expert", "no network to steer"),
-                      ("qwen_fast:/models/tap-3b", "not a native TAP policy"),
+                      ("qwen_fast:/models/tap-3b", "no model folder here"),
+                      ("callable:pkg.mod:load@0", "not a native TAP policy"),
                       (str(tmp_path / "gone.safetensors"), "no checkpoint here")):
         model, why = fviews.steering_target(ref, FOLDER)
         assert model is None and said in why and "\n" not in why
