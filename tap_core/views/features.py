@@ -281,10 +281,10 @@ def _steered_policy(folder: str | Path, model: str, layer: str, ref: str | None)
     refused = steering_refusal(ref) if ref is not None else None
     if refused is not None:
         raise refused
-    learned, sae = _model(str(folder), model, layer)
-    acting = learned
-    if ref is not None and PolicyRef.parse(ref).kind == QWEN:
-        acting = cached_agent(ref).policy  # the page's own loaded copy
+    if ref is not None and PolicyRef.parse(ref).kind == QWEN:  # the page's own loaded copy
+        acting, sae = cached_agent(ref).policy, dictionary(folder, model, layer)[0]
+    else:
+        acting, sae = _model(str(folder), model, layer)
     if isinstance(acting, NativePolicy) and acting.model.stage == Stage.INVERSE_DYNAMICS:
         raise ConfigError(f"{model} is a Stage 1 policy: it acts towards a goal frame o_t+1, "
                           "which a closed-loop run has none of; steer a Stage 2 or BC policy")
