@@ -122,3 +122,5 @@ def test_a_served_policy_is_matched_and_named_not_steered(learned):
                                     policy=served, max_steps=1)
     with pytest.raises(NotSteerable):  # nor from the dictionary alone: refused before reached
         fviews.steered_side_by_side(folder, "srv", SERVED, feature, TASK, 1000, max_steps=1)
+    with pytest.raises(NotSteerable):  # the Attention page's column: named, no server queried
+        fviews.feature_on_frame(folder, "srv", SERVED, feature, EPISODES[0].frames[:2], 0, "x")
