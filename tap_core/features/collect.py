@@ -14,7 +14,6 @@ from tqdm import tqdm
 
 from tap_core.constants import CONTROL_HZ
 from tap_core.features.data import EpisodeFrames
-from tap_core.features.layers import goals as goals  # the native goal, where it was
 from tap_core.features.readers import reader_of
 from tap_core.model import ACTION_NAMES, TapPolicy
 

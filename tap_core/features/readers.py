@@ -54,12 +54,11 @@ class NativeReader:
 
     layers = native.LAYERS
     action_from = "forward"  # the spliced action: the model's own forward, the layer hooked
+    splices = True  # an edited layer's action can be had here
+    batch = 128  # frames per forward pass
 
     def __init__(self, model: TapPolicy, spec: str = ""):
         self.model, self.spec = model.eval(), spec
-
-    splices = True  # an edited layer's action can be had here
-    batch = 128  # frames per forward pass
 
     @property
     def policy(self) -> NativePolicy:

@@ -20,9 +20,8 @@ import torch
 from tap_core.errors import ConfigError
 from tap_core.evaluation.rollout import cached_agent, rollout
 from tap_core.features import hidden
-from tap_core.features.collect import goals
 from tap_core.features.data import EpisodeFrames, cached_episode
-from tap_core.features.layers import SPATIAL, capture
+from tap_core.features.layers import SPATIAL, capture, goals
 from tap_core.features.pipeline import TOP_FRAMES
 from tap_core.features.readers import NotSteerable, served_refusal
 from tap_core.features.report import bundled, dictionary, tables
