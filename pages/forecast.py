@@ -11,7 +11,9 @@ from tap_core.views import forecast as views
 from workbench.ui import shows_errors
 
 SPLITS = {"unseen_task": "unseen task (each task held out in turn)",
-          "within_task": "within task (5 folds by task and outcome)"}
+          "within_task": "within task (5 folds by task and outcome)",
+          "unseen_scenario": "unseen scenario (trained on the standard scenario, tested under "
+                             "each perturbation)"}
 CATEGORIES = ("all", "execution", "semantic", "unclear")
 RATES = ("ROC-AUC", "per-task ROC-AUC", "PR-AUC", "TPR", "TNR", "balanced acc.",
          "detection time", "false alarms")

@@ -217,6 +217,16 @@ def test_bad_evaluation_requests(tmp_path):
         parse_models(["a/final.safetensors", "a/final.safetensors"])
 
 
+def test_a_model_name_may_carry_a_training_seed(tmp_path):
+    ck = tmp_path / "run" / "final.safetensors"
+    ck.parent.mkdir()
+    ck.touch()
+    assert parse_models([f"tap_stage2@seed1={ck}"]) == {"tap_stage2@seed1": str(ck)}
+    # only seeded_name's tag: any other "@" leaves the spec unnamed, and so a path
+    with pytest.raises(ConfigError, match="no checkpoint"):
+        EvalConfig(models=parse_models([f"tap@home={ck}"]), tasks=["push_pumpkin_left"])
+
+
 def test_evaluate_cli_stores_rows_and_resumes(tmp_path, capsys):
     store = f"sqlite:///{tmp_path / 'r.db'}"
     argv = ["evaluate", "--checkpoint", "expert", "--tasks", "push_pumpkin_left",

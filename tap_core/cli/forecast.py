@@ -18,6 +18,7 @@ import tyro
 
 from tap_core.cli._tyro import parse_subcommand
 from tap_core.errors import ConfigError
+from tap_core.evaluation.tables.train_seeds import has_train_seeds
 from tap_core.forecast import labels as forecast_labels
 from tap_core.forecast.conformal import ALPHAS
 from tap_core.forecast.protocol import (
@@ -27,7 +28,7 @@ from tap_core.forecast.protocol import (
     with_labels,
 )
 from tap_core.forecast.splits import SPLITS
-from tap_core.forecast.tables import markdown, metric_table
+from tap_core.forecast.tables import markdown, metric_table, seed_markdown, seed_table
 from tap_core.workspace import FIXTURES, workspace_path
 
 FIXTURE_STORE = f"sqlite:///{FIXTURES / 'results.db'}"
@@ -154,9 +155,10 @@ class TrainArgs(_Data):
 class EvaluateArgs(_Data):
     """Run the splits: per-episode table, score curves, metric tables."""
 
-    splits: list[Literal["unseen_task", "within_task"]] = field(
+    splits: list[Literal["unseen_task", "within_task", "unseen_scenario"]] = field(
         default_factory=lambda: list(SPLITS))
-    """unseen_task: leave one task out; within_task: 5 folds stratified by task and outcome"""
+    """unseen_task: leave one task out; within_task: 5 folds stratified by task and outcome;
+    unseen_scenario: train on the standard scenario, test on each perturbation"""
     detectors: list[str] = field(default_factory=lambda: list(DEFAULT_DETECTORS))
     """mlp, lstm (probes), mahalanobis, knn, sae (success-only), stac (action consistency
     under observation noise), elapsed_time (the floor)"""
@@ -167,9 +169,9 @@ class EvaluateArgs(_Data):
     curve_detectors: list[str] = field(default_factory=lambda: list(DEFAULT_DETECTORS))
     """detectors whose curves go into curves.npz"""
     merge_with: Path | None = None
-    """an earlier episodes.csv.gz (same store and seed): its rows of other detectors are kept
-    beside this run's, and its curves.npz's curves of them too (adding one detector to a
-    table without running the others again)"""
+    """an earlier episodes.csv.gz (same store and seed): its rows of other detectors or splits
+    are kept beside this run's, and its curves.npz's curves of them too (adding a detector or
+    a split to a table without running the rest again)"""
 
     def _earlier(self) -> pd.DataFrame | None:
         """The table to merge with, checked before anything is computed."""
@@ -188,13 +190,15 @@ class EvaluateArgs(_Data):
         """The table and curves with the earlier run's rows of the detectors not run now."""
         if old is None:
             return table, curves, []
-        old = old[old["split"].isin(self.splits) & ~old["detector"].isin(self.detectors)]
+        redone = old["split"].isin(self.splits) & old["detector"].isin(self.detectors)
+        old = old[~redone]
         kept_curves = {}
         old_curves = self.merge_with.parent / "curves.npz"
         if old_curves.is_file():
             with np.load(old_curves, allow_pickle=False) as data:
                 kept_curves = {k: data[k] for k in data.files
-                               if k.split("/")[1] not in self.detectors}
+                               if not (k.split("/")[0] in self.splits
+                                       and k.split("/")[1] in self.detectors)}
         merged = pd.concat([old, table], ignore_index=True)
         return merged, {**kept_curves, **curves}, sorted(set(old["detector"]))
 
@@ -221,8 +225,10 @@ class EvaluateArgs(_Data):
         metric_table(table, "scenario", self.boot, self.seed).to_csv(
             self.out / "metrics_scenario.csv", index=False)
         run = {"command": self.command_line, "seed": self.seed,
-               "store": self.store, "splits": list(self.splits), "alphas": list(ALPHAS),
-               "detectors": [*merged, *self.detectors], "episodes": len(feats),
+               "store": self.store, "splits": [s for s in SPLITS if s in set(table["split"])],
+               "alphas": list(ALPHAS),
+               "detectors": [*merged, *(d for d in self.detectors if d not in merged)],
+               "episodes": len(feats),
                "merged_from": str(self.merge_with or ""), "merged_detectors": merged,
                "skipped": len(skipped), "folds_left_out": notes,
                "arms": {a: int(sum(e.model == a for e in feats)) for a in
@@ -244,10 +250,13 @@ class ReportArgs:
     """Print the metric table per detector, arm and failure category (or scenario)."""
 
     table: Path = FIXTURE_TABLE  # episodes.csv.gz written by `tap forecast evaluate`
-    split: Literal["unseen_task", "within_task"] = "unseen_task"
+    split: Literal["unseen_task", "within_task", "unseen_scenario"] = "unseen_task"
     by: Literal["category", "scenario"] = "category"
     boot: int = 1000  # bootstrap resamples for the ROC-AUC intervals
     seed: int = 0  # seeds the bootstrap
+    versus: str = "elapsed_time"
+    """with several training seeds (models named <arm>@seed<N>): the detector each other's
+    ROC-AUC is compared with, paired on the same episodes"""
 
     def run(self) -> int:
         if not self.table.is_file():
@@ -260,6 +269,11 @@ class ReportArgs:
         print(f"{self.split} split, {table['episode_id'].nunique()} episodes, "
               f"seed {int(table['seed'].iloc[0])}, {self.boot} bootstrap resamples\n")
         print(markdown(metrics, self.by))
+        if has_train_seeds(table):
+            over = seed_table(table, self.versus, self.boot, self.seed)
+            print(f"\n## Over training seeds ({self.split}; intervals: seeds, then episodes; "
+                  f"alarms pooled over seeds)\n")
+            print(seed_markdown(over))
         return 0
 
 

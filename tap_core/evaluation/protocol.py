@@ -249,10 +249,11 @@ def plan_jobs(cfg: EvalConfig) -> list[Job]:
 # ----------------------------------------------------------------------------- CLI
 def parse_models(specs: list[str]) -> dict[str, str]:
     """`NAME=PATH`, `PATH` (named after the checkpoint), `expert`, or a policy spec
-    `[NAME=]KIND:PATH` (e.g. `vla=qwen_fast:/models/tap-3b`)."""
+    `[NAME=]KIND:PATH` (e.g. `vla=qwen_fast:/models/tap-3b`). A NAME may carry a training
+    seed's tag, `tap_stage2@seed1`, as `tap experiment --train-seeds` names its policies."""
     models: dict[str, str] = {}
     for spec in specs:
-        named = re.match(r"^([\w.-]+)=(.+)$", spec)
+        named = re.match(r"^([\w.-]+(?:@seed\d+)?)=(.+)$", spec)  # seeded_name's tag allowed
         if spec == EXPERT:
             name, path = EXPERT, EXPERT
         elif named:

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.stats import beta
+from scipy.stats import beta, rankdata
 
 from tap_core.constants import CONTROL_HZ
 
@@ -54,17 +54,11 @@ def roc_auc(labels: Sequence, scores: Sequence) -> float:
     """P(score of a positive > score of a negative), ties counting one half (Mann-Whitney);
     NaN unless both classes are present."""
     y, s = np.asarray(labels, bool), np.asarray(scores, float)
-    pos, neg = s[y], s[~y]
-    if not len(pos) or not len(neg):
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if not n_pos or not n_neg:
         return float("nan")
-    order = np.argsort(s, kind="mergesort")
-    ranks = np.empty(len(s))
-    ranks[order] = np.arange(1, len(s) + 1)
-    for value in np.unique(s):  # average ranks over ties
-        tie = s == value
-        ranks[tie] = ranks[tie].mean()
-    u = ranks[y].sum() - len(pos) * (len(pos) + 1) / 2
-    return float(u / (len(pos) * len(neg)))
+    u = rankdata(s)[y].sum() - n_pos * (n_pos + 1) / 2  # average ranks over ties
+    return float(u / (n_pos * n_neg))
 
 
 def pr_auc(labels: Sequence, scores: Sequence) -> float:
@@ -97,6 +91,44 @@ def bootstrap_auc(labels: Sequence, scores: Sequence, n_boot: int = 1000,
         values.append(roc_auc(y[idx], s[idx]))
     lo, hi = np.percentile(values, [2.5, 97.5])
     return float(lo), float(hi)
+
+
+def seed_auc(groups: Sequence[tuple[Sequence, Sequence, Sequence | None]], n_boot: int = 1000,
+             seed: int = 0) -> tuple[float, float, float, list[float]]:
+    """Over training seeds, the mean ROC-AUC (or, where a group carries a second detector's
+    scores on the same episodes, the mean paired difference AUC(a) - AUC(b)) with its
+    two-stage percentile interval: each replicate draws as many seeds as there are, with
+    replacement, and resamples each drawn seed's failures and successes apart (the same
+    episodes for both detectors). Returns the mean, the 2.5 / 97.5 percentiles and the
+    per-seed values; one seed gives the ordinary bootstrap over its episodes."""
+    prepared = []
+    for labels, a, b in groups:
+        y = np.asarray(labels, bool)
+        prepared.append((y, np.asarray(a, float), None if b is None else np.asarray(b, float),
+                         np.flatnonzero(y), np.flatnonzero(~y)))
+
+    def stat(y, a, b, idx):
+        value = roc_auc(y[idx], a[idx])
+        return value if b is None else value - roc_auc(y[idx], b[idx])
+
+    per_seed = [stat(y, a, b, np.arange(len(y))) for y, a, b, _, _ in prepared]
+    usable = [p for p, v in zip(prepared, per_seed, strict=True) if np.isfinite(v)]
+    if not usable or n_boot < 1:
+        nan = float("nan")
+        return nan, nan, nan, per_seed
+    rng = np.random.default_rng(seed)
+    k = len(usable)
+    reps = np.empty(n_boot)
+    for r in range(n_boot):
+        drawn = rng.integers(0, k, k) if k > 1 else [0]
+        values = []
+        for j in drawn:
+            y, a, b, pos, neg = usable[j]
+            idx = np.concatenate([rng.choice(pos, len(pos)), rng.choice(neg, len(neg))])
+            values.append(stat(y, a, b, idx))
+        reps[r] = np.mean(values)
+    lo, hi = np.percentile(reps, [2.5, 97.5])
+    return float(np.nanmean(per_seed)), float(lo), float(hi), per_seed
 
 
 def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:

@@ -43,11 +43,18 @@ def cutoffs(episodes: Sequence[EpisodeFeatures]) -> dict[str, int]:
 
 
 def run_fold(episodes: Sequence[EpisodeFeatures], fold: Fold, detector: str, seed: int,
-             horizon: dict[str, int], alphas: Sequence[float] = ALPHAS
-             ) -> tuple[list[dict], dict[str, np.ndarray]]:
+             horizon: dict[str, int], alphas: Sequence[float] = ALPHAS,
+             fitted: dict | None = None) -> tuple[list[dict], dict[str, np.ndarray]]:
     """One detector on one fold: the test rows and their curves (score, then a threshold per
-    alpha, as columns)."""
-    det = make_detector(detector, seed).fit([episodes[i] for i in fold.train])
+    alpha, as columns). `fitted` keeps the last detector fitted, by its training episodes, so
+    consecutive folds that share them (unseen_scenario's) fit one."""
+    key = (detector, tuple(episodes[i].uid for i in fold.train))
+    det = (fitted or {}).get(key)
+    if det is None:
+        det = make_detector(detector, seed).fit([episodes[i] for i in fold.train])
+        if fitted is not None:
+            fitted.clear()
+            fitted[key] = det
     train_ok = [det.score(episodes[i]) for i in fold.train if episodes[i].success]
     cal = [det.score(episodes[i])[: horizon.get(episodes[i].task)] for i in fold.cal]
     bands = {a: fit_band(train_ok, cal, a) for a in alphas}
@@ -77,19 +84,25 @@ def evaluate(episodes: Sequence[EpisodeFeatures], split: str,
              alphas: Sequence[float] = ALPHAS, progress: bool = True,
              notes: list[str] | None = None) -> tuple[pd.DataFrame, dict[str, np.ndarray]]:
     """Every detector on every fold of `split`, each arm (model) apart: the per-episode table
-    (with `split` and `seed` columns) and the curves keyed `<split>/<detector>/<uid>`. A fold
-    a detector cannot fit (no success, or no failure, to learn from) is left out and said so
-    in `notes`."""
+    (with `split` and `seed` columns) and the curves keyed `<split>/<detector>/<uid>`. An arm
+    the split cannot fold (one task, no perturbed scenario), and a fold a detector cannot fit
+    (no success, or no failure, to learn from), are left out and said so in `notes`."""
     arms = sorted({e.model for e in episodes})
     horizon = cutoffs(episodes)
     work = []
     for arm in arms:
         mine = [e for e in episodes if e.model == arm]
-        work += [(mine, fold, d) for fold in make_folds(split, mine, seed) for d in detectors]
-    rows, curves = [], {}
+        try:
+            folds = make_folds(split, mine, seed)
+        except AnalysisError as err:
+            if notes is not None:
+                notes.append(f"{split} {arm}: left out ({err})")
+            continue
+        work += [(mine, fold, d) for d in detectors for fold in folds]
+    rows, curves, fitted = [], {}, {}
     for mine, fold, d in tqdm(work, desc=f"forecast {split}", unit="fold", disable=not progress):
         try:
-            r, c = run_fold(mine, fold, d, seed, horizon, alphas)
+            r, c = run_fold(mine, fold, d, seed, horizon, alphas, fitted)
         except AnalysisError as err:
             if notes is not None:
                 notes.append(f"{split} {mine[0].model} {fold.name} {d}: left out ({err})")

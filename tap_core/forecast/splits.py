@@ -4,6 +4,9 @@ calibration (held-out successes that set the band's width) and test.
 - `unseen_task`: SAFE's multitask split, leave one task out: the detector never saw the task
   it is tested on; the calibration successes are the training tasks' held out.
 - `within_task`: stratified k-fold over (task, outcome): the same tasks in train and test.
+- `unseen_scenario`: train and calibrate on the standard scenario (every task), test on each
+  perturbation scenario: the detector and its band never saw the background, viewpoint,
+  distractors or initial states it is tested under.
 
 Per fold, the training successes are halved at random (`cal_frac`) into training and
 calibration; failures all train. Every draw comes from `seed`, recorded with the results."""
@@ -21,7 +24,8 @@ from tap_core.errors import AnalysisError
 if TYPE_CHECKING:
     from tap_core.forecast.features import EpisodeFeatures
 
-SPLITS = ("unseen_task", "within_task")
+SPLITS = ("unseen_task", "within_task", "unseen_scenario")
+STANDARD = "standard"  # the scenario unseen_scenario trains on
 
 
 @dataclass
@@ -83,10 +87,27 @@ def within_task_folds(episodes: Sequence[EpisodeFeatures], seed: int = 0, k: int
     return folds
 
 
+def unseen_scenario_folds(episodes: Sequence[EpisodeFeatures], seed: int = 0,
+                          cal_frac: float = 0.5) -> list[Fold]:
+    """One fold per perturbation scenario: test on its episodes; train and calibrate on the
+    standard scenario's, one draw shared by every fold (so one detector serves them all)."""
+    rng = np.random.default_rng(seed)
+    standard = [i for i, e in enumerate(episodes) if e.scenario == STANDARD]
+    others = sorted({e.scenario for e in episodes} - {STANDARD})
+    if not standard or not others:
+        raise AnalysisError("an unseen-scenario split needs standard-scenario episodes and "
+                            f"perturbed ones, got scenarios {sorted({e.scenario for e in episodes})}")
+    train, cal = split_calibration(standard, episodes, cal_frac, rng)
+    return [Fold(s, train, cal, [i for i, e in enumerate(episodes) if e.scenario == s])
+            for s in others]
+
+
 def make_folds(split: str, episodes: Sequence[EpisodeFeatures], seed: int = 0) -> list[Fold]:
     """The folds of `split` (SPLITS)."""
     if split == "unseen_task":
         return unseen_task_folds(episodes, seed)
     if split == "within_task":
         return within_task_folds(episodes, seed)
+    if split == "unseen_scenario":
+        return unseen_scenario_folds(episodes, seed)
     raise AnalysisError(f"unknown split {split!r}; choose from {', '.join(SPLITS)}")

@@ -11,17 +11,21 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from tap_core.evaluation.stats import TRAIN_SEED
+from tap_core.evaluation.tables.train_seeds import with_train_seeds
 from tap_core.forecast.conformal import ALPHAS
 from tap_core.forecast.labels import SUCCESS
 from tap_core.forecast.metrics import (
     alarm_rates,
     bootstrap_auc,
+    clopper_pearson,
     detection_time,
     false_alarms,
     lead_seconds,
     lead_steps,
     pr_auc,
     roc_auc,
+    seed_auc,
 )
 from tap_core.forecast.protocol import alarm_column
 
@@ -87,7 +91,7 @@ def metric_table(table: pd.DataFrame, by: str = "category", n_boot: int = 1000,
         ok_all = group[group["success"].astype(bool)]
         fail_all = group[~group["success"].astype(bool)]
         if by == "category":
-            values = [c for c in CATEGORIES if c == ALL or (fail_all["category"] == c).any()]
+            values = _categories(fail_all)
         else:
             values = sorted(group[by].unique())
         for value in values:
@@ -127,6 +131,100 @@ def markdown(metrics: pd.DataFrame, by: str = "category",
                       f"{_fmt(r[f'far_hi@{t}'])}]",
                       f"{_fmt(r[f'lead_s@{t}'], 1)} ({int(r[f'n_lead@{t}'])}, "
                       f"{_fmt(r[f'before_onset@{t}'])})"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _categories(fail: pd.DataFrame) -> list[str]:
+    return [c for c in CATEGORIES if c == ALL or (fail["category"] == c).any()]
+
+
+def _by_seed(fail: pd.DataFrame, ok: pd.DataFrame, versus: pd.DataFrame | None
+             ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+    """Per training seed: the outcome labels, the scores and, with `versus` (the other
+    detector's rows of the same arm), its scores on the same episodes."""
+    groups = []
+    for s in sorted(set(fail[TRAIN_SEED]) | set(ok[TRAIN_SEED]), key=str):
+        f, o = fail[fail[TRAIN_SEED] == s], ok[ok[TRAIN_SEED] == s]
+        rows = pd.concat([f, o])
+        y = np.r_[np.ones(len(f), bool), np.zeros(len(o), bool)]
+        other = None
+        if versus is not None:
+            other = rows[["uid"]].merge(versus[["uid", "score"]], on="uid", how="left")
+            other = other["score"].to_numpy(float)
+            if np.isnan(other).any():
+                other = np.full(len(rows), np.nan)  # the other detector skipped a fold here
+        groups.append((y, rows["score"].to_numpy(float), other))
+    return groups
+
+
+def seed_table(table: pd.DataFrame, versus: str | None = "elapsed_time", n_boot: int = 1000,
+               seed: int = 0, alphas: Sequence[float] = ALPHAS) -> pd.DataFrame:
+    """Over training seeds (models named `<arm>@seed<N>`; an untagged one counts as a seed of
+    its arm): per (split, detector, arm, failure category), the across-seed mean ROC-AUC with
+    its hierarchical interval (`metrics.seed_auc`), the per-seed values, the paired
+    difference to `versus` on the same episodes, and at each alpha the alarms pooled over the
+    seeds: TPR, the false-alarm rate on the held-out successes with its Clopper-Pearson
+    interval, and the median lead before the onset."""
+    table = with_train_seeds(table)
+    rows = []
+    for (split, det, model), group in table.groupby(["split", "detector", "model"], sort=True):
+        other = None
+        if versus and det != versus:
+            other = table[(table.split == split) & (table.detector == versus)
+                          & (table.model == model)]
+        ok = group[group["success"].astype(bool)]
+        fail_all = group[~group["success"].astype(bool)]
+        for category in _categories(fail_all):
+            fail = fail_all if category == ALL else fail_all[fail_all["category"] == category]
+            mean, lo, hi, per_seed = seed_auc(_by_seed(fail, ok, None), n_boot, seed)
+            row = {"split": split, "detector": det, "model": model, "category": category,
+                   "seeds": group[TRAIN_SEED].nunique(), "n_failure": len(fail),
+                   "n_success": len(ok), "roc_auc": mean, "roc_lo": lo, "roc_hi": hi,
+                   "per_seed": " / ".join(_fmt(v) for v in per_seed)}
+            if other is not None and len(other):
+                d, dlo, dhi, _ = seed_auc(_by_seed(fail, ok, other), n_boot, seed)
+                row |= {"versus": versus, "delta": d, "delta_lo": dlo, "delta_hi": dhi}
+            for a in alphas:
+                t = f"{a:g}"
+                k = int(_alarmed(ok, a).sum())
+                far_lo, far_hi = clopper_pearson(k, len(ok))
+                leads = np.array([lead_steps(None if pd.isna(x) else int(x),
+                                             None if pd.isna(o) else o)
+                                  for x, o in zip(fail[alarm_column(a)], fail["onset"],
+                                                  strict=True)], float)
+                leads = leads[np.isfinite(leads)]
+                row |= {f"tpr@{t}": float(_alarmed(fail, a).mean()) if len(fail) else np.nan,
+                        f"far@{t}": k / len(ok) if len(ok) else np.nan,
+                        f"far_lo@{t}": far_lo, f"far_hi@{t}": far_hi,
+                        f"lead_s@{t}": lead_seconds(float(np.median(leads))) if len(leads)
+                        else np.nan, f"n_lead@{t}": len(leads)}
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def seed_markdown(metrics: pd.DataFrame, alphas: Sequence[float] = ALPHAS) -> str:
+    """`seed_table` as Markdown: one line per (detector, arm, failure category)."""
+    head = ["detector", "arm", "category", "seeds", "failures / successes",
+            "ROC-AUC, mean over seeds [95% CI]", "per seed", "Δ ROC-AUC [95% CI]"]
+    for a in alphas:
+        head += [f"α={a:g}: TPR", f"α={a:g}: FAR [95% CI]", f"α={a:g}: median lead s (n)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for _, r in metrics.iterrows():
+        delta = "–"
+        if isinstance(r.get("versus"), str):
+            delta = (f"{r['delta']:+.2f} [{r['delta_lo']:+.2f}, {r['delta_hi']:+.2f}] "
+                     f"vs {r['versus']}")
+        cells = [r["detector"], r["model"], r["category"], str(int(r["seeds"])),
+                 f"{int(r['n_failure'])} / {int(r['n_success'])}",
+                 f"{_fmt(r['roc_auc'])} [{_fmt(r['roc_lo'])}, {_fmt(r['roc_hi'])}]",
+                 r["per_seed"], delta]
+        for a in alphas:
+            t = f"{a:g}"
+            cells += [_fmt(r[f"tpr@{t}"]),
+                      f"{_fmt(r[f'far@{t}'])} [{_fmt(r[f'far_lo@{t}'])}, "
+                      f"{_fmt(r[f'far_hi@{t}'])}]",
+                      f"{_fmt(r[f'lead_s@{t}'], 1)} ({int(r[f'n_lead@{t}'])})"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -32,6 +32,10 @@ def test_forecast_cli_on_a_tiny_subset(feature_cache, tmp_path, capsys):
     # pumpkin held out leaves carrot's successes and failures; carrot held out leaves
     # pumpkin's successes alone, so the probe cannot train there and says so
     assert any("mlp" in n and "put_carrot_on_plate" in n for n in run["folds_left_out"])
+    # the subset is all standard scenario: no perturbation to hold out, said so
+    assert any(n.startswith("unseen_scenario tap_stage2: left out") and "perturbed" in n
+               for n in run["folds_left_out"])
+    assert run["splits"] == ["unseen_task", "within_task"]
     capsys.readouterr()
     assert main(["forecast", "report", "--table", str(out / "episodes.csv.gz"), "--boot", "20",
                  "--split", "within_task"]) == 0
@@ -82,3 +86,31 @@ def test_plan_counts_what_is_missing_and_stac_merges_into_a_table(feature_cache,
     assert main(["forecast", "evaluate", *common, "--out", str(tmp_path / "x"), "--detectors",
                  "stac", "--seed", "1", "--merge-with", str(out / "episodes.csv.gz")]) == 2
     assert "seed" in capsys.readouterr().err
+
+
+def test_report_pools_training_seeds_when_the_table_has_them(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    rows = []
+    for model in ("tap_stage2", "tap_stage2@seed1", "tap_stage2@seed2"):
+        for det in ("mlp", "elapsed_time"):
+            for i in range(20):
+                fail = i % 2 == 0
+                rows.append({"split": "unseen_task", "seed": 0, "detector": det,
+                             "model": model, "uid": f"{model}-{i}", "episode_id": i,
+                             "task": f"t{i % 3}", "scenario": "standard", "success": not fail,
+                             "length": 60, "cutoff": 60,
+                             "score": rng.normal(fail, 1) if det == "mlp" else 0.0,
+                             "alarm_0.05": np.nan, "alarm_0.1": 3.0 if fail else np.nan,
+                             "category": "execution" if fail else "success",
+                             "onset": 8.0 if fail else np.nan})
+    path = tmp_path / "episodes.csv.gz"
+    pd.DataFrame(rows).to_csv(path, index=False)
+    assert main(["forecast", "report", "--table", str(path), "--boot", "30"]) == 0
+    printed = capsys.readouterr().out
+    assert "| mlp | tap_stage2@seed1 | all |" in printed  # each seed's own row
+    assert "## Over training seeds (unseen_task" in printed
+    assert "| mlp | tap_stage2 | all | 3 | 30 / 30 |" in printed and "vs elapsed_time" in printed
+    fixture_like = tmp_path / "one.csv.gz"
+    pd.DataFrame(rows[:40]).to_csv(fixture_like, index=False)  # one untagged arm only
+    assert main(["forecast", "report", "--table", str(fixture_like), "--boot", "30"]) == 0
+    assert "Over training seeds" not in capsys.readouterr().out

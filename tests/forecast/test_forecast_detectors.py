@@ -3,14 +3,22 @@ detector survives its files; the splits keep tasks and episodes where they belon
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from synthetic import dataset
 
+from tap_core.errors import AnalysisError
+from tap_core.forecast import protocol
 from tap_core.forecast.detectors import DETECTORS, ElapsedTime, make_detector
 from tap_core.forecast.metrics import episode_score, roc_auc
 from tap_core.forecast.protocol import evaluate
-from tap_core.forecast.splits import unseen_task_folds, within_task_folds
+from tap_core.forecast.splits import (
+    unseen_scenario_folds,
+    unseen_task_folds,
+    within_task_folds,
+)
 from tap_core.forecast.trained import load_detector_file, save_detector, train_detector
 
 
@@ -77,6 +85,47 @@ def test_within_task_folds_test_each_episode_once():
     for f in folds:
         assert not set(f.test) & set(f.train + f.cal)
         assert {episodes[i].task for i in f.test} == {"a", "b"}
+
+
+def _scenarios(episodes, names):
+    """The episodes spread over `names` in turn (synthetic ones are all standard)."""
+    return [dataclasses.replace(e, scenario=names[i % len(names)])
+            for i, e in enumerate(episodes)]
+
+
+def test_unseen_scenario_folds_train_on_the_standard_scenario_alone(monkeypatch):
+    episodes = _scenarios(dataset(seed=0, per_class=12, tasks=("a", "b")),
+                          ("standard", "background", "viewpoint"))
+    folds = unseen_scenario_folds(episodes, seed=0)
+    assert [f.name for f in folds] == ["background", "viewpoint"]
+    for f in folds:
+        assert {episodes[i].scenario for i in f.test} == {f.name}
+        assert {episodes[i].scenario for i in f.train + f.cal} == {"standard"}
+        assert all(episodes[i].success for i in f.cal) and not set(f.cal) & set(f.train)
+    assert folds[0].train == folds[1].train and folds[0].cal == folds[1].cal
+    tested = sorted(i for f in folds for i in f.test)
+    assert tested == [i for i, e in enumerate(episodes) if e.scenario != "standard"]
+    with pytest.raises(AnalysisError, match="perturbed"):
+        unseen_scenario_folds(dataset(seed=0, per_class=3), seed=0)
+    # the folds share their training episodes, so the protocol fits each detector once
+    fits = []
+    real_fit = protocol.make_detector
+
+    def counting(name, seed=0):
+        det = real_fit(name, seed)
+        fits.append(name)
+        return det
+
+    monkeypatch.setattr(protocol, "make_detector", counting)
+    table, _ = evaluate(episodes, "unseen_scenario", ("mlp", "elapsed_time"), seed=0,
+                        progress=False)
+    assert fits == ["mlp", "elapsed_time"]
+    assert sorted(table[table.detector == "mlp"].episode_id) == sorted(
+        episodes[i].episode_id for i in tested)
+    notes: list[str] = []
+    table, _ = evaluate(dataset(seed=0, per_class=3), "unseen_scenario", ("mlp",),
+                        progress=False, notes=notes)
+    assert table.empty and notes and "unseen_scenario arm: left out" in notes[0]
 
 
 def test_protocol_scores_every_held_out_episode():

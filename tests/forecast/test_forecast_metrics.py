@@ -4,6 +4,7 @@ false-alarm rate on synthetic successes."""
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from tap_core.forecast.conformal import conformal_quantile, fit_band
@@ -19,7 +20,9 @@ from tap_core.forecast.metrics import (
     lead_steps,
     pr_auc,
     roc_auc,
+    seed_auc,
 )
+from tap_core.forecast.tables import seed_markdown, seed_table
 
 
 def test_roc_auc_of_a_known_ordering():
@@ -75,6 +78,58 @@ def test_bootstrap_interval_holds_the_auc():
     s = np.r_[rng.normal(1, 1, 40), rng.normal(0, 1, 40)]
     lo, hi = bootstrap_auc(y, s, n_boot=300, seed=1)
     assert lo < roc_auc(y, s) < hi and 0.5 < lo
+
+
+def _scored(rng, shift, n=40):
+    y = np.r_[np.ones(n, bool), np.zeros(n, bool)]
+    return y, np.r_[rng.normal(shift, 1, n), rng.normal(0, 1, n)]
+
+
+def test_seed_auc_means_the_seeds_and_pairs_their_episodes():
+    rng = np.random.default_rng(0)
+    groups = [_scored(rng, shift) for shift in (1.0, 1.5, 2.0)]
+    mean, lo, hi, per_seed = seed_auc([(y, s, None) for y, s in groups], n_boot=300)
+    assert per_seed == [roc_auc(y, s) for y, s in groups]
+    assert mean == pytest.approx(np.mean(per_seed)) and lo < mean < hi
+    # one seed: the ordinary bootstrap over its episodes, draw for draw
+    one = seed_auc([(*groups[1], None)], n_boot=300, seed=0)
+    assert one[0] == per_seed[1] and (one[1], one[2]) == bootstrap_auc(*groups[1], 300, 0)
+    # a detector against itself differs by exactly nothing on every resample
+    assert seed_auc([(y, s, s) for y, s in groups], n_boot=50)[:3] == (0.0, 0.0, 0.0)
+    # against a worse detector on the same episodes the difference is positive throughout
+    worse = [(y, s, s + rng.normal(0, 10, len(s))) for y, s in groups]
+    d, d_lo, _, _ = seed_auc(worse, n_boot=300)
+    assert d > 0 and d_lo > 0
+    assert np.isnan(seed_auc([(np.ones(3, bool), np.ones(3), None)])[0])  # one class only
+
+
+def test_seed_table_pools_an_arm_over_its_training_seeds():
+    rng = np.random.default_rng(1)
+    rows = []
+    for model, shift in (("arm", 1.0), ("arm@seed1", 1.5), ("arm@seed2", 2.0)):
+        y, s = _scored(rng, shift, 20)
+        for det, scores in (("probe", s), ("elapsed_time", np.zeros(len(s)))):
+            for i, (fail, score) in enumerate(zip(y, scores, strict=True)):
+                rows.append({"split": "unseen_task", "detector": det, "model": model,
+                             "uid": f"{model}-{i}", "success": not fail, "score": score,
+                             "category": "execution" if fail else "success",
+                             "onset": 10.0 if fail else np.nan, "task": "t",
+                             "alarm_0.05": 5.0 if fail and i % 2 else np.nan,
+                             "alarm_0.1": 5.0 if fail or i == 39 else np.nan})
+    over = seed_table(pd.DataFrame(rows), n_boot=100)
+    probe = over[(over.detector == "probe") & (over.category == "all")].iloc[0]
+    assert probe["model"] == "arm" and probe["seeds"] == 3
+    assert (probe["n_failure"], probe["n_success"]) == (60, 60)
+    assert probe["delta"] == pytest.approx(probe["roc_auc"] - 0.5) and probe["versus"] == \
+        "elapsed_time"
+    assert probe["tpr@0.05"] == 0.5 and probe["tpr@0.1"] == 1.0
+    assert probe["far@0.1"] == pytest.approx(3 / 60) and probe["far@0.05"] == 0.0
+    assert probe["lead_s@0.1"] == pytest.approx(1.0) and probe["n_lead@0.1"] == 60
+    assert len(probe["per_seed"].split(" / ")) == 3
+    floor = over[over.detector == "elapsed_time"].iloc[0]
+    assert floor["roc_auc"] == 0.5 and pd.isna(floor.get("versus"))
+    text = seed_markdown(over)
+    assert "| probe | arm | all | 3 | 60 / 60 |" in text and "vs elapsed_time" in text
 
 
 def test_conformal_quantile_is_infinite_with_too_few_successes():
