@@ -28,7 +28,7 @@ from tap_core.forecast.protocol import (
     with_labels,
 )
 from tap_core.forecast.splits import SPLITS
-from tap_core.forecast.tables import markdown, metric_table, seed_markdown, seed_table
+from tap_core.forecast.tables import BY, markdown, metric_table, seed_markdown, seed_table
 from tap_core.workspace import FIXTURES, workspace_path
 
 FIXTURE_STORE = f"sqlite:///{FIXTURES / 'results.db'}"
@@ -222,8 +222,9 @@ class EvaluateArgs(_Data):
         np.savez_compressed(self.out / "curves.npz", **curves)
         metrics = metric_table(table, "category", self.boot, self.seed)
         metrics.to_csv(self.out / "metrics.csv", index=False)
-        metric_table(table, "scenario", self.boot, self.seed).to_csv(
-            self.out / "metrics_scenario.csv", index=False)
+        for by in BY[1:]:
+            metric_table(table, by, self.boot, self.seed).to_csv(
+                self.out / f"metrics_{by}.csv", index=False)
         run = {"command": self.command_line, "seed": self.seed,
                "store": self.store, "splits": [s for s in SPLITS if s in set(table["split"])],
                "alphas": list(ALPHAS),
@@ -240,8 +241,8 @@ class EvaluateArgs(_Data):
             print(f"## {split}\n")
             print(markdown(metrics[(metrics.split == split) & (metrics.category == "all")]))
             print()
-        print(f"wrote {self.out}/episodes.csv.gz, curves.npz, metrics.csv, metrics_scenario.csv, "
-              f"run.json ({len(feats)} episodes, {len(skipped)} skipped)")
+        print(f"wrote {self.out}/episodes.csv.gz, curves.npz, metrics.csv, "
+              f"{', '.join(f'metrics_{by}.csv' for by in BY[1:])}, run.json ({len(feats)} episodes, {len(skipped)} skipped)")
         return 0
 
 
@@ -251,7 +252,7 @@ class ReportArgs:
 
     table: Path = FIXTURE_TABLE  # episodes.csv.gz written by `tap forecast evaluate`
     split: Literal["unseen_task", "within_task", "unseen_scenario"] = "unseen_task"
-    by: Literal["category", "scenario"] = "category"
+    by: Literal["category", "subtype", "scenario"] = "category"
     boot: int = 1000  # bootstrap resamples for the ROC-AUC intervals
     seed: int = 0  # seeds the bootstrap
     versus: str = "elapsed_time"

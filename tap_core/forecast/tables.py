@@ -31,6 +31,8 @@ from tap_core.forecast.protocol import alarm_column
 
 ALL = "all"
 CATEGORIES = (ALL, "execution", "semantic", "unclear")
+BY = ("category", "subtype", "scenario")  # what a metric table splits by
+FAILURE_SIDE = ("category", "subtype")  # splits of the failures alone, against every success
 
 
 def _alarmed(rows: pd.DataFrame, alpha: float) -> np.ndarray:
@@ -85,18 +87,21 @@ def _row(fail: pd.DataFrame, ok: pd.DataFrame, n_boot: int, seed: int,
 def metric_table(table: pd.DataFrame, by: str = "category", n_boot: int = 1000,
                  seed: int = 0, alphas: Sequence[float] = ALPHAS) -> pd.DataFrame:
     """One row per (split, detector, model, `by` value): failures of that category (or all,
-    ALL) against the arm's successes; with `by="scenario"`, both come from the scenario."""
+    ALL) or subtype against the arm's successes; with `by="scenario"`, both come from the
+    scenario."""
     rows = []
     for (split, det, model), group in table.groupby(["split", "detector", "model"], sort=True):
         ok_all = group[group["success"].astype(bool)]
         fail_all = group[~group["success"].astype(bool)]
         if by == "category":
             values = _categories(fail_all)
+        elif by == "subtype":
+            values = sorted(fail_all["subtype"].dropna().astype(str).unique())
         else:
             values = sorted(group[by].unique())
         for value in values:
-            if by == "category":
-                fail = fail_all if value == ALL else fail_all[fail_all["category"] == value]
+            if by in FAILURE_SIDE:
+                fail = fail_all if value == ALL else fail_all[fail_all[by] == value]
                 ok = ok_all
             else:
                 fail, ok = fail_all[fail_all[by] == value], ok_all[ok_all[by] == value]

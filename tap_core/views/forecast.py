@@ -25,7 +25,8 @@ FORECAST_DIR = FIXTURES / "forecast"
 DETECTOR = "mlp"  # the detector the replay and the queue read (its curves are stored)
 SPLIT = "unseen_task"  # held-out tasks: each episode scored by a detector that never saw it
 ORDERS = ("queue", "forecast")  # the labelling queue's orders
-BY = {"category": "metrics.csv", "scenario": "metrics_scenario.csv"}
+BY = {"category": "metrics.csv", "subtype": "metrics_subtype.csv",
+      "scenario": "metrics_scenario.csv"}  # the metric files `tap forecast evaluate` writes
 
 
 @lru_cache(maxsize=4)

@@ -41,6 +41,16 @@ def test_forecast_cli_on_a_tiny_subset(feature_cache, tmp_path, capsys):
                  "--split", "within_task"]) == 0
     printed = capsys.readouterr().out
     assert "| mahalanobis | tap_stage2 | all |" in printed and "ROC-AUC" in printed
+    table = table[(table.split == "within_task") & (table.detector == "mahalanobis")]
+    subtypes = sorted(table[~table.success.astype(bool)].subtype.dropna().unique())
+    assert subtypes and (out / "metrics_subtype.csv").is_file()
+    assert main(["forecast", "report", "--table", str(out / "episodes.csv.gz"), "--boot", "20",
+                 "--split", "within_task", "--by", "subtype"]) == 0
+    printed = capsys.readouterr().out
+    for subtype in subtypes:  # each subtype's failures against every success of the arm
+        n_fail = int((table.subtype == subtype).sum())
+        n_ok = int(table.success.astype(bool).sum())
+        assert f"| mahalanobis | tap_stage2 | {subtype} | {n_fail} / {n_ok} |" in printed
     assert main(["forecast", "train", *common, "--out", str(tmp_path / "det")]) == 0
     trained = load_detector_file(tmp_path / "det" / "tap_stage2-mlp.npz")
     assert trained.meta["arm"] == "tap_stage2" and trained.meta["n_cal"] == 3
