@@ -44,6 +44,12 @@ def test_the_page_shows_the_metric_table_and_the_roc_curves():
     assert np.allclose(at.dataframe[0].value["ROC-AUC"], within["roc_auc"])
     at.radio[0].set_value("scenario").run()
     assert "scenario" in at.dataframe[0].value.columns and not at.exception
+    at.selectbox[0].set_value("unseen_scenario").run()
+    shown = at.dataframe[0].value  # trained on the standard scenario: none of its rows here
+    assert len(shown) and "standard" not in set(shown["scenario"]) and not at.exception
+    at.radio[0].set_value("subtype").run()
+    by_subtype = pd.read_csv(views.FORECAST_DIR / "metrics_subtype.csv")
+    assert len(at.dataframe[0].value) == (by_subtype.split == "unseen_scenario").sum()
 
 
 def test_each_roc_curve_has_the_tables_auc():
