@@ -101,6 +101,9 @@ class _Data:
             steps = int(row.get("steps") or 0)
             uid = str(row["uid"])
             c[0], c[1] = c[0] + 1, c[1] + steps
+            if src.kind == "served":  # its cache key is what the server says: not asked here
+                c[2], c[3], c[4], c[5] = c[2] + 1, c[3] + steps, c[4] + 1, c[5] + steps
+                continue
             parts = features.KIND_PARTS[src.kind]
             if cache.load(src.fingerprint, uid, row.get("steps"), parts) is None:
                 c[2], c[3] = c[2] + 1, c[3] + steps
@@ -117,6 +120,9 @@ class _Data:
                 line += (f"; action spread to compute: {se} episodes ({ss} steps x "
                          f"{spread.k} copies = {ss * spread.k} forwards)")
             print(line)
+        if any(arm.endswith("(served)") for arm in counts):
+            print("- served: counted as not cached; the run asks each server whether it serves "
+                  "features (else its episodes get the action-only features)")
         renders = sum(max(c[2], c[4]) for c in counts.values())
         print(f"{renders} episodes to restore and render; nothing was computed (--plan)")
         return 0

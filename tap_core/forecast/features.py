@@ -21,6 +21,7 @@ Cached per episode as `<cache>/<policy fingerprint>/<uid>.npz` (the spread as
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import zlib
@@ -40,16 +41,20 @@ from tap_core.errors import AnalysisError, TapError
 from tap_core.evaluation.protocol import EXPERT, fingerprint
 from tap_core.evaluation.replay import POLICY_CAMERA, ReplayConfig, replay_source, simulate
 from tap_core.features.hidden import frames_hidden
+from tap_core.features.readers import SERVED, ServedReader
 from tap_core.policies.base import load_ref
 from tap_core.policies.native import NativePolicy
+from tap_core.policies.remote import FEATURES_KEY
 from tap_core.policies.spec import NATIVE, PolicyRef
 
 PARTS = (*FEATURES, "action")  # a native policy's step vector, in order
 HIDDEN_PARTS = ("hidden", "action")  # a qwen_fast policy's: pooled last hidden state, action
+SERVED_PARTS = (SERVED, "action")  # a server's that offers them: its reply's features, action
 ACTION_PARTS = ("action", "action_stats")  # a black box's: what it did, nothing inside
-ORDER = (*FEATURES, "hidden", "action", "action_stats")  # how present parts are concatenated
+ORDER = (*FEATURES, "hidden", SERVED, "action", "action_stats")  # how parts are concatenated
 CONSISTENCY = "consistency"  # the action spread under observation noise: beside x, not in it
-KIND_PARTS = {"native": PARTS, "hidden": HIDDEN_PARTS, "actions": ACTION_PARTS}
+KIND_PARTS = {"native": PARTS, "hidden": HIDDEN_PARTS, "served": SERVED_PARTS,
+              "actions": ACTION_PARTS}
 QWEN_KIND = "qwen_fast"
 ACTION_WINDOW = 5  # steps (1 s at 5 Hz) over which a black box's action statistics run
 CACHE_VERSION = 1  # bumped when what an entry holds changes
@@ -87,9 +92,10 @@ class EpisodeFeatures:
 @dataclass(frozen=True)
 class FeatureSource:
     """What an episode's features can be read from: `kind` is "native" (the checkpoint's
-    modules), "hidden" (a qwen_fast VLM's last hidden state) or "actions" (a black box: the
-    stored actions only); `policy` the resolved path or spec; `fingerprint` names the cache
-    folder."""
+    modules), "hidden" (a qwen_fast VLM's last hidden state), "served" (a `remote:` server,
+    whose replies may carry features: `served_source` settles it) or "actions" (a black box:
+    the stored actions only); `policy` the resolved path or spec; `fingerprint` names the
+    cache folder."""
 
     kind: str
     policy: str
@@ -151,10 +157,44 @@ def feature_source(episode: dict[str, Any], roots: Sequence[Path]) -> FeatureSou
         except (TapError, OSError):
             return None
     spec = str(ref)
+    if ref.is_remote:
+        return FeatureSource("served", spec, "served-" + _digest(spec))
+    return _actions_only(spec, f"{spec} is a black box ({ref.kind}:)")
+
+
+def _actions_only(spec: str, why: str) -> FeatureSource:
     return FeatureSource("actions", spec, "actions-" + _digest(spec),
-                         f"{spec} is a black box ({ref.kind}:): its episodes get the "
-                         "action-only features (the action and its statistics over "
-                         f"{ACTION_WINDOW} steps), no internals")
+                         f"{why}: its episodes get the action-only features (the action and "
+                         f"its statistics over {ACTION_WINDOW} steps), no internals")
+
+
+def served_source(source: FeatureSource, policies: dict[str, Any]) -> FeatureSource:
+    """A served policy's source once its server has been asked: "served" where its metadata
+    offers features (the policy kept in `policies`; the cache keyed by the spec and what the
+    server says it serves), else "actions", with the reason (no features, not reachable)."""
+    try:
+        policy = _load_policy(source)
+    except TapError as err:
+        return _actions_only(source.policy, f"{source.policy} did not answer ({err})")
+    offered = policy.metadata.get(FEATURES_KEY)
+    if not isinstance(offered, dict):
+        policy.close()
+        return _actions_only(source.policy, f"{source.policy} offers no features")
+    policies[source.policy] = policy
+    served = json.dumps({k: policy.metadata.get(k) for k in ("policy", FEATURES_KEY)},
+                        sort_keys=True, default=str)
+    return FeatureSource("served", source.policy,
+                         f"served-{_digest(source.policy)}-{_digest(served)}",
+                         f"{source.policy} serves {policy.name!r}'s {offered.get('layer')!r} "
+                         "features: its episodes' step vector is those and the action")
+
+
+def served_features(policy: Any, episode: Episode) -> np.ndarray:
+    """A served policy's reply `features` on frames 0 .. T-1 (T, width), asked as its
+    dictionaries ask it (features.readers.ServedReader: the instruction, or the next frame)."""
+    reader, steps = ServedReader(policy), len(episode.frames) - 1
+    return np.concatenate([reader.capture(episode, s, min(s + reader.batch, steps))[0][SERVED]
+                           .numpy() for s in range(0, steps, reader.batch)]).astype(np.float32)
 
 
 def _digest(text: str) -> str:
@@ -187,6 +227,8 @@ def compute(policy: Any, episode: dict[str, Any], roots: Sequence[Path], *,
     if features:
         if kind == "hidden":
             out["hidden"] = hidden_features(policy, ep)
+        elif kind == "served":
+            out[SERVED] = served_features(policy, ep)
         else:
             out |= {k: v.astype(np.float32) for k, v in policy_features(policy, ep).items()}
         out["action"] = np.asarray(ep.actions, np.float32)
@@ -351,12 +393,14 @@ def store_features(rows: Sequence[dict[str, Any]], roots: Sequence[Path],
                    on_episode: Callable[[int, int], None] | None = None
                    ) -> tuple[list[EpisodeFeatures], list[str]]:
     """The features of every stored episode in `rows` run by a policy (`feature_source`),
-    read from the cache or computed (and cached); with `consistency`, each white-box or
-    qwen_fast episode's action spread too (a black box's is not computed: its server is not
-    queried again). Returns them and one line per episode skipped (the expert, a policy not
-    here, an unfinished outcome, no states), never dropped silently; `notes` gets one line
-    per black-box policy read from its actions alone."""
+    read from the cache or computed (and cached); with `consistency`, each white-box,
+    qwen_fast or feature-serving episode's action spread too (a black box's is not computed:
+    it is not queried again). A `remote:` server is asked once whether it serves features
+    (`served_source`). Returns them and one line per episode skipped (the expert, a policy
+    not here, an unfinished outcome, no states), never dropped silently; `notes` gets one
+    line per served policy and per black box read from its actions alone."""
     policies: dict[str, Any] = {}
+    settled: dict[str, FeatureSource] = {}  # served specs, once their servers were asked
     out, skipped, said = [], [], set()
     bar = tqdm(total=len(rows), desc="forecast features", unit="episode", disable=not progress)
     for n, row in enumerate(rows):
@@ -364,6 +408,10 @@ def store_features(rows: Sequence[dict[str, Any]], roots: Sequence[Path],
         if on_episode:
             on_episode(n + 1, len(rows))
         source = feature_source(row, roots)
+        if source is not None and source.kind == "served":
+            if source.policy not in settled:
+                settled[source.policy] = served_source(source, policies)
+            source = settled[source.policy]
         if source is None or row.get("success") is None or row.get("source", "sim") != "sim":
             skipped.append(f"episode {row.get('id')}: {row.get('model') or '?'} is no policy "
                            "run with an outcome here (expert, import or a missing checkpoint)")

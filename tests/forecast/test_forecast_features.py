@@ -164,7 +164,7 @@ def test_a_black_box_gets_the_action_only_features(fixture_rows, tmp_path, monke
     rows, _, roots = fixture_rows
     row = _as_policy(next(r for r in rows if r["id"] == 4), "remote:ws://127.0.0.1:9?execute=4")
     source = feature_source(row, roots)
-    assert source.kind == "actions" and "black box" in source.note
+    assert source.kind == "served" and not source.note  # asked once the run reads it
 
     def no_render(*args, **kwargs):
         raise AssertionError("a black box's episode was rendered")
@@ -175,7 +175,8 @@ def test_a_black_box_gets_the_action_only_features(fixture_rows, tmp_path, monke
     both, skipped = store_features([row, row], roots, cache, progress=False, notes=notes,
                                    consistency=forecast_features.ConsistencyConfig())
     feats = both[0]
-    assert skipped == [] and len(both) == 2 and len(notes) == 1 and "action-only" in notes[0]  # said once
+    assert skipped == [] and len(both) == 2 and len(notes) == 1  # said once
+    assert "did not answer" in notes[0] and "action-only" in notes[0]  # nothing listens there
     assert feats.part_names == ["action", "action_stats"] and CONSISTENCY not in feats.parts
     actions = replay_source(row, roots).trace.actions
     np.testing.assert_allclose(feats.parts["action"], actions, atol=1e-6)
@@ -184,3 +185,33 @@ def test_a_black_box_gets_the_action_only_features(fixture_rows, tmp_path, monke
     np.testing.assert_allclose(stats[3, :7], actions[3] - actions[2], atol=1e-6)
     np.testing.assert_allclose(stats[10, 7:], actions[6:11].std(0), atol=1e-6)
     assert (stats[0] == 0).all()  # one action: no change, no spread
+
+
+def test_a_served_policys_features_are_its_replies(fixture_rows, feature_cache, tmp_path):
+    """`tap serve` of the fixture Stage 2 sends f_theta's readout with each reply: a stored
+    episode run through that server gets it as its step vector, equal to the readout the
+    native path computes from the same checkpoint on the same restored frames; a server that
+    sends no features is read from its actions, and said so."""
+    from tap_core.policies import NativePolicy
+    from tap_core.policies.serve import serving
+    from tests.features.test_served_dictionary import Plain
+
+    rows, _, roots = fixture_rows
+    native_row = next(r for r in rows if r["id"] == 4)  # tap_stage2's
+    native = NativePolicy.from_checkpoint(FIXTURES / native_row["checkpoint"])
+    cache = forecast_features.FeatureCache(tmp_path)
+    with serving(native) as url:
+        row = _as_policy(native_row, f"remote:{url}")
+        notes: list[str] = []
+        (feats,), skipped = store_features([row], roots, cache, progress=False, notes=notes)
+    assert skipped == [] and len(notes) == 1 and "serves" in notes[0]
+    assert feats.part_names == ["served", "action"]
+    (reference,), _ = store_features([native_row], roots, feature_cache[0], progress=False)
+    np.testing.assert_allclose(feats.parts["served"], reference.parts["readout"], atol=1e-5)
+    np.testing.assert_allclose(feats.parts["action"], reference.parts["action"], atol=1e-6)
+    with serving(Plain()) as url:
+        row = _as_policy(native_row, f"remote:{url}")
+        notes = []
+        (feats,), _ = store_features([row], roots, cache, progress=False, notes=notes)
+    assert feats.part_names == ["action", "action_stats"]
+    assert "offers no features" in notes[0]
