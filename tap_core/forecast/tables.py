@@ -18,7 +18,6 @@ from tap_core.forecast.labels import SUCCESS
 from tap_core.forecast.metrics import (
     alarm_rates,
     bootstrap_auc,
-    clopper_pearson,
     detection_time,
     false_alarms,
     lead_seconds,
@@ -191,19 +190,7 @@ def seed_table(table: pd.DataFrame, versus: str | None = "elapsed_time", n_boot:
                 d, dlo, dhi, _ = seed_auc(_by_seed(fail, ok, other), n_boot, seed)
                 row |= {"versus": versus, "delta": d, "delta_lo": dlo, "delta_hi": dhi}
             for a in alphas:
-                t = f"{a:g}"
-                k = int(_alarmed(ok, a).sum())
-                far_lo, far_hi = clopper_pearson(k, len(ok))
-                leads = np.array([lead_steps(None if pd.isna(x) else int(x),
-                                             None if pd.isna(o) else o)
-                                  for x, o in zip(fail[alarm_column(a)], fail["onset"],
-                                                  strict=True)], float)
-                leads = leads[np.isfinite(leads)]
-                row |= {f"tpr@{t}": float(_alarmed(fail, a).mean()) if len(fail) else np.nan,
-                        f"far@{t}": k / len(ok) if len(ok) else np.nan,
-                        f"far_lo@{t}": far_lo, f"far_hi@{t}": far_hi,
-                        f"lead_s@{t}": lead_seconds(float(np.median(leads))) if len(leads)
-                        else np.nan, f"n_lead@{t}": len(leads)}
+                row |= _at_alpha(fail, ok, a)
             rows.append(row)
     return pd.DataFrame(rows)
 

@@ -113,7 +113,7 @@ def test_seed_table_pools_an_arm_over_its_training_seeds():
                 rows.append({"split": "unseen_task", "detector": det, "model": model,
                              "uid": f"{model}-{i}", "success": not fail, "score": score,
                              "category": "execution" if fail else "success",
-                             "onset": 10.0 if fail else np.nan, "task": "t",
+                             "onset": 10.0 if fail else np.nan, "task": "t", "length": 60,
                              "alarm_0.05": 5.0 if fail and i % 2 else np.nan,
                              "alarm_0.1": 5.0 if fail or i == 39 else np.nan})
     over = seed_table(pd.DataFrame(rows), n_boot=100)
