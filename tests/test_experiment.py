@@ -148,7 +148,10 @@ def test_measured_rates_with_two_workers_time_the_policies_side_by_side(tmp_path
     monkeypatch.setattr(planning, "_step_seconds", logged_step_seconds)
     exp = Experiment(scale="smoke", out=str(tmp_path / "none"), workers=2)
     rates = measure_rates(exp)
-    assert set(rates) == set(RATES) and all(0 < v < float("inf") for v in rates.values())
+    assert set(rates) == set(RATES)
+    # a session's setup is a difference of two timed sessions: 0 where their noise exceeds it
+    assert 0 <= rates.pop("play_session_s") < float("inf")
+    assert all(0 < v < float("inf") for v in rates.values())
     assert not (tmp_path / "none").exists()
     runs = {p.stem: json.loads(p.read_text()) for p in log.iterdir()}
     assert sorted(runs) == ["bc0", "bc1", "stage1"]  # Stage 1 in this process, BC in two
