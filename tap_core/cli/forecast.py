@@ -10,7 +10,6 @@ import shlex
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -27,8 +26,16 @@ from tap_core.forecast.protocol import (
     evaluate,
     with_labels,
 )
-from tap_core.forecast.splits import SPLITS
-from tap_core.forecast.tables import BY, markdown, metric_table, seed_markdown, seed_table
+from tap_core.forecast.splits import SPLITS, Split
+from tap_core.forecast.tables import (
+    BY,
+    METRIC_FILES,
+    By,
+    markdown,
+    metric_table,
+    seed_markdown,
+    seed_table,
+)
 from tap_core.workspace import FIXTURES, workspace_path
 
 FIXTURE_STORE = f"sqlite:///{FIXTURES / 'results.db'}"
@@ -161,7 +168,7 @@ class TrainArgs(_Data):
 class EvaluateArgs(_Data):
     """Run the splits: per-episode table, score curves, metric tables."""
 
-    splits: list[Literal["unseen_task", "within_task", "unseen_scenario"]] = field(
+    splits: list[Split] = field(
         default_factory=lambda: list(SPLITS))
     """unseen_task: leave one task out; within_task: 5 folds stratified by task and outcome;
     unseen_scenario: train on the standard scenario, test on each perturbation"""
@@ -226,11 +233,10 @@ class EvaluateArgs(_Data):
         self.out.mkdir(parents=True, exist_ok=True)
         table.to_csv(self.out / "episodes.csv.gz", index=False)
         np.savez_compressed(self.out / "curves.npz", **curves)
-        metrics = metric_table(table, "category", self.boot, self.seed)
-        metrics.to_csv(self.out / "metrics.csv", index=False)
-        for by in BY[1:]:
-            metric_table(table, by, self.boot, self.seed).to_csv(
-                self.out / f"metrics_{by}.csv", index=False)
+        by_tables = {by: metric_table(table, by, self.boot, self.seed) for by in BY}
+        for by, name in METRIC_FILES.items():
+            by_tables[by].to_csv(self.out / name, index=False)
+        metrics = by_tables["category"]
         run = {"command": self.command_line, "seed": self.seed,
                "store": self.store, "splits": [s for s in SPLITS if s in set(table["split"])],
                "alphas": list(ALPHAS),
@@ -247,8 +253,8 @@ class EvaluateArgs(_Data):
             print(f"## {split}\n")
             print(markdown(metrics[(metrics.split == split) & (metrics.category == "all")]))
             print()
-        print(f"wrote {self.out}/episodes.csv.gz, curves.npz, metrics.csv, "
-              f"{', '.join(f'metrics_{by}.csv' for by in BY[1:])}, run.json ({len(feats)} episodes, {len(skipped)} skipped)")
+        print(f"wrote {self.out}/episodes.csv.gz, curves.npz, {', '.join(METRIC_FILES.values())}, "
+              f"run.json ({len(feats)} episodes, {len(skipped)} skipped)")
         return 0
 
 
@@ -257,8 +263,8 @@ class ReportArgs:
     """Print the metric table per detector, arm and failure category (or scenario)."""
 
     table: Path = FIXTURE_TABLE  # episodes.csv.gz written by `tap forecast evaluate`
-    split: Literal["unseen_task", "within_task", "unseen_scenario"] = "unseen_task"
-    by: Literal["category", "subtype", "scenario"] = "category"
+    split: Split = "unseen_task"
+    by: By = "category"
     boot: int = 1000  # bootstrap resamples for the ROC-AUC intervals
     seed: int = 0  # seeds the bootstrap
     versus: str = "elapsed_time"

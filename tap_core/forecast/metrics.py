@@ -79,18 +79,9 @@ def pr_auc(labels: Sequence, scores: Sequence) -> float:
 def bootstrap_auc(labels: Sequence, scores: Sequence, n_boot: int = 1000,
                   seed: int = 0) -> tuple[float, float]:
     """The 2.5 / 97.5 percentiles of ROC-AUC over resamples of the episodes, failures and
-    successes resampled apart (their counts kept)."""
-    y, s = np.asarray(labels, bool), np.asarray(scores, float)
-    pos, neg = np.flatnonzero(y), np.flatnonzero(~y)
-    if not len(pos) or not len(neg) or n_boot < 1:
-        return float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
-    values = []
-    for _ in range(n_boot):
-        idx = np.concatenate([rng.choice(pos, len(pos)), rng.choice(neg, len(neg))])
-        values.append(roc_auc(y[idx], s[idx]))
-    lo, hi = np.percentile(values, [2.5, 97.5])
-    return float(lo), float(hi)
+    successes resampled apart (their counts kept): `seed_auc` of one seed."""
+    _, lo, hi, _ = seed_auc([(labels, scores, None)], n_boot, seed)
+    return lo, hi
 
 
 def seed_auc(groups: Sequence[tuple[Sequence, Sequence, Sequence | None]], n_boot: int = 1000,

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal, get_args
 
 import numpy as np
 
@@ -24,7 +24,8 @@ from tap_core.errors import AnalysisError
 if TYPE_CHECKING:
     from tap_core.forecast.features import EpisodeFeatures
 
-SPLITS = ("unseen_task", "within_task", "unseen_scenario")
+Split = Literal["unseen_task", "within_task", "unseen_scenario"]
+SPLITS: tuple[str, ...] = get_args(Split)
 STANDARD = "standard"  # the scenario unseen_scenario trains on
 
 

@@ -7,6 +7,7 @@ interval, and the lead time before the failure's onset; and its Markdown form.""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal, get_args
 
 import numpy as np
 import pandas as pd
@@ -30,7 +31,10 @@ from tap_core.forecast.protocol import alarm_column
 
 ALL = "all"
 CATEGORIES = (ALL, "execution", "semantic", "unclear")
-BY = ("category", "subtype", "scenario")  # what a metric table splits by
+By = Literal["category", "subtype", "scenario"]  # what a metric table splits by
+BY: tuple[str, ...] = get_args(By)
+METRIC_FILES = {"category": "metrics.csv", "subtype": "metrics_subtype.csv",
+                "scenario": "metrics_scenario.csv"}  # where `tap forecast evaluate` writes each
 FAILURE_SIDE = ("category", "subtype")  # splits of the failures alone, against every success
 
 

@@ -19,14 +19,14 @@ from sklearn.metrics import roc_curve
 
 from tap_core.errors import AnalysisError
 from tap_core.forecast.protocol import alarm_column
+from tap_core.forecast.tables import METRIC_FILES
 from tap_core.workspace import FIXTURES
 
 FORECAST_DIR = FIXTURES / "forecast"
 DETECTOR = "mlp"  # the detector the replay and the queue read (its curves are stored)
 SPLIT = "unseen_task"  # held-out tasks: each episode scored by a detector that never saw it
 ORDERS = ("queue", "forecast")  # the labelling queue's orders
-BY = {"category": "metrics.csv", "subtype": "metrics_subtype.csv",
-      "scenario": "metrics_scenario.csv"}  # the metric files `tap forecast evaluate` writes
+BY = METRIC_FILES  # what the metric table can be split by, and the file of each
 
 
 @lru_cache(maxsize=4)

@@ -10,6 +10,7 @@ import pandas as pd
 from synthetic import SPREAD, STORE, SUBSET
 
 from tap_core.cli import main
+from tap_core.forecast.tables import METRIC_FILES
 from tap_core.forecast.trained import load_detector_file
 
 
@@ -43,7 +44,7 @@ def test_forecast_cli_on_a_tiny_subset(feature_cache, tmp_path, capsys):
     assert "| mahalanobis | tap_stage2 | all |" in printed and "ROC-AUC" in printed
     table = table[(table.split == "within_task") & (table.detector == "mahalanobis")]
     subtypes = sorted(table[~table.success.astype(bool)].subtype.dropna().unique())
-    assert subtypes and (out / "metrics_subtype.csv").is_file()
+    assert subtypes and (out / METRIC_FILES["subtype"]).is_file()
     assert main(["forecast", "report", "--table", str(out / "episodes.csv.gz"), "--boot", "20",
                  "--split", "within_task", "--by", "subtype"]) == 0
     printed = capsys.readouterr().out
@@ -89,7 +90,7 @@ def test_plan_counts_what_is_missing_and_stac_merges_into_a_table(feature_cache,
     kept = table[table.detector == "mlp"].reset_index(drop=True)
     pd.testing.assert_frame_equal(kept, first[first.detector == "mlp"].reset_index(drop=True),
                                   check_dtype=False)
-    metrics = pd.read_csv(merged / "metrics.csv")
+    metrics = pd.read_csv(merged / METRIC_FILES["category"])
     assert {"stac", "mlp"} <= set(metrics.detector)
     run = json.loads((merged / "run.json").read_text())
     assert run["detectors"] == ["elapsed_time", "mlp", "stac"]

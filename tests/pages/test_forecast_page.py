@@ -33,7 +33,7 @@ def test_the_page_shows_the_metric_table_and_the_roc_curves():
     at = AppTest.from_file(PAGE, default_timeout=60).run()
     assert not at.exception and not at.error
     shown = at.dataframe[0].value
-    metrics = pd.read_csv(views.FORECAST_DIR / "metrics.csv")
+    metrics = pd.read_csv(views.FORECAST_DIR / views.BY["category"])
     unseen = metrics[metrics.split == "unseen_task"].reset_index(drop=True)
     assert len(shown) == len(unseen)
     assert np.allclose(shown["ROC-AUC"], unseen["roc_auc"])
@@ -48,7 +48,7 @@ def test_the_page_shows_the_metric_table_and_the_roc_curves():
     shown = at.dataframe[0].value  # trained on the standard scenario: none of its rows here
     assert len(shown) and "standard" not in set(shown["scenario"]) and not at.exception
     at.radio[0].set_value("subtype").run()
-    by_subtype = pd.read_csv(views.FORECAST_DIR / "metrics_subtype.csv")
+    by_subtype = pd.read_csv(views.FORECAST_DIR / views.BY["subtype"])
     assert len(at.dataframe[0].value) == (by_subtype.split == "unseen_scenario").sum()
 
 
