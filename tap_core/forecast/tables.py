@@ -33,8 +33,8 @@ ALL = "all"
 CATEGORIES = (ALL, "execution", "semantic", "unclear")
 By = Literal["category", "subtype", "scenario"]  # what a metric table splits by
 BY: tuple[str, ...] = get_args(By)
-METRIC_FILES = {"category": "metrics.csv", "subtype": "metrics_subtype.csv",
-                "scenario": "metrics_scenario.csv"}  # where `tap forecast evaluate` writes each
+METRIC_FILES = {"category": "metrics.csv.gz", "subtype": "metrics_subtype.csv.gz",
+                "scenario": "metrics_scenario.csv.gz"}  # where `tap forecast evaluate` writes each
 FAILURE_SIDE = ("category", "subtype")  # splits of the failures alone, against every success
 
 
