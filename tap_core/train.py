@@ -26,6 +26,7 @@ import tyro
 from tqdm import tqdm
 
 from tap_core import checkpoint
+from tap_core.allocator import keep_freed_memory
 from tap_core.constants import CONTROL_HZ
 from tap_core.data.batches import Prefetcher, get_batch, train_batch
 from tap_core.data.datasets import (
@@ -279,6 +280,7 @@ def setup(cfg: TrainConfig) -> Session:
     """Datasets, policy, optimiser and (with cfg.resume) the state of an interrupted run."""
     from accelerate import Accelerator  # heavy: only training pays for it
 
+    keep_freed_memory()  # the step's tensors from memory already mapped (tap_core/allocator)
     accel = Accelerator(cpu=not torch.cuda.is_available(),
                         mixed_precision="bf16" if cfg.bf16 else "no")
     out = Path(cfg.out)

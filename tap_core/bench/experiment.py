@@ -4,18 +4,51 @@ estimated minutes per phase from them, and the phase timings of a smoke-scale ru
 from __future__ import annotations
 
 import json
+import statistics
 import tempfile
 from pathlib import Path
 
-from tap_core.bench import BenchOptions
+from tap_core.bench import HERE, BenchOptions, base_tree, in_tree
 from tap_core.experiment import Experiment, measure_rates, plan, run_experiment
+
+PLAN_CHILD = """import json, sys, tempfile
+from pathlib import Path
+from tap_core.experiment import Experiment, measure_rates, plan
+with tempfile.TemporaryDirectory() as tmp:
+    default = Experiment(scale="default", out=str(Path(tmp) / "default"), workers=int(sys.argv[1]))
+    rows = plan(default, measure_rates(default))
+print(json.dumps({"total": sum(r.minutes for r in rows), **{r.phase: r.minutes for r in rows}}))
+"""
 
 
 def bench(args: BenchOptions) -> dict[str, float]:
     """experiment.rate.*: play robot-seconds per wall-second, seconds per expert episode and
     per training step (one process); experiment.default_min.<phase> and .total: the default
     scale's plan from those rates (target: total <= 90); experiment.smoke_s.<phase>: seconds
-    of each phase of a smoke-scale experiment run here from nothing (skipped with --quick)."""
+    of each phase of a smoke-scale experiment run here from nothing (skipped with --quick).
+    With --base, the base tree's plan and this tree's, each priced by its own code in a fresh
+    process, interleaved over two rounds (experiment.base_min.* / experiment.tree_min.*)."""
+    base = base_tree(args)
+    out = _priced(args)
+    if base is not None:
+        out |= _beside_base(base, args.workers)
+    return out
+
+
+def _beside_base(base: Path, workers: int, rounds: int = 2) -> dict[str, float]:
+    """Medians of each tree's plan, in minutes per phase, timed base, this, base, this."""
+    runs: dict[str, list[dict]] = {"base": [], "tree": []}
+    for _ in range(rounds):
+        for name, tree in (("base", base), ("tree", HERE)):
+            runs[name].append(in_tree(tree, PLAN_CHILD, [str(workers)]))
+    out = {f"experiment.{name}_min.{phase}": round(statistics.median(r[phase] for r in rows), 1)
+           for name, rows in runs.items() for phase in rows[0]}
+    out["experiment.base_total_ratio"] = (out["experiment.tree_min.total"]
+                                          / out["experiment.base_min.total"])
+    return out
+
+
+def _priced(args: BenchOptions) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="tap-bench-exp-") as tmp:
         default = Experiment(scale="default", out=str(Path(tmp) / "default"),
                              workers=args.workers)

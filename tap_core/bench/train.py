@@ -16,7 +16,8 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
-from tap_core.bench import BenchOptions
+from tap_core.allocator import VARIABLE, keep_freed_memory
+from tap_core.bench import HERE, BenchOptions, base_tree, in_tree
 from tap_core.data.episode import Episode, write_episode
 from tap_core.model import MapGELU, PatchEmbed, TapConfig, TapPolicy, coord_channels
 from tap_core.parallel import THREAD_VARS, torch_threads
@@ -34,7 +35,9 @@ from tap_core.train import (
 def bench(args: BenchOptions) -> dict[str, float]:
     """train.samples_per_s (Stage 1, default config, batch 64), FLOPs, peak fraction, the
     trainer's own loop with and without prefetching (alone, and beside a second training
-    process), and phi's first layer as a convolution against PatchEmbed."""
+    process), phi's first layer as a convolution against PatchEmbed, and the trainer's step in
+    fresh processes: with and without `tap_core.allocator`, and beside a base tree's (--base)."""
+    keep_freed_memory()  # as the trainer runs
     torch.manual_seed(0)
     policy = TapPolicy(TapConfig())
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=0.05)
@@ -74,6 +77,7 @@ def bench(args: BenchOptions) -> dict[str, float]:
     loop = loops["train.loop_samples_per_s"]
     conv_ms, embed_ms = _patch_embed_ms(3 if args.quick else 10)
     layouts = _layout_figures(3 if args.quick else 8)
+    children = _child_figures(base_tree(args), *((2, 5) if args.quick else (3, 10)))
     bound = _step_bound(matmul_flops, 2 if args.quick else 5)
     return {
         "train.samples_per_s": samples_per_s,
@@ -88,6 +92,7 @@ def bench(args: BenchOptions) -> dict[str, float]:
         "train.first_layer_speedup": conv_ms / embed_ms,
         **layouts,
         **bound,
+        **children,
     }
 
 
@@ -235,12 +240,13 @@ LOOP_MODES = ("step_alone", "loop", "loop_prefetch")  # what _loop_rates times, 
 
 
 def _write_episodes(root: str) -> None:
-    """4 compressed episodes of 61 random 128 px frames (noise: zstd's slowest case)."""
+    """4 compressed episodes of 61 random 128 px frames (noise: zstd's slowest case), each
+    with an instruction (Stage 2 trains on them too)."""
     gen = np.random.default_rng(0)
     for i in range(4):
         frames = gen.integers(0, 256, (61, 128, 128, 3), dtype=np.uint8)
-        write_episode(root, Episode(frames, gen.uniform(-1, 1, (60, 7)), np.zeros((61, 8))),
-                      name=f"ep{i}")
+        write_episode(root, Episode(frames, gen.uniform(-1, 1, (60, 7)), np.zeros((61, 8)),
+                                    instruction="put the carrot on the plate"), name=f"ep{i}")
 
 
 def _loop_rates(root: str, rounds: int, n: int) -> dict[str, float]:
@@ -290,7 +296,7 @@ def _loop_figures(rounds: int, n: int) -> dict[str, float]:
         env = {**os.environ, **{k: "1" for k in THREAD_VARS}}
         busy = subprocess.Popen([sys.executable, "-c", BUSY_TRAINER, root], env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                                cwd=Path(__file__).resolve().parents[2])
+                                cwd=HERE)
         try:
             busy.stdout.readline()  # "[train] ...": set up, stepping from here on
             time.sleep(2.0)
@@ -302,6 +308,58 @@ def _loop_figures(rounds: int, n: int) -> dict[str, float]:
             busy.kill()
             busy.wait()
     return loop_figures(quiet, loaded)
+
+
+STEP_CHILD = """import json, resource, sys, tempfile, time
+import torch
+from tap_core.train import TrainConfig, setup, train_step
+root, stage, threads, n = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+torch.set_num_threads(threads)
+with tempfile.TemporaryDirectory() as out:
+    s = setup(TrainConfig(data=[root], out=out, steps=10**6, eval_every=10**6,
+                          val_fraction=0.0, augment=True, stage=stage))
+    for step in range(3):
+        train_step(s, step)
+    faults, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
+    for step in range(3, 3 + n):
+        train_step(s, step)
+    ms = 1000 * (time.perf_counter() - t0) / n
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / n
+print(json.dumps({"ms": ms, "faults": faults}))
+"""
+CHILD_STAGES = {"stage1": ("inverse_dynamics", None), "stage2": ("behavior_cloning", 1)}
+
+
+def _child_figures(base: Path | None, rounds: int, n: int) -> dict[str, float]:
+    """ms and page faults per `train_step` (default config, augmented, batch 64) in a fresh
+    process each: Stage 1 at the bench's threads and Stage 2 at one (as the experiment trains
+    its policies), this tree as it runs, this tree with glibc's own malloc settings
+    (TAP_MALLOC=glibc: `tap_core.allocator` off), and with `base` the base tree's code;
+    interleaved round by round, medians."""
+    variants = {"tuned": (HERE, {}), "glibc": (HERE, {VARIABLE: "glibc"})}
+    if base is not None:
+        variants["base"] = (base, {})
+    runs: dict[tuple[str, str], list[dict]] = {}
+    with tempfile.TemporaryDirectory() as root:
+        _write_episodes(root)
+        for _ in range(rounds):
+            for name, (tree, env) in variants.items():
+                for stage, (trainer_stage, threads) in CHILD_STAGES.items():
+                    args = [root, trainer_stage, str(threads or torch.get_num_threads()), str(n)]
+                    runs.setdefault((name, stage), []).append(
+                        in_tree(tree, STEP_CHILD, args, env))
+    out: dict[str, float] = {}
+    for (name, stage), values in runs.items():
+        suffix = "" if name == "tuned" else f"_{name}"
+        out[f"train.{stage}_step_ms{suffix}"] = statistics.median(v["ms"] for v in values)
+        out[f"train.{stage}_faults_per_step{suffix}"] = statistics.median(
+            v["faults"] for v in values)
+    for stage in CHILD_STAGES:
+        ms = out[f"train.{stage}_step_ms"]
+        out[f"train.{stage}_allocator_speedup"] = out[f"train.{stage}_step_ms_glibc"] / ms
+        if base is not None:
+            out[f"train.{stage}_base_speedup"] = out[f"train.{stage}_step_ms_base"] / ms
+    return out
 
 
 def loop_figures(quiet: dict[str, float], loaded: dict[str, float]) -> dict[str, float]:

@@ -8,9 +8,11 @@ import copy
 import pytest
 import torch
 
+from tap_core.bench import BenchOptions, base_tree, in_tree
 from tap_core.bench import train as bench_train
 from tap_core.bench.train import contiguous_phi
 from tap_core.cli.bench import selected
+from tap_core.errors import ConfigError
 from tap_core.model import MapGELU, TapConfig, TapPolicy
 
 
@@ -67,3 +69,45 @@ def test_the_step_bound_shares_add_up_and_bound_what_the_convolutions_allow():
     conv, rest = out["train.conv_flop_share"], 1 - out["train.conv_flop_share"]
     assert out["train.peak_fraction_bound_convs"] == pytest.approx(
         1 / (conv / out["train.conv_peak_fraction"] + rest))
+
+
+def test_the_trainer_is_timed_in_fresh_processes_beside_glibc_and_a_base_tree(
+        monkeypatch, tmp_path):
+    """`_child_figures`: each round times this tree as it runs, this tree under glibc's own
+    malloc settings and the base tree, Stage 1 at the bench's threads and Stage 2 at one, in
+    that order; each speedup is the ratio of the figures it names."""
+    base = tmp_path / "base"
+    (base / "tap_core").mkdir(parents=True)
+    (base / "tap_core" / "__init__.py").write_text("")
+    calls = []
+
+    def fake(tree, code, args, env=None):
+        calls.append((tree, args[1], args[2], dict(env or {})))
+        ms = {bench_train.HERE: 100.0, base: 150.0}[tree] * (1.2 if env else 1.0)
+        return {"ms": ms + len(calls) % 2, "faults": 10.0 if env or tree == base else 1.0}
+
+    monkeypatch.setattr(bench_train, "in_tree", fake)
+    opts = BenchOptions(base=base)
+    out = bench_train._child_figures(base_tree(opts), rounds=2, n=1)
+    assert [(c[0], c[1], c[3]) for c in calls[:6]] == [
+        (bench_train.HERE, "inverse_dynamics", {}), (bench_train.HERE, "behavior_cloning", {}),
+        (bench_train.HERE, "inverse_dynamics", {"TAP_MALLOC": "glibc"}),
+        (bench_train.HERE, "behavior_cloning", {"TAP_MALLOC": "glibc"}),
+        (base, "inverse_dynamics", {}), (base, "behavior_cloning", {})]
+    assert len(calls) == 12 and {c[2] for c in calls if c[1] == "behavior_cloning"} == {"1"}
+    for stage in ("stage1", "stage2"):
+        ms = out[f"train.{stage}_step_ms"]
+        assert out[f"train.{stage}_allocator_speedup"] == pytest.approx(
+            out[f"train.{stage}_step_ms_glibc"] / ms)
+        assert out[f"train.{stage}_base_speedup"] == pytest.approx(
+            out[f"train.{stage}_step_ms_base"] / ms)
+        assert out[f"train.{stage}_faults_per_step_glibc"] == 10.0
+    with pytest.raises(ConfigError, match="no tap_core"):
+        base_tree(BenchOptions(base=tmp_path))
+
+
+def test_the_timed_child_runs_this_trees_trainer(tmp_path):
+    bench_train._write_episodes(str(tmp_path))
+    out = in_tree(bench_train.HERE, bench_train.STEP_CHILD,
+                  [str(tmp_path), "behavior_cloning", "1", "1"])
+    assert out["ms"] > 0 and out["faults"] >= 0

@@ -1,0 +1,64 @@
+"""tap_core.allocator: the trainer's tensors come from memory glibc keeps mapped, which ends
+most of each step's page faults and changes no number the trainer computes."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tap_core.allocator import VARIABLE
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc")
+
+TRAIN = """import hashlib, json, resource, sys, tempfile
+import numpy as np, torch
+from tap_core.allocator import keep_freed_memory
+from tap_core.data.episode import Episode, write_episode
+from tap_core.train import TrainConfig, setup, train_step
+gen = np.random.default_rng(0)
+with tempfile.TemporaryDirectory() as root:
+    for i in range(3):
+        frames = gen.integers(0, 256, (13, 128, 128, 3), dtype=np.uint8)
+        write_episode(root, Episode(frames, gen.uniform(-1, 1, (12, 7)), np.zeros((13, 8)),
+                                    instruction="put the carrot on the plate"), name=f"ep{i}")
+    s = setup(TrainConfig(data=[root], out=root + "/run", steps=100, val_fraction=0.0,
+                          model={"dropout": 0.1}, stage=sys.argv[1]))
+    losses = [train_step(s, step) for step in range(3)]
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    losses += [train_step(s, step) for step in range(3, 9)]
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / 6
+digest = hashlib.sha256()
+for name, value in sorted(s.policy.state_dict().items()):
+    digest.update(name.encode() + value.contiguous().numpy().tobytes())
+print(json.dumps({"applied": keep_freed_memory(), "faults": faults,
+                  "weights": digest.hexdigest(), "losses": losses}))
+"""
+
+
+def _train(stage: str, malloc: str | None) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != VARIABLE}
+    if malloc is not None:
+        env[VARIABLE] = malloc
+    done = subprocess.run([sys.executable, "-c", TRAIN, stage], cwd=ROOT, env=env, text=True,
+                          capture_output=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("stage", ["inverse_dynamics", "behavior_cloning"])
+def test_the_step_reuses_freed_memory_and_trains_the_same_bit_for_bit(stage):
+    """Nine steps at the default model config (maps above glibc's thresholds), augmented,
+    with dropout: the setting applied (TAP_MALLOC=glibc leaves glibc's own, and says so), at
+    most a quarter of glibc's page faults per step (measured: under a tenth for Stage 1), and
+    the same losses and final weights, byte for byte."""
+    default, kept = _train(stage, "glibc"), _train(stage, None)
+    assert default["applied"] is False and kept["applied"] is True
+    assert kept["faults"] < 0.25 * default["faults"], (kept["faults"], default["faults"])
+    assert len(kept["losses"]) == 9
+    assert (kept["losses"], kept["weights"]) == (default["losses"], default["weights"])
