@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -86,8 +87,9 @@ class TrainConfig:
     augment: bool = True  # random shift + colour jitter on frames (as the experiment trains)
     prefetch: bool = True
     """prepare the next batches (decoding, sampling, augmentation) on a background thread while
-    the current step runs; the batches and the losses are the same either way (off: each batch
-    is prepared in turn, on the training thread)"""
+    the current step runs, where a core is left for it (fewer torch threads than cores); the
+    batches and the losses are the same either way (off: each batch is prepared in turn, on
+    the training thread)"""
     model: Annotated[dict, _JSON_OBJECT, tyro.conf.arg(name="model_config")] = field(
         default_factory=dict
     )
@@ -328,9 +330,22 @@ def step_batch(s: Session, step: int):
 
 def step_batches(s: Session, steps: range, prefetch: bool | None = None) -> Prefetcher:
     """The batches of `steps` in order; prepared ahead on a background thread with `prefetch`
-    (cfg.prefetch when None). Use it as a context manager (it joins the thread)."""
-    ahead = s.cfg.prefetch if prefetch is None else prefetch
+    (when None: `prefetches(s.cfg)`). Use it as a context manager (it joins the thread)."""
+    ahead = prefetches(s.cfg) if prefetch is None else prefetch
     return Prefetcher(lambda step: step_batch(s, step), steps, PREFETCH_DEPTH if ahead else 0)
+
+
+def prefetches(cfg: TrainConfig) -> bool:
+    """Whether training prepares its batches ahead: cfg.prefetch, where a core is left for the
+    thread. With as many torch threads as cores it would take one of OpenMP's, and each of the
+    step's parallel regions waits at its barrier for the preempted thread: slower than no
+    prefetching (measured: docs/benchmarks.md, "Training data path")."""
+    return cfg.prefetch and torch.get_num_threads() < cores()
+
+
+def cores() -> int:
+    """The cores this process may run on (its affinity mask, as taskset and cgroups set it)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def train_step(s: Session, step: int, batch=None) -> float:

@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -21,6 +22,7 @@ from tap_core.data.batches import (
 from tap_core.data.datasets import InverseDynamicsDataset
 from tap_core.errors import ConfigError, DataError
 from tap_core.model import PatchEmbed
+from tap_core.parallel import torch_threads
 from tap_core.resume import resumed_step
 from tap_core.seeding import torch_step_seed
 from tap_core.train import TrainConfig, lr_at, run_training
@@ -305,16 +307,20 @@ def _prefetch_threads():
 
 
 def _recorded_run(cfg, monkeypatch):
-    """(the loss of every step, the final weights) of a run of cfg."""
-    losses, real = [], train_mod.train_step
+    """(the loss of every step, the final weights) of a run of cfg; every step checks that
+    batches are prepared ahead exactly when cfg.prefetch says (a core is left for it here)."""
+    losses, ahead, real = [], [], train_mod.train_step
+    monkeypatch.setattr(train_mod, "cores", lambda: torch.get_num_threads() + 1)
 
     def record(*args):
+        ahead.append(bool(_prefetch_threads()))
         losses.append(real(*args))
         return losses[-1]
 
     monkeypatch.setattr(train_mod, "train_step", record)
     policy, _ = run_training(cfg, progress=False)
     monkeypatch.setattr(train_mod, "train_step", real)
+    assert any(ahead) is cfg.prefetch
     return losses, policy.state_dict()
 
 
@@ -348,11 +354,28 @@ def test_a_batch_error_reaches_the_trainer_as_itself(square_data, tmp_path, monk
         return real(s, step)
 
     monkeypatch.setattr(train_mod, "step_batch", failing)
+    monkeypatch.setattr(train_mod, "cores", lambda: torch.get_num_threads() + 1)
     with pytest.raises(DataError) as raised:
         run_training(_cfg(square_data, tmp_path / "err", steps=20, prefetch=True),
                      progress=False)
     assert raised.value is err and prepared == list(range(7))
     assert not _prefetch_threads()
+
+
+def test_batches_are_prepared_ahead_only_where_a_core_is_left_for_the_thread(
+        monkeypatch, square_data, tmp_path):
+    """With as many torch threads as cores, a prefetching thread takes a core from OpenMP's
+    team, so the trainer prepares batches in turn; with a core to spare it prepares ahead;
+    `prefetch=False` always prepares in turn."""
+    on, off = (_cfg(square_data, tmp_path, prefetch=p) for p in (True, False))
+    with torch_threads(2):
+        for n_cores, want in ((2, False), (3, True), (8, True)):
+            monkeypatch.setattr(train_mod, "cores", lambda n=n_cores: n)
+            assert train_mod.prefetches(on) is want and train_mod.prefetches(off) is False
+    with torch_threads(1):
+        monkeypatch.setattr(train_mod, "cores", lambda: 2)  # two one-thread trainers, as the
+        assert train_mod.prefetches(on) is True  # experiment trains its policies
+    assert 1 <= train_mod.cores() <= (os.cpu_count() or 1)
 
 
 def test_prefetcher_yields_in_order_and_stops_its_thread():

@@ -24,6 +24,7 @@ from tap_core.parallel import THREAD_VARS, torch_threads
 from tap_core.train import (
     TrainConfig,
     make_optimizer,
+    prefetches,
     setup,
     step_batch,
     step_batches,
@@ -289,10 +290,13 @@ def _loop_figures(rounds: int, n: int) -> dict[str, float]:
     """The trainer's loop with and without prefetching beside its step alone (`_loop_rates`):
     as `tap bench` runs (its threads), and as the experiment trains its policies, two
     single-threaded training processes side by side (`loaded`: the second one is a real
-    `run_training` at the default config, started first and killed after)."""
+    `run_training` at the default config, started first and killed after). The trainer's own
+    loop is the mode `prefetches` picks at each setting's threads."""
+    default = TrainConfig(data=["-"])
     with tempfile.TemporaryDirectory() as root:
         _write_episodes(root)
         quiet = _loop_rates(root, rounds, n)
+        quiet["trainer"] = quiet["loop_prefetch" if prefetches(default) else "loop"]
         env = {**os.environ, **{k: "1" for k in THREAD_VARS}}
         busy = subprocess.Popen([sys.executable, "-c", BUSY_TRAINER, root], env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
@@ -304,6 +308,7 @@ def _loop_figures(rounds: int, n: int) -> dict[str, float]:
                 raise RuntimeError(f"the busy training process exited ({busy.returncode})")
             with torch_threads(1):
                 loaded = _loop_rates(root, rounds, n)
+                loaded["trainer"] = loaded["loop_prefetch" if prefetches(default) else "loop"]
         finally:
             busy.kill()
             busy.wait()
@@ -363,7 +368,9 @@ def _child_figures(base: Path | None, rounds: int, n: int) -> dict[str, float]:
 
 
 def loop_figures(quiet: dict[str, float], loaded: dict[str, float]) -> dict[str, float]:
-    """Bench figures from `_loop_rates` alone and loaded; each ratio is of figures named."""
+    """Bench figures from `_loop_rates` alone and loaded; each ratio is of figures named, and
+    `loop_ratio` / `loop_loaded_ratio` are of the trainer's own loop (its "trainer" rate: the
+    mode it runs at that setting's threads) over the step alone."""
     return {
         "train.step_alone_samples_per_s": quiet["step_alone"],
         "train.loop_samples_per_s": quiet["loop"],
@@ -375,4 +382,6 @@ def loop_figures(quiet: dict[str, float], loaded: dict[str, float]) -> dict[str,
         "train.loaded_loop_prefetch_samples_per_s": loaded["loop_prefetch"],
         "train.loaded_prefetch_speedup": loaded["loop_prefetch"] / loaded["loop"],
         "train.loop_prefetch_loaded_ratio": loaded["loop_prefetch"] / loaded["step_alone"],
+        "train.loop_ratio": quiet["trainer"] / quiet["step_alone"],
+        "train.loop_loaded_ratio": loaded["trainer"] / loaded["step_alone"],
     }

@@ -26,8 +26,13 @@ def test_train_bench_times_the_loop_with_and_without_prefetch(monkeypatch):
         return real(root, 1, 1)
 
     monkeypatch.setattr(bench_train, "_loop_rates", short)
+    picks = iter([False, True])  # the trainer's pick: in turn alone, ahead beside the other
+    monkeypatch.setattr(bench_train, "prefetches", lambda cfg: next(picks))
     out = bench_train._loop_figures(3, 3)
     assert calls == [(3, 3), (3, 3)]  # alone, then beside the busy trainer
+    assert out["train.loop_ratio"] == pytest.approx(
+        out["train.loop_samples_per_s"] / out["train.step_alone_samples_per_s"])
+    assert out["train.loop_loaded_ratio"] == out["train.loop_prefetch_loaded_ratio"]
     assert all(v > 0 for v in out.values())
     for prefix in ("train.", "train.loaded_"):
         assert out[f"{prefix}prefetch_speedup"] == pytest.approx(
