@@ -62,6 +62,13 @@ def process_pool(workers: int, initializer: Callable[[], None] | None = None
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+def available_cores() -> int:
+    """The cores this process may run on (its affinity mask, as taskset and cgroups set it)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def _noop() -> None:
     return None
 

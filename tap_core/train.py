@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -45,6 +44,7 @@ from tap_core.model import (
     action_bounds,
     initial_policy,
 )
+from tap_core.parallel import available_cores
 from tap_core.resume import load_resume, metrics_until, save_resume
 from tap_core.seeding import rng, torch_step_seed
 
@@ -340,12 +340,7 @@ def prefetches(cfg: TrainConfig) -> bool:
     thread. With as many torch threads as cores it would take one of OpenMP's, and each of the
     step's parallel regions waits at its barrier for the preempted thread: slower than no
     prefetching (measured: docs/benchmarks.md, "Training data path")."""
-    return cfg.prefetch and torch.get_num_threads() < cores()
-
-
-def cores() -> int:
-    """The cores this process may run on (its affinity mask, as taskset and cgroups set it)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return cfg.prefetch and torch.get_num_threads() < available_cores()
 
 
 def train_step(s: Session, step: int, batch=None) -> float:

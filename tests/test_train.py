@@ -310,7 +310,7 @@ def _recorded_run(cfg, monkeypatch):
     """(the loss of every step, the final weights) of a run of cfg; every step checks that
     batches are prepared ahead exactly when cfg.prefetch says (a core is left for it here)."""
     losses, ahead, real = [], [], train_mod.train_step
-    monkeypatch.setattr(train_mod, "cores", lambda: torch.get_num_threads() + 1)
+    monkeypatch.setattr(train_mod, "available_cores", lambda: torch.get_num_threads() + 1)
 
     def record(*args):
         ahead.append(bool(_prefetch_threads()))
@@ -354,7 +354,7 @@ def test_a_batch_error_reaches_the_trainer_as_itself(square_data, tmp_path, monk
         return real(s, step)
 
     monkeypatch.setattr(train_mod, "step_batch", failing)
-    monkeypatch.setattr(train_mod, "cores", lambda: torch.get_num_threads() + 1)
+    monkeypatch.setattr(train_mod, "available_cores", lambda: torch.get_num_threads() + 1)
     with pytest.raises(DataError) as raised:
         run_training(_cfg(square_data, tmp_path / "err", steps=20, prefetch=True),
                      progress=False)
@@ -370,12 +370,12 @@ def test_batches_are_prepared_ahead_only_where_a_core_is_left_for_the_thread(
     on, off = (_cfg(square_data, tmp_path, prefetch=p) for p in (True, False))
     with torch_threads(2):
         for n_cores, want in ((2, False), (3, True), (8, True)):
-            monkeypatch.setattr(train_mod, "cores", lambda n=n_cores: n)
+            monkeypatch.setattr(train_mod, "available_cores", lambda n=n_cores: n)
             assert train_mod.prefetches(on) is want and train_mod.prefetches(off) is False
     with torch_threads(1):
-        monkeypatch.setattr(train_mod, "cores", lambda: 2)  # two one-thread trainers, as the
+        monkeypatch.setattr(train_mod, "available_cores", lambda: 2)  # two one-thread trainers, as the
         assert train_mod.prefetches(on) is True  # experiment trains its policies
-    assert 1 <= train_mod.cores() <= (os.cpu_count() or 1)
+    assert 1 <= train_mod.available_cores() <= (os.cpu_count() or 1)
 
 
 def test_prefetcher_yields_in_order_and_stops_its_thread():
