@@ -18,16 +18,11 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc")
 
 TRAIN = """import hashlib, json, resource, sys, tempfile
-import numpy as np, torch
 from tap_core.allocator import keep_freed_memory
-from tap_core.data.episode import Episode, write_episode
+from tap_core.bench.train import write_random_episodes
 from tap_core.train import TrainConfig, setup, train_step
-gen = np.random.default_rng(0)
 with tempfile.TemporaryDirectory() as root:
-    for i in range(3):
-        frames = gen.integers(0, 256, (13, 128, 128, 3), dtype=np.uint8)
-        write_episode(root, Episode(frames, gen.uniform(-1, 1, (12, 7)), np.zeros((13, 8)),
-                                    instruction="put the carrot on the plate"), name=f"ep{i}")
+    write_random_episodes(root)
     s = setup(TrainConfig(data=[root], out=root + "/run", steps=100, val_fraction=0.0,
                           model={"dropout": 0.1}, stage=sys.argv[1]))
     losses = [train_step(s, step) for step in range(3)]

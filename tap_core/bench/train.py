@@ -240,7 +240,7 @@ def _patch_embed_ms(rounds: int) -> tuple[float, float]:
 LOOP_MODES = ("step_alone", "loop", "loop_prefetch")  # what _loop_rates times, in turn
 
 
-def _write_episodes(root: str) -> None:
+def write_random_episodes(root: str) -> None:
     """4 compressed episodes of 61 random 128 px frames (noise: zstd's slowest case), each
     with an instruction (Stage 2 trains on them too)."""
     gen = np.random.default_rng(0)
@@ -294,7 +294,7 @@ def _loop_figures(rounds: int, n: int) -> dict[str, float]:
     loop is the mode `prefetches` picks at each setting's threads."""
     default = TrainConfig(data=["-"])
     with tempfile.TemporaryDirectory() as root:
-        _write_episodes(root)
+        write_random_episodes(root)
         quiet = _loop_rates(root, rounds, n)
         quiet["trainer"] = quiet["loop_prefetch" if prefetches(default) else "loop"]
         env = {**os.environ, **{k: "1" for k in THREAD_VARS}}
@@ -346,7 +346,7 @@ def _child_figures(base: Path | None, rounds: int, n: int) -> dict[str, float]:
         variants["base"] = (base, {})
     runs: dict[tuple[str, str], list[dict]] = {}
     with tempfile.TemporaryDirectory() as root:
-        _write_episodes(root)
+        write_random_episodes(root)
         for _ in range(rounds):
             for name, (tree, env) in variants.items():
                 for stage, (trainer_stage, threads) in CHILD_STAGES.items():

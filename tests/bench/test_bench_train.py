@@ -112,7 +112,7 @@ def test_the_trainer_is_timed_in_fresh_processes_beside_glibc_and_a_base_tree(
 
 
 def test_the_timed_child_runs_this_trees_trainer(tmp_path):
-    bench_train._write_episodes(str(tmp_path))
+    bench_train.write_random_episodes(str(tmp_path))
     out = in_tree(bench_train.HERE, bench_train.STEP_CHILD,
                   [str(tmp_path), "behavior_cloning", "1", "1"])
     assert out["ms"] > 0 and out["faults"] >= 0
