@@ -7,7 +7,7 @@ are mapped afresh each time, so each step touches new pages: a page fault and a 
 per 4 KiB. `keep_freed_memory` serves allocations up to 32 MB from the heap and keeps up to
 1 GiB of freed memory mapped for the next step. Where the memory lies changes no arithmetic:
 the trainer's numbers are the same bit for bit (measured and tested: docs/benchmarks.md,
-"The allocator"). Off glibc, or with TAP_MALLOC=glibc, nothing is changed.
+"Page faults"). Off glibc, or with TAP_MALLOC=glibc, nothing is changed.
 """
 
 from __future__ import annotations

@@ -339,7 +339,7 @@ def prefetches(cfg: TrainConfig) -> bool:
     """Whether training prepares its batches ahead: cfg.prefetch, where a core is left for the
     thread. With as many torch threads as cores it would take one of OpenMP's, and each of the
     step's parallel regions waits at its barrier for the preempted thread: slower than no
-    prefetching (measured: docs/benchmarks.md, "Training data path")."""
+    prefetching (measured: docs/benchmarks.md, "Page faults, the prefetch rule")."""
     return cfg.prefetch and torch.get_num_threads() < available_cores()
 
 

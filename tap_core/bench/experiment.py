@@ -24,7 +24,7 @@ print(json.dumps({"total": sum(r.minutes for r in rows), **{r.phase: r.minutes f
 def bench(args: BenchOptions) -> dict[str, float]:
     """experiment.rate.*: play robot-seconds per wall-second, seconds per expert episode and
     per training step (one process); experiment.default_min.<phase> and .total: the default
-    scale's plan from those rates (target: total <= 90); experiment.smoke_s.<phase>: seconds
+    scale's plan from those rates (issue 46's target: total <= 45); experiment.smoke_s.<phase>: seconds
     of each phase of a smoke-scale experiment run here from nothing (skipped with --quick).
     With --base, the base tree's plan and this tree's, each priced by its own code in a fresh
     process, interleaved over two rounds (experiment.base_min.* / experiment.tree_min.*)."""
