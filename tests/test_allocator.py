@@ -3,18 +3,13 @@ most of each step's page faults and changes no number the trainer computes."""
 
 from __future__ import annotations
 
-import json
-import os
 import platform
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
 from tap_core.allocator import VARIABLE
+from tap_core.bench import HERE, in_tree
 
-ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc")
 
 TRAIN = """import hashlib, json, resource, sys, tempfile
@@ -38,12 +33,8 @@ print(json.dumps({"applied": keep_freed_memory(), "faults": faults,
 
 
 def _train(stage: str, malloc: str | None) -> dict:
-    env = {k: v for k, v in os.environ.items() if k != VARIABLE}
-    if malloc is not None:
-        env[VARIABLE] = malloc
-    done = subprocess.run([sys.executable, "-c", TRAIN, stage], cwd=ROOT, env=env, text=True,
-                          capture_output=True, check=True)
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    """TRAIN in a fresh process; TAP_MALLOC set to `malloc`, or empty (the default) for None."""
+    return in_tree(HERE, TRAIN, [stage], {VARIABLE: malloc or ""})
 
 
 @pytest.mark.parametrize("stage", ["inverse_dynamics", "behavior_cloning"])
