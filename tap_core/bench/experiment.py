@@ -9,6 +9,7 @@ import tempfile
 from pathlib import Path
 
 from tap_core.bench import HERE, BenchOptions, base_tree, in_tree
+from tap_core.bench.train import step_shares
 from tap_core.experiment import Experiment, measure_rates, plan, run_experiment
 
 PLAN_CHILD = """import json, sys, tempfile
@@ -24,7 +25,10 @@ print(json.dumps({"total": sum(r.minutes for r in rows), **{r.phase: r.minutes f
 def bench(args: BenchOptions) -> dict[str, float]:
     """experiment.rate.*: play robot-seconds per wall-second, seconds per expert episode and
     per training step (one process); experiment.default_min.<phase> and .total: the default
-    scale's plan from those rates (issue 46's target: total <= 45); experiment.smoke_s.<phase>: seconds
+    scale's plan from those rates (issue 46's target: total <= 45); experiment.floor_min.*: that
+    plan with each training phase cut to its step's share in the convolutions, matmuls and
+    attention (`kernels`), and with the GELUs too (`kernels_gelu`): what fusing every
+    memory-bound pass could at best give (`floor_minutes`); experiment.smoke_s.<phase>: seconds
     of each phase of a smoke-scale experiment run here from nothing (skipped with --quick).
     With --base, the base tree's plan and this tree's, each priced by its own code in a fresh
     process, interleaved over two rounds (experiment.base_min.* / experiment.tree_min.*)."""
@@ -57,9 +61,27 @@ def _priced(args: BenchOptions) -> dict[str, float]:
         rows = plan(default, rates)
         out |= {f"experiment.default_min.{r.phase}": round(r.minutes, 1) for r in rows}
         out["experiment.default_min.total"] = round(sum(r.minutes for r in rows), 1)
+        out |= floor_minutes(rows, step_shares(2 if args.quick else 5))
         if not args.quick:
             smoke = Experiment(scale="smoke", out=str(Path(tmp) / "smoke"), workers=args.workers)
             run_experiment(smoke)
             phases = json.loads((smoke.root / "phases.json").read_text())
             out |= {f"experiment.smoke_s.{k}": v["seconds"] for k, v in phases.items()}
+    return out
+
+
+TRAINED_BY = {"stage1": "stage1", "policies": "stage2"}  # plan phase -> the step it trains
+
+
+def floor_minutes(rows, shares: dict[str, tuple[float, float]]) -> dict[str, float]:
+    """The plan's total with each training phase's minutes times its step's kernel share
+    (`step_shares`: without, then with the GELUs), the other phases as priced; and the shares
+    themselves. The policies phase runs two steps side by side; its share is the lone step's."""
+    out = {f"experiment.kernel_share.{stage}": round(k, 3) for stage, (k, _) in shares.items()}
+    out |= {f"experiment.kernel_gelu_share.{stage}": round(g, 3)
+            for stage, (_, g) in shares.items()}
+    for i, name in enumerate(("kernels", "kernels_gelu")):
+        out[f"experiment.floor_min.{name}"] = round(sum(
+            r.minutes * (shares[TRAINED_BY[r.phase]][i] if r.phase in TRAINED_BY else 1.0)
+            for r in rows), 1)
     return out

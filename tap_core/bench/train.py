@@ -170,6 +170,10 @@ OP_CLASSES = {  # torch.profiler op names -> the class the step's bound is recko
                "aten::_scaled_dot_product_flash_attention_for_cpu_backward"),
 }
 OPTIMIZER_OPS = ("aten::_fused_adamw", "aten::_foreach_")  # prefixes of the optimiser's ops
+# the trainer's stages as the experiment trains them: (TrainConfig.stage, torch threads; None: the
+# bench's own)
+CHILD_STAGES = {"stage1": ("inverse_dynamics", None), "stage2": ("behavior_cloning", 1)}
+GELU_OPS = ("aten::gelu", "aten::gelu_backward")  # erf per element: compute, fused or not
 
 
 def _step_bound(matmul_flops: float, n: int) -> dict[str, float]:
@@ -214,6 +218,35 @@ def _step_bound(matmul_flops: float, n: int) -> dict[str, float]:
         "train.peak_fraction_bound_memory": ideal / (ideal + spent["other"]
                                                      + spent["optimizer"]),
     }
+
+
+def step_shares(n: int) -> dict[str, tuple[float, float]]:
+    """What any fusion of the trainer's step could leave of it, by stage: the share of
+    `train_step`'s profiled time (default config, its augmented batch read from compressed
+    episodes in turn) in the convolutions, matmuls and attention, and with phi's and
+    f_theta's GELUs too, over n steps after three untimed. Everything else (normalisation,
+    FiLM, copies, adds, the data path, the optimiser) is memory-bound: a fused kernel could
+    at best remove it. Stage 1 at this process's threads, Stage 2 at one (CHILD_STAGES: as
+    the experiment trains each)."""
+    out: dict[str, tuple[float, float]] = {}
+    with tempfile.TemporaryDirectory() as root:
+        write_random_episodes(root)
+        for stage, (trainer_stage, threads) in CHILD_STAGES.items():
+            with torch_threads(threads or torch.get_num_threads()):
+                s = setup(TrainConfig(data=[root], out=f"{root}/{stage}", steps=10**6,
+                                      eval_every=10**6, val_fraction=0.0, augment=True,
+                                      stage=trainer_stage))
+                for step in range(3):
+                    train_step(s, step)
+                with profile(activities=[ProfilerActivity.CPU]) as prof:
+                    for step in range(3, 3 + n):
+                        train_step(s, step)
+            self_us = {e.key: e.self_cpu_time_total for e in prof.key_averages()}
+            kernels = sum(self_us.get(op, 0.0) for ops in OP_CLASSES.values() for op in ops)
+            gelu = sum(self_us.get(op, 0.0) for op in GELU_OPS)
+            total = sum(self_us.values())
+            out[stage] = (kernels / total, (kernels + gelu) / total)
+    return out
 
 
 def _patch_embed_ms(rounds: int) -> tuple[float, float]:
@@ -332,7 +365,6 @@ with tempfile.TemporaryDirectory() as out:
     faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / n
 print(json.dumps({"ms": ms, "faults": faults}))
 """
-CHILD_STAGES = {"stage1": ("inverse_dynamics", None), "stage2": ("behavior_cloning", 1)}
 
 
 def _child_figures(base: Path | None, rounds: int, n: int) -> dict[str, float]:
@@ -341,7 +373,7 @@ def _child_figures(base: Path | None, rounds: int, n: int) -> dict[str, float]:
     its policies), this tree as it runs, this tree with glibc's own malloc settings
     (TAP_MALLOC=glibc: `tap_core.allocator` off), and with `base` the base tree's code;
     interleaved round by round, medians."""
-    variants = {"tuned": (HERE, {}), "glibc": (HERE, {VARIABLE: "glibc"})}
+    variants = {"tuned": (HERE, {VARIABLE: ""}), "glibc": (HERE, {VARIABLE: "glibc"})}
     if base is not None:
         variants["base"] = (base, {})
     runs: dict[tuple[str, str], list[dict]] = {}

@@ -88,14 +88,17 @@ def test_the_trainer_is_timed_in_fresh_processes_beside_glibc_and_a_base_tree(
 
     def fake(tree, code, args, env=None):
         calls.append((tree, args[1], args[2], dict(env or {})))
-        ms = {bench_train.HERE: 100.0, base: 150.0}[tree] * (1.2 if env else 1.0)
-        return {"ms": ms + len(calls) % 2, "faults": 10.0 if env or tree == base else 1.0}
+        glibc = (env or {}).get("TAP_MALLOC") == "glibc"
+        ms = {bench_train.HERE: 100.0, base: 150.0}[tree] * (1.2 if glibc else 1.0)
+        return {"ms": ms + len(calls) % 2, "faults": 10.0 if glibc or tree == base else 1.0}
 
     monkeypatch.setattr(bench_train, "in_tree", fake)
     opts = BenchOptions(base=base)
     out = bench_train._child_figures(base_tree(opts), rounds=2, n=1)
     assert [(c[0], c[1], c[3]) for c in calls[:6]] == [
-        (bench_train.HERE, "inverse_dynamics", {}), (bench_train.HERE, "behavior_cloning", {}),
+        # this tree as it runs, whatever TAP_MALLOC the developer's shell exports
+        (bench_train.HERE, "inverse_dynamics", {"TAP_MALLOC": ""}),
+        (bench_train.HERE, "behavior_cloning", {"TAP_MALLOC": ""}),
         (bench_train.HERE, "inverse_dynamics", {"TAP_MALLOC": "glibc"}),
         (bench_train.HERE, "behavior_cloning", {"TAP_MALLOC": "glibc"}),
         (base, "inverse_dynamics", {}), (base, "behavior_cloning", {})]
@@ -116,3 +119,11 @@ def test_the_timed_child_runs_this_trees_trainer(tmp_path):
     out = in_tree(bench_train.HERE, bench_train.STEP_CHILD,
                   [str(tmp_path), "behavior_cloning", "1", "1"])
     assert out["ms"] > 0 and out["faults"] >= 0
+
+
+def test_step_shares_are_the_kernels_share_of_each_stages_trainer_step():
+    shares = bench_train.step_shares(n=1)
+    assert set(shares) == {"stage1", "stage2"}
+    for kernels, with_gelu in shares.values():
+        # the convolutions and matmuls are most of a step, never all of it; the GELUs add
+        assert 0.2 < kernels < with_gelu < 1.0
