@@ -14,6 +14,7 @@ from tap_core import checkpoint
 from tap_core.cli import main
 from tap_core.data.batches import (
     Prefetcher,
+    _shift,
     augment,
     augment_batch,
     batch_indices,
@@ -242,6 +243,26 @@ def test_augmentation_is_a_replicate_padded_crop_and_jitter():
         mean = crop.mean(dim=(1, 2, 3), keepdim=True)
         want = ((crop - mean) * contrast + mean * brightness).clamp(0, 1)
         torch.testing.assert_close(got, want)
+
+
+def test_the_shift_is_the_replicate_padded_crop_exactly_on_stored_frames():
+    """On uint8 frames as stored (what training shifts), every shift up to the pad, odd
+    sizes: the crop of the replicate-padded frame, value for value; and augmenting the stored
+    frames gives the floats of augmenting them scaled first, bit for bit."""
+    frames = torch.randint(0, 256, (2, 11, 13, 3), dtype=torch.uint8)  # (B, H, W, C)
+    padded = torch.nn.functional.pad(frames.permute(0, 3, 1, 2).float(), (4,) * 4,
+                                     mode="replicate")
+    for dy in range(-4, 5):
+        for dx in range(-4, 5):
+            out = np.empty((11, 13, 3), np.uint8)
+            _shift(out, frames[1].numpy(), dy, dx)
+            want = padded[1, :, 4 + dy:4 + dy + 11, 4 + dx:4 + dx + 13].permute(1, 2, 0)
+            assert torch.equal(torch.from_numpy(out).float(), want), (dy, dx)
+    stored = frames.permute(0, 3, 1, 2)  # channels-last, as batches are
+    scaled = stored.float().div_(255.0)
+    got = augment(stored, torch.Generator().manual_seed(3))
+    assert torch.equal(got, augment(scaled, torch.Generator().manual_seed(3)))
+    assert got.dtype == torch.float32 and not torch.equal(got, scaled)
 
 
 def test_stage1_pairs_share_one_augmentation():

@@ -22,45 +22,71 @@ from tap_core.model import Stage
 from tap_core.seeding import rng, torch_step_seed
 
 
-def get_batch(ds, indices: np.ndarray, stage: Stage):
-    """Stack items into (obs, goal, actions); frames as float in [0, 1], (B, 3, H, W) in
-    channels-last memory (the episodes' own (B, H, W, 3) layout: no transposed copy, and the
-    layout phi's patch embedding reads fastest)."""
+def get_batch(ds, indices: np.ndarray, stage: Stage, scaled: bool = True):
+    """Stack items into (obs, goal, actions); frames (B, 3, H, W) in channels-last memory (the
+    episodes' own (B, H, W, 3) layout: no transposed copy, and the layout phi's patch
+    embedding reads fastest), as float in [0, 1], or with `scaled=False` the stored uint8
+    (what `augment` shifts: a quarter of the bytes)."""
     items = [ds[int(i)] for i in indices]
-    obs = _to_float(np.stack([it[0].numpy() for it in items]))
+    frames = _to_float if scaled else _channels_last
+    obs = frames(np.stack([it[0].numpy() for it in items]))
     actions = torch.stack([it[2] for it in items])
     if stage == Stage.INVERSE_DYNAMICS:
-        goal = _to_float(np.stack([it[1].numpy() for it in items]))
+        goal = frames(np.stack([it[1].numpy() for it in items]))
     else:
         goal = [it[1] for it in items]
     return obs, goal, actions
 
 
+def _channels_last(frames: np.ndarray) -> torch.Tensor:
+    """(B, H, W, 3) -> a (B, 3, H, W) view with channels-last strides."""
+    return torch.from_numpy(frames).permute(0, 3, 1, 2)
+
+
 def _to_float(frames: np.ndarray) -> torch.Tensor:
     """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1], channels-last strides."""
-    return torch.from_numpy(frames).float().div_(255.0).permute(0, 3, 1, 2)
+    return _channels_last(frames).float().div_(255.0)
 
 
 def augment(frames: torch.Tensor, generator: torch.Generator, pad: int = 4) -> torch.Tensor:
     """Random shift (replicate-pad by `pad`, then crop) and brightness/contrast jitter, per
-    sample; (B, C, H, W) in, channels-last (B, C, H, W) out.
+    sample; (B, C, H, W) in, as float in [0, 1] or as stored (uint8, scaled here by 1 / 255),
+    channels-last float (B, C, H, W) out.
 
-    The shift is one row gather: a replicate-padded crop at offset (dy, dx) reads pixel
-    (clamp(r + dy - pad), clamp(c + dx - pad)), so no padded copy and no per-sample loop."""
+    The shift is a copy per sample (`_shift`) on the frames as given, before any float
+    conversion: uint8 frames move a quarter of the bytes, and scaling after the shift gives
+    the same floats as before it."""
     b, c, h, w = frames.shape
     dx = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
     dy = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
     brightness = 1 + 0.2 * (torch.rand(b, 1, 1, 1, generator=generator) - 0.5)
     contrast = 1 + 0.2 * (torch.rand(b, 1, 1, 1, generator=generator) - 0.5)
-    rows = (torch.arange(h) + dy[:, None] - pad).clamp_(0, h - 1)  # (B, H)
-    cols = (torch.arange(w) + dx[:, None] - pad).clamp_(0, w - 1)  # (B, W)
-    pixel = (torch.arange(b)[:, None, None] * (h * w) + rows[:, :, None] * w + cols[:, None, :])
-    hwc = frames.permute(0, 2, 3, 1).reshape(b * h * w, c)  # a view for channels-last frames
-    out = hwc.index_select(0, pixel.reshape(-1)).view(b, h, w, c)
+    src = frames.permute(0, 2, 3, 1).numpy()  # (B, H, W, C): a view for channels-last frames
+    shifted = np.empty(src.shape, src.dtype)
+    for i in range(b):
+        _shift(shifted[i], src[i], int(dy[i]) - pad, int(dx[i]) - pad)
+    out = torch.from_numpy(shifted)
+    if out.dtype == torch.uint8:
+        out = out.float().div_(255.0)
     mean = out.mean(dim=(1, 2, 3), keepdim=True)
     # (out - mean) * contrast + mean * brightness, in place
     out = out.mul_(contrast).add_(mean * (brightness - contrast)).clamp_(0, 1)
     return out.permute(0, 3, 1, 2)
+
+
+def _shift(out: np.ndarray, src: np.ndarray, dy: int, dx: int) -> None:
+    """out[r, c] = src[clamp(r + dy), clamp(c + dx)] for (H, W, C) arrays: the frame shifted
+    by (dy, dx), its edge rows and columns repeated where the shift leaves the frame (a
+    replicate-padded crop). The rows and columns that read inside the frame are one block
+    copy; the rest repeat the block's edge, rows first, then whole columns."""
+    h, w = src.shape[:2]
+    r0, r1 = max(0, -dy), h - max(0, dy)  # the rows of out that read a row of src
+    c0, c1 = max(0, -dx), w - max(0, dx)
+    out[r0:r1, c0:c1] = src[r0 + dy:r1 + dy, c0 + dx:c1 + dx]
+    out[:r0, c0:c1] = out[r0:r0 + 1, c0:c1]
+    out[r1:, c0:c1] = out[r1 - 1:r1, c0:c1]
+    out[:, :c0] = out[:, c0:c0 + 1]
+    out[:, c1:] = out[:, c1 - 1:c1]
 
 
 def augment_batch(obs, goal, stage: Stage, generator: torch.Generator):
@@ -83,7 +109,7 @@ def train_batch(ds, stage: Stage, seed: int, step: int, rank: int, size: int,
     none from torch's global one (the step's dropout), so it may be prepared on another
     thread, ahead of the step, and still be this step's batch bit for bit."""
     idx = batch_indices(seed, step, rank, len(ds), size)
-    obs, goal, actions = get_batch(ds, idx, stage)
+    obs, goal, actions = get_batch(ds, idx, stage, scaled=not augmented)
     if augmented:
         gen = torch.Generator().manual_seed(torch_step_seed(seed, step, rank))
         obs, goal = augment_batch(obs, goal, stage, gen)
