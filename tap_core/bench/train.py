@@ -375,7 +375,7 @@ def _child_figures(base: Path | None, rounds: int, n: int) -> dict[str, float]:
     interleaved round by round, medians."""
     variants = {"tuned": (HERE, {VARIABLE: ""}), "glibc": (HERE, {VARIABLE: "glibc"})}
     if base is not None:
-        variants["base"] = (base, {})
+        variants["base"] = (base, {VARIABLE: ""})
     runs: dict[tuple[str, str], list[dict]] = {}
     with tempfile.TemporaryDirectory() as root:
         write_random_episodes(root)

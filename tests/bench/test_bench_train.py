@@ -96,12 +96,13 @@ def test_the_trainer_is_timed_in_fresh_processes_beside_glibc_and_a_base_tree(
     opts = BenchOptions(base=base)
     out = bench_train._child_figures(base_tree(opts), rounds=2, n=1)
     assert [(c[0], c[1], c[3]) for c in calls[:6]] == [
-        # this tree as it runs, whatever TAP_MALLOC the developer's shell exports
+        # each tree as it runs, whatever TAP_MALLOC the developer's shell exports
         (bench_train.HERE, "inverse_dynamics", {"TAP_MALLOC": ""}),
         (bench_train.HERE, "behavior_cloning", {"TAP_MALLOC": ""}),
         (bench_train.HERE, "inverse_dynamics", {"TAP_MALLOC": "glibc"}),
         (bench_train.HERE, "behavior_cloning", {"TAP_MALLOC": "glibc"}),
-        (base, "inverse_dynamics", {}), (base, "behavior_cloning", {})]
+        (base, "inverse_dynamics", {"TAP_MALLOC": ""}),
+        (base, "behavior_cloning", {"TAP_MALLOC": ""})]
     assert len(calls) == 12 and {c[2] for c in calls if c[1] == "behavior_cloning"} == {"1"}
     for stage in ("stage1", "stage2"):
         ms = out[f"train.{stage}_step_ms"]
