@@ -11,6 +11,7 @@ from pathlib import Path
 from tap_core.bench import HERE, BenchOptions, base_tree, in_tree
 from tap_core.bench.train import step_shares
 from tap_core.experiment import Experiment, measure_rates, plan, run_experiment
+from tap_core.experiment.planning import PhaseCost
 
 PLAN_CHILD = """import json, sys, tempfile
 from pathlib import Path
@@ -73,7 +74,7 @@ def _priced(args: BenchOptions) -> dict[str, float]:
 TRAINED_BY = {"stage1": "stage1", "policies": "stage2"}  # plan phase -> the step it trains
 
 
-def floor_minutes(rows, shares: dict[str, tuple[float, float]]) -> dict[str, float]:
+def floor_minutes(rows: list[PhaseCost], shares: dict[str, tuple[float, float]]) -> dict[str, float]:
     """The plan's total with each training phase's minutes times its step's kernel share
     (`step_shares`: without, then with the GELUs), the other phases as priced; and the shares
     themselves. The policies phase runs two steps side by side; its share is the lone step's."""

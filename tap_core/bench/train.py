@@ -199,7 +199,7 @@ def _step_bound(matmul_flops: float, n: int) -> dict[str, float]:
         for _ in range(n):
             step()
         wall = (time.perf_counter() - t0) / n
-    self_s = {e.key: e.self_cpu_time_total / 1e6 / n for e in prof.key_averages()}
+    self_s = _self_seconds(prof, n)
     total_s = sum(self_s.values())
     spent = {name: sum(self_s.get(op, 0.0) for op in ops) for name, ops in OP_CLASSES.items()}
     spent["optimizer"] = sum(t for op, t in self_s.items() if op.startswith(OPTIMIZER_OPS))
@@ -220,6 +220,19 @@ def _step_bound(matmul_flops: float, n: int) -> dict[str, float]:
     }
 
 
+def _self_seconds(prof, n: int) -> dict[str, float]:
+    """Self CPU seconds per step by op name, from a torch.profiler run over n steps."""
+    return {e.key: e.self_cpu_time_total / 1e6 / n for e in prof.key_averages()}
+
+
+def _bench_session(root: str, out: str, stage: str = "inverse_dynamics"):
+    """A trainer's session over the episodes in `root` (`write_random_episodes`), as the
+    bench times it: the default config, augmented, every transition for training, no
+    validation or checkpoint within reach."""
+    return setup(TrainConfig(data=[root], out=out, steps=10**6, eval_every=10**6,
+                             val_fraction=0.0, augment=True, stage=stage))
+
+
 def step_shares(n: int) -> dict[str, tuple[float, float]]:
     """What any fusion of the trainer's step could leave of it, by stage: the share of
     `train_step`'s profiled time (default config, its augmented batch read from compressed
@@ -233,18 +246,16 @@ def step_shares(n: int) -> dict[str, tuple[float, float]]:
         write_random_episodes(root)
         for stage, (trainer_stage, threads) in CHILD_STAGES.items():
             with torch_threads(threads or torch.get_num_threads()):
-                s = setup(TrainConfig(data=[root], out=f"{root}/{stage}", steps=10**6,
-                                      eval_every=10**6, val_fraction=0.0, augment=True,
-                                      stage=trainer_stage))
+                s = _bench_session(root, f"{root}/{stage}", trainer_stage)
                 for step in range(3):
                     train_step(s, step)
                 with profile(activities=[ProfilerActivity.CPU]) as prof:
                     for step in range(3, 3 + n):
                         train_step(s, step)
-            self_us = {e.key: e.self_cpu_time_total for e in prof.key_averages()}
-            kernels = sum(self_us.get(op, 0.0) for ops in OP_CLASSES.values() for op in ops)
-            gelu = sum(self_us.get(op, 0.0) for op in GELU_OPS)
-            total = sum(self_us.values())
+            self_s = _self_seconds(prof, n)
+            kernels = sum(self_s.get(op, 0.0) for ops in OP_CLASSES.values() for op in ops)
+            gelu = sum(self_s.get(op, 0.0) for op in GELU_OPS)
+            total = sum(self_s.values())
             out[stage] = (kernels / total, (kernels + gelu) / total)
     return out
 
@@ -289,9 +300,8 @@ def _loop_rates(root: str, rounds: int, n: int) -> dict[str, float]:
     of LOOP_MODES: step_alone (one batch prepared beforehand: the step without its data
     path), loop (each batch read from the compressed episodes and augmented in turn) and
     loop_prefetch (the same batches prepared ahead on the trainer's background thread)."""
-    cfg = TrainConfig(data=[root], out=f"{root}/run", steps=10**6, eval_every=10**6,
-                      val_fraction=0.0, augment=True)
-    session = setup(cfg)
+    session = _bench_session(root, f"{root}/run")
+    cfg = session.cfg
     fixed = step_batch(session, 0)
     for step in range(3):
         train_step(session, step)
