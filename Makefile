@@ -30,11 +30,14 @@ lint: $(STAMP)
 # and Chromium for about a minute; after the rest of the suite in one process it stalled). Every
 # part runs even when one before it fails, and scripts/test_parts.sh prints one line per part.
 # BROWSER_ENV sets variables for the browser test alone (CI runs it as another machine would).
+# OTHER_ENV, when set, runs the other-machine group under those variables beside the browser test
+# (scripts/test_parts.sh names the group; CI sets it).
 # TEST_WORKERS pytest-xdist processes share the suite (whole files each: module fixtures once).
 BROWSER_ENV ?=
+OTHER_ENV ?=
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	bash scripts/test_parts.sh $(VENV) $(TEST_WORKERS) "$(BROWSER_ENV)"
+	bash scripts/test_parts.sh $(VENV) $(TEST_WORKERS) "$(BROWSER_ENV)" "$(OTHER_ENV)"
 
 # A Python 3.12 venv with lerobot[dataset,training]==0.6.1 outside the repository (LeRobot cannot share this
 # project's venv); with it, `make test` checks that LeRobot reads our exports and we read its,
