@@ -21,8 +21,11 @@ part() {  # part NAME COMMAND...: run it, keep its output's last summary line an
 
 part ruff "$venv/bin/ruff" check .
 part imports "$venv/bin/lint-imports"
-# -rs prints every skipped test with its reason; whole files per worker (module fixtures once)
+# -rs prints every skipped test with its reason; whole files per worker (module fixtures once),
+# in the order tests/conftest.py gives them (the files with a slow test first): xdist's own
+# reorder, by test count, would hand out the two-minute files of one test last
 part suite "$venv/bin/python" -m pytest -q -rs --durations=10 -n "$workers" --dist loadfile \
+    --no-loadscope-reorder \
     --ignore=tests/pages/test_browser.py --ignore=tests/pages/test_browser_oidc.py
 if [ -n "$other_env" ]; then
     echo "[test] other: env $other_env pytest ${OTHER_TESTS[*]} (beside the browser part)"

@@ -55,6 +55,15 @@ def square_data(tmp_path):
     return root
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The files that hold a `slow` test run first, each file's tests together and in order: the
+    xdist workers (`--dist loadfile`, a whole file each) then take the longest files first and
+    the short ones fill in after, instead of one worker finishing a long file alone at the end
+    (the slow files sort last by name)."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)  # stable
+
+
 REQUIRE_ENV = "TAP_REQUIRE"  # e.g. "postgres,browser,ray" (set by .ci/run)
 
 
