@@ -58,8 +58,8 @@ def square_data(tmp_path):
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """The files that hold a `slow` test run first, each file's tests together and in order: the
     xdist workers (`--dist loadfile`, a whole file each) then take the longest files first and
-    the short ones fill in after, instead of one worker finishing a long file alone at the end
-    (the slow files sort last by name)."""
+    the short ones fill in after. `make test` passes `--no-loadscope-reorder`, or xdist would
+    sort the files by their number of tests and hand out the long files of one test last."""
     slow_files = {item.path for item in items if item.get_closest_marker("slow")}
     items.sort(key=lambda item: item.path not in slow_files)  # stable
 
