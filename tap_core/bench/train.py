@@ -301,7 +301,6 @@ def _loop_rates(root: str, rounds: int, n: int) -> dict[str, float]:
     path), loop (each batch read from the compressed episodes and augmented in turn) and
     loop_prefetch (the same batches prepared ahead on the trainer's background thread)."""
     session = _bench_session(root, f"{root}/run")
-    cfg = session.cfg
     fixed = step_batch(session, 0)
     for step in range(3):
         train_step(session, step)
@@ -318,7 +317,7 @@ def _loop_rates(root: str, rounds: int, n: int) -> dict[str, float]:
                     if step == steps.start + 1:
                         t0 = time.perf_counter()
                     train_step(session, step, batch)
-            rates[mode].append(n * cfg.batch_size / (time.perf_counter() - t0))
+            rates[mode].append(n * session.cfg.batch_size / (time.perf_counter() - t0))
     return {mode: statistics.median(values) for mode, values in rates.items()}
 
 
