@@ -31,7 +31,7 @@ from tap_core.evaluation.protocol import (
     fingerprint,
     model_name,
 )
-from tap_core.evaluation.rollout import PolicyAgent, cached_agent, record, rollout
+from tap_core.evaluation.rollout import PolicyAgent, cached_agent, record, rollout, rollout_env
 from tap_core.evaluation.runner import eval_folder, release_gl
 from tap_core.model import ACTION_NAMES, Stage
 from tap_core.parallel import torch_threads
@@ -143,7 +143,7 @@ def run_policies(task: str, seed: int, perturbation: Any, models: dict[str, str]
     url = store_url or default_db_url()
     out = eval_folder(url, out_dir)
     fields_ = perturbation_fields(perturbation)
-    env = make_env(task, perturbation, seed=int(seed))
+    env = rollout_env(task, perturbation, seed=int(seed))
     store = LabelStore(url)
     with _RUN_LOCK:  # cached agents keep per-episode state (the instruction)
         try:

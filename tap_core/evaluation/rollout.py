@@ -99,8 +99,17 @@ class Rollout:
     final_poses: dict[str, list[float]]
 
 
+def rollout_env(task: str, perturbation=None, seed: int = 0):
+    """The env a rollout runs in: `make_env` without the segmentation pass. A rollout keeps
+    the RGB frames only, and they are the same bytes without it (one framebuffer read where
+    the segmentation doubled its width; the trial's cost: docs/benchmarks.md, "Rollouts
+    without segmentation")."""
+    return make_env(task, perturbation, seed=seed, render_seg=False)
+
+
 def rollout(env, agent, seed: int, on_step: Callable[[int, int], None] | None = None) -> Rollout:
-    """Run one episode of `agent` in `env` from reset(seed) to the task's step limit."""
+    """Run one episode of `agent` in `env` (a `rollout_env`) from reset(seed) to the task's
+    step limit."""
     obs = env.reset(seed=seed)
     agent.reset(env)
     recorder = TraceRecorder(env.task.name, env.instruction, env.cfg.control_hz)
@@ -165,7 +174,7 @@ def run_job(job: Job, out_dir: str, keep_videos: str) -> dict[str, Any]:
     key = (threading.get_ident(), job.task, repr(sorted(job.perturbation.items())),
            pert.distractor_names(job.seed))
     if key not in _ENVS:
-        _ENVS[key] = make_env(job.task, pert, seed=job.seed)
+        _ENVS[key] = rollout_env(job.task, pert, seed=job.seed)
     t0 = time.perf_counter()
     result = rollout(_ENVS[key], _AGENTS[job.checkpoint], job.seed)
     return record(job, result, out_dir, keep_videos,

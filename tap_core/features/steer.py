@@ -22,11 +22,10 @@ from tqdm import tqdm
 from tap_core.constants import CONTROL_HZ
 from tap_core.errors import ConfigError
 from tap_core.evaluation.protocol import SPLITS
-from tap_core.evaluation.rollout import rollout
+from tap_core.evaluation.rollout import rollout, rollout_env
 from tap_core.features.readers import reader_of
 from tap_core.features.sae import TopKSAE
 from tap_core.model import ACTION_NAMES
-from tap_core.sim import make_env
 
 MEASURES = ("ee_x", "ee_y", "ee_z", "ee_vx", "ee_vy", "ee_vz", "ee_speed", "gripper",
             "gripper_v", "target_dist", "first_close", *(f"a_{n}" for n in ACTION_NAMES))
@@ -127,7 +126,7 @@ def run(policy, saes: dict[str, TopKSAE], interventions: Sequence[Intervention],
                unit="episode", disable=not progress)
     for task in tasks:
         for seed in seeds:
-            env = make_env(task, scenario, seed=seed)
+            env = rollout_env(task, scenario, seed=seed)
             if max_steps is not None:
                 env.max_steps = min(env.max_steps, int(max_steps))
             for what in conditions:

@@ -18,7 +18,7 @@ import pandas as pd
 import torch
 
 from tap_core.errors import ConfigError
-from tap_core.evaluation.rollout import cached_agent, rollout
+from tap_core.evaluation.rollout import cached_agent, rollout, rollout_env
 from tap_core.features import hidden
 from tap_core.features.data import EpisodeFrames, cached_episode
 from tap_core.features.layers import SPATIAL, capture, goals
@@ -33,7 +33,7 @@ from tap_core.policies.base import INSTRUCTION, NEXT_OBS, exclusive
 from tap_core.policies.native import NativePolicy
 from tap_core.policies.qwen import QwenFastPolicy
 from tap_core.policies.spec import EXPERT, NATIVE, PolicyRef
-from tap_core.sim import Perturbation, make_env
+from tap_core.sim import Perturbation
 from tap_core.workspace import REPO_ROOT, default_db_url, file_sha256, workspace_dir
 
 QWEN = "qwen_fast"
@@ -250,7 +250,7 @@ def steered_side_by_side(folder: str | Path, model: str, layer: str, feature: in
     what = Intervention(layer, feature, "ablate" if ablate else "add", alpha,
                         float(row.iloc[0].typical))
     runs, rows = [], []
-    env = make_env(task, scenario, seed=seed)  # one scene; each run resets it to seed's state
+    env = rollout_env(task, scenario, seed=seed)  # one scene; each run resets it to seed's state
     if max_steps is not None:
         env.max_steps = min(env.max_steps, int(max_steps))
     try:

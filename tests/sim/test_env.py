@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from tap_core.errors import SimError
+from tap_core.evaluation.protocol import PAPER_SCENARIOS
+from tap_core.evaluation.rollout import rollout_env
 from tap_core.sim import CATEGORIES, STATE_DIM, TASKS, make_env
 from tap_core.sim.controller import WORKSPACE_HIGH
 
@@ -34,6 +36,26 @@ def test_observation_layout_and_segmentation() -> None:
     assert carrot[0] > 150 and carrot[2] < 80
     assert env.render(96, 80).shape == (80, 96, 3)
     env.close()
+
+
+@pytest.mark.parametrize("scenario", PAPER_SCENARIOS)
+def test_a_rollout_env_renders_the_same_rgb_bytes_without_the_segmentation_pass(scenario) -> None:
+    """`rollout_env` skips the segmentation pass (a rollout keeps only RGB): the frames, and
+    so the policy's actions, must not change with it."""
+    envs = [make_env("put_carrot_on_plate", None if scenario == "standard" else scenario,
+                     seed=4), rollout_env("put_carrot_on_plate",
+                                          None if scenario == "standard" else scenario, seed=4)]
+    try:
+        with_seg, without = (env.reset(seed=4) for env in envs)
+        assert with_seg.seg is not None and without.seg is None
+        np.testing.assert_array_equal(with_seg.rgb, without.rgb)
+        for action in ([0.02, 0.0, -0.01, 0.0, 0.0, 0.1, 0.0], [0.0, -0.02, 0.0, 0.0, 0.0, 0.0, 1.0]):
+            (a, _), (b, _) = (env.step(np.array(action)) for env in envs)
+            np.testing.assert_array_equal(a.rgb, b.rgb)
+            assert not np.array_equal(a.rgb, with_seg.rgb)  # the arm moved in the frame
+    finally:
+        for env in envs:
+            env.close()
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))

@@ -21,7 +21,7 @@ from tap_core.evaluation.replay.config import (
     ReplayMismatch,
 )
 from tap_core.evaluation.replay.source import ReplaySource, policy_agent
-from tap_core.evaluation.rollout import rollout
+from tap_core.evaluation.rollout import rollout, rollout_env
 from tap_core.sim import make_env
 from tap_core.sim.overlays import FrameFacts, Overlays, draw
 from tap_core.sim.render import FrameRenderer, release_gl
@@ -251,7 +251,7 @@ def with_states(src: ReplaySource, closed_loop: bool = False) -> tuple[Any, floa
     if tr.actions is None and not closed_loop:
         raise NotReplayable(f"{name}: its trace (version 1) stores no actions to drive")
     agent = policy_agent(src) if closed_loop else StoredActions(tr.actions)
-    env = make_env(src.task, src.perturbation, seed=src.seed)
+    env = rollout_env(src.task, src.perturbation, seed=src.seed)
     try:
         result = rollout(env, agent, src.seed)
     finally:
