@@ -21,7 +21,7 @@ class BenchOptions:
     workers: int = 2  # worker processes where a bench uses them
     only: list[str] = field(default_factory=list)  # run only benches whose entry matches
     base: Path | None = None  # a checkout of another commit (a folder holding tap_core/): the
-    # train and experiment benches time its code beside this tree's, interleaved
+    # train, experiment and evaluate benches time its code beside this tree's, interleaved
 
 
 HERE = Path(__file__).resolve().parents[2]  # the tree this tap_core was imported from
