@@ -100,10 +100,9 @@ class Rollout:
 
 
 def rollout_env(task: str, perturbation=None, seed: int = 0):
-    """The env a rollout runs in: `make_env` without the segmentation pass. A rollout keeps
-    the RGB frames only, and they are the same bytes without it (one framebuffer read where
-    the segmentation doubled its width; the trial's cost: docs/benchmarks.md, "Rollouts
-    without segmentation")."""
+    """The env a rollout runs in: `make_env` without the segmentation pass, which a rollout
+    never reads; the RGB frames are the same bytes without it (its cost: docs/benchmarks.md,
+    "Rollouts without segmentation")."""
     return make_env(task, perturbation, seed=seed, render_seg=False)
 
 

@@ -42,9 +42,9 @@ def test_observation_layout_and_segmentation() -> None:
 def test_a_rollout_env_renders_the_same_rgb_bytes_without_the_segmentation_pass(scenario) -> None:
     """`rollout_env` skips the segmentation pass (a rollout keeps only RGB): the frames, and
     so the policy's actions, must not change with it."""
-    envs = [make_env("put_carrot_on_plate", None if scenario == "standard" else scenario,
-                     seed=4), rollout_env("put_carrot_on_plate",
-                                          None if scenario == "standard" else scenario, seed=4)]
+    perturbation = None if scenario == "standard" else scenario
+    envs = [make_env("put_carrot_on_plate", perturbation, seed=4),
+            rollout_env("put_carrot_on_plate", perturbation, seed=4)]
     try:
         with_seg, without = (env.reset(seed=4) for env in envs)
         assert with_seg.seg is not None and without.seg is None
